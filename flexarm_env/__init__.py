@@ -1,0 +1,56 @@
+"""flexarm_env: a one-link flexible manipulator (Euler-Bernoulli beam, clamped-mass assumed modes,
+hub inertia, tip payload) and the ``FlexLink-v0`` Gymnasium environment."""
+
+from gymnasium.envs.registration import register, registry
+
+from flexarm_env.dynamics import (
+    HubFriction,
+    beam_shape,
+    energy,
+    free_hub_frequencies,
+    free_hub_frequencies_exact,
+    integrate,
+    linearize,
+    mass_matrix,
+    bias_forces,
+    rhs,
+    rk4_step,
+    tip_deflection,
+)
+from flexarm_env.env import FlexLinkEnv
+from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eigenvalues, modal_model, mode_shapes
+from flexarm_env.params import FlexLinkParams
+from flexarm_env.reference import REFERENCES, make_reference
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FlexLinkEnv",
+    "FlexLinkParams",
+    "HubFriction",
+    "ModalModel",
+    "REFERENCES",
+    "beam_shape",
+    "bias_forces",
+    "clamped_mass_eigenvalues",
+    "energy",
+    "free_hub_eigenvalues",
+    "free_hub_frequencies",
+    "free_hub_frequencies_exact",
+    "integrate",
+    "linearize",
+    "make_reference",
+    "mass_matrix",
+    "modal_model",
+    "mode_shapes",
+    "rhs",
+    "rk4_step",
+    "tip_deflection",
+]
+
+if "FlexLink-v0" not in registry:
+    register(
+        id="FlexLink-v0",
+        entry_point="flexarm_env.env:FlexLinkEnv",
+        max_episode_steps=5000,  # 5 s at the default control period of 1 ms
+    )

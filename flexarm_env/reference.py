@@ -1,0 +1,268 @@
+"""Reference trajectories t -> (theta_d, theta_d_dot, theta_d_ddot) [rad, rad/s, rad/s^2].
+
+The built-in references are evaluated by one compiled function (``ref_eval``) that both the
+Python ``__call__`` and the environment's step kernel use, so there is a single implementation.
+A user callable ``t -> (theta_d, theta_d_dot, theta_d_ddot)`` is accepted too (evaluated in Python).
+
+=============  ==================================================================================
+name           definition (defaults)
+=============  ==================================================================================
+``zero``       theta_d = 0 (regulation)
+``sine``       theta_d = offset + A sin(2 pi f t + phase); A = 1 rad, f = 1 Hz (the paper's sin 2 pi t)
+``step``       smoothed step of A = 0.5 rad at t0 = 0.5 s, rising over 0.1 s by the C3 (septic)
+               smoothstep 35u^4 - 84u^5 + 70u^6 - 20u^7
+``min_jerk``   point-to-point from theta0 = 0 to theta1 = 1 rad, starting at t0 = 0.5 s, lasting
+               2 s, minimum-jerk profile 10u^3 - 15u^4 + 6u^5
+``chirp``      A sin(phi(t)), linear sweep f0 = 0.2 Hz -> f1 = 2 Hz over 5 s, then f1 (theta_d_ddot
+               jumps by 2 pi A (f1 - f0)/T cos(phi) there), A = 0.5 rad
+``multisine``  sum_k A_k sin(2 pi f_k t + phase_k); f = (0.3, 0.7, 1.3, 2.1) Hz,
+               A = (0.4, 0.25, 0.15, 0.05) rad, phases (0, 1, 2, 3) rad
+=============  ==================================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+from numba import njit
+
+__all__ = ["Reference", "CallableReference", "make_reference", "REFERENCES", "ref_eval"]
+
+KIND_CALLABLE = -1
+KIND_ZERO, KIND_SINE, KIND_STEP, KIND_MIN_JERK, KIND_CHIRP, KIND_MULTISINE = range(6)
+
+
+@njit(cache=True)
+def ref_eval(kind, c, t):
+    """(theta_d, theta_d_dot, theta_d_ddot) of built-in reference ``kind`` with coefficients c."""
+    if kind == 1:  # sine: amp, freq_hz, phase, offset
+        w = 2.0 * np.pi * c[1]
+        a = w * t + c[2]
+        s = np.sin(a)
+        co = np.cos(a)
+        return c[3] + c[0] * s, c[0] * w * co, -c[0] * w * w * s
+    if kind == 2:  # step: amp, t0, rise, offset
+        u = (t - c[1]) / c[2]
+        if u <= 0.0:
+            return c[3], 0.0, 0.0
+        if u >= 1.0:
+            return c[3] + c[0], 0.0, 0.0
+        u2 = u * u
+        u3 = u2 * u
+        s = u2 * u2 * (35.0 - 84.0 * u + 70.0 * u2 - 20.0 * u3)
+        ds = u3 * (140.0 - 420.0 * u + 420.0 * u2 - 140.0 * u3) / c[2]
+        dds = u2 * (420.0 - 1680.0 * u + 2100.0 * u2 - 840.0 * u3) / (c[2] * c[2])
+        return c[3] + c[0] * s, c[0] * ds, c[0] * dds
+    if kind == 3:  # min_jerk: theta0, theta1, t0, duration
+        d = c[1] - c[0]
+        u = (t - c[2]) / c[3]
+        if u <= 0.0:
+            return c[0], 0.0, 0.0
+        if u >= 1.0:
+            return c[1], 0.0, 0.0
+        u2 = u * u
+        s = u2 * u * (10.0 - 15.0 * u + 6.0 * u2)
+        ds = u2 * (30.0 - 60.0 * u + 30.0 * u2) / c[3]
+        dds = u * (60.0 - 180.0 * u + 120.0 * u2) / (c[3] * c[3])
+        return c[0] + d * s, d * ds, d * dds
+    if kind == 4:  # chirp: amp, f0, f1, duration, offset
+        k = (c[2] - c[1]) / c[3]  # sweep rate [Hz/s]
+        if t <= c[3]:
+            ph = 2.0 * np.pi * (c[1] * t + 0.5 * k * t * t)
+            dph = 2.0 * np.pi * (c[1] + k * t)
+            ddph = 2.0 * np.pi * k
+        else:
+            ph = 2.0 * np.pi * (c[1] * c[3] + 0.5 * k * c[3] * c[3] + c[2] * (t - c[3]))
+            dph = 2.0 * np.pi * c[2]
+            ddph = 0.0
+        s = np.sin(ph)
+        co = np.cos(ph)
+        return c[4] + c[0] * s, c[0] * co * dph, c[0] * (co * ddph - s * dph * dph)
+    if kind == 5:  # multisine: m, offset, amps(m), freqs(m), phases(m)
+        m = int(c[0])
+        th = c[1]
+        thd = 0.0
+        thdd = 0.0
+        for i in range(m):
+            w = 2.0 * np.pi * c[2 + m + i]
+            a = w * t + c[2 + 2 * m + i]
+            s = np.sin(a)
+            th += c[2 + i] * s
+            thd += c[2 + i] * w * np.cos(a)
+            thdd -= c[2 + i] * w * w * s
+        return th, thd, thdd
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True)
+def _ref_eval_array(kind, c, t, out):
+    for i in range(t.shape[0]):
+        a, b, d = ref_eval(kind, c, t[i])
+        out[0, i] = a
+        out[1, i] = b
+        out[2, i] = d
+
+
+class Reference:
+    """A built-in reference trajectory; call it with t [s] (scalar or array)."""
+
+    def __init__(self, name: str, kind: int, coeffs: np.ndarray, description: str) -> None:
+        self.name = name
+        self.kind = int(kind)
+        self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+        self.coeffs.setflags(write=False)
+        self.description = description
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t_arr = np.ascontiguousarray(np.atleast_1d(np.asarray(t, dtype=np.float64)).ravel())
+        out = np.empty((3, t_arr.size))
+        _ref_eval_array(self.kind, self.coeffs, t_arr, out)
+        shape = np.shape(t)
+        return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
+
+    def __repr__(self) -> str:
+        return f"Reference({self.description})"
+
+
+class CallableReference:
+    """Wraps a user function t -> (theta_d, theta_d_dot, theta_d_ddot), checking its output."""
+
+    kind = KIND_CALLABLE
+
+    def __init__(self, fn: Callable[[float], Any]) -> None:
+        self.fn = fn
+        self.name = getattr(fn, "__name__", "callable")
+        self.coeffs = np.zeros(1)
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if np.ndim(t) == 0:
+            return self.evaluate(float(t))
+        vals = np.array([self.evaluate(float(ti)) for ti in np.ravel(t)]).T
+        shape = np.shape(t)
+        return vals[0].reshape(shape), vals[1].reshape(shape), vals[2].reshape(shape)
+
+    def evaluate(self, t: float) -> tuple[float, float, float]:
+        out = self.fn(t)
+        try:
+            a, b, c = (float(v) for v in out)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"reference callable must return (theta_d, theta_d_dot, theta_d_ddot), got {out!r} at t={t}"
+            ) from exc
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            raise ValueError(f"reference callable returned a non-finite value {out!r} at t={t}")
+        return a, b, c
+
+    def __repr__(self) -> str:
+        return f"CallableReference({self.name})"
+
+
+def _positive(name: str, **vals: float) -> None:
+    for k, v in vals.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"reference {name!r}: {k} must be finite and > 0, got {v!r}")
+
+
+def _finite(name: str, **vals: float) -> None:
+    for k, v in vals.items():
+        if not math.isfinite(v):
+            raise ValueError(f"reference {name!r}: {k} must be finite, got {v!r}")
+
+
+def zero() -> Reference:
+    return Reference("zero", KIND_ZERO, np.zeros(1), "zero")
+
+
+def sine(amplitude: float = 1.0, frequency: float = 1.0, phase: float = 0.0, offset: float = 0.0) -> Reference:
+    _finite("sine", amplitude=amplitude, phase=phase, offset=offset)
+    _positive("sine", frequency=frequency)
+    return Reference(
+        "sine",
+        KIND_SINE,
+        np.array([amplitude, frequency, phase, offset], float),
+        f"sine: {offset} + {amplitude} sin(2 pi {frequency} t + {phase})",
+    )
+
+
+def step(amplitude: float = 0.5, t0: float = 0.5, rise_time: float = 0.1, offset: float = 0.0) -> Reference:
+    _finite("step", amplitude=amplitude, t0=t0, offset=offset)
+    _positive("step", rise_time=rise_time)
+    return Reference(
+        "step",
+        KIND_STEP,
+        np.array([amplitude, t0, rise_time, offset], float),
+        f"step: {amplitude} rad at t={t0} s, rise {rise_time} s",
+    )
+
+
+def min_jerk(theta0: float = 0.0, theta1: float = 1.0, t0: float = 0.5, duration: float = 2.0) -> Reference:
+    _finite("min_jerk", theta0=theta0, theta1=theta1, t0=t0)
+    _positive("min_jerk", duration=duration)
+    return Reference(
+        "min_jerk",
+        KIND_MIN_JERK,
+        np.array([theta0, theta1, t0, duration], float),
+        f"min_jerk: {theta0} -> {theta1} rad from t={t0} s over {duration} s",
+    )
+
+
+def chirp(amplitude: float = 0.5, f0: float = 0.2, f1: float = 2.0, duration: float = 5.0, offset: float = 0.0) -> Reference:
+    _finite("chirp", amplitude=amplitude, offset=offset)
+    _positive("chirp", f0=f0, f1=f1, duration=duration)
+    return Reference(
+        "chirp",
+        KIND_CHIRP,
+        np.array([amplitude, f0, f1, duration, offset], float),
+        f"chirp: {amplitude} rad, {f0} -> {f1} Hz over {duration} s",
+    )
+
+
+def multisine(
+    amplitudes: tuple[float, ...] = (0.4, 0.25, 0.15, 0.05),
+    frequencies: tuple[float, ...] = (0.3, 0.7, 1.3, 2.1),
+    phases: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0),
+    offset: float = 0.0,
+) -> Reference:
+    a, f, p = (np.asarray(v, dtype=float).ravel() for v in (amplitudes, frequencies, phases))
+    if not (a.size == f.size == p.size) or a.size == 0:
+        raise ValueError("reference 'multisine': amplitudes, frequencies and phases must be non-empty and equal length")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(p)) and math.isfinite(offset)):
+        raise ValueError("reference 'multisine': amplitudes, phases and offset must be finite")
+    if not np.all((f > 0) & np.isfinite(f)):
+        raise ValueError("reference 'multisine': frequencies must be finite and > 0")
+    coeffs = np.concatenate([[a.size, offset], a, f, p])
+    return Reference("multisine", KIND_MULTISINE, coeffs, f"multisine: {a.size} sines, f={tuple(f)} Hz")
+
+
+REFERENCES: dict[str, Callable[..., Reference]] = {
+    "zero": zero,
+    "sine": sine,
+    "step": step,
+    "min_jerk": min_jerk,
+    "chirp": chirp,
+    "multisine": multisine,
+}
+
+
+def make_reference(spec: Any) -> Reference | CallableReference:
+    """A reference from a name, ``(name, kwargs)``, a Reference, or a callable t -> 3-tuple."""
+    if isinstance(spec, (Reference, CallableReference)):
+        return spec
+    kwargs: dict[str, Any] = {}
+    if isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[0], str) and isinstance(spec[1], dict):
+        spec, kwargs = spec
+    if isinstance(spec, str):
+        if spec not in REFERENCES:
+            raise ValueError(f"unknown reference {spec!r}; valid names: {', '.join(sorted(REFERENCES))}")
+        try:
+            return REFERENCES[spec](**kwargs)
+        except TypeError as exc:
+            raise TypeError(f"bad parameters for reference {spec!r}: {exc}") from None
+    if callable(spec):
+        return CallableReference(spec)
+    raise TypeError(
+        f"reference must be a name ({', '.join(sorted(REFERENCES))}), a (name, kwargs) tuple, "
+        f"a Reference or a callable t -> (theta_d, theta_d_dot, theta_d_ddot); got {spec!r}"
+    )
