@@ -11,9 +11,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import carray, cfunc, njit, prange, types
 
-from flexarm_env.dynamics import _rk4_inplace, free_hub_frequencies, pack_model, scratch_size, state_size
+from flexarm_env.dynamics import BLOCK, _rk4_block, free_hub_frequencies, pack_model, scratch_rows, state_size
 from flexarm_env.modes import ModalModel
 from flexarm_env.reference import ref_eval
 
@@ -93,8 +93,12 @@ class TaskConfig:
 
 
 # cfg layout: [n, substeps, dt, h, max_torque, max_tracking_error, ref_kind, len(ref_coeffs),
-#              w_tracking, w_deflection, w_effort, ref_coeffs..., obs_low..., obs_high..., packed model...]
-CFG_REF = 11
+#              w_tracking, w_deflection, w_effort, len(ref_table), ref_coeffs..., ref_table (3 rows)...,
+#              obs_low..., obs_high..., packed model...]
+CFG_REF = 12
+# the reference is tabulated at the control instants k dt, k < REF_TABLE_STEPS, so that stepping a
+# large batch costs no trigonometry (values beyond the table are evaluated directly; both are ref_eval)
+REF_TABLE_STEPS = 10_001
 
 
 def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, reference, friction=None) -> TaskConfig:
@@ -102,8 +106,13 @@ def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, refe
     weights = np.asarray(weights, dtype=np.float64)
     max_err = math.inf if max_tracking_error is None else float(max_tracking_error)
     ref_c = np.ascontiguousarray(reference.coeffs, dtype=np.float64)
-    head = [model.n_modes, substeps, dt, dt / substeps, max_torque, max_err, reference.kind, ref_c.size, *weights]
-    cfg = np.concatenate([np.array(head, dtype=np.float64), ref_c, lo, hi, pack_model(model, friction)])
+    if reference.kind >= 0:
+        table = np.vstack(reference(np.arange(REF_TABLE_STEPS) * float(dt))).ravel()
+    else:
+        table = np.zeros(0)
+    n_table = table.size // 3
+    head = [model.n_modes, substeps, dt, dt / substeps, max_torque, max_err, reference.kind, ref_c.size, *weights, n_table]
+    cfg = np.concatenate([np.array(head, dtype=np.float64), ref_c, table, lo, hi, pack_model(model, friction)])
     cfg.setflags(write=False)
     return TaskConfig(
         model=model,
@@ -121,143 +130,224 @@ def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, refe
 
 
 class WorkLayout:
-    """Column offsets of one row of the work array: the state and everything a step reads or
-    writes besides the observation, plus the integrator's scratch (so the hot path allocates nothing)."""
+    """Row offsets of the work array (rows x envs): the state and everything a step reads or
+    writes besides the observation. Column e is env e ("structure of arrays")."""
 
     def __init__(self, n: int) -> None:
         nx = state_size(n)
         self.nx = nx
         self.k = nx  # step counter (an integer stored as float64)
         self.action = nx + 1  # raw action
-        self.ref = nx + 2  # externally supplied reference (3), for callable references
+        self.ref = nx + 2  # externally supplied reference (3 rows), for callable references
         self.aux = nx + 5  # N_AUX outputs
-        self.scratch = self.aux + N_AUX
-        self.width = self.scratch + scratch_size(n)
+        self.width = self.aux + N_AUX  # number of rows
 
 
 def new_work(n: int, num: int) -> np.ndarray:
-    return np.zeros((num, WorkLayout(n).width))
+    return np.zeros((WorkLayout(n).width, num))
 
 
 # --------------------------------------------------------------------------- compiled kernels
-@njit(cache=True)
-def _finish(mp, n, row, a_c, cfg, obs):
-    """Fill obs (float32) and the aux columns of one work row whose state is at time k dt."""
+@njit(cache=True, error_model="numpy")
+def _finish_block(mp, n, work, c0, B, cfg, obs, tau, T):
+    """Observation (float32 rows of obs) and aux rows of envs c0..c0+B whose states are at time
+    k dt; tau[:B] holds the clipped action a_c (the effort term). T is scratch (5, >= B)."""
     nx = 2 * n + 2
+    od = nx + 5
     o_aux = nx + 5
-    t = row[nx] * cfg[2]
+    dt = cfg[2]
     ref_kind = int(cfg[6])
     n_rc = int(cfg[7])
-    od = nx + 5
-    o_lo = CFG_REF + n_rc
+    n_tab = int(cfg[11])
+    o_tab = CFG_REF + n_rc
+    o_lo = o_tab + 3 * n_tab
     o_hi = o_lo + od
-    if ref_kind >= 0:
-        th_r, thd_r, thdd_r = ref_eval(ref_kind, cfg[CFG_REF : CFG_REF + n_rc], t)
-    else:
-        th_r = row[nx + 2]
-        thd_r = row[nx + 3]
-        thdd_r = row[nx + 4]
     o_m = 1 + 2 * n + n * n
     o_nn = o_m + n * n
     o_k = o_nn + n * n
     o_phil = o_k + 2 * n * n
-    th_d = row[n + 1]
-    tip = 0.0
-    tip_rate = 0.0
-    qnq = 0.0
-    sqd = 0.0
-    qdmqd = 0.0
-    qkq = 0.0
+    w0 = cfg[8]
+    w1 = cfg[9]
+    w2 = cfg[10]
+    max_err = cfg[5]
+    # reference at t = k dt
+    for b in range(B):
+        e = c0 + b
+        kk = work[nx, e]
+        if ref_kind >= 0:
+            ki = int(kk)
+            if ki < n_tab:
+                th_r = cfg[o_tab + ki]
+                thd_r = cfg[o_tab + n_tab + ki]
+                thdd_r = cfg[o_tab + 2 * n_tab + ki]
+            else:
+                th_r, thd_r, thdd_r = ref_eval(ref_kind, cfg[CFG_REF : CFG_REF + n_rc], kk * dt)
+        else:
+            th_r = work[nx + 2, e]
+            thd_r = work[nx + 3, e]
+            thdd_r = work[nx + 4, e]
+        work[o_aux + AUX_T, e] = kk * dt
+        work[o_aux + AUX_REF, e] = th_r
+        work[o_aux + AUX_REF_D, e] = thd_r
+        work[o_aux + AUX_REF_DD, e] = thdd_r
+    # tip deflection and energy, vectorised over the block: T rows = tip, tip rate, q'Nq, sigma'q_dot,
+    # q_dot'M q_dot + q'K q
     jrig = mp[0]  # J = (J - sigma' s) + sigma' s
     for i in range(n):
-        tip += mp[o_phil + i] * row[1 + i]
-        tip_rate += mp[o_phil + i] * row[n + 2 + i]
-        sqd += mp[1 + n + i] * row[n + 2 + i]
         jrig += mp[1 + n + i] * mp[1 + i]
+    for r in range(5):
+        for b in range(B):
+            T[r, b] = 0.0
+    for i in range(n):
+        phi = mp[o_phil + i]
+        sig = mp[1 + n + i]
+        for b in range(B):
+            T[0, b] += phi * work[1 + i, c0 + b]
+            T[1, b] += phi * work[n + 2 + i, c0 + b]
+            T[3, b] += sig * work[n + 2 + i, c0 + b]
         for j in range(n):
-            qnq += row[1 + i] * mp[o_nn + i * n + j] * row[1 + j]
-            qdmqd += row[n + 2 + i] * mp[o_m + i * n + j] * row[n + 2 + j]
-            qkq += row[1 + i] * mp[o_k + i * n + j] * row[1 + j]
-    en = 0.5 * (jrig + qnq) * th_d * th_d + th_d * sqd + 0.5 * qdmqd + 0.5 * qkq
-    err = th_r - row[0]
-    derr = thd_r - th_d
-    term = 0
-    for i in range(nx):
-        if not np.isfinite(row[i]):
-            term = 1
-        obs[i] = row[i]
-    obs[nx] = th_r
-    obs[nx + 1] = thd_r
-    obs[nx + 2] = thdd_r
-    obs[nx + 3] = err
-    obs[nx + 4] = derr
-    if term == 0:
-        for i in range(od):
-            if obs[i] < cfg[o_lo + i] or obs[i] > cfg[o_hi + i]:
-                term = 2
-    if term == 0 and abs(err) > cfg[5]:
-        term = 3
-    if term != 0:
-        # a diverged state is reported inside the observation space: clipped, NaN -> 0
-        for i in range(od):
-            v = obs[i]
-            if np.isnan(v):
-                v = 0.0
-            obs[i] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
-    row[o_aux + AUX_REWARD] = -(cfg[8] * err * err + cfg[9] * tip * tip + cfg[10] * a_c * a_c)
-    row[o_aux + AUX_TERM] = term
-    row[o_aux + AUX_TIP] = tip
-    row[o_aux + AUX_TIP_RATE] = tip_rate
-    row[o_aux + AUX_ENERGY] = en
-    row[o_aux + AUX_REF] = th_r
-    row[o_aux + AUX_REF_D] = thd_r
-    row[o_aux + AUX_REF_DD] = thdd_r
-    row[o_aux + AUX_T] = t
-    row[o_aux + AUX_ERR] = err
+            nij = mp[o_nn + i * n + j]
+            mij = mp[o_m + i * n + j]
+            kij = mp[o_k + i * n + j]
+            for b in range(B):
+                qi = work[1 + i, c0 + b]
+                qj = work[1 + j, c0 + b]
+                T[2, b] += qi * nij * qj
+                T[4, b] += work[n + 2 + i, c0 + b] * mij * work[n + 2 + j, c0 + b] + qi * kij * qj
+    for b in range(B):
+        e = c0 + b
+        thd = work[n + 1, e]
+        tip = T[0, b]
+        err = work[o_aux + AUX_REF, e] - work[0, e]
+        work[o_aux + AUX_TIP, e] = tip
+        work[o_aux + AUX_TIP_RATE, e] = T[1, b]
+        work[o_aux + AUX_ENERGY, e] = 0.5 * (jrig + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
+        work[o_aux + AUX_ERR, e] = err
+        a_c = tau[b]
+        work[o_aux + AUX_REWARD, e] = -(w0 * err * err + w1 * tip * tip + w2 * a_c * a_c)
+    # observation, bounds and termination (per env)
+    for b in range(B):
+        e = c0 + b
+        ob = obs[e]
+        term = 0
+        for i in range(nx):
+            v = work[i, e]
+            if not np.isfinite(v):
+                term = 1
+            ob[i] = v
+        ob[nx] = work[o_aux + AUX_REF, e]
+        ob[nx + 1] = work[o_aux + AUX_REF_D, e]
+        ob[nx + 2] = work[o_aux + AUX_REF_DD, e]
+        ob[nx + 3] = work[o_aux + AUX_ERR, e]
+        ob[nx + 4] = work[o_aux + AUX_REF_D, e] - work[n + 1, e]
+        if term == 0:
+            for i in range(od):
+                if ob[i] < cfg[o_lo + i] or ob[i] > cfg[o_hi + i]:
+                    term = 2
+        if term == 0 and abs(work[o_aux + AUX_ERR, e]) > max_err:
+            term = 3
+        if term != 0:
+            # a diverged state is reported inside the observation space: clipped, NaN -> 0
+            for i in range(od):
+                v = ob[i]
+                if np.isnan(v):
+                    v = 0.0
+                ob[i] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
+        work[o_aux + AUX_TERM, e] = term
 
 
-@njit(cache=True)
-def env_step(cfg, work, obs):
-    """One control period for every row e of work: hold tau = clip(action, -1, 1) * max_torque
-    over the RK4 substeps, advance the step counter, then observe. Returns -1 (and changes
-    nothing) if any action is not finite."""
+@njit(cache=True, error_model="numpy")
+def _step_block(cfg, work, obs, c0, B, S):
+    """One control period for envs c0..c0+B: tau = clip(action, -1, 1) max_torque held over the
+    RK4 substeps, step counter + 1, then observe. S is scratch (scratch_rows(n) + 2, >= B)."""
     n = int(cfg[0])
     nx = 2 * n + 2
     nsub = int(cfg[1])
     h = cfg[3]
     max_torque = cfg[4]
-    o_mp = CFG_REF + int(cfg[7]) + 2 * (nx + 5)
+    o_mp = CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5)
     mp = cfg[o_mp:]
     o_aux = nx + 5
-    s0 = o_aux + N_AUX
-    N = work.shape[0]
-    for e in range(N):
-        if not np.isfinite(work[e, nx + 1]):
-            return -1
-    for e in range(N):
-        row = work[e]
-        a = row[nx + 1]
+    r = scratch_rows(n)
+    tau = S[r]
+    a_cl = S[r + 1]
+    for b in range(B):
+        a = work[nx + 1, c0 + b]
         a_c = min(max(a, -1.0), 1.0)
-        tau = a_c * max_torque
-        _rk4_inplace(mp, n, row[:nx], tau, h, nsub, row[s0:])
-        row[nx] += 1.0
-        _finish(mp, n, row, a_c, cfg, obs[e])
-        row[o_aux + AUX_TAU] = tau
-        row[o_aux + AUX_SAT] = 1.0 if a != a_c else 0.0
+        a_cl[b] = a_c
+        tau[b] = a_c * max_torque
+        work[o_aux + AUX_TAU, c0 + b] = a_c * max_torque
+        work[o_aux + AUX_SAT, c0 + b] = 1.0 if a != a_c else 0.0
+        work[nx, c0 + b] += 1.0
+    _rk4_block(mp, n, work, c0, B, tau, 0, h, nsub, S)
+    _finish_block(mp, n, work, c0, B, cfg, obs, a_cl, S)
+
+
+@njit(cache=True, error_model="numpy")
+def _actions_finite(work, nx):
+    for e in range(work.shape[1]):
+        if not np.isfinite(work[nx + 1, e]):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def env_step(cfg, work, obs):
+    """One control period for every env (column) of work; obs (N, 2n+7) float32 is written.
+    Returns -1 (and changes nothing) if any action is not finite."""
+    nx = 2 * int(cfg[0]) + 2
+    if not _actions_finite(work, nx):
+        return -1
+    N = work.shape[1]
+    S = np.empty((scratch_rows(int(cfg[0])) + 2, min(N, BLOCK)))
+    for c0 in range(0, N, BLOCK):
+        _step_block(cfg, work, obs, c0, min(BLOCK, N - c0), S)
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True, error_model="numpy")
+def env_step_parallel(cfg, work, obs):
+    """env_step with the blocks spread over the CPU cores (worth it from a few hundred envs)."""
+    nx = 2 * int(cfg[0]) + 2
+    if not _actions_finite(work, nx):
+        return -1
+    N = work.shape[1]
+    nblocks = (N + BLOCK - 1) // BLOCK
+    rows = scratch_rows(int(cfg[0])) + 2
+    for ib in prange(nblocks):
+        c0 = ib * BLOCK
+        S = np.empty((rows, BLOCK))
+        _step_block(cfg, work, obs, c0, min(BLOCK, N - c0), S)
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
 def env_observe(cfg, work, obs):
-    """Observation and aux of every row at its current state (used at reset); no torque."""
+    """Observation and aux of every env at its current state (used at reset); no torque."""
     n = int(cfg[0])
     nx = 2 * n + 2
-    mp = cfg[CFG_REF + int(cfg[7]) + 2 * (nx + 5) :]
-    for e in range(work.shape[0]):
-        row = work[e]
-        _finish(mp, n, row, 0.0, cfg, obs[e])
-        row[nx + 5 + AUX_TAU] = 0.0
-        row[nx + 5 + AUX_SAT] = 0.0
+    mp = cfg[CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5) :]
+    N = work.shape[1]
+    T = np.empty((5, N))
+    zero = np.zeros(N)
+    for e in range(N):
+        work[nx + 5 + AUX_TAU, e] = 0.0
+        work[nx + 5 + AUX_SAT, e] = 0.0
+    _finish_block(mp, n, work, 0, N, cfg, obs, zero, T)
+
+
+@njit(cache=True, error_model="numpy")
+def env_observe_columns(cfg, work, obs, cols):
+    """env_observe for the listed env columns only (the vector env's autoreset)."""
+    n = int(cfg[0])
+    nx = 2 * n + 2
+    mp = cfg[CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5) :]
+    T = np.empty((5, 1))
+    zero = np.zeros(1)
+    for c in cols:
+        work[nx + 5 + AUX_TAU, c] = 0.0
+        work[nx + 5 + AUX_SAT, c] = 0.0
+        _finish_block(mp, n, work, c, 1, cfg, obs, zero, T)
 
 
 def fast_entry(kernel, *example_args):
@@ -272,3 +362,25 @@ def fast_entry(kernel, *example_args):
         return kernel.overloads[sig].entry_point
     except Exception:  # pragma: no cover - numba internals changed
         return kernel
+
+
+# C entry point of env_step, for the optional C extension that builds obs and info without Python
+# frames (flexarm_env/_fastenv.c): int64 f(cfg*, len(cfg), work*, rows, width, obs*, obs_dim).
+# work is (width rows) x (rows envs) in memory; for one env both layouts coincide.
+_C_STEP_SIG = types.int64(
+    types.CPointer(types.float64),
+    types.int64,
+    types.CPointer(types.float64),
+    types.int64,
+    types.int64,
+    types.CPointer(types.float32),
+    types.int64,
+)
+
+
+@cfunc(_C_STEP_SIG, cache=True)
+def env_step_c(cfg_p, ncfg, work_p, rows, width, obs_p, obs_dim):
+    cfg = carray(cfg_p, (ncfg,))
+    work = carray(work_p, (width, rows))
+    obs = carray(obs_p, (rows, obs_dim))
+    return env_step(cfg, work, obs)

@@ -13,7 +13,10 @@ Model (derivation in ``docs/model.md``)::
 
 The simulator integrates it with the classical fixed-step RK4 scheme, several substeps per control
 period, in compiled code (numba). The right-hand side eliminates the modal accelerations by the
-Schur complement of M, so each evaluation costs O(n^2) and has no branches.
+Schur complement of M, so each evaluation costs O(n^2) and has no branches::
+
+    f1 = tau - c1 - friction,   f2 = -c2 - K q - C q_dot,   g = M^-1 f2,   s = M^-1 sigma
+    theta_dd = (f1 - sigma' g) / (J - sigma' s + q'N q),    q_dd = g - s theta_dd
 """
 
 from __future__ import annotations
@@ -149,10 +152,24 @@ def pack_model(model: ModalModel, friction: HubFriction | None = None) -> np.nda
     return mp
 
 
-@njit(cache=True)
-def _accel(mp, n, x, tau, out):
-    """Write [theta_dd, q_dd] for state x (length 2n+2) and hub torque tau into out[:n+1];
-    out[n+1:2n+1] is scratch."""
+# --------------------------------------------------------------------------- compiled kernels
+# The kernels work on a block of B envs in "structure of arrays" layout: state component r of env
+# c0 + b is X[r, c0 + b]. Every loop over the block is innermost and branch-free, so the compiler
+# vectorises across envs; loops over modes (short) are outside. One env is a block of one.
+BLOCK = 64  # envs per block: the scratch of a block stays in the L1 cache
+
+
+@njit(cache=True, error_model="numpy")
+def scratch_rows(n: int) -> int:
+    """Rows of the per-block scratch array of _rk4_block: k1, k2, k3, the stage state,
+    the accelerations and the temporaries of _accel_block."""
+    return 4 * (2 * n + 2) + (n + 1) + (2 * n + 3)
+
+
+@njit(cache=True, error_model="numpy")
+def _accel_block(mp, n, X, c0, B, tau, t0, acc, T):
+    """Accelerations [theta_dd; q_dd] into acc[:n+1, :B] for the states X[:, c0:c0+B] under hub
+    torques tau[t0:t0+B]; T (2n+3, >= B) is scratch. See the module docstring for the algebra."""
     # offsets into the packed model, as laid out by _offsets()
     o_s = 1
     o_sig = o_s + n
@@ -161,105 +178,139 @@ def _accel(mp, n, x, tau, out):
     o_k = o_n + n * n
     o_c = o_k + n * n
     o_f = o_c + n * n + n  # phi(L) is skipped
-    th_d = x[n + 1]
-    qnq = 0.0
-    qnqd = 0.0
+    r_qnq = 2 * n
+    r_qnqd = 2 * n + 1
+    r_sg = 2 * n + 2
+    for b in range(B):
+        T[r_qnq, b] = 0.0
+        T[r_qnqd, b] = 0.0
+        T[r_sg, b] = 0.0
     for i in range(n):
-        nq = 0.0
-        kq = 0.0
-        cqd = 0.0
+        # T[i] = (N q)_i, T[n + i] = f2_i = theta_dot^2 (N q)_i - (K q)_i - (C q_dot)_i
+        for b in range(B):
+            T[i, b] = 0.0
+            T[n + i, b] = 0.0
         for j in range(n):
-            nq += mp[o_n + i * n + j] * x[1 + j]
-            kq += mp[o_k + i * n + j] * x[1 + j]
-            cqd += mp[o_c + i * n + j] * x[n + 2 + j]
-        qnq += x[1 + i] * nq
-        qnqd += x[n + 2 + i] * nq
-        out[n + 1 + i] = th_d * th_d * nq - kq - cqd  # f2_i
-    f1 = tau - 2.0 * th_d * qnqd - mp[o_f] * th_d
-    if mp[o_f + 1] != 0.0:
-        f1 -= mp[o_f + 1] * np.tanh(th_d / mp[o_f + 2])
-    sig_g = 0.0
+            nij = mp[o_n + i * n + j]
+            kij = mp[o_k + i * n + j]
+            cij = mp[o_c + i * n + j]
+            for b in range(B):
+                qj = X[1 + j, c0 + b]
+                T[i, b] += nij * qj
+                T[n + i, b] -= kij * qj + cij * X[n + 2 + j, c0 + b]
+        for b in range(B):
+            thd = X[n + 1, c0 + b]
+            nq = T[i, b]
+            T[r_qnq, b] += X[1 + i, c0 + b] * nq
+            T[r_qnqd, b] += X[n + 2 + i, c0 + b] * nq
+            T[n + i, b] += thd * thd * nq
+    # g = M^-1 f2 into acc[1:], and sigma' g
     for i in range(n):
-        g = 0.0
+        for b in range(B):
+            acc[1 + i, b] = 0.0
         for j in range(n):
-            g += mp[o_minv + i * n + j] * out[n + 1 + j]
-        out[1 + i] = g  # g = M^-1 f2
-        sig_g += mp[o_sig + i] * g
-    th_dd = (f1 - sig_g) / (mp[0] + qnq)
-    out[0] = th_dd
+            m = mp[o_minv + i * n + j]
+            for b in range(B):
+                acc[1 + i, b] += m * T[n + j, b]
+        sig = mp[o_sig + i]
+        for b in range(B):
+            T[r_sg, b] += sig * acc[1 + i, b]
+    b_v = mp[o_f]
+    f_c = mp[o_f + 1]
+    jeff = mp[0]
+    for b in range(B):
+        thd = X[n + 1, c0 + b]
+        f1 = tau[t0 + b] - 2.0 * thd * T[r_qnqd, b] - b_v * thd
+        acc[0, b] = (f1 - T[r_sg, b]) / (jeff + T[r_qnq, b])
+    if f_c != 0.0:  # Coulomb friction, smoothed; a separate pass keeps the common case branch-free
+        inv_vs = 1.0 / mp[o_f + 2]
+        for b in range(B):
+            acc[0, b] -= f_c * np.tanh(X[n + 1, c0 + b] * inv_vs) / (jeff + T[r_qnq, b])
     for i in range(n):
-        out[1 + i] -= mp[o_s + i] * th_dd
+        si = mp[o_s + i]
+        for b in range(B):
+            acc[1 + i, b] -= si * acc[0, b]
 
 
-def scratch_size(n: int) -> int:
-    """Length of the scratch array the RK4 kernel needs for n modes."""
-    return 5 * state_size(n) + 2 * n + 1
-
-
-@njit(cache=True)
-def _rk4_inplace(mp, n, x, tau, h, nsub, s):
-    """Advance one state x (in place) by nsub RK4 steps of size h under constant hub torque tau.
-
-    s is scratch of length scratch_size(n): the stage derivatives k1..k3 (k4 is not stored), the
-    stage state and the accelerations.
-    """
+@njit(cache=True, error_model="numpy")
+def _rk4_block(mp, n, X, c0, B, tau, t0, h, nsub, S):
+    """Advance X[:, c0:c0+B] in place by nsub classical RK4 steps of size h, with the hub torques
+    tau[t0:t0+B] held constant. S is scratch of shape (scratch_rows(n), >= B)."""
     nx = 2 * n + 2
     half = n + 1
     o2 = nx
     o3 = 2 * nx
     ox = 3 * nx  # stage state
-    oa = 4 * nx  # accelerations (+ scratch of _accel)
-    acc = s[oa:]
-    xs = s[ox : ox + nx]
+    oa = 4 * nx  # accelerations
+    ot = oa + half  # temporaries of _accel_block
+    K1 = S[0:nx]
+    K2 = S[o2 : o2 + nx]
+    K3 = S[o3 : o3 + nx]
+    XS = S[ox : ox + nx]
+    A = S[oa : oa + half]
+    T = S[ot:]
+    hh = 0.5 * h
+    c6 = h / 6.0
     for _ in range(nsub):
-        _accel(mp, n, x, tau, acc)
+        _accel_block(mp, n, X, c0, B, tau, t0, A, T)
         for i in range(half):
-            s[i] = x[half + i]
-            s[half + i] = acc[i]
+            for b in range(B):
+                K1[i, b] = X[half + i, c0 + b]
+                K1[half + i, b] = A[i, b]
         for i in range(nx):
-            xs[i] = x[i] + 0.5 * h * s[i]
-        _accel(mp, n, xs, tau, acc)
+            for b in range(B):
+                XS[i, b] = X[i, c0 + b] + hh * K1[i, b]
+        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
         for i in range(half):
-            s[o2 + i] = xs[half + i]
-            s[o2 + half + i] = acc[i]
+            for b in range(B):
+                K2[i, b] = XS[half + i, b]
+                K2[half + i, b] = A[i, b]
         for i in range(nx):
-            xs[i] = x[i] + 0.5 * h * s[o2 + i]
-        _accel(mp, n, xs, tau, acc)
+            for b in range(B):
+                XS[i, b] = X[i, c0 + b] + hh * K2[i, b]
+        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
         for i in range(half):
-            s[o3 + i] = xs[half + i]
-            s[o3 + half + i] = acc[i]
+            for b in range(B):
+                K3[i, b] = XS[half + i, b]
+                K3[half + i, b] = A[i, b]
         for i in range(nx):
-            xs[i] = x[i] + h * s[o3 + i]
-        _accel(mp, n, xs, tau, acc)
-        c = h / 6.0
+            for b in range(B):
+                XS[i, b] = X[i, c0 + b] + h * K3[i, b]
+        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
+        # k4 = [XS velocities, A]
         for i in range(half):
-            x[i] += c * (s[i] + 2.0 * s[o2 + i] + 2.0 * s[o3 + i] + xs[half + i])
-            x[half + i] += c * (s[half + i] + 2.0 * s[o2 + half + i] + 2.0 * s[o3 + half + i] + acc[i])
+            for b in range(B):
+                X[i, c0 + b] += c6 * (K1[i, b] + 2.0 * K2[i, b] + 2.0 * K3[i, b] + XS[half + i, b])
+                X[half + i, c0 + b] += c6 * (K1[half + i, b] + 2.0 * K2[half + i, b] + 2.0 * K3[half + i, b] + A[i, b])
 
 
-@njit(cache=True)
-def _integrate_batch(mp, n, X, tau, h, nsub):
-    """Advance every row of X (N, 2n+2) in place by nsub RK4 steps under its own torque tau[e]."""
-    s = np.empty(5 * (2 * n + 2) + 2 * n + 1)
-    for e in range(X.shape[0]):
-        _rk4_inplace(mp, n, X[e], tau[e], h, nsub, s)
+@njit(cache=True, error_model="numpy")
+def _integrate_soa(mp, n, X, tau, h, nsub):
+    """Advance every column of X (2n+2, N) in place by nsub RK4 steps under torques tau (N,)."""
+    N = X.shape[1]
+    S = np.empty((scratch_rows(n), min(N, BLOCK)))
+    for c0 in range(0, N, BLOCK):
+        _rk4_block(mp, n, X, c0, min(BLOCK, N - c0), tau, c0, h, nsub, S)
 
 
-@njit(cache=True)
-def _rhs_batch(mp, n, X, tau, out):
+@njit(cache=True, error_model="numpy")
+def _rhs_soa(mp, n, X, tau, out):
+    N = X.shape[1]
     half = n + 1
-    acc = np.empty(2 * n + 1)
-    for e in range(X.shape[0]):
-        _accel(mp, n, X[e], tau[e], acc)
-        for i in range(half):
-            out[e, i] = X[e, half + i]
-            out[e, half + i] = acc[i]
+    S = np.empty((scratch_rows(n), N))
+    A = S[: half]
+    _accel_block(mp, n, X, 0, N, tau, 0, A, S[half:])
+    for i in range(half):
+        for b in range(N):
+            out[i, b] = X[half + i, b]
+            out[half + i, b] = A[i, b]
 
 
 def _batch(model: ModalModel, x: np.ndarray, tau: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """States as a C-contiguous (2n+2, N) block (a copy) and torques as (N,)."""
     x = _check_state(model, x)
     lead = x.shape[:-1]
-    X = np.ascontiguousarray(x.reshape(-1, x.shape[-1]), dtype=np.float64)
+    X = np.ascontiguousarray(x.reshape(-1, x.shape[-1]).T, dtype=np.float64)
     t = np.broadcast_to(np.asarray(tau, dtype=float), lead).reshape(-1)
     return X, np.ascontiguousarray(t), lead
 
@@ -268,8 +319,8 @@ def rhs(model: ModalModel, x: np.ndarray, tau: np.ndarray | float = 0.0, frictio
     """x_dot = f(x, tau) of the nonlinear model, for hub torque ``tau`` [N m]."""
     X, t, lead = _batch(model, x, tau)
     out = np.empty_like(X)
-    _rhs_batch(pack_model(model, friction), model.n_modes, X, t, out)
-    return out.reshape(lead + (X.shape[1],))
+    _rhs_soa(pack_model(model, friction), model.n_modes, X, t, out)
+    return out.T.reshape(lead + (X.shape[0],))
 
 
 def rk4_step(
@@ -282,9 +333,8 @@ def rk4_step(
 ) -> np.ndarray:
     """The state after ``substeps`` RK4 steps of size ``h`` [s] under constant torque ``tau``."""
     X, t, lead = _batch(model, x, tau)
-    X = X.copy()
-    _integrate_batch(pack_model(model, friction), model.n_modes, X, t, float(h), int(substeps))
-    return X.reshape(lead + (X.shape[1],))
+    _integrate_soa(pack_model(model, friction), model.n_modes, X, t, float(h), int(substeps))
+    return X.T.reshape(lead + (X.shape[0],))
 
 
 def integrate(
@@ -300,17 +350,17 @@ def integrate(
     ``torques`` has shape (T,) [N m]: torque k is held over [k dt, (k+1) dt). Returns the states at
     the T+1 sample times, shape (T+1, 2n+2).
     """
-    x = _check_state(model, x0).astype(float).reshape(1, -1).copy()
+    x = _check_state(model, x0).astype(float).reshape(-1, 1).copy()
     torques = np.asarray(torques, dtype=float).reshape(-1)
     mp = pack_model(model, friction)
-    out = np.empty((torques.size + 1, x.shape[1]))
-    out[0] = x[0]
+    out = np.empty((torques.size + 1, x.shape[0]))
+    out[0] = x[:, 0]
     h = dt / substeps
     buf = np.empty(1)
     for k, tau in enumerate(torques):
         buf[0] = tau
-        _integrate_batch(mp, model.n_modes, x, buf, h, substeps)
-        out[k + 1] = x[0]
+        _integrate_soa(mp, model.n_modes, x, buf, h, substeps)
+        out[k + 1] = x[:, 0]
     return out
 
 

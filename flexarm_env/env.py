@@ -211,6 +211,12 @@ class FlexLinkEnv(gym.Env):
         self._layout = core.WorkLayout(n)
         self._work = core.new_work(n, 1)
         self._obs = np.zeros((1, self.task.obs_dim), dtype=np.float32)
+        self._row = self._work[:, 0]  # views used by the hot path (work is rows x envs)
+        self._obs_row = self._obs[0]
+        self._cfg = self.task.cfg
+        self._col_action = self._layout.action
+        self._callable_reference = self.reference.kind < 0
+        self._human = render_mode == "human"
         self._info_builder = InfoBuilder(n)
         self._step_kernel = core.fast_entry(core.env_step, self.task.cfg, self._work, self._obs)
         self._needs_reset = True
@@ -226,12 +232,12 @@ class FlexLinkEnv(gym.Env):
     @property
     def t(self) -> float:
         """Current time [s]."""
-        return self._work[0, self._layout.k] * self.dt
+        return self._row[self._layout.k] * self.dt
 
     @property
     def state(self) -> np.ndarray:
         """A copy of the current state [theta, q, theta_dot, q_dot]."""
-        return self._work[0, : self._layout.nx].copy()
+        return self._row[: self._layout.nx].copy()
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -260,8 +266,8 @@ class FlexLinkEnv(gym.Env):
             x0[0] = rng.uniform(-0.05, 0.05)
             x0[n + 1] = rng.uniform(-0.05, 0.05)
             x0[1 : n + 1] = rng.uniform(-1.0, 1.0, n) * 0.005 * self.params.length / phi_max
-        self._work[0] = 0.0
-        self._work[0, :nx] = x0
+        self._row[:] = 0.0
+        self._row[:nx] = x0
         self._set_external_reference(0.0)
         core.env_observe(self.task.cfg, self._work, self._obs)
         self._needs_reset = False
@@ -272,22 +278,23 @@ class FlexLinkEnv(gym.Env):
     def step(self, action):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (the episode has not started or has terminated)")
-        work = self._work
+        row = self._row
+        # the hot path (a float ndarray of shape (1,)) avoids any conversion
         if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
-            work[0, self._layout.action] = action[0]
+            row[self._col_action] = action[0]
         else:
-            work[0, self._layout.action] = self._coerce_action(action)
-        if self.reference.kind < 0:
-            self._set_external_reference((work[0, self._layout.k] + 1.0) * self.dt)
-        if self._step_kernel(self.task.cfg, work, self._obs) < 0:
+            row[self._col_action] = self._coerce_action(action)
+        if self._callable_reference:
+            self._set_external_reference((row[self._layout.k] + 1.0) * self.dt)
+        if self._step_kernel(self._cfg, self._work, self._obs) < 0:
             raise ValueError(f"action must be finite, got {action!r}")
-        info = self._info()
+        info = self._info_builder(row)
         terminated = info["diverged"]
         if terminated:
             self._needs_reset = True
-        if self.render_mode == "human" and int(work[0, self._layout.k]) % self._render_every == 0:
+        if self._human and int(row[self._layout.k]) % self._render_every == 0:
             self.render()
-        return self._obs[0].copy(), info["reward"], terminated, False, info
+        return self._obs_row.copy(), info["reward"], terminated, False, info
 
     def _coerce_action(self, action: Any) -> float:
         try:
@@ -306,10 +313,10 @@ class FlexLinkEnv(gym.Env):
                 lo, hi = float(self.task.obs_low[nx + i]), float(self.task.obs_high[nx + i])
                 if not lo <= vals[i] <= hi:
                     raise ValueError(f"the reference callable left the observation bounds at t={t}: {vals}")
-            self._work[0, self._layout.ref : self._layout.ref + 3] = vals
+            self._row[self._layout.ref : self._layout.ref + 3] = vals
 
     def _info(self) -> dict[str, Any]:
-        return self._info_builder(self._work[0])
+        return self._info_builder(self._row)
 
     # ------------------------------------------------------------------ rendering
     def render(self):
@@ -320,11 +327,11 @@ class FlexLinkEnv(gym.Env):
 
         L = self.params.length
         xs = np.linspace(0.0, L, 41)
-        q = self._work[0, 1 : self.n_modes + 1]
+        q = self._row[1 : self.n_modes + 1]
         w = beam_shape(self.model, q, xs)
         slope = float(beam_shape(self.model, q, np.array([L]), derivative=1)[0])
-        theta = float(self._work[0, 0])
-        theta_ref = float(self._work[0, self._layout.aux + core.AUX_REF])
+        theta = float(self._row[0])
+        theta_ref = float(self._row[self._layout.aux + core.AUX_REF])
         if not (math.isfinite(theta) and np.all(np.isfinite(w))):
             theta, w, slope = 0.0, np.zeros_like(w), 0.0
         frame = render_frame(theta, np.column_stack([xs, w]), theta_ref, L, tip_slope=slope)
@@ -343,12 +350,16 @@ class FlexLinkEnv(gym.Env):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_viewer"] = None
-        del state["_step_kernel"]  # compiled code is not picklable; rebuilt on load
+        for key in ("_step_kernel", "_row", "_obs_row", "_cfg"):  # compiled code and views: rebuilt on load
+            del state[key]
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._step_kernel = core.fast_entry(core.env_step, self.task.cfg, self._work, self._obs)
+        self._row = self._work[:, 0]
+        self._obs_row = self._obs[0]
+        self._cfg = self.task.cfg
+        self._step_kernel = core.fast_entry(core.env_step, self._cfg, self._work, self._obs)
 
 
 class InfoBuilder:

@@ -34,7 +34,7 @@ KIND_CALLABLE = -1
 KIND_ZERO, KIND_SINE, KIND_STEP, KIND_MIN_JERK, KIND_CHIRP, KIND_MULTISINE = range(6)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ref_eval(kind, c, t):
     """(theta_d, theta_d_dot, theta_d_ddot) of built-in reference ``kind`` with coefficients c."""
     if kind == 1:  # sine: amp, freq_hz, phase, offset
@@ -96,7 +96,7 @@ def ref_eval(kind, c, t):
     return 0.0, 0.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _ref_eval_array(kind, c, t, out):
     for i in range(t.shape[0]):
         a, b, d = ref_eval(kind, c, t[i])
