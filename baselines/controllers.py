@@ -1,0 +1,512 @@
+"""Classical controllers for ``FlexLink-v0`` as policies: the paper's composite law, its ablation, a joint PD.
+
+Every controller acts from the observation alone (layout in ``flexarm_env.env``: ``[theta, q, theta_dot, q_dot,
+theta_d, theta_d_dot, theta_d_ddot, e, e_dot]``) and offers the stable-baselines3 policy interface
+``predict(obs, state=None, episode_start=None, deterministic=True) -> (action, state)``, so that
+``stable_baselines3.common.evaluation.evaluate_policy(ctrl, env)`` runs it. ``torque(obs)`` gives the commanded
+torque [N m] before the actuator limit; ``predict`` returns ``clip(tau / max_torque, -1, 1)`` as float32. Inputs
+may be one observation, shape (2n+7,), or a batch, shape (B, 2n+7); the computation is vectorised over the batch.
+
+A model-based controller uses the *nominal* model it was built with (``env.unwrapped.nominal_model`` by
+:meth:`for_env`), never the plant's truth. The design model may have fewer modes than the observation: the
+clamped-mass modes are exact eigenfunctions, so the first modes of a larger model are the same coordinates.
+
+Slow controller (eqs. 15, 17)
+-----------------------------
+``tau_s = D11s (theta_d_dd + k_ps e + k_vs e_dot) + u_r`` with ``e = theta_d - theta``, ``s = e_dot + lambda e`` and
+``u_r = +rho^2 s / (rho |s| + epsilon)``. On the slow subsystem (11), ``D11s theta_dd = tau_s`` (its ``C1s``
+vanishes for one link), substituting (15) into (11) -- the paper says "(14) into (10)", a slip -- gives
+``e_dd + k_vs e_dot + k_ps e = -u_r / D11s``. The paper prints ``u_r = -rho^2 s/(rho||s|| + eps)``: with
+``e = theta_d - theta`` a positive s means the arm lags and needs more torque, and the printed sign would feed the
+error back positively (linearised: ``e_dd + (k_vs - c) e_dot + (k_ps - lambda c) e = 0``, ``c = rho^2/(eps D11s)``),
+eroding the margin instead of adding it. We implement the stabilising sign, which makes it
+``e_dd + (k_vs + c) e_dot + (k_ps + lambda c) e = 0`` near ``s = 0`` and bounds ``|u_r| < rho``.
+
+Fast controller (eqs. 18-21)
+----------------------------
+``tau_f = -k_f X`` on ``X = [(q - q_s)/mu; q_dot/sqrt(mu)]`` with ``q_s`` the quasi-steady deflection of eq. 9
+evaluated at the current ``theta_dot`` and ``tau_s`` (the paper's ``z'1 = z - z_s``). Because ``q_s`` is linear in
+``tau_s``, the fast loop passes a scaled copy of ``tau_s`` through, ``tau_f = -K_q q - K_qdot q_dot + (K_q q_s)``:
+the fast loop damps deviations from the deflection that the slow torque must cause rather than fighting it. The
+default gain is the discrete LQR (``control.dlqr``) of the fast subsystem sampled at the control period, with
+``Q = blockdiag(q_potential K~, q_kinetic H_ff^-1)`` (weights on the fast subsystem's strain and kinetic energy)
+and ``R = r``, see :class:`FastDesign`. The torque is ``tau = clip(tau_s + tau_f, -max_torque, max_torque)``
+(eq. 14 with the actuator limit).
+
+The paper's printed gain
+------------------------
+``k_f = [[0.1220, 0.5616], [0.5948, 1.1316]]`` is 2x2 for a scalar input. ``fast_gain="paper"`` reads it as the
+1x4 gain on ``X = [z'1_1, z'1_2, z'2_1, z'2_2]`` (row 1: position gains, row 2: rate gains), for the two-mode model,
+with the mode signs chosen so that ``H_fr > 0`` (a positive hub torque accelerates every modal coordinate
+positively; the paper states no sign convention, and with our ``phi_i(L) > 0`` convention ``H_fr_1 < 0``, for
+which the printed gain destabilises the fast subsystem). In our convention this is
+``k_f = [sign(H_fr) * row 1, sign(H_fr) * row 2]``. Under this reading the loop is stable but it is not the LQR
+gain of the Table 1 model for any ``Q >= 0``: see :data:`PAPER_FAST_GAIN`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from baselines.singular_perturbation import (
+    default_fast_weights,
+    fast_dlqr,
+    fast_lqr,
+    inverse_inertia_blocks,
+    perturbation_parameter,
+    physical_fast_gain,
+    slow_inertia,
+    slow_manifold,
+)
+from flexarm_env.modes import ModalModel, modal_model
+
+__all__ = [
+    "PAPER_FAST_GAIN",
+    "CompositeController",
+    "ComputedTorqueController",
+    "FastDesign",
+    "PDController",
+    "SlowGains",
+    "paper_fast_gain",
+]
+
+PAPER_FAST_GAIN = np.array([[0.1220, 0.5616], [0.5948, 1.1316]])
+"""The fast gain printed in sec. 5 of the paper (2x2 for a scalar input; see :func:`paper_fast_gain`).
+
+Findings on the Table 1 model (two modes; ``tests/test_baselines.py`` checks them):
+
+* read on the physical ``q, q_dot`` the entries are three to four orders of magnitude smaller than a useful gain
+  (the default LQR's ``K_q`` is ~1.6e3 N m/m) and leave the loop practically the ablation's;
+* read on the scaled ``X`` with our mode signs (``phi_i(L) > 0``, ``H_fr_1 < 0``) every reading (row 1 or row 2
+  for a one-mode model, row- or column-major 1x4) makes the fast subsystem unstable;
+* with the signs flipped so that ``H_fr > 0`` the one-mode readings and both 1x4 readings stabilise the fast
+  subsystem and the full sampled loop;
+* none of them is an LQR gain of this model: the unique diagonal Q (R = 1) that satisfies the Riccati equation
+  and ``k_f = R^-1 B'P`` has negative entries, and the return difference ``|1 + k_f (jwI - A)^-1 B|`` dips below 1
+  (to 0.969-0.997 near w = 2 in the fast time), which no ``Q >= 0`` with any ``R > 0`` allows (Kalman's
+  condition). The printed gain is close in size to this model's LQR gain for ``Q = I, R = 1``
+  (``[0.167, 0.550, 1.355, 0.977]`` in the same sign convention), so it may be such a design on a slightly
+  different model, but that cannot be reproduced from the paper.
+"""
+
+
+def _finite_float(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if nonnegative and value < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class SlowGains:
+    """Gains of the slow (tracking) controller, eqs. 15 and 17; defaults are the paper's sec. 5 values.
+
+    Attributes
+    ----------
+    k_ps : float
+        Position gain [1/s^2].
+    k_vs : float
+        Velocity gain [1/s].
+    lam : float
+        lambda in ``s = e_dot + lambda e`` [1/s].
+    rho : float
+        Bound of the uncertainty, the robust term's amplitude [N m].
+    epsilon : float
+        Boundary-layer width of the robust term [N m rad/s] (``u_r -> rho sign(s)`` for ``rho |s| >> epsilon``).
+    robust : bool
+        Include the robust term ``u_r`` (eq. 17); False gives the pure computed torque of eq. 15.
+    """
+
+    k_ps: float = 60.0
+    k_vs: float = 50.0
+    lam: float = 2.0
+    rho: float = 1.0
+    epsilon: float = 0.2
+    robust: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("k_ps", "k_vs", "lam", "rho"):
+            object.__setattr__(self, name, _finite_float(f"SlowGains.{name}", getattr(self, name), nonnegative=True))
+        object.__setattr__(self, "epsilon", _finite_float("SlowGains.epsilon", self.epsilon, positive=True))
+        if not isinstance(self.robust, bool):
+            raise TypeError(f"SlowGains.robust must be a bool, got {self.robust!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class FastDesign:
+    """LQR design of the fast gain (eqs. 19-21), on ``X = [z'1; z'2]`` in the fast time scale.
+
+    Attributes
+    ----------
+    q_potential, q_kinetic : float
+        Weights of the fast subsystem's strain and kinetic energy:
+        ``Q = blockdiag(q_potential K~, q_kinetic H_ff^-1)``
+        (:func:`baselines.singular_perturbation.default_fast_weights`). Ignored if ``Q`` is given.
+    r : float
+        Input weight R.
+    discrete : bool
+        True (default): ``control.dlqr`` on the fast subsystem sampled (ZOH) at the control period, the way the
+        controller runs. False: the paper's continuous ``control.lqr``, applied sampled.
+    Q : array (2n, 2n) or None
+        An explicit state weight, overriding ``q_potential`` and ``q_kinetic``.
+
+    The default ``q_potential = 10``, ``q_kinetic = 1``, ``r = 1`` was chosen by simulation on the nominal plant
+    (Table 1, two modes, theta_d = sin 2 pi t from rest, 5 s; ``baselines.evaluation``). It damps the first mode
+    (the one the motion excites) mainly through its deflection gain: 11.4x less tip vibration above 3 Hz than the
+    ablation, RMS tracking error after 1 s 0.0144 rad (ablation 0.0115), one saturated step (the first: the fast
+    loop's copy of ``tau_s`` through ``q_s`` lifts the 368 N m start-up torque to 534 N m). For comparison:
+    unit weights give 3.8x and no saturation, ``q_potential = 3`` 6.0x, ``q_potential = 30`` 21x with three
+    saturated steps; raising ``q_kinetic`` instead mostly raises the second mode's rate gain and degrades the
+    tracking (RMS error after 1 s 0.024 and 0.039 rad at ``q_kinetic = 30`` and 100).
+    """
+
+    q_potential: float = 10.0
+    q_kinetic: float = 1.0
+    r: float = 1.0
+    discrete: bool = True
+    Q: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("q_potential", "q_kinetic", "r"):
+            object.__setattr__(self, name, _finite_float(f"FastDesign.{name}", getattr(self, name), positive=True))
+        if not isinstance(self.discrete, bool):
+            raise TypeError(f"FastDesign.discrete must be a bool, got {self.discrete!r}")
+        if self.Q is not None:
+            Q = np.array(self.Q, dtype=float)
+            Q.setflags(write=False)
+            object.__setattr__(self, "Q", Q)
+
+    def weights(self, model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q, R)`` for ``model``."""
+        if self.Q is not None:
+            return np.array(self.Q), np.array([[self.r]])
+        return default_fast_weights(model, q_potential=self.q_potential, q_kinetic=self.q_kinetic, r=self.r)
+
+
+def paper_fast_gain(model: ModalModel) -> np.ndarray:
+    """The paper's printed k_f as a (1, 4) gain on ``X`` for ``model`` (two modes), under the reading of
+    :data:`PAPER_FAST_GAIN`: row-major, with each mode's entries multiplied by ``sign(H_fr_i)``."""
+    if model.n_modes != 2:
+        raise ValueError(f"the paper's printed fast gain is for a two-mode model, got n_modes={model.n_modes}")
+    sign = np.sign(inverse_inertia_blocks(model).H_fr[:, 0])
+    return (PAPER_FAST_GAIN * sign[None, :]).reshape(1, 4)
+
+
+# --------------------------------------------------------------------------- common policy machinery
+class _ObservationPolicy:
+    """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
+
+    def __init__(self, *, obs_modes: int, max_torque: float) -> None:
+        if isinstance(obs_modes, bool) or not isinstance(obs_modes, (int, np.integer)) or obs_modes < 1:
+            raise ValueError(f"obs_modes must be a positive int, got {obs_modes!r}")
+        self.obs_modes = int(obs_modes)
+        self.max_torque = _finite_float("max_torque", max_torque, positive=True)
+        self.obs_dim = 2 * self.obs_modes + 7
+
+    def _observation(self, obs: Any) -> tuple[np.ndarray, bool]:
+        """The observation as a float64 (B, 2n+7) array and whether it was a single one."""
+        try:
+            arr = np.asarray(obs, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"observation must be a numeric array of shape ({self.obs_dim},) or (B, {self.obs_dim})"
+            ) from None
+        single = arr.ndim == 1
+        if arr.ndim not in (1, 2) or arr.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"observation must have shape ({self.obs_dim},) or (B, {self.obs_dim}) for {self.obs_modes} modes, "
+                f"got {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("observation must be finite (it contains NaN or inf)")
+        return (arr[None, :] if single else arr), single
+
+    def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        n = self.obs_modes
+        return {
+            "theta": obs[:, 0],
+            "q": obs[:, 1 : n + 1],
+            "theta_dot": obs[:, n + 1],
+            "q_dot": obs[:, n + 2 : 2 * n + 2],
+            "theta_d_ddot": obs[:, 2 * n + 4],
+            "e": obs[:, 2 * n + 5],
+            "e_dot": obs[:, 2 * n + 6],
+        }
+
+    def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def torque_components(self, obs: Any) -> tuple[np.ndarray | float, np.ndarray | float]:
+        """``(tau_s, tau_f)`` [N m] before the actuator limit: floats for one observation, (B,) arrays for a batch."""
+        arr, single = self._observation(obs)
+        tau_s, tau_f = self._components(arr)
+        return (float(tau_s[0]), float(tau_f[0])) if single else (tau_s, tau_f)
+
+    def torque(self, obs: Any) -> np.ndarray | float:
+        """The commanded torque ``tau = tau_s + tau_f`` [N m] before the actuator limit (eq. 14)."""
+        arr, single = self._observation(obs)
+        tau_s, tau_f = self._components(arr)
+        tau = tau_s + tau_f
+        return float(tau[0]) if single else tau
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """The SB3 policy interface: action ``clip(tau / max_torque, -1, 1)`` (float32, shape (1,) or (B, 1)).
+
+        The controller is memoryless and deterministic: ``state`` is returned unchanged and ``episode_start`` and
+        ``deterministic`` are accepted for compatibility only.
+        """
+        arr, single = self._observation(observation)
+        tau_s, tau_f = self._components(arr)
+        action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        return (action[0] if single else action), state
+
+
+def _design_model(env_model: ModalModel, n_modes: int | None) -> ModalModel:
+    if n_modes is None or n_modes == env_model.n_modes:
+        return env_model
+    return modal_model(env_model.params, n_modes)
+
+
+# --------------------------------------------------------------------------- the controllers
+class ComputedTorqueController(_ObservationPolicy):
+    """Computed torque plus the robust term (eqs. 15, 17), ``tau_f = 0``: the composite law's ablation.
+
+    ``tau_s = D11s (theta_d_dd + k_ps e + k_vs e_dot) + rho^2 s / (rho |s| + epsilon)``, ``s = e_dot + lambda e``,
+    with D11s from eq. 10 of the nominal model (the rigid inertia J). The robust term has the stabilising sign;
+    the paper's printed minus sign is a slip (see the module docstring).
+
+    Parameters
+    ----------
+    model : ModalModel
+        The nominal model the controller is designed on.
+    max_torque : float
+        Actuator limit [N m] (the action is ``tau / max_torque``).
+    gains : SlowGains
+    obs_modes : int, optional
+        Modes in the observation (default: ``model.n_modes``); must be >= ``model.n_modes``.
+    """
+
+    def __init__(
+        self, model: ModalModel, *, max_torque: float, gains: SlowGains | None = None, obs_modes: int | None = None
+    ) -> None:
+        if not isinstance(model, ModalModel):
+            raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
+        gains = SlowGains() if gains is None else gains
+        if not isinstance(gains, SlowGains):
+            raise TypeError(f"gains must be a SlowGains, got {type(gains).__name__}")
+        obs_modes = model.n_modes if obs_modes is None else obs_modes
+        super().__init__(obs_modes=obs_modes, max_torque=max_torque)
+        if model.n_modes > self.obs_modes:
+            raise ValueError(f"the design model has {model.n_modes} modes but the observation only {self.obs_modes}")
+        self.model = model
+        self.gains = gains
+        self.D11s = slow_inertia(model)
+
+    @classmethod
+    def for_env(
+        cls, env: Any, *, gains: SlowGains | None = None, n_modes: int | None = None
+    ) -> ComputedTorqueController:
+        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque."""
+        u = env.unwrapped
+        return cls(_design_model(u.nominal_model, n_modes), max_torque=u.max_torque, gains=gains, obs_modes=u.n_modes)
+
+    def slow_torque(self, parts: dict[str, np.ndarray]) -> np.ndarray:
+        """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations."""
+        g = self.gains
+        e, e_dot = parts["e"], parts["e_dot"]
+        tau_s = self.D11s * (parts["theta_d_ddot"] + g.k_ps * e + g.k_vs * e_dot)
+        if g.robust:
+            s = e_dot + g.lam * e
+            tau_s = tau_s + g.rho**2 * s / (g.rho * np.abs(s) + g.epsilon)
+        return tau_s
+
+    def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tau_s = self.slow_torque(self._split(obs))
+        return tau_s, np.zeros_like(tau_s)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n_modes={self.model.n_modes}, max_torque={self.max_torque}, gains={self.gains})"
+
+
+class CompositeController(ComputedTorqueController):
+    """The paper's composite law ``tau = tau_s + tau_f`` (eq. 14) with the actuator limit.
+
+    ``tau_s`` as in :class:`ComputedTorqueController`; ``tau_f = -K_q (q - q_s) - K_qdot q_dot`` with ``q_s`` the
+    quasi-steady deflection of eq. 9 for the current ``theta_dot`` and ``tau_s``, and ``(K_q, K_qdot)`` the scaled
+    gain ``k_f`` of eq. 19 mapped to physical coordinates (``K_q = k_f[:n]/mu``, ``K_qdot = k_f[n:]/sqrt(mu)``).
+
+    Parameters
+    ----------
+    model : ModalModel
+        The nominal model (any number of modes).
+    max_torque : float
+        Actuator limit [N m].
+    dt : float
+        Control period [s]; the discrete LQR is designed for it.
+    gains : SlowGains
+    fast_gain : "lqr", "paper" or array (1, 2n)
+        "lqr" (default): designed by :class:`FastDesign`. "paper": the printed gain under the reading of
+        :func:`paper_fast_gain` (two-mode model only). An array: a gain on the scaled state ``X`` (fast time).
+    fast_design : FastDesign
+        LQR weights and discrete/continuous choice (used with ``fast_gain="lqr"``).
+    obs_modes : int, optional
+        Modes in the observation (default ``model.n_modes``).
+
+    Attributes
+    ----------
+    k_f : (1, 2n) array
+        The fast gain on ``X = [z'1; z'2]`` (fast time scale).
+    K_q, K_qdot : (n,) arrays
+        The same gain on ``q - q_s`` [N m/m] and ``q_dot`` [N m s/m].
+    mu : float
+        The perturbation parameter of the design model [m/N].
+    D11s : float
+        The slow inertia (eq. 10) [kg m^2].
+    lqr : LQRResult or None
+        The LQR design (``fast_gain="lqr"``): Riccati solution, closed-loop poles of the fast subsystem.
+    """
+
+    def __init__(
+        self,
+        model: ModalModel,
+        *,
+        max_torque: float,
+        dt: float,
+        gains: SlowGains | None = None,
+        fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
+        fast_design: FastDesign | None = None,
+        obs_modes: int | None = None,
+    ) -> None:
+        super().__init__(model, max_torque=max_torque, gains=gains, obs_modes=obs_modes)
+        self.dt = _finite_float("dt", dt, positive=True)
+        fast_design = FastDesign() if fast_design is None else fast_design
+        if not isinstance(fast_design, FastDesign):
+            raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
+        self.fast_design = fast_design
+        n = model.n_modes
+        self.mu = perturbation_parameter(model)
+        self.lqr = None
+        if isinstance(fast_gain, str):
+            if fast_gain == "lqr":
+                Q, R = fast_design.weights(model)
+                self.lqr = fast_dlqr(model, Q, R, self.dt) if fast_design.discrete else fast_lqr(model, Q, R)
+                k_f = self.lqr.k_f
+            elif fast_gain == "paper":
+                k_f = paper_fast_gain(model)
+            else:
+                raise ValueError(
+                    f"fast_gain must be 'lqr', 'paper' or an array of shape (1, {2 * n}), got {fast_gain!r}"
+                )
+            self.fast_gain_kind = fast_gain
+        else:
+            k_f = np.atleast_2d(np.asarray(fast_gain, dtype=float))
+            if k_f.shape != (1, 2 * n) or not np.all(np.isfinite(k_f)):
+                raise ValueError(f"an explicit fast_gain must be a finite array of shape (1, {2 * n}), got {k_f.shape}")
+            self.fast_gain_kind = "explicit"
+        self.k_f = np.array(k_f)
+        self.K_q, self.K_qdot = physical_fast_gain(self.k_f, self.mu)
+        # eq. 9 is affine in tau_s. For one link its rate terms (C1s, C2s at q = 0) vanish, which is checked here
+        # once so that the hot path is q_s = G tau_s; a model with rate terms would go through slow_manifold.
+        self._G = slow_manifold(model, 0.0, 1.0)[1]
+        self._manifold_has_rate_terms = bool(np.any(slow_manifold(model, [1.0, 10.0], 0.0)[1] != 0.0))
+
+    @classmethod
+    def for_env(
+        cls,
+        env: Any,
+        *,
+        gains: SlowGains | None = None,
+        fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
+        fast_design: FastDesign | None = None,
+        n_modes: int | None = None,
+    ) -> CompositeController:
+        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque."""
+        u = env.unwrapped
+        return cls(
+            _design_model(u.nominal_model, n_modes),
+            max_torque=u.max_torque,
+            dt=u.dt,
+            gains=gains,
+            fast_gain=fast_gain,
+            fast_design=fast_design,
+            obs_modes=u.n_modes,
+        )
+
+    def fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
+        """``tau_f = -K_q (q - q_s) - K_qdot q_dot`` (eq. 19 in physical coordinates) on the design model's modes."""
+        n = self.model.n_modes
+        if self._manifold_has_rate_terms:
+            q_s = slow_manifold(self.model, parts["theta_dot"], tau_s)[1]
+        else:
+            q_s = tau_s[:, None] * self._G
+        return -((parts["q"][:, :n] - q_s) @ self.K_q) - parts["q_dot"][:, :n] @ self.K_qdot
+
+    def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        parts = self._split(obs)
+        tau_s = self.slow_torque(parts)
+        return tau_s, self.fast_torque(parts, tau_s)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(n_modes={self.model.n_modes}, max_torque={self.max_torque}, dt={self.dt}, "
+            f"gains={self.gains}, fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()})"
+        )
+
+
+class PDController(_ObservationPolicy):
+    """Joint PD on the tracking error: ``tau = kp e + kd e_dot`` [N m], blind to the flexible modes.
+
+    Parameters
+    ----------
+    kp : float
+        Proportional gain [N m/rad].
+    kd : float
+        Derivative gain [N m s/rad].
+    max_torque : float
+        Actuator limit [N m].
+    obs_modes : int
+        Modes in the observation.
+    """
+
+    def __init__(self, kp: float, kd: float, *, max_torque: float, obs_modes: int) -> None:
+        super().__init__(obs_modes=obs_modes, max_torque=max_torque)
+        self.kp = _finite_float("kp", kp, nonnegative=True)
+        self.kd = _finite_float("kd", kd, nonnegative=True)
+
+    @classmethod
+    def for_env(cls, env: Any, *, kp: float | None = None, kd: float | None = None) -> PDController:
+        """Build from an env; the default gains are the computed-torque gains of the paper on the nominal rigid
+        inertia, ``kp = J k_ps``, ``kd = J k_vs`` (k_ps = 60, k_vs = 50), so that the PD differs from the ablation
+        only by the acceleration feedforward and the robust term."""
+        u = env.unwrapped
+        J = slow_inertia(u.nominal_model)
+        g = SlowGains()
+        return cls(
+            J * g.k_ps if kp is None else kp,
+            J * g.k_vs if kd is None else kd,
+            max_torque=u.max_torque,
+            obs_modes=u.n_modes,
+        )
+
+    def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        parts = self._split(obs)
+        tau = self.kp * parts["e"] + self.kd * parts["e_dot"]
+        return tau, np.zeros_like(tau)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(kp={self.kp}, kd={self.kd}, max_torque={self.max_torque})"

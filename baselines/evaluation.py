@@ -1,0 +1,153 @@
+"""Closed-loop rollouts of a policy on ``FlexLink-v0`` and the figures of merit used to compare controllers.
+
+Definitions (``metrics``)
+-------------------------
+All signals are sampled at the control period dt; the state samples are ``t_k = k dt``, k = 0..T (the reset
+observation included), and the torque ``tau_k`` is the one applied over ``[t_k, t_k+1)``.
+
+* ``rms_tracking_error``, ``max_tracking_error`` [rad]: of ``e = theta_ref - theta`` over the whole run;
+  ``rms_tracking_error_after_1s``: over ``t >= 1 s`` (after the start-up transient).
+* ``rms_tip_deflection``, ``peak_tip_deflection`` [m]: of ``w(L, t)`` (in the hub frame).
+* ``vibration_rms`` [m]: the RMS over ``t >= 0.5 s`` of the tip deflection high-passed at 3 Hz (4th-order
+  Butterworth run forward and backward, ``scipy.signal.sosfiltfilt``, so zero phase and an effective 8th order;
+  odd extension over three cut-off periods at the ends), filtered over the whole run before the window is cut.
+  The quasi-static deflection that follows a 1 Hz reference is removed; what is left is vibration of the
+  flexible modes (the first, excited one is near 6 Hz).
+* ``vibration_decay_time`` [s]: the earliest time after which ``|high-passed tip deflection|`` stays below 10 % of
+  its peak over the whole run (a backward running maximum of the magnitude); ``inf`` if it never does before the
+  run's last 0.1 s, e.g. for an undamped mode.
+* ``rms_torque``, ``peak_torque`` [N m]: of the applied (saturated) torque.
+* ``control_energy`` [N^2 m^2 s]: ``int tau^2 dt`` (the sum of ``tau_k^2 dt``), the quadratic effort; it is not a
+  mechanical energy.
+* ``saturation_count``: the number of steps with ``|tau| >= (1 - 1e-6) max_torque`` (the actuator limit reached;
+  the tolerance absorbs the float32 action).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+__all__ = ["highpass", "metrics", "rollout"]
+
+VIBRATION_CUTOFF_HZ = 3.0
+VIBRATION_START_S = 0.5
+DECAY_FRACTION = 0.1
+
+
+def rollout(
+    env: Any,
+    controller: Any,
+    seed: int | None = None,
+    options: dict[str, Any] | None = None,
+    max_steps: int | None = None,
+) -> dict[str, np.ndarray]:
+    """Run one episode of ``controller.predict`` on ``env`` and record it.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A ``FlexLink-v0`` env (wrapped or not).
+    controller : object with ``predict`` (and optionally ``torque_components``)
+        The policy. If it has ``torque_components`` the commanded ``tau_s`` and ``tau_f`` are recorded too.
+    seed, options
+        Passed to ``env.reset``.
+    max_steps : int, optional
+        Stop after this many steps; default: until the episode terminates or is truncated (the env must then have
+        a time limit, as ``gymnasium.make`` gives it).
+
+    Returns
+    -------
+    dict of numpy arrays
+        State samples (length T+1): ``t``, ``theta``, ``theta_dot``, ``theta_ref``, ``theta_ref_dot``,
+        ``tracking_error``, ``q`` and ``q_dot`` (T+1, n), ``tip_deflection``. Per step (length T): ``action``,
+        ``tau`` (applied) [N m], ``tau_command`` (before the limit), ``tau_s`` and ``tau_f`` (if available),
+        ``reward``, ``saturated``. Scalars (0-d): ``dt``, ``max_torque``, ``terminated``.
+    """
+    u = env.unwrapped
+    if max_steps is None:
+        spec = getattr(env, "spec", None)
+        if spec is None or spec.max_episode_steps is None:
+            raise ValueError("the env has no time limit: pass max_steps")
+        max_steps = int(spec.max_episode_steps)
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    has_components = hasattr(controller, "torque_components")
+    obs, info = env.reset(seed=seed, options=options)
+    states = {k: [info[k]] for k in ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")}
+    states["q"], states["q_dot"] = [info["q"]], [info["q_dot"]]
+    steps: dict[str, list] = {k: [] for k in ("action", "tau", "tau_command", "tau_s", "tau_f", "reward", "saturated")}
+    terminated = False
+    for _ in range(max_steps):
+        action, _ = controller.predict(obs, deterministic=True)
+        if has_components:
+            tau_s, tau_f = controller.torque_components(obs)
+            steps["tau_s"].append(tau_s)
+            steps["tau_f"].append(tau_f)
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps["action"].append(float(np.asarray(action).reshape(-1)[0]))
+        steps["tau"].append(info["tau"])
+        steps["tau_command"].append(steps["tau_s"][-1] + steps["tau_f"][-1] if has_components else info["tau"])
+        steps["reward"].append(reward)
+        steps["saturated"].append(info["saturated"])
+        for k in states:
+            states[k].append(info[k])
+        if terminated or truncated:
+            break
+    traj = {k: np.asarray(v, dtype=float) for k, v in states.items()}
+    traj["tracking_error"] = traj["theta_ref"] - traj["theta"]
+    for k, v in steps.items():
+        if v:
+            traj[k] = np.asarray(v, dtype=bool if k == "saturated" else float)
+    traj["dt"] = np.asarray(float(u.dt))
+    traj["max_torque"] = np.asarray(float(u.max_torque))
+    traj["terminated"] = np.asarray(bool(terminated))
+    return traj
+
+
+def highpass(signal: np.ndarray, dt: float, cutoff_hz: float = VIBRATION_CUTOFF_HZ) -> np.ndarray:
+    """Zero-phase high-pass: a 4th-order Butterworth at ``cutoff_hz`` run forward and backward (``sosfiltfilt``).
+
+    The ends are padded by odd extension over three periods of the cut-off (scipy's default pad of a few dozen
+    samples is much shorter than the filter's memory and leaves a start-up transient in the output).
+    """
+    x = np.asarray(signal, dtype=float)
+    sos = butter(4, cutoff_hz, btype="highpass", fs=1.0 / dt, output="sos")
+    padlen = min(x.size - 1, int(round(3.0 / (cutoff_hz * dt))))
+    return sosfiltfilt(sos, x, padlen=padlen)
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")
+
+
+def metrics(traj: dict[str, np.ndarray]) -> dict[str, float]:
+    """Figures of merit of a :func:`rollout` (definitions in the module docstring)."""
+    t = traj["t"]
+    dt = float(traj["dt"])
+    e = traj["tracking_error"]
+    tip = traj["tip_deflection"]
+    tau = traj["tau"]
+    hp = highpass(tip, dt)
+    mag = np.abs(hp)
+    peak = float(mag.max())
+    # backward running max: the largest magnitude from each sample to the end
+    tail_max = np.maximum.accumulate(mag[::-1])[::-1]
+    below = np.nonzero(tail_max < DECAY_FRACTION * peak)[0]
+    decay = float(t[below[0]]) if below.size and t[below[0]] <= t[-1] - 0.1 else float("inf")
+    max_torque = float(traj["max_torque"])
+    return {
+        "rms_tracking_error": _rms(e),
+        "max_tracking_error": float(np.abs(e).max()),
+        "rms_tracking_error_after_1s": _rms(e[t >= 1.0 - 1e-9]),
+        "rms_tip_deflection": _rms(tip),
+        "peak_tip_deflection": float(np.abs(tip).max()),
+        "vibration_rms": _rms(hp[t >= VIBRATION_START_S - 1e-9]),
+        "vibration_decay_time": decay,
+        "rms_torque": _rms(tau),
+        "peak_torque": float(np.abs(tau).max()),
+        "control_energy": float(np.sum(tau**2) * dt),
+        "saturation_count": int(np.count_nonzero(np.abs(tau) >= (1.0 - 1e-6) * max_torque)),
+    }

@@ -1,0 +1,401 @@
+"""Singular-perturbation (slow/fast) decomposition of the one-link flexible arm, after Wang et al., sec. 3-4.
+
+The model (``flexarm_env.dynamics``) is ``D(q) [theta_dd; q_dd] + [c1; c2] + [0; K q] = [tau; 0]`` with
+``D(q) = [[J + q'Nq, sigma'], [sigma, M]]``, ``c1 = 2 theta_dot q'N q_dot`` and ``c2 = -theta_dot^2 N q``.
+Everything below is evaluated at ``q = 0`` (the paper's ``H(theta, 0)``), where for one link the blocks do not
+depend on theta and are constant.
+
+Notation and scalings
+---------------------
+* ``H = D(theta, 0)^-1 = [[H_rr, H_rf], [H_fr, H_ff]]`` (eq. 2); blocks are 2-D arrays of shapes (1, 1), (1, n),
+  (n, 1), (n, n).
+* ``mu = 1/k``, ``k = min_i K_ii`` the smallest stiffness constant; fast variable ``z = q/mu``; scaled stiffness
+  ``K~ = mu K`` (eqs. 5-6).
+* Slow subsystem (mu -> 0, eqs. 7-11): the quasi-steady manifold ``z_s`` (eq. 9) and ``D11s`` (eq. 10).
+* Fast subsystem (eqs. 12-13, 18) in the fast time ``s_f = t / sqrt(mu)`` (the paper's sigma; not to be confused
+  with the coupling vector ``model.sigma``): ``X = [z'1; z'2]``, ``z'1 = z - z_s = (q - q_s)/mu`` and
+  ``z'2 = sqrt(mu) dz/dt = q_dot/sqrt(mu)``, with ``dX/ds_f = A X + B tau_f``, ``A = [[0, I], [-H_ff K~, 0]]``,
+  ``B = [0; H_fr]``.
+
+A gain ``tau_f = -k_f X`` on the scaled state is the physical feedback (see :func:`physical_fast_gain`)::
+
+    tau_f = -(k_f[:, :n] / mu) (q - q_s) - (k_f[:, n:] / sqrt(mu)) q_dot
+
+Time scale of the LQR
+---------------------
+The LQR is posed, as in the paper, on the scaled state ``X`` in the fast time ``s_f``:
+``J = int (X'QX + R tau_f^2) ds_f``. Since ``X = T y`` with ``y = [q - q_s; q_dot]`` and
+``T = diag(I/mu, I/sqrt(mu))``, and ``ds_f = dt/sqrt(mu)``, the same gain is obtained from the physical (t-scale)
+fast subsystem with the weights ``Q_t = T Q T``, ``R_t = R`` (a common factor of the cost does not change the
+gain). The discrete design samples the ``s_f``-scale subsystem with zero-order hold at the control period expressed
+in that scale, ``dt/sqrt(mu)``, which is the same as sampling the physical subsystem at ``dt``; the cost is then the
+sum ``sum_k (X_k'QX_k + R tau_k^2)``. Both equivalences are checked by the tests.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
+
+import control
+import numpy as np
+from scipy.linalg import expm
+
+from flexarm_env.dynamics import bias_forces, mass_matrix, state_size
+from flexarm_env.modes import ModalModel
+
+__all__ = [
+    "InertiaBlocks",
+    "LQRResult",
+    "NotControllableError",
+    "check_controllable",
+    "default_fast_weights",
+    "diagonal_inverse_lqr",
+    "fast_dlqr",
+    "fast_lqr",
+    "fast_subsystem",
+    "fast_subsystem_physical",
+    "discretize",
+    "inverse_inertia_blocks",
+    "min_return_difference",
+    "perturbation_parameter",
+    "physical_fast_gain",
+    "scaled_fast_gain",
+    "scaled_stiffness",
+    "slow_inertia",
+    "slow_manifold",
+]
+
+
+class NotControllableError(ValueError):
+    """The fast subsystem (A, B) of eq. 18 is not controllable, so no state feedback can place all its modes."""
+
+
+class InertiaBlocks(NamedTuple):
+    """The blocks of ``H = D(theta, 0)^-1`` (eq. 2): r = the joint, f = the modal coordinates."""
+
+    H_rr: np.ndarray  # (1, 1) [1/(kg m^2)]
+    H_rf: np.ndarray  # (1, n) [1/(kg m)]
+    H_fr: np.ndarray  # (n, 1) [1/(kg m)]
+    H_ff: np.ndarray  # (n, n) [1/kg]
+
+
+class LQRResult(NamedTuple):
+    """A fast-subsystem LQR design in the fast time scale.
+
+    ``k_f`` (1, 2n) is the gain on ``X = [z'1; z'2]`` (eq. 19-20), ``P`` the Riccati solution (eq. 21 or its
+    discrete counterpart), ``poles`` the closed-loop eigenvalues of the fast subsystem (continuous: in 1/s_f;
+    discrete: of the sampled matrix), ``A``, ``B`` the (possibly sampled) fast subsystem it was designed on.
+    """
+
+    k_f: np.ndarray
+    P: np.ndarray
+    poles: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+
+
+def _check_model(model: ModalModel) -> ModalModel:
+    if not isinstance(model, ModalModel):
+        raise TypeError(f"model must be a flexarm_env ModalModel, got {type(model).__name__}")
+    return model
+
+
+@lru_cache(maxsize=64)
+def _blocks(model: ModalModel) -> InertiaBlocks:
+    n = model.n_modes
+    H = np.linalg.inv(mass_matrix(model, np.zeros(n)))
+    H = 0.5 * (H + H.T)  # D is symmetric; remove the rounding asymmetry
+    blocks = InertiaBlocks(H[:1, :1].copy(), H[:1, 1:].copy(), H[1:, :1].copy(), H[1:, 1:].copy())
+    for b in blocks:
+        b.setflags(write=False)
+    return blocks
+
+
+def inverse_inertia_blocks(model: ModalModel) -> InertiaBlocks:
+    """``H_rr, H_rf, H_fr, H_ff``: the blocks of ``H = D(theta, 0)^-1`` (eq. 2).
+
+    For one link ``D(theta, 0) = [[J, sigma'], [sigma, M]]`` is constant, so the blocks are too (read-only arrays).
+    """
+    return _blocks(_check_model(model))
+
+
+def perturbation_parameter(model: ModalModel) -> float:
+    """``mu = 1/k`` with ``k = min_i K_ii`` the smallest modal stiffness [m/N] (sec. 3)."""
+    k = _check_model(model).smallest_stiffness
+    if not (np.isfinite(k) and k > 0.0):
+        raise ValueError(f"the smallest modal stiffness must be finite and > 0, got {k!r}")
+    return 1.0 / k
+
+
+def scaled_stiffness(model: ModalModel) -> np.ndarray:
+    """``K~ = mu K``: the stiffness scaled so that its smallest diagonal entry is 1 (eqs. 5-6)."""
+    return perturbation_parameter(model) * np.asarray(model.K)
+
+
+def slow_manifold(
+    model: ModalModel, theta_dot: np.ndarray | float, tau_s: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The quasi-steady deflection ``z_s`` (eq. 9) and ``q_s = mu z_s`` [m] for the slow state and torque.
+
+    Eq. 9 (the terms ``S1, S2`` of the paper are part of ``c1, c2`` here)::
+
+        z_s = K~^-1 H_ff^-1 (-H_fr C1s - H_ff C2s + H_fr tau_s)
+
+    with ``C1s, C2s`` the bias forces evaluated on the slow manifold's limit ``q = mu z = 0``, ``q_dot = 0``.
+    For the one-link arm both are proportional to q and vanish, so ``theta_dot`` has no effect and
+    ``q_s = K^-1 H_ff^-1 H_fr tau_s = -K^-1 sigma tau_s / J``: the static deflection under the slow acceleration
+    ``theta_dd_s = tau_s / D11s`` (the beam lags behind an accelerating hub).
+
+    Parameters
+    ----------
+    model : ModalModel
+    theta_dot : float or array, shape (...)
+        Hub rate [rad/s].
+    tau_s : float or array, shape (...)
+        Slow torque [N m] (eq. 17).
+
+    Returns
+    -------
+    z_s, q_s : arrays of shape ``broadcast(theta_dot, tau_s).shape + (n,)``
+        Scaled [N/N = m / mu] and physical [m] modal coordinates of the manifold.
+    """
+    model = _check_model(model)
+    n = model.n_modes
+    theta_dot, tau_s = np.broadcast_arrays(np.asarray(theta_dot, dtype=float), np.asarray(tau_s, dtype=float))
+    x = np.zeros(theta_dot.shape + (state_size(n),))
+    x[..., n + 1] = theta_dot
+    c = bias_forces(model, x)  # C1s, C2s at q = 0, q_dot = 0
+    blk = _blocks(model)
+    rhs = -c[..., :1] @ blk.H_fr.T - c[..., 1:] @ blk.H_ff.T + tau_s[..., None] * blk.H_fr[:, 0]
+    # z_s = K~^-1 H_ff^-1 rhs, solved rather than inverted
+    z_s = np.linalg.solve(scaled_stiffness(model), np.linalg.solve(blk.H_ff, rhs[..., None]))[..., 0]
+    return z_s, perturbation_parameter(model) * z_s
+
+
+def slow_inertia(model: ModalModel) -> float:
+    """``D11s`` of the slow subsystem (eq. 11) from eq. 10: ``D11s^-1 = H_rr - H_rf H_ff^-1 H_fr`` [kg m^2].
+
+    By the Schur complement this is the (1, 1) block of ``D(theta, 0)``, i.e. the rigid inertia J.
+    """
+    blk = inverse_inertia_blocks(model)
+    inv = blk.H_rr - blk.H_rf @ np.linalg.solve(blk.H_ff, blk.H_fr)
+    return float(1.0 / inv[0, 0])
+
+
+def fast_subsystem(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of the fast subsystem (eqs. 12-13, 18) in the fast time ``s_f = t/sqrt(mu)``.
+
+    ``A = [[0, I], [-H_ff K~, 0]]`` (2n, 2n) and ``B = [0; H_fr]`` (2n, 1), on ``X = [z'1; z'2]``. The undamped
+    eigenvalues ``+-j sqrt(mu) omega_i`` are the free-hub natural frequencies omega_i scaled to ``s_f``.
+    """
+    blk = inverse_inertia_blocks(model)
+    n = model.n_modes
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = -blk.H_ff @ scaled_stiffness(model)
+    B = np.zeros((2 * n, 1))
+    B[n:] = blk.H_fr
+    return A, B
+
+
+def fast_subsystem_physical(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
+    """The fast subsystem in physical units and time: state ``y = [q - q_s; q_dot]`` [m, m/s], input tau_f [N m].
+
+    ``dy/dt = [[0, I], [-H_ff K, 0]] y + [0; H_fr] tau_f``; it is the :func:`fast_subsystem` under
+    ``X = diag(I/mu, I/sqrt(mu)) y`` and ``d/dt = d/ds_f / sqrt(mu)``.
+    """
+    blk = inverse_inertia_blocks(model)
+    n = model.n_modes
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = -blk.H_ff @ np.asarray(model.K)
+    B = np.zeros((2 * n, 1))
+    B[n:] = blk.H_fr
+    return A, B
+
+
+def check_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> None:
+    """Raise :class:`NotControllableError` unless ``(A, B)`` is controllable (the claim after eq. 18).
+
+    Uses the Popov-Belevitch-Hautus test, ``rank [A - lambda I, B] = n`` at every eigenvalue lambda of A, with the
+    rank decided by singular values relative to ``||[A, B]||``. It stays well conditioned where the Kalman matrix
+    ``[B, AB, ...]`` of a multi-mode beam (frequencies decades apart) does not.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    nx = A.shape[0]
+    if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx:
+        raise ValueError(f"A must be square and B have as many rows, got shapes {A.shape} and {B.shape}")
+    scale = max(np.linalg.norm(np.hstack([A, B]), 2), np.finfo(float).tiny)
+    for lam in np.linalg.eigvals(A):
+        sv = np.linalg.svd(np.hstack([A - lam * np.eye(nx), B]), compute_uv=False)
+        if sv[nx - 1] <= rtol * scale:
+            raise NotControllableError(
+                f"the fast subsystem is not controllable: the mode with eigenvalue {lam:.6g} cannot be moved by "
+                f"tau_f (PBH test, smallest singular value {sv[nx - 1]:.3g} <= {rtol:g} * {scale:.3g}); "
+                "a mode with no rigid-flexible coupling, or two modes of equal frequency, cause this"
+            )
+
+
+def default_fast_weights(
+    model: ModalModel, q_potential: float = 1.0, q_kinetic: float = 1.0, r: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Energy-based LQR weights: ``Q = blockdiag(q_potential K~, q_kinetic H_ff^-1)``, ``R = [[r]]``.
+
+    With ``q_potential = q_kinetic = 1``, ``X'QX / 2`` is the fast subsystem's mechanical energy divided by mu
+    (``1/2 (q - q_s)' K (q - q_s) + 1/2 q_dot' H_ff^-1 q_dot = mu/2 X'QX``), so every mode is weighted by its own
+    energy, whatever the number of modes or their scaling; the two factors weight the strain and the kinetic part.
+    With unit factors Q is of the size of an identity (``K~`` has a unit smallest entry and ``H_ff^-1`` is close to
+    the modal mass).
+    """
+    for name, v in (("q_potential", q_potential), ("q_kinetic", q_kinetic), ("r", r)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+    blk = inverse_inertia_blocks(model)
+    n = model.n_modes
+    Q = np.zeros((2 * n, 2 * n))
+    Q[:n, :n] = q_potential * scaled_stiffness(model)
+    Q[n:, n:] = q_kinetic * np.linalg.inv(blk.H_ff)
+    return 0.5 * (Q + Q.T), np.array([[float(r)]])
+
+
+def _check_weights(Q: np.ndarray, R: np.ndarray | float, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    Q = np.asarray(Q, dtype=float)
+    R = np.atleast_2d(np.asarray(R, dtype=float))
+    if Q.shape != (nx, nx):
+        raise ValueError(f"Q must have shape ({nx}, {nx}), got {Q.shape}")
+    if R.shape != (1, 1):
+        raise ValueError(f"R must be a scalar or have shape (1, 1), got {R.shape}")
+    if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
+        raise ValueError("Q and R must be finite")
+    if not np.allclose(Q, Q.T, rtol=1e-12, atol=0.0):
+        raise ValueError("Q must be symmetric")
+    if np.linalg.eigvalsh(Q).min() < -1e-12 * max(1.0, np.abs(Q).max()):
+        raise ValueError("Q must be positive semidefinite")
+    if R[0, 0] <= 0.0:
+        raise ValueError(f"R must be > 0, got {R[0, 0]!r}")
+    return Q, R
+
+
+def fast_lqr(model: ModalModel, Q: np.ndarray, R: np.ndarray | float) -> LQRResult:
+    """Continuous LQR of the fast subsystem in the fast time scale (eqs. 19-21), with ``control.lqr``.
+
+    Minimises ``int (X'QX + R tau_f^2) ds_f``; ``k_f = R^-1 B'P`` with ``A'P + PA - PBR^-1B'P + Q = 0``.
+    Raises :class:`NotControllableError` if (A, B) is not controllable.
+    """
+    A, B = fast_subsystem(model)
+    check_controllable(A, B)
+    Q, R = _check_weights(Q, R, A.shape[0])
+    K, P, E = control.lqr(A, B, Q, R)
+    return LQRResult(np.asarray(K), np.asarray(P), np.asarray(E), A, B)
+
+
+def discretize(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold sampling of ``x' = Ax + Bu`` with period h: ``(Ad, Bd)`` from one matrix exponential."""
+    if not (np.isfinite(h) and h > 0):
+        raise ValueError(f"the sampling period must be finite and > 0, got {h!r}")
+    nx, nu = B.shape
+    M = np.zeros((nx + nu, nx + nu))
+    M[:nx, :nx] = A
+    M[:nx, nx:] = B
+    E = expm(M * h)
+    return E[:nx, :nx], E[:nx, nx:]
+
+
+def fast_dlqr(model: ModalModel, Q: np.ndarray, R: np.ndarray | float, dt: float) -> LQRResult:
+    """Discrete LQR of the fast subsystem sampled (ZOH) at the control period ``dt`` [s], with ``control.dlqr``.
+
+    The ``s_f``-scale subsystem is sampled at ``dt / sqrt(mu)``; the gain minimises
+    ``sum_k (X_k'QX_k + R tau_k^2)`` and acts on the same scaled state as :func:`fast_lqr`'s.
+    """
+    A, B = fast_subsystem(model)
+    check_controllable(A, B)
+    Q, R = _check_weights(Q, R, A.shape[0])
+    Ad, Bd = discretize(A, B, float(dt) / np.sqrt(perturbation_parameter(model)))
+    check_controllable(Ad, Bd)
+    K, P, E = control.dlqr(Ad, Bd, Q, R)
+    return LQRResult(np.asarray(K), np.asarray(P), np.asarray(E), Ad, Bd)
+
+
+def physical_fast_gain(k_f: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    """Map a gain on ``X = [z'1; z'2]`` to physical coordinates: ``tau_f = -K_q (q - q_s) - K_qdot q_dot``.
+
+    ``K_q = k_f[:, :n] / mu`` [N m/m] and ``K_qdot = k_f[:, n:] / sqrt(mu)`` [N m s/m], because
+    ``z'1 = (q - q_s)/mu`` and ``z'2 = sqrt(mu) dz/dt = q_dot / sqrt(mu)``. Returned as 1-D arrays of length n.
+    """
+    k_f = np.atleast_2d(np.asarray(k_f, dtype=float))
+    if k_f.shape[0] != 1 or k_f.shape[1] % 2:
+        raise ValueError(f"k_f must have shape (1, 2n), got {k_f.shape}")
+    n = k_f.shape[1] // 2
+    return k_f[0, :n] / mu, k_f[0, n:] / np.sqrt(mu)
+
+
+def scaled_fast_gain(K_q: np.ndarray, K_qdot: np.ndarray, mu: float) -> np.ndarray:
+    """The inverse of :func:`physical_fast_gain`: ``k_f = [mu K_q, sqrt(mu) K_qdot]``, shape (1, 2n)."""
+    K_q = np.atleast_1d(np.asarray(K_q, dtype=float))
+    K_qdot = np.atleast_1d(np.asarray(K_qdot, dtype=float))
+    return np.concatenate([mu * K_q, np.sqrt(mu) * K_qdot])[None, :]
+
+
+# --------------------------------------------------------------------------- analysis of a given gain
+def diagonal_inverse_lqr(A: np.ndarray, B: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The diagonal weight Q (with R = 1) for which ``k`` would be the continuous LQR gain of ``(A, B)``.
+
+    Solves the linear equations ``A'P + PA - k'k + Q = 0`` and ``B'P = k`` for a symmetric P and a diagonal Q
+    (for one input there are as many equations as unknowns, ``nx (nx + 1)/2 + nx``). A gain is LQR-optimal for a
+    diagonal ``Q >= 0`` only if the returned Q is nonnegative and P positive definite; any other R > 0 scales both by
+    R, so their signs do not depend on it. Raises ``ValueError`` if the equations are singular.
+
+    Returns
+    -------
+    q_diag : (nx,) array
+        The diagonal of Q.
+    P : (nx, nx) array
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    k = np.asarray(k, dtype=float).reshape(-1)
+    nx = A.shape[0]
+    if B.shape != (nx, 1) or k.shape != (nx,):
+        raise ValueError(f"need one input: B of shape ({nx}, 1) and k of {nx} entries, got {B.shape} and {k.shape}")
+    pairs = [(i, j) for i in range(nx) for j in range(i, nx)]
+    basis = []
+    for i, j in pairs:
+        E = np.zeros((nx, nx))
+        E[i, j] = E[j, i] = 1.0
+        basis.append(E)
+    n_p = len(pairs)
+    lhs = np.zeros((n_p + nx, n_p + nx))
+    rhs = np.zeros(n_p + nx)
+    kk = np.outer(k, k)
+    for row, (i, j) in enumerate(pairs):
+        for col, E in enumerate(basis):
+            lhs[row, col] = (A.T @ E + E @ A)[i, j]
+        if i == j:
+            lhs[row, n_p + i] = 1.0
+        rhs[row] = kk[i, j]
+    for c in range(nx):
+        for col, E in enumerate(basis):
+            lhs[n_p + c, col] = (B.T @ E)[0, c]
+        rhs[n_p + c] = k[c]
+    if np.linalg.matrix_rank(lhs) < lhs.shape[0]:
+        raise ValueError("the inverse-LQR equations are singular for this (A, B)")
+    sol = np.linalg.solve(lhs, rhs)
+    P = sum(v * E for v, E in zip(sol[:n_p], basis, strict=True))
+    return sol[n_p:], P
+
+
+def min_return_difference(A: np.ndarray, B: np.ndarray, k: np.ndarray, omegas: np.ndarray) -> tuple[float, float]:
+    """``min_w |1 + k (jwI - A)^-1 B|`` over the frequencies ``omegas`` and where it is attained.
+
+    Kalman's condition: a stabilising single-input gain is the LQR gain for some ``Q >= 0`` and ``R > 0`` only if
+    the return difference is at least 1 at every frequency. A value below 1 thus rules out every such (Q, R).
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    k = np.asarray(k, dtype=float).reshape(1, -1)
+    eye = np.eye(A.shape[0])
+    vals = np.array([abs(1.0 + (k @ np.linalg.solve(1j * w * eye - A, B))[0, 0]) for w in np.asarray(omegas)])
+    i = int(np.argmin(vals))
+    return float(vals[i]), float(np.asarray(omegas)[i])
