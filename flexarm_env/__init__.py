@@ -21,12 +21,14 @@ from flexarm_env.env import FlexLinkEnv
 from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eigenvalues, modal_model, mode_shapes
 from flexarm_env.params import FlexLinkParams
 from flexarm_env.reference import REFERENCES, make_reference
+from flexarm_env.vector import FlexLinkVectorEnv
 
 __version__ = "0.1.0"
 
 __all__ = [
     "FlexLinkEnv",
     "FlexLinkParams",
+    "FlexLinkVectorEnv",
     "HubFriction",
     "ModalModel",
     "REFERENCES",
@@ -52,5 +54,6 @@ if "FlexLink-v0" not in registry:
     register(
         id="FlexLink-v0",
         entry_point="flexarm_env.env:FlexLinkEnv",
+        vector_entry_point="flexarm_env.vector:FlexLinkVectorEnv",
         max_episode_steps=5000,  # 5 s at the default control period of 1 ms
     )

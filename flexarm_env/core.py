@@ -322,6 +322,47 @@ def env_step_parallel(cfg, work, obs):
 
 
 @njit(cache=True, error_model="numpy")
+def _copy_columns(src, dst, c0, B):
+    for r in range(src.shape[0]):
+        for b in range(B):
+            dst[r, c0 + b] = src[r, c0 + b]
+
+
+@njit(cache=True, error_model="numpy")
+def env_step_into(cfg, work, new, obs):
+    """env_step that leaves ``work`` untouched and writes the stepped copy into ``new`` (same shape):
+    the batched env hands out views of ``new`` as its info, so no per-field copies are needed."""
+    nx = 2 * int(cfg[0]) + 2
+    if not _actions_finite(work, nx):
+        return -1
+    N = work.shape[1]
+    S = np.empty((scratch_rows(int(cfg[0])) + 2, min(N, BLOCK)))
+    for c0 in range(0, N, BLOCK):
+        B = min(BLOCK, N - c0)
+        _copy_columns(work, new, c0, B)
+        _step_block(cfg, new, obs, c0, B, S)
+    return 0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def env_step_into_parallel(cfg, work, new, obs):
+    """env_step_into with the blocks spread over the CPU cores."""
+    nx = 2 * int(cfg[0]) + 2
+    if not _actions_finite(work, nx):
+        return -1
+    N = work.shape[1]
+    nblocks = (N + BLOCK - 1) // BLOCK
+    rows = scratch_rows(int(cfg[0])) + 2
+    for ib in prange(nblocks):
+        c0 = ib * BLOCK
+        B = min(BLOCK, N - c0)
+        S = np.empty((rows, BLOCK))
+        _copy_columns(work, new, c0, B)
+        _step_block(cfg, new, obs, c0, B, S)
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
 def env_observe(cfg, work, obs):
     """Observation and aux of every env at its current state (used at reset); no torque."""
     n = int(cfg[0])

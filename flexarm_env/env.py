@@ -381,6 +381,7 @@ class InfoBuilder:
             a + core.AUX_T, 0, n + 1, a + core.AUX_REF, a + core.AUX_REF_D, a + core.AUX_REF_DD, a + core.AUX_TAU,
             a + core.AUX_TIP, a + core.AUX_TIP_RATE, a + core.AUX_ENERGY, a + core.AUX_ERR, a + core.AUX_REWARD,
         )  # fmt: skip
+        self.float_rows = cols  # work rows of FLOAT_KEYS, in order
         self._floats = operator.itemgetter(*cols)
         self._term = a + core.AUX_TERM
         self._sat = a + core.AUX_SAT

@@ -1,0 +1,104 @@
+"""An SB3 ``VecEnv`` over the native batched ``FlexLinkVectorEnv`` (no loop over single envs).
+
+SB3 expects a sub-env that ends to be reset within the same step, with the final observation in
+``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` set for time-outs; the
+Gymnasium vector env resets on the *next* step instead. The adapter resets the finished columns at
+once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Per-env info dicts are
+built only for the keys in ``info_keys`` (building N dicts each step is the expensive part at large N).
+
+Requires stable-baselines3 (the ``agents`` extra).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from flexarm_env.vector import FlexLinkVectorEnv
+
+
+class FlexLinkSB3VecEnv(VecEnv):
+    """SB3 view of a ``FlexLinkVectorEnv`` (give one, or its constructor kwargs)."""
+
+    def __init__(
+        self,
+        venv: FlexLinkVectorEnv | None = None,
+        *,
+        num_envs: int | None = None,
+        info_keys: Sequence[str] = (),
+        **env_kwargs: Any,
+    ) -> None:
+        if venv is None:
+            venv = FlexLinkVectorEnv(num_envs=1 if num_envs is None else num_envs, **env_kwargs)
+        elif env_kwargs or num_envs is not None:
+            raise TypeError("give either a FlexLinkVectorEnv or its constructor arguments, not both")
+        if not isinstance(venv, FlexLinkVectorEnv):
+            raise TypeError(f"venv must be a FlexLinkVectorEnv, got {type(venv).__name__}")
+        self.venv = venv
+        self.info_keys = tuple(info_keys)
+        self._actions: np.ndarray | None = None
+        self.render_mode = venv.render_mode
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+    # ------------------------------------------------------------------ VecEnv API
+    def reset(self) -> np.ndarray:
+        seeds = self._seeds
+        seed = None if all(s is None for s in seeds) else [None if s is None else int(s) for s in seeds]
+        obs, _ = self.venv.reset(seed=seed)
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 1)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_async() must be called before step_wait()")
+        obs, reward, terminated, truncated, info = self.venv.step(self._actions)
+        self._actions = None
+        dones = terminated | truncated
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for key in self.info_keys:
+            values = info[key]
+            for i in range(self.num_envs):
+                infos[i][key] = values[i]
+        if dones.any():
+            idx = np.flatnonzero(dones)
+            for i in idx:
+                infos[i]["terminal_observation"] = obs[i].copy()
+                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            reset_obs, _ = self.venv.reset(options={"reset_mask": dones})
+            obs[idx] = reset_obs[idx]
+        return obs, reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        value = getattr(self.venv, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError("the sub-envs of a native batched env share one configuration; set_attr is not supported")
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        raise AttributeError("the sub-envs of a native batched env are not separate objects; env_method is not supported")
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        frames = self.venv.render()
+        return list(frames) if frames is not None else [None] * self.num_envs
+
+    def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return indices

@@ -1,0 +1,113 @@
+"""Speed of FlexLink-v0, each figure a ratio against a Gymnasium reference measured in the same run.
+
+* single env through ``gymnasium.make`` (default wrappers, zero action, full info) vs ``Acrobot-v1``;
+* the native batched env (``make_vec(..., vectorization_mode="vector_entry_point")``, full batched
+  info) in env-steps/s for N = 1, 64, 1024, 16384 vs ``CartPole-v1``'s native vector env at the same N;
+* the closed loop with the composite controller (``baselines.CompositeController.predict`` on the
+  batched observation, then a batched step), in simulated seconds per wall-clock second.
+
+Measurements are interleaved and repeated; the best of the repeats is kept for each (the usual way
+to strip the noise of a shared machine). Run:
+
+    python benchmarks/vector_rate.py [--repeats R] [--seconds S] [--sizes 1 64 1024 16384]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import flexarm_env  # noqa: F401  (registers FlexLink-v0)
+
+
+def _rate(step, seconds: float, per_call: int) -> float:
+    """Calls of step() per second (times per_call), timed for about `seconds`."""
+    for _ in range(3):
+        step()
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        for _ in range(10):
+            step()
+        calls += 10
+        el = time.perf_counter() - t0
+        if el >= seconds:
+            return calls * per_call / el
+
+
+def single_rate(env_id: str, action, seconds: float) -> float:
+    env = gym.make(env_id)
+    env.reset(seed=0)
+
+    def step():
+        _, _, term, trunc, _ = env.step(action)
+        if term or trunc:
+            env.reset()
+
+    return _rate(step, seconds, 1)
+
+
+def vector_rate(env_id: str, n: int, action, seconds: float) -> float:
+    envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    envs.reset(seed=0)
+    return _rate(lambda: envs.step(action), seconds, n)
+
+
+def closed_loop_rate(n: int, seconds: float) -> float:
+    from baselines import CompositeController
+
+    envs = gym.make_vec("FlexLink-v0", num_envs=n, vectorization_mode="vector_entry_point")
+    ctrl = CompositeController.for_env(envs)
+    obs, _ = envs.reset(seed=0)
+    state = {"obs": obs}
+
+    def step():
+        action, _ = ctrl.predict(state["obs"])
+        state["obs"] = envs.step(action)[0]
+
+    dt = envs.unwrapped.dt
+    return _rate(step, seconds, n) * dt  # env-steps/s * simulated seconds per step
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seconds", type=float, default=1.0, help="timing window per measurement")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    best: dict[str, float] = {}
+
+    def keep(key: str, value: float) -> None:
+        best[key] = max(best.get(key, 0.0), value)
+
+    for _ in range(args.repeats):
+        keep("single/Acrobot-v1", single_rate("Acrobot-v1", 0, args.seconds))
+        keep("single/FlexLink-v0", single_rate("FlexLink-v0", np.zeros(1, np.float32), args.seconds))
+        for n in args.sizes:
+            keep(f"vector{n}/CartPole-v1", vector_rate("CartPole-v1", n, np.zeros(n, np.int64), args.seconds))
+            keep(f"vector{n}/FlexLink-v0", vector_rate("FlexLink-v0", n, np.zeros((n, 1), np.float32), args.seconds))
+        keep("closed_loop1", closed_loop_rate(1, args.seconds))
+        keep("closed_loop1024", closed_loop_rate(1024, args.seconds))
+
+    rows = [("single env (gymnasium.make)", "Acrobot-v1", best["single/FlexLink-v0"], best["single/Acrobot-v1"], 15.0)]
+    for n in args.sizes:
+        target = 1.5 if n == 1024 else None
+        rows.append((f"batched, N={n}", "CartPole-v1 vec", best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"], target))
+    print(f"{'what':<30}{'FlexLink-v0 steps/s':>22}{'reference':>18}{'ref steps/s':>16}{'ratio':>9}{'target':>9}")
+    for what, ref, ours, theirs, target in rows:
+        t = f">={target:g}x" if target else ""
+        print(f"{what:<30}{ours:>22,.0f}{ref:>18}{theirs:>16,.0f}{ours / theirs:>8.2f}x{t:>9}")
+    print(f"closed loop, composite controller: {best['closed_loop1']:,.0f} simulated s per wall s (1 env), "
+          f"{best['closed_loop1024']:,.0f} (1024 envs; target >= 1000)")  # fmt: skip
+    if args.json:
+        args.json.write_text(json.dumps(best, indent=2))
+    return best
+
+
+if __name__ == "__main__":
+    main()

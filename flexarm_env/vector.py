@@ -1,0 +1,237 @@
+"""The native batched ``FlexLink-v0``: all sub-envs advance in one compiled call.
+
+``gymnasium.make_vec("FlexLink-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
+``FlexLinkVectorEnv``. It runs the same kernel as the single env (``core.env_step``; the state of env
+e is column e of one work array), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
+takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the
+single env gets from its ``TimeLimit`` wrapper) and ``parallel`` (spread the batch over the CPU cores;
+default: from 512 envs on).
+
+Autoreset follows Gymnasium 1.x's ``NEXT_STEP`` mode: the step after a sub-env terminated or was
+truncated resets it (its action is ignored) and returns its first observation with reward 0 and
+both flags False. Seeding: ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed
+each); each sub-env then draws its random initial states from its own generator, exactly as a single
+env seeded with the same seed would.
+
+``info`` holds batched arrays for every key of the single env's info (``q`` and ``q_dot`` of shape
+(N, n)), each with the usual ``"_key"`` mask (all True: every sub-env reports every key).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from flexarm_env import core
+from flexarm_env.env import DEFAULT_EPISODE_STEPS, FlexLinkEnv, InfoBuilder
+
+PARALLEL_THRESHOLD = 512  # envs; below it the threads' start-up costs more than they save
+
+
+class FlexLinkVectorEnv(VectorEnv):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int | None = DEFAULT_EPISODE_STEPS,
+        render_mode: str | None = None,
+        parallel: bool | None = None,
+        **env_kwargs: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer))
+            or max_episode_steps < 1
+        ):  # fmt: skip
+            raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
+        if "random_initial_state" in env_kwargs and not isinstance(env_kwargs["random_initial_state"], bool):
+            raise TypeError("random_initial_state must be a bool")
+        # a single env validates the arguments and owns the task configuration: one source of truth
+        self._template = FlexLinkEnv(render_mode="rgb_array" if render_mode else None, **env_kwargs)
+        t = self._template
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.render_mode = render_mode
+        self.task = t.task
+        self.model = t.model
+        self.n_modes = t.n_modes
+        self.dt = t.dt
+        self.max_torque = t.max_torque
+        self.reference = t.reference
+        self.single_action_space = t.action_space
+        self.single_observation_space = t.observation_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.parallel = self.num_envs >= PARALLEL_THRESHOLD if parallel is None else bool(parallel)
+        self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
+
+        self._layout = core.WorkLayout(self.n_modes)
+        self._work = core.new_work(self.n_modes, self.num_envs)
+        self._obs = np.zeros((self.num_envs, self.task.obs_dim), dtype=np.float32)
+        self._prev_done = np.zeros(self.num_envs, dtype=bool)
+        self._rngs: list[np.random.Generator] = []
+        self._needs_reset = True
+        self._info_builder = InfoBuilder(self.n_modes)
+        self._info_rows = self._info_builder.float_rows
+
+    @property
+    def nominal_model(self):
+        """The model a controller may be designed on (as for the single env)."""
+        return self._template.nominal_model
+
+    @property
+    def unwrapped(self):
+        return self
+
+    # ------------------------------------------------------------------ reset
+    def _seed(self, seed: int | list[int | None] | None) -> None:
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+        if seed is None and self._rngs:
+            return  # keep the generators running, as a single env does on reset()
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._np_random = self._rngs[0]
+
+    def _initial_state(self, i: int, x0: np.ndarray | None) -> np.ndarray:
+        """Sub-env i's initial state: x0 if given, else the single env's rule with sub-env i's RNG."""
+        t = self._template
+        t._np_random = self._rngs[i]  # the template draws exactly what a single env would
+        t.reset(options=None if x0 is None else {"initial_state": x0})
+        return t._row[: self._layout.nx].copy()
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        self._seed(seed)
+        options = {} if options is None else dict(options)
+        unknown = set(options) - {"initial_state", "reset_mask"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: ['initial_state', 'reset_mask']")
+        nx = self._layout.nx
+        x0 = options.get("initial_state")
+        if x0 is not None:
+            x0 = np.asarray(x0, dtype=np.float64)
+            if x0.shape == (nx,):
+                x0 = np.broadcast_to(x0, (self.num_envs, nx))
+            if x0.shape != (self.num_envs, nx):
+                raise ValueError(f"initial_state must have shape ({nx},) or ({self.num_envs}, {nx}), got {x0.shape}")
+        mask = options.get("reset_mask")
+        if mask is None:
+            cols = np.arange(self.num_envs)
+        else:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (self.num_envs,):
+                raise ValueError(f"reset_mask must have shape ({self.num_envs},)")
+            cols = np.flatnonzero(mask)
+        # fresh buffers: the arrays handed out by the previous step or reset stay as they were
+        self._work = self._work.copy()
+        self._obs = self._obs.copy()
+        self._reset_columns(cols, x0)
+        self._needs_reset = False
+        return self._obs, self._batched_info()
+
+    def _reset_columns(self, cols: np.ndarray, x0: np.ndarray | None) -> None:
+        work, nx = self._work, self._layout.nx
+        t = self._template
+        if x0 is None and not t.random_initial_state and not t._callable_reference:
+            work[:, cols] = 0.0  # the default start: rest, at t = 0
+        else:
+            for c in cols:
+                work[:, c] = 0.0
+                work[:nx, c] = self._initial_state(c, None if x0 is None else x0[c])
+                if t._callable_reference:
+                    work[self._layout.ref : self._layout.ref + 3, c] = t._row[self._layout.ref : self._layout.ref + 3]
+        core.env_observe_columns(self.task.cfg, work, self._obs, np.asarray(cols, dtype=np.int64))
+        self._prev_done[cols] = False
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs, 1):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 1), got {a.shape}")
+        if a.dtype.kind not in "fiu":
+            raise TypeError(f"actions must be numeric, got dtype {a.dtype}")
+        lay, work = self._layout, self._work
+        done = self._prev_done
+        work[lay.action] = a[:, 0]
+        any_done = bool(done.any())
+        if any_done:
+            work[lay.action, done] = 0.0  # these sub-envs are reset below; their action is ignored
+        if self._template._callable_reference:
+            ref = self._template.reference
+            for c in range(self.num_envs):
+                work[lay.ref : lay.ref + 3, c] = ref.evaluate((work[lay.k, c] + 1.0) * self.dt)
+        # the step writes into fresh buffers, which the returned obs and info then view (never reused)
+        new = np.empty_like(work)
+        obs = np.empty_like(self._obs)
+        if self._kernel(self.task.cfg, work, new, obs) < 0:
+            bad = np.flatnonzero(~np.isfinite(a[:, 0]))
+            raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
+        self._work, self._obs = new, obs
+        aux = new[lay.aux :]
+        terminated = aux[core.AUX_TERM] != 0.0
+        if self.max_episode_steps is None:
+            truncated = np.zeros(self.num_envs, dtype=bool)
+        else:
+            truncated = new[lay.k] >= self.max_episode_steps
+        reward = aux[core.AUX_REWARD].copy()
+        if any_done:
+            cols = np.flatnonzero(done)
+            self._reset_columns(cols, None)
+            terminated[cols] = False
+            truncated[cols] = False
+            reward[cols] = 0.0
+        self._prev_done = terminated | truncated
+        return obs, reward, terminated, truncated, self._batched_info()
+
+    def _batched_info(self) -> dict[str, Any]:
+        """Views of the current work buffer, which is never written again once handed out."""
+        lay, work, n = self._layout, self._work, self.n_modes
+        a = lay.aux
+        info: dict[str, Any] = {key: work[row] for key, row in zip(InfoBuilder.FLOAT_KEYS, self._info_rows)}
+        info["q"] = work[1 : n + 1].T
+        info["q_dot"] = work[n + 2 : 2 * n + 2].T
+        info["saturated"] = work[a + core.AUX_SAT] != 0.0
+        codes = work[a + core.AUX_TERM].astype(np.int64)
+        info["diverged"] = codes != 0
+        info["termination_reason"] = _REASONS[codes]
+        mask = np.ones(self.num_envs, dtype=bool)
+        mask.setflags(write=False)
+        for key in list(info):
+            info["_" + key] = mask
+        return info
+
+    def sub_env_info(self, i: int) -> dict[str, Any]:
+        """Sub-env i's info exactly as a single env would return it."""
+        return self._info_builder(np.ascontiguousarray(self._work[:, i]))
+
+    # ------------------------------------------------------------------ rendering
+    def render(self):
+        if self.render_mode is None:
+            return None
+        frames = []
+        t = self._template
+        for i in range(self.num_envs):
+            t._row[:] = self._work[:, i]
+            frames.append(t.render())
+        return tuple(frames)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._template.close()
+
+
+_REASONS = np.array([core.TERMINATION_REASONS[i] for i in range(len(core.TERMINATION_REASONS))], dtype=object)

@@ -1,0 +1,109 @@
+"""The native batched env: each sub-env equals the single env step for step, across autoresets."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexarm_env  # noqa: F401
+from flexarm_env import FlexLinkVectorEnv
+
+FLOAT_INFO = ["t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_ref_ddot", "tau", "tip_deflection",
+              "tip_deflection_rate", "energy", "tracking_error", "reward"]  # fmt: skip
+
+
+def test_make_vec_returns_the_native_env():
+    envs = gym.make_vec("FlexLink-v0", num_envs=3, vectorization_mode="vector_entry_point", n_modes=3)
+    assert isinstance(envs.unwrapped, FlexLinkVectorEnv)
+    assert envs.unwrapped.max_episode_steps == 5000
+    assert envs.observation_space.shape == (3, 13) and envs.action_space.shape == (3, 1)
+    obs, info = envs.reset(seed=0)
+    assert obs.shape == (3, 13) and info["q"].shape == (3, 3) and info["_q"].all()
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_sub_envs_equal_single_envs_across_autoreset(parallel):
+    N, T, steps = 5, 80, 250
+    kwargs = dict(n_modes=2, random_initial_state=True, max_tracking_error=1.0, reference="multisine")
+    # gentle sub-envs run into the time limit, pushed ones terminate on the tracking error
+    scale = np.array([[0.0], [0.02], [0.1], [0.5], [0.3]])
+    bias = np.array([[0.0], [0.0], [0.0], [0.0], [1.0]])
+    venv = FlexLinkVectorEnv(num_envs=N, max_episode_steps=T, parallel=parallel, **kwargs)
+    singles = [gym.make("FlexLink-v0", max_episode_steps=T, **kwargs) for _ in range(N)]
+    vo, vinfo = venv.reset(seed=10)
+    so = [e.reset(seed=10 + i)[0] for i, e in enumerate(singles)]
+    np.testing.assert_array_equal(vo, np.stack(so))
+    rng = np.random.default_rng(0)
+    done = np.zeros(N, bool)
+    n_term = n_trunc = 0
+    for _ in range(steps):
+        act = (bias + scale * rng.uniform(-1, 1, (N, 1))).astype(np.float32)
+        vo, vr, vterm, vtrunc, vinfo = venv.step(act)
+        for i, env in enumerate(singles):
+            if done[i]:  # NEXT_STEP autoreset: this step resets the sub-env
+                o, info = env.reset()
+                r, term, trunc = 0.0, False, False
+            else:
+                o, r, term, trunc, info = env.step(act[i])
+            np.testing.assert_array_equal(vo[i], o)
+            assert vr[i] == r and vterm[i] == term and vtrunc[i] == trunc
+            for key in FLOAT_INFO:
+                assert vinfo[key][i] == pytest.approx(info[key], rel=1e-12, abs=1e-12), key
+            np.testing.assert_array_equal(vinfo["q"][i], info["q"])
+            np.testing.assert_array_equal(vinfo["q_dot"][i], info["q_dot"])
+            assert vinfo["termination_reason"][i] == info["termination_reason"]
+            assert vinfo["saturated"][i] == info["saturated"]
+            done[i] = term or trunc
+            n_term += term
+            n_trunc += trunc
+    assert n_term > 0 and n_trunc > 0  # the test really crossed both kinds of episode end
+
+
+def test_seeding_is_reproducible_and_per_sub_env():
+    a = FlexLinkVectorEnv(num_envs=4, random_initial_state=True)
+    b = FlexLinkVectorEnv(num_envs=4, random_initial_state=True)
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    np.testing.assert_array_equal(oa, ob)
+    assert len({tuple(row) for row in oa}) == 4  # sub-envs got different seeds
+    oc, _ = b.reset(seed=[3, 4, 5, 6])
+    np.testing.assert_array_equal(oa, oc)
+
+
+def test_parallel_and_serial_kernels_agree_on_a_large_batch():
+    N = 700
+    kw = dict(random_initial_state=True)
+    s = FlexLinkVectorEnv(num_envs=N, parallel=False, **kw)
+    p = FlexLinkVectorEnv(num_envs=N, parallel=True, **kw)
+    s.reset(seed=1)
+    p.reset(seed=1)
+    act = np.random.default_rng(2).uniform(-1, 1, (N, 1))
+    for _ in range(5):
+        rs = s.step(act)
+        rp = p.step(act)
+    np.testing.assert_array_equal(rs[0], rp[0])
+    np.testing.assert_array_equal(rs[1], rp[1])
+
+
+def test_bad_actions_raise_clearly():
+    envs = FlexLinkVectorEnv(num_envs=3)
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(3, 1\)"):
+        envs.step(np.zeros(3))
+    a = np.zeros((3, 1))
+    a[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"sub-env\(s\) \[1\]"):
+        envs.step(a)
+    with pytest.raises(RuntimeError):
+        FlexLinkVectorEnv(num_envs=2).step(np.zeros((2, 1)))
+    with pytest.raises(ValueError):
+        FlexLinkVectorEnv(num_envs=0)
+    with pytest.raises(ValueError):
+        FlexLinkVectorEnv(num_envs=2, reference="nope")
+
+
+def test_initial_state_option_per_sub_env():
+    envs = FlexLinkVectorEnv(num_envs=2)
+    x0 = np.array([[0.1, 0.001, 0, 0, 0, 0], [-0.1, 0, 0, 0.5, 0, 0]])
+    obs, info = envs.reset(options={"initial_state": x0})
+    np.testing.assert_array_equal(obs[:, :6], x0.astype(np.float32))
+    np.testing.assert_array_equal(info["theta"], x0[:, 0])
