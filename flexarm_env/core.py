@@ -13,8 +13,19 @@ from dataclasses import dataclass
 import numpy as np
 from numba import carray, cfunc, njit, prange, types
 
-from flexarm_env.dynamics import BLOCK, _rk4_block, free_hub_frequencies, pack_model, scratch_rows, state_size
+from flexarm_env.dynamics import (
+    BLOCK,
+    _has_coulomb,
+    _rk4_block,
+    free_hub_frequencies,
+    pack_plant,
+    plant_rows,
+    scratch_rows,
+    state_size,
+)
 from flexarm_env.modes import ModalModel
+from flexarm_env.params import HubFriction
+from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS, PlantSpec
 from flexarm_env.reference import ref_eval
 
 # --------------------------------------------------------------------------- observation bounds
@@ -26,8 +37,8 @@ MODE_RATE_FACTOR = 2.0  # |q_dot_i| <= factor * omega_i * q_max_i
 
 # aux columns written by the kernels
 (AUX_REWARD, AUX_TERM, AUX_TAU, AUX_TIP, AUX_ENERGY, AUX_REF, AUX_REF_D, AUX_REF_DD, AUX_SAT, AUX_TIP_RATE,
- AUX_T, AUX_ERR) = range(12)  # fmt: skip
-N_AUX = 12
+ AUX_T, AUX_ERR, AUX_FRIC, AUX_DIST) = range(14)  # fmt: skip
+N_AUX = 14
 
 TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds", 3: "tracking_error"}
 
@@ -65,9 +76,15 @@ def observation_bounds(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True, eq=False)
 class TaskConfig:
-    """Everything the compiled step needs, packed in one float64 array ``cfg``. Built once per env."""
+    """Everything the compiled step needs, packed in one float64 array ``cfg``. Built once per env.
+
+    ``model`` is the nominal model (it sets the observation: its number of modes and bounds);
+    ``plant_model`` is the simulated plant's (more modes, other parameters, possibly).
+    """
 
     model: ModalModel
+    plant_model: ModalModel
+    plant: PlantSpec
     dt: float  # control period [s]
     substeps: int
     max_torque: float  # [N m]
@@ -77,7 +94,7 @@ class TaskConfig:
     max_tracking_error: float  # [rad], inf when disabled
     ref_kind: int
     ref_coeffs: np.ndarray
-    cfg: np.ndarray  # the packed form of all of the above (see pack_task)
+    cfg: np.ndarray  # the packed form of all of the above
 
     @property
     def n_modes(self) -> int:
@@ -91,17 +108,41 @@ class TaskConfig:
     def obs_dim(self) -> int:
         return self.obs_low.size
 
+    @property
+    def layout(self) -> WorkLayout:
+        return WorkLayout.from_cfg(self.cfg)
 
-# cfg layout: [n, substeps, dt, h, max_torque, max_tracking_error, ref_kind, len(ref_coeffs),
-#              w_tracking, w_deflection, w_effort, len(ref_table), ref_coeffs..., ref_table (3 rows)...,
-#              obs_low..., obs_high..., packed model...]
-CFG_REF = 12
+
+# cfg: a head of scalars (indices below), then ref_coeffs, the reference table (3 rows), obs_low, obs_high
+(C_NO, C_NP, C_NSUB, C_DT, C_H, C_TMAX, C_MAXERR, C_REFKIND, C_NREFC, C_W0, C_W1, C_W2, C_NTAB,
+ C_DEADBAND, C_DELAY_SUB, C_LAG_ALPHA, C_RATE_STEP, C_RIPPLE_A, C_RIPPLE_P, C_NOISE_TH, C_NOISE_THD, C_NOISE_Q,
+ C_NOISE_QD, C_ENC_STEP, C_OBS_DELAY, C_DIST_KIND, C_DIST_HUB, C_DIST_TIP, C_DIST_START, C_DIST_FREQ, C_HIST,
+ C_NDPH) = range(32)  # fmt: skip
+CFG_REF = 32
+DIST_KINDS = {"none": 0, "step": 1, "sine": 2, "random": 3}
+N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
 # the reference is tabulated at the control instants k dt, k < REF_TABLE_STEPS, so that stepping a
 # large batch costs no trigonometry (values beyond the table are evaluated directly; both are ref_eval)
 REF_TABLE_STEPS = 10_001
+KEY_MAX = 2**52  # noise keys are integers below this, exact in a float64 row
 
 
-def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, reference, friction=None) -> TaskConfig:
+def make_task(
+    model: ModalModel,
+    dt: float,
+    substeps: int,
+    max_torque: float,
+    weights,
+    max_tracking_error: float | None,
+    reference,
+    plant: PlantSpec | None = None,
+    plant_model: ModalModel | None = None,
+) -> TaskConfig:
+    """Pack the task. ``plant_model`` defaults to ``model`` (the nominal plant)."""
+    plant = PlantSpec() if plant is None else plant
+    plant_model = model if plant_model is None else plant_model
+    if plant_model.n_modes < model.n_modes:
+        raise ValueError("the plant must have at least as many modes as the nominal model")
     lo, hi = observation_bounds(model)
     weights = np.asarray(weights, dtype=np.float64)
     max_err = math.inf if max_tracking_error is None else float(max_tracking_error)
@@ -110,12 +151,37 @@ def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, refe
         table = np.vstack(reference(np.arange(REF_TABLE_STEPS) * float(dt))).ravel()
     else:
         table = np.zeros(0)
-    n_table = table.size // 3
-    head = [model.n_modes, substeps, dt, dt / substeps, max_torque, max_err, reference.kind, ref_c.size, *weights, n_table]
-    cfg = np.concatenate([np.array(head, dtype=np.float64), ref_c, table, lo, hi, pack_model(model, friction)])
+    h = dt / substeps
+    act, sen, dis = plant.actuator, plant.sensor, plant.disturbance
+    m = act.delay / h
+    if abs(m - round(m)) > 1e-6:
+        raise ValueError(f"actuator delay {act.delay} s must be a multiple of the physics step {h} s")
+    m = int(round(m))
+    hist = m // substeps + 2
+    alpha = 1.0 if act.lag_time_constant == 0.0 else -math.expm1(-h / act.lag_time_constant)
+    rate_step = 1e300 if math.isinf(act.rate_limit) else act.rate_limit * h
+    enc = 0.0 if sen.encoder_counts == 0 else 2.0 * math.pi / sen.encoder_counts
+    kind = DIST_KINDS[dis.kind] if dis.active else 0
+    head = np.zeros(CFG_REF)
+    head[[C_NO, C_NP, C_NSUB, C_DT, C_H, C_TMAX, C_MAXERR, C_REFKIND, C_NREFC, C_W0, C_W1, C_W2, C_NTAB]] = [
+        model.n_modes, plant_model.n_modes, substeps, dt, h, max_torque, max_err, reference.kind, ref_c.size,
+        *weights, table.size // 3,
+    ]  # fmt: skip
+    head[[C_DEADBAND, C_DELAY_SUB, C_LAG_ALPHA, C_RATE_STEP, C_RIPPLE_A, C_RIPPLE_P]] = [
+        act.deadband, m, alpha, rate_step, act.ripple_amplitude, act.ripple_order,
+    ]  # fmt: skip
+    head[[C_NOISE_TH, C_NOISE_THD, C_NOISE_Q, C_NOISE_QD, C_ENC_STEP, C_OBS_DELAY]] = [
+        sen.angle_noise_std, sen.rate_noise_std, sen.modal_noise_std, sen.modal_rate_noise_std, enc, sen.delay_steps,
+    ]  # fmt: skip
+    head[[C_DIST_KIND, C_DIST_HUB, C_DIST_TIP, C_DIST_START, C_DIST_FREQ, C_HIST, C_NDPH]] = [
+        kind, dis.hub_torque, dis.tip_force, dis.start, dis.frequency, hist, N_DIST_SINES if kind == 3 else 0,
+    ]  # fmt: skip
+    cfg = np.concatenate([head, ref_c, table, lo, hi])
     cfg.setflags(write=False)
     return TaskConfig(
         model=model,
+        plant_model=plant_model,
+        plant=plant,
         dt=float(dt),
         substeps=int(substeps),
         max_torque=float(max_torque),
@@ -129,158 +195,338 @@ def make_task(model, dt, substeps, max_torque, weights, max_tracking_error, refe
     )
 
 
+@njit(cache=True, error_model="numpy")
+def _rows(cfg):
+    """Row offsets of the work array, from cfg (see WorkLayout)."""
+    n_o = int(cfg[C_NO])
+    n = int(cfg[C_NP])
+    nx = 2 * n + 2
+    od = 2 * n_o + 7
+    o_aux = nx + 5
+    o_tau = o_aux + N_AUX
+    o_hist = o_tau + 1
+    o_dph = o_hist + int(cfg[C_HIST])
+    o_key = o_dph + int(cfg[C_NDPH])
+    o_obuf = o_key + 1
+    d = int(cfg[C_OBS_DELAY])
+    o_p = o_obuf + (od * (d + 1) if d > 0 else 0)
+    width = o_p + plant_rows(n)
+    return n_o, n, nx, od, o_aux, o_tau, o_hist, o_dph, o_key, o_obuf, o_p, width
+
+
 class WorkLayout:
-    """Row offsets of the work array (rows x envs): the state and everything a step reads or
-    writes besides the observation. Column e is env e ("structure of arrays")."""
+    """Row offsets of the work array (rows x envs, column e is env e: "structure of arrays").
 
-    def __init__(self, n: int) -> None:
-        nx = state_size(n)
-        self.nx = nx
-        self.k = nx  # step counter (an integer stored as float64)
-        self.action = nx + 1  # raw action
-        self.ref = nx + 2  # externally supplied reference (3 rows), for callable references
-        self.aux = nx + 5  # N_AUX outputs
-        self.width = self.aux + N_AUX  # number of rows
+    Rows: the plant state (2n_p+2), the step counter k (an integer in a float64), the raw action, an
+    externally supplied reference (3, for callable references), the aux outputs (N_AUX), the
+    actuator's torque state, the command history (for the input delay), the random disturbance's
+    phases, the sensor-noise key, the observation-delay buffer, and the plant's constants.
+    """
+
+    def __init__(self, cfg: np.ndarray) -> None:
+        (self.n_obs, self.n_plant, self.nx, self.obs_dim, self.aux, self.tau_state, self.hist, self.dist_phase,
+         self.noise_key, self.obs_buffer, self.plant, self.width) = (int(v) for v in _rows(cfg))  # fmt: skip
+        self.k = self.nx
+        self.action = self.nx + 1
+        self.ref = self.nx + 2
+        self.n_dist_phase = self.noise_key - self.dist_phase
+
+    @classmethod
+    def from_cfg(cls, cfg: np.ndarray) -> WorkLayout:
+        return cls(cfg)
 
 
-def new_work(n: int, num: int) -> np.ndarray:
-    return np.zeros((WorkLayout(n).width, num))
+def new_work(task: TaskConfig, num: int, plant_columns: np.ndarray | None = None) -> np.ndarray:
+    """A zeroed work array for num envs, with the plant's constants in place (one column for all,
+    or one per env)."""
+    lay = task.layout
+    work = np.zeros((lay.width, num))
+    if plant_columns is None:
+        plant_columns = pack_plant(task.plant_model, task.plant.friction)[:, None]
+    work[lay.plant :] = plant_columns
+    return work
+
+
+def plant_column(task: TaskConfig, plant_model: ModalModel, friction: HubFriction) -> np.ndarray:
+    """One env's plant constants (for a per-episode randomised plant with the task's mode count)."""
+    if plant_model.n_modes != task.plant_model.n_modes:
+        raise ValueError("a randomised plant must keep the scenario's number of modes")
+    return pack_plant(plant_model, friction)
 
 
 # --------------------------------------------------------------------------- compiled kernels
 @njit(cache=True, error_model="numpy")
-def _finish_block(mp, n, work, c0, B, cfg, obs, tau, T):
+def finish_rows(n):
+    """Rows of scratch _finish_block needs for a plant of n modes."""
+    return 2 * n + 14
+
+
+@njit(cache=True, error_model="numpy")
+def _hash_normal(key, k, ch):
+    """A standard normal deviate from (noise key, step, channel): splitmix64 hashing + Box-Muller.
+    A counter-based generator: the same in the single and the batched env, no state to carry."""
+    g = np.uint64(0x9E3779B97F4A7C15)
+    z1 = np.uint64(key) + (np.uint64(k) * np.uint64(128) + np.uint64(ch)) * g
+    z2 = z1 + np.uint64(64) * g
+    out = np.empty(2)
+    for i in range(2):
+        z = z1 if i == 0 else z2
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+        out[i] = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+    return np.sqrt(-2.0 * np.log(out[0])) * np.cos(2.0 * np.pi * out[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _disturbance(cfg, work, o_dph, e, t):
+    """The normalised disturbance signal s(t) of env e (the loads are hub_torque s and tip_force s)."""
+    kind = int(cfg[C_DIST_KIND])
+    t0 = cfg[C_DIST_START]
+    if kind == 0 or t < t0:
+        return 0.0
+    if kind == 1:
+        return 1.0
+    if kind == 2:
+        return np.sin(2.0 * np.pi * cfg[C_DIST_FREQ] * (t - t0))
+    acc = 0.0
+    for i in range(N_DIST_SINES):
+        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + work[o_dph + i, e])
+    return acc * np.sqrt(2.0 / N_DIST_SINES)
+
+
+DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)
+
+
+@njit(cache=True, error_model="numpy")
+def _finish_block(cfg, work, c0, B, obs, a_cl, T):
     """Observation (float32 rows of obs) and aux rows of envs c0..c0+B whose states are at time
-    k dt; tau[:B] holds the clipped action a_c (the effort term). T is scratch (5, >= B)."""
-    nx = 2 * n + 2
-    od = nx + 5
-    o_aux = nx + 5
-    dt = cfg[2]
-    ref_kind = int(cfg[6])
-    n_rc = int(cfg[7])
-    n_tab = int(cfg[11])
+    k dt; a_cl[:B] holds the clipped action (the effort term). T is scratch (finish_rows(n), >= B).
+
+    Reward, termination and info come from the true state; the observation is what the sensors
+    give (noise, quantisation, delay; within the observation bounds, a sensor's range). Everything
+    is computed row-wise over the block (vectorised); only the final transposed write and the rare
+    fix-ups (beyond the reference table, diverged envs) are per env."""
+    n_o, n, nx, od, o_aux, o_tau, o_hist, o_dph, o_key, o_obuf, o_p, width = _rows(cfg)
+    nxo = 2 * n_o + 2
+    dt = cfg[C_DT]
+    ref_kind = int(cfg[C_REFKIND])
+    n_rc = int(cfg[C_NREFC])
+    n_tab = int(cfg[C_NTAB])
     o_tab = CFG_REF + n_rc
     o_lo = o_tab + 3 * n_tab
     o_hi = o_lo + od
-    o_m = 1 + 2 * n + n * n
-    o_nn = o_m + n * n
-    o_k = o_nn + n * n
-    o_phil = o_k + 2 * n * n
-    w0 = cfg[8]
-    w1 = cfg[9]
-    w2 = cfg[10]
-    max_err = cfg[5]
-    # reference at t = k dt
-    for b in range(B):
-        e = c0 + b
-        kk = work[nx, e]
-        if ref_kind >= 0:
-            ki = int(kk)
-            if ki < n_tab:
-                th_r = cfg[o_tab + ki]
-                thd_r = cfg[o_tab + n_tab + ki]
-                thdd_r = cfg[o_tab + 2 * n_tab + ki]
-            else:
+    p_sig = o_p + 1
+    p_n = p_sig + n
+    p_k = p_n + n * n
+    p_phi = p_k + 2 * n
+    w0 = cfg[C_W0]
+    w1 = cfg[C_W1]
+    w2 = cfg[C_W2]
+    max_err = cfg[C_MAXERR]
+    # scratch rows: 0..4 energy/tip temporaries, 5..5+od-1 the (true) observation, two flag rows
+    ro = 5
+    r_bad = 5 + od
+    r_nan = r_bad + 1
+    # reference at t = k dt: a table lookup (or the externally supplied values)
+    r_ref = o_aux + AUX_REF
+    if ref_kind >= 0:
+        last = n_tab - 1
+        for b in range(B):
+            ki = min(int(work[nx, c0 + b]), last)
+            work[r_ref, c0 + b] = cfg[o_tab + ki]
+            work[r_ref + 1, c0 + b] = cfg[o_tab + n_tab + ki]
+            work[r_ref + 2, c0 + b] = cfg[o_tab + 2 * n_tab + ki]
+        for b in range(B):  # beyond the table (long episodes without a time limit): evaluate
+            kk = work[nx, c0 + b]
+            if kk > last:
                 th_r, thd_r, thdd_r = ref_eval(ref_kind, cfg[CFG_REF : CFG_REF + n_rc], kk * dt)
-        else:
-            th_r = work[nx + 2, e]
-            thd_r = work[nx + 3, e]
-            thdd_r = work[nx + 4, e]
-        work[o_aux + AUX_T, e] = kk * dt
-        work[o_aux + AUX_REF, e] = th_r
-        work[o_aux + AUX_REF_D, e] = thd_r
-        work[o_aux + AUX_REF_DD, e] = thdd_r
-    # tip deflection and energy, vectorised over the block: T rows = tip, tip rate, q'Nq, sigma'q_dot,
-    # q_dot'M q_dot + q'K q
-    jrig = mp[0]  # J = (J - sigma' s) + sigma' s
-    for i in range(n):
-        jrig += mp[1 + n + i] * mp[1 + i]
+                work[r_ref, c0 + b] = th_r
+                work[r_ref + 1, c0 + b] = thd_r
+                work[r_ref + 2, c0 + b] = thdd_r
+    else:
+        for i in range(3):
+            for b in range(B):
+                work[r_ref + i, c0 + b] = work[nx + 2 + i, c0 + b]
+    for b in range(B):
+        work[o_aux + AUX_T, c0 + b] = work[nx, c0 + b] * dt
+    # tip deflection and energy: T rows = tip, tip rate, q'Nq, sigma'q_dot, |q_dot|^2 + q'K q  (M = I)
     for r in range(5):
         for b in range(B):
             T[r, b] = 0.0
     for i in range(n):
-        phi = mp[o_phil + i]
-        sig = mp[1 + n + i]
         for b in range(B):
-            T[0, b] += phi * work[1 + i, c0 + b]
-            T[1, b] += phi * work[n + 2 + i, c0 + b]
-            T[3, b] += sig * work[n + 2 + i, c0 + b]
+            e = c0 + b
+            qi = work[1 + i, e]
+            qdi = work[n + 2 + i, e]
+            T[0, b] += work[p_phi + i, e] * qi
+            T[1, b] += work[p_phi + i, e] * qdi
+            T[3, b] += work[p_sig + i, e] * qdi
+            T[4, b] += qdi * qdi + work[p_k + i, e] * qi * qi
         for j in range(n):
-            nij = mp[o_nn + i * n + j]
-            mij = mp[o_m + i * n + j]
-            kij = mp[o_k + i * n + j]
             for b in range(B):
-                qi = work[1 + i, c0 + b]
-                qj = work[1 + j, c0 + b]
-                T[2, b] += qi * nij * qj
-                T[4, b] += work[n + 2 + i, c0 + b] * mij * work[n + 2 + j, c0 + b] + qi * kij * qj
+                e = c0 + b
+                T[2, b] += work[1 + i, e] * work[p_n + i * n + j, e] * work[1 + j, e]
     for b in range(B):
         e = c0 + b
         thd = work[n + 1, e]
         tip = T[0, b]
-        err = work[o_aux + AUX_REF, e] - work[0, e]
+        err = work[r_ref, e] - work[0, e]
+        jrig = work[o_p, e]  # J = (J - sigma' sigma) + sigma' sigma
+        for i in range(n):
+            jrig += work[p_sig + i, e] * work[p_sig + i, e]
         work[o_aux + AUX_TIP, e] = tip
         work[o_aux + AUX_TIP_RATE, e] = T[1, b]
         work[o_aux + AUX_ENERGY, e] = 0.5 * (jrig + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
         work[o_aux + AUX_ERR, e] = err
-        a_c = tau[b]
+        a_c = a_cl[b]
         work[o_aux + AUX_REWARD, e] = -(w0 * err * err + w1 * tip * tip + w2 * a_c * a_c)
-    # observation, bounds and termination (per env)
+        T[ro + nxo, b] = work[r_ref, e]
+        T[ro + nxo + 1, b] = work[r_ref + 1, e]
+        T[ro + nxo + 2, b] = work[r_ref + 2, e]
+        T[ro + nxo + 3, b] = err
+        T[ro + nxo + 4, b] = work[r_ref + 1, e] - thd
+        T[r_bad, b] = 0.0
+        T[r_nan, b] = 0.0
+    # the observed part of the true state: theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no
+    for i in range(nxo):
+        src = i if i <= n_o else i + (n - n_o)
+        for b in range(B):
+            T[ro + i, b] = work[src, c0 + b]
+    for i in range(nx):
+        for b in range(B):
+            v = work[i, c0 + b]
+            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0  # inf or NaN anywhere in the plant state
+    for i in range(od):
+        lo = cfg[o_lo + i]
+        hi = cfg[o_hi + i]
+        for b in range(B):
+            v = T[ro + i, b]
+            T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
+    for b in range(B):
+        term = 3.0 if abs(T[ro + nxo + 3, b]) > max_err else 0.0
+        term = 2.0 if T[r_bad, b] > 0.0 else term
+        term = 1.0 if T[r_nan, b] > 0.0 else term
+        work[o_aux + AUX_TERM, c0 + b] = term
+    # sensors: quantisation, noise; the errors are recomputed from the measured theta, theta_dot
+    enc = cfg[C_ENC_STEP]
+    if enc > 0.0:
+        for b in range(B):
+            T[ro, b] = np.floor(T[ro, b] / enc + 0.5) * enc
+    sd_th = cfg[C_NOISE_TH]
+    sd_thd = cfg[C_NOISE_THD]
+    sd_q = cfg[C_NOISE_Q]
+    sd_qd = cfg[C_NOISE_QD]
+    if sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0:
+        for b in range(B):
+            e = c0 + b
+            key = work[o_key, e]
+            k = work[nx, e]
+            for i in range(nxo):
+                sd = sd_th if i == 0 else (sd_thd if i == n_o + 1 else (sd_q if i <= n_o else sd_qd))
+                if sd > 0.0:
+                    T[ro + i, b] += sd * _hash_normal(key, k, i)
+    if enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0:
+        for b in range(B):
+            T[ro + nxo + 3, b] = T[ro + nxo, b] - T[ro, b]
+            T[ro + nxo + 4, b] = T[ro + nxo + 1, b] - T[ro + n_o + 1, b]
+    # the observation, float32, env-major, inside the bounds; NaN (a diverged state) reported as 0
+    d = int(cfg[C_OBS_DELAY])
     for b in range(B):
         e = c0 + b
-        ob = obs[e]
-        term = 0
-        for i in range(nx):
-            v = work[i, e]
-            if not np.isfinite(v):
-                term = 1
-            ob[i] = v
-        ob[nx] = work[o_aux + AUX_REF, e]
-        ob[nx + 1] = work[o_aux + AUX_REF_D, e]
-        ob[nx + 2] = work[o_aux + AUX_REF_DD, e]
-        ob[nx + 3] = work[o_aux + AUX_ERR, e]
-        ob[nx + 4] = work[o_aux + AUX_REF_D, e] - work[n + 1, e]
-        if term == 0:
+        if d == 0:
+            ob = obs[e]
             for i in range(od):
-                if ob[i] < cfg[o_lo + i] or ob[i] > cfg[o_hi + i]:
-                    term = 2
-        if term == 0 and abs(work[o_aux + AUX_ERR, e]) > max_err:
-            term = 3
-        if term != 0:
-            # a diverged state is reported inside the observation space: clipped, NaN -> 0
-            for i in range(od):
-                v = ob[i]
+                v = T[ro + i, b]
                 if np.isnan(v):
                     v = 0.0
                 ob[i] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
-        work[o_aux + AUX_TERM, e] = term
+        else:
+            k = int(work[nx, e])
+            slot = k % (d + 1)
+            for i in range(od):
+                v = T[ro + i, b]
+                if np.isnan(v):
+                    v = 0.0
+                work[o_obuf + slot * od + i, e] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
+            src = ((k - d) % (d + 1)) if k >= d else 0
+            ob = obs[e]
+            for i in range(od):
+                ob[i] = work[o_obuf + src * od + i, e]
 
 
 @njit(cache=True, error_model="numpy")
 def _step_block(cfg, work, obs, c0, B, S):
-    """One control period for envs c0..c0+B: tau = clip(action, -1, 1) max_torque held over the
-    RK4 substeps, step counter + 1, then observe. S is scratch (scratch_rows(n) + 2, >= B)."""
-    n = int(cfg[0])
-    nx = 2 * n + 2
-    nsub = int(cfg[1])
-    h = cfg[3]
-    max_torque = cfg[4]
-    o_mp = CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5)
-    mp = cfg[o_mp:]
-    o_aux = nx + 5
+    """One control period for envs c0..c0+B (see flexarm_env.plant for the torque's signal chain),
+    then observe. S is scratch (scratch_rows(n_plant) + 4, >= B)."""
+    n_o, n, nx, od, o_aux, o_tau, o_hist, o_dph, o_key, o_obuf, o_p, width = _rows(cfg)
+    nsub = int(cfg[C_NSUB])
+    dt = cfg[C_DT]
+    h = cfg[C_H]
+    max_torque = cfg[C_TMAX]
+    db = cfg[C_DEADBAND]
+    m = int(cfg[C_DELAY_SUB])
+    alpha = cfg[C_LAG_ALPHA]
+    rate_step = cfg[C_RATE_STEP]
+    shaped = alpha != 1.0 or rate_step < 1e300
+    ra = cfg[C_RIPPLE_A]
+    rp = cfg[C_RIPPLE_P]
+    H = int(cfg[C_HIST])
+    dist = int(cfg[C_DIST_KIND]) != 0
+    d_hub = cfg[C_DIST_HUB]
+    d_tip = cfg[C_DIST_TIP]
     r = scratch_rows(n)
     tau = S[r]
-    a_cl = S[r + 1]
+    frc = S[r + 1]
+    a_cl = S[r + 2]
+    tsum = S[r + 3]
     for b in range(B):
-        a = work[nx + 1, c0 + b]
+        e = c0 + b
+        a = work[nx + 1, e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
-        tau[b] = a_c * max_torque
-        work[o_aux + AUX_TAU, c0 + b] = a_c * max_torque
-        work[o_aux + AUX_SAT, c0 + b] = 1.0 if a != a_c else 0.0
-        work[nx, c0 + b] += 1.0
-    _rk4_block(mp, n, work, c0, B, tau, 0, h, nsub, S)
-    _finish_block(mp, n, work, c0, B, cfg, obs, a_cl, S)
+        work[o_aux + AUX_SAT, e] = 1.0 if a != a_c else 0.0
+        cmd = a_c * max_torque
+        if db > 0.0:
+            cmd = np.sign(cmd) * max(abs(cmd) - db, 0.0)
+        for i in range(H - 1, 0, -1):
+            work[o_hist + i, e] = work[o_hist + i - 1, e]
+        work[o_hist, e] = cmd
+        tsum[b] = 0.0
+        frc[b] = 0.0
+    coulomb = _has_coulomb(work, o_p, n, c0, B)
+    for j in range(nsub):
+        back = 0 if m <= j else (m - j + nsub - 1) // nsub  # how many periods ago this command was issued
+        for b in range(B):
+            e = c0 + b
+            c = work[o_hist + back, e]
+            if shaped:  # first-order lag and rate limit of the applied torque
+                ts = work[o_tau, e]
+                dlt = alpha * (c - ts)
+                c = ts + min(max(dlt, -rate_step), rate_step)
+            work[o_tau, e] = c
+            tau[b] = c
+        if ra != 0.0:
+            for b in range(B):
+                tau[b] *= 1.0 + ra * np.sin(rp * work[0, c0 + b])
+        for b in range(B):
+            tsum[b] += tau[b]
+        if dist:
+            for b in range(B):
+                e = c0 + b
+                sg = _disturbance(cfg, work, o_dph, e, work[nx, e] * dt + j * h)
+                tau[b] += d_hub * sg
+                frc[b] = d_tip * sg
+        _rk4_block(work, o_p, n, work, c0, B, tau, frc, coulomb, h, S)
+    o_f = o_p + 1 + n + n * n + 3 * n
+    for b in range(B):
+        e = c0 + b
+        work[nx, e] += 1.0
+        work[o_aux + AUX_TAU, e] = tsum[b] / nsub
+        thd = work[n + 1, e]
+        work[o_aux + AUX_FRIC, e] = work[o_f, e] * thd + work[o_f + 1, e] * np.tanh(thd / work[o_f + 2, e])
+        work[o_aux + AUX_DIST, e] = d_hub * _disturbance(cfg, work, o_dph, e, work[nx, e] * dt) if dist else 0.0
+    _finish_block(cfg, work, c0, B, obs, a_cl, S)
 
 
 @njit(cache=True, error_model="numpy")
@@ -292,31 +538,20 @@ def _actions_finite(work, nx):
 
 
 @njit(cache=True, error_model="numpy")
+def _step_rows(cfg):
+    return scratch_rows(int(cfg[C_NP])) + 4
+
+
+@njit(cache=True, error_model="numpy")
 def env_step(cfg, work, obs):
-    """One control period for every env (column) of work; obs (N, 2n+7) float32 is written.
-    Returns -1 (and changes nothing) if any action is not finite."""
-    nx = 2 * int(cfg[0]) + 2
+    """One control period for every env (column) of work, in place; obs (N, 2n+7) float32 is
+    written. Returns -1 (and changes nothing) if any action is not finite."""
+    nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
         return -1
     N = work.shape[1]
-    S = np.empty((scratch_rows(int(cfg[0])) + 2, min(N, BLOCK)))
+    S = np.empty((_step_rows(cfg), min(N, BLOCK)))
     for c0 in range(0, N, BLOCK):
-        _step_block(cfg, work, obs, c0, min(BLOCK, N - c0), S)
-    return 0
-
-
-@njit(cache=True, parallel=True, error_model="numpy")
-def env_step_parallel(cfg, work, obs):
-    """env_step with the blocks spread over the CPU cores (worth it from a few hundred envs)."""
-    nx = 2 * int(cfg[0]) + 2
-    if not _actions_finite(work, nx):
-        return -1
-    N = work.shape[1]
-    nblocks = (N + BLOCK - 1) // BLOCK
-    rows = scratch_rows(int(cfg[0])) + 2
-    for ib in prange(nblocks):
-        c0 = ib * BLOCK
-        S = np.empty((rows, BLOCK))
         _step_block(cfg, work, obs, c0, min(BLOCK, N - c0), S)
     return 0
 
@@ -332,11 +567,11 @@ def _copy_columns(src, dst, c0, B):
 def env_step_into(cfg, work, new, obs):
     """env_step that leaves ``work`` untouched and writes the stepped copy into ``new`` (same shape):
     the batched env hands out views of ``new`` as its info, so no per-field copies are needed."""
-    nx = 2 * int(cfg[0]) + 2
+    nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
         return -1
     N = work.shape[1]
-    S = np.empty((scratch_rows(int(cfg[0])) + 2, min(N, BLOCK)))
+    S = np.empty((_step_rows(cfg), min(N, BLOCK)))
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)
         _copy_columns(work, new, c0, B)
@@ -347,12 +582,12 @@ def env_step_into(cfg, work, new, obs):
 @njit(cache=True, parallel=True, error_model="numpy")
 def env_step_into_parallel(cfg, work, new, obs):
     """env_step_into with the blocks spread over the CPU cores."""
-    nx = 2 * int(cfg[0]) + 2
+    nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
         return -1
     N = work.shape[1]
     nblocks = (N + BLOCK - 1) // BLOCK
-    rows = scratch_rows(int(cfg[0])) + 2
+    rows = _step_rows(cfg)
     for ib in prange(nblocks):
         c0 = ib * BLOCK
         B = min(BLOCK, N - c0)
@@ -363,32 +598,18 @@ def env_step_into_parallel(cfg, work, new, obs):
 
 
 @njit(cache=True, error_model="numpy")
-def env_observe(cfg, work, obs):
-    """Observation and aux of every env at its current state (used at reset); no torque."""
-    n = int(cfg[0])
-    nx = 2 * n + 2
-    mp = cfg[CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5) :]
-    N = work.shape[1]
-    T = np.empty((5, N))
-    zero = np.zeros(N)
-    for e in range(N):
-        work[nx + 5 + AUX_TAU, e] = 0.0
-        work[nx + 5 + AUX_SAT, e] = 0.0
-    _finish_block(mp, n, work, 0, N, cfg, obs, zero, T)
-
-
-@njit(cache=True, error_model="numpy")
 def env_observe_columns(cfg, work, obs, cols):
-    """env_observe for the listed env columns only (the vector env's autoreset)."""
-    n = int(cfg[0])
-    nx = 2 * n + 2
-    mp = cfg[CFG_REF + int(cfg[7]) + 3 * int(cfg[11]) + 2 * (nx + 5) :]
-    T = np.empty((5, 1))
+    """Observation and aux of the listed envs at their current state (reset); no torque."""
+    n = int(cfg[C_NP])
+    o_aux = 2 * n + 2 + 5
+    T = np.empty((max(finish_rows(n), 5 + 2 * int(cfg[C_NO]) + 9), 1))
     zero = np.zeros(1)
     for c in cols:
-        work[nx + 5 + AUX_TAU, c] = 0.0
-        work[nx + 5 + AUX_SAT, c] = 0.0
-        _finish_block(mp, n, work, c, 1, cfg, obs, zero, T)
+        work[o_aux + AUX_TAU, c] = 0.0
+        work[o_aux + AUX_SAT, c] = 0.0
+        work[o_aux + AUX_FRIC, c] = 0.0
+        work[o_aux + AUX_DIST, c] = 0.0
+        _finish_block(cfg, work, c, 1, obs, zero, T)
 
 
 def fast_entry(kernel, *example_args):

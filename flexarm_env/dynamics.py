@@ -25,10 +25,11 @@ import numpy as np
 from numba import njit
 
 from flexarm_env.modes import ModalModel, free_hub_eigenvalues
+from flexarm_env.params import HubFriction
 
 __all__ = [
     "HubFriction",
-    "pack_model",
+    "pack_plant",
     "mass_matrix",
     "bias_forces",
     "rhs",
@@ -89,67 +90,39 @@ def bias_forces(model: ModalModel, x: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- packed model for the kernels
-class HubFriction:
-    """Hub friction torque ``b theta_dot + F_c tanh(theta_dot / v_s)`` opposing the motion.
-
-    ``viscous`` b [N m s/rad], ``coulomb`` F_c [N m], ``smoothing_velocity`` v_s [rad/s]: the tanh
-    keeps the torque smooth so the fixed-step integrator never chatters.
-    """
-
-    __slots__ = ("viscous", "coulomb", "smoothing_velocity")
-
-    def __init__(self, viscous: float = 0.0, coulomb: float = 0.0, smoothing_velocity: float = 0.01) -> None:
-        for name, v in (("viscous", viscous), ("coulomb", coulomb)):
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"HubFriction.{name} must be finite and >= 0, got {v!r}")
-        if not np.isfinite(smoothing_velocity) or smoothing_velocity <= 0:
-            raise ValueError(f"HubFriction.smoothing_velocity must be > 0, got {smoothing_velocity!r}")
-        self.viscous = float(viscous)
-        self.coulomb = float(coulomb)
-        self.smoothing_velocity = float(smoothing_velocity)
+# --------------------------------------------------------------------------- plant rows for the kernels
+# The compiled kernels read a plant's constants from rows of a 2-D array, one column per env, so that
+# every env of a batch may be a different plant (domain randomisation) at no cost to vectorisation.
+# The modes are mass-normalised (M = I, checked by the tests) and exact eigenfunctions of the clamped
+# problem (K = diag(omega^2), C = diag(2 zeta omega)), so only N is a full matrix.
+#   [0] J - sigma' sigma, [1..n] sigma, N (n*n), omega_i^2 (n), 2 zeta_i omega_i (n), phi_i(L) (n),
+#   viscous b, Coulomb F_c, v_s, L
+@njit(cache=True, error_model="numpy")
+def plant_rows(n: int) -> int:
+    """Number of rows of one plant's constants for n modes."""
+    return (n + 2) * (n + 2) + 1
 
 
-# layout of the flat float64 array the compiled kernels read (n modes):
-#   [0] J - sigma' M^-1 sigma, then s = M^-1 sigma (n), sigma (n), Minv (n*n), M (n*n), N (n*n),
-#   K (n*n), C (n*n), phi(L) (n), viscous b, Coulomb F_c, v_s
-def _offsets(n: int) -> dict[str, int]:
-    off, pos = {}, 0
-    for name, size in (
-        ("jeff", 1),
-        ("s", n),
-        ("sigma", n),
-        ("minv", n * n),
-        ("m", n * n),
-        ("n", n * n),
-        ("k", n * n),
-        ("c", n * n),
-        ("phil", n),
-        ("fric", 3),
-    ):
-        off[name] = pos
-        pos += size
-    off["size"] = pos
-    return off
-
-
-def pack_model(model: ModalModel, friction: HubFriction | None = None) -> np.ndarray:
-    """The model as one flat float64 array for the compiled kernels."""
+def pack_plant(model: ModalModel, friction: HubFriction | None = None) -> np.ndarray:
+    """The model's constants as the column the compiled kernels read (see ``plant_rows``)."""
     n = model.n_modes
-    off = _offsets(n)
-    Minv = np.linalg.inv(model.M)
-    s = Minv @ model.sigma
-    mp = np.zeros(off["size"])
-    mp[off["jeff"]] = model.J - model.sigma @ s
-    mp[off["s"] : off["s"] + n] = s
-    mp[off["sigma"] : off["sigma"] + n] = model.sigma
-    for key, mat in (("minv", Minv), ("m", model.M), ("n", model.N), ("k", model.K), ("c", model.C)):
-        mp[off[key] : off[key] + n * n] = mat.ravel()
-    mp[off["phil"] : off["phil"] + n] = model.phi_tip
-    if friction is not None:
-        mp[off["fric"] : off["fric"] + 3] = (friction.viscous, friction.coulomb, friction.smoothing_velocity)
-    else:
-        mp[off["fric"] + 2] = 1.0
-    return mp
+    if not np.allclose(model.M, np.eye(n), atol=1e-9):  # pragma: no cover - guaranteed by the normalisation
+        raise ValueError("the kernels assume mass-normalised modes (M = I)")
+    col = np.zeros(plant_rows(n))
+    col[0] = model.J - model.sigma @ model.sigma
+    col[1 : 1 + n] = model.sigma
+    o = 1 + n
+    col[o : o + n * n] = model.N.ravel()
+    o += n * n
+    col[o : o + n] = model.omega_clamped**2
+    o += n
+    col[o : o + n] = np.diag(model.C)
+    o += n
+    col[o : o + n] = model.phi_tip
+    o += n
+    f = friction if friction is not None else HubFriction()
+    col[o : o + 4] = (f.viscous, f.coulomb, f.smoothing_velocity, model.params.length)
+    return col
 
 
 # --------------------------------------------------------------------------- compiled kernels
@@ -161,145 +134,139 @@ BLOCK = 64  # envs per block: the scratch of a block stays in the L1 cache
 
 @njit(cache=True, error_model="numpy")
 def scratch_rows(n: int) -> int:
-    """Rows of the per-block scratch array of _rk4_block: k1, k2, k3, the stage state,
-    the accelerations and the temporaries of _accel_block."""
-    return 4 * (2 * n + 2) + (n + 1) + (2 * n + 3)
+    """Rows of the per-block scratch of _rk4_block: k1, k2, k3, the stage state, the accelerations
+    and the temporaries of _accel_block."""
+    return 4 * (2 * n + 2) + (n + 1) + (n + 3)
 
 
 @njit(cache=True, error_model="numpy")
-def _accel_block(mp, n, X, c0, B, tau, t0, acc, T):
-    """Accelerations [theta_dd; q_dd] into acc[:n+1, :B] for the states X[:, c0:c0+B] under hub
-    torques tau[t0:t0+B]; T (2n+3, >= B) is scratch. See the module docstring for the algebra."""
-    # offsets into the packed model, as laid out by _offsets()
-    o_s = 1
-    o_sig = o_s + n
-    o_minv = o_sig + n
-    o_n = o_minv + 2 * n * n  # M is skipped
+def _accel_block(P, po, pc, n, X, xc, B, tau, force, coulomb, acc, T):
+    """Accelerations [theta_dd; q_dd] into acc[:n+1, :B] for the states X[:, xc:xc+B] of the plants
+    P[po:, pc:pc+B], under hub torques tau[:B] and tip forces force[:B] (transverse, N).
+
+    f1 = tau + F L - 2 theta_dot q'N q_dot - friction,  f2 = theta_dot^2 N q - K q - C q_dot + F phi(L)
+    theta_dd = (f1 - sigma' f2) / (J - sigma' sigma + q'N q),  q_dd = f2 - sigma theta_dd   (M = I)
+    T (n+3, >= B) is scratch. The Coulomb pass (a tanh per env) runs only if ``coulomb``."""
+    o_sig = po + 1
+    o_n = o_sig + n
     o_k = o_n + n * n
-    o_c = o_k + n * n
-    o_f = o_c + n * n + n  # phi(L) is skipped
-    r_qnq = 2 * n
-    r_qnqd = 2 * n + 1
-    r_sg = 2 * n + 2
+    o_c = o_k + n
+    o_phi = o_c + n
+    o_f = o_phi + n
+    r_qnq = n
+    r_qnqd = n + 1
+    r_sg = n + 2
     for b in range(B):
         T[r_qnq, b] = 0.0
         T[r_qnqd, b] = 0.0
         T[r_sg, b] = 0.0
     for i in range(n):
-        # T[i] = (N q)_i, T[n + i] = f2_i = theta_dot^2 (N q)_i - (K q)_i - (C q_dot)_i
         for b in range(B):
             T[i, b] = 0.0
-            T[n + i, b] = 0.0
         for j in range(n):
-            nij = mp[o_n + i * n + j]
-            kij = mp[o_k + i * n + j]
-            cij = mp[o_c + i * n + j]
             for b in range(B):
-                qj = X[1 + j, c0 + b]
-                T[i, b] += nij * qj
-                T[n + i, b] -= kij * qj + cij * X[n + 2 + j, c0 + b]
+                T[i, b] += P[o_n + i * n + j, pc + b] * X[1 + j, xc + b]
         for b in range(B):
-            thd = X[n + 1, c0 + b]
+            thd = X[n + 1, xc + b]
             nq = T[i, b]
-            T[r_qnq, b] += X[1 + i, c0 + b] * nq
-            T[r_qnqd, b] += X[n + 2 + i, c0 + b] * nq
-            T[n + i, b] += thd * thd * nq
-    # g = M^-1 f2 into acc[1:], and sigma' g
-    for i in range(n):
-        for b in range(B):
-            acc[1 + i, b] = 0.0
-        for j in range(n):
-            m = mp[o_minv + i * n + j]
-            for b in range(B):
-                acc[1 + i, b] += m * T[n + j, b]
-        sig = mp[o_sig + i]
-        for b in range(B):
-            T[r_sg, b] += sig * acc[1 + i, b]
-    b_v = mp[o_f]
-    f_c = mp[o_f + 1]
-    jeff = mp[0]
+            qi = X[1 + i, xc + b]
+            qdi = X[n + 2 + i, xc + b]
+            T[r_qnq, b] += qi * nq
+            T[r_qnqd, b] += qdi * nq
+            f2 = thd * thd * nq - P[o_k + i, pc + b] * qi - P[o_c + i, pc + b] * qdi + force[b] * P[o_phi + i, pc + b]
+            acc[1 + i, b] = f2
+            T[r_sg, b] += P[o_sig + i, pc + b] * f2
     for b in range(B):
-        thd = X[n + 1, c0 + b]
-        f1 = tau[t0 + b] - 2.0 * thd * T[r_qnqd, b] - b_v * thd
-        acc[0, b] = (f1 - T[r_sg, b]) / (jeff + T[r_qnq, b])
-    if f_c != 0.0:  # Coulomb friction, smoothed; a separate pass keeps the common case branch-free
-        inv_vs = 1.0 / mp[o_f + 2]
+        thd = X[n + 1, xc + b]
+        f1 = tau[b] + force[b] * P[o_f + 3, pc + b] - 2.0 * thd * T[r_qnqd, b] - P[o_f, pc + b] * thd
+        acc[0, b] = (f1 - T[r_sg, b]) / (P[po, pc + b] + T[r_qnq, b])
+    if coulomb:  # smoothed Coulomb friction: a separate pass keeps the common case free of tanh
         for b in range(B):
-            acc[0, b] -= f_c * np.tanh(X[n + 1, c0 + b] * inv_vs) / (jeff + T[r_qnq, b])
+            thd = X[n + 1, xc + b]
+            fc = P[o_f + 1, pc + b] * np.tanh(thd / P[o_f + 2, pc + b])
+            acc[0, b] -= fc / (P[po, pc + b] + T[r_qnq, b])
     for i in range(n):
-        si = mp[o_s + i]
         for b in range(B):
-            acc[1 + i, b] -= si * acc[0, b]
+            acc[1 + i, b] -= P[o_sig + i, pc + b] * acc[0, b]
 
 
 @njit(cache=True, error_model="numpy")
-def _rk4_block(mp, n, X, c0, B, tau, t0, h, nsub, S):
-    """Advance X[:, c0:c0+B] in place by nsub classical RK4 steps of size h, with the hub torques
-    tau[t0:t0+B] held constant. S is scratch of shape (scratch_rows(n), >= B)."""
+def _rk4_block(P, po, n, X, c0, B, tau, force, coulomb, h, S):
+    """One classical RK4 step of size h for X[:, c0:c0+B] (in place), plants P[po:, c0:c0+B], hub
+    torques tau[:B] and tip forces force[:B] held over the step. S: scratch (scratch_rows(n), >= B)."""
     nx = 2 * n + 2
     half = n + 1
-    o2 = nx
-    o3 = 2 * nx
-    ox = 3 * nx  # stage state
-    oa = 4 * nx  # accelerations
-    ot = oa + half  # temporaries of _accel_block
     K1 = S[0:nx]
-    K2 = S[o2 : o2 + nx]
-    K3 = S[o3 : o3 + nx]
-    XS = S[ox : ox + nx]
-    A = S[oa : oa + half]
-    T = S[ot:]
+    K2 = S[nx : 2 * nx]
+    K3 = S[2 * nx : 3 * nx]
+    XS = S[3 * nx : 4 * nx]
+    A = S[4 * nx : 4 * nx + half]
+    T = S[4 * nx + half :]
     hh = 0.5 * h
     c6 = h / 6.0
-    for _ in range(nsub):
-        _accel_block(mp, n, X, c0, B, tau, t0, A, T)
-        for i in range(half):
-            for b in range(B):
-                K1[i, b] = X[half + i, c0 + b]
-                K1[half + i, b] = A[i, b]
-        for i in range(nx):
-            for b in range(B):
-                XS[i, b] = X[i, c0 + b] + hh * K1[i, b]
-        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
-        for i in range(half):
-            for b in range(B):
-                K2[i, b] = XS[half + i, b]
-                K2[half + i, b] = A[i, b]
-        for i in range(nx):
-            for b in range(B):
-                XS[i, b] = X[i, c0 + b] + hh * K2[i, b]
-        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
-        for i in range(half):
-            for b in range(B):
-                K3[i, b] = XS[half + i, b]
-                K3[half + i, b] = A[i, b]
-        for i in range(nx):
-            for b in range(B):
-                XS[i, b] = X[i, c0 + b] + h * K3[i, b]
-        _accel_block(mp, n, XS, 0, B, tau, t0, A, T)
-        # k4 = [XS velocities, A]
-        for i in range(half):
-            for b in range(B):
-                X[i, c0 + b] += c6 * (K1[i, b] + 2.0 * K2[i, b] + 2.0 * K3[i, b] + XS[half + i, b])
-                X[half + i, c0 + b] += c6 * (K1[half + i, b] + 2.0 * K2[half + i, b] + 2.0 * K3[half + i, b] + A[i, b])
+    _accel_block(P, po, c0, n, X, c0, B, tau, force, coulomb, A, T)
+    for i in range(half):
+        for b in range(B):
+            K1[i, b] = X[half + i, c0 + b]
+            K1[half + i, b] = A[i, b]
+    for i in range(nx):
+        for b in range(B):
+            XS[i, b] = X[i, c0 + b] + hh * K1[i, b]
+    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+    for i in range(half):
+        for b in range(B):
+            K2[i, b] = XS[half + i, b]
+            K2[half + i, b] = A[i, b]
+    for i in range(nx):
+        for b in range(B):
+            XS[i, b] = X[i, c0 + b] + hh * K2[i, b]
+    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+    for i in range(half):
+        for b in range(B):
+            K3[i, b] = XS[half + i, b]
+            K3[half + i, b] = A[i, b]
+    for i in range(nx):
+        for b in range(B):
+            XS[i, b] = X[i, c0 + b] + h * K3[i, b]
+    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+    # k4 = [XS velocities, A]
+    for i in range(half):
+        for b in range(B):
+            X[i, c0 + b] += c6 * (K1[i, b] + 2.0 * K2[i, b] + 2.0 * K3[i, b] + XS[half + i, b])
+            X[half + i, c0 + b] += c6 * (K1[half + i, b] + 2.0 * K2[half + i, b] + 2.0 * K3[half + i, b] + A[i, b])
 
 
 @njit(cache=True, error_model="numpy")
-def _integrate_soa(mp, n, X, tau, h, nsub):
-    """Advance every column of X (2n+2, N) in place by nsub RK4 steps under torques tau (N,)."""
+def _has_coulomb(P, po, n, c0, B):
+    o = po + 1 + n + n * n + 3 * n + 1
+    for b in range(B):
+        if P[o, c0 + b] != 0.0:
+            return True
+    return False
+
+
+@njit(cache=True, error_model="numpy")
+def _integrate_soa(P, n, X, tau, h, nsub):
+    """Advance every column of X (2n+2, N) in place by nsub RK4 steps under torques tau (N,), for
+    the plants in the columns of P (plant_rows(n), N)."""
     N = X.shape[1]
-    S = np.empty((scratch_rows(n), min(N, BLOCK)))
+    Bm = min(N, BLOCK)
+    S = np.empty((scratch_rows(n), Bm))
+    zero = np.zeros(Bm)
     for c0 in range(0, N, BLOCK):
-        _rk4_block(mp, n, X, c0, min(BLOCK, N - c0), tau, c0, h, nsub, S)
+        B = min(BLOCK, N - c0)
+        coulomb = _has_coulomb(P, 0, n, c0, B)
+        for _ in range(nsub):
+            _rk4_block(P, 0, n, X, c0, B, tau[c0 : c0 + B], zero, coulomb, h, S)
 
 
 @njit(cache=True, error_model="numpy")
-def _rhs_soa(mp, n, X, tau, out):
+def _rhs_soa(P, n, X, tau, force, out):
     N = X.shape[1]
     half = n + 1
     S = np.empty((scratch_rows(n), N))
-    A = S[: half]
-    _accel_block(mp, n, X, 0, N, tau, 0, A, S[half:])
+    A = S[:half]
+    _accel_block(P, 0, 0, n, X, 0, N, tau, force, _has_coulomb(P, 0, n, 0, N), A, S[half:])
     for i in range(half):
         for b in range(N):
             out[i, b] = X[half + i, b]
@@ -315,11 +282,23 @@ def _batch(model: ModalModel, x: np.ndarray, tau: np.ndarray | float) -> tuple[n
     return X, np.ascontiguousarray(t), lead
 
 
-def rhs(model: ModalModel, x: np.ndarray, tau: np.ndarray | float = 0.0, friction: HubFriction | None = None) -> np.ndarray:
-    """x_dot = f(x, tau) of the nonlinear model, for hub torque ``tau`` [N m]."""
+def _plants(model: ModalModel, friction: HubFriction | None, num: int) -> np.ndarray:
+    return np.ascontiguousarray(np.repeat(pack_plant(model, friction)[:, None], num, axis=1))
+
+
+def rhs(
+    model: ModalModel,
+    x: np.ndarray,
+    tau: np.ndarray | float = 0.0,
+    friction: HubFriction | None = None,
+    tip_force: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """x_dot = f(x, tau) of the nonlinear model, for hub torque ``tau`` [N m] (and a transverse
+    force ``tip_force`` [N] at the tip)."""
     X, t, lead = _batch(model, x, tau)
+    F = np.ascontiguousarray(np.broadcast_to(np.asarray(tip_force, dtype=float), lead).reshape(-1))
     out = np.empty_like(X)
-    _rhs_soa(pack_model(model, friction), model.n_modes, X, t, out)
+    _rhs_soa(_plants(model, friction, X.shape[1]), model.n_modes, X, t, F, out)
     return out.T.reshape(lead + (X.shape[0],))
 
 
@@ -333,7 +312,7 @@ def rk4_step(
 ) -> np.ndarray:
     """The state after ``substeps`` RK4 steps of size ``h`` [s] under constant torque ``tau``."""
     X, t, lead = _batch(model, x, tau)
-    _integrate_soa(pack_model(model, friction), model.n_modes, X, t, float(h), int(substeps))
+    _integrate_soa(_plants(model, friction, X.shape[1]), model.n_modes, X, t, float(h), int(substeps))
     return X.T.reshape(lead + (X.shape[0],))
 
 
@@ -352,14 +331,14 @@ def integrate(
     """
     x = _check_state(model, x0).astype(float).reshape(-1, 1).copy()
     torques = np.asarray(torques, dtype=float).reshape(-1)
-    mp = pack_model(model, friction)
+    P = _plants(model, friction, 1)
     out = np.empty((torques.size + 1, x.shape[0]))
     out[0] = x[:, 0]
     h = dt / substeps
     buf = np.empty(1)
     for k, tau in enumerate(torques):
         buf[0] = tau
-        _integrate_soa(mp, model.n_modes, x, buf, h, substeps)
+        _integrate_soa(P, model.n_modes, x, buf, h, substeps)
         out[k + 1] = x[:, 0]
     return out
 

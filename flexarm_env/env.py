@@ -79,9 +79,10 @@ import numpy as np
 from gymnasium import spaces
 
 from flexarm_env import core
-from flexarm_env.dynamics import HubFriction, beam_shape, state_size
+from flexarm_env.dynamics import beam_shape, state_size
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
+from flexarm_env.plant import PlantSpec
 from flexarm_env.reference import CallableReference, make_reference
 
 DEFAULT_REWARD_WEIGHTS = {"tracking": 1.0, "deflection": 100.0, "effort": 0.01}
@@ -165,6 +166,7 @@ class FlexLinkEnv(gym.Env):
         reward_weights: dict[str, float] | None = None,
         max_tracking_error: float | None = DEFAULT_MAX_TRACKING_ERROR,
         random_initial_state: bool = False,
+        plant: PlantSpec | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -179,13 +181,21 @@ class FlexLinkEnv(gym.Env):
             max_tracking_error = _positive_float("max_tracking_error", max_tracking_error)
         if not isinstance(random_initial_state, bool):
             raise TypeError(f"random_initial_state must be a bool, got {random_initial_state!r}")
+        plant = PlantSpec() if plant is None else plant
+        if not isinstance(plant, PlantSpec):
+            raise TypeError(f"plant must be a PlantSpec, got {type(plant).__name__}")
+        n_plant = n if plant.n_modes is None else plant.n_modes
+        if n_plant < n:
+            raise ValueError(f"the plant needs at least the nominal model's {n} modes, got {n_plant}")
 
         self.render_mode = render_mode
         self.params = params
         self.model = modal_model(params, n)
+        self.plant = plant
+        self.plant_model = modal_model(params if plant.params is None else plant.params, n_plant)
         self.n_modes = n
         self.dt = dt
-        self.substeps = resolve_substeps(self.model, dt, substeps, physics_dt)
+        self.substeps = resolve_substeps(self.plant_model, dt, substeps, physics_dt)
         self.reference = make_reference(reference)
         self.max_torque = max_torque
         self.max_tracking_error = max_tracking_error
@@ -198,18 +208,18 @@ class FlexLinkEnv(gym.Env):
             resolve_reward_weights(reward_weights),
             max_tracking_error,
             self.reference,
-            HubFriction(),
+            plant,
+            self.plant_model,
         )
-        nx = state_size(n)
         check_reference_in_bounds(
-            self.reference, dt, DEFAULT_EPISODE_STEPS * dt, self.task.obs_low, self.task.obs_high, nx
+            self.reference, dt, DEFAULT_EPISODE_STEPS * dt, self.task.obs_low, self.task.obs_high, state_size(n)
         )
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.observation_space = spaces.Box(self.task.obs_low, self.task.obs_high, dtype=np.float32)
 
         # the state and buffers of the compiled step, a batch of one
-        self._layout = core.WorkLayout(n)
-        self._work = core.new_work(n, 1)
+        self._layout = self.task.layout
+        self._work = core.new_work(self.task, 1)
         self._obs = np.zeros((1, self.task.obs_dim), dtype=np.float32)
         self._row = self._work[:, 0]  # views used by the hot path (work is rows x envs)
         self._obs_row = self._obs[0]
@@ -217,7 +227,7 @@ class FlexLinkEnv(gym.Env):
         self._col_action = self._layout.action
         self._callable_reference = self.reference.kind < 0
         self._human = render_mode == "human"
-        self._info_builder = InfoBuilder(n)
+        self._info_builder = InfoBuilder(self._layout)
         self._step_kernel = core.fast_entry(core.env_step, self.task.cfg, self._work, self._obs)
         self._needs_reset = True
         self._viewer = None
@@ -242,38 +252,63 @@ class FlexLinkEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        n, nx = self.n_modes, self._layout.nx
-        x0 = np.zeros(nx)
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise TypeError(f"options must be a dict or None, got {options!r}")
         unknown = set(options) - {"initial_state"}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: ['initial_state']")
-        if "initial_state" in options:
-            x0 = np.array(options["initial_state"], dtype=np.float64)
-            if x0.shape != (nx,):
-                raise ValueError(f"initial_state must have shape ({nx},) for {n} modes, got {x0.shape}")
-            if not np.all(np.isfinite(x0)):
-                raise ValueError(f"initial_state must be finite, got {x0}")
-            lo, hi = self.task.obs_low[:nx], self.task.obs_high[:nx]
-            if np.any(x0 < lo) or np.any(x0 > hi):
-                raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
-        elif self.random_initial_state:
-            rng = self.np_random
-            xs = np.linspace(0.0, self.params.length, 201)
-            phi_max = np.abs(self.model.shapes(xs)).max(axis=0)
-            x0[0] = rng.uniform(-0.05, 0.05)
-            x0[n + 1] = rng.uniform(-0.05, 0.05)
-            x0[1 : n + 1] = rng.uniform(-1.0, 1.0, n) * 0.005 * self.params.length / phi_max
-        self._row[:] = 0.0
-        self._row[:nx] = x0
-        self._set_external_reference(0.0)
-        core.env_observe(self.task.cfg, self._work, self._obs)
+        x0 = options.get("initial_state")
+        if x0 is not None:
+            x0 = self.check_initial_state(x0)
+        self.start_episode(self._row, self.np_random, x0)
+        core.env_observe_columns(self._cfg, self._work, self._obs, np.zeros(1, dtype=np.int64))
         self._needs_reset = False
         if self.render_mode == "human":
             self.render()
-        return self._obs[0].copy(), self._info()
+        return self._obs_row.copy(), self._info()
+
+    @property
+    def draws_nothing_at_reset(self) -> bool:
+        """True if a reset draws no random numbers (the start is fixed)."""
+        lay = self._layout
+        return not (self.random_initial_state or self.plant.sensor.noisy or lay.n_dist_phase or self._callable_reference)
+
+    def check_initial_state(self, x0: Any) -> np.ndarray:
+        """Validate an exact initial plant state (shape (2 n_plant + 2,), finite, within the bounds)."""
+        nx, no = self._layout.nx, self.n_modes
+        x0 = np.array(x0, dtype=np.float64)
+        if x0.shape != (nx,):
+            raise ValueError(f"initial_state must have shape ({nx},) for a plant of {self._layout.n_plant} modes, got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"initial_state must be finite, got {x0}")
+        observed = np.concatenate([x0[: no + 1], x0[nx // 2 : nx // 2 + no + 1]])
+        lo, hi = self.task.obs_low[: 2 * no + 2], self.task.obs_high[: 2 * no + 2]
+        if np.any(observed < lo) or np.any(observed > hi):
+            raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
+        return x0
+
+    def start_episode(self, col: np.ndarray, rng: np.random.Generator, x0: np.ndarray | None) -> None:
+        """Write the start of an episode into one work column, drawing from ``rng`` exactly what a
+        reset draws (the batched env calls this with each sub-env's own generator)."""
+        lay = self._layout
+        n = lay.n_plant
+        col[: lay.plant] = 0.0
+        if x0 is None:
+            x0 = np.zeros(lay.nx)
+            if self.random_initial_state:
+                xs = np.linspace(0.0, self.plant_model.params.length, 201)
+                phi_max = np.abs(self.plant_model.shapes(xs)).max(axis=0)
+                x0[0] = rng.uniform(-0.05, 0.05)
+                x0[n + 1] = rng.uniform(-0.05, 0.05)
+                x0[1 : n + 1] = rng.uniform(-1.0, 1.0, n) * 0.005 * self.plant_model.params.length / phi_max
+        col[: lay.nx] = x0
+        if self.plant.sensor.noisy:
+            col[lay.noise_key] = float(rng.integers(0, core.KEY_MAX))
+        if lay.n_dist_phase:
+            col[lay.dist_phase : lay.dist_phase + lay.n_dist_phase] = rng.uniform(0.0, 2.0 * np.pi, lay.n_dist_phase)
+        if self._callable_reference:
+            col[lay.ref : lay.ref + 3] = self._reference_values(0.0)
 
     def step(self, action):
         if self._needs_reset:
@@ -305,15 +340,18 @@ class FlexLinkEnv(gym.Env):
             raise ValueError(f"action must have shape (1,), got shape {arr.shape}")
         return float(arr[0])
 
+    def _reference_values(self, t: float) -> tuple[float, float, float]:
+        """A callable reference at t, checked against the observation bounds."""
+        vals = self.reference.evaluate(t)
+        no = 2 * self.n_modes + 2
+        for i in range(3):
+            lo, hi = float(self.task.obs_low[no + i]), float(self.task.obs_high[no + i])
+            if not lo <= vals[i] <= hi:
+                raise ValueError(f"the reference callable left the observation bounds at t={t}: {vals}")
+        return vals
+
     def _set_external_reference(self, t: float) -> None:
-        if self.reference.kind < 0:
-            vals = self.reference.evaluate(t)
-            nx = self._layout.nx
-            for i in range(3):
-                lo, hi = float(self.task.obs_low[nx + i]), float(self.task.obs_high[nx + i])
-                if not lo <= vals[i] <= hi:
-                    raise ValueError(f"the reference callable left the observation bounds at t={t}: {vals}")
-            self._row[self._layout.ref : self._layout.ref + 3] = vals
+        self._row[self._layout.ref : self._layout.ref + 3] = self._reference_values(t)
 
     def _info(self) -> dict[str, Any]:
         return self._info_builder(self._row)
@@ -325,11 +363,12 @@ class FlexLinkEnv(gym.Env):
             return None
         from flexarm_env.render import HumanViewer, render_frame
 
-        L = self.params.length
+        L = self.plant_model.params.length
         xs = np.linspace(0.0, L, 41)
-        q = self._row[1 : self.n_modes + 1]
-        w = beam_shape(self.model, q, xs)
-        slope = float(beam_shape(self.model, q, np.array([L]), derivative=1)[0])
+        n = self._layout.n_plant
+        q = self._row[1 : n + 1]
+        w = beam_shape(self.plant_model, q, xs)
+        slope = float(beam_shape(self.plant_model, q, np.array([L]), derivative=1)[0])
         theta = float(self._row[0])
         theta_ref = float(self._row[self._layout.aux + core.AUX_REF])
         if not (math.isfinite(theta) and np.all(np.isfinite(w))):
@@ -371,15 +410,16 @@ class InfoBuilder:
 
     FLOAT_KEYS = (
         "t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_ref_ddot", "tau", "tip_deflection",
-        "tip_deflection_rate", "energy", "tracking_error", "reward",
+        "tip_deflection_rate", "energy", "tracking_error", "reward", "friction_torque", "disturbance_torque",
     )  # fmt: skip
 
-    def __init__(self, n: int) -> None:
-        lay = core.WorkLayout(n)
+    def __init__(self, lay: core.WorkLayout) -> None:
         a = lay.aux
+        n = lay.n_plant
         cols = (
             a + core.AUX_T, 0, n + 1, a + core.AUX_REF, a + core.AUX_REF_D, a + core.AUX_REF_DD, a + core.AUX_TAU,
             a + core.AUX_TIP, a + core.AUX_TIP_RATE, a + core.AUX_ENERGY, a + core.AUX_ERR, a + core.AUX_REWARD,
+            a + core.AUX_FRIC, a + core.AUX_DIST,
         )  # fmt: skip
         self.float_rows = cols  # work rows of FLOAT_KEYS, in order
         self._floats = operator.itemgetter(*cols)

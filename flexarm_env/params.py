@@ -92,6 +92,51 @@ class FlexLinkParams:
         return tuple(z[i] if i < len(z) else z[-1] for i in range(n_modes))
 
 
+def _check_real(owner: str, name: str, value: object, minimum: float = 0.0, strict: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        try:
+            import numpy as np
+
+            if not isinstance(value, (np.integer, np.floating)):
+                raise TypeError
+        except TypeError:
+            raise TypeError(f"{owner}.{name} must be a real number, got {value!r}") from None
+    value = float(value)
+    if math.isnan(value) or (value <= minimum if strict else value < minimum):
+        raise ValueError(f"{owner}.{name} must be {'>' if strict else '>='} {minimum}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class HubFriction:
+    """Hub friction torque ``b theta_dot + F_c tanh(theta_dot / v_s)``, opposing the hub's motion.
+
+    The tanh is a smooth Coulomb model: it cannot chatter the fixed-step integrator, and it acts like
+    stiction for |theta_dot| << v_s (a steep viscous slope F_c / v_s through zero).
+    """
+
+    viscous: float = 0.0  # b [N m s/rad]
+    coulomb: float = 0.0  # F_c [N m]
+    smoothing_velocity: float = 0.01  # v_s [rad/s]
+
+    def __post_init__(self) -> None:
+        for name in ("viscous", "coulomb"):
+            v = _check_real("HubFriction", name, getattr(self, name))
+            if not math.isfinite(v):
+                raise ValueError(f"HubFriction.{name} must be finite, got {v!r}")
+            object.__setattr__(self, name, v)
+        v = _check_real("HubFriction", "smoothing_velocity", self.smoothing_velocity, strict=True)
+        if not math.isfinite(v):
+            raise ValueError("HubFriction.smoothing_velocity must be finite")
+        object.__setattr__(self, "smoothing_velocity", v)
+
+    def torque(self, theta_dot):
+        """The friction torque [N m] at hub rate theta_dot [rad/s] (numpy-broadcasting)."""
+        import numpy as np
+
+        return self.viscous * theta_dot + self.coulomb * np.tanh(np.asarray(theta_dot) / self.smoothing_velocity)
+
+
 def check_n_modes(n_modes: object) -> int:
     """Validate a number of assumed modes (a positive int) and return it."""
     if isinstance(n_modes, bool) or not isinstance(n_modes, int):

@@ -73,13 +73,13 @@ class FlexLinkVectorEnv(VectorEnv):
         self.parallel = self.num_envs >= PARALLEL_THRESHOLD if parallel is None else bool(parallel)
         self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
 
-        self._layout = core.WorkLayout(self.n_modes)
-        self._work = core.new_work(self.n_modes, self.num_envs)
+        self._layout = t._layout
+        self._work = core.new_work(self.task, self.num_envs)
         self._obs = np.zeros((self.num_envs, self.task.obs_dim), dtype=np.float32)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs: list[np.random.Generator] = []
         self._needs_reset = True
-        self._info_builder = InfoBuilder(self.n_modes)
+        self._info_builder = InfoBuilder(self._layout)
         self._info_rows = self._info_builder.float_rows
 
     @property
@@ -106,13 +106,6 @@ class FlexLinkVectorEnv(VectorEnv):
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
         self._np_random = self._rngs[0]
 
-    def _initial_state(self, i: int, x0: np.ndarray | None) -> np.ndarray:
-        """Sub-env i's initial state: x0 if given, else the single env's rule with sub-env i's RNG."""
-        t = self._template
-        t._np_random = self._rngs[i]  # the template draws exactly what a single env would
-        t.reset(options=None if x0 is None else {"initial_state": x0})
-        return t._row[: self._layout.nx].copy()
-
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
         self._seed(seed)
         options = {} if options is None else dict(options)
@@ -127,6 +120,7 @@ class FlexLinkVectorEnv(VectorEnv):
                 x0 = np.broadcast_to(x0, (self.num_envs, nx))
             if x0.shape != (self.num_envs, nx):
                 raise ValueError(f"initial_state must have shape ({nx},) or ({self.num_envs}, {nx}), got {x0.shape}")
+            x0 = np.stack([self._template.check_initial_state(row) for row in x0])
         mask = options.get("reset_mask")
         if mask is None:
             cols = np.arange(self.num_envs)
@@ -143,16 +137,12 @@ class FlexLinkVectorEnv(VectorEnv):
         return self._obs, self._batched_info()
 
     def _reset_columns(self, cols: np.ndarray, x0: np.ndarray | None) -> None:
-        work, nx = self._work, self._layout.nx
-        t = self._template
-        if x0 is None and not t.random_initial_state and not t._callable_reference:
-            work[:, cols] = 0.0  # the default start: rest, at t = 0
+        work, lay, t = self._work, self._layout, self._template
+        if x0 is None and t.draws_nothing_at_reset:
+            work[: lay.plant, cols] = 0.0  # the default start: rest, at t = 0
         else:
             for c in cols:
-                work[:, c] = 0.0
-                work[:nx, c] = self._initial_state(c, None if x0 is None else x0[c])
-                if t._callable_reference:
-                    work[self._layout.ref : self._layout.ref + 3, c] = t._row[self._layout.ref : self._layout.ref + 3]
+                t.start_episode(work[:, c], self._rngs[c], None if x0 is None else x0[c])
         core.env_observe_columns(self.task.cfg, work, self._obs, np.asarray(cols, dtype=np.int64))
         self._prev_done[cols] = False
 
@@ -203,6 +193,7 @@ class FlexLinkVectorEnv(VectorEnv):
         lay, work, n = self._layout, self._work, self.n_modes
         a = lay.aux
         info: dict[str, Any] = {key: work[row] for key, row in zip(InfoBuilder.FLOAT_KEYS, self._info_rows)}
+        n = lay.n_plant
         info["q"] = work[1 : n + 1].T
         info["q_dot"] = work[n + 2 : 2 * n + 2].T
         info["saturated"] = work[a + core.AUX_SAT] != 0.0
