@@ -4,7 +4,6 @@ hub inertia, tip payload) and the ``FlexLink-v0`` Gymnasium environment."""
 from gymnasium.envs.registration import register, registry
 
 from flexarm_env.dynamics import (
-    HubFriction,
     beam_shape,
     energy,
     free_hub_frequencies,
@@ -19,13 +18,24 @@ from flexarm_env.dynamics import (
 )
 from flexarm_env.env import FlexLinkEnv
 from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eigenvalues, modal_model, mode_shapes
-from flexarm_env.params import FlexLinkParams
+from flexarm_env.params import FlexLinkParams, HubFriction
+from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
 from flexarm_env.reference import REFERENCES, make_reference
+from flexarm_env.scenarios import LEVELS, SCENARIOS, TEST_SEEDS, TRAIN_SEEDS, Scenario
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ActuatorSpec",
+    "DisturbanceSpec",
+    "LEVELS",
+    "PlantSpec",
+    "SCENARIOS",
+    "Scenario",
+    "SensorSpec",
+    "TEST_SEEDS",
+    "TRAIN_SEEDS",
     "FlexLinkEnv",
     "FlexLinkParams",
     "FlexLinkVectorEnv",

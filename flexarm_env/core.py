@@ -117,8 +117,8 @@ class TaskConfig:
 (C_NO, C_NP, C_NSUB, C_DT, C_H, C_TMAX, C_MAXERR, C_REFKIND, C_NREFC, C_W0, C_W1, C_W2, C_NTAB,
  C_DEADBAND, C_DELAY_SUB, C_LAG_ALPHA, C_RATE_STEP, C_RIPPLE_A, C_RIPPLE_P, C_NOISE_TH, C_NOISE_THD, C_NOISE_Q,
  C_NOISE_QD, C_ENC_STEP, C_OBS_DELAY, C_DIST_KIND, C_DIST_HUB, C_DIST_TIP, C_DIST_START, C_DIST_FREQ, C_HIST,
- C_NDPH) = range(32)  # fmt: skip
-CFG_REF = 32
+ C_NDPH, C_LAG_T) = range(33)  # fmt: skip
+CFG_REF = 34
 DIST_KINDS = {"none": 0, "step": 1, "sine": 2, "random": 3}
 N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
 # the reference is tabulated at the control instants k dt, k < REF_TABLE_STEPS, so that stepping a
@@ -173,8 +173,9 @@ def make_task(
     head[[C_NOISE_TH, C_NOISE_THD, C_NOISE_Q, C_NOISE_QD, C_ENC_STEP, C_OBS_DELAY]] = [
         sen.angle_noise_std, sen.rate_noise_std, sen.modal_noise_std, sen.modal_rate_noise_std, enc, sen.delay_steps,
     ]  # fmt: skip
-    head[[C_DIST_KIND, C_DIST_HUB, C_DIST_TIP, C_DIST_START, C_DIST_FREQ, C_HIST, C_NDPH]] = [
+    head[[C_DIST_KIND, C_DIST_HUB, C_DIST_TIP, C_DIST_START, C_DIST_FREQ, C_HIST, C_NDPH, C_LAG_T]] = [
         kind, dis.hub_torque, dis.tip_force, dis.start, dis.frequency, hist, N_DIST_SINES if kind == 3 else 0,
+        act.lag_time_constant,
     ]  # fmt: skip
     cfg = np.concatenate([head, ref_c, table, lo, hi])
     cfg.setflags(write=False)
@@ -469,6 +470,8 @@ def _step_block(cfg, work, obs, c0, B, S):
     alpha = cfg[C_LAG_ALPHA]
     rate_step = cfg[C_RATE_STEP]
     shaped = alpha != 1.0 or rate_step < 1e300
+    # the lag's mean over a substep is target + (start - target) (T/h)(1 - e^{-h/T}); 0 without a lag
+    mean_factor = 0.0 if alpha == 1.0 else alpha * cfg[C_LAG_T] / h
     ra = cfg[C_RIPPLE_A]
     rp = cfg[C_RIPPLE_P]
     H = int(cfg[C_HIST])
@@ -500,11 +503,20 @@ def _step_block(cfg, work, obs, c0, B, S):
         for b in range(B):
             e = c0 + b
             c = work[o_hist + back, e]
-            if shaped:  # first-order lag and rate limit of the applied torque
+            if shaped:
+                # first-order lag: the torque state relaxes exactly over the substep, and the plant
+                # gets its mean over the substep; a rate limit instead ramps it (mean: the midpoint)
                 ts = work[o_tau, e]
                 dlt = alpha * (c - ts)
-                c = ts + min(max(dlt, -rate_step), rate_step)
-            work[o_tau, e] = c
+                if abs(dlt) <= rate_step:
+                    work[o_tau, e] = ts + dlt
+                    c = c + (ts - c) * mean_factor
+                else:
+                    dlt = rate_step if dlt > 0.0 else -rate_step
+                    work[o_tau, e] = ts + dlt
+                    c = ts + 0.5 * dlt
+            else:
+                work[o_tau, e] = c
             tau[b] = c
         if ra != 0.0:
             for b in range(B):

@@ -83,6 +83,7 @@ from flexarm_env.dynamics import beam_shape, state_size
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
+from flexarm_env.scenarios import SCENARIOS, Scenario, get_scenario, plant_summary
 from flexarm_env.reference import CallableReference, make_reference
 
 DEFAULT_REWARD_WEIGHTS = {"tracking": 1.0, "deflection": 100.0, "effort": 0.01}
@@ -166,6 +167,9 @@ class FlexLinkEnv(gym.Env):
         reward_weights: dict[str, float] | None = None,
         max_tracking_error: float | None = DEFAULT_MAX_TRACKING_ERROR,
         random_initial_state: bool = False,
+        scenario: str | Scenario | None = None,
+        level: str = "medium",
+        randomize: bool = False,
         plant: PlantSpec | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -181,9 +185,23 @@ class FlexLinkEnv(gym.Env):
             max_tracking_error = _positive_float("max_tracking_error", max_tracking_error)
         if not isinstance(random_initial_state, bool):
             raise TypeError(f"random_initial_state must be a bool, got {random_initial_state!r}")
-        plant = PlantSpec() if plant is None else plant
-        if not isinstance(plant, PlantSpec):
-            raise TypeError(f"plant must be a PlantSpec, got {type(plant).__name__}")
+        if not isinstance(randomize, bool):
+            raise TypeError(f"randomize must be a bool, got {randomize!r}")
+        self.scenario = get_scenario("nominal" if scenario is None else scenario)
+        self.level = level
+        if plant is not None:
+            if scenario is not None and self.scenario.name != "nominal":
+                raise ValueError("give a scenario or an explicit plant, not both")
+            if not isinstance(plant, PlantSpec):
+                raise TypeError(f"plant must be a PlantSpec, got {type(plant).__name__}")
+            sizing = plant
+        else:
+            plant = self.scenario.plant(level, params)  # also validates the level
+            sizing = self.scenario.stiffest(level, params) if randomize else plant
+        if randomize and not self.scenario.ranges(level):
+            raise ValueError(f"scenario {self.scenario.name!r} has nothing to randomise; valid with randomize=True: "
+                             f"{', '.join(k for k, v in SCENARIOS.items() if v.ranges(level))}")  # fmt: skip
+        self.randomize = randomize
         n_plant = n if plant.n_modes is None else plant.n_modes
         if n_plant < n:
             raise ValueError(f"the plant needs at least the nominal model's {n} modes, got {n_plant}")
@@ -195,7 +213,9 @@ class FlexLinkEnv(gym.Env):
         self.plant_model = modal_model(params if plant.params is None else plant.params, n_plant)
         self.n_modes = n
         self.dt = dt
-        self.substeps = resolve_substeps(self.plant_model, dt, substeps, physics_dt)
+        sizing_model = modal_model(params if sizing.params is None else sizing.params, n_plant)
+        self.substeps = resolve_substeps(sizing_model, dt, substeps, physics_dt)
+        self.episode_plant = plant  # the plant of the current episode (drawn at reset if randomize)
         self.reference = make_reference(reference)
         self.max_torque = max_torque
         self.max_tracking_error = max_tracking_error
@@ -266,13 +286,22 @@ class FlexLinkEnv(gym.Env):
         self._needs_reset = False
         if self.render_mode == "human":
             self.render()
-        return self._obs_row.copy(), self._info()
+        info = self._info()
+        info["plant"] = self.plant_summary()
+        return self._obs_row.copy(), info
+
+    def plant_summary(self) -> dict[str, Any]:
+        """The current episode's plant parameters (also in the reset info under "plant")."""
+        return plant_summary(self.episode_plant, self.params, self.n_modes)
 
     @property
     def draws_nothing_at_reset(self) -> bool:
         """True if a reset draws no random numbers (the start is fixed)."""
         lay = self._layout
-        return not (self.random_initial_state or self.plant.sensor.noisy or lay.n_dist_phase or self._callable_reference)
+        return not (
+            self.random_initial_state or self.randomize or self.plant.sensor.noisy or lay.n_dist_phase
+            or self._callable_reference
+        )  # fmt: skip
 
     def check_initial_state(self, x0: Any) -> np.ndarray:
         """Validate an exact initial plant state (shape (2 n_plant + 2,), finite, within the bounds)."""
@@ -294,6 +323,11 @@ class FlexLinkEnv(gym.Env):
         lay = self._layout
         n = lay.n_plant
         col[: lay.plant] = 0.0
+        if self.randomize:
+            plant = self.scenario.sample(rng, self.level, self.params)
+            model = modal_model(self.params if plant.params is None else plant.params, lay.n_plant)
+            col[lay.plant :] = core.plant_column(self.task, model, plant.friction)
+            self.episode_plant = plant
         if x0 is None:
             x0 = np.zeros(lay.nx)
             if self.random_initial_state:

@@ -78,6 +78,7 @@ class FlexLinkVectorEnv(VectorEnv):
         self._obs = np.zeros((self.num_envs, self.task.obs_dim), dtype=np.float32)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs: list[np.random.Generator] = []
+        self._episode_plants = [t.episode_plant] * self.num_envs
         self._needs_reset = True
         self._info_builder = InfoBuilder(self._layout)
         self._info_rows = self._info_builder.float_rows
@@ -134,7 +135,10 @@ class FlexLinkVectorEnv(VectorEnv):
         self._obs = self._obs.copy()
         self._reset_columns(cols, x0)
         self._needs_reset = False
-        return self._obs, self._batched_info()
+        info = self._batched_info()
+        info["plant"] = np.array(self.plant_summaries(), dtype=object)
+        info["_plant"] = info["_t"]
+        return self._obs, info
 
     def _reset_columns(self, cols: np.ndarray, x0: np.ndarray | None) -> None:
         work, lay, t = self._work, self._layout, self._template
@@ -143,6 +147,7 @@ class FlexLinkVectorEnv(VectorEnv):
         else:
             for c in cols:
                 t.start_episode(work[:, c], self._rngs[c], None if x0 is None else x0[c])
+                self._episode_plants[c] = t.episode_plant
         core.env_observe_columns(self.task.cfg, work, self._obs, np.asarray(cols, dtype=np.int64))
         self._prev_done[cols] = False
 
@@ -205,6 +210,13 @@ class FlexLinkVectorEnv(VectorEnv):
         for key in list(info):
             info["_" + key] = mask
         return info
+
+    def plant_summaries(self) -> list[dict[str, Any]]:
+        """Each sub-env's current plant parameters (randomised per episode with ``randomize=True``)."""
+        from flexarm_env.scenarios import plant_summary
+
+        t = self._template
+        return [plant_summary(p, t.params, t.n_modes) for p in self._episode_plants]
 
     def sub_env_info(self, i: int) -> dict[str, Any]:
         """Sub-env i's info exactly as a single env would return it."""

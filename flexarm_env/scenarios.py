@@ -1,0 +1,287 @@
+"""Named plant/model mismatch scenarios, their severity levels, and domain randomisation.
+
+``gymnasium.make("FlexLink-v0", scenario=NAME, level="easy"|"medium"|"hard", randomize=False)``.
+The controller's nominal model is always the env's ``params``/``n_modes`` (Table 1, 2 modes by
+default); the scenario changes only the simulated plant.
+
+============  ======================================================================================
+scenario      easy / medium / hard
+============  ======================================================================================
+nominal       the plant is the nominal model (identical to the default env)
+payload       payload 0.2 / 0.3 / 0.5 kg (nominal 0.1), payload inertia scaled alike
+stiffness     EI -15 / -25 / -40 % and hub inertia +10 / +20 / +30 %
+friction      hub viscous 0.5 / 1 / 2 N m s/rad and Coulomb 0.5 / 1 / 2 N m (tanh, v_s = 0.01 rad/s)
+extra_modes   the plant has 3 / 4 / 6 modes (the model 2)
+damping       modal damping ratio 0.005 / 0.02 / 0.05 (the model is undamped)
+actuator      lag 2 / 5 / 10 ms, rate limit 2e4 / 1e4 / 5e3 N m/s, deadband 1 / 2 / 5 N m,
+              ripple 2 / 5 / 10 % at 8 cycles per revolution
+delay         input delay 1 / 2 / 3 ms
+sensor_noise  noise std on theta 1e-4 / 3e-4 / 1e-3 rad, theta_dot 0.01 / 0.03 / 0.1 rad/s, q 1e-5 /
+              3e-5 / 1e-4 m, q_dot 1e-3 / 3e-3 / 1e-2 m/s; encoder - / 4096 / 1024 counts per rev;
+              observation delay - / - / 1 step
+disturbance   hub step 5 N m from 2 s / hub sine 10 N m at 3 Hz + tip 2 N from 1 s / random hub
+              20 N m RMS + tip 5 N RMS
+combined      payload, friction, 4 modes, damping 0.01, actuator lag, 1 ms delay, sensor noise and a
+              random disturbance together, each at the chosen level (the residual-RL target)
+============  ======================================================================================
+
+Domain randomisation (``randomize=True``): each episode draws the plant's physical parameters
+uniformly from the scenario's ranges at that level (``Scenario.ranges``: between the nominal value and
+the level's value, and beyond it symmetrically for the stiffness errors), from the env's seeded
+generator, before anything else of the episode. Train on seeds from ``TRAIN_SEEDS`` and evaluate on
+``TEST_SEEDS``: the two sets are disjoint, so evaluation never sees a training plant.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from types import MappingProxyType
+
+import numpy as np
+
+from flexarm_env.params import FlexLinkParams, HubFriction
+from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
+
+__all__ = ["LEVELS", "SCENARIOS", "Scenario", "TEST_SEEDS", "TRAIN_SEEDS", "get_scenario"]
+
+LEVELS = ("easy", "medium", "hard")
+TRAIN_SEEDS = range(0, 1_000_000)
+TEST_SEEDS = range(1_000_000, 1_010_000)
+
+# ranges of the randomised physical parameters, keyed by a name below, as (low, high) per level
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named mismatch: ``plant(level, params)`` builds the fixed plant of a level, and
+    ``ranges(level)`` gives the randomised parameters' ranges (empty: nothing to randomise)."""
+
+    name: str
+    description: str
+    _plant: Callable[[int, FlexLinkParams], PlantSpec]
+    _ranges: Callable[[int], dict[str, Range]] | None = None
+
+    def plant(self, level: str, params: FlexLinkParams) -> PlantSpec:
+        return self._plant(_level_index(level), params)
+
+    def ranges(self, level: str) -> dict[str, Range]:
+        i = _level_index(level)
+        return {} if self._ranges is None else self._ranges(i)
+
+    def sample(self, rng: np.random.Generator, level: str, params: FlexLinkParams) -> PlantSpec:
+        """A plant with its physical parameters drawn from the level's ranges."""
+        base = self.plant(level, params)
+        rng_ranges = self.ranges(level)
+        if not rng_ranges:
+            return base
+        draw = {key: float(rng.uniform(lo, hi)) for key, (lo, hi) in sorted(rng_ranges.items())}
+        return apply_draw(base, params, draw)
+
+    def stiffest(self, level: str, params: FlexLinkParams) -> PlantSpec:
+        """The corner of the ranges with the highest frequencies (to size the physics step)."""
+        r = self.ranges(level)
+        if not r:
+            return self.plant(level, params)
+        corner = {}
+        for key, (lo, hi) in r.items():
+            corner[key] = hi if key in ("ei_scale",) else lo
+        return apply_draw(self.plant(level, params), params, corner)
+
+
+def apply_draw(base: PlantSpec, nominal: FlexLinkParams, draw: Mapping[str, float]) -> PlantSpec:
+    """The plant ``base`` with the drawn parameters set (keys: payload_mass, ei_scale, hub_scale,
+    viscous, coulomb, damping)."""
+    p = base.params if base.params is not None else nominal
+    changes: dict[str, object] = {}
+    if "payload_mass" in draw:
+        m = draw["payload_mass"]
+        changes["payload_mass"] = m
+        changes["payload_inertia"] = nominal.payload_inertia * m / nominal.payload_mass if nominal.payload_mass else 0.0
+    if "ei_scale" in draw:
+        changes["flexural_rigidity"] = nominal.flexural_rigidity * draw["ei_scale"]
+    if "hub_scale" in draw:
+        changes["hub_inertia"] = nominal.hub_inertia * draw["hub_scale"]
+    if "damping" in draw:
+        changes["modal_damping"] = (draw["damping"],)
+    friction = base.friction
+    if "viscous" in draw or "coulomb" in draw:
+        friction = replace(friction, viscous=draw.get("viscous", friction.viscous), coulomb=draw.get("coulomb", friction.coulomb))
+    return replace(base, params=replace(p, **changes) if changes else base.params, friction=friction)
+
+
+def _level_index(level: str) -> int:
+    if level not in LEVELS:
+        raise ValueError(f"unknown level {level!r}; valid levels: {', '.join(LEVELS)}")
+    return LEVELS.index(level)
+
+
+def _pick(i: int, *values):
+    return values[i]
+
+
+def _payload(i: int, p: FlexLinkParams) -> PlantSpec:
+    m = _pick(i, 0.2, 0.3, 0.5)
+    return PlantSpec(params=replace(p, payload_mass=m, payload_inertia=p.payload_inertia * m / p.payload_mass))
+
+
+def _stiffness(i: int, p: FlexLinkParams) -> PlantSpec:
+    e, j = _pick(i, (0.85, 1.1), (0.75, 1.2), (0.6, 1.3))
+    return PlantSpec(params=replace(p, flexural_rigidity=p.flexural_rigidity * e, hub_inertia=p.hub_inertia * j))
+
+
+def _friction_spec(i: int) -> HubFriction:
+    b = _pick(i, 0.5, 1.0, 2.0)
+    return HubFriction(viscous=b, coulomb=b, smoothing_velocity=0.01)
+
+
+def _actuator_spec(i: int) -> ActuatorSpec:
+    return ActuatorSpec(
+        lag_time_constant=_pick(i, 0.002, 0.005, 0.010),
+        rate_limit=_pick(i, 2e4, 1e4, 5e3),
+        deadband=_pick(i, 1.0, 2.0, 5.0),
+        ripple_amplitude=_pick(i, 0.02, 0.05, 0.10),
+        ripple_order=8.0,
+    )
+
+
+def _sensor_spec(i: int) -> SensorSpec:
+    f = _pick(i, 1.0, 3.0, 10.0)
+    return SensorSpec(
+        angle_noise_std=1e-4 * f,
+        rate_noise_std=0.01 * f,
+        modal_noise_std=1e-5 * f,
+        modal_rate_noise_std=1e-3 * f,
+        encoder_counts=_pick(i, 0, 4096, 1024),
+        delay_steps=_pick(i, 0, 0, 1),
+    )
+
+
+def _disturbance_spec(i: int) -> DisturbanceSpec:
+    return _pick(
+        i,
+        DisturbanceSpec(kind="step", hub_torque=5.0, start=2.0),
+        DisturbanceSpec(kind="sine", hub_torque=10.0, tip_force=2.0, frequency=3.0, start=1.0),
+        DisturbanceSpec(kind="random", hub_torque=20.0, tip_force=5.0),
+    )
+
+
+def _combined(i: int, p: FlexLinkParams) -> PlantSpec:
+    m = _pick(i, 0.2, 0.3, 0.5)
+    params = replace(p, payload_mass=m, payload_inertia=p.payload_inertia * m / p.payload_mass, modal_damping=(0.01,))
+    return PlantSpec(
+        params=params,
+        n_modes=4,
+        friction=_friction_spec(i),
+        actuator=ActuatorSpec(lag_time_constant=_pick(i, 0.002, 0.005, 0.010), delay=0.001),
+        sensor=_sensor_spec(i),
+        disturbance=DisturbanceSpec(kind="random", hub_torque=_pick(i, 5.0, 10.0, 20.0), tip_force=_pick(i, 1.0, 2.0, 5.0)),
+    )
+
+
+def _payload_ranges(i: int) -> dict[str, Range]:
+    return {"payload_mass": (0.1, _pick(i, 0.2, 0.3, 0.5))}
+
+
+def _stiffness_ranges(i: int) -> dict[str, Range]:
+    e = _pick(i, 0.15, 0.25, 0.4)
+    j = _pick(i, 0.1, 0.2, 0.3)
+    return {"ei_scale": (1 - e, 1 + e), "hub_scale": (1 - j, 1 + j)}
+
+
+def _friction_ranges(i: int) -> dict[str, Range]:
+    b = _pick(i, 0.5, 1.0, 2.0)
+    return {"viscous": (0.0, b), "coulomb": (0.0, b)}
+
+
+def _damping_ranges(i: int) -> dict[str, Range]:
+    return {"damping": (0.0, _pick(i, 0.005, 0.02, 0.05))}
+
+
+def _combined_ranges(i: int) -> dict[str, Range]:
+    return {**_payload_ranges(i), **_friction_ranges(i), **_stiffness_ranges(i), "damping": (0.0, 0.02)}
+
+
+def _nominal(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec()
+
+
+def _friction(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(friction=_friction_spec(i))
+
+
+def _extra_modes(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(n_modes=_pick(i, 3, 4, 6))
+
+
+def _damping(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(params=replace(p, modal_damping=(_pick(i, 0.005, 0.02, 0.05),)))
+
+
+def _actuator(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(actuator=_actuator_spec(i))
+
+
+def _delay(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(actuator=ActuatorSpec(delay=_pick(i, 0.001, 0.002, 0.003)))
+
+
+def _sensor(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(sensor=_sensor_spec(i))
+
+
+def _disturbance(i: int, p: FlexLinkParams) -> PlantSpec:
+    return PlantSpec(disturbance=_disturbance_spec(i))
+
+
+_SCENARIOS = [
+    Scenario("nominal", "the plant is the nominal model", _nominal),
+    Scenario("payload", "heavier payload than the model's", _payload, _payload_ranges),
+    Scenario("stiffness", "softer beam and heavier hub than the model's", _stiffness, _stiffness_ranges),
+    Scenario("friction", "viscous + Coulomb hub friction", _friction, _friction_ranges),
+    Scenario("extra_modes", "the plant has modes the model lacks", _extra_modes),
+    Scenario("damping", "structural damping the model lacks", _damping, _damping_ranges),
+    Scenario("actuator", "motor lag, rate limit, deadband and ripple", _actuator),
+    Scenario("delay", "input dead time", _delay),
+    Scenario("sensor_noise", "noisy, quantised, delayed measurements", _sensor),
+    Scenario("disturbance", "external hub torque and tip force", _disturbance),
+    Scenario("combined", "several effects at once (the residual-RL target)", _combined, _combined_ranges),
+]
+
+SCENARIOS: Mapping[str, Scenario] = MappingProxyType({s.name: s for s in _SCENARIOS})
+
+
+def get_scenario(scenario: str | Scenario) -> Scenario:
+    """A Scenario from its name (ValueError listing the valid names otherwise) or itself."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    if not isinstance(scenario, str) or scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {', '.join(SCENARIOS)}")
+    return SCENARIOS[scenario]
+
+
+def plant_summary(plant: PlantSpec, nominal: FlexLinkParams, n_nominal: int) -> dict[str, object]:
+    """The plant's parameters as a flat, JSON-friendly dict (for info and reports)."""
+    p = plant.params if plant.params is not None else nominal
+    a, s, d = plant.actuator, plant.sensor, plant.disturbance
+    return {
+        "payload_mass": p.payload_mass,
+        "payload_inertia": p.payload_inertia,
+        "flexural_rigidity": p.flexural_rigidity,
+        "hub_inertia": p.hub_inertia,
+        "modal_damping": p.modal_damping[0] if p.modal_damping else 0.0,
+        "n_modes": plant.n_modes if plant.n_modes is not None else n_nominal,
+        "viscous_friction": plant.friction.viscous,
+        "coulomb_friction": plant.friction.coulomb,
+        "actuator_lag": a.lag_time_constant,
+        "actuator_delay": a.delay,
+        "actuator_rate_limit": a.rate_limit if math.isfinite(a.rate_limit) else None,
+        "deadband": a.deadband,
+        "ripple": a.ripple_amplitude,
+        "sensor_noisy": s.noisy,
+        "encoder_counts": s.encoder_counts,
+        "observation_delay_steps": s.delay_steps,
+        "disturbance": d.kind if d.active else "none",
+    }

@@ -1,0 +1,285 @@
+"""Tests of the ``flexarm`` command line (``agents.cli``) and of the section-5 reproduction behind it.
+
+``reproduce`` is run once, shortened to 2 s. On that run the composite law gives an RMS tracking error after 1 s
+of 0.022 rad (ablation 0.022) and 11x less tip vibration above 3 Hz than the ablation; the thresholds below
+(0.03 rad, 5x) are the paper-reproduction targets and hold with margin, while a missing or wrong fast loop
+(``tau_f = 0`` gives a ratio of 1; a destabilising gain diverges) fails them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+import flexarm_env
+from agents import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+METRIC_KEYS = {
+    "rms_tracking_error",
+    "max_tracking_error",
+    "rms_tracking_error_after_1s",
+    "rms_tip_deflection",
+    "peak_tip_deflection",
+    "vibration_rms",
+    "vibration_decay_time",
+    "rms_torque",
+    "peak_torque",
+    "control_energy",
+    "saturation_count",
+}
+FIGURES = ("fig3_tracking.png", "fig4_modes.png", "fig5_torque.png", "tip_vibration.png")
+SHORT_DURATION = 2.0
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int, str]:
+    """``flexarm reproduce`` into a fresh folder: (folder, exit status, printed output)."""
+    out = tmp_path_factory.mktemp("reproduce")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        status = cli.main(["reproduce", "--out", str(out), "--duration", str(SHORT_DURATION), "--strict"])
+    return out, status, buf.getvalue()
+
+
+def _metrics(out: Path) -> dict:
+    return json.loads((out / "metrics.json").read_text())
+
+
+# --------------------------------------------------------------------------- reproduce
+def test_reproduce_writes_valid_figures(reproduced: tuple[Path, int, str]) -> None:
+    out, status, _ = reproduced
+    assert status == 0
+    for name in FIGURES:
+        img = imread(out / name)
+        assert img.ndim == 3 and img.shape[2] in (3, 4)
+        assert img.shape[0] > 200 and img.shape[1] > 400
+        assert np.ptp(img[..., :3]) > 0.5  # not a blank canvas
+
+
+def test_reproduce_metrics_json_content(reproduced: tuple[Path, int, str]) -> None:
+    out, _, _ = reproduced
+    data = _metrics(out)
+    for key in ("controllers", "vibration_ratio", "design", "targets", "all_targets_met", "package_version",
+                "wall_time_s", "config"):  # fmt: skip
+        assert key in data
+    assert set(data["controllers"]) == {"composite", "computed_torque"}
+    for m in data["controllers"].values():
+        assert METRIC_KEYS <= set(m)
+    assert data["package_version"] == flexarm_env.__version__
+    assert data["config"]["duration_s"] == SHORT_DURATION
+    assert data["config"]["max_episode_steps"] == round(SHORT_DURATION / data["config"]["dt_s"])
+    design = data["design"]
+    for key in ("mu", "clamped_frequencies_hz", "free_hub_frequencies_hz", "k_f_scaled", "K_q_physical",
+                "K_qdot_physical", "lqr", "closed_loop_fast_poles"):  # fmt: skip
+        assert key in design
+    assert design["mu"] == pytest.approx(1.0 / design["smallest_stiffness_k"])
+    n = data["config"]["n_modes"]
+    assert len(design["k_f_scaled"]) == 2 * n
+    assert np.array(design["lqr"]["Q"]).shape == (2 * n, 2 * n)
+    # K_q = k_f[:n] / mu, K_qdot = k_f[n:] / sqrt(mu)
+    assert np.allclose(np.array(design["K_q_physical"]) * design["mu"], design["k_f_scaled"][:n])
+    assert np.allclose(np.array(design["K_qdot_physical"]) * np.sqrt(design["mu"]), design["k_f_scaled"][n:])
+    assert all(p["z_abs"] < 1.0 for p in design["closed_loop_fast_poles"])
+    assert set(data["targets"]) == {"rms_tracking_error_after_1s", "vibration_ratio"}
+    assert data["wall_time_s"] < 60.0
+
+
+def test_reproduce_meets_the_targets(reproduced: tuple[Path, int, str]) -> None:
+    data = _metrics(reproduced[0])
+    comp, abl = data["controllers"]["composite"], data["controllers"]["computed_torque"]
+    assert comp["rms_tracking_error_after_1s"] < 0.03
+    assert data["vibration_ratio"] == pytest.approx(abl["vibration_rms"] / comp["vibration_rms"])
+    assert data["vibration_ratio"] > 5.0
+    assert abl["vibration_rms"] > 5.0 * comp["vibration_rms"]
+    # the fast loop settles the vibration within the run; without it the (undamped) modes keep ringing
+    assert comp["vibration_decay_time"] is not None and comp["vibration_decay_time"] < 1.0
+    assert abl["vibration_decay_time"] is None or abl["vibration_decay_time"] > comp["vibration_decay_time"]
+    assert comp["peak_torque"] <= data["config"]["max_torque"]
+    assert data["all_targets_met"] and all(t["met"] for t in data["targets"].values())
+
+
+def test_reproduce_prints_a_summary(reproduced: tuple[Path, int, str]) -> None:
+    out, _, printed = reproduced
+    assert "vibration ratio" in printed
+    assert "rms_tracking_error_after_1s" in printed
+    for name in (*FIGURES, "metrics.json"):
+        assert name in printed
+    assert str(out.resolve()) in printed
+
+
+def test_reproduce_rejects_a_short_duration(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["reproduce", "--out", str(tmp_path), "--duration", "0.5"])
+    assert exc.value.code == 2
+    assert "--duration" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- evaluate
+def test_evaluate_writes_per_episode_metrics(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval"
+    status = cli.main(
+        ["evaluate", "--controller", "composite", "--scenario", "nominal", "--episodes", "2", "--seed", "5",
+         "--out", str(out), "--duration", "1.5", "--no-progress"]
+    )  # fmt: skip
+    assert status == 0
+    data = json.loads((out / "metrics.json").read_text())
+    assert data["controller"] == "composite"
+    assert data["config"]["episode_seeds"] == [5, 6]
+    result = data["scenarios"]["nominal"]
+    assert [e["episode"] for e in result["episodes"]] == [0, 1]
+    assert [e["seed"] for e in result["episodes"]] == [5, 6]
+    for e in result["episodes"]:
+        assert METRIC_KEYS <= set(e)
+        assert e["steps"] == 1500 and not e["terminated"]
+    assert METRIC_KEYS <= set(result["mean"]) and METRIC_KEYS <= set(result["std"])
+    # the nominal start is deterministic: both episodes are the same run
+    e0, e1 = result["episodes"]
+    assert e0["rms_tracking_error"] == e1["rms_tracking_error"]
+    assert result["std"]["rms_tracking_error"] == 0.0
+    assert result["mean"]["rms_tracking_error"] == pytest.approx(e0["rms_tracking_error"])
+    printed = capsys.readouterr().out
+    assert "scenario nominal" in printed and "mean" in printed and "std" in printed
+
+
+@pytest.mark.parametrize("controller", ["composite", "computed_torque", "pd"])
+def test_evaluate_each_controller(controller: str, tmp_path: Path) -> None:
+    status = cli.main(
+        ["evaluate", "--controller", controller, "--out", str(tmp_path), "--duration", "0.6", "--no-progress"]
+    )
+    assert status == 0
+    data = json.loads((tmp_path / "metrics.json").read_text())
+    (episode,) = data["scenarios"]["nominal"]["episodes"]
+    assert episode["steps"] == 600 and np.isfinite(episode["max_tracking_error"])
+
+
+def test_evaluate_reference_option(tmp_path: Path) -> None:
+    cli.main(["evaluate", "--controller", "pd", "--reference", "zero", "--out", str(tmp_path), "--duration", "0.3",
+              "--no-progress"])  # fmt: skip
+    data = json.loads((tmp_path / "metrics.json").read_text())
+    assert data["config"]["reference"] == "zero"
+    # regulation from rest: nothing moves
+    assert data["scenarios"]["nominal"]["episodes"][0]["max_tracking_error"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--controller", "composite", "--scenario", "heavy_payload"], ["unknown scenario", "nominal"]),
+        (["--controller", "lqr"], ["invalid choice", "composite", "computed_torque", "pd"]),
+        (["--controller", "residual"], ["invalid choice", "composite", "computed_torque", "pd"]),
+        (["--controller", "pd", "--episodes", "0"], ["--episodes"]),
+        (["--controller", "pd", "--reference", "square"], ["--reference", "sine"]),
+    ],
+)
+def test_evaluate_rejects_bad_arguments(
+    argv: list[str], expected: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["evaluate", *argv, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    for text in expected:
+        assert text in err
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_scenarios_come_from_flexarm_env_when_defined(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(flexarm_env, "SCENARIOS", {"nominal": object(), "heavy_payload": object()}, raising=False)
+    assert cli.valid_scenario_names() == ["nominal", "heavy_payload", "all"]
+    assert cli.resolve_scenarios("heavy_payload") == [("heavy_payload", {"scenario": "heavy_payload"})]
+    assert [name for name, _ in cli.resolve_scenarios("all")] == ["nominal", "heavy_payload"]
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["evaluate", "--controller", "pd", "--scenario", "icy", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown scenario 'icy'" in err and "heavy_payload" in err and "all" in err
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", "--help"])
+    assert "heavy_payload" in capsys.readouterr().out
+
+
+def test_without_scenarios_only_nominal(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delattr(flexarm_env, "SCENARIOS", raising=False)
+    assert cli.valid_scenario_names() == ["nominal"]
+    assert cli.resolve_scenarios("nominal") == [("nominal", {})]
+
+
+# --------------------------------------------------------------------------- help and the console script
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        ([], ["reproduce", "evaluate"]),
+        (["reproduce"], ["--out DIR", "--duration S", "--modes N", "Figs. 3-5", "fig3_tracking.png", "metrics.json"]),
+        (
+            ["evaluate"],
+            [
+                "--controller",
+                "--scenario NAME",
+                "--episodes N",
+                "--seed S",
+                "--out DIR",
+                "--reference NAME",
+                "--duration S",
+                "--modes N",
+                "S + i",
+            ],
+        ),  # fmt: skip
+    ],
+)
+def test_help(
+    argv: list[str], expected: list[str], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("COLUMNS", "200")  # no line breaks inside the phrases looked for
+    with pytest.raises(SystemExit) as exc:
+        cli.main([*argv, "--help"])
+    assert exc.value.code == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("usage: flexarm")
+    for text in expected:
+        assert text in printed
+
+
+def test_a_subcommand_is_required(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main([])
+    assert exc.value.code == 2
+
+
+def _subprocess_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def test_module_entry_point_runs() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "--help"],
+        cwd=ROOT,
+        env=_subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "usage: flexarm" in proc.stdout and "reproduce" in proc.stdout and "evaluate" in proc.stdout
+
+
+def test_cli_does_not_import_torch_or_sb3() -> None:
+    code = "import sys, agents.cli; print(sorted(m for m in ('torch', 'stable_baselines3') if m in sys.modules))"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=_subprocess_env(), capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
