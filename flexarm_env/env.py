@@ -52,17 +52,30 @@ exact state; ``random_initial_state=True`` draws theta, theta_dot ~ U(-0.05, 0.0
 q_i ~ U(-1, 1) * 0.005 L / max|phi_i| (q_dot = 0) from the env's seeded generator.
 
 ## Info
-``t`` [s], ``theta``, ``theta_dot``, ``q``, ``q_dot``, ``theta_ref``, ``theta_ref_dot``,
-``theta_ref_ddot``, ``tau`` (hub torque applied during the step [N m]; 0 at reset),
-``tip_deflection`` [m], ``tip_deflection_rate`` [m/s], ``energy`` [J], ``tracking_error`` [rad],
-``saturated``, ``diverged``, ``termination_reason``.
+``t`` [s], ``theta``, ``theta_dot``, ``q``, ``q_dot`` (all of the plant's modes), ``theta_ref``,
+``theta_ref_dot``, ``theta_ref_ddot``, ``tau`` (the actuator's hub torque during the step, its mean
+over the period [N m]; 0 at reset), ``tip_deflection`` [m], ``tip_deflection_rate`` [m/s],
+``energy`` [J], ``tracking_error`` [rad], ``reward``, ``friction_torque`` and
+``disturbance_torque`` [N m] (at the end of the step), ``saturated``, ``diverged``,
+``termination_reason``; the reset info also has ``plant`` (the episode's plant parameters). All of
+it is computed from the true state; only the observation goes through the sensors.
+
+## Plant and nominal model
+The env simulates a *plant* that may differ from the *nominal model* (``params``, ``n_modes``) it
+exposes to controllers as ``nominal_model``: ``scenario=`` a name of ``flexarm_env.SCENARIOS``
+(``nominal``, ``payload``, ``stiffness``, ``friction``, ``extra_modes``, ``damping``, ``actuator``,
+``delay``, ``sensor_noise``, ``disturbance``, ``combined``) at ``level=`` ``easy``/``medium``/``hard``,
+with ``randomize=True`` drawing the plant per episode; or ``plant=`` an explicit
+``flexarm_env.PlantSpec``. The observation keeps the nominal model's n modes (the plant's first n
+modal coordinates as the sensors give them), so its shape does not depend on the plant.
 
 ## Arguments
 ``n_modes`` (2), ``params`` (``FlexLinkParams``, Table 1), ``dt`` (control period, 1e-3 s),
 ``substeps`` (RK4 steps per control period; default: the fewest with omega_max h <= 0.3, which is
 1 for 2 modes at 1 ms and 5 for 4 modes) or ``physics_dt`` [s] (dt must be an integer multiple of it),
 ``reference`` (name, ``(name, kwargs)`` or callable), ``max_torque`` [N m], ``reward_weights``,
-``max_tracking_error`` [rad], ``random_initial_state``, ``render_mode``.
+``max_tracking_error`` [rad], ``random_initial_state``, ``scenario``, ``level``, ``randomize``,
+``plant``, ``render_mode``.
 
 ## Version history
 * v0: initial release.
