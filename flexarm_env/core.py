@@ -300,7 +300,7 @@ DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)
 
 
 @njit(cache=True, error_model="numpy")
-def _finish_block(cfg, work, c0, B, obs, a_cl, T):
+def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     """Observation (float32 rows of obs) and aux rows of envs c0..c0+B whose states are at time
     k dt; a_cl[:B] holds the clipped action (the effort term). T is scratch (finish_rows(n), >= B).
 
@@ -317,7 +317,7 @@ def _finish_block(cfg, work, c0, B, obs, a_cl, T):
     o_tab = CFG_REF + n_rc
     o_lo = o_tab + 3 * n_tab
     o_hi = o_lo + od
-    p_sig = o_p + 1
+    p_sig = po + 1
     p_n = p_sig + n
     p_k = p_n + n * n
     p_phi = p_k + 2 * n
@@ -360,22 +360,22 @@ def _finish_block(cfg, work, c0, B, obs, a_cl, T):
             e = c0 + b
             qi = work[1 + i, e]
             qdi = work[n + 2 + i, e]
-            T[0, b] += work[p_phi + i, e] * qi
-            T[1, b] += work[p_phi + i, e] * qdi
-            T[3, b] += work[p_sig + i, e] * qdi
-            T[4, b] += qdi * qdi + work[p_k + i, e] * qi * qi
+            T[0, b] += P[p_phi + i, e] * qi
+            T[1, b] += P[p_phi + i, e] * qdi
+            T[3, b] += P[p_sig + i, e] * qdi
+            T[4, b] += qdi * qdi + P[p_k + i, e] * qi * qi
         for j in range(n):
             for b in range(B):
                 e = c0 + b
-                T[2, b] += work[1 + i, e] * work[p_n + i * n + j, e] * work[1 + j, e]
+                T[2, b] += work[1 + i, e] * P[p_n + i * n + j, e] * work[1 + j, e]
     for b in range(B):
         e = c0 + b
         thd = work[n + 1, e]
         tip = T[0, b]
         err = work[r_ref, e] - work[0, e]
-        jrig = work[o_p, e]  # J = (J - sigma' sigma) + sigma' sigma
+        jrig = P[po, e]  # J = (J - sigma' sigma) + sigma' sigma
         for i in range(n):
-            jrig += work[p_sig + i, e] * work[p_sig + i, e]
+            jrig += P[p_sig + i, e] * P[p_sig + i, e]
         work[o_aux + AUX_TIP, e] = tip
         work[o_aux + AUX_TIP_RATE, e] = T[1, b]
         work[o_aux + AUX_ENERGY, e] = 0.5 * (jrig + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
@@ -457,9 +457,10 @@ def _finish_block(cfg, work, c0, B, obs, a_cl, T):
 
 
 @njit(cache=True, error_model="numpy")
-def _step_block(cfg, work, obs, c0, B, S):
+def _step_block(cfg, work, P, po, obs, c0, B, S):
     """One control period for envs c0..c0+B (see flexarm_env.plant for the torque's signal chain),
-    then observe. S is scratch (scratch_rows(n_plant) + 4, >= B)."""
+    then observe. The plants' constants are the rows po.. of P (P is work itself for the single
+    env). S is scratch (scratch_rows(n_plant) + 4, >= B)."""
     n_o, n, nx, od, o_aux, o_tau, o_hist, o_dph, o_key, o_obuf, o_p, width = _rows(cfg)
     nsub = int(cfg[C_NSUB])
     dt = cfg[C_DT]
@@ -497,7 +498,7 @@ def _step_block(cfg, work, obs, c0, B, S):
         work[o_hist, e] = cmd
         tsum[b] = 0.0
         frc[b] = 0.0
-    coulomb = _has_coulomb(work, o_p, n, c0, B)
+    coulomb = _has_coulomb(P, po, n, c0, B)
     for j in range(nsub):
         back = 0 if m <= j else (m - j + nsub - 1) // nsub  # how many periods ago this command was issued
         for b in range(B):
@@ -529,16 +530,16 @@ def _step_block(cfg, work, obs, c0, B, S):
                 sg = _disturbance(cfg, work, o_dph, e, work[nx, e] * dt + j * h)
                 tau[b] += d_hub * sg
                 frc[b] = d_tip * sg
-        _rk4_block(work, o_p, n, work, c0, B, tau, frc, coulomb, h, S)
-    o_f = o_p + 1 + n + n * n + 3 * n
+        _rk4_block(P, po, n, work, c0, B, tau, frc, coulomb, h, S)
+    o_f = po + 1 + n + n * n + 3 * n
     for b in range(B):
         e = c0 + b
         work[nx, e] += 1.0
         work[o_aux + AUX_TAU, e] = tsum[b] / nsub
         thd = work[n + 1, e]
-        work[o_aux + AUX_FRIC, e] = work[o_f, e] * thd + work[o_f + 1, e] * np.tanh(thd / work[o_f + 2, e])
+        work[o_aux + AUX_FRIC, e] = P[o_f, e] * thd + P[o_f + 1, e] * np.tanh(thd / P[o_f + 2, e])
         work[o_aux + AUX_DIST, e] = d_hub * _disturbance(cfg, work, o_dph, e, work[nx, e] * dt) if dist else 0.0
-    _finish_block(cfg, work, c0, B, obs, a_cl, S)
+    _finish_block(cfg, work, P, po, c0, B, obs, a_cl, S)
 
 
 @njit(cache=True, error_model="numpy")
@@ -563,40 +564,50 @@ def env_step(cfg, work, obs):
         return -1
     N = work.shape[1]
     S = np.empty((_step_rows(cfg), min(N, BLOCK)))
+    o_p = _rows(cfg)[10]
     for c0 in range(0, N, BLOCK):
-        _step_block(cfg, work, obs, c0, min(BLOCK, N - c0), S)
+        _step_block(cfg, work, work, o_p, obs, c0, min(BLOCK, N - c0), S)
     return 0
 
 
 @njit(cache=True, error_model="numpy")
-def _copy_columns(src, dst, c0, B):
-    for r in range(src.shape[0]):
+def _copy_inputs(src, dst, c0, B, o_aux, o_tau, o_end):
+    """Copy what a step reads (all rows but the aux outputs, which it rewrites) of columns c0..c0+B."""
+    for r in range(o_aux):
+        for b in range(B):
+            dst[r, c0 + b] = src[r, c0 + b]
+    for r in range(o_tau, o_end):
         for b in range(B):
             dst[r, c0 + b] = src[r, c0 + b]
 
 
 @njit(cache=True, error_model="numpy")
-def env_step_into(cfg, work, new, obs):
-    """env_step that leaves ``work`` untouched and writes the stepped copy into ``new`` (same shape):
-    the batched env hands out views of ``new`` as its info, so no per-field copies are needed."""
+def env_step_into(cfg, work, new, plants, obs):
+    """env_step for the batched env: reads ``work`` and writes the stepped copy into ``new`` (same
+    shape; the batched env hands out views of ``new`` as its info, so no per-field copies are
+    needed). ``work`` and ``new`` hold no plant rows: the plants' constants are ``plants``."""
     nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
         return -1
+    lay = _rows(cfg)
+    o_aux, o_tau = lay[4], lay[5]
     N = work.shape[1]
     S = np.empty((_step_rows(cfg), min(N, BLOCK)))
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)
-        _copy_columns(work, new, c0, B)
-        _step_block(cfg, new, obs, c0, B, S)
+        _copy_inputs(work, new, c0, B, o_aux, o_tau, work.shape[0])
+        _step_block(cfg, new, plants, 0, obs, c0, B, S)
     return 0
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def env_step_into_parallel(cfg, work, new, obs):
+def env_step_into_parallel(cfg, work, new, plants, obs):
     """env_step_into with the blocks spread over the CPU cores."""
     nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
         return -1
+    lay = _rows(cfg)
+    o_aux, o_tau = lay[4], lay[5]
     N = work.shape[1]
     nblocks = (N + BLOCK - 1) // BLOCK
     rows = _step_rows(cfg)
@@ -604,14 +615,15 @@ def env_step_into_parallel(cfg, work, new, obs):
         c0 = ib * BLOCK
         B = min(BLOCK, N - c0)
         S = np.empty((rows, BLOCK))
-        _copy_columns(work, new, c0, B)
-        _step_block(cfg, new, obs, c0, B, S)
+        _copy_inputs(work, new, c0, B, o_aux, o_tau, work.shape[0])
+        _step_block(cfg, new, plants, 0, obs, c0, B, S)
     return 0
 
 
 @njit(cache=True, error_model="numpy")
-def env_observe_columns(cfg, work, obs, cols):
-    """Observation and aux of the listed envs at their current state (reset); no torque."""
+def env_observe_columns(cfg, work, plants, po, obs, cols):
+    """Observation and aux of the listed envs at their current state (reset); no torque. The
+    plants' constants are the rows po.. of ``plants`` (``work`` itself for the single env)."""
     n = int(cfg[C_NP])
     o_aux = 2 * n + 2 + 5
     T = np.empty((max(finish_rows(n), 5 + 2 * int(cfg[C_NO]) + 9), 1))
@@ -621,7 +633,7 @@ def env_observe_columns(cfg, work, obs, cols):
         work[o_aux + AUX_SAT, c] = 0.0
         work[o_aux + AUX_FRIC, c] = 0.0
         work[o_aux + AUX_DIST, c] = 0.0
-        _finish_block(cfg, work, c, 1, obs, zero, T)
+        _finish_block(cfg, work, plants, po, c, 1, obs, zero, T)
 
 
 def fast_entry(kernel, *example_args):

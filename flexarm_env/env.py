@@ -295,7 +295,9 @@ class FlexLinkEnv(gym.Env):
         if x0 is not None:
             x0 = self.check_initial_state(x0)
         self.start_episode(self._row, self.np_random, x0)
-        core.env_observe_columns(self._cfg, self._work, self._obs, np.zeros(1, dtype=np.int64))
+        core.env_observe_columns(
+            self._cfg, self._work, self._work, self._layout.plant, self._obs, np.zeros(1, dtype=np.int64)
+        )
         self._needs_reset = False
         if self.render_mode == "human":
             self.render()
@@ -330,8 +332,11 @@ class FlexLinkEnv(gym.Env):
             raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
         return x0
 
-    def start_episode(self, col: np.ndarray, rng: np.random.Generator, x0: np.ndarray | None) -> None:
-        """Write the start of an episode into one work column, drawing from ``rng`` exactly what a
+    def start_episode(
+        self, col: np.ndarray, rng: np.random.Generator, x0: np.ndarray | None, plant_col: np.ndarray | None = None
+    ) -> None:
+        """Write the start of an episode into one work column (and its plant's constants into
+        ``plant_col``, by default the column's own plant rows), drawing from ``rng`` exactly what a
         reset draws (the batched env calls this with each sub-env's own generator)."""
         lay = self._layout
         n = lay.n_plant
@@ -339,7 +344,8 @@ class FlexLinkEnv(gym.Env):
         if self.randomize:
             plant = self.scenario.sample(rng, self.level, self.params)
             model = modal_model(self.params if plant.params is None else plant.params, lay.n_plant)
-            col[lay.plant :] = core.plant_column(self.task, model, plant.friction)
+            target = col[lay.plant :] if plant_col is None else plant_col
+            target[:] = core.plant_column(self.task, model, plant.friction)
             self.episode_plant = plant
         if x0 is None:
             x0 = np.zeros(lay.nx)

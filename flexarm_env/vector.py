@@ -74,7 +74,11 @@ class FlexLinkVectorEnv(VectorEnv):
         self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
 
         self._layout = t._layout
-        self._work = core.new_work(self.task, self.num_envs)
+        full = core.new_work(self.task, self.num_envs)
+        # the per-step buffers hold no plant rows; the plants' constants live apart (they change
+        # only at a randomised reset), so a step copies only what it reads
+        self._work = np.ascontiguousarray(full[: self._layout.plant])
+        self._plants = np.ascontiguousarray(full[self._layout.plant :])
         self._obs = np.zeros((self.num_envs, self.task.obs_dim), dtype=np.float32)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs: list[np.random.Generator] = []
@@ -146,9 +150,9 @@ class FlexLinkVectorEnv(VectorEnv):
             work[: lay.plant, cols] = 0.0  # the default start: rest, at t = 0
         else:
             for c in cols:
-                t.start_episode(work[:, c], self._rngs[c], None if x0 is None else x0[c])
+                t.start_episode(work[:, c], self._rngs[c], None if x0 is None else x0[c], self._plants[:, c])
                 self._episode_plants[c] = t.episode_plant
-        core.env_observe_columns(self.task.cfg, work, self._obs, np.asarray(cols, dtype=np.int64))
+        core.env_observe_columns(self.task.cfg, work, self._plants, 0, self._obs, np.asarray(cols, dtype=np.int64))
         self._prev_done[cols] = False
 
     # ------------------------------------------------------------------ step
@@ -173,7 +177,7 @@ class FlexLinkVectorEnv(VectorEnv):
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = np.empty_like(work)
         obs = np.empty_like(self._obs)
-        if self._kernel(self.task.cfg, work, new, obs) < 0:
+        if self._kernel(self.task.cfg, work, new, self._plants, obs) < 0:
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
         self._work, self._obs = new, obs
@@ -229,7 +233,8 @@ class FlexLinkVectorEnv(VectorEnv):
         frames = []
         t = self._template
         for i in range(self.num_envs):
-            t._row[:] = self._work[:, i]
+            t._row[: self._layout.plant] = self._work[:, i]
+            t._row[self._layout.plant :] = self._plants[:, i]
             frames.append(t.render())
         return tuple(frames)
 
