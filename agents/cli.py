@@ -1,10 +1,14 @@
-"""The ``flexarm`` command line: reproduce the paper's experiment, evaluate a controller on a scenario.
+"""The ``flexarm`` command line: reproduce the paper's experiment, benchmark controllers on the mismatch scenarios,
+sweep a plant parameter.
 
 ::
 
     flexarm reproduce --out DIR [--duration S] [--modes N] [--strict]
-    flexarm evaluate --controller {composite,computed_torque,pd} --out DIR [--scenario NAME] [--episodes N]
-                     [--seed S] [--reference NAME] [--duration S] [--modes N] [--no-progress]
+    flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
+                     [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
+                     [--bootstrap B] [--no-progress]
+    flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
+                  [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
 Run ``flexarm SUBCOMMAND --help`` for the details. The heavy imports (the controllers, the figures) happen
 inside the subcommands, and nothing here imports torch or stable-baselines3: a future RL subcommand must import
@@ -25,13 +29,22 @@ import flexarm_env
 
 __all__ = ["build_parser", "main"]
 
-# the controllers `evaluate` can run: name -> (class in baselines, description). "residual" (RL on top of the
-# composite law) is reserved for a later subcommand and deliberately not offered yet.
+# the controllers `evaluate` and `sweep` can run: name -> (class in baselines, description); the factories are
+# baselines.robustness.CONTROLLERS (imported lazily). "residual" (RL on top of the composite law) is reserved for a
+# later subcommand and deliberately not offered yet.
 CONTROLLERS = {
     "composite": ("CompositeController", "the paper's composite law tau_s + tau_f (eq. 14, fast LQR)"),
     "computed_torque": ("ComputedTorqueController", "its ablation: computed torque + robust term, tau_f = 0"),
     "pd": ("PDController", "joint PD on the tracking error, gains J k_ps and J k_vs"),
 }
+SWEEP_PARAMS = {
+    "payload_mass": "payload mass [kg] (payload inertia scaled alike)",
+    "friction": "hub viscous [N m s/rad] = Coulomb [N m] friction",
+    "ei_scale": "beam stiffness EI / nominal",
+    "hub_scale": "hub inertia / nominal",
+    "delay": "input delay [s], a multiple of the physics step (1 ms for 2 modes)",
+    "damping": "modal damping ratio",
+}  # the keys of baselines.robustness.SWEEP_PARAMS (tests/test_robustness.py checks that they agree)
 NOMINAL = "nominal"
 ALL = "all"
 KEY_METRICS = (
@@ -85,11 +98,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _int(text: str) -> int:
+def _nonnegative_int(text: str) -> int:
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def _seconds(minimum: float) -> Any:
@@ -151,34 +177,113 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(handler=_cmd_reproduce, parser=rep)
 
     scenario_names = valid_scenario_names()
+    n_test = len(flexarm_env.TEST_SEEDS)
+    seeds_help = (
+        f"number of seeds, taken from flexarm_env.TEST_SEEDS (the {n_test} evaluation seeds, disjoint from "
+        "TRAIN_SEEDS): TEST_SEEDS[K:K+N] with K = --seed-offset"
+    )
     ev = sub.add_parser(
         "evaluate",
-        help="run a controller for N episodes on a scenario and write per-episode metrics to DIR/metrics.json",
+        help="robustness benchmark: controllers x scenarios over N seeds; table, CSV/JSON and figure in DIR",
         description=(
-            "Run a classical controller on FlexLink-v0 for N episodes; episode i is reset with seed S + i. The "
-            "env's start is the paper's deterministic one (at rest, zero modes), so the seed only matters for "
-            "scenarios that draw something from the env's generator; on the nominal plant all episodes are equal. "
-            "Writes DIR/metrics.json (per scenario: every episode's metrics of baselines.evaluation.metrics plus "
-            "its return, and their mean and population std) and prints a table of the key metrics."
+            "Run classical controllers on the plant/model mismatch scenarios of FlexLink-v0 (flexarm_env.SCENARIOS), "
+            "each scenario x controller as one batched env of N sub-envs, one per seed (TEST_SEEDS[K:K+N]). "
+            "On a fixed plant the start is deterministic and the seed matters only where the plant draws from the "
+            "env's generator (sensor noise, random disturbances); with --randomize every seed also draws its "
+            "plant from the scenario's ranges. Per scenario x controller: the interquartile mean (IQM) over the "
+            "seeds and its 95 % percentile-bootstrap CI of the RMS tracking error (after 1 s and over the run), "
+            "the tip vibration RMS, the RMS torque and the saturated steps; the ratio of the IQMs to the same "
+            "controller's on the nominal plant (the degradation factor; the nominal scenario is always run); the "
+            "fraction of terminated episodes. Writes DIR/robustness.csv (the table), DIR/robustness.json (the "
+            "table, every episode's metrics and plant summary, the configuration), DIR/robustness.md (the table in "
+            "markdown) and DIR/robustness.png (a heat map of the tracking and vibration degradation and bars of the "
+            "tracking error with CIs), and prints the table."
         ),
     )
     ev.add_argument(
         "--controller",
         required=True,
-        choices=list(CONTROLLERS),
-        help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items()),
+        choices=[*CONTROLLERS, ALL],
+        help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items()) + "; all: the three",
     )
     if available_scenarios() is None:
         scenario_help = "the plant scenario; only 'nominal' (the Table 1 plant) exists in this version"
     else:
-        scenario_help = f"the plant scenario, one of: {', '.join(scenario_names)} ('all' runs each in turn)"
+        scenario_help = (
+            f"the plant scenario, one of: {', '.join(scenario_names)} ('all' runs each in turn; with --randomize, "
+            "nominal and the scenarios that have ranges)"
+        )
     ev.add_argument("--scenario", default=NOMINAL, metavar="NAME", help=f"{scenario_help} (default: {NOMINAL})")
-    ev.add_argument("--episodes", type=_positive_int, default=1, metavar="N", help="number of episodes (default: 1)")
+    ev.add_argument("--seeds", type=_positive_int, default=10, metavar="N", help=f"{seeds_help} (default: 10)")
     ev.add_argument(
-        "--seed", type=_int, default=0, metavar="S", help="seed of episode 0; episode i uses S + i (default: 0)"
+        "--seed-offset", type=_nonnegative_int, default=0, metavar="K", help="first index into TEST_SEEDS (default: 0)"
+    )
+    ev.add_argument(
+        "--level",
+        default="medium",
+        choices=list(flexarm_env.LEVELS),
+        help="severity of the scenarios (default: medium)",
+    )
+    ev.add_argument(
+        "--randomize",
+        action="store_true",
+        help="draw each seed's plant from the scenario's ranges at the level (domain randomisation); a scenario "
+        "without ranges is an error, except nominal, which stays the reference",
     )
     ev.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+    _add_run_arguments(ev)
     ev.add_argument(
+        "--bootstrap",
+        type=_positive_int,
+        default=2000,
+        metavar="B",
+        help="bootstrap resamples of each confidence interval (default: 2000)",
+    )
+    ev.set_defaults(handler=_cmd_evaluate, parser=ev)
+
+    sw = sub.add_parser(
+        "sweep",
+        help="vary one plant parameter and write the controller's degradation curve to DIR/sweep.json, sweep.png",
+        description=(
+            "Run one controller on an explicit plant for each value of one parameter (the base scenario's fixed "
+            "plant, by default the nominal one, with that parameter set), N seeds each (TEST_SEEDS[K:K+N]), plus "
+            "the nominal plant as the reference. Per value: IQM and 95 % bootstrap CI over the seeds of the RMS "
+            "tracking error, vibration RMS, RMS torque and saturated steps, and the ratio to the nominal plant. "
+            "Parameters: " + "; ".join(f"{k}: {v}" for k, v in SWEEP_PARAMS.items()) + ". Writes DIR/sweep.json "
+            "and DIR/sweep.png (tracking error and vibration against the parameter with CI bands) and prints a "
+            "table."
+        ),
+    )
+    sw.add_argument("--controller", required=True, choices=list(CONTROLLERS), help="the controller to sweep")
+    sw.add_argument("--param", required=True, choices=list(SWEEP_PARAMS), help="the plant parameter to vary")
+    sw.add_argument(
+        "--values", required=True, type=_float, nargs="+", metavar="V", help="the parameter's values, in its unit"
+    )
+    sw.add_argument("--seeds", type=_positive_int, default=10, metavar="N", help=f"{seeds_help} (default: 10)")
+    sw.add_argument(
+        "--seed-offset", type=_nonnegative_int, default=0, metavar="K", help="first index into TEST_SEEDS (default: 0)"
+    )
+    sw.add_argument(
+        "--base-scenario",
+        default=NOMINAL,
+        metavar="NAME",
+        help=f"the scenario whose fixed plant the parameter is set on (default: {NOMINAL})",
+    )
+    sw.add_argument(
+        "--level",
+        default="medium",
+        choices=list(flexarm_env.LEVELS),
+        help="level of the base scenario (default: medium)",
+    )
+    sw.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+    _add_run_arguments(sw)
+    sw.set_defaults(handler=_cmd_sweep, parser=sw)
+    return parser
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The episode options shared by evaluate and sweep."""
+    p.add_argument(
         "--reference",
         default="sine",
         choices=sorted(flexarm_env.REFERENCES),
@@ -186,21 +291,20 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
         "(default: sine, the paper's sin 2 pi t)",
     )
-    ev.add_argument(
+    p.add_argument(
         "--duration", type=_seconds(0.0), default=5.0, metavar="S", help="episode length in seconds (default: 5)"
     )
-    ev.add_argument(
+    p.add_argument(
         "--modes",
         type=_positive_int,
         default=2,
         metavar="N",
-        help="assumed modes of the plant and of the controller's design model (default: 2)",
+        help="modes of the nominal model, i.e. of the controller's design model and the observation; a scenario "
+        "may give the plant more (default: 2)",
     )
-    ev.add_argument(
+    p.add_argument(
         "--no-progress", action="store_true", help="hide the progress bar (it is also hidden when stderr is not a TTY)"
     )
-    ev.set_defaults(handler=_cmd_evaluate, parser=ev)
-    return parser
 
 
 # --------------------------------------------------------------------------- output helpers
@@ -245,94 +349,217 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 1 if args.strict and not result["all_targets_met"] else 0
 
 
-def _stats(values: list[float]) -> tuple[float, float]:
-    """Mean and population std; equal values (e.g. all inf for a vibration that never decays) give (value, 0)."""
-    import numpy as np
+def _test_seeds(parser: argparse.ArgumentParser, n: int, offset: int) -> list[int]:
+    """``TEST_SEEDS[offset:offset + n]``, or a usage error if that runs past the end."""
+    seeds = flexarm_env.TEST_SEEDS
+    if offset + n > len(seeds):
+        parser.error(f"--seed-offset {offset} + --seeds {n} exceeds the {len(seeds)} seeds of flexarm_env.TEST_SEEDS")
+    return list(seeds[offset : offset + n])
 
-    arr = np.asarray(values, dtype=float)
-    if np.all(arr == arr[0]):
-        return float(arr[0]), 0.0
-    with np.errstate(invalid="ignore"):
-        return float(arr.mean()), float(arr.std())
+
+def _ci(value: float, lo: float, hi: float) -> str:
+    if not math.isfinite(value):
+        return str(value)
+    if lo == hi or not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{value:.4g}"
+    return f"{value:.4g} [{lo:.3g}, {hi:.3g}]"
+
+
+def _ratio_text(value: float) -> str:
+    return f"{value:.2f}x" if math.isfinite(value) else "-"
+
+
+def _summary_rows(rows: Sequence[Mapping[str, Any]], first: str) -> list[tuple[Any, ...]]:
+    """Printable table rows: IQM [95 % CI] of the key metrics and the ratios to nominal."""
+    out = []
+    for r in rows:
+        out.append((
+            *([r[first]] if first == "value" else [r["scenario"] + (" (rand.)" if r["randomized"] else ""),
+                                                    r["controller"]]),
+            _ci(r["rms_tracking_error_after_1s_iqm"], r["rms_tracking_error_after_1s_ci_low"],
+                r["rms_tracking_error_after_1s_ci_high"]),
+            _ratio_text(r["rms_tracking_error_after_1s_ratio"]),
+            _ci(r["rms_tracking_error_iqm"], r["rms_tracking_error_ci_low"], r["rms_tracking_error_ci_high"]),
+            _ci(r["vibration_rms_iqm"], r["vibration_rms_ci_low"], r["vibration_rms_ci_high"]),
+            _ratio_text(r["vibration_rms_ratio"]),
+            _ci(r["rms_torque_iqm"], r["rms_torque_ci_low"], r["rms_torque_ci_high"]),
+            _ci(r["saturation_count_iqm"], r["saturation_count_ci_low"], r["saturation_count_ci_high"]),
+            f"{r['terminated_fraction']:.0%}",
+        ))  # fmt: skip
+    return out
+
+
+_SUMMARY_HEADER = (
+    "track t>=1s [rad]", "x nom", "track [rad]", "vibration [m]", "x nom", "rms torque [N m]", "saturated", "term.",
+)  # fmt: skip
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
-        scenarios = resolve_scenarios(args.scenario)
+        scenarios = [name for name, _ in resolve_scenarios(args.scenario)]
     except ValueError as exc:
         args.parser.error(f"argument --scenario: {exc}")
+    seeds = _test_seeds(args.parser, args.seeds, args.seed_offset)
 
     from tqdm import tqdm
 
-    import baselines
-    from baselines.evaluation import metrics, rollout
-    from baselines.reproduce import make_env, package_version, write_json
+    from baselines import robustness
+    from baselines.reproduce import package_version, write_json
+    from flexarm_env.scenarios import get_scenario
 
-    controller_cls = getattr(baselines, CONTROLLERS[args.controller][0])
+    if args.randomize:
+        if args.scenario == ALL:
+            scenarios = [n for n in scenarios if n == NOMINAL or get_scenario(n).ranges(args.level)]
+        elif args.scenario != NOMINAL and not get_scenario(args.scenario).ranges(args.level):
+            randomisable = [n for n in available_scenarios() or [] if get_scenario(n).ranges(args.level)]
+            args.parser.error(
+                f"argument --randomize: scenario {args.scenario!r} has nothing to randomise; valid: "
+                f"{', '.join(randomisable)}"
+            )
+    if NOMINAL not in scenarios:
+        scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
+    controllers = list(CONTROLLERS) if args.controller == ALL else [args.controller]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    results: dict[str, Any] = {}
-    reprs: dict[str, str] = {}
-    with tqdm(total=len(scenarios) * args.episodes, unit="episode", disable=True if args.no_progress else None) as bar:
-        for name, kwargs in scenarios:
-            env = make_env(args.duration, args.modes, reference=args.reference, **kwargs)
-            controller = controller_cls.for_env(env)
-            reprs[name] = repr(controller)
-            episodes = []
-            for i in range(args.episodes):
-                seed = args.seed + i
-                bar.set_description(f"{name} seed {seed}")
-                traj = rollout(env, controller, seed=seed)
-                m: dict[str, Any] = {"episode": i, "seed": seed}
-                m.update(metrics(traj))
-                m["return"] = float(traj["reward"].sum())
-                m["steps"] = int(traj["tau"].size)
-                m["terminated"] = bool(traj["terminated"])
-                episodes.append(m)
-                bar.update(1)
-            env.close()
-            keys = [k for k, v in episodes[0].items() if k not in ("episode", "seed") and not isinstance(v, bool)]
-            stats = {k: _stats([e[k] for e in episodes]) for k in keys}
-            results[name] = {
-                "episodes": episodes,
-                "mean": {k: s[0] for k, s in stats.items()},
-                "std": {k: s[1] for k, s in stats.items()},
-                "terminated_count": sum(e["terminated"] for e in episodes),
-            }
+    runs = [f"{s} / {c}" for s in scenarios for c in controllers]
+    bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
+    bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
 
+    def progress(scenario: str, controller: str) -> None:
+        bar.update(1)
+        if bar.n < len(runs):
+            bar.set_postfix_str(runs[bar.n])
+
+    with bar:
+        results = robustness.evaluate_grid(
+            scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
+            progress=progress,
+        )  # fmt: skip
+    rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
+    episodes = [
+        {"scenario": s, "controller": c, "randomized": e["randomized"], "seed": e["seed"], "steps": e["steps"],
+         "terminated": e["terminated"], "termination_reason": e["termination_reason"], "metrics": e["metrics"],
+         "plant": e["plant"]}
+        for (s, c), eps in results.items()
+        for e in eps
+    ]  # fmt: skip
+    files = {
+        "csv": robustness.write_csv(rows, out / "robustness.csv"),
+        "markdown": out / "robustness.md",
+        "figure": out / "robustness.png",
+        "json": out / "robustness.json",
+    }
+    files["markdown"].write_text(robustness.markdown_table(rows) + "\n")
+    robustness.plot_robustness(rows, files["figure"])
     data = {
         "command": "evaluate",
         "package_version": package_version(),
-        "controller": args.controller,
-        "controller_repr": reprs,
         "config": {
             "env_id": "FlexLink-v0",
-            "scenario": args.scenario,
+            "scenarios": scenarios,
+            "controllers": controllers,
+            "level": args.level,
+            "randomize": args.randomize,
             "reference": args.reference,
             "duration_s": args.duration,
             "n_modes": args.modes,
-            "episodes": args.episodes,
-            "seed": args.seed,
-            "episode_seeds": [args.seed + i for i in range(args.episodes)],
+            "seed_set": f"flexarm_env.TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]",
+            "seeds": seeds,
+            "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
+            "confidence_interval": f"95 % percentile bootstrap, {args.bootstrap} resamples, seed 0",
         },
-        "scenarios": results,
+        "rows": rows,
+        "episodes": episodes,
         "wall_time_s": time.perf_counter() - start,
+        "files": {k: str(v.name) for k, v in files.items()},
     }
-    path = write_json(out / "metrics.json", data)
+    write_json(files["json"], data)
 
     print(
-        f"{args.controller} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
-        f"{args.episodes} episode(s) from seed {args.seed}"
+        f"robustness of {', '.join(controllers)} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
+        f"level {args.level}{', randomised plants' if args.randomize else ''}, {len(seeds)} seeds "
+        f"(TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]); IQM [95 % bootstrap CI] over the seeds, "
+        "x nom = IQM / same controller's IQM on nominal"
     )
-    for name, r in results.items():
-        rows = [(f"{k} [{unit}]", r["mean"][k], r["std"][k]) for k, unit in KEY_METRICS]
-        rows.append(("return", r["mean"]["return"], r["std"]["return"]))
-        rows.append(("terminated episodes", r["terminated_count"], ""))
-        print(f"\nscenario {name}")
-        print(_table(("metric", "mean", "std"), rows))
-    print(f"\nmetrics written to {path.resolve()}")
+    print(_table(("scenario", "controller", *_SUMMARY_HEADER), _summary_rows(rows, "scenario")))
+    print(f"\nwall time: {data['wall_time_s']:.1f} s; files in {out.resolve()}:")
+    for path in files.values():
+        print(f"  {path.name}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    try:
+        (base,) = [name for name, _ in resolve_scenarios(args.base_scenario)]
+    except ValueError as exc:
+        args.parser.error(f"argument --base-scenario: {exc}")
+    if base == ALL:
+        args.parser.error("argument --base-scenario: give one scenario, not 'all'")
+    seeds = _test_seeds(args.parser, args.seeds, args.seed_offset)
+
+    from tqdm import tqdm
+
+    from baselines import robustness
+    from baselines.reproduce import package_version, write_json
+
+    plants = []
+    for v in args.values:  # check every value before anything runs
+        try:
+            plants.append(robustness.sweep_plant(args.param, v))
+        except ValueError as exc:
+            args.parser.error(f"argument --values: {exc}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = ["nominal plant", *(f"{args.param} = {v:g}" for v in args.values)]
+    bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
+    bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
+
+    def progress(value: float | None) -> None:
+        bar.update(1)
+        if bar.n < len(runs):
+            bar.set_postfix_str(runs[bar.n])
+
+    try:
+        with bar:
+            result = robustness.sweep(
+                args.controller, args.param, args.values, seeds, args.duration, args.reference, args.modes,
+                base_scenario=base, level=args.level, progress=progress,
+            )  # fmt: skip
+    except ValueError as exc:  # e.g. a delay that is not a multiple of the physics step of this plant
+        args.parser.error(str(exc))
+    files = {"json": out / "sweep.json", "figure": out / "sweep.png"}
+    robustness.plot_sweep(result, files["figure"])
+    data = {
+        "command": "sweep",
+        "package_version": package_version(),
+        "config": {
+            "env_id": "FlexLink-v0",
+            "reference": args.reference,
+            "n_modes": args.modes,
+            "seed_set": f"flexarm_env.TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]",
+            "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
+            "confidence_interval": "95 % percentile bootstrap, 2000 resamples, seed 0",
+        },
+        **result,
+        "wall_time_s": time.perf_counter() - start,
+        "files": {k: v.name for k, v in files.items()},
+    }
+    write_json(files["json"], data)
+
+    on = "the nominal plant" if base == NOMINAL else f"the {base} ({args.level}) plant"
+    print(
+        f"{args.controller}: {result['description']} [{result['unit']}] on {on}, {args.reference}, "
+        f"{args.duration:g} s, {len(seeds)} seeds; IQM [95 % bootstrap CI], x nom = IQM / nominal plant's IQM"
+    )
+    nominal_row = {"value": "nominal", **result["nominal"]}
+    table_rows = _summary_rows([nominal_row, *result["points"]], "value")
+    print(_table((args.param, *_SUMMARY_HEADER), table_rows))
+    print(f"\nwall time: {data['wall_time_s']:.1f} s; files in {out.resolve()}:")
+    for path in files.values():
+        print(f"  {path.name}")
     return 0
 
 

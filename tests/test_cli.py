@@ -125,50 +125,55 @@ def test_reproduce_rejects_a_short_duration(tmp_path: Path, capsys: pytest.Captu
 
 
 # --------------------------------------------------------------------------- evaluate
+# (the robustness benchmark behind it is tested in tests/test_robustness.py)
 def test_evaluate_writes_per_episode_metrics(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "eval"
     status = cli.main(
-        ["evaluate", "--controller", "composite", "--scenario", "nominal", "--episodes", "2", "--seed", "5",
+        ["evaluate", "--controller", "composite", "--scenario", "nominal", "--seeds", "2", "--seed-offset", "5",
          "--out", str(out), "--duration", "1.5", "--no-progress"]
     )  # fmt: skip
     assert status == 0
-    data = json.loads((out / "metrics.json").read_text())
-    assert data["controller"] == "composite"
-    assert data["config"]["episode_seeds"] == [5, 6]
-    result = data["scenarios"]["nominal"]
-    assert [e["episode"] for e in result["episodes"]] == [0, 1]
-    assert [e["seed"] for e in result["episodes"]] == [5, 6]
-    for e in result["episodes"]:
-        assert METRIC_KEYS <= set(e)
+    data = json.loads((out / "robustness.json").read_text())
+    assert data["config"]["controllers"] == ["composite"]
+    assert data["config"]["seeds"] == list(flexarm_env.TEST_SEEDS[5:7])
+    assert data["config"]["seed_set"] == "flexarm_env.TEST_SEEDS[5:7]"
+    episodes = data["episodes"]
+    assert [e["seed"] for e in episodes] == list(flexarm_env.TEST_SEEDS[5:7])
+    for e in episodes:
+        assert METRIC_KEYS <= set(e["metrics"])
         assert e["steps"] == 1500 and not e["terminated"]
-    assert METRIC_KEYS <= set(result["mean"]) and METRIC_KEYS <= set(result["std"])
-    # the nominal start is deterministic: both episodes are the same run
-    e0, e1 = result["episodes"]
+        assert e["scenario"] == "nominal" and e["controller"] == "composite"
+    (row,) = data["rows"]
+    # the nominal start is deterministic: both episodes are the same run, and the interval has zero width
+    e0, e1 = (e["metrics"] for e in episodes)
     assert e0["rms_tracking_error"] == e1["rms_tracking_error"]
-    assert result["std"]["rms_tracking_error"] == 0.0
-    assert result["mean"]["rms_tracking_error"] == pytest.approx(e0["rms_tracking_error"])
+    assert row["rms_tracking_error_iqm"] == pytest.approx(e0["rms_tracking_error"])
+    assert row["rms_tracking_error_ci_low"] == row["rms_tracking_error_ci_high"] == row["rms_tracking_error_iqm"]
+    assert row["rms_tracking_error_after_1s_ratio"] == 1.0
     printed = capsys.readouterr().out
-    assert "scenario nominal" in printed and "mean" in printed and "std" in printed
+    assert "nominal" in printed and "composite" in printed and "x nom" in printed
 
 
 @pytest.mark.parametrize("controller", ["composite", "computed_torque", "pd"])
 def test_evaluate_each_controller(controller: str, tmp_path: Path) -> None:
     status = cli.main(
-        ["evaluate", "--controller", controller, "--out", str(tmp_path), "--duration", "0.6", "--no-progress"]
-    )
+        ["evaluate", "--controller", controller, "--seeds", "1", "--out", str(tmp_path), "--duration", "0.6",
+         "--no-progress"]
+    )  # fmt: skip
     assert status == 0
-    data = json.loads((tmp_path / "metrics.json").read_text())
-    (episode,) = data["scenarios"]["nominal"]["episodes"]
-    assert episode["steps"] == 600 and np.isfinite(episode["max_tracking_error"])
+    data = json.loads((tmp_path / "robustness.json").read_text())
+    (episode,) = data["episodes"]
+    assert episode["controller"] == controller
+    assert episode["steps"] == 600 and np.isfinite(episode["metrics"]["max_tracking_error"])
 
 
 def test_evaluate_reference_option(tmp_path: Path) -> None:
-    cli.main(["evaluate", "--controller", "pd", "--reference", "zero", "--out", str(tmp_path), "--duration", "0.3",
-              "--no-progress"])  # fmt: skip
-    data = json.loads((tmp_path / "metrics.json").read_text())
+    cli.main(["evaluate", "--controller", "pd", "--reference", "zero", "--seeds", "1", "--out", str(tmp_path),
+              "--duration", "0.3", "--no-progress"])  # fmt: skip
+    data = json.loads((tmp_path / "robustness.json").read_text())
     assert data["config"]["reference"] == "zero"
     # regulation from rest: nothing moves
-    assert data["scenarios"]["nominal"]["episodes"][0]["max_tracking_error"] == 0.0
+    assert data["episodes"][0]["metrics"]["max_tracking_error"] == 0.0
 
 
 @pytest.mark.parametrize(
@@ -177,7 +182,7 @@ def test_evaluate_reference_option(tmp_path: Path) -> None:
         (["--controller", "composite", "--scenario", "heavy_payload"], ["unknown scenario", "nominal"]),
         (["--controller", "lqr"], ["invalid choice", "composite", "computed_torque", "pd"]),
         (["--controller", "residual"], ["invalid choice", "composite", "computed_torque", "pd"]),
-        (["--controller", "pd", "--episodes", "0"], ["--episodes"]),
+        (["--controller", "pd", "--seeds", "0"], ["--seeds"]),
         (["--controller", "pd", "--reference", "square"], ["--reference", "sine"]),
     ],
 )
@@ -190,7 +195,7 @@ def test_evaluate_rejects_bad_arguments(
     err = capsys.readouterr().err
     for text in expected:
         assert text in err
-    assert not (tmp_path / "metrics.json").exists()
+    assert not (tmp_path / "robustness.json").exists()
 
 
 def test_scenarios_come_from_flexarm_env_when_defined(
@@ -220,20 +225,22 @@ def test_without_scenarios_only_nominal(monkeypatch: pytest.MonkeyPatch) -> None
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
-        ([], ["reproduce", "evaluate"]),
+        ([], ["reproduce", "evaluate", "sweep"]),
         (["reproduce"], ["--out DIR", "--duration S", "--modes N", "Figs. 3-5", "fig3_tracking.png", "metrics.json"]),
         (
             ["evaluate"],
             [
                 "--controller",
                 "--scenario NAME",
-                "--episodes N",
-                "--seed S",
+                "--seeds N",
+                "--seed-offset K",
+                "--level",
+                "--randomize",
                 "--out DIR",
                 "--reference NAME",
                 "--duration S",
                 "--modes N",
-                "S + i",
+                "TEST_SEEDS[K:K+N]",
             ],
         ),  # fmt: skip
     ],

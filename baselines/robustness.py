@@ -1,0 +1,751 @@
+"""Robustness benchmark: classical controllers on the named plant/model mismatch scenarios, and parameter sweeps.
+
+Every closed-loop run goes through one batched ``FlexLinkVectorEnv`` (one sub-env per seed, on one core), and
+every figure of merit is :func:`baselines.evaluation.metrics` on the per-env trajectory, so a batched run and
+``baselines.evaluation.rollout`` on a single env with the same seed give the same numbers.
+
+Statistics over seeds
+---------------------
+The location is the interquartile mean (:func:`iqm`, ``scipy.stats.trim_mean(x, 0.25)``: the mean of what is
+left after cutting ``floor(n / 4)`` values at each end), robust to a few outlying plants yet less noisy than the
+median; the spread is a percentile-bootstrap confidence interval of it (:func:`bootstrap_ci`, seeded, so the
+same results always give the same interval). The degradation factor of a scenario is the ratio of its IQM to the
+same controller's IQM on the nominal plant, with an interval from bootstrapping both independently.
+
+On a fixed plant (``randomize=False``) the start is the env's deterministic one, so the seed matters only where
+the plant draws something from the env's generator: sensor noise, random disturbances (``combined``, the hard
+``disturbance``); elsewhere all seeds give the same run and the interval has zero width. With
+``randomize=True`` each seed draws its own plant from the scenario's ranges (``flexarm_env.scenarios``).
+
+Episodes that terminate (divergence, ``|e| > pi/2``) are kept: their metrics are those of the part that ran,
+and ``terminated_fraction`` says how many there were. Statistics use the finite values only (a run that ends
+before 1 s has no ``rms_tracking_error_after_1s``).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import trim_mean
+
+from baselines.controllers import CompositeController, ComputedTorqueController, PDController
+from baselines.evaluation import metrics
+from flexarm_env.env import DEFAULT_DT
+from flexarm_env.params import FlexLinkParams
+from flexarm_env.plant import PlantSpec
+from flexarm_env.scenarios import apply_draw, get_scenario
+from flexarm_env.vector import FlexLinkVectorEnv
+
+__all__ = [
+    "CONTROLLERS",
+    "SUMMARY_METRICS",
+    "SWEEP_PARAMS",
+    "batched_rollout",
+    "bootstrap_ci",
+    "bootstrap_ratio_ci",
+    "evaluate_grid",
+    "iqm",
+    "markdown_table",
+    "plot_robustness",
+    "plot_sweep",
+    "register_controller",
+    "robustness_table",
+    "summarize",
+    "sweep",
+    "sweep_plant",
+    "write_csv",
+]
+
+NOMINAL = "nominal"
+
+CONTROLLERS: dict[str, Callable[[Any], Any]] = {
+    "composite": CompositeController.for_env,
+    "computed_torque": ComputedTorqueController.for_env,
+    "pd": PDController.for_env,
+}
+"""name -> factory ``f(env) -> policy``; the policy's ``predict(obs_batch)`` returns ``((B, 1) actions, state)``."""
+
+SUMMARY_METRICS = (
+    ("rms_tracking_error_after_1s", "rad"),
+    ("rms_tracking_error", "rad"),
+    ("vibration_rms", "m"),
+    ("rms_torque", "N m"),
+    ("saturation_count", "steps"),
+)
+"""The metrics the table summarises (IQM and CI), with their units."""
+
+RATIO_METRICS = ("rms_tracking_error_after_1s", "rms_tracking_error", "vibration_rms", "rms_torque")
+"""The metrics whose IQM is also given as a ratio to the nominal plant's (saturation counts are often 0 there)."""
+
+SWEEP_PARAMS: dict[str, tuple[str, str]] = {
+    "payload_mass": ("payload mass (payload inertia scaled alike)", "kg"),
+    "friction": ("hub friction, viscous = Coulomb", "N m s/rad = N m"),
+    "ei_scale": ("beam stiffness EI / nominal EI", "-"),
+    "hub_scale": ("hub inertia J_h / nominal J_h", "-"),
+    "delay": ("input delay (a multiple of the physics step)", "s"),
+    "damping": ("modal damping ratio of every mode", "-"),
+}
+"""The plant parameters :func:`sweep` can vary: name -> (description, unit)."""
+
+_NOMINAL_VALUES = {"friction": 0.0, "ei_scale": 1.0, "hub_scale": 1.0, "delay": 0.0, "damping": 0.0}
+# (payload_mass: the model's FlexLinkParams().payload_mass)
+
+_TRAJ_STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
+
+
+def register_controller(name: str, factory: Callable[[Any], Any], *, overwrite: bool = False) -> None:
+    """Make ``factory(env) -> policy`` available under ``name`` (e.g. a residual RL policy on the composite law).
+
+    The policy must act on a batch: ``predict(obs)`` with ``obs`` of shape (B, 2n+7) returns ``(actions, state)``
+    with actions of shape (B, 1) in [-1, 1].
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a controller name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise TypeError(f"the factory of {name!r} must be callable, got {factory!r}")
+    if name in CONTROLLERS and not overwrite:
+        raise ValueError(f"controller {name!r} is already registered (pass overwrite=True to replace it)")
+    CONTROLLERS[name] = factory
+
+
+def _controller_factory(name: str) -> Callable[[Any], Any]:
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name]
+
+
+def _seed_list(seeds: Iterable[int]) -> list[int]:
+    out = [int(s) for s in seeds]
+    if not out:
+        raise ValueError("give at least one seed")
+    return out
+
+
+# --------------------------------------------------------------------------- running
+def batched_rollout(
+    scenario: str,
+    controller_name: str,
+    seeds: Iterable[int],
+    level: str = "medium",
+    randomize: bool = False,
+    duration: float = 5.0,
+    reference: Any = "sine",
+    n_modes: int = 2,
+    progress: Callable[[int], Any] | None = None,
+    *,
+    plant: PlantSpec | None = None,
+    keep_trajectories: bool = False,
+) -> list[dict[str, Any]]:
+    """Run ``controller_name`` on ``scenario`` for every seed at once, in one batched env on one core.
+
+    Parameters
+    ----------
+    scenario : str
+        A name in ``flexarm_env.SCENARIOS`` (``"nominal"`` with an explicit ``plant``).
+    controller_name : str
+        A key of :data:`CONTROLLERS`; the controller is built by its factory from the batched env (its nominal
+        model, dt, max_torque), never from the plant.
+    seeds : iterable of int
+        One sub-env per seed; sub-env i is reset with ``seeds[i]``, exactly as a single env would be.
+    level, randomize, reference, n_modes
+        As for ``gymnasium.make("FlexLink-v0", ...)``.
+    duration : float
+        Episode length [s]: ``round(duration / dt)`` control steps (the time limit).
+    progress : callable, optional
+        Called with the number of control steps just run (e.g. ``tqdm.update``), every 100 steps.
+    plant : PlantSpec, optional
+        An explicit plant instead of the scenario's (``scenario`` must then be ``"nominal"``).
+    keep_trajectories : bool
+        Also return each env's trajectory (the dict given to ``metrics``, plus ``obs`` of shape (T+1, 2n+7)).
+
+    Returns
+    -------
+    list of dict, one per seed
+        ``seed``, ``metrics`` (:func:`baselines.evaluation.metrics`), ``plant`` (the sub-env's plant summary at
+        reset), ``steps`` (control steps run), ``terminated`` and ``termination_reason`` (``""`` if it ran to
+        the time limit), and ``trajectory`` if asked for.
+    """
+    seeds = _seed_list(seeds)
+    factory = _controller_factory(controller_name)
+    n_env = len(seeds)
+    env_kwargs: dict[str, Any] = {"n_modes": n_modes, "reference": reference}
+    if plant is None:
+        env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
+    else:
+        if scenario not in (None, NOMINAL):
+            raise ValueError("give a scenario or an explicit plant, not both")
+        env_kwargs["plant"] = plant
+    steps = round(float(duration) / DEFAULT_DT)
+    if steps < 1:
+        raise ValueError(f"duration must be at least one control period ({DEFAULT_DT} s), got {duration}")
+    venv = FlexLinkVectorEnv(num_envs=n_env, max_episode_steps=steps, parallel=False, **env_kwargs)
+    try:
+        controller = factory(venv)
+        obs, info = venv.reset(seed=seeds)
+        plants = [dict(p) for p in info["plant"]]
+        # the env hands out fresh buffers every step (never written again), so the arrays are kept, not copied
+        states: dict[str, list[np.ndarray]] = {k: [info[k]] for k in _TRAJ_STATES}
+        states["q"], states["q_dot"] = [info["q"]], [info["q_dot"]]
+        per_step: dict[str, list[np.ndarray]] = {k: [] for k in ("action", "tau", "reward", "saturated")}
+        obs_list = [obs] if keep_trajectories else []
+        length = np.full(n_env, steps, dtype=np.int64)  # control steps until the first done
+        terminated = np.zeros(n_env, dtype=bool)
+        reasons = [""] * n_env
+        running = np.ones(n_env, dtype=bool)
+        since_report = 0
+        for k in range(steps):
+            action, _ = controller.predict(obs)
+            obs, reward, term, trunc, info = venv.step(action)
+            per_step["action"].append(np.asarray(action, dtype=np.float64)[:, 0])
+            per_step["tau"].append(info["tau"])
+            per_step["reward"].append(reward)
+            per_step["saturated"].append(info["saturated"])
+            for key in _TRAJ_STATES:
+                states[key].append(info[key])
+            states["q"].append(info["q"])
+            states["q_dot"].append(info["q_dot"])
+            if keep_trajectories:
+                obs_list.append(obs)
+            ended = running & (term | trunc)
+            if ended.any():
+                for i in np.flatnonzero(ended & term):
+                    terminated[i] = True
+                    reasons[i] = str(info["termination_reason"][i])
+                length[ended] = k + 1
+                running &= ~ended
+            since_report += 1
+            if progress is not None and (since_report == 100 or k == steps - 1 or not running.any()):
+                progress(since_report)
+                since_report = 0
+            if not running.any():
+                break
+        stacked_states = {key: np.stack(v) for key, v in states.items()}  # (T+1, N[, n])
+        stacked_steps = {key: np.stack(v) for key, v in per_step.items()}  # (T, N)
+        stacked_obs = np.stack(obs_list) if keep_trajectories else None
+        dt, max_torque = float(venv.dt), float(venv.max_torque)
+    finally:
+        venv.close()
+
+    results = []
+    for i, seed in enumerate(seeds):
+        T = int(length[i])
+        traj = {key: np.array(v[: T + 1, i], dtype=float) for key, v in stacked_states.items()}
+        traj["tracking_error"] = traj["theta_ref"] - traj["theta"]
+        for key, v in stacked_steps.items():
+            traj[key] = np.array(v[:T, i], dtype=bool if key == "saturated" else float)
+        traj["dt"] = np.asarray(dt)
+        traj["max_torque"] = np.asarray(max_torque)
+        traj["terminated"] = np.asarray(bool(terminated[i]))
+        result: dict[str, Any] = {
+            "seed": seed,
+            "metrics": metrics(traj),
+            "plant": plants[i],
+            "steps": T,
+            "terminated": bool(terminated[i]),
+            "termination_reason": reasons[i],
+        }
+        if keep_trajectories:
+            traj["obs"] = np.array(stacked_obs[: T + 1, i])
+            result["trajectory"] = traj
+        results.append(result)
+    return results
+
+
+def evaluate_grid(
+    scenarios: Sequence[str],
+    controllers: Sequence[str],
+    seeds: Iterable[int],
+    level: str = "medium",
+    randomize: bool = False,
+    duration: float = 5.0,
+    reference: Any = "sine",
+    n_modes: int = 2,
+    progress: Callable[[str, str], Any] | None = None,
+) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """:func:`batched_rollout` for every scenario x controller: ``{(scenario, controller): episodes}``.
+
+    With ``randomize=True`` the scenarios that have ranges at ``level`` draw a plant per seed and the others
+    (``nominal`` among them) run their fixed plant; each episode's ``randomized`` says which.
+    ``progress(scenario, controller)`` is called after each run.
+    """
+    seeds = _seed_list(seeds)
+    for c in controllers:
+        _controller_factory(c)
+    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for name in scenarios:
+        rand = bool(randomize and get_scenario(name).ranges(level))
+        for c in controllers:
+            episodes = batched_rollout(name, c, seeds, level, rand, duration, reference, n_modes)
+            for e in episodes:
+                e["randomized"] = rand
+            out[(name, c)] = episodes
+            if progress is not None:
+                progress(name, c)
+    return out
+
+
+# --------------------------------------------------------------------------- statistics
+def iqm(x: Any, axis: int | None = None) -> Any:
+    """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)``, the mean after cutting ``floor(n/4)`` values off
+    each end (for n = 10, the mean of the 3rd to 8th smallest). ``axis=None`` flattens."""
+    a = np.asarray(x, dtype=float)
+    if a.size == 0:
+        raise ValueError("the IQM of an empty sample is undefined")
+    if axis is None:
+        return float(trim_mean(a.ravel(), 0.25))
+    return trim_mean(a, 0.25, axis=axis)
+
+
+def _generator(rng: int | np.random.Generator | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _check_bootstrap(n_boot: int, confidence: float) -> None:
+    if isinstance(n_boot, bool) or not isinstance(n_boot, (int, np.integer)) or n_boot < 1:
+        raise ValueError(f"n_boot must be a positive int, got {n_boot!r}")
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+
+
+def _bootstrap_stats(x: np.ndarray, stat: Callable[..., Any], n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    return np.asarray(stat(x[idx], axis=1), dtype=float)
+
+
+def bootstrap_ci(
+    x: Any,
+    stat: Callable[..., Any] = iqm,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    rng: int | np.random.Generator | None = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap confidence interval ``(low, high)`` of ``stat`` over the sample ``x``.
+
+    ``n_boot`` resamples of ``x`` with replacement (all drawn at once), ``stat(resamples, axis=1)`` on each (so
+    ``stat`` takes an ``axis``, as :func:`iqm`, ``np.mean`` and ``np.median`` do), and the ``(1 - confidence)/2``
+    and ``(1 + confidence)/2`` quantiles of the results. ``rng``: a seed or a Generator (default seed 0: the
+    same sample always gets the same interval).
+    """
+    _check_bootstrap(n_boot, confidence)
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size == 0:
+        raise ValueError("the bootstrap of an empty sample is undefined")
+    boots = _bootstrap_stats(a, stat, n_boot, _generator(rng))
+    alpha = 1.0 - float(confidence)
+    lo, hi = np.quantile(boots, [alpha / 2.0, 1.0 - alpha / 2.0])
+    return float(lo), float(hi)
+
+
+def bootstrap_ratio_ci(
+    x: Any,
+    y: Any,
+    stat: Callable[..., Any] = iqm,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    rng: int | np.random.Generator | None = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of ``stat(x) / stat(y)`` for independent samples (each resampled alone)."""
+    _check_bootstrap(n_boot, confidence)
+    a = np.asarray(x, dtype=float).ravel()
+    b = np.asarray(y, dtype=float).ravel()
+    if a.size == 0 or b.size == 0:
+        raise ValueError("the bootstrap of an empty sample is undefined")
+    g = _generator(rng)
+    num = _bootstrap_stats(a, stat, n_boot, g)
+    den = _bootstrap_stats(b, stat, n_boot, g)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = num / den
+    alpha = 1.0 - float(confidence)
+    lo, hi = np.quantile(ratio, [alpha / 2.0, 1.0 - alpha / 2.0])
+    return float(lo), float(hi)
+
+
+def _finite(values: Iterable[float]) -> np.ndarray:
+    a = np.asarray(list(values), dtype=float)
+    return a[np.isfinite(a)]
+
+
+def _summary(values: np.ndarray, n_boot: int, confidence: float, seed: int) -> tuple[float, float, float]:
+    if values.size == 0:
+        return math.nan, math.nan, math.nan
+    lo, hi = bootstrap_ci(values, iqm, n_boot, confidence, seed)
+    return iqm(values), lo, hi
+
+
+def _ratio(num: np.ndarray, den: np.ndarray, n_boot: int, confidence: float, seed: int) -> tuple[float, float, float]:
+    if num.size == 0 or den.size == 0:
+        return math.nan, math.nan, math.nan
+    d = iqm(den)
+    value = iqm(num) / d if d != 0.0 else math.inf
+    lo, hi = bootstrap_ratio_ci(num, den, iqm, n_boot, confidence, seed)
+    return value, lo, hi
+
+
+def _episode_stats(
+    episodes: Sequence[Mapping[str, Any]],
+    reference: Sequence[Mapping[str, Any]] | None,
+    n_boot: int,
+    confidence: float,
+    seed: int,
+) -> dict[str, Any]:
+    """IQM and CI of :data:`SUMMARY_METRICS`, ratios to ``reference``'s IQM and the terminated fraction."""
+    row: dict[str, Any] = {"n_seeds": len(episodes)}
+    for key, _ in SUMMARY_METRICS:
+        vals = _finite(e["metrics"][key] for e in episodes)
+        row[f"{key}_iqm"], row[f"{key}_ci_low"], row[f"{key}_ci_high"] = _summary(vals, n_boot, confidence, seed)
+    for key in RATIO_METRICS:
+        if reference is None:
+            row[f"{key}_ratio"] = row[f"{key}_ratio_ci_low"] = row[f"{key}_ratio_ci_high"] = math.nan
+            continue
+        num = _finite(e["metrics"][key] for e in episodes)
+        den = _finite(e["metrics"][key] for e in reference)
+        row[f"{key}_ratio"], row[f"{key}_ratio_ci_low"], row[f"{key}_ratio_ci_high"] = _ratio(
+            num, den, n_boot, confidence, seed
+        )
+    row["terminated_fraction"] = float(np.mean([bool(e["terminated"]) for e in episodes]))
+    return row
+
+
+def summarize(
+    results: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
+    *,
+    level: str = "medium",
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """The table of :func:`evaluate_grid`'s results, one row per (scenario, controller) in their order.
+
+    Each row: ``scenario``, ``controller``, ``level``, ``randomized``, ``n_seeds``, for every metric M of
+    :data:`SUMMARY_METRICS` ``M_iqm``, ``M_ci_low``, ``M_ci_high``; for M in :data:`RATIO_METRICS` ``M_ratio``
+    (the IQM over the same controller's nominal IQM: the degradation factor) with ``M_ratio_ci_low/high`` (NaN
+    if the nominal scenario was not run); ``terminated_fraction``. Every bootstrap uses the seed ``seed``.
+    """
+    rows = []
+    for (name, controller), episodes in results.items():
+        ref = results.get((NOMINAL, controller))
+        row: dict[str, Any] = {
+            "scenario": name,
+            "controller": controller,
+            "level": level if name != NOMINAL else "-",
+            "randomized": bool(episodes and episodes[0].get("randomized", False)),
+        }
+        row.update(_episode_stats(episodes, ref, n_boot, confidence, seed))
+        rows.append(row)
+    return rows
+
+
+def robustness_table(
+    scenarios: Sequence[str],
+    controllers: Sequence[str],
+    seeds: Iterable[int],
+    level: str = "medium",
+    randomize: bool = False,
+    duration: float = 5.0,
+    reference: Any = "sine",
+    n_modes: int = 2,
+    *,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    progress: Callable[[str, str], Any] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every scenario x controller on ``seeds`` and summarise (:func:`evaluate_grid` then :func:`summarize`).
+
+    The nominal scenario is run too if it is not among ``scenarios`` (the degradation factors need it); its rows
+    come first then.
+    """
+    names = list(scenarios)
+    if NOMINAL not in names:
+        names.insert(0, NOMINAL)
+    results = evaluate_grid(names, controllers, seeds, level, randomize, duration, reference, n_modes, progress)
+    return summarize(results, level=level, n_boot=n_boot, confidence=confidence, seed=seed)
+
+
+# --------------------------------------------------------------------------- sweeps
+def sweep_plant(
+    param: str, value: float, base: PlantSpec | None = None, nominal: FlexLinkParams | None = None
+) -> PlantSpec:
+    """The plant ``base`` (default: the nominal one) with ``param`` (a key of :data:`SWEEP_PARAMS`) set to
+    ``value``; ``nominal`` is the model's parameters (Table 1 by default), which the scales refer to."""
+    if param not in SWEEP_PARAMS:
+        raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
+    v = float(value)
+    if not math.isfinite(v) or v < 0.0 or (param in ("ei_scale", "hub_scale") and v == 0.0):
+        bound = "> 0" if param in ("ei_scale", "hub_scale") else ">= 0"
+        raise ValueError(f"{param} must be finite and {bound}, got {value!r}")
+    base = PlantSpec() if base is None else base
+    nominal = FlexLinkParams() if nominal is None else nominal
+    if param == "delay":
+        return replace(base, actuator=replace(base.actuator, delay=v))
+    if param == "friction":
+        return apply_draw(base, nominal, {"viscous": v, "coulomb": v})
+    return apply_draw(base, nominal, {param: v})
+
+
+def sweep(
+    controller_name: str,
+    param: str,
+    values: Sequence[float],
+    seeds: Iterable[int],
+    duration: float = 5.0,
+    reference: Any = "sine",
+    n_modes: int = 2,
+    *,
+    base_scenario: str = NOMINAL,
+    level: str = "medium",
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    progress: Callable[[float | None], Any] | None = None,
+) -> dict[str, Any]:
+    """Vary one plant parameter and measure ``controller_name`` at each value (a degradation curve).
+
+    Each value gets an explicit plant: ``base_scenario``'s fixed plant at ``level`` (the nominal plant by default)
+    with ``param`` set (:func:`sweep_plant`), run on every seed by :func:`batched_rollout`. The nominal plant is run
+    too, as the reference of the ratios. ``progress(value)`` is called after each run (``None`` for the nominal).
+
+    Returns
+    -------
+    dict
+        ``controller``, ``param``, ``description``, ``unit``, ``values``, ``nominal_value`` (the parameter's value on
+        the nominal plant), ``base_scenario``, ``level``, ``seeds``, ``duration_s``,
+        ``nominal`` (the statistics of the nominal plant), ``points``: one dict per value with ``value``, the
+        statistics of :func:`summarize`'s rows (IQM, CI, ratios to nominal, terminated fraction), ``plant`` (the
+        first seed's plant summary) and ``episodes`` (per seed: seed, metrics, steps, terminated).
+    """
+    if param not in SWEEP_PARAMS:
+        raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
+    values = [float(v) for v in values]
+    if not values:
+        raise ValueError("give at least one value to sweep")
+    seeds = _seed_list(seeds)
+    _controller_factory(controller_name)
+    base = get_scenario(base_scenario).plant(level, FlexLinkParams())
+    plants = [sweep_plant(param, v, base) for v in values]  # validates every value before anything runs
+
+    def run(plant: PlantSpec) -> list[dict[str, Any]]:
+        return batched_rollout(NOMINAL, controller_name, seeds, level, False, duration, reference, n_modes,
+                               plant=plant)  # fmt: skip
+
+    nominal_episodes = run(PlantSpec())
+    if progress is not None:
+        progress(None)
+    points = []
+    for v, plant in zip(values, plants, strict=True):
+        episodes = run(plant)
+        point: dict[str, Any] = {"value": v}
+        point.update(_episode_stats(episodes, nominal_episodes, n_boot, confidence, seed))
+        point["plant"] = episodes[0]["plant"]
+        point["episodes"] = [{k: e[k] for k in ("seed", "metrics", "steps", "terminated")} for e in episodes]
+        points.append(point)
+        if progress is not None:
+            progress(v)
+    description, unit = SWEEP_PARAMS[param]
+    return {
+        "controller": controller_name,
+        "param": param,
+        "description": description,
+        "unit": unit,
+        "values": values,
+        "nominal_value": _NOMINAL_VALUES.get(param, FlexLinkParams().payload_mass),
+        "base_scenario": base_scenario,
+        "level": level if base_scenario != NOMINAL else "-",
+        "seeds": seeds,
+        "duration_s": float(duration),
+        "nominal": _episode_stats(nominal_episodes, nominal_episodes, n_boot, confidence, seed),
+        "points": points,
+    }
+
+
+# --------------------------------------------------------------------------- output
+def write_csv(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
+    """The rows as CSV (the keys of the first row as the header; non-finite numbers as ``inf``/``nan``)."""
+    path = Path(path)
+    if not rows:
+        raise ValueError("no rows to write")
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return path
+
+
+def _num(x: float, digits: int = 3) -> str:
+    if not math.isfinite(x):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A GitHub-markdown table of :func:`summarize`'s rows: IQM [95 % CI] of the key metrics and the ratios."""
+    head = (
+        "| scenario | controller | RMS tracking error t ≥ 1 s [rad] | × nominal | RMS tracking error [rad] "
+        "| vibration RMS [m] | × nominal | RMS torque [N m] | saturated steps | terminated |"
+    )
+    lines = [head, "|" + "---|" * 10]
+
+    def ci(row: Mapping[str, Any], key: str) -> str:
+        v, lo, hi = row[f"{key}_iqm"], row[f"{key}_ci_low"], row[f"{key}_ci_high"]
+        if math.isfinite(lo) and math.isfinite(hi) and lo != hi:
+            return f"{_num(v)} [{_num(lo)}, {_num(hi)}]"
+        return _num(v)
+
+    def ratio(row: Mapping[str, Any], key: str) -> str:
+        v, lo, hi = row[f"{key}_ratio"], row[f"{key}_ratio_ci_low"], row[f"{key}_ratio_ci_high"]
+        if not math.isfinite(v):
+            return "-"
+        text = f"{v:.2f}"
+        if math.isfinite(lo) and math.isfinite(hi) and round(lo, 2) != round(hi, 2):
+            text += f" [{lo:.2f}, {hi:.2f}]"
+        return text
+
+    for r in rows:
+        name = r["scenario"] + (" (rand.)" if r.get("randomized") else "")
+        sat = r["saturation_count_iqm"]
+        lines.append(
+            f"| {name} | {r['controller']} | {ci(r, 'rms_tracking_error_after_1s')} "
+            f"| {ratio(r, 'rms_tracking_error_after_1s')} | {ci(r, 'rms_tracking_error')} | {ci(r, 'vibration_rms')} "
+            f"| {ratio(r, 'vibration_rms')} | {ci(r, 'rms_torque')} | {_num(sat)} | {r['terminated_fraction']:.0%} |"
+        )
+    return "\n".join(lines)
+
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+_CONTROLLER_COLORS = {"composite": "tab:blue", "computed_torque": "tab:orange", "pd": "tab:green"}
+
+
+def plot_robustness(rows: Sequence[Mapping[str, Any]], path: str | Path | None = None, dpi: int = 90):
+    """Heat map of the degradation factors (scenario x controller: the IQM of the RMS tracking error after 1 s, and
+    of the vibration RMS, over the same controller's on the nominal plant; log colour scale centred on 1,
+    annotated) beside grouped bars of the tracking error with 95 % CI error bars (log scale). Saved as PNG if
+    ``path`` is given; returns the figure."""
+    from matplotlib.colors import LogNorm
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    by = {(r["scenario"], r["controller"]): r for r in rows}
+    track, vib = "rms_tracking_error_after_1s", "vibration_rms"
+    n_s, n_c = len(scenarios), len(controllers)
+    ratio = np.full((n_s, 2 * n_c), np.nan)
+    for i, s in enumerate(scenarios):
+        for j, c in enumerate(controllers):
+            if (s, c) in by:
+                ratio[i, j] = by[(s, c)][f"{track}_ratio"]
+                ratio[i, n_c + j] = by[(s, c)][f"{vib}_ratio"]
+
+    fig = _figure(6.5 + 1.1 * n_c, 1.5 + 0.4 * n_s)
+    gs = fig.add_gridspec(1, 2, width_ratios=[0.75 * 2 * n_c, 5.0], wspace=0.04)
+    ax = fig.add_subplot(gs[0])
+    finite = ratio[np.isfinite(ratio) & (ratio > 0)]
+    span = max(2.0, float(np.max(np.maximum(finite, 1.0 / finite)))) if finite.size else 2.0
+    ax.imshow(ratio, cmap="RdBu_r", norm=LogNorm(1.0 / span, span), aspect="auto")
+    for i in range(n_s):
+        for k in range(2 * n_c):
+            v = ratio[i, k]
+            if not np.isfinite(v):
+                continue
+            mark = "†" if by[(scenarios[i], controllers[k % n_c])]["terminated_fraction"] > 0 else ""
+            dark = v > 0 and abs(math.log(v)) > 0.55 * math.log(span)
+            ax.text(k, i, f"{v:.2f}{mark}", ha="center", va="center", fontsize=7.5, color="white" if dark else "black")
+    ax.axvline(n_c - 0.5, color="white", lw=4)
+    short = {"composite": "comp.", "computed_torque": "CT", "pd": "PD"}
+    ax.set_xticks(range(2 * n_c), [short.get(c, c) for c in controllers] * 2, fontsize=8)
+    labels = [s + (" (rand.)" if by.get((s, controllers[0]), {}).get("randomized") else "") for s in scenarios]
+    ax.set_yticks(range(n_s), labels, fontsize=9)
+    ax.tick_params(length=0)
+    for k, title in enumerate(("tracking RMS\n(t ≥ 1 s)", "vibration RMS\n(tip > 3 Hz)")):
+        ax.text((k + 0.5) / 2, 1.01, title, transform=ax.transAxes, ha="center", va="bottom", fontsize=8.5)
+    ax.set_xlabel("÷ same controller on nominal", fontsize=8.5)
+
+    bx = fig.add_subplot(gs[1], sharey=ax)
+    width = 0.8 / n_c
+    y = np.arange(n_s)
+    for j, c in enumerate(controllers):
+        vals, lo, hi = (
+            np.array([by[(s, c)][f"{track}{suffix}"] if (s, c) in by else np.nan for s in scenarios])
+            for suffix in ("_iqm", "_ci_low", "_ci_high")
+        )
+        err = np.nan_to_num(np.vstack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)]))
+        bx.barh(y - 0.4 + width * (j + 0.5), vals, height=width, xerr=err, color=_CONTROLLER_COLORS.get(c),
+                label=c, capsize=2, error_kw={"elinewidth": 0.8})  # fmt: skip
+    bx.set_xscale("log")
+    bx.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    bx.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    bx.xaxis.set_minor_formatter(NullFormatter())
+    bx.tick_params(axis="y", left=False, labelleft=False)
+    bx.grid(True, axis="x", which="both", alpha=0.3)
+    bx.set_xlabel("RMS tracking error, t ≥ 1 s [rad] (IQM over seeds, 95 % bootstrap CI)", fontsize=8.5)
+    bx.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=n_c, frameon=False)
+    n = rows[0]["n_seeds"] if rows else 0
+    level = next((r["level"] for r in rows if r["level"] != "-"), "-")
+    rand = ", randomised plants" if any(r.get("randomized") for r in rows) else ", fixed plants"
+    note = "; † some episodes terminated" if any(r["terminated_fraction"] > 0 for r in rows) else ""
+    fig.suptitle(f"Degradation of the classical controllers by scenario ({n} seeds, level {level}{rand}{note})",
+                 fontsize=10)  # fmt: skip
+    fig.subplots_adjust(left=0.12, right=0.98, top=1.0 - 0.75 / fig.get_figheight(), bottom=0.5 / fig.get_figheight())
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
+
+
+def plot_sweep(result: Mapping[str, Any], path: str | Path | None = None, dpi: int = 90):
+    """The degradation curve of a :func:`sweep`: RMS tracking error (after 1 s and over the run) and vibration RMS
+    against the parameter, IQM with 95 % CI bands; dashed: the nominal plant's values, dotted: the parameter's
+    nominal value; the right axes give the ratio to the nominal plant. Saved if ``path`` is given."""
+    points = result["points"]
+    x = np.array([p["value"] for p in points])
+    fig = _figure(10.0, 3.8)
+    panels = (
+        ("RMS tracking error [rad]", (("rms_tracking_error_after_1s", "t ≥ 1 s", "tab:blue"),
+                                      ("rms_tracking_error", "whole run", "tab:purple"))),
+        ("vibration RMS (tip > 3 Hz, t ≥ 0.5 s) [m]", (("vibration_rms", "vibration", "tab:red"),)),
+    )  # fmt: skip
+    nominal = result["nominal"]
+    for k, (ylabel, series) in enumerate(panels):
+        ax = fig.add_subplot(1, 2, k + 1)
+        for key, label, color in series:
+            v = np.array([p[f"{key}_iqm"] for p in points])
+            lo = np.array([p[f"{key}_ci_low"] for p in points])
+            hi = np.array([p[f"{key}_ci_high"] for p in points])
+            ax.plot(x, v, "o-", color=color, label=label, ms=4)
+            ax.fill_between(x, lo, hi, color=color, alpha=0.2, linewidth=0)
+            ax.axhline(nominal[f"{key}_iqm"], color=color, ls="--", lw=0.8, alpha=0.7)
+        if result.get("nominal_value") is not None:
+            ax.axvline(result["nominal_value"], color="0.4", ls=":", lw=1.0)
+        ax.set_xlabel(f"{result['param']} [{result['unit']}]")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+        ax.set_ylim(bottom=0)
+        ref = float(nominal[f"{series[0][0]}_iqm"])
+        if math.isfinite(ref) and ref > 0:  # the first series' ratio to the nominal plant
+            sec = ax.secondary_yaxis("right", functions=(lambda y, r=ref: y / r, lambda q, r=ref: q * r))
+            sec.set_ylabel(f"{series[0][1]}: × nominal plant", fontsize=8, color=series[0][2])
+            sec.tick_params(labelsize=8, colors=series[0][2])
+    base = result["base_scenario"]
+    on = "the nominal plant" if base == NOMINAL else f"the {base} ({result['level']}) plant"
+    n = len(result["seeds"])
+    title = f"{result['controller']}: {result['description']} varied on {on}"
+    legend = "dashed: nominal plant, dotted: nominal value"
+    fig.suptitle(f"{title} ({n} seeds, {result['duration_s']:g} s; {legend})", fontsize=9)
+    fig.subplots_adjust(left=0.08, right=0.93, top=0.88, bottom=0.15, wspace=0.38)
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
