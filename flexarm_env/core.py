@@ -571,6 +571,18 @@ def env_step(cfg, work, obs):
 
 
 @njit(cache=True, error_model="numpy")
+def env_step_one(cfg, work, obs):
+    """env_step for a single env: the block size is the constant 1 here, so that the compiler can
+    drop the block loops (about a third faster than env_step on one column)."""
+    nx = 2 * int(cfg[C_NP]) + 2
+    if not np.isfinite(work[nx + 1, 0]):
+        return -1
+    S = np.empty((_step_rows(cfg), 1))
+    _step_block(cfg, work, work, _rows(cfg)[10], obs, 0, 1, S)
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
 def _copy_inputs(src, dst, c0, B, o_aux, o_tau, o_end):
     """Copy what a step reads (all rows but the aux outputs, which it rewrites) of columns c0..c0+B."""
     for r in range(o_aux):
@@ -669,4 +681,6 @@ def env_step_c(cfg_p, ncfg, work_p, rows, width, obs_p, obs_dim):
     cfg = carray(cfg_p, (ncfg,))
     work = carray(work_p, (width, rows))
     obs = carray(obs_p, (rows, obs_dim))
+    if rows == 1:
+        return env_step_one(cfg, work, obs)
     return env_step(cfg, work, obs)

@@ -261,10 +261,23 @@ class FlexLinkEnv(gym.Env):
         self._callable_reference = self.reference.kind < 0
         self._human = render_mode == "human"
         self._info_builder = InfoBuilder(self._layout)
-        self._step_kernel = core.fast_entry(core.env_step, self.task.cfg, self._work, self._obs)
+        self._step_kernel = core.fast_entry(core.env_step_one, self.task.cfg, self._work, self._obs)
         self._needs_reset = True
         self._viewer = None
         self._render_every = max(1, round(1.0 / (self.metadata["render_fps"] * dt)))
+        self._install_fast_step()
+
+    def _install_fast_step(self) -> None:
+        """Step in C (flexarm_env._fastenv, see fastpath.py) when it is built and applies; as an
+        instance attribute, wrappers call the C method directly. Not for subclasses that override
+        step (the attribute would hide their override)."""
+        self._stepper = None
+        if type(self).step is FlexLinkEnv.step and type(self)._py_step is FlexLinkEnv._py_step:
+            from flexarm_env.fastpath import make_stepper
+
+            self._stepper = make_stepper(self)
+        if self._stepper is not None:
+            self.step = self._stepper.step
 
     # ------------------------------------------------------------------ nominal model for controllers
     @property
@@ -299,6 +312,8 @@ class FlexLinkEnv(gym.Env):
             self._cfg, self._work, self._work, self._layout.plant, self._obs, np.zeros(1, dtype=np.int64)
         )
         self._needs_reset = False
+        if self._stepper is not None:
+            self._stepper.needs_reset = False
         if self.render_mode == "human":
             self.render()
         info = self._info()
@@ -363,8 +378,9 @@ class FlexLinkEnv(gym.Env):
         if self._callable_reference:
             col[lay.ref : lay.ref + 3] = self._reference_values(0.0)
 
-    def step(self, action):
-        if self._needs_reset:
+    def _py_step(self, action):
+        """The step in Python (the C extension's fast path, when built, computes the same)."""
+        if self._needs_reset or (self._stepper is not None and self._stepper.needs_reset):
             raise RuntimeError("call reset() before step() (the episode has not started or has terminated)")
         row = self._row
         # the hot path (a float ndarray of shape (1,)) avoids any conversion
@@ -380,9 +396,13 @@ class FlexLinkEnv(gym.Env):
         terminated = info["diverged"]
         if terminated:
             self._needs_reset = True
+            if self._stepper is not None:
+                self._stepper.needs_reset = True
         if self._human and int(row[self._layout.k]) % self._render_every == 0:
             self.render()
         return self._obs_row.copy(), info["reward"], terminated, False, info
+
+    step = _py_step  # FlexLinkEnv.step stays the Python step; instances may get the C one
 
     def _coerce_action(self, action: Any) -> float:
         try:
@@ -444,6 +464,10 @@ class FlexLinkEnv(gym.Env):
         state["_viewer"] = None
         for key in ("_step_kernel", "_row", "_obs_row", "_cfg"):  # compiled code and views: rebuilt on load
             del state[key]
+        stepper = state.pop("_stepper", None)  # the C stepper and env.step (its bound method)
+        state.pop("step", None)
+        if stepper is not None:
+            state["_needs_reset"] = self._needs_reset or stepper.needs_reset
         return state
 
     def __setstate__(self, state):
@@ -451,7 +475,8 @@ class FlexLinkEnv(gym.Env):
         self._row = self._work[:, 0]
         self._obs_row = self._obs[0]
         self._cfg = self.task.cfg
-        self._step_kernel = core.fast_entry(core.env_step, self._cfg, self._work, self._obs)
+        self._step_kernel = core.fast_entry(core.env_step_one, self._cfg, self._work, self._obs)
+        self._install_fast_step()
 
 
 class InfoBuilder:
