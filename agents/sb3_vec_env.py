@@ -87,7 +87,9 @@ class FlexLinkSB3VecEnv(VecEnv):
         raise AttributeError("the sub-envs of a native batched env share one configuration; set_attr is not supported")
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        raise AttributeError("the sub-envs of a native batched env are not separate objects; env_method is not supported")
+        raise AttributeError(
+            "the sub-envs of a native batched env are not separate objects; env_method is not supported"
+        )
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]

@@ -97,7 +97,8 @@ def main(argv: list[str] | None = None) -> dict:
     rows = [("single env (gymnasium.make)", "Acrobot-v1", best["single/FlexLink-v0"], best["single/Acrobot-v1"], 15.0)]
     for n in args.sizes:
         target = 1.5 if n == 1024 else None
-        rows.append((f"batched, N={n}", "CartPole-v1 vec", best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"], target))
+        ours, theirs = best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"]
+        rows.append((f"batched, N={n}", "CartPole-v1 vec", ours, theirs, target))
     print(f"{'what':<30}{'FlexLink-v0 steps/s':>22}{'reference':>18}{'ref steps/s':>16}{'ratio':>9}{'target':>9}")
     for what, ref, ours, theirs, target in rows:
         t = f">={target:g}x" if target else ""

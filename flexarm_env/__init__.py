@@ -5,13 +5,13 @@ from gymnasium.envs.registration import register, registry
 
 from flexarm_env.dynamics import (
     beam_shape,
+    bias_forces,
     energy,
     free_hub_frequencies,
     free_hub_frequencies_exact,
     integrate,
     linearize,
     mass_matrix,
-    bias_forces,
     rhs,
     rk4_step,
     tip_deflection,

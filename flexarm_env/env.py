@@ -96,8 +96,8 @@ from flexarm_env.dynamics import beam_shape, state_size
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
-from flexarm_env.scenarios import SCENARIOS, Scenario, get_scenario, plant_summary
 from flexarm_env.reference import CallableReference, make_reference
+from flexarm_env.scenarios import SCENARIOS, Scenario, get_scenario, plant_summary
 
 DEFAULT_REWARD_WEIGHTS = {"tracking": 1.0, "deflection": 100.0, "effort": 0.01}
 DEFAULT_MAX_TORQUE = 500.0  # [N m]
@@ -338,7 +338,9 @@ class FlexLinkEnv(gym.Env):
         nx, no = self._layout.nx, self.n_modes
         x0 = np.array(x0, dtype=np.float64)
         if x0.shape != (nx,):
-            raise ValueError(f"initial_state must have shape ({nx},) for a plant of {self._layout.n_plant} modes, got {x0.shape}")
+            raise ValueError(
+                f"initial_state must have shape ({nx},) for a plant of {self._layout.n_plant} modes, got {x0.shape}"
+            )
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"initial_state must be finite, got {x0}")
         observed = np.concatenate([x0[: no + 1], x0[nx // 2 : nx // 2 + no + 1]])
@@ -510,7 +512,7 @@ class InfoBuilder:
 
     def __call__(self, row: np.ndarray) -> dict[str, Any]:
         v = row[: self._end].tolist()
-        info = dict(zip(self._keys, self._floats(v)))
+        info = dict(zip(self._keys, self._floats(v), strict=True))
         term = int(v[self._term])
         info["q"] = row[self._q].copy()
         info["q_dot"] = row[self._qd].copy()

@@ -23,7 +23,8 @@ name           definition (defaults)
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -208,7 +209,9 @@ def min_jerk(theta0: float = 0.0, theta1: float = 1.0, t0: float = 0.5, duration
     )
 
 
-def chirp(amplitude: float = 0.5, f0: float = 0.2, f1: float = 2.0, duration: float = 5.0, offset: float = 0.0) -> Reference:
+def chirp(
+    amplitude: float = 0.5, f0: float = 0.2, f1: float = 2.0, duration: float = 5.0, offset: float = 0.0
+) -> Reference:
     _finite("chirp", amplitude=amplitude, offset=offset)
     _positive("chirp", f0=f0, f1=f1, duration=duration)
     return Reference(

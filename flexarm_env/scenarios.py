@@ -99,7 +99,8 @@ def apply_draw(base: PlantSpec, nominal: FlexLinkParams, draw: Mapping[str, floa
     if "payload_mass" in draw:
         m = draw["payload_mass"]
         changes["payload_mass"] = m
-        changes["payload_inertia"] = nominal.payload_inertia * m / nominal.payload_mass if nominal.payload_mass else 0.0
+        ratio = m / nominal.payload_mass if nominal.payload_mass else 0.0
+        changes["payload_inertia"] = nominal.payload_inertia * ratio
     if "ei_scale" in draw:
         changes["flexural_rigidity"] = nominal.flexural_rigidity * draw["ei_scale"]
     if "hub_scale" in draw:
@@ -108,7 +109,9 @@ def apply_draw(base: PlantSpec, nominal: FlexLinkParams, draw: Mapping[str, floa
         changes["modal_damping"] = (draw["damping"],)
     friction = base.friction
     if "viscous" in draw or "coulomb" in draw:
-        friction = replace(friction, viscous=draw.get("viscous", friction.viscous), coulomb=draw.get("coulomb", friction.coulomb))
+        friction = replace(
+            friction, viscous=draw.get("viscous", friction.viscous), coulomb=draw.get("coulomb", friction.coulomb)
+        )
     return replace(base, params=replace(p, **changes) if changes else base.params, friction=friction)
 
 
@@ -177,7 +180,9 @@ def _combined(i: int, p: FlexLinkParams) -> PlantSpec:
         friction=_friction_spec(i),
         actuator=ActuatorSpec(lag_time_constant=_pick(i, 0.002, 0.005, 0.010), delay=0.001),
         sensor=_sensor_spec(i),
-        disturbance=DisturbanceSpec(kind="random", hub_torque=_pick(i, 5.0, 10.0, 20.0), tip_force=_pick(i, 1.0, 2.0, 5.0)),
+        disturbance=DisturbanceSpec(
+            kind="random", hub_torque=_pick(i, 5.0, 10.0, 20.0), tip_force=_pick(i, 1.0, 2.0, 5.0)
+        ),
     )
 
 

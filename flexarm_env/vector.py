@@ -201,7 +201,8 @@ class FlexLinkVectorEnv(VectorEnv):
         """Views of the current work buffer, which is never written again once handed out."""
         lay, work, n = self._layout, self._work, self.n_modes
         a = lay.aux
-        info: dict[str, Any] = {key: work[row] for key, row in zip(InfoBuilder.FLOAT_KEYS, self._info_rows)}
+        keys_rows = zip(InfoBuilder.FLOAT_KEYS, self._info_rows, strict=True)
+        info: dict[str, Any] = {key: work[row] for key, row in keys_rows}
         n = lay.n_plant
         info["q"] = work[1 : n + 1].T
         info["q_dot"] = work[n + 2 : 2 * n + 2].T

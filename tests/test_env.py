@@ -130,7 +130,11 @@ def test_initial_state_option_is_exact():
 
 @pytest.mark.parametrize(
     "x0, exc",
-    [(np.zeros(5), ValueError), (np.array([np.nan, 0, 0, 0, 0, 0]), ValueError), (np.array([100.0, 0, 0, 0, 0, 0]), ValueError)],
+    [
+        (np.zeros(5), ValueError),
+        (np.array([np.nan, 0, 0, 0, 0, 0]), ValueError),
+        (np.array([100.0, 0, 0, 0, 0, 0]), ValueError),
+    ],
 )
 def test_bad_initial_state(x0, exc):
     with pytest.raises(exc):

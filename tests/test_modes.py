@@ -52,8 +52,8 @@ def test_modes_orthonormal_by_independent_quadrature(n):
     tip, slope = shapes(L), shapes(L, 1)
     for i in range(n):
         for j in range(i, n):
-            mij = quad(lambda x: rho * shapes(x)[i] * shapes(x)[j], 0, L, limit=200)[0]
-            kij = quad(lambda x: EI * shapes(x, 2)[i] * shapes(x, 2)[j], 0, L, limit=200, epsabs=1e-6)[0]
+            mij = quad(lambda x, i=i, j=j: rho * shapes(x)[i] * shapes(x)[j], 0, L, limit=200)[0]
+            kij = quad(lambda x, i=i, j=j: EI * shapes(x, 2)[i] * shapes(x, 2)[j], 0, L, limit=200, epsabs=1e-6)[0]
             Mq[i, j] = Mq[j, i] = mij + p.payload_mass * tip[i] * tip[j] + p.payload_inertia * slope[i] * slope[j]
             Kq[i, j] = Kq[j, i] = kij
     np.testing.assert_allclose(Mq, np.eye(n), atol=1e-9)

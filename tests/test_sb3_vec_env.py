@@ -14,7 +14,7 @@ def test_same_step_autoreset_with_terminal_observation():
     venv.seed(0)
     obs = venv.reset()
     assert obs.shape == (3, 11)
-    for k in range(5):
+    for _ in range(5):
         obs, rew, dones, infos = venv.step(np.zeros((3, 1), np.float32))
     assert dones.all()
     for info in infos:

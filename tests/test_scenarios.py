@@ -13,7 +13,6 @@ from flexarm_env import (
     DisturbanceSpec,
     FlexLinkEnv,
     FlexLinkVectorEnv,
-    HubFriction,
     PlantSpec,
     SensorSpec,
 )
@@ -56,7 +55,7 @@ def test_nominal_equals_the_default_env_exactly():
     acts = np.random.default_rng(0).uniform(-0.3, 0.3, 300)
     a = run(FlexLinkEnv(), acts)
     b = run(FlexLinkEnv(scenario="nominal", level="hard"), acts)
-    for (oa, ia), (ob, ib) in zip(a, b):
+    for (oa, ia), (ob, ib) in zip(a, b, strict=True):
         np.testing.assert_array_equal(oa, ob)
         assert ia["energy"] == ib["energy"]
 
@@ -126,7 +125,8 @@ def test_actuator_lag_and_rate_limit():
         np.testing.assert_allclose(taus, exact, rtol=1e-12)
     rate = FlexLinkEnv(reference="zero", plant=PlantSpec(actuator=ActuatorSpec(rate_limit=2e4)))
     taus = np.array([i["tau"] for _, i in run(rate, np.full(10, 0.2))][1:])
-    np.testing.assert_allclose(taus[:5], 20.0 * np.arange(1, 6) - 10.0, rtol=1e-12)  # a ramp of 2e4 N m/s: 20 N m per ms
+    # a ramp of 2e4 N m/s: 20 N m per ms, its mean over each period
+    np.testing.assert_allclose(taus[:5], 20.0 * np.arange(1, 6) - 10.0, rtol=1e-12)
     assert taus[-1] == pytest.approx(100.0)
 
 
