@@ -431,11 +431,17 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
         for b in range(B):
             T[ro + nxo + 3, b] = T[ro + nxo, b] - T[ro, b]
             T[ro + nxo + 4, b] = T[ro + nxo + 1, b] - T[ro + n_o + 1, b]
-    # the observation, float32, env-major, inside the bounds; NaN (a diverged state) reported as 0
+    # the observation, float32, env-major, inside the bounds; NaN (a diverged state) reported as 0.
+    # An exact measurement of a state that has not diverged is inside the bounds already.
     d = int(cfg[C_OBS_DELAY])
+    exact = not (enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0)
     for b in range(B):
         e = c0 + b
-        if d == 0:
+        if d == 0 and exact and work[o_aux + AUX_TERM, e] == 0.0:
+            ob = obs[e]
+            for i in range(od):
+                ob[i] = T[ro + i, b]
+        elif d == 0:
             ob = obs[e]
             for i in range(od):
                 v = T[ro + i, b]
@@ -532,13 +538,21 @@ def _step_block(cfg, work, P, po, obs, c0, B, S):
                 frc[b] = d_tip * sg
         _rk4_block(P, po, n, work, c0, B, tau, frc, coulomb, h, S)
     o_f = po + 1 + n + n * n + 3 * n
+    inv_nsub = 1.0 / nsub
     for b in range(B):
         e = c0 + b
         work[nx, e] += 1.0
-        work[o_aux + AUX_TAU, e] = tsum[b] / nsub
-        thd = work[n + 1, e]
-        work[o_aux + AUX_FRIC, e] = P[o_f, e] * thd + P[o_f + 1, e] * np.tanh(thd / P[o_f + 2, e])
-        work[o_aux + AUX_DIST, e] = d_hub * _disturbance(cfg, work, o_dph, e, work[nx, e] * dt) if dist else 0.0
+        work[o_aux + AUX_TAU, e] = tsum[b] * inv_nsub
+        work[o_aux + AUX_FRIC, e] = P[o_f, e] * work[n + 1, e]
+        work[o_aux + AUX_DIST, e] = 0.0
+    if coulomb:
+        for b in range(B):
+            e = c0 + b
+            work[o_aux + AUX_FRIC, e] += P[o_f + 1, e] * np.tanh(work[n + 1, e] / P[o_f + 2, e])
+    if dist:
+        for b in range(B):
+            e = c0 + b
+            work[o_aux + AUX_DIST, e] = d_hub * _disturbance(cfg, work, o_dph, e, work[nx, e] * dt)
     _finish_block(cfg, work, P, po, c0, B, obs, a_cl, S)
 
 
