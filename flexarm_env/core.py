@@ -368,14 +368,18 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
             for b in range(B):
                 e = c0 + b
                 T[2, b] += work[1 + i, e] * P[p_n + i * n + j, e] * work[1 + j, e]
+    r_j = o_aux + AUX_ENERGY  # holds J = (J - sigma' sigma) + sigma' sigma until the energy is known
+    for b in range(B):
+        work[r_j, c0 + b] = P[po, c0 + b]
+    for i in range(n):
+        for b in range(B):
+            work[r_j, c0 + b] += P[p_sig + i, c0 + b] * P[p_sig + i, c0 + b]
     for b in range(B):
         e = c0 + b
         thd = work[n + 1, e]
         tip = T[0, b]
         err = work[r_ref, e] - work[0, e]
-        jrig = P[po, e]  # J = (J - sigma' sigma) + sigma' sigma
-        for i in range(n):
-            jrig += P[p_sig + i, e] * P[p_sig + i, e]
+        jrig = work[r_j, e]
         work[o_aux + AUX_TIP, e] = tip
         work[o_aux + AUX_TIP_RATE, e] = T[1, b]
         work[o_aux + AUX_ENERGY, e] = 0.5 * (jrig + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
@@ -490,20 +494,23 @@ def _step_block(cfg, work, P, po, obs, c0, B, S):
     frc = S[r + 1]
     a_cl = S[r + 2]
     tsum = S[r + 3]
+    # the command history (newest first) shifts by one period
+    for i in range(H - 1, 0, -1):
+        for b in range(B):
+            work[o_hist + i, c0 + b] = work[o_hist + i - 1, c0 + b]
     for b in range(B):
         e = c0 + b
         a = work[nx + 1, e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
         work[o_aux + AUX_SAT, e] = 1.0 if a != a_c else 0.0
-        cmd = a_c * max_torque
-        if db > 0.0:
-            cmd = np.sign(cmd) * max(abs(cmd) - db, 0.0)
-        for i in range(H - 1, 0, -1):
-            work[o_hist + i, e] = work[o_hist + i - 1, e]
-        work[o_hist, e] = cmd
+        work[o_hist, e] = a_c * max_torque
         tsum[b] = 0.0
         frc[b] = 0.0
+    if db > 0.0:
+        for b in range(B):
+            cmd = work[o_hist, c0 + b]
+            work[o_hist, c0 + b] = np.sign(cmd) * max(abs(cmd) - db, 0.0)
     coulomb = _has_coulomb(P, po, n, c0, B)
     for j in range(nsub):
         back = 0 if m <= j else (m - j + nsub - 1) // nsub  # how many periods ago this command was issued
