@@ -301,7 +301,7 @@ DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)
 
 @njit(cache=True, error_model="numpy")
 def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
-    """Observation (float32 rows of obs) and aux rows of envs c0..c0+B whose states are at time
+    """Observation (float32 columns of obs, shape (2n+7, N)) and aux rows of envs c0..c0+B at time
     k dt; a_cl[:B] holds the clipped action (the effort term). T is scratch (finish_rows(n), >= B).
 
     Reward, termination and info come from the true state; the observation is what the sensors
@@ -394,19 +394,27 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
         T[r_bad, b] = 0.0
         T[r_nan, b] = 0.0
     # the observed part of the true state: theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no
+    # (one pass per element: copy, inf/NaN check, bounds check)
     for i in range(nxo):
         src = i if i <= n_o else i + (n - n_o)
+        lo = cfg[o_lo + i]
+        hi = cfg[o_hi + i]
         for b in range(B):
-            T[ro + i, b] = work[src, c0 + b]
-    for i in range(nx):
-        for b in range(B):
-            v = work[i, c0 + b]
-            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0  # inf or NaN anywhere in the plant state
-    for i in range(od):
+            v = work[src, c0 + b]
+            T[ro + i, b] = v
+            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
+            T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
+    for i in range(n - n_o):  # the unobserved modes (a plant with extra modes): only inf/NaN
+        for r in (1 + n_o + i, n + 2 + n_o + i):
+            for b in range(B):
+                v = work[r, c0 + b]
+                T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
+    for i in range(nxo, od):
         lo = cfg[o_lo + i]
         hi = cfg[o_hi + i]
         for b in range(B):
             v = T[ro + i, b]
+            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
             T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
     for b in range(B):
         term = 3.0 if abs(T[ro + nxo + 3, b]) > max_err else 0.0
@@ -435,35 +443,30 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
         for b in range(B):
             T[ro + nxo + 3, b] = T[ro + nxo, b] - T[ro, b]
             T[ro + nxo + 4, b] = T[ro + nxo + 1, b] - T[ro + n_o + 1, b]
-    # the observation, float32, env-major, inside the bounds; NaN (a diverged state) reported as 0.
-    # An exact measurement of a state that has not diverged is inside the bounds already.
+    # the observation, float32, inside the bounds (a sensor's range); NaN (a diverged state) as 0.
+    # obs is element-major, (2n+7, N): these stores are contiguous and vectorise.
     d = int(cfg[C_OBS_DELAY])
-    exact = not (enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0)
-    for b in range(B):
-        e = c0 + b
-        if d == 0 and exact and work[o_aux + AUX_TERM, e] == 0.0:
-            ob = obs[e]
-            for i in range(od):
-                ob[i] = T[ro + i, b]
-        elif d == 0:
-            ob = obs[e]
-            for i in range(od):
-                v = T[ro + i, b]
-                if np.isnan(v):
-                    v = 0.0
-                ob[i] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
-        else:
+    for i in range(od):
+        lo = cfg[o_lo + i]
+        hi = cfg[o_hi + i]
+        for b in range(B):
+            v = T[ro + i, b]
+            v = 0.0 if v != v else v
+            T[ro + i, b] = min(max(v, lo), hi)
+    if d == 0:
+        for i in range(od):
+            for b in range(B):
+                obs[i, c0 + b] = T[ro + i, b]
+    else:  # the sensors' output d periods ago, from a ring buffer of d + 1 observations
+        for b in range(B):
+            e = c0 + b
             k = int(work[nx, e])
             slot = k % (d + 1)
-            for i in range(od):
-                v = T[ro + i, b]
-                if np.isnan(v):
-                    v = 0.0
-                work[o_obuf + slot * od + i, e] = min(max(v, cfg[o_lo + i]), cfg[o_hi + i])
             src = ((k - d) % (d + 1)) if k >= d else 0
-            ob = obs[e]
             for i in range(od):
-                ob[i] = work[o_obuf + src * od + i, e]
+                work[o_obuf + slot * od + i, e] = T[ro + i, b]
+            for i in range(od):
+                obs[i, e] = work[o_obuf + src * od + i, e]
 
 
 @njit(cache=True, error_model="numpy")
@@ -578,7 +581,7 @@ def _step_rows(cfg):
 
 @njit(cache=True, error_model="numpy")
 def env_step(cfg, work, obs):
-    """One control period for every env (column) of work, in place; obs (N, 2n+7) float32 is
+    """One control period for every env (column) of work, in place; obs (2n+7, N) float32 is
     written. Returns -1 (and changes nothing) if any action is not finite."""
     nx = 2 * int(cfg[C_NP]) + 2
     if not _actions_finite(work, nx):
@@ -685,7 +688,8 @@ def fast_entry(kernel, *example_args):
 
 # C entry point of env_step, for the optional C extension that builds obs and info without Python
 # frames (flexarm_env/_fastenv.c): int64 f(cfg*, len(cfg), work*, rows, width, obs*, obs_dim).
-# work is (width rows) x (rows envs) in memory; for one env both layouts coincide.
+# work is (width rows) x (rows envs) and obs (obs_dim x rows) in memory; for one env both layouts
+# coincide with their transposes.
 _C_STEP_SIG = types.int64(
     types.CPointer(types.float64),
     types.int64,
@@ -701,7 +705,7 @@ _C_STEP_SIG = types.int64(
 def env_step_c(cfg_p, ncfg, work_p, rows, width, obs_p, obs_dim):
     cfg = carray(cfg_p, (ncfg,))
     work = carray(work_p, (width, rows))
-    obs = carray(obs_p, (rows, obs_dim))
+    obs = carray(obs_p, (obs_dim, rows))
     if rows == 1:
         return env_step_one(cfg, work, obs)
     return env_step(cfg, work, obs)

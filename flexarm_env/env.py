@@ -256,12 +256,13 @@ class FlexLinkEnv(gym.Env):
         self._obs = np.zeros((1, self.task.obs_dim), dtype=np.float32)
         self._row = self._work[:, 0]  # views used by the hot path (work is rows x envs)
         self._obs_row = self._obs[0]
+        self._obs_k = self._obs.reshape(-1, 1)  # the kernels' element-major view of the same memory
         self._cfg = self.task.cfg
         self._col_action = self._layout.action
         self._callable_reference = self.reference.kind < 0
         self._human = render_mode == "human"
         self._info_builder = InfoBuilder(self._layout)
-        self._step_kernel = core.fast_entry(core.env_step_one, self.task.cfg, self._work, self._obs)
+        self._step_kernel = core.fast_entry(core.env_step_one, self.task.cfg, self._work, self._obs_k)
         self._needs_reset = True
         self._viewer = None
         self._render_every = max(1, round(1.0 / (self.metadata["render_fps"] * dt)))
@@ -309,7 +310,7 @@ class FlexLinkEnv(gym.Env):
             x0 = self.check_initial_state(x0)
         self.start_episode(self._row, self.np_random, x0)
         core.env_observe_columns(
-            self._cfg, self._work, self._work, self._layout.plant, self._obs, np.zeros(1, dtype=np.int64)
+            self._cfg, self._work, self._work, self._layout.plant, self._obs_k, np.zeros(1, dtype=np.int64)
         )
         self._needs_reset = False
         if self._stepper is not None:
@@ -392,7 +393,7 @@ class FlexLinkEnv(gym.Env):
             row[self._col_action] = self._coerce_action(action)
         if self._callable_reference:
             self._set_external_reference((row[self._layout.k] + 1.0) * self.dt)
-        if self._step_kernel(self._cfg, self._work, self._obs) < 0:
+        if self._step_kernel(self._cfg, self._work, self._obs_k) < 0:
             raise ValueError(f"action must be finite, got {action!r}")
         info = self._info_builder(row)
         terminated = info["diverged"]
@@ -464,7 +465,7 @@ class FlexLinkEnv(gym.Env):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_viewer"] = None
-        for key in ("_step_kernel", "_row", "_obs_row", "_cfg"):  # compiled code and views: rebuilt on load
+        for key in ("_step_kernel", "_row", "_obs_row", "_obs_k", "_cfg"):  # compiled code, views: rebuilt on load
             del state[key]
         stepper = state.pop("_stepper", None)  # the C stepper and env.step (its bound method)
         state.pop("step", None)
@@ -476,8 +477,9 @@ class FlexLinkEnv(gym.Env):
         self.__dict__.update(state)
         self._row = self._work[:, 0]
         self._obs_row = self._obs[0]
+        self._obs_k = self._obs.reshape(-1, 1)
         self._cfg = self.task.cfg
-        self._step_kernel = core.fast_entry(core.env_step_one, self._cfg, self._work, self._obs)
+        self._step_kernel = core.fast_entry(core.env_step_one, self._cfg, self._work, self._obs_k)
         self._install_fast_step()
 
 

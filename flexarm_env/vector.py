@@ -15,6 +15,10 @@ env seeded with the same seed would.
 
 ``info`` holds batched arrays for every key of the single env's info (``q`` and ``q_dot`` of shape
 (N, n)), each with the usual ``"_key"`` mask (all True: every sub-env reports every key).
+
+Each step returns fresh arrays that nothing writes to afterwards: the observation is an (N, 2n+7)
+float32 array in Fortran order (the transpose of the kernel's element-major buffer) and the info
+values are views of the step's own state buffer, so no per-field copies are made.
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ class FlexLinkVectorEnv(VectorEnv):
         # only at a randomised reset), so a step copies only what it reads
         self._work = np.ascontiguousarray(full[: self._layout.plant])
         self._plants = np.ascontiguousarray(full[self._layout.plant :])
-        self._obs = np.zeros((self.num_envs, self.task.obs_dim), dtype=np.float32)
+        # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
+        self._obs = np.zeros((self.task.obs_dim, self.num_envs), dtype=np.float32)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs: list[np.random.Generator] = []
         self._episode_plants = [t.episode_plant] * self.num_envs
@@ -142,7 +147,7 @@ class FlexLinkVectorEnv(VectorEnv):
         info = self._batched_info()
         info["plant"] = np.array(self.plant_summaries(), dtype=object)
         info["_plant"] = info["_t"]
-        return self._obs, info
+        return self._obs.T, info
 
     def _reset_columns(self, cols: np.ndarray, x0: np.ndarray | None) -> None:
         work, lay, t = self._work, self._layout, self._template
@@ -195,7 +200,7 @@ class FlexLinkVectorEnv(VectorEnv):
             truncated[cols] = False
             reward[cols] = 0.0
         self._prev_done = terminated | truncated
-        return obs, reward, terminated, truncated, self._batched_info()
+        return obs.T, reward, terminated, truncated, self._batched_info()
 
     def _batched_info(self) -> dict[str, Any]:
         """Views of the current work buffer, which is never written again once handed out."""
