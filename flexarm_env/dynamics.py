@@ -134,9 +134,9 @@ BLOCK = 64  # envs per block: the scratch of a block stays in the L1 cache
 
 @njit(cache=True, error_model="numpy")
 def scratch_rows(n: int) -> int:
-    """Rows of the per-block scratch of _rk4_block: k1, k2, k3, the stage state, the accelerations
-    and the temporaries of _accel_block."""
-    return 4 * (2 * n + 2) + (n + 1) + (n + 3)
+    """Rows of the per-block scratch of _rk4_block: the slope sum, the stage state, the
+    accelerations and the temporaries of _accel_block (and _finish_block's, which are fewer)."""
+    return max(2 * (2 * n + 2) + (n + 1) + (n + 3), 2 * n + 14)
 
 
 @njit(cache=True, error_model="numpy")
@@ -193,47 +193,43 @@ def _accel_block(P, po, pc, n, X, xc, B, tau, force, coulomb, acc, T):
 @njit(cache=True, error_model="numpy")
 def _rk4_block(P, po, n, X, c0, B, tau, force, coulomb, h, S):
     """One classical RK4 step of size h for X[:, c0:c0+B] (in place), plants P[po:, c0:c0+B], hub
-    torques tau[:B] and tip forces force[:B] held over the step. S: scratch (scratch_rows(n), >= B)."""
+    torques tau[:B] and tip forces force[:B] held over the step. S: scratch (scratch_rows(n), >= B).
+
+    The stage slopes are accumulated as k1 + 2 k2 + 2 k3 (then + k4), in that order, instead of being
+    stored; the position part of each slope is the stage state's velocity."""
     nx = 2 * n + 2
     half = n + 1
-    K1 = S[0:nx]
-    K2 = S[nx : 2 * nx]
-    K3 = S[2 * nx : 3 * nx]
-    XS = S[3 * nx : 4 * nx]
-    A = S[4 * nx : 4 * nx + half]
-    T = S[4 * nx + half :]
+    SUM = S[0:nx]
+    XS = S[nx : 2 * nx]
+    A = S[2 * nx : 2 * nx + half]
+    T = S[2 * nx + half :]
     hh = 0.5 * h
     c6 = h / 6.0
     _accel_block(P, po, c0, n, X, c0, B, tau, force, coulomb, A, T)
     for i in range(half):
         for b in range(B):
-            K1[i, b] = X[half + i, c0 + b]
-            K1[half + i, b] = A[i, b]
-    for i in range(nx):
-        for b in range(B):
-            XS[i, b] = X[i, c0 + b] + hh * K1[i, b]
+            v = X[half + i, c0 + b]
+            a = A[i, b]
+            SUM[i, b] = v
+            SUM[half + i, b] = a
+            XS[i, b] = X[i, c0 + b] + hh * v
+            XS[half + i, b] = v + hh * a
+    for stage in range(2):  # k2 and k3, both weighted 2
+        _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+        step = hh if stage == 0 else h
+        for i in range(half):
+            for b in range(B):
+                v = XS[half + i, b]
+                a = A[i, b]
+                SUM[i, b] = SUM[i, b] + 2.0 * v
+                SUM[half + i, b] = SUM[half + i, b] + 2.0 * a
+                XS[i, b] = X[i, c0 + b] + step * v
+                XS[half + i, b] = X[half + i, c0 + b] + step * a
     _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
     for i in range(half):
         for b in range(B):
-            K2[i, b] = XS[half + i, b]
-            K2[half + i, b] = A[i, b]
-    for i in range(nx):
-        for b in range(B):
-            XS[i, b] = X[i, c0 + b] + hh * K2[i, b]
-    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
-    for i in range(half):
-        for b in range(B):
-            K3[i, b] = XS[half + i, b]
-            K3[half + i, b] = A[i, b]
-    for i in range(nx):
-        for b in range(B):
-            XS[i, b] = X[i, c0 + b] + h * K3[i, b]
-    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
-    # k4 = [XS velocities, A]
-    for i in range(half):
-        for b in range(B):
-            X[i, c0 + b] += c6 * (K1[i, b] + 2.0 * K2[i, b] + 2.0 * K3[i, b] + XS[half + i, b])
-            X[half + i, c0 + b] += c6 * (K1[half + i, b] + 2.0 * K2[half + i, b] + 2.0 * K3[half + i, b] + A[i, b])
+            X[i, c0 + b] += c6 * (SUM[i, b] + XS[half + i, b])
+            X[half + i, c0 + b] += c6 * (SUM[half + i, b] + A[i, b])
 
 
 @njit(cache=True, error_model="numpy")

@@ -161,3 +161,27 @@ def test_wrong_state_shape_raises():
     m = modal_model(FlexLinkParams(), 2)
     with pytest.raises(ValueError, match="last dimension 6"):
         dyn.rhs(m, np.zeros(5))
+
+
+def test_stale_kernel_caches_are_cleared_when_any_kernel_source_changes(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    import flexarm_env
+    from flexarm_env import _kernel_cache
+
+    src = Path(flexarm_env.__file__).parent
+    for name in _kernel_cache.KERNEL_SOURCES:
+        shutil.copy(src / name, tmp_path / name)
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    stale = cache / "core.env_step-1.py311.nbi"
+    stale.write_text("compiled from older sources")
+    _kernel_cache.invalidate_stale_caches(tmp_path)  # no marker yet: cleared
+    assert not stale.exists()
+    stale.write_text("compiled from these sources")
+    _kernel_cache.invalidate_stale_caches(tmp_path)  # marker current: kept
+    assert stale.exists()
+    (tmp_path / "dynamics.py").write_text((tmp_path / "dynamics.py").read_text() + "\n# edited\n")
+    _kernel_cache.invalidate_stale_caches(tmp_path)  # a callee's file changed: cleared
+    assert not stale.exists()
