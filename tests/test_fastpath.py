@@ -248,6 +248,7 @@ def test_no_leaked_references():
     a = np.zeros(1, np.float64)
     key = next(iter(st.step(a)[4]))
     watched = (env._work, env._obs, env._cfg, a, st, key, core.TERMINATION_REASONS[3])
+    gc.collect()  # earlier tests' garbage (info dicts holding the keys) must not move the counts
     before = [sys.getrefcount(o) for o in watched]
     for _ in range(3):  # includes a termination, an error and slow-path steps
         while not st.step(a)[2]:
@@ -258,6 +259,7 @@ def test_no_leaked_references():
         with pytest.raises(ValueError):
             st.step(np.array([np.nan]))
         st.step([0.0])
+    gc.collect()
     assert [sys.getrefcount(o) for o in watched] == before
 
 
