@@ -244,8 +244,10 @@ class FlexLinkEnv(gym.Env):
             plant,
             self.plant_model,
         )
+        # over the tabulated horizon (10 s at 1 ms); beyond it a reference leaving the bounds ends the
+        # episode as a state outside the observation space would
         check_reference_in_bounds(
-            self.reference, dt, DEFAULT_EPISODE_STEPS * dt, self.task.obs_low, self.task.obs_high, state_size(n)
+            self.reference, dt, (core.REF_TABLE_STEPS - 1) * dt, self.task.obs_low, self.task.obs_high, state_size(n)
         )
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.observation_space = spaces.Box(self.task.obs_low, self.task.obs_high, dtype=np.float32)

@@ -9,10 +9,12 @@ directory), so nothing it writes lands in the repository; the repository root is
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -64,7 +66,14 @@ def test_notebook_executes(path: Path, kernel_dirs: list[str], tmp_path: Path, m
     client = nbclient.NotebookClient(
         nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME, resources={"metadata": {"path": str(tmp_path)}}
     )
-    client.execute()  # raises CellExecutionError on the first failing cell
+    try:
+        client.execute()  # raises CellExecutionError on the first failing cell
+    finally:
+        # collect the kernel client's zmq sockets here, so their ResourceWarning does not surface as
+        # an "unraisable exception" in whichever test happens to run the garbage collector next
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ResourceWarning)
+            gc.collect()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors
     # the kernel was this interpreter, not a globally registered one
