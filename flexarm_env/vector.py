@@ -90,7 +90,14 @@ class FlexLinkVectorEnv(VectorEnv):
         self._episode_plants = [t.episode_plant] * self.num_envs
         self._needs_reset = True
         self._info_builder = InfoBuilder(self._layout)
-        self._info_rows = self._info_builder.float_rows
+        self._info_items = tuple(zip(InfoBuilder.FLOAT_KEYS, self._info_builder.float_rows, strict=True))
+        keys = [*InfoBuilder.FLOAT_KEYS, "q", "q_dot", "saturated", "diverged", "termination_reason"]
+        self._info_keys = tuple("_" + k for k in keys)
+        # read-only, so they can be shared by every step's info
+        self._all_true = np.ones(self.num_envs, dtype=bool)
+        self._all_true.setflags(write=False)
+        self._no_reasons = np.full(self.num_envs, None, dtype=object)
+        self._no_reasons.setflags(write=False)
 
     @property
     def nominal_model(self):
@@ -204,21 +211,23 @@ class FlexLinkVectorEnv(VectorEnv):
 
     def _batched_info(self) -> dict[str, Any]:
         """Views of the current work buffer, which is never written again once handed out."""
-        lay, work, n = self._layout, self._work, self.n_modes
+        lay, work = self._layout, self._work
         a = lay.aux
-        keys_rows = zip(InfoBuilder.FLOAT_KEYS, self._info_rows, strict=True)
-        info: dict[str, Any] = {key: work[row] for key, row in keys_rows}
+        info: dict[str, Any] = {key: work[row] for key, row in self._info_items}
         n = lay.n_plant
         info["q"] = work[1 : n + 1].T
         info["q_dot"] = work[n + 2 : 2 * n + 2].T
         info["saturated"] = work[a + core.AUX_SAT] != 0.0
-        codes = work[a + core.AUX_TERM].astype(np.int64)
-        info["diverged"] = codes != 0
-        info["termination_reason"] = _REASONS[codes]
-        mask = np.ones(self.num_envs, dtype=bool)
-        mask.setflags(write=False)
-        for key in list(info):
-            info["_" + key] = mask
+        term = work[a + core.AUX_TERM]
+        diverged = term != 0.0
+        info["diverged"] = diverged
+        if diverged.any():
+            info["termination_reason"] = _REASONS[term.astype(np.int64)]
+        else:  # the common case: a shared, read-only array of None
+            info["termination_reason"] = self._no_reasons
+        mask = self._all_true
+        for key in self._info_keys:
+            info[key] = mask
         return info
 
     def plant_summaries(self) -> list[dict[str, Any]]:
