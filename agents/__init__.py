@@ -1,0 +1,19 @@
+"""Residual RL on top of the composite controller (stable-baselines3 tools).
+
+Importing ``agents`` registers ``FlexLinkResidual-v0`` (:mod:`agents.residual`; keyword arguments such as
+``scenario``, ``level``, ``randomize``, ``reference``, ``scale`` or ``decision_period`` pass through), so generic
+tools that take ``--gym-packages agents`` can train on it. Nothing here imports torch or stable-baselines3: the
+training code (:mod:`agents.train`) imports them itself.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+import flexarm_env  # noqa: F401  (registers FlexLink-v0)
+
+__all__ = ["RESIDUAL_ENV_ID"]
+
+RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
+
+if RESIDUAL_ENV_ID not in registry:
+    # no max_episode_steps: the wrapper truncates after its own `duration` (5 s), whatever the decision period
+    register(id=RESIDUAL_ENV_ID, entry_point="agents.residual:make_residual_env")

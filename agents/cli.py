@@ -29,9 +29,10 @@ import flexarm_env
 
 __all__ = ["build_parser", "main"]
 
-# the controllers `evaluate` and `sweep` can run: name -> (class in baselines, description); the factories are
-# baselines.robustness.CONTROLLERS (imported lazily). "residual" (RL on top of the composite law) is reserved for a
-# later subcommand and deliberately not offered yet.
+# the classical controllers `evaluate` and `sweep` can run: name -> (class in baselines, description); the
+# factories are baselines.robustness.CONTROLLERS (imported lazily). `evaluate --controller residual --model PATH`
+# adds a trained residual policy (agents.train.ResidualPolicy) on top of the composite law.
+RESIDUAL = "residual"
 CONTROLLERS = {
     "composite": ("CompositeController", "the paper's composite law tau_s + tau_f (eq. 14, fast LQR)"),
     "computed_torque": ("ComputedTorqueController", "its ablation: computed torque + robust term, tau_f = 0"),
@@ -143,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {flexarm_env.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
+    from agents import rl_cli  # train and compare; imports no torch/SB3 until they run
+
+    rl_cli.register(sub)
 
     rep = sub.add_parser(
         "reproduce",
@@ -203,8 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--controller",
         required=True,
-        choices=[*CONTROLLERS, ALL],
-        help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items()) + "; all: the three",
+        choices=[*CONTROLLERS, RESIDUAL, ALL],
+        help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items())
+        + "; residual: a trained residual policy on top of the composite law (needs --model); all: the three "
+        "classical ones",
+    )
+    ev.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="with --controller residual: a run folder of `flexarm train` or its model .zip",
     )
     if available_scenarios() is None:
         scenario_help = "the plant scenario; only 'nominal' (the Table 1 plant) exists in this version"
@@ -420,6 +433,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if NOMINAL not in scenarios:
         scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
     controllers = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    if args.controller == RESIDUAL:
+        if args.model is None:
+            args.parser.error("argument --model: required with --controller residual")
+        from agents.train import residual_controller_factory  # imports torch and SB3
+
+        robustness.register_controller(RESIDUAL, residual_controller_factory(args.model), overwrite=True)
+    elif args.model is not None:
+        args.parser.error("argument --model: only with --controller residual")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 

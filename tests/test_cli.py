@@ -181,7 +181,7 @@ def test_evaluate_reference_option(tmp_path: Path) -> None:
     [
         (["--controller", "composite", "--scenario", "heavy_payload"], ["unknown scenario", "nominal"]),
         (["--controller", "lqr"], ["invalid choice", "composite", "computed_torque", "pd"]),
-        (["--controller", "residual"], ["invalid choice", "composite", "computed_torque", "pd"]),
+        (["--controller", "residual"], ["--model", "required"]),
         (["--controller", "pd", "--seeds", "0"], ["--seeds"]),
         (["--controller", "pd", "--reference", "square"], ["--reference", "sine"]),
     ],

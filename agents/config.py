@@ -1,0 +1,225 @@
+"""Typed training configuration loaded from the per-algorithm YAML files in ``agents/hyperparams/``.
+
+A file ``{algo}.yml`` maps an env id (rl-baselines3-zoo style) to its settings::
+
+    FlexLinkResidual-v0:
+      n_timesteps: 50000      # agent steps (decisions)
+      n_envs: 4
+      net_arch: [64, 64]
+      env: {scale: 40.0, decision_period: 10}
+      learning_rate: 1.0e-3   # ... and the other keyword arguments of the SB3 algorithm
+
+The keys are checked against a schema: an unknown key, a value of the wrong type or an unknown algorithm raise
+:class:`ConfigError` naming the file, the key and what is valid. Nothing is ``eval``-ed: the YAML is read with
+``yaml.safe_load`` and numbers must be YAML numbers (write ``1.0e-3``, not ``1e-3``, which YAML 1.1 reads as a
+string; such strings are refused with a hint).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ALGOS", "ConfigError", "EnvConfig", "TrainConfig", "default_hyperparams_dir", "load_config"]
+
+ALGOS = ("sac", "td3", "ppo")
+ENV_ID = "FlexLinkResidual-v0"
+
+_NUM = (int, float)
+# the SB3 keyword arguments each algorithm accepts from YAML, with their types
+_ALGO_KEYS: dict[str, dict[str, tuple[type, ...]]] = {
+    "sac": {
+        "learning_rate": _NUM, "buffer_size": (int,), "learning_starts": (int,), "batch_size": (int,), "tau": _NUM,
+        "gamma": _NUM, "train_freq": (int,), "gradient_steps": (int,), "ent_coef": (str, float, int),
+        "target_update_interval": (int,), "target_entropy": (str, float, int),
+    },
+    "td3": {
+        "learning_rate": _NUM, "buffer_size": (int,), "learning_starts": (int,), "batch_size": (int,), "tau": _NUM,
+        "gamma": _NUM, "train_freq": (int,), "gradient_steps": (int,), "policy_delay": (int,),
+        "target_policy_noise": _NUM, "target_noise_clip": _NUM, "action_noise_std": _NUM,
+    },
+    "ppo": {
+        "learning_rate": _NUM, "n_steps": (int,), "batch_size": (int,), "n_epochs": (int,), "gamma": _NUM,
+        "gae_lambda": _NUM, "clip_range": _NUM, "ent_coef": _NUM, "vf_coef": _NUM, "max_grad_norm": _NUM,
+        "target_kl": _NUM, "log_std_init": _NUM,
+    },
+}  # fmt: skip
+_OFF_POLICY = ("sac", "td3")
+
+
+class ConfigError(ValueError):
+    """A hyperparameter file or override that does not fit the schema."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The residual env's settings (kwargs of ``FlexLinkResidual-v0``)."""
+
+    scenario: str = "combined"
+    level: str = "medium"
+    randomize: bool = True
+    scale: float = 40.0  # [N m] residual authority
+    decision_period: int = 10  # env steps per decision
+    include_tau_base: bool = True
+    max_tracking_error: float | None = 1.5707963267948966  # [rad] pi/2 as the env's default
+    reference: Any = "sine"
+    reward_scale: float = 100.0
+    reward_weights: Any = None  # the env's reward weights; the YAMLs give the tracking term only
+    smoothness_penalty: float = 0.0  # -c (a - a_prev)^2 per decision
+    residual_penalty: float = 0.0  # -c a^2 per decision
+    residual_time_constant: float = 0.0  # [s] low-pass of the applied residual (0: a step hold)
+    observation: str = "full"  # "full" or "errors" (no reference / hub angle features)
+    vibration_penalty: float = 0.0  # -c sum w_dot_tip^2 over the held steps
+    termination_penalty: float = 0.0  # subtracted on termination (needed from scratch)
+    nominal_fraction: float = 0.0  # share of training episodes on the nominal plant
+
+    def kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``gymnasium.make("FlexLinkResidual-v0", ...)``."""
+        kw = dataclasses.asdict(self)
+        if isinstance(kw["reference"], list):  # YAML gives [name, {kwargs}]
+            kw["reference"] = tuple(kw["reference"])
+        if not self.randomize:
+            kw.pop("randomize")
+        if kw["reward_weights"] is None:
+            kw.pop("reward_weights")
+        return kw
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run's resolved settings."""
+
+    algo: str
+    n_timesteps: int = 50_000
+    n_envs: int = 4
+    net_arch: tuple[int, ...] = (64, 64)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    zero_init: bool = True  # zero the actor's output layer: the initial deterministic policy is a = 0
+    warmup_steps: int = 0  # transitions collected with a = 0 (the base controller) before learning (off-policy)
+    warmup_noise: float = 0.0  # std of a Gaussian exploration added to a = 0 during the warm-up
+    warmup_gradient_steps: int = 0  # critic-only gradient steps on the warm-up data (actor frozen)
+    normalize: bool = False  # VecNormalize (off by default: the residual env has fixed observation scales)
+    eval_freq: int = 5_000  # agent steps between evaluations (summed over envs)
+    n_eval_episodes: int = 5  # held-out test plants per evaluation
+    checkpoint_freq: int = 25_000  # agent steps between checkpoints
+    hyperparams: Mapping[str, Any] = field(default_factory=dict)  # SB3 algorithm kwargs
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hyperparams"] = dict(self.hyperparams)
+        d["net_arch"] = list(self.net_arch)
+        return d
+
+
+_RUN_TYPES: dict[str, tuple[type, ...]] = {
+    "n_timesteps": (int,), "n_envs": (int,), "net_arch": (list,), "env": (dict,), "zero_init": (bool,),
+    "warmup_steps": (int,), "warmup_noise": _NUM, "warmup_gradient_steps": (int,), "normalize": (bool,),
+    "eval_freq": (int,), "n_eval_episodes": (int,), "checkpoint_freq": (int,),
+}  # fmt: skip
+_ENV_TYPES: dict[str, tuple[type, ...]] = {
+    "scenario": (str,), "level": (str,), "randomize": (bool,), "scale": _NUM, "decision_period": (int,),
+    "include_tau_base": (bool,), "max_tracking_error": (*_NUM, type(None)), "reference": (str, list),
+    "reward_scale": _NUM, "reward_weights": (dict, type(None)), "smoothness_penalty": _NUM,
+    "residual_penalty": _NUM, "nominal_fraction": _NUM, "residual_time_constant": _NUM,
+    "observation": (str,), "vibration_penalty": _NUM, "termination_penalty": _NUM,
+}  # fmt: skip
+
+
+def default_hyperparams_dir() -> Path:
+    return Path(__file__).resolve().parent / "hyperparams"
+
+
+def _type_name(types: tuple[type, ...]) -> str:
+    return " or ".join("null" if t is type(None) else t.__name__ for t in types)
+
+
+def _check(where: str, key: str, value: Any, types: tuple[type, ...]) -> Any:
+    ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+    if not ok:
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+                hint = " (YAML read it as a string: write 1.0e-3 rather than 1e-3)"
+            except ValueError:
+                pass
+        raise ConfigError(f"{where}: {key!r} must be {_type_name(types)}, got {type(value).__name__} {value!r}{hint}")
+    if float in types and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value) if int not in types else value
+    return value
+
+
+def _check_keys(where: str, data: Mapping[str, Any], valid: Mapping[str, Any]) -> None:
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(valid)}")
+
+
+def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
+    """A validated :class:`TrainConfig` from a mapping (one env id's section of a YAML file)."""
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of settings, got {type(data).__name__}")
+    algo_keys = _ALGO_KEYS[algo]
+    _check_keys(where, data, {**_RUN_TYPES, **algo_keys})
+    run: dict[str, Any] = {}
+    hyper: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _RUN_TYPES:
+            run[key] = _check(where, key, value, _RUN_TYPES[key])
+        else:
+            hyper[key] = _check(where, key, value, algo_keys[key])
+    for key in ("n_timesteps", "n_envs", "eval_freq", "n_eval_episodes", "checkpoint_freq"):
+        if key in run and run[key] < 1:
+            raise ConfigError(f"{where}: {key!r} must be >= 1, got {run[key]}")
+    for key in ("warmup_steps", "warmup_gradient_steps"):
+        if key in run and run[key] < 0:
+            raise ConfigError(f"{where}: {key!r} must be >= 0, got {run[key]}")
+    if (run.get("warmup_steps") or run.get("warmup_gradient_steps")) and algo not in _OFF_POLICY:
+        raise ConfigError(f"{where}: the warm-up fills a replay buffer; it applies to {_OFF_POLICY} only, not {algo!r}")
+    if "net_arch" in run:
+        arch = run["net_arch"]
+        if not arch or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in arch):
+            raise ConfigError(f"{where}: 'net_arch' must be a non-empty list of positive ints, got {arch!r}")
+        run["net_arch"] = tuple(arch)
+    if "env" in run:
+        env = run["env"]
+        _check_keys(f"{where}.env", env, _ENV_TYPES)
+        run["env"] = EnvConfig(**{k: _check(f"{where}.env", k, v, _ENV_TYPES[k]) for k, v in env.items()})
+    return TrainConfig(algo=algo, hyperparams=hyper, **run)
+
+
+def load_config(
+    algo: str,
+    path: str | Path | None = None,
+    env_id: str = ENV_ID,
+    overrides: Mapping[str, Any] | None = None,
+) -> TrainConfig:
+    """Load ``{algo}.yml`` (from ``agents/hyperparams`` unless ``path`` is given), section ``env_id``.
+
+    ``overrides`` (same keys as the file; ``env`` entries merge into the file's ``env``) are applied before
+    validation.
+    """
+    import yaml
+
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    path = default_hyperparams_dir() / f"{algo}.yml" if path is None else Path(path)
+    if not path.is_file():
+        raise ConfigError(f"no hyperparameter file {path}")
+    with open(path) as f:
+        doc = yaml.safe_load(f)
+    if not isinstance(doc, Mapping) or env_id not in doc:
+        found = sorted(doc) if isinstance(doc, Mapping) else []
+        raise ConfigError(f"{path}: no section {env_id!r} (found: {found})")
+    data = dict(doc[env_id] or {})
+    for key, value in (overrides or {}).items():
+        if key == "env" and isinstance(value, Mapping):
+            data["env"] = {**dict(data.get("env") or {}), **value}
+        else:
+            data[key] = value
+    return build_config(algo, data, where=f"{path.name} [{env_id}]")

@@ -1,0 +1,32 @@
+# PPO for residual RL on FlexLink (agents/config.py documents the keys)
+FlexLinkResidual-v0:
+  n_timesteps: 50000
+  n_envs: 4
+  net_arch: [64, 64]
+  env:
+    scenario: combined
+    level: medium
+    randomize: true
+    scale: 40.0
+    decision_period: 10
+    include_tau_base: true
+    observation: errors       # q, q_dot, e, e_dot (+ tau_base, residual, mean error): no reference features
+    reward_scale: 100.0       # reward = -100 sum e^2 over the held steps (errors in units of 0.1 rad)
+    reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
+    smoothness_penalty: 5.0   # - 5 (a - a_prev)^2 per decision: steps of the held residual excite the modes
+    residual_penalty: 1.0     # - 1 a^2 per decision: a correction must pay for itself (no-harm)
+    nominal_fraction: 0.3     # 30 % of the training episodes on the nominal plant (no-harm)
+    residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
+  zero_init: true
+  eval_freq: 5000
+  n_eval_episodes: 5
+  checkpoint_freq: 25000
+  learning_rate: 3.0e-4
+  n_steps: 500                # one episode per env per update
+  batch_size: 250
+  n_epochs: 10
+  gamma: 0.98
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  log_std_init: -1.0          # exploration std of a ~ 0.37 at the start

@@ -1,0 +1,35 @@
+# SAC for residual RL on FlexLink (agents/config.py documents the keys; numbers as YAML numbers: 1.0e-3)
+FlexLinkResidual-v0:
+  n_timesteps: 50000          # agent steps (decisions of 10 ms): 100 episodes of 5 s
+  n_envs: 4
+  net_arch: [64, 64]
+  env:
+    scenario: combined
+    level: medium
+    randomize: true
+    scale: 40.0               # N m of residual authority (a = 1)
+    decision_period: 10       # env steps (ms) per decision
+    include_tau_base: true
+    observation: errors       # q, q_dot, e, e_dot (+ tau_base, residual, mean error): no reference features
+    reward_scale: 100.0       # reward = -100 sum e^2 over the held steps (errors in units of 0.1 rad)
+    reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
+    smoothness_penalty: 5.0   # - 5 (a - a_prev)^2 per decision: steps of the held residual excite the modes
+    residual_penalty: 1.0     # - 1 a^2 per decision: a correction must pay for itself (no-harm)
+    nominal_fraction: 0.3     # 30 % of the training episodes on the nominal plant (no-harm)
+    residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
+  zero_init: true             # the initial deterministic policy is a = 0: the composite controller
+  warmup_steps: 2000          # transitions with a = 0 + noise before learning
+  warmup_noise: 0.3
+  warmup_gradient_steps: 1000 # critic-only updates on them (actor frozen)
+  eval_freq: 5000
+  n_eval_episodes: 5
+  checkpoint_freq: 25000
+  learning_rate: 1.0e-3
+  buffer_size: 100000
+  learning_starts: 0
+  batch_size: 256
+  tau: 0.01
+  gamma: 0.98                 # horizon ~50 decisions = 0.5 s
+  train_freq: 1
+  gradient_steps: 2           # per vec-env step of 4 transitions: 0.5 updates per transition
+  ent_coef: auto

@@ -1,0 +1,459 @@
+"""``FlexLinkResidual-v0``: residual RL on top of the composite controller (numpy only, no torch).
+
+The wrapper runs a base controller (by default the paper's composite law ``tau_s + tau_f`` built on the env's
+*nominal* model, :meth:`CompositeController.for_env`) inside the env and lets the agent add a correction:
+
+    tau_k = clip(tau_base(obs_k) + scale * a, -max_torque, max_torque)
+
+The base controller acts at the env's control period (1 ms); the agent decides every ``decision_period`` env
+steps (default 10 = 10 ms) and its correction ``scale * a`` is held in between. With ``a = 0`` the env sees the
+action ``clip(tau_base / max_torque, -1, 1)`` as float32, exactly what ``CompositeController.predict`` gives, so
+the trajectory is the composite controller's, bit for bit. ``base=None`` gives the from-scratch comparison:
+``tau = scale * a`` (then ``scale`` defaults to ``max_torque``) under the same decision period and observation.
+
+## Action space
+``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 40 N m) is the
+residual's authority: of the order of the steady-state torque error the payload mismatch causes on ``combined``
+(the computed torque uses the nominal inertia; about 20-40 N m at the peaks of the 1 Hz sine, see
+``docs/residual_rl.md``).
+
+## Observation space
+``Box(-10, 10, (2n + 7 + k,), float32)``: the env's observation divided by fixed scales (``OBS_SCALES``, below;
+no running statistics, so nothing has to be shipped with a model), then, in order:
+
+* ``tau_base / TAU_BASE_SCALE`` (100 N m), unless ``include_tau_base=False`` (for the ablation);
+* the applied residual / ``scale`` (the held correction ``a`` of the last decision, or its low-passed value with
+  ``residual_time_constant`` > 0);
+* the mean tracking error over the last decision period / 0.1 rad (the noise-averaged error of the hold).
+
+Everything is clipped into [-10, 10].
+
+## Reward
+``reward_scale`` times the *sum* of the env's rewards over the held steps (so with ``reward_scale = 1`` the
+episode return equals the ``FlexLink-v0`` return of the same trajectory). The env's weights pass through
+(``reward_weights``); the training YAMLs use the tracking term alone, ``{"tracking": 1, "deflection": 0,
+"effort": 0}``, with ``reward_scale = 100`` (errors in units of 0.1 rad): with the env's default deflection weight
+the return is dominated by the *quasi-static* tip deflection of the accelerating payload (about 95 % of it on
+``combined``), which no tracking controller can remove; vibration is checked in the evaluation instead.
+
+## Episode end
+Terminated when the env terminates (divergence or ``|e| > max_tracking_error``, which passes through) at any
+env step of a hold; the hold is cut there. Truncated after ``duration`` seconds (default 5 s = 500 decisions at
+10 ms); the wrapper keeps its own clock, so register/make it without a ``TimeLimit``.
+
+## Info
+The env's info of the last env step, plus ``tau_base``, ``tau_residual`` and ``tau_total`` (commanded, after
+the limit) of that step [N m], and ``env_steps`` (env steps taken in this decision).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+__all__ = [
+    "DEFAULT_DECISION_PERIOD",
+    "DEFAULT_SCALE",
+    "OBS_CLIP",
+    "TAU_BASE_SCALE",
+    "ResidualWrapper",
+    "ScenarioMixture",
+    "TestSeedReset",
+    "make_residual_env",
+    "observation_scales",
+]
+
+DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
+DEFAULT_SCALE = 40.0  # [N m] residual authority
+DEFAULT_DURATION = 5.0  # [s] episode length
+TAU_BASE_SCALE = 100.0  # [N m]
+ERROR_SCALE = 0.1  # [rad]
+OBS_CLIP = 10.0
+
+
+def observation_scales(env: Any) -> np.ndarray:
+    """The fixed scales the env observation is divided by (shape (2n + 7,)).
+
+    theta, theta_d: 1 rad; theta_dot, theta_d_dot: 2 pi rad/s; theta_d_ddot: 4 pi^2 rad/s^2 (the 1 Hz sine's peaks);
+    q_i: 10 % of the bound of ``FlexLink-v0`` (mode i alone deflecting the beam by 10 % of L); q_dot_i: 5 % of
+    its bound (the same deflection at the clamped frequency); e: 0.1 rad; e_dot: 1 rad/s. On ``combined`` with the
+    composite controller the largest feature stays below about 3.
+    """
+    u = env.unwrapped
+    n = u.n_modes
+    space = getattr(u, "single_observation_space", u.observation_space)  # a batched env's per-env space
+    high = np.asarray(space.high, dtype=np.float64)
+    s = np.empty(2 * n + 7)
+    s[0] = 1.0
+    s[1 : n + 1] = 0.1 * high[1 : n + 1]
+    s[n + 1] = 2.0 * math.pi
+    s[n + 2 : 2 * n + 2] = 0.05 * high[n + 2 : 2 * n + 2]
+    s[2 * n + 2] = 1.0
+    s[2 * n + 3] = 2.0 * math.pi
+    s[2 * n + 4] = 4.0 * math.pi**2
+    s[2 * n + 5] = ERROR_SCALE
+    s[2 * n + 6] = 1.0
+    return s
+
+
+OBSERVATIONS = ("full", "errors")
+
+
+def observation_indices(n_modes: int, observation: str) -> np.ndarray:
+    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot.
+
+    Without theta, theta_dot and the reference (theta_d and its rates) the policy cannot key its correction on the
+    phase of the reference: it must act on the error and the vibration state (and ``tau_base``), as a feedback
+    correction rather than a learned feedforward of one trajectory.
+    """
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    n = n_modes
+    if observation == "full":
+        return np.arange(2 * n + 7)
+    return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
+
+
+def residual_filter(time_constant: Any, dt: float) -> tuple[float, float]:
+    """``(T, alpha)`` of the residual's first-order low-pass (alpha = 1: no filter, T = 0)."""
+    if isinstance(time_constant, bool) or not isinstance(time_constant, (int, float, np.integer, np.floating)):
+        raise TypeError(f"residual_time_constant must be a number >= 0, got {time_constant!r}")
+    t = float(time_constant)
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f"residual_time_constant must be finite and >= 0, got {time_constant!r}")
+    return t, (1.0 if t == 0.0 else -math.expm1(-dt / t))
+
+
+def _check_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a positive number, got {value!r}")
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return value
+
+
+class ResidualWrapper(gym.Wrapper):
+    """Residual action on top of a base controller, decided every ``decision_period`` env steps.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A ``FlexLink-v0`` env without a time limit (the wrapper has its own, ``duration``).
+    base : controller, "composite" or None
+        Anything with ``torque_components(obs)`` (or ``torque(obs)``) in N m, e.g. a ``CompositeController``.
+        "composite" (default) builds ``CompositeController.for_env(env)`` on the env's nominal model. None: no
+        base controller (RL from scratch).
+    scale : float, optional
+        Residual authority [N m]: the torque of ``a = 1``. Default 40 N m, or ``max_torque`` without a base.
+    decision_period : int
+        Env steps per decision; the residual is held in between.
+    include_tau_base : bool
+        Put ``tau_base / 100 N m`` in the observation (default True; always False without a base).
+    duration : float
+        Episode length [s] (truncation).
+    reward_scale : float
+        Factor on the summed env rewards.
+    smoothness_penalty : float
+        ``c`` of the penalty ``-c (a - a_prev)^2`` per decision on changes of the held residual (the steps of the
+        held correction excite the flexible modes; default 0).
+    residual_penalty : float
+        ``c`` of the penalty ``-c a^2`` per decision on the residual itself: a correction must pay for itself,
+        so where the baseline is already good (the nominal plant) the policy learns to leave it alone.
+    observation : "full" or "errors"
+        The env part of the policy's observation: all of it, or only what does not name the reference
+        (``q``, ``q_dot``, ``e``, ``e_dot``; see :func:`observation_indices`).
+    vibration_penalty : float
+        ``c`` [s^2/m^2] of the penalty ``-c sum(w_dot_tip^2)`` over the held steps (the tip deflection rate weighs
+        vibration at the modes' frequencies far more than the slow quasi-static deflection; default 0).
+    termination_penalty : float
+        Subtracted from the reward of a terminating decision. With negative per-step rewards an agent that can
+        end the episode (``|e| > max_tracking_error``) learns to, unless ending costs more than going on: the
+        from-scratch agent needs it (the residual, held by the base controller, never terminates).
+    residual_time_constant : float
+        T [s] of a first-order low-pass between the held decision and the applied residual,
+        ``r_k = r_k-1 + (1 - exp(-dt/T)) (scale a - r_k-1)``; 0 (default) applies the held value as a step.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        base: Any = "composite",
+        scale: float | None = None,
+        decision_period: int = DEFAULT_DECISION_PERIOD,
+        include_tau_base: bool = True,
+        duration: float = DEFAULT_DURATION,
+        reward_scale: float = 1.0,
+        smoothness_penalty: float = 0.0,
+        residual_penalty: float = 0.0,
+        residual_time_constant: float = 0.0,
+        observation: str = "full",
+        vibration_penalty: float = 0.0,
+        termination_penalty: float = 0.0,
+    ) -> None:
+        super().__init__(env)
+        u = env.unwrapped
+        if base == "composite":
+            from baselines.controllers import CompositeController
+
+            base = CompositeController.for_env(env)
+        if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
+            raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
+        if not isinstance(include_tau_base, bool):
+            raise TypeError(f"include_tau_base must be a bool, got {include_tau_base!r}")
+        self.base = base
+        self.max_torque = float(u.max_torque)
+        self.scale = self.max_torque if (scale is None and base is None) else _check_positive(
+            "scale", DEFAULT_SCALE if scale is None else scale
+        )
+        self.decision_period = _check_int("decision_period", decision_period)
+        self.include_tau_base = include_tau_base and base is not None
+        self.duration = _check_positive("duration", duration)
+        self.reward_scale = _check_positive("reward_scale", reward_scale)
+        if not (isinstance(smoothness_penalty, (int, float)) and math.isfinite(smoothness_penalty)
+                and smoothness_penalty >= 0):
+            raise ValueError(f"smoothness_penalty must be finite and >= 0, got {smoothness_penalty!r}")
+        self.smoothness_penalty = float(smoothness_penalty)
+        if not (
+            isinstance(residual_penalty, (int, float)) and math.isfinite(residual_penalty) and residual_penalty >= 0
+        ):
+            raise ValueError(f"residual_penalty must be finite and >= 0, got {residual_penalty!r}")
+        self.residual_penalty = float(residual_penalty)
+        self.residual_time_constant, self._alpha = residual_filter(residual_time_constant, float(u.dt))
+        if not (isinstance(vibration_penalty, (int, float)) and math.isfinite(vibration_penalty)
+                and vibration_penalty >= 0):
+            raise ValueError(f"vibration_penalty must be finite and >= 0, got {vibration_penalty!r}")
+        self.vibration_penalty = float(vibration_penalty)
+        if not (isinstance(termination_penalty, (int, float)) and math.isfinite(termination_penalty)
+                and termination_penalty >= 0):
+            raise ValueError(f"termination_penalty must be finite and >= 0, got {termination_penalty!r}")
+        self.termination_penalty = float(termination_penalty)
+        self.dt = float(u.dt)
+        self.max_env_steps = int(round(self.duration / self.dt))
+        if self.max_env_steps < self.decision_period:
+            raise ValueError(f"duration {duration} s is shorter than one decision period")
+        self._split = hasattr(base, "torque_components")
+        self._scales = observation_scales(env)
+        self._n_obs = self._scales.size
+        self.observation = observation
+        self._obs_idx = observation_indices(u.n_modes, observation)
+        n_extra = 2 + int(self.include_tau_base)
+        dim = self._obs_idx.size + n_extra
+        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (dim,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self._e_col = self._n_obs - 2
+        self._obs_env: np.ndarray | None = None
+        self._tau_base = 0.0
+        self._a_prev = 0.0
+        self._e_mean = 0.0
+        self._k = 0
+
+    # ------------------------------------------------------------------ helpers
+    def base_torque(self, obs: np.ndarray) -> float:
+        """The base controller's commanded torque [N m] (0 without a base)."""
+        if self.base is None:
+            return 0.0
+        if self._split:
+            tau_s, tau_f = self.base.torque_components(obs)
+            return tau_s + tau_f
+        return float(self.base.torque(obs))
+
+    def _observation(self) -> np.ndarray:
+        x = (self._obs_env / self._scales)[self._obs_idx]
+        extra = [self._tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
+        extra += [self._r / self.scale, self._e_mean / ERROR_SCALE]
+        out = np.concatenate([x, extra])
+        return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs_env = np.asarray(obs)
+        self._tau_base = self.base_torque(obs)
+        self._a_prev = 0.0
+        self._r = 0.0
+        self._e_mean = float(obs[self._e_col])
+        self._k = 0
+        info = dict(info)
+        info.update(tau_base=self._tau_base, tau_residual=0.0, tau_total=0.0, env_steps=0)
+        return self._observation(), info
+
+    def step(self, action):
+        if self._obs_env is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (1,) or not np.isfinite(a[0]):
+            raise ValueError(f"action must be a finite array of shape (1,), got {action!r}")
+        a = min(1.0, max(-1.0, float(a[0])))
+        tau_res = self.scale * a
+        obs = self._obs_env
+        total_reward = 0.0
+        e_sum = vib_sum = 0.0
+        terminated = truncated = False
+        info: dict[str, Any] = {}
+        steps = 0
+        tau_base = tau_total = 0.0
+        act = np.empty(1, dtype=np.float32)
+        alpha = self._alpha
+        for _ in range(self.decision_period):
+            tau_base = self.base_torque(obs)
+            self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
+            cmd = tau_base + self._r
+            # the same float32 action CompositeController.predict gives when tau_res = 0
+            act[0] = min(1.0, max(-1.0, cmd / self.max_torque))
+            tau_total = float(act[0]) * self.max_torque
+            obs, reward, terminated, env_truncated, info = self.env.step(act.copy())
+            total_reward += float(reward)
+            vib_sum += info["tip_deflection_rate"] ** 2
+            e_sum += float(obs[self._e_col])
+            steps += 1
+            self._k += 1
+            if self._k >= self.max_env_steps:
+                truncated = True
+            if terminated or truncated or env_truncated:
+                truncated = truncated or env_truncated
+                break
+        reward = (
+            self.reward_scale * total_reward
+            - self.smoothness_penalty * (a - self._a_prev) ** 2
+            - self.residual_penalty * a**2
+            - self.vibration_penalty * vib_sum
+            - (self.termination_penalty if terminated else 0.0)
+        )
+        self._obs_env = np.asarray(obs)
+        self._tau_base = self.base_torque(obs) if not terminated else tau_base
+        self._a_prev = a
+        self._e_mean = e_sum / steps
+        info = dict(info)
+        info.update(tau_base=tau_base, tau_residual=self._r, tau_total=tau_total, env_steps=steps)
+        return self._observation(), reward, bool(terminated), bool(truncated and not terminated), info
+
+
+def make_residual_env(
+    base: Any = "composite",
+    scale: float | None = None,
+    decision_period: int = DEFAULT_DECISION_PERIOD,
+    include_tau_base: bool = True,
+    duration: float = DEFAULT_DURATION,
+    reward_scale: float = 1.0,
+    smoothness_penalty: float = 0.0,
+    residual_penalty: float = 0.0,
+    residual_time_constant: float = 0.0,
+    observation: str = "full",
+    vibration_penalty: float = 0.0,
+    termination_penalty: float = 0.0,
+    nominal_fraction: float = 0.0,
+    **env_kwargs: Any,
+) -> ResidualWrapper:
+    """``FlexLinkResidual-v0``'s entry point: a ``FlexLinkEnv(**env_kwargs)`` (scenario, level, randomize,
+    reference, max_tracking_error, ...) in a :class:`ResidualWrapper`.
+
+    ``nominal_fraction`` > 0: each episode runs on the nominal plant with this probability (else on the
+    scenario's), through a :class:`ScenarioMixture`; training on such a mixture is what keeps a residual from
+    harming the plant the baseline was designed for.
+    """
+    from flexarm_env.env import FlexLinkEnv
+
+    if not (isinstance(nominal_fraction, (int, float)) and 0.0 <= nominal_fraction <= 1.0):
+        raise ValueError(f"nominal_fraction must be in [0, 1], got {nominal_fraction!r}")
+    inner: gym.Env = FlexLinkEnv(**env_kwargs)
+    if nominal_fraction > 0.0:
+        nominal_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("scenario", "level", "randomize", "plant")}
+        inner = ScenarioMixture(
+            [inner, FlexLinkEnv(**nominal_kwargs)], [1.0 - float(nominal_fraction), float(nominal_fraction)]
+        )
+    return ResidualWrapper(
+        inner,
+        base=base,
+        scale=scale,
+        decision_period=decision_period,
+        include_tau_base=include_tau_base,
+        duration=duration,
+        reward_scale=reward_scale,
+        smoothness_penalty=smoothness_penalty,
+        residual_penalty=residual_penalty,
+        residual_time_constant=residual_time_constant,
+        observation=observation,
+        vibration_penalty=vibration_penalty,
+        termination_penalty=termination_penalty,
+    )
+
+
+class ScenarioMixture(gym.Env):
+    """Each episode on one of several ``FlexLinkEnv`` (same nominal model, spaces and dt), drawn with ``probs``.
+
+    ``reset(seed)`` seeds the mixture's generator, which draws the env of the episode and then the seed of that
+    env's reset, so a seeded first reset fixes the whole stream. Controllers see the first env's nominal model.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, envs: list[Any], probs: list[float]) -> None:
+        if len(envs) != len(probs) or not envs:
+            raise ValueError("give one probability per env")
+        p = np.asarray(probs, dtype=float)
+        if np.any(p < 0) or not math.isclose(p.sum(), 1.0):
+            raise ValueError(f"probs must be >= 0 and sum to 1, got {probs!r}")
+        first = envs[0]
+        for e in envs[1:]:
+            if (e.observation_space.shape != first.observation_space.shape or e.dt != first.dt
+                    or e.max_torque != first.max_torque or e.n_modes != first.n_modes):
+                raise ValueError("the envs of a mixture must share the observation space, dt, max_torque and n_modes")
+        self.envs = list(envs)
+        self.probs = p
+        lows = np.min([e.observation_space.low for e in envs], axis=0)
+        highs = np.max([e.observation_space.high for e in envs], axis=0)
+        self.observation_space = spaces.Box(lows, highs, dtype=np.float32)
+        self.action_space = first.action_space
+        self.current = first
+        self.index = 0
+
+    nominal_model = property(lambda self: self.envs[0].nominal_model)
+    max_torque = property(lambda self: self.envs[0].max_torque)
+    dt = property(lambda self: self.envs[0].dt)
+    n_modes = property(lambda self: self.envs[0].n_modes)
+    state = property(lambda self: self.current.state)
+    t = property(lambda self: self.current.t)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.index = int(self.np_random.choice(len(self.envs), p=self.probs))
+        self.current = self.envs[self.index]
+        obs, info = self.current.reset(seed=int(self.np_random.integers(2**62)), options=options)
+        info["mixture_index"] = self.index
+        return obs, info
+
+    def step(self, action):
+        return self.current.step(action)
+
+
+class TestSeedReset(gym.Wrapper):
+    """Seed every reset from a fixed list (cyclically, in order): evaluation on held-out plants.
+
+    With ``n_eval_episodes == len(seeds)`` every evaluation of SB3's ``EvalCallback`` sees each seed once
+    (any ``len(seeds)`` consecutive resets of the cycle cover the list).
+    """
+
+    __test__ = False  # not a pytest class
+
+    def __init__(self, env: gym.Env, seeds: Any) -> None:
+        super().__init__(env)
+        self.seeds = [int(s) for s in seeds]
+        if not self.seeds:
+            raise ValueError("seeds must not be empty")
+        self._i = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        s = self.seeds[self._i % len(self.seeds)]
+        self._i += 1
+        return self.env.reset(seed=s, options=options)

@@ -1,0 +1,408 @@
+"""The residual-RL subcommands of ``flexarm``: ``train`` and ``compare``.
+
+::
+
+    flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
+                  [--hyperparams FILE] [--set KEY=VALUE ...] [--no-progress]
+    flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
+
+``agents.cli`` calls :func:`register` on its subparsers. torch and stable-baselines3 are imported inside the
+commands only.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` with VALUE read as YAML (``env.scale=30`` sets a key of the env section)."""
+    import yaml
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value)
+
+
+def register(subparsers: Any) -> None:
+    """Add ``train`` and ``compare`` to an argparse subparsers object."""
+    from agents.config import ALGOS
+
+    tr = subparsers.add_parser(
+        "train",
+        help="train a residual (or from-scratch) SB3 agent on FlexLinkResidual-v0",
+        description=(
+            "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
+            "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
+            "Writes the model, the resolved config, run.json (seed, versions, timing), TensorBoard logs, "
+            "evaluations on held-out test plants and checkpoints to DIR."
+        ),
+    )
+    tr.add_argument("--algo", choices=ALGOS, default="sac")
+    tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
+    tr.add_argument("--timesteps", type=_positive_int, default=None, help="agent steps (default: the YAML's)")
+    tr.add_argument("--seed", type=_nonnegative_int, default=0, help="run seed (a TRAIN_SEEDS value)")
+    tr.add_argument("--out", required=True, help="run folder")
+    tr.add_argument("--from-scratch", action="store_true", help="no base controller (the comparison)")
+    tr.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
+    tr.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                    help="override a setting, e.g. --set n_envs=8 --set env.scale=30 (VALUE is YAML)")  # fmt: skip
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.set_defaults(func=cmd_train, handler=cmd_train)
+
+    cp = subparsers.add_parser(
+        "compare",
+        help="baseline vs residual vs from-scratch vs ILC: tables, learning curves, torque traces",
+        description=(
+            "Evaluate the composite baseline, the trained residual runs (--runs, one per training seed), the "
+            "from-scratch runs and iterative learning control on held-out test plants (TEST_SEEDS) of the "
+            "combined scenario (randomised), on nominal, and on an unseen reference; write report.md, "
+            "results.json, learning_curves.png and torques.png to --out."
+        ),
+    )
+    cp.add_argument("--runs", nargs="+", required=True, help="residual run folders (>= 3 seeds for a CI)")
+    cp.add_argument("--scratch-runs", nargs="*", default=[], help="from-scratch run folders")
+    cp.add_argument("--out", required=True)
+    cp.add_argument("--test-plants", type=_positive_int, default=10, help="TEST_SEEDS per case (default 10)")
+    cp.add_argument("--ilc-trials", type=_nonnegative_int, default=20, help="ILC learning trials (0: no ILC)")
+    cp.add_argument("--best", action="store_true", help="use best_model.zip of each run instead of model.zip")
+    cp.set_defaults(func=cmd_compare, handler=cmd_compare)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from agents.config import ConfigError
+    from agents.train import main_train
+
+    overrides: dict[str, Any] = {}
+    for key, value in args.overrides:
+        if key.startswith("env."):
+            overrides.setdefault("env", {})[key[4:]] = value
+        else:
+            overrides[key] = value
+    try:
+        path = main_train(
+            args.algo, args.seed, args.out, timesteps=args.timesteps, scenario=args.scenario,
+            hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
+            overrides=overrides,
+        )  # fmt: skip
+    except ConfigError as exc:
+        print(f"flexarm train: {exc}")
+        return 2
+    print(f"saved {path}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_trials=args.ilc_trials,
+                best=args.best)  # fmt: skip
+    print(f"wrote {args.out}/report.md")
+    return 0
+
+
+# --------------------------------------------------------------------------- the comparison report
+# evaluation cases: name -> (FlexLink-v0 kwargs, description). The RL policies were trained on the first one's
+# distribution (other plants of it: the test seeds); the others are generalisation tests.
+CASES: dict[str, tuple[dict[str, Any], str]] = {
+    "combined_random": ({"scenario": "combined", "randomize": True}, "combined, randomised test plants, sine 1 Hz"),
+    "nominal": ({"scenario": "nominal"}, "nominal plant, sine 1 Hz"),
+    "combined_fixed": ({"scenario": "combined"}, "combined fixed plant (ILC's home), sine 1 Hz"),
+    "unseen_sine": (
+        {"scenario": "combined", "randomize": True, "reference": ("sine", {"frequency": 0.7, "amplitude": 0.8})},
+        "combined randomised, unseen reference: sine 0.7 Hz, 0.8 rad",
+    ),
+    "unseen_multisine": (
+        {"scenario": "combined", "randomize": True, "reference": "multisine"},
+        "combined randomised, unseen reference: multisine 0.3-2.1 Hz",
+    ),
+}
+METRICS = ("rms_tracking_error_after_1s", "vibration_rms", "peak_torque", "rms_torque")
+T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
+
+
+def _ci(values: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of a 95 % t-interval (nan for one value)."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    if v.size < 2:
+        return float(v.mean()), float("nan")
+    return float(v.mean()), float(T95.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size))
+
+
+def evaluate_cases(
+    runs: list[str],
+    scratch_runs: list[str],
+    test_plants: int = 10,
+    ilc_trials: int = 20,
+    best: bool = False,
+    cases: dict[str, tuple[dict[str, Any], str]] | None = None,
+) -> dict[str, Any]:
+    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``."""
+    import gymnasium as gym
+
+    import flexarm_env
+    from agents.train import ResidualPolicy
+    from baselines.controllers import CompositeController
+    from baselines.evaluation import metrics, rollout
+    from baselines.ilc import ILCController
+
+    cases = CASES if cases is None else cases
+    seeds = list(flexarm_env.TEST_SEEDS[:test_plants])
+    ilc = None
+    if ilc_trials:
+        learn_env = gym.make("FlexLink-v0", scenario="combined")
+        ilc = ILCController.for_env(learn_env)
+        ilc.learn(learn_env, ilc_trials, seed=int(flexarm_env.TRAIN_SEEDS[0]))
+    results: dict[str, Any] = {}
+    for case, (kw, _) in cases.items():
+        env = gym.make("FlexLink-v0", **kw)
+        ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)]}
+        if ilc is not None:
+            ctrls["ilc"] = [ilc]
+            online = ILCController.for_env(env, online=True)
+            online.u = ilc.u.copy()
+            ctrls["ilc_online"] = [online]
+        ctrls["residual"] = [ResidualPolicy.load(r, env, best=best) for r in runs]
+        if scratch_runs:
+            ctrls["scratch"] = [ResidualPolicy.load(r, env, best=best) for r in scratch_runs]
+        out: dict[str, Any] = {}
+        for name, policies in ctrls.items():
+            per_run = []
+            for pol in policies:
+                rows = []
+                for s in seeds:
+                    if name == "ilc_online":
+                        pol.u = ilc.u.copy()
+                    if hasattr(pol, "reset"):
+                        pol.reset()
+                    traj = rollout(env, pol, seed=s)
+                    m = metrics(traj)
+                    m["terminated"] = bool(traj["terminated"])
+                    if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
+                        m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
+                    rows.append(m)
+                per_run.append(rows)
+            out[name] = per_run
+        results[case] = out
+    return results
+
+
+def summarise(results: dict[str, Any]) -> dict[str, Any]:
+    """Means, CIs over training seeds, improvement ratios and no-harm rates from :func:`evaluate_cases`."""
+    import numpy as np
+
+    key = "rms_tracking_error_after_1s"
+    summary: dict[str, Any] = {}
+    for case, ctrls in results.items():
+        base = np.array([m[key] for m in ctrls["composite"][0]])
+        base_vib = np.array([m["vibration_rms"] for m in ctrls["composite"][0]])
+        rows = {}
+        for name, per_run in ctrls.items():
+            err = np.array([[m[key] for m in rows_] for rows_ in per_run])  # runs x plants
+            vib = np.array([[m["vibration_rms"] for m in rows_] for rows_ in per_run])
+            run_means = err.mean(axis=1)
+            mean, ci = _ci(list(run_means))
+            ratio = 1.0 - err.mean(axis=1) / base.mean()  # per run
+            r_mean, r_ci = _ci(list(ratio))
+            term = np.array([[m.get("terminated", False) for m in rows_] for rows_ in per_run])
+            rows[name] = {
+                "terminated_rate": float(term.mean()),
+                "rms_error_mean": mean, "rms_error_ci95": ci, "runs": int(err.shape[0]), "plants": int(err.shape[1]),
+                "improvement_mean": r_mean, "improvement_ci95": r_ci,
+                "no_harm_rate": float(np.mean((err <= base[None, :] + 1e-12) & ~term)),
+                "vibration_mean": float(vib.mean()), "vibration_ratio": float(vib.mean() / base_vib.mean()),
+                "peak_torque_mean": float(np.mean([[m["peak_torque"] for m in r] for r in per_run])),
+                "per_run_rms_error": [float(x) for x in run_means],
+            }  # fmt: skip
+        summary[case] = rows
+    return summary
+
+
+def _learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None:
+    """EvalCallback's mean return on the held-out plants, relative to the composite baseline's return on the same
+    plants under the same reward (1 = the baseline; below 1 = better)."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for group, color, name in ((runs, "C0", "residual SAC"), (scratch_runs, "C3", "SAC from scratch")):
+        for i, r in enumerate(group):
+            f = Path(r) / "evaluations.npz"
+            if not f.is_file():
+                continue
+            d = np.load(f)
+            base = baseline_eval_return(r)
+            ax.plot(d["timesteps"], d["results"].mean(axis=1) / base, color=color, marker="o", ms=3,
+                    label=name if i == 0 else None)  # fmt: skip
+    ax.axhline(1.0, color="k", ls="--", label="composite baseline")
+    ax.set_xlabel("agent steps (10 ms decisions)")
+    ax.set_ylabel("eval return / baseline return")
+    ax.set_yscale("log")
+    ax.set_title("Evaluation on held-out test plants (combined, randomised)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def baseline_eval_return(run: str) -> float:
+    """The composite baseline's mean return on a run's EvalCallback plants (its reward, a = 0)."""
+    from pathlib import Path
+
+    import gymnasium as gym
+    import numpy as np
+    import yaml
+
+    import agents  # noqa: F401
+    from flexarm_env import TEST_SEEDS
+
+    cfg = yaml.safe_load(open(Path(run) / "config.yml"))
+    e = dict(cfg["env"])
+    if isinstance(e.get("reference"), list):
+        e["reference"] = tuple(e["reference"])
+    if not e.get("randomize"):
+        e.pop("randomize", None)
+    if e.get("reward_weights") is None:
+        e.pop("reward_weights", None)
+    e.pop("nominal_fraction", None)
+    env = gym.make("FlexLinkResidual-v0", **e)
+    total, n = 0.0, 0
+    for s in TEST_SEEDS[: cfg["n_eval_episodes"]]:
+        env.reset(seed=s)
+        done = False
+        while not done:
+            _, r, te, tr, _ = env.step(np.zeros(1, dtype=np.float32))
+            total += r
+            done = te or tr
+        n += 1
+    return total / n
+
+
+def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = "combined") -> None:
+    """Base, residual and total torque and the tracking error of a residual policy vs the baseline on one plant."""
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from agents.train import ResidualPolicy
+    from baselines.controllers import CompositeController
+    from baselines.evaluation import rollout
+    from flexarm_env import TEST_SEEDS
+
+    seed = TEST_SEEDS[0] if seed is None else seed
+    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True)
+    pol = ResidualPolicy.load(run, env)
+    tr = rollout(env, pol, seed=seed)
+    h = {k: np.asarray(v) for k, v in pol.history.items()}
+    tb = rollout(env, CompositeController.for_env(env), seed=seed)
+    t = tr["t"][1:]
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    axs[0].plot(t, h["tau_base"], lw=0.8, label="tau_base (composite)")
+    axs[0].plot(t, h["tau_residual"], lw=0.8, label="tau_residual (policy)")
+    axs[0].plot(t, h["tau_total"], lw=0.8, label="tau_total (applied command)")
+    axs[0].set_ylabel("torque [N m]")
+    axs[0].legend(loc="upper right", fontsize=8)
+    axs[0].grid(alpha=0.3)
+    axs[1].plot(tb["t"], tb["tracking_error"], lw=0.8, label="composite baseline")
+    axs[1].plot(tr["t"], tr["tracking_error"], lw=0.8, label="residual SAC")
+    axs[1].set_ylabel("tracking error e [rad]")
+    axs[1].set_xlabel("t [s]")
+    axs[1].legend(loc="upper right", fontsize=8)
+    axs[1].grid(alpha=0.3)
+    axs[0].set_title(f"combined, randomised test plant (seed {seed})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> str:
+    names = {"composite": "composite (baseline)", "ilc": "ILC (table learned on the fixed plant)",
+             "ilc_online": "ILC, still learning in the episode", "residual": "residual SAC",
+             "scratch": "SAC from scratch"}  # fmt: skip
+    lines = [
+        "RMS error after 1 s (of an episode that terminated before 1 s: over its whole run); vibration: RMS of the "
+        "tip deflection high-passed at 3 Hz after 0.5 s; no-harm: share of (run, plant) pairs with an error <= the "
+        "baseline's on the same plant and seed (a terminated episode is harm); the CI is a t-interval over the "
+        "training runs' means (none for one run).",
+        "",
+    ]
+    for case, rows in summary.items():
+        lines.append(f"### {case}: {descriptions.get(case, '')}\n")
+        lines.append("| controller | RMS error after 1 s [rad] (mean ± 95% CI over runs) | improvement vs baseline "
+                     "| no-harm rate | vibration RMS [mm] (ratio) | peak torque [N m] | terminated | runs x plants |")
+        lines.append("|---|---|---|---|---|---|---|---|")
+        for name, r in rows.items():
+            ci = "" if r["rms_error_ci95"] != r["rms_error_ci95"] else f" ± {r['rms_error_ci95']:.4f}"
+            ici = "" if r["improvement_ci95"] != r["improvement_ci95"] else f" ± {100 * r['improvement_ci95']:.0f}"
+            lines.append(
+                f"| {names.get(name, name)} | {r['rms_error_mean']:.4f}{ci} "
+                f"| {100 * r['improvement_mean']:+.0f}{ici} % "
+                f"| {100 * r['no_harm_rate']:.0f} % | {1e3 * r['vibration_mean']:.2f} ({r['vibration_ratio']:.2f}) "
+                f"| {r['peak_torque_mean']:.0f} | {100 * r['terminated_rate']:.0f} % | {r['runs']} x {r['plants']} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants: int = 10, ilc_trials: int = 20,
+                best: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Evaluate, summarise and write ``report.md``, ``results.json``, ``learning_curves.png``, ``torques.png``."""
+    import json
+    from pathlib import Path
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best)
+    summary = summarise(results)
+    _learning_curves(runs, scratch_runs, out / "learning_curves.png")
+    torque_figure(runs[0], out / "torques.png")
+    with open(out / "results.json", "w") as f:
+        json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
+    text = report_markdown(summary, {k: v[1] for k, v in CASES.items()})
+    (out / "report.md").write_text("# Residual RL comparison\n\n" + text)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m agents.rl_cli train ...``) until agents.cli wires :func:`register` in."""
+    parser = argparse.ArgumentParser(prog="flexarm")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

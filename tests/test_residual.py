@@ -1,0 +1,266 @@
+"""The residual env: a = 0 is the composite controller exactly, the sum is clipped, the residual is held."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import agents  # noqa: F401  (registers FlexLinkResidual-v0)
+from agents.residual import ResidualWrapper, TestSeedReset, make_residual_env
+from baselines.controllers import CompositeController
+from flexarm_env.env import FlexLinkEnv
+
+
+class ConstantBase:
+    """A stub base controller with a fixed torque [N m]."""
+
+    def __init__(self, tau: float) -> None:
+        self.tau = tau
+
+    def torque(self, obs):
+        return self.tau
+
+
+class RecordActions(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.actions: list[float] = []
+
+    def step(self, action):
+        self.actions.append(float(np.asarray(action).reshape(-1)[0]))
+        return self.env.step(action)
+
+
+@pytest.mark.parametrize("scenario", ["nominal", "combined"])
+def test_zero_action_is_the_composite_controller_exactly(scenario):
+    kw = {"scenario": scenario, "randomize": scenario == "combined"}
+    env = gym.make("FlexLinkResidual-v0", **kw)
+    ref = gym.make("FlexLink-v0", **kw)
+    ctrl = CompositeController.for_env(ref)
+    obs_r, _ = ref.reset(seed=1_000_003)
+    env.reset(seed=1_000_003)
+    inner = env.unwrapped
+    steps = 0
+    for _ in range(60):  # 600 env steps
+        _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+        for _ in range(10):
+            obs_r, _, term_r, _, info_r = ref.step(ctrl.predict(obs_r)[0])
+            steps += 1
+        assert info["tau"] == info_r["tau"]
+        assert np.array_equal(inner.state, ref.unwrapped.state)
+        assert info["tau_residual"] == 0.0
+        assert term == term_r
+    assert steps == 600
+
+
+def test_zero_action_full_episode_matches_rollout():
+    from baselines.evaluation import rollout
+
+    env = gym.make("FlexLinkResidual-v0", scenario="combined")
+    ref = gym.make("FlexLink-v0", scenario="combined")
+    traj = rollout(ref, CompositeController.for_env(ref), seed=7)
+    env.reset(seed=7)
+    taus, n = [], 0
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+        taus.append(info["tau"])
+        n += 1
+        done = term or trunc
+    assert n == 500 and trunc and not term
+    np.testing.assert_array_equal(np.array(taus), traj["tau"][9::10])
+
+
+def test_sum_is_clipped_at_the_actuator_limit():
+    env = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(490.0), scale=40.0, decision_period=2)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.ones(1, dtype=np.float32))
+    assert info["tau_base"] == 490.0 and info["tau_residual"] == 40.0
+    assert info["tau_total"] == 500.0 and info["tau"] == pytest.approx(500.0)
+    env.base.tau = -480.0
+    _, _, _, _, info = env.step(-np.ones(1, dtype=np.float32))
+    assert info["tau_total"] == -500.0 and info["tau"] == pytest.approx(-500.0)
+    _, _, _, _, info = env.step(np.full(1, 0.5, dtype=np.float32))
+    assert info["tau_total"] == pytest.approx(-460.0)
+    # actions beyond [-1, 1] are clipped to the residual authority
+    _, _, _, _, info = env.step(np.full(1, 3.0, dtype=np.float32))
+    assert info["tau_residual"] == 40.0
+
+
+def test_residual_is_held_for_the_decision_period():
+    rec = RecordActions(FlexLinkEnv())
+    env = ResidualWrapper(rec, base=ConstantBase(0.0), scale=50.0, decision_period=7)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, 6).astype(np.float32)
+    for a in actions:
+        _, _, _, _, info = env.step(np.array([a]))
+        assert info["env_steps"] == 7
+    applied = np.array(rec.actions).reshape(6, 7)
+    assert np.all(applied == applied[:, :1])  # constant within each decision
+    np.testing.assert_allclose(applied[:, 0], np.float32(50.0 * actions / 500.0), rtol=1e-6)
+
+
+def test_truncation_and_reward_sum():
+    env = ResidualWrapper(FlexLinkEnv(), decision_period=10, duration=0.1)
+    env.reset(seed=0)
+    rewards = []
+    for i in range(10):
+        _, r, term, trunc, _ = env.step(np.zeros(1, dtype=np.float32))
+        rewards.append(r)
+        assert trunc == (i == 9) and not term
+    ref = FlexLinkEnv()
+    ctrl = CompositeController.for_env(ref)
+    obs, _ = ref.reset(seed=0)
+    total = 0.0
+    for _ in range(100):
+        obs, r, *_ = ref.step(ctrl.predict(obs)[0])
+        total += r
+    assert sum(rewards) == pytest.approx(total, rel=1e-12)
+
+
+def test_termination_passes_through():
+    env = gym.make("FlexLinkResidual-v0", scenario="combined", max_tracking_error=0.01)
+    env.reset(seed=0)
+    for _ in range(500):
+        _, _, term, trunc, info = env.step(np.ones(1, dtype=np.float32))
+        if term or trunc:
+            break
+    assert term and not trunc and info["termination_reason"] != "none"
+
+
+def test_check_env_without_warnings():
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(make_residual_env(scenario="combined", randomize=True), warn=True)
+        check_env(make_residual_env(scenario="combined", base=None, include_tau_base=False), warn=True)
+
+
+def test_registered_and_kwargs_pass_through():
+    env = gym.make("FlexLinkResidual-v0", scenario="combined", scale=30.0, decision_period=5, include_tau_base=False)
+    assert env.unwrapped.scenario.name == "combined"
+    assert env.get_wrapper_attr("scale") == 30.0 and env.get_wrapper_attr("decision_period") == 5
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2 * 2 + 7 + 2,) and obs.dtype == np.float32
+    with_tau = gym.make("FlexLinkResidual-v0")
+    assert with_tau.observation_space.shape == (2 * 2 + 7 + 3,)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="decision_period"):
+        ResidualWrapper(FlexLinkEnv(), decision_period=0)
+    with pytest.raises(ValueError, match="scale"):
+        ResidualWrapper(FlexLinkEnv(), scale=-1.0)
+    with pytest.raises(TypeError, match="base"):
+        ResidualWrapper(FlexLinkEnv(), base=object())
+    env = ResidualWrapper(FlexLinkEnv())
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan], dtype=np.float32))
+
+
+def test_from_scratch_has_full_authority():
+    env = make_residual_env(base=None)
+    assert env.scale == 500.0 and not env.include_tau_base
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.full(1, 0.1, dtype=np.float32))
+    assert info["tau_base"] == 0.0 and info["tau_total"] == pytest.approx(50.0)
+
+
+def test_test_seed_reset_cycles():
+    env = TestSeedReset(make_residual_env(scenario="combined", randomize=True), [1_000_000, 1_000_001])
+    masses = [env.reset()[1]["plant"]["payload_mass"] for _ in range(4)]
+    assert masses[0] == masses[2] and masses[1] == masses[3] and masses[0] != masses[1]
+
+
+def test_import_agents_does_not_import_torch():
+    code = "import agents, gymnasium as gym, sys; gym.make('FlexLinkResidual-v0'); " \
+        "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_smoothness_penalty():
+    env = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), smoothness_penalty=2.0, reward_scale=1.0)
+    ref = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), reward_scale=1.0)
+    for e in (env, ref):
+        e.reset(seed=0)
+    penalties = []
+    for a in (0.5, 0.5, -0.5):
+        _, r, *_ = env.step(np.array([a], dtype=np.float32))
+        _, r0, *_ = ref.step(np.array([a], dtype=np.float32))
+        penalties.append(r0 - r)
+    np.testing.assert_allclose(penalties, [2.0 * 0.25, 0.0, 2.0 * 1.0], rtol=1e-9, atol=1e-12)
+
+
+def test_scenario_mixture_draws_nominal_episodes_reproducibly():
+    def draws(seed):
+        env = make_residual_env(scenario="combined", randomize=True, nominal_fraction=0.5)
+        out = [env.reset(seed=seed)[1]["mixture_index"]]
+        out += [env.reset()[1]["mixture_index"] for _ in range(19)]
+        return out
+
+    a = draws(4)
+    assert a == draws(4) and 0 < sum(a) < 20
+    env = make_residual_env(scenario="combined", randomize=True, nominal_fraction=1.0)
+    _, info = env.reset(seed=0)
+    assert info["plant"]["payload_mass"] == 0.1 and info["plant"]["disturbance"] == "none"
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(make_residual_env(scenario="combined", randomize=True, nominal_fraction=0.3))
+
+
+def test_residual_low_pass():
+    env = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), scale=50.0, decision_period=10,
+                          residual_time_constant=0.005)  # fmt: skip
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.ones(1, dtype=np.float32))
+    assert info["tau_residual"] == pytest.approx(50.0 * (1 - np.exp(-10 * 1e-3 / 0.005)), rel=1e-9)
+    assert info["tau"] == pytest.approx(info["tau_residual"], rel=1e-6)
+
+
+def test_error_only_observation():
+    from agents.residual import observation_indices
+
+    idx = observation_indices(2, "errors")
+    np.testing.assert_array_equal(idx, [1, 2, 4, 5, 9, 10])  # q, q_dot, e, e_dot of [theta, q, theta_dot, ...]
+    env = make_residual_env(observation="errors")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (6 + 3,)
+    with pytest.raises(ValueError, match="observation"):
+        make_residual_env(observation="some")
+
+
+def test_vibration_penalty_sums_the_tip_rate():
+    env = ResidualWrapper(FlexLinkEnv(), reward_scale=1.0, vibration_penalty=3.0)
+    ref = ResidualWrapper(FlexLinkEnv(), reward_scale=1.0)
+    inner = FlexLinkEnv()
+    ctrl = CompositeController.for_env(inner)
+    obs, _ = inner.reset(seed=0)
+    for e in (env, ref):
+        e.reset(seed=0)
+    _, r, *_ = env.step(np.zeros(1, dtype=np.float32))
+    _, r0, *_ = ref.step(np.zeros(1, dtype=np.float32))
+    rates = []
+    for _ in range(10):
+        obs, _, _, _, info = inner.step(ctrl.predict(obs)[0])
+        rates.append(info["tip_deflection_rate"])
+    assert r0 - r == pytest.approx(3.0 * np.sum(np.square(rates)), rel=1e-9)
+
+
+def test_termination_penalty():
+    env = make_residual_env(scenario="combined", max_tracking_error=0.01, termination_penalty=1e4, reward_scale=1.0)
+    env.reset(seed=0)
+    for _ in range(500):
+        _, r, term, trunc, _ = env.step(np.ones(1, dtype=np.float32))
+        if term or trunc:
+            break
+    assert term and r < -1e4 + 1.0

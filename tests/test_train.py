@@ -1,0 +1,179 @@
+"""Training tools: config validation, zero-init, a short train -> save -> load -> identical evaluation."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from agents.config import ConfigError, build_config, load_config  # noqa: E402
+from agents.train import ResidualPolicy, train  # noqa: E402
+from baselines.controllers import CompositeController  # noqa: E402
+from baselines.evaluation import rollout  # noqa: E402
+
+
+def test_shipped_yaml_files_load():
+    for algo in ("sac", "td3", "ppo"):
+        cfg = load_config(algo)
+        assert cfg.algo == algo and cfg.env.scenario == "combined" and cfg.env.randomize
+        assert cfg.net_arch == (64, 64)
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['lerning_rate'\]; valid keys: .*learning_rate"):
+        build_config("sac", {"lerning_rate": 1e-3})
+    with pytest.raises(ConfigError, match=r"env: unknown key\(s\) \['scal'\]"):
+        build_config("sac", {"env": {"scal": 3.0}})
+    with pytest.raises(ConfigError, match="n_epochs"):
+        build_config("sac", {"n_epochs": 3})  # a PPO key in a SAC config
+
+
+def test_wrong_type_is_named():
+    with pytest.raises(ConfigError, match=r"'buffer_size' must be int, got str"):
+        build_config("sac", {"buffer_size": "big"})
+    with pytest.raises(ConfigError, match="YAML read it as a string"):
+        build_config("sac", {"learning_rate": "1e-3"})
+    with pytest.raises(ConfigError, match=r"'randomize' must be bool"):
+        build_config("sac", {"env": {"randomize": 1}})
+    with pytest.raises(ConfigError, match="net_arch"):
+        build_config("sac", {"net_arch": [64, -1]})
+
+
+def test_unknown_algo():
+    with pytest.raises(ConfigError, match="unknown algorithm 'dqn'; valid: sac, td3, ppo"):
+        load_config("dqn")
+    with pytest.raises(ConfigError, match="warm-up"):
+        build_config("ppo", {"warmup_steps": 10})
+
+
+def test_yaml_file_errors_name_the_file(tmp_path):
+    f = tmp_path / "mine.yml"
+    f.write_text("FlexLinkResidual-v0:\n  n_envs: two\n")
+    with pytest.raises(ConfigError, match=r"mine.yml \[FlexLinkResidual-v0\]: 'n_envs' must be int"):
+        load_config("sac", f)
+    f.write_text("Other-v0:\n  n_envs: 2\n")
+    with pytest.raises(ConfigError, match="no section 'FlexLinkResidual-v0'"):
+        load_config("sac", f)
+
+
+def _short_cfg(algo):
+    ov = {"n_timesteps": 300, "n_envs": 2, "eval_freq": 200, "n_eval_episodes": 1, "checkpoint_freq": 200,
+          "net_arch": [16, 16]}  # fmt: skip
+    if algo == "sac":
+        ov.update(warmup_steps=100, warmup_gradient_steps=10, batch_size=32, buffer_size=1000)
+    else:
+        ov.update(n_steps=64, batch_size=64, n_epochs=2)
+    return load_config(algo, overrides=ov)
+
+
+def _eval(policy, env, seed):
+    policy.reset()
+    return rollout(env, policy, seed=seed, max_steps=400)
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_short_train_save_load_identical_evaluation(tmp_path, algo):
+    cfg = _short_cfg(algo)
+    path = train(cfg, seed=3, out=tmp_path / algo, progress_bar=False)
+    for name in ("model.zip", "config.yml", "run.json", "evaluations.npz", "best_model.zip"):
+        assert (tmp_path / algo / name).is_file(), name
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    a = _eval(ResidualPolicy.load(path, env), env, 1_000_000)
+    b = _eval(ResidualPolicy.load(path, env), env, 1_000_000)
+    np.testing.assert_array_equal(a["tau"], b["tau"])
+    np.testing.assert_array_equal(a["theta"], b["theta"])
+
+
+def test_policy_on_flexlink_equals_the_wrapper(tmp_path):
+    """ResidualPolicy (on FlexLink-v0 observations) reproduces the residual env step for step, a != 0."""
+    from stable_baselines3 import SAC
+
+    import agents  # noqa: F401
+
+    renv = gym.make("FlexLinkResidual-v0", scenario="combined", randomize=True, decision_period=5)
+    model = SAC("MlpPolicy", renv, seed=0, policy_kwargs={"net_arch": [8]}, buffer_size=10)  # random init: a != 0
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    pol = ResidualPolicy(model, env, scale=40.0, decision_period=5)
+    traj = _eval(pol, env, 1_000_001)
+    obs, _ = renv.reset(seed=1_000_001)
+    taus = []
+    for _ in range(80):
+        a, _ = model.predict(obs, deterministic=True)
+        obs, _, _, _, info = renv.step(a)
+        taus.append(info["tau"])
+    assert np.any(np.array(pol.history["tau_residual"]) != 0.0)
+    np.testing.assert_array_equal(np.array(taus), traj["tau"][4::5])
+
+
+def test_zero_init_starts_as_the_baseline(tmp_path):
+    from stable_baselines3 import SAC, TD3
+
+    import agents  # noqa: F401
+    from agents.train import zero_init_actor
+
+    renv = gym.make("FlexLinkResidual-v0", scenario="combined")
+    env = gym.make("FlexLink-v0", scenario="combined")
+    base = rollout(env, CompositeController.for_env(env), seed=5, max_steps=300)
+    for cls in (SAC, TD3):
+        model = cls("MlpPolicy", renv, seed=0, policy_kwargs={"net_arch": [16]}, buffer_size=10)
+        zero_init_actor(model)
+        pol = ResidualPolicy(model, env)
+        traj = _eval(pol, env, 5)
+        np.testing.assert_array_equal(traj["tau"][:300], base["tau"])
+
+
+def test_cli_train_subcommand(tmp_path):
+    from agents.rl_cli import main
+
+    rc = main(["train", "--algo", "sac", "--timesteps", "200", "--seed", "1", "--out", str(tmp_path / "r"),
+               "--no-progress", "--set", "n_envs=2", "--set", "warmup_steps=50", "--set", "batch_size=32",
+               "--set", "net_arch=[8]", "--set", "eval_freq=1000", "--set", "env.scale=30.0"])  # fmt: skip
+    assert rc == 0 and (tmp_path / "r" / "model.zip").is_file()
+    import yaml
+
+    cfg = yaml.safe_load(open(tmp_path / "r" / "config.yml"))
+    assert cfg["env"]["scale"] == 30.0 and cfg["n_envs"] == 2 and cfg["seed"] == 1
+    assert main(["train", "--algo", "sac", "--out", str(tmp_path / "x"), "--set", "bogus=1"]) == 2
+
+
+@pytest.mark.slow
+def test_residual_sac_learns_on_combined(tmp_path):
+    """Long: 20k agent steps of the shipped SAC settings (a few minutes) cut the combined error by > 30 %."""
+    from baselines.evaluation import metrics
+
+    cfg = load_config("sac", overrides={"n_timesteps": 20_000})
+    path = train(cfg, seed=7, out=tmp_path / "sac", progress_bar=False)
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    base = CompositeController.for_env(env)
+    pol = ResidualPolicy.load(path, env)
+    b = [metrics(rollout(env, base, seed=s))["rms_tracking_error_after_1s"] for s in (1_000_000, 1_000_001, 1_000_002)]
+    r = [metrics(_eval_full(pol, env, s))["rms_tracking_error_after_1s"] for s in (1_000_000, 1_000_001, 1_000_002)]
+    assert np.mean(r) < 0.7 * np.mean(b)
+
+
+def _eval_full(policy, env, seed):
+    policy.reset()
+    return rollout(env, policy, seed=seed)
+
+
+def test_shipped_model_in_the_batched_robustness_benchmark():
+    """The shipped model runs on a batched env (baselines.robustness) as on single envs (to float32 rounding)."""
+    from pathlib import Path
+
+    robustness = pytest.importorskip("baselines.robustness")
+    import agents
+    from agents.train import residual_controller_factory
+    from baselines.evaluation import metrics
+
+    model = Path(agents.__file__).parent / "models" / "residual_sac_combined.zip"
+    assert model.stat().st_size < 400_000
+    robustness.register_controller("residual_test", residual_controller_factory(model), overwrite=True)
+    res = robustness.batched_rollout("combined", "residual_test", [1_000_000, 1_000_001], randomize=True, duration=2.0)
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True, max_episode_steps=2000)
+    pol = ResidualPolicy.load(model, env)
+    for r in res:
+        pol.reset()
+        m = metrics(rollout(env, pol, seed=r["seed"]))
+        assert r["metrics"]["rms_tracking_error_after_1s"] == pytest.approx(m["rms_tracking_error_after_1s"], rel=1e-5)
