@@ -446,13 +446,18 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     # the observation, float32, inside the bounds (a sensor's range); NaN (a diverged state) as 0.
     # obs is element-major, (2n+7, N): these stores are contiguous and vectorise.
     d = int(cfg[C_OBS_DELAY])
-    for i in range(od):
-        lo = cfg[o_lo + i]
-        hi = cfg[o_hi + i]
-        for b in range(B):
-            v = T[ro + i, b]
-            v = 0.0 if v != v else v
-            T[ro + i, b] = min(max(v, lo), hi)
+    # an exact measurement of a state that has not diverged is inside the bounds already
+    clip = enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0
+    for b in range(B):
+        clip = clip or work[o_aux + AUX_TERM, c0 + b] != 0.0
+    if clip:
+        for i in range(od):
+            lo = cfg[o_lo + i]
+            hi = cfg[o_hi + i]
+            for b in range(B):
+                v = T[ro + i, b]
+                v = 0.0 if v != v else v
+                T[ro + i, b] = min(max(v, lo), hi)
     if d == 0:
         for i in range(od):
             for b in range(B):
