@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from agents.cli import _nonnegative_int, _positive_int  # noqa: E402  (shared argument types)
+from agents.cli import _nonnegative_int, _positive_int  # the shared argument types
 
 __all__ = ["register"]
 
