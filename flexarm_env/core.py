@@ -2,7 +2,8 @@
 termination, compiled together with the physics step so that one control period is one call.
 
 Nothing in here knows about Gymnasium; ``env.py`` and ``vector.py`` are thin wrappers over
-``TaskConfig`` + ``env_step`` / ``env_observe``.
+``TaskConfig`` + ``env_step_one`` / ``env_step_into`` / ``env_observe_columns``, which all run the
+same ``_step_block`` / ``_finish_block``.
 """
 
 from __future__ import annotations
@@ -88,13 +89,9 @@ class TaskConfig:
     dt: float  # control period [s]
     substeps: int
     max_torque: float  # [N m]
-    weights: np.ndarray  # reward weights (tracking [1/rad^2], deflection [1/m^2], effort [-])
     obs_low: np.ndarray  # float32
     obs_high: np.ndarray  # float32
-    max_tracking_error: float  # [rad], inf when disabled
-    ref_kind: int
-    ref_coeffs: np.ndarray
-    cfg: np.ndarray  # the packed form of all of the above
+    cfg: np.ndarray  # the packed form of all of the above, plus the reference, weights and limits
 
     @property
     def n_modes(self) -> int:
@@ -110,7 +107,7 @@ class TaskConfig:
 
     @property
     def layout(self) -> WorkLayout:
-        return WorkLayout.from_cfg(self.cfg)
+        return WorkLayout(self.cfg)
 
 
 # cfg: a head of scalars (indices below), then ref_coeffs, the reference table (3 rows), obs_low, obs_high
@@ -186,12 +183,8 @@ def make_task(
         dt=float(dt),
         substeps=int(substeps),
         max_torque=float(max_torque),
-        weights=weights,
         obs_low=lo,
         obs_high=hi,
-        max_tracking_error=max_err,
-        ref_kind=int(reference.kind),
-        ref_coeffs=ref_c,
         cfg=cfg,
     )
 
@@ -232,19 +225,12 @@ class WorkLayout:
         self.ref = self.nx + 2
         self.n_dist_phase = self.noise_key - self.dist_phase
 
-    @classmethod
-    def from_cfg(cls, cfg: np.ndarray) -> WorkLayout:
-        return cls(cfg)
 
-
-def new_work(task: TaskConfig, num: int, plant_columns: np.ndarray | None = None) -> np.ndarray:
-    """A zeroed work array for num envs, with the plant's constants in place (one column for all,
-    or one per env)."""
+def new_work(task: TaskConfig, num: int) -> np.ndarray:
+    """A zeroed work array for num envs, with the task's plant constants in every column."""
     lay = task.layout
     work = np.zeros((lay.width, num))
-    if plant_columns is None:
-        plant_columns = pack_plant(task.plant_model, task.plant.friction)[:, None]
-    work[lay.plant :] = plant_columns
+    work[lay.plant :] = pack_plant(task.plant_model, task.plant.friction)[:, None]
     return work
 
 
@@ -585,24 +571,10 @@ def _step_rows(cfg):
 
 
 @njit(cache=True, error_model="numpy")
-def env_step(cfg, work, obs):
-    """One control period for every env (column) of work, in place; obs (2n+7, N) float32 is
-    written. Returns -1 (and changes nothing) if any action is not finite."""
-    nx = 2 * int(cfg[C_NP]) + 2
-    if not _actions_finite(work, nx):
-        return -1
-    N = work.shape[1]
-    S = np.empty((_step_rows(cfg), min(N, BLOCK)))
-    o_p = _rows(cfg)[10]
-    for c0 in range(0, N, BLOCK):
-        _step_block(cfg, work, work, o_p, obs, c0, min(BLOCK, N - c0), S)
-    return 0
-
-
-@njit(cache=True, error_model="numpy")
 def env_step_one(cfg, work, obs):
-    """env_step for a single env: the block size is the constant 1 here, so that the compiler can
-    drop the block loops (about a third faster than env_step on one column)."""
+    """One control period of a single env, in place (work (rows, 1), obs (2n+7, 1) float32); returns
+    -1 (and changes nothing) if the action is not finite. The block size is the constant 1 here, so
+    the compiler can drop the block loops."""
     nx = 2 * int(cfg[C_NP]) + 2
     if not np.isfinite(work[nx + 1, 0]):
         return -1
@@ -623,41 +595,39 @@ def _copy_inputs(src, dst, c0, B, o_aux, o_tau, o_end):
 
 
 @njit(cache=True, error_model="numpy")
-def env_step_into(cfg, work, new, plants, obs):
-    """env_step for the batched env: reads ``work`` and writes the stepped copy into ``new`` (same
-    shape; the batched env hands out views of ``new`` as its info, so no per-field copies are
-    needed). ``work`` and ``new`` hold no plant rows: the plants' constants are ``plants``."""
-    nx = 2 * int(cfg[C_NP]) + 2
-    if not _actions_finite(work, nx):
-        return -1
+def _step_into_block(cfg, work, new, plants, obs, c0, S):
+    """Copy the inputs of block c0 from work to new and step it there."""
     lay = _rows(cfg)
-    o_aux, o_tau = lay[4], lay[5]
+    N = work.shape[1]
+    B = min(BLOCK, N - c0)
+    _copy_inputs(work, new, c0, B, lay[4], lay[5], work.shape[0])
+    _step_block(cfg, new, plants, 0, obs, c0, B, S)
+
+
+@njit(cache=True, error_model="numpy")
+def env_step_into(cfg, work, new, plants, obs):
+    """One control period of the batched env: reads ``work`` and writes the stepped copy into
+    ``new`` (same shape; the batched env hands out views of ``new`` as its info, so no per-field
+    copies are needed). ``work`` and ``new`` hold no plant rows: the plants' constants are
+    ``plants``. Returns -1 (and changes nothing) if any action is not finite."""
+    if not _actions_finite(work, 2 * int(cfg[C_NP]) + 2):
+        return -1
     N = work.shape[1]
     S = np.empty((_step_rows(cfg), min(N, BLOCK)))
     for c0 in range(0, N, BLOCK):
-        B = min(BLOCK, N - c0)
-        _copy_inputs(work, new, c0, B, o_aux, o_tau, work.shape[0])
-        _step_block(cfg, new, plants, 0, obs, c0, B, S)
+        _step_into_block(cfg, work, new, plants, obs, c0, S)
     return 0
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def env_step_into_parallel(cfg, work, new, plants, obs):
     """env_step_into with the blocks spread over the CPU cores."""
-    nx = 2 * int(cfg[C_NP]) + 2
-    if not _actions_finite(work, nx):
+    if not _actions_finite(work, 2 * int(cfg[C_NP]) + 2):
         return -1
-    lay = _rows(cfg)
-    o_aux, o_tau = lay[4], lay[5]
     N = work.shape[1]
-    nblocks = (N + BLOCK - 1) // BLOCK
     rows = _step_rows(cfg)
-    for ib in prange(nblocks):
-        c0 = ib * BLOCK
-        B = min(BLOCK, N - c0)
-        S = np.empty((rows, BLOCK))
-        _copy_inputs(work, new, c0, B, o_aux, o_tau, work.shape[0])
-        _step_block(cfg, new, plants, 0, obs, c0, B, S)
+    for ib in prange((N + BLOCK - 1) // BLOCK):
+        _step_into_block(cfg, work, new, plants, obs, ib * BLOCK, np.empty((rows, BLOCK)))
     return 0
 
 
@@ -691,7 +661,7 @@ def fast_entry(kernel, *example_args):
         return kernel
 
 
-# C entry point of env_step, for the optional C extension that builds obs and info without Python
+# C entry point of env_step_one, for the optional C extension that builds obs and info without Python
 # frames (flexarm_env/_fastenv.c): int64 f(cfg*, len(cfg), work*, rows, width, obs*, obs_dim).
 # work is (width rows) x (rows envs) and obs (obs_dim x rows) in memory; for one env both layouts
 # coincide with their transposes.
@@ -711,6 +681,6 @@ def env_step_c(cfg_p, ncfg, work_p, rows, width, obs_p, obs_dim):
     cfg = carray(cfg_p, (ncfg,))
     work = carray(work_p, (width, rows))
     obs = carray(obs_p, (obs_dim, rows))
-    if rows == 1:
-        return env_step_one(cfg, work, obs)
-    return env_step(cfg, work, obs)
+    if rows != 1:  # the batched env steps in Python-called kernels, never through here
+        return -2
+    return env_step_one(cfg, work, obs)

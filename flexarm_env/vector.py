@@ -1,7 +1,7 @@
 """The native batched ``FlexLink-v0``: all sub-envs advance in one compiled call.
 
 ``gymnasium.make_vec("FlexLink-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
-``FlexLinkVectorEnv``. It runs the same kernel as the single env (``core.env_step``; the state of env
+``FlexLinkVectorEnv``. It runs the same kernel as the single env (``core._step_block``; the state of env
 e is column e of one work array), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
 takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the
 single env gets from its ``TimeLimit`` wrapper) and ``parallel`` (spread the batch over the CPU cores;
