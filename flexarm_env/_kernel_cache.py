@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-KERNEL_SOURCES = ("dynamics.py", "core.py", "reference.py")
+KERNEL_SOURCES = ("dynamics.py", "_rk4_fused.py", "core.py", "reference.py")
 
 
 def invalidate_stale_caches(pkg: Path | None = None) -> None:

@@ -16,6 +16,7 @@ from numba import carray, cfunc, njit, prange, types
 
 from flexarm_env.dynamics import (
     BLOCK,
+    U0,
     _has_coulomb,
     _rk4_block,
     free_hub_frequencies,
@@ -579,7 +580,7 @@ def env_step_one(cfg, work, obs):
     if not np.isfinite(work[nx + 1, 0]):
         return -1
     S = np.empty((_step_rows(cfg), 1))
-    _step_block(cfg, work, work, _rows(cfg)[10], obs, 0, 1, S)
+    _step_block(cfg, work, work, _rows(cfg)[10], obs, U0, np.uint64(1), S)
     return 0
 
 
@@ -599,7 +600,8 @@ def _step_into_block(cfg, work, new, plants, obs, c0, S):
     """Copy the inputs of block c0 from work to new and step it there."""
     lay = _rows(cfg)
     N = work.shape[1]
-    B = min(BLOCK, N - c0)
+    B = np.uint64(min(BLOCK, N - c0))
+    c0 = np.uint64(c0)
     _copy_inputs(work, new, c0, B, lay[4], lay[5], work.shape[0])
     _step_block(cfg, new, plants, 0, obs, c0, B, S)
 
@@ -644,7 +646,7 @@ def env_observe_columns(cfg, work, plants, po, obs, cols):
         work[o_aux + AUX_SAT, c] = 0.0
         work[o_aux + AUX_FRIC, c] = 0.0
         work[o_aux + AUX_DIST, c] = 0.0
-        _finish_block(cfg, work, plants, po, c, 1, obs, zero, T)
+        _finish_block(cfg, work, plants, po, np.uint64(c), np.uint64(1), obs, zero, T)
 
 
 def fast_entry(kernel, *example_args):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from flexarm_env._rk4_fused import rk4_block_n1, rk4_block_n2, rk4_block_n3, rk4_block_n4
 from flexarm_env.modes import ModalModel, free_hub_eigenvalues
 from flexarm_env.params import HubFriction
 
@@ -129,7 +130,12 @@ def pack_plant(model: ModalModel, friction: HubFriction | None = None) -> np.nda
 # The kernels work on a block of B envs in "structure of arrays" layout: state component r of env
 # c0 + b is X[r, c0 + b]. Every loop over the block is innermost and branch-free, so the compiler
 # vectorises across envs; loops over modes (short) are outside. One env is a block of one.
+# Column offsets and block sizes (c0, pc, xc, B) are unsigned (np.uint64): numba maps a negative
+# signed index to one counted from the end, and that select on every column index stops LLVM from
+# proving the accesses contiguous (it gathers, or does not vectorise at all). Unsigned, they are plain
+# contiguous loads and stores.
 BLOCK = 64  # envs per block: the scratch of a block stays in the L1 cache
+U0 = np.uint64(0)
 
 
 @njit(cache=True, error_model="numpy")
@@ -192,11 +198,32 @@ def _accel_block(P, po, pc, n, X, xc, B, tau, force, coulomb, acc, T):
 
 @njit(cache=True, error_model="numpy")
 def _rk4_block(P, po, n, X, c0, B, tau, force, coulomb, h, S):
+    """One classical RK4 step of size h for X[:, c0:c0+B] (in place): ``_rk4_block_generic``, or for
+    1 to 4 modes the same floating-point operations unrolled (``_rk4_fused``: bit-identical, and the
+    whole step stays in registers, about twice as fast)."""
+    if n == 2:
+        rk4_block_n2(P, po, X, c0, B, tau, force, coulomb, h)
+        return
+    if n == 4:
+        rk4_block_n4(P, po, X, c0, B, tau, force, coulomb, h)
+        return
+    if n == 1:
+        rk4_block_n1(P, po, X, c0, B, tau, force, coulomb, h)
+        return
+    if n == 3:
+        rk4_block_n3(P, po, X, c0, B, tau, force, coulomb, h)
+        return
+    _rk4_block_generic(P, po, n, X, c0, B, tau, force, coulomb, h, S)
+
+
+@njit(cache=True, error_model="numpy")
+def _rk4_block_generic(P, po, n, X, c0, B, tau, force, coulomb, h, S):
     """One classical RK4 step of size h for X[:, c0:c0+B] (in place), plants P[po:, c0:c0+B], hub
     torques tau[:B] and tip forces force[:B] held over the step. S: scratch (scratch_rows(n), >= B).
 
     The stage slopes are accumulated as k1 + 2 k2 + 2 k3 (then + k4), in that order, instead of being
-    stored; the position part of each slope is the stage state's velocity."""
+    stored; the position part of each slope is the stage state's velocity. Any n; ``_rk4_block``
+    runs the same operations unrolled for 1 to 4 modes."""
     nx = 2 * n + 2
     half = n + 1
     SUM = S[0:nx]
@@ -215,7 +242,7 @@ def _rk4_block(P, po, n, X, c0, B, tau, force, coulomb, h, S):
             XS[i, b] = X[i, c0 + b] + hh * v
             XS[half + i, b] = v + hh * a
     for stage in range(2):  # k2 and k3, both weighted 2
-        _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+        _accel_block(P, po, c0, n, XS, U0, B, tau, force, coulomb, A, T)
         step = hh if stage == 0 else h
         for i in range(half):
             for b in range(B):
@@ -225,7 +252,7 @@ def _rk4_block(P, po, n, X, c0, B, tau, force, coulomb, h, S):
                 SUM[half + i, b] = SUM[half + i, b] + 2.0 * a
                 XS[i, b] = X[i, c0 + b] + step * v
                 XS[half + i, b] = X[half + i, c0 + b] + step * a
-    _accel_block(P, po, c0, n, XS, 0, B, tau, force, coulomb, A, T)
+    _accel_block(P, po, c0, n, XS, U0, B, tau, force, coulomb, A, T)
     for i in range(half):
         for b in range(B):
             X[i, c0 + b] += c6 * (SUM[i, b] + XS[half + i, b])
@@ -251,9 +278,10 @@ def _integrate_soa(P, n, X, tau, h, nsub):
     zero = np.zeros(Bm)
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)
-        coulomb = _has_coulomb(P, 0, n, c0, B)
+        cu, Bu = np.uint64(c0), np.uint64(B)
+        coulomb = _has_coulomb(P, 0, n, cu, Bu)
         for _ in range(nsub):
-            _rk4_block(P, 0, n, X, c0, B, tau[c0 : c0 + B], zero, coulomb, h, S)
+            _rk4_block(P, 0, n, X, cu, Bu, tau[c0 : c0 + B], zero, coulomb, h, S)
 
 
 @njit(cache=True, error_model="numpy")
@@ -262,7 +290,8 @@ def _rhs_soa(P, n, X, tau, force, out):
     half = n + 1
     S = np.empty((scratch_rows(n), N))
     A = S[:half]
-    _accel_block(P, 0, 0, n, X, 0, N, tau, force, _has_coulomb(P, 0, n, 0, N), A, S[half:])
+    Nu = np.uint64(N)
+    _accel_block(P, 0, U0, n, X, U0, Nu, tau, force, _has_coulomb(P, 0, n, U0, Nu), A, S[half:])
     for i in range(half):
         for b in range(N):
             out[i, b] = X[half + i, b]

@@ -181,8 +181,10 @@ def test_test_seed_reset_cycles():
 
 
 def test_import_agents_does_not_import_torch():
-    code = "import agents, gymnasium as gym, sys; gym.make('FlexLinkResidual-v0'); " \
+    code = (
+        "import agents, gymnasium as gym, sys; gym.make('FlexLinkResidual-v0'); "
         "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

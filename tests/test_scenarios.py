@@ -97,7 +97,7 @@ def test_input_delay_shifts_the_response_by_whole_periods(periods):
     late = FlexLinkEnv(reference="zero", plant=PlantSpec(actuator=ActuatorSpec(delay=periods * 1e-3)))
     th_plain = np.array([i["theta"] for _, i in run(plain, np.full(60, 0.1))])
     th_late = np.array([i["theta"] for _, i in run(late, np.full(60, 0.1))])
-    np.testing.assert_array_equal(th_late[:periods + 1], 0.0)
+    np.testing.assert_array_equal(th_late[: periods + 1], 0.0)
     np.testing.assert_array_equal(th_late[periods:], th_plain[: len(th_plain) - periods])
 
 
