@@ -316,22 +316,28 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     ro = 5
     r_bad = 5 + od
     r_nan = r_bad + 1
-    # reference at t = k dt: a table lookup (or the externally supplied values)
+    # reference at t = k dt: a table lookup (or the externally supplied values). Loops over the block
+    # write one row each (or few): LLVM then vectorises them (more rows per loop need more runtime
+    # alias checks than it accepts); counts across the block are integers (a float sum would not
+    # vectorise without reassociation).
     r_ref = o_aux + AUX_REF
     if ref_kind >= 0:
         last = n_tab - 1
+        for i in range(3):
+            o_ti = o_tab + i * n_tab
+            for b in range(B):
+                work[r_ref + i, c0 + b] = cfg[o_ti + min(int(work[nx, c0 + b]), last)]
+        beyond = 0
         for b in range(B):
-            ki = min(int(work[nx, c0 + b]), last)
-            work[r_ref, c0 + b] = cfg[o_tab + ki]
-            work[r_ref + 1, c0 + b] = cfg[o_tab + n_tab + ki]
-            work[r_ref + 2, c0 + b] = cfg[o_tab + 2 * n_tab + ki]
-        for b in range(B):  # beyond the table (long episodes without a time limit): evaluate
-            kk = work[nx, c0 + b]
-            if kk > last:
-                th_r, thd_r, thdd_r = ref_eval(ref_kind, cfg[CFG_REF : CFG_REF + n_rc], kk * dt)
-                work[r_ref, c0 + b] = th_r
-                work[r_ref + 1, c0 + b] = thd_r
-                work[r_ref + 2, c0 + b] = thdd_r
+            beyond += 1 if work[nx, c0 + b] > last else 0
+        if beyond > 0:  # beyond the table (long episodes without a time limit): evaluate
+            for b in range(B):
+                kk = work[nx, c0 + b]
+                if kk > last:
+                    th_r, thd_r, thdd_r = ref_eval(ref_kind, cfg[CFG_REF : CFG_REF + n_rc], kk * dt)
+                    work[r_ref, c0 + b] = th_r
+                    work[r_ref + 1, c0 + b] = thd_r
+                    work[r_ref + 2, c0 + b] = thdd_r
     else:
         for i in range(3):
             for b in range(B):
@@ -344,12 +350,15 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
             T[r, b] = 0.0
     for i in range(n):
         for b in range(B):
+            T[0, b] += P[p_phi + i, c0 + b] * work[1 + i, c0 + b]
+        for b in range(B):
+            T[1, b] += P[p_phi + i, c0 + b] * work[n + 2 + i, c0 + b]
+        for b in range(B):
+            T[3, b] += P[p_sig + i, c0 + b] * work[n + 2 + i, c0 + b]
+        for b in range(B):
             e = c0 + b
             qi = work[1 + i, e]
             qdi = work[n + 2 + i, e]
-            T[0, b] += P[p_phi + i, e] * qi
-            T[1, b] += P[p_phi + i, e] * qdi
-            T[3, b] += P[p_sig + i, e] * qdi
             T[4, b] += qdi * qdi + P[p_k + i, e] * qi * qi
         for j in range(n):
             for b in range(B):
@@ -364,44 +373,48 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     for b in range(B):
         e = c0 + b
         thd = work[n + 1, e]
+        work[r_j, e] = 0.5 * (work[r_j, e] + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
+    for b in range(B):
+        work[o_aux + AUX_TIP, c0 + b] = T[0, b]
+    for b in range(B):
+        work[o_aux + AUX_TIP_RATE, c0 + b] = T[1, b]
+    for b in range(B):
+        work[o_aux + AUX_ERR, c0 + b] = work[r_ref, c0 + b] - work[0, c0 + b]
+    for b in range(B):
+        err = work[o_aux + AUX_ERR, c0 + b]
         tip = T[0, b]
-        err = work[r_ref, e] - work[0, e]
-        jrig = work[r_j, e]
-        work[o_aux + AUX_TIP, e] = tip
-        work[o_aux + AUX_TIP_RATE, e] = T[1, b]
-        work[o_aux + AUX_ENERGY, e] = 0.5 * (jrig + T[2, b]) * thd * thd + thd * T[3, b] + 0.5 * T[4, b]
-        work[o_aux + AUX_ERR, e] = err
         a_c = a_cl[b]
-        work[o_aux + AUX_REWARD, e] = -(w0 * err * err + w1 * tip * tip + w2 * a_c * a_c)
-        T[ro + nxo, b] = work[r_ref, e]
-        T[ro + nxo + 1, b] = work[r_ref + 1, e]
-        T[ro + nxo + 2, b] = work[r_ref + 2, e]
-        T[ro + nxo + 3, b] = err
-        T[ro + nxo + 4, b] = work[r_ref + 1, e] - thd
+        work[o_aux + AUX_REWARD, c0 + b] = -(w0 * err * err + w1 * tip * tip + w2 * a_c * a_c)
+    for i in range(3):
+        for b in range(B):
+            T[ro + nxo + i, b] = work[r_ref + i, c0 + b]
+    for b in range(B):
+        T[ro + nxo + 3, b] = work[o_aux + AUX_ERR, c0 + b]
+    for b in range(B):
+        T[ro + nxo + 4, b] = work[r_ref + 1, c0 + b] - work[n + 1, c0 + b]
+    for b in range(B):
         T[r_bad, b] = 0.0
+    for b in range(B):
         T[r_nan, b] = 0.0
     # the observed part of the true state: theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no
-    # (one pass per element: copy, inf/NaN check, bounds check)
+    # (copy, then inf/NaN and bounds checks)
     for i in range(nxo):
         src = i if i <= n_o else i + (n - n_o)
-        lo = cfg[o_lo + i]
-        hi = cfg[o_hi + i]
         for b in range(B):
-            v = work[src, c0 + b]
-            T[ro + i, b] = v
-            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
-            T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
+            T[ro + i, b] = work[src, c0 + b]
     for i in range(n - n_o):  # the unobserved modes (a plant with extra modes): only inf/NaN
         for r in (1 + n_o + i, n + 2 + n_o + i):
             for b in range(B):
                 v = work[r, c0 + b]
                 T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
-    for i in range(nxo, od):
+    for i in range(od):
         lo = cfg[o_lo + i]
         hi = cfg[o_hi + i]
         for b in range(B):
             v = T[ro + i, b]
             T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
+        for b in range(B):
+            v = T[ro + i, b]
             T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
     for b in range(B):
         term = 3.0 if abs(T[ro + nxo + 3, b]) > max_err else 0.0
@@ -434,10 +447,10 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     # obs is element-major, (2n+7, N): these stores are contiguous and vectorise.
     d = int(cfg[C_OBS_DELAY])
     # an exact measurement of a state that has not diverged is inside the bounds already
-    clip = enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0
+    terminated = 0
     for b in range(B):
-        clip = clip or work[o_aux + AUX_TERM, c0 + b] != 0.0
-    if clip:
+        terminated += 1 if work[o_aux + AUX_TERM, c0 + b] != 0.0 else 0
+    if terminated > 0 or enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0:
         for i in range(od):
             lo = cfg[o_lo + i]
             hi = cfg[o_hi + i]

@@ -134,7 +134,7 @@ def pack_plant(model: ModalModel, friction: HubFriction | None = None) -> np.nda
 # signed index to one counted from the end, and that select on every column index stops LLVM from
 # proving the accesses contiguous (it gathers, or does not vectorise at all). Unsigned, they are plain
 # contiguous loads and stores.
-BLOCK = 64  # envs per block: the scratch of a block stays in the L1 cache
+BLOCK = 256  # envs per block: long enough to amortise each pass's loop set-up; the scratch stays in L2
 U0 = np.uint64(0)
 
 

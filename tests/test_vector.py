@@ -107,3 +107,29 @@ def test_initial_state_option_per_sub_env():
     obs, info = envs.reset(options={"initial_state": x0})
     np.testing.assert_array_equal(obs[:, :6], x0.astype(np.float32))
     np.testing.assert_array_equal(info["theta"], x0[:, 0])
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_sub_envs_across_kernel_blocks_equal_single_envs(parallel):
+    """A batch of several kernel blocks (the last one partial), on a plant with every actuator, sensor
+    and friction effect: sub-envs on both sides of each block boundary equal single envs step for step."""
+    from flexarm_env.dynamics import BLOCK
+
+    N = 2 * BLOCK + 37
+    cols = [0, BLOCK - 1, BLOCK, 2 * BLOCK - 1, 2 * BLOCK, N - 1]
+    kw = dict(scenario="combined", random_initial_state=True)
+    venv = FlexLinkVectorEnv(num_envs=N, parallel=parallel, **kw)
+    singles = {c: gym.make("FlexLink-v0", **kw) for c in cols}
+    vo, _ = venv.reset(seed=50)
+    for c, env in singles.items():
+        np.testing.assert_array_equal(vo[c], env.reset(seed=50 + c)[0])
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        act = rng.uniform(-0.3, 0.3, (N, 1)).astype(np.float32)
+        vo, vr, _, _, vinfo = venv.step(act)
+        for c, env in singles.items():
+            o, r, _, _, info = env.step(act[c])
+            np.testing.assert_array_equal(vo[c], o)
+            assert vr[c] == r
+            np.testing.assert_array_equal(vinfo["q"][c], info["q"])
+            assert vinfo["friction_torque"][c] == info["friction_torque"]
