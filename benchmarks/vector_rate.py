@@ -2,7 +2,9 @@
 
 * single env through ``gymnasium.make`` (default wrappers, zero action, full info) vs ``Acrobot-v1``;
 * the native batched env (``make_vec(..., vectorization_mode="vector_entry_point")``, full batched
-  info) in env-steps/s for N = 1, 64, 1024, 16384 vs ``CartPole-v1``'s native vector env at the same N;
+  info) in env-steps/s for N = 1, 64, 1024, 16384 vs ``CartPole-v1``'s native vector env at the same N
+  (from 512 envs on, the default measures whether the serial or the parallel kernel is faster and runs
+  that one; both are also measured alone);
 * the closed loop with the composite controller (``baselines.CompositeController.predict`` on the
   batched observation, then a batched step), in simulated seconds per wall-clock second.
 
@@ -23,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 import flexarm_env  # noqa: F401  (registers FlexLink-v0)
+from flexarm_env.vector import PARALLEL_THRESHOLD
 
 
 def _rate(step, seconds: float, per_call: int) -> float:
@@ -51,8 +54,8 @@ def single_rate(env_id: str, action, seconds: float) -> float:
     return _rate(step, seconds, 1)
 
 
-def vector_rate(env_id: str, n: int, action, seconds: float) -> float:
-    envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+def vector_rate(env_id: str, n: int, action, seconds: float, **kwargs) -> float:
+    envs = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
     envs.reset(seed=0)
     return _rate(lambda: envs.step(action), seconds, n)
 
@@ -90,7 +93,11 @@ def main(argv: list[str] | None = None) -> dict:
         keep("single/FlexLink-v0", single_rate("FlexLink-v0", np.zeros(1, np.float32), args.seconds))
         for n in args.sizes:
             keep(f"vector{n}/CartPole-v1", vector_rate("CartPole-v1", n, np.zeros(n, np.int64), args.seconds))
-            keep(f"vector{n}/FlexLink-v0", vector_rate("FlexLink-v0", n, np.zeros((n, 1), np.float32), args.seconds))
+            zeros = np.zeros((n, 1), np.float32)
+            keep(f"vector{n}/FlexLink-v0", vector_rate("FlexLink-v0", n, zeros, args.seconds))
+            if n >= PARALLEL_THRESHOLD:  # the default measures which kernel is faster; each one alone
+                for par in (False, True):
+                    keep(f"vector{n}/FlexLink-v0/{par}", vector_rate("FlexLink-v0", n, zeros, args.seconds, parallel=par))
         keep("closed_loop1", closed_loop_rate(1, args.seconds))
         keep("closed_loop1024", closed_loop_rate(1024, args.seconds))
 
@@ -99,6 +106,9 @@ def main(argv: list[str] | None = None) -> dict:
         target = 1.5 if n == 1024 else None
         ours, theirs = best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"]
         rows.append((f"batched, N={n}", "CartPole-v1 vec", ours, theirs, target))
+        if n >= PARALLEL_THRESHOLD:
+            for par, what in ((False, "  serial kernel only"), (True, "  parallel kernel only")):
+                rows.append((what, "CartPole-v1 vec", best[f"vector{n}/FlexLink-v0/{par}"], theirs, None))
     print(f"{'what':<30}{'FlexLink-v0 steps/s':>22}{'reference':>18}{'ref steps/s':>16}{'ratio':>9}{'target':>9}")
     for what, ref, ours, theirs, target in rows:
         t = f">={target:g}x" if target else ""

@@ -4,8 +4,12 @@
 ``FlexLinkVectorEnv``. It runs the same kernel as the single env (``core._step_block``; the state of env
 e is column e of one work array), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
 takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the
-single env gets from its ``TimeLimit`` wrapper) and ``parallel`` (spread the batch over the CPU cores;
-default: from 512 envs on).
+single env gets from its ``TimeLimit`` wrapper) and ``parallel``: ``True`` spreads the batch over the
+CPU cores (OpenMP threads), ``False`` keeps it on one core, ``None`` (the default) chooses by measurement
+from 512 envs on (``AdaptiveKernel``). The serial and the parallel kernel give bit-identical results, so
+the choice only changes the speed. Fork-join threads need every core at once: on a machine whose cores are
+busy with other work (an RL trainer, a second job) a parallel step can stall for a scheduler time slice
+(milliseconds instead of tens of microseconds), which is why the default measures instead of assuming.
 
 Autoreset follows Gymnasium 1.x's ``NEXT_STEP`` mode: the step after a sub-env terminated or was
 truncated resets it (its action is ignored) and returns its first observation with reward 0 and
@@ -23,6 +27,8 @@ values are views of the step's own state buffer, so no per-field copies are made
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Any
 
 import numpy as np
@@ -34,6 +40,67 @@ from flexarm_env import core
 from flexarm_env.env import DEFAULT_EPISODE_STEPS, FlexLinkEnv, InfoBuilder
 
 PARALLEL_THRESHOLD = 512  # envs; below it the threads' start-up costs more than they save
+
+
+class AdaptiveKernel:
+    """Steps with whichever of two equivalent kernels (serial, parallel) is currently faster here.
+
+    Each call is timed (wall clock). The first calls alternate between the two to estimate both
+    (the first call of each is not counted: compilation, thread start-up); after that the faster one
+    runs, and every ``probe_interval`` calls the other runs once to refresh its estimate. Each time the
+    probe confirms the choice the interval doubles (up to ``MAX_INTERVAL``), so a kernel that stalls
+    (busy cores) costs little; a switch resets it. The running kernel's estimate is an exponential
+    moving average; a probe's measurement replaces the other's (stale) estimate.
+    """
+
+    WARMUP = 6  # calls alternating between the two kernels (3 each), then the first choice
+    MIN_INTERVAL = 64
+    MAX_INTERVAL = 8192
+    ALPHA = 0.1  # moving-average weight of a new measurement of the running kernel
+
+    def __init__(self, serial, parallel) -> None:
+        self.kernels = (serial, parallel)
+        self.cost = [math.inf, math.inf]  # seconds per call
+        self.calls = [0, 0]
+        self.current = 1
+        self.probe_interval = self.MIN_INTERVAL
+        self._since_probe = 0
+        self._n = 0
+
+    @property
+    def uses_parallel(self) -> bool:
+        """Whether the parallel kernel is the current choice."""
+        return self.current == 1
+
+    def __call__(self, *args):
+        self._n += 1
+        if self._n <= self.WARMUP:
+            which = self._n % 2
+        elif self._since_probe >= self.probe_interval:
+            which = 1 - self.current
+            self._since_probe = 0
+        else:
+            which = self.current
+            self._since_probe += 1
+        t0 = time.perf_counter()
+        rc = self.kernels[which](*args)
+        elapsed = time.perf_counter() - t0
+        self.calls[which] += 1
+        if self.calls[which] > 1:  # the first call of each is start-up, not speed
+            old = self.cost[which]
+            if math.isinf(old) or which != self.current:  # a probe: its estimate was stale
+                self.cost[which] = elapsed
+            else:
+                self.cost[which] = old + self.ALPHA * (elapsed - old)
+        if self._n >= self.WARMUP:
+            best = 0 if self.cost[0] <= self.cost[1] else 1
+            if best != self.current:
+                self.current = best
+                self.probe_interval = self.MIN_INTERVAL
+                self._since_probe = 0
+            elif which != self.current and self._n > self.WARMUP:  # a probe confirmed the choice
+                self.probe_interval = min(2 * self.probe_interval, self.MAX_INTERVAL)
+        return rc
 
 
 class FlexLinkVectorEnv(VectorEnv):
@@ -74,8 +141,14 @@ class FlexLinkVectorEnv(VectorEnv):
         self.single_observation_space = t.observation_space
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.parallel = self.num_envs >= PARALLEL_THRESHOLD if parallel is None else bool(parallel)
-        self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
+        if parallel is not None and not isinstance(parallel, (bool, np.bool_)):
+            raise TypeError(f"parallel must be True, False or None (measure), got {parallel!r}")
+        if parallel is None and self.num_envs >= PARALLEL_THRESHOLD:
+            self.parallel: bool | None = None
+            self._kernel = AdaptiveKernel(core.env_step_into, core.env_step_into_parallel)
+        else:
+            self.parallel = False if parallel is None else bool(parallel)
+            self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
 
         self._layout = t._layout
         full = core.new_work(self.task, self.num_envs)

@@ -133,3 +133,57 @@ def test_sub_envs_across_kernel_blocks_equal_single_envs(parallel):
             assert vr[c] == r
             np.testing.assert_array_equal(vinfo["q"][c], info["q"])
             assert vinfo["friction_torque"][c] == info["friction_torque"]
+
+
+def test_adaptive_kernel_runs_the_faster_kernel_and_follows_a_change(monkeypatch):
+    from flexarm_env import vector
+
+    clock = [0.0]
+    monkeypatch.setattr(vector.time, "perf_counter", lambda: clock[0])
+    cost = {"serial": 1.0, "parallel": 0.5}
+    calls = []
+
+    def kernel(name):
+        def run(*args):
+            calls.append(name)
+            clock[0] += cost[name]
+            return 0
+
+        return run
+
+    ak = vector.AdaptiveKernel(kernel("serial"), kernel("parallel"))
+    for _ in range(2000):
+        assert ak() == 0
+    assert ak.uses_parallel
+    # 3 warm-up calls and a few probes, at doubling intervals
+    assert 3 < calls.count("serial") < 3 + 8, calls.count("serial")
+    cost["parallel"] = 20.0  # the cores got busy: parallel steps stall
+    calls.clear()
+    for _ in range(100):
+        ak()
+    assert not ak.uses_parallel
+    assert calls.count("parallel") <= 2
+    cost["parallel"] = 0.2  # quiet again: a probe finds it
+    for _ in range(200):
+        ak()
+    assert ak.uses_parallel
+
+
+def test_default_batch_chooses_a_kernel_by_measurement_and_equals_the_serial_batch():
+    from flexarm_env.vector import PARALLEL_THRESHOLD, AdaptiveKernel
+
+    N = PARALLEL_THRESHOLD + 3
+    auto = FlexLinkVectorEnv(num_envs=N, random_initial_state=True)
+    serial = FlexLinkVectorEnv(num_envs=N, random_initial_state=True, parallel=False)
+    assert isinstance(auto._kernel, AdaptiveKernel) and auto.parallel is None
+    assert not isinstance(FlexLinkVectorEnv(num_envs=N - 4)._kernel, AdaptiveKernel)
+    auto.reset(seed=4)
+    serial.reset(seed=4)
+    act = np.random.default_rng(0).uniform(-1, 1, (N, 1))
+    for _ in range(12):  # the warm-up alternates between the kernels
+        ra, rs = auto.step(act), serial.step(act)
+        np.testing.assert_array_equal(ra[0], rs[0])
+        np.testing.assert_array_equal(ra[1], rs[1])
+    assert min(auto._kernel.calls) >= 3
+    with pytest.raises(TypeError, match="parallel"):
+        FlexLinkVectorEnv(num_envs=2, parallel="yes")
