@@ -290,6 +290,7 @@ DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)
 def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     """Observation (float32 columns of obs, shape (2n+7, N)) and aux rows of envs c0..c0+B at time
     k dt; a_cl[:B] holds the clipped action (the effort term). T is scratch (finish_rows(n), >= B).
+    Returns how many of the envs terminated (diverged or beyond the tracking-error limit).
 
     Reward, termination and info come from the true state; the observation is what the sensors
     give (noise, quantisation, delay; within the observation bounds, a sensor's range). Everything
@@ -472,13 +473,14 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
                 work[o_obuf + slot * od + i, e] = T[ro + i, b]
             for i in range(od):
                 obs[i, e] = work[o_obuf + src * od + i, e]
+    return terminated
 
 
 @njit(cache=True, error_model="numpy")
 def _step_block(cfg, work, P, po, obs, c0, B, S):
     """One control period for envs c0..c0+B (see flexarm_env.plant for the torque's signal chain),
     then observe. The plants' constants are the rows po.. of P (P is work itself for the single
-    env). S is scratch (scratch_rows(n_plant) + 4, >= B)."""
+    env). S is scratch (scratch_rows(n_plant) + 4, >= B). Returns how many of the envs terminated."""
     n_o, n, nx, od, o_aux, o_tau, o_hist, o_dph, o_key, o_obuf, o_p, width = _rows(cfg)
     nsub = int(cfg[C_NSUB])
     dt = cfg[C_DT]
@@ -568,7 +570,7 @@ def _step_block(cfg, work, P, po, obs, c0, B, S):
         for b in range(B):
             e = c0 + b
             work[o_aux + AUX_DIST, e] = d_hub * _disturbance(cfg, work, o_dph, e, work[nx, e] * dt)
-    _finish_block(cfg, work, P, po, c0, B, obs, a_cl, S)
+    return _finish_block(cfg, work, P, po, c0, B, obs, a_cl, S)
 
 
 @njit(cache=True, error_model="numpy")
@@ -610,13 +612,13 @@ def _copy_inputs(src, dst, c0, B, o_aux, o_tau, o_end):
 
 @njit(cache=True, error_model="numpy")
 def _step_into_block(cfg, work, new, plants, obs, c0, S):
-    """Copy the inputs of block c0 from work to new and step it there."""
+    """Copy the inputs of block c0 from work to new and step it there; returns its terminations."""
     lay = _rows(cfg)
     N = work.shape[1]
     B = np.uint64(min(BLOCK, N - c0))
     c0 = np.uint64(c0)
     _copy_inputs(work, new, c0, B, lay[4], lay[5], work.shape[0])
-    _step_block(cfg, new, plants, 0, obs, c0, B, S)
+    return _step_block(cfg, new, plants, 0, obs, c0, B, S)
 
 
 @njit(cache=True, error_model="numpy")
@@ -624,14 +626,16 @@ def env_step_into(cfg, work, new, plants, obs):
     """One control period of the batched env: reads ``work`` and writes the stepped copy into
     ``new`` (same shape; the batched env hands out views of ``new`` as its info, so no per-field
     copies are needed). ``work`` and ``new`` hold no plant rows: the plants' constants are
-    ``plants``. Returns -1 (and changes nothing) if any action is not finite."""
+    ``plants``. Returns how many envs terminated, or -1 (and changes nothing) if any action is not
+    finite."""
     if not _actions_finite(work, 2 * int(cfg[C_NP]) + 2):
         return -1
     N = work.shape[1]
     S = np.empty((_step_rows(cfg), min(N, BLOCK)))
+    terminated = 0
     for c0 in range(0, N, BLOCK):
-        _step_into_block(cfg, work, new, plants, obs, c0, S)
-    return 0
+        terminated += _step_into_block(cfg, work, new, plants, obs, c0, S)
+    return terminated
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -641,9 +645,10 @@ def env_step_into_parallel(cfg, work, new, plants, obs):
         return -1
     N = work.shape[1]
     rows = _step_rows(cfg)
+    terminated = 0
     for ib in prange((N + BLOCK - 1) // BLOCK):
-        _step_into_block(cfg, work, new, plants, obs, ib * BLOCK, np.empty((rows, BLOCK)))
-    return 0
+        terminated += _step_into_block(cfg, work, new, plants, obs, ib * BLOCK, np.empty((rows, BLOCK)))
+    return terminated
 
 
 @njit(cache=True, error_model="numpy")

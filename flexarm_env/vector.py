@@ -159,6 +159,8 @@ class FlexLinkVectorEnv(VectorEnv):
         # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
         self._obs = np.zeros((self.task.obs_dim, self.num_envs), dtype=np.float32)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
+        self._any_done = False  # whether _prev_done has any True (kept so that step() needs no scan)
+        self._k_bound = 0.0  # an upper bound of the sub-envs' step counters k
         self._rngs: list[np.random.Generator] = []
         self._episode_plants = [t.episode_plant] * self.num_envs
         self._needs_reset = True
@@ -223,6 +225,8 @@ class FlexLinkVectorEnv(VectorEnv):
         self._work = self._work.copy()
         self._obs = self._obs.copy()
         self._reset_columns(cols, x0)
+        self._any_done = bool(self._prev_done.any())
+        self._k_bound = float(self._work[self._layout.k].max())
         self._needs_reset = False
         info = self._batched_info()
         info["plant"] = np.array(self.plant_summaries(), dtype=object)
@@ -250,28 +254,37 @@ class FlexLinkVectorEnv(VectorEnv):
         if a.dtype.kind not in "fiu":
             raise TypeError(f"actions must be numeric, got dtype {a.dtype}")
         lay, work = self._layout, self._work
-        done = self._prev_done
+        N = self.num_envs
         work[lay.action] = a[:, 0]
-        any_done = bool(done.any())
+        any_done = self._any_done
         if any_done:
+            done = self._prev_done
             work[lay.action, done] = 0.0  # these sub-envs are reset below; their action is ignored
         if self._template._callable_reference:
             ref = self._template.reference
-            for c in range(self.num_envs):
+            for c in range(N):
                 work[lay.ref : lay.ref + 3, c] = ref.evaluate((work[lay.k, c] + 1.0) * self.dt)
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = np.empty_like(work)
         obs = np.empty_like(self._obs)
-        if self._kernel(self.task.cfg, work, new, self._plants, obs) < 0:
+        n_term = self._kernel(self.task.cfg, work, new, self._plants, obs)
+        if n_term < 0:
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
         self._work, self._obs = new, obs
         aux = new[lay.aux :]
-        terminated = aux[core.AUX_TERM] != 0.0
-        if self.max_episode_steps is None:
-            truncated = np.zeros(self.num_envs, dtype=bool)
-        else:
+        terminated = aux[core.AUX_TERM] != 0.0 if n_term > 0 else np.zeros(N, dtype=bool)
+        # every k grows by one per step: the earliest truncation is known without looking at each k
+        any_truncated = False
+        if self.max_episode_steps is not None:
+            self._k_bound += 1.0
+            any_truncated = self._k_bound >= self.max_episode_steps
+        if any_truncated:
             truncated = new[lay.k] >= self.max_episode_steps
+            going_on = new[lay.k][~truncated]
+            self._k_bound = float(going_on.max()) if going_on.size else 0.0
+        else:
+            truncated = np.zeros(N, dtype=bool)
         reward = aux[core.AUX_REWARD].copy()
         if any_done:
             cols = np.flatnonzero(done)
@@ -279,11 +292,20 @@ class FlexLinkVectorEnv(VectorEnv):
             terminated[cols] = False
             truncated[cols] = False
             reward[cols] = 0.0
-        self._prev_done = terminated | truncated
-        return obs.T, reward, terminated, truncated, self._batched_info()
+            self._prev_done = terminated | truncated
+            self._any_done = bool(self._prev_done.any())
+            info = self._batched_info()
+        else:
+            if n_term > 0 or any_truncated:
+                self._prev_done = terminated | truncated
+                self._any_done = bool(self._prev_done.any())
+            info = self._batched_info(diverged=terminated, n_diverged=n_term)
+        return obs.T, reward, terminated, truncated, info
 
-    def _batched_info(self) -> dict[str, Any]:
-        """Views of the current work buffer, which is never written again once handed out."""
+    def _batched_info(self, diverged: np.ndarray | None = None, n_diverged: int = 0) -> dict[str, Any]:
+        """Views of the current work buffer, which is never written again once handed out.
+        ``diverged`` (and how many are True): the step's terminated flags when they are those of the
+        buffer (no sub-env was reset in this step), to save recomputing them."""
         lay, work = self._layout, self._work
         a = lay.aux
         info: dict[str, Any] = {key: work[row] for key, row in self._info_items}
@@ -292,9 +314,14 @@ class FlexLinkVectorEnv(VectorEnv):
         info["q_dot"] = work[n + 2 : 2 * n + 2].T
         info["saturated"] = work[a + core.AUX_SAT] != 0.0
         term = work[a + core.AUX_TERM]
-        diverged = term != 0.0
+        if diverged is None:
+            diverged = term != 0.0
+            any_diverged = bool(diverged.any())
+        else:
+            any_diverged = n_diverged > 0
+            diverged = diverged.copy()  # the caller hands the same flags out as `terminated`
         info["diverged"] = diverged
-        if diverged.any():
+        if any_diverged:
             info["termination_reason"] = _REASONS[term.astype(np.int64)]
         else:  # the common case: a shared, read-only array of None
             info["termination_reason"] = self._no_reasons
