@@ -9,7 +9,10 @@ as fast for n = 2.
 The generated code performs exactly the floating-point operations of ``_accel_block`` /
 ``_rk4_block``, in the same order (sums start from 0.0 as there), so the two agree bit for bit; the
 tests check that for every generated n, with and without Coulomb friction and tip force, and that
-the committed file is what this generator writes. Regenerate after editing either side::
+the committed file is what this generator writes. The Coulomb case has its own functions: with the
+flag tested inside the loop (a loop-invariant branch) numba's LLVM pipeline does not split the loop
+and the branch-free case no longer vectorises (measured: 53 instead of 17 ns per env-step), so the
+generated file repeats itself by design. Regenerate after editing either side::
 
     python -m flexarm_env._codegen
 """
