@@ -286,10 +286,7 @@ def _disturbance(cfg, work, o_dph, e, t):
 DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)
 
 
-# _finish_block and _step_block are inlined (at numba's level) into their callers: in env_step_one the
-# block size is then the constant 1 and the compiler drops the ~100 one-iteration loops' set-up, which
-# halves the single env's kernel time (730 -> 480 ns); the batched kernels are unaffected.
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     """Observation (float32 columns of obs, shape (2n+7, N)) and aux rows of envs c0..c0+B at time
     k dt; a_cl[:B] holds the clipped action (the effort term). T is scratch (finish_rows(n), >= B).
@@ -479,7 +476,7 @@ def _finish_block(cfg, work, P, po, c0, B, obs, a_cl, T):
     return terminated
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _step_block(cfg, work, P, po, obs, c0, B, S):
     """One control period for envs c0..c0+B (see flexarm_env.plant for the torque's signal chain),
     then observe. The plants' constants are the rows po.. of P (P is work itself for the single
@@ -593,7 +590,7 @@ def _step_rows(cfg):
 def env_step_one(cfg, work, obs):
     """One control period of a single env, in place (work (rows, 1), obs (2n+7, 1) float32); returns
     -1 (and changes nothing) if the action is not finite. The block size is the constant 1 here, so
-    the compiler can drop the block loops (_step_block is inlined)."""
+    the compiler can drop the block loops."""
     nx = 2 * int(cfg[C_NP]) + 2
     if not np.isfinite(work[nx + 1, 0]):
         return -1
