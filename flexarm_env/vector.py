@@ -45,61 +45,75 @@ PARALLEL_THRESHOLD = 512  # envs; below it the threads' start-up costs more than
 class AdaptiveKernel:
     """Steps with whichever of two equivalent kernels (serial, parallel) is currently faster here.
 
-    Each call is timed (wall clock). The first calls alternate between the two to estimate both
-    (the first call of each is not counted: compilation, thread start-up); after that the faster one
-    runs, and every ``probe_interval`` calls the other runs once to refresh its estimate. Each time the
-    probe confirms the choice the interval doubles (up to ``MAX_INTERVAL``), so a kernel that stalls
-    (busy cores) costs little; a switch resets it. The running kernel's estimate is an exponential
-    moving average; a probe's measurement replaces the other's (stale) estimate.
+    Each call is timed (wall clock); a kernel's cost is its mean time per call, stalls included. It
+    starts with the serial kernel; after ``WARMUP`` calls, and then every ``probe_interval`` calls, it
+    runs the other kernel for a burst of ``PROBE_CALLS`` calls, whose first call is not counted (it
+    pays for waking the threads after a pause, about 0.2 ms here, which a steady run does not). It
+    switches when the burst's mean is at least ``MARGIN`` below the running kernel's mean since the
+    last probe, and then probes again soon; each probe that confirms the choice doubles the interval
+    (up to ``MAX_INTERVAL``), so a kernel that stalls (busy cores: milliseconds per parallel step)
+    costs little. A probe also starts at once when, after ``MIN_WINDOW`` calls, the running kernel's
+    mean rises above the other's last cost.
     """
 
-    WARMUP = 6  # calls alternating between the two kernels (3 each), then the first choice
+    WARMUP = 4  # serial calls before the first probe
+    PROBE_CALLS = 5
     MIN_INTERVAL = 64
     MAX_INTERVAL = 8192
-    ALPHA = 0.1  # moving-average weight of a new measurement of the running kernel
+    MIN_WINDOW = 8
+    MARGIN = 0.9  # switch if the probed cost < MARGIN x the running kernel's
 
     def __init__(self, serial, parallel) -> None:
         self.kernels = (serial, parallel)
-        self.cost = [math.inf, math.inf]  # seconds per call
+        self.cost = [math.inf, math.inf]  # seconds per call: the last window's (or burst's) mean
         self.calls = [0, 0]
-        self.current = 1
+        self.current = 0
         self.probe_interval = self.MIN_INTERVAL
-        self._since_probe = 0
-        self._n = 0
+        self._until_probe = self.WARMUP
+        self._probe_left = 0
+        self._window = [0.0, 0]  # time and calls of the running kernel since the last probe
+        self._burst = [0.0, 0]
 
     @property
     def uses_parallel(self) -> bool:
         """Whether the parallel kernel is the current choice."""
         return self.current == 1
 
+    def _start_probe(self) -> None:
+        self._probe_left = self.PROBE_CALLS
+        self._burst = [0.0, 0]
+
     def __call__(self, *args):
-        self._n += 1
-        if self._n <= self.WARMUP:
-            which = self._n % 2
-        elif self._since_probe >= self.probe_interval:
-            which = 1 - self.current
-            self._since_probe = 0
-        else:
-            which = self.current
-            self._since_probe += 1
+        probing = self._probe_left > 0
+        which = 1 - self.current if probing else self.current
         t0 = time.perf_counter()
         rc = self.kernels[which](*args)
         elapsed = time.perf_counter() - t0
         self.calls[which] += 1
-        if self.calls[which] > 1:  # the first call of each is start-up, not speed
-            old = self.cost[which]
-            if math.isinf(old) or which != self.current:  # a probe: its estimate was stale
-                self.cost[which] = elapsed
-            else:
-                self.cost[which] = old + self.ALPHA * (elapsed - old)
-        if self._n >= self.WARMUP:
-            best = 0 if self.cost[0] <= self.cost[1] else 1
-            if best != self.current:
-                self.current = best
-                self.probe_interval = self.MIN_INTERVAL
-                self._since_probe = 0
-            elif which != self.current and self._n > self.WARMUP:  # a probe confirmed the choice
-                self.probe_interval = min(2 * self.probe_interval, self.MAX_INTERVAL)
+        if probing:
+            if self._probe_left < self.PROBE_CALLS:  # not the burst's first call
+                self._burst[0] += elapsed
+                self._burst[1] += 1
+            self._probe_left -= 1
+            if self._probe_left == 0:
+                self.cost[which] = self._burst[0] / self._burst[1]
+                if self._window[1]:
+                    self.cost[self.current] = self._window[0] / self._window[1]
+                if self.cost[which] < self.MARGIN * self.cost[self.current]:
+                    self.current = which
+                    self.probe_interval = self.MIN_INTERVAL
+                else:
+                    self.probe_interval = min(2 * self.probe_interval, self.MAX_INTERVAL)
+                self._until_probe = self.probe_interval
+                self._window = [0.0, 0]
+        else:
+            if self.calls[which] > 1:  # the very first call is start-up, not speed
+                self._window[0] += elapsed
+                self._window[1] += 1
+            self._until_probe -= 1
+            t, n = self._window
+            if self._until_probe <= 0 or (n >= self.MIN_WINDOW and self.MARGIN * t / n > self.cost[1 - which]):
+                self._start_probe()
         return rc
 
 

@@ -155,16 +155,40 @@ def test_adaptive_kernel_runs_the_faster_kernel_and_follows_a_change(monkeypatch
     for _ in range(2000):
         assert ak() == 0
     assert ak.uses_parallel
-    # 3 warm-up calls and a few probes, at doubling intervals
-    assert 3 < calls.count("serial") < 3 + 8, calls.count("serial")
-    cost["parallel"] = 20.0  # the cores got busy: parallel steps stall
+    # the warm-up and the probes of the serial kernel, at doubling intervals
+    assert calls.count("serial") <= ak.WARMUP + ak.PROBE_CALLS * 5, calls.count("serial")
+    cost["parallel"] = 200.0  # the cores got busy: parallel steps stall (ms instead of tens of us)
     calls.clear()
     for _ in range(100):
         ak()
     assert not ak.uses_parallel
-    assert calls.count("parallel") <= 2
+    # a window of slow calls, the probe that switches, one more probe of the stalled kernel
+    assert calls.count("parallel") <= ak.MIN_WINDOW + ak.PROBE_CALLS, calls.count("parallel")
     cost["parallel"] = 0.2  # quiet again: a probe finds it
-    for _ in range(200):
+    for _ in range(300):
+        ak()
+    assert ak.uses_parallel
+
+
+def test_adaptive_kernel_judges_the_parallel_kernel_by_its_steady_speed(monkeypatch):
+    """The first parallel call after a pause pays for waking the threads: one slow call must not
+    keep the kernel from being chosen."""
+    from flexarm_env import vector
+
+    clock = [0.0]
+    monkeypatch.setattr(vector.time, "perf_counter", lambda: clock[0])
+    last = ["serial"]
+
+    def serial(*args):
+        clock[0] += 1.0
+        last[0] = "serial"
+
+    def parallel(*args):
+        clock[0] += 8.0 if last[0] == "serial" else 0.5  # wake-up after serial calls
+        last[0] = "parallel"
+
+    ak = vector.AdaptiveKernel(serial, parallel)
+    for _ in range(500):
         ak()
     assert ak.uses_parallel
 
