@@ -63,6 +63,7 @@ __all__ = [
     "ResidualWrapper",
     "ScenarioMixture",
     "TestSeedReset",
+    "highpass_sections",
     "make_residual_env",
     "observation_scales",
 ]
@@ -128,6 +129,26 @@ def residual_filter(time_constant: Any, dt: float) -> tuple[float, float]:
     return t, (1.0 if t == 0.0 else -math.expm1(-dt / t))
 
 
+def highpass_sections(cutoff_hz: Any, dt: float) -> np.ndarray:
+    """The causal 4th-order Butterworth high-pass at ``cutoff_hz`` as two biquads, shape (2, 6) ``[b0, b1, b2, 1,
+    a1, a2]`` (scipy's ``sos`` layout; bilinear transform with the cut-off pre-warped, as ``scipy.signal.butter``).
+
+    It is the one-pass half of the ``vibration_rms`` metric's filter (``baselines.evaluation.highpass`` runs the
+    same 4th-order Butterworth forward and backward), kept causal so the wrapper can run it step by step.
+    """
+    if isinstance(cutoff_hz, bool) or not isinstance(cutoff_hz, (int, float, np.integer, np.floating)):
+        raise TypeError(f"vibration_cutoff_hz must be a positive number, got {cutoff_hz!r}")
+    fc = float(cutoff_hz)
+    if not (math.isfinite(fc) and 0.0 < fc < 0.5 / dt):
+        raise ValueError(f"vibration_cutoff_hz must be in (0, {0.5 / dt:g}) Hz (the Nyquist frequency), got {cutoff_hz!r}")
+    k = math.tan(math.pi * fc * dt)
+    sos = np.empty((2, 6))
+    for i, q in enumerate((1.0 / (2.0 * math.cos(math.pi / 8)), 1.0 / (2.0 * math.cos(3 * math.pi / 8)))):
+        norm = 1.0 / (1.0 + k / q + k * k)
+        sos[i] = [norm, -2.0 * norm, norm, 1.0, 2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm]
+    return sos
+
+
 def _check_int(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
@@ -176,6 +197,17 @@ class ResidualWrapper(gym.Wrapper):
     vibration_penalty : float
         ``c`` [s^2/m^2] of the penalty ``-c sum(w_dot_tip^2)`` over the held steps (the tip deflection rate weighs
         vibration at the modes' frequencies far more than the slow quasi-static deflection; default 0).
+    vibration_hp_penalty : float
+        ``c`` [1/m^2] of the penalty ``-c sum(w_hp^2)`` over the held steps, where ``w_hp`` is the tip deflection
+        ``w(L)`` passed through a causal 4th-order Butterworth high-pass at ``vibration_cutoff_hz``
+        (:func:`highpass_sections`; its state lives in the wrapper, starts at rest on the reset's deflection and is
+        reset with the episode). It penalises what the evaluation's ``vibration_rms`` measures (the same filter,
+        there run forward and backward), not the quasi-static deflection of the accelerating payload (at 1 Hz the
+        filter passes 1 % of it). ``c = 1e4`` weighs 10 mm of high-passed deflection like 0.1 rad of tracking
+        error under ``reward_scale = 100`` with the tracking term alone. Default 0 (off). The observation is
+        unchanged, so a trained model runs through :class:`agents.train.ResidualPolicy` as before.
+    vibration_cutoff_hz : float
+        The high-pass's cut-off [Hz] for ``vibration_hp_penalty`` (default 3 Hz, the metric's); in (0, Nyquist).
     termination_penalty : float
         Subtracted from the reward of a terminating decision. With negative per-step rewards an agent that can
         end the episode (``|e| > max_tracking_error``) learns to, unless ending costs more than going on: the
@@ -200,6 +232,8 @@ class ResidualWrapper(gym.Wrapper):
         observation: str = "full",
         vibration_penalty: float = 0.0,
         termination_penalty: float = 0.0,
+        vibration_hp_penalty: float = 0.0,
+        vibration_cutoff_hz: float = 3.0,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -238,6 +272,16 @@ class ResidualWrapper(gym.Wrapper):
                 and termination_penalty >= 0):
             raise ValueError(f"termination_penalty must be finite and >= 0, got {termination_penalty!r}")
         self.termination_penalty = float(termination_penalty)
+        if isinstance(vibration_hp_penalty, bool) or not (
+            isinstance(vibration_hp_penalty, (int, float)) and math.isfinite(vibration_hp_penalty)
+            and vibration_hp_penalty >= 0
+        ):
+            raise ValueError(f"vibration_hp_penalty must be finite and >= 0, got {vibration_hp_penalty!r}")
+        self.vibration_hp_penalty = float(vibration_hp_penalty)
+        self._hp_sos = highpass_sections(vibration_cutoff_hz, float(u.dt))
+        self.vibration_cutoff_hz = float(vibration_cutoff_hz)
+        self._hp_z = np.zeros((2, 2))  # the biquads' states (transposed direct form II)
+        self._hp_x0 = 0.0  # the reset's tip deflection: the filter starts at rest on it
         self.dt = float(u.dt)
         self.max_env_steps = int(round(self.duration / self.dt))
         if self.max_env_steps < self.decision_period:
@@ -268,6 +312,17 @@ class ResidualWrapper(gym.Wrapper):
             return tau_s + tau_f
         return float(self.base.torque(obs))
 
+    def _highpass(self, w: float) -> float:
+        """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
+        x = float(w) - self._hp_x0
+        z = self._hp_z
+        for (b0, b1, b2, _, a1, a2), zi in zip(self._hp_sos, z):
+            y = b0 * x + zi[0]
+            zi[0] = b1 * x - a1 * y + zi[1]
+            zi[1] = b2 * x - a2 * y
+            x = y
+        return x
+
     def _observation(self) -> np.ndarray:
         x = (self._obs_env / self._scales)[self._obs_idx]
         extra = [self._tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
@@ -284,6 +339,8 @@ class ResidualWrapper(gym.Wrapper):
         self._r = 0.0
         self._e_mean = float(obs[self._e_col])
         self._k = 0
+        self._hp_z = np.zeros((2, 2))
+        self._hp_x0 = float(info.get("tip_deflection", 0.0))
         info = dict(info)
         info.update(tau_base=self._tau_base, tau_residual=0.0, tau_total=0.0, env_steps=0)
         return self._observation(), info
@@ -298,7 +355,8 @@ class ResidualWrapper(gym.Wrapper):
         tau_res = self.scale * a
         obs = self._obs_env
         total_reward = 0.0
-        e_sum = vib_sum = 0.0
+        e_sum = vib_sum = hp_sum = 0.0
+        hp_on = self.vibration_hp_penalty > 0.0
         terminated = truncated = False
         info: dict[str, Any] = {}
         steps = 0
@@ -315,6 +373,8 @@ class ResidualWrapper(gym.Wrapper):
             obs, reward, terminated, env_truncated, info = self.env.step(act.copy())
             total_reward += float(reward)
             vib_sum += info["tip_deflection_rate"] ** 2
+            if hp_on:
+                hp_sum += self._highpass(info["tip_deflection"]) ** 2
             e_sum += float(obs[self._e_col])
             steps += 1
             self._k += 1
@@ -328,6 +388,7 @@ class ResidualWrapper(gym.Wrapper):
             - self.smoothness_penalty * (a - self._a_prev) ** 2
             - self.residual_penalty * a**2
             - self.vibration_penalty * vib_sum
+            - self.vibration_hp_penalty * hp_sum
             - (self.termination_penalty if terminated else 0.0)
         )
         self._obs_env = np.asarray(obs)
@@ -352,6 +413,8 @@ def make_residual_env(
     observation: str = "full",
     vibration_penalty: float = 0.0,
     termination_penalty: float = 0.0,
+    vibration_hp_penalty: float = 0.0,
+    vibration_cutoff_hz: float = 3.0,
     nominal_fraction: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
@@ -386,6 +449,8 @@ def make_residual_env(
         observation=observation,
         vibration_penalty=vibration_penalty,
         termination_penalty=termination_penalty,
+        vibration_hp_penalty=vibration_hp_penalty,
+        vibration_cutoff_hz=vibration_cutoff_hz,
     )
 
 

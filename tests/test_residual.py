@@ -266,3 +266,63 @@ def test_termination_penalty():
         if term or trunc:
             break
     assert term and r < -1e4 + 1.0
+
+
+def test_highpass_sections_are_scipys_butterworth():
+    from scipy.signal import butter, sosfilt
+
+    from agents.residual import highpass_sections
+
+    x = np.random.default_rng(0).standard_normal(2000)
+    ref = sosfilt(butter(4, 3.0, btype="highpass", fs=1000.0, output="sos"), x)
+    np.testing.assert_allclose(sosfilt(highpass_sections(3.0, 1e-3), x), ref, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="vibration_cutoff_hz"):
+        highpass_sections(600.0, 1e-3)  # above Nyquist
+    with pytest.raises(TypeError, match="vibration_cutoff_hz"):
+        highpass_sections("3", 1e-3)
+
+
+def test_vibration_hp_penalty_sums_the_high_passed_tip_deflection():
+    from scipy.signal import butter, sosfilt
+
+    env = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0, vibration_hp_penalty=2.0e4)
+    ref = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0)
+    inner = FlexLinkEnv(scenario="combined", randomize=True)
+    ctrl = CompositeController.for_env(inner)
+    obs, info = inner.reset(seed=3)
+    tips = [info["tip_deflection"]]
+    penalties, rewards = [], []
+    for e in (env, ref):
+        e.reset(seed=3)
+    for _ in range(30):  # 300 env steps: the 6 Hz mode rings through the filter
+        _, r, *_ = env.step(np.zeros(1, dtype=np.float32))
+        o_ref, r0, *_ = ref.step(np.zeros(1, dtype=np.float32))
+        penalties.append(r0 - r)
+        rewards.append(r)
+        for _ in range(10):
+            obs, _, _, _, info = inner.step(ctrl.predict(obs)[0])
+            tips.append(info["tip_deflection"])
+    hp = sosfilt(butter(4, 3.0, btype="highpass", fs=1000.0, output="sos"), np.asarray(tips) - tips[0])[1:]
+    expected = 2.0e4 * np.square(hp).reshape(30, 10).sum(axis=1)
+    assert expected.sum() > 0.1  # the penalty is not trivially zero on combined
+    np.testing.assert_allclose(penalties, expected, rtol=1e-7, atol=1e-9)
+    # the observation (and so a trained policy's input) does not change
+    env.reset(seed=3)
+    ref.reset(seed=3)
+    np.testing.assert_array_equal(env.step(np.zeros(1, dtype=np.float32))[0],
+                                  ref.step(np.zeros(1, dtype=np.float32))[0])  # fmt: skip
+    # a new episode starts the filter at rest again: the same plant gives the same rewards
+    env.reset(seed=3)
+    again = [env.step(np.zeros(1, dtype=np.float32))[1] for _ in range(5)]
+    np.testing.assert_allclose(again, rewards[:5], rtol=1e-12)
+
+
+def test_vibration_hp_penalty_bad_values():
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="vibration_hp_penalty"):
+            ResidualWrapper(FlexLinkEnv(), vibration_hp_penalty=bad)
+    for bad in (0.0, -3.0, 500.0, float("nan")):
+        with pytest.raises(ValueError, match="vibration_cutoff_hz"):
+            ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=bad)
+    with pytest.raises(TypeError, match="vibration_cutoff_hz"):
+        ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=None)
