@@ -201,13 +201,19 @@ class ResidualWrapper(gym.Wrapper):
         ``c`` [1/m^2] of the penalty ``-c sum(w_hp^2)`` over the held steps, where ``w_hp`` is the tip deflection
         ``w(L)`` passed through a causal 4th-order Butterworth high-pass at ``vibration_cutoff_hz``
         (:func:`highpass_sections`; its state lives in the wrapper, starts at rest on the reset's deflection and is
-        reset with the episode). It penalises what the evaluation's ``vibration_rms`` measures (the same filter,
-        there run forward and backward), not the quasi-static deflection of the accelerating payload (at 1 Hz the
-        filter passes 1 % of it). ``c = 1e4`` weighs 10 mm of high-passed deflection like 0.1 rad of tracking
-        error under ``reward_scale = 100`` with the tracking term alone. Default 0 (off). The observation is
+        reset with the episode), counted from ``t >= vibration_hp_start``. It penalises what the evaluation's
+        ``vibration_rms`` measures (the same filter, there run forward and backward, over the same window), not
+        the quasi-static deflection of the accelerating payload (at 1 Hz the filter passes 1 % of it).
+        ``c = 1e4`` weighs 10 mm of high-passed deflection like 0.1 rad of tracking error under ``reward_scale =
+        100`` with the tracking term alone. Default 0 (off). The observation is
         unchanged, so a trained model runs through :class:`agents.train.ResidualPolicy` as before.
     vibration_cutoff_hz : float
         The high-pass's cut-off [Hz] for ``vibration_hp_penalty`` (default 3 Hz, the metric's); in (0, Nyquist).
+    vibration_hp_start : float
+        The time [s] from which ``vibration_hp_penalty`` counts (default 0.5 s, the metric's window). The filter
+        runs from the reset; before this time its output is not penalised: about 75 % of the baseline's
+        high-passed deflection on ``combined`` (and nearly all of it on ``nominal``) is the start-up transient
+        of the first 0.5 s, which, penalised, dominated the reward (measured: tracking and nominal got worse).
     termination_penalty : float
         Subtracted from the reward of a terminating decision. With negative per-step rewards an agent that can
         end the episode (``|e| > max_tracking_error``) learns to, unless ending costs more than going on: the
@@ -234,6 +240,7 @@ class ResidualWrapper(gym.Wrapper):
         termination_penalty: float = 0.0,
         vibration_hp_penalty: float = 0.0,
         vibration_cutoff_hz: float = 3.0,
+        vibration_hp_start: float = 0.5,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -280,6 +287,13 @@ class ResidualWrapper(gym.Wrapper):
         self.vibration_hp_penalty = float(vibration_hp_penalty)
         self._hp_sos = highpass_sections(vibration_cutoff_hz, float(u.dt))
         self.vibration_cutoff_hz = float(vibration_cutoff_hz)
+        if isinstance(vibration_hp_start, bool) or not (
+            isinstance(vibration_hp_start, (int, float)) and math.isfinite(vibration_hp_start)
+            and vibration_hp_start >= 0
+        ):
+            raise ValueError(f"vibration_hp_start must be finite and >= 0 [s], got {vibration_hp_start!r}")
+        self.vibration_hp_start = float(vibration_hp_start)
+        self._hp_start_step = int(round(self.vibration_hp_start / float(u.dt)))
         self._hp_z = np.zeros((2, 2))  # the biquads' states (transposed direct form II)
         self._hp_x0 = 0.0  # the reset's tip deflection: the filter starts at rest on it
         self.dt = float(u.dt)
@@ -374,7 +388,9 @@ class ResidualWrapper(gym.Wrapper):
             total_reward += float(reward)
             vib_sum += info["tip_deflection_rate"] ** 2
             if hp_on:
-                hp_sum += self._highpass(info["tip_deflection"]) ** 2
+                w_hp = self._highpass(info["tip_deflection"])
+                if self._k + 1 >= self._hp_start_step:  # the sample at t = (k + 1) dt
+                    hp_sum += w_hp * w_hp
             e_sum += float(obs[self._e_col])
             steps += 1
             self._k += 1
@@ -415,6 +431,7 @@ def make_residual_env(
     termination_penalty: float = 0.0,
     vibration_hp_penalty: float = 0.0,
     vibration_cutoff_hz: float = 3.0,
+    vibration_hp_start: float = 0.5,
     nominal_fraction: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
@@ -451,6 +468,7 @@ def make_residual_env(
         termination_penalty=termination_penalty,
         vibration_hp_penalty=vibration_hp_penalty,
         vibration_cutoff_hz=vibration_cutoff_hz,
+        vibration_hp_start=vibration_hp_start,
     )
 
 

@@ -285,7 +285,8 @@ def test_highpass_sections_are_scipys_butterworth():
 def test_vibration_hp_penalty_sums_the_high_passed_tip_deflection():
     from scipy.signal import butter, sosfilt
 
-    env = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0, vibration_hp_penalty=2.0e4)
+    env = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0, vibration_hp_penalty=2.0e4,
+                            vibration_hp_start=0.0)  # fmt: skip
     ref = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0)
     inner = FlexLinkEnv(scenario="combined", randomize=True)
     ctrl = CompositeController.for_env(inner)
@@ -326,3 +327,24 @@ def test_vibration_hp_penalty_bad_values():
             ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=bad)
     with pytest.raises(TypeError, match="vibration_cutoff_hz"):
         ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=None)
+    for bad in (-0.1, float("inf"), None):
+        with pytest.raises(ValueError, match="vibration_hp_start"):
+            ResidualWrapper(FlexLinkEnv(), vibration_hp_start=bad)
+
+
+def test_vibration_hp_penalty_counts_from_the_start_time():
+    kw = dict(scenario="combined", randomize=True, reward_scale=1.0)
+    from_0 = make_residual_env(vibration_hp_penalty=2.0e4, vibration_hp_start=0.0, **kw)
+    late = make_residual_env(vibration_hp_penalty=2.0e4, vibration_hp_start=0.105, **kw)  # the 106th sample on
+    ref = make_residual_env(**kw)
+    for e in (from_0, late, ref):
+        e.reset(seed=3)
+    zero = np.zeros(1, dtype=np.float32)
+    p0, pl = [], []
+    for _ in range(12):
+        r0 = ref.step(zero)[1]
+        p0.append(r0 - from_0.step(zero)[1])
+        pl.append(r0 - late.step(zero)[1])
+    np.testing.assert_array_equal(pl[:10], 0.0)  # samples 1..100
+    assert 0.0 < pl[10] < p0[10]  # samples 101..110: only 106..110 count
+    assert pl[11] == pytest.approx(p0[11], rel=1e-12)
