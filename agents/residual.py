@@ -214,6 +214,17 @@ class ResidualWrapper(gym.Wrapper):
         runs from the reset; before this time its output is not penalised: about 75 % of the baseline's
         high-passed deflection on ``combined`` (and nearly all of it on ``nominal``) is the start-up transient
         of the first 0.5 s, which, penalised, dominated the reward (measured: tracking and nominal got worse).
+    residual_hp_penalty : float
+        ``c`` of the penalty ``-c sum((r_hp / scale)^2)`` over the held steps, ``r_hp`` the applied residual
+        ``r_k`` [N m] through the causal 4th-order Butterworth high-pass at ``residual_hp_cutoff_hz``
+        (:func:`highpass_sections`, state reset with the episode; the residual is 0 at reset). It prices the
+        residual's own content above the cut-off, which sits on the first flexible mode (about 6 Hz) and excites
+        it, and leaves the 1 Hz correction of the payload inertia nearly free (the filter passes 1 % of the
+        power at 1 Hz for a 3 Hz cut-off). Unlike ``vibration_hp_penalty``, its credit is immediate and it does
+        not charge the policy for the vibration the disturbance causes. Default 0 (off); the observation is
+        unchanged.
+    residual_hp_cutoff_hz : float
+        The cut-off [Hz] of that high-pass (default 3 Hz); in (0, Nyquist).
     termination_penalty : float
         Subtracted from the reward of a terminating decision. With negative per-step rewards an agent that can
         end the episode (``|e| > max_tracking_error``) learns to, unless ending costs more than going on: the
@@ -241,6 +252,8 @@ class ResidualWrapper(gym.Wrapper):
         vibration_hp_penalty: float = 0.0,
         vibration_cutoff_hz: float = 3.0,
         vibration_hp_start: float = 0.5,
+        residual_hp_penalty: float = 0.0,
+        residual_hp_cutoff_hz: float = 3.0,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -294,6 +307,18 @@ class ResidualWrapper(gym.Wrapper):
             raise ValueError(f"vibration_hp_start must be finite and >= 0 [s], got {vibration_hp_start!r}")
         self.vibration_hp_start = float(vibration_hp_start)
         self._hp_start_step = int(round(self.vibration_hp_start / float(u.dt)))
+        if isinstance(residual_hp_penalty, bool) or not (
+            isinstance(residual_hp_penalty, (int, float)) and math.isfinite(residual_hp_penalty)
+            and residual_hp_penalty >= 0
+        ):
+            raise ValueError(f"residual_hp_penalty must be finite and >= 0, got {residual_hp_penalty!r}")
+        self.residual_hp_penalty = float(residual_hp_penalty)
+        try:
+            self._rhp_sos = highpass_sections(residual_hp_cutoff_hz, float(u.dt))
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(str(exc).replace("vibration_cutoff_hz", "residual_hp_cutoff_hz")) from None
+        self.residual_hp_cutoff_hz = float(residual_hp_cutoff_hz)
+        self._rhp_z = np.zeros((2, 2))
         self._hp_z = np.zeros((2, 2))  # the biquads' states (transposed direct form II)
         self._hp_x0 = 0.0  # the reset's tip deflection: the filter starts at rest on it
         self.dt = float(u.dt)
@@ -326,16 +351,19 @@ class ResidualWrapper(gym.Wrapper):
             return tau_s + tau_f
         return float(self.base.torque(obs))
 
-    def _highpass(self, w: float) -> float:
-        """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
-        x = float(w) - self._hp_x0
-        z = self._hp_z
-        for (b0, b1, b2, _, a1, a2), zi in zip(self._hp_sos, z):
+    @staticmethod
+    def _sos_step(sos: np.ndarray, z: np.ndarray, x: float) -> float:
+        """One sample through cascaded biquads ``sos`` with states ``z`` (transposed direct form II, in place)."""
+        for (b0, b1, b2, _, a1, a2), zi in zip(sos, z):
             y = b0 * x + zi[0]
             zi[0] = b1 * x - a1 * y + zi[1]
             zi[1] = b2 * x - a2 * y
             x = y
         return x
+
+    def _highpass(self, w: float) -> float:
+        """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
+        return self._sos_step(self._hp_sos, self._hp_z, float(w) - self._hp_x0)
 
     def _observation(self) -> np.ndarray:
         x = (self._obs_env / self._scales)[self._obs_idx]
@@ -355,6 +383,7 @@ class ResidualWrapper(gym.Wrapper):
         self._k = 0
         self._hp_z = np.zeros((2, 2))
         self._hp_x0 = float(info.get("tip_deflection", 0.0))
+        self._rhp_z = np.zeros((2, 2))
         info = dict(info)
         info.update(tau_base=self._tau_base, tau_residual=0.0, tau_total=0.0, env_steps=0)
         return self._observation(), info
@@ -369,8 +398,9 @@ class ResidualWrapper(gym.Wrapper):
         tau_res = self.scale * a
         obs = self._obs_env
         total_reward = 0.0
-        e_sum = vib_sum = hp_sum = 0.0
+        e_sum = vib_sum = hp_sum = rhp_sum = 0.0
         hp_on = self.vibration_hp_penalty > 0.0
+        rhp_on = self.residual_hp_penalty > 0.0
         terminated = truncated = False
         info: dict[str, Any] = {}
         steps = 0
@@ -381,6 +411,9 @@ class ResidualWrapper(gym.Wrapper):
             tau_base = self.base_torque(obs)
             self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
             cmd = tau_base + self._r
+            if rhp_on:
+                r_hp = self._sos_step(self._rhp_sos, self._rhp_z, self._r / self.scale)
+                rhp_sum += r_hp * r_hp
             # the same float32 action CompositeController.predict gives when tau_res = 0
             act[0] = min(1.0, max(-1.0, cmd / self.max_torque))
             tau_total = float(act[0]) * self.max_torque
@@ -405,6 +438,7 @@ class ResidualWrapper(gym.Wrapper):
             - self.residual_penalty * a**2
             - self.vibration_penalty * vib_sum
             - self.vibration_hp_penalty * hp_sum
+            - self.residual_hp_penalty * rhp_sum
             - (self.termination_penalty if terminated else 0.0)
         )
         self._obs_env = np.asarray(obs)
@@ -432,6 +466,8 @@ def make_residual_env(
     vibration_hp_penalty: float = 0.0,
     vibration_cutoff_hz: float = 3.0,
     vibration_hp_start: float = 0.5,
+    residual_hp_penalty: float = 0.0,
+    residual_hp_cutoff_hz: float = 3.0,
     nominal_fraction: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
@@ -469,6 +505,8 @@ def make_residual_env(
         vibration_hp_penalty=vibration_hp_penalty,
         vibration_cutoff_hz=vibration_cutoff_hz,
         vibration_hp_start=vibration_hp_start,
+        residual_hp_penalty=residual_hp_penalty,
+        residual_hp_cutoff_hz=residual_hp_cutoff_hz,
     )
 
 

@@ -348,3 +348,41 @@ def test_vibration_hp_penalty_counts_from_the_start_time():
     np.testing.assert_array_equal(pl[:10], 0.0)  # samples 1..100
     assert 0.0 < pl[10] < p0[10]  # samples 101..110: only 106..110 count
     assert pl[11] == pytest.approx(p0[11], rel=1e-12)
+
+
+def test_residual_hp_penalty_sums_the_high_passed_residual():
+    from scipy.signal import butter, sosfilt
+
+    kw = dict(base=ConstantBase(0.0), scale=50.0, reward_scale=1.0, residual_time_constant=0.005)
+    env = ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=7.0, residual_hp_cutoff_hz=4.0, **kw)
+    ref = ResidualWrapper(FlexLinkEnv(), **kw)
+    actions = [0.5, 0.5, -0.5, 1.0, 0.0, 0.0, 0.2, 0.2]
+    for episode in range(2):  # the second episode starts the filter at rest again
+        for e in (env, ref):
+            e.reset(seed=0)
+        penalties, applied = [], []
+        for a in actions:
+            _, r, _, _, info = env.step(np.array([a], dtype=np.float32))
+            _, r0, *_ = ref.step(np.array([a], dtype=np.float32))
+            penalties.append(r0 - r)
+            applied.append(info["tau_residual"])
+        # the applied residual of every env step: the low-pass of the held 50 a, r_k = r_k-1 + alpha (50 a - r_k-1)
+        alpha = -np.expm1(-1e-3 / 0.005)
+        r_k, rs = 0.0, []
+        for a in actions:
+            for _ in range(10):
+                r_k += alpha * (50.0 * float(np.float32(a)) - r_k)
+                rs.append(r_k)
+        assert rs[9::10] == pytest.approx(applied, rel=1e-12)
+        hp = sosfilt(butter(4, 4.0, btype="highpass", fs=1000.0, output="sos"), np.asarray(rs) / 50.0)
+        expected = 7.0 * np.square(hp).reshape(len(actions), 10).sum(axis=1)
+        assert expected[0] > 1.0
+        np.testing.assert_allclose(penalties, expected, rtol=1e-7, atol=1e-10)
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="residual_hp_penalty"):
+            ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=bad)
+    for bad in (0.0, 500.0):
+        with pytest.raises(ValueError, match="residual_hp_cutoff_hz"):
+            ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz=bad)
+    with pytest.raises(TypeError, match="residual_hp_cutoff_hz"):
+        ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz="3")
