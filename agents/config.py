@@ -71,7 +71,7 @@ class EnvConfig:
     smoothness_penalty: float = 0.0  # -c (a - a_prev)^2 per decision
     residual_penalty: float = 0.0  # -c a^2 per decision
     residual_time_constant: float = 0.0  # [s] low-pass of the applied residual (0: a step hold)
-    observation: str = "full"  # "full" or "errors" (no reference / hub angle features)
+    observation: str = "full"  # "full", "errors" (no reference / hub angle features) or "tracking" (e, e_dot)
     vibration_penalty: float = 0.0  # -c sum w_dot_tip^2 over the held steps
     termination_penalty: float = 0.0  # subtracted on termination (needed from scratch)
     vibration_hp_penalty: float = 0.0  # -c sum w_hp^2: tip deflection high-passed (4th-order, causal) over the hold

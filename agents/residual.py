@@ -101,21 +101,26 @@ def observation_scales(env: Any) -> np.ndarray:
     return s
 
 
-OBSERVATIONS = ("full", "errors")
+OBSERVATIONS = ("full", "errors", "tracking")
 
 
 def observation_indices(n_modes: int, observation: str) -> np.ndarray:
-    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot.
+    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot;
+    ``"tracking"`` e, e_dot only.
 
     Without theta, theta_dot and the reference (theta_d and its rates) the policy cannot key its correction on the
     phase of the reference: it must act on the error and the vibration state (and ``tau_base``), as a feedback
-    correction rather than a learned feedforward of one trajectory.
+    correction rather than a learned feedforward of one trajectory. ``"tracking"`` also drops the modal states:
+    an ``"errors"`` policy fed the first mode's rate ``q_1_dot`` back at the mode's frequency (4-6 Hz; with the
+    hold and the low-pass it arrives late) and so excited it, which a tracking correction does not need.
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     n = n_modes
     if observation == "full":
         return np.arange(2 * n + 7)
+    if observation == "tracking":
+        return np.array([2 * n + 5, 2 * n + 6])
     return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
 
 
@@ -191,9 +196,10 @@ class ResidualWrapper(gym.Wrapper):
     residual_penalty : float
         ``c`` of the penalty ``-c a^2`` per decision on the residual itself: a correction must pay for itself,
         so where the baseline is already good (the nominal plant) the policy learns to leave it alone.
-    observation : "full" or "errors"
-        The env part of the policy's observation: all of it, or only what does not name the reference
-        (``q``, ``q_dot``, ``e``, ``e_dot``; see :func:`observation_indices`).
+    observation : "full", "errors" or "tracking"
+        The env part of the policy's observation: all of it, only what does not name the reference (``q``,
+        ``q_dot``, ``e``, ``e_dot``), or only the tracking error and its rate (``e``, ``e_dot``; no modal states);
+        see :func:`observation_indices`.
     vibration_penalty : float
         ``c`` [s^2/m^2] of the penalty ``-c sum(w_dot_tip^2)`` over the held steps (the tip deflection rate weighs
         vibration at the modes' frequencies far more than the slow quasi-static deflection; default 0).

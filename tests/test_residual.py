@@ -239,6 +239,13 @@ def test_error_only_observation():
     assert obs.shape == (6 + 3,)
     with pytest.raises(ValueError, match="observation"):
         make_residual_env(observation="some")
+    np.testing.assert_array_equal(observation_indices(2, "tracking"), [9, 10])  # e, e_dot
+    env = make_residual_env(observation="tracking")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2 + 3,)
+    full = make_residual_env()
+    obs_full, _ = full.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs_full[[9, 10, 11, 12, 13]])  # e, e_dot, tau_base, residual, mean e
 
 
 def test_vibration_penalty_sums_the_tip_rate():
