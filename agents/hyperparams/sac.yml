@@ -10,12 +10,13 @@ FlexLinkResidual-v0:
     scale: 40.0               # N m of residual authority (a = 1)
     decision_period: 10       # env steps (ms) per decision
     include_tau_base: true
-    observation: errors       # q, q_dot, e, e_dot (+ tau_base, residual, mean error): no reference features
+    observation: full         # the whole env observation (+ tau_base, residual, mean error): the reference
+                              # features let the correction be feedforward-like (less feedback on the modes)
     reward_scale: 100.0       # reward = -100 sum e^2 over the held steps (errors in units of 0.1 rad)
     reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
     smoothness_penalty: 5.0   # - 5 (a - a_prev)^2 per decision: steps of the held residual excite the modes
-    residual_penalty: 1.0     # - 1 a^2 per decision: a correction must pay for itself (no-harm)
-    nominal_fraction: 0.3     # 30 % of the training episodes on the nominal plant (no-harm)
+    residual_penalty: 5.0     # - 5 a^2 per decision: a correction must pay for itself (no-harm)
+    nominal_fraction: 0.5     # half of the training episodes on the nominal plant (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
   zero_init: true             # the initial deterministic policy is a = 0: the composite controller
   warmup_steps: 2000          # transitions with a = 0 + noise before learning

@@ -1,5 +1,5 @@
 from_scratch: false
-seed: 100
+seed: 0
 algo: sac
 n_timesteps: 50000
 n_envs: 4
@@ -21,10 +21,17 @@ env:
     deflection: 0.0
     effort: 0.0
   smoothness_penalty: 5.0
-  residual_penalty: 1.0
+  residual_penalty: 5.0
   residual_time_constant: 0.01
-  observation: errors
-  nominal_fraction: 0.3
+  observation: full
+  vibration_penalty: 0.0
+  termination_penalty: 0.0
+  vibration_hp_penalty: 0.0
+  vibration_cutoff_hz: 3.0
+  vibration_hp_start: 0.5
+  residual_hp_penalty: 0.0
+  residual_hp_cutoff_hz: 3.0
+  nominal_fraction: 0.5
 zero_init: true
 warmup_steps: 2000
 warmup_noise: 0.3
