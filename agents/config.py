@@ -71,9 +71,14 @@ class EnvConfig:
     smoothness_penalty: float = 0.0  # -c (a - a_prev)^2 per decision
     residual_penalty: float = 0.0  # -c a^2 per decision
     residual_time_constant: float = 0.0  # [s] low-pass of the applied residual (0: a step hold)
-    observation: str = "full"  # "full" or "errors" (no reference / hub angle features)
+    observation: str = "full"  # "full", "errors" (no reference / hub angle features) or "tracking" (e, e_dot)
     vibration_penalty: float = 0.0  # -c sum w_dot_tip^2 over the held steps
     termination_penalty: float = 0.0  # subtracted on termination (needed from scratch)
+    vibration_hp_penalty: float = 0.0  # -c sum w_hp^2: tip deflection high-passed (4th-order, causal) over the hold
+    vibration_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off (the vibration metric's)
+    vibration_hp_start: float = 0.5  # [s] the penalty counts from this time (the vibration metric's window)
+    residual_hp_penalty: float = 0.0  # -c sum (r_hp / scale)^2: the applied residual high-passed, over the hold
+    residual_hp_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off
     nominal_fraction: float = 0.0  # share of training episodes on the nominal plant
 
     def kwargs(self) -> dict[str, Any]:
@@ -125,6 +130,8 @@ _ENV_TYPES: dict[str, tuple[type, ...]] = {
     "reward_scale": _NUM, "reward_weights": (dict, type(None)), "smoothness_penalty": _NUM,
     "residual_penalty": _NUM, "nominal_fraction": _NUM, "residual_time_constant": _NUM,
     "observation": (str,), "vibration_penalty": _NUM, "termination_penalty": _NUM,
+    "vibration_hp_penalty": _NUM, "vibration_cutoff_hz": _NUM, "vibration_hp_start": _NUM,
+    "residual_hp_penalty": _NUM, "residual_hp_cutoff_hz": _NUM,
 }  # fmt: skip
 
 

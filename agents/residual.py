@@ -63,6 +63,7 @@ __all__ = [
     "ResidualWrapper",
     "ScenarioMixture",
     "TestSeedReset",
+    "highpass_sections",
     "make_residual_env",
     "observation_scales",
 ]
@@ -100,21 +101,26 @@ def observation_scales(env: Any) -> np.ndarray:
     return s
 
 
-OBSERVATIONS = ("full", "errors")
+OBSERVATIONS = ("full", "errors", "tracking")
 
 
 def observation_indices(n_modes: int, observation: str) -> np.ndarray:
-    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot.
+    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot;
+    ``"tracking"`` e, e_dot only.
 
     Without theta, theta_dot and the reference (theta_d and its rates) the policy cannot key its correction on the
     phase of the reference: it must act on the error and the vibration state (and ``tau_base``), as a feedback
-    correction rather than a learned feedforward of one trajectory.
+    correction rather than a learned feedforward of one trajectory. ``"tracking"`` also drops the modal states:
+    an ``"errors"`` policy fed the first mode's rate ``q_1_dot`` back at the mode's frequency (4-6 Hz; with the
+    hold and the low-pass it arrives late) and so excited it, which a tracking correction does not need.
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     n = n_modes
     if observation == "full":
         return np.arange(2 * n + 7)
+    if observation == "tracking":
+        return np.array([2 * n + 5, 2 * n + 6])
     return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
 
 
@@ -126,6 +132,26 @@ def residual_filter(time_constant: Any, dt: float) -> tuple[float, float]:
     if not (math.isfinite(t) and t >= 0):
         raise ValueError(f"residual_time_constant must be finite and >= 0, got {time_constant!r}")
     return t, (1.0 if t == 0.0 else -math.expm1(-dt / t))
+
+
+def highpass_sections(cutoff_hz: Any, dt: float) -> np.ndarray:
+    """The causal 4th-order Butterworth high-pass at ``cutoff_hz`` as two biquads, shape (2, 6) ``[b0, b1, b2, 1,
+    a1, a2]`` (scipy's ``sos`` layout; bilinear transform with the cut-off pre-warped, as ``scipy.signal.butter``).
+
+    It is the one-pass half of the ``vibration_rms`` metric's filter (``baselines.evaluation.highpass`` runs the
+    same 4th-order Butterworth forward and backward), kept causal so the wrapper can run it step by step.
+    """
+    if isinstance(cutoff_hz, bool) or not isinstance(cutoff_hz, (int, float, np.integer, np.floating)):
+        raise TypeError(f"vibration_cutoff_hz must be a positive number, got {cutoff_hz!r}")
+    fc = float(cutoff_hz)
+    if not (math.isfinite(fc) and 0.0 < fc < 0.5 / dt):
+        raise ValueError(f"vibration_cutoff_hz must be in (0, {0.5 / dt:g}) Hz (the Nyquist frequency), got {cutoff_hz!r}")
+    k = math.tan(math.pi * fc * dt)
+    sos = np.empty((2, 6))
+    for i, q in enumerate((1.0 / (2.0 * math.cos(math.pi / 8)), 1.0 / (2.0 * math.cos(3 * math.pi / 8)))):
+        norm = 1.0 / (1.0 + k / q + k * k)
+        sos[i] = [norm, -2.0 * norm, norm, 1.0, 2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm]
+    return sos
 
 
 def _check_int(name: str, value: Any, minimum: int = 1) -> int:
@@ -170,12 +196,41 @@ class ResidualWrapper(gym.Wrapper):
     residual_penalty : float
         ``c`` of the penalty ``-c a^2`` per decision on the residual itself: a correction must pay for itself,
         so where the baseline is already good (the nominal plant) the policy learns to leave it alone.
-    observation : "full" or "errors"
-        The env part of the policy's observation: all of it, or only what does not name the reference
-        (``q``, ``q_dot``, ``e``, ``e_dot``; see :func:`observation_indices`).
+    observation : "full", "errors" or "tracking"
+        The env part of the policy's observation: all of it, only what does not name the reference (``q``,
+        ``q_dot``, ``e``, ``e_dot``), or only the tracking error and its rate (``e``, ``e_dot``; no modal states);
+        see :func:`observation_indices`.
     vibration_penalty : float
         ``c`` [s^2/m^2] of the penalty ``-c sum(w_dot_tip^2)`` over the held steps (the tip deflection rate weighs
         vibration at the modes' frequencies far more than the slow quasi-static deflection; default 0).
+    vibration_hp_penalty : float
+        ``c`` [1/m^2] of the penalty ``-c sum(w_hp^2)`` over the held steps, where ``w_hp`` is the tip deflection
+        ``w(L)`` passed through a causal 4th-order Butterworth high-pass at ``vibration_cutoff_hz``
+        (:func:`highpass_sections`; its state lives in the wrapper, starts at rest on the reset's deflection and is
+        reset with the episode), counted from ``t >= vibration_hp_start``. It penalises what the evaluation's
+        ``vibration_rms`` measures (the same filter, there run forward and backward, over the same window), not
+        the quasi-static deflection of the accelerating payload (at 1 Hz the filter passes 1 % of it).
+        ``c = 1e4`` weighs 10 mm of high-passed deflection like 0.1 rad of tracking error under ``reward_scale =
+        100`` with the tracking term alone. Default 0 (off). The observation is
+        unchanged, so a trained model runs through :class:`agents.train.ResidualPolicy` as before.
+    vibration_cutoff_hz : float
+        The high-pass's cut-off [Hz] for ``vibration_hp_penalty`` (default 3 Hz, the metric's); in (0, Nyquist).
+    vibration_hp_start : float
+        The time [s] from which ``vibration_hp_penalty`` counts (default 0.5 s, the metric's window). The filter
+        runs from the reset; before this time its output is not penalised: about 75 % of the baseline's
+        high-passed deflection on ``combined`` (and nearly all of it on ``nominal``) is the start-up transient
+        of the first 0.5 s, which, penalised, dominated the reward (measured: tracking and nominal got worse).
+    residual_hp_penalty : float
+        ``c`` of the penalty ``-c sum((r_hp / scale)^2)`` over the held steps, ``r_hp`` the applied residual
+        ``r_k`` [N m] through the causal 4th-order Butterworth high-pass at ``residual_hp_cutoff_hz``
+        (:func:`highpass_sections`, state reset with the episode; the residual is 0 at reset). It prices the
+        residual's own content above the cut-off, which sits on the first flexible mode (about 6 Hz) and excites
+        it, and leaves the 1 Hz correction of the payload inertia nearly free (the filter passes 1 % of the
+        power at 1 Hz for a 3 Hz cut-off). Unlike ``vibration_hp_penalty``, its credit is immediate and it does
+        not charge the policy for the vibration the disturbance causes. Default 0 (off); the observation is
+        unchanged.
+    residual_hp_cutoff_hz : float
+        The cut-off [Hz] of that high-pass (default 3 Hz); in (0, Nyquist).
     termination_penalty : float
         Subtracted from the reward of a terminating decision. With negative per-step rewards an agent that can
         end the episode (``|e| > max_tracking_error``) learns to, unless ending costs more than going on: the
@@ -200,6 +255,11 @@ class ResidualWrapper(gym.Wrapper):
         observation: str = "full",
         vibration_penalty: float = 0.0,
         termination_penalty: float = 0.0,
+        vibration_hp_penalty: float = 0.0,
+        vibration_cutoff_hz: float = 3.0,
+        vibration_hp_start: float = 0.5,
+        residual_hp_penalty: float = 0.0,
+        residual_hp_cutoff_hz: float = 3.0,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -238,6 +298,35 @@ class ResidualWrapper(gym.Wrapper):
                 and termination_penalty >= 0):
             raise ValueError(f"termination_penalty must be finite and >= 0, got {termination_penalty!r}")
         self.termination_penalty = float(termination_penalty)
+        if isinstance(vibration_hp_penalty, bool) or not (
+            isinstance(vibration_hp_penalty, (int, float)) and math.isfinite(vibration_hp_penalty)
+            and vibration_hp_penalty >= 0
+        ):
+            raise ValueError(f"vibration_hp_penalty must be finite and >= 0, got {vibration_hp_penalty!r}")
+        self.vibration_hp_penalty = float(vibration_hp_penalty)
+        self._hp_sos = highpass_sections(vibration_cutoff_hz, float(u.dt))
+        self.vibration_cutoff_hz = float(vibration_cutoff_hz)
+        if isinstance(vibration_hp_start, bool) or not (
+            isinstance(vibration_hp_start, (int, float)) and math.isfinite(vibration_hp_start)
+            and vibration_hp_start >= 0
+        ):
+            raise ValueError(f"vibration_hp_start must be finite and >= 0 [s], got {vibration_hp_start!r}")
+        self.vibration_hp_start = float(vibration_hp_start)
+        self._hp_start_step = int(round(self.vibration_hp_start / float(u.dt)))
+        if isinstance(residual_hp_penalty, bool) or not (
+            isinstance(residual_hp_penalty, (int, float)) and math.isfinite(residual_hp_penalty)
+            and residual_hp_penalty >= 0
+        ):
+            raise ValueError(f"residual_hp_penalty must be finite and >= 0, got {residual_hp_penalty!r}")
+        self.residual_hp_penalty = float(residual_hp_penalty)
+        try:
+            self._rhp_sos = highpass_sections(residual_hp_cutoff_hz, float(u.dt))
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(str(exc).replace("vibration_cutoff_hz", "residual_hp_cutoff_hz")) from None
+        self.residual_hp_cutoff_hz = float(residual_hp_cutoff_hz)
+        self._rhp_z = np.zeros((2, 2))
+        self._hp_z = np.zeros((2, 2))  # the biquads' states (transposed direct form II)
+        self._hp_x0 = 0.0  # the reset's tip deflection: the filter starts at rest on it
         self.dt = float(u.dt)
         self.max_env_steps = int(round(self.duration / self.dt))
         if self.max_env_steps < self.decision_period:
@@ -268,6 +357,20 @@ class ResidualWrapper(gym.Wrapper):
             return tau_s + tau_f
         return float(self.base.torque(obs))
 
+    @staticmethod
+    def _sos_step(sos: np.ndarray, z: np.ndarray, x: float) -> float:
+        """One sample through cascaded biquads ``sos`` with states ``z`` (transposed direct form II, in place)."""
+        for (b0, b1, b2, _, a1, a2), zi in zip(sos, z):
+            y = b0 * x + zi[0]
+            zi[0] = b1 * x - a1 * y + zi[1]
+            zi[1] = b2 * x - a2 * y
+            x = y
+        return x
+
+    def _highpass(self, w: float) -> float:
+        """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
+        return self._sos_step(self._hp_sos, self._hp_z, float(w) - self._hp_x0)
+
     def _observation(self) -> np.ndarray:
         x = (self._obs_env / self._scales)[self._obs_idx]
         extra = [self._tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
@@ -284,6 +387,9 @@ class ResidualWrapper(gym.Wrapper):
         self._r = 0.0
         self._e_mean = float(obs[self._e_col])
         self._k = 0
+        self._hp_z = np.zeros((2, 2))
+        self._hp_x0 = float(info.get("tip_deflection", 0.0))
+        self._rhp_z = np.zeros((2, 2))
         info = dict(info)
         info.update(tau_base=self._tau_base, tau_residual=0.0, tau_total=0.0, env_steps=0)
         return self._observation(), info
@@ -298,7 +404,9 @@ class ResidualWrapper(gym.Wrapper):
         tau_res = self.scale * a
         obs = self._obs_env
         total_reward = 0.0
-        e_sum = vib_sum = 0.0
+        e_sum = vib_sum = hp_sum = rhp_sum = 0.0
+        hp_on = self.vibration_hp_penalty > 0.0
+        rhp_on = self.residual_hp_penalty > 0.0
         terminated = truncated = False
         info: dict[str, Any] = {}
         steps = 0
@@ -309,12 +417,19 @@ class ResidualWrapper(gym.Wrapper):
             tau_base = self.base_torque(obs)
             self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
             cmd = tau_base + self._r
+            if rhp_on:
+                r_hp = self._sos_step(self._rhp_sos, self._rhp_z, self._r / self.scale)
+                rhp_sum += r_hp * r_hp
             # the same float32 action CompositeController.predict gives when tau_res = 0
             act[0] = min(1.0, max(-1.0, cmd / self.max_torque))
             tau_total = float(act[0]) * self.max_torque
             obs, reward, terminated, env_truncated, info = self.env.step(act.copy())
             total_reward += float(reward)
             vib_sum += info["tip_deflection_rate"] ** 2
+            if hp_on:
+                w_hp = self._highpass(info["tip_deflection"])
+                if self._k + 1 >= self._hp_start_step:  # the sample at t = (k + 1) dt
+                    hp_sum += w_hp * w_hp
             e_sum += float(obs[self._e_col])
             steps += 1
             self._k += 1
@@ -328,6 +443,8 @@ class ResidualWrapper(gym.Wrapper):
             - self.smoothness_penalty * (a - self._a_prev) ** 2
             - self.residual_penalty * a**2
             - self.vibration_penalty * vib_sum
+            - self.vibration_hp_penalty * hp_sum
+            - self.residual_hp_penalty * rhp_sum
             - (self.termination_penalty if terminated else 0.0)
         )
         self._obs_env = np.asarray(obs)
@@ -352,6 +469,11 @@ def make_residual_env(
     observation: str = "full",
     vibration_penalty: float = 0.0,
     termination_penalty: float = 0.0,
+    vibration_hp_penalty: float = 0.0,
+    vibration_cutoff_hz: float = 3.0,
+    vibration_hp_start: float = 0.5,
+    residual_hp_penalty: float = 0.0,
+    residual_hp_cutoff_hz: float = 3.0,
     nominal_fraction: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
@@ -386,6 +508,11 @@ def make_residual_env(
         observation=observation,
         vibration_penalty=vibration_penalty,
         termination_penalty=termination_penalty,
+        vibration_hp_penalty=vibration_hp_penalty,
+        vibration_cutoff_hz=vibration_cutoff_hz,
+        vibration_hp_start=vibration_hp_start,
+        residual_hp_penalty=residual_hp_penalty,
+        residual_hp_cutoff_hz=residual_hp_cutoff_hz,
     )
 
 

@@ -239,6 +239,13 @@ def test_error_only_observation():
     assert obs.shape == (6 + 3,)
     with pytest.raises(ValueError, match="observation"):
         make_residual_env(observation="some")
+    np.testing.assert_array_equal(observation_indices(2, "tracking"), [9, 10])  # e, e_dot
+    env = make_residual_env(observation="tracking")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2 + 3,)
+    full = make_residual_env()
+    obs_full, _ = full.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs_full[[9, 10, 11, 12, 13]])  # e, e_dot, tau_base, residual, mean e
 
 
 def test_vibration_penalty_sums_the_tip_rate():
@@ -266,3 +273,123 @@ def test_termination_penalty():
         if term or trunc:
             break
     assert term and r < -1e4 + 1.0
+
+
+def test_highpass_sections_are_scipys_butterworth():
+    from scipy.signal import butter, sosfilt
+
+    from agents.residual import highpass_sections
+
+    x = np.random.default_rng(0).standard_normal(2000)
+    ref = sosfilt(butter(4, 3.0, btype="highpass", fs=1000.0, output="sos"), x)
+    np.testing.assert_allclose(sosfilt(highpass_sections(3.0, 1e-3), x), ref, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="vibration_cutoff_hz"):
+        highpass_sections(600.0, 1e-3)  # above Nyquist
+    with pytest.raises(TypeError, match="vibration_cutoff_hz"):
+        highpass_sections("3", 1e-3)
+
+
+def test_vibration_hp_penalty_sums_the_high_passed_tip_deflection():
+    from scipy.signal import butter, sosfilt
+
+    env = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0, vibration_hp_penalty=2.0e4,
+                            vibration_hp_start=0.0)  # fmt: skip
+    ref = make_residual_env(scenario="combined", randomize=True, reward_scale=1.0)
+    inner = FlexLinkEnv(scenario="combined", randomize=True)
+    ctrl = CompositeController.for_env(inner)
+    obs, info = inner.reset(seed=3)
+    tips = [info["tip_deflection"]]
+    penalties, rewards = [], []
+    for e in (env, ref):
+        e.reset(seed=3)
+    for _ in range(30):  # 300 env steps: the 6 Hz mode rings through the filter
+        _, r, *_ = env.step(np.zeros(1, dtype=np.float32))
+        o_ref, r0, *_ = ref.step(np.zeros(1, dtype=np.float32))
+        penalties.append(r0 - r)
+        rewards.append(r)
+        for _ in range(10):
+            obs, _, _, _, info = inner.step(ctrl.predict(obs)[0])
+            tips.append(info["tip_deflection"])
+    hp = sosfilt(butter(4, 3.0, btype="highpass", fs=1000.0, output="sos"), np.asarray(tips) - tips[0])[1:]
+    expected = 2.0e4 * np.square(hp).reshape(30, 10).sum(axis=1)
+    assert expected.sum() > 0.1  # the penalty is not trivially zero on combined
+    np.testing.assert_allclose(penalties, expected, rtol=1e-7, atol=1e-9)
+    # the observation (and so a trained policy's input) does not change
+    env.reset(seed=3)
+    ref.reset(seed=3)
+    np.testing.assert_array_equal(env.step(np.zeros(1, dtype=np.float32))[0],
+                                  ref.step(np.zeros(1, dtype=np.float32))[0])  # fmt: skip
+    # a new episode starts the filter at rest again: the same plant gives the same rewards
+    env.reset(seed=3)
+    again = [env.step(np.zeros(1, dtype=np.float32))[1] for _ in range(5)]
+    np.testing.assert_allclose(again, rewards[:5], rtol=1e-12)
+
+
+def test_vibration_hp_penalty_bad_values():
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="vibration_hp_penalty"):
+            ResidualWrapper(FlexLinkEnv(), vibration_hp_penalty=bad)
+    for bad in (0.0, -3.0, 500.0, float("nan")):
+        with pytest.raises(ValueError, match="vibration_cutoff_hz"):
+            ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=bad)
+    with pytest.raises(TypeError, match="vibration_cutoff_hz"):
+        ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=None)
+    for bad in (-0.1, float("inf"), None):
+        with pytest.raises(ValueError, match="vibration_hp_start"):
+            ResidualWrapper(FlexLinkEnv(), vibration_hp_start=bad)
+
+
+def test_vibration_hp_penalty_counts_from_the_start_time():
+    kw = dict(scenario="combined", randomize=True, reward_scale=1.0)
+    from_0 = make_residual_env(vibration_hp_penalty=2.0e4, vibration_hp_start=0.0, **kw)
+    late = make_residual_env(vibration_hp_penalty=2.0e4, vibration_hp_start=0.105, **kw)  # the 106th sample on
+    ref = make_residual_env(**kw)
+    for e in (from_0, late, ref):
+        e.reset(seed=3)
+    zero = np.zeros(1, dtype=np.float32)
+    p0, pl = [], []
+    for _ in range(12):
+        r0 = ref.step(zero)[1]
+        p0.append(r0 - from_0.step(zero)[1])
+        pl.append(r0 - late.step(zero)[1])
+    np.testing.assert_array_equal(pl[:10], 0.0)  # samples 1..100
+    assert 0.0 < pl[10] < p0[10]  # samples 101..110: only 106..110 count
+    assert pl[11] == pytest.approx(p0[11], rel=1e-12)
+
+
+def test_residual_hp_penalty_sums_the_high_passed_residual():
+    from scipy.signal import butter, sosfilt
+
+    kw = dict(base=ConstantBase(0.0), scale=50.0, reward_scale=1.0, residual_time_constant=0.005)
+    env = ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=7.0, residual_hp_cutoff_hz=4.0, **kw)
+    ref = ResidualWrapper(FlexLinkEnv(), **kw)
+    actions = [0.5, 0.5, -0.5, 1.0, 0.0, 0.0, 0.2, 0.2]
+    for episode in range(2):  # the second episode starts the filter at rest again
+        for e in (env, ref):
+            e.reset(seed=0)
+        penalties, applied = [], []
+        for a in actions:
+            _, r, _, _, info = env.step(np.array([a], dtype=np.float32))
+            _, r0, *_ = ref.step(np.array([a], dtype=np.float32))
+            penalties.append(r0 - r)
+            applied.append(info["tau_residual"])
+        # the applied residual of every env step: the low-pass of the held 50 a, r_k = r_k-1 + alpha (50 a - r_k-1)
+        alpha = -np.expm1(-1e-3 / 0.005)
+        r_k, rs = 0.0, []
+        for a in actions:
+            for _ in range(10):
+                r_k += alpha * (50.0 * float(np.float32(a)) - r_k)
+                rs.append(r_k)
+        assert rs[9::10] == pytest.approx(applied, rel=1e-12)
+        hp = sosfilt(butter(4, 4.0, btype="highpass", fs=1000.0, output="sos"), np.asarray(rs) / 50.0)
+        expected = 7.0 * np.square(hp).reshape(len(actions), 10).sum(axis=1)
+        assert expected[0] > 1.0
+        np.testing.assert_allclose(penalties, expected, rtol=1e-7, atol=1e-10)
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="residual_hp_penalty"):
+            ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=bad)
+    for bad in (0.0, 500.0):
+        with pytest.raises(ValueError, match="residual_hp_cutoff_hz"):
+            ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz=bad)
+    with pytest.raises(TypeError, match="residual_hp_cutoff_hz"):
+        ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz="3")
