@@ -169,6 +169,12 @@ def _check_positive(name: str, value: Any) -> float:
     return value
 
 
+def _check_nonnegative(name: str, value: Any, unit: str = "") -> float:
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be finite and >= 0{unit}, got {value!r}")
+    return float(value)
+
+
 class ResidualWrapper(gym.Wrapper):
     """Residual action on top of a base controller, decided every ``decision_period`` env steps.
 
@@ -280,45 +286,17 @@ class ResidualWrapper(gym.Wrapper):
         self.include_tau_base = include_tau_base and base is not None
         self.duration = _check_positive("duration", duration)
         self.reward_scale = _check_positive("reward_scale", reward_scale)
-        if not (isinstance(smoothness_penalty, (int, float)) and math.isfinite(smoothness_penalty)
-                and smoothness_penalty >= 0):
-            raise ValueError(f"smoothness_penalty must be finite and >= 0, got {smoothness_penalty!r}")
-        self.smoothness_penalty = float(smoothness_penalty)
-        if not (
-            isinstance(residual_penalty, (int, float)) and math.isfinite(residual_penalty) and residual_penalty >= 0
-        ):
-            raise ValueError(f"residual_penalty must be finite and >= 0, got {residual_penalty!r}")
-        self.residual_penalty = float(residual_penalty)
+        self.smoothness_penalty = _check_nonnegative("smoothness_penalty", smoothness_penalty)
+        self.residual_penalty = _check_nonnegative("residual_penalty", residual_penalty)
         self.residual_time_constant, self._alpha = residual_filter(residual_time_constant, float(u.dt))
-        if not (isinstance(vibration_penalty, (int, float)) and math.isfinite(vibration_penalty)
-                and vibration_penalty >= 0):
-            raise ValueError(f"vibration_penalty must be finite and >= 0, got {vibration_penalty!r}")
-        self.vibration_penalty = float(vibration_penalty)
-        if not (isinstance(termination_penalty, (int, float)) and math.isfinite(termination_penalty)
-                and termination_penalty >= 0):
-            raise ValueError(f"termination_penalty must be finite and >= 0, got {termination_penalty!r}")
-        self.termination_penalty = float(termination_penalty)
-        if isinstance(vibration_hp_penalty, bool) or not (
-            isinstance(vibration_hp_penalty, (int, float)) and math.isfinite(vibration_hp_penalty)
-            and vibration_hp_penalty >= 0
-        ):
-            raise ValueError(f"vibration_hp_penalty must be finite and >= 0, got {vibration_hp_penalty!r}")
-        self.vibration_hp_penalty = float(vibration_hp_penalty)
+        self.vibration_penalty = _check_nonnegative("vibration_penalty", vibration_penalty)
+        self.termination_penalty = _check_nonnegative("termination_penalty", termination_penalty)
+        self.vibration_hp_penalty = _check_nonnegative("vibration_hp_penalty", vibration_hp_penalty)
         self._hp_sos = highpass_sections(vibration_cutoff_hz, float(u.dt))
         self.vibration_cutoff_hz = float(vibration_cutoff_hz)
-        if isinstance(vibration_hp_start, bool) or not (
-            isinstance(vibration_hp_start, (int, float)) and math.isfinite(vibration_hp_start)
-            and vibration_hp_start >= 0
-        ):
-            raise ValueError(f"vibration_hp_start must be finite and >= 0 [s], got {vibration_hp_start!r}")
-        self.vibration_hp_start = float(vibration_hp_start)
+        self.vibration_hp_start = _check_nonnegative("vibration_hp_start", vibration_hp_start, " [s]")
         self._hp_start_step = int(round(self.vibration_hp_start / float(u.dt)))
-        if isinstance(residual_hp_penalty, bool) or not (
-            isinstance(residual_hp_penalty, (int, float)) and math.isfinite(residual_hp_penalty)
-            and residual_hp_penalty >= 0
-        ):
-            raise ValueError(f"residual_hp_penalty must be finite and >= 0, got {residual_hp_penalty!r}")
-        self.residual_hp_penalty = float(residual_hp_penalty)
+        self.residual_hp_penalty = _check_nonnegative("residual_hp_penalty", residual_hp_penalty)
         try:
             self._rhp_sos = highpass_sections(residual_hp_cutoff_hz, float(u.dt))
         except (TypeError, ValueError) as exc:
