@@ -48,6 +48,7 @@ the limit) of that step [N m], and ``env_steps`` (env steps taken in this decisi
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -145,7 +146,10 @@ def highpass_sections(cutoff_hz: Any, dt: float) -> np.ndarray:
         raise TypeError(f"vibration_cutoff_hz must be a positive number, got {cutoff_hz!r}")
     fc = float(cutoff_hz)
     if not (math.isfinite(fc) and 0.0 < fc < 0.5 / dt):
-        raise ValueError(f"vibration_cutoff_hz must be in (0, {0.5 / dt:g}) Hz (the Nyquist frequency), got {cutoff_hz!r}")
+        nyquist = 0.5 / dt
+        raise ValueError(
+            f"vibration_cutoff_hz must be in (0, {nyquist:g}) Hz (the Nyquist frequency), got {cutoff_hz!r}"
+        )
     k = math.tan(math.pi * fc * dt)
     sos = np.empty((2, 6))
     for i, q in enumerate((1.0 / (2.0 * math.cos(math.pi / 8)), 1.0 / (2.0 * math.cos(3 * math.pi / 8)))):
@@ -279,8 +283,10 @@ class ResidualWrapper(gym.Wrapper):
             raise TypeError(f"include_tau_base must be a bool, got {include_tau_base!r}")
         self.base = base
         self.max_torque = float(u.max_torque)
-        self.scale = self.max_torque if (scale is None and base is None) else _check_positive(
-            "scale", DEFAULT_SCALE if scale is None else scale
+        self.scale = (
+            self.max_torque
+            if (scale is None and base is None)
+            else _check_positive("scale", DEFAULT_SCALE if scale is None else scale)
         )
         self.decision_period = _check_int("decision_period", decision_period)
         self.include_tau_base = include_tau_base and base is not None
@@ -321,6 +327,7 @@ class ResidualWrapper(gym.Wrapper):
         self._e_col = self._n_obs - 2
         self._obs_env: np.ndarray | None = None
         self._tau_base = 0.0
+        self._tau_base_is_current = False
         self._a_prev = 0.0
         self._e_mean = 0.0
         self._k = 0
@@ -338,7 +345,7 @@ class ResidualWrapper(gym.Wrapper):
     @staticmethod
     def _sos_step(sos: np.ndarray, z: np.ndarray, x: float) -> float:
         """One sample through cascaded biquads ``sos`` with states ``z`` (transposed direct form II, in place)."""
-        for (b0, b1, b2, _, a1, a2), zi in zip(sos, z):
+        for (b0, b1, b2, _, a1, a2), zi in zip(sos, z, strict=True):
             y = b0 * x + zi[0]
             zi[0] = b1 * x - a1 * y + zi[1]
             zi[1] = b2 * x - a2 * y
@@ -361,6 +368,7 @@ class ResidualWrapper(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs_env = np.asarray(obs)
         self._tau_base = self.base_torque(obs)
+        self._tau_base_is_current = True
         self._a_prev = 0.0
         self._r = 0.0
         self._e_mean = float(obs[self._e_col])
@@ -391,8 +399,9 @@ class ResidualWrapper(gym.Wrapper):
         tau_base = tau_total = 0.0
         act = np.empty(1, dtype=np.float32)
         alpha = self._alpha
-        for _ in range(self.decision_period):
-            tau_base = self.base_torque(obs)
+        for i in range(self.decision_period):
+            # the torque for the decision's first observation was computed when it arrived (feature)
+            tau_base = self._tau_base if i == 0 and self._tau_base_is_current else self.base_torque(obs)
             self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
             cmd = tau_base + self._r
             if rhp_on:
@@ -427,6 +436,7 @@ class ResidualWrapper(gym.Wrapper):
         )
         self._obs_env = np.asarray(obs)
         self._tau_base = self.base_torque(obs) if not terminated else tau_base
+        self._tau_base_is_current = not terminated  # _tau_base is base_torque(_obs_env)
         self._a_prev = a
         self._e_mean = e_sum / steps
         info = dict(info)
@@ -434,29 +444,10 @@ class ResidualWrapper(gym.Wrapper):
         return self._observation(), reward, bool(terminated), bool(truncated and not terminated), info
 
 
-def make_residual_env(
-    base: Any = "composite",
-    scale: float | None = None,
-    decision_period: int = DEFAULT_DECISION_PERIOD,
-    include_tau_base: bool = True,
-    duration: float = DEFAULT_DURATION,
-    reward_scale: float = 1.0,
-    smoothness_penalty: float = 0.0,
-    residual_penalty: float = 0.0,
-    residual_time_constant: float = 0.0,
-    observation: str = "full",
-    vibration_penalty: float = 0.0,
-    termination_penalty: float = 0.0,
-    vibration_hp_penalty: float = 0.0,
-    vibration_cutoff_hz: float = 3.0,
-    vibration_hp_start: float = 0.5,
-    residual_hp_penalty: float = 0.0,
-    residual_hp_cutoff_hz: float = 3.0,
-    nominal_fraction: float = 0.0,
-    **env_kwargs: Any,
-) -> ResidualWrapper:
-    """``FlexLinkResidual-v0``'s entry point: a ``FlexLinkEnv(**env_kwargs)`` (scenario, level, randomize,
-    reference, max_tracking_error, ...) in a :class:`ResidualWrapper`.
+def make_residual_env(nominal_fraction: float = 0.0, **kwargs: Any) -> ResidualWrapper:
+    """``FlexLinkResidual-v0``'s entry point: a ``FlexLinkEnv`` (scenario, level, randomize, reference,
+    max_tracking_error, ...) in a :class:`ResidualWrapper`. The keyword arguments that name a
+    ``ResidualWrapper`` argument (base, scale, decision_period, ...) go to the wrapper, the rest to the env.
 
     ``nominal_fraction`` > 0: each episode runs on the nominal plant with this probability (else on the
     scenario's), through a :class:`ScenarioMixture`; training on such a mixture is what keeps a residual from
@@ -466,32 +457,18 @@ def make_residual_env(
 
     if not (isinstance(nominal_fraction, (int, float)) and 0.0 <= nominal_fraction <= 1.0):
         raise ValueError(f"nominal_fraction must be in [0, 1], got {nominal_fraction!r}")
-    inner: gym.Env = FlexLinkEnv(**env_kwargs)
+    wrapper_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in _WRAPPER_ARGS}
+    inner: gym.Env = FlexLinkEnv(**kwargs)
     if nominal_fraction > 0.0:
-        nominal_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("scenario", "level", "randomize", "plant")}
+        nominal_kwargs = {k: v for k, v in kwargs.items() if k not in ("scenario", "level", "randomize", "plant")}
         inner = ScenarioMixture(
             [inner, FlexLinkEnv(**nominal_kwargs)], [1.0 - float(nominal_fraction), float(nominal_fraction)]
         )
-    return ResidualWrapper(
-        inner,
-        base=base,
-        scale=scale,
-        decision_period=decision_period,
-        include_tau_base=include_tau_base,
-        duration=duration,
-        reward_scale=reward_scale,
-        smoothness_penalty=smoothness_penalty,
-        residual_penalty=residual_penalty,
-        residual_time_constant=residual_time_constant,
-        observation=observation,
-        vibration_penalty=vibration_penalty,
-        termination_penalty=termination_penalty,
-        vibration_hp_penalty=vibration_hp_penalty,
-        vibration_cutoff_hz=vibration_cutoff_hz,
-        vibration_hp_start=vibration_hp_start,
-        residual_hp_penalty=residual_hp_penalty,
-        residual_hp_cutoff_hz=residual_hp_cutoff_hz,
-    )
+    return ResidualWrapper(inner, **wrapper_kwargs)
+
+
+# the wrapper's own keyword arguments (make_residual_env passes the others to the env)
+_WRAPPER_ARGS = frozenset(inspect.signature(ResidualWrapper.__init__).parameters) - {"self", "env"}
 
 
 class ScenarioMixture(gym.Env):
@@ -511,8 +488,12 @@ class ScenarioMixture(gym.Env):
             raise ValueError(f"probs must be >= 0 and sum to 1, got {probs!r}")
         first = envs[0]
         for e in envs[1:]:
-            if (e.observation_space.shape != first.observation_space.shape or e.dt != first.dt
-                    or e.max_torque != first.max_torque or e.n_modes != first.n_modes):
+            if (
+                e.observation_space.shape != first.observation_space.shape
+                or e.dt != first.dt
+                or e.max_torque != first.max_torque
+                or e.n_modes != first.n_modes
+            ):
                 raise ValueError("the envs of a mixture must share the observation space, dt, max_torque and n_modes")
         self.envs = list(envs)
         self.probs = p

@@ -343,8 +343,10 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> st
     ]
     for case, rows in summary.items():
         lines.append(f"### {case}: {descriptions.get(case, '')}\n")
-        lines.append("| controller | RMS error after 1 s [rad] (mean ± 95% CI over runs) | improvement vs baseline "
-                     "| no-harm rate | vibration RMS [mm] (ratio) | peak torque [N m] | terminated | runs x plants |")
+        lines.append(
+            "| controller | RMS error after 1 s [rad] (mean ± 95% CI over runs) | improvement vs baseline "
+            "| no-harm rate | vibration RMS [mm] (ratio) | peak torque [N m] | terminated | runs x plants |"
+        )
         lines.append("|---|---|---|---|---|---|---|---|")
         for name, r in rows.items():
             ci = "" if r["rms_error_ci95"] != r["rms_error_ci95"] else f" ± {r['rms_error_ci95']:.4f}"

@@ -79,8 +79,11 @@ class ILCController:
                 raise ValueError("give learning_gain and derivative_gain (the base has no D11s/gains for defaults)")
             learning_gain = 0.5 * base.D11s * base.gains.k_ps if learning_gain is None else learning_gain
             derivative_gain = 0.5 * base.D11s * base.gains.k_vs if derivative_gain is None else derivative_gain
-        if not (isinstance(derivative_gain, (int, float, np.floating)) and math.isfinite(derivative_gain)
-                and derivative_gain >= 0):
+        if not (
+            isinstance(derivative_gain, (int, float, np.floating))
+            and math.isfinite(derivative_gain)
+            and derivative_gain >= 0
+        ):
             raise ValueError(f"derivative_gain must be finite and >= 0, got {derivative_gain!r}")
         for name, v in (("learning_gain", learning_gain), ("q_filter_cutoff_hz", q_filter_cutoff_hz), ("dt", dt)):
             if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):

@@ -44,8 +44,10 @@ def main() -> None:
             model.learn(total_timesteps=args.steps)
             rate = args.steps / (time.perf_counter() - t0)
             utd = g / n_envs
-            print(f"  gradient_steps={g} (updates per transition {utd:.2f}): {rate:7.0f} agent steps/s, "
-                  f"50k steps in {50_000 / rate / 60:5.1f} min")
+            print(
+                f"  gradient_steps={g} (updates per transition {utd:.2f}): {rate:7.0f} agent steps/s, "
+                f"50k steps in {50_000 / rate / 60:5.1f} min"
+            )
         env.close()
 
 

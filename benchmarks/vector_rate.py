@@ -97,7 +97,8 @@ def main(argv: list[str] | None = None) -> dict:
             keep(f"vector{n}/FlexLink-v0", vector_rate("FlexLink-v0", n, zeros, args.seconds))
             if n >= PARALLEL_THRESHOLD:  # the default measures which kernel is faster; each one alone
                 for par in (False, True):
-                    keep(f"vector{n}/FlexLink-v0/{par}", vector_rate("FlexLink-v0", n, zeros, args.seconds, parallel=par))
+                    rate = vector_rate("FlexLink-v0", n, zeros, args.seconds, parallel=par)
+                    keep(f"vector{n}/FlexLink-v0/{par}", rate)
         keep("closed_loop1", closed_loop_rate(1, args.seconds))
         keep("closed_loop1024", closed_loop_rate(1024, args.seconds))
 

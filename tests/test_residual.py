@@ -364,7 +364,7 @@ def test_residual_hp_penalty_sums_the_high_passed_residual():
     env = ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=7.0, residual_hp_cutoff_hz=4.0, **kw)
     ref = ResidualWrapper(FlexLinkEnv(), **kw)
     actions = [0.5, 0.5, -0.5, 1.0, 0.0, 0.0, 0.2, 0.2]
-    for episode in range(2):  # the second episode starts the filter at rest again
+    for _episode in range(2):  # the second episode starts the filter at rest again
         for e in (env, ref):
             e.reset(seed=0)
         penalties, applied = [], []
