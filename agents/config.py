@@ -79,6 +79,7 @@ class EnvConfig:
     vibration_hp_start: float = 0.5  # [s] the penalty counts from this time (the vibration metric's window)
     residual_hp_penalty: float = 0.0  # -c sum (r_hp / scale)^2: the applied residual high-passed, over the hold
     residual_hp_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off
+    observation_lowpass_hz: float = 0.0  # [Hz] causal low-pass of the measured observation (0: off)
     nominal_fraction: float = 0.0  # share of training episodes on the nominal plant
 
     def kwargs(self) -> dict[str, Any]:
@@ -131,7 +132,7 @@ _ENV_TYPES: dict[str, tuple[type, ...]] = {
     "residual_penalty": _NUM, "nominal_fraction": _NUM, "residual_time_constant": _NUM,
     "observation": (str,), "vibration_penalty": _NUM, "termination_penalty": _NUM,
     "vibration_hp_penalty": _NUM, "vibration_cutoff_hz": _NUM, "vibration_hp_start": _NUM,
-    "residual_hp_penalty": _NUM, "residual_hp_cutoff_hz": _NUM,
+    "residual_hp_penalty": _NUM, "residual_hp_cutoff_hz": _NUM, "observation_lowpass_hz": _NUM,
 }  # fmt: skip
 
 

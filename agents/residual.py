@@ -26,6 +26,9 @@ no running statistics, so nothing has to be shipped with a model), then, in orde
   ``residual_time_constant`` > 0);
 * the mean tracking error over the last decision period / 0.1 rad (the noise-averaged error of the hold).
 
+With ``observation_lowpass_hz > 0`` the measured signals among these (everything but the reference) are seen
+through a causal low-pass (see :class:`ResidualWrapper`).
+
 Everything is clipped into [-10, 10].
 
 ## Reward
@@ -64,9 +67,12 @@ __all__ = [
     "ResidualWrapper",
     "ScenarioMixture",
     "TestSeedReset",
+    "FeatureLowpass",
     "highpass_sections",
+    "lowpass_section",
     "make_residual_env",
     "observation_scales",
+    "reference_columns",
 ]
 
 DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
@@ -156,6 +162,51 @@ def highpass_sections(cutoff_hz: Any, dt: float) -> np.ndarray:
         norm = 1.0 / (1.0 + k / q + k * k)
         sos[i] = [norm, -2.0 * norm, norm, 1.0, 2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm]
     return sos
+
+
+def lowpass_section(cutoff_hz: Any, dt: float, name: str = "observation_lowpass_hz") -> np.ndarray:
+    """The causal 2nd-order Butterworth low-pass at ``cutoff_hz`` as one biquad ``[b0, b1, b2, 1, a1, a2]``
+    (bilinear transform with the cut-off pre-warped, as ``scipy.signal.butter(2, fc, fs=1/dt, output="sos")``)."""
+    if isinstance(cutoff_hz, bool) or not isinstance(cutoff_hz, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a positive number, got {cutoff_hz!r}")
+    fc = float(cutoff_hz)
+    if not (math.isfinite(fc) and 0.0 < fc < 0.5 / dt):
+        raise ValueError(f"{name} must be in (0, {0.5 / dt:g}) Hz (the Nyquist frequency), got {cutoff_hz!r}")
+    k = math.tan(math.pi * fc * dt)
+    q = 1.0 / math.sqrt(2.0)
+    norm = 1.0 / (1.0 + k / q + k * k)
+    return np.array([k * k * norm, 2.0 * k * k * norm, k * k * norm, 1.0, 2.0 * (k * k - 1.0) * norm,
+                     (1.0 - k / q + k * k) * norm])  # fmt: skip
+
+
+class FeatureLowpass:
+    """One 2nd-order Butterworth low-pass (:func:`lowpass_section`) per feature, over a batch ``(B, F)``.
+
+    Transposed direct form II; :meth:`reset` puts each filter at rest on its input (output = input, the DC gain
+    is 1), :meth:`step` filters one sample of every feature and returns the outputs.
+    """
+
+    def __init__(self, section: np.ndarray) -> None:
+        self.b0, self.b1, self.b2, _, self.a1, self.a2 = (float(c) for c in section)
+        self._z0 = self._z1 = np.zeros(0)
+
+    def reset(self, x: np.ndarray) -> np.ndarray:
+        x = np.array(x, dtype=np.float64)
+        self._z0 = (1.0 - self.b0) * x
+        self._z1 = (self.b2 - self.a2) * x
+        return x
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        y = self.b0 * x + self._z0
+        self._z0 = self.b1 * x - self.a1 * y + self._z1
+        self._z1 = self.b2 * x - self.a2 * y
+        return y
+
+
+def reference_columns(n_modes: int) -> np.ndarray:
+    """Columns of the env observation that are the reference (theta_d, theta_d_dot, theta_d_ddot), not measured."""
+    return np.arange(2 * n_modes + 2, 2 * n_modes + 5)
 
 
 def _check_int(name: str, value: Any, minimum: int = 1) -> int:
@@ -248,6 +299,14 @@ class ResidualWrapper(gym.Wrapper):
     residual_time_constant : float
         T [s] of a first-order low-pass between the held decision and the applied residual,
         ``r_k = r_k-1 + (1 - exp(-dt/T)) (scale a - r_k-1)``; 0 (default) applies the held value as a step.
+    observation_lowpass_hz : float
+        Cut-off [Hz] of a causal 2nd-order Butterworth low-pass (:class:`FeatureLowpass`, run every env step)
+        on the *measured* signals the policy sees: the hub angle and rate, the modal states, ``e``, ``e_dot`` and
+        ``tau_base`` (whose fast part is the LQR's mode feedback); the hold-mean error becomes the mean of the
+        low-passed ``e``. The reference (``theta_d`` and its rates) is not filtered, so a correction keyed on
+        the reference (the payload's missing inertia times the desired acceleration) keeps its phase, while the
+        policy's *feedback* loses its content at the flexible modes' frequencies (3-6 Hz), the path by which an
+        unfiltered residual excited the first mode. 0 (default): no filter.
     """
 
     def __init__(
@@ -270,6 +329,7 @@ class ResidualWrapper(gym.Wrapper):
         vibration_hp_start: float = 0.5,
         residual_hp_penalty: float = 0.0,
         residual_hp_cutoff_hz: float = 3.0,
+        observation_lowpass_hz: float = 0.0,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -325,6 +385,16 @@ class ResidualWrapper(gym.Wrapper):
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (dim,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self._e_col = self._n_obs - 2
+        self.observation_lowpass_hz = _check_nonnegative("observation_lowpass_hz", observation_lowpass_hz, " [Hz]")
+        self._lp = (
+            FeatureLowpass(lowpass_section(self.observation_lowpass_hz, self.dt))
+            if self.observation_lowpass_hz > 0.0
+            else None
+        )
+        self._ref_cols = reference_columns(u.n_modes)
+        self._feat = np.zeros(self._n_obs + 1)  # the low-passed (obs, tau_base); unused without the filter
+        self._fe_sum = 0.0
+        self._fe_count = 0
         self._obs_env: np.ndarray | None = None
         self._tau_base = 0.0
         self._tau_base_is_current = False
@@ -356,9 +426,22 @@ class ResidualWrapper(gym.Wrapper):
         """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
         return self._sos_step(self._hp_sos, self._hp_z, float(w) - self._hp_x0)
 
+    def _filter_new(self, obs: np.ndarray, tau_base: float) -> None:
+        """Feed a new observation and its base torque through the observation low-pass (if on)."""
+        if self._lp is not None:
+            self._feat = self._lp.step(np.append(obs, tau_base))
+            self._fe_sum += float(self._feat[self._e_col])
+            self._fe_count += 1
+
     def _observation(self) -> np.ndarray:
-        x = (self._obs_env / self._scales)[self._obs_idx]
-        extra = [self._tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
+        if self._lp is None:
+            env_obs, tau_base = self._obs_env, self._tau_base
+        else:  # the measured signals low-passed, the reference as it is
+            env_obs = self._feat[: self._n_obs].copy()
+            env_obs[self._ref_cols] = self._obs_env[self._ref_cols]
+            tau_base = float(self._feat[self._n_obs])
+        x = (env_obs / self._scales)[self._obs_idx]
+        extra = [tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
         extra += [self._r / self.scale, self._e_mean / ERROR_SCALE]
         out = np.concatenate([x, extra])
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
@@ -372,6 +455,8 @@ class ResidualWrapper(gym.Wrapper):
         self._a_prev = 0.0
         self._r = 0.0
         self._e_mean = float(obs[self._e_col])
+        if self._lp is not None:
+            self._feat = self._lp.reset(np.append(self._obs_env, self._tau_base))
         self._k = 0
         self._hp_z = np.zeros((2, 2))
         self._hp_x0 = float(info.get("tip_deflection", 0.0))
@@ -394,6 +479,7 @@ class ResidualWrapper(gym.Wrapper):
         hp_on = self.vibration_hp_penalty > 0.0
         rhp_on = self.residual_hp_penalty > 0.0
         terminated = truncated = False
+        self._fe_sum, self._fe_count = 0.0, 0
         info: dict[str, Any] = {}
         steps = 0
         tau_base = tau_total = 0.0
@@ -401,7 +487,11 @@ class ResidualWrapper(gym.Wrapper):
         alpha = self._alpha
         for i in range(self.decision_period):
             # the torque for the decision's first observation was computed when it arrived (feature)
-            tau_base = self._tau_base if i == 0 and self._tau_base_is_current else self.base_torque(obs)
+            if i == 0 and self._tau_base_is_current:
+                tau_base = self._tau_base
+            else:
+                tau_base = self.base_torque(obs)
+                self._filter_new(obs, tau_base)
             self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
             cmd = tau_base + self._r
             if rhp_on:
@@ -437,8 +527,13 @@ class ResidualWrapper(gym.Wrapper):
         self._obs_env = np.asarray(obs)
         self._tau_base = self.base_torque(obs) if not terminated else tau_base
         self._tau_base_is_current = not terminated  # _tau_base is base_torque(_obs_env)
+        if not terminated:
+            self._filter_new(self._obs_env, self._tau_base)
         self._a_prev = a
-        self._e_mean = e_sum / steps
+        if self._lp is None:
+            self._e_mean = e_sum / steps
+        elif self._fe_count:  # the mean of the low-passed error over the hold
+            self._e_mean = self._fe_sum / self._fe_count
         info = dict(info)
         info.update(tau_base=tau_base, tau_residual=self._r, tau_total=tau_total, env_steps=steps)
         return self._observation(), reward, bool(terminated), bool(truncated and not terminated), info

@@ -42,10 +42,13 @@ from agents.residual import (
     ERROR_SCALE,
     OBS_CLIP,
     TAU_BASE_SCALE,
+    FeatureLowpass,
     TestSeedReset,
+    lowpass_section,
     make_residual_env,
     observation_indices,
     observation_scales,
+    reference_columns,
     residual_filter,
 )
 from flexarm_env.scenarios import TEST_SEEDS, TRAIN_SEEDS
@@ -276,6 +279,7 @@ class ResidualPolicy:
         include_tau_base: bool = True,
         residual_time_constant: float = 0.0,
         observation: str = "full",
+        observation_lowpass_hz: float = 0.0,
         vecnormalize: Any = None,
     ) -> None:
         u = env.unwrapped
@@ -294,6 +298,14 @@ class ResidualPolicy:
         self._scales = observation_scales(env)
         self._obs_idx = observation_indices(u.n_modes, observation)
         self._e_col = self._scales.size - 2
+        self._n_obs = self._scales.size
+        self._ref_cols = reference_columns(u.n_modes)
+        self.observation_lowpass_hz = float(observation_lowpass_hz)
+        self._lp = (
+            FeatureLowpass(lowpass_section(self.observation_lowpass_hz, float(u.dt)))
+            if self.observation_lowpass_hz > 0.0
+            else None
+        )
         self.reset()
 
     @classmethod
@@ -320,7 +332,8 @@ class ResidualPolicy:
         return cls(model, env, base=None if scratch else "composite", scale=None if scratch else e["scale"],
                    decision_period=e["decision_period"], include_tau_base=e["include_tau_base"],
                    residual_time_constant=e.get("residual_time_constant", 0.0),
-                   observation=e.get("observation", "full"), vecnormalize=vecnorm)  # fmt: skip
+                   observation=e.get("observation", "full"),
+                   observation_lowpass_hz=e.get("observation_lowpass_hz", 0.0), vecnormalize=vecnorm)  # fmt: skip
 
     def reset(self) -> None:
         """Start of an episode (of every env of a batch)."""
@@ -360,13 +373,20 @@ class ResidualPolicy:
             self._tau_res = np.zeros(n)
             self._e_sum = np.zeros(n)
         tau_base = self.base_torque(obs)
-        e = obs[:, self._e_col].astype(np.float64)
+        seen_obs, seen_tau = obs, tau_base  # what the policy sees: with the low-pass, the measured part filtered
+        if self._lp is not None:
+            x = np.column_stack([np.asarray(obs, dtype=np.float64), tau_base])
+            feat = self._lp.reset(x) if self._k == 0 else self._lp.step(x)
+            seen_obs = feat[:, : self._n_obs].copy()
+            seen_obs[:, self._ref_cols] = obs[:, self._ref_cols]
+            seen_tau = feat[:, self._n_obs]
+        e = seen_obs[:, self._e_col].astype(np.float64)
         if self._k > 0:
             self._e_sum = self._e_sum + e
         if self._k % self.decision_period == 0:
             e_mean = e if self._k == 0 else self._e_sum / self.decision_period
             self._e_sum = np.zeros(n)
-            feats = self.features(obs, tau_base, self._r, e_mean)
+            feats = self.features(seen_obs, seen_tau, self._r, e_mean)
             if self.vecnormalize is not None:
                 feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
             a, _ = self.model.predict(feats, deterministic=deterministic)

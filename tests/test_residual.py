@@ -393,3 +393,63 @@ def test_residual_hp_penalty_sums_the_high_passed_residual():
             ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz=bad)
     with pytest.raises(TypeError, match="residual_hp_cutoff_hz"):
         ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz="3")
+
+
+def test_lowpass_section_is_scipys_butterworth():
+    from scipy.signal import butter, sosfilt
+
+    from agents.residual import FeatureLowpass, lowpass_section
+
+    x = np.random.default_rng(1).standard_normal((3000, 4)) + 2.0
+    ref = sosfilt(butter(2, 2.0, fs=1000.0, output="sos"), x - 2.0, axis=0) + 2.0  # at rest on 2.0
+    lp = FeatureLowpass(lowpass_section(2.0, 1e-3))
+    lp.reset(np.full(4, 2.0))
+    np.testing.assert_allclose([lp.step(row) for row in x], ref, rtol=0, atol=1e-10)
+    for bad in (0.0, -1.0, 500.0, float("nan")):
+        with pytest.raises(ValueError, match="observation_lowpass_hz"):
+            lowpass_section(bad, 1e-3)
+    with pytest.raises(TypeError, match="observation_lowpass_hz"):
+        lowpass_section("2", 1e-3)
+
+
+def test_observation_lowpass_filters_the_measured_signals_only():
+    """Every measured feature is the raw signal through the 2nd-order Butterworth (scipy, at rest on the reset's
+    value); the reference columns are passed as they are; a = 0 still drives the composite controller exactly."""
+    from scipy.signal import butter, sosfilt
+
+    from agents.residual import observation_scales
+
+    kw = dict(scenario="combined", randomize=True)
+    env = make_residual_env(observation_lowpass_hz=2.0, decision_period=10, **kw)
+    ref = make_residual_env(decision_period=10, **kw)
+    inner = FlexLinkEnv(**kw)
+    ctrl = CompositeController.for_env(inner)
+    obs, _ = inner.reset(seed=4)
+    raw = [np.append(obs, sum(ctrl.torque_components(obs)))]
+    seen, seen_ref = [env.reset(seed=4)[0]], [ref.reset(seed=4)[0]]
+    for _ in range(40):
+        o, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+        o_ref, _, _, _, info_ref = ref.step(np.zeros(1, dtype=np.float32))
+        assert info["tau"] == info_ref["tau"]  # the filter changes what the policy sees, not the plant
+        seen.append(o)
+        seen_ref.append(o_ref)
+        for _ in range(10):
+            obs, *_ = inner.step(ctrl.predict(obs)[0])
+            raw.append(np.append(obs, sum(ctrl.torque_components(obs))))
+    raw = np.asarray(raw)
+    filt = sosfilt(butter(2, 2.0, fs=1000.0, output="sos"), raw - raw[0], axis=0) + raw[0]
+    scales = np.append(observation_scales(env), 100.0)  # tau_base / 100 N m follows the env part
+    expected = filt[::10] / scales
+    ref_cols = [6, 7, 8]  # theta_d, theta_d_dot, theta_d_ddot of [theta, q1, q2, theta_dot, q1_dot, q2_dot, ...]
+    expected[:, ref_cols] = raw[::10, ref_cols] / scales[ref_cols]
+    seen, seen_ref = np.asarray(seen, dtype=np.float64), np.asarray(seen_ref, dtype=np.float64)
+    np.testing.assert_allclose(seen[:, :12], np.clip(expected, -10, 10), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(seen[:, ref_cols], seen_ref[:, ref_cols])
+    assert np.max(np.abs(seen[:, 4] - seen_ref[:, 4])) > 0.1  # q1_dot: the filter does remove the mode's rate
+    # the hold-mean error is the mean of the low-passed error over the hold's 10 samples
+    e_f = filt[1:, 9].reshape(40, 10).mean(axis=1) / 0.1
+    np.testing.assert_allclose(seen[1:, 13], e_f, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="observation_lowpass_hz"):
+        make_residual_env(observation_lowpass_hz=-1.0)
+    with pytest.raises(ValueError, match="observation_lowpass_hz"):
+        make_residual_env(observation_lowpass_hz=600.0)
