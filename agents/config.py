@@ -80,6 +80,7 @@ class EnvConfig:
     residual_hp_penalty: float = 0.0  # -c sum (r_hp / scale)^2: the applied residual high-passed, over the hold
     residual_hp_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off
     observation_lowpass_hz: float = 0.0  # [Hz] causal low-pass of the measured observation (0: off)
+    slow_time_constant: float = 0.0  # [s] adds the low-passed e and e theta_d_ddot as features (0: off)
     nominal_fraction: float = 0.0  # share of training episodes on the nominal plant
 
     def kwargs(self) -> dict[str, Any]:
@@ -133,6 +134,7 @@ _ENV_TYPES: dict[str, tuple[type, ...]] = {
     "observation": (str,), "vibration_penalty": _NUM, "termination_penalty": _NUM,
     "vibration_hp_penalty": _NUM, "vibration_cutoff_hz": _NUM, "vibration_hp_start": _NUM,
     "residual_hp_penalty": _NUM, "residual_hp_cutoff_hz": _NUM, "observation_lowpass_hz": _NUM,
+    "slow_time_constant": _NUM,
 }  # fmt: skip
 
 

@@ -25,6 +25,7 @@ no running statistics, so nothing has to be shipped with a model), then, in orde
 * the applied residual / ``scale`` (the held correction ``a`` of the last decision, or its low-passed value with
   ``residual_time_constant`` > 0);
 * the mean tracking error over the last decision period / 0.1 rad (the noise-averaged error of the hold).
+* with ``slow_time_constant > 0``: the slowly low-passed ``e`` and ``e theta_d_ddot / (4 pi^2)``, / 0.1 rad.
 
 With ``observation_lowpass_hz > 0`` the measured signals among these (everything but the reference) are seen
 through a causal low-pass (see :class:`ResidualWrapper`).
@@ -131,13 +132,13 @@ def observation_indices(n_modes: int, observation: str) -> np.ndarray:
     return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
 
 
-def residual_filter(time_constant: Any, dt: float) -> tuple[float, float]:
-    """``(T, alpha)`` of the residual's first-order low-pass (alpha = 1: no filter, T = 0)."""
+def residual_filter(time_constant: Any, dt: float, name: str = "residual_time_constant") -> tuple[float, float]:
+    """``(T, alpha)`` of a first-order low-pass ``y += alpha (x - y)`` (alpha = 1: no filter, T = 0)."""
     if isinstance(time_constant, bool) or not isinstance(time_constant, (int, float, np.integer, np.floating)):
-        raise TypeError(f"residual_time_constant must be a number >= 0, got {time_constant!r}")
+        raise TypeError(f"{name} must be a number >= 0, got {time_constant!r}")
     t = float(time_constant)
     if not (math.isfinite(t) and t >= 0):
-        raise ValueError(f"residual_time_constant must be finite and >= 0, got {time_constant!r}")
+        raise ValueError(f"{name} must be finite and >= 0, got {time_constant!r}")
     return t, (1.0 if t == 0.0 else -math.expm1(-dt / t))
 
 
@@ -202,6 +203,18 @@ class FeatureLowpass:
         self._z0 = self.b1 * x - self.a1 * y + self._z1
         self._z1 = self.b2 * x - self.a2 * y
         return y
+
+
+ACC_SCALE = 4.0 * math.pi**2  # [rad/s^2] the 1 Hz sine's peak acceleration (as in observation_scales)
+
+
+def slow_update(slow: np.ndarray, e: Any, acc: Any, alpha: float) -> np.ndarray:
+    """One step of the slow features' first-order low-passes, ``slow[..., 0]`` of the tracking error ``e``
+    [rad] and ``slow[..., 1]`` of ``e theta_d_ddot / ACC_SCALE`` (the inertia-error signal an adaptive
+    controller integrates: it is positive while the arm lags the desired acceleration); returns the new array."""
+    x = np.stack([np.asarray(e, dtype=np.float64), np.asarray(e, dtype=np.float64) * np.asarray(acc) / ACC_SCALE],
+                 axis=-1)  # fmt: skip
+    return slow + alpha * (x - slow)
 
 
 def reference_columns(n_modes: int) -> np.ndarray:
@@ -307,6 +320,12 @@ class ResidualWrapper(gym.Wrapper):
         the reference (the payload's missing inertia times the desired acceleration) keeps its phase, while the
         policy's *feedback* loses its content at the flexible modes' frequencies (3-6 Hz), the path by which an
         unfiltered residual excited the first mode. 0 (default): no filter.
+    slow_time_constant : float
+        T [s] > 0 adds two features (:func:`slow_update`, first-order low-passes with time constant T updated every
+        env step, from 0 at reset, each / 0.1 rad): the tracking error ``e`` and ``e theta_d_ddot / (4 pi^2
+        rad/s^2)``. They give a memoryless policy what it lacks for low-frequency disturbances and for the
+        plant's inertia: an integral-like error and the correlation an adaptive controller estimates the inertia
+        error from. 0 (default): no such features.
     """
 
     def __init__(
@@ -330,6 +349,7 @@ class ResidualWrapper(gym.Wrapper):
         residual_hp_penalty: float = 0.0,
         residual_hp_cutoff_hz: float = 3.0,
         observation_lowpass_hz: float = 0.0,
+        slow_time_constant: float = 0.0,
     ) -> None:
         super().__init__(env)
         u = env.unwrapped
@@ -380,7 +400,11 @@ class ResidualWrapper(gym.Wrapper):
         self._n_obs = self._scales.size
         self.observation = observation
         self._obs_idx = observation_indices(u.n_modes, observation)
-        n_extra = 2 + int(self.include_tau_base)
+        self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
+                                                                    "slow_time_constant")  # fmt: skip
+        self._slow = np.zeros(2)  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
+        self._acc_col = 2 * u.n_modes + 4  # theta_d_ddot
+        n_extra = 2 + int(self.include_tau_base) + (2 if self.slow_time_constant > 0.0 else 0)
         dim = self._obs_idx.size + n_extra
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (dim,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -427,7 +451,9 @@ class ResidualWrapper(gym.Wrapper):
         return self._sos_step(self._hp_sos, self._hp_z, float(w) - self._hp_x0)
 
     def _filter_new(self, obs: np.ndarray, tau_base: float) -> None:
-        """Feed a new observation and its base torque through the observation low-pass (if on)."""
+        """Feed a new observation and its base torque through the observation low-pass and the slow features."""
+        if self._slow_alpha < 1.0:
+            self._slow = slow_update(self._slow, obs[..., self._e_col], obs[..., self._acc_col], self._slow_alpha)
         if self._lp is not None:
             self._feat = self._lp.step(np.append(obs, tau_base))
             self._fe_sum += float(self._feat[self._e_col])
@@ -443,6 +469,8 @@ class ResidualWrapper(gym.Wrapper):
         x = (env_obs / self._scales)[self._obs_idx]
         extra = [tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
         extra += [self._r / self.scale, self._e_mean / ERROR_SCALE]
+        if self._slow_alpha < 1.0:
+            extra += list(self._slow / ERROR_SCALE)
         out = np.concatenate([x, extra])
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
@@ -455,6 +483,7 @@ class ResidualWrapper(gym.Wrapper):
         self._a_prev = 0.0
         self._r = 0.0
         self._e_mean = float(obs[self._e_col])
+        self._slow = np.zeros(2)
         if self._lp is not None:
             self._feat = self._lp.reset(np.append(self._obs_env, self._tau_base))
         self._k = 0

@@ -50,6 +50,7 @@ from agents.residual import (
     observation_scales,
     reference_columns,
     residual_filter,
+    slow_update,
 )
 from flexarm_env.scenarios import TEST_SEEDS, TRAIN_SEEDS
 
@@ -280,6 +281,7 @@ class ResidualPolicy:
         residual_time_constant: float = 0.0,
         observation: str = "full",
         observation_lowpass_hz: float = 0.0,
+        slow_time_constant: float = 0.0,
         vecnormalize: Any = None,
     ) -> None:
         u = env.unwrapped
@@ -300,6 +302,9 @@ class ResidualPolicy:
         self._e_col = self._scales.size - 2
         self._n_obs = self._scales.size
         self._ref_cols = reference_columns(u.n_modes)
+        self._acc_col = 2 * u.n_modes + 4  # theta_d_ddot
+        self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
+                                                                    "slow_time_constant")  # fmt: skip
         self.observation_lowpass_hz = float(observation_lowpass_hz)
         self._lp = (
             FeatureLowpass(lowpass_section(self.observation_lowpass_hz, float(u.dt)))
@@ -333,7 +338,8 @@ class ResidualPolicy:
                    decision_period=e["decision_period"], include_tau_base=e["include_tau_base"],
                    residual_time_constant=e.get("residual_time_constant", 0.0),
                    observation=e.get("observation", "full"),
-                   observation_lowpass_hz=e.get("observation_lowpass_hz", 0.0), vecnormalize=vecnorm)  # fmt: skip
+                   observation_lowpass_hz=e.get("observation_lowpass_hz", 0.0),
+                   slow_time_constant=e.get("slow_time_constant", 0.0), vecnormalize=vecnorm)  # fmt: skip
 
     def reset(self) -> None:
         """Start of an episode (of every env of a batch)."""
@@ -353,6 +359,8 @@ class ResidualPolicy:
         x = (np.asarray(obs, dtype=np.float64) / self._scales)[:, self._obs_idx]
         extra = [tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
         extra += [r / self.scale, e_mean / ERROR_SCALE]
+        if self._slow_alpha < 1.0:
+            extra += [self._slow[:, 0] / ERROR_SCALE, self._slow[:, 1] / ERROR_SCALE]
         out = np.concatenate([x, np.column_stack(extra)], axis=1)
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
@@ -372,6 +380,7 @@ class ResidualPolicy:
             self._r = np.zeros(n)
             self._tau_res = np.zeros(n)
             self._e_sum = np.zeros(n)
+            self._slow = np.zeros((n, 2))
         tau_base = self.base_torque(obs)
         seen_obs, seen_tau = obs, tau_base  # what the policy sees: with the low-pass, the measured part filtered
         if self._lp is not None:
@@ -383,6 +392,8 @@ class ResidualPolicy:
         e = seen_obs[:, self._e_col].astype(np.float64)
         if self._k > 0:
             self._e_sum = self._e_sum + e
+            if self._slow_alpha < 1.0:  # the raw error, as the wrapper
+                self._slow = slow_update(self._slow, obs[:, self._e_col], obs[:, self._acc_col], self._slow_alpha)
         if self._k % self.decision_period == 0:
             e_mean = e if self._k == 0 else self._e_sum / self.decision_period
             self._e_sum = np.zeros(n)

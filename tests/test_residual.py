@@ -453,3 +453,35 @@ def test_observation_lowpass_filters_the_measured_signals_only():
         make_residual_env(observation_lowpass_hz=-1.0)
     with pytest.raises(ValueError, match="observation_lowpass_hz"):
         make_residual_env(observation_lowpass_hz=600.0)
+
+
+def test_slow_features_are_first_order_low_passes_of_e_and_e_times_acceleration():
+    from scipy.signal import lfilter
+
+    kw = dict(scenario="combined", randomize=True)
+    env = make_residual_env(slow_time_constant=0.2, decision_period=10, **kw)
+    ref = make_residual_env(decision_period=10, **kw)
+    inner = FlexLinkEnv(**kw)
+    ctrl = CompositeController.for_env(inner)
+    obs, _ = inner.reset(seed=6)
+    raw = [obs]
+    o, _ = env.reset(seed=6)
+    assert o.shape == (ref.reset(seed=6)[0].shape[0] + 2,)
+    np.testing.assert_array_equal(o[-2:], [0.0, 0.0])
+    seen = []
+    for _ in range(60):
+        o, *_ = env.step(np.zeros(1, dtype=np.float32))
+        o_ref, *_ = ref.step(np.zeros(1, dtype=np.float32))
+        np.testing.assert_array_equal(o[:-2], o_ref)  # the other features are unchanged
+        seen.append(o[-2:])
+        for _ in range(10):
+            obs, *_ = inner.step(ctrl.predict(obs)[0])
+            raw.append(obs)
+    raw = np.asarray(raw, dtype=np.float64)[1:]  # samples after the reset
+    alpha = 1.0 - np.exp(-1e-3 / 0.2)
+    x = np.column_stack([raw[:, 9], raw[:, 9] * raw[:, 8] / (4 * np.pi**2)])
+    y = lfilter([alpha], [1.0, alpha - 1.0], x, axis=0)[9::10] / 0.1
+    assert np.max(np.abs(y)) > 0.05  # not trivially zero
+    np.testing.assert_allclose(np.asarray(seen, dtype=np.float64), y, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="slow_time_constant"):
+        make_residual_env(slow_time_constant=-1.0)

@@ -86,8 +86,8 @@ def test_short_train_save_load_identical_evaluation(tmp_path, algo):
     np.testing.assert_array_equal(a["theta"], b["theta"])
 
 
-@pytest.mark.parametrize("lowpass_hz", [0.0, 2.0])
-def test_policy_on_flexlink_equals_the_wrapper(tmp_path, lowpass_hz):
+@pytest.mark.parametrize(("lowpass_hz", "slow_t"), [(0.0, 0.0), (2.0, 0.0), (0.0, 0.3)])
+def test_policy_on_flexlink_equals_the_wrapper(tmp_path, lowpass_hz, slow_t):
     """ResidualPolicy (on FlexLink-v0 observations) reproduces the residual env step for step, a != 0, with and
     without the observation low-pass."""
     from stable_baselines3 import SAC
@@ -95,10 +95,11 @@ def test_policy_on_flexlink_equals_the_wrapper(tmp_path, lowpass_hz):
     import agents  # noqa: F401
 
     renv = gym.make("FlexLinkResidual-v0", scenario="combined", randomize=True, decision_period=5,
-                    observation_lowpass_hz=lowpass_hz)  # fmt: skip
+                    observation_lowpass_hz=lowpass_hz, slow_time_constant=slow_t)  # fmt: skip
     model = SAC("MlpPolicy", renv, seed=0, policy_kwargs={"net_arch": [8]}, buffer_size=10)  # random init: a != 0
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
-    pol = ResidualPolicy(model, env, scale=40.0, decision_period=5, observation_lowpass_hz=lowpass_hz)
+    pol = ResidualPolicy(model, env, scale=40.0, decision_period=5, observation_lowpass_hz=lowpass_hz,
+                         slow_time_constant=slow_t)  # fmt: skip
     traj = _eval(pol, env, 1_000_001)
     obs, _ = renv.reset(seed=1_000_001)
     taus = []
