@@ -135,6 +135,24 @@ def _ci(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(T95.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size))
 
 
+class _TrueModelComposite:
+    """``CompositeController.for_true_plant`` rebuilt for each episode (at its first ``predict`` after ``reset``)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self._ctrl: Any = None
+
+    def reset(self) -> None:
+        self._ctrl = None
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        if self._ctrl is None:
+            from baselines.controllers import CompositeController
+
+            self._ctrl = CompositeController.for_true_plant(self.env)
+        return self._ctrl.predict(obs, state, episode_start, deterministic)
+
+
 def evaluate_cases(
     runs: list[str],
     scratch_runs: list[str],
@@ -162,7 +180,8 @@ def evaluate_cases(
     results: dict[str, Any] = {}
     for case, (kw, _) in cases.items():
         env = gym.make("FlexLink-v0", **kw)
-        ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)]}
+        ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)],
+                                       "true_model": [_TrueModelComposite(env)]}  # fmt: skip
         if ilc is not None:
             ctrls["ilc"] = [ilc]
             online = ILCController.for_env(env, online=True)
@@ -333,7 +352,8 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
 def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> str:
     names = {"composite": "composite (baseline)", "ilc": "ILC (table learned on the fixed plant)",
              "ilc_online": "ILC, still learning in the episode", "residual": "residual SAC",
-             "scratch": "SAC from scratch"}  # fmt: skip
+             "scratch": "SAC from scratch",
+             "true_model": "reference: composite on each plant's true model (not deployable)"}  # fmt: skip
     lines = [
         "RMS error after 1 s (of an episode that terminated before 1 s: over its whole run); vibration: RMS of the "
         "tip deflection high-passed at 3 Hz after 0.5 s; no-harm: share of (run, plant) pairs with an error <= the "

@@ -447,6 +447,24 @@ class CompositeController(ComputedTorqueController):
             obs_modes=u.n_modes,
         )
 
+    @classmethod
+    def for_true_plant(cls, env: Any, **kwargs: Any) -> CompositeController:
+        """The same design on the *current episode's plant* (call after ``reset``): its true payload, stiffness
+        and hub inertia (``env.unwrapped.episode_plant.params``), with the design model's mode count; the plant's
+        friction, extra modes, actuator, delay, noise and disturbance stay unmodelled.
+
+        A reference, not a deployable controller: no real controller knows the plant's parameters. It measures
+        how much of the nominal design's error on a mismatched plant is the model's error.
+        """
+        from flexarm_env.modes import modal_model
+
+        u = env.unwrapped
+        plant = u.episode_plant
+        params = u.params if plant.params is None else plant.params
+        n_modes = kwargs.pop("n_modes", None)
+        n = u.nominal_model.n_modes if n_modes is None else n_modes
+        return cls(modal_model(params, n), max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
+
     def fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
         """``tau_f = -K_q (q - q_s) - K_qdot q_dot`` (eq. 19 in physical coordinates) on the design model's modes."""
         n = self.model.n_modes

@@ -560,6 +560,30 @@ def test_for_env_on_a_wrapped_env_with_other_settings():
     env.step(a)
 
 
+def test_for_true_plant_designs_on_the_episode_plant():
+    """On nominal it is the for_env design; on a randomised payload plant it uses that episode's parameters and,
+    knowing the payload, tracks better than the nominal design on the same plant."""
+    from baselines.evaluation import metrics, rollout
+
+    env = gym.make("FlexLink-v0")
+    env.reset(seed=0)
+    np.testing.assert_array_equal(CompositeController.for_true_plant(env).k_f, CompositeController.for_env(env).k_f)
+    env = gym.make("FlexLink-v0", scenario="payload", level="hard", randomize=True)
+    errs = []
+    for seed in (11, 12):
+        env.reset(seed=seed)
+        p = env.unwrapped.episode_plant.params
+        assert p.payload_mass > 0.1 + 1e-3  # a drawn payload, not the nominal 0.1 kg
+        true = CompositeController.for_true_plant(env)
+        assert true.D11s == pytest.approx(CompositeController(modal_model(p, 2), max_torque=env.unwrapped.max_torque,
+                                                              dt=env.unwrapped.dt).D11s)  # fmt: skip
+        assert true.D11s > CompositeController.for_env(env).D11s
+        e_true = metrics(rollout(env, true, seed=seed))["rms_tracking_error_after_1s"]
+        e_nom = metrics(rollout(env, CompositeController.for_env(env), seed=seed))["rms_tracking_error_after_1s"]
+        errs.append((e_true, e_nom))
+    assert all(t < 0.8 * n for t, n in errs), errs
+
+
 def test_sb3_evaluate_policy_runs_the_controller():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.evaluation import evaluate_policy

@@ -181,3 +181,22 @@ def test_shipped_model_in_the_batched_robustness_benchmark():
         pol.reset()
         m = metrics(rollout(env, pol, seed=r["seed"]))
         assert r["metrics"]["rms_tracking_error_after_1s"] == pytest.approx(m["rms_tracking_error_after_1s"], rel=1e-5)
+
+
+def test_compare_tables_include_the_true_model_reference(tmp_path):
+    """evaluate_cases -> summarise -> report_markdown on one case and plant with the shipped model: every
+    controller has its row, the baseline's own improvement is 0 and the true-model reference is better on
+    combined's payload plant."""
+    from pathlib import Path
+
+    from agents.rl_cli import CASES, evaluate_cases, report_markdown, summarise
+
+    model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.zip"
+    cases = {"combined_random": CASES["combined_random"]}
+    summary = summarise(evaluate_cases([str(model)], [], test_plants=1, ilc_trials=0, cases=cases))
+    rows = summary["combined_random"]
+    assert set(rows) == {"composite", "true_model", "residual"}
+    assert rows["composite"]["improvement_mean"] == 0.0
+    assert rows["true_model"]["rms_error_mean"] < 0.8 * rows["composite"]["rms_error_mean"]
+    text = report_markdown(summary, {"combined_random": "x"})
+    assert "true model" in text and "residual SAC" in text
