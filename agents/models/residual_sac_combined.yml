@@ -10,7 +10,7 @@ env:
   scenario: combined
   level: medium
   randomize: true
-  scale: 40.0
+  scale: 80.0
   decision_period: 10
   include_tau_base: true
   max_tracking_error: 1.5707963267948966
@@ -20,8 +20,8 @@ env:
     tracking: 1.0
     deflection: 0.0
     effort: 0.0
-  smoothness_penalty: 5.0
-  residual_penalty: 5.0
+  smoothness_penalty: 20.0
+  residual_penalty: 20.0
   residual_time_constant: 0.01
   observation: full
   vibration_penalty: 0.0
@@ -31,6 +31,8 @@ env:
   vibration_hp_start: 0.5
   residual_hp_penalty: 0.0
   residual_hp_cutoff_hz: 3.0
+  observation_lowpass_hz: 0.0
+  slow_time_constant: 0.5
   nominal_fraction: 0.5
 zero_init: true
 warmup_steps: 2000
