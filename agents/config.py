@@ -6,7 +6,7 @@ A file ``{algo}.yml`` maps an env id (rl-baselines3-zoo style) to its settings::
       n_timesteps: 50000      # agent steps (decisions)
       n_envs: 4
       net_arch: [64, 64]
-      env: {scale: 40.0, decision_period: 10}
+      env: {scale: 80.0, decision_period: 10}
       learning_rate: 1.0e-3   # ... and the other keyword arguments of the SB3 algorithm
 
 The keys are checked against a schema: an unknown key, a value of the wrong type or an unknown algorithm raise
@@ -61,7 +61,7 @@ class EnvConfig:
     scenario: str = "combined"
     level: str = "medium"
     randomize: bool = True
-    scale: float = 40.0  # [N m] residual authority
+    scale: float = 80.0  # [N m] residual authority (agents.residual.DEFAULT_SCALE)
     decision_period: int = 10  # env steps per decision
     include_tau_base: bool = True
     max_tracking_error: float | None = 1.5707963267948966  # [rad] pi/2 as the env's default

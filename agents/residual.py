@@ -12,10 +12,10 @@ the trajectory is the composite controller's, bit for bit. ``base=None`` gives t
 ``tau = scale * a`` (then ``scale`` defaults to ``max_torque``) under the same decision period and observation.
 
 ## Action space
-``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 40 N m) is the
-residual's authority: of the order of the steady-state torque error the payload mismatch causes on ``combined``
-(the computed torque uses the nominal inertia; about 20-40 N m at the peaks of the 1 Hz sine, see
-``docs/residual_rl.md``).
+``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 80 N m) is the
+residual's authority: the payload mismatch on ``combined`` alone costs about 20-40 N m at the peaks of the 1 Hz sine
+(the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; with 40 N m the trained
+policies sat at the limit 6.5 % of the time and cut the error by 44 % against 53 % with 80 N m (``docs/residual_rl.md``).
 
 ## Observation space
 ``Box(-10, 10, (2n + 7 + k,), float32)``: the env's observation divided by fixed scales (``OBS_SCALES``, below;
@@ -77,7 +77,7 @@ __all__ = [
 ]
 
 DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
-DEFAULT_SCALE = 40.0  # [N m] residual authority
+DEFAULT_SCALE = 80.0  # [N m] residual authority
 DEFAULT_DURATION = 5.0  # [s] episode length
 TAU_BASE_SCALE = 100.0  # [N m]
 ERROR_SCALE = 0.1  # [rad]
@@ -255,7 +255,7 @@ class ResidualWrapper(gym.Wrapper):
         "composite" (default) builds ``CompositeController.for_env(env)`` on the env's nominal model. None: no
         base controller (RL from scratch).
     scale : float, optional
-        Residual authority [N m]: the torque of ``a = 1``. Default 40 N m, or ``max_torque`` without a base.
+        Residual authority [N m]: the torque of ``a = 1``. Default 80 N m, or ``max_torque`` without a base.
     decision_period : int
         Env steps per decision; the residual is held in between.
     include_tau_base : bool

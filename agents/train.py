@@ -39,6 +39,7 @@ import numpy as np
 
 from agents.config import TrainConfig, load_config
 from agents.residual import (
+    DEFAULT_SCALE,
     ERROR_SCALE,
     OBS_CLIP,
     TAU_BASE_SCALE,
@@ -292,7 +293,7 @@ class ResidualPolicy:
         self.model = model
         self.base = base
         self.max_torque = float(u.max_torque)
-        self.scale = float(self.max_torque if scale is None and base is None else (40.0 if scale is None else scale))
+        self.scale = float(self.max_torque if scale is None and base is None else (DEFAULT_SCALE if scale is None else scale))
         self.decision_period = int(decision_period)
         self.include_tau_base = bool(include_tau_base) and base is not None
         self.vecnormalize = vecnormalize

@@ -94,7 +94,7 @@ def test_policy_on_flexlink_equals_the_wrapper(tmp_path, lowpass_hz, slow_t):
 
     import agents  # noqa: F401
 
-    renv = gym.make("FlexLinkResidual-v0", scenario="combined", randomize=True, decision_period=5,
+    renv = gym.make("FlexLinkResidual-v0", scenario="combined", randomize=True, decision_period=5, scale=40.0,
                     observation_lowpass_hz=lowpass_hz, slow_time_constant=slow_t)  # fmt: skip
     model = SAC("MlpPolicy", renv, seed=0, policy_kwargs={"net_arch": [8]}, buffer_size=10)  # random init: a != 0
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
@@ -200,3 +200,10 @@ def test_compare_tables_include_the_true_model_reference(tmp_path):
     assert rows["true_model"]["rms_error_mean"] < 0.8 * rows["composite"]["rms_error_mean"]
     text = report_markdown(summary, {"combined_random": "x"})
     assert "true model" in text and "residual SAC" in text
+
+
+def test_config_default_scale_is_the_wrappers():
+    from agents.config import EnvConfig
+    from agents.residual import DEFAULT_SCALE
+
+    assert EnvConfig().scale == DEFAULT_SCALE
