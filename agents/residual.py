@@ -15,7 +15,8 @@ the trajectory is the composite controller's, bit for bit. ``base=None`` gives t
 ``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 80 N m) is the
 residual's authority: the payload mismatch on ``combined`` alone costs about 20-40 N m at the peaks of the 1 Hz sine
 (the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; with 40 N m the trained
-policies sat at the limit 6.5 % of the time and cut the error by 44 % against 53 % with 80 N m (``docs/residual_rl.md``).
+policies sat at the limit 6.5 % of the time and cut the error by 44 % against 53 % with 80 N m
+(``docs/residual_rl.md``).
 
 ## Observation space
 ``Box(-10, 10, (2n + 7 + k,), float32)``: the env's observation divided by fixed scales (``OBS_SCALES``, below;

@@ -293,7 +293,8 @@ class ResidualPolicy:
         self.model = model
         self.base = base
         self.max_torque = float(u.max_torque)
-        self.scale = float(self.max_torque if scale is None and base is None else (DEFAULT_SCALE if scale is None else scale))
+        default_scale = self.max_torque if base is None else DEFAULT_SCALE
+        self.scale = float(default_scale if scale is None else scale)
         self.decision_period = int(decision_period)
         self.include_tau_base = bool(include_tau_base) and base is not None
         self.vecnormalize = vecnormalize
