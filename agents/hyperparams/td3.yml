@@ -7,15 +7,18 @@ FlexLinkResidual-v0:
     scenario: combined
     level: medium
     randomize: true
-    scale: 40.0
-    decision_period: 10
+    scale: 80.0               # N m of residual authority (a = 1); 40 N m saturated 6.5 % of the time
+    decision_period: 10       # env steps (ms) per decision
     include_tau_base: true
-    observation: errors       # q, q_dot, e, e_dot (+ tau_base, residual, mean error): no reference features
+    observation: full         # the whole env observation (+ tau_base, residual, mean error): the reference
+                              # features let the correction be feedforward-like (less feedback on the modes)
     reward_scale: 100.0       # reward = -100 sum e^2 over the held steps (errors in units of 0.1 rad)
     reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
-    smoothness_penalty: 5.0   # - 5 (a - a_prev)^2 per decision: steps of the held residual excite the modes
-    residual_penalty: 1.0     # - 1 a^2 per decision: a correction must pay for itself (no-harm)
-    nominal_fraction: 0.3     # 30 % of the training episodes on the nominal plant (no-harm)
+    smoothness_penalty: 20.0  # - 20 (a - a_prev)^2 per decision: steps of the held residual excite the modes
+    residual_penalty: 20.0    # - 20 a^2 per decision: a correction must pay for itself (no-harm); with
+                              # scale 80 both penalties cost a torque what 5 did at scale 40
+    slow_time_constant: 0.5   # s: adds the low-passed e and e theta_d_ddot (memory the MLP lacks)
+    nominal_fraction: 0.5     # half of the training episodes on the nominal plant (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
   zero_init: true
   warmup_steps: 2000
