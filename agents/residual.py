@@ -66,15 +66,16 @@ __all__ = [
     "DEFAULT_SCALE",
     "OBS_CLIP",
     "TAU_BASE_SCALE",
+    "FeatureLowpass",
     "ResidualWrapper",
     "ScenarioMixture",
     "TestSeedReset",
-    "FeatureLowpass",
     "highpass_sections",
     "lowpass_section",
     "make_residual_env",
     "observation_scales",
     "reference_columns",
+    "slow_update",
 ]
 
 DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
@@ -320,13 +321,15 @@ class ResidualWrapper(gym.Wrapper):
         low-passed ``e``. The reference (``theta_d`` and its rates) is not filtered, so a correction keyed on
         the reference (the payload's missing inertia times the desired acceleration) keeps its phase, while the
         policy's *feedback* loses its content at the flexible modes' frequencies (3-6 Hz), the path by which an
-        unfiltered residual excited the first mode. 0 (default): no filter.
+        unfiltered residual excited the first mode. 0 (default): no filter. Measured (``docs/residual_rl.md``): it
+        made things worse, the lagged feedback let the residual's own loop oscillate at 2-6 Hz.
     slow_time_constant : float
         T [s] > 0 adds two features (:func:`slow_update`, first-order low-passes with time constant T updated every
         env step, from 0 at reset, each / 0.1 rad): the tracking error ``e`` and ``e theta_d_ddot / (4 pi^2
         rad/s^2)``. They give a memoryless policy what it lacks for low-frequency disturbances and for the
         plant's inertia: an integral-like error and the correlation an adaptive controller estimates the inertia
-        error from. 0 (default): no such features.
+        error from. 0 (default): no such features. The shipped setting uses 0.5 s; measured, they changed the
+        tracking little (``docs/residual_rl.md``).
     """
 
     def __init__(

@@ -45,6 +45,7 @@ from agents.residual import (
     TAU_BASE_SCALE,
     FeatureLowpass,
     TestSeedReset,
+    _check_nonnegative,
     lowpass_section,
     make_residual_env,
     observation_indices,
@@ -307,7 +308,7 @@ class ResidualPolicy:
         self._acc_col = 2 * u.n_modes + 4  # theta_d_ddot
         self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
                                                                     "slow_time_constant")  # fmt: skip
-        self.observation_lowpass_hz = float(observation_lowpass_hz)
+        self.observation_lowpass_hz = _check_nonnegative("observation_lowpass_hz", observation_lowpass_hz, " [Hz]")
         self._lp = (
             FeatureLowpass(lowpass_section(self.observation_lowpass_hz, float(u.dt)))
             if self.observation_lowpass_hz > 0.0
