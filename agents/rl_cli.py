@@ -61,9 +61,10 @@ def register(subparsers: Any) -> None:
         help="baseline vs residual vs from-scratch vs ILC: tables, learning curves, torque traces",
         description=(
             "Evaluate the composite baseline, the trained residual runs (--runs, one per training seed), the "
-            "from-scratch runs and iterative learning control on held-out test plants (TEST_SEEDS) of the "
-            "combined scenario (randomised), on nominal, and on an unseen reference; write report.md, "
-            "results.json, learning_curves.png and torques.png to --out."
+            "from-scratch runs, iterative learning control and, as a reference, the composite designed on each "
+            "test plant's true model, on held-out test plants (TEST_SEEDS) of the combined scenario "
+            "(randomised and fixed), on nominal, and on unseen references; write report.md, results.json, "
+            "learning_curves.png and torques.png to --out."
         ),
     )
     cp.add_argument("--runs", nargs="+", required=True, help="residual run folders (>= 3 seeds for a CI)")
