@@ -407,7 +407,6 @@ class ResidualWrapper(gym.Wrapper):
         self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
                                                                     "slow_time_constant")  # fmt: skip
         self._slow = np.zeros(2)  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
-        self._acc_col = 2 * u.n_modes + 4  # theta_d_ddot
         n_extra = 2 + int(self.include_tau_base) + (2 if self.slow_time_constant > 0.0 else 0)
         dim = self._obs_idx.size + n_extra
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (dim,), np.float32)
@@ -420,9 +419,8 @@ class ResidualWrapper(gym.Wrapper):
             else None
         )
         self._ref_cols = reference_columns(u.n_modes)
+        self._acc_col = int(self._ref_cols[-1])  # theta_d_ddot
         self._feat = np.zeros(self._n_obs + 1)  # the low-passed (obs, tau_base); unused without the filter
-        self._fe_sum = 0.0
-        self._fe_count = 0
         self._obs_env: np.ndarray | None = None
         self._tau_base = 0.0
         self._tau_base_is_current = False
@@ -454,14 +452,15 @@ class ResidualWrapper(gym.Wrapper):
         """One step of the tip deflection's high-pass (of ``w - w_reset``, so the filter starts at rest)."""
         return self._sos_step(self._hp_sos, self._hp_z, float(w) - self._hp_x0)
 
-    def _filter_new(self, obs: np.ndarray, tau_base: float) -> None:
-        """Feed a new observation and its base torque through the observation low-pass and the slow features."""
+    def _observe(self, obs: np.ndarray, tau_base: float) -> float:
+        """Feed a new observation and its base torque through the slow features and the observation low-pass;
+        returns the low-passed error (0 without the low-pass)."""
         if self._slow_alpha < 1.0:
             self._slow = slow_update(self._slow, obs[..., self._e_col], obs[..., self._acc_col], self._slow_alpha)
-        if self._lp is not None:
-            self._feat = self._lp.step(np.append(obs, tau_base))
-            self._fe_sum += float(self._feat[self._e_col])
-            self._fe_count += 1
+        if self._lp is None:
+            return 0.0
+        self._feat = self._lp.step(np.append(obs, tau_base))
+        return float(self._feat[self._e_col])
 
     def _observation(self) -> np.ndarray:
         if self._lp is None:
@@ -512,19 +511,18 @@ class ResidualWrapper(gym.Wrapper):
         hp_on = self.vibration_hp_penalty > 0.0
         rhp_on = self.residual_hp_penalty > 0.0
         terminated = truncated = False
-        self._fe_sum, self._fe_count = 0.0, 0
+        e_lp_sum, n_lp = 0.0, 0  # the low-passed error over the hold (with observation_lowpass_hz)
         info: dict[str, Any] = {}
         steps = 0
         tau_base = tau_total = 0.0
         act = np.empty(1, dtype=np.float32)
         alpha = self._alpha
-        for i in range(self.decision_period):
-            # the torque for the decision's first observation was computed when it arrived (feature)
-            if i == 0 and self._tau_base_is_current:
-                tau_base = self._tau_base
-            else:
-                tau_base = self.base_torque(obs)
-                self._filter_new(obs, tau_base)
+        for _ in range(self.decision_period):
+            if not self._tau_base_is_current:  # stepping on after a termination
+                self._tau_base = self.base_torque(obs)
+                self._observe(obs, self._tau_base)
+                self._tau_base_is_current = True
+            tau_base = self._tau_base  # computed once per observation, when it arrived
             self._r = tau_res if alpha == 1.0 else self._r + alpha * (tau_res - self._r)
             cmd = tau_base + self._r
             if rhp_on:
@@ -541,6 +539,12 @@ class ResidualWrapper(gym.Wrapper):
                 if self._k + 1 >= self._hp_start_step:  # the sample at t = (k + 1) dt
                     hp_sum += w_hp * w_hp
             e_sum += float(obs[self._e_col])
+            if terminated:
+                self._tau_base_is_current = False  # a diverged state may have no base torque
+            else:  # the new observation's base torque: the next step's, and a feature if the decision ends here
+                self._tau_base = self.base_torque(obs)
+                e_lp_sum += self._observe(obs, self._tau_base)
+                n_lp += 1
             steps += 1
             self._k += 1
             if self._k >= self.max_env_steps:
@@ -558,15 +562,11 @@ class ResidualWrapper(gym.Wrapper):
             - (self.termination_penalty if terminated else 0.0)
         )
         self._obs_env = np.asarray(obs)
-        self._tau_base = self.base_torque(obs) if not terminated else tau_base
-        self._tau_base_is_current = not terminated  # _tau_base is base_torque(_obs_env)
-        if not terminated:
-            self._filter_new(self._obs_env, self._tau_base)
         self._a_prev = a
         if self._lp is None:
             self._e_mean = e_sum / steps
-        elif self._fe_count:  # the mean of the low-passed error over the hold
-            self._e_mean = self._fe_sum / self._fe_count
+        elif n_lp:  # the mean of the low-passed error over the hold
+            self._e_mean = e_lp_sum / n_lp
         info = dict(info)
         info.update(tau_base=tau_base, tau_residual=self._r, tau_total=tau_total, env_steps=steps)
         return self._observation(), reward, bool(terminated), bool(truncated and not terminated), info

@@ -136,24 +136,6 @@ def _ci(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(T95.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size))
 
 
-class _TrueModelComposite:
-    """``CompositeController.for_true_plant`` rebuilt for each episode (at its first ``predict`` after ``reset``)."""
-
-    def __init__(self, env: Any) -> None:
-        self.env = env
-        self._ctrl: Any = None
-
-    def reset(self) -> None:
-        self._ctrl = None
-
-    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        if self._ctrl is None:
-            from baselines.controllers import CompositeController
-
-            self._ctrl = CompositeController.for_true_plant(self.env)
-        return self._ctrl.predict(obs, state, episode_start, deterministic)
-
-
 def evaluate_cases(
     runs: list[str],
     scratch_runs: list[str],
@@ -167,7 +149,7 @@ def evaluate_cases(
 
     import flexarm_env
     from agents.train import ResidualPolicy
-    from baselines.controllers import CompositeController
+    from baselines.controllers import CompositeController, TrueModelComposite
     from baselines.evaluation import metrics, rollout
     from baselines.ilc import ILCController
 
@@ -182,7 +164,7 @@ def evaluate_cases(
     for case, (kw, _) in cases.items():
         env = gym.make("FlexLink-v0", **kw)
         ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)],
-                                       "true_model": [_TrueModelComposite(env)]}  # fmt: skip
+                                       "true_model": [TrueModelComposite(env)]}  # fmt: skip
         if ilc is not None:
             ctrls["ilc"] = [ilc]
             online = ILCController.for_env(env, online=True)

@@ -305,7 +305,7 @@ class ResidualPolicy:
         self._e_col = self._scales.size - 2
         self._n_obs = self._scales.size
         self._ref_cols = reference_columns(u.n_modes)
-        self._acc_col = 2 * u.n_modes + 4  # theta_d_ddot
+        self._acc_col = int(self._ref_cols[-1])  # theta_d_ddot
         self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
                                                                     "slow_time_constant")  # fmt: skip
         self.observation_lowpass_hz = _check_nonnegative("observation_lowpass_hz", observation_lowpass_hz, " [Hz]")

@@ -9,6 +9,7 @@ from baselines.controllers import (
     FastDesign,
     PDController,
     SlowGains,
+    TrueModelComposite,
     paper_fast_gain,
 )
 from baselines.evaluation import metrics, rollout
@@ -44,6 +45,7 @@ __all__ = [
     "NotControllableError",
     "PDController",
     "SlowGains",
+    "TrueModelComposite",
     "check_controllable",
     "default_fast_weights",
     "diagonal_inverse_lqr",

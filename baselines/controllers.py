@@ -70,6 +70,7 @@ __all__ = [
     "FastDesign",
     "PDController",
     "SlowGains",
+    "TrueModelComposite",
     "paper_fast_gain",
 ]
 
@@ -448,20 +449,20 @@ class CompositeController(ComputedTorqueController):
         )
 
     @classmethod
-    def for_true_plant(cls, env: Any, **kwargs: Any) -> CompositeController:
+    def for_true_plant(cls, env: Any, *, n_modes: int | None = None, **kwargs: Any) -> CompositeController:
         """The same design on the *current episode's plant* (call after ``reset``): its true payload, stiffness
         and hub inertia (``env.unwrapped.episode_plant.params``), with the design model's mode count; the plant's
         friction, extra modes, actuator, delay, noise and disturbance stay unmodelled.
 
         A reference, not a deployable controller: no real controller knows the plant's parameters. It measures
-        how much of the nominal design's error on a mismatched plant is the model's error.
+        how much of the nominal design's error on a mismatched plant is the model's error. :class:`TrueModelComposite`
+        rebuilds it for each episode.
         """
         from flexarm_env.modes import modal_model
 
         u = env.unwrapped
         plant = u.episode_plant
         params = u.params if plant.params is None else plant.params
-        n_modes = kwargs.pop("n_modes", None)
         n = u.nominal_model.n_modes if n_modes is None else n_modes
         return cls(modal_model(params, n), max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
 
@@ -484,6 +485,25 @@ class CompositeController(ComputedTorqueController):
             f"{type(self).__name__}(n_modes={self.model.n_modes}, max_torque={self.max_torque}, dt={self.dt}, "
             f"gains={self.gains}, fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()})"
         )
+
+
+class TrueModelComposite:
+    """:meth:`CompositeController.for_true_plant` rebuilt for every episode: at the first ``predict`` after
+    :meth:`reset` (so after the env's reset has drawn the plant). ``design_kwargs`` go to ``for_true_plant``."""
+
+    def __init__(self, env: Any, **design_kwargs: Any) -> None:
+        self.env = env
+        self.design_kwargs = design_kwargs
+        self.controller: CompositeController | None = None
+
+    def reset(self) -> None:
+        """Start of an episode: the next ``predict`` designs on the env's current plant."""
+        self.controller = None
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        if self.controller is None:
+            self.controller = CompositeController.for_true_plant(self.env, **self.design_kwargs)
+        return self.controller.predict(obs, state, episode_start, deterministic)
 
 
 class PDController(_ObservationPolicy):

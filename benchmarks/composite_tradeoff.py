@@ -28,7 +28,7 @@ def main() -> None:
     from tqdm import tqdm
 
     import flexarm_env
-    from baselines.controllers import CompositeController, FastDesign, SlowGains
+    from baselines.controllers import CompositeController, FastDesign, SlowGains, TrueModelComposite
     from baselines.evaluation import metrics, rollout
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -46,7 +46,6 @@ def main() -> None:
     def run(make) -> np.ndarray:
         rows = []
         for s in seeds:
-            env.reset(seed=s)  # draws this plant, so a true-model design can read it
             ctrl = make()
             if hasattr(ctrl, "reset"):
                 ctrl.reset()
@@ -59,7 +58,7 @@ def main() -> None:
     points = []  # (cut, vibration ratio, label, kind)
     for qp, qk, kp, kv, true in tqdm(grid, desc="designs"):
         kw = {"fast_design": FastDesign(q_potential=qp, q_kinetic=qk), "gains": SlowGains(k_ps=kp, k_vs=kv)}
-        build = CompositeController.for_true_plant if true else CompositeController.for_env
+        build = TrueModelComposite if true else CompositeController.for_env
         r = run(lambda build=build, kw=kw: build(env, **kw))
         cut = 1.0 - r[:, 0].mean() / base[:, 0].mean()
         vib = r[:, 1].mean() / base[:, 1].mean()

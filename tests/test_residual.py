@@ -412,6 +412,30 @@ def test_lowpass_section_is_scipys_butterworth():
         lowpass_section("2", 1e-3)
 
 
+def _replay_composite(seed: int, decisions: int, **wrapper_kw):
+    """The residual env with ``wrapper_kw`` and without, both at a = 0 (10 ms decisions), beside a plain env that
+    replays the composite controller: the two residual envs' observations (reset first, float64) and the plain
+    env's observation after every env step (reset first, float64), with its controller."""
+    kw = dict(scenario="combined", randomize=True)
+    env = make_residual_env(decision_period=10, **kw, **wrapper_kw)
+    ref = make_residual_env(decision_period=10, **kw)
+    inner = FlexLinkEnv(**kw)
+    ctrl = CompositeController.for_env(inner)
+    obs, _ = inner.reset(seed=seed)
+    raw = [obs]
+    seen, seen_ref = [env.reset(seed=seed)[0]], [ref.reset(seed=seed)[0]]
+    for _ in range(decisions):
+        o, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+        o_ref, _, _, _, info_ref = ref.step(np.zeros(1, dtype=np.float32))
+        assert info["tau"] == info_ref["tau"]  # the options change what the policy sees, not the plant
+        seen.append(o)
+        seen_ref.append(o_ref)
+        for _ in range(10):
+            obs, *_ = inner.step(ctrl.predict(obs)[0])
+            raw.append(obs)
+    return (*(np.asarray(x, dtype=np.float64) for x in (seen, seen_ref, raw)), ctrl)
+
+
 def test_observation_lowpass_filters_the_measured_signals_only():
     """Every measured feature is the raw signal through the 2nd-order Butterworth (scipy, at rest on the reset's
     value); the reference columns are passed as they are; a = 0 still drives the composite controller exactly."""
@@ -419,30 +443,13 @@ def test_observation_lowpass_filters_the_measured_signals_only():
 
     from agents.residual import observation_scales
 
-    kw = dict(scenario="combined", randomize=True)
-    env = make_residual_env(observation_lowpass_hz=2.0, decision_period=10, **kw)
-    ref = make_residual_env(decision_period=10, **kw)
-    inner = FlexLinkEnv(**kw)
-    ctrl = CompositeController.for_env(inner)
-    obs, _ = inner.reset(seed=4)
-    raw = [np.append(obs, sum(ctrl.torque_components(obs)))]
-    seen, seen_ref = [env.reset(seed=4)[0]], [ref.reset(seed=4)[0]]
-    for _ in range(40):
-        o, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
-        o_ref, _, _, _, info_ref = ref.step(np.zeros(1, dtype=np.float32))
-        assert info["tau"] == info_ref["tau"]  # the filter changes what the policy sees, not the plant
-        seen.append(o)
-        seen_ref.append(o_ref)
-        for _ in range(10):
-            obs, *_ = inner.step(ctrl.predict(obs)[0])
-            raw.append(np.append(obs, sum(ctrl.torque_components(obs))))
-    raw = np.asarray(raw)
+    seen, seen_ref, obs, ctrl = _replay_composite(4, 40, observation_lowpass_hz=2.0)
+    raw = np.column_stack([obs, [sum(ctrl.torque_components(o)) for o in obs]])  # (obs, tau_base) per env step
     filt = sosfilt(butter(2, 2.0, fs=1000.0, output="sos"), raw - raw[0], axis=0) + raw[0]
-    scales = np.append(observation_scales(env), 100.0)  # tau_base / 100 N m follows the env part
+    scales = np.append(observation_scales(make_residual_env()), 100.0)  # tau_base / 100 N m follows the env part
     expected = filt[::10] / scales
     ref_cols = [6, 7, 8]  # theta_d, theta_d_dot, theta_d_ddot of [theta, q1, q2, theta_dot, q1_dot, q2_dot, ...]
     expected[:, ref_cols] = raw[::10, ref_cols] / scales[ref_cols]
-    seen, seen_ref = np.asarray(seen, dtype=np.float64), np.asarray(seen_ref, dtype=np.float64)
     np.testing.assert_allclose(seen[:, :12], np.clip(expected, -10, 10), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(seen[:, ref_cols], seen_ref[:, ref_cols])
     assert np.max(np.abs(seen[:, 4] - seen_ref[:, 4])) > 0.1  # q1_dot: the filter does remove the mode's rate
@@ -458,30 +465,15 @@ def test_observation_lowpass_filters_the_measured_signals_only():
 def test_slow_features_are_first_order_low_passes_of_e_and_e_times_acceleration():
     from scipy.signal import lfilter
 
-    kw = dict(scenario="combined", randomize=True)
-    env = make_residual_env(slow_time_constant=0.2, decision_period=10, **kw)
-    ref = make_residual_env(decision_period=10, **kw)
-    inner = FlexLinkEnv(**kw)
-    ctrl = CompositeController.for_env(inner)
-    obs, _ = inner.reset(seed=6)
-    raw = [obs]
-    o, _ = env.reset(seed=6)
-    assert o.shape == (ref.reset(seed=6)[0].shape[0] + 2,)
-    np.testing.assert_array_equal(o[-2:], [0.0, 0.0])
-    seen = []
-    for _ in range(60):
-        o, *_ = env.step(np.zeros(1, dtype=np.float32))
-        o_ref, *_ = ref.step(np.zeros(1, dtype=np.float32))
-        np.testing.assert_array_equal(o[:-2], o_ref)  # the other features are unchanged
-        seen.append(o[-2:])
-        for _ in range(10):
-            obs, *_ = inner.step(ctrl.predict(obs)[0])
-            raw.append(obs)
-    raw = np.asarray(raw, dtype=np.float64)[1:]  # samples after the reset
+    seen, seen_ref, raw, _ = _replay_composite(6, 60, slow_time_constant=0.2)
+    assert seen.shape[1] == seen_ref.shape[1] + 2
+    np.testing.assert_array_equal(seen[0, -2:], [0.0, 0.0])  # from 0 at reset
+    np.testing.assert_array_equal(seen[:, :-2], seen_ref)  # the other features are unchanged
+    raw = raw[1:]  # samples after the reset
     alpha = 1.0 - np.exp(-1e-3 / 0.2)
     x = np.column_stack([raw[:, 9], raw[:, 9] * raw[:, 8] / (4 * np.pi**2)])
     y = lfilter([alpha], [1.0, alpha - 1.0], x, axis=0)[9::10] / 0.1
     assert np.max(np.abs(y)) > 0.05  # not trivially zero
-    np.testing.assert_allclose(np.asarray(seen, dtype=np.float64), y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(seen[1:, -2:], y, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="slow_time_constant"):
         make_residual_env(slow_time_constant=-1.0)
