@@ -241,6 +241,9 @@ class ModalModel:
         Clamped-mass eigenvalues beta_i L [-].
     phi_tip, dphi_tip : (n,) arrays
         phi_i(L) [-] and phi_i'(L) [1/m].
+    S : (n,) array
+        Gravity coupling S_i = int rho phi_i dx + m_p phi_i(L) [kg]: the first moment of mode i's
+        deflection, so that the potential of gravity is g [first_moment sin(theta) + S'q cos(theta)].
     shapes : ModeShapes
     """
 
@@ -256,6 +259,7 @@ class ModalModel:
     lam: np.ndarray
     phi_tip: np.ndarray
     dphi_tip: np.ndarray
+    S: np.ndarray
     shapes: ModeShapes
 
     @property
@@ -277,11 +281,12 @@ def _cached_modal_model(params: FlexLinkParams, n: int) -> ModalModel:
     M = N + Jp * np.outer(dphi_l, dphi_l)
     K = EI * (ddphi.T * wg) @ ddphi
     sigma = rho * (wg * xg) @ phi + mp * L * phi_l + Jp * dphi_l
+    S = rho * wg @ phi + mp * phi_l
     lam = shapes.beta * L
     omega = eigenvalues_to_frequencies(lam, params)
     zeta = np.array(params.damping_ratios(n))
     C = np.diag(2.0 * zeta * omega * np.diag(M))
-    for arr in (N, M, K, sigma, C, omega, lam, phi_l, dphi_l):
+    for arr in (N, M, K, sigma, C, omega, lam, phi_l, dphi_l, S):
         arr.setflags(write=False)
     return ModalModel(
         params=params,
@@ -296,6 +301,7 @@ def _cached_modal_model(params: FlexLinkParams, n: int) -> ModalModel:
         lam=lam,
         phi_tip=phi_l,
         dphi_tip=dphi_l,
+        S=S,
         shapes=shapes,
     )
 

@@ -33,6 +33,11 @@ class FlexLinkParams:
     modal_damping : tuple of float
         Modal damping ratios zeta_i [-] of the clamped-mass modes, one per mode; a shorter tuple is
         extended with its last value, an empty tuple means undamped (the paper's model).
+    gravity : float
+        Gravitational acceleration g [m/s^2] in the plane of motion, >= 0. 0 (the default) is the
+        paper's horizontal plane. With g > 0 the arm moves in a vertical plane: theta is measured from
+        the horizontal and gravity pulls toward theta = -pi/2, with the potential
+        ``V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)]`` (``ModalModel.S``).
     """
 
     length: float = 1.0  # L [m]
@@ -42,6 +47,7 @@ class FlexLinkParams:
     payload_mass: float = 0.1  # m_p [kg]
     payload_inertia: float = 0.001  # J_p [kg m^2]
     modal_damping: tuple[float, ...] = field(default=())  # zeta_i [-]
+    gravity: float = 0.0  # g [m/s^2]; 0 = the horizontal plane
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -56,7 +62,7 @@ class FlexLinkParams:
         for name in ("length", "beam_mass", "flexural_rigidity"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"FlexLinkParams.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("hub_inertia", "payload_mass", "payload_inertia"):
+        for name in ("hub_inertia", "payload_mass", "payload_inertia", "gravity"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"FlexLinkParams.{name} must be >= 0, got {getattr(self, name)!r}")
         zeta = self.modal_damping
@@ -77,6 +83,13 @@ class FlexLinkParams:
     def linear_density(self) -> float:
         """rho = m_b / L [kg/m]."""
         return self.beam_mass / self.length
+
+    @property
+    def first_moment(self) -> float:
+        """rho L^2 / 2 + m_p L [kg m]: the first mass moment of the undeformed arm about the hub (the
+        rigid gravity torque is g times it, times cos(theta))."""
+        L = self.length
+        return self.beam_mass * L / 2.0 + self.payload_mass * L
 
     @property
     def rigid_inertia(self) -> float:
