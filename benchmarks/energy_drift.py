@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 from flexarm_env import FlexLinkParams, energy, integrate, modal_model
-from flexarm_env.core import default_substeps
+from flexarm_env.task import default_substeps
 
 
 def drift(n: int, substeps: int, all_modes: bool, dt: float = 1e-3, duration: float = 5.0) -> float:

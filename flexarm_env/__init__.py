@@ -3,11 +3,6 @@ hub inertia, tip payload) and the ``FlexLink-v0`` Gymnasium environment."""
 
 from gymnasium.envs.registration import register, registry
 
-from flexarm_env._kernel_cache import invalidate_stale_caches
-
-invalidate_stale_caches()  # before any kernel module is imported
-
-
 from flexarm_env.dynamics import (
     beam_shape,
     bias_forces,

@@ -91,75 +91,35 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from flexarm_env import core
-from flexarm_env.dynamics import beam_shape, state_size
-from flexarm_env.modes import ModalModel, modal_model
-from flexarm_env.params import FlexLinkParams, check_n_modes
+from flexarm_env.dynamics import beam_shape
+from flexarm_env.modes import ModalModel
+from flexarm_env.params import FlexLinkParams
 from flexarm_env.plant import PlantSpec
-from flexarm_env.reference import CallableReference, make_reference
-from flexarm_env.scenarios import SCENARIOS, Scenario, get_scenario, plant_summary
+from flexarm_env.scenarios import Scenario
+from flexarm_env.task import (
+    DEFAULT_DT,
+    DEFAULT_EPISODE_STEPS,
+    DEFAULT_MAX_TORQUE,
+    DEFAULT_MAX_TRACKING_ERROR,
+    DEFAULT_REWARD_WEIGHTS,
+    TERMINATION_REASONS,
+    Task,
+    make_task,
+)
 
-DEFAULT_REWARD_WEIGHTS = {"tracking": 1.0, "deflection": 100.0, "effort": 0.01}
-DEFAULT_MAX_TORQUE = 500.0  # [N m]
-DEFAULT_DT = 1e-3  # [s]
-DEFAULT_MAX_TRACKING_ERROR = math.pi / 2  # [rad]
-DEFAULT_EPISODE_STEPS = 5000  # 5 s at DEFAULT_DT
-
-
-def _positive_float(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise TypeError(f"{name} must be a positive number, got {value!r}")
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return value
+__all__ = ["FlexLinkEnv", "InfoBuilder", "check_action", "DEFAULT_DT", "DEFAULT_EPISODE_STEPS", "DEFAULT_MAX_TORQUE",
+           "DEFAULT_MAX_TRACKING_ERROR", "DEFAULT_REWARD_WEIGHTS"]  # fmt: skip
 
 
-def resolve_substeps(model: ModalModel, dt: float, substeps: Any, physics_dt: Any) -> int:
-    """The number of RK4 substeps per control period from either argument (or the default)."""
-    if substeps is not None and physics_dt is not None:
-        raise ValueError("give substeps or physics_dt, not both")
-    if physics_dt is not None:
-        h = _positive_float("physics_dt", physics_dt)
-        ratio = dt / h
-        m = round(ratio)
-        if m < 1 or abs(ratio - m) > 1e-9 * max(1.0, ratio):
-            raise ValueError(f"the control period dt={dt} s must be an integer multiple of physics_dt={h} s")
-        return int(m)
-    if substeps is None:
-        return core.default_substeps(model, dt)
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps must be a positive int, got {substeps!r}")
-    return int(substeps)
-
-
-def resolve_reward_weights(reward_weights: Any) -> np.ndarray:
-    w = dict(DEFAULT_REWARD_WEIGHTS)
-    if reward_weights is not None:
-        if not isinstance(reward_weights, dict):
-            raise TypeError(f"reward_weights must be a dict with keys {sorted(w)}, got {reward_weights!r}")
-        unknown = set(reward_weights) - set(w)
-        if unknown:
-            raise ValueError(f"unknown reward weight(s) {sorted(unknown)}; valid keys: {sorted(w)}")
-        for key, v in reward_weights.items():
-            v = float(v)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"reward weight {key!r} must be finite and >= 0, got {v!r}")
-            w[key] = v
-    return np.array([w["tracking"], w["deflection"], w["effort"]], dtype=np.float64)
-
-
-def check_reference_in_bounds(reference, dt: float, horizon: float, low: np.ndarray, high: np.ndarray, nx: int) -> None:
-    """Raise if the reference leaves the observation bounds within the horizon [s]."""
-    if isinstance(reference, CallableReference):
-        return  # checked step by step instead
-    t = np.arange(0.0, horizon + dt / 2, dt)
-    vals = np.vstack(reference(t))
-    names = ("theta_d", "theta_d_dot", "theta_d_ddot")
-    for i in range(3):
-        lo, hi = float(low[nx + i]), float(high[nx + i])
-        if vals[i].min() < lo or vals[i].max() > hi:
-            raise ValueError(f"reference {reference!r}: {names[i]} leaves the observation bounds [{lo}, {hi}]")
+def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """The action as a float64 array of ``shape``: ``TypeError`` for a bool, string, complex or
+    object action, ``ValueError`` for a wrong shape (non-finite values are refused by the kernel)."""
+    arr = np.asarray(action)
+    if arr.dtype.kind not in "fiu":
+        raise TypeError(f"action must be a real number array (float or int), got dtype {arr.dtype} ({action!r})")
+    if arr.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got shape {arr.shape}")
+    return arr
 
 
 class FlexLinkEnv(gym.Env):
@@ -187,277 +147,122 @@ class FlexLinkEnv(gym.Env):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        n = check_n_modes(n_modes)
-        if params is None:
-            params = FlexLinkParams()
-        if not isinstance(params, FlexLinkParams):
-            raise TypeError(f"params must be a FlexLinkParams, got {type(params).__name__}")
-        dt = _positive_float("dt", dt)
-        max_torque = _positive_float("max_torque", max_torque)
-        if max_tracking_error is not None:
-            max_tracking_error = _positive_float("max_tracking_error", max_tracking_error)
-        if not isinstance(random_initial_state, bool):
-            raise TypeError(f"random_initial_state must be a bool, got {random_initial_state!r}")
-        if not isinstance(randomize, bool):
-            raise TypeError(f"randomize must be a bool, got {randomize!r}")
-        self.scenario = get_scenario("nominal" if scenario is None else scenario)
-        self.level = level
-        if plant is not None:
-            if scenario is not None and self.scenario.name != "nominal":
-                raise ValueError("give a scenario or an explicit plant, not both")
-            if not isinstance(plant, PlantSpec):
-                raise TypeError(f"plant must be a PlantSpec, got {type(plant).__name__}")
-            sizing = plant
-        else:
-            plant = self.scenario.plant(level, params)  # also validates the level
-            sizing = self.scenario.stiffest(level, params) if randomize else plant
-        if randomize and not self.scenario.ranges(level):
-            raise ValueError(f"scenario {self.scenario.name!r} has nothing to randomise; valid with randomize=True: "
-                             f"{', '.join(k for k, v in SCENARIOS.items() if v.ranges(level))}")  # fmt: skip
-        self.randomize = randomize
-        n_plant = n if plant.n_modes is None else plant.n_modes
-        if n_plant < n:
-            raise ValueError(f"the plant needs at least the nominal model's {n} modes, got {n_plant}")
-
+        self.task = make_task(
+            n_modes=n_modes, params=params, dt=dt, substeps=substeps, physics_dt=physics_dt, reference=reference,
+            max_torque=max_torque, reward_weights=reward_weights, max_tracking_error=max_tracking_error,
+            random_initial_state=random_initial_state, scenario=scenario, level=level, randomize=randomize,
+            plant=plant,
+        )  # fmt: skip
         self.render_mode = render_mode
-        self.params = params
-        self.model = modal_model(params, n)
-        self.plant = plant
-        self.plant_model = modal_model(params if plant.params is None else plant.params, n_plant)
-        self.n_modes = n
-        self.dt = dt
-        sizing_model = modal_model(params if sizing.params is None else sizing.params, n_plant)
-        self.substeps = resolve_substeps(sizing_model, dt, substeps, physics_dt)
-        self.episode_plant = plant  # the plant of the current episode (drawn at reset if randomize)
-        self.reference = make_reference(reference)
-        self.max_torque = max_torque
-        self.max_tracking_error = max_tracking_error
-        self.random_initial_state = random_initial_state
-        self.task = core.make_task(
-            self.model,
-            dt,
-            self.substeps,
-            max_torque,
-            resolve_reward_weights(reward_weights),
-            max_tracking_error,
-            self.reference,
-            plant,
-            self.plant_model,
-        )
-        # over the tabulated horizon (10 s at 1 ms); beyond it a reference leaving the bounds ends the
-        # episode as a state outside the observation space would
-        check_reference_in_bounds(
-            self.reference, dt, (core.REF_TABLE_STEPS - 1) * dt, self.task.obs_low, self.task.obs_high, state_size(n)
-        )
-        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.observation_space = spaces.Box(self.task.obs_low, self.task.obs_high, dtype=np.float32)
+        self._init_from_task()
 
-        # the state and buffers of the compiled step, a batch of one
-        self._layout = self.task.layout
-        self._work = core.new_work(self.task, 1)
-        self._obs = np.zeros((1, self.task.obs_dim), dtype=np.float32)
-        self._row = self._work[:, 0]  # views used by the hot path (work is rows x envs)
-        self._obs_row = self._obs[0]
-        self._obs_k = self._obs.reshape(-1, 1)  # the kernels' element-major view of the same memory
-        self._cfg = self.task.cfg
-        self._col_action = self._layout.action
-        self._callable_reference = self.reference.kind < 0
-        self._human = render_mode == "human"
-        self._info_builder = InfoBuilder(self._layout)
-        self._step_kernel = core.fast_entry(core.env_step_one, self.task.cfg, self._work, self._obs_k)
+    def _init_from_task(self) -> None:
+        task = self.task
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.observation_space = spaces.Box(task.obs_low, task.obs_high, dtype=np.float32)
+        self.episode_plant = task.plant  # the plant of the current episode (drawn at reset if randomize)
+        # the state of a batch of one
+        self._bufs = task.new_buffers(1)
+        self._plants = task.new_plants(1)
+        self._obs = np.zeros((task.obs_dim, 1), dtype=np.float32)
+        self._obs_row = self._obs[:, 0]
+        self._work_col = self._bufs.work[:, 0]
+        self._action_row = task.work_rows["action"].start
+        self._info_builder = InfoBuilder(task)
         self._needs_reset = True
         self._viewer = None
-        self._render_every = max(1, round(1.0 / (self.metadata["render_fps"] * dt)))
-        self._install_fast_step()
+        self._render_every = max(1, round(1.0 / (self.metadata["render_fps"] * task.dt)))
+        self._step_args, self._step_kernel = self._stepper()
 
-    def _install_fast_step(self) -> None:
-        """Step in C (flexarm_env._fastenv, see fastpath.py) when it is built and applies; as an
-        instance attribute, wrappers call the C method directly. Not for subclasses that override
-        step (the attribute would hide their override)."""
-        self._stepper = None
-        if type(self).step is FlexLinkEnv.step and type(self)._py_step is FlexLinkEnv._py_step:
-            from flexarm_env.fastpath import make_stepper
+    def _stepper(self):
+        """The batched step kernel on this batch of one, stepping in place (reads and writes the same
+        buffers): the single and the batched env run the same compiled code."""
+        args = (*self._bufs, *self._bufs, self._plants, self._obs)
+        return (*self.task._tables(), *args), self.task.kernel("step_into", *args)
 
-            self._stepper = make_stepper(self)
-        if self._stepper is not None:
-            self.step = self._stepper.step
+    # ------------------------------------------------------------------ the task's parameters
+    params = property(lambda self: self.task.params, doc="The nominal FlexLinkParams.")
+    model = property(lambda self: self.task.model, doc="The nominal ModalModel.")
+    plant = property(lambda self: self.task.plant, doc="The plant's specification (PlantSpec).")
+    plant_model = property(lambda self: self.task.plant_model, doc="The plant's ModalModel.")
+    scenario = property(lambda self: self.task.scenario)
+    level = property(lambda self: self.task.level)
+    randomize = property(lambda self: self.task.randomize)
+    n_modes = property(lambda self: self.task.n_modes, doc="The nominal model's (observed) number of modes.")
+    dt = property(lambda self: self.task.dt, doc="The control period [s].")
+    substeps = property(lambda self: self.task.substeps, doc="RK4 steps per control period.")
+    reference = property(lambda self: self.task.reference)
+    max_torque = property(lambda self: self.task.max_torque, doc="The actuator limit [N m].")
+    max_tracking_error = property(lambda self: self.task.max_tracking_error)
+    random_initial_state = property(lambda self: self.task.random_initial_state)
 
-    # ------------------------------------------------------------------ nominal model for controllers
     @property
     def nominal_model(self) -> ModalModel:
         """The model a controller may be designed on (the plant's in the nominal scenario)."""
-        return self.model
+        return self.task.model
 
     @property
     def t(self) -> float:
         """Current time [s]."""
-        return self._row[self._layout.k] * self.dt
+        return float(self._bufs.ints[self.task.int_rows["k"], 0]) * self.task.dt
 
     @property
     def state(self) -> np.ndarray:
-        """A copy of the current state [theta, q, theta_dot, q_dot]."""
-        return self._row[: self._layout.nx].copy()
+        """A copy of the current plant state [theta, q, theta_dot, q_dot]."""
+        return self._work_col[: self.task.nx].copy()
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = {} if options is None else options
         if not isinstance(options, dict):
-            raise TypeError(f"options must be a dict or None, got {options!r}")
+            raise TypeError(f"options must be a dict or None, got {type(options).__name__} {options!r}")
         unknown = set(options) - {"initial_state"}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: ['initial_state']")
         x0 = options.get("initial_state")
         if x0 is not None:
-            x0 = self.check_initial_state(x0)
-        self.start_episode(self._row, self.np_random, x0)
-        core.env_observe_columns(
-            self._cfg, self._work, self._work, self._layout.plant, self._obs_k, np.zeros(1, dtype=np.int64)
-        )
+            x0 = self.task.check_initial_state(x0)
+        self.episode_plant = self.task.start_episode(self._bufs, self._plants, 0, self.np_random, x0)
+        self.task.observe(self._bufs, self._plants, self._obs, np.zeros(1, dtype=np.int64))
         self._needs_reset = False
-        if self._stepper is not None:
-            self._stepper.needs_reset = False
         if self.render_mode == "human":
             self.render()
-        info = self._info()
+        info = self._info_builder(self._bufs, 0)
         info["plant"] = self.plant_summary()
         return self._obs_row.copy(), info
 
     def plant_summary(self) -> dict[str, Any]:
         """The current episode's plant parameters (also in the reset info under "plant")."""
-        return plant_summary(self.episode_plant, self.params, self.n_modes)
+        return self.task.plant_summary(self.episode_plant)
 
-    @property
-    def draws_nothing_at_reset(self) -> bool:
-        """True if a reset draws no random numbers (the start is fixed)."""
-        lay = self._layout
-        return not (
-            self.random_initial_state or self.randomize or self.plant.sensor.noisy or lay.n_dist_phase
-            or self._callable_reference
-        )  # fmt: skip
-
-    def check_initial_state(self, x0: Any) -> np.ndarray:
-        """Validate an exact initial plant state (shape (2 n_plant + 2,), finite, within the bounds)."""
-        nx, no = self._layout.nx, self.n_modes
-        x0 = np.array(x0, dtype=np.float64)
-        if x0.shape != (nx,):
-            raise ValueError(
-                f"initial_state must have shape ({nx},) for a plant of {self._layout.n_plant} modes, got {x0.shape}"
-            )
-        if not np.all(np.isfinite(x0)):
-            raise ValueError(f"initial_state must be finite, got {x0}")
-        observed = np.concatenate([x0[: no + 1], x0[nx // 2 : nx // 2 + no + 1]])
-        lo, hi = self.task.obs_low[: 2 * no + 2], self.task.obs_high[: 2 * no + 2]
-        if np.any(observed < lo) or np.any(observed > hi):
-            raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
-        return x0
-
-    def start_episode(
-        self, col: np.ndarray, rng: np.random.Generator, x0: np.ndarray | None, plant_col: np.ndarray | None = None
-    ) -> None:
-        """Write the start of an episode into one work column (and its plant's constants into
-        ``plant_col``, by default the column's own plant rows), drawing from ``rng`` exactly what a
-        reset draws (the batched env calls this with each sub-env's own generator)."""
-        lay = self._layout
-        n = lay.n_plant
-        col[: lay.plant] = 0.0
-        if self.randomize:
-            plant = self.scenario.sample(rng, self.level, self.params)
-            model = modal_model(self.params if plant.params is None else plant.params, lay.n_plant)
-            target = col[lay.plant :] if plant_col is None else plant_col
-            target[:] = core.plant_column(self.task, model, plant.friction)
-            self.episode_plant = plant
-        if x0 is None:
-            x0 = np.zeros(lay.nx)
-            if self.random_initial_state:
-                xs = np.linspace(0.0, self.plant_model.params.length, 201)
-                phi_max = np.abs(self.plant_model.shapes(xs)).max(axis=0)
-                x0[0] = rng.uniform(-0.05, 0.05)
-                x0[n + 1] = rng.uniform(-0.05, 0.05)
-                x0[1 : n + 1] = rng.uniform(-1.0, 1.0, n) * 0.005 * self.plant_model.params.length / phi_max
-        col[: lay.nx] = x0
-        if self.plant.sensor.noisy:
-            col[lay.noise_key] = float(rng.integers(0, core.KEY_MAX))
-        if lay.n_dist_phase:
-            col[lay.dist_phase : lay.dist_phase + lay.n_dist_phase] = rng.uniform(0.0, 2.0 * np.pi, lay.n_dist_phase)
-        if self._callable_reference:
-            col[lay.ref : lay.ref + 3] = self._reference_values(0.0)
-
-    def _py_step(self, action):
-        """The step in Python (the C extension's fast path, when built, computes the same)."""
-        if self._needs_reset or (self._stepper is not None and self._stepper.needs_reset):
+    def step(self, action):
+        if self._needs_reset:
             raise RuntimeError("call reset() before step() (the episode has not started or has terminated)")
-        row = self._row
         # the hot path (a float ndarray of shape (1,)) avoids any conversion
-        if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
-            row[self._col_action] = action[0]
-        else:
-            row[self._col_action] = self._coerce_action(action)
-        if self._callable_reference:
-            self._set_external_reference((row[self._layout.k] + 1.0) * self.dt)
-        if self._step_kernel(self._cfg, self._work, self._obs_k) < 0:
+        if not (type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f"):
+            action = check_action(action, (1,))
+        self._work_col[self._action_row] = action[0]
+        task = self.task
+        if task.callable_reference:
+            k = self._bufs.ints[task.int_rows["k"], 0]
+            self._work_col[task.work_rows["ref_in"]] = task.reference_values((k + 1.0) * task.dt)
+        if self._step_kernel(*self._step_args) < 0:
             raise ValueError(f"action must be finite, got {action!r}")
-        info = self._info_builder(row)
+        info = self._info_builder(self._bufs, 0)
         terminated = info["diverged"]
         if terminated:
             self._needs_reset = True
-            if self._stepper is not None:
-                self._stepper.needs_reset = True
-        if self._human and int(row[self._layout.k]) % self._render_every == 0:
+        if self.render_mode == "human" and self._bufs.ints[task.int_rows["k"], 0] % self._render_every == 0:
             self.render()
         return self._obs_row.copy(), info["reward"], terminated, False, info
-
-    step = _py_step  # FlexLinkEnv.step stays the Python step; instances may get the C one
-
-    def _coerce_action(self, action: Any) -> float:
-        try:
-            arr = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise TypeError(f"action must be a numeric array of shape (1,), got {action!r}") from None
-        if arr.shape != (1,):
-            raise ValueError(f"action must have shape (1,), got shape {arr.shape}")
-        return float(arr[0])
-
-    def _reference_values(self, t: float) -> tuple[float, float, float]:
-        """A callable reference at t, checked against the observation bounds."""
-        vals = self.reference.evaluate(t)
-        no = 2 * self.n_modes + 2
-        for i in range(3):
-            lo, hi = float(self.task.obs_low[no + i]), float(self.task.obs_high[no + i])
-            if not lo <= vals[i] <= hi:
-                raise ValueError(f"the reference callable left the observation bounds at t={t}: {vals}")
-        return vals
-
-    def _set_external_reference(self, t: float) -> None:
-        self._row[self._layout.ref : self._layout.ref + 3] = self._reference_values(t)
-
-    def _info(self) -> dict[str, Any]:
-        return self._info_builder(self._row)
 
     # ------------------------------------------------------------------ rendering
     def render(self):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
-        from flexarm_env.render import HumanViewer, render_frame
-
-        L = self.plant_model.params.length
-        xs = np.linspace(0.0, L, 41)
-        n = self._layout.n_plant
-        q = self._row[1 : n + 1]
-        w = beam_shape(self.plant_model, q, xs)
-        slope = float(beam_shape(self.plant_model, q, np.array([L]), derivative=1)[0])
-        theta = float(self._row[0])
-        theta_ref = float(self._row[self._layout.aux + core.AUX_REF])
-        if not (math.isfinite(theta) and np.all(np.isfinite(w))):
-            theta, w, slope = 0.0, np.zeros_like(w), 0.0
-        frame = render_frame(theta, np.column_stack([xs, w]), theta_ref, L, tip_slope=slope)
-        if self.render_mode == "rgb_array":
-            return frame
-        if self._viewer is None:
-            self._viewer = HumanViewer("FlexLink-v0")
-        self._viewer.show(frame, self.metadata["render_fps"])
-        return None
+        return render_state(self, self._work_col)
 
     def close(self) -> None:
         if self._viewer is not None:
@@ -467,60 +272,64 @@ class FlexLinkEnv(gym.Env):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_viewer"] = None
-        for key in ("_step_kernel", "_row", "_obs_row", "_obs_k", "_cfg"):  # compiled code, views: rebuilt on load
+        for key in ("_step_kernel", "_step_args", "_obs_row", "_work_col"):  # compiled code, views: rebuilt on load
             del state[key]
-        stepper = state.pop("_stepper", None)  # the C stepper and env.step (its bound method)
-        state.pop("step", None)
-        if stepper is not None:
-            state["_needs_reset"] = self._needs_reset or stepper.needs_reset
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._row = self._work[:, 0]
-        self._obs_row = self._obs[0]
-        self._obs_k = self._obs.reshape(-1, 1)
-        self._cfg = self.task.cfg
-        self._step_kernel = core.fast_entry(core.env_step_one, self._cfg, self._work, self._obs_k)
-        self._install_fast_step()
+        self._obs_row = self._obs[:, 0]
+        self._work_col = self._bufs.work[:, 0]
+        self._step_args, self._step_kernel = self._stepper()
+
+
+def render_state(env: Any, work_col: np.ndarray):
+    """Render one env's state (a work column) in the env's render mode; the vector env uses it per sub-env."""
+    from flexarm_env.render import HumanViewer, render_frame
+
+    task = env.task
+    model = task.plant_model
+    L = model.params.length
+    xs = np.linspace(0.0, L, 41)
+    q = work_col[task.work_rows["q"]]
+    w = beam_shape(model, q, xs)
+    slope = float(beam_shape(model, q, np.array([L]), derivative=1)[0])
+    theta = float(work_col[task.work_rows["theta"].start])
+    theta_ref = float(work_col[task.work_rows["theta_ref"].start])
+    if not (math.isfinite(theta) and np.all(np.isfinite(w))):
+        theta, w, slope = 0.0, np.zeros_like(w), 0.0
+    frame = render_frame(theta, np.column_stack([xs, w]), theta_ref, L, tip_slope=slope)
+    if env.render_mode == "rgb_array":
+        return frame
+    if env._viewer is None:
+        env._viewer = HumanViewer("FlexLink-v0")
+    env._viewer.show(frame, env.metadata["render_fps"])
+    return None
 
 
 class InfoBuilder:
-    """Builds the info dict of one env from its work row (also used per row by the vector env).
+    """Builds the info dict of one env from the task's buffers (column ``col``): the float fields are
+    pulled out of the work column in one C-level call; this is the hot path of a single-env step."""
 
-    The float fields are pulled out of the row in one C-level call; this is the hot path of
-    a single-env step.
-    """
+    FLOAT_KEYS = Task.FLOAT_KEYS
 
-    FLOAT_KEYS = (
-        "t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_ref_ddot", "tau", "tip_deflection",
-        "tip_deflection_rate", "energy", "tracking_error", "reward", "friction_torque", "disturbance_torque",
-    )  # fmt: skip
+    def __init__(self, task: Task) -> None:
+        self.float_rows = task.info_rows()  # work rows of FLOAT_KEYS, in order
+        self._floats = operator.itemgetter(*self.float_rows)
+        self._end = max(self.float_rows) + 1
+        self._term = task.int_rows["termination"]
+        self._sat = task.int_rows["saturated"]
+        self._q = task.work_rows["q"]
+        self._qd = task.work_rows["q_dot"]
 
-    def __init__(self, lay: core.WorkLayout) -> None:
-        a = lay.aux
-        n = lay.n_plant
-        cols = (
-            a + core.AUX_T, 0, n + 1, a + core.AUX_REF, a + core.AUX_REF_D, a + core.AUX_REF_DD, a + core.AUX_TAU,
-            a + core.AUX_TIP, a + core.AUX_TIP_RATE, a + core.AUX_ENERGY, a + core.AUX_ERR, a + core.AUX_REWARD,
-            a + core.AUX_FRIC, a + core.AUX_DIST,
-        )  # fmt: skip
-        self.float_rows = cols  # work rows of FLOAT_KEYS, in order
-        self._floats = operator.itemgetter(*cols)
-        self._term = a + core.AUX_TERM
-        self._sat = a + core.AUX_SAT
-        self._end = a + core.N_AUX
-        self._q = slice(1, n + 1)
-        self._qd = slice(n + 2, 2 * n + 2)
-        self._keys = self.FLOAT_KEYS
-
-    def __call__(self, row: np.ndarray) -> dict[str, Any]:
-        v = row[: self._end].tolist()
-        info = dict(zip(self._keys, self._floats(v), strict=True))
-        term = int(v[self._term])
-        info["q"] = row[self._q].copy()
-        info["q_dot"] = row[self._qd].copy()
-        info["saturated"] = v[self._sat] != 0.0
+    def __call__(self, bufs: Any, col: int) -> dict[str, Any]:
+        work = bufs.work
+        v = work[: self._end, col].tolist()
+        info = dict(zip(self.FLOAT_KEYS, self._floats(v), strict=True))
+        term = int(bufs.ints[self._term, col])
+        info["q"] = work[self._q, col].copy()
+        info["q_dot"] = work[self._qd, col].copy()
+        info["saturated"] = bool(bufs.ints[self._sat, col])
         info["diverged"] = term != 0
-        info["termination_reason"] = core.TERMINATION_REASONS[term]
+        info["termination_reason"] = TERMINATION_REASONS[term]
         return info

@@ -2,7 +2,7 @@
 
 A ``PlantSpec`` collects every effect as a documented parameter of a frozen dataclass. The env
 simulates the plant; controllers get only the nominal model (``env.unwrapped.nominal_model``). All
-effects act at the physics-substep resolution inside the compiled step (``flexarm_env.core``):
+effects act at the physics-substep resolution inside the compiled step (``flexarm_env.kernels``):
 
 * the plant's own ``FlexLinkParams`` (payload, EI, hub inertia, modal damping) and number of modes;
 * hub friction (``HubFriction``: viscous + smoothed Coulomb);

@@ -1,7 +1,8 @@
 """Reference trajectories t -> (theta_d, theta_d_dot, theta_d_ddot) [rad, rad/s, rad/s^2].
 
-The built-in references are evaluated by one compiled function (``ref_eval``) that both the
-Python ``__call__`` and the environment's step kernel use, so there is a single implementation.
+The built-in references are evaluated by one compiled function (``flexarm_env.kernels.ref_eval``)
+that both the Python ``__call__`` and the environment's step kernel use, so there is a single
+implementation.
 A user callable ``t -> (theta_d, theta_d_dot, theta_d_ddot)`` is accepted too (evaluated in Python).
 
 =============  ==================================================================================
@@ -27,83 +28,13 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numba import njit
+
+from flexarm_env.kernels import ref_eval, ref_eval_array
 
 __all__ = ["Reference", "CallableReference", "make_reference", "REFERENCES", "ref_eval"]
 
 KIND_CALLABLE = -1
 KIND_ZERO, KIND_SINE, KIND_STEP, KIND_MIN_JERK, KIND_CHIRP, KIND_MULTISINE = range(6)
-
-
-@njit(cache=True, error_model="numpy")
-def ref_eval(kind, c, t):
-    """(theta_d, theta_d_dot, theta_d_ddot) of built-in reference ``kind`` with coefficients c."""
-    if kind == 1:  # sine: amp, freq_hz, phase, offset
-        w = 2.0 * np.pi * c[1]
-        a = w * t + c[2]
-        s = np.sin(a)
-        co = np.cos(a)
-        return c[3] + c[0] * s, c[0] * w * co, -c[0] * w * w * s
-    if kind == 2:  # step: amp, t0, rise, offset
-        u = (t - c[1]) / c[2]
-        if u <= 0.0:
-            return c[3], 0.0, 0.0
-        if u >= 1.0:
-            return c[3] + c[0], 0.0, 0.0
-        u2 = u * u
-        u3 = u2 * u
-        s = u2 * u2 * (35.0 - 84.0 * u + 70.0 * u2 - 20.0 * u3)
-        ds = u3 * (140.0 - 420.0 * u + 420.0 * u2 - 140.0 * u3) / c[2]
-        dds = u2 * (420.0 - 1680.0 * u + 2100.0 * u2 - 840.0 * u3) / (c[2] * c[2])
-        return c[3] + c[0] * s, c[0] * ds, c[0] * dds
-    if kind == 3:  # min_jerk: theta0, theta1, t0, duration
-        d = c[1] - c[0]
-        u = (t - c[2]) / c[3]
-        if u <= 0.0:
-            return c[0], 0.0, 0.0
-        if u >= 1.0:
-            return c[1], 0.0, 0.0
-        u2 = u * u
-        s = u2 * u * (10.0 - 15.0 * u + 6.0 * u2)
-        ds = u2 * (30.0 - 60.0 * u + 30.0 * u2) / c[3]
-        dds = u * (60.0 - 180.0 * u + 120.0 * u2) / (c[3] * c[3])
-        return c[0] + d * s, d * ds, d * dds
-    if kind == 4:  # chirp: amp, f0, f1, duration, offset
-        k = (c[2] - c[1]) / c[3]  # sweep rate [Hz/s]
-        if t <= c[3]:
-            ph = 2.0 * np.pi * (c[1] * t + 0.5 * k * t * t)
-            dph = 2.0 * np.pi * (c[1] + k * t)
-            ddph = 2.0 * np.pi * k
-        else:
-            ph = 2.0 * np.pi * (c[1] * c[3] + 0.5 * k * c[3] * c[3] + c[2] * (t - c[3]))
-            dph = 2.0 * np.pi * c[2]
-            ddph = 0.0
-        s = np.sin(ph)
-        co = np.cos(ph)
-        return c[4] + c[0] * s, c[0] * co * dph, c[0] * (co * ddph - s * dph * dph)
-    if kind == 5:  # multisine: m, offset, amps(m), freqs(m), phases(m)
-        m = int(c[0])
-        th = c[1]
-        thd = 0.0
-        thdd = 0.0
-        for i in range(m):
-            w = 2.0 * np.pi * c[2 + m + i]
-            a = w * t + c[2 + 2 * m + i]
-            s = np.sin(a)
-            th += c[2 + i] * s
-            thd += c[2 + i] * w * np.cos(a)
-            thdd -= c[2 + i] * w * w * s
-        return th, thd, thdd
-    return 0.0, 0.0, 0.0
-
-
-@njit(cache=True, error_model="numpy")
-def _ref_eval_array(kind, c, t, out):
-    for i in range(t.shape[0]):
-        a, b, d = ref_eval(kind, c, t[i])
-        out[0, i] = a
-        out[1, i] = b
-        out[2, i] = d
 
 
 class Reference:
@@ -119,7 +50,7 @@ class Reference:
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t_arr = np.ascontiguousarray(np.atleast_1d(np.asarray(t, dtype=np.float64)).ravel())
         out = np.empty((3, t_arr.size))
-        _ref_eval_array(self.kind, self.coeffs, t_arr, out)
+        ref_eval_array(self.kind, self.coeffs, t_arr, out)
         shape = np.shape(t)
         return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
 

@@ -1,8 +1,8 @@
 """The native batched ``FlexLink-v0``: all sub-envs advance in one compiled call.
 
 ``gymnasium.make_vec("FlexLink-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
-``FlexLinkVectorEnv``. It runs the same kernel as the single env (``core._step_block``; the state of env
-e is column e of one work array), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
+``FlexLinkVectorEnv``. It runs the same kernel as the single env (``kernels.step_block`` on the same ``Task``; the state of
+env e is column e of the buffers), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
 takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the
 single env gets from its ``TimeLimit`` wrapper) and ``parallel``: ``True`` spreads the batch over the
 CPU cores (OpenMP threads), ``False`` keeps it on one core, ``None`` (the default) chooses by measurement
@@ -32,12 +32,13 @@ import time
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from flexarm_env import core
-from flexarm_env.env import DEFAULT_EPISODE_STEPS, FlexLinkEnv, InfoBuilder
+from flexarm_env.env import InfoBuilder, check_action, render_state
+from flexarm_env.task import DEFAULT_EPISODE_STEPS, TERMINATION_REASONS, Buffers, make_task
 
 PARALLEL_THRESHOLD = 512  # envs; below it the threads' start-up costs more than they save
 
@@ -137,61 +138,62 @@ class FlexLinkVectorEnv(VectorEnv):
             raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
-        if "random_initial_state" in env_kwargs and not isinstance(env_kwargs["random_initial_state"], bool):
-            raise TypeError("random_initial_state must be a bool")
-        # a single env validates the arguments and owns the task configuration: one source of truth
-        self._template = FlexLinkEnv(render_mode="rgb_array" if render_mode else None, **env_kwargs)
-        t = self._template
+        if parallel is not None and not isinstance(parallel, (bool, np.bool_)):
+            raise TypeError(f"parallel must be True, False or None (measure), got {parallel!r}")
+        self.task = task = make_task(**env_kwargs)  # the same task (and validation) as the single env
         self.num_envs = int(num_envs)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self.render_mode = render_mode
-        self.task = t.task
-        self.model = t.model
-        self.n_modes = t.n_modes
-        self.dt = t.dt
-        self.max_torque = t.max_torque
-        self.reference = t.reference
-        self.single_action_space = t.action_space
-        self.single_observation_space = t.observation_space
+        self.model = task.model
+        self.n_modes = task.n_modes
+        self.dt = task.dt
+        self.max_torque = task.max_torque
+        self.reference = task.reference
+        self.single_action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.single_observation_space = spaces.Box(task.obs_low, task.obs_high, dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        if parallel is not None and not isinstance(parallel, (bool, np.bool_)):
-            raise TypeError(f"parallel must be True, False or None (measure), got {parallel!r}")
-        if parallel is None and self.num_envs >= PARALLEL_THRESHOLD:
+        N = self.num_envs
+        self._bufs = task.new_buffers(N)
+        # the plants' constants change only at a randomised reset, so a step does not copy them
+        self._plants = task.new_plants(N)
+        # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
+        self._obs = np.zeros((task.obs_dim, N), dtype=np.float32)
+        self._serial = task.kernel("step_into", *self._bufs, *self._bufs, self._plants, self._obs)
+        self._tables = task._tables()
+        if parallel is None and N >= PARALLEL_THRESHOLD:
             self.parallel: bool | None = None
-            self._kernel = AdaptiveKernel(core.env_step_into, core.env_step_into_parallel)
+            self._kernel = AdaptiveKernel(self._serial, self._parallel_kernel)
         else:
             self.parallel = False if parallel is None else bool(parallel)
-            self._kernel = core.env_step_into_parallel if self.parallel else core.env_step_into
-
-        self._layout = t._layout
-        full = core.new_work(self.task, self.num_envs)
-        # the per-step buffers hold no plant rows; the plants' constants live apart (they change
-        # only at a randomised reset), so a step copies only what it reads
-        self._work = np.ascontiguousarray(full[: self._layout.plant])
-        self._plants = np.ascontiguousarray(full[self._layout.plant :])
-        # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
-        self._obs = np.zeros((self.task.obs_dim, self.num_envs), dtype=np.float32)
-        self._prev_done = np.zeros(self.num_envs, dtype=bool)
+            self._kernel = self._parallel_kernel if self.parallel else self._serial
+        self._prev_done = np.zeros(N, dtype=bool)
         self._any_done = False  # whether _prev_done has any True (kept so that step() needs no scan)
-        self._k_bound = 0.0  # an upper bound of the sub-envs' step counters k
+        self._k_bound = 0  # an upper bound of the sub-envs' step counters k
         self._rngs: list[np.random.Generator] = []
-        self._episode_plants = [t.episode_plant] * self.num_envs
+        self._episode_plants = [task.plant] * N
         self._needs_reset = True
-        self._info_builder = InfoBuilder(self._layout)
+        self._info_builder = InfoBuilder(task)
         self._info_items = tuple(zip(InfoBuilder.FLOAT_KEYS, self._info_builder.float_rows, strict=True))
         keys = [*InfoBuilder.FLOAT_KEYS, "q", "q_dot", "saturated", "diverged", "termination_reason"]
         self._info_keys = tuple("_" + k for k in keys)
+        self._k_row = task.int_rows["k"]
+        self._term_row = task.int_rows["termination"]
         # read-only, so they can be shared by every step's info
-        self._all_true = np.ones(self.num_envs, dtype=bool)
+        self._all_true = np.ones(N, dtype=bool)
         self._all_true.setflags(write=False)
-        self._no_reasons = np.full(self.num_envs, None, dtype=object)
+        self._no_reasons = np.full(N, None, dtype=object)
         self._no_reasons.setflags(write=False)
+
+    def _parallel_kernel(self, *args):
+        """The parallel kernel, compiled on first use (most batches never need it)."""
+        fn = self.task.kernel("step_into_parallel", *args[len(self._tables) :])
+        return fn(*args)
 
     @property
     def nominal_model(self):
         """The model a controller may be designed on (as for the single env)."""
-        return self._template.nominal_model
+        return self.task.model
 
     @property
     def unwrapped(self):
@@ -203,44 +205,57 @@ class FlexLinkVectorEnv(VectorEnv):
             seeds: list[int | None] = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
+        elif isinstance(seed, (list, tuple, np.ndarray)):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+        else:
+            raise TypeError(f"seed must be an int, a list of {self.num_envs} ints or None, got {seed!r}")
         if seed is None and self._rngs:
             return  # keep the generators running, as a single env does on reset()
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
         self._np_random = self._rngs[0]
 
+    def _reset_columns_option(self, mask: Any) -> np.ndarray:
+        """The sub-envs a ``reset_mask`` selects: a bool array of shape (num_envs,)."""
+        arr = np.asarray(mask)
+        if arr.dtype != np.bool_:
+            raise TypeError(
+                f"reset_mask must be a bool array of shape ({self.num_envs},), got dtype {arr.dtype} "
+                "(for indices i, pass a mask with mask[i] = True)"
+            )
+        if arr.shape != (self.num_envs,):
+            raise ValueError(f"reset_mask must have shape ({self.num_envs},), got {arr.shape}")
+        return np.flatnonzero(arr)
+
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"options must be a dict or None, got {type(options).__name__} {options!r}")
         self._seed(seed)
         options = {} if options is None else dict(options)
         unknown = set(options) - {"initial_state", "reset_mask"}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: ['initial_state', 'reset_mask']")
-        nx = self._layout.nx
+        nx = self.task.nx
         x0 = options.get("initial_state")
         if x0 is not None:
-            x0 = np.asarray(x0, dtype=np.float64)
+            try:
+                x0 = np.asarray(x0, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise TypeError(f"initial_state must be a real array, got {options['initial_state']!r}") from None
             if x0.shape == (nx,):
                 x0 = np.broadcast_to(x0, (self.num_envs, nx))
             if x0.shape != (self.num_envs, nx):
                 raise ValueError(f"initial_state must have shape ({nx},) or ({self.num_envs}, {nx}), got {x0.shape}")
-            x0 = np.stack([self._template.check_initial_state(row) for row in x0])
+            x0 = np.stack([self.task.check_initial_state(row) for row in x0])
         mask = options.get("reset_mask")
-        if mask is None:
-            cols = np.arange(self.num_envs)
-        else:
-            mask = np.asarray(mask, dtype=bool)
-            if mask.shape != (self.num_envs,):
-                raise ValueError(f"reset_mask must have shape ({self.num_envs},)")
-            cols = np.flatnonzero(mask)
+        cols = np.arange(self.num_envs) if mask is None else self._reset_columns_option(mask)
         # fresh buffers: the arrays handed out by the previous step or reset stay as they were
-        self._work = self._work.copy()
+        self._bufs = self._bufs.copy()
         self._obs = self._obs.copy()
         self._reset_columns(cols, x0)
         self._any_done = bool(self._prev_done.any())
-        self._k_bound = float(self._work[self._layout.k].max())
+        self._k_bound = int(self._bufs.ints[self._k_row].max())
         self._needs_reset = False
         info = self._batched_info()
         info["plant"] = np.array(self.plant_summaries(), dtype=object)
@@ -248,58 +263,58 @@ class FlexLinkVectorEnv(VectorEnv):
         return self._obs.T, info
 
     def _reset_columns(self, cols: np.ndarray, x0: np.ndarray | None) -> None:
-        work, lay, t = self._work, self._layout, self._template
-        if x0 is None and t.draws_nothing_at_reset:
-            work[: lay.plant, cols] = 0.0  # the default start: rest, at t = 0
+        task, bufs = self.task, self._bufs
+        if x0 is None and task.draws_nothing_at_reset:
+            for a in bufs:
+                a[:, cols] = 0  # the default start: rest, at t = 0
         else:
             for c in cols:
-                t.start_episode(work[:, c], self._rngs[c], None if x0 is None else x0[c], self._plants[:, c])
-                self._episode_plants[c] = t.episode_plant
-        core.env_observe_columns(self.task.cfg, work, self._plants, 0, self._obs, np.asarray(cols, dtype=np.int64))
+                self._episode_plants[c] = task.start_episode(
+                    bufs, self._plants, c, self._rngs[c], None if x0 is None else x0[c]
+                )
+        task.observe(bufs, self._plants, self._obs, cols)
         self._prev_done[cols] = False
 
     # ------------------------------------------------------------------ step
     def step(self, actions):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs, 1):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 1), got {a.shape}")
-        if a.dtype.kind not in "fiu":
-            raise TypeError(f"actions must be numeric, got dtype {a.dtype}")
-        lay, work = self._layout, self._work
+        a = check_action(actions, (self.num_envs, 1))
+        task, bufs = self.task, self._bufs
         N = self.num_envs
-        work[lay.action] = a[:, 0]
+        work = bufs.work
+        action_row = task.work_rows["action"].start
+        work[action_row] = a[:, 0]
         any_done = self._any_done
         if any_done:
             done = self._prev_done
-            work[lay.action, done] = 0.0  # these sub-envs are reset below; their action is ignored
-        if self._template._callable_reference:
-            ref = self._template.reference
+            work[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
+        if task.callable_reference:
+            ref_rows = task.work_rows["ref_in"]
             for c in range(N):
-                work[lay.ref : lay.ref + 3, c] = ref.evaluate((work[lay.k, c] + 1.0) * self.dt)
+                work[ref_rows, c] = task.reference_values((bufs.ints[self._k_row, c] + 1.0) * self.dt)
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
-        new = np.empty_like(work)
+        new = Buffers(*(np.empty_like(x) for x in bufs))
         obs = np.empty_like(self._obs)
-        n_term = self._kernel(self.task.cfg, work, new, self._plants, obs)
+        n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs)
         if n_term < 0:
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
-        self._work, self._obs = new, obs
-        aux = new[lay.aux :]
-        terminated = aux[core.AUX_TERM] != 0.0 if n_term > 0 else np.zeros(N, dtype=bool)
+        self._bufs, self._obs = new, obs
+        terminated = new.ints[self._term_row] != 0 if n_term > 0 else np.zeros(N, dtype=bool)
         # every k grows by one per step: the earliest truncation is known without looking at each k
         any_truncated = False
         if self.max_episode_steps is not None:
-            self._k_bound += 1.0
+            self._k_bound += 1
             any_truncated = self._k_bound >= self.max_episode_steps
         if any_truncated:
-            truncated = new[lay.k] >= self.max_episode_steps
-            going_on = new[lay.k][~truncated]
-            self._k_bound = float(going_on.max()) if going_on.size else 0.0
+            k = new.ints[self._k_row]
+            truncated = k >= self.max_episode_steps
+            going_on = k[~truncated]
+            self._k_bound = int(going_on.max()) if going_on.size else 0
         else:
             truncated = np.zeros(N, dtype=bool)
-        reward = aux[core.AUX_REWARD].copy()
+        reward = new.work[task.work_rows["reward"].start].copy()
         if any_done:
             cols = np.flatnonzero(done)
             self._reset_columns(cols, None)
@@ -317,26 +332,25 @@ class FlexLinkVectorEnv(VectorEnv):
         return obs.T, reward, terminated, truncated, info
 
     def _batched_info(self, diverged: np.ndarray | None = None, n_diverged: int = 0) -> dict[str, Any]:
-        """Views of the current work buffer, which is never written again once handed out.
+        """Views of the current buffers, which are never written again once handed out.
         ``diverged`` (and how many are True): the step's terminated flags when they are those of the
-        buffer (no sub-env was reset in this step), to save recomputing them."""
-        lay, work = self._layout, self._work
-        a = lay.aux
+        buffers (no sub-env was reset in this step), to save recomputing them."""
+        task, bufs = self.task, self._bufs
+        work = bufs.work
         info: dict[str, Any] = {key: work[row] for key, row in self._info_items}
-        n = lay.n_plant
-        info["q"] = work[1 : n + 1].T
-        info["q_dot"] = work[n + 2 : 2 * n + 2].T
-        info["saturated"] = work[a + core.AUX_SAT] != 0.0
-        term = work[a + core.AUX_TERM]
+        info["q"] = work[task.work_rows["q"]].T
+        info["q_dot"] = work[task.work_rows["q_dot"]].T
+        info["saturated"] = bufs.ints[task.int_rows["saturated"]] != 0
+        term = bufs.ints[self._term_row]
         if diverged is None:
-            diverged = term != 0.0
+            diverged = term != 0
             any_diverged = bool(diverged.any())
         else:
             any_diverged = n_diverged > 0
             diverged = diverged.copy()  # the caller hands the same flags out as `terminated`
         info["diverged"] = diverged
         if any_diverged:
-            info["termination_reason"] = _REASONS[term.astype(np.int64)]
+            info["termination_reason"] = _REASONS[term]
         else:  # the common case: a shared, read-only array of None
             info["termination_reason"] = self._no_reasons
         mask = self._all_true
@@ -346,29 +360,18 @@ class FlexLinkVectorEnv(VectorEnv):
 
     def plant_summaries(self) -> list[dict[str, Any]]:
         """Each sub-env's current plant parameters (randomised per episode with ``randomize=True``)."""
-        from flexarm_env.scenarios import plant_summary
-
-        t = self._template
-        return [plant_summary(p, t.params, t.n_modes) for p in self._episode_plants]
+        return [self.task.plant_summary(p) for p in self._episode_plants]
 
     def sub_env_info(self, i: int) -> dict[str, Any]:
         """Sub-env i's info exactly as a single env would return it."""
-        return self._info_builder(np.ascontiguousarray(self._work[:, i]))
+        return self._info_builder(self._bufs, i)
 
     # ------------------------------------------------------------------ rendering
     def render(self):
         if self.render_mode is None:
             return None
-        frames = []
-        t = self._template
-        for i in range(self.num_envs):
-            t._row[: self._layout.plant] = self._work[:, i]
-            t._row[self._layout.plant :] = self._plants[:, i]
-            frames.append(t.render())
-        return tuple(frames)
-
-    def close_extras(self, **kwargs: Any) -> None:
-        self._template.close()
+        self._viewer = None
+        return tuple(render_state(self, self._bufs.work[:, i]) for i in range(self.num_envs))
 
 
-_REASONS = np.array([core.TERMINATION_REASONS[i] for i in range(len(core.TERMINATION_REASONS))], dtype=object)
+_REASONS = np.array([TERMINATION_REASONS[i] for i in range(len(TERMINATION_REASONS))], dtype=object)

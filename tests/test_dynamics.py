@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-from numba import njit
 
 from flexarm_env import FlexLinkParams, modal_model
 from flexarm_env import dynamics as dyn
-from flexarm_env.core import default_substeps
+from flexarm_env.task import default_substeps
 
 
 def free_motion_start(n):
@@ -162,68 +161,3 @@ def test_wrong_state_shape_raises():
     m = modal_model(FlexLinkParams(), 2)
     with pytest.raises(ValueError, match="last dimension 6"):
         dyn.rhs(m, np.zeros(5))
-
-
-def test_stale_kernel_caches_are_cleared_when_any_kernel_source_changes(tmp_path):
-    import shutil
-    from pathlib import Path
-
-    import flexarm_env
-    from flexarm_env import _kernel_cache
-
-    src = Path(flexarm_env.__file__).parent
-    for name in _kernel_cache.KERNEL_SOURCES:
-        shutil.copy(src / name, tmp_path / name)
-    cache = tmp_path / "__pycache__"
-    cache.mkdir()
-    stale = cache / "core.env_step-1.py311.nbi"
-    stale.write_text("compiled from older sources")
-    _kernel_cache.invalidate_stale_caches(tmp_path)  # no marker yet: cleared
-    assert not stale.exists()
-    stale.write_text("compiled from these sources")
-    _kernel_cache.invalidate_stale_caches(tmp_path)  # marker current: kept
-    assert stale.exists()
-    (tmp_path / "dynamics.py").write_text((tmp_path / "dynamics.py").read_text() + "\n# edited\n")
-    _kernel_cache.invalidate_stale_caches(tmp_path)  # a callee's file changed: cleared
-    assert not stale.exists()
-
-
-# --------------------------------------------------------------------------- the unrolled RK4 kernels
-@njit
-def _three_rk4_steps(generic, P, n, X, c0, B, tau, force, coulomb, h):
-    S = np.empty((dyn.scratch_rows(n), B))
-    for _ in range(3):
-        if generic:
-            dyn._rk4_block_generic(P, 0, n, X, c0, B, tau, force, coulomb, h, S)
-        else:
-            dyn._rk4_block(P, 0, n, X, c0, B, tau, force, coulomb, h, S)
-
-
-def test_unrolled_kernels_are_what_the_generator_writes():
-    from flexarm_env import _codegen
-
-    assert _codegen.TARGET.read_text() == _codegen.render(), "run: python -m flexarm_env._codegen"
-    assert _codegen.FUSED_MODES == (1, 2, 3, 4)  # the modes _rk4_block dispatches to the unrolled code
-
-
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
-@pytest.mark.parametrize("coulomb", [False, True])
-def test_unrolled_rk4_is_bit_identical_to_the_generic_kernel(n, coulomb):
-    """_rk4_block (unrolled for n <= 4) and _rk4_block_generic on a block of 37 envs at column
-    offset 5 of a wider array: every column a different plant, state, torque and tip force."""
-    rng = np.random.default_rng(n)
-    width, c0, B = 50, 5, 37
-    m = modal_model(FlexLinkParams(), n)
-    col = dyn.pack_plant(m, dyn.HubFriction(viscous=0.3, coulomb=2.0 if coulomb else 0.0))
-    P = col[:, None] * rng.uniform(0.7, 1.3, (col.size, width))
-    X = rng.normal(0.0, 1.0, (2 * n + 2, width)) * np.r_[1.0, np.full(n, 0.01), 5.0, np.full(n, 0.5)][:, None]
-    tau = rng.normal(0.0, 50.0, B)
-    force = rng.normal(0.0, 2.0, B)
-    out = {}
-    for generic in (True, False):
-        Xg = X.copy()
-        _three_rk4_steps(generic, P, n, Xg, np.uint64(c0), np.uint64(B), tau, force, coulomb, 1e-3)
-        out[generic] = Xg
-    assert np.array_equal(out[True][:, :c0], X[:, :c0]) and np.array_equal(out[True][:, c0 + B :], X[:, c0 + B :])
-    assert not np.allclose(out[True], X)  # it moved
-    np.testing.assert_array_equal(out[False], out[True])

@@ -1,0 +1,762 @@
+"""The compiled simulation step: one implementation, for one env or a batch, written as small passes.
+
+Everything numba compiles for the simulator lives in this one file, so numba's cache (keyed on this
+file's stamp and each function's bytecode) can never serve a kernel built from older source: no kernel
+embeds code from another file.
+
+Model (derivation in ``docs/model.md``; the paper's eq. 1 with gravity added)::
+
+    D(q) [theta_dd; q_dd] + [c1; c2] + [0; K q + C q_dot] + [dV/dtheta; dV/dq] = [tau_hub; 0]
+
+    D = [[J + q'Nq, sigma'], [sigma, I]],  c1 = 2 theta_dot q'N q_dot,  c2 = -theta_dot^2 N q
+    V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)]
+
+The modal accelerations are eliminated by the Schur complement of M = I (O(n^2), no branches)::
+
+    f1 = tau + F L - c1 - friction - dV/dtheta,   f2 = -c2 - K q - C q_dot + F phi(L) - dV/dq
+    theta_dd = (f1 - sigma'f2) / (J - sigma'sigma + q'Nq),   q_dd = f2 - sigma theta_dd
+
+(F: a transverse tip force). :func:`accel` is that right-hand side, the only one: the RK4 step, the
+numpy helpers of ``flexarm_env.dynamics`` (``rhs``, ``integrate``, ``rk4_step``) and the envs all run
+it, and :func:`energy_of` is the only energy.
+
+How it is fast. The buffers are structures of arrays (``flexarm_env.layout``): column e is env e. The
+plant's mode count n is a compile-time constant: kernels take a *mode token*, a tuple of n floats whose
+length numba knows at compile time (``mode_token(n)``), so the loops over modes unroll, the per-env
+temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in registers, and the loop
+over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per
+mode count that is used, and are cached on disk.
+
+A control period is the sequence of passes in :func:`step_block`: command (clip, deadband, history),
+then per physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the
+clock, the loads, the reference, the measures (tip, energy), the reward, the termination and the
+sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from numba import carray, njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS
+
+BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
+N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
+DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)  # [Hz]
+TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds", 3: "tracking_error"}
+DIST_KINDS = {"none": 0, "step": 1, "sine": 2, "random": 3}
+U0 = np.uint64(0)
+_NO_CACHE_WARNED = []
+
+
+def _jit(**options):
+    """``numba.njit`` with the on-disk cache, or without it (and one warning) where numba finds no
+    writable cache location: a read-only install without ``NUMBA_CACHE_DIR``."""
+
+    def decorate(fn):
+        try:
+            return njit(cache=True, error_model="numpy", **options)(fn)
+        except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
+            if not _NO_CACHE_WARNED:
+                _NO_CACHE_WARNED.append(True)
+                warnings.warn(
+                    f"flexarm_env: numba cannot cache the kernels here ({exc}); they are compiled in every new "
+                    "process. Set NUMBA_CACHE_DIR to a writable directory to cache them.",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+            return njit(cache=False, error_model="numpy", **options)(fn)
+
+    return decorate
+
+
+def mode_token(n: int) -> tuple[float, ...]:
+    """The compile-time mode count of the kernels: a tuple of n zeros (numba types its length)."""
+    return (0.0,) * int(n)
+
+
+@intrinsic
+def _stack_state(typingctx, tok):
+    """A stack array of 2n + 2 float64 (n = the token's length): LLVM promotes it to registers."""
+    size = 2 * tok.count + 2
+
+    def codegen(context, builder, sig, args):
+        return cgutils.alloca_once(builder, context.get_value_type(types.float64), size=size)
+
+    return types.CPointer(types.float64)(tok), codegen
+
+
+@_jit(inline="always")
+def _stack(tok):
+    return carray(_stack_state(tok), (2 * len(tok) + 2,))
+
+
+# --------------------------------------------------------------------------- the right-hand side
+@_jit()
+def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
+    """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of env e (plant column e of P) at state x
+    (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. ``coulomb`` and
+    ``gravity`` are False when the block has none of them: the common case has no tanh and no sin/cos."""
+    n = len(tok)
+    p_sig = cfg.p_sigma
+    p_n = cfg.p_centrifugal
+    p_k = cfg.p_stiffness
+    p_c = cfg.p_damping
+    p_phi = cfg.p_phi_tip
+    thd = x[n + 1]
+    qnq = 0.0
+    qnqd = 0.0
+    sg = 0.0
+    cos_t = 0.0
+    if gravity:
+        cos_t = np.cos(x[0])
+    for i in range(n):
+        nq = 0.0
+        for j in range(n):
+            nq += P[p_n + i * n + j, e] * x[1 + j]
+        qi = x[1 + i]
+        qdi = x[n + 2 + i]
+        qnq += qi * nq
+        qnqd += qdi * nq
+        f2 = thd * thd * nq - P[p_k + i, e] * qi - P[p_c + i, e] * qdi + force * P[p_phi + i, e]
+        if gravity:
+            f2 -= P[cfg.p_gravity_S + i, e] * cos_t
+        a[1 + i] = f2
+        sg += P[p_sig + i, e] * f2
+    f1 = tau + force * P[cfg.p_length, e] - 2.0 * thd * qnqd - P[cfg.p_viscous, e] * thd
+    if gravity:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
+        sin_t = np.sin(x[0])
+        gsq = 0.0
+        for i in range(n):
+            gsq += P[cfg.p_gravity_S + i, e] * x[1 + i]
+        f1 -= P[cfg.p_gravity_moment, e] * cos_t - gsq * sin_t
+    a0 = (f1 - sg) / (P[cfg.p_j_reduced, e] + qnq)
+    if coulomb:  # the smoothed Coulomb friction
+        a0 -= P[cfg.p_coulomb, e] * np.tanh(thd / P[cfg.p_smoothing_velocity, e]) / (P[cfg.p_j_reduced, e] + qnq)
+    a[0] = a0
+    for i in range(n):
+        a[1 + i] -= P[p_sig + i, e] * a0
+
+
+@_jit()
+def energy_of(tok, cfg, P, e, x):
+    """Total mechanical energy T + V [J] of env e at state x: the kinetic energy of hub, beam, payload
+    mass and payload inertia, the beam's strain energy and gravity's potential (0 at theta = 0, q = 0)."""
+    n = len(tok)
+    thd = x[n + 1]
+    qnq = 0.0
+    sq = 0.0
+    strain = 0.0
+    for i in range(n):
+        sq += P[cfg.p_sigma + i, e] * x[n + 2 + i]
+        qi = x[1 + i]
+        qdi = x[n + 2 + i]
+        strain += qdi * qdi + P[cfg.p_stiffness + i, e] * qi * qi
+        for j in range(n):
+            qnq += x[1 + i] * P[cfg.p_centrifugal + i * n + j, e] * x[1 + j]
+    J = P[cfg.p_j_reduced, e]
+    for i in range(n):
+        J += P[cfg.p_sigma + i, e] * P[cfg.p_sigma + i, e]
+    E = 0.5 * (J + qnq) * thd * thd + thd * sq + 0.5 * strain
+    if P[cfg.p_gravity_moment, e] != 0.0:
+        sv = 0.0
+        for i in range(n):
+            sv += P[cfg.p_gravity_S + i, e] * x[1 + i]
+        E += P[cfg.p_gravity_moment, e] * np.sin(x[0]) + sv * np.cos(x[0])
+    return E
+
+
+# --------------------------------------------------------------------------- the integrator pass
+@_jit()
+def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
+    n = len(tok)
+    nx = 2 * n + 2
+    half = n + 1
+    hh = 0.5 * h
+    c6 = h / 6.0
+    x = _stack(tok)
+    sm = _stack(tok)
+    xs = _stack(tok)
+    a = _stack(tok)
+    for b in range(B):
+        e = c0 + b
+        for r in range(nx):
+            x[r] = X[r, e]
+        accel(tok, cfg, P, e, x, tau[b], force[b], coulomb, gravity, a)
+        # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
+        for i in range(half):
+            v = x[half + i]
+            ai = a[i]
+            sm[i] = v
+            sm[half + i] = ai
+            xs[i] = x[i] + hh * v
+            xs[half + i] = v + hh * ai
+        for stage in range(2):
+            accel(tok, cfg, P, e, xs, tau[b], force[b], coulomb, gravity, a)
+            step = hh if stage == 0 else h
+            for i in range(half):
+                v = xs[half + i]
+                ai = a[i]
+                sm[i] = sm[i] + 2.0 * v
+                sm[half + i] = sm[half + i] + 2.0 * ai
+                xs[i] = x[i] + step * v
+                xs[half + i] = x[half + i] + step * ai
+        accel(tok, cfg, P, e, xs, tau[b], force[b], coulomb, gravity, a)
+        for i in range(half):
+            X[i, e] = x[i] + c6 * (sm[i] + xs[half + i])
+            X[half + i, e] = x[half + i] + c6 * (sm[half + i] + a[i])
+
+
+@_jit()
+def _has(P, row, c0, B):
+    """Whether any plant of the block has a nonzero ``P[row]`` (Coulomb friction, gravity)."""
+    for b in range(B):
+        if P[row, c0 + b] != 0.0:
+            return True
+    return False
+
+
+@_jit()
+def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h):
+    """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
+    torques tau[:B] and tip forces force[:B] held over the step. The four variants differ only in
+    which terms they compile in: a loop-invariant flag inside the loop would stop it vectorising."""
+    coulomb = _has(P, cfg.p_coulomb, c0, B)
+    gravity = _has(P, cfg.p_gravity_moment, c0, B)
+    if coulomb:
+        if gravity:
+            _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, True)
+        else:
+            _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, False)
+    elif gravity:
+        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False, True)
+    else:
+        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False, False)
+
+
+# --------------------------------------------------------------------------- the actuator passes
+@_jit()
+def command_pass(cfg, W, I, hist, c0, B, a_cl):
+    """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
+    deadband and push it on the command history (newest first, one entry per control period)."""
+    for i in range(hist.shape[0] - 1, 0, -1):
+        for b in range(B):
+            hist[i, c0 + b] = hist[i - 1, c0 + b]
+    for b in range(B):
+        e = c0 + b
+        a = W[cfg.w_action, e]
+        a_c = min(max(a, -1.0), 1.0)
+        a_cl[b] = a_c
+        I[cfg.i_saturated, e] = 1 if a != a_c else 0
+        hist[0, e] = a_c * cfg.max_torque
+    if cfg.deadband > 0.0:
+        for b in range(B):
+            cmd = hist[0, c0 + b]
+            hist[0, c0 + b] = np.sign(cmd) * max(abs(cmd) - cfg.deadband, 0.0)
+
+
+@_jit()
+def actuator_pass(cfg, W, hist, c0, B, j, tau):
+    """The hub torque during substep j: the command issued ``delay`` ago, through the first-order lag
+    (relaxed exactly over the substep; the plant gets its mean) or the rate limit (a ramp; the plant
+    gets its midpoint), then the torque ripple."""
+    m = cfg.delay_substeps
+    back = 0 if m <= j else (m - j + cfg.substeps - 1) // cfg.substeps  # periods since the command was issued
+    alpha = cfg.lag_alpha
+    rate_step = cfg.rate_step
+    mean_factor = cfg.lag_mean_factor
+    ts_row = cfg.w_tau_state
+    if alpha != 1.0 or rate_step < 1e300:
+        for b in range(B):
+            e = c0 + b
+            c = hist[back, e]
+            ts = W[ts_row, e]
+            dlt = alpha * (c - ts)
+            if abs(dlt) <= rate_step:
+                W[ts_row, e] = ts + dlt
+                c = c + (ts - c) * mean_factor
+            else:
+                dlt = rate_step if dlt > 0.0 else -rate_step
+                W[ts_row, e] = ts + dlt
+                c = ts + 0.5 * dlt
+            tau[b] = c
+    else:
+        for b in range(B):
+            e = c0 + b
+            c = hist[back, e]
+            W[ts_row, e] = c
+            tau[b] = c
+    if cfg.ripple_amplitude != 0.0:
+        for b in range(B):
+            tau[b] *= 1.0 + cfg.ripple_amplitude * np.sin(cfg.ripple_order * W[cfg.w_theta, c0 + b])
+
+
+# --------------------------------------------------------------------------- the disturbance pass
+@_jit()
+def disturbance_signal(cfg, P, e, t):
+    """The normalised disturbance s(t) of env e (the loads are hub_torque s [N m] and tip_force s [N])."""
+    kind = cfg.dist_kind
+    if kind == 0 or t < cfg.dist_start:
+        return 0.0
+    if kind == 1:
+        return 1.0
+    if kind == 2:
+        return np.sin(2.0 * np.pi * cfg.dist_frequency * (t - cfg.dist_start))
+    acc = 0.0
+    for i in range(N_DIST_SINES):
+        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[cfg.p_disturbance_phase + i, e])
+    return acc * np.sqrt(2.0 / N_DIST_SINES)
+
+
+@_jit()
+def disturbance_pass(cfg, I, P, c0, B, j, tau, force):
+    """Add the external hub torque to tau and set the tip force, at the start of substep j."""
+    for b in range(B):
+        e = c0 + b
+        sg = disturbance_signal(cfg, P, e, I[cfg.i_k, e] * cfg.dt + j * cfg.h)
+        tau[b] += cfg.dist_hub * sg
+        force[b] = cfg.dist_tip * sg
+
+
+# --------------------------------------------------------------------------- after the substeps
+@_jit()
+def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum):
+    """Advance the step counter, and report the period's mean actuator torque and the friction and
+    disturbance torques at the end of the step."""
+    n = len(tok)
+    inv_nsub = 1.0 / cfg.substeps
+    for b in range(B):
+        e = c0 + b
+        I[cfg.i_k, e] += 1
+        W[cfg.w_tau, e] = tau_sum[b] * inv_nsub
+        W[cfg.w_friction_torque, e] = P[cfg.p_viscous, e] * W[cfg.w_theta_dot, e]
+        W[cfg.w_disturbance_torque, e] = 0.0
+    if _has(P, cfg.p_coulomb, c0, B):
+        for b in range(B):
+            e = c0 + b
+            W[cfg.w_friction_torque, e] += P[cfg.p_coulomb, e] * np.tanh(
+                W[cfg.w_theta_dot, e] / P[cfg.p_smoothing_velocity, e]
+            )
+    if cfg.dist_kind != 0:
+        for b in range(B):
+            e = c0 + b
+            W[cfg.w_disturbance_torque, e] = cfg.dist_hub * disturbance_signal(cfg, P, e, I[cfg.i_k, e] * cfg.dt)
+
+
+# --------------------------------------------------------------------------- the reference pass
+@_jit()
+def ref_eval(kind, c, t):
+    """(theta_d, theta_d_dot, theta_d_ddot) of built-in reference ``kind`` with coefficients c
+    (``flexarm_env.reference`` defines them and evaluates them through this function)."""
+    if kind == 1:  # sine: amp, freq_hz, phase, offset
+        w = 2.0 * np.pi * c[1]
+        a = w * t + c[2]
+        s = np.sin(a)
+        co = np.cos(a)
+        return c[3] + c[0] * s, c[0] * w * co, -c[0] * w * w * s
+    if kind == 2:  # step: amp, t0, rise, offset
+        u = (t - c[1]) / c[2]
+        if u <= 0.0:
+            return c[3], 0.0, 0.0
+        if u >= 1.0:
+            return c[3] + c[0], 0.0, 0.0
+        u2 = u * u
+        u3 = u2 * u
+        s = u2 * u2 * (35.0 - 84.0 * u + 70.0 * u2 - 20.0 * u3)
+        ds = u3 * (140.0 - 420.0 * u + 420.0 * u2 - 140.0 * u3) / c[2]
+        dds = u2 * (420.0 - 1680.0 * u + 2100.0 * u2 - 840.0 * u3) / (c[2] * c[2])
+        return c[3] + c[0] * s, c[0] * ds, c[0] * dds
+    if kind == 3:  # min_jerk: theta0, theta1, t0, duration
+        d = c[1] - c[0]
+        u = (t - c[2]) / c[3]
+        if u <= 0.0:
+            return c[0], 0.0, 0.0
+        if u >= 1.0:
+            return c[1], 0.0, 0.0
+        u2 = u * u
+        s = u2 * u * (10.0 - 15.0 * u + 6.0 * u2)
+        ds = u2 * (30.0 - 60.0 * u + 30.0 * u2) / c[3]
+        dds = u * (60.0 - 180.0 * u + 120.0 * u2) / (c[3] * c[3])
+        return c[0] + d * s, d * ds, d * dds
+    if kind == 4:  # chirp: amp, f0, f1, duration, offset
+        k = (c[2] - c[1]) / c[3]  # sweep rate [Hz/s]
+        if t <= c[3]:
+            ph = 2.0 * np.pi * (c[1] * t + 0.5 * k * t * t)
+            dph = 2.0 * np.pi * (c[1] + k * t)
+            ddph = 2.0 * np.pi * k
+        else:
+            ph = 2.0 * np.pi * (c[1] * c[3] + 0.5 * k * c[3] * c[3] + c[2] * (t - c[3]))
+            dph = 2.0 * np.pi * c[2]
+            ddph = 0.0
+        s = np.sin(ph)
+        co = np.cos(ph)
+        return c[4] + c[0] * s, c[0] * co * dph, c[0] * (co * ddph - s * dph * dph)
+    if kind == 5:  # multisine: m, offset, amps(m), freqs(m), phases(m)
+        m = int(c[0])
+        th = c[1]
+        thd = 0.0
+        thdd = 0.0
+        for i in range(m):
+            w = 2.0 * np.pi * c[2 + m + i]
+            a = w * t + c[2 + 2 * m + i]
+            s = np.sin(a)
+            th += c[2 + i] * s
+            thd += c[2 + i] * w * np.cos(a)
+            thdd -= c[2 + i] * w * w * s
+        return th, thd, thdd
+    return 0.0, 0.0, 0.0
+
+
+@_jit()
+def ref_eval_array(kind, c, t, out):
+    """ref_eval at every t[i] into out[:, i]."""
+    for i in range(t.shape[0]):
+        a, b, d = ref_eval(kind, c, t[i])
+        out[0, i] = a
+        out[1, i] = b
+        out[2, i] = d
+
+
+@_jit()
+def reference_pass(cfg, ref_coeffs, ref_table, W, I, c0, B):
+    """The reference and the time at t = k dt: a table lookup (no trigonometry for a large batch),
+    a direct evaluation beyond the table, or the externally supplied values (callable references)."""
+    r = cfg.w_theta_ref
+    if cfg.ref_kind >= 0:
+        last = ref_table.shape[1] - 1
+        for i in range(3):
+            for b in range(B):
+                W[r + i, c0 + b] = ref_table[i, min(I[cfg.i_k, c0 + b], last)]
+        beyond = 0
+        for b in range(B):
+            beyond += 1 if I[cfg.i_k, c0 + b] > last else 0
+        if beyond > 0:  # long episodes without a time limit
+            for b in range(B):
+                k = I[cfg.i_k, c0 + b]
+                if k > last:
+                    th, thd, thdd = ref_eval(cfg.ref_kind, ref_coeffs, k * cfg.dt)
+                    W[r, c0 + b] = th
+                    W[r + 1, c0 + b] = thd
+                    W[r + 2, c0 + b] = thdd
+    else:
+        for i in range(3):
+            for b in range(B):
+                W[r + i, c0 + b] = W[cfg.w_ref_in + i, c0 + b]
+    for b in range(B):
+        W[cfg.w_t, c0 + b] = I[cfg.i_k, c0 + b] * cfg.dt
+
+
+# --------------------------------------------------------------------------- measures, reward, termination
+@_jit()
+def measures_pass(tok, cfg, W, P, c0, B):
+    """Tip deflection and rate, energy and the (true) tracking error of every env of the block."""
+    n = len(tok)
+    nx = 2 * n + 2
+    x = _stack(tok)
+    for b in range(B):
+        e = c0 + b
+        tip = 0.0
+        tip_rate = 0.0
+        for i in range(n):
+            tip += P[cfg.p_phi_tip + i, e] * W[cfg.w_q + i, e]
+        for i in range(n):
+            tip_rate += P[cfg.p_phi_tip + i, e] * W[cfg.w_q_dot + i, e]
+        W[cfg.w_tip_deflection, e] = tip
+        W[cfg.w_tip_deflection_rate, e] = tip_rate
+        for r in range(nx):
+            x[r] = W[r, e]
+        W[cfg.w_energy, e] = energy_of(tok, cfg, P, e, x)
+        W[cfg.w_tracking_error, e] = W[cfg.w_theta_ref, e] - W[cfg.w_theta, e]
+
+
+@_jit()
+def reward_pass(cfg, W, c0, B, a_cl):
+    """r = -(w_tracking e^2 + w_deflection w_tip^2 + w_effort a^2), a the clipped action."""
+    for b in range(B):
+        e = c0 + b
+        err = W[cfg.w_tracking_error, e]
+        tip = W[cfg.w_tip_deflection, e]
+        a = a_cl[b]
+        W[cfg.w_reward, e] = -(cfg.w_tracking * err * err + cfg.w_deflection * tip * tip + cfg.w_effort * a * a)
+
+
+@_jit()
+def true_observation_pass(cfg, W, c0, B, T):
+    """The observed part of the true state into T[:od, :B]: theta, q_1..q_no, theta_dot,
+    q_dot_1..q_dot_no, the reference, e and e_dot."""
+    no = cfg.n_obs
+    nxo = 2 * no + 2
+    for i in range(nxo):  # theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no of the plant's state
+        src = cfg.w_theta + i if i <= no else cfg.w_theta_dot + (i - no - 1)
+        for b in range(B):
+            T[i, b] = W[src, c0 + b]
+    for i in range(3):
+        for b in range(B):
+            T[nxo + i, b] = W[cfg.w_theta_ref + i, c0 + b]
+    for b in range(B):
+        T[nxo + 3, b] = W[cfg.w_tracking_error, c0 + b]
+    for b in range(B):
+        T[nxo + 4, b] = W[cfg.w_theta_ref_dot, c0 + b] - W[cfg.w_theta_dot, c0 + b]
+
+
+@_jit()
+def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
+    """Termination codes from the true observation T: 1 a non-finite state (any plant mode), 2 a
+    state outside the observation bounds, 3 |e| beyond max_tracking_error. Returns how many ended."""
+    n = len(tok)
+    no = cfg.n_obs
+    od = 2 * no + 7
+    terminated = 0
+    for b in range(B):
+        e = c0 + b
+        nan = False
+        for i in range(n - no):  # the unobserved modes (a plant with extra modes): only inf/NaN
+            v = W[cfg.w_q + no + i, e]
+            vd = W[cfg.w_q_dot + no + i, e]
+            nan |= (v - v != 0.0) | (vd - vd != 0.0)
+        bad = False
+        for i in range(od):
+            v = T[i, b]
+            nan |= v - v != 0.0
+            bad |= (v < obs_bounds[0, i]) | (v > obs_bounds[1, i])
+        code = 3 if abs(T[2 * no + 5, b]) > cfg.max_tracking_error else 0
+        code = 2 if bad else code
+        code = 1 if nan else code
+        I[cfg.i_termination, e] = code
+        terminated += 1 if code != 0 else 0
+    return terminated
+
+
+@_jit()
+def hash_normal(key, k, ch):
+    """A standard normal deviate from (noise key, step, channel): splitmix64 hashing + Box-Muller.
+    A counter-based generator: the same in the single and the batched env, no state to carry."""
+    g = np.uint64(0x9E3779B97F4A7C15)
+    z1 = np.uint64(key) + (np.uint64(k) * np.uint64(128) + np.uint64(ch)) * g
+    z2 = z1 + np.uint64(64) * g
+    out = np.empty(2)
+    for i in range(2):
+        z = z1 if i == 0 else z2
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+        out[i] = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+    return np.sqrt(-2.0 * np.log(out[0])) * np.cos(2.0 * np.pi * out[1])
+
+
+@_jit()
+def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
+    """The observation from the true one in T: encoder quantisation of theta, Gaussian noise, the
+    errors recomputed from the measured theta and theta_dot, the sensors' range (the observation
+    bounds; a diverged value reads 0) and the observation delay (a ring buffer of d + 1 observations)."""
+    no = cfg.n_obs
+    nxo = 2 * no + 2
+    od = nxo + 5
+    enc = cfg.encoder_step
+    if enc > 0.0:
+        for b in range(B):
+            T[0, b] = np.floor(T[0, b] / enc + 0.5) * enc
+    sd_th = cfg.noise_theta
+    sd_thd = cfg.noise_theta_dot
+    sd_q = cfg.noise_q
+    sd_qd = cfg.noise_q_dot
+    noisy = sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0
+    if noisy:
+        for b in range(B):
+            e = c0 + b
+            key = I[cfg.i_noise_key, e]
+            k = I[cfg.i_k, e]
+            for i in range(nxo):
+                sd = sd_th if i == 0 else (sd_thd if i == no + 1 else (sd_q if i <= no else sd_qd))
+                if sd > 0.0:
+                    T[i, b] += sd * hash_normal(key, k, i)
+    if enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0:
+        for b in range(B):
+            T[nxo + 3, b] = T[nxo, b] - T[0, b]
+            T[nxo + 4, b] = T[nxo + 1, b] - T[no + 1, b]
+    # an exact measurement of a state that has not diverged is inside the bounds already
+    if terminated > 0 or enc > 0.0 or noisy:
+        for i in range(od):
+            lo = obs_bounds[0, i]
+            hi = obs_bounds[1, i]
+            for b in range(B):
+                v = T[i, b]
+                v = 0.0 if v != v else v
+                T[i, b] = min(max(v, lo), hi)
+    d = cfg.obs_delay
+    if d == 0:
+        for i in range(od):
+            for b in range(B):
+                obs[i, c0 + b] = T[i, b]
+    else:
+        for b in range(B):
+            e = c0 + b
+            k = I[cfg.i_k, e]
+            slot = k % (d + 1)
+            src = ((k - d) % (d + 1)) if k >= d else 0
+            for i in range(od):
+                obuf[slot * od + i, e] = T[i, b]
+            for i in range(od):
+                obs[i, e] = obuf[src * od + i, e]
+
+
+@_jit()
+def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T):
+    """Reference, measures, reward, termination and sensors at the current state: the end of a step
+    (and the start of an episode). Returns how many envs of the block terminated."""
+    reference_pass(cfg, ref_coeffs, ref_table, W, I, c0, B)
+    measures_pass(tok, cfg, W, P, c0, B)
+    reward_pass(cfg, W, c0, B, a_cl)
+    true_observation_pass(cfg, W, c0, B, T)
+    terminated = termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T)
+    sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs)
+    return terminated
+
+
+@_jit()
+def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P, obs, c0, B, S):
+    """One control period of envs c0..c0+B (see ``flexarm_env.plant`` for the torque's signal chain),
+    then observe. S: scratch (scratch_rows(cfg), >= B). Returns how many envs terminated."""
+    tau = S[0]
+    force = S[1]
+    a_cl = S[2]
+    tau_sum = S[3]
+    T = S[4:]
+    for b in range(B):
+        tau_sum[b] = 0.0
+        force[b] = 0.0
+    command_pass(cfg, W, I, hist, c0, B, a_cl)
+    for j in range(cfg.substeps):
+        actuator_pass(cfg, W, hist, c0, B, j, tau)
+        for b in range(B):
+            tau_sum[b] += tau[b]
+        if cfg.dist_kind != 0:
+            disturbance_pass(cfg, I, P, c0, B, j, tau, force)
+        rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h)
+    clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum)
+    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T)
+
+
+def scratch_rows(n_obs: int) -> int:
+    """Rows of the step's scratch: torque, force, clipped action, torque sum, the observation."""
+    return 4 + 2 * n_obs + 7
+
+
+# --------------------------------------------------------------------------- entry points
+@_jit()
+def _actions_finite(cfg, W):
+    for e in range(W.shape[1]):
+        if not np.isfinite(W[cfg.w_action, e]):
+            return False
+    return True
+
+
+@_jit()
+def _copy_block(src, dst, c0, B):
+    for r in range(src.shape[0]):
+        for b in range(B):
+            dst[r, c0 + b] = src[r, c0 + b]
+
+
+@_jit()
+def _step_into_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
+                     c0, S):  # fmt: skip
+    """Copy block c0 of the buffers into the new ones and step it there."""
+    N = W.shape[1]
+    B = np.uint64(min(BLOCK, N - c0))
+    c0 = np.uint64(c0)
+    _copy_block(W, W2, c0, B)
+    _copy_block(I, I2, c0, B)
+    _copy_block(hist, hist2, c0, B)
+    _copy_block(obuf, obuf2, c0, B)
+    return step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W2, I2, hist2, obuf2, P, obs, c0, B, S)
+
+
+@_jit()
+def step_into(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+    """One control period of a batch: reads (W, I, hist, obuf) and writes the stepped copy into
+    (W2, I2, hist2, obuf2), so the batched env can hand out views of the new buffers; the single env
+    passes the same buffers twice and steps in place. Returns the number of terminations, or -1 (and
+    changes nothing) if an action is not finite."""
+    if not _actions_finite(cfg, W):
+        return -1
+    N = W.shape[1]
+    S = np.empty((4 + 2 * cfg.n_obs + 7, min(N, BLOCK)))
+    terminated = 0
+    for c0 in range(0, N, BLOCK):
+        terminated += _step_into_block(
+            tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, c0, S
+        )
+    return terminated
+
+
+@_jit(parallel=True)
+def step_into_parallel(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+    """step_into with the blocks spread over the CPU cores (bit-identical results)."""
+    if not _actions_finite(cfg, W):
+        return -1
+    N = W.shape[1]
+    rows = 4 + 2 * cfg.n_obs + 7
+    terminated = 0
+    for ib in prange((N + BLOCK - 1) // BLOCK):
+        terminated += _step_into_block(
+            tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
+            np.empty((rows, BLOCK)),
+        )  # fmt: skip
+    return terminated
+
+
+@_jit()
+def observe_columns(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, cols):
+    """Observation and outputs of the listed envs at their current state (an episode start): no
+    torque has acted yet, so the torque, the loads and the clipped action are 0."""
+    T = np.empty((2 * cfg.n_obs + 7, 1))
+    zero = np.zeros(1)
+    for c in cols:
+        W[cfg.w_tau, c] = 0.0
+        W[cfg.w_friction_torque, c] = 0.0
+        W[cfg.w_disturbance_torque, c] = 0.0
+        I[cfg.i_saturated, c] = 0
+        observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, np.uint64(c), np.uint64(1),
+                      zero, T)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- batched helpers (dynamics.py)
+@_jit()
+def accel_columns(tok, cfg, P, X, tau, force, out):
+    """out[:n+1, e] = accel of every column e of the states X (2n+2, N)."""
+    n = len(tok)
+    nx = 2 * n + 2
+    x = _stack(tok)
+    a = _stack(tok)
+    for e in range(X.shape[1]):
+        for r in range(nx):
+            x[r] = X[r, e]
+        accel(tok, cfg, P, e, x, tau[e], force[e], P[cfg.p_coulomb, e] != 0.0, P[cfg.p_gravity_moment, e] != 0.0, a)
+        for r in range(n + 1):
+            out[r, e] = a[r]
+
+
+@_jit()
+def energy_columns(tok, cfg, P, X, out):
+    """out[e] = energy_of every column e of the states X (2n+2, N)."""
+    n = len(tok)
+    x = _stack(tok)
+    for e in range(X.shape[1]):
+        for r in range(2 * n + 2):
+            x[r] = X[r, e]
+        out[e] = energy_of(tok, cfg, P, e, x)
+
+
+@_jit()
+def integrate_columns(tok, cfg, P, X, tau, force, h, nsub):
+    """Advance every column of X (2n+2, N) in place by nsub RK4 steps of h [s] under constant loads."""
+    N = X.shape[1]
+    for c0 in range(0, N, BLOCK):
+        B = min(BLOCK, N - c0)
+        for _ in range(nsub):
+            rk4_pass(tok, cfg, P, X, np.uint64(c0), np.uint64(B), tau[c0 : c0 + B], force[c0 : c0 + B], h)
