@@ -99,7 +99,7 @@ def _columns(model: ModalModel, x: np.ndarray, friction: HubFriction | None):
     lead = x.shape[:-1]
     X = np.ascontiguousarray(x.reshape(-1, x.shape[-1]).T, dtype=np.float64)
     P = np.ascontiguousarray(np.repeat(pack_plant(model, friction)[:, None], X.shape[1], axis=1))
-    return X, P, config_record(model.n_modes), lead
+    return X, P, config_record(), lead
 
 
 def _per_column(value: np.ndarray | float, lead: tuple) -> np.ndarray:

@@ -42,6 +42,7 @@ from numba import carray, njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from flexarm_env.layout import INTS, PLANT, WORK
 from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
@@ -51,6 +52,44 @@ TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds",
 DIST_KINDS = {"none": 0, "step": 1, "sine": 2, "random": 3}
 U0 = np.uint64(0)
 _NO_CACHE_WARNED = []
+# the layouts' declarations, and the position of each field in them: row(SPEC, n, FIELD) is its first row
+W_SPEC, I_SPEC, P_SPEC = WORK.spec(), INTS.spec(), PLANT.spec()
+W_THETA = WORK.index("theta")
+W_Q = WORK.index("q")
+W_THETA_DOT = WORK.index("theta_dot")
+W_Q_DOT = WORK.index("q_dot")
+W_ACTION = WORK.index("action")
+W_REF_IN = WORK.index("ref_in")
+W_TAU_STATE = WORK.index("tau_state")
+W_T = WORK.index("t")
+W_THETA_REF = WORK.index("theta_ref")
+W_THETA_REF_DOT = WORK.index("theta_ref_dot")
+W_THETA_REF_DDOT = WORK.index("theta_ref_ddot")
+W_TAU = WORK.index("tau")
+W_TIP_DEFLECTION = WORK.index("tip_deflection")
+W_TIP_DEFLECTION_RATE = WORK.index("tip_deflection_rate")
+W_ENERGY = WORK.index("energy")
+W_TRACKING_ERROR = WORK.index("tracking_error")
+W_REWARD = WORK.index("reward")
+W_FRICTION_TORQUE = WORK.index("friction_torque")
+W_DISTURBANCE_TORQUE = WORK.index("disturbance_torque")
+I_K = INTS.index("k")
+I_TERMINATION = INTS.index("termination")
+I_SATURATED = INTS.index("saturated")
+I_NOISE_KEY = INTS.index("noise_key")
+P_J_REDUCED = PLANT.index("j_reduced")
+P_SIGMA = PLANT.index("sigma")
+P_CENTRIFUGAL = PLANT.index("centrifugal")
+P_STIFFNESS = PLANT.index("stiffness")
+P_DAMPING = PLANT.index("damping")
+P_PHI_TIP = PLANT.index("phi_tip")
+P_GRAVITY_S = PLANT.index("gravity_S")
+P_VISCOUS = PLANT.index("viscous")
+P_COULOMB = PLANT.index("coulomb")
+P_SMOOTHING_VELOCITY = PLANT.index("smoothing_velocity")
+P_LENGTH = PLANT.index("length")
+P_GRAVITY_MOMENT = PLANT.index("gravity_moment")
+P_DISTURBANCE_PHASE = PLANT.index("disturbance_phase")
 
 
 def _jit(**options):
@@ -72,6 +111,13 @@ def _jit(**options):
             return njit(cache=False, error_model="numpy", **options)(fn)
 
     return decorate
+
+
+@_jit(inline="always")
+def row(spec, n, field):
+    """The first row of ``field`` (a position in a layout's declaration, ``Layout.spec()``) for n
+    modes. With n a compile-time constant (``len(tok)``) this folds into a constant."""
+    return spec[0][field] + spec[1][field] * n + spec[2][field] * n * n
 
 
 def mode_token(n: int) -> tuple[float, ...]:
@@ -102,11 +148,11 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
     (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. ``coulomb`` and
     ``gravity`` are False when the block has none of them: the common case has no tanh and no sin/cos."""
     n = len(tok)
-    p_sig = cfg.p_sigma
-    p_n = cfg.p_centrifugal
-    p_k = cfg.p_stiffness
-    p_c = cfg.p_damping
-    p_phi = cfg.p_phi_tip
+    p_sig = row(P_SPEC, n, P_SIGMA)
+    p_n = row(P_SPEC, n, P_CENTRIFUGAL)
+    p_k = row(P_SPEC, n, P_STIFFNESS)
+    p_c = row(P_SPEC, n, P_DAMPING)
+    p_phi = row(P_SPEC, n, P_PHI_TIP)
     thd = x[n + 1]
     qnq = 0.0
     qnqd = 0.0
@@ -124,26 +170,26 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
         qnqd += qdi * nq
         f2 = thd * thd * nq - P[p_k + i, e] * qi - P[p_c + i, e] * qdi + force * P[p_phi + i, e]
         if gravity:
-            f2 -= P[cfg.p_gravity_S + i, e] * cos_t
+            f2 -= P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * cos_t
         a[1 + i] = f2
         sg += P[p_sig + i, e] * f2
-    f1 = tau + force * P[cfg.p_length, e] - 2.0 * thd * qnqd - P[cfg.p_viscous, e] * thd
+    f1 = tau + force * P[row(P_SPEC, n, P_LENGTH), e] - 2.0 * thd * qnqd - P[row(P_SPEC, n, P_VISCOUS), e] * thd
     if gravity:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
         sin_t = np.sin(x[0])
         gsq = 0.0
         for i in range(n):
-            gsq += P[cfg.p_gravity_S + i, e] * x[1 + i]
-        f1 -= P[cfg.p_gravity_moment, e] * cos_t - gsq * sin_t
-    a0 = (f1 - sg) / (P[cfg.p_j_reduced, e] + qnq)
+            gsq += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
+        f1 -= P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * cos_t - gsq * sin_t
+    a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
     if coulomb:  # the smoothed Coulomb friction
-        a0 -= P[cfg.p_coulomb, e] * np.tanh(thd / P[cfg.p_smoothing_velocity, e]) / (P[cfg.p_j_reduced, e] + qnq)
+        a0 -= P[row(P_SPEC, n, P_COULOMB), e] * np.tanh(thd / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e]) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
     a[0] = a0
     for i in range(n):
         a[1 + i] -= P[p_sig + i, e] * a0
 
 
 @_jit()
-def energy_of(tok, cfg, P, e, x):
+def energy_of(tok, cfg, P, e, x, gravity):
     """Total mechanical energy T + V [J] of env e at state x: the kinetic energy of hub, beam, payload
     mass and payload inertia, the beam's strain energy and gravity's potential (0 at theta = 0, q = 0)."""
     n = len(tok)
@@ -152,21 +198,21 @@ def energy_of(tok, cfg, P, e, x):
     sq = 0.0
     strain = 0.0
     for i in range(n):
-        sq += P[cfg.p_sigma + i, e] * x[n + 2 + i]
+        sq += P[row(P_SPEC, n, P_SIGMA) + i, e] * x[n + 2 + i]
         qi = x[1 + i]
         qdi = x[n + 2 + i]
-        strain += qdi * qdi + P[cfg.p_stiffness + i, e] * qi * qi
+        strain += qdi * qdi + P[row(P_SPEC, n, P_STIFFNESS) + i, e] * qi * qi
         for j in range(n):
-            qnq += x[1 + i] * P[cfg.p_centrifugal + i * n + j, e] * x[1 + j]
-    J = P[cfg.p_j_reduced, e]
+            qnq += x[1 + i] * P[row(P_SPEC, n, P_CENTRIFUGAL) + i * n + j, e] * x[1 + j]
+    J = P[row(P_SPEC, n, P_J_REDUCED), e]
     for i in range(n):
-        J += P[cfg.p_sigma + i, e] * P[cfg.p_sigma + i, e]
+        J += P[row(P_SPEC, n, P_SIGMA) + i, e] * P[row(P_SPEC, n, P_SIGMA) + i, e]
     E = 0.5 * (J + qnq) * thd * thd + thd * sq + 0.5 * strain
-    if P[cfg.p_gravity_moment, e] != 0.0:
+    if gravity:
         sv = 0.0
         for i in range(n):
-            sv += P[cfg.p_gravity_S + i, e] * x[1 + i]
-        E += P[cfg.p_gravity_moment, e] * np.sin(x[0]) + sv * np.cos(x[0])
+            sv += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
+        E += P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * np.sin(x[0]) + sv * np.cos(x[0])
     return E
 
 
@@ -212,10 +258,10 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
 
 
 @_jit()
-def _has(P, row, c0, B):
+def _has(P, r, c0, B):
     """Whether any plant of the block has a nonzero ``P[row]`` (Coulomb friction, gravity)."""
     for b in range(B):
-        if P[row, c0 + b] != 0.0:
+        if P[r, c0 + b] != 0.0:
             return True
     return False
 
@@ -225,8 +271,9 @@ def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h):
     """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
     torques tau[:B] and tip forces force[:B] held over the step. The four variants differ only in
     which terms they compile in: a loop-invariant flag inside the loop would stop it vectorising."""
-    coulomb = _has(P, cfg.p_coulomb, c0, B)
-    gravity = _has(P, cfg.p_gravity_moment, c0, B)
+    n = len(tok)
+    coulomb = _has(P, row(P_SPEC, n, P_COULOMB), c0, B)
+    gravity = _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B)
     if coulomb:
         if gravity:
             _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, True)
@@ -240,19 +287,21 @@ def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h):
 
 # --------------------------------------------------------------------------- the actuator passes
 @_jit()
-def command_pass(cfg, W, I, hist, c0, B, a_cl):
+def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
     """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
     deadband and push it on the command history (newest first, one entry per control period)."""
+    n = len(tok)
+    max_torque = cfg.max_torque
     for i in range(hist.shape[0] - 1, 0, -1):
         for b in range(B):
             hist[i, c0 + b] = hist[i - 1, c0 + b]
     for b in range(B):
         e = c0 + b
-        a = W[cfg.w_action, e]
+        a = W[row(W_SPEC, n, W_ACTION), e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
-        I[cfg.i_saturated, e] = 1 if a != a_c else 0
-        hist[0, e] = a_c * cfg.max_torque
+        I[row(I_SPEC, 0, I_SATURATED), e] = 1 if a != a_c else 0
+        hist[0, e] = a_c * max_torque
     if cfg.deadband > 0.0:
         for b in range(B):
             cmd = hist[0, c0 + b]
@@ -260,16 +309,17 @@ def command_pass(cfg, W, I, hist, c0, B, a_cl):
 
 
 @_jit()
-def actuator_pass(cfg, W, hist, c0, B, j, tau):
+def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
     """The hub torque during substep j: the command issued ``delay`` ago, through the first-order lag
     (relaxed exactly over the substep; the plant gets its mean) or the rate limit (a ramp; the plant
     gets its midpoint), then the torque ripple."""
+    n = len(tok)
     m = cfg.delay_substeps
     back = 0 if m <= j else (m - j + cfg.substeps - 1) // cfg.substeps  # periods since the command was issued
     alpha = cfg.lag_alpha
     rate_step = cfg.rate_step
     mean_factor = cfg.lag_mean_factor
-    ts_row = cfg.w_tau_state
+    ts_row = row(W_SPEC, n, W_TAU_STATE)
     if alpha != 1.0 or rate_step < 1e300:
         for b in range(B):
             e = c0 + b
@@ -292,13 +342,14 @@ def actuator_pass(cfg, W, hist, c0, B, j, tau):
             tau[b] = c
     if cfg.ripple_amplitude != 0.0:
         for b in range(B):
-            tau[b] *= 1.0 + cfg.ripple_amplitude * np.sin(cfg.ripple_order * W[cfg.w_theta, c0 + b])
+            tau[b] *= 1.0 + cfg.ripple_amplitude * np.sin(cfg.ripple_order * W[row(W_SPEC, n, W_THETA), c0 + b])
 
 
 # --------------------------------------------------------------------------- the disturbance pass
 @_jit()
-def disturbance_signal(cfg, P, e, t):
+def disturbance_signal(tok, cfg, P, e, t):
     """The normalised disturbance s(t) of env e (the loads are hub_torque s [N m] and tip_force s [N])."""
+    n = len(tok)
     kind = cfg.dist_kind
     if kind == 0 or t < cfg.dist_start:
         return 0.0
@@ -308,16 +359,17 @@ def disturbance_signal(cfg, P, e, t):
         return np.sin(2.0 * np.pi * cfg.dist_frequency * (t - cfg.dist_start))
     acc = 0.0
     for i in range(N_DIST_SINES):
-        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[cfg.p_disturbance_phase + i, e])
+        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[row(P_SPEC, n, P_DISTURBANCE_PHASE) + i, e])
     return acc * np.sqrt(2.0 / N_DIST_SINES)
 
 
 @_jit()
-def disturbance_pass(cfg, I, P, c0, B, j, tau, force):
+def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
     """Add the external hub torque to tau and set the tip force, at the start of substep j."""
+    n = len(tok)
     for b in range(B):
         e = c0 + b
-        sg = disturbance_signal(cfg, P, e, I[cfg.i_k, e] * cfg.dt + j * cfg.h)
+        sg = disturbance_signal(tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt + j * cfg.h)
         tau[b] += cfg.dist_hub * sg
         force[b] = cfg.dist_tip * sg
 
@@ -331,20 +383,20 @@ def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum):
     inv_nsub = 1.0 / cfg.substeps
     for b in range(B):
         e = c0 + b
-        I[cfg.i_k, e] += 1
-        W[cfg.w_tau, e] = tau_sum[b] * inv_nsub
-        W[cfg.w_friction_torque, e] = P[cfg.p_viscous, e] * W[cfg.w_theta_dot, e]
-        W[cfg.w_disturbance_torque, e] = 0.0
-    if _has(P, cfg.p_coulomb, c0, B):
+        I[row(I_SPEC, 0, I_K), e] += 1
+        W[row(W_SPEC, n, W_TAU), e] = tau_sum[b] * inv_nsub
+        W[row(W_SPEC, n, W_FRICTION_TORQUE), e] = P[row(P_SPEC, n, P_VISCOUS), e] * W[row(W_SPEC, n, W_THETA_DOT), e]
+        W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = 0.0
+    if _has(P, row(P_SPEC, n, P_COULOMB), c0, B):
         for b in range(B):
             e = c0 + b
-            W[cfg.w_friction_torque, e] += P[cfg.p_coulomb, e] * np.tanh(
-                W[cfg.w_theta_dot, e] / P[cfg.p_smoothing_velocity, e]
+            W[row(W_SPEC, n, W_FRICTION_TORQUE), e] += P[row(P_SPEC, n, P_COULOMB), e] * np.tanh(
+                W[row(W_SPEC, n, W_THETA_DOT), e] / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e]
             )
     if cfg.dist_kind != 0:
         for b in range(B):
             e = c0 + b
-            W[cfg.w_disturbance_torque, e] = cfg.dist_hub * disturbance_signal(cfg, P, e, I[cfg.i_k, e] * cfg.dt)
+            W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = cfg.dist_hub * disturbance_signal(tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt)
 
 
 # --------------------------------------------------------------------------- the reference pass
@@ -422,21 +474,22 @@ def ref_eval_array(kind, c, t, out):
 
 
 @_jit()
-def reference_pass(cfg, ref_coeffs, ref_table, W, I, c0, B):
+def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
     """The reference and the time at t = k dt: a table lookup (no trigonometry for a large batch),
     a direct evaluation beyond the table, or the externally supplied values (callable references)."""
-    r = cfg.w_theta_ref
+    n = len(tok)
+    r = row(W_SPEC, n, W_THETA_REF)
     if cfg.ref_kind >= 0:
         last = ref_table.shape[1] - 1
         for i in range(3):
             for b in range(B):
-                W[r + i, c0 + b] = ref_table[i, min(I[cfg.i_k, c0 + b], last)]
+                W[r + i, c0 + b] = ref_table[i, min(I[row(I_SPEC, 0, I_K), c0 + b], last)]
         beyond = 0
         for b in range(B):
-            beyond += 1 if I[cfg.i_k, c0 + b] > last else 0
+            beyond += 1 if I[row(I_SPEC, 0, I_K), c0 + b] > last else 0
         if beyond > 0:  # long episodes without a time limit
             for b in range(B):
-                k = I[cfg.i_k, c0 + b]
+                k = I[row(I_SPEC, 0, I_K), c0 + b]
                 if k > last:
                     th, thd, thdd = ref_eval(cfg.ref_kind, ref_coeffs, k * cfg.dt)
                     W[r, c0 + b] = th
@@ -445,15 +498,24 @@ def reference_pass(cfg, ref_coeffs, ref_table, W, I, c0, B):
     else:
         for i in range(3):
             for b in range(B):
-                W[r + i, c0 + b] = W[cfg.w_ref_in + i, c0 + b]
+                W[r + i, c0 + b] = W[row(W_SPEC, n, W_REF_IN) + i, c0 + b]
     for b in range(B):
-        W[cfg.w_t, c0 + b] = I[cfg.i_k, c0 + b] * cfg.dt
+        W[row(W_SPEC, n, W_T), c0 + b] = I[row(I_SPEC, 0, I_K), c0 + b] * cfg.dt
 
 
 # --------------------------------------------------------------------------- measures, reward, termination
 @_jit()
 def measures_pass(tok, cfg, W, P, c0, B):
     """Tip deflection and rate, energy and the (true) tracking error of every env of the block."""
+    n = len(tok)
+    if _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B):
+        _measures_loop(tok, cfg, W, P, c0, B, True)
+    else:
+        _measures_loop(tok, cfg, W, P, c0, B, False)
+
+
+@_jit()
+def _measures_loop(tok, cfg, W, P, c0, B, gravity):
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
@@ -462,71 +524,90 @@ def measures_pass(tok, cfg, W, P, c0, B):
         tip = 0.0
         tip_rate = 0.0
         for i in range(n):
-            tip += P[cfg.p_phi_tip + i, e] * W[cfg.w_q + i, e]
+            tip += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
         for i in range(n):
-            tip_rate += P[cfg.p_phi_tip + i, e] * W[cfg.w_q_dot + i, e]
-        W[cfg.w_tip_deflection, e] = tip
-        W[cfg.w_tip_deflection_rate, e] = tip_rate
+            tip_rate += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q_DOT) + i, e]
+        W[row(W_SPEC, n, W_TIP_DEFLECTION), e] = tip
+        W[row(W_SPEC, n, W_TIP_DEFLECTION_RATE), e] = tip_rate
         for r in range(nx):
             x[r] = W[r, e]
-        W[cfg.w_energy, e] = energy_of(tok, cfg, P, e, x)
-        W[cfg.w_tracking_error, e] = W[cfg.w_theta_ref, e] - W[cfg.w_theta, e]
+        W[row(W_SPEC, n, W_ENERGY), e] = energy_of(tok, cfg, P, e, x, gravity)
+        W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
 
 
 @_jit()
-def reward_pass(cfg, W, c0, B, a_cl):
+def reward_pass(tok, cfg, W, c0, B, a_cl):
     """r = -(w_tracking e^2 + w_deflection w_tip^2 + w_effort a^2), a the clipped action."""
+    n = len(tok)
+    w0 = cfg.w_tracking
+    w1 = cfg.w_deflection
+    w2 = cfg.w_effort
     for b in range(B):
         e = c0 + b
-        err = W[cfg.w_tracking_error, e]
-        tip = W[cfg.w_tip_deflection, e]
+        err = W[row(W_SPEC, n, W_TRACKING_ERROR), e]
+        tip = W[row(W_SPEC, n, W_TIP_DEFLECTION), e]
         a = a_cl[b]
-        W[cfg.w_reward, e] = -(cfg.w_tracking * err * err + cfg.w_deflection * tip * tip + cfg.w_effort * a * a)
+        W[row(W_SPEC, n, W_REWARD), e] = -(w0 * err * err + w1 * tip * tip + w2 * a * a)
 
 
 @_jit()
-def true_observation_pass(cfg, W, c0, B, T):
+def true_observation_pass(tok, cfg, W, c0, B, T):
     """The observed part of the true state into T[:od, :B]: theta, q_1..q_no, theta_dot,
     q_dot_1..q_dot_no, the reference, e and e_dot."""
+    n = len(tok)
     no = cfg.n_obs
     nxo = 2 * no + 2
     for i in range(nxo):  # theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no of the plant's state
-        src = cfg.w_theta + i if i <= no else cfg.w_theta_dot + (i - no - 1)
+        src = row(W_SPEC, n, W_THETA) + i if i <= no else row(W_SPEC, n, W_THETA_DOT) + (i - no - 1)
         for b in range(B):
             T[i, b] = W[src, c0 + b]
     for i in range(3):
         for b in range(B):
-            T[nxo + i, b] = W[cfg.w_theta_ref + i, c0 + b]
+            T[nxo + i, b] = W[row(W_SPEC, n, W_THETA_REF) + i, c0 + b]
     for b in range(B):
-        T[nxo + 3, b] = W[cfg.w_tracking_error, c0 + b]
+        T[nxo + 3, b] = W[row(W_SPEC, n, W_TRACKING_ERROR), c0 + b]
     for b in range(B):
-        T[nxo + 4, b] = W[cfg.w_theta_ref_dot, c0 + b] - W[cfg.w_theta_dot, c0 + b]
+        T[nxo + 4, b] = W[row(W_SPEC, n, W_THETA_REF_DOT), c0 + b] - W[row(W_SPEC, n, W_THETA_DOT), c0 + b]
 
 
 @_jit()
 def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
-    """Termination codes from the true observation T: 1 a non-finite state (any plant mode), 2 a
-    state outside the observation bounds, 3 |e| beyond max_tracking_error. Returns how many ended."""
+    """Termination codes from the true observation T[:od]: 1 a non-finite state (any plant mode), 2 a
+    state outside the observation bounds, 3 |e| beyond max_tracking_error. Returns how many ended.
+    Row by row (rows od and od + 1 of T count the flags), so that each loop vectorises."""
     n = len(tok)
     no = cfg.n_obs
     od = 2 * no + 7
+    r_nan = od
+    r_bad = od + 1
+    for b in range(B):
+        T[r_nan, b] = 0.0
+    for b in range(B):
+        T[r_bad, b] = 0.0
+    w_q = row(W_SPEC, n, W_Q)
+    w_qd = row(W_SPEC, n, W_Q_DOT)
+    for i in range(n - no):  # the unobserved modes (a plant with extra modes): only inf/NaN
+        for r in (w_q + no + i, w_qd + no + i):
+            for b in range(B):
+                v = W[r, c0 + b]
+                T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
+    for i in range(od):
+        lo = obs_bounds[0, i]
+        hi = obs_bounds[1, i]
+        for b in range(B):
+            v = T[i, b]
+            T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
+        for b in range(B):
+            v = T[i, b]
+            T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
+    max_err = cfg.max_tracking_error
+    i_term = row(I_SPEC, 0, I_TERMINATION)
     terminated = 0
     for b in range(B):
-        e = c0 + b
-        nan = False
-        for i in range(n - no):  # the unobserved modes (a plant with extra modes): only inf/NaN
-            v = W[cfg.w_q + no + i, e]
-            vd = W[cfg.w_q_dot + no + i, e]
-            nan |= (v - v != 0.0) | (vd - vd != 0.0)
-        bad = False
-        for i in range(od):
-            v = T[i, b]
-            nan |= v - v != 0.0
-            bad |= (v < obs_bounds[0, i]) | (v > obs_bounds[1, i])
-        code = 3 if abs(T[2 * no + 5, b]) > cfg.max_tracking_error else 0
-        code = 2 if bad else code
-        code = 1 if nan else code
-        I[cfg.i_termination, e] = code
+        code = 3 if abs(T[2 * no + 5, b]) > max_err else 0
+        code = 2 if T[r_bad, b] > 0.0 else code
+        code = 1 if T[r_nan, b] > 0.0 else code
+        I[i_term, c0 + b] = code
         terminated += 1 if code != 0 else 0
     return terminated
 
@@ -568,8 +649,8 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
     if noisy:
         for b in range(B):
             e = c0 + b
-            key = I[cfg.i_noise_key, e]
-            k = I[cfg.i_k, e]
+            key = I[row(I_SPEC, 0, I_NOISE_KEY), e]
+            k = I[row(I_SPEC, 0, I_K), e]
             for i in range(nxo):
                 sd = sd_th if i == 0 else (sd_thd if i == no + 1 else (sd_q if i <= no else sd_qd))
                 if sd > 0.0:
@@ -595,7 +676,7 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
     else:
         for b in range(B):
             e = c0 + b
-            k = I[cfg.i_k, e]
+            k = I[row(I_SPEC, 0, I_K), e]
             slot = k % (d + 1)
             src = ((k - d) % (d + 1)) if k >= d else 0
             for i in range(od):
@@ -608,10 +689,10 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
 def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T):
     """Reference, measures, reward, termination and sensors at the current state: the end of a step
     (and the start of an episode). Returns how many envs of the block terminated."""
-    reference_pass(cfg, ref_coeffs, ref_table, W, I, c0, B)
+    reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B)
     measures_pass(tok, cfg, W, P, c0, B)
-    reward_pass(cfg, W, c0, B, a_cl)
-    true_observation_pass(cfg, W, c0, B, T)
+    reward_pass(tok, cfg, W, c0, B, a_cl)
+    true_observation_pass(tok, cfg, W, c0, B, T)
     terminated = termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T)
     sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs)
     return terminated
@@ -629,28 +710,31 @@ def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P,
     for b in range(B):
         tau_sum[b] = 0.0
         force[b] = 0.0
-    command_pass(cfg, W, I, hist, c0, B, a_cl)
+    command_pass(tok, cfg, W, I, hist, c0, B, a_cl)
     for j in range(cfg.substeps):
-        actuator_pass(cfg, W, hist, c0, B, j, tau)
+        actuator_pass(tok, cfg, W, hist, c0, B, j, tau)
         for b in range(B):
             tau_sum[b] += tau[b]
         if cfg.dist_kind != 0:
-            disturbance_pass(cfg, I, P, c0, B, j, tau, force)
+            disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force)
         rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h)
     clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum)
     return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T)
 
 
-def scratch_rows(n_obs: int) -> int:
-    """Rows of the step's scratch: torque, force, clipped action, torque sum, the observation."""
-    return 4 + 2 * n_obs + 7
+@_jit()
+def scratch_rows(n_obs):
+    """Rows of the step's scratch: torque, force, clipped action, torque sum, the observation (2 n_obs
+    + 7) and two flag rows."""
+    return 4 + 2 * n_obs + 9
 
 
 # --------------------------------------------------------------------------- entry points
 @_jit()
-def _actions_finite(cfg, W):
+def _actions_finite(tok, cfg, W):
+    r = row(W_SPEC, len(tok), W_ACTION)
     for e in range(W.shape[1]):
-        if not np.isfinite(W[cfg.w_action, e]):
+        if not np.isfinite(W[r, e]):
             return False
     return True
 
@@ -677,15 +761,16 @@ def _step_into_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, ob
 
 
 @_jit()
-def step_into(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+def step_into(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
     """One control period of a batch: reads (W, I, hist, obuf) and writes the stepped copy into
     (W2, I2, hist2, obuf2), so the batched env can hand out views of the new buffers; the single env
     passes the same buffers twice and steps in place. Returns the number of terminations, or -1 (and
     changes nothing) if an action is not finite."""
-    if not _actions_finite(cfg, W):
+    cfg = cfgs[0]
+    if not _actions_finite(tok, cfg, W):
         return -1
     N = W.shape[1]
-    S = np.empty((4 + 2 * cfg.n_obs + 7, min(N, BLOCK)))
+    S = np.empty((scratch_rows(cfg.n_obs), min(N, BLOCK)))
     terminated = 0
     for c0 in range(0, N, BLOCK):
         terminated += _step_into_block(
@@ -695,40 +780,43 @@ def step_into(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2,
 
 
 @_jit(parallel=True)
-def step_into_parallel(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
     """step_into with the blocks spread over the CPU cores (bit-identical results)."""
-    if not _actions_finite(cfg, W):
+    if not _actions_finite(tok, cfgs[0], W):
         return -1
     N = W.shape[1]
-    rows = 4 + 2 * cfg.n_obs + 7
+    rows = scratch_rows(cfgs[0].n_obs)
     terminated = 0
-    for ib in prange((N + BLOCK - 1) // BLOCK):
+    for ib in prange((N + BLOCK - 1) // BLOCK):  # the record is read inside: numba's parfors cannot capture one
         terminated += _step_into_block(
-            tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
+            tok, cfgs[0], ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
             np.empty((rows, BLOCK)),
         )  # fmt: skip
     return terminated
 
 
 @_jit()
-def observe_columns(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, cols):
+def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, cols):
     """Observation and outputs of the listed envs at their current state (an episode start): no
     torque has acted yet, so the torque, the loads and the clipped action are 0."""
-    T = np.empty((2 * cfg.n_obs + 7, 1))
+    cfg = cfgs[0]
+    n = len(tok)
+    T = np.empty((2 * cfg.n_obs + 9, 1))
     zero = np.zeros(1)
     for c in cols:
-        W[cfg.w_tau, c] = 0.0
-        W[cfg.w_friction_torque, c] = 0.0
-        W[cfg.w_disturbance_torque, c] = 0.0
-        I[cfg.i_saturated, c] = 0
+        W[row(W_SPEC, n, W_TAU), c] = 0.0
+        W[row(W_SPEC, n, W_FRICTION_TORQUE), c] = 0.0
+        W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), c] = 0.0
+        I[row(I_SPEC, 0, I_SATURATED), c] = 0
         observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, np.uint64(c), np.uint64(1),
                       zero, T)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- batched helpers (dynamics.py)
 @_jit()
-def accel_columns(tok, cfg, P, X, tau, force, out):
+def accel_columns(tok, cfgs, P, X, tau, force, out):
     """out[:n+1, e] = accel of every column e of the states X (2n+2, N)."""
+    cfg = cfgs[0]
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
@@ -736,25 +824,27 @@ def accel_columns(tok, cfg, P, X, tau, force, out):
     for e in range(X.shape[1]):
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[e], force[e], P[cfg.p_coulomb, e] != 0.0, P[cfg.p_gravity_moment, e] != 0.0, a)
+        accel(tok, cfg, P, e, x, tau[e], force[e], P[row(P_SPEC, n, P_COULOMB), e] != 0.0, P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0, a)
         for r in range(n + 1):
             out[r, e] = a[r]
 
 
 @_jit()
-def energy_columns(tok, cfg, P, X, out):
+def energy_columns(tok, cfgs, P, X, out):
     """out[e] = energy_of every column e of the states X (2n+2, N)."""
+    cfg = cfgs[0]
     n = len(tok)
     x = _stack(tok)
     for e in range(X.shape[1]):
         for r in range(2 * n + 2):
             x[r] = X[r, e]
-        out[e] = energy_of(tok, cfg, P, e, x)
+        out[e] = energy_of(tok, cfg, P, e, x, P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0)
 
 
 @_jit()
-def integrate_columns(tok, cfg, P, X, tau, force, h, nsub):
+def integrate_columns(tok, cfgs, P, X, tau, force, h, nsub):
     """Advance every column of X (2n+2, N) in place by nsub RK4 steps of h [s] under constant loads."""
+    cfg = cfgs[0]
     N = X.shape[1]
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)

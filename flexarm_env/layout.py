@@ -3,9 +3,9 @@
 A buffer is a "structure of arrays" ``(rows, envs)``: row r, column e is field component r of env e, so
 that the kernels' loops over envs are contiguous. A :class:`Layout` lists the fields in order, each
 with its size, which may be a number or depend on the plant's mode count n (``"n"``, ``"n*n"``).
-``layout.offsets(n)`` gives each field's first row; the kernels read those offsets from the task's
-config record (``flexarm_env.kernels.config``), the env's Python code from the same call. Nowhere is an
-offset written out by hand.
+``layout.offsets(n)`` gives each field's first row to Python code; the kernels compute the same offsets
+from ``layout.spec()`` (``flexarm_env.kernels.row``), which numba folds into constants for the kernels'
+compile-time mode count. Nowhere is an offset written out by hand.
 """
 
 from __future__ import annotations
@@ -57,6 +57,21 @@ class Layout:
         """Each field's rows as a slice."""
         off = self.offsets(n)
         return {f: slice(off[f], off[f] + self._size(s, n)) for f, s in self.fields}
+
+    def index(self, name: str) -> int:
+        """The position of field ``name`` in the declaration (what the kernels' ``row`` takes)."""
+        return self.names.index(name)
+
+    def spec(self) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
+        """The declaration in the form the kernels read (``flexarm_env.kernels.row``): for each field,
+        the fixed rows, the rows per n and the rows per n^2 that precede it, so that its first row is
+        ``fixed[f] + per_n[f] n + per_nn[f] n^2`` (numba folds it for a compile-time n)."""
+        fixed, per_n, per_nn = [0], [0], [0]
+        for _, s in self.fields[:-1]:
+            fixed.append(fixed[-1] + (s if isinstance(s, int) else 0))
+            per_n.append(per_n[-1] + (1 if s == "n" else 0))
+            per_nn.append(per_nn[-1] + (1 if s == "n*n" else 0))
+        return tuple(fixed), tuple(per_n), tuple(per_nn)
 
     def __repr__(self) -> str:
         return f"Layout({self.name!r}, {[f for f, _ in self.fields]})"
@@ -125,23 +140,13 @@ _SCALARS = [
     ("dist_kind", np.int64), ("dist_hub", np.float64), ("dist_tip", np.float64), ("dist_start", np.float64),
     ("dist_frequency", np.float64),
 ]  # fmt: skip
-# the record the kernels read: the task's scalars (set by flexarm_env.task) and the first row of every
-# layout field, by name: cfg.w_<field> (WORK), cfg.i_<field> (INTS), cfg.p_<field> (PLANT)
-CONFIG_DTYPE = np.dtype(
-    _SCALARS
-    + [("w_" + f, np.int64) for f in WORK.names]
-    + [("i_" + f, np.int64) for f in INTS.names]
-    + [("p_" + f, np.int64) for f in PLANT.names]
-)
+# the record of the task's scalars that the kernels read by name (set by flexarm_env.task)
+CONFIG_DTYPE = np.dtype(_SCALARS)
 
 
-def config_record(n: int) -> np.void:
-    """A config record (``CONFIG_DTYPE``) with the layouts' offsets for n plant modes, scalars 0."""
-    cfgs = np.zeros(1, dtype=CONFIG_DTYPE)
-    for prefix, lay in (("w_", WORK), ("i_", INTS), ("p_", PLANT)):
-        for f, row in lay.offsets(n).items():
-            cfgs[0][prefix + f] = row
-    return cfgs[0]
+def config_record() -> np.ndarray:
+    """A one-record array of ``CONFIG_DTYPE``, all zeros (the kernels take the array, read ``cfgs[0]``)."""
+    return np.zeros(1, dtype=CONFIG_DTYPE)
 
 
 class Buffers(NamedTuple):

@@ -22,7 +22,7 @@ import numpy as np
 
 from flexarm_env import kernels
 from flexarm_env.dynamics import free_hub_frequencies, state_size
-from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_plant
+from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_plant  # noqa: F401
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
@@ -208,7 +208,8 @@ class Task:
             raise ValueError(f"actuator delay {act.delay} s must be a multiple of the physics step {h} s")
         m = int(round(m))
         self.hist_len = m // self.substeps + 2
-        cfg = config_record(n)
+        cfgs = config_record()
+        cfg = cfgs[0]
         values = {
             "n_obs": no, "substeps": self.substeps, "dt": self.dt, "h": h, "max_torque": self.max_torque,
             "max_tracking_error": math.inf if self.max_tracking_error is None else self.max_tracking_error,
@@ -230,8 +231,7 @@ class Task:
         values["lag_mean_factor"] = 0.0 if values["lag_alpha"] == 1.0 else values["lag_alpha"] * act.lag_time_constant / h
         for key, v in values.items():
             cfg[key] = v
-        self.cfgs = np.array([cfg])  # a one-record array: the kernels get cfgs[0]
-        self.cfg = self.cfgs[0]
+        self.cfgs = cfgs  # a one-record array: the kernels read cfgs[0]
         self.ref_coeffs = np.ascontiguousarray(self.reference.coeffs, dtype=np.float64)
         if self.reference.kind >= 0:
             self.ref_table = np.ascontiguousarray(np.vstack(self.reference(np.arange(REF_TABLE_STEPS) * self.dt)))
@@ -340,7 +340,7 @@ class Task:
 
     # ------------------------------------------------------------------ kernels
     def _tables(self) -> tuple:
-        return (self.token, self.cfg, self.ref_coeffs, self.ref_table, self.obs_bounds)
+        return (self.token, self.cfgs, self.ref_coeffs, self.ref_table, self.obs_bounds)
 
     def kernel(self, name: str, *buffers: Any):
         """The compiled entry point of ``kernels.<name>`` for this task, called with the buffers'
@@ -359,12 +359,7 @@ class Task:
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_kernels"] = {}  # compiled entry points: rebuilt on use
-        del state["cfg"]
         return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self.cfg = self.cfgs[0]
 
     # ------------------------------------------------------------------ info
     FLOAT_KEYS = (
