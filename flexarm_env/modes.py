@@ -31,6 +31,7 @@ and is therefore *not* the identity.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -129,10 +130,154 @@ def _find_roots(func, n: int, start: float = 1e-2, step: float = 0.02) -> np.nda
     return np.array(roots[:n])
 
 
+# --------------------------------------------------------------------------- fast clamped-mass solve
+# Building a randomised batch solves the clamped-mass problem once per distinct plant, so the solve is
+# written for speed: the determinant is a closed-form scalar in ``math`` (no 4x4 numpy det per
+# evaluation), every root is found by Brent on an exact bracket (no scan), and the modal integrals are
+# cached on the only parameters they depend on (L, rho, m_p, J_p, n), so that EI, J_h and the damping
+# cost nothing but a few multiplications.
+_XTOL, _RTOL = 1e-15, 4 * np.finfo(float).eps  # Brent's tolerances, as in _find_roots
+
+
+def _reduced_tip_matrix(lam: float, alpha_m: float, alpha_j: float) -> tuple[float, float, float, float]:
+    """The tip rows after eliminating the two clamped conditions: (m_c, m_d, s_c, s_d).
+
+    The clamped rows give ``a = -e c - d`` and ``b = -e c + d`` (e = exp(-lam)), so the column operations
+    col_c -= e (col_a + col_b), col_d -= col_a - col_b turn the 4x4 boundary matrix into
+    ``[[I, 0], [X, P]]`` with ``P = [[m_c, m_d], [s_c, s_d]]`` acting on (c, d): its determinant equals
+    the 4x4 one exactly (up to rounding), and its null vector gives the mode's coefficients.
+    """
+    c, s, e = math.cos(lam), math.sin(lam), math.exp(-lam)
+    aj = alpha_j * lam**3
+    am = alpha_m * lam
+    m_c = 1.0 - aj + e * ((c + s) + aj * (c - s))
+    m_d = e * (1.0 + aj) + (c - s) - aj * (s + c)
+    s_c = 1.0 + am - e * ((s - c) + am * (c + s))
+    s_d = e * (am - 1.0) - (s + c) + am * (s - c)
+    return m_c, m_d, s_c, s_d
+
+
+def _clamped_det(lam: float, alpha_m: float, alpha_j: float) -> float:
+    """``clamped_mass_frequency_function`` for one lambda, in closed form (same value up to rounding)."""
+    m_c, m_d, s_c, s_d = _reduced_tip_matrix(lam, alpha_m, alpha_j)
+    return m_c * s_d - m_d * s_c
+
+
+def _sech(x: float) -> float:
+    e = math.exp(-x)
+    return 2.0 * e / (1.0 + e * e)
+
+
+@lru_cache(maxsize=64)
+def _limit_roots(n: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The first n cantilever roots (1 + cos cosh = 0) and the first n clamped-pinned roots (tan = tanh).
+
+    Cantilever root k lies in ((k-1) pi, k pi), where cos + sech changes sign once; clamped-pinned root
+    k lies in (k pi, k pi + pi/2), where sin - cos tanh changes sign once.
+    """
+    pi = math.pi
+    cant = tuple(
+        brentq(lambda x: math.cos(x) + _sech(x), (k - 1) * pi, k * pi, xtol=_XTOL, rtol=_RTOL) for k in range(1, n + 1)
+    )
+    pinned = tuple(
+        brentq(lambda x: math.sin(x) - math.cos(x) * math.tanh(x), k * pi, k * pi + pi / 2, xtol=_XTOL, rtol=_RTOL)
+        for k in range(1, n + 1)
+    )
+    return cant, pinned
+
+
+def _dunkerley_bound(alpha_m: float, alpha_j: float) -> float:
+    """A strict lower bound of lambda_1 [-] (Dunkerley): 1/omega_1^2 < trace(K^-1 M).
+
+    The trace is the cantilever's sum of 1/omega_k^2 (rho L^4 / (12 EI)) plus the payload's mass times
+    the static tip flexibility L^3 / (3 EI) plus its inertia times L / EI; in lambda^4 = omega^2 rho L^4 / EI
+    that reads 1/lambda_1^4 < 1/12 + alpha_m / 3 + alpha_j. The bound is strict for the continuous beam.
+    """
+    return (1.0 / 12.0 + alpha_m / 3.0 + alpha_j) ** -0.25
+
+
+def _roots_in_brackets(func, edges: list[float], values: list[float]) -> list[float] | None:
+    """One root of func in each [edges[k], edges[k + 1]], or None if a bracket shows no sign change."""
+    roots = []
+    for k in range(len(edges) - 1):
+        fa, fb = values[k], values[k + 1]
+        if fa == 0.0:
+            roots.append(edges[k])
+        elif fb == 0.0:
+            roots.append(edges[k + 1])
+        elif fa * fb < 0.0:
+            roots.append(brentq(func, edges[k], edges[k + 1], xtol=_XTOL, rtol=_RTOL, maxiter=200))
+        else:
+            return None
+    return roots
+
+
+def _fast_clamped_eigs(alpha_m: float, alpha_j: float, n: int) -> np.ndarray:
+    """The first n clamped-mass eigenvalues for the payload ratios alpha_m, alpha_j, on exact brackets.
+
+    Why every bracket holds exactly one root (so no root is ever skipped or counted twice): the
+    eigenvalues are omega^2 of ``K u = omega^2 M u`` with the beam's stiffness K and a mass M that the
+    payload raises by the rank-one terms m_p u(L)^2 and J_p u'(L)^2. By the Courant-Fischer min-max
+    theorem a rank-one increase of the mass moves every eigenvalue down by at most one place:
+    ``omega_{i-1}(before) <= omega_i(after) <= omega_i(before)``, and the constrained problem (the rank-one
+    direction removed) interlaces the same way. lambda = (omega^2 rho L^4 / EI)^(1/4) keeps the order, so
+
+    1. tip mass only (alpha_j = 0), from the bare cantilever (roots c_k) with the tip pinned as the
+       constrained problem (roots p_k, tan = tanh): ``p_{i-1} <= lambda_i(alpha_m, 0) <= c_i``. As
+       c_{i-1} < p_{i-1} < c_i, these brackets are disjoint. The first one starts at half Dunkerley's
+       lower bound of lambda_1: the determinant is -8 at lambda = 0 and has no zero below lambda_1, so
+       its sign there is decided with a wide margin even for huge payloads (lambda_1 -> 0);
+    2. adding the payload inertia to that: ``lambda_{i-1}(alpha_m, 0) <= lambda_i(alpha_m, alpha_j) <=
+       lambda_i(alpha_m, 0)``, i.e. the step-1 roots are the edges of n adjacent brackets.
+
+    The determinant changes sign at each (simple) eigenvalue and vanishes nowhere else for lambda > 0
+    (the basis functions are independent), so each bracket's edges must have opposite signs. A bracket
+    that does not (an edge that is itself a root to rounding, e.g. a tiny alpha_j) is caught and the
+    search falls back to a dense scan, so the interlacing only ever makes the search faster.
+    """
+    cant, pinned = _limit_roots(n)
+    if alpha_m > 0.0:
+
+        def f1(x: float) -> float:
+            return _clamped_det(x, alpha_m, 0.0)
+
+        edges = [0.5 * _dunkerley_bound(alpha_m, 0.0)]
+        for k in range(n):
+            edges += [cant[k]] if k == 0 else [pinned[k - 1], cant[k]]
+        values = [f1(x) for x in edges]
+        stage1 = []
+        for k in range(n):  # bracket k is [edges[2k], edges[2k + 1]]
+            r = _roots_in_brackets(f1, edges[2 * k : 2 * k + 2], values[2 * k : 2 * k + 2])
+            if r is None:
+                return _dense_clamped_eigs(alpha_m, alpha_j, n)
+            stage1 += r
+    else:
+        stage1 = list(cant)
+    if alpha_j == 0.0:
+        return np.array(stage1)
+
+    def f2(x: float) -> float:
+        return _clamped_det(x, alpha_m, alpha_j)
+
+    edges = [0.5 * _dunkerley_bound(alpha_m, alpha_j), *stage1]
+    roots = _roots_in_brackets(f2, edges, [f2(x) for x in edges])
+    if roots is None:
+        return _dense_clamped_eigs(alpha_m, alpha_j, n)
+    return np.array(roots)
+
+
+def _dense_clamped_eigs(alpha_m: float, alpha_j: float, n: int) -> np.ndarray:
+    """The fallback: the original dense scan (step 0.02, finer if the first root is small) of the
+    closed-form determinant, starting at half Dunkerley's lower bound rather than at 0.01."""
+    start = 0.5 * _dunkerley_bound(alpha_m, alpha_j)
+    return _find_roots(lambda x: _clamped_det(x, alpha_m, alpha_j), n, start=start, step=min(0.02, 0.25 * start))
+
+
 def clamped_mass_eigenvalues(params: FlexLinkParams, n_modes: int) -> np.ndarray:
     """The first ``n_modes`` clamped-mass eigenvalues lambda_i = beta_i L [-]."""
     n = check_n_modes(n_modes)
-    return _cached_clamped_eigs(params, n).copy()
+    alpha_m, alpha_j, _ = _ratios(params)
+    return _cached_clamped_eigs(alpha_m, alpha_j, n).copy()
 
 
 def free_hub_eigenvalues(params: FlexLinkParams, n_modes: int) -> np.ndarray:
@@ -141,9 +286,12 @@ def free_hub_eigenvalues(params: FlexLinkParams, n_modes: int) -> np.ndarray:
     return _find_roots(lambda x: float(free_hub_frequency_function(x, params)), n)
 
 
-@lru_cache(maxsize=256)
-def _cached_clamped_eigs(params: FlexLinkParams, n: int) -> np.ndarray:
-    return _find_roots(lambda x: float(clamped_mass_frequency_function(x, params)), n)
+@lru_cache(maxsize=1024)
+def _cached_clamped_eigs(alpha_m: float, alpha_j: float, n: int) -> np.ndarray:
+    # lambda depends on the payload-to-beam ratios only (not on EI, J_h or the damping)
+    lam = _fast_clamped_eigs(alpha_m, alpha_j, n)
+    lam.setflags(write=False)
+    return lam
 
 
 def eigenvalues_to_frequencies(lam: np.ndarray, params: FlexLinkParams) -> np.ndarray:
@@ -181,33 +329,105 @@ class ModeShapes:
         return b**k * (trig + expo)
 
 
-@lru_cache(maxsize=256)
-def _cached_shapes(params: FlexLinkParams, n: int) -> ModeShapes:
-    lam = _cached_clamped_eigs(params, n)
-    alpha_m, alpha_j, _ = _ratios(params)
-    coeffs = np.empty((n, 4))
-    for i, x in enumerate(lam):
-        mat = np.vstack([_clamped_rows(x), _tip_rows(x, alpha_m, alpha_j)])
-        # null vector: right singular vector of the smallest singular value
-        coeffs[i] = np.linalg.svd(mat)[2][-1]
-    shapes = ModeShapes(params.length, lam / params.length, coeffs)
+def _null_coefficients(lam: float, alpha_m: float, alpha_j: float) -> tuple[float, float, float, float]:
+    """The coefficients (a, b, c, d) of the mode at the eigenvalue lam, unnormalised.
+
+    (c, d) is the null vector of the reduced tip matrix P (see ``_reduced_tip_matrix``), read off its
+    row of larger norm (P has rank one at a simple eigenvalue, so that row is well away from zero);
+    then a = -e c - d and b = -e c + d from the clamped conditions. This equals the SVD null vector of
+    the 4x4 boundary matrix up to a scale, which the unit-modal-mass normalisation removes.
+    """
+    m_c, m_d, s_c, s_d = _reduced_tip_matrix(lam, alpha_m, alpha_j)
+    c, d = (-m_d, m_c) if math.hypot(m_c, m_d) >= math.hypot(s_c, s_d) else (-s_d, s_c)
+    e = math.exp(-lam)
+    a, b = -e * c - d, -e * c + d
+    norm = math.sqrt(a * a + b * b + c * c + d * d)
+    return a / norm, b / norm, c / norm, d / norm
+
+
+@dataclass(frozen=True, eq=False)
+class _Geometry:
+    """The parts of the modal model fixed by (L, rho, m_p, J_p, n): everything but EI, J_h and damping."""
+
+    shapes: ModeShapes
+    lam: np.ndarray  # (n,) [-]
+    N: np.ndarray  # (n, n) [kg]
+    M: np.ndarray  # (n, n) [kg]
+    K_per_EI: np.ndarray  # (n, n) int phi_i'' phi_j'' dx [1/m^3]; K = EI * K_per_EI [N/m]
+    sigma: np.ndarray  # (n,) [kg m]
+    S: np.ndarray  # (n,) [kg]
+    phi_tip: np.ndarray  # (n,) [-]
+    dphi_tip: np.ndarray  # (n,) [1/m]
+
+
+# The modal solve loses digits as the first eigenvalue goes to 0 (a payload much heavier than the beam,
+# ratios m_p / m_b or J_p / (m_b L^2) beyond about 1e9): the basis functions then nearly coincide and the
+# coefficients cancel. The computed modal mass matrix (the identity in exact arithmetic) and the modal
+# stiffness (diag(omega^2)) measure the damage; the kernels rely on both.
+_ORTHONORMALITY_TOL = 1e-9  # max |M - I| [kg] and max |K - diag(omega^2)| / (omega_i omega_j) [-]
+
+
+@lru_cache(maxsize=1024)
+def _cached_geometry(length: float, beam_mass: float, payload_mass: float, payload_inertia: float, n: int) -> _Geometry:
+    L, mp, Jp = length, payload_mass, payload_inertia
+    rho = beam_mass / length  # as FlexLinkParams.linear_density [kg/m]
+    alpha_m, alpha_j = mp / (rho * L), Jp / (rho * L**3)
+    lam = _cached_clamped_eigs(alpha_m, alpha_j, n)
+    coeffs = np.array([_null_coefficients(x, alpha_m, alpha_j) for x in lam])
+    beta = lam / L
+    raw = ModeShapes(L, beta, coeffs)
+    xg, wg = _quadrature(L, n)
+    phi, ddphi = raw(xg), raw(xg, 2)
+    phi_l, dphi_l = raw(L), raw(L, 1)
     # unit modal mass, positive tip deflection
-    xg, wg = _quadrature(params.length, n)
-    phi, phi_l, dphi_l = shapes(xg), shapes(params.length), shapes(params.length, 1)
-    m = params.linear_density * (wg @ phi**2) + params.payload_mass * phi_l**2 + params.payload_inertia * dphi_l**2
+    m = rho * (wg @ phi**2) + mp * phi_l**2 + Jp * dphi_l**2
     sign = np.where(phi_l != 0.0, np.sign(phi_l), np.sign(dphi_l))
-    return ModeShapes(params.length, shapes.beta, coeffs * (sign / np.sqrt(m))[:, None])
+    scale = sign / np.sqrt(m)
+    phi, ddphi, phi_l, dphi_l = phi * scale, ddphi * scale, phi_l * scale, dphi_l * scale
+    N = rho * (phi.T * wg) @ phi + mp * np.outer(phi_l, phi_l)
+    M = N + Jp * np.outer(dphi_l, dphi_l)
+    K_per_EI = (ddphi.T * wg) @ ddphi
+    # the same with the stiffness: K / EI = diag(beta^4 / rho) in units of beta_i^2 beta_j^2 / rho
+    b2 = beta**2 / math.sqrt(rho)
+    dev_m = float(np.max(np.abs(M - np.eye(n))))
+    dev_k = float(np.max(np.abs(K_per_EI - np.diag(b2**2)) / np.outer(b2, b2)))
+    if not max(dev_m, dev_k) <= _ORTHONORMALITY_TOL:
+        raise ValueError(
+            "the modal solve for these parameters is ill-conditioned: with "
+            f"{n} modes the computed modal mass matrix deviates from the identity by {dev_m:.1e} and the modal "
+            f"stiffness from diag(omega^2) by {dev_k:.1e} (relative; both must be <= {_ORTHONORMALITY_TOL:.0e}). "
+            f"The payload is too heavy for the beam: payload_mass / beam_mass = {alpha_m:.3g} and "
+            f"payload_inertia / (beam_mass * length^2) = {alpha_j:.3g} put the first eigenvalue at "
+            f"beta_1 L = {lam[0]:.3g}. The solve is exact for ratios up to about 1e8 (beta_1 L above about 0.01): "
+            "use a heavier beam or a lighter payload; a very short beam (length) inflates the inertia ratio as "
+            "1 / length^2."
+        )
+    sigma = rho * (wg * xg) @ phi + mp * L * phi_l + Jp * dphi_l
+    S = rho * wg @ phi + mp * phi_l
+    for arr in (N, M, K_per_EI, sigma, S, phi_l, dphi_l):
+        arr.setflags(write=False)
+    shapes = ModeShapes(L, beta, coeffs * scale[:, None])
+    return _Geometry(shapes, lam, N, M, K_per_EI, sigma, S, phi_l, dphi_l)
+
+
+def _geometry(params: FlexLinkParams, n: int) -> _Geometry:
+    return _cached_geometry(params.length, params.beam_mass, params.payload_mass, params.payload_inertia, n)
 
 
 def mode_shapes(params: FlexLinkParams, n_modes: int) -> ModeShapes:
     """The first ``n_modes`` clamped-mass mode shapes for ``params``."""
-    return _cached_shapes(params, check_n_modes(n_modes))
+    return _geometry(params, check_n_modes(n_modes)).shapes
+
+
+@lru_cache(maxsize=64)
+def _legendre(m: int) -> tuple[np.ndarray, np.ndarray]:
+    xg, wg = np.polynomial.legendre.leggauss(m)
+    return xg, wg
 
 
 def _quadrature(length: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Legendre nodes and weights on [0, L], with enough points for n oscillating modes."""
-    m = 48 + 12 * n
-    xg, wg = np.polynomial.legendre.leggauss(m)
+    xg, wg = _legendre(48 + 12 * n)
     return 0.5 * length * (xg + 1.0), 0.5 * length * wg
 
 
@@ -270,39 +490,29 @@ class ModalModel:
 
 @lru_cache(maxsize=256)
 def _cached_modal_model(params: FlexLinkParams, n: int) -> ModalModel:
-    shapes = _cached_shapes(params, n)
-    L, rho, EI = params.length, params.linear_density, params.flexural_rigidity
-    mp, Jp = params.payload_mass, params.payload_inertia
-    xg, wg = _quadrature(L, n)
-    phi = shapes(xg)
-    ddphi = shapes(xg, 2)
-    phi_l, dphi_l = shapes(L), shapes(L, 1)
-    N = rho * (phi.T * wg) @ phi + mp * np.outer(phi_l, phi_l)
-    M = N + Jp * np.outer(dphi_l, dphi_l)
-    K = EI * (ddphi.T * wg) @ ddphi
-    sigma = rho * (wg * xg) @ phi + mp * L * phi_l + Jp * dphi_l
-    S = rho * wg @ phi + mp * phi_l
-    lam = shapes.beta * L
-    omega = eigenvalues_to_frequencies(lam, params)
+    g = _geometry(params, n)
+    # EI, the hub and the damping enter only here: K = EI K_per_EI, omega ~ sqrt(EI), C ~ zeta omega
+    K = params.flexural_rigidity * g.K_per_EI
+    omega = eigenvalues_to_frequencies(g.lam, params)
     zeta = np.array(params.damping_ratios(n))
-    C = np.diag(2.0 * zeta * omega * np.diag(M))
-    for arr in (N, M, K, sigma, C, omega, lam, phi_l, dphi_l, S):
+    C = np.diag(2.0 * zeta * omega * np.diag(g.M))
+    for arr in (K, C, omega):
         arr.setflags(write=False)
     return ModalModel(
         params=params,
         n_modes=n,
         J=params.rigid_inertia,
-        sigma=sigma,
-        M=M,
-        N=N,
+        sigma=g.sigma,
+        M=g.M,
+        N=g.N,
         K=K,
         C=C,
         omega_clamped=omega,
-        lam=lam,
-        phi_tip=phi_l,
-        dphi_tip=dphi_l,
-        S=S,
-        shapes=shapes,
+        lam=g.lam,
+        phi_tip=g.phi_tip,
+        dphi_tip=g.dphi_tip,
+        S=g.S,
+        shapes=g.shapes,
     )
 
 
