@@ -158,8 +158,19 @@ def _reduced_tip_matrix(lam: float, alpha_m: float, alpha_j: float) -> tuple[flo
 
 
 def _clamped_det(lam: float, alpha_m: float, alpha_j: float) -> float:
-    """``clamped_mass_frequency_function`` for one lambda, in closed form (same value up to rounding)."""
-    m_c, m_d, s_c, s_d = _reduced_tip_matrix(lam, alpha_m, alpha_j)
+    """``clamped_mass_frequency_function`` for one lambda, in closed form (same value up to rounding).
+
+    ``det P`` of ``_reduced_tip_matrix``, written out again because it is the inner loop of the root
+    search (one Python call per evaluation, ~1 us, instead of a 4x4 ``np.linalg.det``, ~15 us).
+    """
+    c, s, e = math.cos(lam), math.sin(lam), math.exp(-lam)
+    aj = alpha_j * lam * lam * lam
+    am = alpha_m * lam
+    cps, cms = c + s, c - s
+    m_c = 1.0 - aj + e * (cps + aj * cms)
+    m_d = e * (1.0 + aj) + cms - aj * cps
+    s_c = 1.0 + am + e * (cms - am * cps)
+    s_d = e * (am - 1.0) - cps - am * cms
     return m_c * s_d - m_d * s_c
 
 
@@ -196,8 +207,10 @@ def _dunkerley_bound(alpha_m: float, alpha_j: float) -> float:
     return (1.0 / 12.0 + alpha_m / 3.0 + alpha_j) ** -0.25
 
 
-def _roots_in_brackets(func, edges: list[float], values: list[float]) -> list[float] | None:
-    """One root of func in each [edges[k], edges[k + 1]], or None if a bracket shows no sign change."""
+def _roots_in_brackets(edges: list[float], alpha_m: float, alpha_j: float) -> list[float] | None:
+    """One root of the determinant in each [edges[k], edges[k + 1]], or None if a bracket shows no sign
+    change."""
+    values = [_clamped_det(x, alpha_m, alpha_j) for x in edges]
     roots = []
     for k in range(len(edges) - 1):
         fa, fb = values[k], values[k + 1]
@@ -206,7 +219,9 @@ def _roots_in_brackets(func, edges: list[float], values: list[float]) -> list[fl
         elif fb == 0.0:
             roots.append(edges[k + 1])
         elif fa * fb < 0.0:
-            roots.append(brentq(func, edges[k], edges[k + 1], xtol=_XTOL, rtol=_RTOL, maxiter=200))
+            roots.append(
+                brentq(_clamped_det, edges[k], edges[k + 1], (alpha_m, alpha_j), xtol=_XTOL, rtol=_RTOL, maxiter=200)
+            )
         else:
             return None
     return roots
@@ -237,17 +252,10 @@ def _fast_clamped_eigs(alpha_m: float, alpha_j: float, n: int) -> np.ndarray:
     """
     cant, pinned = _limit_roots(n)
     if alpha_m > 0.0:
-
-        def f1(x: float) -> float:
-            return _clamped_det(x, alpha_m, 0.0)
-
-        edges = [0.5 * _dunkerley_bound(alpha_m, 0.0)]
-        for k in range(n):
-            edges += [cant[k]] if k == 0 else [pinned[k - 1], cant[k]]
-        values = [f1(x) for x in edges]
         stage1 = []
-        for k in range(n):  # bracket k is [edges[2k], edges[2k + 1]]
-            r = _roots_in_brackets(f1, edges[2 * k : 2 * k + 2], values[2 * k : 2 * k + 2])
+        for k in range(n):
+            lo = 0.5 * _dunkerley_bound(alpha_m, 0.0) if k == 0 else pinned[k - 1]
+            r = _roots_in_brackets([lo, cant[k]], alpha_m, 0.0)
             if r is None:
                 return _dense_clamped_eigs(alpha_m, alpha_j, n)
             stage1 += r
@@ -255,12 +263,7 @@ def _fast_clamped_eigs(alpha_m: float, alpha_j: float, n: int) -> np.ndarray:
         stage1 = list(cant)
     if alpha_j == 0.0:
         return np.array(stage1)
-
-    def f2(x: float) -> float:
-        return _clamped_det(x, alpha_m, alpha_j)
-
-    edges = [0.5 * _dunkerley_bound(alpha_m, alpha_j), *stage1]
-    roots = _roots_in_brackets(f2, edges, [f2(x) for x in edges])
+    roots = _roots_in_brackets([0.5 * _dunkerley_bound(alpha_m, alpha_j), *stage1], alpha_m, alpha_j)
     if roots is None:
         return _dense_clamped_eigs(alpha_m, alpha_j, n)
     return np.array(roots)
