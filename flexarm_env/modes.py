@@ -10,7 +10,10 @@ modes of the beam clamped at the hub (``phi(0) = phi'(0) = 0``) and carrying the
     EI phi'''(L) = -m_p omega^2 phi(L)       (tip shear balances the payload's mass)
 
 with ``beta^4 = rho omega^2 / EI``. The eigenvalues ``lambda_i = beta_i L`` are the roots of the
-exact frequency equation, found numerically (bracketing + Brent); nothing is tabulated.
+exact frequency equation, found numerically (Brent on brackets given by the interlacing of the roots
+with the cantilever and clamped-pinned roots, see ``_fast_clamped_eigs``); nothing is tabulated. They
+depend on the payload-to-beam ratios m_p / (rho L) and J_p / (rho L^3) only, so the solve and the modal
+integrals are cached on (L, rho, m_p, J_p, n) and EI, J_h and the damping are applied afterwards.
 
 To stay well conditioned for high modes the shapes are written in the basis
 ``{cos bx, sin bx, exp(b(x - L)), exp(-bx)}`` rather than the textbook ``cosh``/``sinh`` form, whose

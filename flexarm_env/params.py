@@ -38,6 +38,13 @@ class FlexLinkParams:
         paper's horizontal plane. With g > 0 the arm moves in a vertical plane: theta is measured from
         the horizontal and gravity pulls toward theta = -pi/2, with the potential
         ``V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)]`` (``ModalModel.S``).
+
+    Notes
+    -----
+    Any positive geometry is accepted here. The modal solve (``modal_model``) is exact while the
+    payload-to-beam ratios ``payload_mass / beam_mass`` and ``payload_inertia / (beam_mass length^2)``
+    stay below about 1e8 (a very short beam inflates the second as 1 / length^2); far beyond, it raises a
+    ValueError naming them rather than return modes that are not mass-normalised.
     """
 
     length: float = 1.0  # L [m]
