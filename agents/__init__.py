@@ -3,17 +3,28 @@
 Importing ``agents`` registers ``FlexLinkResidual-v0`` (:mod:`agents.residual`; keyword arguments such as
 ``scenario``, ``level``, ``randomize``, ``reference``, ``scale`` or ``decision_period`` pass through), so generic
 tools that take ``--gym-packages agents`` can train on it. Nothing here imports torch or stable-baselines3: the
-training code (:mod:`agents.train`) imports them itself.
+training code (:mod:`agents.train`) imports them itself. ``from agents import ResidualPolicy`` (a trained policy as a
+controller; :meth:`ResidualPolicy.shipped` loads the shipped one) imports :mod:`agents.train` on first use.
 """
+
+from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
 import flexarm_env  # noqa: F401  (registers FlexLink-v0)
 
-__all__ = ["RESIDUAL_ENV_ID"]
+__all__ = ["RESIDUAL_ENV_ID", "ResidualPolicy"]
 
 RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
 
 if RESIDUAL_ENV_ID not in registry:
     # no max_episode_steps: the wrapper truncates after its own `duration` (5 s), whatever the decision period
     register(id=RESIDUAL_ENV_ID, entry_point="agents.residual:make_residual_env")
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ResidualPolicy":  # lazily: agents.train pulls in the controllers
+        from agents.train import ResidualPolicy
+
+        return ResidualPolicy
+    raise AttributeError(f"module 'agents' has no attribute {name!r}")

@@ -3,12 +3,19 @@
 A run folder holds::
 
     config.yml          the resolved TrainConfig (file + overrides)
-    run.json            seed, package / SB3 / torch versions, command, wall-clock times, agent steps per second
-    model.zip           the final policy;  best_model.zip: the best one of EvalCallback
+    run.json            seed, package / SB3 / torch versions, command, wall-clock times, agent steps (done) per
+                        second, whether the run was interrupted
+    policy.json, .pt    the final policy in the safe format (agents.model_io): share and load these
+    best_policy.json, .pt   the best one of EvalCallback, in the same format
     evaluations.npz     EvalCallback's returns on the held-out test plants (TEST_SEEDS[:n_eval_episodes])
-    checkpoints/        CheckpointCallback's models
+    model.zip           TRUSTED ONLY: SB3's pickled zip of the final model (for resuming your own run);
+                        best_model.zip and checkpoints/ likewise
     tb/                 TensorBoard logs (and progress.csv)
-    vecnormalize.pkl    VecNormalize statistics, only with ``normalize: true``
+    vecnormalize.pkl    TRUSTED ONLY (pickled): VecNormalize, with ``normalize: true`` (policy.json has its numbers)
+
+A run refuses a non-empty folder unless ``overwrite=True``, which first deletes the artefacts of the previous run
+(:data:`RUN_ARTEFACTS`). SIGINT or SIGTERM stops the run at the next step and saves what it has (marked interrupted
+in run.json), then raises :class:`TrainingInterrupted`.
 
 Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
 first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
@@ -28,7 +35,10 @@ from __future__ import annotations
 
 import json
 import platform
+import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,7 +47,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.config import TrainConfig, load_config
+from agents.config import ConfigError, TrainConfig, load_config
 from agents.residual import (
     DEFAULT_SCALE,
     ERROR_SCALE,
@@ -56,8 +66,14 @@ from agents.residual import (
 )
 from flexarm_env.scenarios import TEST_SEEDS, TRAIN_SEEDS
 
+# the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
+
 __all__ = [
+    "RUN_ARTEFACTS",
+    "SHIPPED_MODEL",
     "ResidualPolicy",
+    "TrainingInterrupted",
     "make_eval_env",
     "make_train_env",
     "residual_controller_factory",
@@ -84,7 +100,7 @@ def make_train_env(cfg: TrainConfig, seed: int, from_scratch: bool = False):
     from stable_baselines3.common.env_util import make_vec_env
 
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
-        raise ValueError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
+        raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
     kw = env_kwargs(cfg, from_scratch)
     return make_vec_env(make_residual_env, n_envs=cfg.n_envs, seed=seed, env_kwargs=kw)
 
@@ -121,12 +137,17 @@ def zero_init_actor(model: Any) -> None:
             raise TypeError(f"do not know the output layer of {type(policy).__name__}")
 
 
-def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int, rng: np.random.Generator) -> None:
-    """Fill the replay buffer with base-controller transitions (a = 0 + noise), then train the critic only."""
+def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int, rng: np.random.Generator,
+            stop: Any = None) -> int:  # fmt: skip
+    """Fill the replay buffer with base-controller transitions (a = 0 + noise), then train the critic only;
+    returns the transitions collected (``stop()`` true ends the warm-up early, without the critic updates)."""
     n = env.num_envs
     obs = env.reset()
     original = env.get_original_obs() if hasattr(env, "get_original_obs") else obs
+    done_steps = 0
     for _ in range(max(1, steps // n)):
+        if stop is not None and stop():
+            return done_steps
         actions = np.clip(noise * rng.standard_normal((n, 1)), -1.0, 1.0).astype(np.float32)
         new_obs, rewards, dones, infos = env.step(actions)
         new_original = env.get_original_obs() if hasattr(env, "get_original_obs") else new_obs
@@ -137,6 +158,7 @@ def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int,
         rewards_orig = env.get_original_reward() if hasattr(env, "get_original_reward") else rewards
         model.replay_buffer.add(original, next_obs, actions, rewards_orig, dones, infos)
         original = new_original
+        done_steps += n
     model._last_obs = None  # learn() resets the env (the generators continue their streams)
     if gradient_steps:
         actor = model.policy.actor
@@ -145,6 +167,7 @@ def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int,
         model.train(gradient_steps=gradient_steps, batch_size=model.batch_size)
         for p in actor.parameters():
             p.requires_grad_(True)
+    return done_steps
 
 
 def _versions() -> dict[str, str]:
@@ -163,6 +186,112 @@ def _versions() -> dict[str, str]:
     }
 
 
+# what a run writes; overwrite=True deletes these (and only these) from the folder
+RUN_ARTEFACTS = ("config.yml", "run.json", "policy.json", "policy.pt", "best_policy.json", "best_policy.pt",
+                 "model.zip", "best_model.zip", "evaluations.npz", "vecnormalize.pkl", "checkpoints", "tb")  # fmt: skip
+
+
+class TrainingInterrupted(Exception):
+    """A run stopped by SIGINT or SIGTERM after saving its policy and run.json (``interrupted: true``)."""
+
+    def __init__(self, out: Path, signal_name: str, agent_steps: int) -> None:
+        super().__init__(f"{signal_name} after {agent_steps} agent steps; saved policy.json and run.json in {out}")
+        self.out, self.signal_name, self.agent_steps = out, signal_name, agent_steps
+
+
+def check_run_folder(out: str | Path, overwrite: bool) -> None:
+    """Refuse a non-empty ``out`` without ``overwrite``; with it, refuse a folder that is not a run folder (no
+    config.yml or run.json), so that a mistyped ``--out`` cannot delete unrelated files. Writes nothing."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not overwrite:
+        raise ConfigError(f"--out {out}: the folder is not empty (a previous run?); pass --overwrite to replace it")
+    if not ((out / "config.yml").is_file() or (out / "run.json").is_file()):
+        raise ConfigError(f"--out {out}: not empty and not a run folder (no config.yml or run.json); not deleting it")
+
+
+def _clear_run_folder(out: Path) -> None:
+    for name in RUN_ARTEFACTS:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
+def _check_env_settings(cfg: TrainConfig, seed: int, from_scratch: bool) -> None:
+    """Build the training and evaluation envs once, so that bad settings fail before anything is written."""
+    if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
+        raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
+    kw = env_kwargs(cfg, from_scratch)
+    eval_kw = {k: v for k, v in kw.items() if k != "nominal_fraction"}
+    for what in (kw, eval_kw):
+        try:
+            make_residual_env(**what).close()
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ConfigError(f"env settings: {exc}") from None
+
+
+class _StopFlag:
+    """SIGINT / SIGTERM set the flag (a second SIGINT interrupts at once); restored on exit."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal_name is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    @property
+    def set(self) -> bool:
+        return self.signal_name is not None
+
+
+def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save_safe: Any):
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+
+    class StopOnSignal(BaseCallback):
+        def _on_step(self) -> bool:
+            return not stop.set
+
+    class SaveBestSafe(BaseCallback):
+        def _on_step(self) -> bool:
+            save_safe(out / "best_policy.json")
+            return True
+
+    n = cfg.n_envs
+    return CallbackList([
+        StopOnSignal(),
+        EvalCallback(
+            eval_env,
+            n_eval_episodes=cfg.n_eval_episodes,
+            eval_freq=max(1, cfg.eval_freq // n),
+            best_model_save_path=str(out),
+            log_path=str(out),
+            deterministic=True,
+            verbose=0,
+            callback_on_new_best=SaveBestSafe(),
+        ),
+        CheckpointCallback(save_freq=max(1, cfg.checkpoint_freq // n), save_path=str(out / "checkpoints"),
+                           name_prefix="model", save_vecnormalize=cfg.normalize),
+    ])  # fmt: skip
+
+
 def train(
     cfg: TrainConfig,
     seed: int,
@@ -171,27 +300,26 @@ def train(
     progress_bar: bool = True,
     verbose: int = 0,
     torch_threads: int = 1,
+    overwrite: bool = False,
 ) -> Path:
-    """Train one run into ``out`` (created) and return the path of the final model."""
+    """Train one run into ``out`` and return the path of its final policy (``policy.json``, the safe format).
+
+    Everything is checked before anything is written: the run folder (:func:`check_run_folder`), the env settings
+    (the envs are built once), the algorithm's settings (the model is built). A bad setting raises
+    :class:`agents.config.ConfigError`. On SIGINT or SIGTERM the run saves its policy and run.json and raises
+    :class:`TrainingInterrupted`.
+    """
     import torch
     import yaml
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import VecNormalize
 
-    torch.set_num_threads(torch_threads)
+    from agents.model_io import ObsNormalizer, residual_settings, save_policy
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "config.yml", "w") as f:
-        yaml.safe_dump({"from_scratch": from_scratch, "seed": seed, **cfg.to_dict()}, f, sort_keys=False)
-
-    env = make_train_env(cfg, seed, from_scratch)
-    eval_env = make_eval_env(cfg, from_scratch=from_scratch)
-    if cfg.normalize:
-        env = VecNormalize(env, norm_obs=True, norm_reward=False)
-        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, training=False)
-
+    check_run_folder(out, overwrite)
+    _check_env_settings(cfg, seed, from_scratch)
     hyper = dict(cfg.hyperparams)
     policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch)}
     if cfg.algo == "td3" and "action_noise_std" in hyper:
@@ -201,64 +329,91 @@ def train(
         policy_kwargs["log_std_init"] = hyper.pop("log_std_init")
     if cfg.algo == "ppo" and "batch_size" in hyper and "n_steps" in hyper:
         if (hyper["n_steps"] * cfg.n_envs) % hyper["batch_size"]:
-            raise ValueError("ppo: n_steps * n_envs must be a multiple of batch_size")
+            raise ConfigError("ppo: n_steps * n_envs must be a multiple of batch_size")
     warm = cfg.algo in ("sac", "td3")
-    budget = cfg.n_timesteps
     if warm and from_scratch:
         hyper["learning_starts"] = cfg.warmup_steps  # random uniform actions, SB3's own warm-up
-    model = _algo_class(cfg.algo)("MlpPolicy", env, seed=seed, policy_kwargs=policy_kwargs, verbose=verbose, **hyper)
+
+    torch.set_num_threads(torch_threads)
+    env = make_train_env(cfg, seed, from_scratch)
+    eval_env = make_eval_env(cfg, from_scratch=from_scratch)
+    if cfg.normalize:
+        env = VecNormalize(env, norm_obs=True, norm_reward=False)
+        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, training=False)
+    try:
+        model = _algo_class(cfg.algo)("MlpPolicy", env, seed=seed, policy_kwargs=policy_kwargs, verbose=verbose,
+                                      **hyper)  # fmt: skip
+    except (ValueError, TypeError, AssertionError) as exc:
+        env.close()
+        eval_env.close()
+        raise ConfigError(f"{cfg.algo} settings: {exc}") from None
+
+    if overwrite:
+        _clear_run_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_config = {"from_scratch": from_scratch, "seed": seed, **cfg.to_dict()}
+    with open(out / "config.yml", "w") as f:
+        yaml.safe_dump(train_config, f, sort_keys=False)
     model.set_logger(configure(str(out / "tb"), ["tensorboard", "csv"]))
     if cfg.zero_init and not from_scratch:
         zero_init_actor(model)
+    residual = residual_settings(train_config)
 
+    def save_safe(path: Path) -> Path:
+        normalizer = ObsNormalizer.from_vecnormalize(env) if cfg.normalize else None
+        return save_policy(model, path, residual=residual, train_config=train_config, normalizer=normalizer)
+
+    budget = cfg.n_timesteps
+    warm_done = 0
     t0 = time.perf_counter()
-    if warm and not from_scratch and cfg.warmup_steps:
-        _warmup(model, env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps, np.random.default_rng(seed))
-        budget -= cfg.warmup_steps
+    with _StopFlag() as stop:
+        if warm and not from_scratch and cfg.warmup_steps:
+            warm_done = _warmup(model, env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps,
+                                np.random.default_rng(seed), stop=lambda: stop.set)  # fmt: skip
+            budget -= cfg.warmup_steps
+            if cfg.normalize:
+                env.save(str(out / "vecnormalize.pkl"))
+        t_warm = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        if budget > 0 and not stop.set:
+            model.learn(total_timesteps=budget, callback=_callbacks(cfg, out, eval_env, stop, save_safe),
+                        progress_bar=progress_bar, reset_num_timesteps=False)  # fmt: skip
+        t_learn = time.perf_counter() - t1
+        # saving is not interrupted by a second signal: the handlers stay until the files are written
+        model.save(out / "model.zip")
         if cfg.normalize:
             env.save(str(out / "vecnormalize.pkl"))
-    t_warm = time.perf_counter() - t0
-
-    n = cfg.n_envs
-    callbacks = CallbackList([
-        EvalCallback(
-            eval_env,
-            n_eval_episodes=cfg.n_eval_episodes,
-            eval_freq=max(1, cfg.eval_freq // n),
-            best_model_save_path=str(out),
-            log_path=str(out),
-            deterministic=True,
-            verbose=0,
-        ),
-        CheckpointCallback(save_freq=max(1, cfg.checkpoint_freq // n), save_path=str(out / "checkpoints"),
-                           name_prefix="model", save_vecnormalize=cfg.normalize),
-    ])  # fmt: skip
-    t1 = time.perf_counter()
-    if budget > 0:
-        model.learn(total_timesteps=budget, callback=callbacks, progress_bar=progress_bar, reset_num_timesteps=False)
-    t_learn = time.perf_counter() - t1
-    model.save(out / "model.zip")
-    if cfg.normalize:
-        env.save(str(out / "vecnormalize.pkl"))
-    total = time.perf_counter() - t0
-    run = {
-        "algo": cfg.algo,
-        "seed": seed,
-        "from_scratch": from_scratch,
-        "versions": _versions(),
-        "command": " ".join(sys.argv),
-        "agent_steps": cfg.n_timesteps,
-        "warmup_seconds": t_warm,
-        "learn_seconds": t_learn,
-        "total_seconds": total,
-        "agent_steps_per_second": cfg.n_timesteps / total if total > 0 else None,
-        "torch_threads": torch_threads,
-    }
-    with open(out / "run.json", "w") as f:
-        json.dump(run, f, indent=2)
-    env.close()
-    eval_env.close()
-    return out / "model.zip"
+        path = save_safe(out / "policy.json")
+        total = time.perf_counter() - t0
+        steps = warm_done + int(model.num_timesteps)
+        run = {
+            "algo": cfg.algo,
+            "seed": seed,
+            "from_scratch": from_scratch,
+            "versions": _versions(),
+            "command": " ".join(sys.argv),
+            "agent_steps": steps,
+            "agent_steps_requested": cfg.n_timesteps,
+            "warmup_transitions": warm_done,
+            "interrupted": stop.signal_name,
+            "warmup_seconds": t_warm,
+            "learn_seconds": t_learn,
+            "total_seconds": total,
+            "agent_steps_per_second": steps / total if total > 0 else None,
+            "torch_threads": torch_threads,
+            "files": {
+                "policy.json": "the final policy (safe format: JSON + policy.pt, nothing pickled)",
+                "best_policy.json": "EvalCallback's best policy (safe format)",
+                "model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) for resuming; best_model.zip, checkpoints/ too",
+            },
+        }
+        with open(out / "run.json", "w") as f:
+            json.dump(run, f, indent=2)
+        env.close()
+        eval_env.close()
+        if stop.set:
+            raise TrainingInterrupted(out, stop.signal_name, steps)
+    return path
 
 
 # --------------------------------------------------------------------------- the trained policy as a controller
@@ -317,32 +472,40 @@ class ResidualPolicy:
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, env: Any, best: bool = False) -> ResidualPolicy:
-        """From a run folder (its config.yml; ``best``: best_model.zip) or a model .zip with a config.yml beside it."""
-        import yaml
+    def load(cls, path: str | Path, env: Any, best: bool = False, trust_pickle: bool = False) -> ResidualPolicy:
+        """A saved policy as a controller on ``env`` (see :func:`agents.model_io.load_policy` for ``path``).
 
-        path = Path(path)
-        run_dir = path if path.is_dir() else path.parent
-        zip_path = path if path.is_file() else run_dir / ("best_model.zip" if best else "model.zip")
-        cfg_path = run_dir / "config.yml" if (run_dir / "config.yml").is_file() else zip_path.with_suffix(".yml")
-        with open(cfg_path) as f:
-            cfg = yaml.safe_load(f)
-        model = _algo_class(cfg["algo"]).load(zip_path, device="cpu")
-        vecnorm = None
-        if cfg.get("normalize"):
-            import pickle
+        The safe format (``NAME.json`` + ``NAME.pt``, or a run folder of ``flexarm train``) loads without unpickling
+        anything. An SB3 ``.zip`` (and a ``vecnormalize.pkl``) is pickled and loads only with ``trust_pickle=True``
+        (with a :class:`agents.model_io.PickleWarning`); otherwise :class:`agents.model_io.ModelLoadError` says
+        how to convert it.
+        """
+        from agents.model_io import load_policy
 
-            with open(run_dir / "vecnormalize.pkl", "rb") as f:
-                vecnorm = pickle.load(f)
-            vecnorm.training = False
-        e = cfg["env"]
-        scratch = cfg.get("from_scratch", False)
-        return cls(model, env, base=None if scratch else "composite", scale=None if scratch else e["scale"],
-                   decision_period=e["decision_period"], include_tau_base=e["include_tau_base"],
-                   residual_time_constant=e.get("residual_time_constant", 0.0),
-                   observation=e.get("observation", "full"),
-                   observation_lowpass_hz=e.get("observation_lowpass_hz", 0.0),
-                   slow_time_constant=e.get("slow_time_constant", 0.0), vecnormalize=vecnorm)  # fmt: skip
+        return cls.from_loaded(load_policy(path, best=best, trust_pickle=trust_pickle), env)
+
+    @classmethod
+    def from_loaded(cls, loaded: Any, env: Any) -> ResidualPolicy:
+        """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
+        from agents.model_io import ModelLoadError
+
+        pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, **loaded.residual)
+        want = int(loaded.predictor.observation_space.shape[0])
+        if pol.n_features != want:
+            raise ModelLoadError(f"{loaded.source}: the model takes {want} features, this env gives {pol.n_features} "
+                                 f"({env.unwrapped.n_modes} modes)")  # fmt: skip
+        return pol
+
+    @classmethod
+    def shipped(cls, env: Any) -> ResidualPolicy:
+        """The residual SAC policy shipped in ``agents/models`` (:data:`SHIPPED_MODEL`), loaded through the safe
+        path."""
+        return cls.load(SHIPPED_MODEL, env)
+
+    @property
+    def n_features(self) -> int:
+        """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
+        return int(self._obs_idx.size + 2 + int(self.include_tau_base) + (2 if self._slow_alpha < 1.0 else 0))
 
     def reset(self) -> None:
         """Start of an episode (of every env of a batch)."""
@@ -422,18 +585,25 @@ class ResidualPolicy:
         return act, state
 
 
-def residual_controller_factory(path: str | Path, best: bool = False):
-    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.register_controller`` (batched env OK)."""
+def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):
+    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.register_controller`` (batched env OK).
+
+    The model is loaded here, once, so that a bad path fails before anything runs; every env gets its own
+    :class:`ResidualPolicy` (the network itself is stateless in ``predict``).
+    """
+    from agents.model_io import load_policy
+
+    loaded = load_policy(path, best=best, trust_pickle=trust_pickle)
 
     def factory(env: Any) -> ResidualPolicy:
-        return ResidualPolicy.load(path, env, best=best)
+        return ResidualPolicy.from_loaded(loaded, env)
 
     return factory
 
 
 def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = None, scenario: str | None = None,
                hyperparams: str | Path | None = None, from_scratch: bool = False, progress_bar: bool = True,
-               overrides: dict[str, Any] | None = None) -> Path:  # fmt: skip
+               overrides: dict[str, Any] | None = None, overwrite: bool = False) -> Path:  # fmt: skip
     """Load the config (with CLI overrides) and train; used by ``flexarm train``."""
     ov: dict[str, Any] = dict(overrides or {})
     if timesteps is not None:
@@ -445,4 +615,4 @@ def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = No
             env["randomize"] = False
         ov["env"] = env
     cfg = load_config(algo, hyperparams, overrides=ov)
-    return train(cfg, seed, out, from_scratch=from_scratch, progress_bar=progress_bar)
+    return train(cfg, seed, out, from_scratch=from_scratch, progress_bar=progress_bar, overwrite=overwrite)

@@ -1,6 +1,6 @@
 """Where the tracking error and the vibration of ``combined`` (randomised test plants) come from.
 
-    PYTHONPATH=. python benchmarks/vibration_budget.py [--plants 10] [--model agents/models/residual_sac_combined.zip]
+    PYTHONPATH=. python benchmarks/vibration_budget.py [--plants 10] [--model agents/models/residual_sac_combined.json]
 
 For each held-out plant (``TEST_SEEDS``) it runs, on that plant with its random disturbance and again on the same
 plant without it (``DisturbanceSpec()``, everything else equal), the composite controller (nominal model), the
@@ -31,7 +31,7 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plants", type=int, default=10, help="held-out plants (TEST_SEEDS[:N])")
-    p.add_argument("--model", default="agents/models/residual_sac_combined.zip", help="a residual run or .zip")
+    p.add_argument("--model", default="agents/models/residual_sac_combined.json", help="a residual run folder or policy .json")
     args = p.parse_args()
     if args.plants < 1:
         p.error("--plants must be >= 1")

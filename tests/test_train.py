@@ -77,13 +77,26 @@ def _eval(policy, env, seed):
 def test_short_train_save_load_identical_evaluation(tmp_path, algo):
     cfg = _short_cfg(algo)
     path = train(cfg, seed=3, out=tmp_path / algo, progress_bar=False)
-    for name in ("model.zip", "config.yml", "run.json", "evaluations.npz", "best_model.zip"):
+    for name in ("model.zip", "config.yml", "run.json", "evaluations.npz", "best_model.zip", "policy.json",
+                 "policy.pt", "best_policy.json", "best_policy.pt"):  # fmt: skip
         assert (tmp_path / algo / name).is_file(), name
+    assert path == tmp_path / algo / "policy.json"
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
-    a = _eval(ResidualPolicy.load(path, env), env, 1_000_000)
+    pol = ResidualPolicy.load(path, env)
+    a = _eval(pol, env, 1_000_000)
+    assert np.any(np.array(pol.history["tau_residual"]) != 0.0)  # it has learnt something: a != 0
     b = _eval(ResidualPolicy.load(path, env), env, 1_000_000)
     np.testing.assert_array_equal(a["tau"], b["tau"])
     np.testing.assert_array_equal(a["theta"], b["theta"])
+    # the safe policy is SB3's own final model (the trusted-only zip beside it)
+    with pytest.warns(UserWarning, match="pickled"):
+        z = _eval(ResidualPolicy.load(tmp_path / algo / "model.zip", env, trust_pickle=True), env, 1_000_000)
+    np.testing.assert_array_equal(a["tau"], z["tau"])
+    import json
+
+    run = json.loads((tmp_path / algo / "run.json").read_text())
+    assert run["interrupted"] is None and run["agent_steps_requested"] == 300
+    assert 300 <= run["agent_steps"] < 300 + cfg.n_envs * (64 if algo == "ppo" else 1)
 
 
 @pytest.mark.parametrize(("lowpass_hz", "slow_t"), [(0.0, 0.0), (2.0, 0.0), (0.0, 0.3)])
@@ -164,15 +177,12 @@ def _eval_full(policy, env, seed):
 
 def test_shipped_model_in_the_batched_robustness_benchmark():
     """The shipped model runs on a batched env (baselines.robustness) as on single envs (to float32 rounding)."""
-    from pathlib import Path
-
     robustness = pytest.importorskip("baselines.robustness")
-    import agents
-    from agents.train import residual_controller_factory
+    from agents.train import SHIPPED_MODEL, residual_controller_factory
     from baselines.evaluation import metrics
 
-    model = Path(agents.__file__).parent / "models" / "residual_sac_combined.zip"
-    assert model.stat().st_size < 400_000
+    model = SHIPPED_MODEL
+    assert model.with_suffix(".pt").stat().st_size < 400_000
     robustness.register_controller("residual_test", residual_controller_factory(model), overwrite=True)
     res = robustness.batched_rollout("combined", "residual_test", [1_000_000, 1_000_001], randomize=True, duration=2.0)
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True, max_episode_steps=2000)
@@ -191,7 +201,7 @@ def test_compare_tables_include_the_true_model_reference(tmp_path):
 
     from agents.rl_cli import CASES, evaluate_cases, report_markdown, summarise
 
-    model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.zip"
+    model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.json"
     cases = {"combined_random": CASES["combined_random"]}
     summary = summarise(evaluate_cases([str(model)], [], test_plants=1, ilc_trials=0, cases=cases))
     rows = summary["combined_random"]

@@ -1,0 +1,509 @@
+"""Policy files that are safe to load from strangers, and the trusted-only path for SB3's pickled files.
+
+A saved policy is two files side by side::
+
+    NAME.json   the format tag and version, the algorithm, the policy network's architecture (``policy_kwargs``),
+                the observation and action spaces, the residual controller's settings (``residual``: the keyword
+                arguments of :class:`agents.train.ResidualPolicy`), the observation normalisation (VecNormalize's
+                mean, var, clip and epsilon as plain numbers, or null) and the training config (provenance)
+    NAME.pt     the actor network's ``state_dict`` (SAC, TD3; PPO: the whole actor-critic policy), ``torch.save``-d
+
+Loading reads the JSON with :func:`json.load`, rebuilds the SB3 ``MlpPolicy`` of the algorithm from the spaces and
+the architecture and fills it with ``torch.load(..., weights_only=True)``, which only accepts tensors and plain
+containers: nothing on this path unpickles code, so a crafted file can at worst fail to load.
+
+SB3's ``.zip`` files and ``vecnormalize.pkl`` are different: they hold cloudpickle data, and loading one runs
+whatever code it carries. They load only with ``trust_pickle=True`` (``--trust-pickle`` on the command line), with a
+:class:`PickleWarning`; :func:`convert_model` turns such a file, once trusted, into the safe format.
+
+Nothing here imports torch or stable-baselines3 at module level.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "LoadedPolicy",
+    "ModelLoadError",
+    "ObsNormalizer",
+    "PickleWarning",
+    "convert_model",
+    "load_policy",
+    "residual_settings",
+    "save_policy",
+]
+
+FORMAT = "flexarm-policy"
+FORMAT_VERSION = 1
+RUN_POLICY = "policy"  # a run folder's final policy: policy.json + policy.pt
+RUN_BEST_POLICY = "best_policy"  # EvalCallback's best one
+ALGOS = ("sac", "td3", "ppo")
+# the activation functions a config may name (torch.nn classes); anything else is refused
+ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid")
+# the ResidualPolicy keyword arguments a config may set, with their JSON types
+RESIDUAL_KEYS: dict[str, tuple[type, ...]] = {
+    "base": (str, type(None)),
+    "scale": (int, float, type(None)),
+    "decision_period": (int,),
+    "include_tau_base": (bool,),
+    "residual_time_constant": (int, float),
+    "observation": (str,),
+    "observation_lowpass_hz": (int, float),
+    "slow_time_constant": (int, float),
+}
+# SB3 policy constructor arguments that are plain values and may pass through the config
+_PLAIN_POLICY_KWARGS = ("use_sde", "log_std_init", "use_expln", "clip_mean", "n_critics", "normalize_images",
+                        "squash_output", "full_std", "ortho_init", "share_features_extractor")  # fmt: skip
+CONVERT_HINT = "flexarm convert-model {path} OUT_DIR --trust-pickle"
+
+
+class ModelLoadError(ValueError):
+    """A model path that does not hold a loadable policy, or a pickled file without ``trust_pickle``. One line."""
+
+
+class PickleWarning(UserWarning):
+    """A pickled file (SB3 .zip, .pkl) was loaded: it could have run any code it carried."""
+
+
+# --------------------------------------------------------------------------- observation normalisation
+@dataclass(frozen=True)
+class ObsNormalizer:
+    """VecNormalize's observation normalisation, ``clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)``,
+    from plain numbers (the same expression as ``VecNormalize.normalize_obs``, float32 out)."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    clip_obs: float
+    epsilon: float
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs).astype(
+            np.float32
+        )
+
+    @classmethod
+    def from_vecnormalize(cls, vecnormalize: Any) -> ObsNormalizer | None:
+        """The statistics of an SB3 ``VecNormalize`` (None if it does not normalise observations)."""
+        if not getattr(vecnormalize, "norm_obs", False):
+            return None
+        rms = vecnormalize.obs_rms
+        return cls(np.array(rms.mean, dtype=np.float64), np.array(rms.var, dtype=np.float64),
+                   float(vecnormalize.clip_obs), float(vecnormalize.epsilon))  # fmt: skip
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": [float(x) for x in self.mean], "var": [float(x) for x in self.var],
+                "clip_obs": self.clip_obs, "epsilon": self.epsilon}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> ObsNormalizer:
+        if not isinstance(data, Mapping) or set(data) != {"mean", "var", "clip_obs", "epsilon"}:
+            raise ModelLoadError(f"{where}: 'obs_normalization' must have exactly mean, var, clip_obs and epsilon")
+        mean, var = (
+            _float_list(data["mean"], f"{where}: obs_normalization.mean"),
+            _float_list(data["var"], f"{where}: obs_normalization.var"),
+        )
+        if len(mean) != len(var) or min(var, default=0.0) < 0.0:
+            raise ModelLoadError(f"{where}: obs_normalization mean and var must have one entry per feature, var >= 0")
+        clip_obs, eps = _number(data["clip_obs"], f"{where}: clip_obs"), _number(data["epsilon"], f"{where}: epsilon")
+        return cls(np.array(mean), np.array(var), clip_obs, eps)
+
+
+# --------------------------------------------------------------------------- small validators
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ModelLoadError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _float_list(value: Any, where: str) -> list[float]:
+    if not isinstance(value, list) or not value:
+        raise ModelLoadError(f"{where} must be a non-empty list of numbers")
+    return [_number(v, where) for v in value]
+
+
+def _box_to_dict(space: Any) -> dict[str, Any]:
+    from gymnasium import spaces
+
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise ModelLoadError(f"only flat Box spaces can be saved, got {space}")
+    return {"low": [float(x) for x in space.low], "high": [float(x) for x in space.high],
+            "dtype": np.dtype(space.dtype).name}  # fmt: skip
+
+
+def _box_from_dict(data: Any, where: str) -> Any:
+    from gymnasium import spaces
+
+    if not isinstance(data, Mapping) or set(data) != {"low", "high", "dtype"}:
+        raise ModelLoadError(f"{where} must have exactly low, high and dtype")
+    if data["dtype"] not in ("float32", "float64"):
+        raise ModelLoadError(f"{where}: dtype must be float32 or float64, got {data['dtype']!r}")
+    low, high = _float_list(data["low"], f"{where}.low"), _float_list(data["high"], f"{where}.high")
+    if len(low) != len(high) or any(lo > hi for lo, hi in zip(low, high, strict=True)):
+        raise ModelLoadError(f"{where}: low and high must have the same length and low <= high")
+    dtype = np.dtype(data["dtype"])
+    return spaces.Box(np.array(low, dtype=dtype), np.array(high, dtype=dtype), dtype=dtype)
+
+
+def residual_settings(train_config: Mapping[str, Any]) -> dict[str, Any]:
+    """:class:`agents.train.ResidualPolicy`'s keyword arguments from a resolved training config (``config.yml``):
+    the composite base and the env's scale, or, from scratch, no base and the full torque authority."""
+    e = train_config["env"]
+    scratch = bool(train_config.get("from_scratch", False))
+    return {
+        "base": None if scratch else "composite",
+        "scale": None if scratch else float(e["scale"]),
+        "decision_period": int(e["decision_period"]),
+        "include_tau_base": bool(e["include_tau_base"]),
+        "residual_time_constant": float(e.get("residual_time_constant", 0.0)),
+        "observation": str(e.get("observation", "full")),
+        "observation_lowpass_hz": float(e.get("observation_lowpass_hz", 0.0)),
+        "slow_time_constant": float(e.get("slow_time_constant", 0.0)),
+    }
+
+
+def _check_residual(data: Any, where: str) -> dict[str, Any]:
+    if not isinstance(data, Mapping):
+        raise ModelLoadError(f"{where}: 'residual' must be a mapping")
+    unknown = sorted(set(data) - set(RESIDUAL_KEYS))
+    if unknown:
+        raise ModelLoadError(f"{where}: unknown residual setting(s) {unknown}; valid: {sorted(RESIDUAL_KEYS)}")
+    for key, value in data.items():
+        types = RESIDUAL_KEYS[key]
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise ModelLoadError(f"{where}: residual setting {key!r} has the wrong type ({type(value).__name__})")
+    if data.get("base", "composite") not in ("composite", None):
+        raise ModelLoadError(f"{where}: residual base must be 'composite' or null, got {data['base']!r}")
+    return dict(data)
+
+
+# --------------------------------------------------------------------------- the SB3 policy network
+def _algo_class(algo: str) -> Any:
+    from stable_baselines3 import PPO, SAC, TD3
+
+    return {"sac": SAC, "td3": TD3, "ppo": PPO}[algo]
+
+
+def _network(policy: Any, algo: str) -> tuple[str, Any]:
+    """``(name, module)`` of what is saved: the actor of SAC and TD3, the whole policy of PPO (shared layers)."""
+    return ("policy", policy) if algo == "ppo" else ("actor", policy.actor)
+
+
+def _policy_kwargs(policy: Any) -> dict[str, Any]:
+    """The JSON form of an SB3 policy's constructor arguments (the architecture); refuses what it cannot rebuild."""
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    params = policy._get_constructor_parameters()
+    if params.get("features_extractor_class", FlattenExtractor) is not FlattenExtractor or params.get(
+        "features_extractor_kwargs"
+    ):
+        raise ModelLoadError("only the default FlattenExtractor features can be saved in the safe format")
+    activation = params["activation_fn"].__name__
+    if activation not in ACTIVATIONS:
+        raise ModelLoadError(f"activation {activation!r} is not one of {ACTIVATIONS}")
+    out: dict[str, Any] = {"net_arch": params["net_arch"], "activation_fn": activation}
+    for key in _PLAIN_POLICY_KWARGS:
+        if key in params and params[key] is not None:
+            out[key] = params[key]
+    return out
+
+
+def _build_policy(algo: str, kwargs: Mapping[str, Any], obs_space: Any, act_space: Any, where: str) -> Any:
+    """The algorithm's SB3 ``MlpPolicy`` from the spaces and the JSON architecture (fresh weights)."""
+    from torch import nn
+
+    if not isinstance(kwargs, Mapping) or "net_arch" not in kwargs or "activation_fn" not in kwargs:
+        raise ModelLoadError(f"{where}: 'policy_kwargs' must give net_arch and activation_fn")
+    unknown = sorted(set(kwargs) - {"net_arch", "activation_fn", *_PLAIN_POLICY_KWARGS})
+    if unknown:
+        raise ModelLoadError(f"{where}: unknown policy_kwargs {unknown}")
+    for key, value in kwargs.items():
+        if key != "net_arch" and not isinstance(value, (bool, int, float, str)):
+            raise ModelLoadError(f"{where}: policy_kwargs {key!r} must be a plain value, got {value!r}")
+    arch = kwargs["net_arch"]
+    layers = list(arch.values()) if isinstance(arch, Mapping) else [arch]
+    if not all(isinstance(x, list) and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in x)
+               for x in layers):  # fmt: skip
+        raise ModelLoadError(f"{where}: net_arch must be a list of positive ints (or a dict of them), got {arch!r}")
+    if kwargs["activation_fn"] not in ACTIVATIONS:
+        raise ModelLoadError(f"{where}: activation_fn must be one of {ACTIVATIONS}, got {kwargs['activation_fn']!r}")
+    policy_class = _algo_class(algo).policy_aliases["MlpPolicy"]
+    built = dict(kwargs, activation_fn=getattr(nn, kwargs["activation_fn"]))
+    try:
+        policy = policy_class(obs_space, act_space, lambda _: 0.0, **built)
+    except (TypeError, ValueError) as exc:
+        raise ModelLoadError(f"{where}: cannot build the {algo} policy from its config: {exc}") from None
+    policy.set_training_mode(False)
+    return policy
+
+
+# --------------------------------------------------------------------------- save
+def save_policy(
+    model: Any,
+    path: str | Path,
+    *,
+    residual: Mapping[str, Any],
+    train_config: Mapping[str, Any] | None = None,
+    normalizer: ObsNormalizer | None = None,
+) -> Path:
+    """Write ``model``'s policy network in the safe format: ``path`` (``NAME.json``) and ``NAME.pt`` beside it.
+
+    Parameters
+    ----------
+    model : stable_baselines3 SAC, TD3 or PPO
+        The trained model (an ``MlpPolicy``).
+    path : str or Path
+        The config file to write; its suffix becomes ``.json`` and the weights go to the same stem with ``.pt``.
+    residual : mapping
+        :class:`agents.train.ResidualPolicy`'s keyword arguments (:func:`residual_settings`).
+    train_config : mapping, optional
+        The resolved training config, kept for provenance (never read back into code).
+    normalizer : ObsNormalizer, optional
+        The observation normalisation the policy was trained with.
+
+    Returns
+    -------
+    Path
+        The JSON file.
+    """
+    import torch
+
+    algo = {"SAC": "sac", "TD3": "td3", "PPO": "ppo"}.get(type(model).__name__)
+    if algo is None:
+        raise ModelLoadError(f"only SAC, TD3 and PPO models can be saved, got {type(model).__name__}")
+    if type(model.policy) is not _algo_class(algo).policy_aliases["MlpPolicy"]:
+        raise ModelLoadError(f"only the MlpPolicy of {algo} can be saved, got {type(model.policy).__name__}")
+    path = Path(path).with_suffix(".json")
+    weights = path.with_suffix(".pt")
+    module_name, module = _network(model.policy, algo)
+    config = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "weights": weights.name,
+        "algo": algo,
+        "module": module_name,
+        "policy_kwargs": _policy_kwargs(model.policy),
+        "observation_space": _box_to_dict(model.observation_space),
+        "action_space": _box_to_dict(model.action_space),
+        "residual": _check_residual(dict(residual), str(path)),
+        "obs_normalization": None if normalizer is None else normalizer.to_dict(),
+        "train_config": None if train_config is None else json.loads(json.dumps(dict(train_config))),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+    torch.save(state, weights)
+    path.write_text(json.dumps(config, indent=1) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------- load
+@dataclass
+class LoadedPolicy:
+    """A loaded policy: ``predictor.predict(obs, deterministic=...)`` (an SB3 policy or model), the residual
+    settings, the observation normalisation, where it came from, and whether that file was pickled."""
+
+    predictor: Any
+    residual: dict[str, Any]
+    normalizer: Any
+    source: Path
+    algo: str
+    pickled: bool
+
+
+def _resolve(path: Path, best: bool) -> tuple[str, Path]:
+    """``("safe", NAME.json)`` or ``("sb3", model.zip)`` for what the user gave; ModelLoadError names ``path``."""
+    if not path.exists():
+        raise ModelLoadError(f"{path}: no such file or folder")
+    if path.is_dir():
+        stem = RUN_BEST_POLICY if best else RUN_POLICY
+        if (path / f"{stem}.json").is_file():
+            return "safe", path / f"{stem}.json"
+        zip_path = path / ("best_model.zip" if best else "model.zip")
+        if zip_path.is_file():
+            return "sb3", zip_path
+        raise ModelLoadError(
+            f"{path}: no model in this folder (expected {stem}.json and {stem}.pt of `flexarm train`, or a "
+            f"converted model)"
+        )
+    if path.suffix == ".json":
+        return "safe", path
+    if path.suffix == ".pt":
+        if not path.with_suffix(".json").is_file():
+            raise ModelLoadError(f"{path}: weights without their config {path.with_suffix('.json').name} beside them")
+        return "safe", path.with_suffix(".json")
+    if path.suffix == ".zip":
+        return "sb3", path
+    raise ModelLoadError(
+        f"{path}: not a flexarm model (give a policy .json with its .pt, a run folder of `flexarm train`, or, with "
+        "--trust-pickle, an SB3 .zip)"
+    )
+
+
+def _read_json(path: Path, shown: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelLoadError(f"{shown}: not a readable flexarm policy config ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise ModelLoadError(f'{shown}: not a flexarm policy config (no "format": "{FORMAT}")')
+    if data.get("version") != FORMAT_VERSION:
+        raise ModelLoadError(f"{shown}: format version {data.get('version')!r}, this flexarm reads {FORMAT_VERSION}")
+    return data
+
+
+def _load_safe(json_path: Path, shown: Path) -> LoadedPolicy:
+    import torch
+
+    cfg = _read_json(json_path, shown)
+    where = str(shown)
+    algo = cfg.get("algo")
+    if algo not in ALGOS:
+        raise ModelLoadError(f"{where}: unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    weights = cfg.get("weights")
+    if not isinstance(weights, str) or Path(weights).name != weights or not weights.endswith(".pt"):
+        raise ModelLoadError(f"{where}: 'weights' must be the name of a .pt file beside the config, got {weights!r}")
+    obs_space = _box_from_dict(cfg.get("observation_space"), f"{where}: observation_space")
+    act_space = _box_from_dict(cfg.get("action_space"), f"{where}: action_space")
+    residual = _check_residual(cfg.get("residual"), where)
+    normalizer = None
+    if cfg.get("obs_normalization") is not None:
+        normalizer = ObsNormalizer.from_dict(cfg["obs_normalization"], where)
+        if normalizer.mean.size != obs_space.shape[0]:
+            raise ModelLoadError(f"{where}: obs_normalization has {normalizer.mean.size} features, the space "
+                                 f"{obs_space.shape[0]}")  # fmt: skip
+    policy = _build_policy(algo, cfg.get("policy_kwargs"), obs_space, act_space, where)
+    module_name, module = _network(policy, algo)
+    if cfg.get("module") != module_name:
+        raise ModelLoadError(f"{where}: 'module' must be {module_name!r} for {algo}, got {cfg.get('module')!r}")
+    weights_path = json_path.parent / weights
+    try:
+        state = torch.load(weights_path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ModelLoadError(f"{where}: its weights file {weights_path} is missing") from None
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for a bad file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelLoadError(
+            f"{weights_path}: not a plain tensor state_dict (torch.load with weights_only=True refused it: {first})"
+        ) from None
+    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ModelLoadError(f"{weights_path}: expected a mapping of names to tensors")
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ModelLoadError(
+            f"{weights_path}: the weights do not fit the architecture in its config: {first}"
+        ) from None
+    return LoadedPolicy(policy, residual, normalizer, json_path, algo, pickled=False)
+
+
+def _pickle_refusal(path: Path, what: str) -> ModelLoadError:
+    return ModelLoadError(
+        f"{path}: refusing to load {what}: it is pickled and loading it runs any code it carries; if you trust its "
+        f"source, pass --trust-pickle (API: trust_pickle=True) or convert it once with "
+        f"`{CONVERT_HINT.format(path=path)}`"
+    )
+
+
+def _load_sb3(zip_path: Path, shown: Path, trust_pickle: bool) -> LoadedPolicy:
+    """An SB3 zip with its config.yml (and vecnormalize.pkl with ``normalize``): trusted files only."""
+    import yaml
+
+    if not trust_pickle:
+        raise _pickle_refusal(shown, "an SB3 .zip (cloudpickle)")
+    run_dir = zip_path.parent
+    cfg_path = run_dir / "config.yml" if (run_dir / "config.yml").is_file() else zip_path.with_suffix(".yml")
+    if not cfg_path.is_file():
+        raise ModelLoadError(f"{shown}: no config.yml beside it (nor {zip_path.with_suffix('.yml').name})")
+    try:
+        cfg = yaml.safe_load(cfg_path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ModelLoadError(f"{cfg_path}: not a readable config ({type(exc).__name__})") from None
+    if not isinstance(cfg, Mapping) or cfg.get("algo") not in ALGOS or not isinstance(cfg.get("env"), Mapping):
+        raise ModelLoadError(f"{cfg_path}: not a flexarm training config (algo, env)")
+    warnings.warn(f"{zip_path}: loading a pickled SB3 .zip (trust_pickle=True); it could run any code it carries",
+                  PickleWarning, stacklevel=3)  # fmt: skip
+    try:
+        model = _algo_class(cfg["algo"]).load(zip_path, device="cpu")
+    except Exception as exc:  # a corrupt zip: BadZipFile, KeyError, ValueError, ...
+        raise ModelLoadError(f"{shown}: not a loadable SB3 {cfg['algo']} zip ({type(exc).__name__}: {exc})") from None
+    normalizer = None
+    if cfg.get("normalize"):
+        import pickle
+
+        pkl = run_dir / "vecnormalize.pkl"
+        if not pkl.is_file():
+            raise ModelLoadError(f"{shown}: the config says normalize: true but {pkl} is missing")
+        warnings.warn(f"{pkl}: unpickling VecNormalize statistics (trust_pickle=True)", PickleWarning, stacklevel=3)
+        with open(pkl, "rb") as f:
+            vecnorm = pickle.load(f)  # noqa: S301 (trusted by the caller)
+        if not (hasattr(vecnorm, "obs_rms") and hasattr(vecnorm, "clip_obs")):
+            raise ModelLoadError(f"{pkl}: not VecNormalize statistics (got {type(vecnorm).__name__})")
+        normalizer = ObsNormalizer.from_vecnormalize(vecnorm)
+    return LoadedPolicy(model, residual_settings(cfg), normalizer, zip_path, cfg["algo"], pickled=True)
+
+
+def load_policy(path: str | Path, *, best: bool = False, trust_pickle: bool = False) -> LoadedPolicy:
+    """Load a policy from a safe ``.json`` (+ ``.pt``), a run folder, or, with ``trust_pickle``, an SB3 zip.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``NAME.json`` (or ``NAME.pt``) of the safe format; a run folder (its ``policy.json``, or ``best_policy.json``
+        with ``best``; a folder of an older run with only ``model.zip`` needs ``trust_pickle``); an SB3 ``.zip``
+        with a ``config.yml`` (or ``NAME.yml``) beside it.
+    best : bool
+        In a run folder, take EvalCallback's best policy instead of the final one.
+    trust_pickle : bool
+        Allow unpickling an SB3 zip and ``vecnormalize.pkl`` (runs any code they carry; warns with
+        :class:`PickleWarning`). Never needed for the safe format.
+
+    Returns
+    -------
+    LoadedPolicy
+
+    Raises
+    ------
+    ModelLoadError
+        With a one-line message that names ``path``: missing, empty folder, not a model, corrupt, or pickled
+        without ``trust_pickle``.
+    """
+    shown = Path(path)
+    kind, file = _resolve(shown, best)
+    if kind == "safe":
+        return _load_safe(file, shown)
+    return _load_sb3(file, shown, trust_pickle)
+
+
+def convert_model(
+    src: str | Path, out_dir: str | Path, name: str = RUN_POLICY, *, best: bool = False, trust_pickle: bool = False
+) -> Path:
+    """Convert a trusted SB3 zip (or a run folder with one) into the safe format, ``out_dir/NAME.json`` + ``.pt``.
+
+    The zip and a ``vecnormalize.pkl`` are unpickled, so ``trust_pickle=True`` is required; the result loads
+    without unpickling anything. Returns the JSON path.
+    """
+    import yaml
+
+    shown = Path(src)
+    kind, file = _resolve(shown, best)
+    if kind == "safe":
+        raise ModelLoadError(f"{shown}: already in the safe format")
+    if Path(name).name != name or not name or name.endswith((".json", ".pt")):
+        raise ModelLoadError(f"name must be a plain file stem (no folder, no suffix), got {name!r}")
+    loaded = _load_sb3(file, shown, trust_pickle)
+    run_dir = file.parent
+    cfg_path = run_dir / "config.yml" if (run_dir / "config.yml").is_file() else file.with_suffix(".yml")
+    train_config = yaml.safe_load(cfg_path.read_text())
+    return save_policy(loaded.predictor, Path(out_dir) / f"{name}.json", residual=loaded.residual,
+                       train_config=train_config, normalizer=loaded.normalizer)  # fmt: skip
