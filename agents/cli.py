@@ -10,7 +10,9 @@ sweep a plant parameter.
     flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
-Run ``flexarm SUBCOMMAND --help`` for the details. The heavy imports (the controllers, the figures) happen
+Run ``flexarm SUBCOMMAND --help`` for the details. Every error is one line on stderr, ``flexarm CMD: error: ...``,
+with exit status 2 for a usage error (a bad argument, file or setting) and no traceback; an interrupted command
+exits with 130. The heavy imports (the controllers, the figures) happen
 inside the subcommands, and nothing here imports torch or stable-baselines3: a future RL subcommand must import
 them lazily too, so that the classical commands run without the ``agents`` extra.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -27,7 +30,67 @@ from typing import Any
 
 import flexarm_env
 
-__all__ = ["build_parser", "main"]
+__all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_extra"]
+
+AGENTS_EXTRA = ("yaml", "torch", "stable_baselines3")  # what the RL commands import (pip install "flexarm[agents]")
+
+
+class CommandError(Exception):
+    """A user-facing error of a subcommand: :func:`main` prints it as one line and exits with ``status``."""
+
+    def __init__(self, message: str, status: int = 2) -> None:
+        super().__init__(" ".join(str(message).split("\n")))
+        self.status = status
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``flexarm CMD: error: MESSAGE (see flexarm CMD --help)``, exit 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        text = " ".join(message.split("\n"))
+        self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
+
+
+def require_agents_extra() -> None:
+    """CommandError unless yaml, torch and stable-baselines3 import (the RL commands need them)."""
+    import importlib
+
+    missing = []
+    for name in AGENTS_EXTRA:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise CommandError(f'needs the agents extra (missing: {", ".join(missing)}); pip install "flexarm[agents]"')
+
+
+def check_out(path: str | Path, what: str = "--out") -> Path:
+    """CommandError unless ``path`` is (or can be made) a writable folder; creates nothing."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise CommandError(f"argument {what}: {path} exists and is not a folder")
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise CommandError(f"argument {what}: cannot create {path}: {probe} is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise CommandError(f"argument {what}: cannot write to {path} (no write permission in {probe})")
+    return path
+
+
+def make_out(path: str | Path, what: str = "--out") -> Path:
+    """:func:`check_out`, then create the folder (an OSError, e.g. on a read-only file system, as CommandError)."""
+    path = check_out(path, what)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CommandError(f"argument {what}: cannot create {path}: {exc.strerror or exc}") from None
+    return path
+
 
 # the classical controllers `evaluate` and `sweep` can run: name -> (class in baselines, description); the
 # factories are baselines.robustness.CONTROLLERS (imported lazily). `evaluate --controller residual --model PATH`
@@ -134,7 +197,7 @@ def _seconds(minimum: float) -> Any:
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The ``flexarm`` argument parser with its subcommands."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="flexarm",
         description=(
             "One-link flexible manipulator (Gymnasium FlexLink-v0): reproduce the singular-perturbation "
@@ -216,7 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="PATH",
-        help="with --controller residual: a run folder of `flexarm train` or its model .zip",
+        help="with --controller residual: a run folder of `flexarm train` or a policy .json (with its .pt)",
+    )
+    ev.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="also load an SB3 .zip / vecnormalize.pkl: they are pickled and run any code they carry, so only "
+        "files you trust (convert them once with `flexarm convert-model`)",
     )
     if available_scenarios() is None:
         scenario_help = "the plant scenario; only 'nominal' (the Table 1 plant) exists in this version"
@@ -345,6 +414,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from baselines.reproduce import run_reproduction
 
+    make_out(args.out)
     result = run_reproduction(args.out, duration=args.duration, n_modes=args.modes)
     mc, ma = result["controllers"]["composite"], result["controllers"]["computed_torque"]
     rows = [(f"{k} [{unit}]", mc[k], ma[k]) for k, unit in KEY_METRICS]
@@ -406,6 +476,18 @@ _SUMMARY_HEADER = (
 )  # fmt: skip
 
 
+def _check_plants(parser: argparse.ArgumentParser, scenarios: Sequence[str], n_modes: int, level: str) -> None:
+    """Build each scenario's env once with the nominal model's modes: a bad combination (e.g. --modes 5 on a
+    scenario whose plant has 4) is a usage error before anything runs."""
+    from flexarm_env.env import FlexLinkEnv
+
+    for name in scenarios:
+        try:
+            FlexLinkEnv(n_modes=n_modes, scenario=name, level=level).close()
+        except ValueError as exc:
+            parser.error(f"argument --modes: scenario {name!r}: {exc}")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
@@ -432,16 +514,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if NOMINAL not in scenarios:
         scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
     controllers = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    if args.controller != RESIDUAL and args.model is not None:
+        args.parser.error("argument --model: only with --controller residual")
+    if args.controller == RESIDUAL and args.model is None:
+        args.parser.error("argument --model: required with --controller residual")
+    check_out(args.out)
+    _check_plants(args.parser, scenarios, args.modes, args.level)
     if args.controller == RESIDUAL:
-        if args.model is None:
-            args.parser.error("argument --model: required with --controller residual")
+        require_agents_extra()
+        from agents.model_io import ModelLoadError
         from agents.train import residual_controller_factory  # imports torch and SB3
 
-        robustness.register_controller(RESIDUAL, residual_controller_factory(args.model), overwrite=True)
-    elif args.model is not None:
-        args.parser.error("argument --model: only with --controller residual")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        try:
+            factory = residual_controller_factory(args.model, trust_pickle=args.trust_pickle)
+        except ModelLoadError as exc:
+            args.parser.error(f"argument --model: {exc}")
+        robustness.register_controller(RESIDUAL, factory, overwrite=True)
+    out = make_out(args.out)
 
     runs = [f"{s} / {c}" for s in scenarios for c in controllers]
     bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
@@ -512,12 +601,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     start = time.perf_counter()
+    if args.base_scenario == ALL:
+        args.parser.error("argument --base-scenario: give one scenario, not 'all'")
     try:
         (base,) = [name for name, _ in resolve_scenarios(args.base_scenario)]
     except ValueError as exc:
         args.parser.error(f"argument --base-scenario: {exc}")
-    if base == ALL:
-        args.parser.error("argument --base-scenario: give one scenario, not 'all'")
     seeds = _test_seeds(args.parser, args.seeds, args.seed_offset)
 
     from tqdm import tqdm
@@ -531,8 +620,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             plants.append(robustness.sweep_plant(args.param, v))
         except ValueError as exc:
             args.parser.error(f"argument --values: {exc}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_plants(args.parser, [base], args.modes, args.level)
+    out = make_out(args.out)
     runs = ["nominal plant", *(f"{args.param} = {v:g}" for v in args.values)]
     bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
     bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
@@ -583,12 +672,33 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def run(args: argparse.Namespace) -> int:
+    """Run a parsed subcommand; a user-facing error becomes one line on stderr and the exit status (no traceback)."""
+    from agents.config import ConfigError
+    from agents.model_io import ModelLoadError
+
+    prog = f"flexarm {args.command}" if getattr(args, "command", None) else "flexarm"
+    try:
+        return args.handler(args)
+    except CommandError as exc:
+        status, message = exc.status, str(exc)
+    except (ConfigError, ModelLoadError) as exc:
+        status, message = 2, " ".join(str(exc).split("\n"))
+    except KeyboardInterrupt:
+        status, message = 130, "interrupted"
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return status
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``flexarm`` console script; returns the exit status (argparse errors exit with 2)."""
+    """Entry point of the ``flexarm`` console script; returns the exit status (usage errors exit with 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.handler(args)
+    return run(args)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the imported module's main, not this __main__ copy: agents.rl_cli raises agents.cli.CommandError
+    from agents.cli import main as _main
+
+    sys.exit(_main())

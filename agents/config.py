@@ -191,6 +191,12 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
             raise ConfigError(f"{where}: {key!r} must be >= 0, got {run[key]}")
     if (run.get("warmup_steps") or run.get("warmup_gradient_steps")) and algo not in _OFF_POLICY:
         raise ConfigError(f"{where}: the warm-up fills a replay buffer; it applies to {_OFF_POLICY} only, not {algo!r}")
+    n_steps = run.get("n_timesteps", TrainConfig.n_timesteps)
+    if run.get("warmup_steps", 0) > n_steps:  # the warm-up counts in the budget: it would run whole and overshoot
+        raise ConfigError(
+            f"{where}: n_timesteps {n_steps} is below the warm-up of warmup_steps = {run['warmup_steps']} transitions; "
+            f"give n_timesteps >= {run['warmup_steps']} (--timesteps) or a shorter warm-up (--set warmup_steps=N)"
+        )
     if "net_arch" in run:
         arch = run["net_arch"]
         if not arch or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in arch):
@@ -221,8 +227,14 @@ def load_config(
     path = default_hyperparams_dir() / f"{algo}.yml" if path is None else Path(path)
     if not path.is_file():
         raise ConfigError(f"no hyperparameter file {path}")
-    with open(path) as f:
-        doc = yaml.safe_load(f)
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise ConfigError(f"{path}: not valid YAML{at}: {problem}") from None
     if not isinstance(doc, Mapping) or env_id not in doc:
         found = sorted(doc) if isinstance(doc, Mapping) else []
         raise ConfigError(f"{path}: no section {env_id!r} (found: {found})")

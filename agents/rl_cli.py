@@ -3,8 +3,10 @@
 ::
 
     flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
-                  [--hyperparams FILE] [--set KEY=VALUE ...] [--no-progress]
+                  [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
     flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
+                    [--trust-pickle]
+    flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
 ``agents.cli`` calls :func:`register` on its subparsers. torch and stable-baselines3 are imported inside the
 commands only.
@@ -13,21 +15,42 @@ commands only.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
-from agents.cli import _nonnegative_int, _positive_int  # the shared argument types
+from agents.cli import CommandError, _nonnegative_int, _positive_int, check_out, make_out, require_agents_extra
 
 __all__ = ["register"]
 
 
-def _override(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` with VALUE read as YAML (``env.scale=30`` sets a key of the env section)."""
-    import yaml
-
-    if "=" not in text:
+def _override(text: str) -> tuple[str, str]:
+    """``KEY=VALUE``; VALUE is read as YAML by the command (after checking that yaml is installed)."""
+    if "=" not in text or not text.split("=", 1)[0].strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     key, value = text.split("=", 1)
-    return key.strip(), yaml.safe_load(value)
+    return key.strip(), value
+
+
+def _parse_overrides(pairs: list[tuple[str, str]]) -> dict[str, Any]:
+    """``--set`` pairs as a config mapping (``env.KEY`` into the env section), each VALUE read as YAML."""
+    import yaml
+
+    overrides: dict[str, Any] = {}
+    for key, text in pairs:
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            problem = getattr(exc, "problem", None) or type(exc).__name__
+            raise CommandError(f"argument --set: {key}={text}: VALUE is not valid YAML ({problem})") from None
+        if key.startswith("env."):
+            overrides.setdefault("env", {})[key[4:]] = value
+        else:
+            overrides[key] = value
+    return overrides
+
+
+_TRUST_HELP = ("also load SB3 .zip / vecnormalize.pkl files: they are pickled and run any code they carry, so only "
+               "files you trust (convert them once with `flexarm convert-model`)")  # fmt: skip
 
 
 def register(subparsers: Any) -> None:
@@ -53,6 +76,11 @@ def register(subparsers: Any) -> None:
     tr.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
     tr.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
                     help="override a setting, e.g. --set n_envs=8 --set env.scale=30 (VALUE is YAML)")  # fmt: skip
+    tr.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run in a non-empty --out (deletes its config, models, checkpoints, logs first)",
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train, handler=cmd_train)
 
@@ -72,37 +100,78 @@ def register(subparsers: Any) -> None:
     cp.add_argument("--out", required=True)
     cp.add_argument("--test-plants", type=_positive_int, default=10, help="TEST_SEEDS per case (default 10)")
     cp.add_argument("--ilc-trials", type=_nonnegative_int, default=20, help="ILC learning trials (0: no ILC)")
-    cp.add_argument("--best", action="store_true", help="use best_model.zip of each run instead of model.zip")
+    cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
+                    "final one")  # fmt: skip
+    cp.add_argument("--trust-pickle", action="store_true", help=_TRUST_HELP)
     cp.set_defaults(func=cmd_compare, handler=cmd_compare)
+
+    cv = subparsers.add_parser(
+        "convert-model",
+        help="convert a trusted SB3 .zip (or a run folder) into the safe policy format (.json + .pt)",
+        description=(
+            "Load an SB3 model .zip with its config.yml (and vecnormalize.pkl with normalize: true) and write its "
+            "policy as OUT_DIR/NAME.json (architecture, spaces, residual settings, normalisation statistics) and "
+            "OUT_DIR/NAME.pt (the actor's weights), which load without unpickling anything. Loading the zip runs "
+            "any code it carries, hence --trust-pickle is required."
+        ),
+    )
+    cv.add_argument("model", metavar="IN", help="an SB3 .zip of `flexarm train`, or its run folder")
+    cv.add_argument("out", metavar="OUT_DIR", help="folder for NAME.json and NAME.pt (created if missing)")
+    cv.add_argument("--name", default="policy", help="file stem of the output (default: policy)")
+    cv.add_argument("--best", action="store_true", help="in a run folder, convert best_model.zip")
+    cv.add_argument("--trust-pickle", action="store_true", help="required: IN is unpickled (trust its source)")
+    cv.set_defaults(func=cmd_convert, handler=cmd_convert)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from agents.config import ConfigError
-    from agents.train import main_train
+    require_agents_extra()
+    from agents.train import TrainingInterrupted, main_train
 
-    overrides: dict[str, Any] = {}
-    for key, value in args.overrides:
-        if key.startswith("env."):
-            overrides.setdefault("env", {})[key[4:]] = value
-        else:
-            overrides[key] = value
+    overrides = _parse_overrides(args.overrides)
+    check_out(args.out)
     try:
         path = main_train(
             args.algo, args.seed, args.out, timesteps=args.timesteps, scenario=args.scenario,
             hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
-            overrides=overrides,
+            overrides=overrides, overwrite=args.overwrite,
         )  # fmt: skip
-    except ConfigError as exc:
-        print(f"flexarm train: {exc}")
-        return 2
-    print(f"saved {path}")
+    except TrainingInterrupted as exc:
+        raise CommandError(f"interrupted by {exc}", status=130) from None
+    print(f"saved {path} (safe to share; model.zip beside it is SB3's pickled zip, for your own use)")
     return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    require_agents_extra()
+    from agents.model_io import ModelLoadError, load_policy
+
+    for flag, runs in (("--runs", args.runs), ("--scratch-runs", args.scratch_runs)):
+        for run in runs:  # every model loads before anything runs
+            try:
+                load_policy(run, best=args.best, trust_pickle=args.trust_pickle)
+            except ModelLoadError as exc:
+                raise CommandError(f"argument {flag}: {exc}") from None
+    make_out(args.out)
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_trials=args.ilc_trials,
-                best=args.best)  # fmt: skip
+                best=args.best, trust_pickle=args.trust_pickle)  # fmt: skip
     print(f"wrote {args.out}/report.md")
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    require_agents_extra()
+    import warnings
+
+    from agents.model_io import PickleWarning, convert_model
+
+    if not args.trust_pickle:
+        raise CommandError(f"{args.model}: converting unpickles it (SB3 zips run any code they carry); pass "
+                           "--trust-pickle if you trust its source")  # fmt: skip
+    make_out(args.out, "OUT_DIR")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PickleWarning)  # asked for explicitly
+        path = convert_model(args.model, args.out, args.name, best=args.best, trust_pickle=True)
+    print(f"wrote {path} and {Path(path).with_suffix('.pt').name} (load without --trust-pickle)")
     return 0
 
 
@@ -143,6 +212,7 @@ def evaluate_cases(
     ilc_trials: int = 20,
     best: bool = False,
     cases: dict[str, tuple[dict[str, Any], str]] | None = None,
+    trust_pickle: bool = False,
 ) -> dict[str, Any]:
     """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``."""
     import gymnasium as gym
@@ -170,9 +240,10 @@ def evaluate_cases(
             online = ILCController.for_env(env, online=True)
             online.u = ilc.u.copy()
             ctrls["ilc_online"] = [online]
-        ctrls["residual"] = [ResidualPolicy.load(r, env, best=best) for r in runs]
+        ctrls["residual"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle) for r in runs]
         if scratch_runs:
-            ctrls["scratch"] = [ResidualPolicy.load(r, env, best=best) for r in scratch_runs]
+            ctrls["scratch"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle)
+                                for r in scratch_runs]  # fmt: skip
         out: dict[str, Any] = {}
         for name, policies in ctrls.items():
             per_run = []
@@ -292,7 +363,8 @@ def baseline_eval_return(run: str) -> float:
     return total / n
 
 
-def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = "combined") -> None:
+def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = "combined",
+                  trust_pickle: bool = False) -> None:  # fmt: skip
     """Base, residual and total torque and the tracking error of a residual policy vs the baseline on one plant."""
     import gymnasium as gym
     import matplotlib
@@ -308,7 +380,7 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
 
     seed = TEST_SEEDS[0] if seed is None else seed
     env = gym.make("FlexLink-v0", scenario=scenario, randomize=True)
-    pol = ResidualPolicy.load(run, env)
+    pol = ResidualPolicy.load(run, env, trust_pickle=trust_pickle)
     tr = rollout(env, pol, seed=seed)
     h = {k: np.asarray(v) for k, v in pol.history.items()}
     tb = rollout(env, CompositeController.for_env(env), seed=seed)
@@ -365,17 +437,18 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> st
 
 
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants: int = 10, ilc_trials: int = 20,
-                best: bool = False) -> dict[str, Any]:  # fmt: skip
+                best: bool = False, trust_pickle: bool = False) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``learning_curves.png``, ``torques.png``."""
     import json
     from pathlib import Path
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best)
+    results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best,
+                             trust_pickle=trust_pickle)  # fmt: skip
     summary = summarise(results)
     _learning_curves(runs, scratch_runs, out / "learning_curves.png")
-    torque_figure(runs[0], out / "torques.png")
+    torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
     with open(out / "results.json", "w") as f:
         json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
     text = report_markdown(summary, {k: v[1] for k, v in CASES.items()})
@@ -385,10 +458,12 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants:
 
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry (``python -m agents.rl_cli train ...``) until agents.cli wires :func:`register` in."""
-    parser = argparse.ArgumentParser(prog="flexarm")
+    from agents.cli import _Parser, run
+
+    parser = _Parser(prog="flexarm")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
-    return args.func(args)
+    return run(args)
 
 
 if __name__ == "__main__":
