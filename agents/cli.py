@@ -490,6 +490,8 @@ def _check_plants(parser: argparse.ArgumentParser, scenarios: Sequence[str], n_m
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
+    if args.controller == RESIDUAL:
+        require_agents_extra()
     try:
         scenarios = [name for name, _ in resolve_scenarios(args.scenario)]
     except ValueError as exc:
@@ -521,7 +523,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     check_out(args.out)
     _check_plants(args.parser, scenarios, args.modes, args.level)
     if args.controller == RESIDUAL:
-        require_agents_extra()
         from agents.model_io import ModelLoadError
         from agents.train import residual_controller_factory  # imports torch and SB3
 
