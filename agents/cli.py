@@ -6,7 +6,7 @@ sweep a plant parameter.
     flexarm reproduce --out DIR [--duration S] [--modes N] [--strict]
     flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
                      [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
-                     [--bootstrap B] [--no-progress]
+                     [--bootstrap B] [--no-progress] [--model PATH [--trust-pickle]]
     flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
