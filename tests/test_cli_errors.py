@@ -31,7 +31,8 @@ def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], status:
         rc = exc.code
     err = capsys.readouterr().err
     assert rc == status, err
-    lines = err.strip().splitlines()
+    # the simulator's one-line notice while it compiles kernels for a new mode count is not an error
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("flexarm_env: compiling")]
     assert len(lines) == 1, err
     assert "Traceback" not in err
     return lines[0]

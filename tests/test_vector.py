@@ -113,7 +113,7 @@ def test_initial_state_option_per_sub_env():
 def test_sub_envs_across_kernel_blocks_equal_single_envs(parallel):
     """A batch of several kernel blocks (the last one partial), on a plant with every actuator, sensor
     and friction effect: sub-envs on both sides of each block boundary equal single envs step for step."""
-    from flexarm_env.dynamics import BLOCK
+    from flexarm_env.kernels import BLOCK
 
     N = 2 * BLOCK + 37
     cols = [0, BLOCK - 1, BLOCK, 2 * BLOCK - 1, 2 * BLOCK, N - 1]
