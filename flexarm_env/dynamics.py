@@ -97,7 +97,7 @@ def _columns(model: ModalModel, x: np.ndarray, friction: HubFriction | None):
     """States as C-contiguous (2n+2, N) columns (a copy), the plants' constants and the config."""
     x = _check_state(model, x)
     lead = x.shape[:-1]
-    X = np.ascontiguousarray(x.reshape(-1, x.shape[-1]).T, dtype=np.float64)
+    X = np.array(x.reshape(-1, x.shape[-1]).T, dtype=np.float64, order="C", copy=True)  # never the caller's
     P = np.ascontiguousarray(np.repeat(pack_plant(model, friction)[:, None], X.shape[1], axis=1))
     return X, P, config_record(), lead
 

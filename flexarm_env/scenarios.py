@@ -99,7 +99,8 @@ def apply_draw(base: PlantSpec, nominal: FlexLinkParams, draw: Mapping[str, floa
     if "payload_mass" in draw:
         m = draw["payload_mass"]
         changes["payload_mass"] = m
-        ratio = m / nominal.payload_mass if nominal.payload_mass else 0.0
+        # scaled with the mass (kept when the nominal payload has no mass: no ratio to scale by)
+        ratio = m / nominal.payload_mass if nominal.payload_mass > 0.0 else 1.0
         changes["payload_inertia"] = nominal.payload_inertia * ratio
     if "ei_scale" in draw:
         changes["flexural_rigidity"] = nominal.flexural_rigidity * draw["ei_scale"]
@@ -125,9 +126,15 @@ def _pick(i: int, *values):
     return values[i]
 
 
+def _scaled_inertia(p: FlexLinkParams, m: float) -> float:
+    """The payload inertia of a payload of mass m [kg]: the nominal one scaled with the mass, or the
+    nominal one unchanged when the nominal payload has no mass (no ratio to scale by)."""
+    return p.payload_inertia * m / p.payload_mass if p.payload_mass > 0.0 else p.payload_inertia
+
+
 def _payload(i: int, p: FlexLinkParams) -> PlantSpec:
     m = _pick(i, 0.2, 0.3, 0.5)
-    return PlantSpec(params=replace(p, payload_mass=m, payload_inertia=p.payload_inertia * m / p.payload_mass))
+    return PlantSpec(params=replace(p, payload_mass=m, payload_inertia=_scaled_inertia(p, m)))
 
 
 def _stiffness(i: int, p: FlexLinkParams) -> PlantSpec:
@@ -173,7 +180,7 @@ def _disturbance_spec(i: int) -> DisturbanceSpec:
 
 def _combined(i: int, p: FlexLinkParams) -> PlantSpec:
     m = _pick(i, 0.2, 0.3, 0.5)
-    params = replace(p, payload_mass=m, payload_inertia=p.payload_inertia * m / p.payload_mass, modal_damping=(0.01,))
+    params = replace(p, payload_mass=m, payload_inertia=_scaled_inertia(p, m), modal_damping=(0.01,))
     return PlantSpec(
         params=params,
         n_modes=4,

@@ -26,7 +26,7 @@ from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_p
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
-from flexarm_env.reference import CallableReference, make_reference
+from flexarm_env.reference import make_reference
 from flexarm_env.scenarios import SCENARIOS, get_scenario, plant_summary
 
 __all__ = ["Task", "Buffers", "make_task", "observation_bounds", "default_substeps", "TERMINATION_REASONS"]

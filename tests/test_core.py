@@ -1,0 +1,227 @@
+"""The simulation core after the redesign: one step, named layouts, bad inputs refused, gravity."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import flexarm_env  # noqa: F401
+from flexarm_env import FlexLinkParams, FlexLinkVectorEnv, modal_model
+from flexarm_env import dynamics as dyn
+from flexarm_env.layout import INTS, PLANT, WORK
+
+DATA = Path(__file__).parent / "data" / "trajectories_before_redesign.npz"
+
+
+# --------------------------------------------------------------------------- trajectories unchanged
+CASES = {
+    "default": ({}, 0),
+    "combined_random": ({"scenario": "combined", "level": "medium", "randomize": True}, 1_000_003),
+    "sensor_hard": ({"scenario": "sensor_noise", "level": "hard"}, 8),
+    "actuator_hard": ({"scenario": "actuator", "level": "hard"}, 6),
+    "disturbance_hard": ({"scenario": "disturbance", "level": "hard"}, 9),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_trajectories_equal_those_before_the_redesign(case):
+    """The composite controller plus a seeded perturbation, recorded with the code before the redesign
+    (every 50th step): observation, energy, reward, torque and modal state agree to 1e-12 relative."""
+    from baselines import CompositeController
+
+    kwargs, seed = CASES[case]
+    ref = np.load(DATA)
+    env = gym.make("FlexLink-v0", **kwargs)
+    ctrl = CompositeController.for_env(env)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    rec = {k: [] for k in ("obs", "energy", "reward", "tau", "q")}
+
+    def keep(obs, info):
+        for k, v in (("obs", obs), ("energy", info["energy"]), ("reward", info["reward"]), ("tau", info["tau"]),
+                     ("q", info["q"])):  # fmt: skip
+            rec[k].append(v)
+
+    keep(obs, info)
+    for _ in range(5000):
+        a, _ = ctrl.predict(obs)
+        a = np.asarray(a, np.float32) + np.float32(0.02) * rng.standard_normal(1).astype(np.float32)
+        obs, _, term, trunc, info = env.step(a)
+        keep(obs, info)
+        assert not term
+    for k, v in rec.items():
+        got = np.asarray(v, dtype=float)[::50]
+        want = ref[f"{case}/{k}"].astype(float)
+        scale = np.maximum(np.abs(want).max(axis=0), 1e-300)
+        assert np.max(np.abs(got - want) / scale) <= 1e-12, k
+
+
+# --------------------------------------------------------------------------- layouts
+@pytest.mark.parametrize("layout", [WORK, INTS, PLANT])
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_layout_fields_tile_the_buffer_and_match_the_kernels_spec(layout, n):
+    slices = layout.slices(n)
+    rows = sorted((s.start, s.stop) for s in slices.values())
+    assert rows[0][0] == 0 and rows[-1][1] == layout.size(n)
+    assert all(a[1] == b[0] for a, b in zip(rows, rows[1:], strict=False))  # contiguous, no overlap
+    fixed, per_n, per_nn = layout.spec()
+    for i, name in enumerate(layout.names):
+        assert slices[name].start == fixed[i] + per_n[i] * n + per_nn[i] * n * n
+
+
+def test_the_state_block_leads_the_work_layout():
+    s = WORK.slices(3)
+    assert (s["theta"], s["q"], s["theta_dot"], s["q_dot"]) == (slice(0, 1), slice(1, 4), slice(4, 5), slice(5, 8))
+
+
+# --------------------------------------------------------------------------- bad inputs
+def test_substeps_beyond_rk4_stability_are_refused_with_the_needed_count():
+    with pytest.raises(ValueError, match=r"substeps >= \d+"):
+        gym.make("FlexLink-v0", n_modes=6, substeps=1)
+    gym.make("FlexLink-v0", n_modes=6)  # the default substeps are fine
+
+
+@pytest.mark.parametrize("action", [np.array([True]), np.array(["0.5"]), np.array([0.5 + 0j]), ["a"]])
+def test_non_real_actions_raise_type_error_in_both_envs(action):
+    env = gym.make("FlexLink-v0")
+    env.reset(seed=0)
+    with pytest.raises(TypeError):
+        env.step(action)
+    venv = FlexLinkVectorEnv(num_envs=1)
+    venv.reset(seed=0)
+    with pytest.raises(TypeError):
+        venv.step(np.asarray(action).reshape(1, 1))
+
+
+def test_reset_mask_of_indices_raises():
+    venv = FlexLinkVectorEnv(num_envs=4)
+    venv.reset(seed=0)
+    with pytest.raises(TypeError, match="bool"):
+        venv.reset(options={"reset_mask": np.arange(4)})
+    with pytest.raises(TypeError, match="options must be a dict"):
+        venv.reset(options="x")
+
+
+def test_unobserved_plant_modes_in_the_initial_state_are_bounds_checked():
+    env = gym.make("FlexLink-v0", scenario="extra_modes", level="medium")  # 4 plant modes, 2 observed
+    x0 = np.zeros(10)
+    x0[4] = 1e6  # q_4 [m]
+    with pytest.raises(ValueError, match="unobserved modes"):
+        env.reset(options={"initial_state": x0})
+    x0[4] = 1e-4
+    env.reset(options={"initial_state": x0})
+
+
+def test_a_string_initial_state_is_a_type_error():
+    env = gym.make("FlexLink-v0")
+    with pytest.raises(TypeError, match="initial_state must be a real array"):
+        env.reset(options={"initial_state": "abc"})
+
+
+@pytest.mark.parametrize("scenario", ["payload", "combined"])
+@pytest.mark.parametrize("randomize", [False, True])
+def test_a_nominal_payload_of_zero_works_with_payload_scenarios(scenario, randomize):
+    p = FlexLinkParams(payload_mass=0.0)
+    env = gym.make("FlexLink-v0", params=p, scenario=scenario, randomize=randomize)
+    _, info = env.reset(seed=1)
+    assert info["plant"]["payload_mass"] > 0.0
+    assert info["plant"]["payload_inertia"] == p.payload_inertia  # no ratio to scale by: kept
+    env.step(np.zeros(1, np.float32))
+
+
+# --------------------------------------------------------------------------- gravity
+G = 9.81
+
+
+def test_gravity_energy_is_zero_at_rest_horizontal_and_includes_the_potential():
+    m = modal_model(FlexLinkParams(gravity=G), 2)
+    assert dyn.energy(m, np.zeros(6)) == 0.0
+    x = np.zeros(6)
+    x[0] = np.pi / 2  # hub pointing up: V = g (rho L^2/2 + m_p L)
+    assert dyn.energy(m, x) == pytest.approx(G * m.params.first_moment, rel=1e-14)
+    x = np.zeros(6)
+    x[1] = 0.01  # horizontal, deflected: V = g S_1 q_1 + strain
+    assert dyn.energy(m, x) == pytest.approx(G * m.S[0] * 0.01 + 0.5 * m.K[0, 0] * 1e-4, rel=1e-12)
+
+
+def test_free_fall_conserves_energy_and_the_arm_falls_toward_minus_half_pi():
+    """Released at rest from theta = pi/4: T + V stays V(0) while the arm swings down (theta_dot < 0)."""
+    m = modal_model(FlexLinkParams(gravity=G), 2)
+    x0 = np.zeros(6)
+    x0[0] = np.pi / 4
+    traj = dyn.integrate(m, x0, np.zeros(2000), 1e-3, 2)
+    E = dyn.energy(m, traj)
+    kinetic = E - G * (m.params.first_moment * np.sin(traj[:, 0]) + traj[:, 1:3] @ m.S * np.cos(traj[:, 0]))
+    assert kinetic.max() > 0.05 * abs(E[0])  # energy really moved between T and V: not vacuous
+    assert np.max(np.abs(E - E[0])) < 1e-6 * abs(E[0])
+    assert traj[-1, 0] < x0[0] - 0.2 and traj[-1, 3] < 0.0  # theta falls, theta_dot negative
+
+
+def _gravity_rhs_independent(m, x, g):
+    """x_dot from the paper's D(q), c (dynamics.mass_matrix, bias_forces) and the gravity forces derived
+    by hand from V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)], solved with numpy."""
+    n = m.n_modes
+    th, q = x[0], x[1 : n + 1]
+    D = dyn.mass_matrix(m, q)
+    c = dyn.bias_forces(m, x)
+    grav = np.concatenate([[g * (m.params.first_moment * np.cos(th) - m.S @ q * np.sin(th))], g * m.S * np.cos(th)])
+    force = -c - grav
+    force[1:] -= m.K @ q + m.C @ x[n + 2 :]
+    return np.concatenate([x[n + 1 :], np.linalg.solve(D, force)])
+
+
+def test_free_fall_matches_an_independent_integration():
+    m = modal_model(FlexLinkParams(gravity=G), 2)
+    traj = dyn.integrate(m, np.zeros(6), np.zeros(300), 1e-3, 8)
+    sol = solve_ivp(lambda t, x: _gravity_rhs_independent(m, x, G), (0.0, 0.3), np.zeros(6), method="DOP853",
+                    rtol=1e-11, atol=1e-13, t_eval=np.arange(301) * 1e-3)  # fmt: skip
+    scale = np.abs(sol.y).max(axis=1)  # per state component; RK4's error on mode 2 is ~1e-5 of its range here
+    assert np.all(np.abs(traj - sol.y.T) <= 1e-5 * scale)
+    assert scale[0] > 1e-3 and scale[1] > 1e-4  # it moved
+
+
+def test_static_sag_with_the_hub_held_is_downward():
+    """With theta held at 0 by a stiff PD hub torque, the beam settles at q = -K^-1 g S (tip down)."""
+    p = FlexLinkParams(gravity=G, modal_damping=(0.3,))
+    env = gym.make("FlexLink-v0", params=p, reference="zero", max_torque=500.0)
+    obs, info = env.reset(seed=0)
+    for _ in range(3000):
+        tau = -2000.0 * obs[0] - 200.0 * obs[3] + G * p.first_moment
+        obs, _, _, _, info = env.step(np.array([tau / 500.0], np.float32))
+    m = env.unwrapped.model
+    q_static = -np.linalg.solve(m.K, G * m.S)
+    assert info["tip_deflection"] < 0.0
+    np.testing.assert_allclose(info["q"], q_static, rtol=2e-2, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- caches
+def _run(code: str, env: dict, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
+    """A copy of the package with a user cache dir: editing a kernel's source changes the result."""
+    import shutil
+
+    pkg = tmp_path / "flexarm_env"
+    shutil.copytree(Path(flexarm_env.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
+    code = ("import numpy as np, flexarm_env as f; m = f.modal_model(f.FlexLinkParams(), 1); "
+            "print(repr(float(f.rhs(m, np.zeros(4), 1.0)[2])))")  # fmt: skip
+    first = _run(code, env, tmp_path)
+    assert first.returncode == 0, first.stderr
+    src = pkg / "kernels.py"
+    text = src.read_text()
+    edited = text.replace("a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)",
+                          "a0 = 2.0 * (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)")  # fmt: skip
+    assert edited != text
+    src.write_text(edited)
+    second = _run(code, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert float(second.stdout) == pytest.approx(2.0 * float(first.stdout), rel=1e-12)
