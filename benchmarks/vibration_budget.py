@@ -31,7 +31,9 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plants", type=int, default=10, help="held-out plants (TEST_SEEDS[:N])")
-    p.add_argument("--model", default="agents/models/residual_sac_combined.json", help="a residual run folder or policy .json")
+    p.add_argument(
+        "--model", default="agents/models/residual_sac_combined.json", help="a residual run folder or policy .json"
+    )
     args = p.parse_args()
     if args.plants < 1:
         p.error("--plants must be >= 1")

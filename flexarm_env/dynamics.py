@@ -6,17 +6,15 @@ m/s). Every function here is pure and batched on axis 0: ``x`` may have shape ``
 
 Model (derivation in ``docs/model.md``)::
 
-    D(q) [theta_dd; q_dd] + [c1; c2] + [0; K q + C q_dot] = [tau_hub; 0]
+    D(q) [theta_dd; q_dd] + [c1; c2] + [0; K q + C q_dot] + grad V = [tau_hub; 0]
 
     D(q) = [[J + q'Nq, sigma'],      c1 =  2 theta_dot q'N q_dot
             [sigma,    M     ]]      c2 = -theta_dot^2 N q
 
-The simulator integrates it with the classical fixed-step RK4 scheme, several substeps per control
-period, in compiled code (numba). The right-hand side eliminates the modal accelerations by the
-Schur complement of M, so each evaluation costs O(n^2) and has no branches::
-
-    f1 = tau - c1 - friction,   f2 = -c2 - K q - C q_dot,   g = M^-1 f2,   s = M^-1 sigma
-    theta_dd = (f1 - sigma' g) / (J - sigma' s + q'N q),    q_dd = g - s theta_dd
+with gravity's potential ``V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)]`` (g = 0 by default: the
+horizontal plane). ``mass_matrix`` and ``bias_forces`` are the paper's form in numpy; ``rhs``, ``rk4_step``,
+``integrate`` and ``energy`` run the simulator's own compiled right-hand side, RK4 step and energy
+(``flexarm_env.kernels``) on a batch of states laid out as kernel columns.
 """
 
 from __future__ import annotations
@@ -134,7 +132,9 @@ def rk4_step(
     """The state after ``substeps`` RK4 steps of size ``h`` [s] under constant torque ``tau``."""
     X, P, cfg, lead = _columns(model, x, friction)
     t = _per_column(tau, lead)
-    kernels.integrate_columns(kernels.mode_token(model.n_modes), cfg, P, X, t, np.zeros_like(t), float(h), int(substeps))
+    kernels.integrate_columns(
+        kernels.mode_token(model.n_modes), cfg, P, X, t, np.zeros_like(t), float(h), int(substeps)
+    )
     return X.T.reshape(lead + (X.shape[0],))
 
 

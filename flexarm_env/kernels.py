@@ -43,13 +43,13 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from flexarm_env.layout import INTS, PLANT, WORK
-from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS
+from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
 N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
 DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)  # [Hz]
 TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds", 3: "tracking_error"}
-DIST_KINDS = {"none": 0, "step": 1, "sine": 2, "random": 3}
+DIST_KINDS = {kind: i for i, kind in enumerate(DISTURBANCE_KINDS)}  # cfg.dist_kind: 0 none, 1 step, 2 sine, 3 random
 U0 = np.uint64(0)
 _NO_CACHE_WARNED = []
 # the layouts' declarations, and the position of each field in them: row(SPEC, n, FIELD) is its first row
@@ -182,7 +182,11 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
         f1 -= P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * cos_t - gsq * sin_t
     a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
     if coulomb:  # the smoothed Coulomb friction
-        a0 -= P[row(P_SPEC, n, P_COULOMB), e] * np.tanh(thd / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e]) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
+        a0 -= (
+            P[row(P_SPEC, n, P_COULOMB), e]
+            * np.tanh(thd / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e])
+            / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
+        )
     a[0] = a0
     for i in range(n):
         a[1 + i] -= P[p_sig + i, e] * a0
@@ -267,13 +271,19 @@ def _has(P, r, c0, B):
 
 
 @_jit()
-def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h):
-    """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
-    torques tau[:B] and tip forces force[:B] held over the step. The four variants differ only in
-    which terms they compile in: a loop-invariant flag inside the loop would stop it vectorising."""
+def block_terms(tok, P, c0, B):
+    """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
+    per block and control period, so that the passes compile those terms out when no env has them."""
     n = len(tok)
-    coulomb = _has(P, row(P_SPEC, n, P_COULOMB), c0, B)
-    gravity = _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B)
+    return _has(P, row(P_SPEC, n, P_COULOMB), c0, B), _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B)
+
+
+@_jit()
+def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
+    """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
+    torques tau[:B] and tip forces force[:B] held over the step (``coulomb``, ``gravity``: from
+    :func:`block_terms`). The four variants differ only in which terms they compile in: a
+    loop-invariant flag inside the loop would stop it vectorising."""
     if coulomb:
         if gravity:
             _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, True)
@@ -366,7 +376,6 @@ def disturbance_signal(tok, cfg, P, e, t):
 @_jit()
 def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
     """Add the external hub torque to tau and set the tip force, at the start of substep j."""
-    n = len(tok)
     for b in range(B):
         e = c0 + b
         sg = disturbance_signal(tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt + j * cfg.h)
@@ -376,7 +385,7 @@ def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
 
 # --------------------------------------------------------------------------- after the substeps
 @_jit()
-def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum):
+def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb):
     """Advance the step counter, and report the period's mean actuator torque and the friction and
     disturbance torques at the end of the step."""
     n = len(tok)
@@ -387,7 +396,7 @@ def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum):
         W[row(W_SPEC, n, W_TAU), e] = tau_sum[b] * inv_nsub
         W[row(W_SPEC, n, W_FRICTION_TORQUE), e] = P[row(P_SPEC, n, P_VISCOUS), e] * W[row(W_SPEC, n, W_THETA_DOT), e]
         W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = 0.0
-    if _has(P, row(P_SPEC, n, P_COULOMB), c0, B):
+    if coulomb:
         for b in range(B):
             e = c0 + b
             W[row(W_SPEC, n, W_FRICTION_TORQUE), e] += P[row(P_SPEC, n, P_COULOMB), e] * np.tanh(
@@ -396,7 +405,9 @@ def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum):
     if cfg.dist_kind != 0:
         for b in range(B):
             e = c0 + b
-            W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = cfg.dist_hub * disturbance_signal(tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt)
+            W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = cfg.dist_hub * disturbance_signal(
+                tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt
+            )
 
 
 # --------------------------------------------------------------------------- the reference pass
@@ -505,10 +516,9 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
 
 # --------------------------------------------------------------------------- measures, reward, termination
 @_jit()
-def measures_pass(tok, cfg, W, P, c0, B):
+def measures_pass(tok, cfg, W, P, c0, B, gravity):
     """Tip deflection and rate, energy and the (true) tracking error of every env of the block."""
-    n = len(tok)
-    if _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B):
+    if gravity:
         _measures_loop(tok, cfg, W, P, c0, B, True)
     else:
         _measures_loop(tok, cfg, W, P, c0, B, False)
@@ -686,11 +696,11 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
 
 
 @_jit()
-def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T):
+def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity):
     """Reference, measures, reward, termination and sensors at the current state: the end of a step
     (and the start of an episode). Returns how many envs of the block terminated."""
     reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B)
-    measures_pass(tok, cfg, W, P, c0, B)
+    measures_pass(tok, cfg, W, P, c0, B, gravity)
     reward_pass(tok, cfg, W, c0, B, a_cl)
     true_observation_pass(tok, cfg, W, c0, B, T)
     terminated = termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T)
@@ -710,6 +720,7 @@ def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P,
     for b in range(B):
         tau_sum[b] = 0.0
         force[b] = 0.0
+    coulomb, gravity = block_terms(tok, P, c0, B)
     command_pass(tok, cfg, W, I, hist, c0, B, a_cl)
     for j in range(cfg.substeps):
         actuator_pass(tok, cfg, W, hist, c0, B, j, tau)
@@ -717,9 +728,9 @@ def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P,
             tau_sum[b] += tau[b]
         if cfg.dist_kind != 0:
             disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force)
-        rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h)
-    clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum)
-    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T)
+        rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h, coulomb, gravity)
+    clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb)
+    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity)
 
 
 @_jit()
@@ -808,8 +819,10 @@ def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf,
         W[row(W_SPEC, n, W_FRICTION_TORQUE), c] = 0.0
         W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), c] = 0.0
         I[row(I_SPEC, 0, I_SATURATED), c] = 0
-        observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, np.uint64(c), np.uint64(1),
-                      zero, T)  # fmt: skip
+        c = np.uint64(c)
+        B = np.uint64(1)
+        observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c, B, zero, T,
+                      block_terms(tok, P, c, B)[1])  # fmt: skip
 
 
 # --------------------------------------------------------------------------- batched helpers (dynamics.py)
@@ -824,7 +837,18 @@ def accel_columns(tok, cfgs, P, X, tau, force, out):
     for e in range(X.shape[1]):
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[e], force[e], P[row(P_SPEC, n, P_COULOMB), e] != 0.0, P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0, a)
+        accel(
+            tok,
+            cfg,
+            P,
+            e,
+            x,
+            tau[e],
+            force[e],
+            P[row(P_SPEC, n, P_COULOMB), e] != 0.0,
+            P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0,
+            a,
+        )
         for r in range(n + 1):
             out[r, e] = a[r]
 
@@ -848,5 +872,7 @@ def integrate_columns(tok, cfgs, P, X, tau, force, h, nsub):
     N = X.shape[1]
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)
+        cu, Bu = np.uint64(c0), np.uint64(B)
+        coulomb, gravity = block_terms(tok, P, cu, Bu)
         for _ in range(nsub):
-            rk4_pass(tok, cfg, P, X, np.uint64(c0), np.uint64(B), tau[c0 : c0 + B], force[c0 : c0 + B], h)
+            rk4_pass(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, coulomb, gravity)

@@ -22,7 +22,7 @@ import numpy as np
 
 from flexarm_env import kernels
 from flexarm_env.dynamics import free_hub_frequencies, state_size
-from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_plant  # noqa: F401
+from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_plant
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
@@ -228,7 +228,9 @@ class Task:
             "dist_frequency": dis.frequency,
         }  # fmt: skip
         # the lag's mean over a substep is target + (start - target) (T/h)(1 - e^{-h/T}); 0 without a lag
-        values["lag_mean_factor"] = 0.0 if values["lag_alpha"] == 1.0 else values["lag_alpha"] * act.lag_time_constant / h
+        values["lag_mean_factor"] = (
+            0.0 if values["lag_alpha"] == 1.0 else values["lag_alpha"] * act.lag_time_constant / h
+        )
         for key, v in values.items():
             cfg[key] = v
         self.cfgs = cfgs  # a one-record array: the kernels read cfgs[0]

@@ -1,8 +1,9 @@
 """The native batched ``FlexLink-v0``: all sub-envs advance in one compiled call.
 
 ``gymnasium.make_vec("FlexLink-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
-``FlexLinkVectorEnv``. It runs the same kernel as the single env (``kernels.step_block`` on the same ``Task``; the state of
-env e is column e of the buffers), so each sub-env equals a single ``FlexLinkEnv`` step for step. It
+``FlexLinkVectorEnv``. It runs the same kernel as the single env (``kernels.step_block`` on the same
+``Task``; the state of env e is column e of the buffers), so each sub-env equals a single
+``FlexLinkEnv`` step for step. It
 takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the
 single env gets from its ``TimeLimit`` wrapper) and ``parallel``: ``True`` spreads the batch over the
 CPU cores (OpenMP threads), ``False`` keeps it on one core, ``None`` (the default) chooses by measurement
@@ -370,7 +371,6 @@ class FlexLinkVectorEnv(VectorEnv):
     def render(self):
         if self.render_mode is None:
             return None
-        self._viewer = None
         return tuple(render_state(self, self._bufs.work[:, i]) for i in range(self.num_envs))
 
 
