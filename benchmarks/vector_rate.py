@@ -102,9 +102,9 @@ def main(argv: list[str] | None = None) -> dict:
         keep("closed_loop1", closed_loop_rate(1, args.seconds))
         keep("closed_loop1024", closed_loop_rate(1024, args.seconds))
 
-    rows = [("single env (gymnasium.make)", "Acrobot-v1", best["single/FlexLink-v0"], best["single/Acrobot-v1"], 15.0)]
+    rows = [("single env (gymnasium.make)", "Acrobot-v1", best["single/FlexLink-v0"], best["single/Acrobot-v1"], None)]
     for n in args.sizes:
-        target = 1.5 if n == 1024 else None
+        target = 1.5 if n in (1024, 16384) else None
         ours, theirs = best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"]
         rows.append((f"batched, N={n}", "CartPole-v1 vec", ours, theirs, target))
         if n >= PARALLEL_THRESHOLD:

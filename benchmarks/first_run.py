@@ -1,0 +1,64 @@
+"""Costs a user waits for outside the step loop: the first run's kernel compilation and randomised resets.
+
+* ``first run``: in a fresh process with an empty ``NUMBA_CACHE_DIR``, make + reset + step of the single env
+  (``gymnasium.make``) and of a 4-env native vector env; then the same again with the cache now filled.
+* ``randomised reset``: ``reset(seed=...)`` of a ``combined``, ``randomize=True`` vector env of N plants
+  (each plant's modal model solved anew), in seconds.
+
+    python benchmarks/first_run.py [--plants 1024]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+FIRST = """
+import time
+t0 = time.perf_counter()
+import gymnasium as gym, numpy as np, flexarm_env
+env = gym.make("FlexLink-v0"); env.reset(seed=0); env.step(np.zeros(1, np.float32))
+v = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
+v.reset(seed=0); v.step(np.zeros((4, 1), np.float32))
+print(time.perf_counter() - t0)
+"""
+
+
+def first_run_seconds(cache_dir: str) -> float:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    out = subprocess.run([sys.executable, "-c", FIRST], env=env, capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def reset_seconds(n: int) -> float:
+    import gymnasium as gym
+
+    import flexarm_env  # noqa: F401
+
+    envs = gym.make_vec(
+        "FlexLink-v0", num_envs=n, vectorization_mode="vector_entry_point", scenario="combined", randomize=True
+    )
+    envs.reset(seed=0)  # compiles the kernels if needed
+    t0 = time.perf_counter()
+    envs.reset(seed=1_000_000)
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--plants", type=int, default=1024)
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as cache:
+        cold = first_run_seconds(cache)
+        warm = first_run_seconds(cache)
+    print(f"first run (make + reset + step, single env and 4-env vector env): {cold:.1f} s with an empty cache "
+          f"(target <= 10 s), {warm:.2f} s cached")  # fmt: skip
+    print(f"randomised reset of {args.plants} combined plants: {reset_seconds(args.plants):.2f} s (target <= 2 s)")
+
+
+if __name__ == "__main__":
+    main()
