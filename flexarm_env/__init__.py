@@ -21,7 +21,7 @@ from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eig
 from flexarm_env.params import FlexLinkParams, HubFriction
 from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
 from flexarm_env.reference import REFERENCES, make_reference
-from flexarm_env.scenarios import LEVELS, SCENARIOS, TEST_SEEDS, TRAIN_SEEDS, Scenario
+from flexarm_env.scenarios import LEVELS, SCENARIOS, TEST_SEEDS, TRAIN_SEEDS, VAL_SEEDS, Scenario
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __version__ = "0.1.0"
@@ -36,6 +36,7 @@ __all__ = [
     "SensorSpec",
     "TEST_SEEDS",
     "TRAIN_SEEDS",
+    "VAL_SEEDS",
     "FlexLinkEnv",
     "FlexLinkParams",
     "FlexLinkVectorEnv",

@@ -28,8 +28,9 @@ combined      payload, friction, 4 modes, damping 0.01, actuator lag, 1 ms delay
 Domain randomisation (``randomize=True``): each episode draws the plant's physical parameters
 uniformly from the scenario's ranges at that level (``Scenario.ranges``: between the nominal value and
 the level's value, and beyond it symmetrically for the stiffness errors), from the env's seeded
-generator, before anything else of the episode. Train on seeds from ``TRAIN_SEEDS`` and evaluate on
-``TEST_SEEDS``: the two sets are disjoint, so evaluation never sees a training plant.
+generator, before anything else of the episode. Three disjoint seed sets split the plants: train on
+``TRAIN_SEEDS``, make every design choice, hyperparameter and checkpoint selection on ``VAL_SEEDS``, and
+report final numbers only on ``TEST_SEEDS``.
 """
 
 from __future__ import annotations
@@ -44,11 +45,12 @@ import numpy as np
 from flexarm_env.params import FlexLinkParams, HubFriction
 from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
 
-__all__ = ["LEVELS", "SCENARIOS", "Scenario", "TEST_SEEDS", "TRAIN_SEEDS", "get_scenario"]
+__all__ = ["LEVELS", "SCENARIOS", "Scenario", "TEST_SEEDS", "TRAIN_SEEDS", "VAL_SEEDS", "get_scenario"]
 
 LEVELS = ("easy", "medium", "hard")
 TRAIN_SEEDS = range(0, 1_000_000)
 TEST_SEEDS = range(1_000_000, 1_010_000)
+VAL_SEEDS = range(2_000_000, 2_010_000)  # selection only: never used for a reported number
 
 # ranges of the randomised physical parameters, keyed by a name below, as (low, high) per level
 Range = tuple[float, float]

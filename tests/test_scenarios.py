@@ -9,6 +9,7 @@ from flexarm_env import (
     SCENARIOS,
     TEST_SEEDS,
     TRAIN_SEEDS,
+    VAL_SEEDS,
     ActuatorSpec,
     DisturbanceSpec,
     FlexLinkEnv,
@@ -191,6 +192,9 @@ def test_randomised_plants_are_seeded_and_train_test_disjoint():
     p3 = env.reset(seed=TEST_SEEDS[3])[1]["plant"]
     assert p1 == p2 and p1 != p3
     assert set(TRAIN_SEEDS).isdisjoint(TEST_SEEDS)
+    assert set(VAL_SEEDS).isdisjoint(TRAIN_SEEDS) and set(VAL_SEEDS).isdisjoint(TEST_SEEDS)
+    p4 = env.reset(seed=VAL_SEEDS[3])[1]["plant"]
+    assert p4 not in (p1, p3)
     lo, hi = SCENARIOS["combined"].ranges("medium")["payload_mass"]
     masses = [env.reset(seed=s)[1]["plant"]["payload_mass"] for s in TEST_SEEDS[:20]]
     assert lo <= min(masses) < max(masses) <= hi
