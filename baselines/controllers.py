@@ -317,6 +317,8 @@ class ComputedTorqueController(_ObservationPolicy):
         self.model = model
         self.gains = gains
         self.D11s = slow_inertia(model)
+        # the rigid gravity torque of the nominal model, g m1 cos(theta) [N m] (0 in the paper's horizontal plane)
+        self.gravity_moment = model.params.gravity * model.params.first_moment
 
     @classmethod
     def for_env(
@@ -327,13 +329,17 @@ class ComputedTorqueController(_ObservationPolicy):
         return cls(_design_model(u.nominal_model, n_modes), max_torque=u.max_torque, gains=gains, obs_modes=u.n_modes)
 
     def slow_torque(self, parts: dict[str, np.ndarray]) -> np.ndarray:
-        """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations."""
+        """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations, plus the nominal
+        model's rigid gravity torque ``g m1 cos(theta)`` when it has gravity (computed torque on the slow
+        subsystem ``D11s theta_dd + g m1 cos(theta) = tau_s``)."""
         g = self.gains
         e, e_dot = parts["e"], parts["e_dot"]
         tau_s = self.D11s * (parts["theta_d_ddot"] + g.k_ps * e + g.k_vs * e_dot)
         if g.robust:
             s = e_dot + g.lam * e
             tau_s = tau_s + g.rho**2 * s / (g.rho * np.abs(s) + g.epsilon)
+        if self.gravity_moment != 0.0:
+            tau_s = tau_s + self.gravity_moment * np.cos(parts["theta"])
         return tau_s
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -422,9 +428,13 @@ class CompositeController(ComputedTorqueController):
         self.k_f = np.array(k_f)
         self.K_q, self.K_qdot = physical_fast_gain(self.k_f, self.mu)
         # eq. 9 is affine in tau_s. For one link its rate terms (C1s, C2s at q = 0) vanish, which is checked here
-        # once so that the hot path is q_s = G tau_s; a model with rate terms would go through slow_manifold.
-        self._G = slow_manifold(model, 0.0, 1.0)[1]
-        self._manifold_has_rate_terms = bool(np.any(slow_manifold(model, [1.0, 10.0], 0.0)[1] != 0.0))
+        # once so that the hot path is q_s = G tau_s (plus gravity's terms, below); a model with rate terms would
+        # go through slow_manifold. With gravity q_s = G (tau_s - g m1 cos(theta)) + cos(theta) q_g, where
+        # q_g = -K^-1 g S is the sag at theta = 0 (tau_s = g m1 there holds the hub).
+        at_rest = slow_manifold(model, 0.0, 0.0)[1]
+        self._G = slow_manifold(model, 0.0, 1.0)[1] - at_rest
+        self._manifold_has_rate_terms = bool(np.any(slow_manifold(model, [1.0, 10.0], 0.0)[1] != at_rest))
+        self._q_gravity = slow_manifold(model, 0.0, self.gravity_moment)[1]
 
     @classmethod
     def for_env(
@@ -467,10 +477,14 @@ class CompositeController(ComputedTorqueController):
         return cls(modal_model(params, n), max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
 
     def fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
-        """``tau_f = -K_q (q - q_s) - K_qdot q_dot`` (eq. 19 in physical coordinates) on the design model's modes."""
+        """``tau_f = -K_q (q - q_s) - K_qdot q_dot`` (eq. 19 in physical coordinates) on the design model's modes,
+        with ``q_s`` of :func:`slow_manifold` (gravity's sag included when the model has gravity)."""
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
-            q_s = slow_manifold(self.model, parts["theta_dot"], tau_s)[1]
+            q_s = slow_manifold(self.model, parts["theta_dot"], tau_s, parts["theta"])[1]
+        elif self.gravity_moment != 0.0 or np.any(self._q_gravity):
+            cos_theta = np.cos(parts["theta"])[:, None]
+            q_s = (tau_s[:, None] - self.gravity_moment * cos_theta) * self._G + cos_theta * self._q_gravity
         else:
             q_s = tau_s[:, None] * self._G
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - parts["q_dot"][:, :n] @ self.K_qdot

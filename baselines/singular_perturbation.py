@@ -134,7 +134,7 @@ def scaled_stiffness(model: ModalModel) -> np.ndarray:
 
 
 def slow_manifold(
-    model: ModalModel, theta_dot: np.ndarray | float, tau_s: np.ndarray | float
+    model: ModalModel, theta_dot: np.ndarray | float, tau_s: np.ndarray | float, theta: np.ndarray | float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """The quasi-steady deflection ``z_s`` (eq. 9) and ``q_s = mu z_s`` [m] for the slow state and torque.
 
@@ -147,6 +147,14 @@ def slow_manifold(
     ``q_s = K^-1 H_ff^-1 H_fr tau_s = -K^-1 sigma tau_s / J``: the static deflection under the slow acceleration
     ``theta_dd_s = tau_s / D11s`` (the beam lags behind an accelerating hub).
 
+    With gravity (``model.params.gravity = g``, not in the paper) the generalised gravity forces on the manifold
+    ``q = 0`` are ``g m1 cos(theta)`` on the hub (``m1 = params.first_moment``) and ``g S cos(theta)`` on the
+    modes, and join the bias forces: ``C1s = g m1 cos(theta)``, ``C2s = g S cos(theta)``, so that::
+
+        q_s = K^-1 H_ff^-1 H_fr (tau_s - g m1 cos(theta)) - K^-1 g S cos(theta)
+
+    the deflection under the hub's net acceleration plus the static sag under the beam's own weight.
+
     Parameters
     ----------
     model : ModalModel
@@ -154,18 +162,26 @@ def slow_manifold(
         Hub rate [rad/s].
     tau_s : float or array, shape (...)
         Slow torque [N m] (eq. 17).
+    theta : float or array, shape (...)
+        Hub angle from the horizontal [rad]; matters only with gravity.
 
     Returns
     -------
-    z_s, q_s : arrays of shape ``broadcast(theta_dot, tau_s).shape + (n,)``
+    z_s, q_s : arrays of shape ``broadcast(theta_dot, tau_s, theta).shape + (n,)``
         Scaled [N/N = m / mu] and physical [m] modal coordinates of the manifold.
     """
     model = _check_model(model)
     n = model.n_modes
-    theta_dot, tau_s = np.broadcast_arrays(np.asarray(theta_dot, dtype=float), np.asarray(tau_s, dtype=float))
+    theta_dot, tau_s, theta = np.broadcast_arrays(
+        np.asarray(theta_dot, dtype=float), np.asarray(tau_s, dtype=float), np.asarray(theta, dtype=float)
+    )
     x = np.zeros(theta_dot.shape + (state_size(n),))
     x[..., n + 1] = theta_dot
     c = bias_forces(model, x)  # C1s, C2s at q = 0, q_dot = 0
+    g = model.params.gravity
+    if g != 0.0:
+        cos_theta = np.cos(theta)[..., None]
+        c = c + cos_theta * np.concatenate(([g * model.params.first_moment], g * np.asarray(model.S)))
     blk = _blocks(model)
     rhs = -c[..., :1] @ blk.H_fr.T - c[..., 1:] @ blk.H_ff.T + tau_s[..., None] * blk.H_fr[:, 0]
     # z_s = K~^-1 H_ff^-1 rhs, solved rather than inverted

@@ -225,3 +225,53 @@ def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
     second = _run(code, env, tmp_path)
     assert second.returncode == 0, second.stderr
     assert float(second.stdout) == pytest.approx(2.0 * float(first.stdout), rel=1e-12)
+
+
+def test_slow_manifold_with_gravity_is_the_static_equilibrium():
+    """At rest, q_s(tau_s = g m1 cos(theta)) = -K^-1 g S cos(theta): with the exact holding torque the plant's
+    rhs is zero there (hub and modes in equilibrium), and without gravity nothing changes."""
+    from baselines.singular_perturbation import slow_manifold
+
+    m = modal_model(FlexLinkParams(gravity=G), 3)
+    for theta in (0.0, 0.7, -2.0):
+        q_s = slow_manifold(m, 0.0, G * m.params.first_moment * np.cos(theta), theta)[1]
+        np.testing.assert_allclose(q_s, -np.cos(theta) * np.linalg.solve(m.K, G * m.S), rtol=1e-12, atol=1e-18)
+        x = np.concatenate([[theta], q_s, np.zeros(4)])
+        tau = G * (m.params.first_moment * np.cos(theta) - m.S @ q_s * np.sin(theta))
+        assert np.max(np.abs(dyn.rhs(m, x, tau))) < 1e-9
+        assert np.max(np.abs(q_s)) > 1e-5  # the sag is not vacuous
+    flat = modal_model(FlexLinkParams(), 3)
+    np.testing.assert_array_equal(slow_manifold(flat, 0.0, 2.0, 1.0)[1], slow_manifold(flat, 0.0, 2.0)[1])
+
+
+def _hold_run(params, controller_params, steps=4000):
+    from baselines import CompositeController
+
+    env = gym.make("FlexLink-v0", params=params, reference=("step", {"amplitude": 0.8, "t0": 0.2, "rise_time": 0.5}))
+    u = env.unwrapped
+    ctrl = CompositeController(modal_model(controller_params, 2), max_torque=u.max_torque, dt=u.dt)
+    obs, _ = env.reset(seed=0)
+    errors, tau_f = [], []
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(ctrl.predict(obs)[0])
+        errors.append(info["tracking_error"])
+        tau_f.append(ctrl.torque_components(obs)[1])
+        assert not (terminated or truncated)
+    return np.abs(np.array(errors)), np.array(tau_f), info, u.model
+
+
+def test_composite_compensates_gravity_from_the_nominal_model():
+    """In a vertical plane the composite built on the nominal model with gravity holds a raised arm: the
+    steady error is far below that of the same design without the gravity terms, the fast torque vanishes
+    at rest (q_s includes the sag), and the beam rests at the static sag of the plant."""
+    p = FlexLinkParams(gravity=G)
+    err, tau_f, info, m = _hold_run(p, p)
+    err_blind, tau_f_blind, _, _ = _hold_run(p, FlexLinkParams())
+    steady, steady_blind = err[-500:].max(), err_blind[-500:].max()
+    assert steady_blind > 1e-3  # ignoring gravity really costs something here
+    assert steady < 0.05 * steady_blind
+    # at rest tau_f is left only with the unmodelled O(q) hub term g S'q sin(theta) (about 1e-3 of g m1 here),
+    # against the full K_q q_sag (more than g m1) of the design that ignores the sag
+    assert np.abs(tau_f[-500:]).max() < 0.01 * min(G * p.first_moment, np.abs(tau_f_blind[-500:]).min())
+    q_static = -np.cos(info["theta"]) * np.linalg.solve(m.K, G * m.S)
+    np.testing.assert_allclose(info["q"], q_static, rtol=1e-2)
