@@ -27,6 +27,13 @@ temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in regi
 over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per
 mode count that is used, and are cached on disk.
 
+What the first run costs. numba compiles each function into its own LLVM module and optimises and
+emits every caller again with its callees linked in, so each level of calls and each compiled-in
+variant costs about a second on a 2-core machine. Hence: the entry points call the block function
+directly, only the RK4 loop has two variants (with and without the Coulomb and gravity terms), the
+once-per-period passes take such flags at run time, and the passes that only kernels call carry no
+Python wrapper.
+
 A control period is the sequence of passes in :func:`step_block`: command (clip, deadband, history),
 then per physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the
 clock, the loads, the reference, the measures (tip, energy), the reward, the termination and the
@@ -35,6 +42,8 @@ sensors (quantisation, noise, delay). Each pass is a small function over a block
 
 from __future__ import annotations
 
+import hashlib
+import os
 import warnings
 
 import numpy as np
@@ -92,6 +101,53 @@ P_GRAVITY_MOMENT = PLANT.index("gravity_moment")
 P_DISTURBANCE_PHASE = PLANT.index("disturbance_phase")
 
 
+# The files whose code or constants the kernels compile in: this one, the layouts' offsets and the plant's
+# disturbance tables. numba checks only the file a function is defined in, so an edited layout would be
+# served from a cache with the old offsets; the kernels' cache entries are keyed on all three instead.
+_SOURCES = ("kernels.py", "layout.py", "plant.py")
+
+
+def source_digest() -> str:
+    """SHA-256 over the sources the compiled kernels depend on (``_SOURCES``): the cache key of every kernel."""
+    h = hashlib.sha256()
+    here = os.path.dirname(os.path.abspath(__file__))
+    for name in _SOURCES:
+        with open(os.path.join(here, name), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
+
+
+def _install_cache_locators() -> None:
+    """Put locators in front of numba's that serve this file's functions only: the same cache
+    directories as numba's own (NUMBA_CACHE_DIR, then __pycache__, then the user cache), with
+    :func:`source_digest` as the freshness stamp, so that a cache entry compiled from other sources is
+    never loaded. Functions of other files pass through to numba's locators unchanged."""
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    if impl is None or not hasattr(impl, "_locator_classes"):  # an unknown numba: its own (per-file) check
+        return
+    this_file = os.path.abspath(__file__)
+    digest = source_digest()
+
+    class _KernelsOnly:
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if os.path.abspath(py_file) != this_file:
+                return None
+            return super().from_function(py_func, py_file)
+
+        def get_source_stamp(self):
+            return digest
+
+    bases = (caching.UserProvidedCacheLocator, caching.InTreeCacheLocator, caching.UserWideCacheLocator)
+    ours = [type(f"FlexarmKernels{b.__name__}", (_KernelsOnly, b), {}) for b in bases]
+    impl._locator_classes = ours + [c for c in impl._locator_classes if not c.__name__.startswith("FlexarmKernels")]
+
+
+_install_cache_locators()
+
+
 def _jit(**options):
     """``numba.njit`` with the on-disk cache, or without it (and one warning) where numba finds no
     writable cache location: a read-only install without ``NUMBA_CACHE_DIR``."""
@@ -111,6 +167,10 @@ def _jit(**options):
             return njit(cache=False, error_model="numpy", **options)(fn)
 
     return decorate
+
+
+# a kernel that only other kernels call: no Python or C wrapper is generated for it (a tenth of a second each)
+_internal = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 @_jit(inline="always")
@@ -142,11 +202,12 @@ def _stack(tok):
 
 
 # --------------------------------------------------------------------------- the right-hand side
-@_jit()
-def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
+@_internal
+def accel(tok, cfg, P, e, x, tau, force, extras, a):
     """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of env e (plant column e of P) at state x
-    (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. ``coulomb`` and
-    ``gravity`` are False when the block has none of them: the common case has no tanh and no sin/cos."""
+    (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. ``extras`` is False
+    when no env of the block has Coulomb friction or gravity: the common case has no tanh and no sin/cos
+    (with it, a plant without one of the two adds exact zeros)."""
     n = len(tok)
     p_sig = row(P_SPEC, n, P_SIGMA)
     p_n = row(P_SPEC, n, P_CENTRIFUGAL)
@@ -158,7 +219,7 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
     qnqd = 0.0
     sg = 0.0
     cos_t = 0.0
-    if gravity:
+    if extras:
         cos_t = np.cos(x[0])
     for i in range(n):
         nq = 0.0
@@ -169,19 +230,19 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
         qnq += qi * nq
         qnqd += qdi * nq
         f2 = thd * thd * nq - P[p_k + i, e] * qi - P[p_c + i, e] * qdi + force * P[p_phi + i, e]
-        if gravity:
+        if extras:
             f2 -= P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * cos_t
         a[1 + i] = f2
         sg += P[p_sig + i, e] * f2
     f1 = tau + force * P[row(P_SPEC, n, P_LENGTH), e] - 2.0 * thd * qnqd - P[row(P_SPEC, n, P_VISCOUS), e] * thd
-    if gravity:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
+    if extras:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
         sin_t = np.sin(x[0])
         gsq = 0.0
         for i in range(n):
             gsq += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
         f1 -= P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * cos_t - gsq * sin_t
     a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
-    if coulomb:  # the smoothed Coulomb friction
+    if extras:  # the smoothed Coulomb friction
         a0 -= (
             P[row(P_SPEC, n, P_COULOMB), e]
             * np.tanh(thd / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e])
@@ -192,7 +253,7 @@ def accel(tok, cfg, P, e, x, tau, force, coulomb, gravity, a):
         a[1 + i] -= P[p_sig + i, e] * a0
 
 
-@_jit()
+@_internal
 def energy_of(tok, cfg, P, e, x, gravity):
     """Total mechanical energy T + V [J] of env e at state x: the kinetic energy of hub, beam, payload
     mass and payload inertia, the beam's strain energy and gravity's potential (0 at theta = 0, q = 0)."""
@@ -221,8 +282,8 @@ def energy_of(tok, cfg, P, e, x, gravity):
 
 
 # --------------------------------------------------------------------------- the integrator pass
-@_jit()
-def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
+@_internal
+def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, extras):
     n = len(tok)
     nx = 2 * n + 2
     half = n + 1
@@ -236,7 +297,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
         e = c0 + b
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[b], force[b], coulomb, gravity, a)
+        accel(tok, cfg, P, e, x, tau[b], force[b], extras, a)
         # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
         for i in range(half):
             v = x[half + i]
@@ -246,7 +307,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
             xs[i] = x[i] + hh * v
             xs[half + i] = v + hh * ai
         for stage in range(2):
-            accel(tok, cfg, P, e, xs, tau[b], force[b], coulomb, gravity, a)
+            accel(tok, cfg, P, e, xs, tau[b], force[b], extras, a)
             step = hh if stage == 0 else h
             for i in range(half):
                 v = xs[half + i]
@@ -255,13 +316,13 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
                 sm[half + i] = sm[half + i] + 2.0 * ai
                 xs[i] = x[i] + step * v
                 xs[half + i] = x[half + i] + step * ai
-        accel(tok, cfg, P, e, xs, tau[b], force[b], coulomb, gravity, a)
+        accel(tok, cfg, P, e, xs, tau[b], force[b], extras, a)
         for i in range(half):
             X[i, e] = x[i] + c6 * (sm[i] + xs[half + i])
             X[half + i, e] = x[half + i] + c6 * (sm[half + i] + a[i])
 
 
-@_jit()
+@_internal
 def _has(P, r, c0, B):
     """Whether any plant of the block has a nonzero ``P[row]`` (Coulomb friction, gravity)."""
     for b in range(B):
@@ -270,7 +331,7 @@ def _has(P, r, c0, B):
     return False
 
 
-@_jit()
+@_internal
 def block_terms(tok, P, c0, B):
     """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
     per block and control period, so that the passes compile those terms out when no env has them."""
@@ -278,25 +339,21 @@ def block_terms(tok, P, c0, B):
     return _has(P, row(P_SPEC, n, P_COULOMB), c0, B), _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B)
 
 
-@_jit()
+@_internal
 def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
     """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
     torques tau[:B] and tip forces force[:B] held over the step (``coulomb``, ``gravity``: from
-    :func:`block_terms`). The four variants differ only in which terms they compile in: a
-    loop-invariant flag inside the loop would stop it vectorising."""
-    if coulomb:
-        if gravity:
-            _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, True)
-        else:
-            _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True, False)
-    elif gravity:
-        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False, True)
+    :func:`block_terms`). The two variants differ only in whether the Coulomb and gravity terms are
+    compiled in (a loop-invariant flag inside the loop would stop it vectorising); two, not four,
+    because each variant costs a second of compilation on the first run."""
+    if coulomb or gravity:
+        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True)
     else:
-        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False, False)
+        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False)
 
 
 # --------------------------------------------------------------------------- the actuator passes
-@_jit()
+@_internal
 def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
     """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
     deadband and push it on the command history (newest first, one entry per control period)."""
@@ -318,7 +375,7 @@ def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
             hist[0, c0 + b] = np.sign(cmd) * max(abs(cmd) - cfg.deadband, 0.0)
 
 
-@_jit()
+@_internal
 def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
     """The hub torque during substep j: the command issued ``delay`` ago, through the first-order lag
     (relaxed exactly over the substep; the plant gets its mean) or the rate limit (a ramp; the plant
@@ -356,7 +413,7 @@ def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
 
 
 # --------------------------------------------------------------------------- the disturbance pass
-@_jit()
+@_internal
 def disturbance_signal(tok, cfg, P, e, t):
     """The normalised disturbance s(t) of env e (the loads are hub_torque s [N m] and tip_force s [N])."""
     n = len(tok)
@@ -373,7 +430,7 @@ def disturbance_signal(tok, cfg, P, e, t):
     return acc * np.sqrt(2.0 / N_DIST_SINES)
 
 
-@_jit()
+@_internal
 def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
     """Add the external hub torque to tau and set the tip force, at the start of substep j."""
     for b in range(B):
@@ -384,7 +441,7 @@ def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
 
 
 # --------------------------------------------------------------------------- after the substeps
-@_jit()
+@_internal
 def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb):
     """Advance the step counter, and report the period's mean actuator torque and the friction and
     disturbance torques at the end of the step."""
@@ -484,7 +541,7 @@ def ref_eval_array(kind, c, t, out):
         out[2, i] = d
 
 
-@_jit()
+@_internal
 def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
     """The reference and the time at t = k dt: a table lookup (no trigonometry for a large batch),
     a direct evaluation beyond the table, or the externally supplied values (callable references)."""
@@ -515,17 +572,11 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
 
 
 # --------------------------------------------------------------------------- measures, reward, termination
-@_jit()
+@_internal
 def measures_pass(tok, cfg, W, P, c0, B, gravity):
-    """Tip deflection and rate, energy and the (true) tracking error of every env of the block."""
-    if gravity:
-        _measures_loop(tok, cfg, W, P, c0, B, True)
-    else:
-        _measures_loop(tok, cfg, W, P, c0, B, False)
-
-
-@_jit()
-def _measures_loop(tok, cfg, W, P, c0, B, gravity):
+    """Tip deflection and rate, energy and the (true) tracking error of every env of the block.
+    ``gravity`` is a run-time flag here: this pass runs once per control period, not per substep, and
+    a compiled-in variant would cost a second more on the first run."""
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
@@ -545,7 +596,7 @@ def _measures_loop(tok, cfg, W, P, c0, B, gravity):
         W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
 
 
-@_jit()
+@_internal
 def reward_pass(tok, cfg, W, c0, B, a_cl):
     """r = -(w_tracking e^2 + w_deflection w_tip^2 + w_effort a^2), a the clipped action."""
     n = len(tok)
@@ -560,7 +611,7 @@ def reward_pass(tok, cfg, W, c0, B, a_cl):
         W[row(W_SPEC, n, W_REWARD), e] = -(w0 * err * err + w1 * tip * tip + w2 * a * a)
 
 
-@_jit()
+@_internal
 def true_observation_pass(tok, cfg, W, c0, B, T):
     """The observed part of the true state into T[:od, :B]: theta, q_1..q_no, theta_dot,
     q_dot_1..q_dot_no, the reference, e and e_dot."""
@@ -580,7 +631,7 @@ def true_observation_pass(tok, cfg, W, c0, B, T):
         T[nxo + 4, b] = W[row(W_SPEC, n, W_THETA_REF_DOT), c0 + b] - W[row(W_SPEC, n, W_THETA_DOT), c0 + b]
 
 
-@_jit()
+@_internal
 def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
     """Termination codes from the true observation T[:od]: 1 a non-finite state (any plant mode), 2 a
     state outside the observation bounds, 3 |e| beyond max_tracking_error. Returns how many ended.
@@ -622,7 +673,7 @@ def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
     return terminated
 
 
-@_jit()
+@_internal
 def hash_normal(key, k, ch):
     """A standard normal deviate from (noise key, step, channel): splitmix64 hashing + Box-Muller.
     A counter-based generator: the same in the single and the batched env, no state to carry."""
@@ -639,7 +690,7 @@ def hash_normal(key, k, ch):
     return np.sqrt(-2.0 * np.log(out[0])) * np.cos(2.0 * np.pi * out[1])
 
 
-@_jit()
+@_internal
 def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
     """The observation from the true one in T: encoder quantisation of theta, Gaussian noise, the
     errors recomputed from the measured theta and theta_dot, the sensors' range (the observation
@@ -695,7 +746,7 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
                 obs[i, e] = obuf[src * od + i, e]
 
 
-@_jit()
+@_internal
 def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity):
     """Reference, measures, reward, termination and sensors at the current state: the end of a step
     (and the start of an episode). Returns how many envs of the block terminated."""
@@ -708,10 +759,18 @@ def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, ob
     return terminated
 
 
-@_jit()
-def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P, obs, c0, B, S):
-    """One control period of envs c0..c0+B (see ``flexarm_env.plant`` for the torque's signal chain),
-    then observe. S: scratch (scratch_rows(cfg), >= B). Returns how many envs terminated."""
+@_internal
+def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W0, I0, hist0, obuf0, W, I, hist, obuf, P, obs, c0, S):
+    """One control period of the block of envs from c0 (see ``flexarm_env.plant`` for the torque's signal
+    chain), then observe: block c0 of (W0, I0, hist0, obuf0) is copied into (W, I, hist, obuf) and
+    stepped there. S: scratch (scratch_rows(cfg), >= the block). Returns how many envs terminated."""
+    N = W.shape[1]
+    B = np.uint64(min(BLOCK, N - c0))
+    c0 = np.uint64(c0)
+    _copy_block(W0, W, c0, B)
+    _copy_block(I0, I, c0, B)
+    _copy_block(hist0, hist, c0, B)
+    _copy_block(obuf0, obuf, c0, B)
     tau = S[0]
     force = S[1]
     a_cl = S[2]
@@ -733,7 +792,7 @@ def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, P,
     return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity)
 
 
-@_jit()
+@_internal
 def scratch_rows(n_obs):
     """Rows of the step's scratch: torque, force, clipped action, torque sum, the observation (2 n_obs
     + 7) and two flag rows."""
@@ -741,7 +800,7 @@ def scratch_rows(n_obs):
 
 
 # --------------------------------------------------------------------------- entry points
-@_jit()
+@_internal
 def _actions_finite(tok, cfg, W):
     r = row(W_SPEC, len(tok), W_ACTION)
     for e in range(W.shape[1]):
@@ -750,25 +809,11 @@ def _actions_finite(tok, cfg, W):
     return True
 
 
-@_jit()
+@_internal
 def _copy_block(src, dst, c0, B):
     for r in range(src.shape[0]):
         for b in range(B):
             dst[r, c0 + b] = src[r, c0 + b]
-
-
-@_jit()
-def _step_into_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
-                     c0, S):  # fmt: skip
-    """Copy block c0 of the buffers into the new ones and step it there."""
-    N = W.shape[1]
-    B = np.uint64(min(BLOCK, N - c0))
-    c0 = np.uint64(c0)
-    _copy_block(W, W2, c0, B)
-    _copy_block(I, I2, c0, B)
-    _copy_block(hist, hist2, c0, B)
-    _copy_block(obuf, obuf2, c0, B)
-    return step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W2, I2, hist2, obuf2, P, obs, c0, B, S)
 
 
 @_jit()
@@ -784,7 +829,7 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2
     S = np.empty((scratch_rows(cfg.n_obs), min(N, BLOCK)))
     terminated = 0
     for c0 in range(0, N, BLOCK):
-        terminated += _step_into_block(
+        terminated += step_block(
             tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, c0, S
         )
     return terminated
@@ -799,7 +844,7 @@ def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist,
     rows = scratch_rows(cfgs[0].n_obs)
     terminated = 0
     for ib in prange((N + BLOCK - 1) // BLOCK):  # the record is read inside: numba's parfors cannot capture one
-        terminated += _step_into_block(
+        terminated += step_block(
             tok, cfgs[0], ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
             np.empty((rows, BLOCK)),
         )  # fmt: skip
@@ -845,8 +890,7 @@ def accel_columns(tok, cfgs, P, X, tau, force, out):
             x,
             tau[e],
             force[e],
-            P[row(P_SPEC, n, P_COULOMB), e] != 0.0,
-            P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0,
+            True,
             a,
         )
         for r in range(n + 1):

@@ -1,7 +1,7 @@
 """The native batched ``FlexLink-v0``: all sub-envs advance in one compiled call.
 
 ``gymnasium.make_vec("FlexLink-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
-``FlexLinkVectorEnv``. It runs the same kernel as the single env (``kernels.step_block`` on the same
+``FlexLinkVectorEnv``. It runs the same kernel as the single env (``kernels.step_into`` on the same
 ``Task``; the state of env e is column e of the buffers), so each sub-env equals a single
 ``FlexLinkEnv`` step for step. It
 takes the same keyword arguments as ``FlexLinkEnv`` plus ``max_episode_steps`` (the time limit the

@@ -204,27 +204,77 @@ def _run(code: str, env: dict, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
-@pytest.mark.slow
-def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
-    """A copy of the package with a user cache dir: editing a kernel's source changes the result."""
+def _package_copy(tmp_path: Path) -> Path:
     import shutil
 
     pkg = tmp_path / "flexarm_env"
     shutil.copytree(Path(flexarm_env.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return pkg
+
+
+STEP_CODE = (
+    "import gymnasium as gym, numpy as np, flexarm_env as f\n"
+    "env = gym.make('FlexLink-v0', n_modes=1); env.reset(seed=0)\n"
+    "info = env.step(np.full(1, 0.3, np.float32))[4]\n"
+    "print(repr(float(info['theta_dot'])), repr(float(info['energy'])), repr(float(info['tip_deflection'])))\n"
+)
+
+
+def test_a_read_only_install_without_a_cache_location_imports_and_steps(tmp_path):
+    """No writable cache anywhere: NUMBA_CACHE_DIR and the user cache under a regular file, and the package's
+    __pycache__ a regular file (so even root cannot create it). numba finds no locator; the kernels compile
+    without a cache and warn once."""
+    pkg = _package_copy(tmp_path)
+    (pkg / "__pycache__").write_text("not a directory")
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(tmp_path),
+        "NUMBA_CACHE_DIR": str(blocker / "numba"),
+        "XDG_CACHE_HOME": str(blocker / "cache"),
+        "HOME": str(blocker / "home"),
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
+    run = _run("import warnings; warnings.simplefilter('always')\n" + STEP_CODE, env, tmp_path)
+    assert run.returncode == 0, run.stderr
+    theta_dot, energy, _ = map(float, run.stdout.split())
+    assert theta_dot > 0.0 and energy > 0.0
+    assert run.stderr.count("RuntimeWarning") == 1 and "cannot cache the kernels" in run.stderr
+    assert "Traceback" not in run.stderr
+
+
+@pytest.mark.slow
+def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
+    """A copy of the package with a user cache dir: editing a kernel's source changes the result, and so
+    does editing a layout that the kernels compile in as constants (a file numba itself does not check)."""
+    pkg = _package_copy(tmp_path)
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
-    code = ("import numpy as np, flexarm_env as f; m = f.modal_model(f.FlexLinkParams(), 1); "
-            "print(repr(float(f.rhs(m, np.zeros(4), 1.0)[2])))")  # fmt: skip
-    first = _run(code, env, tmp_path)
+    first = _run(STEP_CODE, env, tmp_path)
     assert first.returncode == 0, first.stderr
+    theta_dot, energy, tip = map(float, first.stdout.split())
+
+    # the outputs' rows swapped in the layout: a stale kernel would write energy where info reads the tip
+    layout = pkg / "layout.py"
+    text = layout.read_text()
+    tip_rows = '("tip_deflection", 1), ("tip_deflection_rate", 1),  # [m, m/s]'
+    energy_row = '("energy", 1),  # [J]'
+    swapped = text.replace(f"{tip_rows}\n        {energy_row}", f"{energy_row}\n        {tip_rows}")
+    assert swapped != text
+    layout.write_text(swapped)
+    second = _run(STEP_CODE, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert list(map(float, second.stdout.split())) == [theta_dot, energy, tip]
+
     src = pkg / "kernels.py"
     text = src.read_text()
     edited = text.replace("a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)",
                           "a0 = 2.0 * (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)")  # fmt: skip
     assert edited != text
     src.write_text(edited)
-    second = _run(code, env, tmp_path)
-    assert second.returncode == 0, second.stderr
-    assert float(second.stdout) == pytest.approx(2.0 * float(first.stdout), rel=1e-12)
+    third = _run(STEP_CODE, env, tmp_path)
+    assert third.returncode == 0, third.stderr
+    assert float(third.stdout.split()[0]) == pytest.approx(2.0 * theta_dot, rel=1e-3)
 
 
 def test_slow_manifold_with_gravity_is_the_static_equilibrium():
