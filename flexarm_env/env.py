@@ -31,6 +31,30 @@ k_vs = 50), and about 50 N m in steady state.
 The first 2n+2 entries are the state in the canonical order ``[theta, q, theta_dot, q_dot]``; the
 modes are the clamped-mass modes with unit modal mass, so the tip deflection is ``phi(L) . q``.
 
+### ``observation="sensors"``: what a laboratory arm measures
+``Box(low, high, (9,), float32)``, the same for any n:
+
+| index | element                                               | unit    | bound                     |
+|-------|-------------------------------------------------------|---------|---------------------------|
+| 0     | hub angle theta (encoder)                             | rad     | +-4 pi                    |
+| 1     | hub rate theta_dot (tachometer)                       | rad/s   | +-50                      |
+| 2     | bending moment at the gauge, M = EI w''(x_g)          | N m     | every mode at its bound   |
+| 3     | tip acceleration across the beam, in the hub frame    | m/s^2   | every mode at its bound   |
+| 4..6  | reference theta_d, theta_d_dot, theta_d_ddot          | as above| as above                  |
+| 7, 8  | e, e_dot from the measured theta, theta_dot           | rad, rad/s | as above               |
+
+with ``M = EI sum_i phi_i''(x_g) q_i`` and ``a = L theta_dd + w_dd(L) - theta_dot^2 w(L)``
+(``task.sensor_bounds`` gives the ranges).
+``x_g`` is ``FlexLinkParams.strain_gauge_position`` [m from the hub] (default 0: the root). The
+accelerations are the plant's at the end of the step under the torque applied during the step, and
+every plant mode counts, including modes the nominal model lacks. The acceleration is kinematic:
+with gravity, an accelerometer's reading would add g cos(theta). On the nominal plant (no
+``SensorSpec`` noise) the moment and the acceleration are exact and noise-free; the ``SensorSpec``
+gives them noise (``moment_noise_std``, ``acceleration_noise_std``), quantisation
+(``moment_resolution``, ``acceleration_resolution``) and, with the other channels, the delay. The
+episode ends on the same true-state bounds in either observation mode; a sensor reading beyond its
+range is clipped to it.
+
 ## Reward
 Per control step, from the state at the end of the step and the action applied during it::
 
@@ -56,7 +80,8 @@ q_i ~ U(-1, 1) * 0.005 L / max|phi_i| (q_dot = 0) from the env's seeded generato
 ``theta_ref_dot``, ``theta_ref_ddot``, ``tau`` (the actuator's hub torque during the step, its mean
 over the period [N m]; 0 at reset), ``tip_deflection`` [m], ``tip_deflection_rate`` [m/s],
 ``energy`` [J], ``tracking_error`` [rad], ``reward``, ``friction_torque`` and
-``disturbance_torque`` [N m] (at the end of the step), ``saturated``, ``diverged``,
+``disturbance_torque`` [N m] (at the end of the step), ``root_moment`` [N m] (the true bending moment
+at the strain gauge) and ``tip_acceleration`` [m/s^2] (in either observation mode), ``saturated``, ``diverged``,
 ``termination_reason``; the reset info also has ``plant`` (the episode's plant parameters). All of
 it is computed from the true state; only the observation goes through the sensors.
 
@@ -75,10 +100,12 @@ modal coordinates as the sensors give them), so its shape does not depend on the
 1 for 2 modes at 1 ms and 5 for 4 modes) or ``physics_dt`` [s] (dt must be an integer multiple of it),
 ``reference`` (name, ``(name, kwargs)`` or callable), ``max_torque`` [N m], ``reward_weights``,
 ``max_tracking_error`` [rad], ``random_initial_state``, ``scenario``, ``level``, ``randomize``,
-``plant``, ``render_mode``.
+``plant``, ``observation`` (``"state"``, the default, or ``"sensors"``), ``render_mode``.
 
 ## Version history
-* v0: initial release.
+* v0: initial release. Later additions that leave the default env unchanged: gravity
+  (``FlexLinkParams.gravity``), ``observation="sensors"`` and the info keys ``root_moment`` and
+  ``tip_acceleration``.
 """
 
 from __future__ import annotations
@@ -144,6 +171,7 @@ class FlexLinkEnv(gym.Env):
         level: str = "medium",
         randomize: bool = False,
         plant: PlantSpec | None = None,
+        observation: str = "state",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
@@ -151,7 +179,7 @@ class FlexLinkEnv(gym.Env):
             n_modes=n_modes, params=params, dt=dt, substeps=substeps, physics_dt=physics_dt, reference=reference,
             max_torque=max_torque, reward_weights=reward_weights, max_tracking_error=max_tracking_error,
             random_initial_state=random_initial_state, scenario=scenario, level=level, randomize=randomize,
-            plant=plant,
+            plant=plant, observation=observation,
         )  # fmt: skip
         self.render_mode = render_mode
         self._init_from_task()
@@ -195,6 +223,7 @@ class FlexLinkEnv(gym.Env):
     max_torque = property(lambda self: self.task.max_torque, doc="The actuator limit [N m].")
     max_tracking_error = property(lambda self: self.task.max_tracking_error)
     random_initial_state = property(lambda self: self.task.random_initial_state)
+    observation = property(lambda self: self.task.observation, doc='"state" or "sensors".')
 
     @property
     def nominal_model(self) -> ModalModel:

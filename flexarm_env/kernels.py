@@ -51,7 +51,7 @@ from numba import carray, njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from flexarm_env.layout import INTS, PLANT, WORK
+from flexarm_env.layout import INTS, OBS_TABLE, PLANT, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
@@ -82,6 +82,10 @@ W_TRACKING_ERROR = WORK.index("tracking_error")
 W_REWARD = WORK.index("reward")
 W_FRICTION_TORQUE = WORK.index("friction_torque")
 W_DISTURBANCE_TORQUE = WORK.index("disturbance_torque")
+W_ROOT_MOMENT = WORK.index("root_moment")
+W_TIP_ACCELERATION = WORK.index("tip_acceleration")
+T_STATE_LOW, T_STATE_HIGH, T_LOW, T_HIGH, T_NOISE, T_RESOLUTION = (OBS_TABLE.index(r) for r in (
+    "state_low", "state_high", "low", "high", "noise_std", "resolution"))  # fmt: skip
 I_K = INTS.index("k")
 I_TERMINATION = INTS.index("termination")
 I_SATURATED = INTS.index("saturated")
@@ -93,6 +97,7 @@ P_STIFFNESS = PLANT.index("stiffness")
 P_DAMPING = PLANT.index("damping")
 P_PHI_TIP = PLANT.index("phi_tip")
 P_GRAVITY_S = PLANT.index("gravity_S")
+P_GAUGE_CURVATURE = PLANT.index("gauge_curvature")
 P_VISCOUS = PLANT.index("viscous")
 P_COULOMB = PLANT.index("coulomb")
 P_SMOOTHING_VELOCITY = PLANT.index("smoothing_velocity")
@@ -573,13 +578,16 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
 
 # --------------------------------------------------------------------------- measures, reward, termination
 @_internal
-def measures_pass(tok, cfg, W, P, c0, B, gravity):
-    """Tip deflection and rate, energy and the (true) tracking error of every env of the block.
-    ``gravity`` is a run-time flag here: this pass runs once per control period, not per substep, and
-    a compiled-in variant would cost a second more on the first run."""
+def measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force):
+    """Tip deflection and rate, energy, the (true) tracking error, the bending moment at the strain gauge
+    and the tip acceleration of every env of the block. The acceleration is the plant's at the end of the
+    step under the loads of its last substep (tau, force), with every plant mode. ``gravity`` is a
+    run-time flag here: this pass runs once per control period, not per substep, and a compiled-in
+    variant would cost a second more on the first run (``extras`` selects the RK4's accel variant)."""
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
+    acc = _stack(tok)
     for b in range(B):
         e = c0 + b
         tip = 0.0
@@ -594,6 +602,19 @@ def measures_pass(tok, cfg, W, P, c0, B, gravity):
             x[r] = W[r, e]
         W[row(W_SPEC, n, W_ENERGY), e] = energy_of(tok, cfg, P, e, x, gravity)
         W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
+        moment = 0.0
+        for i in range(n):
+            moment += P[row(P_SPEC, n, P_GAUGE_CURVATURE) + i, e] * x[1 + i]
+        W[row(W_SPEC, n, W_ROOT_MOMENT), e] = moment
+        if extras:
+            accel(tok, cfg, P, e, x, tau[b], force[b], True, acc)
+        else:
+            accel(tok, cfg, P, e, x, tau[b], force[b], False, acc)
+        tip_dd = 0.0
+        for i in range(n):
+            tip_dd += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * acc[1 + i]
+        thd = x[n + 1]
+        W[row(W_SPEC, n, W_TIP_ACCELERATION), e] = P[row(P_SPEC, n, P_LENGTH), e] * acc[0] + tip_dd - thd * thd * tip
 
 
 @_internal
@@ -632,7 +653,7 @@ def true_observation_pass(tok, cfg, W, c0, B, T):
 
 
 @_internal
-def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
+def termination_pass(tok, cfg, W, I, obs_table, c0, B, T):
     """Termination codes from the true observation T[:od]: 1 a non-finite state (any plant mode), 2 a
     state outside the observation bounds, 3 |e| beyond max_tracking_error. Returns how many ended.
     Row by row (rows od and od + 1 of T count the flags), so that each loop vectorises."""
@@ -653,8 +674,8 @@ def termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T):
                 v = W[r, c0 + b]
                 T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
     for i in range(od):
-        lo = obs_bounds[0, i]
-        hi = obs_bounds[1, i]
+        lo = obs_table[T_STATE_LOW, i]
+        hi = obs_table[T_STATE_HIGH, i]
         for b in range(B):
             v = T[i, b]
             T[r_nan, b] += 1.0 if v - v != 0.0 else 0.0
@@ -691,40 +712,76 @@ def hash_normal(key, k, ch):
 
 
 @_internal
-def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
-    """The observation from the true one in T: encoder quantisation of theta, Gaussian noise, the
-    errors recomputed from the measured theta and theta_dot, the sensors' range (the observation
-    bounds; a diverged value reads 0) and the observation delay (a ring buffer of d + 1 observations)."""
+def sensor_channels_pass(tok, cfg, W, c0, B, T):
+    """``observation="sensors"``: the true sensor channels into T[:9] from the true state observation in
+    T (theta, theta_dot, the reference, e, e_dot) and the gauge's moment and the tip acceleration."""
+    n = len(tok)
     no = cfg.n_obs
     nxo = 2 * no + 2
-    od = nxo + 5
-    enc = cfg.encoder_step
-    if enc > 0.0:
-        for b in range(B):
-            T[0, b] = np.floor(T[0, b] / enc + 0.5) * enc
-    sd_th = cfg.noise_theta
-    sd_thd = cfg.noise_theta_dot
-    sd_q = cfg.noise_q
-    sd_qd = cfg.noise_q_dot
-    noisy = sd_th > 0.0 or sd_thd > 0.0 or sd_q > 0.0 or sd_qd > 0.0
+    for b in range(B):
+        e = c0 + b
+        th_dot = T[no + 1, b]
+        r0 = T[nxo, b]
+        r1 = T[nxo + 1, b]
+        r2 = T[nxo + 2, b]
+        err = T[nxo + 3, b]
+        err_dot = T[nxo + 4, b]
+        T[1, b] = th_dot
+        T[2, b] = W[row(W_SPEC, n, W_ROOT_MOMENT), e]
+        T[3, b] = W[row(W_SPEC, n, W_TIP_ACCELERATION), e]
+        T[4, b] = r0
+        T[5, b] = r1
+        T[6, b] = r2
+        T[7, b] = err
+        T[8, b] = err_dot
+
+
+@_internal
+def sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs):
+    """The observation from the true one in T[:obs_dim]: each channel's quantisation (rounded to its
+    resolution) and Gaussian noise (``obs_table``), the errors recomputed from the measured theta and
+    theta_dot, the sensors' range (the observation's bounds; a diverged value reads 0) and the
+    observation delay (a ring buffer of d + 1 observations)."""
+    od = cfg.obs_dim
+    ch_thd = cfg.ch_theta_dot
+    ch_ref = cfg.ch_ref
+    ch_err = cfg.ch_error
+    quantised = False
+    noisy = False
+    for i in range(od):
+        quantised = quantised or obs_table[T_RESOLUTION, i] > 0.0
+        noisy = noisy or obs_table[T_NOISE, i] > 0.0
+    if quantised:
+        for i in range(od):
+            res = obs_table[T_RESOLUTION, i]
+            if res > 0.0:
+                for b in range(B):
+                    T[i, b] = np.floor(T[i, b] / res + 0.5) * res
     if noisy:
         for b in range(B):
             e = c0 + b
             key = I[row(I_SPEC, 0, I_NOISE_KEY), e]
             k = I[row(I_SPEC, 0, I_K), e]
-            for i in range(nxo):
-                sd = sd_th if i == 0 else (sd_thd if i == no + 1 else (sd_q if i <= no else sd_qd))
+            for i in range(od):
+                sd = obs_table[T_NOISE, i]
                 if sd > 0.0:
                     T[i, b] += sd * hash_normal(key, k, i)
-    if enc > 0.0 or sd_th > 0.0 or sd_thd > 0.0:
+    measured = (
+        obs_table[T_RESOLUTION, 0] > 0.0
+        or obs_table[T_NOISE, 0] > 0.0
+        or obs_table[T_RESOLUTION, ch_thd] > 0.0
+        or obs_table[T_NOISE, ch_thd] > 0.0
+    )
+    if measured:
         for b in range(B):
-            T[nxo + 3, b] = T[nxo, b] - T[0, b]
-            T[nxo + 4, b] = T[nxo + 1, b] - T[no + 1, b]
-    # an exact measurement of a state that has not diverged is inside the bounds already
-    if terminated > 0 or enc > 0.0 or noisy:
+            T[ch_err, b] = T[ch_ref, b] - T[0, b]
+            T[ch_err + 1, b] = T[ch_ref + 1, b] - T[ch_thd, b]
+    # an exact measurement of a state that has not diverged is inside the bounds already; the sensors'
+    # moment and acceleration may leave their range
+    if terminated > 0 or quantised or noisy or cfg.observation != 0:
         for i in range(od):
-            lo = obs_bounds[0, i]
-            hi = obs_bounds[1, i]
+            lo = obs_table[T_LOW, i]
+            hi = obs_table[T_HIGH, i]
             for b in range(B):
                 v = T[i, b]
                 v = 0.0 if v != v else v
@@ -747,20 +804,24 @@ def sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs):
 
 
 @_internal
-def observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity):
+def observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c0, B, a_cl, T, gravity,
+                  extras, tau, force):  # fmt: skip
     """Reference, measures, reward, termination and sensors at the current state: the end of a step
-    (and the start of an episode). Returns how many envs of the block terminated."""
+    under the last substep's loads tau, force (and the start of an episode, with no load). Returns how
+    many envs of the block terminated."""
     reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B)
-    measures_pass(tok, cfg, W, P, c0, B, gravity)
+    measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force)
     reward_pass(tok, cfg, W, c0, B, a_cl)
     true_observation_pass(tok, cfg, W, c0, B, T)
-    terminated = termination_pass(tok, cfg, W, I, obs_bounds, c0, B, T)
-    sensor_pass(cfg, I, obs_bounds, obuf, c0, B, T, terminated, obs)
+    terminated = termination_pass(tok, cfg, W, I, obs_table, c0, B, T)
+    if cfg.observation == 1:
+        sensor_channels_pass(tok, cfg, W, c0, B, T)
+    sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs)
     return terminated
 
 
 @_internal
-def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W0, I0, hist0, obuf0, W, I, hist, obuf, P, obs, c0, S):
+def step_block(tok, cfg, ref_coeffs, ref_table, obs_table, W0, I0, hist0, obuf0, W, I, hist, obuf, P, obs, c0, S):
     """One control period of the block of envs from c0 (see ``flexarm_env.plant`` for the torque's signal
     chain), then observe: block c0 of (W0, I0, hist0, obuf0) is copied into (W, I, hist, obuf) and
     stepped there. S: scratch (scratch_rows(cfg), >= the block). Returns how many envs terminated."""
@@ -789,7 +850,8 @@ def step_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W0, I0, hist0, obuf0
             disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force)
         rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h, coulomb, gravity)
     clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb)
-    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c0, B, a_cl, T, gravity)
+    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c0, B, a_cl, T, gravity,
+                         coulomb or gravity, tau, force)  # fmt: skip
 
 
 @_internal
@@ -817,7 +879,7 @@ def _copy_block(src, dst, c0, B):
 
 
 @_jit()
-def step_into(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
     """One control period of a batch: reads (W, I, hist, obuf) and writes the stepped copy into
     (W2, I2, hist2, obuf2), so the batched env can hand out views of the new buffers; the single env
     passes the same buffers twice and steps in place. Returns the number of terminations, or -1 (and
@@ -830,13 +892,13 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2
     terminated = 0
     for c0 in range(0, N, BLOCK):
         terminated += step_block(
-            tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, c0, S
+            tok, cfg, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, c0, S
         )
     return terminated
 
 
 @_jit(parallel=True)
-def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
+def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
     """step_into with the blocks spread over the CPU cores (bit-identical results)."""
     if not _actions_finite(tok, cfgs[0], W):
         return -1
@@ -845,14 +907,14 @@ def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, hist,
     terminated = 0
     for ib in prange((N + BLOCK - 1) // BLOCK):  # the record is read inside: numba's parfors cannot capture one
         terminated += step_block(
-            tok, cfgs[0], ref_coeffs, ref_table, obs_bounds, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
+            tok, cfgs[0], ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
             np.empty((rows, BLOCK)),
         )  # fmt: skip
     return terminated
 
 
 @_jit()
-def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, cols):
+def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, cols):
     """Observation and outputs of the listed envs at their current state (an episode start): no
     torque has acted yet, so the torque, the loads and the clipped action are 0."""
     cfg = cfgs[0]
@@ -866,8 +928,9 @@ def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf,
         I[row(I_SPEC, 0, I_SATURATED), c] = 0
         c = np.uint64(c)
         B = np.uint64(1)
-        observe_block(tok, cfg, ref_coeffs, ref_table, obs_bounds, W, I, P, obuf, obs, c, B, zero, T,
-                      block_terms(tok, P, c, B)[1])  # fmt: skip
+        coulomb, gravity = block_terms(tok, P, c, B)
+        observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c, B, zero, T, gravity,
+                      coulomb or gravity, zero, zero)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- batched helpers (dynamics.py)

@@ -19,7 +19,7 @@ from flexarm_env.modes import ModalModel
 from flexarm_env.params import HubFriction
 from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS
 
-__all__ = ["Layout", "WORK", "INTS", "PLANT", "CONFIG_DTYPE", "Buffers", "config_record", "pack_plant"]
+__all__ = ["Layout", "WORK", "INTS", "PLANT", "CONFIG_DTYPE", "OBS_TABLE", "Buffers", "config_record", "pack_plant"]
 
 _SIZES = {"n": lambda n: n, "n*n": lambda n: n * n}
 
@@ -94,6 +94,8 @@ WORK = Layout(
         ("tracking_error", 1),  # e = theta_d - theta (true) [rad]
         ("reward", 1),
         ("friction_torque", 1), ("disturbance_torque", 1),  # at the end of the step [N m]
+        ("root_moment", 1),  # the bending moment at the strain gauge, EI w''(x_g) [N m]
+        ("tip_acceleration", 1),  # across the beam in the hub frame, L theta_dd + w_dd(L) - theta_d^2 w(L) [m/s^2]
     ],
 )  # fmt: skip
 
@@ -120,6 +122,7 @@ PLANT = Layout(
         ("damping", "n"),  # 2 zeta_i omega_i [1/s]
         ("phi_tip", "n"),  # phi_i(L) [-]
         ("gravity_S", "n"),  # g S_i [N]
+        ("gauge_curvature", "n"),  # EI phi_i''(x_g): the strain gauge's moment per unit q_i [N m/m]
         ("viscous", 1), ("coulomb", 1), ("smoothing_velocity", 1),  # hub friction [N m s/rad, N m, rad/s]
         ("length", 1),  # L [m]
         ("gravity_moment", 1),  # g (rho L^2/2 + m_p L) [N m]
@@ -135,13 +138,20 @@ _SCALARS = [
     ("w_tracking", np.float64), ("w_deflection", np.float64), ("w_effort", np.float64),
     ("deadband", np.float64), ("delay_substeps", np.int64), ("lag_alpha", np.float64),
     ("lag_mean_factor", np.float64), ("rate_step", np.float64), ("ripple_amplitude", np.float64),
-    ("ripple_order", np.float64), ("noise_theta", np.float64), ("noise_theta_dot", np.float64),
-    ("noise_q", np.float64), ("noise_q_dot", np.float64), ("encoder_step", np.float64), ("obs_delay", np.int64),
+    ("ripple_order", np.float64), ("obs_delay", np.int64),
+    # the observation: 0 "state", 1 "sensors"; its size, and the channels of theta_dot, the reference and e
+    ("observation", np.int64), ("obs_dim", np.int64), ("ch_theta_dot", np.int64), ("ch_ref", np.int64),
+    ("ch_error", np.int64),
     ("dist_kind", np.int64), ("dist_hub", np.float64), ("dist_tip", np.float64), ("dist_start", np.float64),
     ("dist_frequency", np.float64),
 ]  # fmt: skip
 # the record of the task's scalars that the kernels read by name (set by flexarm_env.task)
 CONFIG_DTYPE = np.dtype(_SCALARS)
+
+# The rows of the observation table (float64 (rows, 2 n_obs + 7)), one column per channel: the bounds of
+# the true state observation (what ends an episode), the observation's own bounds (the sensors' range)
+# and each channel's noise std and quantisation step (0: none).
+OBS_TABLE = ("state_low", "state_high", "low", "high", "noise_std", "resolution")
 
 
 def config_record() -> np.ndarray:
@@ -177,6 +187,7 @@ def pack_plant(model: ModalModel, friction: HubFriction | None = None) -> np.nda
         "damping": np.diag(model.C),
         "phi_tip": model.phi_tip,
         "gravity_S": g * model.S,
+        "gauge_curvature": model.params.flexural_rigidity * model.shapes(model.params.strain_gauge_position, 2),
         "viscous": f.viscous,
         "coulomb": f.coulomb,
         "smoothing_velocity": f.smoothing_velocity,

@@ -38,6 +38,10 @@ class FlexLinkParams:
         paper's horizontal plane. With g > 0 the arm moves in a vertical plane: theta is measured from
         the horizontal and gravity pulls toward theta = -pi/2, with the potential
         ``V = g [(rho L^2/2 + m_p L) sin(theta) + S'q cos(theta)]`` (``ModalModel.S``).
+    strain_gauge_position : float
+        Where the strain gauge sits, x_g [m] from the hub, 0 <= x_g <= L (default 0.0: the root). It
+        measures the bending moment ``M = EI w''(x_g, t)`` (the ``observation="sensors"`` channel); it
+        changes nothing in the dynamics.
 
     Notes
     -----
@@ -55,6 +59,7 @@ class FlexLinkParams:
     payload_inertia: float = 0.001  # J_p [kg m^2]
     modal_damping: tuple[float, ...] = field(default=())  # zeta_i [-]
     gravity: float = 0.0  # g [m/s^2]; 0 = the horizontal plane
+    strain_gauge_position: float = 0.0  # x_g [m] from the hub, in [0, L]
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -72,6 +77,11 @@ class FlexLinkParams:
         for name in ("hub_inertia", "payload_mass", "payload_inertia", "gravity"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"FlexLinkParams.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.strain_gauge_position <= self.length:
+            raise ValueError(
+                f"FlexLinkParams.strain_gauge_position must lie on the beam, 0 <= x_g <= length = {self.length} m, "
+                f"got {self.strain_gauge_position!r}"
+            )
         zeta = self.modal_damping
         if isinstance(zeta, (int, float)) and not isinstance(zeta, bool):
             zeta = (zeta,)

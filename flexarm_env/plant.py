@@ -68,7 +68,11 @@ class ActuatorSpec:
 
 @dataclass(frozen=True)
 class SensorSpec:
-    """What the observation is made of. Noise is drawn per step from the env's seeded generator."""
+    """What the observation is made of. Noise is drawn per step from the env's seeded generator.
+
+    The modal channels are read by ``observation="state"``, the strain gauge and the accelerometer by
+    ``observation="sensors"``; the hub encoder and tachometer by both, and the delay applies to the whole
+    observation in either."""
 
     angle_noise_std: float = 0.0  # on theta [rad]
     rate_noise_std: float = 0.0  # on theta_dot [rad/s]
@@ -76,24 +80,34 @@ class SensorSpec:
     modal_rate_noise_std: float = 0.0  # on each q_dot_i [m/s]
     encoder_counts: int = 0  # theta quantised to 2 pi / counts (rounded); 0 = exact
     delay_steps: int = 0  # observation delay in whole control periods
+    moment_noise_std: float = 0.0  # on the strain gauge's bending moment [N m]
+    moment_resolution: float = 0.0  # the gauge's quantisation step [N m] (rounded); 0 = exact
+    acceleration_noise_std: float = 0.0  # on the tip accelerometer [m/s^2]
+    acceleration_resolution: float = 0.0  # the accelerometer's quantisation step [m/s^2]; 0 = exact
 
     def __post_init__(self) -> None:
         _real_fields(
             self,
-            {"angle_noise_std": (0, False), "rate_noise_std": (0, False), "modal_noise_std": (0, False),
-             "modal_rate_noise_std": (0, False)},
-        )  # fmt: skip
+            {name: (0, False) for name in self.REAL_FIELDS},
+        )
         for name in ("encoder_counts", "delay_steps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"SensorSpec.{name} must be an int >= 0, got {v!r}")
-        for name in ("angle_noise_std", "rate_noise_std", "modal_noise_std", "modal_rate_noise_std"):
+        for name in self.REAL_FIELDS:
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"SensorSpec.{name} must be finite")
 
+    REAL_FIELDS = (
+        "angle_noise_std", "rate_noise_std", "modal_noise_std", "modal_rate_noise_std", "moment_noise_std",
+        "moment_resolution", "acceleration_noise_std", "acceleration_resolution",
+    )  # fmt: skip
+
     @property
     def noisy(self) -> bool:
-        return any((self.angle_noise_std, self.rate_noise_std, self.modal_noise_std, self.modal_rate_noise_std))
+        """Whether any channel has noise (then a reset draws the noise key)."""
+        return any((self.angle_noise_std, self.rate_noise_std, self.modal_noise_std, self.modal_rate_noise_std,
+                    self.moment_noise_std, self.acceleration_noise_std))  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,9 @@ actuator      lag 2 / 5 / 10 ms, rate limit 2e4 / 1e4 / 5e3 N m/s, deadband 1 / 
 delay         input delay 1 / 2 / 3 ms
 sensor_noise  noise std on theta 1e-4 / 3e-4 / 1e-3 rad, theta_dot 0.01 / 0.03 / 0.1 rad/s, q 1e-5 /
               3e-5 / 1e-4 m, q_dot 1e-3 / 3e-3 / 1e-2 m/s; encoder - / 4096 / 1024 counts per rev;
+              strain-gauge moment 0.02 / 0.06 / 0.2 N m (resolution - / 0.005 / 0.02 N m), tip
+              acceleration 0.1 / 0.3 / 1 m/s^2 (resolution - / 0.01 / 0.05 m/s^2): about 0.4 / 1.2 / 4 %
+              of the moment's and 0.3 / 1 / 3 % of the acceleration's RMS under the composite on the sine;
               observation delay - / - / 1 step
 disturbance   hub step 5 N m from 2 s / hub sine 10 N m at 3 Hz + tip 2 N from 1 s / random hub
               20 N m RMS + tip 5 N RMS
@@ -168,6 +171,10 @@ def _sensor_spec(i: int) -> SensorSpec:
         modal_rate_noise_std=1e-3 * f,
         encoder_counts=_pick(i, 0, 4096, 1024),
         delay_steps=_pick(i, 0, 0, 1),
+        moment_noise_std=0.02 * f,
+        moment_resolution=_pick(i, 0.0, 0.005, 0.02),
+        acceleration_noise_std=0.1 * f,
+        acceleration_resolution=_pick(i, 0.0, 0.01, 0.05),
     )
 
 

@@ -22,14 +22,17 @@ import numpy as np
 
 from flexarm_env import kernels
 from flexarm_env.dynamics import free_hub_frequencies, state_size
-from flexarm_env.layout import INTS, PLANT, WORK, Buffers, config_record, pack_plant
+from flexarm_env.layout import INTS, OBS_TABLE, PLANT, WORK, Buffers, config_record, pack_plant
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
 from flexarm_env.reference import make_reference
 from flexarm_env.scenarios import SCENARIOS, get_scenario, plant_summary
 
-__all__ = ["Task", "Buffers", "make_task", "observation_bounds", "default_substeps", "TERMINATION_REASONS"]
+__all__ = [
+    "Task", "Buffers", "make_task", "observation_bounds", "sensor_bounds", "default_substeps", "TERMINATION_REASONS",
+    "OBSERVATIONS",
+]  # fmt: skip
 
 TERMINATION_REASONS = kernels.TERMINATION_REASONS
 
@@ -76,6 +79,32 @@ def observation_bounds(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
          [THETA_MAX, THETA_DOT_MAX, THETA_DDOT_MAX, 2 * THETA_MAX, 2 * THETA_DOT_MAX]]
     ).astype(np.float32)  # fmt: skip
     return -hi, hi
+
+
+OBSERVATIONS = ("state", "sensors")
+SENSOR_CHANNELS = ("theta", "theta_dot", "root_moment", "tip_acceleration", "theta_d", "theta_d_dot",
+                   "theta_d_ddot", "e", "e_dot")  # fmt: skip
+
+
+def sensor_bounds(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) float32 bounds of ``observation="sensors"`` (see the table in ``env.py``): the
+    encoder's and tachometer's ranges and the reference's as in the state observation; the gauge's
+    range is the moment of every mode at its deflection bound with the largest curvature on the beam,
+    the accelerometer's L theta_dd_max plus every mode at its bounds (q_dd <= factor omega q_dot_max)
+    plus the centripetal term at the rate bound."""
+    p = model.params
+    lo, hi = observation_bounds(model)
+    n = model.n_modes
+    q_max, qd_max = hi[1 : n + 1].astype(float), hi[n + 2 : 2 * n + 2].astype(float)
+    xs = np.linspace(0.0, p.length, 401)
+    curv_max = np.abs(model.shapes(xs, 2)).max(axis=0)
+    moment_max = p.flexural_rigidity * float(curv_max @ q_max)
+    phi_tip = np.abs(model.phi_tip)
+    accel_max = (p.length * THETA_DDOT_MAX + float(phi_tip @ (MODE_RATE_FACTOR * model.omega_clamped * qd_max))
+                 + THETA_DOT_MAX**2 * MODE_DEFLECTION_MAX * p.length)  # fmt: skip
+    ref_err = hi[2 * n + 2 :]
+    high = np.concatenate([[THETA_MAX, THETA_DOT_MAX, moment_max, accel_max], ref_err]).astype(np.float32)
+    return -high, high
 
 
 def _positive_float(name: str, value: Any) -> float:
@@ -188,6 +217,7 @@ class Task:
     max_torque: float  # [N m]
     max_tracking_error: float | None  # [rad]
     weights: np.ndarray  # (tracking, deflection, effort)
+    observation: str = "state"  # "state" (the modal state) or "sensors" (encoder, tachometer, gauge, accelerometer)
 
     def __post_init__(self) -> None:
         n, no = self.plant_model.n_modes, self.model.n_modes
@@ -195,7 +225,10 @@ class Task:
         self.n_modes = no
         self.token = kernels.mode_token(n)
         self.nx = state_size(n)
-        self.obs_low, self.obs_high = observation_bounds(self.model)
+        # the true state observation's bounds end an episode in either observation mode
+        self.state_low, self.state_high = observation_bounds(self.model)
+        sensors = self.observation == "sensors"
+        self.obs_low, self.obs_high = sensor_bounds(self.model) if sensors else (self.state_low, self.state_high)
         self.obs_dim = self.obs_low.size
         self.work_rows = WORK.slices(n)
         self.int_rows = INTS.offsets(n)
@@ -219,10 +252,10 @@ class Task:
             "lag_alpha": 1.0 if act.lag_time_constant == 0.0 else -math.expm1(-h / act.lag_time_constant),
             "rate_step": 1e300 if math.isinf(act.rate_limit) else act.rate_limit * h,
             "ripple_amplitude": act.ripple_amplitude, "ripple_order": act.ripple_order,
-            "noise_theta": sen.angle_noise_std, "noise_theta_dot": sen.rate_noise_std,
-            "noise_q": sen.modal_noise_std, "noise_q_dot": sen.modal_rate_noise_std,
-            "encoder_step": 0.0 if sen.encoder_counts == 0 else 2.0 * math.pi / sen.encoder_counts,
             "obs_delay": sen.delay_steps,
+            "observation": OBSERVATIONS.index(self.observation), "obs_dim": self.obs_dim,
+            "ch_theta_dot": 1 if sensors else no + 1, "ch_ref": 4 if sensors else 2 * no + 2,
+            "ch_error": 7 if sensors else 2 * no + 5,
             "dist_kind": kernels.DIST_KINDS[dis.kind] if dis.active else 0,
             "dist_hub": dis.hub_torque, "dist_tip": dis.tip_force, "dist_start": dis.start,
             "dist_frequency": dis.frequency,
@@ -239,12 +272,34 @@ class Task:
             self.ref_table = np.ascontiguousarray(np.vstack(self.reference(np.arange(REF_TABLE_STEPS) * self.dt)))
         else:
             self.ref_table = np.zeros((3, 1))
-        self.obs_bounds = np.ascontiguousarray(np.vstack([self.obs_low, self.obs_high]).astype(np.float64))
+        self.obs_table = self._observation_table()
         self.noisy = self.plant.sensor.noisy
         self.n_dist_phase = kernels.N_DIST_SINES if values["dist_kind"] == 3 else 0
         self.callable_reference = self.reference.kind < 0
         self._plant_column = pack_plant(self.plant_model, self.plant.friction)
         self._kernels: dict[str, Any] = {}
+
+    def _observation_table(self) -> np.ndarray:
+        """The kernels' per-channel table (``layout.OBS_TABLE``), one column per channel of the true
+        state observation (2 n + 7 >= 9 channels, so the sensors' 9 fit)."""
+        sen, no = self.plant.sensor, self.n_modes
+        width = self.state_low.size
+        table = np.zeros((len(OBS_TABLE), width))
+        rows = {name: i for i, name in enumerate(OBS_TABLE)}
+        table[rows["state_low"]], table[rows["state_high"]] = self.state_low, self.state_high
+        od = self.obs_dim
+        table[rows["low"], :od], table[rows["high"], :od] = self.obs_low, self.obs_high
+        noise, res = table[rows["noise_std"]], table[rows["resolution"]]
+        noise[0] = sen.angle_noise_std
+        res[0] = 0.0 if sen.encoder_counts == 0 else 2.0 * math.pi / sen.encoder_counts
+        if self.observation == "sensors":
+            noise[1:4] = sen.rate_noise_std, sen.moment_noise_std, sen.acceleration_noise_std
+            res[2:4] = sen.moment_resolution, sen.acceleration_resolution
+        else:
+            noise[1 : no + 1] = sen.modal_noise_std
+            noise[no + 1] = sen.rate_noise_std
+            noise[no + 2 : 2 * no + 2] = sen.modal_rate_noise_std
+        return np.ascontiguousarray(table)
 
     # ------------------------------------------------------------------ buffers
     def new_buffers(self, num: int) -> Buffers:
@@ -281,7 +336,7 @@ class Task:
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"initial_state must be finite, got {x0}")
         observed = np.concatenate([x0[: no + 1], x0[n + 1 : n + 2 + no]])
-        lo, hi = self.obs_low[: 2 * no + 2], self.obs_high[: 2 * no + 2]
+        lo, hi = self.state_low[: 2 * no + 2], self.state_high[: 2 * no + 2]
         if np.any(observed < lo) or np.any(observed > hi):
             raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
         if n > no:  # the plant's extra modes: the same bounds, from the plant's own mode shapes
@@ -332,7 +387,7 @@ class Task:
         vals = self.reference.evaluate(t)
         no = 2 * self.n_modes + 2
         for i in range(3):
-            lo, hi = float(self.obs_low[no + i]), float(self.obs_high[no + i])
+            lo, hi = float(self.state_low[no + i]), float(self.state_high[no + i])
             if not lo <= vals[i] <= hi:
                 raise ValueError(f"the reference callable left the observation bounds at t={t}: {vals}")
         return vals
@@ -342,7 +397,7 @@ class Task:
 
     # ------------------------------------------------------------------ kernels
     def _tables(self) -> tuple:
-        return (self.token, self.cfgs, self.ref_coeffs, self.ref_table, self.obs_bounds)
+        return (self.token, self.cfgs, self.ref_coeffs, self.ref_table, self.obs_table)
 
     def kernel(self, name: str, *buffers: Any):
         """The compiled entry point of ``kernels.<name>`` for this task, called with the buffers'
@@ -367,6 +422,7 @@ class Task:
     FLOAT_KEYS = (
         "t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_ref_ddot", "tau", "tip_deflection",
         "tip_deflection_rate", "energy", "tracking_error", "reward", "friction_torque", "disturbance_torque",
+        "root_moment", "tip_acceleration",
     )  # fmt: skip
 
     def info_rows(self) -> tuple[int, ...]:
@@ -389,6 +445,7 @@ def make_task(
     level: str = "medium",
     randomize: bool = False,
     plant: PlantSpec | None = None,
+    observation: str = "state",
 ) -> Task:
     """Validate the env arguments (see ``FlexLinkEnv``) and build the task."""
     n = check_n_modes(n_modes)
@@ -403,6 +460,10 @@ def make_task(
     for name, flag in (("random_initial_state", random_initial_state), ("randomize", randomize)):
         if not isinstance(flag, (bool, np.bool_)):
             raise TypeError(f"{name} must be a bool, got {flag!r}")
+    if not isinstance(observation, str):
+        raise TypeError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     scen = get_scenario("nominal" if scenario is None else scenario)
     if plant is not None:
         if scenario is not None and scen.name != "nominal":
@@ -428,7 +489,7 @@ def make_task(
         params=params, model=model, plant=plant, plant_model=plant_model, scenario=scen, level=level,
         randomize=bool(randomize), random_initial_state=bool(random_initial_state), reference=ref, dt=dt,
         substeps=nsub, max_torque=max_torque, max_tracking_error=max_tracking_error,
-        weights=resolve_reward_weights(reward_weights),
+        weights=resolve_reward_weights(reward_weights), observation=observation,
     )  # fmt: skip
     _check_reference_in_bounds(task)
     return task
@@ -443,6 +504,6 @@ def _check_reference_in_bounds(task: Task) -> None:
     nx = state_size(task.n_modes)
     names = ("theta_d", "theta_d_dot", "theta_d_ddot")
     for i in range(3):
-        lo, hi = float(task.obs_low[nx + i]), float(task.obs_high[nx + i])
+        lo, hi = float(task.state_low[nx + i]), float(task.state_high[nx + i])
         if vals[i].min() < lo or vals[i].max() > hi:
             raise ValueError(f"reference {task.reference!r}: {names[i]} leaves the observation bounds [{lo}, {hi}]")
