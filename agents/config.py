@@ -18,10 +18,15 @@ string; such strings are refused with a hint).
 from __future__ import annotations
 
 import dataclasses
+import types as types_module
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from agents.features import DEFAULT_SCALE, ResidualConfig
+from flexarm_env.task import DEFAULT_MAX_TRACKING_ERROR
 
 __all__ = ["ALGOS", "ConfigError", "EnvConfig", "TrainConfig", "default_hyperparams_dir", "load_config"]
 
@@ -55,33 +60,20 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
-class EnvConfig:
-    """The residual env's settings (kwargs of ``FlexLinkResidual-v0``)."""
+class EnvConfig(ResidualConfig):
+    """The residual env's settings (kwargs of ``FlexLinkResidual-v0``): the ``FlexLink-v0`` env's below, and every
+    field of :class:`agents.features.ResidualConfig` (the residual, the episode, the plants, the reward shaping),
+    whose defaults are stated there. Two differ for training: ``scale`` is the residual default stated explicitly
+    (so that ``config.yml`` records it) and ``reward_scale`` is 100 (errors in units of 0.1 rad)."""
 
     scenario: str = "combined"
     level: str = "medium"
     randomize: bool = True
-    scale: float = 80.0  # [N m] residual authority (agents.residual.DEFAULT_SCALE)
-    decision_period: int = 10  # env steps per decision
-    include_tau_base: bool = True
-    max_tracking_error: float | None = 1.5707963267948966  # [rad] pi/2 as the env's default
-    reference: Any = "sine"
+    max_tracking_error: float | None = DEFAULT_MAX_TRACKING_ERROR  # [rad] the env's default
+    reference: str | list = "sine"  # a name, or [name, {kwargs}]
+    reward_weights: dict | None = None  # the env's reward weights; the YAMLs give the tracking term only
+    scale: float | None = DEFAULT_SCALE  # [N m]
     reward_scale: float = 100.0
-    reward_weights: Any = None  # the env's reward weights; the YAMLs give the tracking term only
-    smoothness_penalty: float = 0.0  # -c (a - a_prev)^2 per decision
-    residual_penalty: float = 0.0  # -c a^2 per decision
-    residual_time_constant: float = 0.0  # [s] low-pass of the applied residual (0: a step hold)
-    observation: str = "full"  # "full", "errors" (no reference / hub angle features) or "tracking" (e, e_dot)
-    vibration_penalty: float = 0.0  # -c sum w_dot_tip^2 over the held steps
-    termination_penalty: float = 0.0  # subtracted on termination (needed from scratch)
-    vibration_hp_penalty: float = 0.0  # -c sum w_hp^2: tip deflection high-passed (4th-order, causal) over the hold
-    vibration_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off (the vibration metric's)
-    vibration_hp_start: float = 0.5  # [s] the penalty counts from this time (the vibration metric's window)
-    residual_hp_penalty: float = 0.0  # -c sum (r_hp / scale)^2: the applied residual high-passed, over the hold
-    residual_hp_cutoff_hz: float = 3.0  # [Hz] that high-pass's cut-off
-    observation_lowpass_hz: float = 0.0  # [Hz] causal low-pass of the measured observation (0: off)
-    slow_time_constant: float = 0.0  # [s] adds the low-passed e and e theta_d_ddot as features (0: off)
-    nominal_fraction: float = 0.0  # share of training episodes on the nominal plant
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``gymnasium.make("FlexLinkResidual-v0", ...)``."""
@@ -126,16 +118,20 @@ _RUN_TYPES: dict[str, tuple[type, ...]] = {
     "warmup_steps": (int,), "warmup_noise": _NUM, "warmup_gradient_steps": (int,), "normalize": (bool,),
     "eval_freq": (int,), "n_eval_episodes": (int,), "checkpoint_freq": (int,),
 }  # fmt: skip
+
+
+def _yaml_types(hint: Any) -> tuple[type, ...]:
+    """The YAML value types of a field's type hint (a float may be written as an int)."""
+    types: list[type] = []
+    for t in typing.get_args(hint) if isinstance(hint, types_module.UnionType) else (hint,):
+        types.extend(_NUM if t is float else (t,))
+    return tuple(types)
+
+
+# the env section's keys and types, from EnvConfig's fields
 _ENV_TYPES: dict[str, tuple[type, ...]] = {
-    "scenario": (str,), "level": (str,), "randomize": (bool,), "scale": _NUM, "decision_period": (int,),
-    "include_tau_base": (bool,), "max_tracking_error": (*_NUM, type(None)), "reference": (str, list),
-    "reward_scale": _NUM, "reward_weights": (dict, type(None)), "smoothness_penalty": _NUM,
-    "residual_penalty": _NUM, "nominal_fraction": _NUM, "residual_time_constant": _NUM,
-    "observation": (str,), "vibration_penalty": _NUM, "termination_penalty": _NUM,
-    "vibration_hp_penalty": _NUM, "vibration_cutoff_hz": _NUM, "vibration_hp_start": _NUM,
-    "residual_hp_penalty": _NUM, "residual_hp_cutoff_hz": _NUM, "observation_lowpass_hz": _NUM,
-    "slow_time_constant": _NUM,
-}  # fmt: skip
+    name: _yaml_types(hint) for name, hint in typing.get_type_hints(EnvConfig).items()
+}
 
 
 def default_hyperparams_dir() -> Path:
@@ -205,7 +201,11 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
     if "env" in run:
         env = run["env"]
         _check_keys(f"{where}.env", env, _ENV_TYPES)
-        run["env"] = EnvConfig(**{k: _check(f"{where}.env", k, v, _ENV_TYPES[k]) for k, v in env.items()})
+        checked = {k: _check(f"{where}.env", k, v, _ENV_TYPES[k]) for k, v in env.items()}
+        try:
+            run["env"] = EnvConfig(**checked)
+        except (TypeError, ValueError) as exc:  # a value out of range (ResidualConfig checks every field)
+            raise ConfigError(f"{where}.env: {exc}") from None
     return TrainConfig(algo=algo, hyperparams=hyper, **run)
 
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import json
 import math
+import types
+import typing
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -30,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from agents.features import POLICY, ResidualConfig
 
 __all__ = [
     "FORMAT",
@@ -51,16 +55,21 @@ RUN_BEST_POLICY = "best_policy"  # EvalCallback's best one
 ALGOS = ("sac", "td3", "ppo")
 # the activation functions a config may name (torch.nn classes); anything else is refused
 ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid")
-# the ResidualPolicy keyword arguments a config may set, with their JSON types
+
+
+def _json_types(hint: Any) -> tuple[type, ...]:
+    """The JSON value types of a type hint (a float may be written as an int)."""
+    out: list[type] = []
+    for t in typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,):
+        out.extend((int, float) if t is float else (t,))
+    return tuple(out)
+
+
+# the ResidualPolicy keyword arguments a config may set (the "policy" fields of ResidualConfig, and base), with
+# their JSON types
 RESIDUAL_KEYS: dict[str, tuple[type, ...]] = {
     "base": (str, type(None)),
-    "scale": (int, float, type(None)),
-    "decision_period": (int,),
-    "include_tau_base": (bool,),
-    "residual_time_constant": (int, float),
-    "observation": (str,),
-    "observation_lowpass_hz": (int, float),
-    "slow_time_constant": (int, float),
+    **{k: _json_types(h) for k, h in typing.get_type_hints(ResidualConfig).items() if k in ResidualConfig.keys(POLICY)},
 }
 # SB3 policy constructor arguments that are plain values and may pass through the config
 _PLAIN_POLICY_KWARGS = ("use_sde", "log_std_init", "use_expln", "clip_mean", "n_critics", "normalize_images",
@@ -157,19 +166,13 @@ def _box_from_dict(data: Any, where: str) -> Any:
 
 def residual_settings(train_config: Mapping[str, Any]) -> dict[str, Any]:
     """:class:`agents.train.ResidualPolicy`'s keyword arguments from a resolved training config (``config.yml``):
-    the composite base and the env's scale, or, from scratch, no base and the full torque authority."""
+    the composite base and the env's ``"policy"`` settings (:class:`agents.features.ResidualConfig`; a key the
+    config lacks takes the default there), or, from scratch, no base and the full torque authority."""
     e = train_config["env"]
     scratch = bool(train_config.get("from_scratch", False))
-    return {
-        "base": None if scratch else "composite",
-        "scale": None if scratch else float(e["scale"]),
-        "decision_period": int(e["decision_period"]),
-        "include_tau_base": bool(e["include_tau_base"]),
-        "residual_time_constant": float(e.get("residual_time_constant", 0.0)),
-        "observation": str(e.get("observation", "full")),
-        "observation_lowpass_hz": float(e.get("observation_lowpass_hz", 0.0)),
-        "slow_time_constant": float(e.get("slow_time_constant", 0.0)),
-    }
+    settings = {k: e.get(k, default) for k, default in ResidualConfig.defaults(POLICY).items()}
+    settings["scale"] = None if scratch or settings["scale"] is None else float(settings["scale"])
+    return {"base": None if scratch else "composite", **settings}
 
 
 def _check_residual(data: Any, where: str) -> dict[str, Any]:

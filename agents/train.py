@@ -48,22 +48,8 @@ import gymnasium as gym
 import numpy as np
 
 from agents.config import ConfigError, TrainConfig, load_config
-from agents.residual import (
-    DEFAULT_SCALE,
-    ERROR_SCALE,
-    OBS_CLIP,
-    TAU_BASE_SCALE,
-    FeatureLowpass,
-    TestSeedReset,
-    _check_nonnegative,
-    lowpass_section,
-    make_residual_env,
-    observation_indices,
-    observation_scales,
-    reference_columns,
-    residual_filter,
-    slow_update,
-)
+from agents.features import POLICY, ResidualConfig, ResidualFeatures
+from agents.residual import TestSeedReset, check_settings, make_residual_env
 from flexarm_env.scenarios import TEST_SEEDS, TRAIN_SEEDS
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
@@ -420,55 +406,32 @@ def train(
 class ResidualPolicy:
     """A trained residual (or from-scratch) model as a controller on plain ``FlexLink-v0`` observations.
 
-    It reproduces :class:`agents.residual.ResidualWrapper` exactly: the base torque every env step, the model's
-    decision every ``decision_period`` steps, the correction held in between. It counts env steps itself: call
-    :meth:`reset` at the start of each episode (or pass ``episode_start=True`` to ``predict``). The last episode's
-    ``tau_base``, ``tau_residual`` and ``tau_total`` [N m] are kept in :attr:`history`.
+    It runs the residual env's own features (:class:`agents.features.ResidualFeatures`, the code of
+    :class:`agents.residual.ResidualWrapper`): the base torque every env step, the model's decision every
+    ``decision_period`` steps, the correction held in between. It counts env steps itself: call :meth:`reset` at
+    the start of each episode (or pass ``episode_start=True`` to ``predict``). The last episode's ``tau_base``,
+    ``tau_residual`` and ``tau_total`` [N m] are kept in :attr:`history`.
+
+    ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
+    ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
+    ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
     """
 
-    def __init__(
-        self,
-        model: Any,
-        env: Any,
-        *,
-        base: Any = "composite",
-        scale: float | None = None,
-        decision_period: int = 10,
-        include_tau_base: bool = True,
-        residual_time_constant: float = 0.0,
-        observation: str = "full",
-        observation_lowpass_hz: float = 0.0,
-        slow_time_constant: float = 0.0,
-        vecnormalize: Any = None,
-    ) -> None:
-        u = env.unwrapped
-        if base == "composite":
-            from baselines.controllers import CompositeController
-
-            base = CompositeController.for_env(env)
+    def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
+                 **settings: Any) -> None:  # fmt: skip
+        check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
         self.model = model
-        self.base = base
-        self.max_torque = float(u.max_torque)
-        default_scale = self.max_torque if base is None else DEFAULT_SCALE
-        self.scale = float(default_scale if scale is None else scale)
-        self.decision_period = int(decision_period)
-        self.include_tau_base = bool(include_tau_base) and base is not None
         self.vecnormalize = vecnormalize
-        self.residual_time_constant, self._alpha = residual_filter(residual_time_constant, float(u.dt))
-        self._scales = observation_scales(env)
-        self._obs_idx = observation_indices(u.n_modes, observation)
-        self._e_col = self._scales.size - 2
-        self._n_obs = self._scales.size
-        self._ref_cols = reference_columns(u.n_modes)
-        self._acc_col = int(self._ref_cols[-1])  # theta_d_ddot
-        self.slow_time_constant, self._slow_alpha = residual_filter(slow_time_constant, float(u.dt),
-                                                                    "slow_time_constant")  # fmt: skip
-        self.observation_lowpass_hz = _check_nonnegative("observation_lowpass_hz", observation_lowpass_hz, " [Hz]")
-        self._lp = (
-            FeatureLowpass(lowpass_section(self.observation_lowpass_hz, float(u.dt)))
-            if self.observation_lowpass_hz > 0.0
-            else None
-        )
+        self.config = ResidualConfig(**settings)
+        self.feat = f = ResidualFeatures(env, self.config, base)
+        self.base = f.base
+        self.max_torque = f.max_torque
+        self.scale = f.scale
+        self.decision_period = f.decision_period
+        self.include_tau_base = f.include_tau_base
+        self.residual_time_constant = f.residual_time_constant
+        self.observation_lowpass_hz = f.observation_lowpass_hz
+        self.slow_time_constant = f.slow_time_constant
         self.reset()
 
     @classmethod
@@ -505,7 +468,7 @@ class ResidualPolicy:
     @property
     def n_features(self) -> int:
         """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
-        return int(self._obs_idx.size + 2 + int(self.include_tau_base) + (2 if self._slow_alpha < 1.0 else 0))
+        return self.feat.n_features
 
     def reset(self) -> None:
         """Start of an episode (of every env of a batch)."""
@@ -515,20 +478,7 @@ class ResidualPolicy:
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
         """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
-        if self.base is None:
-            return np.zeros(obs.shape[0])
-        tau_s, tau_f = self.base.torque_components(obs)
-        return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
-
-    def features(self, obs: np.ndarray, tau_base: np.ndarray, r: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
-        """The residual env's observation (see :mod:`agents.residual`) for a batch; ``r``: applied residual [N m]."""
-        x = (np.asarray(obs, dtype=np.float64) / self._scales)[:, self._obs_idx]
-        extra = [tau_base / TAU_BASE_SCALE] if self.include_tau_base else []
-        extra += [r / self.scale, e_mean / ERROR_SCALE]
-        if self._slow_alpha < 1.0:
-            extra += [self._slow[:, 0] / ERROR_SCALE, self._slow[:, 1] / ERROR_SCALE]
-        out = np.concatenate([x, np.column_stack(extra)], axis=1)
-        return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+        return self.feat.base_torque(obs)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
@@ -539,48 +489,33 @@ class ResidualPolicy:
         single = obs.ndim == 1
         obs = obs[None, :] if single else obs
         n = obs.shape[0]
-        if self._batch != n:
-            if self._k != 0:
-                raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
-            self._batch = n
-            self._r = np.zeros(n)
-            self._tau_res = np.zeros(n)
-            self._e_sum = np.zeros(n)
-            self._slow = np.zeros((n, 2))
-        tau_base = self.base_torque(obs)
-        seen_obs, seen_tau = obs, tau_base  # what the policy sees: with the low-pass, the measured part filtered
-        if self._lp is not None:
-            x = np.column_stack([np.asarray(obs, dtype=np.float64), tau_base])
-            feat = self._lp.reset(x) if self._k == 0 else self._lp.step(x)
-            seen_obs = feat[:, : self._n_obs].copy()
-            seen_obs[:, self._ref_cols] = obs[:, self._ref_cols]
-            seen_tau = feat[:, self._n_obs]
-        e = seen_obs[:, self._e_col].astype(np.float64)
-        if self._k > 0:
-            self._e_sum = self._e_sum + e
-            if self._slow_alpha < 1.0:  # the raw error, as the wrapper
-                self._slow = slow_update(self._slow, obs[:, self._e_col], obs[:, self._acc_col], self._slow_alpha)
+        f = self.feat
+        if self._batch != n and self._k != 0:
+            raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
+        self._batch = n
+        if self._k == 0:
+            f.start(obs)
+        else:
+            f.observe(obs)
         if self._k % self.decision_period == 0:
-            e_mean = e if self._k == 0 else self._e_sum / self.decision_period
-            self._e_sum = np.zeros(n)
-            feats = self.features(seen_obs, seen_tau, self._r, e_mean)
+            if self._k > 0:
+                f.end_hold()
+            feats = f.observation()
             if self.vecnormalize is not None:
                 feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
             a, _ = self.model.predict(feats, deterministic=deterministic)
-            a = np.clip(np.asarray(a, dtype=np.float64).reshape(n), -1.0, 1.0)
-            self._tau_res = self.scale * a
+            f.decide(np.asarray(a).reshape(n))
+        tau_base = f.tau_base.copy()
         self._k += 1
-        alpha = self._alpha
-        self._r = self._tau_res.copy() if alpha == 1.0 else self._r + alpha * (self._tau_res - self._r)
-        act = np.clip((tau_base + self._r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        act = f.command()
         h = self.history
         if single:
             h["tau_base"].append(float(tau_base[0]))
-            h["tau_residual"].append(float(self._r[0]))
+            h["tau_residual"].append(float(f.r[0]))
             h["tau_total"].append(float(act[0, 0]) * self.max_torque)
             return act[0], state
         h["tau_base"].append(tau_base)
-        h["tau_residual"].append(self._r.copy())
+        h["tau_residual"].append(f.r.copy())
         h["tau_total"].append(act[:, 0].astype(np.float64) * self.max_torque)
         return act, state
 

@@ -12,6 +12,7 @@ import pytest
 
 import agents  # noqa: F401  (registers FlexLinkResidual-v0)
 from agents.residual import ResidualWrapper, TestSeedReset, make_residual_env
+from agents.shaping import RewardShaping
 from baselines.controllers import CompositeController
 from flexarm_env.env import FlexLinkEnv
 
@@ -189,7 +190,9 @@ def test_import_agents_does_not_import_torch():
 
 
 def test_smoothness_penalty():
-    env = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), smoothness_penalty=2.0, reward_scale=1.0)
+    env = RewardShaping(
+        ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), reward_scale=1.0), smoothness_penalty=2.0
+    )
     ref = ResidualWrapper(FlexLinkEnv(), base=ConstantBase(0.0), reward_scale=1.0)
     for e in (env, ref):
         e.reset(seed=0)
@@ -249,7 +252,7 @@ def test_error_only_observation():
 
 
 def test_vibration_penalty_sums_the_tip_rate():
-    env = ResidualWrapper(FlexLinkEnv(), reward_scale=1.0, vibration_penalty=3.0)
+    env = RewardShaping(ResidualWrapper(FlexLinkEnv(), reward_scale=1.0), vibration_penalty=3.0)
     ref = ResidualWrapper(FlexLinkEnv(), reward_scale=1.0)
     inner = FlexLinkEnv()
     ctrl = CompositeController.for_env(inner)
@@ -326,17 +329,26 @@ def test_vibration_hp_penalty_sums_the_high_passed_tip_deflection():
 
 
 def test_vibration_hp_penalty_bad_values():
-    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+    """A wrong type is a TypeError, a wrong value a ValueError (flexarm_env.validate), from make_residual_env and
+    from the shaping wrapper alike."""
+    for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="vibration_hp_penalty"):
-            ResidualWrapper(FlexLinkEnv(), vibration_hp_penalty=bad)
+            make_residual_env(vibration_hp_penalty=bad)
+    for bad in (True, "1", None):
+        with pytest.raises(TypeError, match="vibration_hp_penalty"):
+            RewardShaping(ResidualWrapper(FlexLinkEnv()), vibration_hp_penalty=bad)
     for bad in (0.0, -3.0, 500.0, float("nan")):
         with pytest.raises(ValueError, match="vibration_cutoff_hz"):
-            ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=bad)
+            RewardShaping(ResidualWrapper(FlexLinkEnv()), vibration_cutoff_hz=bad)
     with pytest.raises(TypeError, match="vibration_cutoff_hz"):
-        ResidualWrapper(FlexLinkEnv(), vibration_cutoff_hz=None)
-    for bad in (-0.1, float("inf"), None):
+        make_residual_env(vibration_cutoff_hz=None)
+    for bad in (-0.1, float("inf")):
         with pytest.raises(ValueError, match="vibration_hp_start"):
-            ResidualWrapper(FlexLinkEnv(), vibration_hp_start=bad)
+            make_residual_env(vibration_hp_start=bad)
+    with pytest.raises(TypeError, match="vibration_hp_start"):
+        make_residual_env(vibration_hp_start=None)
+    with pytest.raises(TypeError, match="reward-shaping"):  # the residual env itself has no penalties
+        ResidualWrapper(FlexLinkEnv(), vibration_hp_penalty=1.0)
 
 
 def test_vibration_hp_penalty_counts_from_the_start_time():
@@ -361,7 +373,7 @@ def test_residual_hp_penalty_sums_the_high_passed_residual():
     from scipy.signal import butter, sosfilt
 
     kw = dict(base=ConstantBase(0.0), scale=50.0, reward_scale=1.0, residual_time_constant=0.005)
-    env = ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=7.0, residual_hp_cutoff_hz=4.0, **kw)
+    env = RewardShaping(ResidualWrapper(FlexLinkEnv(), **kw), residual_hp_penalty=7.0, residual_hp_cutoff_hz=4.0)
     ref = ResidualWrapper(FlexLinkEnv(), **kw)
     actions = [0.5, 0.5, -0.5, 1.0, 0.0, 0.0, 0.2, 0.2]
     for _episode in range(2):  # the second episode starts the filter at rest again
@@ -385,14 +397,16 @@ def test_residual_hp_penalty_sums_the_high_passed_residual():
         expected = 7.0 * np.square(hp).reshape(len(actions), 10).sum(axis=1)
         assert expected[0] > 1.0
         np.testing.assert_allclose(penalties, expected, rtol=1e-7, atol=1e-10)
-    for bad in (-1.0, float("nan"), True):
+    for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="residual_hp_penalty"):
-            ResidualWrapper(FlexLinkEnv(), residual_hp_penalty=bad)
+            make_residual_env(residual_hp_penalty=bad)
+    with pytest.raises(TypeError, match="residual_hp_penalty"):
+        make_residual_env(residual_hp_penalty=True)
     for bad in (0.0, 500.0):
         with pytest.raises(ValueError, match="residual_hp_cutoff_hz"):
-            ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz=bad)
+            RewardShaping(ResidualWrapper(FlexLinkEnv()), residual_hp_cutoff_hz=bad)
     with pytest.raises(TypeError, match="residual_hp_cutoff_hz"):
-        ResidualWrapper(FlexLinkEnv(), residual_hp_cutoff_hz="3")
+        make_residual_env(residual_hp_cutoff_hz="3")
 
 
 def test_lowpass_section_is_scipys_butterworth():

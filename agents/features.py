@@ -1,0 +1,455 @@
+"""The residual's settings and its features, once: for the training env, the deployed policy and the batched env.
+
+:class:`ResidualConfig` states every setting of ``FlexLinkResidual-v0`` and its default once; the residual env
+(:class:`agents.residual.ResidualWrapper`), the batched env (:class:`agents.residual_vector.FlexLinkResidualVectorEnv`),
+the reward shaping (:mod:`agents.shaping`), the deployed policy (:class:`agents.train.ResidualPolicy`), the model
+files (:mod:`agents.model_io`) and the training YAML (:class:`agents.config.EnvConfig`) all read it.
+
+:class:`ResidualFeatures` is the residual's per-env-step machinery on a batch of N envs (N = 1 for one env): the base
+torque, the held decision and its low-pass, the observation low-pass, the slow features, the hold-mean error and the
+policy's observation. Its methods follow an episode: :meth:`~ResidualFeatures.start` at the reset,
+:meth:`~ResidualFeatures.decide` with the agent's action, then every env step :meth:`~ResidualFeatures.command` (the
+env action) and :meth:`~ResidualFeatures.observe` (the new env observation), and :meth:`~ResidualFeatures.end_hold`
+before the next :meth:`~ResidualFeatures.observation`. Each takes ``rows`` (a slice or an index array) to act on part
+of the batch; numpy only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from scipy.signal import butter
+
+from flexarm_env.validate import check_bool, check_int, check_real
+
+__all__ = [
+    "ACC_SCALE",
+    "DEFAULT_DECISION_PERIOD",
+    "DEFAULT_DURATION",
+    "DEFAULT_SCALE",
+    "ERROR_SCALE",
+    "OBSERVATIONS",
+    "OBS_CLIP",
+    "TAU_BASE_SCALE",
+    "FeatureLowpass",
+    "ResidualConfig",
+    "ResidualFeatures",
+    "lowpass_section",
+    "observation_indices",
+    "observation_scales",
+    "reference_columns",
+    "residual_filter",
+    "slow_update",
+]
+
+DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
+DEFAULT_SCALE = 80.0  # [N m] residual authority with a base controller (without one: max_torque)
+DEFAULT_DURATION = 5.0  # [s] episode length
+TAU_BASE_SCALE = 100.0  # [N m]
+ERROR_SCALE = 0.1  # [rad]
+ACC_SCALE = 4.0 * math.pi**2  # [rad/s^2] the 1 Hz sine's peak acceleration (as in observation_scales)
+OBS_CLIP = 10.0
+OBSERVATIONS = ("full", "errors", "tracking")
+
+# the groups of ResidualConfig's fields: who reads them
+POLICY, EPISODE, PLANTS, SHAPING = "policy", "episode", "plants", "shaping"
+
+
+def _setting(default: Any, group: str) -> Any:
+    return field(default=default, metadata={"group": group})
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """The settings of ``FlexLinkResidual-v0`` with their defaults, each stated here once.
+
+    The fields come in groups (``ResidualConfig.keys(group)``): ``"policy"`` the residual controller itself (what a
+    saved policy needs, :class:`ResidualFeatures`), ``"episode"`` the residual env's episode and reward,
+    ``"plants"`` the training plants (:func:`agents.residual.make_residual_env`) and ``"shaping"`` the penalty
+    experiments (:mod:`agents.shaping`). Their meaning is documented where they act: :class:`ResidualFeatures`,
+    :class:`agents.residual.ResidualWrapper`, :class:`agents.shaping.RewardShaping`. Every value is checked here
+    (``TypeError`` for a wrong type, ``ValueError`` for a wrong value; bounds that depend on the env's dt, such as
+    a cut-off below the Nyquist frequency, are checked where the dt is known).
+    """
+
+    # the residual controller (saved with a trained policy)
+    scale: float | None = _setting(None, POLICY)  # [N m] the torque of a = 1; None: DEFAULT_SCALE, or max_torque
+    decision_period: int = _setting(DEFAULT_DECISION_PERIOD, POLICY)  # env steps per decision
+    include_tau_base: bool = _setting(True, POLICY)  # tau_base / 100 N m in the observation (never without a base)
+    residual_time_constant: float = _setting(0.0, POLICY)  # [s] low-pass of the applied residual (0: a step hold)
+    observation: str = _setting("full", POLICY)  # "full", "errors" or "tracking" (observation_indices)
+    observation_lowpass_hz: float = _setting(0.0, POLICY)  # [Hz] low-pass of the measured features (0: off)
+    slow_time_constant: float = _setting(0.0, POLICY)  # [s] adds the low-passed e and e theta_d_ddot (0: off)
+    # the episode
+    duration: float = _setting(DEFAULT_DURATION, EPISODE)  # [s] truncation
+    reward_scale: float = _setting(1.0, EPISODE)  # factor on the summed env rewards of a hold
+    # the training plants
+    nominal_fraction: float = _setting(0.0, PLANTS)  # share of episodes on the nominal plant
+    # reward shaping (agents.shaping.RewardShaping; off when all penalties are 0)
+    smoothness_penalty: float = _setting(0.0, SHAPING)  # -c (a - a_prev)^2 per decision
+    residual_penalty: float = _setting(0.0, SHAPING)  # -c a^2 per decision
+    vibration_penalty: float = _setting(0.0, SHAPING)  # [s^2/m^2] -c sum w_dot_tip^2 over the held steps
+    termination_penalty: float = _setting(0.0, SHAPING)  # subtracted from a terminating decision's reward
+    vibration_hp_penalty: float = _setting(0.0, SHAPING)  # [1/m^2] -c sum w_hp^2 (tip deflection high-passed)
+    vibration_cutoff_hz: float = _setting(3.0, SHAPING)  # [Hz] that high-pass's cut-off (the vibration metric's)
+    vibration_hp_start: float = _setting(0.5, SHAPING)  # [s] it counts from this time (the metric's window)
+    residual_hp_penalty: float = _setting(0.0, SHAPING)  # -c sum (r_hp / scale)^2 (applied residual high-passed)
+    residual_hp_cutoff_hz: float = _setting(3.0, SHAPING)  # [Hz] that high-pass's cut-off
+
+    def __post_init__(self) -> None:
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        if self.scale is not None:
+            put("scale", check_real("scale", self.scale, positive=True, unit=" [N m]"))
+        put("decision_period", check_int("decision_period", self.decision_period, minimum=1))
+        put("include_tau_base", check_bool("include_tau_base", self.include_tau_base))
+        if not isinstance(self.observation, str):
+            raise TypeError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        for name in ("duration", "reward_scale", "vibration_cutoff_hz", "residual_hp_cutoff_hz"):
+            put(name, check_real(name, getattr(self, name), positive=True))
+        put("nominal_fraction", check_real("nominal_fraction", self.nominal_fraction, nonnegative=True, at_most=1.0))
+        for name in ("residual_time_constant", "observation_lowpass_hz", "slow_time_constant", "smoothness_penalty",
+                     "residual_penalty", "vibration_penalty", "termination_penalty", "vibration_hp_penalty",
+                     "vibration_hp_start", "residual_hp_penalty"):  # fmt: skip
+            put(name, check_real(name, getattr(self, name), nonnegative=True))
+
+    @classmethod
+    def keys(cls, *groups: str) -> tuple[str, ...]:
+        """The names of the fields in ``groups`` (all fields without an argument), in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(ResidualConfig) if not groups or f.metadata["group"] in groups)
+
+    @classmethod
+    def defaults(cls, *groups: str) -> dict[str, Any]:
+        """``{name: default}`` of the fields in ``groups`` (all without an argument)."""
+        return {f.name: f.default for f in dataclasses.fields(ResidualConfig) if f.name in cls.keys(*groups)}
+
+    def settings(self, *groups: str) -> dict[str, Any]:
+        """``{name: value}`` of the fields in ``groups`` (all without an argument)."""
+        return {k: getattr(self, k) for k in self.keys(*groups)}
+
+    @property
+    def shaped(self) -> bool:
+        """Whether any penalty is on (then :func:`agents.residual.make_residual_env` adds the reward shaping)."""
+        return any(getattr(self, k) > 0.0 for k in self.keys(SHAPING) if k.endswith("_penalty"))
+
+
+def observation_scales(env: Any) -> np.ndarray:
+    """The fixed scales the env observation is divided by (shape (2n + 7,)).
+
+    theta, theta_d: 1 rad; theta_dot, theta_d_dot: 2 pi rad/s; theta_d_ddot: 4 pi^2 rad/s^2 (the 1 Hz sine's peaks);
+    q_i: 10 % of the bound of ``FlexLink-v0`` (mode i alone deflecting the beam by 10 % of L); q_dot_i: 5 % of
+    its bound (the same deflection at the clamped frequency); e: 0.1 rad; e_dot: 1 rad/s. On ``combined`` with the
+    composite controller the largest feature stays below about 3.
+    """
+    u = env.unwrapped
+    n = u.n_modes
+    space = getattr(u, "single_observation_space", u.observation_space)  # a batched env's per-env space
+    high = np.asarray(space.high, dtype=np.float64)
+    s = np.empty(2 * n + 7)
+    s[0] = 1.0
+    s[1 : n + 1] = 0.1 * high[1 : n + 1]
+    s[n + 1] = 2.0 * math.pi
+    s[n + 2 : 2 * n + 2] = 0.05 * high[n + 2 : 2 * n + 2]
+    s[2 * n + 2] = 1.0
+    s[2 * n + 3] = 2.0 * math.pi
+    s[2 * n + 4] = ACC_SCALE
+    s[2 * n + 5] = ERROR_SCALE
+    s[2 * n + 6] = 1.0
+    return s
+
+
+def observation_indices(n_modes: int, observation: str) -> np.ndarray:
+    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot;
+    ``"tracking"`` e, e_dot only.
+
+    Without theta, theta_dot and the reference (theta_d and its rates) the policy cannot key its correction on the
+    phase of the reference: it must act on the error and the vibration state (and ``tau_base``), as a feedback
+    correction rather than a learned feedforward of one trajectory. ``"tracking"`` also drops the modal states:
+    an ``"errors"`` policy fed the first mode's rate ``q_1_dot`` back at the mode's frequency (4-6 Hz; with the
+    hold and the low-pass it arrives late) and so excited it, which a tracking correction does not need.
+    """
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    n = n_modes
+    if observation == "full":
+        return np.arange(2 * n + 7)
+    if observation == "tracking":
+        return np.array([2 * n + 5, 2 * n + 6])
+    return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
+
+
+def reference_columns(n_modes: int) -> np.ndarray:
+    """Columns of the env observation that are the reference (theta_d, theta_d_dot, theta_d_ddot), not measured."""
+    return np.arange(2 * n_modes + 2, 2 * n_modes + 5)
+
+
+def residual_filter(time_constant: Any, dt: float, name: str = "residual_time_constant") -> tuple[float, float]:
+    """``(T, alpha)`` of a first-order low-pass ``y += alpha (x - y)`` (alpha = 1: no filter, T = 0)."""
+    t = check_real(name, time_constant, nonnegative=True, unit=" [s]")
+    return t, (1.0 if t == 0.0 else -math.expm1(-dt / t))
+
+
+def check_cutoff(name: str, cutoff_hz: Any, dt: float) -> float:
+    """A filter's cut-off [Hz], in (0, Nyquist)."""
+    return check_real(name, cutoff_hz, positive=True, below=0.5 / dt, unit=" [Hz] (below the Nyquist frequency)")
+
+
+def lowpass_section(cutoff_hz: Any, dt: float, name: str = "observation_lowpass_hz") -> np.ndarray:
+    """The causal 2nd-order Butterworth low-pass at ``cutoff_hz`` as one biquad ``[b0, b1, b2, 1, a1, a2]``
+    (``scipy.signal.butter(2, fc, fs=1/dt, output="sos")``)."""
+    fc = check_cutoff(name, cutoff_hz, dt)
+    return butter(2, fc, fs=1.0 / dt, output="sos")[0]
+
+
+class FeatureLowpass:
+    """One 2nd-order Butterworth low-pass (:func:`lowpass_section`) per feature, over a batch ``(B, F)``.
+
+    Transposed direct form II, one sample per :meth:`step`; :meth:`reset` puts each filter at rest on its input
+    (output = input, the DC gain is 1). Both take ``rows`` to act on some rows of the batch only (:meth:`reset`
+    without ``rows`` starts a new batch of the input's shape).
+    """
+
+    def __init__(self, section: np.ndarray) -> None:
+        self.b0, self.b1, self.b2, _, self.a1, self.a2 = (float(c) for c in section)
+        self._z0 = self._z1 = np.zeros(0)
+
+    def reset(self, x: np.ndarray, rows: Any = None) -> np.ndarray:
+        x = np.array(x, dtype=np.float64)
+        if rows is None:
+            self._z0 = (1.0 - self.b0) * x
+            self._z1 = (self.b2 - self.a2) * x
+        else:
+            self._z0[rows] = (1.0 - self.b0) * x
+            self._z1[rows] = (self.b2 - self.a2) * x
+        return x
+
+    def step(self, x: np.ndarray, rows: Any = None) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if rows is None:
+            rows = slice(None)
+        z0, z1 = self._z0[rows], self._z1[rows]
+        y = self.b0 * x + z0
+        self._z0[rows] = self.b1 * x - self.a1 * y + z1
+        self._z1[rows] = self.b2 * x - self.a2 * y
+        return y
+
+
+def slow_update(slow: np.ndarray, e: Any, acc: Any, alpha: float) -> np.ndarray:
+    """One step of the slow features' first-order low-passes, ``slow[..., 0]`` of the tracking error ``e``
+    [rad] and ``slow[..., 1]`` of ``e theta_d_ddot / ACC_SCALE`` (the inertia-error signal an adaptive
+    controller integrates: it is positive while the arm lags the desired acceleration); returns the new array."""
+    x = np.stack([np.asarray(e, dtype=np.float64), np.asarray(e, dtype=np.float64) * np.asarray(acc) / ACC_SCALE],
+                 axis=-1)  # fmt: skip
+    return slow + alpha * (x - slow)
+
+
+ALL = slice(None)
+
+
+class ResidualFeatures:
+    """The residual controller on a batch of envs: base torque, hold, low-passes, slow features, observation.
+
+    Parameters
+    ----------
+    env : FlexLink env
+        A ``FlexLinkEnv`` or ``FlexLinkVectorEnv`` (wrapped or not): its nominal model, dt, max_torque, modes and
+        observation bounds.
+    config : ResidualConfig
+        Its ``"policy"`` settings are used.
+    base : controller, "composite" or None
+        Anything with ``torque_components(obs)`` (or ``torque(obs)``) in N m on a batch of observations;
+        "composite" builds ``CompositeController.for_env(env)`` on the env's nominal model. None: no base (RL from
+        scratch; ``scale`` then defaults to ``max_torque`` and ``tau_base`` is not observed).
+
+    What it computes (the residual env's docstring, :mod:`agents.residual`, has the user's view): every env step
+    the command ``tau = clip(tau_base(obs) + r, -max_torque, max_torque)``, as the float32 action ``tau /
+    max_torque``, where the applied residual ``r`` follows the held correction ``scale * a`` (at once, or through
+    ``r += alpha (scale a - r)``, ``alpha = 1 - exp(-dt / residual_time_constant)``); ``tau_base`` is computed once
+    per observation, when it arrives. The observation of a decision is the env observation / ``observation_scales``
+    (the ``observation`` columns), then ``tau_base / TAU_BASE_SCALE``, ``r / scale``, the hold-mean error / 0.1 rad
+    and, with ``slow_time_constant > 0``, the two slow features / 0.1 rad, clipped into [-10, 10], float32. With
+    ``observation_lowpass_hz > 0`` the measured signals among these (not the reference) and ``tau_base`` pass
+    :class:`FeatureLowpass`, and the hold-mean error is that of the low-passed error. A row whose env terminated
+    keeps its base torque and filters (a diverged state may have none); its raw observation is still recorded.
+    """
+
+    def __init__(self, env: Any, config: ResidualConfig | None = None, base: Any = "composite") -> None:
+        config = ResidualConfig() if config is None else config
+        if not isinstance(config, ResidualConfig):
+            raise TypeError(f"config must be a ResidualConfig, got {type(config).__name__}")
+        u = env.unwrapped
+        if isinstance(base, str) and base == "composite":
+            from baselines.controllers import CompositeController
+
+            base = CompositeController.for_env(env)
+        if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
+            raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
+        self.config = config
+        self.base = base
+        self._split = hasattr(base, "torque_components")
+        self.dt = float(u.dt)
+        self.max_torque = float(u.max_torque)
+        self.n_modes = int(u.n_modes)
+        if config.scale is not None:
+            self.scale = config.scale
+        else:
+            self.scale = self.max_torque if base is None else DEFAULT_SCALE
+        self.decision_period = config.decision_period
+        self.include_tau_base = config.include_tau_base and base is not None
+        self.residual_time_constant, self.alpha = residual_filter(config.residual_time_constant, self.dt)
+        self.slow_time_constant, self.slow_alpha = residual_filter(config.slow_time_constant, self.dt,
+                                                                   "slow_time_constant")  # fmt: skip
+        self.observation_lowpass_hz = config.observation_lowpass_hz
+        self.lowpass = (
+            FeatureLowpass(lowpass_section(self.observation_lowpass_hz, self.dt))
+            if self.observation_lowpass_hz > 0.0
+            else None
+        )
+        self.observation_name = config.observation
+        self.scales = observation_scales(env)
+        self.n_obs = self.scales.size
+        self.obs_idx = observation_indices(self.n_modes, config.observation)
+        self.e_col = self.n_obs - 2
+        self.ref_cols = reference_columns(self.n_modes)
+        self.acc_col = int(self.ref_cols[-1])  # theta_d_ddot
+        self.has_slow = self.slow_alpha < 1.0
+        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0))
+        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.n_features,), np.float32)
+        self.num = 0
+        self._allocate(0)
+
+    def _allocate(self, num: int) -> None:
+        self.num = num
+        self.obs = np.zeros((num, self.n_obs), dtype=np.float32)  # the last env observation, as the env gave it
+        self.tau_base = np.zeros(num)  # [N m] the base torque of the last live observation
+        self.tau_res = np.zeros(num)  # [N m] the held correction scale * a
+        self.r = np.zeros(num)  # [N m] the applied residual
+        self.e_mean = np.zeros(num)  # [rad] the hold-mean error of the last hold
+        self.e_sum = np.zeros(num)
+        self.n_e = np.zeros(num)
+        self.slow = np.zeros((num, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
+        self.feat = np.zeros((num, self.n_obs + 1))  # the low-passed (obs, tau_base); unused without the filter
+        self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
+
+    # ------------------------------------------------------------------ steps of an episode
+    def base_torque(self, obs: np.ndarray) -> np.ndarray:
+        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7)."""
+        if self.base is None:
+            return np.zeros(obs.shape[0])
+        if self._split:
+            tau_s, tau_f = self.base.torque_components(obs)
+            tau = tau_s + tau_f
+        else:
+            tau = self.base.torque(obs)
+        return np.asarray(tau, dtype=np.float64).reshape(obs.shape[0])
+
+    def start(self, obs: np.ndarray, rows: Any = None) -> None:
+        """Episode start of ``rows`` (all rows, a new batch of ``len(obs)``, without it) on their reset observation."""
+        obs = np.asarray(obs)
+        if rows is None:
+            self._allocate(obs.shape[0])
+            rows = ALL
+        tau = self.base_torque(obs)
+        self.obs[rows] = obs
+        self.tau_base[rows] = tau
+        self.tau_res[rows] = 0.0
+        self.r[rows] = 0.0
+        self.e_mean[rows] = obs[:, self.e_col]
+        self.e_sum[rows] = 0.0
+        self.n_e[rows] = 0.0
+        self.slow[rows] = 0.0
+        self.stale[rows] = False
+        if self.lowpass is not None:
+            x = np.column_stack([np.asarray(obs, dtype=np.float64), tau])
+            if rows is ALL:
+                self.feat = self.lowpass.reset(x)
+            else:
+                self.feat[rows] = self.lowpass.reset(x, rows)
+
+    def decide(self, a: Any, rows: Any = ALL) -> None:
+        """The agent's decision for ``rows``: actions in [-1, 1] (clipped), held as ``scale * a``."""
+        a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        self.tau_res[rows] = self.scale * a
+
+    def refresh(self, rows: Any = ALL) -> None:
+        """Base torque and filters of a terminated row's current observation (stepping on after a termination)."""
+        self.stale[rows] = False
+        obs = self.obs[rows]
+        self._live(obs, self.base_torque(obs), rows)
+
+    def command(self, rows: Any = ALL) -> np.ndarray:
+        """The env action of ``rows`` for the next env step, float32 (B, 1): advances the applied residual."""
+        if self.alpha == 1.0:
+            self.r[rows] = r = self.tau_res[rows]
+        else:
+            r = self.r[rows]
+            self.r[rows] = r = r + self.alpha * (self.tau_res[rows] - r)
+        return np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+
+    def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:
+        """Base torque, slow features and low-pass of live rows' new observation; returns the error they see."""
+        self.tau_base[rows] = tau
+        if self.has_slow:
+            self.slow[rows] = slow_update(self.slow[rows], obs[:, self.e_col], obs[:, self.acc_col], self.slow_alpha)
+        if self.lowpass is None:
+            return obs[:, self.e_col].astype(np.float64)
+        feat = self.lowpass.step(np.column_stack([np.asarray(obs, dtype=np.float64), tau]), rows)
+        self.feat[rows] = feat
+        return feat[:, self.e_col]
+
+    def observe(self, obs: np.ndarray, terminated: np.ndarray | None = None, rows: Any = ALL) -> None:
+        """The env observation of ``rows`` after a step (``terminated``: their env terminated in it)."""
+        obs = np.asarray(obs)
+        self.obs[rows] = obs
+        if terminated is None or not terminated.any():
+            self.e_sum[rows] += self._live(obs, self.base_torque(obs), rows)
+            self.n_e[rows] += 1.0
+            return
+        idx = np.arange(self.num)[rows]
+        live = ~terminated
+        self.stale[idx[terminated]] = True
+        e = np.zeros(idx.size)
+        if live.any():
+            e[live] = self._live(obs[live], self.base_torque(obs[live]), idx[live])
+        counted = live if self.lowpass is not None else np.ones(idx.size, dtype=bool)
+        if self.lowpass is None:
+            e[terminated] = obs[terminated, self.e_col]  # the raw error of the terminal observation counts
+        self.e_sum[idx] += np.where(counted, e, 0.0)
+        self.n_e[idx] += counted
+
+    def end_hold(self, rows: Any = ALL) -> None:
+        """The end of a decision's hold: the hold-mean error of the observed samples (kept if there were none)."""
+        n = self.n_e[rows]
+        if np.all(n > 0):
+            self.e_mean[rows] = self.e_sum[rows] / n
+        else:
+            self.e_mean[rows] = np.where(n > 0, self.e_sum[rows] / np.maximum(n, 1.0), self.e_mean[rows])
+        self.e_sum[rows] = 0.0
+        self.n_e[rows] = 0.0
+
+    def observation(self, rows: Any = ALL) -> np.ndarray:
+        """The policy's observation of ``rows`` (B, n_features), float32."""
+        obs = self.obs[rows]
+        if self.lowpass is None:
+            env_obs, tau = obs, self.tau_base[rows]
+        else:  # the measured signals low-passed, the reference as it is
+            feat = self.feat[rows]
+            env_obs = feat[:, : self.n_obs].copy()
+            env_obs[:, self.ref_cols] = obs[:, self.ref_cols]
+            tau = feat[:, self.n_obs]
+        x = (env_obs / self.scales)[:, self.obs_idx]
+        extra = [tau / TAU_BASE_SCALE] if self.include_tau_base else []
+        extra += [self.r[rows] / self.scale, self.e_mean[rows] / ERROR_SCALE]
+        if self.has_slow:
+            slow = self.slow[rows]
+            extra += [slow[:, 0] / ERROR_SCALE, slow[:, 1] / ERROR_SCALE]
+        out = np.concatenate([x, np.column_stack(extra)], axis=1)
+        return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
