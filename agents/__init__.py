@@ -2,7 +2,9 @@
 
 Importing ``agents`` registers ``FlexLinkResidual-v0`` (:mod:`agents.residual`; keyword arguments such as
 ``scenario``, ``level``, ``randomize``, ``reference``, ``scale`` or ``decision_period`` pass through), so generic
-tools that take ``--gym-packages agents`` can train on it. Nothing here imports torch or stable-baselines3: the
+tools that take ``--gym-packages agents`` can train on it;
+``gymnasium.make_vec(RESIDUAL_ENV_ID, num_envs=N, vectorization_mode="vector_entry_point")`` gives the native
+batched env (:mod:`agents.residual_vector`). Nothing here imports torch or stable-baselines3: the
 training code (:mod:`agents.train`) imports them itself. ``from agents import ResidualPolicy`` (a trained policy as a
 controller; :meth:`ResidualPolicy.shipped` loads the shipped one) imports :mod:`agents.train` on first use.
 """
@@ -19,7 +21,11 @@ RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
 
 if RESIDUAL_ENV_ID not in registry:
     # no max_episode_steps: the wrapper truncates after its own `duration` (5 s), whatever the decision period
-    register(id=RESIDUAL_ENV_ID, entry_point="agents.residual:make_residual_env")
+    register(
+        id=RESIDUAL_ENV_ID,
+        entry_point="agents.residual:make_residual_env",
+        vector_entry_point="agents.residual_vector:make_residual_vector_env",
+    )
 
 
 def __getattr__(name: str) -> Any:

@@ -1,4 +1,10 @@
-"""An SB3 ``VecEnv`` over the native batched ``FlexLinkVectorEnv`` (no loop over single envs).
+"""An SB3 ``VecEnv`` over a native batched env: ``FlexLinkVectorEnv`` or the batched residual env (no loop over
+single envs).
+
+``FlexLinkSB3VecEnv(venv)`` takes a ``FlexLinkVectorEnv``, an ``agents.residual_vector.FlexLinkResidualVectorEnv``
+(as ``gymnasium.make_vec("FlexLinkResidual-v0", num_envs=N, vectorization_mode="vector_entry_point")`` gives it,
+reward shaping included), or the constructor arguments of a ``FlexLinkVectorEnv``; :meth:`FlexLinkSB3VecEnv.residual`
+builds the residual one from the keyword arguments of ``FlexLinkResidual-v0``.
 
 SB3 expects a sub-env that ends to be reset within the same step, with the final observation in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` set for time-outs; the
@@ -16,13 +22,28 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector import VectorEnv as GymVectorEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from flexarm_env.vector import FlexLinkVectorEnv
 
 
+def _native(venv: Any) -> bool:
+    """Whether ``venv`` is one of the native batched envs (possibly in vector wrappers), with next-step autoreset
+    and ``reset_mask``."""
+    from agents.residual_vector import FlexLinkResidualVectorEnv
+
+    return (
+        isinstance(venv, GymVectorEnv)
+        and isinstance(venv.unwrapped, (FlexLinkVectorEnv, FlexLinkResidualVectorEnv))
+        and venv.metadata.get("autoreset_mode") == AutoresetMode.NEXT_STEP
+    )
+
+
 class FlexLinkSB3VecEnv(VecEnv):
-    """SB3 view of a ``FlexLinkVectorEnv`` (give one, or its constructor kwargs)."""
+    """SB3 view of a native batched env: a ``FlexLinkVectorEnv`` or a batched residual env (give one), or the
+    constructor kwargs of a ``FlexLinkVectorEnv``."""
 
     def __init__(
         self,
@@ -36,13 +57,22 @@ class FlexLinkSB3VecEnv(VecEnv):
             venv = FlexLinkVectorEnv(num_envs=1 if num_envs is None else num_envs, **env_kwargs)
         elif env_kwargs or num_envs is not None:
             raise TypeError("give either a FlexLinkVectorEnv or its constructor arguments, not both")
-        if not isinstance(venv, FlexLinkVectorEnv):
-            raise TypeError(f"venv must be a FlexLinkVectorEnv, got {type(venv).__name__}")
+        if not _native(venv):
+            raise TypeError(
+                f"venv must be a FlexLinkVectorEnv or a batched FlexLinkResidual-v0 env, got {type(venv).__name__}"
+            )
         self.venv = venv
         self.info_keys = tuple(info_keys)
         self._actions: np.ndarray | None = None
-        self.render_mode = venv.render_mode
+        self.render_mode = getattr(venv, "render_mode", None)
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+    @classmethod
+    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] = (), **kwargs: Any) -> FlexLinkSB3VecEnv:
+        """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties included) as an SB3 ``VecEnv``."""
+        from agents.residual_vector import make_residual_vector_env
+
+        return cls(make_residual_vector_env(num_envs, **kwargs), info_keys=info_keys)
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:
@@ -80,7 +110,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         self.venv.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        value = getattr(self.venv, attr_name)
+        value = getattr(self.venv.unwrapped, attr_name)
         return [value for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:

@@ -277,7 +277,10 @@ class FlexLinkVectorEnv(VectorEnv):
         self._prev_done[cols] = False
 
     # ------------------------------------------------------------------ step
-    def step(self, actions):
+    def step(self, actions, frozen: np.ndarray | None = None):
+        """One control period of every sub-env. ``frozen`` (a bool mask, shape (num_envs,)): these sub-envs do not
+        move in this step; their state and observation stay, they report reward 0 and both flags False, and a
+        pending autoreset waits (a residual env whose hold ended early uses this; :mod:`agents.residual_vector`)."""
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         a = check_action(actions, (self.num_envs, 1))
@@ -286,9 +289,17 @@ class FlexLinkVectorEnv(VectorEnv):
         work = bufs.work
         action_row = task.work_rows["action"].start
         work[action_row] = a[:, 0]
+        held = None
+        if frozen is not None:
+            frozen = np.asarray(frozen, dtype=bool)
+            if frozen.shape != (N,):
+                raise ValueError(f"frozen must be a bool mask of shape ({N},), got {frozen.shape}")
+            if frozen.any():
+                held = np.flatnonzero(frozen)
+                work[action_row, held] = 0.0
         any_done = self._any_done
         if any_done:
-            done = self._prev_done
+            done = self._prev_done if held is None else self._prev_done & ~frozen
             work[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
         if task.callable_reference:
             ref_rows = task.work_rows["ref_in"]
@@ -301,6 +312,11 @@ class FlexLinkVectorEnv(VectorEnv):
         if n_term < 0:
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
+        if held is not None:  # the frozen columns as they were
+            for fresh, old in zip(new, bufs, strict=True):
+                fresh[:, held] = old[:, held]
+            obs[:, held] = self._obs[:, held]
+            n_term = int(np.count_nonzero(new.ints[self._term_row]))
         self._bufs, self._obs = new, obs
         terminated = new.ints[self._term_row] != 0 if n_term > 0 else np.zeros(N, dtype=bool)
         # every k grows by one per step: the earliest truncation is known without looking at each k
@@ -316,6 +332,11 @@ class FlexLinkVectorEnv(VectorEnv):
         else:
             truncated = np.zeros(N, dtype=bool)
         reward = new.work[task.work_rows["reward"].start].copy()
+        if held is not None:
+            pending = self._prev_done[held]
+            terminated[held] = truncated[held] = False
+            reward[held] = 0.0
+            any_done = any_done and bool(done.any())
         if any_done:
             cols = np.flatnonzero(done)
             self._reset_columns(cols, None)
@@ -323,6 +344,13 @@ class FlexLinkVectorEnv(VectorEnv):
             truncated[cols] = False
             reward[cols] = 0.0
             self._prev_done = terminated | truncated
+            if held is not None:
+                self._prev_done[held] = pending
+            self._any_done = bool(self._prev_done.any())
+            info = self._batched_info()
+        elif held is not None:
+            self._prev_done = terminated | truncated
+            self._prev_done[held] = pending
             self._any_done = bool(self._prev_done.any())
             info = self._batched_info()
         else:

@@ -1,0 +1,231 @@
+"""The native batched ``FlexLinkResidual-v0``: N residual envs on one ``FlexLinkVectorEnv``.
+
+``gymnasium.make_vec("FlexLinkResidual-v0", num_envs=N, vectorization_mode="vector_entry_point")`` returns a
+:class:`FlexLinkResidualVectorEnv` (in a :class:`agents.shaping.RewardShapingVector` when a penalty is set). It
+takes the keyword arguments of ``FlexLinkResidual-v0`` (the ``FlexLinkEnv`` ones, ``base`` and the fields of
+:class:`agents.features.ResidualConfig`) and runs the same :class:`agents.features.ResidualFeatures` as the single
+env on the batch, with the base controller evaluated once per env step for all sub-envs, so sub-env i equals a
+single ``FlexLinkResidual-v0`` reset with seed ``seed + i``, decision for decision (``tests/test_residual_vector.py``;
+to rounding: the base controller's matrix products on a batch and on one row may differ in the last bits).
+
+A decision runs ``decision_period`` steps of the inner ``FlexLinkVectorEnv``; a sub-env whose hold ends early
+(termination, or the residual's own ``duration``) is frozen for the rest of it (``FlexLinkVectorEnv.step(...,
+frozen=...)``), as the single env cuts its hold there. Autoreset is Gymnasium's ``NEXT_STEP``: the decision after
+a sub-env ended resets it (its action is ignored) and returns its first observation with reward 0 and both flags
+False. ``reset(options={"reset_mask": mask})`` resets the chosen sub-envs at once (the SB3 adapter,
+:class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`, uses it). ``nominal_fraction`` (a mixture of plants per episode) is
+not available here: one ``FlexLinkVectorEnv`` runs one scenario.
+
+``info`` holds the inner env's batched info of each sub-env's last env step, plus ``tau_base``, ``tau_residual``,
+``tau_total`` and ``env_steps`` (N,) and the held steps' traces ``hold_tip_deflection``,
+``hold_tip_deflection_rate`` and ``hold_tau_residual`` (N, decision_period), of which row i's first
+``env_steps[i]`` entries are its hold.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from agents.features import EPISODE, POLICY, SHAPING, ResidualConfig, ResidualFeatures
+from agents.residual import check_settings
+from agents.shaping import RewardShapingVector
+from flexarm_env.env import check_action
+from flexarm_env.vector import FlexLinkVectorEnv
+
+__all__ = ["FlexLinkResidualVectorEnv", "make_residual_vector_env"]
+
+HOLD_KEYS = ("tip_deflection", "tip_deflection_rate", "tau_residual")
+
+
+class FlexLinkResidualVectorEnv(VectorEnv):
+    """N residual envs (:mod:`agents.residual`) on one :class:`flexarm_env.FlexLinkVectorEnv`.
+
+    Parameters
+    ----------
+    num_envs : int
+    base : controller, "composite" or None
+        As for :class:`agents.residual.ResidualWrapper`; the controller must take a batch of observations.
+    config : ResidualConfig, optional
+        Its ``"policy"`` and ``"episode"`` fields; keyword settings of those groups override it.
+    parallel : bool or None
+        Passed to the inner ``FlexLinkVectorEnv``.
+    **kwargs
+        Residual settings, and the ``FlexLinkEnv`` keyword arguments (scenario, level, randomize, ...).
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, base: Any = "composite", config: ResidualConfig | None = None,
+                 parallel: bool | None = None, **kwargs: Any) -> None:  # fmt: skip
+        settings = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
+        check_settings(settings, ResidualConfig.keys(POLICY, EPISODE), "FlexLinkResidualVectorEnv")
+        config = ResidualConfig() if config is None else config
+        self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE), **settings})
+        self.venv = FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+        self.num_envs = self.venv.num_envs
+        self.features = f = ResidualFeatures(self.venv, config, base)
+        self.dt, self.max_torque, self.n_modes = f.dt, f.max_torque, f.n_modes
+        self.decision_period = f.decision_period
+        self.max_env_steps = int(round(config.duration / self.dt))
+        if self.max_env_steps < self.decision_period:
+            raise ValueError(f"duration {config.duration} s is shorter than one decision period")
+        self.reward_scale = config.reward_scale
+        self.single_observation_space = f.observation_space
+        self.single_action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._k = np.zeros(self.num_envs, dtype=np.int64)  # env steps since each sub-env's reset
+        self._done = np.zeros(self.num_envs, dtype=bool)
+        self._started = False
+
+    @property
+    def nominal_model(self):
+        return self.venv.nominal_model
+
+    # ------------------------------------------------------------------ reset
+    def _residual_info(self, info: dict[str, Any]) -> dict[str, Any]:
+        f, n = self.features, self.num_envs
+        info = dict(info)
+        ones = np.ones(n, dtype=bool)
+        info.update(tau_base=f.tau_base.copy(), tau_residual=np.zeros(n), tau_total=np.zeros(n),
+                    env_steps=np.zeros(n, dtype=np.int64))  # fmt: skip
+        for key in ("tau_base", "tau_residual", "tau_total", "env_steps"):
+            info["_" + key] = ones
+        return info
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        """Reset every sub-env (sub-env i seeded with ``seed + i``, or ``seed[i]``), or with ``options={"reset_mask":
+        mask}`` only the chosen ones (the others keep their episode)."""
+        mask = None if options is None else options.get("reset_mask")
+        if mask is not None and not self._started:
+            raise RuntimeError("call reset() without a reset_mask first")
+        obs, info = self.venv.reset(seed=seed, options=options)
+        f = self.features
+        if mask is None:
+            f.start(obs)
+            self._k[:] = 0
+            self._done[:] = False
+        else:
+            rows = np.flatnonzero(mask)
+            f.start(obs[rows], rows)
+            self._k[rows] = 0
+            self._done[rows] = False
+        self._started = True
+        info = self._residual_info(info)
+        return f.observation(), info
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        n, f = self.num_envs, self.features
+        a = check_action(actions, (n, 1))
+        fresh = self._done.copy()  # NEXT_STEP autoreset: these sub-envs start a new episode in this step
+        reset_info = None
+        if fresh.any():
+            obs_r, reset_info = self.venv.reset(options={"reset_mask": fresh})
+            rows = np.flatnonzero(fresh)
+            f.start(obs_r[rows], rows)
+            self._k[rows] = 0
+        active = ~fresh
+        going = np.flatnonzero(active)
+        f.decide(a[going, 0], going)
+        total = np.zeros(n)
+        steps = np.zeros(n, dtype=np.int64)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        P = self.decision_period
+        trace = {k: np.zeros((n, P)) for k in HOLD_KEYS}
+        tau_base = np.zeros(n)
+        tau_total = np.zeros(n)
+        act = np.zeros((n, 1), dtype=np.float32)
+        info: dict[str, Any] | None = None
+        ended_at: list[tuple[np.ndarray, dict[str, Any]]] = []  # (rows, the inner info of their last step)
+        for j in range(P):
+            if going.size == 0:
+                break
+            rows = slice(None) if going.size == n else going
+            tau_base[rows] = f.tau_base[rows]
+            act[rows] = f.command(rows)
+            tau_total[rows] = act[rows, 0].astype(np.float64) * self.max_torque
+            trace["tau_residual"][rows, j] = f.r[rows]
+            obs, reward, term, _, info = self.venv.step(act, frozen=None if going.size == n else ~active)
+            total[rows] += reward[rows]
+            trace["tip_deflection"][rows, j] = info["tip_deflection"][rows]
+            trace["tip_deflection_rate"][rows, j] = info["tip_deflection_rate"][rows]
+            f.observe(obs[rows], term[rows], rows)
+            steps[rows] += 1
+            self._k[rows] += 1
+            term_now = active & term
+            trunc_now = active & (self._k >= self.max_env_steps)
+            ended = term_now | trunc_now
+            if ended.any():
+                terminated |= term_now
+                truncated |= trunc_now
+                active &= ~ended
+                going = np.flatnonzero(active)
+                if j < P - 1 and going.size:
+                    ended_at.append((np.flatnonzero(ended), info))
+        stepped = np.flatnonzero(~fresh)
+        if stepped.size:
+            f.end_hold(stepped)
+        truncated &= ~terminated
+        self._done = terminated | truncated
+        out = self._merge_info(info, reset_info, fresh, ended_at)
+        out.update(tau_base=tau_base, tau_residual=f.r.copy(), tau_total=tau_total, env_steps=steps)
+        if reset_info is not None:
+            out["tau_base"][fresh] = f.tau_base[fresh]
+            out["tau_residual"][fresh] = 0.0
+        out.update({f"hold_{k}": v for k, v in trace.items()})
+        ones = np.ones(n, dtype=bool)
+        for key in ("tau_base", "tau_residual", "tau_total", "env_steps", *(f"hold_{k}" for k in HOLD_KEYS)):
+            out["_" + key] = ones
+        return f.observation(), self.reward_scale * total, terminated, truncated, out
+
+    @staticmethod
+    def _merge_info(last: dict[str, Any] | None, reset_info: dict[str, Any] | None, fresh: np.ndarray,
+                    ended_at: list[tuple[np.ndarray, dict[str, Any]]]) -> dict[str, Any]:  # fmt: skip
+        """Each sub-env's info of its own last env step (or of its reset)."""
+        if last is None:
+            return dict(reset_info)
+        out = dict(last)
+        patches = list(ended_at)
+        if reset_info is not None:
+            patches.append((np.flatnonzero(fresh), reset_info))
+        for rows, src in patches:
+            for key, value in out.items():
+                if key.startswith("_") or key not in src or not isinstance(value, np.ndarray):
+                    continue
+                if out[key] is last[key]:  # the inner env's arrays are never written again: copy before patching
+                    out[key] = value.copy()
+                out[key][rows] = src[key][rows]
+        return out
+
+    def render(self) -> None:
+        return None
+
+    def close(self, **kwargs: Any) -> None:
+        self.venv.close()
+
+
+def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
+    """``FlexLinkResidual-v0``'s vector entry point: a :class:`FlexLinkResidualVectorEnv`, in a
+    :class:`agents.shaping.RewardShapingVector` when a penalty is set (the same keys as the single env's)."""
+    mine = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
+    config = ResidualConfig(**mine)
+    if config.nominal_fraction > 0.0:
+        raise ValueError(
+            "nominal_fraction > 0 (a mixture of plants) is not available in the batched env: one FlexLinkVectorEnv "
+            "runs one scenario; use gymnasium.make (single envs) for it"
+        )
+    kwargs.pop("render_mode", None)
+    env: VectorEnv = FlexLinkResidualVectorEnv(num_envs, config=config, **kwargs)
+    if config.shaped:
+        env = RewardShapingVector(env, **config.settings(SHAPING))
+    return env
