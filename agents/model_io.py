@@ -22,7 +22,6 @@ Nothing here imports torch or stable-baselines3 at module level.
 from __future__ import annotations
 
 import json
-import math
 import types
 import typing
 import warnings
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from agents.features import POLICY, ResidualConfig
+from flexarm_env.validate import check_real
 
 __all__ = [
     "FORMAT",
@@ -130,9 +130,10 @@ class ObsNormalizer:
 
 # --------------------------------------------------------------------------- small validators
 def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ModelLoadError(f"{where} must be a finite number, got {value!r}")
-    return float(value)
+    try:
+        return check_real(where, value)
+    except (TypeError, ValueError):  # a file's error is a load error (one line), whatever its kind
+        raise ModelLoadError(f"{where} must be a finite number, got {value!r}") from None
 
 
 def _float_list(value: Any, where: str) -> list[float]:

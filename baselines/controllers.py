@@ -62,6 +62,7 @@ from baselines.singular_perturbation import (
     slow_manifold,
 )
 from flexarm_env.modes import ModalModel, modal_model
+from flexarm_env.validate import check_int, check_real
 
 __all__ = [
     "PAPER_FAST_GAIN",
@@ -95,16 +96,7 @@ Findings on the Table 1 model (two modes; ``tests/test_baselines.py`` checks the
 
 
 def _finite_float(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
-    if not np.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if positive and value <= 0.0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    if nonnegative and value < 0.0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
-    return value
+    return check_real(name, value, positive=positive, nonnegative=nonnegative)
 
 
 @dataclass(frozen=True)
@@ -207,9 +199,7 @@ class _ObservationPolicy:
     """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
 
     def __init__(self, *, obs_modes: int, max_torque: float) -> None:
-        if isinstance(obs_modes, bool) or not isinstance(obs_modes, (int, np.integer)) or obs_modes < 1:
-            raise ValueError(f"obs_modes must be a positive int, got {obs_modes!r}")
-        self.obs_modes = int(obs_modes)
+        self.obs_modes = check_int("obs_modes", obs_modes, minimum=1)
         self.max_torque = _finite_float("max_torque", max_torque, positive=True)
         self.obs_dim = 2 * self.obs_modes + 7
 

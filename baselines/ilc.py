@@ -24,11 +24,12 @@ The controller offers the SB3 policy interface ``predict(obs) -> (action, state)
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
+
+from flexarm_env.validate import check_int, check_real
 
 __all__ = ["ILCController"]
 
@@ -70,24 +71,17 @@ class ILCController:
     ) -> None:
         if not hasattr(base, "torque"):
             raise TypeError(f"base must be a controller with torque(obs), got {base!r}")
-        if isinstance(period_steps, bool) or not isinstance(period_steps, (int, np.integer)) or period_steps < 2:
-            raise ValueError(f"period_steps must be an int >= 2, got {period_steps!r}")
-        if isinstance(lead_steps, bool) or not isinstance(lead_steps, (int, np.integer)) or lead_steps < 0:
-            raise ValueError(f"lead_steps must be an int >= 0, got {lead_steps!r}")
+        period_steps = check_int("period_steps", period_steps, minimum=2)
+        lead_steps = check_int("lead_steps", lead_steps, minimum=0)
         if learning_gain is None or derivative_gain is None:
             if not (hasattr(base, "D11s") and hasattr(base, "gains")):
                 raise ValueError("give learning_gain and derivative_gain (the base has no D11s/gains for defaults)")
             learning_gain = 0.5 * base.D11s * base.gains.k_ps if learning_gain is None else learning_gain
             derivative_gain = 0.5 * base.D11s * base.gains.k_vs if derivative_gain is None else derivative_gain
-        if not (
-            isinstance(derivative_gain, (int, float, np.floating))
-            and math.isfinite(derivative_gain)
-            and derivative_gain >= 0
-        ):
-            raise ValueError(f"derivative_gain must be finite and >= 0, got {derivative_gain!r}")
-        for name, v in (("learning_gain", learning_gain), ("q_filter_cutoff_hz", q_filter_cutoff_hz), ("dt", dt)):
-            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        derivative_gain = check_real("derivative_gain", derivative_gain, nonnegative=True)
+        learning_gain = check_real("learning_gain", learning_gain, positive=True)
+        q_filter_cutoff_hz = check_real("q_filter_cutoff_hz", q_filter_cutoff_hz, positive=True)
+        dt = check_real("dt", dt, positive=True)
         if q_filter_cutoff_hz >= 0.5 / dt:
             raise ValueError(f"q_filter_cutoff_hz must be below the Nyquist frequency {0.5 / dt} Hz")
         self.base = base

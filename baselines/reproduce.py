@@ -45,6 +45,7 @@ from baselines.evaluation import VIBRATION_CUTOFF_HZ, VIBRATION_START_S, highpas
 from baselines.singular_perturbation import fast_subsystem, slow_manifold
 from flexarm_env.dynamics import free_hub_frequencies, free_hub_frequencies_exact
 from flexarm_env.env import DEFAULT_DT
+from flexarm_env.validate import check_real
 
 __all__ = [
     "ENV_ID",
@@ -97,10 +98,8 @@ class Reproduction(NamedTuple):
 
 # --------------------------------------------------------------------------- running the experiment
 def _check_duration(duration: Any) -> float:
-    if isinstance(duration, bool) or not isinstance(duration, (int, float, np.integer, np.floating)):
-        raise TypeError(f"duration must be a number of seconds, got {duration!r}")
-    duration = float(duration)
-    if not (math.isfinite(duration) and duration > 1.0):
+    duration = check_real("duration", duration, unit=" [s]")
+    if duration <= 1.0:
         raise ValueError(
             f"duration must be finite and > 1 s (the tracking target is measured after 1 s), got {duration}"
         )

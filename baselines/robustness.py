@@ -40,6 +40,7 @@ from flexarm_env.env import DEFAULT_DT
 from flexarm_env.params import FlexLinkParams
 from flexarm_env.plant import PlantSpec
 from flexarm_env.scenarios import apply_draw, get_scenario
+from flexarm_env.validate import check_int, check_real
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = [
@@ -307,10 +308,8 @@ def _generator(rng: int | np.random.Generator | None) -> np.random.Generator:
 
 
 def _check_bootstrap(n_boot: int, confidence: float) -> None:
-    if isinstance(n_boot, bool) or not isinstance(n_boot, (int, np.integer)) or n_boot < 1:
-        raise ValueError(f"n_boot must be a positive int, got {n_boot!r}")
-    if not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    check_int("n_boot", n_boot, minimum=1)
+    check_real("confidence", confidence, positive=True, below=1.0)
 
 
 def _bootstrap_stats(x: np.ndarray, stat: Callable[..., Any], n_boot: int, rng: np.random.Generator) -> np.ndarray:
@@ -476,10 +475,8 @@ def sweep_plant(
     ``value``; ``nominal`` is the model's parameters (Table 1 by default), which the scales refer to."""
     if param not in SWEEP_PARAMS:
         raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
-    v = float(value)
-    if not math.isfinite(v) or v < 0.0 or (param in ("ei_scale", "hub_scale") and v == 0.0):
-        bound = "> 0" if param in ("ei_scale", "hub_scale") else ">= 0"
-        raise ValueError(f"{param} must be finite and {bound}, got {value!r}")
+    scale = param in ("ei_scale", "hub_scale")
+    v = check_real(param, value, positive=scale, nonnegative=not scale)
     base = PlantSpec() if base is None else base
     nominal = FlexLinkParams() if nominal is None else nominal
     if param == "delay":

@@ -28,6 +28,7 @@ from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
 from flexarm_env.reference import make_reference
 from flexarm_env.scenarios import SCENARIOS, get_scenario, plant_summary
+from flexarm_env.validate import check_real
 
 __all__ = ["Task", "Buffers", "make_task", "observation_bounds", "default_substeps", "TERMINATION_REASONS"]
 
@@ -79,12 +80,7 @@ def observation_bounds(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _positive_float(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise TypeError(f"{name} must be a positive number, got {value!r}")
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return value
+    return check_real(name, value, positive=True)
 
 
 def resolve_substeps(model: ModalModel, dt: float, substeps: Any, physics_dt: Any) -> int:
