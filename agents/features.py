@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from scipy.signal import butter
 
 from flexarm_env.validate import check_bool, check_int, check_real
 
@@ -205,6 +204,8 @@ def check_cutoff(name: str, cutoff_hz: Any, dt: float) -> float:
 def lowpass_section(cutoff_hz: Any, dt: float, name: str = "observation_lowpass_hz") -> np.ndarray:
     """The causal 2nd-order Butterworth low-pass at ``cutoff_hz`` as one biquad ``[b0, b1, b2, 1, a1, a2]``
     (``scipy.signal.butter(2, fc, fs=1/dt, output="sos")``)."""
+    from scipy.signal import butter  # here: importing scipy.signal is slow, and agents.config imports this module
+
     fc = check_cutoff(name, cutoff_hz, dt)
     return butter(2, fc, fs=1.0 / dt, output="sos")[0]
 

@@ -39,7 +39,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import VectorWrapper
-from scipy.signal import butter
 
 from agents.features import SHAPING, ResidualConfig, check_cutoff
 
@@ -53,6 +52,8 @@ def highpass_sections(cutoff_hz: Any, dt: float, name: str = "vibration_cutoff_h
     It is the one-pass half of the ``vibration_rms`` metric's filter (``baselines.evaluation.highpass`` runs the
     same 4th-order Butterworth forward and backward), kept causal so that it can run step by step.
     """
+    from scipy.signal import butter  # here: importing scipy.signal is slow, and agents.config imports this module
+
     fc = check_cutoff(name, cutoff_hz, dt)
     return butter(4, fc, btype="highpass", fs=1.0 / dt, output="sos")
 
