@@ -62,6 +62,7 @@ from baselines.singular_perturbation import (
     slow_manifold,
 )
 from flexarm_env.modes import ModalModel, modal_model
+from flexarm_env.task import SENSOR_CHANNELS
 from flexarm_env.validate import check_int, check_real
 
 __all__ = [
@@ -74,6 +75,8 @@ __all__ = [
     "TrueModelComposite",
     "paper_fast_gain",
 ]
+
+SENSOR_OBS_DIM = len(SENSOR_CHANNELS)  # observation="sensors"
 
 PAPER_FAST_GAIN = np.array([[0.1220, 0.5616], [0.5948, 1.1316]])
 """The fast gain printed in sec. 5 of the paper (2x2 for a scalar input; see :func:`paper_fast_gain`).
@@ -198,13 +201,33 @@ def paper_fast_gain(model: ModalModel) -> np.ndarray:
 class _ObservationPolicy:
     """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
 
-    def __init__(self, *, obs_modes: int, max_torque: float) -> None:
+    def __init__(self, *, obs_modes: int, max_torque: float, observer: Any = None) -> None:
         self.obs_modes = check_int("obs_modes", obs_modes, minimum=1)
         self.max_torque = _finite_float("max_torque", max_torque, positive=True)
-        self.obs_dim = 2 * self.obs_modes + 7
+        if observer is not None:
+            from baselines.observer import KalmanObserver
+
+            if not isinstance(observer, KalmanObserver):
+                raise TypeError(f"observer must be a KalmanObserver or None, got {type(observer).__name__}")
+            if observer.n_modes != self.obs_modes:
+                raise ValueError(f"the observer estimates {observer.n_modes} modes, the law needs {self.obs_modes}")
+        self.observer = observer
+        self.obs_dim = SENSOR_OBS_DIM if observer is not None else 2 * self.obs_modes + 7
+
+    def _state_observation(self, arr: np.ndarray) -> np.ndarray:
+        """Output feedback: the state observation (B, 2n+7) from the observer's current estimate and the
+        reference channels of the sensor observation (B, 9); the errors from the estimate."""
+        x_hat = self.observer.x_hat
+        if x_hat is None or len(x_hat) != len(arr):
+            raise RuntimeError("the observer has no estimate for this batch yet: call predict first")
+        n = self.obs_modes
+        ref = arr[:, 4:7]
+        err = np.stack([ref[:, 0] - x_hat[:, 0], ref[:, 1] - x_hat[:, n + 1]], axis=1)
+        return np.concatenate([x_hat, ref, err], axis=1)
 
     def _observation(self, obs: Any) -> tuple[np.ndarray, bool]:
-        """The observation as a float64 (B, 2n+7) array and whether it was a single one."""
+        """The observation as a float64 (B, 2n+7) array and whether it was a single one. With an observer the
+        input is the sensor observation (B, 9) and the output the state observation of the current estimate."""
         try:
             arr = np.asarray(obs, dtype=np.float64)
         except (TypeError, ValueError):
@@ -219,7 +242,10 @@ class _ObservationPolicy:
             )
         if not np.all(np.isfinite(arr)):
             raise ValueError("observation must be finite (it contains NaN or inf)")
-        return (arr[None, :] if single else arr), single
+        arr = arr[None, :] if single else arr
+        if self.observer is not None:
+            arr = self._state_observation(arr)
+        return arr, single
 
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         n = self.obs_modes
@@ -258,13 +284,46 @@ class _ObservationPolicy:
     ) -> tuple[np.ndarray, Any]:
         """The SB3 policy interface: action ``clip(tau / max_torque, -1, 1)`` (float32, shape (1,) or (B, 1)).
 
-        The controller is memoryless and deterministic: ``state`` is returned unchanged and ``episode_start`` and
-        ``deterministic`` are accepted for compatibility only.
+        On full state the controller is memoryless and deterministic: ``state`` is returned unchanged and
+        ``episode_start`` and ``deterministic`` are accepted for compatibility only. With an observer (a
+        ``observation="sensors"`` env) each call first folds the measurements into the estimate, restarting
+        the rows where ``episode_start`` is True (and all rows on the first call or when the batch size
+        changes; call ``observer.reset()`` to restart explicitly), and records the torque it commands for the
+        next update. ``torque`` and ``torque_components`` then use the current estimate without updating it.
         """
+        if self.observer is not None:
+            arr = self._checked_sensor_batch(observation)
+            self.observer.update(arr[:, :4], episode_start)
         arr, single = self._observation(observation)
         tau_s, tau_f = self._components(arr)
         action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        if self.observer is not None:
+            self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
         return (action[0] if single else action), state
+
+    def _checked_sensor_batch(self, obs: Any) -> np.ndarray:
+        try:
+            arr = np.asarray(obs, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation must be a numeric array of shape ({SENSOR_OBS_DIM},) or (B, 9)") from None
+        if arr.ndim not in (1, 2) or arr.shape[-1] != SENSOR_OBS_DIM:
+            raise ValueError(f"observation must have shape (9,) or (B, 9) (observation='sensors'), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("observation must be finite (it contains NaN or inf)")
+        return np.atleast_2d(arr)
+
+
+def observer_for_env(env: Any, **kwargs: Any) -> Any:
+    """The :class:`~baselines.observer.KalmanObserver` of an ``observation="sensors"`` env (wrapped or not): on
+    its nominal model, at its control period, with the noise covariances of its plant's ``SensorSpec``
+    (a sensor datasheet's numbers, not the plant's dynamics); None for a state env. ``kwargs`` go to the
+    observer (e.g. ``torque_noise_std``)."""
+    u = env.unwrapped
+    if getattr(u, "observation", "state") != "sensors":
+        return None
+    from baselines.observer import KalmanObserver
+
+    return KalmanObserver(u.nominal_model, u.dt, sensor=u.plant.sensor, **kwargs)
 
 
 def _design_model(env_model: ModalModel, n_modes: int | None) -> ModalModel:
@@ -293,7 +352,13 @@ class ComputedTorqueController(_ObservationPolicy):
     """
 
     def __init__(
-        self, model: ModalModel, *, max_torque: float, gains: SlowGains | None = None, obs_modes: int | None = None
+        self,
+        model: ModalModel,
+        *,
+        max_torque: float,
+        gains: SlowGains | None = None,
+        obs_modes: int | None = None,
+        observer: Any = None,
     ) -> None:
         if not isinstance(model, ModalModel):
             raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
@@ -301,7 +366,7 @@ class ComputedTorqueController(_ObservationPolicy):
         if not isinstance(gains, SlowGains):
             raise TypeError(f"gains must be a SlowGains, got {type(gains).__name__}")
         obs_modes = model.n_modes if obs_modes is None else obs_modes
-        super().__init__(obs_modes=obs_modes, max_torque=max_torque)
+        super().__init__(obs_modes=obs_modes, max_torque=max_torque, observer=observer)
         if model.n_modes > self.obs_modes:
             raise ValueError(f"the design model has {model.n_modes} modes but the observation only {self.obs_modes}")
         self.model = model
@@ -314,9 +379,11 @@ class ComputedTorqueController(_ObservationPolicy):
     def for_env(
         cls, env: Any, *, gains: SlowGains | None = None, n_modes: int | None = None
     ) -> ComputedTorqueController:
-        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque."""
+        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
+        ``observation="sensors"`` env with the :func:`observer_for_env` output feedback."""
         u = env.unwrapped
-        return cls(_design_model(u.nominal_model, n_modes), max_torque=u.max_torque, gains=gains, obs_modes=u.n_modes)
+        return cls(_design_model(u.nominal_model, n_modes), max_torque=u.max_torque, gains=gains, obs_modes=u.n_modes,
+                   observer=observer_for_env(env))  # fmt: skip
 
     def slow_torque(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations, plus the nominal
@@ -388,8 +455,9 @@ class CompositeController(ComputedTorqueController):
         fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
         fast_design: FastDesign | None = None,
         obs_modes: int | None = None,
+        observer: Any = None,
     ) -> None:
-        super().__init__(model, max_torque=max_torque, gains=gains, obs_modes=obs_modes)
+        super().__init__(model, max_torque=max_torque, gains=gains, obs_modes=obs_modes, observer=observer)
         self.dt = _finite_float("dt", dt, positive=True)
         fast_design = FastDesign() if fast_design is None else fast_design
         if not isinstance(fast_design, FastDesign):
@@ -436,7 +504,9 @@ class CompositeController(ComputedTorqueController):
         fast_design: FastDesign | None = None,
         n_modes: int | None = None,
     ) -> CompositeController:
-        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque."""
+        """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
+        ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
+        estimate)."""
         u = env.unwrapped
         return cls(
             _design_model(u.nominal_model, n_modes),
@@ -446,6 +516,7 @@ class CompositeController(ComputedTorqueController):
             fast_gain=fast_gain,
             fast_design=fast_design,
             obs_modes=u.n_modes,
+            observer=observer_for_env(env),
         )
 
     @classmethod

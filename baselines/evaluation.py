@@ -80,8 +80,9 @@ def rollout(
     states["q"], states["q_dot"] = [info["q"]], [info["q_dot"]]
     steps: dict[str, list] = {k: [] for k in ("action", "tau", "tau_command", "tau_s", "tau_f", "reward", "saturated")}
     terminated = False
-    for _ in range(max_steps):
-        action, _ = controller.predict(obs, deterministic=True)
+    for k in range(max_steps):
+        # episode_start tells a stateful policy (an observer, an ILC memory) where the episode begins
+        action, _ = controller.predict(obs, episode_start=np.array([k == 0]), deterministic=True)
         if has_components:
             tau_s, tau_f = controller.torque_components(obs)
             steps["tau_s"].append(tau_s)

@@ -201,7 +201,7 @@ def batched_rollout(
         running = np.ones(n_env, dtype=bool)
         since_report = 0
         for k in range(steps):
-            action, _ = controller.predict(obs)
+            action, _ = controller.predict(obs, episode_start=np.full(n_env, k == 0))
             obs, reward, term, trunc, info = venv.step(action)
             per_step["action"].append(np.asarray(action, dtype=np.float64)[:, 0])
             per_step["tau"].append(info["tau"])

@@ -150,6 +150,8 @@ class FlexLinkVectorEnv(VectorEnv):
         self.dt = task.dt
         self.max_torque = task.max_torque
         self.reference = task.reference
+        self.plant = task.plant  # the plant's specification (PlantSpec), as for the single env
+        self.observation = task.observation  # "state" or "sensors"
         self.single_action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.single_observation_space = spaces.Box(task.obs_low, task.obs_high, dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
