@@ -21,7 +21,15 @@ from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eig
 from flexarm_env.params import FlexLinkParams, HubFriction
 from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
 from flexarm_env.reference import REFERENCES, make_reference
-from flexarm_env.scenarios import LEVELS, SCENARIOS, TEST_SEEDS, TRAIN_SEEDS, VAL_SEEDS, Scenario
+from flexarm_env.scenarios import (
+    HEADLINE_TEST_SEEDS,
+    LEVELS,
+    SCENARIOS,
+    TEST_SEEDS,
+    TRAIN_SEEDS,
+    VAL_SEEDS,
+    Scenario,
+)
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __version__ = "0.1.0"
@@ -34,6 +42,7 @@ __all__ = [
     "SCENARIOS",
     "Scenario",
     "SensorSpec",
+    "HEADLINE_TEST_SEEDS",
     "TEST_SEEDS",
     "TRAIN_SEEDS",
     "VAL_SEEDS",

@@ -195,6 +195,9 @@ def test_randomised_plants_are_seeded_and_train_test_disjoint():
     assert set(VAL_SEEDS).isdisjoint(TRAIN_SEEDS) and set(VAL_SEEDS).isdisjoint(TEST_SEEDS)
     p4 = env.reset(seed=VAL_SEEDS[3])[1]["plant"]
     assert p4 not in (p1, p3)
+    assert flexarm_env.HEADLINE_TEST_SEEDS == TEST_SEEDS[5000:5050] and len(flexarm_env.HEADLINE_TEST_SEEDS) == 50
+    assert set(flexarm_env.HEADLINE_TEST_SEEDS) <= set(TEST_SEEDS)
+    assert set(flexarm_env.HEADLINE_TEST_SEEDS).isdisjoint(TEST_SEEDS[:1000])  # the low indices earlier reports used
     lo, hi = SCENARIOS["combined"].ranges("medium")["payload_mass"]
     masses = [env.reset(seed=s)[1]["plant"]["payload_mass"] for s in TEST_SEEDS[:20]]
     assert lo <= min(masses) < max(masses) <= hi
