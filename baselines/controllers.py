@@ -64,6 +64,7 @@ from baselines.singular_perturbation import (
 from flexarm_env.modes import ModalModel, modal_model
 
 __all__ = [
+    "FAST_DEVIATION_MODES",
     "PAPER_FAST_GAIN",
     "CompositeController",
     "ComputedTorqueController",
@@ -73,6 +74,9 @@ __all__ = [
     "TrueModelComposite",
     "paper_fast_gain",
 ]
+
+FAST_DEVIATION_MODES = ("off", "reference", "state")
+"""The values of ``CompositeController(fast_on_deviation=...)``."""
 
 PAPER_FAST_GAIN = np.array([[0.1220, 0.5616], [0.5948, 1.1316]])
 """The fast gain printed in sec. 5 of the paper (2x2 for a scalar input; see :func:`paper_fast_gain`).
@@ -246,16 +250,40 @@ class _ObservationPolicy:
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    # A controller with memory (``stateful``) advances it in ``predict`` only, once per control period: its
+    # ``_begin_step`` sees the new observation before the torque is computed, its ``_end_step`` the torque
+    # commanded. ``torque``/``torque_components`` do not advance it; for the observation last given to
+    # ``predict`` they return what ``predict`` commanded (so a rollout that records them after ``predict``
+    # records the applied law), for any other observation the law with the memory as it stands.
+    stateful = False
+    _last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
+        pass
+
+    def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
+        pass
+
+    def reset(self) -> None:
+        """Forget the memory of a stateful controller (start of an episode for every batch row)."""
+        self._last = None
+
+    def _peek(self, arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        last = self._last
+        if last is not None and last[0].shape == arr.shape and np.array_equal(last[0], arr):
+            return last[1], last[2]
+        return self._components(arr)
+
     def torque_components(self, obs: Any) -> tuple[np.ndarray | float, np.ndarray | float]:
         """``(tau_s, tau_f)`` [N m] before the actuator limit: floats for one observation, (B,) arrays for a batch."""
         arr, single = self._observation(obs)
-        tau_s, tau_f = self._components(arr)
+        tau_s, tau_f = self._peek(arr)
         return (float(tau_s[0]), float(tau_f[0])) if single else (tau_s, tau_f)
 
     def torque(self, obs: Any) -> np.ndarray | float:
         """The commanded torque ``tau = tau_s + tau_f`` [N m] before the actuator limit (eq. 14)."""
         arr, single = self._observation(obs)
-        tau_s, tau_f = self._components(arr)
+        tau_s, tau_f = self._peek(arr)
         tau = tau_s + tau_f
         return float(tau[0]) if single else tau
 
@@ -268,11 +296,21 @@ class _ObservationPolicy:
     ) -> tuple[np.ndarray, Any]:
         """The SB3 policy interface: action ``clip(tau / max_torque, -1, 1)`` (float32, shape (1,) or (B, 1)).
 
-        The controller is memoryless and deterministic: ``state`` is returned unchanged and ``episode_start`` and
-        ``deterministic`` are accepted for compatibility only.
+        ``state`` is returned unchanged and ``deterministic`` is accepted for compatibility only. A memoryless
+        controller ignores ``episode_start``; a stateful one resets the rows where it is true (one bool, or one
+        per batch row) before acting on them.
         """
         arr, single = self._observation(observation)
-        tau_s, tau_f = self._components(arr)
+        if not self.stateful:
+            tau_s, tau_f = self._components(arr)
+        else:
+            start = None
+            if episode_start is not None:
+                start = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (arr.shape[0],))
+            self._begin_step(arr, start)
+            tau_s, tau_f = self._components(arr)
+            self._end_step(arr, tau_s + tau_f)
+            self._last = (arr.copy(), tau_s, tau_f)
         action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
         return (action[0] if single else action), state
 
@@ -328,13 +366,35 @@ class ComputedTorqueController(_ObservationPolicy):
 
     def slow_torque(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations."""
+        return self._slow_torque(parts, self.D11s)
+
+    def _slow_torque(self, parts: dict[str, np.ndarray], D11s: np.ndarray | float) -> np.ndarray:
         g = self.gains
         e, e_dot = parts["e"], parts["e_dot"]
-        tau_s = self.D11s * (parts["theta_d_ddot"] + g.k_ps * e + g.k_vs * e_dot)
+        tau_s = D11s * (parts["theta_d_ddot"] + g.k_ps * e + g.k_vs * e_dot)
         if g.robust:
             s = e_dot + g.lam * e
             tau_s = tau_s + g.rho**2 * s / (g.rho * np.abs(s) + g.epsilon)
         return tau_s
+
+    def slow_torque_rate(
+        self, parts: dict[str, np.ndarray], tau_s: np.ndarray, theta_d_dddot: np.ndarray, D11s: np.ndarray | float
+    ) -> np.ndarray:
+        """``d tau_s / dt`` [N m/s] along the slow subsystem, for the rate of the slow manifold.
+
+        Differentiating eq. 17: ``D11s (theta_d_ddd + k_ps e_dot + k_vs e_dd) + du_r/ds (e_dd + lambda e_dot)`` with
+        ``du_r/ds = rho^2 epsilon / (rho |s| + epsilon)^2``, where the error acceleration is the slow subsystem's
+        (eq. 11, ``D11s theta_dd = tau_s``): ``e_dd = theta_d_dd - tau_s / D11s``. No acceleration is measured
+        and nothing measured is differentiated; ``theta_d_ddd`` is the reference's jerk.
+        """
+        g = self.gains
+        e, e_dot = parts["e"], parts["e_dot"]
+        e_ddot = parts["theta_d_ddot"] - tau_s / D11s
+        rate = D11s * (theta_d_dddot + g.k_ps * e_dot + g.k_vs * e_ddot)
+        if g.robust:
+            s = e_dot + g.lam * e
+            rate = rate + g.rho**2 * g.epsilon / (g.rho * np.abs(s) + g.epsilon) ** 2 * (e_ddot + g.lam * e_dot)
+        return rate
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tau_s = self.slow_torque(self._split(obs))
@@ -367,6 +427,17 @@ class CompositeController(ComputedTorqueController):
         LQR weights and discrete/continuous choice (used with ``fast_gain="lqr"``).
     obs_modes : int, optional
         Modes in the observation (default ``model.n_modes``).
+    fast_on_deviation : "off", "reference" or "state"
+        "off" (default, the paper's eq. 19): ``tau_f = -K_q (q - q_s) - K_qdot q_dot``. Otherwise the rate gain acts
+        on the deviation from the manifold's rate too, ``tau_f = -K_q (q - q_s) - K_qdot (q_dot - q_dot_s)``, so
+        that on the manifold (``q = q_s``, ``q_dot = q_dot_s``) the fast loop is silent, where the paper's law
+        still brakes the manifold's own motion. ``q_dot_s = G d(tau_s)/dt`` (``q_s = G tau_s``) with
+        ``d(tau_s)/dt`` taken along the reference, ``D11s theta_d_ddd`` ("reference": the slow torque that tracks
+        exactly, e = 0), or along the slow subsystem, :meth:`slow_torque_rate` ("state"). The reference's jerk is
+        the change of ``theta_d_dd`` between consecutive observations, so the controller then has a one-sample
+        memory, reset by ``episode_start`` or :meth:`reset`. "state" fails with the paper's gains: the error
+        dynamics ``s^2 + k_vs s + k_ps`` have a pole at -48.8 rad/s, not slow next to the first mode, and the
+        term ``K_qdot G k_vs^2 e_dot`` cancels most of the slow loop (see ``docs/competitors.md``).
 
     Attributes
     ----------
@@ -392,9 +463,17 @@ class CompositeController(ComputedTorqueController):
         fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
         fast_design: FastDesign | None = None,
         obs_modes: int | None = None,
+        fast_on_deviation: Literal["off", "reference", "state"] = "off",
     ) -> None:
         super().__init__(model, max_torque=max_torque, gains=gains, obs_modes=obs_modes)
         self.dt = _finite_float("dt", dt, positive=True)
+        if not isinstance(fast_on_deviation, str):
+            raise TypeError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
+        if fast_on_deviation not in FAST_DEVIATION_MODES:
+            raise ValueError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
+        self.fast_on_deviation = fast_on_deviation
+        self.stateful = fast_on_deviation != "off"
+        self._ddot_prev: np.ndarray | None = None  # theta_d_dd of the previous predict per row (NaN: none)
         fast_design = FastDesign() if fast_design is None else fast_design
         if not isinstance(fast_design, FastDesign):
             raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
@@ -425,6 +504,8 @@ class CompositeController(ComputedTorqueController):
         # once so that the hot path is q_s = G tau_s; a model with rate terms would go through slow_manifold.
         self._G = slow_manifold(model, 0.0, 1.0)[1]
         self._manifold_has_rate_terms = bool(np.any(slow_manifold(model, [1.0, 10.0], 0.0)[1] != 0.0))
+        if self.stateful and self._manifold_has_rate_terms:
+            raise ValueError("fast_on_deviation needs a slow manifold linear in tau_s alone (one link)")
 
     @classmethod
     def for_env(
@@ -435,6 +516,7 @@ class CompositeController(ComputedTorqueController):
         fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
         fast_design: FastDesign | None = None,
         n_modes: int | None = None,
+        fast_on_deviation: Literal["off", "reference", "state"] = "off",
     ) -> CompositeController:
         """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque."""
         u = env.unwrapped
@@ -446,6 +528,7 @@ class CompositeController(ComputedTorqueController):
             fast_gain=fast_gain,
             fast_design=fast_design,
             obs_modes=u.n_modes,
+            fast_on_deviation=fast_on_deviation,
         )
 
     @classmethod
@@ -466,24 +549,61 @@ class CompositeController(ComputedTorqueController):
         n = u.nominal_model.n_modes if n_modes is None else n_modes
         return cls(modal_model(params, n), max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
 
-    def fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
-        """``tau_f = -K_q (q - q_s) - K_qdot q_dot`` (eq. 19 in physical coordinates) on the design model's modes."""
+    def fast_torque(
+        self, parts: dict[str, np.ndarray], tau_s: np.ndarray, q_dot_s: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``tau_f = -K_q (q - q_s) - K_qdot (q_dot - q_dot_s)`` (eq. 19 in physical coordinates) on the design
+        model's modes; ``q_dot_s = None`` is the paper's law (``q_dot_s`` taken as 0)."""
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
             q_s = slow_manifold(self.model, parts["theta_dot"], tau_s)[1]
         else:
             q_s = tau_s[:, None] * self._G
-        return -((parts["q"][:, :n] - q_s) @ self.K_q) - parts["q_dot"][:, :n] @ self.K_qdot
+        q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
+        return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
+
+    def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:
+        """``theta_d_ddd`` [rad/s^3] as the backward difference of ``theta_d_dd`` over one control period (0 on
+        the first observation of an episode)."""
+        prev = self._ddot_prev
+        ddot = parts["theta_d_ddot"]
+        if prev is None or prev.shape != ddot.shape:
+            return np.zeros_like(ddot)
+        return np.nan_to_num((ddot - prev) / self.dt, nan=0.0)
+
+    def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
+        if self._ddot_prev is None or self._ddot_prev.shape != (obs.shape[0],):
+            self._ddot_prev = np.full(obs.shape[0], np.nan)
+        if episode_start is not None:
+            self._ddot_prev[episode_start] = np.nan
+
+    def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
+        self._ddot_prev = obs[:, 2 * self.obs_modes + 4].copy()
+
+    def reset(self) -> None:
+        super().reset()
+        self._ddot_prev = None
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
         tau_s = self.slow_torque(parts)
-        return tau_s, self.fast_torque(parts, tau_s)
+        return tau_s, self.fast_torque(parts, tau_s, self.manifold_rate(parts, tau_s, self.D11s, self._G))
+
+    def manifold_rate(
+        self, parts: dict[str, np.ndarray], tau_s: np.ndarray, D11s: np.ndarray | float, G: np.ndarray
+    ) -> np.ndarray | None:
+        """``q_dot_s = G d(tau_s)/dt`` [m/s], (B, n), in the mode of ``fast_on_deviation`` (None for "off")."""
+        if self.fast_on_deviation == "off":
+            return None
+        jerk = self.reference_jerk(parts)
+        rate = D11s * jerk if self.fast_on_deviation == "reference" else self.slow_torque_rate(parts, tau_s, jerk, D11s)
+        return rate[:, None] * G
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(n_modes={self.model.n_modes}, max_torque={self.max_torque}, dt={self.dt}, "
-            f"gains={self.gains}, fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()})"
+            f"gains={self.gains}, fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()}"
+            f"{'' if self.fast_on_deviation == 'off' else f', fast_on_deviation={self.fast_on_deviation!r}'})"
         )
 
 

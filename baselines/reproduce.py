@@ -51,6 +51,7 @@ __all__ = [
     "TARGETS",
     "Reproduction",
     "design_summary",
+    "fast_on_deviation_variant",
     "make_env",
     "package_version",
     "plot_modes",
@@ -59,6 +60,7 @@ __all__ = [
     "plot_tracking",
     "run_reproduction",
     "simulate",
+    "steady_error_swing",
     "targets_met",
     "write_json",
 ]
@@ -315,6 +317,7 @@ def run_reproduction(
         "vibration_ratio": ratio,
         "vibration_ratio_definition": "computed_torque (ablation) vibration_rms / composite vibration_rms",
         "design": design_summary(rep.composite),
+        "variants": fast_on_deviation_variant(rep.env, rep.composite_traj, seed),
         "targets": targets_met(m_c, ratio),
     }
     result["all_targets_met"] = all(t["met"] for t in result["targets"].values())
@@ -323,6 +326,24 @@ def run_reproduction(
     result["wall_time_s"] = time.perf_counter() - start
     write_json(out / METRICS_FILE, result)
     return result
+
+
+def steady_error_swing(traj: dict[str, np.ndarray], period: float = 1.0) -> float:
+    """Peak-to-peak tracking error [rad] over the run's last ``period`` seconds (the reference's period)."""
+    t, e = traj["t"], traj["tracking_error"]
+    last = e[t >= t[-1] - period + 1e-9]
+    return float(last.max() - last.min())
+
+
+def fast_on_deviation_variant(env: gym.Env, composite_traj: dict[str, np.ndarray], seed: int = 0) -> dict[str, Any]:
+    """The composite with the fast loop on ``q - q_s`` and ``q_dot - q_dot_s`` (``fast_on_deviation="reference"``)
+    on the same experiment: its metrics and the steady error swing (last period) of both designs."""
+    traj = rollout(env, CompositeController.for_env(env, fast_on_deviation="reference"), seed=seed)
+    return {
+        "composite_fast_on_deviation": {**metrics(traj), "steady_error_swing": steady_error_swing(traj)},
+        "composite_steady_error_swing": steady_error_swing(composite_traj),
+        "definition": "steady_error_swing: max - min of the tracking error over the last period (1 s) [rad]",
+    }
 
 
 # --------------------------------------------------------------------------- figures

@@ -1,0 +1,100 @@
+"""The classical competitors of issue 13: the fast loop on deviations from the slow manifold, input shaping, the
+adaptive (payload-scheduled) composite and the fairly configured ILC."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexarm_env  # noqa: F401  (registers FlexLink-v0)
+from baselines.controllers import CompositeController
+from baselines.evaluation import metrics, rollout
+from baselines.reproduce import steady_error_swing
+from flexarm_env import FlexLinkParams, modal_model
+
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def env2():
+    return gym.make("FlexLink-v0")
+
+
+def _obs(n: int, *, q=(0.0, 0.0), q_dot=(0.0, 0.0), ref=(0.0, 0.0, 0.0), e=0.0, e_dot=0.0, theta_dot=0.0):
+    """An observation ``[theta, q, theta_dot, q_dot, theta_d, theta_d_dot, theta_d_ddot, e, e_dot]``."""
+    theta = ref[0] - e
+    return np.array([theta, *q[:n], theta_dot, *q_dot[:n], *ref, e, e_dot], dtype=float)
+
+
+# --------------------------------------------------------------------------- fast loop on manifold deviations
+def test_fast_on_deviation_reference_is_silent_on_the_manifold(env2):
+    """On the manifold (q = q_s, q_dot = G D11s theta_d_ddd) the fast torque vanishes in the "reference" mode; the
+    paper's law there still applies -K_qdot q_dot_s."""
+    dev = CompositeController.for_env(env2, fast_on_deviation="reference")
+    paper = CompositeController.for_env(env2)
+    ddd = np.array([3.0, -250.0])  # two rows with different jerks [rad/s^3]
+    ref0 = [(0.1, 0.5, 2.0), (0.2, -1.0, -4.0)]
+    first = np.stack([_obs(2, ref=r, e=0.01, e_dot=-0.05) for r in ref0])
+    dev.predict(first, episode_start=np.array([True, True]))
+    ref1 = [(r[0], r[1], r[2] + j * DT) for r, j in zip(ref0, ddd, strict=True)]
+    probe = np.stack([_obs(2, ref=r, e=0.01, e_dot=-0.05) for r in ref1])
+    tau_s = dev.torque_components(probe)[0]
+    q_s = tau_s[:, None] * dev._G
+    q_dot_s = (dev.D11s * ddd)[:, None] * dev._G
+    on = probe.copy()
+    on[:, 1:3], on[:, 4:6] = q_s, q_dot_s
+    tau_s_on, tau_f_on = dev.torque_components(on)
+    np.testing.assert_allclose(tau_s_on, tau_s)
+    np.testing.assert_allclose(tau_f_on, 0.0, atol=1e-9 * np.abs(tau_s).max())
+    np.testing.assert_allclose(paper.torque_components(on)[1], -(q_dot_s @ paper.K_qdot), rtol=1e-9)
+    # the memory is per row and episode_start clears it: the jerk is then 0 and tau_f = paper's
+    dev.predict(on, episode_start=np.array([True, False]))
+    nxt = on.copy()
+    tau_f = dev.torque_components(nxt)[1]
+    assert tau_f[0] == pytest.approx(paper.torque_components(nxt)[1][0], rel=1e-12)
+    assert tau_f[1] == pytest.approx(-(dev.K_q @ (nxt[1, 1:3] - tau_s_on[1] * dev._G)), rel=1e-9)
+
+
+def test_slow_torque_rate_is_the_derivative_along_the_slow_subsystem(env2):
+    """``slow_torque_rate`` equals the central difference of tau_s along e_dd = theta_d_dd - tau_s / D11s."""
+    ctrl = CompositeController.for_env(env2)
+    theta_d_ddd = -30.0
+    for e0, ed0, acc0 in ((0.02, -0.3, 5.0), (-0.4, 0.1, -20.0), (1e-4, 1e-3, 0.0)):
+        parts0 = {"e": np.array([e0]), "e_dot": np.array([ed0]), "theta_d_ddot": np.array([acc0])}
+        tau0 = ctrl.slow_torque(parts0)
+        e_dd = acc0 - tau0[0] / ctrl.D11s
+        rate = ctrl.slow_torque_rate(parts0, tau0, np.array([theta_d_ddd]), ctrl.D11s)[0]
+
+        def tau_at(h, e0=e0, ed0=ed0, acc0=acc0, e_dd=e_dd):
+            parts = {
+                "e": np.array([e0 + h * ed0 + 0.5 * h * h * e_dd]),
+                "e_dot": np.array([ed0 + h * e_dd]),
+                "theta_d_ddot": np.array([acc0 + h * theta_d_ddd]),
+            }
+            return ctrl.slow_torque(parts)[0]
+
+        h = 1e-6
+        assert rate == pytest.approx((tau_at(h) - tau_at(-h)) / (2 * h), rel=1e-5, abs=1e-6)
+
+
+def test_fast_on_deviation_cuts_the_steady_error_swing_of_the_paper_experiment(env2):
+    """On the paper's experiment (nominal plant, sin 2 pi t, 5 s) the "reference" mode cuts the peak-to-peak error
+    of the last period more than 4x (0.030 -> 0.005 rad) at no more vibration (+1 %), and does not saturate more."""
+    paper = rollout(env2, CompositeController.for_env(env2))
+    dev = rollout(env2, CompositeController.for_env(env2, fast_on_deviation="reference"))
+    m_p, m_d = metrics(paper), metrics(dev)
+    assert steady_error_swing(dev) < 0.25 * steady_error_swing(paper)
+    assert m_d["rms_tracking_error_after_1s"] < m_p["rms_tracking_error_after_1s"]
+    assert m_d["vibration_rms"] < 1.01 * m_p["vibration_rms"]
+    assert m_d["saturation_count"] <= m_p["saturation_count"]
+    # rollout recorded the law predict applied (the memory is advanced by predict only)
+    np.testing.assert_allclose(np.clip(dev["tau_command"], -500, 500), 500.0 * dev["action"], rtol=1e-6, atol=1e-3)
+
+
+def test_fast_on_deviation_rejects_bad_values():
+    model = modal_model(FlexLinkParams(), 2)
+    with pytest.raises(TypeError):
+        CompositeController(model, max_torque=500.0, dt=DT, fast_on_deviation=True)
+    with pytest.raises(ValueError):
+        CompositeController(model, max_torque=500.0, dt=DT, fast_on_deviation="manifold")
