@@ -2,6 +2,7 @@
 (computed torque + robust term on the slow subsystem, LQR on the fast subsystem), its ablation and a joint PD,
 as stable-baselines3-style policies; the slow/fast decomposition they are designed from; rollout metrics."""
 
+from baselines.adaptive import AdaptiveCompositeController, EstimatorConfig
 from baselines.controllers import (
     PAPER_FAST_GAIN,
     CompositeController,
@@ -37,6 +38,8 @@ from baselines.singular_perturbation import (
 
 __all__ = [
     "PAPER_FAST_GAIN",
+    "AdaptiveCompositeController",
+    "EstimatorConfig",
     "CompositeController",
     "ComputedTorqueController",
     "FastDesign",

@@ -114,7 +114,9 @@ def register_controller(name: str, factory: Callable[[Any], Any], *, overwrite: 
     CONTROLLERS[name] = factory
 
 
-def _controller_factory(name: str) -> Callable[[Any], Any]:
+def _controller_factory(name: str | Callable[[Any], Any]) -> Callable[[Any], Any]:
+    if callable(name):
+        return name
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; registered: {', '.join(CONTROLLERS)}")
     return CONTROLLERS[name]
@@ -130,7 +132,7 @@ def _seed_list(seeds: Iterable[int]) -> list[int]:
 # --------------------------------------------------------------------------- running
 def batched_rollout(
     scenario: str,
-    controller_name: str,
+    controller_name: str | Callable[[Any], Any],
     seeds: Iterable[int],
     level: str = "medium",
     randomize: bool = False,
@@ -148,9 +150,9 @@ def batched_rollout(
     ----------
     scenario : str
         A name in ``flexarm_env.SCENARIOS`` (``"nominal"`` with an explicit ``plant``).
-    controller_name : str
-        A key of :data:`CONTROLLERS`; the controller is built by its factory from the batched env (its nominal
-        model, dt, max_torque), never from the plant.
+    controller_name : str or callable
+        A key of :data:`CONTROLLERS`, or a factory ``f(env) -> policy`` itself; the controller is built by it from
+        the batched env (its nominal model, dt, max_torque), never from the plant.
     seeds : iterable of int
         One sub-env per seed; sub-env i is reset with ``seeds[i]``, exactly as a single env would be.
     level, randomize, reference, n_modes

@@ -98,3 +98,131 @@ def test_fast_on_deviation_rejects_bad_values():
         CompositeController(model, max_torque=500.0, dt=DT, fast_on_deviation=True)
     with pytest.raises(ValueError):
         CompositeController(model, max_torque=500.0, dt=DT, fast_on_deviation="manifold")
+
+
+# --------------------------------------------------------------------------- the adaptive composite
+def _payload_plant(m: float, *, disturbance: bool = True):
+    from dataclasses import replace
+
+    from flexarm_env import DisturbanceSpec, HubFriction, PlantSpec
+
+    p = FlexLinkParams()
+    return PlantSpec(
+        params=replace(p, payload_mass=m, payload_inertia=p.payload_inertia * m / p.payload_mass),
+        friction=HubFriction(viscous=1.0, coulomb=1.0, smoothing_velocity=0.01),
+        disturbance=DisturbanceSpec(kind="step", hub_torque=5.0, start=2.0) if disturbance else DisturbanceSpec(),
+    )
+
+
+class _Recorder:
+    """Runs a stateful controller through ``rollout`` and keeps its estimate after every step."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.estimates = ctrl, []
+
+    def predict(self, obs, **kwargs):
+        out = self.ctrl.predict(obs, **kwargs)
+        self.estimates.append(self.ctrl.estimate[0].copy())
+        return out
+
+
+def test_hub_filter_is_the_zoh_of_the_double_pole_low_pass():
+    from scipy.signal import cont2discrete
+
+    from baselines.adaptive import hub_filter
+
+    lam, dt = 7.0, 1e-3
+    Ad, Bd = hub_filter(lam, dt)
+    A = np.array([[0.0, 1.0], [-(lam**2), -2 * lam]])
+    ref = cont2discrete((A, np.array([[0.0], [lam**2]]), np.eye(2), np.zeros((2, 1))), dt, method="zoh")
+    np.testing.assert_allclose(Ad, ref[0], rtol=1e-12)
+    np.testing.assert_allclose(Bd, ref[1][:, 0], rtol=1e-12)
+    # unit DC gain: the steady state of a constant input is [u, 0]
+    x_ss = np.linalg.solve(np.eye(2) - Ad, Bd)
+    np.testing.assert_allclose(x_ss, [1.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("m", [0.1, 0.3, 0.5])
+def test_adaptive_estimate_converges_under_friction_and_disturbance(m):
+    """On fixed plants with a heavier payload, 1 N m s/rad + 1 N m hub friction and a 5 N m step disturbance from
+    2 s, the inertia estimate is within 1.5 % of the plant's rigid inertia after 5 s and the payload within 0.02 kg."""
+    from baselines.adaptive import AdaptiveCompositeController
+
+    env = gym.make("FlexLink-v0", plant=_payload_plant(m))
+    ctrl = AdaptiveCompositeController.for_env(env)
+    rec = _Recorder(ctrl)
+    rollout(env, rec)
+    J_true = env.unwrapped.episode_plant.params.rigid_inertia
+    est = np.array(rec.estimates)
+    assert est[-1, 0] == pytest.approx(J_true, rel=0.015)
+    assert ctrl.payload_estimate[0] == pytest.approx(m, abs=0.02)
+    assert abs(est[0, 0] - env.unwrapped.nominal_model.J) < 1e-12  # it starts at the nominal model
+    # and it got there from the data: before the disturbance steps in it is already close, the nominal model is not
+    if m > 0.1:
+        assert abs(est[1900, 0] - J_true) < 0.25 * abs(env.unwrapped.nominal_model.J - J_true)
+
+
+def test_adaptive_estimate_tracks_a_payload_change_across_episodes():
+    """Episode 1 on a 0.1 kg payload, episode 2 on 0.4 kg without resetting the estimate (``keep_estimate``): with a
+    2 s memory the estimate has moved to the new inertia within 2 % by the end of the second episode."""
+    from baselines.adaptive import AdaptiveCompositeController, EstimatorConfig
+
+    env1 = gym.make("FlexLink-v0", plant=_payload_plant(0.1, disturbance=False))
+    env2 = gym.make("FlexLink-v0", plant=_payload_plant(0.4, disturbance=False))
+    ctrl = AdaptiveCompositeController.for_env(env1, estimator=EstimatorConfig(memory=2.0))
+    rollout(env1, ctrl)
+    J1 = ctrl.estimate[0, 0]
+    assert J1 == pytest.approx(env1.unwrapped.nominal_model.J, rel=0.01)
+    ctrl.reset(keep_estimate=True)
+    rec = _Recorder(ctrl)
+    rollout(env2, rec)
+    assert rec.estimates[0][0] == pytest.approx(J1, rel=1e-3)  # kept, not reset to the nominal model
+    J2 = env2.unwrapped.episode_plant.params.rigid_inertia
+    assert rec.estimates[-1][0] == pytest.approx(J2, rel=0.02)
+    assert ctrl.payload_estimate[0] == pytest.approx(0.4, abs=0.03)
+
+
+def test_adaptive_does_not_harm_the_nominal_plant(env2):
+    """On the nominal plant (the paper's experiment) the adaptive composite tracks within 5 % of the composite."""
+    from baselines.adaptive import AdaptiveCompositeController
+
+    base = metrics(rollout(env2, CompositeController.for_env(env2)))
+    ctrl = AdaptiveCompositeController.for_env(env2)
+    ada = metrics(rollout(env2, ctrl))
+    key = "rms_tracking_error_after_1s"
+    assert abs(ada[key] / base[key] - 1.0) < 0.05
+    assert ada["vibration_rms"] < 1.05 * base["vibration_rms"]
+    assert ctrl.estimate[0, 0] == pytest.approx(env2.unwrapped.nominal_model.J, rel=0.005)
+
+
+def test_adaptive_batched_rows_are_independent():
+    """A batched run (one sub-env per seed) gives each plant the metrics of its own single-env run."""
+    from baselines.adaptive import AdaptiveCompositeController
+    from baselines.robustness import batched_rollout
+    from flexarm_env import VAL_SEEDS
+
+    seeds = list(VAL_SEEDS[:2])
+    batched = batched_rollout("combined", AdaptiveCompositeController.for_env, seeds, randomize=True, duration=1.5)
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True, max_episode_steps=1500)
+    for r, s in zip(batched, seeds, strict=True):
+        single = metrics(rollout(env, AdaptiveCompositeController.for_env(env), seed=s))
+        assert r["metrics"]["rms_tracking_error_after_1s"] == pytest.approx(single["rms_tracking_error_after_1s"])
+
+
+def test_adaptive_rejects_bad_settings(env2):
+    from baselines.adaptive import AdaptiveCompositeController, EstimatorConfig
+
+    with pytest.raises(ValueError):
+        EstimatorConfig(memory=-1.0)
+    with pytest.raises(ValueError):
+        EstimatorConfig(payload_bounds=(0.5, 0.1))
+    with pytest.raises(TypeError):
+        EstimatorConfig(payload_bounds=0.5)
+    with pytest.raises(ValueError):
+        EstimatorConfig(grid_points=1)
+    with pytest.raises(TypeError):
+        AdaptiveCompositeController.for_env(env2, estimator={"memory": 1.0})
+    with pytest.raises(ValueError):
+        AdaptiveCompositeController.for_env(env2, schedule="fast")
+    with pytest.raises(TypeError):
+        AdaptiveCompositeController.for_env(env2, compensate_friction="yes")
