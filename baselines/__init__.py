@@ -14,6 +14,7 @@ from baselines.controllers import (
     paper_fast_gain,
 )
 from baselines.evaluation import metrics, rollout
+from baselines.shaping import ShapedReferenceController, residual_vibration, zv_shaper, zvd_shaper
 from baselines.singular_perturbation import (
     InertiaBlocks,
     LQRResult,
@@ -47,6 +48,7 @@ __all__ = [
     "LQRResult",
     "NotControllableError",
     "PDController",
+    "ShapedReferenceController",
     "SlowGains",
     "TrueModelComposite",
     "check_controllable",
@@ -63,9 +65,12 @@ __all__ = [
     "paper_fast_gain",
     "perturbation_parameter",
     "physical_fast_gain",
+    "residual_vibration",
     "rollout",
     "scaled_fast_gain",
     "scaled_stiffness",
     "slow_inertia",
     "slow_manifold",
+    "zv_shaper",
+    "zvd_shaper",
 ]

@@ -226,3 +226,75 @@ def test_adaptive_rejects_bad_settings(env2):
         AdaptiveCompositeController.for_env(env2, schedule="fast")
     with pytest.raises(TypeError):
         AdaptiveCompositeController.for_env(env2, compensate_friction="yes")
+
+
+# --------------------------------------------------------------------------- input shaping
+def test_zv_and_zvd_amplitudes_and_times_match_the_closed_form():
+    from baselines.shaping import zv_shaper, zvd_shaper
+
+    omega, zeta = 40.0, 0.1
+    K = np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2))
+    T = np.pi / (omega * np.sqrt(1 - zeta**2))
+    A, t = zvd_shaper(omega, zeta)
+    np.testing.assert_allclose(A, [1 / (1 + K) ** 2, 2 * K / (1 + K) ** 2, K**2 / (1 + K) ** 2], rtol=1e-14)
+    np.testing.assert_allclose(t, [0.0, T, 2 * T], rtol=1e-14)
+    A, t = zv_shaper(omega, 0.0)
+    np.testing.assert_allclose(A, [0.5, 0.5])
+    np.testing.assert_allclose(t, [0.0, np.pi / omega])
+
+
+def _simulated_residual(A, t, omega, zeta):
+    """Amplitude of the free vibration after the last impulse of x'' + 2 zeta omega x' + omega^2 x =
+    sum A_i delta(t - t_i), from the state (x, x') at t_n that the exact impulse responses
+    e^{-zeta omega s} sin(omega_d s) / omega_d give, relative to one unit impulse's amplitude 1 / omega_d."""
+    wd = omega * np.sqrt(1 - zeta**2)
+    a = zeta * omega
+    s = t[-1] - np.asarray(t)
+    x0 = np.sum(A * np.exp(-a * s) * np.sin(wd * s) / wd)
+    v0 = np.sum(A * np.exp(-a * s) * (np.cos(wd * s) - a * np.sin(wd * s) / wd))
+    return np.hypot(x0, (v0 + a * x0) / wd) * wd
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.05, 0.43])
+def test_shapers_leave_no_residual_vibration_at_the_design_and_zvd_is_robust(zeta):
+    from baselines.shaping import residual_vibration, zv_shaper, zvd_shaper
+
+    omega = 2 * np.pi * 6.0
+    for make in (zv_shaper, zvd_shaper):
+        A, t = make(omega, zeta)
+        assert residual_vibration(A, t, omega, zeta) < 1e-12
+        assert _simulated_residual(A, t, omega, zeta) < 1e-12
+    A, t = zvd_shaper(omega, zeta)
+    Az, tz = zv_shaper(omega, zeta)
+    for r in (0.8, 1.2):
+        v_zvd = residual_vibration(A, t, r * omega, zeta)
+        v_zv = residual_vibration(Az, tz, r * omega, zeta)
+        assert v_zvd < 0.1 and v_zvd < 0.5 * v_zv
+        assert _simulated_residual(A, t, r * omega, zeta) == pytest.approx(v_zvd, rel=1e-9)
+        if zeta == 0.0:  # the undamped closed forms
+            assert v_zvd == pytest.approx(np.cos(np.pi * r / 2) ** 2, rel=1e-9)
+            assert v_zv == pytest.approx(abs(np.cos(np.pi * r / 2)), rel=1e-9)
+
+
+def test_shaped_reference_is_consistent_and_reaches_the_reference_after_the_train(env2):
+    """The three shaped signals are each the derivative of the one before (central differences), and with
+    advance=False the shaped reference equals the shaper's convolution of theta_d."""
+    from baselines.shaping import ShapedReferenceController
+
+    ctrl = ShapedReferenceController.for_env(env2, kind="zvd")
+    t = np.linspace(0.3, 2.0, 7)
+    h = 1e-6
+    pos, vel, acc = ctrl.shaped_reference(t)
+    pp, vp, _ = ctrl.shaped_reference(t + h)
+    pm, vm, _ = ctrl.shaped_reference(t - h)
+    np.testing.assert_allclose((pp - pm) / (2 * h), vel, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose((vp - vm) / (2 * h), acc, rtol=1e-6, atol=1e-5)
+    lag = ShapedReferenceController(ctrl.base, ctrl.amplitudes, ctrl.times, env2.unwrapped.reference, dt=DT,
+                                    advance=False)  # fmt: skip
+    expect = sum(a * np.sin(2 * np.pi * (t - ti)) for a, ti in zip(ctrl.amplitudes, ctrl.times, strict=True))
+    np.testing.assert_allclose(lag.shaped_reference(t)[0], expect, rtol=1e-12)
+    assert ctrl.centroid == pytest.approx(ctrl.amplitudes @ ctrl.times)
+    with pytest.raises(ValueError):
+        ShapedReferenceController(ctrl.base, [0.5, 0.6], [0.0, 0.1], env2.unwrapped.reference, dt=DT)
+    with pytest.raises(TypeError):
+        ShapedReferenceController(ctrl.base, [1.0], [0.0], "sine", dt=DT)
