@@ -1,0 +1,236 @@
+"""The classical competitors of issue 13 on the combined randomised scenario: one table and one figure.
+
+    PYTHONPATH=. python benchmarks/competitors.py --split test --out results/competitors
+
+``--split val`` runs the same on ``VAL_SEEDS[:20]`` (where every choice below was made); ``--split test`` on
+``flexarm_env.HEADLINE_TEST_SEEDS`` (50 plants no earlier report used), for the final numbers only. Metrics as
+``baselines.evaluation.metrics``: tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-passed
+at 3 Hz for t >= 0.5 s, both against the nominal composite on the same plants. Writes ``competitors.md`` (the
+table), ``competitors.json`` (per-plant numbers) and ``competitors.png`` (cut against vibration ratio).
+
+Choices (all on VAL_SEEDS[:20], combined, medium, randomised; see docs/competitors.md):
+
+* adaptive: ``schedule="slow"``, memory 10 s, filter 10 rad/s, no friction feed-forward, fast loop on the
+  manifold deviation ("reference");
+* shaper: ZVD on the closed-loop first fast pole of the nominal design, advanced by its centroid;
+* ILC: learned over training plants (TRAIN_SEEDS of the same scenario) with the residual's data budget, learning
+  gain from {0.5, 0.1} of the default's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+KEY = "rms_tracking_error_after_1s"
+VIB = "vibration_rms"
+ILC_GAINS = (0.5, 0.1)  # fraction g of D11s k_ps, D11s k_vs (the ILC's default is 0.5)
+
+
+def residual_episode_budget() -> int:
+    """Episodes of 5 s the residual trains on: ``n_timesteps * decision_period * dt / 5 s`` (agents' SAC config)."""
+    import yaml
+
+    cfg = yaml.safe_load(Path(__file__).resolve().parents[1].joinpath("agents/hyperparams/sac.yml").read_text())
+    c = cfg["FlexLinkResidual-v0"]
+    return int(round(c["n_timesteps"] * c["env"]["decision_period"] * 1e-3 / 5.0))
+
+
+def factories() -> dict[str, Any]:
+    from baselines.adaptive import AdaptiveCompositeController
+    from baselines.controllers import CompositeController
+    from baselines.shaping import ShapedReferenceController
+
+    return {
+        "composite": CompositeController.for_env,
+        "composite_fast_on_deviation": lambda env: CompositeController.for_env(env, fast_on_deviation="reference"),
+        "adaptive": lambda env: AdaptiveCompositeController.for_env(env, fast_on_deviation="reference"),
+        "adaptive_paper_fast": AdaptiveCompositeController.for_env,
+        "adaptive_full_schedule": lambda env: AdaptiveCompositeController.for_env(env, schedule="full"),
+        "zvd_shaper": lambda env: ShapedReferenceController.for_env(env, kind="zvd"),
+    }
+
+
+def learn_ilc(gain: float, episodes: int) -> Any:
+    """ILC learned on ``episodes`` randomised training plants (4 trials each: the first period is not learned)."""
+    import gymnasium as gym
+
+    import flexarm_env
+    from baselines.ilc import ILCController
+
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    probe = ILCController.for_env(env)
+    ilc = ILCController.for_env(
+        env,
+        learning_gain=gain * probe.base.D11s * probe.base.gains.k_ps,
+        derivative_gain=gain * probe.base.D11s * probe.base.gains.k_vs,
+    )
+    ilc.learn(env, 4 * episodes, seed=int(flexarm_env.TRAIN_SEEDS[0]))
+    return ilc
+
+
+def run_single(make: Any, seeds: list[int], **env_kwargs: Any) -> list[dict[str, float]]:
+    import gymnasium as gym
+
+    from baselines.evaluation import metrics, rollout
+
+    env = gym.make("FlexLink-v0", **env_kwargs)
+    out = []
+    for s in seeds:
+        ctrl = make(env)
+        if hasattr(ctrl, "reset"):
+            ctrl.reset()
+        out.append(metrics(rollout(env, ctrl, seed=s)))
+    return out
+
+
+def run_batched(factory: Any, seeds: list[int], **kw: Any) -> list[dict[str, float]]:
+    from baselines.robustness import batched_rollout
+
+    return [r["metrics"] for r in batched_rollout("combined", factory, seeds, randomize=True, **kw)]
+
+
+def summarise(rows: dict[str, list[dict[str, float]]], base: str = "composite", seed: int = 0) -> dict[str, Any]:
+    from baselines.robustness import iqm
+
+    rng = np.random.default_rng(seed)
+    e0 = np.array([m[KEY] for m in rows[base]])
+    v0 = np.array([m[VIB] for m in rows[base]])
+    out = {}
+    for name, ms in rows.items():
+        e = np.array([m[KEY] for m in ms])
+        v = np.array([m[VIB] for m in ms])
+        idx = rng.integers(0, e.size, size=(2000, e.size))
+        boot = 1.0 - e[idx].mean(axis=1) / e0[idx].mean(axis=1)
+        out[name] = {
+            "tracking_rms_mean": float(e.mean()),
+            "cut_mean": float(1.0 - e.mean() / e0.mean()),
+            "cut_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "cut_iqm": float(iqm(1.0 - e / e0)),
+            "vibration_ratio": float(v.mean() / v0.mean()),
+            "no_harm": float(np.mean(e <= e0 + 1e-12)),
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import flexarm_env
+    from baselines.controllers import CompositeController, TrueModelComposite
+    from baselines.evaluation import rollout
+    from baselines.reproduce import fast_on_deviation_variant, make_env
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--split", choices=("val", "test"), default="val")
+    p.add_argument("--out", default="competitors_out")
+    p.add_argument("--plants", type=int, default=None, help="default: 20 (val) or the 50 headline plants (test)")
+    args = p.parse_args(argv)
+    if args.split == "val":
+        seeds = list(flexarm_env.VAL_SEEDS[: args.plants or 20])
+    else:
+        seeds = list(flexarm_env.HEADLINE_TEST_SEEDS[: args.plants or 50])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+
+    rows: dict[str, list[dict[str, float]]] = {}
+    nominal: dict[str, float] = {}
+    for name, f in factories().items():
+        rows[name] = run_batched(f, seeds)
+        nominal[name] = run_single(f, [0], scenario="nominal")[0][KEY]
+        print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
+
+    budget = residual_episode_budget()
+    ilc_choice = {}
+    if args.split == "val":
+        for g in ILC_GAINS:
+            ilc = learn_ilc(g, budget)
+            key = f"ilc_train_plants_g{g}"
+            rows[key] = run_single(lambda env, ilc=ilc: ilc, seeds, scenario="combined", randomize=True)
+            nominal[key] = run_single(lambda env, ilc=ilc: ilc, [0], scenario="nominal")[0][KEY]
+    else:
+        g = ILC_GAINS[1]  # chosen on VAL (docs/competitors.md)
+        ilc = learn_ilc(g, budget)
+        rows["ilc_train_plants"] = run_single(lambda env: ilc, seeds, scenario="combined", randomize=True)
+        nominal["ilc_train_plants"] = run_single(lambda env: ilc, [0], scenario="nominal")[0][KEY]
+        ilc_choice = {"learning_gain_fraction": g, "episodes": budget, "trials": 4 * budget}
+    print(f"ilc: {time.perf_counter() - start:.0f} s", flush=True)
+    rows["oracle_true_model (not deployable)"] = run_single(
+        TrueModelComposite, seeds, scenario="combined", randomize=True
+    )
+    nominal["oracle_true_model (not deployable)"] = nominal["composite"]
+
+    summary = summarise(rows)
+    for name in summary:
+        summary[name]["nominal_vs_composite"] = nominal[name] / nominal["composite"] - 1.0
+    env = make_env()
+    paper = fast_on_deviation_variant(env, rollout(env, CompositeController.for_env(env)))
+    paper_row = {
+        "composite_steady_error_swing": paper["composite_steady_error_swing"],
+        "fast_on_deviation_steady_error_swing": paper["composite_fast_on_deviation"]["steady_error_swing"],
+        "fast_on_deviation_rms_after_1s": paper["composite_fast_on_deviation"][KEY],
+    }
+
+    lines = [
+        f"Split: {args.split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised.",
+        "",
+        "| controller | tracking RMS [rad] | cut (mean) [95 % CI] | cut (IQM) | vibration ratio | no-harm | "
+        "nominal plant vs composite |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in summary.items():
+        lo, hi = r["cut_ci95"]
+        lines.append(
+            f"| {name} | {r['tracking_rms_mean']:.4f} | {100 * r['cut_mean']:+.1f} % [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+            f" | {100 * r['cut_iqm']:+.1f} % | {r['vibration_ratio']:.2f} | {100 * r['no_harm']:.0f} % | "
+            f"{100 * r['nominal_vs_composite']:+.1f} % |"
+        )
+    lines += [
+        "",
+        "Paper experiment (nominal plant, sin 2 pi t, 5 s), peak-to-peak error over the last period: composite "
+        f"{paper_row['composite_steady_error_swing']:.4f} rad, fast loop on manifold deviations "
+        f"{paper_row['fast_on_deviation_steady_error_swing']:.4f} rad (RMS after 1 s "
+        f"{paper_row['fast_on_deviation_rms_after_1s']:.4f} rad).",
+    ]
+    (out / "competitors.md").write_text("\n".join(lines) + "\n")
+    (out / "competitors.json").write_text(
+        json.dumps(
+            {"split": args.split, "seeds": seeds, "summary": summary, "paper_experiment": paper_row,
+             "ilc": ilc_choice, "per_plant": rows},
+            indent=1,
+        )
+    )  # fmt: skip
+    plot(summary, out / "competitors.png")
+    print("\n".join(lines))
+    print(f"wrote {out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def plot(summary: dict[str, Any], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for name, r in summary.items():
+        lo, hi = r["cut_ci95"]
+        marker = "x" if "oracle" in name else "o"
+        ax.errorbar(r["vibration_ratio"], 100 * r["cut_mean"], yerr=[[100 * (r["cut_mean"] - lo)],
+                    [100 * (hi - r["cut_mean"])]], fmt=marker, capsize=3)  # fmt: skip
+        ax.annotate(name, (r["vibration_ratio"], 100 * r["cut_mean"]), fontsize=7, xytext=(4, 3),
+                    textcoords="offset points")  # fmt: skip
+    ax.axhline(30, ls=":", c="gray")
+    ax.axvline(1.5, ls=":", c="gray")
+    ax.set_xlabel("vibration RMS (> 3 Hz, t >= 0.5 s) / composite's")
+    ax.set_ylabel("tracking RMS cut vs composite (t >= 1 s) [%]")
+    ax.set_title("classical competitors, combined randomised plants (target: >= 30 % at <= 1.5x)")
+    fig.savefig(path, dpi=100)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
