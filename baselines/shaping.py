@@ -18,7 +18,7 @@ Any signal convolved with the train reaches its end value (``sum A_i = 1``) with
 reference is the convolution of all three of ``theta_d, theta_d_dot, theta_d_dd`` with the same train, so the three
 stay consistent (each is the derivative of the one before; before the episode the reference is taken at rest at
 ``theta_d(0)``). The shaper delays the reference by its centroid ``t_c = sum A_i t_i`` (T/2 for a ZV, T for a
-ZVD); with ``advance=True`` the train is applied to the reference advanced by ``t_c``,
+ZVD undamped); with ``advance=True`` the train is applied to the reference advanced by ``t_c``,
 ``theta_s(t) = sum A_i theta_d(t + t_c - t_i)``, which needs the reference as a function of time (the planned
 trajectory, ``env.unwrapped.reference``): a preview, not a measurement. It still attenuates the reference's own
 frequency content (a ZVD by ``cos^2(omega_r T / 2)`` at omega_r), which costs tracking at 1 Hz.
