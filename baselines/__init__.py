@@ -2,6 +2,7 @@
 (computed torque + robust term on the slow subsystem, LQR on the fast subsystem), its ablation and a joint PD,
 as stable-baselines3-style policies; the slow/fast decomposition they are designed from; rollout metrics."""
 
+from baselines.adaptive import AdaptiveCompositeController, EstimatorConfig
 from baselines.controllers import (
     PAPER_FAST_GAIN,
     CompositeController,
@@ -13,6 +14,7 @@ from baselines.controllers import (
     paper_fast_gain,
 )
 from baselines.evaluation import metrics, rollout
+from baselines.shaping import ShapedReferenceController, residual_vibration, zv_shaper, zvd_shaper
 from baselines.singular_perturbation import (
     InertiaBlocks,
     LQRResult,
@@ -37,6 +39,8 @@ from baselines.singular_perturbation import (
 
 __all__ = [
     "PAPER_FAST_GAIN",
+    "AdaptiveCompositeController",
+    "EstimatorConfig",
     "CompositeController",
     "ComputedTorqueController",
     "FastDesign",
@@ -44,6 +48,7 @@ __all__ = [
     "LQRResult",
     "NotControllableError",
     "PDController",
+    "ShapedReferenceController",
     "SlowGains",
     "TrueModelComposite",
     "check_controllable",
@@ -60,9 +65,12 @@ __all__ = [
     "paper_fast_gain",
     "perturbation_parameter",
     "physical_fast_gain",
+    "residual_vibration",
     "rollout",
     "scaled_fast_gain",
     "scaled_stiffness",
     "slow_inertia",
     "slow_manifold",
+    "zv_shaper",
+    "zvd_shaper",
 ]
