@@ -212,21 +212,26 @@ class _ObservationPolicy:
 
             if not isinstance(observer, KalmanObserver):
                 raise TypeError(f"observer must be a KalmanObserver or None, got {type(observer).__name__}")
-            if observer.n_modes != self.obs_modes:
+            if observer.n_modes < self.obs_modes:
                 raise ValueError(f"the observer estimates {observer.n_modes} modes, the law needs {self.obs_modes}")
         self.observer = observer
         self.obs_dim = SENSOR_OBS_DIM if observer is not None else 2 * self.obs_modes + 7
 
     def _state_observation(self, arr: np.ndarray) -> np.ndarray:
-        """Output feedback: the state observation (B, 2n+7) from the observer's current estimate and the
-        reference channels of the sensor observation (B, 9); the errors from the estimate."""
+        """Output feedback: the state observation (B, 2n+7) of the sensor observation (B, 9): the measured hub
+        angle and rate and the errors from them, as a full-state controller reads them, and the observer's
+        current estimate of the modal coordinates and rates, which nothing measures."""
         x_hat = self.observer.x_hat
         if x_hat is None or len(x_hat) != len(arr):
             raise RuntimeError("the observer has no estimate for this batch yet: call predict first")
-        n = self.obs_modes
-        ref = arr[:, 4:7]
-        err = np.stack([ref[:, 0] - x_hat[:, 0], ref[:, 1] - x_hat[:, n + 1]], axis=1)
-        return np.concatenate([x_hat, ref, err], axis=1)
+        n, ne = self.obs_modes, self.observer.n_modes  # the observer may estimate more modes than the law uses
+        out = np.empty((len(arr), 2 * n + 7))
+        out[:, 0] = arr[:, 0]
+        out[:, 1 : n + 1] = x_hat[:, 1 : n + 1]
+        out[:, n + 1] = arr[:, 1]
+        out[:, n + 2 : 2 * n + 2] = x_hat[:, ne + 2 : ne + 2 + n]
+        out[:, 2 * n + 2 :] = arr[:, 4:9]
+        return out
 
     def _observation(self, obs: Any) -> tuple[np.ndarray, bool]:
         """The observation as a float64 (B, 2n+7) array and whether it was a single one. With an observer the
@@ -363,7 +368,9 @@ def observer_for_env(env: Any, **kwargs: Any) -> Any:
         return None
     from baselines.observer import KalmanObserver
 
-    return KalmanObserver(u.nominal_model, u.dt, sensor=u.plant.sensor, **kwargs)
+    n_est = kwargs.pop("n_modes", u.nominal_model.n_modes)
+    model = u.nominal_model if n_est == u.nominal_model.n_modes else modal_model(u.nominal_model.params, n_est)
+    return KalmanObserver(model, u.dt, sensor=u.plant.sensor, **kwargs)
 
 
 def _design_model(env_model: ModalModel, n_modes: int | None) -> ModalModel:

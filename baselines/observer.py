@@ -113,13 +113,14 @@ class KalmanObserver:
         torque_noise_std: float = 2.0,
         modal_noise_std: float = 1e-6,
         modal_rate_noise_std: float = 1e-4,
+        torque_drift_std: float = 0.5,
     ) -> None:
         self.model = model
         self.dt = check_real("dt", dt, positive=True)
         self.Phi, self.Gamma, self.C, self.D = measurement_model(model, self.dt)
         n = model.n_modes
         self.n_modes = n
-        self.nx = 2 * n + 2
+        self.nx = 2 * n + 2  # the estimated state [theta, q, theta_dot, q_dot] (then the torque offset, if any)
         if measurement_std is None:
             sensor = SensorSpec() if sensor is None else sensor
             if not isinstance(sensor, SensorSpec):
@@ -141,10 +142,23 @@ class KalmanObserver:
         s_tau = check_real("torque_noise_std", torque_noise_std, nonnegative=True)
         s_q = check_real("modal_noise_std", modal_noise_std, nonnegative=True)
         s_qd = check_real("modal_rate_noise_std", modal_rate_noise_std, nonnegative=True)
+        s_drift = check_real("torque_drift_std", torque_drift_std, nonnegative=True)
         state_var = np.zeros(self.nx)
         state_var[1 : n + 1] = s_q**2
         state_var[n + 2 :] = s_qd**2
         self.Q = s_tau**2 * (self.Gamma @ self.Gamma.T) + np.diag(state_var)
+        if s_drift > 0.0:
+            # an unknown torque offset d (friction, disturbance, actuator error) as a random walk:
+            # x+ = Phi x + Gamma (tau + d), d+ = d + w, y = C x + D (tau + d)
+            nx = self.nx
+            Phi = np.zeros((nx + 1, nx + 1))
+            Phi[:nx, :nx], Phi[:nx, nx], Phi[nx, nx] = self.Phi, self.Gamma[:, 0], 1.0
+            Gamma = np.vstack([self.Gamma, [[0.0]]])
+            C = np.hstack([self.C, self.D])
+            Q = np.zeros((nx + 1, nx + 1))
+            Q[:nx, :nx], Q[nx, nx] = self.Q, s_drift**2
+            self.Phi, self.Gamma, self.C, self.Q = Phi, Gamma, C, Q
+            self.nx = nx + 1
         self.R = np.diag(std**2)
         L, P, _ = control.dlqe(self.Phi, np.eye(self.nx), self.C, self.Q, self.R)
         self.P = np.asarray(P)

@@ -144,6 +144,7 @@ def batched_rollout(
     *,
     plant: PlantSpec | None = None,
     keep_trajectories: bool = False,
+    observation: str = "state",
 ) -> list[dict[str, Any]]:
     """Run ``controller_name`` on ``scenario`` for every seed at once, in one batched env on one core.
 
@@ -166,6 +167,8 @@ def batched_rollout(
         An explicit plant instead of the scenario's (``scenario`` must then be ``"nominal"``).
     keep_trajectories : bool
         Also return each env's trajectory (the dict given to ``metrics``, plus ``obs`` of shape (T+1, 2n+7)).
+    observation : "state" or "sensors"
+        The env's observation; on "sensors" the model-based controllers run on their observer's estimate.
 
     Returns
     -------
@@ -177,7 +180,7 @@ def batched_rollout(
     seeds = _seed_list(seeds)
     factory = _controller_factory(controller_name)
     n_env = len(seeds)
-    env_kwargs: dict[str, Any] = {"n_modes": n_modes, "reference": reference}
+    env_kwargs: dict[str, Any] = {"n_modes": n_modes, "reference": reference, "observation": observation}
     if plant is None:
         env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
     else:

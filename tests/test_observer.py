@@ -58,7 +58,7 @@ def test_the_estimate_converges_on_the_nominal_plant_from_a_wrong_start():
     passive = KalmanObserver(env.unwrapped.nominal_model, env.unwrapped.dt)
     obs, info = env.reset(seed=0)
     passive.reset(obs[None, :4])
-    passive.x_hat += np.array([0.05, 2e-3, -1e-4, 0.5, 0.05, -1e-3])  # a wrong start
+    passive.x_hat[:, :6] += np.array([0.05, 2e-3, -1e-4, 0.5, 0.05, -1e-3])  # a wrong start
     scale = np.array([1, 1e-3, 1e-3, 1, 0.1, 0.1])  # [rad, m, m, rad/s, m/s, m/s]
     gap, error, states = [], [], []
     for k in range(600):
@@ -66,8 +66,8 @@ def test_the_estimate_converges_on_the_nominal_plant_from_a_wrong_start():
             passive.update(obs[None, :4])
         action = ctrl.predict(obs)[0]  # the loop's observer folds in the same measurement
         truth = np.concatenate([[info["theta"]], info["q"], [info["theta_dot"]], info["q_dot"]])
-        gap.append(np.abs(passive.x_hat[0] - ctrl.observer.x_hat[0]) / scale)
-        error.append(np.abs(ctrl.observer.x_hat[0] - truth))
+        gap.append(np.abs(passive.x_hat[0, :6] - ctrl.observer.x_hat[0, :6]) / scale)
+        error.append(np.abs(ctrl.observer.x_hat[0, :6] - truth))
         states.append(np.abs(truth))
         passive.applied(action.astype(np.float64) * env.unwrapped.max_torque)
         obs, _, term, trunc, info = env.step(action)
@@ -146,3 +146,23 @@ def test_episode_start_restarts_the_estimate_and_a_state_env_gets_no_observer():
         ctrl.predict(np.zeros(11))
     with pytest.raises(ValueError, match="measurement_std must have 4"):
         KalmanObserver(modal_model(FlexLinkParams(), 2), 1e-3, measurement_std=[1e-3, 1e-3])
+
+
+def test_on_mismatched_plants_output_feedback_does_not_destabilise_the_unmodelled_modes():
+    """Randomised combined plants (4 modes against the model's 2, payload, friction, lag, delay, noise, a random
+    disturbance): no episode ends early, and the torque-offset state of the default observer is what keeps the
+    vibration near the full-state composite's (docs/output_feedback.md: 1.5x on 50 test plants)."""
+    from baselines.robustness import batched_rollout
+    from flexarm_env import VAL_SEEDS
+
+    seeds = list(VAL_SEEDS[20:26])
+    full = batched_rollout("combined", CompositeController.for_env, seeds, randomize=True)
+    out = batched_rollout("combined", CompositeController.for_env, seeds, randomize=True, observation="sensors")
+    assert not any(r["terminated"] for r in out)
+    vib = np.mean(
+        [o["metrics"]["vibration_rms"] / f["metrics"]["vibration_rms"] for o, f in zip(out, full, strict=True)]
+    )
+    assert vib < 2.5
+    env = gym.make("FlexLink-v0", observation="sensors")
+    assert CompositeController.for_env(env).observer.nx == 7  # [theta, q1, q2, theta_dot, q1_dot, q2_dot, d]
+    assert KalmanObserver(env.unwrapped.nominal_model, 1e-3, torque_drift_std=0.0).nx == 6
