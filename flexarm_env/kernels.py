@@ -279,11 +279,18 @@ def energy_of(tok, cfg, P, e, x, gravity):
         J += P[row(P_SPEC, n, P_SIGMA) + i, e] * P[row(P_SPEC, n, P_SIGMA) + i, e]
     E = 0.5 * (J + qnq) * thd * thd + thd * sq + 0.5 * strain
     if gravity:
-        sv = 0.0
-        for i in range(n):
-            sv += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
-        E += P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * np.sin(x[0]) + sv * np.cos(x[0])
+        E += gravity_potential(tok, P, e, x)
     return E
+
+
+@_internal
+def gravity_potential(tok, P, e, x):
+    """Gravity's potential g [m1 sin(theta) + S'q cos(theta)] [J] of env e at state x (0 at theta = 0, q = 0)."""
+    n = len(tok)
+    sv = 0.0
+    for i in range(n):
+        sv += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
+    return P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * np.sin(x[0]) + sv * np.cos(x[0])
 
 
 # --------------------------------------------------------------------------- the integrator pass
@@ -581,39 +588,61 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
 def measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force):
     """Tip deflection and rate, energy, the (true) tracking error, the bending moment at the strain gauge
     and the tip acceleration of every env of the block. The acceleration is the plant's at the end of the
-    step under the loads of its last substep (tau, force), with every plant mode. ``gravity`` is a
-    run-time flag here: this pass runs once per control period, not per substep, and a compiled-in
-    variant would cost a second more on the first run (``extras`` selects the RK4's accel variant)."""
+    step under the loads of its last substep (tau, force), with every plant mode (``extras``: the RK4's
+    accel variant). The flags are tested outside the loops over envs (a flag inside would stop them
+    vectorising) and at run time for gravity's potential: a compiled-in variant would cost a second more
+    on the first run."""
+    n = len(tok)
+    nx = 2 * n + 2
+    x = _stack(tok)
+    for b in range(B):
+        e = c0 + b
+        tip = 0.0
+        tip_rate = 0.0
+        moment = 0.0
+        for i in range(n):
+            tip += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
+        for i in range(n):
+            tip_rate += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q_DOT) + i, e]
+        for i in range(n):
+            moment += P[row(P_SPEC, n, P_GAUGE_CURVATURE) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
+        W[row(W_SPEC, n, W_TIP_DEFLECTION), e] = tip
+        W[row(W_SPEC, n, W_TIP_DEFLECTION_RATE), e] = tip_rate
+        W[row(W_SPEC, n, W_ROOT_MOMENT), e] = moment
+        for r in range(nx):
+            x[r] = W[r, e]
+        W[row(W_SPEC, n, W_ENERGY), e] = energy_of(tok, cfg, P, e, x, False)
+        W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
+    if gravity:
+        for b in range(B):
+            e = c0 + b
+            for r in range(nx):
+                x[r] = W[r, e]
+            W[row(W_SPEC, n, W_ENERGY), e] += gravity_potential(tok, P, e, x)
+    if extras:
+        _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, True)
+    else:
+        _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, False)
+
+
+@_internal
+def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, extras):
+    """W[tip_acceleration] = L theta_dd + phi(L)'q_dd - theta_dot^2 w(L) from accel at the state in W (the tip
+    deflection already measured)."""
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
     acc = _stack(tok)
     for b in range(B):
         e = c0 + b
-        tip = 0.0
-        tip_rate = 0.0
-        for i in range(n):
-            tip += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
-        for i in range(n):
-            tip_rate += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q_DOT) + i, e]
-        W[row(W_SPEC, n, W_TIP_DEFLECTION), e] = tip
-        W[row(W_SPEC, n, W_TIP_DEFLECTION_RATE), e] = tip_rate
         for r in range(nx):
             x[r] = W[r, e]
-        W[row(W_SPEC, n, W_ENERGY), e] = energy_of(tok, cfg, P, e, x, gravity)
-        W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
-        moment = 0.0
-        for i in range(n):
-            moment += P[row(P_SPEC, n, P_GAUGE_CURVATURE) + i, e] * x[1 + i]
-        W[row(W_SPEC, n, W_ROOT_MOMENT), e] = moment
-        if extras:
-            accel(tok, cfg, P, e, x, tau[b], force[b], True, acc)
-        else:
-            accel(tok, cfg, P, e, x, tau[b], force[b], False, acc)
+        accel(tok, cfg, P, e, x, tau[b], force[b], extras, acc)
         tip_dd = 0.0
         for i in range(n):
             tip_dd += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * acc[1 + i]
         thd = x[n + 1]
+        tip = W[row(W_SPEC, n, W_TIP_DEFLECTION), e]
         W[row(W_SPEC, n, W_TIP_ACCELERATION), e] = P[row(P_SPEC, n, P_LENGTH), e] * acc[0] + tip_dd - thd * thd * tip
 
 
