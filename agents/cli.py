@@ -238,6 +238,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="assumed modes of the plant and of the controller's design model (default: 2, as in the paper)",
     )
     rep.add_argument(
+        "--observation",
+        choices=("state", "sensors"),
+        default="state",
+        help="what the controllers read: the modal state (default, the paper's) or the measured outputs (encoder, "
+        "tachometer, strain gauge, tip accelerometer) through a Kalman observer",
+    )
+    rep.add_argument(
         "--strict", action="store_true", help="exit with status 1 if a target is not met (default: always 0)"
     )
     rep.set_defaults(handler=_cmd_reproduce, parser=rep)
@@ -415,10 +422,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from baselines.reproduce import run_reproduction
 
     make_out(args.out)
-    result = run_reproduction(args.out, duration=args.duration, n_modes=args.modes)
+    result = run_reproduction(args.out, duration=args.duration, n_modes=args.modes, observation=args.observation)
     mc, ma = result["controllers"]["composite"], result["controllers"]["computed_torque"]
     rows = [(f"{k} [{unit}]", mc[k], ma[k]) for k, unit in KEY_METRICS]
-    print(f"Wang et al. sec. 5 reproduction: {args.duration:g} s, {args.modes} modes")
+    fed = ", output feedback on the sensors" if args.observation == "sensors" else ""
+    print(f"Wang et al. sec. 5 reproduction: {args.duration:g} s, {args.modes} modes{fed}")
     print(_table(("metric", "composite", "computed_torque (ablation)"), rows))
     print(f"vibration ratio (ablation / composite): {_fmt(result['vibration_ratio'])}")
     for name, t in result["targets"].items():

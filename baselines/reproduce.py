@@ -124,14 +124,15 @@ def make_env(duration: float = 5.0, n_modes: int = 2, **env_kwargs: Any) -> gym.
     return env
 
 
-def simulate(duration: float = 5.0, n_modes: int = 2, seed: int = 0) -> Reproduction:
+def simulate(duration: float = 5.0, n_modes: int = 2, seed: int = 0, observation: str = "state") -> Reproduction:
     """Run the paper's experiment: the composite controller and its ablation, each for ``duration`` seconds.
 
     Both controllers are built by ``for_env`` from the env's nominal model and run by
     :func:`baselines.evaluation.rollout` from the env's deterministic start (``seed`` is passed to ``reset``).
+    ``observation="sensors"`` runs both as output feedback on the Kalman observer (``baselines.observer``).
     """
     duration = _check_duration(duration)
-    env = make_env(duration, n_modes)
+    env = make_env(duration, n_modes, observation=observation)
     composite = CompositeController.for_env(env)
     ablation = ComputedTorqueController.for_env(env)
     traj_c = rollout(env, composite, seed=seed)
@@ -254,7 +255,12 @@ def write_json(path: str | Path, data: dict[str, Any]) -> Path:
 
 
 def run_reproduction(
-    out_dir: str | Path, duration: float = 5.0, n_modes: int = 2, seed: int = 0, dpi: int = 100
+    out_dir: str | Path,
+    duration: float = 5.0,
+    n_modes: int = 2,
+    seed: int = 0,
+    dpi: int = 100,
+    observation: str = "state",
 ) -> dict[str, Any]:
     """Run the section-5 experiment, write its figures and ``metrics.json`` into ``out_dir`` and return the dict.
 
@@ -270,6 +276,8 @@ def run_reproduction(
         Passed to ``env.reset`` (the default start is deterministic, so it does not change the result).
     dpi : int
         Resolution of the PNGs.
+    observation : "state" or "sensors"
+        What the controllers read: the modal state (the paper's) or the measured outputs through the observer.
 
     Returns
     -------
@@ -279,7 +287,7 @@ def run_reproduction(
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rep = simulate(duration, n_modes, seed)
+    rep = simulate(duration, n_modes, seed, observation)
     u = rep.env.unwrapped
     m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
     ratio = m_a["vibration_rms"] / m_c["vibration_rms"] if m_c["vibration_rms"] > 0 else float("inf")
@@ -305,6 +313,7 @@ def run_reproduction(
             "duration_s": float(duration),
             "max_episode_steps": int(rep.env.spec.max_episode_steps),
             "n_modes": int(n_modes),
+            "observation": observation,
             "seed": seed,
             "dt_s": float(u.dt),
             "substeps": int(u.substeps),
