@@ -53,7 +53,9 @@ TAU_BASE_SCALE = 100.0  # [N m]
 ERROR_SCALE = 0.1  # [rad]
 ACC_SCALE = 4.0 * math.pi**2  # [rad/s^2] the 1 Hz sine's peak acceleration (as in observation_scales)
 OBS_CLIP = 10.0
-OBSERVATIONS = ("full", "errors", "tracking")
+OBSERVATIONS = ("full", "errors", "tracking", "sensors")
+MOMENT_SCALE = 10.0  # [N m] the strain gauge's feature scale (about 2x its RMS under the composite on the sine)
+TIP_ACCELERATION_SCALE = 50.0  # [m/s^2] the accelerometer's (about 1.7x its RMS there)
 
 # the groups of ResidualConfig's fields: who reads them
 POLICY, EPISODE, PLANTS, SHAPING = "policy", "episode", "plants", "shaping"
@@ -81,7 +83,8 @@ class ResidualConfig:
     decision_period: int = _setting(DEFAULT_DECISION_PERIOD, POLICY)  # env steps per decision
     include_tau_base: bool = _setting(True, POLICY)  # tau_base / 100 N m in the observation (never without a base)
     residual_time_constant: float = _setting(0.0, POLICY)  # [s] low-pass of the applied residual (0: a step hold)
-    observation: str = _setting("full", POLICY)  # "full", "errors" or "tracking" (observation_indices)
+    observation: str = _setting("full", POLICY)  # "full", "errors", "tracking" or "sensors" (observation_indices)
+    observer_features: bool = _setting(False, POLICY)  # "sensors": add the observer's estimated modes and rates
     observation_lowpass_hz: float = _setting(0.0, POLICY)  # [Hz] low-pass of the measured features (0: off)
     slow_time_constant: float = _setting(0.0, POLICY)  # [s] adds the low-passed e and e theta_d_ddot (0: off)
     # the episode
@@ -108,10 +111,13 @@ class ResidualConfig:
             put("scale", check_real("scale", self.scale, positive=True, unit=" [N m]"))
         put("decision_period", check_int("decision_period", self.decision_period, minimum=1))
         put("include_tau_base", check_bool("include_tau_base", self.include_tau_base))
+        put("observer_features", check_bool("observer_features", self.observer_features))
         if not isinstance(self.observation, str):
             raise TypeError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.observer_features and self.observation != "sensors":
+            raise ValueError("observer_features needs observation='sensors'")
         for name in ("duration", "reward_scale", "vibration_cutoff_hz", "residual_hp_cutoff_hz"):
             put(name, check_real(name, getattr(self, name), positive=True))
         put("nominal_fraction", check_real("nominal_fraction", self.nominal_fraction, nonnegative=True, at_most=1.0))
@@ -165,6 +171,14 @@ def observation_scales(env: Any) -> np.ndarray:
     return s
 
 
+def sensor_scales(env: Any) -> np.ndarray:
+    """The fixed scales of the ``observation="sensors"`` env observation (shape (9,)): theta, theta_d 1 rad;
+    theta_dot, theta_d_dot 2 pi rad/s; the gauge's moment MOMENT_SCALE; the tip acceleration
+    TIP_ACCELERATION_SCALE; theta_d_ddot ACC_SCALE; e 0.1 rad; e_dot 1 rad/s (as :func:`observation_scales`)."""
+    return np.array([1.0, 2.0 * math.pi, MOMENT_SCALE, TIP_ACCELERATION_SCALE, 1.0, 2.0 * math.pi, ACC_SCALE,
+                     ERROR_SCALE, 1.0])  # fmt: skip
+
+
 def observation_indices(n_modes: int, observation: str) -> np.ndarray:
     """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot;
     ``"tracking"`` e, e_dot only.
@@ -178,6 +192,8 @@ def observation_indices(n_modes: int, observation: str) -> np.ndarray:
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     n = n_modes
+    if observation == "sensors":  # every channel of the sensor observation (encoder to e_dot)
+        return np.arange(9)
     if observation == "full":
         return np.arange(2 * n + 7)
     if observation == "tracking":
@@ -185,9 +201,9 @@ def observation_indices(n_modes: int, observation: str) -> np.ndarray:
     return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
 
 
-def reference_columns(n_modes: int) -> np.ndarray:
+def reference_columns(n_modes: int, sensors: bool = False) -> np.ndarray:
     """Columns of the env observation that are the reference (theta_d, theta_d_dot, theta_d_ddot), not measured."""
-    return np.arange(2 * n_modes + 2, 2 * n_modes + 5)
+    return np.arange(4, 7) if sensors else np.arange(2 * n_modes + 2, 2 * n_modes + 5)
 
 
 def residual_filter(time_constant: Any, dt: float, name: str = "residual_time_constant") -> tuple[float, float]:
@@ -296,6 +312,14 @@ class ResidualFeatures:
         self.config = config
         self.base = base
         self._split = hasattr(base, "torque_components")
+        self.sensors = config.observation == "sensors"
+        if self.sensors != (getattr(u, "observation", "state") == "sensors"):
+            raise ValueError(
+                "the residual's observation='sensors' needs an env with observation='sensors', and its other "
+                f"observations a state env; got {config.observation!r} on a {getattr(u, 'observation', 'state')!r} env"
+            )
+        # an output-feedback base (its observer) is advanced here, once per env step, with the applied torque
+        self.observer = getattr(base, "observer", None) if base is not None else None
         self.dt = float(u.dt)
         self.max_torque = float(u.max_torque)
         self.n_modes = int(u.n_modes)
@@ -315,14 +339,26 @@ class ResidualFeatures:
             else None
         )
         self.observation_name = config.observation
-        self.scales = observation_scales(env)
+        self.scales = sensor_scales(env) if self.sensors else observation_scales(env)
         self.n_obs = self.scales.size
         self.obs_idx = observation_indices(self.n_modes, config.observation)
         self.e_col = self.n_obs - 2
-        self.ref_cols = reference_columns(self.n_modes)
+        self.ref_cols = reference_columns(self.n_modes, self.sensors)
+        self.observer_features = config.observer_features
+        if self.observer_features:
+            if self.observer is None:
+                raise ValueError("observer_features needs a base with an observer (an output-feedback controller)")
+            # the estimated q and q_dot, scaled as observation_scales scales the modal state
+            from flexarm_env.task import observation_bounds
+
+            n = self.observer.n_modes
+            high = observation_bounds(self.observer.model)[1].astype(np.float64)
+            self.est_cols = np.r_[1 : n + 1, n + 2 : 2 * n + 2]
+            self.est_scales = np.concatenate([0.1 * high[1 : n + 1], 0.05 * high[n + 2 : 2 * n + 2]])
         self.acc_col = int(self.ref_cols[-1])  # theta_d_ddot
         self.has_slow = self.slow_alpha < 1.0
-        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0))
+        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0)
+                              + (self.est_cols.size if self.observer_features else 0))  # fmt: skip
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.n_features,), np.float32)
         self.num = 0
         self._allocate(0)
@@ -341,8 +377,26 @@ class ResidualFeatures:
         self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
 
     # ------------------------------------------------------------------ steps of an episode
+    def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
+        """The base torque of ``rows``' new observations; an output-feedback base's observer folds them in first
+        (restarts on them at an episode start)."""
+        if self.observer is None:
+            return self.base_torque(obs)
+        idx = np.arange(self.num)[rows]
+        y = np.asarray(obs, dtype=np.float64)[:, :4]
+        if start:
+            if self.observer.x_hat is None or len(self.observer.x_hat) != self.num:
+                self.observer.reset(np.zeros((self.num, 4)))
+            self.observer.restart(y, idx)
+        else:
+            self.observer.update(y, rows=idx)
+        arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[idx])
+        tau_s, tau_f = self.base._components(arr)
+        return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
+
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
-        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7)."""
+        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7); an
+        output-feedback base uses its observer's estimates as they stand."""
         if self.base is None:
             return np.zeros(obs.shape[0])
         if self._split:
@@ -358,7 +412,7 @@ class ResidualFeatures:
         if rows is None:
             self._allocate(obs.shape[0])
             rows = ALL
-        tau = self.base_torque(obs)
+        tau = self._base(obs, rows, start=True)
         self.obs[rows] = obs
         self.tau_base[rows] = tau
         self.tau_res[rows] = 0.0
@@ -384,7 +438,7 @@ class ResidualFeatures:
         """Base torque and filters of a terminated row's current observation (stepping on after a termination)."""
         self.stale[rows] = False
         obs = self.obs[rows]
-        self._live(obs, self.base_torque(obs), rows)
+        self._live(obs, self._base(obs, rows), rows)
 
     def command(self, rows: Any = ALL) -> np.ndarray:
         """The env action of ``rows`` for the next env step, float32 (B, 1): advances the applied residual."""
@@ -393,7 +447,10 @@ class ResidualFeatures:
         else:
             r = self.r[rows]
             self.r[rows] = r = r + self.alpha * (self.tau_res[rows] - r)
-        return np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        act = np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        if self.observer is not None:
+            self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, np.arange(self.num)[rows])
+        return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:
         """Base torque, slow features and low-pass of live rows' new observation; returns the error they see."""
@@ -411,7 +468,7 @@ class ResidualFeatures:
         obs = np.asarray(obs)
         self.obs[rows] = obs
         if terminated is None or not terminated.any():
-            self.e_sum[rows] += self._live(obs, self.base_torque(obs), rows)
+            self.e_sum[rows] += self._live(obs, self._base(obs, rows), rows)
             self.n_e[rows] += 1.0
             return
         idx = np.arange(self.num)[rows]
@@ -419,7 +476,7 @@ class ResidualFeatures:
         self.stale[idx[terminated]] = True
         e = np.zeros(idx.size)
         if live.any():
-            e[live] = self._live(obs[live], self.base_torque(obs[live]), idx[live])
+            e[live] = self._live(obs[live], self._base(obs[live], idx[live]), idx[live])
         counted = live if self.lowpass is not None else np.ones(idx.size, dtype=bool)
         if self.lowpass is None:
             e[terminated] = obs[terminated, self.e_col]  # the raw error of the terminal observation counts
@@ -452,5 +509,8 @@ class ResidualFeatures:
         if self.has_slow:
             slow = self.slow[rows]
             extra += [slow[:, 0] / ERROR_SCALE, slow[:, 1] / ERROR_SCALE]
+        if self.observer_features:
+            est = self.observer.x_hat[np.arange(self.num)[rows]][:, self.est_cols] / self.est_scales
+            extra += list(est.T)
         out = np.concatenate([x, np.column_stack(extra)], axis=1)
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)

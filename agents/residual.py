@@ -283,6 +283,8 @@ def make_residual_env(**kwargs: Any) -> gym.Env:
     base = kwargs.pop("base", "composite")
     mine = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
     config = ResidualConfig(**mine)  # every setting checked before an env is built
+    if config.observation == "sensors":  # the policy and the base read the measured outputs only
+        kwargs["observation"] = "sensors"
     inner: gym.Env = FlexLinkEnv(**kwargs)
     fraction = config.nominal_fraction
     if fraction > 0.0:
@@ -331,6 +333,8 @@ class ScenarioMixture(gym.Env):
     max_torque = property(lambda self: self.envs[0].max_torque)
     dt = property(lambda self: self.envs[0].dt)
     n_modes = property(lambda self: self.envs[0].n_modes)
+    observation = property(lambda self: self.envs[0].observation)
+    plant = property(lambda self: self.envs[0].plant)  # the first env's plant spec (its sensors size an observer)
     state = property(lambda self: self.current.state)
     t = property(lambda self: self.current.t)
 

@@ -66,6 +66,8 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         check_settings(settings, ResidualConfig.keys(POLICY, EPISODE), "FlexLinkResidualVectorEnv")
         config = ResidualConfig() if config is None else config
         self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE), **settings})
+        if config.observation == "sensors":  # the policy and the base read the measured outputs only
+            kwargs["observation"] = "sensors"
         self.venv = FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
         self.num_envs = self.venv.num_envs
         self.features = f = ResidualFeatures(self.venv, config, base)

@@ -217,11 +217,12 @@ class _ObservationPolicy:
         self.observer = observer
         self.obs_dim = SENSOR_OBS_DIM if observer is not None else 2 * self.obs_modes + 7
 
-    def _state_observation(self, arr: np.ndarray) -> np.ndarray:
+    def _state_observation(self, arr: np.ndarray, x_hat: np.ndarray | None = None) -> np.ndarray:
         """Output feedback: the state observation (B, 2n+7) of the sensor observation (B, 9): the measured hub
         angle and rate and the errors from them, as a full-state controller reads them, and the observer's
-        current estimate of the modal coordinates and rates, which nothing measures."""
-        x_hat = self.observer.x_hat
+        current estimate of the modal coordinates and rates, which nothing measures (``x_hat``: these rows'
+        estimates instead of the observer's whole batch)."""
+        x_hat = self.observer.x_hat if x_hat is None else x_hat
         if x_hat is None or len(x_hat) != len(arr):
             raise RuntimeError("the observer has no estimate for this batch yet: call predict first")
         n, ne = self.obs_modes, self.observer.n_modes  # the observer may estimate more modes than the law uses

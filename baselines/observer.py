@@ -193,13 +193,32 @@ class KalmanObserver:
             self.x_hat[rows] = start[rows]
             self._tau[rows] = 0.0
 
-    def update(self, y: Any, episode_start: Any = None) -> np.ndarray:
+    def restart(self, y: Any, rows: Any) -> None:
+        """Start new estimates of ``rows`` (indices into the batch the observer holds) from their measurements
+        ``y`` (len(rows), 4), as :meth:`reset` does for a whole batch."""
+        idx = np.asarray(rows).reshape(-1)
+        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        start = np.zeros((y.shape[0], self.nx))
+        start[:, 0] = y[:, 0]
+        start[:, self.n_modes + 1] = y[:, 1]
+        self.x_hat[idx] = start + (y - start @ self.C.T) @ self.M.T
+        self._tau[idx] = 0.0
+
+    def update(self, y: Any, episode_start: Any = None, rows: Any = None) -> np.ndarray:
         """Fold in the measurements ``y`` (B, 4) taken after the torque given to :meth:`applied`; rows with
         ``episode_start`` (or every row on the first call, or when B changes) restart from ``y``. Returns the
-        estimates (B, nx), ``[theta, q, theta_dot, q_dot]`` of the nominal model."""
+        estimates (B, nx), ``[theta, q, theta_dot, q_dot]`` of the nominal model (then the torque offset).
+        ``rows`` (indices into a batch the observer already holds): update only those, ``y`` being theirs."""
         y = np.atleast_2d(np.asarray(y, dtype=np.float64))
         if y.shape[1] != 4:
             raise ValueError(f"y must have the 4 sensor channels {SENSOR_CHANNELS}, got shape {y.shape}")
+        if rows is not None:
+            idx = np.asarray(rows).reshape(-1)
+            x, tau = self.x_hat[idx], self._tau[idx]
+            prior = x @ self.Phi.T + tau[:, None] * self.Gamma[:, 0]
+            innovation = y - prior @ self.C.T - tau[:, None] * self.D[:, 0]
+            self.x_hat[idx] = prior + innovation @ self.M.T
+            return self.x_hat[idx]
         B = y.shape[0]
         if self.x_hat is None or len(self.x_hat) != B:
             self.reset(y)
@@ -213,9 +232,14 @@ class KalmanObserver:
                 self.reset(y, start.copy())
         return self.x_hat
 
-    def applied(self, tau: Any) -> None:
-        """The torque [N m] applied during the coming step, per row (the commanded one, after the limit)."""
-        self._tau = np.broadcast_to(np.asarray(tau, dtype=np.float64).reshape(-1), (len(self.x_hat),)).copy()
+    def applied(self, tau: Any, rows: Any = None) -> None:
+        """The torque [N m] applied during the coming step, per row (the commanded one, after the limit);
+        ``rows``: of those rows only."""
+        tau = np.asarray(tau, dtype=np.float64).reshape(-1)
+        if rows is not None:
+            self._tau[np.asarray(rows).reshape(-1)] = tau
+            return
+        self._tau = np.broadcast_to(tau, (len(self.x_hat),)).copy()
 
     def __repr__(self) -> str:
         std, pole = self.measurement_std.tolist(), np.max(np.abs(self.poles))
