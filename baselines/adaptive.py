@@ -61,7 +61,14 @@ from typing import Any, Literal
 import numpy as np
 from scipy.linalg import expm
 
-from baselines.controllers import CompositeController, FastDesign, SlowGains, _design_model, _finite_float
+from baselines.controllers import (
+    CompositeController,
+    FastDesign,
+    SlowGains,
+    _design_model,
+    _finite_float,
+    observer_for_env,
+)
 from flexarm_env.modes import ModalModel, modal_model
 
 __all__ = ["PARAMETER_NAMES", "SCHEDULES", "AdaptiveCompositeController", "EstimatorConfig", "hub_filter"]
@@ -202,6 +209,7 @@ class AdaptiveCompositeController(CompositeController):
         estimator: EstimatorConfig | None = None,
         compensate_friction: bool = False,
         schedule: Literal["slow", "full"] = "slow",
+        observer: Any = None,
     ) -> None:
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
@@ -213,6 +221,7 @@ class AdaptiveCompositeController(CompositeController):
             fast_design=fast_design,
             obs_modes=obs_modes,
             fast_on_deviation=fast_on_deviation,
+            observer=observer,
         )
         self.stateful = True
         cfg = EstimatorConfig() if estimator is None else estimator
@@ -276,7 +285,9 @@ class AdaptiveCompositeController(CompositeController):
         compensate_friction: bool = False,
         schedule: Literal["slow", "full"] = "slow",
     ) -> AdaptiveCompositeController:
-        """Build from an env (wrapped or not, single or batched): its nominal model, dt and max_torque."""
+        """Build from an env (wrapped or not, single or batched): its nominal model, dt and max_torque; on an
+        ``observation="sensors"`` env with the output feedback of :func:`~baselines.controllers.observer_for_env`
+        (the estimator then works on the measured hub angle and rate and the estimated modes)."""
         u = env.unwrapped
         return cls(
             _design_model(u.nominal_model, n_modes),
@@ -289,6 +300,7 @@ class AdaptiveCompositeController(CompositeController):
             estimator=estimator,
             compensate_friction=compensate_friction,
             schedule=schedule,
+            observer=observer_for_env(env),
         )
 
     # ------------------------------------------------------------------ estimates

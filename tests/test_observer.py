@@ -166,3 +166,20 @@ def test_on_mismatched_plants_output_feedback_does_not_destabilise_the_unmodelle
     env = gym.make("FlexLink-v0", observation="sensors")
     assert CompositeController.for_env(env).observer.nx == 7  # [theta, q1, q2, theta_dot, q1_dot, q2_dot, d]
     assert KalmanObserver(env.unwrapped.nominal_model, 1e-3, torque_drift_std=0.0).nx == 6
+
+
+def test_the_adaptive_composite_runs_on_the_observer_too():
+    from baselines.adaptive import AdaptiveCompositeController
+
+    env = gym.make("FlexLink-v0", observation="sensors", scenario="payload")
+    ctrl = AdaptiveCompositeController.for_env(env)
+    assert ctrl.observer is not None
+    obs, _ = env.reset(seed=0)
+    start = True
+    for _ in range(3000):
+        obs, _, term, trunc, info = env.step(ctrl.predict(obs, episode_start=np.array([start]))[0])
+        start = False
+        assert not (term or trunc)
+    # the payload estimate moved from the nominal 0.1 kg toward the plant's 0.3 kg
+    assert ctrl.payload_estimate[0] > 0.15
+    assert AdaptiveCompositeController.for_env(gym.make("FlexLink-v0")).observer is None
