@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from equivalence import step_alongside
 
 import flexarm_env
 from flexarm_env import (
@@ -221,18 +222,11 @@ def test_vector_env_equals_single_env_under_a_randomised_noisy_scenario():
         o, info = e.reset(seed=7 + i)
         np.testing.assert_array_equal(vo[i], o)
         assert vinfo["plant"][i] == info["plant"]
-    done = np.zeros(N, bool)
     rng = np.random.default_rng(1)
-    for _ in range(100):
-        act = rng.uniform(-0.1, 0.1, (N, 1)).astype(np.float32)
-        vo, vr, vterm, vtrunc, vinfo = venv.step(act)
-        for i, env in enumerate(singles):
-            if done[i]:
-                o, info = env.reset()
-                r, term, trunc = 0.0, False, False
-            else:
-                o, r, term, trunc, info = env.step(act[i])
-            np.testing.assert_array_equal(vo[i], o)
-            assert vr[i] == r and vterm[i] == term and vtrunc[i] == trunc
-            assert vinfo["tau"][i] == info["tau"] and vinfo["disturbance_torque"][i] == info["disturbance_torque"]
-            done[i] = term or trunc
+    actions = (rng.uniform(-0.1, 0.1, (N, 1)).astype(np.float32) for _ in range(100))
+
+    def same_loads(i, vinfo, info):
+        assert vinfo["tau"][i] == info["tau"] and vinfo["disturbance_torque"][i] == info["disturbance_torque"]
+
+    counts = step_alongside(venv, singles, actions, same_loads)
+    assert counts["truncated"] >= N  # the time limit of 40 steps was crossed

@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from equivalence import step_alongside
 from gymnasium.utils.env_checker import check_env
 
 import flexarm_env  # noqa: F401
@@ -139,23 +140,14 @@ def test_a_sensor_batch_equals_its_single_envs():
     vo, _ = venv.reset(seed=3)
     np.testing.assert_array_equal(vo, np.stack([e.reset(seed=3 + i)[0] for i, e in enumerate(singles)]))
     rng = np.random.default_rng(1)
-    done = np.zeros(N, bool)
-    ends = 0
-    for _ in range(300):
-        act = rng.uniform(-0.2, 0.2, (N, 1)).astype(np.float32)
-        vo, vr, vterm, vtrunc, vinfo = venv.step(act)
-        for i, env in enumerate(singles):
-            if done[i]:
-                o, info = env.reset()
-                r, term, trunc = 0.0, False, False
-            else:
-                o, r, term, trunc, info = env.step(act[i])
-            np.testing.assert_array_equal(vo[i], o)
-            assert vr[i] == r and vterm[i] == term and vtrunc[i] == trunc
-            for key in ("root_moment", "tip_acceleration"):
-                assert vinfo[key][i] == info[key]
-            done[i] = term or trunc
-            ends += term or trunc
+    actions = (rng.uniform(-0.2, 0.2, (N, 1)).astype(np.float32) for _ in range(300))
+
+    def same_outputs(i, vinfo, info):
+        for key in ("root_moment", "tip_acceleration"):
+            assert vinfo[key][i] == info[key]
+
+    counts = step_alongside(venv, singles, actions, same_outputs)
+    ends = counts["terminated"] + counts["truncated"]
     assert ends >= N  # crossed episode ends
 
 
