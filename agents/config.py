@@ -1,16 +1,29 @@
 """Typed training configuration loaded from the per-algorithm YAML files in ``agents/hyperparams/``.
 
-A file ``{algo}.yml`` maps an env id (rl-baselines3-zoo style) to its settings::
+A file ``{algo}.yml`` is in rl-baselines3-zoo's format, so that ``flexarm train`` and ``python -m rl_zoo3.train
+--conf-file agents/hyperparams/{algo}.yml`` read the same settings. It maps an env id to the zoo's keys::
 
     FlexLinkResidual-v0:
       n_timesteps: 50000      # agent steps (decisions)
       n_envs: 4
-      net_arch: [64, 64]
-      env: {scale: 80.0, decision_period: 10}
+      policy: MlpPolicy
+      policy_kwargs: {net_arch: [64, 64]}            # (PPO: and log_std_init)
+      env_kwargs: {scale: 80.0, decision_period: 10} # EnvConfig's fields
+      callback:                                      # the zero-initialised actor and the warm-up
+        - agents.zoo.ResidualStart: {zero_init: true, warmup_steps: 2000, warmup_noise: 0.3,
+                                     warmup_gradient_steps: 1000}
       learning_rate: 1.0e-3   # ... and the other keyword arguments of the SB3 algorithm
+      noise_type: normal      # TD3's exploration noise (with noise_std), as in the zoo
+    flexarm_train:            # flexarm train's own settings, which the zoo ignores
+      eval_freq: 5000
+      n_eval_episodes: 5
+      checkpoint_freq: 25000
 
-The keys are checked against a schema: an unknown key, a value of the wrong type or an unknown algorithm raise
-:class:`ConfigError` naming the file, the key and what is valid. Nothing is ``eval``-ed: the YAML is read with
+:func:`load_config` translates a file into the flat settings of :func:`build_config` (``env``, ``net_arch``,
+``zero_init``, ``warmup_steps``, ``action_noise_std``, ...), which are also the keys of ``--set`` overrides and of
+the ``config.yml`` a run writes. The keys are checked against a schema: an unknown key, a value of the wrong type
+or an unknown algorithm raise :class:`ConfigError` naming the file, the key and what is valid. Nothing is
+``eval``-ed (the zoo would evaluate a string ``policy_kwargs``; here it must be a mapping): the YAML is read with
 ``yaml.safe_load`` and numbers must be YAML numbers (write ``1.0e-3``, not ``1e-3``, which YAML 1.1 reads as a
 string; such strings are refused with a hint).
 """
@@ -32,6 +45,8 @@ __all__ = ["ALGOS", "ConfigError", "EnvConfig", "TrainConfig", "default_hyperpar
 
 ALGOS = ("sac", "td3", "ppo")
 ENV_ID = "FlexLinkResidual-v0"
+RUN_SECTION = "flexarm_train"  # the file's section of flexarm train's own settings
+ZOO_START_CALLBACK = "agents.zoo.ResidualStart"
 
 _NUM = (int, float)
 # the SB3 keyword arguments each algorithm accepts from YAML, with their types
@@ -209,6 +224,61 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
     return TrainConfig(algo=algo, hyperparams=hyper, **run)
 
 
+_RUN_SECTION_KEYS = ("eval_freq", "n_eval_episodes", "checkpoint_freq")
+_START_KEYS = ("zero_init", "warmup_steps", "warmup_noise", "warmup_gradient_steps")
+
+
+def _run_settings(run: Mapping[str, Any], where: str) -> dict[str, Any]:
+    _check_keys(where, run, _RUN_SECTION_KEYS)
+    return dict(run)
+
+
+def from_zoo(algo: str, section: Mapping[str, Any], where: str = "config") -> dict[str, Any]:
+    """The settings of :func:`build_config` from one env id's section of a zoo-format file.
+
+    ``policy`` must be ``MlpPolicy``; ``policy_kwargs`` gives ``net_arch`` (PPO: and ``log_std_init``);
+    ``env_kwargs`` becomes ``env``; the :data:`ZOO_START_CALLBACK` entry of ``callback`` gives ``zero_init`` and
+    the warm-up; ``normalize`` is ``false`` or ``{norm_obs: true, norm_reward: false}``; TD3's ``noise_type:
+    normal`` with ``noise_std`` becomes ``action_noise_std``. The other keys pass through (the algorithm's).
+    """
+    data = dict(section)
+    policy = data.pop("policy", "MlpPolicy")
+    if policy != "MlpPolicy":
+        raise ConfigError(f"{where}: 'policy' must be 'MlpPolicy', got {policy!r}")
+    policy_kwargs = data.pop("policy_kwargs", {})
+    if not isinstance(policy_kwargs, Mapping):
+        raise ConfigError(f"{where}: 'policy_kwargs' must be a mapping (nothing is eval-ed), got {policy_kwargs!r}")
+    policy_keys = ("net_arch", "log_std_init") if algo == "ppo" else ("net_arch",)
+    _check_keys(f"{where}.policy_kwargs", policy_kwargs, policy_keys)
+    data.update(policy_kwargs)
+    if "env_kwargs" in data:
+        data["env"] = data.pop("env_kwargs")
+    for entry in _as_list(data.pop("callback", [])):
+        name, kwargs = next(iter(entry.items())) if isinstance(entry, Mapping) and len(entry) == 1 else (entry, {})
+        if name != ZOO_START_CALLBACK or not isinstance(kwargs, Mapping):
+            raise ConfigError(f"{where}: 'callback' takes one entry {{{ZOO_START_CALLBACK}: {{...}}}}, got {entry!r}")
+        _check_keys(f"{where}.callback.{ZOO_START_CALLBACK}", kwargs, _START_KEYS)
+        data.update(kwargs)
+    if "normalize" in data:
+        norm = data["normalize"]
+        if isinstance(norm, Mapping) and dict(norm) == {"norm_obs": True, "norm_reward": False}:
+            data["normalize"] = True
+        elif norm is not False:
+            raise ConfigError(f"{where}: 'normalize' must be false or {{norm_obs: true, norm_reward: false}} "
+                              f"(flexarm train normalises observations only), got {norm!r}")  # fmt: skip
+    if "noise_type" in data or "noise_std" in data:
+        noise_type = data.pop("noise_type", None)
+        if algo != "td3" or noise_type != "normal" or "noise_std" not in data:
+            raise ConfigError(f"{where}: exploration noise is TD3's 'noise_type: normal' with 'noise_std', "
+                              f"got noise_type {noise_type!r} for {algo!r}")  # fmt: skip
+        data["action_noise_std"] = data.pop("noise_std")
+    return data
+
+
+def _as_list(value: Any) -> list[Any]:
+    return list(value) if isinstance(value, list) else [value]
+
+
 def load_config(
     algo: str,
     path: str | Path | None = None,
@@ -217,8 +287,9 @@ def load_config(
 ) -> TrainConfig:
     """Load ``{algo}.yml`` (from ``agents/hyperparams`` unless ``path`` is given), section ``env_id``.
 
-    ``overrides`` (same keys as the file; ``env`` entries merge into the file's ``env``) are applied before
-    validation.
+    The file's zoo keys are translated (:func:`from_zoo`) and its ``flexarm_train`` section added; then
+    ``overrides`` (the keys of :func:`build_config`; ``env`` entries merge into the file's ``env_kwargs``) are
+    applied before validation.
     """
     import yaml
 
@@ -238,10 +309,16 @@ def load_config(
     if not isinstance(doc, Mapping) or env_id not in doc:
         found = sorted(doc) if isinstance(doc, Mapping) else []
         raise ConfigError(f"{path}: no section {env_id!r} (found: {found})")
-    data = dict(doc[env_id] or {})
+    where = f"{path.name} [{env_id}]"
+    section = doc[env_id] or {}
+    run = doc.get(RUN_SECTION) or {}
+    for name, part in ((env_id, section), (RUN_SECTION, run)):
+        if not isinstance(part, Mapping):
+            raise ConfigError(f"{path} [{name}]: expected a mapping of settings, got {type(part).__name__}")
+    data = {**from_zoo(algo, section, where), **_run_settings(run, f"{path.name} [{RUN_SECTION}]")}
     for key, value in (overrides or {}).items():
         if key == "env" and isinstance(value, Mapping):
             data["env"] = {**dict(data.get("env") or {}), **value}
         else:
             data[key] = value
-    return build_config(algo, data, where=f"{path.name} [{env_id}]")
+    return build_config(algo, data, where=where)

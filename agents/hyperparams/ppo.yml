@@ -1,9 +1,13 @@
-# PPO for residual RL on FlexLink (agents/config.py documents the keys)
+# PPO for residual RL on FlexLink, in rl-baselines3-zoo's format: `flexarm train --algo ppo` and
+# `python -m rl_zoo3.train --algo ppo --env FlexLinkResidual-v0 --gym-packages agents --conf-file
+# agents/hyperparams/ppo.yml` both read it (agents/config.py documents the keys; numbers as YAML numbers:
+# 1.0e-3, not 1e-3)
 FlexLinkResidual-v0:
   n_timesteps: 50000
   n_envs: 4
-  net_arch: [64, 64]
-  env:
+  policy: MlpPolicy
+  policy_kwargs: {net_arch: [64, 64], log_std_init: -1.0}  # exploration std of a ~ 0.37 at the start
+  env_kwargs:
     scenario: combined
     level: medium
     randomize: true
@@ -20,10 +24,9 @@ FlexLinkResidual-v0:
     slow_time_constant: 0.5   # s: adds the low-passed e and e theta_d_ddot (memory the MLP lacks)
     nominal_fraction: 0.5     # half of the training episodes on the nominal plant (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
-  zero_init: true
-  eval_freq: 5000
-  n_eval_episodes: 5
-  checkpoint_freq: 25000
+  callback:                   # agents.zoo.ResidualStart runs flexarm train's start under rl-zoo3 too
+    - agents.zoo.ResidualStart:
+        zero_init: true
   learning_rate: 3.0e-4
   n_steps: 500                # one episode per env per update
   batch_size: 250
@@ -32,4 +35,10 @@ FlexLinkResidual-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.0
-  log_std_init: -1.0          # exploration std of a ~ 0.37 at the start
+
+# flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
+# --eval-episodes and --save-freq on its command line instead)
+flexarm_train:
+  eval_freq: 5000             # agent steps between evaluations on the held-out test plants
+  n_eval_episodes: 5
+  checkpoint_freq: 25000

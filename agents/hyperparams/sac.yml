@@ -1,9 +1,13 @@
-# SAC for residual RL on FlexLink (agents/config.py documents the keys; numbers as YAML numbers: 1.0e-3)
+# SAC for residual RL on FlexLink, in rl-baselines3-zoo's format: `flexarm train --algo sac` and
+# `python -m rl_zoo3.train --algo sac --env FlexLinkResidual-v0 --gym-packages agents --conf-file
+# agents/hyperparams/sac.yml` both read it (agents/config.py documents the keys; numbers as YAML numbers:
+# 1.0e-3, not 1e-3)
 FlexLinkResidual-v0:
   n_timesteps: 50000          # agent steps (decisions of 10 ms): 100 episodes of 5 s
   n_envs: 4
-  net_arch: [64, 64]
-  env:
+  policy: MlpPolicy
+  policy_kwargs: {net_arch: [64, 64]}
+  env_kwargs:
     scenario: combined
     level: medium
     randomize: true
@@ -20,13 +24,12 @@ FlexLinkResidual-v0:
     slow_time_constant: 0.5   # s: adds the low-passed e and e theta_d_ddot (memory the MLP lacks)
     nominal_fraction: 0.5     # half of the training episodes on the nominal plant (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
-  zero_init: true             # the initial deterministic policy is a = 0: the composite controller
-  warmup_steps: 2000          # transitions with a = 0 + noise before learning
-  warmup_noise: 0.3
-  warmup_gradient_steps: 1000 # critic-only updates on them (actor frozen)
-  eval_freq: 5000
-  n_eval_episodes: 5
-  checkpoint_freq: 25000
+  callback:                   # agents.zoo.ResidualStart runs flexarm train's start under rl-zoo3 too
+    - agents.zoo.ResidualStart:
+        zero_init: true             # the initial deterministic policy is a = 0: the composite controller
+        warmup_steps: 2000          # transitions with a = 0 + noise before learning
+        warmup_noise: 0.3
+        warmup_gradient_steps: 1000 # critic-only updates on them (actor frozen)
   learning_rate: 1.0e-3
   buffer_size: 100000
   learning_starts: 0
@@ -36,3 +39,10 @@ FlexLinkResidual-v0:
   train_freq: 1
   gradient_steps: 2           # per vec-env step of 4 transitions: 0.5 updates per transition
   ent_coef: auto
+
+# flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
+# --eval-episodes and --save-freq on its command line instead)
+flexarm_train:
+  eval_freq: 5000             # agent steps between evaluations on the held-out test plants
+  n_eval_episodes: 5
+  checkpoint_freq: 25000
