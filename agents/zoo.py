@@ -11,9 +11,20 @@ top of ``n_timesteps`` (``flexarm train`` counts it in the budget), and the zoo 
 own way (``--eval-freq``, ``--eval-episodes``, ``--save-freq``; its model zips are pickled, as SB3's are).
 ``flexarm train`` reads the same keys from the same file (:func:`agents.config.from_zoo`) but does not use this
 callback.
+
+rl-zoo3 (2.9) passes a YAML's ``env_kwargs`` to the training env only: its evaluation env (``--eval-freq`` and
+every Optuna trial) would be a default ``FlexLinkResidual-v0``, with another observation size. ``python -m
+agents.zoo train ARGS`` runs ``rl_zoo3.train`` with ``--gym-packages agents`` and, unless ARGS give
+``--eval-env-kwargs``, the file's ``env_kwargs`` without ``nominal_fraction`` (the evaluation runs on the scenario
+itself, as in ``flexarm train``): :func:`eval_env_kwargs`.
 """
 
 from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -21,7 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from agents.train import _warmup, zero_init_actor
 from flexarm_env.validate import check_bool, check_int, check_real
 
-__all__ = ["ResidualStart"]
+__all__ = ["ResidualStart", "eval_env_kwargs", "eval_env_kwargs_args", "main"]
 
 
 class ResidualStart(BaseCallback):
@@ -69,3 +80,44 @@ class ResidualStart(BaseCallback):
     def __repr__(self) -> str:
         return (f"ResidualStart(zero_init={self.zero_init}, warmup_steps={self.warmup_steps}, "
                 f"warmup_noise={self.warmup_noise}, warmup_gradient_steps={self.warmup_gradient_steps})")  # fmt: skip
+
+
+def eval_env_kwargs(conf_file: str | Path, env_id: str = "FlexLinkResidual-v0") -> dict[str, Any]:
+    """The evaluation env's keyword arguments: the file's ``env_kwargs`` without ``nominal_fraction``."""
+    import yaml
+
+    with open(conf_file) as f:
+        section = (yaml.safe_load(f) or {}).get(env_id) or {}
+    kwargs: dict[str, Any] = dict(section.get("env_kwargs") or {})
+    kwargs.pop("nominal_fraction", None)
+    return kwargs
+
+
+def eval_env_kwargs_args(conf_file: str | Path, env_id: str = "FlexLinkResidual-v0") -> list[str]:
+    """:func:`eval_env_kwargs` as rl-zoo3's ``--eval-env-kwargs`` items (``key:repr(value)``, which the zoo
+    evaluates back)."""
+    kwargs = eval_env_kwargs(conf_file, env_id)
+    return ["--eval-env-kwargs", *(f"{k}:{v!r}" for k, v in kwargs.items())] if kwargs else []
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m agents.zoo train ARGS``: ``rl_zoo3.train`` with the evaluation env of the file's settings."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] != "train":
+        sys.exit("usage: python -m agents.zoo train ARGS (the arguments of python -m rl_zoo3.train)")
+    args = args[1:]
+    if "--gym-packages" not in args:
+        args += ["--gym-packages", "agents"]
+    if "--env" not in args:
+        args += ["--env", "FlexLinkResidual-v0"]
+    conf = next((args[i + 1] for i, a in enumerate(args[:-1]) if a in ("--conf-file", "-conf")), None)
+    if conf is not None and "--eval-env-kwargs" not in args:
+        args += eval_env_kwargs_args(conf, args[args.index("--env") + 1])
+    from rl_zoo3.train import train
+
+    sys.argv = ["rl_zoo3.train", *args]
+    train()
+
+
+if __name__ == "__main__":
+    main()

@@ -34,11 +34,10 @@ ILC_GAINS = (0.5, 0.1)  # fraction g of D11s k_ps, D11s k_vs (the ILC's default 
 
 def residual_episode_budget() -> int:
     """Episodes of 5 s the residual trains on: ``n_timesteps * decision_period * dt / 5 s`` (agents' SAC config)."""
-    import yaml
+    from agents.config import load_config
 
-    cfg = yaml.safe_load(Path(__file__).resolve().parents[1].joinpath("agents/hyperparams/sac.yml").read_text())
-    c = cfg["FlexLinkResidual-v0"]
-    return int(round(c["n_timesteps"] * c["env"]["decision_period"] * 1e-3 / 5.0))
+    cfg = load_config("sac")
+    return int(round(cfg.n_timesteps * cfg.env.decision_period * 1e-3 / 5.0))
 
 
 def factories() -> dict[str, Any]:
