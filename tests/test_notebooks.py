@@ -50,6 +50,16 @@ def test_notebooks_exist() -> None:
     assert NOTEBOOKS, "no notebook found in notebooks/"
 
 
+def _images(nb) -> int:
+    return sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_stored_notebook_holds_its_figures(path: Path) -> None:
+    """The notebooks are stored executed, figures included (the inline backend, not Agg)."""
+    assert _images(nbformat.read(path, as_version=4)) > 0
+
+
 def test_kernel_spec_is_this_interpreter(kernel_dirs: list[str]) -> None:
     spec = KernelSpecManager(kernel_dirs=kernel_dirs).get_kernel_spec(KERNEL_NAME)
     assert spec.argv[0] == sys.executable
@@ -76,5 +86,7 @@ def test_notebook_executes(path: Path, kernel_dirs: list[str], tmp_path: Path, m
             gc.collect()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors
+    # under MPLBACKEND=Agg too: the notebook's %matplotlib inline puts its figures into the outputs
+    assert _images(nb) > 0
     # the kernel was this interpreter, not a globally registered one
     assert km.kernel_spec is not None and km.kernel_spec.argv[0] == sys.executable
