@@ -102,10 +102,21 @@ modal coordinates as the sensors give them), so its shape does not depend on the
 ``max_tracking_error`` [rad], ``random_initial_state``, ``scenario``, ``level``, ``randomize``,
 ``plant``, ``observation`` (``"state"``, the default, or ``"sensors"``), ``render_mode``.
 
+## Rendering
+A frame is drawn every ``k = round(1 / (50 dt))`` env steps (20 at 1 ms), and ``metadata["render_fps"]`` is the
+instance's ``1 / (k dt)`` (50 at 1 ms), so frames at ``render_fps`` play in real time. ``"human"`` shows every
+k-th step on screen. ``"rgb_array"`` returns the current frame whenever ``render()`` is called. ``"rgb_array_list"``
+returns the frames drawn since the last ``render()`` (at reset and every k-th step): this is the mode for
+``gymnasium.wrappers.RecordVideo``, which calls ``render()`` after every step and keeps the newest frame of a
+list, so a 5 s episode gives 251 frames, 5 s of video (with ``"rgb_array"`` it would record all 5001 steps at
+50 fps, 100 s). RecordVideo warns once about the steps that drew no frame, and keeps only the newest of several
+frames drawn between two of its calls (a wrapper that steps the env more than k times per step).
+
 ## Version history
 * v0: initial release. Later additions that leave the default env unchanged: gravity
   (``FlexLinkParams.gravity``), ``observation="sensors"`` and the info keys ``root_moment`` and
-  ``tip_acceleration``.
+  ``tip_acceleration``; ``render_mode="rgb_array_list"`` and ``metadata["render_fps"] = 1 / (k dt)`` per instance
+  (it was 50 for any ``dt``).
 """
 
 from __future__ import annotations
@@ -152,7 +163,8 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
 class FlexLinkEnv(gym.Env):
     __doc__ = __doc__
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    # render_fps is the target; each instance states its own, 1 / (k dt) with k env steps per frame
+    metadata = {"render_modes": ["human", "rgb_array", "rgb_array_list"], "render_fps": 50}
 
     def __init__(
         self,
@@ -199,7 +211,9 @@ class FlexLinkEnv(gym.Env):
         self._info_builder = InfoBuilder(task)
         self._needs_reset = True
         self._viewer = None
-        self._render_every = max(1, round(1.0 / (self.metadata["render_fps"] * task.dt)))
+        self._render_every = max(1, round(1.0 / (type(self).metadata["render_fps"] * task.dt)))
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / (self._render_every * task.dt)}
+        self._frames: list[np.ndarray] = []  # rgb_array_list: the frames drawn since the last render()
         self._step_args, self._step_kernel = self._stepper()
 
     def _stepper(self):
@@ -255,8 +269,11 @@ class FlexLinkEnv(gym.Env):
         self.episode_plant = self.task.start_episode(self._bufs, self._plants, 0, self.np_random, x0)
         self.task.observe(self._bufs, self._plants, self._obs, np.zeros(1, dtype=np.int64))
         self._needs_reset = False
+        self._frames = []
         if self.render_mode == "human":
             self.render()
+        elif self.render_mode == "rgb_array_list":
+            self._frames.append(render_state(self, self._work_col))
         info = self._info_builder(self._bufs, 0)
         info["plant"] = self.plant_summary()
         return self._obs_row.copy(), info
@@ -282,8 +299,13 @@ class FlexLinkEnv(gym.Env):
         terminated = info["diverged"]
         if terminated:
             self._needs_reset = True
-        if self.render_mode == "human" and self._bufs.ints[task.int_rows["k"], 0] % self._render_every == 0:
-            self.render()
+        if self.render_mode in ("human", "rgb_array_list") and (
+            self._bufs.ints[task.int_rows["k"], 0] % self._render_every == 0
+        ):
+            if self.render_mode == "human":
+                self.render()
+            else:
+                self._frames.append(render_state(self, self._work_col))
         return self._obs_row.copy(), info["reward"], terminated, False, info
 
     # ------------------------------------------------------------------ rendering
@@ -291,6 +313,9 @@ class FlexLinkEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        if self.render_mode == "rgb_array_list":
+            frames, self._frames = self._frames, []
+            return frames
         return render_state(self, self._work_col)
 
     def close(self) -> None:
@@ -328,7 +353,7 @@ def render_state(env: Any, work_col: np.ndarray):
     if not (math.isfinite(theta) and np.all(np.isfinite(w))):
         theta, w, slope = 0.0, np.zeros_like(w), 0.0
     frame = render_frame(theta, np.column_stack([xs, w]), theta_ref, L, tip_slope=slope)
-    if env.render_mode == "rgb_array":
+    if env.render_mode != "human":
         return frame
     if env._viewer is None:
         env._viewer = HumanViewer("FlexLink-v0")

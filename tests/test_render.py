@@ -341,3 +341,47 @@ def test_viewer_bad_inputs(headless: None) -> None:
 )
 def test_backend_classification(backend: str, expected: bool) -> None:
     assert render._backend_is_interactive(backend) is expected
+
+
+# --------------------------------------------------------------------------- video in real time
+@pytest.mark.parametrize(("dt", "every"), [(1e-3, 20), (2e-3, 10), (3e-3, 7), (0.05, 1)])
+def test_render_fps_is_one_frame_every_k_steps(dt, every):
+    from flexarm_env.env import FlexLinkEnv
+
+    env = FlexLinkEnv(dt=dt, render_mode="rgb_array_list")
+    assert env._render_every == every
+    assert env.metadata["render_fps"] == pytest.approx(1.0 / (every * dt))
+    assert FlexLinkEnv.metadata["render_fps"] == 50  # the class keeps the target; each instance states its own
+    env.reset(seed=0)
+    frames = env.render()
+    assert len(frames) == 1 and frames[0].ndim == 3  # the reset frame
+    for _ in range(3 * every):
+        env.step(np.zeros(1, np.float32))
+    assert len(env.render()) == 3 and env.render() == []  # one per k steps, each handed out once
+
+
+def test_record_video_of_a_5_s_episode_lasts_5_s(tmp_path):
+    import gymnasium as gym
+    from gymnasium.wrappers import RecordVideo
+    from moviepy import VideoFileClip
+
+    import flexarm_env  # noqa: F401
+
+    folder = tmp_path / "video"
+    env = RecordVideo(gym.make("FlexLink-v0", render_mode="rgb_array_list"), str(folder), name_prefix="arm")
+    env.reset(seed=0)
+    steps, done = 0, False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # RecordVideo's note on the steps that drew no frame
+        while not done:
+            _, _, terminated, truncated, _ = env.step(np.zeros(1, np.float32))
+            steps, done = steps + 1, terminated or truncated
+        frames = len(env.recorded_frames)
+        fps = env.frames_per_sec
+        env.close()
+    episode_s = steps * env.unwrapped.task.dt
+    assert steps == 5000 and frames == 251 and fps == pytest.approx(50.0)
+    assert frames / fps == pytest.approx(episode_s, abs=0.03)  # 5.02 s: the reset frame and one every 20 ms
+    [video] = folder.glob("arm-episode-0.mp4")
+    with VideoFileClip(str(video)) as clip:
+        assert clip.duration == pytest.approx(episode_s, abs=0.1)
