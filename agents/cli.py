@@ -123,27 +123,19 @@ KEY_METRICS = (
 
 
 # --------------------------------------------------------------------------- scenarios
-def available_scenarios() -> list[str] | None:
-    """The names in ``flexarm_env.SCENARIOS`` if the package defines that mapping, else None (only nominal)."""
-    scenarios = getattr(flexarm_env, "SCENARIOS", None)
-    if isinstance(scenarios, Mapping):
-        return [str(k) for k in scenarios]
-    return None
+def available_scenarios() -> list[str]:
+    """The names of ``flexarm_env.SCENARIOS``."""
+    return [str(k) for k in flexarm_env.SCENARIOS]
 
 
 def valid_scenario_names() -> list[str]:
-    """What ``--scenario`` accepts: the registered scenarios and ``all``, or just ``nominal``."""
-    names = available_scenarios()
-    return [NOMINAL] if names is None else [*names, ALL]
+    """What ``--scenario`` accepts: the registered scenarios and ``all``."""
+    return [*available_scenarios(), ALL]
 
 
 def resolve_scenarios(name: str) -> list[tuple[str, dict[str, Any]]]:
     """``[(scenario name, extra kwargs of gymnasium.make)]`` for a ``--scenario`` value; ValueError if unknown."""
     names = available_scenarios()
-    if names is None:
-        if name != NOMINAL:
-            raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(valid_scenario_names())}")
-        return [(NOMINAL, {})]  # no scenario machinery yet: the env's default is the nominal plant
     if name == ALL:
         return [(n, {"scenario": n}) for n in names]
     if name not in names:
@@ -287,13 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="also load an SB3 .zip / vecnormalize.pkl: they are pickled and run any code they carry, so only "
         "files you trust (convert them once with `flexarm convert-model`)",
     )
-    if available_scenarios() is None:
-        scenario_help = "the plant scenario; only 'nominal' (the Table 1 plant) exists in this version"
-    else:
-        scenario_help = (
-            f"the plant scenario, one of: {', '.join(scenario_names)} ('all' runs each in turn; with --randomize, "
-            "nominal and the scenarios that have ranges)"
-        )
+    scenario_help = (
+        f"the plant scenario, one of: {', '.join(scenario_names)} ('all' runs each in turn; with --randomize, "
+        "nominal and the scenarios that have ranges)"
+    )
     ev.add_argument("--scenario", default=NOMINAL, metavar="NAME", help=f"{scenario_help} (default: {NOMINAL})")
     ev.add_argument("--seeds", type=_positive_int, default=10, metavar="N", help=f"{seeds_help} (default: 10)")
     ev.add_argument(
@@ -508,7 +497,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.scenario == ALL:
             scenarios = [n for n in scenarios if n == NOMINAL or get_scenario(n).ranges(args.level)]
         elif args.scenario != NOMINAL and not get_scenario(args.scenario).ranges(args.level):
-            randomisable = [n for n in available_scenarios() or [] if get_scenario(n).ranges(args.level)]
+            randomisable = [n for n in available_scenarios() if get_scenario(n).ranges(args.level)]
             args.parser.error(
                 f"argument --randomize: scenario {args.scenario!r} has nothing to randomise; valid: "
                 f"{', '.join(randomisable)}"

@@ -454,17 +454,3 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants:
     text = report_markdown(summary, {k: v[1] for k, v in CASES.items()})
     (out / "report.md").write_text("# Residual RL comparison\n\n" + text)
     return summary
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m agents.rl_cli train ...``) until agents.cli wires :func:`register` in."""
-    from agents.cli import _Parser, run
-
-    parser = _Parser(prog="flexarm")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return run(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

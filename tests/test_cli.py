@@ -198,27 +198,15 @@ def test_evaluate_rejects_bad_arguments(
     assert not (tmp_path / "robustness.json").exists()
 
 
-def test_scenarios_come_from_flexarm_env_when_defined(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    monkeypatch.setattr(flexarm_env, "SCENARIOS", {"nominal": object(), "heavy_payload": object()}, raising=False)
-    assert cli.valid_scenario_names() == ["nominal", "heavy_payload", "all"]
-    assert cli.resolve_scenarios("heavy_payload") == [("heavy_payload", {"scenario": "heavy_payload"})]
-    assert [name for name, _ in cli.resolve_scenarios("all")] == ["nominal", "heavy_payload"]
+def test_scenarios_come_from_flexarm_env(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.valid_scenario_names() == [*flexarm_env.SCENARIOS, "all"]
+    assert cli.resolve_scenarios("payload") == [("payload", {"scenario": "payload"})]
+    assert [name for name, _ in cli.resolve_scenarios("all")] == list(flexarm_env.SCENARIOS)
     with pytest.raises(SystemExit) as exc:
         cli.main(["evaluate", "--controller", "pd", "--scenario", "icy", "--out", str(tmp_path)])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown scenario 'icy'" in err and "heavy_payload" in err and "all" in err
-    with pytest.raises(SystemExit):
-        cli.main(["evaluate", "--help"])
-    assert "heavy_payload" in capsys.readouterr().out
-
-
-def test_without_scenarios_only_nominal(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delattr(flexarm_env, "SCENARIOS", raising=False)
-    assert cli.valid_scenario_names() == ["nominal"]
-    assert cli.resolve_scenarios("nominal") == [("nominal", {})]
+    assert "unknown scenario 'icy'" in err and "combined" in err and "all" in err
 
 
 # --------------------------------------------------------------------------- help and the console script

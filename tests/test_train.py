@@ -142,7 +142,7 @@ def test_zero_init_starts_as_the_baseline(tmp_path):
 
 
 def test_cli_train_subcommand(tmp_path):
-    from agents.rl_cli import main
+    from agents.cli import main
 
     rc = main(["train", "--algo", "sac", "--timesteps", "200", "--seed", "1", "--out", str(tmp_path / "r"),
                "--no-progress", "--set", "n_envs=2", "--set", "warmup_steps=50", "--set", "batch_size=32",
