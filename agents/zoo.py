@@ -17,6 +17,10 @@ every Optuna trial) would be a default ``FlexLinkResidual-v0``, with another obs
 agents.zoo train ARGS`` runs ``rl_zoo3.train`` with ``--gym-packages agents`` and, unless ARGS give
 ``--eval-env-kwargs``, the file's ``env_kwargs`` without ``nominal_fraction`` (the evaluation runs on the scenario
 itself, as in ``flexarm train``): :func:`eval_env_kwargs`.
+
+Importing ``rl_zoo3`` replaces gymnasium's ``TimeLimit`` for the whole process (``rl_zoo3.gym_patches``): an
+episode that terminates on its last step is then reported as terminated only, not also truncated. This module
+imports rl_zoo3 only inside :func:`main`; code that imports it itself gets the patched wrapper.
 """
 
 from __future__ import annotations

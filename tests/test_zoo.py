@@ -10,8 +10,8 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+import gymnasium  # noqa: E402
 import optuna  # noqa: E402  (the zoo extra: installed by .ci/run, so a missing one fails here)
-from rl_zoo3.exp_manager import ExperimentManager  # noqa: E402
 
 from agents.config import ALGOS, ENV_ID, EnvConfig, default_hyperparams_dir, load_config  # noqa: E402
 from agents.zoo import ResidualStart, eval_env_kwargs, eval_env_kwargs_args  # noqa: E402
@@ -21,9 +21,34 @@ SHORT_START = {"callback": [{"agents.zoo.ResidualStart": {"zero_init": True, "wa
                                                           "warmup_gradient_steps": 10}}]}  # fmt: skip
 
 
-def _manager(algo: str, tmp_path, **kwargs) -> ExperimentManager:
+# Importing rl_zoo3 replaces gymnasium's TimeLimit for the whole process (rl_zoo3.gym_patches: an episode that
+# terminates at the time limit is then not also truncated), which would change what every later test sees. The
+# zoo is imported inside this module's tests only, and gymnasium's own wrapper is put back after them.
+_TIME_LIMITS = (
+    (gymnasium.wrappers, "TimeLimit"),
+    (gymnasium.wrappers.common, "TimeLimit"),
+    (gymnasium.envs.registration, "TimeLimit"),  # absent before the patch
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _restore_gymnasium_time_limit():
+    missing = object()
+    saved = [(owner, name, getattr(owner, name, missing)) for owner, name in _TIME_LIMITS]
+    yield
+    for owner, name, value in saved:
+        if value is missing:
+            if hasattr(owner, name):
+                delattr(owner, name)
+        else:
+            setattr(owner, name, value)
+
+
+def _manager(algo: str, tmp_path, **kwargs):
     """rl-zoo3's experiment on the shipped file, the evaluation env given the file's settings (python -m
     agents.zoo train does that; rl-zoo3 2.9 gives the YAML's env_kwargs to the training env only)."""
+    from rl_zoo3.exp_manager import ExperimentManager
+
     conf = default_hyperparams_dir() / f"{algo}.yml"
     return ExperimentManager(argparse.Namespace(), algo, ENV_ID, str(tmp_path / "logs"), seed=0, verbose=0,
                              config=str(conf), eval_env_kwargs=eval_env_kwargs(conf), **kwargs)  # fmt: skip
@@ -117,3 +142,12 @@ def test_zoo_optuna_tuning_into_sqlite(tmp_path):
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert done and all(t.value is not None and t.value < 0 for t in done)  # returns are minus squared errors
     assert "learning_rate" in done[0].params
+
+
+def test_the_zoo_s_time_limit_patch_does_not_leak_out_of_this_module():
+    """Runs last in the module: the zoo has been imported by now; the fixture puts gymnasium's wrapper back
+    after the module (tests/test_vector.py checks gymnasium's semantics: terminated and truncated both True at
+    the limit)."""
+    import rl_zoo3.gym_patches as patches
+
+    assert gymnasium.wrappers.TimeLimit is patches.PatchedTimeLimit  # the patch is real while the zoo is in use
