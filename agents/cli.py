@@ -3,10 +3,10 @@ sweep a plant parameter.
 
 ::
 
-    flexarm reproduce --out DIR [--duration S] [--modes N] [--strict]
+    flexarm reproduce --out DIR [--duration S] [--modes N] [--observation state|sensors] [--strict]
     flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
                      [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
-                     [--bootstrap B] [--no-progress] [--model PATH [--trust-pickle]]
+                     [--bootstrap B] [--observation state|sensors] [--no-progress] [--model PATH [--trust-pickle]]
     flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
@@ -310,6 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
     _add_run_arguments(ev)
     ev.add_argument(
+        "--observation",
+        choices=("state", "sensors"),
+        default="state",
+        help="what the controllers read: the modal state (default) or the measured outputs through a Kalman "
+        "observer (a --model must have been trained on the same observation)",
+    )
+    ev.add_argument(
         "--bootstrap",
         type=_positive_int,
         default=2000,
@@ -542,7 +549,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     with bar:
         results = robustness.evaluate_grid(
             scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
-            progress=progress,
+            progress=progress, observation=args.observation,
         )  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
     episodes = [
@@ -572,6 +579,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             "reference": args.reference,
             "duration_s": args.duration,
             "n_modes": args.modes,
+            "observation": args.observation,
             "seed_set": f"flexarm_env.TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]",
             "seeds": seeds,
             "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
@@ -586,6 +594,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     print(
         f"robustness of {', '.join(controllers)} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
+        f"{'output feedback on the sensors, ' if args.observation == 'sensors' else ''}"
         f"level {args.level}{', randomised plants' if args.randomize else ''}, {len(seeds)} seeds "
         f"(TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]); IQM [95 % bootstrap CI] over the seeds, "
         "x nom = IQM / same controller's IQM on nominal"

@@ -728,8 +728,8 @@ class PDController(_ObservationPolicy):
         Modes in the observation.
     """
 
-    def __init__(self, kp: float, kd: float, *, max_torque: float, obs_modes: int) -> None:
-        super().__init__(obs_modes=obs_modes, max_torque=max_torque)
+    def __init__(self, kp: float, kd: float, *, max_torque: float, obs_modes: int, observer: Any = None) -> None:
+        super().__init__(obs_modes=obs_modes, max_torque=max_torque, observer=observer)
         self.kp = _finite_float("kp", kp, nonnegative=True)
         self.kd = _finite_float("kd", kd, nonnegative=True)
 
@@ -737,7 +737,8 @@ class PDController(_ObservationPolicy):
     def for_env(cls, env: Any, *, kp: float | None = None, kd: float | None = None) -> PDController:
         """Build from an env; the default gains are the computed-torque gains of the paper on the nominal rigid
         inertia, ``kp = J k_ps``, ``kd = J k_vs`` (k_ps = 60, k_vs = 50), so that the PD differs from the ablation
-        only by the acceleration feedforward and the robust term."""
+        only by the acceleration feedforward and the robust term. On an ``observation="sensors"`` env it reads
+        the measured hub angle and rate (through :func:`observer_for_env`'s sensor parsing)."""
         u = env.unwrapped
         J = slow_inertia(u.nominal_model)
         g = SlowGains()
@@ -746,6 +747,7 @@ class PDController(_ObservationPolicy):
             J * g.k_vs if kd is None else kd,
             max_torque=u.max_torque,
             obs_modes=u.n_modes,
+            observer=observer_for_env(env),
         )
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

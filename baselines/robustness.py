@@ -273,6 +273,7 @@ def evaluate_grid(
     reference: Any = "sine",
     n_modes: int = 2,
     progress: Callable[[str, str], Any] | None = None,
+    observation: str = "state",
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """:func:`batched_rollout` for every scenario x controller: ``{(scenario, controller): episodes}``.
 
@@ -287,7 +288,8 @@ def evaluate_grid(
     for name in scenarios:
         rand = bool(randomize and get_scenario(name).ranges(level))
         for c in controllers:
-            episodes = batched_rollout(name, c, seeds, level, rand, duration, reference, n_modes)
+            episodes = batched_rollout(name, c, seeds, level, rand, duration, reference, n_modes,
+                                       observation=observation)  # fmt: skip
             for e in episodes:
                 e["randomized"] = rand
             out[(name, c)] = episodes

@@ -176,6 +176,24 @@ def test_evaluate_reference_option(tmp_path: Path) -> None:
     assert data["episodes"][0]["metrics"]["max_tracking_error"] == 0.0
 
 
+def test_evaluate_and_reproduce_on_the_sensors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--observation sensors: every controller runs as output feedback, and the files say so."""
+    cli.main(["evaluate", "--controller", "all", "--seeds", "2", "--out", str(tmp_path / "ev"), "--duration", "1.5",
+              "--observation", "sensors", "--no-progress"])  # fmt: skip
+    data = json.loads((tmp_path / "ev" / "robustness.json").read_text())
+    assert data["config"]["observation"] == "sensors"
+    assert {e["controller"] for e in data["episodes"]} == {"composite", "computed_torque", "pd"}
+    assert not any(e["terminated"] for e in data["episodes"])
+    assert "output feedback on the sensors" in capsys.readouterr().out
+    cli.main(["reproduce", "--out", str(tmp_path / "rep"), "--duration", "1.5", "--observation", "sensors"])
+    metrics_json = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert metrics_json["config"]["observation"] == "sensors"
+    assert metrics_json["controllers"]["composite"]["rms_tracking_error_after_1s"] < 0.03
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["evaluate", "--controller", "pd", "--observation", "modal", "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2
+
+
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
