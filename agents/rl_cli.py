@@ -192,17 +192,13 @@ CASES: dict[str, tuple[dict[str, Any], str]] = {
     ),
 }
 METRICS = ("rms_tracking_error_after_1s", "vibration_rms", "peak_torque", "rms_torque")
-T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
 
 
 def _ci(values: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of a 95 % t-interval (nan for one value)."""
-    import numpy as np
+    """Mean and the half-width of a 95 % t-interval (nan for one value): :func:`baselines.stats.t_interval`."""
+    from baselines.stats import t_interval
 
-    v = np.asarray(values, dtype=float)
-    if v.size < 2:
-        return float(v.mean()), float("nan")
-    return float(v.mean()), float(T95.get(v.size - 1, 1.96) * v.std(ddof=1) / np.sqrt(v.size))
+    return t_interval(values)
 
 
 def evaluate_cases(

@@ -32,15 +32,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import trim_mean
 
 from baselines.controllers import CompositeController, ComputedTorqueController, PDController
 from baselines.evaluation import metrics
+from baselines.stats import bootstrap_ci, bootstrap_ratio_ci, iqm
 from flexarm_env.env import DEFAULT_DT
 from flexarm_env.params import FlexLinkParams
 from flexarm_env.plant import PlantSpec
 from flexarm_env.scenarios import apply_draw, get_scenario
-from flexarm_env.validate import check_int, check_real
+from flexarm_env.validate import check_real
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = [
@@ -298,80 +298,7 @@ def evaluate_grid(
     return out
 
 
-# --------------------------------------------------------------------------- statistics
-def iqm(x: Any, axis: int | None = None) -> Any:
-    """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)``, the mean after cutting ``floor(n/4)`` values off
-    each end (for n = 10, the mean of the 3rd to 8th smallest). ``axis=None`` flattens."""
-    a = np.asarray(x, dtype=float)
-    if a.size == 0:
-        raise ValueError("the IQM of an empty sample is undefined")
-    if axis is None:
-        return float(trim_mean(a.ravel(), 0.25))
-    return trim_mean(a, 0.25, axis=axis)
-
-
-def _generator(rng: int | np.random.Generator | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
-def _check_bootstrap(n_boot: int, confidence: float) -> None:
-    check_int("n_boot", n_boot, minimum=1)
-    check_real("confidence", confidence, positive=True, below=1.0)
-
-
-def _bootstrap_stats(x: np.ndarray, stat: Callable[..., Any], n_boot: int, rng: np.random.Generator) -> np.ndarray:
-    idx = rng.integers(0, x.size, size=(n_boot, x.size))
-    return np.asarray(stat(x[idx], axis=1), dtype=float)
-
-
-def bootstrap_ci(
-    x: Any,
-    stat: Callable[..., Any] = iqm,
-    n_boot: int = 2000,
-    confidence: float = 0.95,
-    rng: int | np.random.Generator | None = 0,
-) -> tuple[float, float]:
-    """Percentile-bootstrap confidence interval ``(low, high)`` of ``stat`` over the sample ``x``.
-
-    ``n_boot`` resamples of ``x`` with replacement (all drawn at once), ``stat(resamples, axis=1)`` on each (so
-    ``stat`` takes an ``axis``, as :func:`iqm`, ``np.mean`` and ``np.median`` do), and the ``(1 - confidence)/2``
-    and ``(1 + confidence)/2`` quantiles of the results. ``rng``: a seed or a Generator (default seed 0: the
-    same sample always gets the same interval).
-    """
-    _check_bootstrap(n_boot, confidence)
-    a = np.asarray(x, dtype=float).ravel()
-    if a.size == 0:
-        raise ValueError("the bootstrap of an empty sample is undefined")
-    boots = _bootstrap_stats(a, stat, n_boot, _generator(rng))
-    alpha = 1.0 - float(confidence)
-    lo, hi = np.quantile(boots, [alpha / 2.0, 1.0 - alpha / 2.0])
-    return float(lo), float(hi)
-
-
-def bootstrap_ratio_ci(
-    x: Any,
-    y: Any,
-    stat: Callable[..., Any] = iqm,
-    n_boot: int = 2000,
-    confidence: float = 0.95,
-    rng: int | np.random.Generator | None = 0,
-) -> tuple[float, float]:
-    """Percentile-bootstrap interval of ``stat(x) / stat(y)`` for independent samples (each resampled alone)."""
-    _check_bootstrap(n_boot, confidence)
-    a = np.asarray(x, dtype=float).ravel()
-    b = np.asarray(y, dtype=float).ravel()
-    if a.size == 0 or b.size == 0:
-        raise ValueError("the bootstrap of an empty sample is undefined")
-    g = _generator(rng)
-    num = _bootstrap_stats(a, stat, n_boot, g)
-    den = _bootstrap_stats(b, stat, n_boot, g)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = num / den
-    alpha = 1.0 - float(confidence)
-    lo, hi = np.quantile(ratio, [alpha / 2.0, 1.0 - alpha / 2.0])
-    return float(lo), float(hi)
-
-
+# --------------------------------------------------------------------------- statistics (baselines.stats)
 def _finite(values: Iterable[float]) -> np.ndarray:
     a = np.asarray(list(values), dtype=float)
     return a[np.isfinite(a)]

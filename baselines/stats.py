@@ -1,0 +1,99 @@
+"""Statistics of evaluation results: the interquartile mean, percentile-bootstrap intervals, a t-interval.
+
+One module for every report (``flexarm evaluate``, ``sweep`` and ``compare``, the benchmarks): the bootstrap is
+``scipy.stats.bootstrap`` (percentile method), seeded, so that a sample always gets the same interval.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from scipy import stats as _sp
+
+from flexarm_env.validate import check_int, check_real
+
+__all__ = ["iqm", "bootstrap_ci", "bootstrap_ratio_ci", "t_interval"]
+
+
+def iqm(x: Any, axis: int | None = None) -> Any:
+    """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)``, the mean after cutting ``floor(n/4)`` values off
+    each end (for n = 10, the mean of the 3rd to 8th smallest). ``axis=None`` flattens."""
+    a = np.asarray(x, dtype=float)
+    if a.size == 0:
+        raise ValueError("the IQM of an empty sample is undefined")
+    if axis is None:
+        return float(_sp.trim_mean(a.ravel(), 0.25))
+    return _sp.trim_mean(a, 0.25, axis=axis)
+
+
+def _check(n_boot: int, confidence: float) -> None:
+    check_int("n_boot", n_boot, minimum=1)
+    check_real("confidence", confidence, positive=True, below=1.0)
+
+
+def _generator(rng: int | np.random.Generator | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _sample(x: Any) -> np.ndarray:
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size == 0:
+        raise ValueError("the bootstrap of an empty sample is undefined")
+    return a
+
+
+def bootstrap_ci(
+    x: Any,
+    stat: Callable[..., Any] = iqm,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    rng: int | np.random.Generator | None = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap confidence interval ``(low, high)`` of ``stat`` over the sample ``x``
+    (``scipy.stats.bootstrap``, ``n_boot`` resamples; ``stat`` takes an ``axis``, as :func:`iqm`, ``np.mean`` and
+    ``np.median`` do). ``rng``: a seed or a Generator (default seed 0)."""
+    _check(n_boot, confidence)
+    a = _sample(x)
+    if np.all(a == a[0]):  # every resample is the sample: the interval is the value itself
+        v = float(stat(a[None, :], axis=1)[0])
+        return v, v
+    res = _sp.bootstrap((a,), stat, n_resamples=n_boot, confidence_level=confidence, method="percentile",
+                        vectorized=True, axis=-1, random_state=_generator(rng))  # fmt: skip
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def bootstrap_ratio_ci(
+    x: Any,
+    y: Any,
+    stat: Callable[..., Any] = iqm,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    rng: int | np.random.Generator | None = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of ``stat(x) / stat(y)`` for independent samples (each resampled alone:
+    ``scipy.stats.bootstrap`` with two samples, ``paired=False``)."""
+    _check(n_boot, confidence)
+    a, b = _sample(x), _sample(y)
+
+    def ratio(u: np.ndarray, v: np.ndarray, axis: int = -1) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.asarray(stat(u, axis=axis), dtype=float) / np.asarray(stat(v, axis=axis), dtype=float)
+
+    if np.all(a == a[0]) and np.all(b == b[0]):
+        r = float(ratio(a[None, :], b[None, :])[0])
+        return r, r
+    res = _sp.bootstrap((a, b), ratio, n_resamples=n_boot, confidence_level=confidence, method="percentile",
+                        vectorized=True, paired=False, axis=-1, random_state=_generator(rng))  # fmt: skip
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def t_interval(values: Any, confidence: float = 0.95) -> tuple[float, float]:
+    """Mean and the half-width of the Student-t interval of the mean (nan for fewer than two values)."""
+    check_real("confidence", confidence, positive=True, below=1.0)
+    v = np.asarray(values, dtype=float).ravel()
+    if v.size < 2:
+        return float(v.mean()) if v.size else float("nan"), float("nan")
+    t = float(_sp.t.ppf(0.5 + confidence / 2.0, v.size - 1))
+    return float(v.mean()), t * float(v.std(ddof=1)) / float(np.sqrt(v.size))
