@@ -30,11 +30,73 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-__all__ = ["highpass", "metrics", "rollout"]
+__all__ = ["TrajectoryRecorder", "highpass", "metrics", "rollout"]
 
 VIBRATION_CUTOFF_HZ = 3.0
 VIBRATION_START_S = 0.5
 DECAY_FRACTION = 0.1
+
+
+class TrajectoryRecorder:
+    """The record of a rollout on N envs at once (N = 1 for a single env), from the reset info and each step's
+    action, reward and info: what :func:`rollout` and the batched evaluation (``baselines.robustness``) return.
+
+    State samples (length T+1): ``t``, ``theta``, ``theta_dot``, ``theta_ref``, ``theta_ref_dot``,
+    ``tip_deflection``, ``q`` and ``q_dot`` (T+1, n). Per step (length T): ``action``, ``tau`` (applied) [N m],
+    ``reward``, ``saturated``, and with ``components`` ``tau_s``, ``tau_f`` and ``tau_command`` (their sum, before
+    the limit; without them ``tau_command`` is the applied torque for a single env).
+    """
+
+    STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
+    STEPS = ("action", "tau", "reward", "saturated")
+
+    def __init__(self, info: dict[str, Any], num: int | None = None) -> None:
+        self.batched = num is not None  # a batched env's info holds (N,) and (N, n) arrays; a single env's scalars
+        self.num = 1 if num is None else int(num)
+        self.states: dict[str, list[np.ndarray]] = {k: [self._rows(info[k])] for k in (*self.STATES, "q", "q_dot")}
+        self.steps: dict[str, list[np.ndarray]] = {k: [] for k in self.STEPS}
+        self.components: dict[str, list[np.ndarray]] = {"tau_s": [], "tau_f": []}
+
+    def _rows(self, value: Any) -> np.ndarray:
+        """A value of the info as rows of the batch: (N,) or (N, n)."""
+        a = np.asarray(value)
+        return a if self.batched else a[None, ...]
+
+    def record(self, action: Any, reward: Any, info: dict[str, Any], components: tuple[Any, Any] | None = None) -> None:
+        """One step: the action given, the reward and the info returned, and optionally the policy's (tau_s, tau_f)."""
+        self.steps["action"].append(np.asarray(action, dtype=np.float64).reshape(self.num, -1)[:, 0])
+        self.steps["tau"].append(self._rows(info["tau"]))
+        self.steps["reward"].append(self._rows(reward))
+        self.steps["saturated"].append(self._rows(info["saturated"]))
+        if components is not None:
+            self.components["tau_s"].append(self._rows(components[0]))
+            self.components["tau_f"].append(self._rows(components[1]))
+        for k in self.STATES:
+            self.states[k].append(self._rows(info[k]))
+        self.states["q"].append(self._rows(info["q"]))
+        self.states["q_dot"].append(self._rows(info["q_dot"]))
+
+    def trajectory(self, i: int, steps: int, terminated: bool, dt: float, max_torque: float) -> dict[str, np.ndarray]:
+        """Env i's first ``steps`` steps as the dict :func:`metrics` takes."""
+        if getattr(self, "_stacked_at", -1) != len(self.steps["tau"]):  # stack the lists once per set of records
+            self._stacked = {k: np.stack(v) for k, v in (*self.states.items(), *self.steps.items(),
+                                                          *self.components.items()) if v}  # fmt: skip
+            self._stacked_at = len(self.steps["tau"])
+        st = self._stacked
+        traj = {k: np.array(st[k][: steps + 1, i], dtype=float) for k in self.states}
+        traj["tracking_error"] = traj["theta_ref"] - traj["theta"]
+        for k in self.steps:
+            traj[k] = np.array(st[k][:steps, i], dtype=bool if k == "saturated" else float)
+        if self.components["tau_s"]:
+            for k in ("tau_s", "tau_f"):
+                traj[k] = np.array(st[k][:steps, i], dtype=float)
+            traj["tau_command"] = traj["tau_s"] + traj["tau_f"]
+        elif not self.batched:
+            traj["tau_command"] = traj["tau"].copy()
+        traj["dt"] = np.asarray(float(dt))
+        traj["max_torque"] = np.asarray(float(max_torque))
+        traj["terminated"] = np.asarray(bool(terminated))
+        return traj
 
 
 def rollout(
@@ -76,36 +138,19 @@ def rollout(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     has_components = hasattr(controller, "torque_components")
     obs, info = env.reset(seed=seed, options=options)
-    states = {k: [info[k]] for k in ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")}
-    states["q"], states["q_dot"] = [info["q"]], [info["q_dot"]]
-    steps: dict[str, list] = {k: [] for k in ("action", "tau", "tau_command", "tau_s", "tau_f", "reward", "saturated")}
+    rec = TrajectoryRecorder(info)
     terminated = False
+    steps = 0
     for k in range(max_steps):
         # episode_start tells a stateful policy (an observer, an ILC memory) where the episode begins
         action, _ = controller.predict(obs, episode_start=np.array([k == 0]), deterministic=True)
-        if has_components:
-            tau_s, tau_f = controller.torque_components(obs)
-            steps["tau_s"].append(tau_s)
-            steps["tau_f"].append(tau_f)
+        components = controller.torque_components(obs) if has_components else None
         obs, reward, terminated, truncated, info = env.step(action)
-        steps["action"].append(float(np.asarray(action).reshape(-1)[0]))
-        steps["tau"].append(info["tau"])
-        steps["tau_command"].append(steps["tau_s"][-1] + steps["tau_f"][-1] if has_components else info["tau"])
-        steps["reward"].append(reward)
-        steps["saturated"].append(info["saturated"])
-        for k in states:
-            states[k].append(info[k])
+        rec.record(action, reward, info, components)
+        steps += 1
         if terminated or truncated:
             break
-    traj = {k: np.asarray(v, dtype=float) for k, v in states.items()}
-    traj["tracking_error"] = traj["theta_ref"] - traj["theta"]
-    for k, v in steps.items():
-        if v:
-            traj[k] = np.asarray(v, dtype=bool if k == "saturated" else float)
-    traj["dt"] = np.asarray(float(u.dt))
-    traj["max_torque"] = np.asarray(float(u.max_torque))
-    traj["terminated"] = np.asarray(bool(terminated))
-    return traj
+    return rec.trajectory(0, steps, terminated, u.dt, u.max_torque)
 
 
 def highpass(signal: np.ndarray, dt: float, cutoff_hz: float = VIBRATION_CUTOFF_HZ) -> np.ndarray:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from baselines.controllers import CompositeController, ComputedTorqueController, PDController
-from baselines.evaluation import metrics
+from baselines.evaluation import TrajectoryRecorder, metrics
 from baselines.stats import bootstrap_ci, bootstrap_ratio_ci, iqm
 from flexarm_env.env import DEFAULT_DT
 from flexarm_env.params import FlexLinkParams
@@ -96,8 +96,6 @@ SWEEP_PARAMS: dict[str, tuple[str, str]] = {
 
 _NOMINAL_VALUES = {"friction": 0.0, "ei_scale": 1.0, "hub_scale": 1.0, "delay": 0.0, "damping": 0.0}
 # (payload_mass: the model's FlexLinkParams().payload_mass)
-
-_TRAJ_STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
 
 
 def register_controller(name: str, factory: Callable[[Any], Any], *, overwrite: bool = False) -> None:
@@ -196,9 +194,7 @@ def batched_rollout(
         obs, info = venv.reset(seed=seeds)
         plants = [dict(p) for p in info["plant"]]
         # the env hands out fresh buffers every step (never written again), so the arrays are kept, not copied
-        states: dict[str, list[np.ndarray]] = {k: [info[k]] for k in _TRAJ_STATES}
-        states["q"], states["q_dot"] = [info["q"]], [info["q_dot"]]
-        per_step: dict[str, list[np.ndarray]] = {k: [] for k in ("action", "tau", "reward", "saturated")}
+        rec = TrajectoryRecorder(info, n_env)
         obs_list = [obs] if keep_trajectories else []
         length = np.full(n_env, steps, dtype=np.int64)  # control steps until the first done
         terminated = np.zeros(n_env, dtype=bool)
@@ -208,14 +204,7 @@ def batched_rollout(
         for k in range(steps):
             action, _ = controller.predict(obs, episode_start=np.full(n_env, k == 0))
             obs, reward, term, trunc, info = venv.step(action)
-            per_step["action"].append(np.asarray(action, dtype=np.float64)[:, 0])
-            per_step["tau"].append(info["tau"])
-            per_step["reward"].append(reward)
-            per_step["saturated"].append(info["saturated"])
-            for key in _TRAJ_STATES:
-                states[key].append(info[key])
-            states["q"].append(info["q"])
-            states["q_dot"].append(info["q_dot"])
+            rec.record(action, reward, info)
             if keep_trajectories:
                 obs_list.append(obs)
             ended = running & (term | trunc)
@@ -231,8 +220,6 @@ def batched_rollout(
                 since_report = 0
             if not running.any():
                 break
-        stacked_states = {key: np.stack(v) for key, v in states.items()}  # (T+1, N[, n])
-        stacked_steps = {key: np.stack(v) for key, v in per_step.items()}  # (T, N)
         stacked_obs = np.stack(obs_list) if keep_trajectories else None
         dt, max_torque = float(venv.dt), float(venv.max_torque)
     finally:
@@ -241,13 +228,7 @@ def batched_rollout(
     results = []
     for i, seed in enumerate(seeds):
         T = int(length[i])
-        traj = {key: np.array(v[: T + 1, i], dtype=float) for key, v in stacked_states.items()}
-        traj["tracking_error"] = traj["theta_ref"] - traj["theta"]
-        for key, v in stacked_steps.items():
-            traj[key] = np.array(v[:T, i], dtype=bool if key == "saturated" else float)
-        traj["dt"] = np.asarray(dt)
-        traj["max_torque"] = np.asarray(max_torque)
-        traj["terminated"] = np.asarray(bool(terminated[i]))
+        traj = rec.trajectory(i, T, bool(terminated[i]), dt, max_torque)
         result: dict[str, Any] = {
             "seed": seed,
             "metrics": metrics(traj),
