@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -29,87 +28,27 @@ from pathlib import Path
 from typing import Any
 
 import flexarm_env
+from agents.cli_common import (
+    CommandError,
+    _float,
+    _nonnegative_int,
+    _Parser,
+    _positive_int,
+    _seconds,
+    check_out,
+    make_out,
+    require_agents_extra,
+)
+from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
+from flexarm_env.scenarios import NOMINAL
 
 __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_extra"]
 
-AGENTS_EXTRA = ("yaml", "torch", "stable_baselines3")  # what the RL commands import (pip install "flexarm[agents]")
-
-
-class CommandError(Exception):
-    """A user-facing error of a subcommand: :func:`main` prints it as one line and exits with ``status``."""
-
-    def __init__(self, message: str, status: int = 2) -> None:
-        super().__init__(" ".join(str(message).split("\n")))
-        self.status = status
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``flexarm CMD: error: MESSAGE (see flexarm CMD --help)``, exit 2."""
-
-    def error(self, message: str):  # type: ignore[override]
-        text = " ".join(message.split("\n"))
-        self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
-
-
-def require_agents_extra() -> None:
-    """CommandError unless yaml, torch and stable-baselines3 import (the RL commands need them)."""
-    import importlib
-
-    missing = []
-    for name in AGENTS_EXTRA:
-        try:
-            importlib.import_module(name)
-        except ImportError:
-            missing.append(name)
-    if missing:
-        raise CommandError(f'needs the agents extra (missing: {", ".join(missing)}); pip install "flexarm[agents]"')
-
-
-def check_out(path: str | Path, what: str = "--out") -> Path:
-    """CommandError unless ``path`` is (or can be made) a writable folder; creates nothing."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise CommandError(f"argument {what}: {path} exists and is not a folder")
-    probe = path
-    while not probe.exists():
-        if probe.parent == probe:
-            break
-        probe = probe.parent
-    if not probe.is_dir():
-        raise CommandError(f"argument {what}: cannot create {path}: {probe} is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise CommandError(f"argument {what}: cannot write to {path} (no write permission in {probe})")
-    return path
-
-
-def make_out(path: str | Path, what: str = "--out") -> Path:
-    """:func:`check_out`, then create the folder (an OSError, e.g. on a read-only file system, as CommandError)."""
-    path = check_out(path, what)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise CommandError(f"argument {what}: cannot create {path}: {exc.strerror or exc}") from None
-    return path
-
-
-# the classical controllers `evaluate` and `sweep` can run: name -> (class in baselines, description); the
-# factories are baselines.robustness.CONTROLLERS (imported lazily). `evaluate --controller residual --model PATH`
-# adds a trained residual policy (agents.train.ResidualPolicy) on top of the composite law.
+# the classical controllers `evaluate` and `sweep` can run and the sweep's parameters (baselines.catalog, a table
+# that imports nothing heavy; the factories are baselines.robustness.CONTROLLERS). `evaluate --controller residual
+# --model PATH` adds a trained residual policy (agents.train.ResidualPolicy) on top of the composite law.
 RESIDUAL = "residual"
-CONTROLLERS = {
-    "composite": ("CompositeController", "the paper's composite law tau_s + tau_f (eq. 14, fast LQR)"),
-    "computed_torque": ("ComputedTorqueController", "its ablation: computed torque + robust term, tau_f = 0"),
-    "pd": ("PDController", "joint PD on the tracking error, gains J k_ps and J k_vs"),
-}
-SWEEP_PARAMS = {
-    "payload_mass": "payload mass [kg] (payload inertia scaled alike)",
-    "friction": "hub viscous [N m s/rad] = Coulomb [N m] friction",
-    "ei_scale": "beam stiffness EI / nominal",
-    "hub_scale": "hub inertia / nominal",
-    "delay": "input delay [s], a multiple of the physics step (1 ms for 2 modes)",
-    "damping": "modal damping ratio",
-}  # the keys of baselines.robustness.SWEEP_PARAMS (tests/test_robustness.py checks that they agree)
-NOMINAL = "nominal"
+CONTROLLERS = CONTROLLER_CLASSES
 ALL = "all"
 KEY_METRICS = (
     ("rms_tracking_error_after_1s", "rad"),
@@ -144,48 +83,6 @@ def resolve_scenarios(name: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 # --------------------------------------------------------------------------- argument types
-def _int_at_least(minimum: int, what: str):
-    """An argparse type: an integer >= minimum (``what`` names it in the error)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = minimum - 1
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return value
-
-    return parse
-
-
-_positive_int = _int_at_least(1, "a positive integer")
-_nonnegative_int = _int_at_least(0, "an integer >= 0")
-
-
-def _float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
-def _seconds(minimum: float) -> Any:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-        if not (math.isfinite(value) and value > minimum):
-            raise argparse.ArgumentTypeError(f"expected a finite number of seconds > {minimum:g}, got {text!r}")
-        return value
-
-    return parse
-
-
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The ``flexarm`` argument parser with its subcommands."""
@@ -333,7 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
             "plant, by default the nominal one, with that parameter set), N seeds each (TEST_SEEDS[K:K+N]), plus "
             "the nominal plant as the reference. Per value: IQM and 95 % bootstrap CI over the seeds of the RMS "
             "tracking error, vibration RMS, RMS torque and saturated steps, and the ratio to the nominal plant. "
-            "Parameters: " + "; ".join(f"{k}: {v}" for k, v in SWEEP_PARAMS.items()) + ". Writes DIR/sweep.json "
+            "Parameters: "
+            + "; ".join(f"{k}: {d} [{u}]" for k, (d, u) in SWEEP_PARAMS.items())
+            + ". Writes DIR/sweep.json "
             "and DIR/sweep.png (tracking error and vibration against the parameter with CI bands) and prints a "
             "table."
         ),
@@ -519,7 +418,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             )
     if NOMINAL not in scenarios:
         scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
-    controllers = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    names = list(CONTROLLERS) if args.controller == ALL else [args.controller]
     if args.controller != RESIDUAL and args.model is not None:
         args.parser.error("argument --model: only with --controller residual")
     if args.controller == RESIDUAL and args.model is None:
@@ -534,7 +433,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             factory = residual_controller_factory(args.model, trust_pickle=args.trust_pickle)
         except ModelLoadError as exc:
             args.parser.error(f"argument --model: {exc}")
-        robustness.register_controller(RESIDUAL, factory, overwrite=True)
+    # the factories, passed explicitly (a built-in name resolves to baselines.robustness.CONTROLLERS)
+    controllers = {c: (factory if c == RESIDUAL else c) for c in names}
     out = make_out(args.out)
 
     runs = [f"{s} / {c}" for s in scenarios for c in controllers]
@@ -573,7 +473,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         "config": {
             "env_id": "FlexLink-v0",
             "scenarios": scenarios,
-            "controllers": controllers,
+            "controllers": names,
             "level": args.level,
             "randomize": args.randomize,
             "reference": args.reference,

@@ -18,7 +18,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from agents.cli import CommandError, _nonnegative_int, _positive_int, check_out, make_out, require_agents_extra
+from agents.cli_common import CommandError, _nonnegative_int, _positive_int, check_out, make_out, require_agents_extra
 
 __all__ = ["register"]
 

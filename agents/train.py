@@ -521,7 +521,8 @@ class ResidualPolicy:
 
 
 def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):
-    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.register_controller`` (batched env OK).
+    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.evaluate_grid``/``batched_rollout`` (batched
+    env OK).
 
     The model is loaded here, once, so that a bad path fails before anything runs; every env gets its own
     :class:`ResidualPolicy` (the network itself is stateless in ``predict``).

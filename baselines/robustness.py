@@ -29,17 +29,19 @@ import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-from baselines.controllers import CompositeController, ComputedTorqueController, PDController
+from baselines import controllers as _controllers
+from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
 from baselines.evaluation import TrajectoryRecorder, metrics
 from baselines.stats import bootstrap_ci, bootstrap_ratio_ci, iqm
 from flexarm_env.env import DEFAULT_DT
 from flexarm_env.params import FlexLinkParams
 from flexarm_env.plant import PlantSpec
-from flexarm_env.scenarios import apply_draw, get_scenario
+from flexarm_env.scenarios import NOMINAL, apply_draw, get_scenario
 from flexarm_env.validate import check_real
 from flexarm_env.vector import FlexLinkVectorEnv
 
@@ -55,7 +57,6 @@ __all__ = [
     "markdown_table",
     "plot_robustness",
     "plot_sweep",
-    "register_controller",
     "robustness_table",
     "summarize",
     "sweep",
@@ -63,14 +64,13 @@ __all__ = [
     "write_csv",
 ]
 
-NOMINAL = "nominal"
 
-CONTROLLERS: dict[str, Callable[[Any], Any]] = {
-    "composite": CompositeController.for_env,
-    "computed_torque": ComputedTorqueController.for_env,
-    "pd": PDController.for_env,
-}
-"""name -> factory ``f(env) -> policy``; the policy's ``predict(obs_batch)`` returns ``((B, 1) actions, state)``."""
+CONTROLLERS: Mapping[str, Callable[[Any], Any]] = MappingProxyType(
+    {name: getattr(_controllers, cls).for_env for name, (cls, _) in CONTROLLER_CLASSES.items()}
+)
+"""The classical controllers by name (:data:`baselines.catalog.CONTROLLER_CLASSES`), read-only: name -> factory
+``f(env) -> policy``, the policy's ``predict(obs_batch)`` returning ``((B, 1) actions, state)``. Other policies
+(a trained residual) are passed to :func:`evaluate_grid` and :func:`batched_rollout` as factories themselves."""
 
 SUMMARY_METRICS = (
     ("rms_tracking_error_after_1s", "rad"),
@@ -84,40 +84,19 @@ SUMMARY_METRICS = (
 RATIO_METRICS = ("rms_tracking_error_after_1s", "rms_tracking_error", "vibration_rms", "rms_torque")
 """The metrics whose IQM is also given as a ratio to the nominal plant's (saturation counts are often 0 there)."""
 
-SWEEP_PARAMS: dict[str, tuple[str, str]] = {
-    "payload_mass": ("payload mass (payload inertia scaled alike)", "kg"),
-    "friction": ("hub friction, viscous = Coulomb", "N m s/rad = N m"),
-    "ei_scale": ("beam stiffness EI / nominal EI", "-"),
-    "hub_scale": ("hub inertia J_h / nominal J_h", "-"),
-    "delay": ("input delay (a multiple of the physics step)", "s"),
-    "damping": ("modal damping ratio of every mode", "-"),
-}
-"""The plant parameters :func:`sweep` can vary: name -> (description, unit)."""
 
 _NOMINAL_VALUES = {"friction": 0.0, "ei_scale": 1.0, "hub_scale": 1.0, "delay": 0.0, "damping": 0.0}
 # (payload_mass: the model's FlexLinkParams().payload_mass)
-
-
-def register_controller(name: str, factory: Callable[[Any], Any], *, overwrite: bool = False) -> None:
-    """Make ``factory(env) -> policy`` available under ``name`` (e.g. a residual RL policy on the composite law).
-
-    The policy must act on a batch: ``predict(obs)`` with ``obs`` of shape (B, 2n+7) returns ``(actions, state)``
-    with actions of shape (B, 1) in [-1, 1].
-    """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a controller name must be a non-empty string, got {name!r}")
-    if not callable(factory):
-        raise TypeError(f"the factory of {name!r} must be callable, got {factory!r}")
-    if name in CONTROLLERS and not overwrite:
-        raise ValueError(f"controller {name!r} is already registered (pass overwrite=True to replace it)")
-    CONTROLLERS[name] = factory
 
 
 def _controller_factory(name: str | Callable[[Any], Any]) -> Callable[[Any], Any]:
     if callable(name):
         return name
     if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(CONTROLLERS)}")
+        raise ValueError(
+            f"unknown controller {name!r}; the built-in ones: {', '.join(CONTROLLERS)} (pass a factory "
+            "f(env) -> policy for any other)"
+        )
     return CONTROLLERS[name]
 
 
@@ -246,7 +225,7 @@ def batched_rollout(
 
 def evaluate_grid(
     scenarios: Sequence[str],
-    controllers: Sequence[str],
+    controllers: Sequence[str] | Mapping[str, Callable[[Any], Any]],
     seeds: Iterable[int],
     level: str = "medium",
     randomize: bool = False,
@@ -258,18 +237,22 @@ def evaluate_grid(
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """:func:`batched_rollout` for every scenario x controller: ``{(scenario, controller): episodes}``.
 
-    With ``randomize=True`` the scenarios that have ranges at ``level`` draw a plant per seed and the others
+    ``controllers``: names of :data:`CONTROLLERS`, or a mapping name -> factory ``f(env) -> policy`` (e.g. a
+    trained residual's; a value may also be a built-in name). With ``randomize=True`` the scenarios that have
+    ranges at ``level`` draw a plant per seed and the others
     (``nominal`` among them) run their fixed plant; each episode's ``randomized`` says which.
     ``progress(scenario, controller)`` is called after each run.
     """
     seeds = _seed_list(seeds)
-    for c in controllers:
-        _controller_factory(c)
+    if isinstance(controllers, Mapping):
+        factories = {str(c): _controller_factory(f) for c, f in controllers.items()}
+    else:
+        factories = {c: _controller_factory(c) for c in controllers}
     out: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for name in scenarios:
         rand = bool(randomize and get_scenario(name).ranges(level))
-        for c in controllers:
-            episodes = batched_rollout(name, c, seeds, level, rand, duration, reference, n_modes,
+        for c, factory in factories.items():
+            episodes = batched_rollout(name, factory, seeds, level, rand, duration, reference, n_modes,
                                        observation=observation)  # fmt: skip
             for e in episodes:
                 e["randomized"] = rand
@@ -530,134 +513,5 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _figure(width: float, height: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height))
-    FigureCanvasAgg(fig)
-    return fig
-
-
-_CONTROLLER_COLORS = {"composite": "tab:blue", "computed_torque": "tab:orange", "pd": "tab:green"}
-
-
-def plot_robustness(rows: Sequence[Mapping[str, Any]], path: str | Path | None = None, dpi: int = 90):
-    """Heat map of the degradation factors (scenario x controller: the IQM of the RMS tracking error after 1 s, and
-    of the vibration RMS, over the same controller's on the nominal plant; log colour scale centred on 1,
-    annotated) beside grouped bars of the tracking error with 95 % CI error bars (log scale). Saved as PNG if
-    ``path`` is given; returns the figure."""
-    from matplotlib.colors import LogNorm
-    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
-
-    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    by = {(r["scenario"], r["controller"]): r for r in rows}
-    track, vib = "rms_tracking_error_after_1s", "vibration_rms"
-    n_s, n_c = len(scenarios), len(controllers)
-    ratio = np.full((n_s, 2 * n_c), np.nan)
-    for i, s in enumerate(scenarios):
-        for j, c in enumerate(controllers):
-            if (s, c) in by:
-                ratio[i, j] = by[(s, c)][f"{track}_ratio"]
-                ratio[i, n_c + j] = by[(s, c)][f"{vib}_ratio"]
-
-    fig = _figure(6.5 + 1.1 * n_c, 1.5 + 0.4 * n_s)
-    gs = fig.add_gridspec(1, 2, width_ratios=[0.75 * 2 * n_c, 5.0], wspace=0.04)
-    ax = fig.add_subplot(gs[0])
-    finite = ratio[np.isfinite(ratio) & (ratio > 0)]
-    span = max(2.0, float(np.max(np.maximum(finite, 1.0 / finite)))) if finite.size else 2.0
-    ax.imshow(ratio, cmap="RdBu_r", norm=LogNorm(1.0 / span, span), aspect="auto")
-    for i in range(n_s):
-        for k in range(2 * n_c):
-            v = ratio[i, k]
-            if not np.isfinite(v):
-                continue
-            mark = "†" if by[(scenarios[i], controllers[k % n_c])]["terminated_fraction"] > 0 else ""
-            dark = v > 0 and abs(math.log(v)) > 0.55 * math.log(span)
-            ax.text(k, i, f"{v:.2f}{mark}", ha="center", va="center", fontsize=7.5, color="white" if dark else "black")
-    ax.axvline(n_c - 0.5, color="white", lw=4)
-    short = {"composite": "comp.", "computed_torque": "CT", "pd": "PD"}
-    ax.set_xticks(range(2 * n_c), [short.get(c, c) for c in controllers] * 2, fontsize=8)
-    labels = [s + (" (rand.)" if by.get((s, controllers[0]), {}).get("randomized") else "") for s in scenarios]
-    ax.set_yticks(range(n_s), labels, fontsize=9)
-    ax.tick_params(length=0)
-    for k, title in enumerate(("tracking RMS\n(t ≥ 1 s)", "vibration RMS\n(tip > 3 Hz)")):
-        ax.text((k + 0.5) / 2, 1.01, title, transform=ax.transAxes, ha="center", va="bottom", fontsize=8.5)
-    ax.set_xlabel("÷ same controller on nominal", fontsize=8.5)
-
-    bx = fig.add_subplot(gs[1], sharey=ax)
-    width = 0.8 / n_c
-    y = np.arange(n_s)
-    for j, c in enumerate(controllers):
-        vals, lo, hi = (
-            np.array([by[(s, c)][f"{track}{suffix}"] if (s, c) in by else np.nan for s in scenarios])
-            for suffix in ("_iqm", "_ci_low", "_ci_high")
-        )
-        err = np.nan_to_num(np.vstack([np.clip(vals - lo, 0, None), np.clip(hi - vals, 0, None)]))
-        bx.barh(y - 0.4 + width * (j + 0.5), vals, height=width, xerr=err, color=_CONTROLLER_COLORS.get(c),
-                label=c, capsize=2, error_kw={"elinewidth": 0.8})  # fmt: skip
-    bx.set_xscale("log")
-    bx.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
-    bx.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    bx.xaxis.set_minor_formatter(NullFormatter())
-    bx.tick_params(axis="y", left=False, labelleft=False)
-    bx.grid(True, axis="x", which="both", alpha=0.3)
-    bx.set_xlabel("RMS tracking error, t ≥ 1 s [rad] (IQM over seeds, 95 % bootstrap CI)", fontsize=8.5)
-    bx.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=n_c, frameon=False)
-    n = rows[0]["n_seeds"] if rows else 0
-    level = next((r["level"] for r in rows if r["level"] != "-"), "-")
-    rand = ", randomised plants" if any(r.get("randomized") for r in rows) else ", fixed plants"
-    note = "; † some episodes terminated" if any(r["terminated_fraction"] > 0 for r in rows) else ""
-    fig.suptitle(f"Degradation of the classical controllers by scenario ({n} seeds, level {level}{rand}{note})",
-                 fontsize=10)  # fmt: skip
-    fig.subplots_adjust(left=0.12, right=0.98, top=1.0 - 0.75 / fig.get_figheight(), bottom=0.5 / fig.get_figheight())
-    if path is not None:
-        fig.savefig(path, dpi=dpi)
-    return fig
-
-
-def plot_sweep(result: Mapping[str, Any], path: str | Path | None = None, dpi: int = 90):
-    """The degradation curve of a :func:`sweep`: RMS tracking error (after 1 s and over the run) and vibration RMS
-    against the parameter, IQM with 95 % CI bands; dashed: the nominal plant's values, dotted: the parameter's
-    nominal value; the right axes give the ratio to the nominal plant. Saved if ``path`` is given."""
-    points = result["points"]
-    x = np.array([p["value"] for p in points])
-    fig = _figure(10.0, 3.8)
-    panels = (
-        ("RMS tracking error [rad]", (("rms_tracking_error_after_1s", "t ≥ 1 s", "tab:blue"),
-                                      ("rms_tracking_error", "whole run", "tab:purple"))),
-        ("vibration RMS (tip > 3 Hz, t ≥ 0.5 s) [m]", (("vibration_rms", "vibration", "tab:red"),)),
-    )  # fmt: skip
-    nominal = result["nominal"]
-    for k, (ylabel, series) in enumerate(panels):
-        ax = fig.add_subplot(1, 2, k + 1)
-        for key, label, color in series:
-            v = np.array([p[f"{key}_iqm"] for p in points])
-            lo = np.array([p[f"{key}_ci_low"] for p in points])
-            hi = np.array([p[f"{key}_ci_high"] for p in points])
-            ax.plot(x, v, "o-", color=color, label=label, ms=4)
-            ax.fill_between(x, lo, hi, color=color, alpha=0.2, linewidth=0)
-            ax.axhline(nominal[f"{key}_iqm"], color=color, ls="--", lw=0.8, alpha=0.7)
-        if result.get("nominal_value") is not None:
-            ax.axvline(result["nominal_value"], color="0.4", ls=":", lw=1.0)
-        ax.set_xlabel(f"{result['param']} [{result['unit']}]")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left")
-        ax.set_ylim(bottom=0)
-        ref = float(nominal[f"{series[0][0]}_iqm"])
-        if math.isfinite(ref) and ref > 0:  # the first series' ratio to the nominal plant
-            sec = ax.secondary_yaxis("right", functions=(lambda y, r=ref: y / r, lambda q, r=ref: q * r))
-            sec.set_ylabel(f"{series[0][1]}: × nominal plant", fontsize=8, color=series[0][2])
-            sec.tick_params(labelsize=8, colors=series[0][2])
-    base = result["base_scenario"]
-    on = "the nominal plant" if base == NOMINAL else f"the {base} ({result['level']}) plant"
-    n = len(result["seeds"])
-    title = f"{result['controller']}: {result['description']} varied on {on}"
-    legend = "dashed: nominal plant, dotted: nominal value"
-    fig.suptitle(f"{title} ({n} seeds, {result['duration_s']:g} s; {legend})", fontsize=9)
-    fig.subplots_adjust(left=0.08, right=0.93, top=0.88, bottom=0.15, wspace=0.38)
-    if path is not None:
-        fig.savefig(path, dpi=dpi)
-    return fig
+# the figures live in baselines.plots; importable from here as before
+from baselines.plots import plot_robustness, plot_sweep  # noqa: E402,F401

@@ -60,6 +60,7 @@ __all__ = [
 ]
 
 LEVELS = ("easy", "medium", "hard")
+NOMINAL = "nominal"  # the scenario whose plant is the nominal model
 TRAIN_SEEDS = range(0, 1_000_000)
 TEST_SEEDS = range(1_000_000, 1_010_000)
 VAL_SEEDS = range(2_000_000, 2_010_000)  # selection only: never used for a reported number
@@ -270,7 +271,7 @@ def _disturbance(i: int, p: FlexLinkParams) -> PlantSpec:
 
 
 _SCENARIOS = [
-    Scenario("nominal", "the plant is the nominal model", _nominal),
+    Scenario(NOMINAL, "the plant is the nominal model", _nominal),
     Scenario("payload", "heavier payload than the model's", _payload, _payload_ranges),
     Scenario("stiffness", "softer beam and heavier hub than the model's", _stiffness, _stiffness_ranges),
     Scenario("friction", "viscous + Coulomb hub friction", _friction, _friction_ranges),

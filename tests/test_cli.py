@@ -296,3 +296,18 @@ def test_cli_does_not_import_torch_or_sb3() -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_no_import_circle_between_the_dispatcher_and_the_rl_commands() -> None:
+    """agents.rl_cli takes the shared pieces from agents.cli_common, not from agents.cli (the dispatcher)."""
+    import ast
+
+    for name in ("rl_cli.py", "cli_common.py"):
+        tree = ast.parse((ROOT / "agents" / name).read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert "agents.cli" not in imported, name
+    code = "import sys, agents.cli; print(sorted(m for m in ('control', 'baselines.controllers') if m in sys.modules))"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_subprocess_env(), capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]"  # the help needs no controller

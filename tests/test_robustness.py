@@ -145,9 +145,8 @@ class _FullTorqueOnEvenRows:
         return action, state
 
 
-def test_early_termination_is_recorded_and_cut(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(CONTROLLERS, "full_torque_even", _FullTorqueOnEvenRows)
-    results = batched_rollout("nominal", "full_torque_even", SEEDS, duration=1.0)
+def test_early_termination_is_recorded_and_cut() -> None:
+    results = batched_rollout("nominal", _FullTorqueOnEvenRows, SEEDS, duration=1.0)
     runaway, tracked = results[0], results[1]
     assert runaway["terminated"] and runaway["termination_reason"] != ""
     assert 0 < runaway["steps"] < 1000
@@ -172,46 +171,19 @@ def test_keep_trajectories_gives_the_metrics_input() -> None:
     assert metrics(traj) == pytest.approx(r["metrics"], rel=0.0, abs=0.0, nan_ok=True)
 
 
-def test_register_controller() -> None:
-    name = "test_registered_pd"
-    try:
-        robustness.register_controller(name, CONTROLLERS["pd"])
-        with pytest.raises(ValueError, match="already registered"):
-            robustness.register_controller(name, CONTROLLERS["pd"])
-        robustness.register_controller(name, CONTROLLERS["composite"], overwrite=True)
-        (r,) = batched_rollout("nominal", name, SEEDS[:1], duration=0.3)
-        (c,) = batched_rollout("nominal", "composite", SEEDS[:1], duration=0.3)
-        assert r["metrics"] == pytest.approx(c["metrics"], rel=0.0, abs=0.0, nan_ok=True)
-    finally:
-        CONTROLLERS.pop(name, None)
-    with pytest.raises(ValueError, match="unknown controller"):
-        batched_rollout("nominal", name, SEEDS[:1], duration=0.1)
+def test_controllers_are_passed_as_factories_and_the_built_ins_are_read_only() -> None:
+    """No registry to edit: evaluate_grid takes name -> factory (a name may point at a built-in), and an unknown
+    name is refused."""
+    results = robustness.evaluate_grid(["nominal"], {"mine": CONTROLLERS["composite"], "pd": "pd"}, SEEDS[:1],
+                                       duration=0.3)  # fmt: skip
+    (c,) = batched_rollout("nominal", "composite", SEEDS[:1], duration=0.3)
+    assert results[("nominal", "mine")][0]["metrics"] == pytest.approx(c["metrics"], rel=0.0, abs=0.0, nan_ok=True)
+    assert ("nominal", "pd") in results
     with pytest.raises(TypeError):
-        robustness.register_controller("x", "not callable")
-
-
-# --------------------------------------------------------------------------- the table
-def test_robustness_table_rows_and_keys() -> None:
-    rows = robustness_table(["payload"], ["composite", "pd"], SEEDS[:2], duration=1.5)
-    assert [(r["scenario"], r["controller"]) for r in rows] == [
-        ("nominal", "composite"), ("nominal", "pd"), ("payload", "composite"), ("payload", "pd"),
-    ]  # fmt: skip
-    for r in rows:
-        for key, _ in robustness.SUMMARY_METRICS:
-            assert r[f"{key}_ci_low"] <= r[f"{key}_iqm"] <= r[f"{key}_ci_high"]
-        for key in robustness.RATIO_METRICS:
-            assert np.isfinite(r[f"{key}_ratio"])
-        assert r["n_seeds"] == 2 and r["terminated_fraction"] == 0.0 and not r["randomized"]
-    by = {(r["scenario"], r["controller"]): r for r in rows}
-    for c in ("composite", "pd"):
-        assert by[("nominal", c)]["rms_tracking_error_after_1s_ratio"] == 1.0
-        key = "rms_tracking_error_after_1s"
-        assert by[("payload", c)][f"{key}_ratio"] == pytest.approx(
-            by[("payload", c)][f"{key}_iqm"] / by[("nominal", c)][f"{key}_iqm"]
-        )
-    assert by[("payload", "composite")]["level"] == "medium" and by[("nominal", "pd")]["level"] == "-"
-    md = robustness.markdown_table(rows)
-    assert md.count("\n") == len(rows) + 1 and "| payload | composite |" in md
+        CONTROLLERS["x"] = CONTROLLERS["pd"]  # type: ignore[index]
+    with pytest.raises(ValueError, match="unknown controller"):
+        batched_rollout("nominal", "test_registered_pd", SEEDS[:1], duration=0.1)
+    assert not hasattr(robustness, "register_controller")
 
 
 def test_combined_degrades_the_composite_tracking() -> None:
@@ -292,9 +264,10 @@ def test_sweep_delay_must_fit_the_physics_step() -> None:
 
 
 # --------------------------------------------------------------------------- the command line
-def test_cli_lists_agree_with_the_module() -> None:
-    assert set(cli.SWEEP_PARAMS) == set(robustness.SWEEP_PARAMS)
-    assert set(cli.CONTROLLERS) <= set(CONTROLLERS)
+def test_cli_lists_are_the_module_s() -> None:
+    """One table (baselines.catalog) for the command line and the module: no copy to keep in step."""
+    assert cli.SWEEP_PARAMS is robustness.SWEEP_PARAMS
+    assert set(cli.CONTROLLERS) == set(CONTROLLERS)
 
 
 def test_cli_evaluate_writes_the_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

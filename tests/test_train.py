@@ -183,8 +183,8 @@ def test_shipped_model_in_the_batched_robustness_benchmark():
 
     model = SHIPPED_MODEL
     assert model.with_suffix(".pt").stat().st_size < 400_000
-    robustness.register_controller("residual_test", residual_controller_factory(model), overwrite=True)
-    res = robustness.batched_rollout("combined", "residual_test", [1_000_000, 1_000_001], randomize=True, duration=2.0)
+    factory = residual_controller_factory(model)
+    res = robustness.batched_rollout("combined", factory, [1_000_000, 1_000_001], randomize=True, duration=2.0)
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True, max_episode_steps=2000)
     pol = ResidualPolicy.load(model, env)
     for r in res:
