@@ -24,14 +24,17 @@ import gymnasium as gym, numpy as np, flexarm_env
 env = gym.make("FlexLink-v0"); env.reset(seed=0); env.step(np.zeros(1, np.float32))
 v = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
 v.reset(seed=0); v.step(np.zeros((4, 1), np.float32))
-print(time.perf_counter() - t0)
+print(time.perf_counter() - t0, time.process_time())
 """
 
 
-def first_run_seconds(cache_dir: str) -> float:
+def first_run_seconds(cache_dir: str) -> tuple[float, float]:
+    """(wall, CPU) seconds of the first run in a fresh process; the CPU time is what a busy machine inflates
+    least (the compilation is single-threaded)."""
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
     out = subprocess.run([sys.executable, "-c", FIRST], env=env, capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    wall, cpu = out.stdout.strip().splitlines()[-1].split()
+    return float(wall), float(cpu)
 
 
 def reset_seconds(n: int) -> float:
@@ -55,8 +58,8 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as cache:
         cold = first_run_seconds(cache)
         warm = first_run_seconds(cache)
-    print(f"first run (make + reset + step, single env and 4-env vector env): {cold:.1f} s with an empty cache "
-          f"(target <= 10 s), {warm:.2f} s cached")  # fmt: skip
+    print(f"first run (make + reset + step, single env and 4-env vector env): {cold[0]:.1f} s ({cold[1]:.1f} s CPU) "
+          f"with an empty cache (target <= 10 s), {warm[0]:.2f} s cached")  # fmt: skip
     print(f"randomised reset of {args.plants} combined plants: {reset_seconds(args.plants):.2f} s (target <= 2 s)")
 
 
