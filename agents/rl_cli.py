@@ -4,6 +4,9 @@
 
     flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
                   [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
+    flexarm train --resume DIR [--no-progress]
+    flexarm train --seeds S1 S2 ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
+                  [--cpus-per-run K] [the options of one run]
     flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
                     [--trust-pickle]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
@@ -49,6 +52,14 @@ def _parse_overrides(pairs: list[tuple[str, str]]) -> dict[str, Any]:
     return overrides
 
 
+_RESUME_HELP = (
+    "continue the interrupted or killed run in DIR from its last checkpoint (every checkpoint_freq agent steps, and "
+    "after the warm-up), into DIR, with its config.yml; the final weights equal, bit for bit, those the run would "
+    "have had uninterrupted (same machine and versions), the steps after the checkpoint are done again. Checkpoints "
+    "are pickled: resume your own runs only"
+)
+_GRID_ONLY = ("scenarios", "--scenarios"), ("address", "--address")
+
 _TRUST_HELP = ("also load SB3 .zip / vecnormalize.pkl files: they are pickled and run any code they carry, so only "
                "files you trust (convert them once with `flexarm convert-model`)")  # fmt: skip
 
@@ -70,8 +81,23 @@ def register(subparsers: Any) -> None:
     tr.add_argument("--algo", choices=ALGOS, default="sac")
     tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
     tr.add_argument("--timesteps", type=_positive_int, default=None, help="agent steps (default: the YAML's)")
-    tr.add_argument("--seed", type=_nonnegative_int, default=0, help="run seed (a TRAIN_SEEDS value)")
-    tr.add_argument("--out", required=True, help="run folder")
+    tr.add_argument("--seed", type=_nonnegative_int, default=None, help="run seed (a TRAIN_SEEDS value; default 0)")
+    tr.add_argument("--out", default=None, help="run folder (with --seeds: the grid's folder)")
+    tr.add_argument("--resume", default=None, metavar="DIR", help=_RESUME_HELP)
+    tr.add_argument("--seeds", type=_nonnegative_int, nargs="+", default=None, metavar="S",
+                    help="train one run per seed into --out/seed_S (each what `--seed S --out DIR/seed_S` writes, "
+                    "the same weights bit for bit); complete runs are skipped, unfinished ones resumed")  # fmt: skip
+    tr.add_argument("--scenarios", nargs="+", default=None, metavar="NAME",
+                    help="with --seeds: the grid seeds x scenarios, into --out/SCENARIO/seed_S")  # fmt: skip
+    tr.add_argument("--backend", choices=("serial", "ray"), default="serial",
+                    help="with --seeds: run one after the other, or as Ray tasks (retried after a worker dies, "
+                    'resuming from the checkpoint; needs pip install "flexarm[distributed]")')  # fmt: skip
+    tr.add_argument("--address", default=None, metavar="ADDR",
+                    help="with --backend ray: join this Ray cluster (`ray start --head` prints it; default: start "
+                    "a local Ray sized to the machine)")  # fmt: skip
+    tr.add_argument("--cpus-per-run", type=_positive_int, default=1, metavar="K",
+                    help="with --seeds: CPUs (Ray's reservation and torch threads) per run; the bit-identity with "
+                    "`flexarm train` holds for 1, the default")  # fmt: skip
     tr.add_argument("--from-scratch", action="store_true", help="no base controller (the comparison)")
     tr.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
     tr.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
@@ -123,15 +149,74 @@ def register(subparsers: Any) -> None:
     cv.set_defaults(func=cmd_convert, handler=cmd_convert)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    require_agents_extra()
-    from agents.train import TrainingInterrupted, main_train
+def _check_train_options(args: argparse.Namespace) -> None:
+    """The combinations of --resume, --seeds and the single-run options that make sense (one-line errors)."""
+    if args.resume is not None:
+        given = [flag for flag, on in (("--out", args.out), ("--seed", args.seed is not None), ("--seeds", args.seeds),
+                 ("--timesteps", args.timesteps), ("--scenario", args.scenario), ("--set", args.overrides),
+                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch),
+                 ("--overwrite", args.overwrite)) if on]  # fmt: skip
+        if given:
+            raise CommandError(f"argument --resume: continues the run with its own config.yml; drop {given[0]}")
+    elif args.out is None:
+        raise CommandError("the following arguments are required: --out (or --resume DIR)")
+    if args.seeds is not None and args.seed is not None:
+        raise CommandError("argument --seeds: not with --seed")
+    if args.seeds is None:
+        for attr, flag in _GRID_ONLY:
+            if getattr(args, attr) is not None:
+                raise CommandError(f"argument {flag}: only with --seeds")
+        if args.backend != "serial" or args.cpus_per_run != 1:
+            raise CommandError("argument --backend/--cpus-per-run: only with --seeds")
+    elif args.address is not None and args.backend != "ray":
+        raise CommandError("argument --address: only with --backend ray")
+    if args.scenarios is not None and args.scenario is not None:
+        raise CommandError("argument --scenarios: not with --scenario")
 
+
+def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    import sys
+
+    from agents.grid import GridError, grid_specs, run_grid
+    from agents.train import TrainingInterrupted
+
+    specs = grid_specs(args.algo, args.seeds, args.out, args.scenarios, args.scenario, timesteps=args.timesteps,
+                       hyperparams=args.hyperparams, from_scratch=args.from_scratch, overrides=overrides,
+                       torch_threads=args.cpus_per_run, overwrite=args.overwrite,
+                       command=" ".join(sys.argv))  # fmt: skip
+    try:
+        run_grid(specs, backend=args.backend, address=args.address, cpus_per_run=args.cpus_per_run,
+                 report=lambda line: print(line, flush=True))  # fmt: skip
+    except TrainingInterrupted as exc:
+        raise CommandError(f"interrupted by {exc}; rerun the same command to continue", status=130) from None
+    except KeyboardInterrupt:
+        raise CommandError("interrupted; rerun the same command to continue the unfinished runs", status=130) from None
+    except GridError as exc:
+        raise CommandError(str(exc), status=1) from None
+    print(f"{len(specs)} runs complete in {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _check_train_options(args)
+    require_agents_extra()
+    from agents.train import TrainingInterrupted, main_train, resume
+
+    if args.resume is not None:
+        try:
+            path = resume(args.resume, progress_bar=not args.no_progress)
+        except TrainingInterrupted as exc:
+            raise CommandError(f"interrupted by {exc}", status=130) from None
+        print(f"saved {path} (resumed; safe to share; model.zip and checkpoints/ beside it are pickled, your own use)")
+        return 0
     overrides = _parse_overrides(args.overrides)
     check_out(args.out)
+    if args.seeds is not None:
+        return _train_grid(args, overrides)
     try:
         path = main_train(
-            args.algo, args.seed, args.out, timesteps=args.timesteps, scenario=args.scenario,
+            args.algo, 0 if args.seed is None else args.seed, args.out, timesteps=args.timesteps,
+            scenario=args.scenario,
             hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
             overrides=overrides, overwrite=args.overwrite,
         )  # fmt: skip

@@ -34,6 +34,7 @@ uniform in [-1, 1] (SB3's ``learning_starts``).
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import signal
@@ -63,6 +64,7 @@ __all__ = [
     "make_eval_env",
     "make_train_env",
     "residual_controller_factory",
+    "resume",
     "train",
     "zero_init_actor",
 ]
@@ -248,8 +250,11 @@ class _StopFlag:
         return self.signal_name is not None
 
 
-def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save_safe: Any):
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save_safe: Any, budget: int,
+               progress_bar: bool):  # fmt: skip
+    """Stop on a signal, EvalCallback (saving the best policy in the safe format too) and a progress bar over the
+    whole learning budget; the same objects serve every segment of the run (their step counters continue)."""
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 
     class StopOnSignal(BaseCallback):
         def _on_step(self) -> bool:
@@ -260,24 +265,144 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save
             save_safe(out / "best_policy.json")
             return True
 
-    n = cfg.n_envs
-    return CallbackList([
-        StopOnSignal(),
-        EvalCallback(
-            eval_env,
-            n_eval_episodes=cfg.n_eval_episodes,
-            eval_freq=max(1, cfg.eval_freq // n),
-            best_model_save_path=str(out),
-            log_path=str(out),
-            deterministic=True,
-            verbose=0,
-            callback_on_new_best=SaveBestSafe(),
-        ),
-        CheckpointCallback(save_freq=max(1, cfg.checkpoint_freq // n), save_path=str(out / "checkpoints"),
-                           name_prefix="model", save_vecnormalize=cfg.normalize),
-    ])  # fmt: skip
+    class Progress(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.bar: Any = None
+
+        def _on_step(self) -> bool:
+            if self.bar is None:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=budget, initial=self.num_timesteps - cfg.n_envs, unit="step")
+            self.bar.update(cfg.n_envs)
+            return True
+
+    evaluation = EvalCallback(
+        eval_env,
+        n_eval_episodes=cfg.n_eval_episodes,
+        eval_freq=max(1, cfg.eval_freq // cfg.n_envs),
+        best_model_save_path=str(out),
+        log_path=str(out),
+        deterministic=True,
+        verbose=0,
+        callback_on_new_best=SaveBestSafe(),
+    )
+    parts: list[Any] = [StopOnSignal(), evaluation]
+    if progress_bar:
+        parts.append(Progress())
+    return CallbackList(parts), evaluation
 
 
+# --------------------------------------------------------------------------- checkpoints (resume)
+CHECKPOINT_PREFIX = "resume_"
+_EVAL_STATE = ("evaluations_results", "evaluations_timesteps", "evaluations_length", "best_mean_reward",
+               "last_mean_reward")  # fmt: skip
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    """The newest complete resume checkpoint of a run folder (``checkpoints/resume_STEPS/`` with its ``done``
+    marker), or None."""
+    folder = Path(out) / "checkpoints"
+    if not folder.is_dir():
+        return None
+    found = [p for p in folder.glob(f"{CHECKPOINT_PREFIX}*") if (p / "done").is_file()]
+    return max(found, key=lambda p: int(p.name[len(CHECKPOINT_PREFIX) :]), default=None)
+
+
+def _rng_state(model: Any) -> dict[str, Any]:
+    import random
+
+    import torch
+
+    space_rng = getattr(model.action_space, "_np_random", None)
+    return {
+        "numpy": np.random.get_state(),  # noqa: NPY002 (SB3's replay buffer samples and NormalActionNoise draw from the global one)
+        "torch": torch.get_rng_state(),  # the policies' sampling and the initial weights
+        "python": random.getstate(),
+        "action_space": None if space_rng is None else space_rng.bit_generator.state,  # learning_starts' actions
+    }
+
+
+def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
+    import random
+
+    import torch
+
+    np.random.set_state(state["numpy"])  # noqa: NPY002 (SB3 uses the global generator)
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    if state["action_space"] is not None:
+        model.action_space.seed(0)  # creates the generator, whose state is then replaced
+        model.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def _save_checkpoint(out: Path, model: Any, env: Any, eval_env: Any, evaluation: Any, warm_done: int) -> Path:
+    """Everything the run needs to continue exactly: the SB3 model (weights, optimisers, the last observation, the
+    step counter), the replay buffer, the training and evaluation envs mid-episode (their plants and generators),
+    the VecNormalize statistics, the RNG states and EvalCallback's history. Pickled: for your own runs only.
+    Written into a new folder whose ``done`` marker comes last, so a crash while writing leaves the previous one."""
+    import pickle
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    steps = int(model.num_timesteps)
+    path = out / "checkpoints" / f"{CHECKPOINT_PREFIX}{steps}"
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    model.save(path / "model.zip")
+    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
+        model.save_replay_buffer(path / "replay_buffer.pkl")
+    normalized = isinstance(env, VecNormalize)
+    if normalized:
+        env.save(str(path / "vecnormalize.pkl"))
+    with open(path / "envs.pkl", "wb") as f:
+        pickle.dump({"train": env.venv if normalized else env, "eval": eval_env.venv if normalized else eval_env,
+                     "rng": _rng_state(model)}, f)  # fmt: skip
+    state = {
+        "agent_steps": steps,
+        "warmup_transitions": warm_done,
+        "evaluation": {k: np.asarray(getattr(evaluation, k)).tolist() for k in _EVAL_STATE},
+        "host": platform.node(),
+        "pid": os.getpid(),  # which process wrote it (a fault test kills that one)
+    }
+    (path / "state.json").write_text(json.dumps(state, indent=1))
+    (path / "done").write_text("")
+    for old in (out / "checkpoints").glob(f"{CHECKPOINT_PREFIX}*"):
+        if old != path:
+            shutil.rmtree(old)
+    return path
+
+
+def _load_checkpoint(path: Path, cfg: TrainConfig) -> tuple[Any, Any, Any, dict[str, Any], dict[str, Any]]:
+    """The model, training env, evaluation env, RNG states and state.json of a checkpoint."""
+    import pickle
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    with open(path / "envs.pkl", "rb") as f:
+        saved = pickle.load(f)
+    env, eval_env = saved["train"], saved["eval"]
+    if cfg.normalize:
+        env = VecNormalize.load(str(path / "vecnormalize.pkl"), env)
+        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, training=False)
+    model = _algo_class(cfg.algo).load(path / "model.zip", env=env, force_reset=False, device="cpu")
+    if (path / "replay_buffer.pkl").is_file():
+        model.load_replay_buffer(path / "replay_buffer.pkl")
+    state = json.loads((path / "state.json").read_text())
+    return model, env, eval_env, saved["rng"], state
+
+
+def _restore_evaluation(evaluation: Any, saved: dict[str, Any], n_calls: int) -> None:
+    for key in ("evaluations_results", "evaluations_timesteps", "evaluations_length"):
+        setattr(evaluation, key, list(saved[key]))
+    evaluation.best_mean_reward = float(saved["best_mean_reward"])
+    evaluation.last_mean_reward = float(saved["last_mean_reward"])
+    evaluation.n_calls = n_calls
+
+
+# --------------------------------------------------------------------------- one run
 def train(
     cfg: TrainConfig,
     seed: int,
@@ -287,14 +412,77 @@ def train(
     verbose: int = 0,
     torch_threads: int = 1,
     overwrite: bool = False,
+    command: str | None = None,
 ) -> Path:
     """Train one run into ``out`` and return the path of its final policy (``policy.json``, the safe format).
 
     Everything is checked before anything is written: the run folder (:func:`check_run_folder`), the env settings
     (the envs are built once), the algorithm's settings (the model is built). A bad setting raises
     :class:`agents.config.ConfigError`. On SIGINT or SIGTERM the run saves its policy and run.json and raises
-    :class:`TrainingInterrupted`.
+    :class:`TrainingInterrupted`. Learning runs in segments of ``checkpoint_freq`` agent steps with a resume
+    checkpoint after the warm-up and after each segment (:func:`resume`). ``command`` is what run.json records
+    (default: ``sys.argv``).
     """
+    out = Path(out)
+    check_run_folder(out, overwrite)
+    return _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads, overwrite, None, command)
+
+
+def resume(out: str | Path, progress_bar: bool = True, verbose: int = 0, torch_threads: int = 1,
+           command: str | None = None) -> Path:  # fmt: skip
+    """Continue the run in ``out`` (interrupted, or its process killed) from its last checkpoint, into the same
+    folder, and return the path of its final policy.
+
+    The guarantee: a resumed run ends with the same weights, bit for bit, as the run would have had
+    uninterrupted (same config, seed, machine, library versions and ``torch_threads``), and the same
+    evaluations.npz; the agent steps after the last checkpoint are done again. A run killed before its first
+    checkpoint (the end of the warm-up) starts again from step 0. The checkpoint is pickled: resume your own
+    runs only, never a folder from someone else. A complete run (run.json not marked interrupted) is a
+    :class:`agents.config.ConfigError`.
+    """
+    import yaml
+
+    out = Path(out)
+    if not (out / "config.yml").is_file():
+        raise ConfigError(f"--resume {out}: not a run folder of `flexarm train` (no config.yml)")
+    if run_complete(out):
+        raise ConfigError(f"--resume {out}: the run is complete (run.json is not marked interrupted)")
+    try:
+        saved = yaml.safe_load((out / "config.yml").read_text())
+        cfg, seed, from_scratch = config_from_saved(saved)
+    except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"--resume {out}: config.yml does not load ({exc})") from None
+    checkpoint = latest_checkpoint(out)
+    return _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads, checkpoint is None, checkpoint,
+                command)  # fmt: skip
+
+
+def config_from_saved(saved: dict[str, Any]) -> tuple[TrainConfig, int, bool]:
+    """``(TrainConfig, seed, from_scratch)`` from a run folder's config.yml (validated like a YAML file)."""
+    from agents.config import _RUN_TYPES, build_config
+
+    data = {k: saved[k] for k in _RUN_TYPES if k in saved}
+    data.update(saved.get("hyperparams") or {})
+    return build_config(saved["algo"], data, where="config.yml"), int(saved["seed"]), bool(saved["from_scratch"])
+
+
+def run_complete(out: str | Path) -> bool:
+    """True if ``out`` holds a finished run: run.json not marked interrupted, and policy.json."""
+    out = Path(out)
+    try:
+        run = json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return run.get("interrupted") is None and (out / "policy.json").is_file()
+
+
+def saved_config(cfg: TrainConfig, seed: int, from_scratch: bool) -> dict[str, Any]:
+    """What config.yml holds for a run."""
+    return {"from_scratch": from_scratch, "seed": seed, **cfg.to_dict()}
+
+
+def _run(cfg: TrainConfig, seed: int, out: Path, from_scratch: bool, progress_bar: bool, verbose: int,
+         torch_threads: int, overwrite: bool, checkpoint: Path | None, command: str | None) -> Path:  # fmt: skip
     import torch
     import yaml
     from stable_baselines3.common.logger import configure
@@ -303,8 +491,6 @@ def train(
 
     from agents.model_io import ObsNormalizer, residual_settings, save_policy
 
-    out = Path(out)
-    check_run_folder(out, overwrite)
     _check_env_settings(cfg, seed, from_scratch)
     hyper = dict(cfg.hyperparams)
     policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch)}
@@ -334,14 +520,29 @@ def train(
         eval_env.close()
         raise ConfigError(f"{cfg.algo} settings: {exc}") from None
 
-    if overwrite:
-        _clear_run_folder(out)
-    out.mkdir(parents=True, exist_ok=True)
-    train_config = {"from_scratch": from_scratch, "seed": seed, **cfg.to_dict()}
-    with open(out / "config.yml", "w") as f:
-        yaml.safe_dump(train_config, f, sort_keys=False)
+    train_config = saved_config(cfg, seed, from_scratch)
+    resumed: list[int] = []
+    warm_done = 0
+    state: dict[str, Any] | None = None
+    if checkpoint is not None:
+        env.close()
+        eval_env.close()
+        model, env, eval_env, rng, state = _load_checkpoint(checkpoint, cfg)
+        _set_rng_state(model, rng)
+        warm_done = int(state["warmup_transitions"])
+        previous = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+        resumed = [*previous.get("resumed_from", []), int(state["agent_steps"])]
+        progress_csv = out / "tb" / "progress.csv"
+        if progress_csv.is_file():  # SB3's CSV logger starts its file anew: keep the earlier part
+            progress_csv.rename(out / "tb" / f"progress_before_resume_{len(resumed)}.csv")
+    else:
+        if overwrite:
+            _clear_run_folder(out)
+        out.mkdir(parents=True, exist_ok=True)
+        with open(out / "config.yml", "w") as f:
+            yaml.safe_dump(train_config, f, sort_keys=False)
     model.set_logger(configure(str(out / "tb"), ["tensorboard", "csv"]))
-    if cfg.zero_init and not from_scratch:
+    if checkpoint is None and cfg.zero_init and not from_scratch:
         zero_init_actor(model)
     residual = residual_settings(train_config)
 
@@ -349,22 +550,32 @@ def train(
         normalizer = ObsNormalizer.from_vecnormalize(env) if cfg.normalize else None
         return save_policy(model, path, residual=residual, train_config=train_config, normalizer=normalizer)
 
-    budget = cfg.n_timesteps
-    warm_done = 0
+    budget = cfg.n_timesteps - (cfg.warmup_steps if warm and not from_scratch else 0)  # learning steps
     t0 = time.perf_counter()
+    t_warm = 0.0
     with _StopFlag() as stop:
-        if warm and not from_scratch and cfg.warmup_steps:
+        callback, evaluation = _callbacks(cfg, out, eval_env, stop, save_safe, budget, progress_bar)
+        if state is not None:
+            _restore_evaluation(evaluation, state["evaluation"], int(model.num_timesteps) // cfg.n_envs)
+        elif warm and not from_scratch and cfg.warmup_steps:
             warm_done = _warmup(model, env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps,
                                 np.random.default_rng(seed), stop=lambda: stop.set)  # fmt: skip
-            budget -= cfg.warmup_steps
             if cfg.normalize:
                 env.save(str(out / "vecnormalize.pkl"))
+            if not stop.set:
+                _save_checkpoint(out, model, env, eval_env, evaluation, warm_done)
         t_warm = time.perf_counter() - t0
         t1 = time.perf_counter()
-        if budget > 0 and not stop.set:
-            model.learn(total_timesteps=budget, callback=_callbacks(cfg, out, eval_env, stop, save_safe),
-                        progress_bar=progress_bar, reset_num_timesteps=False)  # fmt: skip
+        # the same segments whether or not the run is resumed: a resumed run repeats the uninterrupted one's calls
+        while model.num_timesteps < budget and not stop.set:
+            segment = min(cfg.checkpoint_freq, budget - int(model.num_timesteps))
+            model.learn(total_timesteps=segment, callback=callback, reset_num_timesteps=False)
+            if not stop.set:
+                _save_checkpoint(out, model, env, eval_env, evaluation, warm_done)
         t_learn = time.perf_counter() - t1
+        for part in callback.callbacks:
+            if getattr(part, "bar", None) is not None:
+                part.bar.close()
         # saving is not interrupted by a second signal: the handlers stay until the files are written
         model.save(out / "model.zip")
         if cfg.normalize:
@@ -377,20 +588,22 @@ def train(
             "seed": seed,
             "from_scratch": from_scratch,
             "versions": _versions(),
-            "command": " ".join(sys.argv),
+            "command": " ".join(sys.argv) if command is None else command,
             "agent_steps": steps,
             "agent_steps_requested": cfg.n_timesteps,
             "warmup_transitions": warm_done,
             "interrupted": stop.signal_name,
+            "resumed_from": resumed,
             "warmup_seconds": t_warm,
             "learn_seconds": t_learn,
             "total_seconds": total,
-            "agent_steps_per_second": steps / total if total > 0 else None,
+            "agent_steps_per_second": steps / total if total > 0 and not resumed else None,
             "torch_threads": torch_threads,
             "files": {
                 "policy.json": "the final policy (safe format: JSON + policy.pt, nothing pickled)",
                 "best_policy.json": "EvalCallback's best policy (safe format)",
-                "model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) for resuming; best_model.zip, checkpoints/ too",
+                "model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) of the final model; best_model.zip too",
+                "checkpoints/": "TRUSTED ONLY (pickled): the last resume checkpoint (flexarm train --resume)",
             },
         }
         with open(out / "run.json", "w") as f:
@@ -538,8 +751,24 @@ def residual_controller_factory(path: str | Path, best: bool = False, trust_pick
 
 def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = None, scenario: str | None = None,
                hyperparams: str | Path | None = None, from_scratch: bool = False, progress_bar: bool = True,
-               overrides: dict[str, Any] | None = None, overwrite: bool = False) -> Path:  # fmt: skip
+               overrides: dict[str, Any] | None = None, overwrite: bool = False,
+               command: str | None = None) -> Path:  # fmt: skip
     """Load the config (with CLI overrides) and train; used by ``flexarm train``."""
+    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides)
+    return train(
+        cfg, seed, out, from_scratch=from_scratch, progress_bar=progress_bar, overwrite=overwrite, command=command
+    )
+
+
+def resolve_config(
+    algo: str,
+    timesteps: int | None = None,
+    scenario: str | None = None,
+    hyperparams: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> TrainConfig:
+    """The :class:`TrainConfig` of ``flexarm train``'s options: the YAML, ``--set``, ``--timesteps``, ``--scenario``
+    (``nominal`` turns randomisation off)."""
     ov: dict[str, Any] = dict(overrides or {})
     if timesteps is not None:
         ov["n_timesteps"] = timesteps
@@ -549,5 +778,4 @@ def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = No
         if scenario == "nominal":
             env["randomize"] = False
         ov["env"] = env
-    cfg = load_config(algo, hyperparams, overrides=ov)
-    return train(cfg, seed, out, from_scratch=from_scratch, progress_bar=progress_bar, overwrite=overwrite)
+    return load_config(algo, hyperparams, overrides=ov)

@@ -155,12 +155,13 @@ def test_train_rerun_needs_overwrite_which_clears_the_old_run(tmp_path, capsys):
     assert (out / "checkpoints").is_dir() and (out / "policy.json").is_file() and list((out / "tb").iterdir())
     first = _tree(out)
     (out / "best_model.zip").write_bytes(b"stale")  # what a previous, longer run could have left
+    (out / "checkpoints" / "resume_999").mkdir()
     line = _one_line_error(capsys, argv)
     assert "not empty" in line and "--overwrite" in line
     assert (out / "best_model.zip").read_bytes() == b"stale"
     assert cli.main([*argv[:-2], "--set", "checkpoint_freq=100000", "--overwrite"]) == 0
     after = _tree(out)
-    assert "best_model.zip" not in after and not list((out / "checkpoints").iterdir())
+    assert "best_model.zip" not in after and [p.name for p in (out / "checkpoints").iterdir()] == ["resume_20"]
     assert len(list((out / "tb").glob("events.out.tfevents.*"))) == 1
     old_events = [f for f in first if "tfevents" in f]
     assert old_events and not set(old_events) & set(after)  # the old run's TensorBoard events are gone
