@@ -6,7 +6,8 @@ sweep a plant parameter.
     flexarm reproduce --out DIR [--duration S] [--modes N] [--strict]
     flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
                      [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
-                     [--bootstrap B] [--no-progress] [--model PATH [--trust-pickle]]
+                     [--bootstrap B] [--no-progress] [--model PATH [--trust-pickle]] [--backend serial|ray]
+                     [--address ADDR]
     flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
@@ -313,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
     _add_run_arguments(ev)
+    _add_backend_arguments(ev, "each scenario x controller block")
     ev.add_argument(
         "--bootstrap",
         type=_positive_int,
@@ -360,6 +362,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_arguments(sw)
     sw.set_defaults(handler=_cmd_sweep, parser=sw)
     return parser
+
+
+def _add_backend_arguments(p: argparse.ArgumentParser, unit: str) -> None:
+    """--backend / --address of the commands whose independent units can run on Ray (agents.grid)."""
+    p.add_argument("--backend", choices=("serial", "ray"), default="serial",
+                   help=f"run {unit} in this process, or as a Ray task (the same results and files; needs "
+                   'pip install "flexarm[distributed]")')  # fmt: skip
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="with --backend ray: join this Ray cluster (default: start a local Ray sized to the machine)",
+    )
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -516,11 +531,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if NOMINAL not in scenarios:
         scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
     controllers = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    if args.address is not None and args.backend != "ray":
+        args.parser.error("argument --address: only with --backend ray")
     if args.controller != RESIDUAL and args.model is not None:
         args.parser.error("argument --model: only with --controller residual")
     if args.controller == RESIDUAL and args.model is None:
         args.parser.error("argument --model: required with --controller residual")
     check_out(args.out)
+    if args.backend == "ray":
+        from agents.grid import require_ray
+
+        require_ray()
     _check_plants(args.parser, scenarios, args.modes, args.level)
     if args.controller == RESIDUAL:
         from agents.model_io import ModelLoadError
@@ -543,10 +564,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             bar.set_postfix_str(runs[bar.n])
 
     with bar:
-        results = robustness.evaluate_grid(
-            scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
-            progress=progress,
-        )  # fmt: skip
+        if args.backend == "serial":
+            results = robustness.evaluate_grid(
+                scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
+                progress=progress,
+            )  # fmt: skip
+        else:
+            from agents import grid
+
+            options = {"seeds": seeds, "level": args.level, "randomize": args.randomize, "duration": args.duration,
+                       "reference": args.reference, "n_modes": args.modes}  # fmt: skip
+            results = grid.evaluate_grid(scenarios, controllers, options, args.backend, args.address, model=args.model,
+                                         trust_pickle=args.trust_pickle, progress=progress)  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
     episodes = [
         {"scenario": s, "controller": c, "randomized": e["randomized"], "seed": e["seed"], "steps": e["steps"],

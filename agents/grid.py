@@ -1,5 +1,8 @@
 """Many training runs (seeds x scenarios) and independent evaluation units, serially or on Ray.
 
+``flexarm evaluate --backend ray`` runs each scenario x controller block as a task, ``flexarm compare --backend
+ray`` each (case, controller, run); the results and the report files are those of the serial backend.
+
 ``flexarm train --seeds S1 S2 ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]``
 writes one run folder per seed, ``DIR/seed_S/`` (``DIR/SCENARIO/seed_S/`` with ``--scenarios``), each what
 ``flexarm train --seed S --out DIR/seed_S`` writes: the same config.yml and, bit for bit, the same policy
@@ -29,8 +32,8 @@ from typing import Any
 
 from agents.config import ConfigError
 
-__all__ = ["BACKENDS", "DISTRIBUTED_HINT", "RunSpec", "grid_specs", "map_units", "require_ray", "run_grid",
-           "train_unit"]  # fmt: skip
+__all__ = ["BACKENDS", "DISTRIBUTED_HINT", "RunSpec", "evaluate_block", "evaluate_grid", "grid_specs", "map_units",
+           "require_ray", "run_grid", "train_unit"]  # fmt: skip
 
 BACKENDS = ("serial", "ray")
 DISTRIBUTED_HINT = 'pip install "flexarm[distributed]"'
@@ -72,22 +75,67 @@ def _cause(exc: BaseException) -> BaseException:
 
 
 def map_units(fn: Callable[[Any], Any], units: Sequence[Any], backend: str = "serial", address: str | None = None,
-              num_cpus: float = 1) -> list[Any]:  # fmt: skip
-    """``[fn(u) for u in units]``, serially or as one Ray task per unit (``fn`` a module-level function); the
-    results in the order of ``units``. An exception of a unit is raised as itself."""
+              num_cpus: float = 1, done: Callable[[int, Any], Any] | None = None) -> list[Any]:  # fmt: skip
+    """``[fn(u) for u in units]``, serially or as one Ray task per unit (``fn`` a module-level function, its
+    results picklable); the results in the order of ``units``; ``done(i, result)`` as each one finishes. An
+    exception of a unit is raised as itself. Each unit must not depend on the others (no shared state)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    results: dict[int, Any] = {}
     if backend == "serial":
-        return [fn(u) for u in units]
+        for i, u in enumerate(units):
+            results[i] = fn(u)
+            if done is not None:
+                done(i, results[i])
+        return [results[i] for i in range(len(units))]
     ray, started = _start_ray(address)
     try:
         task = ray.remote(num_cpus=num_cpus, max_retries=MAX_RETRIES)(fn)
-        refs = [task.remote(u) for u in units]
-        try:
-            return ray.get(refs)
-        except ray.exceptions.RayTaskError as exc:
-            raise _cause(exc) from None
+        pending = {task.remote(u): i for i, u in enumerate(units)}
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            i = pending.pop(ref)
+            try:
+                results[i] = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:
+                raise _cause(exc) from None
+            if done is not None:
+                done(i, results[i])
     finally:
         if started:
             ray.shutdown()
+    return [results[i] for i in range(len(units))]
+
+
+def evaluate_block(unit: dict[str, Any]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """One scenario x controller of ``flexarm evaluate`` (:func:`baselines.robustness.evaluate_grid` on it): the
+    unit of ``--backend ray``. ``unit["model"]`` is the residual policy's path, registered in this process."""
+    from baselines import robustness
+
+    if unit.get("model") is not None:
+        from agents.train import residual_controller_factory
+
+        factory = residual_controller_factory(unit["model"], trust_pickle=unit.get("trust_pickle", False))
+        robustness.register_controller("residual", factory, overwrite=True)
+    return robustness.evaluate_grid([unit["scenario"]], [unit["controller"]], **unit["options"])
+
+
+def evaluate_grid(scenarios: Sequence[str], controllers: Sequence[str], options: dict[str, Any], backend: str,
+                  address: str | None = None, model: Any = None, trust_pickle: bool = False,
+                  progress: Callable[[str, str], Any] | None = None) -> dict[tuple[str, str], Any]:  # fmt: skip
+    """:func:`baselines.robustness.evaluate_grid` fanned out by scenario x controller: the same dict, in its
+    order, with the same numbers (each block is the same batched rollout, wherever it runs)."""
+    units = [{"scenario": s, "controller": c, "options": options, "model": None if model is None else str(model),
+              "trust_pickle": trust_pickle} for s in scenarios for c in controllers]  # fmt: skip
+
+    def done(i: int, result: Any) -> None:
+        if progress is not None:
+            progress(units[i]["scenario"], units[i]["controller"])
+
+    out: dict[tuple[str, str], Any] = {}
+    for block in map_units(evaluate_block, units, backend, address, done=done):
+        out.update(block)
+    return out
 
 
 # --------------------------------------------------------------------------- training grid

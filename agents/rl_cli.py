@@ -8,7 +8,7 @@
     flexarm train --seeds S1 S2 ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
                   [--cpus-per-run K] [the options of one run]
     flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
-                    [--trust-pickle]
+                    [--trust-pickle] [--backend serial|ray] [--address ADDR]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
 ``agents.cli`` calls :func:`register` on its subparsers. torch and stable-baselines3 are imported inside the
@@ -21,7 +21,15 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from agents.cli import CommandError, _nonnegative_int, _positive_int, check_out, make_out, require_agents_extra
+from agents.cli import (
+    CommandError,
+    _add_backend_arguments,
+    _nonnegative_int,
+    _positive_int,
+    check_out,
+    make_out,
+    require_agents_extra,
+)
 
 __all__ = ["register"]
 
@@ -129,6 +137,7 @@ def register(subparsers: Any) -> None:
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
     cp.add_argument("--trust-pickle", action="store_true", help=_TRUST_HELP)
+    _add_backend_arguments(cp, "each (case, controller, run)")
     cp.set_defaults(func=cmd_compare, handler=cmd_compare)
 
     cv = subparsers.add_parser(
@@ -236,9 +245,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 load_policy(run, best=args.best, trust_pickle=args.trust_pickle)
             except ModelLoadError as exc:
                 raise CommandError(f"argument {flag}: {exc}") from None
+    if args.address is not None and args.backend != "ray":
+        raise CommandError("argument --address: only with --backend ray")
+    if args.backend == "ray":
+        from agents.grid import require_ray
+
+        require_ray()
     make_out(args.out)
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_trials=args.ilc_trials,
-                best=args.best, trust_pickle=args.trust_pickle)  # fmt: skip
+                best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address)  # fmt: skip
     print(f"wrote {args.out}/report.md")
     return 0
 
@@ -298,14 +313,14 @@ def evaluate_cases(
     best: bool = False,
     cases: dict[str, tuple[dict[str, Any], str]] | None = None,
     trust_pickle: bool = False,
+    backend: str = "serial",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``."""
+    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``;
+    each (case, controller, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task)."""
     import gymnasium as gym
 
     import flexarm_env
-    from agents.train import ResidualPolicy
-    from baselines.controllers import CompositeController, TrueModelComposite
-    from baselines.evaluation import metrics, rollout
     from baselines.ilc import ILCController
 
     cases = CASES if cases is None else cases
@@ -315,40 +330,56 @@ def evaluate_cases(
         learn_env = gym.make("FlexLink-v0", scenario="combined")
         ilc = ILCController.for_env(learn_env)
         ilc.learn(learn_env, ilc_trials, seed=int(flexarm_env.TRAIN_SEEDS[0]))
-    results: dict[str, Any] = {}
+    units = []
     for case, (kw, _) in cases.items():
-        env = gym.make("FlexLink-v0", **kw)
-        ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)],
-                                       "true_model": [TrueModelComposite(env)]}  # fmt: skip
-        if ilc is not None:
-            ctrls["ilc"] = [ilc]
-            online = ILCController.for_env(env, online=True)
-            online.u = ilc.u.copy()
-            ctrls["ilc_online"] = [online]
-        ctrls["residual"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle) for r in runs]
-        if scratch_runs:
-            ctrls["scratch"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle)
-                                for r in scratch_runs]  # fmt: skip
-        out: dict[str, Any] = {}
-        for name, policies in ctrls.items():
-            per_run = []
-            for pol in policies:
-                rows = []
-                for s in seeds:
-                    if name == "ilc_online":
-                        pol.u = ilc.u.copy()
-                    if hasattr(pol, "reset"):
-                        pol.reset()
-                    traj = rollout(env, pol, seed=s)
-                    m = metrics(traj)
-                    m["terminated"] = bool(traj["terminated"])
-                    if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
-                        m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
-                    rows.append(m)
-                per_run.append(rows)
-            out[name] = per_run
-        results[case] = out
+        names = ["composite", "true_model", *(["ilc", "ilc_online"] if ilc is not None else []), "residual",
+                 *(["scratch"] if scratch_runs else [])]  # fmt: skip
+        for name in names:
+            for run in {"residual": runs, "scratch": scratch_runs}.get(name, [None]):
+                units.append({"case": case, "kw": kw, "name": name, "run": run, "seeds": seeds, "ilc": ilc,
+                              "best": best, "trust_pickle": trust_pickle})  # fmt: skip
+    from agents.grid import map_units
+
+    results: dict[str, Any] = {}
+    for unit, rows in zip(units, map_units(case_rows, units, backend, address), strict=True):
+        results.setdefault(unit["case"], {}).setdefault(unit["name"], []).append(rows)
     return results
+
+
+def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
+    """One controller (one run of it) on one case's test plants: the unit of ``compare --backend ray``."""
+    import gymnasium as gym
+
+    from agents.train import ResidualPolicy
+    from baselines.controllers import CompositeController, TrueModelComposite
+    from baselines.evaluation import metrics, rollout
+    from baselines.ilc import ILCController
+
+    env = gym.make("FlexLink-v0", **unit["kw"])
+    name, ilc = unit["name"], unit["ilc"]
+    if name == "composite":
+        pol = CompositeController.for_env(env)
+    elif name == "true_model":
+        pol = TrueModelComposite(env)
+    elif name == "ilc":
+        pol = ilc
+    elif name == "ilc_online":
+        pol = ILCController.for_env(env, online=True)
+    else:
+        pol = ResidualPolicy.load(unit["run"], env, best=unit["best"], trust_pickle=unit["trust_pickle"])
+    rows = []
+    for s in unit["seeds"]:
+        if name == "ilc_online":
+            pol.u = ilc.u.copy()
+        if hasattr(pol, "reset"):
+            pol.reset()
+        traj = rollout(env, pol, seed=s)
+        m = metrics(traj)
+        m["terminated"] = bool(traj["terminated"])
+        if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
+            m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
+        rows.append(m)
+    return rows
 
 
 def summarise(results: dict[str, Any]) -> dict[str, Any]:
@@ -522,7 +553,8 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> st
 
 
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants: int = 10, ilc_trials: int = 20,
-                best: bool = False, trust_pickle: bool = False) -> dict[str, Any]:  # fmt: skip
+                best: bool = False, trust_pickle: bool = False, backend: str = "serial",
+                address: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``learning_curves.png``, ``torques.png``."""
     import json
     from pathlib import Path
@@ -530,7 +562,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best,
-                             trust_pickle=trust_pickle)  # fmt: skip
+                             trust_pickle=trust_pickle, backend=backend, address=address)  # fmt: skip
     summary = summarise(results)
     _learning_curves(runs, scratch_runs, out / "learning_curves.png")
     torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)

@@ -280,3 +280,28 @@ def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, c
     assert run["resumed_from"] and run["resumed_from"][0] >= killed[0] and run["interrupted"] is None
     assert cli.main([*argv, "--seed", "2", "--out", str(tmp_path / "whole")]) == 0
     _assert_same_weights(tmp_path / "whole", victim)
+
+
+# --------------------------------------------------------------------------- evaluation on Ray
+def test_evaluate_on_ray_equals_serial(tmp_path, local_ray):
+    argv = ["evaluate", "--controller", "all", "--scenario", "payload", "--seeds", "2", "--duration", "0.5",
+            "--bootstrap", "50", "--no-progress"]  # fmt: skip
+    assert cli.main([*argv, "--out", str(tmp_path / "serial")]) == 0
+    assert cli.main([*argv, "--out", str(tmp_path / "ray"), "--backend", "ray"]) == 0
+    for name in ("robustness.csv", "robustness.md"):
+        assert (tmp_path / "serial" / name).read_bytes() == (tmp_path / "ray" / name).read_bytes(), name
+    a, b = (json.loads((tmp_path / d / "robustness.json").read_text()) for d in ("serial", "ray"))
+    assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * 3
+
+
+def test_compare_on_ray_equals_serial(tmp_path, local_ray):
+    from agents.rl_cli import CASES, evaluate_cases
+
+    assert cli.main(["train", "--timesteps", "200", "--seed", "1", "--out", str(tmp_path / "run"), *TINY]) == 0
+    cases = {k: CASES[k] for k in ("nominal", "combined_random")}
+    kw = {"test_plants": 2, "ilc_trials": 1, "cases": cases}
+    serial = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], **kw)
+    ray = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], backend="ray", **kw)
+    assert serial == ray
+    assert list(serial["nominal"]) == ["composite", "true_model", "ilc", "ilc_online", "residual", "scratch"]
+    assert len(serial["nominal"]["residual"]) == 1 and len(serial["nominal"]["residual"][0]) == 2
