@@ -1,4 +1,4 @@
-"""The residual-RL subcommands of ``flexarm``: ``train`` and ``compare``.
+"""The residual-RL subcommands of ``flexarm``: ``train``, ``compare``, ``tune`` and ``convert-model``.
 
 ::
 
@@ -9,6 +9,7 @@
                   [--cpus-per-run K] [the options of one run]
     flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
                     [--trust-pickle] [--backend serial|ray] [--address ADDR]
+    flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--timesteps T] [--val-plants K]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
 ``agents.cli`` calls :func:`register` on its subparsers. torch and stable-baselines3 are imported inside the
@@ -140,6 +141,36 @@ def register(subparsers: Any) -> None:
     _add_backend_arguments(cp, "each (case, controller, run)")
     cp.set_defaults(func=cmd_compare, handler=cmd_compare)
 
+    tu = subparsers.add_parser(
+        "tune",
+        help="tune the residual's hyperparameters with Optuna (an RDB storage that several workers can join)",
+        description=(
+            "Each trial samples the learning rate, gamma, the residual scale and its two penalties (agents.tune."
+            "SEARCH_SPACE) on top of the YAML, trains a run into DIR/trial_N and scores its final policy by the mean "
+            "RMS tracking error after 1 s on the first K plants of flexarm_env.VAL_SEEDS (never TEST_SEEDS). Every "
+            "process started with the same --study-name and --storage joins the study and runs its --trials."
+        ),
+    )
+    tu.add_argument("--algo", choices=ALGOS, default="sac")
+    tu.add_argument("--study-name", required=True, help="the Optuna study (created if missing, else joined)")
+    tu.add_argument(
+        "--storage",
+        required=True,
+        metavar="URL",
+        help="Optuna RDB storage: sqlite:///tune.db on one machine, a database URL on a cluster",
+    )
+    tu.add_argument("--trials", type=_positive_int, default=10, metavar="N", help="trials this worker runs")
+    tu.add_argument("--out", required=True, help="folder of the trials' run folders (trial_N)")
+    tu.add_argument("--timesteps", type=_positive_int, default=None, help="agent steps per trial (default: YAML's)")
+    tu.add_argument("--val-plants", type=_positive_int, default=5, metavar="K",
+                    help="VAL_SEEDS plants that score a trial (default 5)")  # fmt: skip
+    tu.add_argument("--seed", type=_nonnegative_int, default=0, help="the trials' training seed (default 0)")
+    tu.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's)")
+    tu.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
+    tu.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                    help="override a fixed setting (VALUE is YAML)")  # fmt: skip
+    tu.set_defaults(func=cmd_tune, handler=cmd_tune)
+
     cv = subparsers.add_parser(
         "convert-model",
         help="convert a trusted SB3 .zip (or a run folder) into the safe policy format (.json + .pt)",
@@ -232,6 +263,41 @@ def cmd_train(args: argparse.Namespace) -> int:
     except TrainingInterrupted as exc:
         raise CommandError(f"interrupted by {exc}", status=130) from None
     print(f"saved {path} (safe to share; model.zip beside it is SB3's pickled zip, for your own use)")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    require_agents_extra()
+    from agents.train import TrainingInterrupted
+    from agents.tune import make_objective, open_study, require_optuna
+
+    optuna = require_optuna()
+    overrides = _parse_overrides(args.overrides)
+    check_out(args.out)
+    objective = make_objective(args.algo, args.out, seed=args.seed, n_plants=args.val_plants,
+                               timesteps=args.timesteps, scenario=args.scenario, hyperparams=args.hyperparams,
+                               overrides=overrides)  # fmt: skip
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    existed = Path(args.out).exists()
+    make_out(args.out)  # first: a sqlite:/// storage may live in it
+    try:
+        study = open_study(args.study_name, args.storage)
+    except Exception:
+        if not existed and not any(Path(args.out).iterdir()):
+            Path(args.out).rmdir()
+        raise
+
+    def report(study: Any, trial: Any) -> None:
+        print(f"trial {trial.number}: {trial.state.name.lower()}, VAL RMS error after 1 s {trial.value:.5f} rad "
+              f"({trial.user_attrs.get('run')})", flush=True)  # fmt: skip
+
+    try:
+        study.optimize(objective, n_trials=args.trials, callbacks=[report])
+    except TrainingInterrupted as exc:
+        raise CommandError(f"interrupted by {exc}", status=130) from None
+    best = study.best_trial
+    print(f"study {args.study_name}: {len(study.trials)} trials; best trial {best.number}: {best.value:.5f} rad with "
+          + ", ".join(f"{k}={v:.4g}" for k, v in best.params.items()))  # fmt: skip
     return 0
 
 

@@ -1,0 +1,77 @@
+"""``flexarm tune``: an Optuna study in an RDB storage, scored on VAL_SEEDS plants, which several workers join."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+optuna = pytest.importorskip("optuna")
+
+from agents import cli  # noqa: E402
+from flexarm_env import TEST_SEEDS, VAL_SEEDS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--timesteps", "200", "--val-plants", "1", "--set", "n_envs=2", "--set", "warmup_steps=40",
+        "--set", "warmup_gradient_steps=2", "--set", "batch_size=16", "--set", "net_arch=[8]",
+        "--set", "eval_freq=100000", "--set", "n_eval_episodes=1"]  # fmt: skip
+
+
+def test_a_trial_trains_and_is_scored_on_val_plants_only(tmp_path, monkeypatch, capsys):
+    import baselines.evaluation
+
+    seen: list[int] = []
+    real = baselines.evaluation.rollout
+
+    def recording(env, policy, seed=None, **kw):
+        seen.append(seed)
+        return real(env, policy, seed=seed, **kw)
+
+    monkeypatch.setattr(baselines.evaluation, "rollout", recording)
+    storage = f"sqlite:///{tmp_path / 'out' / 'tune.db'}"
+    argv = ["tune", "--study-name", "t", "--storage", storage, "--trials", "1", "--out", str(tmp_path / "out"), *TINY]
+    assert cli.main(argv) == 0
+    assert "trial 0: complete" in capsys.readouterr().out
+    study = optuna.load_study(study_name="t", storage=storage)
+    (trial,) = study.trials
+    assert trial.state == optuna.trial.TrialState.COMPLETE and 0 < trial.value < 1.0
+    assert trial.user_attrs["val_seeds"] == [VAL_SEEDS[0]] and seen == [VAL_SEEDS[0]]
+    assert not set(seen) & set(TEST_SEEDS)
+    assert set(trial.params) == {"learning_rate", "gamma", "scale", "residual_penalty", "smoothness_penalty"}
+    assert (tmp_path / "out" / "trial_0" / "policy.json").is_file()
+
+
+def test_tune_errors_are_one_line(tmp_path, capsys):
+    argv = ["tune", "--study-name", "t", "--storage", "nosuchdb://x", "--trials", "1", "--out", str(tmp_path / "o"),
+            *TINY]  # fmt: skip
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--storage nosuchdb://x" in err[0] and not (tmp_path / "o").exists()
+    assert cli.main([*argv[:4], "sqlite:///x.db", *argv[5:], "--set", "env.scale=-1"]) == 2
+    assert "scale" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_two_workers_join_one_sqlite_study(tmp_path):
+    storage = f"sqlite:///{tmp_path / 'tune.db'}"
+    argv = [sys.executable, "-m", "agents.cli", "tune", "--study-name", "shared", "--storage", storage, "--trials", "1",
+            "--out", str(tmp_path / "runs"), *TINY]  # fmt: skip
+    (tmp_path / "runs").mkdir()
+    optuna.create_study(study_name="shared", storage=storage, direction="minimize")  # no race on the schema
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    workers = [subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for _ in range(2)]  # fmt: skip
+    outputs = [w.communicate(timeout=600) for w in workers]
+    assert [w.returncode for w in workers] == [0, 0], outputs
+    study = optuna.load_study(study_name="shared", storage=storage)
+    assert len(study.trials) == 2 and {t.number for t in study.trials} == {0, 1}
+    for t in study.trials:
+        assert t.state == optuna.trial.TrialState.COMPLETE
+        assert t.user_attrs["val_seeds"] == [VAL_SEEDS[0]]
+        assert (tmp_path / "runs" / f"trial_{t.number}" / "policy.json").is_file()
+    assert study.trials[0].params != study.trials[1].params
