@@ -8,14 +8,21 @@ A run folder holds::
     policy.json, .pt    the final policy in the safe format (agents.model_io): share and load these
     best_policy.json, .pt   the best one of EvalCallback, in the same format
     evaluations.npz     EvalCallback's returns on the held-out test plants (TEST_SEEDS[:n_eval_episodes])
-    model.zip           TRUSTED ONLY: SB3's pickled zip of the final model (for resuming your own run);
-                        best_model.zip and checkpoints/ likewise
+    model.zip           TRUSTED ONLY: SB3's pickled zip of the final model; best_model.zip likewise
+    checkpoints/resume_STEPS/   TRUSTED ONLY (pickled): the latest resume checkpoint (:func:`resume`)
     tb/                 TensorBoard logs (and progress.csv)
     vecnormalize.pkl    TRUSTED ONLY (pickled): VecNormalize, with ``normalize: true`` (policy.json has its numbers)
 
 A run refuses a non-empty folder unless ``overwrite=True``, which first deletes the artefacts of the previous run
 (:data:`RUN_ARTEFACTS`). SIGINT or SIGTERM stops the run at the next step and saves what it has (marked interrupted
 in run.json), then raises :class:`TrainingInterrupted`.
+
+Learning runs in segments of ``checkpoint_freq`` agent steps (``model.learn`` once per segment, the callbacks
+carried over), and a checkpoint follows the warm-up and every segment: the SB3 model with its optimisers and last
+observation, the replay buffer, the training and evaluation envs mid-episode (pickled, with their plants and
+generators), the VecNormalize statistics, the numpy / torch / Python / action-space RNG states and EvalCallback's
+history. :func:`resume` (``flexarm train --resume DIR``) loads the latest and runs the remaining segments, the
+same calls as the uninterrupted run, so that the final weights are bit-identical to it (tests/test_grid.py).
 
 Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
 first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
