@@ -35,10 +35,10 @@ TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradie
         "--set", "checkpoint_freq=100", "--no-progress"]  # fmt: skip
 
 
-def _tiny_cfg(algo: str, timesteps: int = 500):
+def _tiny_cfg(algo: str, timesteps: int = 500, **extra):
     ov = {"n_envs": 2, "net_arch": [8], "eval_freq": 100, "n_eval_episodes": 1, "checkpoint_freq": 100,
-          "n_timesteps": timesteps}  # fmt: skip
-    if algo == "sac":
+          "n_timesteps": timesteps, **extra}  # fmt: skip
+    if algo in ("sac", "td3"):
         ov.update(warmup_steps=40, warmup_gradient_steps=2, batch_size=16)
     else:
         ov.update(n_steps=32, batch_size=32, n_epochs=2)
@@ -63,9 +63,13 @@ def _subprocess_env() -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------- resume
-@pytest.mark.parametrize("algo", ["sac", "ppo"])
-def test_resume_after_a_crash_gives_the_uninterrupted_weights(tmp_path, monkeypatch, algo):
-    cfg = _tiny_cfg(algo)
+@pytest.mark.parametrize(
+    ("algo", "extra"),
+    [("sac", {}), ("ppo", {}), ("td3", {"action_noise_std": 0.1}), ("sac", {"normalize": True})],
+    ids=["sac", "ppo", "td3-action-noise", "sac-vecnormalize"],
+)
+def test_resume_after_a_crash_gives_the_uninterrupted_weights(tmp_path, monkeypatch, algo, extra):
+    cfg = _tiny_cfg(algo, **extra)
     train(cfg, 1, tmp_path / "whole", progress_bar=False)
     real = train_module._save_checkpoint
     calls = []
@@ -86,7 +90,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_weights(tmp_path, monkeypa
     assert not (tmp_path / "cut" / "run.json").exists()
     resume(tmp_path / "cut", progress_bar=False)
     _assert_same_weights(tmp_path / "whole", tmp_path / "cut")
-    head = "mu.weight" if algo == "sac" else "action_net.weight"
+    head = {"sac": "mu.weight", "td3": "mu.2.weight", "ppo": "action_net.weight"}[algo]
     assert torch.any(_weights(tmp_path / "whole")[head] != 0)  # it learnt: not a comparison of two zero-inits
     a, b = np.load(tmp_path / "whole" / "evaluations.npz"), np.load(tmp_path / "cut" / "evaluations.npz")
     np.testing.assert_array_equal(a["timesteps"], b["timesteps"])
