@@ -287,15 +287,18 @@ def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, c
 
 
 # --------------------------------------------------------------------------- evaluation on Ray
-def test_evaluate_on_ray_equals_serial(tmp_path, local_ray):
-    argv = ["evaluate", "--controller", "all", "--scenario", "payload", "--seeds", "2", "--duration", "0.5",
+@pytest.mark.parametrize("controller", [["all"], ["residual", "--model", str(train_module.SHIPPED_MODEL)]],
+                         ids=["classical", "residual"])  # fmt: skip
+def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
+    argv = ["evaluate", "--controller", *controller, "--scenario", "payload", "--seeds", "2", "--duration", "0.5",
             "--bootstrap", "50", "--no-progress"]  # fmt: skip
     assert cli.main([*argv, "--out", str(tmp_path / "serial")]) == 0
     assert cli.main([*argv, "--out", str(tmp_path / "ray"), "--backend", "ray"]) == 0
     for name in ("robustness.csv", "robustness.md"):
         assert (tmp_path / "serial" / name).read_bytes() == (tmp_path / "ray" / name).read_bytes(), name
     a, b = (json.loads((tmp_path / d / "robustness.json").read_text()) for d in ("serial", "ray"))
-    assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * 3
+    n_controllers = 3 if controller == ["all"] else 1
+    assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * n_controllers
 
 
 def test_compare_on_ray_equals_serial(tmp_path, local_ray):
