@@ -2,11 +2,12 @@
 
     PYTHONPATH=. python benchmarks/ray_scaling.py [--steps 20000] [--seeds 1 2] [--repeats 1]
 
-In one process: the grid serially (``agents.grid.run_grid``, backend serial), then Ray's start-up (``ray.init``
-with 2 CPUs and one no-op task per worker that imports the training stack: the cost a grid pays once), then
-the same grid on Ray. Prints each time, the ratio Ray grid / serial grid and (Ray start-up + grid) / serial,
-the machine's load average before and after, and checks that the policies are bit-identical. The sac.yml
-settings (evaluation and checkpoints included) with ``--steps`` agent steps per seed.
+In one process: the grid serially (``agents.grid.run_grid``, backend serial), and Ray's start-up (``ray.init``
+with 2 CPUs and one task per worker that imports the training stack: the cost a grid pays once) followed by
+the same grid on Ray; with ``--repeats`` the order alternates. Prints each time, the ratio Ray grid / serial
+grid and (Ray start-up + grid) / serial, the machine's load average before and after, and checks that the
+policies are bit-identical. The sac.yml settings (evaluation and checkpoints included) with ``--steps`` agent
+steps per seed.
 """
 
 from __future__ import annotations
@@ -46,20 +47,22 @@ def main() -> None:
         for rep in range(args.repeats):
             opts = {"timesteps": args.steps}
             serial = grid_specs("sac", args.seeds, root / f"serial{rep}", **opts)
-            t0 = time.perf_counter()
-            run_grid(serial, "serial", report=None)
-            t_serial = time.perf_counter() - t0
-
-            t0 = time.perf_counter()
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
-            warm = ray.remote(num_cpus=1)(_warm)
-            pids = ray.get([warm.remote() for _ in range(2)])
-            t_start = time.perf_counter() - t0
             specs = grid_specs("sac", args.seeds, root / f"ray{rep}", **opts)
-            t0 = time.perf_counter()
-            run_grid(specs, "ray", report=None)
-            t_ray = time.perf_counter() - t0
-            ray.shutdown()
+            for phase in ("serial", "ray") if rep % 2 == 0 else ("ray", "serial"):  # alternate against drifts
+                if phase == "serial":
+                    t0 = time.perf_counter()
+                    run_grid(serial, "serial", report=None)
+                    t_serial = time.perf_counter() - t0
+                    continue
+                t0 = time.perf_counter()
+                ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+                warm = ray.remote(num_cpus=1)(_warm)
+                pids = ray.get([warm.remote() for _ in range(2)])
+                t_start = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                run_grid(specs, "ray", report=None)
+                t_ray = time.perf_counter() - t0
+                ray.shutdown()
 
             same = all(
                 torch.equal(a[k], b[k])
