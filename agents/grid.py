@@ -22,6 +22,7 @@ backend: nothing else in the package imports it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -239,8 +240,14 @@ def run_grid(specs: Sequence[RunSpec], backend: str = "serial", address: str | N
     at the end as one :class:`GridError` (the others complete)."""
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    from agents.train import _clear_run_folder
+
     for spec in specs:
         _status(spec)
+    # --overwrite clears each folder once, here: a task that Ray re-runs after its worker died then resumes
+    for spec in [s for s in specs if s.overwrite and Path(s.out).is_dir()]:
+        _clear_run_folder(Path(spec.out))
+    specs = [dataclasses.replace(s, overwrite=False) for s in specs]
     report = report or (lambda line: None)
     results: dict[int, dict[str, Any]] = {}
     failures: list[str] = []

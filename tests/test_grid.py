@@ -230,6 +230,8 @@ def test_serial_grid_equals_single_runs_and_a_rerun_skips(tmp_path, capsys):
     other = [*single, "--timesteps", "300", "--seeds", "4", "6", "--out", str(tmp_path / "grid")]
     line = _one_line_error(capsys, other)
     assert "another config" in line and not (tmp_path / "grid" / "seed_6").exists()
+    assert cli.main([*other[:-4], "4", "--out", str(tmp_path / "grid"), "--overwrite"]) == 0
+    assert "[1/1] seed_4: trained, 300 agent steps" in capsys.readouterr().out
 
 
 @pytest.fixture(scope="module")
