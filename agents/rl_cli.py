@@ -84,7 +84,7 @@ def register(subparsers: Any) -> None:
             "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
             "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
             "Writes the model, the resolved config, run.json (seed, versions, timing), TensorBoard logs, "
-            "evaluations on held-out test plants and checkpoints to DIR."
+            "evaluations on held-out test plants and resume checkpoints (see --resume) to DIR."
         ),
     )
     tr.add_argument("--algo", choices=ALGOS, default="sac")
