@@ -7,6 +7,7 @@ sweep a plant parameter.
     flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
                      [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
                      [--bootstrap B] [--observation state|sensors] [--no-progress] [--model PATH [--trust-pickle]]
+                     [--backend serial|ray] [--address ADDR]
     flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
 
@@ -30,6 +31,7 @@ from typing import Any
 import flexarm_env
 from agents.cli_common import (
     CommandError,
+    _add_backend_arguments,
     _float,
     _nonnegative_int,
     _Parser,
@@ -206,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
     _add_run_arguments(ev)
+    _add_backend_arguments(ev, "each scenario x controller block")
     ev.add_argument(
         "--observation",
         choices=("state", "sensors"),
@@ -419,11 +422,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if NOMINAL not in scenarios:
         scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
     names = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    if args.address is not None and args.backend != "ray":
+        args.parser.error("argument --address: only with --backend ray")
     if args.controller != RESIDUAL and args.model is not None:
         args.parser.error("argument --model: only with --controller residual")
     if args.controller == RESIDUAL and args.model is None:
         args.parser.error("argument --model: required with --controller residual")
     check_out(args.out)
+    if args.backend == "ray":
+        from agents.grid import require_ray
+
+        require_ray()
     _check_plants(args.parser, scenarios, args.modes, args.level)
     if args.controller == RESIDUAL:
         from agents.model_io import ModelLoadError
@@ -447,10 +456,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             bar.set_postfix_str(runs[bar.n])
 
     with bar:
-        results = robustness.evaluate_grid(
-            scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
-            progress=progress, observation=args.observation,
-        )  # fmt: skip
+        if args.backend == "serial":
+            results = robustness.evaluate_grid(
+                scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
+                progress=progress, observation=args.observation,
+            )  # fmt: skip
+        else:
+            from agents import grid
+
+            options = {"seeds": seeds, "level": args.level, "randomize": args.randomize, "duration": args.duration,
+                       "reference": args.reference, "n_modes": args.modes, "observation": args.observation}  # fmt: skip
+            results = grid.evaluate_grid(scenarios, names, options, args.backend, args.address, model=args.model,
+                                         trust_pickle=args.trust_pickle, progress=progress)  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
     episodes = [
         {"scenario": s, "controller": c, "randomized": e["randomized"], "seed": e["seed"], "steps": e["steps"],

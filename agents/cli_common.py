@@ -112,3 +112,16 @@ def _seconds(minimum: float) -> Any:
         return value
 
     return parse
+
+
+def _add_backend_arguments(p: argparse.ArgumentParser, unit: str) -> None:
+    """--backend / --address of the commands whose independent units can run on Ray (agents.grid)."""
+    p.add_argument("--backend", choices=("serial", "ray"), default="serial",
+                   help=f"run {unit} in this process, or as a Ray task (the same results and files; needs "
+                   'pip install "flexarm[distributed]")')  # fmt: skip
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="with --backend ray: join this Ray cluster (default: start a local Ray sized to the machine)",
+    )

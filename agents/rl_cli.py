@@ -1,11 +1,15 @@
-"""The residual-RL subcommands of ``flexarm``: ``train`` and ``compare``.
+"""The residual-RL subcommands of ``flexarm``: ``train``, ``compare``, ``tune`` and ``convert-model``.
 
 ::
 
     flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
                   [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
+    flexarm train --resume DIR [--no-progress]
+    flexarm train --seeds S1 S2 ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
+                  [--cpus-per-run K] [the options of one run]
     flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
-                    [--trust-pickle]
+                    [--trust-pickle] [--backend serial|ray] [--address ADDR]
+    flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--timesteps T] [--val-plants K]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
 ``agents.cli`` calls :func:`register` on its subparsers. torch and stable-baselines3 are imported inside the
@@ -18,7 +22,15 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from agents.cli_common import CommandError, _nonnegative_int, _positive_int, check_out, make_out, require_agents_extra
+from agents.cli_common import (
+    CommandError,
+    _add_backend_arguments,
+    _nonnegative_int,
+    _positive_int,
+    check_out,
+    make_out,
+    require_agents_extra,
+)
 
 __all__ = ["register"]
 
@@ -49,6 +61,14 @@ def _parse_overrides(pairs: list[tuple[str, str]]) -> dict[str, Any]:
     return overrides
 
 
+_RESUME_HELP = (
+    "continue the interrupted or killed run in DIR from its last checkpoint (every checkpoint_freq agent steps, and "
+    "after the warm-up), into DIR, with its config.yml; the final weights equal, bit for bit, those the run would "
+    "have had uninterrupted (same machine and versions), the steps after the checkpoint are done again. Checkpoints "
+    "are pickled: resume your own runs only"
+)
+_GRID_ONLY = ("scenarios", "--scenarios"), ("address", "--address")
+
 _TRUST_HELP = ("also load SB3 .zip / vecnormalize.pkl files: they are pickled and run any code they carry, so only "
                "files you trust (convert them once with `flexarm convert-model`)")  # fmt: skip
 
@@ -64,14 +84,29 @@ def register(subparsers: Any) -> None:
             "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
             "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
             "Writes the model, the resolved config, run.json (seed, versions, timing), TensorBoard logs, "
-            "evaluations on held-out test plants and checkpoints to DIR."
+            "evaluations on held-out test plants and resume checkpoints (see --resume) to DIR."
         ),
     )
     tr.add_argument("--algo", choices=ALGOS, default="sac")
     tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
     tr.add_argument("--timesteps", type=_positive_int, default=None, help="agent steps (default: the YAML's)")
-    tr.add_argument("--seed", type=_nonnegative_int, default=0, help="run seed (a TRAIN_SEEDS value)")
-    tr.add_argument("--out", required=True, help="run folder")
+    tr.add_argument("--seed", type=_nonnegative_int, default=None, help="run seed (a TRAIN_SEEDS value; default 0)")
+    tr.add_argument("--out", default=None, help="run folder (with --seeds: the grid's folder)")
+    tr.add_argument("--resume", default=None, metavar="DIR", help=_RESUME_HELP)
+    tr.add_argument("--seeds", type=_nonnegative_int, nargs="+", default=None, metavar="S",
+                    help="train one run per seed into --out/seed_S (each what `--seed S --out DIR/seed_S` writes, "
+                    "the same weights bit for bit); complete runs are skipped, unfinished ones resumed")  # fmt: skip
+    tr.add_argument("--scenarios", nargs="+", default=None, metavar="NAME",
+                    help="with --seeds: the grid seeds x scenarios, into --out/SCENARIO/seed_S")  # fmt: skip
+    tr.add_argument("--backend", choices=("serial", "ray"), default="serial",
+                    help="with --seeds: run one after the other, or as Ray tasks (retried after a worker dies, "
+                    'resuming from the checkpoint; needs pip install "flexarm[distributed]")')  # fmt: skip
+    tr.add_argument("--address", default=None, metavar="ADDR",
+                    help="with --backend ray: join this Ray cluster (`ray start --head` prints it; default: start "
+                    "a local Ray sized to the machine)")  # fmt: skip
+    tr.add_argument("--cpus-per-run", type=_positive_int, default=1, metavar="K",
+                    help="with --seeds: CPUs (Ray's reservation and torch threads) per run; the bit-identity with "
+                    "`flexarm train` holds for 1, the default")  # fmt: skip
     tr.add_argument("--from-scratch", action="store_true", help="no base controller (the comparison)")
     tr.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
     tr.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
@@ -103,7 +138,38 @@ def register(subparsers: Any) -> None:
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
     cp.add_argument("--trust-pickle", action="store_true", help=_TRUST_HELP)
+    _add_backend_arguments(cp, "each (case, controller, run)")
     cp.set_defaults(func=cmd_compare, handler=cmd_compare)
+
+    tu = subparsers.add_parser(
+        "tune",
+        help="tune the residual's hyperparameters with Optuna (an RDB storage that several workers can join)",
+        description=(
+            "Each trial samples the learning rate, gamma, the residual scale and its two penalties (agents.tune."
+            "SEARCH_SPACE) on top of the YAML, trains a run into DIR/trial_N and scores its final policy by the mean "
+            "RMS tracking error after 1 s on the first K plants of flexarm_env.VAL_SEEDS (never TEST_SEEDS). Every "
+            "process started with the same --study-name and --storage joins the study and runs its --trials."
+        ),
+    )
+    tu.add_argument("--algo", choices=ALGOS, default="sac")
+    tu.add_argument("--study-name", required=True, help="the Optuna study (created if missing, else joined)")
+    tu.add_argument(
+        "--storage",
+        required=True,
+        metavar="URL",
+        help="Optuna RDB storage: sqlite:///tune.db on one machine, a database URL on a cluster",
+    )
+    tu.add_argument("--trials", type=_positive_int, default=10, metavar="N", help="trials this worker runs")
+    tu.add_argument("--out", required=True, help="folder of the trials' run folders (trial_N)")
+    tu.add_argument("--timesteps", type=_positive_int, default=None, help="agent steps per trial (default: YAML's)")
+    tu.add_argument("--val-plants", type=_positive_int, default=5, metavar="K",
+                    help="VAL_SEEDS plants that score a trial (default 5)")  # fmt: skip
+    tu.add_argument("--seed", type=_nonnegative_int, default=0, help="the trials' training seed (default 0)")
+    tu.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's)")
+    tu.add_argument("--hyperparams", default=None, help="a YAML file instead of agents/hyperparams/ALGO.yml")
+    tu.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                    help="override a fixed setting (VALUE is YAML)")  # fmt: skip
+    tu.set_defaults(func=cmd_tune, handler=cmd_tune)
 
     cv = subparsers.add_parser(
         "convert-model",
@@ -123,21 +189,115 @@ def register(subparsers: Any) -> None:
     cv.set_defaults(func=cmd_convert, handler=cmd_convert)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    require_agents_extra()
-    from agents.train import TrainingInterrupted, main_train
+def _check_train_options(args: argparse.Namespace) -> None:
+    """The combinations of --resume, --seeds and the single-run options that make sense (one-line errors)."""
+    if args.resume is not None:
+        given = [flag for flag, on in (("--out", args.out), ("--seed", args.seed is not None), ("--seeds", args.seeds),
+                 ("--timesteps", args.timesteps), ("--scenario", args.scenario), ("--set", args.overrides),
+                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch),
+                 ("--overwrite", args.overwrite)) if on]  # fmt: skip
+        if given:
+            raise CommandError(f"argument --resume: continues the run with its own config.yml; drop {given[0]}")
+    elif args.out is None:
+        raise CommandError("the following arguments are required: --out (or --resume DIR)")
+    if args.seeds is not None and args.seed is not None:
+        raise CommandError("argument --seeds: not with --seed")
+    if args.seeds is None:
+        for attr, flag in _GRID_ONLY:
+            if getattr(args, attr) is not None:
+                raise CommandError(f"argument {flag}: only with --seeds")
+        if args.backend != "serial" or args.cpus_per_run != 1:
+            raise CommandError("argument --backend/--cpus-per-run: only with --seeds")
+    elif args.address is not None and args.backend != "ray":
+        raise CommandError("argument --address: only with --backend ray")
+    if args.scenarios is not None and args.scenario is not None:
+        raise CommandError("argument --scenarios: not with --scenario")
 
+
+def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    import sys
+
+    from agents.grid import GridError, grid_specs, run_grid
+    from agents.train import TrainingInterrupted
+
+    specs = grid_specs(args.algo, args.seeds, args.out, args.scenarios, args.scenario, timesteps=args.timesteps,
+                       hyperparams=args.hyperparams, from_scratch=args.from_scratch, overrides=overrides,
+                       torch_threads=args.cpus_per_run, overwrite=args.overwrite,
+                       command=" ".join(sys.argv))  # fmt: skip
+    try:
+        run_grid(specs, backend=args.backend, address=args.address, cpus_per_run=args.cpus_per_run,
+                 report=lambda line: print(line, flush=True))  # fmt: skip
+    except TrainingInterrupted as exc:
+        raise CommandError(f"interrupted by {exc}; rerun the same command to continue", status=130) from None
+    except KeyboardInterrupt:
+        raise CommandError("interrupted; rerun the same command to continue the unfinished runs", status=130) from None
+    except GridError as exc:
+        raise CommandError(str(exc), status=1) from None
+    print(f"{len(specs)} runs complete in {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _check_train_options(args)
+    require_agents_extra()
+    from agents.train import TrainingInterrupted, main_train, resume
+
+    if args.resume is not None:
+        try:
+            path = resume(args.resume, progress_bar=not args.no_progress)
+        except TrainingInterrupted as exc:
+            raise CommandError(f"interrupted by {exc}", status=130) from None
+        print(f"saved {path} (resumed; safe to share; model.zip and checkpoints/ beside it are pickled, your own use)")
+        return 0
     overrides = _parse_overrides(args.overrides)
     check_out(args.out)
+    if args.seeds is not None:
+        return _train_grid(args, overrides)
     try:
         path = main_train(
-            args.algo, args.seed, args.out, timesteps=args.timesteps, scenario=args.scenario,
+            args.algo, 0 if args.seed is None else args.seed, args.out, timesteps=args.timesteps,
+            scenario=args.scenario,
             hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
             overrides=overrides, overwrite=args.overwrite,
         )  # fmt: skip
     except TrainingInterrupted as exc:
         raise CommandError(f"interrupted by {exc}", status=130) from None
     print(f"saved {path} (safe to share; model.zip beside it is SB3's pickled zip, for your own use)")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    require_agents_extra()
+    from agents.train import TrainingInterrupted
+    from agents.tune import make_objective, open_study, require_optuna
+
+    optuna = require_optuna()
+    overrides = _parse_overrides(args.overrides)
+    check_out(args.out)
+    objective = make_objective(args.algo, args.out, seed=args.seed, n_plants=args.val_plants,
+                               timesteps=args.timesteps, scenario=args.scenario, hyperparams=args.hyperparams,
+                               overrides=overrides)  # fmt: skip
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    existed = Path(args.out).exists()
+    make_out(args.out)  # first: a sqlite:/// storage may live in it
+    try:
+        study = open_study(args.study_name, args.storage)
+    except Exception:
+        if not existed and not any(Path(args.out).iterdir()):
+            Path(args.out).rmdir()
+        raise
+
+    def report(study: Any, trial: Any) -> None:
+        print(f"trial {trial.number}: {trial.state.name.lower()}, VAL RMS error after 1 s {trial.value:.5f} rad "
+              f"({trial.user_attrs.get('run')})", flush=True)  # fmt: skip
+
+    try:
+        study.optimize(objective, n_trials=args.trials, callbacks=[report])
+    except TrainingInterrupted as exc:
+        raise CommandError(f"interrupted by {exc}", status=130) from None
+    best = study.best_trial
+    print(f"study {args.study_name}: {len(study.trials)} trials; best trial {best.number}: {best.value:.5f} rad with "
+          + ", ".join(f"{k}={v:.4g}" for k, v in best.params.items()))  # fmt: skip
     return 0
 
 
@@ -151,9 +311,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 load_policy(run, best=args.best, trust_pickle=args.trust_pickle)
             except ModelLoadError as exc:
                 raise CommandError(f"argument {flag}: {exc}") from None
+    if args.address is not None and args.backend != "ray":
+        raise CommandError("argument --address: only with --backend ray")
+    if args.backend == "ray":
+        from agents.grid import require_ray
+
+        require_ray()
     make_out(args.out)
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_trials=args.ilc_trials,
-                best=args.best, trust_pickle=args.trust_pickle)  # fmt: skip
+                best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address)  # fmt: skip
     print(f"wrote {args.out}/report.md")
     return 0
 
@@ -209,14 +375,14 @@ def evaluate_cases(
     best: bool = False,
     cases: dict[str, tuple[dict[str, Any], str]] | None = None,
     trust_pickle: bool = False,
+    backend: str = "serial",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``."""
+    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``;
+    each (case, controller, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task)."""
     import gymnasium as gym
 
     import flexarm_env
-    from agents.train import ResidualPolicy
-    from baselines.controllers import CompositeController, TrueModelComposite
-    from baselines.evaluation import metrics, rollout
     from baselines.ilc import ILCController
 
     cases = CASES if cases is None else cases
@@ -226,40 +392,56 @@ def evaluate_cases(
         learn_env = gym.make("FlexLink-v0", scenario="combined")
         ilc = ILCController.for_env(learn_env)
         ilc.learn(learn_env, ilc_trials, seed=int(flexarm_env.TRAIN_SEEDS[0]))
-    results: dict[str, Any] = {}
+    units = []
     for case, (kw, _) in cases.items():
-        env = gym.make("FlexLink-v0", **kw)
-        ctrls: dict[str, list[Any]] = {"composite": [CompositeController.for_env(env)],
-                                       "true_model": [TrueModelComposite(env)]}  # fmt: skip
-        if ilc is not None:
-            ctrls["ilc"] = [ilc]
-            online = ILCController.for_env(env, online=True)
-            online.u = ilc.u.copy()
-            ctrls["ilc_online"] = [online]
-        ctrls["residual"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle) for r in runs]
-        if scratch_runs:
-            ctrls["scratch"] = [ResidualPolicy.load(r, env, best=best, trust_pickle=trust_pickle)
-                                for r in scratch_runs]  # fmt: skip
-        out: dict[str, Any] = {}
-        for name, policies in ctrls.items():
-            per_run = []
-            for pol in policies:
-                rows = []
-                for s in seeds:
-                    if name == "ilc_online":
-                        pol.u = ilc.u.copy()
-                    if hasattr(pol, "reset"):
-                        pol.reset()
-                    traj = rollout(env, pol, seed=s)
-                    m = metrics(traj)
-                    m["terminated"] = bool(traj["terminated"])
-                    if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
-                        m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
-                    rows.append(m)
-                per_run.append(rows)
-            out[name] = per_run
-        results[case] = out
+        names = ["composite", "true_model", *(["ilc", "ilc_online"] if ilc is not None else []), "residual",
+                 *(["scratch"] if scratch_runs else [])]  # fmt: skip
+        for name in names:
+            for run in {"residual": runs, "scratch": scratch_runs}.get(name, [None]):
+                units.append({"case": case, "kw": kw, "name": name, "run": run, "seeds": seeds, "ilc": ilc,
+                              "best": best, "trust_pickle": trust_pickle})  # fmt: skip
+    from agents.grid import map_units
+
+    results: dict[str, Any] = {}
+    for unit, rows in zip(units, map_units(case_rows, units, backend, address), strict=True):
+        results.setdefault(unit["case"], {}).setdefault(unit["name"], []).append(rows)
     return results
+
+
+def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
+    """One controller (one run of it) on one case's test plants: the unit of ``compare --backend ray``."""
+    import gymnasium as gym
+
+    from agents.train import ResidualPolicy
+    from baselines.controllers import CompositeController, TrueModelComposite
+    from baselines.evaluation import metrics, rollout
+    from baselines.ilc import ILCController
+
+    env = gym.make("FlexLink-v0", **unit["kw"])
+    name, ilc = unit["name"], unit["ilc"]
+    if name == "composite":
+        pol = CompositeController.for_env(env)
+    elif name == "true_model":
+        pol = TrueModelComposite(env)
+    elif name == "ilc":
+        pol = ilc
+    elif name == "ilc_online":
+        pol = ILCController.for_env(env, online=True)
+    else:
+        pol = ResidualPolicy.load(unit["run"], env, best=unit["best"], trust_pickle=unit["trust_pickle"])
+    rows = []
+    for s in unit["seeds"]:
+        if name == "ilc_online":
+            pol.u = ilc.u.copy()
+        if hasattr(pol, "reset"):
+            pol.reset()
+        traj = rollout(env, pol, seed=s)
+        m = metrics(traj)
+        m["terminated"] = bool(traj["terminated"])
+        if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
+            m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
+        rows.append(m)
+    return rows
 
 
 def summarise(results: dict[str, Any]) -> dict[str, Any]:
@@ -433,7 +615,8 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> st
 
 
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants: int = 10, ilc_trials: int = 20,
-                best: bool = False, trust_pickle: bool = False) -> dict[str, Any]:  # fmt: skip
+                best: bool = False, trust_pickle: bool = False, backend: str = "serial",
+                address: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``learning_curves.png``, ``torques.png``."""
     import json
     from pathlib import Path
@@ -441,7 +624,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best,
-                             trust_pickle=trust_pickle)  # fmt: skip
+                             trust_pickle=trust_pickle, backend=backend, address=address)  # fmt: skip
     summary = summarise(results)
     _learning_curves(runs, scratch_runs, out / "learning_curves.png")
     torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
