@@ -84,7 +84,7 @@ def register(subparsers: Any) -> None:
             "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
             "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
             "Writes the model, the resolved config, run.json (seed, versions, timing), TensorBoard logs, "
-            "evaluations on held-out test plants and resume checkpoints (see --resume) to DIR."
+            "evaluations on validation plants (VAL_SEEDS) and resume checkpoints (see --resume) to DIR."
         ),
     )
     tr.add_argument("--algo", choices=ALGOS, default="sac")
@@ -500,7 +500,7 @@ def _learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> Non
     ax.set_xlabel("agent steps (10 ms decisions)")
     ax.set_ylabel("eval return / baseline return")
     ax.set_yscale("log")
-    ax.set_title("Evaluation on held-out test plants (combined, randomised)")
+    ax.set_title("Evaluation on validation plants (combined, randomised)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -517,7 +517,7 @@ def baseline_eval_return(run: str) -> float:
     import yaml
 
     import agents  # noqa: F401
-    from flexarm_env import TEST_SEEDS
+    from flexarm_env import VAL_SEEDS
 
     cfg = yaml.safe_load(open(Path(run) / "config.yml"))
     e = dict(cfg["env"])
@@ -530,7 +530,7 @@ def baseline_eval_return(run: str) -> float:
     e.pop("nominal_fraction", None)
     env = gym.make("FlexLinkResidual-v0", **e)
     total, n = 0.0, 0
-    for s in TEST_SEEDS[: cfg["n_eval_episodes"]]:
+    for s in VAL_SEEDS[: cfg["n_eval_episodes"]]:
         env.reset(seed=s)
         done = False
         while not done:

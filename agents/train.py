@@ -7,7 +7,7 @@ A run folder holds::
                         second, whether the run was interrupted
     policy.json, .pt    the final policy in the safe format (agents.model_io): share and load these
     best_policy.json, .pt   the best one of EvalCallback, in the same format
-    evaluations.npz     EvalCallback's returns on the held-out test plants (TEST_SEEDS[:n_eval_episodes])
+    evaluations.npz     EvalCallback's returns on validation plants (VAL_SEEDS[:n_eval_episodes]; never TEST_SEEDS)
     model.zip           TRUSTED ONLY: SB3's pickled zip of the final model; best_model.zip likewise
     checkpoints/resume_STEPS/   TRUSTED ONLY (pickled): the latest resume checkpoint (:func:`resume`)
     tb/                 TensorBoard logs (and progress.csv)
@@ -26,8 +26,9 @@ same calls as the uninterrupted run, so that the final weights are bit-identical
 
 Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
 first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
-``randomize: true`` every episode draws a new training plant. Evaluation env: resets on ``TEST_SEEDS`` in order
-(:class:`agents.residual.TestSeedReset`), disjoint from the training plants.
+``randomize: true`` every episode draws a new training plant. Evaluation env (EvalCallback, hence
+``best_policy``): resets on ``VAL_SEEDS`` in order (:class:`agents.residual.TestSeedReset`), disjoint from the
+training plants and from the test plants that final numbers are reported on.
 
 The policy starts as the base controller: the actor's output layer (SAC: the mean head; TD3: the last layer of
 mu, and its target; PPO: the action net) is zeroed, so the initial deterministic action is exactly 0. For the
@@ -58,7 +59,7 @@ import numpy as np
 from agents.config import ConfigError, TrainConfig, load_config
 from agents.features import POLICY, ResidualConfig, ResidualFeatures
 from agents.residual import TestSeedReset, check_settings, make_residual_env
-from flexarm_env.scenarios import TEST_SEEDS, TRAIN_SEEDS
+from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
@@ -101,11 +102,11 @@ def make_train_env(cfg: TrainConfig, seed: int, from_scratch: bool = False):
 
 
 def make_eval_env(cfg: TrainConfig, seeds: Sequence[int] | None = None, from_scratch: bool = False):
-    """One residual env that resets on the test seeds in order, in a DummyVecEnv."""
+    """One residual env that resets on the validation seeds (VAL_SEEDS) in order, in a DummyVecEnv."""
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    seeds = list(TEST_SEEDS[: cfg.n_eval_episodes]) if seeds is None else list(seeds)
+    seeds = list(VAL_SEEDS[: cfg.n_eval_episodes]) if seeds is None else list(seeds)
     kw = env_kwargs(cfg, from_scratch)
     kw.pop("nominal_fraction", None)  # evaluate on the scenario itself
     return DummyVecEnv([lambda: Monitor(TestSeedReset(make_residual_env(**kw), seeds))])
