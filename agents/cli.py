@@ -21,6 +21,7 @@ them lazily too, so that the classical commands run without the ``agents`` extra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -446,6 +447,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     controllers = {c: (factory if c == RESIDUAL else c) for c in names}
     out = make_out(args.out)
 
+    spec = robustness.EvalSpec(level=args.level, randomize=args.randomize, duration=args.duration,
+                               reference=args.reference, n_modes=args.modes, observation=args.observation)  # fmt: skip
     runs = [f"{s} / {c}" for s in scenarios for c in controllers]
     bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
     bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
@@ -457,15 +460,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     with bar:
         if args.backend == "serial":
-            results = robustness.evaluate_grid(
-                scenarios, controllers, seeds, args.level, args.randomize, args.duration, args.reference, args.modes,
-                progress=progress, observation=args.observation,
-            )  # fmt: skip
+            results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=progress)
         else:
             from agents import grid
 
-            options = {"seeds": seeds, "level": args.level, "randomize": args.randomize, "duration": args.duration,
-                       "reference": args.reference, "n_modes": args.modes, "observation": args.observation}  # fmt: skip
+            options = {"seeds": seeds, **dataclasses.asdict(spec)}
             results = grid.evaluate_grid(scenarios, names, options, args.backend, args.address, model=args.model,
                                          trust_pickle=args.trust_pickle, progress=progress)  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
@@ -557,10 +556,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     try:
         with bar:
-            result = robustness.sweep(
-                args.controller, args.param, args.values, seeds, args.duration, args.reference, args.modes,
-                base_scenario=base, level=args.level, progress=progress,
-            )  # fmt: skip
+            spec = robustness.EvalSpec(level=args.level, duration=args.duration, reference=args.reference,
+                                       n_modes=args.modes)  # fmt: skip
+            result = robustness.sweep(args.controller, args.param, args.values, seeds, spec, base_scenario=base,
+                                      progress=progress)  # fmt: skip
     except ValueError as exc:  # e.g. a delay that is not a multiple of the physics step of this plant
         args.parser.error(str(exc))
     files = {"json": out / "sweep.json", "figure": out / "sweep.png"}

@@ -119,7 +119,9 @@ def evaluate_block(unit: dict[str, Any]) -> dict[tuple[str, str], list[dict[str,
         from agents.train import residual_controller_factory
 
         factory = residual_controller_factory(unit["model"], trust_pickle=unit.get("trust_pickle", False))
-    return robustness.evaluate_grid([unit["scenario"]], {name: factory}, **unit["options"])
+    options = dict(unit["options"])
+    seeds = options.pop("seeds")
+    return robustness.evaluate_grid([unit["scenario"]], {name: factory}, seeds, robustness.EvalSpec(**options))
 
 
 def evaluate_grid(scenarios: Sequence[str], controllers: Sequence[str], options: dict[str, Any], backend: str,

@@ -27,7 +27,8 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -47,6 +48,7 @@ from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = [
     "CONTROLLERS",
+    "EvalSpec",
     "SUMMARY_METRICS",
     "SWEEP_PARAMS",
     "batched_rollout",
@@ -89,6 +91,38 @@ _NOMINAL_VALUES = {"friction": 0.0, "ei_scale": 1.0, "hub_scale": 1.0, "delay": 
 # (payload_mass: the model's FlexLinkParams().payload_mass)
 
 
+@dataclass(frozen=True)
+class EvalSpec:
+    """What one evaluation episode is, apart from its plant seed: the scenario's level, whether the plant is drawn
+    per seed, the episode length, the reference, the nominal model's modes and what the controller observes. Every
+    evaluation function takes one (``spec=``) or its fields as keywords; nothing travels positionally."""
+
+    level: str = "medium"
+    randomize: bool = False
+    duration: float = 5.0  # [s]
+    reference: Any = "sine"
+    n_modes: int = 2
+    observation: str = "state"  # "state" or "sensors"
+
+    def steps(self) -> int:
+        """Control steps of an episode (the time limit)."""
+        steps = round(float(self.duration) / DEFAULT_DT)
+        if steps < 1:
+            raise ValueError(f"duration must be at least one control period ({DEFAULT_DT} s), got {self.duration}")
+        return steps
+
+
+def _spec(spec: EvalSpec | None, fields: Mapping[str, Any]) -> EvalSpec:
+    """``spec`` (or the defaults) with the keyword ``fields`` replaced; an unknown keyword is a TypeError."""
+    if spec is not None and not isinstance(spec, EvalSpec):
+        raise TypeError(f"spec must be an EvalSpec, got {type(spec).__name__}")
+    unknown = set(fields) - {f.name for f in dataclass_fields(EvalSpec)}
+    if unknown:
+        raise TypeError(f"unknown evaluation setting(s) {sorted(unknown)}; EvalSpec has "
+                        f"{[f.name for f in dataclass_fields(EvalSpec)]}")  # fmt: skip
+    return replace(spec if spec is not None else EvalSpec(), **fields)
+
+
 def _controller_factory(name: str | Callable[[Any], Any]) -> Callable[[Any], Any]:
     if callable(name):
         return name
@@ -112,16 +146,12 @@ def batched_rollout(
     scenario: str,
     controller_name: str | Callable[[Any], Any],
     seeds: Iterable[int],
-    level: str = "medium",
-    randomize: bool = False,
-    duration: float = 5.0,
-    reference: Any = "sine",
-    n_modes: int = 2,
-    progress: Callable[[int], Any] | None = None,
+    spec: EvalSpec | None = None,
     *,
+    progress: Callable[[int], Any] | None = None,
     plant: PlantSpec | None = None,
     keep_trajectories: bool = False,
-    observation: str = "state",
+    **settings: Any,
 ) -> list[dict[str, Any]]:
     """Run ``controller_name`` on ``scenario`` for every seed at once, in one batched env on one core.
 
@@ -134,18 +164,16 @@ def batched_rollout(
         the batched env (its nominal model, dt, max_torque), never from the plant.
     seeds : iterable of int
         One sub-env per seed; sub-env i is reset with ``seeds[i]``, exactly as a single env would be.
-    level, randomize, reference, n_modes
-        As for ``gymnasium.make("FlexLink-v0", ...)``.
-    duration : float
-        Episode length [s]: ``round(duration / dt)`` control steps (the time limit).
+    spec : EvalSpec, optional
+        The episode: level, randomize, duration (``round(duration / dt)`` control steps, the time limit),
+        reference, n_modes (as for ``gymnasium.make("FlexLink-v0", ...)``) and observation ("sensors": the
+        model-based controllers run on their observer's estimate); its fields may also be given as keywords.
     progress : callable, optional
         Called with the number of control steps just run (e.g. ``tqdm.update``), every 100 steps.
     plant : PlantSpec, optional
         An explicit plant instead of the scenario's (``scenario`` must then be ``"nominal"``).
     keep_trajectories : bool
         Also return each env's trajectory (the dict given to ``metrics``, plus ``obs`` of shape (T+1, 2n+7)).
-    observation : "state" or "sensors"
-        The env's observation; on "sensors" the model-based controllers run on their observer's estimate.
 
     Returns
     -------
@@ -154,19 +182,19 @@ def batched_rollout(
         reset), ``steps`` (control steps run), ``terminated`` and ``termination_reason`` (``""`` if it ran to
         the time limit), and ``trajectory`` if asked for.
     """
+    spec = _spec(spec, settings)
     seeds = _seed_list(seeds)
     factory = _controller_factory(controller_name)
     n_env = len(seeds)
-    env_kwargs: dict[str, Any] = {"n_modes": n_modes, "reference": reference, "observation": observation}
+    level, randomize = spec.level, spec.randomize
+    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "reference": spec.reference, "observation": spec.observation}
     if plant is None:
         env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
     else:
         if scenario not in (None, NOMINAL):
             raise ValueError("give a scenario or an explicit plant, not both")
         env_kwargs["plant"] = plant
-    steps = round(float(duration) / DEFAULT_DT)
-    if steps < 1:
-        raise ValueError(f"duration must be at least one control period ({DEFAULT_DT} s), got {duration}")
+    steps = spec.steps()
     venv = FlexLinkVectorEnv(num_envs=n_env, max_episode_steps=steps, parallel=False, **env_kwargs)
     try:
         controller = factory(venv)
@@ -227,13 +255,10 @@ def evaluate_grid(
     scenarios: Sequence[str],
     controllers: Sequence[str] | Mapping[str, Callable[[Any], Any]],
     seeds: Iterable[int],
-    level: str = "medium",
-    randomize: bool = False,
-    duration: float = 5.0,
-    reference: Any = "sine",
-    n_modes: int = 2,
+    spec: EvalSpec | None = None,
+    *,
     progress: Callable[[str, str], Any] | None = None,
-    observation: str = "state",
+    **settings: Any,
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """:func:`batched_rollout` for every scenario x controller: ``{(scenario, controller): episodes}``.
 
@@ -243,6 +268,7 @@ def evaluate_grid(
     (``nominal`` among them) run their fixed plant; each episode's ``randomized`` says which.
     ``progress(scenario, controller)`` is called after each run.
     """
+    spec = _spec(spec, settings)
     seeds = _seed_list(seeds)
     if isinstance(controllers, Mapping):
         factories = {str(c): _controller_factory(f) for c, f in controllers.items()}
@@ -250,10 +276,9 @@ def evaluate_grid(
         factories = {c: _controller_factory(c) for c in controllers}
     out: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for name in scenarios:
-        rand = bool(randomize and get_scenario(name).ranges(level))
+        rand = bool(spec.randomize and get_scenario(name).ranges(spec.level))
         for c, factory in factories.items():
-            episodes = batched_rollout(name, factory, seeds, level, rand, duration, reference, n_modes,
-                                       observation=observation)  # fmt: skip
+            episodes = batched_rollout(name, factory, seeds, replace(spec, randomize=rand))
             for e in episodes:
                 e["randomized"] = rand
             out[(name, c)] = episodes
@@ -340,18 +365,15 @@ def summarize(
 
 def robustness_table(
     scenarios: Sequence[str],
-    controllers: Sequence[str],
+    controllers: Sequence[str] | Mapping[str, Callable[[Any], Any]],
     seeds: Iterable[int],
-    level: str = "medium",
-    randomize: bool = False,
-    duration: float = 5.0,
-    reference: Any = "sine",
-    n_modes: int = 2,
+    spec: EvalSpec | None = None,
     *,
     n_boot: int = 2000,
     confidence: float = 0.95,
     seed: int = 0,
     progress: Callable[[str, str], Any] | None = None,
+    **settings: Any,
 ) -> list[dict[str, Any]]:
     """Run every scenario x controller on ``seeds`` and summarise (:func:`evaluate_grid` then :func:`summarize`).
 
@@ -361,8 +383,9 @@ def robustness_table(
     names = list(scenarios)
     if NOMINAL not in names:
         names.insert(0, NOMINAL)
-    results = evaluate_grid(names, controllers, seeds, level, randomize, duration, reference, n_modes, progress)
-    return summarize(results, level=level, n_boot=n_boot, confidence=confidence, seed=seed)
+    spec = _spec(spec, settings)
+    results = evaluate_grid(names, controllers, seeds, spec, progress=progress)
+    return summarize(results, level=spec.level, n_boot=n_boot, confidence=confidence, seed=seed)
 
 
 # --------------------------------------------------------------------------- sweeps
@@ -389,20 +412,18 @@ def sweep(
     param: str,
     values: Sequence[float],
     seeds: Iterable[int],
-    duration: float = 5.0,
-    reference: Any = "sine",
-    n_modes: int = 2,
+    spec: EvalSpec | None = None,
     *,
     base_scenario: str = NOMINAL,
-    level: str = "medium",
     n_boot: int = 2000,
     confidence: float = 0.95,
     seed: int = 0,
     progress: Callable[[float | None], Any] | None = None,
+    **settings: Any,
 ) -> dict[str, Any]:
     """Vary one plant parameter and measure ``controller_name`` at each value (a degradation curve).
 
-    Each value gets an explicit plant: ``base_scenario``'s fixed plant at ``level`` (the nominal plant by default)
+    Each value gets an explicit plant: ``base_scenario``'s fixed plant at ``spec.level`` (the nominal plant by default)
     with ``param`` set (:func:`sweep_plant`), run on every seed by :func:`batched_rollout`. The nominal plant is run
     too, as the reference of the ratios. ``progress(value)`` is called after each run (``None`` for the nominal).
 
@@ -415,6 +436,8 @@ def sweep(
         statistics of :func:`summarize`'s rows (IQM, CI, ratios to nominal, terminated fraction), ``plant`` (the
         first seed's plant summary) and ``episodes`` (per seed: seed, metrics, steps, terminated).
     """
+    spec = _spec(spec, settings)
+    level = spec.level
     if param not in SWEEP_PARAMS:
         raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
     values = [float(v) for v in values]
@@ -426,8 +449,7 @@ def sweep(
     plants = [sweep_plant(param, v, base) for v in values]  # validates every value before anything runs
 
     def run(plant: PlantSpec) -> list[dict[str, Any]]:
-        return batched_rollout(NOMINAL, controller_name, seeds, level, False, duration, reference, n_modes,
-                               plant=plant)  # fmt: skip
+        return batched_rollout(NOMINAL, controller_name, seeds, replace(spec, randomize=False), plant=plant)
 
     nominal_episodes = run(PlantSpec())
     if progress is not None:
@@ -453,7 +475,7 @@ def sweep(
         "base_scenario": base_scenario,
         "level": level if base_scenario != NOMINAL else "-",
         "seeds": seeds,
-        "duration_s": float(duration),
+        "duration_s": float(spec.duration),
         "nominal": _episode_stats(nominal_episodes, nominal_episodes, n_boot, confidence, seed),
         "points": points,
     }

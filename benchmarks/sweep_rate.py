@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     def run() -> tuple[float, list]:
         t0 = time.perf_counter()
-        episodes = batched_rollout(args.scenario, args.controller, seeds, "medium", True, args.duration)
+        episodes = batched_rollout(args.scenario, args.controller, seeds, randomize=True, duration=args.duration)
         return time.perf_counter() - t0, episodes
 
     first, episodes = run()

@@ -360,3 +360,20 @@ def test_cli_help_mentions_the_options(capsys: pytest.CaptureFixture[str], monke
         printed = capsys.readouterr().out
         for text in expected:
             assert text in printed, text
+
+
+def test_an_evaluation_spec_instead_of_positional_settings() -> None:
+    """batched_rollout and evaluate_grid take an EvalSpec or its fields as keywords, nothing positionally beyond
+    the seeds, and refuse an unknown setting."""
+    spec = robustness.EvalSpec(duration=0.3, reference="zero")
+    (a,) = batched_rollout("nominal", "pd", SEEDS[:1], spec)
+    (b,) = batched_rollout("nominal", "pd", SEEDS[:1], duration=0.3, reference="zero")
+    assert a["metrics"] == pytest.approx(b["metrics"], rel=0.0, abs=0.0, nan_ok=True) and a["steps"] == 300
+    grid = robustness.evaluate_grid(["nominal"], ["pd"], SEEDS[:1], spec)
+    assert grid[("nominal", "pd")][0]["metrics"] == pytest.approx(a["metrics"], rel=0.0, abs=0.0, nan_ok=True)
+    with pytest.raises(TypeError, match="unknown evaluation setting"):
+        batched_rollout("nominal", "pd", SEEDS[:1], durration=0.3)
+    with pytest.raises(TypeError):
+        batched_rollout("nominal", "pd", SEEDS[:1], "medium", True)  # the old positional form
+    with pytest.raises(ValueError, match="duration must be at least one control period"):
+        batched_rollout("nominal", "pd", SEEDS[:1], duration=0.0)
