@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from equivalence import step_alongside
 
 import flexarm_env  # noqa: F401
 from flexarm_env import FlexLinkVectorEnv
@@ -33,29 +34,18 @@ def test_sub_envs_equal_single_envs_across_autoreset(parallel):
     so = [e.reset(seed=10 + i)[0] for i, e in enumerate(singles)]
     np.testing.assert_array_equal(vo, np.stack(so))
     rng = np.random.default_rng(0)
-    done = np.zeros(N, bool)
-    n_term = n_trunc = 0
-    for _ in range(steps):
-        act = (bias + scale * rng.uniform(-1, 1, (N, 1))).astype(np.float32)
-        vo, vr, vterm, vtrunc, vinfo = venv.step(act)
-        for i, env in enumerate(singles):
-            if done[i]:  # NEXT_STEP autoreset: this step resets the sub-env
-                o, info = env.reset()
-                r, term, trunc = 0.0, False, False
-            else:
-                o, r, term, trunc, info = env.step(act[i])
-            np.testing.assert_array_equal(vo[i], o)
-            assert vr[i] == r and vterm[i] == term and vtrunc[i] == trunc
-            for key in FLOAT_INFO:
-                assert vinfo[key][i] == pytest.approx(info[key], rel=1e-12, abs=1e-12), key
-            np.testing.assert_array_equal(vinfo["q"][i], info["q"])
-            np.testing.assert_array_equal(vinfo["q_dot"][i], info["q_dot"])
-            assert vinfo["termination_reason"][i] == info["termination_reason"]
-            assert vinfo["saturated"][i] == info["saturated"]
-            done[i] = term or trunc
-            n_term += term
-            n_trunc += trunc
-    assert n_term > 0 and n_trunc > 0  # the test really crossed both kinds of episode end
+    actions = ((bias + scale * rng.uniform(-1, 1, (N, 1))).astype(np.float32) for _ in range(steps))
+
+    def same_info(i, vinfo, info):
+        for key in FLOAT_INFO:
+            assert vinfo[key][i] == pytest.approx(info[key], rel=1e-12, abs=1e-12), key
+        np.testing.assert_array_equal(vinfo["q"][i], info["q"])
+        np.testing.assert_array_equal(vinfo["q_dot"][i], info["q_dot"])
+        assert vinfo["termination_reason"][i] == info["termination_reason"]
+        assert vinfo["saturated"][i] == info["saturated"]
+
+    counts = step_alongside(venv, singles, actions, same_info)
+    assert counts["terminated"] > 0 and counts["truncated"] > 0  # both kinds of episode end were crossed
 
 
 def test_seeding_is_reproducible_and_per_sub_env():
