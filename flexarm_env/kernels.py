@@ -1,8 +1,8 @@
 """The compiled simulation step: one implementation, for one env or a batch, written as small passes.
 
-Everything numba compiles for the simulator lives in this one file, so numba's cache (keyed on this
-file's stamp and each function's bytecode) can never serve a kernel built from older source: no kernel
-embeds code from another file.
+Everything numba compiles for the simulator lives in this one file. The kernels also compile in constants
+from ``layout.py`` (the offsets) and ``plant.py`` (the disturbance tables), so their cache entries are keyed
+on a hash of all three files (:func:`source_digest`): a kernel built from older source is never served.
 
 Model (derivation in ``docs/model.md``; the paper's eq. 1 with gravity added)::
 
