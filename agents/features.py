@@ -382,15 +382,14 @@ class ResidualFeatures:
         (restarts on them at an episode start)."""
         if self.observer is None:
             return self.base_torque(obs)
-        idx = np.arange(self.num)[rows]
         y = np.asarray(obs, dtype=np.float64)[:, :4]
         if start:
             if self.observer.x_hat is None or len(self.observer.x_hat) != self.num:
                 self.observer.reset(np.zeros((self.num, 4)))
-            self.observer.restart(y, idx)
+            self.observer.restart(y, rows)
         else:
-            self.observer.update(y, rows=idx)
-        arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[idx])
+            self.observer.update(y, rows=rows)
+        arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[rows])
         tau_s, tau_f = self.base._components(arr)
         return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
 
@@ -449,7 +448,7 @@ class ResidualFeatures:
             self.r[rows] = r = r + self.alpha * (self.tau_res[rows] - r)
         act = np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
         if self.observer is not None:
-            self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, np.arange(self.num)[rows])
+            self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:
@@ -510,7 +509,7 @@ class ResidualFeatures:
             slow = self.slow[rows]
             extra += [slow[:, 0] / ERROR_SCALE, slow[:, 1] / ERROR_SCALE]
         if self.observer_features:
-            est = self.observer.x_hat[np.arange(self.num)[rows]][:, self.est_cols] / self.est_scales
+            est = self.observer.x_hat[rows][:, self.est_cols] / self.est_scales
             extra += list(est.T)
         out = np.concatenate([x, np.column_stack(extra)], axis=1)
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)

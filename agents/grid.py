@@ -26,7 +26,8 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,21 +76,27 @@ def _cause(exc: BaseException) -> BaseException:
     return getattr(exc, "cause", None) or exc
 
 
-def map_units(fn: Callable[[Any], Any], units: Sequence[Any], backend: str = "serial", address: str | None = None,
-              num_cpus: float = 1, done: Callable[[int, Any], Any] | None = None) -> list[Any]:  # fmt: skip
-    """``[fn(u) for u in units]``, serially or as one Ray task per unit (``fn`` a module-level function, its
-    results picklable); the results in the order of ``units``; ``done(i, result)`` as each one finishes. An
-    exception of a unit is raised as itself. Each unit must not depend on the others (no shared state)."""
+Outcome = tuple[int, Any, "BaseException | None"]  # (unit index, result, the failure's cause or None)
+
+
+def _outcomes(
+    fn: Callable[[Any], Any],
+    units: Sequence[Any],
+    backend: str,
+    address: str | None,
+    num_cpus: float,
+    caught: Callable[[Any], tuple[type[BaseException], ...]],
+) -> Iterator[Outcome]:
+    """``(i, result, None)`` as each unit finishes, serially (in order) or as one Ray task per unit; on Ray, a task
+    that fails with one of ``caught(ray)`` gives ``(i, None, its cause)``. Ray is started (and shut down) here."""
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-    results: dict[int, Any] = {}
     if backend == "serial":
         for i, u in enumerate(units):
-            results[i] = fn(u)
-            if done is not None:
-                done(i, results[i])
-        return [results[i] for i in range(len(units))]
+            yield i, fn(u), None
+        return
     ray, started = _start_ray(address)
+    pending: dict[Any, int] = {}
     try:
         task = ray.remote(num_cpus=num_cpus, max_retries=MAX_RETRIES)(fn)
         pending = {task.remote(u): i for i, u in enumerate(units)}
@@ -97,14 +104,33 @@ def map_units(fn: Callable[[Any], Any], units: Sequence[Any], backend: str = "se
             (ref,), _ = ray.wait(list(pending), num_returns=1)
             i = pending.pop(ref)
             try:
-                results[i] = ray.get(ref)
-            except ray.exceptions.RayTaskError as exc:
-                raise _cause(exc) from None
-            if done is not None:
-                done(i, results[i])
+                value = ray.get(ref)
+            except caught(ray) as exc:
+                yield i, None, _cause(exc)
+                continue
+            yield i, value, None
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
     finally:
         if started:
             ray.shutdown()
+
+
+def map_units(fn: Callable[[Any], Any], units: Sequence[Any], backend: str = "serial", address: str | None = None,
+              num_cpus: float = 1, done: Callable[[int, Any], Any] | None = None) -> list[Any]:  # fmt: skip
+    """``[fn(u) for u in units]``, serially or as one Ray task per unit (``fn`` a module-level function, its
+    results picklable); the results in the order of ``units``; ``done(i, result)`` as each one finishes. An
+    exception of a unit is raised as itself. Each unit must not depend on the others (no shared state)."""
+    results: dict[int, Any] = {}
+    with closing(_outcomes(fn, units, backend, address, num_cpus, lambda ray: (ray.exceptions.RayTaskError,))) as runs:
+        for i, value, error in runs:
+            if error is not None:
+                raise error
+            results[i] = value
+            if done is not None:
+                done(i, value)
     return [results[i] for i in range(len(units))]
 
 
@@ -241,7 +267,7 @@ def run_grid(specs: Sequence[RunSpec], backend: str = "serial", address: str | N
     """Run every spec to completion (:func:`train_unit`), reporting one line per finished run; the summaries in
     the order of ``specs``. Every folder is checked before anything runs. Runs that fail are reported together
     at the end as one :class:`GridError` (the others complete)."""
-    if backend not in BACKENDS:
+    if backend not in BACKENDS:  # before any folder is touched
         raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     from agents.train import _clear_run_folder
 
@@ -254,32 +280,14 @@ def run_grid(specs: Sequence[RunSpec], backend: str = "serial", address: str | N
     report = report or (lambda line: None)
     results: dict[int, dict[str, Any]] = {}
     failures: list[str] = []
-    if backend == "serial":
-        for i, spec in enumerate(specs):
-            results[i] = train_unit(spec)
-            report(_line(len(results), len(specs), results[i]))
-        return [results[i] for i in range(len(specs))]
-    ray, started = _start_ray(address)
-    try:
-        task = ray.remote(num_cpus=cpus_per_run, max_retries=MAX_RETRIES)(train_unit)
-        pending = {task.remote(spec): i for i, spec in enumerate(specs)}
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            i = pending.pop(ref)
-            try:
-                results[i] = ray.get(ref)
-            except (ray.exceptions.RayTaskError, ray.exceptions.WorkerCrashedError) as exc:
-                cause = _cause(exc)
-                failures.append(f"{specs[i].label}: {type(cause).__name__}: {' '.join(str(cause).split())[:300]}")
+    crashes = lambda ray: (ray.exceptions.RayTaskError, ray.exceptions.WorkerCrashedError)  # noqa: E731
+    with closing(_outcomes(train_unit, specs, backend, address, cpus_per_run, crashes)) as runs:
+        for i, value, error in runs:
+            if error is not None:
+                failures.append(f"{specs[i].label}: {type(error).__name__}: {' '.join(str(error).split())[:300]}")
                 continue
-            report(_line(len(results), len(specs), results[i]))
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        raise
-    finally:
-        if started:
-            ray.shutdown()
+            results[i] = value
+            report(_line(len(results), len(specs), value))
     if failures:
         raise GridError(f"{len(failures)} of {len(specs)} runs failed (rerun the same command to retry them): "
                         + "; ".join(failures))  # fmt: skip

@@ -78,6 +78,7 @@ __all__ = [
 ]
 
 SENSOR_OBS_DIM = len(SENSOR_CHANNELS)  # observation="sensors"
+_CH_THETA, _CH_THETA_DOT, _CH_REFERENCE = (SENSOR_CHANNELS.index(c) for c in ("theta", "theta_dot", "theta_d"))
 FAST_DEVIATION_MODES = ("off", "reference", "state")
 """The values of ``CompositeController(fast_on_deviation=...)``."""
 
@@ -227,16 +228,23 @@ class _ObservationPolicy:
             raise RuntimeError("the observer has no estimate for this batch yet: call predict first")
         n, ne = self.obs_modes, self.observer.n_modes  # the observer may estimate more modes than the law uses
         out = np.empty((len(arr), 2 * n + 7))
-        out[:, 0] = arr[:, 0]
+        out[:, 0] = arr[:, _CH_THETA]
         out[:, 1 : n + 1] = x_hat[:, 1 : n + 1]
-        out[:, n + 1] = arr[:, 1]
+        out[:, n + 1] = arr[:, _CH_THETA_DOT]
         out[:, n + 2 : 2 * n + 2] = x_hat[:, ne + 2 : ne + 2 + n]
-        out[:, 2 * n + 2 :] = arr[:, 4:9]
+        out[:, 2 * n + 2 :] = arr[:, _CH_REFERENCE:]  # theta_d, its rates, e, e_dot: in the state order
         return out
 
     def _observation(self, obs: Any) -> tuple[np.ndarray, bool]:
         """The observation as a float64 (B, 2n+7) array and whether it was a single one. With an observer the
         input is the sensor observation (B, 9) and the output the state observation of the current estimate."""
+        arr, single = self._validated(obs)
+        if self.observer is not None:
+            arr = self._state_observation(arr)
+        return arr, single
+
+    def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
+        """The observation as given, checked (shape (obs_dim,) or (B, obs_dim), finite) as a float64 batch."""
         try:
             arr = np.asarray(obs, dtype=np.float64)
         except (TypeError, ValueError):
@@ -251,10 +259,7 @@ class _ObservationPolicy:
             )
         if not np.all(np.isfinite(arr)):
             raise ValueError("observation must be finite (it contains NaN or inf)")
-        arr = arr[None, :] if single else arr
-        if self.observer is not None:
-            arr = self._state_observation(arr)
-        return arr, single
+        return (arr[None, :] if single else arr), single
 
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         n = self.obs_modes
@@ -328,10 +333,10 @@ class _ObservationPolicy:
         records the torque it commands for the next update; ``torque`` and ``torque_components`` use the
         current estimate without updating it.
         """
+        arr, single = self._validated(observation)
         if self.observer is not None:
-            arr = self._checked_sensor_batch(observation)
             self.observer.update(arr[:, :4], episode_start)
-        arr, single = self._observation(observation)
+            arr = self._state_observation(arr)
         if not self.stateful:
             tau_s, tau_f = self._components(arr)
         else:
@@ -346,17 +351,6 @@ class _ObservationPolicy:
         if self.observer is not None:
             self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
         return (action[0] if single else action), state
-
-    def _checked_sensor_batch(self, obs: Any) -> np.ndarray:
-        try:
-            arr = np.asarray(obs, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"observation must be a numeric array of shape ({SENSOR_OBS_DIM},) or (B, 9)") from None
-        if arr.ndim not in (1, 2) or arr.shape[-1] != SENSOR_OBS_DIM:
-            raise ValueError(f"observation must have shape (9,) or (B, 9) (observation='sensors'), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("observation must be finite (it contains NaN or inf)")
-        return np.atleast_2d(arr)
 
 
 def observer_for_env(env: Any, **kwargs: Any) -> Any:
@@ -641,7 +635,7 @@ class CompositeController(ComputedTorqueController):
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
             q_s = slow_manifold(self.model, parts["theta_dot"], tau_s, parts["theta"])[1]
-        elif self.gravity_moment != 0.0 or np.any(self._q_gravity):
+        elif self.gravity_moment != 0.0:  # with g > 0 (and only then) the sag q_gravity is nonzero too
             cos_theta = np.cos(parts["theta"])[:, None]
             q_s = (tau_s[:, None] - self.gravity_moment * cos_theta) * self._G + cos_theta * self._q_gravity
         else:

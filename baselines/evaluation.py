@@ -56,6 +56,8 @@ class TrajectoryRecorder:
         self.states: dict[str, list[np.ndarray]] = {k: [self._rows(info[k])] for k in (*self.STATES, "q", "q_dot")}
         self.steps: dict[str, list[np.ndarray]] = {k: [] for k in self.STEPS}
         self.components: dict[str, list[np.ndarray]] = {"tau_s": [], "tau_f": []}
+        self._stacked: dict[str, np.ndarray] = {}
+        self._stacked_at = -1  # the number of steps self._stacked holds
 
     def _rows(self, value: Any) -> np.ndarray:
         """A value of the info as rows of the batch: (N,) or (N, n)."""
@@ -78,7 +80,7 @@ class TrajectoryRecorder:
 
     def trajectory(self, i: int, steps: int, terminated: bool, dt: float, max_torque: float) -> dict[str, np.ndarray]:
         """Env i's first ``steps`` steps as the dict :func:`metrics` takes."""
-        if getattr(self, "_stacked_at", -1) != len(self.steps["tau"]):  # stack the lists once per set of records
+        if self._stacked_at != len(self.steps["tau"]):  # stack the lists once per set of records
             self._stacked = {k: np.stack(v) for k, v in (*self.states.items(), *self.steps.items(),
                                                           *self.components.items()) if v}  # fmt: skip
             self._stacked_at = len(self.steps["tau"])

@@ -40,11 +40,12 @@ from baselines.singular_perturbation import discretize
 from flexarm_env.dynamics import linearize
 from flexarm_env.modes import ModalModel
 from flexarm_env.plant import SensorSpec
+from flexarm_env.task import SENSOR_CHANNELS as _OBSERVATION_CHANNELS
 from flexarm_env.validate import check_real
 
 __all__ = ["KalmanObserver", "MEASUREMENT_STD_FLOOR", "SENSOR_CHANNELS", "measurement_model"]
 
-SENSOR_CHANNELS = ("theta", "theta_dot", "root_moment", "tip_acceleration")
+SENSOR_CHANNELS = _OBSERVATION_CHANNELS[:4]  # the measured channels of observation="sensors" (the rest: reference)
 # [rad, rad/s, N m, m/s^2]: the smallest measurement std the filter assumes (exact sensors included)
 MEASUREMENT_STD_FLOOR = (1e-5, 1e-3, 1e-3, 1e-2)
 
@@ -172,72 +173,64 @@ class KalmanObserver:
         self._tau: np.ndarray | None = None  # (B,) the torque applied since the last update [N m]
 
     # ------------------------------------------------------------------ state
-    def reset(self, y: Any = None, rows: Any = None) -> None:
-        """Start new estimates: at rest with the measured theta and theta_dot (``y``: (B, 4) or (4,) sensor
-        channels), or all zero without ``y``. ``rows`` (bool mask or indices) restarts only those rows."""
-        if y is None:
-            if rows is None:
-                self.x_hat, self._tau = None, None
-                return
-            y = np.zeros((len(self.x_hat), 4))
-        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+    def _start(self, y: np.ndarray) -> np.ndarray:
+        """Starting estimates for measurements y (B, 4): at rest with the measured theta and theta_dot, then
+        corrected by the same measurement (no torque has acted yet), which gives the modes a first estimate."""
         start = np.zeros((y.shape[0], self.nx))
         start[:, 0] = y[:, 0]
         start[:, self.n_modes + 1] = y[:, 1]
-        # the first measurement corrects the modal part too (no torque has acted yet)
-        start = start + (y - start @ self.C.T) @ self.M.T
-        if rows is None or self.x_hat is None or len(self.x_hat) != y.shape[0]:
-            self.x_hat = start
-            self._tau = np.zeros(y.shape[0])
-        else:
-            self.x_hat[rows] = start[rows]
-            self._tau[rows] = 0.0
+        return start + (y - start @ self.C.T) @ self.M.T
+
+    def _step(self, x: np.ndarray, tau: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """One predict (``Phi x + Gamma tau``) and correct (the gain M on the innovation) of estimates x."""
+        prior = x @ self.Phi.T + tau[:, None] * self.Gamma[:, 0]
+        return prior + (y - prior @ self.C.T - tau[:, None] * self.D[:, 0]) @ self.M.T
+
+    def reset(self, y: Any = None) -> None:
+        """Start new estimates of a whole batch from its sensor channels ``y`` ((B, 4) or (4,), see
+        :meth:`_start`), or forget them without ``y`` (the next :meth:`update` starts from its measurements)."""
+        if y is None:
+            self.x_hat, self._tau = None, None
+            return
+        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        self.x_hat = self._start(y)
+        self._tau = np.zeros(y.shape[0])
 
     def restart(self, y: Any, rows: Any) -> None:
-        """Start new estimates of ``rows`` (indices into the batch the observer holds) from their measurements
-        ``y`` (len(rows), 4), as :meth:`reset` does for a whole batch."""
-        idx = np.asarray(rows).reshape(-1)
-        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
-        start = np.zeros((y.shape[0], self.nx))
-        start[:, 0] = y[:, 0]
-        start[:, self.n_modes + 1] = y[:, 1]
-        self.x_hat[idx] = start + (y - start @ self.C.T) @ self.M.T
-        self._tau[idx] = 0.0
+        """Start new estimates of ``rows`` (indices, a mask or a slice into the batch the observer holds) from
+        their measurements ``y`` (one row each), as :meth:`reset` does for a whole batch."""
+        self.x_hat[rows] = self._start(np.atleast_2d(np.asarray(y, dtype=np.float64)))
+        self._tau[rows] = 0.0
 
     def update(self, y: Any, episode_start: Any = None, rows: Any = None) -> np.ndarray:
         """Fold in the measurements ``y`` (B, 4) taken after the torque given to :meth:`applied`; rows with
         ``episode_start`` (or every row on the first call, or when B changes) restart from ``y``. Returns the
         estimates (B, nx), ``[theta, q, theta_dot, q_dot]`` of the nominal model (then the torque offset).
-        ``rows`` (indices into a batch the observer already holds): update only those, ``y`` being theirs."""
+        ``rows`` (indices, a mask or a slice into a batch the observer already holds): update only those, ``y``
+        being theirs."""
         y = np.atleast_2d(np.asarray(y, dtype=np.float64))
         if y.shape[1] != 4:
             raise ValueError(f"y must have the 4 sensor channels {SENSOR_CHANNELS}, got shape {y.shape}")
         if rows is not None:
-            idx = np.asarray(rows).reshape(-1)
-            x, tau = self.x_hat[idx], self._tau[idx]
-            prior = x @ self.Phi.T + tau[:, None] * self.Gamma[:, 0]
-            innovation = y - prior @ self.C.T - tau[:, None] * self.D[:, 0]
-            self.x_hat[idx] = prior + innovation @ self.M.T
-            return self.x_hat[idx]
+            self.x_hat[rows] = self._step(self.x_hat[rows], self._tau[rows], y)
+            return self.x_hat[rows]
         B = y.shape[0]
         if self.x_hat is None or len(self.x_hat) != B:
             self.reset(y)
             return self.x_hat
-        prior = self.x_hat @ self.Phi.T + self._tau[:, None] * self.Gamma[:, 0]
-        innovation = y - prior @ self.C.T - self._tau[:, None] * self.D[:, 0]
-        self.x_hat = prior + innovation @ self.M.T
+        self.x_hat = self._step(self.x_hat, self._tau, y)
         if episode_start is not None:
-            start = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (B,))
-            if start.any():
-                self.reset(y, start.copy())
+            start = np.flatnonzero(np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (B,)))
+            if start.size:
+                self.restart(y[start], start)
         return self.x_hat
 
     def applied(self, tau: Any, rows: Any = None) -> None:
         """The torque [N m] applied during the coming step, per row (the commanded one, after the limit);
-        ``rows``: of those rows only."""
+        ``rows``: of those rows only (indices, a mask or a slice)."""
         tau = np.asarray(tau, dtype=np.float64).reshape(-1)
         if rows is not None:
-            self._tau[np.asarray(rows).reshape(-1)] = tau
+            self._tau[rows] = tau
             return
         self._tau = np.broadcast_to(tau, (len(self.x_hat),)).copy()
 
