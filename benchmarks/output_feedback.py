@@ -1,12 +1,13 @@
 """Output feedback against full state: the composite law on the Kalman observer's estimate (``observation=
 "sensors"``) and on the modal state, on the same plants.
 
-    PYTHONPATH=. python benchmarks/output_feedback.py [--plants 50] [--out docs/output_feedback.md]
+    PYTHONPATH=. python benchmarks/output_feedback.py [--plants 50] [--first K] [--out FILE]
 
 Cases: the nominal plant (exact sensors), ``sensor_noise`` at each level (fixed plants), and randomised
-``combined`` at medium on ``flexarm_env.HEADLINE_TEST_SEEDS`` (the plant has 4 modes, the model and the observer
-2, plus friction, actuator lag, delay, noise and a random disturbance). Metrics as ``baselines.evaluation.metrics``:
-tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s.
+``combined`` at medium on ``flexarm_env.HEADLINE_TEST_SEEDS``, or ``TEST_SEEDS[K:K+plants]`` with ``--first K``
+(the plant has 4 modes, the model and the observer 2, plus friction, actuator lag, delay, noise and a random
+disturbance). Metrics as ``baselines.evaluation.metrics``: tracking = RMS error for t >= 1 s, vibration = RMS
+of the tip deflection high-passed at 3 Hz for t >= 0.5 s.
 Nothing here was tuned: the observer runs with its defaults (``baselines.observer.KalmanObserver``).
 """
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from baselines.controllers import CompositeController
 from baselines.robustness import batched_rollout
-from flexarm_env import HEADLINE_TEST_SEEDS, LEVELS
+from flexarm_env import HEADLINE_TEST_SEEDS, LEVELS, TEST_SEEDS
 
 TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
 
@@ -50,12 +51,15 @@ def _case(scenario: str, level: str, randomize: bool, seeds: list[int]) -> dict[
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plants", type=int, default=50, help="randomised combined test plants (default 50)")
+    p.add_argument("--first", type=int, default=None, metavar="K",
+                   help="combined plants TEST_SEEDS[K:K+plants] instead of HEADLINE_TEST_SEEDS")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="also write the markdown table here")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     cases = [("nominal", "medium", False, [0])]
     cases += [("sensor_noise", lv, False, [0, 1, 2, 3, 4]) for lv in LEVELS]
-    cases.append(("combined", "medium", True, list(HEADLINE_TEST_SEEDS[: args.plants])))
+    test = HEADLINE_TEST_SEEDS if args.first is None else TEST_SEEDS[args.first : args.first + args.plants]
+    cases.append(("combined", "medium", True, list(test[: args.plants])))
     lines = [
         "| case | plants | tracking RMS, state [rad] | sensors [rad] | ratio (mean, max) | vibration ratio "
         "(mean, max) | terminated (state, sensors) |",
