@@ -87,6 +87,8 @@ class ResidualConfig:
     observer_features: bool = _setting(False, POLICY)  # "sensors": add the observer's estimated modes and rates
     observation_lowpass_hz: float = _setting(0.0, POLICY)  # [Hz] low-pass of the measured features (0: off)
     slow_time_constant: float = _setting(0.0, POLICY)  # [s] adds the low-passed e and e theta_d_ddot (0: off)
+    base_disturbance_bandwidth: float | None = _setting(None, POLICY)  # [rad/s] the composite base with a hub
+    # disturbance observer of this bandwidth (baselines.disturbance; full-state observations only); None: without
     # the episode
     duration: float = _setting(DEFAULT_DURATION, EPISODE)  # [s] truncation
     reward_scale: float = _setting(1.0, EPISODE)  # factor on the summed env rewards of a hold
@@ -109,6 +111,13 @@ class ResidualConfig:
 
         if self.scale is not None:
             put("scale", check_real("scale", self.scale, positive=True, unit=" [N m]"))
+        if self.base_disturbance_bandwidth is not None:
+            put("base_disturbance_bandwidth", check_real("base_disturbance_bandwidth",
+                                                         self.base_disturbance_bandwidth, positive=True,
+                                                         unit=" [rad/s]"))  # fmt: skip
+            if self.observation == "sensors":
+                raise ValueError("base_disturbance_bandwidth needs a full-state observation (with 'sensors' the "
+                                 "base's observer estimates the disturbance)")  # fmt: skip
         put("decision_period", check_int("decision_period", self.decision_period, minimum=1))
         put("include_tau_base", check_bool("include_tau_base", self.include_tau_base))
         put("observer_features", check_bool("observer_features", self.observer_features))
@@ -306,7 +315,10 @@ class ResidualFeatures:
         if isinstance(base, str) and base == "composite":
             from baselines.controllers import CompositeController
 
-            base = CompositeController.for_env(env)
+            base = CompositeController.for_env(env, disturbance_bandwidth=config.base_disturbance_bandwidth)
+        elif config.base_disturbance_bandwidth is not None:
+            raise ValueError("base_disturbance_bandwidth configures the 'composite' base; give a built controller "
+                             f"its own observer instead (base={base!r})")  # fmt: skip
         if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
             raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
         self.config = config
@@ -320,6 +332,8 @@ class ResidualFeatures:
             )
         # an output-feedback base (its observer) is advanced here, once per env step, with the applied torque
         self.observer = getattr(base, "observer", None) if base is not None else None
+        # so is a base's hub disturbance observer, which must hear of the residual too (or it would cancel it)
+        self.dob = getattr(base, "disturbance_observer", None) if base is not None else None
         self.dt = float(u.dt)
         self.max_torque = float(u.max_torque)
         self.n_modes = int(u.n_modes)
@@ -380,6 +394,16 @@ class ResidualFeatures:
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
         """The base torque of ``rows``' new observations; an output-feedback base's observer folds them in first
         (restarts on them at an episode start)."""
+        if self.dob is not None:
+            arr = np.asarray(obs, dtype=np.float64)
+            if start:
+                if self.dob.d_hat is None or len(self.dob.d_hat) != self.num:
+                    self.dob.reset(np.zeros((self.num, arr.shape[1])))
+                self.dob.restart(arr, rows)
+            else:
+                self.dob.update(arr, rows=rows)
+            tau_s, tau_f = self.base._components(arr)
+            return np.asarray(tau_s - self.dob.d_hat[rows] + tau_f, dtype=np.float64).reshape(obs.shape[0])
         if self.observer is None:
             return self.base_torque(obs)
         y = np.asarray(obs, dtype=np.float64)[:, :4]
@@ -449,6 +473,8 @@ class ResidualFeatures:
         act = np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
         if self.observer is not None:
             self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
+        if self.dob is not None:
+            self.dob.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:

@@ -205,9 +205,30 @@ def paper_fast_gain(model: ModalModel) -> np.ndarray:
 class _ObservationPolicy:
     """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
 
-    def __init__(self, *, obs_modes: int, max_torque: float, observer: Any = None) -> None:
+    def __init__(
+        self, *, obs_modes: int, max_torque: float, observer: Any = None, disturbance_observer: Any = None
+    ) -> None:
         self.obs_modes = check_int("obs_modes", obs_modes, minimum=1)
         self.max_torque = _finite_float("max_torque", max_torque, positive=True)
+        if disturbance_observer is not None:
+            from baselines.disturbance import HubDisturbanceObserver
+
+            if not isinstance(disturbance_observer, HubDisturbanceObserver):
+                raise TypeError(
+                    "disturbance_observer must be a HubDisturbanceObserver or None, "
+                    f"got {type(disturbance_observer).__name__}"
+                )
+            if observer is not None:
+                raise ValueError(
+                    "disturbance_observer needs the full state; with sensors the observer's torque-offset state "
+                    "estimates the disturbance already"
+                )
+            if disturbance_observer.obs_modes != self.obs_modes:
+                raise ValueError(
+                    f"the disturbance observer reads {disturbance_observer.obs_modes} observed modes, the law "
+                    f"{self.obs_modes}"
+                )
+        self.disturbance_observer = disturbance_observer
         if observer is not None:
             from baselines.observer import KalmanObserver
 
@@ -291,17 +312,29 @@ class _ObservationPolicy:
         pass
 
     def reset(self) -> None:
-        """Forget the memory of a stateful controller and the observer's estimates (start of an episode for
+        """Forget the memory of a stateful controller and the observers' estimates (start of an episode for
         every batch row)."""
         self._last = None
         if self.observer is not None:
             self.observer.reset()
+        if self.disturbance_observer is not None:
+            self.disturbance_observer.reset()
 
     def _peek(self, arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         last = self._last
         if last is not None and last[0].shape == arr.shape and np.array_equal(last[0], arr):
             return last[1], last[2]
-        return self._components(arr)
+        tau_s, tau_f = self._components(arr)
+        return self.compensated(tau_s), tau_f
+
+    def compensated(self, tau_s: np.ndarray, rows: Any = None) -> np.ndarray:
+        """``tau_s - d_hat`` with a disturbance observer (its current estimate of ``rows``, all rows without;
+        no compensation for a batch it holds no estimate of), ``tau_s`` without one."""
+        dob = self.disturbance_observer
+        if dob is None or dob.d_hat is None:
+            return tau_s
+        d = dob.d_hat if rows is None else dob.d_hat[rows]
+        return tau_s - d if d.shape == np.shape(tau_s) else tau_s
 
     def torque_components(self, obs: Any) -> tuple[np.ndarray | float, np.ndarray | float]:
         """``(tau_s, tau_f)`` [N m] before the actuator limit: floats for one observation, (B,) arrays for a batch."""
@@ -337,19 +370,27 @@ class _ObservationPolicy:
         if self.observer is not None:
             self.observer.update(arr[:, :4], episode_start)
             arr = self._state_observation(arr)
+        dob = self.disturbance_observer
+        if dob is not None:
+            dob.update(arr, episode_start)
         if not self.stateful:
             tau_s, tau_f = self._components(arr)
+            tau_s = self.compensated(tau_s)
         else:
             start = None
             if episode_start is not None:
                 start = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (arr.shape[0],))
             self._begin_step(arr, start)
             tau_s, tau_f = self._components(arr)
+            tau_s = self.compensated(tau_s)
             self._end_step(arr, tau_s + tau_f)
+        if self.stateful or dob is not None:
             self._last = (arr.copy(), tau_s, tau_f)
         action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
         if self.observer is not None:
             self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
+        if dob is not None:
+            dob.applied(action[:, 0].astype(np.float64) * self.max_torque)
         return (action[0] if single else action), state
 
 
@@ -366,6 +407,19 @@ def observer_for_env(env: Any, **kwargs: Any) -> Any:
     n_est = kwargs.pop("n_modes", u.nominal_model.n_modes)
     model = u.nominal_model if n_est == u.nominal_model.n_modes else modal_model(u.nominal_model.params, n_est)
     return KalmanObserver(model, u.dt, sensor=u.plant.sensor, **kwargs)
+
+
+def disturbance_observer_for(model: ModalModel, env: Any, bandwidth: float | None) -> Any:
+    """A :class:`~baselines.disturbance.HubDisturbanceObserver` on ``model`` for the env's observation and dt
+    (None for ``bandwidth=None``); an ``observation="sensors"`` env is refused (its observer has the offset)."""
+    if bandwidth is None:
+        return None
+    from baselines.disturbance import HubDisturbanceObserver
+
+    u = env.unwrapped
+    if getattr(u, "observation", "state") == "sensors":
+        raise ValueError("disturbance_bandwidth needs a full-state env; a sensors env's observer estimates it")
+    return HubDisturbanceObserver(model, obs_modes=u.n_modes, dt=u.dt, bandwidth=bandwidth)
 
 
 def _design_model(env_model: ModalModel, n_modes: int | None) -> ModalModel:
@@ -401,6 +455,7 @@ class ComputedTorqueController(_ObservationPolicy):
         gains: SlowGains | None = None,
         obs_modes: int | None = None,
         observer: Any = None,
+        disturbance_observer: Any = None,
     ) -> None:
         if not isinstance(model, ModalModel):
             raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
@@ -408,7 +463,9 @@ class ComputedTorqueController(_ObservationPolicy):
         if not isinstance(gains, SlowGains):
             raise TypeError(f"gains must be a SlowGains, got {type(gains).__name__}")
         obs_modes = model.n_modes if obs_modes is None else obs_modes
-        super().__init__(obs_modes=obs_modes, max_torque=max_torque, observer=observer)
+        super().__init__(
+            obs_modes=obs_modes, max_torque=max_torque, observer=observer, disturbance_observer=disturbance_observer
+        )
         if model.n_modes > self.obs_modes:
             raise ValueError(f"the design model has {model.n_modes} modes but the observation only {self.obs_modes}")
         self.model = model
@@ -532,8 +589,16 @@ class CompositeController(ComputedTorqueController):
         obs_modes: int | None = None,
         observer: Any = None,
         fast_on_deviation: Literal["off", "reference", "state"] = "off",
+        disturbance_observer: Any = None,
     ) -> None:
-        super().__init__(model, max_torque=max_torque, gains=gains, obs_modes=obs_modes, observer=observer)
+        super().__init__(
+            model,
+            max_torque=max_torque,
+            gains=gains,
+            obs_modes=obs_modes,
+            observer=observer,
+            disturbance_observer=disturbance_observer,
+        )
         self.dt = _finite_float("dt", dt, positive=True)
         if not isinstance(fast_on_deviation, str):
             raise TypeError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
@@ -591,13 +656,16 @@ class CompositeController(ComputedTorqueController):
         fast_design: FastDesign | None = None,
         n_modes: int | None = None,
         fast_on_deviation: Literal["off", "reference", "state"] = "off",
+        disturbance_bandwidth: float | None = None,
     ) -> CompositeController:
         """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
         ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
-        estimate)."""
+        estimate). ``disturbance_bandwidth`` [rad/s] (full-state envs only): subtract the estimate of a
+        :class:`~baselines.disturbance.HubDisturbanceObserver` with that bandwidth from ``tau_s``."""
         u = env.unwrapped
+        model = _design_model(u.nominal_model, n_modes)
         return cls(
-            _design_model(u.nominal_model, n_modes),
+            model,
             max_torque=u.max_torque,
             dt=u.dt,
             gains=gains,
@@ -606,6 +674,7 @@ class CompositeController(ComputedTorqueController):
             obs_modes=u.n_modes,
             observer=observer_for_env(env),
             fast_on_deviation=fast_on_deviation,
+            disturbance_observer=disturbance_observer_for(model, u, disturbance_bandwidth),
         )
 
     @classmethod
