@@ -121,20 +121,27 @@ def register(subparsers: Any) -> None:
 
     cp = subparsers.add_parser(
         "compare",
-        help="baseline vs residual vs from-scratch vs ILC: tables, learning curves, torque traces",
+        help="the residual against every classical competitor: one table and one tracking/vibration figure",
         description=(
-            "Evaluate the composite baseline, the trained residual runs (--runs, one per training seed), the "
-            "from-scratch runs, iterative learning control and, as a reference, the composite designed on each "
-            "test plant's true model, on held-out test plants (TEST_SEEDS) of the combined scenario "
-            "(randomised and fixed), on nominal, and on unseen references; write report.md, results.json, "
-            "learning_curves.png and torques.png to --out."
+            "Evaluate the classical competitors (baselines.competitors: the composite baseline, its variants with "
+            "a disturbance observer, adaptive, input shaping, output feedback, ILC learned over training plants, "
+            "and the not deployable true-model oracle), the trained residual runs (--runs, one per training seed, "
+            "grouped by their base) and the from-scratch runs on the 50 held-out headline test plants "
+            "(flexarm_env.HEADLINE_TEST_SEEDS) of the randomised combined scenario, on the nominal plant and on "
+            "faster references (a 1.5 Hz sine, a chirp to 2 Hz) and a multisine; write report.md, results.json, "
+            "tradeoff.png (cut against vibration) and, with runs, learning_curves.png and torques.png to --out."
         ),
     )
-    cp.add_argument("--runs", nargs="+", required=True, help="residual run folders (>= 3 seeds for a CI)")
+    cp.add_argument("--runs", nargs="*", default=[], help="residual run folders (one per training seed)")
     cp.add_argument("--scratch-runs", nargs="*", default=[], help="from-scratch run folders")
     cp.add_argument("--out", required=True)
-    cp.add_argument("--test-plants", type=_positive_int, default=10, help="TEST_SEEDS per case (default 10)")
-    cp.add_argument("--ilc-trials", type=_nonnegative_int, default=20, help="ILC learning trials (0: no ILC)")
+    cp.add_argument("--test-plants", type=_positive_int, default=50,
+                    help="the first K of HEADLINE_TEST_SEEDS per case (default all 50)")  # fmt: skip
+    cp.add_argument("--ilc-episodes", type=_nonnegative_int, default=100,
+                    help="training-plant episodes the ILC learns on, 4 trials each (default 100: the residual's "
+                         "50k decisions of 10 ms; 0: no ILC)")  # fmt: skip
+    cp.add_argument("--competitors", nargs="+", default=None, metavar="NAME",
+                    help="classical rows to run (default all of baselines.competitors.COMPETITORS)")  # fmt: skip
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
     cp.add_argument("--trust-pickle", action="store_true", help=_TRUST_HELP)
@@ -317,9 +324,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from agents.grid import require_ray
 
         require_ray()
+    from baselines.competitors import COMPETITORS
+
+    unknown = sorted(set(args.competitors or []) - set(COMPETITORS))
+    if unknown:
+        raise CommandError(f"argument --competitors: unknown {unknown}; valid: {' '.join(COMPETITORS)}")
     make_out(args.out)
-    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_trials=args.ilc_trials,
-                best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address)  # fmt: skip
+    from agents.comparison import make_report
+
+    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=args.ilc_episodes,
+                best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
+                competitors=args.competitors)  # fmt: skip
     print(f"wrote {args.out}/report.md")
     return 0
 
@@ -341,140 +356,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------- the comparison report
-# evaluation cases: name -> (FlexLink-v0 kwargs, description). The RL policies were trained on the first one's
-# distribution (other plants of it: the test seeds); the others are generalisation tests.
-CASES: dict[str, tuple[dict[str, Any], str]] = {
-    "combined_random": ({"scenario": "combined", "randomize": True}, "combined, randomised test plants, sine 1 Hz"),
-    "nominal": ({"scenario": "nominal"}, "nominal plant, sine 1 Hz"),
-    "combined_fixed": ({"scenario": "combined"}, "combined fixed plant (ILC's home), sine 1 Hz"),
-    "unseen_sine": (
-        {"scenario": "combined", "randomize": True, "reference": ("sine", {"frequency": 0.7, "amplitude": 0.8})},
-        "combined randomised, unseen reference: sine 0.7 Hz, 0.8 rad",
-    ),
-    "unseen_multisine": (
-        {"scenario": "combined", "randomize": True, "reference": "multisine"},
-        "combined randomised, unseen reference: multisine 0.3-2.1 Hz",
-    ),
-}
-METRICS = ("rms_tracking_error_after_1s", "vibration_rms", "peak_torque", "rms_torque")
-
-
-def _ci(values: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of a 95 % t-interval (nan for one value): :func:`baselines.stats.t_interval`."""
-    from baselines.stats import t_interval
-
-    return t_interval(values)
-
-
-def evaluate_cases(
-    runs: list[str],
-    scratch_runs: list[str],
-    test_plants: int = 10,
-    ilc_trials: int = 20,
-    best: bool = False,
-    cases: dict[str, tuple[dict[str, Any], str]] | None = None,
-    trust_pickle: bool = False,
-    backend: str = "serial",
-    address: str | None = None,
-) -> dict[str, Any]:
-    """Per case and controller, per test plant metrics: ``{case: {controller: [[metrics per plant] per run]}}``;
-    each (case, controller, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task)."""
-    import gymnasium as gym
-
-    import flexarm_env
-    from baselines.ilc import ILCController
-
-    cases = CASES if cases is None else cases
-    seeds = list(flexarm_env.TEST_SEEDS[:test_plants])
-    ilc = None
-    if ilc_trials:
-        learn_env = gym.make("FlexLink-v0", scenario="combined")
-        ilc = ILCController.for_env(learn_env)
-        ilc.learn(learn_env, ilc_trials, seed=int(flexarm_env.TRAIN_SEEDS[0]))
-    units = []
-    for case, (kw, _) in cases.items():
-        names = ["composite", "true_model", *(["ilc", "ilc_online"] if ilc is not None else []), "residual",
-                 *(["scratch"] if scratch_runs else [])]  # fmt: skip
-        for name in names:
-            for run in {"residual": runs, "scratch": scratch_runs}.get(name, [None]):
-                units.append({"case": case, "kw": kw, "name": name, "run": run, "seeds": seeds, "ilc": ilc,
-                              "best": best, "trust_pickle": trust_pickle})  # fmt: skip
-    from agents.grid import map_units
-
-    results: dict[str, Any] = {}
-    for unit, rows in zip(units, map_units(case_rows, units, backend, address), strict=True):
-        results.setdefault(unit["case"], {}).setdefault(unit["name"], []).append(rows)
-    return results
-
-
-def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
-    """One controller (one run of it) on one case's test plants: the unit of ``compare --backend ray``."""
-    import gymnasium as gym
-
-    from agents.train import ResidualPolicy
-    from baselines.controllers import CompositeController, TrueModelComposite
-    from baselines.evaluation import metrics, rollout
-    from baselines.ilc import ILCController
-
-    env = gym.make("FlexLink-v0", **unit["kw"])
-    name, ilc = unit["name"], unit["ilc"]
-    if name == "composite":
-        pol = CompositeController.for_env(env)
-    elif name == "true_model":
-        pol = TrueModelComposite(env)
-    elif name == "ilc":
-        pol = ilc
-    elif name == "ilc_online":
-        pol = ILCController.for_env(env, online=True)
-    else:
-        pol = ResidualPolicy.load(unit["run"], env, best=unit["best"], trust_pickle=unit["trust_pickle"])
-    rows = []
-    for s in unit["seeds"]:
-        if name == "ilc_online":
-            pol.u = ilc.u.copy()
-        if hasattr(pol, "reset"):
-            pol.reset()
-        traj = rollout(env, pol, seed=s)
-        m = metrics(traj)
-        m["terminated"] = bool(traj["terminated"])
-        if m["terminated"] and traj["t"][-1] < 1.0:  # ended before the window: count its whole run
-            m["rms_tracking_error_after_1s"] = m["rms_tracking_error"]
-        rows.append(m)
-    return rows
-
-
-def summarise(results: dict[str, Any]) -> dict[str, Any]:
-    """Means, CIs over training seeds, improvement ratios and no-harm rates from :func:`evaluate_cases`."""
-    import numpy as np
-
-    key = "rms_tracking_error_after_1s"
-    summary: dict[str, Any] = {}
-    for case, ctrls in results.items():
-        base = np.array([m[key] for m in ctrls["composite"][0]])
-        base_vib = np.array([m["vibration_rms"] for m in ctrls["composite"][0]])
-        rows = {}
-        for name, per_run in ctrls.items():
-            err = np.array([[m[key] for m in rows_] for rows_ in per_run])  # runs x plants
-            vib = np.array([[m["vibration_rms"] for m in rows_] for rows_ in per_run])
-            run_means = err.mean(axis=1)
-            mean, ci = _ci(list(run_means))
-            ratio = 1.0 - err.mean(axis=1) / base.mean()  # per run
-            r_mean, r_ci = _ci(list(ratio))
-            term = np.array([[m.get("terminated", False) for m in rows_] for rows_ in per_run])
-            rows[name] = {
-                "terminated_rate": float(term.mean()),
-                "rms_error_mean": mean, "rms_error_ci95": ci, "runs": int(err.shape[0]), "plants": int(err.shape[1]),
-                "improvement_mean": r_mean, "improvement_ci95": r_ci,
-                "no_harm_rate": float(np.mean((err <= base[None, :] + 1e-12) & ~term)),
-                "vibration_mean": float(vib.mean()), "vibration_ratio": float(vib.mean() / base_vib.mean()),
-                "peak_torque_mean": float(np.mean([[m["peak_torque"] for m in r] for r in per_run])),
-                "per_run_rms_error": [float(x) for x in run_means],
-            }  # fmt: skip
-        summary[case] = rows
-    return summary
-
-
+# --------------------------------------------------------------------------- the comparison report's figures
 def _learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None:
     """EvalCallback's mean return on the held-out plants, relative to the composite baseline's return on the same
     plants under the same reward (1 = the baseline; below 1 = better)."""
@@ -580,56 +462,3 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def report_markdown(summary: dict[str, Any], descriptions: dict[str, str]) -> str:
-    names = {"composite": "composite (baseline)", "ilc": "ILC (table learned on the fixed plant)",
-             "ilc_online": "ILC, still learning in the episode", "residual": "residual SAC",
-             "scratch": "SAC from scratch",
-             "true_model": "reference: composite on each plant's true model (not deployable)"}  # fmt: skip
-    lines = [
-        "RMS error after 1 s (of an episode that terminated before 1 s: over its whole run); vibration: RMS of the "
-        "tip deflection high-passed at 3 Hz after 0.5 s; no-harm: share of (run, plant) pairs with an error <= the "
-        "baseline's on the same plant and seed (a terminated episode is harm); the CI is a t-interval over the "
-        "training runs' means (none for one run).",
-        "",
-    ]
-    for case, rows in summary.items():
-        lines.append(f"### {case}: {descriptions.get(case, '')}\n")
-        lines.append(
-            "| controller | RMS error after 1 s [rad] (mean ± 95% CI over runs) | improvement vs baseline "
-            "| no-harm rate | vibration RMS [mm] (ratio) | peak torque [N m] | terminated | runs x plants |"
-        )
-        lines.append("|---|---|---|---|---|---|---|---|")
-        for name, r in rows.items():
-            ci = "" if r["rms_error_ci95"] != r["rms_error_ci95"] else f" ± {r['rms_error_ci95']:.4f}"
-            ici = "" if r["improvement_ci95"] != r["improvement_ci95"] else f" ± {100 * r['improvement_ci95']:.0f}"
-            lines.append(
-                f"| {names.get(name, name)} | {r['rms_error_mean']:.4f}{ci} "
-                f"| {100 * r['improvement_mean']:+.0f}{ici} % "
-                f"| {100 * r['no_harm_rate']:.0f} % | {1e3 * r['vibration_mean']:.2f} ({r['vibration_ratio']:.2f}) "
-                f"| {r['peak_torque_mean']:.0f} | {100 * r['terminated_rate']:.0f} % | {r['runs']} x {r['plants']} |"
-            )
-        lines.append("")
-    return "\n".join(lines)
-
-
-def make_report(runs: list[str], scratch_runs: list[str], out: Any, test_plants: int = 10, ilc_trials: int = 20,
-                best: bool = False, trust_pickle: bool = False, backend: str = "serial",
-                address: str | None = None) -> dict[str, Any]:  # fmt: skip
-    """Evaluate, summarise and write ``report.md``, ``results.json``, ``learning_curves.png``, ``torques.png``."""
-    import json
-    from pathlib import Path
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_trials=ilc_trials, best=best,
-                             trust_pickle=trust_pickle, backend=backend, address=address)  # fmt: skip
-    summary = summarise(results)
-    _learning_curves(runs, scratch_runs, out / "learning_curves.png")
-    torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
-    with open(out / "results.json", "w") as f:
-        json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
-    text = report_markdown(summary, {k: v[1] for k, v in CASES.items()})
-    (out / "report.md").write_text("# Residual RL comparison\n\n" + text)
-    return summary

@@ -67,6 +67,7 @@ from baselines.controllers import (
     SlowGains,
     _design_model,
     _finite_float,
+    disturbance_observer_for,
     observer_for_env,
 )
 from flexarm_env.modes import ModalModel, modal_model
@@ -210,6 +211,7 @@ class AdaptiveCompositeController(CompositeController):
         compensate_friction: bool = False,
         schedule: Literal["slow", "full"] = "slow",
         observer: Any = None,
+        disturbance_observer: Any = None,
     ) -> None:
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
@@ -222,6 +224,7 @@ class AdaptiveCompositeController(CompositeController):
             obs_modes=obs_modes,
             fast_on_deviation=fast_on_deviation,
             observer=observer,
+            disturbance_observer=disturbance_observer,
         )
         self.stateful = True
         cfg = EstimatorConfig() if estimator is None else estimator
@@ -284,13 +287,16 @@ class AdaptiveCompositeController(CompositeController):
         estimator: EstimatorConfig | None = None,
         compensate_friction: bool = False,
         schedule: Literal["slow", "full"] = "slow",
+        disturbance_bandwidth: float | None = None,
     ) -> AdaptiveCompositeController:
         """Build from an env (wrapped or not, single or batched): its nominal model, dt and max_torque; on an
         ``observation="sensors"`` env with the output feedback of :func:`~baselines.controllers.observer_for_env`
-        (the estimator then works on the measured hub angle and rate and the estimated modes)."""
+        (the estimator then works on the measured hub angle and rate and the estimated modes);
+        ``disturbance_bandwidth`` as for :meth:`CompositeController.for_env`."""
         u = env.unwrapped
+        model = _design_model(u.nominal_model, n_modes)
         return cls(
-            _design_model(u.nominal_model, n_modes),
+            model,
             max_torque=u.max_torque,
             dt=u.dt,
             gains=gains,
@@ -301,6 +307,7 @@ class AdaptiveCompositeController(CompositeController):
             compensate_friction=compensate_friction,
             schedule=schedule,
             observer=observer_for_env(env),
+            disturbance_observer=disturbance_observer_for(model, u, disturbance_bandwidth),
         )
 
     # ------------------------------------------------------------------ estimates

@@ -14,7 +14,12 @@ Choices (all on VAL_SEEDS[:20], combined, medium, randomised; see docs/competito
   manifold deviation ("reference");
 * shaper: ZVD on the closed-loop first fast pole of the nominal design, advanced by its centroid;
 * ILC: learned over training plants (TRAIN_SEEDS of the same scenario) with the residual's data budget, learning
-  gain from {0.5, 0.1} of the default's.
+  gain from {0.5, 0.1} of the default's;
+* hub disturbance observer: bandwidth from DOB_BANDWIDTHS, with the paper's fast loop or on the manifold deviation;
+  with the adaptive composite at 50 and 100 rad/s.
+
+The rows and their settings are ``baselines.competitors.COMPETITORS`` (what ``flexarm compare`` runs); ``--split
+val`` adds the variants that were tried.
 """
 
 from __future__ import annotations
@@ -40,37 +45,33 @@ def residual_episode_budget() -> int:
     return int(round(cfg.n_timesteps * cfg.env.decision_period * 1e-3 / 5.0))
 
 
-def factories() -> dict[str, Any]:
+DOB_BANDWIDTHS = (5.0, 20.0, 50.0, 100.0, 200.0)  # [rad/s] tried on VAL for the hub disturbance observer
+
+
+def factories(split: str) -> dict[str, tuple[Any, str]]:
+    """name -> (factory, observation): the rows of baselines.competitors (those that run batched) and, on VAL, the
+    variants that were tried and not kept."""
     from baselines.adaptive import AdaptiveCompositeController
+    from baselines.competitors import COMPETITORS
     from baselines.controllers import CompositeController
-    from baselines.shaping import ShapedReferenceController
 
-    return {
-        "composite": CompositeController.for_env,
-        "composite_fast_on_deviation": lambda env: CompositeController.for_env(env, fast_on_deviation="reference"),
-        "adaptive": lambda env: AdaptiveCompositeController.for_env(env, fast_on_deviation="reference"),
-        "adaptive_paper_fast": AdaptiveCompositeController.for_env,
-        "adaptive_full_schedule": lambda env: AdaptiveCompositeController.for_env(env, schedule="full"),
-        "zvd_shaper": lambda env: ShapedReferenceController.for_env(env, kind="zvd"),
-    }
-
-
-def learn_ilc(gain: float, episodes: int) -> Any:
-    """ILC learned on ``episodes`` randomised training plants (4 trials each: the first period is not learned)."""
-    import gymnasium as gym
-
-    import flexarm_env
-    from baselines.ilc import ILCController
-
-    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
-    probe = ILCController.for_env(env)
-    ilc = ILCController.for_env(
-        env,
-        learning_gain=gain * probe.base.D11s * probe.base.gains.k_ps,
-        derivative_gain=gain * probe.base.D11s * probe.base.gains.k_vs,
+    rows = {name: (c.factory, c.observation) for name, c in COMPETITORS.items() if c.batched}
+    if split != "val":
+        return rows
+    rows["adaptive_paper_fast"] = (AdaptiveCompositeController.for_env, "state")
+    rows["adaptive_full_schedule"] = (lambda env: AdaptiveCompositeController.for_env(env, schedule="full"), "state")
+    for bw in DOB_BANDWIDTHS:
+        for dev in ("off", "reference"):
+            rows[f"composite_dob{bw:g}_{dev}"] = (
+                lambda env, bw=bw, dev=dev: CompositeController.for_env(env, disturbance_bandwidth=bw,
+                                                                        fast_on_deviation=dev),
+                "state",
+            )  # fmt: skip
+    rows["adaptive_dob50"] = (
+        lambda env: AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", disturbance_bandwidth=50.0),
+        "state",
     )
-    ilc.learn(env, 4 * episodes, seed=int(flexarm_env.TRAIN_SEEDS[0]))
-    return ilc
+    return rows
 
 
 def run_single(make: Any, seeds: list[int], **env_kwargs: Any) -> list[dict[str, float]]:
@@ -119,6 +120,7 @@ def summarise(rows: dict[str, list[dict[str, float]]], base: str = "composite", 
 
 def main(argv: list[str] | None = None) -> int:
     import flexarm_env
+    from baselines.competitors import ILC_GAIN_FRACTION, learn_ilc
     from baselines.controllers import CompositeController, TrueModelComposite
     from baselines.evaluation import rollout
     from baselines.reproduce import fast_on_deviation_variant, make_env
@@ -138,22 +140,22 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: dict[str, list[dict[str, float]]] = {}
     nominal: dict[str, float] = {}
-    for name, f in factories().items():
-        rows[name] = run_batched(f, seeds)
-        nominal[name] = run_single(f, [0], scenario="nominal")[0][KEY]
+    for name, (f, obs) in factories(args.split).items():
+        rows[name] = run_batched(f, seeds, observation=obs)
+        nominal[name] = run_single(f, [0], scenario="nominal", observation=obs)[0][KEY]
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
 
     budget = residual_episode_budget()
     ilc_choice = {}
     if args.split == "val":
         for g in ILC_GAINS:
-            ilc = learn_ilc(g, budget)
+            ilc = learn_ilc(budget, gain_fraction=g)
             key = f"ilc_train_plants_g{g}"
             rows[key] = run_single(lambda env, ilc=ilc: ilc, seeds, scenario="combined", randomize=True)
             nominal[key] = run_single(lambda env, ilc=ilc: ilc, [0], scenario="nominal")[0][KEY]
     else:
-        g = ILC_GAINS[1]  # chosen on VAL (docs/competitors.md)
-        ilc = learn_ilc(g, budget)
+        g = ILC_GAIN_FRACTION  # chosen on VAL (docs/competitors.md)
+        ilc = learn_ilc(budget, gain_fraction=g)
         rows["ilc_train_plants"] = run_single(lambda env: ilc, seeds, scenario="combined", randomize=True)
         nominal["ilc_train_plants"] = run_single(lambda env: ilc, [0], scenario="nominal")[0][KEY]
         ilc_choice = {"learning_gain_fraction": g, "episodes": budget, "trials": 4 * budget}

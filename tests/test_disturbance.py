@@ -174,3 +174,18 @@ def test_bad_settings_are_refused():
     dob = HubDisturbanceObserver(model, obs_modes=2, dt=1e-3, bandwidth=10.0)
     with pytest.raises(ValueError, match="shape"):
         dob.update(np.zeros((1, 5)))
+
+
+def test_adaptive_composite_takes_the_observer_too():
+    """The adaptive composite takes the observer as well: under friction and a step disturbance it tracks at
+    least twice as well with it."""
+    from baselines.adaptive import AdaptiveCompositeController
+
+    plant = _hub_plant(viscous=2.0, coulomb=3.0, step=10.0)
+    env = gym.make("FlexLink-v0", plant=plant)
+    e = {}
+    for bw in (None, 100.0):
+        ctrl = AdaptiveCompositeController.for_env(env, disturbance_bandwidth=bw)
+        e[bw] = metrics(rollout(env, ctrl))["rms_tracking_error_after_1s"]
+        assert (ctrl.disturbance_observer is None) == (bw is None)
+    assert e[100.0] < 0.5 * e[None]

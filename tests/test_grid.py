@@ -304,13 +304,13 @@ def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
 
 
 def test_compare_on_ray_equals_serial(tmp_path, local_ray):
-    from agents.rl_cli import CASES, evaluate_cases
+    from agents.comparison import CASES, evaluate_cases
 
     assert cli.main(["train", "--timesteps", "200", "--seed", "1", "--out", str(tmp_path / "run"), *TINY]) == 0
     cases = {k: CASES[k] for k in ("nominal", "combined_random")}
-    kw = {"test_plants": 2, "ilc_trials": 1, "cases": cases}
+    kw = {"test_plants": 2, "ilc_episodes": 1, "cases": cases, "competitors": ["composite", "oracle"]}
     serial = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], **kw)
     ray = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], backend="ray", **kw)
     assert serial == ray
-    assert list(serial["nominal"]) == ["composite", "true_model", "ilc", "ilc_online", "residual", "scratch"]
-    assert len(serial["nominal"]["residual"]) == 1 and len(serial["nominal"]["residual"][0]) == 2
+    assert list(serial["nominal"]) == ["composite", "oracle", "ilc", "residual[composite]", "scratch"]
+    assert len(serial["nominal"]["residual[composite]"]) == 1 and len(serial["nominal"]["residual[composite]"][0]) == 2

@@ -193,23 +193,36 @@ def test_shipped_model_in_the_batched_robustness_benchmark():
         assert r["metrics"]["rms_tracking_error_after_1s"] == pytest.approx(m["rms_tracking_error_after_1s"], rel=1e-5)
 
 
-def test_compare_tables_include_the_true_model_reference(tmp_path):
-    """evaluate_cases -> summarise -> report_markdown on one case and plant with the shipped model: every
-    controller has its row, the baseline's own improvement is 0 and the true-model reference is better on
-    combined's payload plant."""
+def test_compare_tables_have_every_row_and_the_oracle_is_better(tmp_path):
+    """evaluate_cases -> summarise -> report_markdown on one case and two headline plants with the shipped model:
+    every competitor and the residual have their row, the baseline's own cut is 0, the oracle is better than the
+    composite on combined's plants, and the report names them."""
     from pathlib import Path
 
-    from agents.rl_cli import CASES, evaluate_cases, report_markdown, summarise
+    from agents.comparison import CASES, evaluate_cases, report_markdown, summarise
+    from baselines.competitors import COMPETITORS
 
     model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.json"
     cases = {"combined_random": CASES["combined_random"]}
-    summary = summarise(evaluate_cases([str(model)], [], test_plants=1, ilc_trials=0, cases=cases))
+    summary = summarise(evaluate_cases([str(model)], [], test_plants=2, ilc_episodes=0, cases=cases))
     rows = summary["combined_random"]
-    assert set(rows) == {"composite", "true_model", "residual"}
-    assert rows["composite"]["improvement_mean"] == 0.0
-    assert rows["true_model"]["rms_error_mean"] < 0.8 * rows["composite"]["rms_error_mean"]
-    text = report_markdown(summary, {"combined_random": "x"})
-    assert "true model" in text and "residual SAC" in text
+    assert set(rows) == {*COMPETITORS, "residual[composite]"}
+    assert rows["composite"]["cut_mean"] == 0.0 and rows["composite"]["vibration_ratio"] == 1.0
+    assert rows["oracle"]["tracking_rms_mean"] < 0.8 * rows["composite"]["tracking_rms_mean"]
+    assert rows["residual[composite]"]["plants"] == 2
+    text = report_markdown(summary)
+    assert "NOT deployable" in text and "residual[composite]" in text
+
+
+def test_residual_rows_are_named_by_their_base():
+    from agents.comparison import residual_label
+
+    assert residual_label({"base": "composite"}) == "residual[composite]"
+    assert residual_label({"base": "composite", "base_disturbance_bandwidth": 100.0}) == (
+        "residual[composite + DOB 100 rad/s]"
+    )
+    assert residual_label({"base": "composite", "observation": "sensors"}) == "residual[composite_sensors]"
+    assert residual_label({"base": None}) == "scratch"
 
 
 def test_config_default_scale_is_the_wrappers():
@@ -217,3 +230,21 @@ def test_config_default_scale_is_the_wrappers():
     from agents.residual import DEFAULT_SCALE
 
     assert EnvConfig().scale == DEFAULT_SCALE
+
+
+def test_compare_command_writes_the_table_and_the_tradeoff_figure(tmp_path, capsys):
+    from pathlib import Path
+
+    from agents import cli
+
+    model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.json"
+    out = tmp_path / "cmp"
+    argv = ["compare", "--runs", str(model), "--out", str(out), "--test-plants", "1", "--ilc-episodes", "0",
+            "--competitors", "composite", "composite_dob"]  # fmt: skip
+    assert cli.main(argv) == 0
+    text = (out / "report.md").read_text()
+    for row in ("composite_dob", "residual[composite]", "sine_1.5Hz", "chirp_2Hz"):
+        assert row in text
+    assert (out / "tradeoff.png").stat().st_size > 10_000
+    assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--competitors", "nope"]) == 2
+    assert "unknown ['nope']" in capsys.readouterr().err

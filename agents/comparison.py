@@ -1,0 +1,312 @@
+"""``flexarm compare``: every classical competitor, the oracle, the residual on each base it was trained on and the
+agent from scratch, on the same held-out test plants; one table and one figure on the tracking/vibration plane.
+
+The plants are ``flexarm_env.HEADLINE_TEST_SEEDS`` (50 randomised ``combined`` plants that no earlier report used);
+every choice behind the rows (the competitors' settings, the residual's reward and penalties, the checkpoints)
+was made on ``VAL_SEEDS``. Metrics as :func:`baselines.evaluation.metrics`: tracking = RMS error for t >= 1 s,
+vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s. Each row's *cut* is ``1 - mean(error) /
+mean(error of the composite)`` over the plants and its *vibration ratio* ``mean(vibration) / mean(vibration of the
+composite)``, per training run for the learned rows (mean, std and the worst run over the runs), with a percentile
+bootstrap over the plants (2000 resamples) of the pooled cut. *No-harm* is the share of (run, plant) pairs whose
+error is not above the composite's on that plant (a terminated episode is harm).
+
+Cases: the training distribution (``combined_random``), the nominal plant, and references faster than training at
+the same peak acceleration or above (a 1.5 Hz sine of 0.45 rad: 40.0 rad/s^2, and a chirp 0.2 -> 2 Hz of 0.25 rad:
+39.5 rad/s^2 at 2 Hz, against the training sine's 39.5), plus the multisine. The residual runs are grouped by their
+base (read from each run's saved settings).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["CASES", "evaluate_cases", "make_report", "report_markdown", "residual_label", "summarise"]
+
+TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
+BASELINE = "composite"
+HEADLINE = "combined_random"
+
+# case -> (FlexLink-v0 kwargs, description); the learned rows were trained on the first one's distribution
+CASES: dict[str, tuple[dict[str, Any], str]] = {
+    "combined_random": ({"scenario": "combined", "randomize": True}, "combined, randomised test plants, sine 1 Hz"),
+    "nominal": ({"scenario": "nominal"}, "nominal plant, sine 1 Hz"),
+    "sine_1.5Hz": (
+        {"scenario": "combined", "randomize": True, "reference": ("sine", {"frequency": 1.5, "amplitude": 0.45})},
+        "combined randomised, faster reference: sine 1.5 Hz, 0.45 rad (peak acceleration 40.0 rad/s^2)",
+    ),
+    "chirp_2Hz": (
+        {"scenario": "combined", "randomize": True, "reference": ("chirp", {"amplitude": 0.25})},
+        "combined randomised, faster reference: chirp 0.2 -> 2 Hz over 5 s, 0.25 rad (39.5 rad/s^2 at 2 Hz)",
+    ),
+    "unseen_multisine": (
+        {"scenario": "combined", "randomize": True, "reference": "multisine"},
+        "combined randomised, unseen reference: multisine 0.3-2.1 Hz",
+    ),
+}
+
+
+def residual_label(residual: dict[str, Any]) -> str:
+    """The row name of a residual run from its saved settings (``LoadedPolicy.residual``): its base."""
+    if residual.get("base") is None:
+        return "scratch"
+    if residual.get("observation") == "sensors":
+        return "residual[composite_sensors]"
+    if residual.get("base_disturbance_bandwidth") is not None:
+        return f"residual[composite + DOB {residual['base_disturbance_bandwidth']:g} rad/s]"
+    return "residual[composite]"
+
+
+def _run_rows(units: list[dict[str, Any]], runs: list[str], scratch: bool, case: str, kw: dict[str, Any],
+              common: dict[str, Any]) -> None:  # fmt: skip
+    from agents.model_io import load_policy
+
+    for run in runs:
+        loaded = load_policy(run, best=common["best"], trust_pickle=common["trust_pickle"])
+        name = "scratch" if scratch else residual_label(loaded.residual)
+        obs = "sensors" if loaded.residual.get("observation") == "sensors" else "state"
+        units.append({"case": case, "kw": {**kw, "observation": obs}, "name": name, "run": run, **common})
+
+
+def evaluate_cases(
+    runs: list[str],
+    scratch_runs: list[str],
+    test_plants: int = 50,
+    ilc_episodes: int = 100,
+    best: bool = False,
+    cases: dict[str, tuple[dict[str, Any], str]] | None = None,
+    trust_pickle: bool = False,
+    backend: str = "serial",
+    address: str | None = None,
+    competitors: list[str] | None = None,
+) -> dict[str, Any]:
+    """Per case and row, per run, the per-plant metrics: ``{case: {row: [[metrics per plant] per run]}}``. Each
+    (case, row, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task). ``competitors``:
+    names of :data:`baselines.competitors.COMPETITORS` (default all); ``ilc_episodes = 0``: no ILC."""
+    import flexarm_env
+    from baselines.competitors import COMPETITORS, learn_ilc
+
+    cases = CASES if cases is None else cases
+    names = list(COMPETITORS) if competitors is None else list(competitors)
+    unknown = sorted(set(names) - set(COMPETITORS))
+    if unknown:
+        raise ValueError(f"unknown competitor(s) {unknown}; valid: {list(COMPETITORS)}")
+    if BASELINE not in names:
+        names.insert(0, BASELINE)
+    n_plants = len(flexarm_env.HEADLINE_TEST_SEEDS)
+    if not 1 <= test_plants <= n_plants:
+        raise ValueError(f"test_plants must be in 1..{n_plants} (HEADLINE_TEST_SEEDS), got {test_plants}")
+    seeds = list(flexarm_env.HEADLINE_TEST_SEEDS[:test_plants])
+    ilc = learn_ilc(ilc_episodes) if ilc_episodes else None
+    common = {"seeds": seeds, "best": best, "trust_pickle": trust_pickle}
+    units: list[dict[str, Any]] = []
+    for case, (kw, _) in cases.items():
+        for name in names:
+            obs = COMPETITORS[name].observation
+            units.append({"case": case, "kw": {**kw, "observation": obs}, "name": name, "run": None, **common})
+        if ilc is not None:
+            units.append({"case": case, "kw": dict(kw), "name": "ilc", "run": None, "ilc": ilc, **common})
+        _run_rows(units, runs, False, case, kw, common)
+        _run_rows(units, scratch_runs, True, case, kw, common)
+    from agents.grid import map_units
+
+    results: dict[str, Any] = {}
+    for unit, rows in zip(units, map_units(case_rows, units, backend, address), strict=True):
+        results.setdefault(unit["case"], {}).setdefault(unit["name"], []).append(rows)
+    return results
+
+
+def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row (one run of it) on one case's test plants: the unit of ``compare --backend ray``. Batched rows run
+    every plant at once in one batched env; the ILC and the oracle run the plants one after the other."""
+    import gymnasium as gym
+
+    from agents.train import ResidualPolicy
+    from baselines.competitors import COMPETITORS
+    from baselines.evaluation import metrics, rollout
+    from baselines.robustness import batched_rollout
+
+    name, kw = unit["name"], dict(unit["kw"])
+    if name in COMPETITORS:
+        comp = COMPETITORS[name]
+        factory, batched = comp.factory, comp.batched
+    elif name == "ilc":
+        ilc = unit["ilc"]
+        factory, batched = (lambda env: ilc), False
+    else:
+        run = unit["run"]
+        factory = lambda env: ResidualPolicy.load(run, env, best=unit["best"], trust_pickle=unit["trust_pickle"])  # noqa: E731
+        batched = True
+    out = []
+    if batched:
+        scenario = kw.pop("scenario")
+        for r in batched_rollout(scenario, factory, unit["seeds"], **kw):
+            out.append(_row(r["metrics"], r["terminated"]))
+        return out
+    env = gym.make("FlexLink-v0", **kw)
+    pol = factory(env)
+    for s in unit["seeds"]:
+        if hasattr(pol, "reset"):
+            pol.reset()
+        traj = rollout(env, pol, seed=s)
+        out.append(_row(metrics(traj), bool(traj["terminated"])))
+    return out
+
+
+def _row(m: dict[str, Any], terminated: bool) -> dict[str, Any]:
+    m = {k: float(v) for k, v in m.items()}
+    m["terminated"] = bool(terminated)
+    if terminated and not np.isfinite(m[TRACK]):  # ended before the window: count its whole run
+        m[TRACK] = m["rms_tracking_error"]
+    return m
+
+
+def summarise(results: dict[str, Any], bootstrap: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Per case and row: the cut and vibration ratio against the composite (per run: mean, std, worst; the pooled
+    cut's plant-bootstrap CI), the error and vibration means, no-harm and termination rates."""
+    summary: dict[str, Any] = {}
+    for case, rows in results.items():
+        e0 = np.array([m[TRACK] for m in rows[BASELINE][0]])
+        v0 = np.array([m[VIB] for m in rows[BASELINE][0]])
+        out = {}
+        for name, per_run in rows.items():
+            err = np.array([[m[TRACK] for m in r] for r in per_run])  # runs x plants
+            vib = np.array([[m[VIB] for m in r] for r in per_run])
+            term = np.array([[m["terminated"] for m in r] for r in per_run])
+            cut = 1.0 - err.mean(axis=1) / e0.mean()
+            ratio = vib.mean(axis=1) / v0.mean()
+            rng = np.random.default_rng(seed)
+            idx = rng.integers(0, e0.size, size=(bootstrap, e0.size))
+            boot = 1.0 - err.mean(axis=0)[idx].mean(axis=1) / e0[idx].mean(axis=1)
+            out[name] = {
+                "runs": int(err.shape[0]), "plants": int(err.shape[1]),
+                "tracking_rms_mean": float(err.mean()), "vibration_rms_mean": float(vib.mean()),
+                "cut_mean": float(cut.mean()), "cut_std": float(cut.std(ddof=1)) if cut.size > 1 else 0.0,
+                "cut_worst_run": float(cut.min()),
+                "cut_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+                "vibration_ratio": float(ratio.mean()), "vibration_ratio_worst_run": float(ratio.max()),
+                "no_harm": float(np.mean((err <= e0[None, :] + 1e-12) & ~term)),
+                "terminated_rate": float(term.mean()),
+                "per_run_cut": [float(x) for x in cut], "per_run_vibration_ratio": [float(x) for x in ratio],
+            }  # fmt: skip
+        summary[case] = out
+    return summary
+
+
+def _describe(name: str) -> str:
+    from baselines.competitors import COMPETITORS
+
+    if name in COMPETITORS:
+        return f"{name}: {COMPETITORS[name].description}"
+    if name == "ilc":
+        return "ilc: composite + ILC table learned over randomised training plants (the residual's data budget)"
+    if name == "scratch":
+        return "scratch: SAC from scratch (no base controller)"
+    return f"{name}: residual SAC on that base"
+
+
+def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None = None) -> str:
+    """The headline table (every row, with the nominal plant's ratio per run) and the generalisation table."""
+    descriptions = {k: v[1] for k, v in CASES.items()} if descriptions is None else descriptions
+    lines = [__doc__.split("\n\n")[1].replace("\n", " "), ""]
+    main = HEADLINE if HEADLINE in summary else next(iter(summary))
+    nominal = summary.get("nominal")
+    lines += [
+        f"### {main}: {descriptions.get(main, '')}",
+        "",
+        "| row | runs x plants | tracking RMS [rad] | cut (mean ± std over runs; worst run) [plant CI] "
+        "| vibration ratio (worst run) | no-harm | terminated | nominal plant: error vs composite (worst run) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in summary[main].items():
+        lo, hi = r["cut_ci95"]
+        spread = f" ± {100 * r['cut_std']:.1f}; {100 * r['cut_worst_run']:+.1f}" if r["runs"] > 1 else ""
+        nom = ""
+        if nominal is not None and name in nominal:
+            n = nominal[name]
+            worse = [-c for c in n["per_run_cut"]]  # error change against the composite, per run
+            nom = f"{100 * np.mean(worse):+.1f} % ({100 * max(worse):+.1f} %)"
+        lines.append(
+            f"| {name} | {r['runs']} x {r['plants']} | {r['tracking_rms_mean']:.4f} | {100 * r['cut_mean']:+.1f} %"
+            f"{spread} [{100 * lo:+.1f}, {100 * hi:+.1f}] | {r['vibration_ratio']:.2f} "
+            f"({r['vibration_ratio_worst_run']:.2f})"
+            f" | {100 * r['no_harm']:.0f} % | {100 * r['terminated_rate']:.0f} % | {nom} |"
+        )
+    others = [c for c in summary if c not in (main, "nominal")]
+    if others:
+        lines += ["", "### Generalisation: cut (vibration ratio) against the composite on the same plants", ""]
+        lines += ["| row | " + " | ".join(others) + " |", "|---|" + "---|" * len(others)]
+        for name in summary[main]:
+            cells = []
+            for c in others:
+                r = summary[c].get(name)
+                cells.append("" if r is None else f"{100 * r['cut_mean']:+.1f} % ({r['vibration_ratio']:.2f})")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines += [""] + [f"* {c}: {descriptions.get(c, '')}" for c in others]
+    lines += ["", "Rows:", ""] + [f"* {_describe(name)}" for name in summary[main]]
+    return "\n".join(lines) + "\n"
+
+
+def tradeoff_figure(summary: dict[str, Any], path: Any) -> None:
+    """Cut against vibration ratio, one panel per randomised case: classical rows as squares, the oracle hollow,
+    learned rows as one small dot per run and a large one for their mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [c for c in summary if c != "nominal"]
+    fig, axs = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.6), squeeze=False)
+    names = list(summary[panels[0]])
+    colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    for ax, case in zip(axs[0], panels, strict=True):
+        for name, r in summary[case].items():
+            c = colors.get(name, "k")
+            learned = name.startswith("residual") or name == "scratch"
+            if learned:
+                ax.scatter(r["per_run_vibration_ratio"], [100 * x for x in r["per_run_cut"]], s=12, color=c, alpha=0.5)
+                ax.scatter([r["vibration_ratio"]], [100 * r["cut_mean"]], s=90, color=c, marker="o", label=name,
+                           edgecolor="k")  # fmt: skip
+            else:
+                face = "none" if name == "oracle" else c
+                ax.scatter([r["vibration_ratio"]], [100 * r["cut_mean"]], s=60, marker="s", facecolor=face,
+                           edgecolor=c, label=name)  # fmt: skip
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.axvline(1.0, color="k", lw=0.6)
+        ax.set_xlabel("vibration / composite's (RMS above 3 Hz)")
+        ax.set_ylabel("tracking cut vs composite [%]")
+        ax.set_title(case)
+        ax.grid(alpha=0.3)
+    axs[0][0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plants: int = 50, ilc_episodes: int = 100,
+                best: bool = False, trust_pickle: bool = False, backend: str = "serial", address: str | None = None,
+                cases: dict[str, tuple[dict[str, Any], str]] | None = None,
+                competitors: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Evaluate, summarise and write ``report.md``, ``results.json``, ``tradeoff.png`` and, with runs,
+    ``learning_curves.png`` and ``torques.png`` to ``out``."""
+    from agents.rl_cli import _learning_curves, torque_figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_episodes=ilc_episodes, best=best,
+                             cases=cases, trust_pickle=trust_pickle, backend=backend, address=address,
+                             competitors=competitors)  # fmt: skip
+    summary = summarise(results)
+    tradeoff_figure(summary, out / "tradeoff.png")
+    if runs or scratch_runs:
+        _learning_curves(runs, scratch_runs, out / "learning_curves.png")
+    if runs:
+        torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
+    with open(out / "results.json", "w") as f:
+        json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
+    text = report_markdown(summary, {k: v[1] for k, v in (CASES if cases is None else cases).items()})
+    (out / "report.md").write_text("# Residual RL against classical competitors\n\n" + text + "\n![](tradeoff.png)\n")
+    return summary

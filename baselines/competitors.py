@@ -1,0 +1,130 @@
+"""The residual's classical competitors by name, each configured as chosen on ``VAL_SEEDS`` (issue 13).
+
+Every competitor is built only from the nominal model and the measurements (``for_env(env)``), except the
+oracle, which is labelled not deployable. The settings below were chosen on ``VAL_SEEDS[:20]`` of the randomised
+``combined`` scenario (``benchmarks/competitors.py --split val``, docs/competitors.md says what was tried); the test
+plants only give the final numbers.
+
+``flexarm compare`` and ``benchmarks/competitors.py`` both read :data:`COMPETITORS`, so the table a user gets and
+the one in the docs are the same controllers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "learn_ilc"]
+
+DOB_BANDWIDTH = 100.0
+"""[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
+actuator's lag and dead time, which the observer does not model, make it worse than 50)."""
+
+ILC_GAIN_FRACTION = 0.1
+"""The ILC's learning gains as a fraction of ``D11s k_ps``, ``D11s k_vs``, chosen on VAL from 0.5 (the default)
+and 0.1."""
+
+
+@dataclass(frozen=True)
+class Competitor:
+    """A named controller: ``factory(env)`` builds it from the env's nominal model; ``observation`` is the env
+    mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
+    design from each episode's plant, and the ILC run on single envs)."""
+
+    name: str
+    description: str
+    factory: Callable[[Any], Any]
+    observation: str = "state"
+    deployable: bool = True
+    batched: bool = True
+
+
+def _composite(**kw: Any) -> Callable[[Any], Any]:
+    def make(env: Any) -> Any:
+        from baselines.controllers import CompositeController
+
+        return CompositeController.for_env(env, **kw)
+
+    return make
+
+
+def _adaptive(**kw: Any) -> Callable[[Any], Any]:
+    def make(env: Any) -> Any:
+        from baselines.adaptive import AdaptiveCompositeController
+
+        return AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", **kw)
+
+    return make
+
+
+def _shaper(env: Any) -> Any:
+    from baselines.shaping import ShapedReferenceController
+
+    return ShapedReferenceController.for_env(env, kind="zvd")
+
+
+def _oracle(env: Any) -> Any:
+    from baselines.controllers import TrueModelComposite
+
+    return TrueModelComposite(env)
+
+
+COMPETITORS: dict[str, Competitor] = {
+    c.name: c
+    for c in (
+        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite()),
+        Competitor(
+            "composite_fast_on_deviation",
+            "composite, fast loop on the deviation from the slow manifold",
+            _composite(fast_on_deviation="reference"),
+        ),  # fmt: skip
+        Competitor(
+            "composite_dob",
+            f"composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s), fast loop on the manifold deviation",
+            _composite(disturbance_bandwidth=DOB_BANDWIDTH, fast_on_deviation="reference"),
+        ),  # fmt: skip
+        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive()),
+        Competitor(
+            "adaptive_dob",
+            f"adaptive composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s)",
+            _adaptive(disturbance_bandwidth=DOB_BANDWIDTH),
+        ),  # fmt: skip
+        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper),
+        Competitor(
+            "composite_sensors",
+            "output feedback: composite on a Kalman observer of the measured outputs (with a torque-offset state)",
+            _composite(),
+            observation="sensors",
+        ),  # fmt: skip
+        Competitor(
+            "oracle",
+            "composite designed on each plant's true model (NOT deployable)",
+            _oracle,
+            deployable=False,
+            batched=False,
+        ),  # fmt: skip
+    )
+}
+"""The classical rows of the comparison, in table order (the ILC, which must learn first, is :func:`learn_ilc`)."""
+
+
+def learn_ilc(episodes: int, *, gain_fraction: float = ILC_GAIN_FRACTION, seed: int | None = None,
+              scenario: str = "combined") -> Any:  # fmt: skip
+    """The ILC learned over ``episodes`` randomised training plants (``TRAIN_SEEDS`` from ``seed``), 4 trials (one
+    period each) per 5 s episode: the start-up period is not learned from. With the residual's data budget
+    (``episodes`` = its agent steps x decision period / 5 s) it sees as many plants and seconds as the residual."""
+    import gymnasium as gym
+
+    import flexarm_env
+    from baselines.ilc import ILCController
+
+    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True)
+    probe = ILCController.for_env(env)
+    ilc = ILCController.for_env(
+        env,
+        learning_gain=gain_fraction * probe.base.D11s * probe.base.gains.k_ps,
+        derivative_gain=gain_fraction * probe.base.D11s * probe.base.gains.k_vs,
+    )
+    ilc.learn(env, 4 * int(episodes), seed=int(flexarm_env.TRAIN_SEEDS[0] if seed is None else seed))
+    return ilc
