@@ -82,10 +82,12 @@ def evaluate_cases(
     backend: str = "serial",
     address: str | None = None,
     competitors: list[str] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Per case and row, per run, the per-plant metrics: ``{case: {row: [[metrics per plant] per run]}}``. Each
     (case, row, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task). ``competitors``:
-    names of :data:`baselines.competitors.COMPETITORS` (default all); ``ilc_episodes = 0``: no ILC."""
+    names of :data:`baselines.competitors.COMPETITORS` (default all); ``ilc_episodes = 0``: no ILC; ``progress``: a
+    progress bar of the units on stderr."""
     import flexarm_env
     from baselines.competitors import COMPETITORS, learn_ilc
 
@@ -111,10 +113,14 @@ def evaluate_cases(
             units.append({"case": case, "kw": dict(kw), "name": "ilc", "run": None, "ilc": ilc, **common})
         _run_rows(units, runs, False, case, kw, common)
         _run_rows(units, scratch_runs, True, case, kw, common)
+    from tqdm import tqdm
+
     from agents.grid import map_units
 
     results: dict[str, Any] = {}
-    for unit, rows in zip(units, map_units(case_rows, units, backend, address), strict=True):
+    with tqdm(total=len(units), unit="row", desc="compare", disable=not progress) as bar:
+        done = map_units(case_rows, units, backend, address, done=lambda i, _: bar.update())
+    for unit, rows in zip(units, done, strict=True):
         results.setdefault(unit["case"], {}).setdefault(unit["name"], []).append(rows)
     return results
 
@@ -250,38 +256,54 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
     return "\n".join(lines) + "\n"
 
 
-def tradeoff_figure(summary: dict[str, Any], path: Any) -> None:
-    """Cut against vibration ratio, one panel per randomised case: classical rows as squares, the oracle hollow,
-    learned rows as one small dot per run and a large one for their mean."""
+def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float] = (0.9, 1.9),
+                    ylim: tuple[float, float] = (-30.0, 80.0)) -> None:  # fmt: skip
+    """Cut against vibration ratio, one panel per randomised case: classical rows as squares (the oracle hollow),
+    learned rows as one small dot per run and a large one for their mean. Points beyond ``xlim``/``ylim`` are drawn
+    on the border as triangles and labelled with their values, so that one diverged run does not squash the plane."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     panels = [c for c in summary if c != "nominal"]
-    fig, axs = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.6), squeeze=False)
+    fig, axs = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     names = list(summary[panels[0]])
     colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
+
+    def put(ax: Any, x: float, y: float, c: str, **kw: Any) -> None:
+        xc, yc = float(np.clip(x, *xlim)), float(np.clip(y, *ylim))
+        if np.isfinite(x) and (xc, yc) == (x, y):
+            ax.scatter([x], [y], color=c, **kw)
+            return
+        kw = {k: v for k, v in kw.items() if k != "marker"}
+        marker = "v" if y < ylim[0] else "^" if y > ylim[1] else ">" if x > xlim[1] or not np.isfinite(x) else "<"
+        ax.scatter([xc], [yc], color=c, marker=marker, **kw)
+        ax.annotate(f"{y:+.0f} %, {x:.2f}x", (xc, yc), fontsize=6, color=c, xytext=(-4, 4), ha="right",
+                    textcoords="offset points")  # fmt: skip
+
     for ax, case in zip(axs[0], panels, strict=True):
         for name, r in summary[case].items():
             c = colors.get(name, "k")
-            learned = name.startswith("residual") or name == "scratch"
-            if learned:
-                ax.scatter(r["per_run_vibration_ratio"], [100 * x for x in r["per_run_cut"]], s=12, color=c, alpha=0.5)
-                ax.scatter([r["vibration_ratio"]], [100 * r["cut_mean"]], s=90, color=c, marker="o", label=name,
-                           edgecolor="k")  # fmt: skip
+            if name.startswith("residual") or name == "scratch":
+                if r["runs"] > 1:
+                    for vx, cy in zip(r["per_run_vibration_ratio"], r["per_run_cut"], strict=True):
+                        put(ax, vx, 100 * cy, c, s=12, alpha=0.6)
+                put(ax, r["vibration_ratio"], 100 * r["cut_mean"], c, s=80, marker="o", edgecolor="k", label=name)
             else:
-                face = "none" if name == "oracle" else c
-                ax.scatter([r["vibration_ratio"]], [100 * r["cut_mean"]], s=60, marker="s", facecolor=face,
-                           edgecolor=c, label=name)  # fmt: skip
+                put(ax, r["vibration_ratio"], 100 * r["cut_mean"], c, s=55, marker="s", label=name,
+                    facecolor="none" if name == "oracle" else c, edgecolor=c)  # fmt: skip
         ax.axhline(0.0, color="k", lw=0.6)
         ax.axvline(1.0, color="k", lw=0.6)
+        ax.set_xlim(xlim[0] - 0.02, xlim[1] + 0.02)
+        ax.set_ylim(ylim[0] - 3, ylim[1] + 3)
         ax.set_xlabel("vibration / composite's (RMS above 3 Hz)")
         ax.set_ylabel("tracking cut vs composite [%]")
         ax.set_title(case)
         ax.grid(alpha=0.3)
-    axs[0][0].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axs[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=min(len(labels), 7), frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -289,7 +311,7 @@ def tradeoff_figure(summary: dict[str, Any], path: Any) -> None:
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plants: int = 50, ilc_episodes: int = 100,
                 best: bool = False, trust_pickle: bool = False, backend: str = "serial", address: str | None = None,
                 cases: dict[str, tuple[dict[str, Any], str]] | None = None,
-                competitors: list[str] | None = None) -> dict[str, Any]:  # fmt: skip
+                competitors: list[str] | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``tradeoff.png`` and, with runs,
     ``learning_curves.png`` and ``torques.png`` to ``out``."""
     from agents.rl_cli import _learning_curves, torque_figure
@@ -298,7 +320,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
     out.mkdir(parents=True, exist_ok=True)
     results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_episodes=ilc_episodes, best=best,
                              cases=cases, trust_pickle=trust_pickle, backend=backend, address=address,
-                             competitors=competitors)  # fmt: skip
+                             competitors=competitors, progress=progress)  # fmt: skip
     summary = summarise(results)
     tradeoff_figure(summary, out / "tradeoff.png")
     if runs or scratch_runs:

@@ -142,6 +142,7 @@ def register(subparsers: Any) -> None:
                          "50k decisions of 10 ms; 0: no ILC)")  # fmt: skip
     cp.add_argument("--competitors", nargs="+", default=None, metavar="NAME",
                     help="classical rows to run (default all of baselines.competitors.COMPETITORS)")  # fmt: skip
+    cp.add_argument("--no-progress", action="store_true", help="no progress bar")
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
     cp.add_argument("--trust-pickle", action="store_true", help=_TRUST_HELP)
@@ -334,7 +335,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=args.ilc_episodes,
                 best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
-                competitors=args.competitors)  # fmt: skip
+                competitors=args.competitors, progress=not args.no_progress)  # fmt: skip
     print(f"wrote {args.out}/report.md")
     return 0
 

@@ -63,9 +63,12 @@ from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
+# the residual on the composite + hub disturbance observer, with the vibration priced (issue 13; its .txt likewise)
+SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
 
 __all__ = [
     "RUN_ARTEFACTS",
+    "SHIPPED_DOB_MODEL",
     "SHIPPED_MODEL",
     "ResidualPolicy",
     "TrainingInterrupted",
@@ -681,10 +684,14 @@ class ResidualPolicy:
         return pol
 
     @classmethod
-    def shipped(cls, env: Any) -> ResidualPolicy:
-        """The residual SAC policy shipped in ``agents/models`` (:data:`SHIPPED_MODEL`), loaded through the safe
-        path."""
-        return cls.load(SHIPPED_MODEL, env)
+    def shipped(cls, env: Any, base: str = "composite") -> ResidualPolicy:
+        """A residual SAC policy shipped in ``agents/models``, loaded through the safe path: ``base="composite"``
+        :data:`SHIPPED_MODEL` (on the paper's composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the
+        composite with the hub disturbance observer, trained with the vibration priced)."""
+        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL}
+        if base not in models:
+            raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
+        return cls.load(models[base], env)
 
     @property
     def n_features(self) -> int:

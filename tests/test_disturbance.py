@@ -189,3 +189,23 @@ def test_adaptive_composite_takes_the_observer_too():
         e[bw] = metrics(rollout(env, ctrl))["rms_tracking_error_after_1s"]
         assert (ctrl.disturbance_observer is None) == (bw is None)
     assert e[100.0] < 0.5 * e[None]
+
+
+def test_shipped_dob_residual_loads_and_improves_on_its_base():
+    """The shipped residual on the composite + observer (safe format) runs on its base and, on two validation
+    plants, tracks better than the base alone."""
+    from agents.train import ResidualPolicy
+    from flexarm_env import VAL_SEEDS
+
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    pol = ResidualPolicy.shipped(env, base="composite_dob")
+    assert pol.feat.dob is not None and pol.feat.dob.bandwidth == 100.0
+    for s in VAL_SEEDS[:2]:
+        pol.reset()
+        e_res = metrics(rollout(env, pol, seed=s))["rms_tracking_error_after_1s"]
+        e_base = metrics(rollout(env, CompositeController.for_env(env, disturbance_bandwidth=100.0), seed=s))[
+            "rms_tracking_error_after_1s"
+        ]
+        assert e_res < 0.9 * e_base
+    with pytest.raises(ValueError, match="base must be one of"):
+        ResidualPolicy.shipped(env, base="adaptive")
