@@ -7,8 +7,9 @@
     flexarm train --resume DIR [--no-progress]
     flexarm train --seeds S1 S2 ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
                   [--cpus-per-run K] [the options of one run]
-    flexarm compare --runs DIR [DIR ...] --out DIR [--scratch-runs DIR ...] [--test-plants 10] [--ilc-trials 20]
-                    [--trust-pickle] [--backend serial|ray] [--address ADDR]
+    flexarm compare --out DIR [--runs DIR ...] [--scratch-runs DIR ...] [--test-plants 50] [--ilc-episodes 100]
+                    [--competitors NAME ...] [--best] [--trust-pickle] [--backend serial|ray] [--address ADDR]
+                    [--no-progress]
     flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--timesteps T] [--val-plants K]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
