@@ -55,9 +55,10 @@ def residual_label(residual: dict[str, Any]) -> str:
         return "scratch"
     if residual.get("observation") == "sensors":
         return "residual[composite_sensors]"
+    base = "adaptive" if residual.get("base_adaptive") else "composite"
     if residual.get("base_disturbance_bandwidth") is not None:
-        return f"residual[composite + DOB {residual['base_disturbance_bandwidth']:g} rad/s]"
-    return "residual[composite]"
+        return f"residual[{base} + DOB {residual['base_disturbance_bandwidth']:g} rad/s]"
+    return f"residual[{base}]"
 
 
 def _run_rows(units: list[dict[str, Any]], runs: list[str], scratch: bool, case: str, kw: dict[str, Any],

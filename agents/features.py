@@ -89,6 +89,8 @@ class ResidualConfig:
     slow_time_constant: float = _setting(0.0, POLICY)  # [s] adds the low-passed e and e theta_d_ddot (0: off)
     base_disturbance_bandwidth: float | None = _setting(None, POLICY)  # [rad/s] the composite base with a hub
     # disturbance observer of this bandwidth (baselines.disturbance; full-state observations only); None: without
+    base_adaptive: bool = _setting(False, POLICY)  # the "composite" base is the adaptive composite (RLS on the hub,
+    # fast loop on the manifold deviation: baselines.competitors' "adaptive"); a stateful base, stepped every env step
     # the episode
     duration: float = _setting(DEFAULT_DURATION, EPISODE)  # [s] truncation
     reward_scale: float = _setting(1.0, EPISODE)  # factor on the summed env rewards of a hold
@@ -121,6 +123,7 @@ class ResidualConfig:
         put("decision_period", check_int("decision_period", self.decision_period, minimum=1))
         put("include_tau_base", check_bool("include_tau_base", self.include_tau_base))
         put("observer_features", check_bool("observer_features", self.observer_features))
+        put("base_adaptive", check_bool("base_adaptive", self.base_adaptive))
         if not isinstance(self.observation, str):
             raise TypeError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.observation not in OBSERVATIONS:
@@ -313,12 +316,18 @@ class ResidualFeatures:
             raise TypeError(f"config must be a ResidualConfig, got {type(config).__name__}")
         u = env.unwrapped
         if isinstance(base, str) and base == "composite":
-            from baselines.controllers import CompositeController
+            if config.base_adaptive:
+                from baselines.adaptive import AdaptiveCompositeController
 
-            base = CompositeController.for_env(env, disturbance_bandwidth=config.base_disturbance_bandwidth)
-        elif config.base_disturbance_bandwidth is not None:
-            raise ValueError("base_disturbance_bandwidth configures the 'composite' base; give a built controller "
-                             f"its own observer instead (base={base!r})")  # fmt: skip
+                bw = config.base_disturbance_bandwidth
+                base = AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", disturbance_bandwidth=bw)
+            else:
+                from baselines.controllers import CompositeController
+
+                base = CompositeController.for_env(env, disturbance_bandwidth=config.base_disturbance_bandwidth)
+        elif config.base_disturbance_bandwidth is not None or config.base_adaptive:
+            raise ValueError("base_disturbance_bandwidth and base_adaptive configure the 'composite' base; give a "
+                             f"built controller its own settings instead (base={base!r})")  # fmt: skip
         if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
             raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
         self.config = config
@@ -334,6 +343,12 @@ class ResidualFeatures:
         self.observer = getattr(base, "observer", None) if base is not None else None
         # so is a base's hub disturbance observer, which must hear of the residual too (or it would cancel it)
         self.dob = getattr(base, "disturbance_observer", None) if base is not None else None
+        # a base with its own memory (an RLS estimate, the reference's last sample) is stepped here too: its
+        # _begin_step on each new observation, its _end_step with the torque applied (base + residual)
+        self.stateful = bool(getattr(base, "stateful", False)) and hasattr(base, "_begin_step")
+        if self.stateful and self.observer is not None:
+            raise ValueError("a stateful base on sensors is not supported by the residual's features")
+        self._pending: np.ndarray | None = None  # the stateful base's observation awaiting its applied torque
         self.dt = float(u.dt)
         self.max_torque = float(u.max_torque)
         self.n_modes = int(u.n_modes)
@@ -394,16 +409,27 @@ class ResidualFeatures:
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
         """The base torque of ``rows``' new observations; an output-feedback base's observer folds them in first
         (restarts on them at an episode start)."""
-        if self.dob is not None:
+        if self.dob is not None or self.stateful:
             arr = np.asarray(obs, dtype=np.float64)
-            if start:
-                if self.dob.d_hat is None or len(self.dob.d_hat) != self.num:
-                    self.dob.reset(np.zeros((self.num, arr.shape[1])))
-                self.dob.restart(arr, rows)
-            else:
-                self.dob.update(arr, rows=rows)
+            if self.stateful and arr.shape[0] != self.num:
+                raise NotImplementedError(
+                    f"a stateful base ({type(self.base).__name__}) steps every row of the batch at once; rows "
+                    "ending their episodes at different steps (terminations in a batched env) are not supported"
+                )
+            if self.dob is not None:
+                if start:
+                    if self.dob.d_hat is None or len(self.dob.d_hat) != self.num:
+                        self.dob.reset(np.zeros((self.num, arr.shape[1])))
+                    self.dob.restart(arr, rows)
+                else:
+                    self.dob.update(arr, rows=rows)
+            if self.stateful:
+                self.base._begin_step(arr, np.ones(self.num, dtype=bool) if start else None)
+                self._pending = arr
             tau_s, tau_f = self.base._components(arr)
-            return np.asarray(tau_s - self.dob.d_hat[rows] + tau_f, dtype=np.float64).reshape(obs.shape[0])
+            if self.dob is not None:
+                tau_s = tau_s - self.dob.d_hat[rows]
+            return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
         if self.observer is None:
             return self.base_torque(obs)
         y = np.asarray(obs, dtype=np.float64)[:, :4]
@@ -475,6 +501,11 @@ class ResidualFeatures:
             self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
         if self.dob is not None:
             self.dob.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
+        if self.stateful and self._pending is not None:
+            # the torque commanded before its float32 rounding, as predict gives the base its own
+            tau = np.clip(self.tau_base[rows] + r, -self.max_torque, self.max_torque)
+            self.base._end_step(self._pending, tau)
+            self._pending = None
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:

@@ -209,3 +209,39 @@ def test_shipped_dob_residual_loads_and_improves_on_its_base():
         assert e_res < 0.9 * e_base
     with pytest.raises(ValueError, match="base must be one of"):
         ResidualPolicy.shipped(env, base="adaptive")
+
+
+@pytest.mark.parametrize("bw", [None, 100.0])
+def test_residual_env_on_the_adaptive_base_with_zero_action_is_the_controller_bit_for_bit(bw):
+    """A stateful base (the adaptive composite's RLS, its reference-jerk memory, the observer) is stepped by the
+    residual's features exactly as its own predict steps it: a = 0 reproduces it bit for bit."""
+    from agents.residual import make_residual_env
+    from baselines.adaptive import AdaptiveCompositeController
+
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    ctrl = AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", disturbance_bandwidth=bw)
+    obs, _ = env.reset(seed=7)
+    theta = []
+    for k in range(1000):
+        a, _ = ctrl.predict(obs, episode_start=np.array([k == 0]))
+        obs, *_, info = env.step(a)
+        theta.append(info["theta"])
+    renv = make_residual_env(scenario="combined", randomize=True, base_disturbance_bandwidth=bw, base_adaptive=True,
+                             decision_period=10)  # fmt: skip
+    renv.reset(seed=7)
+    theta_r = [renv.step(np.zeros(1, dtype=np.float32))[4]["theta"] for _ in range(100)]
+    assert np.array_equal(np.array(theta[9::10]), np.array(theta_r))
+    assert _features(renv).stateful
+
+
+def test_a_stateful_base_refuses_rows_stepping_apart():
+    from agents.features import ResidualConfig, ResidualFeatures
+
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    f = ResidualFeatures(env, ResidualConfig(base_adaptive=True))
+    obs, _ = env.reset(seed=1)
+    f.start(np.stack([obs, obs]))
+    with pytest.raises(NotImplementedError, match="every row"):
+        f.observe(np.asarray(obs)[None, :], rows=np.array([0]))
+    with pytest.raises(ValueError, match="base_adaptive"):
+        ResidualFeatures(env, ResidualConfig(base_adaptive=True), base=None)

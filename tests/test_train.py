@@ -223,6 +223,9 @@ def test_residual_rows_are_named_by_their_base():
     )
     assert residual_label({"base": "composite", "observation": "sensors"}) == "residual[composite_sensors]"
     assert residual_label({"base": None}) == "scratch"
+    assert residual_label({"base": "composite", "base_adaptive": True, "base_disturbance_bandwidth": 50.0}) == (
+        "residual[adaptive + DOB 50 rad/s]"
+    )
 
 
 def test_config_default_scale_is_the_wrappers():
