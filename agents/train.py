@@ -65,9 +65,12 @@ from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
 # the residual on the composite + hub disturbance observer, with the vibration priced (issue 13; its .txt likewise)
 SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
+# the residual on the adaptive composite + the observer (issue 13's headline model)
+SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
 
 __all__ = [
     "RUN_ARTEFACTS",
+    "SHIPPED_ADAPTIVE_MODEL",
     "SHIPPED_DOB_MODEL",
     "SHIPPED_MODEL",
     "ResidualPolicy",
@@ -687,8 +690,10 @@ class ResidualPolicy:
     def shipped(cls, env: Any, base: str = "composite") -> ResidualPolicy:
         """A residual SAC policy shipped in ``agents/models``, loaded through the safe path: ``base="composite"``
         :data:`SHIPPED_MODEL` (on the paper's composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the
-        composite with the hub disturbance observer, trained with the vibration priced)."""
-        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL}
+        composite with the hub disturbance observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the
+        adaptive composite with it, the strongest), both trained with the vibration priced."""
+        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL,
+                  "adaptive_dob": SHIPPED_ADAPTIVE_MODEL}  # fmt: skip
         if base not in models:
             raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
         return cls.load(models[base], env)

@@ -209,6 +209,8 @@ def test_shipped_dob_residual_loads_and_improves_on_its_base():
         assert e_res < 0.9 * e_base
     with pytest.raises(ValueError, match="base must be one of"):
         ResidualPolicy.shipped(env, base="adaptive")
+    pol = ResidualPolicy.shipped(env, base="adaptive_dob")
+    assert pol.feat.stateful and pol.feat.dob is not None
 
 
 @pytest.mark.parametrize("bw", [None, 100.0])
