@@ -270,9 +270,10 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
     panels = [c for c in summary if c != "nominal"]
     fig, axs = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     names = list(summary[panels[0]])
-    colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    palette = plt.get_cmap("tab20").colors  # 20 distinct colours: the rows are more than 10
+    colors = {n: palette[(2 * i) % 20 if i < 10 else (2 * i + 1) % 20] for i, n in enumerate(names)}
 
-    def put(ax: Any, x: float, y: float, c: str, **kw: Any) -> None:
+    def put(ax: Any, x: float, y: float, c: Any, **kw: Any) -> None:
         xc, yc = float(np.clip(x, *xlim)), float(np.clip(y, *ylim))
         if np.isfinite(x) and (xc, yc) == (x, y):
             ax.scatter([x], [y], color=c, **kw)
