@@ -407,8 +407,9 @@ class ResidualFeatures:
 
     # ------------------------------------------------------------------ steps of an episode
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
-        """The base torque of ``rows``' new observations; an output-feedback base's observer folds them in first
-        (restarts on them at an episode start)."""
+        """The base torque of ``rows``' new observations; a base's observers (output feedback, disturbance) fold
+        them in first (restart on them at an episode start), and a stateful base begins its step on them (its
+        ``_end_step`` follows in :meth:`command`, with the torque applied)."""
         if self.dob is not None or self.stateful:
             arr = np.asarray(obs, dtype=np.float64)
             if self.stateful and arr.shape[0] != self.num:
