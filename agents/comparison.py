@@ -90,13 +90,10 @@ def evaluate_cases(
     names of :data:`baselines.competitors.COMPETITORS` (default all); ``ilc_episodes = 0``: no ILC; ``progress``: a
     progress bar of the units on stderr."""
     import flexarm_env
-    from baselines.competitors import COMPETITORS, learn_ilc
+    from baselines.competitors import COMPETITORS, check_names, learn_ilc
 
     cases = CASES if cases is None else cases
-    names = list(COMPETITORS) if competitors is None else list(competitors)
-    unknown = sorted(set(names) - set(COMPETITORS))
-    if unknown:
-        raise ValueError(f"unknown competitor(s) {unknown}; valid: {list(COMPETITORS)}")
+    names = check_names(competitors)
     if BASELINE not in names:
         names.insert(0, BASELINE)
     n_plants = len(flexarm_env.HEADLINE_TEST_SEEDS)
@@ -173,7 +170,10 @@ def _row(m: dict[str, Any], terminated: bool) -> dict[str, Any]:
 
 def summarise(results: dict[str, Any], bootstrap: int = 2000, seed: int = 0) -> dict[str, Any]:
     """Per case and row: the cut and vibration ratio against the composite (per run: mean, std, worst; the pooled
-    cut's plant-bootstrap CI), the error and vibration means, no-harm and termination rates."""
+    cut's plant-bootstrap CI, :func:`baselines.stats.paired_cut_ci`), the error and vibration means, no-harm and
+    termination rates."""
+    from baselines.stats import paired_cut_ci
+
     summary: dict[str, Any] = {}
     for case, rows in results.items():
         e0 = np.array([m[TRACK] for m in rows[BASELINE][0]])
@@ -185,15 +185,12 @@ def summarise(results: dict[str, Any], bootstrap: int = 2000, seed: int = 0) -> 
             term = np.array([[m["terminated"] for m in r] for r in per_run])
             cut = 1.0 - err.mean(axis=1) / e0.mean()
             ratio = vib.mean(axis=1) / v0.mean()
-            rng = np.random.default_rng(seed)
-            idx = rng.integers(0, e0.size, size=(bootstrap, e0.size))
-            boot = 1.0 - err.mean(axis=0)[idx].mean(axis=1) / e0[idx].mean(axis=1)
             out[name] = {
                 "runs": int(err.shape[0]), "plants": int(err.shape[1]),
                 "tracking_rms_mean": float(err.mean()), "vibration_rms_mean": float(vib.mean()),
                 "cut_mean": float(cut.mean()), "cut_std": float(cut.std(ddof=1)) if cut.size > 1 else 0.0,
                 "cut_worst_run": float(cut.min()),
-                "cut_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+                "cut_ci95": list(paired_cut_ci(err.mean(axis=0), e0, n_boot=bootstrap, rng=seed)),
                 "vibration_ratio": float(ratio.mean()), "vibration_ratio_worst_run": float(ratio.max()),
                 "no_harm": float(np.mean((err <= e0[None, :] + 1e-12) & ~term)),
                 "terminated_rate": float(term.mean()),

@@ -428,9 +428,7 @@ class ResidualFeatures:
                 self.base._begin_step(arr, np.ones(self.num, dtype=bool) if start else None)
                 self._pending = arr
             tau_s, tau_f = self.base._components(arr)
-            if self.dob is not None:
-                tau_s = tau_s - self.dob.d_hat[rows]
-            return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
+            return np.asarray(self.base.compensated(tau_s, rows) + tau_f, dtype=np.float64).reshape(obs.shape[0])
         if self.observer is None:
             return self.base_torque(obs)
         y = np.asarray(obs, dtype=np.float64)[:, :4]

@@ -326,11 +326,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from agents.grid import require_ray
 
         require_ray()
-    from baselines.competitors import COMPETITORS
+    from baselines.competitors import check_names
 
-    unknown = sorted(set(args.competitors or []) - set(COMPETITORS))
-    if unknown:
-        raise CommandError(f"argument --competitors: unknown {unknown}; valid: {' '.join(COMPETITORS)}")
+    try:
+        check_names(args.competitors)
+    except ValueError as exc:
+        raise CommandError(f"argument --competitors: {exc}") from None
     make_out(args.out)
     from agents.comparison import make_report
 

@@ -65,11 +65,10 @@ from baselines.controllers import (
     CompositeController,
     FastDesign,
     SlowGains,
-    _design_model,
     _finite_float,
-    disturbance_observer_for,
-    observer_for_env,
+    env_design,
 )
+from baselines.disturbance import flexible_momentum
 from flexarm_env.modes import ModalModel, modal_model
 
 __all__ = ["PARAMETER_NAMES", "SCHEDULES", "AdaptiveCompositeController", "EstimatorConfig", "hub_filter"]
@@ -293,21 +292,14 @@ class AdaptiveCompositeController(CompositeController):
         ``observation="sensors"`` env with the output feedback of :func:`~baselines.controllers.observer_for_env`
         (the estimator then works on the measured hub angle and rate and the estimated modes);
         ``disturbance_bandwidth`` as for :meth:`CompositeController.for_env`."""
-        u = env.unwrapped
-        model = _design_model(u.nominal_model, n_modes)
         return cls(
-            model,
-            max_torque=u.max_torque,
-            dt=u.dt,
+            **env_design(env, n_modes, disturbance_bandwidth),
             gains=gains,
             fast_design=fast_design,
-            obs_modes=u.n_modes,
             fast_on_deviation=fast_on_deviation,
             estimator=estimator,
             compensate_friction=compensate_friction,
             schedule=schedule,
-            observer=observer_for_env(env),
-            disturbance_observer=disturbance_observer_for(model, u, disturbance_bandwidth),
         )
 
     # ------------------------------------------------------------------ estimates
@@ -407,8 +399,7 @@ class AdaptiveCompositeController(CompositeController):
         """``h_f = q'N q theta_dot + sigma' q_dot`` [N m s]: the part of the angular momentum about the hub that
         the deflection carries (the total is ``J theta_dot + h_f``), from the measured q, q_dot, theta_dot."""
         n, k = self.model.n_modes, self.obs_modes
-        q, theta_dot, q_dot = obs[:, 1 : n + 1], obs[:, k + 1], obs[:, k + 2 : k + 2 + n]
-        return np.einsum("bi,bij,bj->b", q, N, q) * theta_dot + np.einsum("bi,bi->b", sigma, q_dot)
+        return flexible_momentum(obs[:, 1 : n + 1], obs[:, k + 1], obs[:, k + 2 : k + 2 + n], sigma, N)
 
     # ------------------------------------------------------------------ the law
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

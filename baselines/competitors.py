@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "learn_ilc"]
+__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "check_names", "learn_ilc"]
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -107,6 +107,15 @@ COMPETITORS: dict[str, Competitor] = {
     )
 }
 """The classical rows of the comparison, in table order (the ILC, which must learn first, is :func:`learn_ilc`)."""
+
+
+def check_names(names: Any) -> list[str]:
+    """``names`` as a list of :data:`COMPETITORS` keys (all of them for None); ``ValueError`` names the unknown."""
+    names = list(COMPETITORS) if names is None else list(names)
+    unknown = sorted(set(names) - set(COMPETITORS))
+    if unknown:
+        raise ValueError(f"unknown {unknown}; valid competitors: {' '.join(COMPETITORS)}")
+    return names
 
 
 def learn_ilc(episodes: int, *, gain_fraction: float = ILC_GAIN_FRACTION, seed: int | None = None,

@@ -422,6 +422,17 @@ def disturbance_observer_for(model: ModalModel, env: Any, bandwidth: float | Non
     return HubDisturbanceObserver(model, obs_modes=u.n_modes, dt=u.dt, bandwidth=bandwidth)
 
 
+def env_design(env: Any, n_modes: int | None = None, disturbance_bandwidth: float | None = None) -> dict[str, Any]:
+    """What a model-based controller takes from an env (wrapped or not, single or batched), as keyword arguments:
+    the nominal ``model`` (``n_modes`` of its modes), ``max_torque``, ``dt``, ``obs_modes``, the ``observer`` of a
+    sensors env (:func:`observer_for_env`) and the ``disturbance_observer`` (:func:`disturbance_observer_for`)."""
+    u = env.unwrapped
+    model = _design_model(u.nominal_model, n_modes)
+    return {"model": model, "max_torque": u.max_torque, "dt": u.dt, "obs_modes": u.n_modes,
+            "observer": observer_for_env(env),
+            "disturbance_observer": disturbance_observer_for(model, u, disturbance_bandwidth)}  # fmt: skip
+
+
 def _design_model(env_model: ModalModel, n_modes: int | None) -> ModalModel:
     if n_modes is None or n_modes == env_model.n_modes:
         return env_model
@@ -662,19 +673,12 @@ class CompositeController(ComputedTorqueController):
         ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
         estimate). ``disturbance_bandwidth`` [rad/s] (full-state envs only): subtract the estimate of a
         :class:`~baselines.disturbance.HubDisturbanceObserver` with that bandwidth from ``tau_s``."""
-        u = env.unwrapped
-        model = _design_model(u.nominal_model, n_modes)
         return cls(
-            model,
-            max_torque=u.max_torque,
-            dt=u.dt,
+            **env_design(env, n_modes, disturbance_bandwidth),
             gains=gains,
             fast_gain=fast_gain,
             fast_design=fast_design,
-            obs_modes=u.n_modes,
-            observer=observer_for_env(env),
             fast_on_deviation=fast_on_deviation,
-            disturbance_observer=disturbance_observer_for(model, u, disturbance_bandwidth),
         )
 
     @classmethod

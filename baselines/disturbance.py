@@ -33,7 +33,16 @@ import numpy as np
 from flexarm_env.modes import ModalModel
 from flexarm_env.validate import check_int
 
-__all__ = ["HubDisturbanceObserver"]
+__all__ = ["HubDisturbanceObserver", "flexible_momentum"]
+
+
+def flexible_momentum(q: np.ndarray, theta_dot: np.ndarray, q_dot: np.ndarray, sigma: np.ndarray,
+                      N: np.ndarray) -> np.ndarray:  # fmt: skip
+    """``h_f = q'N q theta_dot + sigma' q_dot`` [N m s], (B,): the part of the angular momentum about the hub that
+    the deflection carries (the total is ``J theta_dot + h_f``). ``q``, ``q_dot`` (B, n); ``sigma`` (n,) or (B, n)
+    and ``N`` (n, n) or (B, n, n): one model, or one per row."""
+    qNq = np.einsum("bi,bij,bj->b", q, N, q) if N.ndim == 3 else np.einsum("bi,ij,bj->b", q, N, q)
+    return qNq * theta_dot + (np.einsum("bi,bi->b", sigma, q_dot) if sigma.ndim == 2 else q_dot @ sigma)
 
 
 class HubDisturbanceObserver:
@@ -75,6 +84,7 @@ class HubDisturbanceObserver:
         p = model.params
         self._g_m1 = float(p.gravity * p.first_moment)  # [N m]
         self._g_S = float(p.gravity) * np.asarray(model.S, dtype=float)  # [N]
+        self._gravity = p.gravity != 0.0
         self._J = float(model.J)
         self._N = np.asarray(model.N, dtype=float)
         self._sigma = np.asarray(model.sigma, dtype=float)
@@ -89,8 +99,8 @@ class HubDisturbanceObserver:
         n, k = self.model.n_modes, self.obs_modes
         theta, q = obs[:, 0], obs[:, 1 : n + 1]
         theta_dot, q_dot = obs[:, k + 1], obs[:, k + 2 : k + 2 + n]
-        h = (self._J + np.einsum("bi,ij,bj->b", q, self._N, q)) * theta_dot + q_dot @ self._sigma
-        if self._g_m1 == 0.0 and not np.any(self._g_S):
+        h = self._J * theta_dot + flexible_momentum(q, theta_dot, q_dot, self._sigma, self._N)
+        if not self._gravity:
             return h, np.zeros_like(h)
         return h, -self._g_m1 * np.cos(theta) + (q @ self._g_S) * np.sin(theta)
 

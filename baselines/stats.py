@@ -14,7 +14,7 @@ from scipy import stats as _sp
 
 from flexarm_env.validate import check_int, check_real
 
-__all__ = ["iqm", "bootstrap_ci", "bootstrap_ratio_ci", "t_interval"]
+__all__ = ["iqm", "bootstrap_ci", "bootstrap_ratio_ci", "paired_cut_ci", "t_interval"]
 
 
 def iqm(x: Any, axis: int | None = None) -> Any:
@@ -87,6 +87,26 @@ def bootstrap_ratio_ci(
     res = _sp.bootstrap((a, b), ratio, n_resamples=n_boot, confidence_level=confidence, method="percentile",
                         vectorized=True, paired=False, axis=-1, random_state=_generator(rng))  # fmt: skip
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def paired_cut_ci(
+    err: Any,
+    err_base: Any,
+    n_boot: int = 2000,
+    confidence: float = 0.95,
+    rng: int | np.random.Generator | None = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the cut ``1 - mean(err) / mean(err_base)`` over *paired* samples (the same
+    plants under two controllers): the plants are resampled with replacement, ``n_boot`` times, the pairs kept
+    together (``rng.integers`` on the plant indices, so a seed always gives the same interval)."""
+    _check(n_boot, confidence)
+    a, b = _sample(err), _sample(err_base)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have the same length, got {a.size} and {b.size}")
+    idx = _generator(rng).integers(0, a.size, size=(n_boot, a.size))
+    boot = 1.0 - a[idx].mean(axis=1) / b[idx].mean(axis=1)
+    tail = round(50.0 * (1.0 - confidence), 12)  # [%] 2.5 for 0.95, without the float dust of 1 - 0.95
+    return float(np.percentile(boot, tail)), float(np.percentile(boot, 100.0 - tail))
 
 
 def t_interval(values: Any, confidence: float = 0.95) -> tuple[float, float]:

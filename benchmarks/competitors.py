@@ -96,7 +96,7 @@ def run_batched(factory: Any, seeds: list[int], **kw: Any) -> list[dict[str, flo
 
 
 def summarise(rows: dict[str, list[dict[str, float]]], base: str = "composite", seed: int = 0) -> dict[str, Any]:
-    from baselines.robustness import iqm
+    from baselines.stats import iqm, paired_cut_ci
 
     rng = np.random.default_rng(seed)
     e0 = np.array([m[KEY] for m in rows[base]])
@@ -105,12 +105,10 @@ def summarise(rows: dict[str, list[dict[str, float]]], base: str = "composite", 
     for name, ms in rows.items():
         e = np.array([m[KEY] for m in ms])
         v = np.array([m[VIB] for m in ms])
-        idx = rng.integers(0, e.size, size=(2000, e.size))
-        boot = 1.0 - e[idx].mean(axis=1) / e0[idx].mean(axis=1)
         out[name] = {
             "tracking_rms_mean": float(e.mean()),
             "cut_mean": float(1.0 - e.mean() / e0.mean()),
-            "cut_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "cut_ci95": list(paired_cut_ci(e, e0, rng=rng)),  # one generator for all rows, in table order
             "cut_iqm": float(iqm(1.0 - e / e0)),
             "vibration_ratio": float(v.mean() / v0.mean()),
             "no_harm": float(np.mean(e <= e0 + 1e-12)),

@@ -36,3 +36,19 @@ def test_t_interval_closed_form_and_edge_cases():
         t_interval([1.0, 2.0], confidence=1.0)
     with pytest.raises(ValueError, match="empty"):
         bootstrap_ci([])
+
+
+def test_paired_cut_ci_resamples_the_pairs_together():
+    from baselines.stats import paired_cut_ci
+
+    rng = np.random.default_rng(3)
+    base = rng.random(30) + 0.5
+    lo, hi = paired_cut_ci(0.6 * base, base)  # every plant cut by 40 %: every resample too
+    assert lo == pytest.approx(0.4) and hi == pytest.approx(0.4)
+    err = base * (0.6 + 0.2 * rng.standard_normal(30))
+    lo, hi = paired_cut_ci(err, base)
+    cut = 1.0 - err.mean() / base.mean()
+    assert lo < cut < hi and hi - lo < 0.3
+    assert paired_cut_ci(err, base) == (lo, hi)  # seeded
+    with pytest.raises(ValueError, match="same length"):
+        paired_cut_ci(err[:5], base)
