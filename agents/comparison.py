@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CASES", "evaluate_cases", "make_report", "report_markdown", "residual_label", "summarise"]
+__all__ = ["CASES", "evaluate_cases", "headline_seeds", "make_report", "report_markdown", "residual_label", "summarise"]
 
 TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
 BASELINE = "composite"
@@ -47,6 +47,16 @@ CASES: dict[str, tuple[dict[str, Any], str]] = {
         "combined randomised, unseen reference: multisine 0.3-2.1 Hz",
     ),
 }
+
+
+def headline_seeds(test_plants: int) -> list[int]:
+    """The first ``test_plants`` of ``flexarm_env.HEADLINE_TEST_SEEDS``; ``ValueError`` beyond its 50."""
+    import flexarm_env
+
+    n = len(flexarm_env.HEADLINE_TEST_SEEDS)
+    if isinstance(test_plants, bool) or not isinstance(test_plants, int) or not 1 <= test_plants <= n:
+        raise ValueError(f"test_plants must be an int in 1..{n} (HEADLINE_TEST_SEEDS), got {test_plants!r}")
+    return list(flexarm_env.HEADLINE_TEST_SEEDS[:test_plants])
 
 
 def residual_label(residual: dict[str, Any]) -> str:
@@ -89,17 +99,13 @@ def evaluate_cases(
     (case, row, run) is a unit of :func:`agents.grid.map_units` (``backend="ray"``: a Ray task). ``competitors``:
     names of :data:`baselines.competitors.COMPETITORS` (default all); ``ilc_episodes = 0``: no ILC; ``progress``: a
     progress bar of the units on stderr."""
-    import flexarm_env
     from baselines.competitors import COMPETITORS, check_names, learn_ilc
 
     cases = CASES if cases is None else cases
     names = check_names(competitors)
     if BASELINE not in names:
         names.insert(0, BASELINE)
-    n_plants = len(flexarm_env.HEADLINE_TEST_SEEDS)
-    if not 1 <= test_plants <= n_plants:
-        raise ValueError(f"test_plants must be in 1..{n_plants} (HEADLINE_TEST_SEEDS), got {test_plants}")
-    seeds = list(flexarm_env.HEADLINE_TEST_SEEDS[:test_plants])
+    seeds = headline_seeds(test_plants)
     ilc = learn_ilc(ilc_episodes) if ilc_episodes else None
     common = {"seeds": seeds, "best": best, "trust_pickle": trust_pickle}
     units: list[dict[str, Any]] = []

@@ -326,12 +326,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from agents.grid import require_ray
 
         require_ray()
+    from agents.comparison import headline_seeds
     from baselines.competitors import check_names
 
-    try:
-        check_names(args.competitors)
-    except ValueError as exc:
-        raise CommandError(f"argument --competitors: {exc}") from None
+    for flag, check, value in (("--competitors", check_names, args.competitors),
+                               ("--test-plants", headline_seeds, args.test_plants)):  # fmt: skip
+        try:
+            check(value)
+        except ValueError as exc:
+            raise CommandError(f"argument {flag}: {exc}") from None
     make_out(args.out)
     from agents.comparison import make_report
 
@@ -436,14 +439,17 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from agents.model_io import load_policy
     from agents.train import ResidualPolicy
     from baselines.controllers import CompositeController
     from baselines.evaluation import rollout
     from flexarm_env import TEST_SEEDS
 
     seed = TEST_SEEDS[0] if seed is None else seed
-    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True)
-    pol = ResidualPolicy.load(run, env, trust_pickle=trust_pickle)
+    loaded = load_policy(run, trust_pickle=trust_pickle)
+    obs = "sensors" if loaded.residual.get("observation") == "sensors" else "state"  # the env the policy reads
+    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True, observation=obs)
+    pol = ResidualPolicy.from_loaded(loaded, env)
     tr = rollout(env, pol, seed=seed)
     h = {k: np.asarray(v) for k, v in pol.history.items()}
     tb = rollout(env, CompositeController.for_env(env), seed=seed)

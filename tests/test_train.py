@@ -251,3 +251,12 @@ def test_compare_command_writes_the_table_and_the_tradeoff_figure(tmp_path, caps
     assert (out / "tradeoff.png").stat().st_size > 10_000
     assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--competitors", "nope"]) == 2
     assert "unknown ['nope']" in capsys.readouterr().err
+
+
+def test_compare_refuses_more_test_plants_than_the_headline_set_before_writing(tmp_path, capsys):
+    from agents import cli
+
+    out = tmp_path / "cmp"
+    assert cli.main(["compare", "--out", str(out), "--test-plants", "51", "--ilc-episodes", "0"]) == 2
+    assert "--test-plants: test_plants must be an int in 1..50" in capsys.readouterr().err
+    assert not out.exists()
