@@ -219,7 +219,7 @@ class FlexLinkEnv(gym.Env):
     def _stepper(self):
         """The batched step kernel on this batch of one, stepping in place (reads and writes the same
         buffers): the single and the batched env run the same compiled code."""
-        args = (*self._bufs, *self._bufs, self._plants, self._obs)
+        args = (*self._bufs, *self._bufs, self._plants, self._obs, False, 0, 1)  # a full step of env 0
         return (*self.task._tables(), *args), self.task.kernel("step_into", *args)
 
     # ------------------------------------------------------------------ the task's parameters

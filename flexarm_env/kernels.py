@@ -29,15 +29,18 @@ mode count that is used, and are cached on disk.
 
 What the first run costs. numba compiles each function into its own LLVM module and optimises and
 emits every caller again with its callees linked in, so each level of calls and each compiled-in
-variant costs about a second on a 2-core machine. Hence: the entry points call the block function
-directly, only the RK4 loop has two variants (with and without the Coulomb and gravity terms), the
-once-per-period passes take such flags at run time, and the passes that only kernels call carry no
-Python wrapper.
+variant costs about a second on a 2-core machine. Hence: the entry point calls the passes directly (no
+block function between them), the reset's observation is the same entry point in its observe-only
+mode, only the RK4 and tip-acceleration loops have two variants (with and without the Coulomb and
+gravity terms), the once-per-period passes take such flags at run time, the layouts' rows are
+intrinsics (``field_row``) rather than inlined functions, no pass allocates, and the passes that only
+kernels call carry no Python wrapper.
 
-A control period is the sequence of passes in :func:`step_block`: command (clip, deadband, history),
+A control period is the sequence of passes in :func:`step_into`: command (clip, deadband, history),
 then per physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the
-clock, the loads, the reference, the measures (tip, energy), the reward, the termination and the
-sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
+clock, the loads, the reference, the measures (tip, energy, tip acceleration), the reward, the
+termination and the sensors (quantisation, noise, delay). Each pass is a small function over a block
+of envs.
 """
 
 from __future__ import annotations
@@ -61,49 +64,79 @@ TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds",
 DIST_KINDS = {kind: i for i, kind in enumerate(DISTURBANCE_KINDS)}  # cfg.dist_kind: 0 none, 1 step, 2 sine, 3 random
 U0 = np.uint64(0)
 _NO_CACHE_WARNED = []
-# the layouts' declarations, and the position of each field in them: row(SPEC, n, FIELD) is its first row
-W_SPEC, I_SPEC, P_SPEC = WORK.spec(), INTS.spec(), PLANT.spec()
-W_THETA = WORK.index("theta")
-W_Q = WORK.index("q")
-W_THETA_DOT = WORK.index("theta_dot")
-W_Q_DOT = WORK.index("q_dot")
-W_ACTION = WORK.index("action")
-W_REF_IN = WORK.index("ref_in")
-W_TAU_STATE = WORK.index("tau_state")
-W_T = WORK.index("t")
-W_THETA_REF = WORK.index("theta_ref")
-W_THETA_REF_DOT = WORK.index("theta_ref_dot")
-W_THETA_REF_DDOT = WORK.index("theta_ref_ddot")
-W_TAU = WORK.index("tau")
-W_TIP_DEFLECTION = WORK.index("tip_deflection")
-W_TIP_DEFLECTION_RATE = WORK.index("tip_deflection_rate")
-W_ENERGY = WORK.index("energy")
-W_TRACKING_ERROR = WORK.index("tracking_error")
-W_REWARD = WORK.index("reward")
-W_FRICTION_TORQUE = WORK.index("friction_torque")
-W_DISTURBANCE_TORQUE = WORK.index("disturbance_torque")
-W_ROOT_MOMENT = WORK.index("root_moment")
-W_TIP_ACCELERATION = WORK.index("tip_acceleration")
+
+
+def field_row(layout, field: str):
+    """The first row of ``field`` of ``layout`` in a kernel, as a call ``F(tok)``: an intrinsic that numba
+    evaluates while typing, for the token's mode count (``layout.offsets(len(tok))``), and emits as a
+    constant. (A jitted function would be inlined and typed again at each of the many call sites, which
+    cost seconds of the first run's compilation.)"""
+    layout.index(field)  # a field the layout declares
+
+    @intrinsic
+    def first_row(typingctx, tok):
+        value = layout.offsets(tok.count)[field]
+
+        def codegen(context, builder, sig, args):
+            return context.get_constant(types.intp, value)
+
+        return types.intp(tok), codegen
+
+    first_row.__doc__ = f"The first row of {layout.name} field {field!r} for the token's mode count."
+    first_row.field = (layout.name, field)
+    return first_row
+
+
+def fixed_row(layout, field: str) -> int:
+    """The row of ``field`` of a layout whose rows before it do not depend on the mode count (INTS)."""
+    row = layout.offsets(0)[field]
+    if layout.offsets(1)[field] != row:
+        raise ValueError(f"{layout.name} field {field!r} moves with the mode count: use field_row")
+    return row
+
+
+# the rows that the kernels read, each named after its layout's field: W_X(tok) the first row of work
+# field x for the token's mode count, P_X(tok) of plant field x; I_X the row of integer field x
+W_THETA = field_row(WORK, "theta")
+W_Q = field_row(WORK, "q")
+W_THETA_DOT = field_row(WORK, "theta_dot")
+W_Q_DOT = field_row(WORK, "q_dot")
+W_ACTION = field_row(WORK, "action")
+W_REF_IN = field_row(WORK, "ref_in")
+W_TAU_STATE = field_row(WORK, "tau_state")
+W_T = field_row(WORK, "t")
+W_THETA_REF = field_row(WORK, "theta_ref")
+W_THETA_REF_DOT = field_row(WORK, "theta_ref_dot")
+W_TAU = field_row(WORK, "tau")
+W_TIP_DEFLECTION = field_row(WORK, "tip_deflection")
+W_TIP_DEFLECTION_RATE = field_row(WORK, "tip_deflection_rate")
+W_ENERGY = field_row(WORK, "energy")
+W_TRACKING_ERROR = field_row(WORK, "tracking_error")
+W_REWARD = field_row(WORK, "reward")
+W_FRICTION_TORQUE = field_row(WORK, "friction_torque")
+W_DISTURBANCE_TORQUE = field_row(WORK, "disturbance_torque")
+W_ROOT_MOMENT = field_row(WORK, "root_moment")
+W_TIP_ACCELERATION = field_row(WORK, "tip_acceleration")
+I_K = fixed_row(INTS, "k")
+I_TERMINATION = fixed_row(INTS, "termination")
+I_SATURATED = fixed_row(INTS, "saturated")
+I_NOISE_KEY = fixed_row(INTS, "noise_key")
+P_J_REDUCED = field_row(PLANT, "j_reduced")
+P_SIGMA = field_row(PLANT, "sigma")
+P_CENTRIFUGAL = field_row(PLANT, "centrifugal")
+P_STIFFNESS = field_row(PLANT, "stiffness")
+P_DAMPING = field_row(PLANT, "damping")
+P_PHI_TIP = field_row(PLANT, "phi_tip")
+P_GRAVITY_S = field_row(PLANT, "gravity_S")
+P_GAUGE_CURVATURE = field_row(PLANT, "gauge_curvature")
+P_VISCOUS = field_row(PLANT, "viscous")
+P_COULOMB = field_row(PLANT, "coulomb")
+P_SMOOTHING_VELOCITY = field_row(PLANT, "smoothing_velocity")
+P_LENGTH = field_row(PLANT, "length")
+P_GRAVITY_MOMENT = field_row(PLANT, "gravity_moment")
+P_DISTURBANCE_PHASE = field_row(PLANT, "disturbance_phase")
 T_STATE_LOW, T_STATE_HIGH, T_LOW, T_HIGH, T_NOISE, T_RESOLUTION = (OBS_TABLE.index(r) for r in (
     "state_low", "state_high", "low", "high", "noise_std", "resolution"))  # fmt: skip
-I_K = INTS.index("k")
-I_TERMINATION = INTS.index("termination")
-I_SATURATED = INTS.index("saturated")
-I_NOISE_KEY = INTS.index("noise_key")
-P_J_REDUCED = PLANT.index("j_reduced")
-P_SIGMA = PLANT.index("sigma")
-P_CENTRIFUGAL = PLANT.index("centrifugal")
-P_STIFFNESS = PLANT.index("stiffness")
-P_DAMPING = PLANT.index("damping")
-P_PHI_TIP = PLANT.index("phi_tip")
-P_GRAVITY_S = PLANT.index("gravity_S")
-P_GAUGE_CURVATURE = PLANT.index("gauge_curvature")
-P_VISCOUS = PLANT.index("viscous")
-P_COULOMB = PLANT.index("coulomb")
-P_SMOOTHING_VELOCITY = PLANT.index("smoothing_velocity")
-P_LENGTH = PLANT.index("length")
-P_GRAVITY_MOMENT = PLANT.index("gravity_moment")
-P_DISTURBANCE_PHASE = PLANT.index("disturbance_phase")
 
 
 # The files whose code or constants the kernels compile in: this one, the layouts' offsets and the plant's
@@ -178,13 +211,6 @@ def _jit(**options):
 _internal = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
-@_jit(inline="always")
-def row(spec, n, field):
-    """The first row of ``field`` (a position in a layout's declaration, ``Layout.spec()``) for n
-    modes. With n a compile-time constant (``len(tok)``) this folds into a constant."""
-    return spec[0][field] + spec[1][field] * n + spec[2][field] * n * n
-
-
 def mode_token(n: int) -> tuple[float, ...]:
     """The compile-time mode count of the kernels: a tuple of n zeros (numba types its length)."""
     return (0.0,) * int(n)
@@ -214,11 +240,11 @@ def accel(tok, cfg, P, e, x, tau, force, extras, a):
     when no env of the block has Coulomb friction or gravity: the common case has no tanh and no sin/cos
     (with it, a plant without one of the two adds exact zeros)."""
     n = len(tok)
-    p_sig = row(P_SPEC, n, P_SIGMA)
-    p_n = row(P_SPEC, n, P_CENTRIFUGAL)
-    p_k = row(P_SPEC, n, P_STIFFNESS)
-    p_c = row(P_SPEC, n, P_DAMPING)
-    p_phi = row(P_SPEC, n, P_PHI_TIP)
+    p_sig = P_SIGMA(tok)
+    p_n = P_CENTRIFUGAL(tok)
+    p_k = P_STIFFNESS(tok)
+    p_c = P_DAMPING(tok)
+    p_phi = P_PHI_TIP(tok)
     thd = x[n + 1]
     qnq = 0.0
     qnqd = 0.0
@@ -236,23 +262,19 @@ def accel(tok, cfg, P, e, x, tau, force, extras, a):
         qnqd += qdi * nq
         f2 = thd * thd * nq - P[p_k + i, e] * qi - P[p_c + i, e] * qdi + force * P[p_phi + i, e]
         if extras:
-            f2 -= P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * cos_t
+            f2 -= P[P_GRAVITY_S(tok) + i, e] * cos_t
         a[1 + i] = f2
         sg += P[p_sig + i, e] * f2
-    f1 = tau + force * P[row(P_SPEC, n, P_LENGTH), e] - 2.0 * thd * qnqd - P[row(P_SPEC, n, P_VISCOUS), e] * thd
+    f1 = tau + force * P[P_LENGTH(tok), e] - 2.0 * thd * qnqd - P[P_VISCOUS(tok), e] * thd
     if extras:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
         sin_t = np.sin(x[0])
         gsq = 0.0
         for i in range(n):
-            gsq += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
-        f1 -= P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * cos_t - gsq * sin_t
-    a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
+            gsq += P[P_GRAVITY_S(tok) + i, e] * x[1 + i]
+        f1 -= P[P_GRAVITY_MOMENT(tok), e] * cos_t - gsq * sin_t
+    a0 = (f1 - sg) / (P[P_J_REDUCED(tok), e] + qnq)
     if extras:  # the smoothed Coulomb friction
-        a0 -= (
-            P[row(P_SPEC, n, P_COULOMB), e]
-            * np.tanh(thd / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e])
-            / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)
-        )
+        a0 -= P[P_COULOMB(tok), e] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(tok), e]) / (P[P_J_REDUCED(tok), e] + qnq)
     a[0] = a0
     for i in range(n):
         a[1 + i] -= P[p_sig + i, e] * a0
@@ -268,15 +290,15 @@ def energy_of(tok, cfg, P, e, x, gravity):
     sq = 0.0
     strain = 0.0
     for i in range(n):
-        sq += P[row(P_SPEC, n, P_SIGMA) + i, e] * x[n + 2 + i]
+        sq += P[P_SIGMA(tok) + i, e] * x[n + 2 + i]
         qi = x[1 + i]
         qdi = x[n + 2 + i]
-        strain += qdi * qdi + P[row(P_SPEC, n, P_STIFFNESS) + i, e] * qi * qi
+        strain += qdi * qdi + P[P_STIFFNESS(tok) + i, e] * qi * qi
         for j in range(n):
-            qnq += x[1 + i] * P[row(P_SPEC, n, P_CENTRIFUGAL) + i * n + j, e] * x[1 + j]
-    J = P[row(P_SPEC, n, P_J_REDUCED), e]
+            qnq += x[1 + i] * P[P_CENTRIFUGAL(tok) + i * n + j, e] * x[1 + j]
+    J = P[P_J_REDUCED(tok), e]
     for i in range(n):
-        J += P[row(P_SPEC, n, P_SIGMA) + i, e] * P[row(P_SPEC, n, P_SIGMA) + i, e]
+        J += P[P_SIGMA(tok) + i, e] * P[P_SIGMA(tok) + i, e]
     E = 0.5 * (J + qnq) * thd * thd + thd * sq + 0.5 * strain
     if gravity:
         E += gravity_potential(tok, P, e, x)
@@ -289,8 +311,8 @@ def gravity_potential(tok, P, e, x):
     n = len(tok)
     sv = 0.0
     for i in range(n):
-        sv += P[row(P_SPEC, n, P_GRAVITY_S) + i, e] * x[1 + i]
-    return P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] * np.sin(x[0]) + sv * np.cos(x[0])
+        sv += P[P_GRAVITY_S(tok) + i, e] * x[1 + i]
+    return P[P_GRAVITY_MOMENT(tok), e] * np.sin(x[0]) + sv * np.cos(x[0])
 
 
 # --------------------------------------------------------------------------- the integrator pass
@@ -347,21 +369,7 @@ def _has(P, r, c0, B):
 def block_terms(tok, P, c0, B):
     """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
     per block and control period, so that the passes compile those terms out when no env has them."""
-    n = len(tok)
-    return _has(P, row(P_SPEC, n, P_COULOMB), c0, B), _has(P, row(P_SPEC, n, P_GRAVITY_MOMENT), c0, B)
-
-
-@_internal
-def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
-    """One classical RK4 step of size h [s] for the states X[:2n+2, c0:c0+B] (in place), under the hub
-    torques tau[:B] and tip forces force[:B] held over the step (``coulomb``, ``gravity``: from
-    :func:`block_terms`). The two variants differ only in whether the Coulomb and gravity terms are
-    compiled in (a loop-invariant flag inside the loop would stop it vectorising); two, not four,
-    because each variant costs a second of compilation on the first run."""
-    if coulomb or gravity:
-        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, True)
-    else:
-        _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, False)
+    return _has(P, P_COULOMB(tok), c0, B), _has(P, P_GRAVITY_MOMENT(tok), c0, B)
 
 
 # --------------------------------------------------------------------------- the actuator passes
@@ -369,17 +377,16 @@ def rk4_pass(tok, cfg, P, X, c0, B, tau, force, h, coulomb, gravity):
 def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
     """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
     deadband and push it on the command history (newest first, one entry per control period)."""
-    n = len(tok)
     max_torque = cfg.max_torque
     for i in range(hist.shape[0] - 1, 0, -1):
         for b in range(B):
             hist[i, c0 + b] = hist[i - 1, c0 + b]
     for b in range(B):
         e = c0 + b
-        a = W[row(W_SPEC, n, W_ACTION), e]
+        a = W[W_ACTION(tok), e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
-        I[row(I_SPEC, 0, I_SATURATED), e] = 1 if a != a_c else 0
+        I[I_SATURATED, e] = 1 if a != a_c else 0
         hist[0, e] = a_c * max_torque
     if cfg.deadband > 0.0:
         for b in range(B):
@@ -392,13 +399,12 @@ def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
     """The hub torque during substep j: the command issued ``delay`` ago, through the first-order lag
     (relaxed exactly over the substep; the plant gets its mean) or the rate limit (a ramp; the plant
     gets its midpoint), then the torque ripple."""
-    n = len(tok)
     m = cfg.delay_substeps
     back = 0 if m <= j else (m - j + cfg.substeps - 1) // cfg.substeps  # periods since the command was issued
     alpha = cfg.lag_alpha
     rate_step = cfg.rate_step
     mean_factor = cfg.lag_mean_factor
-    ts_row = row(W_SPEC, n, W_TAU_STATE)
+    ts_row = W_TAU_STATE(tok)
     if alpha != 1.0 or rate_step < 1e300:
         for b in range(B):
             e = c0 + b
@@ -421,14 +427,13 @@ def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
             tau[b] = c
     if cfg.ripple_amplitude != 0.0:
         for b in range(B):
-            tau[b] *= 1.0 + cfg.ripple_amplitude * np.sin(cfg.ripple_order * W[row(W_SPEC, n, W_THETA), c0 + b])
+            tau[b] *= 1.0 + cfg.ripple_amplitude * np.sin(cfg.ripple_order * W[W_THETA(tok), c0 + b])
 
 
 # --------------------------------------------------------------------------- the disturbance pass
 @_internal
 def disturbance_signal(tok, cfg, P, e, t):
     """The normalised disturbance s(t) of env e (the loads are hub_torque s [N m] and tip_force s [N])."""
-    n = len(tok)
     kind = cfg.dist_kind
     if kind == 0 or t < cfg.dist_start:
         return 0.0
@@ -438,7 +443,7 @@ def disturbance_signal(tok, cfg, P, e, t):
         return np.sin(2.0 * np.pi * cfg.dist_frequency * (t - cfg.dist_start))
     acc = 0.0
     for i in range(N_DIST_SINES):
-        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[row(P_SPEC, n, P_DISTURBANCE_PHASE) + i, e])
+        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[P_DISTURBANCE_PHASE(tok) + i, e])
     return acc * np.sqrt(2.0 / N_DIST_SINES)
 
 
@@ -447,7 +452,7 @@ def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
     """Add the external hub torque to tau and set the tip force, at the start of substep j."""
     for b in range(B):
         e = c0 + b
-        sg = disturbance_signal(tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt + j * cfg.h)
+        sg = disturbance_signal(tok, cfg, P, e, I[I_K, e] * cfg.dt + j * cfg.h)
         tau[b] += cfg.dist_hub * sg
         force[b] = cfg.dist_tip * sg
 
@@ -457,26 +462,23 @@ def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
 def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb):
     """Advance the step counter, and report the period's mean actuator torque and the friction and
     disturbance torques at the end of the step."""
-    n = len(tok)
     inv_nsub = 1.0 / cfg.substeps
     for b in range(B):
         e = c0 + b
-        I[row(I_SPEC, 0, I_K), e] += 1
-        W[row(W_SPEC, n, W_TAU), e] = tau_sum[b] * inv_nsub
-        W[row(W_SPEC, n, W_FRICTION_TORQUE), e] = P[row(P_SPEC, n, P_VISCOUS), e] * W[row(W_SPEC, n, W_THETA_DOT), e]
-        W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = 0.0
+        I[I_K, e] += 1
+        W[W_TAU(tok), e] = tau_sum[b] * inv_nsub
+        W[W_FRICTION_TORQUE(tok), e] = P[P_VISCOUS(tok), e] * W[W_THETA_DOT(tok), e]
+        W[W_DISTURBANCE_TORQUE(tok), e] = 0.0
     if coulomb:
         for b in range(B):
             e = c0 + b
-            W[row(W_SPEC, n, W_FRICTION_TORQUE), e] += P[row(P_SPEC, n, P_COULOMB), e] * np.tanh(
-                W[row(W_SPEC, n, W_THETA_DOT), e] / P[row(P_SPEC, n, P_SMOOTHING_VELOCITY), e]
+            W[W_FRICTION_TORQUE(tok), e] += P[P_COULOMB(tok), e] * np.tanh(
+                W[W_THETA_DOT(tok), e] / P[P_SMOOTHING_VELOCITY(tok), e]
             )
     if cfg.dist_kind != 0:
         for b in range(B):
             e = c0 + b
-            W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), e] = cfg.dist_hub * disturbance_signal(
-                tok, cfg, P, e, I[row(I_SPEC, 0, I_K), e] * cfg.dt
-            )
+            W[W_DISTURBANCE_TORQUE(tok), e] = cfg.dist_hub * disturbance_signal(tok, cfg, P, e, I[I_K, e] * cfg.dt)
 
 
 # --------------------------------------------------------------------------- the reference pass
@@ -557,19 +559,18 @@ def ref_eval_array(kind, c, t, out):
 def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
     """The reference and the time at t = k dt: a table lookup (no trigonometry for a large batch),
     a direct evaluation beyond the table, or the externally supplied values (callable references)."""
-    n = len(tok)
-    r = row(W_SPEC, n, W_THETA_REF)
+    r = W_THETA_REF(tok)
     if cfg.ref_kind >= 0:
         last = ref_table.shape[1] - 1
         for i in range(3):
             for b in range(B):
-                W[r + i, c0 + b] = ref_table[i, min(I[row(I_SPEC, 0, I_K), c0 + b], last)]
+                W[r + i, c0 + b] = ref_table[i, min(I[I_K, c0 + b], last)]
         beyond = 0
         for b in range(B):
-            beyond += 1 if I[row(I_SPEC, 0, I_K), c0 + b] > last else 0
+            beyond += 1 if I[I_K, c0 + b] > last else 0
         if beyond > 0:  # long episodes without a time limit
             for b in range(B):
-                k = I[row(I_SPEC, 0, I_K), c0 + b]
+                k = I[I_K, c0 + b]
                 if k > last:
                     th, thd, thdd = ref_eval(cfg.ref_kind, ref_coeffs, k * cfg.dt)
                     W[r, c0 + b] = th
@@ -578,9 +579,9 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
     else:
         for i in range(3):
             for b in range(B):
-                W[r + i, c0 + b] = W[row(W_SPEC, n, W_REF_IN) + i, c0 + b]
+                W[r + i, c0 + b] = W[W_REF_IN(tok) + i, c0 + b]
     for b in range(B):
-        W[row(W_SPEC, n, W_T), c0 + b] = I[row(I_SPEC, 0, I_K), c0 + b] * cfg.dt
+        W[W_T(tok), c0 + b] = I[I_K, c0 + b] * cfg.dt
 
 
 # --------------------------------------------------------------------------- measures, reward, termination
@@ -601,24 +602,24 @@ def measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force):
         tip_rate = 0.0
         moment = 0.0
         for i in range(n):
-            tip += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
+            tip += P[P_PHI_TIP(tok) + i, e] * W[W_Q(tok) + i, e]
         for i in range(n):
-            tip_rate += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * W[row(W_SPEC, n, W_Q_DOT) + i, e]
+            tip_rate += P[P_PHI_TIP(tok) + i, e] * W[W_Q_DOT(tok) + i, e]
         for i in range(n):
-            moment += P[row(P_SPEC, n, P_GAUGE_CURVATURE) + i, e] * W[row(W_SPEC, n, W_Q) + i, e]
-        W[row(W_SPEC, n, W_TIP_DEFLECTION), e] = tip
-        W[row(W_SPEC, n, W_TIP_DEFLECTION_RATE), e] = tip_rate
-        W[row(W_SPEC, n, W_ROOT_MOMENT), e] = moment
+            moment += P[P_GAUGE_CURVATURE(tok) + i, e] * W[W_Q(tok) + i, e]
+        W[W_TIP_DEFLECTION(tok), e] = tip
+        W[W_TIP_DEFLECTION_RATE(tok), e] = tip_rate
+        W[W_ROOT_MOMENT(tok), e] = moment
         for r in range(nx):
             x[r] = W[r, e]
-        W[row(W_SPEC, n, W_ENERGY), e] = energy_of(tok, cfg, P, e, x, False)
-        W[row(W_SPEC, n, W_TRACKING_ERROR), e] = W[row(W_SPEC, n, W_THETA_REF), e] - W[row(W_SPEC, n, W_THETA), e]
+        W[W_ENERGY(tok), e] = energy_of(tok, cfg, P, e, x, False)
+        W[W_TRACKING_ERROR(tok), e] = W[W_THETA_REF(tok), e] - W[W_THETA(tok), e]
     if gravity:
         for b in range(B):
             e = c0 + b
             for r in range(nx):
                 x[r] = W[r, e]
-            W[row(W_SPEC, n, W_ENERGY), e] += gravity_potential(tok, P, e, x)
+            W[W_ENERGY(tok), e] += gravity_potential(tok, P, e, x)
     if extras:
         _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, True)
     else:
@@ -640,45 +641,43 @@ def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, extras):
         accel(tok, cfg, P, e, x, tau[b], force[b], extras, acc)
         tip_dd = 0.0
         for i in range(n):
-            tip_dd += P[row(P_SPEC, n, P_PHI_TIP) + i, e] * acc[1 + i]
+            tip_dd += P[P_PHI_TIP(tok) + i, e] * acc[1 + i]
         thd = x[n + 1]
-        tip = W[row(W_SPEC, n, W_TIP_DEFLECTION), e]
-        W[row(W_SPEC, n, W_TIP_ACCELERATION), e] = P[row(P_SPEC, n, P_LENGTH), e] * acc[0] + tip_dd - thd * thd * tip
+        tip = W[W_TIP_DEFLECTION(tok), e]
+        W[W_TIP_ACCELERATION(tok), e] = P[P_LENGTH(tok), e] * acc[0] + tip_dd - thd * thd * tip
 
 
 @_internal
 def reward_pass(tok, cfg, W, c0, B, a_cl):
     """r = -(w_tracking e^2 + w_deflection w_tip^2 + w_effort a^2), a the clipped action."""
-    n = len(tok)
     w0 = cfg.w_tracking
     w1 = cfg.w_deflection
     w2 = cfg.w_effort
     for b in range(B):
         e = c0 + b
-        err = W[row(W_SPEC, n, W_TRACKING_ERROR), e]
-        tip = W[row(W_SPEC, n, W_TIP_DEFLECTION), e]
+        err = W[W_TRACKING_ERROR(tok), e]
+        tip = W[W_TIP_DEFLECTION(tok), e]
         a = a_cl[b]
-        W[row(W_SPEC, n, W_REWARD), e] = -(w0 * err * err + w1 * tip * tip + w2 * a * a)
+        W[W_REWARD(tok), e] = -(w0 * err * err + w1 * tip * tip + w2 * a * a)
 
 
 @_internal
 def true_observation_pass(tok, cfg, W, c0, B, T):
     """The observed part of the true state into T[:od, :B]: theta, q_1..q_no, theta_dot,
     q_dot_1..q_dot_no, the reference, e and e_dot."""
-    n = len(tok)
     no = cfg.n_obs
     nxo = 2 * no + 2
     for i in range(nxo):  # theta, q_1..q_no, theta_dot, q_dot_1..q_dot_no of the plant's state
-        src = row(W_SPEC, n, W_THETA) + i if i <= no else row(W_SPEC, n, W_THETA_DOT) + (i - no - 1)
+        src = W_THETA(tok) + i if i <= no else W_THETA_DOT(tok) + (i - no - 1)
         for b in range(B):
             T[i, b] = W[src, c0 + b]
     for i in range(3):
         for b in range(B):
-            T[nxo + i, b] = W[row(W_SPEC, n, W_THETA_REF) + i, c0 + b]
+            T[nxo + i, b] = W[W_THETA_REF(tok) + i, c0 + b]
     for b in range(B):
-        T[nxo + 3, b] = W[row(W_SPEC, n, W_TRACKING_ERROR), c0 + b]
+        T[nxo + 3, b] = W[W_TRACKING_ERROR(tok), c0 + b]
     for b in range(B):
-        T[nxo + 4, b] = W[row(W_SPEC, n, W_THETA_REF_DOT), c0 + b] - W[row(W_SPEC, n, W_THETA_DOT), c0 + b]
+        T[nxo + 4, b] = W[W_THETA_REF_DOT(tok), c0 + b] - W[W_THETA_DOT(tok), c0 + b]
 
 
 @_internal
@@ -695,8 +694,8 @@ def termination_pass(tok, cfg, W, I, obs_table, c0, B, T):
         T[r_nan, b] = 0.0
     for b in range(B):
         T[r_bad, b] = 0.0
-    w_q = row(W_SPEC, n, W_Q)
-    w_qd = row(W_SPEC, n, W_Q_DOT)
+    w_q = W_Q(tok)
+    w_qd = W_Q_DOT(tok)
     for i in range(n - no):  # the unobserved modes (a plant with extra modes): only inf/NaN
         for r in (w_q + no + i, w_qd + no + i):
             for b in range(B):
@@ -712,7 +711,7 @@ def termination_pass(tok, cfg, W, I, obs_table, c0, B, T):
             v = T[i, b]
             T[r_bad, b] += 1.0 if (v < lo) | (v > hi) else 0.0
     max_err = cfg.max_tracking_error
-    i_term = row(I_SPEC, 0, I_TERMINATION)
+    i_term = I_TERMINATION
     terminated = 0
     for b in range(B):
         code = 3 if abs(T[2 * no + 5, b]) > max_err else 0
@@ -730,21 +729,25 @@ def hash_normal(key, k, ch):
     g = np.uint64(0x9E3779B97F4A7C15)
     z1 = np.uint64(key) + (np.uint64(k) * np.uint64(128) + np.uint64(ch)) * g
     z2 = z1 + np.uint64(64) * g
-    out = np.empty(2)
+    u1 = 0.0
+    u2 = 0.0
     for i in range(2):
         z = z1 if i == 0 else z2
         z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z = z ^ (z >> np.uint64(31))
-        out[i] = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
-    return np.sqrt(-2.0 * np.log(out[0])) * np.cos(2.0 * np.pi * out[1])
+        u = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)  # uniform in (0, 1)
+        if i == 0:
+            u1 = u
+        else:
+            u2 = u
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
 @_internal
 def sensor_channels_pass(tok, cfg, W, c0, B, T):
     """``observation="sensors"``: the true sensor channels into T[:9] from the true state observation in
     T (theta, theta_dot, the reference, e, e_dot) and the gauge's moment and the tip acceleration."""
-    n = len(tok)
     no = cfg.n_obs
     nxo = 2 * no + 2
     for b in range(B):
@@ -756,8 +759,8 @@ def sensor_channels_pass(tok, cfg, W, c0, B, T):
         err = T[nxo + 3, b]
         err_dot = T[nxo + 4, b]
         T[1, b] = th_dot
-        T[2, b] = W[row(W_SPEC, n, W_ROOT_MOMENT), e]
-        T[3, b] = W[row(W_SPEC, n, W_TIP_ACCELERATION), e]
+        T[2, b] = W[W_ROOT_MOMENT(tok), e]
+        T[3, b] = W[W_TIP_ACCELERATION(tok), e]
         T[4, b] = r0
         T[5, b] = r1
         T[6, b] = r2
@@ -789,8 +792,8 @@ def sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs):
     if noisy:
         for b in range(B):
             e = c0 + b
-            key = I[row(I_SPEC, 0, I_NOISE_KEY), e]
-            k = I[row(I_SPEC, 0, I_K), e]
+            key = I[I_NOISE_KEY, e]
+            k = I[I_K, e]
             for i in range(od):
                 sd = obs_table[T_NOISE, i]
                 if sd > 0.0:
@@ -823,7 +826,7 @@ def sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs):
     else:
         for b in range(B):
             e = c0 + b
-            k = I[row(I_SPEC, 0, I_K), e]
+            k = I[I_K, e]
             slot = k % (d + 1)
             src = ((k - d) % (d + 1)) if k >= d else 0
             for i in range(od):
@@ -832,57 +835,7 @@ def sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs):
                 obs[i, e] = obuf[src * od + i, e]
 
 
-@_internal
-def observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c0, B, a_cl, T, gravity,
-                  extras, tau, force):  # fmt: skip
-    """Reference, measures, reward, termination and sensors at the current state: the end of a step
-    under the last substep's loads tau, force (and the start of an episode, with no load). Returns how
-    many envs of the block terminated."""
-    reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B)
-    measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force)
-    reward_pass(tok, cfg, W, c0, B, a_cl)
-    true_observation_pass(tok, cfg, W, c0, B, T)
-    terminated = termination_pass(tok, cfg, W, I, obs_table, c0, B, T)
-    if cfg.observation == 1:
-        sensor_channels_pass(tok, cfg, W, c0, B, T)
-    sensor_pass(cfg, I, obs_table, obuf, c0, B, T, terminated, obs)
-    return terminated
-
-
-@_internal
-def step_block(tok, cfg, ref_coeffs, ref_table, obs_table, W0, I0, hist0, obuf0, W, I, hist, obuf, P, obs, c0, S):
-    """One control period of the block of envs from c0 (see ``flexarm_env.plant`` for the torque's signal
-    chain), then observe: block c0 of (W0, I0, hist0, obuf0) is copied into (W, I, hist, obuf) and
-    stepped there. S: scratch (scratch_rows(cfg), >= the block). Returns how many envs terminated."""
-    N = W.shape[1]
-    B = np.uint64(min(BLOCK, N - c0))
-    c0 = np.uint64(c0)
-    _copy_block(W0, W, c0, B)
-    _copy_block(I0, I, c0, B)
-    _copy_block(hist0, hist, c0, B)
-    _copy_block(obuf0, obuf, c0, B)
-    tau = S[0]
-    force = S[1]
-    a_cl = S[2]
-    tau_sum = S[3]
-    T = S[4:]
-    for b in range(B):
-        tau_sum[b] = 0.0
-        force[b] = 0.0
-    coulomb, gravity = block_terms(tok, P, c0, B)
-    command_pass(tok, cfg, W, I, hist, c0, B, a_cl)
-    for j in range(cfg.substeps):
-        actuator_pass(tok, cfg, W, hist, c0, B, j, tau)
-        for b in range(B):
-            tau_sum[b] += tau[b]
-        if cfg.dist_kind != 0:
-            disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force)
-        rk4_pass(tok, cfg, P, W, c0, B, tau, force, cfg.h, coulomb, gravity)
-    clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb)
-    return observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c0, B, a_cl, T, gravity,
-                         coulomb or gravity, tau, force)  # fmt: skip
-
-
+# --------------------------------------------------------------------------- entry points
 @_internal
 def scratch_rows(n_obs):
     """Rows of the step's scratch: torque, force, clipped action, torque sum, the observation (2 n_obs
@@ -890,11 +843,10 @@ def scratch_rows(n_obs):
     return 4 + 2 * n_obs + 9
 
 
-# --------------------------------------------------------------------------- entry points
 @_internal
-def _actions_finite(tok, cfg, W):
-    r = row(W_SPEC, len(tok), W_ACTION)
-    for e in range(W.shape[1]):
+def _actions_finite(tok, W, first, last):
+    r = W_ACTION(tok)
+    for e in range(first, last):
         if not np.isfinite(W[r, e]):
             return False
     return True
@@ -908,58 +860,87 @@ def _copy_block(src, dst, c0, B):
 
 
 @_jit()
-def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
-    """One control period of a batch: reads (W, I, hist, obuf) and writes the stepped copy into
-    (W2, I2, hist2, obuf2), so the batched env can hand out views of the new buffers; the single env
-    passes the same buffers twice and steps in place. Returns the number of terminations, or -1 (and
-    changes nothing) if an action is not finite."""
+def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
+              observe_only, first, last):  # fmt: skip
+    """One control period of the envs first..last-1 of a batch (see ``flexarm_env.plant`` for the torque's
+    signal chain), then observe. It reads (W, I, hist, obuf) and writes the stepped copy into (W2, I2,
+    hist2, obuf2), so the batched env can hand out views of the new buffers; the single env passes the
+    same buffers twice and steps in place. ``observe_only``: no period, only the observation and outputs
+    at the current state (an episode's start: no torque has acted, so the torque, the loads and the
+    clipped action are 0). Returns the number of terminations, or -1 (and changes nothing) if an action
+    is not finite.
+
+    The envs go in blocks of BLOCK, each through the passes in turn. The passes are called from here
+    directly, not from a block function: each level of calls costs a second on the first run."""
     cfg = cfgs[0]
-    if not _actions_finite(tok, cfg, W):
+    if not observe_only and not _actions_finite(tok, W, first, last):
         return -1
-    N = W.shape[1]
-    S = np.empty((scratch_rows(cfg.n_obs), min(N, BLOCK)))
+    S = np.empty((scratch_rows(cfg.n_obs), min(last - first, BLOCK)))
+    tau = S[0]
+    force = S[1]
+    a_cl = S[2]
+    tau_sum = S[3]
+    T = S[4:]
     terminated = 0
-    for c0 in range(0, N, BLOCK):
-        terminated += step_block(
-            tok, cfg, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, c0, S
-        )
+    for start in range(first, last, BLOCK):
+        B = np.uint64(min(BLOCK, last - start))
+        c0 = np.uint64(start)
+        _copy_block(W, W2, c0, B)
+        _copy_block(I, I2, c0, B)
+        _copy_block(hist, hist2, c0, B)
+        _copy_block(obuf, obuf2, c0, B)
+        for b in range(B):
+            tau_sum[b] = 0.0
+            force[b] = 0.0
+        coulomb, gravity = block_terms(tok, P, c0, B)
+        if observe_only:
+            for b in range(B):
+                tau[b] = 0.0
+                a_cl[b] = 0.0
+                W2[W_TAU(tok), c0 + b] = 0.0
+                W2[W_FRICTION_TORQUE(tok), c0 + b] = 0.0
+                W2[W_DISTURBANCE_TORQUE(tok), c0 + b] = 0.0
+                I2[I_SATURATED, c0 + b] = 0
+        else:
+            command_pass(tok, cfg, W2, I2, hist2, c0, B, a_cl)
+            for j in range(cfg.substeps):
+                actuator_pass(tok, cfg, W2, hist2, c0, B, j, tau)
+                for b in range(B):
+                    tau_sum[b] += tau[b]
+                if cfg.dist_kind != 0:
+                    disturbance_pass(tok, cfg, I2, P, c0, B, j, tau, force)
+                if coulomb or gravity:
+                    _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h, True)
+                else:
+                    _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h, False)
+            clock_and_loads_pass(tok, cfg, W2, I2, P, c0, B, tau_sum, coulomb)
+        # the observation and outputs at the state now, under the last substep's loads tau, force
+        reference_pass(tok, cfg, ref_coeffs, ref_table, W2, I2, c0, B)
+        measures_pass(tok, cfg, W2, P, c0, B, gravity, coulomb or gravity, tau, force)
+        reward_pass(tok, cfg, W2, c0, B, a_cl)
+        true_observation_pass(tok, cfg, W2, c0, B, T)
+        n_term = termination_pass(tok, cfg, W2, I2, obs_table, c0, B, T)
+        if cfg.observation == 1:
+            sensor_channels_pass(tok, cfg, W2, c0, B, T)
+        sensor_pass(cfg, I2, obs_table, obuf2, c0, B, T, n_term, obs)
+        terminated += n_term
     return terminated
 
 
 @_jit(parallel=True)
-def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs):
-    """step_into with the blocks spread over the CPU cores (bit-identical results)."""
-    if not _actions_finite(tok, cfgs[0], W):
+def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
+                       observe_only, first, last):  # fmt: skip
+    """step_into with its blocks spread over the CPU cores (bit-identical results)."""
+    if not observe_only and not _actions_finite(tok, W, first, last):
         return -1
-    N = W.shape[1]
-    rows = scratch_rows(cfgs[0].n_obs)
     terminated = 0
-    for ib in prange((N + BLOCK - 1) // BLOCK):  # the record is read inside: numba's parfors cannot capture one
-        terminated += step_block(
-            tok, cfgs[0], ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, ib * BLOCK,
-            np.empty((rows, BLOCK)),
+    for ib in prange((last - first + BLOCK - 1) // BLOCK):
+        start = first + ib * BLOCK
+        terminated += step_into(
+            tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, observe_only,
+            start, min(start + BLOCK, last),
         )  # fmt: skip
     return terminated
-
-
-@_jit()
-def observe_columns(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, cols):
-    """Observation and outputs of the listed envs at their current state (an episode start): no
-    torque has acted yet, so the torque, the loads and the clipped action are 0."""
-    cfg = cfgs[0]
-    n = len(tok)
-    T = np.empty((2 * cfg.n_obs + 9, 1))
-    zero = np.zeros(1)
-    for c in cols:
-        W[row(W_SPEC, n, W_TAU), c] = 0.0
-        W[row(W_SPEC, n, W_FRICTION_TORQUE), c] = 0.0
-        W[row(W_SPEC, n, W_DISTURBANCE_TORQUE), c] = 0.0
-        I[row(I_SPEC, 0, I_SATURATED), c] = 0
-        c = np.uint64(c)
-        B = np.uint64(1)
-        coulomb, gravity = block_terms(tok, P, c, B)
-        observe_block(tok, cfg, ref_coeffs, ref_table, obs_table, W, I, P, obuf, obs, c, B, zero, T, gravity,
-                      coulomb or gravity, zero, zero)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- batched helpers (dynamics.py)
@@ -998,7 +979,7 @@ def energy_columns(tok, cfgs, P, X, out):
     for e in range(X.shape[1]):
         for r in range(2 * n + 2):
             x[r] = X[r, e]
-        out[e] = energy_of(tok, cfg, P, e, x, P[row(P_SPEC, n, P_GRAVITY_MOMENT), e] != 0.0)
+        out[e] = energy_of(tok, cfg, P, e, x, P[P_GRAVITY_MOMENT(tok), e] != 0.0)
 
 
 @_jit()
@@ -1011,4 +992,7 @@ def integrate_columns(tok, cfgs, P, X, tau, force, h, nsub):
         cu, Bu = np.uint64(c0), np.uint64(B)
         coulomb, gravity = block_terms(tok, P, cu, Bu)
         for _ in range(nsub):
-            rk4_pass(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, coulomb, gravity)
+            if coulomb or gravity:
+                _rk4_loop(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, True)
+            else:
+                _rk4_loop(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, False)

@@ -3,9 +3,9 @@
 A buffer is a "structure of arrays" ``(rows, envs)``: row r, column e is field component r of env e, so
 that the kernels' loops over envs are contiguous. A :class:`Layout` lists the fields in order, each
 with its size, which may be a number or depend on the plant's mode count n (``"n"``, ``"n*n"``).
-``layout.offsets(n)`` gives each field's first row to Python code; the kernels compute the same offsets
-from ``layout.spec()`` (``flexarm_env.kernels.row``), which numba folds into constants for the kernels'
-compile-time mode count. Nowhere is an offset written out by hand.
+``layout.offsets(n)`` gives each field's first row to Python code; the kernels read the same offsets
+through ``flexarm_env.kernels.field_row``, which numba evaluates while compiling, for the kernels'
+compile-time mode count, and emits as constants. Nowhere is an offset written out by hand.
 """
 
 from __future__ import annotations
@@ -59,19 +59,8 @@ class Layout:
         return {f: slice(off[f], off[f] + self._size(s, n)) for f, s in self.fields}
 
     def index(self, name: str) -> int:
-        """The position of field ``name`` in the declaration (what the kernels' ``row`` takes)."""
+        """The position of field ``name`` in the declaration."""
         return self.names.index(name)
-
-    def spec(self) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
-        """The declaration in the form the kernels read (``flexarm_env.kernels.row``): for each field,
-        the fixed rows, the rows per n and the rows per n^2 that precede it, so that its first row is
-        ``fixed[f] + per_n[f] n + per_nn[f] n^2`` (numba folds it for a compile-time n)."""
-        fixed, per_n, per_nn = [0], [0], [0]
-        for _, s in self.fields[:-1]:
-            fixed.append(fixed[-1] + (s if isinstance(s, int) else 0))
-            per_n.append(per_n[-1] + (1 if s == "n" else 0))
-            per_nn.append(per_nn[-1] + (1 if s == "n*n" else 0))
-        return tuple(fixed), tuple(per_n), tuple(per_nn)
 
     def __repr__(self) -> str:
         return f"Layout({self.name!r}, {[f for f, _ in self.fields]})"

@@ -405,9 +405,23 @@ class Task:
         return fn
 
     def observe(self, bufs: Buffers, plants: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> None:
-        """Observation and outputs of the listed envs at their current state (an episode start)."""
-        args = (bufs.work, bufs.ints, plants, bufs.obuf, obs, np.asarray(cols, dtype=np.int64))
-        self.kernel("observe_columns", *args)(*self._tables(), *args)
+        """Observation and outputs of the listed envs at their current state (an episode start): the step
+        kernel in its observe-only mode, on the listed columns gathered into a batch of their own (all of
+        them in place)."""
+        cols = np.asarray(cols, dtype=np.int64)
+        if cols.size == obs.shape[1] and np.array_equal(cols, np.arange(cols.size)):
+            sub, sub_plants, sub_obs = bufs, plants, obs
+        else:
+            # C order, as the compiled entry point takes (numpy's a[:, cols] is in Fortran order)
+            sub = Buffers(*(np.ascontiguousarray(a[:, cols]) for a in bufs))
+            sub_plants, sub_obs = np.ascontiguousarray(plants[:, cols]), np.ascontiguousarray(obs[:, cols])
+        args = (*sub, *sub, sub_plants, sub_obs, True, 0, cols.size)
+        self.kernel("step_into", *args)(*self._tables(), *args)
+        if sub is not bufs:
+            bufs.work[:, cols] = sub.work
+            bufs.ints[:, cols] = sub.ints
+            bufs.obuf[:, cols] = sub.obuf
+            obs[:, cols] = sub_obs
 
     def __getstate__(self):
         state = self.__dict__.copy()

@@ -162,7 +162,7 @@ class FlexLinkVectorEnv(VectorEnv):
         self._plants = task.new_plants(N)
         # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
         self._obs = np.zeros((task.obs_dim, N), dtype=np.float32)
-        self._serial = task.kernel("step_into", *self._bufs, *self._bufs, self._plants, self._obs)
+        self._serial = task.kernel("step_into", *self._bufs, *self._bufs, self._plants, self._obs, False, 0, N)
         self._tables = task._tables()
         if parallel is None and N >= PARALLEL_THRESHOLD:
             self.parallel: bool | None = None
@@ -310,7 +310,7 @@ class FlexLinkVectorEnv(VectorEnv):
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = Buffers(*(np.empty_like(x) for x in bufs))
         obs = np.empty_like(self._obs)
-        n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs)
+        n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs, False, 0, N)
         if n_term < 0:
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")

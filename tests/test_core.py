@@ -11,7 +11,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import flexarm_env  # noqa: F401
-from flexarm_env import FlexLinkParams, FlexLinkVectorEnv, modal_model
+from flexarm_env import FlexLinkParams, FlexLinkVectorEnv, kernels, modal_model
 from flexarm_env import dynamics as dyn
 from flexarm_env.layout import INTS, PLANT, WORK
 
@@ -64,14 +64,32 @@ def test_trajectories_equal_those_before_the_redesign(case):
 # --------------------------------------------------------------------------- layouts
 @pytest.mark.parametrize("layout", [WORK, INTS, PLANT])
 @pytest.mark.parametrize("n", [1, 2, 5])
-def test_layout_fields_tile_the_buffer_and_match_the_kernels_spec(layout, n):
+def test_layout_fields_tile_the_buffer_and_the_kernels_read_the_same_rows(layout, n):
+    from numba import njit
+
     slices = layout.slices(n)
     rows = sorted((s.start, s.stop) for s in slices.values())
     assert rows[0][0] == 0 and rows[-1][1] == layout.size(n)
     assert all(a[1] == b[0] for a, b in zip(rows, rows[1:], strict=False))  # contiguous, no overlap
-    fixed, per_n, per_nn = layout.spec()
-    for i, name in enumerate(layout.names):
-        assert slices[name].start == fixed[i] + per_n[i] * n + per_nn[i] * n * n
+    # every field's row as a compiled kernel reads it (field_row), for the token's mode count
+    ns = {f"r{i}": kernels.field_row(layout, name) for i, name in enumerate(layout.names)}
+    exec("def read(tok):\n    return (" + ", ".join(f"r{i}(tok)" for i in range(len(ns))) + ",)", ns)
+    assert njit(ns["read"])(kernels.mode_token(n)) == tuple(slices[name].start for name in layout.names)
+
+
+def test_the_kernels_named_rows_are_their_fields():
+    named = {k: v for k, v in vars(kernels).items() if k[:2] in ("W_", "P_", "I_") and k[2:].isupper()}
+    assert len(named) > 30
+    layouts = {"W_": WORK, "P_": PLANT, "I_": INTS}
+    for key, value in named.items():
+        layout, field = layouts[key[:2]], key[2:].lower()
+        (name,) = [f for f in layout.names if f.lower() == field]
+        if key.startswith("I_"):
+            assert value == INTS.offsets(3)[name] and kernels.fixed_row(INTS, name) == value, key
+        else:
+            assert value.field == (layout.name, name), key
+    with pytest.raises(ValueError, match="moves with the mode count"):
+        kernels.fixed_row(WORK, "theta_dot")
 
 
 def test_the_state_block_leads_the_work_layout():
@@ -268,8 +286,8 @@ def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
 
     src = pkg / "kernels.py"
     text = src.read_text()
-    edited = text.replace("a0 = (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)",
-                          "a0 = 2.0 * (f1 - sg) / (P[row(P_SPEC, n, P_J_REDUCED), e] + qnq)")  # fmt: skip
+    edited = text.replace("a0 = (f1 - sg) / (P[P_J_REDUCED(tok), e] + qnq)",
+                          "a0 = 2.0 * (f1 - sg) / (P[P_J_REDUCED(tok), e] + qnq)")  # fmt: skip
     assert edited != text
     src.write_text(edited)
     third = _run(STEP_CODE, env, tmp_path)
