@@ -179,12 +179,12 @@ class FlexLinkVectorEnv(VectorEnv):
         self._info_builder = InfoBuilder(task)
         self._info_items = tuple(zip(InfoBuilder.FLOAT_KEYS, self._info_builder.float_rows, strict=True))
         keys = [*InfoBuilder.FLOAT_KEYS, "q", "q_dot", "saturated", "diverged", "termination_reason"]
-        self._info_keys = tuple("_" + k for k in keys)
         self._k_row = task.int_rows["k"]
         self._term_row = task.int_rows["termination"]
         # read-only, so they can be shared by every step's info
         self._all_true = np.ones(N, dtype=bool)
         self._all_true.setflags(write=False)
+        self._info_masks = {"_" + k: self._all_true for k in keys}  # every sub-env has every key
         self._no_reasons = np.full(N, None, dtype=object)
         self._no_reasons.setflags(write=False)
 
@@ -308,7 +308,8 @@ class FlexLinkVectorEnv(VectorEnv):
             for c in range(N):
                 work[ref_rows, c] = task.reference_values((bufs.ints[self._k_row, c] + 1.0) * self.dt)
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
-        new = Buffers(*(np.empty_like(x) for x in bufs))
+        new = Buffers(np.empty_like(bufs.work), np.empty_like(bufs.ints), np.empty_like(bufs.hist),
+                      np.empty_like(bufs.obuf))  # fmt: skip
         obs = np.empty_like(self._obs)
         n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs, False, 0, N)
         if n_term < 0:
@@ -384,9 +385,7 @@ class FlexLinkVectorEnv(VectorEnv):
             info["termination_reason"] = _REASONS[term]
         else:  # the common case: a shared, read-only array of None
             info["termination_reason"] = self._no_reasons
-        mask = self._all_true
-        for key in self._info_keys:
-            info[key] = mask
+        info.update(self._info_masks)
         return info
 
     def plant_summaries(self) -> list[dict[str, Any]]:
