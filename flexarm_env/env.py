@@ -293,7 +293,9 @@ class FlexLinkEnv(gym.Env):
         if task.callable_reference:
             k = self._bufs.ints[task.int_rows["k"], 0]
             self._work_col[task.work_rows["ref_in"]] = task.reference_values((k + 1.0) * task.dt)
-        if self._step_kernel(*self._step_args) < 0:
+        code = self._step_kernel(*self._step_args)
+        if code < 0:
+            task.check_kernel_code(code)
             raise ValueError(f"action must be finite, got {action!r}")
         info = self._info_builder(self._bufs, 0)
         terminated = info["diverged"]

@@ -31,8 +31,9 @@ What the first run costs. numba compiles each function into its own LLVM module 
 emits every caller again with its callees linked in, so each level of calls and each compiled-in
 variant costs about a second on a 2-core machine. Hence: the entry point calls the passes directly (no
 block function between them), the reset's observation is the same entry point in its observe-only
-mode, only the RK4 and tip-acceleration loops have two variants (with and without the Coulomb and
-gravity terms), the once-per-period passes take such flags at run time, the layouts' rows are
+mode, the Coulomb and gravity terms are compiled into the right-hand side only for a task whose
+plants can have them (the mode token says which, ``mode_token``; the default env compiles one variant
+of the step, not two), the once-per-period passes take such flags at run time, the layouts' rows are
 intrinsics (``field_row``) rather than inlined functions, no pass allocates, and the passes that only
 kernels call carry no Python wrapper.
 
@@ -60,6 +61,7 @@ from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
 N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
 DIST_FREQS = np.array(RANDOM_DISTURBANCE_FREQS)  # [Hz]
+EXTRAS_LEFT_OUT = -2  # step_into's code for a plant with Coulomb friction or gravity under a token without them
 TERMINATION_REASONS = {0: None, 1: "non_finite_state", 2: "state_out_of_bounds", 3: "tracking_error"}
 DIST_KINDS = {kind: i for i, kind in enumerate(DISTURBANCE_KINDS)}  # cfg.dist_kind: 0 none, 1 step, 2 sine, 3 random
 U0 = np.uint64(0)
@@ -211,9 +213,24 @@ def _jit(**options):
 _internal = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
-def mode_token(n: int) -> tuple[float, ...]:
-    """The compile-time mode count of the kernels: a tuple of n zeros (numba types its length)."""
-    return (0.0,) * int(n)
+def mode_token(n: int, extras: bool = True) -> tuple:
+    """What the kernels compile in for a plant: its mode count, as a tuple of n zeros (numba types its
+    length), and whether the Coulomb friction and gravity terms are compiled into the right-hand side
+    (``extras``), as the zeros' type: float64 with them, float32 without. A task whose plants can have
+    neither compiles only the kernels without them (no tanh, sin or cos per step), so the first run
+    compiles one variant of the step, not two."""
+    return (np.float64(0.0) if extras else np.float32(0.0),) * int(n)
+
+
+@intrinsic
+def has_extras(typingctx, tok):
+    """Whether the token compiles in the Coulomb friction and gravity terms: a constant in the code."""
+    value = tok.dtype == types.float64
+
+    def codegen(context, builder, sig, args):
+        return context.get_constant(types.boolean, value)
+
+    return types.boolean(tok), codegen
 
 
 @intrinsic
@@ -234,12 +251,13 @@ def _stack(tok):
 
 # --------------------------------------------------------------------------- the right-hand side
 @_internal
-def accel(tok, cfg, P, e, x, tau, force, extras, a):
+def accel(tok, cfg, P, e, x, tau, force, a):
     """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of env e (plant column e of P) at state x
-    (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. ``extras`` is False
-    when no env of the block has Coulomb friction or gravity: the common case has no tanh and no sin/cos
-    (with it, a plant without one of the two adds exact zeros)."""
+    (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. The Coulomb friction
+    and gravity terms are compiled in only for a token with them (``mode_token``): the common case has
+    no tanh and no sin/cos (with them, a plant without one of the two adds exact zeros)."""
     n = len(tok)
+    extras = has_extras(tok)
     p_sig = P_SIGMA(tok)
     p_n = P_CENTRIFUGAL(tok)
     p_k = P_STIFFNESS(tok)
@@ -317,7 +335,7 @@ def gravity_potential(tok, P, e, x):
 
 # --------------------------------------------------------------------------- the integrator pass
 @_internal
-def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, extras):
+def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h):
     n = len(tok)
     nx = 2 * n + 2
     half = n + 1
@@ -331,7 +349,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, extras):
         e = c0 + b
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[b], force[b], extras, a)
+        accel(tok, cfg, P, e, x, tau[b], force[b], a)
         # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
         for i in range(half):
             v = x[half + i]
@@ -341,7 +359,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, extras):
             xs[i] = x[i] + hh * v
             xs[half + i] = v + hh * ai
         for stage in range(2):
-            accel(tok, cfg, P, e, xs, tau[b], force[b], extras, a)
+            accel(tok, cfg, P, e, xs, tau[b], force[b], a)
             step = hh if stage == 0 else h
             for i in range(half):
                 v = xs[half + i]
@@ -350,7 +368,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h, extras):
                 sm[half + i] = sm[half + i] + 2.0 * ai
                 xs[i] = x[i] + step * v
                 xs[half + i] = x[half + i] + step * ai
-        accel(tok, cfg, P, e, xs, tau[b], force[b], extras, a)
+        accel(tok, cfg, P, e, xs, tau[b], force[b], a)
         for i in range(half):
             X[i, e] = x[i] + c6 * (sm[i] + xs[half + i])
             X[half + i, e] = x[half + i] + c6 * (sm[half + i] + a[i])
@@ -368,7 +386,7 @@ def _has(P, r, c0, B):
 @_internal
 def block_terms(tok, P, c0, B):
     """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
-    per block and control period, so that the passes compile those terms out when no env has them."""
+    per block and control period, so that the passes skip those terms' outputs when no env has them."""
     return _has(P, P_COULOMB(tok), c0, B), _has(P, P_GRAVITY_MOMENT(tok), c0, B)
 
 
@@ -586,13 +604,12 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
 
 # --------------------------------------------------------------------------- measures, reward, termination
 @_internal
-def measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force):
+def measures_pass(tok, cfg, W, P, c0, B, gravity, tau, force):
     """Tip deflection and rate, energy, the (true) tracking error, the bending moment at the strain gauge
     and the tip acceleration of every env of the block. The acceleration is the plant's at the end of the
-    step under the loads of its last substep (tau, force), with every plant mode (``extras``: the RK4's
-    accel variant). The flags are tested outside the loops over envs (a flag inside would stop them
-    vectorising) and at run time for gravity's potential: a compiled-in variant would cost a second more
-    on the first run."""
+    step under the loads of its last substep (tau, force), with every plant mode. Gravity's flag is tested
+    outside the loops over envs (a flag inside would stop them vectorising) and at run time: a compiled-in
+    variant would cost a second more on the first run."""
     n = len(tok)
     nx = 2 * n + 2
     x = _stack(tok)
@@ -620,14 +637,11 @@ def measures_pass(tok, cfg, W, P, c0, B, gravity, extras, tau, force):
             for r in range(nx):
                 x[r] = W[r, e]
             W[W_ENERGY(tok), e] += gravity_potential(tok, P, e, x)
-    if extras:
-        _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, True)
-    else:
-        _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, False)
+    _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force)
 
 
 @_internal
-def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, extras):
+def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force):
     """W[tip_acceleration] = L theta_dd + phi(L)'q_dd - theta_dot^2 w(L) from accel at the state in W (the tip
     deflection already measured)."""
     n = len(tok)
@@ -638,7 +652,7 @@ def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force, extras):
         e = c0 + b
         for r in range(nx):
             x[r] = W[r, e]
-        accel(tok, cfg, P, e, x, tau[b], force[b], extras, acc)
+        accel(tok, cfg, P, e, x, tau[b], force[b], acc)
         tip_dd = 0.0
         for i in range(n):
             tip_dd += P[P_PHI_TIP(tok) + i, e] * acc[1 + i]
@@ -853,6 +867,16 @@ def _actions_finite(tok, W, first, last):
 
 
 @_internal
+def _needs_extras(tok, P, first, last):
+    """Whether a plant of envs first..last-1 has Coulomb friction or gravity (which a token without the
+    extras would leave out)."""
+    for e in range(first, last):
+        if P[P_COULOMB(tok), e] != 0.0 or P[P_GRAVITY_MOMENT(tok), e] != 0.0:
+            return True
+    return False
+
+
+@_internal
 def _copy_block(src, dst, c0, B):
     for r in range(src.shape[0]):
         for b in range(B):
@@ -867,14 +891,16 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
     hist2, obuf2), so the batched env can hand out views of the new buffers; the single env passes the
     same buffers twice and steps in place. ``observe_only``: no period, only the observation and outputs
     at the current state (an episode's start: no torque has acted, so the torque, the loads and the
-    clipped action are 0). Returns the number of terminations, or -1 (and changes nothing) if an action
-    is not finite.
+    clipped action are 0). Returns the number of terminations, or (changing nothing) -1 if an action is
+    not finite and -2 if a plant has Coulomb friction or gravity but the token leaves them out.
 
     The envs go in blocks of BLOCK, each through the passes in turn. The passes are called from here
     directly, not from a block function: each level of calls costs a second on the first run."""
     cfg = cfgs[0]
     if not observe_only and not _actions_finite(tok, W, first, last):
         return -1
+    if not has_extras(tok) and _needs_extras(tok, P, first, last):
+        return EXTRAS_LEFT_OUT
     S = np.empty((scratch_rows(cfg.n_obs), min(last - first, BLOCK)))
     tau = S[0]
     force = S[1]
@@ -909,14 +935,11 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
                     tau_sum[b] += tau[b]
                 if cfg.dist_kind != 0:
                     disturbance_pass(tok, cfg, I2, P, c0, B, j, tau, force)
-                if coulomb or gravity:
-                    _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h, True)
-                else:
-                    _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h, False)
+                _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h)
             clock_and_loads_pass(tok, cfg, W2, I2, P, c0, B, tau_sum, coulomb)
         # the observation and outputs at the state now, under the last substep's loads tau, force
         reference_pass(tok, cfg, ref_coeffs, ref_table, W2, I2, c0, B)
-        measures_pass(tok, cfg, W2, P, c0, B, gravity, coulomb or gravity, tau, force)
+        measures_pass(tok, cfg, W2, P, c0, B, gravity, tau, force)
         reward_pass(tok, cfg, W2, c0, B, a_cl)
         true_observation_pass(tok, cfg, W2, c0, B, T)
         n_term = termination_pass(tok, cfg, W2, I2, obs_table, c0, B, T)
@@ -933,6 +956,8 @@ def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, 
     """step_into with its blocks spread over the CPU cores (bit-identical results)."""
     if not observe_only and not _actions_finite(tok, W, first, last):
         return -1
+    if not has_extras(tok) and _needs_extras(tok, P, first, last):
+        return EXTRAS_LEFT_OUT
     terminated = 0
     for ib in prange((last - first + BLOCK - 1) // BLOCK):
         start = first + ib * BLOCK
@@ -955,17 +980,7 @@ def accel_columns(tok, cfgs, P, X, tau, force, out):
     for e in range(X.shape[1]):
         for r in range(nx):
             x[r] = X[r, e]
-        accel(
-            tok,
-            cfg,
-            P,
-            e,
-            x,
-            tau[e],
-            force[e],
-            True,
-            a,
-        )
+        accel(tok, cfg, P, e, x, tau[e], force[e], a)
         for r in range(n + 1):
             out[r, e] = a[r]
 
@@ -990,9 +1005,5 @@ def integrate_columns(tok, cfgs, P, X, tau, force, h, nsub):
     for c0 in range(0, N, BLOCK):
         B = min(BLOCK, N - c0)
         cu, Bu = np.uint64(c0), np.uint64(B)
-        coulomb, gravity = block_terms(tok, P, cu, Bu)
         for _ in range(nsub):
-            if coulomb or gravity:
-                _rk4_loop(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, True)
-            else:
-                _rk4_loop(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h, False)
+            _rk4_loop(tok, cfg, P, X, cu, Bu, tau[c0 : c0 + B], force[c0 : c0 + B], h)

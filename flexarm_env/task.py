@@ -219,7 +219,8 @@ class Task:
         n, no = self.plant_model.n_modes, self.model.n_modes
         self.n_plant = n
         self.n_modes = no
-        self.token = kernels.mode_token(n)
+        self.extras = self.plants_can_have_extras()
+        self.token = kernels.mode_token(n, self.extras)
         self.nx = state_size(n)
         # the true state observation's bounds end an episode in either observation mode
         self.state_low, self.state_high = observation_bounds(self.model)
@@ -404,6 +405,26 @@ class Task:
             self._kernels[name] = fn
         return fn
 
+    def plants_can_have_extras(self) -> bool:
+        """Whether a plant of this task can have Coulomb friction or gravity: the fixed plant, or the
+        scenario's ranges when randomised. The kernels compile those terms in only then (``mode_token``)."""
+        plant = self.plant
+        p = plant.params if plant.params is not None else self.params
+        if p.gravity != 0.0 or self.params.gravity != 0.0 or plant.friction.coulomb != 0.0:
+            return True
+        if self.randomize and self.scenario is not None:
+            lo, hi = self.scenario.ranges(self.level).get("coulomb", (0.0, 0.0))
+            return lo != 0.0 or hi != 0.0
+        return False
+
+    def check_kernel_code(self, code: int) -> None:
+        """Raise for the step kernel's refusal of a plant with terms its token leaves out (code -2)."""
+        if code == kernels.EXTRAS_LEFT_OUT:
+            raise RuntimeError(
+                "a plant has Coulomb friction or gravity, but this task's kernels were compiled without those "
+                "terms (Task.extras is False): the plant columns were changed after the task was made"
+            )
+
     def observe(self, bufs: Buffers, plants: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> None:
         """Observation and outputs of the listed envs at their current state (an episode start): the step
         kernel in its observe-only mode, on the listed columns gathered into a batch of their own (all of
@@ -416,7 +437,7 @@ class Task:
             sub = Buffers(*(np.ascontiguousarray(a[:, cols]) for a in bufs))
             sub_plants, sub_obs = np.ascontiguousarray(plants[:, cols]), np.ascontiguousarray(obs[:, cols])
         args = (*sub, *sub, sub_plants, sub_obs, True, 0, cols.size)
-        self.kernel("step_into", *args)(*self._tables(), *args)
+        self.check_kernel_code(self.kernel("step_into", *args)(*self._tables(), *args))
         if sub is not bufs:
             bufs.work[:, cols] = sub.work
             bufs.ints[:, cols] = sub.ints

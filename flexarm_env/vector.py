@@ -313,6 +313,7 @@ class FlexLinkVectorEnv(VectorEnv):
         obs = np.empty_like(self._obs)
         n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs, False, 0, N)
         if n_term < 0:
+            task.check_kernel_code(n_term)
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad, 0].tolist()}")
         if held is not None:  # the frozen columns as they were

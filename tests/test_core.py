@@ -97,6 +97,43 @@ def test_the_state_block_leads_the_work_layout():
     assert (s["theta"], s["q"], s["theta_dot"], s["q_dot"]) == (slice(0, 1), slice(1, 4), slice(4, 5), slice(5, 8))
 
 
+# --------------------------------------------------------------------------- what the kernels compile in
+@pytest.mark.parametrize(
+    ("kwargs", "extras"),
+    [
+        ({}, False),
+        ({"scenario": "payload", "randomize": True}, False),
+        ({"scenario": "extra_modes", "level": "hard"}, False),
+        ({"scenario": "friction"}, True),
+        ({"scenario": "combined", "randomize": True}, True),
+        ({"params": FlexLinkParams(gravity=9.81)}, True),
+    ],
+)
+def test_the_friction_and_gravity_terms_are_compiled_in_only_where_a_plant_can_have_them(kwargs, extras):
+    task = gym.make("FlexLink-v0", **kwargs).unwrapped.task
+    assert task.extras is extras
+    assert kernels.mode_token(task.n_plant, extras) == task.token and len(task.token) == task.n_plant
+
+
+def test_a_plant_with_friction_under_kernels_without_it_is_refused_not_simulated_without_it():
+    """The kernels of a frictionless task leave the Coulomb term out; a plant column changed behind the task's
+    back is refused at the next step (single env) or reset (vector env), with nothing changed."""
+    env = gym.make("FlexLink-v0").unwrapped
+    env.reset(seed=0)
+    env._plants[env.task.plant_rows["coulomb"], 0] = 1.0
+    before = env.state
+    with pytest.raises(RuntimeError, match="compiled without those terms"):
+        env.step(np.full(1, 0.5, np.float32))
+    np.testing.assert_array_equal(env.state, before)
+    venv = FlexLinkVectorEnv(num_envs=3)
+    venv.reset(seed=0)
+    venv._plants[venv.task.plant_rows["gravity_moment"], 1] = 2.0
+    with pytest.raises(RuntimeError, match="compiled without those terms"):
+        venv.step(np.zeros((3, 1), np.float32))
+    with pytest.raises(RuntimeError, match="compiled without those terms"):
+        venv.reset(seed=0)
+
+
 # --------------------------------------------------------------------------- bad inputs
 def test_substeps_beyond_rk4_stability_are_refused_with_the_needed_count():
     with pytest.raises(ValueError, match=r"substeps >= \d+"):
