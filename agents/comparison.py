@@ -24,7 +24,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CASES", "evaluate_cases", "headline_seeds", "make_report", "report_markdown", "residual_label", "summarise"]
+__all__ = [
+    "CASES",
+    "evaluate_cases",
+    "headline_seeds",
+    "learning_curves",
+    "make_report",
+    "report_markdown",
+    "residual_label",
+    "summarise",
+    "torque_figure",
+]
 
 TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
 BASELINE = "composite"
@@ -78,8 +88,8 @@ def _run_rows(units: list[dict[str, Any]], runs: list[str], scratch: bool, case:
     for run in runs:
         loaded = load_policy(run, best=common["best"], trust_pickle=common["trust_pickle"])
         name = "scratch" if scratch else residual_label(loaded.residual)
-        obs = "sensors" if loaded.residual.get("observation") == "sensors" else "state"
-        units.append({"case": case, "kw": {**kw, "observation": obs}, "name": name, "run": run, **common})
+        units.append({"case": case, "kw": {**kw, "observation": loaded.observation}, "name": name, "run": run,
+                      **common})  # fmt: skip
 
 
 def evaluate_cases(
@@ -167,10 +177,12 @@ def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _row(m: dict[str, Any], terminated: bool) -> dict[str, Any]:
+    from baselines.evaluation import scored_tracking_error
+
     m = {k: float(v) for k, v in m.items()}
     m["terminated"] = bool(terminated)
-    if terminated and not np.isfinite(m[TRACK]):  # ended before the window: count its whole run
-        m[TRACK] = m["rms_tracking_error"]
+    if terminated:  # ended before the window: count its whole run
+        m[TRACK] = scored_tracking_error(m)
     return m
 
 
@@ -313,14 +325,115 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
     plt.close(fig)
 
 
+# --------------------------------------------------------------------------- the comparison report's figures
+def learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None:
+    """EvalCallback's mean return on the held-out plants, relative to the composite baseline's return on the same
+    plants under the same reward (1 = the baseline; below 1 = better)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for group, color, name in ((runs, "C0", "residual SAC"), (scratch_runs, "C3", "SAC from scratch")):
+        for i, r in enumerate(group):
+            f = Path(r) / "evaluations.npz"
+            if not f.is_file():
+                continue
+            d = np.load(f)
+            base = baseline_eval_return(r)
+            ax.plot(d["timesteps"], d["results"].mean(axis=1) / base, color=color, marker="o", ms=3,
+                    label=name if i == 0 else None)  # fmt: skip
+    ax.axhline(1.0, color="k", ls="--", label="composite baseline")
+    ax.set_xlabel("agent steps (10 ms decisions)")
+    ax.set_ylabel("eval return / baseline return")
+    ax.set_yscale("log")
+    ax.set_title("Evaluation on validation plants (combined, randomised)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def baseline_eval_return(run: str) -> float:
+    """The composite baseline's mean return on a run's EvalCallback plants (its reward, a = 0)."""
+    import gymnasium as gym
+    import yaml
+
+    import agents  # noqa: F401
+    from flexarm_env import VAL_SEEDS
+
+    cfg = yaml.safe_load(open(Path(run) / "config.yml"))
+    e = dict(cfg["env"])
+    if isinstance(e.get("reference"), list):
+        e["reference"] = tuple(e["reference"])
+    if not e.get("randomize"):
+        e.pop("randomize", None)
+    if e.get("reward_weights") is None:
+        e.pop("reward_weights", None)
+    e.pop("nominal_fraction", None)
+    env = gym.make("FlexLinkResidual-v0", **e)
+    total, n = 0.0, 0
+    for s in VAL_SEEDS[: cfg["n_eval_episodes"]]:
+        env.reset(seed=s)
+        done = False
+        while not done:
+            _, r, te, tr, _ = env.step(np.zeros(1, dtype=np.float32))
+            total += r
+            done = te or tr
+        n += 1
+    return total / n
+
+
+def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = "combined",
+                  trust_pickle: bool = False) -> None:  # fmt: skip
+    """Base, residual and total torque and the tracking error of a residual policy vs the baseline on one plant."""
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from agents.model_io import load_policy
+    from agents.train import ResidualPolicy
+    from baselines.controllers import CompositeController
+    from baselines.evaluation import rollout
+    from flexarm_env import TEST_SEEDS
+
+    seed = TEST_SEEDS[0] if seed is None else seed
+    loaded = load_policy(run, trust_pickle=trust_pickle)
+    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True, observation=loaded.observation)
+    pol = ResidualPolicy.from_loaded(loaded, env)
+    tr = rollout(env, pol, seed=seed)
+    h = {k: np.asarray(v) for k, v in pol.history.items()}
+    tb = rollout(env, CompositeController.for_env(env), seed=seed)
+    t = tr["t"][1:]
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    axs[0].plot(t, h["tau_base"], lw=0.8, label="tau_base (composite)")
+    axs[0].plot(t, h["tau_residual"], lw=0.8, label="tau_residual (policy)")
+    axs[0].plot(t, h["tau_total"], lw=0.8, label="tau_total (applied command)")
+    axs[0].set_ylabel("torque [N m]")
+    axs[0].legend(loc="upper right", fontsize=8)
+    axs[0].grid(alpha=0.3)
+    axs[1].plot(tb["t"], tb["tracking_error"], lw=0.8, label="composite baseline")
+    axs[1].plot(tr["t"], tr["tracking_error"], lw=0.8, label="residual SAC")
+    axs[1].set_ylabel("tracking error e [rad]")
+    axs[1].set_xlabel("t [s]")
+    axs[1].legend(loc="upper right", fontsize=8)
+    axs[1].grid(alpha=0.3)
+    axs[0].set_title(f"combined, randomised test plant (seed {seed})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plants: int = 50, ilc_episodes: int = 100,
                 best: bool = False, trust_pickle: bool = False, backend: str = "serial", address: str | None = None,
                 cases: dict[str, tuple[dict[str, Any], str]] | None = None,
                 competitors: list[str] | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``tradeoff.png`` and, with runs,
     ``learning_curves.png`` and ``torques.png`` to ``out``."""
-    from agents.rl_cli import _learning_curves, torque_figure
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_episodes=ilc_episodes, best=best,
@@ -329,7 +442,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
     summary = summarise(results)
     tradeoff_figure(summary, out / "tradeoff.png")
     if runs or scratch_runs:
-        _learning_curves(runs, scratch_runs, out / "learning_curves.png")
+        learning_curves(runs, scratch_runs, out / "learning_curves.png")
     if runs:
         torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
     with open(out / "results.json", "w") as f:

@@ -419,9 +419,7 @@ class ResidualFeatures:
                 )
             if self.dob is not None:
                 if start:
-                    if self.dob.d_hat is None or len(self.dob.d_hat) != self.num:
-                        self.dob.reset(np.zeros((self.num, arr.shape[1])))
-                    self.dob.restart(arr, rows)
+                    self.dob.start_rows(arr, rows, self.num)
                 else:
                     self.dob.update(arr, rows=rows)
             if self.stateful:
@@ -433,9 +431,7 @@ class ResidualFeatures:
             return self.base_torque(obs)
         y = np.asarray(obs, dtype=np.float64)[:, :4]
         if start:
-            if self.observer.x_hat is None or len(self.observer.x_hat) != self.num:
-                self.observer.reset(np.zeros((self.num, 4)))
-            self.observer.restart(y, rows)
+            self.observer.start_rows(y, rows, self.num)
         else:
             self.observer.update(y, rows=rows)
         arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[rows])

@@ -323,6 +323,11 @@ class LoadedPolicy:
     algo: str
     pickled: bool
 
+    @property
+    def observation(self) -> str:
+        """The env observation the policy reads: "sensors" or "state"."""
+        return "sensors" if self.residual.get("observation") == "sensors" else "state"
+
 
 def _resolve(path: Path, best: bool) -> tuple[str, Path]:
     """``("safe", NAME.json)`` or ``("sb3", model.zip)`` for what the user gave; ModelLoadError names ``path``."""

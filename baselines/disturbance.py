@@ -30,8 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from baselines.observer import RowObserver, episode_rows
 from flexarm_env.modes import ModalModel
-from flexarm_env.validate import check_int
+from flexarm_env.validate import check_int, check_real
 
 __all__ = ["HubDisturbanceObserver", "flexible_momentum"]
 
@@ -45,7 +46,7 @@ def flexible_momentum(q: np.ndarray, theta_dot: np.ndarray, q_dot: np.ndarray, s
     return qNq * theta_dot + (np.einsum("bi,bi->b", sigma, q_dot) if sigma.ndim == 2 else q_dot @ sigma)
 
 
-class HubDisturbanceObserver:
+class HubDisturbanceObserver(RowObserver):
     """Estimates the lumped unmodelled hub torque ``d`` [N m] from full-state observations (module docstring).
 
     Parameters
@@ -74,12 +75,9 @@ class HubDisturbanceObserver:
             raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
         self.model = model
         self.obs_modes = check_int("obs_modes", obs_modes, minimum=model.n_modes)
-        dt, bandwidth = float(dt), float(bandwidth)
-        if not (np.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be a finite positive number of seconds, got {dt!r}")
-        if not (np.isfinite(bandwidth) and 0.0 < bandwidth < np.pi / dt):
-            raise ValueError(f"bandwidth must lie in (0, pi/dt) = (0, {np.pi / dt:.4g}) rad/s, got {bandwidth!r}")
-        self.dt, self.bandwidth = dt, bandwidth
+        self.dt = dt = check_real("dt", dt, positive=True, unit=" s")
+        self.bandwidth = bandwidth = check_real("bandwidth", bandwidth, positive=True, below=np.pi / dt,
+                                                unit=" rad/s (pi/dt)")  # fmt: skip
         self.alpha = float(-np.expm1(-bandwidth * dt))
         p = model.params
         self._g_m1 = float(p.gravity * p.first_moment)  # [N m]
@@ -142,19 +140,11 @@ class HubDisturbanceObserver:
         self.d_hat[sel] = d = self.d_hat[sel] + self.alpha * (raw - self.d_hat[sel])
         self._h[sel], self._force[sel] = h, force
         if rows is None and episode_start is not None:
-            start = np.flatnonzero(np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (len(h),)))
+            start = episode_rows(episode_start, len(h))
             if start.size:
                 self.restart(obs[start], start)
                 d = self.d_hat
         return d
-
-    def applied(self, tau: Any, rows: Any = None) -> None:
-        """The torque [N m] commanded for the coming period, per row (after the actuator limit)."""
-        tau = np.asarray(tau, dtype=np.float64).reshape(-1)
-        if rows is not None:
-            self._tau[rows] = tau
-            return
-        self._tau = np.broadcast_to(tau, (len(self.d_hat),)).copy()
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_modes={self.model.n_modes}, dt={self.dt}, bandwidth={self.bandwidth})"

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-__all__ = ["TrajectoryRecorder", "highpass", "metrics", "rollout"]
+__all__ = ["TrajectoryRecorder", "highpass", "metrics", "rollout", "scored_tracking_error"]
 
 VIBRATION_CUTOFF_HZ = 3.0
 VIBRATION_START_S = 0.5
@@ -199,3 +199,10 @@ def metrics(traj: dict[str, np.ndarray]) -> dict[str, float]:
         "control_energy": float(np.sum(tau**2) * dt),
         "saturation_count": int(np.count_nonzero(np.abs(tau) >= (1.0 - 1e-6) * max_torque)),
     }
+
+
+def scored_tracking_error(m: dict[str, float]) -> float:
+    """The tracking figure the comparisons rank by: the RMS error after 1 s, or, for an episode that ended before
+    1 s (no sample in that window), the RMS error of its whole run."""
+    v = m["rms_tracking_error_after_1s"]
+    return float(v) if np.isfinite(v) else float(m["rms_tracking_error"])

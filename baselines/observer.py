@@ -43,7 +43,14 @@ from flexarm_env.plant import SensorSpec
 from flexarm_env.task import SENSOR_CHANNELS as _OBSERVATION_CHANNELS
 from flexarm_env.validate import check_real
 
-__all__ = ["KalmanObserver", "MEASUREMENT_STD_FLOOR", "SENSOR_CHANNELS", "measurement_model"]
+__all__ = [
+    "KalmanObserver",
+    "MEASUREMENT_STD_FLOOR",
+    "RowObserver",
+    "SENSOR_CHANNELS",
+    "episode_rows",
+    "measurement_model",
+]
 
 SENSOR_CHANNELS = _OBSERVATION_CHANNELS[:4]  # the measured channels of observation="sensors" (the rest: reference)
 # [rad, rad/s, N m, m/s^2]: the smallest measurement std the filter assumes (exact sensors included)
@@ -72,7 +79,38 @@ def measurement_model(model: ModalModel, dt: float) -> tuple[np.ndarray, np.ndar
     return Phi, Gamma, C, D
 
 
-class KalmanObserver:
+def episode_rows(episode_start: Any, batch: int) -> np.ndarray:
+    """The indices of the rows that start an episode: ``episode_start`` a bool per row of a batch of ``batch``
+    rows (or one bool for all)."""
+    return np.flatnonzero(np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (batch,)))
+
+
+class RowObserver:
+    """What the batched observers share (:class:`KalmanObserver` and
+    :class:`baselines.disturbance.HubDisturbanceObserver`): the torque each row applies in the coming period
+    (``_tau``, set with the estimate by ``reset``) and the start of rows inside a batch of a given size. A subclass
+    gives ``reset(data)`` and ``restart(data, rows)``."""
+
+    _tau: np.ndarray | None
+
+    def applied(self, tau: Any, rows: Any = None) -> None:
+        """The torque [N m] applied during the coming period, per row (the commanded one, after the limit);
+        ``rows``: of those rows only (indices, a mask or a slice)."""
+        tau = np.asarray(tau, dtype=np.float64).reshape(-1)
+        if rows is not None:
+            self._tau[rows] = tau
+            return
+        self._tau = np.broadcast_to(tau, self._tau.shape).copy()
+
+    def start_rows(self, data: Any, rows: Any, batch: int) -> None:
+        """Start ``rows`` (an episode start) on their ``data`` inside a batch of ``batch`` rows, which is begun
+        (from zero data) if the observer holds no batch of that size."""
+        if self._tau is None or len(self._tau) != batch:
+            self.reset(np.zeros((batch, np.shape(data)[-1])))
+        self.restart(data, rows)
+
+
+class KalmanObserver(RowObserver):
     """The stationary Kalman filter of the nominal model on the sensor channels (see the module docstring).
 
     Parameters
@@ -220,19 +258,10 @@ class KalmanObserver:
             return self.x_hat
         self.x_hat = self._step(self.x_hat, self._tau, y)
         if episode_start is not None:
-            start = np.flatnonzero(np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (B,)))
+            start = episode_rows(episode_start, B)
             if start.size:
                 self.restart(y[start], start)
         return self.x_hat
-
-    def applied(self, tau: Any, rows: Any = None) -> None:
-        """The torque [N m] applied during the coming step, per row (the commanded one, after the limit);
-        ``rows``: of those rows only (indices, a mask or a slice)."""
-        tau = np.asarray(tau, dtype=np.float64).reshape(-1)
-        if rows is not None:
-            self._tau[rows] = tau
-            return
-        self._tau = np.broadcast_to(tau, (len(self.x_hat),)).copy()
 
     def __repr__(self) -> str:
         std, pole = self.measurement_std.tolist(), np.max(np.abs(self.poles))

@@ -17,15 +17,15 @@ import argparse
 
 import numpy as np
 
-TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
+VIB = "vibration_rms"
 
 
 def evaluate(factory, scenario: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from baselines.evaluation import scored_tracking_error
     from baselines.robustness import batched_rollout
 
     res = batched_rollout(scenario, factory, seeds, randomize=scenario == "combined")
-    err = np.array([r["metrics"][TRACK] if np.isfinite(r["metrics"][TRACK]) else r["metrics"]["rms_tracking_error"]
-                    for r in res])  # fmt: skip
+    err = np.array([scored_tracking_error(r["metrics"]) for r in res])
     return err, np.array([r["metrics"][VIB] for r in res]), np.array([r["terminated"] for r in res])
 
 

@@ -918,7 +918,7 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
         for b in range(B):
             tau_sum[b] = 0.0
             force[b] = 0.0
-        coulomb, gravity = block_terms(tok, P, c0, B)
+        coulomb, gravity = block_terms(tok, P, c0, B) if has_extras(tok) else (False, False)  # checked above
         if observe_only:
             for b in range(B):
                 tau[b] = 0.0

@@ -398,7 +398,11 @@ class Task:
 
     def kernel(self, name: str, *buffers: Any):
         """The compiled entry point of ``kernels.<name>`` for this task, called with the buffers'
-        arguments after the task's tables (compiled, or loaded from numba's cache, once)."""
+        arguments after the task's tables (compiled, or loaded from numba's cache, once). The entry point skips
+        numba's type dispatch, so the buffers must be C-ordered, as the ones it was compiled for."""
+        for a in buffers:
+            if isinstance(a, np.ndarray) and not a.flags.c_contiguous:
+                raise ValueError(f"the {name} kernel takes C-ordered arrays, got one of shape {a.shape} that is not")
         fn = self._kernels.get(name)
         if fn is None:
             fn = _entry(getattr(kernels, name), self.n_plant, self._tables() + tuple(buffers))
@@ -433,7 +437,7 @@ class Task:
         if cols.size == obs.shape[1] and np.array_equal(cols, np.arange(cols.size)):
             sub, sub_plants, sub_obs = bufs, plants, obs
         else:
-            # C order, as the compiled entry point takes (numpy's a[:, cols] is in Fortran order)
+            # C order, as the compiled entry point takes (Task.kernel; numpy's a[:, cols] is in Fortran order)
             sub = Buffers(*(np.ascontiguousarray(a[:, cols]) for a in bufs))
             sub_plants, sub_obs = np.ascontiguousarray(plants[:, cols]), np.ascontiguousarray(obs[:, cols])
         args = (*sub, *sub, sub_plants, sub_obs, True, 0, cols.size)

@@ -134,6 +134,17 @@ def test_a_plant_with_friction_under_kernels_without_it_is_refused_not_simulated
         venv.reset(seed=0)
 
 
+def test_the_kernels_refuse_arrays_in_another_order_than_they_were_compiled_for():
+    """The entry points skip numba's type dispatch: a Fortran-ordered buffer would be read as a C-ordered one."""
+    env = gym.make("FlexLink-v0").unwrapped
+    env.reset(seed=0)
+    task, bufs = env.task, env._bufs
+    wide = np.asfortranarray(np.zeros((bufs.work.shape[0], 3)))
+    with pytest.raises(ValueError, match="C-ordered"):
+        task.kernel("step_into", wide, bufs.ints, bufs.hist, bufs.obuf, wide, bufs.ints, bufs.hist, bufs.obuf,
+                    env._plants, env._obs, False, 0, 3)  # fmt: skip
+
+
 # --------------------------------------------------------------------------- bad inputs
 def test_substeps_beyond_rk4_stability_are_refused_with_the_needed_count():
     with pytest.raises(ValueError, match=r"substeps >= \d+"):
