@@ -25,7 +25,10 @@ plant's mode count n is a compile-time constant: kernels take a *mode token*, a 
 length numba knows at compile time (``mode_token(n)``), so the loops over modes unroll, the per-env
 temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in registers, and the loop
 over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per
-mode count that is used, and are cached on disk.
+mode count that is used, and are cached on disk. A batch whose envs all have the same plant (not
+randomised, no per-episode draws) keeps one plant column, and its kernels (the token says so,
+``plant_col``) read that column for every env: a step at large N moves about a third fewer bytes, and
+the step carries over only the rows it does not write again (the state, not the outputs).
 
 What the first run costs. numba compiles each function into its own LLVM module and optimises and
 emits every caller again with its callees linked in, so each level of calls and each compiled-in
@@ -54,6 +57,7 @@ import numpy as np
 from numba import carray, njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
+from numba.np.numpy_support import from_dtype
 
 from flexarm_env.layout import INTS, OBS_TABLE, PLANT, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
@@ -213,24 +217,63 @@ def _jit(**options):
 _internal = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
-def mode_token(n: int, extras: bool = True) -> tuple:
-    """What the kernels compile in for a plant: its mode count, as a tuple of n zeros (numba types its
-    length), and whether the Coulomb friction and gravity terms are compiled into the right-hand side
-    (``extras``), as the zeros' type: float64 with them, float32 without. A task whose plants can have
-    neither compiles only the kernels without them (no tanh, sin or cos per step), so the first run
-    compiles one variant of the step, not two."""
-    return (np.float64(0.0) if extras else np.float32(0.0),) * int(n)
+# the mode token's element type for each (extras, shared)
+_TOKEN_TYPES = {(True, False): np.float64, (False, False): np.float32, (True, True): np.int64, (False, True): np.int32}
+
+
+def mode_token(n: int, extras: bool = True, shared: bool = False) -> tuple:
+    """What the kernels compile in for a plant, as a tuple of n zeros: its mode count (numba types the
+    tuple's length) and, in the zeros' type (``_TOKEN_TYPES``), two choices:
+
+    * ``extras``: whether the Coulomb friction and gravity terms are compiled into the right-hand side. A
+      task whose plants can have neither compiles only the kernels without them (no tanh, sin or cos per
+      step), so the first run compiles one variant of the step, not two;
+    * ``shared``: whether every env of a batch has the same plant, held in column 0 of the plant array
+      (``Task.shares_plant``): the step then reads one column of plant constants, not one per env.
+    """
+    return (_TOKEN_TYPES[bool(extras), bool(shared)](0),) * int(n)
+
+
+def _token_flag(tok, which: int) -> bool:
+    """(extras, shared)[which] of a token's numba type."""
+    for flags, t in _TOKEN_TYPES.items():
+        if tok.dtype == from_dtype(np.dtype(t)):
+            return flags[which]
+    raise TypeError(f"not a mode token: {tok}")
 
 
 @intrinsic
 def has_extras(typingctx, tok):
     """Whether the token compiles in the Coulomb friction and gravity terms: a constant in the code."""
-    value = tok.dtype == types.float64
+    value = _token_flag(tok, 0)
 
     def codegen(context, builder, sig, args):
         return context.get_constant(types.boolean, value)
 
     return types.boolean(tok), codegen
+
+
+@intrinsic
+def shares_plant(typingctx, tok):
+    """Whether the token's batch keeps one plant column for all its envs: a constant in the code."""
+    value = _token_flag(tok, 1)
+
+    def codegen(context, builder, sig, args):
+        return context.get_constant(types.boolean, value)
+
+    return types.boolean(tok), codegen
+
+
+@intrinsic
+def plant_col(typingctx, tok, e):
+    """The column of the plant array that holds env e's plant: e, or the constant 0 when the token's batch
+    shares one plant (``shares_plant``), so that its passes read one column, known while compiling."""
+    shared = _token_flag(tok, 1)
+
+    def codegen(context, builder, sig, args):
+        return context.get_constant(sig.return_type, 0) if shared else args[1]
+
+    return e(tok, e), codegen
 
 
 @intrinsic
@@ -251,8 +294,8 @@ def _stack(tok):
 
 # --------------------------------------------------------------------------- the right-hand side
 @_internal
-def accel(tok, cfg, P, e, x, tau, force, a):
-    """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of env e (plant column e of P) at state x
+def accel(tok, cfg, P, pe, x, tau, force, a):
+    """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of the plant in column pe of P at state x
     (``[theta, q, theta_dot, q_dot]``), under hub torque tau [N m] and tip force [N]. The Coulomb friction
     and gravity terms are compiled in only for a token with them (``mode_token``): the common case has
     no tanh and no sin/cos (with them, a plant without one of the two adds exact zeros)."""
@@ -273,64 +316,66 @@ def accel(tok, cfg, P, e, x, tau, force, a):
     for i in range(n):
         nq = 0.0
         for j in range(n):
-            nq += P[p_n + i * n + j, e] * x[1 + j]
+            nq += P[p_n + i * n + j, pe] * x[1 + j]
         qi = x[1 + i]
         qdi = x[n + 2 + i]
         qnq += qi * nq
         qnqd += qdi * nq
-        f2 = thd * thd * nq - P[p_k + i, e] * qi - P[p_c + i, e] * qdi + force * P[p_phi + i, e]
+        f2 = thd * thd * nq - P[p_k + i, pe] * qi - P[p_c + i, pe] * qdi + force * P[p_phi + i, pe]
         if extras:
-            f2 -= P[P_GRAVITY_S(tok) + i, e] * cos_t
+            f2 -= P[P_GRAVITY_S(tok) + i, pe] * cos_t
         a[1 + i] = f2
-        sg += P[p_sig + i, e] * f2
-    f1 = tau + force * P[P_LENGTH(tok), e] - 2.0 * thd * qnqd - P[P_VISCOUS(tok), e] * thd
+        sg += P[p_sig + i, pe] * f2
+    f1 = tau + force * P[P_LENGTH(tok), pe] - 2.0 * thd * qnqd - P[P_VISCOUS(tok), pe] * thd
     if extras:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
         sin_t = np.sin(x[0])
         gsq = 0.0
         for i in range(n):
-            gsq += P[P_GRAVITY_S(tok) + i, e] * x[1 + i]
-        f1 -= P[P_GRAVITY_MOMENT(tok), e] * cos_t - gsq * sin_t
-    a0 = (f1 - sg) / (P[P_J_REDUCED(tok), e] + qnq)
+            gsq += P[P_GRAVITY_S(tok) + i, pe] * x[1 + i]
+        f1 -= P[P_GRAVITY_MOMENT(tok), pe] * cos_t - gsq * sin_t
+    a0 = (f1 - sg) / (P[P_J_REDUCED(tok), pe] + qnq)
     if extras:  # the smoothed Coulomb friction
-        a0 -= P[P_COULOMB(tok), e] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(tok), e]) / (P[P_J_REDUCED(tok), e] + qnq)
+        a0 -= P[P_COULOMB(tok), pe] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(tok), pe]) / (P[P_J_REDUCED(tok), pe] + qnq)
     a[0] = a0
     for i in range(n):
-        a[1 + i] -= P[p_sig + i, e] * a0
+        a[1 + i] -= P[p_sig + i, pe] * a0
 
 
 @_internal
-def energy_of(tok, cfg, P, e, x, gravity):
-    """Total mechanical energy T + V [J] of env e at state x: the kinetic energy of hub, beam, payload
-    mass and payload inertia, the beam's strain energy and gravity's potential (0 at theta = 0, q = 0)."""
+def energy_of(tok, cfg, P, pe, x, gravity):
+    """Total mechanical energy T + V [J] of the plant in column pe of P at state x: the kinetic energy of
+    hub, beam, payload mass and payload inertia, the beam's strain energy and gravity's potential (0 at
+    theta = 0, q = 0)."""
     n = len(tok)
     thd = x[n + 1]
     qnq = 0.0
     sq = 0.0
     strain = 0.0
     for i in range(n):
-        sq += P[P_SIGMA(tok) + i, e] * x[n + 2 + i]
+        sq += P[P_SIGMA(tok) + i, pe] * x[n + 2 + i]
         qi = x[1 + i]
         qdi = x[n + 2 + i]
-        strain += qdi * qdi + P[P_STIFFNESS(tok) + i, e] * qi * qi
+        strain += qdi * qdi + P[P_STIFFNESS(tok) + i, pe] * qi * qi
         for j in range(n):
-            qnq += x[1 + i] * P[P_CENTRIFUGAL(tok) + i * n + j, e] * x[1 + j]
-    J = P[P_J_REDUCED(tok), e]
+            qnq += x[1 + i] * P[P_CENTRIFUGAL(tok) + i * n + j, pe] * x[1 + j]
+    J = P[P_J_REDUCED(tok), pe]
     for i in range(n):
-        J += P[P_SIGMA(tok) + i, e] * P[P_SIGMA(tok) + i, e]
+        J += P[P_SIGMA(tok) + i, pe] * P[P_SIGMA(tok) + i, pe]
     E = 0.5 * (J + qnq) * thd * thd + thd * sq + 0.5 * strain
     if gravity:
-        E += gravity_potential(tok, P, e, x)
+        E += gravity_potential(tok, P, pe, x)
     return E
 
 
 @_internal
-def gravity_potential(tok, P, e, x):
-    """Gravity's potential g [m1 sin(theta) + S'q cos(theta)] [J] of env e at state x (0 at theta = 0, q = 0)."""
+def gravity_potential(tok, P, pe, x):
+    """Gravity's potential g [m1 sin(theta) + S'q cos(theta)] [J] of plant column pe at state x (0 at
+    theta = 0, q = 0)."""
     n = len(tok)
     sv = 0.0
     for i in range(n):
-        sv += P[P_GRAVITY_S(tok) + i, e] * x[1 + i]
-    return P[P_GRAVITY_MOMENT(tok), e] * np.sin(x[0]) + sv * np.cos(x[0])
+        sv += P[P_GRAVITY_S(tok) + i, pe] * x[1 + i]
+    return P[P_GRAVITY_MOMENT(tok), pe] * np.sin(x[0]) + sv * np.cos(x[0])
 
 
 # --------------------------------------------------------------------------- the integrator pass
@@ -347,9 +392,10 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h):
     a = _stack(tok)
     for b in range(B):
         e = c0 + b
+        pe = plant_col(tok, e)
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[b], force[b], a)
+        accel(tok, cfg, P, pe, x, tau[b], force[b], a)
         # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
         for i in range(half):
             v = x[half + i]
@@ -359,7 +405,7 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h):
             xs[i] = x[i] + hh * v
             xs[half + i] = v + hh * ai
         for stage in range(2):
-            accel(tok, cfg, P, e, xs, tau[b], force[b], a)
+            accel(tok, cfg, P, pe, xs, tau[b], force[b], a)
             step = hh if stage == 0 else h
             for i in range(half):
                 v = xs[half + i]
@@ -368,15 +414,17 @@ def _rk4_loop(tok, cfg, P, X, c0, B, tau, force, h):
                 sm[half + i] = sm[half + i] + 2.0 * ai
                 xs[i] = x[i] + step * v
                 xs[half + i] = x[half + i] + step * ai
-        accel(tok, cfg, P, e, xs, tau[b], force[b], a)
+        accel(tok, cfg, P, pe, xs, tau[b], force[b], a)
         for i in range(half):
             X[i, e] = x[i] + c6 * (sm[i] + xs[half + i])
             X[half + i, e] = x[half + i] + c6 * (sm[half + i] + a[i])
 
 
 @_internal
-def _has(P, r, c0, B):
+def _has(tok, P, r, c0, B):
     """Whether any plant of the block has a nonzero ``P[row]`` (Coulomb friction, gravity)."""
+    if shares_plant(tok):
+        return P[r, 0] != 0.0
     for b in range(B):
         if P[r, c0 + b] != 0.0:
             return True
@@ -387,7 +435,7 @@ def _has(P, r, c0, B):
 def block_terms(tok, P, c0, B):
     """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
     per block and control period, so that the passes skip those terms' outputs when no env has them."""
-    return _has(P, P_COULOMB(tok), c0, B), _has(P, P_GRAVITY_MOMENT(tok), c0, B)
+    return _has(tok, P, P_COULOMB(tok), c0, B), _has(tok, P, P_GRAVITY_MOMENT(tok), c0, B)
 
 
 # --------------------------------------------------------------------------- the actuator passes
@@ -450,8 +498,8 @@ def actuator_pass(tok, cfg, W, hist, c0, B, j, tau):
 
 # --------------------------------------------------------------------------- the disturbance pass
 @_internal
-def disturbance_signal(tok, cfg, P, e, t):
-    """The normalised disturbance s(t) of env e (the loads are hub_torque s [N m] and tip_force s [N])."""
+def disturbance_signal(tok, cfg, P, pe, t):
+    """The normalised disturbance s(t) of plant column pe (the loads are hub_torque s [N m] and tip_force s [N])."""
     kind = cfg.dist_kind
     if kind == 0 or t < cfg.dist_start:
         return 0.0
@@ -461,7 +509,7 @@ def disturbance_signal(tok, cfg, P, e, t):
         return np.sin(2.0 * np.pi * cfg.dist_frequency * (t - cfg.dist_start))
     acc = 0.0
     for i in range(N_DIST_SINES):
-        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[P_DISTURBANCE_PHASE(tok) + i, e])
+        acc += np.sin(2.0 * np.pi * DIST_FREQS[i] * t + P[P_DISTURBANCE_PHASE(tok) + i, pe])
     return acc * np.sqrt(2.0 / N_DIST_SINES)
 
 
@@ -470,7 +518,7 @@ def disturbance_pass(tok, cfg, I, P, c0, B, j, tau, force):
     """Add the external hub torque to tau and set the tip force, at the start of substep j."""
     for b in range(B):
         e = c0 + b
-        sg = disturbance_signal(tok, cfg, P, e, I[I_K, e] * cfg.dt + j * cfg.h)
+        sg = disturbance_signal(tok, cfg, P, plant_col(tok, e), I[I_K, e] * cfg.dt + j * cfg.h)
         tau[b] += cfg.dist_hub * sg
         force[b] = cfg.dist_tip * sg
 
@@ -485,18 +533,21 @@ def clock_and_loads_pass(tok, cfg, W, I, P, c0, B, tau_sum, coulomb):
         e = c0 + b
         I[I_K, e] += 1
         W[W_TAU(tok), e] = tau_sum[b] * inv_nsub
-        W[W_FRICTION_TORQUE(tok), e] = P[P_VISCOUS(tok), e] * W[W_THETA_DOT(tok), e]
+        W[W_FRICTION_TORQUE(tok), e] = P[P_VISCOUS(tok), plant_col(tok, e)] * W[W_THETA_DOT(tok), e]
         W[W_DISTURBANCE_TORQUE(tok), e] = 0.0
     if coulomb:
         for b in range(B):
             e = c0 + b
-            W[W_FRICTION_TORQUE(tok), e] += P[P_COULOMB(tok), e] * np.tanh(
-                W[W_THETA_DOT(tok), e] / P[P_SMOOTHING_VELOCITY(tok), e]
+            pe = plant_col(tok, e)
+            W[W_FRICTION_TORQUE(tok), e] += P[P_COULOMB(tok), pe] * np.tanh(
+                W[W_THETA_DOT(tok), e] / P[P_SMOOTHING_VELOCITY(tok), pe]
             )
     if cfg.dist_kind != 0:
         for b in range(B):
             e = c0 + b
-            W[W_DISTURBANCE_TORQUE(tok), e] = cfg.dist_hub * disturbance_signal(tok, cfg, P, e, I[I_K, e] * cfg.dt)
+            W[W_DISTURBANCE_TORQUE(tok), e] = cfg.dist_hub * disturbance_signal(
+                tok, cfg, P, plant_col(tok, e), I[I_K, e] * cfg.dt
+            )
 
 
 # --------------------------------------------------------------------------- the reference pass
@@ -615,28 +666,29 @@ def measures_pass(tok, cfg, W, P, c0, B, gravity, tau, force):
     x = _stack(tok)
     for b in range(B):
         e = c0 + b
+        pe = plant_col(tok, e)
         tip = 0.0
         tip_rate = 0.0
         moment = 0.0
         for i in range(n):
-            tip += P[P_PHI_TIP(tok) + i, e] * W[W_Q(tok) + i, e]
+            tip += P[P_PHI_TIP(tok) + i, pe] * W[W_Q(tok) + i, e]
         for i in range(n):
-            tip_rate += P[P_PHI_TIP(tok) + i, e] * W[W_Q_DOT(tok) + i, e]
+            tip_rate += P[P_PHI_TIP(tok) + i, pe] * W[W_Q_DOT(tok) + i, e]
         for i in range(n):
-            moment += P[P_GAUGE_CURVATURE(tok) + i, e] * W[W_Q(tok) + i, e]
+            moment += P[P_GAUGE_CURVATURE(tok) + i, pe] * W[W_Q(tok) + i, e]
         W[W_TIP_DEFLECTION(tok), e] = tip
         W[W_TIP_DEFLECTION_RATE(tok), e] = tip_rate
         W[W_ROOT_MOMENT(tok), e] = moment
         for r in range(nx):
             x[r] = W[r, e]
-        W[W_ENERGY(tok), e] = energy_of(tok, cfg, P, e, x, False)
+        W[W_ENERGY(tok), e] = energy_of(tok, cfg, P, pe, x, False)
         W[W_TRACKING_ERROR(tok), e] = W[W_THETA_REF(tok), e] - W[W_THETA(tok), e]
     if gravity:
         for b in range(B):
             e = c0 + b
             for r in range(nx):
                 x[r] = W[r, e]
-            W[W_ENERGY(tok), e] += gravity_potential(tok, P, e, x)
+            W[W_ENERGY(tok), e] += gravity_potential(tok, P, plant_col(tok, e), x)
     _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force)
 
 
@@ -650,15 +702,16 @@ def _tip_acceleration_loop(tok, cfg, W, P, c0, B, tau, force):
     acc = _stack(tok)
     for b in range(B):
         e = c0 + b
+        pe = plant_col(tok, e)
         for r in range(nx):
             x[r] = W[r, e]
-        accel(tok, cfg, P, e, x, tau[b], force[b], acc)
+        accel(tok, cfg, P, pe, x, tau[b], force[b], acc)
         tip_dd = 0.0
         for i in range(n):
-            tip_dd += P[P_PHI_TIP(tok) + i, e] * acc[1 + i]
+            tip_dd += P[P_PHI_TIP(tok) + i, pe] * acc[1 + i]
         thd = x[n + 1]
         tip = W[W_TIP_DEFLECTION(tok), e]
-        W[W_TIP_ACCELERATION(tok), e] = P[P_LENGTH(tok), e] * acc[0] + tip_dd - thd * thd * tip
+        W[W_TIP_ACCELERATION(tok), e] = P[P_LENGTH(tok), pe] * acc[0] + tip_dd - thd * thd * tip
 
 
 @_internal
@@ -870,6 +923,8 @@ def _actions_finite(tok, W, first, last):
 def _needs_extras(tok, P, first, last):
     """Whether a plant of envs first..last-1 has Coulomb friction or gravity (which a token without the
     extras would leave out)."""
+    if shares_plant(tok):
+        first, last = 0, 1
     for e in range(first, last):
         if P[P_COULOMB(tok), e] != 0.0 or P[P_GRAVITY_MOMENT(tok), e] != 0.0:
             return True
@@ -877,8 +932,9 @@ def _needs_extras(tok, P, first, last):
 
 
 @_internal
-def _copy_block(src, dst, c0, B):
-    for r in range(src.shape[0]):
+def _copy_block(src, dst, rows, c0, B):
+    """dst[:rows] = src[:rows] in the block's columns."""
+    for r in range(rows):
         for b in range(B):
             dst[r, c0 + b] = src[r, c0 + b]
 
@@ -911,10 +967,11 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
     for start in range(first, last, BLOCK):
         B = np.uint64(min(BLOCK, last - start))
         c0 = np.uint64(start)
-        _copy_block(W, W2, c0, B)
-        _copy_block(I, I2, c0, B)
-        _copy_block(hist, hist2, c0, B)
-        _copy_block(obuf, obuf2, c0, B)
+        # what the step carries over; the outputs (WORK from t on) are all written again below, in either mode
+        _copy_block(W, W2, W_T(tok), c0, B)
+        _copy_block(I, I2, I.shape[0], c0, B)
+        _copy_block(hist, hist2, hist.shape[0], c0, B)
+        _copy_block(obuf, obuf2, obuf.shape[0], c0, B)
         for b in range(B):
             tau_sum[b] = 0.0
             force[b] = 0.0
@@ -980,7 +1037,7 @@ def accel_columns(tok, cfgs, P, X, tau, force, out):
     for e in range(X.shape[1]):
         for r in range(nx):
             x[r] = X[r, e]
-        accel(tok, cfg, P, e, x, tau[e], force[e], a)
+        accel(tok, cfg, P, plant_col(tok, e), x, tau[e], force[e], a)
         for r in range(n + 1):
             out[r, e] = a[r]
 
@@ -994,7 +1051,8 @@ def energy_columns(tok, cfgs, P, X, out):
     for e in range(X.shape[1]):
         for r in range(2 * n + 2):
             x[r] = X[r, e]
-        out[e] = energy_of(tok, cfg, P, e, x, P[P_GRAVITY_MOMENT(tok), e] != 0.0)
+        pe = plant_col(tok, e)
+        out[e] = energy_of(tok, cfg, P, pe, x, P[P_GRAVITY_MOMENT(tok), pe] != 0.0)
 
 
 @_jit()

@@ -75,7 +75,8 @@ WORK = Layout(
         ("action", 1),  # the raw action a of the coming step [-]
         ("ref_in", 3),  # an externally evaluated reference (callable references) [rad, rad/s, rad/s^2]
         ("tau_state", 1),  # the actuator's torque state (lag, rate limit) [N m]
-        # outputs of the step
+        # outputs of the step, from t on: every step (and an episode start's observation) writes each of them,
+        # so the kernel carries over only the rows above
         ("t", 1), ("theta_ref", 1), ("theta_ref_dot", 1), ("theta_ref_ddot", 1),  # [s, rad, rad/s, rad/s^2]
         ("tau", 1),  # the actuator's torque, mean over the period [N m]
         ("tip_deflection", 1), ("tip_deflection_rate", 1),  # [m, m/s]

@@ -220,7 +220,6 @@ class Task:
         self.n_plant = n
         self.n_modes = no
         self.extras = self.plants_can_have_extras()
-        self.token = kernels.mode_token(n, self.extras)
         self.nx = state_size(n)
         # the true state observation's bounds end an episode in either observation mode
         self.state_low, self.state_high = observation_bounds(self.model)
@@ -274,6 +273,7 @@ class Task:
         self.n_dist_phase = kernels.N_DIST_SINES if values["dist_kind"] == 3 else 0
         self.callable_reference = self.reference.kind < 0
         self._plant_column = pack_plant(self.plant_model, self.plant.friction)
+        self.token = kernels.mode_token(n, self.extras, self.shares_plant)
         self._kernels: dict[str, Any] = {}
 
     def _observation_table(self) -> np.ndarray:
@@ -309,9 +309,18 @@ class Task:
             np.zeros(((d + 1) * self.obs_dim if d > 0 else 0, num)),
         )
 
+    @property
+    def shares_plant(self) -> bool:
+        """True if every env has the task's plant in every episode (neither randomised nor with random
+        disturbance phases drawn per episode): then a batch keeps one plant column for all its envs."""
+        return not (self.randomize or self.n_dist_phase)
+
     def new_plants(self, num: int) -> np.ndarray:
-        """The plant constants of num envs (the task's plant in every column)."""
-        return np.ascontiguousarray(np.repeat(self._plant_column[:, None], num, axis=1))
+        """The plant constants of num envs: the task's plant in every column, or its one column when the envs
+        share it (``shares_plant``: the task's kernels, compiled for that, read column 0 for every env, which
+        saves reading each env's plant constants from memory on every step)."""
+        cols = 1 if self.shares_plant else num
+        return np.ascontiguousarray(np.repeat(self._plant_column[:, None], cols, axis=1))
 
     @property
     def draws_nothing_at_reset(self) -> bool:
@@ -439,7 +448,8 @@ class Task:
         else:
             # C order, as the compiled entry point takes (Task.kernel; numpy's a[:, cols] is in Fortran order)
             sub = Buffers(*(np.ascontiguousarray(a[:, cols]) for a in bufs))
-            sub_plants, sub_obs = np.ascontiguousarray(plants[:, cols]), np.ascontiguousarray(obs[:, cols])
+            sub_plants = plants if plants.shape[1] == 1 else np.ascontiguousarray(plants[:, cols])
+            sub_obs = np.ascontiguousarray(obs[:, cols])
         args = (*sub, *sub, sub_plants, sub_obs, True, 0, cols.size)
         self.check_kernel_code(self.kernel("step_into", *args)(*self._tables(), *args))
         if sub is not bufs:

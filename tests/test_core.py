@@ -112,7 +112,67 @@ def test_the_state_block_leads_the_work_layout():
 def test_the_friction_and_gravity_terms_are_compiled_in_only_where_a_plant_can_have_them(kwargs, extras):
     task = gym.make("FlexLink-v0", **kwargs).unwrapped.task
     assert task.extras is extras
-    assert kernels.mode_token(task.n_plant, extras) == task.token and len(task.token) == task.n_plant
+    want = kernels.mode_token(task.n_plant, extras, task.shares_plant)
+    assert [type(z) for z in task.token] == [type(z) for z in want] and len(task.token) == task.n_plant
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "shared"),
+    [
+        ({}, True),
+        ({"scenario": "friction", "level": "hard"}, True),
+        ({"scenario": "disturbance", "level": "medium"}, True),  # a sine: no phases drawn
+        ({"scenario": "disturbance", "level": "hard"}, False),  # random phases per episode
+        ({"scenario": "payload", "randomize": True}, False),
+        ({"scenario": "combined", "randomize": True}, False),
+    ],
+)
+def test_a_batch_keeps_one_plant_column_exactly_when_every_env_has_the_same_plant(kwargs, shared):
+    """The kernels of a task whose plant is neither randomised nor drawn per episode read column 0 for
+    every env (a compile-time choice of the mode token); the batch then holds one column."""
+    venv = FlexLinkVectorEnv(num_envs=5, **kwargs)
+    task = venv.task
+    assert task.shares_plant is shared
+    assert venv._plants.shape == (PLANT.size(task.n_plant), 1 if shared else 5)
+    four = [kernels.mode_token(2, e, s) for e in (False, True) for s in (False, True)]
+    assert len({tuple(type(z) for z in t) for t in four}) == 4  # the four choices are four numba types
+    assert [type(z) for z in task.token] == [type(z) for z in kernels.mode_token(task.n_plant, task.extras, shared)]
+    venv.reset(seed=0)
+    if not shared:  # each env's own draw
+        assert not np.array_equal(venv._plants[:, 0], venv._plants[:, 1])
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"scenario": "combined", "randomize": True},
+        {"observation": "sensors", "scenario": "delay", "level": "hard"},
+        {"scenario": "disturbance", "level": "hard"},
+        {"params": FlexLinkParams(gravity=9.81)},
+    ],
+)
+@pytest.mark.parametrize("observe_only", [False, True])
+def test_a_step_writes_every_row_it_does_not_carry_over(kwargs, observe_only):
+    """The kernel copies only the carried rows into the fresh buffers and writes every output: what the
+    new buffers held before (NaN or zeros) never shows in what the step hands out."""
+    venv = FlexLinkVectorEnv(num_envs=300, **kwargs)  # more than one kernel block
+    venv.reset(seed=1)
+    for _ in range(3):
+        venv.step(np.full((300, 1), 0.4, np.float32))
+    task, bufs = venv.task, venv._bufs
+    got = []
+    for fill in (np.nan, 0.0):
+        new = [np.full_like(a, fill) if a.dtype.kind == "f" else np.full_like(a, -7) for a in bufs]
+        obs = np.full_like(venv._obs, fill)
+        args = (*bufs, *new, venv._plants, obs, observe_only, 0, 300)
+        assert task.kernel("step_into", *args)(*task._tables(), *args) >= 0
+        got.append((new, obs))
+    (a_new, a_obs), (b_new, b_obs) = got
+    for x, y in zip(a_new, b_new, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    assert np.isfinite(a_new[0]).all() and np.isfinite(a_obs).all()
 
 
 def test_a_plant_with_friction_under_kernels_without_it_is_refused_not_simulated_without_it():
@@ -127,7 +187,7 @@ def test_a_plant_with_friction_under_kernels_without_it_is_refused_not_simulated
     np.testing.assert_array_equal(env.state, before)
     venv = FlexLinkVectorEnv(num_envs=3)
     venv.reset(seed=0)
-    venv._plants[venv.task.plant_rows["gravity_moment"], 1] = 2.0
+    venv._plants[venv.task.plant_rows["gravity_moment"], 0] = 2.0  # the one plant column of its envs
     with pytest.raises(RuntimeError, match="compiled without those terms"):
         venv.step(np.zeros((3, 1), np.float32))
     with pytest.raises(RuntimeError, match="compiled without those terms"):
