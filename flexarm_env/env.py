@@ -204,10 +204,12 @@ class FlexLinkEnv(gym.Env):
         # the state of a batch of one
         self._bufs = task.new_buffers(1)
         self._plants = task.new_plants(1)
+        self._inputs = task.new_inputs(1)
+        self._inputs_col = self._inputs[:, 0]
         self._obs = np.zeros((task.obs_dim, 1), dtype=np.float32)
         self._obs_row = self._obs[:, 0]
         self._work_col = self._bufs.work[:, 0]
-        self._action_row = task.work_rows["action"].start
+        self._action_row = task.input_rows["action"].start
         self._info_builder = InfoBuilder(task)
         self._needs_reset = True
         self._viewer = None
@@ -219,7 +221,7 @@ class FlexLinkEnv(gym.Env):
     def _stepper(self):
         """The batched step kernel on this batch of one, stepping in place (reads and writes the same
         buffers): the single and the batched env run the same compiled code."""
-        args = (*self._bufs, *self._bufs, self._plants, self._obs, False, 0, 1)  # a full step of env 0
+        args = (*self._bufs, *self._bufs, self._plants, self._inputs, self._obs, False, 0, 1)  # a step of env 0
         return (*self.task._tables(), *args), self.task.kernel("step_into", *args)
 
     # ------------------------------------------------------------------ the task's parameters
@@ -266,8 +268,8 @@ class FlexLinkEnv(gym.Env):
         x0 = options.get("initial_state")
         if x0 is not None:
             x0 = self.task.check_initial_state(x0)
-        self.episode_plant = self.task.start_episode(self._bufs, self._plants, 0, self.np_random, x0)
-        self.task.observe(self._bufs, self._plants, self._obs, np.zeros(1, dtype=np.int64))
+        self.episode_plant = self.task.start_episode(self._bufs, self._inputs, self._plants, 0, self.np_random, x0)
+        self.task.observe(self._bufs, self._inputs, self._plants, self._obs, np.zeros(1, dtype=np.int64))
         self._needs_reset = False
         self._frames = []
         if self.render_mode == "human":
@@ -288,11 +290,11 @@ class FlexLinkEnv(gym.Env):
         # the hot path (a float ndarray of shape (1,)) avoids any conversion
         if not (type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f"):
             action = check_action(action, (1,))
-        self._work_col[self._action_row] = action[0]
+        self._inputs_col[self._action_row] = action[0]
         task = self.task
         if task.callable_reference:
             k = self._bufs.ints[task.int_rows["k"], 0]
-            self._work_col[task.work_rows["ref_in"]] = task.reference_values((k + 1.0) * task.dt)
+            self._inputs_col[task.input_rows["ref_in"]] = task.reference_values((k + 1.0) * task.dt)
         code = self._step_kernel(*self._step_args)
         if code < 0:
             task.check_kernel_code(code)
@@ -328,7 +330,7 @@ class FlexLinkEnv(gym.Env):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_viewer"] = None
-        for key in ("_step_kernel", "_step_args", "_obs_row", "_work_col"):  # compiled code, views: rebuilt on load
+        for key in ("_step_kernel", "_step_args", "_obs_row", "_work_col", "_inputs_col"):  # code, views: rebuilt
             del state[key]
         return state
 
@@ -336,6 +338,7 @@ class FlexLinkEnv(gym.Env):
         self.__dict__.update(state)
         self._obs_row = self._obs[:, 0]
         self._work_col = self._bufs.work[:, 0]
+        self._inputs_col = self._inputs[:, 0]
         self._step_args, self._step_kernel = self._stepper()
 
 

@@ -27,8 +27,10 @@ temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in regi
 over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per
 mode count that is used, and are cached on disk. A batch whose envs all have the same plant (not
 randomised, no per-episode draws) keeps one plant column, and its kernels (the token says so,
-``plant_col``) read that column for every env: a step at large N moves about a third fewer bytes, and
-the step carries over only the rows it does not write again (the state, not the outputs).
+``plant_col``) read that column for every env. The step carries over only the rows it does not write
+again (the state, not the outputs), and its inputs (``INPUTS``) are an array the env writes before each
+step and the step only reads: at N = 16384, which no longer fits in the caches, a step moves about 630
+bytes per env instead of 1,070.
 
 What the first run costs. numba compiles each function into its own LLVM module and optimises and
 emits every caller again with its callees linked in, so each level of calls and each compiled-in
@@ -59,7 +61,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 from numba.np.numpy_support import from_dtype
 
-from flexarm_env.layout import INTS, OBS_TABLE, PLANT, WORK
+from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, PLANT, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
@@ -102,13 +104,11 @@ def fixed_row(layout, field: str) -> int:
 
 
 # the rows that the kernels read, each named after its layout's field: W_X(tok) the first row of work
-# field x for the token's mode count, P_X(tok) of plant field x; I_X the row of integer field x
+# field x for the token's mode count, P_X(tok) of plant field x; I_X the row of integer field x, U_X of input field x
 W_THETA = field_row(WORK, "theta")
 W_Q = field_row(WORK, "q")
 W_THETA_DOT = field_row(WORK, "theta_dot")
 W_Q_DOT = field_row(WORK, "q_dot")
-W_ACTION = field_row(WORK, "action")
-W_REF_IN = field_row(WORK, "ref_in")
 W_TAU_STATE = field_row(WORK, "tau_state")
 W_T = field_row(WORK, "t")
 W_THETA_REF = field_row(WORK, "theta_ref")
@@ -123,6 +123,8 @@ W_FRICTION_TORQUE = field_row(WORK, "friction_torque")
 W_DISTURBANCE_TORQUE = field_row(WORK, "disturbance_torque")
 W_ROOT_MOMENT = field_row(WORK, "root_moment")
 W_TIP_ACCELERATION = field_row(WORK, "tip_acceleration")
+U_ACTION = fixed_row(INPUTS, "action")
+U_REF_IN = fixed_row(INPUTS, "ref_in")
 I_K = fixed_row(INTS, "k")
 I_TERMINATION = fixed_row(INTS, "termination")
 I_SATURATED = fixed_row(INTS, "saturated")
@@ -440,7 +442,7 @@ def block_terms(tok, P, c0, B):
 
 # --------------------------------------------------------------------------- the actuator passes
 @_internal
-def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
+def command_pass(tok, cfg, U, I, hist, c0, B, a_cl):
     """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
     deadband and push it on the command history (newest first, one entry per control period)."""
     max_torque = cfg.max_torque
@@ -449,7 +451,7 @@ def command_pass(tok, cfg, W, I, hist, c0, B, a_cl):
             hist[i, c0 + b] = hist[i - 1, c0 + b]
     for b in range(B):
         e = c0 + b
-        a = W[W_ACTION(tok), e]
+        a = U[U_ACTION, e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
         I[I_SATURATED, e] = 1 if a != a_c else 0
@@ -625,7 +627,7 @@ def ref_eval_array(kind, c, t, out):
 
 
 @_internal
-def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
+def reference_pass(tok, cfg, ref_coeffs, ref_table, U, W, I, c0, B):
     """The reference and the time at t = k dt: a table lookup (no trigonometry for a large batch),
     a direct evaluation beyond the table, or the externally supplied values (callable references)."""
     r = W_THETA_REF(tok)
@@ -648,7 +650,7 @@ def reference_pass(tok, cfg, ref_coeffs, ref_table, W, I, c0, B):
     else:
         for i in range(3):
             for b in range(B):
-                W[r + i, c0 + b] = W[W_REF_IN(tok) + i, c0 + b]
+                W[r + i, c0 + b] = U[U_REF_IN + i, c0 + b]
     for b in range(B):
         W[W_T(tok), c0 + b] = I[I_K, c0 + b] * cfg.dt
 
@@ -911,10 +913,9 @@ def scratch_rows(n_obs):
 
 
 @_internal
-def _actions_finite(tok, W, first, last):
-    r = W_ACTION(tok)
+def _actions_finite(U, first, last):
     for e in range(first, last):
-        if not np.isfinite(W[r, e]):
+        if not np.isfinite(U[U_ACTION, e]):
             return False
     return True
 
@@ -940,20 +941,21 @@ def _copy_block(src, dst, rows, c0, B):
 
 
 @_jit()
-def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
+def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, U, obs,
               observe_only, first, last):  # fmt: skip
     """One control period of the envs first..last-1 of a batch (see ``flexarm_env.plant`` for the torque's
     signal chain), then observe. It reads (W, I, hist, obuf) and writes the stepped copy into (W2, I2,
     hist2, obuf2), so the batched env can hand out views of the new buffers; the single env passes the
-    same buffers twice and steps in place. ``observe_only``: no period, only the observation and outputs
-    at the current state (an episode's start: no torque has acted, so the torque, the loads and the
-    clipped action are 0). Returns the number of terminations, or (changing nothing) -1 if an action is
-    not finite and -2 if a plant has Coulomb friction or gravity but the token leaves them out.
+    same buffers twice and steps in place. P: the plants (``PLANT``), U: the step's inputs (``INPUTS``),
+    both only read. ``observe_only``: no period, only the observation and outputs at the current state (an
+    episode's start: no torque has acted, so the torque, the loads and the clipped action are 0). Returns
+    the number of terminations, or (changing nothing) -1 if an action is not finite and -2 if a plant has
+    Coulomb friction or gravity but the token leaves them out.
 
     The envs go in blocks of BLOCK, each through the passes in turn. The passes are called from here
     directly, not from a block function: each level of calls costs a second on the first run."""
     cfg = cfgs[0]
-    if not observe_only and not _actions_finite(tok, W, first, last):
+    if not observe_only and not _actions_finite(U, first, last):
         return -1
     if not has_extras(tok) and _needs_extras(tok, P, first, last):
         return EXTRAS_LEFT_OUT
@@ -985,7 +987,7 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
                 W2[W_DISTURBANCE_TORQUE(tok), c0 + b] = 0.0
                 I2[I_SATURATED, c0 + b] = 0
         else:
-            command_pass(tok, cfg, W2, I2, hist2, c0, B, a_cl)
+            command_pass(tok, cfg, U, I2, hist2, c0, B, a_cl)
             for j in range(cfg.substeps):
                 actuator_pass(tok, cfg, W2, hist2, c0, B, j, tau)
                 for b in range(B):
@@ -995,7 +997,7 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
                 _rk4_loop(tok, cfg, P, W2, c0, B, tau, force, cfg.h)
             clock_and_loads_pass(tok, cfg, W2, I2, P, c0, B, tau_sum, coulomb)
         # the observation and outputs at the state now, under the last substep's loads tau, force
-        reference_pass(tok, cfg, ref_coeffs, ref_table, W2, I2, c0, B)
+        reference_pass(tok, cfg, ref_coeffs, ref_table, U, W2, I2, c0, B)
         measures_pass(tok, cfg, W2, P, c0, B, gravity, tau, force)
         reward_pass(tok, cfg, W2, c0, B, a_cl)
         true_observation_pass(tok, cfg, W2, c0, B, T)
@@ -1008,10 +1010,10 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
 
 
 @_jit(parallel=True)
-def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs,
-                       observe_only, first, last):  # fmt: skip
+def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, U,
+                       obs, observe_only, first, last):  # fmt: skip
     """step_into with its blocks spread over the CPU cores (bit-identical results)."""
-    if not observe_only and not _actions_finite(tok, W, first, last):
+    if not observe_only and not _actions_finite(U, first, last):
         return -1
     if not has_extras(tok) and _needs_extras(tok, P, first, last):
         return EXTRAS_LEFT_OUT
@@ -1019,8 +1021,8 @@ def step_into_parallel(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, 
     for ib in prange((last - first + BLOCK - 1) // BLOCK):
         start = first + ib * BLOCK
         terminated += step_into(
-            tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, obs, observe_only,
-            start, min(start + BLOCK, last),
+            tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, U, obs,
+            observe_only, start, min(start + BLOCK, last),
         )  # fmt: skip
     return terminated
 

@@ -19,7 +19,18 @@ from flexarm_env.modes import ModalModel
 from flexarm_env.params import HubFriction
 from flexarm_env.plant import RANDOM_DISTURBANCE_FREQS
 
-__all__ = ["Layout", "WORK", "INTS", "PLANT", "CONFIG_DTYPE", "OBS_TABLE", "Buffers", "config_record", "pack_plant"]
+__all__ = [
+    "Layout",
+    "WORK",
+    "INPUTS",
+    "INTS",
+    "PLANT",
+    "CONFIG_DTYPE",
+    "OBS_TABLE",
+    "Buffers",
+    "config_record",
+    "pack_plant",
+]
 
 _SIZES = {"n": lambda n: n, "n*n": lambda n: n * n}
 
@@ -72,8 +83,6 @@ WORK = Layout(
     "work",
     [
         ("theta", 1), ("q", "n"), ("theta_dot", 1), ("q_dot", "n"),  # the plant state [rad, m, rad/s, m/s]
-        ("action", 1),  # the raw action a of the coming step [-]
-        ("ref_in", 3),  # an externally evaluated reference (callable references) [rad, rad/s, rad/s^2]
         ("tau_state", 1),  # the actuator's torque state (lag, rate limit) [N m]
         # outputs of the step, from t on: every step (and an episode start's observation) writes each of them,
         # so the kernel carries over only the rows above
@@ -88,6 +97,16 @@ WORK = Layout(
         ("tip_acceleration", 1),  # across the beam in the hub frame, L theta_dd + w_dd(L) - theta_d^2 w(L) [m/s^2]
     ],
 )  # fmt: skip
+
+# The inputs of one env's coming step, written by the env before each step: read by the step, never
+# written by it, and not handed out, so a batch keeps one inputs array (not a fresh one per step).
+INPUTS = Layout(
+    "inputs",
+    [
+        ("action", 1),  # the raw action a [-]
+        ("ref_in", 3),  # an externally evaluated reference (callable references) [rad, rad/s, rad/s^2]
+    ],
+)
 
 # The integer state of one env.
 INTS = Layout(

@@ -22,7 +22,7 @@ import numpy as np
 
 from flexarm_env import kernels
 from flexarm_env.dynamics import free_hub_frequencies, state_size
-from flexarm_env.layout import INTS, OBS_TABLE, PLANT, WORK, Buffers, config_record, pack_plant
+from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, PLANT, WORK, Buffers, config_record, pack_plant
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, check_n_modes
 from flexarm_env.plant import PlantSpec
@@ -228,6 +228,7 @@ class Task:
         self.obs_dim = self.obs_low.size
         self.work_rows = WORK.slices(n)
         self.int_rows = INTS.offsets(n)
+        self.input_rows = INPUTS.slices(n)
         self.plant_rows = PLANT.slices(n)
         assert self.work_rows["theta"].start == 0 and self.work_rows["q_dot"].stop == self.nx  # the state block
         h = self.dt / self.substeps
@@ -309,6 +310,11 @@ class Task:
             np.zeros(((d + 1) * self.obs_dim if d > 0 else 0, num)),
         )
 
+    def new_inputs(self, num: int) -> np.ndarray:
+        """The inputs of num envs' coming steps (``INPUTS``: the action, a callable reference's values),
+        zeros; the env writes them before each step."""
+        return np.zeros((INPUTS.size(self.n_plant), num))
+
     @property
     def shares_plant(self) -> bool:
         """True if every env has the task's plant in every episode (neither randomised nor with random
@@ -357,14 +363,15 @@ class Task:
         return x0
 
     def start_episode(
-        self, bufs: Buffers, plants: np.ndarray, col: int, rng: np.random.Generator, x0: np.ndarray | None
-    ) -> PlantSpec:
-        """Write the start of an episode into column ``col`` (its plant into ``plants[:, col]``), drawing
-        from ``rng`` exactly what a reset draws, in this order: the plant (``randomize``), the initial
-        state (``random_initial_state``), the noise key, the disturbance phases. Returns the episode's plant."""
+        self, bufs: Buffers, inputs: np.ndarray, plants: np.ndarray, col: int, rng: np.random.Generator,
+        x0: np.ndarray | None,
+    ) -> PlantSpec:  # fmt: skip
+        """Write the start of an episode into column ``col`` (its plant into ``plants[:, col]``, a callable
+        reference's first values into ``inputs[:, col]``), drawing from ``rng`` exactly what a reset draws,
+        in this order: the plant (``randomize``), the initial state (``random_initial_state``), the noise key,
+        the disturbance phases. Returns the episode's plant."""
         n = self.n_plant
-        w = self.work_rows
-        for a in bufs:
+        for a in (*bufs, inputs):
             a[:, col] = 0
         plant = self.plant
         if self.randomize:
@@ -385,7 +392,7 @@ class Task:
         if self.n_dist_phase:
             plants[self.plant_rows["disturbance_phase"], col] = rng.uniform(0.0, 2.0 * np.pi, self.n_dist_phase)
         if self.callable_reference:
-            bufs.work[w["ref_in"], col] = self.reference_values(0.0)
+            inputs[self.input_rows["ref_in"], col] = self.reference_values(0.0)
         return plant
 
     def reference_values(self, t: float) -> tuple[float, float, float]:
@@ -438,19 +445,20 @@ class Task:
                 "terms (Task.extras is False): the plant columns were changed after the task was made"
             )
 
-    def observe(self, bufs: Buffers, plants: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> None:
+    def observe(self, bufs: Buffers, inputs: np.ndarray, plants: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> None:
         """Observation and outputs of the listed envs at their current state (an episode start): the step
         kernel in its observe-only mode, on the listed columns gathered into a batch of their own (all of
         them in place)."""
         cols = np.asarray(cols, dtype=np.int64)
         if cols.size == obs.shape[1] and np.array_equal(cols, np.arange(cols.size)):
-            sub, sub_plants, sub_obs = bufs, plants, obs
+            sub, sub_inputs, sub_plants, sub_obs = bufs, inputs, plants, obs
         else:
             # C order, as the compiled entry point takes (Task.kernel; numpy's a[:, cols] is in Fortran order)
             sub = Buffers(*(np.ascontiguousarray(a[:, cols]) for a in bufs))
+            sub_inputs = np.ascontiguousarray(inputs[:, cols])
             sub_plants = plants if plants.shape[1] == 1 else np.ascontiguousarray(plants[:, cols])
             sub_obs = np.ascontiguousarray(obs[:, cols])
-        args = (*sub, *sub, sub_plants, sub_obs, True, 0, cols.size)
+        args = (*sub, *sub, sub_plants, sub_inputs, sub_obs, True, 0, cols.size)
         self.check_kernel_code(self.kernel("step_into", *args)(*self._tables(), *args))
         if sub is not bufs:
             bufs.work[:, cols] = sub.work

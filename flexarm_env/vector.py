@@ -160,9 +160,13 @@ class FlexLinkVectorEnv(VectorEnv):
         self._bufs = task.new_buffers(N)
         # the plants' constants change only at a randomised reset, so a step does not copy them
         self._plants = task.new_plants(N)
+        self._inputs = task.new_inputs(N)  # written before each step, never handed out: not renewed per step
+        self._action_row = task.input_rows["action"].start
         # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
         self._obs = np.zeros((task.obs_dim, N), dtype=np.float32)
-        self._serial = task.kernel("step_into", *self._bufs, *self._bufs, self._plants, self._obs, False, 0, N)
+        self._serial = task.kernel(
+            "step_into", *self._bufs, *self._bufs, self._plants, self._inputs, self._obs, False, 0, N
+        )
         self._tables = task._tables()
         if parallel is None and N >= PARALLEL_THRESHOLD:
             self.parallel: bool | None = None
@@ -273,9 +277,9 @@ class FlexLinkVectorEnv(VectorEnv):
         else:
             for c in cols:
                 self._episode_plants[c] = task.start_episode(
-                    bufs, self._plants, c, self._rngs[c], None if x0 is None else x0[c]
+                    bufs, self._inputs, self._plants, c, self._rngs[c], None if x0 is None else x0[c]
                 )
-        task.observe(bufs, self._plants, self._obs, cols)
+        task.observe(bufs, self._inputs, self._plants, self._obs, cols)
         self._prev_done[cols] = False
 
     # ------------------------------------------------------------------ step
@@ -286,11 +290,10 @@ class FlexLinkVectorEnv(VectorEnv):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         a = check_action(actions, (self.num_envs, 1))
-        task, bufs = self.task, self._bufs
+        task, bufs, inputs = self.task, self._bufs, self._inputs
         N = self.num_envs
-        work = bufs.work
-        action_row = task.work_rows["action"].start
-        work[action_row] = a[:, 0]
+        action_row = self._action_row
+        inputs[action_row] = a[:, 0]
         held = None
         if frozen is not None:
             frozen = np.asarray(frozen, dtype=bool)
@@ -298,20 +301,20 @@ class FlexLinkVectorEnv(VectorEnv):
                 raise ValueError(f"frozen must be a bool mask of shape ({N},), got {frozen.shape}")
             if frozen.any():
                 held = np.flatnonzero(frozen)
-                work[action_row, held] = 0.0
+                inputs[action_row, held] = 0.0
         any_done = self._any_done
         if any_done:
             done = self._prev_done if held is None else self._prev_done & ~frozen
-            work[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
+            inputs[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
         if task.callable_reference:
-            ref_rows = task.work_rows["ref_in"]
+            ref_rows = task.input_rows["ref_in"]
             for c in range(N):
-                work[ref_rows, c] = task.reference_values((bufs.ints[self._k_row, c] + 1.0) * self.dt)
+                inputs[ref_rows, c] = task.reference_values((bufs.ints[self._k_row, c] + 1.0) * self.dt)
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = Buffers(np.empty_like(bufs.work), np.empty_like(bufs.ints), np.empty_like(bufs.hist),
                       np.empty_like(bufs.obuf))  # fmt: skip
         obs = np.empty_like(self._obs)
-        n_term = self._kernel(*self._tables, *bufs, *new, self._plants, obs, False, 0, N)
+        n_term = self._kernel(*self._tables, *bufs, *new, self._plants, inputs, obs, False, 0, N)
         if n_term < 0:
             task.check_kernel_code(n_term)
             bad = np.flatnonzero(~np.isfinite(a[:, 0]))

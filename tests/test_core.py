@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 import flexarm_env  # noqa: F401
 from flexarm_env import FlexLinkParams, FlexLinkVectorEnv, kernels, modal_model
 from flexarm_env import dynamics as dyn
-from flexarm_env.layout import INTS, PLANT, WORK
+from flexarm_env.layout import INPUTS, INTS, PLANT, WORK
 
 DATA = Path(__file__).parent / "data" / "trajectories_before_redesign.npz"
 
@@ -62,7 +62,7 @@ def test_trajectories_equal_those_before_the_redesign(case):
 
 
 # --------------------------------------------------------------------------- layouts
-@pytest.mark.parametrize("layout", [WORK, INTS, PLANT])
+@pytest.mark.parametrize("layout", [WORK, INPUTS, INTS, PLANT])
 @pytest.mark.parametrize("n", [1, 2, 5])
 def test_layout_fields_tile_the_buffer_and_the_kernels_read_the_same_rows(layout, n):
     from numba import njit
@@ -78,14 +78,14 @@ def test_layout_fields_tile_the_buffer_and_the_kernels_read_the_same_rows(layout
 
 
 def test_the_kernels_named_rows_are_their_fields():
-    named = {k: v for k, v in vars(kernels).items() if k[:2] in ("W_", "P_", "I_") and k[2:].isupper()}
+    named = {k: v for k, v in vars(kernels).items() if k[:2] in ("W_", "P_", "I_", "U_") and k[2:].isupper()}
     assert len(named) > 30
-    layouts = {"W_": WORK, "P_": PLANT, "I_": INTS}
+    layouts = {"W_": WORK, "P_": PLANT, "I_": INTS, "U_": INPUTS}
     for key, value in named.items():
         layout, field = layouts[key[:2]], key[2:].lower()
         (name,) = [f for f in layout.names if f.lower() == field]
-        if key.startswith("I_"):
-            assert value == INTS.offsets(3)[name] and kernels.fixed_row(INTS, name) == value, key
+        if key[:2] in ("I_", "U_"):
+            assert value == layout.offsets(3)[name] and kernels.fixed_row(layout, name) == value, key
         else:
             assert value.field == (layout.name, name), key
     with pytest.raises(ValueError, match="moves with the mode count"):
@@ -165,7 +165,7 @@ def test_a_step_writes_every_row_it_does_not_carry_over(kwargs, observe_only):
     for fill in (np.nan, 0.0):
         new = [np.full_like(a, fill) if a.dtype.kind == "f" else np.full_like(a, -7) for a in bufs]
         obs = np.full_like(venv._obs, fill)
-        args = (*bufs, *new, venv._plants, obs, observe_only, 0, 300)
+        args = (*bufs, *new, venv._plants, venv._inputs, obs, observe_only, 0, 300)
         assert task.kernel("step_into", *args)(*task._tables(), *args) >= 0
         got.append((new, obs))
     (a_new, a_obs), (b_new, b_obs) = got
@@ -202,7 +202,7 @@ def test_the_kernels_refuse_arrays_in_another_order_than_they_were_compiled_for(
     wide = np.asfortranarray(np.zeros((bufs.work.shape[0], 3)))
     with pytest.raises(ValueError, match="C-ordered"):
         task.kernel("step_into", wide, bufs.ints, bufs.hist, bufs.obuf, wide, bufs.ints, bufs.hist, bufs.obuf,
-                    env._plants, env._obs, False, 0, 3)  # fmt: skip
+                    env._plants, env._inputs, env._obs, False, 0, 3)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- bad inputs
