@@ -29,6 +29,7 @@ values are views of the step's own state buffer, so no per-field copies are made
 from __future__ import annotations
 
 import math
+import statistics
 import time
 from typing import Any
 
@@ -47,15 +48,17 @@ PARALLEL_THRESHOLD = 512  # envs; below it the threads' start-up costs more than
 class AdaptiveKernel:
     """Steps with whichever of two equivalent kernels (serial, parallel) is currently faster here.
 
-    Each call is timed (wall clock); a kernel's cost is its mean time per call, stalls included. It
-    starts with the serial kernel; after ``WARMUP`` calls, and then every ``probe_interval`` calls, it
-    runs the other kernel for a burst of ``PROBE_CALLS`` calls, whose first call is not counted (it
-    pays for waking the threads after a pause, about 0.2 ms here, which a steady run does not). It
-    switches when the burst's mean is at least ``MARGIN`` below the running kernel's mean since the
-    last probe, and then probes again soon; each probe that confirms the choice doubles the interval
-    (up to ``MAX_INTERVAL``), so a kernel that stalls (busy cores: milliseconds per parallel step)
-    costs little. A probe also starts at once when, after ``MIN_WINDOW`` calls, the running kernel's
-    mean rises above the other's last cost.
+    Each call is timed (wall clock); a kernel's cost is its mean time per call while it runs, stalls
+    included. It starts with the serial kernel; after ``WARMUP`` calls, and then every ``probe_interval``
+    calls, it runs the other kernel for a burst of ``PROBE_CALLS`` calls, whose first call is not counted
+    (it pays for waking the threads after a pause, about 0.2 ms here, which a steady run does not). It
+    switches when the burst's median is at least ``MARGIN`` below the running kernel's mean since the last
+    probe, and then probes again soon; each probe that confirms the choice doubles the interval (up to
+    ``MAX_INTERVAL``), so a kernel that stalls (busy cores: milliseconds per parallel step) costs little.
+    A probe also starts at once when, after ``MIN_WINDOW`` calls, the running kernel's mean rises above
+    the other's last cost. The burst is judged by its median so that one call that a busy machine stalls
+    does not keep the run on the slower kernel for the next, longer interval; a kernel that stalls often
+    shows it in its running mean, which soon starts a probe of the other one.
     """
 
     WARMUP = 4  # serial calls before the first probe
@@ -74,7 +77,7 @@ class AdaptiveKernel:
         self._until_probe = self.WARMUP
         self._probe_left = 0
         self._window = [0.0, 0]  # time and calls of the running kernel since the last probe
-        self._burst = [0.0, 0]
+        self._burst: list[float] = []  # the counted calls' times of the current probe [s]
 
     @property
     def uses_parallel(self) -> bool:
@@ -83,7 +86,7 @@ class AdaptiveKernel:
 
     def _start_probe(self) -> None:
         self._probe_left = self.PROBE_CALLS
-        self._burst = [0.0, 0]
+        self._burst = []
 
     def __call__(self, *args):
         probing = self._probe_left > 0
@@ -94,11 +97,10 @@ class AdaptiveKernel:
         self.calls[which] += 1
         if probing:
             if self._probe_left < self.PROBE_CALLS:  # not the burst's first call
-                self._burst[0] += elapsed
-                self._burst[1] += 1
+                self._burst.append(elapsed)
             self._probe_left -= 1
             if self._probe_left == 0:
-                self.cost[which] = self._burst[0] / self._burst[1]
+                self.cost[which] = statistics.median(self._burst)
                 if self._window[1]:
                     self.cost[self.current] = self._window[0] / self._window[1]
                 if self.cost[which] < self.MARGIN * self.cost[self.current]:
@@ -191,6 +193,11 @@ class FlexLinkVectorEnv(VectorEnv):
         self._info_masks = {"_" + k: self._all_true for k in keys}  # every sub-env has every key
         self._no_reasons = np.full(N, None, dtype=object)
         self._no_reasons.setflags(write=False)
+        self._none_diverged = np.zeros(N, dtype=bool)
+        self._none_diverged.setflags(write=False)
+        self._reward_row = task.work_rows["reward"].start
+        self._saturated_row = task.int_rows["saturated"]
+        self._q_rows, self._q_dot_rows = task.work_rows["q"], task.work_rows["q_dot"]
 
     def _parallel_kernel(self, *args):
         """The parallel kernel, compiled on first use (most batches never need it)."""
@@ -338,7 +345,7 @@ class FlexLinkVectorEnv(VectorEnv):
             self._k_bound = int(going_on.max()) if going_on.size else 0
         else:
             truncated = np.zeros(N, dtype=bool)
-        reward = new.work[task.work_rows["reward"].start].copy()
+        reward = new.work[self._reward_row].copy()
         if held is not None:
             pending = self._prev_done[held]
             terminated[held] = truncated[held] = False
@@ -371,23 +378,24 @@ class FlexLinkVectorEnv(VectorEnv):
         """Views of the current buffers, which are never written again once handed out.
         ``diverged`` (and how many are True): the step's terminated flags when they are those of the
         buffers (no sub-env was reset in this step), to save recomputing them."""
-        task, bufs = self.task, self._bufs
+        bufs = self._bufs
         work = bufs.work
         info: dict[str, Any] = {key: work[row] for key, row in self._info_items}
-        info["q"] = work[task.work_rows["q"]].T
-        info["q_dot"] = work[task.work_rows["q_dot"]].T
-        info["saturated"] = bufs.ints[task.int_rows["saturated"]] != 0
+        info["q"] = work[self._q_rows].T
+        info["q_dot"] = work[self._q_dot_rows].T
+        info["saturated"] = bufs.ints[self._saturated_row].astype(bool)
         term = bufs.ints[self._term_row]
         if diverged is None:
             diverged = term != 0
             any_diverged = bool(diverged.any())
         else:
             any_diverged = n_diverged > 0
-            diverged = diverged.copy()  # the caller hands the same flags out as `terminated`
+            # the caller hands the same flags out as `terminated`
+            diverged = diverged.copy() if any_diverged else self._none_diverged
         info["diverged"] = diverged
         if any_diverged:
             info["termination_reason"] = _REASONS[term]
-        else:  # the common case: a shared, read-only array of None
+        else:  # the common case: shared, read-only arrays of False and None
             info["termination_reason"] = self._no_reasons
         info.update(self._info_masks)
         return info

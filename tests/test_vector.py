@@ -160,6 +160,28 @@ def test_adaptive_kernel_runs_the_faster_kernel_and_follows_a_change(monkeypatch
     assert ak.uses_parallel
 
 
+def test_one_stalled_call_in_a_probe_does_not_keep_the_run_on_the_slower_kernel(monkeypatch):
+    """A busy machine stalls a call now and then; the probe judges by its burst's median."""
+    from flexarm_env import vector
+
+    clock = [0.0]
+    monkeypatch.setattr(vector.time, "perf_counter", lambda: clock[0])
+    in_burst = [0]
+
+    def serial(*args):
+        clock[0] += 1.0
+        in_burst[0] = 0
+
+    def parallel(*args):
+        in_burst[0] += 1
+        clock[0] += 50.0 if in_burst[0] == 2 else 0.5  # the second call of every parallel stretch stalls
+
+    ak = vector.AdaptiveKernel(serial, parallel)
+    for _ in range(200):
+        ak()
+    assert ak.uses_parallel
+
+
 def test_adaptive_kernel_judges_the_parallel_kernel_by_its_steady_speed(monkeypatch):
     """The first parallel call after a pause pays for waking the threads: one slow call must not
     keep the kernel from being chosen."""
