@@ -8,8 +8,10 @@
 * the closed loop with the composite controller (``baselines.CompositeController.predict`` on the
   batched observation, then a batched step), in simulated seconds per wall-clock second.
 
-Measurements are interleaved and repeated; the best of the repeats is kept for each (the usual way
-to strip the noise of a shared machine). Run:
+Measurements are interleaved and repeated. Two ratios are printed: the ratio of the best of the repeats
+of each (the usual way to strip the noise of a shared machine), and the median over the repeats of the
+ratio of the two rates measured back to back in the same repeat (the machine in the same state for
+both; on a machine whose speed drifts between seconds this is the steadier figure). Run:
 
     python benchmarks/vector_rate.py [--repeats R] [--seconds S] [--sizes 1 64 1024 16384]
 """
@@ -78,15 +80,20 @@ def closed_loop_rate(n: int, seconds: float) -> float:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seconds", type=float, default=1.0, help="timing window per measurement")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
     best: dict[str, float] = {}
+    runs: dict[str, list[float]] = {}
 
     def keep(key: str, value: float) -> None:
         best[key] = max(best.get(key, 0.0), value)
+        runs.setdefault(key, []).append(value)
+
+    def paired(ours: str, theirs: str) -> float:
+        return float(np.median(np.array(runs[ours]) / np.array(runs[theirs])))
 
     for _ in range(args.repeats):
         keep("single/Acrobot-v1", single_rate("Acrobot-v1", 0, args.seconds))
@@ -102,18 +109,21 @@ def main(argv: list[str] | None = None) -> dict:
         keep("closed_loop1", closed_loop_rate(1, args.seconds))
         keep("closed_loop1024", closed_loop_rate(1024, args.seconds))
 
-    rows = [("single env (gymnasium.make)", "Acrobot-v1", best["single/FlexLink-v0"], best["single/Acrobot-v1"], None)]
+    rows = [("single env (gymnasium.make)", "Acrobot-v1", "single/FlexLink-v0", "single/Acrobot-v1", None)]
     for n in args.sizes:
         target = 1.5 if n in (1024, 16384) else None
-        ours, theirs = best[f"vector{n}/FlexLink-v0"], best[f"vector{n}/CartPole-v1"]
-        rows.append((f"batched, N={n}", "CartPole-v1 vec", ours, theirs, target))
+        theirs = f"vector{n}/CartPole-v1"
+        rows.append((f"batched, N={n}", "CartPole-v1 vec", f"vector{n}/FlexLink-v0", theirs, target))
         if n >= PARALLEL_THRESHOLD:
             for par, what in ((False, "  serial kernel only"), (True, "  parallel kernel only")):
-                rows.append((what, "CartPole-v1 vec", best[f"vector{n}/FlexLink-v0/{par}"], theirs, None))
-    print(f"{'what':<30}{'FlexLink-v0 steps/s':>22}{'reference':>18}{'ref steps/s':>16}{'ratio':>9}{'target':>9}")
+                rows.append((what, "CartPole-v1 vec", f"vector{n}/FlexLink-v0/{par}", theirs, None))
+    print(f"{'what':<30}{'FlexLink-v0 steps/s':>22}{'reference':>18}{'ref steps/s':>16}{'ratio':>9}{'paired':>9}"
+          f"{'target':>9}")  # fmt: skip
     for what, ref, ours, theirs, target in rows:
         t = f">={target:g}x" if target else ""
-        print(f"{what:<30}{ours:>22,.0f}{ref:>18}{theirs:>16,.0f}{ours / theirs:>8.2f}x{t:>9}")
+        ratio, pair = best[ours] / best[theirs], paired(ours, theirs)
+        print(f"{what:<30}{best[ours]:>22,.0f}{ref:>18}{best[theirs]:>16,.0f}{ratio:>8.2f}x{pair:>8.2f}x{t:>9}")
+    best.update({f"paired/{ours}": paired(ours, theirs) for _, _, ours, theirs, _ in rows})
     print(f"closed loop, composite controller: {best['closed_loop1']:,.0f} simulated s per wall s (1 env), "
           f"{best['closed_loop1024']:,.0f} (1024 envs; target >= 1000)")  # fmt: skip
     if args.json:
