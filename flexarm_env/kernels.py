@@ -442,24 +442,25 @@ def block_terms(tok, P, c0, B):
 
 # --------------------------------------------------------------------------- the actuator passes
 @_internal
-def command_pass(tok, cfg, U, I, hist, c0, B, a_cl):
+def command_pass(tok, cfg, U, I, hist, hist2, c0, B, a_cl):
     """Clip the action to [-1, 1] (the actuator limit; flag it), scale it to a torque, apply the
-    deadband and push it on the command history (newest first, one entry per control period)."""
+    deadband and push it on the command history: hist2 is hist shifted by one period, the new command
+    first (hist2 may be hist: the shift runs from the oldest entry)."""
     max_torque = cfg.max_torque
     for i in range(hist.shape[0] - 1, 0, -1):
         for b in range(B):
-            hist[i, c0 + b] = hist[i - 1, c0 + b]
+            hist2[i, c0 + b] = hist[i - 1, c0 + b]
     for b in range(B):
         e = c0 + b
         a = U[U_ACTION, e]
         a_c = min(max(a, -1.0), 1.0)
         a_cl[b] = a_c
         I[I_SATURATED, e] = 1 if a != a_c else 0
-        hist[0, e] = a_c * max_torque
+        hist2[0, e] = a_c * max_torque
     if cfg.deadband > 0.0:
         for b in range(B):
-            cmd = hist[0, c0 + b]
-            hist[0, c0 + b] = np.sign(cmd) * max(abs(cmd) - cfg.deadband, 0.0)
+            cmd = hist2[0, c0 + b]
+            hist2[0, c0 + b] = np.sign(cmd) * max(abs(cmd) - cfg.deadband, 0.0)
 
 
 @_internal
@@ -972,13 +973,13 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
         # what the step carries over; the outputs (WORK from t on) are all written again below, in either mode
         _copy_block(W, W2, W_T(tok), c0, B)
         _copy_block(I, I2, I.shape[0], c0, B)
-        _copy_block(hist, hist2, hist.shape[0], c0, B)
         _copy_block(obuf, obuf2, obuf.shape[0], c0, B)
         for b in range(B):
             tau_sum[b] = 0.0
             force[b] = 0.0
         coulomb, gravity = block_terms(tok, P, c0, B) if has_extras(tok) else (False, False)  # checked above
         if observe_only:
+            _copy_block(hist, hist2, hist.shape[0], c0, B)
             for b in range(B):
                 tau[b] = 0.0
                 a_cl[b] = 0.0
@@ -987,7 +988,7 @@ def step_into(tok, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
                 W2[W_DISTURBANCE_TORQUE(tok), c0 + b] = 0.0
                 I2[I_SATURATED, c0 + b] = 0
         else:
-            command_pass(tok, cfg, U, I2, hist2, c0, B, a_cl)
+            command_pass(tok, cfg, U, I2, hist, hist2, c0, B, a_cl)
             for j in range(cfg.substeps):
                 actuator_pass(tok, cfg, W2, hist2, c0, B, j, tau)
                 for b in range(B):

@@ -237,7 +237,8 @@ class Task:
         if abs(m - round(m)) > 1e-6:
             raise ValueError(f"actuator delay {act.delay} s must be a multiple of the physics step {h} s")
         m = int(round(m))
-        self.hist_len = m // self.substeps + 2
+        # the command history: the actuator reads the command issued up to ceil(m / substeps) periods ago
+        self.hist_len = -(-m // self.substeps) + 1
         cfgs = config_record()
         cfg = cfgs[0]
         values = {

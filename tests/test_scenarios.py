@@ -103,6 +103,20 @@ def test_input_delay_shifts_the_response_by_whole_periods(periods):
     np.testing.assert_array_equal(th_late[periods:], th_plain[: len(th_plain) - periods])
 
 
+@pytest.mark.parametrize(("periods", "substeps"), [(1, 1), (2, 1), (1, 3), (2, 3)])
+def test_a_delayed_plant_sees_a_changing_command_sequence_shifted_by_whole_periods(periods, substeps):
+    """The command history keeps exactly the periods the delay reaches back to (each command in order)."""
+    acts = np.random.default_rng(periods + substeps).uniform(-0.3, 0.3, 40).astype(np.float32)
+    delay = periods * 1e-3
+    late = FlexLinkEnv(reference="zero", substeps=substeps, plant=PlantSpec(actuator=ActuatorSpec(delay=delay)))
+    plain = FlexLinkEnv(reference="zero", substeps=substeps)
+    assert late.task.hist_len == periods + 1 and plain.task.hist_len == 1
+    shifted = np.concatenate([np.zeros(periods, np.float32), acts[:-periods]])
+    th_late = np.array([i["theta"] for _, i in run(late, acts)])
+    th_plain = np.array([i["theta"] for _, i in run(plain, shifted)])
+    np.testing.assert_array_equal(th_late, th_plain)
+
+
 def test_fractional_input_delay_shifts_by_substeps():
     # dt = 1 ms with 4 substeps and a delay of 3 substeps, against a plain env stepped at 0.25 ms
     late = FlexLinkEnv(reference="zero", substeps=4, plant=PlantSpec(actuator=ActuatorSpec(delay=0.75e-3)))
