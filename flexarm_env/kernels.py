@@ -26,7 +26,7 @@ length numba knows at compile time (``mode_token(n)``), so the loops over modes 
 temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in registers, and the loop
 over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per
 mode count that is used, and are cached on disk. A batch whose envs all have the same plant (not
-randomised, no per-episode draws) keeps one plant column, and its kernels (the token says so,
+randomised, no per-episode draws, no friction or gravity) keeps one plant column, and its kernels (the token says so,
 ``plant_col``) read that column for every env. The step carries over only the rows it does not write
 again (the state, not the outputs), and its inputs (``INPUTS``) are an array the env writes before each
 step and the step only reads: at N = 16384, which no longer fits in the caches, a step moves about 630
@@ -230,7 +230,8 @@ def mode_token(n: int, extras: bool = True, shared: bool = False) -> tuple:
     * ``extras``: whether the Coulomb friction and gravity terms are compiled into the right-hand side. A
       task whose plants can have neither compiles only the kernels without them (no tanh, sin or cos per
       step), so the first run compiles one variant of the step, not two;
-    * ``shared``: whether every env of a batch has the same plant, held in column 0 of the plant array
+    * ``shared``: whether every env of a batch has the same plant (and no friction or gravity: the task
+      never asks for extras and shared together), held in column 0 of the plant array
       (``Task.shares_plant``): the step then reads one column of plant constants, not one per env.
     """
     return (_TOKEN_TYPES[bool(extras), bool(shared)](0),) * int(n)

@@ -319,8 +319,10 @@ class Task:
     @property
     def shares_plant(self) -> bool:
         """True if every env has the task's plant in every episode (neither randomised nor with random
-        disturbance phases drawn per episode): then a batch keeps one plant column for all its envs."""
-        return not (self.randomize or self.n_dist_phase)
+        disturbance phases drawn per episode) and the plant has no Coulomb friction or gravity: then a
+        batch keeps one plant column for all its envs. A task with those terms keeps a column per env, so
+        that the kernels come in three variants, not four (each costs seconds on a first run)."""
+        return not (self.randomize or self.n_dist_phase or self.extras)
 
     def new_plants(self, num: int) -> np.ndarray:
         """The plant constants of num envs: the task's plant in every column, or its one column when the envs

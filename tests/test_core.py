@@ -120,7 +120,7 @@ def test_the_friction_and_gravity_terms_are_compiled_in_only_where_a_plant_can_h
     ("kwargs", "shared"),
     [
         ({}, True),
-        ({"scenario": "friction", "level": "hard"}, True),
+        ({"scenario": "friction", "level": "hard"}, False),  # with Coulomb friction: a column per env
         ({"scenario": "disturbance", "level": "medium"}, True),  # a sine: no phases drawn
         ({"scenario": "disturbance", "level": "hard"}, False),  # random phases per episode
         ({"scenario": "payload", "randomize": True}, False),
@@ -128,8 +128,9 @@ def test_the_friction_and_gravity_terms_are_compiled_in_only_where_a_plant_can_h
     ],
 )
 def test_a_batch_keeps_one_plant_column_exactly_when_every_env_has_the_same_plant(kwargs, shared):
-    """The kernels of a task whose plant is neither randomised nor drawn per episode read column 0 for
-    every env (a compile-time choice of the mode token); the batch then holds one column."""
+    """The kernels of a task whose plant is neither randomised nor drawn per episode (nor has friction or
+    gravity) read column 0 for every env (a compile-time choice of the mode token); the batch then holds one
+    column."""
     venv = FlexLinkVectorEnv(num_envs=5, **kwargs)
     task = venv.task
     assert task.shares_plant is shared
@@ -138,7 +139,7 @@ def test_a_batch_keeps_one_plant_column_exactly_when_every_env_has_the_same_plan
     assert len({tuple(type(z) for z in t) for t in four}) == 4  # the four choices are four numba types
     assert [type(z) for z in task.token] == [type(z) for z in kernels.mode_token(task.n_plant, task.extras, shared)]
     venv.reset(seed=0)
-    if not shared:  # each env's own draw
+    if task.randomize or task.n_dist_phase:  # each env's own draw
         assert not np.array_equal(venv._plants[:, 0], venv._plants[:, 1])
 
 
