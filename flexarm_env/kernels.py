@@ -29,7 +29,7 @@ mode count that is used, and are cached on disk. A batch whose envs all have the
 randomised, no per-episode draws, no friction or gravity) keeps one plant column, and its kernels (the token says so,
 ``plant_col``) read that column for every env. The step carries over only the rows it does not write
 again (the state, not the outputs), and its inputs (``INPUTS``) are an array the env writes before each
-step and the step only reads: at N = 16384, which no longer fits in the caches, a step moves about 630
+step and the step only reads: at N = 16384, which no longer fits in the caches, a step moves about 600
 bytes per env instead of 1,070.
 
 What the first run costs. numba compiles each function into its own LLVM module and optimises and
