@@ -21,7 +21,7 @@ numpy helpers of ``flexarm_env.dynamics`` (``rhs``, ``integrate``, ``rk4_step``)
 it, and :func:`energy_of` is the only energy.
 
 How it is fast. The buffers are structures of arrays (``flexarm_env.layout``): column e is env e. The
-plant's mode count n is a compile-time constant: kernels take a *mode token*, a tuple of n floats whose
+plant's mode count n is a compile-time constant: kernels take a *mode token*, a tuple of n zeros whose
 length numba knows at compile time (``mode_token(n)``), so the loops over modes unroll, the per-env
 temporaries live in fixed-size stack arrays (``_stack``) that LLVM keeps in registers, and the loop
 over a block of envs vectorises (AVX2: four envs per instruction). Kernels compile lazily, once per

@@ -452,3 +452,16 @@ def test_composite_compensates_gravity_from_the_nominal_model():
     assert np.abs(tau_f[-500:]).max() < 0.01 * min(G * p.first_moment, np.abs(tau_f_blind[-500:]).min())
     q_static = -np.cos(info["theta"]) * np.linalg.solve(m.K, G * m.S)
     np.testing.assert_allclose(info["q"], q_static, rtol=1e-2)
+
+
+def test_the_pass_cost_benchmark_follows_the_passes_signatures():
+    """benchmarks/pass_cost.py calls the passes directly: it must keep compiling and running as they change."""
+    import importlib.util
+
+    path = Path(__file__).parent.parent / "benchmarks" / "pass_cost.py"
+    spec = importlib.util.spec_from_file_location("pass_cost", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    best = mod.main(["--envs", "300", "--repeats", "1"])
+    assert set(best) == {*mod.PASSES, "whole step kernel"}
+    assert all(np.isfinite(v) and v > 0 for v in best.values())
