@@ -74,23 +74,32 @@ U0 = np.uint64(0)
 _NO_CACHE_WARNED = []
 
 
-def field_row(layout, field: str):
-    """The first row of ``field`` of ``layout`` in a kernel, as a call ``F(tok)``: an intrinsic that numba
-    evaluates while typing, for the token's mode count (``layout.offsets(len(tok))``), and emits as a
-    constant. (A jitted function would be inlined and typed again at each of the many call sites, which
-    cost seconds of the first run's compilation.)"""
-    layout.index(field)  # a field the layout declares
+def token_constant(value_of, numba_type, doc: str):
+    """A kernel call ``F(tok)`` that is the constant ``value_of(numba type of tok)``: an intrinsic that numba
+    evaluates while typing and emits as a constant. (A jitted function would be inlined and typed again at
+    each of the many call sites, which cost seconds of the first run's compilation.)"""
 
     @intrinsic
-    def first_row(typingctx, tok):
-        value = layout.offsets(tok.count)[field]
+    def constant(typingctx, tok):
+        value = value_of(tok)
 
         def codegen(context, builder, sig, args):
-            return context.get_constant(types.intp, value)
+            return context.get_constant(numba_type, value)
 
-        return types.intp(tok), codegen
+        return numba_type(tok), codegen
 
-    first_row.__doc__ = f"The first row of {layout.name} field {field!r} for the token's mode count."
+    constant.__doc__ = doc
+    return constant
+
+
+def field_row(layout, field: str):
+    """The first row of ``field`` of ``layout`` in a kernel, as a call ``F(tok)``: a ``token_constant``, for
+    the token's mode count (``layout.offsets(len(tok))``)."""
+    layout.index(field)  # a field the layout declares
+    first_row = token_constant(
+        lambda tok: layout.offsets(tok.count)[field], types.intp,
+        f"The first row of {layout.name} field {field!r} for the token's mode count.",
+    )  # fmt: skip
     first_row.field = (layout.name, field)
     return first_row
 
@@ -245,26 +254,14 @@ def _token_flag(tok, which: int) -> bool:
     raise TypeError(f"not a mode token: {tok}")
 
 
-@intrinsic
-def has_extras(typingctx, tok):
-    """Whether the token compiles in the Coulomb friction and gravity terms: a constant in the code."""
-    value = _token_flag(tok, 0)
-
-    def codegen(context, builder, sig, args):
-        return context.get_constant(types.boolean, value)
-
-    return types.boolean(tok), codegen
-
-
-@intrinsic
-def shares_plant(typingctx, tok):
-    """Whether the token's batch keeps one plant column for all its envs: a constant in the code."""
-    value = _token_flag(tok, 1)
-
-    def codegen(context, builder, sig, args):
-        return context.get_constant(types.boolean, value)
-
-    return types.boolean(tok), codegen
+has_extras = token_constant(
+    lambda tok: _token_flag(tok, 0), types.boolean,
+    "Whether the token compiles in the Coulomb friction and gravity terms: a constant in the code.",
+)  # fmt: skip
+shares_plant = token_constant(
+    lambda tok: _token_flag(tok, 1), types.boolean,
+    "Whether the token's batch keeps one plant column for all its envs: a constant in the code.",
+)  # fmt: skip
 
 
 @intrinsic
