@@ -10,7 +10,8 @@ Assumed modes (De Luca & Siciliano's convention): link i's **clamped-mass** mode
 with the whole distal arm lumped at its tip as a mass and an inertia (no static moment): the mass of everything
 beyond the tip (the next motors, links and the payload) and its inertia about the tip, the distal arm held
 straight. ``n_modes=(2, 2)`` by default; 0 modes makes a link rigid. The modes are normalised to unit modal mass in
-the clamped-mass inner product (so ``K_i = diag(omega_i^2)``), with ``phi(L) > 0``.
+the clamped-mass inner product (so ``K_i = diag(omega_i^2)``, computed as EI times the quadrature of
+phi'' phi'', as the one-link model does), with ``phi(L) > 0``.
 
 The defaults are the two-link arm of De Luca & Siciliano (1991): two links of 0.5 m and 0.1 kg (0.2 kg/m),
 EI = 1 N m^2, hub inertias 0.1 kg m^2, the elbow motor 1 kg, a payload of 0.1 kg and 0.0005 kg m^2. The equations
@@ -171,8 +172,8 @@ class LinkModes:
     tip_mass: float  # the lumped distal load the modes are computed with [kg]
     tip_inertia: float  # [kg m^2]
     omega: np.ndarray  # (n,) clamped-mass frequencies [rad/s]
-    K: np.ndarray  # (n, n) diag(omega^2) [N/m per kg]
-    C: np.ndarray  # (n, n) diag(2 zeta omega)
+    K: np.ndarray  # (n, n) EI int phi'' phi'' dx, diag(omega^2) to quadrature accuracy [N/m per kg]
+    C: np.ndarray  # (n, n) diag(2 zeta omega m_ii), m_ii the clamped-mass modal mass (1 to quadrature accuracy)
     phi_tip: np.ndarray  # (n,) phi(L) [-]
     slope_tip: np.ndarray  # (n,) phi'(L) [1/m]
     gauge_curvature: np.ndarray  # (n,) EI phi''(x_g) [N m/m]
@@ -192,7 +193,7 @@ def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tup
     L, mb = link.length, link.beam_mass
     mass = mb + link.hub_mass + mp
     first_moment = mb * L / 2.0 + mp * L
-    inertia = link.hub_inertia + mb * L * L / 3.0 + mp * L * L + Jp
+    inertia = link.hub_inertia + mb * L**2 / 3.0 + mp * L**2 + Jp  # as FlexLinkParams.rigid_inertia
     if n == 0:
         z = np.zeros(0)
         zz = np.zeros((0, 0))
@@ -207,8 +208,8 @@ def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tup
     N = g.N_beam + mp * np.outer(g.phi_tip, g.phi_tip)
     M = N + Jp * np.outer(g.dphi_tip, g.dphi_tip)
     return LinkModes(
-        params=link, n_modes=n, tip_mass=tip[0], tip_inertia=tip[1], omega=omega, K=np.diag(omega**2),
-        C=np.diag(2.0 * zeta * omega), phi_tip=g.phi_tip, slope_tip=g.dphi_tip, gauge_curvature=curvature,
+        params=link, n_modes=n, tip_mass=tip[0], tip_inertia=tip[1], omega=omega,
+        K=link.flexural_rigidity * g.K_per_EI, C=np.diag(2.0 * zeta * omega * np.diag(g.M)), phi_tip=g.phi_tip, slope_tip=g.dphi_tip, gauge_curvature=curvature,
         mass=mass, first_moment=first_moment, inertia=inertia, S=S, sigma=sigma, N=N, M=M, shapes=shapes,
     )  # fmt: skip
 

@@ -54,8 +54,8 @@ effector at the same joint angles); ``saturated``, ``diverged``, ``termination_r
 ## Arguments
 ``params`` (``ArmParams``), ``n_modes`` (modes per link, default (2, 2); an int for every link; 0 makes a link
 rigid), ``dt``, ``substeps`` or ``physics_dt``, ``reference`` (one spec for every joint or one per joint, each what
-``FlexLink-v0`` takes; default: sines of 0.5 rad at 0.2 Hz and 0.8 rad at 0.3 Hz, well below the first free-joint
-frequency of the default arm, 1.42 Hz), ``max_torque``, ``reward_weights``, ``max_tracking_error``,
+``FlexLink-v0`` takes; default: each joint from rest along ``A (1 - cos(2 pi f t))``, 0.5 rad at 0.1 Hz and 0.6 rad
+at 0.15 Hz, ten times and more below the first free-joint frequency of the default arm, 1.42 Hz), ``max_torque``, ``reward_weights``, ``max_tracking_error``,
 ``random_initial_state``, ``scenario``, ``level``, ``randomize``, ``plant`` (a ``PlantSpec`` with ``ArmParams``),
 ``observation``, ``render_mode``. The 11 scenarios of ``flexarm_env.SCENARIOS`` apply to every link (payload at the
 tip, every link's EI and hub inertia, every joint's friction, every link's modes and damping, every joint's
@@ -67,6 +67,7 @@ actuator, the disturbance torque on every joint and the force at the tip).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from flexarm_env.env import ArmEnvBase
@@ -78,7 +79,11 @@ from flexarm_env.vector import ArmVectorEnvBase
 
 __all__ = ["DEFAULT_ARM_REFERENCE", "ARM_EPISODE_STEPS", "DEFAULT_ARM_MAX_TORQUE", "FlexArmEnv", "FlexArmVectorEnv"]
 
-DEFAULT_ARM_REFERENCE = (("sine", {"amplitude": 0.5, "frequency": 0.2}), ("sine", {"amplitude": 0.8, "frequency": 0.3}))
+# each joint from rest: theta_d = A (1 - cos(2 pi f t)), as a sine with an offset and a phase
+DEFAULT_ARM_REFERENCE = (
+    ("sine", {"amplitude": 0.5, "frequency": 0.1, "phase": -0.5 * math.pi, "offset": 0.5}),
+    ("sine", {"amplitude": 0.6, "frequency": 0.15, "phase": -0.5 * math.pi, "offset": 0.6}),
+)
 DEFAULT_ARM_MAX_TORQUE = 20.0  # [N m] each joint's
 ARM_EPISODE_STEPS = 10_000  # 10 s at DEFAULT_DT
 

@@ -147,13 +147,14 @@ def LINKS(typingctx, var):  # noqa: N802  (a constant, like the other row names)
 
 
 N_DOF_SQ = variant_constant(lambda v: (v.joints + sum(v.modes)) ** 2, types.intp, "n_dof^2.")
-N_OUT = variant_constant(lambda v: 7 + (v.joints + sum(v.modes)) * (1 + v.joints + sum(v.modes)), types.intp,
-                         "The chain's outputs: energies, the tip's row and bias, the end effectors, D.")  # fmt: skip
+N_OUT = variant_constant(lambda v: 7 + (v.joints + sum(v.modes)) * (2 + v.joints + sum(v.modes)), types.intp,
+                         "The chain's outputs: energies, the tip's row and bias, the end effectors, D, R.")  # fmt: skip
 _STACK_SQ = stack_array(lambda v: (v.joints + sum(v.modes)) ** 2, "A stack array of n_dof^2.")
 _STACK_DOF = stack_array(lambda v: v.joints + sum(v.modes), "A stack array of n_dof.")
-_STACK_OUT = stack_array(lambda v: 7 + (v.joints + sum(v.modes)) * (1 + v.joints + sum(v.modes)), "The outputs.")
+_STACK_OUT = stack_array(lambda v: 7 + (v.joints + sum(v.modes)) * (2 + v.joints + sum(v.modes)), "The outputs.")
 # the chain's outputs (out[...]): the kinetic energy, gravity's potential, the tip's kinematic acceleration bias across
-# the last link, the end effector (x, y), the rigid arm's (x, y), the tip acceleration's row (n_dof), D (n_dof^2)
+# the last link, the end effector (x, y), the rigid arm's (x, y), the tip acceleration's row (n_dof), D (n_dof^2) and
+# the right-hand side (n_dof: the generalised forces less the bias forces)
 O_KINETIC, O_GRAVITY, O_TIP_BIAS, O_EE, O_RIGID, O_TIP_ROW = 0, 1, 2, 3, 5, 7
 
 
@@ -348,6 +349,7 @@ def _chain(var, cfg, P, pe, x, tau, b, force, a, out, outputs):
         for c in range(nd):
             for d in range(nd):
                 out[O_TIP_ROW + nd + c * nd + d] = D[min(c, d) * nd + max(c, d)]
+            out[O_TIP_ROW + nd + nd * nd + c] = R[c]
     _solve(var, D, R, a)
 
 
@@ -508,3 +510,35 @@ def mass_matrix_columns(var, cfgs, P, X, out):
         for r in range(nd):
             for c in range(nd):
                 out[r, c, e] = res[O_TIP_ROW + nd + r * nd + c]
+
+
+@_jit()
+def slow_terms_columns(var, cfgs, P, X, D_out, h_out):
+    """D(p) and the bias forces h(p, p_dot) of every column of the states X (n_state, N) with no torque, stiffness,
+    damping or friction acting (the slow model's terms a controller reads: the plant column of a nominal model has
+    no friction; evaluate at q = 0, q_dot = 0 for the slow manifold): D_out (n_dof, n_dof, N), h_out (n_dof, N)."""
+    cfg = cfgs[0]
+    nd = N_DOF(var)
+    x = stack_state(var)
+    acc = stack_state(var)
+    res = stack_outputs(var)
+    tau = np.zeros((N_JOINTS(var), 1))
+    for e in range(X.shape[1]):
+        for r in range(N_STATE(var)):
+            x[r] = X[r, e]
+        _outputs(var, cfg, P, plant_col(var, e), x, tau, 0, 0.0, acc, res)
+        for r in range(nd):
+            for c in range(nd):
+                D_out[r, c, e] = res[O_TIP_ROW + nd + r * nd + c]
+            h_out[r, e] = -res[O_TIP_ROW + nd + nd * nd + r] - _elastic(var, P, plant_col(var, e), x, r)
+
+
+@_internal
+def _elastic(var, P, pe, x, r):
+    """The stiffness and damping force on coordinate r (0 on the joints) at state x: what the right-hand side holds
+    besides -h and the torques."""
+    nj = N_JOINTS(var)
+    if r < nj:
+        return -P[P_VISCOUS(var), pe] * x[N_DOF(var) + r]
+    k = r - nj
+    return -P[P_STIFFNESS(var) + k, pe] * x[r] - P[P_DAMPING(var) + k, pe] * x[N_DOF(var) + r]

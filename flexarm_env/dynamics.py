@@ -19,6 +19,8 @@ horizontal plane). ``mass_matrix`` and ``bias_forces`` are the paper's form in n
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from flexarm_env import kernels
@@ -103,8 +105,23 @@ def _columns(model, x: np.ndarray, friction: HubFriction | None):
         raise ValueError(f"state must have last dimension {nx} for this model, got shape {x.shape}")
     lead = x.shape[:-1]
     X = np.array(x.reshape(-1, x.shape[-1]).T, dtype=np.float64, order="C", copy=True)  # never the caller's
-    P = np.ascontiguousarray(np.repeat(robot.pack(model, friction)[:, None], X.shape[1], axis=1))
-    return X, P, config_record(), lead, robot.variant(model)
+    column, var = _packed(model, friction)
+    return X, column, _CONFIG, lead, var
+
+
+_CONFIG = config_record()  # the numpy helpers' kernels read no configuration field
+
+
+@lru_cache(maxsize=256)
+def _packed(model, friction: HubFriction | None) -> tuple[np.ndarray, object]:
+    """A model's plant column, as the single column that every state of a batch reads (a shared-plant variant), and
+    that variant: packed once per model (models are immutable)."""
+    from flexarm_env.robots import robot_for
+
+    robot = robot_for(model)
+    col = np.ascontiguousarray(robot.pack(model, friction)[:, None])
+    col.setflags(write=False)
+    return col, robot.variant(model, extras=True, shared=True)
 
 
 def _torques(model, tau, lead: tuple) -> np.ndarray:

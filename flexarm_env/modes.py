@@ -414,6 +414,8 @@ def _cached_geometry(length: float, beam_mass: float, payload_mass: float, paylo
             "use a heavier beam or a lighter payload; a very short beam (length) inflates the inertia ratio as "
             "1 / length^2."
         )
+    # the identity it is in exact arithmetic (the n-link arm packs its last link's block so too)
+    M = np.eye(n)
     sigma_beam = rho * (wg * xg) @ phi
     sigma = sigma_beam + mp * L * phi_l + Jp * dphi_l
     S_beam = rho * wg @ phi

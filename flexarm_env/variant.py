@@ -65,8 +65,6 @@ class Variant:
         object.__setattr__(self, "obs_modes", tuple(int(m) for m in self.obs_modes))
         if len(self.obs_modes) != len(self.modes) or any(o > m for o, m in zip(self.obs_modes, self.modes)):
             raise ValueError(f"obs_modes {self.obs_modes} must have one entry <= the plant's per link {self.modes}")
-        if self.shared and self.extras:
-            raise ValueError("a shared plant column is only used for plants without friction and gravity")
 
     @property
     def key(self) -> tuple:

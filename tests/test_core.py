@@ -119,8 +119,6 @@ def test_the_variant_record_states_its_choices_and_refuses_impossible_ones():
     assert v.dims == {"joints": 2, "links": 2, "modes": 7, "modes_sq": 25, "obs_modes": 4}
     with pytest.raises(ValueError, match="obs_modes"):
         Variant("arm", 2, (2, 2), (3, 2))
-    with pytest.raises(ValueError, match="shared plant column"):
-        Variant("link", 1, (2,), (2,), extras=True, shared=True)
     from numba import typeof
 
     assert typeof(v) == typeof(Variant("arm", 2, (3, 4), (2, 2), extras=False, shared=True))  # one compile per record
