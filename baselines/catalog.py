@@ -1,19 +1,21 @@
 """What the command line offers, by name: the classical controllers and the plant parameters a sweep can vary.
 
-A plain table with no heavy imports, so that ``flexarm --help`` does not load the controllers; the factories
-are ``baselines.robustness.CONTROLLERS`` (built from :data:`CONTROLLER_CLASSES`).
+The controllers are those of the one registry, :data:`baselines.competitors.COMPETITORS` (a plain table whose
+factories import the controllers only when called, so that ``flexarm --help`` does not load them); the batched
+factories are ``baselines.robustness.CONTROLLERS``.
 """
 
 from __future__ import annotations
 
+from baselines.competitors import COMPETITORS
+
 __all__ = ["CONTROLLER_CLASSES", "SWEEP_PARAMS"]
 
 CONTROLLER_CLASSES: dict[str, tuple[str, str]] = {
-    "composite": ("CompositeController", "the paper's composite law tau_s + tau_f (eq. 14, fast LQR)"),
-    "computed_torque": ("ComputedTorqueController", "its ablation: computed torque + robust term, tau_f = 0"),
-    "pd": ("PDController", "joint PD on the tracking error, gains J k_ps and J k_vs"),
+    name: (name, c.description) for name, c in COMPETITORS.items() if c.batched
 }
-"""name -> (class in ``baselines.controllers``, description); each class's ``for_env(env)`` builds it."""
+"""name -> (its name in :data:`~baselines.competitors.COMPETITORS`, description): the controllers a batched evaluation
+(``flexarm evaluate``, ``flexarm sweep``) can run."""
 
 SWEEP_PARAMS: dict[str, tuple[str, str]] = {
     "payload_mass": ("payload mass (payload inertia scaled alike)", "kg"),

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "check_names", "learn_ilc"]
+__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "check_names", "learn_ilc"]
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -30,7 +30,8 @@ and 0.1."""
 class Competitor:
     """A named controller: ``factory(env)`` builds it from the env's nominal model; ``observation`` is the env
     mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
-    design from each episode's plant, and the ILC run on single envs)."""
+    design from each episode's plant, and the ILC run on single envs); ``arms``: it runs on an n-link arm
+    (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why."""
 
     name: str
     description: str
@@ -38,6 +39,16 @@ class Competitor:
     observation: str = "state"
     deployable: bool = True
     batched: bool = True
+    arms: bool = False
+    one_link_only_because: str = ""
+    competitor: bool = True  # a row of the residual's comparison (False: a controller of the registry only)
+
+    def build(self, env: Any) -> Any:
+        """The controller for ``env`` (wrapped or not, single or batched)."""
+        if not self.arms and getattr(env.unwrapped, "n_joints", 1) > 1:
+            raise ValueError(f"{self.name!r} runs on the one-link arm only: {self.one_link_only_because}; on an arm "
+                             f"use one of {', '.join(n for n, c in COMPETITORS.items() if c.arms)}")  # fmt: skip
+        return self.factory(env)
 
 
 def _composite(**kw: Any) -> Callable[[Any], Any]:
@@ -58,6 +69,15 @@ def _adaptive(**kw: Any) -> Callable[[Any], Any]:
     return make
 
 
+def _by_class(cls_name: str, **kw: Any) -> Callable[[Any], Any]:
+    def make(env: Any) -> Any:
+        from baselines import controllers
+
+        return getattr(controllers, cls_name).for_env(env, **kw)
+
+    return make
+
+
 def _shaper(env: Any) -> Any:
     from baselines.shaping import ShapedReferenceController
 
@@ -73,29 +93,39 @@ def _oracle(env: Any) -> Any:
 COMPETITORS: dict[str, Competitor] = {
     c.name: c
     for c in (
-        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite()),
+        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite(), arms=True),
+        Competitor("computed_torque", "its ablation: computed torque + robust term, tau_f = 0",
+                   _by_class("ComputedTorqueController"), arms=True, competitor=False),  # fmt: skip
+        Competitor("pd", "joint PD on the tracking error, gains J k_ps and J k_vs", _by_class("PDController"),
+                   arms=True, competitor=False),  # fmt: skip
         Competitor(
             "composite_fast_on_deviation",
             "composite, fast loop on the deviation from the slow manifold",
             _composite(fast_on_deviation="reference"),
+            one_link_only_because="the manifold's rate needs a slow manifold linear in tau_s alone",
         ),  # fmt: skip
         Competitor(
             "composite_dob",
             f"composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s), fast loop on the manifold deviation",
             _composite(disturbance_bandwidth=DOB_BANDWIDTH, fast_on_deviation="reference"),
+            one_link_only_because="the observer is the hub's momentum balance of one link",
         ),  # fmt: skip
-        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive()),
+        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive(),
+                   one_link_only_because="the estimator regresses one hub's inertia"),  # fmt: skip
         Competitor(
             "adaptive_dob",
             f"adaptive composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s)",
             _adaptive(disturbance_bandwidth=DOB_BANDWIDTH),
+            one_link_only_because="the estimator regresses one hub's inertia",
         ),  # fmt: skip
-        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper),
+        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper,
+                   one_link_only_because="the shaper is tuned to one fixed fast pole"),  # fmt: skip
         Competitor(
             "composite_sensors",
             "output feedback: composite on a Kalman observer of the measured outputs (with a torque-offset state)",
             _composite(),
             observation="sensors",
+            one_link_only_because="the Kalman observer is the one link's linearisation about rest",
         ),  # fmt: skip
         Competitor(
             "oracle",
@@ -103,15 +133,21 @@ COMPETITORS: dict[str, Competitor] = {
             _oracle,
             deployable=False,
             batched=False,
+            arms=True,
         ),  # fmt: skip
     )
 }
-"""The classical rows of the comparison, in table order (the ILC, which must learn first, is :func:`learn_ilc`)."""
+"""The one registry of the classical controllers, in table order: ``flexarm evaluate``, ``flexarm compare``, the
+residual's base and the docs read it (the ILC, which must learn first, is :func:`learn_ilc`)."""
+
+BASELINE = "composite"
+"""The controller the comparisons are against."""
 
 
 def check_names(names: Any) -> list[str]:
-    """``names`` as a list of :data:`COMPETITORS` keys (all of them for None); ``ValueError`` names the unknown."""
-    names = list(COMPETITORS) if names is None else list(names)
+    """``names`` as a list of :data:`COMPETITORS` keys (None: the comparison's rows, ``Competitor.competitor``);
+    ``ValueError`` names the unknown."""
+    names = [n for n, c in COMPETITORS.items() if c.competitor] if names is None else list(names)
     unknown = sorted(set(names) - set(COMPETITORS))
     if unknown:
         raise ValueError(f"unknown {unknown}; valid competitors: {' '.join(COMPETITORS)}")

@@ -52,15 +52,22 @@ from typing import Any, Literal
 import numpy as np
 
 from baselines.singular_perturbation import (
+    LQRResult,
     default_fast_weights,
     fast_dlqr,
     fast_lqr,
     inverse_inertia_blocks,
     perturbation_parameter,
     physical_fast_gain,
+    physical_fast_gains,
     slow_inertia,
     slow_manifold,
+    slow_terms,
 )
+from flexarm_env.arm import ArmModel
+from flexarm_env.layout import STATE_OBSERVATION
+from flexarm_env.scenarios import load_scale
+from flexarm_env.variant import layout_dims
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.task import SENSOR_CHANNELS
 from flexarm_env.validate import check_int, check_real
@@ -71,9 +78,12 @@ __all__ = [
     "CompositeController",
     "ComputedTorqueController",
     "FastDesign",
+    "FastGainSchedule",
     "PDController",
     "SlowGains",
     "TrueModelComposite",
+    "default_fast_design",
+    "default_gains",
     "paper_fast_gain",
 ]
 
@@ -185,11 +195,109 @@ class FastDesign:
             Q.setflags(write=False)
             object.__setattr__(self, "Q", Q)
 
-    def weights(self, model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
-        """``(Q, R)`` for ``model``."""
+    def weights(self, model: Any, theta: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q, R)`` for ``model`` (at the configuration ``theta`` for an arm: ``H_ff`` depends on it)."""
         if self.Q is not None:
-            return np.array(self.Q), np.array([[self.r]])
-        return default_fast_weights(model, q_potential=self.q_potential, q_kinetic=self.q_kinetic, r=self.r)
+            return np.array(self.Q), self.r * np.eye(model.n_joints)
+        return default_fast_weights(model, q_potential=self.q_potential, q_kinetic=self.q_kinetic, r=self.r,
+                                    theta=theta)  # fmt: skip
+
+
+def default_gains(model: Any) -> SlowGains:
+    """The slow gains a model's composite law uses by default: the paper's (sec. 5) for the one-link arm; for an arm
+    the paper's carried over by similarity (``flexarm_env.scenarios.load_scale``: the slow loop's rates scale with
+    the arm's first free-joint frequency against the one-link arm's, its torques with its inertia and those rates),
+    so that the slow loop sits as far below the first flexible mode as the paper's does."""
+    g = SlowGains()
+    if not isinstance(model, ArmModel):
+        return g
+    k = load_scale(model.params)
+    return SlowGains(k_ps=ARM_SLOW_GAINS[0] * k.rate**2, k_vs=ARM_SLOW_GAINS[1] * k.rate, lam=g.lam * k.rate,
+                     rho=g.rho * k.torque, epsilon=ARM_ROBUST_EPSILON * k.torque * k.rate, robust=g.robust)  # fmt: skip
+
+
+ARM_SLOW_GAINS = (40.0, 12.6)
+"""(k_ps, k_vs) of an arm's slow loop before the similarity scaling (:func:`default_gains`): both error poles at
+-6.3 in the one-link arm's time (2.25 and 3 for the default arm), where the paper's (60, 50) have one at -48.8. The
+collocated joint-rate feedback of the ablation must stay below what the sampled loop can take of the fast mode in
+which a link's tip turns against the next joint (``docs/two_link.md``)."""
+ARM_ROBUST_EPSILON = 2.0
+"""The robust term's boundary layer before the scaling: its slope ``rho^2 / epsilon`` adds rate feedback too."""
+
+
+def default_fast_design(model: Any) -> FastDesign:
+    """The fast LQR's weights a model's composite law uses by default (:class:`FastDesign`): the one-link arm's,
+    chosen on its nominal plant; for an arm the same energy weights with the input weight scaled to its torques
+    (``r / k_torque^2``, ``flexarm_env.scenarios.load_scale``)."""
+    if not isinstance(model, ArmModel):
+        return FastDesign()
+    return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2])
+
+
+ARM_FAST_WEIGHTS = (10.0, 1.0, 1.0)
+"""(q_potential, q_kinetic, r) of an arm's fast LQR (:func:`default_fast_design`), chosen by simulation on the
+nominal default arm (``docs/two_link.md``)."""
+
+
+class FastGainSchedule:
+    """The fast LQR gain of an arm as a function of its configuration: the fast subsystem (eq. 18) changes with the
+    relative joint angles through ``H(theta, 0)``, so the gain of eq. 20 does too.
+
+    ``kind="table"`` (the default for two joints): the discrete LQR solved at ``points`` elbow angles over a turn,
+    and interpolated linearly in theta_2 (periodically) at run time; ``kind="solve"`` (the default for more joints):
+    the LQR solved at every row's configuration at every call (exact, and far costlier). One joint: one design.
+    ``docs/two_link.md`` measures the two against each other.
+    """
+
+    KINDS = ("table", "solve")
+
+    def __init__(self, model: Any, design: FastDesign, dt: float, kind: str | None = None, points: int = 144) -> None:
+        self.model = model
+        self.design_spec = design
+        self.dt = dt
+        nj = model.n_joints
+        kind = ("table" if nj <= 2 else "solve") if kind is None else kind
+        if kind not in self.KINDS:
+            raise ValueError(f"fast_schedule must be one of {self.KINDS}, got {kind!r}")
+        if kind == "table" and nj > 2:
+            raise ValueError("fast_schedule='table' tabulates over the elbow angle of a two-joint arm; use 'solve'")
+        self.kind = kind
+        self.mu = perturbation_parameter(model)
+        self.points = check_int("points", points, minimum=2)
+        if kind == "table":
+            self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
+            gains = [self.exact_gains(np.array([0.0, a])[:nj]) for a in self.grid]
+            self.table_K_q = np.stack([g[0] for g in gains])
+            self.table_K_qdot = np.stack([g[1] for g in gains])
+
+    def design(self, theta: np.ndarray) -> LQRResult:
+        """The LQR design at the configuration ``theta`` (n_joints,)."""
+        Q, R = self.design_spec.weights(self.model, theta)
+        if self.design_spec.discrete:
+            return fast_dlqr(self.model, Q, R, self.dt, theta=theta)
+        return fast_lqr(self.model, Q, R, theta=theta)
+
+    def exact_gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K_q``, ``K_qdot`` (n_joints, m) of the LQR solved at the joint angles ``theta`` (n_joints,)."""
+        return physical_fast_gains(self.design(np.asarray(theta, dtype=float)).k_f, self.mu)
+
+    def gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K_q``, ``K_qdot`` (B, n_joints, m) at the joint angles ``theta`` (B, n_joints)."""
+        theta = np.atleast_2d(theta)
+        if self.kind == "solve":
+            gains = [self.exact_gains(row) for row in theta]
+            return np.stack([g[0] for g in gains]), np.stack([g[1] for g in gains])
+        if self.model.n_joints == 1:
+            B = theta.shape[0]
+            return (np.broadcast_to(self.table_K_q, (B, *self.table_K_q.shape[1:])),
+                    np.broadcast_to(self.table_K_qdot, (B, *self.table_K_qdot.shape[1:])))  # fmt: skip
+        step = 2.0 * np.pi / self.points
+        u = (np.mod(theta[:, 1] + np.pi, 2.0 * np.pi)) / step
+        i = np.floor(u).astype(np.int64) % self.points
+        w = (u - np.floor(u))[:, None, None]
+        j = (i + 1) % self.points
+        return ((1.0 - w) * self.table_K_q[i] + w * self.table_K_q[j],
+                (1.0 - w) * self.table_K_qdot[i] + w * self.table_K_qdot[j])  # fmt: skip
 
 
 def paper_fast_gain(model: ModalModel) -> np.ndarray:
@@ -206,10 +314,25 @@ class _ObservationPolicy:
     """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
 
     def __init__(
-        self, *, obs_modes: int, max_torque: float, observer: Any = None, disturbance_observer: Any = None
-    ) -> None:
-        self.obs_modes = check_int("obs_modes", obs_modes, minimum=1)
-        self.max_torque = _finite_float("max_torque", max_torque, positive=True)
+        self, *, obs_modes: Any, max_torque: Any, observer: Any = None, disturbance_observer: Any = None,
+        n_joints: int = 1, joint_arrays: bool | None = None,
+    ) -> None:  # fmt: skip
+        self.n_joints = check_int("n_joints", n_joints, minimum=1)
+        # the joint quantities: floats, (B,) batches, for the one-link arm; (n_joints,), (B, n_joints) for an arm
+        self.joint_arrays = n_joints > 1 if joint_arrays is None else bool(joint_arrays)
+        if not self.joint_arrays and not isinstance(obs_modes, (tuple, list)):
+            self.obs_modes = check_int("obs_modes", obs_modes, minimum=1)  # the one-link arm's: an int
+            self.modes_per_link: tuple[int, ...] = (self.obs_modes,)
+        else:
+            self.modes_per_link = tuple(check_int("obs_modes", m, minimum=0) for m in np.atleast_1d(obs_modes))
+            self.obs_modes = self.modes_per_link
+        if not self.joint_arrays:
+            self.max_torque = _finite_float("max_torque", np.ravel(max_torque)[0] if np.ndim(max_torque) else max_torque,
+                                            positive=True)  # fmt: skip
+        else:
+            torques = np.broadcast_to(np.asarray(max_torque, dtype=float), (n_joints,))
+            self.max_torque = np.array([_finite_float("max_torque", t, positive=True) for t in torques])
+        self.obs_slices = STATE_OBSERVATION.slices(layout_dims(n_joints, self.modes_per_link))
         if disturbance_observer is not None:
             from baselines.disturbance import HubDisturbanceObserver
 
@@ -237,7 +360,8 @@ class _ObservationPolicy:
             if observer.n_modes < self.obs_modes:
                 raise ValueError(f"the observer estimates {observer.n_modes} modes, the law needs {self.obs_modes}")
         self.observer = observer
-        self.obs_dim = SENSOR_OBS_DIM if observer is not None else 2 * self.obs_modes + 7
+        self.obs_dim = SENSOR_OBS_DIM if observer is not None else STATE_OBSERVATION.size(
+            layout_dims(n_joints, self.modes_per_link))  # fmt: skip
 
     def _state_observation(self, arr: np.ndarray, x_hat: np.ndarray | None = None) -> np.ndarray:
         """Output feedback: the state observation (B, 2n+7) of the sensor observation (B, 9): the measured hub
@@ -283,15 +407,18 @@ class _ObservationPolicy:
         return (arr[None, :] if single else arr), single
 
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        n = self.obs_modes
+        """The observation's channels by name (``layout.STATE_OBSERVATION``): (B, m) modal coordinates and rates; the
+        joint channels (B,) for one joint (the one-link arm), (B, n_joints) for an arm."""
+        s = self.obs_slices
+        joint = (lambda c: obs[:, s[c]]) if self.joint_arrays else (lambda c: obs[:, s[c].start])
         return {
-            "theta": obs[:, 0],
-            "q": obs[:, 1 : n + 1],
-            "theta_dot": obs[:, n + 1],
-            "q_dot": obs[:, n + 2 : 2 * n + 2],
-            "theta_d_ddot": obs[:, 2 * n + 4],
-            "e": obs[:, 2 * n + 5],
-            "e_dot": obs[:, 2 * n + 6],
+            "theta": joint("theta"),
+            "q": obs[:, s["q"]],
+            "theta_dot": joint("theta_dot"),
+            "q_dot": obs[:, s["q_dot"]],
+            "theta_d_ddot": joint("theta_ref_ddot"),
+            "e": joint("e"),
+            "e_dot": joint("e_dot"),
         }
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -340,14 +467,18 @@ class _ObservationPolicy:
         """``(tau_s, tau_f)`` [N m] before the actuator limit: floats for one observation, (B,) arrays for a batch."""
         arr, single = self._observation(obs)
         tau_s, tau_f = self._peek(arr)
-        return (float(tau_s[0]), float(tau_f[0])) if single else (tau_s, tau_f)
+        if not single:
+            return tau_s, tau_f
+        return (tau_s[0], tau_f[0]) if self.joint_arrays else (float(tau_s[0]), float(tau_f[0]))
 
     def torque(self, obs: Any) -> np.ndarray | float:
         """The commanded torque ``tau = tau_s + tau_f`` [N m] before the actuator limit (eq. 14)."""
         arr, single = self._observation(obs)
         tau_s, tau_f = self._peek(arr)
         tau = tau_s + tau_f
-        return float(tau[0]) if single else tau
+        if not single:
+            return tau
+        return tau[0] if self.joint_arrays else float(tau[0])
 
     def predict(
         self,
@@ -386,11 +517,14 @@ class _ObservationPolicy:
             self._end_step(arr, tau_s + tau_f)
         if self.stateful or dob is not None:
             self._last = (arr.copy(), tau_s, tau_f)
-        action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)
+        if not self.joint_arrays:
+            action = action[:, None]
+        applied = action.astype(np.float64) * self.max_torque
         if self.observer is not None:
-            self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
+            self.observer.applied(applied[:, 0])
         if dob is not None:
-            dob.applied(action[:, 0].astype(np.float64) * self.max_torque)
+            dob.applied(applied if self.joint_arrays else applied[:, 0])
         return (action[0] if single else action), state
 
 
@@ -468,22 +602,35 @@ class ComputedTorqueController(_ObservationPolicy):
         observer: Any = None,
         disturbance_observer: Any = None,
     ) -> None:
-        if not isinstance(model, ModalModel):
-            raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
-        gains = SlowGains() if gains is None else gains
+        if not isinstance(model, (ModalModel, ArmModel)):
+            raise TypeError(f"model must be a ModalModel or an ArmModel, got {type(model).__name__}")
+        gains = default_gains(model) if gains is None else gains
         if not isinstance(gains, SlowGains):
             raise TypeError(f"gains must be a SlowGains, got {type(gains).__name__}")
+        self.arm = isinstance(model, ArmModel)
         obs_modes = model.n_modes if obs_modes is None else obs_modes
+        if self.arm and (observer is not None or disturbance_observer is not None):
+            raise ValueError("the output-feedback observer and the disturbance observer are built for the one-link "
+                             "arm; on an arm the composite law runs on the full state")  # fmt: skip
         super().__init__(
-            obs_modes=obs_modes, max_torque=max_torque, observer=observer, disturbance_observer=disturbance_observer
-        )
-        if model.n_modes > self.obs_modes:
+            obs_modes=obs_modes, max_torque=max_torque, observer=observer, disturbance_observer=disturbance_observer,
+            n_joints=model.n_joints, joint_arrays=self.arm,
+        )  # fmt: skip
+        if np.any(np.asarray(model.modes_per_link) > np.asarray(self.modes_per_link)):
             raise ValueError(f"the design model has {model.n_modes} modes but the observation only {self.obs_modes}")
         self.model = model
         self.gains = gains
-        self.D11s = slow_inertia(model)
-        # the rigid gravity torque of the nominal model, g m1 cos(theta) [N m] (0 in the paper's horizontal plane)
-        self.gravity_moment = model.params.gravity * model.params.first_moment
+        # the observation's columns of the design model's modes (each link's first ones)
+        starts = np.cumsum((0, *self.modes_per_link[:-1]))
+        self._q_index = np.concatenate([start + np.arange(m) for start, m in zip(starts, model.modes_per_link,
+                                                                                  strict=True)]).astype(np.int64)  # fmt: skip
+        if self.arm:
+            self.D11s = None  # it depends on the configuration: D(theta, 0)'s joint block, evaluated each step
+            self.gravity_moment = 0.0  # gravity is in the bias forces C1s of the slow model
+        else:
+            self.D11s = slow_inertia(model)
+            # the rigid gravity torque of the nominal model, g m1 cos(theta) [N m] (0 in the paper's horizontal plane)
+            self.gravity_moment = model.params.gravity * model.params.first_moment
 
     @classmethod
     def for_env(
@@ -495,11 +642,32 @@ class ComputedTorqueController(_ObservationPolicy):
         return cls(_design_model(u.nominal_model, n_modes), max_torque=u.max_torque, gains=gains, obs_modes=u.n_modes,
                    observer=observer_for_env(env))  # fmt: skip
 
+    def slow_terms(self, parts: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """An arm's slow model at the observation: ``D(theta, 0)`` (B, n_dof, n_dof) and the bias forces ``h`` (B,
+        n_dof) at q = 0 (:func:`baselines.singular_perturbation.slow_terms`), evaluated once per observation."""
+        terms = parts.get("_slow")
+        if terms is None:
+            terms = parts["_slow"] = slow_terms(self.model, parts["theta"], parts["theta_dot"])
+        return terms
+
     def slow_torque(self, parts: dict[str, np.ndarray]) -> np.ndarray:
-        """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations, plus the nominal
-        model's rigid gravity torque ``g m1 cos(theta)`` when it has gravity (computed torque on the slow
-        subsystem ``D11s theta_dd + g m1 cos(theta) = tau_s``)."""
-        return self._slow_torque(parts, self.D11s)
+        """``tau_s`` of eq. 17 (with the stabilising sign of u_r) for split observations: computed torque on the slow
+        subsystem ``D11s(theta) theta_dd + C1s(theta, theta_dot) = tau_s`` (eq. 11). For one link ``D11s = J`` and
+        ``C1s`` is the nominal model's rigid gravity torque ``g m1 cos(theta)`` when it has gravity (0 in the
+        paper's horizontal plane); for an arm both come from the model at the observed joint angles and rates
+        (``C1s``: its Coriolis, centrifugal and gravity terms at q = 0)."""
+        if not self.arm:
+            return self._slow_torque(parts, self.D11s)
+        D, h = self.slow_terms(parts)
+        nj = self.n_joints
+        g = self.gains
+        e, e_dot = parts["e"], parts["e_dot"]
+        tau_s = np.einsum("bij,bj->bi", D[:, :nj, :nj], parts["theta_d_ddot"] + g.k_ps * e + g.k_vs * e_dot)
+        tau_s += h[:, :nj]
+        if g.robust:
+            sv = e_dot + g.lam * e
+            tau_s = tau_s + g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+        return tau_s
 
     def _slow_torque(self, parts: dict[str, np.ndarray], D11s: np.ndarray | float) -> np.ndarray:
         g = self.gains
@@ -601,6 +769,7 @@ class CompositeController(ComputedTorqueController):
         observer: Any = None,
         fast_on_deviation: Literal["off", "reference", "state"] = "off",
         disturbance_observer: Any = None,
+        fast_schedule: Literal["table", "solve"] | None = None,
     ) -> None:
         super().__init__(
             model,
@@ -611,6 +780,11 @@ class CompositeController(ComputedTorqueController):
             disturbance_observer=disturbance_observer,
         )
         self.dt = _finite_float("dt", dt, positive=True)
+        if self.arm:
+            self._init_arm(fast_gain, fast_design, fast_on_deviation, fast_schedule)
+            return
+        if fast_schedule is not None:
+            raise ValueError("fast_schedule is for an arm, whose fast subsystem changes with its configuration")
         if not isinstance(fast_on_deviation, str):
             raise TypeError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
         if fast_on_deviation not in FAST_DEVIATION_MODES:
@@ -657,6 +831,34 @@ class CompositeController(ComputedTorqueController):
         if self.stateful and self.gravity_moment != 0.0:
             raise ValueError("fast_on_deviation does not model gravity (the manifold's rate would need its terms)")
 
+    def _init_arm(self, fast_gain: Any, fast_design: Any, fast_on_deviation: Any, fast_schedule: Any) -> None:
+        """The fast loop of an arm: the LQR of the fast subsystem at the current configuration, scheduled
+        (:class:`FastGainSchedule`)."""
+        if not (isinstance(fast_gain, str) and fast_gain == "lqr"):
+            raise ValueError("on an arm the fast gain is the LQR scheduled with the configuration (fast_gain='lqr'); "
+                             "the paper's printed gain and explicit gains are for the one-link arm")  # fmt: skip
+        if fast_on_deviation != "off":
+            raise ValueError("fast_on_deviation is for the one-link arm, whose slow manifold is linear in tau_s")
+        fast_design = default_fast_design(self.model) if fast_design is None else fast_design
+        if not isinstance(fast_design, FastDesign):
+            raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
+        self.fast_design = fast_design
+        self.fast_on_deviation = "off"
+        self.stateful = self.n_joints > 1  # the slope rate's high-pass (slow_rate_correction) has a memory
+        self._ddot_prev = None
+        self._slope_memory = None
+        self._slope_pending = None
+        self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * self.model.fastest_frequency))
+        self.mu = perturbation_parameter(self.model)
+        self.schedule = FastGainSchedule(self.model, fast_design, self.dt, kind=fast_schedule)
+        self.lqr = self.schedule.design(np.zeros(self.n_joints))
+        self.fast_gain_kind = "lqr"
+        self.k_f = self.lqr.k_f
+        self.K_q, self.K_qdot = physical_fast_gains(self.k_f, self.mu)
+        self._K_diag = np.diag(np.asarray(self.model.K, dtype=float))
+        self._manifold_has_rate_terms = True
+        self._G = None
+
     @classmethod
     def for_env(
         cls,
@@ -668,6 +870,7 @@ class CompositeController(ComputedTorqueController):
         n_modes: int | None = None,
         fast_on_deviation: Literal["off", "reference", "state"] = "off",
         disturbance_bandwidth: float | None = None,
+        fast_schedule: Literal["table", "solve"] | None = None,
     ) -> CompositeController:
         """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
         ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
@@ -679,6 +882,7 @@ class CompositeController(ComputedTorqueController):
             fast_gain=fast_gain,
             fast_design=fast_design,
             fast_on_deviation=fast_on_deviation,
+            fast_schedule=fast_schedule,
         )
 
     @classmethod
@@ -691,13 +895,14 @@ class CompositeController(ComputedTorqueController):
         how much of the nominal design's error on a mismatched plant is the model's error. :class:`TrueModelComposite`
         rebuilds it for each episode.
         """
-        from flexarm_env.modes import modal_model
+        from flexarm_env.robots import robot_for
 
         u = env.unwrapped
         plant = u.episode_plant
         params = u.params if plant.params is None else plant.params
         n = u.nominal_model.n_modes if n_modes is None else n_modes
-        return cls(modal_model(params, n), max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
+        model = robot_for(u.nominal_model).model(params, n)
+        return cls(model, max_torque=u.max_torque, dt=u.dt, obs_modes=u.n_modes, **kwargs)
 
     def fast_torque(
         self, parts: dict[str, np.ndarray], tau_s: np.ndarray, q_dot_s: np.ndarray | None = None
@@ -705,6 +910,8 @@ class CompositeController(ComputedTorqueController):
         """``tau_f = -K_q (q - q_s) - K_qdot (q_dot - q_dot_s)`` (eq. 19 in physical coordinates) on the design
         model's modes, with ``q_s`` of :func:`slow_manifold` (gravity's sag included when the model has gravity);
         ``q_dot_s = None`` is the paper's law (``q_dot_s`` taken as 0)."""
+        if self.arm:
+            return self._arm_fast_torque(parts, tau_s)
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
             q_s = slow_manifold(self.model, parts["theta_dot"], tau_s, parts["theta"])[1]
@@ -716,6 +923,76 @@ class CompositeController(ComputedTorqueController):
         q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
 
+    def arm_manifold(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
+        """An arm's quasi-steady deflection (eq. 9), batched: ``q_s = K^-1 H_ff^-1 (H_fr (tau_s - C1s) - H_ff C2s)``
+        [m], (B, m), with H = D(theta, 0)^-1 and the bias forces at the observation (:meth:`slow_terms`)."""
+        D, h = self.slow_terms(parts)
+        nj = self.n_joints
+        H = np.linalg.inv(D)
+        rhs = np.einsum("bij,bj->bi", H[:, nj:, :nj], tau_s - h[:, :nj])
+        x = np.linalg.solve(H[:, nj:, nj:], rhs[..., None])[..., 0] - h[:, nj:]
+        return x / self._K_diag
+
+    def _arm_fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
+        """``tau_f = -K_q(theta) (q - q_s) - K_qdot(theta) q_dot + tau_c`` (eq. 19 in physical coordinates) with the
+        gain at the observed configuration (the schedule), the slow loop's rate correction ``tau_c``
+        (:meth:`slow_rate_correction`) and the arm's slow manifold of the corrected slow torque ``tau_s + tau_c``
+        (so that no joint rate reaches the fast loop through the manifold either)."""
+        correction = self.slow_rate_correction(parts)
+        q_s = self.arm_manifold(parts, tau_s + correction)  # the manifold of the slow loop on the slow rate
+        K_q, K_qdot = self.schedule.gains(parts["theta"])
+        q = parts["q"][:, self._q_index]
+        q_dot = parts["q_dot"][:, self._q_index]
+        tau_f = -np.einsum("bjm,bm->bj", K_q, q - q_s) - np.einsum("bjm,bm->bj", K_qdot, q_dot)
+        return tau_f + correction
+
+    def slow_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
+        """The fast part of the slow loop's rate feedback, taken back (B, n_joints) [N m]: the slow law (eq. 17) with
+        each joint's rate less the fast part of the previous link's tip-slope rate ``phi'_{i-1}(L)' q_dot_{i-1}``,
+        less the law with the joint's own rate.
+
+        A joint's rate carries a fast mode in which the previous link's tip turns against the joint with only the
+        beam's rotary inertia; fed back at the sampling rate through the slow gains it would be destabilised, so
+        the composite law's slow loop leaves it to the fast loop. The slope rate's slow part (the quasi-steady
+        bending that follows the motion) stays in the slow loop, or the joint would track the link's slope instead
+        of its reference: the slope rate is high-passed (first order, at :attr:`slope_rate_cutoff` =
+        ``sqrt(k_vs * fastest_frequency)`` rad/s, between the slow loop's rate and the fastest mode), with a
+        one-sample memory reset by ``episode_start`` or :meth:`reset`. The ablation
+        (:class:`ComputedTorqueController`) keeps the joint's own, collocated rate."""
+        D, _ = self.slow_terms(parts)
+        nj = self.n_joints
+        slope_rate = np.zeros_like(parts["e_dot"])
+        start = 0
+        q_dot = parts["q_dot"]
+        for i, link in enumerate(self.model.links[:-1]):
+            m = link.n_modes
+            rows = self._q_index[start : start + m]
+            slope_rate[:, i + 1] = q_dot[:, rows] @ link.slope_tip
+            start += m
+        fast = self._slope_highpass(slope_rate)
+        g = self.gains
+        e, e_dot = parts["e"], parts["e_dot"]
+        corr = np.einsum("bij,bj->bi", D[:, :nj, :nj], -g.k_vs * fast)
+        if g.robust:
+            s0 = e_dot + g.lam * e
+            s1 = s0 - fast
+            corr += g.rho**2 * (s1 / (g.rho * np.abs(s1) + g.epsilon) - s0 / (g.rho * np.abs(s0) + g.epsilon))
+        return corr
+
+    def _slope_highpass(self, rate: np.ndarray) -> np.ndarray:
+        """The first-order high-pass of the slope rates (B, n_joints) at the control period, from the memory (the
+        previous input and output of each row; a row without one starts at 0); the new memory waits in
+        ``_slope_pending`` for :meth:`_end_step`."""
+        a = 1.0 / (1.0 + self.slope_rate_cutoff * self.dt)
+        mem = self._slope_memory
+        if mem is None or mem[0].shape != rate.shape:
+            out = np.zeros_like(rate)
+        else:
+            prev_in, prev_out, valid = mem
+            out = np.where(valid[:, None], a * (prev_out + rate - prev_in), 0.0)
+        self._slope_pending = (rate.copy(), out.copy(), np.ones(rate.shape[0], dtype=bool))
+        return out
+
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """``theta_d_ddd`` [rad/s^3] as the backward difference of ``theta_d_dd`` over one control period (0 on
         the first observation of an episode)."""
@@ -726,17 +1003,26 @@ class CompositeController(ComputedTorqueController):
         return np.nan_to_num((ddot - prev) / self.dt, nan=0.0)
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
+        if self.arm:
+            mem = self._slope_memory
+            if episode_start is not None and mem is not None and mem[2].shape == episode_start.shape:
+                mem[2][episode_start] = False
+            return
         if self._ddot_prev is None or self._ddot_prev.shape != (obs.shape[0],):
             self._ddot_prev = np.full(obs.shape[0], np.nan)
         if episode_start is not None:
             self._ddot_prev[episode_start] = np.nan
 
     def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
+        if self.arm:
+            self._slope_memory, self._slope_pending = self._slope_pending, None
+            return
         self._ddot_prev = obs[:, 2 * self.obs_modes + 4].copy()
 
     def reset(self) -> None:
         super().reset()
         self._ddot_prev = None
+        self._slope_memory = self._slope_pending = None
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
@@ -795,26 +1081,37 @@ class PDController(_ObservationPolicy):
         Modes in the observation.
     """
 
-    def __init__(self, kp: float, kd: float, *, max_torque: float, obs_modes: int, observer: Any = None) -> None:
-        super().__init__(obs_modes=obs_modes, max_torque=max_torque, observer=observer)
-        self.kp = _finite_float("kp", kp, nonnegative=True)
-        self.kd = _finite_float("kd", kd, nonnegative=True)
+    def __init__(self, kp: Any, kd: Any, *, max_torque: Any, obs_modes: Any, observer: Any = None,
+                 n_joints: int = 1, joint_arrays: bool | None = None) -> None:  # fmt: skip
+        super().__init__(obs_modes=obs_modes, max_torque=max_torque, observer=observer, n_joints=n_joints,
+                         joint_arrays=joint_arrays)  # fmt: skip
+        if not self.joint_arrays:
+            self.kp = _finite_float("kp", kp, nonnegative=True)
+            self.kd = _finite_float("kd", kd, nonnegative=True)
+        else:  # one gain per joint
+            self.kp = np.array([_finite_float("kp", v, nonnegative=True) for v in np.broadcast_to(kp, (n_joints,))])
+            self.kd = np.array([_finite_float("kd", v, nonnegative=True) for v in np.broadcast_to(kd, (n_joints,))])
 
     @classmethod
-    def for_env(cls, env: Any, *, kp: float | None = None, kd: float | None = None) -> PDController:
-        """Build from an env; the default gains are the computed-torque gains of the paper on the nominal rigid
-        inertia, ``kp = J k_ps``, ``kd = J k_vs`` (k_ps = 60, k_vs = 50), so that the PD differs from the ablation
-        only by the acceleration feedforward and the robust term. On an ``observation="sensors"`` env it reads
-        the measured hub angle and rate (through :func:`observer_for_env`'s sensor parsing)."""
+    def for_env(cls, env: Any, *, kp: Any = None, kd: Any = None) -> PDController:
+        """Build from an env; the default gains are the computed-torque gains of the composite law on the nominal
+        rigid inertia, ``kp = J k_ps``, ``kd = J k_vs`` (the paper's k_ps = 60, k_vs = 50 for the one-link arm;
+        :func:`default_gains` for an arm, with each joint's own inertia, the diagonal of the rigid arm's D at rest),
+        so that the PD differs from the ablation only by the acceleration feedforward and the robust term. On an
+        ``observation="sensors"`` env it reads the measured hub angle and rate (through :func:`observer_for_env`'s
+        sensor parsing)."""
         u = env.unwrapped
-        J = slow_inertia(u.nominal_model)
-        g = SlowGains()
+        model = u.nominal_model
+        g = default_gains(model)
+        J = slow_inertia(model) if isinstance(model, ModalModel) else np.diag(slow_inertia(model, np.zeros(model.n_joints)))
         return cls(
             J * g.k_ps if kp is None else kp,
             J * g.k_vs if kd is None else kd,
             max_torque=u.max_torque,
             obs_modes=u.n_modes,
             observer=observer_for_env(env),
+            n_joints=model.n_joints,
+            joint_arrays=not isinstance(model, ModalModel),
         )
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

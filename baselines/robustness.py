@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from baselines import controllers as _controllers
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
+from baselines.competitors import COMPETITORS
 from baselines.evaluation import TrajectoryRecorder, metrics
 from baselines.stats import bootstrap_ci, bootstrap_ratio_ci, iqm
 from flexarm_env.env import DEFAULT_DT
@@ -68,11 +68,12 @@ __all__ = [
 
 
 CONTROLLERS: Mapping[str, Callable[[Any], Any]] = MappingProxyType(
-    {name: getattr(_controllers, cls).for_env for name, (cls, _) in CONTROLLER_CLASSES.items()}
+    {name: COMPETITORS[name].build for name in CONTROLLER_CLASSES}
 )
-"""The classical controllers by name (:data:`baselines.catalog.CONTROLLER_CLASSES`), read-only: name -> factory
-``f(env) -> policy``, the policy's ``predict(obs_batch)`` returning ``((B, 1) actions, state)``. Other policies
-(a trained residual) are passed to :func:`evaluate_grid` and :func:`batched_rollout` as factories themselves."""
+"""The classical controllers a batched evaluation runs, by name (the registry's batched entries,
+:data:`baselines.catalog.CONTROLLER_CLASSES`), read-only: name -> factory ``f(env) -> policy``, the policy's
+``predict(obs_batch)`` returning ``((B, n_joints) actions, state)``. Other policies (a trained residual) are passed
+to :func:`evaluate_grid` and :func:`batched_rollout` as factories themselves."""
 
 SUMMARY_METRICS = (
     ("rms_tracking_error_after_1s", "rad"),

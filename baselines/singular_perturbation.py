@@ -35,12 +35,13 @@ sum ``sum_k (X_k'QX_k + R tau_k^2)``. Both equivalences are checked by the tests
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import control
 import numpy as np
 from scipy.linalg import expm
 
+from flexarm_env.arm import ArmModel
 from flexarm_env.dynamics import bias_forces, mass_matrix, state_size
 from flexarm_env.modes import ModalModel
 
@@ -60,10 +61,12 @@ __all__ = [
     "min_return_difference",
     "perturbation_parameter",
     "physical_fast_gain",
+    "physical_fast_gains",
     "scaled_fast_gain",
     "scaled_stiffness",
     "slow_inertia",
     "slow_manifold",
+    "slow_terms",
 ]
 
 
@@ -95,14 +98,25 @@ class LQRResult(NamedTuple):
     B: np.ndarray
 
 
-def _check_model(model: ModalModel) -> ModalModel:
-    if not isinstance(model, ModalModel):
-        raise TypeError(f"model must be a flexarm_env ModalModel, got {type(model).__name__}")
+def _check_model(model: Any) -> Any:
+    if not isinstance(model, (ModalModel, ArmModel)):
+        raise TypeError(f"model must be a flexarm_env ModalModel or ArmModel, got {type(model).__name__}")
+    if sum(model.modes_per_link) == 0:
+        raise ValueError("the model has no flexible modes: there is no fast subsystem (use the computed torque law)")
     return model
 
 
+def _theta(model: Any, theta: Any) -> np.ndarray:
+    """The joint angles of a configuration [rad], (n_joints,) (default 0; for one link D does not depend on them)."""
+    nj = model.n_joints
+    th = np.zeros(nj) if theta is None else np.broadcast_to(np.asarray(theta, dtype=float), (nj,)).copy()
+    if not np.all(np.isfinite(th)):
+        raise ValueError(f"theta must be finite, got {theta!r}")
+    return th
+
+
 @lru_cache(maxsize=64)
-def _blocks(model: ModalModel) -> InertiaBlocks:
+def _one_link_blocks(model: ModalModel) -> InertiaBlocks:
     n = model.n_modes
     H = np.linalg.inv(mass_matrix(model, np.zeros(n)))
     H = 0.5 * (H + H.T)  # D is symmetric; remove the rounding asymmetry
@@ -112,20 +126,57 @@ def _blocks(model: ModalModel) -> InertiaBlocks:
     return blocks
 
 
-def inverse_inertia_blocks(model: ModalModel) -> InertiaBlocks:
-    """``H_rr, H_rf, H_fr, H_ff``: the blocks of ``H = D(theta, 0)^-1`` (eq. 2).
+def _blocks(model: Any, theta: Any = None) -> InertiaBlocks:
+    if isinstance(model, ModalModel):
+        return _one_link_blocks(model)
+    nj = model.n_joints
+    p = np.concatenate([_theta(model, theta), np.zeros(model.n_dof - nj)])
+    H = np.linalg.inv(model.mass_matrix(p))
+    H = 0.5 * (H + H.T)
+    return InertiaBlocks(H[:nj, :nj], H[:nj, nj:], H[nj:, :nj], H[nj:, nj:])
 
-    For one link ``D(theta, 0) = [[J, sigma'], [sigma, M]]`` is constant, so the blocks are too (read-only arrays).
+
+def inverse_inertia_blocks(model: Any, theta: Any = None) -> InertiaBlocks:
+    """``H_rr, H_rf, H_fr, H_ff``: the blocks of ``H = D(theta, 0)^-1`` (eq. 2), shapes (n_j, n_j), (n_j, m), (m, n_j),
+    (m, m) for n_j joints and m modes.
+
+    For one link ``D(theta, 0) = [[J, sigma'], [sigma, M]]`` is constant, so the blocks are too (read-only arrays);
+    for an arm they depend on the configuration ``theta`` (its relative joint angles).
     """
-    return _blocks(_check_model(model))
+    return _blocks(_check_model(model), theta)
 
 
-def perturbation_parameter(model: ModalModel) -> float:
-    """``mu = 1/k`` with ``k = min_i K_ii`` the smallest modal stiffness [m/N] (sec. 3)."""
-    k = _check_model(model).smallest_stiffness
+def perturbation_parameter(model: Any) -> float:
+    """``mu = 1/k`` with ``k = min_i K_ii`` the smallest modal stiffness [m/N] (sec. 3; over every link's modes)."""
+    k = float(np.min(np.diag(_check_model(model).K)))
     if not (np.isfinite(k) and k > 0.0):
         raise ValueError(f"the smallest modal stiffness must be finite and > 0, got {k!r}")
     return 1.0 / k
+
+
+def slow_terms(model: Any, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``D(theta, 0)`` and the bias forces ``h = [C1s; C2s]`` of the model at the slow manifold's limit (q = 0,
+    q_dot = 0) for joint angles and rates (B, n_j): shapes (B, n_dof, n_dof) and (B, n_dof). The bias forces are the
+    Coriolis and centrifugal terms and gravity's; they come from the model's own compiled right-hand side
+    (``h = -D p_dd`` with no torque)."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    theta_dot = np.atleast_2d(np.asarray(theta_dot, dtype=float))
+    nj, nd = model.n_joints, model.n_dof
+    x = np.zeros((theta.shape[0], 2 * nd))
+    x[:, :nj] = theta
+    x[:, nd : nd + nj] = theta_dot
+    if isinstance(model, ArmModel):  # both from one pass of the compiled chain
+        from flexarm_env.arm_kernels import slow_terms_columns
+        from flexarm_env.dynamics import _columns
+
+        X, P, cfg, _, var = _columns(model, x, None)
+        D = np.empty((nd, nd, X.shape[1]))
+        h = np.empty((nd, X.shape[1]))
+        slow_terms_columns(var, cfg, P, X, D, h)
+        return np.moveaxis(D, -1, 0), h.T
+    D = model.mass_matrix(x[:, :nd])
+    acc = model.dynamics(x, np.zeros((theta.shape[0], nj)))[:, nd:]
+    return D, -np.einsum("bij,bj->bi", D, acc)
 
 
 def scaled_stiffness(model: ModalModel) -> np.ndarray:
@@ -171,6 +222,8 @@ def slow_manifold(
         Scaled [N/N = m / mu] and physical [m] modal coordinates of the manifold.
     """
     model = _check_model(model)
+    if isinstance(model, ArmModel):
+        return _arm_slow_manifold(model, theta_dot, tau_s, theta)
     n = model.n_modes
     theta_dot, tau_s, theta = np.broadcast_arrays(
         np.asarray(theta_dot, dtype=float), np.asarray(tau_s, dtype=float), np.asarray(theta, dtype=float)
@@ -189,45 +242,66 @@ def slow_manifold(
     return z_s, perturbation_parameter(model) * z_s
 
 
-def slow_inertia(model: ModalModel) -> float:
+def _arm_slow_manifold(model: ArmModel, theta_dot: Any, tau_s: Any, theta: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 9 for an arm, batched: theta, theta_dot, tau_s (B, n_j) (or (n_j,)); z_s, q_s (B, m) (or (m,))."""
+    single = np.ndim(tau_s) == 1
+    theta, theta_dot, tau_s = (np.atleast_2d(np.asarray(v, dtype=float)) for v in (theta, theta_dot, tau_s))
+    B = max(theta.shape[0], theta_dot.shape[0], tau_s.shape[0])
+    nj = model.n_joints
+    theta, theta_dot, tau_s = (np.broadcast_to(v, (B, nj)) for v in (theta, theta_dot, tau_s))
+    D, h = slow_terms(model, theta, theta_dot)
+    H = np.linalg.inv(D)
+    H_fr, H_ff = H[:, nj:, :nj], H[:, nj:, nj:]
+    rhs = np.einsum("bij,bj->bi", H_fr, tau_s - h[:, :nj]) - np.einsum("bij,bj->bi", H_ff, h[:, nj:])
+    K_t = scaled_stiffness(model)
+    z_s = np.linalg.solve(K_t, np.linalg.solve(H_ff, rhs[..., None])[..., 0].T).T
+    q_s = perturbation_parameter(model) * z_s
+    return (z_s[0], q_s[0]) if single else (z_s, q_s)
+
+
+def slow_inertia(model: Any, theta: Any = None) -> Any:
     """``D11s`` of the slow subsystem (eq. 11) from eq. 10: ``D11s^-1 = H_rr - H_rf H_ff^-1 H_fr`` [kg m^2].
 
-    By the Schur complement this is the (1, 1) block of ``D(theta, 0)``, i.e. the rigid inertia J.
+    By the Schur complement this is the joints' block of ``D(theta, 0)``: the rigid inertia J (a float) for one link,
+    the rigid arm's inertia matrix at the joint angles ``theta`` (n_j, n_j) for an arm.
     """
-    blk = inverse_inertia_blocks(model)
+    blk = inverse_inertia_blocks(model, theta)
     inv = blk.H_rr - blk.H_rf @ np.linalg.solve(blk.H_ff, blk.H_fr)
-    return float(1.0 / inv[0, 0])
+    if isinstance(model, ModalModel):
+        return float(1.0 / inv[0, 0])
+    return np.linalg.inv(inv)
 
 
-def fast_subsystem(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, B)`` of the fast subsystem (eqs. 12-13, 18) in the fast time ``s_f = t/sqrt(mu)``.
+def fast_subsystem(model: Any, theta: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of the fast subsystem (eqs. 12-13, 18) in the fast time ``s_f = t/sqrt(mu)``, at the configuration
+    ``theta`` for an arm.
 
-    ``A = [[0, I], [-H_ff K~, 0]]`` (2n, 2n) and ``B = [0; H_fr]`` (2n, 1), on ``X = [z'1; z'2]``. The undamped
-    eigenvalues ``+-j sqrt(mu) omega_i`` are the free-hub natural frequencies omega_i scaled to ``s_f``.
+    ``A = [[0, I], [-H_ff K~, 0]]`` (2m, 2m) and ``B = [0; H_fr]`` (2m, n_j), on ``X = [z'1; z'2]``. The undamped
+    eigenvalues ``+-j sqrt(mu) omega_i`` are the free-joint natural frequencies omega_i scaled to ``s_f``.
     """
-    blk = inverse_inertia_blocks(model)
-    n = model.n_modes
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, n:] = np.eye(n)
-    A[n:, :n] = -blk.H_ff @ scaled_stiffness(model)
-    B = np.zeros((2 * n, 1))
-    B[n:] = blk.H_fr
+    blk = inverse_inertia_blocks(model, theta)
+    m = blk.H_ff.shape[0]
+    A = np.zeros((2 * m, 2 * m))
+    A[:m, m:] = np.eye(m)
+    A[m:, :m] = -blk.H_ff @ scaled_stiffness(model)
+    B = np.zeros((2 * m, blk.H_fr.shape[1]))
+    B[m:] = blk.H_fr
     return A, B
 
 
-def fast_subsystem_physical(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
+def fast_subsystem_physical(model: Any, theta: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """The fast subsystem in physical units and time: state ``y = [q - q_s; q_dot]`` [m, m/s], input tau_f [N m].
 
     ``dy/dt = [[0, I], [-H_ff K, 0]] y + [0; H_fr] tau_f``; it is the :func:`fast_subsystem` under
     ``X = diag(I/mu, I/sqrt(mu)) y`` and ``d/dt = d/ds_f / sqrt(mu)``.
     """
-    blk = inverse_inertia_blocks(model)
-    n = model.n_modes
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, n:] = np.eye(n)
-    A[n:, :n] = -blk.H_ff @ np.asarray(model.K)
-    B = np.zeros((2 * n, 1))
-    B[n:] = blk.H_fr
+    blk = inverse_inertia_blocks(model, theta)
+    m = blk.H_ff.shape[0]
+    A = np.zeros((2 * m, 2 * m))
+    A[:m, m:] = np.eye(m)
+    A[m:, :m] = -blk.H_ff @ np.asarray(model.K)
+    B = np.zeros((2 * m, blk.H_fr.shape[1]))
+    B[m:] = blk.H_fr
     return A, B
 
 
@@ -255,7 +329,7 @@ def check_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> None
 
 
 def default_fast_weights(
-    model: ModalModel, q_potential: float = 1.0, q_kinetic: float = 1.0, r: float = 1.0
+    model: Any, q_potential: float = 1.0, q_kinetic: float = 1.0, r: float = 1.0, theta: Any = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Energy-based LQR weights: ``Q = blockdiag(q_potential K~, q_kinetic H_ff^-1)``, ``R = [[r]]``.
 
@@ -268,41 +342,43 @@ def default_fast_weights(
     for name, v in (("q_potential", q_potential), ("q_kinetic", q_kinetic), ("r", r)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-    blk = inverse_inertia_blocks(model)
-    n = model.n_modes
+    blk = inverse_inertia_blocks(model, theta)
+    n = blk.H_ff.shape[0]
     Q = np.zeros((2 * n, 2 * n))
     Q[:n, :n] = q_potential * scaled_stiffness(model)
     Q[n:, n:] = q_kinetic * np.linalg.inv(blk.H_ff)
-    return 0.5 * (Q + Q.T), np.array([[float(r)]])
+    return 0.5 * (Q + Q.T), float(r) * np.eye(blk.H_fr.shape[1])
 
 
-def _check_weights(Q: np.ndarray, R: np.ndarray | float, nx: int) -> tuple[np.ndarray, np.ndarray]:
+def _check_weights(Q: np.ndarray, R: np.ndarray | float, nx: int, nu: int = 1) -> tuple[np.ndarray, np.ndarray]:
     Q = np.asarray(Q, dtype=float)
     R = np.atleast_2d(np.asarray(R, dtype=float))
+    if R.shape == (1, 1) and nu > 1:
+        R = R[0, 0] * np.eye(nu)
     if Q.shape != (nx, nx):
         raise ValueError(f"Q must have shape ({nx}, {nx}), got {Q.shape}")
-    if R.shape != (1, 1):
-        raise ValueError(f"R must be a scalar or have shape (1, 1), got {R.shape}")
+    if R.shape != (nu, nu):
+        raise ValueError(f"R must be a scalar or have shape ({nu}, {nu}), got {R.shape}")
     if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
         raise ValueError("Q and R must be finite")
     if not np.allclose(Q, Q.T, rtol=1e-12, atol=0.0):
         raise ValueError("Q must be symmetric")
     if np.linalg.eigvalsh(Q).min() < -1e-12 * max(1.0, np.abs(Q).max()):
         raise ValueError("Q must be positive semidefinite")
-    if R[0, 0] <= 0.0:
-        raise ValueError(f"R must be > 0, got {R[0, 0]!r}")
+    if not np.allclose(R, R.T) or np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0.0:
+        raise ValueError(f"R must be symmetric positive definite, got {R.tolist()}")
     return Q, R
 
 
-def fast_lqr(model: ModalModel, Q: np.ndarray, R: np.ndarray | float) -> LQRResult:
+def fast_lqr(model: Any, Q: np.ndarray, R: np.ndarray | float, theta: Any = None) -> LQRResult:
     """Continuous LQR of the fast subsystem in the fast time scale (eqs. 19-21), with ``control.lqr``.
 
     Minimises ``int (X'QX + R tau_f^2) ds_f``; ``k_f = R^-1 B'P`` with ``A'P + PA - PBR^-1B'P + Q = 0``.
     Raises :class:`NotControllableError` if (A, B) is not controllable.
     """
-    A, B = fast_subsystem(model)
+    A, B = fast_subsystem(model, theta)
     check_controllable(A, B)
-    Q, R = _check_weights(Q, R, A.shape[0])
+    Q, R = _check_weights(Q, R, A.shape[0], B.shape[1])
     K, P, E = control.lqr(A, B, Q, R)
     return LQRResult(np.asarray(K), np.asarray(P), np.asarray(E), A, B)
 
@@ -319,19 +395,29 @@ def discretize(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.n
     return E[:nx, :nx], E[:nx, nx:]
 
 
-def fast_dlqr(model: ModalModel, Q: np.ndarray, R: np.ndarray | float, dt: float) -> LQRResult:
+def fast_dlqr(model: Any, Q: np.ndarray, R: np.ndarray | float, dt: float, theta: Any = None) -> LQRResult:
     """Discrete LQR of the fast subsystem sampled (ZOH) at the control period ``dt`` [s], with ``control.dlqr``.
 
     The ``s_f``-scale subsystem is sampled at ``dt / sqrt(mu)``; the gain minimises
     ``sum_k (X_k'QX_k + R tau_k^2)`` and acts on the same scaled state as :func:`fast_lqr`'s.
     """
-    A, B = fast_subsystem(model)
+    A, B = fast_subsystem(model, theta)
     check_controllable(A, B)
-    Q, R = _check_weights(Q, R, A.shape[0])
+    Q, R = _check_weights(Q, R, A.shape[0], B.shape[1])
     Ad, Bd = discretize(A, B, float(dt) / np.sqrt(perturbation_parameter(model)))
     check_controllable(Ad, Bd)
     K, P, E = control.dlqr(Ad, Bd, Q, R)
     return LQRResult(np.asarray(K), np.asarray(P), np.asarray(E), Ad, Bd)
+
+
+def physical_fast_gains(k_f: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`physical_fast_gain` for any number of inputs: ``K_q`` and ``K_qdot`` of shape (n_j, m) from ``k_f``
+    (n_j, 2m) [N m/m, N m s/m]."""
+    k_f = np.atleast_2d(np.asarray(k_f, dtype=float))
+    if k_f.shape[1] % 2:
+        raise ValueError(f"k_f must have shape (n_j, 2m), got {k_f.shape}")
+    m = k_f.shape[1] // 2
+    return k_f[:, :m] / mu, k_f[:, m:] / np.sqrt(mu)
 
 
 def physical_fast_gain(k_f: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:

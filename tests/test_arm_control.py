@@ -1,0 +1,154 @@
+"""The composite law on the n-link arm: the one-link case, the fast subsystem, the scheduled gain, closed-loop
+stability, and every registered controller on FlexArm-v0 (it runs an episode or refuses with why)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexarm_env
+from baselines.competitors import COMPETITORS
+from baselines.controllers import CompositeController, FastDesign, SlowGains
+from baselines.singular_perturbation import discretize, fast_subsystem_physical, inverse_inertia_blocks
+from flexarm_env import ArmParams, LinkParams, arm_model, modal_model
+from flexarm_env import dynamics as dyn
+from flexarm_env.params import FlexLinkParams
+
+
+def _one_link_arm(p: FlexLinkParams, n: int):
+    link = LinkParams(length=p.length, beam_mass=p.beam_mass, flexural_rigidity=p.flexural_rigidity,
+                      hub_inertia=p.hub_inertia, hub_mass=0.0, modal_damping=p.modal_damping,
+                      strain_gauge_position=p.strain_gauge_position)  # fmt: skip
+    return arm_model(ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia,
+                               gravity=p.gravity), (n,))  # fmt: skip
+
+
+@pytest.mark.parametrize("gravity", [0.0, 9.81])
+def test_on_one_link_the_n_link_composite_equals_the_one_link_composite(gravity):
+    """The same actions, within 1e-12, along FlexLink-v0's closed-loop trajectory: the one-link law (closed forms)
+    and the n-link law (the model's compiled terms, the scheduled fast gain) on the same one-link arm."""
+    p = FlexLinkParams(gravity=gravity)
+    env = gym.make("FlexLink-v0", params=p)
+    one = CompositeController.for_env(env)
+    arm = CompositeController(_one_link_arm(p, 2), max_torque=500.0, dt=1e-3, gains=SlowGains(),
+                              fast_design=FastDesign(), obs_modes=(2,))  # fmt: skip
+    assert arm.arm and not one.arm
+    obs, _ = env.reset(seed=0)
+    worst = 0.0
+    for _ in range(1500):
+        a1 = one.torque(obs)
+        a2 = float(arm.torque(obs)[0])
+        worst = max(worst, abs(a1 - a2) / max(1.0, abs(a1)))
+        obs, _, term, _, _ = env.step(one.predict(obs)[0])
+        assert not term
+    assert worst <= 1e-12
+
+
+@pytest.mark.parametrize("theta2", [0.0, 0.9, -2.0])
+def test_the_fast_subsystem_is_the_linearised_model_with_the_joints_free(theta2):
+    """``dy/dt = [[0, I], [-H_ff K, 0]] y + [0; H_fr] tau`` against a finite-difference linearisation of the arm's
+    compiled right-hand side about (theta, q = 0) at rest."""
+    model = arm_model()
+    nd, nj = model.n_dof, model.n_joints
+    theta = np.array([0.4, theta2])
+    A, B = fast_subsystem_physical(model, theta)
+    x0 = np.zeros(2 * nd)
+    x0[:nj] = theta
+    eps = 1e-7
+    J = np.zeros((2 * nd, 2 * nd))
+    for i in range(2 * nd):
+        e = np.zeros(2 * nd)
+        e[i] = eps
+        J[:, i] = (dyn.rhs(model, x0 + e, np.zeros(2)) - dyn.rhs(model, x0 - e, np.zeros(2))) / (2 * eps)
+    Bt = np.zeros((2 * nd, nj))
+    for j in range(nj):
+        t = np.zeros(nj)
+        t[j] = eps
+        Bt[:, j] = (dyn.rhs(model, x0, t) - dyn.rhs(model, x0, -t)) / (2 * eps)
+    q = slice(nj, nd)
+    qd = slice(nd + nj, 2 * nd)
+    np.testing.assert_allclose(A[nd - nj :, : nd - nj], J[qd, q], rtol=1e-6, atol=1e-6 * np.abs(J[qd, q]).max())
+    np.testing.assert_allclose(B[nd - nj :], Bt[qd], rtol=1e-6, atol=1e-9)
+    blk = inverse_inertia_blocks(model, theta)
+    np.testing.assert_allclose(blk.H_fr, Bt[qd], rtol=1e-6, atol=1e-9)
+
+
+def test_the_scheduled_gain_is_the_lqr_at_its_grid_points_and_stabilises_between_them():
+    env = gym.make("FlexArm-v0")
+    ctrl = CompositeController.for_env(env)
+    sch = ctrl.schedule
+    assert sch.kind == "table"
+    for i in (0, 17, 72, 100):
+        a = sch.grid[i]
+        K_q, K_qdot = sch.gains(np.array([[0.3, a]]))
+        direct = sch.design(np.array([0.0, a]))
+        from baselines.singular_perturbation import physical_fast_gains
+
+        dq, dqd = physical_fast_gains(direct.k_f, sch.mu)
+        np.testing.assert_allclose(K_q[0], dq, rtol=1e-9)
+        np.testing.assert_allclose(K_qdot[0], dqd, rtol=1e-9)
+    model = env.unwrapped.nominal_model
+    mu = sch.mu
+    worst = 0.0
+    for a in np.linspace(-np.pi, np.pi, 721):  # 4 points between grid points
+        A, B = fast_subsystem_physical(model, np.array([0.0, a]))
+        Ad, Bd = discretize(A, B, 1e-3)
+        K_q, K_qdot = sch.gains(np.array([[0.0, a]]))
+        K = np.hstack([K_q[0], K_qdot[0]])
+        worst = max(worst, np.abs(np.linalg.eigvals(Ad - Bd @ K)).max())
+    assert worst < 1.0
+    assert mu > 0
+
+
+@pytest.mark.parametrize("gravity", [0.0, 9.81])
+def test_the_nominal_closed_loop_is_stable_from_initial_link_deflections(gravity):
+    """The composite law holds the arm at its reference from deflected links: the deflections' oscillation about
+    their rest values decays (with gravity on a stiffer arm, whose rest is a small static sag under its weight)."""
+    ei = 1.0 if gravity == 0.0 else 30.0
+    params = ArmParams(links=(LinkParams(flexural_rigidity=ei), LinkParams(flexural_rigidity=ei)), gravity=gravity)
+    env = gym.make("FlexArm-v0", params=params, reference=("zero", ("step", {"amplitude": 0.0})), max_episode_steps=8000)
+    ctrl = CompositeController.for_env(env)
+    u = env.unwrapped
+    x0 = np.zeros(u.task.nx)
+    x0[2], x0[4] = 0.02, -0.01  # link 1's and link 2's first modes [m]
+    obs, info = env.reset(options={"initial_state": x0})
+    tips = []
+    for _ in range(8000):
+        obs, _, term, trunc, info = env.step(ctrl.predict(obs)[0])
+        assert not term, info["termination_reason"]
+        tips.append(np.array(info["tip_deflection"]))
+    tips = np.array(tips)  # (steps, links) [m]
+    rest = tips[-1000:].mean(axis=0)
+    assert np.abs(tips[-1000:] - rest).max() < 0.02 * np.abs(tips[:200] - rest).max()
+    assert (np.abs(rest).max() < 1e-4) if gravity == 0.0 else (np.abs(rest).max() > 1e-3)  # vs 0.02 m at the start
+    if gravity:
+        assert np.abs(info["theta"]).max() < 0.05  # held up against gravity
+
+
+@pytest.mark.parametrize("name", sorted(COMPETITORS))
+def test_every_registered_controller_runs_an_arm_episode_or_refuses_with_why(name):
+    comp = COMPETITORS[name]
+    env = gym.make("FlexArm-v0", observation=comp.observation, max_episode_steps=2000)
+    if not comp.arms:
+        with pytest.raises(ValueError, match="runs on the one-link arm only"):
+            comp.build(env)
+        return
+    ctrl = comp.build(env)
+    obs, _ = env.reset(seed=0)
+    truncated = False
+    while not truncated:
+        obs, _, terminated, truncated, info = env.step(ctrl.predict(obs)[0])
+        assert not terminated, (name, info["termination_reason"])
+
+
+def test_one_link_only_options_are_refused_on_an_arm_with_a_reason():
+    env = gym.make("FlexArm-v0")
+    with pytest.raises(ValueError, match="one-link"):
+        CompositeController.for_env(env, fast_on_deviation="reference")
+    with pytest.raises(ValueError, match="one-link"):
+        CompositeController.for_env(env, fast_gain="paper")
+    with pytest.raises(ValueError, match="fast_schedule"):
+        CompositeController.for_env(gym.make("FlexLink-v0"), fast_schedule="table")
+    assert modal_model() is not None
+    assert flexarm_env.ArmParams().n_links == 2
