@@ -6,7 +6,7 @@ tools that take ``--gym-packages agents`` can train on it;
 ``gymnasium.make_vec(RESIDUAL_ENV_ID, num_envs=N, vectorization_mode="vector_entry_point")`` gives the native
 batched env (:mod:`agents.residual_vector`). Nothing here imports torch or stable-baselines3: the
 training code (:mod:`agents.train`) imports them itself. ``from agents import ResidualPolicy`` (a trained policy as a
-controller; :meth:`ResidualPolicy.shipped` loads the shipped one) imports :mod:`agents.train` on first use.
+controller; :meth:`ResidualPolicy.shipped` loads the shipped one) imports :mod:`agents.policy` on first use.
 """
 
 from typing import Any
@@ -29,8 +29,8 @@ if RESIDUAL_ENV_ID not in registry:
 
 
 def __getattr__(name: str) -> Any:
-    if name == "ResidualPolicy":  # lazily: agents.train pulls in the controllers
-        from agents.train import ResidualPolicy
+    if name == "ResidualPolicy":  # lazily: agents.policy pulls in the controllers
+        from agents.policy import ResidualPolicy
 
         return ResidualPolicy
     raise AttributeError(f"module 'agents' has no attribute {name!r}")

@@ -4,31 +4,36 @@ A run folder holds::
 
     config.yml          the resolved TrainConfig (file + overrides)
     run.json            seed, package / SB3 / torch versions, command, wall-clock times, agent steps (done) per
-                        second, whether the run was interrupted
+                        second, whether the run was interrupted, and the files the run wrote
     policy.json, .pt    the final policy in the safe format (agents.model_io): share and load these
     best_policy.json, .pt   the best one of EvalCallback, in the same format
     evaluations.npz     EvalCallback's returns on validation plants (VAL_SEEDS[:n_eval_episodes]; never TEST_SEEDS)
+    checkpoints/resume_STEPS/   the latest resume checkpoint, in a safe format (agents.checkpoint: nothing pickled)
     model.zip           TRUSTED ONLY: SB3's pickled zip of the final model; best_model.zip likewise
-    checkpoints/resume_STEPS/   TRUSTED ONLY (pickled): the latest resume checkpoint (:func:`resume`)
     tb/                 TensorBoard logs (and progress.csv)
     vecnormalize.pkl    TRUSTED ONLY (pickled): VecNormalize, with ``normalize: true`` (policy.json has its numbers)
+    .lock               held while a process writes the folder (agents.files.FolderLock)
 
 A run refuses a non-empty folder unless ``overwrite=True``, which first deletes the artefacts of the previous run
-(:data:`RUN_ARTEFACTS`). SIGINT or SIGTERM stops the run at the next step and saves what it has (marked interrupted
-in run.json), then raises :class:`TrainingInterrupted`.
+(:data:`RUN_ARTEFACTS`), and a folder another process is writing (:class:`agents.files.FolderLocked`). Every file is
+written atomically (:mod:`agents.files`): a full disk fails with one :class:`agents.files.WriteError` and leaves no
+truncated file. SIGINT or SIGTERM stops the run at the next step and saves what it has (marked interrupted in
+run.json), then raises :class:`TrainingInterrupted`.
 
 Learning runs in segments of ``checkpoint_freq`` agent steps (``model.learn`` once per segment, the callbacks
-carried over), and a checkpoint follows the warm-up and every segment: the SB3 model with its optimisers and last
-observation, the replay buffer, the training and evaluation envs mid-episode (pickled, with their plants and
-generators), the VecNormalize statistics, the numpy / torch / Python / action-space RNG states and EvalCallback's
-history. :func:`resume` (``flexarm train --resume DIR``) loads the latest and runs the remaining segments, the
-same calls as the uninterrupted run, so that the final weights are bit-identical to it (tests/test_grid.py).
+carried over), and a checkpoint follows the warm-up and every segment: the model's weights and optimisers, its
+counters and last observation, the replay buffer, the training and evaluation envs mid-episode, the VecNormalize
+statistics, the RNG states and EvalCallback's history (:mod:`agents.checkpoint`). :func:`resume` (``flexarm train
+--resume DIR``) rebuilds the run from its config.yml, loads the latest checkpoint into it and runs the remaining
+segments, the same calls as the uninterrupted run, so that the final weights are bit-identical to it
+(tests/test_grid.py). Checkpoints of earlier releases are pickled and load with ``trust_pickle=True`` only.
 
 Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
 first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
 ``randomize: true`` every episode draws a new training plant. Evaluation env (EvalCallback, hence
 ``best_policy``): resets on ``VAL_SEEDS`` in order (:class:`agents.residual.TestSeedReset`), disjoint from the
-training plants and from the test plants that final numbers are reported on.
+training plants and from the test plants that final numbers are reported on. :func:`val_score` scores a saved
+policy on those plants by the tracking error (``flexarm train`` prints it at the end, beside the composite's).
 
 The policy starts as the base controller: the actor's output layer (SAC: the mean head; TD3: the last layer of
 mu, and its target; PPO: the action net) is zeroed, so the initial deterministic action is exactly 0. For the
@@ -36,12 +41,14 @@ off-policy algorithms a warm-up fills the replay buffer with ``warmup_steps`` tr
 N(0, warmup_noise)`` (the base controller, slightly perturbed) and then makes ``warmup_gradient_steps`` critic
 updates with the actor frozen; the warm-up steps count in the ``n_timesteps`` budget. From scratch
 (``from_scratch=True``): no base controller, ``scale = max_torque``, no zero-init, and the warm-up actions are
-uniform in [-1, 1] (SB3's ``learning_starts``).
+uniform in [-1, 1] (SB3's ``learning_starts``). The trained policy as a controller is
+:class:`agents.policy.ResidualPolicy` (also importable from here).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import platform
 import shutil
@@ -50,23 +57,35 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from agents.checkpoint import (
+    CHECKPOINT_PREFIX,  # noqa: F401 (re-exported: agents.train.CHECKPOINT_PREFIX)
+    EVAL_STATE,
+    is_pickled,
+    latest_checkpoint,
+    load_checkpoint,
+    load_pickled_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from agents.config import ConfigError, TrainConfig, load_config
-from agents.features import POLICY, ResidualConfig, ResidualFeatures
-from agents.residual import TestSeedReset, check_settings, make_residual_env
+from agents.files import FolderLock, WriteError, atomic_path, files_that_exist, is_scratch, write_json, write_text
+from agents.policy import (
+    SHIPPED_ADAPTIVE_MODEL,
+    SHIPPED_DOB_MODEL,
+    SHIPPED_MODEL,
+    ResidualPolicy,
+    residual_controller_factory,
+)
+from agents.residual import TestSeedReset, make_residual_env
 from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
-
-# the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
-SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
-# the residual on the composite + hub disturbance observer, with the vibration priced (issue 13; its .txt likewise)
-SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
-# the residual on the adaptive composite + the observer (issue 13's headline model)
-SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
 
 __all__ = [
     "RUN_ARTEFACTS",
@@ -80,8 +99,18 @@ __all__ = [
     "residual_controller_factory",
     "resume",
     "train",
+    "val_score",
     "zero_init_actor",
 ]
+
+log = logging.getLogger(__name__)
+
+# what the run loop calls, by these names (tests replace them to simulate a crash or a lost RNG state)
+_save_checkpoint = save_checkpoint
+_set_rng_state = set_rng_state
+_rng_state = rng_state
+_EVAL_STATE = EVAL_STATE
+SCRATCH_EVAL = ".tmp-eval"  # EvalCallback writes here; each complete file is then renamed into the run folder
 
 
 def _algo_class(algo: str):
@@ -188,9 +217,20 @@ def _versions() -> dict[str, str]:
     }
 
 
-# what a run writes; overwrite=True deletes these (and only these) from the folder
+# what a run writes; overwrite=True deletes these (and only these) from the folder, with any scratch file but the lock
 RUN_ARTEFACTS = ("config.yml", "run.json", "policy.json", "policy.pt", "best_policy.json", "best_policy.pt",
                  "model.zip", "best_model.zip", "evaluations.npz", "vecnormalize.pkl", "checkpoints", "tb")  # fmt: skip
+# what run.json says of each file, for those that exist at the end
+_FILE_NOTES = {
+    "policy.json": "the final policy (safe format: JSON + policy.pt, nothing pickled)",
+    "best_policy.json": "EvalCallback's best policy (safe format)",
+    "evaluations.npz": "EvalCallback's returns on the validation plants",
+    "checkpoints/": "the last resume checkpoint (safe format; flexarm train --resume)",
+    "model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) of the final model",
+    "best_model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) of EvalCallback's best model",
+    "vecnormalize.pkl": "TRUSTED ONLY (pickled): the VecNormalize statistics",
+    "tb/": "TensorBoard logs and progress.csv",
+}
 
 
 class TrainingInterrupted(Exception):
@@ -201,13 +241,24 @@ class TrainingInterrupted(Exception):
         self.out, self.signal_name, self.agent_steps = out, signal_name, agent_steps
 
 
+def _entries(out: Path) -> list[Path]:
+    """The folder's entries that are not the lock or a temporary file."""
+    return [p for p in out.iterdir() if not is_scratch(p.name)]
+
+
 def check_run_folder(out: str | Path, overwrite: bool) -> None:
     """Refuse a non-empty ``out`` without ``overwrite``; with it, refuse a folder that is not a run folder (no
-    config.yml or run.json), so that a mistyped ``--out`` cannot delete unrelated files. Writes nothing."""
+    config.yml or run.json), so that a mistyped ``--out`` cannot delete unrelated files; and refuse a folder that
+    another process is writing (:class:`agents.files.FolderLocked`). Writes nothing."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
-    if not out.is_dir() or not any(out.iterdir()):
+    FolderLock(out, f"--out {out}").check_free()
+    _check_contents(out, overwrite)
+
+
+def _check_contents(out: Path, overwrite: bool) -> None:
+    if not out.is_dir() or not _entries(out):
         return
     if not overwrite:
         raise ConfigError(f"--out {out}: the folder is not empty (a previous run?); pass --overwrite to replace it")
@@ -216,8 +267,9 @@ def check_run_folder(out: str | Path, overwrite: bool) -> None:
 
 
 def _clear_run_folder(out: Path) -> None:
-    for name in RUN_ARTEFACTS:
-        p = out / name
+    for p in [out / name for name in RUN_ARTEFACTS] + [p for p in out.iterdir() if is_scratch(p.name)]:
+        if p.name == ".lock":
+            continue
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
         elif p.exists() or p.is_symlink():
@@ -264,10 +316,21 @@ class _StopFlag:
         return self.signal_name is not None
 
 
+def _publish(out: Path, name: str) -> None:
+    """Move EvalCallback's complete file ``name`` from the scratch folder into the run folder (atomically)."""
+    src = out / SCRATCH_EVAL / name
+    if src.is_file():
+        try:
+            os.replace(src, out / name)
+        except OSError as exc:
+            raise WriteError(out / name, exc) from None
+
+
 def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save_safe: Any, budget: int,
                progress_bar: bool):  # fmt: skip
     """Stop on a signal, EvalCallback (saving the best policy in the safe format too) and a progress bar over the
-    whole learning budget; the same objects serve every segment of the run (their step counters continue)."""
+    whole learning budget; the same objects serve every segment of the run (their step counters continue).
+    EvalCallback writes into a scratch folder; its files are renamed into the run folder once complete."""
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 
     class StopOnSignal(BaseCallback):
@@ -276,10 +339,27 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save
 
     class SaveBestSafe(BaseCallback):
         def _on_step(self) -> bool:
+            _publish(out, "best_model.zip")
             save_safe(out / "best_policy.json")
             return True
 
-    class Progress(BaseCallback):
+    class PublishEvaluations(BaseCallback):
+        def _on_step(self) -> bool:
+            _publish(out, "evaluations.npz")
+            return not stop.set
+
+    evaluation = EvalCallback(eval_env, callback_on_new_best=SaveBestSafe(), callback_after_eval=PublishEvaluations(),
+                              n_eval_episodes=cfg.n_eval_episodes, eval_freq=max(1, cfg.eval_freq // cfg.n_envs),
+                              best_model_save_path=str(out / SCRATCH_EVAL), log_path=str(out / SCRATCH_EVAL),
+                              deterministic=True, verbose=0)  # fmt: skip
+    parts: list[Any] = [StopOnSignal(), evaluation]
+    if progress_bar:
+        parts.append(_progress_callback(BaseCallback, budget, cfg.n_envs))
+    return CallbackList(parts), evaluation
+
+
+def _progress_callback(base: Any, budget: int, n_envs: int) -> Any:
+    class Progress(base):
         def __init__(self) -> None:
             super().__init__()
             self.bar: Any = None
@@ -288,124 +368,11 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, stop: _StopFlag, save
             if self.bar is None:
                 from tqdm import tqdm
 
-                self.bar = tqdm(total=budget, initial=self.num_timesteps - cfg.n_envs, unit="step")
-            self.bar.update(cfg.n_envs)
+                self.bar = tqdm(total=budget, initial=self.num_timesteps - n_envs, unit="step")
+            self.bar.update(n_envs)
             return True
 
-    evaluation = EvalCallback(
-        eval_env,
-        n_eval_episodes=cfg.n_eval_episodes,
-        eval_freq=max(1, cfg.eval_freq // cfg.n_envs),
-        best_model_save_path=str(out),
-        log_path=str(out),
-        deterministic=True,
-        verbose=0,
-        callback_on_new_best=SaveBestSafe(),
-    )
-    parts: list[Any] = [StopOnSignal(), evaluation]
-    if progress_bar:
-        parts.append(Progress())
-    return CallbackList(parts), evaluation
-
-
-# --------------------------------------------------------------------------- checkpoints (resume)
-CHECKPOINT_PREFIX = "resume_"
-_EVAL_STATE = ("evaluations_results", "evaluations_timesteps", "evaluations_length", "best_mean_reward",
-               "last_mean_reward")  # fmt: skip
-
-
-def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete resume checkpoint of a run folder (``checkpoints/resume_STEPS/`` with its ``done``
-    marker), or None."""
-    folder = Path(out) / "checkpoints"
-    if not folder.is_dir():
-        return None
-    found = [p for p in folder.glob(f"{CHECKPOINT_PREFIX}*") if (p / "done").is_file()]
-    return max(found, key=lambda p: int(p.name[len(CHECKPOINT_PREFIX) :]), default=None)
-
-
-def _rng_state(model: Any) -> dict[str, Any]:
-    import random
-
-    import torch
-
-    space_rng = getattr(model.action_space, "_np_random", None)
-    return {
-        "numpy": np.random.get_state(),  # noqa: NPY002 (SB3's replay buffer samples and NormalActionNoise draw from the global one)
-        "torch": torch.get_rng_state(),  # the policies' sampling and the initial weights
-        "python": random.getstate(),
-        "action_space": None if space_rng is None else space_rng.bit_generator.state,  # learning_starts' actions
-    }
-
-
-def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
-    import random
-
-    import torch
-
-    np.random.set_state(state["numpy"])  # noqa: NPY002 (SB3 uses the global generator)
-    torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
-    if state["action_space"] is not None:
-        model.action_space.seed(0)  # creates the generator, whose state is then replaced
-        model.action_space.np_random.bit_generator.state = state["action_space"]
-
-
-def _save_checkpoint(out: Path, model: Any, env: Any, eval_env: Any, evaluation: Any, warm_done: int) -> Path:
-    """Everything the run needs to continue exactly: the SB3 model (weights, optimisers, the last observation, the
-    step counter), the replay buffer, the training and evaluation envs mid-episode (their plants and generators),
-    the VecNormalize statistics, the RNG states and EvalCallback's history. Pickled: for your own runs only.
-    Written into a new folder whose ``done`` marker comes last, so a crash while writing leaves the previous one."""
-    import pickle
-
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    steps = int(model.num_timesteps)
-    path = out / "checkpoints" / f"{CHECKPOINT_PREFIX}{steps}"
-    if path.exists():
-        shutil.rmtree(path)
-    path.mkdir(parents=True)
-    model.save(path / "model.zip")
-    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
-        model.save_replay_buffer(path / "replay_buffer.pkl")
-    normalized = isinstance(env, VecNormalize)
-    if normalized:
-        env.save(str(path / "vecnormalize.pkl"))
-    with open(path / "envs.pkl", "wb") as f:
-        pickle.dump({"train": env.venv if normalized else env, "eval": eval_env.venv if normalized else eval_env,
-                     "rng": _rng_state(model)}, f)  # fmt: skip
-    state = {
-        "agent_steps": steps,
-        "warmup_transitions": warm_done,
-        "evaluation": {k: np.asarray(getattr(evaluation, k)).tolist() for k in _EVAL_STATE},
-        "host": platform.node(),
-        "pid": os.getpid(),  # which process wrote it (a fault test kills that one)
-    }
-    (path / "state.json").write_text(json.dumps(state, indent=1))
-    (path / "done").write_text("")
-    for old in (out / "checkpoints").glob(f"{CHECKPOINT_PREFIX}*"):
-        if old != path:
-            shutil.rmtree(old)
-    return path
-
-
-def _load_checkpoint(path: Path, cfg: TrainConfig) -> tuple[Any, Any, Any, dict[str, Any], dict[str, Any]]:
-    """The model, training env, evaluation env, RNG states and state.json of a checkpoint."""
-    import pickle
-
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    with open(path / "envs.pkl", "rb") as f:
-        saved = pickle.load(f)
-    env, eval_env = saved["train"], saved["eval"]
-    if cfg.normalize:
-        env = VecNormalize.load(str(path / "vecnormalize.pkl"), env)
-        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, training=False)
-    model = _algo_class(cfg.algo).load(path / "model.zip", env=env, force_reset=False, device="cpu")
-    if (path / "replay_buffer.pkl").is_file():
-        model.load_replay_buffer(path / "replay_buffer.pkl")
-    state = json.loads((path / "state.json").read_text())
-    return model, env, eval_env, saved["rng"], state
+    return Progress()
 
 
 def _restore_evaluation(evaluation: Any, saved: dict[str, Any], n_calls: int) -> None:
@@ -430,45 +397,70 @@ def train(
 ) -> Path:
     """Train one run into ``out`` and return the path of its final policy (``policy.json``, the safe format).
 
-    Everything is checked before anything is written: the run folder (:func:`check_run_folder`), the env settings
-    (the envs are built once), the algorithm's settings (the model is built). A bad setting raises
-    :class:`agents.config.ConfigError`. On SIGINT or SIGTERM the run saves its policy and run.json and raises
-    :class:`TrainingInterrupted`. Learning runs in segments of ``checkpoint_freq`` agent steps with a resume
-    checkpoint after the warm-up and after each segment (:func:`resume`). ``command`` is what run.json records
-    (default: ``sys.argv``).
+    Everything is checked before anything is written: the run folder (:func:`check_run_folder`, and that no other
+    process writes it), the env settings (the envs are built once), the algorithm's settings (the model is built). A
+    bad setting raises :class:`agents.config.ConfigError`. On SIGINT or SIGTERM the run saves its policy and run.json
+    and raises :class:`TrainingInterrupted`. Learning runs in segments of ``checkpoint_freq`` agent steps with a
+    resume checkpoint after the warm-up and after each segment (:func:`resume`). ``command`` is what run.json
+    records (default: ``sys.argv``).
     """
     out = Path(out)
-    check_run_folder(out, overwrite)
-    return _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads, overwrite, None, command)
+    check_run_folder(out, overwrite)  # before the lock creates the folder: a refused --out stays as it was
+
+    def run() -> Path:
+        _check_contents(out, overwrite)  # again, now that no other process can write it
+        return _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads, overwrite, None, command)
+
+    return _locked(out, run)
 
 
 def resume(out: str | Path, progress_bar: bool = True, verbose: int = 0, torch_threads: int = 1,
-           command: str | None = None) -> Path:  # fmt: skip
+           command: str | None = None, trust_pickle: bool = False) -> Path:  # fmt: skip
     """Continue the run in ``out`` (interrupted, or its process killed) from its last checkpoint, into the same
     folder, and return the path of its final policy.
 
     The guarantee: a resumed run ends with the same weights, bit for bit, as the run would have had
     uninterrupted (same config, seed, machine, library versions and ``torch_threads``), and the same
     evaluations.npz; the agent steps after the last checkpoint are done again. A run killed before its first
-    checkpoint (the end of the warm-up) starts again from step 0. The checkpoint is pickled: resume your own
-    runs only, never a folder from someone else. A complete run (run.json not marked interrupted) is a
-    :class:`agents.config.ConfigError`.
+    checkpoint (the end of the warm-up) starts again from step 0. The checkpoint is in a safe format
+    (:mod:`agents.checkpoint`); one of an earlier release is pickled and loads only with ``trust_pickle=True``.
+    A complete run (run.json not marked interrupted) is a :class:`agents.config.ConfigError`.
     """
+    out = Path(out)
+    cfg, seed, from_scratch = _saved_run(out)
+    checkpoint = latest_checkpoint(out)
+    if checkpoint is not None and is_pickled(checkpoint) and not trust_pickle:
+        raise ConfigError(f"--resume {out}: its checkpoint {checkpoint.name} is pickled (written by an earlier "
+                          "flexarm; loading it runs any code it carries): pass --trust-pickle if the run is your own, "
+                          "or start it again with --overwrite")  # fmt: skip
+    return _locked(out, lambda: _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads,
+                                     checkpoint is None, checkpoint, command, trust_pickle))  # fmt: skip
+
+
+def _saved_run(out: Path) -> tuple[TrainConfig, int, bool]:
+    """The config, seed and from_scratch of the unfinished run in ``out`` (a ConfigError if there is none)."""
     import yaml
 
-    out = Path(out)
     if not (out / "config.yml").is_file():
         raise ConfigError(f"--resume {out}: not a run folder of `flexarm train` (no config.yml)")
     if run_complete(out):
         raise ConfigError(f"--resume {out}: the run is complete (run.json is not marked interrupted)")
     try:
         saved = yaml.safe_load((out / "config.yml").read_text())
-        cfg, seed, from_scratch = config_from_saved(saved)
+        return config_from_saved(saved)
     except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
-        raise ConfigError(f"--resume {out}: config.yml does not load ({exc})") from None
-    checkpoint = latest_checkpoint(out)
-    return _run(cfg, seed, out, from_scratch, progress_bar, verbose, torch_threads, checkpoint is None, checkpoint,
-                command)  # fmt: skip
+        raise ConfigError(f"--resume {out}: config.yml does not load ({' '.join(str(exc).split())})") from None
+
+
+def _locked(out: Path, run: Any) -> Path:
+    """``run()`` with the run folder locked; a run that fails before writing anything leaves no folder behind."""
+    lock = FolderLock(out, f"--out {out}")
+    lock.acquire()
+    try:
+        return run()
+    finally:
+        lock.release()
+        lock.remove_if_unused()
 
 
 def config_from_saved(saved: dict[str, Any]) -> tuple[TrainConfig, int, bool]:
@@ -487,7 +479,7 @@ def run_complete(out: str | Path) -> bool:
         run = json.loads((out / "run.json").read_text())
     except (OSError, ValueError):
         return False
-    return run.get("interrupted") is None and (out / "policy.json").is_file()
+    return isinstance(run, dict) and run.get("interrupted") is None and (out / "policy.json").is_file()
 
 
 def saved_config(cfg: TrainConfig, seed: int, from_scratch: bool) -> dict[str, Any]:
@@ -495,279 +487,250 @@ def saved_config(cfg: TrainConfig, seed: int, from_scratch: bool) -> dict[str, A
     return {"from_scratch": from_scratch, "seed": seed, **cfg.to_dict()}
 
 
-def _run(cfg: TrainConfig, seed: int, out: Path, from_scratch: bool, progress_bar: bool, verbose: int,
-         torch_threads: int, overwrite: bool, checkpoint: Path | None, command: str | None) -> Path:  # fmt: skip
-    import torch
-    import yaml
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.noise import NormalActionNoise
+@dataclass
+class _Session:
+    """One run in progress: what the steps of :func:`_run` share."""
+
+    cfg: TrainConfig
+    seed: int
+    out: Path
+    from_scratch: bool
+    model: Any = None
+    env: Any = None
+    eval_env: Any = None
+    resumed: list[int] = field(default_factory=list)
+    warm_done: int = 0
+    state: dict[str, Any] | None = None  # a checkpoint's state.json
+    times: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def warm(self) -> bool:
+        return self.cfg.algo in ("sac", "td3")
+
+    @property
+    def budget(self) -> int:  # learning steps
+        return self.cfg.n_timesteps - (self.cfg.warmup_steps if self.warm and not self.from_scratch else 0)
+
+    def save_safe(self, path: Path) -> Path:
+        from agents.model_io import ObsNormalizer, residual_settings, save_policy
+
+        train_config = saved_config(self.cfg, self.seed, self.from_scratch)
+        normalizer = ObsNormalizer.from_vecnormalize(self.env) if self.cfg.normalize else None
+        return save_policy(self.model, path, residual=residual_settings(train_config), train_config=train_config,
+                           normalizer=normalizer)  # fmt: skip
+
+    def checkpoint(self, evaluation: Any) -> None:
+        _save_checkpoint(self.out, self.model, self.env, self.eval_env, evaluation, self.warm_done)
+
+
+def _build(s: _Session, verbose: int) -> None:
+    """The training and evaluation envs and the model, as every run (and every resumed run) starts."""
+    from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from agents.model_io import ObsNormalizer, residual_settings, save_policy
-
-    _check_env_settings(cfg, seed, from_scratch)
+    cfg = s.cfg
     hyper = dict(cfg.hyperparams)
     policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch)}
     if cfg.algo == "td3" and "action_noise_std" in hyper:
         std = hyper.pop("action_noise_std")
-        hyper["action_noise"] = NormalActionNoise(np.zeros(1), std * np.ones(1))
+        noise = NormalActionNoise(np.zeros(1), std * np.ones(1))
+        # as SB3 wraps it at the first learn(): a fresh model then has the structure of a checkpointed one
+        hyper["action_noise"] = VectorizedActionNoise(noise, cfg.n_envs) if cfg.n_envs > 1 else noise
     if cfg.algo == "ppo" and "log_std_init" in hyper:
         policy_kwargs["log_std_init"] = hyper.pop("log_std_init")
     if cfg.algo == "ppo" and "batch_size" in hyper and "n_steps" in hyper:
         if (hyper["n_steps"] * cfg.n_envs) % hyper["batch_size"]:
             raise ConfigError("ppo: n_steps * n_envs must be a multiple of batch_size")
-    warm = cfg.algo in ("sac", "td3")
-    if warm and from_scratch:
+    if s.warm and s.from_scratch:
         hyper["learning_starts"] = cfg.warmup_steps  # random uniform actions, SB3's own warm-up
-
-    torch.set_num_threads(torch_threads)
-    env = make_train_env(cfg, seed, from_scratch)
-    eval_env = make_eval_env(cfg, from_scratch=from_scratch)
+    s.env = make_train_env(cfg, s.seed, s.from_scratch)
+    s.eval_env = make_eval_env(cfg, from_scratch=s.from_scratch)
     if cfg.normalize:
-        env = VecNormalize(env, norm_obs=True, norm_reward=False)
-        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, training=False)
+        s.env = VecNormalize(s.env, norm_obs=True, norm_reward=False)
+        s.eval_env = VecNormalize(s.eval_env, norm_obs=True, norm_reward=False, training=False)
     try:
-        model = _algo_class(cfg.algo)("MlpPolicy", env, seed=seed, policy_kwargs=policy_kwargs, verbose=verbose,
-                                      **hyper)  # fmt: skip
+        s.model = _algo_class(cfg.algo)("MlpPolicy", s.env, seed=s.seed, policy_kwargs=policy_kwargs,
+                                        verbose=verbose, **hyper)  # fmt: skip
     except (ValueError, TypeError, AssertionError) as exc:
-        env.close()
-        eval_env.close()
+        s.env.close()
+        s.eval_env.close()
         raise ConfigError(f"{cfg.algo} settings: {exc}") from None
 
-    train_config = saved_config(cfg, seed, from_scratch)
-    resumed: list[int] = []
-    warm_done = 0
-    state: dict[str, Any] | None = None
-    if checkpoint is not None:
-        env.close()
-        eval_env.close()
-        model, env, eval_env, rng, state = _load_checkpoint(checkpoint, cfg)
-        _set_rng_state(model, rng)
-        warm_done = int(state["warmup_transitions"])
-        previous = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
-        resumed = [*previous.get("resumed_from", []), int(state["agent_steps"])]
-        progress_csv = out / "tb" / "progress.csv"
-        if progress_csv.is_file():  # SB3's CSV logger starts its file anew: keep the earlier part
-            progress_csv.rename(out / "tb" / f"progress_before_resume_{len(resumed)}.csv")
+
+def _load(s: _Session, checkpoint: Path, trust_pickle: bool) -> None:
+    """The run's state from its checkpoint (a safe one, or with ``trust_pickle`` a pickled one of an earlier
+    release), and the earlier part of its progress.csv kept aside."""
+    if is_pickled(checkpoint):
+        if not trust_pickle:
+            raise ConfigError(f"{checkpoint}: a pickled checkpoint; pass --trust-pickle if the run is your own")
+        s.env.close()
+        s.eval_env.close()
+        s.model, s.env, s.eval_env, rng, s.state = load_pickled_checkpoint(checkpoint, s.cfg, _algo_class(s.cfg.algo))
     else:
-        if overwrite:
-            _clear_run_folder(out)
-        out.mkdir(parents=True, exist_ok=True)
-        with open(out / "config.yml", "w") as f:
-            yaml.safe_dump(train_config, f, sort_keys=False)
-    model.set_logger(configure(str(out / "tb"), ["tensorboard", "csv"]))
+        rng, s.state = load_checkpoint(checkpoint, s.model, s.env, s.eval_env)
+    _set_rng_state(s.model, rng)
+    s.warm_done = int(s.state["warmup_transitions"])
+    try:
+        previous = json.loads((s.out / "run.json").read_text())
+    except (OSError, ValueError):
+        previous = {}
+    before = previous.get("resumed_from", []) if isinstance(previous, dict) else []
+    s.resumed = [*before, int(s.state["agent_steps"])]
+    progress_csv = s.out / "tb" / "progress.csv"
+    if progress_csv.is_file():  # SB3's CSV logger starts its file anew: keep the earlier part
+        progress_csv.rename(s.out / "tb" / f"progress_before_resume_{len(s.resumed)}.csv")
+
+
+def _start(s: _Session, overwrite: bool) -> None:
+    """A new run's folder: the previous run's artefacts cleared with ``overwrite``, then config.yml."""
+    import yaml
+
+    if overwrite:
+        _clear_run_folder(s.out)
+    s.out.mkdir(parents=True, exist_ok=True)
+    write_text(s.out / "config.yml", yaml.safe_dump(saved_config(s.cfg, s.seed, s.from_scratch), sort_keys=False))
+
+
+def _run(cfg: TrainConfig, seed: int, out: Path, from_scratch: bool, progress_bar: bool, verbose: int,
+         torch_threads: int, overwrite: bool, checkpoint: Path | None, command: str | None,
+         trust_pickle: bool = False) -> Path:  # fmt: skip
+    import torch
+    from stable_baselines3.common.logger import configure
+
+    _check_env_settings(cfg, seed, from_scratch)
+    torch.set_num_threads(torch_threads)
+    s = _Session(cfg, seed, out, from_scratch)
+    _build(s, verbose)
+    if checkpoint is not None:
+        _load(s, checkpoint, trust_pickle)
+    else:
+        _start(s, overwrite)
+    s.model.set_logger(configure(str(out / "tb"), ["tensorboard", "csv"]))
     if checkpoint is None and cfg.zero_init and not from_scratch:
-        zero_init_actor(model)
-    residual = residual_settings(train_config)
-
-    def save_safe(path: Path) -> Path:
-        normalizer = ObsNormalizer.from_vecnormalize(env) if cfg.normalize else None
-        return save_policy(model, path, residual=residual, train_config=train_config, normalizer=normalizer)
-
-    budget = cfg.n_timesteps - (cfg.warmup_steps if warm and not from_scratch else 0)  # learning steps
-    t0 = time.perf_counter()
-    t_warm = 0.0
+        zero_init_actor(s.model)
     with _StopFlag() as stop:
-        callback, evaluation = _callbacks(cfg, out, eval_env, stop, save_safe, budget, progress_bar)
-        if state is not None:
-            _restore_evaluation(evaluation, state["evaluation"], int(model.num_timesteps) // cfg.n_envs)
-        elif warm and not from_scratch and cfg.warmup_steps:
-            warm_done = _warmup(model, env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps,
-                                np.random.default_rng(seed), stop=lambda: stop.set)  # fmt: skip
-            if cfg.normalize:
-                env.save(str(out / "vecnormalize.pkl"))
-            if not stop.set:
-                _save_checkpoint(out, model, env, eval_env, evaluation, warm_done)
-        t_warm = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        # the same segments whether or not the run is resumed: a resumed run repeats the uninterrupted one's calls
-        while model.num_timesteps < budget and not stop.set:
-            segment = min(cfg.checkpoint_freq, budget - int(model.num_timesteps))
-            model.learn(total_timesteps=segment, callback=callback, reset_num_timesteps=False)
-            if not stop.set:
-                _save_checkpoint(out, model, env, eval_env, evaluation, warm_done)
-        t_learn = time.perf_counter() - t1
-        for part in callback.callbacks:
-            if getattr(part, "bar", None) is not None:
-                part.bar.close()
-        # saving is not interrupted by a second signal: the handlers stay until the files are written
-        model.save(out / "model.zip")
-        if cfg.normalize:
-            env.save(str(out / "vecnormalize.pkl"))
-        path = save_safe(out / "policy.json")
-        total = time.perf_counter() - t0
-        steps = warm_done + int(model.num_timesteps)
-        run = {
-            "algo": cfg.algo,
-            "seed": seed,
-            "from_scratch": from_scratch,
-            "versions": _versions(),
-            "command": " ".join(sys.argv) if command is None else command,
-            "agent_steps": steps,
-            "agent_steps_requested": cfg.n_timesteps,
-            "warmup_transitions": warm_done,
-            "interrupted": stop.signal_name,
-            "resumed_from": resumed,
-            "warmup_seconds": t_warm,
-            "learn_seconds": t_learn,
-            "total_seconds": total,
-            "agent_steps_per_second": steps / total if total > 0 and not resumed else None,
-            "torch_threads": torch_threads,
-            "files": {
-                "policy.json": "the final policy (safe format: JSON + policy.pt, nothing pickled)",
-                "best_policy.json": "EvalCallback's best policy (safe format)",
-                "model.zip": "TRUSTED ONLY: SB3 zip (cloudpickle) of the final model; best_model.zip too",
-                "checkpoints/": "TRUSTED ONLY (pickled): the last resume checkpoint (flexarm train --resume)",
-            },
-        }
-        with open(out / "run.json", "w") as f:
-            json.dump(run, f, indent=2)
-        env.close()
-        eval_env.close()
+        try:
+            _learn(s, stop, progress_bar)
+            path = _finish(s, stop, torch_threads, command)
+        except OSError as exc:  # SB3's own writes (the logs, EvalCallback's files) name no path: name the folder
+            raise exc if isinstance(exc, WriteError) else WriteError(out, exc) from None
+        finally:
+            s.env.close()
+            s.eval_env.close()
+            shutil.rmtree(out / SCRATCH_EVAL, ignore_errors=True)
         if stop.set:
-            raise TrainingInterrupted(out, stop.signal_name, steps)
+            raise TrainingInterrupted(out, stop.signal_name, s.warm_done + int(s.model.num_timesteps))
     return path
 
 
-# --------------------------------------------------------------------------- the trained policy as a controller
-class ResidualPolicy:
-    """A trained residual (or from-scratch) model as a controller on plain ``FlexLink-v0`` observations.
-
-    It runs the residual env's own features (:class:`agents.features.ResidualFeatures`, the code of
-    :class:`agents.residual.ResidualWrapper`): the base torque every env step, the model's decision every
-    ``decision_period`` steps, the correction held in between. It counts env steps itself: call :meth:`reset` at
-    the start of each episode (or pass ``episode_start=True`` to ``predict``). The last episode's ``tau_base``,
-    ``tau_residual`` and ``tau_total`` [N m] are kept in :attr:`history`.
-
-    ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
-    ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
-    ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
-    """
-
-    def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
-                 **settings: Any) -> None:  # fmt: skip
-        check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
-        self.model = model
-        self.vecnormalize = vecnormalize
-        self.config = ResidualConfig(**settings)
-        self.feat = f = ResidualFeatures(env, self.config, base)
-        self.base = f.base
-        self.max_torque = f.max_torque
-        self.scale = f.scale
-        self.decision_period = f.decision_period
-        self.include_tau_base = f.include_tau_base
-        self.residual_time_constant = f.residual_time_constant
-        self.observation_lowpass_hz = f.observation_lowpass_hz
-        self.slow_time_constant = f.slow_time_constant
-        self.reset()
-
-    @classmethod
-    def load(cls, path: str | Path, env: Any, best: bool = False, trust_pickle: bool = False) -> ResidualPolicy:
-        """A saved policy as a controller on ``env`` (see :func:`agents.model_io.load_policy` for ``path``).
-
-        The safe format (``NAME.json`` + ``NAME.pt``, or a run folder of ``flexarm train``) loads without unpickling
-        anything. An SB3 ``.zip`` (and a ``vecnormalize.pkl``) is pickled and loads only with ``trust_pickle=True``
-        (with a :class:`agents.model_io.PickleWarning`); otherwise :class:`agents.model_io.ModelLoadError` says
-        how to convert it.
-        """
-        from agents.model_io import load_policy
-
-        return cls.from_loaded(load_policy(path, best=best, trust_pickle=trust_pickle), env)
-
-    @classmethod
-    def from_loaded(cls, loaded: Any, env: Any) -> ResidualPolicy:
-        """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
-        from agents.model_io import ModelLoadError
-
-        pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, **loaded.residual)
-        want = int(loaded.predictor.observation_space.shape[0])
-        if pol.n_features != want:
-            raise ModelLoadError(f"{loaded.source}: the model takes {want} features, this env gives {pol.n_features} "
-                                 f"({env.unwrapped.n_modes} modes)")  # fmt: skip
-        return pol
-
-    @classmethod
-    def shipped(cls, env: Any, base: str = "composite") -> ResidualPolicy:
-        """A residual SAC policy shipped in ``agents/models``, loaded through the safe path: ``base="composite"``
-        :data:`SHIPPED_MODEL` (on the paper's composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the
-        composite with the hub disturbance observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the
-        adaptive composite with it, the strongest), both trained with the vibration priced."""
-        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL,
-                  "adaptive_dob": SHIPPED_ADAPTIVE_MODEL}  # fmt: skip
-        if base not in models:
-            raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
-        return cls.load(models[base], env)
-
-    @property
-    def n_features(self) -> int:
-        """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
-        return self.feat.n_features
-
-    def reset(self) -> None:
-        """Start of an episode (of every env of a batch)."""
-        self._k = 0
-        self._batch = -1  # the batch size, fixed by the first predict of the episode
-        self.history: dict[str, list[Any]] = {"tau_base": [], "tau_residual": [], "tau_total": []}
-
-    def base_torque(self, obs: np.ndarray) -> np.ndarray:
-        """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
-        return self.feat.base_torque(obs)
-
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
-        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1)."""
-        if episode_start is not None and bool(np.all(np.asarray(episode_start))):
-            self.reset()
-        obs = np.asarray(observation)
-        single = obs.ndim == 1
-        obs = obs[None, :] if single else obs
-        n = obs.shape[0]
-        f = self.feat
-        if self._batch != n and self._k != 0:
-            raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
-        self._batch = n
-        if self._k == 0:
-            f.start(obs)
-        else:
-            f.observe(obs)
-        if self._k % self.decision_period == 0:
-            if self._k > 0:
-                f.end_hold()
-            feats = f.observation()
-            if self.vecnormalize is not None:
-                feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
-            a, _ = self.model.predict(feats, deterministic=deterministic)
-            f.decide(np.asarray(a).reshape(n))
-        tau_base = f.tau_base.copy()
-        self._k += 1
-        act = f.command()
-        h = self.history
-        if single:
-            h["tau_base"].append(float(tau_base[0]))
-            h["tau_residual"].append(float(f.r[0]))
-            h["tau_total"].append(float(act[0, 0]) * self.max_torque)
-            return act[0], state
-        h["tau_base"].append(tau_base)
-        h["tau_residual"].append(f.r.copy())
-        h["tau_total"].append(act[:, 0].astype(np.float64) * self.max_torque)
-        return act, state
+def _learn(s: _Session, stop: _StopFlag, progress_bar: bool) -> None:
+    """The warm-up (a new off-policy run) and the learning segments, a checkpoint after each."""
+    cfg, model = s.cfg, s.model
+    t0 = time.perf_counter()
+    callback, evaluation = _callbacks(cfg, s.out, s.eval_env, stop, s.save_safe, s.budget, progress_bar)
+    if s.state is not None:
+        _restore_evaluation(evaluation, s.state["evaluation"], int(model.num_timesteps) // cfg.n_envs)
+    elif s.warm and not s.from_scratch and cfg.warmup_steps:
+        s.warm_done = _warmup(model, s.env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps,
+                              np.random.default_rng(s.seed), stop=lambda: stop.set)  # fmt: skip
+        if cfg.normalize:
+            _save_vecnormalize(s)
+        if not stop.set:
+            s.checkpoint(evaluation)
+    t1 = time.perf_counter()
+    s.times["warmup_seconds"] = t1 - t0
+    # the same segments whether or not the run is resumed: a resumed run repeats the uninterrupted one's calls
+    while model.num_timesteps < s.budget and not stop.set:
+        segment = min(cfg.checkpoint_freq, s.budget - int(model.num_timesteps))
+        model.learn(total_timesteps=segment, callback=callback, reset_num_timesteps=False)
+        if not stop.set:
+            s.checkpoint(evaluation)
+    s.times["learn_seconds"] = time.perf_counter() - t1
+    s.times["start"] = t0
+    for part in callback.callbacks:
+        if getattr(part, "bar", None) is not None:
+            part.bar.close()
 
 
-def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):
-    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.evaluate_grid``/``batched_rollout`` (batched
-    env OK).
+def _save_vecnormalize(s: _Session) -> None:
+    with atomic_path(s.out / "vecnormalize.pkl") as tmp:
+        s.env.save(str(tmp))
 
-    The model is loaded here, once, so that a bad path fails before anything runs; every env gets its own
-    :class:`ResidualPolicy` (the network itself is stateless in ``predict``).
-    """
-    from agents.model_io import load_policy
 
-    loaded = load_policy(path, best=best, trust_pickle=trust_pickle)
+def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | None) -> Path:
+    """The final model, the safe policy and run.json (a second signal does not interrupt this: the handlers stay
+    until the files are written)."""
+    out, cfg = s.out, s.cfg
+    with atomic_path(out / "model.zip") as tmp:
+        s.model.save(tmp)
+    if cfg.normalize:
+        _save_vecnormalize(s)
+    path = s.save_safe(out / "policy.json")
+    total = time.perf_counter() - s.times["start"]
+    steps = s.warm_done + int(s.model.num_timesteps)
+    run = {
+        "algo": cfg.algo,
+        "seed": s.seed,
+        "from_scratch": s.from_scratch,
+        "versions": _versions(),
+        "command": " ".join(sys.argv) if command is None else command,
+        "agent_steps": steps,
+        "agent_steps_requested": cfg.n_timesteps,
+        "warmup_transitions": s.warm_done,
+        "interrupted": stop.signal_name,
+        "resumed_from": s.resumed,
+        "warmup_seconds": s.times["warmup_seconds"],
+        "learn_seconds": s.times["learn_seconds"],
+        "total_seconds": total,
+        "agent_steps_per_second": steps / total if total > 0 and not s.resumed else None,
+        "torch_threads": torch_threads,
+    }
+    run["files"] = files_that_exist(out, {**_FILE_NOTES, "run.json": "this file"})
+    write_json(out / "run.json", run)
+    return path
 
-    def factory(env: Any) -> ResidualPolicy:
-        return ResidualPolicy.from_loaded(loaded, env)
 
-    return factory
+# --------------------------------------------------------------------------- the validation figure
+VAL_METRIC = "rms_tracking_error_after_1s"
+
+
+def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
+    """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
+    scenario, level and randomisation, of a saved policy (``None``: of the composite controller alone, the
+    baseline); and the seeds used. An episode that ended before the 1 s window scores its whole run."""
+    from baselines.controllers import CompositeController
+    from baselines.evaluation import metrics, rollout
+
+    kw: dict[str, Any] = {"scenario": env_config.scenario, "level": env_config.level}
+    if env_config.randomize:
+        kw["randomize"] = True
+    env = gym.make("FlexLink-v0", **kw)
+    policy = CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
+    seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
+    errors = []
+    for s in seeds:
+        if hasattr(policy, "reset"):
+            policy.reset()
+        traj = rollout(env, policy, seed=s)
+        m = metrics(traj)
+        errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[VAL_METRIC])
+    env.close()
+    return float(np.mean(errors)), seeds
+
+
+def val_summary(out: str | Path) -> dict[str, Any]:
+    """The validation figure of a finished run: its final policy and the composite alone on the run's evaluation
+    plants (``VAL_SEEDS[:n_eval_episodes]``)."""
+    cfg, _, _ = config_from_saved(_read_config(Path(out)))
+    score, seeds = val_score(Path(out) / "policy.json", cfg.env, cfg.n_eval_episodes)
+    baseline, _ = val_score(None, cfg.env, cfg.n_eval_episodes)
+    return {"seeds": seeds, "policy": score, "composite": baseline, "metric": VAL_METRIC}
+
+
+def _read_config(out: Path) -> dict[str, Any]:
+    import yaml
+
+    return yaml.safe_load((out / "config.yml").read_text())
 
 
 def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = None, scenario: str | None = None,

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import ConfigError
+from agents.train import val_score  # noqa: F401 (agents.tune.val_score, where it was first)
 
 __all__ = ["SEARCH_SPACE", "make_objective", "open_study", "require_optuna", "val_score"]
 
@@ -33,7 +34,6 @@ SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
     "smoothness_penalty": ("env", 1.0, 50.0, True),
 }
 OPTUNA_HINT = 'pip install "flexarm[distributed]"'
-METRIC = "rms_tracking_error_after_1s"
 
 
 def require_optuna() -> Any:
@@ -56,33 +56,6 @@ def open_study(study_name: str, storage: str) -> Any:
         if type(exc).__module__.startswith("sqlalchemy"):
             raise ConfigError(f"--storage {storage}: {' '.join(str(exc).split())[:300]}") from None
         raise
-
-
-def val_score(policy_path: str | Path, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
-    """The mean of ``rms_tracking_error_after_1s`` of a saved policy over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0
-    with the run's scenario, level and randomisation; and the seeds used."""
-    import gymnasium as gym
-    import numpy as np
-
-    from agents.train import ResidualPolicy
-    from baselines.evaluation import metrics, rollout
-    from flexarm_env import VAL_SEEDS
-
-    kw: dict[str, Any] = {"scenario": env_config.scenario, "level": env_config.level}
-    if env_config.randomize:
-        kw["randomize"] = True
-    env = gym.make("FlexLink-v0", **kw)
-    policy = ResidualPolicy.load(policy_path, env)
-    seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
-    errors = []
-    for s in seeds:
-        policy.reset()
-        traj = rollout(env, policy, seed=s)
-        m = metrics(traj)
-        # an episode that ended (diverged) before the 1 s window scores its whole run, as in compare
-        errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[METRIC])
-    env.close()
-    return float(np.mean(errors)), seeds
 
 
 def make_objective(algo: str, out: str | Path, seed: int = 0, n_plants: int = 5, timesteps: int | None = None,

@@ -1,9 +1,14 @@
-"""One check for the numbers a constructor or a config takes: the same errors everywhere.
+"""One check for each kind of value a constructor, a config or a file takes: the same errors everywhere.
 
 A value of the wrong type (a string, None, a bool where a number is meant, a float where an int is meant) raises
-:class:`TypeError`; a number of the right type but outside its range (NaN, inf, a negative time constant) raises
-:class:`ValueError`. Both messages name the argument. numpy scalars (``np.float32(1.0)``, ``np.int64(3)``) are
+:class:`TypeError`; a value of the right type but outside its range (NaN, inf, a negative time constant, a name that
+is not one of the choices) raises :class:`ValueError`. Every message names the argument and states what is allowed
+(the range, or the valid names with the nearest ones first). numpy scalars (``np.float32(1.0)``, ``np.int64(3)``) are
 numbers like any other; ``bool`` and ``np.bool_`` are not, although Python counts ``True`` as an int.
+
+The kinds: :func:`check_real`, :func:`check_int`, :func:`check_bool`, :func:`check_choice` (one of some names),
+:func:`check_ints` (a list of ints, such as the widths of a network) and :func:`check_keys` (the keys of a
+mapping); :func:`nearest_names` is the "did you mean" of the last two.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_bool", "check_int", "check_real"]
+__all__ = ["check_bool", "check_choice", "check_int", "check_ints", "check_keys", "check_real", "nearest_names"]
 
 _REALS = (int, float, np.integer, np.floating)
 _INTS = (int, np.integer)
@@ -60,13 +65,23 @@ def check_real(
     return x
 
 
-def check_int(name: str, value: Any, *, minimum: int | None = None) -> int:
-    """``value`` as an int (a Python or numpy integer, not a bool or a float), ``>= minimum`` if given."""
+def check_int(name: str, value: Any, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an int (a Python or numpy integer, not a bool or a float), ``>= minimum`` and ``<= maximum`` if
+    given (the message states the range: ``an int >= 1``, ``an int in [1, 64]``)."""
     if _is_bool(value) or not isinstance(value, _INTS):
         raise TypeError(f"{name} must be an int, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        raise ValueError(f"{name} must be {int_range(minimum, maximum)}, got {value!r}")
     return int(value)
+
+
+def int_range(minimum: int | None, maximum: int | None) -> str:
+    """How :func:`check_int` states a range: ``an int >= 1``, ``an int <= 9``, ``an int in [1, 64]``."""
+    if minimum is not None and maximum is not None:
+        return f"an int in [{minimum}, {maximum}]"
+    if maximum is not None:
+        return f"an int <= {maximum}"
+    return "an int" if minimum is None else f"an int >= {minimum}"
 
 
 def check_bool(name: str, value: Any) -> bool:
@@ -74,3 +89,54 @@ def check_bool(name: str, value: Any) -> bool:
     if not _is_bool(value):
         raise TypeError(f"{name} must be a bool, got {value!r}")
     return bool(value)
+
+
+def nearest_names(word: Any, names: Any, n: int = 3) -> list[str]:
+    """Up to ``n`` of ``names`` closest to ``word`` (:func:`difflib.get_close_matches`), the closest first."""
+    import difflib
+
+    return difflib.get_close_matches(str(word), [str(x) for x in names], n=n, cutoff=0.6)
+
+
+def _did_you_mean(word: Any, names: Any) -> str:
+    close = nearest_names(word, names)
+    return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
+
+
+def check_choice(name: str, value: Any, choices: Any) -> str:
+    """``value`` if it is one of the strings ``choices``; else a ``TypeError`` (not a string) or a ``ValueError``
+    that lists the choices and the nearest ones."""
+    choices = [str(c) for c in choices]
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}{_did_you_mean(value, choices)}")
+    return value
+
+
+def check_ints(
+    name: str, value: Any, *, minimum: int | None = None, maximum: int | None = None, max_length: int | None = None
+) -> tuple[int, ...]:
+    """``value`` (a non-empty list or tuple of ints) as a tuple, each in ``[minimum, maximum]`` and at most
+    ``max_length`` of them; the length is checked first, so that a huge list fails at once."""
+    if not isinstance(value, (list, tuple)):
+        raise TypeError(f"{name} must be a list of ints, got {type(value).__name__} {value!r}")
+    if not value or (max_length is not None and len(value) > max_length):
+        most = "" if max_length is None else f" and at most {max_length}"
+        raise ValueError(f"{name} must have at least 1{most} entries, got {len(value)}")
+    return tuple(check_int(f"{name}[{i}]", v, minimum=minimum, maximum=maximum) for i, v in enumerate(value))
+
+
+def check_keys(name: str, mapping: Any, valid: Any) -> None:
+    """A ``TypeError`` unless ``mapping`` is a mapping, a ``ValueError`` if it has a key outside ``valid``: the message
+    names each unknown key with the nearest valid ones, then every valid key."""
+    from collections.abc import Mapping
+
+    if not isinstance(mapping, Mapping):
+        raise TypeError(f"{name} must be a mapping, got {type(mapping).__name__}")
+    valid = [str(k) for k in valid]
+    unknown = sorted(str(k) for k in mapping if str(k) not in valid)
+    if unknown:
+        hints = "".join(f"; {k!r}: did you mean {' or '.join(repr(c) for c in nearest_names(k, valid))}?"
+                        for k in unknown if nearest_names(k, valid))  # fmt: skip
+        raise ValueError(f"{name}: unknown key(s) {unknown}; valid keys: {sorted(valid)}{hints}")

@@ -1,0 +1,169 @@
+"""A trained residual (or from-scratch) policy as a controller on plain ``FlexLink-v0`` observations.
+
+:class:`ResidualPolicy` runs a saved model (:mod:`agents.model_io`) through the residual env's own features
+(:class:`agents.features.ResidualFeatures`), so that what was trained on ``FlexLinkResidual-v0`` runs on the plain
+env, one env or a batch, with the Stable-Baselines3 ``predict`` interface. :func:`residual_controller_factory` gives
+the factory that :mod:`baselines.robustness` and ``flexarm evaluate --controller residual`` take. The shipped models
+(:data:`SHIPPED_MODEL` and the two others) load through the safe path. Nothing here imports torch or
+stable-baselines3 at module level: loading a model does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.features import POLICY, ResidualConfig, ResidualFeatures
+from agents.residual import check_settings
+
+__all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy",
+           "residual_controller_factory"]  # fmt: skip
+
+# the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
+# the residual on the composite + hub disturbance observer, with the vibration priced (issue 13; its .txt likewise)
+SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
+# the residual on the adaptive composite + the observer (issue 13's headline model)
+SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
+
+
+class ResidualPolicy:
+    """A trained residual (or from-scratch) model as a controller on plain ``FlexLink-v0`` observations.
+
+    It runs the residual env's own features (:class:`agents.features.ResidualFeatures`, the code of
+    :class:`agents.residual.ResidualWrapper`): the base torque every env step, the model's decision every
+    ``decision_period`` steps, the correction held in between. It counts env steps itself: call :meth:`reset` at
+    the start of each episode (or pass ``episode_start=True`` to ``predict``). The last episode's ``tau_base``,
+    ``tau_residual`` and ``tau_total`` [N m] are kept in :attr:`history`.
+
+    ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
+    ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
+    ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
+    """
+
+    def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
+                 **settings: Any) -> None:  # fmt: skip
+        check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
+        self.model = model
+        self.vecnormalize = vecnormalize
+        self.config = ResidualConfig(**settings)
+        self.feat = f = ResidualFeatures(env, self.config, base)
+        self.base = f.base
+        self.max_torque = f.max_torque
+        self.scale = f.scale
+        self.decision_period = f.decision_period
+        self.include_tau_base = f.include_tau_base
+        self.residual_time_constant = f.residual_time_constant
+        self.observation_lowpass_hz = f.observation_lowpass_hz
+        self.slow_time_constant = f.slow_time_constant
+        self.reset()
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any, best: bool = False, trust_pickle: bool = False) -> ResidualPolicy:
+        """A saved policy as a controller on ``env`` (see :func:`agents.model_io.load_policy` for ``path``).
+
+        The safe format (``NAME.json`` + ``NAME.pt``, or a run folder of ``flexarm train``) loads without unpickling
+        anything. An SB3 ``.zip`` (and a ``vecnormalize.pkl``) is pickled and loads only with ``trust_pickle=True``
+        (with a :class:`agents.model_io.PickleWarning`); otherwise :class:`agents.model_io.ModelLoadError` says
+        how to convert it.
+        """
+        from agents.model_io import load_policy
+
+        return cls.from_loaded(load_policy(path, best=best, trust_pickle=trust_pickle), env)
+
+    @classmethod
+    def from_loaded(cls, loaded: Any, env: Any) -> ResidualPolicy:
+        """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
+        from agents.model_io import ModelLoadError
+
+        pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, **loaded.residual)
+        want = int(loaded.predictor.observation_space.shape[0])
+        if pol.n_features != want:
+            raise ModelLoadError(f"{loaded.source}: the model takes {want} features, this env gives {pol.n_features} "
+                                 f"({env.unwrapped.n_modes} modes)")  # fmt: skip
+        return pol
+
+    @classmethod
+    def shipped(cls, env: Any, base: str = "composite") -> ResidualPolicy:
+        """A residual SAC policy shipped in ``agents/models``, loaded through the safe path: ``base="composite"``
+        :data:`SHIPPED_MODEL` (on the paper's composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the
+        composite with the hub disturbance observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the
+        adaptive composite with it, the strongest), both trained with the vibration priced."""
+        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL,
+                  "adaptive_dob": SHIPPED_ADAPTIVE_MODEL}  # fmt: skip
+        if base not in models:
+            raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
+        return cls.load(models[base], env)
+
+    @property
+    def n_features(self) -> int:
+        """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
+        return self.feat.n_features
+
+    def reset(self) -> None:
+        """Start of an episode (of every env of a batch)."""
+        self._k = 0
+        self._batch = -1  # the batch size, fixed by the first predict of the episode
+        self.history: dict[str, list[Any]] = {"tau_base": [], "tau_residual": [], "tau_total": []}
+
+    def base_torque(self, obs: np.ndarray) -> np.ndarray:
+        """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
+        return self.feat.base_torque(obs)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
+        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1)."""
+        if episode_start is not None and bool(np.all(np.asarray(episode_start))):
+            self.reset()
+        obs = np.asarray(observation)
+        single = obs.ndim == 1
+        obs = obs[None, :] if single else obs
+        n = obs.shape[0]
+        f = self.feat
+        if self._batch != n and self._k != 0:
+            raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
+        self._batch = n
+        if self._k == 0:
+            f.start(obs)
+        else:
+            f.observe(obs)
+        if self._k % self.decision_period == 0:
+            if self._k > 0:
+                f.end_hold()
+            feats = f.observation()
+            if self.vecnormalize is not None:
+                feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
+            a, _ = self.model.predict(feats, deterministic=deterministic)
+            f.decide(np.asarray(a).reshape(n))
+        tau_base = f.tau_base.copy()
+        self._k += 1
+        act = f.command()
+        h = self.history
+        if single:
+            h["tau_base"].append(float(tau_base[0]))
+            h["tau_residual"].append(float(f.r[0]))
+            h["tau_total"].append(float(act[0, 0]) * self.max_torque)
+            return act[0], state
+        h["tau_base"].append(tau_base)
+        h["tau_residual"].append(f.r.copy())
+        h["tau_total"].append(act[:, 0].astype(np.float64) * self.max_torque)
+        return act, state
+
+
+def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):
+    """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.evaluate_grid``/``batched_rollout`` (batched
+    env OK).
+
+    The model is loaded here, once, so that a bad path fails before anything runs; every env gets its own
+    :class:`ResidualPolicy` (the network itself is stateless in ``predict``).
+    """
+    from agents.model_io import load_policy
+
+    loaded = load_policy(path, best=best, trust_pickle=trust_pickle)
+
+    def factory(env: Any) -> ResidualPolicy:
+        return ResidualPolicy.from_loaded(loaded, env)
+
+    return factory
