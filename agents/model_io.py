@@ -21,6 +21,7 @@ Nothing here imports torch or stable-baselines3 at module level.
 
 from __future__ import annotations
 
+import io
 import json
 import types
 import typing
@@ -33,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from agents.features import POLICY, ResidualConfig
-from flexarm_env.validate import check_real
+from agents.files import write_bytes, write_text
+from flexarm_env.validate import check_bool, check_choice, check_int, check_ints, check_keys, check_real
 
 __all__ = [
     "FORMAT",
@@ -75,6 +77,27 @@ RESIDUAL_KEYS: dict[str, tuple[type, ...]] = {
 _PLAIN_POLICY_KWARGS = ("use_sde", "log_std_init", "use_expln", "clip_mean", "n_critics", "normalize_images",
                         "squash_output", "full_std", "ortho_init", "share_features_extractor")  # fmt: skip
 CONVERT_HINT = "flexarm convert-model {path} OUT_DIR --trust-pickle"
+# the bounds a config must be within, checked before anything is built (a crafted file fails at once)
+MAX_CONFIG_BYTES = 4_000_000  # NAME.json (the training config it carries for provenance included)
+MAX_FEATURES = 1024  # observation size
+MAX_ACTIONS = 16  # action size (one residual per joint)
+MAX_LAYERS = 16  # hidden layers of a network
+MAX_WIDTH = 4096  # units of a hidden layer
+MAX_PARAMETERS = 50_000_000  # weights of all the networks together
+MAX_DECISION_PERIOD = 10_000  # env steps per decision
+MAX_SCALE = 1e7  # [N m] residual authority (the env's largest actuator limit)
+CONFIG_KEYS = ("format", "version", "weights", "algo", "module", "policy_kwargs", "observation_space", "action_space",
+               "residual", "obs_normalization", "train_config")  # fmt: skip
+# each plain policy_kwargs entry's check
+_PLAIN_CHECKS: dict[str, Any] = {
+    "use_sde": lambda n, v: check_bool(n, v), "use_expln": lambda n, v: check_bool(n, v),
+    "normalize_images": lambda n, v: check_bool(n, v), "squash_output": lambda n, v: check_bool(n, v),
+    "full_std": lambda n, v: check_bool(n, v), "ortho_init": lambda n, v: check_bool(n, v),
+    "share_features_extractor": lambda n, v: check_bool(n, v),
+    "log_std_init": lambda n, v: check_real(n, v, at_least=-20.0, at_most=5.0),
+    "clip_mean": lambda n, v: check_real(n, v, positive=True, at_most=100.0),
+    "n_critics": lambda n, v: check_int(n, v, minimum=1, maximum=10),
+}  # fmt: skip
 
 
 class ModelLoadError(ValueError):
@@ -124,22 +147,31 @@ class ObsNormalizer:
         )
         if len(mean) != len(var) or min(var, default=0.0) < 0.0:
             raise ModelLoadError(f"{where}: obs_normalization mean and var must have one entry per feature, var >= 0")
-        clip_obs, eps = _number(data["clip_obs"], f"{where}: clip_obs"), _number(data["epsilon"], f"{where}: epsilon")
+        clip_obs = _number(data["clip_obs"], f"{where}: obs_normalization.clip_obs", positive=True)
+        eps = _number(data["epsilon"], f"{where}: obs_normalization.epsilon", positive=True)
         return cls(np.array(mean), np.array(var), clip_obs, eps)
 
 
 # --------------------------------------------------------------------------- small validators
-def _number(value: Any, where: str) -> float:
+def _number(value: Any, where: str, positive: bool = False) -> float:
     try:
-        return check_real(where, value)
+        return check_real(where, value, positive=positive)
     except (TypeError, ValueError):  # a file's error is a load error (one line), whatever its kind
-        raise ModelLoadError(f"{where} must be a finite number, got {value!r}") from None
+        raise ModelLoadError(f"{where} must be a finite number{' > 0' if positive else ''}, got {value!r}") from None
 
 
-def _float_list(value: Any, where: str) -> list[float]:
-    if not isinstance(value, list) or not value:
-        raise ModelLoadError(f"{where} must be a non-empty list of numbers")
+def _float_list(value: Any, where: str, max_length: int = MAX_FEATURES) -> list[float]:
+    if not isinstance(value, list) or not value or len(value) > max_length:
+        raise ModelLoadError(f"{where} must be a list of 1 to {max_length} numbers")
     return [_number(v, where) for v in value]
+
+
+def _checked(check: Any, where: str, *args: Any, **kwargs: Any) -> Any:
+    """``check(*args, **kwargs)`` (a flexarm_env.validate check) with its error as a one-line ModelLoadError."""
+    try:
+        return check(*args, **kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ModelLoadError(f"{where}: {exc}") from None
 
 
 def _box_to_dict(space: Any) -> dict[str, Any]:
@@ -151,14 +183,14 @@ def _box_to_dict(space: Any) -> dict[str, Any]:
             "dtype": np.dtype(space.dtype).name}  # fmt: skip
 
 
-def _box_from_dict(data: Any, where: str) -> Any:
+def _box_from_dict(data: Any, where: str, max_size: int = MAX_FEATURES) -> Any:
     from gymnasium import spaces
 
     if not isinstance(data, Mapping) or set(data) != {"low", "high", "dtype"}:
         raise ModelLoadError(f"{where} must have exactly low, high and dtype")
     if data["dtype"] not in ("float32", "float64"):
         raise ModelLoadError(f"{where}: dtype must be float32 or float64, got {data['dtype']!r}")
-    low, high = _float_list(data["low"], f"{where}.low"), _float_list(data["high"], f"{where}.high")
+    low, high = _float_list(data["low"], f"{where}.low", max_size), _float_list(data["high"], f"{where}.high", max_size)
     if len(low) != len(high) or any(lo > hi for lo, hi in zip(low, high, strict=True)):
         raise ModelLoadError(f"{where}: low and high must have the same length and low <= high")
     dtype = np.dtype(data["dtype"])
@@ -188,6 +220,16 @@ def _check_residual(data: Any, where: str) -> dict[str, Any]:
             raise ModelLoadError(f"{where}: residual setting {key!r} has the wrong type ({type(value).__name__})")
     if data.get("base", "composite") not in ("composite", None):
         raise ModelLoadError(f"{where}: residual base must be 'composite' or null, got {data['base']!r}")
+    values = {k: v for k, v in data.items() if k != "base"}
+    try:
+        ResidualConfig(**values)  # every value in its range: a negative or NaN scale, a decision_period <= 0, ...
+    except (TypeError, ValueError) as exc:
+        raise ModelLoadError(f"{where}: residual settings: {exc}") from None
+    where = f"{where}: residual settings"
+    if values.get("scale") is not None:
+        _checked(check_real, where, "scale", values["scale"], at_most=MAX_SCALE, unit=" [N m]")
+    if "decision_period" in values:
+        _checked(check_int, where, "decision_period", values["decision_period"], minimum=1, maximum=MAX_DECISION_PERIOD)
     return dict(data)
 
 
@@ -222,25 +264,39 @@ def _policy_kwargs(policy: Any) -> dict[str, Any]:
     return out
 
 
-def _build_policy(algo: str, kwargs: Mapping[str, Any], obs_space: Any, act_space: Any, where: str) -> Any:
-    """The algorithm's SB3 ``MlpPolicy`` from the spaces and the JSON architecture (fresh weights)."""
-    from torch import nn
-
+def _check_policy_kwargs(algo: str, kwargs: Any, n_obs: int, n_act: int, where: str) -> dict[str, Any]:
+    """The JSON architecture, every entry checked (and the networks' size bounded) before anything is built."""
     if not isinstance(kwargs, Mapping) or "net_arch" not in kwargs or "activation_fn" not in kwargs:
         raise ModelLoadError(f"{where}: 'policy_kwargs' must give net_arch and activation_fn")
-    unknown = sorted(set(kwargs) - {"net_arch", "activation_fn", *_PLAIN_POLICY_KWARGS})
-    if unknown:
-        raise ModelLoadError(f"{where}: unknown policy_kwargs {unknown}")
+    _checked(check_keys, where, "policy_kwargs", kwargs, ("net_arch", "activation_fn", *_PLAIN_POLICY_KWARGS))
     for key, value in kwargs.items():
-        if key != "net_arch" and not isinstance(value, (bool, int, float, str)):
-            raise ModelLoadError(f"{where}: policy_kwargs {key!r} must be a plain value, got {value!r}")
+        if key in _PLAIN_CHECKS:
+            _checked(_PLAIN_CHECKS[key], where, f"policy_kwargs.{key}", value)
+    _checked(check_choice, where, "policy_kwargs.activation_fn", kwargs["activation_fn"], ACTIVATIONS)
     arch = kwargs["net_arch"]
+    if isinstance(arch, Mapping):
+        _checked(check_keys, where, "policy_kwargs.net_arch", arch, ("pi", "vf", "qf"))
     layers = list(arch.values()) if isinstance(arch, Mapping) else [arch]
-    if not all(isinstance(x, list) and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in x)
-               for x in layers):  # fmt: skip
-        raise ModelLoadError(f"{where}: net_arch must be a list of positive ints (or a dict of them), got {arch!r}")
-    if kwargs["activation_fn"] not in ACTIVATIONS:
-        raise ModelLoadError(f"{where}: activation_fn must be one of {ACTIVATIONS}, got {kwargs['activation_fn']!r}")
+    for widths in layers:
+        if widths != []:  # an empty list is a linear policy
+            _checked(check_ints, where, "policy_kwargs.net_arch", widths, minimum=1, maximum=MAX_WIDTH,
+                     max_length=MAX_LAYERS)  # fmt: skip
+    copies = 2 + 2 * int(kwargs.get("n_critics", 2))  # actor (and its target) and the critics (and theirs)
+    n = copies * sum(_weights_of([n_obs + n_act, *w, 2 * n_act]) for w in layers)
+    if n > MAX_PARAMETERS:
+        raise ModelLoadError(f"{where}: policy_kwargs.net_arch {arch!r} makes about {n:.3g} weights; at most "
+                             f"{MAX_PARAMETERS:.3g}")  # fmt: skip
+    return dict(kwargs)
+
+
+def _weights_of(sizes: list[int]) -> int:
+    return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+
+
+def _build_policy(algo: str, kwargs: Mapping[str, Any], obs_space: Any, act_space: Any, where: str) -> Any:
+    """The algorithm's SB3 ``MlpPolicy`` from the spaces and the checked JSON architecture (fresh weights)."""
+    from torch import nn
+
     policy_class = _algo_class(algo).policy_aliases["MlpPolicy"]
     built = dict(kwargs, activation_fn=getattr(nn, kwargs["activation_fn"]))
     try:
@@ -305,8 +361,10 @@ def save_policy(
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
-    torch.save(state, weights)
-    path.write_text(json.dumps(config, indent=1) + "\n")
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_bytes(weights, buf.getvalue())  # each file atomically, the weights first (the config names them)
+    write_text(path, json.dumps(config, indent=1) + "\n")
     return path
 
 
@@ -329,20 +387,34 @@ class LoadedPolicy:
         return "sensors" if self.residual.get("observation") == "sensors" else "state"
 
 
+ZOO_ENV_ID = "FlexLinkResidual-v0"  # an rl-zoo3 run folder: ENV_ID.zip, best_model.zip and ENV_ID/config.yml
+
+
+def _is_zoo_run(path: Path) -> bool:
+    """Whether ``path`` is a run folder of rl-zoo3 (``python -m agents.zoo train``: logs/ALGO/ENV_ID_N/)."""
+    return (path / ZOO_ENV_ID / "config.yml").is_file() and (path / ZOO_ENV_ID / "args.yml").is_file()
+
+
 def _resolve(path: Path, best: bool) -> tuple[str, Path]:
-    """``("safe", NAME.json)`` or ``("sb3", model.zip)`` for what the user gave; ModelLoadError names ``path``."""
+    """``("safe", NAME.json)``, ``("sb3", model.zip)`` or ``("zoo", ENV_ID.zip)`` for what the user gave;
+    ModelLoadError names ``path``."""
     if not path.exists():
         raise ModelLoadError(f"{path}: no such file or folder")
     if path.is_dir():
         stem = RUN_BEST_POLICY if best else RUN_POLICY
         if (path / f"{stem}.json").is_file():
             return "safe", path / f"{stem}.json"
+        if _is_zoo_run(path):
+            zoo_zip = path / ("best_model.zip" if best else f"{ZOO_ENV_ID}.zip")
+            if not zoo_zip.is_file():
+                raise ModelLoadError(f"{path}: an rl-zoo3 run folder without {zoo_zip.name}")
+            return "zoo", zoo_zip
         zip_path = path / ("best_model.zip" if best else "model.zip")
         if zip_path.is_file():
             return "sb3", zip_path
         raise ModelLoadError(
-            f"{path}: no model in this folder (expected {stem}.json and {stem}.pt of `flexarm train`, or a "
-            f"converted model)"
+            f"{path}: no model in this folder (expected {stem}.json and {stem}.pt of `flexarm train`, a converted "
+            "model, or an rl-zoo3 run folder)"
         )
     if path.suffix == ".json":
         return "safe", path
@@ -351,15 +423,18 @@ def _resolve(path: Path, best: bool) -> tuple[str, Path]:
             raise ModelLoadError(f"{path}: weights without their config {path.with_suffix('.json').name} beside them")
         return "safe", path.with_suffix(".json")
     if path.suffix == ".zip":
-        return "sb3", path
+        return ("zoo" if _is_zoo_run(path.parent) else "sb3"), path
     raise ModelLoadError(
-        f"{path}: not a flexarm model (give a policy .json with its .pt, a run folder of `flexarm train`, or, with "
-        "--trust-pickle, an SB3 .zip)"
+        f"{path}: not a flexarm model (give a policy .json with its .pt, a run folder of `flexarm train` or of "
+        "rl-zoo3, or, with --trust-pickle, an SB3 .zip)"
     )
 
 
 def _read_json(path: Path, shown: Path) -> dict[str, Any]:
     try:
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ModelLoadError(f"{shown}: {size} bytes; a flexarm policy config has at most {MAX_CONFIG_BYTES}")
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelLoadError(f"{shown}: not a readable flexarm policy config ({type(exc).__name__}: {exc})") from None
@@ -367,53 +442,90 @@ def _read_json(path: Path, shown: Path) -> dict[str, Any]:
         raise ModelLoadError(f'{shown}: not a flexarm policy config (no "format": "{FORMAT}")')
     if data.get("version") != FORMAT_VERSION:
         raise ModelLoadError(f"{shown}: format version {data.get('version')!r}, this flexarm reads {FORMAT_VERSION}")
+    _checked(check_keys, str(shown), "the config", data, CONFIG_KEYS)
+    missing = [k for k in CONFIG_KEYS if k not in data]
+    if missing:
+        raise ModelLoadError(f"{shown}: missing {', '.join(missing)}")
+    if data["train_config"] is not None and not isinstance(data["train_config"], Mapping):
+        raise ModelLoadError(f"{shown}: 'train_config' must be a mapping or null")
     return data
 
 
-def _load_safe(json_path: Path, shown: Path) -> LoadedPolicy:
-    import torch
+@dataclass(frozen=True)
+class _SafeConfig:
+    """A policy config with every field checked: what :func:`_load_safe` builds from."""
 
+    algo: str
+    weights: Path
+    policy_kwargs: dict[str, Any]
+    obs_space: Any
+    act_space: Any
+    residual: dict[str, Any]
+    normalizer: ObsNormalizer | None
+
+
+def _check_config(json_path: Path, shown: Path) -> _SafeConfig:
+    """Every field of ``NAME.json`` checked, in order, before anything is built (a crafted file fails at once)."""
     cfg = _read_json(json_path, shown)
     where = str(shown)
-    algo = cfg.get("algo")
+    algo = cfg["algo"]
     if algo not in ALGOS:
         raise ModelLoadError(f"{where}: unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
-    weights = cfg.get("weights")
+    weights = cfg["weights"]
     if not isinstance(weights, str) or Path(weights).name != weights or not weights.endswith(".pt"):
         raise ModelLoadError(f"{where}: 'weights' must be the name of a .pt file beside the config, got {weights!r}")
-    obs_space = _box_from_dict(cfg.get("observation_space"), f"{where}: observation_space")
-    act_space = _box_from_dict(cfg.get("action_space"), f"{where}: action_space")
-    residual = _check_residual(cfg.get("residual"), where)
+    module = "policy" if algo == "ppo" else "actor"
+    if cfg["module"] != module:
+        raise ModelLoadError(f"{where}: 'module' must be {module!r} for {algo}, got {cfg['module']!r}")
+    obs_space = _box_from_dict(cfg["observation_space"], f"{where}: observation_space")
+    act_space = _box_from_dict(cfg["action_space"], f"{where}: action_space", MAX_ACTIONS)
+    if not (np.all(act_space.low == -1.0) and np.all(act_space.high == 1.0)):
+        raise ModelLoadError(f"{where}: action_space must be the residual's Box(-1, 1)")
+    kwargs = _check_policy_kwargs(algo, cfg["policy_kwargs"], obs_space.shape[0], act_space.shape[0], where)
+    residual = _check_residual(cfg["residual"], where)
     normalizer = None
-    if cfg.get("obs_normalization") is not None:
+    if cfg["obs_normalization"] is not None:
         normalizer = ObsNormalizer.from_dict(cfg["obs_normalization"], where)
         if normalizer.mean.size != obs_space.shape[0]:
             raise ModelLoadError(f"{where}: obs_normalization has {normalizer.mean.size} features, the space "
                                  f"{obs_space.shape[0]}")  # fmt: skip
-    policy = _build_policy(algo, cfg.get("policy_kwargs"), obs_space, act_space, where)
-    module_name, module = _network(policy, algo)
-    if cfg.get("module") != module_name:
-        raise ModelLoadError(f"{where}: 'module' must be {module_name!r} for {algo}, got {cfg.get('module')!r}")
-    weights_path = json_path.parent / weights
+    return _SafeConfig(algo, json_path.parent / weights, kwargs, obs_space, act_space, residual, normalizer)
+
+
+def _load_weights(path: Path, where: str, max_bytes: int) -> dict[str, Any]:
+    import torch
+
     try:
-        state = torch.load(weights_path, map_location="cpu", weights_only=True)
+        size = path.stat().st_size
     except FileNotFoundError:
-        raise ModelLoadError(f"{where}: its weights file {weights_path} is missing") from None
+        raise ModelLoadError(f"{where}: its weights file {path} is missing") from None
+    if size > max_bytes:
+        raise ModelLoadError(f"{path}: {size} bytes, more than the architecture in its config can need ({max_bytes})")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for a bad file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelLoadError(
-            f"{weights_path}: not a plain tensor state_dict (torch.load with weights_only=True refused it: {first})"
+            f"{path}: not a plain tensor state_dict (torch.load with weights_only=True refused it: {first})"
         ) from None
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ModelLoadError(f"{weights_path}: expected a mapping of names to tensors")
+        raise ModelLoadError(f"{path}: expected a mapping of names to tensors")
+    return state
+
+
+def _load_safe(json_path: Path, shown: Path) -> LoadedPolicy:
+    c = _check_config(json_path, shown)
+    where = str(shown)
+    policy = _build_policy(c.algo, c.policy_kwargs, c.obs_space, c.act_space, where)
+    _, module = _network(policy, c.algo)
+    n_bytes = 8 * sum(p.numel() for p in module.state_dict().values()) + 1_000_000  # float64 at most, and the zip
+    state = _load_weights(c.weights, where, n_bytes)
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
-        raise ModelLoadError(
-            f"{weights_path}: the weights do not fit the architecture in its config: {first}"
-        ) from None
-    return LoadedPolicy(policy, residual, normalizer, json_path, algo, pickled=False)
+        raise ModelLoadError(f"{c.weights}: the weights do not fit the architecture in its config: {first}") from None
+    return LoadedPolicy(policy, c.residual, c.normalizer, json_path, c.algo, pickled=False)
 
 
 def _pickle_refusal(path: Path, what: str) -> ModelLoadError:
@@ -424,12 +536,47 @@ def _pickle_refusal(path: Path, what: str) -> ModelLoadError:
     )
 
 
-def _load_sb3(zip_path: Path, shown: Path, trust_pickle: bool) -> LoadedPolicy:
-    """An SB3 zip with its config.yml (and vecnormalize.pkl with ``normalize``): trusted files only."""
+def _zoo_yaml(path: Path) -> Any:
+    """An rl-zoo3 ``config.yml``/``args.yml``: safe YAML whose one python tag, the OrderedDict the zoo dumps, is read
+    as a plain mapping of its pairs (nothing is constructed from a tag)."""
     import yaml
 
-    if not trust_pickle:
-        raise _pickle_refusal(shown, "an SB3 .zip (cloudpickle)")
+    class ZooLoader(yaml.SafeLoader):
+        pass
+
+    def ordered(loader: Any, node: Any) -> dict[str, Any]:
+        (pairs,) = loader.construct_sequence(node, deep=True)
+        return {k: v for k, v in pairs}
+
+    ZooLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", ordered)
+    return yaml.load(path.read_text(), Loader=ZooLoader)  # noqa: S506 (a SafeLoader with one plain constructor)
+
+
+def _zoo_config(run_dir: Path) -> tuple[dict[str, Any], Path, Path]:
+    """A zoo run's settings as a flexarm training config (algo, env, normalize), its config file and its
+    vecnormalize.pkl path."""
+    import yaml
+
+    params = run_dir / ZOO_ENV_ID
+    try:
+        hyper, args = _zoo_yaml(params / "config.yml"), _zoo_yaml(params / "args.yml")
+    except (OSError, ValueError, TypeError, yaml.YAMLError) as exc:
+        raise ModelLoadError(f"{params}: not a readable rl-zoo3 config ({type(exc).__name__})") from None
+    algo = args.get("algo", run_dir.parent.name) if isinstance(args, Mapping) else None  # the zoo's logs/ALGO/ENV_N
+    if not isinstance(hyper, Mapping) or algo not in ALGOS:
+        raise ModelLoadError(f"{params}: not an rl-zoo3 run of {', '.join(ALGOS)} (config.yml, args.yml)")
+    env = hyper.get("env_kwargs") or {}
+    normalize = hyper.get("normalize", False)
+    if not isinstance(env, Mapping) or not isinstance(normalize, (bool, str, Mapping)):
+        raise ModelLoadError(f"{params}/config.yml: env_kwargs must be a mapping")
+    cfg = {"algo": algo, "env": dict(env), "from_scratch": False, "normalize": normalize not in (False, "false")}
+    return cfg, params / "config.yml", params / "vecnormalize.pkl"
+
+
+def _sb3_config(zip_path: Path, shown: Path) -> tuple[dict[str, Any], Path, Path]:
+    """A `flexarm train` zip's config.yml (or NAME.yml beside it), that path and its vecnormalize.pkl path."""
+    import yaml
+
     run_dir = zip_path.parent
     cfg_path = run_dir / "config.yml" if (run_dir / "config.yml").is_file() else zip_path.with_suffix(".yml")
     if not cfg_path.is_file():
@@ -440,26 +587,41 @@ def _load_sb3(zip_path: Path, shown: Path, trust_pickle: bool) -> LoadedPolicy:
         raise ModelLoadError(f"{cfg_path}: not a readable config ({type(exc).__name__})") from None
     if not isinstance(cfg, Mapping) or cfg.get("algo") not in ALGOS or not isinstance(cfg.get("env"), Mapping):
         raise ModelLoadError(f"{cfg_path}: not a flexarm training config (algo, env)")
+    return dict(cfg), cfg_path, run_dir / "vecnormalize.pkl"
+
+
+def _trusted_config(kind: str, zip_path: Path, shown: Path) -> tuple[dict[str, Any], Path, Path]:
+    return _zoo_config(zip_path.parent) if kind == "zoo" else _sb3_config(zip_path, shown)
+
+
+def _load_sb3(zip_path: Path, shown: Path, trust_pickle: bool, kind: str = "sb3") -> LoadedPolicy:
+    """An SB3 zip of `flexarm train` (with its config.yml) or of rl-zoo3 (with its run's config), and its
+    vecnormalize.pkl with ``normalize``: trusted files only."""
+    if not trust_pickle:
+        raise _pickle_refusal(shown, "an SB3 .zip (cloudpickle)")
+    cfg, _, pkl = _trusted_config(kind, zip_path, shown)
+    _check_residual(residual_settings(cfg), str(shown))
     warnings.warn(f"{zip_path}: loading a pickled SB3 .zip (trust_pickle=True); it could run any code it carries",
                   PickleWarning, stacklevel=3)  # fmt: skip
     try:
         model = _algo_class(cfg["algo"]).load(zip_path, device="cpu")
     except Exception as exc:  # a corrupt zip: BadZipFile, KeyError, ValueError, ...
         raise ModelLoadError(f"{shown}: not a loadable SB3 {cfg['algo']} zip ({type(exc).__name__}: {exc})") from None
-    normalizer = None
-    if cfg.get("normalize"):
-        import pickle
-
-        pkl = run_dir / "vecnormalize.pkl"
-        if not pkl.is_file():
-            raise ModelLoadError(f"{shown}: the config says normalize: true but {pkl} is missing")
-        warnings.warn(f"{pkl}: unpickling VecNormalize statistics (trust_pickle=True)", PickleWarning, stacklevel=3)
-        with open(pkl, "rb") as f:
-            vecnorm = pickle.load(f)  # noqa: S301 (trusted by the caller)
-        if not (hasattr(vecnorm, "obs_rms") and hasattr(vecnorm, "clip_obs")):
-            raise ModelLoadError(f"{pkl}: not VecNormalize statistics (got {type(vecnorm).__name__})")
-        normalizer = ObsNormalizer.from_vecnormalize(vecnorm)
+    normalizer = _trusted_normalizer(pkl, shown) if cfg.get("normalize") else None
     return LoadedPolicy(model, residual_settings(cfg), normalizer, zip_path, cfg["algo"], pickled=True)
+
+
+def _trusted_normalizer(pkl: Path, shown: Path) -> ObsNormalizer | None:
+    import pickle
+
+    if not pkl.is_file():
+        raise ModelLoadError(f"{shown}: the config says normalize: true but {pkl} is missing")
+    warnings.warn(f"{pkl}: unpickling VecNormalize statistics (trust_pickle=True)", PickleWarning, stacklevel=4)
+    with open(pkl, "rb") as f:
+        vecnorm = pickle.load(f)  # noqa: S301 (trusted by the caller)
+    if not (hasattr(vecnorm, "obs_rms") and hasattr(vecnorm, "clip_obs")):
+        raise ModelLoadError(f"{pkl}: not VecNormalize statistics (got {type(vecnorm).__name__})")
+    return ObsNormalizer.from_vecnormalize(vecnorm)
 
 
 def load_policy(path: str | Path, *, best: bool = False, trust_pickle: bool = False) -> LoadedPolicy:
@@ -491,28 +653,25 @@ def load_policy(path: str | Path, *, best: bool = False, trust_pickle: bool = Fa
     kind, file = _resolve(shown, best)
     if kind == "safe":
         return _load_safe(file, shown)
-    return _load_sb3(file, shown, trust_pickle)
+    return _load_sb3(file, shown, trust_pickle, kind)
 
 
 def convert_model(
     src: str | Path, out_dir: str | Path, name: str = RUN_POLICY, *, best: bool = False, trust_pickle: bool = False
 ) -> Path:
-    """Convert a trusted SB3 zip (or a run folder with one) into the safe format, ``out_dir/NAME.json`` + ``.pt``.
+    """Convert a trusted SB3 zip (or a run folder of `flexarm train` or of rl-zoo3 with one) into the safe format,
+    ``out_dir/NAME.json`` + ``.pt``.
 
     The zip and a ``vecnormalize.pkl`` are unpickled, so ``trust_pickle=True`` is required; the result loads
     without unpickling anything. Returns the JSON path.
     """
-    import yaml
-
     shown = Path(src)
     kind, file = _resolve(shown, best)
     if kind == "safe":
         raise ModelLoadError(f"{shown}: already in the safe format")
     if Path(name).name != name or not name or name.endswith((".json", ".pt")):
         raise ModelLoadError(f"name must be a plain file stem (no folder, no suffix), got {name!r}")
-    loaded = _load_sb3(file, shown, trust_pickle)
-    run_dir = file.parent
-    cfg_path = run_dir / "config.yml" if (run_dir / "config.yml").is_file() else file.with_suffix(".yml")
-    train_config = yaml.safe_load(cfg_path.read_text())
+    loaded = _load_sb3(file, shown, trust_pickle, kind)
+    train_config, _, _ = _trusted_config(kind, file, shown)
     return save_policy(loaded.predictor, Path(out_dir) / f"{name}.json", residual=loaded.residual,
                        train_config=train_config, normalizer=loaded.normalizer)  # fmt: skip

@@ -16,7 +16,9 @@ rl-zoo3 (2.9) passes a YAML's ``env_kwargs`` to the training env only: its evalu
 every Optuna trial) would be a default ``FlexLinkResidual-v0``, with another observation size. ``python -m
 agents.zoo train ARGS`` runs ``rl_zoo3.train`` with ``--gym-packages agents`` and, unless ARGS give
 ``--eval-env-kwargs``, the file's ``env_kwargs`` without ``nominal_fraction`` (the evaluation runs on the scenario
-itself, as in ``flexarm train``): :func:`eval_env_kwargs`.
+itself, as in ``flexarm train``): :func:`eval_env_kwargs`. It also runs torch on one thread (``--num-threads 1``,
+the thread count ``flexarm train`` uses and that its bit-for-bit guarantees assume) unless ARGS give
+``--num-threads``; the zoo's own default, all cores per process, slows parallel runs on a shared machine.
 
 Importing ``rl_zoo3`` replaces gymnasium's ``TimeLimit`` for the whole process (``rl_zoo3.gym_patches``): an
 episode that terminates on its last step is then reported as terminated only, not also truncated. This module
@@ -36,7 +38,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from agents.train import _warmup, zero_init_actor
 from flexarm_env.validate import check_bool, check_int, check_real
 
-__all__ = ["ResidualStart", "eval_env_kwargs", "eval_env_kwargs_args", "main"]
+__all__ = ["DEFAULT_TORCH_THREADS", "ResidualStart", "eval_env_kwargs", "eval_env_kwargs_args", "main", "zoo_args"]
+
+DEFAULT_TORCH_THREADS = 1  # as flexarm train
 
 
 class ResidualStart(BaseCallback):
@@ -104,22 +108,30 @@ def eval_env_kwargs_args(conf_file: str | Path, env_id: str = "FlexLinkResidual-
     return ["--eval-env-kwargs", *(f"{k}:{v!r}" for k, v in kwargs.items())] if kwargs else []
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m agents.zoo train ARGS``: ``rl_zoo3.train`` with the evaluation env of the file's settings."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] != "train":
-        sys.exit("usage: python -m agents.zoo train ARGS (the arguments of python -m rl_zoo3.train)")
-    args = args[1:]
+def zoo_args(args: Sequence[str]) -> list[str]:
+    """The arguments ``python -m agents.zoo train ARGS`` gives ``rl_zoo3.train``: ARGS, and unless ARGS give them
+    ``--gym-packages agents``, ``--env FlexLinkResidual-v0``, ``--num-threads 1`` and the file's evaluation env."""
+    args = list(args)
     if "--gym-packages" not in args:
         args += ["--gym-packages", "agents"]
     if "--env" not in args:
         args += ["--env", "FlexLinkResidual-v0"]
+    if "--num-threads" not in args:
+        args += ["--num-threads", str(DEFAULT_TORCH_THREADS)]
     conf = next((args[i + 1] for i, a in enumerate(args[:-1]) if a in ("--conf-file", "-conf")), None)
     if conf is not None and "--eval-env-kwargs" not in args:
         args += eval_env_kwargs_args(conf, args[args.index("--env") + 1])
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m agents.zoo train ARGS``: ``rl_zoo3.train`` with :func:`zoo_args`."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] != "train":
+        sys.exit("usage: python -m agents.zoo train ARGS (the arguments of python -m rl_zoo3.train)")
     from rl_zoo3.train import train
 
-    sys.argv = ["rl_zoo3.train", *args]
+    sys.argv = ["rl_zoo3.train", *zoo_args(args[1:])]
     train()
 
 

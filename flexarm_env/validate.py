@@ -18,7 +18,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_bool", "check_choice", "check_int", "check_ints", "check_keys", "check_real", "nearest_names"]
+__all__ = [
+    "check_bool",
+    "check_choice",
+    "check_int",
+    "check_ints",
+    "check_keys",
+    "check_real",
+    "int_range",
+    "nearest_names",
+]
 
 _REALS = (int, float, np.integer, np.floating)
 _INTS = (int, np.integer)
@@ -36,11 +45,13 @@ def check_real(
     nonnegative: bool = False,
     below: float | None = None,
     at_most: float | None = None,
+    at_least: float | None = None,
     unit: str = "",
 ) -> float:
     """``value`` as a finite float, or a ``TypeError`` (not a real number) / ``ValueError`` (out of range).
 
-    ``positive``: > 0; ``nonnegative``: >= 0; ``below``: < this bound; ``at_most``: <= this bound. ``unit`` (e.g.
+    ``positive``: > 0; ``nonnegative``: >= 0; ``at_least``: >= this bound; ``below``: < this bound; ``at_most``: <=
+    this bound. ``unit`` (e.g.
     ``" [Hz]"``) is shown after the range in the message.
     """
     if _is_bool(value) or not isinstance(value, _REALS):
@@ -54,6 +65,9 @@ def check_real(
     if nonnegative:
         ok = ok and x >= 0.0
         ranges.append(">= 0")
+    if at_least is not None:
+        ok = ok and x >= at_least
+        ranges.append(f">= {at_least:g}")
     if below is not None:
         ok = ok and x < below
         ranges.append(f"< {below:g}")
