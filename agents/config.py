@@ -31,17 +31,30 @@ string; such strings are refused with a hint).
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import types as types_module
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from agents.features import DEFAULT_SCALE, ResidualConfig
 from flexarm_env.task import DEFAULT_MAX_TRACKING_ERROR
+from flexarm_env.validate import check_ints, check_keys
 
-__all__ = ["ALGOS", "ConfigError", "EnvConfig", "TrainConfig", "default_hyperparams_dir", "load_config"]
+__all__ = [
+    "ALGOS",
+    "ConfigError",
+    "EnvConfig",
+    "TrainConfig",
+    "default_hyperparams_dir",
+    "load_config",
+    "merge_settings",
+    "parse_set",
+    "parse_value",
+]
 
 ALGOS = ("sac", "td3", "ppo")
 ENV_ID = "FlexLinkResidual-v0"
@@ -69,6 +82,35 @@ _ALGO_KEYS: dict[str, dict[str, tuple[type, ...]]] = {
 }  # fmt: skip
 _OFF_POLICY = ("sac", "td3")
 
+# the range of every number a file or --set gives: key -> (low, high, low excluded); "auto" strings pass through.
+# The bounds keep a run within a machine (memory: buffer_size, n_steps, n_envs; time: the step counts) and the
+# algorithms within their meaning (gamma, tau, gae_lambda in (0, 1]).
+BIG = 1_000_000_000
+_RANGES: dict[str, tuple[float, float, bool]] = {
+    "n_timesteps": (1, BIG, False), "n_envs": (1, 64, False), "eval_freq": (1, BIG, False),
+    "n_eval_episodes": (1, 1000, False), "checkpoint_freq": (1, BIG, False), "warmup_steps": (0, 10_000_000, False),
+    "warmup_noise": (0.0, 10.0, False), "warmup_gradient_steps": (0, 10_000_000, False),
+    "learning_rate": (0.0, 1.0, True), "buffer_size": (1, 5_000_000, False), "learning_starts": (0, 10_000_000, False),
+    "batch_size": (1, 65_536, False), "tau": (0.0, 1.0, True), "gamma": (0.0, 1.0, True),
+    "train_freq": (1, 1_000_000, False), "gradient_steps": (-1, 10_000, False), "ent_coef": (0.0, 100.0, False),
+    "target_update_interval": (1, 1_000_000, False), "target_entropy": (-1000.0, 1000.0, False),
+    "policy_delay": (1, 1000, False), "target_policy_noise": (0.0, 10.0, False),
+    "target_noise_clip": (0.0, 10.0, False), "action_noise_std": (0.0, 10.0, False),
+    "n_steps": (1, 100_000, False), "n_epochs": (1, 1000, False), "gae_lambda": (0.0, 1.0, False),
+    "clip_range": (0.0, 10.0, True), "vf_coef": (0.0, 100.0, False), "max_grad_norm": (0.0, 1e6, True),
+    "target_kl": (0.0, 100.0, True), "log_std_init": (-20.0, 5.0, False),
+}  # fmt: skip
+MAX_LAYERS, MAX_WIDTH = 16, 4096  # net_arch: at most 16 hidden layers of 4096 units
+# the upper bounds of the env section (ResidualConfig checks each field's type and lower bound)
+MAX_DURATION = 600.0  # [s] an episode (the evaluation runs whole episodes: a longer one would not end)
+_ENV_MAXIMA: dict[str, float] = {
+    "duration": MAX_DURATION, "scale": 1e7, "decision_period": 10_000, "reward_scale": 1e6,
+    "residual_time_constant": 100.0, "slow_time_constant": 100.0, "observation_lowpass_hz": 1e6,
+    "base_disturbance_bandwidth": 1e6, "vibration_hp_start": MAX_DURATION, "max_tracking_error": 1e3,
+    **{k: 1e9 for k in ("smoothness_penalty", "residual_penalty", "vibration_penalty", "termination_penalty",
+                        "vibration_hp_penalty", "residual_hp_penalty")},
+}  # fmt: skip
+
 
 class ConfigError(ValueError):
     """A hyperparameter file or override that does not fit the schema."""
@@ -89,6 +131,13 @@ class EnvConfig(ResidualConfig):
     reward_weights: dict | None = None  # the env's reward weights; the YAMLs give the tracking term only
     scale: float | None = DEFAULT_SCALE  # [N m]
     reward_scale: float = 100.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name, most in _ENV_MAXIMA.items():
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, bool) and isinstance(value, (int, float)) and value > most:
+                raise ValueError(f"{name} must be <= {most:g}, got {value!r}")
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``gymnasium.make("FlexLinkResidual-v0", ...)``."""
@@ -173,10 +222,32 @@ def _check(where: str, key: str, value: Any, types: tuple[type, ...]) -> Any:
     return value
 
 
-def _check_keys(where: str, data: Mapping[str, Any], valid: Mapping[str, Any]) -> None:
-    unknown = sorted(set(data) - set(valid))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(valid)}")
+def _check_keys(where: str, data: Mapping[str, Any], valid: Any) -> None:
+    """Unknown keys, each with the nearest valid names (:func:`flexarm_env.validate.check_keys`)."""
+    try:
+        check_keys(where, data, list(valid))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _interval(low: float, high: float, open_low: bool) -> str:
+    return f"{'(' if open_low else '['}{low:g}, {high:g}]"
+
+
+def _check_range(where: str, key: str, value: Any) -> None:
+    """A number outside the key's range of :data:`_RANGES` (strings such as ``auto`` are the algorithm's)."""
+    if key not in _RANGES or isinstance(value, (str, bool)) or not isinstance(value, (int, float)):
+        return
+    low, high, open_low = _RANGES[key]
+    if not (math.isfinite(value) and (value > low if open_low else value >= low) and value <= high):
+        raise ConfigError(f"{where}: {key!r} must be in {_interval(low, high, open_low)}, got {value!r}")
+
+
+def _check_net_arch(where: str, arch: Any) -> tuple[int, ...]:
+    try:
+        return check_ints("'net_arch'", arch, minimum=1, maximum=MAX_WIDTH, max_length=MAX_LAYERS)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc} (a list of 1 to {MAX_LAYERS} layer widths in [1, {MAX_WIDTH}])") from None
 
 
 def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
@@ -194,12 +265,14 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
             run[key] = _check(where, key, value, _RUN_TYPES[key])
         else:
             hyper[key] = _check(where, key, value, algo_keys[key])
-    for key in ("n_timesteps", "n_envs", "eval_freq", "n_eval_episodes", "checkpoint_freq"):
-        if key in run and run[key] < 1:
-            raise ConfigError(f"{where}: {key!r} must be >= 1, got {run[key]}")
-    for key in ("warmup_steps", "warmup_gradient_steps"):
-        if key in run and run[key] < 0:
-            raise ConfigError(f"{where}: {key!r} must be >= 0, got {run[key]}")
+    for key, value in {**run, **hyper}.items():
+        _check_range(where, key, value)
+    if isinstance(hyper.get("ent_coef"), str) and not _is_auto(hyper["ent_coef"]):
+        raise ConfigError(
+            f"{where}: 'ent_coef' must be a number in [0, 100], 'auto' or 'auto_X', got {hyper['ent_coef']!r}"
+        )
+    if isinstance(hyper.get("target_entropy"), str) and hyper["target_entropy"] != "auto":
+        raise ConfigError(f"{where}: 'target_entropy' must be a number or 'auto', got {hyper['target_entropy']!r}")
     if (run.get("warmup_steps") or run.get("warmup_gradient_steps")) and algo not in _OFF_POLICY:
         raise ConfigError(f"{where}: the warm-up fills a replay buffer; it applies to {_OFF_POLICY} only, not {algo!r}")
     n_steps = run.get("n_timesteps", TrainConfig.n_timesteps)
@@ -209,10 +282,7 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
             f"give n_timesteps >= {run['warmup_steps']} (--timesteps) or a shorter warm-up (--set warmup_steps=N)"
         )
     if "net_arch" in run:
-        arch = run["net_arch"]
-        if not arch or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in arch):
-            raise ConfigError(f"{where}: 'net_arch' must be a non-empty list of positive ints, got {arch!r}")
-        run["net_arch"] = tuple(arch)
+        run["net_arch"] = _check_net_arch(where, run["net_arch"])
     if "env" in run:
         env = run["env"]
         _check_keys(f"{where}.env", env, _ENV_TYPES)
@@ -226,6 +296,17 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
 
 _RUN_SECTION_KEYS = ("eval_freq", "n_eval_episodes", "checkpoint_freq")
 _START_KEYS = ("zero_init", "warmup_steps", "warmup_noise", "warmup_gradient_steps")
+
+
+def _is_auto(text: str) -> bool:
+    """SB3's ``ent_coef`` strings: ``auto`` or ``auto_X`` with X a positive number (the initial value)."""
+    if text == "auto":
+        return True
+    head, _, number = text.partition("_")
+    try:
+        return head == "auto" and 0.0 < float(number) < math.inf
+    except ValueError:
+        return False
 
 
 def _run_settings(run: Mapping[str, Any], where: str) -> dict[str, Any]:
@@ -316,9 +397,60 @@ def load_config(
         if not isinstance(part, Mapping):
             raise ConfigError(f"{path} [{name}]: expected a mapping of settings, got {type(part).__name__}")
     data = {**from_zoo(algo, section, where), **_run_settings(run, f"{path.name} [{RUN_SECTION}]")}
-    for key, value in (overrides or {}).items():
-        if key == "env" and isinstance(value, Mapping):
-            data["env"] = {**dict(data.get("env") or {}), **value}
+    return build_config(algo, merge_settings(data, overrides or {}), where=where)
+
+
+def merge_settings(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` applied: a mapping merges into a mapping key by key (at any depth, so that
+    ``env.reward_weights.tracking`` changes one weight), anything else replaces."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merge_settings(out[key], value)
         else:
-            data[key] = value
-    return build_config(algo, data, where=where)
+            out[key] = value
+    return out
+
+
+# --------------------------------------------------------------------------- --set KEY=VALUE
+_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+# YAML 1.2's floats, which YAML 1.1 (PyYAML) reads as strings when they lack a dot (1e-3) or a sign in the exponent
+_FLOAT = re.compile(r"^[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$")
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` VALUE: YAML (``8``, ``0.5``, ``true``, ``null``, ``[64, 64]``, ``{tracking: 1.0}``, a string),
+    with YAML 1.2's numbers (``1e-3`` is a float, as in the YAML files it is not)."""
+    import yaml
+
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise ConfigError(f"VALUE is not valid YAML ({problem})") from None
+    if isinstance(value, str) and _FLOAT.match(value.strip()):
+        return float(value)
+    return value
+
+
+def parse_set(pairs: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` pairs as nested settings: ``a.b.c=V`` is ``{a: {b: {c: V}}}`` (the keys of
+    :func:`build_config`, the env section's under ``env.``); later pairs win; VALUE by :func:`parse_value`."""
+    out: dict[str, Any] = {}
+    for key, text in pairs:
+        if not _KEY.match(key):
+            raise ConfigError(f"argument --set: {key}={text}: KEY must be names joined by dots (env.scale)")
+        try:
+            value = parse_value(text)
+        except ConfigError as exc:
+            raise ConfigError(f"argument --set: {key}={text}: {exc}") from None
+        *parents, last = key.split(".")
+        node = out
+        for i, name in enumerate(parents):
+            if not isinstance(node.setdefault(name, {}), dict):
+                raise ConfigError(f"argument --set: {key}: {'.'.join(parents[: i + 1])} is set to a value, not a "
+                                  "section")  # fmt: skip
+            node = node[name]
+        node[last] = merge_settings(node[last], value) if isinstance(node.get(last), dict) and isinstance(
+            value, Mapping) else value  # fmt: skip
+    return out

@@ -106,10 +106,14 @@ def check_bool(name: str, value: Any) -> bool:
 
 
 def nearest_names(word: Any, names: Any, n: int = 3) -> list[str]:
-    """Up to ``n`` of ``names`` closest to ``word`` (:func:`difflib.get_close_matches`), the closest first."""
+    """Up to ``n`` of ``names`` closest to ``word`` (:func:`difflib.get_close_matches`, ignoring case), the closest
+    first."""
     import difflib
 
-    return difflib.get_close_matches(str(word), [str(x) for x in names], n=n, cutoff=0.6)
+    by_lower: dict[str, str] = {}
+    for x in names:
+        by_lower.setdefault(str(x).lower(), str(x))
+    return [by_lower[c] for c in difflib.get_close_matches(str(word).lower(), list(by_lower), n=n, cutoff=0.6)]
 
 
 def _did_you_mean(word: Any, names: Any) -> str:
@@ -143,7 +147,7 @@ def check_ints(
 
 def check_keys(name: str, mapping: Any, valid: Any) -> None:
     """A ``TypeError`` unless ``mapping`` is a mapping, a ``ValueError`` if it has a key outside ``valid``: the message
-    names each unknown key with the nearest valid ones, then every valid key."""
+    names the unknown keys, the nearest valid ones, then every valid key."""
     from collections.abc import Mapping
 
     if not isinstance(mapping, Mapping):
@@ -151,6 +155,6 @@ def check_keys(name: str, mapping: Any, valid: Any) -> None:
     valid = [str(k) for k in valid]
     unknown = sorted(str(k) for k in mapping if str(k) not in valid)
     if unknown:
-        hints = "".join(f"; {k!r}: did you mean {' or '.join(repr(c) for c in nearest_names(k, valid))}?"
-                        for k in unknown if nearest_names(k, valid))  # fmt: skip
-        raise ValueError(f"{name}: unknown key(s) {unknown}; valid keys: {sorted(valid)}{hints}")
+        near = [c for k in unknown for c in nearest_names(k, valid)]
+        hint = f"nearest {', '.join(repr(c) for c in dict.fromkeys(near))}; all " if near else ""
+        raise ValueError(f"{name}: unknown key(s) {unknown}; valid keys: {hint}{sorted(valid)}")
