@@ -117,9 +117,9 @@ def _torch_state(model: Any, rng: dict[str, Any]) -> bytes:
     return buf.getvalue()
 
 
-def save_checkpoint(out: Path, model: Any, env: Any, eval_env: Any, evaluation: Any, warm_done: int) -> Path:
-    """Write the checkpoint of the run in ``out`` at ``model.num_timesteps`` (see the module docstring) and remove
-    the older ones; returns its folder."""
+def save_checkpoint(out: Path, model: Any, eval_env: Any, evaluation: Any, warm_done: int) -> Path:
+    """Write the checkpoint of the run in ``out`` at ``model.num_timesteps`` (see the module docstring; the training
+    env is ``model.env``) and remove the older ones; returns its folder."""
     steps = int(model.num_timesteps)
     folder = out / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)

@@ -1,28 +1,35 @@
 """The ``flexarm`` command line: reproduce the paper's experiment, benchmark controllers on the mismatch scenarios,
-sweep a plant parameter.
+sweep a plant parameter, compile the simulator's kernels ahead of time.
 
 ::
 
     flexarm reproduce --out DIR [--duration S] [--modes N] [--observation state|sensors] [--strict]
-    flexarm evaluate --controller {composite,computed_torque,pd,all} --out DIR [--scenario NAME|all] [--seeds N]
-                     [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME] [--modes N]
-                     [--bootstrap B] [--observation state|sensors] [--no-progress] [--model PATH [--trust-pickle]]
-                     [--backend serial|ray] [--address ADDR]
-    flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds N] [--seed-offset K]
+    flexarm evaluate --controller {composite,computed_torque,pd,residual,all} --out DIR [--scenario NAME|all]
+                     [--seeds I|A:B ...] [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME]
+                     [--modes N] [--bootstrap B] [--observation state|sensors] [--no-progress]
+                     [--model PATH [--trust-pickle]] [--backend serial|ray] [--address ADDR]
+    flexarm sweep --controller NAME --param P --values V1 V2 ... --out DIR [--seeds I|A:B ...] [--seed-offset K]
                   [--base-scenario NAME] [--level L] [--duration S] [--reference NAME] [--modes N] [--no-progress]
+    flexarm warmup [--no-progress]
 
-Run ``flexarm SUBCOMMAND --help`` for the details. Every error is one line on stderr, ``flexarm CMD: error: ...``,
-with exit status 2 for a usage error (a bad argument, file or setting) and no traceback; an interrupted command
-exits with 130. The heavy imports (the controllers, the figures) happen
-inside the subcommands, and nothing here imports torch or stable-baselines3: a future RL subcommand must import
-them lazily too, so that the classical commands run without the ``agents`` extra.
+and the residual-RL commands of :mod:`agents.rl_cli` (train, compare, tune, convert-model). Run ``flexarm
+SUBCOMMAND --help`` for the details. Every expected error is one line on stderr, ``flexarm CMD: error: ...``, with
+exit status 2 (a bad argument, file or setting, a full disk) and no traceback; an interrupted command exits with
+130. A command that fails leaves no empty ``--out`` folder, and every file it writes is written atomically
+(:mod:`agents.files`). Every number has a range (:mod:`agents.cli_common`). The heavy imports (the controllers, the
+figures) happen inside the subcommands, and nothing here imports torch or stable-baselines3: the classical commands
+run without the ``agents`` extra. This module prints; the library logs (:mod:`logging`), shown on stderr here.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import logging
 import math
+import os
+import shutil
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -31,16 +38,22 @@ from typing import Any
 
 import flexarm_env
 from agents.cli_common import (
+    BOOTSTRAP_MAX,
+    DURATION_MAX,
+    MODES_MAX,
+    SAMPLES_MAX,
     CommandError,
     _add_backend_arguments,
     _float,
-    _nonnegative_int,
     _Parser,
-    _positive_int,
-    _seconds,
     check_out,
+    integer,
     make_out,
     require_agents_extra,
+    seconds,
+    seed_item,
+    select_seeds,
+    table,
 )
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
 from flexarm_env.scenarios import NOMINAL
@@ -49,7 +62,7 @@ __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_
 
 # the classical controllers `evaluate` and `sweep` can run and the sweep's parameters (baselines.catalog, a table
 # that imports nothing heavy; the factories are baselines.robustness.CONTROLLERS). `evaluate --controller residual
-# --model PATH` adds a trained residual policy (agents.train.ResidualPolicy) on top of the composite law.
+# --model PATH` adds a trained residual policy (agents.policy.ResidualPolicy) on top of the composite law.
 RESIDUAL = "residual"
 CONTROLLERS = CONTROLLER_CLASSES
 ALL = "all"
@@ -62,6 +75,13 @@ KEY_METRICS = (
     ("rms_torque", "N m"),
     ("saturation_count", "steps"),
 )
+# the range of each sweep parameter's values (a delay of 1e6 s would allocate a buffer of 1e9 steps)
+SWEEP_RANGES: dict[str, tuple[float, float]] = {
+    "payload_mass": (0.0, 10.0), "friction": (0.0, 100.0), "ei_scale": (0.01, 100.0), "hub_scale": (0.01, 100.0),
+    "delay": (0.0, 1.0), "damping": (0.0, 1.0),
+}  # fmt: skip
+SWEEP_VALUES_MAX = 100
+TEST_SEED_SET = "TEST_SEEDS"
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -81,12 +101,19 @@ def resolve_scenarios(name: str) -> list[tuple[str, dict[str, Any]]]:
     if name == ALL:
         return [(n, {"scenario": n}) for n in names]
     if name not in names:
-        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(valid_scenario_names())}")
+        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(valid_scenario_names())}"
+                         f"{_did_you_mean(name, names)}")  # fmt: skip
     return [(name, {"scenario": name})]
 
 
-# --------------------------------------------------------------------------- argument types
-# --------------------------------------------------------------------------- parser
+def _did_you_mean(word: str, names: Sequence[str]) -> str:
+    from flexarm_env.validate import nearest_names
+
+    close = nearest_names(word, names)
+    return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
+
+
+# --------------------------------------------------------------------------- the parser, one function per command
 def build_parser() -> argparse.ArgumentParser:
     """The ``flexarm`` argument parser with its subcommands."""
     parser = _Parser(
@@ -98,10 +125,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {flexarm_env.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
-    from agents import rl_cli  # train and compare; imports no torch/SB3 until they run
+    from agents import rl_cli  # train, compare, tune, convert-model; imports no torch/SB3 until they run
 
     rl_cli.register(sub)
+    _add_reproduce(sub)
+    _add_evaluate(sub)
+    _add_sweep(sub)
+    _add_warmup(sub)
+    return parser
 
+
+def _out_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+
+
+def _modes_argument(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--modes", type=integer(1, MODES_MAX), default=2, metavar="N",
+                   help=f"assumed modes {what}, 1 to {MODES_MAX} (default: 2, as in the paper)")  # fmt: skip
+
+
+def _observation_argument(p: argparse.ArgumentParser, extra: str = "") -> None:
+    p.add_argument("--observation", choices=("state", "sensors"), default="state",
+                   help="what the controllers read: the modal state (default, the paper's) or the measured outputs "
+                   "(encoder, tachometer, strain gauge, tip accelerometer) through a Kalman "
+                   f"observer{extra}")  # fmt: skip
+
+
+def _add_reproduce(sub: Any) -> None:
     rep = sub.add_parser(
         "reproduce",
         help="reproduce the paper's section-5 experiment (Figs. 3-5) and write figures and metrics.json",
@@ -114,39 +164,27 @@ def build_parser() -> argparse.ArgumentParser:
             "vibration ratio >= 5) into DIR and prints a summary."
         ),
     )
-    rep.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
-    rep.add_argument(
-        "--duration",
-        type=_seconds(1.0),
-        default=5.0,
-        metavar="S",
-        help="simulated time in seconds, > 1 (default: 5, as in the paper)",
-    )
-    rep.add_argument(
-        "--modes",
-        type=_positive_int,
-        default=2,
-        metavar="N",
-        help="assumed modes of the plant and of the controller's design model (default: 2, as in the paper)",
-    )
-    rep.add_argument(
-        "--observation",
-        choices=("state", "sensors"),
-        default="state",
-        help="what the controllers read: the modal state (default, the paper's) or the measured outputs (encoder, "
-        "tachometer, strain gauge, tip accelerometer) through a Kalman observer",
-    )
-    rep.add_argument(
-        "--strict", action="store_true", help="exit with status 1 if a target is not met (default: always 0)"
-    )
-    rep.set_defaults(handler=_cmd_reproduce, parser=rep)
+    _out_argument(rep)
+    rep.add_argument("--duration", type=seconds(1.0), default=5.0, metavar="S",
+                     help=f"simulated time in seconds, in (1, {DURATION_MAX:g}] (default: 5, as in the "
+                     "paper)")  # fmt: skip
+    _modes_argument(rep, "of the plant and of the controller's design model")
+    _observation_argument(rep)
+    rep.add_argument("--strict", action="store_true", help="exit with status 1 if a target is not met (default: 0)")
+    rep.set_defaults(handler=_cmd_reproduce, parser=rep, usage_via_parser=True)
 
-    scenario_names = valid_scenario_names()
+
+def _seed_arguments(p: argparse.ArgumentParser) -> None:
     n_test = len(flexarm_env.TEST_SEEDS)
-    seeds_help = (
-        f"number of seeds, taken from flexarm_env.TEST_SEEDS (the {n_test} evaluation seeds, disjoint from "
-        "TRAIN_SEEDS): TEST_SEEDS[K:K+N] with K = --seed-offset"
-    )
+    p.add_argument("--seeds", type=seed_item, nargs="+", default=None, metavar="N",
+                   help=f"the seeds, by index into flexarm_env.TEST_SEEDS (the {n_test} evaluation seeds, disjoint "
+                   "from TRAIN_SEEDS): indices I and ranges A:B, each shifted by --seed-offset K; one number N alone "
+                   "is the first N, TEST_SEEDS[K:K+N] (default: 10)")  # fmt: skip
+    p.add_argument("--seed-offset", type=integer(0, n_test - 1), default=0, metavar="K",
+                   help="added to every index of --seeds (default: 0)")  # fmt: skip
+
+
+def _add_evaluate(sub: Any) -> None:
     ev = sub.add_parser(
         "evaluate",
         help="robustness benchmark: controllers x scenarios over N seeds; table, CSV/JSON and figure in DIR",
@@ -165,67 +203,39 @@ def build_parser() -> argparse.ArgumentParser:
             "tracking error with CIs), and prints the table."
         ),
     )
-    ev.add_argument(
-        "--controller",
-        required=True,
-        choices=[*CONTROLLERS, RESIDUAL, ALL],
-        help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items())
-        + "; residual: a trained residual policy on top of the composite law (needs --model); all: the three "
-        "classical ones",
-    )
-    ev.add_argument(
-        "--model",
-        type=Path,
-        default=None,
-        metavar="PATH",
-        help="with --controller residual: a run folder of `flexarm train` or a policy .json (with its .pt)",
-    )
-    ev.add_argument(
-        "--trust-pickle",
-        action="store_true",
-        help="also load an SB3 .zip / vecnormalize.pkl: they are pickled and run any code they carry, so only "
-        "files you trust (convert them once with `flexarm convert-model`)",
-    )
-    scenario_help = (
-        f"the plant scenario, one of: {', '.join(scenario_names)} ('all' runs each in turn; with --randomize, "
-        "nominal and the scenarios that have ranges)"
-    )
+    ev.add_argument("--controller", required=True, choices=[*CONTROLLERS, RESIDUAL, ALL],
+                    help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items())
+                    + "; residual: a trained residual policy on top of the composite law (needs --model); all: the "
+                    "three classical ones")  # fmt: skip
+    ev.add_argument("--model", type=Path, default=None, metavar="PATH",
+                    help="with --controller residual: a run folder of `flexarm train` or of rl-zoo3, or a policy "
+                    ".json (with its .pt)")  # fmt: skip
+    ev.add_argument("--trust-pickle", action="store_true",
+                    help="also load an SB3 .zip / vecnormalize.pkl (or an rl-zoo3 run): they are pickled and run any "
+                    "code they carry, so only files you trust (convert them once with `flexarm "
+                    "convert-model`)")  # fmt: skip
+    scenario_help = (f"the plant scenario, one of: {', '.join(valid_scenario_names())} ('all' runs each in turn; with "
+                     "--randomize, nominal and the scenarios that have ranges)")  # fmt: skip
     ev.add_argument("--scenario", default=NOMINAL, metavar="NAME", help=f"{scenario_help} (default: {NOMINAL})")
-    ev.add_argument("--seeds", type=_positive_int, default=10, metavar="N", help=f"{seeds_help} (default: 10)")
-    ev.add_argument(
-        "--seed-offset", type=_nonnegative_int, default=0, metavar="K", help="first index into TEST_SEEDS (default: 0)"
-    )
-    ev.add_argument(
-        "--level",
-        default="medium",
-        choices=list(flexarm_env.LEVELS),
-        help="severity of the scenarios (default: medium)",
-    )
-    ev.add_argument(
-        "--randomize",
-        action="store_true",
-        help="draw each seed's plant from the scenario's ranges at the level (domain randomisation); a scenario "
-        "without ranges is an error, except nominal, which stays the reference",
-    )
-    ev.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+    _seed_arguments(ev)
+    ev.add_argument("--level", default="medium", choices=list(flexarm_env.LEVELS),
+                    help="severity of the scenarios (default: medium)")  # fmt: skip
+    ev.add_argument("--randomize", action="store_true",
+                    help="draw each seed's plant from the scenario's ranges at the level (domain randomisation); a "
+                    "scenario without ranges is an error, except nominal, which stays the reference")  # fmt: skip
+    _out_argument(ev)
     _add_run_arguments(ev)
     _add_backend_arguments(ev, "each scenario x controller block")
-    ev.add_argument(
-        "--observation",
-        choices=("state", "sensors"),
-        default="state",
-        help="what the controllers read: the modal state (default) or the measured outputs through a Kalman "
-        "observer (a --model must have been trained on the same observation)",
-    )
-    ev.add_argument(
-        "--bootstrap",
-        type=_positive_int,
-        default=2000,
-        metavar="B",
-        help="bootstrap resamples of each confidence interval (default: 2000)",
-    )
-    ev.set_defaults(handler=_cmd_evaluate, parser=ev)
+    _observation_argument(ev, " (a --model must have been trained on the same observation)")
+    ev.add_argument("--bootstrap", type=integer(1, BOOTSTRAP_MAX), default=2000, metavar="B",
+                    help=f"bootstrap resamples of each confidence interval, 1 to {BOOTSTRAP_MAX} (default: "
+                    "2000)")  # fmt: skip
+    ev.set_defaults(handler=_cmd_evaluate, parser=ev, usage_via_parser=True)
 
+
+def _add_sweep(sub: Any) -> None:
+    params = "; ".join(f"{k}: {d} [{u}], {SWEEP_RANGES[k][0]:g} to {SWEEP_RANGES[k][1]:g}"
+                       for k, (d, u) in SWEEP_PARAMS.items())  # fmt: skip
     sw = sub.add_parser(
         "sweep",
         help="vary one plant parameter and write the controller's degradation curve to DIR/sweep.json, sweep.png",
@@ -234,116 +244,126 @@ def build_parser() -> argparse.ArgumentParser:
             "plant, by default the nominal one, with that parameter set), N seeds each (TEST_SEEDS[K:K+N]), plus "
             "the nominal plant as the reference. Per value: IQM and 95 % bootstrap CI over the seeds of the RMS "
             "tracking error, vibration RMS, RMS torque and saturated steps, and the ratio to the nominal plant. "
-            "Parameters: "
-            + "; ".join(f"{k}: {d} [{u}]" for k, (d, u) in SWEEP_PARAMS.items())
-            + ". Writes DIR/sweep.json "
-            "and DIR/sweep.png (tracking error and vibration against the parameter with CI bands) and prints a "
-            "table."
+            f"Parameters: {params}. Writes DIR/sweep.json and DIR/sweep.png (tracking error and vibration against "
+            "the parameter with CI bands) and prints a table."
         ),
     )
     sw.add_argument("--controller", required=True, choices=list(CONTROLLERS), help="the controller to sweep")
     sw.add_argument("--param", required=True, choices=list(SWEEP_PARAMS), help="the plant parameter to vary")
-    sw.add_argument(
-        "--values", required=True, type=_float, nargs="+", metavar="V", help="the parameter's values, in its unit"
-    )
-    sw.add_argument("--seeds", type=_positive_int, default=10, metavar="N", help=f"{seeds_help} (default: 10)")
-    sw.add_argument(
-        "--seed-offset", type=_nonnegative_int, default=0, metavar="K", help="first index into TEST_SEEDS (default: 0)"
-    )
-    sw.add_argument(
-        "--base-scenario",
-        default=NOMINAL,
-        metavar="NAME",
-        help=f"the scenario whose fixed plant the parameter is set on (default: {NOMINAL})",
-    )
-    sw.add_argument(
-        "--level",
-        default="medium",
-        choices=list(flexarm_env.LEVELS),
-        help="level of the base scenario (default: medium)",
-    )
-    sw.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+    sw.add_argument("--values", required=True, type=_float, nargs="+", metavar="V",
+                    help=f"the parameter's values, in its unit and range (at most {SWEEP_VALUES_MAX})")  # fmt: skip
+    _seed_arguments(sw)
+    sw.add_argument("--base-scenario", default=NOMINAL, metavar="NAME",
+                    help=f"the scenario whose fixed plant the parameter is set on (default: {NOMINAL})")  # fmt: skip
+    sw.add_argument("--level", default="medium", choices=list(flexarm_env.LEVELS),
+                    help="level of the base scenario (default: medium)")  # fmt: skip
+    _out_argument(sw)
     _add_run_arguments(sw)
-    sw.set_defaults(handler=_cmd_sweep, parser=sw)
-    return parser
+    sw.set_defaults(handler=_cmd_sweep, parser=sw, usage_via_parser=True)
+
+
+def _add_warmup(sub: Any) -> None:
+    wu = sub.add_parser(
+        "warmup",
+        help="compile the simulator's kernels for the variants most runs meet, ahead of time",
+        description=(
+            "Build and step FlexLink-v0 (default; randomised combined; observation='sensors') and FlexArm-v0 "
+            "(default; randomised combined), one env and a batched one each, so that numba compiles (and caches) "
+            "their kernels now rather than in the first run that needs them. A variant already in the cache "
+            "loads in a moment."
+        ),
+    )
+    wu.add_argument("--no-progress", action="store_true", help="no progress bar")
+    wu.set_defaults(handler=_cmd_warmup, parser=wu, usage_via_parser=True)
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The episode options shared by evaluate and sweep."""
-    p.add_argument(
-        "--reference",
-        default="sine",
-        choices=sorted(flexarm_env.REFERENCES),
-        metavar="NAME",
-        help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
-        "(default: sine, the paper's sin 2 pi t)",
-    )
-    p.add_argument(
-        "--duration", type=_seconds(0.0), default=5.0, metavar="S", help="episode length in seconds (default: 5)"
-    )
-    p.add_argument(
-        "--modes",
-        type=_positive_int,
-        default=2,
-        metavar="N",
-        help="modes of the nominal model, i.e. of the controller's design model and the observation; a scenario "
-        "may give the plant more (default: 2)",
-    )
-    p.add_argument(
-        "--no-progress", action="store_true", help="hide the progress bar (it is also hidden when stderr is not a TTY)"
-    )
+    p.add_argument("--reference", default="sine", choices=sorted(flexarm_env.REFERENCES), metavar="NAME",
+                   help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
+                   "(default: sine, the paper's sin 2 pi t)")  # fmt: skip
+    p.add_argument("--duration", type=seconds(0.0), default=5.0, metavar="S",
+                   help=f"episode length in seconds, in (0, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
+    _modes_argument(p, "of the plant and of the controllers' design model")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-# --------------------------------------------------------------------------- output helpers
-def _fmt(value: Any) -> str:
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return f"{value:.4g}" if math.isfinite(value) else str(value)
-    return str(value)
-
-
-def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    cells = [list(header)] + [[_fmt(c) for c in row] for row in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    lines = [
-        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
-        for r in cells
-    ]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- subcommands
+# --------------------------------------------------------------------------- reproduce
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from baselines.reproduce import run_reproduction
 
-    make_out(args.out)
-    result = run_reproduction(args.out, duration=args.duration, n_modes=args.modes, observation=args.observation)
+    out = make_out(args.out)
+    with _staging(out) as stage:  # written into a scratch folder, each file then renamed into --out
+        result = run_reproduction(stage, duration=args.duration, n_modes=args.modes, observation=args.observation)
+        _fix_paths(stage / "metrics.json", out)
+        for path in stage.iterdir():
+            os.replace(path, out / path.name)
     mc, ma = result["controllers"]["composite"], result["controllers"]["computed_torque"]
     rows = [(f"{k} [{unit}]", mc[k], ma[k]) for k, unit in KEY_METRICS]
     fed = ", output feedback on the sensors" if args.observation == "sensors" else ""
     print(f"Wang et al. sec. 5 reproduction: {args.duration:g} s, {args.modes} modes{fed}")
-    print(_table(("metric", "composite", "computed_torque (ablation)"), rows))
-    print(f"vibration ratio (ablation / composite): {_fmt(result['vibration_ratio'])}")
+    print(table(("metric", "composite", "computed_torque (ablation)"), rows))
+    print(f"vibration ratio (ablation / composite): {_fmt_number(result['vibration_ratio'])}")
     for name, t in result["targets"].items():
         status = "met" if t["met"] else "NOT met"
-        print(f"target {name} {t['comparison']} {t['threshold']:g}: {_fmt(t['value'])} -> {status}")
+        print(f"target {name} {t['comparison']} {t['threshold']:g}: {_fmt_number(t['value'])} -> {status}")
     print(f"wall time: {result['wall_time_s']:.1f} s")
-    print(f"files in {Path(args.out).resolve()}:")
+    print(f"files in {out.resolve()}:")
     for path in result["files"].values():
         print(f"  {Path(path).name}")
     return 1 if args.strict and not result["all_targets_met"] else 0
 
 
-def _test_seeds(parser: argparse.ArgumentParser, n: int, offset: int) -> list[int]:
-    """``TEST_SEEDS[offset:offset + n]``, or a usage error if that runs past the end."""
-    seeds = flexarm_env.TEST_SEEDS
-    if offset + n > len(seeds):
-        parser.error(f"--seed-offset {offset} + --seeds {n} exceeds the {len(seeds)} seeds of flexarm_env.TEST_SEEDS")
-    return list(seeds[offset : offset + n])
+def _fmt_number(x: float) -> str:
+    return f"{x:.4g}" if math.isfinite(x) else str(x)
+
+
+class _staging:
+    """A scratch folder in ``out`` for writers that take a folder; removed on leaving (its files moved out by the
+    caller). An OSError inside (a full disk) becomes a WriteError that names ``out``."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / f".tmp-{os.getpid()}-stage"
+
+    def __enter__(self) -> Path:
+        self.path.mkdir(parents=True, exist_ok=True)
+        return self.path
+
+    def __exit__(self, kind: Any, exc: Any, tb: Any) -> None:
+        from agents.files import WriteError
+
+        shutil.rmtree(self.path, ignore_errors=True)
+        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+            raise WriteError(self.path.parent, exc) from None
+
+
+def _fix_paths(path: Path, out: Path) -> None:
+    """metrics.json names its files by path: the final ones, not the scratch folder's (rewritten atomically)."""
+    from agents.files import write_text
+
+    data = json.loads(path.read_text())
+    data["files"] = {k: str(out / Path(v).name) for k, v in data.get("files", {}).items()}
+    write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+# --------------------------------------------------------------------------- evaluate and sweep
+def _test_seeds(args: argparse.Namespace) -> tuple[list[int], str]:
+    """The seeds of ``--seeds`` (default: the first 10) from TEST_SEEDS, and how to name them."""
+    from agents.cli_common import SeedItem
+
+    items = args.seeds if args.seeds is not None else [SeedItem((0, 10, False))]
+    return select_seeds(items, flexarm_env.TEST_SEEDS, TEST_SEED_SET, args.seed_offset, legacy_count=True)
+
+
+def _check_samples(n_seeds: int, duration: float) -> None:
+    """A usage error if one batched rollout would record more than SAMPLES_MAX samples (its memory)."""
+    from flexarm_env.task import DEFAULT_DT
+
+    steps = round(duration / DEFAULT_DT)
+    samples = steps * (n_seeds + 10)
+    if samples > SAMPLES_MAX:
+        raise CommandError(f"argument --duration: {duration:g} s x {n_seeds} seeds would record {samples:.3g} samples "
+                           f"per channel; at most {SAMPLES_MAX:.3g} (fewer seeds or a shorter run)")  # fmt: skip
 
 
 def _ci(value: float, lo: float, hi: float) -> str:
@@ -383,7 +403,7 @@ _SUMMARY_HEADER = (
 )  # fmt: skip
 
 
-def _check_plants(parser: argparse.ArgumentParser, scenarios: Sequence[str], n_modes: int, level: str) -> None:
+def _check_plants(scenarios: Sequence[str], n_modes: int, level: str) -> None:
     """Build each scenario's env once with the nominal model's modes: a bad combination (e.g. --modes 5 on a
     scenario whose plant has 4) is a usage error before anything runs."""
     from flexarm_env.env import FlexLinkEnv
@@ -392,82 +412,112 @@ def _check_plants(parser: argparse.ArgumentParser, scenarios: Sequence[str], n_m
         try:
             FlexLinkEnv(n_modes=n_modes, scenario=name, level=level).close()
         except ValueError as exc:
-            parser.error(f"argument --modes: scenario {name!r}: {exc}")
+            raise CommandError(f"argument --modes: scenario {name!r}: {exc}") from None
+
+
+def _evaluate_scenarios(args: argparse.Namespace) -> list[str]:
+    """The scenarios ``--scenario`` (and ``--randomize``) select, nominal first (the reference of the ratios)."""
+    from flexarm_env.scenarios import get_scenario
+
+    try:
+        scenarios = [name for name, _ in resolve_scenarios(args.scenario)]
+    except ValueError as exc:
+        raise CommandError(f"argument --scenario: {exc}") from None
+    if args.randomize:
+        if args.scenario == ALL:
+            scenarios = [n for n in scenarios if n == NOMINAL or get_scenario(n).ranges(args.level)]
+        elif args.scenario != NOMINAL and not get_scenario(args.scenario).ranges(args.level):
+            randomisable = [n for n in available_scenarios() if get_scenario(n).ranges(args.level)]
+            raise CommandError(f"argument --randomize: scenario {args.scenario!r} has nothing to randomise; valid: "
+                               f"{', '.join(randomisable)}")  # fmt: skip
+    if NOMINAL not in scenarios:
+        scenarios.insert(0, NOMINAL)
+    return scenarios
+
+
+def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
+    """``{name: factory or name}`` of ``--controller`` (and ``--model``), every option combination checked."""
+    if args.address is not None and args.backend != "ray":
+        raise CommandError("argument --address: only with --backend ray")
+    if args.controller != RESIDUAL and args.model is not None:
+        raise CommandError("argument --model: only with --controller residual")
+    if args.controller == RESIDUAL and args.model is None:
+        raise CommandError("argument --model: required with --controller residual")
+    names = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    if args.controller != RESIDUAL:
+        return {c: c for c in names}
+    from agents.model_io import ModelLoadError
+    from agents.policy import residual_controller_factory  # imports torch and SB3
+
+    try:
+        return {RESIDUAL: residual_controller_factory(args.model, trust_pickle=args.trust_pickle)}
+    except ModelLoadError as exc:
+        raise CommandError(f"argument --model: {exc}") from None
+
+
+def _progress_bar(runs: list[str], disable: bool) -> Any:
+    """A bar over ``runs`` whose postfix names the run in progress; ``bar.advance()`` after each."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(runs), unit="run", disable=True if disable else None)
+    bar.set_postfix_str(runs[0], refresh=False)
+
+    def advance(*_: Any) -> None:
+        bar.update(1)
+        if bar.n < len(runs):
+            bar.set_postfix_str(runs[bar.n])
+
+    bar.advance = advance
+    return bar
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if args.controller == RESIDUAL:
         require_agents_extra()
-    try:
-        scenarios = [name for name, _ in resolve_scenarios(args.scenario)]
-    except ValueError as exc:
-        args.parser.error(f"argument --scenario: {exc}")
-    seeds = _test_seeds(args.parser, args.seeds, args.seed_offset)
-
-    from tqdm import tqdm
-
-    from baselines import robustness
-    from baselines.reproduce import package_version, write_json
-    from flexarm_env.scenarios import get_scenario
-
-    if args.randomize:
-        if args.scenario == ALL:
-            scenarios = [n for n in scenarios if n == NOMINAL or get_scenario(n).ranges(args.level)]
-        elif args.scenario != NOMINAL and not get_scenario(args.scenario).ranges(args.level):
-            randomisable = [n for n in available_scenarios() if get_scenario(n).ranges(args.level)]
-            args.parser.error(
-                f"argument --randomize: scenario {args.scenario!r} has nothing to randomise; valid: "
-                f"{', '.join(randomisable)}"
-            )
-    if NOMINAL not in scenarios:
-        scenarios.insert(0, NOMINAL)  # the reference of the degradation factors
-    names = list(CONTROLLERS) if args.controller == ALL else [args.controller]
-    if args.address is not None and args.backend != "ray":
-        args.parser.error("argument --address: only with --backend ray")
-    if args.controller != RESIDUAL and args.model is not None:
-        args.parser.error("argument --model: only with --controller residual")
-    if args.controller == RESIDUAL and args.model is None:
-        args.parser.error("argument --model: required with --controller residual")
+    scenarios = _evaluate_scenarios(args)
+    seeds, seed_set = _test_seeds(args)
+    _check_samples(len(seeds), args.duration)
     check_out(args.out)
     if args.backend == "ray":
         from agents.grid import require_ray
 
         require_ray()
-    _check_plants(args.parser, scenarios, args.modes, args.level)
-    if args.controller == RESIDUAL:
-        from agents.model_io import ModelLoadError
-        from agents.train import residual_controller_factory  # imports torch and SB3
-
-        try:
-            factory = residual_controller_factory(args.model, trust_pickle=args.trust_pickle)
-        except ModelLoadError as exc:
-            args.parser.error(f"argument --model: {exc}")
-    # the factories, passed explicitly (a built-in name resolves to baselines.robustness.CONTROLLERS)
-    controllers = {c: (factory if c == RESIDUAL else c) for c in names}
+    _check_plants(scenarios, args.modes, args.level)
+    controllers = _evaluate_controllers(args)
     out = make_out(args.out)
+    from baselines import robustness
 
     spec = robustness.EvalSpec(level=args.level, randomize=args.randomize, duration=args.duration,
                                reference=args.reference, n_modes=args.modes, observation=args.observation)  # fmt: skip
-    runs = [f"{s} / {c}" for s in scenarios for c in controllers]
-    bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
-    bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
-
-    def progress(scenario: str, controller: str) -> None:
-        bar.update(1)
-        if bar.n < len(runs):
-            bar.set_postfix_str(runs[bar.n])
-
-    with bar:
+    with _progress_bar([f"{s} / {c}" for s in scenarios for c in controllers], args.no_progress) as bar:
         if args.backend == "serial":
-            results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=progress)
+            results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=bar.advance)
         else:
             from agents import grid
 
             options = {"seeds": seeds, **dataclasses.asdict(spec)}
-            results = grid.evaluate_grid(scenarios, names, options, args.backend, args.address, model=args.model,
-                                         trust_pickle=args.trust_pickle, progress=progress)  # fmt: skip
+            results = grid.evaluate_grid(scenarios, list(controllers), options, args.backend, args.address,
+                                         model=args.model, trust_pickle=args.trust_pickle,
+                                         progress=bar.advance)  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
+    config = {"env_id": "FlexLink-v0", "scenarios": scenarios, "controllers": list(controllers), "level": args.level,
+              "randomize": args.randomize, "reference": args.reference, "duration_s": args.duration,
+              "n_modes": args.modes, "observation": args.observation, "seed_set": seed_set, "seeds": seeds,
+              "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
+              "confidence_interval": f"95 % percentile bootstrap, {args.bootstrap} resamples, seed 0"}  # fmt: skip
+    files = _write_evaluation(out, rows, results, config, start)
+    _print_evaluation(args, list(controllers), seed_set, rows, files, time.perf_counter() - start, out)
+    return 0
+
+
+def _write_evaluation(out: Path, rows: list[dict[str, Any]], results: Mapping[Any, Any], config: dict[str, Any],
+                      start: float) -> dict[str, Path]:  # fmt: skip
+    """robustness.csv, .md, .png and .json, each written atomically."""
+    from agents.files import atomic_path, write_text
+    from baselines import robustness
+    from baselines.reproduce import package_version, write_json
+
     episodes = [
         {"scenario": s, "controller": c, "randomized": e["randomized"], "seed": e["seed"], "steps": e["steps"],
          "terminated": e["terminated"], "termination_reason": e["termination_reason"], "metrics": e["metrics"],
@@ -475,148 +525,214 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         for (s, c), eps in results.items()
         for e in eps
     ]  # fmt: skip
-    files = {
-        "csv": robustness.write_csv(rows, out / "robustness.csv"),
-        "markdown": out / "robustness.md",
-        "figure": out / "robustness.png",
-        "json": out / "robustness.json",
-    }
-    files["markdown"].write_text(robustness.markdown_table(rows) + "\n")
-    robustness.plot_robustness(rows, files["figure"])
-    data = {
-        "command": "evaluate",
-        "package_version": package_version(),
-        "config": {
-            "env_id": "FlexLink-v0",
-            "scenarios": scenarios,
-            "controllers": names,
-            "level": args.level,
-            "randomize": args.randomize,
-            "reference": args.reference,
-            "duration_s": args.duration,
-            "n_modes": args.modes,
-            "observation": args.observation,
-            "seed_set": f"flexarm_env.TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]",
-            "seeds": seeds,
-            "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
-            "confidence_interval": f"95 % percentile bootstrap, {args.bootstrap} resamples, seed 0",
-        },
-        "rows": rows,
-        "episodes": episodes,
-        "wall_time_s": time.perf_counter() - start,
-        "files": {k: str(v.name) for k, v in files.items()},
-    }
-    write_json(files["json"], data)
+    files = {k: out / f"robustness.{ext}" for k, ext in (("csv", "csv"), ("markdown", "md"), ("figure", "png"),
+                                                        ("json", "json"))}  # fmt: skip
+    with atomic_path(files["csv"]) as tmp:
+        robustness.write_csv(rows, tmp)
+    write_text(files["markdown"], robustness.markdown_table(rows) + "\n")
+    with atomic_path(files["figure"]) as tmp:
+        robustness.plot_robustness(rows, tmp)
+    data = {"command": "evaluate", "package_version": package_version(), "config": config, "rows": rows,
+            "episodes": episodes, "wall_time_s": time.perf_counter() - start,
+            "files": {k: str(v.name) for k, v in files.items()}}  # fmt: skip
+    with atomic_path(files["json"]) as tmp:
+        write_json(tmp, data)
+    return files
 
+
+def _print_evaluation(args: argparse.Namespace, names: list[str], seed_set: str, rows: list[dict[str, Any]],
+                      files: dict[str, Path], wall: float, out: Path) -> None:  # fmt: skip
     print(
-        f"robustness of {', '.join(controllers)} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
+        f"robustness of {', '.join(names)} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
         f"{'output feedback on the sensors, ' if args.observation == 'sensors' else ''}"
-        f"level {args.level}{', randomised plants' if args.randomize else ''}, {len(seeds)} seeds "
-        f"(TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]); IQM [95 % bootstrap CI] over the seeds, "
-        "x nom = IQM / same controller's IQM on nominal"
+        f"level {args.level}{', randomised plants' if args.randomize else ''}, seeds {seed_set}; IQM [95 % "
+        "bootstrap CI] over the seeds, x nom = IQM / same controller's IQM on nominal"
     )
-    print(_table(("scenario", "controller", *_SUMMARY_HEADER), _summary_rows(rows, "scenario")))
-    print(f"\nwall time: {data['wall_time_s']:.1f} s; files in {out.resolve()}:")
+    print(table(("scenario", "controller", *_SUMMARY_HEADER), _summary_rows(rows, "scenario")))
+    print(f"\nwall time: {wall:.1f} s; files in {out.resolve()}:")
     for path in files.values():
         print(f"  {path.name}")
-    return 0
+
+
+def _sweep_plants(args: argparse.Namespace) -> list[Any]:
+    """The plant of every ``--values`` entry, each in its parameter's range, checked before anything runs."""
+    from baselines import robustness
+
+    low, high = SWEEP_RANGES[args.param]
+    if len(args.values) > SWEEP_VALUES_MAX:
+        raise CommandError(f"argument --values: {len(args.values)} values; at most {SWEEP_VALUES_MAX}")
+    plants = []
+    for v in args.values:
+        if not low <= v <= high:
+            raise CommandError(f"argument --values: {args.param} must be in [{low:g}, {high:g}] "
+                               f"[{SWEEP_PARAMS[args.param][1]}], got {v:g}")  # fmt: skip
+        try:
+            plants.append(robustness.sweep_plant(args.param, v))
+        except ValueError as exc:
+            raise CommandError(f"argument --values: {exc}") from None
+    return plants
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if args.base_scenario == ALL:
-        args.parser.error("argument --base-scenario: give one scenario, not 'all'")
+        raise CommandError("argument --base-scenario: give one scenario, not 'all'")
     try:
         (base,) = [name for name, _ in resolve_scenarios(args.base_scenario)]
     except ValueError as exc:
-        args.parser.error(f"argument --base-scenario: {exc}")
-    seeds = _test_seeds(args.parser, args.seeds, args.seed_offset)
-
-    from tqdm import tqdm
-
-    from baselines import robustness
-    from baselines.reproduce import package_version, write_json
-
-    plants = []
-    for v in args.values:  # check every value before anything runs
-        try:
-            plants.append(robustness.sweep_plant(args.param, v))
-        except ValueError as exc:
-            args.parser.error(f"argument --values: {exc}")
-    _check_plants(args.parser, [base], args.modes, args.level)
+        raise CommandError(f"argument --base-scenario: {exc}") from None
+    seeds, seed_set = _test_seeds(args)
+    _check_samples(len(seeds), args.duration)
+    _sweep_plants(args)
+    _check_plants([base], args.modes, args.level)
     out = make_out(args.out)
+    from baselines import robustness
+
     runs = ["nominal plant", *(f"{args.param} = {v:g}" for v in args.values)]
-    bar = tqdm(total=len(runs), unit="run", disable=True if args.no_progress else None)
-    bar.set_postfix_str(runs[0], refresh=False)  # the postfix names the run in progress
-
-    def progress(value: float | None) -> None:
-        bar.update(1)
-        if bar.n < len(runs):
-            bar.set_postfix_str(runs[bar.n])
-
+    spec = robustness.EvalSpec(level=args.level, duration=args.duration, reference=args.reference, n_modes=args.modes)
     try:
-        with bar:
-            spec = robustness.EvalSpec(level=args.level, duration=args.duration, reference=args.reference,
-                                       n_modes=args.modes)  # fmt: skip
+        with _progress_bar(runs, args.no_progress) as bar:
             result = robustness.sweep(args.controller, args.param, args.values, seeds, spec, base_scenario=base,
-                                      progress=progress)  # fmt: skip
+                                      progress=bar.advance)  # fmt: skip
     except ValueError as exc:  # e.g. a delay that is not a multiple of the physics step of this plant
-        args.parser.error(str(exc))
-    files = {"json": out / "sweep.json", "figure": out / "sweep.png"}
-    robustness.plot_sweep(result, files["figure"])
-    data = {
-        "command": "sweep",
-        "package_version": package_version(),
-        "config": {
-            "env_id": "FlexLink-v0",
-            "reference": args.reference,
-            "n_modes": args.modes,
-            "seed_set": f"flexarm_env.TEST_SEEDS[{args.seed_offset}:{args.seed_offset + args.seeds}]",
-            "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
-            "confidence_interval": "95 % percentile bootstrap, 2000 resamples, seed 0",
-        },
-        **result,
-        "wall_time_s": time.perf_counter() - start,
-        "files": {k: v.name for k, v in files.items()},
-    }
-    write_json(files["json"], data)
-
+        raise CommandError(str(exc)) from None
+    config = {"env_id": "FlexLink-v0", "reference": args.reference, "n_modes": args.modes, "seed_set": seed_set,
+              "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
+              "confidence_interval": "95 % percentile bootstrap, 2000 resamples, seed 0"}  # fmt: skip
+    files = _write_sweep(out, result, config, start)
     on = "the nominal plant" if base == NOMINAL else f"the {base} ({args.level}) plant"
-    print(
-        f"{args.controller}: {result['description']} [{result['unit']}] on {on}, {args.reference}, "
-        f"{args.duration:g} s, {len(seeds)} seeds; IQM [95 % bootstrap CI], x nom = IQM / nominal plant's IQM"
-    )
-    nominal_row = {"value": "nominal", **result["nominal"]}
-    table_rows = _summary_rows([nominal_row, *result["points"]], "value")
-    print(_table((args.param, *_SUMMARY_HEADER), table_rows))
-    print(f"\nwall time: {data['wall_time_s']:.1f} s; files in {out.resolve()}:")
+    print(f"{args.controller}: {result['description']} [{result['unit']}] on {on}, {args.reference}, "
+          f"{args.duration:g} s, seeds {seed_set}; IQM [95 % bootstrap CI], x nom = IQM / nominal plant's "
+          "IQM")  # fmt: skip
+    table_rows = _summary_rows([{"value": "nominal", **result["nominal"]}, *result["points"]], "value")
+    print(table((args.param, *_SUMMARY_HEADER), table_rows))
+    print(f"\nwall time: {time.perf_counter() - start:.1f} s; files in {out.resolve()}:")
     for path in files.values():
         print(f"  {path.name}")
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run a parsed subcommand; a user-facing error becomes one line on stderr and the exit status (no traceback)."""
+def _write_sweep(out: Path, result: dict[str, Any], config: dict[str, Any], start: float) -> dict[str, Path]:
+    from agents.files import atomic_path
+    from baselines import robustness
+    from baselines.reproduce import package_version, write_json
+
+    files = {"json": out / "sweep.json", "figure": out / "sweep.png"}
+    with atomic_path(files["figure"]) as tmp:
+        robustness.plot_sweep(result, tmp)
+    data = {"command": "sweep", "package_version": package_version(), "config": config, **result,
+            "wall_time_s": time.perf_counter() - start, "files": {k: v.name for k, v in files.items()}}  # fmt: skip
+    with atomic_path(files["json"]) as tmp:
+        write_json(tmp, data)
+    return files
+
+
+# --------------------------------------------------------------------------- warmup
+# the kernel variants most runs meet: (label, env id, keyword arguments)
+WARMUP_VARIANTS: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("FlexLink-v0", "FlexLink-v0", {}),
+    ("FlexLink-v0 combined, randomised", "FlexLink-v0", {"scenario": "combined", "randomize": True}),
+    ("FlexLink-v0 sensors", "FlexLink-v0", {"observation": "sensors"}),
+    ("FlexArm-v0", "FlexArm-v0", {}),
+    ("FlexArm-v0 combined, randomised", "FlexArm-v0", {"scenario": "combined", "randomize": True}),
+)
+
+
+def warm_variant(env_id: str, kwargs: Mapping[str, Any]) -> None:
+    """Build, reset and step ``env_id`` once as one env and as a batched env of two (their kernels compile)."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, **kwargs)
+    env.reset(seed=0)
+    env.step(env.action_space.sample() * 0)
+    env.close()
+    venv = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **kwargs)
+    venv.reset(seed=0)
+    venv.step(venv.action_space.sample() * 0)
+    venv.close()
+
+
+def _cmd_warmup(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    variants = [v for v in WARMUP_VARIANTS if v[1] in _registered()]
+    with _progress_bar([label for label, _, _ in variants], args.no_progress) as bar:
+        for _, env_id, kwargs in variants:
+            warm_variant(env_id, kwargs)
+            bar.advance()
+    print(f"{len(variants)} kernel variants compiled or loaded from the cache in {time.perf_counter() - start:.1f} s: "
+          + "; ".join(label for label, _, _ in variants))  # fmt: skip
+    return 0
+
+
+def _registered() -> set[str]:
+    from gymnasium.envs.registration import registry
+
+    return set(registry)
+
+
+# --------------------------------------------------------------------------- running a command
+def _scratch_only(path: Path) -> bool:
+    from agents.files import is_scratch
+
+    return path.is_dir() and all(is_scratch(p.name) for p in path.iterdir())
+
+
+def _one_line(exc: BaseException) -> tuple[int, str]:
+    """The exit status and the one-line message of an expected error."""
     from agents.config import ConfigError
     from agents.model_io import ModelLoadError
 
+    if isinstance(exc, CommandError):
+        return exc.status, str(exc)
+    if isinstance(exc, (ConfigError, ModelLoadError)):
+        return 2, " ".join(str(exc).split())
+    if isinstance(exc, OSError):  # a full disk, a read-only folder, a locked run folder, ...
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        return 2, " ".join(f"{where}{exc.strerror or exc}".split())
+    return 130, "interrupted"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a parsed subcommand; an expected error becomes one line on stderr and the exit status (no traceback),
+    and a failed command removes the ``--out`` folder it created if nothing is in it. The classical commands'
+    usage errors exit through argparse (``SystemExit(2)``, with the ``--help`` hint), as argument errors do."""
     prog = f"flexarm {args.command}" if getattr(args, "command", None) else "flexarm"
+    out = getattr(args, "out", None)
+    created = out is not None and not Path(out).exists()
     try:
-        return args.handler(args)
-    except CommandError as exc:
-        status, message = exc.status, str(exc)
-    except (ConfigError, ModelLoadError) as exc:
-        status, message = 2, " ".join(str(exc).split("\n"))
-    except KeyboardInterrupt:
-        status, message = 130, "interrupted"
-    print(f"{prog}: error: {message}", file=sys.stderr)
+        status, message = args.handler(args), None
+    except (CommandError, ValueError, OSError, KeyboardInterrupt) as exc:
+        from agents.config import ConfigError
+        from agents.model_io import ModelLoadError
+
+        if isinstance(exc, ValueError) and not isinstance(exc, (ConfigError, ModelLoadError)):
+            raise
+        status, message = _one_line(exc)
+        usage = isinstance(exc, CommandError) and status == 2 and getattr(args, "usage_via_parser", False)
+    if status not in (0, 1) and created and _scratch_only(Path(out)):
+        shutil.rmtree(out, ignore_errors=True)
+    if message is not None:
+        if usage:
+            args.parser.error(message)
+        print(f"{prog}: error: {message}", file=sys.stderr)
     return status
+
+
+def _log_to_stderr() -> None:
+    """The library's log records (INFO and above) as lines on stderr, once per process."""
+    root = logging.getLogger("agents")
+    if not root.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        root.addHandler(handler)
+        root.setLevel(logging.INFO)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``flexarm`` console script; returns the exit status (usage errors exit with 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    _log_to_stderr()
     return run(args)
 
 

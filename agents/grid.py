@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -33,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import ConfigError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["BACKENDS", "DISTRIBUTED_HINT", "RunSpec", "evaluate_block", "evaluate_grid", "grid_specs", "map_units",
            "require_ray", "run_grid", "train_unit"]  # fmt: skip
@@ -54,8 +57,6 @@ def require_ray() -> Any:
 def _start_ray(address: str | None) -> tuple[Any, bool]:
     """Ray, initialised: an instance already running in this process, the cluster at ``address``, or a new local
     one sized to the machine. The flag says whether this call started it (and so shuts it down)."""
-    import logging
-
     ray = require_ray()
     if ray.is_initialized():
         return ray, False
@@ -185,6 +186,7 @@ class RunSpec:
     overwrite: bool = False
     command: str | None = None
     label: str = ""  # how progress lines name it: seed_S or SCENARIO/seed_S
+    trust_pickle: bool = False  # resume from a pickled checkpoint of an earlier release
 
     def config(self) -> Any:
         from agents.train import resolve_config
@@ -213,6 +215,7 @@ def _status(spec: RunSpec) -> str:
     run of another config or something that is not a run. Writes nothing."""
     import yaml
 
+    from agents.checkpoint import is_pickled
     from agents.train import (
         _check_env_settings,
         check_run_folder,
@@ -236,7 +239,12 @@ def _status(spec: RunSpec) -> str:
         raise ConfigError(f"{out}: holds a run of another config; give another --out, or --overwrite to replace it")
     if run_complete(out):
         return "complete"
-    return "resume" if latest_checkpoint(out) is not None else "new"
+    checkpoint = latest_checkpoint(out)
+    if checkpoint is not None and is_pickled(checkpoint) and not spec.trust_pickle:
+        raise ConfigError(f"{out}: its checkpoint {checkpoint.name} is pickled (an earlier flexarm's; loading it "
+                          "runs any code it carries): pass --trust-pickle if the run is your own, or "
+                          "--overwrite")  # fmt: skip
+    return "resume" if checkpoint is not None else "new"
 
 
 def train_unit(spec: RunSpec) -> dict[str, Any]:
@@ -247,7 +255,13 @@ def train_unit(spec: RunSpec) -> dict[str, Any]:
     t0 = time.perf_counter()
     status = _status(spec)
     if status == "resume":
-        resume(spec.out, progress_bar=False, torch_threads=spec.torch_threads, command=spec.command)
+        resume(
+            spec.out,
+            progress_bar=False,
+            torch_threads=spec.torch_threads,
+            command=spec.command,
+            trust_pickle=spec.trust_pickle,
+        )
     elif status == "new":
         train(spec.config(), spec.seed, spec.out, from_scratch=spec.from_scratch, progress_bar=False,
               torch_threads=spec.torch_threads, overwrite=True, command=spec.command)  # fmt: skip
@@ -263,10 +277,11 @@ def _line(k: int, n: int, r: dict[str, Any]) -> str:
 
 
 def run_grid(specs: Sequence[RunSpec], backend: str = "serial", address: str | None = None, cpus_per_run: int = 1,
-             report: Callable[[str], Any] | None = print) -> list[dict[str, Any]]:  # fmt: skip
-    """Run every spec to completion (:func:`train_unit`), reporting one line per finished run; the summaries in
-    the order of ``specs``. Every folder is checked before anything runs. Runs that fail are reported together
-    at the end as one :class:`GridError` (the others complete)."""
+             report: Callable[[str], Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Run every spec to completion (:func:`train_unit`), reporting one line per finished run (to ``report``, by
+    default the ``agents.grid`` logger at INFO); the summaries in the order of ``specs``. Every folder is checked
+    before anything runs. Runs that fail are reported together at the end as one :class:`GridError` (the others
+    complete)."""
     if backend not in BACKENDS:  # before any folder is touched
         raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     from agents.train import _clear_run_folder
@@ -277,7 +292,7 @@ def run_grid(specs: Sequence[RunSpec], backend: str = "serial", address: str | N
     for spec in [s for s in specs if s.overwrite and Path(s.out).is_dir()]:
         _clear_run_folder(Path(spec.out))
     specs = [dataclasses.replace(s, overwrite=False) for s in specs]
-    report = report or (lambda line: None)
+    report = report or log.info
     results: dict[int, dict[str, Any]] = {}
     failures: list[str] = []
     crashes = lambda ray: (ray.exceptions.RayTaskError, ray.exceptions.WorkerCrashedError)  # noqa: E731

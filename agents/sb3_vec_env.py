@@ -9,8 +9,10 @@ builds the residual one from the keyword arguments of ``FlexLinkResidual-v0``.
 SB3 expects a sub-env that ends to be reset within the same step, with the final observation in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` set for time-outs; the
 Gymnasium vector env resets on the *next* step instead. The adapter resets the finished columns at
-once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Per-env info dicts are
-built only for the keys in ``info_keys`` (building N dicts each step is the expensive part at large N).
+once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Each sub-env's info dict holds the
+env's info keys (``info_keys=None``, the default: every key the env reports for that sub-env), or only the keys in
+``info_keys``: building N dicts each step is the expensive part at large N, so ``info_keys=()`` gives only SB3's
+own keys.
 
 Requires stable-baselines3 (the ``agents`` extra).
 """
@@ -50,7 +52,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         venv: FlexLinkVectorEnv | None = None,
         *,
         num_envs: int | None = None,
-        info_keys: Sequence[str] = (),
+        info_keys: Sequence[str] | None = None,
         **env_kwargs: Any,
     ) -> None:
         if venv is None:
@@ -63,13 +65,14 @@ class FlexLinkSB3VecEnv(VecEnv):
                 f"{type(venv).__name__}"
             )
         self.venv = venv
-        self.info_keys = tuple(info_keys)
+        self.info_keys = None if info_keys is None else tuple(info_keys)
         self._actions: np.ndarray | None = None
         self.render_mode = getattr(venv, "render_mode", None)
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
 
     @classmethod
-    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] = (), **kwargs: Any) -> FlexLinkSB3VecEnv:
+    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] | None = None, **kwargs: Any
+                 ) -> FlexLinkSB3VecEnv:  # fmt: skip
         """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties included) as an SB3 ``VecEnv``."""
         from agents.residual_vector import make_residual_vector_env
 
@@ -93,11 +96,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         self._actions = None
         dones = terminated | truncated
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for key in self.info_keys:
-            values = info[key]
-            for i in range(self.num_envs):
-                infos[i][key] = values[i]
+        infos = self._infos(info)
         if dones.any():
             idx = np.flatnonzero(dones)
             for i in idx:
@@ -106,6 +105,25 @@ class FlexLinkSB3VecEnv(VecEnv):
             reset_obs, _ = self.venv.reset(options={"reset_mask": dones})
             obs[idx] = reset_obs[idx]
         return obs, reward.astype(np.float32), dones, infos
+
+    def _infos(self, info: dict[str, Any]) -> list[dict[str, Any]]:
+        """Per-env info dicts: ``info_keys``, or every per-env key of the env's info where its ``_key`` mask is set."""
+        n = self.num_envs
+        infos: list[dict[str, Any]] = [{} for _ in range(n)]
+        if self.info_keys is not None:
+            for key in self.info_keys:
+                values = info[key]
+                for i in range(n):
+                    infos[i][key] = values[i]
+            return infos
+        for key, values in info.items():
+            if key.startswith("_") or not hasattr(values, "__len__") or len(values) != n:
+                continue
+            mask = info.get(f"_{key}")
+            for i in range(n):
+                if mask is None or mask[i]:
+                    infos[i][key] = values[i]
+        return infos
 
     def close(self) -> None:
         self.venv.close()

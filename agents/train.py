@@ -520,7 +520,7 @@ class _Session:
                            normalizer=normalizer)  # fmt: skip
 
     def checkpoint(self, evaluation: Any) -> None:
-        _save_checkpoint(self.out, self.model, self.env, self.eval_env, evaluation, self.warm_done)
+        _save_checkpoint(self.out, self.model, self.eval_env, evaluation, self.warm_done)
 
 
 def _build(s: _Session, verbose: int) -> None:
@@ -685,7 +685,7 @@ def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | Non
         "agent_steps_per_second": steps / total if total > 0 and not s.resumed else None,
         "torch_threads": torch_threads,
     }
-    run["files"] = files_that_exist(out, {**_FILE_NOTES, "run.json": "this file"})
+    run["files"] = files_that_exist(out, _FILE_NOTES)
     write_json(out / "run.json", run)
     return path
 

@@ -8,8 +8,10 @@
 Each trial samples the settings of :data:`SEARCH_SPACE` on top of the YAML (and ``--set``), trains one run into
 ``DIR/trial_NUMBER`` (:func:`agents.train.train`) and scores its final policy by the mean RMS tracking error after
 1 s over the first K plants of ``flexarm_env.VAL_SEEDS`` of the run's own scenario: selection never sees a
-TEST_SEEDS plant. The study lives in an RDB storage (``sqlite:///file.db`` on one machine, a database URL such as
-``postgresql://...`` for a cluster); every process started with the same ``--study-name`` and ``--storage``
+TEST_SEEDS plant. The first trial of a new study is the YAML's own config (:func:`enqueue_default`, marked
+``default_config`` in its user attributes), so that the best trial can be reported against it. The study lives
+in an RDB storage (``sqlite:///file.db`` on one machine, a database URL such as ``postgresql://...`` for a
+cluster); every process started with the same ``--study-name`` and ``--storage``
 joins the study (``load_if_exists``) and runs its ``--trials`` trials, Optuna's TPE sampler using all of them.
 Optuna is in the ``distributed`` extra and is imported in this module's functions only.
 """
@@ -23,7 +25,16 @@ from typing import Any
 from agents.config import ConfigError
 from agents.train import val_score  # noqa: F401 (agents.tune.val_score, where it was first)
 
-__all__ = ["SEARCH_SPACE", "make_objective", "open_study", "require_optuna", "val_score"]
+__all__ = [
+    "SEARCH_SPACE",
+    "default_params",
+    "default_trial",
+    "enqueue_default",
+    "make_objective",
+    "open_study",
+    "require_optuna",
+    "val_score",
+]
 
 # name -> (where, low, high, log): "algo" keys are the SB3 algorithm's, "env" keys the residual env's
 SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
@@ -90,3 +101,42 @@ def make_objective(algo: str, out: str | Path, seed: int = 0, n_plants: int = 5,
         return score if math.isfinite(score) else float("inf")
 
     return objective
+
+
+def default_params(
+    algo: str,
+    timesteps: int | None = None,
+    scenario: str | None = None,
+    hyperparams: str | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """The :data:`SEARCH_SPACE` values of the config the trials start from (the YAML with ``--set``): the algorithm's
+    own default where the YAML does not set one."""
+    import inspect
+
+    from agents.train import _algo_class, resolve_config
+
+    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides)
+    sb3 = {k: p.default for k, p in inspect.signature(_algo_class(algo)).parameters.items()}
+    out: dict[str, float] = {}
+    for name, (where, *_) in SEARCH_SPACE.items():
+        value = getattr(cfg.env, name) if where == "env" else cfg.hyperparams.get(name, sb3.get(name))
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[name] = float(value)
+    return out
+
+
+def enqueue_default(study: Any, algo: str, **config: Any) -> None:
+    """Queue the default config as a trial of ``study`` (once: a study that has it, or that has trials, is left
+    alone), so that its VAL figure is reported beside the best trial's."""
+    if study.trials:
+        return
+    study.enqueue_trial(default_params(algo, **config), user_attrs={"default_config": True}, skip_if_exists=True)
+
+
+def default_trial(study: Any) -> Any:
+    """The completed trial of the default config, or None."""
+    for t in study.trials:
+        if t.user_attrs.get("default_config") and t.value is not None and t.state.name == "COMPLETE":
+            return t
+    return None
