@@ -75,3 +75,19 @@ def test_two_workers_join_one_sqlite_study(tmp_path):
         assert t.user_attrs["val_seeds"] == [VAL_SEEDS[0]]
         assert (tmp_path / "runs" / f"trial_{t.number}" / "policy.json").is_file()
     assert study.trials[0].params != study.trials[1].params
+
+
+def test_the_default_config_is_the_first_trial_and_reported_beside_the_best(tmp_path, capsys):
+    from agents.tune import default_params
+
+    storage = f"sqlite:///{tmp_path / 'tune.db'}"
+    argv = ["tune", "--study-name", "d", "--storage", storage, "--trials", "1", "--out", str(tmp_path / "o"), *TINY]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    (trial,) = optuna.load_study(study_name="d", storage=storage).trials
+    assert trial.user_attrs["default_config"] is True
+    overrides = {"n_envs": 2, "warmup_steps": 40, "warmup_gradient_steps": 2, "batch_size": 16, "net_arch": [8],
+                 "eval_freq": 100000, "n_eval_episodes": 1}  # fmt: skip
+    assert trial.params == pytest.approx(default_params("sac", timesteps=200, overrides=overrides))
+    assert trial.params["learning_rate"] == 1e-3 and trial.params["scale"] == 80.0
+    assert f"default config (trial 0): {trial.value:.5f} rad" in printed

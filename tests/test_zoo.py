@@ -151,3 +151,30 @@ def test_the_zoo_s_time_limit_patch_does_not_leak_out_of_this_module():
     import rl_zoo3.gym_patches as patches
 
     assert gymnasium.wrappers.TimeLimit is patches.PatchedTimeLimit  # the patch is real while the zoo is in use
+
+
+def test_evaluate_and_convert_model_take_a_zoo_run_folder(tmp_path, capsys):
+    import numpy as np
+
+    from agents import cli
+    from agents.model_io import load_policy
+
+    manager = _manager("sac", tmp_path, n_timesteps=100, eval_freq=100, n_eval_episodes=1,
+                       hyperparams={**SHORT_START, "n_envs": 2, "batch_size": 32, "buffer_size": 1000})  # fmt: skip
+    model, _ = manager.setup_experiment()
+    manager.learn(model)
+    manager.save_trained_model(model)
+    run = tmp_path / "logs" / "sac" / f"{ENV_ID}_1"
+    argv = ["evaluate", "--controller", "residual", "--model", str(run), "--seeds", "0:1", "--duration", "0.3",
+            "--no-progress", "--bootstrap", "10"]  # fmt: skip
+    with pytest.raises(SystemExit):
+        cli.main([*argv, "--out", str(tmp_path / "refused")])
+    assert "--trust-pickle" in capsys.readouterr().err and not (tmp_path / "refused").exists()
+    assert cli.main([*argv, "--trust-pickle", "--out", str(tmp_path / "ev")]) == 0
+    assert (tmp_path / "ev" / "robustness.json").is_file()
+    assert cli.main(["convert-model", str(run), str(tmp_path / "safe"), "--trust-pickle"]) == 0
+    safe = load_policy(tmp_path / "safe")  # no trust needed any more
+    assert safe.residual == load_policy(run, trust_pickle=True).residual and safe.residual["scale"] == 80.0
+    obs = np.zeros((1, safe.predictor.observation_space.shape[0]), np.float32)
+    np.testing.assert_array_equal(safe.predictor.predict(obs, deterministic=True)[0],
+                                  model.predict(obs, deterministic=True)[0])  # fmt: skip
