@@ -718,14 +718,27 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a record comes (a test's capture, a redirect)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
 def _log_to_stderr() -> None:
-    """The library's log records (INFO and above) as lines on stderr, once per process."""
-    root = logging.getLogger("agents")
-    if not root.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        root.addHandler(handler)
-        root.setLevel(logging.INFO)
+    """The packages' log records (INFO and above) as lines on stderr, once per process."""
+    for name in ("agents", "baselines", "flexarm_env"):
+        logger = logging.getLogger(name)
+        if not logger.handlers:
+            handler = _StderrHandler()
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            logger.addHandler(handler)
+            logger.setLevel(logging.INFO)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -264,7 +264,7 @@ def _policy_kwargs(policy: Any) -> dict[str, Any]:
     return out
 
 
-def _check_policy_kwargs(algo: str, kwargs: Any, n_obs: int, n_act: int, where: str) -> dict[str, Any]:
+def _check_policy_kwargs(kwargs: Any, n_obs: int, n_act: int, where: str) -> dict[str, Any]:
     """The JSON architecture, every entry checked (and the networks' size bounded) before anything is built."""
     if not isinstance(kwargs, Mapping) or "net_arch" not in kwargs or "activation_fn" not in kwargs:
         raise ModelLoadError(f"{where}: 'policy_kwargs' must give net_arch and activation_fn")
@@ -481,7 +481,7 @@ def _check_config(json_path: Path, shown: Path) -> _SafeConfig:
     act_space = _box_from_dict(cfg["action_space"], f"{where}: action_space", MAX_ACTIONS)
     if not (np.all(act_space.low == -1.0) and np.all(act_space.high == 1.0)):
         raise ModelLoadError(f"{where}: action_space must be the residual's Box(-1, 1)")
-    kwargs = _check_policy_kwargs(algo, cfg["policy_kwargs"], obs_space.shape[0], act_space.shape[0], where)
+    kwargs = _check_policy_kwargs(cfg["policy_kwargs"], obs_space.shape[0], act_space.shape[0], where)
     residual = _check_residual(cfg["residual"], where)
     normalizer = None
     if cfg["obs_normalization"] is not None:

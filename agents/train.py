@@ -290,7 +290,8 @@ def _check_env_settings(cfg: TrainConfig, seed: int, from_scratch: bool) -> None
 
 
 class _StopFlag:
-    """SIGINT / SIGTERM set the flag (a second SIGINT interrupts at once); restored on exit."""
+    """SIGINT / SIGTERM set the flag: the run stops at its next step and saves; a second one interrupts at once
+    (an evaluation or a save in progress too: the files stay whole, each is written atomically). Restored on exit."""
 
     def __init__(self) -> None:
         self.signal_name: str | None = None
@@ -303,7 +304,7 @@ class _StopFlag:
         return self
 
     def _handle(self, signum: int, frame: Any) -> None:
-        if self.signal_name is not None and signum == signal.SIGINT:
+        if self.signal_name is not None:
             raise KeyboardInterrupt
         self.signal_name = signal.Signals(signum).name
 
@@ -658,8 +659,7 @@ def _save_vecnormalize(s: _Session) -> None:
 
 
 def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | None) -> Path:
-    """The final model, the safe policy and run.json (a second signal does not interrupt this: the handlers stay
-    until the files are written)."""
+    """The final model, the safe policy and run.json, each written atomically."""
     out, cfg = s.out, s.cfg
     with atomic_path(out / "model.zip") as tmp:
         s.model.save(tmp)

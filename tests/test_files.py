@@ -182,3 +182,21 @@ def test_the_lock_is_released_and_a_refused_run_leaves_no_folder(tmp_path, capsy
     lock.release()
     lock.remove_if_unused()
     assert not out.exists()
+
+
+def test_a_second_sigterm_interrupts_at_once():
+    """The first SIGTERM asks the run to stop at its next step; a second one (a long evaluation, a stuck save)
+    interrupts at once, as a second SIGINT does."""
+    import signal
+    import time
+
+    from agents.train import _StopFlag
+
+    with _StopFlag() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert stop.signal_name == "SIGTERM"
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or callable(signal.getsignal(signal.SIGTERM))
