@@ -563,13 +563,13 @@ def _sweep_plants(args: argparse.Namespace) -> list[Any]:
         raise CommandError(f"argument --values: {len(args.values)} values; at most {SWEEP_VALUES_MAX}")
     plants = []
     for v in args.values:
+        try:
+            plants.append(robustness.sweep_plant(args.param, v))  # the parameter's own rule first (>= 0, > 0)
+        except ValueError as exc:
+            raise CommandError(f"argument --values: {exc}") from None
         if not low <= v <= high:
             raise CommandError(f"argument --values: {args.param} must be in [{low:g}, {high:g}] "
                                f"[{SWEEP_PARAMS[args.param][1]}], got {v:g}")  # fmt: skip
-        try:
-            plants.append(robustness.sweep_plant(args.param, v))
-        except ValueError as exc:
-            raise CommandError(f"argument --values: {exc}") from None
     return plants
 
 

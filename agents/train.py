@@ -696,14 +696,16 @@ VAL_METRIC = "rms_tracking_error_after_1s"
 
 def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
     """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
-    scenario, level and randomisation, of a saved policy (``None``: of the composite controller alone, the
-    baseline); and the seeds used. An episode that ended before the 1 s window scores its whole run."""
+    scenario, level, randomisation, reference and observation, of a saved policy (``None``: of the composite
+    controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores its
+    whole run."""
     from baselines.controllers import CompositeController
     from baselines.evaluation import metrics, rollout
 
-    kw: dict[str, Any] = {"scenario": env_config.scenario, "level": env_config.level}
-    if env_config.randomize:
-        kw["randomize"] = True
+    env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
+    kw: dict[str, Any] = {k: env_kw[k] for k in ("scenario", "level", "randomize", "reference") if k in env_kw}
+    if env_config.observation == "sensors":
+        kw["observation"] = "sensors"
     env = gym.make("FlexLink-v0", **kw)
     policy = CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
