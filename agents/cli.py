@@ -56,6 +56,7 @@ from agents.cli_common import (
     table,
 )
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
+from baselines.competitors import COMPETITORS
 from flexarm_env.scenarios import NOMINAL
 
 __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_extra"]
@@ -443,7 +444,10 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
         raise CommandError("argument --model: only with --controller residual")
     if args.controller == RESIDUAL and args.model is None:
         raise CommandError("argument --model: required with --controller residual")
-    names = list(CONTROLLERS) if args.controller == ALL else [args.controller]
+    names = [args.controller]
+    if args.controller == ALL:  # on the sensors, the entries that run as output feedback (the others need the state)
+        sensors = getattr(args, "observation", "state") == "sensors"
+        names = [n for n in CONTROLLERS if not sensors or COMPETITORS[n].any_observation]
     if args.controller != RESIDUAL:
         return {c: c for c in names}
     from agents.model_io import ModelLoadError

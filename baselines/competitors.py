@@ -31,7 +31,8 @@ class Competitor:
     """A named controller: ``factory(env)`` builds it from the env's nominal model; ``observation`` is the env
     mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
     design from each episode's plant, and the ILC run on single envs); ``arms``: it runs on an n-link arm
-    (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why."""
+    (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why;
+    ``any_observation``: it runs on a sensors env too (as output feedback, on the project's Kalman observer)."""
 
     name: str
     description: str
@@ -40,6 +41,7 @@ class Competitor:
     deployable: bool = True
     batched: bool = True
     arms: bool = False
+    any_observation: bool = False  # it also runs on an ``observation="sensors"`` env, through the Kalman observer
     one_link_only_because: str = ""
     competitor: bool = True  # a row of the residual's comparison (False: a controller of the registry only)
 
@@ -93,11 +95,13 @@ def _oracle(env: Any) -> Any:
 COMPETITORS: dict[str, Competitor] = {
     c.name: c
     for c in (
-        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite(), arms=True),
+        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite(), arms=True,
+                   any_observation=True),  # fmt: skip
         Competitor("computed_torque", "its ablation: computed torque + robust term, tau_f = 0",
-                   _by_class("ComputedTorqueController"), arms=True, competitor=False),  # fmt: skip
+                   _by_class("ComputedTorqueController"), arms=True, any_observation=True,
+                   competitor=False),  # fmt: skip
         Competitor("pd", "joint PD on the tracking error, gains J k_ps and J k_vs", _by_class("PDController"),
-                   arms=True, competitor=False),  # fmt: skip
+                   arms=True, any_observation=True, competitor=False),  # fmt: skip
         Competitor(
             "composite_fast_on_deviation",
             "composite, fast loop on the deviation from the slow manifold",

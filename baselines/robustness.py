@@ -188,7 +188,10 @@ def batched_rollout(
     factory = _controller_factory(controller_name)
     n_env = len(seeds)
     level, randomize = spec.level, spec.randomize
-    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "reference": spec.reference, "observation": spec.observation}
+    observation = spec.observation
+    if isinstance(controller_name, str) and getattr(COMPETITORS.get(controller_name), "observation", "") == "sensors":
+        observation = "sensors"  # a registry entry that reads the measured outputs runs on them (composite_sensors)
+    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "reference": spec.reference, "observation": observation}
     if plant is None:
         env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
     else:

@@ -282,15 +282,17 @@ def test_cli_evaluate_writes_the_files(tmp_path: Path, capsys: pytest.CaptureFix
     data = json.loads((out / "robustness.json").read_text())
     assert data["config"]["seeds"] == list(TEST_SEEDS[3:5])
     assert data["config"]["scenarios"] == ["nominal", "sensor_noise"]
+    names = list(robustness.CONTROLLERS)  # "all": every batched entry of the one registry
+    assert names[:3] == ["composite", "computed_torque", "pd"] and "composite_sensors" in names
     assert [(r["scenario"], r["controller"]) for r in data["rows"]] == [
-        (s, c) for s in ("nominal", "sensor_noise") for c in ("composite", "computed_torque", "pd")
+        (s, c) for s in ("nominal", "sensor_noise") for c in names
     ]
-    assert len(data["episodes"]) == 2 * 3 * 2
+    assert len(data["episodes"]) == 2 * len(names) * 2
     e = data["episodes"][-1]
     assert e["steps"] == 500 and e["plant"]["sensor_noisy"] and "rms_tracking_error" in e["metrics"]
     header = (out / "robustness.csv").read_text().splitlines()[0].split(",")
     assert header[:2] == ["scenario", "controller"] and "rms_tracking_error_after_1s_ratio" in header
-    assert len((out / "robustness.csv").read_text().splitlines()) == 1 + 6
+    assert len((out / "robustness.csv").read_text().splitlines()) == 1 + 2 * len(names)
     img = imread(out / "robustness.png")
     assert img.ndim == 3 and np.ptp(img[..., :3]) > 0.5
     printed = capsys.readouterr().out
