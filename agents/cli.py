@@ -3,7 +3,8 @@ sweep a plant parameter, compile the simulator's kernels ahead of time.
 
 ::
 
-    flexarm reproduce --out DIR [--duration S] [--modes N] [--observation state|sensors] [--strict]
+    flexarm reproduce --out DIR [--env FlexLink-v0|FlexArm-v0] [--duration S] [--modes N]
+                      [--observation state|sensors] [--strict]
     flexarm evaluate --controller {composite,computed_torque,pd,residual,all} --out DIR [--scenario NAME|all]
                      [--seeds I|A:B ...] [--seed-offset K] [--level L] [--randomize] [--duration S] [--reference NAME]
                      [--modes N] [--bootstrap B] [--observation state|sensors] [--no-progress]
@@ -67,6 +68,7 @@ __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_
 RESIDUAL = "residual"
 CONTROLLERS = CONTROLLER_CLASSES
 ALL = "all"
+ENV_LINK, ENV_ARM = "FlexLink-v0", "FlexArm-v0"
 KEY_METRICS = (
     ("rms_tracking_error_after_1s", "rad"),
     ("max_tracking_error", "rad"),
@@ -120,8 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="flexarm",
         description=(
-            "One-link flexible manipulator (Gymnasium FlexLink-v0): reproduce the singular-perturbation "
-            "composite controller of Wang et al. and evaluate controllers."
+            "Flexible-link manipulators (Gymnasium FlexLink-v0, one link; FlexArm-v0, n links): reproduce the "
+            "singular-perturbation composite controller of Wang et al. and evaluate controllers."
         ),
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {flexarm_env.__version__}")
@@ -162,13 +164,18 @@ def _add_reproduce(sub: Any) -> None:
             "its ablation (computed torque with the robust term, tau_f = 0). Writes fig3_tracking.png, "
             "fig4_modes.png, fig5_torque.png, tip_vibration.png and metrics.json (both controllers' metrics, the "
             "vibration ratio, the fast-subsystem design and the targets: RMS tracking error after 1 s < 0.03 rad, "
-            "vibration ratio >= 5) into DIR and prints a summary."
+            "vibration ratio >= 5) into DIR and prints a summary. With --env FlexArm-v0, the same two controllers "
+            "on the two-link arm (De Luca & Siciliano's, its default reference): arm_tracking.png, "
+            "arm_deflection.png, arm_torque.png, arm_path.png and metrics.json (targets: end-effector vibration "
+            "ratio >= 5, tracking <= 1.1x the ablation's and < 0.03 rad, no early end)."
         ),
     )
     _out_argument(rep)
-    rep.add_argument("--duration", type=seconds(1.0), default=5.0, metavar="S",
+    rep.add_argument("--env", choices=(ENV_LINK, ENV_ARM), default=ENV_LINK,
+                     help="the one-link arm (default) or the n-link arm")  # fmt: skip
+    rep.add_argument("--duration", type=seconds(1.0), default=None, metavar="S",
                      help=f"simulated time in seconds, in (1, {DURATION_MAX:g}] (default: 5, as in the "
-                     "paper)")  # fmt: skip
+                     "paper; 10 on FlexArm-v0)")  # fmt: skip
     _modes_argument(rep, "of the plant and of the controller's design model")
     _observation_argument(rep)
     rep.add_argument("--strict", action="store_true", help="exit with status 1 if a target is not met (default: 0)")
@@ -291,20 +298,32 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 # --------------------------------------------------------------------------- reproduce
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from baselines.reproduce import run_reproduction
-
+    arm = args.env == ENV_ARM
+    if arm and args.observation != "state":
+        raise CommandError("argument --observation: FlexArm-v0's reproduction runs on the state")
+    duration = (10.0 if arm else 5.0) if args.duration is None else args.duration
     out = make_out(args.out)
     with _staging(out) as stage:  # written into a scratch folder, each file then renamed into --out
-        result = run_reproduction(stage, duration=args.duration, n_modes=args.modes, observation=args.observation)
+        if arm:
+            from baselines.arm_reproduce import run_arm_reproduction
+
+            result = run_arm_reproduction(stage, duration=duration, n_modes=args.modes)
+        else:
+            from baselines.reproduce import run_reproduction
+
+            result = run_reproduction(stage, duration=duration, n_modes=args.modes, observation=args.observation)
         _fix_paths(stage / "metrics.json", out)
         for path in stage.iterdir():
             os.replace(path, out / path.name)
     mc, ma = result["controllers"]["composite"], result["controllers"]["computed_torque"]
     rows = [(f"{k} [{unit}]", mc[k], ma[k]) for k, unit in KEY_METRICS]
     fed = ", output feedback on the sensors" if args.observation == "sensors" else ""
-    print(f"Wang et al. sec. 5 reproduction: {args.duration:g} s, {args.modes} modes{fed}")
+    what = "the composite on FlexArm-v0 (two links)" if arm else "Wang et al. sec. 5 reproduction"
+    print(f"{what}: {duration:g} s, {args.modes} modes{' per link' if arm else ''}{fed}")
     print(table(("metric", "composite", "computed_torque (ablation)"), rows))
     print(f"vibration ratio (ablation / composite): {_fmt_number(result['vibration_ratio'])}")
+    if arm:
+        print(f"tracking ratio (composite / ablation): {_fmt_number(result['tracking_ratio'])}")
     for name, t in result["targets"].items():
         status = "met" if t["met"] else "NOT met"
         print(f"target {name} {t['comparison']} {t['threshold']:g}: {_fmt_number(t['value'])} -> {status}")

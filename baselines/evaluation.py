@@ -63,7 +63,8 @@ class TrajectoryRecorder:
     ``reward``, ``saturated``, and with ``components`` ``tau_s``, ``tau_f`` and ``tau_command`` (their sum, before
     the limit; without them ``tau_command`` is the applied torque for a single env), and the ``vibration_cutoff`` [Hz]
     :func:`metrics` high-passes with (:func:`vibration_cutoff_hz` of the env's nominal model). On an arm the per-joint and
-    per-link fields have a last axis over joints or links, and ``end_effector_deflection`` (T+1, 2) is recorded.
+    per-link fields have a last axis over joints or links, and ``end_effector`` and ``end_effector_deflection``
+    (T+1, 2) [m] are recorded.
     """
 
     STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
@@ -74,7 +75,7 @@ class TrajectoryRecorder:
         self.num = 1 if num is None else int(num)
         self.vibration_cutoff = float(vibration_cutoff)  # [Hz], :func:`vibration_cutoff_hz`
         self.arm = "end_effector_deflection" in info
-        self.state_keys = (*self.STATES, "q", "q_dot") + (("end_effector_deflection",) if self.arm else ())
+        self.state_keys = (*self.STATES, "q", "q_dot") + (("end_effector", "end_effector_deflection") if self.arm else ())
         self.states: dict[str, list[np.ndarray]] = {k: [self._rows(info[k])] for k in self.state_keys}
         self.steps: dict[str, list[np.ndarray]] = {k: [] for k in self.STEPS}
         self.components: dict[str, list[np.ndarray]] = {"tau_s": [], "tau_f": []}
@@ -152,7 +153,7 @@ def rollout(
         ``tau`` (applied) [N m], ``tau_command`` (before the limit), ``tau_s`` and ``tau_f`` (if available),
         ``reward``, ``saturated``. Scalars (0-d): ``dt``, ``max_torque``, ``terminated``, ``vibration_cutoff_hz``.
         On ``FlexArm-v0`` the per-joint and per-link fields have a last axis over joints or links, and
-        ``end_effector_deflection`` (T+1, 2) is recorded.
+        ``end_effector`` and ``end_effector_deflection`` (T+1, 2) [m] are recorded.
     """
     u = env.unwrapped
     if max_steps is None:

@@ -364,7 +364,7 @@ def _figure(nrows: int, height: float) -> tuple[Figure, np.ndarray]:
 
 def _step_time(traj: dict[str, np.ndarray]) -> np.ndarray:
     """The start time of each control step (the torque is held over [t_k, t_k+1))."""
-    return traj["t"][: traj["tau"].size]
+    return traj["t"][: traj["tau"].shape[0]]
 
 
 def plot_tracking(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Figure:

@@ -152,3 +152,29 @@ def test_one_link_only_options_are_refused_on_an_arm_with_a_reason():
         CompositeController.for_env(gym.make("FlexLink-v0"), fast_schedule="table")
     assert modal_model() is not None
     assert flexarm_env.ArmParams().n_links == 2
+
+
+def test_flexarm_reproduce_on_the_arm_writes_its_figures_and_targets(tmp_path):
+    """``flexarm reproduce --env FlexArm-v0``: the four figures, metrics.json with both controllers' metrics and
+    the four targets, each value the one its metrics give."""
+    import json
+
+    from agents import cli
+    from baselines.arm_reproduce import ARM_TARGETS, FIGURE_FILES
+
+    out = tmp_path / "arm"
+    assert cli.main(["reproduce", "--env", "FlexArm-v0", "--out", str(out), "--duration", "1.5"]) == 0
+    for name in FIGURE_FILES.values():
+        assert (out / name).stat().st_size > 10_000
+    data = json.loads((out / "metrics.json").read_text())
+    assert data["config"]["env_id"] == "FlexArm-v0" and data["config"]["duration_s"] == 1.5
+    assert set(data["targets"]) == set(ARM_TARGETS)
+    mc, ma = data["controllers"]["composite"], data["controllers"]["computed_torque"]
+    assert data["vibration_ratio"] == pytest.approx(ma["vibration_rms"] / mc["vibration_rms"])
+    assert data["targets"]["tracking_ratio"]["value"] == pytest.approx(
+        mc["rms_tracking_error_after_1s"] / ma["rms_tracking_error_after_1s"])
+    assert data["targets"]["early_terminations"] == {**ARM_TARGETS["early_terminations"], "value": 0, "met": True}
+    assert data["all_targets_met"] == all(t["met"] for t in data["targets"].values())
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["reproduce", "--env", "FlexArm-v0", "--out", str(tmp_path / "bad"), "--observation", "sensors"])
+    assert exc.value.code == 2 and not (tmp_path / "bad").exists()

@@ -1,0 +1,239 @@
+"""The composite controller against its ablation on the n-link arm (``FlexArm-v0``): the paper's figures for n links.
+
+The setting is the env's default: De Luca & Siciliano's two-link arm, each joint following
+``theta_d,i = A_i (1 - cos 2 pi f_i t)`` from rest, the links undeflected. :func:`simulate_arm` runs the composite
+law (the slow computed torque with the robust term on the quasi-steady model plus the scheduled fast LQR) and the
+ablation (the same slow law, ``tau_f = 0``); :func:`run_arm_reproduction` draws the figures, adds the pass/fail of
+:data:`ARM_TARGETS` and writes everything to a folder:
+
+======================  ======================================================================================
+file                    content
+======================  ======================================================================================
+arm_tracking.png        each joint's angle and reference, and the tracking errors, for both controllers
+arm_deflection.png      each link's tip deflection, and the end effector's deflection from the rigid arm's
+arm_torque.png          each joint's torque for both, the composite's slow and fast parts
+arm_path.png            the end effector's path in the plane against the rigid arm's on the reference
+metrics.json            every metric of :func:`baselines.evaluation.metrics` for both, the vibration ratio,
+                        the targets and whether they are met
+======================  ======================================================================================
+
+Tracking is the RMS over joints and time for ``t >= 1 s``; vibration the RMS of the end effector's deflection from
+the rigid arm's end effector, high-passed below the first flexible mode
+(:func:`baselines.evaluation.vibration_cutoff_hz`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+import flexarm_env  # noqa: F401  (registers the envs)
+from baselines.controllers import CompositeController, ComputedTorqueController
+from baselines.evaluation import highpass, metrics, rollout
+from baselines.reproduce import _check_duration, _figure, _step_time, package_version, write_json
+
+__all__ = ["ARM_ENV_ID", "ARM_TARGETS", "ArmReproduction", "arm_targets_met", "run_arm_reproduction", "simulate_arm"]
+
+ARM_ENV_ID = "FlexArm-v0"
+
+ARM_TARGETS = {
+    "vibration_ratio": {"threshold": 5.0, "comparison": ">=", "unit": "-"},
+    "tracking_ratio": {"threshold": 1.1, "comparison": "<=", "unit": "-"},
+    "rms_tracking_error_after_1s": {"threshold": 0.03, "comparison": "<", "unit": "rad"},
+    "early_terminations": {"threshold": 0, "comparison": "<=", "unit": "-"},
+}
+"""What the composite must show on the nominal default arm: the ablation's end-effector vibration at least 5x the
+composite's, the composite's tracking at most 1.1x the ablation's and below 0.03 rad, and neither run ending early."""
+
+FIGURE_FILES = {
+    "tracking": "arm_tracking.png",
+    "deflection": "arm_deflection.png",
+    "torque": "arm_torque.png",
+    "path": "arm_path.png",
+}
+METRICS_FILE = "metrics.json"
+
+_COMPOSITE = {"color": "tab:blue", "label": "composite (τs + τf)"}
+_ABLATION = {"color": "tab:orange", "label": "ablation (τs only)"}
+
+
+class ArmReproduction(NamedTuple):
+    """The two closed-loop runs of :func:`simulate_arm` and what they were made with."""
+
+    env: Any  # the gymnasium env (TimeLimit-wrapped FlexArmEnv)
+    composite: CompositeController
+    ablation: ComputedTorqueController
+    composite_traj: dict[str, np.ndarray]
+    ablation_traj: dict[str, np.ndarray]
+
+
+def simulate_arm(duration: float = 10.0, n_modes: Any = 2, seed: int = 0, **env_kwargs: Any) -> ArmReproduction:
+    """Run the composite and its ablation for ``duration`` seconds [s] on ``FlexArm-v0`` (``n_modes`` per link,
+    for the plant and the design model; ``env_kwargs`` as for ``gymnasium.make("FlexArm-v0", ...)``)."""
+    duration = _check_duration(duration)
+    probe = gym.make(ARM_ENV_ID, n_modes=n_modes, **env_kwargs)
+    steps = int(round(duration / probe.unwrapped.dt))
+    probe.close()
+    env = gym.make(ARM_ENV_ID, n_modes=n_modes, max_episode_steps=steps, **env_kwargs)
+    composite = CompositeController.for_env(env)
+    ablation = ComputedTorqueController.for_env(env)
+    traj_c = rollout(env, composite, seed=seed)
+    traj_a = rollout(env, ablation, seed=seed)
+    return ArmReproduction(env, composite, ablation, traj_c, traj_a)
+
+
+def arm_targets_met(m_c: dict[str, float], m_a: dict[str, float], early: int) -> dict[str, dict[str, Any]]:
+    """:data:`ARM_TARGETS` with each measured value and whether it is met."""
+    vib = m_a["vibration_rms"] / m_c["vibration_rms"] if m_c["vibration_rms"] > 0 else float("inf")
+    values = {
+        "vibration_ratio": vib,
+        "tracking_ratio": m_c["rms_tracking_error_after_1s"] / m_a["rms_tracking_error_after_1s"],
+        "rms_tracking_error_after_1s": m_c["rms_tracking_error_after_1s"],
+        "early_terminations": early,
+    }
+    compare = {"<": np.less, "<=": np.less_equal, ">=": np.greater_equal}
+    return {
+        k: {**t, "value": values[k], "met": bool(compare[t["comparison"]](values[k], t["threshold"]))}
+        for k, t in ARM_TARGETS.items()
+    }
+
+
+def run_arm_reproduction(
+    out_dir: str | Path, duration: float = 10.0, n_modes: Any = 2, seed: int = 0, dpi: int = 100
+) -> dict[str, Any]:
+    """Run :func:`simulate_arm`, write its figures and ``metrics.json`` into ``out_dir`` and return the dict
+    (with ``"files"``, the written paths, and ``"wall_time_s"``); keys as :func:`baselines.reproduce.run_reproduction`
+    where they mean the same."""
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = simulate_arm(duration, n_modes, seed)
+    u = rep.env.unwrapped
+    m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
+    early = int(bool(rep.composite_traj["terminated"])) + int(bool(rep.ablation_traj["terminated"]))
+    targets = arm_targets_met(m_c, m_a, early)
+    figures = {
+        "tracking": plot_arm_tracking(rep.composite_traj, rep.ablation_traj),
+        "deflection": plot_arm_deflection(rep.composite_traj, rep.ablation_traj),
+        "torque": plot_arm_torque(rep.composite_traj, rep.ablation_traj),
+        "path": plot_end_effector_path(rep.composite_traj, rep.ablation_traj),
+    }
+    files = {}
+    for key, fig in figures.items():
+        path = out / FIGURE_FILES[key]
+        fig.savefig(path, dpi=dpi)
+        files[key] = str(path)
+    files["metrics"] = str(out / METRICS_FILE)
+    result: dict[str, Any] = {
+        "experiment": "the composite controller of Wang et al. on the n-link arm (De Luca & Siciliano's by default)",
+        "package_version": package_version(),
+        "config": {
+            "env_id": ARM_ENV_ID,
+            "duration_s": float(duration),
+            "n_modes": list(u.task.model.n_modes) if hasattr(u.task.model, "n_modes") else n_modes,
+            "observation": "state",
+            "seed": seed,
+            "dt_s": float(u.dt),
+            "substeps": int(u.substeps),
+            "max_torque": np.asarray(u.max_torque).tolist(),
+            "reference": repr(u.reference),
+            "params": dataclasses.asdict(u.params),
+            "vibration_cutoff_hz": float(rep.composite_traj["vibration_cutoff_hz"]),
+        },
+        "controllers": {"composite": m_c, "computed_torque": m_a},
+        "vibration_ratio": targets["vibration_ratio"]["value"],
+        "vibration_ratio_definition": "computed_torque (ablation) vibration_rms / composite vibration_rms",
+        "tracking_ratio": targets["tracking_ratio"]["value"],
+        "targets": targets,
+        "fast_schedule": rep.composite.schedule.kind,
+        "slope_rate_cutoff_rad_s": rep.composite.slope_rate_cutoff,
+    }
+    result["all_targets_met"] = all(t["met"] for t in targets.values())
+    result["files"] = files
+    rep.env.close()
+    result["wall_time_s"] = time.perf_counter() - start
+    write_json(out / METRICS_FILE, result)
+    return result
+
+
+# --------------------------------------------------------------------------- figures
+def plot_arm_tracking(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
+    """Each joint's angle against its reference (top) and the tracking errors (bottom), both controllers."""
+    fig, (ax, ax_e) = _figure(2, 6.0)
+    n = traj_c["theta"].shape[1]
+    for j in range(n):
+        ax.plot(traj_c["t"], traj_c["theta_ref"][:, j], "k--", lw=1.0, label="reference" if j == 0 else None)
+        ax.plot(traj_c["t"], traj_c["theta"][:, j], lw=1.2, color=_COMPOSITE["color"],
+                label=_COMPOSITE["label"] if j == 0 else None)  # fmt: skip
+        ax.plot(traj_a["t"], traj_a["theta"][:, j], lw=1.0, alpha=0.8, color=_ABLATION["color"],
+                label=_ABLATION["label"] if j == 0 else None)  # fmt: skip
+        for traj, style, ls in ((traj_c, _COMPOSITE, "-"), (traj_a, _ABLATION, "--")):
+            ax_e.plot(traj["t"], traj["tracking_error"][:, j], lw=1.0, ls=ls if j else "-", color=style["color"],
+                      label=f"{style['label'].split(' ')[0]}, joint {j + 1}")  # fmt: skip
+    ax.set(xlabel="t [s]", ylabel="θ [rad]", title="joint tracking")
+    ax_e.axvline(1.0, color="0.4", ls=":", lw=1.0)
+    ax_e.set(xlabel="t [s]", ylabel="e = θd − θ [rad]", title="tracking error (RMS window from 1 s)")
+    for a in (ax, ax_e):
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize="small", ncols=2)
+    return fig
+
+
+def plot_arm_deflection(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
+    """Each link's tip deflection, and the end effector's deflection from the rigid arm's, high-passed as in the
+    vibration metric (its magnitude)."""
+    n = traj_c["tip_deflection"].shape[1]
+    fig, axes = _figure(n + 1, 2.4 * (n + 1) + 0.6)
+    for i in range(n):
+        for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
+            axes[i].plot(traj["t"], traj["tip_deflection"][:, i], lw=1.0, **style)
+        axes[i].set(xlabel="t [s]", ylabel=f"w{i + 1}(L) [m]", title=f"link {i + 1}: tip deflection")
+    cutoff = float(traj_c["vibration_cutoff_hz"])
+    for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
+        hp = np.linalg.norm(highpass(traj["end_effector_deflection"], float(traj["dt"]), cutoff), axis=1)
+        axes[n].semilogy(traj["t"], np.maximum(hp, 1e-9), lw=1.0, **style)
+    axes[n].set(xlabel="t [s]", ylabel="|Δ end effector| [m]",
+                title=f"end effector's deflection from the rigid arm, above {cutoff:.2g} Hz")  # fmt: skip
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize="small")
+    return fig
+
+
+def plot_arm_torque(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
+    """Each joint's applied torque for both controllers, with the composite's slow and fast parts."""
+    n = traj_c["tau"].shape[1]
+    fig, axes = _figure(n, 2.8 * n + 0.6)
+    tc, ta = _step_time(traj_c), _step_time(traj_a)
+    for j, ax in enumerate(axes):
+        ax.plot(ta, traj_a["tau"][:, j], lw=1.0, alpha=0.85, color=_ABLATION["color"], label="ablation τ")
+        ax.plot(tc, traj_c["tau"][:, j], lw=1.2, color=_COMPOSITE["color"], label="composite τ")
+        if "tau_s" in traj_c:
+            ax.plot(tc, traj_c["tau_s"][:, j], lw=0.8, ls="--", color="tab:green", label="composite τs")
+            ax.plot(tc, traj_c["tau_f"][:, j], lw=0.8, ls="-.", color="tab:red", label="composite τf")
+        ax.set(xlabel="t [s]", ylabel=f"τ{j + 1} [N·m]", title=f"joint {j + 1}: torque")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small", ncols=2)
+    return fig
+
+
+def plot_end_effector_path(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
+    """The end effector's path in the plane (x, y) [m], and its deflection from the rigid arm's end effector,
+    magnified, for both controllers."""
+    fig, (ax, ax_d) = _figure(2, 8.0)
+    for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
+        ee = traj["end_effector"]
+        ax.plot(ee[:, 0], ee[:, 1], lw=1.0, **style)
+        d = traj["end_effector_deflection"]
+        ax_d.plot(traj["t"], np.linalg.norm(d, axis=1), lw=1.0, **style)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title="end-effector path", aspect="equal")
+    ax_d.set(xlabel="t [s]", ylabel="|end effector − rigid arm's| [m]", title="end-effector deflection")
+    for a in (ax, ax_d):
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize="small")
+    return fig
