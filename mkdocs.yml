@@ -1,5 +1,5 @@
 site_name: flexarm
-site_description: A one-link flexible manipulator simulator, the singular-perturbation composite controller and residual RL
+site_description: Flexible-link manipulator simulators (one link and n links), the singular-perturbation composite controller and residual RL
 # the public host is not settled yet (see pyproject.toml's [project.urls])
 site_url: https://flexarm.github.io/flexarm/
 repo_url: https://github.com/flexarm/flexarm
@@ -77,9 +77,12 @@ markdown_extensions:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
-  - The model: model.md
+  - The model:
+      - The one-link arm: model.md
+      - The n-link arm: arm.md
   - Controllers:
       - The composite controller: controllers.md
+      - The two-link arm: two_link.md
       - Classical competitors: competitors.md
   - Scenarios: scenarios.md
   - Residual RL: residual_rl.md

@@ -20,11 +20,11 @@ __all__ = ["RESIDUAL_ENV_ID", "ResidualPolicy"]
 RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
 
 if RESIDUAL_ENV_ID not in registry:
-    # no max_episode_steps: the wrapper truncates after its own `duration` (5 s), whatever the decision period
     register(
         id=RESIDUAL_ENV_ID,
         entry_point="agents.residual:make_residual_env",
         vector_entry_point="agents.residual_vector:make_residual_vector_env",
+        max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
     )
 
 

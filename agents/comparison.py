@@ -1,9 +1,9 @@
 """``flexarm compare``: every classical competitor, the oracle, the residual on each base it was trained on and the
-agent from scratch, on the same held-out test plants; one table and one figure on the tracking/vibration plane.
+agent from scratch, on the same test plants; one table and one figure on the tracking/vibration plane.
 
-The plants are ``flexarm_env.HEADLINE_TEST_SEEDS`` (50 randomised ``combined`` plants that no earlier report used);
+The plants are ``flexarm_env.HEADLINE_TEST_SEEDS`` (50 randomised ``combined`` test plants that no selection used);
 every choice behind the rows (the competitors' settings, the residual's reward and penalties, the checkpoints)
-was made on ``VAL_SEEDS``. Metrics as :func:`baselines.evaluation.metrics`: tracking = RMS error for t >= 1 s,
+was made on ``VAL_SEEDS``. Metrics as ``baselines.evaluation.metrics``: tracking = RMS error for t >= 1 s,
 vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s. Each row's *cut* is ``1 - mean(error) /
 mean(error of the composite)`` over the plants and its *vibration ratio* ``mean(vibration) / mean(vibration of the
 composite)``, per training run for the learned rows (mean, std and the worst run over the runs), with a percentile
@@ -327,7 +327,7 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
 
 # --------------------------------------------------------------------------- the comparison report's figures
 def learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None:
-    """EvalCallback's mean return on the held-out plants, relative to the composite baseline's return on the same
+    """EvalCallback's mean return on the validation plants (``VAL_SEEDS``), relative to the composite baseline's return on the same
     plants under the same reward (1 = the baseline; below 1 = better)."""
     import matplotlib
 

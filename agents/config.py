@@ -166,7 +166,7 @@ class TrainConfig:
     warmup_gradient_steps: int = 0  # critic-only gradient steps on the warm-up data (actor frozen)
     normalize: bool = False  # VecNormalize (off by default: the residual env has fixed observation scales)
     eval_freq: int = 5_000  # agent steps between evaluations (summed over envs)
-    n_eval_episodes: int = 5  # held-out test plants per evaluation
+    n_eval_episodes: int = 5  # validation plants (VAL_SEEDS) per evaluation
     checkpoint_freq: int = 25_000  # agent steps between checkpoints
     hyperparams: Mapping[str, Any] = field(default_factory=dict)  # SB3 algorithm kwargs
 

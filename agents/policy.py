@@ -23,9 +23,9 @@ __all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "Resi
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
-# the residual on the composite + hub disturbance observer, with the vibration priced (issue 13; its .txt likewise)
+# the residual on the composite + hub disturbance observer, with the vibration priced (its .txt says how it was trained)
 SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
-# the residual on the adaptive composite + the observer (issue 13's headline model)
+# the residual on the adaptive composite + the observer (the strongest in the headline comparison)
 SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
 
 

@@ -19,9 +19,8 @@ the same code the deployed policy (:class:`agents.train.ResidualPolicy`) and the
 ## Action space
 ``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 80 N m) is the
 residual's authority: the payload mismatch on ``combined`` alone costs about 20-40 N m at the peaks of the 1 Hz sine
-(the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; with 40 N m the trained
-policies sat at the limit 6.5 % of the time and cut the error by 44 % against 53 % with 80 N m
-(``docs/residual_rl.md``).
+(the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; 80 N m keeps a trained
+policy off the limit (at 40 N m it saturates about 6.5 % of the time and cuts less).
 
 ## Observation space
 ``Box(-10, 10, (2n + 7 + k,), float32)``: the env's observation divided by fixed scales (``OBS_SCALES``, below;
@@ -54,7 +53,9 @@ The penalty experiments (``smoothness_penalty``, ``residual_penalty``, ``vibrati
 ## Episode end
 Terminated when the env terminates (divergence or ``|e| > max_tracking_error``, which passes through) at any
 env step of a hold; the hold is cut there. Truncated after ``duration`` seconds (default 5 s = 500 decisions at
-10 ms); the wrapper keeps its own clock, so register/make it without a ``TimeLimit``.
+10 ms); the wrapper keeps its own clock. ``gymnasium.make`` adds the registry's ``TimeLimit`` of 500 decisions,
+which truncates on the same step; with another ``duration`` or ``decision_period`` pass ``max_episode_steps`` to
+``gymnasium.make`` too (the batched entry point refuses a limit that disagrees with its own clock).
 
 ## Info
 The env's info of the last env step, plus ``tau_base``, ``tau_residual`` and ``tau_total`` (commanded, after
@@ -170,8 +171,8 @@ class ResidualWrapper(gym.Wrapper):
         ``e``, ``e_dot`` and ``tau_base`` (whose fast part is the LQR's mode feedback); the hold-mean error becomes
         the mean of the low-passed ``e``. The reference (``theta_d`` and its rates) is not filtered, so a
         correction keyed on the reference keeps its phase, while the policy's *feedback* loses its content at the
-        flexible modes' frequencies (3-6 Hz). 0 (default): no filter. Measured (``docs/residual_rl.md``): it made
-        things worse, the lagged feedback let the residual's own loop oscillate at 2-6 Hz.
+        flexible modes' frequencies (3-6 Hz). 0 (default): no filter. It does not lower the vibration:
+        the lagged feedback lets the residual's own loop oscillate at 2-6 Hz.
 
         ``slow_time_constant`` T [s] > 0 adds two features (:func:`slow_update`, first-order low-passes with time
         constant T updated every env step, from 0 at reset, each / 0.1 rad): the tracking error ``e`` and ``e
@@ -351,7 +352,7 @@ class ScenarioMixture(gym.Env):
 
 
 class TestSeedReset(gym.Wrapper):
-    """Seed every reset from a fixed list (cyclically, in order): evaluation on held-out plants.
+    """Seed every reset from a fixed list (cyclically, in order): the evaluation plants (``VAL_SEEDS`` for EvalCallback).
 
     With ``n_eval_episodes == len(seeds)`` every evaluation of SB3's ``EvalCallback`` sees each seed once
     (any ``len(seeds)`` consecutive resets of the cycle cover the list).

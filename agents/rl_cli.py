@@ -143,7 +143,7 @@ def _add_compare(subparsers: Any) -> None:
             "Evaluate the classical competitors (baselines.competitors: the composite baseline, its variants with "
             "a disturbance observer, adaptive, input shaping, output feedback, ILC learned over training plants, "
             "and the not deployable true-model oracle), the trained residual runs (--runs, one per training seed, "
-            "grouped by their base) and the from-scratch runs on the 50 held-out headline test plants "
+            "grouped by their base) and the from-scratch runs on the 50 headline test plants "
             "(flexarm_env.HEADLINE_TEST_SEEDS) of the randomised combined scenario, on the nominal plant and on "
             "faster references (a 1.5 Hz sine, a chirp to 2 Hz) and a multisine; write report.md, results.json, "
             "tradeoff.png (cut against vibration) and, with runs, learning_curves.png and torques.png to --out. "

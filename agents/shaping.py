@@ -60,8 +60,8 @@ def highpass_sections(cutoff_hz: Any, dt: float, name: str = "vibration_cutoff_h
 
 def _square(x: np.ndarray) -> np.ndarray:
     """``x ** 2`` through C's ``pow``, as Python squares a float (numpy's ``x ** 2`` is ``x * x``, which differs in
-    the last bit for about 1 in 1300 values): the shaped rewards stay those of the residual env's earlier scalar
-    code, bit for bit."""
+    the last bit for about 1 in 1300 values): so that the shaped rewards equal Python's scalar float arithmetic
+    bit for bit."""
     return np.float_power(x, 2.0)
 
 

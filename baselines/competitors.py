@@ -1,4 +1,4 @@
-"""The residual's classical competitors by name, each configured as chosen on ``VAL_SEEDS`` (issue 13).
+"""The residual's classical competitors by name, each configured as chosen on ``VAL_SEEDS``.
 
 Every competitor is built only from the nominal model and the measurements (``for_env(env)``), except the
 oracle, which is labelled not deployable. The settings below were chosen on ``VAL_SEEDS[:20]`` of the randomised

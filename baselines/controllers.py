@@ -227,8 +227,7 @@ ARM_ROBUST_EPSILON = 2.0
 
 def default_fast_design(model: Any) -> FastDesign:
     """The fast LQR's weights a model's composite law uses by default (:class:`FastDesign`): the one-link arm's,
-    chosen on its nominal plant; for an arm the same energy weights with the input weight scaled to its torques
-    (``r / k_torque^2``, ``flexarm_env.scenarios.load_scale``)."""
+    chosen on its nominal plant; for an arm :data:`ARM_FAST_WEIGHTS`."""
     if not isinstance(model, ArmModel):
         return FastDesign()
     return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2])

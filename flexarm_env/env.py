@@ -3,8 +3,9 @@
 A hub of inertia J_h turns a flexible Euler-Bernoulli beam (clamped-mass assumed modes) with a
 payload at the tip, in the horizontal plane. The agent commands the hub torque; the task is to make
 the hub angle follow a reference trajectory (by default the paper's theta_d = sin(2 pi t)) while
-keeping the beam's vibration small. The physics lives in ``flexarm_env.dynamics``; this class is a
-thin layer that holds the state, validates input and builds ``info``.
+keeping the beam's vibration small. The physics is the compiled step of ``flexarm_env.kernels``, which
+``flexarm_env.task`` sets up for this env and the batched one; this class is a thin layer that holds the state,
+validates input and builds ``info``.
 
 ## Action space
 ``Box(-1, 1, (1,), float32)``: the hub torque ``tau = a * max_torque`` [N m]. Actions outside

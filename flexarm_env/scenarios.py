@@ -70,8 +70,8 @@ TRAIN_SEEDS = range(0, 1_000_000)
 TEST_SEEDS = range(1_000_000, 1_010_000)
 VAL_SEEDS = range(2_000_000, 2_010_000)  # selection only: never used for a reported number
 HEADLINE_TEST_SEEDS = TEST_SEEDS[5000:5050]
-"""The 50 test plants of the issue-13 headline (``TEST_SEEDS[5000:5050]``): no earlier report used them (those
-took ``TEST_SEEDS`` from index 0 on). Final numbers only; never a design choice."""
+"""The 50 test plants of the headline comparison (``flexarm compare``), ``TEST_SEEDS[5000:5050]``. Final numbers
+only; never a design choice."""
 
 # ranges of the randomised physical parameters, keyed by a name below, as (low, high) per level
 Range = tuple[float, float]

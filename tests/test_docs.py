@@ -210,17 +210,26 @@ def test_changelog_keeps_a_changelog_form() -> None:
     assert re.search(r"^## \[\d+\.\d+\.\d+\] - \d{4}-\d{2}-\d{2}$", text, re.M)
 
 
-PENDING_SPEC = pytest.mark.xfail(
-    strict=True,
-    reason="max_episode_steps not registered yet: the change is in "
-    "docs/_pending_docstring_fixes.md (agents/__init__.py is being rewritten)",
-)
-
-
-@pytest.mark.parametrize("env_id", ["FlexLink-v0", pytest.param("FlexLinkResidual-v0", marks=PENDING_SPEC)])
+@pytest.mark.parametrize("env_id", ["FlexLink-v0", "FlexArm-v0", "FlexLinkResidual-v0"])
 def test_registered_env_has_a_full_spec(env_id: str) -> None:
     import flexarm  # noqa: F401  (registers every env)
 
     spec = gym.spec(env_id)
     assert spec.entry_point and spec.vector_entry_point
     assert spec.max_episode_steps is not None
+
+
+def test_the_residual_envs_time_limit_agrees_with_its_own_clock() -> None:
+    """FlexLinkResidual-v0's registered limit (500 decisions) passes into the batched entry point, which checks it
+    against its duration / decision_period and refuses one that disagrees."""
+    pytest.importorskip("stable_baselines3")
+    import flexarm  # noqa: F401
+
+    envs = gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    envs.close()
+    with pytest.raises(ValueError, match="max_episode_steps 400"):
+        gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                     max_episode_steps=400)  # fmt: skip
+    envs = gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point", duration=2.0,
+                        max_episode_steps=200)  # fmt: skip
+    envs.close()
