@@ -213,8 +213,8 @@ def _add_evaluate(sub: Any) -> None:
     )
     ev.add_argument("--controller", required=True, choices=[*CONTROLLERS, RESIDUAL, ALL],
                     help="; ".join(f"{k}: {v[1]}" for k, v in CONTROLLERS.items())
-                    + "; residual: a trained residual policy on top of the composite law (needs --model); all: the "
-                    "three classical ones")  # fmt: skip
+                    + "; residual: a trained residual policy on top of the composite law (needs --model); all: every "
+                    "classical one that runs on the env and the observation")  # fmt: skip
     ev.add_argument("--model", type=Path, default=None, metavar="PATH",
                     help="with --controller residual: a run folder of `flexarm train` or of rl-zoo3, or a policy "
                     ".json (with its .pt)")  # fmt: skip
@@ -232,6 +232,9 @@ def _add_evaluate(sub: Any) -> None:
                     help="draw each seed's plant from the scenario's ranges at the level (domain randomisation); a "
                     "scenario without ranges is an error, except nominal, which stays the reference")  # fmt: skip
     _out_argument(ev)
+    ev.add_argument("--env", choices=(ENV_LINK, ENV_ARM), default=ENV_LINK,
+                    help="the one-link arm (default) or the n-link arm (FlexArm-v0's default two links; --modes per "
+                    "link; the controllers that run on an arm)")  # fmt: skip
     _add_run_arguments(ev)
     _add_backend_arguments(ev, "each scenario x controller block")
     _observation_argument(ev, " (a --model must have been trained on the same observation)")
@@ -287,9 +290,9 @@ def _add_warmup(sub: Any) -> None:
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The episode options shared by evaluate and sweep."""
-    p.add_argument("--reference", default="sine", choices=sorted(flexarm_env.REFERENCES), metavar="NAME",
+    p.add_argument("--reference", default=None, choices=sorted(flexarm_env.REFERENCES), metavar="NAME",
                    help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
-                   "(default: sine, the paper's sin 2 pi t)")  # fmt: skip
+                   "(default: sine, the paper's sin 2 pi t; on FlexArm-v0 the env's per-joint default)")  # fmt: skip
     p.add_argument("--duration", type=seconds(0.0), default=5.0, metavar="S",
                    help=f"episode length in seconds, in (0, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
     _modes_argument(p, "of the plant and of the controllers' design model")
@@ -423,14 +426,16 @@ _SUMMARY_HEADER = (
 )  # fmt: skip
 
 
-def _check_plants(scenarios: Sequence[str], n_modes: int, level: str) -> None:
+def _check_plants(scenarios: Sequence[str], n_modes: int, level: str, env_id: str = ENV_LINK) -> None:
     """Build each scenario's env once with the nominal model's modes: a bad combination (e.g. --modes 5 on a
     scenario whose plant has 4) is a usage error before anything runs."""
+    from flexarm_env.arm_env import FlexArmEnv
     from flexarm_env.env import FlexLinkEnv
 
+    cls = FlexArmEnv if env_id == ENV_ARM else FlexLinkEnv
     for name in scenarios:
         try:
-            FlexLinkEnv(n_modes=n_modes, scenario=name, level=level).close()
+            cls(n_modes=n_modes, scenario=name, level=level).close()
         except ValueError as exc:
             raise CommandError(f"argument --modes: scenario {name!r}: {exc}") from None
 
@@ -463,10 +468,17 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
         raise CommandError("argument --model: only with --controller residual")
     if args.controller == RESIDUAL and args.model is None:
         raise CommandError("argument --model: required with --controller residual")
+    arm = getattr(args, "env", ENV_LINK) == ENV_ARM
     names = [args.controller]
-    if args.controller == ALL:  # on the sensors, the entries that run as output feedback (the others need the state)
+    if args.controller == ALL:  # the installed entries; on the sensors, those that run as output feedback
         sensors = getattr(args, "observation", "state") == "sensors"
-        names = [n for n in CONTROLLERS if not sensors or COMPETITORS[n].any_observation]
+        names = [n for n, c in COMPETITORS.items() if n in CONTROLLERS and getattr(c, "installed", True)
+                 and (not arm or c.arms) and (not sensors or c.any_observation)]  # fmt: skip
+    elif arm and args.controller in COMPETITORS and not COMPETITORS[args.controller].arms:
+        raise CommandError(f"argument --controller: {args.controller!r} runs on the one-link arm only: "
+                           f"{COMPETITORS[args.controller].one_link_only_because}")  # fmt: skip
+    if arm and args.controller == RESIDUAL:
+        raise CommandError("argument --controller: no residual policy runs on FlexArm-v0")
     if args.controller != RESIDUAL:
         return {c: c for c in names}
     from agents.model_io import ModelLoadError
@@ -506,13 +518,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from agents.grid import require_ray
 
         require_ray()
-    _check_plants(scenarios, args.modes, args.level)
+    env_id = getattr(args, "env", ENV_LINK)
+    if args.reference is None:
+        args.reference = None if env_id == ENV_ARM else "sine"
+    _check_plants(scenarios, args.modes, args.level, env_id)
     controllers = _evaluate_controllers(args)
     out = make_out(args.out)
     from baselines import robustness
 
     spec = robustness.EvalSpec(level=args.level, randomize=args.randomize, duration=args.duration,
-                               reference=args.reference, n_modes=args.modes, observation=args.observation)  # fmt: skip
+                               reference=args.reference, n_modes=args.modes, observation=args.observation,
+                               env_id=env_id)  # fmt: skip
     with _progress_bar([f"{s} / {c}" for s in scenarios for c in controllers], args.no_progress) as bar:
         if args.backend == "serial":
             results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=bar.advance)
@@ -524,7 +540,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                                          model=args.model, trust_pickle=args.trust_pickle,
                                          progress=bar.advance)  # fmt: skip
     rows = robustness.summarize(results, level=args.level, n_boot=args.bootstrap)
-    config = {"env_id": "FlexLink-v0", "scenarios": scenarios, "controllers": list(controllers), "level": args.level,
+    config = {"env_id": env_id, "scenarios": scenarios, "controllers": list(controllers), "level": args.level,
               "randomize": args.randomize, "reference": args.reference, "duration_s": args.duration,
               "n_modes": args.modes, "observation": args.observation, "seed_set": seed_set, "seeds": seeds,
               "statistic": "interquartile mean (scipy.stats.trim_mean(x, 0.25)) over the seeds",
@@ -566,7 +582,8 @@ def _write_evaluation(out: Path, rows: list[dict[str, Any]], results: Mapping[An
 def _print_evaluation(args: argparse.Namespace, names: list[str], seed_set: str, rows: list[dict[str, Any]],
                       files: dict[str, Path], wall: float, out: Path) -> None:  # fmt: skip
     print(
-        f"robustness of {', '.join(names)} on {args.reference}, {args.duration:g} s, {args.modes} modes, "
+        f"robustness of {', '.join(names)} on {args.env}, {args.reference or 'its default reference'}, "
+        f"{args.duration:g} s, {args.modes} modes{' per link' if args.env == ENV_ARM else ''}, "
         f"{'output feedback on the sensors, ' if args.observation == 'sensors' else ''}"
         f"level {args.level}{', randomised plants' if args.randomize else ''}, seeds {seed_set}; IQM [95 % "
         "bootstrap CI] over the seeds, x nom = IQM / same controller's IQM on nominal"
@@ -608,6 +625,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     _check_samples(len(seeds), args.duration)
     _sweep_plants(args)
     _check_plants([base], args.modes, args.level)
+    args.reference = "sine" if args.reference is None else args.reference
     out = make_out(args.out)
     from baselines import robustness
 

@@ -37,14 +37,13 @@ import numpy as np
 
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
 from baselines.competitors import COMPETITORS
-from baselines.evaluation import TrajectoryRecorder, metrics
+from baselines.evaluation import TrajectoryRecorder, metrics, vibration_cutoff_hz
 from baselines.stats import bootstrap_ci, bootstrap_ratio_ci, iqm
 from flexarm_env.env import DEFAULT_DT
 from flexarm_env.params import FlexLinkParams
 from flexarm_env.plant import PlantSpec
 from flexarm_env.scenarios import NOMINAL, apply_draw, get_scenario
 from flexarm_env.validate import check_real
-from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = [
     "CONTROLLERS",
@@ -101,9 +100,10 @@ class EvalSpec:
     level: str = "medium"
     randomize: bool = False
     duration: float = 5.0  # [s]
-    reference: Any = "sine"
+    reference: Any = "sine"  # None: the env's default (FlexArm-v0's per-joint default)
     n_modes: int = 2
     observation: str = "state"  # "state" or "sensors"
+    env_id: str = "FlexLink-v0"  # or "FlexArm-v0", the n-link arm (its batched env)
 
     def steps(self) -> int:
         """Control steps of an episode (the time limit)."""
@@ -133,6 +133,17 @@ def _controller_factory(name: str | Callable[[Any], Any]) -> Callable[[Any], Any
             "f(env) -> policy for any other)"
         )
     return CONTROLLERS[name]
+
+
+def _vector_env(env_id: str) -> Any:
+    """The batched env class of ``env_id`` (``FlexLink-v0`` or ``FlexArm-v0``)."""
+    from flexarm_env.arm_env import FlexArmVectorEnv
+    from flexarm_env.vector import FlexLinkVectorEnv
+
+    classes = {"FlexLink-v0": FlexLinkVectorEnv, "FlexArm-v0": FlexArmVectorEnv}
+    if env_id not in classes:
+        raise ValueError(f"env_id must be one of {sorted(classes)}, got {env_id!r}")
+    return classes[env_id]
 
 
 def _seed_list(seeds: Iterable[int]) -> list[int]:
@@ -191,7 +202,9 @@ def batched_rollout(
     observation = spec.observation
     if isinstance(controller_name, str) and getattr(COMPETITORS.get(controller_name), "observation", "") == "sensors":
         observation = "sensors"  # a registry entry that reads the measured outputs runs on them (composite_sensors)
-    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "reference": spec.reference, "observation": observation}
+    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "observation": observation}
+    if spec.reference is not None:
+        env_kwargs["reference"] = spec.reference
     if plant is None:
         env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
     else:
@@ -199,13 +212,13 @@ def batched_rollout(
             raise ValueError("give a scenario or an explicit plant, not both")
         env_kwargs["plant"] = plant
     steps = spec.steps()
-    venv = FlexLinkVectorEnv(num_envs=n_env, max_episode_steps=steps, parallel=False, **env_kwargs)
+    venv = _vector_env(spec.env_id)(num_envs=n_env, max_episode_steps=steps, parallel=False, **env_kwargs)
     try:
         controller = factory(venv)
         obs, info = venv.reset(seed=seeds)
         plants = [dict(p) for p in info["plant"]]
         # the env hands out fresh buffers every step (never written again), so the arrays are kept, not copied
-        rec = TrajectoryRecorder(info, n_env)
+        rec = TrajectoryRecorder(info, n_env, vibration_cutoff=vibration_cutoff_hz(venv.nominal_model))
         obs_list = [obs] if keep_trajectories else []
         length = np.full(n_env, steps, dtype=np.int64)  # control steps until the first done
         terminated = np.zeros(n_env, dtype=bool)
@@ -232,7 +245,7 @@ def batched_rollout(
             if not running.any():
                 break
         stacked_obs = np.stack(obs_list) if keep_trajectories else None
-        dt, max_torque = float(venv.dt), float(venv.max_torque)
+        dt, max_torque = float(venv.dt), np.asarray(venv.max_torque, dtype=float)
     finally:
         venv.close()
 

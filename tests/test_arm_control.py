@@ -178,3 +178,24 @@ def test_flexarm_reproduce_on_the_arm_writes_its_figures_and_targets(tmp_path):
     with pytest.raises(SystemExit) as exc:
         cli.main(["reproduce", "--env", "FlexArm-v0", "--out", str(tmp_path / "bad"), "--observation", "sensors"])
     assert exc.value.code == 2 and not (tmp_path / "bad").exists()
+
+
+def test_flexarm_evaluate_on_the_arm(tmp_path):
+    """``flexarm evaluate --env FlexArm-v0``: --controller all runs the registry's entries that run on an arm, on
+    the arm's own reference; a one-link-only controller is a one-line usage error."""
+    import json
+
+    from agents import cli
+    from baselines.competitors import COMPETITORS
+
+    out = tmp_path / "ev"
+    assert cli.main(["evaluate", "--env", "FlexArm-v0", "--controller", "all", "--seeds", "2", "--duration", "1.2",
+                     "--out", str(out), "--no-progress", "--bootstrap", "20"]) == 0  # fmt: skip
+    data = json.loads((out / "robustness.json").read_text())
+    assert data["config"]["env_id"] == "FlexArm-v0" and data["config"]["reference"] is None
+    expected = [n for n, c in COMPETITORS.items() if c.arms and c.batched and getattr(c, "installed", True)]
+    assert [r["controller"] for r in data["rows"]] == expected
+    assert all(e["steps"] == 1200 and not e["terminated"] for e in data["episodes"])
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["evaluate", "--env", "FlexArm-v0", "--controller", "zvd_shaper", "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2 and not (tmp_path / "bad").exists()
