@@ -1,0 +1,972 @@
+"""Nonlinear model predictive control (NMPC) of the flexible arm on its nominal model, in CasADi (issue 27).
+
+The controller a control engineer would build first: at every solve it minimises, over a horizon of ``N``
+shooting intervals of length ``h``, the integrated tracking and vibration cost of the nominal model's prediction,
+subject to that model (multiple shooting, an explicit integrator per interval) and to the torque bounds::
+
+    min  sum_k h [ |x_k - x_ref,k|^2_Q + r |(u_k - u_ref,k)/tau_max|^2 + r_rate |(u_k - u_k-1)/(h tau_max)|^2 ]
+         + |x_N - x_ref,N|^2_P
+    s.t. x_0 = x_hat,  x_k+1 = F_h(x_k, u_k + d_hat),  |u_k| <= torque_limit
+
+``Q = blockdiag(angle, strain K, rate, kinetic M)`` weighs the joint errors and the deflection's strain and kinetic
+energy about the reference's quasi-static deflection, like the composite's energy weights; ``P`` is the terminal
+weight (the stage's ``Q`` scaled, or the infinite-horizon LQR's Riccati solution of the model linearised at rest).
+
+Reference. The controller **previews the planned reference**: it counts control periods since the episode start
+(``episode_start`` in :meth:`NMPCController.predict`, or :meth:`~NMPCController.reset`) and evaluates the env's
+reference (``env.unwrapped.reference``, a planned trajectory known to whoever runs the arm) at the horizon's nodes.
+``x_ref`` holds the joint references and the quasi-static deflection under the reference's acceleration, ``u_ref``
+the rigid computed torque (:meth:`CasadiModel.reference_trajectory`).
+
+Timing. A solve runs every ``solve_period`` (a multiple of ``h``, itself a multiple of the control period); between
+solves the planned torques are played, so with ``solve_period = h`` (the default) the torque is held from one solve to
+the next. ``delay=True`` applies a computed torque one solve period late, as on hardware where the solve takes a
+period: the first period's inputs are then fixed to those already committed and the solution's next ones are
+queued. Each solve is warm-started from the previous solution shifted by one solve period (primal and dual); an
+episode start clears it.
+
+Estimation. On an ``observation="sensors"`` env the controller runs on the project's Kalman filter
+(:class:`baselines.observer.KalmanObserver`, :func:`baselines.controllers.observer_for_env`); on a state env whose
+observation is noisy or quantised, on :class:`StateKalmanObserver`, the same filter on the full state. Both carry a
+torque-offset state; with ``offset_free=True`` its estimate enters the prediction as a constant hub torque.
+
+The model is :func:`casadi_model` of the nominal model (``env.unwrapped.nominal_model``), never the plant's truth.
+Install with the ``mpc`` extra (``pip install -e ".[mpc]"``: CasADi with its bundled IPOPT and qrqp; no compiler).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from baselines.observer import RowObserver, episode_rows
+from flexarm_env.modes import ModalModel
+from flexarm_env.validate import check_bool, check_int, check_real
+
+__all__ = [
+    "INTEGRATORS",
+    "SOLVERS",
+    "STATE_MEASUREMENT_STD_FLOOR",
+    "CasadiModel",
+    "NMPCController",
+    "NMPCWeights",
+    "StateKalmanObserver",
+    "casadi_model",
+]
+
+INTEGRATORS = ("rk4", "euler")
+"""The explicit integrators of one shooting interval (``integrator_steps`` steps each)."""
+
+SOLVERS = ("gauss-newton", "sqp", "ipopt")
+"""``"gauss-newton"``: SQP with the constant Gauss-Newton Hessian of the cost and full steps (``max_iter=1``: the
+real-time iteration); ``"sqp"``: CasADi's SQP method (exact Hessian, line search); both on a QP solver (``qpsol``,
+default qrqp). ``"ipopt"``: the bundled interior-point solver."""
+
+QP_SOLVERS = ("qrqp", "osqp")
+"""The QP solvers ``solver="sqp"`` may use (both bundled with CasADi)."""
+
+STATE_MEASUREMENT_STD_FLOOR = (1e-5, 1e-7, 1e-3, 1e-5)
+"""[rad, m, rad/s, m/s]: the smallest std :class:`StateKalmanObserver` assumes for theta, each q_i, theta_dot and
+each q_dot_i (exact channels included)."""
+
+
+def _casadi() -> Any:
+    try:
+        import casadi
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError('the NMPC needs CasADi: pip install -e ".[mpc]" (or pip install casadi)') from exc
+    return casadi
+
+
+# --------------------------------------------------------------------------- the model in CasADi
+@dataclass(frozen=True, eq=False)
+class CasadiModel:
+    """A robot model as the NMPC sees it: ``x_dot = f(x, tau + d)`` in CasADi and the layout of its state.
+
+    Attributes
+    ----------
+    name : str
+        What it is (e.g. ``"one-link, 2 modes"``).
+    nx : int
+        State size.
+    n_joints : int
+        Actuated joints: the torque ``tau`` and the offset ``d`` have this size.
+    joint_angles, joint_rates : tuple of int
+        The state indices of the joint angles [rad] and rates [rad/s], one per joint, in joint order.
+    flex_positions, flex_rates : tuple of int
+        The state indices of the modal coordinates [m] and their rates [m/s].
+    f : casadi.Function
+        ``f(x, tau, d) -> x_dot``: tau, d (n_joints,) [N m]; d is an offset added to the torque.
+    stiffness, mass : arrays (n_flex, n_flex)
+        The modal stiffness [N/m] and mass [kg] the cost's strain and kinetic weights multiply.
+    state_scale : array (nx,)
+        A typical size of each state, which the solver's variables are divided by (conditioning only).
+    reference_trajectory : callable
+        ``(theta_d, theta_d_dot, theta_d_ddot, theta_d_dddot) -> (x_ref, u_ref)``: arrays (T, n_joints) in, the
+        state (T, nx) and torque (T, n_joints) the cost measures against out.
+    linear : bool
+        Whether ``f`` is the model linearised at rest (affine: ``f(0, 0, 0) + A x + B (tau + d)``).
+    """
+
+    name: str
+    nx: int
+    n_joints: int
+    joint_angles: tuple[int, ...]
+    joint_rates: tuple[int, ...]
+    flex_positions: tuple[int, ...]
+    flex_rates: tuple[int, ...]
+    f: Any
+    stiffness: np.ndarray
+    mass: np.ndarray
+    state_scale: np.ndarray
+    reference_trajectory: Callable[..., tuple[np.ndarray, np.ndarray]]
+    linear: bool = False
+
+    def rhs(self, x: Any, tau: Any, d: Any = 0.0) -> np.ndarray:
+        """``x_dot`` at one state (nx,) for torque and offset (n_joints,) [N m], as a numpy array."""
+        return np.array(self.f(np.asarray(x, float), np.broadcast_to(tau, (self.n_joints,)).astype(float),
+                               np.broadcast_to(d, (self.n_joints,)).astype(float))).ravel()  # fmt: skip
+
+    def linearization(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` of ``f`` at rest (x = 0, tau = d = 0): the Jacobians by CasADi's automatic differentiation."""
+        ca = _casadi()
+        x, u, d = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.n_joints), ca.SX.sym("d", self.n_joints)
+        xd = self.f(x, u, d)
+        jac = ca.Function("rest_jacobians", [x, u, d], [ca.jacobian(xd, x), ca.jacobian(xd, u)])
+        A, B = jac(np.zeros(self.nx), np.zeros(self.n_joints), np.zeros(self.n_joints))
+        return np.array(A), np.array(B)
+
+
+def casadi_model(model: Any, *, linear: bool = False) -> CasadiModel:
+    """The CasADi form of a ``flexarm_env`` model: the one place a robot's dynamics enter the NMPC.
+
+    A one-link :class:`~flexarm_env.modes.ModalModel` gives the right-hand side of ``flexarm_env.rhs`` (the paper's
+    eq. 1 with gravity, ``docs/model.md``) in the simulator's mass-normalised modal form (M = I, K = diag(omega^2),
+    C = diag(2 zeta omega)), with the modal accelerations eliminated by the Schur complement of M, term for term
+    as the kernel writes it. The hub torque is ``tau + d``. The n-link model (FlexArm-v0) is a second branch of this
+    function, with the same :class:`CasadiModel` out.
+
+    ``linear=True``: the same model linearised at rest (affine, with gravity's constant term), e.g. for a linear
+    MPC or to check the NMPC against an LQR.
+    """
+    check_bool("linear", linear)
+    if isinstance(model, ModalModel):
+        cm = _one_link(model)
+    else:
+        raise TypeError(f"casadi_model has no branch for a {type(model).__name__} (the one-link ModalModel only)")
+    return _linearized(cm) if linear else cm
+
+
+def _one_link(model: ModalModel) -> CasadiModel:
+    ca = _casadi()
+    n = model.n_modes
+    nx = 2 * n + 2
+    p = model.params
+    g = p.gravity
+    omega2 = np.asarray(model.omega_clamped, float) ** 2
+    damping = np.diag(model.C).astype(float)
+    sigma = np.asarray(model.sigma, float)
+    j_reduced = float(model.J - sigma @ sigma)  # the Schur complement of M = I, as the kernel's j_reduced
+    x, tau, d = ca.SX.sym("x", nx), ca.SX.sym("tau", 1), ca.SX.sym("d", 1)
+    q, theta_dot, q_dot = x[1 : n + 1], x[n + 1], x[n + 2 :]
+    Nq = ca.DM(model.N) @ q
+    f2 = theta_dot**2 * Nq - ca.DM(omega2) * q - ca.DM(damping) * q_dot
+    f1 = tau + d - 2.0 * theta_dot * ca.dot(q_dot, Nq)
+    if g != 0.0:  # grad V = [g (m1 cos(theta) - S'q sin(theta)); g S cos(theta)]
+        S = ca.DM(np.asarray(model.S, float))
+        f2 = f2 - g * S * ca.cos(x[0])
+        f1 = f1 - (g * p.first_moment * ca.cos(x[0]) - g * ca.dot(S, q) * ca.sin(x[0]))
+    theta_dd = (f1 - ca.dot(ca.DM(sigma), f2)) / (j_reduced + ca.dot(q, Nq))
+    q_dd = f2 - ca.DM(sigma) * theta_dd
+    f = ca.Function("flexlink_rhs", [x, tau, d], [ca.vertcat(x[n + 1 :], theta_dd, q_dd)], ["x", "tau", "d"],
+                    ["x_dot"])  # fmt: skip
+    # 1 mm of tip deflection per mode, and its rate at the mode's frequency: the solver's units
+    q_unit = 1e-3 * p.length / np.maximum(np.abs(model.phi_tip), 1e-12)
+    scale = np.concatenate([[1.0], q_unit, [1.0], q_unit * np.sqrt(omega2)])
+    gain = -sigma / omega2  # quasi-static deflection per unit hub acceleration, from q_dd = 0: K q = -sigma theta_dd
+    sag = -g * np.asarray(model.S, float) / omega2
+    J, gm1 = float(model.J), g * p.first_moment
+
+    def reference_trajectory(theta_d, theta_d_dot, theta_d_ddot, theta_d_dddot):
+        th, thd, thdd, thddd = (np.asarray(v, float)[:, 0] for v in (theta_d, theta_d_dot, theta_d_ddot,
+                                                                     theta_d_dddot))  # fmt: skip
+        x_ref = np.zeros((th.size, nx))
+        x_ref[:, 0], x_ref[:, n + 1] = th, thd
+        x_ref[:, 1 : n + 1] = thdd[:, None] * gain + np.cos(th)[:, None] * sag
+        x_ref[:, n + 2 :] = thddd[:, None] * gain - (np.sin(th) * thd)[:, None] * sag
+        u_ref = (J * thdd + gm1 * np.cos(th))[:, None]  # the rigid computed torque
+        return x_ref, u_ref
+
+    return CasadiModel(
+        name=f"one-link, {n} mode(s)",
+        nx=nx,
+        n_joints=1,
+        joint_angles=(0,),
+        joint_rates=(n + 1,),
+        flex_positions=tuple(range(1, n + 1)),
+        flex_rates=tuple(range(n + 2, nx)),
+        f=f,
+        stiffness=np.diag(omega2),
+        mass=np.eye(n),
+        state_scale=scale,
+        reference_trajectory=reference_trajectory,
+    )
+
+
+def _linearized(cm: CasadiModel) -> CasadiModel:
+    ca = _casadi()
+    A, B = cm.linearization()
+    f0 = cm.rhs(np.zeros(cm.nx), np.zeros(cm.n_joints))
+    x, tau, d = ca.SX.sym("x", cm.nx), ca.SX.sym("tau", cm.n_joints), ca.SX.sym("d", cm.n_joints)
+    f = ca.Function("linear_rhs", [x, tau, d], [ca.DM(f0) + ca.DM(A) @ x + ca.DM(B) @ (tau + d)], ["x", "tau", "d"],
+                    ["x_dot"])  # fmt: skip
+    return CasadiModel(**{**cm.__dict__, "name": f"{cm.name}, linearised at rest", "f": f, "linear": True})
+
+
+# --------------------------------------------------------------------------- weights
+def _per_joint(name: str, value: Any, n_joints: int) -> np.ndarray:
+    vals = np.atleast_1d(np.asarray(value, dtype=object))
+    if vals.ndim != 1 or vals.size not in (1, n_joints):
+        raise ValueError(f"{name} must be one number or one per joint ({n_joints}), got {value!r}")
+    out = np.array([check_real(f"{name}[{i}]", v, nonnegative=True) for i, v in enumerate(vals)])
+    return np.broadcast_to(out, (n_joints,)).copy()
+
+
+@dataclass(frozen=True)
+class NMPCWeights:
+    """The NMPC's cost weights (module docstring), each integrated over time (so independent of ``h``).
+
+    Attributes
+    ----------
+    angle : float or sequence per joint
+        On the joint angle error squared [1/(rad^2 s)].
+    rate : float or sequence per joint
+        On the joint rate error squared [1/((rad/s)^2 s)].
+    strain : float
+        On ``dq' K dq`` (twice the strain energy of the deviation from the quasi-static deflection) [1/(J s)].
+    kinetic : float
+        On ``dq_dot' M dq_dot`` (twice its kinetic energy) [1/(J s)].
+    torque : float
+        On ``((tau - u_ref) / max_torque)^2`` [1/s], per joint.
+    torque_rate : float
+        On ``(d tau/dt / max_torque)^2`` [s], the torque's change from one interval to the next (the first against
+        the torque applied when the solve starts).
+    terminal : "lqr" or float
+        The terminal weight ``P``: the infinite-horizon discrete LQR's Riccati solution for the model linearised at
+        rest (stage weights times h, ``torque_rate`` left out), or this factor times ``Q``.
+    """
+
+    angle: float | Sequence[float] = 1e6
+    rate: float | Sequence[float] = 1e2
+    strain: float = 1e4
+    kinetic: float = 1e4
+    torque: float = 1e2
+    torque_rate: float = 0.0
+    terminal: str | float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("angle", "rate"):
+            v = getattr(self, name)
+            vals = tuple(np.atleast_1d(np.asarray(v, dtype=object)).tolist())
+            if not vals:
+                raise ValueError(f"NMPCWeights.{name} must not be empty")
+            for i, x in enumerate(vals):
+                check_real(f"NMPCWeights.{name}[{i}]", x, nonnegative=True)
+            object.__setattr__(self, name, float(vals[0]) if np.ndim(v) == 0 else tuple(float(x) for x in vals))
+        for name in ("strain", "kinetic", "torque", "torque_rate"):
+            object.__setattr__(self, name, check_real(f"NMPCWeights.{name}", getattr(self, name), nonnegative=True))
+        if isinstance(self.terminal, str):
+            if self.terminal != "lqr":
+                raise ValueError(f"NMPCWeights.terminal must be 'lqr' or a number >= 0, got {self.terminal!r}")
+        else:
+            object.__setattr__(self, "terminal", check_real("NMPCWeights.terminal", self.terminal, nonnegative=True))
+
+    def stage_matrix(self, cm: CasadiModel) -> np.ndarray:
+        """``Q`` (nx, nx) for ``cm``."""
+        Q = np.zeros((cm.nx, cm.nx))
+        Q[cm.joint_angles, cm.joint_angles] = _per_joint("NMPCWeights.angle", self.angle, cm.n_joints)
+        Q[cm.joint_rates, cm.joint_rates] = _per_joint("NMPCWeights.rate", self.rate, cm.n_joints)
+        fp, fr = np.array(cm.flex_positions, int), np.array(cm.flex_rates, int)
+        Q[np.ix_(fp, fp)] = self.strain * cm.stiffness
+        Q[np.ix_(fr, fr)] = self.kinetic * cm.mass
+        return Q
+
+
+# --------------------------------------------------------------------------- a Kalman filter on the state
+class StateKalmanObserver(RowObserver):
+    """The stationary Kalman filter of :class:`baselines.observer.KalmanObserver` (its process model, its torque
+    offset, its "current" form) on a noisy full-state observation ``y = x + v`` instead of the sensor channels.
+
+    Parameters
+    ----------
+    model : ModalModel
+        The nominal model (the controller's); it estimates its ``n_modes`` modes.
+    dt : float
+        Control period [s].
+    sensor : SensorSpec, optional
+        The observation's noise and quantisation: ``angle_noise_std`` and the encoder's ``2 pi / counts`` on theta,
+        ``modal_noise_std``, ``rate_noise_std``, ``modal_rate_noise_std`` (floors :data:`STATE_MEASUREMENT_STD_FLOOR`).
+    torque_noise_std, modal_noise_std, modal_rate_noise_std, torque_drift_std : float
+        The process noise, as :class:`~baselines.observer.KalmanObserver`'s (``torque_drift_std = 0``: no offset).
+
+    Attributes
+    ----------
+    x_hat : (B, nx) array
+        ``[theta, q, theta_dot, q_dot]`` of the model (then the torque offset [N m]).
+    M : (nx, 2n+2) array
+        The filter gain; ``poles`` the error dynamics' eigenvalues.
+    """
+
+    def __init__(
+        self,
+        model: ModalModel,
+        dt: float,
+        *,
+        sensor: Any = None,
+        torque_noise_std: float = 2.0,
+        modal_noise_std: float = 1e-6,
+        modal_rate_noise_std: float = 1e-4,
+        torque_drift_std: float = 0.5,
+    ) -> None:
+        import control
+
+        from baselines.singular_perturbation import discretize
+        from flexarm_env.dynamics import linearize
+        from flexarm_env.plant import SensorSpec
+
+        if not isinstance(model, ModalModel):
+            raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
+        self.model = model
+        self.dt = check_real("dt", dt, positive=True)
+        sensor = SensorSpec() if sensor is None else sensor
+        if not isinstance(sensor, SensorSpec):
+            raise TypeError(f"sensor must be a SensorSpec, got {type(sensor).__name__}")
+        n = model.n_modes
+        self.n_modes = n
+        ny = 2 * n + 2
+        Phi, Gamma = discretize(*linearize(model), self.dt)
+        enc = 0.0 if sensor.encoder_counts == 0 else 2.0 * np.pi / sensor.encoder_counts
+        f_th, f_q, f_thd, f_qd = STATE_MEASUREMENT_STD_FLOOR
+        std = np.concatenate([
+            [max(np.sqrt(sensor.angle_noise_std**2 + enc**2 / 12.0), f_th)],
+            np.full(n, max(sensor.modal_noise_std, f_q)),
+            [max(sensor.rate_noise_std, f_thd)],
+            np.full(n, max(sensor.modal_rate_noise_std, f_qd)),
+        ])  # fmt: skip
+        s_tau = check_real("torque_noise_std", torque_noise_std, nonnegative=True)
+        s_q = check_real("modal_noise_std", modal_noise_std, nonnegative=True)
+        s_qd = check_real("modal_rate_noise_std", modal_rate_noise_std, nonnegative=True)
+        s_drift = check_real("torque_drift_std", torque_drift_std, nonnegative=True)
+        state_var = np.zeros(ny)
+        state_var[1 : n + 1], state_var[n + 2 :] = s_q**2, s_qd**2
+        Q = s_tau**2 * (Gamma @ Gamma.T) + np.diag(state_var)
+        C = np.eye(ny)
+        if s_drift > 0.0:  # the torque offset d as a random walk: x+ = Phi x + Gamma (tau + d), d+ = d + w
+            Phi = np.block([[Phi, Gamma], [np.zeros((1, ny)), np.ones((1, 1))]])
+            Gamma = np.vstack([Gamma, [[0.0]]])
+            C = np.hstack([C, np.zeros((ny, 1))])
+            Q = np.block([[Q, np.zeros((ny, 1))], [np.zeros((1, ny)), np.full((1, 1), s_drift**2)]])
+        self.nx = Phi.shape[0]
+        self.has_offset = s_drift > 0.0
+        self.Phi, self.Gamma, self.C, self.Q = Phi, Gamma, C, Q
+        self.measurement_std = std
+        self.R = np.diag(std**2)
+        _, P, _ = control.dlqe(Phi, np.eye(self.nx), C, Q, self.R)
+        self.P = np.asarray(P)
+        S = C @ self.P @ C.T + self.R
+        self.M = np.linalg.solve(S, C @ self.P).T
+        self.poles = np.linalg.eigvals((np.eye(self.nx) - self.M @ C) @ Phi)
+        if np.max(np.abs(self.poles)) >= 1.0:
+            raise ValueError(f"the estimator is not stable (|poles| up to {np.max(np.abs(self.poles))})")
+        self.x_hat: np.ndarray | None = None
+        self._tau: np.ndarray | None = None
+
+    def _start(self, y: np.ndarray) -> np.ndarray:
+        """Starting estimates: the measured state, no offset."""
+        start = np.zeros((y.shape[0], self.nx))
+        start[:, : y.shape[1]] = y
+        return start
+
+    def reset(self, y: Any = None) -> None:
+        """Start new estimates of a whole batch from its measured states ``y`` (B, 2n+2), or forget them."""
+        if y is None:
+            self.x_hat, self._tau = None, None
+            return
+        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        self.x_hat = self._start(y)
+        self._tau = np.zeros(y.shape[0])
+
+    def restart(self, y: Any, rows: Any) -> None:
+        """Start new estimates of ``rows`` from their measured states."""
+        self.x_hat[rows] = self._start(np.atleast_2d(np.asarray(y, dtype=np.float64)))
+        self._tau[rows] = 0.0
+
+    def update(self, y: Any, episode_start: Any = None) -> np.ndarray:
+        """Fold in the measured states ``y`` (B, 2n+2) taken after the torque given to :meth:`applied`; rows with
+        ``episode_start`` (every row on the first call, or when B changes) restart from ``y``."""
+        y = np.atleast_2d(np.asarray(y, dtype=np.float64))
+        if y.shape[1] != 2 * self.n_modes + 2:
+            raise ValueError(f"y must be states of {2 * self.n_modes + 2} entries, got shape {y.shape}")
+        if self.x_hat is None or len(self.x_hat) != len(y):
+            self.reset(y)
+            return self.x_hat
+        prior = self.x_hat @ self.Phi.T + self._tau[:, None] * self.Gamma[:, 0]
+        self.x_hat = prior + (y - prior @ self.C.T) @ self.M.T
+        if episode_start is not None:
+            start = episode_rows(episode_start, len(y))
+            if start.size:
+                self.restart(y[start], start)
+        return self.x_hat
+
+
+# --------------------------------------------------------------------------- the controller
+@dataclass
+class _Rows:
+    """The per-row memory of a batch: the clock, the warm start and the torques being played."""
+
+    k: np.ndarray  # (B,) control periods since the episode start
+    w: list  # the last solution per row (None: none yet)
+    lam_x: list
+    lam_g: list
+    play: np.ndarray  # (B, s, nj) the inputs of the current solve period [N m]
+    queued: np.ndarray  # (B, s, nj) with delay: the inputs of the next solve period [N m]
+    last: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (B, nj) the torque of the last period
+
+    @classmethod
+    def empty(cls, B: int, s: int, nj: int) -> _Rows:
+        return cls(np.zeros(B, np.int64), [None] * B, [None] * B, [None] * B, np.zeros((B, s, nj)),
+                   np.zeros((B, s, nj)), np.zeros((B, nj)))  # fmt: skip
+
+    def restart(self, i: int) -> None:
+        self.k[i] = 0
+        self.w[i] = self.lam_x[i] = self.lam_g[i] = None
+        self.play[i] = self.queued[i] = self.last[i] = 0.0
+
+
+class NMPCController:
+    """Nonlinear MPC on the nominal model, with the SB3 policy interface (module docstring).
+
+    Parameters
+    ----------
+    model : ModalModel or CasadiModel
+        The nominal model (made a :class:`CasadiModel` by :func:`casadi_model`).
+    max_torque : float
+        The actuator limit [N m]; the action is ``tau / max_torque``.
+    dt : float
+        The control period [s].
+    reference : callable
+        ``t (array) -> (theta_d, theta_d_dot, theta_d_ddot)``, each (T,) for one joint or (T, n_joints): the planned
+        reference, previewed over the horizon (``env.unwrapped.reference``).
+    horizon : int
+        Shooting intervals N.
+    shooting_interval : float
+        h [s], an integer multiple of ``dt``.
+    solve_period : float, optional
+        [s], an integer multiple of ``h`` (default h) and at most ``N h`` (``N h / 2`` with ``delay``).
+    integrator : "rk4" or "euler"
+    integrator_steps : int
+        Integrator steps per shooting interval.
+    weights : NMPCWeights
+    torque_limit : float, optional
+        The bound on the planned torques [N m], at most ``max_torque`` (the default).
+    delay : bool
+        Apply each solution one solve period late (the solve's first period is fixed to the torques committed).
+    solver : "gauss-newton", "sqp" or "ipopt"
+        See :data:`SOLVERS`.
+    qpsol : "qrqp" or "osqp"
+        The QP solver of the SQP methods.
+    max_iter : int
+        Iterations per solve; 1 with an SQP method is the real-time iteration.
+    tol : float
+        The solver's tolerance (Gauss-Newton: the largest step in the scaled variables; SQP: primal and dual
+        infeasibility; IPOPT: ``tol``).
+    observer : KalmanObserver, StateKalmanObserver or None
+        The state estimate to act on: a :class:`~baselines.observer.KalmanObserver` reads the sensor observation
+        (9 channels), a :class:`StateKalmanObserver` the state observation; None: the observation's state as is.
+    offset_free : bool
+        Predict with the observer's torque-offset estimate as a constant torque ``d`` (needs an observer with one).
+    measured_joints : bool
+        With an observer: start the prediction from the measured joint angles and rates and the estimated modes,
+        as the composite's output feedback does (default); False: from the whole estimate.
+    obs_modes : int, optional
+        Modes in a state observation (default: the model's; the model uses the first of them).
+
+    Attributes
+    ----------
+    model : CasadiModel
+    Q, P : arrays (nx, nx)
+        The stage and terminal state weights.
+    solve_times, solve_iterations, solve_success : lists
+        Per solve: wall time [s], iterations and whether the solver reported success (:meth:`clear_stats`).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        max_torque: float,
+        dt: float,
+        reference: Callable[[np.ndarray], Any],
+        horizon: int = 30,
+        shooting_interval: float = 0.005,
+        solve_period: float | None = None,
+        integrator: str = "rk4",
+        integrator_steps: int = 1,
+        weights: NMPCWeights | None = None,
+        torque_limit: float | None = None,
+        delay: bool = False,
+        solver: str = "gauss-newton",
+        qpsol: str = "qrqp",
+        max_iter: int = 10,
+        tol: float = 1e-8,
+        observer: Any = None,
+        offset_free: bool = False,
+        measured_joints: bool = True,
+        obs_modes: int | None = None,
+    ) -> None:
+        self.model = model if isinstance(model, CasadiModel) else casadi_model(model)
+        cm = self.model
+        self.max_torque = check_real("max_torque", max_torque, positive=True)
+        self.dt = check_real("dt", dt, positive=True)
+        if not callable(reference):
+            raise TypeError(f"reference must be callable t -> (theta_d, theta_d_dot, theta_d_ddot), got {reference!r}")
+        self.reference = reference
+        self.horizon = check_int("horizon", horizon, minimum=1)
+        self.shooting_interval = check_real("shooting_interval", shooting_interval, positive=True)
+        self._periods_per_interval = _multiple("shooting_interval", self.shooting_interval, "dt", self.dt)
+        self.solve_period = self.shooting_interval if solve_period is None else check_real(
+            "solve_period", solve_period, positive=True)  # fmt: skip
+        self._intervals_per_solve = _multiple("solve_period", self.solve_period, "shooting_interval",
+                                              self.shooting_interval)  # fmt: skip
+        self.delay = check_bool("delay", delay)
+        s = self._intervals_per_solve
+        if (2 if self.delay else 1) * s > self.horizon:
+            what = "two solve periods (delay)" if self.delay else "the solve period"
+            raise ValueError(f"the horizon ({self.horizon} intervals) must cover {what} ({s} intervals each)")
+        if not isinstance(integrator, str) or integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        self.integrator = integrator
+        self.integrator_steps = check_int("integrator_steps", integrator_steps, minimum=1)
+        weights = NMPCWeights() if weights is None else weights
+        if not isinstance(weights, NMPCWeights):
+            raise TypeError(f"weights must be an NMPCWeights, got {type(weights).__name__}")
+        self.weights = weights
+        self.torque_limit = self.max_torque if torque_limit is None else check_real(
+            "torque_limit", torque_limit, positive=True, at_most=self.max_torque)  # fmt: skip
+        if not isinstance(solver, str) or solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if not isinstance(qpsol, str) or qpsol not in QP_SOLVERS:
+            raise ValueError(f"qpsol must be one of {QP_SOLVERS}, got {qpsol!r}")
+        self.solver_name, self.qpsol = solver, qpsol
+        self.max_iter = check_int("max_iter", max_iter, minimum=1)
+        self.tol = check_real("tol", tol, positive=True)
+        self.offset_free = check_bool("offset_free", offset_free)
+        self.measured_joints = check_bool("measured_joints", measured_joints)
+        self._set_observer(observer, obs_modes)
+        self.Q = weights.stage_matrix(cm)
+        self.P = self._terminal_matrix()
+        self._build()
+        self._rows: _Rows | None = None
+        self.last_plan: np.ndarray | None = None  # the last solve's planned torques (N, nj) [N m]
+        self.clear_stats()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def for_env(cls, env: Any, *, observer: str = "auto", observer_options: dict[str, Any] | None = None,
+                n_modes: int | None = None, **kwargs: Any) -> NMPCController:  # fmt: skip
+        """Build from an env (wrapped or not, single or batched): its nominal model (``n_modes`` of its modes), dt,
+        max_torque and planned reference. ``observer``: ``"auto"`` (default) runs on the Kalman filter of a sensors
+        env (:func:`baselines.controllers.observer_for_env`), on :class:`StateKalmanObserver` for a state env whose
+        observation is noisy or quantised, on the observation itself otherwise; ``"kalman"`` always filters;
+        ``"none"`` never (a sensors env needs one). ``observer_options`` go to the observer (its process noise,
+        e.g. ``torque_noise_std``), ``kwargs`` to the constructor."""
+        from baselines.controllers import _design_model, observer_for_env
+
+        u = env.unwrapped
+        model = _design_model(u.nominal_model, n_modes)
+        if observer not in ("auto", "kalman", "none"):
+            raise ValueError(f"observer must be 'auto', 'kalman' or 'none', got {observer!r}")
+        sensors = getattr(u, "observation", "state") == "sensors"
+        opts = {} if observer_options is None else dict(observer_options)
+        est = None
+        if sensors:
+            if observer == "none":
+                raise ValueError("a sensors env needs an observer (the modes are not measured)")
+            est = observer_for_env(env, n_modes=model.n_modes, **opts)
+        else:
+            spec = u.plant.sensor
+            noisy = spec.noisy or spec.encoder_counts > 0
+            if observer == "kalman" or (observer == "auto" and noisy):
+                est = StateKalmanObserver(model, u.dt, sensor=spec, **opts)
+        return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, observer=est,
+                   obs_modes=u.n_modes, **kwargs)  # fmt: skip
+
+    def _set_observer(self, observer: Any, obs_modes: int | None) -> None:
+        from baselines.observer import KalmanObserver
+        from flexarm_env.task import SENSOR_CHANNELS
+
+        cm = self.model
+        self.observer = observer
+        if observer is None:
+            self._obs_source = "state"
+        elif isinstance(observer, KalmanObserver):
+            self._obs_source = "sensors"
+        elif isinstance(observer, StateKalmanObserver):
+            self._obs_source = "filtered_state"
+        else:
+            raise TypeError(f"observer must be a KalmanObserver, a StateKalmanObserver or None, got {observer!r}")
+        if observer is not None and 2 * observer.n_modes + 2 != cm.nx:
+            raise ValueError(f"the observer estimates {observer.n_modes} modes, the model has a state of {cm.nx}")
+        has_offset = observer is not None and observer.nx > cm.nx
+        if self.offset_free and not has_offset:
+            raise ValueError("offset_free needs an observer with a torque-offset state (torque_drift_std > 0)")
+        if cm.n_joints != 1 or cm.joint_angles != (0,):
+            raise NotImplementedError("the observation layout of an n-link env is not wired yet (one link only)")
+        n = (cm.nx - 2) // 2
+        self.obs_modes = n if obs_modes is None else check_int("obs_modes", obs_modes, minimum=n)
+        no = self.obs_modes
+        if self._obs_source == "sensors":
+            self.obs_dim = len(SENSOR_CHANNELS)
+            self._ch_theta, self._ch_theta_dot = SENSOR_CHANNELS.index("theta"), SENSOR_CHANNELS.index("theta_dot")
+        else:
+            self.obs_dim = 2 * no + 7
+        # the model's state in a state observation: theta, its n modes, theta_dot, their rates
+        self._state_cols = np.r_[0, 1 : n + 1, no + 1, no + 2 : no + 2 + n]
+
+    def _terminal_matrix(self) -> np.ndarray:
+        w = self.weights
+        if w.terminal != "lqr":
+            return float(w.terminal) * self.Q
+        from scipy.linalg import solve_discrete_are
+
+        Ad, Bd = self.discrete_linearization()
+        h = self.shooting_interval
+        R = h * w.torque * np.eye(self.model.n_joints) / self.max_torque**2
+        try:
+            return solve_discrete_are(Ad, Bd, h * self.Q, R)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ValueError(
+                f"terminal='lqr': the Riccati equation of the model linearised at rest has no stabilising solution for "
+                f"these weights ({exc})"
+            ) from None
+
+    def discrete_linearization(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Ad, Bd)`` of the shooting interval's integrator map at rest (its Jacobians): the linear map the
+        prediction follows on the model linearised at rest."""
+        ca = _casadi()
+        cm = self.model
+        x, u = ca.SX.sym("x", cm.nx), ca.SX.sym("u", cm.n_joints)
+        xn = self._interval_map()(x, u, np.zeros(cm.n_joints))
+        jac = ca.Function("interval_jacobians", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)])
+        Ad, Bd = jac(np.zeros(cm.nx), np.zeros(cm.n_joints))
+        return np.array(Ad), np.array(Bd)
+
+    def _interval_map(self) -> Any:
+        """``F_h(x, tau, d)``: the integrator over one shooting interval (``integrator_steps`` steps)."""
+        ca = _casadi()
+        cm = self.model
+        x, u, d = ca.SX.sym("x", cm.nx), ca.SX.sym("u", cm.n_joints), ca.SX.sym("d", cm.n_joints)
+        step = self.shooting_interval / self.integrator_steps
+        xk = x
+        for _ in range(self.integrator_steps):
+            if self.integrator == "rk4":
+                k1 = cm.f(xk, u, d)
+                k2 = cm.f(xk + step / 2 * k1, u, d)
+                k3 = cm.f(xk + step / 2 * k2, u, d)
+                k4 = cm.f(xk + step * k3, u, d)
+                xk = xk + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            else:
+                xk = xk + step * cm.f(xk, u, d)
+        return ca.Function("F", [x, u, d], [xk])
+
+    def _build(self) -> None:
+        """The NLP in scaled variables ``w = [x_0, u_0, x_1, u_1, ..., x_N]`` (x / state_scale, u / max_torque) and
+        its parameters ``[x_ref (N+1, nx), u_ref (N, nj), u_before (nj), d (nj)]``."""
+        ca = _casadi()
+        cm = self.model
+        N, nx, nj, h = self.horizon, cm.nx, cm.n_joints, self.shooting_interval
+        F = self._interval_map()
+        sx, su = ca.DM(cm.state_scale), self.max_torque
+        Xs = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+        Us = [ca.SX.sym(f"u{k}", nj) for k in range(N)]
+        x_ref = ca.SX.sym("x_ref", nx, N + 1)
+        u_ref = ca.SX.sym("u_ref", nj, N)
+        u_before = ca.SX.sym("u_before", nj)
+        d = ca.SX.sym("d", nj)
+        Q, P = ca.DM(self.Q), ca.DM(self.P)
+        w = self.weights
+        cost = 0
+        g = []
+        u_prev = u_before / su
+        for k in range(N):
+            xk = sx * Xs[k]
+            e = xk - x_ref[:, k]
+            du = Us[k] - u_ref[:, k] / su
+            rate = (Us[k] - u_prev) / h
+            cost += h * (ca.bilin(Q, e, e) + w.torque * ca.sumsqr(du) + w.torque_rate * ca.sumsqr(rate))
+            g.append(F(xk, su * Us[k], d) / sx - Xs[k + 1])
+            u_prev = Us[k]
+        e = sx * Xs[N] - x_ref[:, N]
+        cost += ca.bilin(P, e, e)
+        order = [v for k in range(N) for v in (Xs[k], Us[k])] + [Xs[N]]
+        nlp = {"x": ca.vertcat(*order), "p": ca.vertcat(ca.vec(x_ref), ca.vec(u_ref), u_before, d), "f": cost,
+               "g": ca.vertcat(*g)}  # fmt: skip
+        stride = nx + nj
+        self._x_idx = np.array([[k * stride + i for i in range(nx)] for k in range(N + 1)])
+        self._u_idx = np.array([[k * stride + nx + i for i in range(nj)] for k in range(N)])
+        self._nw, self._ng = nlp["x"].shape[0], nlp["g"].shape[0]
+        if self.solver_name == "ipopt":
+            opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": self.max_iter,
+                    "ipopt.tol": self.tol, "ipopt.warm_start_init_point": "yes"}  # fmt: skip
+            self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        elif self.solver_name == "sqp":
+            opts = {"qpsol": self.qpsol, "qpsol_options": _qp_options(self.qpsol), "max_iter": self.max_iter,
+                    "tol_pr": self.tol, "tol_du": self.tol, "print_time": False, "print_header": False,
+                    "print_iteration": False, "print_status": False, "error_on_fail": False}  # fmt: skip
+            self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
+        else:
+            self._solver = _GaussNewtonSQP(nlp, self.qpsol, self.max_iter, self.tol)
+
+    def _run_solver(self, w0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lam_x: Any,
+                    lam_g: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:  # fmt: skip
+        """One solve: ``(w, lam_x, lam_g, iterations, success)``."""
+        if isinstance(self._solver, _GaussNewtonSQP):
+            return self._solver(w0, p, lbx, ubx, lam_x, lam_g)
+        sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, lam_x0=lam_x, lam_g0=lam_g)
+        stats = self._solver.stats()
+        return (np.array(sol["x"]).ravel(), np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel(),
+                int(stats.get("iter_count", -1)), bool(stats.get("success", False)))  # fmt: skip
+
+    # ------------------------------------------------------------------ the policy
+    def reset(self) -> None:
+        """Start an episode for every row: the clock, the warm start, the torques played and the observer."""
+        self._rows = None
+        if self.observer is not None:
+            self.observer.reset()
+
+    def clear_stats(self) -> None:
+        """Forget the recorded solve times, iterations and statuses."""
+        self.solve_times: list[float] = []
+        self.solve_iterations: list[int] = []
+        self.solve_success: list[bool] = []
+
+    def preview(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_ref (N+1, nx), u_ref (N, nj))`` of a solve at time ``t0`` [s]: the reference at the horizon's nodes
+        ``t0 + k h``, its jerk the central difference of its acceleration over the nodes."""
+        cm = self.model
+        t = t0 + self.shooting_interval * np.arange(self.horizon + 1)
+        vals = self.reference(t)
+        try:
+            th, thd, thdd = (np.asarray(v, dtype=float).reshape(t.size, -1) for v in vals)
+        except (TypeError, ValueError):
+            raise ValueError("the reference must return (theta_d, theta_d_dot, theta_d_ddot) of shape (T,) or "
+                             f"(T, {cm.n_joints})") from None  # fmt: skip
+        if th.shape[1] != cm.n_joints or not (np.all(np.isfinite(th)) and np.all(np.isfinite(thd))
+                                             and np.all(np.isfinite(thdd))):  # fmt: skip
+            raise ValueError(f"the reference must give {cm.n_joints} finite value(s) per time, got {th.shape}")
+        jerk = np.gradient(thdd, self.shooting_interval, axis=0)
+        x_ref, u_ref = cm.reference_trajectory(th, thd, thdd, jerk)
+        return x_ref, u_ref[: self.horizon]
+
+    def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
+        try:
+            arr = np.asarray(obs, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation must be a numeric array of shape ({self.obs_dim},) or (B, {self.obs_dim})"
+                             ) from None  # fmt: skip
+        single = arr.ndim == 1
+        if arr.ndim not in (1, 2) or arr.shape[-1] != self.obs_dim:
+            raise ValueError(f"observation must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("observation must be finite (it contains NaN or inf)")
+        return (arr[None, :] if single else arr), single
+
+    def _estimate(self, arr: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's state (B, nx) and the torque offset (B, nj) to predict from."""
+        cm = self.model
+        B = len(arr)
+        if self._obs_source == "state":
+            return arr[:, self._state_cols], np.zeros((B, cm.n_joints))
+        y = arr[:, :4] if self._obs_source == "sensors" else arr[:, self._state_cols]
+        x_hat = self.observer.update(y, start)
+        d = x_hat[:, cm.nx : cm.nx + cm.n_joints] if self.offset_free else np.zeros((B, cm.n_joints))
+        x = x_hat[:, : cm.nx].copy()
+        if self.measured_joints:  # as the composite's output feedback: the measured hub, the estimated modes
+            x[:, cm.joint_angles + cm.joint_rates] = self._measured_joints(arr)
+        return x, d
+
+    def _measured_joints(self, arr: np.ndarray) -> np.ndarray:
+        """The measured joint angles and rates (B, 2 nj) of an observation."""
+        if self._obs_source == "sensors":
+            return arr[:, [self._ch_theta, self._ch_theta_dot]]
+        return arr[:, self._state_cols[list(self.model.joint_angles + self.model.joint_rates)]]
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
+        """The SB3 policy interface: the action ``tau / max_torque`` (float32, (nj,) or (B, nj)) for the coming
+        control period. ``episode_start`` (one bool, or one per row) restarts those rows' clock, warm start and
+        estimate; on the first call, or when the batch size changes, every row starts. A solve runs at the first
+        period of every solve period; ``state`` is returned unchanged, ``deterministic`` is ignored."""
+        arr, single = self._validated(observation)
+        B = len(arr)
+        cm = self.model
+        s = self._intervals_per_solve
+        rows = self._rows
+        if rows is None or len(rows.k) != B:
+            rows = self._rows = _Rows.empty(B, s, cm.n_joints)
+            start = np.ones(B, dtype=bool)
+        else:
+            start = np.zeros(B, dtype=bool)
+            if episode_start is not None:
+                start[episode_rows(episode_start, B)] = True
+        for i in np.flatnonzero(start):
+            rows.restart(int(i))
+        x, d = self._estimate(arr, start)
+        per_solve = s * self._periods_per_interval
+        tau = np.empty((B, cm.n_joints))
+        for i in range(B):
+            phase = int(rows.k[i] % per_solve)
+            if phase == 0:
+                self._solve(i, x[i], d[i])
+            tau[i] = rows.play[i, phase // self._periods_per_interval]
+            rows.last[i] = tau[i]
+            rows.k[i] += 1
+        action = np.clip(tau / self.max_torque, -1.0, 1.0).astype(np.float32)
+        if self.observer is not None:
+            self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
+        return (action[0] if single else action), state
+
+    def _solve(self, i: int, x0: np.ndarray, d: np.ndarray) -> None:
+        rows = self._rows
+        cm = self.model
+        s = self._intervals_per_solve
+        t0 = rows.k[i] * self.dt
+        x_ref, u_ref = self.preview(t0)
+        su = self.max_torque
+        lbx = np.full(self._nw, -np.inf)
+        ubx = np.full(self._nw, np.inf)
+        x0s = x0 / cm.state_scale
+        lbx[self._x_idx[0]] = ubx[self._x_idx[0]] = x0s
+        lim = self.torque_limit / su
+        lbx[self._u_idx], ubx[self._u_idx] = -lim, lim
+        if self.delay:  # the first solve period's torques are committed already
+            fixed = np.clip(rows.queued[i] / su, -lim, lim)
+            lbx[self._u_idx[:s]] = ubx[self._u_idx[:s]] = fixed
+        w0, lam_x, lam_g = self._warm_start(i, x0s, x_ref)
+        if self.delay:
+            w0[self._u_idx[:s]] = fixed
+        p = np.concatenate([x_ref.ravel(), u_ref.ravel(), rows.last[i], d])  # vec() of (nx, N+1) is node by node
+        tic = time.perf_counter()
+        w, lam_x, lam_g, iterations, success = self._run_solver(w0, p, lbx, ubx, lam_x, lam_g)
+        self.solve_times.append(time.perf_counter() - tic)
+        self.solve_iterations.append(iterations)
+        self.solve_success.append(success)
+        if not np.all(np.isfinite(w)):  # keep the previous plan, shifted (a solver failure, counted above)
+            w = w0
+            rows.w[i] = rows.lam_x[i] = rows.lam_g[i] = None
+        else:
+            rows.w[i], rows.lam_x[i], rows.lam_g[i] = w, lam_x, lam_g
+        U = np.clip(w[self._u_idx], -lim, lim) * su  # (N, nj) [N m]
+        if self.delay:
+            rows.play[i] = rows.queued[i]
+            rows.queued[i] = U[s : 2 * s]
+        else:
+            rows.play[i] = U[:s]
+        self.last_plan = U
+
+    def _warm_start(self, i: int, x0s: np.ndarray, x_ref: np.ndarray) -> tuple[np.ndarray, Any, Any]:
+        """The previous solution and multipliers shifted by one solve period (the last node and input repeated, their
+        multipliers 0), or, at an episode start, the measured state held at every node and zero torques."""
+        rows = self._rows
+        s = self._intervals_per_solve
+        w0 = np.zeros(self._nw)
+        w_prev = rows.w[i]
+        if w_prev is None:
+            w0[self._x_idx] = x0s
+            return w0, 0.0, 0.0
+        xi, ui = self._x_idx, self._u_idx
+        w0[xi] = _shifted(w_prev[xi], s, repeat=True)
+        w0[ui] = _shifted(w_prev[ui], s, repeat=True)
+        w0[xi[0]] = x0s
+        lam_x = np.zeros(self._nw)
+        lam_x[xi] = _shifted(rows.lam_x[i][xi], s)
+        lam_x[ui] = _shifted(rows.lam_x[i][ui], s)
+        lam_g = _shifted(rows.lam_g[i].reshape(self.horizon, -1), s).ravel()
+        return w0, lam_x, lam_g
+
+    def __repr__(self) -> str:
+        solver = self.solver_name + (f"/{self.qpsol}" if self.solver_name == "sqp" else "")
+        observer = type(self.observer).__name__ if self.observer is not None else None
+        return (f"{type(self).__name__}({self.model.name}, N={self.horizon}, h={self.shooting_interval}, "
+                f"solve_period={self.solve_period}, {self.integrator} x {self.integrator_steps}, solver={solver}, "
+                f"max_iter={self.max_iter}, delay={self.delay}, offset_free={self.offset_free}, observer={observer}, "
+                f"weights={self.weights})")  # fmt: skip
+
+
+def _qp_options(qpsol: str) -> dict[str, Any]:
+    if qpsol == "qrqp":
+        return {"error_on_fail": False, "print_iter": False, "print_header": False}
+    return {"error_on_fail": False, "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000}}
+
+
+class _GaussNewtonSQP:
+    """SQP with the Gauss-Newton Hessian and full steps, the NMPC's default solver.
+
+    The cost is quadratic in the (scaled) variables, so its Hessian is a constant, computed once; the Gauss-Newton
+    method keeps it and drops the dynamics' curvature (the exact method's costliest part, evaluated anew at every
+    iteration). Each iteration linearises the constraints and solves the QP ``min 1/2 dw'H dw + grad f'dw``,
+    ``g + J dw = 0``, ``lbx - w <= dw <= ubx - w`` with CasADi's ``qpsol``, and takes the full step; it stops when
+    ``max |dw| <= tol`` or after ``max_iter`` iterations (``max_iter = 1``: the real-time iteration)."""
+
+    def __init__(self, nlp: dict[str, Any], qpsol: str, max_iter: int, tol: float) -> None:
+        ca = _casadi()
+        w, p = nlp["x"], nlp["p"]
+        H = ca.hessian(nlp["f"], w)[0]
+        self._H = ca.Function("cost_hessian", [w, p], [H])(np.zeros(w.shape[0]), np.zeros(p.shape[0]))
+        self._lin = ca.Function("linearised", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)])
+        A = ca.jacobian(nlp["g"], w)
+        self._qp = ca.conic("nmpc_qp", qpsol, {"h": self._H.sparsity(), "a": A.sparsity()}, _qp_options(qpsol))
+        self.max_iter, self.tol = max_iter, tol
+
+    def __call__(self, w0, p, lbx, ubx, lam_x, lam_g):
+        w = np.array(w0, dtype=float)
+        lam_x = np.zeros_like(w) if np.isscalar(lam_x) else lam_x
+        lam_g = 0.0 if lam_g is None else lam_g
+        success = False
+        iterations = 0
+        while iterations < self.max_iter:
+            iterations += 1
+            g, J, grad = self._lin(w, p)
+            g = np.array(g).ravel()
+            sol = self._qp(h=self._H, g=grad, a=J, lba=-g, uba=-g, lbx=lbx - w, ubx=ubx - w, x0=0.0, lam_x0=lam_x,
+                           lam_a0=lam_g)  # fmt: skip
+            if not self._qp.stats().get("success", False):
+                success = False
+                break
+            dw = np.array(sol["x"]).ravel()
+            w += dw
+            lam_x, lam_g = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_a"]).ravel()
+            success = bool(np.max(np.abs(dw)) <= self.tol)
+            if success:
+                break
+        lam_g = np.broadcast_to(lam_g, (len(g),)).copy() if np.isscalar(lam_g) else lam_g
+        return w, lam_x, lam_g, iterations, success
+
+
+def _shifted(a: np.ndarray, s: int, repeat: bool = False) -> np.ndarray:
+    """The rows of ``a`` moved up by ``s``, the last ``s`` filled with its last row (``repeat``) or zeros."""
+    fill = np.repeat(a[-1:], s, axis=0) if repeat else np.zeros((s,) + a.shape[1:])
+    return np.concatenate([a[s:], fill])
+
+
+def _multiple(name: str, value: float, of_name: str, of: float) -> int:
+    """``value / of`` as an int >= 1, or a ValueError (within 1e-9 relative)."""
+    ratio = value / of
+    m = int(round(ratio))
+    if m < 1 or abs(ratio - m) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"{name} ({value:g} s) must be an integer multiple of {of_name} ({of:g} s)")
+    return m
