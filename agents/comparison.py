@@ -8,7 +8,8 @@ vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s. Each r
 mean(error of the composite)`` over the plants and its *vibration ratio* ``mean(vibration) / mean(vibration of the
 composite)``, per training run for the learned rows (mean, std and the worst run over the runs), with a percentile
 bootstrap over the plants (2000 resamples) of the pooled cut. *No-harm* is the share of (run, plant) pairs whose
-error is not above the composite's on that plant (a terminated episode is harm).
+error is not above the composite's on that plant (a terminated episode is harm). *Compute* is the wall time the row's
+policy spends in ``predict`` per second of control (ms/s, in this process: all plants of a batched row at once).
 
 Cases: the training distribution (``combined_random``), the nominal plant, and references faster than training at
 the same peak acceleration or above (a 1.5 Hz sine of 0.45 rad: 40.0 rad/s^2, and a chirp 0.2 -> 2 Hz of 0.25 rad:
@@ -19,6 +20,8 @@ base (read from each run's saved settings).
 from __future__ import annotations
 
 import json
+import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +116,11 @@ def evaluate_cases(
 
     cases = CASES if cases is None else cases
     names = check_names(competitors)
+    if competitors is None:
+        from baselines.competitors import missing_extras
+
+        for name, extra in missing_extras().items():
+            warnings.warn(f"compare: the {name} row is left out (it needs the {extra} extra)", stacklevel=2)
     if BASELINE not in names:
         names.insert(0, BASELINE)
     seeds = headline_seeds(test_plants)
@@ -161,19 +169,51 @@ def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
         factory = lambda env: ResidualPolicy.load(run, env, best=unit["best"], trust_pickle=unit["trust_pickle"])  # noqa: E731
         batched = True
     out = []
+    timed: list[_TimedPolicy] = []
+
+    def timed_factory(env: Any) -> _TimedPolicy:
+        timed.append(_TimedPolicy(factory(env), env.unwrapped.dt))
+        return timed[-1]
+
     if batched:
         scenario = kw.pop("scenario")
-        for r in batched_rollout(scenario, factory, unit["seeds"], **kw):
-            out.append(_row(r["metrics"], r["terminated"]))
-        return out
-    env = gym.make("FlexLink-v0", **kw)
-    pol = factory(env)
-    for s in unit["seeds"]:
-        if hasattr(pol, "reset"):
-            pol.reset()
-        traj = rollout(env, pol, seed=s)
-        out.append(_row(metrics(traj), bool(traj["terminated"])))
+        res = batched_rollout(scenario, timed_factory, unit["seeds"], **kw)
+        controlled = len(res) * max(r["steps"] for r in res)  # the batch's predict acts for every row at every step
+        out = [_row(r["metrics"], r["terminated"]) for r in res]
+    else:
+        env = gym.make("FlexLink-v0", **kw)
+        pol = timed_factory(env)
+        controlled = 0
+        for s in unit["seeds"]:
+            if hasattr(pol, "reset"):
+                pol.reset()
+            traj = rollout(env, pol, seed=s)
+            controlled += len(traj["tau"])
+            out.append(_row(metrics(traj), bool(traj["terminated"])))
+    per_second = sum(p.seconds for p in timed) / (controlled * timed[0].dt)
+    for m in out:
+        m["compute_ms_per_s"] = 1e3 * per_second
     return out
+
+
+class _TimedPolicy:
+    """A policy whose ``predict`` calls are timed (``seconds`` in all, for control periods of ``dt``); every other
+    attribute is the policy's."""
+
+    def __init__(self, policy: Any, dt: float) -> None:
+        self.policy = policy
+        self.dt = float(dt)
+        self.seconds = 0.0
+
+    def predict(self, *args: Any, **kwargs: Any) -> Any:
+        tic = time.perf_counter()
+        try:
+            return self.policy.predict(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - tic
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
 
 
 def _row(m: dict[str, Any], terminated: bool) -> dict[str, Any]:
@@ -212,6 +252,7 @@ def summarise(results: dict[str, Any], bootstrap: int = 2000, seed: int = 0) -> 
                 "vibration_ratio": float(ratio.mean()), "vibration_ratio_worst_run": float(ratio.max()),
                 "no_harm": float(np.mean((err <= e0[None, :] + 1e-12) & ~term)),
                 "terminated_rate": float(term.mean()),
+                "compute_ms_per_s": float(np.mean([r[0].get("compute_ms_per_s", np.nan) for r in per_run])),
                 "per_run_cut": [float(x) for x in cut], "per_run_vibration_ratio": [float(x) for x in ratio],
             }  # fmt: skip
         summary[case] = out
@@ -240,8 +281,9 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
         f"### {main}: {descriptions.get(main, '')}",
         "",
         "| row | runs x plants | tracking RMS [rad] | cut (mean ± std over runs; worst run) [plant CI] "
-        "| vibration ratio (worst run) | no-harm | terminated | nominal plant: error vs composite (worst run) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| vibration ratio (worst run) | no-harm | terminated | nominal plant: error vs composite (worst run) "
+        "| compute [ms per s of control] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in summary[main].items():
         lo, hi = r["cut_ci95"]
@@ -255,7 +297,8 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
             f"| {name} | {r['runs']} x {r['plants']} | {r['tracking_rms_mean']:.4f} | {100 * r['cut_mean']:+.1f} %"
             f"{spread} [{100 * lo:+.1f}, {100 * hi:+.1f}] | {r['vibration_ratio']:.2f} "
             f"({r['vibration_ratio_worst_run']:.2f})"
-            f" | {100 * r['no_harm']:.0f} % | {100 * r['terminated_rate']:.0f} % | {nom} |"
+            f" | {100 * r['no_harm']:.0f} % | {100 * r['terminated_rate']:.0f} % | {nom} | "
+            f"{r.get('compute_ms_per_s', float('nan')):.1f} |"
         )
     others = [c for c in summary if c not in (main, "nominal")]
     if others:

@@ -11,11 +11,13 @@ the one in the docs are the same controllers.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "check_names", "learn_ilc"]
+__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_OPTIONS", "Competitor", "check_names",
+           "learn_ilc", "missing_extras"]  # fmt: skip
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -25,12 +27,17 @@ ILC_GAIN_FRACTION = 0.1
 """The ILC's learning gains as a fraction of ``D11s k_ps``, ``D11s k_vs``, chosen on VAL from 0.5 (the default)
 and 0.1."""
 
+NMPC_OPTIONS: dict[str, Any] = {"weights": {"strain": 1e2, "kinetic": 3e2, "torque": 1e5}}
+"""The NMPC's settings (``baselines.nmpc.NMPCController.for_env`` keywords, ``weights`` as ``NMPCWeights``
+fields), chosen on VAL from the candidates of ``benchmarks/nmpc_selection.py`` (docs/competitors.md)."""
+
 
 @dataclass(frozen=True)
 class Competitor:
     """A named controller: ``factory(env)`` builds it from the env's nominal model; ``observation`` is the env
     mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
-    design from each episode's plant, and the ILC run on single envs)."""
+    design from each episode's plant, and the ILC run on single envs); ``extra``: the optional install it needs
+    (``(extra, module)``, e.g. the ``mpc`` extra's ``casadi``), None for the core install."""
 
     name: str
     description: str
@@ -38,6 +45,12 @@ class Competitor:
     observation: str = "state"
     deployable: bool = True
     batched: bool = True
+    extra: tuple[str, str] | None = None
+
+    @property
+    def installed(self) -> bool:
+        """Whether the optional install it needs is there."""
+        return self.extra is None or importlib.util.find_spec(self.extra[1]) is not None
 
 
 def _composite(**kw: Any) -> Callable[[Any], Any]:
@@ -62,6 +75,14 @@ def _shaper(env: Any) -> Any:
     from baselines.shaping import ShapedReferenceController
 
     return ShapedReferenceController.for_env(env, kind="zvd")
+
+
+def _nmpc(env: Any) -> Any:
+    from baselines.nmpc import NMPCController, NMPCWeights
+
+    kw = dict(NMPC_OPTIONS)
+    kw["weights"] = NMPCWeights(**kw.get("weights", {}))
+    return NMPCController.for_env(env, **kw)
 
 
 def _oracle(env: Any) -> Any:
@@ -98,6 +119,13 @@ COMPETITORS: dict[str, Competitor] = {
             observation="sensors",
         ),  # fmt: skip
         Competitor(
+            "nmpc",
+            "nonlinear MPC on the nominal model (CasADi, 150 ms horizon, previews the planned reference; Kalman "
+            "filter on a noisy or sensors env; the mpc extra)",
+            _nmpc,
+            extra=("mpc", "casadi"),
+        ),  # fmt: skip
+        Competitor(
             "oracle",
             "composite designed on each plant's true model (NOT deployable)",
             _oracle,
@@ -110,12 +138,24 @@ COMPETITORS: dict[str, Competitor] = {
 
 
 def check_names(names: Any) -> list[str]:
-    """``names`` as a list of :data:`COMPETITORS` keys (all of them for None); ``ValueError`` names the unknown."""
-    names = list(COMPETITORS) if names is None else list(names)
+    """``names`` as a list of :data:`COMPETITORS` keys (for None: every one whose optional install is there, see
+    :func:`missing_extras`); ``ValueError`` names the unknown, and a named one whose extra is not installed."""
+    if names is None:
+        return [name for name, c in COMPETITORS.items() if c.installed]
+    names = list(names)
     unknown = sorted(set(names) - set(COMPETITORS))
     if unknown:
         raise ValueError(f"unknown {unknown}; valid competitors: {' '.join(COMPETITORS)}")
+    for name in names:
+        c = COMPETITORS[name]
+        if not c.installed:
+            raise ValueError(f'{name} needs the {c.extra[0]} extra (pip install -e ".[{c.extra[0]}]")')
     return names
+
+
+def missing_extras() -> dict[str, str]:
+    """The competitors left out of the default rows because their optional install is missing: name -> extra."""
+    return {name: c.extra[0] for name, c in COMPETITORS.items() if not c.installed}
 
 
 def learn_ilc(episodes: int, *, gain_fraction: float = ILC_GAIN_FRACTION, seed: int | None = None,
