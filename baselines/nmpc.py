@@ -482,8 +482,8 @@ class NMPCController:
     max_iter : int
         Iterations per solve; 1 with an SQP method is the real-time iteration.
     tol : float
-        The solver's tolerance (Gauss-Newton: the largest step in the scaled variables; SQP: primal and dual
-        infeasibility; IPOPT: ``tol``).
+        The solver's tolerance (Gauss-Newton: the largest step in the scaled variables, rad, 1 mm of tip deflection
+        per mode, a fraction of ``max_torque``; SQP: primal and dual infeasibility; IPOPT: ``tol``).
     observer : KalmanObserver, StateKalmanObserver or None
         The state estimate to act on: a :class:`~baselines.observer.KalmanObserver` reads the sensor observation
         (9 channels), a :class:`StateKalmanObserver` the state observation; None: the observation's state as is.
@@ -522,7 +522,7 @@ class NMPCController:
         solver: str = "gauss-newton",
         qpsol: str = "qrqp",
         max_iter: int = 10,
-        tol: float = 1e-8,
+        tol: float = 1e-4,
         observer: Any = None,
         offset_free: bool = False,
         measured_joints: bool = True,
@@ -920,7 +920,8 @@ class _GaussNewtonSQP:
     method keeps it and drops the dynamics' curvature (the exact method's costliest part, evaluated anew at every
     iteration). Each iteration linearises the constraints and solves the QP ``min 1/2 dw'H dw + grad f'dw``,
     ``g + J dw = 0``, ``lbx - w <= dw <= ubx - w`` with CasADi's ``qpsol``, and takes the full step; it stops when
-    ``max |dw| <= tol`` or after ``max_iter`` iterations (``max_iter = 1``: the real-time iteration)."""
+    ``max |dw| <= tol`` or after ``max_iter`` iterations (``max_iter = 1``: the real-time iteration). Success: every
+    QP solved and the step converged (with ``max_iter = 1``: the QP solved)."""
 
     def __init__(self, nlp: dict[str, Any], qpsol: str, max_iter: int, tol: float) -> None:
         ca = _casadi()
@@ -950,7 +951,7 @@ class _GaussNewtonSQP:
             dw = np.array(sol["x"]).ravel()
             w += dw
             lam_x, lam_g = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_a"]).ravel()
-            success = bool(np.max(np.abs(dw)) <= self.tol)
+            success = bool(np.max(np.abs(dw)) <= self.tol) or self.max_iter == 1
             if success:
                 break
         lam_g = np.broadcast_to(lam_g, (len(g),)).copy() if np.isscalar(lam_g) else lam_g
