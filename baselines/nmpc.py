@@ -36,9 +36,16 @@ Install with the ``mpc`` extra (``pip install -e ".[mpc]"``: CasADi with its bun
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -55,7 +62,9 @@ __all__ = [
     "NMPCController",
     "NMPCWeights",
     "StateKalmanObserver",
+    "cache_dir",
     "casadi_model",
+    "compiled_function",
 ]
 
 INTEGRATORS = ("rk4", "euler")
@@ -481,6 +490,10 @@ class NMPCController:
         The QP solver of the SQP methods.
     max_iter : int
         Iterations per solve; 1 with an SQP method is the real-time iteration.
+    compiled : bool
+        Gauss-Newton only: compile the linearisation of the constraints (CasADi's C code, the system's C compiler,
+        ``cc`` or ``$CC``) into a shared library cached by a hash of its source (:func:`compiled_function`); the
+        first build prints a line. False (default) runs CasADi's virtual machine, no compiler needed.
     tol : float
         The solver's tolerance (Gauss-Newton: the largest step in the scaled variables, rad, 1 mm of tip deflection
         per mode, a fraction of ``max_torque``; SQP: primal and dual infeasibility; IPOPT: ``tol``).
@@ -523,6 +536,7 @@ class NMPCController:
         qpsol: str = "qrqp",
         max_iter: int = 10,
         tol: float = 1e-4,
+        compiled: bool = False,
         observer: Any = None,
         offset_free: bool = False,
         measured_joints: bool = True,
@@ -564,6 +578,9 @@ class NMPCController:
         self.solver_name, self.qpsol = solver, qpsol
         self.max_iter = check_int("max_iter", max_iter, minimum=1)
         self.tol = check_real("tol", tol, positive=True)
+        self.compiled = check_bool("compiled", compiled)
+        if self.compiled and solver != "gauss-newton":
+            raise ValueError("compiled=True is for solver='gauss-newton' (its constraint linearisation is compiled)")
         self.offset_free = check_bool("offset_free", offset_free)
         self.measured_joints = check_bool("measured_joints", measured_joints)
         self._set_observer(observer, obs_modes)
@@ -729,7 +746,7 @@ class NMPCController:
                     "print_iteration": False, "print_status": False, "error_on_fail": False}  # fmt: skip
             self._solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
         else:
-            self._solver = _GaussNewtonSQP(nlp, self.qpsol, self.max_iter, self.tol)
+            self._solver = _GaussNewtonSQP(nlp, self.qpsol, self.max_iter, self.tol, compiled=self.compiled)
 
     def _run_solver(self, w0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lam_x: Any,
                     lam_g: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:  # fmt: skip
@@ -899,12 +916,50 @@ class NMPCController:
         return w0, lam_x, lam_g
 
     def __repr__(self) -> str:
-        solver = self.solver_name + (f"/{self.qpsol}" if self.solver_name == "sqp" else "")
+        solver = self.solver_name + ("" if self.solver_name == "ipopt" else f"/{self.qpsol}")
+        solver += ", compiled" if self.compiled else ""
         observer = type(self.observer).__name__ if self.observer is not None else None
         return (f"{type(self).__name__}({self.model.name}, N={self.horizon}, h={self.shooting_interval}, "
                 f"solve_period={self.solve_period}, {self.integrator} x {self.integrator_steps}, solver={solver}, "
                 f"max_iter={self.max_iter}, delay={self.delay}, offset_free={self.offset_free}, observer={observer}, "
                 f"weights={self.weights})")  # fmt: skip
+
+
+def cache_dir() -> Path:
+    """Where compiled NMPC functions are kept: ``$FLEXARM_CACHE_DIR/nmpc``, else ``$XDG_CACHE_HOME/flexarm/nmpc``
+    (``~/.cache/flexarm/nmpc``)."""
+    root = os.environ.get("FLEXARM_CACHE_DIR")
+    if root:
+        return Path(root) / "nmpc"
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flexarm" / "nmpc"
+
+
+def compiled_function(f: Any) -> Any:
+    """``f`` (a CasADi Function) compiled to C: its generated source is hashed, and the shared library of that
+    hash is loaded from :func:`cache_dir`, built there first with ``$CC`` (default ``cc``) ``-O2`` if missing (a
+    line on stderr says so). A missing compiler raises a RuntimeError naming it."""
+    ca = _casadi()
+    cache = cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        source = Path(tmp) / f"{f.name()}.c"
+        gen = ca.CodeGenerator(source.name, {"with_header": False})
+        gen.add(f)
+        gen.generate(tmp + os.sep)
+        text = source.read_bytes()
+        digest = hashlib.sha256(text + ca.__version__.encode()).hexdigest()[:16]
+        library = cache / f"{f.name()}_{digest}.so"
+        if not library.exists():
+            compiler = os.environ.get("CC", "cc")
+            if shutil.which(compiler) is None:
+                raise RuntimeError(f"compiled=True needs a C compiler: {compiler!r} not found (set CC)")
+            print(f"nmpc: compiling {f.name()} ({len(text) // 1024} kB of C) into {library} (first run only)...",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            built = Path(tmp) / library.name
+            subprocess.run([compiler, "-O2", "-fPIC", "-shared", str(source), "-o", str(built), "-lm"], check=True,
+                           capture_output=True)  # fmt: skip
+            os.replace(built, library)  # atomic: a concurrent build leaves one complete library
+    return ca.external(f.name(), str(library))
 
 
 def _qp_options(qpsol: str) -> dict[str, Any]:
@@ -923,13 +978,15 @@ class _GaussNewtonSQP:
     ``max |dw| <= tol`` or after ``max_iter`` iterations (``max_iter = 1``: the real-time iteration). Success: every
     QP solved and the step converged (with ``max_iter = 1``: the QP solved)."""
 
-    def __init__(self, nlp: dict[str, Any], qpsol: str, max_iter: int, tol: float) -> None:
+    def __init__(self, nlp: dict[str, Any], qpsol: str, max_iter: int, tol: float, compiled: bool = False) -> None:
         ca = _casadi()
         w, p = nlp["x"], nlp["p"]
         H = ca.hessian(nlp["f"], w)[0]
         self._H = ca.Function("cost_hessian", [w, p], [H])(np.zeros(w.shape[0]), np.zeros(p.shape[0]))
-        self._lin = ca.Function("linearised", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)])
         A = ca.jacobian(nlp["g"], w)
+        self._lin = ca.Function("nmpc_linearised", [w, p], [nlp["g"], A, ca.gradient(nlp["f"], w)])
+        if compiled:
+            self._lin = compiled_function(self._lin)
         self._qp = ca.conic("nmpc_qp", qpsol, {"h": self._H.sparsity(), "a": A.sparsity()}, _qp_options(qpsol))
         self.max_iter, self.tol = max_iter, tol
 

@@ -5,10 +5,11 @@
 Each option runs the same closed-loop episode (FlexLink-v0, the default reference from rest; ``--scenario combined``
 takes the randomised plant of ``VAL_SEEDS[0]``) with the NMPC of ``baselines.competitors.NMPC_OPTIONS`` and that
 solver. Per option: the wall time of each solve (median, 95th percentile, largest) and its iterations (median,
-largest), the solver's reported failures, ``predict``'s mean time per control period (solves included, held periods
-too) and the episode's tracking error (RMS after 1 s), which should agree across the options that converge. The
-composite's ``predict`` runs the same episode first. No code generation: CasADi's virtual machine and its bundled
-qrqp, OSQP and IPOPT. Run it alone on the machine; the figures are of this machine and its load.
+largest), the solver's reported failures, ``predict``'s time per second of control (solves and held periods) and
+the episode's tracking error (RMS after 1 s), which should agree across the options that converge. The composite's
+``predict`` runs the same episode first. CasADi's virtual machine and its bundled qrqp, OSQP and IPOPT, no code
+generation, except the last option, which compiles (it needs a C compiler; its library is built into the cache
+before its episode, once). Run it alone on the machine: the figures are of this machine and its load.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ OPTIONS: dict[str, dict[str, Any]] = {
     "gauss-newton/osqp": {"solver": "gauss-newton", "qpsol": "osqp"},
     "sqp (exact Hessian)/qrqp": {"solver": "sqp", "qpsol": "qrqp"},
     "ipopt": {"solver": "ipopt", "max_iter": 100},
+    "gauss-newton/qrqp, compiled": {"solver": "gauss-newton", "qpsol": "qrqp", "compiled": True},
 }
 """name -> ``NMPCController.for_env`` keywords beside ``NMPC_OPTIONS``."""
 
@@ -104,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         kw = {**NMPC_OPTIONS, **OPTIONS[name]}
         kw["weights"] = NMPCWeights(**kw.get("weights", {}))
+        if kw.get("compiled") and shutil.which(os.environ.get("CC", "cc")) is None:
+            print(f"| {name} | (no C compiler) | | | | |")
+            continue
         ctrl, timed, m = run(lambda env, kw=kw: NMPCController.for_env(env, **kw), env, seed, steps)
         s = _ms(ctrl.solve_times)
         it = np.asarray(ctrl.solve_iterations)

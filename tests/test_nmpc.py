@@ -292,6 +292,26 @@ def test_sensors_env_runs_on_the_kalman_observer():
         NMPCController.for_env(env, observer="none")
 
 
+@pytest.mark.skipif(__import__("shutil").which("cc") is None, reason="needs a C compiler")
+def test_compiled_linearisation_gives_the_same_plan_and_is_cached(env, tmp_path, monkeypatch, capsys):
+    """``compiled=True`` (a short horizon, so that the C is small): the same plan as CasADi's virtual machine, a
+    progress line on the first build, none when the cached library is loaded again."""
+    monkeypatch.setenv("FLEXARM_CACHE_DIR", str(tmp_path))
+    obs, _ = env.reset(seed=0)
+    kw = {"weights": WEIGHTS, "horizon": 4}
+    plain = NMPCController.for_env(env, **kw)
+    plain.predict(obs)
+    built = NMPCController.for_env(env, compiled=True, **kw)
+    assert "first run only" in capsys.readouterr().err
+    built.predict(obs)
+    np.testing.assert_allclose(built.last_plan, plain.last_plan, rtol=1e-10, atol=1e-9)
+    assert len(list((tmp_path / "nmpc").glob("*.so"))) == 1
+    NMPCController.for_env(env, compiled=True, **kw)
+    assert "first run only" not in capsys.readouterr().err
+    with pytest.raises(ValueError, match="gauss-newton"):
+        NMPCController.for_env(env, compiled=True, solver="ipopt")
+
+
 # --------------------------------------------------------------------------- input checks
 def test_bad_observations_raise(env):
     ctrl = NMPCController.for_env(env, weights=WEIGHTS)
