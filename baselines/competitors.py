@@ -27,9 +27,10 @@ ILC_GAIN_FRACTION = 0.1
 """The ILC's learning gains as a fraction of ``D11s k_ps``, ``D11s k_vs``, chosen on VAL from 0.5 (the default)
 and 0.1."""
 
-NMPC_OPTIONS: dict[str, Any] = {"weights": {"strain": 1e2, "kinetic": 3e2, "torque": 1e5}}
-"""The NMPC's settings (``baselines.nmpc.NMPCController.for_env`` keywords, ``weights`` as ``NMPCWeights``
-fields), chosen on VAL from the candidates of ``benchmarks/nmpc_selection.py`` (docs/competitors.md)."""
+NMPC_OPTIONS: dict[str, Any] = {}
+"""The NMPC's settings beside its defaults (``baselines.nmpc.NMPCController.for_env`` keywords, ``weights`` as
+``NMPCWeights`` fields). None: the defaults are the choice made on VAL from the candidates of
+``benchmarks/nmpc_selection.py`` (candidate B: strain 1e2, kinetic 3e2, torque 1e5; docs/competitors.md)."""
 
 
 @dataclass(frozen=True)

@@ -267,13 +267,17 @@ class NMPCWeights:
     terminal : "lqr" or float
         The terminal weight ``P``: the infinite-horizon discrete LQR's Riccati solution for the model linearised at
         rest (stage weights times h, ``torque_rate`` left out), or this factor times ``Q``.
+
+    The defaults were chosen on ``VAL_SEEDS[:20]`` of the randomised ``combined`` scenario, the largest tracking cut
+    against the composite at no more than 1.2x its vibration (``benchmarks/nmpc_selection.py``, candidate B; what
+    was tried is in docs/competitors.md); on the nominal plant they also meet the nominal targets.
     """
 
     angle: float | Sequence[float] = 1e6
     rate: float | Sequence[float] = 1e2
-    strain: float = 1e4
-    kinetic: float = 1e4
-    torque: float = 1e2
+    strain: float = 1e2
+    kinetic: float = 3e2
+    torque: float = 1e5
     torque_rate: float = 0.0
     terminal: str | float = 10.0
 
