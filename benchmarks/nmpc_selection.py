@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python benchmarks/nmpc_selection.py --split val --out results/nmpc_val
     PYTHONPATH=. python benchmarks/nmpc_selection.py --split test --out results/nmpc_test
+    PYTHONPATH=. python benchmarks/nmpc_selection.py --compare results/nmpc_compare
 
 ``--split val`` runs every candidate of :data:`CANDIDATES` on ``VAL_SEEDS[:20]`` (randomised ``combined``, medium);
 ``--split test`` runs only the chosen row, ``baselines.competitors.COMPETITORS["nmpc"]``, on
@@ -13,6 +14,10 @@ Metrics and the table are ``benchmarks/competitors.py``'s (``baselines.evaluatio
 tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s, both
 against the nominal composite on the same plants. Writes ``nmpc.md`` and ``nmpc.json``. Run it alone on the machine
 (one process): the solve times are part of the result.
+
+``--compare DIR`` runs ``flexarm compare``'s evaluation (``agents.comparison.make_report``) on its headline case only
+(the 50 ``HEADLINE_TEST_SEEDS`` plants) with the shipped residual models of ``agents/models`` and the classical rows of
+:data:`COMPARE_ROWS`, and writes its report (with each row's compute time per second of control) to DIR.
 """
 
 from __future__ import annotations
@@ -42,6 +47,19 @@ CANDIDATES: dict[str, dict[str, Any]] = {
 }
 """name -> ``NMPCController.for_env`` keywords (``weights`` as ``NMPCWeights`` fields) tried on VAL."""
 
+COMPARE_ROWS = ("composite", "composite_dob", "adaptive_dob", "composite_sensors", "nmpc")
+SHIPPED_RESIDUALS = ("residual_sac_combined", "residual_sac_combined_dob", "residual_sac_combined_adaptive")
+
+
+def compare(out: Path) -> None:
+    """``flexarm compare`` on the headline case: the shipped residuals beside :data:`COMPARE_ROWS`."""
+    from agents.comparison import CASES, make_report
+
+    models = Path(__file__).resolve().parents[1] / "agents" / "models"
+    make_report([str(models / f"{m}.json") for m in SHIPPED_RESIDUALS], [], out, test_plants=50, ilc_episodes=0,
+                cases={"combined_random": CASES["combined_random"]}, competitors=list(COMPARE_ROWS))  # fmt: skip
+    print((out / "report.md").read_text())
+
 
 def factory(options: dict[str, Any]) -> Any:
     def make(env: Any) -> Any:
@@ -54,13 +72,13 @@ def factory(options: dict[str, Any]) -> Any:
     return make
 
 
-def nominal_figures(make: Any) -> dict[str, float]:
+def nominal_figures(make: Any, observation: str = "state") -> dict[str, float]:
     """The nominal plant, default reference from rest: the metrics and the solve times of one episode."""
     import gymnasium as gym
 
     from baselines.evaluation import metrics, rollout
 
-    env = gym.make("FlexLink-v0")
+    env = gym.make("FlexLink-v0", observation=observation)
     ctrl = make(env)
     m = metrics(rollout(env, ctrl, seed=0))
     times = np.asarray(getattr(ctrl, "solve_times", []), dtype=float)
@@ -82,7 +100,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="nmpc_out")
     p.add_argument("--plants", type=int, default=None, help="default: 20 (val) or the 50 headline plants (test)")
     p.add_argument("--candidates", nargs="*", default=None, help=f"val only; default all of {' '.join(CANDIDATES)}")
+    p.add_argument(
+        "--observation",
+        choices=("state", "sensors"),
+        default="state",
+        help="the NMPC rows' observation (the composite they are measured against reads the state)",
+    )
+    p.add_argument("--compare", default=None, metavar="DIR", help="only flexarm compare's headline case (see above)")
     args = p.parse_args(argv)
+    if args.compare is not None:
+        compare(Path(args.compare))
+        return 0
     if args.split == "val":
         seeds = list(flexarm_env.VAL_SEEDS[: args.plants or 20])
         names = list(CANDIDATES) if args.candidates is None else args.candidates
@@ -102,16 +130,16 @@ def main(argv: list[str] | None = None) -> int:
     for name, make in rows.items():
         from baselines.robustness import batched_rollout
 
-        res = batched_rollout("combined", make, seeds, randomize=True)
+        res = batched_rollout("combined", make, seeds, randomize=True, observation=args.observation)
         per_plant[name] = [r["metrics"] for r in res]
         terminated[name] = float(np.mean([r["terminated"] for r in res]))
-        nominal[name] = nominal_figures(make)
+        nominal[name] = nominal_figures(make, args.observation)
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
     summary = summarise(per_plant)
     n0 = nominal["composite"]
     lines = [
         f"Split: {args.split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised; "
-        "nominal plant: default reference from rest.",
+        f"nominal plant: default reference from rest; the NMPC reads observation={args.observation!r}.",
         "",
         "| row | tracking RMS [rad] | cut (mean) [95 % CI] | vibration ratio | no-harm | terminated | nominal: "
         "tracking [rad] | nominal: vibration / composite | nominal: RMS torque / composite | nominal: solve median / "
