@@ -44,6 +44,8 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "E_kin3e2_torque3e5": {"weights": {**_A, "kinetic": 3e2, "torque": 3e5}},
     "F_kin3e2_lqr": {"weights": {**_A, "kinetic": 3e2, "terminal": "lqr"}},
     "G_kin3e2_rti": {"weights": {**_A, "kinetic": 3e2}, "max_iter": 1},
+    "H_kin3e2_N20": {"weights": {**_A, "kinetic": 3e2}, "horizon": 20},
+    "I_kin3e2_h10ms": {"weights": {**_A, "kinetic": 3e2}, "horizon": 15, "shooting_interval": 0.01},
 }
 """name -> ``NMPCController.for_env`` keywords (``weights`` as ``NMPCWeights`` fields) tried on VAL."""
 
@@ -94,6 +96,7 @@ def nominal_figures(make: Any, observation: str = "state") -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     import flexarm_env
     from baselines.competitors import COMPETITORS
+    from baselines.evaluation import scored_tracking_error
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--split", choices=("val", "test"), default="val")
@@ -131,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         from baselines.robustness import batched_rollout
 
         res = batched_rollout("combined", make, seeds, randomize=True, observation=args.observation)
-        per_plant[name] = [r["metrics"] for r in res]
+        # an episode that ended before 1 s counts its whole run, as in flexarm compare
+        per_plant[name] = [{**r["metrics"], KEY: scored_tracking_error(r["metrics"])} for r in res]
         terminated[name] = float(np.mean([r["terminated"] for r in res]))
         nominal[name] = nominal_figures(make, args.observation)
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
