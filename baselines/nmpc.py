@@ -27,8 +27,14 @@ episode start clears it.
 
 Estimation. On an ``observation="sensors"`` env the controller runs on the project's Kalman filter
 (:class:`baselines.observer.KalmanObserver`, :func:`baselines.controllers.observer_for_env`); on a state env whose
-observation is noisy or quantised, on :class:`StateKalmanObserver`, the same filter on the full state. Both carry a
-torque-offset state; with ``offset_free=True`` its estimate enters the prediction as a constant hub torque.
+observation is noisy or quantised, on :class:`StateKalmanObserver`, the same filter on the full state. As the
+composite's output feedback does, a solve starts from the measured joint angles and rates and the estimated modes
+(``measured_joints``). Both filters carry a torque-offset state; with ``offset_free=True`` its estimate enters the
+prediction as a constant hub torque.
+
+Solvers (:data:`SOLVERS`). By default SQP with the cost's constant Gauss-Newton Hessian and full steps on CasADi's
+qrqp, in CasADi's virtual machine (no compiler); ``compiled=True`` compiles the constraints' linearisation (cached);
+CasADi's own SQP method and IPOPT are options. ``benchmarks/mpc_rate.py`` times them.
 
 The model is :func:`casadi_model` of the nominal model (``env.unwrapped.nominal_model``), never the plant's truth.
 Install with the ``mpc`` extra (``pip install -e ".[mpc]"``: CasADi with its bundled IPOPT and qrqp; no compiler).
@@ -44,7 +50,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -447,7 +453,7 @@ class _Rows:
     lam_g: list
     play: np.ndarray  # (B, s, nj) the inputs of the current solve period [N m]
     queued: np.ndarray  # (B, s, nj) with delay: the inputs of the next solve period [N m]
-    last: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (B, nj) the torque of the last period
+    last: np.ndarray  # (B, nj) the torque of the last period [N m]
 
     @classmethod
     def empty(cls, B: int, s: int, nj: int) -> _Rows:
@@ -592,7 +598,7 @@ class NMPCController:
         self.P = self._terminal_matrix()
         self._build()
         self._rows: _Rows | None = None
-        self.last_plan: np.ndarray | None = None  # the last solve's planned torques (N, nj) [N m]
+        self.last_plan: np.ndarray | None = None  # the planned torques (N, nj) [N m] of the last solve (of any row)
         self.clear_stats()
 
     # ------------------------------------------------------------------ construction
@@ -877,7 +883,7 @@ class NMPCController:
         if self.delay:  # the first solve period's torques are committed already
             fixed = np.clip(rows.queued[i] / su, -lim, lim)
             lbx[self._u_idx[:s]] = ubx[self._u_idx[:s]] = fixed
-        w0, lam_x, lam_g = self._warm_start(i, x0s, x_ref)
+        w0, lam_x, lam_g = self._warm_start(i, x0s)
         if self.delay:
             w0[self._u_idx[:s]] = fixed
         p = np.concatenate([x_ref.ravel(), u_ref.ravel(), rows.last[i], d])  # vec() of (nx, N+1) is node by node
@@ -899,7 +905,7 @@ class NMPCController:
             rows.play[i] = U[:s]
         self.last_plan = U
 
-    def _warm_start(self, i: int, x0s: np.ndarray, x_ref: np.ndarray) -> tuple[np.ndarray, Any, Any]:
+    def _warm_start(self, i: int, x0s: np.ndarray) -> tuple[np.ndarray, Any, Any]:
         """The previous solution and multipliers shifted by one solve period (the last node and input repeated, their
         multipliers 0), or, at an episode start, the measured state held at every node and zero torques."""
         rows = self._rows
