@@ -147,7 +147,7 @@ def evaluate_cases(
     return results
 
 
-def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
+def case_rows(unit: dict[str, Any]) -> TimedRows:
     """One row (one run of it) on one case's test plants: the unit of ``compare --backend ray``. Batched rows run
     every plant at once in one batched env; the ILC and the oracle run the plants one after the other."""
     import gymnasium as gym
@@ -190,10 +190,17 @@ def case_rows(unit: dict[str, Any]) -> list[dict[str, Any]]:
             traj = rollout(env, pol, seed=s)
             controlled += len(traj["tau"])
             out.append(_row(metrics(traj), bool(traj["terminated"])))
-    per_second = sum(p.seconds for p in timed) / (controlled * timed[0].dt)
-    for m in out:
-        m["compute_ms_per_s"] = 1e3 * per_second
-    return out
+    return TimedRows(out, 1e3 * sum(p.seconds for p in timed) / (controlled * timed[0].dt))
+
+
+class TimedRows(list):
+    """A unit's per-plant metrics (a list, compared as one) with ``compute_ms_per_s``, the wall time its policy
+    spent in ``predict`` per second of control [ms/s]: carried beside the metrics, not in them, since a time is not
+    reproducible (a Ray run and a serial one give equal metrics, never equal times)."""
+
+    def __init__(self, rows: list[dict[str, Any]], compute_ms_per_s: float) -> None:
+        super().__init__(rows)
+        self.compute_ms_per_s = float(compute_ms_per_s)
 
 
 class _TimedPolicy:
@@ -252,7 +259,7 @@ def summarise(results: dict[str, Any], bootstrap: int = 2000, seed: int = 0) -> 
                 "vibration_ratio": float(ratio.mean()), "vibration_ratio_worst_run": float(ratio.max()),
                 "no_harm": float(np.mean((err <= e0[None, :] + 1e-12) & ~term)),
                 "terminated_rate": float(term.mean()),
-                "compute_ms_per_s": float(np.mean([r[0].get("compute_ms_per_s", np.nan) for r in per_run])),
+                "compute_ms_per_s": float(np.mean([getattr(r, "compute_ms_per_s", np.nan) for r in per_run])),
                 "per_run_cut": [float(x) for x in cut], "per_run_vibration_ratio": [float(x) for x in ratio],
             }  # fmt: skip
         summary[case] = out

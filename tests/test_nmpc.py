@@ -381,3 +381,20 @@ def test_competitor_entry_builds_the_nmpc(env):
 
     ctrl = COMPETITORS["nmpc"].factory(env)
     assert isinstance(ctrl, NMPCController) and COMPETITORS["nmpc"].deployable
+
+
+# --------------------------------------------------------------------------- flexarm compare's compute column
+def test_compare_rows_carry_their_compute_time_beside_the_metrics():
+    """A unit of ``flexarm compare`` returns its per-plant metrics with the policy's wall time per second of
+    control beside them (not in them: a time is not reproducible), and the report prints it per row."""
+    from agents.comparison import TimedRows, case_rows, report_markdown, summarise
+
+    unit = {"case": "combined_random", "kw": {"scenario": "combined", "randomize": True, "observation": "state"},
+            "name": "composite", "run": None, "seeds": [int(flexarm_env.HEADLINE_TEST_SEEDS[0])]}  # fmt: skip
+    rows = case_rows(unit)
+    assert isinstance(rows, TimedRows) and rows.compute_ms_per_s > 0.0
+    assert "compute_ms_per_s" not in rows[0]
+    assert rows == TimedRows(list(rows), rows.compute_ms_per_s + 1.0)  # equal metrics, whatever the time
+    summary = summarise({"combined_random": {"composite": [rows]}})
+    assert summary["combined_random"]["composite"]["compute_ms_per_s"] == rows.compute_ms_per_s
+    assert "compute [ms per s of control]" in report_markdown(summary)
