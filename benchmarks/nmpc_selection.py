@@ -15,9 +15,10 @@ tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-pa
 against the nominal composite on the same plants. Writes ``nmpc.md`` and ``nmpc.json``. Run it alone on the machine
 (one process): the solve times are part of the result.
 
-``--compare DIR`` runs ``flexarm compare``'s evaluation (``agents.comparison.make_report``) on its headline case only
-(the 50 ``HEADLINE_TEST_SEEDS`` plants) with the shipped residual models of ``agents/models`` and the classical rows of
-:data:`COMPARE_ROWS`, and writes its report (with each row's compute time per second of control) to DIR.
+``--compare DIR`` runs ``flexarm compare``'s evaluation (``agents.comparison.make_report``) on its headline case (the
+50 ``HEADLINE_TEST_SEEDS`` plants; ``--cases`` names others) with the shipped residual models of ``agents/models`` and
+the classical rows of :data:`COMPARE_ROWS`, and writes its report (with each row's compute time per second of
+control) to DIR.
 """
 
 from __future__ import annotations
@@ -53,13 +54,14 @@ COMPARE_ROWS = ("composite", "composite_dob", "adaptive_dob", "composite_sensors
 SHIPPED_RESIDUALS = ("residual_sac_combined", "residual_sac_combined_dob", "residual_sac_combined_adaptive")
 
 
-def compare(out: Path) -> None:
-    """``flexarm compare`` on the headline case: the shipped residuals beside :data:`COMPARE_ROWS`."""
+def compare(out: Path, cases: list[str]) -> None:
+    """``flexarm compare`` on ``cases`` (names of ``agents.comparison.CASES``): the shipped residuals beside
+    :data:`COMPARE_ROWS`."""
     from agents.comparison import CASES, make_report
 
     models = Path(__file__).resolve().parents[1] / "agents" / "models"
     make_report([str(models / f"{m}.json") for m in SHIPPED_RESIDUALS], [], out, test_plants=50, ilc_episodes=0,
-                cases={"combined_random": CASES["combined_random"]}, competitors=list(COMPARE_ROWS))  # fmt: skip
+                cases={c: CASES[c] for c in cases}, competitors=list(COMPARE_ROWS))  # fmt: skip
     print((out / "report.md").read_text())
 
 
@@ -110,9 +112,16 @@ def main(argv: list[str] | None = None) -> int:
         help="the NMPC rows' observation (the composite they are measured against reads the state)",
     )
     p.add_argument("--compare", default=None, metavar="DIR", help="only flexarm compare's headline case (see above)")
+    p.add_argument("--cases", nargs="+", default=["combined_random"], help="with --compare: flexarm compare's cases "
+                   "(default combined_random, its headline case)")  # fmt: skip
     args = p.parse_args(argv)
     if args.compare is not None:
-        compare(Path(args.compare))
+        from agents.comparison import CASES
+
+        unknown = sorted(set(args.cases) - set(CASES))
+        if unknown:
+            p.error(f"unknown cases {unknown}; valid: {' '.join(CASES)}")
+        compare(Path(args.compare), args.cases)
         return 0
     if args.split == "val":
         seeds = list(flexarm_env.VAL_SEEDS[: args.plants or 20])
