@@ -1,5 +1,5 @@
-"""An SB3 ``VecEnv`` over a native batched env: ``FlexLinkVectorEnv`` or the batched residual env (no loop over
-single envs).
+"""An SB3 ``VecEnv`` over a native batched env: ``FlexLinkVectorEnv``, ``FlexArmVectorEnv`` or the batched residual env
+(no loop over single envs).
 
 ``FlexLinkSB3VecEnv(venv)`` takes a ``FlexLinkVectorEnv``, an ``agents.residual_vector.FlexLinkResidualVectorEnv``
 (as ``gymnasium.make_vec("FlexLinkResidual-v0", num_envs=N, vectorization_mode="vector_entry_point")`` gives it,
@@ -9,8 +9,10 @@ builds the residual one from the keyword arguments of ``FlexLinkResidual-v0``.
 SB3 expects a sub-env that ends to be reset within the same step, with the final observation in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` set for time-outs; the
 Gymnasium vector env resets on the *next* step instead. The adapter resets the finished columns at
-once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Per-env info dicts are
-built only for the keys in ``info_keys`` (building N dicts each step is the expensive part at large N).
+once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Each sub-env's info dict holds the
+env's info keys (``info_keys=None``, the default: every key the env reports for that sub-env), or only the keys in
+``info_keys``: building N dicts each step is the expensive part at large N, so ``info_keys=()`` gives only SB3's
+own keys.
 
 Requires stable-baselines3 (the ``agents`` extra).
 """
@@ -26,7 +28,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector import VectorEnv as GymVectorEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from flexarm_env.vector import FlexLinkVectorEnv
+from flexarm_env.vector import ArmVectorEnvBase, FlexLinkVectorEnv
 
 
 def _native(venv: Any) -> bool:
@@ -36,7 +38,7 @@ def _native(venv: Any) -> bool:
 
     return (
         isinstance(venv, GymVectorEnv)
-        and isinstance(venv.unwrapped, (FlexLinkVectorEnv, FlexLinkResidualVectorEnv))
+        and isinstance(venv.unwrapped, (ArmVectorEnvBase, FlexLinkResidualVectorEnv))
         and venv.metadata.get("autoreset_mode") == AutoresetMode.NEXT_STEP
     )
 
@@ -50,7 +52,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         venv: FlexLinkVectorEnv | None = None,
         *,
         num_envs: int | None = None,
-        info_keys: Sequence[str] = (),
+        info_keys: Sequence[str] | None = None,
         **env_kwargs: Any,
     ) -> None:
         if venv is None:
@@ -59,16 +61,18 @@ class FlexLinkSB3VecEnv(VecEnv):
             raise TypeError("give either a FlexLinkVectorEnv or its constructor arguments, not both")
         if not _native(venv):
             raise TypeError(
-                f"venv must be a FlexLinkVectorEnv or a batched FlexLinkResidual-v0 env, got {type(venv).__name__}"
+                "venv must be a FlexLinkVectorEnv, a FlexArmVectorEnv or a batched FlexLinkResidual-v0 env, got "
+                f"{type(venv).__name__}"
             )
         self.venv = venv
-        self.info_keys = tuple(info_keys)
+        self.info_keys = None if info_keys is None else tuple(info_keys)
         self._actions: np.ndarray | None = None
         self.render_mode = getattr(venv, "render_mode", None)
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
 
     @classmethod
-    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] = (), **kwargs: Any) -> FlexLinkSB3VecEnv:
+    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] | None = None, **kwargs: Any
+                 ) -> FlexLinkSB3VecEnv:  # fmt: skip
         """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties included) as an SB3 ``VecEnv``."""
         from agents.residual_vector import make_residual_vector_env
 
@@ -84,7 +88,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 1)
+        self._actions = np.asarray(actions, dtype=np.float64).reshape((self.num_envs, *self.action_space.shape))
 
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:
@@ -92,11 +96,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         self._actions = None
         dones = terminated | truncated
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for key in self.info_keys:
-            values = info[key]
-            for i in range(self.num_envs):
-                infos[i][key] = values[i]
+        infos = self._infos(info)
         if dones.any():
             idx = np.flatnonzero(dones)
             for i in idx:
@@ -105,6 +105,25 @@ class FlexLinkSB3VecEnv(VecEnv):
             reset_obs, _ = self.venv.reset(options={"reset_mask": dones})
             obs[idx] = reset_obs[idx]
         return obs, reward.astype(np.float32), dones, infos
+
+    def _infos(self, info: dict[str, Any]) -> list[dict[str, Any]]:
+        """Per-env info dicts: ``info_keys``, or every per-env key of the env's info where its ``_key`` mask is set."""
+        n = self.num_envs
+        infos: list[dict[str, Any]] = [{} for _ in range(n)]
+        if self.info_keys is not None:
+            for key in self.info_keys:
+                values = info[key]
+                for i in range(n):
+                    infos[i][key] = values[i]
+            return infos
+        for key, values in info.items():
+            if key.startswith("_") or not hasattr(values, "__len__") or len(values) != n:
+                continue
+            mask = info.get(f"_{key}")
+            for i in range(n):
+                if mask is None or mask[i]:
+                    infos[i][key] = values[i]
+        return infos
 
     def close(self) -> None:
         self.venv.close()

@@ -8,8 +8,10 @@
 Each trial samples the settings of :data:`SEARCH_SPACE` on top of the YAML (and ``--set``), trains one run into
 ``DIR/trial_NUMBER`` (:func:`agents.train.train`) and scores its final policy by the mean RMS tracking error after
 1 s over the first K plants of ``flexarm_env.VAL_SEEDS`` of the run's own scenario: selection never sees a
-TEST_SEEDS plant. The study lives in an RDB storage (``sqlite:///file.db`` on one machine, a database URL such as
-``postgresql://...`` for a cluster); every process started with the same ``--study-name`` and ``--storage``
+TEST_SEEDS plant. The first trial of a new study is the YAML's own config (:func:`enqueue_default`, marked
+``default_config`` in its user attributes), so that the best trial can be reported against it. The study lives
+in an RDB storage (``sqlite:///file.db`` on one machine, a database URL such as ``postgresql://...`` for a
+cluster); every process started with the same ``--study-name`` and ``--storage``
 joins the study (``load_if_exists``) and runs its ``--trials`` trials, Optuna's TPE sampler using all of them.
 Optuna is in the ``distributed`` extra and is imported in this module's functions only.
 """
@@ -21,8 +23,18 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import ConfigError
+from agents.train import val_score  # noqa: F401 (agents.tune.val_score, where it was first)
 
-__all__ = ["SEARCH_SPACE", "make_objective", "open_study", "require_optuna", "val_score"]
+__all__ = [
+    "SEARCH_SPACE",
+    "default_params",
+    "default_trial",
+    "enqueue_default",
+    "make_objective",
+    "open_study",
+    "require_optuna",
+    "val_score",
+]
 
 # name -> (where, low, high, log): "algo" keys are the SB3 algorithm's, "env" keys the residual env's
 SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
@@ -33,7 +45,6 @@ SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
     "smoothness_penalty": ("env", 1.0, 50.0, True),
 }
 OPTUNA_HINT = 'pip install "flexarm[distributed]"'
-METRIC = "rms_tracking_error_after_1s"
 
 
 def require_optuna() -> Any:
@@ -56,33 +67,6 @@ def open_study(study_name: str, storage: str) -> Any:
         if type(exc).__module__.startswith("sqlalchemy"):
             raise ConfigError(f"--storage {storage}: {' '.join(str(exc).split())[:300]}") from None
         raise
-
-
-def val_score(policy_path: str | Path, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
-    """The mean of ``rms_tracking_error_after_1s`` of a saved policy over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0
-    with the run's scenario, level and randomisation; and the seeds used."""
-    import gymnasium as gym
-    import numpy as np
-
-    from agents.train import ResidualPolicy
-    from baselines.evaluation import metrics, rollout
-    from flexarm_env import VAL_SEEDS
-
-    kw: dict[str, Any] = {"scenario": env_config.scenario, "level": env_config.level}
-    if env_config.randomize:
-        kw["randomize"] = True
-    env = gym.make("FlexLink-v0", **kw)
-    policy = ResidualPolicy.load(policy_path, env)
-    seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
-    errors = []
-    for s in seeds:
-        policy.reset()
-        traj = rollout(env, policy, seed=s)
-        m = metrics(traj)
-        # an episode that ended (diverged) before the 1 s window scores its whole run, as in compare
-        errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[METRIC])
-    env.close()
-    return float(np.mean(errors)), seeds
 
 
 def make_objective(algo: str, out: str | Path, seed: int = 0, n_plants: int = 5, timesteps: int | None = None,
@@ -117,3 +101,42 @@ def make_objective(algo: str, out: str | Path, seed: int = 0, n_plants: int = 5,
         return score if math.isfinite(score) else float("inf")
 
     return objective
+
+
+def default_params(
+    algo: str,
+    timesteps: int | None = None,
+    scenario: str | None = None,
+    hyperparams: str | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """The :data:`SEARCH_SPACE` values of the config the trials start from (the YAML with ``--set``): the algorithm's
+    own default where the YAML does not set one."""
+    import inspect
+
+    from agents.train import _algo_class, resolve_config
+
+    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides)
+    sb3 = {k: p.default for k, p in inspect.signature(_algo_class(algo)).parameters.items()}
+    out: dict[str, float] = {}
+    for name, (where, *_) in SEARCH_SPACE.items():
+        value = getattr(cfg.env, name) if where == "env" else cfg.hyperparams.get(name, sb3.get(name))
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[name] = float(value)
+    return out
+
+
+def enqueue_default(study: Any, algo: str, **config: Any) -> None:
+    """Queue the default config as a trial of ``study`` (once: a study that has it, or that has trials, is left
+    alone), so that its VAL figure is reported beside the best trial's."""
+    if study.trials:
+        return
+    study.enqueue_trial(default_params(algo, **config), user_attrs={"default_config": True}, skip_if_exists=True)
+
+
+def default_trial(study: Any) -> Any:
+    """The completed trial of the default config, or None."""
+    for t in study.trials:
+        if t.user_attrs.get("default_config") and t.value is not None and t.state.name == "COMPLETE":
+            return t
+    return None

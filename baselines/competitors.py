@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_OPTIONS", "Competitor", "check_names",
-           "learn_ilc", "missing_extras"]  # fmt: skip
+__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_OPTIONS", "Competitor",
+           "check_names", "learn_ilc", "missing_extras"]  # fmt: skip
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -37,8 +37,11 @@ NMPC_OPTIONS: dict[str, Any] = {}
 class Competitor:
     """A named controller: ``factory(env)`` builds it from the env's nominal model; ``observation`` is the env
     mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
-    design from each episode's plant, and the ILC run on single envs); ``extra``: the optional install it needs
-    (``(extra, module)``, e.g. the ``mpc`` extra's ``casadi``), None for the core install."""
+    design from each episode's plant, and the ILC run on single envs); ``arms``: it runs on an n-link arm
+    (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why;
+    ``any_observation``: it runs on a sensors env too (as output feedback, on the project's Kalman observer);
+    ``extra``: the optional install it needs (``(extra, module)``, e.g. the ``mpc`` extra's ``casadi``), None for the
+    core install."""
 
     name: str
     description: str
@@ -47,11 +50,22 @@ class Competitor:
     deployable: bool = True
     batched: bool = True
     extra: tuple[str, str] | None = None
+    arms: bool = False
+    any_observation: bool = False  # it also runs on an ``observation="sensors"`` env, through the Kalman observer
+    one_link_only_because: str = ""
+    competitor: bool = True  # a row of the residual's comparison (False: a controller of the registry only)
 
     @property
     def installed(self) -> bool:
         """Whether the optional install it needs is there."""
         return self.extra is None or importlib.util.find_spec(self.extra[1]) is not None
+
+    def build(self, env: Any) -> Any:
+        """The controller for ``env`` (wrapped or not, single or batched)."""
+        if not self.arms and getattr(env.unwrapped, "n_joints", 1) > 1:
+            raise ValueError(f"{self.name!r} runs on the one-link arm only: {self.one_link_only_because}; on an arm "
+                             f"use one of {', '.join(n for n, c in COMPETITORS.items() if c.arms)}")  # fmt: skip
+        return self.factory(env)
 
 
 def _composite(**kw: Any) -> Callable[[Any], Any]:
@@ -68,6 +82,15 @@ def _adaptive(**kw: Any) -> Callable[[Any], Any]:
         from baselines.adaptive import AdaptiveCompositeController
 
         return AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", **kw)
+
+    return make
+
+
+def _by_class(cls_name: str, **kw: Any) -> Callable[[Any], Any]:
+    def make(env: Any) -> Any:
+        from baselines import controllers
+
+        return getattr(controllers, cls_name).for_env(env, **kw)
 
     return make
 
@@ -95,29 +118,41 @@ def _oracle(env: Any) -> Any:
 COMPETITORS: dict[str, Competitor] = {
     c.name: c
     for c in (
-        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite()),
+        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite(), arms=True,
+                   any_observation=True),  # fmt: skip
+        Competitor("computed_torque", "its ablation: computed torque + robust term, tau_f = 0",
+                   _by_class("ComputedTorqueController"), arms=True, any_observation=True,
+                   competitor=False),  # fmt: skip
+        Competitor("pd", "joint PD on the tracking error, gains J k_ps and J k_vs", _by_class("PDController"),
+                   arms=True, any_observation=True, competitor=False),  # fmt: skip
         Competitor(
             "composite_fast_on_deviation",
             "composite, fast loop on the deviation from the slow manifold",
             _composite(fast_on_deviation="reference"),
+            one_link_only_because="the manifold's rate needs a slow manifold linear in tau_s alone",
         ),  # fmt: skip
         Competitor(
             "composite_dob",
             f"composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s), fast loop on the manifold deviation",
             _composite(disturbance_bandwidth=DOB_BANDWIDTH, fast_on_deviation="reference"),
+            one_link_only_because="the observer is the hub's momentum balance of one link",
         ),  # fmt: skip
-        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive()),
+        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive(),
+                   one_link_only_because="the estimator regresses one hub's inertia"),  # fmt: skip
         Competitor(
             "adaptive_dob",
             f"adaptive composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s)",
             _adaptive(disturbance_bandwidth=DOB_BANDWIDTH),
+            one_link_only_because="the estimator regresses one hub's inertia",
         ),  # fmt: skip
-        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper),
+        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper,
+                   one_link_only_because="the shaper is tuned to one fixed fast pole"),  # fmt: skip
         Competitor(
             "composite_sensors",
             "output feedback: composite on a Kalman observer of the measured outputs (with a torque-offset state)",
             _composite(),
             observation="sensors",
+            one_link_only_because="the Kalman observer is the one link's linearisation about rest",
         ),  # fmt: skip
         Competitor(
             "nmpc",
@@ -125,6 +160,7 @@ COMPETITORS: dict[str, Competitor] = {
             "filter on a noisy or sensors env; the mpc extra)",
             _nmpc,
             extra=("mpc", "casadi"),
+            one_link_only_because="its CasADi model (casadi_model) is the one-link model's",
         ),  # fmt: skip
         Competitor(
             "oracle",
@@ -132,17 +168,23 @@ COMPETITORS: dict[str, Competitor] = {
             _oracle,
             deployable=False,
             batched=False,
+            arms=True,
         ),  # fmt: skip
     )
 }
-"""The classical rows of the comparison, in table order (the ILC, which must learn first, is :func:`learn_ilc`)."""
+"""The one registry of the classical controllers, in table order: ``flexarm evaluate``, ``flexarm compare``, the
+residual's base and the docs read it (the ILC, which must learn first, is :func:`learn_ilc`)."""
+
+BASELINE = "composite"
+"""The controller the comparisons are against."""
 
 
 def check_names(names: Any) -> list[str]:
-    """``names`` as a list of :data:`COMPETITORS` keys (for None: every one whose optional install is there, see
-    :func:`missing_extras`); ``ValueError`` names the unknown, and a named one whose extra is not installed."""
+    """``names`` as a list of :data:`COMPETITORS` keys (None: the comparison's rows, ``Competitor.competitor``,
+    whose optional install is there, see :func:`missing_extras`); ``ValueError`` names the unknown, and a named one
+    whose extra is not installed."""
     if names is None:
-        return [name for name, c in COMPETITORS.items() if c.installed]
+        return [name for name, c in COMPETITORS.items() if c.competitor and c.installed]
     names = list(names)
     unknown = sorted(set(names) - set(COMPETITORS))
     if unknown:
