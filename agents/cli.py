@@ -472,7 +472,7 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
     names = [args.controller]
     if args.controller == ALL:  # the installed entries; on the sensors, those that run as output feedback
         sensors = getattr(args, "observation", "state") == "sensors"
-        names = [n for n, c in COMPETITORS.items() if n in CONTROLLERS and getattr(c, "installed", True)
+        names = [n for n, c in COMPETITORS.items() if n in CONTROLLERS and c.installed
                  and (not arm or c.arms) and (not sensors or c.any_observation)]  # fmt: skip
     elif arm and args.controller in COMPETITORS and not COMPETITORS[args.controller].arms:
         raise CommandError(f"argument --controller: {args.controller!r} runs on the one-link arm only: "

@@ -11,11 +11,13 @@ the one in the docs are the same controllers.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "Competitor", "check_names", "learn_ilc"]
+__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_OPTIONS", "Competitor",
+           "check_names", "learn_ilc", "missing_extras"]  # fmt: skip
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -25,6 +27,11 @@ ILC_GAIN_FRACTION = 0.1
 """The ILC's learning gains as a fraction of ``D11s k_ps``, ``D11s k_vs``, chosen on VAL from 0.5 (the default)
 and 0.1."""
 
+NMPC_OPTIONS: dict[str, Any] = {}
+"""The NMPC's settings beside its defaults (``baselines.nmpc.NMPCController.for_env`` keywords, ``weights`` as
+``NMPCWeights`` fields). None: the defaults are the choice made on VAL from the candidates of
+``benchmarks/nmpc_selection.py`` (candidate B: strain 1e2, kinetic 3e2, torque 1e5; docs/competitors.md)."""
+
 
 @dataclass(frozen=True)
 class Competitor:
@@ -32,7 +39,9 @@ class Competitor:
     mode it reads ("state" or "sensors"); ``batched``: it runs on a batched env (the oracle, which rebuilds its
     design from each episode's plant, and the ILC run on single envs); ``arms``: it runs on an n-link arm
     (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why;
-    ``any_observation``: it runs on a sensors env too (as output feedback, on the project's Kalman observer)."""
+    ``any_observation``: it runs on a sensors env too (as output feedback, on the project's Kalman observer);
+    ``extra``: the optional install it needs (``(extra, module)``, e.g. the ``mpc`` extra's ``casadi``), None for the
+    core install."""
 
     name: str
     description: str
@@ -40,10 +49,16 @@ class Competitor:
     observation: str = "state"
     deployable: bool = True
     batched: bool = True
+    extra: tuple[str, str] | None = None
     arms: bool = False
     any_observation: bool = False  # it also runs on an ``observation="sensors"`` env, through the Kalman observer
     one_link_only_because: str = ""
     competitor: bool = True  # a row of the residual's comparison (False: a controller of the registry only)
+
+    @property
+    def installed(self) -> bool:
+        """Whether the optional install it needs is there."""
+        return self.extra is None or importlib.util.find_spec(self.extra[1]) is not None
 
     def build(self, env: Any) -> Any:
         """The controller for ``env`` (wrapped or not, single or batched)."""
@@ -84,6 +99,14 @@ def _shaper(env: Any) -> Any:
     from baselines.shaping import ShapedReferenceController
 
     return ShapedReferenceController.for_env(env, kind="zvd")
+
+
+def _nmpc(env: Any) -> Any:
+    from baselines.nmpc import NMPCController, NMPCWeights
+
+    kw = dict(NMPC_OPTIONS)
+    kw["weights"] = NMPCWeights(**kw.get("weights", {}))
+    return NMPCController.for_env(env, **kw)
 
 
 def _oracle(env: Any) -> Any:
@@ -132,6 +155,14 @@ COMPETITORS: dict[str, Competitor] = {
             one_link_only_because="the Kalman observer is the one link's linearisation about rest",
         ),  # fmt: skip
         Competitor(
+            "nmpc",
+            "nonlinear MPC on the nominal model (CasADi, 150 ms horizon, previews the planned reference; Kalman "
+            "filter on a noisy or sensors env; the mpc extra)",
+            _nmpc,
+            extra=("mpc", "casadi"),
+            one_link_only_because="its CasADi model (casadi_model) is the one-link model's",
+        ),  # fmt: skip
+        Competitor(
             "oracle",
             "composite designed on each plant's true model (NOT deployable)",
             _oracle,
@@ -149,13 +180,25 @@ BASELINE = "composite"
 
 
 def check_names(names: Any) -> list[str]:
-    """``names`` as a list of :data:`COMPETITORS` keys (None: the comparison's rows, ``Competitor.competitor``);
-    ``ValueError`` names the unknown."""
-    names = [n for n, c in COMPETITORS.items() if c.competitor] if names is None else list(names)
+    """``names`` as a list of :data:`COMPETITORS` keys (None: the comparison's rows, ``Competitor.competitor``,
+    whose optional install is there, see :func:`missing_extras`); ``ValueError`` names the unknown, and a named one
+    whose extra is not installed."""
+    if names is None:
+        return [name for name, c in COMPETITORS.items() if c.competitor and c.installed]
+    names = list(names)
     unknown = sorted(set(names) - set(COMPETITORS))
     if unknown:
         raise ValueError(f"unknown {unknown}; valid competitors: {' '.join(COMPETITORS)}")
+    for name in names:
+        c = COMPETITORS[name]
+        if not c.installed:
+            raise ValueError(f'{name} needs the {c.extra[0]} extra (pip install -e ".[{c.extra[0]}]")')
     return names
+
+
+def missing_extras() -> dict[str, str]:
+    """The competitors left out of the default rows because their optional install is missing: name -> extra."""
+    return {name: c.extra[0] for name, c in COMPETITORS.items() if not c.installed}
 
 
 def learn_ilc(episodes: int, *, gain_fraction: float = ILC_GAIN_FRACTION, seed: int | None = None,

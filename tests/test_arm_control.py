@@ -193,7 +193,7 @@ def test_flexarm_evaluate_on_the_arm(tmp_path):
                      "--out", str(out), "--no-progress", "--bootstrap", "20"]) == 0  # fmt: skip
     data = json.loads((out / "robustness.json").read_text())
     assert data["config"]["env_id"] == "FlexArm-v0" and data["config"]["reference"] is None
-    expected = [n for n, c in COMPETITORS.items() if c.arms and c.batched and getattr(c, "installed", True)]
+    expected = [n for n, c in COMPETITORS.items() if c.arms and c.batched and c.installed]
     assert [r["controller"] for r in data["rows"]] == expected
     assert all(e["steps"] == 1200 and not e["terminated"] for e in data["episodes"])
     with pytest.raises(SystemExit) as exc:

@@ -299,7 +299,10 @@ def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
     for name in ("robustness.csv", "robustness.md"):
         assert (tmp_path / "serial" / name).read_bytes() == (tmp_path / "ray" / name).read_bytes(), name
     a, b = (json.loads((tmp_path / d / "robustness.json").read_text()) for d in ("serial", "ray"))
-    n_controllers = 3 if controller == ["all"] else 1
+    from baselines import robustness
+
+    n_controllers = len(robustness.CONTROLLERS) if controller == ["all"] else 1  # "all": every batched entry
+    assert len(a["config"]["controllers"]) == n_controllers
     assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * n_controllers
 
 

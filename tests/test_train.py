@@ -206,7 +206,10 @@ def test_compare_tables_have_every_row_and_the_oracle_is_better(tmp_path):
     cases = {"combined_random": CASES["combined_random"]}
     summary = summarise(evaluate_cases([str(model)], [], test_plants=2, ilc_episodes=0, cases=cases))
     rows = summary["combined_random"]
-    assert set(rows) == {*COMPETITORS, "residual[composite]"}
+    from baselines.competitors import check_names
+
+    assert set(rows) == {*check_names(None), "residual[composite]"}  # the competitor rows whose extra is installed
+    assert "composite" in rows and "pd" not in rows and ("nmpc" in rows) == COMPETITORS["nmpc"].installed
     assert rows["composite"]["cut_mean"] == 0.0 and rows["composite"]["vibration_ratio"] == 1.0
     assert rows["oracle"]["tracking_rms_mean"] < 0.8 * rows["composite"]["tracking_rms_mean"]
     assert rows["residual[composite]"]["plants"] == 2
