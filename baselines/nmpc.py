@@ -1,4 +1,4 @@
-"""Nonlinear model predictive control (NMPC) of the flexible arm on its nominal model, in CasADi (issue 27).
+"""Nonlinear model predictive control (NMPC) of the flexible arm on its nominal model, in CasADi.
 
 The controller a control engineer would build first: at every solve it minimises, over a horizon of ``N``
 shooting intervals of length ``h``, the integrated tracking and vibration cost of the nominal model's prediction,
