@@ -377,7 +377,8 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
 
 # --------------------------------------------------------------------------- the comparison report's figures
 def learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None:
-    """EvalCallback's mean return on the validation plants (``VAL_SEEDS``), relative to the composite baseline's return on the same
+    """EvalCallback's mean return on the validation plants (``VAL_SEEDS``), relative to the composite baseline's
+    return on the same
     plants under the same reward (1 = the baseline; below 1 = better)."""
     import matplotlib
 

@@ -352,7 +352,8 @@ class ScenarioMixture(gym.Env):
 
 
 class TestSeedReset(gym.Wrapper):
-    """Seed every reset from a fixed list (cyclically, in order): the evaluation plants (``VAL_SEEDS`` for EvalCallback).
+    """Seed every reset from a fixed list (cyclically, in order): the evaluation plants (``VAL_SEEDS`` for
+    EvalCallback).
 
     With ``n_eval_episodes == len(seeds)`` every evaluation of SB3's ``EvalCallback`` sees each seed once
     (any ``len(seeds)`` consecutive resets of the cycle cover the list).

@@ -226,8 +226,10 @@ def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
     if max_episode_steps is not None:
         own = int(round(config.duration / kwargs.get("dt", 1e-3))) // config.decision_period
         if max_episode_steps != own:
-            raise ValueError(f"max_episode_steps {max_episode_steps} != the residual env's {own} decisions "
-                             "(duration / decision_period); set duration instead")
+            raise ValueError(
+                f"max_episode_steps {max_episode_steps} != the residual env's {own} decisions "
+                "(duration / decision_period); set duration instead"
+            )
     if config.nominal_fraction > 0.0:
         raise ValueError(
             "nominal_fraction > 0 (a mixture of plants) is not available in the batched env: one FlexLinkVectorEnv "

@@ -118,13 +118,29 @@ def _oracle(env: Any) -> Any:
 COMPETITORS: dict[str, Competitor] = {
     c.name: c
     for c in (
-        Competitor("composite", "the paper's composite law tau_s + tau_f (the baseline)", _composite(), arms=True,
-                   any_observation=True),  # fmt: skip
-        Competitor("computed_torque", "its ablation: computed torque + robust term, tau_f = 0",
-                   _by_class("ComputedTorqueController"), arms=True, any_observation=True,
-                   competitor=False),  # fmt: skip
-        Competitor("pd", "joint PD on the tracking error, gains J k_ps and J k_vs", _by_class("PDController"),
-                   arms=True, any_observation=True, competitor=False),  # fmt: skip
+        Competitor(
+            "composite",
+            "the paper's composite law tau_s + tau_f (the baseline)",
+            _composite(),
+            arms=True,
+            any_observation=True,
+        ),  # fmt: skip
+        Competitor(
+            "computed_torque",
+            "its ablation: computed torque + robust term, tau_f = 0",
+            _by_class("ComputedTorqueController"),
+            arms=True,
+            any_observation=True,
+            competitor=False,
+        ),  # fmt: skip
+        Competitor(
+            "pd",
+            "joint PD on the tracking error, gains J k_ps and J k_vs",
+            _by_class("PDController"),
+            arms=True,
+            any_observation=True,
+            competitor=False,
+        ),  # fmt: skip
         Competitor(
             "composite_fast_on_deviation",
             "composite, fast loop on the deviation from the slow manifold",
@@ -137,16 +153,24 @@ COMPETITORS: dict[str, Competitor] = {
             _composite(disturbance_bandwidth=DOB_BANDWIDTH, fast_on_deviation="reference"),
             one_link_only_because="the observer is the hub's momentum balance of one link",
         ),  # fmt: skip
-        Competitor("adaptive", "composite scheduled by an RLS estimate of the rigid inertia", _adaptive(),
-                   one_link_only_because="the estimator regresses one hub's inertia"),  # fmt: skip
+        Competitor(
+            "adaptive",
+            "composite scheduled by an RLS estimate of the rigid inertia",
+            _adaptive(),
+            one_link_only_because="the estimator regresses one hub's inertia",
+        ),  # fmt: skip
         Competitor(
             "adaptive_dob",
             f"adaptive composite + hub disturbance observer ({DOB_BANDWIDTH:g} rad/s)",
             _adaptive(disturbance_bandwidth=DOB_BANDWIDTH),
             one_link_only_because="the estimator regresses one hub's inertia",
         ),  # fmt: skip
-        Competitor("zvd_shaper", "composite tracking a ZVD-shaped reference (closed-loop first fast pole)", _shaper,
-                   one_link_only_because="the shaper is tuned to one fixed fast pole"),  # fmt: skip
+        Competitor(
+            "zvd_shaper",
+            "composite tracking a ZVD-shaped reference (closed-loop first fast pole)",
+            _shaper,
+            one_link_only_because="the shaper is tuned to one fixed fast pole",
+        ),  # fmt: skip
         Competitor(
             "composite_sensors",
             "output feedback: composite on a Kalman observer of the measured outputs (with a torque-offset state)",

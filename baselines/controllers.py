@@ -66,11 +66,11 @@ from baselines.singular_perturbation import (
 )
 from flexarm_env.arm import ArmModel
 from flexarm_env.layout import STATE_OBSERVATION
-from flexarm_env.scenarios import load_scale
-from flexarm_env.variant import layout_dims
 from flexarm_env.modes import ModalModel, modal_model
+from flexarm_env.scenarios import load_scale
 from flexarm_env.task import SENSOR_CHANNELS
 from flexarm_env.validate import check_int, check_real
+from flexarm_env.variant import layout_dims
 
 __all__ = [
     "FAST_DEVIATION_MODES",
@@ -326,8 +326,8 @@ class _ObservationPolicy:
             self.modes_per_link = tuple(check_int("obs_modes", m, minimum=0) for m in np.atleast_1d(obs_modes))
             self.obs_modes = self.modes_per_link
         if not self.joint_arrays:
-            self.max_torque = _finite_float("max_torque", np.ravel(max_torque)[0] if np.ndim(max_torque) else max_torque,
-                                            positive=True)  # fmt: skip
+            one = np.ravel(max_torque)[0] if np.ndim(max_torque) else max_torque
+            self.max_torque = _finite_float("max_torque", one, positive=True)
         else:
             torques = np.broadcast_to(np.asarray(max_torque, dtype=float), (n_joints,))
             self.max_torque = np.array([_finite_float("max_torque", t, positive=True) for t in torques])
@@ -621,8 +621,8 @@ class ComputedTorqueController(_ObservationPolicy):
         self.gains = gains
         # the observation's columns of the design model's modes (each link's first ones)
         starts = np.cumsum((0, *self.modes_per_link[:-1]))
-        self._q_index = np.concatenate([start + np.arange(m) for start, m in zip(starts, model.modes_per_link,
-                                                                                  strict=True)]).astype(np.int64)  # fmt: skip
+        pairs = zip(starts, model.modes_per_link, strict=True)
+        self._q_index = np.concatenate([start + np.arange(m) for start, m in pairs]).astype(np.int64)
         if self.arm:
             self.D11s = None  # it depends on the configuration: D(theta, 0)'s joint block, evaluated each step
             self.gravity_moment = 0.0  # gravity is in the bias forces C1s of the slow model
@@ -1106,7 +1106,11 @@ class PDController(_ObservationPolicy):
         u = env.unwrapped
         model = u.nominal_model
         g = default_gains(model)
-        J = slow_inertia(model) if isinstance(model, ModalModel) else np.diag(slow_inertia(model, np.zeros(model.n_joints)))
+        J = (
+            slow_inertia(model)
+            if isinstance(model, ModalModel)
+            else np.diag(slow_inertia(model, np.zeros(model.n_joints)))
+        )
         return cls(
             J * g.k_ps if kp is None else kp,
             J * g.k_vs if kd is None else kd,

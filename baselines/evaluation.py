@@ -62,7 +62,8 @@ class TrajectoryRecorder:
     ``tip_deflection``, ``q`` and ``q_dot`` (T+1, n). Per step (length T): ``action``, ``tau`` (applied) [N m],
     ``reward``, ``saturated``, and with ``components`` ``tau_s``, ``tau_f`` and ``tau_command`` (their sum, before
     the limit; without them ``tau_command`` is the applied torque for a single env), and the ``vibration_cutoff`` [Hz]
-    :func:`metrics` high-passes with (:func:`vibration_cutoff_hz` of the env's nominal model). On an arm the per-joint and
+    :func:`metrics` high-passes with (:func:`vibration_cutoff_hz` of the env's nominal model). On an arm the per-joint
+    and
     per-link fields have a last axis over joints or links, and ``end_effector`` and ``end_effector_deflection``
     (T+1, 2) [m] are recorded.
     """
@@ -70,12 +71,16 @@ class TrajectoryRecorder:
     STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
     STEPS = ("action", "tau", "reward", "saturated")
 
-    def __init__(self, info: dict[str, Any], num: int | None = None, vibration_cutoff: float = VIBRATION_CUTOFF_HZ) -> None:
+    def __init__(
+        self, info: dict[str, Any], num: int | None = None, vibration_cutoff: float = VIBRATION_CUTOFF_HZ
+    ) -> None:
         self.batched = num is not None  # a batched env's info holds (N,) and (N, n) arrays; a single env's scalars
         self.num = 1 if num is None else int(num)
         self.vibration_cutoff = float(vibration_cutoff)  # [Hz], :func:`vibration_cutoff_hz`
         self.arm = "end_effector_deflection" in info
-        self.state_keys = (*self.STATES, "q", "q_dot") + (("end_effector", "end_effector_deflection") if self.arm else ())
+        self.state_keys = (*self.STATES, "q", "q_dot") + (
+            ("end_effector", "end_effector_deflection") if self.arm else ()
+        )
         self.states: dict[str, list[np.ndarray]] = {k: [self._rows(info[k])] for k in self.state_keys}
         self.steps: dict[str, list[np.ndarray]] = {k: [] for k in self.STEPS}
         self.components: dict[str, list[np.ndarray]] = {"tau_s": [], "tau_f": []}

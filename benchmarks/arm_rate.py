@@ -18,9 +18,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+from vector_rate import single_rate, vector_rate
 
 import flexarm_env  # noqa: F401  (registers the envs)
-from vector_rate import single_rate, vector_rate
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

@@ -25,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 
 import flexarm_env  # noqa: F401  (registers the envs)
-from baselines.evaluation import metrics, rollout
 from baselines.controllers import CompositeController
+from baselines.evaluation import metrics, rollout
 from baselines.singular_perturbation import discretize, fast_subsystem_physical
 
 

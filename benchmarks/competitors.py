@@ -55,8 +55,11 @@ def factories(split: str) -> dict[str, tuple[Any, str]]:
     from baselines.competitors import COMPETITORS
     from baselines.controllers import CompositeController
 
-    rows = {name: (c.factory, c.observation) for name, c in COMPETITORS.items()
-            if c.batched and c.competitor and c.installed}
+    rows = {
+        name: (c.factory, c.observation)
+        for name, c in COMPETITORS.items()
+        if c.batched and c.competitor and c.installed
+    }
     if split != "val":
         return rows
     rows["adaptive_paper_fast"] = (AdaptiveCompositeController.for_env, "state")

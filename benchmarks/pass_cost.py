@@ -1,6 +1,7 @@
 """Where a batched step's time goes: each pass of ``kernels.step_into`` timed alone, in ns per env-step.
 
-A compiled harness runs one pass over all blocks of a default ``FlexLink-v0`` (or ``--env FlexArm-v0``) batch of N envs (its buffers
+A compiled harness runs one pass over all blocks of a default ``FlexLink-v0`` (or ``--env FlexArm-v0``) batch of N
+envs (its buffers
 after a few steps), many times; the best of the repeats is kept. The sum of the passes is compared with the
 whole serial step kernel on the same buffers, in the same run. A development tool: it calls the passes
 directly, so it follows their signatures in ``flexarm_env/kernels.py``. Run:

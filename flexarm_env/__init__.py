@@ -3,7 +3,10 @@ payload) as Gymnasium environments: the one-link arm ``FlexLink-v0`` and the pla
 
 from gymnasium.envs.registration import register, registry
 
+from flexarm_env import robots  # noqa: F401  (registers the robots' compiled terms with the step)
 from flexarm_env._version import __version__ as __version__  # the one source of the version
+from flexarm_env.arm import ArmModel, ArmParams, LinkParams, arm_model
+from flexarm_env.arm_env import FlexArmEnv, FlexArmVectorEnv
 from flexarm_env.dynamics import (
     beam_shape,
     bias_forces,
@@ -17,9 +20,6 @@ from flexarm_env.dynamics import (
     rk4_step,
     tip_deflection,
 )
-from flexarm_env import robots  # noqa: F401  (registers the robots' compiled terms with the step)
-from flexarm_env.arm import ArmModel, ArmParams, LinkParams, arm_model
-from flexarm_env.arm_env import FlexArmEnv, FlexArmVectorEnv
 from flexarm_env.env import FlexLinkEnv
 from flexarm_env.modes import ModalModel, clamped_mass_eigenvalues, free_hub_eigenvalues, modal_model, mode_shapes
 from flexarm_env.params import FlexLinkParams, HubFriction

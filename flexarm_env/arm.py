@@ -209,7 +209,8 @@ def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tup
     M = N + Jp * np.outer(g.dphi_tip, g.dphi_tip)
     return LinkModes(
         params=link, n_modes=n, tip_mass=tip[0], tip_inertia=tip[1], omega=omega,
-        K=link.flexural_rigidity * g.K_per_EI, C=np.diag(2.0 * zeta * omega * np.diag(g.M)), phi_tip=g.phi_tip, slope_tip=g.dphi_tip, gauge_curvature=curvature,
+        K=link.flexural_rigidity * g.K_per_EI, C=np.diag(2.0 * zeta * omega * np.diag(g.M)), phi_tip=g.phi_tip,
+        slope_tip=g.dphi_tip, gauge_curvature=curvature,
         mass=mass, first_moment=first_moment, inertia=inertia, S=S, sigma=sigma, N=N, M=M, shapes=shapes,
     )  # fmt: skip
 

@@ -15,14 +15,14 @@ for at most half of it).
 ``Box(low, high, (7 n_joints + 2 n_obs,), float32)`` with n_obs the nominal model's modes (all links), the channels
 of ``flexarm_env.layout.STATE_OBSERVATION`` in order (``env.unwrapped.obs_slices`` names them):
 
-| channels          | element                                          | unit       | bound                          |
-|-------------------|--------------------------------------------------|------------|--------------------------------|
-| theta             | joint angles theta_j                             | rad        | +-4 pi                         |
-| q                 | each link's modal coordinates, link by link      | m          | a mode alone deflects its link by <= L |
-| theta_dot         | joint rates                                      | rad/s      | +-50                           |
-| q_dot             | modal rates                                      | m/s        | +-2 omega q_max                |
-| theta_ref, theta_ref_dot, theta_ref_ddot | each joint's reference and its rates | rad, rad/s, rad/s^2 | +-4 pi, +-50, +-2000 |
-| e, e_dot          | tracking errors theta_d - theta and their rates  | rad, rad/s | +-8 pi, +-100                  |
+| channels | element | unit | bound |
+|---|---|---|---|
+| theta | joint angles theta_j | rad | +-4 pi |
+| q | each link's modal coordinates, link by link | m | a mode alone deflects its link by <= L |
+| theta_dot | joint rates | rad/s | +-50 |
+| q_dot | modal rates | m/s | +-2 omega q_max |
+| theta_ref, theta_ref_dot, theta_ref_ddot | the references, their rates | rad, rad/s, rad/s^2 | +-4 pi, +-50, +-2000 |
+| e, e_dot | tracking errors theta_d - theta and their rates | rad, rad/s | +-8 pi, +-100 |
 
 ### ``observation="sensors"``
 ``flexarm_env.layout.SENSOR_OBSERVATION``: the encoders and tachometers of every joint, the strain gauge's bending
@@ -55,7 +55,8 @@ effector at the same joint angles); ``saturated``, ``diverged``, ``termination_r
 ``params`` (``ArmParams``), ``n_modes`` (modes per link, default (2, 2); an int for every link; 0 makes a link
 rigid), ``dt``, ``substeps`` or ``physics_dt``, ``reference`` (one spec for every joint or one per joint, each what
 ``FlexLink-v0`` takes; default: each joint from rest along ``A (1 - cos(2 pi f t))``, 0.5 rad at 0.1 Hz and 0.6 rad
-at 0.15 Hz, ten times and more below the first free-joint frequency of the default arm, 1.42 Hz), ``max_torque``, ``reward_weights``, ``max_tracking_error``,
+at 0.15 Hz, ten times and more below the first free-joint frequency of the default arm, 1.42 Hz), ``max_torque``,
+``reward_weights``, ``max_tracking_error``,
 ``random_initial_state``, ``scenario``, ``level``, ``randomize``, ``plant`` (a ``PlantSpec`` with ``ArmParams``),
 ``observation``, ``render_mode``. The 11 scenarios of ``flexarm_env.SCENARIOS`` apply to every link (payload at the
 tip, every link's EI and hub inertia, every joint's friction, every link's modes and damping, every joint's

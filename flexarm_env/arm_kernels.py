@@ -43,15 +43,12 @@ from flexarm_env.kernels import (
     HAS_EXTRAS,
     N_DOF,
     N_JOINTS,
-    N_LINKS,
     N_STATE,
     P_COULOMB,
     P_GRAVITY,
     P_SMOOTHING_VELOCITY,
     P_VISCOUS,
     W_ENERGY,
-    W_Q,
-    W_Q_DOT,
     W_ROOT_MOMENT,
     W_TIP_ACCELERATION,
     W_TIP_DEFLECTION,
@@ -60,7 +57,6 @@ from flexarm_env.kernels import (
     _jit,
     field_row,
     plant_col,
-    robot_accel,
     stack_state,
 )
 from flexarm_env.layout import WORK, Layout
@@ -489,7 +485,6 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
         W[W_END_EFFECTOR(var) + 1, e] = out[O_EE + 1]
         W[W_END_EFFECTOR_DEFLECTION(var), e] = out[O_EE] - out[O_RIGID]
         W[W_END_EFFECTOR_DEFLECTION(var) + 1, e] = out[O_EE + 1] - out[O_RIGID + 1]
-
 
 
 @_jit()

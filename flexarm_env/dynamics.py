@@ -96,9 +96,6 @@ def bias_forces(model: ModalModel, x: np.ndarray) -> np.ndarray:
 # these helpers lay a batch of states out as kernel columns (one column per state).
 def _columns(model, x: np.ndarray, friction: HubFriction | None):
     """States as C-contiguous (n_state, N) columns (a copy), the plants' constants, the config and the variant."""
-    from flexarm_env.robots import robot_for
-
-    robot = robot_for(model)
     x = np.asarray(x, dtype=float)
     nx = model.state_size
     if x.shape[-1:] != (nx,):

@@ -122,7 +122,6 @@ frames drawn between two of its calls (a wrapper that steps the env more than k 
 
 from __future__ import annotations
 
-import math
 import operator
 from typing import Any
 

@@ -45,7 +45,7 @@ from numba.extending import intrinsic, overload
 
 from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
-from flexarm_env.variant import Variant, VariantType, stack_array, variant_constant
+from flexarm_env.variant import Variant, stack_array, variant_constant
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
 N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
@@ -204,7 +204,9 @@ N_DOF = variant_constant(lambda v: v.joints + sum(v.modes), types.intp, "General
 N_STATE = variant_constant(lambda v: 2 * (v.joints + sum(v.modes)), types.intp, "The state's length.")
 HAS_EXTRAS = variant_constant(lambda v: v.extras, types.boolean, "Coulomb friction and gravity compiled in.")
 SHARES_PLANT = variant_constant(lambda v: v.shared, types.boolean, "One plant column for the batch.")
-STATE_OBS_DIM = variant_constant(lambda v: STATE_OBSERVATION.size(v.dims), types.intp, "Channels of observation='state'.")
+STATE_OBS_DIM = variant_constant(
+    lambda v: STATE_OBSERVATION.size(v.dims), types.intp, "Channels of observation='state'."
+)
 SENSOR_OBS_DIM = variant_constant(lambda v: SENSOR_OBSERVATION.size(v.dims), types.intp, "Channels of 'sensors'.")
 
 

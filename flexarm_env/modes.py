@@ -430,7 +430,9 @@ def modal_geometry(length: float, beam_mass: float, tip_mass: float, tip_inertia
     """The clamped-mass modes of a beam (length [m], beam_mass [kg]) carrying ``tip_mass`` [kg] and ``tip_inertia``
     [kg m^2] at its tip, and their integrals (cached): the shapes, eigenvalues, the beam's own integrals and those
     with the tip load. EI does not enter (the shapes do not depend on it)."""
-    return _cached_geometry(float(length), float(beam_mass), float(tip_mass), float(tip_inertia), check_n_modes(n_modes))
+    return _cached_geometry(
+        float(length), float(beam_mass), float(tip_mass), float(tip_inertia), check_n_modes(n_modes)
+    )
 
 
 def _geometry(params: FlexLinkParams, n: int) -> _Geometry:
@@ -544,7 +546,6 @@ class ModalModel:
         from flexarm_env.arm import LinkModes
 
         p = self.params
-        L = p.length
         link = LinkModes(
             params=p, n_modes=self.n_modes, tip_mass=p.payload_mass, tip_inertia=p.payload_inertia,
             omega=self.omega_clamped, K=self.K, C=self.C, phi_tip=self.phi_tip, slope_tip=self.dphi_tip,

@@ -57,7 +57,6 @@ def mode_bounds(model: Any, points: int = 401) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(q_max), MODE_RATE_FACTOR * model.mode_rate_frequencies * np.concatenate(qd_max)
 
 
-
 def _dims(model: Any) -> dict[str, int]:
     return layout_dims(model.n_joints, model.modes_per_link)
 
@@ -68,7 +67,8 @@ def observation_bounds(model: Any) -> tuple[np.ndarray, np.ndarray]:
     q_max, qd_max = mode_bounds(model)
     value = {
         "theta": THETA_MAX, "q": q_max, "theta_dot": THETA_DOT_MAX, "q_dot": qd_max, "theta_ref": THETA_MAX,
-        "theta_ref_dot": THETA_DOT_MAX, "theta_ref_ddot": THETA_DDOT_MAX, "e": 2 * THETA_MAX, "e_dot": 2 * THETA_DOT_MAX,
+        "theta_ref_dot": THETA_DOT_MAX, "theta_ref_ddot": THETA_DDOT_MAX, "e": 2 * THETA_MAX,
+        "e_dot": 2 * THETA_DOT_MAX,
     }  # fmt: skip
     hi = _fill(STATE_OBSERVATION, dims, value).astype(np.float32)
     return -hi, hi

@@ -268,7 +268,9 @@ def render_frame(
     return img
 
 
-def render_arm(model: Any, positions: np.ndarray, theta_ref: np.ndarray, width: int = 500, height: int = 500) -> np.ndarray:
+def render_arm(
+    model: Any, positions: np.ndarray, theta_ref: np.ndarray, width: int = 500, height: int = 500
+) -> np.ndarray:
     """Rasterise a top view of an arm (any model of ``flexarm_env``) at positions ``p = [theta, q]``, with the rigid
     arm at the reference joint angles ``theta_ref`` as a pale ghost. The one-link arm is :func:`render_frame`."""
     from flexarm_env.arm import link_shapes

@@ -39,11 +39,11 @@ report final numbers only on ``TEST_SEEDS``.
 from __future__ import annotations
 
 import math
-from typing import Any
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 

@@ -93,7 +93,9 @@ def resolve_substeps(model: Any, dt: float, substeps: Any, physics_dt: Any) -> i
             raise ValueError(f"substeps must be a positive int, got {substeps!r}")
         m = int(substeps)
     if m > SUBSTEPS_MAX:
-        raise ValueError(f"{m} substeps per control period: at most {SUBSTEPS_MAX} (a longer dt or a coarser physics_dt)")
+        raise ValueError(
+            f"{m} substeps per control period: at most {SUBSTEPS_MAX} (a longer dt or a coarser physics_dt)"
+        )
     w_max = float(model.fastest_frequency)
     if w_max * dt / m > RK4_STABILITY_LIMIT:
         need = int(math.ceil(w_max * dt / RK4_STABILITY_LIMIT))
@@ -309,7 +311,9 @@ class Task:
         except (TypeError, ValueError):
             raise TypeError(f"initial_state must be a real array of shape ({nx},), got {x0!r}") from None
         if x0.shape != (nx,):
-            raise ValueError(f"initial_state must have shape ({nx},) for a plant of {self.n_plant} modes, got {x0.shape}")
+            raise ValueError(
+                f"initial_state must have shape ({nx},) for a plant of {self.n_plant} modes, got {x0.shape}"
+            )
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"initial_state must be finite, got {x0}")
         observed, extra = self._state_parts(x0)
@@ -472,8 +476,9 @@ def make_task(
     torque_limits = _max_torques(max_torque, nj, default_max_torque)
     nsub = resolve_substeps(plants.sizing_model, dt, substeps, physics_dt)
     ref = make_reference(reference) if robot == "link" else make_joint_references(reference, nj)
-    task = Task(plants=plants, obs=obs, reference=ref, objective=Objective.make(reward_weights, max_tracking_error),
-                dt=dt, substeps=nsub, torque_limits=torque_limits, random_initial_state=random_initial_state)  # fmt: skip
+    objective = Objective.make(reward_weights, max_tracking_error)
+    task = Task(plants=plants, obs=obs, reference=ref, objective=objective, dt=dt, substeps=nsub,
+                torque_limits=torque_limits, random_initial_state=random_initial_state)  # fmt: skip
     _check_reference_in_bounds(task)
     return task
 

@@ -63,7 +63,9 @@ class Variant:
     def __post_init__(self) -> None:
         object.__setattr__(self, "modes", tuple(int(m) for m in self.modes))
         object.__setattr__(self, "obs_modes", tuple(int(m) for m in self.obs_modes))
-        if len(self.obs_modes) != len(self.modes) or any(o > m for o, m in zip(self.obs_modes, self.modes)):
+        if len(self.obs_modes) != len(self.modes) or any(
+            o > m for o, m in zip(self.obs_modes, self.modes, strict=True)
+        ):
             raise ValueError(f"obs_modes {self.obs_modes} must have one entry <= the plant's per link {self.modes}")
 
     @property

@@ -46,7 +46,14 @@ def _rigid_two_link(params: ArmParams):
     the payload (mass and inertia) at the tip; D, Coriolis and gravity in closed form."""
     l1, l2 = params.links
     L1, L2, m1, m2 = l1.length, l2.length, l1.beam_mass, l2.beam_mass
-    mh2, J1, J2, mp, Jp, g = l2.hub_mass, l1.hub_inertia, l2.hub_inertia, params.payload_mass, params.payload_inertia, params.gravity
+    mh2, J1, J2, mp, Jp, g = (
+        l2.hub_mass,
+        l1.hub_inertia,
+        l2.hub_inertia,
+        params.payload_mass,
+        params.payload_inertia,
+        params.gravity,
+    )
     a = J1 + m1 * L1**2 / 3 + (mh2 + m2 + mp) * L1**2
     b = J2 + m2 * L2**2 / 3 + mp * L2**2 + Jp
     c = (m2 * L2 / 2 + mp * L2) * L1  # the distal link's first moment times L1
@@ -228,8 +235,9 @@ def test_bias_forces_equal_finite_differences_of_the_lagrangian(gravity):
         v = rng.normal(size=nd) * [1.0, 1.0, 0.1, 0.1, 0.1, 0.1]
         eps = 1e-6
         D = model.mass_matrix(p)
-        dD = np.array([(model.mass_matrix(p + eps * e) - model.mass_matrix(p - eps * e)) / (2 * eps)
-                       for e in np.eye(nd)])  # fmt: skip  (k, i, j) = dD_ij / dp_k
+        dD = np.array(
+            [(model.mass_matrix(p + eps * e) - model.mass_matrix(p - eps * e)) / (2 * eps) for e in np.eye(nd)]
+        )  # fmt: skip  (k, i, j) = dD_ij / dp_k
         Ddot_v = np.einsum("kij,k,j->i", dD, v, v)
         half_grad = 0.5 * np.einsum("kij,i,j->k", dD, v, v)
 

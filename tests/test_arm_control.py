@@ -107,7 +107,9 @@ def test_the_nominal_closed_loop_is_stable_from_initial_link_deflections(gravity
     their rest values decays (with gravity on a stiffer arm, whose rest is a small static sag under its weight)."""
     ei = 1.0 if gravity == 0.0 else 30.0
     params = ArmParams(links=(LinkParams(flexural_rigidity=ei), LinkParams(flexural_rigidity=ei)), gravity=gravity)
-    env = gym.make("FlexArm-v0", params=params, reference=("zero", ("step", {"amplitude": 0.0})), max_episode_steps=8000)
+    env = gym.make(
+        "FlexArm-v0", params=params, reference=("zero", ("step", {"amplitude": 0.0})), max_episode_steps=8000
+    )
     ctrl = CompositeController.for_env(env)
     u = env.unwrapped
     x0 = np.zeros(u.task.nx)
@@ -172,7 +174,8 @@ def test_flexarm_reproduce_on_the_arm_writes_its_figures_and_targets(tmp_path):
     mc, ma = data["controllers"]["composite"], data["controllers"]["computed_torque"]
     assert data["vibration_ratio"] == pytest.approx(ma["vibration_rms"] / mc["vibration_rms"])
     assert data["targets"]["tracking_ratio"]["value"] == pytest.approx(
-        mc["rms_tracking_error_after_1s"] / ma["rms_tracking_error_after_1s"])
+        mc["rms_tracking_error_after_1s"] / ma["rms_tracking_error_after_1s"]
+    )
     assert data["targets"]["early_terminations"] == {**ARM_TARGETS["early_terminations"], "value": 0, "met": True}
     assert data["all_targets_met"] == all(t["met"] for t in data["targets"].values())
     with pytest.raises(SystemExit) as exc:

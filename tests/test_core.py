@@ -65,9 +65,13 @@ def test_trajectories_equal_those_before_the_redesign(case):
 
 # --------------------------------------------------------------------------- layouts and variants
 DIMS = [{"joints": 1, "links": 1, "modes": n, "modes_sq": n * n, "obs_modes": n} for n in (1, 2, 5)] + [
-    layout_dims(2, (2, 3), (1, 2)), layout_dims(3, (0, 2, 1))]
-VARIANTS = [Variant("link", 1, (n,), (n,)) for n in (1, 2, 5)] + [Variant("arm", 2, (2, 3), (1, 2)),
-                                                                  Variant("arm", 3, (0, 2, 1), (0, 2, 1))]
+    layout_dims(2, (2, 3), (1, 2)),
+    layout_dims(3, (0, 2, 1)),
+]
+VARIANTS = [Variant("link", 1, (n,), (n,)) for n in (1, 2, 5)] + [
+    Variant("arm", 2, (2, 3), (1, 2)),
+    Variant("arm", 3, (0, 2, 1), (0, 2, 1)),
+]
 
 
 @pytest.mark.parametrize("layout", ["work", "plant", INPUTS, INTS, STATE_OBSERVATION, SENSOR_OBSERVATION])
@@ -453,7 +457,9 @@ def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
     # the outputs' rows swapped in the layout: a stale kernel would write energy where info reads the tip
     layout = pkg / "layout.py"
     text = layout.read_text()
-    tip_rows = '("tip_deflection", "links"), ("tip_deflection_rate", "links"),  # each link\'s, in its base frame [m, m/s]'
+    tip_rows = (
+        '("tip_deflection", "links"), ("tip_deflection_rate", "links"),  # each link\'s, in its base frame [m, m/s]'
+    )
     energy_row = '("energy", 1),  # [J]'
     swapped = text.replace(f"{tip_rows}\n        {energy_row}", f"{energy_row}\n        {tip_rows}")
     assert swapped != text

@@ -7,10 +7,10 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from equivalence import step_alongside
 
 import flexarm_env
-from equivalence import step_alongside
-from flexarm_env import ArmParams, FlexArmEnv, FlexArmVectorEnv, LinkParams, SCENARIOS
+from flexarm_env import SCENARIOS, ArmParams, FlexArmEnv, FlexArmVectorEnv, LinkParams
 from flexarm_env import dynamics as dyn
 
 ARM_INFO = {"t", "theta", "theta_dot", "q", "q_dot", "theta_ref", "theta_dot_ref", "theta_ddot_ref", "tau",
@@ -21,7 +21,9 @@ def _wiggle(steps: int, n_joints: int = 2, seed: int = 0, amplitude: float = 0.0
     """Open-loop actions: two sines and seeded noise (amplitude x the torque limit, 0.1 N m by default)."""
     rng = np.random.default_rng(seed)
     t = np.arange(steps)[:, None] * 1e-3
-    a = amplitude * (np.sin(2 * np.pi * np.array([0.7, 1.1])[:n_joints] * t) + 0.4 * rng.standard_normal((steps, n_joints)))
+    a = amplitude * (
+        np.sin(2 * np.pi * np.array([0.7, 1.1])[:n_joints] * t) + 0.4 * rng.standard_normal((steps, n_joints))
+    )
     return a.astype(np.float32)
 
 
@@ -105,8 +107,11 @@ def test_two_instances_are_deterministic_and_pickling_keeps_the_state():
     np.testing.assert_array_equal(c.step(act)[0], a.step(act)[0])
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"scenario": "combined", "randomize": True},
-                                    {"observation": "sensors", "scenario": "sensor_noise", "level": "hard"}])  # fmt: skip
+BATCH_CASES = [{}, {"scenario": "combined", "randomize": True},
+               {"observation": "sensors", "scenario": "sensor_noise", "level": "hard"}]  # fmt: skip
+
+
+@pytest.mark.parametrize("kwargs", BATCH_CASES)
 def test_the_batched_env_equals_single_envs(kwargs):
     """Each sub-env of FlexArmVectorEnv equals a single FlexArm-v0 seeded with seed + i, step for step, through
     episode ends (a short time limit) and autoresets."""
