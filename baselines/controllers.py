@@ -46,6 +46,7 @@ gain of the Table 1 model for any ``Q >= 0``: see :data:`PAPER_FAST_GAIN`.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -71,6 +72,8 @@ from flexarm_env.scenarios import load_scale
 from flexarm_env.task import SENSOR_CHANNELS
 from flexarm_env.validate import check_int, check_real
 from flexarm_env.variant import layout_dims
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "FAST_DEVIATION_MODES",
@@ -430,6 +433,7 @@ class _ObservationPolicy:
     # records the applied law), for any other observation the law with the memory as it stands.
     stateful = False
     _last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    _restart: np.ndarray | None = None  # rows whose torque was not finite: restarted on the next predict
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
         pass
@@ -445,6 +449,32 @@ class _ObservationPolicy:
             self.observer.reset()
         if self.disturbance_observer is not None:
             self.disturbance_observer.reset()
+
+    def _with_restarts(self, episode_start: Any, rows: int) -> Any:
+        """``episode_start`` with the rows flagged by :meth:`_finite_or_restart` on the previous call set."""
+        restart, self._restart = self._restart, None
+        if restart is None or restart.shape != (rows,):
+            return episode_start
+        start = np.zeros(rows, dtype=bool)
+        if episode_start is not None:
+            start |= np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (rows,))
+        return start | restart
+
+    def _finite_or_restart(self, tau_s: np.ndarray, tau_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(tau_s, tau_f)`` with the rows whose sum is not finite set to 0 and flagged for a restart."""
+        tau = tau_s + tau_f
+        bad = ~np.isfinite(tau)
+        if bad.ndim > 1:
+            bad = bad.any(axis=1)
+        if not bad.any():
+            return tau_s, tau_f
+        logger.warning("%s: non-finite torque on %d row(s); 0 N m commanded, their memory restarts on the next call",
+                       type(self).__name__, int(bad.sum()))  # fmt: skip
+        tau_s, tau_f = np.array(tau_s, dtype=float), np.array(tau_f, dtype=float)
+        tau_s[bad] = 0.0
+        tau_f[bad] = 0.0
+        self._restart = bad
+        return tau_s, tau_f
 
     def _peek(self, arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         last = self._last
@@ -495,8 +525,14 @@ class _ObservationPolicy:
         (and all rows on the first call or when the batch size changes; ``reset()`` restarts explicitly), and
         records the torque it commands for the next update; ``torque`` and ``torque_components`` use the
         current estimate without updating it.
+
+        A row whose torque comes out non-finite (a finite but absurd observation, e.g. 1e300 from a sensor
+        glitch, can drive an estimate to inf) commands 0 for that period, with a warning, and its memory (the
+        observers' estimates, the adaptive estimate) restarts on the next call as at an episode start: one glitch
+        never makes the controller return NaN, then or afterwards.
         """
         arr, single = self._validated(observation)
+        episode_start = self._with_restarts(episode_start, arr.shape[0])
         if self.observer is not None:
             self.observer.update(arr[:, :4], episode_start)
             arr = self._state_observation(arr)
@@ -514,6 +550,7 @@ class _ObservationPolicy:
             tau_s, tau_f = self._components(arr)
             tau_s = self.compensated(tau_s)
             self._end_step(arr, tau_s + tau_f)
+        tau_s, tau_f = self._finite_or_restart(tau_s, tau_f)
         if self.stateful or dob is not None:
             self._last = (arr.copy(), tau_s, tau_f)
         action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)

@@ -43,6 +43,7 @@ Install with the ``mpc`` extra (``pip install -e ".[mpc]"``: CasADi with its bun
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
@@ -59,6 +60,8 @@ import numpy as np
 from baselines.observer import RowObserver, episode_rows
 from flexarm_env.modes import ModalModel
 from flexarm_env.validate import check_bool, check_int, check_real
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "INTEGRATORS",
@@ -760,7 +763,16 @@ class NMPCController:
 
     def _run_solver(self, w0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lam_x: Any,
                     lam_g: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:  # fmt: skip
-        """One solve: ``(w, lam_x, lam_g, iterations, success)``."""
+        """One solve: ``(w, lam_x, lam_g, iterations, success)``; a solver that raises (CasADi's error on an absurd
+        state, e.g. a sensor glitch of 1e300) is a failed solve, with NaN in ``w``, and the caller keeps its plan."""
+        try:
+            return self._run_solver_once(w0, p, lbx, ubx, lam_x, lam_g)
+        except RuntimeError as exc:
+            logger.warning("NMPC: the solver failed (%s); the previous plan is kept", str(exc).splitlines()[0][:200])
+            return np.full(self._nw, np.nan), lam_x, lam_g, 0, False
+
+    def _run_solver_once(self, w0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lam_x: Any,
+                         lam_g: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:  # fmt: skip
         if isinstance(self._solver, _GaussNewtonSQP):
             return self._solver(w0, p, lbx, ubx, lam_x, lam_g)
         sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0, lam_x0=lam_x, lam_g0=lam_g)

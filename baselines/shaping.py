@@ -194,9 +194,7 @@ class ShapedReferenceController:
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         """The SB3 interface: the base's action on the observation with the shaped reference."""
-        arr = np.asarray(observation, dtype=float)
-        single = arr.ndim == 1
-        obs = arr[None, :] if single else arr
+        obs, single = self.base._validated(observation)  # the base's checks: shape, finite
         if self._k is None or self._k.shape != (obs.shape[0],):
             self._k = np.zeros(obs.shape[0], dtype=np.int64)
         start = None

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import flexarm_env  # noqa: F401  (registers FlexLink-v0)
+from baselines.competitors import COMPETITORS
 from baselines.controllers import CompositeController
 from baselines.evaluation import metrics, rollout
 from baselines.reproduce import steady_error_swing
@@ -298,3 +299,23 @@ def test_shaped_reference_is_consistent_and_reaches_the_reference_after_the_trai
         ShapedReferenceController(ctrl.base, [0.5, 0.6], [0.0, 0.1], env2.unwrapped.reference, dt=DT)
     with pytest.raises(TypeError):
         ShapedReferenceController(ctrl.base, [1.0], [0.0], "sine", dt=DT)
+
+
+@pytest.mark.parametrize("name", [n for n, c in COMPETITORS.items() if c.deployable and c.installed])
+def test_a_sensor_glitch_never_makes_a_controller_return_nan(name):
+    """A finite but absurd observation (1e300 everywhere) gives a finite action, and so does every later call: a
+    controller whose estimates it drove to inf commands 0 for a period and restarts them. Malformed observations
+    (3-D, None, text, empty) are ValueErrors, not IndexErrors."""
+    c = COMPETITORS[name]
+    env = gym.make("FlexLink-v0", observation=c.observation)
+    obs, _ = env.reset(seed=0)
+    ctrl = c.build(env)
+    ctrl.predict(obs, episode_start=np.array([True]))
+    actions = [ctrl.predict(np.full(obs.shape, 1e300))[0]] + [ctrl.predict(obs)[0] for _ in range(3)]
+    assert all(np.isfinite(a).all() for a in actions), actions
+    if name not in ("zvd_shaper", "nmpc"):  # the shaper's and the NMPC's clocks went on
+        fresh = c.build(env)
+        assert np.array_equal(actions[-1], fresh.predict(obs, episode_start=np.array([True]))[0])
+    for bad in (np.zeros((2, 2, obs.size)), None, "x", np.zeros(0)):
+        with pytest.raises((ValueError, TypeError)):
+            ctrl.predict(bad)
