@@ -14,10 +14,10 @@ Run:
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
+from _record import save  # benchmarks/_record.py: results with the machine and versions
 from vector_rate import single_rate, vector_rate
 
 import flexarm_env  # noqa: F401  (registers the envs)
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         best[f"ratio/{ours}"], best[f"paired/{ours}"] = ratio, paired
         print(f"{what:<30}{best[ours]:>20,.0f}{name:>24}{best[theirs]:>14,.0f}{ratio:>8.2f}x{paired:>8.2f}x"
               f"{f'>={target:g}x':>9}")  # fmt: skip
-    if args.json:
-        args.json.write_text(json.dumps(best, indent=2))
+    best["envs"] = float(n)
+    save(args.json, "arm_rate", best, args)
     return best
 
 

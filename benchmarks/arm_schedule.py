@@ -17,12 +17,12 @@ Run:
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from _record import save  # benchmarks/_record.py: results with the machine and versions
 
 import flexarm_env  # noqa: F401  (registers the envs)
 from baselines.controllers import CompositeController
@@ -108,8 +108,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     res["ratio/table"] = res["predict_s/table"] / one
     res["ratio/solve"] = res["predict_s/solve"] / one
     print("target: the table at most 2x the one-link composite")
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=2))
+    save(args.json, "arm_schedule", res, args)
     return res
 
 

@@ -1,7 +1,8 @@
 """Costs a user waits for outside the step loop: the first run's kernel compilation and randomised resets.
 
 * ``first run``: in a fresh process with an empty ``NUMBA_CACHE_DIR``, make + reset + step of the single env
-  (``gymnasium.make``) and of a 4-env native vector env; then the same again with the cache now filled.
+  (``gymnasium.make``) and of a 4-env native vector env; then the same again with the cache now filled; for
+  ``FlexLink-v0`` (target <= 10 s) and ``FlexArm-v0`` (target <= 15 s), each from its own empty cache.
 * ``randomised reset``: ``reset(seed=...)`` of a ``combined``, ``randomize=True`` vector env of N plants
   (each plant's modal model solved anew), in seconds.
 
@@ -21,21 +22,25 @@ from pathlib import Path
 from _record import save  # benchmarks/_record.py: results with the machine and versions
 
 FIRST = """
-import time
+import sys, time
 t0 = time.perf_counter()
 import gymnasium as gym, numpy as np, flexarm_env
-env = gym.make("FlexLink-v0"); env.reset(seed=0); env.step(np.zeros(1, np.float32))
-v = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
-v.reset(seed=0); v.step(np.zeros((4, 1), np.float32))
+env_id = sys.argv[1]
+env = gym.make(env_id); env.reset(seed=0); env.step(env.action_space.sample() * 0)
+v = gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point")
+v.reset(seed=0); v.step(np.zeros(v.action_space.shape, np.float32))
 print(time.perf_counter() - t0, time.process_time())
 """
 
+TARGETS_S = {"FlexLink-v0": 10.0, "FlexArm-v0": 15.0}
 
-def first_run_seconds(cache_dir: str) -> tuple[float, float]:
-    """(wall, CPU) seconds of the first run in a fresh process; the CPU time is what a busy machine inflates
-    least (the compilation is single-threaded)."""
+
+def first_run_seconds(cache_dir: str, env_id: str = "FlexLink-v0") -> tuple[float, float]:
+    """(wall, CPU) seconds of the first run of ``env_id`` in a fresh process; the CPU time is what a busy machine
+    inflates least (the compilation is single-threaded)."""
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
-    out = subprocess.run([sys.executable, "-c", FIRST], env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", FIRST, env_id], env=env, capture_output=True, text=True,
+                         check=True)  # fmt: skip
     wall, cpu = out.stdout.strip().splitlines()[-1].split()
     return float(wall), float(cpu)
 
@@ -59,14 +64,21 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plants", type=int, default=1024)
     p.add_argument("--json", type=Path, default=None, help="also write the results here (benchmarks/report.py)")
     args = p.parse_args(argv)
-    with tempfile.TemporaryDirectory() as cache:
-        cold = first_run_seconds(cache)
-        warm = first_run_seconds(cache)
-    print(f"first run (make + reset + step, single env and 4-env vector env): {cold[0]:.1f} s ({cold[1]:.1f} s CPU) "
-          f"with an empty cache (target <= 10 s), {warm[0]:.2f} s cached")  # fmt: skip
+    results: dict[str, float] = {}
+    for env_id, target in TARGETS_S.items():
+        with tempfile.TemporaryDirectory() as cache:
+            cold = first_run_seconds(cache, env_id)
+            warm = first_run_seconds(cache, env_id)
+        print(
+            f"{env_id} first run (make + reset + step, single env and 4-env vector env): {cold[0]:.1f} s "
+            f"({cold[1]:.1f} s CPU) with an empty cache (target <= {target:g} s), {warm[0]:.2f} s cached"
+        )
+        prefix = "" if env_id == "FlexLink-v0" else "arm_"
+        results.update({f"{prefix}cold_wall_s": cold[0], f"{prefix}cold_cpu_s": cold[1],
+                        f"{prefix}cached_wall_s": warm[0]})  # fmt: skip
     reset_s = reset_seconds(args.plants)
     print(f"randomised reset of {args.plants} combined plants: {reset_s:.2f} s (target <= 2 s)")
-    results = {"cold_wall_s": cold[0], "cold_cpu_s": cold[1], "cached_wall_s": warm[0], "reset_s": reset_s}
+    results["reset_s"] = reset_s
     save(args.json, "first_run", results, args)
 
 

@@ -55,6 +55,12 @@ BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
         _script("sweep_rate"),
         True,
     ),  # fmt: skip
+    "arm_rate": ("FlexArm-v0 against Acrobot-v1 and FlexLink-v0 (`benchmarks/arm_rate.py`)", _script("arm_rate"), True),
+    "arm_schedule": (
+        "The two-link composite's fast-gain schedule and its cost (`benchmarks/arm_schedule.py`)",
+        _script("arm_schedule"),
+        True,
+    ),  # fmt: skip
 }
 
 # the benchmarks report.py does not run; their own scripts print their figures
@@ -71,6 +77,8 @@ NOT_RUN = {
     "benchmarks/ray_scaling.py": "a grid of training runs serially and on Ray (minutes)",
     "benchmarks/modal_solve_rate.py": "the modal solve of 1024 randomised plants against a slow reference",
     "benchmarks/pass_cost.py": "each pass of the compiled step alone (a development tool)",
+    "benchmarks/mpc_rate.py": "the NMPC's solve times for each solver option (the mpc extra; minutes)",
+    "benchmarks/nmpc_selection.py": "the NMPC's candidates on VAL and its test run (the mpc extra; tens of minutes)",
 }
 
 
@@ -193,7 +201,34 @@ def _rows_first_run(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("first run, empty numba cache (make + reset + step, single and 4-env vector) [s]",
          f"{r['cold_wall_s']:.1f} ({r['cold_cpu_s']:.1f} CPU)", "≤ 10"),
         ("the same, cached [s]", f"{r['cached_wall_s']:.2f}", ""),
+        *([("FlexArm-v0 first run, empty numba cache [s]",
+             f"{r['arm_cold_wall_s']:.1f} ({r['arm_cold_cpu_s']:.1f} CPU)", "≤ 15")] if "arm_cold_wall_s" in r else []),
         ("reset of a randomised `combined` batch of 1024 plants [s]", f"{r['reset_s']:.2f}", "≤ 2"),
+    ]  # fmt: skip
+
+
+def _rows_arm_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    n = int(r.get("envs", 1024))
+    return [
+        ("single env via gymnasium.make: FlexArm-v0 / Acrobot-v1 [steps/s]",
+         f"{r['single/FlexArm-v0']:,.0f} / {r['single/Acrobot-v1']:,.0f} = {r['ratio/single/FlexArm-v0']:.2f}×",
+         "≥ 3×"),
+        (f"batched, N = {n}: FlexArm-v0 / FlexLink-v0 [env-steps/s]",
+         f"{r['vector/FlexArm-v0']:,.0f} / {r['vector/FlexLink-v0']:,.0f} = {r['ratio/vector/FlexArm-v0']:.2f}×",
+         "≥ 0.25×"),
+    ]  # fmt: skip
+
+
+def _rows_arm_schedule(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    return [
+        ("table of the fast gain: largest relative gain error / largest fast pole radius",
+         f"{r['max_relative_gain_error']:.1e} / {r['max_pole_radius']:.5f}", "< 1"),
+        ("nominal arm: tracking RMS t ≥ 1 s, table / solve [rad]",
+         f"{r['table/tracking_rms']:.5f} / {r['solve/tracking_rms']:.5f}", ""),
+        ("predict [µs]: one-link composite / arm with the table / arm with the solve",
+         f"{r['predict_s/one_link'] * 1e6:.0f} / {r['predict_s/table'] * 1e6:.0f} / {r['predict_s/solve'] * 1e6:.0f}",
+         ""),
+        ("arm with the table / one-link composite", f"{r['ratio/table']:.2f}×", "≤ 2×"),
     ]  # fmt: skip
 
 
