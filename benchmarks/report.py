@@ -29,6 +29,7 @@ RESULTS = ROOT / "docs" / "results" / "benchmarks"
 PAGE = ROOT / "docs" / "benchmarks.md"
 README = ROOT / "README.md"
 COMPARE = ROOT / "docs" / "results" / "compare_headline.md"
+NMPC_COMPARE = ROOT / "docs" / "results" / "nmpc_compare_headline.md"
 HEADLINE_START, HEADLINE_END = "<!-- headline:start (benchmarks/report.py) -->", "<!-- headline:end -->"
 PY = sys.executable
 
@@ -40,6 +41,7 @@ def _script(name: str, *extra: str) -> Callable[[Path], list[str]]:
 # name -> (title, command writing the record to the given path, cheap: run by --run cheap)
 BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
     "reproduce": ("The paper's experiment (`flexarm reproduce`)", None, True),
+    "reproduce_arm": ("The composite on the two-link arm (`flexarm reproduce --env FlexArm-v0`)", None, True),
     "robustness": ("Mismatch scenarios (`flexarm evaluate --controller all --scenario all --seeds 10`)", None, True),
     "energy_drift": ("Integrator energy drift (`benchmarks/energy_drift.py`)", _script("energy_drift"), True),
     "step_rate": ("Single env against Acrobot-v1 (`benchmarks/step_rate.py`)", _script("step_rate"), True),
@@ -85,8 +87,8 @@ NOT_RUN = {
 def _cli_record(name: str, out: Path) -> None:
     """``flexarm reproduce`` / ``flexarm evaluate`` into a temporary folder, their JSON wrapped in a record."""
     with tempfile.TemporaryDirectory() as tmp:
-        if name == "reproduce":
-            argv = ["reproduce", "--out", tmp]
+        if name in ("reproduce", "reproduce_arm"):
+            argv = ["reproduce", *(["--env", "FlexArm-v0"] if name == "reproduce_arm" else []), "--out", tmp]
             produced = Path(tmp) / "metrics.json"
         else:
             argv = ["evaluate", "--controller", "all", "--scenario", "all", "--seeds", "10", "--out", tmp]
@@ -207,6 +209,18 @@ def _rows_first_run(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     ]  # fmt: skip
 
 
+def _rows_reproduce_arm(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    mc, ma = r["controllers"]["composite"], r["controllers"]["computed_torque"]
+    return [
+        ("tracking RMS t ≥ 1 s, composite / ablation [rad]",
+         f"{mc['rms_tracking_error_after_1s']:.5f} / {ma['rms_tracking_error_after_1s']:.5f} = "
+         f"{r['tracking_ratio']:.2f}×", "≤ 1.1×, < 0.03 rad"),
+        ("end-effector vibration RMS, ablation / composite [m]",
+         f"{ma['vibration_rms']:.2e} / {mc['vibration_rms']:.2e} = {r['vibration_ratio']:.2f}×", "≥ 5×"),
+        ("peak torque, composite / ablation [N m]", f"{mc['peak_torque']:.3f} / {ma['peak_torque']:.3f}", ""),
+    ]  # fmt: skip
+
+
 def _rows_arm_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     n = int(r.get("envs", 1024))
     return [
@@ -285,12 +299,14 @@ def compare_section() -> list[str]:
     return lines
 
 
-def compare_rows() -> dict[str, tuple[str, str]]:
-    """row name -> (cut, vibration ratio) of the headline comparison."""
+def compare_rows(path: Path = COMPARE) -> dict[str, tuple[str, str]]:
+    """row name -> (cut, vibration ratio) of the headline comparison (``flexarm compare``'s report at ``path``)."""
     out = {}
-    for line in COMPARE.read_text().split("### Generalisation")[0].splitlines():
+    if not path.exists():
+        return out
+    for line in path.read_text().split("### Generalisation")[0].splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
-        if len(cells) == 8 and cells[0] not in ("row", "---"):
+        if len(cells) >= 8 and cells[0] not in ("row", "---"):
             out[cells[0]] = (cells[3], cells[4])
     return out
 
@@ -329,7 +345,7 @@ def render_page() -> str:
 def headline_table() -> str:
     """The README's one table of headline results."""
     rows = ["| result | measured | where |", "|---|---|---|"]
-    rep, rob, vec = load("reproduce"), load("robustness"), load("vector_rate")
+    rep, rob, vec, arm = load("reproduce"), load("robustness"), load("vector_rate"), load("reproduce_arm")
     if rep:
         r = rep["results"]
         c = r["controllers"]["composite"]
@@ -337,12 +353,21 @@ def headline_table() -> str:
                     f"{c['rms_tracking_error_after_1s']:.4f} rad | `flexarm reproduce` |")  # fmt: skip
         rows.append(f"| paper's experiment: vibration, computed torque alone / composite (target ≥ 5) | "
                     f"{r['vibration_ratio']:.1f}× | `flexarm reproduce` |")  # fmt: skip
+    if arm:
+        r = arm["results"]
+        rows.append(f"| two-link arm: composite tracking / ablation's (target ≤ 1.1), end-effector vibration, "
+                    f"ablation / composite (target ≥ 5) | {r['tracking_ratio']:.2f}× / {r['vibration_ratio']:.2f}× | "
+                    "`flexarm reproduce --env FlexArm-v0` |")  # fmt: skip
     if rob:
         comb = next(x for x in rob["results"]["rows"] if x["scenario"] == "combined" and x["controller"] == "composite")
         rows.append(f"| composite on the `combined` mismatch scenario: tracking error × nominal | "
                     f"{comb['rms_tracking_error_after_1s_ratio']:.2f}× | `flexarm evaluate` |")  # fmt: skip
     cmp = compare_rows()
+    nmpc = compare_rows(NMPC_COMPARE).get("nmpc")
+    if nmpc:
+        cmp = {"nmpc": nmpc, **cmp}
     for key, label in (
+        ("nmpc", "nonlinear MPC (CasADi, the `mpc` extra)"),
         ("adaptive_dob", "best classical controller (adaptive composite + disturbance observer)"),
         ("residual[adaptive + DOB 100 rad/s]", "residual SAC on that controller (5 seeds)"),
         ("residual[composite + DOB 100 rad/s]", "residual SAC on composite + observer (5 seeds)"),
