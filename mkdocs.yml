@@ -77,9 +77,7 @@ markdown_extensions:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
-  - The model:
-      - The one-link arm: model.md
-      - The n-link arm: arm.md
+  - The model: model.md
   - Controllers:
       - The composite controller: controllers.md
       - The two-link arm: two_link.md
