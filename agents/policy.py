@@ -112,14 +112,33 @@ class ResidualPolicy:
         """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
         return self.feat.base_torque(obs)
 
+    def _checked(self, observation: Any) -> tuple[np.ndarray, bool]:
+        """The observation as a (B, n_obs) batch and whether it was one: a ValueError names a non-numeric,
+        wrongly shaped or non-finite one (before anything is updated); a reading beyond ten times its channel's
+        range saturates there, as in the base controller."""
+        n_obs = self.feat.n_obs
+        given = getattr(observation, "dtype", None)  # kept: the features read float32 env observations as given
+        try:
+            obs = np.asarray(observation, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation must be a numeric array of shape ({n_obs},) or (B, {n_obs})") from None
+        if obs.ndim not in (1, 2) or obs.shape[-1] != n_obs:
+            raise ValueError(f"observation must have shape ({n_obs},) or (B, {n_obs}), got {obs.shape}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation must be finite (it contains NaN or inf)")
+        single = obs.ndim == 1
+        obs = obs[None, :] if single else obs
+        rails = getattr(self.feat.base, "_observation_rails", lambda: None)()
+        if rails is not None and rails.shape == (n_obs,):
+            obs = np.clip(obs, -rails, rails)
+        return obs.astype(given if given is not None and given.kind == "f" else np.float64), single
+
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
         together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1)."""
+        obs, single = self._checked(observation)
         if episode_start is not None and bool(np.all(np.asarray(episode_start))):
             self.reset()
-        obs = np.asarray(observation)
-        single = obs.ndim == 1
-        obs = obs[None, :] if single else obs
         n = obs.shape[0]
         f = self.feat
         if self._batch != n and self._k != 0:

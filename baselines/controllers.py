@@ -406,7 +406,30 @@ class _ObservationPolicy:
             )
         if not np.all(np.isfinite(arr)):
             raise ValueError("observation must be finite (it contains NaN or inf)")
-        return (arr[None, :] if single else arr), single
+        arr = arr[None, :] if single else arr
+        rails = self._observation_rails()
+        if rails is not None:  # a reading beyond ten times its channel's range is a glitch: saturated there
+            arr = np.clip(arr, -rails, rails)
+        return arr, single
+
+    def _observation_rails(self) -> np.ndarray | None:
+        """Ten times each channel's bound of the env's observation space (``flexarm_env.observation``), from the
+        design model with the observation's modes; None for a controller without a model (PD)."""
+        rails = getattr(self, "_rails", False)
+        if rails is not False:
+            return rails
+        model = getattr(self, "model", None)
+        rails = None
+        if model is not None:
+            from flexarm_env.observation import observation_bounds, sensor_bounds
+
+            if isinstance(model, ModalModel) and model.n_modes != self.obs_modes:
+                model = modal_model(model.params, self.obs_modes)
+            if tuple(getattr(model, "modes_per_link", (self.obs_modes,))) == tuple(self.modes_per_link):
+                _, high = sensor_bounds(model) if self.observer is not None else observation_bounds(model)
+                rails = 10.0 * np.asarray(high, dtype=np.float64) if high.shape == (self.obs_dim,) else None
+        self._rails = rails
+        return rails
 
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """The observation's channels by name (``layout.STATE_OBSERVATION``): (B, m) modal coordinates and rates; the

@@ -139,9 +139,12 @@ class ILCController:
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         """SB3 interface on one ``FlexLink-v0`` observation: ``clip(tau / max_torque)`` as float32; advances."""
+        batch, single = self.base._validated(observation)  # the base's checks (shape, finite) and saturation
+        if not single or batch.shape[0] != 1:
+            raise ValueError(f"the ILC runs on one observation of shape ({self.base.obs_dim},), got a batch")
+        obs = batch[0]
         if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
             self.reset()
-        obs = np.asarray(observation)
         j = self._k % self.period_steps
         if self._k > 0 and j == 0:
             self._end_of_period()

@@ -302,20 +302,79 @@ def test_shaped_reference_is_consistent_and_reaches_the_reference_after_the_trai
 
 
 @pytest.mark.parametrize("name", [n for n, c in COMPETITORS.items() if c.deployable and c.installed])
-def test_a_sensor_glitch_never_makes_a_controller_return_nan(name):
-    """A finite but absurd observation (1e300 everywhere) gives a finite action, and so does every later call: a
-    controller whose estimates it drove to inf commands 0 for a period and restarts them. Malformed observations
-    (3-D, None, text, empty) are ValueErrors, not IndexErrors."""
+def test_bad_observations_never_poison_a_controller(name):
+    """The one rule of every controller's predict:
+
+    * a non-finite observation (NaN, +-inf, +-1e308 in float32) or a malformed one (3-D, None, text, empty) is a
+      ValueError or TypeError, and the controller's state is as it was: its next actions equal those of a twin that
+      never saw it;
+    * a finite observation far outside the space (+-1e300 in float64) gives a finite action in [-1, 1], and every
+      later action is finite too; a memoryless controller is back to its fresh action at once."""
     c = COMPETITORS[name]
     env = gym.make("FlexLink-v0", observation=c.observation)
     obs, _ = env.reset(seed=0)
-    ctrl = c.build(env)
-    ctrl.predict(obs, episode_start=np.array([True]))
-    actions = [ctrl.predict(np.full(obs.shape, 1e300))[0]] + [ctrl.predict(obs)[0] for _ in range(3)]
-    assert all(np.isfinite(a).all() for a in actions), actions
-    if name not in ("zvd_shaper", "nmpc"):  # the shaper's and the NMPC's clocks went on
+    ctrl, twin = c.build(env), c.build(env)
+    for k in (ctrl, twin):
+        k.predict(obs, episode_start=np.array([True]))
+    bad = [np.full(obs.shape, v, dtype) for v in (np.nan, np.inf, -np.inf) for dtype in (np.float32, np.float64)]
+    with np.errstate(over="ignore"):  # 1e308 is inf in float32
+        bad += [np.full(obs.shape, 1e308, np.float32), np.full(obs.shape, -1e308, np.float32)]
+    bad += [np.zeros((2, 2, obs.size)), None, "x", np.zeros(0), np.zeros(obs.size + 1)]
+    for b in bad:
+        with pytest.raises((ValueError, TypeError)):
+            ctrl.predict(b)
+    for _ in range(3):
+        assert np.array_equal(ctrl.predict(obs)[0], twin.predict(obs)[0])
+    for sign in (1.0, -1.0):
+        actions = [ctrl.predict(np.full(obs.shape, sign * 1e300))[0]] + [ctrl.predict(obs)[0] for _ in range(3)]
+        assert all(np.isfinite(a).all() and np.abs(a).max() <= 1.0 for a in actions), actions
+    if (
+        not getattr(ctrl, "stateful", False)
+        and getattr(ctrl, "disturbance_observer", None) is None
+        and (getattr(ctrl, "observer", None) is None and name not in ("zvd_shaper", "nmpc"))
+    ):
         fresh = c.build(env)
         assert np.array_equal(actions[-1], fresh.predict(obs, episode_start=np.array([True]))[0])
-    for bad in (np.zeros((2, 2, obs.size)), None, "x", np.zeros(0)):
-        with pytest.raises((ValueError, TypeError)):
-            ctrl.predict(bad)
+
+
+def test_bad_observations_never_poison_the_residual_policy():
+    """The same rule for the shipped residual policy: non-finite or malformed observations are ValueErrors that
+    change nothing; a finite absurd one gives finite actions, then and afterwards."""
+    pytest.importorskip("stable_baselines3")
+    import flexarm
+
+    env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
+    obs, _ = env.reset(seed=0)
+    pol, twin = flexarm.ResidualPolicy.shipped(env), flexarm.ResidualPolicy.shipped(env)
+    for p in (pol, twin):
+        p.predict(obs)
+    for bad in (np.full(obs.shape, np.nan), np.full(obs.shape, np.inf), None, "x", np.zeros(3), np.zeros((2, 2, 11))):
+        with pytest.raises(ValueError):
+            pol.predict(bad)
+    for _ in range(12):  # across a decision of the policy (10 env steps)
+        assert np.array_equal(pol.predict(obs)[0], twin.predict(obs)[0])
+    actions = [pol.predict(np.full(obs.shape, 1e300))[0]] + [pol.predict(obs)[0] for _ in range(12)]
+    assert all(np.isfinite(a).all() and np.abs(a).max() <= 1.0 for a in actions)
+
+
+def test_bad_observations_never_poison_the_ilc():
+    from baselines.ilc import ILCController
+
+    env = gym.make("FlexLink-v0")
+    obs, _ = env.reset(seed=0)
+    ilc, twin = ILCController.for_env(env), ILCController.for_env(env)
+    for k in (ilc, twin):
+        k.predict(obs, episode_start=np.array([True]))
+    for bad in (
+        np.full(obs.shape, np.nan),
+        np.full(obs.shape, -np.inf),
+        None,
+        "x",
+        np.zeros(0),
+        np.zeros((2, obs.size)),
+    ):
+        with pytest.raises(ValueError):
+            ilc.predict(bad)
+    assert np.array_equal(ilc.predict(obs)[0], twin.predict(obs)[0])
+    a = ilc.predict(np.full(obs.shape, 1e300))[0]
+    assert np.isfinite(a).all() and np.abs(a).max() <= 1.0 and np.isfinite(ilc._errors).all()
