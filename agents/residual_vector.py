@@ -35,6 +35,7 @@ from agents.features import EPISODE, POLICY, SHAPING, ResidualConfig, ResidualFe
 from agents.residual import check_settings
 from agents.shaping import RewardShapingVector
 from flexarm_env.env import check_action
+from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = ["FlexLinkResidualVectorEnv", "make_residual_vector_env"]
@@ -219,17 +220,16 @@ class FlexLinkResidualVectorEnv(VectorEnv):
 def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
     """``FlexLinkResidual-v0``'s vector entry point: a :class:`FlexLinkResidualVectorEnv`, in a
     :class:`agents.shaping.RewardShapingVector` when a penalty is set (the same keys as the single env's)."""
-    # the registry's time limit, in agent steps: the batched env truncates on its own duration, which must agree
+    # the registry's time limit, in decisions: as gymnasium.make's TimeLimit on the single env, the episode ends at
+    # whichever comes first, this limit or the env's own duration
     max_episode_steps = kwargs.pop("max_episode_steps", None)
     mine = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
     config = ResidualConfig(**mine)
     if max_episode_steps is not None:
-        own = int(round(config.duration / kwargs.get("dt", 1e-3))) // config.decision_period
-        if max_episode_steps != own:
-            raise ValueError(
-                f"max_episode_steps {max_episode_steps} != the residual env's {own} decisions "
-                "(duration / decision_period); set duration instead"
-            )
+        limit = check_int("max_episode_steps", max_episode_steps, minimum=1)
+        dt = float(kwargs.get("dt", 1e-3))
+        if limit < int(round(config.duration / dt)) // config.decision_period:
+            config = ResidualConfig(**{**config.settings(), "duration": limit * config.decision_period * dt})
     if config.nominal_fraction > 0.0:
         raise ValueError(
             "nominal_fraction > 0 (a mixture of plants) is not available in the batched env: one FlexLinkVectorEnv "

@@ -220,16 +220,20 @@ def test_registered_env_has_a_full_spec(env_id: str) -> None:
 
 
 def test_the_residual_envs_time_limit_agrees_with_its_own_clock() -> None:
-    """FlexLinkResidual-v0's registered limit (500 decisions) passes into the batched entry point, which checks it
-    against its duration / decision_period and refuses one that disagrees."""
+    """FlexLinkResidual-v0's registered limit (500 decisions) passes into the batched entry point, which ends an
+    episode at whichever comes first, the limit or its own duration, as TimeLimit does on the single env."""
     pytest.importorskip("stable_baselines3")
     import flexarm  # noqa: F401
 
-    envs = gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point")
-    envs.close()
-    with pytest.raises(ValueError, match="max_episode_steps 400"):
-        gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point",
-                     max_episode_steps=400)  # fmt: skip
-    envs = gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point", duration=2.0,
-                        max_episode_steps=200)  # fmt: skip
-    envs.close()
+    def duration(**kw):
+        envs = gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point", **kw)
+        try:
+            return envs.unwrapped.config.duration if hasattr(envs.unwrapped, "config") else envs.config.duration
+        finally:
+            envs.close()
+
+    assert duration() == pytest.approx(5.0)
+    assert duration(max_episode_steps=400) == pytest.approx(4.0)  # the limit first
+    assert duration(duration=2.0) == pytest.approx(2.0)  # its own clock first (500 decisions = 5 s)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        duration(max_episode_steps=0)
