@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_OPTIONS", "Competitor",
-           "check_names", "learn_ilc", "missing_extras"]  # fmt: skip
+__all__ = ["BASELINE", "COMPETITORS", "DOB_BANDWIDTH", "ILC_GAIN_FRACTION", "NMPC_ARM_OPTIONS", "NMPC_OPTIONS",
+           "Competitor", "check_names", "learn_ilc", "missing_extras"]  # fmt: skip
 
 DOB_BANDWIDTH = 100.0
 """[rad/s] The hub disturbance observer's bandwidth, chosen on VAL from 5, 20, 50, 100 and 200 rad/s (200: the
@@ -31,6 +31,16 @@ NMPC_OPTIONS: dict[str, Any] = {}
 """The NMPC's settings beside its defaults (``baselines.nmpc.NMPCController.for_env`` keywords, ``weights`` as
 ``NMPCWeights`` fields). None: the defaults are the choice made on VAL from the candidates of
 ``benchmarks/nmpc_selection.py`` (candidate B: strain 1e2, kinetic 3e2, torque 1e5; docs/competitors.md)."""
+
+
+NMPC_ARM_OPTIONS: dict[str, Any] = {
+    "horizon": 15,
+    "shooting_interval": 0.01,
+    "weights": {"terminal": "lqr", "torque": 1e1, "strain": 1e5, "kinetic": 1e5, "torque_rate": 1e4},
+}
+"""The NMPC's settings on an n-link arm (FlexArm-v0), chosen on the nominal two-link arm from the candidates of
+``benchmarks/nmpc_arm.py`` (candidate J: 15 intervals of 10 ms, the LQR terminal weight, modal weights 1e5, torque
+1e1, torque rate 1e4; docs/competitors.md)."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +114,7 @@ def _shaper(env: Any) -> Any:
 def _nmpc(env: Any) -> Any:
     from baselines.nmpc import NMPCController, NMPCWeights
 
-    kw = dict(NMPC_OPTIONS)
+    kw = dict(NMPC_ARM_OPTIONS if getattr(env.unwrapped, "n_joints", 1) > 1 else NMPC_OPTIONS)
     kw["weights"] = NMPCWeights(**kw.get("weights", {}))
     return NMPCController.for_env(env, **kw)
 
@@ -181,10 +191,10 @@ COMPETITORS: dict[str, Competitor] = {
         Competitor(
             "nmpc",
             "nonlinear MPC on the nominal model (CasADi, 150 ms horizon, previews the planned reference; Kalman "
-            "filter on a noisy or sensors env; the mpc extra)",
+            "filter on a noisy or sensors one-link env, the state observation only on an arm; the mpc extra)",
             _nmpc,
             extra=("mpc", "casadi"),
-            one_link_only_because="its CasADi model (casadi_model) is the one-link model's",
+            arms=True,
         ),  # fmt: skip
         Competitor(
             "oracle",

@@ -12,6 +12,11 @@ subject to that model (multiple shooting, an explicit integrator per interval) a
 energy about the reference's quasi-static deflection, like the composite's energy weights; ``P`` is the terminal
 weight (the stage's ``Q`` scaled, or the infinite-horizon LQR's Riccati solution of the model linearised at rest).
 
+Robots. The same controller runs the one-link arm (FlexLink-v0) and the n-link arm (FlexArm-v0): the model's
+number of joints sets the torque, the reference and the per-joint weights and bounds, and the state is read from the
+env's named observation channels (``env.unwrapped.obs_slices``). On an arm it acts on the state observation only
+(the Kalman observers are the one link's; a sensors or noisy arm env is refused by :meth:`NMPCController.for_env`).
+
 Reference. The controller **previews the planned reference**: it counts control periods since the episode start
 (``episode_start`` in :meth:`NMPCController.predict`, or :meth:`~NMPCController.reset`) and evaluates the env's
 reference (``env.unwrapped.reference``, a planned trajectory known to whoever runs the arm) at the horizon's nodes.
@@ -58,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from baselines.observer import RowObserver, episode_rows
+from flexarm_env.arm import ArmModel
 from flexarm_env.modes import ModalModel
 from flexarm_env.validate import check_bool, check_int, check_real
 
@@ -128,6 +134,8 @@ class CasadiModel:
         state (T, nx) and torque (T, n_joints) the cost measures against out.
     linear : bool
         Whether ``f`` is the model linearised at rest (affine: ``f(0, 0, 0) + A x + B (tau + d)``).
+    modes_per_link : tuple of int
+        The modal coordinates of each link, in the state's order (link by link).
     """
 
     name: str
@@ -143,6 +151,7 @@ class CasadiModel:
     state_scale: np.ndarray
     reference_trajectory: Callable[..., tuple[np.ndarray, np.ndarray]]
     linear: bool = False
+    modes_per_link: tuple[int, ...] = ()
 
     def rhs(self, x: Any, tau: Any, d: Any = 0.0) -> np.ndarray:
         """``x_dot`` at one state (nx,) for torque and offset (n_joints,) [N m], as a numpy array."""
@@ -165,8 +174,16 @@ def casadi_model(model: Any, *, linear: bool = False) -> CasadiModel:
     A one-link :class:`~flexarm_env.modes.ModalModel` gives the right-hand side of ``flexarm_env.rhs`` (the paper's
     eq. 1 with gravity, ``docs/model.md``) in the simulator's mass-normalised modal form (M = I, K = diag(omega^2),
     C = diag(2 zeta omega)), with the modal accelerations eliminated by the Schur complement of M, term for term
-    as the kernel writes it. The hub torque is ``tau + d``. The n-link model (FlexArm-v0) is a second branch of this
-    function, with the same :class:`CasadiModel` out.
+    as the kernel writes it. The hub torque is ``tau + d``.
+
+    An n-link :class:`~flexarm_env.arm.ArmModel` (FlexArm-v0) gives ``ArmModel.dynamics``' equations (Kane's form,
+    derived in ``flexarm_env.arm_kernels``): each link's body mass matrix and bias force from its mass integrals
+    (``ArmModel.links``), mapped by the body's Jacobian built from joint 1 outwards, ``D = sum Psi' M Psi``,
+    ``h = sum Psi' f``, gravity as an upward acceleration of the base, then ``D p_dd = [tau + d; -K q - C q_dot] - h``
+    solved by an LDL' factorisation; the modal stiffness is each link's ``diag(omega^2)`` and the last link's modal
+    mass the identity, as the simulator packs them. Its reference trajectory holds each joint's reference, the
+    quasi-static deflection ``K q = -D_q theta(theta_d, 0) theta_d_dd - h_q(theta_d, theta_d_dot, 0)`` and its
+    time derivative, and the rigid computed torque ``D_theta theta theta_d_dd + h_theta`` (all at q = 0).
 
     ``linear=True``: the same model linearised at rest (affine, with gravity's constant term), e.g. for a linear
     MPC or to check the NMPC against an LQR.
@@ -174,8 +191,10 @@ def casadi_model(model: Any, *, linear: bool = False) -> CasadiModel:
     check_bool("linear", linear)
     if isinstance(model, ModalModel):
         cm = _one_link(model)
+    elif isinstance(model, ArmModel):
+        cm = _arm(model)
     else:
-        raise TypeError(f"casadi_model has no branch for a {type(model).__name__} (the one-link ModalModel only)")
+        raise TypeError(f"casadi_model has no branch for a {type(model).__name__} (a ModalModel or an ArmModel)")
     return _linearized(cm) if linear else cm
 
 
@@ -232,6 +251,169 @@ def _one_link(model: ModalModel) -> CasadiModel:
         mass=np.eye(n),
         state_scale=scale,
         reference_trajectory=reference_trajectory,
+        modes_per_link=(n,),
+    )
+
+
+def _arm_terms(model: ArmModel, x: Any) -> tuple[Any, Any]:
+    """``(D, h)`` of the n-link arm at the CasADi state ``x``: the mass matrix (n_dof, n_dof) and the velocity and
+    gravity terms (n_dof,) of ``D p_dd + h = [tau; -K q - C q_dot]``, from the links' body mass matrices and bias
+    forces (``flexarm_env.arm_kernels``' derivation). Each link's body velocity ``nu_i = [V_i, alpha_dot_i, q_dot_i]``
+    (the velocity of its joint in its base frame, its base frame's angular rate, its modal rates) is ``Psi_i p_dot``;
+    the Jacobian rows and the velocity-product part of the joint's acceleration are carried from joint 1 outwards."""
+    ca = _casadi()
+    nj, nd = model.n_joints, model.n_dof
+    g = float(model.params.gravity)
+    p_dot = x[nd:]
+    zeros = lambda: ca.SX.zeros(1, nd)  # noqa: E731
+    Gx, Gy = zeros(), zeros()  # the joint's velocity in the link's base frame: rows on p_dot
+    Ar = zeros()  # the base frame's angular rate: a row on p_dot
+    Ar[0] = 1.0
+    # gravity: the base accelerates upward by g; in link 1's frame R(theta_1)' [0, g]
+    ax, ay = g * ca.sin(x[0]), g * ca.cos(x[0])
+    D = ca.SX.zeros(nd, nd)
+    h = ca.SX.zeros(nd, 1)
+    k0 = nj
+    last = len(model.links) - 1
+    for i, link in enumerate(model.links):
+        m = link.n_modes
+        own = ca.SX.zeros(m, nd)  # the own modal rates: a selection of p_dot
+        for k in range(m):
+            own[k, k0 + k] = 1.0
+        q, q_dot = x[k0 : k0 + m], p_dot[k0 : k0 + m]
+        S, sigma, N = ca.DM(link.S), ca.DM(link.sigma), ca.DM(link.N)
+        M = ca.DM.eye(m) if i == last else ca.DM(link.M)  # the last link's modes: unit modal mass by construction
+        a_dot = ca.mtimes(Ar, p_dot)
+        Sq, Sqd, Nq = ca.dot(S, q), ca.dot(S, q_dot), ca.mtimes(N, q)
+        mass, cx = float(link.mass), float(link.first_moment)
+        # the body mass matrix on nu = [V_x, V_y, alpha_dot, q_dot]
+        Mb = ca.SX.zeros(3 + m, 3 + m)
+        Mb[0, 0] = Mb[1, 1] = mass
+        Mb[0, 2] = Mb[2, 0] = -Sq
+        Mb[1, 2] = Mb[2, 1] = cx
+        Mb[2, 2] = float(link.inertia) + ca.dot(q, Nq)
+        if m:
+            Mb[1, 3:] = S.T
+            Mb[3:, 1] = S
+            Mb[2, 3:] = sigma.T
+            Mb[3:, 2] = sigma
+            Mb[3:, 3:] = M
+        # its bias force: the inertia forces of the velocity products and of the joint's acceleration bias
+        fb = ca.vertcat(
+            mass * ax - a_dot**2 * cx - 2.0 * a_dot * Sqd,
+            mass * ay - a_dot**2 * Sq,
+            -Sq * ax + cx * ay + 2.0 * a_dot * ca.dot(q_dot, Nq),
+            S * ay - a_dot**2 * Nq,
+        )
+        Psi = ca.vertcat(Gx, Gy, Ar, own)
+        D += ca.mtimes([Psi.T, Mb, Psi])
+        h += ca.mtimes(Psi.T, fb)
+        if i < last:  # to the next joint, at this link's deflected tip u = [L, w]
+            L = float(link.params.length)
+            phi, slope = ca.DM(link.phi_tip), ca.DM(link.slope_tip)
+            w, w_dot = ca.dot(phi, q), ca.dot(phi, q_dot)
+            tx = Gx - w * Ar
+            ty = Gy + L * Ar + ca.mtimes(phi.T, own)
+            bx = ax - a_dot**2 * L - 2.0 * a_dot * w_dot
+            by = ay - a_dot**2 * w
+            delta = ca.dot(slope, q) + x[i + 1]  # the next frame turns by the tip's slope and the next joint
+            c, s = ca.cos(delta), ca.sin(delta)
+            Gx, Gy = c * tx + s * ty, -s * tx + c * ty
+            ax, ay = c * bx + s * by, -s * bx + c * by
+            Ar = Ar + ca.mtimes(slope.T, own)
+            Ar[i + 1] += 1.0
+        k0 += m
+    return D, h
+
+
+def _ldl_solve(D: Any, b: Any) -> Any:
+    """``D^-1 b`` for a symmetric positive definite CasADi matrix: ``D = L diag(d) L'`` without pivoting."""
+    ca = _casadi()
+    n = D.shape[0]
+    L = [[None] * n for _ in range(n)]
+    d = [None] * n
+    for j in range(n):
+        dj = D[j, j]
+        for k in range(j):
+            dj -= L[j][k] ** 2 * d[k]
+        d[j] = dj
+        for i in range(j + 1, n):
+            v = D[i, j]
+            for k in range(j):
+                v -= L[i][k] * L[j][k] * d[k]
+            L[i][j] = v / dj
+    y = [None] * n
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v -= L[i][k] * y[k]
+        y[i] = v
+    z = [None] * n
+    for i in reversed(range(n)):
+        v = y[i] / d[i]
+        for k in range(i + 1, n):
+            v -= L[k][i] * z[k]
+        z[i] = v
+    return ca.vertcat(*z)
+
+
+def _arm(model: ArmModel) -> CasadiModel:
+    ca = _casadi()
+    nj, nd = model.n_joints, model.n_dof
+    nx, nf = 2 * nd, nd - nj
+    omega2 = np.concatenate([np.asarray(link.omega, float) ** 2 for link in model.links])
+    damping = np.concatenate([np.diag(link.C) for link in model.links]) if nf else np.zeros(0)
+    x, tau, d = ca.SX.sym("x", nx), ca.SX.sym("tau", nj), ca.SX.sym("d", nj)
+    D, h = _arm_terms(model, x)
+    q, q_dot = x[nj:nd], x[nd + nj :]
+    forces = ca.vertcat(tau + d, -ca.DM(omega2) * q - ca.DM(damping) * q_dot) - h
+    f = ca.Function("flexarm_rhs", [x, tau, d], [ca.vertcat(x[nd:], _ldl_solve(D, forces))], ["x", "tau", "d"],
+                    ["x_dot"])  # fmt: skip
+    # the quasi-static deflection of the rigid motion (q = q_dot = 0, q_dd = 0) and the rigid computed torque
+    th, thd, thdd, thddd = (ca.SX.sym(n, nj) for n in ("th", "thd", "thdd", "thddd"))
+    x_rigid = ca.vertcat(th, ca.SX.zeros(nf), thd, ca.SX.zeros(nf))
+    D0, h0 = _arm_terms(model, x_rigid)
+    q_s = -(ca.mtimes(D0[nj:, :nj], thdd) + h0[nj:]) / ca.DM(omega2) if nf else ca.SX.zeros(0)
+    q_s_dot = ca.jtimes(q_s, ca.vertcat(th, thd, thdd), ca.vertcat(thd, thdd, thddd)) if nf else ca.SX.zeros(0)
+    u_rigid = ca.mtimes(D0[:nj, :nj], thdd) + h0[:nj]
+    slow = ca.Function("flexarm_quasi_static", [th, thd, thdd, thddd], [q_s, q_s_dot, u_rigid])
+    mapped: dict[int, Any] = {}
+
+    def reference_trajectory(theta_d, theta_d_dot, theta_d_ddot, theta_d_dddot):
+        vals = [np.asarray(v, float).reshape(-1, nj) for v in (theta_d, theta_d_dot, theta_d_ddot, theta_d_dddot)]
+        T = vals[0].shape[0]
+        if T not in mapped:
+            mapped[T] = slow.map(T)
+        qs, qsd, u = (np.array(r).reshape(-1, T).T for r in mapped[T](*(v.T for v in vals)))
+        x_ref = np.zeros((T, nx))
+        x_ref[:, :nj], x_ref[:, nj:nd] = vals[0], qs
+        x_ref[:, nd : nd + nj], x_ref[:, nd + nj :] = vals[1], qsd
+        return x_ref, u
+
+    # per mode 1 mm of its link's tip deflection, and its rate at the mode's frequency: the solver's units
+    q_unit = np.concatenate([1e-3 * link.params.length / np.maximum(np.abs(link.phi_tip), 1e-12)
+                             for link in model.links]) if nf else np.zeros(0)  # fmt: skip
+    scale = np.concatenate([np.ones(nj), q_unit, np.ones(nj), q_unit * np.sqrt(omega2)])
+    mass = np.zeros((nf, nf))
+    k = 0
+    for i, link in enumerate(model.links):
+        m = link.n_modes
+        mass[k : k + m, k : k + m] = np.eye(m) if i == len(model.links) - 1 else link.M
+        k += m
+    return CasadiModel(
+        name=f"{nj}-link arm, modes {tuple(model.n_modes)}",
+        nx=nx,
+        n_joints=nj,
+        joint_angles=tuple(range(nj)),
+        joint_rates=tuple(range(nd, nd + nj)),
+        flex_positions=tuple(range(nj, nd)),
+        flex_rates=tuple(range(nd + nj, nx)),
+        f=f,
+        stiffness=np.diag(omega2),
+        mass=mass,
+        state_scale=scale,
+        reference_trajectory=reference_trajectory,
+        modes_per_link=tuple(model.n_modes),
     )
 
 
@@ -254,6 +436,17 @@ def _per_joint(name: str, value: Any, n_joints: int) -> np.ndarray:
     return np.broadcast_to(out, (n_joints,)).copy()
 
 
+def _torques(name: str, value: Any, n_joints: int) -> tuple[Any, np.ndarray]:
+    """A torque bound as given back (a float for one joint, an array per joint otherwise) and as an array (n_joints,)
+    of positive floats."""
+    vals = np.atleast_1d(np.asarray(value, dtype=object))
+    if vals.ndim != 1 or vals.size not in (1, n_joints):
+        raise ValueError(f"{name} must be one number or one per joint ({n_joints}), got {value!r}")
+    out = np.array([check_real(f"{name}[{i}]", v, positive=True) for i, v in enumerate(vals)])
+    out = np.broadcast_to(out, (n_joints,)).copy()
+    return (float(out[0]) if n_joints == 1 else out.copy()), out
+
+
 @dataclass(frozen=True)
 class NMPCWeights:
     """The NMPC's cost weights (module docstring), each integrated over time (so independent of ``h``).
@@ -268,7 +461,7 @@ class NMPCWeights:
         On ``dq' K dq`` (twice the strain energy of the deviation from the quasi-static deflection) [1/(J s)].
     kinetic : float
         On ``dq_dot' M dq_dot`` (twice its kinetic energy) [1/(J s)].
-    torque : float
+    torque : float or sequence per joint
         On ``((tau - u_ref) / max_torque)^2`` [1/s], per joint.
     torque_rate : float
         On ``(d tau/dt / max_torque)^2`` [s], the torque's change from one interval to the next (the first against
@@ -286,12 +479,12 @@ class NMPCWeights:
     rate: float | Sequence[float] = 1e2
     strain: float = 1e2
     kinetic: float = 3e2
-    torque: float = 1e5
+    torque: float | Sequence[float] = 1e5
     torque_rate: float = 0.0
     terminal: str | float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("angle", "rate"):
+        for name in ("angle", "rate", "torque"):
             v = getattr(self, name)
             vals = tuple(np.atleast_1d(np.asarray(v, dtype=object)).tolist())
             if not vals:
@@ -299,7 +492,7 @@ class NMPCWeights:
             for i, x in enumerate(vals):
                 check_real(f"NMPCWeights.{name}[{i}]", x, nonnegative=True)
             object.__setattr__(self, name, float(vals[0]) if np.ndim(v) == 0 else tuple(float(x) for x in vals))
-        for name in ("strain", "kinetic", "torque", "torque_rate"):
+        for name in ("strain", "kinetic", "torque_rate"):
             object.__setattr__(self, name, check_real(f"NMPCWeights.{name}", getattr(self, name), nonnegative=True))
         if isinstance(self.terminal, str):
             if self.terminal != "lqr":
@@ -474,9 +667,9 @@ class NMPCController:
 
     Parameters
     ----------
-    model : ModalModel or CasadiModel
+    model : ModalModel, ArmModel or CasadiModel
         The nominal model (made a :class:`CasadiModel` by :func:`casadi_model`).
-    max_torque : float
+    max_torque : float or sequence per joint
         The actuator limit [N m]; the action is ``tau / max_torque``.
     dt : float
         The control period [s].
@@ -493,7 +686,7 @@ class NMPCController:
     integrator_steps : int
         Integrator steps per shooting interval.
     weights : NMPCWeights
-    torque_limit : float, optional
+    torque_limit : float or sequence per joint, optional
         The bound on the planned torques [N m], at most ``max_torque`` (the default).
     delay : bool
         Apply each solution one solve period late (the solve's first period is fixed to the torques committed).
@@ -518,8 +711,11 @@ class NMPCController:
     measured_joints : bool
         With an observer: start the prediction from the measured joint angles and rates and the estimated modes,
         as the composite's output feedback does (default); False: from the whole estimate.
-    obs_modes : int, optional
-        Modes in a state observation (default: the model's; the model uses the first of them).
+    obs_modes : int or sequence per link, optional
+        Modes in a state observation, of each link (default: the model's; the model uses each link's first ones).
+    obs_slices : dict, optional
+        The state observation's channels by name (``env.unwrapped.obs_slices``: ``theta``, ``q`` link by link,
+        ``theta_dot``, ``q_dot``, ...); default: ``flexarm_env.layout.STATE_OBSERVATION``'s for ``obs_modes``.
 
     Attributes
     ----------
@@ -553,11 +749,12 @@ class NMPCController:
         observer: Any = None,
         offset_free: bool = False,
         measured_joints: bool = True,
-        obs_modes: int | None = None,
+        obs_modes: int | Sequence[int] | None = None,
+        obs_slices: dict[str, slice] | None = None,
     ) -> None:
         self.model = model if isinstance(model, CasadiModel) else casadi_model(model)
         cm = self.model
-        self.max_torque = check_real("max_torque", max_torque, positive=True)
+        self.max_torque, self._su = _torques("max_torque", max_torque, cm.n_joints)
         self.dt = check_real("dt", dt, positive=True)
         if not callable(reference):
             raise TypeError(f"reference must be callable t -> (theta_d, theta_d_dot, theta_d_ddot), got {reference!r}")
@@ -582,8 +779,10 @@ class NMPCController:
         if not isinstance(weights, NMPCWeights):
             raise TypeError(f"weights must be an NMPCWeights, got {type(weights).__name__}")
         self.weights = weights
-        self.torque_limit = self.max_torque if torque_limit is None else check_real(
-            "torque_limit", torque_limit, positive=True, at_most=self.max_torque)  # fmt: skip
+        self.torque_limit, self._limit = (self.max_torque, self._su) if torque_limit is None else _torques(
+            "torque_limit", torque_limit, cm.n_joints)  # fmt: skip
+        if np.any(self._limit > self._su):
+            raise ValueError(f"torque_limit must be at most max_torque ({self.max_torque}), got {torque_limit!r}")
         if not isinstance(solver, str) or solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if not isinstance(qpsol, str) or qpsol not in QP_SOLVERS:
@@ -596,7 +795,7 @@ class NMPCController:
             raise ValueError("compiled=True is for solver='gauss-newton' (its constraint linearisation is compiled)")
         self.offset_free = check_bool("offset_free", offset_free)
         self.measured_joints = check_bool("measured_joints", measured_joints)
-        self._set_observer(observer, obs_modes)
+        self._set_observer(observer, obs_modes, obs_slices)
         self.Q = weights.stage_matrix(cm)
         self.P = self._terminal_matrix()
         self._build()
@@ -613,16 +812,34 @@ class NMPCController:
         env (:func:`baselines.controllers.observer_for_env`), on :class:`StateKalmanObserver` for a state env whose
         observation is noisy or quantised, on the observation itself otherwise; ``"kalman"`` always filters;
         ``"none"`` never (a sensors env needs one). ``observer_options`` go to the observer (its process noise,
-        e.g. ``torque_noise_std``), ``kwargs`` to the constructor."""
+        e.g. ``torque_noise_std``), ``kwargs`` to the constructor. On an n-link arm (FlexArm-v0, an ``ArmModel``):
+        the state observation only, read through ``env.unwrapped.obs_slices``; a sensors env, a noisy or quantised
+        one (with ``observer="auto"``) and ``observer="kalman"`` raise a ValueError (the Kalman observers are the
+        one link's); ``observer="none"`` acts on a noisy state observation as it is."""
         from baselines.controllers import _design_model, observer_for_env
 
         u = env.unwrapped
-        model = _design_model(u.nominal_model, n_modes)
+        nominal = u.nominal_model
+        if isinstance(nominal, ArmModel):
+            model = nominal if n_modes is None else nominal.with_modes(n_modes)
+        else:
+            model = _design_model(nominal, n_modes)
         if observer not in ("auto", "kalman", "none"):
             raise ValueError(f"observer must be 'auto', 'kalman' or 'none', got {observer!r}")
         sensors = getattr(u, "observation", "state") == "sensors"
         opts = {} if observer_options is None else dict(observer_options)
         est = None
+        if isinstance(nominal, ArmModel) and model.n_joints > 1:
+            spec = u.plant.sensor
+            noisy = spec.noisy or spec.encoder_counts > 0
+            if sensors or observer == "kalman" or (observer == "auto" and noisy):
+                what = "its sensors" if sensors else "noisy or quantised" if noisy else "to be filtered"
+                hint = "" if sensors else "; observer='none' acts on it as it is"
+                raise ValueError(f"the NMPC runs on the state observation of a {model.n_joints}-joint arm only: the "
+                                 f"project's Kalman observers are the one link's, and this env's observation is {what}"
+                                 f"{hint}")  # fmt: skip
+            return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, obs_modes=nominal.n_modes,
+                       obs_slices=_obs_slices(u), **kwargs)  # fmt: skip
         if sensors:
             if observer == "none":
                 raise ValueError("a sensors env needs an observer (the modes are not measured)")
@@ -633,13 +850,18 @@ class NMPCController:
             if observer == "kalman" or (observer == "auto" and noisy):
                 est = StateKalmanObserver(model, u.dt, sensor=spec, **opts)
         return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, observer=est,
-                   obs_modes=u.n_modes, **kwargs)  # fmt: skip
+                   obs_modes=u.n_modes, obs_slices=None if sensors else _obs_slices(u), **kwargs)  # fmt: skip
 
-    def _set_observer(self, observer: Any, obs_modes: int | None) -> None:
+    def _set_observer(self, observer: Any, obs_modes: Any, obs_slices: Any) -> None:
         from baselines.observer import KalmanObserver
         from flexarm_env.task import SENSOR_CHANNELS
 
         cm = self.model
+        if observer is not None and cm.n_joints > 1:
+            raise ValueError(
+                f"the NMPC of a {cm.n_joints}-joint arm runs on the state observation only: the "
+                "project's Kalman observers (KalmanObserver, StateKalmanObserver) are the one link's"
+            )
         self.observer = observer
         if observer is None:
             self._obs_source = "state"
@@ -654,18 +876,41 @@ class NMPCController:
         has_offset = observer is not None and observer.nx > cm.nx
         if self.offset_free and not has_offset:
             raise ValueError("offset_free needs an observer with a torque-offset state (torque_drift_std > 0)")
-        if cm.n_joints != 1 or cm.joint_angles != (0,):
-            raise NotImplementedError("the observation layout of an n-link env is not wired yet (one link only)")
-        n = (cm.nx - 2) // 2
-        self.obs_modes = n if obs_modes is None else check_int("obs_modes", obs_modes, minimum=n)
-        no = self.obs_modes
+        nj = cm.n_joints
+        modes = cm.modes_per_link
+        if obs_modes is None:
+            obs = modes
+        else:
+            obs = tuple(np.atleast_1d(np.asarray(obs_modes, dtype=object)).tolist())
+            if len(obs) != len(modes):
+                raise ValueError(f"obs_modes must give the observation's modes of each of the {len(modes)} link(s), "
+                                 f"got {obs_modes!r}")  # fmt: skip
+            pairs = enumerate(zip(obs, modes, strict=True))
+            obs = tuple(check_int(f"obs_modes[{i}]", o, minimum=m) for i, (o, m) in pairs)
+        self.obs_modes = obs[0] if nj == 1 and np.ndim(obs_modes) == 0 else obs
+        if obs_slices is None:
+            from flexarm_env.layout import STATE_OBSERVATION
+            from flexarm_env.variant import layout_dims
+
+            obs_slices = STATE_OBSERVATION.slices(layout_dims(nj, modes, obs))
+        self.obs_slices = dict(obs_slices)
+        sl = self.obs_slices
+        for name, size in (("theta", nj), ("q", sum(obs)), ("theta_dot", nj), ("q_dot", sum(obs))):
+            if name not in sl or sl[name].stop - sl[name].start != size:
+                raise ValueError(f"obs_slices must name {name!r} with {size} entries (the observation's layout), "
+                                 f"got {sl.get(name)}")  # fmt: skip
         if self._obs_source == "sensors":
             self.obs_dim = len(SENSOR_CHANNELS)
             self._ch_theta, self._ch_theta_dot = SENSOR_CHANNELS.index("theta"), SENSOR_CHANNELS.index("theta_dot")
         else:
-            self.obs_dim = 2 * no + 7
-        # the model's state in a state observation: theta, its n modes, theta_dot, their rates
-        self._state_cols = np.r_[0, 1 : n + 1, no + 1, no + 2 : no + 2 + n]
+            self.obs_dim = max(v.stop for v in sl.values())
+        # the model's state in a state observation: the joint angles, each link's first modes (of the observation's,
+        # link by link), the joint rates, the same modes' rates
+        starts = np.concatenate([[0], np.cumsum(obs)[:-1]]).astype(int)
+        own = np.concatenate([np.arange(m) + s0 for m, s0 in zip(modes, starts, strict=True)]).astype(int)
+        self._state_cols = np.concatenate([np.arange(sl["theta"].start, sl["theta"].stop), sl["q"].start + own,
+                                           np.arange(sl["theta_dot"].start, sl["theta_dot"].stop),
+                                           sl["q_dot"].start + own]).astype(int)  # fmt: skip
 
     def _terminal_matrix(self) -> np.ndarray:
         w = self.weights
@@ -675,7 +920,8 @@ class NMPCController:
 
         Ad, Bd = self.discrete_linearization()
         h = self.shooting_interval
-        R = h * w.torque * np.eye(self.model.n_joints) / self.max_torque**2
+        nj = self.model.n_joints
+        R = h * np.diag(_per_joint("NMPCWeights.torque", w.torque, nj) / self._su**2)
         try:
             return solve_discrete_are(Ad, Bd, h * self.Q, R)
         except (ValueError, np.linalg.LinAlgError) as exc:
@@ -720,7 +966,8 @@ class NMPCController:
         cm = self.model
         N, nx, nj, h = self.horizon, cm.nx, cm.n_joints, self.shooting_interval
         F = self._interval_map()
-        sx, su = ca.DM(cm.state_scale), self.max_torque
+        sx, su = ca.DM(cm.state_scale), ca.DM(self._su)
+        r = _per_joint("NMPCWeights.torque", self.weights.torque, nj)
         Xs = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
         Us = [ca.SX.sym(f"u{k}", nj) for k in range(N)]
         x_ref = ca.SX.sym("x_ref", nx, N + 1)
@@ -737,7 +984,8 @@ class NMPCController:
             e = xk - x_ref[:, k]
             du = Us[k] - u_ref[:, k] / su
             rate = (Us[k] - u_prev) / h
-            cost += h * (ca.bilin(Q, e, e) + w.torque * ca.sumsqr(du) + w.torque_rate * ca.sumsqr(rate))
+            effort = float(r[0]) * ca.sumsqr(du) if np.all(r == r[0]) else ca.dot(ca.DM(r), du**2)
+            cost += h * (ca.bilin(Q, e, e) + effort + w.torque_rate * ca.sumsqr(rate))
             g.append(F(xk, su * Us[k], d) / sx - Xs[k + 1])
             u_prev = Us[k]
         e = sx * Xs[N] - x_ref[:, N]
@@ -874,9 +1122,9 @@ class NMPCController:
             tau[i] = rows.play[i, phase // self._periods_per_interval]
             rows.last[i] = tau[i]
             rows.k[i] += 1
-        action = np.clip(tau / self.max_torque, -1.0, 1.0).astype(np.float32)
+        action = np.clip(tau / self._su, -1.0, 1.0).astype(np.float32)
         if self.observer is not None:
-            self.observer.applied(action[:, 0].astype(np.float64) * self.max_torque)
+            self.observer.applied(action[:, 0].astype(np.float64) * self._su[0])
         return (action[0] if single else action), state
 
     def _solve(self, i: int, x0: np.ndarray, d: np.ndarray) -> None:
@@ -885,12 +1133,12 @@ class NMPCController:
         s = self._intervals_per_solve
         t0 = rows.k[i] * self.dt
         x_ref, u_ref = self.preview(t0)
-        su = self.max_torque
+        su = self._su
         lbx = np.full(self._nw, -np.inf)
         ubx = np.full(self._nw, np.inf)
         x0s = x0 / cm.state_scale
         lbx[self._x_idx[0]] = ubx[self._x_idx[0]] = x0s
-        lim = self.torque_limit / su
+        lim = self._limit / su
         lbx[self._u_idx], ubx[self._u_idx] = -lim, lim
         if self.delay:  # the first solve period's torques are committed already
             fixed = np.clip(rows.queued[i] / su, -lim, lim)
@@ -945,6 +1193,12 @@ class NMPCController:
                 f"solve_period={self.solve_period}, {self.integrator} x {self.integrator_steps}, solver={solver}, "
                 f"max_iter={self.max_iter}, delay={self.delay}, offset_free={self.offset_free}, observer={observer}, "
                 f"weights={self.weights})")  # fmt: skip
+
+
+def _obs_slices(u: Any) -> dict[str, slice]:
+    """The observation's channels by name of an env (``obs_slices``) or a batched env (its task's)."""
+    slices = getattr(u, "obs_slices", None)
+    return dict(slices) if slices is not None else dict(u.task.obs.slices)
 
 
 def cache_dir() -> Path:
