@@ -38,6 +38,8 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "J_h10_lqr_modal1e5_rate1e4": {**_H10, "weights": {**_LQR, "strain": 1e5, "kinetic": 1e5, "torque_rate": 1e4}},
     "K_J_N30_rti": {"horizon": 30, "shooting_interval": 0.01, "max_iter": 1,
                     "weights": {**_LQR, "strain": 1e5, "kinetic": 1e5, "torque_rate": 1e4}},
+    "L_J_rate1e5": {**_H10, "weights": {**_LQR, "strain": 1e5, "kinetic": 1e5, "torque_rate": 1e5}},
+    "M_J_strain1e4": {**_H10, "weights": {**_LQR, "strain": 1e4, "kinetic": 1e5, "torque_rate": 1e4}},
 }  # fmt: skip
 """name -> ``NMPCController.for_env`` keywords (``weights`` as ``NMPCWeights`` fields) tried on the nominal arm."""
 
