@@ -1,4 +1,4 @@
-"""The classical competitors of issue 13 on the combined randomised scenario: one table and one figure.
+"""The classical competitors on the combined randomised scenario: one table and one figure.
 
     PYTHONPATH=. python benchmarks/competitors.py --split test --out results/competitors
 

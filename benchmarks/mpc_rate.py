@@ -1,4 +1,4 @@
-"""The NMPC's solve time per solver option, beside the composite's ``predict`` time, in one run (issue 27).
+"""The NMPC's solve time per solver option, beside the composite's ``predict`` time, in one run.
 
     PYTHONPATH=. python benchmarks/mpc_rate.py [--duration 5] [--scenario nominal] [--out results/mpc_rate.json]
 

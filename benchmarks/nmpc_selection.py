@@ -1,4 +1,4 @@
-"""The NMPC competitor (issue 27): its settings chosen on VAL plants, its final numbers on the headline test plants.
+"""The NMPC competitor: its settings chosen on VAL plants, its final numbers on the headline test plants.
 
     PYTHONPATH=. python benchmarks/nmpc_selection.py --split val --out results/nmpc_val
     PYTHONPATH=. python benchmarks/nmpc_selection.py --split test --out results/nmpc_test

@@ -1,4 +1,4 @@
-"""The residual settings' selection on validation plants (issue 13): each run against the composite on VAL_SEEDS.
+"""The residual settings' selection on validation plants: each run against the composite on VAL_SEEDS.
 
     PYTHONPATH=. python benchmarks/residual_val.py --runs runs/dob_A runs/dob_B ... [--plants 20] [--best]
 

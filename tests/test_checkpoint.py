@@ -1,4 +1,4 @@
-"""Resume checkpoints in a safe format (issue 25): resuming your own run unpickles nothing and needs no trust flag;
+"""Resume checkpoints in a safe format: resuming your own run unpickles nothing and needs no trust flag;
 a pickled checkpoint of an earlier release is refused without --trust-pickle (``--resume`` and grid re-runs); a
 tampered checkpoint is refused; the state tree restores an env that steps exactly like the original."""
 

@@ -1,5 +1,5 @@
 """The command line's boundary: every number has a range named in a one-line error, one ``--seeds`` and one ``--set``
-syntax, no empty --out after a failure, rich tables, ``flexarm warmup`` (issue 25)."""
+syntax, no empty --out after a failure, rich tables, ``flexarm warmup``."""
 
 from __future__ import annotations
 

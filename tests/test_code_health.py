@@ -1,4 +1,4 @@
-"""Code-health rules of issue 25 for the agents package's training, files and command line: no function over 60
+"""Code-health rules for the agents package's training, files and command line: no function over 60
 lines, only the command line prints, the library never switches the matplotlib backend."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""flexarm compare checks every run folder's files before anything runs (issue 25)."""
+"""flexarm compare checks every run folder's files before anything runs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The classical competitors of issue 13: the fast loop on deviations from the slow manifold, input shaping, the
+"""The classical competitors: the fast loop on deviations from the slow manifold, input shaping, the
 adaptive (payload-scheduled) composite and the fairly configured ILC."""
 
 from __future__ import annotations

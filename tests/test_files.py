@@ -1,5 +1,5 @@
 """Atomic writes, one line for a full disk, the lock of a run folder, run.json's files and train's VAL figure
-(issue 25). A full disk is simulated for real: the writer's temporary file is a symlink to /dev/full, whose writes
+. A full disk is simulated for real: the writer's temporary file is a symlink to /dev/full, whose writes
 fail with ENOSPC."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Every field of a policy.json is checked before anything is built (issue 25): a crafted file fails fast, with one
+"""Every field of a policy.json is checked before anything is built: a crafted file fails fast, with one
 line that names the field and what it allows; an rl-zoo3 run folder is a model too."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The NMPC competitor (issue 27): its CasADi model against the simulator's right-hand side, one step against the
+"""The NMPC competitor: its CasADi model against the simulator's right-hand side, one step against the
 finite-horizon LQR and the condensed QP, the torque bounds, determinism of the warm start and the reset, the held
 and delayed torque, and a short closed loop on the nominal plant."""
 

@@ -1,4 +1,4 @@
-"""flexarm_env.validate: one helper per kind of check (issue 25), each naming what it allows."""
+"""flexarm_env.validate: one helper per kind of check, each naming what it allows."""
 
 import numpy as np
 import pytest
