@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -35,7 +35,17 @@ import numpy as np
 import flexarm_env  # noqa: F401  (registers the envs)
 from baselines.controllers import CompositeController, ComputedTorqueController
 from baselines.evaluation import highpass, metrics, rollout
-from baselines.reproduce import _check_duration, _figure, _step_time, package_version, write_json
+from baselines.reproduce import (
+    _ABLATION,
+    _COMPOSITE,
+    METRICS_FILE,
+    Reproduction,
+    _check_duration,
+    _figure,
+    _step_time,
+    package_version,
+    write_json,
+)
 
 __all__ = ["ARM_ENV_ID", "ARM_TARGETS", "ArmReproduction", "arm_targets_met", "run_arm_reproduction", "simulate_arm"]
 
@@ -56,20 +66,9 @@ FIGURE_FILES = {
     "torque": "arm_torque.png",
     "path": "arm_path.png",
 }
-METRICS_FILE = "metrics.json"
-
-_COMPOSITE = {"color": "tab:blue", "label": "composite (τs + τf)"}
-_ABLATION = {"color": "tab:orange", "label": "ablation (τs only)"}
-
-
-class ArmReproduction(NamedTuple):
-    """The two closed-loop runs of :func:`simulate_arm` and what they were made with."""
-
-    env: Any  # the gymnasium env (TimeLimit-wrapped FlexArmEnv)
-    composite: CompositeController
-    ablation: ComputedTorqueController
-    composite_traj: dict[str, np.ndarray]
-    ablation_traj: dict[str, np.ndarray]
+# the reproduction's record: the two closed-loop runs of :func:`simulate_arm` and what they were made with (the
+# env is a TimeLimit-wrapped FlexArmEnv), as baselines.reproduce's for one link
+ArmReproduction = Reproduction
 
 
 def simulate_arm(duration: float = 10.0, n_modes: Any = 2, seed: int = 0, **env_kwargs: Any) -> ArmReproduction:

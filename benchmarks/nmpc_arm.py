@@ -16,11 +16,11 @@ import argparse
 import json
 import os
 import platform
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mpc_rate import _ms, _Timed  # the same timing wrapper and summary as the one-link solve-time benchmark
 
 _MODAL = {"strain": 1e4, "kinetic": 1e4}
 _H10 = {"horizon": 15, "shooting_interval": 0.01}  # 150 ms in 15 intervals of 10 ms, solved every 10 ms
@@ -42,25 +42,6 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "M_J_strain1e4": {**_H10, "weights": {**_LQR, "strain": 1e4, "kinetic": 1e5, "torque_rate": 1e4}},
 }  # fmt: skip
 """name -> ``NMPCController.for_env`` keywords (``weights`` as ``NMPCWeights`` fields) tried on the nominal arm."""
-
-
-class _Timed:
-    """A policy whose ``predict`` calls are timed one by one."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy = policy
-        self.times: list[float] = []
-
-    def predict(self, *args: Any, **kwargs: Any) -> Any:
-        tic = time.perf_counter()
-        out = self.policy.predict(*args, **kwargs)
-        self.times.append(time.perf_counter() - tic)
-        return out
-
-
-def _ms(x: Any) -> dict[str, float]:
-    x = 1e3 * np.asarray(x, dtype=float)
-    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
 
 
 def episode(ctrl: Any, env: Any, steps: int) -> tuple[dict[str, float], list[float]]:
