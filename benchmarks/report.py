@@ -368,8 +368,8 @@ def headline_table() -> str:
         cmp = {"nmpc": nmpc, **cmp}
     for key, label in (
         ("nmpc", "nonlinear MPC (CasADi, the `mpc` extra)"),
-        ("adaptive_dob", "best classical controller (adaptive composite + disturbance observer)"),
-        ("residual[adaptive + DOB 100 rad/s]", "residual SAC on that controller (5 seeds)"),
+        ("adaptive_dob", "adaptive composite + disturbance observer, the strongest composite variant"),
+        ("residual[adaptive + DOB 100 rad/s]", "residual SAC on that composite variant (5 seeds)"),
         ("residual[composite + DOB 100 rad/s]", "residual SAC on composite + observer (5 seeds)"),
     ):
         if key in cmp:
