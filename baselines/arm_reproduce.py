@@ -44,6 +44,7 @@ from baselines.reproduce import (
     _figure,
     _step_time,
     package_version,
+    save_figures,
     write_json,
 )
 
@@ -122,12 +123,7 @@ def run_arm_reproduction(
         "torque": plot_arm_torque(rep.composite_traj, rep.ablation_traj),
         "path": plot_end_effector_path(rep.composite_traj, rep.ablation_traj),
     }
-    files = {}
-    for key, fig in figures.items():
-        path = out / FIGURE_FILES[key]
-        fig.savefig(path, dpi=dpi)
-        files[key] = str(path)
-    files["metrics"] = str(out / METRICS_FILE)
+    files = save_figures(figures, out, FIGURE_FILES, dpi)
     result: dict[str, Any] = {
         "experiment": "the composite controller of Wang et al. on the n-link arm (De Luca & Siciliano's by default)",
         "package_version": package_version(),

@@ -254,6 +254,18 @@ def write_json(path: str | Path, data: dict[str, Any]) -> Path:
     return path
 
 
+def save_figures(figures: dict[str, Figure], out: Path, names: dict[str, str], dpi: int) -> dict[str, str]:
+    """Each figure saved as ``out / names[key]`` at ``dpi``: ``{key: path}``, with ``"metrics"`` the
+    ``metrics.json`` that goes beside them."""
+    files = {}
+    for key, fig in figures.items():
+        path = out / names[key]
+        fig.savefig(path, dpi=dpi)
+        files[key] = str(path)
+    files["metrics"] = str(out / METRICS_FILE)
+    return files
+
+
 def run_reproduction(
     out_dir: str | Path,
     duration: float = 5.0,
@@ -298,12 +310,7 @@ def run_reproduction(
         "fig5": plot_torque(rep.composite_traj, rep.ablation_traj),
         "tip_vibration": plot_tip_vibration(rep.composite_traj, rep.ablation_traj, rep.composite),
     }
-    files = {}
-    for key, fig in figures.items():
-        path = out / FIGURE_FILES[key]
-        fig.savefig(path, dpi=dpi)
-        files[key] = str(path)
-    files["metrics"] = str(out / METRICS_FILE)
+    files = save_figures(figures, out, FIGURE_FILES, dpi)
 
     result: dict[str, Any] = {
         "experiment": "Wang et al., 'A Simple Compound Control Method for Flexible-link Manipulator', sec. 5",

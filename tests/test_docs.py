@@ -174,7 +174,7 @@ def test_docstring_examples_run() -> None:
 
 
 def test_page_examples_run() -> None:
-    """The ``pycon`` blocks of the README and the pages, each page's blocks one session."""
+    """The ``pycon`` blocks of the README and the pages, each page's blocks run in one namespace."""
     parser, runner = doctest.DocTestParser(), doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
     for path in [README, *PAGES]:
         blocks = re.findall(r"```pycon\n(.*?)```", path.read_text(), re.S)
