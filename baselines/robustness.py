@@ -554,3 +554,68 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
 
 # the figures live in baselines.plots; importable from here as before
 from baselines.plots import plot_robustness, plot_sweep  # noqa: E402,F401
+
+
+# --------------------------------------------------------------------------- which plants end which controllers
+SURVIVAL_CONTROLLERS = ("pd", "computed_torque", "composite")
+"""The controllers the survival table runs: PD (the passive collocated law), computed torque, the composite."""
+
+
+def early_ends(
+    env_id: str,
+    seeds: Iterable[int],
+    *,
+    scenarios: Sequence[str] | None = None,
+    levels: Sequence[str] | None = None,
+    controllers: Sequence[str] = SURVIVAL_CONTROLLERS,
+    duration: float = 5.0,
+    progress: Callable[[str, str], Any] | None = None,
+) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """Which scenario plants end which controllers' episodes early: every scenario at every level (randomised where
+    the scenario has ranges), one plant per seed, ``duration`` [s] each, on ``env_id``'s default reference.
+    ``{(scenario, level, controller): {"ended": count, "plants": count, "reasons": {reason: count},
+    "first_end_s": the earliest end [s] or None}}``. ``progress(scenario, controller)`` after each run."""
+    from flexarm_env.scenarios import LEVELS, SCENARIOS
+
+    seeds = _seed_list(seeds)
+    out: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for level in LEVELS if levels is None else levels:
+        spec = EvalSpec(level=level, randomize=True, duration=duration, reference=None, env_id=env_id)
+        grid = evaluate_grid(list(SCENARIOS) if scenarios is None else scenarios, controllers, seeds, spec,
+                             progress=progress)  # fmt: skip
+        for (scenario, controller), episodes in grid.items():
+            ended = [e for e in episodes if e["terminated"]]
+            reasons: dict[str, int] = {}
+            for e in ended:
+                reasons[e["termination_reason"]] = reasons.get(e["termination_reason"], 0) + 1
+            first = min((e["steps"] for e in ended), default=None)
+            out[(scenario, level, controller)] = {
+                "ended": len(ended), "plants": len(episodes), "reasons": reasons,
+                "first_end_s": None if first is None else first * DEFAULT_DT,
+            }  # fmt: skip
+    return out
+
+
+def survival_markdown(ends: Mapping[tuple[str, str, str], Mapping[str, Any]]) -> str:
+    """A markdown table of :func:`early_ends`: per scenario, the early ends of each controller at each level
+    ("ended / plants", the earliest end in ms where any)."""
+    keys = list(ends)
+    scenarios = list(dict.fromkeys(k[0] for k in keys))
+    levels = list(dict.fromkeys(k[1] for k in keys))
+    controllers = list(dict.fromkeys(k[2] for k in keys))
+    head = "| scenario | " + " | ".join(f"{c} {lv}" for lv in levels for c in controllers) + " |"
+    lines = [head, "|" + "---|" * (1 + len(levels) * len(controllers))]
+    for s in scenarios:
+        cells = []
+        for lv in levels:
+            for c in controllers:
+                r = ends.get((s, lv, c))
+                if r is None:
+                    cells.append("")
+                    continue
+                text = f"{r['ended']}/{r['plants']}"
+                if r["ended"]:
+                    text += f" ({1000 * r['first_end_s']:.0f} ms)"
+                cells.append(text)
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

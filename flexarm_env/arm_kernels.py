@@ -80,6 +80,7 @@ PLANT = Layout(
         ("gauge_curvature", "modes"),  # EI phi''(x_g) [N m/m]
         ("N", "modes_sq"),  # int phi phi' dm, each link's block row-major [kg]
         ("M", "modes_sq"),  # N + J_p phi'(L) phi'(L)' [kg]
+        ("basis", "modes_sq"),  # the nominal-basis blocks T_i, row-major (flexarm_env.basis) [-]
         ("viscous", 1), ("coulomb", 1), ("smoothing_velocity", 1),  # every joint's friction
         ("gravity", 1),  # g [m/s^2]
         ("disturbance_phase", 8),  # phases of the random disturbance's sines [rad]

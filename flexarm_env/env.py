@@ -388,15 +388,18 @@ class InfoBuilder:
         sizes = dict(task.robot.work.fields)
         self.float_keys: tuple[str, ...] = ()
         self.array_keys: tuple[str, ...] = ()
-        for f in task.info_fields:
+        float_rows, array_rows = [], []
+        for key, f in task.info_fields:
             n = rows[f].stop - rows[f].start
-            is_float = f not in ("q", "q_dot") and n == 1 and (scalar_joints or sizes[f] == 1)
+            is_float = key not in ("q", "q_dot") and n == 1 and (scalar_joints or sizes[f] == 1)
             if is_float:
-                self.float_keys += (f,)
+                self.float_keys += (key,)
+                float_rows.append(rows[f].start)
             else:
-                self.array_keys += (f,)
-        self.float_rows = tuple(rows[k].start for k in self.float_keys)
-        self.array_rows = tuple(rows[k] for k in self.array_keys)
+                self.array_keys += (key,)
+                array_rows.append(rows[f])
+        self.float_rows = tuple(float_rows)
+        self.array_rows = tuple(array_rows)
         self._floats = operator.itemgetter(*self.float_rows)
         self._end = max(self.float_rows) + 1
         self._term = task.int_rows["termination"]

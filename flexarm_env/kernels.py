@@ -28,8 +28,8 @@ the passes that only kernels call carry no Python wrapper.
 
 A control period is the sequence of passes in :func:`step_into`: command (clip, deadband, history), then per
 physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the clock, the loads, the
-reference, the robot's measures (tip deflections, energy, gauges, tip acceleration), the reward, the termination
-and the sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
+reference, the robot's measures (tip deflections, energy, gauges, tip acceleration), the reward, the modal
+coordinates in the nominal basis, the termination and the sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
 """
 
 from __future__ import annotations
@@ -211,7 +211,8 @@ SENSOR_OBS_DIM = variant_constant(lambda v: SENSOR_OBSERVATION.size(v.dims), typ
 
 
 def _observed_rows(v: Variant, block: str) -> tuple[int, ...]:
-    """The work rows of the observed modal coordinates (block "q") or rates ("q_dot"), link by link."""
+    """The work rows of the observed modal coordinates (block "q_nominal") or rates ("q_dot_nominal"): the first
+    obs_modes of each link's block."""
     start = WORK.offsets(v.dims)[block]
     rows, off = [], 0
     for m, o in zip(v.modes, v.obs_modes, strict=True):
@@ -249,8 +250,27 @@ def _rows_constant(rows_of, doc: str):
     return rows
 
 
-OBSERVED_Q_ROWS = _rows_constant(lambda v: _observed_rows(v, "q"), "Work rows of the observed q.")
-OBSERVED_Q_DOT_ROWS = _rows_constant(lambda v: _observed_rows(v, "q_dot"), "Work rows of the observed q_dot.")
+OBSERVED_Q_ROWS = _rows_constant(lambda v: _observed_rows(v, "q_nominal"), "Work rows of the observed q.")
+OBSERVED_Q_DOT_ROWS = _rows_constant(lambda v: _observed_rows(v, "q_dot_nominal"), "Work rows of the observed q_dot.")
+
+
+def _basis_rows(v: Variant) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
+    """For each plant mode r (all links): the first mode of its link, its link's mode count and the plant table row
+    of its basis row (``T_i[a, 0]``), relative to the ``basis`` field."""
+    first, count, row, start, block = [], [], [], 0, 0
+    for m in v.modes:
+        for a in range(m):
+            first.append(start)
+            count.append(m)
+            row.append(block + a * m)
+        start += m
+        block += m * m
+    return tuple(first), tuple(count), tuple(row)
+
+
+BASIS_FIRST = _rows_constant(lambda v: _basis_rows(v)[0], "Each mode's link's first mode.")
+BASIS_COUNT = _rows_constant(lambda v: _basis_rows(v)[1], "Each mode's link's mode count.")
+BASIS_ROW = _rows_constant(lambda v: _basis_rows(v)[2], "Each mode's basis row in the plant table.")
 N_OBS_MODES = variant_constant(lambda v: sum(v.obs_modes), types.intp, "Observed modes, all links.")
 UNOBSERVED_ROWS = _rows_constant(_unobserved_rows, "Work rows of the unobserved plant modes and rates.")
 N_UNOBSERVED = variant_constant(lambda v: len(_unobserved_rows(v)), types.intp, "How many.")
@@ -297,6 +317,8 @@ W_FRICTION_TORQUE = field_row(WORK, "friction_torque")
 W_DISTURBANCE_TORQUE = field_row(WORK, "disturbance_torque")
 W_ROOT_MOMENT = field_row(WORK, "root_moment")
 W_TIP_ACCELERATION = field_row(WORK, "tip_acceleration")
+W_Q_NOMINAL = field_row(WORK, "q_nominal")
+W_Q_DOT_NOMINAL = field_row(WORK, "q_dot_nominal")
 U_ACTION = fixed_row(INPUTS, "action")
 U_REF_IN = field_row(INPUTS, "ref_in")
 I_K = fixed_row(INTS, "k")
@@ -308,6 +330,7 @@ P_COULOMB = field_row("plant", "coulomb")
 P_SMOOTHING_VELOCITY = field_row("plant", "smoothing_velocity")
 P_GRAVITY = field_row("plant", "gravity")
 P_DISTURBANCE_PHASE = field_row("plant", "disturbance_phase")
+P_BASIS = field_row("plant", "basis")
 O_Q = field_row(STATE_OBSERVATION, "q")
 O_THETA_DOT = field_row(STATE_OBSERVATION, "theta_dot")
 O_Q_DOT = field_row(STATE_OBSERVATION, "q_dot")
@@ -696,9 +719,33 @@ def reward_pass(var, cfg, W, c0, B, a_cl):
 
 
 @_internal
+def basis_pass(var, W, P, c0, B):
+    """Every link's modal coordinates and rates in the nominal model's basis (``flexarm_env.basis``):
+    ``q_nominal = T_i q`` and ``q_dot_nominal = T_i q_dot`` link by link, ``T_i`` from the plant table."""
+    first = BASIS_FIRST(var)
+    count = BASIS_COUNT(var)
+    rows = BASIS_ROW(var)
+    for r in range(N_MODES(var)):
+        s = first[r]
+        m = count[r]
+        pr = P_BASIS(var) + rows[r]
+        for b in range(B):
+            e = c0 + b
+            pe = plant_col(var, e)
+            acc = 0.0
+            acc_dot = 0.0
+            for k in range(m):
+                t = P[pr + k, pe]
+                acc += t * W[W_Q(var) + s + k, e]
+                acc_dot += t * W[W_Q_DOT(var) + s + k, e]
+            W[W_Q_NOMINAL(var) + r, e] = acc
+            W[W_Q_DOT_NOMINAL(var) + r, e] = acc_dot
+
+
+@_internal
 def true_observation_pass(var, cfg, W, c0, B, T):
     """The true state observation (``STATE_OBSERVATION``) into T[:STATE_OBS_DIM, :B]: the joint angles, the observed
-    modes of every link, the rates, the reference, e and e_dot."""
+    modes of every link (in the nominal basis, :func:`basis_pass`), the rates, the reference, e and e_dot."""
     nj = N_JOINTS(var)
     no = N_OBS_MODES(var)
     q_rows = OBSERVED_Q_ROWS(var)
@@ -990,6 +1037,7 @@ def step_into(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
         tracking_error_pass(var, W2, c0, B)
         robot_measures(var, cfg, W2, P, c0, B, gravity, tau, force)
         reward_pass(var, cfg, W2, c0, B, a_cl)
+        basis_pass(var, W2, P, c0, B)
         true_observation_pass(var, cfg, W2, c0, B, T)
         n_term = termination_pass(var, cfg, W2, I2, obs_table, c0, B, T)
         if cfg.observation == 1:

@@ -110,6 +110,9 @@ WORK = STATE.extended(
         ("friction_torque", "joints"), ("disturbance_torque", "joints"),  # at the end of the step [N m]
         ("root_moment", "links"),  # each link's bending moment at its strain gauge, EI w''(x_g) [N m]
         ("tip_acceleration", 1),  # the last link's tip, across the link in its base frame [m/s^2]
+        # q and q_dot read in the nominal model's mode shapes (flexarm_env.basis), link by link [m, m/s]: what the
+        # observation and info report
+        ("q_nominal", "modes"), ("q_dot_nominal", "modes"),
     ],
 )  # fmt: skip
 
@@ -135,7 +138,8 @@ INTS = Layout(
 )
 
 # The observations. observation="state": the observed part of the state (the nominal model's modes of each
-# link), the reference and the tracking error; observation="sensors": what a laboratory arm measures.
+# link, in the nominal model's basis: the first rows of each link's q_nominal), the reference and the tracking
+# error; observation="sensors": what a laboratory arm measures.
 STATE_OBSERVATION = Layout(
     "state observation",
     [

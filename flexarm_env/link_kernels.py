@@ -57,6 +57,7 @@ PLANT = Layout(
         ("phi_tip", "modes"),  # phi_i(L) [-]
         ("gravity_S", "modes"),  # g S_i [N]
         ("gauge_curvature", "modes"),  # EI phi_i''(x_g): the strain gauge's moment per unit q_i [N m/m]
+        ("basis", "modes_sq"),  # the nominal-basis blocks T_i, row-major (flexarm_env.basis) [-]
         ("viscous", 1), ("coulomb", 1), ("smoothing_velocity", 1),  # hub friction [N m s/rad, N m, rad/s]
         ("length", 1),  # L [m]
         ("gravity_moment", 1),  # g (rho L^2/2 + m_p L) [N m]

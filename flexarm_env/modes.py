@@ -49,6 +49,7 @@ __all__ = [
     "clamped_mass_eigenvalues",
     "free_hub_frequency_function",
     "free_hub_eigenvalues",
+    "legendre_nodes",
     "modal_geometry",
     "modal_model",
     "mode_shapes",
@@ -448,6 +449,16 @@ def mode_shapes(params: FlexLinkParams, n_modes: int) -> ModeShapes:
 def _legendre(m: int) -> tuple[np.ndarray, np.ndarray]:
     xg, wg = np.polynomial.legendre.leggauss(m)
     return xg, wg
+
+
+@lru_cache(maxsize=64)
+def legendre_nodes(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The m-point Gauss-Legendre nodes and weights on [0, 1] (read-only, cached)."""
+    xg, wg = _legendre(m)
+    x, w = 0.5 * (xg + 1.0), 0.5 * wg
+    x.setflags(write=False)
+    w.setflags(write=False)
+    return x, w
 
 
 def _quadrature(length: float, n: int) -> tuple[np.ndarray, np.ndarray]:

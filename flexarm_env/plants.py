@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from flexarm_env.basis import observation_basis
 from flexarm_env.plant import PlantSpec
 from flexarm_env.robots import Robot
 from flexarm_env.scenarios import SCENARIOS, Scenario, get_scenario, plant_summary
@@ -50,12 +51,21 @@ class Plants:
             return lo != 0.0 or hi != 0.0
         return False
 
+    def model_of(self, plant: PlantSpec) -> Any:
+        """The model of an episode's plant (the fixed plant's, or a drawn one's)."""
+        if plant is self.plant:
+            return self.plant_model
+        return self.robot.model(self.params if plant.params is None else plant.params, self.plant_modes)
+
     def column(self, plant: PlantSpec | None = None) -> np.ndarray:
-        """The plant column the kernels read for ``plant`` (default the task's fixed plant)."""
-        if plant is None or plant is self.plant:
-            return self.robot.pack(self.plant_model, self.plant.friction)
-        model = self.robot.model(self.params if plant.params is None else plant.params, self.plant_modes)
-        return self.robot.pack(model, plant.friction)
+        """The plant column the kernels read for ``plant`` (default the task's fixed plant), its modal coordinates
+        read in the nominal model's basis (``flexarm_env.basis``)."""
+        plant = self.plant if plant is None else plant
+        return self.robot.pack(self.model_of(plant), plant.friction, self.model)
+
+    def basis(self, plant: PlantSpec) -> tuple[np.ndarray, ...]:
+        """Each link's block of the nominal basis for ``plant`` (``flexarm_env.basis.observation_basis``)."""
+        return observation_basis(self.model_of(plant), self.model)
 
     def draw(self, rng: np.random.Generator) -> PlantSpec:
         """An episode's plant: drawn from the scenario's ranges when randomised, else the fixed plant."""

@@ -21,6 +21,7 @@ import numpy as np
 
 from flexarm_env import arm_kernels, kernels, link_kernels
 from flexarm_env.arm import ArmModel, ArmParams, arm_model, check_modes
+from flexarm_env.basis import basis_column
 from flexarm_env.layout import WORK, Layout
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, HubFriction, check_n_modes
@@ -68,15 +69,16 @@ class Robot:
         obs = model if observed is None else observed
         return Variant(self.name, model.n_joints, model.modes_per_link, obs.modes_per_link, extras, shared)
 
-    def pack(self, model: Any, friction: HubFriction | None = None) -> np.ndarray:
-        """The model's constants as the plant column the kernels read; the disturbance phases are left 0 (drawn per
+    def pack(self, model: Any, friction: HubFriction | None = None, nominal: Any = None) -> np.ndarray:
+        """The model's constants as the plant column the kernels read, its modal coordinates read in the basis of
+        the ``nominal`` model (``flexarm_env.basis``; None: its own); the disturbance phases are left 0 (drawn per
         episode)."""
         if not isinstance(model, self.model_type):
             raise TypeError(f"the {self.name!r} robot packs a {self.model_type.__name__}, got {type(model).__name__}")
         f = friction if friction is not None else HubFriction()
         values = self._pack(model)
         values.update(viscous=f.viscous, coulomb=f.coulomb, smoothing_velocity=f.smoothing_velocity,
-                      disturbance_phase=0.0)  # fmt: skip
+                      disturbance_phase=0.0, basis=basis_column(model, nominal))  # fmt: skip
         dims = self.dims(model)
         col = np.zeros(self.plant.size(dims))
         for name, rows in self.plant.slices(dims).items():

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from flexarm_env import kernels
+from flexarm_env.basis import to_plant_coordinates
 from flexarm_env.layout import INPUTS, INTS, MAX_JOINTS, STATE_OBSERVATION, Buffers, config_record
 from flexarm_env.observation import OBSERVATIONS, Observation, mode_bounds, observation_bounds, sensor_bounds
 from flexarm_env.plant import PlantSpec
@@ -43,6 +44,8 @@ __all__ = [
 ]  # fmt: skip
 
 TERMINATION_REASONS = kernels.TERMINATION_REASONS
+# info keys of the work fields reported under another name: the modal coordinates in the nominal basis
+INFO_NAMES = {"q_nominal": "q", "q_dot_nominal": "q_dot"}
 # the channels of the one-link arm's observation="sensors", in order
 SENSOR_CHANNELS = ("theta", "theta_dot", "root_moment", "tip_acceleration", "theta_d", "theta_d_dot",
                    "theta_d_ddot", "e", "e_dot")  # fmt: skip
@@ -302,9 +305,16 @@ class Task:
         rate = [nd + i for i in observed]
         return np.array(observed + rate, dtype=np.int64), np.array(extra + [nd + i for i in extra], dtype=np.int64)
 
+    @property
+    def reading_model(self) -> Any:
+        """The nominal model with the plant's modes per link: its shapes are the basis of the reported modal
+        coordinates (``flexarm_env.basis``), and its bounds theirs."""
+        return self.robot.model(self.params, self.plant_model.n_modes)
+
     def check_initial_state(self, x0: Any) -> np.ndarray:
-        """Validate an exact initial plant state: shape (n_state,), real, finite, the observed part within the
-        observation bounds and every unobserved mode within the same per-mode bounds of the plant's own modes."""
+        """Validate an exact initial state ``[theta, q, theta_dot, q_dot]`` with every plant mode's coordinate in the
+        nominal basis (as ``info`` reports them): shape (n_state,), real, finite, the observed part within the
+        observation bounds and every further mode within the same per-mode bounds of its nominal shape."""
         nx = self.nx
         try:
             x0 = np.array(x0, dtype=np.float64)
@@ -321,9 +331,9 @@ class Task:
         lo, hi = self.state_low[:n_obs], self.state_high[:n_obs]
         if np.any(x0[observed] < lo) or np.any(x0[observed] > hi):
             raise ValueError("initial_state lies outside the observation bounds (see the env docstring)")
-        if extra.size:  # the plant's extra modes: the same bounds, from the plant's own mode shapes
+        if extra.size:  # the plant's extra modes: the same bounds, from their nominal shapes
             nj, nd = self.n_joints, self.plant_model.n_dof
-            q_max, qd_max = mode_bounds(self.plant_model)
+            q_max, qd_max = mode_bounds(self.reading_model)
             half = extra.size // 2
             bound = np.concatenate([q_max[extra[:half] - nj], qd_max[extra[half:] - nd - nj]])
             if np.any(np.abs(x0[extra]) > bound):
@@ -350,11 +360,11 @@ class Task:
             x0 = np.zeros(self.nx)
             if self.random_initial_state:
                 nj, nd = self.n_joints, self.plant_model.n_dof
-                q_max, _ = mode_bounds(self.plant_model, points=201)
+                q_max, _ = mode_bounds(self.reading_model, points=201)
                 x0[:nj] = rng.uniform(-0.05, 0.05, nj)
                 x0[nd : nd + nj] = rng.uniform(-0.05, 0.05, nj)
                 x0[nj:nd] = rng.uniform(-1.0, 1.0, nd - nj) * 0.005 * q_max
-        bufs.work[: self.nx, col] = x0
+        bufs.work[: self.nx, col] = self.plant_state(plant, x0)
         if self.noisy:
             bufs.ints[self.int_rows["noise_key"], col] = int(rng.integers(0, KEY_MAX))
         if self.n_dist_phase:
@@ -362,6 +372,17 @@ class Task:
         if self.callable_reference:
             self.write_reference_inputs(inputs, col, 0.0)
         return plant
+
+    def plant_state(self, plant: PlantSpec, x: np.ndarray) -> np.ndarray:
+        """The plant's own state of a state ``x`` whose modal part is in the nominal basis (``flexarm_env.basis``)."""
+        nj, nd = self.n_joints, self.plant_model.n_dof
+        if not (np.any(x[nj:nd]) or np.any(x[nd + nj :])):
+            return x  # no deflection: the same in every basis
+        blocks = self.plants.basis(plant)
+        out = np.array(x, dtype=np.float64)
+        out[nj:nd] = to_plant_coordinates(blocks, x[nj:nd])
+        out[nd + nj :] = to_plant_coordinates(blocks, x[nd + nj :])
+        return out
 
     def write_reference_inputs(self, inputs: np.ndarray, col: int, t: float) -> None:
         """A callable reference's values at t [s] into the inputs of column ``col``."""
@@ -434,10 +455,11 @@ class Task:
 
     # ------------------------------------------------------------------ info
     @property
-    def info_fields(self) -> tuple[str, ...]:
-        """The work fields ``info`` reports, in order: the state's and every output."""
-        skip = {"tau_state"}
-        return tuple(f for f in self.robot.work.names if f not in skip)
+    def info_fields(self) -> tuple[tuple[str, str], ...]:
+        """(info key, work field) of every field ``info`` reports, in order: the state and every output, the modal
+        coordinates and rates in the nominal basis (``q_nominal`` as ``q``; the plant's own ones are internal)."""
+        skip = {"tau_state", "q", "q_dot"}
+        return tuple((INFO_NAMES.get(f, f), f) for f in self.robot.work.names if f not in skip)
 
 
 def make_task(
