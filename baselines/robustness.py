@@ -555,7 +555,6 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
 # the figures live in baselines.plots; importable from here as before
 from baselines.plots import plot_robustness, plot_sweep  # noqa: E402,F401
 
-
 # --------------------------------------------------------------------------- which plants end which controllers
 SURVIVAL_CONTROLLERS = ("pd", "computed_torque", "composite")
 """The controllers the survival table runs: PD (the passive collocated law), computed torque, the composite."""

@@ -21,8 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from baselines.robustness import SURVIVAL_CONTROLLERS, early_ends, survival_markdown  # noqa: E402
 from _record import save  # noqa: E402  (benchmarks/_record.py: results with the machine and versions)
+
+from baselines.robustness import SURVIVAL_CONTROLLERS, early_ends, survival_markdown  # noqa: E402
 from flexarm_env import LEVELS, SCENARIOS, TEST_SEEDS  # noqa: E402
 
 ENVS = ("FlexLink-v0", "FlexArm-v0")
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     tables, results, t0 = [], {}, time.perf_counter()
     for env_id in args.env or ENVS:
         bar = tqdm(total=len(SCENARIOS) * len(LEVELS) * len(SURVIVAL_CONTROLLERS), desc=env_id, unit="run")
-        ends = early_ends(env_id, seeds, duration=args.duration, progress=lambda s, c: bar.update())
+        ends = early_ends(env_id, seeds, duration=args.duration, progress=lambda s, c, bar=bar: bar.update())
         bar.close()
         table = survival_markdown(ends)
         print(f"\n{env_id}: early ends of {args.plants} TEST plants, {args.duration:g} s each\n\n{table}\n")

@@ -29,7 +29,8 @@ the passes that only kernels call carry no Python wrapper.
 A control period is the sequence of passes in :func:`step_into`: command (clip, deadband, history), then per
 physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the clock, the loads, the
 reference, the robot's measures (tip deflections, energy, gauges, tip acceleration), the reward, the modal
-coordinates in the nominal basis, the termination and the sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
+coordinates in the nominal basis, the termination and the sensors (quantisation, noise, delay). Each pass is a
+small function over a block of envs.
 """
 
 from __future__ import annotations

@@ -99,7 +99,9 @@ def _reconstruction_error(env_id, seed, steps, **kwargs):
         assert not term, info["termination_reason"]
         q = obs[s].astype(float)
         starts = np.cumsum([0, *(link.n_modes for link in u.nominal_model.links)])
-        rec.append([link.phi_tip @ q[a:b] for link, a, b in zip(u.nominal_model.links, starts, starts[1:])])
+        rec.append(
+            [link.phi_tip @ q[a:b] for link, a, b in zip(u.nominal_model.links, starts, starts[1:], strict=False)]
+        )
         true.append(np.atleast_1d(info["tip_deflection"]))
     rec, true = np.array(rec), np.array(true)
     return np.sqrt(((rec - true) ** 2).mean(0) / (true**2).mean(0)), u.episode_plant

@@ -21,9 +21,12 @@ DATA = Path(__file__).parent / "data" / "trajectories_before_redesign.npz"
 
 
 # --------------------------------------------------------------------------- trajectories unchanged
+# The nominal model's plants (sensors, actuator and disturbance change nothing of the beam). The recording's
+# combined_random case, a plant with another payload, is not replayed in closed loop: the controller now reads that
+# plant's deflection in the nominal basis (flexarm_env.basis), so its torques differ by design;
+# tests/test_flexlink_reference.py checks that plant's physics and its readings against the recording instead.
 CASES = {
     "default": ({}, 0),
-    "combined_random": ({"scenario": "combined", "level": "medium", "randomize": True}, 1_000_003),
     "sensor_hard": ({"scenario": "sensor_noise", "level": "hard"}, 8),
     "actuator_hard": ({"scenario": "actuator", "level": "hard"}, 6),
     "disturbance_hard": ({"scenario": "disturbance", "level": "hard"}, 9),
