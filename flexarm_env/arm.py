@@ -1,9 +1,10 @@
 """The planar n-link flexible arm: its parameters and its assumed-modes model (the paper's eq. 1 for n links).
 
 Each link is a uniform Euler-Bernoulli beam clamped at its joint. Motor i drives link i: its rotor (inertia
-``hub_inertia``) turns with link i's base, its mass (``hub_mass``) sits at joint i (for link 1 on the fixed base,
-where it does not move). Joint i+1 turns link i+1 by theta_{i+1} from the tangent at link i's deflected tip. The
-payload (mass and rotary inertia) sits at the last link's tip. With ``ArmParams.gravity = g > 0`` gravity points
+``hub_inertia``) turns with link i's base, its mass (``hub_mass``) sits at joint i and its housing
+(``stator_inertia``) turns with link i-1's tip tangent (for link 1 both sit on the fixed base, where they do not
+move). Joint i+1 turns link i+1 by theta_{i+1} from the tangent at link i's deflected tip. The payload (mass and
+rotary inertia) sits at the last link's tip. With ``ArmParams.gravity = g > 0`` gravity points
 toward -y, theta_1 measured from the horizontal; 0 (the default) is the paper's horizontal plane.
 
 Assumed modes (De Luca & Siciliano's convention): link i's **clamped-mass** modes, the beam clamped at its joint
@@ -61,6 +62,11 @@ class LinkParams:
     hub_mass : float
         The motor's mass m_h [kg], at the link's joint (for link 1 on the fixed base: it does not enter the
         dynamics).
+    stator_inertia : float
+        The motor's housing's rotary inertia J_s [kg m^2] about the joint axis: fixed to the previous link's tip, it
+        turns with that tip's tangent (for link 1 on the fixed base: it does not enter the dynamics). 0 by default,
+        as in De Luca & Siciliano's arm; without it the previous link's tip turns against this joint with little
+        inertia, a mode whose frequency grows with every mode retained (docs/scenarios.md).
     modal_damping : tuple of float
         Damping ratios zeta_k [-] of the link's modes (a shorter tuple is extended with its last value; empty:
         undamped).
@@ -73,6 +79,7 @@ class LinkParams:
     flexural_rigidity: float = 1.0  # EI [N m^2]
     hub_inertia: float = 0.1  # J_h [kg m^2]
     hub_mass: float = 1.0  # m_h [kg]
+    stator_inertia: float = 0.0  # J_s [kg m^2]
     modal_damping: tuple[float, ...] = field(default=())  # zeta_k [-]
     strain_gauge_position: float = 0.0  # x_g [m]
 
@@ -140,14 +147,16 @@ class ArmParams:
 
     def tip_loads(self) -> tuple[tuple[float, float], ...]:
         """Each link's lumped distal load (mass [kg], inertia about the tip [kg m^2]) for its clamped-mass modes:
-        everything beyond the tip, held straight (the next motors' masses and rotors, the links, the payload)."""
+        everything beyond the tip, held straight (the next motors' masses, rotors and housings, the links, the
+        payload)."""
         loads = []
         for i in range(self.n_links):
             mass, inertia, d = 0.0, 0.0, 0.0  # d: the distance of the next piece from link i's tip [m]
             for link in self.links[i + 1 :]:
                 mass += link.hub_mass + link.beam_mass
                 L = link.length
-                inertia += link.hub_inertia + link.hub_mass * d * d + link.beam_mass * (d * d + d * L + L * L / 3.0)
+                inertia += link.hub_inertia + link.stator_inertia + link.hub_mass * d * d
+                inertia += link.beam_mass * (d * d + d * L + L * L / 3.0)
                 d += L
             mass += self.payload_mass
             inertia += self.payload_mass * d * d + self.payload_inertia
@@ -179,17 +188,18 @@ class LinkModes:
     gauge_curvature: np.ndarray  # (n,) EI phi''(x_g) [N m/m]
     mass: float  # int dm [kg]
     first_moment: float  # int x dm [kg m]
-    inertia: float  # J_h + int x^2 dm (+ J_p) [kg m^2]
+    inertia: float  # J_h + int x^2 dm + J_t [kg m^2]
     S: np.ndarray  # (n,) int phi dm [kg]
-    sigma: np.ndarray  # (n,) int x phi dm (+ J_p phi'(L)) [kg m]
+    sigma: np.ndarray  # (n,) int x phi dm + J_t phi'(L) [kg m]
     N: np.ndarray  # (n, n) int phi phi' dm [kg]
-    M: np.ndarray  # (n, n) N (+ J_p phi'(L) phi'(L)') [kg]
+    M: np.ndarray  # (n, n) N + J_t phi'(L) phi'(L)' [kg]; J_t the inertia the tip carries (payload or next housing)
     shapes: ModeShapes | None  # None for a rigid link
 
 
-def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tuple[float, float] | None) -> LinkModes:
-    """A link's modal data; ``payload`` (mass, inertia) for the last link, whose tip carries it."""
-    mp, Jp = payload if payload is not None else (0.0, 0.0)
+def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tuple[float, float]) -> LinkModes:
+    """A link's modal data; ``payload`` (mass, inertia) is what its tip carries as its own: the payload for the last
+    link, the next motor's housing (no mass: the motor's mass is the next link's, at its joint) for the others."""
+    mp, Jp = payload
     L, mb = link.length, link.beam_mass
     mass = mb + link.hub_mass + mp
     first_moment = mb * L / 2.0 + mp * L
@@ -349,10 +359,9 @@ def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
 @lru_cache(maxsize=256)
 def _cached_arm_model(params: ArmParams, modes: tuple[int, ...]) -> ArmModel:
     loads = params.tip_loads()
-    n = params.n_links
+    carried = [(0.0, nxt.stator_inertia) for nxt in params.links[1:]] + [(params.payload_mass, params.payload_inertia)]
     links = tuple(
-        _link_modes(link, m, loads[i], (params.payload_mass, params.payload_inertia) if i == n - 1 else None)
-        for i, (link, m) in enumerate(zip(params.links, modes, strict=True))
+        _link_modes(link, m, loads[i], carried[i]) for i, (link, m) in enumerate(zip(params.links, modes, strict=True))
     )
     return ArmModel(params=params, n_modes=modes, links=links)
 

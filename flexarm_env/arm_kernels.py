@@ -11,11 +11,12 @@ The equations of motion come from Kane's form of Lagrange's equations: the gener
 In link i's base frame both are affine in the body's velocity ``nu_i = [V_i, alpha_dot_i, q_dot_i]`` (``V_i`` the
 velocity of ``O_i``), so each link reduces to its mass integrals, constant once the modes are known::
 
-    m = int dm,  c = int u dm = [c_x, S'q],  I = J_h + int x^2 dm + J_p,  S = int phi dm,
-    sigma = int x phi dm + J_p phi'(L),  N = int phi phi' dm,  M = N + J_p phi'(L) phi'(L)'
+    m = int dm,  c = int u dm = [c_x, S'q],  I = J_h + int x^2 dm + J_t,  S = int phi dm,
+    sigma = int x phi dm + J_t phi'(L),  N = int phi phi' dm,  M = N + J_t phi'(L) phi'(L)'
 
 (dm: the beam, the motor's mass at the joint, and the payload at the last link's tip; J_h turns with the link's
-base, J_p with the last link's tip tangent). With ``nu_i = Psi_i p_dot`` (``Psi_i`` the body's Jacobian, built
+base, J_t with its tip tangent: the payload's J_p on the last link, the next motor's housing on the others).
+With ``nu_i = Psi_i p_dot`` (``Psi_i`` the body's Jacobian, built
 from joint 1 outwards) the mass matrix is ``D = sum_i Psi_i' M_i Psi_i`` with the body mass matrix::
 
     M_i = [[m, 0, -S'q, 0], [0, m, c_x, S'], [-S'q, c_x, I + q'Nq, sigma'], [0, S, sigma, M]]
@@ -69,17 +70,17 @@ PLANT = Layout(
     [
         ("mass", "links"),  # m_i: beam, motor at the joint, payload at the last tip [kg]
         ("first_moment", "links"),  # c_x = int x dm [kg m]
-        ("inertia", "links"),  # I = J_h + int x^2 dm + J_p (last link) about the joint [kg m^2]
+        ("inertia", "links"),  # I = J_h + int x^2 dm + J_t about the joint [kg m^2]
         ("length", "links"),  # L_i [m]
         ("S", "modes"),  # int phi dm [kg]
-        ("sigma", "modes"),  # int x phi dm + J_p phi'(L) [kg m]
+        ("sigma", "modes"),  # int x phi dm + J_t phi'(L) [kg m]
         ("phi_tip", "modes"),  # phi(L) [-]
         ("slope_tip", "modes"),  # phi'(L) [1/m]
         ("stiffness", "modes"),  # omega^2 [N/m per kg]
         ("damping", "modes"),  # 2 zeta omega [1/s]
         ("gauge_curvature", "modes"),  # EI phi''(x_g) [N m/m]
         ("N", "modes_sq"),  # int phi phi' dm, each link's block row-major [kg]
-        ("M", "modes_sq"),  # N + J_p phi'(L) phi'(L)' [kg]
+        ("M", "modes_sq"),  # N + J_t phi'(L) phi'(L)' [kg]
         ("basis", "modes_sq"),  # the nominal-basis blocks T_i, row-major (flexarm_env.basis) [-]
         ("viscous", 1), ("coulomb", 1), ("smoothing_velocity", 1),  # every joint's friction
         ("gravity", 1),  # g [m/s^2]

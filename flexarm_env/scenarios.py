@@ -60,7 +60,9 @@ __all__ = [
     "TEST_SEEDS",
     "TRAIN_SEEDS",
     "VAL_SEEDS",
+    "LAB_HOUSING_RADIUS",
     "get_scenario",
+    "laboratory_arm",
     "load_scale",
 ]
 
@@ -89,7 +91,12 @@ class Scenario:
     _ranges: Callable[[int, Any], dict[str, Range]] | None = None
 
     def plant(self, level: str, params: Params) -> PlantSpec:
-        return self._plant(_level_index(level), params)
+        """The fixed plant of ``level`` for the nominal ``params``: the scenario's effect on a laboratory arm
+        (:func:`laboratory_arm`; the nominal scenario's plant is the nominal model itself)."""
+        spec = self._plant(_level_index(level), params)
+        if self.name == NOMINAL or not isinstance(params, ArmParams):
+            return spec
+        return replace(spec, params=laboratory_arm(spec.params if spec.params is not None else params))
 
     def ranges(self, level: str, params: Params | None = None) -> dict[str, Range]:
         """The randomised parameters' ranges at ``level`` for the nominal ``params`` (their loads scaled by
@@ -115,6 +122,25 @@ class Scenario:
         for key, (lo, hi) in r.items():
             corner[key] = hi if key in ("ei_scale",) else lo
         return apply_draw(self.plant(level, params), params, corner)
+
+
+LAB_HOUSING_RADIUS = 0.05
+"""[m] The radius of a motor's housing on a laboratory arm (a 10 cm motor with its gearhead), a uniform cylinder
+about the joint axis: :func:`laboratory_arm` gives every motor beyond the first ``J_s = m_h r^2 / 2`` (1.25e-3 kg m^2
+for De Luca & Siciliano's 1 kg motor)."""
+
+
+def laboratory_arm(params: ArmParams) -> ArmParams:
+    """``params`` as a laboratory arm: each motor beyond the first whose housing has no inertia
+    (``LinkParams.stator_inertia`` 0, as in the paper's arm) gets that of a uniform cylinder of
+    :data:`LAB_HOUSING_RADIUS` and the motor's mass, turning with the previous link's tip. Every scenario's plant
+    of an arm is one (docs/scenarios.md: without it no joint-rate feedback survives a delay)."""
+    r2 = LAB_HOUSING_RADIUS**2
+    links = [params.links[0]] + [
+        link if link.stator_inertia > 0.0 else replace(link, stator_inertia=0.5 * link.hub_mass * r2)
+        for link in params.links[1:]
+    ]
+    return replace(params, links=tuple(links))
 
 
 def apply_draw(base: PlantSpec, nominal: Params, draw: Mapping[str, float]) -> PlantSpec:
@@ -378,7 +404,9 @@ def plant_summary(plant: PlantSpec, nominal: Params, n_nominal: int | tuple[int,
         return value_of(p) if links is None else [value_of(link) for link in links]
 
     n_modes = plant.n_modes if plant.n_modes is not None else n_nominal
+    arm = {} if links is None else {"stator_inertia": [link.stator_inertia for link in links]}
     return {
+        **arm,
         "payload_mass": p.payload_mass,
         "payload_inertia": p.payload_inertia,
         "flexural_rigidity": per_link(lambda x: x.flexural_rigidity),

@@ -122,8 +122,9 @@ AXIAL_STIFFNESS_FACTOR = 1e4  # EA = factor EI / le^2: the links' axial modes fa
 def _fem_frequencies(params: ArmParams, theta2: float, locked: bool, n_el: int = 24) -> np.ndarray:
     """Natural frequencies [rad/s] of the straight two-link frame at the elbow angle theta2 (rad), from an FE model:
     axially stiff Euler-Bernoulli elements; joint 1 pinned at the base with rotor 1 on link 1's base rotation, the
-    elbow a hinge (shared displacement, separate rotations) carrying motor 2's mass, rotor 2 on link 2's base
-    rotation, the payload's mass and inertia at the tip. Locked: the base clamped and the elbow rigid."""
+    elbow a hinge (shared displacement, separate rotations) carrying motor 2's mass, its housing on link 1's tip
+    rotation, rotor 2 on link 2's base rotation, the payload's mass and inertia at the tip. Locked: the base clamped
+    and the elbow rigid."""
     l1, l2 = params.links
     # DOFs: node translations (u, v) and rotations; link 1 nodes 0..n, link 2 nodes n..2n (node n shared in u, v)
     n = n_el
@@ -148,6 +149,7 @@ def _fem_frequencies(params: ArmParams, theta2: float, locked: bool, n_el: int =
     M[rot_link1[0], rot_link1[0]] += l1.hub_inertia
     for d in trans[n]:
         M[d, d] += l2.hub_mass
+    M[rot_link1[n], rot_link1[n]] += l2.stator_inertia  # motor 2's housing, on link 1's tip rotation
     M[rot_link2[n], rot_link2[n]] += l2.hub_inertia
     for d in trans[2 * n]:
         M[d, d] += params.payload_mass
@@ -167,6 +169,18 @@ def test_the_linearised_arm_matches_a_finite_element_model_of_the_frame(theta2, 
     ours = dyn.joint_frequencies(arm_model(params, (2, 2)), np.array([0.0, theta2]), locked=locked)[:3]
     fem = _fem_frequencies(params, theta2, locked)
     fem = fem[fem > 0.1][:3]  # the free arm's two rigid-body zeros (to rounding) excluded [rad/s]
+    assert np.abs(ours / fem - 1.0).max() < 1e-3, (ours / HZ, fem / HZ)
+
+
+@pytest.mark.parametrize("theta2", [0.0, 2.4])
+@pytest.mark.parametrize("locked", [True, False])
+def test_with_a_motor_housing_the_arm_matches_the_fe_frame(theta2, locked):
+    """Motor 2's housing on link 1's tip (a laboratory arm's 1.25e-3 kg m^2): with 3 clamped-mass modes per link the
+    first four frequencies, the tip's turn against joint 2 among them, are within 0.1 % of the FE frame's."""
+    params = ArmParams(links=(LinkParams(), LinkParams(stator_inertia=1.25e-3)))
+    ours = dyn.joint_frequencies(arm_model(params, (3, 3)), np.array([0.0, theta2]), locked=locked)[:4]
+    fem = _fem_frequencies(params, theta2, locked)
+    fem = fem[fem > 0.1][:4]
     assert np.abs(ours / fem - 1.0).max() < 1e-3, (ours / HZ, fem / HZ)
 
 
