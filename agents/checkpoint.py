@@ -36,6 +36,7 @@ import numpy as np
 
 from agents.config import ConfigError
 from agents.files import atomic_folder
+from agents.model_io import OBSERVATION_BASIS
 from agents.state_tree import StateMismatch, capture, restore
 
 __all__ = [
@@ -129,6 +130,7 @@ def save_checkpoint(out: Path, model: Any, eval_env: Any, evaluation: Any, warm_
     state = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
+        "observation_basis": OBSERVATION_BASIS,
         "agent_steps": steps,
         "warmup_transitions": warm_done,
         "evaluation": {k: np.asarray(getattr(evaluation, k)).tolist() for k in EVAL_STATE},
@@ -162,6 +164,9 @@ def _read_state(path: Path) -> dict[str, Any]:
         raise _refuse(path, f"state.json does not read ({type(exc).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT or state.get("version") != FORMAT_VERSION:
         raise _refuse(path, f"not a {FORMAT} version {FORMAT_VERSION} checkpoint")
+    if state.get("observation_basis") != OBSERVATION_BASIS:
+        raise _refuse(path, "written when the observation's modal coordinates were each plant's own (before "
+                      "flexarm 0.2, which observes every plant in the nominal model's mode shapes)")  # fmt: skip
     for key, kind in (("agent_steps", int), ("warmup_transitions", int), ("evaluation", dict), ("tree", dict)):
         if not isinstance(state.get(key), kind) or isinstance(state.get(key), bool):
             raise _refuse(path, f"state.json: {key!r} must be {kind.__name__}")

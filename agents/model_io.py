@@ -40,6 +40,7 @@ from flexarm_env.validate import check_bool, check_choice, check_int, check_ints
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
+    "OBSERVATION_BASIS",
     "LoadedPolicy",
     "ModelLoadError",
     "ObsNormalizer",
@@ -51,7 +52,10 @@ __all__ = [
 ]
 
 FORMAT = "flexarm-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+OBSERVATION_BASIS = "nominal"
+"""The modal coordinates a policy of this format was trained on: every plant's in the nominal model's mode shapes
+(``flexarm_env.basis``). Version 1 files were trained on the plant's own clamped-mass coordinates."""
 RUN_POLICY = "policy"  # a run folder's final policy: policy.json + policy.pt
 RUN_BEST_POLICY = "best_policy"  # EvalCallback's best one
 ALGOS = ("sac", "td3", "ppo")
@@ -86,8 +90,8 @@ MAX_WIDTH = 4096  # units of a hidden layer
 MAX_PARAMETERS = 50_000_000  # weights of all the networks together
 MAX_DECISION_PERIOD = 10_000  # env steps per decision
 MAX_SCALE = 1e7  # [N m] residual authority (the env's largest actuator limit)
-CONFIG_KEYS = ("format", "version", "weights", "algo", "module", "policy_kwargs", "observation_space", "action_space",
-               "residual", "obs_normalization", "train_config")  # fmt: skip
+CONFIG_KEYS = ("format", "version", "observation_basis", "weights", "algo", "module", "policy_kwargs",
+               "observation_space", "action_space", "residual", "obs_normalization", "train_config")  # fmt: skip
 # each plain policy_kwargs entry's check
 _PLAIN_CHECKS: dict[str, Any] = {
     "use_sde": lambda n, v: check_bool(n, v), "use_expln": lambda n, v: check_bool(n, v),
@@ -349,6 +353,7 @@ def save_policy(
     config = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
+        "observation_basis": OBSERVATION_BASIS,
         "weights": weights.name,
         "algo": algo,
         "module": module_name,
@@ -440,8 +445,17 @@ def _read_json(path: Path, shown: Path) -> dict[str, Any]:
         raise ModelLoadError(f"{shown}: not a readable flexarm policy config ({type(exc).__name__}: {exc})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ModelLoadError(f'{shown}: not a flexarm policy config (no "format": "{FORMAT}")')
+    if data.get("version") == 1:
+        raise ModelLoadError(
+            f"{shown}: a policy of format version 1, trained when the observation's modal coordinates were each "
+            "plant's own; this flexarm (0.2) observes every plant in the nominal model's mode shapes, which that "
+            "policy never saw: train it again (flexarm train)"
+        )
     if data.get("version") != FORMAT_VERSION:
         raise ModelLoadError(f"{shown}: format version {data.get('version')!r}, this flexarm reads {FORMAT_VERSION}")
+    if data.get("observation_basis") != OBSERVATION_BASIS:
+        raise ModelLoadError(f"{shown}: observation_basis {data.get('observation_basis')!r}; this flexarm observes "
+                             f"{OBSERVATION_BASIS!r}")  # fmt: skip
     _checked(check_keys, str(shown), "the config", data, CONFIG_KEYS)
     missing = [k for k in CONFIG_KEYS if k not in data]
     if missing:

@@ -13,12 +13,14 @@ for at most half of it).
 
 ## Observation space
 ``Box(low, high, (7 n_joints + 2 n_obs,), float32)`` with n_obs the nominal model's modes (all links), the channels
-of ``flexarm_env.layout.STATE_OBSERVATION`` in order (``env.unwrapped.obs_slices`` names them):
+of ``flexarm_env.layout.STATE_OBSERVATION`` in order (``env.unwrapped.obs_slices`` names them). Each link's modal
+coordinates are its deflection read in the nominal model's shapes on every plant (``flexarm_env.basis``), so
+``phi_nominal(L) . q`` is the link's tip deflection whatever its payload and distal loads:
 
 | channels | element | unit | bound |
 |---|---|---|---|
 | theta | joint angles theta_j | rad | +-4 pi |
-| q | each link's modal coordinates, link by link | m | a mode alone deflects its link by <= L |
+| q | each link's modal coordinates (nominal shapes), link by link | m | a mode alone deflects its link by <= L |
 | theta_dot | joint rates | rad/s | +-50 |
 | q_dot | modal rates | m/s | +-2 omega q_max |
 | theta_ref, theta_ref_dot, theta_ref_ddot | the references, their rates | rad, rad/s, rad/s^2 | +-4 pi, +-50, +-2000 |
@@ -38,18 +40,19 @@ Terminated on divergence (a non-finite state, a state outside the observation bo
 max_tracking_error``); truncated by the ``TimeLimit`` wrapper after 10000 steps (10 s at dt = 1 ms).
 
 ## Starting state
-At rest with every angle and mode 0. ``reset(options={"initial_state": x})`` sets the true state
-``[theta, q, theta_dot, q_dot]`` (q link by link, all the plant's modes); ``random_initial_state=True`` draws small
-angles, rates and deflections.
+At rest with every angle and mode 0. ``reset(options={"initial_state": x})`` sets the state
+``[theta, q, theta_dot, q_dot]`` (q link by link, all the plant's modes, in the nominal basis as ``info`` reports
+them); ``random_initial_state=True`` draws small angles, rates and deflections. ``env.unwrapped.state`` is the
+plant's own state (its own modes).
 
 ## Info
 Per joint ``theta``, ``theta_dot``, ``theta_ref``, ``theta_dot_ref`` (also ``theta_ref_dot``), ``theta_ddot_ref``
 (also ``theta_ref_ddot``), ``tau`` (the torque held over the step, its mean [N m]), ``tracking_error``,
 ``friction_torque``, ``disturbance_torque``; per link ``tip_deflection`` (in the link's base frame) and its rate,
-``root_moment``; ``q``, ``q_dot`` (all the plant's modes); ``t``, ``energy``, ``tip_acceleration``, ``reward``;
-``end_effector`` (x, y) [m] and ``end_effector_deflection`` (x, y: the end effector minus the rigid arm's end
-effector at the same joint angles); ``saturated``, ``diverged``, ``termination_reason``; the reset info has
-``plant``.
+``root_moment``; ``q``, ``q_dot`` (all the plant's modes, in the nominal basis); ``t``, ``energy``,
+``tip_acceleration``, ``reward``; ``end_effector`` (x, y) [m] and ``end_effector_deflection`` (x, y: the end
+effector minus the rigid arm's end effector at the same joint angles); ``saturated``, ``diverged``,
+``termination_reason``; the reset info has ``plant``.
 
 ## Arguments
 ``params`` (``ArmParams``), ``n_modes`` (modes per link, default (2, 2); an int for every link; 0 makes a link
@@ -60,10 +63,15 @@ at 0.15 Hz, ten times and more below the first free-joint frequency of the defau
 ``random_initial_state``, ``scenario``, ``level``, ``randomize``, ``plant`` (a ``PlantSpec`` with ``ArmParams``),
 ``observation``, ``render_mode``. The 11 scenarios of ``flexarm_env.SCENARIOS`` apply to every link (payload at the
 tip, every link's EI and hub inertia, every joint's friction, every link's modes and damping, every joint's
-actuator, the disturbance torque on every joint and the force at the tip).
+actuator, the disturbance torque on every joint and the force at the tip), each on a laboratory arm: every motor
+beyond the first has its housing's inertia on the previous link's tip (``flexarm_env.scenarios.laboratory_arm``),
+which the paper's arm, the nominal model, leaves out.
 
 ## Version history
 * v0: initial release.
+* v0 in flexarm 0.2: on a plant other than the nominal model, the observation's and ``info``'s modal coordinates
+  (and ``initial_state``'s) are its deflection in the nominal model's shapes; the scenarios' plants are laboratory
+  arms. The nominal env is unchanged, bit for bit.
 """
 
 from __future__ import annotations

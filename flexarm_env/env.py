@@ -20,7 +20,7 @@ k_vs = 50), and about 50 N m in steady state.
 | index        | element                          | unit     | bound                                   |
 |--------------|----------------------------------|----------|-----------------------------------------|
 | 0            | hub angle theta                  | rad      | +-4 pi                                  |
-| 1..n         | modal coordinates q_i            | m        | mode i alone deflects the beam by <= L  |
+| 1..n         | modal coordinates q_i (nominal)  | m        | mode i alone deflects the beam by <= L  |
 | n+1          | hub rate theta_dot               | rad/s    | +-50                                    |
 | n+2..2n+1    | modal rates q_dot_i              | m/s      | +-2 omega_i q_max_i (clamped omega_i)   |
 | 2n+2         | reference theta_d                | rad      | +-4 pi                                  |
@@ -29,8 +29,11 @@ k_vs = 50), and about 50 N m in steady state.
 | 2n+5         | tracking error e = theta_d-theta | rad      | +-8 pi                                  |
 | 2n+6         | error rate e_dot                 | rad/s    | +-100                                   |
 
-The first 2n+2 entries are the state in the canonical order ``[theta, q, theta_dot, q_dot]``; the
-modes are the clamped-mass modes with unit modal mass, so the tip deflection is ``phi(L) . q``.
+The first 2n+2 entries are the state in the canonical order ``[theta, q, theta_dot, q_dot]``. The modal
+coordinates are the beam's deflection read in the *nominal* model's clamped-mass modes (unit modal mass), whatever
+the plant (``flexarm_env.basis``: the projection onto the nominal shapes in the nominal mass inner product), so
+``phi_nominal(L) . q`` is the tip deflection on every plant (to 0.01 % on the payload scenario's hard plants) and a
+coordinate means the same on every plant. On the nominal plant they are its state.
 
 ### ``observation="sensors"``: what a laboratory arm measures
 ``Box(low, high, (9,), float32)``, the same for any n:
@@ -73,11 +76,14 @@ clipped into the space and ``info["termination_reason"]`` names the cause. *Trun
 
 ## Starting state
 At rest with theta = 0 and q = 0 (the paper's). ``reset(options={"initial_state": x0})`` sets an
-exact state; ``random_initial_state=True`` draws theta, theta_dot ~ U(-0.05, 0.05) and each
-q_i ~ U(-1, 1) * 0.005 L / max|phi_i| (q_dot = 0) from the env's seeded generator.
+exact state ``[theta, q, theta_dot, q_dot]`` with every plant mode's coordinate in the nominal basis, as ``info``
+reports it; ``random_initial_state=True`` draws theta, theta_dot ~ U(-0.05, 0.05) and each
+q_i ~ U(-1, 1) * 0.005 L / max|phi_i| (q_dot = 0) from the env's seeded generator. ``env.unwrapped.state`` is the
+plant's own state (its own modes).
 
 ## Info
-``t`` [s], ``theta``, ``theta_dot``, ``q``, ``q_dot`` (all of the plant's modes), ``theta_ref``,
+``t`` [s], ``theta``, ``theta_dot``, ``q``, ``q_dot`` (as many as the plant has modes, in the nominal basis: the
+nominal model's shapes and, beyond its modes, the next nominal clamped-mass shapes), ``theta_ref``,
 ``theta_ref_dot``, ``theta_ref_ddot``, ``tau`` (the actuator's hub torque during the step, its mean
 over the period [N m]; 0 at reset), ``tip_deflection`` [m], ``tip_deflection_rate`` [m/s],
 ``energy`` [J], ``tracking_error`` [rad], ``reward``, ``friction_torque`` and
@@ -92,8 +98,8 @@ exposes to controllers as ``nominal_model``: ``scenario=`` a name of ``flexarm_e
 (``nominal``, ``payload``, ``stiffness``, ``friction``, ``extra_modes``, ``damping``, ``actuator``,
 ``delay``, ``sensor_noise``, ``disturbance``, ``combined``) at ``level=`` ``easy``/``medium``/``hard``,
 with ``randomize=True`` drawing the plant per episode; or ``plant=`` an explicit
-``flexarm_env.PlantSpec``. The observation keeps the nominal model's n modes (the plant's first n
-modal coordinates as the sensors give them), so its shape does not depend on the plant.
+``flexarm_env.PlantSpec``. The observation keeps the nominal model's n modes (the plant's deflection in the
+nominal model's first n shapes), so neither its shape nor its meaning depends on the plant.
 
 ## Arguments
 ``n_modes`` (2), ``params`` (``FlexLinkParams``, Table 1), ``dt`` (control period, 1e-3 s),
@@ -118,6 +124,9 @@ frames drawn between two of its calls (a wrapper that steps the env more than k 
   (``FlexLinkParams.gravity``), ``observation="sensors"`` and the info keys ``root_moment`` and
   ``tip_acceleration``; ``render_mode="rgb_array_list"`` and ``metadata["render_fps"] = 1 / (k dt)`` per instance
   (it was 50 for any ``dt``).
+* v0 in flexarm 0.2: on a plant other than the nominal model, the observation's and ``info``'s modal coordinates
+  (and ``initial_state``'s) are its deflection in the nominal model's shapes; they were the plant's own modal
+  coordinates. The nominal env is unchanged, bit for bit.
 """
 
 from __future__ import annotations
