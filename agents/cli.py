@@ -59,6 +59,7 @@ from agents.cli_common import (
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
 from baselines.competitors import COMPETITORS
 from flexarm_env.scenarios import NOMINAL
+from flexarm_env.task import DEFAULT_DT
 
 __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_extra"]
 
@@ -293,8 +294,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", default=None, choices=sorted(flexarm_env.REFERENCES), metavar="NAME",
                    help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
                    "(default: sine, the paper's sin 2 pi t; on FlexArm-v0 the env's per-joint default)")  # fmt: skip
-    p.add_argument("--duration", type=seconds(0.0), default=5.0, metavar="S",
-                   help=f"episode length in seconds, in (0, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
+    p.add_argument("--duration", type=seconds(DEFAULT_DT, open_low=False), default=5.0, metavar="S",
+                   help=f"episode length in seconds, from one control period to {DURATION_MAX:g}: in "
+                   f"[{DEFAULT_DT:g}, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
     _modes_argument(p, "of the plant and of the controllers' design model")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -375,13 +377,11 @@ def _test_seeds(args: argparse.Namespace) -> tuple[list[int], str]:
     from agents.cli_common import SeedItem
 
     items = args.seeds if args.seeds is not None else [SeedItem((0, 10, False))]
-    return select_seeds(items, flexarm_env.TEST_SEEDS, TEST_SEED_SET, args.seed_offset, legacy_count=True)
+    return select_seeds(items, flexarm_env.TEST_SEEDS, TEST_SEED_SET, args.seed_offset, bare_count=True)
 
 
 def _check_samples(n_seeds: int, duration: float) -> None:
     """A usage error if one batched rollout would record more than SAMPLES_MAX samples (its memory)."""
-    from flexarm_env.task import DEFAULT_DT
-
     steps = round(duration / DEFAULT_DT)
     samples = steps * (n_seeds + 10)
     if samples > SAMPLES_MAX:
@@ -460,6 +460,17 @@ def _evaluate_scenarios(args: argparse.Namespace) -> list[str]:
     return scenarios
 
 
+def _check_runs_on(competitor: Any, arm: bool, observation: str) -> None:
+    """A usage error, before anything runs, if the controller does not run on the env or its observation."""
+    name = competitor.name
+    if arm and not competitor.arms:
+        raise CommandError(f"argument --controller: {name!r} runs on the one-link arm only: "
+                           f"{competitor.one_link_only_because}")  # fmt: skip
+    if arm and observation == "sensors" and competitor.arm_state_only_because:
+        raise CommandError(f"argument --observation: {name!r} runs on FlexArm-v0's state observation only: "
+                           f"{competitor.arm_state_only_because}; use --observation state")  # fmt: skip
+
+
 def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
     """``{name: factory or name}`` of ``--controller`` (and ``--model``), every option combination checked."""
     if args.address is not None and args.backend != "ray":
@@ -474,9 +485,8 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
         sensors = getattr(args, "observation", "state") == "sensors"
         names = [n for n, c in COMPETITORS.items() if n in CONTROLLERS and c.installed
                  and (not arm or c.arms) and (not sensors or c.any_observation)]  # fmt: skip
-    elif arm and args.controller in COMPETITORS and not COMPETITORS[args.controller].arms:
-        raise CommandError(f"argument --controller: {args.controller!r} runs on the one-link arm only: "
-                           f"{COMPETITORS[args.controller].one_link_only_because}")  # fmt: skip
+    elif args.controller in COMPETITORS:
+        _check_runs_on(COMPETITORS[args.controller], arm, getattr(args, "observation", "state"))
     if arm and args.controller == RESIDUAL:
         raise CommandError("argument --controller: no residual policy runs on FlexArm-v0")
     if args.controller != RESIDUAL:
@@ -485,9 +495,13 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from agents.policy import residual_controller_factory  # imports torch and SB3
 
     try:
-        return {RESIDUAL: residual_controller_factory(args.model, trust_pickle=args.trust_pickle)}
+        factory = residual_controller_factory(args.model, trust_pickle=args.trust_pickle)
     except ModelLoadError as exc:
         raise CommandError(f"argument --model: {exc}") from None
+    if factory.observation != args.observation:
+        raise CommandError(f"argument --observation: the model {args.model} reads the {factory.observation!r} "
+                           f"observation it was trained on; use --observation {factory.observation}")  # fmt: skip
+    return {RESIDUAL: factory}
 
 
 def _progress_bar(runs: list[str], disable: bool) -> Any:
@@ -603,13 +617,13 @@ def _sweep_plants(args: argparse.Namespace) -> list[Any]:
         raise CommandError(f"argument --values: {len(args.values)} values; at most {SWEEP_VALUES_MAX}")
     plants = []
     for v in args.values:
-        try:
-            plants.append(robustness.sweep_plant(args.param, v))  # the parameter's own rule first (>= 0, > 0)
-        except ValueError as exc:
-            raise CommandError(f"argument --values: {exc}") from None
         if not low <= v <= high:
             raise CommandError(f"argument --values: {args.param} must be in [{low:g}, {high:g}] "
                                f"[{SWEEP_PARAMS[args.param][1]}], got {v:g}")  # fmt: skip
+        try:
+            plants.append(robustness.sweep_plant(args.param, v))  # then the parameter's own rule (> 0 for a scale)
+        except ValueError as exc:
+            raise CommandError(f"argument --values: {exc}") from None
     return plants
 
 
@@ -719,13 +733,16 @@ def _scratch_only(path: Path) -> bool:
 
 
 def _one_line(exc: BaseException) -> tuple[int, str]:
-    """The exit status and the one-line message of an expected error."""
+    """The exit status and the one-line message of an expected error: a usage error, a file the command cannot
+    use, a value the library refuses (its ValueError), a full disk; an interruption."""
     from agents.config import ConfigError
     from agents.model_io import ModelLoadError
 
     if isinstance(exc, CommandError):
         return exc.status, str(exc)
     if isinstance(exc, (ConfigError, ModelLoadError)):
+        return 2, " ".join(str(exc).split())
+    if isinstance(exc, ValueError):  # a setting the library refused (each check names the value and its range)
         return 2, " ".join(str(exc).split())
     if isinstance(exc, OSError):  # a full disk, a read-only folder, a locked run folder, ...
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
@@ -734,8 +751,9 @@ def _one_line(exc: BaseException) -> tuple[int, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run a parsed subcommand; an expected error becomes one line on stderr and the exit status (no traceback),
-    and a failed command removes the ``--out`` folder it created if nothing is in it. The classical commands'
+    """Run a parsed subcommand; an expected error (:func:`_one_line`: a usage error, a refused file or value, a
+    full disk, an interruption) becomes one line on stderr and the exit status (no traceback), and a failed command
+    removes the ``--out`` folder it created if nothing is in it. The classical commands'
     usage errors exit through argparse (``SystemExit(2)``, with the ``--help`` hint), as argument errors do."""
     prog = f"flexarm {args.command}" if getattr(args, "command", None) else "flexarm"
     out = getattr(args, "out", None)
@@ -743,11 +761,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         status, message = args.handler(args), None
     except (CommandError, ValueError, OSError, KeyboardInterrupt) as exc:
-        from agents.config import ConfigError
-        from agents.model_io import ModelLoadError
-
-        if isinstance(exc, ValueError) and not isinstance(exc, (ConfigError, ModelLoadError)):
-            raise
         status, message = _one_line(exc)
         usage = isinstance(exc, CommandError) and status == 2 and getattr(args, "usage_via_parser", False)
     if status not in (0, 1) and created and _scratch_only(Path(out)):

@@ -10,8 +10,8 @@ most :data:`SEEDS_MAX` seeds, and the samples an evaluation records are bounded 
 ``--seeds`` has one meaning in every command: the seeds by their index in the command's seed set
 (``flexarm_env.TEST_SEEDS`` for ``evaluate`` and ``sweep``, ``TRAIN_SEEDS`` for ``train``, where a seed is its own
 index), each item an index ``I`` or a half-open range ``A:B`` (``:B`` from 0): ``--seeds 0 10 20``, ``--seeds
-0:10``. ``evaluate`` and ``sweep`` add ``--seed-offset K`` to every index, and read one bare number N, the count
-of earlier releases, as ``:N`` (with a note on stderr).
+0:10``. ``evaluate`` and ``sweep`` add ``--seed-offset K`` to every index, and read one number N alone as the first
+N, ``:N`` (their summary names the seeds that ran).
 """
 
 from __future__ import annotations
@@ -19,10 +19,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from flexarm_env.params import N_MODES_MAX
 
 __all__ = [
     "AGENTS_EXTRA",
@@ -40,7 +41,7 @@ __all__ = [
 
 AGENTS_EXTRA = ("yaml", "torch", "stable_baselines3")  # what the RL commands import (pip install "flexarm[agents]")
 DURATION_MAX = 600.0  # [s] the longest simulated episode a command runs (10 min: 600 000 steps of 1 ms)
-MODES_MAX = 10  # assumed modes of the plant and of the design model
+MODES_MAX = N_MODES_MAX  # assumed modes of the plant and of the design model (the library's own bound)
 SEEDS_MAX = 1000  # seeds (evaluate, sweep) or runs (train --seeds) of one command
 SAMPLES_MAX = 10_000_000  # control steps x (seeds + 10) one batched evaluation records (about 1.5 GB)
 BOOTSTRAP_MAX = 100_000
@@ -142,9 +143,9 @@ def real(low: float, high: float, what: str = "a number", open_low: bool = False
     return parse
 
 
-def seconds(low: float, high: float = DURATION_MAX) -> Any:
-    """An argparse type: a number of seconds in ``(low, high]``."""
-    return real(low, high, "a number of seconds", open_low=True)
+def seconds(low: float, high: float = DURATION_MAX, open_low: bool = True) -> Any:
+    """An argparse type: a number of seconds in ``(low, high]`` (``[low, high]`` without ``open_low``)."""
+    return real(low, high, "a number of seconds", open_low=open_low)
 
 
 _positive_int = integer(1, COUNT_MAX, "a positive integer")
@@ -189,15 +190,13 @@ def seed_item(text: str) -> SeedItem:
 
 
 def select_seeds(items: Sequence[SeedItem], seed_set: Sequence[int], name: str, offset: int = 0,
-                 legacy_count: bool = False) -> tuple[list[int], str]:  # fmt: skip
+                 bare_count: bool = False) -> tuple[list[int], str]:  # fmt: skip
     """The seeds ``items`` select from ``seed_set`` (each index shifted by ``offset``) and how to name them
-    (``flexarm_env.TEST_SEEDS[5:7]``). With ``legacy_count``, one bare number N is the first N (``:N``)."""
-    if legacy_count and len(items) == 1 and items[0][2]:
+    (``flexarm_env.TEST_SEEDS[5:7]``). With ``bare_count``, one number N alone is the first N (``:N``)."""
+    if bare_count and len(items) == 1 and items[0][2]:
         n = items[0][0]
         if n < 1:
             raise CommandError(f"argument --seeds: expected a count >= 1 or seed indices, got {n}")
-        print(f"flexarm: note: --seeds {n} is read as the first {n} seeds (--seeds :{n}); --seeds takes seed "
-              "indices and ranges in every command", file=sys.stderr)  # fmt: skip
         items = [SeedItem((0, n, False))]
     n = sum(len(item.indices) for item in items)
     if n > SEEDS_MAX:  # before the ranges are expanded

@@ -73,15 +73,11 @@ def headline_seeds(test_plants: int) -> list[int]:
 
 
 def residual_label(residual: dict[str, Any]) -> str:
-    """The row name of a residual run from its saved settings (``LoadedPolicy.residual``): its base."""
-    if residual.get("base") is None:
-        return "scratch"
-    if residual.get("observation") == "sensors":
-        return "residual[composite_sensors]"
-    base = "adaptive" if residual.get("base_adaptive") else "composite"
-    if residual.get("base_disturbance_bandwidth") is not None:
-        return f"residual[{base} + DOB {residual['base_disturbance_bandwidth']:g} rad/s]"
-    return f"residual[{base}]"
+    """The row name of a residual run from its saved settings (``LoadedPolicy.residual``): its base
+    (:func:`agents.policy.base_name`), or ``scratch``."""
+    from agents.policy import base_name
+
+    return "scratch" if residual.get("base") is None else f"residual[{base_name(residual)}]"
 
 
 def _run_rows(units: list[dict[str, Any]], runs: list[str], scratch: bool, case: str, kw: dict[str, Any],

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import types
 import typing
 import warnings
@@ -86,6 +87,8 @@ MAX_WIDTH = 4096  # units of a hidden layer
 MAX_PARAMETERS = 50_000_000  # weights of all the networks together
 MAX_DECISION_PERIOD = 10_000  # env steps per decision
 MAX_SCALE = 1e7  # [N m] residual authority (the env's largest actuator limit)
+MAX_TIME_CONSTANT = 600.0  # [s] a filter's time constant (the longest episode a command runs)
+MAX_CUTOFF_HZ = 500.0  # [Hz] a low-pass's cut-off: the Nyquist frequency of the default 1 ms control period
 CONFIG_KEYS = ("format", "version", "weights", "algo", "module", "policy_kwargs", "observation_space", "action_space",
                "residual", "obs_normalization", "train_config")  # fmt: skip
 # each plain policy_kwargs entry's check
@@ -230,6 +233,15 @@ def _check_residual(data: Any, where: str) -> dict[str, Any]:
         _checked(check_real, where, "scale", values["scale"], at_most=MAX_SCALE, unit=" [N m]")
     if "decision_period" in values:
         _checked(check_int, where, "decision_period", values["decision_period"], minimum=1, maximum=MAX_DECISION_PERIOD)
+    for key in ("residual_time_constant", "slow_time_constant"):
+        if key in values:
+            _checked(check_real, where, key, values[key], nonnegative=True, at_most=MAX_TIME_CONSTANT, unit=" [s]")
+    if "observation_lowpass_hz" in values:
+        _checked(check_real, where, "observation_lowpass_hz", values["observation_lowpass_hz"], nonnegative=True,
+                 below=MAX_CUTOFF_HZ, unit=" [Hz] (0: off; below the Nyquist frequency of a 1 ms period)")  # fmt: skip
+    if values.get("base_disturbance_bandwidth") is not None:
+        _checked(check_real, where, "base_disturbance_bandwidth", values["base_disturbance_bandwidth"], positive=True,
+                 at_most=2 * math.pi * MAX_CUTOFF_HZ, unit=" [rad/s]")  # fmt: skip
     return dict(data)
 
 

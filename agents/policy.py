@@ -17,8 +17,9 @@ import numpy as np
 
 from agents.features import POLICY, ResidualConfig, ResidualFeatures
 from agents.residual import check_settings
+from flexarm_env.validate import check_observation
 
-__all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy",
+__all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy", "base_name",
            "residual_controller_factory"]  # fmt: skip
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
@@ -27,6 +28,19 @@ SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combi
 SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
 # the residual on the adaptive composite + the observer (the strongest in the headline comparison)
 SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
+
+
+def base_name(settings: dict[str, Any]) -> str:
+    """The base controller a residual's saved settings (``LoadedPolicy.residual``) run on: ``"composite"``,
+    ``"composite_sensors"`` (on the Kalman observer of the measured outputs), ``"adaptive"``, with ``" + DOB B
+    rad/s"`` for the hub disturbance observer; ``"none"`` from scratch."""
+    if settings.get("base", "composite") is None:
+        return "none"
+    if settings.get("observation") == "sensors":
+        return "composite_sensors"
+    base = "adaptive" if settings.get("base_adaptive") else "composite"
+    bandwidth = settings.get("base_disturbance_bandwidth")
+    return base if bandwidth is None else f"{base} + DOB {bandwidth:g} rad/s"
 
 
 class ResidualPolicy:
@@ -44,9 +58,13 @@ class ResidualPolicy:
     """
 
     def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
-                 **settings: Any) -> None:  # fmt: skip
+                 source: str | Path | None = None, **settings: Any) -> None:  # fmt: skip
         check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
+        _check_one_link(env, "ResidualPolicy runs on the one-link arm (FlexLink-v0) only")
         self.model = model
+        self.source = None if source is None else Path(source)  # the model file, None for one built in memory
+        spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
+        self.robot = f"{spec.id if spec is not None else type(env.unwrapped).__name__}, {env.unwrapped.n_modes} modes"
         self.vecnormalize = vecnormalize
         self.config = ResidualConfig(**settings)
         self.feat = f = ResidualFeatures(env, self.config, base)
@@ -78,7 +96,10 @@ class ResidualPolicy:
         """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
         from agents.model_io import ModelLoadError
 
-        pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, **loaded.residual)
+        try:
+            pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, source=loaded.source, **loaded.residual)
+        except ValueError as exc:  # its settings against this env: the observation it was trained on, the dt, ...
+            raise ModelLoadError(f"{loaded.source}: does not run on this env: {exc}") from None
         want = int(loaded.predictor.observation_space.shape[0])
         if pol.n_features != want:
             raise ModelLoadError(f"{loaded.source}: the model takes {want} features, this env gives {pol.n_features} "
@@ -95,7 +116,17 @@ class ResidualPolicy:
                   "adaptive_dob": SHIPPED_ADAPTIVE_MODEL}  # fmt: skip
         if base not in models:
             raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
+        _check_one_link(env, "no two-link residual policy is shipped yet: the shipped ones are FlexLink-v0's")
         return cls.load(models[base], env)
+
+    def __repr__(self) -> str:
+        settings = {**self.config.settings(POLICY), "base": None if self.base is None else "composite"}
+        source = "in memory" if self.source is None else str(self.source)
+        return (
+            f"ResidualPolicy(base={base_name(settings)!r}, robot={self.robot!r}, source={source!r}, "
+            f"scale={self.scale:g} N m, decision every {self.decision_period} steps, "
+            f"observation={self.config.observation!r}, {self.n_features} features)"
+        )
 
     @property
     def n_features(self) -> int:
@@ -116,21 +147,11 @@ class ResidualPolicy:
         """The observation as a (B, n_obs) batch and whether it was one: a ValueError names a non-numeric,
         wrongly shaped or non-finite one (before anything is updated); a reading beyond ten times its channel's
         range saturates there, as in the base controller."""
-        n_obs = self.feat.n_obs
         given = getattr(observation, "dtype", None)  # kept: the features read float32 env observations as given
-        try:
-            obs = np.asarray(observation, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"observation must be a numeric array of shape ({n_obs},) or (B, {n_obs})") from None
-        if obs.ndim not in (1, 2) or obs.shape[-1] != n_obs:
-            raise ValueError(f"observation must have shape ({n_obs},) or (B, {n_obs}), got {obs.shape}")
-        if not np.all(np.isfinite(obs)):
-            raise ValueError("observation must be finite (it contains NaN or inf)")
-        single = obs.ndim == 1
-        obs = obs[None, :] if single else obs
         rails = getattr(self.feat.base, "_observation_rails", lambda: None)()
-        if rails is not None and rails.shape == (n_obs,):
-            obs = np.clip(obs, -rails, rails)
+        n_obs = self.feat.n_obs
+        obs, single = check_observation(observation, n_obs, rails if rails is not None and rails.shape == (n_obs,)
+                                        else None)  # fmt: skip
         return obs.astype(given if given is not None and given.kind == "f" else np.float64), single
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
@@ -171,12 +192,19 @@ class ResidualPolicy:
         return act, state
 
 
+def _check_one_link(env: Any, message: str) -> None:
+    n_joints = getattr(getattr(env, "unwrapped", env), "n_joints", 1)
+    if n_joints > 1:
+        raise ValueError(f"{message}; this env is an arm of {n_joints} joints")
+
+
 def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):
     """``factory(env) -> ResidualPolicy`` for ``baselines.robustness.evaluate_grid``/``batched_rollout`` (batched
     env OK).
 
     The model is loaded here, once, so that a bad path fails before anything runs; every env gets its own
-    :class:`ResidualPolicy` (the network itself is stateless in ``predict``).
+    :class:`ResidualPolicy` (the network itself is stateless in ``predict``). ``factory.observation`` is the env
+    observation the model reads (``"state"`` or ``"sensors"``).
     """
     from agents.model_io import load_policy
 
@@ -185,4 +213,5 @@ def residual_controller_factory(path: str | Path, best: bool = False, trust_pick
     def factory(env: Any) -> ResidualPolicy:
         return ResidualPolicy.from_loaded(loaded, env)
 
+    factory.observation = loaded.observation  # the env observation it needs: "state" or "sensors"
     return factory

@@ -381,6 +381,8 @@ def _print_study(study: Any, name: str) -> None:
 def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> None:
     """Every file of a run folder that compare reads, before anything runs: the policy, and for its learning curve
     evaluations.npz (arrays, nothing pickled) with the config.yml that says how it was evaluated."""
+    import zipfile
+
     import numpy as np
     import yaml
 
@@ -399,7 +401,7 @@ def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> Non
         cfg = yaml.safe_load((Path(run) / "config.yml").read_text())
         ok = ok and isinstance(cfg, dict) and isinstance(cfg.get("env"), dict)
         ok = ok and isinstance(cfg.get("n_eval_episodes"), int) and cfg["n_eval_episodes"] >= 1
-    except (OSError, ValueError, KeyError, yaml.YAMLError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, yaml.YAMLError) as exc:
         raise CommandError(f"argument {flag}: {npz.parent}: evaluations.npz or config.yml does not read "
                            f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None  # fmt: skip
     if not ok:

@@ -50,6 +50,7 @@ class Competitor:
     design from each episode's plant, and the ILC run on single envs); ``arms``: it runs on an n-link arm
     (``FlexArm-v0``) as well as on the one-link arm. :meth:`build` refuses an arm for the others, with why;
     ``any_observation``: it runs on a sensors env too (as output feedback, on the project's Kalman observer);
+    ``arm_state_only_because``: why, on an arm, it needs the state observation (empty: it does not);
     ``extra``: the optional install it needs (``(extra, module)``, e.g. the ``mpc`` extra's ``casadi``), None for the
     core install."""
 
@@ -63,6 +64,7 @@ class Competitor:
     arms: bool = False
     any_observation: bool = False  # it also runs on an ``observation="sensors"`` env, through the Kalman observer
     one_link_only_because: str = ""
+    arm_state_only_because: str = ""  # on an arm it runs on the state observation only, because of this
     competitor: bool = True  # a row of the residual's comparison (False: a controller of the registry only)
 
     @property
@@ -195,6 +197,7 @@ COMPETITORS: dict[str, Competitor] = {
             _nmpc,
             extra=("mpc", "casadi"),
             arms=True,
+            arm_state_only_because="the project's Kalman observers are the one link's",
         ),  # fmt: skip
         Competitor(
             "oracle",

@@ -70,7 +70,7 @@ from flexarm_env.layout import STATE_OBSERVATION
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.scenarios import load_scale
 from flexarm_env.task import SENSOR_CHANNELS
-from flexarm_env.validate import check_int, check_real
+from flexarm_env.validate import check_int, check_observation, check_real
 from flexarm_env.variant import layout_dims
 
 logger = logging.getLogger(__name__)
@@ -391,26 +391,9 @@ class _ObservationPolicy:
         return arr, single
 
     def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
-        """The observation as given, checked (shape (obs_dim,) or (B, obs_dim), finite) as a float64 batch."""
-        try:
-            arr = np.asarray(obs, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"observation must be a numeric array of shape ({self.obs_dim},) or (B, {self.obs_dim})"
-            ) from None
-        single = arr.ndim == 1
-        if arr.ndim not in (1, 2) or arr.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"observation must have shape ({self.obs_dim},) or (B, {self.obs_dim}) for {self.obs_modes} modes, "
-                f"got {arr.shape}"
-            )
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("observation must be finite (it contains NaN or inf)")
-        arr = arr[None, :] if single else arr
-        rails = self._observation_rails()
-        if rails is not None:  # a reading beyond ten times its channel's range is a glitch: saturated there
-            arr = np.clip(arr, -rails, rails)
-        return arr, single
+        """The observation as given, checked (shape (obs_dim,) or (B, obs_dim), real, finite) as a float64 batch; a
+        reading beyond ten times its channel's range is a glitch, saturated there."""
+        return check_observation(obs, self.obs_dim, self._observation_rails(), f" for {self.obs_modes} modes")
 
     def _observation_rails(self) -> np.ndarray | None:
         """Ten times each channel's bound of the env's observation space (``flexarm_env.observation``), from the

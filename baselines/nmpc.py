@@ -48,6 +48,7 @@ Install with the ``mpc`` extra (``pip install -e ".[mpc]"``: CasADi with its bun
 from __future__ import annotations
 
 import hashlib
+import inspect
 import logging
 import os
 import shutil
@@ -62,10 +63,11 @@ from typing import Any
 
 import numpy as np
 
-from baselines.observer import RowObserver, episode_rows
-from flexarm_env.arm import ArmModel
+from baselines.controllers import _design_model, observer_for_env
+from baselines.observer import KalmanObserver, RowObserver, episode_rows
+from flexarm_env.arm import N_LINKS_MAX, ArmModel
 from flexarm_env.modes import ModalModel
-from flexarm_env.validate import check_bool, check_int, check_real
+from flexarm_env.validate import check_bool, check_choice, check_int, check_keys, check_observation, check_real
 
 logger = logging.getLogger(__name__)
 
@@ -447,6 +449,9 @@ def _torques(name: str, value: Any, n_joints: int) -> tuple[Any, np.ndarray]:
     return (float(out[0]) if n_joints == 1 else out.copy()), out
 
 
+WEIGHT_MAX = 1e12  # the largest cost weight (their products with squared errors stay finite and well scaled)
+
+
 @dataclass(frozen=True)
 class NMPCWeights:
     """The NMPC's cost weights (module docstring), each integrated over time (so independent of ``h``).
@@ -470,6 +475,8 @@ class NMPCWeights:
         The terminal weight ``P``: the infinite-horizon discrete LQR's Riccati solution for the model linearised at
         rest (stage weights times h, ``torque_rate`` left out), or this factor times ``Q``.
 
+    Each weight is in [0, ``WEIGHT_MAX``] (1e12: the cost stays far inside double precision).
+
     The defaults were chosen on ``VAL_SEEDS[:20]`` of the randomised ``combined`` scenario, the largest tracking cut
     against the composite at no more than 1.2x its vibration (``benchmarks/nmpc_selection.py``, candidate B; what
     was tried is in docs/competitors.md); on the nominal plant they also meet the nominal targets.
@@ -484,21 +491,24 @@ class NMPCWeights:
     terminal: str | float = 10.0
 
     def __post_init__(self) -> None:
+        def weight(name: str, x: Any) -> float:
+            return check_real(f"NMPCWeights.{name}", x, nonnegative=True, at_most=WEIGHT_MAX)
+
         for name in ("angle", "rate", "torque"):
             v = getattr(self, name)
             vals = tuple(np.atleast_1d(np.asarray(v, dtype=object)).tolist())
-            if not vals:
-                raise ValueError(f"NMPCWeights.{name} must not be empty")
-            for i, x in enumerate(vals):
-                check_real(f"NMPCWeights.{name}[{i}]", x, nonnegative=True)
-            object.__setattr__(self, name, float(vals[0]) if np.ndim(v) == 0 else tuple(float(x) for x in vals))
+            if not 1 <= len(vals) <= N_LINKS_MAX:
+                raise ValueError(f"NMPCWeights.{name} must be one weight or one per joint (at most {N_LINKS_MAX}), "
+                                 f"got {len(vals)}")  # fmt: skip
+            vals = tuple(weight(f"{name}[{i}]", x) for i, x in enumerate(vals))
+            object.__setattr__(self, name, vals[0] if np.ndim(v) == 0 else vals)
         for name in ("strain", "kinetic", "torque_rate"):
-            object.__setattr__(self, name, check_real(f"NMPCWeights.{name}", getattr(self, name), nonnegative=True))
+            object.__setattr__(self, name, weight(name, getattr(self, name)))
         if isinstance(self.terminal, str):
             if self.terminal != "lqr":
                 raise ValueError(f"NMPCWeights.terminal must be 'lqr' or a number >= 0, got {self.terminal!r}")
         else:
-            object.__setattr__(self, "terminal", check_real("NMPCWeights.terminal", self.terminal, nonnegative=True))
+            object.__setattr__(self, "terminal", weight("terminal", self.terminal))
 
     def stage_matrix(self, cm: CasadiModel) -> np.ndarray:
         """``Q`` (nx, nx) for ``cm``."""
@@ -716,6 +726,9 @@ class NMPCController:
     obs_slices : dict, optional
         The state observation's channels by name (``env.unwrapped.obs_slices``: ``theta``, ``q`` link by link,
         ``theta_dot``, ``q_dot``, ...); default: ``flexarm_env.layout.STATE_OBSERVATION``'s for ``obs_modes``.
+    observation_bound : array, optional
+        Each observation channel's bound (an env's ``observation_space.high``; :meth:`for_env` passes it): a
+        reading beyond ten times it is a glitch and saturates there, as in every controller. None: no saturation.
 
     Attributes
     ----------
@@ -751,6 +764,7 @@ class NMPCController:
         measured_joints: bool = True,
         obs_modes: int | Sequence[int] | None = None,
         obs_slices: dict[str, slice] | None = None,
+        observation_bound: Any = None,
     ) -> None:
         self.model = model if isinstance(model, CasadiModel) else casadi_model(model)
         cm = self.model
@@ -796,6 +810,13 @@ class NMPCController:
         self.offset_free = check_bool("offset_free", offset_free)
         self.measured_joints = check_bool("measured_joints", measured_joints)
         self._set_observer(observer, obs_modes, obs_slices)
+        self._rails = None
+        if observation_bound is not None:
+            bound = np.asarray(observation_bound, dtype=np.float64)
+            if bound.shape != (self.obs_dim,) or not np.all(np.isfinite(bound) & (bound > 0)):
+                raise ValueError(f"observation_bound must hold {self.obs_dim} finite bounds > 0, got shape "
+                                 f"{bound.shape}")  # fmt: skip
+            self._rails = 10.0 * bound
         self.Q = weights.stage_matrix(cm)
         self.P = self._terminal_matrix()
         self._build()
@@ -816,41 +837,18 @@ class NMPCController:
         the state observation only, read through ``env.unwrapped.obs_slices``; a sensors env, a noisy or quantised
         one (with ``observer="auto"``) and ``observer="kalman"`` raise a ValueError (the Kalman observers are the
         one link's); ``observer="none"`` acts on a noisy state observation as it is."""
-        from baselines.controllers import _design_model, observer_for_env
-
         u = env.unwrapped
         nominal = u.nominal_model
         if isinstance(nominal, ArmModel):
             model = nominal if n_modes is None else nominal.with_modes(n_modes)
         else:
             model = _design_model(nominal, n_modes)
-        if observer not in ("auto", "kalman", "none"):
-            raise ValueError(f"observer must be 'auto', 'kalman' or 'none', got {observer!r}")
+        est = _env_observer(env, model, observer, {} if observer_options is None else dict(observer_options))
         sensors = getattr(u, "observation", "state") == "sensors"
-        opts = {} if observer_options is None else dict(observer_options)
-        est = None
-        if isinstance(nominal, ArmModel) and model.n_joints > 1:
-            spec = u.plant.sensor
-            noisy = spec.noisy or spec.encoder_counts > 0
-            if sensors or observer == "kalman" or (observer == "auto" and noisy):
-                what = "its sensors" if sensors else "noisy or quantised" if noisy else "to be filtered"
-                hint = "" if sensors else "; observer='none' acts on it as it is"
-                raise ValueError(f"the NMPC runs on the state observation of a {model.n_joints}-joint arm only: the "
-                                 f"project's Kalman observers are the one link's, and this env's observation is {what}"
-                                 f"{hint}")  # fmt: skip
-            return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, obs_modes=nominal.n_modes,
-                       obs_slices=_obs_slices(u), **kwargs)  # fmt: skip
-        if sensors:
-            if observer == "none":
-                raise ValueError("a sensors env needs an observer (the modes are not measured)")
-            est = observer_for_env(env, n_modes=model.n_modes, **opts)
-        else:
-            spec = u.plant.sensor
-            noisy = spec.noisy or spec.encoder_counts > 0
-            if observer == "kalman" or (observer == "auto" and noisy):
-                est = StateKalmanObserver(model, u.dt, sensor=spec, **opts)
-        return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, observer=est,
-                   obs_modes=u.n_modes, obs_slices=None if sensors else _obs_slices(u), **kwargs)  # fmt: skip
+        obs_modes = nominal.n_modes if isinstance(nominal, ArmModel) and model.n_joints > 1 else u.n_modes
+        return cls(model, max_torque=u.max_torque, dt=u.dt, reference=u.reference, observer=est, obs_modes=obs_modes,
+                   obs_slices=None if sensors else _obs_slices(u), observation_bound=_observation_high(u),
+                   **kwargs)  # fmt: skip
 
     def _set_observer(self, observer: Any, obs_modes: Any, obs_slices: Any) -> None:
         from baselines.observer import KalmanObserver
@@ -1060,17 +1058,9 @@ class NMPCController:
         return x_ref, u_ref[: self.horizon]
 
     def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
-        try:
-            arr = np.asarray(obs, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"observation must be a numeric array of shape ({self.obs_dim},) or (B, {self.obs_dim})"
-                             ) from None  # fmt: skip
-        single = arr.ndim == 1
-        if arr.ndim not in (1, 2) or arr.shape[-1] != self.obs_dim:
-            raise ValueError(f"observation must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("observation must be finite (it contains NaN or inf)")
-        return (arr[None, :] if single else arr), single
+        """The observation checked as every controller's is (real, finite, shaped), as a float64 batch; a reading
+        beyond ten times its channel's bound saturates there."""
+        return check_observation(obs, self.obs_dim, self._rails)
 
     def _estimate(self, arr: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's state (B, nx) and the torque offset (B, nj) to predict from."""
@@ -1193,6 +1183,41 @@ class NMPCController:
                 f"solve_period={self.solve_period}, {self.integrator} x {self.integrator_steps}, solver={solver}, "
                 f"max_iter={self.max_iter}, delay={self.delay}, offset_free={self.offset_free}, observer={observer}, "
                 f"weights={self.weights})")  # fmt: skip
+
+
+def _env_observer(env: Any, model: Any, observer: str, options: dict[str, Any]) -> Any:
+    """The state estimate :meth:`NMPCController.for_env` runs on (None: the observation as it is), with
+    ``options`` checked against the keyword arguments of the observer that takes them."""
+    check_choice("observer", observer, ("auto", "kalman", "none"))
+    u = env.unwrapped
+    sensors = getattr(u, "observation", "state") == "sensors"
+    spec = u.plant.sensor
+    noisy = spec.noisy or spec.encoder_counts > 0
+    filtered = sensors or observer == "kalman" or (observer == "auto" and noisy)
+    if getattr(model, "n_joints", 1) > 1 and filtered:
+        what = "its sensors" if sensors else "noisy or quantised" if noisy else "to be filtered"
+        hint = "" if sensors else "; observer='none' acts on it as it is"
+        raise ValueError(f"the NMPC runs on the state observation of a {model.n_joints}-joint arm only: the "
+                         f"project's Kalman observers are the one link's, and this env's observation is {what}"
+                         f"{hint}")  # fmt: skip
+    if sensors and observer == "none":
+        raise ValueError("a sensors env needs an observer (the modes are not measured)")
+    if not filtered:
+        if options:
+            raise ValueError(f"observer_options {sorted(options)} would be ignored: no observer runs on this env "
+                             "(a noise-free state observation with observer='auto', or observer='none')")  # fmt: skip
+        return None
+    cls = KalmanObserver if sensors else StateKalmanObserver
+    fixed = ("self", "model", "dt", "sensor", "n_modes")
+    check_keys("observer_options", options, [k for k in inspect.signature(cls).parameters if k not in fixed])
+    if sensors:
+        return observer_for_env(env, n_modes=model.n_modes, **options)
+    return StateKalmanObserver(model, u.dt, sensor=spec, **options)
+
+
+def _observation_high(u: Any) -> np.ndarray:
+    """The upper bound of each channel of an env's observation (of one env of a batch)."""
+    return np.asarray(getattr(u, "single_observation_space", u.observation_space).high, dtype=np.float64)
 
 
 def _obs_slices(u: Any) -> dict[str, slice]:

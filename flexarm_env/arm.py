@@ -27,21 +27,18 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from flexarm_env.modes import ModeShapes, modal_geometry
-from flexarm_env.validate import check_int, check_real
+from flexarm_env.params import (
+    PARAM_RANGES,
+    check_damping,
+    check_gauge,
+    check_n_modes,
+    check_param,
+    extended_ratios,
+)
 
-__all__ = ["ArmModel", "ArmParams", "LinkModes", "LinkParams", "arm_model", "link_shapes"]
+__all__ = ["N_LINKS_MAX", "ArmModel", "ArmParams", "LinkModes", "LinkParams", "arm_model", "link_shapes"]
 
-
-def _damping_tuple(owner: str, value) -> tuple[float, ...]:
-    zeta = (value,) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
-    try:
-        zeta = tuple(float(z) for z in zeta)
-    except TypeError as exc:
-        raise TypeError(f"{owner}.modal_damping must be a tuple of floats, got {value!r}") from exc
-    for z in zeta:
-        if not math.isfinite(z) or z < 0.0:
-            raise ValueError(f"{owner}.modal_damping ratios must be finite and >= 0, got {zeta}")
-    return zeta
+N_LINKS_MAX = 10  # the most links of an arm (each adds its joint, its modes and its terms to the compiled step)
 
 
 @dataclass(frozen=True)
@@ -66,6 +63,9 @@ class LinkParams:
         undamped).
     strain_gauge_position : float
         Where the link's strain gauge sits, x_g [m] from its joint, 0 <= x_g <= L.
+
+    Each number has its range (``flexarm_env.params.PARAM_RANGES``; damping ratios in [0, 1]), the same as the
+    one-link arm's; a value outside it is a ValueError that names it and the range.
     """
 
     length: float = 0.5  # L [m]
@@ -78,22 +78,15 @@ class LinkParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            if f.name == "modal_damping":
-                continue
-            positive = f.name in ("length", "beam_mass", "flexural_rigidity")
-            value = check_real(f"LinkParams.{f.name}", getattr(self, f.name), positive=positive, nonnegative=True)
-            object.__setattr__(self, f.name, value)
-        if self.strain_gauge_position > self.length:
-            raise ValueError(
-                f"LinkParams.strain_gauge_position must lie on the beam, 0 <= x_g <= length = {self.length} m, "
-                f"got {self.strain_gauge_position!r}"
-            )
-        object.__setattr__(self, "modal_damping", _damping_tuple("LinkParams", self.modal_damping))
+            if f.name in PARAM_RANGES:
+                object.__setattr__(self, f.name, check_param("LinkParams", f.name, getattr(self, f.name)))
+        object.__setattr__(self, "strain_gauge_position",
+                           check_gauge("LinkParams", self.strain_gauge_position, self.length))  # fmt: skip
+        object.__setattr__(self, "modal_damping", check_damping("LinkParams", self.modal_damping))
 
     def damping_ratios(self, n_modes: int) -> tuple[float, ...]:
         """The damping ratio of each of the link's first ``n_modes`` modes [-]."""
-        z = self.modal_damping
-        return (0.0,) * n_modes if not z else tuple(z[i] if i < len(z) else z[-1] for i in range(n_modes))
+        return extended_ratios(self.modal_damping, n_modes)
 
 
 @dataclass(frozen=True)
@@ -103,7 +96,7 @@ class ArmParams:
     Attributes
     ----------
     links : tuple of LinkParams
-        One or more links; the default is De Luca & Siciliano's two-link arm.
+        1 to ``N_LINKS_MAX`` links; the default is De Luca & Siciliano's two-link arm.
     payload_mass : float
         m_p [kg] at the last link's tip.
     payload_inertia : float
@@ -125,14 +118,14 @@ class ArmParams:
             links = tuple(links)
         except TypeError:
             raise TypeError(f"ArmParams.links must be a tuple of LinkParams, got {self.links!r}") from None
-        if not links:
-            raise ValueError("ArmParams.links must hold at least one link")
+        if not 1 <= len(links) <= N_LINKS_MAX:
+            raise ValueError(f"ArmParams.links must hold 1 to {N_LINKS_MAX} links, got {len(links)}")
         for link in links:
             if not isinstance(link, LinkParams):
                 raise TypeError(f"ArmParams.links must hold LinkParams, got {type(link).__name__}")
         object.__setattr__(self, "links", links)
         for name in ("payload_mass", "payload_inertia", "gravity"):
-            object.__setattr__(self, name, check_real(f"ArmParams.{name}", getattr(self, name), nonnegative=True))
+            object.__setattr__(self, name, check_param("ArmParams", name, getattr(self, name)))
 
     @property
     def n_links(self) -> int:
@@ -225,7 +218,7 @@ def check_modes(n_modes, n_links: int) -> tuple[int, ...]:
         raise TypeError(f"n_modes must be an int or a tuple of ints per link, got {n_modes!r}") from None
     if len(modes) != n_links:
         raise ValueError(f"n_modes must have one entry per link ({n_links}), got {n_modes!r}")
-    return tuple(check_int("n_modes", m, minimum=0) for m in modes)
+    return tuple(check_n_modes(m, minimum=0) for m in modes)
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,7 +41,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 from scipy.optimize import brentq
 
-from flexarm_env.params import FlexLinkParams, check_n_modes
+from flexarm_env.params import PAYLOAD_RATIO_MAX, FlexLinkParams, check_n_modes
 
 __all__ = [
     "ModalModel",
@@ -383,6 +383,8 @@ def _cached_geometry(length: float, beam_mass: float, payload_mass: float, paylo
     L, mp, Jp = length, payload_mass, payload_inertia
     rho = beam_mass / length  # as FlexLinkParams.linear_density [kg/m]
     alpha_m, alpha_j = mp / (rho * L), Jp / (rho * L**3)
+    if not max(alpha_m, alpha_j) <= PAYLOAD_RATIO_MAX:  # beyond, the root search's grid takes seconds to forever
+        raise _heavy_payload(alpha_m, alpha_j, f"each must be <= {PAYLOAD_RATIO_MAX:g}, where the modes are solved")
     lam = _cached_clamped_eigs(alpha_m, alpha_j, n)
     coeffs = np.array([_null_coefficients(x, alpha_m, alpha_j) for x in lam])
     beta = lam / L
@@ -404,15 +406,13 @@ def _cached_geometry(length: float, beam_mass: float, payload_mass: float, paylo
     dev_m = float(np.max(np.abs(M - np.eye(n))))
     dev_k = float(np.max(np.abs(K_per_EI - np.diag(b2**2)) / np.outer(b2, b2)))
     if not max(dev_m, dev_k) <= _ORTHONORMALITY_TOL:
-        raise ValueError(
-            "the modal solve for these parameters is ill-conditioned: with "
-            f"{n} modes the computed modal mass matrix deviates from the identity by {dev_m:.1e} and the modal "
-            f"stiffness from diag(omega^2) by {dev_k:.1e} (relative; both must be <= {_ORTHONORMALITY_TOL:.0e}). "
-            f"The payload is too heavy for the beam: payload_mass / beam_mass = {alpha_m:.3g} and "
-            f"payload_inertia / (beam_mass * length^2) = {alpha_j:.3g} put the first eigenvalue at "
-            f"beta_1 L = {lam[0]:.3g}. The solve is exact for ratios up to about 1e8 (beta_1 L above about 0.01): "
-            "use a heavier beam or a lighter payload; a very short beam (length) inflates the inertia ratio as "
-            "1 / length^2."
+        raise _heavy_payload(
+            alpha_m,
+            alpha_j,
+            f"with {n} modes the computed modal mass matrix deviates from the identity by "
+            f"{dev_m:.1e} and the modal stiffness from diag(omega^2) by {dev_k:.1e} (relative; both must be <= "
+            f"{_ORTHONORMALITY_TOL:.0e}) at beta_1 L = {lam[0]:.3g}; the solve is exact for ratios up to about 1e8 "
+            "(beta_1 L above about 0.01)",
         )
     # the identity it is in exact arithmetic (the n-link arm packs its last link's block so too)
     M = np.eye(n)
@@ -424,6 +424,15 @@ def _cached_geometry(length: float, beam_mass: float, payload_mass: float, paylo
         arr.setflags(write=False)
     shapes = ModeShapes(L, beta, coeffs * scale[:, None])
     return _Geometry(shapes, lam, N, M, K_per_EI, sigma, S, phi_l, dphi_l, N_beam, sigma_beam, S_beam)
+
+
+def _heavy_payload(alpha_m: float, alpha_j: float, why: str) -> ValueError:
+    return ValueError(
+        "the modal solve for these parameters is ill-conditioned: the payload is too heavy for the beam, "
+        f"payload_mass / beam_mass = {alpha_m:.3g} and payload_inertia / (beam_mass * length^2) = {alpha_j:.3g} ("
+        f"{why}). Use a heavier beam or a lighter payload; a very short beam (length) inflates the inertia ratio "
+        "as 1 / length^2; for a link of an arm the payload is everything beyond its tip."
+    )
 
 
 def modal_geometry(length: float, beam_mass: float, tip_mass: float, tip_inertia: float, n_modes: int) -> _Geometry:

@@ -7,8 +7,72 @@ the horizontal plane (no gravity), with a payload (mass and rotary inertia) at t
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from flexarm_env.validate import check_int, check_real
+
+N_MODES_MAX = 10
+"""The most assumed modes of one link (of the one-link arm, or of each link of an arm): the command line's
+``--modes`` range too. Beyond it the highest modes are so fast that the step needs thousands of substeps."""
+
+PAYLOAD_RATIO_MAX = 1e13
+"""The heaviest tip load a beam's modal solve takes: ``tip mass / beam mass`` and ``tip inertia / (beam mass
+length^2)`` at most this. Beyond, the first eigenvalue is so small that its search takes seconds to hours; the
+solve is exact up to about 1e8 and checks its own accuracy above."""
+
+PARAM_RANGES: dict[str, tuple[float, float, str]] = {
+    "length": (1e-9, 1e9, "m"),
+    "beam_mass": (0.0, 1e12, "kg"),
+    "flexural_rigidity": (0.0, 1e15, "N m^2"),
+    "hub_inertia": (0.0, 1e12, "kg m^2"),
+    "hub_mass": (0.0, 1e12, "kg"),
+    "payload_mass": (0.0, 1e12, "kg"),
+    "payload_inertia": (0.0, 1e12, "kg m^2"),
+    "gravity": (0.0, 1e3, "m/s^2"),
+}
+"""``(low, high, unit)`` of each physical parameter of ``FlexLinkParams``, ``LinkParams`` and ``ArmParams``, one
+table for both arms. ``beam_mass`` and ``flexural_rigidity`` must be above their low bound, the others may equal it
+(no payload, no gravity, no rotor). The bounds are those of the computation, far wider than any laboratory arm's:
+within them every model is computed in finite numbers and time (a stiffness that needs more substeps than the step
+allows is refused where the substeps are set; the tip load's ratios to the beam are bounded by
+:data:`PAYLOAD_RATIO_MAX` where the modes are solved); gravity stays within 100 g."""
+_ABOVE_LOW = ("beam_mass", "flexural_rigidity")
+DAMPING_MAX = 1.0  # [-] the largest modal damping ratio: critical damping (the step's substeps assume no more)
+
+
+def check_param(owner: str, name: str, value: object) -> float:
+    """``value`` of the physical parameter ``name`` (a key of :data:`PARAM_RANGES`) as a float in its range; the
+    error names ``owner.name``, the value and the range."""
+    low, high, unit = PARAM_RANGES[name]
+    above = name in _ABOVE_LOW
+    return check_real(f"{owner}.{name}", value, positive=above and low == 0.0, at_least=None if above else low,
+                      at_most=high, unit=f" [{unit}]")  # fmt: skip
+
+
+def check_damping(owner: str, value: object) -> tuple[float, ...]:
+    """Modal damping ratios (a number or a tuple of at most :data:`N_MODES_MAX`), each in [0, DAMPING_MAX]."""
+    zeta = (value,) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+    if isinstance(zeta, (str, bytes)) or not hasattr(zeta, "__len__"):
+        raise TypeError(f"{owner}.modal_damping must be a tuple of floats, got {value!r}")
+    if len(zeta) > N_MODES_MAX:
+        raise ValueError(f"{owner}.modal_damping must have at most {N_MODES_MAX} ratios (one per mode), "
+                         f"got {len(zeta)}")  # fmt: skip
+    return tuple(check_real(f"{owner}.modal_damping[{i}]", z, nonnegative=True, at_most=DAMPING_MAX, unit=" [-]")
+                 for i, z in enumerate(zeta))  # fmt: skip
+
+
+def extended_ratios(zeta: tuple[float, ...], n_modes: int) -> tuple[float, ...]:
+    """The first ``n_modes`` damping ratios of ``zeta``, a shorter tuple extended with its last value (empty:
+    undamped)."""
+    return (0.0,) * n_modes if not zeta else tuple(zeta[i] if i < len(zeta) else zeta[-1] for i in range(n_modes))
+
+
+def check_gauge(owner: str, position: object, length: float) -> float:
+    """The strain gauge's position x_g [m], on the beam: 0 <= x_g <= length."""
+    return check_real(f"{owner}.strain_gauge_position", position, nonnegative=True, at_most=length,
+                      unit=" [m] (on the beam, at most its length)")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -45,10 +109,10 @@ class FlexLinkParams:
 
     Notes
     -----
-    Any positive geometry is accepted here. The modal solve (``modal_model``) is exact while the
-    payload-to-beam ratios ``payload_mass / beam_mass`` and ``payload_inertia / (beam_mass length^2)``
-    stay below about 1e8 (a very short beam inflates the second as 1 / length^2); far beyond, it raises a
-    ValueError naming them rather than return modes that are not mass-normalised.
+    Each parameter has a range (:data:`PARAM_RANGES`; damping ratios at most 1, critical damping); a value
+    outside it is a ValueError naming it and the range. The modal solve (``modal_model``) also bounds the
+    payload-to-beam ratios ``payload_mass / beam_mass`` and ``payload_inertia / (beam_mass length^2)`` by
+    :data:`PAYLOAD_RATIO_MAX` (a very short beam inflates the second as 1 / length^2).
     """
 
     length: float = 1.0  # L [m]
@@ -63,38 +127,11 @@ class FlexLinkParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            if f.name == "modal_damping":
-                continue
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError(f"FlexLinkParams.{f.name} must be a real number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"FlexLinkParams.{f.name} must be finite, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
-        for name in ("length", "beam_mass", "flexural_rigidity"):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"FlexLinkParams.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("hub_inertia", "payload_mass", "payload_inertia", "gravity"):
-            if getattr(self, name) < 0.0:
-                raise ValueError(f"FlexLinkParams.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0.0 <= self.strain_gauge_position <= self.length:
-            raise ValueError(
-                f"FlexLinkParams.strain_gauge_position must lie on the beam, 0 <= x_g <= length = {self.length} m, "
-                f"got {self.strain_gauge_position!r}"
-            )
-        zeta = self.modal_damping
-        if isinstance(zeta, (int, float)) and not isinstance(zeta, bool):
-            zeta = (zeta,)
-        try:
-            zeta = tuple(float(z) for z in zeta)
-        except TypeError as exc:
-            raise TypeError(
-                f"FlexLinkParams.modal_damping must be a tuple of floats, got {self.modal_damping!r}"
-            ) from exc
-        for z in zeta:
-            if not math.isfinite(z) or z < 0.0:
-                raise ValueError(f"FlexLinkParams.modal_damping ratios must be finite and >= 0, got {zeta}")
-        object.__setattr__(self, "modal_damping", zeta)
+            if f.name in PARAM_RANGES:
+                object.__setattr__(self, f.name, check_param("FlexLinkParams", f.name, getattr(self, f.name)))
+        object.__setattr__(self, "strain_gauge_position",
+                           check_gauge("FlexLinkParams", self.strain_gauge_position, self.length))  # fmt: skip
+        object.__setattr__(self, "modal_damping", check_damping("FlexLinkParams", self.modal_damping))
 
     @property
     def linear_density(self) -> float:
@@ -116,25 +153,10 @@ class FlexLinkParams:
 
     def damping_ratios(self, n_modes: int) -> tuple[float, ...]:
         """The modal damping ratio of each of the first ``n_modes`` modes [-]."""
-        if not self.modal_damping:
-            return (0.0,) * n_modes
-        z = self.modal_damping
-        return tuple(z[i] if i < len(z) else z[-1] for i in range(n_modes))
+        return extended_ratios(self.modal_damping, n_modes)
 
 
-def _check_real(owner: str, name: str, value: object, minimum: float = 0.0, strict: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        try:
-            import numpy as np
-
-            if not isinstance(value, (np.integer, np.floating)):
-                raise TypeError
-        except TypeError:
-            raise TypeError(f"{owner}.{name} must be a real number, got {value!r}") from None
-    value = float(value)
-    if math.isnan(value) or (value <= minimum if strict else value < minimum):
-        raise ValueError(f"{owner}.{name} must be {'>' if strict else '>='} {minimum}, got {value!r}")
-    return value
+FRICTION_MAX = 1e6  # [N m s/rad], [N m]: the largest viscous and Coulomb hub friction
 
 
 @dataclass(frozen=True)
@@ -145,40 +167,24 @@ class HubFriction:
     stiction for |theta_dot| << v_s (a steep viscous slope F_c / v_s through zero).
     """
 
-    viscous: float = 0.0  # b [N m s/rad]
+    viscous: float = 0.0  # b [N m s/rad], at most FRICTION_MAX
     coulomb: float = 0.0  # F_c [N m]
     smoothing_velocity: float = 0.01  # v_s [rad/s]
 
     def __post_init__(self) -> None:
-        for name in ("viscous", "coulomb"):
-            v = _check_real("HubFriction", name, getattr(self, name))
-            if not math.isfinite(v):
-                raise ValueError(f"HubFriction.{name} must be finite, got {v!r}")
-            object.__setattr__(self, name, v)
-        v = _check_real("HubFriction", "smoothing_velocity", self.smoothing_velocity, strict=True)
-        if not math.isfinite(v):
-            raise ValueError("HubFriction.smoothing_velocity must be finite")
+        for name, unit in (("viscous", " [N m s/rad]"), ("coulomb", " [N m]")):
+            value = check_real(f"HubFriction.{name}", getattr(self, name), nonnegative=True, at_most=FRICTION_MAX,
+                               unit=unit)  # fmt: skip
+            object.__setattr__(self, name, value)
+        v = check_real("HubFriction.smoothing_velocity", self.smoothing_velocity, positive=True, at_most=1e3,
+                       unit=" [rad/s]")  # fmt: skip
         object.__setattr__(self, "smoothing_velocity", v)
 
     def torque(self, theta_dot):
         """The friction torque [N m] at hub rate theta_dot [rad/s] (numpy-broadcasting)."""
-        import numpy as np
-
         return self.viscous * theta_dot + self.coulomb * np.tanh(np.asarray(theta_dot) / self.smoothing_velocity)
 
 
-def check_n_modes(n_modes: object) -> int:
-    """Validate a number of assumed modes (a positive int) and return it."""
-    if isinstance(n_modes, bool) or not isinstance(n_modes, int):
-        try:
-            import numpy as np
-
-            if isinstance(n_modes, np.integer):
-                n_modes = int(n_modes)
-            else:
-                raise TypeError
-        except TypeError:
-            raise TypeError(f"n_modes must be a positive int, got {n_modes!r}") from None
-    if n_modes < 1:
-        raise ValueError(f"n_modes must be a positive int (>= 1), got {n_modes!r}")
-    return int(n_modes)
+def check_n_modes(n_modes: object, minimum: int = 1) -> int:
+    """A number of assumed modes: an int in ``[minimum, N_MODES_MAX]`` (0 is allowed for an arm's rigid link)."""
+    return check_int("n_modes", n_modes, minimum=minimum, maximum=N_MODES_MAX)

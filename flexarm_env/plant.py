@@ -28,7 +28,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from flexarm_env.params import FlexLinkParams, HubFriction, _check_real, check_n_modes
+from flexarm_env.params import FlexLinkParams, HubFriction, check_n_modes
+from flexarm_env.validate import check_int, check_real
 
 __all__ = ["ActuatorSpec", "DisturbanceSpec", "PlantSpec", "SensorSpec", "DISTURBANCE_KINDS"]
 
@@ -36,11 +37,18 @@ DISTURBANCE_KINDS = ("none", "step", "sine", "random")
 RANDOM_DISTURBANCE_FREQS = (0.2, 0.35, 0.6, 1.0, 1.7, 2.9, 5.0, 8.5)  # Hz, the sines of "random"
 
 
-def _real_fields(obj, spec: dict[str, tuple[float, bool]]) -> None:
-    """Validate and coerce the named float fields: name -> (minimum, strict)."""
+DELAY_MAX = 1.0  # [s] the longest actuator dead time (its buffer holds delay / physics step entries)
+DELAY_STEPS_MAX = 1000  # the longest observation delay [control periods]
+
+
+def _real_fields(obj, names: tuple[str, ...], positive: tuple[str, ...] = (), at_most: dict | None = None) -> None:
+    """Validate and coerce the named float fields: finite, >= 0 (> 0 for ``positive``), ``<= at_most[name]``."""
     owner = type(obj).__name__
-    for name, (minimum, strict) in spec.items():
-        object.__setattr__(obj, name, _check_real(owner, name, getattr(obj, name), minimum, strict))
+    for name in names:
+        high = (at_most or {}).get(name)
+        value = check_real(f"{owner}.{name}", getattr(obj, name), positive=name in positive, nonnegative=True,
+                           at_most=high)  # fmt: skip
+        object.__setattr__(obj, name, value)
 
 
 @dataclass(frozen=True)
@@ -55,14 +63,10 @@ class ActuatorSpec:
     ripple_order: float = 0.0  # p [cycles per hub revolution]
 
     def __post_init__(self) -> None:
-        _real_fields(
-            self,
-            {"deadband": (0, False), "delay": (0, False), "lag_time_constant": (0, False),
-             "rate_limit": (0, True), "ripple_amplitude": (0, False), "ripple_order": (0, False)},
-        )  # fmt: skip
-        for name in ("deadband", "delay", "lag_time_constant", "ripple_amplitude", "ripple_order"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"ActuatorSpec.{name} must be finite")
+        _real_fields(self, ("deadband", "delay", "lag_time_constant", "ripple_amplitude", "ripple_order"),
+                     at_most={"delay": DELAY_MAX})  # fmt: skip
+        if not (isinstance(self.rate_limit, float) and self.rate_limit == math.inf):  # inf: no rate limit
+            _real_fields(self, ("rate_limit",), positive=("rate_limit",))
         if self.ripple_amplitude >= 1.0:
             raise ValueError("ActuatorSpec.ripple_amplitude must be < 1 (the torque would change sign)")
 
@@ -87,17 +91,10 @@ class SensorSpec:
     acceleration_resolution: float = 0.0  # the accelerometer's quantisation step [m/s^2]; 0 = exact
 
     def __post_init__(self) -> None:
-        _real_fields(
-            self,
-            {name: (0, False) for name in self.REAL_FIELDS},
-        )
-        for name in ("encoder_counts", "delay_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"SensorSpec.{name} must be an int >= 0, got {v!r}")
-        for name in self.REAL_FIELDS:
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"SensorSpec.{name} must be finite")
+        _real_fields(self, self.REAL_FIELDS)
+        for name, most in (("encoder_counts", 2**32), ("delay_steps", DELAY_STEPS_MAX)):
+            object.__setattr__(self, name, check_int(f"SensorSpec.{name}", getattr(self, name), minimum=0,
+                                                     maximum=most))  # fmt: skip
 
     REAL_FIELDS = (
         "angle_noise_std", "rate_noise_std", "modal_noise_std", "modal_rate_noise_std", "moment_noise_std",
@@ -126,12 +123,9 @@ class DisturbanceSpec:
     def __post_init__(self) -> None:
         if self.kind not in DISTURBANCE_KINDS:
             raise ValueError(f"DisturbanceSpec.kind must be one of {DISTURBANCE_KINDS}, got {self.kind!r}")
-        _real_fields(self, {"start": (0, False), "frequency": (0, True)})
+        _real_fields(self, ("start", "frequency"), positive=("frequency",))
         for name in ("hub_torque", "tip_force"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"DisturbanceSpec.{name} must be a finite number, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, check_real(f"DisturbanceSpec.{name}", getattr(self, name)))
 
     @property
     def active(self) -> bool:
@@ -157,10 +151,9 @@ class PlantSpec:
         if self.params is not None and not isinstance(self.params, (FlexLinkParams, ArmParams)):
             raise TypeError("PlantSpec.params must be a FlexLinkParams, an ArmParams or None")
         if isinstance(self.n_modes, (tuple, list)):
-            modes = tuple(self.n_modes)
-            if not modes or any(isinstance(m, bool) or not isinstance(m, int) or m < 0 for m in modes):
-                raise ValueError(f"PlantSpec.n_modes must be an int >= 1 or a tuple of ints >= 0, got {self.n_modes!r}")
-            object.__setattr__(self, "n_modes", modes)
+            if not self.n_modes:
+                raise ValueError("PlantSpec.n_modes must be an int >= 1 or a tuple of ints >= 0, got ()")
+            object.__setattr__(self, "n_modes", tuple(check_n_modes(m, minimum=0) for m in self.n_modes))
         elif self.n_modes is not None:
             object.__setattr__(self, "n_modes", check_n_modes(self.n_modes))
         for name, cls in (("friction", HubFriction), ("actuator", ActuatorSpec), ("sensor", SensorSpec),

@@ -8,7 +8,8 @@ numbers like any other; ``bool`` and ``np.bool_`` are not, although Python count
 
 The kinds: :func:`check_real`, :func:`check_int`, :func:`check_bool`, :func:`check_choice` (one of some names),
 :func:`check_ints` (a list of ints, such as the widths of a network) and :func:`check_keys` (the keys of a
-mapping); :func:`nearest_names` is the "did you mean" of the last two.
+mapping); :func:`nearest_names` is the "did you mean" of the last two. :func:`check_observation` is the one rule
+of every controller's ``predict`` for the observation it is given.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = [
     "check_int",
     "check_ints",
     "check_keys",
+    "check_observation",
     "check_real",
     "int_range",
     "nearest_names",
@@ -158,3 +160,30 @@ def check_keys(name: str, mapping: Any, valid: Any) -> None:
         near = [c for k in unknown for c in nearest_names(k, valid)]
         hint = f"nearest {', '.join(repr(c) for c in dict.fromkeys(near))}; all " if near else ""
         raise ValueError(f"{name}: unknown key(s) {unknown}; valid keys: {hint}{sorted(valid)}")
+
+
+def check_observation(obs: Any, size: int, rails: Any = None, detail: str = "") -> tuple[np.ndarray, bool]:
+    """One observation ``(size,)`` or a batch ``(B, size)`` as a float64 batch, and whether it was one.
+
+    A ``ValueError`` (before anything is updated) names one that is not a real numeric array (a complex one
+    included: its imaginary part would be lost), is wrongly shaped (``detail`` is added to that message) or holds
+    NaN or inf. With ``rails`` (``size`` positive bounds), a reading beyond its rail, a glitch, saturates there.
+    """
+    shape = f"({size},) or (B, {size})"
+    try:
+        arr = np.asarray(obs)
+    except (TypeError, ValueError):  # a ragged list
+        arr = np.empty(0, dtype=object)
+    if arr.dtype.kind not in "biuf":
+        got = "complex numbers" if arr.dtype.kind == "c" else f"dtype {arr.dtype}"
+        raise ValueError(f"observation must be a real numeric array of shape {shape}, got {got}")
+    arr = arr.astype(np.float64, copy=False)
+    if arr.ndim not in (1, 2) or arr.shape[-1] != size:
+        raise ValueError(f"observation must have shape {shape}{detail}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("observation must be finite (it contains NaN or inf)")
+    single = arr.ndim == 1
+    arr = arr[None, :] if single else arr
+    if rails is not None:
+        arr = np.clip(arr, -rails, rails)
+    return arr, single

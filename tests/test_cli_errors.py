@@ -217,3 +217,91 @@ def test_sigint_during_train_saves_and_exits_130(tmp_path):
     from agents.model_io import load_policy
 
     assert load_policy(out).residual["scale"] == 80.0  # the safe policy was saved
+
+
+# --------------------------------------------------------------------------- every refusal is one line
+def _shipped_copy(folder: Path, **residual) -> Path:
+    """The shipped policy copied into ``folder`` with some of its residual settings changed."""
+    from agents.policy import SHIPPED_MODEL
+
+    folder.mkdir()
+    data = json.loads(SHIPPED_MODEL.read_text())
+    data["residual"].update(residual)
+    (folder / SHIPPED_MODEL.name).write_text(json.dumps(data))
+    (folder / data["weights"]).write_bytes(SHIPPED_MODEL.with_name(data["weights"]).read_bytes())
+    return folder / SHIPPED_MODEL.name
+
+
+def test_a_duration_below_one_control_period_is_a_usage_error(tmp_path, capsys):
+    line = _one_line_error(capsys, ["evaluate", "--controller", "pd", "--seeds", "1", "--duration", "1e-9", "--out",
+                                    str(tmp_path / "o")])  # fmt: skip
+    assert "--duration: expected a number of seconds in [0.001, 600], got '1e-9'" in line
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_nmpc_on_the_arms_sensors_is_refused_before_anything_runs(tmp_path, capsys):
+    start = time.perf_counter()
+    line = _one_line_error(capsys, ["evaluate", "--controller", "nmpc", "--env", "FlexArm-v0", "--observation",
+                                    "sensors", "--out", str(tmp_path / "o")])  # fmt: skip
+    assert "--observation: 'nmpc' runs on FlexArm-v0's state observation only" in line and "Kalman" in line
+    assert time.perf_counter() - start < 20.0 and not (tmp_path / "o").exists()
+
+
+def test_a_model_on_the_wrong_observation_is_refused_by_name(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    from agents.policy import SHIPPED_MODEL
+
+    line = _one_line_error(capsys, ["evaluate", "--controller", "residual", "--model", str(SHIPPED_MODEL),
+                                    "--observation", "sensors", "--seeds", "2", "--duration", "1", "--out",
+                                    str(tmp_path / "o")])  # fmt: skip
+    assert "--observation: the model" in line and "reads the 'state' observation" in line
+    assert "use --observation state" in line and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("setting", "expected"),
+    [
+        ({"observation_lowpass_hz": 1e308}, "observation_lowpass_hz must be finite and >= 0 and < 500 [Hz]"),
+        ({"residual_time_constant": 1e9}, "residual_time_constant must be finite and >= 0 and <= 600 [s]"),
+        ({"base_disturbance_bandwidth": 1e308}, "base_disturbance_bandwidth must be finite and > 0 and <= 3141.59"),
+    ],
+)
+def test_a_policy_file_setting_out_of_range_is_refused_by_the_loader(tmp_path, capsys, setting, expected):
+    pytest.importorskip("stable_baselines3")
+    from agents.model_io import ModelLoadError, load_policy
+
+    model = _shipped_copy(tmp_path / "m", **setting)
+    with pytest.raises(ModelLoadError, match="residual settings"):
+        load_policy(model)
+    line = _one_line_error(capsys, ["evaluate", "--controller", "residual", "--model", str(model), "--seeds", "1",
+                                    "--duration", "1", "--out", str(tmp_path / "o")])  # fmt: skip
+    assert "--model" in line and expected in line and not (tmp_path / "o").exists()
+
+
+def test_any_value_the_library_refuses_is_one_line(tmp_path, capsys, monkeypatch):
+    """The net under every path: a ValueError from the library (its checks name the value and the range) is one
+    line with status 2, whichever command raised it."""
+
+    def refuses(args):
+        raise ValueError("LinkParams.length must be finite and >= 1e-09 and <= 1e+09 [m],\ngot 1e+308")
+
+    monkeypatch.setattr(cli, "_cmd_warmup", refuses)
+    line = _one_line_error(capsys, ["warmup", "--no-progress"])
+    assert line == "flexarm warmup: error: LinkParams.length must be finite and >= 1e-09 and <= 1e+09 [m], got 1e+308"
+
+
+def test_the_residual_policy_names_itself_and_refuses_an_arm():
+    pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    import flexarm
+
+    pol = flexarm.ResidualPolicy.shipped(gym.make("FlexLink-v0"), base="adaptive_dob")
+    text = repr(pol)
+    for part in ("ResidualPolicy(base='adaptive + DOB 100 rad/s'", "robot='FlexLink-v0, 2 modes'",
+                 "residual_sac_combined_adaptive.json", "scale=80 N m", "decision every 10 steps", "16 features"):
+        assert part in text, text
+    assert str(pol) == text
+    with pytest.raises(ValueError, match="no two-link residual policy is shipped yet") as info:
+        flexarm.ResidualPolicy.shipped(gym.make("FlexArm-v0"))
+    assert "\n" not in str(info.value)

@@ -22,7 +22,7 @@ def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], status:
         rc = exc.code
     err = capsys.readouterr().err
     lines = [ln for ln in err.strip().splitlines()
-             if not ln.startswith(("flexarm_env: compiling", "flexarm: note:"))]  # fmt: skip
+             if not ln.startswith("flexarm_env: compiling")]  # fmt: skip
     assert rc == status, err
     assert len(lines) == 1 and "Traceback" not in err, err
     return lines[0]
@@ -37,11 +37,11 @@ def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], status:
         (["reproduce", "--modes", "50"], "--modes: expected an integer in [1, 10]"),
         (
             ["evaluate", "--controller", "pd", "--duration", "601"],
-            "--duration: expected a number of seconds in (0, 600]",
+            "--duration: expected a number of seconds in [0.001, 600]",
         ),
         (
             ["evaluate", "--controller", "pd", "--duration", "nan"],
-            "--duration: expected a number of seconds in (0, 600]",
+            "--duration: expected a number of seconds in [0.001, 600]",
         ),
         (["evaluate", "--controller", "pd", "--bootstrap", "0"], "--bootstrap: expected an integer in [1, 100000]"),
         (
@@ -146,9 +146,9 @@ def test_seeds_select_by_index_in_every_command(tmp_path, capsys):
     test = flexarm_env.TEST_SEEDS
     by_range, _ = select_seeds([seed_item("0:2")], test, "TEST_SEEDS", offset=5)
     by_index, named = select_seeds([seed_item("5"), seed_item("6")], test, "TEST_SEEDS")
-    legacy, _ = select_seeds([seed_item("2")], test, "TEST_SEEDS", offset=5, legacy_count=True)
-    assert by_range == by_index == legacy == list(test[5:7]) and named == "flexarm_env.TEST_SEEDS[5:7]"
-    assert "--seeds :2" in capsys.readouterr().err  # the count of earlier releases still works, with a note
+    count, _ = select_seeds([seed_item("2")], test, "TEST_SEEDS", offset=5, bare_count=True)
+    assert by_range == by_index == count == list(test[5:7]) and named == "flexarm_env.TEST_SEEDS[5:7]"
+    assert capsys.readouterr().err == ""  # one number alone is a count, as --help says: no note
     assert _train_seeds([seed_item("4"), seed_item("10:12")]) == [4, 10, 11]  # TRAIN_SEEDS: the seed is its index
     out = tmp_path / "ev"
     assert cli.main(["evaluate", "--controller", "pd", "--seeds", "3", "7", "--duration", "0.2", "--out", str(out),

@@ -29,6 +29,13 @@ def _bad_config(run):
     np.savez(run / "evaluations.npz", timesteps=np.arange(2), results=np.zeros((2, 1)))
 
 
+def _truncated_npz(run):
+    """An evaluations.npz cut short, as a full disk or a killed copy leaves it (zipfile.BadZipFile on reading)."""
+    path = run / "evaluations.npz"
+    np.savez(path, timesteps=np.arange(200), results=np.zeros((200, 3)))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
 def _config(run):
     (run / "config.yml").write_text("env: {scenario: combined}\nn_eval_episodes: 1\n")
 
@@ -43,6 +50,7 @@ def _config(run):
         (lambda r: np.savez(r / "evaluations.npz", timesteps=np.arange(2), results=np.zeros((2, 1))),
          "does not read"),  # no config.yml
         (lambda r: (r / "policy.json").write_text("{"), "run: not a readable flexarm policy config"),
+        (lambda r: _config(r) or _truncated_npz(r), "evaluations.npz or config.yml does not read"),
     ],
 )  # fmt: skip
 def test_every_run_folder_is_checked_before_anything_runs(tmp_path, run, monkeypatch, capsys, damage, expected):

@@ -305,9 +305,9 @@ def test_shaped_reference_is_consistent_and_reaches_the_reference_after_the_trai
 def test_bad_observations_never_poison_a_controller(name):
     """The one rule of every controller's predict:
 
-    * a non-finite observation (NaN, +-inf, +-1e308 in float32) or a malformed one (3-D, None, text, empty) is a
-      ValueError or TypeError, and the controller's state is as it was: its next actions equal those of a twin that
-      never saw it;
+    * a non-finite observation (NaN, +-inf, +-1e308 in float32) or a malformed one (3-D, None, text, empty, complex)
+      is a ValueError or TypeError, and the controller's state is as it was: its next actions equal those of a
+      twin that never saw it;
     * a finite observation far outside the space (+-1e300 in float64) gives a finite action in [-1, 1], and every
       later action is finite too; a memoryless controller is back to its fresh action at once."""
     c = COMPETITORS[name]
@@ -320,6 +320,7 @@ def test_bad_observations_never_poison_a_controller(name):
     with np.errstate(over="ignore"):  # 1e308 is inf in float32
         bad += [np.full(obs.shape, 1e308, np.float32), np.full(obs.shape, -1e308, np.float32)]
     bad += [np.zeros((2, 2, obs.size)), None, "x", np.zeros(0), np.zeros(obs.size + 1)]
+    bad += [obs + 1e-3j, [complex(x) for x in obs]]  # the imaginary part is never dropped silently
     for b in bad:
         with pytest.raises((ValueError, TypeError)):
             ctrl.predict(b)
@@ -348,7 +349,8 @@ def test_bad_observations_never_poison_the_residual_policy():
     pol, twin = flexarm.ResidualPolicy.shipped(env), flexarm.ResidualPolicy.shipped(env)
     for p in (pol, twin):
         p.predict(obs)
-    for bad in (np.full(obs.shape, np.nan), np.full(obs.shape, np.inf), None, "x", np.zeros(3), np.zeros((2, 2, 11))):
+    for bad in (np.full(obs.shape, np.nan), np.full(obs.shape, np.inf), None, "x", np.zeros(3), np.zeros((2, 2, 11)),
+                obs + 1j):  # fmt: skip
         with pytest.raises(ValueError):
             pol.predict(bad)
     for _ in range(12):  # across a decision of the policy (10 env steps)
@@ -378,3 +380,31 @@ def test_bad_observations_never_poison_the_ilc():
     assert np.array_equal(ilc.predict(obs)[0], twin.predict(obs)[0])
     a = ilc.predict(np.full(obs.shape, 1e300))[0]
     assert np.isfinite(a).all() and np.abs(a).max() <= 1.0 and np.isfinite(ilc._errors).all()
+
+
+def test_a_complex_observation_is_refused_by_name():
+    from flexarm_env.validate import check_observation
+
+    with pytest.raises(ValueError, match=r"real numeric array of shape \(3,\) or \(B, 3\), got complex numbers"):
+        check_observation(np.array([1.0, 2.0, 3.0 + 1e-9j]), 3)
+    arr, single = check_observation([1, 2, 3], 3, rails=np.array([1.0, 5.0, 5.0]))
+    assert single and arr.dtype == np.float64 and arr.tolist() == [[1.0, 2.0, 3.0]]
+    assert check_observation(np.array([[9.0, -9.0, 0.0]]), 3, rails=np.array([1.0, 5.0, 5.0]))[0].tolist() == [
+        [1.0, -5.0, 0.0]
+    ]
+
+
+@pytest.mark.parametrize("observation", ["state", "sensors"])
+def test_the_nmpc_saturates_a_reading_at_ten_times_its_channel_range(observation):
+    """As every controller: a reading of 1e300 acts as one at ten times the observation space's bound."""
+    if not COMPETITORS["nmpc"].installed:
+        pytest.skip("needs the mpc extra")
+    from baselines.nmpc import NMPCController
+
+    env = gym.make("FlexLink-v0", observation=observation)
+    env.reset(seed=0)
+    high = np.asarray(env.observation_space.high, dtype=np.float64)
+    glitch, rail = NMPCController.for_env(env), NMPCController.for_env(env)
+    a = glitch.predict(np.full(high.shape, 1e300))[0]
+    b = rail.predict(10.0 * high)[0]
+    assert np.isfinite(a).all() and np.array_equal(a, b)

@@ -167,7 +167,7 @@ def test_bad_inputs_give_clear_errors():
         env.step(np.array(["a", "b"]))
     with pytest.raises(ValueError, match="one entry per link"):
         gym.make("FlexArm-v0", n_modes=(2, 2, 2))
-    with pytest.raises(ValueError, match=">= 0"):
+    with pytest.raises(ValueError, match=r"n_modes must be an int in \[0, 10\], got -1"):
         gym.make("FlexArm-v0", n_modes=(2, -1))
     with pytest.raises(TypeError, match="ArmParams"):
         gym.make("FlexArm-v0", params=flexarm_env.FlexLinkParams())
@@ -181,7 +181,7 @@ def test_bad_inputs_give_clear_errors():
         LinkParams(length=0.0)
     with pytest.raises(ValueError, match="strain_gauge_position"):
         LinkParams(strain_gauge_position=0.6)
-    with pytest.raises(ValueError, match="at least one link"):
+    with pytest.raises(ValueError, match="1 to 10 links, got 0"):
         ArmParams(links=())
     with pytest.raises(ValueError, match="initial_state must have shape"):
         env.reset(options={"initial_state": np.zeros(5)})

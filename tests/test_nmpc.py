@@ -398,3 +398,32 @@ def test_compare_rows_carry_their_compute_time_beside_the_metrics():
     summary = summarise({"combined_random": {"composite": [rows]}})
     assert summary["combined_random"]["composite"]["compute_ms_per_s"] == rows.compute_ms_per_s
     assert "compute [ms per s of control]" in report_markdown(summary)
+
+
+# --------------------------------------------------------------------------- refusals at the boundary
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        ({"strain": 1e308}, r"NMPCWeights.strain must be finite and >= 0 and <= 1e\+12, got 1e\+308"),
+        ({"angle": (1e6, 1e13)}, r"NMPCWeights.angle\[1\] must be finite and >= 0 and <= 1e\+12"),
+        ({"torque": (1.0,) * 11}, r"NMPCWeights.torque must be one weight or one per joint \(at most 10\), got 11"),
+        ({"terminal": 1e300}, r"NMPCWeights.terminal must be finite and >= 0 and <= 1e\+12"),
+    ],
+)
+def test_nmpc_weights_have_ranges(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        NMPCWeights(**kwargs)
+
+
+def test_observer_options_are_checked_against_the_observer_that_takes_them():
+    sensors = gym.make("FlexLink-v0", observation="sensors")
+    with pytest.raises(ValueError, match=r"observer_options: unknown key\(s\) \['torque_noise'\]; valid keys: nearest "
+                       r"'torque_noise_std'"):  # fmt: skip
+        NMPCController.for_env(sensors, observer_options={"torque_noise": 1.0})
+    noisy = gym.make("FlexLink-v0", scenario="sensor_noise")
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['measurement_std'\]"):  # KalmanObserver's, not this one's
+        NMPCController.for_env(noisy, observer_options={"measurement_std": 1.0})
+    with pytest.raises(ValueError, match=r"observer_options \['torque_noise_std'\] would be ignored: no observer runs"):
+        NMPCController.for_env(gym.make("FlexLink-v0"), observer_options={"torque_noise_std": 1.0})
+    ctrl = NMPCController.for_env(noisy, observer_options={"torque_noise_std": 3.0})
+    assert isinstance(ctrl.observer, StateKalmanObserver)

@@ -156,9 +156,10 @@ def test_bad_sensor_arguments_are_refused():
         gym.make("FlexLink-v0", observation="pixels")
     with pytest.raises(TypeError, match="observation must be one of"):
         gym.make("FlexLink-v0", observation=1)
-    with pytest.raises(ValueError, match="strain_gauge_position must lie on the beam"):
+    on_the_beam = r"strain_gauge_position must be finite and >= 0 and <= 1 \[m\] \(on the beam, at most its length\)"
+    with pytest.raises(ValueError, match=on_the_beam):
         FlexLinkParams(strain_gauge_position=1.5)
-    with pytest.raises(ValueError, match="strain_gauge_position must lie on the beam"):
+    with pytest.raises(ValueError, match=on_the_beam):
         FlexLinkParams(strain_gauge_position=-0.1)
     with pytest.raises(TypeError, match="strain_gauge_position"):
         FlexLinkParams(strain_gauge_position="root")
