@@ -298,8 +298,14 @@ def test_the_residual_policy_names_itself_and_refuses_an_arm():
 
     pol = flexarm.ResidualPolicy.shipped(gym.make("FlexLink-v0"), base="adaptive_dob")
     text = repr(pol)
-    for part in ("ResidualPolicy(base='adaptive + DOB 100 rad/s'", "robot='FlexLink-v0, 2 modes'",
-                 "residual_sac_combined_adaptive.json", "scale=80 N m", "decision every 10 steps", "16 features"):
+    for part in (
+        "ResidualPolicy(base='adaptive + DOB 100 rad/s'",
+        "robot='FlexLink-v0, 2 modes'",
+        "residual_sac_combined_adaptive.json",
+        "scale=80 N m",
+        "decision every 10 steps",
+        "16 features",
+    ):
         assert part in text, text
     assert str(pol) == text
     with pytest.raises(ValueError, match="no two-link residual policy is shipped yet") as info:
