@@ -497,7 +497,9 @@ class NMPCWeights:
         for name in ("angle", "rate", "torque"):
             v = getattr(self, name)
             vals = tuple(np.atleast_1d(np.asarray(v, dtype=object)).tolist())
-            if not 1 <= len(vals) <= N_LINKS_MAX:
+            if not vals:
+                raise ValueError(f"NMPCWeights.{name} must not be empty")
+            if len(vals) > N_LINKS_MAX:
                 raise ValueError(f"NMPCWeights.{name} must be one weight or one per joint (at most {N_LINKS_MAX}), "
                                  f"got {len(vals)}")  # fmt: skip
             vals = tuple(weight(f"{name}[{i}]", x) for i, x in enumerate(vals))

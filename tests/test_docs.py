@@ -173,6 +173,44 @@ def test_docstring_examples_run() -> None:
     assert result.attempted >= 5 and result.failed == 0, result
 
 
+def _python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+
+
+# pages whose snippets run a whole episode or build a batch of 1024 envs (about 20 s each here): the slow tier
+SLOW_SNIPPETS = {"README.md", "two_link.md"}
+
+
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_SNIPPETS else p
+     for p in [README, *PAGES] if _python_blocks(p)],
+    ids=lambda p: str(p.relative_to(ROOT)),
+)  # fmt: skip
+def test_page_python_snippets_run(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every ``python`` block of the README and of every page of the site runs, a page's blocks in order in one
+    namespace (as a reader pastes them), in a scratch folder."""
+    monkeypatch.chdir(tmp_path)
+    namespace: dict[str, object] = {"__name__": "__snippet__"}
+    for i, block in enumerate(_python_blocks(path)):
+        exec(compile(block, f"{path.relative_to(ROOT)} block {i}", "exec"), namespace)  # noqa: S102
+
+
+def test_env_ids_are_every_registered_env_and_the_arm_is_at_the_front_door() -> None:
+    import flexarm
+    import flexarm_env
+
+    ours = sorted(k for k, spec in gym.registry.items() if str(spec.entry_point).split(".")[0] in reference.PACKAGES)
+    assert sorted(flexarm.ENV_IDS) == ours and "FlexArm-v0" in ours
+    for name in ("ArmParams", "LinkParams", "FlexArmEnv", "FlexArmVectorEnv"):
+        assert name in flexarm.__all__ and getattr(flexarm, name) is getattr(flexarm_env, name)
+    doc = flexarm.__doc__
+    assert "one-link manipulator" not in doc and "FlexArm-v0" in doc and "ARM_ENV_ID" in doc
+    for page in ("index.md", "getting-started.md"):
+        text = (ROOT / "docs" / page).read_text()
+        assert "Placeholder" not in text and 'gym.make("FlexArm-v0"' in text and 'gym.make("FlexLink-v0"' in text
+
+
 def test_page_examples_run() -> None:
     """The ``pycon`` blocks of the README and the pages, each page's blocks run in one namespace."""
     parser, runner = doctest.DocTestParser(), doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)

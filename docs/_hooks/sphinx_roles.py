@@ -1,9 +1,10 @@
 """griffe extensions for the API reference: the docstrings' reStructuredText markup shown as Markdown, and a class
 that takes its module's docstring (``__doc__ = __doc__``, as ``FlexLinkEnv`` does) given that docstring.
 
-The docstrings use Sphinx roles (``:class:`x```, ``:func:`~a.b```) and ``::`` literal-block markers, which
-Markdown would show raw. A role becomes inline code of its target (``~`` keeps the last component), and a
-paragraph ending in ``::`` ends in ``:`` (the indented block after it is a code block in Markdown too).
+The docstrings use Sphinx roles (``:class:`x```, ``:func:`~a.b```), ``::`` literal-block markers and doctest
+blocks (``>>>`` lines and their output), which Markdown would show raw or as nested quotes. A role becomes inline
+code of its target (``~`` keeps the last component), a paragraph ending in ``::`` ends in ``:`` (the indented
+block after it is a code block in Markdown too) and a doctest block becomes a fenced ``pycon`` code block.
 """
 
 from __future__ import annotations
@@ -25,9 +26,33 @@ def _role(match: re.Match) -> str:
     return f"`{shown}`"
 
 
+def fence_doctests(text: str) -> str:
+    """Each doctest block of ``text`` (from a ``>>>`` line to the next blank line) inside a ``pycon`` fence; a block
+    already in a fence is left alone, so the rewrite is idempotent."""
+    out: list[str] = []
+    lines = text.split("\n")
+    fenced, i = False, 0
+    while i < len(lines):
+        line = lines[i]
+        stripped = line.lstrip()
+        if stripped.startswith("```"):
+            fenced = not fenced
+        elif not fenced and stripped.startswith(">>>"):
+            indent = line[: len(line) - len(stripped)]
+            block = []
+            while i < len(lines) and lines[i].strip():
+                block.append(lines[i])
+                i += 1
+            out += [f"{indent}```pycon", *block, f"{indent}```"]
+            continue
+        out.append(line)
+        i += 1
+    return "\n".join(out)
+
+
 def markdown(text: str) -> str:
-    """``text`` with its Sphinx roles and ``::`` markers rewritten for Markdown."""
-    return LITERAL_MARKER.sub(r"\1:", ROLE.sub(_role, text))
+    """``text`` with its Sphinx roles, ``::`` markers and doctest blocks rewritten for Markdown."""
+    return fence_doctests(LITERAL_MARKER.sub(r"\1:", ROLE.sub(_role, text)))
 
 
 class SphinxRoles(griffe.Extension):
