@@ -61,6 +61,8 @@ plugins:
       include: ["notebooks/*.ipynb"]
       execute: false
       include_source: true
+      # the notebooks' math (nbconvert's template configures MathJax 2); without a URL the script's src is empty
+      custom_mathjax_url: "https://cdn.jsdelivr.net/npm/mathjax@2.7.9/MathJax.js?config=TeX-AMS_CHTML-full,Safe"
 
 markdown_extensions:
   - admonition
@@ -71,8 +73,6 @@ markdown_extensions:
       permalink: true
   - pymdownx.details
   - pymdownx.superfences
-  - pymdownx.arithmatex:
-      generic: true
 
 nav:
   - Home: index.md

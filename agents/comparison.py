@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from baselines.competitors import BASELINE
+
 __all__ = [
     "CASES",
     "evaluate_cases",
@@ -40,7 +42,6 @@ __all__ = [
 ]
 
 TRACK, VIB = "rms_tracking_error_after_1s", "vibration_rms"
-BASELINE = "composite"
 HEADLINE = "combined_random"
 
 # case -> (FlexLink-v0 kwargs, description); the learned rows were trained on the first one's distribution

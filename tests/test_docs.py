@@ -5,6 +5,7 @@ pages run as doctests."""
 from __future__ import annotations
 
 import doctest
+import functools
 import importlib
 import importlib.util
 import os
@@ -82,6 +83,8 @@ def test_no_raw_sphinx_roles_in_pages(path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ the site
+# Building the site takes 20 s to a minute here, so the tests on the built HTML are in the slow tier; each has a
+# cheap check beside it in the default tier (the configuration, the generated reference pages, the names).
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``mkdocs build --strict`` into a temporary folder (run from there, so its caches land there too)."""
@@ -96,6 +99,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_every_public_name_is_in_the_reference(site: Path) -> None:
     """Each name of each package's ``__all__`` is rendered (an anchor with its dotted path) and listed, with a link,
     on its package's reference page."""
@@ -119,12 +123,14 @@ def test_reference_is_generated_from_all() -> None:
         assert f"`flexarm_env.{name}`" in page
 
 
+@pytest.mark.slow
 def test_site_shows_no_raw_sphinx_roles(site: Path) -> None:
     role = re.compile(r":(class|func|meth|mod|data|attr|exc):(`|<code>)")
     offenders = [str(p.relative_to(site)) for p in site.rglob("*.html") if role.search(p.read_text())]
     assert not offenders
 
 
+@pytest.mark.slow
 def test_site_has_every_page(site: Path) -> None:
     nav = yaml.safe_load((ROOT / "mkdocs.yml").read_text().replace("!!python", "#"))["nav"]
 
@@ -146,6 +152,135 @@ def test_site_has_every_page(site: Path) -> None:
     assert "Action space" in (site / "reference" / "flexarm_env" / "index.html").read_text()
     # the notebooks are rendered with their stored figures
     assert "data:image/png;base64" in (site / "notebooks" / "01_paper_reproduction" / "index.html").read_text()
+
+
+MATH = re.compile(r"\$[^$\n]*\\[A-Za-z]+[^$\n]*\$|\\\(|\\\[|\$\$")  # $..\cmd..$, \(, \[, $$: LaTeX
+
+
+def _text_outside_code(html: str) -> str:
+    html = re.sub(r"<(code|pre|script|style)\b.*?</\1>", " ", html, flags=re.S)
+    return re.sub(r"<[^>]+>", " ", html)
+
+
+@pytest.mark.slow
+def test_every_page_with_math_loads_a_math_typesetter(site: Path) -> None:
+    """A page whose text holds LaTeX loads MathJax from a non-empty source; no page has an empty script source (the
+    notebooks' MathJax tag had one: raw LaTeX on the page)."""
+    with_math = []
+    for page in sorted(site.rglob("*.html")):
+        html = page.read_text()
+        assert '<script src="">' not in html and "<script src=''>" not in html, page
+        if MATH.search(_text_outside_code(html)):
+            with_math.append(page.relative_to(site))
+            sources = re.findall(r'<script[^>]*\bsrc="([^"]*)"', html)
+            assert any("mathjax" in src.lower() and "://" in src for src in sources), page
+    assert Path("notebooks/01_paper_reproduction/index.html") in with_math  # the check is not vacuous
+
+
+def test_the_notebooks_math_has_a_typesetter_configured() -> None:
+    """The cheap check beside it: the notebooks hold LaTeX, and mkdocs-jupyter is given MathJax's URL (its default
+    is an empty one); the Markdown pages hold none (nothing on them would typeset it)."""
+    plugins = yaml.safe_load((ROOT / "mkdocs.yml").read_text().replace("!!python", "#"))["plugins"]
+    jupyter = next(p["mkdocs-jupyter"] for p in plugins if isinstance(p, dict) and "mkdocs-jupyter" in p)
+    assert jupyter["custom_mathjax_url"].startswith("https://") and "mathjax" in jupyter["custom_mathjax_url"].lower()
+    assert any(MATH.search(nb.read_text()) for nb in reference.notebooks())
+    for page in PAGES:
+        text = re.sub(r"```.*?```|`[^`]*`", " ", page.read_text(), flags=re.S)
+        assert not MATH.search(text), page
+
+
+@pytest.mark.slow
+def test_reference_examples_are_code_blocks(site: Path) -> None:
+    """A docstring's ``>>>`` example is a highlighted code block, never Markdown's nested quotes."""
+    html = (site / "reference" / "flexarm" / "index.html").read_text()
+    assert html.count("&gt;&gt;&gt;") >= 10
+    assert not re.search(r"<blockquote>(?:(?!</blockquote>).)*&gt;&gt;", html, re.S)
+    examples = re.findall(r'<div class="highlight"><pre>(?:(?!</pre>).)*&gt;&gt;&gt;', html, re.S)
+    assert len(examples) >= 2  # the one-link and the two-link examples
+
+
+def test_docstring_examples_become_fenced_blocks() -> None:
+    import flexarm
+
+    hooks = importlib.util.spec_from_file_location("flexarm_docs_roles", ROOT / "docs" / "_hooks" / "sphinx_roles.py")
+    roles = importlib.util.module_from_spec(hooks)
+    hooks.loader.exec_module(roles)
+    text = roles.markdown(flexarm.__doc__)
+    assert text.count("```pycon") == 2 and roles.markdown(text) == text  # idempotent
+    for block in re.findall(r"```pycon\n(.*?)```", text, re.S):
+        assert block.lstrip().startswith(">>>")
+
+
+@functools.cache
+def _definitions() -> dict[str, list[str]]:
+    """Name -> the dotted paths of the classes, functions and data the four packages define under it."""
+    index: dict[str, list[str]] = {}
+    for top in reference._modules().values():
+        for mod in reference._walk(top):
+            for name, member in mod.members.items():
+                if not member.is_alias and not member.is_module:
+                    index.setdefault(name, []).append(f"{mod.path}.{name}")
+    return index
+
+
+def _module_level(name: str) -> list[str]:
+    return _definitions().get(name, [])
+
+
+@functools.cache
+def _mentioned_names() -> dict[str, list[str]]:
+    """Every name of the four packages that the CLI can run (the classes behind its controller names), the
+    README's tables and docs/competitors.md mention: ``{what: [the paths that define it]}``."""
+    readme_tables = "\n".join(line for line in README.read_text().splitlines() if line.startswith("|"))
+    texts = [readme_tables, (ROOT / "docs" / "competitors.md").read_text()]
+    out: dict[str, list[str]] = {}
+    for text in texts:
+        for token in re.findall(r"`([A-Za-z_][A-Za-z0-9_.]*)`", text):
+            for part in token.split("."):
+                if _module_level(part):
+                    out[token] = _module_level(part)
+                    break
+    for name in _cli_controller_classes():
+        out[f"flexarm evaluate/compare: {name}"] = _module_level(name)
+    return out
+
+
+def _cli_controller_classes() -> set[str]:
+    """The classes the controller names of ``flexarm evaluate`` and ``flexarm compare`` build (each on the env it
+    runs on), with the observers and bases inside them, the ILC and the residual policy."""
+    from baselines.competitors import COMPETITORS
+
+    names = {"ILCController", "ResidualPolicy"}
+    for competitor in COMPETITORS.values():
+        if competitor.installed:
+            ctrl = competitor.build(gym.make("FlexLink-v0", observation=competitor.observation))
+            parts = [ctrl, *(getattr(ctrl, a, None) for a in ("observer", "disturbance_observer", "base"))]
+            names |= {type(p).__name__ for p in parts if p is not None}
+    return names
+
+
+def test_every_name_the_cli_the_readme_and_the_competitors_page_mention_is_public() -> None:
+    """The cheap check beside the next one: each such name is exported by a package (so the reference renders it)."""
+    public = set()
+    for package in reference.PACKAGES:
+        members = reference._modules()[package].members
+        for name in reference.public_names(package):
+            member = members.get(name)
+            if member is not None and member.is_alias:
+                public.add(member.final_target.path)
+            else:  # defined there, or exported lazily (PEP 562) from the one module that defines it
+                public.update(_module_level(name))
+    names = _mentioned_names()
+    assert "NMPCController" in names and "HubDisturbanceObserver" in names and any("ILC" in k for k in names)
+    missing = {k: v for k, v in names.items() if not set(v) & public}
+    assert not missing
+
+
+@pytest.mark.slow
+def test_every_name_the_cli_the_readme_and_the_competitors_page_mention_has_a_reference_entry(site: Path) -> None:
+    rendered = "".join((site / "reference" / p / "index.html").read_text() for p in reference.PACKAGES)
+    missing = {k: v for k, v in _mentioned_names().items() if not any(f'id="{path}"' in rendered for path in v)}
+    assert not missing
 
 
 # ------------------------------------------------------------------------------------------------ doctests
