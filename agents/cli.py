@@ -582,7 +582,7 @@ def _write_evaluation(out: Path, rows: list[dict[str, Any]], results: Mapping[An
                                                         ("json", "json"))}  # fmt: skip
     with atomic_path(files["csv"]) as tmp:
         robustness.write_csv(rows, tmp)
-    write_text(files["markdown"], robustness.markdown_table(rows) + "\n")
+    write_text(files["markdown"], f"{robustness.markdown_table(rows)}\n\n{robustness.NOMINAL_RATIO_NOTE}.\n")
     with atomic_path(files["figure"]) as tmp:
         robustness.plot_robustness(rows, tmp)
     data = {"command": "evaluate", "package_version": package_version(), "config": config, "rows": rows,
@@ -603,9 +603,16 @@ def _print_evaluation(args: argparse.Namespace, names: list[str], seed_set: str,
         "bootstrap CI] over the seeds, x nom = IQM / same controller's IQM on nominal"
     )
     print(table(("scenario", "controller", *_SUMMARY_HEADER), _summary_rows(rows, "scenario")))
+    print(_robustness_note())
     print(f"\nwall time: {wall:.1f} s; files in {out.resolve()}:")
     for path in files.values():
         print(f"  {path.name}")
+
+
+def _robustness_note() -> str:
+    from baselines.robustness import NOMINAL_RATIO_NOTE
+
+    return NOMINAL_RATIO_NOTE.replace("× nominal", "x nom") + "."
 
 
 def _sweep_plants(args: argparse.Namespace) -> list[Any]:

@@ -1,15 +1,17 @@
 """``flexarm compare``: every classical competitor, the oracle, the residual on each base it was trained on and the
 agent from scratch, on the same test plants; one table and one figure on the tracking/vibration plane.
 
-The plants are ``flexarm_env.HEADLINE_TEST_SEEDS`` (50 randomised ``combined`` test plants that no selection used);
-every choice behind the rows (the competitors' settings, the residual's reward and penalties, the checkpoints)
-was made on ``VAL_SEEDS``. Metrics as ``baselines.evaluation.metrics``: tracking = RMS error for t >= 1 s,
-vibration = RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s. Each row's *cut* is ``1 - mean(error) /
-mean(error of the composite)`` over the plants and its *vibration ratio* ``mean(vibration) / mean(vibration of the
-composite)``, per training run for the learned rows (mean, std and the worst run over the runs), with a percentile
-bootstrap over the plants (2000 resamples) of the pooled cut. *No-harm* is the share of (run, plant) pairs whose
-error is not above the composite's on that plant (a terminated episode is harm). *Compute* is the wall time the row's
-policy spends in ``predict`` per second of control (ms/s, in this process: all plants of a batched row at once).
+The plants are the first ``test_plants`` of ``flexarm_env.HEADLINE_TEST_SEEDS`` (50 randomised ``combined`` test
+plants that no selection used; the report names those it ran); every choice behind the rows (the competitors'
+settings, the residual's reward and penalties, the checkpoints) was made on ``VAL_SEEDS``. Metrics as
+``baselines.evaluation.metrics``: tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection
+high-passed at 3 Hz for t >= 0.5 s. Each row's *cut* is ``1 - mean(error) / mean(error of the composite)`` over the
+plants (+44 %: a 44 % lower error; the nominal plant's column too) and its *vibration ratio* ``mean(vibration) /
+mean(vibration of the composite)``, per training run for the learned rows (mean, std and the worst run over the
+runs), with a percentile bootstrap over the plants (2000 resamples) of the pooled cut. *No-harm* is the share of
+(run, plant) pairs whose error is not above the composite's on that plant (a terminated episode is harm). *Compute*
+is the wall time the row's policy spends in ``predict`` per second of control (ms/s, in this process: all plants of
+a batched row at once).
 
 Cases: the training distribution (``combined_random``), the nominal plant, and references faster than training at
 the same peak acceleration or above (a 1.5 Hz sine of 0.45 rad: 40.0 rad/s^2, and a chirp 0.2 -> 2 Hz of 0.25 rad:
@@ -20,6 +22,7 @@ base (read from each run's saved settings).
 from __future__ import annotations
 
 import json
+import math
 import time
 import warnings
 from pathlib import Path
@@ -275,17 +278,40 @@ def _describe(name: str) -> str:
     return f"{name}: residual SAC on that base"
 
 
-def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None = None) -> str:
-    """The headline table (every row, with the nominal plant's ratio per run) and the generalisation table."""
+def _plants_line(seeds: list[int] | None) -> str:
+    """What the report ran on, named: the first N of HEADLINE_TEST_SEEDS and the seeds themselves."""
+    import flexarm_env
+
+    if not seeds:
+        return "Plants: as given to evaluate_cases."
+    head = list(flexarm_env.HEADLINE_TEST_SEEDS[: len(seeds)])
+    named = f"flexarm_env.HEADLINE_TEST_SEEDS[:{len(seeds)}]" if list(seeds) == head else "these seeds"
+    shown = ", ".join(map(str, seeds)) if len(seeds) <= 5 else f"{seeds[0]} ... {seeds[-1]}"
+    return (
+        f"Plants: {len(seeds)} randomised combined test plants, {named} (seeds {shown}), of the "
+        f"{len(flexarm_env.HEADLINE_TEST_SEEDS)} headline test plants that no selection used."
+    )
+
+
+def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None = None,
+                    seeds: list[int] | None = None) -> str:  # fmt: skip
+    """The headline table (every row, with the nominal plant's cut per run) and the generalisation table; ``seeds``
+    are the test plants the summary ran on (named in the report's first line)."""
+    from baselines.stats import CUT_DEFINITION
+
     descriptions = {k: v[1] for k, v in CASES.items()} if descriptions is None else descriptions
-    lines = [__doc__.split("\n\n")[1].replace("\n", " "), ""]
+    metrics_note = (
+        "Tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-passed at 3 Hz for "
+        f"t >= 0.5 s; {CUT_DEFINITION}; the vibration ratio is mean(vibration) / the composite's."
+    )
+    lines = [_plants_line(seeds), "", metrics_note, ""]
     main = HEADLINE if HEADLINE in summary else next(iter(summary))
     nominal = summary.get("nominal")
     lines += [
         f"### {main}: {descriptions.get(main, '')}",
         "",
         "| row | runs x plants | tracking RMS [rad] | cut (mean ± std over runs; worst run) [plant CI] "
-        "| vibration ratio (worst run) | no-harm | terminated | nominal plant: error vs composite (worst run) "
+        "| vibration ratio (worst run) | no-harm | terminated | nominal plant: cut (worst run) "
         "| compute [ms per s of control] |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -294,9 +320,8 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
         spread = f" ± {100 * r['cut_std']:.1f}; {100 * r['cut_worst_run']:+.1f}" if r["runs"] > 1 else ""
         nom = ""
         if nominal is not None and name in nominal:
-            n = nominal[name]
-            worse = [-c for c in n["per_run_cut"]]  # error change against the composite, per run
-            nom = f"{100 * np.mean(worse):+.1f} % ({100 * max(worse):+.1f} %)"
+            cuts = nominal[name]["per_run_cut"]  # the same convention as the headline cut: + is a lower error
+            nom = f"{100 * np.mean(cuts):+.1f} % ({100 * min(cuts):+.1f} %)"
         lines.append(
             f"| {name} | {r['runs']} x {r['plants']} | {r['tracking_rms_mean']:.4f} | {100 * r['cut_mean']:+.1f} %"
             f"{spread} [{100 * lo:+.1f}, {100 * hi:+.1f}] | {r['vibration_ratio']:.2f} "
@@ -320,7 +345,7 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
 
 
 def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float] = (0.9, 1.9),
-                    ylim: tuple[float, float] = (-30.0, 80.0)) -> None:  # fmt: skip
+                    ylim: tuple[float, float] = (-30.0, 80.0)) -> Any:  # fmt: skip
     """Cut against vibration ratio, one panel per randomised case: classical rows as squares (the oracle hollow),
     learned rows as one small dot per run and a large one for their mean. Points beyond ``xlim``/``ylim`` are drawn
     on the border as triangles and labelled with their values, so that one diverged run does not squash the plane."""
@@ -329,11 +354,14 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from baselines.plots import controller_colors, legend_below
+
     panels = [c for c in summary if c != "nominal"]
-    fig, axs = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     names = list(summary[panels[0]])
-    palette = plt.get_cmap("tab20").colors  # 20 distinct colours: the rows are more than 10
-    colors = {n: palette[(2 * i) % 20 if i < 10 else (2 * i + 1) % 20] for i, n in enumerate(names)}
+    legend_rows = math.ceil(len(names) / 5)
+    height = 4.0 + 0.25 * legend_rows
+    fig, axs = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), height), squeeze=False)
+    colors = controller_colors(names)  # the shared palette: a controller's colour as in every other figure
 
     def put(ax: Any, x: float, y: float, c: Any, **kw: Any) -> None:
         xc, yc = float(np.clip(x, *xlim)), float(np.clip(y, *ylim))
@@ -366,10 +394,11 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
         ax.set_title(case)
         ax.grid(alpha=0.3)
     handles, labels = axs[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=min(len(labels), 7), frameon=False)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    legend_below(fig, handles, labels, fontsize=7)
+    fig.tight_layout(rect=(0, (0.25 * legend_rows + 0.1) / height, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return fig
 
 
 # --------------------------------------------------------------------------- the comparison report's figures
@@ -382,8 +411,12 @@ def learning_curves(runs: list[str], scratch_runs: list[str], path: Any) -> None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from baselines.plots import controller_colors
+
     fig, ax = plt.subplots(figsize=(7, 4))
-    for group, color, name in ((runs, "C0", "residual SAC"), (scratch_runs, "C3", "SAC from scratch")):
+    colors = controller_colors(["residual SAC", "SAC from scratch"])
+    for group, name in ((runs, "residual SAC"), (scratch_runs, "SAC from scratch")):
+        color = colors[name]
         for i, r in enumerate(group):
             f = Path(r) / "evaluations.npz"
             if not f.is_file():
@@ -495,6 +528,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
         torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
     with open(out / "results.json", "w") as f:
         json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
-    text = report_markdown(summary, {k: v[1] for k, v in (CASES if cases is None else cases).items()})
+    text = report_markdown(summary, {k: v[1] for k, v in (CASES if cases is None else cases).items()},
+                           seeds=headline_seeds(test_plants))  # fmt: skip
     (out / "report.md").write_text("# Residual RL against classical competitors\n\n" + text + "\n![](tradeoff.png)\n")
     return summary

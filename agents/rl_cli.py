@@ -143,11 +143,12 @@ def _add_compare(subparsers: Any) -> None:
             "Evaluate the classical competitors (baselines.competitors: the composite baseline, its variants with "
             "a disturbance observer, adaptive, input shaping, output feedback, ILC learned over training plants, "
             "and the not deployable true-model oracle), the trained residual runs (--runs, one per training seed, "
-            "grouped by their base) and the from-scratch runs on the 50 headline test plants "
-            "(flexarm_env.HEADLINE_TEST_SEEDS) of the randomised combined scenario, on the nominal plant and on "
+            "grouped by their base) and the from-scratch runs on the first --test-plants K of the 50 headline test "
+            "plants (flexarm_env.HEADLINE_TEST_SEEDS) of the randomised combined scenario, on the nominal plant and on "
             "faster references (a 1.5 Hz sine, a chirp to 2 Hz) and a multisine; write report.md, results.json, "
-            "tradeoff.png (cut against vibration) and, with runs, learning_curves.png and torques.png to --out. "
-            "Every run folder's files are checked before anything runs."
+            "tradeoff.png (cut against vibration) and, with runs, learning_curves.png and torques.png to --out; the "
+            "report names the plants it ran. A row's cut is how much lower its tracking error is than the "
+            "composite's (+44 %: 44 % lower). Every run folder's files are checked before anything runs."
         ),
     )
     cp.add_argument("--runs", nargs="*", default=[], help="residual run folders (one per training seed)")
@@ -291,14 +292,18 @@ def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     return 0
 
 
-def _print_val(out: str | Path) -> None:
+def _print_val(out: str | Path, progress: bool) -> None:
     """The final policy's validation figure, beside the composite's on the same plants."""
     from agents.train import val_summary
 
-    v = val_summary(out)
-    cut = 1.0 - v["policy"] / v["composite"] if v["composite"] > 0 else float("nan")
-    print(f"VAL ({len(v['seeds'])} validation plants, VAL_SEEDS[:{len(v['seeds'])}]): RMS tracking error after 1 s "
-          f"{v['policy']:.5f} rad; the composite alone {v['composite']:.5f} rad ({100 * cut:+.1f} %)")  # fmt: skip
+    v = val_summary(out, progress=progress)
+    from baselines.stats import lower_than
+
+    n = len(v["seeds"])
+    print(
+        f"VAL ({n} validation plants, VAL_SEEDS[:{n}]), RMS tracking error after 1 s: the policy {v['policy']:.5f} "
+        f"rad, {lower_than(v['policy'], v['composite'])} ({v['composite']:.5f} rad, the composite alone)"
+    )
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -312,7 +317,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         except TrainingInterrupted as exc:
             raise CommandError(f"interrupted by {exc}", status=130) from None
         print(f"saved {path} (resumed; safe to share; model.zip beside it is SB3's pickled zip, your own use)")
-        _print_val(args.resume)
+        _print_val(args.resume, not args.no_progress)
         return 0
     overrides = _parse_overrides(args.overrides)
     check_out(args.out)
@@ -328,7 +333,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except TrainingInterrupted as exc:
         raise CommandError(f"interrupted by {exc}", status=130) from None
     print(f"saved {path} (safe to share; model.zip beside it is SB3's pickled zip, for your own use)")
-    _print_val(args.out)
+    _print_val(args.out, not args.no_progress)
     return 0
 
 
@@ -372,9 +377,10 @@ def _print_study(study: Any, name: str) -> None:
     if default is None:
         print("the default config's trial has not completed yet (another worker may be running it)")
     else:
-        gain = 1.0 - best.value / default.value if default.value > 0 else float("nan")
-        print(f"default config (trial {default.number}): {default.value:.5f} rad; the best trial is "
-              f"{100 * gain:+.1f} % against it")  # fmt: skip
+        from baselines.stats import lower_than
+
+        against = lower_than(best.value, default.value, "the default config's")
+        print(f"default config (trial {default.number}): {default.value:.5f} rad; the best trial's error is {against}")
 
 
 # --------------------------------------------------------------------------- compare
@@ -435,7 +441,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=args.ilc_episodes,
                 best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
                 competitors=args.competitors, progress=not args.no_progress)  # fmt: skip
-    print(f"wrote {args.out}/report.md")
+    n = args.test_plants
+    print(f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''}, flexarm_env.HEADLINE_TEST_SEEDS[:{n}]")
     return 0
 
 

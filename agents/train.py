@@ -169,15 +169,21 @@ def zero_init_actor(model: Any) -> None:
 
 
 def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int, rng: np.random.Generator,
-            stop: Any = None) -> int:  # fmt: skip
+            stop: Any = None, progress: bool = False) -> int:  # fmt: skip
     """Fill the replay buffer with base-controller transitions (a = 0 + noise), then train the critic only;
-    returns the transitions collected (``stop()`` true ends the warm-up early, without the critic updates)."""
+    returns the transitions collected (``stop()`` true ends the warm-up early, without the critic updates).
+    ``progress``: a bar on stderr over the transitions, then the critic updates."""
+    from tqdm import tqdm
+
     n = env.num_envs
     obs = env.reset()
     original = env.get_original_obs() if hasattr(env, "get_original_obs") else obs
     done_steps = 0
+    bar = tqdm(total=max(1, steps // n) * n, unit="step", desc="warm-up: base-controller transitions",
+               disable=not progress)  # fmt: skip
     for _ in range(max(1, steps // n)):
         if stop is not None and stop():
+            bar.close()
             return done_steps
         actions = np.clip(noise * rng.standard_normal((n, 1)), -1.0, 1.0).astype(np.float32)
         new_obs, rewards, dones, infos = env.step(actions)
@@ -190,15 +196,33 @@ def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int,
         model.replay_buffer.add(original, next_obs, actions, rewards_orig, dones, infos)
         original = new_original
         done_steps += n
+        bar.update(n)
+    bar.close()
     model._last_obs = None  # learn() resets the env (the generators continue their streams)
     if gradient_steps:
-        actor = model.policy.actor
-        for p in actor.parameters():
-            p.requires_grad_(False)
-        model.train(gradient_steps=gradient_steps, batch_size=model.batch_size)
-        for p in actor.parameters():
-            p.requires_grad_(True)
+        _critic_updates(model, gradient_steps, progress)
     return done_steps
+
+
+def _critic_updates(model: Any, gradient_steps: int, progress: bool) -> None:
+    """``gradient_steps`` updates of the critic with the actor frozen, in chunks so that a bar can follow them (each
+    a multiple of SAC's target update interval: the updates are those of one call)."""
+    from tqdm import tqdm
+
+    actor = model.policy.actor
+    for p in actor.parameters():
+        p.requires_grad_(False)
+    interval = int(getattr(model, "target_update_interval", 1))
+    chunk = max(1, gradient_steps // 50 // interval) * interval
+    with tqdm(total=gradient_steps, unit="update", desc="warm-up: critic updates", disable=not progress) as bar:
+        done = 0
+        while done < gradient_steps:
+            k = min(chunk, gradient_steps - done)
+            model.train(gradient_steps=k, batch_size=model.batch_size)
+            done += k
+            bar.update(k)
+    for p in actor.parameters():
+        p.requires_grad_(True)
 
 
 def _versions() -> dict[str, str]:
@@ -231,6 +255,17 @@ _FILE_NOTES = {
     "vecnormalize.pkl": "TRUSTED ONLY (pickled): the VecNormalize statistics",
     "tb/": "TensorBoard logs and progress.csv",
 }
+
+
+def _not_written(cfg: TrainConfig, files: dict[str, str]) -> dict[str, str]:
+    """Why each file of a run folder that a run did not write is missing (a short run has no evaluation yet)."""
+    why = {
+        "best_policy.json": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
+        "best_model.zip": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
+        "evaluations.npz": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
+        "vecnormalize.pkl": "normalize is off: the observation is not normalised",
+    }
+    return {name: text for name, text in why.items() if name not in files}
 
 
 class TrainingInterrupted(Exception):
@@ -633,7 +668,7 @@ def _learn(s: _Session, stop: _StopFlag, progress_bar: bool) -> None:
         _restore_evaluation(evaluation, s.state["evaluation"], int(model.num_timesteps) // cfg.n_envs)
     elif s.warm and not s.from_scratch and cfg.warmup_steps:
         s.warm_done = _warmup(model, s.env, cfg.warmup_steps, cfg.warmup_noise, cfg.warmup_gradient_steps,
-                              np.random.default_rng(s.seed), stop=lambda: stop.set)  # fmt: skip
+                              np.random.default_rng(s.seed), stop=lambda: stop.set, progress=progress_bar)  # fmt: skip
         if cfg.normalize:
             _save_vecnormalize(s)
         if not stop.set:
@@ -686,6 +721,7 @@ def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | Non
         "torch_threads": torch_threads,
     }
     run["files"] = files_that_exist(out, _FILE_NOTES)
+    run["files_not_written"] = _not_written(cfg, run["files"])
     write_json(out / "run.json", run)
     return path
 
@@ -694,7 +730,8 @@ def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | Non
 VAL_METRIC = "rms_tracking_error_after_1s"
 
 
-def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
+def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int,
+              progress: Any = None) -> tuple[float, list[int]]:  # fmt: skip
     """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
     scenario, level, randomisation, reference and observation, of a saved policy (``None``: of the composite
     controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores its
@@ -716,16 +753,22 @@ def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) ->
         traj = rollout(env, policy, seed=s)
         m = metrics(traj)
         errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[VAL_METRIC])
+        if progress is not None:
+            progress()
     env.close()
     return float(np.mean(errors)), seeds
 
 
-def val_summary(out: str | Path) -> dict[str, Any]:
+def val_summary(out: str | Path, progress: bool = False) -> dict[str, Any]:
     """The validation figure of a finished run: its final policy and the composite alone on the run's evaluation
-    plants (``VAL_SEEDS[:n_eval_episodes]``)."""
+    plants (``VAL_SEEDS[:n_eval_episodes]``); ``progress``: a bar on stderr over the episodes."""
+    from tqdm import tqdm
+
     cfg, _, _ = config_from_saved(_read_config(Path(out)))
-    score, seeds = val_score(Path(out) / "policy.json", cfg.env, cfg.n_eval_episodes)
-    baseline, _ = val_score(None, cfg.env, cfg.n_eval_episodes)
+    n = cfg.n_eval_episodes
+    with tqdm(total=2 * n, unit="episode", desc="validation: policy, then composite", disable=not progress) as bar:
+        score, seeds = val_score(Path(out) / "policy.json", cfg.env, n, progress=bar.update)
+        baseline, _ = val_score(None, cfg.env, n, progress=bar.update)
     return {"seeds": seeds, "policy": score, "composite": baseline, "metric": VAL_METRIC}
 
 

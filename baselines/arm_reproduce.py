@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +36,10 @@ import numpy as np
 import flexarm_env  # noqa: F401  (registers the envs)
 from baselines.controllers import CompositeController, ComputedTorqueController
 from baselines.evaluation import highpass, metrics, rollout
+from baselines.plots import controller_colors, joint_style
 from baselines.reproduce import (
-    _ABLATION,
-    _COMPOSITE,
+    _PART_COLORS,
+    LABELS,
     METRICS_FILE,
     Reproduction,
     _check_duration,
@@ -117,11 +119,12 @@ def run_arm_reproduction(
     m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
     early = int(bool(rep.composite_traj["terminated"])) + int(bool(rep.ablation_traj["terminated"]))
     targets = arm_targets_met(m_c, m_a, early)
+    runs = {"composite": rep.composite_traj, "computed_torque": rep.ablation_traj}
     figures = {
-        "tracking": plot_arm_tracking(rep.composite_traj, rep.ablation_traj),
-        "deflection": plot_arm_deflection(rep.composite_traj, rep.ablation_traj),
-        "torque": plot_arm_torque(rep.composite_traj, rep.ablation_traj),
-        "path": plot_end_effector_path(rep.composite_traj, rep.ablation_traj),
+        "tracking": plot_arm_tracking(runs),
+        "deflection": plot_arm_deflection(runs),
+        "torque": plot_arm_torque(runs),
+        "path": plot_end_effector_path(runs),
     }
     files = save_figures(figures, out, FIGURE_FILES, dpi)
     result: dict[str, Any] = {
@@ -157,78 +160,104 @@ def run_arm_reproduction(
 
 
 # --------------------------------------------------------------------------- figures
-def plot_arm_tracking(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
-    """Each joint's angle against its reference (top) and the tracking errors (bottom), both controllers."""
-    fig, (ax, ax_e) = _figure(2, 6.0)
-    n = traj_c["theta"].shape[1]
+# Each figure takes the runs by name ({controller name: trajectory}, the composite first by custom): a colour per
+# controller from the shared palette (baselines.plots), a line style per joint or link.
+Runs = Mapping[str, dict[str, np.ndarray]]
+
+
+def _style(runs: Runs) -> dict[str, dict[str, str]]:
+    colors = controller_colors(list(runs))
+    return {name: {"color": colors[name], "label": LABELS.get(name, name)} for name in runs}
+
+
+def _legend(ax: Any, n_entries: int) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", ncols=1 if n_entries <= 12 else 2,
+              frameon=False)  # fmt: skip
+
+
+def plot_arm_tracking(runs: Runs) -> Any:
+    """Each joint's angle against its reference (top) and the tracking errors (bottom), for every run: a colour per
+    controller, a line style per joint."""
+    style = _style(runs)
+    first = next(iter(runs.values()))
+    n = first["theta"].shape[1]
+    fig, (ax, ax_e) = _figure(2, 6.0 + 0.1 * len(runs))
     for j in range(n):
-        ax.plot(traj_c["t"], traj_c["theta_ref"][:, j], "k--", lw=1.0, label="reference" if j == 0 else None)
-        ax.plot(traj_c["t"], traj_c["theta"][:, j], lw=1.2, color=_COMPOSITE["color"],
-                label=_COMPOSITE["label"] if j == 0 else None)  # fmt: skip
-        ax.plot(traj_a["t"], traj_a["theta"][:, j], lw=1.0, alpha=0.8, color=_ABLATION["color"],
-                label=_ABLATION["label"] if j == 0 else None)  # fmt: skip
-        for traj, style, ls in ((traj_c, _COMPOSITE, "-"), (traj_a, _ABLATION, "--")):
-            ax_e.plot(traj["t"], traj["tracking_error"][:, j], lw=1.0, ls=ls if j else "-", color=style["color"],
-                      label=f"{style['label'].split(' ')[0]}, joint {j + 1}")  # fmt: skip
-    ax.set(xlabel="t [s]", ylabel="θ [rad]", title="joint tracking")
+        ls = joint_style(j)
+        ax.plot(first["t"], first["theta_ref"][:, j], color="k", ls=ls, lw=0.8, alpha=0.6, label=f"reference {j + 1}")
+        for name, traj in runs.items():
+            kw = {"color": style[name]["color"], "ls": ls, "lw": 1.1}
+            ax.plot(traj["t"], traj["theta"][:, j], label=f"{style[name]['label']}, joint {j + 1}", **kw)
+            ax_e.plot(traj["t"], traj["tracking_error"][:, j], label=f"{name}, joint {j + 1}", **kw)
+    ax.set(xlabel="t [s]", ylabel="θ [rad]", title="joint tracking (line style: joint)")
     ax_e.axvline(1.0, color="0.4", ls=":", lw=1.0)
     ax_e.set(xlabel="t [s]", ylabel="e = θd − θ [rad]", title="tracking error (RMS window from 1 s)")
     for a in (ax, ax_e):
         a.grid(alpha=0.3)
-        a.legend(loc="upper right", fontsize="small", ncols=2)
+        _legend(a, n * (len(runs) + 1))
     return fig
 
 
-def plot_arm_deflection(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
+def plot_arm_deflection(runs: Runs) -> Any:
     """Each link's tip deflection, and the end effector's deflection from the rigid arm's, high-passed as in the
-    vibration metric (its magnitude)."""
-    n = traj_c["tip_deflection"].shape[1]
+    vibration metric (its magnitude), for every run."""
+    style = _style(runs)
+    first = next(iter(runs.values()))
+    n = first["tip_deflection"].shape[1]
     fig, axes = _figure(n + 1, 2.4 * (n + 1) + 0.6)
     for i in range(n):
-        for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
-            axes[i].plot(traj["t"], traj["tip_deflection"][:, i], lw=1.0, **style)
+        for name, traj in runs.items():
+            axes[i].plot(traj["t"], traj["tip_deflection"][:, i], lw=1.0, ls=joint_style(i), **style[name])
         axes[i].set(xlabel="t [s]", ylabel=f"w{i + 1}(L) [m]", title=f"link {i + 1}: tip deflection")
-    cutoff = float(traj_c["vibration_cutoff_hz"])
-    for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
+    cutoff = float(first["vibration_cutoff_hz"])
+    for name, traj in runs.items():
         hp = np.linalg.norm(highpass(traj["end_effector_deflection"], float(traj["dt"]), cutoff), axis=1)
-        axes[n].semilogy(traj["t"], np.maximum(hp, 1e-9), lw=1.0, **style)
+        axes[n].semilogy(traj["t"], np.maximum(hp, 1e-9), lw=1.0, **style[name])
     axes[n].set(xlabel="t [s]", ylabel="|Δ end effector| [m]",
                 title=f"end effector's deflection from the rigid arm, above {cutoff:.2g} Hz")  # fmt: skip
     for a in axes:
         a.grid(alpha=0.3)
-        a.legend(loc="upper right", fontsize="small")
+        _legend(a, len(runs))
     return fig
 
 
-def plot_arm_torque(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
-    """Each joint's applied torque for both controllers, with the composite's slow and fast parts."""
-    n = traj_c["tau"].shape[1]
-    fig, axes = _figure(n, 2.8 * n + 0.6)
-    tc, ta = _step_time(traj_c), _step_time(traj_a)
-    for j, ax in enumerate(axes):
-        ax.plot(ta, traj_a["tau"][:, j], lw=1.0, alpha=0.85, color=_ABLATION["color"], label="ablation τ")
-        ax.plot(tc, traj_c["tau"][:, j], lw=1.2, color=_COMPOSITE["color"], label="composite τ")
-        if "tau_s" in traj_c:
-            ax.plot(tc, traj_c["tau_s"][:, j], lw=0.8, ls="--", color="tab:green", label="composite τs")
-            ax.plot(tc, traj_c["tau_f"][:, j], lw=0.8, ls="-.", color="tab:red", label="composite τf")
-        ax.set(xlabel="t [s]", ylabel=f"τ{j + 1} [N·m]", title=f"joint {j + 1}: torque")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize="small", ncols=2)
+def plot_arm_torque(runs: Runs, t_split: float = 0.2) -> Any:
+    """Each joint's applied torque for every run, with the composite's slow and fast parts: the start-up
+    (``t < t_split``, where the torque peaks) and the rest of the run in panels of their own, each on its scale."""
+    style = _style(runs)
+    first = next(iter(runs.values()))
+    n = first["tau"].shape[1]
+    fig, axes = _figure(n, 2.8 * n + 0.6, ncols=2, width_ratios=[1, 3])
+    t_end = float(_step_time(first)[-1])
+    for j in range(n):
+        for ax, (lo, hi) in zip(axes[j], ((0.0, t_split), (t_split, t_end)), strict=True):
+            for name, traj in runs.items():
+                t = _step_time(traj)
+                m = (t >= lo - 1e-12) & (t <= hi + 1e-12)
+                ax.plot(t[m], traj["tau"][m, j], lw=1.1, ls=joint_style(j), color=style[name]["color"],
+                        label=f"{name} τ{j + 1}")  # fmt: skip
+                for part, ls in (("tau_s", "--"), ("tau_f", "-.")) if "tau_s" in traj else ():
+                    ax.plot(t[m], traj[part][m, j], lw=0.7, ls=ls, color=_PART_COLORS[part],
+                            label=f"{name} {part.replace('tau_', 'τ')}")  # fmt: skip
+            where = f"start-up (t < {t_split:g} s)" if lo == 0.0 else f"torque, t ≥ {t_split:g} s"
+            ax.set(xlabel="t [s]", ylabel=f"τ{j + 1} [N·m]", title=f"joint {j + 1}: {where}", xlim=(lo, hi))
+            ax.grid(alpha=0.3)
+        _legend(axes[j][1], 3 * len(runs))
     return fig
 
 
-def plot_end_effector_path(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray]) -> Any:
-    """The end effector's path in the plane (x, y) [m], and its deflection from the rigid arm's end effector,
-    magnified, for both controllers."""
+def plot_end_effector_path(runs: Runs) -> Any:
+    """The end effector's path in the plane (x, y) [m], and its deflection from the rigid arm's end effector, for
+    every run."""
+    style = _style(runs)
     fig, (ax, ax_d) = _figure(2, 8.0)
-    for traj, style in ((traj_a, _ABLATION), (traj_c, _COMPOSITE)):
+    for name, traj in runs.items():
         ee = traj["end_effector"]
-        ax.plot(ee[:, 0], ee[:, 1], lw=1.0, **style)
-        d = traj["end_effector_deflection"]
-        ax_d.plot(traj["t"], np.linalg.norm(d, axis=1), lw=1.0, **style)
+        ax.plot(ee[:, 0], ee[:, 1], lw=1.0, **style[name])
+        ax_d.plot(traj["t"], np.linalg.norm(traj["end_effector_deflection"], axis=1), lw=1.0, **style[name])
     ax.set(xlabel="x [m]", ylabel="y [m]", title="end-effector path", aspect="equal")
     ax_d.set(xlabel="t [s]", ylabel="|end effector − rigid arm's| [m]", title="end-effector deflection")
     for a in (ax, ax_d):
         a.grid(alpha=0.3)
-        a.legend(loc="upper right", fontsize="small")
+        _legend(a, len(runs))
     return fig

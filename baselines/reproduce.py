@@ -35,13 +35,13 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy.ndimage import maximum_filter1d
 
 import flexarm_env
 from baselines.controllers import CompositeController, ComputedTorqueController
 from baselines.evaluation import VIBRATION_CUTOFF_HZ, VIBRATION_START_S, highpass, metrics, rollout
+from baselines.plots import PALETTE, controller_colors, figure
 from baselines.singular_perturbation import fast_subsystem, slow_manifold
 from flexarm_env.dynamics import free_hub_frequencies, free_hub_frequencies_exact
 from flexarm_env.env import DEFAULT_DT
@@ -83,9 +83,12 @@ FIGURE_FILES = {
 }
 METRICS_FILE = "metrics.json"
 
-# one colour per controller in every figure
-_COMPOSITE = {"color": "tab:blue", "label": "composite (τs + τf)"}
-_ABLATION = {"color": "tab:orange", "label": "ablation (τs only)"}
+# one colour per controller in every figure (the shared palette of baselines.plots)
+LABELS = {"composite": "composite (τs + τf)", "computed_torque": "ablation (τs only)"}
+_COLORS = controller_colors(list(LABELS))
+_COMPOSITE = {"color": _COLORS["composite"], "label": LABELS["composite"]}
+_ABLATION = {"color": _COLORS["computed_torque"], "label": LABELS["computed_torque"]}
+_PART_COLORS = {"tau_s": PALETTE[12], "tau_f": PALETTE[11]}  # the composite's slow and fast parts
 
 
 class Reproduction(NamedTuple):
@@ -362,9 +365,11 @@ def fast_on_deviation_variant(env: gym.Env, composite_traj: dict[str, np.ndarray
 
 
 # --------------------------------------------------------------------------- figures
-def _figure(nrows: int, height: float) -> tuple[Figure, np.ndarray]:
-    fig = Figure(figsize=(8.0, height), layout="constrained")
-    FigureCanvasAgg(fig)
+def _figure(nrows: int, height: float, ncols: int = 1, **kw: Any) -> tuple[Figure, np.ndarray]:
+    """A figure of ``nrows`` panels, 8 inches wide (``ncols > 1``: a grid, axes of shape (nrows, ncols))."""
+    fig = figure(8.0, height, layout="constrained")
+    if ncols > 1:
+        return fig, fig.subplots(nrows, ncols, squeeze=False, **kw)
     axes = np.atleast_1d(fig.subplots(nrows, 1, sharex=False, squeeze=False)[:, 0])
     return fig, axes
 
@@ -431,8 +436,8 @@ def plot_torque(traj_c: dict[str, np.ndarray], traj_a: dict[str, np.ndarray], t_
         ax.plot(ta[ma], traj_a["tau"][ma], lw=1.0, alpha=0.85, color=_ABLATION["color"], label="ablation τ")
         ax.plot(tc[mc], traj_c["tau"][mc], lw=1.3, color=_COMPOSITE["color"], label="composite τ (applied)")
         if "tau_s" in traj_c:
-            ax.plot(tc[mc], traj_c["tau_s"][mc], lw=0.9, color="tab:green", ls="--", label="composite τs (slow)")
-            ax.plot(tc[mc], traj_c["tau_f"][mc], lw=0.9, color="tab:red", ls="-.", label="composite τf (fast)")
+            for part, ls, what in (("tau_s", "--", "τs (slow)"), ("tau_f", "-.", "τf (fast)")):
+                ax.plot(tc[mc], traj_c[part][mc], lw=0.9, color=_PART_COLORS[part], ls=ls, label=f"composite {what}")
         if lo == 0.0:
             for sign in (1, -1):
                 ax.axhline(

@@ -56,6 +56,7 @@ __all__ = [
     "evaluate_grid",
     "iqm",
     "markdown_table",
+    "NOMINAL_RATIO_NOTE",
     "plot_robustness",
     "plot_sweep",
     "robustness_table",
@@ -516,6 +517,12 @@ def _num(x: float, digits: int = 3) -> str:
     if not math.isfinite(x):
         return "-"
     return f"{x:.{digits}g}"
+
+
+NOMINAL_RATIO_NOTE = (
+    "× nominal: the IQM over the same controller's IQM on the nominal plant, to be read beside the absolute error: a "
+    "controller whose nominal error is tiny has a large factor at a small error"
+)
 
 
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:

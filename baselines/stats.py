@@ -14,7 +14,25 @@ from scipy import stats as _sp
 
 from flexarm_env.validate import check_int, check_real
 
-__all__ = ["iqm", "bootstrap_ci", "bootstrap_ratio_ci", "paired_cut_ci", "t_interval"]
+__all__ = ["CUT_DEFINITION", "bootstrap_ci", "bootstrap_ratio_ci", "iqm", "lower_than", "paired_cut_ci", "t_interval"]
+
+CUT_DEFINITION = (
+    "cut: how much lower a row's tracking error is than the composite's, 1 - error / composite's error (+44 % is "
+    "44 % lower, -10 % is 10 % higher)"
+)
+"""The one sign convention of every comparison against the composite (``flexarm train``, ``compare``, ``tune``, the
+docs' tables): a positive cut is a lower error."""
+
+
+def lower_than(value: float, reference: float, what: str = "the composite's") -> str:
+    """``value`` against ``reference`` in words, in the sign convention of :data:`CUT_DEFINITION`: ``"44.2 % lower
+    than the composite's"``, ``"10.0 % higher than the composite's"``, ``"as the composite's"`` for equal ones."""
+    if not (np.isfinite(value) and np.isfinite(reference)) or reference <= 0.0:
+        return f"not comparable with {what} ({value:.4g} against {reference:.4g})"
+    cut = 1.0 - value / reference
+    if round(100 * cut, 1) == 0.0:
+        return f"as low as {what}"
+    return f"{100 * abs(cut):.1f} % {'lower' if cut > 0 else 'higher'} than {what}"
 
 
 def iqm(x: Any, axis: int | None = None) -> Any:

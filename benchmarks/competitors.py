@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
 
     summary = summarise(rows)
     for name in summary:
-        summary[name]["nominal_vs_composite"] = nominal[name] / nominal["composite"] - 1.0
+        summary[name]["nominal_cut"] = 1.0 - nominal[name] / nominal["composite"]  # + is a lower error
     env = make_env()
     paper = fast_on_deviation_variant(env, rollout(env, CompositeController.for_env(env)))
     paper_row = {
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Split: {args.split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised.",
         "",
         "| controller | tracking RMS [rad] | cut (mean) [95 % CI] | cut (IQM) | vibration ratio | no-harm | "
-        "nominal plant vs composite |",
+        "nominal plant: cut |",
         "|---|---|---|---|---|---|---|",
     ]
     for name, r in summary.items():
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(
             f"| {name} | {r['tracking_rms_mean']:.4f} | {100 * r['cut_mean']:+.1f} % [{100 * lo:+.1f}, {100 * hi:+.1f}]"
             f" | {100 * r['cut_iqm']:+.1f} % | {r['vibration_ratio']:.2f} | {100 * r['no_harm']:.0f} % | "
-            f"{100 * r['nominal_vs_composite']:+.1f} % |"
+            f"{100 * r['nominal_cut']:+.1f} % |"
         )
     lines += [
         "",

@@ -349,19 +349,24 @@ def headline_table() -> str:
     if rep:
         r = rep["results"]
         c = r["controllers"]["composite"]
+        met = _met(r, "rms_tracking_error_after_1s"), _met(r, "vibration_ratio")
         rows.append(f"| paper's experiment: composite tracking RMS after 1 s (target < 0.03 rad) | "
-                    f"{c['rms_tracking_error_after_1s']:.4f} rad | `flexarm reproduce` |")  # fmt: skip
+                    f"{c['rms_tracking_error_after_1s']:.4f} rad{met[0]} | `flexarm reproduce` |")  # fmt: skip
         rows.append(f"| paper's experiment: vibration, computed torque alone / composite (target ≥ 5) | "
-                    f"{r['vibration_ratio']:.1f}× | `flexarm reproduce` |")  # fmt: skip
+                    f"{r['vibration_ratio']:.1f}×{met[1]} | `flexarm reproduce` |")  # fmt: skip
     if arm:
         r = arm["results"]
         rows.append(f"| two-link arm: composite tracking / ablation's (target ≤ 1.1), end-effector vibration, "
-                    f"ablation / composite (target ≥ 5) | {r['tracking_ratio']:.2f}× / {r['vibration_ratio']:.2f}× | "
+                    f"ablation / composite (target ≥ 5) | {r['tracking_ratio']:.2f}×{_met(r, 'tracking_ratio')} / "
+                    f"{r['vibration_ratio']:.2f}×{_met(r, 'vibration_ratio')} | "
                     "`flexarm reproduce --env FlexArm-v0` |")  # fmt: skip
     if rob:
-        comb = next(x for x in rob["results"]["rows"] if x["scenario"] == "combined" and x["controller"] == "composite")
-        rows.append(f"| composite on the `combined` mismatch scenario: tracking error × nominal | "
-                    f"{comb['rms_tracking_error_after_1s_ratio']:.2f}× | `flexarm evaluate` |")  # fmt: skip
+        by = {(x["scenario"], x["controller"]): x for x in rob["results"]["rows"]}
+        comb, nom = by[("combined", "composite")], by[("nominal", "composite")]
+        key = "rms_tracking_error_after_1s"
+        rows.append(f"| composite on the `combined` mismatch scenario: RMS tracking error after 1 s (× nominal¹) | "
+                    f"{comb[f'{key}_iqm']:.4f} rad ({comb[f'{key}_ratio']:.2f}× its nominal {nom[f'{key}_iqm']:.4f} "
+                    "rad) | `flexarm evaluate` |")  # fmt: skip
     cmp = compare_rows()
     nmpc = compare_rows(NMPC_COMPARE).get("nmpc")
     if nmpc:
@@ -384,6 +389,12 @@ def headline_table() -> str:
                 rows.append(f"| batched env, N = {n}: env-steps/s vs Gymnasium's CartPole-v1 vector env | "
                             f"{r[f'vector{n}/FlexLink-v0'] / r[f'vector{n}/CartPole-v1']:.2f}× | speed |")  # fmt: skip
     return "\n".join(rows)
+
+
+def _met(result: dict[str, Any], target: str) -> str:
+    """ " (met)" or " (**not met**)" for a target of a reproduction's metrics.json; "" if it has no such target."""
+    t = result.get("targets", {}).get(target)
+    return "" if t is None else " (met)" if t["met"] else " (**not met**)"
 
 
 def write_readme_table() -> None:

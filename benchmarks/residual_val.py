@@ -6,7 +6,8 @@ For each run folder of ``flexarm train`` (its final policy, or ``--best`` EvalCa
 ``--plants`` of ``flexarm_env.VAL_SEEDS`` (randomised ``combined``, medium) the tracking cut against the nominal
 composite (``1 - mean(error) / mean(error of the composite)``, error = RMS after 1 s; an episode that ended before
 1 s counts its whole run), the vibration ratio (RMS of the tip deflection above 3 Hz after 0.5 s), no-harm and the
-terminated share; on the nominal plant the tracking error and the vibration against the composite's (+ = worse).
+terminated share; on the nominal plant the cut and the vibration ratio against the composite's (a positive cut is a
+lower error, as everywhere).
 This is where the residual's reward, penalties and base were chosen (docs/residual_rl.md, settings A to F, and the
 from-scratch runs); it never touches a test plant.
 """
@@ -52,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         e, v, t = evaluate(factory, "combined", seeds)
         n, nv, _ = evaluate(factory, "nominal", [0])
         print(f"{name}: cut {100 * (1 - e.mean() / e0.mean()):.1f} %, vibration {np.nanmean(v) / v0.mean():.2f}x, "
-              f"no-harm {100 * np.mean((e <= e0) & ~t):.0f} %, terminated {100 * t.mean():.0f} %; nominal error "
-              f"{100 * (n[0] / n0[0] - 1):+.1f} %, nominal vibration {nv[0] / nv0[0]:.2f}x", flush=True)  # fmt: skip
+              f"no-harm {100 * np.mean((e <= e0) & ~t):.0f} %, terminated {100 * t.mean():.0f} %; nominal cut "
+              f"{100 * (1 - n[0] / n0[0]):+.1f} %, nominal vibration {nv[0] / nv0[0]:.2f}x", flush=True)  # fmt: skip
     return 0
 
 

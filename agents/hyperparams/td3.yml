@@ -45,6 +45,6 @@ FlexLinkResidual-v0:
 # flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
 # --eval-episodes and --save-freq on its command line instead)
 flexarm_train:
-  eval_freq: 5000             # agent steps between evaluations on the held-out test plants
+  eval_freq: 5000             # agent steps between evaluations on the validation plants (VAL_SEEDS)
   n_eval_episodes: 5
   checkpoint_freq: 25000
