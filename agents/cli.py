@@ -180,6 +180,7 @@ def _add_reproduce(sub: Any) -> None:
     _modes_argument(rep, "of the plant and of the controller's design model")
     _observation_argument(rep)
     rep.add_argument("--strict", action="store_true", help="exit with status 1 if a target is not met (default: 0)")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(handler=_cmd_reproduce, parser=rep, usage_via_parser=True)
 
 
@@ -308,15 +309,17 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         raise CommandError("argument --observation: FlexArm-v0's reproduction runs on the state")
     duration = (10.0 if arm else 5.0) if args.duration is None else args.duration
     out = make_out(args.out)
-    with _staging(out) as stage:  # written into a scratch folder, each file then renamed into --out
+    stages = ["the composite and its ablation", "the figures", *([] if arm else ["the fast loop on the deviation"])]
+    with _staging(out) as stage, _progress_bar(stages, args.no_progress) as bar:  # files renamed into --out after
         if arm:
             from baselines.arm_reproduce import run_arm_reproduction
 
-            result = run_arm_reproduction(stage, duration=duration, n_modes=args.modes)
+            result = run_arm_reproduction(stage, duration=duration, n_modes=args.modes, progress=bar.advance)
         else:
             from baselines.reproduce import run_reproduction
 
-            result = run_reproduction(stage, duration=duration, n_modes=args.modes, observation=args.observation)
+            result = run_reproduction(stage, duration=duration, n_modes=args.modes, observation=args.observation,
+                                      progress=bar.advance)  # fmt: skip
         _fix_paths(stage / "metrics.json", out)
         for path in stage.iterdir():
             os.replace(path, out / path.name)

@@ -257,15 +257,28 @@ _FILE_NOTES = {
 }
 
 
-def _not_written(cfg: TrainConfig, files: dict[str, str]) -> dict[str, str]:
+def _close_logs(model: Any, tb: Path) -> None:
+    """Close SB3's log files and drop any left empty (a run too short for a log row, or a full disk), so that the
+    folder holds no 0-byte file that reads as a log."""
+    try:
+        model.logger.close()
+    except OSError:  # a full disk: what it could not flush is lost either way
+        pass
+    for path in tb.glob("*.csv") if tb.is_dir() else ():
+        if path.stat().st_size == 0:
+            path.unlink()
+
+
+def _not_written(cfg: TrainConfig, out: Path) -> dict[str, str]:
     """Why each file of a run folder that a run did not write is missing (a short run has no evaluation yet)."""
     why = {
         "best_policy.json": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
         "best_model.zip": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
         "evaluations.npz": f"no evaluation yet: the first comes after eval_freq = {cfg.eval_freq} agent steps",
         "vecnormalize.pkl": "normalize is off: the observation is not normalised",
+        "tb/progress.csv": "no log row yet: SB3 writes one every few episodes",
     }
-    return {name: text for name, text in why.items() if name not in files}
+    return {name: text for name, text in why.items() if not (out / name).exists()}
 
 
 class TrainingInterrupted(Exception):
@@ -654,6 +667,7 @@ def _run(cfg: TrainConfig, seed: int, out: Path, from_scratch: bool, progress_ba
             s.env.close()
             s.eval_env.close()
             shutil.rmtree(out / SCRATCH_EVAL, ignore_errors=True)
+            _close_logs(s.model, out / "tb")
         if stop.set:
             raise TrainingInterrupted(out, stop.signal_name, s.warm_done + int(s.model.num_timesteps))
     return path
@@ -720,8 +734,9 @@ def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | Non
         "agent_steps_per_second": steps / total if total > 0 and not s.resumed else None,
         "torch_threads": torch_threads,
     }
+    _close_logs(s.model, out / "tb")
     run["files"] = files_that_exist(out, _FILE_NOTES)
-    run["files_not_written"] = _not_written(cfg, run["files"])
+    run["files_not_written"] = _not_written(cfg, out)
     write_json(out / "run.json", run)
     return path
 

@@ -106,15 +106,17 @@ def arm_targets_met(m_c: dict[str, float], m_a: dict[str, float], early: int) ->
 
 
 def run_arm_reproduction(
-    out_dir: str | Path, duration: float = 10.0, n_modes: Any = 2, seed: int = 0, dpi: int = 100
+    out_dir: str | Path, duration: float = 10.0, n_modes: Any = 2, seed: int = 0, dpi: int = 100, progress: Any = None
 ) -> dict[str, Any]:
     """Run :func:`simulate_arm`, write its figures and ``metrics.json`` into ``out_dir`` and return the dict
     (with ``"files"``, the written paths, and ``"wall_time_s"``); keys as :func:`baselines.reproduce.run_reproduction`
-    where they mean the same."""
+    where they mean the same. ``progress(what)``, if given, is called after the runs and after the figures."""
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tick = progress or (lambda what: None)
     rep = simulate_arm(duration, n_modes, seed)
+    tick("the composite and its ablation")
     u = rep.env.unwrapped
     m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
     early = int(bool(rep.composite_traj["terminated"])) + int(bool(rep.ablation_traj["terminated"]))
@@ -127,6 +129,7 @@ def run_arm_reproduction(
         "path": plot_end_effector_path(runs),
     }
     files = save_figures(figures, out, FIGURE_FILES, dpi)
+    tick("the figures")
     result: dict[str, Any] = {
         "experiment": "the composite controller of Wang et al. on the n-link arm (De Luca & Siciliano's by default)",
         "package_version": package_version(),

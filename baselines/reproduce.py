@@ -82,6 +82,8 @@ FIGURE_FILES = {
     "tip_vibration": "tip_vibration.png",
 }
 METRICS_FILE = "metrics.json"
+STAGES = ("the composite and its ablation", "the figures", "the fast loop on the manifold deviation")
+"""What :func:`run_reproduction` reports to ``progress`` as it goes, in order."""
 
 # one colour per controller in every figure (the shared palette of baselines.plots)
 LABELS = {"composite": "composite (τs + τf)", "computed_torque": "ablation (τs only)"}
@@ -276,8 +278,10 @@ def run_reproduction(
     seed: int = 0,
     dpi: int = 100,
     observation: str = "state",
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Run the section-5 experiment, write its figures and ``metrics.json`` into ``out_dir`` and return the dict.
+    ``progress(what)``, if given, is called after each of its :data:`STAGES` (the runs, the variant, the figures).
 
     Parameters
     ----------
@@ -302,7 +306,9 @@ def run_reproduction(
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tick = progress or (lambda what: None)
     rep = simulate(duration, n_modes, seed, observation)
+    tick(STAGES[0])
     u = rep.env.unwrapped
     m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
     ratio = m_a["vibration_rms"] / m_c["vibration_rms"] if m_c["vibration_rms"] > 0 else float("inf")
@@ -314,6 +320,7 @@ def run_reproduction(
         "tip_vibration": plot_tip_vibration(rep.composite_traj, rep.ablation_traj, rep.composite),
     }
     files = save_figures(figures, out, FIGURE_FILES, dpi)
+    tick(STAGES[1])
 
     result: dict[str, Any] = {
         "experiment": "Wang et al., 'A Simple Compound Control Method for Flexible-link Manipulator', sec. 5",
@@ -335,7 +342,7 @@ def run_reproduction(
         "vibration_ratio": ratio,
         "vibration_ratio_definition": "computed_torque (ablation) vibration_rms / composite vibration_rms",
         "design": design_summary(rep.composite),
-        "variants": fast_on_deviation_variant(rep.env, rep.composite_traj, seed),
+        "variants": _ticked(fast_on_deviation_variant(rep.env, rep.composite_traj, seed), tick, STAGES[2]),
         "targets": targets_met(m_c, ratio),
     }
     result["all_targets_met"] = all(t["met"] for t in result["targets"].values())
@@ -344,6 +351,11 @@ def run_reproduction(
     result["wall_time_s"] = time.perf_counter() - start
     write_json(out / METRICS_FILE, result)
     return result
+
+
+def _ticked(value: Any, tick: Any, what: str) -> Any:
+    tick(what)
+    return value
 
 
 def steady_error_swing(traj: dict[str, np.ndarray], period: float = 1.0) -> float:

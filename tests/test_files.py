@@ -111,6 +111,7 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_no_truncated_policy(tmp_pat
     line = _one_line(capsys, ["train", "--timesteps", "60", "--seed", "1", "--out", str(out), *TINY])
     assert f"cannot write {out / 'policy.pt'}: No space left on device (ENOSPC)" in line
     assert not (out / "policy.pt").exists() and not (out / "policy.json").exists()
+    assert not [p for p in (out / "tb").iterdir() if p.suffix == ".csv" and p.stat().st_size == 0]  # no empty log
 
 
 @needs_dev_full
@@ -168,9 +169,14 @@ def test_run_json_lists_the_files_that_exist_and_train_prints_its_val_figure(tmp
     assert run["files"] and all((out / name.rstrip("/")).exists() for name in run["files"])
     assert "best_policy.json" not in run["files"]  # no evaluation ran (eval_freq 100000): no best policy
     assert {"policy.json", "model.zip", "checkpoints/", "tb/"} <= set(run["files"])
+    missing = run["files_not_written"]  # and run.json says why each file is missing
+    assert "after eval_freq = 100000 agent steps" in missing["best_policy.json"] and "evaluations.npz" in missing
+    assert not [p for p in (out / "tb").iterdir() if p.stat().st_size == 0]  # a 60-step run logs no row: no file
+    assert ("tb/progress.csv" in missing) != (out / "tb" / "progress.csv").is_file()
     printed = capsys.readouterr().out
     (val,) = [ln for ln in printed.splitlines() if ln.startswith("VAL (")]
     assert "VAL_SEEDS[:1]" in val and "RMS tracking error after 1 s" in val and "the composite alone" in val
+    assert "% lower than the composite's" in val or "% higher than the composite's" in val
 
 
 def test_the_lock_is_released_and_a_refused_run_leaves_no_folder(tmp_path, capsys):

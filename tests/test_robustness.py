@@ -319,7 +319,7 @@ def test_cli_evaluate_randomize_all_keeps_nominal_and_randomisable(tmp_path: Pat
         (["evaluate", "--controller", "pd", "--level", "extreme"], ["--level", "invalid choice"]),
         (["sweep", "--controller", "pd", "--param", "gravity", "--values", "1"], ["--param", "invalid choice"]),
         (["sweep", "--controller", "all", "--param", "delay", "--values", "0"], ["--controller", "invalid choice"]),
-        (["sweep", "--controller", "pd", "--param", "payload_mass", "--values", "-1"], ["--values", ">= 0"]),
+        (["sweep", "--controller", "pd", "--param", "payload_mass", "--values", "-1"], ["--values", "in [0, 10] [kg]"]),
     ],
 )
 def test_cli_rejects_bad_arguments(
