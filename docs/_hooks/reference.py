@@ -50,15 +50,21 @@ def _walk(module: griffe.Module):
         yield from _walk(sub)
 
 
-def _definitions(name: str) -> list[str]:
-    """Every module of the four packages that defines ``name`` itself (not by an import)."""
-    found = []
+@cache
+def _index() -> dict[str, list[str]]:
+    """Name -> every dotted path of the four packages that defines it itself (not by an import), built once."""
+    index: dict[str, list[str]] = {}
     for top in _modules().values():
         for mod in _walk(top):
-            member = mod.members.get(name)
-            if member is not None and not member.is_alias:
-                found.append(f"{mod.path}.{name}")
-    return found
+            for name, member in mod.members.items():
+                if not member.is_alias:
+                    index.setdefault(name, []).append(f"{mod.path}.{name}")
+    return index
+
+
+def _definitions(name: str) -> list[str]:
+    """Every module of the four packages that defines ``name`` itself (not by an import)."""
+    return list(_index().get(name, []))
 
 
 @cache
