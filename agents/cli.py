@@ -59,6 +59,7 @@ from agents.cli_common import (
 from baselines.catalog import CONTROLLER_CLASSES, SWEEP_PARAMS
 from baselines.competitors import COMPETITORS
 from flexarm_env.scenarios import NOMINAL
+from flexarm_env.task import DEFAULT_DT
 
 __all__ = ["CommandError", "build_parser", "check_out", "main", "require_agents_extra"]
 
@@ -179,6 +180,7 @@ def _add_reproduce(sub: Any) -> None:
     _modes_argument(rep, "of the plant and of the controller's design model")
     _observation_argument(rep)
     rep.add_argument("--strict", action="store_true", help="exit with status 1 if a target is not met (default: 0)")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(handler=_cmd_reproduce, parser=rep, usage_via_parser=True)
 
 
@@ -293,8 +295,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", default=None, choices=sorted(flexarm_env.REFERENCES), metavar="NAME",
                    help=f"reference trajectory, one of: {', '.join(sorted(flexarm_env.REFERENCES))} "
                    "(default: sine, the paper's sin 2 pi t; on FlexArm-v0 the env's per-joint default)")  # fmt: skip
-    p.add_argument("--duration", type=seconds(0.0), default=5.0, metavar="S",
-                   help=f"episode length in seconds, in (0, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
+    p.add_argument("--duration", type=seconds(DEFAULT_DT, open_low=False), default=5.0, metavar="S",
+                   help=f"episode length in seconds, from one control period to {DURATION_MAX:g}: in "
+                   f"[{DEFAULT_DT:g}, {DURATION_MAX:g}] (default: 5)")  # fmt: skip
     _modes_argument(p, "of the plant and of the controllers' design model")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -306,15 +309,17 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         raise CommandError("argument --observation: FlexArm-v0's reproduction runs on the state")
     duration = (10.0 if arm else 5.0) if args.duration is None else args.duration
     out = make_out(args.out)
-    with _staging(out) as stage:  # written into a scratch folder, each file then renamed into --out
+    stages = ["the composite and its ablation", "the figures", *([] if arm else ["the fast loop on the deviation"])]
+    with _staging(out) as stage, _progress_bar(stages, args.no_progress) as bar:  # files renamed into --out after
         if arm:
             from baselines.arm_reproduce import run_arm_reproduction
 
-            result = run_arm_reproduction(stage, duration=duration, n_modes=args.modes)
+            result = run_arm_reproduction(stage, duration=duration, n_modes=args.modes, progress=bar.advance)
         else:
             from baselines.reproduce import run_reproduction
 
-            result = run_reproduction(stage, duration=duration, n_modes=args.modes, observation=args.observation)
+            result = run_reproduction(stage, duration=duration, n_modes=args.modes, observation=args.observation,
+                                      progress=bar.advance)  # fmt: skip
         _fix_paths(stage / "metrics.json", out)
         for path in stage.iterdir():
             os.replace(path, out / path.name)
@@ -375,13 +380,11 @@ def _test_seeds(args: argparse.Namespace) -> tuple[list[int], str]:
     from agents.cli_common import SeedItem
 
     items = args.seeds if args.seeds is not None else [SeedItem((0, 10, False))]
-    return select_seeds(items, flexarm_env.TEST_SEEDS, TEST_SEED_SET, args.seed_offset, legacy_count=True)
+    return select_seeds(items, flexarm_env.TEST_SEEDS, TEST_SEED_SET, args.seed_offset, bare_count=True)
 
 
 def _check_samples(n_seeds: int, duration: float) -> None:
     """A usage error if one batched rollout would record more than SAMPLES_MAX samples (its memory)."""
-    from flexarm_env.task import DEFAULT_DT
-
     steps = round(duration / DEFAULT_DT)
     samples = steps * (n_seeds + 10)
     if samples > SAMPLES_MAX:
@@ -460,6 +463,17 @@ def _evaluate_scenarios(args: argparse.Namespace) -> list[str]:
     return scenarios
 
 
+def _check_runs_on(competitor: Any, arm: bool, observation: str) -> None:
+    """A usage error, before anything runs, if the controller does not run on the env or its observation."""
+    name = competitor.name
+    if arm and not competitor.arms:
+        raise CommandError(f"argument --controller: {name!r} runs on the one-link arm only: "
+                           f"{competitor.one_link_only_because}")  # fmt: skip
+    if arm and observation == "sensors" and competitor.arm_state_only_because:
+        raise CommandError(f"argument --observation: {name!r} runs on FlexArm-v0's state observation only: "
+                           f"{competitor.arm_state_only_because}; use --observation state")  # fmt: skip
+
+
 def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
     """``{name: factory or name}`` of ``--controller`` (and ``--model``), every option combination checked."""
     if args.address is not None and args.backend != "ray":
@@ -474,9 +488,8 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
         sensors = getattr(args, "observation", "state") == "sensors"
         names = [n for n, c in COMPETITORS.items() if n in CONTROLLERS and c.installed
                  and (not arm or c.arms) and (not sensors or c.any_observation)]  # fmt: skip
-    elif arm and args.controller in COMPETITORS and not COMPETITORS[args.controller].arms:
-        raise CommandError(f"argument --controller: {args.controller!r} runs on the one-link arm only: "
-                           f"{COMPETITORS[args.controller].one_link_only_because}")  # fmt: skip
+    elif args.controller in COMPETITORS:
+        _check_runs_on(COMPETITORS[args.controller], arm, getattr(args, "observation", "state"))
     if arm and args.controller == RESIDUAL:
         raise CommandError("argument --controller: no residual policy runs on FlexArm-v0")
     if args.controller != RESIDUAL:
@@ -485,9 +498,13 @@ def _evaluate_controllers(args: argparse.Namespace) -> dict[str, Any]:
     from agents.policy import residual_controller_factory  # imports torch and SB3
 
     try:
-        return {RESIDUAL: residual_controller_factory(args.model, trust_pickle=args.trust_pickle)}
+        factory = residual_controller_factory(args.model, trust_pickle=args.trust_pickle)
     except ModelLoadError as exc:
         raise CommandError(f"argument --model: {exc}") from None
+    if factory.observation != args.observation:
+        raise CommandError(f"argument --observation: the model {args.model} reads the {factory.observation!r} "
+                           f"observation it was trained on; use --observation {factory.observation}")  # fmt: skip
+    return {RESIDUAL: factory}
 
 
 def _progress_bar(runs: list[str], disable: bool) -> Any:
@@ -568,7 +585,7 @@ def _write_evaluation(out: Path, rows: list[dict[str, Any]], results: Mapping[An
                                                         ("json", "json"))}  # fmt: skip
     with atomic_path(files["csv"]) as tmp:
         robustness.write_csv(rows, tmp)
-    write_text(files["markdown"], robustness.markdown_table(rows) + "\n")
+    write_text(files["markdown"], f"{robustness.markdown_table(rows)}\n\n{robustness.NOMINAL_RATIO_NOTE}.\n")
     with atomic_path(files["figure"]) as tmp:
         robustness.plot_robustness(rows, tmp)
     data = {"command": "evaluate", "package_version": package_version(), "config": config, "rows": rows,
@@ -589,9 +606,16 @@ def _print_evaluation(args: argparse.Namespace, names: list[str], seed_set: str,
         "bootstrap CI] over the seeds, x nom = IQM / same controller's IQM on nominal"
     )
     print(table(("scenario", "controller", *_SUMMARY_HEADER), _summary_rows(rows, "scenario")))
+    print(_robustness_note())
     print(f"\nwall time: {wall:.1f} s; files in {out.resolve()}:")
     for path in files.values():
         print(f"  {path.name}")
+
+
+def _robustness_note() -> str:
+    from baselines.robustness import NOMINAL_RATIO_NOTE
+
+    return NOMINAL_RATIO_NOTE.replace("× nominal", "x nom") + "."
 
 
 def _sweep_plants(args: argparse.Namespace) -> list[Any]:
@@ -603,13 +627,13 @@ def _sweep_plants(args: argparse.Namespace) -> list[Any]:
         raise CommandError(f"argument --values: {len(args.values)} values; at most {SWEEP_VALUES_MAX}")
     plants = []
     for v in args.values:
-        try:
-            plants.append(robustness.sweep_plant(args.param, v))  # the parameter's own rule first (>= 0, > 0)
-        except ValueError as exc:
-            raise CommandError(f"argument --values: {exc}") from None
         if not low <= v <= high:
             raise CommandError(f"argument --values: {args.param} must be in [{low:g}, {high:g}] "
                                f"[{SWEEP_PARAMS[args.param][1]}], got {v:g}")  # fmt: skip
+        try:
+            plants.append(robustness.sweep_plant(args.param, v))  # then the parameter's own rule (> 0 for a scale)
+        except ValueError as exc:
+            raise CommandError(f"argument --values: {exc}") from None
     return plants
 
 
@@ -719,13 +743,16 @@ def _scratch_only(path: Path) -> bool:
 
 
 def _one_line(exc: BaseException) -> tuple[int, str]:
-    """The exit status and the one-line message of an expected error."""
+    """The exit status and the one-line message of an expected error: a usage error, a file the command cannot
+    use, a value the library refuses (its ValueError), a full disk; an interruption."""
     from agents.config import ConfigError
     from agents.model_io import ModelLoadError
 
     if isinstance(exc, CommandError):
         return exc.status, str(exc)
     if isinstance(exc, (ConfigError, ModelLoadError)):
+        return 2, " ".join(str(exc).split())
+    if isinstance(exc, ValueError):  # a setting the library refused (each check names the value and its range)
         return 2, " ".join(str(exc).split())
     if isinstance(exc, OSError):  # a full disk, a read-only folder, a locked run folder, ...
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
@@ -734,8 +761,9 @@ def _one_line(exc: BaseException) -> tuple[int, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run a parsed subcommand; an expected error becomes one line on stderr and the exit status (no traceback),
-    and a failed command removes the ``--out`` folder it created if nothing is in it. The classical commands'
+    """Run a parsed subcommand; an expected error (:func:`_one_line`: a usage error, a refused file or value, a
+    full disk, an interruption) becomes one line on stderr and the exit status (no traceback), and a failed command
+    removes the ``--out`` folder it created if nothing is in it. The classical commands'
     usage errors exit through argparse (``SystemExit(2)``, with the ``--help`` hint), as argument errors do."""
     prog = f"flexarm {args.command}" if getattr(args, "command", None) else "flexarm"
     out = getattr(args, "out", None)
@@ -743,11 +771,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         status, message = args.handler(args), None
     except (CommandError, ValueError, OSError, KeyboardInterrupt) as exc:
-        from agents.config import ConfigError
-        from agents.model_io import ModelLoadError
-
-        if isinstance(exc, ValueError) and not isinstance(exc, (ConfigError, ModelLoadError)):
-            raise
         status, message = _one_line(exc)
         usage = isinstance(exc, CommandError) and status == 2 and getattr(args, "usage_via_parser", False)
     if status not in (0, 1) and created and _scratch_only(Path(out)):
