@@ -28,6 +28,7 @@ PARAM_RANGES: dict[str, tuple[float, float, str]] = {
     "flexural_rigidity": (0.0, 1e15, "N m^2"),
     "hub_inertia": (0.0, 1e12, "kg m^2"),
     "hub_mass": (0.0, 1e12, "kg"),
+    "stator_inertia": (0.0, 1e12, "kg m^2"),
     "payload_mass": (0.0, 1e12, "kg"),
     "payload_inertia": (0.0, 1e12, "kg m^2"),
     "gravity": (0.0, 1e3, "m/s^2"),

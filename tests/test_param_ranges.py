@@ -28,6 +28,10 @@ LINK_CASES = [  # (name, keyword arguments of FlexLinkParams / LinkParams, the m
     ("damping too many", {"modal_damping": (0.01,) * 11}, r"modal_damping must have at most 10 ratios"),
     ("gauge off the beam", {"strain_gauge_position": 2e3}, r"strain_gauge_position must be finite and >= 0 and <="),
 ]
+ARM_LINK_CASES = [  # LinkParams only
+    ("stator inertia huge", {"stator_inertia": HUGE}, r"stator_inertia must be finite and >= 0 and <= 1e\+12"),
+    ("stator inertia negative", {"stator_inertia": -1e-3}, r"stator_inertia must be finite and >= 0"),
+]
 PAYLOAD_CASES = [  # also on ArmParams
     ("payload mass huge", {"payload_mass": HUGE}, r"payload_mass must be finite and >= 0 and <= 1e\+12 \[kg\]"),
     ("payload inertia huge", {"payload_inertia": HUGE}, r"payload_inertia must be finite and >= 0 and <= 1e\+12"),
@@ -53,7 +57,8 @@ def test_flexlink_v0_refuses_each_parameter_out_of_range(case, kw, pattern):
                      pattern)  # fmt: skip
 
 
-@pytest.mark.parametrize(("case", "kw", "pattern"), LINK_CASES, ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(("case", "kw", "pattern"), LINK_CASES + ARM_LINK_CASES,
+                         ids=lambda x: x if isinstance(x, str) else "")  # fmt: skip
 def test_flexarm_v0_refuses_each_link_parameter_out_of_range(case, kw, pattern):
     kw = {**kw, "strain_gauge_position": min(kw.get("strain_gauge_position", 0.0), 1e3)}
     _refused_at_once(lambda: gym.make("FlexArm-v0", params=ArmParams(links=(LinkParams(**kw), LinkParams()))),
