@@ -13,8 +13,13 @@ A decision runs ``decision_period`` steps of the inner ``FlexLinkVectorEnv``; a 
 frozen=...)``), as the single env cuts its hold there. Autoreset is Gymnasium's ``NEXT_STEP``: the decision after
 a sub-env ended resets it (its action is ignored) and returns its first observation with reward 0 and both flags
 False. ``reset(options={"reset_mask": mask})`` resets the chosen sub-envs at once (the SB3 adapter,
-:class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`, uses it). ``nominal_fraction`` (a mixture of plants per episode) is
-not available here: one ``FlexLinkVectorEnv`` runs one scenario.
+:class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`, uses it).
+
+``nominal_fraction`` f > 0 (the training mixture of plants): the last ``f * num_envs`` sub-envs run the nominal
+plant and the others the scenario, each group in its own ``FlexLinkVectorEnv`` (:class:`VectorScenarioMixture`),
+so a fraction f of the sub-envs, and of the episodes up to the terminations, is nominal, as the single env's
+:class:`agents.residual.ScenarioMixture` draws it per episode with probability f; ``f * num_envs`` must be a whole
+number. Sub-env i of either group is the single env on that group's plant reset with seed ``seed + i``.
 
 ``info`` holds the inner env's batched info of each sub-env's last env step, plus ``tau_base``, ``tau_residual``,
 ``tau_total`` and ``env_steps`` (N,) and the held steps' traces ``hold_tip_deflection``,
@@ -24,6 +29,7 @@ not available here: one ``FlexLinkVectorEnv`` runs one scenario.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -31,16 +37,151 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from agents.features import EPISODE, POLICY, SHAPING, ResidualConfig, ResidualFeatures
+from agents.features import EPISODE, PLANTS, POLICY, SHAPING, ResidualConfig, ResidualFeatures
 from agents.residual import check_settings
 from agents.shaping import RewardShapingVector
 from flexarm_env.env import check_action
 from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
-__all__ = ["FlexLinkResidualVectorEnv", "make_residual_vector_env"]
+__all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_residual_vector_env"]
 
 HOLD_KEYS = ("tip_deflection", "tip_deflection_rate", "tau_residual")
+# the keyword arguments that choose the plant, which the nominal group of a mixture drops (as ScenarioMixture does)
+PLANT_KEYS = ("scenario", "level", "randomize", "plant")
+
+
+class VectorScenarioMixture:
+    """Several ``FlexLinkVectorEnv`` side by side as one batched env: sub-env i of the mixture is sub-env
+    ``i - offset`` of the group it falls in (the groups in order). The groups share the nominal model, dt, modes,
+    torque limit and observation layout; controllers see the first group's nominal model. It has the methods of a
+    ``FlexLinkVectorEnv`` that :class:`FlexLinkResidualVectorEnv` calls (``reset`` with a ``reset_mask``, ``step``
+    with ``frozen``); each info array is the groups' arrays joined (:class:`_JoinedInfo`)."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, envs: list[FlexLinkVectorEnv]) -> None:
+        if not envs:
+            raise ValueError("give at least one FlexLinkVectorEnv")
+        first = envs[0]
+        for e in envs[1:]:
+            if (e.single_observation_space.shape != first.single_observation_space.shape or e.dt != first.dt
+                    or e.max_torque != first.max_torque or e.n_modes != first.n_modes
+                    or e.observation != first.observation):  # fmt: skip
+                raise ValueError("the envs of a mixture must share the observation layout, dt, max_torque and n_modes")
+        self.envs = list(envs)
+        sizes = [e.num_envs for e in envs]
+        self.num_envs = int(sum(sizes))
+        self.bounds = np.cumsum([0, *sizes])
+        self.groups = [slice(int(a), int(b)) for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+        low = np.min([e.single_observation_space.low for e in envs], axis=0)
+        high = np.max([e.single_observation_space.high for e in envs], axis=0)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.single_action_space = first.single_action_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        for name in ("dt", "max_torque", "n_modes", "n_joints", "observation", "plant", "model"):
+            setattr(self, name, getattr(first, name))
+
+    @property
+    def nominal_model(self):
+        return self.envs[0].nominal_model
+
+    @property
+    def unwrapped(self):
+        return self
+
+    def _join(self, parts: list[tuple]) -> tuple:
+        if len(parts) == 1:
+            return parts[0]
+        obs = np.concatenate([p[0] for p in parts])
+        info = _JoinedInfo([p[-1] for p in parts])
+        return obs, *(np.concatenate([p[i] for p in parts]) for i in range(1, len(parts[0]) - 1)), info
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        """Every sub-env (sub-env i seeded with ``seed + i``, or ``seed[i]``), or those of ``options["reset_mask"]``."""
+        n = self.num_envs
+        seeds = [None] * n if seed is None else [int(seed) + i for i in range(n)] if np.isscalar(seed) else list(seed)
+        if len(seeds) != n:
+            raise ValueError(f"expected {n} seeds, got {len(seeds)}")
+        mask = None if options is None else options.get("reset_mask")
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (n,):
+                raise ValueError(f"reset_mask must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}")
+        parts = []
+        for env, rows in zip(self.envs, self.groups, strict=True):
+            sub = None if options is None else {**options}
+            if mask is not None:
+                sub["reset_mask"] = mask[rows]
+            group_seeds = seeds[rows]
+            parts.append(env.reset(seed=None if all(s is None for s in group_seeds) else group_seeds, options=sub))
+        return self._join(parts)
+
+    def step(self, actions, frozen: np.ndarray | None = None):
+        """One control period of every sub-env (``frozen`` ones hold still, as in ``FlexLinkVectorEnv.step``)."""
+        a = np.asarray(actions)
+        if a.shape[:1] != (self.num_envs,):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.n_joints}), got {a.shape}")
+        parts = [env.step(a[rows], frozen=None if frozen is None else np.asarray(frozen)[rows])
+                 for env, rows in zip(self.envs, self.groups, strict=True)]  # fmt: skip
+        return self._join(parts)
+
+    def plant_summaries(self) -> list[dict[str, Any]]:
+        return [p for env in self.envs for p in env.plant_summaries()]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class _JoinedInfo(Mapping):
+    """The groups' infos as one: each key's arrays stacked by rows when it is first read (a residual env reads two
+    keys every env step and all of them once a decision). A 2-D array whose width differs between the groups (the
+    plant's modal state ``q``, ``q_dot`` when the plants have different numbers of modes) is padded with NaN."""
+
+    def __init__(self, infos: list[dict[str, Any]]) -> None:
+        self._infos = infos
+        self._joined: dict[str, Any] = {}
+
+    def __getitem__(self, key: str) -> Any:
+        value = self._joined.get(key)
+        if value is None:
+            arrays = [info[key] for info in self._infos]
+            width = max(a.shape[1] for a in arrays) if arrays[0].ndim == 2 else None
+            if width is None or all(a.shape[1] == width for a in arrays):
+                value = np.concatenate(arrays)
+            else:
+                value = np.full((sum(a.shape[0] for a in arrays), width), np.nan)
+                start = 0
+                for a in arrays:
+                    value[start : start + a.shape[0], : a.shape[1]] = a
+                    start += a.shape[0]
+            self._joined[key] = value
+        return value
+
+    def __iter__(self):
+        return iter(self._infos[0])
+
+    def __len__(self) -> int:
+        return len(self._infos[0])
+
+
+def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any]) -> Any:
+    """The inner batched env: one ``FlexLinkVectorEnv`` on the scenario, or with ``fraction`` > 0 a
+    :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
+    num_envs = check_int("num_envs", num_envs, minimum=1)
+    if fraction == 0.0:
+        return FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+    n_nominal = fraction * num_envs
+    if abs(n_nominal - round(n_nominal)) > 1e-9:
+        raise ValueError(f"nominal_fraction * num_envs must be a whole number of sub-envs in the batched env, got "
+                         f"{fraction:g} * {num_envs} = {n_nominal:g}")  # fmt: skip
+    n_nominal = int(round(n_nominal))
+    nominal_kwargs = {k: v for k, v in kwargs.items() if k not in PLANT_KEYS}
+    sizes = [(num_envs - n_nominal, kwargs), (n_nominal, nominal_kwargs)]
+    return VectorScenarioMixture([FlexLinkVectorEnv(num_envs=n, max_episode_steps=None, parallel=parallel, **kw)
+                                  for n, kw in sizes if n > 0])  # fmt: skip
 
 
 class FlexLinkResidualVectorEnv(VectorEnv):
@@ -52,7 +193,7 @@ class FlexLinkResidualVectorEnv(VectorEnv):
     base : controller, "composite" or None
         As for :class:`agents.residual.ResidualWrapper`; the controller must take a batch of observations.
     config : ResidualConfig, optional
-        Its ``"policy"`` and ``"episode"`` fields; keyword settings of those groups override it.
+        Its ``"policy"``, ``"episode"`` and ``"plants"`` fields; keyword settings of those groups override it.
     parallel : bool or None
         Passed to the inner ``FlexLinkVectorEnv``.
     **kwargs
@@ -64,12 +205,12 @@ class FlexLinkResidualVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, base: Any = "composite", config: ResidualConfig | None = None,
                  parallel: bool | None = None, **kwargs: Any) -> None:  # fmt: skip
         settings = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
-        check_settings(settings, ResidualConfig.keys(POLICY, EPISODE), "FlexLinkResidualVectorEnv")
+        check_settings(settings, ResidualConfig.keys(POLICY, EPISODE, PLANTS), "FlexLinkResidualVectorEnv")
         config = ResidualConfig() if config is None else config
-        self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE), **settings})
+        self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE, PLANTS), **settings})
         if config.observation == "sensors":  # the policy and the base read the measured outputs only
             kwargs["observation"] = "sensors"
-        self.venv = FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+        self.venv = _plant_groups(num_envs, config.nominal_fraction, parallel, kwargs)
         self.num_envs = self.venv.num_envs
         self.features = f = ResidualFeatures(self.venv, config, base)
         self.dt, self.max_torque, self.n_modes = f.dt, f.max_torque, f.n_modes
@@ -230,11 +371,6 @@ def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
         dt = float(kwargs.get("dt", 1e-3))
         if limit < int(round(config.duration / dt)) // config.decision_period:
             config = ResidualConfig(**{**config.settings(), "duration": limit * config.decision_period * dt})
-    if config.nominal_fraction > 0.0:
-        raise ValueError(
-            "nominal_fraction > 0 (a mixture of plants) is not available in the batched env: one FlexLinkVectorEnv "
-            "runs one scenario; use gymnasium.make (single envs) for it"
-        )
     kwargs.pop("render_mode", None)
     env: VectorEnv = FlexLinkResidualVectorEnv(num_envs, config=config, **kwargs)
     if config.shaped:

@@ -12,7 +12,8 @@ Gymnasium vector env resets on the *next* step instead. The adapter resets the f
 once (``reset(options={"reset_mask": ...})``), so SB3 sees its own semantics. Each sub-env's info dict holds the
 env's info keys (``info_keys=None``, the default: every key the env reports for that sub-env), or only the keys in
 ``info_keys``: building N dicts each step is the expensive part at large N, so ``info_keys=()`` gives only SB3's
-own keys.
+own keys. ``reset_seeds`` (one seed per sub-env) reseeds every ``reset()`` with them, so that each evaluation on a
+fixed list of plants runs the same episodes (as :class:`agents.residual.TestSeedReset` does for one env).
 
 Requires stable-baselines3 (the ``agents`` extra).
 """
@@ -53,6 +54,7 @@ class FlexLinkSB3VecEnv(VecEnv):
         *,
         num_envs: int | None = None,
         info_keys: Sequence[str] | None = None,
+        reset_seeds: Sequence[int] | None = None,
         **env_kwargs: Any,
     ) -> None:
         if venv is None:
@@ -66,21 +68,27 @@ class FlexLinkSB3VecEnv(VecEnv):
             )
         self.venv = venv
         self.info_keys = None if info_keys is None else tuple(info_keys)
+        self.reset_seeds = None if reset_seeds is None else [int(s) for s in reset_seeds]
+        if self.reset_seeds is not None and len(self.reset_seeds) != venv.num_envs:
+            raise ValueError(
+                f"reset_seeds must give one seed per sub-env ({venv.num_envs}), got {len(self.reset_seeds)}"
+            )
         self._actions: np.ndarray | None = None
         self.render_mode = getattr(venv, "render_mode", None)
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
 
     @classmethod
-    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] | None = None, **kwargs: Any
-                 ) -> FlexLinkSB3VecEnv:  # fmt: skip
-        """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties included) as an SB3 ``VecEnv``."""
+    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] | None = None,
+                 reset_seeds: Sequence[int] | None = None, **kwargs: Any) -> FlexLinkSB3VecEnv:  # fmt: skip
+        """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties and the nominal mixture included)
+        as an SB3 ``VecEnv``."""
         from agents.residual_vector import make_residual_vector_env
 
-        return cls(make_residual_vector_env(num_envs, **kwargs), info_keys=info_keys)
+        return cls(make_residual_vector_env(num_envs, **kwargs), info_keys=info_keys, reset_seeds=reset_seeds)
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:
-        seeds = self._seeds
+        seeds = self._seeds if self.reset_seeds is None else self.reset_seeds
         seed = None if all(s is None for s in seeds) else [None if s is None else int(s) for s in seeds]
         obs, _ = self.venv.reset(seed=seed)
         self._reset_seeds()

@@ -84,7 +84,7 @@ from agents.policy import (
     ResidualPolicy,
     residual_controller_factory,
 )
-from agents.residual import TestSeedReset, make_residual_env
+from agents.residual import make_residual_env
 from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
 __all__ = [
@@ -127,24 +127,32 @@ def env_kwargs(cfg: TrainConfig, from_scratch: bool = False) -> dict[str, Any]:
 
 
 def make_train_env(cfg: TrainConfig, seed: int, from_scratch: bool = False):
-    """``cfg.n_envs`` residual envs in a DummyVecEnv (Monitor-wrapped), copy i first reset with ``seed + i``."""
-    from stable_baselines3.common.env_util import make_vec_env
+    """``cfg.n_envs`` residual envs in one batched env (:mod:`agents.residual_vector`, with ``nominal_fraction``
+    the last ``nominal_fraction * n_envs`` on the nominal plant) as an SB3 ``VecEnv`` in a ``VecMonitor``; sub-env
+    i first reset with ``seed + i``."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import FlexLinkSB3VecEnv
 
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
         raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
-    kw = env_kwargs(cfg, from_scratch)
-    return make_vec_env(make_residual_env, n_envs=cfg.n_envs, seed=seed, env_kwargs=kw)
+    env = FlexLinkSB3VecEnv.residual(cfg.n_envs, info_keys=(), **env_kwargs(cfg, from_scratch))
+    env.seed(seed)
+    return VecMonitor(env)
 
 
 def make_eval_env(cfg: TrainConfig, seeds: Sequence[int] | None = None, from_scratch: bool = False):
-    """One residual env that resets on the validation seeds (VAL_SEEDS) in order, in a DummyVecEnv."""
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    """The validation episodes (``VAL_SEEDS[:n_eval_episodes]``) side by side in one batched residual env on the
+    scenario itself (no nominal mixture), in a ``VecMonitor``: every reset seeds sub-env i with ``seeds[i]``, so
+    each evaluation of EvalCallback (one episode per sub-env) runs the same plants."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import FlexLinkSB3VecEnv
 
     seeds = list(VAL_SEEDS[: cfg.n_eval_episodes]) if seeds is None else list(seeds)
     kw = env_kwargs(cfg, from_scratch)
     kw.pop("nominal_fraction", None)  # evaluate on the scenario itself
-    return DummyVecEnv([lambda: Monitor(TestSeedReset(make_residual_env(**kw), seeds))])
+    return VecMonitor(FlexLinkSB3VecEnv.residual(len(seeds), info_keys=(), reset_seeds=seeds, **kw))
 
 
 def zero_init_actor(model: Any) -> None:
@@ -700,24 +708,20 @@ def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) ->
     controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores its
     whole run."""
     from baselines.controllers import CompositeController
-    from baselines.evaluation import metrics, rollout
+    from baselines.evaluation import scored_tracking_error
+    from baselines.robustness import EvalSpec, batched_rollout
 
     env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
-    kw: dict[str, Any] = {k: env_kw[k] for k in ("scenario", "level", "randomize", "reference") if k in env_kw}
-    if env_config.observation == "sensors":
-        kw["observation"] = "sensors"
-    env = gym.make("FlexLink-v0", **kw)
-    policy = CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
+    spec = EvalSpec(level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
+                    reference=env_kw["reference"], observation="sensors" if env_config.observation == "sensors"
+                    else "state")  # fmt: skip
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
-    errors = []
-    for s in seeds:
-        if hasattr(policy, "reset"):
-            policy.reset()
-        traj = rollout(env, policy, seed=s)
-        m = metrics(traj)
-        errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[VAL_METRIC])
-    env.close()
-    return float(np.mean(errors)), seeds
+
+    def factory(env: Any) -> Any:
+        return CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
+
+    episodes = batched_rollout(env_kw["scenario"], factory, seeds, spec)
+    return float(np.mean([scored_tracking_error(e["metrics"]) for e in episodes])), seeds
 
 
 def val_summary(out: str | Path) -> dict[str, Any]:

@@ -107,9 +107,42 @@ def test_frozen_sub_envs_do_not_move():
         venv.step(np.zeros((3, 1)), frozen=np.array([True, False]))
 
 
+def test_the_nominal_mixture_runs_the_last_sub_envs_on_the_nominal_plant():
+    """nominal_fraction 0.5 of 4 sub-envs: sub-envs 0, 1 are the single env on the scenario, 2, 3 on the nominal plant
+    (as ScenarioMixture's nominal member), each reset with seed + i, decision for decision across autoresets."""
+    kw = dict(scenario="combined", randomize=True, max_tracking_error=0.2, scale=300.0, slow_time_constant=0.3,
+              duration=0.3)  # fmt: skip
+    venv = gym.make_vec("FlexLinkResidual-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                        nominal_fraction=0.5, **kw)  # fmt: skip
+    nominal_kw = {k: v for k, v in kw.items() if k not in ("scenario", "randomize")}
+    singles = [make_residual_env(**kw), make_residual_env(**kw), make_residual_env(**nominal_kw),
+               make_residual_env(**nominal_kw)]  # fmt: skip
+    obs, info = venv.reset(seed=20)
+    assert [p["payload_mass"] == FlexLinkEnv().plant_summary()["payload_mass"] for p in info["plant"]] == [
+        False, False, True, True]  # fmt: skip
+    expected = np.array([e.reset(seed=20 + i)[0] for i, e in enumerate(singles)])
+    np.testing.assert_allclose(obs, expected, atol=1e-6)
+    rng = np.random.default_rng(1)
+    pending, ends = [False] * 4, 0
+    for _ in range(80):
+        a = rng.uniform(-1.0, 1.0, (4, 1)).astype(np.float32)
+        obs, reward, terminated, truncated, info = venv.step(a)
+        assert info["q"].shape == (4, 4) and np.isnan(info["q"][2:, 2:]).all()  # the nominal plant has 2 modes
+        for i, env in enumerate(singles):
+            s_obs, s_reward, s_term, s_trunc = (
+                (*env.reset()[:1], 0.0, False, False) if pending[i] else env.step(a[i])[:4]
+            )
+            assert (terminated[i], truncated[i]) == (s_term, s_trunc)
+            np.testing.assert_allclose(obs[i], s_obs, atol=1e-6)
+            assert reward[i] == pytest.approx(s_reward, abs=1e-6)
+            pending[i] = s_term or s_trunc
+            ends += pending[i]
+    assert ends >= 8  # the comparison crossed episode ends on every sub-env
+
+
 def test_batched_env_refuses_what_it_cannot_do():
-    with pytest.raises(ValueError, match="nominal_fraction"):
-        gym.make_vec("FlexLinkResidual-v0", num_envs=2, vectorization_mode="vector_entry_point", nominal_fraction=0.5)
+    with pytest.raises(ValueError, match=r"nominal_fraction \* num_envs must be a whole number"):
+        gym.make_vec("FlexLinkResidual-v0", num_envs=3, vectorization_mode="vector_entry_point", nominal_fraction=0.5)
     with pytest.raises(TypeError, match="reward-shaping"):
         FlexLinkResidualVectorEnv(num_envs=2, smoothness_penalty=1.0)
     with pytest.raises(ValueError, match="decision_period"):
