@@ -506,6 +506,33 @@ def _progress_bar(runs: list[str], disable: bool) -> Any:
     return bar
 
 
+def _episode_bar(scenarios: list[str], controllers: list[str], n_seeds: int, disable: bool) -> Any:
+    """A bar over scenarios x controllers x plants (plant-episodes): ``bar.step(x)`` as episodes advance,
+    ``bar.advance(scenario, controller)`` when a run is complete (it then counts all its plants); the postfix
+    names the runs in progress."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(scenarios) * len(controllers) * n_seeds, unit="episode", disable=True if disable else None,
+               bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} episodes [{elapsed}<{remaining}{postfix}]")  # fmt: skip
+    done: set[tuple[str, str]] = set()
+    pending = [(s, c) for s in scenarios for c in controllers]
+    bar.set_postfix_str(f"{pending[0][0]} / {pending[0][1]}", refresh=False)
+
+    def step(episodes: float) -> None:
+        bar.update(min(episodes, bar.total - bar.n))
+
+    def advance(scenario: str, controller: str) -> None:
+        done.add((scenario, controller))
+        bar.n = max(bar.n, len(done) * n_seeds)  # a run that ended early (terminations) counts whole
+        left = [p for p in pending if p not in done]
+        if left:
+            bar.set_postfix_str(f"{left[0][0]} / {left[0][1]}", refresh=False)
+        bar.refresh()
+
+    bar.step, bar.advance = step, advance
+    return bar
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if args.controller == RESIDUAL:
@@ -529,9 +556,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     spec = robustness.EvalSpec(level=args.level, randomize=args.randomize, duration=args.duration,
                                reference=args.reference, n_modes=args.modes, observation=args.observation,
                                env_id=env_id)  # fmt: skip
-    with _progress_bar([f"{s} / {c}" for s in scenarios for c in controllers], args.no_progress) as bar:
+    with _episode_bar(scenarios, list(controllers), len(seeds), args.no_progress) as bar:
         if args.backend == "serial":
-            results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=bar.advance)
+            results = robustness.evaluate_grid(scenarios, controllers, seeds, spec, progress=bar.advance,
+                                               step_progress=bar.step)  # fmt: skip
         else:
             from agents import grid
 

@@ -59,6 +59,8 @@ __all__ = [
     "plot_robustness",
     "plot_sweep",
     "robustness_table",
+    "side_by_side_groups",
+    "side_by_side_rollout",
     "summarize",
     "sweep",
     "sweep_plant",
@@ -194,19 +196,51 @@ def batched_rollout(
         reset), ``steps`` (control steps run), ``terminated`` and ``termination_reason`` (``""`` if it ran to
         the time limit), and ``trajectory`` if asked for.
     """
+    runs = side_by_side_rollout(scenario, {"": controller_name}, seeds, spec, progress=progress, plant=plant,
+                                keep_trajectories=keep_trajectories, **settings)  # fmt: skip
+    return runs[""]
+
+
+def _observation(controllers: Mapping[str, Any], spec: EvalSpec) -> str:
+    """The observation the controllers run on: the spec's, or "sensors" for a registry entry that reads the
+    measured outputs (composite_sensors); controllers side by side must agree."""
+    kinds = {
+        "sensors" if isinstance(c, str) and getattr(COMPETITORS.get(c), "observation", "") == "sensors"
+        else spec.observation
+        for c in controllers.values()
+    }  # fmt: skip
+    if len(kinds) != 1:
+        raise ValueError(f"controllers side by side must run on one observation, got {sorted(kinds)}")
+    return kinds.pop()
+
+
+def side_by_side_rollout(
+    scenario: str,
+    controllers: Mapping[str, str | Callable[[Any], Any]],
+    seeds: Iterable[int],
+    spec: EvalSpec | None = None,
+    *,
+    progress: Callable[[int], Any] | None = None,
+    plant: PlantSpec | None = None,
+    keep_trajectories: bool = False,
+    **settings: Any,
+) -> dict[str, list[dict[str, Any]]]:
+    """Several controllers on the same plants in one batched env: controller j (in the mapping's order) drives
+    sub-envs ``j n`` to ``(j + 1) n - 1``, reset with ``seeds`` (n of them). The sub-envs are independent and each
+    controller sees its own rows only, so its episodes are those :func:`batched_rollout` gives it alone; the env's
+    step is shared. ``{name: episodes}``; the other arguments are :func:`batched_rollout`'s (``progress`` is called
+    with the control steps run, all controllers together)."""
     spec = _spec(spec, settings)
     seeds = _seed_list(seeds)
-    factory = _controller_factory(controller_name)
-    n_env = len(seeds)
-    level, randomize = spec.level, spec.randomize
-    observation = spec.observation
-    if isinstance(controller_name, str) and getattr(COMPETITORS.get(controller_name), "observation", "") == "sensors":
-        observation = "sensors"  # a registry entry that reads the measured outputs runs on them (composite_sensors)
-    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "observation": observation}
+    factories = {str(name): _controller_factory(c) for name, c in controllers.items()}
+    if not factories:
+        raise ValueError("give at least one controller")
+    n, n_env = len(seeds), len(seeds) * len(factories)
+    env_kwargs: dict[str, Any] = {"n_modes": spec.n_modes, "observation": _observation(controllers, spec)}
     if spec.reference is not None:
         env_kwargs["reference"] = spec.reference
     if plant is None:
-        env_kwargs.update(scenario=scenario, level=level, randomize=randomize)
+        env_kwargs.update(scenario=scenario, level=spec.level, randomize=spec.randomize)
     else:
         if scenario not in (None, NOMINAL):
             raise ValueError("give a scenario or an explicit plant, not both")
@@ -214,58 +248,95 @@ def batched_rollout(
     steps = spec.steps()
     venv = _vector_env(spec.env_id)(num_envs=n_env, max_episode_steps=steps, parallel=False, **env_kwargs)
     try:
-        controller = factory(venv)
-        obs, info = venv.reset(seed=seeds)
-        plants = [dict(p) for p in info["plant"]]
-        # the env hands out fresh buffers every step (never written again), so the arrays are kept, not copied
-        rec = TrajectoryRecorder(info, n_env, vibration_cutoff=vibration_cutoff_hz(venv.nominal_model))
-        obs_list = [obs] if keep_trajectories else []
-        length = np.full(n_env, steps, dtype=np.int64)  # control steps until the first done
-        terminated = np.zeros(n_env, dtype=bool)
-        reasons = [""] * n_env
-        running = np.ones(n_env, dtype=bool)
-        since_report = 0
-        for k in range(steps):
-            action, _ = controller.predict(obs, episode_start=np.full(n_env, k == 0))
-            obs, reward, term, trunc, info = venv.step(action)
-            rec.record(action, reward, info)
-            if keep_trajectories:
-                obs_list.append(obs)
-            ended = running & (term | trunc)
-            if ended.any():
-                for i in np.flatnonzero(ended & term):
-                    terminated[i] = True
-                    reasons[i] = str(info["termination_reason"][i])
-                length[ended] = k + 1
-                running &= ~ended
-            since_report += 1
-            if progress is not None and (since_report == 100 or k == steps - 1 or not running.any()):
-                progress(since_report)
-                since_report = 0
-            if not running.any():
-                break
-        stacked_obs = np.stack(obs_list) if keep_trajectories else None
-        dt, max_torque = float(venv.dt), np.asarray(venv.max_torque, dtype=float)
+        blocks = [
+            (name, factory(venv), slice(j * n, (j + 1) * n)) for j, (name, factory) in enumerate(factories.items())
+        ]
+        run = _run_episodes(venv, blocks, seeds * len(blocks), steps, progress, keep_trajectories)
     finally:
         venv.close()
+    return {name: [_episode(run, j * n + i, seed, keep_trajectories) for i, seed in enumerate(seeds)]
+            for j, (name, _, _) in enumerate(blocks)}  # fmt: skip
 
-    results = []
-    for i, seed in enumerate(seeds):
-        T = int(length[i])
-        traj = rec.trajectory(i, T, bool(terminated[i]), dt, max_torque)
-        result: dict[str, Any] = {
-            "seed": seed,
-            "metrics": metrics(traj),
-            "plant": plants[i],
-            "steps": T,
-            "terminated": bool(terminated[i]),
-            "termination_reason": reasons[i],
-        }
+
+def _run_episodes(venv: Any, blocks: list[tuple[str, Any, slice]], seeds: list[int], steps: int,
+                  progress: Callable[[int], Any] | None, keep_trajectories: bool) -> dict[str, Any]:  # fmt: skip
+    """Step ``venv`` with each block's controller on its rows until every sub-env has ended once (or the time
+    limit): the recorder, each row's length, termination and reason, its plant and the observations."""
+    n_env = venv.num_envs
+    obs, info = venv.reset(seed=seeds)
+    plants = [dict(p) for p in info["plant"]]
+    # the env hands out fresh buffers every step (never written again), so the arrays are kept, not copied
+    rec = TrajectoryRecorder(info, n_env, vibration_cutoff=vibration_cutoff_hz(venv.nominal_model))
+    obs_list = [obs] if keep_trajectories else []
+    length = np.full(n_env, steps, dtype=np.int64)  # control steps until the first done
+    terminated = np.zeros(n_env, dtype=bool)
+    reasons = [""] * n_env
+    running = np.ones(n_env, dtype=bool)
+    action = np.zeros((n_env, *venv.single_action_space.shape))  # float64: a float32 action is kept exactly
+    since_report = 0
+    for k in range(steps):
+        for _, controller, rows in blocks:
+            if running[rows].any():  # a block whose rows have all ended is not asked again
+                action[rows] = controller.predict(obs[rows], episode_start=np.full(rows.stop - rows.start, k == 0))[0]
+        obs, reward, term, trunc, info = venv.step(action)
+        rec.record(action.copy(), reward, info)
         if keep_trajectories:
-            traj["obs"] = np.array(stacked_obs[: T + 1, i])
-            result["trajectory"] = traj
-        results.append(result)
-    return results
+            obs_list.append(obs)
+        ended = running & (term | trunc)
+        if ended.any():
+            for i in np.flatnonzero(ended & term):
+                terminated[i] = True
+                reasons[i] = str(info["termination_reason"][i])
+            length[ended] = k + 1
+            running &= ~ended
+        since_report += 1
+        if progress is not None and (since_report == 100 or k == steps - 1 or not running.any()):
+            progress(since_report)
+            since_report = 0
+        if not running.any():
+            break
+    return {"rec": rec, "length": length, "terminated": terminated, "reasons": reasons, "plants": plants,
+            "obs": np.stack(obs_list) if keep_trajectories else None, "dt": float(venv.dt),
+            "max_torque": np.asarray(venv.max_torque, dtype=float)}  # fmt: skip
+
+
+def _episode(run: dict[str, Any], i: int, seed: int, keep_trajectories: bool) -> dict[str, Any]:
+    """Sub-env i's episode of :func:`_run_episodes` as :func:`batched_rollout` returns it."""
+    T = int(run["length"][i])
+    traj = run["rec"].trajectory(i, T, bool(run["terminated"][i]), run["dt"], run["max_torque"])
+    result: dict[str, Any] = {
+        "seed": seed,
+        "metrics": metrics(traj),
+        "plant": run["plants"][i],
+        "steps": T,
+        "terminated": bool(run["terminated"][i]),
+        "termination_reason": run["reasons"][i],
+    }
+    if keep_trajectories:
+        traj["obs"] = np.array(run["obs"][: T + 1, i])
+        result["trajectory"] = traj
+    return result
+
+
+SIDE_BY_SIDE_COLUMNS = 64
+"""At most this many sub-envs in one batched env of :func:`evaluate_grid` (controllers x seeds): the recorder keeps
+every step's buffers, so a wider env would hold more memory than it saves time."""
+
+
+def side_by_side_groups(controllers: Mapping[str, Any], n_seeds: int, spec: EvalSpec) -> list[list[str]]:
+    """The controllers in the batched envs :func:`evaluate_grid` runs them in: in their order, those on the same
+    observation together, at most :data:`SIDE_BY_SIDE_COLUMNS` sub-envs (one controller at least) an env."""
+    per_env = max(1, SIDE_BY_SIDE_COLUMNS // max(1, int(n_seeds)))
+    groups: list[list[str]] = []
+    kinds: list[str] = []
+    for name, c in controllers.items():
+        kind = _observation({name: c}, spec)
+        if groups and kinds[-1] == kind and len(groups[-1]) < per_env:
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+            kinds.append(kind)
+    return groups
 
 
 def evaluate_grid(
@@ -275,6 +346,7 @@ def evaluate_grid(
     spec: EvalSpec | None = None,
     *,
     progress: Callable[[str, str], Any] | None = None,
+    step_progress: Callable[[float], Any] | None = None,
     **settings: Any,
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """:func:`batched_rollout` for every scenario x controller: ``{(scenario, controller): episodes}``.
@@ -282,26 +354,41 @@ def evaluate_grid(
     ``controllers``: names of :data:`CONTROLLERS`, or a mapping name -> factory ``f(env) -> policy`` (e.g. a
     trained residual's; a value may also be a built-in name). With ``randomize=True`` the scenarios that have
     ranges at ``level`` draw a plant per seed and the others
-    (``nominal`` among them) run their fixed plant; each episode's ``randomized`` says which.
-    ``progress(scenario, controller)`` is called after each run.
+    (``nominal`` among them) run their fixed plant; each episode's ``randomized`` says which. The controllers of a
+    scenario run side by side in shared batched envs (:func:`side_by_side_rollout`, grouped by
+    :func:`side_by_side_groups`), which gives each the episodes it has alone. ``progress(scenario, controller)`` is
+    called after each run, ``step_progress(episodes)`` as the episodes advance (in plant-episodes: a controller's
+    control steps / the episode's, per seed).
     """
     spec = _spec(spec, settings)
     seeds = _seed_list(seeds)
     if isinstance(controllers, Mapping):
         factories = {str(c): _controller_factory(f) for c, f in controllers.items()}
+        kinds = {str(c): f for c, f in controllers.items()}  # a built-in name keeps its observation
     else:
         factories = {c: _controller_factory(c) for c in controllers}
+        kinds = {c: c for c in controllers}
     out: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for name in scenarios:
         rand = bool(spec.randomize and get_scenario(name).ranges(spec.level))
-        for c, factory in factories.items():
-            episodes = batched_rollout(name, factory, seeds, replace(spec, randomize=rand))
-            for e in episodes:
-                e["randomized"] = rand
-            out[(name, c)] = episodes
-            if progress is not None:
-                progress(name, c)
-    return out
+        for group in side_by_side_groups(kinds, len(seeds), spec):
+            tick = None
+            if step_progress is not None:
+                share = len(group) * len(seeds) / spec.steps()
+
+                def tick(k: int, share: float = share) -> None:
+                    step_progress(k * share)
+
+            runs = side_by_side_rollout(name, {c: kinds[c] if isinstance(kinds[c], str) else factories[c]
+                                               for c in group}, seeds, replace(spec, randomize=rand),
+                                        progress=tick)  # fmt: skip
+            for c in group:
+                for e in runs[c]:
+                    e["randomized"] = rand
+                out[(name, c)] = runs[c]
+                if progress is not None:
+                    progress(name, c)
+    return {(name, c): out[(name, c)] for name in scenarios for c in factories}
 
 
 # --------------------------------------------------------------------------- statistics (baselines.stats)

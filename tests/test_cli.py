@@ -167,6 +167,39 @@ def test_evaluate_each_controller(controller: str, tmp_path: Path) -> None:
     assert episode["steps"] == 600 and np.isfinite(episode["metrics"]["max_tracking_error"])
 
 
+def test_evaluate_shows_a_bar_over_scenarios_controllers_and_plants(tmp_path: Path, monkeypatch) -> None:
+    """The bar counts plant-episodes (2 scenarios x 2 controllers x 3 plants) as the control steps advance, and
+    names the run in progress."""
+    import io
+    import sys
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    bars = []
+    real = cli._episode_bar
+
+    def spy(*args, **kwargs):
+        bar = real(*args, **kwargs)
+        seen = []
+        step = bar.step
+        bar.step = lambda x: (seen.append((bar.n, bar.postfix)), step(x))
+        bar.seen = seen
+        bars.append(bar)
+        return bar
+
+    monkeypatch.setattr(cli, "_episode_bar", spy)
+    monkeypatch.setattr(sys, "stderr", Terminal())  # the bar shows on a terminal only
+    assert cli.main(["evaluate", "--controller", "pd", "--scenario", "combined", "--seeds", "3", "--out",
+                     str(tmp_path / "ev"), "--duration", "0.3"]) == 0  # fmt: skip
+    (bar,) = bars
+    assert bar.total == 2 * 1 * 3 and bar.n == pytest.approx(6)
+    assert len(bar.seen) >= 4 and 0 < bar.seen[1][0] < 3  # it moved within the first run
+    assert "nominal / pd" in bar.seen[0][1] and "combined / pd" in bar.seen[-1][1]
+    assert "6.0/6 episodes" in sys.stderr.getvalue()
+
+
 def test_evaluate_reference_option(tmp_path: Path) -> None:
     cli.main(["evaluate", "--controller", "pd", "--reference", "zero", "--seeds", "1", "--out", str(tmp_path),
               "--duration", "0.3", "--no-progress"])  # fmt: skip

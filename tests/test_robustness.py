@@ -186,6 +186,25 @@ def test_controllers_are_passed_as_factories_and_the_built_ins_are_read_only() -
     assert not hasattr(robustness, "register_controller")
 
 
+def test_controllers_side_by_side_get_the_episodes_they_have_alone() -> None:
+    """evaluate_grid runs the controllers of a scenario in shared batched envs (side_by_side_groups): each controller's
+    episodes equal its own batched_rollout to the last bit, and a registry entry that reads the measured outputs
+    (composite_sensors) runs on them, in an env of its own."""
+    names = ["composite", "pd", "adaptive", "composite_sensors"]
+    spec = robustness.EvalSpec(duration=0.4, randomize=True)
+    groups = robustness.side_by_side_groups({n: n for n in names}, len(SEEDS), spec)
+    assert groups == [["composite", "pd", "adaptive"], ["composite_sensors"]]
+    ticks: list[float] = []
+    results = robustness.evaluate_grid(["combined"], names, SEEDS, spec, step_progress=ticks.append)
+    assert sum(ticks) == pytest.approx(len(names) * len(SEEDS))  # plant-episodes: every run ran to the time limit
+    for name in names:
+        alone = batched_rollout("combined", name, SEEDS, spec)
+        for got, want in zip(results[("combined", name)], alone, strict=True):
+            assert got["metrics"] == pytest.approx(want["metrics"], rel=0.0, abs=0.0, nan_ok=True)
+    sensors = results[("combined", "composite_sensors")][0]["metrics"]["rms_tracking_error"]
+    assert sensors != results[("combined", "composite")][0]["metrics"]["rms_tracking_error"]
+
+
 def test_combined_degrades_the_composite_tracking() -> None:
     """The scenarios bite: ``combined`` at least 1.5x the nominal tracking error (2 s: 5.5x after 1 s, 2.3x over
     the run; the full 5 s benchmark gives 8.8x)."""
