@@ -44,7 +44,7 @@ from flexarm_env.env import check_action
 from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
-__all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_residual_vector_env"]
+__all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_residual_vector_env", "nominal_sub_envs"]
 
 HOLD_KEYS = ("tip_deflection", "tip_deflection_rate", "tau_residual")
 # the keyword arguments that choose the plant, which the nominal group of a mixture drops (as ScenarioMixture does)
@@ -167,17 +167,23 @@ class _JoinedInfo(Mapping):
         return len(self._infos[0])
 
 
-def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any]) -> Any:
-    """The inner batched env: one ``FlexLinkVectorEnv`` on the scenario, or with ``fraction`` > 0 a
-    :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
-    num_envs = check_int("num_envs", num_envs, minimum=1)
-    if fraction == 0.0:
-        return FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+def nominal_sub_envs(num_envs: int, fraction: float) -> int:
+    """How many of ``num_envs`` sub-envs run the nominal plant with ``nominal_fraction`` = ``fraction``; a ValueError
+    unless ``fraction * num_envs`` is a whole number."""
     n_nominal = fraction * num_envs
     if abs(n_nominal - round(n_nominal)) > 1e-9:
         raise ValueError(f"nominal_fraction * num_envs must be a whole number of sub-envs in the batched env, got "
                          f"{fraction:g} * {num_envs} = {n_nominal:g}")  # fmt: skip
-    n_nominal = int(round(n_nominal))
+    return int(round(n_nominal))
+
+
+def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any]) -> Any:
+    """The inner batched env: one ``FlexLinkVectorEnv`` on the scenario, or with ``fraction`` > 0 a
+    :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
+    num_envs = check_int("num_envs", num_envs, minimum=1)
+    n_nominal = nominal_sub_envs(num_envs, fraction)
+    if n_nominal == 0:
+        return FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
     nominal_kwargs = {k: v for k, v in kwargs.items() if k not in PLANT_KEYS}
     sizes = [(num_envs - n_nominal, kwargs), (n_nominal, nominal_kwargs)]
     return VectorScenarioMixture([FlexLinkVectorEnv(num_envs=n, max_episode_steps=None, parallel=parallel, **kw)

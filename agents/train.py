@@ -28,10 +28,12 @@ statistics, the RNG states and EvalCallback's history (:mod:`agents.checkpoint`)
 segments, the same calls as the uninterrupted run, so that the final weights are bit-identical to it
 (tests/test_grid.py). Checkpoints of earlier releases are pickled and load with ``trust_pickle=True`` only.
 
-Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
-first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
-``randomize: true`` every episode draws a new training plant. Evaluation env (EvalCallback, hence
-``best_policy``): resets on ``VAL_SEEDS`` in order (:class:`agents.residual.TestSeedReset`), disjoint from the
+Training env: ``n_envs`` sub-envs of the batched ``FlexLinkResidual-v0`` (:mod:`agents.residual_vector`, one
+``FlexLinkVectorEnv`` per plant group: with ``nominal_fraction`` the last ``nominal_fraction * n_envs`` run the
+nominal plant) through :class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`; sub-env i is first reset with seed ``seed +
+i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with ``randomize: true`` every episode
+draws a new training plant. Evaluation env (EvalCallback, hence ``best_policy``): the ``n_eval_episodes`` episodes
+side by side in one batched env, sub-env i reset on ``VAL_SEEDS[i]`` at every evaluation, disjoint from the
 training plants and from the test plants that final numbers are reported on. :func:`val_score` scores a saved
 policy on those plants by the tracking error (``flexarm train`` prints it at the end, beside the composite's).
 
@@ -85,6 +87,7 @@ from agents.policy import (
     residual_controller_factory,
 )
 from agents.residual import make_residual_env
+from agents.residual_vector import nominal_sub_envs
 from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
 __all__ = [
@@ -289,6 +292,10 @@ def _check_env_settings(cfg: TrainConfig, seed: int, from_scratch: bool) -> None
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
         raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
     kw = env_kwargs(cfg, from_scratch)
+    try:
+        nominal_sub_envs(cfg.n_envs, cfg.env.nominal_fraction)  # the training envs side by side
+    except ValueError as exc:
+        raise ConfigError(f"n_envs {cfg.n_envs}: {exc}") from None
     eval_kw = {k: v for k, v in kw.items() if k != "nominal_fraction"}
     for what in (kw, eval_kw):
         try:
