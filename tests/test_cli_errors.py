@@ -192,6 +192,7 @@ def test_train_without_the_agents_extra(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow  # a training in a subprocess and a SIGINT
 def test_sigint_during_train_saves_and_exits_130(tmp_path):
     out = tmp_path / "run"
     argv = [sys.executable, "-m", "agents.cli", "train", "--timesteps", "200000", "--seed", "2", "--out", str(out),

@@ -208,8 +208,31 @@ def test_warmup_lists_the_common_variants_and_runs_them(monkeypatch, capsys):
     assert "5 kernel variants compiled or loaded" in capsys.readouterr().out
 
 
-def test_warm_variant_steps_one_env_and_a_batched_one():
-    cli.warm_variant("FlexLink-v0", {})  # compiled already by the other tests: loads from the cache
+def test_warm_variant_steps_one_env_and_a_batched_one(monkeypatch):
+    """It builds the variant as one env and as a batched env of two, and steps each once (what compiles both
+    kernels); compiled already by the other tests, it loads them from the cache."""
+    import gymnasium as gym
+
+    built = []
+    real_make, real_make_vec = gym.make, gym.make_vec
+
+    def make(*args, **kwargs):
+        built.append(real_make(*args, **kwargs))
+        return built[-1]
+
+    def make_vec(*args, **kwargs):
+        built.append(real_make_vec(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(gym, "make", make)
+    monkeypatch.setattr(gym, "make_vec", make_vec)
+    cli.warm_variant("FlexLink-v0", {"n_modes": 2})
+    single, batched = built
+    assert single.unwrapped.t == pytest.approx(single.unwrapped.dt)  # reset, then one step
+    assert batched.num_envs == 2 and batched.unwrapped._bufs.ints[batched.unwrapped._k_row].tolist() == [
+        1,
+        1,
+    ]  # stepped once
 
 
 @pytest.mark.slow

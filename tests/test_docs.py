@@ -96,6 +96,7 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow  # mkdocs build --strict; test_reference_is_generated_from_all checks the page text
 def test_every_public_name_is_in_the_reference(site: Path) -> None:
     """Each name of each package's ``__all__`` is rendered (an anchor with its dotted path) and listed, with a link,
     on its package's reference page."""
@@ -119,12 +120,14 @@ def test_reference_is_generated_from_all() -> None:
         assert f"`flexarm_env.{name}`" in page
 
 
+@pytest.mark.slow  # mkdocs build --strict; test_reference_is_generated_from_all checks the page text
 def test_site_shows_no_raw_sphinx_roles(site: Path) -> None:
     role = re.compile(r":(class|func|meth|mod|data|attr|exc):(`|<code>)")
     offenders = [str(p.relative_to(site)) for p in site.rglob("*.html") if role.search(p.read_text())]
     assert not offenders
 
 
+@pytest.mark.slow  # mkdocs build --strict; test_reference_is_generated_from_all checks the page text
 def test_site_has_every_page(site: Path) -> None:
     nav = yaml.safe_load((ROOT / "mkdocs.yml").read_text().replace("!!python", "#"))["nav"]
 

@@ -120,6 +120,7 @@ def test_resume_without_the_rng_states_would_differ(tmp_path, monkeypatch):
     assert any(not torch.equal(wa[k], wb[k]) for k in wa)
 
 
+@pytest.mark.slow  # two trainings in subprocesses and a SIGINT; test_resume_after_a_crash proves resume in-process
 def test_cli_sigint_then_resume_equals_the_uninterrupted_run(tmp_path):
     argv = ["train", "--timesteps", "1200", "--seed", "2", *TINY]
     assert cli.main([*argv, "--out", str(tmp_path / "whole")]) == 0
@@ -242,6 +243,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_ray_grid_of_seeds_x_scenarios_equals_serial(tmp_path, local_ray, capsys):
     argv = ["train", "--timesteps", "200", *TINY, "--seeds", "1", "2", "--scenarios", "nominal", "combined"]
     assert cli.main([*argv, "--out", str(tmp_path / "serial")]) == 0
@@ -257,6 +259,7 @@ def test_ray_grid_of_seeds_x_scenarios_equals_serial(tmp_path, local_ray, capsys
     assert local_ray.is_initialized()  # the grid used the running instance and left it running
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, capsys):
     argv = ["train", "--timesteps", "1000", *TINY]
     victim = tmp_path / "ray" / "seed_2"
@@ -289,6 +292,7 @@ def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, c
 
 
 # --------------------------------------------------------------------------- evaluation on Ray
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 @pytest.mark.parametrize("controller", [["all"], ["residual", "--model", str(train_module.SHIPPED_MODEL)]],
                          ids=["classical", "residual"])  # fmt: skip
 def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
@@ -306,6 +310,7 @@ def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
     assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * n_controllers
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_compare_on_ray_equals_serial(tmp_path, local_ray):
     from agents.comparison import CASES, evaluate_cases
 

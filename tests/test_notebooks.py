@@ -66,6 +66,7 @@ def test_kernel_spec_is_this_interpreter(kernel_dirs: list[str]) -> None:
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.slow  # executes the notebooks in a Jupyter kernel
 def test_notebook_executes(path: Path, kernel_dirs: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     copy = tmp_path / path.name
     shutil.copy(path, copy)

@@ -65,6 +65,7 @@ def _wheel(dist: Path) -> Path:
     return wheel
 
 
+@pytest.mark.slow  # builds the wheel (and installs it into a fresh venv)
 def test_twine_check_passes(dist: Path) -> None:
     files = sorted(str(p) for p in dist.iterdir())
     assert any(f.endswith(".tar.gz") for f in files) and any(f.endswith(".whl") for f in files)
@@ -72,6 +73,7 @@ def test_twine_check_passes(dist: Path) -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+@pytest.mark.slow  # builds the wheel (and installs it into a fresh venv)
 def test_wheel_holds_the_packages_and_their_data(dist: Path) -> None:
     names = zipfile.ZipFile(_wheel(dist)).namelist()
     for package in PACKAGES:
@@ -99,6 +101,7 @@ def _quick_start() -> str:
     return "\n".join(blocks)
 
 
+@pytest.mark.slow  # builds the wheel (and installs it into a fresh venv)
 def test_wheel_runs_the_quick_start_in_a_fresh_venv(dist: Path, tmp_path: Path) -> None:
     target = tmp_path / "venv"
     venv.EnvBuilder(with_pip=False).create(target)
