@@ -63,6 +63,12 @@ BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
         _script("arm_schedule"),
         True,
     ),  # fmt: skip
+    "train_rate": ("A default training seed, end to end (`benchmarks/train_rate.py`)", _script("train_rate"), False),
+    "test_tier": (
+        "The README's test command, the default tier (`benchmarks/test_tier.py`)",
+        _script("test_tier"),
+        False,
+    ),  # fmt: skip
 }
 
 # the benchmarks report.py does not run; their own scripts print their figures
@@ -73,7 +79,6 @@ NOT_RUN = {
     "benchmarks/output_feedback.py": "output feedback against full state on 50 plants",
     "benchmarks/composite_tradeoff.py": "96 composite tunings on 10 plants (minutes)",
     "benchmarks/vibration_budget.py": "where the error and the vibration come from (true-model reference)",
-    "benchmarks/train_rate.py": "SAC agent steps per second for several n_envs and gradient_steps",
     "benchmarks/sb3_share.py": "the env's share of an SB3 PPO and SAC training step",
     "benchmarks/residual_vector_rate.py": "the batched residual env against DummyVecEnv",
     "benchmarks/ray_scaling.py": "a grid of training runs serially and on Ray (minutes)",
@@ -254,6 +259,22 @@ def _rows_sensor_cost(r: dict[str, Any]) -> list[tuple[str, str, str]]:
 def _rows_sweep_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     return [("100 randomised `combined` plants × 5 s, composite, one core [s]",
              f"{r['best_s']:.2f} (first run {r['first_s']:.2f})", "≤ 60")]  # fmt: skip
+
+
+def _rows_train_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    m, n = r["mean"], len(r["seeds"])
+    return [
+        (f"`flexarm train --seed S` (sac.yml), mean of {n} seeds [s wall / CPU s]",
+         f"{m['wall_s']:.0f} / {m['cpu_s']:.0f}", "≤ 60 / ≤ 150"),
+        (f"VAL error of the final policies, mean of the seeds, `VAL_SEEDS[:{r['val_plants']}]` [rad]",
+         f"{m['val_error']:.4f} (the composite alone {r['composite_val_error']:.4f})",
+         "no worse than the recipe it replaced (CHANGELOG)"),
+    ]  # fmt: skip
+
+
+def _rows_test_tier(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    return [("the default tier (warm kernel cache) [min wall / CPU min]",
+             f"{r['wall_s'] / 60:.1f} / {r['cpu_s'] / 60:.1f} ({r['summary']})", "≤ 8 wall")]  # fmt: skip
 
 
 RENDER = {name: globals()[f"_rows_{name}"] for name in BENCHMARKS}
