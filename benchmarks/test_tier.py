@@ -1,6 +1,6 @@
 """The default test tier, as the README's test command runs it: wall time, CPU time and the counts.
 
-    PYTHONPATH=. python benchmarks/test_tier.py [--json PATH] [-- PYTEST ARGS]
+    PYTHONPATH=. python benchmarks/test_tier.py [--json PATH] [--log PATH] [-- PYTEST ARGS]
 
 It runs ``python -m pytest -q -p no:cacheprovider`` (pyproject.toml's ``-m 'not slow'``: the default tier) in a
 subprocess from the checkout's root and measures its wall time and CPU time (user + system of pytest and its
@@ -25,6 +25,7 @@ TARGET_S = 480.0  # [s] the default tier on 2 cores
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", default=None, help="write the results here (benchmarks/_record.py)")
+    p.add_argument("--log", default=None, help="write pytest's output here")
     p.add_argument("pytest_args", nargs="*", help="more arguments for pytest (after --)")
     args = p.parse_args(argv)
     load = os.getloadavg()[0]
@@ -34,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
                           cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     wall = time.perf_counter() - t0
     after = os.times()
+    if args.log is not None:
+        with open(args.log, "w") as f:
+            f.write(done.stdout + done.stderr)
     cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     summary = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
     counts = {k: int(v) for v, k in re.findall(r"(\d+) (passed|failed|skipped|deselected|errors?)", summary)}
