@@ -1,8 +1,10 @@
 """Robustness benchmark: classical controllers on the named plant/model mismatch scenarios, and parameter sweeps.
 
-Every closed-loop run goes through one batched ``FlexLinkVectorEnv`` (one sub-env per seed, on one core), and
-every figure of merit is :func:`baselines.evaluation.metrics` on the per-env trajectory, so a batched run and
-``baselines.evaluation.rollout`` on a single env with the same seed give the same numbers.
+Every closed-loop run goes through one batched ``FlexLinkVectorEnv`` (one sub-env per seed, on one core; in
+:func:`evaluate_grid` the controllers of a scenario share one, each on its own sub-envs,
+:func:`side_by_side_rollout`), and every figure of merit is :func:`baselines.evaluation.metrics` on the per-env
+trajectory, so a batched run and ``baselines.evaluation.rollout`` on a single env with the same seed give the same
+numbers.
 
 Statistics over seeds
 ---------------------
