@@ -711,17 +711,17 @@ VAL_METRIC = "rms_tracking_error_after_1s"
 
 def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int) -> tuple[float, list[int]]:
     """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
-    scenario, level, randomisation, reference and observation, of a saved policy (``None``: of the composite
-    controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores its
-    whole run."""
+    scenario, level, randomisation, episode length, reference and observation, of a saved policy (``None``: of the
+    composite controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores
+    its whole run."""
     from baselines.controllers import CompositeController
     from baselines.evaluation import scored_tracking_error
     from baselines.robustness import EvalSpec, batched_rollout
 
     env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
     spec = EvalSpec(level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
-                    reference=env_kw["reference"], observation="sensors" if env_config.observation == "sensors"
-                    else "state")  # fmt: skip
+                    duration=env_config.duration, reference=env_kw["reference"],
+                    observation="sensors" if env_config.observation == "sensors" else "state")  # fmt: skip
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
 
     def factory(env: Any) -> Any:

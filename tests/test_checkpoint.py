@@ -23,7 +23,8 @@ from agents.config import ConfigError, load_config  # noqa: E402
 from agents.state_tree import StateMismatch, capture, restore  # noqa: E402
 from agents.train import latest_checkpoint, resume, train  # noqa: E402
 
-TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2",
+TINY = ["--set", "n_envs=2", "--set", "env.duration=0.5", "--set", "warmup_steps=40", "--set",
+        "warmup_gradient_steps=2",
         "--set", "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=100", "--set", "n_eval_episodes=1",
         "--set", "checkpoint_freq=100", "--no-progress"]  # fmt: skip
 
@@ -31,7 +32,8 @@ TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradie
 def _tiny_cfg(timesteps: int = 300):
     return load_config("sac", overrides={"n_envs": 2, "net_arch": [8], "eval_freq": 100, "n_eval_episodes": 1,
                                          "checkpoint_freq": 100, "n_timesteps": timesteps, "warmup_steps": 40,
-                                         "warmup_gradient_steps": 2, "batch_size": 16})  # fmt: skip
+                                         "warmup_gradient_steps": 2, "batch_size": 16,
+                                         "env": {"duration": 0.5}})  # fmt: skip
 
 
 def _same_weights(a: Path, b: Path) -> bool:

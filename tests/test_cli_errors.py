@@ -18,7 +18,8 @@ from agents import cli
 ROOT = Path(__file__).resolve().parents[1]
 OLD_ZIP = ROOT / "tests" / "data" / "residual_sac_combined_sb3.zip"
 # a train run of a few seconds: 2 envs, a tiny warm-up and network
-TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2",
+TINY = ["--set", "n_envs=2", "--set", "env.duration=0.5", "--set", "warmup_steps=40", "--set",
+        "warmup_gradient_steps=2",
         "--set", "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=100000", "--set", "n_eval_episodes=1",
         "--no-progress"]  # fmt: skip
 

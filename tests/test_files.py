@@ -99,7 +99,8 @@ def test_reproduce_writes_its_files_with_their_final_paths(tmp_path, capsys):
 # --------------------------------------------------------------------------- train: full disk, lock, run.json, VAL
 pytest.importorskip("stable_baselines3")
 
-TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2",
+TINY = ["--set", "n_envs=2", "--set", "env.duration=0.5", "--set", "warmup_steps=40", "--set",
+        "warmup_gradient_steps=2",
         "--set", "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=100000", "--set", "n_eval_episodes=1",
         "--no-progress"]  # fmt: skip
 

@@ -29,15 +29,16 @@ from agents.config import load_config  # noqa: E402
 from agents.train import latest_checkpoint, resume, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-# a run of about a second: 2 envs, a tiny warm-up and network, a checkpoint every 100 agent steps
-TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2",
+# a run of about a second: 2 envs, episodes of 0.5 s, a tiny warm-up and network, a checkpoint every 100 agent steps
+TINY = ["--set", "n_envs=2", "--set", "env.duration=0.5", "--set", "warmup_steps=40", "--set",
+        "warmup_gradient_steps=2",
         "--set", "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=100", "--set", "n_eval_episodes=1",
         "--set", "checkpoint_freq=100", "--no-progress"]  # fmt: skip
 
 
 def _tiny_cfg(algo: str, timesteps: int = 500, **extra):
     ov = {"n_envs": 2, "net_arch": [8], "eval_freq": 100, "n_eval_episodes": 1, "checkpoint_freq": 100,
-          "n_timesteps": timesteps, **extra}  # fmt: skip
+          "n_timesteps": timesteps, "env": {"duration": 0.5}, **extra}  # fmt: skip
     if algo in ("sac", "td3"):
         ov.update(warmup_steps=40, warmup_gradient_steps=2, batch_size=16)
     else:

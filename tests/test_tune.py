@@ -16,9 +16,9 @@ from agents import cli  # noqa: E402
 from flexarm_env import TEST_SEEDS, VAL_SEEDS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--timesteps", "200", "--val-plants", "1", "--set", "n_envs=2", "--set", "warmup_steps=40",
-        "--set", "warmup_gradient_steps=2", "--set", "batch_size=16", "--set", "net_arch=[8]",
-        "--set", "eval_freq=100000", "--set", "n_eval_episodes=1"]  # fmt: skip
+TINY = ["--timesteps", "200", "--val-plants", "1", "--set", "n_envs=2", "--set", "env.duration=0.5",
+        "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2", "--set", "batch_size=16",
+        "--set", "net_arch=[8]", "--set", "eval_freq=100000", "--set", "n_eval_episodes=1"]  # fmt: skip
 
 
 def test_a_trial_trains_and_is_scored_on_val_plants_only(tmp_path, monkeypatch, capsys):
