@@ -3,8 +3,9 @@
 # agents/hyperparams/sac.yml` both read it (agents/config.py documents the keys; numbers as YAML numbers:
 # 1.0e-3, not 1e-3)
 FlexLinkResidual-v0:
-  n_timesteps: 50000          # agent steps (decisions of 10 ms): 100 episodes of 5 s
-  n_envs: 16                  # side by side in one batched env (agents.residual_vector), 8 of them nominal
+  n_timesteps: 6000           # agent steps (decisions of 10 ms): 2000 of warm-up, 4000 of learning (12 episodes
+                              # of 5 s); the validation return levels off within them
+  n_envs: 4                   # side by side in one batched env (agents.residual_vector), 2 of them nominal
   policy: MlpPolicy
   policy_kwargs: {net_arch: [64, 64]}
   env_kwargs:
@@ -29,7 +30,7 @@ FlexLinkResidual-v0:
         zero_init: true             # the initial deterministic policy is a = 0: the composite controller
         warmup_steps: 2000          # transitions with a = 0 + noise before learning
         warmup_noise: 0.3
-        warmup_gradient_steps: 500  # critic-only updates on them (actor frozen)
+        warmup_gradient_steps: 1000 # critic-only updates on them (actor frozen)
   learning_rate: 1.0e-3
   buffer_size: 100000
   learning_starts: 0
@@ -37,12 +38,12 @@ FlexLinkResidual-v0:
   tau: 0.01
   gamma: 0.98                 # horizon ~50 decisions = 0.5 s
   train_freq: 1
-  gradient_steps: 1           # per vec-env step of 16 transitions: 1/16 update per transition (3000 in all)
+  gradient_steps: 2           # per vec-env step of 4 transitions: 0.5 updates per transition
   ent_coef: auto
 
 # flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
 # --eval-episodes and --save-freq on its command line instead)
 flexarm_train:
-  eval_freq: 10000            # agent steps between evaluations on the validation plants
+  eval_freq: 2000             # agent steps between evaluations on the validation plants
   n_eval_episodes: 5
   checkpoint_freq: 25000
