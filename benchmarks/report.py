@@ -265,7 +265,9 @@ def _rows_train_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     m, n = r["mean"], len(r["seeds"])
     return [
         (f"`flexarm train --seed S` (sac.yml), mean of {n} seeds [s wall / CPU s]",
-         f"{m['wall_s']:.0f} / {m['cpu_s']:.0f}", "≤ 60 / ≤ 150"),
+         f"{m['wall_s']:.0f} / {m['cpu_s']:.0f} (wall per seed: "
+         + ", ".join(f"{s['wall_s']:.0f} s at load {s['load_average']:.1f}" for s in r["seeds"]) + ")",
+         "≤ 60 / ≤ 150"),
         (f"VAL error of the final policies, mean of the seeds, `VAL_SEEDS[:{r['val_plants']}]` [rad]",
          f"{m['val_error']:.4f} (the composite alone {r['composite_val_error']:.4f})",
          "no worse than the recipe it replaced (CHANGELOG)"),
