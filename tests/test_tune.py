@@ -22,16 +22,16 @@ TINY = ["--timesteps", "200", "--val-plants", "1", "--set", "n_envs=2", "--set",
 
 
 def test_a_trial_trains_and_is_scored_on_val_plants_only(tmp_path, monkeypatch, capsys):
-    import baselines.evaluation
+    import baselines.robustness
 
     seen: list[int] = []
-    real = baselines.evaluation.rollout
+    real = baselines.robustness.batched_rollout
 
-    def recording(env, policy, seed=None, **kw):
-        seen.append(seed)
-        return real(env, policy, seed=seed, **kw)
+    def recording(scenario, controller, seeds, *args, **kw):  # the plants val_score runs the policy on
+        seen.extend(seeds)
+        return real(scenario, controller, seeds, *args, **kw)
 
-    monkeypatch.setattr(baselines.evaluation, "rollout", recording)
+    monkeypatch.setattr(baselines.robustness, "batched_rollout", recording)
     storage = f"sqlite:///{tmp_path / 'out' / 'tune.db'}"
     argv = ["tune", "--study-name", "t", "--storage", storage, "--trials", "1", "--out", str(tmp_path / "out"), *TINY]
     assert cli.main(argv) == 0
