@@ -275,7 +275,8 @@ def _rows_train_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def _rows_test_tier(r: dict[str, Any]) -> list[tuple[str, str, str]]:
-    return [("the default tier (warm kernel cache) [min wall / CPU min]",
+    return [("the default tier, warm kernel cache [min wall / CPU min] (the first run in a checkout also compiles "
+             "every kernel variant the tests use)",
              f"{r['wall_s'] / 60:.1f} / {r['cpu_s'] / 60:.1f} ({r['summary']})", "≤ 8 wall")]  # fmt: skip
 
 
