@@ -157,10 +157,10 @@ def test_cli_train_subcommand(tmp_path):
 
 @pytest.mark.slow
 def test_residual_sac_learns_on_combined(tmp_path):
-    """Long: 20k agent steps of the shipped SAC settings (a few minutes) cut the combined error by > 30 %."""
+    """Long: a default training seed (sac.yml, about a minute of CPU) cuts the combined error by > 30 %."""
     from baselines.evaluation import metrics
 
-    cfg = load_config("sac", overrides={"n_timesteps": 20_000})
+    cfg = load_config("sac")
     path = train(cfg, seed=7, out=tmp_path / "sac", progress_bar=False)
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
     base = CompositeController.for_env(env)
