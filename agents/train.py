@@ -28,10 +28,12 @@ statistics, the RNG states and EvalCallback's history (:mod:`agents.checkpoint`)
 segments, the same calls as the uninterrupted run, so that the final weights are bit-identical to it
 (tests/test_grid.py). Checkpoints of earlier releases are pickled and load with ``trust_pickle=True`` only.
 
-Training env: ``n_envs`` copies of ``FlexLinkResidual-v0`` in a ``DummyVecEnv`` (``make_vec_env``); copy i is
-first reset with seed ``seed + i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with
-``randomize: true`` every episode draws a new training plant. Evaluation env (EvalCallback, hence
-``best_policy``): resets on ``VAL_SEEDS`` in order (:class:`agents.residual.TestSeedReset`), disjoint from the
+Training env: ``n_envs`` sub-envs of the batched ``FlexLinkResidual-v0`` (:mod:`agents.residual_vector`, one
+``FlexLinkVectorEnv`` per plant group: with ``nominal_fraction`` the last ``nominal_fraction * n_envs`` run the
+nominal plant) through :class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`; sub-env i is first reset with seed ``seed +
+i`` (seeds from ``TRAIN_SEEDS``) and later resets continue its generator, so with ``randomize: true`` every episode
+draws a new training plant. Evaluation env (EvalCallback, hence ``best_policy``): the ``n_eval_episodes`` episodes
+side by side in one batched env, sub-env i reset on ``VAL_SEEDS[i]`` at every evaluation, disjoint from the
 training plants and from the test plants that final numbers are reported on. :func:`val_score` scores a saved
 policy on those plants by the tracking error (``flexarm train`` prints it at the end, beside the composite's).
 
@@ -84,7 +86,8 @@ from agents.policy import (
     ResidualPolicy,
     residual_controller_factory,
 )
-from agents.residual import TestSeedReset, make_residual_env
+from agents.residual import make_residual_env
+from agents.residual_vector import nominal_sub_envs
 from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
 __all__ = [
@@ -127,24 +130,32 @@ def env_kwargs(cfg: TrainConfig, from_scratch: bool = False) -> dict[str, Any]:
 
 
 def make_train_env(cfg: TrainConfig, seed: int, from_scratch: bool = False):
-    """``cfg.n_envs`` residual envs in a DummyVecEnv (Monitor-wrapped), copy i first reset with ``seed + i``."""
-    from stable_baselines3.common.env_util import make_vec_env
+    """``cfg.n_envs`` residual envs in one batched env (:mod:`agents.residual_vector`, with ``nominal_fraction``
+    the last ``nominal_fraction * n_envs`` on the nominal plant) as an SB3 ``VecEnv`` in a ``VecMonitor``; sub-env
+    i first reset with ``seed + i``."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import FlexLinkSB3VecEnv
 
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
         raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
-    kw = env_kwargs(cfg, from_scratch)
-    return make_vec_env(make_residual_env, n_envs=cfg.n_envs, seed=seed, env_kwargs=kw)
+    env = FlexLinkSB3VecEnv.residual(cfg.n_envs, info_keys=(), **env_kwargs(cfg, from_scratch))
+    env.seed(seed)
+    return VecMonitor(env)
 
 
 def make_eval_env(cfg: TrainConfig, seeds: Sequence[int] | None = None, from_scratch: bool = False):
-    """One residual env that resets on the validation seeds (VAL_SEEDS) in order, in a DummyVecEnv."""
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    """The validation episodes (``VAL_SEEDS[:n_eval_episodes]``) side by side in one batched residual env on the
+    scenario itself (no nominal mixture), in a ``VecMonitor``: every reset seeds sub-env i with ``seeds[i]``, so
+    each evaluation of EvalCallback (one episode per sub-env) runs the same plants."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import FlexLinkSB3VecEnv
 
     seeds = list(VAL_SEEDS[: cfg.n_eval_episodes]) if seeds is None else list(seeds)
     kw = env_kwargs(cfg, from_scratch)
     kw.pop("nominal_fraction", None)  # evaluate on the scenario itself
-    return DummyVecEnv([lambda: Monitor(TestSeedReset(make_residual_env(**kw), seeds))])
+    return VecMonitor(FlexLinkSB3VecEnv.residual(len(seeds), info_keys=(), reset_seeds=seeds, **kw))
 
 
 def zero_init_actor(model: Any) -> None:
@@ -329,6 +340,10 @@ def _check_env_settings(cfg: TrainConfig, seed: int, from_scratch: bool) -> None
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
         raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
     kw = env_kwargs(cfg, from_scratch)
+    try:
+        nominal_sub_envs(cfg.n_envs, cfg.env.nominal_fraction)  # the training envs side by side
+    except ValueError as exc:
+        raise ConfigError(f"n_envs {cfg.n_envs}: {exc}") from None
     eval_kw = {k: v for k, v in kw.items() if k != "nominal_fraction"}
     for what in (kw, eval_kw):
         try:
@@ -748,30 +763,26 @@ VAL_METRIC = "rms_tracking_error_after_1s"
 def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int,
               progress: Any = None) -> tuple[float, list[int]]:  # fmt: skip
     """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
-    scenario, level, randomisation, reference and observation, of a saved policy (``None``: of the composite
-    controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores its
-    whole run."""
+    scenario, level, randomisation, episode length, reference and observation, of a saved policy (``None``: of the
+    composite controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores
+    its whole run."""
     from baselines.controllers import CompositeController
-    from baselines.evaluation import metrics, rollout
+    from baselines.evaluation import scored_tracking_error
+    from baselines.robustness import EvalSpec, batched_rollout
 
     env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
-    kw: dict[str, Any] = {k: env_kw[k] for k in ("scenario", "level", "randomize", "reference") if k in env_kw}
-    if env_config.observation == "sensors":
-        kw["observation"] = "sensors"
-    env = gym.make("FlexLink-v0", **kw)
-    policy = CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
+    spec = EvalSpec(level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
+                    duration=env_config.duration, reference=env_kw["reference"],
+                    observation="sensors" if env_config.observation == "sensors" else "state")  # fmt: skip
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
-    errors = []
-    for s in seeds:
-        if hasattr(policy, "reset"):
-            policy.reset()
-        traj = rollout(env, policy, seed=s)
-        m = metrics(traj)
-        errors.append(m["rms_tracking_error"] if traj["terminated"] and traj["t"][-1] < 1.0 else m[VAL_METRIC])
-        if progress is not None:
-            progress()
-    env.close()
-    return float(np.mean(errors)), seeds
+
+    def factory(env: Any) -> Any:
+        return CompositeController.for_env(env) if policy_path is None else ResidualPolicy.load(policy_path, env)
+
+    steps = spec.steps()  # the episodes run side by side: the bar moves by episodes' worth of control steps
+    step_progress = None if progress is None else (lambda k: progress(k * len(seeds) / steps))
+    episodes = batched_rollout(env_kw["scenario"], factory, seeds, spec, progress=step_progress)
+    return float(np.mean([scored_tracking_error(e["metrics"]) for e in episodes])), seeds
 
 
 def val_summary(out: str | Path, progress: bool = False) -> dict[str, Any]:

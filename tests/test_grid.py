@@ -29,15 +29,16 @@ from agents.config import load_config  # noqa: E402
 from agents.train import latest_checkpoint, resume, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-# a run of about a second: 2 envs, a tiny warm-up and network, a checkpoint every 100 agent steps
-TINY = ["--set", "n_envs=2", "--set", "warmup_steps=40", "--set", "warmup_gradient_steps=2",
+# a run of about a second: 2 envs, episodes of 0.5 s, a tiny warm-up and network, a checkpoint every 100 agent steps
+TINY = ["--set", "n_envs=2", "--set", "env.duration=0.5", "--set", "warmup_steps=40", "--set",
+        "warmup_gradient_steps=2",
         "--set", "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=100", "--set", "n_eval_episodes=1",
         "--set", "checkpoint_freq=100", "--no-progress"]  # fmt: skip
 
 
 def _tiny_cfg(algo: str, timesteps: int = 500, **extra):
     ov = {"n_envs": 2, "net_arch": [8], "eval_freq": 100, "n_eval_episodes": 1, "checkpoint_freq": 100,
-          "n_timesteps": timesteps, **extra}  # fmt: skip
+          "n_timesteps": timesteps, "env": {"duration": 0.5}, **extra}  # fmt: skip
     if algo in ("sac", "td3"):
         ov.update(warmup_steps=40, warmup_gradient_steps=2, batch_size=16)
     else:
@@ -120,6 +121,7 @@ def test_resume_without_the_rng_states_would_differ(tmp_path, monkeypatch):
     assert any(not torch.equal(wa[k], wb[k]) for k in wa)
 
 
+@pytest.mark.slow  # two trainings in subprocesses and a SIGINT; test_resume_after_a_crash proves resume in-process
 def test_cli_sigint_then_resume_equals_the_uninterrupted_run(tmp_path):
     argv = ["train", "--timesteps", "1200", "--seed", "2", *TINY]
     assert cli.main([*argv, "--out", str(tmp_path / "whole")]) == 0
@@ -242,6 +244,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_ray_grid_of_seeds_x_scenarios_equals_serial(tmp_path, local_ray, capsys):
     argv = ["train", "--timesteps", "200", *TINY, "--seeds", "1", "2", "--scenarios", "nominal", "combined"]
     assert cli.main([*argv, "--out", str(tmp_path / "serial")]) == 0
@@ -257,6 +260,7 @@ def test_ray_grid_of_seeds_x_scenarios_equals_serial(tmp_path, local_ray, capsys
     assert local_ray.is_initialized()  # the grid used the running instance and left it running
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, capsys):
     argv = ["train", "--timesteps", "1000", *TINY]
     victim = tmp_path / "ray" / "seed_2"
@@ -289,6 +293,7 @@ def test_ray_worker_killed_mid_run_is_retried_and_resumes(tmp_path, local_ray, c
 
 
 # --------------------------------------------------------------------------- evaluation on Ray
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 @pytest.mark.parametrize("controller", [["all"], ["residual", "--model", str(train_module.SHIPPED_MODEL)]],
                          ids=["classical", "residual"])  # fmt: skip
 def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
@@ -306,6 +311,7 @@ def test_evaluate_on_ray_equals_serial(tmp_path, local_ray, controller):
     assert a["rows"] == b["rows"] and a["episodes"] == b["episodes"] and len(a["episodes"]) == 2 * 2 * n_controllers
 
 
+@pytest.mark.slow  # Ray in worker processes; test_serial_grid_equals_single_runs proves the grid's contract
 def test_compare_on_ray_equals_serial(tmp_path, local_ray):
     from agents.comparison import CASES, evaluate_cases
 

@@ -11,7 +11,6 @@ degrades it too (0.033 rad at 0 kg).
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -186,6 +185,25 @@ def test_controllers_are_passed_as_factories_and_the_built_ins_are_read_only() -
     assert not hasattr(robustness, "register_controller")
 
 
+def test_controllers_side_by_side_get_the_episodes_they_have_alone() -> None:
+    """evaluate_grid runs the controllers of a scenario in shared batched envs (side_by_side_groups): each controller's
+    episodes equal its own batched_rollout to the last bit, and a registry entry that reads the measured outputs
+    (composite_sensors) runs on them, in an env of its own."""
+    names = ["composite", "pd", "adaptive", "composite_sensors"]
+    spec = robustness.EvalSpec(duration=0.4, randomize=True)
+    groups = robustness.side_by_side_groups({n: n for n in names}, len(SEEDS), spec)
+    assert groups == [["composite", "pd", "adaptive"], ["composite_sensors"]]
+    ticks: list[float] = []
+    results = robustness.evaluate_grid(["combined"], names, SEEDS, spec, step_progress=ticks.append)
+    assert sum(ticks) == pytest.approx(len(names) * len(SEEDS))  # plant-episodes: every run ran to the time limit
+    for name in names:
+        alone = batched_rollout("combined", name, SEEDS, spec)
+        for got, want in zip(results[("combined", name)], alone, strict=True):
+            assert got["metrics"] == pytest.approx(want["metrics"], rel=0.0, abs=0.0, nan_ok=True)
+    sensors = results[("combined", "composite_sensors")][0]["metrics"]["rms_tracking_error"]
+    assert sensors != results[("combined", "composite")][0]["metrics"]["rms_tracking_error"]
+
+
 def test_combined_degrades_the_composite_tracking() -> None:
     """The scenarios bite: ``combined`` at least 1.5x the nominal tracking error (2 s: 5.5x after 1 s, 2.3x over
     the run; the full 5 s benchmark gives 8.8x)."""
@@ -203,11 +221,10 @@ def test_combined_degrades_the_composite_tracking_full_length() -> None:
     assert rows[1]["rms_tracking_error_after_1s_ratio"] >= 1.5 and rows[1]["rms_tracking_error_ratio"] >= 1.5
 
 
-def test_a_sweep_of_100_randomised_plants_takes_under_a_minute() -> None:
-    """The issue's speed target (benchmarks/sweep_rate.py measures about 2 s on one core of the 2-core machine)."""
-    start = time.perf_counter()
+def test_a_batch_of_100_randomised_plants_runs_each_plant_once() -> None:
+    """One batched env of 100 sub-envs: every plant its own, none terminated (the speed is
+    benchmarks/sweep_rate.py's, not a test's)."""
     episodes = batched_rollout("combined", "composite", TEST_SEEDS[:100], randomize=True, duration=5.0)
-    assert time.perf_counter() - start < 60.0
     assert len(episodes) == 100 and not any(e["terminated"] for e in episodes)
     assert len({e["plant"]["payload_mass"] for e in episodes}) == 100
 

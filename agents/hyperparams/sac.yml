@@ -3,8 +3,9 @@
 # agents/hyperparams/sac.yml` both read it (agents/config.py documents the keys; numbers as YAML numbers:
 # 1.0e-3, not 1e-3)
 FlexLinkResidual-v0:
-  n_timesteps: 50000          # agent steps (decisions of 10 ms): 100 episodes of 5 s
-  n_envs: 4
+  n_timesteps: 6000           # agent steps (decisions of 10 ms): 2000 of warm-up, 4000 of learning (12 episodes
+                              # of 5 s); the validation return levels off within them
+  n_envs: 4                   # side by side in one batched env (agents.residual_vector), 2 of them nominal
   policy: MlpPolicy
   policy_kwargs: {net_arch: [64, 64]}
   env_kwargs:
@@ -43,6 +44,6 @@ FlexLinkResidual-v0:
 # flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
 # --eval-episodes and --save-freq on its command line instead)
 flexarm_train:
-  eval_freq: 5000             # agent steps between evaluations on the validation plants (VAL_SEEDS)
+  eval_freq: 2000             # agent steps between evaluations on the validation plants (VAL_SEEDS)
   n_eval_episodes: 5
   checkpoint_freq: 25000
