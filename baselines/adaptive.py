@@ -45,8 +45,9 @@ J is read as a payload-equivalent mass ``m = m_nom + (J - J_nom) / (L^2 + J_p,no
 scaled with its mass, as in the scenarios), clipped to the payload bounds, and the fast gain ``K_q, K_qdot``, the
 manifold gain ``G`` (``q_s = G tau_s``) and the coupling ``sigma`` are interpolated linearly in m between designs
 precomputed at construction on a grid of payloads (each the nominal design, :class:`CompositeController`, of the
-nominal model with that payload). A hub heavier than the nominal one is thus seen as a heavier payload: right for
-the slow loop, approximate for the fast one.
+nominal model with that payload, expressed in the nominal model's basis, in which the env reports the modes). A
+hub heavier than the nominal one is thus seen as a heavier payload: right for the slow loop, approximate for the
+fast one.
 
 Optionally (``compensate_friction``) the estimated friction and bias are fed forward on the reference rate:
 ``tau_c = b theta_d_dot + c tanh(theta_d_dot / v_c) + d0``; it is added to ``tau_s`` but not to the torque that
@@ -69,6 +70,7 @@ from baselines.controllers import (
     env_design,
 )
 from baselines.disturbance import flexible_momentum
+from flexarm_env.basis import observation_basis
 from flexarm_env.modes import ModalModel, modal_model
 
 __all__ = ["PARAMETER_NAMES", "SCHEDULES", "AdaptiveCompositeController", "EstimatorConfig", "hub_filter"]
@@ -161,6 +163,23 @@ def hub_filter(bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return E[:2, :2], E[:2, 2]
 
 
+def _grid_in_nominal_basis(designs: list[Any], nominal: Any) -> dict[str, np.ndarray]:
+    """The designs' gains and couplings in the nominal model's basis, the coordinates the env reports
+    (``flexarm_env.basis``): a design on payload m reads ``q_m = T^-1 q`` with its basis block T, so its
+    ``K_q``, ``K_qdot`` become ``T^-T K``, its manifold gain ``T G``, its ``sigma`` ``T^-T sigma`` and its ``N``
+    ``T^-T N T^-1`` (T = I at the nominal payload)."""
+    out: dict[str, list[np.ndarray]] = {"K_q": [], "K_qdot": [], "G": [], "sigma": [], "N": []}
+    for d in designs:
+        (T,) = observation_basis(d.model, nominal)
+        T_inv = np.linalg.inv(T)
+        out["K_q"].append(T_inv.T @ d.K_q)
+        out["K_qdot"].append(T_inv.T @ d.K_qdot)
+        out["G"].append(T @ d._G)
+        out["sigma"].append(T_inv.T @ np.asarray(d.model.sigma, dtype=float))
+        out["N"].append(T_inv.T @ np.asarray(d.model.N, dtype=float) @ T_inv)
+    return {k: np.stack(v) for k, v in out.items()}
+
+
 def _with_payload(params: Any, m: float) -> Any:
     """The parameters with payload mass m, its rotary inertia scaled with the mass (as ``flexarm_env.scenarios``)."""
     inertia = params.payload_inertia * m / params.payload_mass if params.payload_mass > 0.0 else params.payload_inertia
@@ -250,13 +269,7 @@ class AdaptiveCompositeController(CompositeController):
             )
             for m in self.grid_payloads
         ]
-        self._grid = {
-            "K_q": np.stack([d.K_q for d in designs]),
-            "K_qdot": np.stack([d.K_qdot for d in designs]),
-            "G": np.stack([d._G for d in designs]),
-            "sigma": np.stack([np.asarray(d.model.sigma, dtype=float) for d in designs]),
-            "N": np.stack([np.asarray(d.model.N, dtype=float) for d in designs]),
-        }
+        self._grid = _grid_in_nominal_basis(designs, model)
         J_lo, J_hi = (model.J + (m - p.payload_mass) * self.dJ_dm for m in (lo, hi))
         self.bounds_low = np.array([J_lo - cfg.hub_tolerance * p.hub_inertia, 0.0, 0.0, -cfg.max_bias])
         self.bounds_high = np.array([J_hi + cfg.hub_tolerance * p.hub_inertia, cfg.max_friction, cfg.max_friction,

@@ -51,6 +51,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import scipy.linalg
 
 from baselines.singular_perturbation import (
     LQRResult,
@@ -66,6 +67,7 @@ from baselines.singular_perturbation import (
     slow_terms,
 )
 from flexarm_env.arm import ArmModel
+from flexarm_env.basis import observation_basis
 from flexarm_env.layout import STATE_OBSERVATION
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.scenarios import load_scale
@@ -1095,12 +1097,17 @@ class CompositeController(ComputedTorqueController):
 
 class TrueModelComposite:
     """:meth:`CompositeController.for_true_plant` rebuilt for every episode: at the first ``predict`` after
-    :meth:`reset` (so after the env's reset has drawn the plant). ``design_kwargs`` go to ``for_true_plant``."""
+    :meth:`reset` (so after the env's reset has drawn the plant). ``design_kwargs`` go to ``for_true_plant``.
+
+    The env reports the plant's deflection in the nominal model's shapes (``flexarm_env.basis``); the design is on
+    the plant's own modes, so each observation's modal channels are read back into them first (``T_i^-1`` per link,
+    ``T_i`` the design model's basis blocks)."""
 
     def __init__(self, env: Any, **design_kwargs: Any) -> None:
         self.env = env
         self.design_kwargs = design_kwargs
         self.controller: CompositeController | None = None
+        self._to_design: np.ndarray | None = None  # (m, m): nominal-basis coordinates -> the design model's
 
     def reset(self) -> None:
         """Start of an episode: the next ``predict`` designs on the env's current plant."""
@@ -1109,7 +1116,13 @@ class TrueModelComposite:
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         if self.controller is None:
             self.controller = CompositeController.for_true_plant(self.env, **self.design_kwargs)
-        return self.controller.predict(obs, state, episode_start, deterministic)
+            blocks = observation_basis(self.controller.model, self.env.unwrapped.nominal_model)
+            self._to_design = np.linalg.inv(scipy.linalg.block_diag(*blocks))
+        arr = np.array(obs, dtype=np.float64)
+        s = self.controller.obs_slices
+        for name in ("q", "q_dot"):
+            arr[..., s[name]] = arr[..., s[name]] @ self._to_design.T
+        return self.controller.predict(arr, state, episode_start, deterministic)
 
 
 class PDController(_ObservationPolicy):
