@@ -53,7 +53,7 @@ def test_sub_envs_equal_the_single_residual_env_across_episode_ends():
 
 def test_sub_envs_equal_the_single_env_with_the_observation_lowpass_and_shaping():
     """The feature low-pass and every penalty (RewardShapingVector against RewardShaping), across terminations."""
-    kw = dict(scenario="combined", randomize=True, max_tracking_error=0.25, scale=150.0, observation="errors",
+    kw = dict(scenario="combined", randomize=True, max_tracking_error=0.2, scale=300.0, observation="errors",
               observation_lowpass_hz=5.0, decision_period=7, smoothness_penalty=2.0, residual_penalty=1.0,
               vibration_penalty=3.0, vibration_hp_penalty=1e4, vibration_hp_start=0.02, residual_hp_penalty=5.0,
               termination_penalty=4.0)  # fmt: skip
