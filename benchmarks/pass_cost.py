@@ -22,8 +22,8 @@ import flexarm_env  # noqa: F401  (registers FlexLink-v0)
 from flexarm_env import kernels as K
 
 PASSES = (
-    "copy (carried rows)", "command", "actuator", "RK4", "clock and loads", "reference", "measures (with tip acc.)",
-    "reward", "true observation", "termination", "sensors",
+    "block start (carried rows)", "command", "actuator", "RK4", "clock and loads", "reference and error",
+    "measures (with tip acc.)", "reward", "true observation", "termination", "sensors",
 )  # fmt: skip
 
 
@@ -40,20 +40,18 @@ def _run(which, var, cfgs, rc, rt, ot, W, I, H, O, W2, I2, H2, O2, P, U, obs, re
             B = np.uint64(min(K.BLOCK, W.shape[1] - start))
             c0 = np.uint64(start)
             if which == 0:
-                K._copy_block(W, W2, K.W_T(var), c0, B)
-                K._copy_block(I, I2, I.shape[0], c0, B)
+                K.begin_block(var, W, I, H, O, W2, I2, H2, O2, c0, B, False, tau, force, a_cl, tau_sum)
             elif which == 1:
                 K.command_pass(var, cfg, U, I2, H, H2, c0, B, a_cl)
             elif which == 2:
                 K.actuator_pass(var, cfg, W2, H2, c0, B, 0, tau)
             elif which == 3:
-                K._rk4_loop(var, cfg, P, W2, c0, B, tau, force, 0.0)  # h = 0: the state stays as it is
+                K._rk4_loop(var, cfg, P, W2, c0, B, tau, force, np.uint64(0), 0.0)  # h = 0: the state stays as it is
             elif which == 4:
                 K.clock_and_loads_pass(var, cfg, W2, I2, P, c0, B, tau_sum, False)
             elif which == 5:
                 K.reference_pass(var, cfg, rc, rt, U, W2, I2, c0, B)
             elif which == 6:
-                K.tracking_error_pass(var, W2, c0, B)
                 K.robot_measures(var, cfg, W2, P, c0, B, False, tau, force)
             elif which == 7:
                 K.reward_pass(var, cfg, W2, c0, B, a_cl)

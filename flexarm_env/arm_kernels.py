@@ -31,23 +31,36 @@ Then ``D p_dd = [tau - friction; -K q - C q_dot] - h + F J_tip'`` is solved by C
 definite; the last link's own modal block is the identity, which is eliminated first); ``F`` is a transverse force at
 the last link's tip. With one link this is exactly the one-link model
 (``flexarm_env.link_kernels``), which a test checks. The derivation is in ``docs/model.md``.
+
+The terms work on a chunk of envs at a time (``kernels.CHUNK``): every per-env quantity of the recursion (D, the
+right-hand side, the body's Jacobian rows, the running accelerations) is a row of a chunk array (``CHAIN``), and
+every loop over the envs is innermost, so that it vectorises; the loops over links, modes and coordinates are loops
+with their sizes from the variant.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import carray, literal_unroll, types
+from numba import carray, types
 from numba.extending import intrinsic
 
 from flexarm_env.kernels import (
+    CHUNK,
+    CHUNK_LOADS,
+    CHUNK_PLANT,
+    CHUNK_STATE,
+    CHUNK_U,
     HAS_EXTRAS,
     N_DOF,
     N_JOINTS,
+    N_LINKS,
+    N_LOADS,
     N_STATE,
     P_COULOMB,
     P_GRAVITY,
     P_SMOOTHING_VELOCITY,
     P_VISCOUS,
+    PLANT_ROWS,
     W_ENERGY,
     W_ROOT_MOMENT,
     W_TIP_ACCELERATION,
@@ -56,8 +69,10 @@ from flexarm_env.kernels import (
     _internal,
     _jit,
     field_row,
+    load_chunk,
+    load_loads,
     plant_col,
-    stack_state,
+    rows_constant,
 )
 from flexarm_env.layout import WORK, Layout
 from flexarm_env.variant import stack_array, variant_constant
@@ -112,7 +127,58 @@ W_END_EFFECTOR = field_row("work", "end_effector")
 W_END_EFFECTOR_DEFLECTION = field_row("work", "end_effector_deflection")
 
 
-def _cumulative(values) -> tuple[int, ...]:
+# The recursion's per-env quantities, each a row of a chunk array (column b: env b of the chunk).
+CHAIN = Layout(
+    "arm chain",
+    [
+        ("D", "dof_sq"),  # the mass matrix, its upper triangle row-major [kg m^2 | kg m | kg]
+        ("R", "dof"),  # the right-hand side: the generalised forces less the bias forces
+        ("G0", "dof"), ("G1", "dof"),  # the body origin's velocity Jacobian, x and y rows in the body frame
+        ("Aw", "dof"),  # the body's angular velocity row
+        ("ab", 2),  # the body origin's acceleration bias (x, y) in the body frame, gravity as an upward acceleration
+        ("ad", 1),  # the body's angular velocity alpha_dot [rad/s]
+        ("g", 1),  # gravity [m/s^2] (0 without the extras)
+        ("sums", 8),  # the link's S'q, S'q_dot, q'Nq, q'Nq_dot, w(L), w_dot(L), w'(L), w'_dot(L)
+        ("nq", 1),  # (N q)_k of the mode at hand
+        ("y", 3),  # M_i times column c of the body's Jacobian (its x, y and angle entries)
+        ("turn", 4),  # cos and sin of the turn to the next link's frame; the next origin's bias before the turn
+        ("inv", "dof"),  # the factorisation's reciprocal pivots
+        # the outputs: the base frame's orientation (cos, sin) and origin (x, y) of the body, the rigid arm's
+        ("frame", 4), ("rigid", 4),
+        ("kinetic", 1), ("gravity_potential", 1),  # [J]
+        ("tip_row", "dof"), ("tip_bias", 1),  # the last tip's acceleration across the link: row . p_dd + bias
+        ("end_effector", 2), ("rigid_end_effector", 2),  # [m]
+    ],
+)  # fmt: skip
+
+P_MASS = field_row("plant", "mass")
+P_FIRST_MOMENT = field_row("plant", "first_moment")
+P_INERTIA = field_row("plant", "inertia")
+P_LENGTH = field_row("plant", "length")
+P_S = field_row("plant", "S")
+P_SIGMA = field_row("plant", "sigma")
+P_PHI_TIP = field_row("plant", "phi_tip")
+P_SLOPE_TIP = field_row("plant", "slope_tip")
+P_STIFFNESS = field_row("plant", "stiffness")
+P_DAMPING = field_row("plant", "damping")
+P_GAUGE_CURVATURE = field_row("plant", "gauge_curvature")
+P_N = field_row("plant", "N")
+P_M = field_row("plant", "M")
+W_END_EFFECTOR = field_row("work", "end_effector")
+W_END_EFFECTOR_DEFLECTION = field_row("work", "end_effector_deflection")
+C_D, C_R, C_G0, C_G1, C_AW, C_AB, C_AD, C_G, C_SUMS, C_NQ, C_Y, C_TURN, C_INV, C_FRAME, C_RIGID = (
+    field_row(CHAIN, f) for f in ("D", "R", "G0", "G1", "Aw", "ab", "ad", "g", "sums", "nq", "y", "turn", "inv",
+                                  "frame", "rigid"))  # fmt: skip
+C_KINETIC, C_GRAVITY, C_TIP_ROW, C_TIP_BIAS, C_EE, C_RIGID_EE = (
+    field_row(CHAIN, f) for f in ("kinetic", "gravity_potential", "tip_row", "tip_bias", "end_effector",
+                                  "rigid_end_effector"))  # fmt: skip
+CHAIN_ROWS = variant_constant(lambda v: CHAIN.size(v.dims), types.intp, "Rows of the chain's chunk array.")
+CHUNK_CHAIN = stack_array(lambda v: CHAIN.size(v.dims) * CHUNK, "A chunk array of the chain.")
+N_REST = variant_constant(lambda v: v.joints + sum(v.modes) - v.modes[-1], types.intp,
+                          "The generalised coordinates but the last link's modes.")  # fmt: skip
+
+
+def _starts(values) -> tuple[int, ...]:
     out, s = [], 0
     for v in values:
         out.append(s)
@@ -120,115 +186,78 @@ def _cumulative(values) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _links(v) -> tuple[tuple[int, ...], ...]:
-    """Per link, the constants the unrolled loop over links reads: (index, modes, its first mode's generalised
-    coordinate, its first N/M entry, 1 if last, the modes of the links before it)."""
-    starts, blocks, n = _cumulative(v.modes), _cumulative(m * m for m in v.modes), len(v.modes)
-    return tuple((i, m, v.joints + starts[i], blocks[i], int(i == n - 1), starts[i]) for i, m in enumerate(v.modes))
+LINK_MODES = rows_constant(lambda v: v.modes, "Each link's modes.")
+LINK_MODE_START = rows_constant(lambda v: _starts(v.modes), "Each link's first mode among all modes.")
+LINK_BLOCK_START = rows_constant(lambda v: _starts(m * m for m in v.modes), "Each link's first N/M entry.")
 
 
-@intrinsic
-def LINKS(typingctx, var):  # noqa: N802  (a constant, like the other row names)
-    """The links' constants (``_links``) as a tuple of tuples of integer literals, for ``literal_unroll``: the loop
-    over links is unrolled while compiling, and each link's sizes and offsets are constants in its copy."""
-    vals = _links(var.variant)
-    typ = types.Tuple([types.Tuple([types.IntegerLiteral(x) for x in t]) for t in vals])
-
-    def codegen(context, builder, sig, args):
-        inner = [context.make_tuple(builder, t, [context.get_constant(types.intp, x) for x in vs])
-                 for t, vs in zip(typ.types, vals, strict=True)]  # fmt: skip
-        return context.make_tuple(builder, typ, inner)
-
-    return typ(var), codegen
-
-
-N_DOF_SQ = variant_constant(lambda v: (v.joints + sum(v.modes)) ** 2, types.intp, "n_dof^2.")
-N_OUT = variant_constant(lambda v: 7 + (v.joints + sum(v.modes)) * (2 + v.joints + sum(v.modes)), types.intp,
-                         "The chain's outputs: energies, the tip's row and bias, the end effectors, D, R.")  # fmt: skip
-_STACK_SQ = stack_array(lambda v: (v.joints + sum(v.modes)) ** 2, "A stack array of n_dof^2.")
-_STACK_DOF = stack_array(lambda v: v.joints + sum(v.modes), "A stack array of n_dof.")
-_STACK_OUT = stack_array(lambda v: 7 + (v.joints + sum(v.modes)) * (2 + v.joints + sum(v.modes)), "The outputs.")
-# the chain's outputs (out[...]): the kinetic energy, gravity's potential, the tip's kinematic acceleration bias across
-# the last link, the end effector (x, y), the rigid arm's (x, y), the tip acceleration's row (n_dof), D (n_dof^2) and
-# the right-hand side (n_dof: the generalised forces less the bias forces)
-O_KINETIC, O_GRAVITY, O_TIP_BIAS, O_EE, O_RIGID, O_TIP_ROW = 0, 1, 2, 3, 5, 7
-
-
-@_jit(inline="always")
-def _stack_sq(var):
-    return carray(_STACK_SQ(var), (N_DOF_SQ(var),))
-
-
-@_jit(inline="always")
-def _stack_dof(var):
-    return carray(_STACK_DOF(var), (N_DOF(var),))
-
-
-@_jit(inline="always")
-def stack_outputs(var):
-    """A per-env stack array for the chain's outputs (``O_*``)."""
-    return carray(_STACK_OUT(var), (N_OUT(var),))
-
-
-@_jit(inline="always")
-def _chain(var, cfg, P, pe, x, tau, b, force, a, out, outputs):
-    """The arm's equations at state x, link by link from the base (module docstring): the accelerations
-    ``a[:n_dof]`` under the joint torques ``tau[:, b]`` and the tip force, and with ``outputs`` the chain's outputs in
-    ``out`` (``O_*``: the kinetic energy, gravity's potential, the tip's acceleration row and bias, the end
-    effectors, D). Inlined at its two call sites with ``outputs`` a constant, so the accelerations alone carry no
-    outputs' work. The loop over links is unrolled while compiling (``LINKS``): every link's sizes are constants,
-    and its body's Jacobian is filled only in the columns that move it (the joints up to it, the modes before it)."""
+@_internal
+def _chain_start(var, pc, lc, xc, s, n, outputs):
+    """The recursion at the base: D and the body's Jacobian zeroed but link 1's turn with joint 1, the right-hand
+    side's joint torques less friction and the links' stiffness and damping forces, gravity as the base's upward
+    acceleration and, with ``outputs``, link 1's frame and the rigid arm's."""
     nj = N_JOINTS(var)
     nd = N_DOF(var)
-    extras = HAS_EXTRAS(var)
-    D = _stack_sq(var)
-    G0 = _stack_dof(var)  # x row of the body's origin velocity Jacobian, in the body frame
-    G1 = _stack_dof(var)  # y row
-    A = _stack_dof(var)  # the body's angular velocity row
-    R = _stack_dof(var)  # the right-hand side
-    for r in range(nd * nd):
-        D[r] = 0.0
-    for j in range(nd):
-        G0[j] = 0.0
-        G1[j] = 0.0
-        A[j] = 0.0
-    A[0] = 1.0
-    # the generalised forces but the inertia forces: joint torques and friction, the links' stiffness and damping
-    for j in range(nj):
-        thd = x[nd + j]
-        f = tau[j, b] - P[P_VISCOUS(var), pe] * thd
-        if extras:
-            f -= P[P_COULOMB(var), pe] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(var), pe])
-        R[j] = f
-    for k in range(nd - nj):
-        R[nj + k] = -P[P_STIFFNESS(var) + k, pe] * x[nj + k] - P[P_DAMPING(var) + k, pe] * x[nd + nj + k]
-    abx = 0.0
-    aby = 0.0
-    g = 0.0
-    if extras:  # gravity as an upward acceleration g of the base, in link 1's frame
-        g = P[P_GRAVITY(var), pe]
-        abx = g * np.sin(x[0])
-        aby = g * np.cos(x[0])
-    ad = x[nd]  # the body's angular velocity
-    # the outputs' running values: the base frame's orientation of the body and its origin, the rigid arm's
-    ca = 1.0
-    sa = 0.0
-    ox = 0.0
-    oy = 0.0
-    rc = 1.0
-    rs = 0.0
-    rx = 0.0
-    ry = 0.0
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    L = carray(lc, (N_LOADS(var), CHUNK))
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    for r in range(C_D(var), C_AB(var)):  # D, R, G0, G1, Aw (the chain's first fields)
+        for b in range(n):
+            S[r, b] = 0.0
+    for b in range(n):
+        pb = plant_col(var, b)
+        S[C_AW(var), b] = 1.0
+        for j in range(nj):
+            S[C_R(var) + j, b] = L[j, b] - P[P_VISCOUS(var), pb] * x[nd + j, b]
+        for k in range(nd - nj):
+            S[C_R(var) + nj + k, b] = (
+                -P[P_STIFFNESS(var) + k, pb] * x[nj + k, b] - P[P_DAMPING(var) + k, pb] * x[nd + nj + k, b]
+            )
+        S[C_AB(var), b] = 0.0
+        S[C_AB(var) + 1, b] = 0.0
+        S[C_AD(var), b] = x[nd, b]
+        S[C_G(var), b] = 0.0
+    if HAS_EXTRAS(var):  # the smoothed Coulomb friction of every joint; gravity
+        for b in range(n):
+            pb = plant_col(var, b)
+            for j in range(nj):
+                S[C_R(var) + j, b] -= P[P_COULOMB(var), pb] * np.tanh(x[nd + j, b] / P[P_SMOOTHING_VELOCITY(var), pb])
+            g = P[P_GRAVITY(var), pb]
+            S[C_G(var), b] = g
+            S[C_AB(var), b] = g * np.sin(x[0, b])
+            S[C_AB(var) + 1, b] = g * np.cos(x[0, b])
     if outputs:
-        ca = np.cos(x[0])
-        sa = np.sin(x[0])
-        rc = ca
-        rs = sa
-        out[O_GRAVITY] = 0.0
-    for lk in literal_unroll(LINKS(var)):
-        i, m, k0, b0, last, nprev = lk
-        ncols = i + 1 + nprev  # the columns that move the body: joints 0..i, then the modes before it
-        ms = k0 - nj  # its first mode among all modes (P's mode rows)
+        for b in range(n):
+            ca = np.cos(x[0, b])
+            sa = np.sin(x[0, b])
+            S[C_FRAME(var), b] = ca
+            S[C_FRAME(var) + 1, b] = sa
+            S[C_FRAME(var) + 2, b] = 0.0
+            S[C_FRAME(var) + 3, b] = 0.0
+            S[C_RIGID(var), b] = ca
+            S[C_RIGID(var) + 1, b] = sa
+            S[C_RIGID(var) + 2, b] = 0.0
+            S[C_RIGID(var) + 3, b] = 0.0
+            S[C_GRAVITY(var), b] = 0.0
+
+
+@_internal
+def _link_sums(var, pc, xc, s, n, i):
+    """Link i's sums over its modes (``CHAIN`` field sums: S'q, S'q_dot, q'Nq, q'Nq_dot, w(L), w_dot(L), w'(L),
+    w'_dot(L)) and the centrifugal part of f_q, moved to the right-hand side."""
+    nd = N_DOF(var)
+    m = LINK_MODES(var)[i]
+    ms = LINK_MODE_START(var)[i]
+    k0 = N_JOINTS(var) + ms
+    b0 = LINK_BLOCK_START(var)[i]
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    u = C_SUMS(var)
+    for b in range(n):
+        pb = plant_col(var, b)
+        ad = S[C_AD(var), b]
         sq = 0.0
         sqd = 0.0
         qnq = 0.0
@@ -238,302 +267,482 @@ def _chain(var, cfg, P, pe, x, tau, b, force, a, out, outputs):
         sl = 0.0
         sld = 0.0
         for k in range(m):
-            q = x[k0 + k]
-            qd = x[nd + k0 + k]
-            sq += P[P_S(var) + ms + k, pe] * q
-            sqd += P[P_S(var) + ms + k, pe] * qd
-            w += P[P_PHI_TIP(var) + ms + k, pe] * q
-            wd += P[P_PHI_TIP(var) + ms + k, pe] * qd
-            sl += P[P_SLOPE_TIP(var) + ms + k, pe] * q
-            sld += P[P_SLOPE_TIP(var) + ms + k, pe] * qd
+            q = x[k0 + k, b]
+            qd = x[nd + k0 + k, b]
+            sq += P[P_S(var) + ms + k, pb] * q
+            sqd += P[P_S(var) + ms + k, pb] * qd
+            w += P[P_PHI_TIP(var) + ms + k, pb] * q
+            wd += P[P_PHI_TIP(var) + ms + k, pb] * qd
+            sl += P[P_SLOPE_TIP(var) + ms + k, pb] * q
+            sld += P[P_SLOPE_TIP(var) + ms + k, pb] * qd
             nq = 0.0
             for r in range(m):
-                nq += P[P_N(var) + b0 + k * m + r, pe] * x[k0 + r]
+                nq += P[P_N(var) + b0 + k * m + r, pb] * x[k0 + r, b]
             qnq += q * nq
             qnqd += qd * nq
-            R[k0 + k] += ad * ad * nq  # the centrifugal part of f_q (moved to the right-hand side)
-        mass = P[P_MASS(var) + i, pe]
-        cx = P[P_FIRST_MOMENT(var) + i, pe]
-        inertia = P[P_INERTIA(var) + i, pe] + qnq
-        # D += Psi' M_i Psi: the rigid block over the moving columns (upper triangle), the coupling with the own
-        # modes, the own modes' block
-        for c in range(ncols):
-            cc = c if c <= i else nj + c - i - 1
-            gx = G0[cc]
-            gy = G1[cc]
-            ac = A[cc]
-            yx = mass * gx - sq * ac
-            yy = mass * gy + cx * ac
-            ya = -sq * gx + cx * gy + inertia * ac
-            for d in range(c, ncols):
-                dd = d if d <= i else nj + d - i - 1
-                D[cc * nd + dd] += G0[dd] * yx + G1[dd] * yy + A[dd] * ya
-            for k in range(m):
-                D[cc * nd + k0 + k] += gy * P[P_S(var) + ms + k, pe] + ac * P[P_SIGMA(var) + ms + k, pe]
+            S[C_R(var) + k0 + k, b] += ad * ad * nq
+        S[u, b] = sq
+        S[u + 1, b] = sqd
+        S[u + 2, b] = qnq
+        S[u + 3, b] = qnqd
+        S[u + 4, b] = w
+        S[u + 5, b] = wd
+        S[u + 6, b] = sl
+        S[u + 7, b] = sld
+
+
+@_internal
+def _link_inertia(var, pc, s, n, i):
+    """Link i's part of D (``D += Psi' M_i Psi``: the rigid block over the columns that move the body, its upper
+    triangle, the coupling with the link's own modes, their block) and of the bias forces (``h = Psi' f_i``, moved to
+    the right-hand side). The columns that move the body: the joints up to i, then the modes of the links before.
+    One loop over the envs per entry of D (a loop nest with the envs outside would not vectorise for the larger
+    links: its inner loops are too large to unroll)."""
+    nj = N_JOINTS(var)
+    nd = N_DOF(var)
+    m = LINK_MODES(var)[i]
+    ms = LINK_MODE_START(var)[i]
+    k0 = nj + ms
+    b0 = LINK_BLOCK_START(var)[i]
+    ncols = i + 1 + ms
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    u = C_SUMS(var)
+    y = C_Y(var)
+    for c in range(ncols):
+        cc = c if c <= i else nj + c - i - 1
+        for b in range(n):
+            pb = plant_col(var, b)
+            mass = P[P_MASS(var) + i, pb]
+            cx = P[P_FIRST_MOMENT(var) + i, pb]
+            sq = S[u, b]
+            gx = S[C_G0(var) + cc, b]
+            gy = S[C_G1(var) + cc, b]
+            ac = S[C_AW(var) + cc, b]
+            S[y, b] = mass * gx - sq * ac
+            S[y + 1, b] = mass * gy + cx * ac
+            S[y + 2, b] = -sq * gx + cx * gy + (P[P_INERTIA(var) + i, pb] + S[u + 2, b]) * ac
+        for d in range(c, ncols):
+            dd = d if d <= i else nj + d - i - 1
+            for b in range(n):
+                S[C_D(var) + cc * nd + dd, b] += (S[C_G0(var) + dd, b] * S[y, b] + S[C_G1(var) + dd, b] * S[y + 1, b]
+                                                  + S[C_AW(var) + dd, b] * S[y + 2, b])  # fmt: skip
         for k in range(m):
-            for r in range(k, m):
-                D[(k0 + k) * nd + k0 + r] += P[P_M(var) + b0 + k * m + r, pe]
-        # the bias forces h = Psi' f_i, moved to the right-hand side
-        fx = mass * abx - ad * ad * cx - 2.0 * ad * sqd
-        fy = mass * aby - ad * ad * sq
-        fa = -sq * abx + cx * aby + 2.0 * ad * qnqd
-        for c in range(ncols):
+            for b in range(n):
+                pb = plant_col(var, b)
+                coupling = S[C_G1(var) + cc, b] * P[P_S(var) + ms + k, pb]
+                S[C_D(var) + cc * nd + k0 + k, b] += coupling + S[C_AW(var) + cc, b] * P[P_SIGMA(var) + ms + k, pb]
+    for k in range(m):
+        for r in range(k, m):
+            for b in range(n):
+                S[C_D(var) + (k0 + k) * nd + k0 + r, b] += P[P_M(var) + b0 + k * m + r, plant_col(var, b)]
+    for b in range(n):  # the body's bias force f_i (into y)
+        pb = plant_col(var, b)
+        mass = P[P_MASS(var) + i, pb]
+        cx = P[P_FIRST_MOMENT(var) + i, pb]
+        sq = S[u, b]
+        ad = S[C_AD(var), b]
+        abx = S[C_AB(var), b]
+        aby = S[C_AB(var) + 1, b]
+        S[y, b] = mass * abx - ad * ad * cx - 2.0 * ad * S[u + 1, b]
+        S[y + 1, b] = mass * aby - ad * ad * sq
+        S[y + 2, b] = -sq * abx + cx * aby + 2.0 * ad * S[u + 3, b]
+    for c in range(ncols):
+        cc = c if c <= i else nj + c - i - 1
+        for b in range(n):
+            S[C_R(var) + cc, b] -= (S[C_G0(var) + cc, b] * S[y, b] + S[C_G1(var) + cc, b] * S[y + 1, b]
+                                    + S[C_AW(var) + cc, b] * S[y + 2, b])  # fmt: skip
+    for k in range(m):
+        for b in range(n):
+            S[C_R(var) + k0 + k, b] -= P[P_S(var) + ms + k, plant_col(var, b)] * S[C_AB(var) + 1, b]
+
+
+@_internal
+def _link_next(var, pc, lc, xc, s, n, i, outputs):
+    """The tip of link i: gravity's potential of the link (with ``outputs``); at the last link the tip force's
+    generalised force and (with ``outputs``) the tip acceleration's row and bias and the end effectors; otherwise the
+    next link's body, in its frame turned by ``delta = w'(L) + theta_{i+1}``: the tip's Jacobian and bias in link i's
+    frame (``u = [L, w]``), turned, and (with ``outputs``) the next frame and the rigid arm's."""
+    nj = N_JOINTS(var)
+    nd = N_DOF(var)
+    m = LINK_MODES(var)[i]
+    ms = LINK_MODE_START(var)[i]
+    k0 = nj + ms
+    ncols = i + 1 + ms
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    u = C_SUMS(var)
+    fr = C_FRAME(var)
+    rg = C_RIGID(var)
+    t = C_TURN(var)
+    if outputs and HAS_EXTRAS(var):  # gravity's potential g (m O_y + (R(alpha) c)_y)
+        for b in range(n):
+            pb = plant_col(var, b)
+            mass_oy = P[P_MASS(var) + i, pb] * S[fr + 3, b]
+            S[C_GRAVITY(var), b] += S[C_G(var), b] * (
+                mass_oy + S[fr + 1, b] * P[P_FIRST_MOMENT(var) + i, pb] + S[fr, b] * S[u, b]
+            )
+    if i == N_LINKS(var) - 1:
+        _tip_force(var, pc, lc, s, n, i)
+        if outputs:
+            _tip_outputs(var, pc, s, n, i)
+        return
+    for b in range(n):  # the turn (its own loop: the loops without trigonometry vectorise)
+        delta = S[u + 6, b] + x[i + 1, b]
+        S[t, b] = np.cos(delta)
+        S[t + 1, b] = np.sin(delta)
+        if outputs:
+            S[t + 2, b] = np.cos(x[i + 1, b])
+            S[t + 3, b] = np.sin(x[i + 1, b])
+    for b in range(n):
+        pb = plant_col(var, b)
+        L = P[P_LENGTH(var) + i, pb]
+        ad = S[C_AD(var), b]
+        w = S[u + 4, b]
+        c = S[t, b]
+        sn = S[t + 1, b]
+        btx = S[C_AB(var), b] - ad * ad * L - 2.0 * ad * S[u + 5, b]
+        bty = S[C_AB(var) + 1, b] - ad * ad * w
+        for col in range(ncols):
+            cc = col if col <= i else nj + col - i - 1
+            tx = S[C_G0(var) + cc, b] - w * S[C_AW(var) + cc, b]
+            ty = S[C_G1(var) + cc, b] + L * S[C_AW(var) + cc, b]
+            S[C_G0(var) + cc, b] = c * tx + sn * ty
+            S[C_G1(var) + cc, b] = -sn * tx + c * ty
+        for k in range(m):  # the tip's transverse motion phi(L) on the own modes, turned
+            S[C_G0(var) + k0 + k, b] = sn * P[P_PHI_TIP(var) + ms + k, pb]
+            S[C_G1(var) + k0 + k, b] = c * P[P_PHI_TIP(var) + ms + k, pb]
+            S[C_AW(var) + k0 + k, b] = P[P_SLOPE_TIP(var) + ms + k, pb]
+        S[C_AW(var) + i + 1, b] = 1.0
+        S[C_AB(var), b] = c * btx + sn * bty
+        S[C_AB(var) + 1, b] = -sn * btx + c * bty
+        S[C_AD(var), b] = ad + S[u + 7, b] + x[nd + i + 1, b]
+        if outputs:
+            ca = S[fr, b]
+            sa = S[fr + 1, b]
+            S[fr + 2, b] += ca * L - sa * w
+            S[fr + 3, b] += sa * L + ca * w
+            S[fr, b] = ca * c - sa * sn
+            S[fr + 1, b] = sa * c + ca * sn
+            rc = S[rg, b]
+            rs = S[rg + 1, b]
+            S[rg + 2, b] += rc * L
+            S[rg + 3, b] += rs * L
+            S[rg, b] = rc * S[t + 2, b] - rs * S[t + 3, b]
+            S[rg + 1, b] = rs * S[t + 2, b] + rc * S[t + 3, b]
+
+
+@_internal
+def _tip_force(var, pc, lc, s, n, i):
+    """The generalised force of the transverse force at the last link i's tip: the tip's y row, G1 + L A + phi(L)."""
+    nj = N_JOINTS(var)
+    ms = LINK_MODE_START(var)[i]
+    k0 = nj + ms
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    Lc = carray(lc, (N_LOADS(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    for b in range(n):
+        pb = plant_col(var, b)
+        force = Lc[nj, b]
+        L = P[P_LENGTH(var) + i, pb]
+        for c in range(i + 1 + ms):
             cc = c if c <= i else nj + c - i - 1
-            R[cc] -= G0[cc] * fx + G1[cc] * fy + A[cc] * fa
-        for k in range(m):
-            R[k0 + k] -= P[P_S(var) + ms + k, pe] * aby
-        L = P[P_LENGTH(var) + i, pe]
-        if outputs and extras:  # gravity's potential g (m O_y + (R(alpha) c)_y)
-            out[O_GRAVITY] += g * (mass * oy + sa * cx + ca * sq)
-        if last:
-            for c in range(ncols):  # the tip force across the last link: the tip's y row, G1 + L A + phi(L)
-                cc = c if c <= i else nj + c - i - 1
-                R[cc] += force * (G1[cc] + L * A[cc])
-            for k in range(m):
-                R[k0 + k] += force * P[P_PHI_TIP(var) + ms + k, pe]
-            if outputs:
-                for j in range(nd):
-                    out[O_TIP_ROW + j] = 0.0
-                for c in range(ncols):
-                    cc = c if c <= i else nj + c - i - 1
-                    out[O_TIP_ROW + cc] = G1[cc] + L * A[cc]
-                for k in range(m):
-                    out[O_TIP_ROW + k0 + k] = P[P_PHI_TIP(var) + ms + k, pe]
-                out[O_TIP_BIAS] = aby - g * ca - ad * ad * w  # kinematic: gravity's part of aby taken out
-                out[O_EE] = ox + ca * L - sa * w
-                out[O_EE + 1] = oy + sa * L + ca * w
-                out[O_RIGID] = rx + rc * L
-                out[O_RIGID + 1] = ry + rs * L
-        else:
-            # to the next link's origin, in its frame turned by delta = w'(L) + theta_{i+1}: the tip's Jacobian and
-            # bias in link i's frame (u = [L, w]), then rotated
-            btx = abx - ad * ad * L - 2.0 * ad * wd
-            bty = aby - ad * ad * w
-            delta = sl + x[i + 1]
-            c = np.cos(delta)
-            sn = np.sin(delta)
-            for col in range(ncols):
-                cc = col if col <= i else nj + col - i - 1
-                tx = G0[cc] - w * A[cc]
-                ty = G1[cc] + L * A[cc]
-                G0[cc] = c * tx + sn * ty
-                G1[cc] = -sn * tx + c * ty
-            for k in range(m):  # the tip's transverse motion phi(L) on the own modes, rotated
-                G0[k0 + k] = sn * P[P_PHI_TIP(var) + ms + k, pe]
-                G1[k0 + k] = c * P[P_PHI_TIP(var) + ms + k, pe]
-                A[k0 + k] = P[P_SLOPE_TIP(var) + ms + k, pe]
-            A[i + 1] = 1.0
-            abx, aby = c * btx + sn * bty, -sn * btx + c * bty
-            ad = ad + sld + x[nd + i + 1]
-            if outputs:
-                ox += ca * L - sa * w
-                oy += sa * L + ca * w
-                ca, sa = ca * c - sa * sn, sa * c + ca * sn
-                rx += rc * L
-                ry += rs * L
-                tc = np.cos(x[i + 1])
-                ts = np.sin(x[i + 1])
-                rc, rs = rc * tc - rs * ts, rs * tc + rc * ts
-    if outputs:
-        kinetic = 0.0
+            S[C_R(var) + cc, b] += force * (S[C_G1(var) + cc, b] + L * S[C_AW(var) + cc, b])
+        for k in range(LINK_MODES(var)[i]):
+            S[C_R(var) + k0 + k, b] += force * P[P_PHI_TIP(var) + ms + k, pb]
+
+
+@_internal
+def _tip_outputs(var, pc, s, n, i):
+    """At the last link i: the tip acceleration's row (the tip's y row ``G1 + L A``, then ``phi(L)`` on the own
+    modes) and its kinematic bias (gravity's part of the body's bias taken out), the end effector and the rigid arm's
+    end effector at the same joint angles."""
+    nj = N_JOINTS(var)
+    ms = LINK_MODE_START(var)[i]
+    k0 = nj + ms
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    u = C_SUMS(var)
+    fr = C_FRAME(var)
+    rg = C_RIGID(var)
+    for b in range(n):
+        pb = plant_col(var, b)
+        L = P[P_LENGTH(var) + i, pb]
+        for j in range(N_DOF(var)):
+            S[C_TIP_ROW(var) + j, b] = 0.0
+        for c in range(i + 1 + ms):
+            cc = c if c <= i else nj + c - i - 1
+            S[C_TIP_ROW(var) + cc, b] = S[C_G1(var) + cc, b] + L * S[C_AW(var) + cc, b]
+        for k in range(LINK_MODES(var)[i]):
+            S[C_TIP_ROW(var) + k0 + k, b] = P[P_PHI_TIP(var) + ms + k, pb]
+        ca = S[fr, b]
+        sa = S[fr + 1, b]
+        w = S[u + 4, b]
+        ad = S[C_AD(var), b]
+        S[C_TIP_BIAS(var), b] = S[C_AB(var) + 1, b] - S[C_G(var), b] * ca - ad * ad * w
+        S[C_EE(var), b] = S[fr + 2, b] + ca * L - sa * w
+        S[C_EE(var) + 1, b] = S[fr + 3, b] + sa * L + ca * w
+        S[C_RIGID_EE(var), b] = S[rg + 2, b] + S[rg, b] * L
+        S[C_RIGID_EE(var) + 1, b] = S[rg + 3, b] + S[rg + 1, b] * L
+
+
+_GIVEN = ("var", "pc", "lc", "xc", "s", "n", "outputs")
+_LINK_PARTS = (
+    (_link_sums, ("var", "pc", "xc", "s", "n", "i")),
+    (_link_inertia, ("var", "pc", "s", "n", "i")),
+    (_link_next, ("var", "pc", "lc", "xc", "s", "n", "i", "outputs")),
+)
+
+
+@intrinsic(prefer_literal=True)
+def _each_link(typingctx, var, pc, lc, xc, s, n, outputs):
+    """The recursion over the links from the base: ``_link_sums``, ``_link_inertia`` and ``_link_next`` of link 0,
+    then of link 1, and so on, each compiled for its link (the link's index a constant: its sizes and rows are
+    constants, so that its loops over coordinates unroll and its loops over the envs vectorise without run-time alias
+    checks). A loop over the links unrolled while compiling, as calls of compiled functions."""
+    given = (var, pc, lc, xc, s, n, outputs)  # the link index goes between n and outputs
+    calls = []
+    for i in range(len(var.variant.modes)):
+        for fn, names in _LINK_PARTS:
+            fnty = typingctx.resolve_value_type(fn)
+            args = tuple(types.IntegerLiteral(i) if a == "i" else given[_GIVEN.index(a)] for a in names)
+            calls.append((fnty, fnty.get_call_type(typingctx, args, {}), i, names))
+
+    def codegen(context, builder, signature, llargs):
+        for fnty, sig, i, names in calls:
+            k = context.get_constant(types.intp, i)
+            values = [k if a == "i" else llargs[_GIVEN.index(a)] for a in names]
+            context.get_function(fnty, sig)(builder, values)
+        return context.get_dummy_value()
+
+    return types.none(*given), codegen
+
+
+@_internal
+def _chain(var, pc, lc, xc, s, n, outputs):
+    """The arm's equations at the chunk's states xc, link by link from the base (module docstring): D and the
+    right-hand side in the chain's chunk array s (``CHAIN``) under the loads lc, and with ``outputs`` the chain's
+    outputs (the kinetic energy, gravity's potential, the tip acceleration's row and bias, the end effectors)."""
+    _chain_start(var, pc, lc, xc, s, n, outputs)
+    _each_link(var, pc, lc, xc, s, n, outputs)
+    if outputs:  # the kinetic energy 1/2 p_dot' D p_dot from D's upper triangle
+        nd = N_DOF(var)
+        x = carray(xc, (N_STATE(var), CHUNK))
+        S = carray(s, (CHAIN_ROWS(var), CHUNK))
+        for b in range(n):
+            S[C_KINETIC(var), b] = 0.0
         for c in range(nd):
-            vc = x[nd + c]
-            kinetic += 0.5 * D[c * nd + c] * vc * vc
+            for b in range(n):
+                vc = x[nd + c, b]
+                S[C_KINETIC(var), b] += 0.5 * S[C_D(var) + c * nd + c, b] * vc * vc
             for d in range(c + 1, nd):
-                kinetic += D[c * nd + d] * vc * x[nd + d]
-        out[O_KINETIC] = kinetic
-        for c in range(nd):
-            for d in range(nd):
-                out[O_TIP_ROW + nd + c * nd + d] = D[min(c, d) * nd + max(c, d)]
-            out[O_TIP_ROW + nd + nd * nd + c] = R[c]
-    _solve(var, D, R, a)
+                for b in range(n):
+                    S[C_KINETIC(var), b] += S[C_D(var) + c * nd + d, b] * x[nd + c, b] * x[nd + d, b]
 
 
 @_internal
-def accel(var, cfg, P, pe, x, tau, b, force, a):
-    """Accelerations ``a[:n_dof] = p_dd`` of the plant in column pe of P at state x, under the joint torques
-    tau[:, b] [N m] and the tip force [N] (module docstring). The Coulomb friction and gravity terms are compiled
-    in only for a variant with them (``Variant.extras``)."""
-    _chain(var, cfg, P, pe, x, tau, b, force, a, a, False)
-
-
-@intrinsic
-def REST_RANGE(typingctx, var):  # noqa: N802
-    """(0, 1, .., n_rest - 1) as integer literals, n_rest = n_dof less the last link's modes: the unrolled loop of
-    the Cholesky factorisation."""
-    v = var.variant
-    n = v.joints + sum(v.modes) - v.modes[-1]
-    typ = types.Tuple([types.IntegerLiteral(k) for k in range(n)])
-
-    def codegen(context, builder, sig, args):
-        return context.make_tuple(builder, typ, [context.get_constant(types.intp, k) for k in range(n)])
-
-    return typ(var), codegen
-
-
-N_REST = variant_constant(lambda v: v.joints + sum(v.modes) - v.modes[-1], types.intp,
-                          "The generalised coordinates but the last link's modes.")  # fmt: skip
-
-
-@_internal
-def _solve(var, D, R, a):
-    """a = D^-1 R for the symmetric positive definite D (its upper triangle, row-major n x n), whose last block, the
-    last link's own modes, is the identity (its modes have unit modal mass with the payload, ``Robot.pack``): the
-    Schur complement ``D_rr - C C'`` of that block (``C`` the coupling of the other coordinates with it) is
-    factorised in place as ``U' diag(d) U`` (U unit upper triangular: no square roots, one reciprocal per pivot),
-    then the last link's accelerations follow as ``R_n - C' a_r``."""
+def _solve(var, s, ac, n):
+    """ac[:n_dof] = D^-1 R for the chunk's symmetric positive definite D (its upper triangle, row-major n x n, in the
+    chain's chunk array s), whose last block, the last link's own modes, is the identity (its modes have unit modal
+    mass with the payload, ``Robot.pack``): the Schur complement ``D_rr - C C'`` of that block (``C`` the coupling of
+    the other coordinates with it) is factorised in place as ``U' diag(d) U`` (U unit upper triangular: no square
+    roots, one reciprocal per pivot), then the last link's accelerations follow as ``R_n - C' a_r``. D and R are
+    overwritten."""
     nd = N_DOF(var)
     nr = N_REST(var)
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    a = carray(ac, (N_DOF(var), CHUNK))
+    d0 = C_D(var)
+    r0 = C_R(var)
+    inv = C_INV(var)
     for i in range(nr):  # D_rr -= C C', R_r -= C R_n
         for k in range(nr, nd):
-            cik = D[i * nd + k]
-            R[i] -= cik * R[k]
+            for b in range(n):
+                S[r0 + i, b] -= S[d0 + i * nd + k, b] * S[r0 + k, b]
             for j in range(i, nr):
-                D[i * nd + j] -= cik * D[j * nd + k]
+                for b in range(n):
+                    S[d0 + i * nd + j, b] -= S[d0 + i * nd + k, b] * S[d0 + j * nd + k, b]
     # D_rr = U' diag(d) U with U unit upper triangular over D's upper triangle and d on its diagonal; row k of U and
     # z_k of U' z = R as soon as the rows before it are known (diag(d) U a = z then gives a)
-    inv = _stack_dof(var)  # 1 / d_k
-    for k in literal_unroll(REST_RANGE(var)):
+    for k in range(nr):
         for j in range(k, nr):
-            u = D[k * nd + j]
-            for r in range(k):
-                u -= D[r * nd + k] * D[r * nd + j] * D[r * nd + r]  # U_rk d_r U_rj
-            D[k * nd + j] = u  # d_k U_kj (d_k for j = k)
-        inv[k] = 1.0 / D[k * nd + k]
+            for r in range(k):  # U_rk d_r U_rj
+                for b in range(n):
+                    S[d0 + k * nd + j, b] -= S[d0 + r * nd + k, b] * S[d0 + r * nd + j, b] * S[d0 + r * nd + r, b]
+        for b in range(n):
+            S[inv + k, b] = 1.0 / S[d0 + k * nd + k, b]
         for j in range(k + 1, nr):
-            D[k * nd + j] *= inv[k]  # U_kj
-        z = R[k]
+            for b in range(n):
+                S[d0 + k * nd + j, b] *= S[inv + k, b]  # U_kj
+        for b in range(n):
+            a[k, b] = S[r0 + k, b]
         for r in range(k):
-            z -= D[r * nd + k] * a[r]  # U_rk z_r (a holds z so far)
-        a[k] = z
+            for b in range(n):
+                a[k, b] -= S[d0 + r * nd + k, b] * a[r, b]  # U_rk z_r (a holds z so far)
     for k in range(nr - 1, -1, -1):  # U a = diag(d)^-1 z
-        y = a[k] * inv[k]
+        for b in range(n):
+            a[k, b] = a[k, b] * S[inv + k, b]
         for r in range(k + 1, nr):
-            y -= D[k * nd + r] * a[r]
-        a[k] = y
+            for b in range(n):
+                a[k, b] -= S[d0 + k * nd + r, b] * a[r, b]
     for k in range(nr, nd):
-        y = R[k]
+        for b in range(n):
+            a[k, b] = S[r0 + k, b]
         for i in range(nr):
-            y -= D[i * nd + k] * a[i]
-        a[k] = y
+            for b in range(n):
+                a[k, b] -= S[d0 + i * nd + k, b] * a[i, b]
 
 
 @_internal
-def _outputs(var, cfg, P, pe, x, tau, b, force, acc, out):
-    """The chain's outputs and accelerations at state x (``_chain`` with its outputs)."""
-    _chain(var, cfg, P, pe, x, tau, b, force, acc, out, True)
+def accel(var, cfg, pc, lc, xc, ac, n):
+    """Accelerations ``ac[:n_dof] = p_dd`` of the chunk's envs (``kernels.robot_accel``; module docstring). The
+    Coulomb friction and gravity terms are compiled in only for a variant with them (``Variant.extras``)."""
+    s = CHUNK_CHAIN(var)
+    _chain(var, pc, lc, xc, s, n, False)
+    _solve(var, s, ac, n)
 
 
 @_internal
-def energy(var, cfg, P, pe, x, gravity):
-    """Total mechanical energy T + V [J] of the plant in column pe at state x: the kinetic energy ``1/2 p_dot' D
-    p_dot`` (each link's ``1/2 nu' M_i nu``, module docstring), the links' strain energy ``1/2 q'Kq`` and, if
-    ``gravity``, gravity's potential ``g sum_i (m_i O_iy + (R(alpha_i) c_i)_y)`` (0 for the straight arm along the
-    horizontal)."""
-    out = stack_outputs(var)
-    acc = stack_state(var)
-    tau = np.zeros((N_JOINTS(var), 1))
-    _outputs(var, cfg, P, pe, x, tau, 0, 0.0, acc, out)
-    return out[O_KINETIC] + _strain(var, P, pe, x) + (out[O_GRAVITY] if gravity else 0.0)
-
-
-@_internal
-def _strain(var, P, pe, x):
+def _strain(var, P, pe, X, e):
+    """The links' strain energy 1/2 q'Kq [J] of the state X[:, e]."""
     nj = N_JOINTS(var)
     E = 0.0
     for k in range(N_DOF(var) - nj):
-        q = x[nj + k]
+        q = X[nj + k, e]
         E += 0.5 * P[P_STIFFNESS(var) + k, pe] * q * q
     return E
+
+
+@_internal
+def energy(var, cfg, P, X, c0, B, gravity, out):
+    """out[c0 + b] = the total mechanical energy T + V [J] of the states X[:, c0 + b] (``kernels.robot_energy``):
+    the kinetic energy ``1/2 p_dot' D p_dot`` (each link's ``1/2 nu' M_i nu``, module docstring), the links' strain
+    energy ``1/2 q'Kq`` and, if ``gravity``, gravity's potential ``g sum_i (m_i O_iy + (R(alpha_i) c_i)_y)`` (0 for
+    the straight arm along the horizontal)."""
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    s = CHUNK_CHAIN(var)
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    _no_loads(var, lc)
+    for ch in range(np.uint64(0), B, CHUNK_U):
+        n = B - ch if B - ch < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0 + ch, X, c0 + ch, n, pc, px)
+        _chain(var, pc, lc, px, s, n, True)
+        for b in range(n):
+            e = c0 + ch + b
+            out[e] = (
+                S[C_KINETIC(var), b]
+                + _strain(var, P, plant_col(var, e), X, e)
+                + (S[C_GRAVITY(var), b] if gravity else 0.0)
+            )
+
+
+@_internal
+def _no_loads(var, lc):
+    """A loads chunk of no torque and no tip force."""
+    L = carray(lc, (N_LOADS(var), CHUNK))
+    for r in range(N_LOADS(var)):
+        for b in range(CHUNK):
+            L[r, b] = 0.0
+
+
+@_internal
+def _link_measures(var, W, P, c0, B):
+    """Each link's tip deflection and rate and gauge moment, for every env of the block."""
+    nd = N_DOF(var)
+    for i in range(N_LINKS(var)):
+        ms = LINK_MODE_START(var)[i]
+        k0 = N_JOINTS(var) + ms
+        for b in range(B):
+            e = c0 + b
+            pe = plant_col(var, e)
+            tip = 0.0
+            tip_rate = 0.0
+            moment = 0.0
+            for k in range(LINK_MODES(var)[i]):
+                tip += P[P_PHI_TIP(var) + ms + k, pe] * W[k0 + k, e]
+                tip_rate += P[P_PHI_TIP(var) + ms + k, pe] * W[nd + k0 + k, e]
+                moment += P[P_GAUGE_CURVATURE(var) + ms + k, pe] * W[k0 + k, e]
+            W[W_TIP_DEFLECTION(var) + i, e] = tip
+            W[W_TIP_DEFLECTION_RATE(var) + i, e] = tip_rate
+            W[W_ROOT_MOMENT(var) + i, e] = moment
 
 
 @_internal
 def measures(var, cfg, W, P, c0, B, gravity, tau, force):
     """Each link's tip deflection and rate and gauge moment, the energy, the tip acceleration, the end effector and
     its deflection from the rigid arm's, for every env of the block. The acceleration is the plant's at the end of
-    the step under the loads of its last substep (tau, force), with every plant mode."""
+    the step under the loads of its last substep (tau, force), with every plant mode: one pass of the chain, with its
+    outputs, and the solve per chunk."""
     nd = N_DOF(var)
-    nx = N_STATE(var)
-    x = stack_state(var)
-    acc = stack_state(var)
-    out = stack_outputs(var)
-    for b in range(B):
-        e = c0 + b
-        pe = plant_col(var, e)
-        for r in range(nx):
-            x[r] = W[r, e]
-        for lk in literal_unroll(LINKS(var)):
-            i, m, k0, b0, last, nprev = lk
-            ms = k0 - N_JOINTS(var)
-            tip = 0.0
-            tip_rate = 0.0
-            moment = 0.0
-            for k in range(m):
-                tip += P[P_PHI_TIP(var) + ms + k, pe] * x[k0 + k]
-                tip_rate += P[P_PHI_TIP(var) + ms + k, pe] * x[nd + k0 + k]
-                moment += P[P_GAUGE_CURVATURE(var) + ms + k, pe] * x[k0 + k]
-            W[W_TIP_DEFLECTION(var) + i, e] = tip
-            W[W_TIP_DEFLECTION_RATE(var) + i, e] = tip_rate
-            W[W_ROOT_MOMENT(var) + i, e] = moment
-        _outputs(var, cfg, P, pe, x, tau, b, force[b], acc, out)
-        W[W_ENERGY(var), e] = out[O_KINETIC] + _strain(var, P, pe, x) + (out[O_GRAVITY] if gravity else 0.0)
-        tip_acc = out[O_TIP_BIAS]
-        for j in range(nd):
-            tip_acc += out[O_TIP_ROW + j] * acc[j]
-        W[W_TIP_ACCELERATION(var), e] = tip_acc
-        W[W_END_EFFECTOR(var), e] = out[O_EE]
-        W[W_END_EFFECTOR(var) + 1, e] = out[O_EE + 1]
-        W[W_END_EFFECTOR_DEFLECTION(var), e] = out[O_EE] - out[O_RIGID]
-        W[W_END_EFFECTOR_DEFLECTION(var) + 1, e] = out[O_EE + 1] - out[O_RIGID + 1]
-
-
-@_jit()
-def mass_matrix_columns(var, cfgs, P, X, out):
-    """out[:, :, e] = D(p) at the positions of every column e of the states X (n_state, N) (rates ignored): the
-    matrix ``accel`` factorises."""
-    cfg = cfgs[0]
-    nd = N_DOF(var)
-    x = stack_state(var)
-    acc = stack_state(var)
-    res = stack_outputs(var)
-    tau = np.zeros((N_JOINTS(var), 1))
-    for e in range(X.shape[1]):
-        for r in range(nd):
-            x[r] = X[r, e]
-            x[nd + r] = 0.0
-        _outputs(var, cfg, P, plant_col(var, e), x, tau, 0, 0.0, acc, res)
-        for r in range(nd):
-            for c in range(nd):
-                out[r, c, e] = res[O_TIP_ROW + nd + r * nd + c]
+    _link_measures(var, W, P, c0, B)
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    pa = CHUNK_STATE(var)
+    s = CHUNK_CHAIN(var)
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    acc = carray(pa, (N_DOF(var), CHUNK))
+    for ch in range(np.uint64(0), B, CHUNK_U):
+        n = B - ch if B - ch < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0 + ch, W, c0 + ch, n, pc, px)
+        load_loads(var, tau, force, ch, n, lc)
+        _chain(var, pc, lc, px, s, n, True)
+        _solve(var, s, pa, n)
+        for b in range(n):
+            e = c0 + ch + b
+            W[W_ENERGY(var), e] = (
+                S[C_KINETIC(var), b]
+                + _strain(var, P, plant_col(var, e), W, e)
+                + (S[C_GRAVITY(var), b] if gravity else 0.0)
+            )
+            tip_acc = S[C_TIP_BIAS(var), b]
+            for j in range(nd):
+                tip_acc += S[C_TIP_ROW(var) + j, b] * acc[j, b]
+            W[W_TIP_ACCELERATION(var), e] = tip_acc
+            W[W_END_EFFECTOR(var), e] = S[C_EE(var), b]
+            W[W_END_EFFECTOR(var) + 1, e] = S[C_EE(var) + 1, b]
+            W[W_END_EFFECTOR_DEFLECTION(var), e] = S[C_EE(var), b] - S[C_RIGID_EE(var), b]
+            W[W_END_EFFECTOR_DEFLECTION(var) + 1, e] = S[C_EE(var) + 1, b] - S[C_RIGID_EE(var) + 1, b]
 
 
 @_jit()
 def slow_terms_columns(var, cfgs, P, X, D_out, h_out):
     """D(p) and the bias forces h(p, p_dot) of every column of the states X (n_state, N) with no torque, stiffness,
     damping or friction acting (the slow model's terms a controller reads: the plant column of a nominal model has
-    no friction; evaluate at q = 0, q_dot = 0 for the slow manifold): D_out (n_dof, n_dof, N), h_out (n_dof, N)."""
-    cfg = cfgs[0]
+    no friction; evaluate at q = 0, q_dot = 0 for the slow manifold): D_out (n_dof, n_dof, N), h_out (n_dof, N).
+    ``mass_matrix_columns`` is the same with h_out of no rows."""
     nd = N_DOF(var)
-    x = stack_state(var)
-    acc = stack_state(var)
-    res = stack_outputs(var)
-    tau = np.zeros((N_JOINTS(var), 1))
-    for e in range(X.shape[1]):
-        for r in range(N_STATE(var)):
-            x[r] = X[r, e]
-        _outputs(var, cfg, P, plant_col(var, e), x, tau, 0, 0.0, acc, res)
+    N = np.uint64(X.shape[1])
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    s = CHUNK_CHAIN(var)
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    _no_loads(var, lc)
+    for c0 in range(np.uint64(0), N, CHUNK_U):
+        n = N - c0 if N - c0 < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0, X, c0, n, pc, px)
+        _chain(var, pc, lc, px, s, n, False)
         for r in range(nd):
             for c in range(nd):
-                D_out[r, c, e] = res[O_TIP_ROW + nd + r * nd + c]
-            h_out[r, e] = -res[O_TIP_ROW + nd + nd * nd + r] - _elastic(var, P, plant_col(var, e), x, r)
+                row = C_D(var) + (r * nd + c if r <= c else c * nd + r)
+                for b in range(n):
+                    D_out[r, c, c0 + b] = S[row, b]
+        for r in range(h_out.shape[0]):
+            for b in range(n):
+                e = c0 + b
+                h_out[r, e] = -S[C_R(var) + r, b] - _elastic(var, P, plant_col(var, e), X, e, r)
 
 
 @_internal
-def _elastic(var, P, pe, x, r):
-    """The stiffness and damping force on coordinate r (0 on the joints) at state x: what the right-hand side holds
-    besides -h and the torques."""
+def _elastic(var, P, pe, X, e, r):
+    """The stiffness and damping force on coordinate r (the viscous friction on a joint) at the state X[:, e]: what
+    the right-hand side holds besides -h and the torques."""
     nj = N_JOINTS(var)
     if r < nj:
-        return -P[P_VISCOUS(var), pe] * x[N_DOF(var) + r]
+        return -P[P_VISCOUS(var), pe] * X[N_DOF(var) + r, e]
     k = r - nj
-    return -P[P_STIFFNESS(var) + k, pe] * x[r] - P[P_DAMPING(var) + k, pe] * x[N_DOF(var) + r]
+    return -P[P_STIFFNESS(var) + k, pe] * X[r, e] - P[P_DAMPING(var) + k, pe] * X[N_DOF(var) + r, e]

@@ -112,13 +112,16 @@ _CONFIG = config_record()  # the numpy helpers' kernels read no configuration fi
 @lru_cache(maxsize=256)
 def _packed(model, friction: HubFriction | None) -> tuple[np.ndarray, object]:
     """A model's plant column, as the single column that every state of a batch reads (a shared-plant variant), and
-    that variant: packed once per model (models are immutable)."""
+    that variant: packed once per model (models are immutable). The variant has the Coulomb friction and gravity
+    terms only if the column has them, as an env's task does, so that the env and these helpers share the compiled
+    terms; the column is writable for the same reason (the kernels only read it)."""
     from flexarm_env.robots import robot_for
 
     robot = robot_for(model)
     col = np.ascontiguousarray(robot.pack(model, friction)[:, None])
-    col.setflags(write=False)
-    return col, robot.variant(model, extras=True, shared=True)
+    rows = robot.plant.slices(robot.dims(model))
+    extras = bool(np.any(col[rows["coulomb"]] != 0.0) or np.any(col[rows["gravity"]] != 0.0))
+    return col, robot.variant(model, extras=extras, shared=True)
 
 
 def _torques(model, tau, lead: tuple) -> np.ndarray:
@@ -213,19 +216,19 @@ def energy(model: ModalModel, x: np.ndarray) -> np.ndarray:
 
 def mass_matrix_of(model, positions: np.ndarray) -> np.ndarray:
     """D(p) of any model at positions ``p = [theta, q]`` (shape (..., n_dof)): shape (..., n_dof, n_dof). For the
-    arm, the matrix its compiled right-hand side factorises (``arm_kernels.mass_matrix_columns``)."""
+    arm, the matrix its compiled right-hand side factorises (``arm_kernels.slow_terms_columns``)."""
     p = np.asarray(positions, dtype=float)
     nd = model.n_dof
     if p.shape[-1:] != (nd,):
         raise ValueError(f"positions must have last dimension {nd} (n_dof), got shape {p.shape}")
     if isinstance(model, ModalModel):
         return mass_matrix(model, p[..., 1:])
-    from flexarm_env.arm_kernels import mass_matrix_columns
+    from flexarm_env.arm_kernels import slow_terms_columns
 
     x = np.concatenate([p, np.zeros_like(p)], axis=-1)
     X, P, cfg, lead, var = _columns(model, x, None)
     out = np.empty((nd, nd, X.shape[1]))
-    mass_matrix_columns(var, cfg, P, X, out)
+    slow_terms_columns(var, cfg, P, X, out, np.empty((0, X.shape[1])))
     D = np.moveaxis(out, -1, 0).reshape(lead + (nd, nd))
     return 0.5 * (D + np.swapaxes(D, -1, -2))  # the lower triangle assembled too: symmetric to rounding
 

@@ -41,7 +41,7 @@ import warnings
 import numba
 import numpy as np
 from numba import carray, njit, prange, types
-from numba.extending import intrinsic, overload
+from numba.extending import intrinsic
 
 from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
@@ -231,9 +231,9 @@ def _unobserved_rows(v: Variant) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _rows_constant(rows_of, doc: str):
-    """A kernel call ``F(var)``: a tuple of row numbers, constant for the variant (at least one entry; the count
-    is :func:`_rows_count`)."""
+def rows_constant(rows_of, doc: str):
+    """A kernel call ``F(var)``: a tuple of integers (row numbers, sizes), constant for the variant (at least one
+    entry: a variant constant gives the count)."""
 
     @intrinsic
     def rows(typingctx, var):
@@ -249,19 +249,13 @@ def _rows_constant(rows_of, doc: str):
     return rows
 
 
-OBSERVED_Q_ROWS = _rows_constant(lambda v: _observed_rows(v, "q"), "Work rows of the observed q.")
-OBSERVED_Q_DOT_ROWS = _rows_constant(lambda v: _observed_rows(v, "q_dot"), "Work rows of the observed q_dot.")
+OBSERVED_Q_ROWS = rows_constant(lambda v: _observed_rows(v, "q"), "Work rows of the observed q.")
+OBSERVED_Q_DOT_ROWS = rows_constant(lambda v: _observed_rows(v, "q_dot"), "Work rows of the observed q_dot.")
 N_OBS_MODES = variant_constant(lambda v: sum(v.obs_modes), types.intp, "Observed modes, all links.")
-UNOBSERVED_ROWS = _rows_constant(_unobserved_rows, "Work rows of the unobserved plant modes and rates.")
+UNOBSERVED_ROWS = rows_constant(_unobserved_rows, "Work rows of the unobserved plant modes and rates.")
 N_UNOBSERVED = variant_constant(lambda v: len(_unobserved_rows(v)), types.intp, "How many.")
 
-_STACK_STATE = stack_array(lambda v: 2 * (v.joints + sum(v.modes)), "A stack array of the state's length.")
-
-
-@_jit(inline="always")
-def stack_state(var):
-    """A per-env temporary of the state's length (a stack array LLVM keeps in registers)."""
-    return carray(_STACK_STATE(var), (N_STATE(var),))
+STACK_STATE = stack_array(lambda v: 2 * (v.joints + sum(v.modes)), "A per-env stack array of the state's length.")
 
 
 @intrinsic
@@ -322,108 +316,149 @@ T_STATE_LOW, T_STATE_HIGH, T_LOW, T_HIGH, T_NOISE, T_RESOLUTION = (OBS_TABLE.ind
     "state_low", "state_high", "low", "high", "noise_std", "resolution"))  # fmt: skip
 
 
+# --------------------------------------------------------------------------- chunks of envs
+# The robot's terms work on a chunk of up to CHUNK envs at a time, held in stack arrays of CHUNK columns ("chunk
+# arrays", row r of env b at [r, b]): the plant columns (env b's is column plant_col(var, b)), the loads (the joint
+# torques, then the tip force), the states and the accelerations. A term gets pointers to them and views them with
+# constant strides, so that its loops over the envs vectorise without run-time alias checks between rows.
+CHUNK = 64
+CHUNK_U = np.uint64(CHUNK)  # the same, as the loops over envs count (unsigned)
+
+PLANT_ROWS = variant_constant(lambda v: _robot(v).plant.size(v.dims), types.intp, "Rows of the robot's plant table.")
+N_LOADS = variant_constant(lambda v: v.joints + 1, types.intp, "Rows of a loads chunk: the joint torques, the force.")
+CHUNK_PLANT = stack_array(lambda v: _robot(v).plant.size(v.dims) * CHUNK, "A chunk array of plant columns.")
+CHUNK_LOADS = stack_array(lambda v: (v.joints + 1) * CHUNK, "A chunk array of loads.")
+CHUNK_STATE = stack_array(lambda v: 2 * (v.joints + sum(v.modes)) * CHUNK, "A chunk array of states.")
+
+
+@_internal
+def load_chunk(var, P, e0, X, x0, n, pc, xc):
+    """The chunk arrays of envs e0..e0+n-1 (n <= CHUNK): their plant columns into pc, their states X[:, x0 + b]
+    into xc. Env b's plant is column ``plant_col(var, b)`` of pc, as of P: a batch that shares one plant has it in
+    column 0 only."""
+    Pc = carray(pc, (PLANT_ROWS(var), CHUNK))
+    Xc = carray(xc, (N_STATE(var), CHUNK))
+    if SHARES_PLANT(var):
+        for r in range(PLANT_ROWS(var)):
+            Pc[r, 0] = P[r, 0]
+    else:
+        for r in range(PLANT_ROWS(var)):
+            for b in range(n):
+                Pc[r, b] = P[r, e0 + b]
+    for r in range(N_STATE(var)):
+        for b in range(n):
+            Xc[r, b] = X[r, x0 + b]
+
+
+@_internal
+def load_loads(var, tau, force, t0, n, lc):
+    """The loads chunk of n envs: the joint torques tau[:, t0 + b] [N m], then the tip forces force[t0 + b] [N]."""
+    nj = N_JOINTS(var)
+    L = carray(lc, (N_LOADS(var), CHUNK))
+    for b in range(n):
+        for j in range(nj):
+            L[j, b] = tau[j, t0 + b]
+        L[nj, b] = force[t0 + b]
+
+
 # --------------------------------------------------------------------------- the robot's terms
-def robot_accel(var, cfg, P, pe, x, tau, b, force, a):
-    """``a[:n_dof] = [theta_dd; q_dd]`` of the plant in column pe of P at state x, under the joint torques
-    ``tau[:, b]`` [N m] and the tip force [N] (the robot's ``accel``)."""
+def _robot_term(typingctx, term: str, args: tuple):
+    """The typing and code of a call of the variant's robot's compiled term ``term`` (``Robot.accel`` etc.): a
+    direct call of that function, resolved while compiling (no wrapper function of its own to compile)."""
+    fn = getattr(_robot(args[0].variant), term)
+    fnty = typingctx.resolve_value_type(fn)
+    sig = fnty.get_call_type(typingctx, args, {})
+
+    def codegen(context, builder, signature, llargs):
+        return context.get_function(fnty, sig)(builder, llargs)
+
+    return sig.return_type(*args), codegen
 
 
-def robot_energy(var, cfg, P, pe, x, gravity):
-    """The total mechanical energy T + V [J] (gravity's potential if ``gravity``; the robot's ``energy``)."""
+@intrinsic
+def robot_accel(typingctx, var, cfg, pc, lc, xc, ac, n):
+    """The accelerations ``[theta_dd; q_dd]`` (n_dof rows of the chunk array ac) of a chunk of n envs: their plants,
+    loads [N m, N] and states in the chunk arrays pc, lc, xc (``load_chunk``; the robot's ``accel``)."""
+    return _robot_term(typingctx, "accel", (var, cfg, pc, lc, xc, ac, n))
 
 
-def robot_measures(var, cfg, W, P, c0, B, gravity, tau, force):
+@intrinsic
+def robot_energy(typingctx, var, cfg, P, X, c0, B, gravity, out):
+    """out[c0 + b] = the total mechanical energy T + V [J] of the states X[:, c0 + b] of envs c0..c0+B-1 (gravity's
+    potential if ``gravity``; the robot's ``energy``)."""
+    return _robot_term(typingctx, "energy", (var, cfg, P, X, c0, B, gravity, out))
+
+
+@intrinsic
+def robot_measures(typingctx, var, cfg, W, P, c0, B, gravity, tau, force):
     """The robot's outputs of the block's envs at their state in W: tip deflections and rates, energy, the gauges'
     moments, the tip acceleration and any outputs of its own (the robot's ``measures``)."""
-
-
-@overload(robot_accel, jit_options={"error_model": "numpy"}, inline="always")
-def _robot_accel(var, cfg, P, pe, x, tau, b, force, a):
-    fn = _robot(var.variant).accel
-
-    def impl(var, cfg, P, pe, x, tau, b, force, a):
-        return fn(var, cfg, P, pe, x, tau, b, force, a)
-
-    return impl
-
-
-@overload(robot_energy, jit_options={"error_model": "numpy"}, inline="always")
-def _robot_energy(var, cfg, P, pe, x, gravity):
-    fn = _robot(var.variant).energy
-
-    def impl(var, cfg, P, pe, x, gravity):
-        return fn(var, cfg, P, pe, x, gravity)
-
-    return impl
-
-
-@overload(robot_measures, jit_options={"error_model": "numpy"}, inline="always")
-def _robot_measures(var, cfg, W, P, c0, B, gravity, tau, force):
-    fn = _robot(var.variant).measures
-
-    def impl(var, cfg, W, P, c0, B, gravity, tau, force):
-        return fn(var, cfg, W, P, c0, B, gravity, tau, force)
-
-    return impl
+    return _robot_term(typingctx, "measures", (var, cfg, W, P, c0, B, gravity, tau, force))
 
 
 # --------------------------------------------------------------------------- the integrator pass
 @_internal
-def _rk4_loop(var, cfg, P, X, c0, B, tau, force, h):
+def _rk4_loop(var, cfg, P, X, c0, B, tau, force, t0, h):
+    """Advance the states X[:, c0 + b] of the block's envs by one RK4 step of h [s] under the loads tau[:, t0 + b],
+    force[t0 + b], a chunk of envs at a time."""
     nx = N_STATE(var)
     half = N_DOF(var)
     hh = 0.5 * h
     c6 = h / 6.0
-    x = stack_state(var)
-    sm = stack_state(var)
-    xs = stack_state(var)
-    a = stack_state(var)
-    for b in range(B):
-        e = c0 + b
-        pe = plant_col(var, e)
-        for r in range(nx):
-            x[r] = X[r, e]
-        robot_accel(var, cfg, P, pe, x, tau, b, force[b], a)
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    pxs = CHUNK_STATE(var)
+    pa = CHUNK_STATE(var)
+    x = carray(px, (nx, CHUNK))
+    xs = carray(pxs, (nx, CHUNK))
+    sm = carray(CHUNK_STATE(var), (nx, CHUNK))
+    a = carray(pa, (nx, CHUNK))
+    for ch in range(np.uint64(0), B, CHUNK_U):
+        n = B - ch if B - ch < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0 + ch, X, c0 + ch, n, pc, px)
+        load_loads(var, tau, force, t0 + ch, n, lc)
+        robot_accel(var, cfg, pc, lc, px, pa, n)
         # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
-        for i in range(half):
-            v = x[half + i]
-            ai = a[i]
-            sm[i] = v
-            sm[half + i] = ai
-            xs[i] = x[i] + hh * v
-            xs[half + i] = v + hh * ai
-        for stage in range(2):
-            robot_accel(var, cfg, P, pe, xs, tau, b, force[b], a)
-            step = hh if stage == 0 else h
+        for b in range(n):
             for i in range(half):
-                v = xs[half + i]
-                ai = a[i]
-                sm[i] = sm[i] + 2.0 * v
-                sm[half + i] = sm[half + i] + 2.0 * ai
-                xs[i] = x[i] + step * v
-                xs[half + i] = x[half + i] + step * ai
-        robot_accel(var, cfg, P, pe, xs, tau, b, force[b], a)
+                v = x[half + i, b]
+                ai = a[i, b]
+                sm[i, b] = v
+                sm[half + i, b] = ai
+                xs[i, b] = x[i, b] + hh * v
+                xs[half + i, b] = v + hh * ai
+        for stage in range(2):
+            robot_accel(var, cfg, pc, lc, pxs, pa, n)
+            step = hh if stage == 0 else h
+            for b in range(n):
+                for i in range(half):
+                    v = xs[half + i, b]
+                    ai = a[i, b]
+                    sm[i, b] = sm[i, b] + 2.0 * v
+                    sm[half + i, b] = sm[half + i, b] + 2.0 * ai
+                    xs[i, b] = x[i, b] + step * v
+                    xs[half + i, b] = x[half + i, b] + step * ai
+        robot_accel(var, cfg, pc, lc, pxs, pa, n)
         for i in range(half):
-            X[i, e] = x[i] + c6 * (sm[i] + xs[half + i])
-            X[half + i, e] = x[half + i] + c6 * (sm[half + i] + a[i])
-
-
-@_internal
-def _has(var, P, r, c0, B):
-    """Whether any plant of the block has a nonzero ``P[row]`` (Coulomb friction, gravity)."""
-    if SHARES_PLANT(var):
-        return P[r, 0] != 0.0
-    for b in range(B):
-        if P[r, c0 + b] != 0.0:
-            return True
-    return False
+            for b in range(n):
+                X[i, c0 + ch + b] = x[i, b] + c6 * (sm[i, b] + xs[half + i, b])
+            for b in range(n):
+                X[half + i, c0 + ch + b] = x[half + i, b] + c6 * (sm[half + i, b] + a[i, b])
 
 
 @_internal
 def block_terms(var, P, c0, B):
     """(coulomb, gravity): whether any plant of the block has Coulomb friction or gravity. Found once
     per block and control period, so that the passes skip those terms' outputs when no env has them."""
-    return _has(var, P, P_COULOMB(var), c0, B), _has(var, P, P_GRAVITY(var), c0, B)
+    if SHARES_PLANT(var):
+        return P[P_COULOMB(var), 0] != 0.0, P[P_GRAVITY(var), 0] != 0.0
+    coulomb = False
+    gravity = False
+    for b in range(B):
+        coulomb = coulomb or P[P_COULOMB(var), c0 + b] != 0.0
+        gravity = gravity or P[P_GRAVITY(var), c0 + b] != 0.0
+    return coulomb, gravity
 
 
 # --------------------------------------------------------------------------- the actuator passes
@@ -443,7 +478,7 @@ def command_pass(var, cfg, U, I, hist, hist2, c0, B, a_cl):
         for b in range(B):
             e = c0 + b
             a = U[U_ACTION + j, e]
-            a_c = min(max(a, -1.0), 1.0)
+            a_c = -1.0 if a < -1.0 else (1.0 if a > 1.0 else a)
             a_cl[j, b] = a_c
             I[I_SATURATED, e] |= 1 if a != a_c else 0
             hist2[j, e] = a_c * max_torque
@@ -451,7 +486,8 @@ def command_pass(var, cfg, U, I, hist, hist2, c0, B, a_cl):
         for j in range(nj):
             for b in range(B):
                 cmd = hist2[j, c0 + b]
-                hist2[j, c0 + b] = np.sign(cmd) * max(abs(cmd) - cfg.deadband, 0.0)
+                d = abs(cmd) - cfg.deadband
+                hist2[j, c0 + b] = np.sign(cmd) * (d if d > 0.0 else 0.0)
 
 
 @_internal
@@ -629,18 +665,19 @@ def ref_eval_array(kind, c, t, out):
 
 @_internal
 def reference_pass(var, cfg, ref_coeffs, ref_table, U, W, I, c0, B):
-    """Each joint's reference and the time at t = k dt: a table lookup (no trigonometry for a large batch), a
-    direct evaluation beyond the table (joint j's kind ``cfg.ref_kind[j]``, coefficients ``ref_coeffs[j]``), or the
-    externally supplied
-    values (callable references). The table's and the inputs' rows are the work's: all joints' theta_d, then
-    their rates, then their accelerations."""
+    """Each joint's reference and the time at t = k dt, then the tracking error e = theta_d - theta (true). The
+    reference is a table lookup (no trigonometry for a large batch), a direct evaluation beyond the table (joint j's
+    kind ``cfg.ref_kind[j]``, coefficients ``ref_coeffs[j]``), or the externally supplied values (callable
+    references). The table's and the inputs' rows are the work's: all joints' theta_d, then their rates, then their
+    accelerations."""
     nj = N_JOINTS(var)
     r = W_THETA_REF(var)
     if cfg.callable_reference == 0:
         last = ref_table.shape[1] - 1
         for i in range(3 * nj):
             for b in range(B):
-                W[r + i, c0 + b] = ref_table[i, min(I[I_K, c0 + b], last)]
+                k = I[I_K, c0 + b]
+                W[r + i, c0 + b] = ref_table[i, k if k < last else last]
         beyond = 0
         for b in range(B):
             beyond += 1 if I[I_K, c0 + b] > last else 0
@@ -659,18 +696,12 @@ def reference_pass(var, cfg, ref_coeffs, ref_table, U, W, I, c0, B):
                 W[r + i, c0 + b] = U[U_REF_IN(var) + i, c0 + b]
     for b in range(B):
         W[W_T(var), c0 + b] = I[I_K, c0 + b] * cfg.dt
+    for j in range(nj):  # e = theta_d - theta (true)
+        for b in range(B):
+            W[W_TRACKING_ERROR(var) + j, c0 + b] = W[r + j, c0 + b] - W[W_THETA(var) + j, c0 + b]
 
 
 # --------------------------------------------------------------------------- reward, observation, termination
-@_internal
-def tracking_error_pass(var, W, c0, B):
-    """e = theta_d - theta (true) of every joint."""
-    for j in range(N_JOINTS(var)):
-        for b in range(B):
-            e = c0 + b
-            W[W_TRACKING_ERROR(var) + j, e] = W[W_THETA_REF(var) + j, e] - W[W_THETA(var) + j, e]
-
-
 @_internal
 def reward_pass(var, cfg, W, c0, B, a_cl):
     """r = -(w_tracking sum_j e_j^2 + w_deflection sum_i w_tip,i^2 + w_effort sum_j a_j^2), a the clipped actions."""
@@ -866,7 +897,7 @@ def sensor_pass(var, cfg, I, obs_table, obuf, c0, B, T, terminated, obs):
             for b in range(B):
                 v = T[i, b]
                 v = 0.0 if v != v else v
-                T[i, b] = min(max(v, lo), hi)
+                T[i, b] = lo if v < lo else (hi if v > hi else v)
     d = cfg.obs_delay
     if d == 0:
         for i in range(od):
@@ -894,32 +925,59 @@ SCRATCH_ROWS = variant_constant(
 
 
 @_internal
-def _actions_finite(var, U, first, last):
-    for j in range(N_JOINTS(var)):
-        for e in range(first, last):
-            if not np.isfinite(U[U_ACTION + j, e]):
-                return False
-    return True
+def _refusal(var, P, U, observe_only, first, last):
+    """0 if envs first..last-1 can step; -1 if an action is not finite, EXTRAS_LEFT_OUT if a plant has Coulomb
+    friction or gravity (which a variant without the extras would leave out)."""
+    if not observe_only:
+        for j in range(N_JOINTS(var)):
+            for e in range(first, last):
+                if not np.isfinite(U[U_ACTION + j, e]):
+                    return -1
+    if not HAS_EXTRAS(var):
+        lo, hi = (0, 1) if SHARES_PLANT(var) else (first, last)
+        for e in range(lo, hi):
+            if P[P_COULOMB(var), e] != 0.0 or P[P_GRAVITY(var), e] != 0.0:
+                return EXTRAS_LEFT_OUT
+    return 0
 
 
 @_internal
-def _needs_extras(var, P, first, last):
-    """Whether a plant of envs first..last-1 has Coulomb friction or gravity (which a variant without the
-    extras would leave out)."""
-    if SHARES_PLANT(var):
-        first, last = 0, 1
-    for e in range(first, last):
-        if P[P_COULOMB(var), e] != 0.0 or P[P_GRAVITY(var), e] != 0.0:
-            return True
-    return False
-
-
-@_internal
-def _copy_block(src, dst, rows, c0, B):
-    """dst[:rows] = src[:rows] in the block's columns."""
-    for r in range(rows):
+def begin_block(var, W, I, hist, obuf, W2, I2, hist2, obuf2, c0, B, observe_only, tau, force, a_cl, tau_sum):
+    """The block's start: the rows the step carries over copied (the state, not the outputs: WORK from t on is
+    written again in either mode), the torque sums and the tip force zeroed; in observe-only mode also the torques,
+    the clipped actions and the torque outputs (no torque has acted)."""
+    nj = N_JOINTS(var)
+    for r in range(W_T(var)):
         for b in range(B):
-            dst[r, c0 + b] = src[r, c0 + b]
+            W2[r, c0 + b] = W[r, c0 + b]
+    for r in range(I.shape[0]):
+        for b in range(B):
+            I2[r, c0 + b] = I[r, c0 + b]
+    for r in range(obuf.shape[0]):
+        for b in range(B):
+            obuf2[r, c0 + b] = obuf[r, c0 + b]
+    for j in range(nj):
+        for b in range(B):
+            tau_sum[j, b] = 0.0
+    for b in range(B):
+        force[b] = 0.0
+    if observe_only:
+        for r in range(hist.shape[0]):
+            for b in range(B):
+                hist2[r, c0 + b] = hist[r, c0 + b]
+        for j in range(nj):
+            for b in range(B):
+                tau[j, b] = 0.0
+            for b in range(B):
+                a_cl[j, b] = 0.0
+            for b in range(B):
+                W2[W_TAU(var) + j, c0 + b] = 0.0
+            for b in range(B):
+                W2[W_FRICTION_TORQUE(var) + j, c0 + b] = 0.0
+            for b in range(B):
+                W2[W_DISTURBANCE_TORQUE(var) + j, c0 + b] = 0.0
+        for b in range(B):
+            I2[I_SATURATED, c0 + b] = 0
 
 
 @_jit()
@@ -938,11 +996,10 @@ def step_into(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
     directly, not from a block function: each level of calls costs a second on the first run."""
     cfg = cfgs[0]
     nj = N_JOINTS(var)
-    if not observe_only and not _actions_finite(var, U, first, last):
-        return -1
-    if not HAS_EXTRAS(var) and _needs_extras(var, P, first, last):
-        return EXTRAS_LEFT_OUT
-    S = np.empty((SCRATCH_ROWS(var), min(last - first, BLOCK)))
+    code = _refusal(var, P, U, observe_only, first, last)
+    if code != 0:
+        return code
+    S = np.empty((SCRATCH_ROWS(var), last - first if last - first < BLOCK else BLOCK))
     tau = S[0:nj]
     force = S[nj]
     a_cl = S[nj + 1 : 2 * nj + 1]
@@ -951,30 +1008,11 @@ def step_into(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
     Y = S[3 * nj + 3 + STATE_OBS_DIM(var) :]
     terminated = 0
     for start in range(first, last, BLOCK):
-        B = np.uint64(min(BLOCK, last - start))
+        B = np.uint64(last - start if last - start < BLOCK else BLOCK)
         c0 = np.uint64(start)
-        # what the step carries over; the outputs (WORK from t on) are all written again below, in either mode
-        _copy_block(W, W2, W_T(var), c0, B)
-        _copy_block(I, I2, I.shape[0], c0, B)
-        _copy_block(obuf, obuf2, obuf.shape[0], c0, B)
-        for j in range(nj):
-            for b in range(B):
-                tau_sum[j, b] = 0.0
-        for b in range(B):
-            force[b] = 0.0
+        begin_block(var, W, I, hist, obuf, W2, I2, hist2, obuf2, c0, B, observe_only, tau, force, a_cl, tau_sum)
         coulomb, gravity = block_terms(var, P, c0, B) if HAS_EXTRAS(var) else (False, False)  # checked above
-        if observe_only:
-            _copy_block(hist, hist2, hist.shape[0], c0, B)
-            for j in range(nj):
-                for b in range(B):
-                    tau[j, b] = 0.0
-                    a_cl[j, b] = 0.0
-                    W2[W_TAU(var) + j, c0 + b] = 0.0
-                    W2[W_FRICTION_TORQUE(var) + j, c0 + b] = 0.0
-                    W2[W_DISTURBANCE_TORQUE(var) + j, c0 + b] = 0.0
-            for b in range(B):
-                I2[I_SATURATED, c0 + b] = 0
-        else:
+        if not observe_only:
             command_pass(var, cfg, U, I2, hist, hist2, c0, B, a_cl)
             for j in range(cfg.substeps):
                 actuator_pass(var, cfg, W2, hist2, c0, B, j, tau)
@@ -983,11 +1021,10 @@ def step_into(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
                         tau_sum[i, b] += tau[i, b]
                 if cfg.dist_kind != 0:
                     disturbance_pass(var, cfg, I2, P, c0, B, j, tau, force)
-                _rk4_loop(var, cfg, P, W2, c0, B, tau, force, cfg.h)
+                _rk4_loop(var, cfg, P, W2, c0, B, tau, force, np.uint64(0), cfg.h)
             clock_and_loads_pass(var, cfg, W2, I2, P, c0, B, tau_sum, coulomb)
         # the observation and outputs at the state now, under the last substep's loads tau, force
         reference_pass(var, cfg, ref_coeffs, ref_table, U, W2, I2, c0, B)
-        tracking_error_pass(var, W2, c0, B)
         robot_measures(var, cfg, W2, P, c0, B, gravity, tau, force)
         reward_pass(var, cfg, W2, c0, B, a_cl)
         true_observation_pass(var, cfg, W2, c0, B, T)
@@ -1005,16 +1042,16 @@ def step_into(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2,
 def step_into_parallel(var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, U,
                        obs, observe_only, first, last):  # fmt: skip
     """step_into with its blocks spread over the CPU cores (bit-identical results)."""
-    if not observe_only and not _actions_finite(var, U, first, last):
-        return -1
-    if not HAS_EXTRAS(var) and _needs_extras(var, P, first, last):
-        return EXTRAS_LEFT_OUT
+    code = _refusal(var, P, U, observe_only, first, last)
+    if code != 0:
+        return code
     terminated = 0
     for ib in prange((last - first + BLOCK - 1) // BLOCK):
         start = first + ib * BLOCK
+        stop = start + BLOCK if start + BLOCK < last else last
         terminated += step_into(
             var, cfgs, ref_coeffs, ref_table, obs_table, W, I, hist, obuf, W2, I2, hist2, obuf2, P, U, obs,
-            observe_only, start, min(start + BLOCK, last),
+            observe_only, start, stop,
         )  # fmt: skip
     return terminated
 
@@ -1025,36 +1062,36 @@ def accel_columns(var, cfgs, P, X, tau, force, out):
     """out[:n_dof, e] = the accelerations of every column e of the states X (n_state, N) under the joint torques
     tau (joints, N) and the tip forces force (N,)."""
     cfg = cfgs[0]
-    nx = N_STATE(var)
-    x = stack_state(var)
-    a = stack_state(var)
-    for e in range(X.shape[1]):
-        for r in range(nx):
-            x[r] = X[r, e]
-        robot_accel(var, cfg, P, plant_col(var, e), x, tau, e, force[e], a)
+    N = np.uint64(X.shape[1])
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    pa = CHUNK_STATE(var)
+    a = carray(pa, (N_STATE(var), CHUNK))
+    for c0 in range(np.uint64(0), N, CHUNK_U):
+        n = N - c0 if N - c0 < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0, X, c0, n, pc, px)
+        load_loads(var, tau, force, c0, n, lc)
+        robot_accel(var, cfg, pc, lc, px, pa, n)
         for r in range(N_DOF(var)):
-            out[r, e] = a[r]
+            for b in range(n):
+                out[r, c0 + b] = a[r, b]
 
 
 @_jit()
 def energy_columns(var, cfgs, P, X, out):
-    """out[e] = the energy of every column e of the states X (n_state, N)."""
-    cfg = cfgs[0]
-    x = stack_state(var)
-    for e in range(X.shape[1]):
-        for r in range(N_STATE(var)):
-            x[r] = X[r, e]
-        pe = plant_col(var, e)
-        out[e] = robot_energy(var, cfg, P, pe, x, P[P_GRAVITY(var), pe] != 0.0)
+    """out[e] = the energy of every column e of the states X (n_state, N) (gravity's potential if the plant has
+    gravity)."""
+    N = np.uint64(X.shape[1])
+    robot_energy(var, cfgs[0], P, X, np.uint64(0), N, block_terms(var, P, np.uint64(0), N)[1], out)
 
 
 @_jit()
 def integrate_columns(var, cfgs, P, X, tau, force, h, nsub):
     """Advance every column of X (n_state, N) in place by nsub RK4 steps of h [s] under constant loads."""
     cfg = cfgs[0]
-    N = X.shape[1]
-    for c0 in range(0, N, BLOCK):
-        B = min(BLOCK, N - c0)
-        cu, Bu = np.uint64(c0), np.uint64(B)
+    N = np.uint64(X.shape[1])
+    for c0 in range(np.uint64(0), N, np.uint64(BLOCK)):
+        B = N - c0 if N - c0 < BLOCK else np.uint64(BLOCK)
         for _ in range(nsub):
-            _rk4_loop(var, cfg, P, X, cu, Bu, tau[:, c0 : c0 + B], force[c0 : c0 + B], h)
+            _rk4_loop(var, cfg, P, X, c0, B, tau, force, c0, h)

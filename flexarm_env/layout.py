@@ -4,7 +4,8 @@ A buffer is a "structure of arrays" ``(rows, envs)``: row r, column e is field c
 the kernels' loops over envs are contiguous. A :class:`Layout` lists the fields in order, each with its size:
 a number, or a named size of the robot (:func:`flexarm_env.variant.layout_dims`: ``"joints"``, ``"links"``,
 ``"modes"`` (the plant's modes, all links), ``"modes_sq"`` (the sum over links of the squared mode count),
-``"obs_modes"`` (the observed modes)). ``layout.offsets(dims)`` gives each field's first row to Python code; the
+``"obs_modes"`` (the observed modes), ``"dof"`` (joints and modes) and ``"dof_sq"`` (its square)).
+``layout.offsets(dims)`` gives each field's first row to Python code; the
 kernels read the same offsets through ``flexarm_env.kernels.field_row``, which numba evaluates while compiling,
 for the variant's sizes, and emits as constants. Nowhere is an offset written out by hand.
 
@@ -36,7 +37,7 @@ __all__ = [
     "config_record",
 ]
 
-SIZE_NAMES = ("joints", "links", "modes", "modes_sq", "obs_modes")
+SIZE_NAMES = ("joints", "links", "modes", "modes_sq", "obs_modes", "dof", "dof_sq")
 
 
 class Layout:

@@ -21,14 +21,25 @@ A test checks that the two agree.
 from __future__ import annotations
 
 import numpy as np
+from numba import carray
 
 from flexarm_env.kernels import (
+    CHUNK,
+    CHUNK_LOADS,
+    CHUNK_PLANT,
+    CHUNK_STATE,
+    CHUNK_U,
     HAS_EXTRAS,
+    N_DOF,
+    N_JOINTS,
+    N_LOADS,
     N_MODES,
     N_STATE,
     P_COULOMB,
     P_SMOOTHING_VELOCITY,
     P_VISCOUS,
+    PLANT_ROWS,
+    STACK_STATE,
     W_ENERGY,
     W_Q,
     W_Q_DOT,
@@ -38,9 +49,9 @@ from flexarm_env.kernels import (
     W_TIP_DEFLECTION_RATE,
     _internal,
     field_row,
+    load_chunk,
+    load_loads,
     plant_col,
-    robot_accel,
-    stack_state,
 )
 from flexarm_env.layout import Layout
 
@@ -78,51 +89,61 @@ P_GRAVITY_MOMENT = field_row("plant", "gravity_moment")
 
 
 @_internal
-def accel(var, cfg, P, pe, x, tau, b, force, a):
-    """Accelerations ``a[:n+1] = [theta_dd, q_dd]`` of the plant in column pe of P at state x
-    (``[theta, q, theta_dot, q_dot]``), under hub torque tau[0, b] [N m] and tip force [N]. The Coulomb friction
-    and gravity terms are compiled in only for a variant with them (``Variant.extras``): the common case has no
-    tanh and no sin/cos (with them, a plant without one of the two adds exact zeros)."""
-    n = N_MODES(var)
+def accel(var, cfg, pc, lc, xc, ac, n):
+    """Accelerations ``ac[:n+1, b] = [theta_dd, q_dd]`` of the chunk's envs b < n (``kernels.robot_accel``): the
+    plants in the chunk array pc, the hub torque lc[0, b] [N m] and tip force lc[1, b] [N], the state xc[:, b]
+    (``[theta, q, theta_dot, q_dot]``). The Coulomb friction and gravity terms are compiled in only for a variant
+    with them (``Variant.extras``): the common case has no tanh and no sin/cos (with them, a plant without one of the
+    two adds exact zeros)."""
+    n_m = N_MODES(var)
     extras = HAS_EXTRAS(var)
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    L = carray(lc, (N_LOADS(var), CHUNK))
+    x = carray(xc, (N_STATE(var), CHUNK))
+    a = carray(ac, (N_DOF(var), CHUNK))
+    f_row = N_JOINTS(var)
     p_sig = P_SIGMA(var)
     p_n = P_CENTRIFUGAL(var)
     p_k = P_STIFFNESS(var)
     p_c = P_DAMPING(var)
     p_phi = P_PHI_TIP(var)
-    thd = x[n + 1]
-    qnq = 0.0
-    qnqd = 0.0
-    sg = 0.0
-    cos_t = 0.0
-    if extras:
-        cos_t = np.cos(x[0])
-    for i in range(n):
-        nq = 0.0
-        for j in range(n):
-            nq += P[p_n + i * n + j, pe] * x[1 + j]
-        qi = x[1 + i]
-        qdi = x[n + 2 + i]
-        qnq += qi * nq
-        qnqd += qdi * nq
-        f2 = thd * thd * nq - P[p_k + i, pe] * qi - P[p_c + i, pe] * qdi + force * P[p_phi + i, pe]
+    for b in range(n):
+        pb = plant_col(var, b)
+        force = L[f_row, b]
+        thd = x[n_m + 1, b]
+        qnq = 0.0
+        qnqd = 0.0
+        sg = 0.0
+        cos_t = 0.0
         if extras:
-            f2 -= P[P_GRAVITY_S(var) + i, pe] * cos_t
-        a[1 + i] = f2
-        sg += P[p_sig + i, pe] * f2
-    f1 = tau[0, b] + force * P[P_LENGTH(var), pe] - 2.0 * thd * qnqd - P[P_VISCOUS(var), pe] * thd
-    if extras:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
-        sin_t = np.sin(x[0])
-        gsq = 0.0
-        for i in range(n):
-            gsq += P[P_GRAVITY_S(var) + i, pe] * x[1 + i]
-        f1 -= P[P_GRAVITY_MOMENT(var), pe] * cos_t - gsq * sin_t
-    a0 = (f1 - sg) / (P[P_J_REDUCED(var), pe] + qnq)
-    if extras:  # the smoothed Coulomb friction
-        a0 -= P[P_COULOMB(var), pe] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(var), pe]) / (P[P_J_REDUCED(var), pe] + qnq)
-    a[0] = a0
-    for i in range(n):
-        a[1 + i] -= P[p_sig + i, pe] * a0
+            cos_t = np.cos(x[0, b])
+        for i in range(n_m):
+            nq = 0.0
+            for j in range(n_m):
+                nq += P[p_n + i * n_m + j, pb] * x[1 + j, b]
+            qi = x[1 + i, b]
+            qdi = x[n_m + 2 + i, b]
+            qnq += qi * nq
+            qnqd += qdi * nq
+            f2 = thd * thd * nq - P[p_k + i, pb] * qi - P[p_c + i, pb] * qdi + force * P[p_phi + i, pb]
+            if extras:
+                f2 -= P[P_GRAVITY_S(var) + i, pb] * cos_t
+            a[1 + i, b] = f2
+            sg += P[p_sig + i, pb] * f2
+        f1 = L[0, b] + force * P[P_LENGTH(var), pb] - 2.0 * thd * qnqd - P[P_VISCOUS(var), pb] * thd
+        if extras:  # dV/dtheta = g m1 cos(theta) - g S'q sin(theta)
+            sin_t = np.sin(x[0, b])
+            gsq = 0.0
+            for i in range(n_m):
+                gsq += P[P_GRAVITY_S(var) + i, pb] * x[1 + i, b]
+            f1 -= P[P_GRAVITY_MOMENT(var), pb] * cos_t - gsq * sin_t
+        j_q = P[P_J_REDUCED(var), pb] + qnq
+        a0 = (f1 - sg) / j_q
+        if extras:  # the smoothed Coulomb friction
+            a0 -= P[P_COULOMB(var), pb] * np.tanh(thd / P[P_SMOOTHING_VELOCITY(var), pb]) / j_q
+        a[0, b] = a0
+        for i in range(n_m):
+            a[1 + i, b] -= P[p_sig + i, pb] * a0
 
 
 @_internal
@@ -137,7 +158,7 @@ def gravity_potential(var, P, pe, x):
 
 
 @_internal
-def energy(var, cfg, P, pe, x, gravity):
+def _energy_of(var, P, pe, x, gravity):
     """Total mechanical energy T + V [J] of the plant in column pe of P at state x: the kinetic energy of
     hub, beam, payload mass and payload inertia, the beam's strain energy and gravity's potential (0 at
     theta = 0, q = 0)."""
@@ -163,6 +184,17 @@ def energy(var, cfg, P, pe, x, gravity):
 
 
 @_internal
+def energy(var, cfg, P, X, c0, B, gravity, out):
+    """out[c0 + b] = the total mechanical energy T + V [J] of the states X[:, c0 + b] (``kernels.robot_energy``)."""
+    x = carray(STACK_STATE(var), (N_STATE(var),))
+    for b in range(B):
+        e = c0 + b
+        for r in range(N_STATE(var)):
+            x[r] = X[r, e]
+        out[e] = _energy_of(var, P, plant_col(var, e), x, gravity)
+
+
+@_internal
 def measures(var, cfg, W, P, c0, B, gravity, tau, force):
     """Tip deflection and rate, energy, the bending moment at the strain gauge and the tip acceleration of every
     env of the block. The acceleration is the plant's at the end of the step under the loads of its last substep
@@ -170,7 +202,7 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
     stop them vectorising) and at run time: a compiled-in variant would cost a second more on the first run."""
     n = N_MODES(var)
     nx = N_STATE(var)
-    x = stack_state(var)
+    x = carray(STACK_STATE(var), (nx,))
     for b in range(B):
         e = c0 + b
         pe = plant_col(var, e)
@@ -188,7 +220,7 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
         W[W_ROOT_MOMENT(var), e] = moment
         for r in range(nx):
             x[r] = W[r, e]
-        W[W_ENERGY(var), e] = energy(var, cfg, P, pe, x, False)
+        W[W_ENERGY(var), e] = _energy_of(var, P, pe, x, False)
     if gravity:
         for b in range(B):
             e = c0 + b
@@ -201,20 +233,24 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
 @_internal
 def _tip_acceleration_loop(var, cfg, W, P, c0, B, tau, force):
     """W[tip_acceleration] = L theta_dd + phi(L)'q_dd - theta_dot^2 w(L) from accel at the state in W (the tip
-    deflection already measured)."""
-    n = N_MODES(var)
-    nx = N_STATE(var)
-    x = stack_state(var)
-    acc = stack_state(var)
-    for b in range(B):
-        e = c0 + b
-        pe = plant_col(var, e)
-        for r in range(nx):
-            x[r] = W[r, e]
-        robot_accel(var, cfg, P, pe, x, tau, b, force[b], acc)
-        tip_dd = 0.0
-        for i in range(n):
-            tip_dd += P[P_PHI_TIP(var) + i, pe] * acc[1 + i]
-        thd = x[n + 1]
-        tip = W[W_TIP_DEFLECTION(var), e]
-        W[W_TIP_ACCELERATION(var), e] = P[P_LENGTH(var), pe] * acc[0] + tip_dd - thd * thd * tip
+    deflection already measured), a chunk of envs at a time."""
+    n_m = N_MODES(var)
+    pc = CHUNK_PLANT(var)
+    lc = CHUNK_LOADS(var)
+    px = CHUNK_STATE(var)
+    pa = CHUNK_STATE(var)
+    acc = carray(pa, (N_DOF(var), CHUNK))
+    for ch in range(np.uint64(0), B, CHUNK_U):
+        n = B - ch if B - ch < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0 + ch, W, c0 + ch, n, pc, px)
+        load_loads(var, tau, force, ch, n, lc)
+        accel(var, cfg, pc, lc, px, pa, n)
+        for b in range(n):
+            e = c0 + ch + b
+            pe = plant_col(var, e)
+            tip_dd = 0.0
+            for i in range(n_m):
+                tip_dd += P[P_PHI_TIP(var) + i, pe] * acc[1 + i, b]
+            thd = W[n_m + 1, e]
+            tip = W[W_TIP_DEFLECTION(var), e]
+            W[W_TIP_ACCELERATION(var), e] = P[P_LENGTH(var), pe] * acc[0, b] + tip_dd - thd * thd * tip

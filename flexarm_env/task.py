@@ -191,7 +191,9 @@ class Task:
         self.n_dist_phase = kernels.N_DIST_SINES if (dis.active and dis.kind == "random") else 0
         self.callable_reference = self.refs.callable
         self.cfgs = self._config(m)
+        # read-only, as each Reference's coefficients are: ref_eval is compiled once for both
         self.ref_coeffs = np.ascontiguousarray(self.refs.coefficients())
+        self.ref_coeffs.setflags(write=False)
         if self.callable_reference:
             self.ref_table = np.zeros((3 * self.n_joints, 1))
         else:

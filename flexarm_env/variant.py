@@ -87,6 +87,8 @@ def layout_dims(joints: int, modes: tuple[int, ...], obs_modes: tuple[int, ...] 
         "modes": sum(modes),
         "modes_sq": sum(m * m for m in modes),
         "obs_modes": sum(obs_modes),
+        "dof": int(joints) + sum(modes),
+        "dof_sq": (int(joints) + sum(modes)) ** 2,
     }
 
 

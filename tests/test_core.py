@@ -13,6 +13,7 @@ from scipy.integrate import solve_ivp
 import flexarm_env  # noqa: F401
 from flexarm_env import FlexLinkParams, FlexLinkVectorEnv, kernels, modal_model
 from flexarm_env import dynamics as dyn
+from flexarm_env.arm_kernels import CHAIN
 from flexarm_env.layout import INPUTS, INTS, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK
 from flexarm_env.robots import ROBOTS
 from flexarm_env.variant import Variant, layout_dims
@@ -74,7 +75,7 @@ VARIANTS = [Variant("link", 1, (n,), (n,)) for n in (1, 2, 5)] + [
 ]
 
 
-@pytest.mark.parametrize("layout", ["work", "plant", INPUTS, INTS, STATE_OBSERVATION, SENSOR_OBSERVATION])
+@pytest.mark.parametrize("layout", ["work", "plant", INPUTS, INTS, STATE_OBSERVATION, SENSOR_OBSERVATION, CHAIN])
 @pytest.mark.parametrize("var", VARIANTS, ids=str)
 def test_layout_fields_tile_the_buffer_and_the_kernels_read_the_same_rows(layout, var):
     from numba import njit
@@ -120,7 +121,7 @@ def test_the_state_block_leads_the_work_layout():
 
 def test_the_variant_record_states_its_choices_and_refuses_impossible_ones():
     v = Variant("arm", 2, (3, 4), (2, 2), extras=False, shared=True)
-    assert v.dims == {"joints": 2, "links": 2, "modes": 7, "modes_sq": 25, "obs_modes": 4}
+    assert v.dims == {"joints": 2, "links": 2, "modes": 7, "modes_sq": 25, "obs_modes": 4, "dof": 9, "dof_sq": 81}
     with pytest.raises(ValueError, match="obs_modes"):
         Variant("arm", 2, (2, 2), (3, 2))
     from numba import typeof
