@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import numpy as np
 from numba import carray, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from flexarm_env.kernels import (
@@ -192,10 +193,10 @@ LINK_BLOCK_START = rows_constant(lambda v: _starts(m * m for m in v.modes), "Eac
 
 
 @_internal
-def _chain_start(var, pc, lc, xc, s, n, outputs):
+def _chain_start(var, pc, lc, xc, s, n):
     """The recursion at the base: D and the body's Jacobian zeroed but link 1's turn with joint 1, the right-hand
     side's joint torques less friction and the links' stiffness and damping forces, gravity as the base's upward
-    acceleration and, with ``outputs``, link 1's frame and the rigid arm's."""
+    acceleration."""
     nj = N_JOINTS(var)
     nd = N_DOF(var)
     P = carray(pc, (PLANT_ROWS(var), CHUNK))
@@ -227,19 +228,25 @@ def _chain_start(var, pc, lc, xc, s, n, outputs):
             S[C_G(var), b] = g
             S[C_AB(var), b] = g * np.sin(x[0, b])
             S[C_AB(var) + 1, b] = g * np.cos(x[0, b])
-    if outputs:
-        for b in range(n):
-            ca = np.cos(x[0, b])
-            sa = np.sin(x[0, b])
-            S[C_FRAME(var), b] = ca
-            S[C_FRAME(var) + 1, b] = sa
-            S[C_FRAME(var) + 2, b] = 0.0
-            S[C_FRAME(var) + 3, b] = 0.0
-            S[C_RIGID(var), b] = ca
-            S[C_RIGID(var) + 1, b] = sa
-            S[C_RIGID(var) + 2, b] = 0.0
-            S[C_RIGID(var) + 3, b] = 0.0
-            S[C_GRAVITY(var), b] = 0.0
+
+
+@_internal
+def _base_frame(var, xc, s, n):
+    """The outputs at the base: link 1's frame and the rigid arm's (cos, sin of theta_1, origin 0), no potential."""
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    for b in range(n):
+        ca = np.cos(x[0, b])
+        sa = np.sin(x[0, b])
+        S[C_FRAME(var), b] = ca
+        S[C_FRAME(var) + 1, b] = sa
+        S[C_FRAME(var) + 2, b] = 0.0
+        S[C_FRAME(var) + 3, b] = 0.0
+        S[C_RIGID(var), b] = ca
+        S[C_RIGID(var) + 1, b] = sa
+        S[C_RIGID(var) + 2, b] = 0.0
+        S[C_RIGID(var) + 3, b] = 0.0
+        S[C_GRAVITY(var), b] = 0.0
 
 
 @_internal
@@ -358,11 +365,24 @@ def _link_inertia(var, pc, s, n, i):
 
 
 @_internal
-def _link_next(var, pc, lc, xc, s, n, i, outputs):
-    """The tip of link i: gravity's potential of the link (with ``outputs``); at the last link the tip force's
-    generalised force and (with ``outputs``) the tip acceleration's row and bias and the end effectors; otherwise the
-    next link's body, in its frame turned by ``delta = w'(L) + theta_{i+1}``: the tip's Jacobian and bias in link i's
-    frame (``u = [L, w]``), turned, and (with ``outputs``) the next frame and the rigid arm's."""
+def _link_gravity(var, pc, s, n, i):
+    """Link i's part of gravity's potential, g (m O_y + (R(alpha) c)_y), in its frame (outputs, with the extras)."""
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    fr = C_FRAME(var)
+    for b in range(n):
+        pb = plant_col(var, b)
+        mass_oy = P[P_MASS(var) + i, pb] * S[fr + 3, b]
+        S[C_GRAVITY(var), b] += S[C_G(var), b] * (
+            mass_oy + S[fr + 1, b] * P[P_FIRST_MOMENT(var) + i, pb] + S[fr, b] * S[C_SUMS(var), b]
+        )
+
+
+@_internal
+def _link_next(var, pc, xc, s, n, i):
+    """From link i (not the last) to the next link's body, in its frame turned by ``delta = w'(L) + theta_{i+1}``:
+    the tip's Jacobian and bias in link i's frame (``u = [L, w]``), turned (the turn's cos and sin kept in the chain's
+    ``turn`` field)."""
     nj = N_JOINTS(var)
     nd = N_DOF(var)
     m = LINK_MODES(var)[i]
@@ -373,28 +393,11 @@ def _link_next(var, pc, lc, xc, s, n, i, outputs):
     x = carray(xc, (N_STATE(var), CHUNK))
     S = carray(s, (CHAIN_ROWS(var), CHUNK))
     u = C_SUMS(var)
-    fr = C_FRAME(var)
-    rg = C_RIGID(var)
     t = C_TURN(var)
-    if outputs and HAS_EXTRAS(var):  # gravity's potential g (m O_y + (R(alpha) c)_y)
-        for b in range(n):
-            pb = plant_col(var, b)
-            mass_oy = P[P_MASS(var) + i, pb] * S[fr + 3, b]
-            S[C_GRAVITY(var), b] += S[C_G(var), b] * (
-                mass_oy + S[fr + 1, b] * P[P_FIRST_MOMENT(var) + i, pb] + S[fr, b] * S[u, b]
-            )
-    if i == N_LINKS(var) - 1:
-        _tip_force(var, pc, lc, s, n, i)
-        if outputs:
-            _tip_outputs(var, pc, s, n, i)
-        return
     for b in range(n):  # the turn (its own loop: the loops without trigonometry vectorise)
         delta = S[u + 6, b] + x[i + 1, b]
         S[t, b] = np.cos(delta)
         S[t + 1, b] = np.sin(delta)
-        if outputs:
-            S[t + 2, b] = np.cos(x[i + 1, b])
-            S[t + 3, b] = np.sin(x[i + 1, b])
     for b in range(n):
         pb = plant_col(var, b)
         L = P[P_LENGTH(var) + i, pb]
@@ -418,19 +421,36 @@ def _link_next(var, pc, lc, xc, s, n, i, outputs):
         S[C_AB(var), b] = c * btx + sn * bty
         S[C_AB(var) + 1, b] = -sn * btx + c * bty
         S[C_AD(var), b] = ad + S[u + 7, b] + x[nd + i + 1, b]
-        if outputs:
-            ca = S[fr, b]
-            sa = S[fr + 1, b]
-            S[fr + 2, b] += ca * L - sa * w
-            S[fr + 3, b] += sa * L + ca * w
-            S[fr, b] = ca * c - sa * sn
-            S[fr + 1, b] = sa * c + ca * sn
-            rc = S[rg, b]
-            rs = S[rg + 1, b]
-            S[rg + 2, b] += rc * L
-            S[rg + 3, b] += rs * L
-            S[rg, b] = rc * S[t + 2, b] - rs * S[t + 3, b]
-            S[rg + 1, b] = rs * S[t + 2, b] + rc * S[t + 3, b]
+
+
+@_internal
+def _link_frame(var, pc, xc, s, n, i):
+    """The outputs from link i (not the last) to the next: the next link's frame (its origin at link i's deflected
+    tip, turned by delta, ``_link_next``) and the rigid arm's (turned by theta_{i+1})."""
+    P = carray(pc, (PLANT_ROWS(var), CHUNK))
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    fr = C_FRAME(var)
+    rg = C_RIGID(var)
+    t = C_TURN(var)
+    for b in range(n):
+        S[t + 2, b] = np.cos(x[i + 1, b])
+        S[t + 3, b] = np.sin(x[i + 1, b])
+    for b in range(n):
+        L = P[P_LENGTH(var) + i, plant_col(var, b)]
+        w = S[C_SUMS(var) + 4, b]
+        ca = S[fr, b]
+        sa = S[fr + 1, b]
+        S[fr + 2, b] += ca * L - sa * w
+        S[fr + 3, b] += sa * L + ca * w
+        S[fr, b] = ca * S[t, b] - sa * S[t + 1, b]
+        S[fr + 1, b] = sa * S[t, b] + ca * S[t + 1, b]
+        rc = S[rg, b]
+        rs = S[rg + 1, b]
+        S[rg + 2, b] += rc * L
+        S[rg + 3, b] += rs * L
+        S[rg, b] = rc * S[t + 2, b] - rs * S[t + 3, b]
+        S[rg + 1, b] = rs * S[t + 2, b] + rc * S[t + 3, b]
 
 
 @_internal
@@ -487,58 +507,82 @@ def _tip_outputs(var, pc, s, n, i):
         S[C_RIGID_EE(var) + 1, b] = S[rg + 3, b] + S[rg + 1, b] * L
 
 
-_GIVEN = ("var", "pc", "lc", "xc", "s", "n", "outputs")
-_LINK_PARTS = (
-    (_link_sums, ("var", "pc", "xc", "s", "n", "i")),
-    (_link_inertia, ("var", "pc", "s", "n", "i")),
-    (_link_next, ("var", "pc", "lc", "xc", "s", "n", "i", "outputs")),
-)
+@_internal
+def _kinetic(var, xc, s, n):
+    """The outputs' kinetic energy ``1/2 p_dot' D p_dot`` [J] from D's upper triangle."""
+    nd = N_DOF(var)
+    x = carray(xc, (N_STATE(var), CHUNK))
+    S = carray(s, (CHAIN_ROWS(var), CHUNK))
+    for b in range(n):
+        S[C_KINETIC(var), b] = 0.0
+    for c in range(nd):
+        for b in range(n):
+            vc = x[nd + c, b]
+            S[C_KINETIC(var), b] += 0.5 * S[C_D(var) + c * nd + c, b] * vc * vc
+        for d in range(c + 1, nd):
+            for b in range(n):
+                S[C_KINETIC(var), b] += S[C_D(var) + c * nd + d, b] * x[nd + c, b] * x[nd + d, b]
+
+
+def _chain_plan(v, outputs: bool) -> list:
+    """The calls of the recursion over the links, in order (module docstring): each a compiled function and its
+    arguments' names (an int: the link's index, a constant in that function's compilation)."""
+    chunk = ("var", "pc", "xc", "s", "n")
+    plan = [(_chain_start, ("var", "pc", "lc", "xc", "s", "n"))]
+    if outputs:
+        plan.append((_base_frame, ("var", "xc", "s", "n")))
+    last = len(v.modes) - 1
+    for i in range(last + 1):
+        plan += [(_link_sums, (*chunk, i)), (_link_inertia, ("var", "pc", "s", "n", i))]
+        if outputs and v.extras:
+            plan.append((_link_gravity, ("var", "pc", "s", "n", i)))
+        if i < last:
+            plan.append((_link_next, (*chunk, i)))
+            if outputs:
+                plan.append((_link_frame, (*chunk, i)))
+        else:
+            plan.append((_tip_force, ("var", "pc", "lc", "s", "n", i)))
+            if outputs:
+                plan.append((_tip_outputs, ("var", "pc", "s", "n", i)))
+    if outputs:
+        plan.append((_kinetic, ("var", "xc", "s", "n")))
+    return plan
+
+
+def _typed_plan(typingctx, plan: list, argtypes: dict) -> list:
+    """Each call of a plan with its function type and signature (compiling the function for these arguments)."""
+    out = []
+    for fn, names in plan:
+        fnty = typingctx.resolve_value_type(fn)
+        args = tuple(types.IntegerLiteral(a) if isinstance(a, int) else argtypes[a] for a in names)
+        out.append((fnty, fnty.get_call_type(typingctx, args, {}), names))
+    return out
+
+
+def _emit_plan(context, builder, typed: list, values: dict) -> None:
+    for fnty, sig, names in typed:
+        args = [context.get_constant(types.intp, a) if isinstance(a, int) else values[a] for a in names]
+        context.get_function(fnty, sig)(builder, args)
 
 
 @intrinsic(prefer_literal=True)
-def _each_link(typingctx, var, pc, lc, xc, s, n, outputs):
-    """The recursion over the links from the base: ``_link_sums``, ``_link_inertia`` and ``_link_next`` of link 0,
-    then of link 1, and so on, each compiled for its link (the link's index a constant: its sizes and rows are
-    constants, so that its loops over coordinates unroll and its loops over the envs vectorise without run-time alias
-    checks). A loop over the links unrolled while compiling, as calls of compiled functions."""
-    given = (var, pc, lc, xc, s, n, outputs)  # the link index goes between n and outputs
-    calls = []
-    for i in range(len(var.variant.modes)):
-        for fn, names in _LINK_PARTS:
-            fnty = typingctx.resolve_value_type(fn)
-            args = tuple(types.IntegerLiteral(i) if a == "i" else given[_GIVEN.index(a)] for a in names)
-            calls.append((fnty, fnty.get_call_type(typingctx, args, {}), i, names))
+def _chain(typingctx, var, pc, lc, xc, s, n, outputs):
+    """The arm's equations at the chunk's states xc, link by link from the base (module docstring): D and the
+    right-hand side in the chain's chunk array s (``CHAIN``) under the loads lc, and with ``outputs`` (a constant)
+    the chain's outputs (the kinetic energy, gravity's potential, the tip acceleration's row and bias, the end
+    effectors). The calls of ``_chain_plan`` in turn, each part compiled once per link: the loop over the links
+    unrolled while compiling, with no function of its own to compile."""
+    if not isinstance(outputs, types.BooleanLiteral):
+        raise TypeError("_chain's outputs flag must be a constant True or False")
+    names = ("var", "pc", "lc", "xc", "s", "n")
+    given = dict(zip(names, (var, pc, lc, xc, s, n), strict=True))
+    typed = _typed_plan(typingctx, _chain_plan(var.variant, outputs.literal_value), given)
 
-    def codegen(context, builder, signature, llargs):
-        for fnty, sig, i, names in calls:
-            k = context.get_constant(types.intp, i)
-            values = [k if a == "i" else llargs[_GIVEN.index(a)] for a in names]
-            context.get_function(fnty, sig)(builder, values)
+    def codegen(context, builder, signature, args):
+        _emit_plan(context, builder, typed, dict(zip(names, args[:-1], strict=True)))
         return context.get_dummy_value()
 
-    return types.none(*given), codegen
-
-
-@_internal
-def _chain(var, pc, lc, xc, s, n, outputs):
-    """The arm's equations at the chunk's states xc, link by link from the base (module docstring): D and the
-    right-hand side in the chain's chunk array s (``CHAIN``) under the loads lc, and with ``outputs`` the chain's
-    outputs (the kinetic energy, gravity's potential, the tip acceleration's row and bias, the end effectors)."""
-    _chain_start(var, pc, lc, xc, s, n, outputs)
-    _each_link(var, pc, lc, xc, s, n, outputs)
-    if outputs:  # the kinetic energy 1/2 p_dot' D p_dot from D's upper triangle
-        nd = N_DOF(var)
-        x = carray(xc, (N_STATE(var), CHUNK))
-        S = carray(s, (CHAIN_ROWS(var), CHUNK))
-        for b in range(n):
-            S[C_KINETIC(var), b] = 0.0
-        for c in range(nd):
-            for b in range(n):
-                vc = x[nd + c, b]
-                S[C_KINETIC(var), b] += 0.5 * S[C_D(var) + c * nd + c, b] * vc * vc
-            for d in range(c + 1, nd):
-                for b in range(n):
-                    S[C_KINETIC(var), b] += S[C_D(var) + c * nd + d, b] * x[nd + c, b] * x[nd + d, b]
+    return types.none(var, pc, lc, xc, s, n, outputs), codegen
 
 
 @_internal
@@ -594,13 +638,23 @@ def _solve(var, s, ac, n):
                 a[k, b] -= S[d0 + i * nd + k, b] * a[i, b]
 
 
-@_internal
-def accel(var, cfg, pc, lc, xc, ac, n):
-    """Accelerations ``ac[:n_dof] = p_dd`` of the chunk's envs (``kernels.robot_accel``; module docstring). The
-    Coulomb friction and gravity terms are compiled in only for a variant with them (``Variant.extras``)."""
-    s = CHUNK_CHAIN(var)
-    _chain(var, pc, lc, xc, s, n, False)
-    _solve(var, s, ac, n)
+@intrinsic
+def accel(typingctx, var, cfg, pc, lc, xc, ac, n):
+    """Accelerations ``ac[:n_dof] = p_dd`` of the chunk's envs (``kernels.robot_accel``; module docstring): the chain
+    (``_chain`` without outputs) in a chunk array on the caller's stack, then the solve. The Coulomb friction and
+    gravity terms are compiled in only for a variant with them (``Variant.extras``)."""
+    chain = types.CPointer(types.float64)
+    plan = [*_chain_plan(var.variant, False), (_solve, ("var", "s", "ac", "n"))]
+    typed = _typed_plan(typingctx, plan, {"var": var, "pc": pc, "lc": lc, "xc": xc, "s": chain, "ac": ac, "n": n})
+    rows = CHAIN.size(var.variant.dims) * CHUNK
+
+    def codegen(context, builder, signature, args):
+        s = cgutils.alloca_once(builder, context.get_value_type(types.float64), size=rows)
+        values = dict(zip(("var", "cfg", "pc", "lc", "xc", "ac", "n"), args, strict=True), s=s)
+        _emit_plan(context, builder, typed, values)
+        return context.get_dummy_value()
+
+    return types.none(var, cfg, pc, lc, xc, ac, n), codegen
 
 
 @_internal

@@ -418,28 +418,29 @@ def _rk4_loop(var, cfg, P, X, c0, B, tau, force, t0, h):
         n = B - ch if B - ch < CHUNK_U else CHUNK_U
         load_chunk(var, P, c0 + ch, X, c0 + ch, n, pc, px)
         load_loads(var, tau, force, t0 + ch, n, lc)
-        robot_accel(var, cfg, pc, lc, px, pa, n)
-        # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity
-        for b in range(n):
-            for i in range(half):
-                v = x[half + i, b]
-                ai = a[i, b]
-                sm[i, b] = v
-                sm[half + i, b] = ai
-                xs[i, b] = x[i, b] + hh * v
-                xs[half + i, b] = v + hh * ai
-        for stage in range(2):
-            robot_accel(var, cfg, pc, lc, pxs, pa, n)
-            step = hh if stage == 0 else h
-            for b in range(n):
-                for i in range(half):
-                    v = xs[half + i, b]
-                    ai = a[i, b]
-                    sm[i, b] = sm[i, b] + 2.0 * v
-                    sm[half + i, b] = sm[half + i, b] + 2.0 * ai
-                    xs[i, b] = x[i, b] + step * v
-                    xs[half + i, b] = x[half + i, b] + step * ai
-        robot_accel(var, cfg, pc, lc, pxs, pa, n)
+        # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity. One call
+        # of the robot's accel for the four stages: its code is compiled in once
+        for stage in range(4):
+            robot_accel(var, cfg, pc, lc, px if stage == 0 else pxs, pa, n)
+            if stage == 0:
+                for b in range(n):
+                    for i in range(half):
+                        v = x[half + i, b]
+                        ai = a[i, b]
+                        sm[i, b] = v
+                        sm[half + i, b] = ai
+                        xs[i, b] = x[i, b] + hh * v
+                        xs[half + i, b] = v + hh * ai
+            elif stage < 3:
+                step = hh if stage == 1 else h
+                for b in range(n):
+                    for i in range(half):
+                        v = xs[half + i, b]
+                        ai = a[i, b]
+                        sm[i, b] = sm[i, b] + 2.0 * v
+                        sm[half + i, b] = sm[half + i, b] + 2.0 * ai
+                        xs[i, b] = x[i, b] + step * v
+                        xs[half + i, b] = x[half + i, b] + step * ai
         for i in range(half):
             for b in range(n):
                 X[i, c0 + ch + b] = x[i, b] + c6 * (sm[i, b] + xs[half + i, b])
