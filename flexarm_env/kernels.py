@@ -35,8 +35,10 @@ and the sensors (quantisation, noise, delay). Each pass is a small function over
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import warnings
+from contextlib import contextmanager
 
 import numba
 import numpy as np
@@ -46,6 +48,11 @@ from numba.extending import intrinsic
 from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 from flexarm_env.variant import Variant, stack_array, variant_constant
+
+try:
+    import fcntl
+except ImportError:  # not a POSIX system: the cache index is saved without a lock
+    fcntl = None
 
 BLOCK = 256  # envs per block: long enough to amortise a pass's loop set-up; the block's scratch stays in L1/L2
 N_DIST_SINES = len(RANDOM_DISTURBANCE_FREQS)
@@ -133,15 +140,66 @@ def _install_cache_locators() -> bool:
 CACHE_CHECKED = _install_cache_locators()
 
 
+@contextmanager
+def _index_lock(index_path: str):
+    """An exclusive lock on a kernel's cache index, across processes (a lock file beside the index). Without
+    ``fcntl`` (not a POSIX system) no lock: numba's own unlocked save."""
+    if fcntl is None:
+        yield
+        return
+    with open(index_path + ".lock", "a+b") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _locked_index_class():
+    """numba's index of a function's cache entries (``IndexDataCacheFile``), saving under :func:`_index_lock`: the
+    index is read again under the lock and the new entry added to what is there, and its data file is written before
+    the index names it. numba's own save reads the index, then writes it back with its one new entry, so that two
+    processes saving at the same time keep only one of their entries (and may give both the same data file)."""
+    from numba.core import caching
+
+    class LockedIndex(caching.IndexDataCacheFile):
+        def save(self, key, data):
+            with _index_lock(self._index_path):
+                overloads = self._load_index()
+                name = overloads.get(key)
+                if name is None:
+                    taken = set(overloads.values())
+                    name = next(self._data_name(i) for i in itertools.count(1) if self._data_name(i) not in taken)
+                    self._save_data(name, data)
+                    overloads[key] = name
+                    self._save_index(overloads)
+                else:
+                    self._save_data(name, data)
+
+    return LockedIndex
+
+
+_LOCKED_INDEX = _locked_index_class() if CACHE_CHECKED else None
+
+
+def _lock_cache(dispatcher):
+    """The dispatcher's cache index saving under a lock (``_locked_index_class``)."""
+    old = dispatcher._cache._cache_file
+    base = old._index_name[: -len(".nbi")]
+    dispatcher._cache._cache_file = _LOCKED_INDEX(old._cache_path, base, old._source_stamp)
+    return dispatcher
+
+
 def _jit(**options):
     """``numba.njit`` with the on-disk cache where the cache check is in place and numba finds a writable cache
-    location; otherwise without it, with one warning (a read-only install without ``NUMBA_CACHE_DIR``)."""
+    location (its index saved under a lock: concurrent processes keep each other's entries); otherwise without it,
+    with one warning (a read-only install without ``NUMBA_CACHE_DIR``)."""
 
     def decorate(fn):
         if not CACHE_CHECKED:
             return njit(cache=False, error_model="numpy", **options)(fn)
         try:
-            return njit(cache=True, error_model="numpy", **options)(fn)
+            return _lock_cache(njit(cache=True, error_model="numpy", **options)(fn))
         except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
             _warn_once(
                 "no-cache",

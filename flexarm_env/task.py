@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import math
 import sys
-import threading
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
+from numba.core import event as numba_event
 
 from flexarm_env import kernels
 from flexarm_env.layout import INPUTS, INTS, MAX_JOINTS, STATE_OBSERVATION, Buffers, config_record
@@ -107,36 +107,38 @@ def resolve_substeps(model: Any, dt: float, substeps: Any, physics_dt: Any) -> i
     return m
 
 
+# how long the first compile of a robot's step kernel takes [s of CPU] on a 2-core machine, for the compile notice
+# (benchmarks/first_run.py measures it)
+COMPILE_ESTIMATE_S = {"link": 12, "arm": 30}
 _NOTIFIED: set[Any] = set()
 
 
-def _notify(key: Any) -> None:
-    if key not in _NOTIFIED:
-        _NOTIFIED.add(key)
-        print(f"flexarm_env: compiling the simulation kernels for {key[0]} {key[1]} (first run only)...",
-              file=sys.stderr, flush=True)  # fmt: skip
+class _CompileNotice(numba_event.Listener):
+    """Prints one line to stderr when numba starts compiling (once per variant and kernel and process), never when
+    the kernels only load from the cache (which starts no compilation)."""
 
+    def __init__(self, var: Any, name: str) -> None:
+        self.key = (var.key, name)
+        self.var = var
 
-@contextmanager
-def _compile_notice(key: Any):
-    """Print one line to stderr (once per variant and process) if compiling, rather than loading the cached
-    kernels, takes a while."""
-    timer = threading.Timer(0.5, _notify, (key,))
-    timer.daemon = True
-    timer.start()
-    try:
-        yield
-    finally:
-        timer.cancel()
+    def on_start(self, event: Any) -> None:
+        if self.key in _NOTIFIED:
+            return
+        _NOTIFIED.add(self.key)
+        estimate = COMPILE_ESTIMATE_S.get(self.var.robot)
+        about = f"about {estimate} s; " if estimate is not None else ""
+        print(f"flexarm_env: compiling the simulation kernels for robot {self.var.robot!r} with modes "
+              f"{self.var.modes} ({about}cached for later runs)...", file=sys.stderr, flush=True)  # fmt: skip
+
+    def on_end(self, event: Any) -> None:
+        pass
 
 
 def _entry(kernel, var: Any, args: tuple):
-    """The compiled entry point of ``kernel`` for these arguments (compiled or loaded from the cache now, under the
-    compile notice). Calling it skips numba's per-call type dispatch."""
-    import numba
-
+    """The compiled entry point of ``kernel`` for these arguments (compiled, with a notice, or loaded from the cache
+    now). Calling it skips numba's per-call type dispatch."""
     sig = tuple(numba.typeof(a) for a in args)
-    with _compile_notice(("robot " + repr(var.robot), f"with modes {var.modes}")):
+    with numba_event.install_listener("numba:compile", _CompileNotice(var, kernel.__name__)):
         kernel.compile(sig)
     return kernel.overloads[sig].entry_point
 

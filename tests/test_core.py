@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -427,6 +428,56 @@ def test_a_kernel_compiled_from_other_sources_is_not_served_from_the_cache(tmp_p
     layout = pkg / "layout.py"
     layout.write_text(layout.read_text() + "\n# an edit\n")
     assert hits_and_misses() == (0, 1)  # stale: compiled again
+
+
+CONCURRENT_SAVES = (
+    "import pathlib, sys, time\nfrom flexarm_env import kernels\n"
+    "folder, tag = sys.argv[1], sys.argv[2]\n"
+    "index = kernels._LOCKED_INDEX(folder, 'probe', 'stamp')\n"
+    "while not (pathlib.Path(folder) / 'go').exists():\n    time.sleep(0.001)\n"
+    "for i in range(40):\n    index.save((tag, i), f'{tag}-{i}')\n"
+)
+
+
+def test_processes_saving_cache_entries_at_once_keep_every_entry(tmp_path):
+    """Three processes add 40 entries each to one kernel's cache index at the same moment: every entry is there
+    afterwards, each with its own data (numba's own save, read-modify-write without a lock, loses most of them)."""
+    from flexarm_env import kernels
+
+    assert kernels._LOCKED_INDEX is not None
+    env = {**os.environ, "PYTHONPATH": str(Path(flexarm_env.__file__).parent.parent)}
+    procs = [subprocess.Popen([sys.executable, "-c", CONCURRENT_SAVES, str(tmp_path), tag], env=env)
+             for tag in ("a", "b", "c")]  # fmt: skip
+    time.sleep(2.0)  # every process imported and waiting
+    (tmp_path / "go").write_text("")
+    assert [p.wait(timeout=120) for p in procs] == [0, 0, 0]
+    index = kernels._LOCKED_INDEX(str(tmp_path), "probe", "stamp")
+    assert len(index._load_index()) == 120
+    for tag in ("a", "b", "c"):
+        for i in range(40):
+            assert index.load((tag, i)) == f"{tag}-{i}"
+
+
+NOTICE_PROBE = (
+    "import numpy as np\nfrom flexarm_env import kernels, task\nfrom flexarm_env.variant import Variant\n"
+    "args = (1, np.array([1.0, 1.0, 0.0, 0.0]), np.zeros(3), np.zeros((3, 3)))\n"
+    "task._entry(kernels.ref_eval_array, Variant('link', 1, (2,), (2,)), args)(*args)\n"
+    "print(sum(kernels.ref_eval_array.stats.cache_hits.values()))\n"
+)
+
+
+def test_the_compile_notice_is_printed_when_compiling_and_not_when_loading_the_cache(tmp_path):
+    """A fresh cache: the kernel compiles and the notice says so, with an estimate; a second process loads it from
+    the cache and prints nothing, however long the load takes."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = _run(NOTICE_PROBE, env, tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.split() == ["0"]
+    assert "flexarm_env: compiling the simulation kernels for robot 'link' with modes (2,) (about" in first.stderr
+    second = _run(NOTICE_PROBE, env, tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split() == ["1"]  # served from the cache
+    assert "compiling" not in second.stderr
 
 
 def test_a_numba_outside_the_known_releases_is_not_cached_and_says_so_once(monkeypatch):
