@@ -199,14 +199,19 @@ def _rows_vector_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def _rows_first_run(r: dict[str, Any]) -> list[tuple[str, str, str]]:
-    return [
-        ("first run, empty numba cache (make + reset + step, single and 4-env vector) [s]",
-         f"{r['cold_wall_s']:.1f} ({r['cold_cpu_s']:.1f} CPU)", "≤ 10"),
+    rows = [
+        ("FlexLink-v0 first run, empty numba cache (make + reset + step, single and 4-env vector) [s CPU]",
+         f"{r['cold_cpu_s']:.1f} ({r['cold_wall_s']:.1f} wall)", "≤ 6"),
         ("the same, cached [s]", f"{r['cached_wall_s']:.2f}", ""),
-        *([("FlexArm-v0 first run, empty numba cache [s]",
-             f"{r['arm_cold_wall_s']:.1f} ({r['arm_cold_cpu_s']:.1f} CPU)", "≤ 15")] if "arm_cold_wall_s" in r else []),
-        ("reset of a randomised `combined` batch of 1024 plants [s]", f"{r['reset_s']:.2f}", "≤ 2"),
     ]  # fmt: skip
+    if "arm_cold_wall_s" in r:
+        rows.append(("FlexArm-v0 first run, empty numba cache [s CPU]",
+                     f"{r['arm_cold_cpu_s']:.1f} ({r['arm_cold_wall_s']:.1f} wall)", "≤ 15"))  # fmt: skip
+    if "reproduce_cold_wall_s" in r:
+        rows += [("`flexarm reproduce`, empty numba cache / cached [s wall]",
+                  f"{r['reproduce_cold_wall_s']:.1f} / {r['reproduce_cached_wall_s']:.1f}", "≤ 12")]  # fmt: skip
+    rows.append(("reset of a randomised `combined` batch of 1024 plants [s]", f"{r['reset_s']:.2f}", "≤ 2"))
+    return rows
 
 
 def _rows_reproduce_arm(r: dict[str, Any]) -> list[tuple[str, str, str]]:

@@ -387,6 +387,7 @@ N_LOADS = variant_constant(lambda v: v.joints + 1, types.intp, "Rows of a loads 
 CHUNK_PLANT = stack_array(lambda v: _robot(v).plant.size(v.dims) * CHUNK, "A chunk array of plant columns.")
 CHUNK_LOADS = stack_array(lambda v: (v.joints + 1) * CHUNK, "A chunk array of loads.")
 CHUNK_STATE = stack_array(lambda v: 2 * (v.joints + sum(v.modes)) * CHUNK, "A chunk array of states.")
+CHUNK_DOF = stack_array(lambda v: (v.joints + sum(v.modes)) * CHUNK, "A chunk array of accelerations.")
 
 
 @_internal
@@ -458,52 +459,51 @@ def robot_measures(typingctx, var, cfg, W, P, c0, B, gravity, tau, force):
 @_internal
 def _rk4_loop(var, cfg, P, X, c0, B, tau, force, t0, h):
     """Advance the states X[:, c0 + b] of the block's envs by one RK4 step of h [s] under the loads tau[:, t0 + b],
-    force[t0 + b], a chunk of envs at a time."""
-    nx = N_STATE(var)
+    force[t0 + b], a chunk of envs at a time. Each stage's state and accelerations are kept (chunk arrays) and the
+    slopes summed once at the end, as k1 + 2 k2 + 2 k3 + k4 in that order (a slope's position part is the stage
+    state's velocity); the robot's accel is called from one site, so that its code is compiled in once."""
     half = N_DOF(var)
     hh = 0.5 * h
     c6 = h / 6.0
     pc = CHUNK_PLANT(var)
     lc = CHUNK_LOADS(var)
-    px = CHUNK_STATE(var)
-    pxs = CHUNK_STATE(var)
-    pa = CHUNK_STATE(var)
-    x = carray(px, (nx, CHUNK))
-    xs = carray(pxs, (nx, CHUNK))
-    sm = carray(CHUNK_STATE(var), (nx, CHUNK))
-    a = carray(pa, (nx, CHUNK))
+    p1, p2, p3, p4 = CHUNK_STATE(var), CHUNK_STATE(var), CHUNK_STATE(var), CHUNK_STATE(var)
+    q1, q2, q3, q4 = CHUNK_DOF(var), CHUNK_DOF(var), CHUNK_DOF(var), CHUNK_DOF(var)
+    x1 = carray(p1, (N_STATE(var), CHUNK))
+    x2 = carray(p2, (N_STATE(var), CHUNK))
+    x3 = carray(p3, (N_STATE(var), CHUNK))
+    x4 = carray(p4, (N_STATE(var), CHUNK))
+    a1 = carray(q1, (half, CHUNK))
+    a2 = carray(q2, (half, CHUNK))
+    a3 = carray(q3, (half, CHUNK))
+    a4 = carray(q4, (half, CHUNK))
     for ch in range(np.uint64(0), B, CHUNK_U):
         n = B - ch if B - ch < CHUNK_U else CHUNK_U
-        load_chunk(var, P, c0 + ch, X, c0 + ch, n, pc, px)
+        load_chunk(var, P, c0 + ch, X, c0 + ch, n, pc, p1)
         load_loads(var, tau, force, t0 + ch, n, lc)
-        # the stage slopes are summed as k1 + 2 k2 + 2 k3 (+ k4); a slope's position part is the velocity. One call
-        # of the robot's accel for the four stages: its code is compiled in once
         for stage in range(4):
-            robot_accel(var, cfg, pc, lc, px if stage == 0 else pxs, pa, n)
-            if stage == 0:
+            xin = p1 if stage == 0 else (p2 if stage == 1 else (p3 if stage == 2 else p4))
+            robot_accel(
+                var, cfg, pc, lc, xin, q1 if stage == 0 else (q2 if stage == 1 else (q3 if stage == 2 else q4)), n
+            )
+            if stage < 3:  # the next stage's state x + step * slope
+                step = h if stage == 2 else hh
+                xs = x1 if stage == 0 else (x2 if stage == 1 else x3)
+                a = a1 if stage == 0 else (a2 if stage == 1 else a3)
+                nxt = x2 if stage == 0 else (x3 if stage == 1 else x4)
                 for b in range(n):
                     for i in range(half):
-                        v = x[half + i, b]
-                        ai = a[i, b]
-                        sm[i, b] = v
-                        sm[half + i, b] = ai
-                        xs[i, b] = x[i, b] + hh * v
-                        xs[half + i, b] = v + hh * ai
-            elif stage < 3:
-                step = hh if stage == 1 else h
-                for b in range(n):
-                    for i in range(half):
-                        v = xs[half + i, b]
-                        ai = a[i, b]
-                        sm[i, b] = sm[i, b] + 2.0 * v
-                        sm[half + i, b] = sm[half + i, b] + 2.0 * ai
-                        xs[i, b] = x[i, b] + step * v
-                        xs[half + i, b] = x[half + i, b] + step * ai
+                        nxt[i, b] = x1[i, b] + step * xs[half + i, b]
+                        nxt[half + i, b] = x1[half + i, b] + step * a[i, b]
         for i in range(half):
             for b in range(n):
-                X[i, c0 + ch + b] = x[i, b] + c6 * (sm[i, b] + xs[half + i, b])
+                slope = x1[half + i, b] + 2.0 * x2[half + i, b]
+                slope = slope + 2.0 * x3[half + i, b]
+                X[i, c0 + ch + b] = x1[i, b] + c6 * (slope + x4[half + i, b])
             for b in range(n):
-                X[half + i, c0 + ch + b] = x[half + i, b] + c6 * (sm[half + i, b] + a[i, b])
+                slope = a1[i, b] + 2.0 * a2[i, b]
+                slope = slope + 2.0 * a3[i, b]
+                X[half + i, c0 + ch + b] = x1[half + i, b] + c6 * (slope + a4[i, b])
 
 
 @_internal
