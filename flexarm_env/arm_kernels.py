@@ -194,8 +194,8 @@ LINK_BLOCK_START = rows_constant(lambda v: _starts(m * m for m in v.modes), "Eac
 
 @_internal
 def _chain_start(var, pc, lc, xc, s, n):
-    """The recursion at the base: D and the body's Jacobian zeroed but link 1's turn with joint 1, the right-hand
-    side's joint torques less friction and the links' stiffness and damping forces, gravity as the base's upward
+    """The recursion at the base: D zeroed, the body's Jacobian link 1's (its turn with joint 1), the right-hand side's
+    joint torques less friction and the links' stiffness and damping forces, gravity as the base's upward
     acceleration."""
     nj = N_JOINTS(var)
     nd = N_DOF(var)
@@ -203,9 +203,15 @@ def _chain_start(var, pc, lc, xc, s, n):
     L = carray(lc, (N_LOADS(var), CHUNK))
     x = carray(xc, (N_STATE(var), CHUNK))
     S = carray(s, (CHAIN_ROWS(var), CHUNK))
-    for r in range(C_D(var), C_AB(var)):  # D, R, G0, G1, Aw (the chain's first fields)
+    for c in range(nd):  # D's upper triangle, the only part that is read
+        for d in range(c, nd):
+            for b in range(n):
+                S[C_D(var) + c * nd + d, b] = 0.0
+    for j in range(nj):  # the joints' columns of the body's Jacobian: link 1 turns with joint 1 alone (the columns
+        for b in range(n):  # of the modes, and Aw of the other joints, are written before they are read)
+            S[C_G0(var) + j, b] = 0.0
         for b in range(n):
-            S[r, b] = 0.0
+            S[C_G1(var) + j, b] = 0.0
     for b in range(n):
         pb = plant_col(var, b)
         S[C_AW(var), b] = 1.0
@@ -302,9 +308,7 @@ def _link_sums(var, pc, xc, s, n, i):
 def _link_inertia(var, pc, s, n, i):
     """Link i's part of D (``D += Psi' M_i Psi``: the rigid block over the columns that move the body, its upper
     triangle, the coupling with the link's own modes, their block) and of the bias forces (``h = Psi' f_i``, moved to
-    the right-hand side). The columns that move the body: the joints up to i, then the modes of the links before.
-    One loop over the envs per entry of D (a loop nest with the envs outside would not vectorise for the larger
-    links: its inner loops are too large to unroll)."""
+    the right-hand side). The columns that move the body: the joints up to i, then the modes of the links before."""
     nj = N_JOINTS(var)
     nd = N_DOF(var)
     m = LINK_MODES(var)[i]
@@ -315,53 +319,42 @@ def _link_inertia(var, pc, s, n, i):
     P = carray(pc, (PLANT_ROWS(var), CHUNK))
     S = carray(s, (CHAIN_ROWS(var), CHUNK))
     u = C_SUMS(var)
-    y = C_Y(var)
-    for c in range(ncols):
-        cc = c if c <= i else nj + c - i - 1
-        for b in range(n):
-            pb = plant_col(var, b)
-            mass = P[P_MASS(var) + i, pb]
-            cx = P[P_FIRST_MOMENT(var) + i, pb]
-            sq = S[u, b]
-            gx = S[C_G0(var) + cc, b]
-            gy = S[C_G1(var) + cc, b]
-            ac = S[C_AW(var) + cc, b]
-            S[y, b] = mass * gx - sq * ac
-            S[y + 1, b] = mass * gy + cx * ac
-            S[y + 2, b] = -sq * gx + cx * gy + (P[P_INERTIA(var) + i, pb] + S[u + 2, b]) * ac
-        for d in range(c, ncols):
-            dd = d if d <= i else nj + d - i - 1
-            for b in range(n):
-                S[C_D(var) + cc * nd + dd, b] += (S[C_G0(var) + dd, b] * S[y, b] + S[C_G1(var) + dd, b] * S[y + 1, b]
-                                                  + S[C_AW(var) + dd, b] * S[y + 2, b])  # fmt: skip
-        for k in range(m):
-            for b in range(n):
-                pb = plant_col(var, b)
-                coupling = S[C_G1(var) + cc, b] * P[P_S(var) + ms + k, pb]
-                S[C_D(var) + cc * nd + k0 + k, b] += coupling + S[C_AW(var) + cc, b] * P[P_SIGMA(var) + ms + k, pb]
-    for k in range(m):
-        for r in range(k, m):
-            for b in range(n):
-                S[C_D(var) + (k0 + k) * nd + k0 + r, b] += P[P_M(var) + b0 + k * m + r, plant_col(var, b)]
-    for b in range(n):  # the body's bias force f_i (into y)
+    for b in range(n):
         pb = plant_col(var, b)
         mass = P[P_MASS(var) + i, pb]
         cx = P[P_FIRST_MOMENT(var) + i, pb]
         sq = S[u, b]
+        inertia = P[P_INERTIA(var) + i, pb] + S[u + 2, b]
+        for c in range(ncols):
+            cc = c if c <= i else nj + c - i - 1
+            gx = S[C_G0(var) + cc, b]
+            gy = S[C_G1(var) + cc, b]
+            ac = S[C_AW(var) + cc, b]
+            yx = mass * gx - sq * ac
+            yy = mass * gy + cx * ac
+            ya = -sq * gx + cx * gy + inertia * ac
+            for d in range(c, ncols):
+                dd = d if d <= i else nj + d - i - 1
+                S[C_D(var) + cc * nd + dd, b] += (
+                    S[C_G0(var) + dd, b] * yx + S[C_G1(var) + dd, b] * yy + S[C_AW(var) + dd, b] * ya
+                )
+            for k in range(m):
+                S[C_D(var) + cc * nd + k0 + k, b] += gy * P[P_S(var) + ms + k, pb] + ac * P[P_SIGMA(var) + ms + k, pb]
+        for k in range(m):
+            for r in range(k, m):
+                S[C_D(var) + (k0 + k) * nd + k0 + r, b] += P[P_M(var) + b0 + k * m + r, pb]
+        # the bias forces h = Psi' f_i, moved to the right-hand side
         ad = S[C_AD(var), b]
         abx = S[C_AB(var), b]
         aby = S[C_AB(var) + 1, b]
-        S[y, b] = mass * abx - ad * ad * cx - 2.0 * ad * S[u + 1, b]
-        S[y + 1, b] = mass * aby - ad * ad * sq
-        S[y + 2, b] = -sq * abx + cx * aby + 2.0 * ad * S[u + 3, b]
-    for c in range(ncols):
-        cc = c if c <= i else nj + c - i - 1
-        for b in range(n):
-            S[C_R(var) + cc, b] -= (S[C_G0(var) + cc, b] * S[y, b] + S[C_G1(var) + cc, b] * S[y + 1, b]
-                                    + S[C_AW(var) + cc, b] * S[y + 2, b])  # fmt: skip
-    for k in range(m):
-        for b in range(n):
-            S[C_R(var) + k0 + k, b] -= P[P_S(var) + ms + k, plant_col(var, b)] * S[C_AB(var) + 1, b]
+        fx = mass * abx - ad * ad * cx - 2.0 * ad * S[u + 1, b]
+        fy = mass * aby - ad * ad * sq
+        fa = -sq * abx + cx * aby + 2.0 * ad * S[u + 3, b]
+        for c in range(ncols):
+            cc = c if c <= i else nj + c - i - 1
+            S[C_R(var) + cc, b] -= S[C_G0(var) + cc, b] * fx + S[C_G1(var) + cc, b] * fy + S[C_AW(var) + cc, b] * fa
+        for k in range(m):
+            S[C_R(var) + k0 + k, b] -= P[P_S(var) + ms + k, pb] * aby
 
 
 @_internal
@@ -600,42 +593,39 @@ def _solve(var, s, ac, n):
     d0 = C_D(var)
     r0 = C_R(var)
     inv = C_INV(var)
-    for i in range(nr):  # D_rr -= C C', R_r -= C R_n
+    for b in range(n):  # every loop inside has the variant's sizes: unrolled, and the loop over the envs vectorises
+        for i in range(nr):  # D_rr -= C C', R_r -= C R_n
+            for k in range(nr, nd):
+                cik = S[d0 + i * nd + k, b]
+                S[r0 + i, b] -= cik * S[r0 + k, b]
+                for j in range(i, nr):
+                    S[d0 + i * nd + j, b] -= cik * S[d0 + j * nd + k, b]
+        # D_rr = U' diag(d) U with U unit upper triangular over D's upper triangle and d on its diagonal; row k of U
+        # and z_k of U' z = R as soon as the rows before it are known (diag(d) U a = z then gives a)
+        for k in range(nr):
+            for j in range(k, nr):
+                u = S[d0 + k * nd + j, b]
+                for r in range(k):
+                    u -= S[d0 + r * nd + k, b] * S[d0 + r * nd + j, b] * S[d0 + r * nd + r, b]  # U_rk d_r U_rj
+                S[d0 + k * nd + j, b] = u  # d_k U_kj (d_k for j = k)
+            iv = 1.0 / S[d0 + k * nd + k, b]
+            S[inv + k, b] = iv
+            for j in range(k + 1, nr):
+                S[d0 + k * nd + j, b] *= iv  # U_kj
+            z = S[r0 + k, b]
+            for r in range(k):
+                z -= S[d0 + r * nd + k, b] * a[r, b]  # U_rk z_r (a holds z so far)
+            a[k, b] = z
+        for k in range(nr - 1, -1, -1):  # U a = diag(d)^-1 z
+            y = a[k, b] * S[inv + k, b]
+            for r in range(k + 1, nr):
+                y -= S[d0 + k * nd + r, b] * a[r, b]
+            a[k, b] = y
         for k in range(nr, nd):
-            for b in range(n):
-                S[r0 + i, b] -= S[d0 + i * nd + k, b] * S[r0 + k, b]
-            for j in range(i, nr):
-                for b in range(n):
-                    S[d0 + i * nd + j, b] -= S[d0 + i * nd + k, b] * S[d0 + j * nd + k, b]
-    # D_rr = U' diag(d) U with U unit upper triangular over D's upper triangle and d on its diagonal; row k of U and
-    # z_k of U' z = R as soon as the rows before it are known (diag(d) U a = z then gives a)
-    for k in range(nr):
-        for j in range(k, nr):
-            for r in range(k):  # U_rk d_r U_rj
-                for b in range(n):
-                    S[d0 + k * nd + j, b] -= S[d0 + r * nd + k, b] * S[d0 + r * nd + j, b] * S[d0 + r * nd + r, b]
-        for b in range(n):
-            S[inv + k, b] = 1.0 / S[d0 + k * nd + k, b]
-        for j in range(k + 1, nr):
-            for b in range(n):
-                S[d0 + k * nd + j, b] *= S[inv + k, b]  # U_kj
-        for b in range(n):
-            a[k, b] = S[r0 + k, b]
-        for r in range(k):
-            for b in range(n):
-                a[k, b] -= S[d0 + r * nd + k, b] * a[r, b]  # U_rk z_r (a holds z so far)
-    for k in range(nr - 1, -1, -1):  # U a = diag(d)^-1 z
-        for b in range(n):
-            a[k, b] = a[k, b] * S[inv + k, b]
-        for r in range(k + 1, nr):
-            for b in range(n):
-                a[k, b] -= S[d0 + k * nd + r, b] * a[r, b]
-    for k in range(nr, nd):
-        for b in range(n):
-            a[k, b] = S[r0 + k, b]
-        for i in range(nr):
-            for b in range(n):
-                a[k, b] -= S[d0 + i * nd + k, b] * a[i, b]
+            y = S[r0 + k, b]
+            for i in range(nr):
+                y -= S[d0 + i * nd + k, b] * a[i, b]
+            a[k, b] = y
 
 
 @intrinsic
