@@ -8,28 +8,32 @@ its sizes, as compile-time constants) and calls the robot's compiled terms throu
 the reference, the reward, the termination and the sensors) is written once, per joint and per link.
 
 The kernels' cache entries are keyed on a hash of every source file they compile code or constants from
-(:func:`source_digest`), so a kernel built from older source is never served.
+(:func:`source_digest`), so a kernel built from older source is never served; each kernel's cache index is saved
+under a lock, so that processes compiling at the same time keep each other's entries.
 
 How it is fast. The buffers are structures of arrays (``flexarm_env.layout``): column e is env e. The variant's
-sizes are compile-time constants, so the loops over joints and modes unroll, the per-env temporaries live in
-fixed-size stack arrays that LLVM keeps in registers, and the loop over a block of envs vectorises (AVX2: four
-envs per instruction). Kernels compile lazily, once per variant that is used, and are cached on disk. A batch
-whose envs all have the same plant keeps one plant column, read for every env (``plant_col``). The step carries
-over only the rows it does not write again (the state, not the outputs), and its inputs (``INPUTS``) are an array
-the env writes before each step and the step only reads.
+sizes are compile-time constants, so the loops over joints and modes have constant sizes and the loops over a
+block of envs vectorise (AVX2: four envs per instruction). The robot's terms work on a chunk of up to ``CHUNK``
+envs, held in stack arrays with constant strides (the chunk's plants, loads, states and accelerations), so that
+their loops over the envs vectorise without run-time alias checks. Kernels compile lazily, once per variant that is
+used, and are cached on disk. A batch whose envs all have the same plant keeps one plant column, read for every env
+(``plant_col``). The step carries over only the rows it does not write again (the state, not the outputs), and its
+inputs (``INPUTS``) are an array the env writes before each step and the step only reads.
 
 What the first run costs. numba compiles each function into its own LLVM module and optimises and emits every
-caller again with its callees linked in, so each level of calls and each compiled-in variant costs about a second
-on a 2-core machine. Hence: the entry point calls the passes directly, the reset's observation is the same entry
-point in its observe-only mode, the Coulomb friction and gravity terms are compiled into the right-hand side only
-for a task whose plants can have them (``Variant.extras``), the once-per-period passes take such flags at run
-time, the layouts' rows are intrinsics (:func:`field_row`) rather than inlined functions, no pass allocates, and
-the passes that only kernels call carry no Python wrapper.
+caller again with its callees linked in, so each level of calls and each compiled-in variant costs compile time
+again. Hence: the entry point calls the passes directly, the reset's observation is the same entry point in its
+observe-only mode, the robot's terms are called through intrinsics (:func:`robot_accel`: a direct call, no wrapper
+function of their own), the Coulomb friction and gravity terms are compiled into the right-hand side only for a
+task whose plants can have them (``Variant.extras``), the once-per-period passes take such flags at run time, the
+layouts' rows are intrinsics (:func:`field_row`) rather than inlined functions, no pass allocates, and the passes
+that only kernels call carry no Python wrapper.
 
-A control period is the sequence of passes in :func:`step_into`: command (clip, deadband, history), then per
-physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4; then the clock, the loads, the
-reference, the robot's measures (tip deflections, energy, gauges, tip acceleration), the reward, the termination
-and the sensors (quantisation, noise, delay). Each pass is a small function over a block of envs.
+A control period is the sequence of passes in :func:`step_into`: the block's start (the carried rows), command
+(clip, deadband, history), then per physics substep actuator (delay, lag, rate limit, ripple), disturbance and RK4;
+then the clock, the loads, the reference and the tracking error, the robot's measures (tip deflections, energy,
+gauges, tip acceleration), the reward, the true observation, the termination and the sensors (quantisation, noise,
+delay). Each pass is a small function over a block of envs.
 """
 
 from __future__ import annotations

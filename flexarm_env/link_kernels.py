@@ -227,30 +227,24 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
             for r in range(nx):
                 x[r] = W[r, e]
             W[W_ENERGY(var), e] += gravity_potential(var, P, plant_col(var, e), x)
-    _tip_acceleration_loop(var, cfg, W, P, c0, B, tau, force)
-
-
-@_internal
-def _tip_acceleration_loop(var, cfg, W, P, c0, B, tau, force):
-    """W[tip_acceleration] = L theta_dd + phi(L)'q_dd - theta_dot^2 w(L) from accel at the state in W (the tip
-    deflection already measured), a chunk of envs at a time."""
-    n_m = N_MODES(var)
+    # the tip acceleration L theta_dd + phi(L)'q_dd - theta_dot^2 w(L), from accel at the state in W, a chunk at a time
     pc = CHUNK_PLANT(var)
     lc = CHUNK_LOADS(var)
     px = CHUNK_STATE(var)
     pa = CHUNK_STATE(var)
     acc = carray(pa, (N_DOF(var), CHUNK))
     for ch in range(np.uint64(0), B, CHUNK_U):
-        n = B - ch if B - ch < CHUNK_U else CHUNK_U
-        load_chunk(var, P, c0 + ch, W, c0 + ch, n, pc, px)
-        load_loads(var, tau, force, ch, n, lc)
-        accel(var, cfg, pc, lc, px, pa, n)
-        for b in range(n):
+        nc = B - ch if B - ch < CHUNK_U else CHUNK_U
+        load_chunk(var, P, c0 + ch, W, c0 + ch, nc, pc, px)
+        load_loads(var, tau, force, ch, nc, lc)
+        accel(var, cfg, pc, lc, px, pa, nc)
+        for b in range(nc):
             e = c0 + ch + b
             pe = plant_col(var, e)
             tip_dd = 0.0
-            for i in range(n_m):
+            for i in range(n):
                 tip_dd += P[P_PHI_TIP(var) + i, pe] * acc[1 + i, b]
-            thd = W[n_m + 1, e]
-            tip = W[W_TIP_DEFLECTION(var), e]
-            W[W_TIP_ACCELERATION(var), e] = P[P_LENGTH(var), pe] * acc[0, b] + tip_dd - thd * thd * tip
+            thd = W[n + 1, e]
+            W[W_TIP_ACCELERATION(var), e] = (
+                P[P_LENGTH(var), pe] * acc[0, b] + tip_dd - thd * thd * W[W_TIP_DEFLECTION(var), e]
+            )
