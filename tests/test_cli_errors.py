@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
 from agents import cli
@@ -241,12 +242,16 @@ def test_a_duration_below_one_control_period_is_a_usage_error(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_the_nmpc_on_the_arms_sensors_is_refused_before_anything_runs(tmp_path, capsys):
-    start = time.perf_counter()
+def test_the_nmpc_on_the_arms_sensors_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("an env was built before the refusal")
+
+    monkeypatch.setattr(gym, "make", never)
+    monkeypatch.setattr(gym, "make_vec", never)
     line = _one_line_error(capsys, ["evaluate", "--controller", "nmpc", "--env", "FlexArm-v0", "--observation",
                                     "sensors", "--out", str(tmp_path / "o")])  # fmt: skip
     assert "--observation: 'nmpc' runs on FlexArm-v0's state observation only" in line and "Kalman" in line
-    assert time.perf_counter() - start < 20.0 and not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_model_on_the_wrong_observation_is_refused_by_name(tmp_path, capsys):
@@ -294,7 +299,6 @@ def test_any_value_the_library_refuses_is_one_line(tmp_path, capsys, monkeypatch
 
 def test_the_residual_policy_names_itself_and_refuses_an_arm():
     pytest.importorskip("stable_baselines3")
-    import gymnasium as gym
 
     import flexarm
 

@@ -4,9 +4,9 @@ syntax, no empty --out after a failure, rich tables, ``flexarm warmup``."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
 import flexarm_env
@@ -104,12 +104,16 @@ def test_every_setting_is_checked_with_its_range(tmp_path, capsys, setting, expe
     assert expected in line and not (tmp_path / "run").exists()
 
 
-def test_a_huge_network_is_refused_at_once(tmp_path, capsys):
-    start = time.perf_counter()
+def test_a_huge_network_is_refused_at_once(tmp_path, capsys, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("an env was built before the refusal")
+
+    monkeypatch.setattr(gym, "make", never)
+    monkeypatch.setattr(gym, "make_vec", never)
     line = _one_line_error(capsys, ["train", "--set", "net_arch=[" + ", ".join(["1"] * 20000) + "]", "--out",
                                     str(tmp_path / "run")])  # fmt: skip
     assert "'net_arch' must have at least 1 and at most 16 entries, got 20000" in line
-    assert time.perf_counter() - start < 10.0
+    assert not (tmp_path / "run").exists()
 
 
 # --------------------------------------------------------------------------- --set
@@ -211,7 +215,6 @@ def test_warmup_lists_the_common_variants_and_runs_them(monkeypatch, capsys):
 def test_warm_variant_steps_one_env_and_a_batched_one(monkeypatch):
     """It builds the variant as one env and as a batched env of two, and steps each once (what compiles both
     kernels); compiled already by the other tests, it loads them from the cache."""
-    import gymnasium as gym
 
     built = []
     real_make, real_make_vec = gym.make, gym.make_vec

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from pathlib import Path
 
 import pytest
@@ -70,11 +69,9 @@ def test_every_field_is_checked_before_anything_is_built(policy, monkeypatch, ch
 
     monkeypatch.setattr(model_io, "_build_policy", never)
     monkeypatch.setattr(model_io, "_load_weights", never)
-    start = time.perf_counter()
     with pytest.raises(ModelLoadError) as exc:
         load_policy(policy)
     assert expected in str(exc.value) and "\n" not in str(exc.value)
-    assert time.perf_counter() - start < 2.0
 
 
 def test_an_oversized_weights_file_is_not_read(policy, monkeypatch):

@@ -1,17 +1,15 @@
-"""Every parameter of both envs has a range: a value outside it is refused at once (well within a second, before
-any modal solve or kernel runs), by a one-line error that names the parameter, the value and the range. The
+"""Every parameter of both envs has a range: a value outside it is refused at once (before any modal
+solve or kernel runs), by a one-line error that names the parameter, the value and the range. The
 bounds come from one table (``flexarm_env.params.PARAM_RANGES``) and one checker (``flexarm_env.validate``)."""
 
 from __future__ import annotations
-
-import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import flexarm_env  # noqa: F401  (registers the envs)
-from flexarm_env import ArmParams, FlexLinkParams, HubFriction, LinkParams, PlantSpec
+from flexarm_env import ArmParams, FlexLinkParams, HubFriction, LinkParams, PlantSpec, kernels, modes
 from flexarm_env.params import N_MODES_MAX, PARAM_RANGES
 from flexarm_env.plant import ActuatorSpec, SensorSpec
 
@@ -41,10 +39,16 @@ PAYLOAD_CASES = [  # also on ArmParams
 
 
 def _refused_at_once(make, error, pattern) -> str:
-    start = time.perf_counter()
-    with pytest.raises(error, match=pattern) as info:
-        make()
-    assert time.perf_counter() - start < 1.0
+    """``make()`` raises ``error`` matching ``pattern``, before any modal solve or kernel runs."""
+
+    def never(*args, **kwargs):
+        raise AssertionError("a modal solve or a kernel ran before the refusal")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(modes, "_cached_clamped_eigs", never)
+        mp.setattr(kernels, "step_into", never)
+        with pytest.raises(error, match=pattern) as info:
+            make()
     message = str(info.value)
     assert "\n" not in message
     return message
