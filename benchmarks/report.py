@@ -328,15 +328,16 @@ def compare_section() -> list[str]:
     return lines
 
 
-def compare_rows(path: Path = COMPARE) -> dict[str, tuple[str, str]]:
-    """row name -> (cut, vibration ratio) of the headline comparison (``flexarm compare``'s report at ``path``)."""
+def compare_rows(path: Path = COMPARE) -> dict[str, tuple[str, str, str]]:
+    """row name -> (cut, vibration ratio, training runs) of the headline comparison (``flexarm compare``'s report at
+    ``path``)."""
     out = {}
     if not path.exists():
         return out
     for line in path.read_text().split("### Generalisation")[0].splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
         if len(cells) >= 8 and cells[0] not in ("row", "---"):
-            out[cells[0]] = (cells[3], cells[4])
+            out[cells[0]] = (cells[3], cells[4], cells[1].split(" x ")[0])
     return out
 
 
@@ -397,18 +398,21 @@ def headline_table() -> str:
                     f"{comb[f'{key}_iqm']:.4f} rad ({comb[f'{key}_ratio']:.2f}× its nominal {nom[f'{key}_iqm']:.4f} "
                     "rad) | `flexarm evaluate` |")  # fmt: skip
     cmp = compare_rows()
-    nmpc = compare_rows(NMPC_COMPARE).get("nmpc")
+    nmpc = cmp.get("nmpc") or compare_rows(NMPC_COMPARE).get("nmpc")
     if nmpc:
         cmp = {"nmpc": nmpc, **cmp}
     for key, label in (
         ("nmpc", "nonlinear MPC (CasADi, the `mpc` extra)"),
         ("adaptive_dob", "adaptive composite + disturbance observer, the strongest composite variant"),
-        ("residual[adaptive + DOB 100 rad/s]", "residual SAC on that composite variant (5 seeds)"),
-        ("residual[composite + DOB 100 rad/s]", "residual SAC on composite + observer (5 seeds)"),
+        ("residual[adaptive + DOB 100 rad/s]", "residual SAC on that composite variant"),
+        ("residual[composite + DOB 100 rad/s]", "residual SAC on composite + observer"),
+        ("residual[composite]", "residual SAC on the composite"),
     ):
         if key in cmp:
-            cut, vib = cmp[key]
+            cut, vib, runs = cmp[key]
             cut = cut.split(";")[0].replace("+", "")
+            if key.startswith("residual"):
+                label += f" ({runs} training seed{'s' if runs != '1' else ''})"
             rows.append(f"| 50 test plants: {label}, tracking cut / vibration vs composite | {cut} / "
                         f"{vib.split(' ')[0]}× | `flexarm compare` |")  # fmt: skip
     if vec:
