@@ -27,20 +27,62 @@ observation included), and the torque ``tau_k`` is the one applied over ``[t_k, 
   mechanical energy.
 * ``saturation_count``: the number of steps with ``|tau| >= (1 - 1e-6) max_torque`` (the actuator limit reached;
   the tolerance absorbs the float32 action); on an arm, the steps in which any joint is at its limit.
+
+Vibration on fair terms (arms)
+------------------------------
+The high-passed ``vibration_rms`` of an arm still passes part of the deflection that follows the motion and hides
+where the energy is. Three figures measure the vibration itself:
+
+* :func:`residual_vibration`, after a rest-to-rest move: the RMS and the peak of the end effector's deflection
+  (the tip's on one link) from 2 to 5 s after the reference has come to rest, and the time after that until it
+  stays below 1 mm;
+* :func:`closed_loop_modes`, the closed loop's modes and damping ratios from the free decay of a small initial
+  deflection at a held configuration (:func:`fit_modes`, an eigensystem realisation of the recorded state), each
+  labelled by the free-joint mode of the nominal model it is most like;
+* :func:`deflection_split`, on a tracking task: the end effector's deflection less the quasi-static deflection of
+  the reference (the deflection the nominal links take when the joints follow the reference and the modes are at
+  rest), split into the slow band and the band from the first free-joint mode up (a zero-phase split at
+  :func:`vibration_cutoff_hz`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
+import gymnasium as gym
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-__all__ = ["TrajectoryRecorder", "highpass", "metrics", "rollout", "scored_tracking_error", "vibration_cutoff_hz"]
+from baselines.singular_perturbation import slow_terms
+from flexarm_env.arm import link_shapes
+from flexarm_env.dynamics import joint_modes
+
+__all__ = [
+    "ModalFit",
+    "TrajectoryRecorder",
+    "closed_loop_modes",
+    "deflection_split",
+    "fit_modes",
+    "highpass",
+    "metrics",
+    "move_end",
+    "quasi_static_deflection",
+    "residual_vibration",
+    "rollout",
+    "scored_tracking_error",
+    "vibration_cutoff_hz",
+]
 
 VIBRATION_CUTOFF_HZ = 3.0
 VIBRATION_START_S = 0.5
 DECAY_FRACTION = 0.1
+RESIDUAL_WINDOW_S = (2.0, 5.0)
+"""The window of :func:`residual_vibration` after the move's end [s]."""
+SETTLED_DEFLECTION_M = 1e-3
+"""The deflection below which :func:`residual_vibration` calls the end effector settled [m]."""
+SETTLED_HOLD_S = 1.0
+"""How long before the run's end the deflection must have stayed below :data:`SETTLED_DEFLECTION_M` for
+:func:`residual_vibration` to call it settled [s] (an oscillation's zero crossing at the last sample is not)."""
 
 
 def vibration_cutoff_hz(model: Any) -> float:
@@ -59,16 +101,15 @@ class TrajectoryRecorder:
     action, reward and info: what :func:`rollout` and the batched evaluation (``baselines.robustness``) return.
 
     State samples (length T+1): ``t``, ``theta``, ``theta_dot``, ``theta_ref``, ``theta_ref_dot``,
-    ``tip_deflection``, ``q`` and ``q_dot`` (T+1, n). Per step (length T): ``action``, ``tau`` (applied) [N m],
-    ``reward``, ``saturated``, and with ``components`` ``tau_s``, ``tau_f`` and ``tau_command`` (their sum, before
-    the limit; without them ``tau_command`` is the applied torque for a single env), and the ``vibration_cutoff`` [Hz]
-    :func:`metrics` high-passes with (:func:`vibration_cutoff_hz` of the env's nominal model). On an arm the per-joint
-    and
-    per-link fields have a last axis over joints or links, and ``end_effector`` and ``end_effector_deflection``
-    (T+1, 2) [m] are recorded.
+    ``theta_ref_ddot``, ``tip_deflection``, ``q`` and ``q_dot`` (T+1, n). Per step (length T): ``action``, ``tau``
+    (applied) [N m], ``reward``, ``saturated``, and with ``components`` ``tau_s``, ``tau_f`` and ``tau_command``
+    (their sum, before the limit; without them ``tau_command`` is the applied torque for a single env), and the
+    ``vibration_cutoff`` [Hz] :func:`metrics` high-passes with (:func:`vibration_cutoff_hz` of the env's nominal
+    model). On an arm the per-joint and per-link fields have a last axis over joints or links, and ``end_effector``
+    and ``end_effector_deflection`` (T+1, 2) [m] are recorded.
     """
 
-    STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "tip_deflection")
+    STATES = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_ref_ddot", "tip_deflection")
     STEPS = ("action", "tau", "reward", "saturated")
 
     def __init__(
@@ -154,11 +195,11 @@ def rollout(
     -------
     dict of numpy arrays
         State samples (length T+1): ``t``, ``theta``, ``theta_dot``, ``theta_ref``, ``theta_ref_dot``,
-        ``tracking_error``, ``q`` and ``q_dot`` (T+1, n), ``tip_deflection``. Per step (length T): ``action``,
-        ``tau`` (applied) [N m], ``tau_command`` (before the limit), ``tau_s`` and ``tau_f`` (if available),
-        ``reward``, ``saturated``. Scalars (0-d): ``dt``, ``max_torque``, ``terminated``, ``vibration_cutoff_hz``.
-        On ``FlexArm-v0`` the per-joint and per-link fields have a last axis over joints or links, and
-        ``end_effector`` and ``end_effector_deflection`` (T+1, 2) [m] are recorded.
+        ``theta_ref_ddot``, ``tracking_error``, ``q`` and ``q_dot`` (T+1, n), ``tip_deflection``. Per step (length
+        T): ``action``, ``tau`` (applied) [N m], ``tau_command`` (before the limit), ``tau_s`` and ``tau_f`` (if
+        available), ``reward``, ``saturated``. Scalars (0-d): ``dt``, ``max_torque``, ``terminated``,
+        ``vibration_cutoff_hz``. On ``FlexArm-v0`` the per-joint and per-link fields have a last axis over joints or
+        links, and ``end_effector`` and ``end_effector_deflection`` (T+1, 2) [m] are recorded.
     """
     u = env.unwrapped
     if max_steps is None:
@@ -246,3 +287,191 @@ def scored_tracking_error(m: dict[str, float]) -> float:
     1 s (no sample in that window), the RMS error of its whole run."""
     v = m["rms_tracking_error_after_1s"]
     return float(v) if np.isfinite(v) else float(m["rms_tracking_error"])
+
+
+# --------------------------------------------------------------------------- vibration on fair terms (arms)
+def _deflection(traj: dict[str, np.ndarray]) -> np.ndarray:
+    """(T+1,) the end effector's deflection from the rigid arm's (its norm) on an arm, the tip's on one link [m]."""
+    if "end_effector_deflection" in traj:
+        return np.linalg.norm(traj["end_effector_deflection"], axis=1)
+    return np.abs(np.asarray(traj["tip_deflection"], dtype=float))
+
+
+def move_end(traj: dict[str, np.ndarray]) -> float:
+    """The time [s] after which the reference is at rest for the rest of the run (every joint's ``theta_ref_dot``
+    and its acceleration zero from there on); ValueError if it never comes to rest before the run's end."""
+    rate = np.abs(np.asarray(traj["theta_ref_dot"], dtype=float)).reshape(len(traj["t"]), -1).max(axis=1)
+    moving = np.nonzero(rate > 0.0)[0]
+    if moving.size and moving[-1] == len(rate) - 1:
+        raise ValueError("the reference is still moving at the run's end: not a rest-to-rest move")
+    return float(traj["t"][moving[-1] + 1]) if moving.size else float(traj["t"][0])
+
+
+def residual_vibration(traj: dict[str, np.ndarray], end: float | None = None,
+                       window: tuple[float, float] = RESIDUAL_WINDOW_S) -> dict[str, float]:  # fmt: skip
+    """The vibration a rest-to-rest move leaves: ``residual_rms`` and ``residual_peak`` [m], the RMS and the peak
+    of the end effector's deflection (the tip's on one link) over ``window`` after the move's ``end`` [s]
+    (:func:`move_end` by default), and ``settling_time`` [s], from the end until the deflection stays below
+    :data:`SETTLED_DEFLECTION_M` (inf unless it has stayed below for the run's last :data:`SETTLED_HOLD_S`).
+    ValueError if the run ends before the window does (an episode ended early has no residual)."""
+    t = np.asarray(traj["t"], dtype=float)
+    end = move_end(traj) if end is None else float(end)
+    lo, hi = end + window[0], end + window[1]
+    if t[-1] < hi - 1e-9:
+        raise ValueError(f"the run ends at {t[-1]:.3f} s, before the residual window [{lo:.3f}, {hi:.3f}] s does")
+    d = _deflection(traj)
+    w = (t >= lo - 1e-9) & (t <= hi + 1e-9)
+    above = np.nonzero((d > SETTLED_DEFLECTION_M) & (t >= end - 1e-9))[0]
+    if above.size and t[-1] - t[above[-1]] < SETTLED_HOLD_S:
+        settling = float("inf")
+    else:
+        settling = float(t[above[-1] + 1] - end) if above.size else 0.0
+    return {"residual_rms": _rms(d[w]), "residual_peak": float(d[w].max()), "settling_time": settling}
+
+
+class ModalFit(NamedTuple):
+    """Oscillatory modes fitted to a free response, by frequency: natural frequency [Hz], damping ratio [-], each
+    mode's amplitude in the response (its share at the window's start, in the fitted channels' units) and its
+    shape over the channels (complex, (channels, modes))."""
+
+    frequency_hz: np.ndarray
+    damping: np.ndarray
+    amplitude: np.ndarray
+    shapes: np.ndarray
+
+
+def fit_modes(y: np.ndarray, dt: float, order: int, rows: int | None = None) -> ModalFit:
+    """The modes of a free response ``y`` (T,) or (T, channels) sampled at ``dt`` [s]: the eigensystem realisation
+    algorithm (a block Hankel matrix of the samples, its rank-``order`` SVD, the realised state matrix's
+    eigenvalues ``lambda = exp(s dt)``), the oscillatory ones (``Im s > 0``) as :class:`ModalFit`. ``rows`` block
+    rows of the Hankel matrix (default: a third of the samples). For a sum of damped sinusoids without noise the
+    fit is exact once ``order`` is twice their number."""
+    y = np.asarray(y, dtype=float)
+    y = y[:, None] if y.ndim == 1 else y
+    if y.ndim != 2 or not np.all(np.isfinite(y)):
+        raise ValueError(f"y must be a finite (T,) or (T, channels) array, got shape {np.shape(y)}")
+    n, p = y.shape
+    r = n // 3 if rows is None else int(rows)
+    if not 1 <= order <= r * p or n - r < order:
+        raise ValueError(f"order {order} needs at least {order} Hankel rows and columns: {n} samples are too few")
+    c = n - r
+    H0 = np.concatenate([y[i : i + c].T for i in range(r)], axis=0)
+    H1 = np.concatenate([y[i + 1 : i + 1 + c].T for i in range(r)], axis=0)
+    U, sv, Vt = np.linalg.svd(H0, full_matrices=False)
+    U, sv, Vt = U[:, :order], sv[:order], Vt[:order]
+    root = np.sqrt(sv)
+    A = (U.T @ H1 @ Vt.T) / root[:, None] / root[None, :]
+    lam, V = np.linalg.eig(A)
+    s = np.log(lam.astype(complex)) / dt
+    shapes = (U[:p] * root) @ V
+    x0 = np.linalg.solve(V, root * Vt[:, 0])
+    keep = np.nonzero(s.imag > 0.0)[0]
+    keep = keep[np.argsort(np.abs(s[keep]))]
+    amp = 2.0 * np.abs(x0[keep]) * np.linalg.norm(shapes[:, keep], axis=0)
+    return ModalFit(np.abs(s[keep]) / (2.0 * np.pi), -s[keep].real / np.abs(s[keep]), amp, shapes[:, keep])
+
+
+FREE_DECAY_S = 8.0
+"""The length of :func:`closed_loop_modes`' free decay [s]."""
+
+
+def closed_loop_modes(env_id: str, make_controller: Any, theta: Any, *, duration: float = FREE_DECAY_S,
+                      deflection: float = 1e-3, seed: int = 0, **env_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
+    """The closed loop's modes at the configuration ``theta`` (joint angles [rad], held by the reference): the free
+    decay of the nominal ``env_id`` from every mode deflected by about ``deflection`` [m] and the joints by a tenth
+    of it [rad] (seeded draws), ``duration`` [s] long, fitted by :func:`fit_modes` on the state (each channel
+    scaled to unit RMS, 200 samples a second, from 50 ms on). ``make_controller(env)`` builds the policy.
+
+    One dict per mode, by frequency: ``frequency_hz``, ``damping``, ``amplitude`` (its share of the scaled
+    response, the largest 1), and ``free_mode`` / ``mac``: the free-joint mode of the nominal model at ``theta``
+    (:func:`flexarm_env.dynamics.joint_modes`, numbered from 1 by frequency) its modal shape is most like, and how
+    much (the modal assurance criterion in the free-joint modal mass, 1 for the same shape). Modes whose amplitude
+    is below 1e-3 (the fit's spurious ones) are left out.
+    """
+    probe = gym.make(env_id, **env_kwargs)
+    nj = probe.unwrapped.n_joints
+    theta = np.broadcast_to(np.asarray(theta, dtype=float), (nj,))
+    hold = tuple(("sine", {"amplitude": 0.0, "frequency": 1.0, "offset": float(a)}) for a in theta)
+    steps = int(round(duration / probe.unwrapped.dt))
+    env = gym.make(env_id, reference=hold if nj > 1 else hold[0], max_episode_steps=steps, **env_kwargs)
+    u = env.unwrapped
+    rng = np.random.default_rng(seed)
+    x0 = np.zeros(u.task.nx)
+    nd = u.task.nx // 2
+    x0[:nj] = theta + 0.1 * deflection * rng.standard_normal(nj)
+    x0[nj:nd] = deflection * rng.standard_normal(nd - nj)
+    states = _free_decay(env, make_controller(env), x0)
+    return _labelled_modes(states, u, theta, joint_modes(u.nominal_model, theta))
+
+
+def _free_decay(env: Any, controller: Any, x0: np.ndarray) -> np.ndarray:
+    """The states ``[theta, q, theta_dot, q_dot]`` (steps, n_state) of ``controller`` from ``x0``; ValueError if
+    the episode ends early."""
+    obs, info = env.reset(options={"initial_state": x0})
+    rows, k = [], 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(controller.predict(obs, episode_start=np.array([k == 0]))[0])
+        if terminated:
+            raise ValueError(f"the free decay ended at step {k}: {info['termination_reason']}")
+        rows.append(np.concatenate([np.ravel(info[c]) for c in ("theta", "q", "theta_dot", "q_dot")]))
+        k += 1
+        if truncated:
+            return np.array(rows)
+
+
+def _labelled_modes(states: np.ndarray, u: Any, theta: np.ndarray, free: tuple) -> list[dict[str, float]]:
+    dt, nj, nq = float(u.dt), u.n_joints, free[1].shape[0]
+    step = max(1, int(round(0.005 / dt)))
+    y = states[int(round(0.05 / dt)) :: step]
+    scale = np.sqrt(np.mean(y**2, axis=0))
+    scale[scale == 0.0] = 1.0
+    fit = fit_modes(y / scale, dt * step, order=min(2 * (nj + nq) + 4, len(y) // 3))
+    _, shapes, M = free
+    q_rows = slice(nj, nj + nq)  # the nominal model's modes (the first of each link's in the observation)
+    out = []
+    for f, z, a, v in zip(fit.frequency_hz, fit.damping, fit.amplitude, fit.shapes.T, strict=True):
+        qv = (v * scale)[q_rows]
+        mac = np.abs(shapes.T @ M @ qv) ** 2 / max(float(np.real(np.conj(qv) @ M @ qv)), 1e-300)
+        out.append({"frequency_hz": float(f), "damping": float(z), "amplitude": float(a),
+                    "free_mode": int(np.argmax(mac)) + 1, "mac": float(np.max(mac))})  # fmt: skip
+    top = max((m["amplitude"] for m in out), default=1.0)
+    return [{**m, "amplitude": m["amplitude"] / top} for m in out if m["amplitude"] >= 1e-3 * top]
+
+
+def quasi_static_deflection(model: Any, traj: dict[str, np.ndarray]) -> np.ndarray:
+    """The deflection of the nominal ``model``'s end effector (its tip's on one link) when the joints follow the
+    recorded reference and the modes are at rest: ``K q = -(D_qt theta_d_dd + h_q)`` at ``(theta_d, theta_d_dot,
+    q = 0)``, (T+1, 2) [m] on an arm (x, y, from the rigid arm's end effector), (T+1,) on one link."""
+    nj = model.n_joints
+    th, th_dot, th_ddot = (np.asarray(traj[k], dtype=float).reshape(len(traj["t"]), nj)
+                           for k in ("theta_ref", "theta_ref_dot", "theta_ref_ddot"))  # fmt: skip
+    D, h = slow_terms(model, th, th_dot)
+    q = -(np.einsum("bij,bj->bi", D[:, nj:, :nj], th_ddot) + h[:, nj:]) / np.diag(np.asarray(model.K))
+    if "end_effector_deflection" not in traj:
+        return q @ np.asarray(model.links[0].phi_tip)
+    return np.array([_tip(model, a, b) - _tip(model, a, 0.0 * b) for a, b in zip(th, q, strict=True)])
+
+
+def _tip(model: Any, theta: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The end effector (x, y) [m] of ``model`` at joint angles ``theta`` and modal coordinates ``q``."""
+    return link_shapes(model, np.concatenate([theta, q]), points=2)[0][-1][-1]
+
+
+def deflection_split(traj: dict[str, np.ndarray], model: Any, start: float = 1.0) -> dict[str, float]:
+    """The deflection a tracking run adds to the one the reference needs: the end effector's recorded deflection
+    (the tip's on one link) less :func:`quasi_static_deflection`, split at :func:`vibration_cutoff_hz` (zero-phase,
+    as :func:`highpass`) into the slow band and the band from the first free-joint mode up; the RMS of each (its
+    norm on an arm) over ``t >= start`` [s], and the quasi-static deflection's own RMS [m]."""
+    t, dt = np.asarray(traj["t"], dtype=float), float(traj["dt"])
+    arm = "end_effector_deflection" in traj
+    qs = quasi_static_deflection(model, traj)
+    d = (traj["end_effector_deflection"] if arm else traj["tip_deflection"]) - qs
+    fast = highpass(d, dt, vibration_cutoff_hz(model))
+    slow = d - fast
+    w = t >= start - 1e-9
+
+    def norm(x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(x, axis=1) if arm else np.abs(x)
+
+    return {"deflection_error_slow_rms": _rms(norm(slow)[w]), "deflection_error_fast_rms": _rms(norm(fast)[w]),
+            "quasi_static_deflection_rms": _rms(norm(qs)[w])}  # fmt: skip

@@ -43,6 +43,7 @@ __all__ = [
     "free_hub_frequencies",
     "free_hub_frequencies_exact",
     "joint_frequencies",
+    "joint_modes",
     "state_size",
     "split_state",
 ]
@@ -232,9 +233,16 @@ def mass_matrix_of(model, positions: np.ndarray) -> np.ndarray:
 
 def joint_frequencies(model, theta: np.ndarray | None = None, locked: bool = False) -> np.ndarray:
     """Natural frequencies [rad/s] of the arm linearised about rest (q = 0, no motion) at the joint angles
-    ``theta`` (default 0), the rigid-body zeros excluded: with the joints free (no torque, the default) or locked.
-    The generalised eigenvalues of the modal stiffness against D's modal block (locked) or its Schur complement
-    with the joints condensed out (free)."""
+    ``theta`` (default 0), the rigid-body zeros excluded: with the joints free (no torque, the default) or locked
+    (:func:`joint_modes`)."""
+    return joint_modes(model, theta, locked)[0]
+
+
+def joint_modes(model, theta: np.ndarray | None = None, locked: bool = False) -> tuple[np.ndarray, ...]:
+    """The arm's modes linearised about rest at the joint angles ``theta`` (default 0), with the joints free or
+    locked: the frequencies [rad/s] (ascending), the shapes in the modal coordinates (columns, normalised so that
+    ``Phi' M Phi = I``) and the modal mass matrix ``M``: D's modal block (locked) or its Schur complement with the
+    joints condensed out (free). The generalised eigenproblem ``K Phi = M Phi Omega^2``."""
     from scipy.linalg import eigh
 
     nj = model.n_joints
@@ -244,10 +252,13 @@ def joint_frequencies(model, theta: np.ndarray | None = None, locked: bool = Fal
     D = mass_matrix_of(model, p)
     K = np.asarray(model.K)
     if K.size == 0:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros((0, 0)), np.zeros((0, 0))
     Dqq = D[nj:, nj:]
     M = Dqq if locked else Dqq - D[nj:, :nj] @ np.linalg.solve(D[:nj, :nj], D[:nj, nj:])
-    return np.sqrt(np.sort(eigh(K, 0.5 * (M + M.T), eigvals_only=True)))
+    M = 0.5 * (M + M.T)
+    w2, shapes = eigh(K, M)
+    order = np.argsort(w2)
+    return np.sqrt(w2[order]), shapes[:, order], M
 
 
 def tip_deflection(model: ModalModel, q: np.ndarray) -> np.ndarray:
