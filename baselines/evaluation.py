@@ -33,7 +33,7 @@ Vibration on fair terms (arms)
 The high-passed ``vibration_rms`` of an arm still passes part of the deflection that follows the motion and hides
 where the energy is. Three figures measure the vibration itself:
 
-* :func:`residual_vibration`, after a rest-to-rest move: the RMS and the peak of the end effector's deflection
+* :func:`residual_after_move`, after a rest-to-rest move: the RMS and the peak of the end effector's deflection
   (the tip's on one link) from 2 to 5 s after the reference has come to rest, and the time after that until it
   stays below 1 mm;
 * :func:`closed_loop_modes`, the closed loop's modes and damping ratios from the free decay of a small initial
@@ -67,7 +67,7 @@ __all__ = [
     "metrics",
     "move_end",
     "quasi_static_deflection",
-    "residual_vibration",
+    "residual_after_move",
     "rollout",
     "scored_tracking_error",
     "vibration_cutoff_hz",
@@ -77,12 +77,12 @@ VIBRATION_CUTOFF_HZ = 3.0
 VIBRATION_START_S = 0.5
 DECAY_FRACTION = 0.1
 RESIDUAL_WINDOW_S = (2.0, 5.0)
-"""The window of :func:`residual_vibration` after the move's end [s]."""
+"""The window of :func:`residual_after_move` after the move's end [s]."""
 SETTLED_DEFLECTION_M = 1e-3
-"""The deflection below which :func:`residual_vibration` calls the end effector settled [m]."""
+"""The deflection below which :func:`residual_after_move` calls the end effector settled [m]."""
 SETTLED_HOLD_S = 1.0
 """How long before the run's end the deflection must have stayed below :data:`SETTLED_DEFLECTION_M` for
-:func:`residual_vibration` to call it settled [s] (an oscillation's zero crossing at the last sample is not)."""
+:func:`residual_after_move` to call it settled [s] (an oscillation's zero crossing at the last sample is not)."""
 
 
 def vibration_cutoff_hz(model: Any) -> float:
@@ -307,7 +307,7 @@ def move_end(traj: dict[str, np.ndarray]) -> float:
     return float(traj["t"][moving[-1] + 1]) if moving.size else float(traj["t"][0])
 
 
-def residual_vibration(traj: dict[str, np.ndarray], end: float | None = None,
+def residual_after_move(traj: dict[str, np.ndarray], end: float | None = None,
                        window: tuple[float, float] = RESIDUAL_WINDOW_S) -> dict[str, float]:  # fmt: skip
     """The vibration a rest-to-rest move leaves: ``residual_rms`` and ``residual_peak`` [m], the RMS and the peak
     of the end effector's deflection (the tip's on one link) over ``window`` after the move's ``end`` [s]

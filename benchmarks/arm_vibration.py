@@ -28,7 +28,7 @@ from _record import save  # noqa: E402  (benchmarks/_record.py: results with the
 
 import flexarm_env  # noqa: E402, F401  (registers the envs)
 from baselines.controllers import CompositeController, ComputedTorqueController, PDController  # noqa: E402
-from baselines.evaluation import closed_loop_modes, deflection_split, metrics, residual_vibration, rollout  # noqa: E402
+from baselines.evaluation import closed_loop_modes, deflection_split, metrics, residual_after_move, rollout  # noqa: E402
 
 ENV = "FlexArm-v0"
 CONTROLLERS = {"composite": CompositeController.for_env, "computed torque": ComputedTorqueController.for_env,
@@ -54,7 +54,7 @@ def move_figures(make: Any, duration: float) -> dict[str, float]:
     if out["ended"]:
         out["ended_at_s"] = float(traj["t"][-1])
         return out
-    return {**out, **residual_vibration(traj)}
+    return {**out, **residual_after_move(traj)}
 
 
 def mode_figures(make: Any) -> dict[str, Any]:

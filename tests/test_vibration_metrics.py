@@ -19,7 +19,7 @@ from baselines.evaluation import (
     fit_modes,
     move_end,
     quasi_static_deflection,
-    residual_vibration,
+    residual_after_move,
 )
 from flexarm_env import ArmParams, LinkParams, arm_model, modal_model
 from flexarm_env.params import FlexLinkParams
@@ -69,12 +69,12 @@ def _rest_to_rest(deflection, t_end=1.0, duration=8.0):
 
 def test_residual_vibration_of_a_sinusoid_and_an_exponential_decay():
     amp, f = 4e-3, 2.0  # [m], [Hz]: a whole number of periods in the 3 s window
-    res = residual_vibration(_rest_to_rest(lambda s: amp * np.sin(2 * np.pi * f * s)))
+    res = residual_after_move(_rest_to_rest(lambda s: amp * np.sin(2 * np.pi * f * s)))
     assert res["residual_rms"] == pytest.approx(amp / np.sqrt(2.0), rel=1e-3)
     assert res["residual_peak"] == pytest.approx(amp, rel=1e-3)
     assert res["settling_time"] == float("inf")  # still above 1 mm at the run's end
     d0, tau = 0.02, 0.4  # [m], [s]
-    res = residual_vibration(_rest_to_rest(lambda s: d0 * np.exp(-s / tau)))
+    res = residual_after_move(_rest_to_rest(lambda s: d0 * np.exp(-s / tau)))
     assert res["settling_time"] == pytest.approx(tau * np.log(d0 / SETTLED_DEFLECTION_M), abs=DT)
     assert res["residual_peak"] == pytest.approx(d0 * np.exp(-2.0 / tau), rel=1e-3)
 
@@ -83,7 +83,7 @@ def test_residual_vibration_finds_the_move_end_and_refuses_short_or_unfinished_r
     traj = _rest_to_rest(lambda s: 0.0 * s, t_end=1.5)
     assert move_end(traj) == pytest.approx(1.5, abs=DT / 2)
     with pytest.raises(ValueError, match="before the residual window"):
-        residual_vibration(_rest_to_rest(lambda s: 0.0 * s, t_end=1.0, duration=5.0))
+        residual_after_move(_rest_to_rest(lambda s: 0.0 * s, t_end=1.0, duration=5.0))
     moving = dict(traj, theta_ref_dot=np.ones_like(traj["t"]))
     with pytest.raises(ValueError, match="still moving"):
         move_end(moving)
