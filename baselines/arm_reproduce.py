@@ -13,8 +13,9 @@ arm_tracking.png        each joint's angle and reference, and the tracking error
 arm_deflection.png      each link's tip deflection, and the end effector's deflection from the rigid arm's
 arm_torque.png          each joint's torque for both, the composite's slow and fast parts
 arm_path.png            the end effector's path in the plane against the rigid arm's on the reference
-metrics.json            every metric of :func:`baselines.evaluation.metrics` for both, the vibration ratio,
-                        the targets and whether they are met
+metrics.json            every metric of :func:`baselines.evaluation.metrics` for both and their deflection
+                        beyond the quasi-static one (:func:`baselines.evaluation.deflection_split`), the
+                        vibration ratio, the targets and whether they are met
 ======================  ======================================================================================
 
 Tracking is the RMS over joints and time for ``t >= 1 s``; vibration the RMS of the end effector's deflection from
@@ -35,7 +36,7 @@ import numpy as np
 
 import flexarm_env  # noqa: F401  (registers the envs)
 from baselines.controllers import CompositeController, ComputedTorqueController
-from baselines.evaluation import highpass, metrics, rollout
+from baselines.evaluation import deflection_split, highpass, metrics, rollout
 from baselines.plots import controller_colors, joint_style
 from baselines.reproduce import (
     _PART_COLORS,
@@ -118,7 +119,9 @@ def run_arm_reproduction(
     rep = simulate_arm(duration, n_modes, seed)
     tick("the composite and its ablation")
     u = rep.env.unwrapped
-    m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
+    m_c, m_a = (
+        {**metrics(tr), **deflection_split(tr, u.nominal_model)} for tr in (rep.composite_traj, rep.ablation_traj)
+    )
     early = int(bool(rep.composite_traj["terminated"])) + int(bool(rep.ablation_traj["terminated"]))
     targets = arm_targets_met(m_c, m_a, early)
     runs = {"composite": rep.composite_traj, "computed_torque": rep.ablation_traj}

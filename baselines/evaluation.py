@@ -385,7 +385,9 @@ def closed_loop_modes(env_id: str, make_controller: Any, theta: Any, *, duration
     One dict per mode, by frequency: ``frequency_hz``, ``damping``, ``amplitude`` (its share of the scaled
     response, the largest 1), and ``free_mode`` / ``mac``: the free-joint mode of the nominal model at ``theta``
     (:func:`flexarm_env.dynamics.joint_modes`, numbered from 1 by frequency) its modal shape is most like, and how
-    much (the modal assurance criterion in the free-joint modal mass, 1 for the same shape). Modes whose amplitude
+    much (the modal assurance criterion in the free-joint modal mass, 1 for the same shape); ``macs``, the criterion
+    against every free-joint mode (a feedback can mix the shapes: the mode most like free mode k is the one with the
+    largest ``macs[k - 1]``, whatever its label). Modes whose amplitude
     is below 1e-3 (the fit's spurious ones) are left out.
     """
     probe = gym.make(env_id, **env_kwargs)
@@ -433,7 +435,7 @@ def _labelled_modes(states: np.ndarray, u: Any, theta: np.ndarray, free: tuple) 
         qv = (v * scale)[q_rows]
         mac = np.abs(shapes.T @ M @ qv) ** 2 / max(float(np.real(np.conj(qv) @ M @ qv)), 1e-300)
         out.append({"frequency_hz": float(f), "damping": float(z), "amplitude": float(a),
-                    "free_mode": int(np.argmax(mac)) + 1, "mac": float(np.max(mac))})  # fmt: skip
+                    "free_mode": int(np.argmax(mac)) + 1, "mac": float(np.max(mac)), "macs": mac.tolist()})  # fmt: skip
     top = max((m["amplitude"] for m in out), default=1.0)
     return [{**m, "amplitude": m["amplitude"] / top} for m in out if m["amplitude"] >= 1e-3 * top]
 

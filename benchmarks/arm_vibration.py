@@ -58,13 +58,13 @@ def move_figures(make: Any, duration: float) -> dict[str, float]:
 
 
 def mode_figures(make: Any) -> dict[str, Any]:
-    """The closed loop's modes at rest, and the two the issue names: the slowest one like the first free-joint
-    mode (the slow coupled mode) and the one like the second nearest its frequency (link 2's first)."""
+    """The closed loop's modes at rest, and the two the issue names: the slowest one most like the first free-joint
+    mode (the slow coupled mode) and the one most like the second (link 2's first: the largest modal assurance
+    criterion against it, whatever mode it is most like)."""
     modes = closed_loop_modes(ENV, make, [0.0, 0.0])
     first = [m for m in modes if m["free_mode"] == 1]
-    second = [m for m in modes if m["free_mode"] == 2]
     return {"modes": modes, "slow_coupled": first[0] if first else None,
-            "link2": max(second, key=lambda m: m["amplitude"]) if second else None}  # fmt: skip
+            "link2": max(modes, key=lambda m: m["macs"][1])}  # fmt: skip
 
 
 def tracking_figures(make: Any) -> dict[str, float]:
@@ -105,7 +105,7 @@ def _move_cell(m: dict[str, Any]) -> str:
 
 
 def _mode_cell(m: dict[str, Any] | None) -> str:
-    return "not found" if m is None else f"ζ {m['damping']:.3f} at {m['frequency_hz']:.2f} Hz"
+    return "not found" if m is None else f"ζ {m['damping']:.3f} at {m['frequency_hz']:.2f} Hz (MAC {m['mac']:.2f})"
 
 
 def markdown(res: dict[str, Any], durations: list[float]) -> str:

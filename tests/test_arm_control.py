@@ -177,6 +177,10 @@ def test_flexarm_reproduce_on_the_arm_writes_its_figures_and_targets(tmp_path):
         mc["rms_tracking_error_after_1s"] / ma["rms_tracking_error_after_1s"]
     )
     assert data["targets"]["early_terminations"] == {**ARM_TARGETS["early_terminations"], "value": 0, "met": True}
+    # the deflection beyond the quasi-static one: the reference's quasi-static deflection is the same for both
+    assert mc["quasi_static_deflection_rms"] == pytest.approx(ma["quasi_static_deflection_rms"], rel=1e-12)
+    assert mc["quasi_static_deflection_rms"] > 1e-3
+    assert all(m[k] > 0 for m in (mc, ma) for k in ("deflection_error_slow_rms", "deflection_error_fast_rms"))
     assert data["all_targets_met"] == all(t["met"] for t in data["targets"].values())
     with pytest.raises(SystemExit) as exc:
         cli.main(["reproduce", "--env", "FlexArm-v0", "--out", str(tmp_path / "bad"), "--observation", "sensors"])
