@@ -104,8 +104,11 @@ def _move_cell(m: dict[str, Any]) -> str:
     return f"{_mm(m['residual_rms'])} / {_mm(m['residual_peak'])} mm, settles {settle}{sat}"
 
 
-def _mode_cell(m: dict[str, Any] | None) -> str:
-    return "not found" if m is None else f"ζ {m['damping']:.3f} at {m['frequency_hz']:.2f} Hz (MAC {m['mac']:.2f})"
+def _mode_cell(m: dict[str, Any] | None, free_mode: int) -> str:
+    """A mode's damping and frequency, and its MAC against the free-joint mode ``free_mode`` (from 1)."""
+    if m is None:
+        return "not found"
+    return f"ζ {m['damping']:.3f} at {m['frequency_hz']:.2f} Hz (MAC {m['macs'][free_mode - 1]:.2f})"
 
 
 def markdown(res: dict[str, Any], durations: list[float]) -> str:
@@ -114,8 +117,8 @@ def markdown(res: dict[str, Any], durations: list[float]) -> str:
     rows = [f"| residual after a {d:g} s move (RMS / peak, 2-5 s after) | "
             + " | ".join(_move_cell(res[n]["moves"][str(d)]) for n in names) + " |" for d in durations]  # fmt: skip
     rows += [
-        "| slow coupled mode | " + " | ".join(_mode_cell(res[n]["modes"]["slow_coupled"]) for n in names) + " |",
-        "| link 2's first mode | " + " | ".join(_mode_cell(res[n]["modes"]["link2"]) for n in names) + " |",
+        "| slow coupled mode | " + " | ".join(_mode_cell(res[n]["modes"]["slow_coupled"], 1) for n in names) + " |",
+        "| link 2's first mode | " + " | ".join(_mode_cell(res[n]["modes"]["link2"], 2) for n in names) + " |",
     ]
     tr = {n: res[n]["tracking"] for n in names}
     ct = tr["computed torque"]["rms_tracking_error_after_1s"]
