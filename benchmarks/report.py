@@ -317,8 +317,8 @@ def compare_section() -> list[str]:
     lines = [
         "## Residual RL against the classical competitors (read from docs/results)",
         "",
-        "Not rerun by this script: `flexarm compare` on the 50 `HEADLINE_TEST_SEEDS` plants with the trained runs "
-        "(5 training seeds per residual base). Read from [results/compare_headline.md](results/compare_headline.md), "
+        "Not rerun by this script: `flexarm compare` on the 50 `HEADLINE_TEST_SEEDS` plants with the shipped "
+        "residual policies. Read from [results/compare_headline.md](results/compare_headline.md), "
         f"whose figures were last written at commit `{commit}` ({date}); that file does not record the CPU or the "
         "package versions. Its rows are explained in [Residual RL](residual_rl.md#results-on-the-50-headline-plants).",
         "",
