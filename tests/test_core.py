@@ -525,8 +525,7 @@ def test_an_edited_kernel_is_never_served_from_a_cache(tmp_path):
 
     src = pkg / "link_kernels.py"
     text = src.read_text()
-    edited = text.replace("a0 = (f1 - sg) / (P[P_J_REDUCED(var), pe] + qnq)",
-                          "a0 = 2.0 * (f1 - sg) / (P[P_J_REDUCED(var), pe] + qnq)")  # fmt: skip
+    edited = text.replace("a0 = (f1 - sg) / j_q", "a0 = 2.0 * (f1 - sg) / j_q")
     assert edited != text
     src.write_text(edited)
     third = _run(STEP_CODE, env, tmp_path)
