@@ -128,7 +128,9 @@ def default_params(
 
 def enqueue_default(study: Any, algo: str, **config: Any) -> None:
     """Queue the default config as a trial of ``study`` (once: a study that has it, or that has trials, is left
-    alone), so that its VAL figure is reported beside the best trial's."""
+    alone), so that its VAL figure is reported beside the best trial's. Two workers that open an empty study at the
+    same instant may both queue it (the check and the queueing are not one transaction); start the second once the
+    first has begun."""
     if study.trials:
         return
     study.enqueue_trial(default_params(algo, **config), user_attrs={"default_config": True}, skip_if_exists=True)

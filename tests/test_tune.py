@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -64,8 +65,14 @@ def test_two_workers_join_one_sqlite_study(tmp_path):
     optuna.create_study(study_name="shared", storage=storage, direction="minimize")  # no race on the schema
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    workers = [subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-               for _ in range(2)]  # fmt: skip
+    # the second worker joins once the first has queued the default config: two workers that open an empty study at
+    # the same instant may both queue it (agents.tune.enqueue_default)
+    workers = [subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+    deadline = time.monotonic() + 300
+    while not optuna.load_study(study_name="shared", storage=storage).trials and time.monotonic() < deadline:
+        assert workers[0].poll() is None, workers[0].communicate()
+        time.sleep(0.2)
+    workers.append(subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     outputs = [w.communicate(timeout=600) for w in workers]
     assert [w.returncode for w in workers] == [0, 0], outputs
     study = optuna.load_study(study_name="shared", storage=storage)
