@@ -111,6 +111,14 @@ def _mode_cell(m: dict[str, Any] | None, free_mode: int) -> str:
     return f"ζ {m['damping']:.3f} at {m['frequency_hz']:.2f} Hz (MAC {m['macs'][free_mode - 1]:.2f})"
 
 
+_MM_ROWS = (  # (row label, tracking metric in m), shown in mm
+    ("high-passed end-effector vibration RMS [mm]", "vibration_rms"),
+    ("deflection beyond the quasi-static, slow band RMS [mm]", "deflection_error_slow_rms"),
+    ("deflection beyond the quasi-static, fast band RMS [mm]", "deflection_error_fast_rms"),
+    ("quasi-static deflection of the reference RMS [mm]", "quasi_static_deflection_rms"),
+)
+
+
 def markdown(res: dict[str, Any], durations: list[float]) -> str:
     names = list(res)
     head = "| figure | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n"
@@ -129,19 +137,8 @@ def markdown(res: dict[str, Any], durations: list[float]) -> str:
             for n in names
         )
         + " |",  # fmt: skip
-        "| high-passed end-effector vibration RMS [mm] | "
-        + " | ".join(_mm(tr[n]["vibration_rms"]) for n in names)
-        + " |",
-        "| deflection beyond the quasi-static, slow band RMS [mm] | "
-        + " | ".join(_mm(tr[n]["deflection_error_slow_rms"]) for n in names)
-        + " |",
-        "| deflection beyond the quasi-static, fast band RMS [mm] | "
-        + " | ".join(_mm(tr[n]["deflection_error_fast_rms"]) for n in names)
-        + " |",
-        "| quasi-static deflection of the reference RMS [mm] | "
-        + " | ".join(_mm(tr[n]["quasi_static_deflection_rms"]) for n in names)
-        + " |",
     ]
+    rows += ["| " + label + " | " + " | ".join(_mm(tr[n][key]) for n in names) + " |" for label, key in _MM_ROWS]
     return head + "\n".join(rows) + "\n"
 
 
