@@ -68,6 +68,7 @@ from baselines.singular_perturbation import (
 )
 from flexarm_env.arm import ArmModel
 from flexarm_env.basis import observation_basis
+from flexarm_env.dynamics import fastest_frequency
 from flexarm_env.layout import STATE_OBSERVATION
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.scenarios import load_scale
@@ -895,7 +896,7 @@ class CompositeController(ComputedTorqueController):
         # the geometric mean of the slow loop's rate and the fastest mode the sampled loop resolves (0.2 rad a
         # period): on a stiff arm (EI = 30 N m^2, fastest 1008 rad/s at dt = 1 ms) the uncapped mean, 129 rad/s,
         # leaves a low-passed remainder of the tip mode that diverges within 10 ms; 24 rad/s holds it
-        self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(self.model.fastest_frequency, 0.2 / self.dt)))
+        self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
         self.mu = perturbation_parameter(self.model)
         self.schedule = FastGainSchedule(self.model, fast_design, self.dt, kind=fast_schedule)
         self.lqr = self.schedule.design(np.zeros(self.n_joints))

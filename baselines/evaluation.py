@@ -56,6 +56,7 @@ from scipy.signal import butter, sosfiltfilt
 from baselines.singular_perturbation import slow_terms
 from flexarm_env.arm import link_shapes
 from flexarm_env.dynamics import joint_modes
+from flexarm_env.robots import ROBOTS
 
 __all__ = [
     "ModalFit",
@@ -119,9 +120,9 @@ class TrajectoryRecorder:
         self.num = 1 if num is None else int(num)
         self.vibration_cutoff = float(vibration_cutoff)  # [Hz], :func:`vibration_cutoff_hz`
         self.arm = "end_effector_deflection" in info
-        self.state_keys = (*self.STATES, "q", "q_dot") + (
-            ("end_effector", "end_effector_deflection") if self.arm else ()
-        )
+        self.state_keys = (*self.STATES, "q", "q_dot") + tuple(
+            k for robot in ROBOTS.values() for k in robot.own_outputs if k in info
+        )  # each robot's declared outputs (flexarm_env.robots.Robot.own_outputs) that this env's info has
         self.states: dict[str, list[np.ndarray]] = {k: [self._rows(info[k])] for k in self.state_keys}
         self.steps: dict[str, list[np.ndarray]] = {k: [] for k in self.STEPS}
         self.components: dict[str, list[np.ndarray]] = {"tau_s": [], "tau_f": []}

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from flexarm_env.arm import ArmModel
-from flexarm_env.dynamics import bias_forces, mass_matrix, state_size
+from flexarm_env.dynamics import bias_forces, mass_matrix, mass_matrix_of, rhs, state_size
 from flexarm_env.modes import ModalModel
 
 __all__ = [
@@ -131,7 +131,7 @@ def _blocks(model: Any, theta: Any = None) -> InertiaBlocks:
         return _one_link_blocks(model)
     nj = model.n_joints
     p = np.concatenate([_theta(model, theta), np.zeros(model.n_dof - nj)])
-    H = np.linalg.inv(model.mass_matrix(p))
+    H = np.linalg.inv(mass_matrix_of(model, p))
     H = 0.5 * (H + H.T)
     return InertiaBlocks(H[:nj, :nj], H[:nj, nj:], H[nj:, :nj], H[nj:, nj:])
 
@@ -174,8 +174,8 @@ def slow_terms(model: Any, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np
         h = np.empty((nd, X.shape[1]))
         slow_terms_columns(var, cfg, P, X, D, h)
         return np.moveaxis(D, -1, 0), h.T
-    D = model.mass_matrix(x[:, :nd])
-    acc = model.dynamics(x, np.zeros((theta.shape[0], nj)))[:, nd:]
+    D = mass_matrix_of(model, x[:, :nd])
+    acc = rhs(model, x, np.zeros((theta.shape[0], nj)))[:, nd:]
     return D, -np.einsum("bij,bj->bi", D, acc)
 
 

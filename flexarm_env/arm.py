@@ -16,7 +16,7 @@ phi'' phi'', as the one-link model does), with ``phi(L) > 0``.
 
 The defaults are the two-link arm of De Luca & Siciliano (1991): two links of 0.5 m and 0.1 kg (0.2 kg/m),
 EI = 1 N m^2, hub inertias 0.1 kg m^2, the elbow motor 1 kg, a payload of 0.1 kg and 0.0005 kg m^2. The equations
-of motion are compiled in ``flexarm_env.arm_kernels``; :class:`ArmModel` gives numpy access to them.
+of motion are compiled in ``flexarm_env.arm_kernels``; ``flexarm_env.dynamics`` gives numpy access to them.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from flexarm_env.modes import ModeShapes, modal_geometry
+from flexarm_env.modes import LinkModes, modal_geometry
 from flexarm_env.params import (
     PARAM_RANGES,
     check_damping,
@@ -165,30 +165,6 @@ class ArmParams:
         return link.hub_inertia + link.beam_mass * L * L / 3.0 + mass * L * L + inertia
 
 
-@dataclass(frozen=True, eq=False)
-class LinkModes:
-    """One link's modes and mass integrals (see ``flexarm_env.arm_kernels``)."""
-
-    params: LinkParams
-    n_modes: int
-    tip_mass: float  # the lumped distal load the modes are computed with [kg]
-    tip_inertia: float  # [kg m^2]
-    omega: np.ndarray  # (n,) clamped-mass frequencies [rad/s]
-    K: np.ndarray  # (n, n) EI int phi'' phi'' dx, diag(omega^2) to quadrature accuracy [N/m per kg]
-    C: np.ndarray  # (n, n) diag(2 zeta omega m_ii), m_ii the clamped-mass modal mass (1 to quadrature accuracy)
-    phi_tip: np.ndarray  # (n,) phi(L) [-]
-    slope_tip: np.ndarray  # (n,) phi'(L) [1/m]
-    gauge_curvature: np.ndarray  # (n,) EI phi''(x_g) [N m/m]
-    mass: float  # int dm [kg]
-    first_moment: float  # int x dm [kg m]
-    inertia: float  # J_h + int x^2 dm + J_t [kg m^2]
-    S: np.ndarray  # (n,) int phi dm [kg]
-    sigma: np.ndarray  # (n,) int x phi dm + J_t phi'(L) [kg m]
-    N: np.ndarray  # (n, n) int phi phi' dm [kg]
-    M: np.ndarray  # (n, n) N + J_t phi'(L) phi'(L)' [kg]; J_t the inertia the tip carries (payload or next housing)
-    shapes: ModeShapes | None  # None for a rigid link
-
-
 def _link_modes(link: LinkParams, n: int, tip: tuple[float, float], payload: tuple[float, float]) -> LinkModes:
     """A link's modal data; ``payload`` (mass, inertia) is what its tip carries as its own: the payload for the last
     link, the next motor's housing (no mass: the motor's mass is the next link's, at its joint) for the others."""
@@ -235,8 +211,8 @@ def check_modes(n_modes, n_links: int) -> tuple[int, ...]:
 class ArmModel:
     """The assumed-modes model of the planar n-link arm (see the module docstring and ``docs/model.md``).
 
-    The public model contract: ``n_joints``, ``n_modes`` (modes per link), :meth:`mass_matrix`, ``K``,
-    ``clamped_frequencies``, :meth:`dynamics` and :meth:`energy` (the simulator's compiled terms).
+    It is a ``flexarm_env.robots.RobotModel``; its mass matrix, right-hand side and energy are the simulator's
+    compiled terms, through ``flexarm_env.dynamics`` (``mass_matrix_of``, ``rhs``, ``energy``).
     """
 
     params: ArmParams
@@ -283,28 +259,12 @@ class ArmModel:
         """Each link's clamped-mass natural frequencies [rad/s]."""
         return tuple(link.omega for link in self.links)
 
-    @cached_property
-    def fastest_frequency(self) -> float:
-        """The highest natural frequency of the arm linearised at rest with its joints free [rad/s], over the
-        configurations with every relative joint angle in {0, pi/2, pi} (it sizes the physics step)."""
-        import itertools
-
-        from flexarm_env.dynamics import joint_frequencies
-
-        if sum(self.n_modes) == 0:
-            return 0.0
-        best = 0.0
-        for rel in itertools.product((0.0, 0.5 * math.pi, math.pi), repeat=self.n_joints - 1):
-            best = max(best, float(joint_frequencies(self, np.array((0.0, *rel))).max()))
-        return best
-
-    @property
-    def mode_rate_frequencies(self) -> np.ndarray:
-        """Each mode's frequency for its rate bound in the observation [rad/s]: the arm's fastest frequency, for every
-        mode (a free-joint mode of the arm can be far faster than its links' clamped ones)."""
-        return np.full(sum(self.n_modes), max(self.fastest_frequency, max((float(f.max()) for f in
-                                                                          self.clamped_frequencies if f.size),
-                                                                         default=0.0)))  # fmt: skip
+    def mode_rate_frequencies(self, fastest: float) -> np.ndarray:
+        """Each mode's frequency for its rate bound in the observation [rad/s], given the arm's fastest natural
+        frequency ``fastest`` (``dynamics.fastest_frequency``): the larger of it and the links' clamped ones, for
+        every mode (a free-joint mode of the arm can be far faster than its links' clamped ones)."""
+        clamped = max((float(f.max()) for f in self.clamped_frequencies if f.size), default=0.0)
+        return np.full(sum(self.n_modes), max(float(fastest), clamped))
 
     def mode_slices(self) -> tuple[slice, ...]:
         """Each link's modal coordinates within q."""
@@ -313,24 +273,6 @@ class ArmModel:
             out.append(slice(start, start + m))
             start += m
         return tuple(out)
-
-    def mass_matrix(self, positions: np.ndarray) -> np.ndarray:
-        """D(p) at positions ``p = [theta, q]`` (shape (n_dof,) or (..., n_dof)): shape (..., n_dof, n_dof)."""
-        from flexarm_env import dynamics
-
-        return dynamics.mass_matrix_of(self, positions)
-
-    def dynamics(self, x: np.ndarray, tau: np.ndarray | float = 0.0, friction=None, tip_force=0.0) -> np.ndarray:
-        """x_dot = f(x, tau) for joint torques ``tau`` [N m] (n_joints,) (``flexarm_env.dynamics.rhs``)."""
-        from flexarm_env import dynamics
-
-        return dynamics.rhs(self, x, tau, friction=friction, tip_force=tip_force)
-
-    def energy(self, x: np.ndarray) -> np.ndarray:
-        """Total mechanical energy T + V [J] (``flexarm_env.dynamics.energy``)."""
-        from flexarm_env import dynamics
-
-        return dynamics.energy(self, x)
 
     def with_modes(self, n_modes) -> ArmModel:
         """The same arm with other modes per link."""

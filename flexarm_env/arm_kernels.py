@@ -68,6 +68,7 @@ from flexarm_env.kernels import (
     W_TIP_ACCELERATION,
     W_TIP_DEFLECTION,
     W_TIP_DEFLECTION_RATE,
+    RobotTerms,
     _internal,
     _jit,
     field_row,
@@ -792,3 +793,7 @@ def _elastic(var, P, pe, X, e, r):
         return -P[P_VISCOUS(var), pe] * X[N_DOF(var) + r, e]
     k = r - nj
     return -P[P_STIFFNESS(var) + k, pe] * X[r, e] - P[P_DAMPING(var) + k, pe] * X[N_DOF(var) + r, e]
+
+
+# what the step calls and reads of this robot (kernels.RobotTerms; flexarm_env.robots.ARM)
+TERMS = RobotTerms(plant=PLANT, work=WORK_ARM, accel=accel, energy=energy, measures=measures)

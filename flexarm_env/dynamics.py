@@ -19,14 +19,19 @@ horizontal plane). ``mass_matrix`` and ``bias_forces`` are the paper's form in n
 
 from __future__ import annotations
 
+import itertools
+import math
 from functools import lru_cache
 
 import numpy as np
+from scipy.linalg import eigh
 
 from flexarm_env import kernels
+from flexarm_env.arm_kernels import slow_terms_columns
 from flexarm_env.layout import config_record
 from flexarm_env.modes import ModalModel, free_hub_eigenvalues
 from flexarm_env.params import HubFriction
+from flexarm_env.robots import robot_for
 
 __all__ = [
     "HubFriction",
@@ -42,6 +47,7 @@ __all__ = [
     "linearize",
     "free_hub_frequencies",
     "free_hub_frequencies_exact",
+    "fastest_frequency",
     "joint_frequencies",
     "joint_modes",
     "state_size",
@@ -116,8 +122,6 @@ def _packed(model, friction: HubFriction | None) -> tuple[np.ndarray, object]:
     that variant: packed once per model (models are immutable). The variant has the Coulomb friction and gravity
     terms only if the column has them, as an env's task does, so that the env and these helpers share the compiled
     terms; the column is writable for the same reason (the kernels only read it)."""
-    from flexarm_env.robots import robot_for
-
     robot = robot_for(model)
     col = np.ascontiguousarray(robot.pack(model, friction)[:, None])
     rows = robot.plant.slices(robot.dims(model))
@@ -224,8 +228,6 @@ def mass_matrix_of(model, positions: np.ndarray) -> np.ndarray:
         raise ValueError(f"positions must have last dimension {nd} (n_dof), got shape {p.shape}")
     if isinstance(model, ModalModel):
         return mass_matrix(model, p[..., 1:])
-    from flexarm_env.arm_kernels import slow_terms_columns
-
     x = np.concatenate([p, np.zeros_like(p)], axis=-1)
     X, P, cfg, lead, var = _columns(model, x, None)
     out = np.empty((nd, nd, X.shape[1]))
@@ -246,8 +248,6 @@ def joint_modes(model, theta: np.ndarray | None = None, locked: bool = False) ->
     locked: the frequencies [rad/s] (ascending), the shapes in the modal coordinates (columns, normalised so that
     ``Phi' M Phi = I``) and the modal mass matrix ``M``: D's modal block (locked) or its Schur complement with the
     joints condensed out (free). The generalised eigenproblem ``K Phi = M Phi Omega^2``."""
-    from scipy.linalg import eigh
-
     nj = model.n_joints
     p = np.zeros(model.n_dof)
     if theta is not None:
@@ -262,6 +262,19 @@ def joint_modes(model, theta: np.ndarray | None = None, locked: bool = False) ->
     w2, shapes = eigh(K, M)
     order = np.argsort(w2)
     return np.sqrt(w2[order]), shapes[:, order], M
+
+
+@lru_cache(maxsize=256)
+def fastest_frequency(model) -> float:
+    """The highest natural frequency of the model linearised at rest with its joints free [rad/s], over the
+    configurations with every relative joint angle in {0, pi/2, pi} (it sizes the physics step): for a chain of
+    one, its free-hub frequencies (:func:`joint_frequencies`, the same as :func:`free_hub_frequencies`)."""
+    if sum(model.modes_per_link) == 0:
+        return 0.0
+    best = 0.0
+    for rel in itertools.product((0.0, 0.5 * math.pi, math.pi), repeat=model.n_joints - 1):
+        best = max(best, float(joint_frequencies(model, np.array((0.0, *rel))).max()))
+    return best
 
 
 def tip_deflection(model: ModalModel, q: np.ndarray) -> np.ndarray:
@@ -307,8 +320,6 @@ def linearize(model: ModalModel) -> tuple[np.ndarray, np.ndarray]:
 def free_hub_frequencies(model: ModalModel) -> np.ndarray:
     """Natural frequencies [rad/s] of the unactuated arm (hub free) from the linearised
     n-mode model, the rigid-body zero excluded: the generalised eigenvalues of (Kbar, D0)."""
-    from scipy.linalg import eigh
-
     n = model.n_modes
     D0 = mass_matrix(model, np.zeros(n))
     # Kbar has a zero row and column for theta: eliminate theta (its equation has no stiffness),

@@ -3,12 +3,15 @@
 The step is generic over the robot model: a kernel takes a :class:`~flexarm_env.variant.Variant` (the robot and
 its sizes, as compile-time constants) and calls the robot's compiled terms through :func:`robot_accel`,
 :func:`robot_energy` and :func:`robot_measures`, which numba resolves while compiling to the robot's own module
-(``flexarm_env.link_kernels`` for the one-link arm, ``flexarm_env.arm_kernels`` for the planar n-link arm;
-``flexarm_env.robots`` registers them). Everything else here (the actuators, the disturbance, the integrator,
-the reference, the reward, the termination and the sensors) is written once, per joint and per link.
+(the module the variant names, ``Variant.terms_module``, which holds the robot's :class:`RobotTerms` as ``TERMS``:
+``flexarm_env.link_kernels`` for the one-link arm, ``flexarm_env.arm_kernels`` for the planar n-link arm). No code
+here names a robot, and no robot writes into this module. Everything else here (the actuators, the disturbance, the
+integrator, the reference, the reward, the termination and the sensors) is written once, per joint and per link.
 
-The kernels' cache entries are keyed on a hash of every source file they compile code or constants from
-(:func:`source_digest`), so a kernel built from older source is never served; each kernel's cache index is saved
+The kernels' cache entries are keyed on a hash of the shared source files they compile code or constants from
+(:func:`source_digest`) and of the file each function is written in, and every kernel compiled for a robot is keyed
+on the hash of that robot's own files (``Variant.sources_digest``, from ``Robot.sources``), so a kernel built from
+older source is never served, whichever file a robot's terms are written in; each kernel's cache index is saved
 under a lock, so that processes compiling at the same time keep each other's entries.
 
 How it is fast. The buffers are structures of arrays (``flexarm_env.layout``): column e is env e. The variant's
@@ -41,15 +44,19 @@ from __future__ import annotations
 import hashlib
 import itertools
 import os
+import sys
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
 
 import numba
 import numpy as np
 from numba import carray, njit, prange, types
 from numba.extending import intrinsic
 
-from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK
+from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK, Layout
 from flexarm_env.plant import DISTURBANCE_KINDS, RANDOM_DISTURBANCE_FREQS
 from flexarm_env.variant import Variant, stack_array, variant_constant
 
@@ -67,9 +74,6 @@ DIST_KINDS = {kind: i for i, kind in enumerate(DISTURBANCE_KINDS)}  # cfg.dist_k
 NUMBA_VERSIONS = ((0, 59), (0, 69))  # the numba releases whose cache internals the locators below are known to fit
 _WARNED: set[str] = set()
 
-# robot name -> its compiled terms (accel, energy, measures) and layouts, registered by flexarm_env.robots
-ROBOT_KERNELS: dict[str, object] = {}
-
 
 def _warn_once(key: str, message: str) -> None:
     if key not in _WARNED:
@@ -78,19 +82,27 @@ def _warn_once(key: str, message: str) -> None:
 
 
 # --------------------------------------------------------------------------- the compile cache
-# The files whose code or constants the kernels compile in. numba checks only the file a function is defined in, so
-# an edited layout would be served from a cache with the old offsets; the kernels' cache entries are keyed on all of
-# them instead.
-_SOURCES = ("kernels.py", "link_kernels.py", "arm_kernels.py", "variant.py", "layout.py", "plant.py")
-_KERNEL_FILES = ("kernels.py", "link_kernels.py", "arm_kernels.py")
+# The shared files whose code or constants every kernel compiles in. numba checks only the file a function is defined
+# in, so an edited layout would be served from a cache with the old offsets; every kernel's cache entries are keyed on
+# these and on its own file instead. A robot's own files are in the key of every kernel compiled for it, through the
+# variant (Variant.sources_digest): no list of robot files here.
+_SOURCES = ("kernels.py", "variant.py", "layout.py", "plant.py")
 
 
 def source_digest() -> str:
-    """SHA-256 over the sources the compiled kernels depend on (``_SOURCES``): the cache key of every kernel."""
-    h = hashlib.sha256()
+    """SHA-256 over the shared sources the compiled kernels depend on (``_SOURCES``): part of every kernel's cache
+    key."""
     here = os.path.dirname(os.path.abspath(__file__))
-    for name in _SOURCES:
-        with open(os.path.join(here, name), "rb") as f:
+    return files_digest(tuple(os.path.join(here, name) for name in _SOURCES))
+
+
+@lru_cache(maxsize=64)
+def files_digest(paths: tuple[str, ...]) -> str:
+    """SHA-256 over the contents of ``paths`` (read once per process: a process compiles from the source it
+    imported)."""
+    h = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as f:
             h.update(f.read())
     return h.hexdigest()
 
@@ -101,10 +113,11 @@ def _numba_fits() -> bool:
 
 
 def _install_cache_locators() -> bool:
-    """Put locators in front of numba's that serve the kernel files' functions only: the same cache directories
-    as numba's own (NUMBA_CACHE_DIR, then __pycache__, then the user cache), with :func:`source_digest` as the
-    freshness stamp, so that a cache entry compiled from other sources is never loaded. Functions of other files
-    pass through to numba's locators unchanged.
+    """Put locators in front of numba's that serve the kernels only (the functions decorated by :func:`_jit`, in
+    whatever file): the same cache directories as numba's own (NUMBA_CACHE_DIR, then __pycache__, then the user
+    cache), with :func:`source_digest` and the hash of the function's own file as the freshness stamp, so that a
+    cache entry compiled from other sources is never loaded. Other functions pass through to numba's locators
+    unchanged.
 
     The locators rest on numba internals (``numba.core.caching``). Where those are not what they are known to be,
     the kernels are not cached at all (one warning), rather than cached with numba's per-file check, which would
@@ -122,25 +135,27 @@ def _install_cache_locators() -> bool:
             f"{'.'.join(map(str, NUMBA_VERSIONS[1]))}); the kernels are compiled in every process, not cached.",
         )
         return False
-    here = os.path.dirname(os.path.abspath(__file__))
-    ours_files = {os.path.join(here, f) for f in _KERNEL_FILES}
     digest = source_digest()
 
     class _KernelsOnly:
         @classmethod
         def from_function(cls, py_func, py_file):
-            if os.path.abspath(py_file) not in ours_files:
+            if py_func not in _DECORATING:
                 return None
-            return super().from_function(py_func, py_file)
+            locator = super().from_function(py_func, py_file)
+            if locator is not None:
+                locator._stamp = files_digest((os.path.abspath(py_file),)) + digest
+            return locator
 
         def get_source_stamp(self):
-            return digest
+            return self._stamp
 
     ours = [type(f"FlexarmKernels{b.__name__}", (_KernelsOnly, b), {}) for b in bases]
     impl._locator_classes = ours + [c for c in impl._locator_classes if not c.__name__.startswith("FlexarmKernels")]
     return True
 
 
+_DECORATING: set = set()  # the function _jit is making a cached kernel of (numba asks the locators meanwhile)
 CACHE_CHECKED = _install_cache_locators()
 
 
@@ -202,6 +217,7 @@ def _jit(**options):
     def decorate(fn):
         if not CACHE_CHECKED:
             return njit(cache=False, error_model="numpy", **options)(fn)
+        _DECORATING.add(fn)
         try:
             return _lock_cache(njit(cache=True, error_model="numpy", **options)(fn))
         except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
@@ -211,6 +227,8 @@ def _jit(**options):
                 "process. Set NUMBA_CACHE_DIR to a writable directory to cache them.",
             )
             return njit(cache=False, error_model="numpy", **options)(fn)
+        finally:
+            _DECORATING.discard(fn)
 
     return decorate
 
@@ -219,12 +237,36 @@ def _jit(**options):
 _internal = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
+# --------------------------------------------------------------------------- the robot's terms, as data
+@dataclass(frozen=True, eq=False)
+class RobotTerms:
+    """What the step calls and reads of a robot: its plant table's layout, its work layout (``layout.WORK``'s
+    fields first, then its own outputs) and its compiled terms (``accel``, ``energy``, ``measures``; their
+    signatures are :func:`robot_accel`'s, :func:`robot_energy`'s and :func:`robot_measures`'). A robot's kernel
+    module defines its terms as ``TERMS``; the variant names that module (``Variant.terms_module``)."""
+
+    plant: Layout
+    work: Layout
+    accel: Any
+    energy: Any
+    measures: Any
+
+    def __post_init__(self) -> None:
+        if self.work.names[: len(WORK.names)] != WORK.names:
+            raise ValueError(f"a robot's work layout must start with layout.WORK's fields, got {self.work.names}")
+
+
+def _robot(v: Variant) -> RobotTerms:
+    """The compiled terms of the variant's robot: ``TERMS`` of the module the variant names (imported by the
+    ``Robot`` record that made the variant)."""
+    terms = getattr(sys.modules.get(v.terms_module), "TERMS", None)
+    if not isinstance(terms, RobotTerms):
+        raise TypeError(f"the variant's module {v.terms_module!r} is not imported or holds no RobotTerms as TERMS "
+                        f"(make the variant with its robot's Robot.variant)")  # fmt: skip
+    return terms
+
+
 # --------------------------------------------------------------------------- the variant's constants
-def _robot(v: Variant):
-    kern = ROBOT_KERNELS.get(v.robot)
-    if kern is None:
-        raise TypeError(f"no compiled terms registered for robot {v.robot!r}: import flexarm_env.robots")
-    return kern
 
 
 def field_row(layout, field: str):

@@ -47,13 +47,14 @@ from flexarm_env.kernels import (
     W_TIP_ACCELERATION,
     W_TIP_DEFLECTION,
     W_TIP_DEFLECTION_RATE,
+    RobotTerms,
     _internal,
     field_row,
     load_chunk,
     load_loads,
     plant_col,
 )
-from flexarm_env.layout import Layout
+from flexarm_env.layout import WORK, Layout
 
 # One env's constant plant (and episode) data: the modal model (mass-normalised modes, M = I), the friction, the
 # gravity loads and the random disturbance's phases.
@@ -249,3 +250,7 @@ def measures(var, cfg, W, P, c0, B, gravity, tau, force):
             W[W_TIP_ACCELERATION(var), e] = (
                 P[P_LENGTH(var), pe] * acc[0, b] + tip_dd - thd * thd * W[W_TIP_DEFLECTION(var), e]
             )
+
+
+# what the step calls and reads of this robot (kernels.RobotTerms; flexarm_env.robots.LINK)
+TERMS = RobotTerms(plant=PLANT, work=WORK, accel=accel, energy=energy, measures=measures)

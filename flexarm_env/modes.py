@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from typing import Any
 
 import numpy as np
 from scipy.optimize import brentq
@@ -44,6 +45,7 @@ from scipy.optimize import brentq
 from flexarm_env.params import PAYLOAD_RATIO_MAX, FlexLinkParams, check_n_modes
 
 __all__ = [
+    "LinkModes",
     "ModalModel",
     "clamped_mass_frequency_function",
     "clamped_mass_eigenvalues",
@@ -476,6 +478,31 @@ def _quadrature(length: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * length * (xg + 1.0), 0.5 * length * wg
 
 
+@dataclass(frozen=True, eq=False)
+class LinkModes:
+    """One link's modes and mass integrals, as the n-link arm's kernels take them (``flexarm_env.arm_kernels``); the
+    one-link arm's too (``ModalModel.links``)."""
+
+    params: Any  # its parameters: an arm.LinkParams (a FlexLinkParams for the one-link arm)
+    n_modes: int
+    tip_mass: float  # the lumped distal load the modes are computed with [kg]
+    tip_inertia: float  # [kg m^2]
+    omega: np.ndarray  # (n,) clamped-mass frequencies [rad/s]
+    K: np.ndarray  # (n, n) EI int phi'' phi'' dx, diag(omega^2) to quadrature accuracy [N/m per kg]
+    C: np.ndarray  # (n, n) diag(2 zeta omega m_ii), m_ii the clamped-mass modal mass (1 to quadrature accuracy)
+    phi_tip: np.ndarray  # (n,) phi(L) [-]
+    slope_tip: np.ndarray  # (n,) phi'(L) [1/m]
+    gauge_curvature: np.ndarray  # (n,) EI phi''(x_g) [N m/m]
+    mass: float  # int dm [kg]
+    first_moment: float  # int x dm [kg m]
+    inertia: float  # J_h + int x^2 dm + J_t [kg m^2]
+    S: np.ndarray  # (n,) int phi dm [kg]
+    sigma: np.ndarray  # (n,) int x phi dm + J_t phi'(L) [kg m]
+    N: np.ndarray  # (n, n) int phi phi' dm [kg]
+    M: np.ndarray  # (n, n) N + J_t phi'(L) phi'(L)' [kg]; J_t the inertia the tip carries (payload or next housing)
+    shapes: ModeShapes | None  # None for a rigid link
+
+
 # --------------------------------------------------------------------------- modal integrals
 @dataclass(frozen=True, eq=False)
 class ModalModel:
@@ -561,10 +588,8 @@ class ModalModel:
 
     @cached_property
     def links(self) -> tuple:
-        """The one link's modal data in the n-link arm's form (``flexarm_env.arm.LinkModes``): its modes and mass
-        integrals with the payload at its tip and no motor mass."""
-        from flexarm_env.arm import LinkModes
-
+        """The one link's modal data in the n-link arm's form (:class:`LinkModes`): its modes and mass integrals with
+        the payload at its tip and no motor mass."""
         p = self.params
         link = LinkModes(
             params=p, n_modes=self.n_modes, tip_mass=p.payload_mass, tip_inertia=p.payload_inertia,
@@ -575,35 +600,10 @@ class ModalModel:
         )  # fmt: skip
         return (link,)
 
-    @property
-    def mode_rate_frequencies(self) -> np.ndarray:
-        """Each mode's frequency for its rate bound in the observation [rad/s]: its clamped-mass frequency."""
+    def mode_rate_frequencies(self, fastest: float) -> np.ndarray:
+        """Each mode's frequency for its rate bound in the observation [rad/s]: its clamped-mass frequency (the
+        fastest natural frequency ``fastest`` does not enter; the n-link arm's bound takes it)."""
         return self.omega_clamped
-
-    @cached_property
-    def fastest_frequency(self) -> float:
-        """The highest natural frequency of the linearised model with the hub free [rad/s] (sizes the physics step)."""
-        from flexarm_env.dynamics import free_hub_frequencies
-
-        return float(free_hub_frequencies(self).max())
-
-    def mass_matrix(self, positions: np.ndarray) -> np.ndarray:
-        """D at positions ``p = [theta, q]`` (shape (..., n + 1)): ``flexarm_env.dynamics.mass_matrix``."""
-        from flexarm_env import dynamics
-
-        return dynamics.mass_matrix_of(self, positions)
-
-    def dynamics(self, x: np.ndarray, tau=0.0, friction=None, tip_force=0.0) -> np.ndarray:
-        """x_dot = f(x, tau) (``flexarm_env.dynamics.rhs``)."""
-        from flexarm_env import dynamics
-
-        return dynamics.rhs(self, x, tau, friction=friction, tip_force=tip_force)
-
-    def energy(self, x: np.ndarray) -> np.ndarray:
-        """Total mechanical energy T + V [J] (``flexarm_env.dynamics.energy``)."""
-        from flexarm_env import dynamics
-
-        return dynamics.energy(self, x)
 
 
 @lru_cache(maxsize=256)

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from flexarm_env.dynamics import fastest_frequency
 from flexarm_env.layout import OBS_TABLE, OBSERVATION_LAYOUTS, SENSOR_OBSERVATION, STATE_OBSERVATION, Layout
 from flexarm_env.plant import SensorSpec
 from flexarm_env.variant import layout_dims
@@ -54,7 +55,9 @@ def mode_bounds(model: Any, points: int = 401) -> tuple[np.ndarray, np.ndarray]:
         qd_max.append(q)
     if not q_max:
         return np.zeros(0), np.zeros(0)
-    return np.concatenate(q_max), MODE_RATE_FACTOR * model.mode_rate_frequencies * np.concatenate(qd_max)
+    return np.concatenate(q_max), MODE_RATE_FACTOR * model.mode_rate_frequencies(
+        fastest_frequency(model)
+    ) * np.concatenate(qd_max)
 
 
 def _dims(model: Any) -> dict[str, int]:

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from flexarm_env.arm import ArmParams
 from flexarm_env.params import FlexLinkParams, HubFriction, check_n_modes
 from flexarm_env.validate import check_int, check_real
 
@@ -146,8 +147,6 @@ class PlantSpec:
     disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
 
     def __post_init__(self) -> None:
-        from flexarm_env.arm import ArmParams
-
         if self.params is not None and not isinstance(self.params, (FlexLinkParams, ArmParams)):
             raise TypeError("PlantSpec.params must be a FlexLinkParams, an ArmParams or None")
         if isinstance(self.n_modes, (tuple, list)):

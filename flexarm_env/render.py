@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from flexarm_env.arm import link_shapes
+
 __all__ = ["HumanViewer", "render_arm", "render_frame"]
 
 # Colours (RGB, 0-255).
@@ -273,8 +275,6 @@ def render_arm(
 ) -> np.ndarray:
     """Rasterise a top view of an arm (any model of ``flexarm_env``) at positions ``p = [theta, q]``, with the rigid
     arm at the reference joint angles ``theta_ref`` as a pale ghost. The one-link arm is :func:`render_frame`."""
-    from flexarm_env.arm import link_shapes
-
     positions = np.asarray(positions, dtype=float)
     theta_ref = np.atleast_1d(np.asarray(theta_ref, dtype=float))
     links, tip_angle = link_shapes(model, positions)

@@ -1,50 +1,116 @@
-"""The model seam: each robot the simulator knows, as the data the generic step needs.
+"""The model seam: each robot the simulator knows, as a record of data, the :class:`Robot`.
 
-A :class:`Robot` names a family of models (the one-link arm, :class:`~flexarm_env.modes.ModalModel`; the planar
-n-link arm, :class:`~flexarm_env.arm.ArmModel`) and holds what the compiled step is generic over: the plant table's
-layout (one column of constants per env), the work layout (the shared fields of ``layout.WORK`` and any outputs of
-its own), the compiled terms (right-hand side, energy, measures) and :meth:`Robot.pack`, which writes a model's
-constants into a plant column. The step, the envs, the observation builder, the sensors and the residual env read
-everything else from the model itself, through the small protocol both model classes implement: ``n_joints``,
-``modes_per_link``, ``n_dof``, ``state_size``, ``link_lengths``, :meth:`mode_bounds`, ``fastest_frequency``.
+A ``Robot`` holds everything the simulator needs of a robot family beyond the model itself:
 
-Adding a robot means adding a model class, its compiled terms and a ``Robot`` here.
+* its compiled terms and layouts: ``kernels``, the robot's kernel module, which holds them as ``TERMS`` (a
+  :class:`~flexarm_env.kernels.RobotTerms`: the plant table's layout, the work layout and the right-hand side,
+  energy and measures that the generic step calls);
+* the source files those terms compile code or constants from, ``sources`` (the kernel module's own file always
+  among them): their hash is part of every kernel's cache key (``Variant.sources_digest``), so an edited robot
+  file is never served from the cache;
+* its outputs, ``own_outputs``: the work fields beyond ``layout.WORK``'s (read off its work layout), in the info
+  of its envs;
+* how a model is built (``params_type``, ``build``) and packed into a plant column (:meth:`Robot.pack`).
+
+The model classes (:class:`~flexarm_env.modes.ModalModel`, :class:`~flexarm_env.arm.ArmModel`) implement the small
+protocol the step, the envs, the observation builder and the sensors read, :class:`RobotModel`.
+
+A new robot adds its parameter and model classes, its kernel module (with ``TERMS``) and a ``Robot`` here
+(``docs/model.md``).
 """
 
 from __future__ import annotations
 
+import importlib
+import os
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from flexarm_env import arm_kernels, kernels, link_kernels
+from flexarm_env import arm_kernels, link_kernels
 from flexarm_env.arm import ArmModel, ArmParams, arm_model, check_modes
 from flexarm_env.basis import basis_column
+from flexarm_env.kernels import RobotTerms, files_digest
 from flexarm_env.layout import WORK, Layout
 from flexarm_env.modes import ModalModel, modal_model
 from flexarm_env.params import FlexLinkParams, HubFriction, check_n_modes
 from flexarm_env.variant import Variant, layout_dims
 
-__all__ = ["ROBOTS", "Robot", "robot_for"]
+__all__ = ["ROBOTS", "Robot", "RobotModel", "robot_for"]
+
+
+@runtime_checkable
+class RobotModel(Protocol):
+    """What the simulator reads of a robot's model (both :class:`~flexarm_env.modes.ModalModel` and
+    :class:`~flexarm_env.arm.ArmModel` are one): sizes, the links' modal data and the stiffness and damping."""
+
+    params: Any
+    n_joints: int
+    n_links: int
+    modes_per_link: tuple[int, ...]
+    n_dof: int
+    state_size: int
+    gravity: float
+    links: tuple  # of modes.LinkModes
+    clamped_frequencies: tuple[np.ndarray, ...]
+    K: np.ndarray
+    C: np.ndarray
+
+    def mode_rate_frequencies(self, fastest: float) -> np.ndarray:
+        """Each mode's frequency for its rate bound in the observation [rad/s], given the model's fastest natural
+        frequency (``dynamics.fastest_frequency``)."""
+        ...
 
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """A robot family: its layouts, its compiled terms and how a model's constants are packed for them."""
+    """A robot family as data: its kernels and their sources, its outputs and how its models are built and packed."""
 
     name: str
     model_type: type
-    plant: Layout
-    work: Layout
-    accel: Any
-    energy: Any
-    measures: Any
+    kernels: ModuleType  # the robot's kernel module: TERMS (kernels.RobotTerms)
     _pack: Callable[[Any], dict[str, Any]]
     params_type: type  # the parameters a model is built from
     build: Callable[[Any, Any], Any]  # (params, modes) -> model
-    own_outputs: tuple[str, ...] = ()  # the work fields beyond layout.WORK's, in the info of this robot's envs
+    extra_sources: tuple[str, ...] = ()  # files beyond the kernel module's own that its terms compile in
+    sources: tuple[str, ...] = field(init=False)  # every file the robot's terms compile code or constants from
+    sources_digest: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        terms = getattr(self.kernels, "TERMS", None)
+        if not isinstance(terms, RobotTerms):
+            raise TypeError(f"robot {self.name!r}: its kernel module {self.kernels.__name__} holds no RobotTerms TERMS")
+        sources = (os.path.abspath(self.kernels.__file__), *(os.path.abspath(f) for f in self.extra_sources))
+        object.__setattr__(self, "sources", sources)
+        object.__setattr__(self, "sources_digest", files_digest(sources)[:16])
+
+    def __getstate__(self) -> dict[str, Any]:  # a module does not pickle: its name does, as pickle names a class
+        return {**self.__dict__, "kernels": self.kernels.__name__}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update({**state, "kernels": importlib.import_module(state["kernels"])})
+
+    @property
+    def terms(self) -> RobotTerms:
+        return self.kernels.TERMS
+
+    @property
+    def plant(self) -> Layout:
+        """The plant table's layout: one column of constants per env."""
+        return self.terms.plant
+
+    @property
+    def work(self) -> Layout:
+        """The work layout: ``layout.WORK``'s fields, then ``own_outputs``."""
+        return self.terms.work
+
+    @property
+    def own_outputs(self) -> tuple[str, ...]:
+        """The work fields beyond ``layout.WORK``'s (in the info of this robot's envs, under these names)."""
+        return tuple(self.work.names[len(WORK.names) :])
 
     def modes(self, params: Any, n_modes: Any) -> Any:
         """``n_modes`` in the form the robot's models take (an int for the one-link arm, one per link for the arm;
@@ -67,7 +133,13 @@ class Robot:
     def variant(self, model: Any, observed: Any = None, *, extras: bool = True, shared: bool = False) -> Variant:
         """The kernels' variant for this plant model (observed through ``observed``, default itself)."""
         obs = model if observed is None else observed
-        return Variant(self.name, model.n_joints, model.modes_per_link, obs.modes_per_link, extras, shared)
+        return self.sized_variant(model.n_joints, model.modes_per_link, obs.modes_per_link, extras, shared)
+
+    def sized_variant(self, joints: int, modes: tuple[int, ...], obs_modes: tuple[int, ...] | None = None,
+                      extras: bool = True, shared: bool = False) -> Variant:  # fmt: skip
+        """The kernels' variant for these sizes: joints, modes per link (and per link observed, default the same)."""
+        obs = modes if obs_modes is None else obs_modes
+        return Variant(self.name, joints, modes, obs, extras, shared, self.kernels.__name__, self.sources_digest)
 
     def pack(self, model: Any, friction: HubFriction | None = None, nominal: Any = None) -> np.ndarray:
         """The model's constants as the plant column the kernels read, its modal coordinates read in the basis of
@@ -136,13 +208,9 @@ def _pack_arm(model: ArmModel) -> dict[str, Any]:
     }
 
 
-LINK = Robot("link", ModalModel, link_kernels.PLANT, WORK, link_kernels.accel, link_kernels.energy,
-             link_kernels.measures, _pack_link, FlexLinkParams, modal_model)  # fmt: skip
-ARM = Robot("arm", ArmModel, arm_kernels.PLANT, arm_kernels.WORK_ARM, arm_kernels.accel, arm_kernels.energy,
-            arm_kernels.measures, _pack_arm, ArmParams, arm_model,
-            own_outputs=("end_effector", "end_effector_deflection"))  # fmt: skip
+LINK = Robot("link", ModalModel, link_kernels, _pack_link, FlexLinkParams, modal_model)
+ARM = Robot("arm", ArmModel, arm_kernels, _pack_arm, ArmParams, arm_model)
 ROBOTS = {robot.name: robot for robot in (LINK, ARM)}
-kernels.ROBOT_KERNELS.update(ROBOTS)
 
 
 def robot_for(model: Any) -> Robot:
@@ -150,4 +218,5 @@ def robot_for(model: Any) -> Robot:
     for robot in ROBOTS.values():
         if isinstance(model, robot.model_type):
             return robot
-    raise TypeError(f"not a model of a known robot: {type(model).__name__} (known: ModalModel, ArmModel)")
+    known = ", ".join(robot.model_type.__name__ for robot in ROBOTS.values())
+    raise TypeError(f"not a model of a known robot: {type(model).__name__} (known: {known})")

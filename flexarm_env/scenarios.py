@@ -47,7 +47,9 @@ from typing import Any
 
 import numpy as np
 
-from flexarm_env.arm import ArmParams
+from flexarm_env.arm import ArmParams, arm_model
+from flexarm_env.dynamics import free_hub_frequencies, joint_frequencies
+from flexarm_env.modes import modal_model
 from flexarm_env.params import FlexLinkParams, HubFriction
 from flexarm_env.plant import ActuatorSpec, DisturbanceSpec, PlantSpec, SensorSpec
 
@@ -237,10 +239,6 @@ def load_scale(params: Params) -> LoadScale:
 
 @lru_cache(maxsize=64)
 def _arm_load_scale(params: ArmParams) -> LoadScale:
-    from flexarm_env.arm import arm_model
-    from flexarm_env.dynamics import free_hub_frequencies, joint_frequencies
-    from flexarm_env.modes import modal_model
-
     ref = FlexLinkParams()
     w_link = float(free_hub_frequencies(modal_model(ref, 2))[0])
     w_arm = float(joint_frequencies(arm_model(params, (2,) * params.n_links))[0])

@@ -29,6 +29,7 @@ from numba.core import event as numba_event
 
 from flexarm_env import kernels
 from flexarm_env.basis import to_plant_coordinates
+from flexarm_env.dynamics import fastest_frequency
 from flexarm_env.layout import INPUTS, INTS, MAX_JOINTS, STATE_OBSERVATION, Buffers, config_record
 from flexarm_env.observation import OBSERVATIONS, Observation, mode_bounds, observation_bounds, sensor_bounds
 from flexarm_env.plant import PlantSpec
@@ -72,7 +73,7 @@ DEFAULT_EPISODE_STEPS = 5000  # 5 s at DEFAULT_DT
 
 def default_substeps(model: Any, dt: float) -> int:
     """The smallest number of RK4 substeps per control period dt with omega_max h <= OMEGA_H_MAX."""
-    return max(1, int(math.ceil(dt * model.fastest_frequency / OMEGA_H_MAX - 1e-9)))
+    return max(1, int(math.ceil(dt * fastest_frequency(model) / OMEGA_H_MAX - 1e-9)))
 
 
 def resolve_substeps(model: Any, dt: float, substeps: Any, physics_dt: Any) -> int:
@@ -99,7 +100,7 @@ def resolve_substeps(model: Any, dt: float, substeps: Any, physics_dt: Any) -> i
         raise ValueError(
             f"{m} substeps per control period: at most {SUBSTEPS_MAX} (a longer dt or a coarser physics_dt)"
         )
-    w_max = float(model.fastest_frequency)
+    w_max = fastest_frequency(model)
     if w_max * dt / m > RK4_STABILITY_LIMIT:
         need = int(math.ceil(w_max * dt / RK4_STABILITY_LIMIT))
         raise ValueError(

@@ -39,8 +39,7 @@ class Variant:
     Attributes
     ----------
     robot : str
-        The robot model's name (``flexarm_env.robots.ROBOTS``): ``"link"`` (the one-link arm) or ``"arm"`` (the
-        planar n-link arm).
+        The robot's name (``flexarm_env.robots.Robot.name``).
     joints : int
         Actuated joints.
     modes : tuple of int
@@ -51,6 +50,13 @@ class Variant:
         The Coulomb friction and gravity terms are compiled in.
     shared : bool
         One plant column for the whole batch.
+    terms_module : str
+        The module that holds the robot's compiled terms as ``TERMS`` (``flexarm_env.kernels.RobotTerms``).
+    sources_digest : str
+        A hash of the robot's own source files (``Robot.sources``): part of the key, so that a kernel compiled for
+        the robot is cached under its sources and never served once they change.
+
+    Make a variant with its robot's ``Robot.variant``, which fills in the last two.
     """
 
     robot: str
@@ -59,6 +65,8 @@ class Variant:
     obs_modes: tuple[int, ...]
     extras: bool = True
     shared: bool = False
+    terms_module: str = ""
+    sources_digest: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modes", tuple(int(m) for m in self.modes))
@@ -70,7 +78,8 @@ class Variant:
 
     @property
     def key(self) -> tuple:
-        return (self.robot, self.joints, self.modes, self.obs_modes, bool(self.extras), bool(self.shared))
+        return (self.robot, self.joints, self.modes, self.obs_modes, bool(self.extras), bool(self.shared),
+                self.terms_module, self.sources_digest)  # fmt: skip
 
     @property
     def dims(self) -> dict[str, int]:

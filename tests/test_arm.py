@@ -214,7 +214,7 @@ def test_one_link_arm_equals_the_one_link_model():
     b = dyn.rhs(arm, x, tau[:, None], friction=fr, tip_force=2.0)
     assert np.abs(a - b).max() <= 1e-12 * np.abs(a).max()
     assert np.abs(dyn.energy(one, x) - dyn.energy(arm, x)).max() <= 1e-12 * np.abs(dyn.energy(one, x)).max()
-    np.testing.assert_allclose(arm.mass_matrix(x[:, :4]), one.mass_matrix(x[:, :4]), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(dyn.mass_matrix_of(arm, x[:, :4]), dyn.mass_matrix_of(one, x[:, :4]), rtol=0, atol=1e-14)
 
 
 def _random_positions(model, rng, n):
@@ -229,7 +229,7 @@ def test_mass_matrix_is_symmetric_positive_definite_over_a_grid(modes):
     params = ArmParams() if len(modes) == 2 else ArmParams(links=(LinkParams(),) * 3)
     model = arm_model(params, modes)
     rng = np.random.default_rng(1)
-    D = model.mass_matrix(_random_positions(model, rng, 200))
+    D = dyn.mass_matrix_of(model, _random_positions(model, rng, 200))
     raw = dyn.mass_matrix_of(model, _random_positions(model, rng, 3))
     assert np.allclose(raw, np.swapaxes(raw, -1, -2), rtol=1e-13, atol=1e-15)
     assert np.linalg.eigvalsh(D).min() > 0.0
@@ -248,19 +248,22 @@ def test_bias_forces_equal_finite_differences_of_the_lagrangian(gravity):
         p = _random_positions(model, rng, 1)[0]
         v = rng.normal(size=nd) * [1.0, 1.0, 0.1, 0.1, 0.1, 0.1]
         eps = 1e-6
-        D = model.mass_matrix(p)
+        D = dyn.mass_matrix_of(model, p)
         dD = np.array(
-            [(model.mass_matrix(p + eps * e) - model.mass_matrix(p - eps * e)) / (2 * eps) for e in np.eye(nd)]
+            [
+                (dyn.mass_matrix_of(model, p + eps * e) - dyn.mass_matrix_of(model, p - eps * e)) / (2 * eps)
+                for e in np.eye(nd)
+            ]
         )  # fmt: skip  (k, i, j) = dD_ij / dp_k
         Ddot_v = np.einsum("kij,k,j->i", dD, v, v)
         half_grad = 0.5 * np.einsum("kij,i,j->k", dD, v, v)
 
         def potential(q):
-            return float(model.energy(np.concatenate([q, np.zeros(nd)])))
+            return float(dyn.energy(model, np.concatenate([q, np.zeros(nd)])))
 
         grad_V = np.array([(potential(p + eps * e) - potential(p - eps * e)) / (2 * eps) for e in np.eye(nd)])
         h_fd = Ddot_v - half_grad + grad_V  # grad_V includes the strain energy: K q
-        acc = model.dynamics(np.concatenate([p, v]), np.zeros(2))[nd:]
+        acc = dyn.rhs(model, np.concatenate([p, v]), np.zeros(2))[nd:]
         h_kernel = -D @ acc
         assert np.abs(h_kernel - h_fd).max() <= 1e-5 * max(1.0, np.abs(h_fd).max())
 

@@ -73,9 +73,10 @@ DIMS = [{"joints": 1, "links": 1, "modes": n, "modes_sq": n * n, "obs_modes": n}
     layout_dims(2, (2, 3), (1, 2)),
     layout_dims(3, (0, 2, 1)),
 ]
-VARIANTS = [Variant("link", 1, (n,), (n,)) for n in (1, 2, 5)] + [
-    Variant("arm", 2, (2, 3), (1, 2)),
-    Variant("arm", 3, (0, 2, 1), (0, 2, 1)),
+LINK, ARM = ROBOTS["link"], ROBOTS["arm"]
+VARIANTS = [LINK.sized_variant(1, (n,), (n,)) for n in (1, 2, 5)] + [
+    ARM.sized_variant(2, (2, 3), (1, 2)),
+    ARM.sized_variant(3, (0, 2, 1), (0, 2, 1)),
 ]
 
 
@@ -124,14 +125,14 @@ def test_the_state_block_leads_the_work_layout():
 
 
 def test_the_variant_record_states_its_choices_and_refuses_impossible_ones():
-    v = Variant("arm", 2, (3, 4), (2, 2), extras=False, shared=True)
+    v = ARM.sized_variant(2, (3, 4), (2, 2), extras=False, shared=True)
     assert v.dims == {"joints": 2, "links": 2, "modes": 7, "modes_sq": 25, "obs_modes": 4, "dof": 9, "dof_sq": 81}
     with pytest.raises(ValueError, match="obs_modes"):
         Variant("arm", 2, (2, 2), (3, 2))
     from numba import typeof
 
-    assert typeof(v) == typeof(Variant("arm", 2, (3, 4), (2, 2), extras=False, shared=True))  # one compile per record
-    assert typeof(v) != typeof(Variant("arm", 2, (3, 4), (2, 2), extras=True, shared=False))
+    assert typeof(v) == typeof(ARM.sized_variant(2, (3, 4), (2, 2), extras=False, shared=True))  # one compile each
+    assert typeof(v) != typeof(ARM.sized_variant(2, (3, 4), (2, 2), extras=True, shared=False))
 
 
 # --------------------------------------------------------------------------- what the kernels compile in
@@ -462,9 +463,9 @@ def test_processes_saving_cache_entries_at_once_keep_every_entry(tmp_path):
 
 
 NOTICE_PROBE = (
-    "import numpy as np\nfrom flexarm_env import kernels, task\nfrom flexarm_env.variant import Variant\n"
+    "import numpy as np\nfrom flexarm_env import kernels, task\nfrom flexarm_env.robots import ROBOTS\n"
     "args = (1, np.array([1.0, 1.0, 0.0, 0.0]), np.zeros(3), np.zeros((3, 3)))\n"
-    "task._entry(kernels.ref_eval_array, Variant('link', 1, (2,), (2,)), args)(*args)\n"
+    "task._entry(kernels.ref_eval_array, ROBOTS['link'].sized_variant(1, (2,), (2,)), args)(*args)\n"
     "print(sum(kernels.ref_eval_array.stats.cache_hits.values()))\n"
 )
 
@@ -481,6 +482,51 @@ def test_the_compile_notice_is_printed_when_compiling_and_not_when_loading_the_c
     assert second.returncode == 0, second.stderr
     assert second.stdout.split() == ["1"]  # served from the cache
     assert "compiling" not in second.stderr
+
+
+THIRD_ROBOT_KERNELS = (
+    "from flexarm_env.kernels import RobotTerms, _internal\n"
+    "from flexarm_env.link_kernels import PLANT, WORK, accel, energy, measures\n\n\n"
+    "@_internal\ndef probe(var, x):\n    return x + {value}\n\n\n"
+    "TERMS = RobotTerms(plant=PLANT, work=WORK, accel=accel, energy=energy, measures=measures)\n"
+)
+
+
+def _third_robot(folder: Path, name: str, value: float):
+    """A robot whose kernel module is a file outside the package (the one-link arm's terms, and a kernel of its own)."""
+    import importlib
+
+    from flexarm_env.modes import ModalModel
+    from flexarm_env.robots import Robot, _pack_link
+
+    (folder / f"{name}.py").write_text(THIRD_ROBOT_KERNELS.format(value=value))
+    sys.path.insert(0, str(folder))
+    try:
+        module = importlib.import_module(name)
+    finally:
+        sys.path.remove(str(folder))
+    return Robot("third", ModalModel, module, _pack_link, FlexLinkParams, modal_model), module
+
+
+def test_a_robots_own_files_are_in_the_key_of_every_kernel_compiled_for_it(tmp_path):
+    """No list of robot files to keep: a robot's kernel module, wherever it is, is among its sources, their hash is
+    in its variants (so in the cache key of every kernel compiled for it, kernels.step_into's too), and a kernel
+    written in that module is cached under a stamp that covers the module's own file."""
+    from numba import typeof
+
+    first, mod1 = _third_robot(tmp_path, "third_kernels_a", 1.0)
+    second, mod2 = _third_robot(tmp_path, "third_kernels_b", 2.0)  # the same robot, its file edited
+    assert first.sources[0] == str(tmp_path / "third_kernels_a.py")
+    assert first.own_outputs == () and ROBOTS["arm"].own_outputs == ("end_effector", "end_effector_deflection")
+    v1, v2 = first.sized_variant(1, (2,), (2,)), second.sized_variant(1, (2,), (2,))
+    assert v1.sources_digest != v2.sources_digest and typeof(v1) != typeof(v2)
+    assert v1.sources_digest != LINK.sized_variant(1, (2,), (2,)).sources_digest
+    if kernels.CACHE_CHECKED:
+        stamps = [m.probe._cache._impl.locator.get_source_stamp() for m in (mod1, mod2)]
+        assert all(type(m.probe._cache._impl.locator).__name__.startswith("FlexarmKernels") for m in (mod1, mod2))
+        assert stamps[0] != stamps[1] and all(s.endswith(kernels.source_digest()) for s in stamps)
+    with pytest.raises(TypeError, match="holds no RobotTerms"):
+        kernels._robot(Variant("third", 1, (2,), (2,)))
 
 
 def test_a_numba_outside_the_known_releases_is_not_cached_and_says_so_once(monkeypatch):

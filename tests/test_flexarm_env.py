@@ -87,8 +87,8 @@ def test_the_default_reference_respects_the_time_scale_separation_and_the_torque
     nj = 2
     x = np.concatenate([th, thd], axis=1)
     # D thdd + h(th, thd) = tau, with h from the zero-torque accelerations: D (thdd - acc0)
-    acc0 = rigid.dynamics(x, np.zeros((t.size, nj)))[:, nj:]
-    D = rigid.mass_matrix(th)
+    acc0 = dyn.rhs(rigid, x, np.zeros((t.size, nj)))[:, nj:]
+    D = dyn.mass_matrix_of(rigid, th)
     tau = np.einsum("tij,tj->ti", D, thdd - acc0)
     assert np.abs(tau).max() < 0.5 * np.min(env.max_torque)
 

@@ -12,6 +12,7 @@ pytest.importorskip("casadi")
 
 import flexarm_env  # noqa: E402, F401  (registers FlexArm-v0)
 from baselines.nmpc import NMPCController, NMPCWeights, casadi_model  # noqa: E402
+from flexarm_env import dynamics as dyn  # noqa: E402
 from flexarm_env.arm import ArmParams, LinkParams, arm_model  # noqa: E402
 
 DAMPED = (LinkParams(modal_damping=(0.02,)), LinkParams(modal_damping=(0.01, 0.03)))
@@ -49,7 +50,7 @@ def test_casadi_model_equals_the_arm_dynamics(params, n_modes):
     X = _random_states(model, rng, 30)
     tau = rng.uniform(-5.0, 5.0, size=(30, model.n_joints))
     d = rng.uniform(-1.0, 1.0, size=(30, model.n_joints))
-    ref = model.dynamics(X, tau + d)
+    ref = dyn.rhs(model, X, tau + d)
     got = np.array([cm.rhs(x, t, dd) for x, t, dd in zip(X, tau, d, strict=True)])
     scale = np.maximum(np.abs(ref).max(axis=0), 1.0)
     assert np.max(np.abs(got - ref) / scale) <= 1e-10
@@ -60,7 +61,7 @@ def test_linear_arm_model_is_the_linearisation_at_rest():
     """``linear=True``: A = [[0, I], [-D0^-1 K, -D0^-1 C]], B = [0; D0^-1 E] with the kernel's mass matrix at rest."""
     model = arm_model(ArmParams(links=DAMPED), (2, 2))
     nd, nj = model.n_dof, model.n_joints
-    D0inv = np.linalg.inv(model.mass_matrix(np.zeros(nd)))
+    D0inv = np.linalg.inv(dyn.mass_matrix_of(model, np.zeros(nd)))
     Kbar, Cbar = np.zeros((nd, nd)), np.zeros((nd, nd))
     Kbar[nj:, nj:] = np.diag(np.concatenate([link.omega**2 for link in model.links]))
     Cbar[nj:, nj:] = model.C
@@ -85,7 +86,7 @@ def test_preview_is_the_joint_references_and_their_quasi_static_deflection(env):
     th, thd, thdd = env.unwrapped.reference(np.zeros(1))
     np.testing.assert_allclose(x_ref[0, :2], th[0], atol=1e-15)
     np.testing.assert_allclose(x_ref[0, 6:8], thd[0], atol=1e-15)
-    D = model.mass_matrix(np.concatenate([th[0], np.zeros(4)]))
+    D = dyn.mass_matrix_of(model, np.concatenate([th[0], np.zeros(4)]))
     K = np.concatenate([link.omega**2 for link in model.links])
     np.testing.assert_allclose(x_ref[0, 2:6], -(D[2:, :2] @ thdd[0]) / K, rtol=1e-10)
     np.testing.assert_allclose(u_ref[0], D[:2, :2] @ thdd[0], rtol=1e-10)

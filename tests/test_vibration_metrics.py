@@ -22,6 +22,7 @@ from baselines.evaluation import (
     residual_after_move,
 )
 from flexarm_env import ArmParams, LinkParams, arm_model, modal_model
+from flexarm_env import dynamics as dyn
 from flexarm_env.params import FlexLinkParams
 
 DT = 0.005  # [s]
@@ -138,7 +139,7 @@ def test_the_free_decay_fit_of_pd_on_the_nominal_arm_matches_its_linearisation()
     fitted = closed_loop_modes("FlexArm-v0", PDController.for_env, [0.0, 0.0], duration=6.0)
     model = env.unwrapped.nominal_model
     nj, nd = model.n_joints, model.n_dof
-    D = model.mass_matrix(np.zeros(nd))
+    D = dyn.mass_matrix_of(model, np.zeros(nd))
     K = np.zeros((nd, nd))
     C = np.zeros((nd, nd))
     K[nj:, nj:], C[nj:, nj:] = np.diag(np.diag(model.K)) if np.ndim(model.K) == 2 else np.diag(model.K), model.C
