@@ -491,7 +491,7 @@ def load_loads(var, tau, force, t0, n, lc):
 
 # --------------------------------------------------------------------------- the robot's terms
 def _robot_term(typingctx, term: str, args: tuple):
-    """The typing and code of a call of the variant's robot's compiled term ``term`` (``Robot.accel`` etc.): a
+    """The typing and code of a call of the variant's robot's compiled term ``term`` (``RobotTerms.accel`` etc.): a
     direct call of that function, resolved while compiling (no wrapper function of its own to compile)."""
     fn = getattr(_robot(args[0].variant), term)
     fnty = typingctx.resolve_value_type(fn)

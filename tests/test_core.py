@@ -529,6 +529,17 @@ def test_a_robots_own_files_are_in_the_key_of_every_kernel_compiled_for_it(tmp_p
         kernels._robot(Variant("third", 1, (2,), (2,)))
 
 
+def test_both_models_are_what_the_robot_protocol_says_and_robots_are_found_by_model():
+    from flexarm_env import arm_model
+    from flexarm_env.robots import RobotModel, robot_for
+
+    for robot, model in ((LINK, modal_model(FlexLinkParams(), 2)), (ARM, arm_model())):
+        assert isinstance(model, RobotModel) and robot_for(model) is robot
+        assert model.mode_rate_frequencies(1e4).shape == (sum(model.modes_per_link),)
+    with pytest.raises(TypeError, match="known: ModalModel, ArmModel"):
+        robot_for(FlexLinkParams())
+
+
 def test_a_numba_outside_the_known_releases_is_not_cached_and_says_so_once(monkeypatch):
     """The cache check rests on numba internals: for a numba release it is not known to fit, the kernels are compiled
     without a cache (never cached with numba's own per-file check) and one warning says why."""
