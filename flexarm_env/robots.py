@@ -5,8 +5,9 @@ A ``Robot`` holds everything the simulator needs of a robot family beyond the mo
 * its compiled terms and layouts: ``kernels``, the robot's kernel module, which holds them as ``TERMS`` (a
   :class:`~flexarm_env.kernels.RobotTerms`: the plant table's layout, the work layout and the right-hand side,
   energy and measures that the generic step calls);
-* the source files those terms compile code or constants from, ``sources`` (the kernel module's own file always
-  among them): their hash is part of every kernel's cache key (``Variant.sources_digest``), so an edited robot
+* the source files those terms compile code or constants from, ``sources``: the kernel module's own file and
+  those its three terms are written in, always, then any ``extra_sources`` (a file whose helpers or constants the
+  terms take). Their hash is part of every kernel's cache key (``Variant.sources_digest``), so an edited robot
   file is never served from the cache;
 * its outputs, ``own_outputs``: the work fields beyond ``layout.WORK``'s (read off its work layout), in the info
   of its envs;
@@ -75,15 +76,16 @@ class Robot:
     _pack: Callable[[Any], dict[str, Any]]
     params_type: type  # the parameters a model is built from
     build: Callable[[Any, Any], Any]  # (params, modes) -> model
-    extra_sources: tuple[str, ...] = ()  # files beyond the kernel module's own that its terms compile in
-    sources: tuple[str, ...] = field(init=False)  # every file the robot's terms compile code or constants from
+    extra_sources: tuple[str, ...] = ()  # files its terms compile code or constants from beyond those of `sources`
+    sources: tuple[str, ...] = field(init=False)  # the kernel module's file, its terms' files, then extra_sources
     sources_digest: str = field(init=False)
 
     def __post_init__(self) -> None:
         terms = getattr(self.kernels, "TERMS", None)
         if not isinstance(terms, RobotTerms):
             raise TypeError(f"robot {self.name!r}: its kernel module {self.kernels.__name__} holds no RobotTerms TERMS")
-        sources = (os.path.abspath(self.kernels.__file__), *(os.path.abspath(f) for f in self.extra_sources))
+        files = [self.kernels.__file__, *(_file_of(fn) for fn in (terms.accel, terms.energy, terms.measures))]
+        sources = tuple(dict.fromkeys(os.path.abspath(f) for f in [*files, *self.extra_sources] if f))
         object.__setattr__(self, "sources", sources)
         object.__setattr__(self, "sources_digest", files_digest(sources)[:16])
 
@@ -156,6 +158,13 @@ class Robot:
         for name, rows in self.plant.slices(dims).items():
             col[rows] = values[name]
         return col
+
+
+def _file_of(term: Any) -> str | None:
+    """The file a compiled term (a numba dispatcher or intrinsic) is written in, if it says."""
+    fn = getattr(term, "py_func", None) or getattr(term, "_defn", None)
+    code = getattr(fn, "__code__", None)
+    return code.co_filename if code is not None else None
 
 
 def _pack_link(model: ModalModel) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from flexarm_env.robots import ROBOTS
 from flexarm_env.variant import Variant, layout_dims
 
 DATA = Path(__file__).parent / "data" / "trajectories_before_redesign.npz"
+PACKAGE = Path(flexarm_env.__file__).parent
 
 
 # --------------------------------------------------------------------------- trajectories unchanged
@@ -516,7 +517,8 @@ def test_a_robots_own_files_are_in_the_key_of_every_kernel_compiled_for_it(tmp_p
 
     first, mod1 = _third_robot(tmp_path, "third_kernels_a", 1.0)
     second, mod2 = _third_robot(tmp_path, "third_kernels_b", 2.0)  # the same robot, its file edited
-    assert first.sources[0] == str(tmp_path / "third_kernels_a.py")
+    assert first.sources == (str(tmp_path / "third_kernels_a.py"), LINK.sources[0])  # its terms are the link's
+    assert LINK.sources == (str(PACKAGE / "link_kernels.py"),) and ARM.sources == (str(PACKAGE / "arm_kernels.py"),)
     assert first.own_outputs == () and ROBOTS["arm"].own_outputs == ("end_effector", "end_effector_deflection")
     v1, v2 = first.sized_variant(1, (2,), (2,)), second.sized_variant(1, (2,), (2,))
     assert v1.sources_digest != v2.sources_digest and typeof(v1) != typeof(v2)
