@@ -393,7 +393,7 @@ class InfoBuilder:
 
     def __init__(self, task: Task) -> None:
         rows = task.work_rows
-        scalar_joints = task.robot.name == "link"
+        scalar_joints = task.robot.scalar_joints
         sizes = dict(task.robot.work.fields)
         self.float_keys: tuple[str, ...] = ()
         self.array_keys: tuple[str, ...] = ()

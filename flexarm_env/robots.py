@@ -11,7 +11,8 @@ A ``Robot`` holds everything the simulator needs of a robot family beyond the mo
   file is never served from the cache;
 * its outputs, ``own_outputs``: the work fields beyond ``layout.WORK``'s (read off its work layout), in the info
   of its envs;
-* how a model is built (``params_type``, ``build``) and packed into a plant column (:meth:`Robot.pack`).
+* how a model is built (``params_type``, ``check_modes``, ``build``) and packed into a plant column
+  (:meth:`Robot.pack`), and whether its API gives its one joint's fields as floats (``scalar_joints``).
 
 The model classes (:class:`~flexarm_env.modes.ModalModel`, :class:`~flexarm_env.arm.ArmModel`) implement the small
 protocol the step, the envs, the observation builder and the sensors read, :class:`RobotModel`.
@@ -76,6 +77,8 @@ class Robot:
     _pack: Callable[[Any], dict[str, Any]]
     params_type: type  # the parameters a model is built from
     build: Callable[[Any, Any], Any]  # (params, modes) -> model
+    check_modes: Callable[[Any, Any], Any]  # (params, n_modes as given) -> the modes in the form build takes
+    scalar_joints: bool = False  # the API gives its one joint's torque limit, reference and info fields as floats
     extra_sources: tuple[str, ...] = ()  # files its terms compile code or constants from beyond those of `sources`
     sources: tuple[str, ...] = field(init=False)  # the kernel module's file, its terms' files, then extra_sources
     sources_digest: str = field(init=False)
@@ -115,11 +118,9 @@ class Robot:
         return tuple(self.work.names[len(WORK.names) :])
 
     def modes(self, params: Any, n_modes: Any) -> Any:
-        """``n_modes`` in the form the robot's models take (an int for the one-link arm, one per link for the arm;
-        an int given for an arm is every link's)."""
-        if self.name == "link":
-            return check_n_modes(n_modes)
-        return check_modes(n_modes, params.n_links)
+        """``n_modes`` in the form the robot's models take (``check_modes``: an int for the one-link arm, one per
+        link for the arm, an int given for an arm being every link's)."""
+        return self.check_modes(params, n_modes)
 
     def model(self, params: Any, n_modes: Any) -> Any:
         """The model of ``params`` with ``n_modes`` (cached)."""
@@ -217,8 +218,17 @@ def _pack_arm(model: ArmModel) -> dict[str, Any]:
     }
 
 
-LINK = Robot("link", ModalModel, link_kernels, _pack_link, FlexLinkParams, modal_model)
-ARM = Robot("arm", ArmModel, arm_kernels, _pack_arm, ArmParams, arm_model)
+def _link_modes(params: FlexLinkParams, n_modes: Any) -> int:
+    return check_n_modes(n_modes)
+
+
+def _arm_modes(params: ArmParams, n_modes: Any) -> tuple[int, ...]:
+    return check_modes(n_modes, params.n_links)
+
+
+LINK = Robot("link", ModalModel, link_kernels, _pack_link, FlexLinkParams, modal_model, _link_modes,
+             scalar_joints=True)  # fmt: skip
+ARM = Robot("arm", ArmModel, arm_kernels, _pack_arm, ArmParams, arm_model, _arm_modes)
 ROBOTS = {robot.name: robot for robot in (LINK, ARM)}
 
 

@@ -258,7 +258,7 @@ class Task:
     @property
     def max_torque(self) -> Any:
         """The actuator limit [N m]: a float for a one-joint robot, one per joint (an array) otherwise."""
-        return float(self.torque_limits[0]) if self.robot.name == "link" else self.torque_limits.copy()
+        return float(self.torque_limits[0]) if self.robot.scalar_joints else self.torque_limits.copy()
 
     # ------------------------------------------------------------------ buffers
     def new_buffers(self, num: int) -> Buffers:
@@ -502,7 +502,7 @@ def make_task(
         raise ValueError(f"an arm of {nj} joints: at most {MAX_JOINTS}")
     torque_limits = _max_torques(max_torque, nj, default_max_torque)
     nsub = resolve_substeps(plants.sizing_model, dt, substeps, physics_dt)
-    ref = make_reference(reference) if robot == "link" else make_joint_references(reference, nj)
+    ref = make_reference(reference) if rob.scalar_joints else make_joint_references(reference, nj)
     objective = Objective.make(reward_weights, max_tracking_error)
     task = Task(plants=plants, obs=obs, reference=ref, objective=objective, dt=dt, substeps=nsub,
                 torque_limits=torque_limits, random_initial_state=random_initial_state)  # fmt: skip

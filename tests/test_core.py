@@ -506,7 +506,7 @@ def _third_robot(folder: Path, name: str, value: float):
         module = importlib.import_module(name)
     finally:
         sys.path.remove(str(folder))
-    return Robot("third", ModalModel, module, _pack_link, FlexLinkParams, modal_model), module
+    return Robot("third", ModalModel, module, _pack_link, FlexLinkParams, modal_model, LINK.check_modes), module
 
 
 def test_a_robots_own_files_are_in_the_key_of_every_kernel_compiled_for_it(tmp_path):
