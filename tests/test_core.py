@@ -532,11 +532,15 @@ def test_a_robots_own_files_are_in_the_key_of_every_kernel_compiled_for_it(tmp_p
 
 
 def test_both_models_are_what_the_robot_protocol_says_and_robots_are_found_by_model():
+    import pickle
+
     from flexarm_env import arm_model
     from flexarm_env.robots import RobotModel, robot_for
 
     for robot, model in ((LINK, modal_model(FlexLinkParams(), 2)), (ARM, arm_model())):
         assert isinstance(model, RobotModel) and robot_for(model) is robot
+        copy = pickle.loads(pickle.dumps(robot))  # with its kernel module, by name (an env pickles its robot)
+        assert copy.kernels is robot.kernels and copy.sources == robot.sources and copy.plant is robot.plant
         assert model.mode_rate_frequencies(1e4).shape == (sum(model.modes_per_link),)
     with pytest.raises(TypeError, match="known: ModalModel, ArmModel"):
         robot_for(FlexLinkParams())
