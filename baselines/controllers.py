@@ -47,21 +47,22 @@ gain of the Table 1 model for any ``Q >= 0``: see :data:`PAPER_FAST_GAIN`.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 import scipy.linalg
 
+from baselines.arm_law import LawSchedule, law_signals
 from baselines.singular_perturbation import (
-    LQRResult,
+    ModeSplit,
     default_fast_weights,
     fast_dlqr,
     fast_lqr,
     inverse_inertia_blocks,
+    mode_split,
     perturbation_parameter,
     physical_fast_gain,
-    physical_fast_gains,
     slow_inertia,
     slow_manifold,
     slow_terms,
@@ -83,10 +84,10 @@ __all__ = [
     "CompositeController",
     "ComputedTorqueController",
     "FastDesign",
-    "FastGainSchedule",
     "PDController",
     "SlowGains",
     "TrueModelComposite",
+    "composite_gains",
     "default_fast_design",
     "default_gains",
     "paper_fast_gain",
@@ -139,6 +140,10 @@ class SlowGains:
         Boundary-layer width of the robust term [N m rad/s] (``u_r -> rho sign(s)`` for ``rho |s| >> epsilon``).
     robust : bool
         Include the robust term ``u_r`` (eq. 17); False gives the pure computed torque of eq. 15.
+    mode_potential, mode_kinetic : float
+        The slow LQR's weights of the slow modes' strain and kinetic energy, for a composite whose slow model keeps
+        modes (an arm's, :func:`baselines.singular_perturbation.slow_lqr`; its joint weights come from ``k_ps`` and
+        ``k_vs``); 0 (the default) for a rigid slow model, where they have no effect.
     """
 
     k_ps: float = 60.0
@@ -147,9 +152,11 @@ class SlowGains:
     rho: float = 1.0
     epsilon: float = 0.2
     robust: bool = True
+    mode_potential: float = 0.0
+    mode_kinetic: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("k_ps", "k_vs", "lam", "rho"):
+        for name in ("k_ps", "k_vs", "lam", "rho", "mode_potential", "mode_kinetic"):
             object.__setattr__(self, name, _finite_float(f"SlowGains.{name}", getattr(self, name), nonnegative=True))
         object.__setattr__(self, "epsilon", _finite_float("SlowGains.epsilon", self.epsilon, positive=True))
         if not isinstance(self.robust, bool):
@@ -172,7 +179,10 @@ class FastDesign:
         True (default): ``control.dlqr`` on the fast subsystem sampled (ZOH) at the control period, the way the
         controller runs. False: the paper's continuous ``control.lqr``, applied sampled.
     Q : array (2n, 2n) or None
-        An explicit state weight, overriding ``q_potential`` and ``q_kinetic``.
+        An explicit state weight, overriding ``q_potential`` and ``q_kinetic`` (on the whole boundary layer).
+    modes : int or None
+        How many of the boundary layer's lowest modes the fast LQR owns, blind to the others
+        (:func:`baselines.singular_perturbation.modal_fast_dlqr`, on an arm); None (the default): all of them, eq. 20.
 
     The default ``q_potential = 10``, ``q_kinetic = 1``, ``r = 1`` was chosen by simulation on the nominal plant
     (Table 1, two modes, theta_d = sin 2 pi t from rest, 5 s; ``baselines.evaluation``). It damps the first mode
@@ -189,12 +199,18 @@ class FastDesign:
     r: float = 1.0
     discrete: bool = True
     Q: np.ndarray | None = None
+    modes: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("q_potential", "q_kinetic", "r"):
             object.__setattr__(self, name, _finite_float(f"FastDesign.{name}", getattr(self, name), positive=True))
         if not isinstance(self.discrete, bool):
             raise TypeError(f"FastDesign.discrete must be a bool, got {self.discrete!r}")
+        if self.modes is not None:
+            object.__setattr__(self, "modes", check_int("FastDesign.modes", self.modes, minimum=1))
+            if self.Q is not None or not self.discrete:
+                raise ValueError("FastDesign.modes (a band-limited fast loop) is a discrete LQR of energy weights: "
+                                 "it takes no explicit Q and discrete=True")  # fmt: skip
         if self.Q is not None:
             Q = np.array(self.Q, dtype=float)
             Q.setflags(write=False)
@@ -230,78 +246,47 @@ ARM_ROBUST_EPSILON = 2.0
 """The robust term's boundary layer before the scaling: its slope ``rho^2 / epsilon`` adds rate feedback too."""
 
 
+def composite_gains(model: Any, split: ModeSplit) -> SlowGains:
+    """The slow gains a model's composite law uses by default: :func:`default_gains` for a rigid slow model (the
+    paper's law, the one-link arm's); for a slow model that keeps modes (an arm's, :func:`mode_split`) the slow
+    LQR's :data:`ARM_COMPOSITE_GAINS`, scaled by similarity as :func:`default_gains` scales (rates with the arm's
+    first free-joint frequency; the mode weights with its square, as the joint-angle weight ``k_ps^2`` against the
+    input's)."""
+    g = default_gains(model)
+    if not split.slow.size:
+        return g
+    rate = load_scale(model.params).rate
+    k_ps, k_vs, potential, kinetic = ARM_COMPOSITE_GAINS
+    return replace(g, k_ps=k_ps * rate**2, k_vs=k_vs * rate, mode_potential=potential * rate**2,
+                   mode_kinetic=kinetic * rate**2)  # fmt: skip
+
+
+ARM_COMPOSITE_GAINS = (225.0, 24.5, 1.02e4, 31.5)
+"""(k_ps, k_vs, mode_potential, mode_kinetic) of the slow LQR of an arm's composite whose slow model keeps modes,
+before the similarity scaling of :func:`composite_gains` (on De Luca & Siciliano's arm k_ps = 12.8, k_vs = 5.85,
+579 and 1.79), chosen on the nominal arm and the VAL arm plants (``docs/two_link.md``)."""
+
+
 def default_fast_design(model: Any) -> FastDesign:
     """The fast LQR's weights a model's composite law uses by default (:class:`FastDesign`): the one-link arm's,
-    chosen on its nominal plant; for an arm :data:`ARM_FAST_WEIGHTS`."""
+    chosen on its nominal plant; for an arm :data:`ARM_FAST_WEIGHTS`, owning :data:`ARM_FAST_MODES` of the boundary
+    layer's modes."""
     if not isinstance(model, ArmModel):
         return FastDesign()
-    return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2])
+    return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2],
+                      modes=ARM_FAST_MODES)  # fmt: skip
 
 
-ARM_FAST_WEIGHTS = (10.0, 1.0, 1.0)
-"""(q_potential, q_kinetic, r) of an arm's fast LQR (:func:`default_fast_design`), chosen by simulation on the
-nominal default arm (``docs/two_link.md``)."""
-
-
-class FastGainSchedule:
-    """The fast LQR gain of an arm as a function of its configuration: the fast subsystem (eq. 18) changes with the
-    relative joint angles through ``H(theta, 0)``, so the gain of eq. 20 does too.
-
-    ``kind="table"`` (the default for two joints): the discrete LQR solved at ``points`` elbow angles over a turn,
-    and interpolated linearly in theta_2 (periodically) at run time; ``kind="solve"`` (the default for more joints):
-    the LQR solved at every row's configuration at every call (exact, and far costlier). One joint: one design.
-    ``docs/two_link.md`` measures the two against each other.
-    """
-
-    KINDS = ("table", "solve")
-
-    def __init__(self, model: Any, design: FastDesign, dt: float, kind: str | None = None, points: int = 144) -> None:
-        self.model = model
-        self.design_spec = design
-        self.dt = dt
-        nj = model.n_joints
-        kind = ("table" if nj <= 2 else "solve") if kind is None else kind
-        if kind not in self.KINDS:
-            raise ValueError(f"fast_schedule must be one of {self.KINDS}, got {kind!r}")
-        if kind == "table" and nj > 2:
-            raise ValueError("fast_schedule='table' tabulates over the elbow angle of a two-joint arm; use 'solve'")
-        self.kind = kind
-        self.mu = perturbation_parameter(model)
-        self.points = check_int("points", points, minimum=2)
-        if kind == "table":
-            self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
-            gains = [self.exact_gains(np.array([0.0, a])[:nj]) for a in self.grid]
-            self.table_K_q = np.stack([g[0] for g in gains])
-            self.table_K_qdot = np.stack([g[1] for g in gains])
-
-    def design(self, theta: np.ndarray) -> LQRResult:
-        """The LQR design at the configuration ``theta`` (n_joints,)."""
-        Q, R = self.design_spec.weights(self.model, theta)
-        if self.design_spec.discrete:
-            return fast_dlqr(self.model, Q, R, self.dt, theta=theta)
-        return fast_lqr(self.model, Q, R, theta=theta)
-
-    def exact_gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``K_q``, ``K_qdot`` (n_joints, m) of the LQR solved at the joint angles ``theta`` (n_joints,)."""
-        return physical_fast_gains(self.design(np.asarray(theta, dtype=float)).k_f, self.mu)
-
-    def gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``K_q``, ``K_qdot`` (B, n_joints, m) at the joint angles ``theta`` (B, n_joints)."""
-        theta = np.atleast_2d(theta)
-        if self.kind == "solve":
-            gains = [self.exact_gains(row) for row in theta]
-            return np.stack([g[0] for g in gains]), np.stack([g[1] for g in gains])
-        if self.model.n_joints == 1:
-            B = theta.shape[0]
-            return (np.broadcast_to(self.table_K_q, (B, *self.table_K_q.shape[1:])),
-                    np.broadcast_to(self.table_K_qdot, (B, *self.table_K_qdot.shape[1:])))  # fmt: skip
-        step = 2.0 * np.pi / self.points
-        u = (np.mod(theta[:, 1] + np.pi, 2.0 * np.pi)) / step
-        i = np.floor(u).astype(np.int64) % self.points
-        w = (u - np.floor(u))[:, None, None]
-        j = (i + 1) % self.points
-        return ((1.0 - w) * self.table_K_q[i] + w * self.table_K_q[j],
-                (1.0 - w) * self.table_K_qdot[i] + w * self.table_K_qdot[j])  # fmt: skip
+ARM_SLOW_MODE_REACH = 0.2
+"""The largest deflection the slow law asks of a slow mode, as a fraction of its link's length at the tip (the slow
+modes' reference is the quasi-steady deflection along the reference, held within it:
+:meth:`CompositeController.slow_mode_reference`)."""
+ARM_FAST_WEIGHTS = (0.578, 0.0231, 1.0)
+"""(q_potential, q_kinetic, r) of an arm's fast LQR (:func:`default_fast_design`), chosen on the nominal arm and the
+VAL arm plants (``docs/two_link.md``)."""
+ARM_FAST_MODES = 1
+"""How many of the boundary layer's lowest modes an arm's fast loop owns (link 2's first on the two-link arm, at
+2.6 Hz); the others, the tip mode of link 1 against joint 2 among them, see no fast feedback."""
 
 
 def paper_fast_gain(model: ModalModel) -> np.ndarray:
@@ -811,9 +796,10 @@ class CompositeController(ComputedTorqueController):
         fast_design: FastDesign | None = None,
         obs_modes: int | None = None,
         observer: Any = None,
-        fast_on_deviation: Literal["off", "reference", "state"] = "off",
+        fast_on_deviation: Literal["off", "reference", "state"] | None = None,
         disturbance_observer: Any = None,
-        fast_schedule: Literal["table", "solve"] | None = None,
+        schedule: Literal["table", "solve"] | None = None,
+        slow_modes: Any = None,
     ) -> None:
         super().__init__(
             model,
@@ -825,10 +811,11 @@ class CompositeController(ComputedTorqueController):
         )
         self.dt = _finite_float("dt", dt, positive=True)
         if self.arm:
-            self._init_arm(fast_gain, fast_design, fast_on_deviation, fast_schedule)
+            self._init_arm(gains, fast_gain, fast_design, fast_on_deviation, schedule, slow_modes)
             return
-        if fast_schedule is not None:
-            raise ValueError("fast_schedule is for an arm, whose fast subsystem changes with its configuration")
+        if schedule is not None or slow_modes is not None:
+            raise ValueError("schedule and slow_modes are for an arm, whose law changes with its configuration")
+        fast_on_deviation = "off" if fast_on_deviation is None else fast_on_deviation
         if not isinstance(fast_on_deviation, str):
             raise TypeError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
         if fast_on_deviation not in FAST_DEVIATION_MODES:
@@ -875,36 +862,45 @@ class CompositeController(ComputedTorqueController):
         if self.stateful and self.gravity_moment != 0.0:
             raise ValueError("fast_on_deviation does not model gravity (the manifold's rate would need its terms)")
 
-    def _init_arm(self, fast_gain: Any, fast_design: Any, fast_on_deviation: Any, fast_schedule: Any) -> None:
-        """The fast loop of an arm: the LQR of the fast subsystem at the current configuration, scheduled
-        (:class:`FastGainSchedule`)."""
+    def _init_arm(self, gains: Any, fast_gain: Any, fast_design: Any, fast_on_deviation: Any, schedule: Any,
+                  slow_modes: Any) -> None:  # fmt: skip
+        """An arm's law (:mod:`baselines.arm_law`): the slow model with the modes of ``slow_modes`` (its computed
+        torque and slow LQR), the fast LQR of the boundary layer, scheduled with the configuration
+        (:class:`~baselines.arm_law.LawSchedule`)."""
         if not (isinstance(fast_gain, str) and fast_gain == "lqr"):
             raise ValueError("on an arm the fast gain is the LQR scheduled with the configuration (fast_gain='lqr'); "
                              "the paper's printed gain and explicit gains are for the one-link arm")  # fmt: skip
-        if fast_on_deviation != "off":
-            raise ValueError("fast_on_deviation is for the one-link arm, whose slow manifold is linear in tau_s")
+        deviation = ("reference" if self.n_joints > 1 else "off") if fast_on_deviation is None else fast_on_deviation
+        if deviation not in ("off", "reference"):
+            raise ValueError(f"on an arm fast_on_deviation is 'off' or 'reference' (the manifold's rate along the "
+                             f"reference), got {deviation!r}; 'state' is for the one-link arm")  # fmt: skip
+        self.split = mode_split(self.model, slow_modes)
+        if gains is None:
+            self.gains = composite_gains(self.model, self.split)
+        elif self.split.slow.size and self.gains.mode_potential == 0.0 and self.gains.mode_kinetic == 0.0:
+            raise ValueError(f"the slow model keeps modes {self.split.slow.tolist()}: give SlowGains.mode_potential "
+                             "or mode_kinetic > 0 (or slow_modes=0, the paper's rigid slow model)")  # fmt: skip
         fast_design = default_fast_design(self.model) if fast_design is None else fast_design
         if not isinstance(fast_design, FastDesign):
             raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
-        self.fast_design = fast_design
-        self.fast_on_deviation = "off"
-        self.stateful = self.n_joints > 1  # the slope rate's high-pass (slow_rate_correction) has a memory
+        if fast_design.Q is not None or not fast_design.discrete:
+            raise ValueError("on an arm the fast LQR is discrete and of energy weights (FastDesign without Q)")
+        self.fast_design, self.fast_on_deviation, self.fast_gain_kind = fast_design, deviation, "lqr"
+        g = self.gains
+        slow = (g.k_ps, g.k_vs, g.mode_potential, g.mode_kinetic)
+        self.schedule = LawSchedule(self.model, self.split, slow, fast_design, self.dt,
+                                    on_deviation=deviation == "reference", kind=schedule)  # fmt: skip
+        self.mu = self.schedule.mu
+        # the slow modes' reference rate and the manifold's rate need the reference's jerk: a one-sample memory
+        self.stateful = bool(self.split.slow.size) or deviation == "reference"
         self._ddot_prev = None
-        self._slope_memory = None
-        self._slope_pending = None
-        # the geometric mean of the slow loop's rate and the fastest mode the sampled loop resolves (0.2 rad a
-        # period): on a stiff arm (EI = 30 N m^2, fastest 1008 rad/s at dt = 1 ms) the uncapped mean, 129 rad/s,
-        # leaves a low-passed remainder of the tip mode that diverges within 10 ms; 24 rad/s holds it
-        self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(self.model.fastest_frequency, 0.2 / self.dt)))
-        self.mu = perturbation_parameter(self.model)
-        self.schedule = FastGainSchedule(self.model, fast_design, self.dt, kind=fast_schedule)
-        self.lqr = self.schedule.design(np.zeros(self.n_joints))
-        self.fast_gain_kind = "lqr"
-        self.k_f = self.lqr.k_f
-        self.K_q, self.K_qdot = physical_fast_gains(self.k_f, self.mu)
-        self._K_diag = np.diag(np.asarray(self.model.K, dtype=float))
-        self._manifold_has_rate_terms = True
-        self._G = None
+        self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
+        self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
+        self.lqr = None
+        # each slow mode's reach: the modal coordinate that deflects its link's tip by ARM_SLOW_MODE_REACH lengths
+        reach = [ARM_SLOW_MODE_REACH * link.params.length / abs(link.phi_tip[i])
+                 for link in self.model.links for i in range(link.n_modes)]  # fmt: skip
+        self.slow_mode_reach = np.array(reach)[self.split.slow]
 
     @classmethod
     def for_env(
@@ -915,9 +911,10 @@ class CompositeController(ComputedTorqueController):
         fast_gain: Literal["lqr", "paper"] | np.ndarray = "lqr",
         fast_design: FastDesign | None = None,
         n_modes: int | None = None,
-        fast_on_deviation: Literal["off", "reference", "state"] = "off",
+        fast_on_deviation: Literal["off", "reference", "state"] | None = None,
         disturbance_bandwidth: float | None = None,
-        fast_schedule: Literal["table", "solve"] | None = None,
+        schedule: Literal["table", "solve"] | None = None,
+        slow_modes: Any = None,
     ) -> CompositeController:
         """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
         ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
@@ -929,7 +926,8 @@ class CompositeController(ComputedTorqueController):
             fast_gain=fast_gain,
             fast_design=fast_design,
             fast_on_deviation=fast_on_deviation,
-            fast_schedule=fast_schedule,
+            schedule=schedule,
+            slow_modes=slow_modes,
         )
 
     @classmethod
@@ -956,9 +954,8 @@ class CompositeController(ComputedTorqueController):
     ) -> np.ndarray:
         """``tau_f = -K_q (q - q_s) - K_qdot (q_dot - q_dot_s)`` (eq. 19 in physical coordinates) on the design
         model's modes, with ``q_s`` of :func:`slow_manifold` (gravity's sag included when the model has gravity);
-        ``q_dot_s = None`` is the paper's law (``q_dot_s`` taken as 0)."""
-        if self.arm:
-            return self._arm_fast_torque(parts, tau_s)
+        ``q_dot_s = None`` is the paper's law (``q_dot_s`` taken as 0). The one-link arm's (an arm's law is
+        :meth:`law_inputs` through its schedule's matrix)."""
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
             q_s = slow_manifold(self.model, parts["theta_dot"], tau_s, parts["theta"])[1]
@@ -970,76 +967,41 @@ class CompositeController(ComputedTorqueController):
         q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
 
-    def arm_manifold(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
-        """An arm's quasi-steady deflection (eq. 9), batched: ``q_s = K^-1 H_ff^-1 (H_fr (tau_s - C1s) - H_ff C2s)``
-        [m], (B, m), with H = D(theta, 0)^-1 and the bias forces at the observation (:meth:`slow_terms`)."""
-        D, h = self.slow_terms(parts)
-        nj = self.n_joints
-        H = np.linalg.inv(D)
-        rhs = np.einsum("bij,bj->bi", H[:, nj:, :nj], tau_s - h[:, :nj])
-        x = np.linalg.solve(H[:, nj:, nj:], rhs[..., None])[..., 0] - h[:, nj:]
-        return x / self._K_diag
-
-    def _arm_fast_torque(self, parts: dict[str, np.ndarray], tau_s: np.ndarray) -> np.ndarray:
-        """``tau_f = -K_q(theta) (q - q_s) - K_qdot(theta) q_dot + tau_c`` (eq. 19 in physical coordinates) with the
-        gain at the observed configuration (the schedule), the slow loop's rate correction ``tau_c``
-        (:meth:`slow_rate_correction`) and the arm's slow manifold of the corrected slow torque ``tau_s + tau_c``
-        (so that no joint rate reaches the fast loop through the manifold either)."""
-        correction = self.slow_rate_correction(parts)
-        q_s = self.arm_manifold(parts, tau_s + correction)  # the manifold of the slow loop on the slow rate
-        K_q, K_qdot = self.schedule.gains(parts["theta"])
-        q = parts["q"][:, self._q_index]
-        q_dot = parts["q_dot"][:, self._q_index]
-        tau_f = -np.einsum("bjm,bm->bj", K_q, q - q_s) - np.einsum("bjm,bm->bj", K_qdot, q_dot)
-        return tau_f + correction
-
-    def slow_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
-        """The fast part of the slow loop's rate feedback, taken back (B, n_joints) [N m]: the slow law (eq. 17) with
-        each joint's rate less the fast part of the previous link's tip-slope rate ``phi'_{i-1}(L)' q_dot_{i-1}``,
-        less the law with the joint's own rate.
-
-        A joint's rate carries a fast mode in which the previous link's tip turns against the joint with only the
-        beam's rotary inertia; fed back at the sampling rate through the slow gains it would be destabilised, so
-        the composite law's slow loop leaves it to the fast loop. The slope rate's slow part (the quasi-steady
-        bending that follows the motion) stays in the slow loop, or the joint would track the link's slope instead
-        of its reference: the slope rate is high-passed (first order, at :attr:`slope_rate_cutoff` =
-        ``sqrt(k_vs * min(fastest_frequency, 0.2 / dt))`` rad/s, between the slow loop's rate and the fastest mode
-        that the sampled loop resolves), with a
-        one-sample memory reset by ``episode_start`` or :meth:`reset`. The ablation
-        (:class:`ComputedTorqueController`) keeps the joint's own, collocated rate."""
-        D, _ = self.slow_terms(parts)
-        nj = self.n_joints
-        slope_rate = np.zeros_like(parts["e_dot"])
-        start = 0
-        q_dot = parts["q_dot"]
-        for i, link in enumerate(self.model.links[:-1]):
-            m = link.n_modes
-            rows = self._q_index[start : start + m]
-            slope_rate[:, i + 1] = q_dot[:, rows] @ link.slope_tip
-            start += m
-        fast = self._slope_highpass(slope_rate)
+    def law_inputs(self, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
+        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`): the errors,
+        the slow modes and their reference (:meth:`slow_mode_reference`), the reference's acceleration and jerk
+        (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the robust term of eq. 17 (with the
+        stabilising sign)."""
         g = self.gains
         e, e_dot = parts["e"], parts["e_dot"]
-        corr = np.einsum("bij,bj->bi", D[:, :nj, :nj], -g.k_vs * fast)
+        u_r = np.zeros_like(e)
         if g.robust:
-            s0 = e_dot + g.lam * e
-            s1 = s0 - fast
-            corr += g.rho**2 * (s1 / (g.rho * np.abs(s1) + g.epsilon) - s0 / (g.rho * np.abs(s0) + g.epsilon))
-        return corr
+            sv = e_dot + g.lam * e
+            u_r = g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+        jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(e)
+        q_ref, q_ref_dot = self.slow_mode_reference(parts["theta_d_ddot"], jerk, h, R_a)
+        q, q_dot = parts["q"], parts["q_dot"]
+        return np.concatenate([e, e_dot, q[:, self._a_cols], q_dot[:, self._a_cols], q_ref, q_ref_dot,
+                               parts["theta_d_ddot"], jerk, h, q[:, self._b_cols], q_dot[:, self._b_cols], u_r],
+                              axis=1)  # fmt: skip
 
-    def _slope_highpass(self, rate: np.ndarray) -> np.ndarray:
-        """The first-order high-pass of the slope rates (B, n_joints) at the control period, from the memory (the
-        previous input and output of each row; a row without one starts at 0); the new memory waits in
-        ``_slope_pending`` for :meth:`_end_step`."""
-        a = 1.0 / (1.0 + self.slope_rate_cutoff * self.dt)
-        mem = self._slope_memory
-        if mem is None or mem[0].shape != rate.shape:
-            out = np.zeros_like(rate)
-        else:
-            prev_in, prev_out, valid = mem
-            out = np.where(valid[:, None], a * (prev_out + rate - prev_in), 0.0)
-        self._slope_pending = (rate.copy(), out.copy(), np.ones(rate.shape[0], dtype=bool))
-        return out
+    def slow_mode_reference(self, theta_d_ddot: np.ndarray, jerk: np.ndarray, h: np.ndarray,
+                            R_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The slow modes' reference deflection and rate (B, n_a) [m, m/s]: their quasi-steady deflection along the
+        reference, ``q_qs = -K_a^-1 (D_at theta_d_dd + h_a)`` (``R_a = -K_a^-1 D_at``), and its rate along the
+        reference's jerk, held by ``c tanh(q_qs / c)`` within :attr:`slow_mode_reach` ``c``: the deflection a slow
+        mode is asked for stays in its link's reach, where a move too fast for the slow model would ask for more."""
+        a = self.split.slow + self.n_joints
+        q_qs = np.einsum("bij,bj->bi", R_a, theta_d_ddot) - h[:, a] / self.schedule.K_a
+        c = self.slow_mode_reach
+        t = np.tanh(q_qs / c)
+        return c * t, (1.0 - t * t) * np.einsum("bij,bj->bi", R_a, jerk)
+
+    def _arm_components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        parts = self._split(obs)
+        M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
+        tau = np.einsum("bij,bj->bi", M, self.law_inputs(parts, h, R_a))
+        return tau[:, : self.n_joints], tau[:, self.n_joints :]
 
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """``theta_d_ddd`` [rad/s^3] as the backward difference of ``theta_d_dd`` over one control period (0 on
@@ -1051,28 +1013,23 @@ class CompositeController(ComputedTorqueController):
         return np.nan_to_num((ddot - prev) / self.dt, nan=0.0)
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
-        if self.arm:
-            mem = self._slope_memory
-            if episode_start is not None and mem is not None and mem[2].shape == episode_start.shape:
-                mem[2][episode_start] = False
-            return
-        if self._ddot_prev is None or self._ddot_prev.shape != (obs.shape[0],):
-            self._ddot_prev = np.full(obs.shape[0], np.nan)
+        shape = (obs.shape[0], self.n_joints) if self.joint_arrays else (obs.shape[0],)
+        if self._ddot_prev is None or self._ddot_prev.shape != shape:
+            self._ddot_prev = np.full(shape, np.nan)
         if episode_start is not None:
             self._ddot_prev[episode_start] = np.nan
 
     def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
-        if self.arm:
-            self._slope_memory, self._slope_pending = self._slope_pending, None
-            return
-        self._ddot_prev = obs[:, 2 * self.obs_modes + 4].copy()
+        col = self.obs_slices["theta_ref_ddot"]
+        self._ddot_prev = (obs[:, col] if self.joint_arrays else obs[:, col.start]).copy()
 
     def reset(self) -> None:
         super().reset()
         self._ddot_prev = None
-        self._slope_memory = self._slope_pending = None
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.arm:
+            return self._arm_components(obs)
         parts = self._split(obs)
         tau_s = self.slow_torque(parts)
         return tau_s, self.fast_torque(parts, tau_s, self.manifold_rate(parts, tau_s, self.D11s, self._G))
@@ -1088,9 +1045,14 @@ class CompositeController(ComputedTorqueController):
         return rate[:, None] * G
 
     def __repr__(self) -> str:
+        if self.arm:
+            fast = f"slow_modes={self.split.slow.tolist()}, fast_design={self.fast_design}, "
+            fast += f"schedule={self.schedule.kind!r}"
+        else:
+            fast = f"fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()}"
         return (
             f"{type(self).__name__}(n_modes={self.model.n_modes}, max_torque={self.max_torque}, dt={self.dt}, "
-            f"gains={self.gains}, fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()}"
+            f"gains={self.gains}, {fast}"
             f"{'' if self.fast_on_deviation == 'off' else f', fast_on_deviation={self.fast_on_deviation!r}'})"
         )
 

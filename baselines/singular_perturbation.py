@@ -39,16 +39,18 @@ from typing import Any, NamedTuple
 
 import control
 import numpy as np
-from scipy.linalg import expm
+from scipy.linalg import eigh, expm
 
 from flexarm_env.arm import ArmModel
-from flexarm_env.dynamics import bias_forces, mass_matrix, state_size
+from flexarm_env.dynamics import bias_forces, joint_frequencies, mass_matrix, state_size
 from flexarm_env.modes import ModalModel
 
 __all__ = [
     "InertiaBlocks",
     "LQRResult",
+    "ModeSplit",
     "NotControllableError",
+    "SplitBlocks",
     "check_controllable",
     "default_fast_weights",
     "diagonal_inverse_lqr",
@@ -59,14 +61,19 @@ __all__ = [
     "discretize",
     "inverse_inertia_blocks",
     "min_return_difference",
+    "mode_split",
+    "modal_fast_dlqr",
     "perturbation_parameter",
     "physical_fast_gain",
     "physical_fast_gains",
     "scaled_fast_gain",
     "scaled_stiffness",
     "slow_inertia",
+    "slow_lqr",
     "slow_manifold",
+    "slow_mode_counts",
     "slow_terms",
+    "split_blocks",
 ]
 
 
@@ -438,6 +445,148 @@ def scaled_fast_gain(K_q: np.ndarray, K_qdot: np.ndarray, mu: float) -> np.ndarr
     K_q = np.atleast_1d(np.asarray(K_q, dtype=float))
     K_qdot = np.atleast_1d(np.asarray(K_qdot, dtype=float))
     return np.concatenate([mu * K_q, np.sqrt(mu) * K_qdot])[None, :]
+
+
+# --------------------------------------------------------------------------- a slow model that keeps modes (arms)
+class ModeSplit(NamedTuple):
+    """The modal coordinates the slow model keeps (``slow``, the paper's limit mu -> 0 not taken for them) and those
+    of the boundary layer (``fast``): int index arrays into q, each link's first modes being its slow ones."""
+
+    slow: np.ndarray
+    fast: np.ndarray
+
+
+def slow_mode_counts(model: Any) -> tuple[int, ...]:
+    """Per link, how many of its first modes the slow model keeps by default: those whose clamped frequency (the
+    link held at its joint, as a stiff slow loop holds it) lies below half the first free-joint frequency of the arm
+    (the lowest frequency of the boundary layer when every mode is fast). No time-scale separation from the slow loop
+    is possible for them. None on the paper's one-link arm (34.7 rad/s clamped, 37.4 rad/s free); link 1's first on
+    De Luca & Siciliano's two-link arm (3.0 rad/s clamped, 8.9 rad/s free)."""
+    bound = 0.5 * float(joint_frequencies(_check_model(model))[0])
+    return tuple(int(np.count_nonzero(np.asarray(w) < bound)) for w in model.clamped_frequencies)
+
+
+def mode_split(model: Any, counts: Any = None) -> ModeSplit:
+    """The :class:`ModeSplit` with ``counts[i]`` of link i's first modes in the slow model (None: the default
+    :func:`slow_mode_counts`; all zeros: the paper's rigid slow model)."""
+    per_link = tuple(_check_model(model).modes_per_link)
+    counts = slow_mode_counts(model) if counts is None else tuple(np.broadcast_to(counts, (len(per_link),)))
+    slow, fast, start = [], [], 0
+    for i, (m, k) in enumerate(zip(per_link, counts, strict=True)):
+        if isinstance(k, (bool, np.bool_)) or not float(k).is_integer() or not 0 <= int(k) <= m:
+            raise ValueError(f"slow_modes[{i}] must be an int in [0, {m}] (link {i + 1}'s modes), got {k!r}")
+        slow += range(start, start + int(k))
+        fast += range(start + int(k), start + m)
+        start += m
+    return ModeSplit(np.array(slow, dtype=np.int64), np.array(fast, dtype=np.int64))
+
+
+class SplitBlocks(NamedTuple):
+    """The slow model and the boundary layer of a split (:class:`ModeSplit`) at configurations (leading axes),
+    from ``D = D(theta, 0)`` and ``H = D^-1``; t = the joints, a = the slow modes, b = the fast modes.
+
+    ``D_bar = D_tt - D_ta D_aa^-1 D_at`` is the joints' inertia once the slow modes' reaction is taken out
+    (``D11s`` of eq. 10 when there are no slow modes), ``P = D_ta D_aa^-1``.
+    """
+
+    D_tt: np.ndarray
+    D_at: np.ndarray
+    D_aa: np.ndarray
+    D_bar: np.ndarray
+    P: np.ndarray
+    H_bb: np.ndarray
+    H_bt: np.ndarray
+    H_ba: np.ndarray
+
+
+def split_blocks(D: np.ndarray, n_joints: int, split: ModeSplit) -> SplitBlocks:
+    """:class:`SplitBlocks` of mass matrices ``D`` (..., n_dof, n_dof) at q = 0."""
+    D = np.asarray(D, dtype=float)
+    t = np.arange(n_joints)
+    a, b = n_joints + split.slow, n_joints + split.fast
+    D_tt, D_ta, D_aa = D[..., t[:, None], t], D[..., t[:, None], a], D[..., a[:, None], a]
+    P = np.swapaxes(np.linalg.solve(D_aa, np.swapaxes(D_ta, -1, -2)), -1, -2) if a.size else D_ta
+    H = np.linalg.inv(D)
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    D_at = np.swapaxes(D_ta, -1, -2)
+    return SplitBlocks(D_tt=D_tt, D_at=D_at, D_aa=D_aa, D_bar=D_tt - P @ D_at, P=P, H_bb=H[..., b[:, None], b],
+                       H_bt=H[..., b[:, None], t], H_ba=H[..., b[:, None], a])  # fmt: skip
+
+
+def slow_lqr(blocks: SplitBlocks, K_a: np.ndarray, k_ps: float, k_vs: float, potential: float,
+             kinetic: float) -> np.ndarray:  # fmt: skip
+    """The slow loop's gain ``L`` (n_j, 2 (n_j + n_a)) at one configuration, on ``[theta - theta_d; q_a - q_a,d;
+    theta_dot - theta_d_dot; q_a_dot - q_a,d_dot]``: ``theta_dd = theta_d_dd - L x``.
+
+    The slow model with its slow modes, its joints' reaction linearised away by the slow torque (the computed
+    torque of the slow model, ``tau_s = D_bar v + ...`` gives ``theta_dd = v``), is ``x_dd = w`` for the joints and
+    ``D_aa q_a_dd + K_a q_a = -D_at w`` for the slow modes. Its continuous LQR with ``R = I`` and
+    ``Q = blockdiag(k_ps^2 I, potential K_a, (k_vs^2 - 2 k_ps) I, kinetic D_aa)`` gives, with no slow modes, exactly
+    the computed torque gains ``L = [k_ps I, k_vs I]`` of eq. 15 (returned as such); ``potential`` and ``kinetic``
+    weight the slow modes' strain and kinetic energy.
+    """
+    nj = blocks.D_tt.shape[-1]
+    na = np.size(K_a)
+    if na == 0:
+        return np.hstack([k_ps * np.eye(nj), k_vs * np.eye(nj)])
+    if k_vs**2 < 2.0 * k_ps:
+        raise ValueError(f"the slow LQR needs k_vs^2 >= 2 k_ps (a nonnegative rate weight), got k_ps={k_ps}, "
+                         f"k_vs={k_vs}")  # fmt: skip
+    K_a = np.diag(np.asarray(K_a, dtype=float))
+    inv_aa = np.linalg.inv(blocks.D_aa)
+    n = nj + na
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n + nj :, nj:n] = -inv_aa @ K_a
+    B = np.zeros((2 * n, nj))
+    B[n : n + nj] = np.eye(nj)
+    B[n + nj :] = -inv_aa @ blocks.D_at
+    Q = np.zeros((2 * n, 2 * n))
+    Q[:nj, :nj] = k_ps**2 * np.eye(nj)
+    Q[nj:n, nj:n] = potential * K_a
+    Q[n : n + nj, n : n + nj] = (k_vs**2 - 2.0 * k_ps) * np.eye(nj)
+    Q[n + nj :, n + nj :] = kinetic * blocks.D_aa
+    L, _, _ = control.lqr(A, B, 0.5 * (Q + Q.T), np.eye(nj))
+    return np.asarray(L)
+
+
+def modal_fast_dlqr(blocks: SplitBlocks, K_b: np.ndarray, q_potential: float, q_kinetic: float, r: float,
+                    dt: float, modes: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The fast gains ``K_q``, ``K_qdot`` (n_j, m_b) of a boundary layer's ``modes`` lowest modes at one
+    configuration, ``tau_f = -K_q (q_b - q_b,s) - K_qdot (...)``: the discrete LQR (period dt [s], ZOH) of those
+    modes alone, blind to the others.
+
+    The boundary layer ``M_f y_dd + K_b y = M_f H_bt tau_f`` (``M_f = H_bb^-1``, ``y = q_b - q_b,s``) has the modes
+    ``K_b Phi = M_f Phi Omega^2``, ``Phi' M_f Phi = I``; an owned mode's coordinate ``eta = Phi_o' M_f y`` obeys
+    ``eta_dd = -Omega_o^2 eta + Phi_o' M_f H_bt tau_f``. The weights are the energy weights of
+    :func:`default_fast_weights` carried to physical time (``Q_t = blockdiag(q_potential K, q_kinetic M_f) / mu``,
+    mu of the fast modes), restricted to the owned modes: ``blockdiag(q_potential Omega_o^2, q_kinetic I) / mu``,
+    ``R = r I``. With every mode owned this is the LQR of eq. 20 on the whole boundary layer in modal coordinates.
+    """
+    K_b = np.asarray(K_b, dtype=float)
+    M_f = np.linalg.inv(blocks.H_bb)
+    w2, Phi = eigh(np.diag(K_b), 0.5 * (M_f + M_f.T))
+    k = check_modes_owned(modes, K_b.size)
+    proj = Phi[:, :k].T @ M_f  # eta = proj y
+    nj = blocks.H_bt.shape[-1]
+    A = np.zeros((2 * k, 2 * k))
+    A[:k, k:] = np.eye(k)
+    A[k:, :k] = -np.diag(w2[:k])
+    B = np.zeros((2 * k, nj))
+    B[k:] = proj @ blocks.H_bt
+    mu = 1.0 / float(np.min(K_b))
+    Q = np.diag(np.concatenate([q_potential * w2[:k], np.full(k, q_kinetic)])) / mu
+    Ad, Bd = discretize(A, B, dt)
+    K, _, _ = control.dlqr(Ad, Bd, Q, r * np.eye(nj))
+    K = np.asarray(K)
+    return K[:, :k] @ proj, K[:, k:] @ proj
+
+
+def check_modes_owned(modes: Any, available: int) -> int:
+    """The number of boundary-layer modes a fast loop owns: an int in [1, available]."""
+    if isinstance(modes, (bool, np.bool_)) or not isinstance(modes, (int, np.integer)) or not 1 <= modes <= available:
+        raise ValueError(f"the fast loop owns 1 to {available} modes of the boundary layer, got {modes!r}")
+    return int(modes)
 
 
 # --------------------------------------------------------------------------- analysis of a given gain

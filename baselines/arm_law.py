@@ -1,0 +1,212 @@
+"""The composite law on an n-link arm as a linear map of the controller's signals, scheduled with the configuration.
+
+At a configuration ``theta`` (with q = 0, the paper's ``H(theta, 0)``) every part of the law is linear in a short
+vector of signals, the robust term and the bias forces taken as signals themselves (``law_signals``)::
+
+    u = [e, e_dot, q_a, q_a_dot, theta_d_dd, theta_d_ddd, h, q_b, q_b_dot, u_r]
+
+with ``e = theta_d - theta``, the slow modes ``a`` and the fast modes ``b`` of a
+:class:`~baselines.singular_perturbation.ModeSplit`, ``h`` the slow model's bias forces at the observed rates and
+``u_r`` the robust term of eq. 17. :func:`arm_law_matrix` writes the law once, as the matrix ``M(theta)`` of
+``[tau_s; tau_f] = M u``:
+
+* the slow modes' quasi-steady deflection along the reference,
+  ``q_a,d = -K_a^-1 (D_at theta_d_dd + h_a)``, and its rate ``q_a,d_dot = -K_a^-1 D_at theta_d_ddd``;
+* the slow law, the computed torque of the slow model (the joints and the slow modes):
+  ``tau_s = D_bar v + h_t - P (K_a q_a + h_a) + u_r`` with
+  ``v = theta_d_dd - L [-e; q_a - q_a,d; -e_dot; q_a_dot - q_a,d_dot]``
+  (:func:`~baselines.singular_perturbation.slow_lqr`; with no slow modes eq. 17 itself);
+* the fast modes' slow manifold (eq. 9 with the slow modes' elastic force as a slow input),
+  ``K_b q_b,s = H_bb^-1 (H_bt (tau_s - h_t) - H_ba (K_a q_a + h_a)) - h_b``, and, on the deviation, its rate along
+  the reference ``K_b q_b,s_dot = H_bb^-1 (H_bt D_tt theta_d_ddd - H_ba K_a q_a_dot)``;
+* the fast law ``tau_f = -K_q (q_b - q_b,s) - K_qdot (q_b_dot - q_b,s_dot)`` (eq. 19;
+  :func:`~baselines.singular_perturbation.modal_fast_dlqr` or eq. 20 on the whole boundary layer).
+
+:class:`LawSchedule` evaluates ``M`` and ``h`` for a batch of observations: tabulated over the elbow angle for two
+joints (the bias forces as their coefficients of the joint rates' products and of gravity's ``cos theta_1``,
+``sin theta_1``, exact for the slow model), or solved at each row's configuration.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from baselines.singular_perturbation import (
+    ModeSplit,
+    SplitBlocks,
+    default_fast_weights,
+    fast_dlqr,
+    modal_fast_dlqr,
+    perturbation_parameter,
+    physical_fast_gains,
+    slow_lqr,
+    slow_terms,
+    split_blocks,
+)
+from flexarm_env.validate import check_int
+
+__all__ = ["LawSchedule", "arm_law_matrix", "law_signals"]
+
+
+def law_signals(n_joints: int, split: ModeSplit, n_dof: int) -> dict[str, slice]:
+    """The columns of each signal in ``u`` (module docstring), by name."""
+    na, mb = split.slow.size, split.fast.size
+    sizes = (("e", n_joints), ("e_dot", n_joints), ("q_a", na), ("q_a_dot", na), ("q_a_ref", na), ("q_a_ref_dot", na),
+             ("theta_d_ddot", n_joints), ("theta_d_dddot", n_joints), ("h", n_dof), ("q_b", mb), ("q_b_dot", mb),
+             ("u_r", n_joints))  # fmt: skip
+    out, start = {}, 0
+    for name, n in sizes:
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+def _selectors(cols: dict[str, slice]) -> dict[str, np.ndarray]:
+    n = max(s.stop for s in cols.values())
+    eye = np.eye(n)
+    return {name: eye[s] for name, s in cols.items()}
+
+
+def arm_law_matrix(blocks: SplitBlocks, K_a: np.ndarray, K_b: np.ndarray, split: ModeSplit, gains: tuple,
+                   on_deviation: bool) -> np.ndarray:  # fmt: skip
+    """``M`` (2 n_j, n_u) of ``[tau_s; tau_f] = M u`` at one configuration (module docstring): ``blocks`` there,
+    the modal stiffnesses ``K_a``, ``K_b`` [N/m per kg], ``gains = (L, K_q, K_qdot)``, and whether the fast loop acts
+    on the deviation from the manifold's rate too (``on_deviation``; False: the paper's ``q_b,s_dot = 0``)."""
+    L, K_q, K_qdot = gains
+    nj = blocks.D_tt.shape[-1]
+    S = _selectors(law_signals(nj, split, nj + K_a.size + K_b.size))
+    h = S["h"]
+    h_t, h_a, h_b = h[:nj], h[nj + split.slow], h[nj + split.fast]
+    K_a, K_b = K_a[:, None], K_b[:, None]
+    deviation = np.vstack([-S["e"], S["q_a"] - S["q_a_ref"], -S["e_dot"], S["q_a_dot"] - S["q_a_ref_dot"]])
+    v = S["theta_d_ddot"] - L @ deviation
+    elastic_a = K_a * S["q_a"] + h_a  # the slow modes' elastic and bias force, a slow input to the fast modes
+    tau_s = blocks.D_bar @ v + h_t - blocks.P @ elastic_a + S["u_r"]
+    q_bs = (np.linalg.solve(blocks.H_bb, blocks.H_bt @ (tau_s - h_t) - blocks.H_ba @ elastic_a) - h_b) / K_b
+    q_bs_dot = 0.0
+    if on_deviation:
+        rate = blocks.H_bt @ blocks.D_tt @ S["theta_d_dddot"] - blocks.H_ba @ (K_a * S["q_a_dot"])
+        q_bs_dot = np.linalg.solve(blocks.H_bb, rate) / K_b
+    tau_f = -K_q @ (S["q_b"] - q_bs) - K_qdot @ (S["q_b_dot"] - q_bs_dot)
+    return np.vstack([tau_s, tau_f])
+
+
+class LawSchedule:
+    """The law's matrix ``M`` and the slow model's bias forces ``h`` of an arm for a batch of observations
+    (:func:`arm_law_matrix`), and the gains it is made of at any configuration (:meth:`design`).
+
+    ``kind="table"`` (the default for one or two joints): designed at ``points`` elbow angles over a turn and
+    interpolated linearly in theta_2 (periodically) at run time, with the bias forces from their coefficients at
+    the same angles; ``kind="solve"`` (the default for more joints): designed at every row's configuration at every
+    call, the bias forces from the model (exact, and far costlier). ``docs/two_link.md`` measures both.
+
+    ``slow`` holds the slow LQR's ``(k_ps, k_vs, mode_potential, mode_kinetic)``; ``fast`` is the fast design (a
+    :class:`~baselines.controllers.FastDesign`); ``split`` the slow and fast modes.
+    """
+
+    KINDS = ("table", "solve")
+
+    def __init__(self, model: Any, split: ModeSplit, slow: tuple, fast: Any, dt: float, *, on_deviation: bool,
+                 kind: str | None = None, points: int = 144) -> None:  # fmt: skip
+        nj = model.n_joints
+        kind = ("table" if nj <= 2 else "solve") if kind is None else kind
+        if kind not in self.KINDS:
+            raise ValueError(f"schedule must be one of {self.KINDS}, got {kind!r}")
+        if kind == "table" and nj > 2:
+            raise ValueError("schedule='table' tabulates over the elbow angle of a two-joint arm; use 'solve'")
+        self.model, self.split, self.slow, self.fast, self.dt = model, split, slow, fast, dt
+        self.kind, self.on_deviation = kind, bool(on_deviation)
+        K = np.diag(np.asarray(model.K, dtype=float))
+        self.K_a, self.K_b = K[split.slow], K[split.fast]
+        self.mu = 1.0 / float(np.min(self.K_b)) if self.K_b.size else perturbation_parameter(model)
+        self.points = check_int("points", points, minimum=2)
+        self.pairs = [(j, k) for j in range(nj) for k in range(j, nj)]
+        self.n_signals = max(c.stop for c in law_signals(nj, split, model.n_dof).values())
+        if kind == "table":
+            self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
+            self.table = np.stack([self._packed(np.array([0.0, a])[:nj]) for a in self.grid])
+
+    def configuration(self, theta: np.ndarray) -> np.ndarray:
+        """The full position ``[theta, q = 0]`` (n_dof,) of joint angles ``theta`` (n_joints,)."""
+        return np.concatenate([np.asarray(theta, dtype=float), np.zeros(self.model.n_dof - self.model.n_joints)])
+
+    def blocks(self, theta: np.ndarray) -> SplitBlocks:
+        """The slow model's and boundary layer's blocks at the joint angles ``theta`` (n_joints,)."""
+        return split_blocks(self.model.mass_matrix(self.configuration(theta)), self.model.n_joints, self.split)
+
+    def design(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(L, K_q, K_qdot)`` at the joint angles ``theta`` (n_joints,): the slow LQR and the fast gains."""
+        theta = np.asarray(theta, dtype=float)
+        blk = self.blocks(theta)
+        L = slow_lqr(blk, self.K_a, *self.slow)
+        f = self.fast
+        if f.modes is None and not self.split.slow.size:  # eq. 20 on the whole boundary layer: the paper's design
+            Q, R = default_fast_weights(self.model, f.q_potential, f.q_kinetic, f.r, theta=theta)
+            K_q, K_qdot = physical_fast_gains(fast_dlqr(self.model, Q, R, self.dt, theta=theta).k_f, self.mu)
+        else:
+            modes = self.K_b.size if f.modes is None else f.modes
+            K_q, K_qdot = modal_fast_dlqr(blk, self.K_b, f.q_potential, f.q_kinetic, f.r, self.dt, modes)
+        return L, K_q, K_qdot
+
+    def matrix(self, theta: np.ndarray) -> np.ndarray:
+        """The law's matrix ``M`` (2 n_joints, n_u) solved at the joint angles ``theta`` (n_joints,)."""
+        theta = np.asarray(theta, dtype=float)
+        return arm_law_matrix(self.blocks(theta), self.K_a, self.K_b, self.split, self.design(theta),
+                              self.on_deviation)  # fmt: skip
+
+    def reference_matrix(self, blocks: SplitBlocks) -> np.ndarray:
+        """``-K_a^-1 D_at`` (..., n_a, n_joints): the slow modes' quasi-steady deflection per unit joint
+        acceleration."""
+        return -blocks.D_at / self.K_a[:, None]
+
+    def _packed(self, theta: np.ndarray) -> np.ndarray:
+        """One row of the table: ``M``, then the bias forces' coefficients of each product of two joint rates, then
+        gravity's coefficients of ``cos theta_1`` and ``sin theta_1`` (all flattened)."""
+        nj = self.model.n_joints
+        rates = np.zeros((len(self.pairs) + 1, nj))
+        for i, (j, k) in enumerate(self.pairs):
+            rates[i, [j, k]] = 1.0  # e_j, or e_j + e_k
+        _, h = slow_terms(self.model, np.broadcast_to(theta, rates.shape), rates)
+        h_c = h[:-1] - h[-1]  # the rates' part (the last row has none: gravity's alone)
+        single = np.array([h_c[self.pairs.index((j, j))] for j in range(nj)])
+        coef = np.array([h_c[i] - (single[j] + single[k] if j != k else 0.0) for i, (j, k) in enumerate(self.pairs)])
+        gravity = [slow_terms(self.model, (theta + np.eye(nj)[0] * a)[None], np.zeros((1, nj)))[1][0]
+                   for a in (0.0, 0.5 * np.pi)]  # fmt: skip
+        g_cos = gravity[0] * np.cos(theta[0]) - gravity[1] * np.sin(theta[0])
+        g_sin = gravity[0] * np.sin(theta[0]) + gravity[1] * np.cos(theta[0])
+        return np.concatenate(
+            [
+                self.matrix(theta).ravel(),
+                coef.T.ravel(),
+                g_cos,
+                g_sin,
+                self.reference_matrix(self.blocks(theta)).ravel(),
+            ]
+        )
+
+    def evaluate(self, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``M`` (B, 2 n_joints, n_u), ``h`` (B, n_dof) and :meth:`reference_matrix` (B, n_a, n_joints) at the joint
+        angles and rates (B, n_joints)."""
+        if self.kind == "solve":
+            _, h = slow_terms(self.model, theta, theta_dot)
+            M = np.stack([self.matrix(row) for row in theta])
+            return M, h, np.stack([self.reference_matrix(self.blocks(row)) for row in theta])
+        nj, nd, na = self.model.n_joints, self.model.n_dof, self.K_a.size
+        if nj == 2:
+            u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
+            i = np.floor(u).astype(np.int64)
+            w = (u - i)[:, None]
+            row = (1.0 - w) * self.table[i % self.points] + w * self.table[(i + 1) % self.points]
+        else:
+            row = np.broadcast_to(self.table[0], (theta.shape[0], self.table.shape[1]))
+        B, n_m, n_c = theta.shape[0], 2 * nj * self.n_signals, nd * len(self.pairs)
+        M = row[:, :n_m].reshape(B, 2 * nj, -1)
+        coef = row[:, n_m : n_m + n_c].reshape(B, nd, len(self.pairs))
+        g = row[:, n_m + n_c : n_m + n_c + 2 * nd].reshape(B, 2, nd)
+        products = np.stack([theta_dot[:, j] * theta_dot[:, k] for j, k in self.pairs], axis=1)
+        h = np.einsum("bip,bp->bi", coef, products)
+        if self.model.gravity != 0.0:
+            h += np.cos(theta[:, :1]) * g[:, 0] + np.sin(theta[:, :1]) * g[:, 1]
+        return M, h, row[:, n_m + n_c + 2 * nd :].reshape(B, na, nj)
