@@ -29,7 +29,7 @@ joints (the bias forces as their coefficients of the joint rates' products and o
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -47,7 +47,23 @@ from baselines.singular_perturbation import (
 )
 from flexarm_env.validate import check_int
 
-__all__ = ["LawSchedule", "arm_law_matrix", "law_signals"]
+__all__ = ["LawDesign", "LawSchedule", "arm_law_matrix", "law_signals"]
+
+
+class LawDesign(NamedTuple):
+    """The gains of the law at one configuration: the slow LQR's ``L`` (n_j, 2 (n_j + n_a)), the fast gains
+    ``K_q``, ``K_qdot`` (n_j, m_b) [N m/m, N m s/m] and the fast modes' perturbation parameter ``mu`` [m/N]."""
+
+    L: np.ndarray
+    K_q: np.ndarray
+    K_qdot: np.ndarray
+    mu: float
+
+    @property
+    def k_f(self) -> np.ndarray:
+        """The fast gain on the fast time scale's ``X = [q / mu; q_dot / sqrt(mu)]`` (n_j, 2 m_b)
+        (:func:`~baselines.singular_perturbation.physical_fast_gains` inverts it)."""
+        return np.hstack([self.mu * self.K_q, np.sqrt(self.mu) * self.K_qdot])
 
 
 def law_signals(n_joints: int, split: ModeSplit, n_dof: int) -> dict[str, slice]:
@@ -113,9 +129,9 @@ class LawSchedule:
         nj = model.n_joints
         kind = ("table" if nj <= 2 else "solve") if kind is None else kind
         if kind not in self.KINDS:
-            raise ValueError(f"schedule must be one of {self.KINDS}, got {kind!r}")
+            raise ValueError(f"fast_schedule must be one of {self.KINDS}, got {kind!r}")
         if kind == "table" and nj > 2:
-            raise ValueError("schedule='table' tabulates over the elbow angle of a two-joint arm; use 'solve'")
+            raise ValueError("fast_schedule='table' tabulates over the elbow angle of a two-joint arm; use 'solve'")
         self.model, self.split, self.slow, self.fast, self.dt = model, split, slow, fast, dt
         self.kind, self.on_deviation = kind, bool(on_deviation)
         K = np.diag(np.asarray(model.K, dtype=float))
@@ -127,6 +143,7 @@ class LawSchedule:
         if kind == "table":
             self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
             self.table = np.stack([self._packed(np.array([0.0, a])[:nj]) for a in self.grid])
+            self._gain_cols = slice(self.table.shape[1] - 2 * nj * self.K_b.size, self.table.shape[1])
 
     def configuration(self, theta: np.ndarray) -> np.ndarray:
         """The full position ``[theta, q = 0]`` (n_dof,) of joint angles ``theta`` (n_joints,)."""
@@ -136,8 +153,8 @@ class LawSchedule:
         """The slow model's and boundary layer's blocks at the joint angles ``theta`` (n_joints,)."""
         return split_blocks(self.model.mass_matrix(self.configuration(theta)), self.model.n_joints, self.split)
 
-    def design(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(L, K_q, K_qdot)`` at the joint angles ``theta`` (n_joints,): the slow LQR and the fast gains."""
+    def design(self, theta: np.ndarray) -> LawDesign:
+        """The :class:`LawDesign` at the joint angles ``theta`` (n_joints,): the slow LQR and the fast gains."""
         theta = np.asarray(theta, dtype=float)
         blk = self.blocks(theta)
         L = slow_lqr(blk, self.K_a, *self.slow)
@@ -148,12 +165,28 @@ class LawSchedule:
         else:
             modes = self.K_b.size if f.modes is None else f.modes
             K_q, K_qdot = modal_fast_dlqr(blk, self.K_b, f.q_potential, f.q_kinetic, f.r, self.dt, modes)
-        return L, K_q, K_qdot
+        return LawDesign(L, K_q, K_qdot, self.mu)
+
+    def exact_gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fast gains ``K_q``, ``K_qdot`` (n_joints, m_b) designed at the joint angles ``theta`` (n_joints,)."""
+        d = self.design(theta)
+        return d.K_q, d.K_qdot
+
+    def gains(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fast gains ``K_q``, ``K_qdot`` (B, n_joints, m_b) the law uses at the joint angles ``theta``
+        (B, n_joints): designed there (``kind="solve"``) or interpolated in the table, as :meth:`evaluate` does."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        if self.kind == "solve":
+            gains = [self.exact_gains(row) for row in theta]
+            return np.stack([g[0] for g in gains]), np.stack([g[1] for g in gains])
+        row = self._table_rows(theta)[:, self._gain_cols]
+        nj, mb = self.model.n_joints, self.K_b.size
+        return row[:, : nj * mb].reshape(-1, nj, mb), row[:, nj * mb :].reshape(-1, nj, mb)
 
     def matrix(self, theta: np.ndarray) -> np.ndarray:
         """The law's matrix ``M`` (2 n_joints, n_u) solved at the joint angles ``theta`` (n_joints,)."""
         theta = np.asarray(theta, dtype=float)
-        return arm_law_matrix(self.blocks(theta), self.K_a, self.K_b, self.split, self.design(theta),
+        return arm_law_matrix(self.blocks(theta), self.K_a, self.K_b, self.split, self.design(theta)[:3],
                               self.on_deviation)  # fmt: skip
 
     def reference_matrix(self, blocks: SplitBlocks) -> np.ndarray:
@@ -163,8 +196,10 @@ class LawSchedule:
 
     def _packed(self, theta: np.ndarray) -> np.ndarray:
         """One row of the table: ``M``, then the bias forces' coefficients of each product of two joint rates, then
-        gravity's coefficients of ``cos theta_1`` and ``sin theta_1`` (all flattened)."""
+        gravity's coefficients of ``cos theta_1`` and ``sin theta_1``, :meth:`reference_matrix`, then the fast gains
+        (:meth:`gains`; all flattened)."""
         nj = self.model.n_joints
+        blk, d = self.blocks(theta), self.design(theta)
         rates = np.zeros((len(self.pairs) + 1, nj))
         for i, (j, k) in enumerate(self.pairs):
             rates[i, [j, k]] = 1.0  # e_j, or e_j + e_k
@@ -178,11 +213,13 @@ class LawSchedule:
         g_sin = gravity[0] * np.sin(theta[0]) + gravity[1] * np.cos(theta[0])
         return np.concatenate(
             [
-                self.matrix(theta).ravel(),
+                arm_law_matrix(blk, self.K_a, self.K_b, self.split, d[:3], self.on_deviation).ravel(),
                 coef.T.ravel(),
                 g_cos,
                 g_sin,
-                self.reference_matrix(self.blocks(theta)).ravel(),
+                self.reference_matrix(blk).ravel(),
+                d.K_q.ravel(),
+                d.K_qdot.ravel(),
             ]
         )
 
@@ -194,13 +231,7 @@ class LawSchedule:
             M = np.stack([self.matrix(row) for row in theta])
             return M, h, np.stack([self.reference_matrix(self.blocks(row)) for row in theta])
         nj, nd, na = self.model.n_joints, self.model.n_dof, self.K_a.size
-        if nj == 2:
-            u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
-            i = np.floor(u).astype(np.int64)
-            w = (u - i)[:, None]
-            row = (1.0 - w) * self.table[i % self.points] + w * self.table[(i + 1) % self.points]
-        else:
-            row = np.broadcast_to(self.table[0], (theta.shape[0], self.table.shape[1]))
+        row = self._table_rows(theta)
         B, n_m, n_c = theta.shape[0], 2 * nj * self.n_signals, nd * len(self.pairs)
         M = row[:, :n_m].reshape(B, 2 * nj, -1)
         coef = row[:, n_m : n_m + n_c].reshape(B, nd, len(self.pairs))
@@ -209,4 +240,14 @@ class LawSchedule:
         h = np.einsum("bip,bp->bi", coef, products)
         if self.model.gravity != 0.0:
             h += np.cos(theta[:, :1]) * g[:, 0] + np.sin(theta[:, :1]) * g[:, 1]
-        return M, h, row[:, n_m + n_c + 2 * nd :].reshape(B, na, nj)
+        return M, h, row[:, n_m + n_c + 2 * nd : n_m + n_c + 2 * nd + na * nj].reshape(B, na, nj)
+
+    def _table_rows(self, theta: np.ndarray) -> np.ndarray:
+        """The table's rows (B, columns) at the joint angles ``theta`` (B, n_joints): interpolated linearly in
+        theta_2 on two joints, the one row on one joint."""
+        if self.model.n_joints == 2:
+            u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
+            i = np.floor(u).astype(np.int64)
+            w = (u - i)[:, None]
+            return (1.0 - w) * self.table[i % self.points] + w * self.table[(i + 1) % self.points]
+        return np.broadcast_to(self.table[0], (theta.shape[0], self.table.shape[1]))

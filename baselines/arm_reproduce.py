@@ -156,6 +156,9 @@ def run_arm_reproduction(
         "targets": targets,
         "fast_schedule": rep.composite.schedule.kind,
         "slope_rate_cutoff_rad_s": rep.composite.slope_rate_cutoff,
+        "slope_rate_filter": rep.composite.rate_filter,
+        "slow_modes": rep.composite.split.slow.tolist(),
+        "manifold_rate": rep.composite.manifold_rate,
     }
     result["all_targets_met"] = all(t["met"] for t in targets.values())
     result["files"] = files

@@ -84,6 +84,7 @@ __all__ = [
     "CompositeController",
     "ComputedTorqueController",
     "FastDesign",
+    "FastGainSchedule",
     "PDController",
     "SlowGains",
     "TrueModelComposite",
@@ -287,6 +288,12 @@ VAL arm plants (``docs/two_link.md``)."""
 ARM_FAST_MODES = 1
 """How many of the boundary layer's lowest modes an arm's fast loop owns (link 2's first on the two-link arm, at
 2.6 Hz); the others, the tip mode of link 1 against joint 2 among them, see no fast feedback."""
+
+
+FastGainSchedule = LawSchedule
+"""The schedule of an arm's law with the configuration, under its former name: it now tabulates the whole law's
+matrix (:class:`~baselines.arm_law.LawSchedule`); its ``gains``, ``exact_gains`` and ``design(theta).k_f`` give the
+fast gain as before."""
 
 
 def paper_fast_gain(model: ModalModel) -> np.ndarray:
@@ -769,7 +776,16 @@ class CompositeController(ComputedTorqueController):
         the change of ``theta_d_dd`` between consecutive observations, so the controller then has a one-sample
         memory, reset by ``episode_start`` or :meth:`reset`. "state" fails with the paper's gains: the error
         dynamics ``s^2 + k_vs s + k_ps`` have a pole at -48.8 rad/s, not slow next to the first mode, and the
-        term ``K_qdot G k_vs^2 e_dot`` cancels most of the slow loop (see ``docs/competitors.md``).
+        term ``K_qdot G k_vs^2 e_dot`` cancels most of the slow loop (see ``docs/competitors.md``). One-link only.
+    fast_schedule : "table", "solve" or None
+        An arm's law with the configuration (:class:`~baselines.arm_law.LawSchedule`): tabulated over the elbow
+        angle (the default on two joints) or solved at every call (the default on more).
+    slow_modes : int, sequence of int or None
+        Per link, how many of its first modes an arm's slow model keeps (None:
+        :func:`~baselines.singular_perturbation.slow_mode_counts`, link 1's first on the default arm; 0: the
+        paper's rigid slow model).
+    manifold_rate : bool or None
+        An arm's fast loop on the deviation from the manifold's rate along the reference too (None: True).
 
     Attributes
     ----------
@@ -798,8 +814,9 @@ class CompositeController(ComputedTorqueController):
         observer: Any = None,
         fast_on_deviation: Literal["off", "reference", "state"] | None = None,
         disturbance_observer: Any = None,
-        schedule: Literal["table", "solve"] | None = None,
+        fast_schedule: Literal["table", "solve"] | None = None,
         slow_modes: Any = None,
+        manifold_rate: bool | None = None,
     ) -> None:
         super().__init__(
             model,
@@ -811,10 +828,11 @@ class CompositeController(ComputedTorqueController):
         )
         self.dt = _finite_float("dt", dt, positive=True)
         if self.arm:
-            self._init_arm(gains, fast_gain, fast_design, fast_on_deviation, schedule, slow_modes)
+            self._init_arm(gains, fast_gain, fast_design, fast_on_deviation, fast_schedule, slow_modes, manifold_rate)
             return
-        if schedule is not None or slow_modes is not None:
-            raise ValueError("schedule and slow_modes are for an arm, whose law changes with its configuration")
+        if fast_schedule is not None or slow_modes is not None or manifold_rate is not None:
+            raise ValueError("fast_schedule, slow_modes and manifold_rate are for an arm, whose law changes with its "
+                             "configuration")  # fmt: skip
         fast_on_deviation = "off" if fast_on_deviation is None else fast_on_deviation
         if not isinstance(fast_on_deviation, str):
             raise TypeError(f"fast_on_deviation must be 'off', 'reference' or 'state', got {fast_on_deviation!r}")
@@ -862,18 +880,21 @@ class CompositeController(ComputedTorqueController):
         if self.stateful and self.gravity_moment != 0.0:
             raise ValueError("fast_on_deviation does not model gravity (the manifold's rate would need its terms)")
 
-    def _init_arm(self, gains: Any, fast_gain: Any, fast_design: Any, fast_on_deviation: Any, schedule: Any,
-                  slow_modes: Any) -> None:  # fmt: skip
+    def _init_arm(self, gains: Any, fast_gain: Any, fast_design: Any, fast_on_deviation: Any, fast_schedule: Any,
+                  slow_modes: Any, manifold_rate: Any) -> None:  # fmt: skip
         """An arm's law (:mod:`baselines.arm_law`): the slow model with the modes of ``slow_modes`` (its computed
         torque and slow LQR), the fast LQR of the boundary layer, scheduled with the configuration
-        (:class:`~baselines.arm_law.LawSchedule`)."""
+        (:class:`~baselines.arm_law.LawSchedule`), the slow loop on the joint rates less the previous tips' fast
+        turning (:meth:`slope_rate_correction`)."""
         if not (isinstance(fast_gain, str) and fast_gain == "lqr"):
             raise ValueError("on an arm the fast gain is the LQR scheduled with the configuration (fast_gain='lqr'); "
                              "the paper's printed gain and explicit gains are for the one-link arm")  # fmt: skip
-        deviation = ("reference" if self.n_joints > 1 else "off") if fast_on_deviation is None else fast_on_deviation
-        if deviation not in ("off", "reference"):
-            raise ValueError(f"on an arm fast_on_deviation is 'off' or 'reference' (the manifold's rate along the "
-                             f"reference), got {deviation!r}; 'state' is for the one-link arm")  # fmt: skip
+        if fast_on_deviation not in (None, "off"):
+            why = "an arm's fast loop takes the manifold's rate along the reference with manifold_rate"
+            raise ValueError(f"fast_on_deviation is for the one-link arm, its slow manifold linear in tau_s; {why}")
+        manifold_rate = True if manifold_rate is None else manifold_rate
+        if not isinstance(manifold_rate, bool):
+            raise TypeError(f"manifold_rate must be a bool, got {manifold_rate!r}")
         self.split = mode_split(self.model, slow_modes)
         if gains is None:
             self.gains = composite_gains(self.model, self.split)
@@ -885,15 +906,27 @@ class CompositeController(ComputedTorqueController):
             raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
         if fast_design.Q is not None or not fast_design.discrete:
             raise ValueError("on an arm the fast LQR is discrete and of energy weights (FastDesign without Q)")
-        self.fast_design, self.fast_on_deviation, self.fast_gain_kind = fast_design, deviation, "lqr"
+        self.fast_design, self.fast_on_deviation, self.fast_gain_kind = fast_design, "off", "lqr"
+        self.manifold_rate = manifold_rate
         g = self.gains
         slow = (g.k_ps, g.k_vs, g.mode_potential, g.mode_kinetic)
-        self.schedule = LawSchedule(self.model, self.split, slow, fast_design, self.dt,
-                                    on_deviation=deviation == "reference", kind=schedule)  # fmt: skip
+        self.schedule = LawSchedule(self.model, self.split, slow, fast_design, self.dt, on_deviation=manifold_rate,
+                                    kind=fast_schedule)  # fmt: skip
         self.mu = self.schedule.mu
-        # the slow modes' reference rate and the manifold's rate need the reference's jerk: a one-sample memory
-        self.stateful = bool(self.split.slow.size) or deviation == "reference"
+        # the slow modes' reference rate and the manifold's rate need the reference's jerk, the slope rates' high-pass
+        # its previous sample: one-sample memories
+        # the slope rates' filter (measured, docs/two_link.md): a rigid slow model diverges without it within 4 ms
+        # on the default arm, and a slow model with modes within 3 ms on a stiff arm (EI = 30 N m^2, fastest mode
+        # 1008 rad/s, beyond the 0.2 rad a period the sampled loop resolves); on the default arm (184 rad/s) with
+        # link 1's first mode kept it is not needed, and it would end the 1 s move
+        resolved = self.model.fastest_frequency <= 0.2 / self.dt
+        self.rate_filter = self.n_joints > 1 and not (self.split.slow.size and resolved)
+        self.stateful = bool(self.split.slow.size) or manifold_rate or self.rate_filter
         self._ddot_prev = None
+        self._slope_memory = self._slope_pending = None
+        # between the slow loop's rate and the fastest mode the sampled loop resolves: on the stiff arm the uncapped
+        # geometric mean leaves a low-passed remainder of the tip mode that diverges within 10 ms
+        self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(self.model.fastest_frequency, 0.2 / self.dt)))
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
         self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
         self.lqr = None
@@ -913,8 +946,9 @@ class CompositeController(ComputedTorqueController):
         n_modes: int | None = None,
         fast_on_deviation: Literal["off", "reference", "state"] | None = None,
         disturbance_bandwidth: float | None = None,
-        schedule: Literal["table", "solve"] | None = None,
+        fast_schedule: Literal["table", "solve"] | None = None,
         slow_modes: Any = None,
+        manifold_rate: bool | None = None,
     ) -> CompositeController:
         """Build from an env (wrapped or not): its nominal model (``n_modes`` of them), dt and max_torque; on an
         ``observation="sensors"`` env with the :func:`observer_for_env` output feedback (the law runs on the
@@ -926,8 +960,9 @@ class CompositeController(ComputedTorqueController):
             fast_gain=fast_gain,
             fast_design=fast_design,
             fast_on_deviation=fast_on_deviation,
-            schedule=schedule,
+            fast_schedule=fast_schedule,
             slow_modes=slow_modes,
+            manifold_rate=manifold_rate,
         )
 
     @classmethod
@@ -997,8 +1032,42 @@ class CompositeController(ComputedTorqueController):
         t = np.tanh(q_qs / c)
         return c * t, (1.0 - t * t) * np.einsum("bij,bj->bi", R_a, jerk)
 
+    def slope_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
+        """The fast part (B, n_joints + n_a) [rad/s, m/s] of the slow loop's rates: each joint's previous link's
+        tip-slope rate ``phi'_{i-1}(L)' q_dot_{i-1}``, then the slow modes' rates, high-passed (first order at
+        :attr:`slope_rate_cutoff` = ``sqrt(k_vs * min(fastest_frequency, 0.2 / dt))`` rad/s, a one-sample memory
+        reset by ``episode_start`` or :meth:`reset`).
+
+        Joint i+1's rate carries the mode in which link i's tip turns against the joint with little more than the
+        beam's rotary inertia, and so do link i's slow modes. Fed back through the slow loop's rate gains at the
+        sampling rate it is destabilised, unless the slow model keeps modes and the mode is within what the sampled
+        loop resolves (0.2 rad a period; :attr:`rate_filter` says whether this filter acts). With the filter the
+        slow loop sees the joint's rate plus the slope rate's fast part (in which that mode cancels) and the slow
+        modes' rates less their fast part; the slow parts (the bending that follows the motion) stay. The ablation
+        (:class:`ComputedTorqueController`) keeps the joint's own rate."""
+        start = 0
+        slope = np.zeros_like(parts["e_dot"])
+        for i, link in enumerate(self.model.links[:-1]):
+            slope[:, i + 1] = parts["q_dot"][:, self._q_index[start : start + link.n_modes]] @ link.slope_tip
+            start += link.n_modes
+        rate = np.hstack([slope, parts["q_dot"][:, self._a_cols]])
+        a = 1.0 / (1.0 + self.slope_rate_cutoff * self.dt)
+        mem = self._slope_memory
+        if mem is None or mem[0].shape != rate.shape:
+            out = np.zeros_like(rate)
+        else:
+            prev_in, prev_out, valid = mem
+            out = np.where(valid[:, None], a * (prev_out + rate - prev_in), 0.0)
+        self._slope_pending = (rate.copy(), out.copy(), np.ones(rate.shape[0], dtype=bool))
+        return out
+
     def _arm_components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
+        if self.rate_filter:
+            fast = self.slope_rate_correction(parts)
+            q_dot = parts["q_dot"].copy()
+            q_dot[:, self._a_cols] -= fast[:, self.n_joints :]
+            parts = {**parts, "e_dot": parts["e_dot"] - fast[:, : self.n_joints], "q_dot": q_dot}
         M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
         tau = np.einsum("bij,bj->bi", M, self.law_inputs(parts, h, R_a))
         return tau[:, : self.n_joints], tau[:, self.n_joints :]
@@ -1018,14 +1087,21 @@ class CompositeController(ComputedTorqueController):
             self._ddot_prev = np.full(shape, np.nan)
         if episode_start is not None:
             self._ddot_prev[episode_start] = np.nan
+            mem = self._slope_memory if self.arm else None
+            if mem is not None and mem[2].shape == episode_start.shape:
+                mem[2][episode_start] = False
 
     def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
         col = self.obs_slices["theta_ref_ddot"]
         self._ddot_prev = (obs[:, col] if self.joint_arrays else obs[:, col.start]).copy()
+        if self.arm:
+            self._slope_memory, self._slope_pending = self._slope_pending, None
 
     def reset(self) -> None:
         super().reset()
         self._ddot_prev = None
+        if self.arm:
+            self._slope_memory = self._slope_pending = None
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.arm:
@@ -1047,7 +1123,7 @@ class CompositeController(ComputedTorqueController):
     def __repr__(self) -> str:
         if self.arm:
             fast = f"slow_modes={self.split.slow.tolist()}, fast_design={self.fast_design}, "
-            fast += f"schedule={self.schedule.kind!r}"
+            fast += f"fast_schedule={self.schedule.kind!r}, manifold_rate={self.manifold_rate}"
         else:
             fast = f"fast_gain={self.fast_gain_kind!r}, k_f={np.round(self.k_f, 4).tolist()}"
         return (

@@ -27,13 +27,14 @@ from _record import save  # benchmarks/_record.py: results with the machine and 
 import flexarm_env  # noqa: F401  (registers the envs)
 from baselines.controllers import CompositeController
 from baselines.evaluation import metrics, rollout
-from baselines.singular_perturbation import discretize, fast_subsystem_physical
+from baselines.singular_perturbation import discretize
 
 
 def gain_accuracy(env: gym.Env) -> dict[str, float]:
-    """The table's gains against exact solves between its points, and the closed-loop fast poles with them."""
+    """The table's fast gains against exact solves between its points, and the closed-loop poles of the sampled
+    boundary layer ``y_dd = -H_bb K_b y + H_bt tau_f`` with them (the modes the fast loop does not own stay at 1)."""
     table = CompositeController.for_env(env, fast_schedule="table").schedule
-    model = env.unwrapped.nominal_model
+    mb = table.K_b.size
     worst_gain, worst_pole = 0.0, 0.0
     for a in np.linspace(-np.pi, np.pi, 4 * table.points, endpoint=False):
         theta = np.array([0.0, a])
@@ -41,10 +42,14 @@ def gain_accuracy(env: gym.Env) -> dict[str, float]:
         exact = np.hstack(table.exact_gains(theta))
         K = np.hstack([K_q[0], K_qdot[0]])
         worst_gain = max(worst_gain, float(np.abs(K - exact).max() / np.abs(exact).max()))
-        A, B = fast_subsystem_physical(model, theta)
-        Ad, Bd = discretize(A, B, table.dt)
-        worst_pole = max(worst_pole, float(np.abs(np.linalg.eigvals(Ad - Bd @ K)).max()))
-    return {"table_points": float(table.points), "max_relative_gain_error": worst_gain, "max_pole_radius": worst_pole}
+        blk = table.blocks(theta)
+        A = np.block([[np.zeros((mb, mb)), np.eye(mb)], [-blk.H_bb * table.K_b, np.zeros((mb, mb))]])
+        Ad, Bd = discretize(A, np.vstack([np.zeros((mb, theta.size)), blk.H_bt]), table.dt)
+        z = np.linalg.eigvals(Ad - Bd @ K)
+        owned = 2 * (mb if table.fast.modes is None else table.fast.modes)
+        worst_pole = max(worst_pole, float(np.abs(z[np.argsort(np.abs(np.angle(z)))][:owned]).max()))
+    return {"table_points": float(table.points), "max_relative_gain_error": worst_gain,
+            "max_owned_pole_radius": worst_pole}  # fmt: skip
 
 
 def closed_loops(env: gym.Env) -> dict[str, float]:
@@ -92,8 +97,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     env = gym.make("FlexArm-v0")
     res = gain_accuracy(env)
     print(f"table of {res['table_points']:.0f} elbow angles against exact solves between them: largest relative "
-          f"gain error {res['max_relative_gain_error']:.2e}, largest closed-loop fast pole radius "
-          f"{res['max_pole_radius']:.6f} (stable below 1)")  # fmt: skip
+          f"gain error {res['max_relative_gain_error']:.2e}, largest closed-loop radius of the owned fast modes "
+          f"{res['max_owned_pole_radius']:.6f} (stable below 1)")  # fmt: skip
     res.update(closed_loops(env))
     print(f"{'schedule':<10}{'tracking RMS [rad]':>20}{'vibration RMS [m]':>20}")
     for kind in ("table", "solve"):

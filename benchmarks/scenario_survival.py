@@ -34,14 +34,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plants", type=int, default=10, help="TEST plants per scenario and level (default 10)")
     parser.add_argument("--duration", type=float, default=5.0, help="seconds per episode (default 5)")
     parser.add_argument("--env", choices=ENVS, action="append", help="a robot (default: both)")
+    parser.add_argument("--controller", choices=SURVIVAL_CONTROLLERS, action="append",
+                        help="a controller (default: all of them)")  # fmt: skip
     parser.add_argument("--out", type=Path, help="write the markdown tables here")
     parser.add_argument("--json", type=Path, help="write the record here")
     args = parser.parse_args(argv)
     seeds = list(TEST_SEEDS[: args.plants])
     tables, results, t0 = [], {}, time.perf_counter()
     for env_id in args.env or ENVS:
-        bar = tqdm(total=len(SCENARIOS) * len(LEVELS) * len(SURVIVAL_CONTROLLERS), desc=env_id, unit="run")
-        ends = early_ends(env_id, seeds, duration=args.duration, progress=lambda s, c, bar=bar: bar.update())
+        controllers = tuple(args.controller or SURVIVAL_CONTROLLERS)
+        bar = tqdm(total=len(SCENARIOS) * len(LEVELS) * len(controllers), desc=env_id, unit="run")
+        ends = early_ends(env_id, seeds, duration=args.duration, controllers=controllers,
+                          progress=lambda s, c, bar=bar: bar.update())  # fmt: skip
         bar.close()
         table = survival_markdown(ends)
         print(f"\n{env_id}: early ends of {args.plants} TEST plants, {args.duration:g} s each\n\n{table}\n")

@@ -75,8 +75,9 @@ def test_the_fast_subsystem_is_the_linearised_model_with_the_joints_free(theta2)
 
 
 def test_the_scheduled_gain_is_the_lqr_at_its_grid_points_and_stabilises_between_them():
+    """The paper's design on the arm (a rigid slow model, eq. 20 on the whole boundary layer)."""
     env = gym.make("FlexArm-v0")
-    ctrl = CompositeController.for_env(env)
+    ctrl = CompositeController.for_env(env, slow_modes=0, fast_design=FastDesign(q_potential=10.0, q_kinetic=1.0))
     sch = ctrl.schedule
     assert sch.kind == "table"
     for i in (0, 17, 72, 100):
@@ -99,6 +100,35 @@ def test_the_scheduled_gain_is_the_lqr_at_its_grid_points_and_stabilises_between
         worst = max(worst, np.abs(np.linalg.eigvals(Ad - Bd @ K)).max())
     assert worst < 1.0
     assert mu > 0
+
+
+def test_the_default_fast_loop_damps_the_modes_it_owns_and_is_blind_to_the_others():
+    """The default design on the arm: link 1's first mode in the slow model, the fast LQR owning the boundary
+    layer's lowest mode (link 2's first). Its scheduled gain is the design at the grid points; between them the
+    sampled boundary layer ``y_dd = -H_bb K_b y + H_bt tau_f`` in closed loop has that mode damped (|z| < 1) and
+    the others undamped (|z| = 1 at the grid points: no fast feedback reaches them)."""
+    env = gym.make("FlexArm-v0")
+    sch = CompositeController.for_env(env).schedule
+    assert sch.split.slow.tolist() == [0] and sch.fast.modes == 1
+    for i in (0, 17, 72, 100):
+        K_q, K_qdot = sch.gains(np.array([[0.3, sch.grid[i]]]))
+        direct = sch.design(np.array([0.0, sch.grid[i]]))
+        np.testing.assert_allclose(K_q[0], direct.K_q, rtol=1e-9)
+        np.testing.assert_allclose(K_qdot[0], direct.K_qdot, rtol=1e-9)
+    mb = sch.K_b.size
+    worst_owned, worst_other = 0.0, 0.0
+    for a in np.linspace(-np.pi, np.pi, 721):
+        blk = sch.blocks(np.array([0.0, a]))
+        A = np.block([[np.zeros((mb, mb)), np.eye(mb)], [-blk.H_bb * sch.K_b, np.zeros((mb, mb))]])
+        B = np.vstack([np.zeros((mb, 2)), blk.H_bt])
+        Ad, Bd = discretize(A, B, 1e-3)
+        K_q, K_qdot = sch.gains(np.array([[0.0, a]]))
+        z = np.linalg.eigvals(Ad - Bd @ np.hstack([K_q[0], K_qdot[0]]))
+        z = np.abs(z[np.argsort(np.abs(np.angle(z)))])  # by frequency: the lowest pair is the owned mode
+        worst_owned = max(worst_owned, z[:2].max())
+        worst_other = max(worst_other, np.abs(z[2:] - 1.0).max())
+    assert worst_owned < 1.0 - 1e-4
+    assert worst_other < 1e-4  # 3e-6 measured: between grid points the interpolated gain leaks a little
 
 
 @pytest.mark.parametrize("gravity", [0.0, 9.81])
