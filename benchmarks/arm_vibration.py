@@ -1,6 +1,7 @@
-"""The arm's vibration on fair terms: the composite, computed torque and PD on the nominal two-link arm, measured
-with the metrics of ``baselines.evaluation`` (residual vibration after rest-to-rest moves, closed-loop modal
-damping from a free decay, the deflection beyond the quasi-static one on the default reference).
+"""The arm's vibration on fair terms: the composite, the paper's law on the arm, computed torque and PD on the
+nominal two-link arm, measured with the metrics of ``baselines.evaluation`` (residual vibration after rest-to-rest
+moves, closed-loop modal damping from a free decay, the deflection beyond the quasi-static one on the default
+reference).
 
     PYTHONPATH=. python benchmarks/arm_vibration.py --out docs/results/arm_vibration.md \
         --json docs/results/benchmarks/arm_vibration.json
@@ -27,12 +28,15 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _record import save  # noqa: E402  (benchmarks/_record.py: results with the machine and versions)
 
 import flexarm_env  # noqa: E402, F401  (registers the envs)
-from baselines.controllers import CompositeController, ComputedTorqueController, PDController  # noqa: E402
+from baselines.controllers import CompositeController, ComputedTorqueController, FastDesign, PDController  # noqa: E402
 from baselines.evaluation import closed_loop_modes, deflection_split, metrics, residual_after_move, rollout  # noqa: E402
 
 ENV = "FlexArm-v0"
-CONTROLLERS = {"composite": CompositeController.for_env, "computed torque": ComputedTorqueController.for_env,
-               "PD": PDController.for_env}  # fmt: skip
+PAPER_LAW = {"slow_modes": 0, "fast_design": FastDesign(q_potential=10.0, q_kinetic=1.0), "manifold_rate": False}
+"""The paper's law on the arm: a rigid slow model, eq. 20 on the whole boundary layer (``docs/two_link.md``)."""
+CONTROLLERS = {"composite": CompositeController.for_env,
+               "paper's law": lambda env: CompositeController.for_env(env, **PAPER_LAW),
+               "computed torque": ComputedTorqueController.for_env, "PD": PDController.for_env}  # fmt: skip
 MOVE = ((0.0, 0.5), (0.0, 0.6))  # (from, to) per joint [rad]
 MOVE_START_S = 0.5
 AFTER_MOVE_S = 5.0
@@ -142,6 +146,49 @@ def markdown(res: dict[str, Any], durations: list[float]) -> str:
     return head + "\n".join(rows) + "\n"
 
 
+def _residual(res: dict[str, Any], name: str, d: float) -> float:
+    """The residual RMS [m] after the ``d`` s move (inf if the run ended)."""
+    m = res[name]["moves"].get(str(d))
+    return float("inf") if m is None or m["ended"] else float(m["residual_rms"])
+
+
+def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's targets for the composite against computed torque in the same run: figure, composite, computed
+    torque, target and whether it is met."""
+    c, a = "composite", "computed torque"
+    out = []
+    for d, limit in ((1.0, 5e-3), (2.0, 2.5e-3)):
+        rc, ra = _residual(res, c, d), _residual(res, a, d)
+        out.append({"figure": f"residual after a {d:g} s move [mm]", "composite": 1e3 * rc,
+                    "computed_torque": 1e3 * ra, "target": f"≤ {1e3 * limit:g} mm and ≤ 0.5x CT",
+                    "met": rc <= limit and rc <= 0.5 * ra})  # fmt: skip
+    for key, label, limit, free in (("slow_coupled", "damping of the slow coupled mode", 0.6, 1),
+                                    ("link2", "damping of link 2's first mode", 0.1, 2)):  # fmt: skip
+        mc, ma = res[c]["modes"][key], res[a]["modes"][key]
+        zc = float("nan") if mc is None else mc["damping"]
+        out.append({"figure": f"{label} (ζ; MAC {0.0 if mc is None else mc['macs'][free - 1]:.2f})",
+                    "composite": zc, "computed_torque": float("nan") if ma is None else ma["damping"],
+                    "target": f"≥ {limit:g}", "met": bool(zc >= limit)})  # fmt: skip
+    tc = res[c]["tracking"]["rms_tracking_error_after_1s"]
+    ta = res[a]["tracking"]["rms_tracking_error_after_1s"]
+    out.append({"figure": "tracking RMS on the default reference, t ≥ 1 s [rad]", "composite": tc,
+                "computed_torque": ta, "target": "≤ 1.1x CT", "met": tc <= 1.1 * ta})  # fmt: skip
+    short = min(res[c]["moves"], key=float)
+    m = res[c]["moves"][short]
+    out.append({"figure": f"a {float(short):g} s move: saturated steps (ends early: -1)",
+                "composite": -1 if m["ended"] else m["saturated_steps"],
+                "computed_torque": -1 if res[a]["moves"][short]["ended"] else res[a]["moves"][short]["saturated_steps"],
+                "target": "runs, unsaturated", "met": not m["ended"] and m["saturated_steps"] == 0})  # fmt: skip
+    return out
+
+
+def targets_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = ["| figure | composite | computed torque | target | met |", "|---|---|---|---|---|"]
+    lines += [f"| {r['figure']} | {r['composite']:.3g} | {r['computed_torque']:.3g} | {r['target']} | "
+              f"{'yes' if r['met'] else '**no**'} |" for r in rows]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--durations", type=float, nargs="+", default=[2.0, 1.0, 0.5], help="move lengths [s]")
@@ -149,12 +196,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the record here")
     args = parser.parse_args(argv)
     res = measure(args.durations)
-    table = markdown(res, args.durations)
+    goals = targets(res)
+    table = markdown(res, args.durations) + "\nThe issue's targets, the composite against computed torque:\n\n"
+    table += targets_markdown(goals)
     print(table)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("# The arm's vibration on fair terms (`benchmarks/arm_vibration.py`)\n\n" + table)
-    save(args.json, "arm_vibration", res, args)
+    save(args.json, "arm_vibration", {**res, "targets": goals}, args)
     return 0
 
 
