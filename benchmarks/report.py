@@ -390,6 +390,14 @@ def headline_table() -> str:
                     f"ablation / composite (target ≥ 5) | {r['tracking_ratio']:.2f}×{_met(r, 'tracking_ratio')} / "
                     f"{r['vibration_ratio']:.2f}×{_met(r, 'vibration_ratio')} | "
                     "`flexarm reproduce --env FlexArm-v0` |")  # fmt: skip
+    vib = load("arm_vibration")
+    if vib:
+        goals = {g["figure"]: g for g in vib["results"]["targets"]}
+        cells = [goals[f"residual after a {d} s move [mm]"] for d in ("1", "2")]
+        text = " / ".join(f"{g['composite']:.2f} mm against {g['computed_torque']:.2f}"
+                          f"{' (met)' if g['met'] else ' (**not met**)'}" for g in cells)  # fmt: skip
+        label = "two-link arm: residual vibration 2-5 s after a 1 s / 2 s move, composite against computed torque"
+        rows.append(f"| {label} (target ≤ 5 / 2.5 mm and ≤ 0.5×) | {text} | `benchmarks/arm_vibration.py` |")
     if rob:
         by = {(x["scenario"], x["controller"]): x for x in rob["results"]["rows"]}
         comb, nom = by[("combined", "composite")], by[("nominal", "composite")]
