@@ -283,6 +283,20 @@ def slow_update(slow: np.ndarray, e: Any, acc: Any, alpha: float) -> np.ndarray:
 ALL = slice(None)
 
 
+def _row_memory(base: Any, num: int) -> dict[str, np.ndarray]:
+    """Copies of a controller's per-row memory: its array attributes with one row per batch row (``num``)."""
+    return {k: v.copy() for k, v in vars(base).items() if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == num}
+
+
+def _put_rows_back(base: Any, kept: dict[str, np.ndarray], rows: np.ndarray) -> None:
+    """Write ``kept`` (:func:`_row_memory`) back into ``rows`` of the controller's memory, where it changed."""
+    for name, old in kept.items():
+        now = getattr(base, name, None)
+        if isinstance(now, np.ndarray) and now.shape == old.shape and not np.array_equal(now[rows], old[rows],
+                                                                                         equal_nan=True):  # fmt: skip
+            now[rows] = old[rows]
+
+
 class ResidualFeatures:
     """The residual controller on a batch of envs: base torque, hold, low-passes, slow features, observation.
 
@@ -404,6 +418,7 @@ class ResidualFeatures:
         self.slow = np.zeros((num, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
         self.feat = np.zeros((num, self.n_obs + 1))  # the low-passed (obs, tau_base); unused without the filter
         self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
+        self._pending_rows = np.zeros(num, dtype=bool)  # rows whose stateful base awaits its applied torque
 
     # ------------------------------------------------------------------ steps of an episode
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
@@ -412,20 +427,15 @@ class ResidualFeatures:
         ``_end_step`` follows in :meth:`command`, with the torque applied)."""
         if self.dob is not None or self.stateful:
             arr = np.asarray(obs, dtype=np.float64)
-            if self.stateful and arr.shape[0] != self.num:
-                raise NotImplementedError(
-                    f"a stateful base ({type(self.base).__name__}) steps every row of the batch at once; rows "
-                    "ending their episodes at different steps (terminations in a batched env) are not supported"
-                )
             if self.dob is not None:
                 if start:
                     self.dob.start_rows(arr, rows, self.num)
                 else:
                     self.dob.update(arr, rows=rows)
             if self.stateful:
-                self.base._begin_step(arr, np.ones(self.num, dtype=bool) if start else None)
-                self._pending = arr
-            tau_s, tau_f = self.base._components(arr)
+                tau_s, tau_f = self._stateful_begin(arr, rows, start)
+            else:
+                tau_s, tau_f = self.base._components(arr)
             return np.asarray(self.base.compensated(tau_s, rows) + tau_f, dtype=np.float64).reshape(obs.shape[0])
         if self.observer is None:
             return self.base_torque(obs)
@@ -437,6 +447,42 @@ class ResidualFeatures:
         arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[rows])
         tau_s, tau_f = self.base._components(arr)
         return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
+
+    def _rows_mask(self, rows: Any) -> np.ndarray:
+        mask = np.zeros(self.num, dtype=bool)
+        mask[rows] = True
+        return mask
+
+    def _stateful_begin(self, arr: np.ndarray, rows: Any, start: bool) -> tuple[np.ndarray, np.ndarray]:
+        """A stateful base's ``_begin_step`` and law on ``rows``' new observations ``arr``.
+
+        The base keeps its memory for the whole batch and steps every row at once, so it is given the whole batch
+        (the other rows at their last observation) and the memory of the other rows is put back afterwards: a row
+        that ends its episode restarts alone (``episode_start`` on its rows), and the others do not advance."""
+        mask = self._rows_mask(rows)
+        full = np.asarray(self.obs, dtype=np.float64).copy()
+        full[mask] = arr
+        kept = _row_memory(self.base, self.num) if not mask.all() else None
+        self.base._begin_step(full, mask.copy() if start else None)
+        tau_s, tau_f = self.base._components(full)
+        if kept is not None:
+            _put_rows_back(self.base, kept, ~mask)
+        self._pending = full
+        self._pending_rows |= mask
+        return tau_s[mask], tau_f[mask]
+
+    def _stateful_end(self, rows: Any, tau: np.ndarray) -> None:
+        """A stateful base's ``_end_step`` with the torque applied to ``rows`` [N m] (those that began a step)."""
+        mask = self._rows_mask(rows) & self._pending_rows
+        if self._pending is None or not mask.any():
+            return
+        full_tau = np.zeros(self.num)
+        full_tau[self._rows_mask(rows)] = tau
+        kept = _row_memory(self.base, self.num) if not mask.all() else None
+        self.base._end_step(self._pending, full_tau)
+        if kept is not None:
+            _put_rows_back(self.base, kept, ~mask)
+        self._pending_rows &= ~mask
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
         """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7); an
@@ -496,11 +542,9 @@ class ResidualFeatures:
             self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
         if self.dob is not None:
             self.dob.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
-        if self.stateful and self._pending is not None:
+        if self.stateful:
             # the torque commanded before its float32 rounding, as predict gives the base its own
-            tau = np.clip(self.tau_base[rows] + r, -self.max_torque, self.max_torque)
-            self.base._end_step(self._pending, tau)
-            self._pending = None
+            self._stateful_end(rows, np.clip(self.tau_base[rows] + r, -self.max_torque, self.max_torque))
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:

@@ -218,3 +218,23 @@ def test_sac_trains_through_the_batched_residual_env():
     after = model.predict(obs, deterministic=True)[0]
     assert not np.array_equal(before, after)
     assert not torch.equal(model.actor.mu.weight, torch.zeros_like(model.actor.mu.weight))
+
+
+@pytest.mark.parametrize(
+    "base",
+    [
+        dict(base_adaptive=True),
+        dict(base_adaptive=True, base_disturbance_bandwidth=100.0),
+        dict(base_disturbance_bandwidth=100.0),
+    ],  # fmt: skip
+    ids=["adaptive", "adaptive_dob", "composite_dob"],
+)
+def test_sub_envs_with_a_stateful_base_equal_single_envs_across_restarts(base):
+    """A base with memory (the adaptive composite's RLS estimate and filters, the disturbance observer) restarts
+    per row: a row that terminates inside a hold starts its next episode with a fresh base while the other rows
+    keep theirs, and every row equals a single env (seed + i) decision for decision."""
+    kw = dict(scenario="combined", randomize=True, max_tracking_error=0.2, scale=300.0, slow_time_constant=0.3,
+              residual_time_constant=0.01, duration=0.537, **base)  # fmt: skip
+    worst, counts = _compare(kw, n=4, decisions=150)
+    assert counts["terminated"] >= 3 and counts["truncated"] >= 3
+    assert worst <= 1e-6
