@@ -21,6 +21,30 @@ def test_shipped_yaml_files_load():
         assert cfg.net_arch == (64, 64)
 
 
+def _subset_differences(documented, loaded, path=""):
+    """The keys of ``documented`` whose value differs from ``loaded``'s (nested mappings compared key by key)."""
+    if isinstance(documented, dict):
+        return [d for k, v in documented.items() for d in _subset_differences(v, loaded.get(k), f"{path}.{k}")]
+    return [] if documented == loaded else [f"{path}: documented {documented!r}, loaded {loaded!r}"]
+
+
+def test_default_config_equals_the_documented_recipe():
+    """docs/residual_rl.md's default-recipe block is what `flexarm train --seed S` loads (sac.yml, no overrides)."""
+    from pathlib import Path
+
+    import yaml
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "residual_rl.md").read_text()
+    block = text.split("<!-- default-recipe -->", 1)[1].split("```yaml", 1)[1].split("```", 1)[0]
+    documented = yaml.safe_load(block)
+    loaded = load_config("sac").to_dict()
+    assert len(documented["env"]) >= 15 and len(documented["hyperparams"]) >= 9  # the block states the recipe
+    assert _subset_differences(documented, loaded) == []
+    # the settings the recipe chose on VAL: the composite_dob base with the vibration priced
+    assert loaded["env"]["base_disturbance_bandwidth"] == 100.0 and not loaded["env"]["base_adaptive"]
+    assert loaded["env"]["vibration_hp_penalty"] == 3000.0
+
+
 def test_unknown_key_is_named():
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['lerning_rate'\]; valid keys: .*learning_rate"):
         build_config("sac", {"lerning_rate": 1e-3})
@@ -152,6 +176,8 @@ def test_cli_train_subcommand(tmp_path):
 
     cfg = yaml.safe_load(open(tmp_path / "r" / "config.yml"))
     assert cfg["env"]["scale"] == 30.0 and cfg["n_envs"] == 2 and cfg["seed"] == 1
+    card = (tmp_path / "r" / "model_card.md").read_text()  # the model card: command, VAL figure, settings
+    assert "training seed 1" in card and "VAL (5 validation plants, VAL_SEEDS[:5])" in card and "scale 30.0" in card
     assert main(["train", "--algo", "sac", "--out", str(tmp_path / "x"), "--set", "bogus=1"]) == 2
 
 

@@ -25,6 +25,10 @@ FlexLinkResidual-v0:
     slow_time_constant: 0.5   # s: adds the low-passed e and e theta_d_ddot (memory the MLP lacks)
     nominal_fraction: 0.5     # half of the training episodes on the nominal plant (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
+    base_disturbance_bandwidth: 100.0  # rad/s: the base is the composite with the hub disturbance observer
+                              # (composite_dob); chosen on VAL_SEEDS[:20] over the composite and adaptive_dob
+    vibration_hp_penalty: 3000.0  # 1/m^2: - 3000 sum w_hp^2, the tip deflection high-passed at 3 Hz from 0.5 s
+                              # (the vibration metric's filter); 10000 and 30000 tracked far worse on VAL
   callback:                   # agents.zoo.ResidualStart runs flexarm train's start under rl-zoo3 too
     - agents.zoo.ResidualStart:
         zero_init: true             # the initial deterministic policy is a = 0: the composite controller
