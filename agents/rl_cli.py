@@ -293,7 +293,8 @@ def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
 
 
 def _print_val(out: str | Path, progress: bool) -> None:
-    """The final policy's validation figure, beside the composite's on the same plants."""
+    """The final policy's validation figure, beside the composite's on the same plants; then the run's model card."""
+    from agents.model_card import write_model_card
     from agents.train import val_summary
 
     v = val_summary(out, progress=progress)
@@ -304,6 +305,7 @@ def _print_val(out: str | Path, progress: bool) -> None:
         f"VAL ({n} validation plants, VAL_SEEDS[:{n}]), RMS tracking error after 1 s: the policy {v['policy']:.5f} "
         f"rad, {lower_than(v['policy'], v['composite'])} ({v['composite']:.5f} rad, the composite alone)"
     )
+    print(f"wrote {write_model_card(out, v)}")
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -254,7 +254,8 @@ def _versions() -> dict[str, str]:
 
 # what a run writes; overwrite=True deletes these (and only these) from the folder, with any scratch file but the lock
 RUN_ARTEFACTS = ("config.yml", "run.json", "policy.json", "policy.pt", "best_policy.json", "best_policy.pt",
-                 "model.zip", "best_model.zip", "evaluations.npz", "vecnormalize.pkl", "checkpoints", "tb")  # fmt: skip
+                 "model.zip", "best_model.zip", "evaluations.npz", "vecnormalize.pkl", "checkpoints", "tb",
+                 "model_card.md")  # fmt: skip
 # what run.json says of each file, for those that exist at the end
 _FILE_NOTES = {
     "policy.json": "the final policy (safe format: JSON + policy.pt, nothing pickled)",
