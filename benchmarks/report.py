@@ -69,6 +69,11 @@ BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
         _script("test_tier"),
         False,
     ),  # fmt: skip
+    "residual_seeds": (
+        "Ten training seeds of the default recipe on the 50 headline plants (`benchmarks/residual_seeds.py`)",
+        _script("residual_seeds", "--out", str(ROOT / "runs" / "residual_seeds")),
+        False,
+    ),  # fmt: skip
 }
 
 # the benchmarks report.py does not run; their own scripts print their figures
@@ -277,6 +282,18 @@ def _rows_train_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
          f"{m['val_error']:.4f} (the composite alone {r['composite_val_error']:.4f})",
          "no worse than the recipe it replaced (CHANGELOG)"),
     ]  # fmt: skip
+
+
+def _rows_residual_seeds(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    nmpc_cut, nmpc_vib = r["nmpc"][0], r["nmpc"][1]
+    rows = [(f"{Path(x['run']).name}: cut / vibration ratio / early ends / nominal cut / 1.5 Hz sine cut / "
+             "Pareto vs the NMPC / training s",
+             f"{100 * x['cut']:.1f} % / {x['vibration']:.2f} / {x['early_ends']} / {100 * x['nominal_cut']:+.1f} % / "
+             f"{100 * x['faster'][0]:.1f} % / {'yes' if x['cut'] >= nmpc_cut and x['vibration'] <= nmpc_vib else 'no'}"
+             f" / {x['seconds']:.0f}",
+             "≥ 55 % / ≤ 1.2 / 0 / ≥ 0 / ≥ 50 % / yes / ≤ 60") for x in r["runs"]]  # fmt: skip
+    return rows + [("over the seeds", r["checks"][0], "mean ≥ 65 %, std ≤ 3 points")] + [
+        (line[2:].rsplit(": ", 1)[0], line.rsplit(": ", 1)[1], "") for line in r["checks"][1:]]  # fmt: skip
 
 
 def _rows_test_tier(r: dict[str, Any]) -> list[tuple[str, str, str]]:
