@@ -236,14 +236,28 @@ def test_residual_env_on_the_adaptive_base_with_zero_action_is_the_controller_bi
     assert _features(renv).stateful
 
 
-def test_a_stateful_base_refuses_rows_stepping_apart():
+def test_a_stateful_base_steps_rows_apart():
+    """Rows of a batch stepping apart: the row that steps advances its base's memory as a batch of one would, and
+    the row that does not keeps its memory exactly."""
     from agents.features import ResidualConfig, ResidualFeatures
 
     env = gym.make("FlexLink-v0", scenario="combined", randomize=True)
     f = ResidualFeatures(env, ResidualConfig(base_adaptive=True))
+    one = ResidualFeatures(env, ResidualConfig(base_adaptive=True))
     obs, _ = env.reset(seed=1)
     f.start(np.stack([obs, obs]))
-    with pytest.raises(NotImplementedError, match="every row"):
+    one.start(np.asarray(obs)[None, :])
+    for _ in range(3):
+        f.command(np.array([0]))
+        act = one.command()
+        obs, *_ = env.step(act[0])
+        kept = f.base._u[1].copy(), f.base.estimate[1].copy(), f.base._P[1].copy()
         f.observe(np.asarray(obs)[None, :], rows=np.array([0]))
+        one.observe(np.asarray(obs)[None, :])
+        np.testing.assert_array_equal(f.base._u[1], kept[0])
+        np.testing.assert_array_equal(f.base.estimate[1], kept[1])
+        np.testing.assert_array_equal(f.base._P[1], kept[2])
+        np.testing.assert_allclose(f.base.estimate[0], one.base.estimate[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(f.tau_base[0], one.tau_base[0], rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="base_adaptive"):
         ResidualFeatures(env, ResidualConfig(base_adaptive=True), base=None)
