@@ -62,7 +62,7 @@ def move_figures(make: Any, duration: float) -> dict[str, float]:
 
 
 def mode_figures(make: Any) -> dict[str, Any]:
-    """The closed loop's modes at rest, and the two the issue names: the slowest one most like the first free-joint
+    """The closed loop's modes at rest, and the two the targets name: the slowest one most like the first free-joint
     mode (the slow coupled mode) and the one most like the second (link 2's first: the largest modal assurance
     criterion against it, whatever mode it is most like)."""
     modes = closed_loop_modes(ENV, make, [0.0, 0.0])
@@ -153,7 +153,7 @@ def _residual(res: dict[str, Any], name: str, d: float) -> float:
 
 
 def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's targets for the composite against computed torque in the same run: figure, composite, computed
+    """The design targets for the composite against computed torque in the same run: figure, composite, computed
     torque, target and whether it is met."""
     c, a = "composite", "computed torque"
     out = []
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     res = measure(args.durations)
     goals = targets(res)
-    table = markdown(res, args.durations) + "\nThe issue's targets, the composite against computed torque:\n\n"
+    table = markdown(res, args.durations) + "\nThe design targets, the composite against computed torque:\n\n"
     table += targets_markdown(goals)
     print(table)
     if args.out:
