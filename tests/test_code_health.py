@@ -1,5 +1,6 @@
-"""Code-health rules for the agents package's training, files and command line: no function over 60
-lines, only the command line prints, the library never switches the matplotlib backend."""
+"""Code-health rules: no function over 60 lines in any source file (numba-compiled kernels exempt), and for the
+agents package's training, files and command line, only the command line prints and the library never switches
+the matplotlib backend."""
 
 from __future__ import annotations
 
@@ -14,16 +15,53 @@ OWNED = ["agents/cli.py", "agents/cli_common.py", "agents/rl_cli.py", "agents/mo
          "agents/shaping.py", "agents/policy.py", "agents/files.py", "agents/checkpoint.py", "agents/state_tree.py",
          "flexarm_env/validate.py"]  # fmt: skip
 CLI = {"agents/cli.py", "agents/cli_common.py", "agents/rl_cli.py"}
+PACKAGES = ["flexarm_env", "baselines", "agents", "benchmarks", "examples"]
+SOURCES = sorted(str(p.relative_to(ROOT)) for d in PACKAGES for p in (ROOT / d).rglob("*.py"))
+# Decorators under which numba compiles a function (numba's own and flexarm_env.kernels' wrappers of them): a
+# compiled kernel is one flat loop by design, so the length rule does not apply to it.
+COMPILE_DECORATORS = {"njit", "jit", "_jit", "_internal", "intrinsic", "generated_jit", "vectorize", "guvectorize",
+                      "cfunc", "stencil"}  # fmt: skip
+MAX_LINES = 60
+# TEMPORARY: files another engineer is editing right now and that still hold a function over 60 lines. Their
+# length test is expected to fail until that work lands; the lead empties this set after merging it.
+PENDING = {"agents/features.py", "agents/residual_vector.py"}
 
 
 def _tree(name: str) -> ast.Module:
     return ast.parse((ROOT / name).read_text())
 
 
-@pytest.mark.parametrize("name", OWNED)
+def _decorator_name(node: ast.expr) -> str:
+    """The bare name of a decorator: `numba.njit(cache=True)` -> "njit"."""
+    if isinstance(node, ast.Call):
+        node = node.func
+    return node.attr if isinstance(node, ast.Attribute) else getattr(node, "id", "")
+
+
+def _is_compiled(node: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
+    return any(_decorator_name(d) in COMPILE_DECORATORS for d in node.decorator_list)
+
+
+def _long_functions(tree: ast.Module) -> list[str]:
+    return [f"{n.name} (line {n.lineno}, {n.end_lineno - n.lineno + 1} lines)" for n in ast.walk(tree)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and not _is_compiled(n)
+            and n.end_lineno - n.lineno + 1 > MAX_LINES]  # fmt: skip
+
+
+def test_the_length_rule_sees_every_package():
+    assert {"flexarm_env/kernels.py", "baselines/controllers.py", "benchmarks/competitors.py"} <= set(SOURCES)
+    assert PENDING <= set(SOURCES), "PENDING names a file that no longer exists: remove it"
+
+
+def test_the_length_rule_exempts_only_compiled_kernels():
+    tree = ast.parse("@_internal\ndef k():\n" + "    x = 1\n" * 70 + "\ndef f():\n" + "    x = 1\n" * 70)
+    assert _long_functions(tree) == ["f (line 74, 71 lines)"]
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="PENDING: being edited"))
+                                  if n in PENDING else n for n in SOURCES])  # fmt: skip
 def test_no_function_is_over_60_lines(name):
-    long = [f"{n.name} ({n.end_lineno - n.lineno + 1} lines)" for n in ast.walk(_tree(name))
-            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 60]  # fmt: skip
+    long = _long_functions(_tree(name))
     assert not long, long
 
 
