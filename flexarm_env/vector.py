@@ -139,17 +139,7 @@ class ArmVectorEnvBase(VectorEnv):
     ) -> None:
         if isinstance(max_episode_steps, str) and max_episode_steps == "default":
             max_episode_steps = self.default_episode_steps
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
-        if max_episode_steps is not None and (
-            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer))
-            or max_episode_steps < 1
-        ):  # fmt: skip
-            raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
-        if parallel is not None and not isinstance(parallel, (bool, np.bool_)):
-            raise TypeError(f"parallel must be True, False or None (measure), got {parallel!r}")
+        self._check_arguments(num_envs, max_episode_steps, render_mode, parallel)
         self.task = task = self._make_task(env_kwargs)  # the same task (and validation) as the single env
         self.num_envs = int(num_envs)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
@@ -190,6 +180,23 @@ class ArmVectorEnvBase(VectorEnv):
         self._rngs: list[np.random.Generator] = []
         self._episode_plants = [task.plant] * N
         self._needs_reset = True
+        self._init_info_tables(task, N)
+
+    def _check_arguments(self, num_envs: Any, max_episode_steps: Any, render_mode: Any, parallel: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer))
+            or max_episode_steps < 1
+        ):  # fmt: skip
+            raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
+        if parallel is not None and not isinstance(parallel, (bool, np.bool_)):
+            raise TypeError(f"parallel must be True, False or None (measure), got {parallel!r}")
+
+    def _init_info_tables(self, task, N: int) -> None:
+        """The rows each step's info reads, and the read-only arrays every step's info shares."""
         self._info_builder = builder = InfoBuilder(task)
         self._info_items = tuple(zip(builder.float_keys, builder.float_rows, strict=True))
         self._info_arrays = tuple(zip(builder.array_keys, builder.array_rows, strict=True))
@@ -311,23 +318,8 @@ class ArmVectorEnvBase(VectorEnv):
         a = check_action(actions, (self.num_envs, self.n_joints))
         task, bufs, inputs = self.task, self._bufs, self._inputs
         N = self.num_envs
-        action_row = self._action_rows
-        inputs[action_row] = a.T
-        held = None
-        if frozen is not None:
-            frozen = np.asarray(frozen, dtype=bool)
-            if frozen.shape != (N,):
-                raise ValueError(f"frozen must be a bool mask of shape ({N},), got {frozen.shape}")
-            if frozen.any():
-                held = np.flatnonzero(frozen)
-                inputs[action_row, held] = 0.0
+        held, done = self._write_step_inputs(a, frozen)
         any_done = self._any_done
-        if any_done:
-            done = self._prev_done if held is None else self._prev_done & ~frozen
-            inputs[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
-        if task.callable_reference:
-            for c in range(N):
-                task.write_reference_inputs(inputs, c, (bufs.ints[self._k_row, c] + 1.0) * self.dt)
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = Buffers(np.empty_like(bufs.work), np.empty_like(bufs.ints), np.empty_like(bufs.hist),
                       np.empty_like(bufs.obuf))  # fmt: skip
@@ -344,24 +336,58 @@ class ArmVectorEnvBase(VectorEnv):
             n_term = int(np.count_nonzero(new.ints[self._term_row]))
         self._bufs, self._obs = new, obs
         terminated = new.ints[self._term_row] != 0 if n_term > 0 else np.zeros(N, dtype=bool)
-        # every k grows by one per step: the earliest truncation is known without looking at each k
-        any_truncated = False
-        if self.max_episode_steps is not None:
-            self._k_bound += 1
-            any_truncated = self._k_bound >= self.max_episode_steps
-        if any_truncated:
-            k = new.ints[self._k_row]
-            truncated = k >= self.max_episode_steps
-            going_on = k[~truncated]
-            self._k_bound = int(going_on.max()) if going_on.size else 0
-        else:
-            truncated = np.zeros(N, dtype=bool)
+        truncated, any_truncated = self._truncation(new.ints[self._k_row])
         reward = new.work[self._reward_row].copy()
         if held is not None:
             pending = self._prev_done[held]
             terminated[held] = truncated[held] = False
             reward[held] = 0.0
             any_done = any_done and bool(done.any())
+        else:
+            pending = None
+        info = self._finish_step(terminated, truncated, reward, held, done, pending, any_done, n_term, any_truncated)
+        return obs.T, reward, terminated, truncated, info
+
+    def _write_step_inputs(self, a: np.ndarray, frozen: np.ndarray | None):
+        """Write the step's inputs (actions, reference); return the frozen columns (or None) and the mask of the
+        sub-envs reset in this step (None when none of them ended in the last step)."""
+        task, bufs, inputs = self.task, self._bufs, self._inputs
+        N = self.num_envs
+        action_row = self._action_rows
+        inputs[action_row] = a.T
+        held = done = None
+        if frozen is not None:
+            frozen = np.asarray(frozen, dtype=bool)
+            if frozen.shape != (N,):
+                raise ValueError(f"frozen must be a bool mask of shape ({N},), got {frozen.shape}")
+            if frozen.any():
+                held = np.flatnonzero(frozen)
+                inputs[action_row, held] = 0.0
+        if self._any_done:
+            done = self._prev_done if held is None else self._prev_done & ~frozen
+            inputs[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
+        if task.callable_reference:
+            for c in range(N):
+                task.write_reference_inputs(inputs, c, (bufs.ints[self._k_row, c] + 1.0) * self.dt)
+        return held, done
+
+    def _truncation(self, k: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The truncated flags of the step counters ``k``, and whether any is set."""
+        # every k grows by one per step: the earliest truncation is known without looking at each k
+        any_truncated = False
+        if self.max_episode_steps is not None:
+            self._k_bound += 1
+            any_truncated = self._k_bound >= self.max_episode_steps
+        if any_truncated:
+            truncated = k >= self.max_episode_steps
+            going_on = k[~truncated]
+            self._k_bound = int(going_on.max()) if going_on.size else 0
+        else:
+            truncated = np.zeros(self.num_envs, dtype=bool)
+        return truncated, any_truncated
+
+    def _finish_step(self, terminated, truncated, reward, held, done, pending, any_done, n_term, any_truncated):
+        """Autoreset the sub-envs that ended in the last step, keep the flags for the next, and build the info."""
         if any_done:
             cols = np.flatnonzero(done)
             self._reset_columns(cols, None)
@@ -383,7 +409,7 @@ class ArmVectorEnvBase(VectorEnv):
                 self._prev_done = terminated | truncated
                 self._any_done = bool(self._prev_done.any())
             info = self._batched_info(diverged=terminated, n_diverged=n_term)
-        return obs.T, reward, terminated, truncated, info
+        return info
 
     def _batched_info(self, diverged: np.ndarray | None = None, n_diverged: int = 0) -> dict[str, Any]:
         """Views of the current buffers, which are never written again once handed out.
