@@ -233,7 +233,13 @@ def render_frame(
     if tip_slope is not None:
         tip_slope = _check_finite(tip_slope, "tip_slope")
     beam = _check_beam(beam_xy_local)
+    return _rasterise_frame(theta, beam, theta_ref, length, width, height, tip_slope)
 
+
+def _rasterise_frame(
+    theta: float, beam: np.ndarray, theta_ref: float, length: float, width: int, height: int, tip_slope: float | None
+) -> np.ndarray:
+    """:func:`render_frame` on checked arguments."""
     size = min(width, height)
     scale = size / (2.0 * _VIEW_RADIUS_FACTOR * length)  # pixels per metre
     cu, cv = width / 2.0, height / 2.0
