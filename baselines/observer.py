@@ -110,6 +110,28 @@ class RowObserver:
         self.restart(data, rows)
 
 
+def _measurement_std(sensor: SensorSpec | None, measurement_std: Any) -> np.ndarray:
+    """The standard deviations (4,) of the sensor channels: given, or from the sensor's specification (a
+    quantisation as uniform noise), floored at ``MEASUREMENT_STD_FLOOR``."""
+    if measurement_std is None:
+        sensor = SensorSpec() if sensor is None else sensor
+        if not isinstance(sensor, SensorSpec):
+            raise TypeError(f"sensor must be a SensorSpec, got {type(sensor).__name__}")
+        enc = 0.0 if sensor.encoder_counts == 0 else 2.0 * np.pi / sensor.encoder_counts
+        var = np.array([
+            sensor.angle_noise_std**2 + enc**2 / 12.0,
+            sensor.rate_noise_std**2,
+            sensor.moment_noise_std**2 + sensor.moment_resolution**2 / 12.0,
+            sensor.acceleration_noise_std**2 + sensor.acceleration_resolution**2 / 12.0,
+        ])  # fmt: skip
+        return np.sqrt(np.maximum(var, np.square(MEASUREMENT_STD_FLOOR)))
+    std = np.asarray([check_real(f"measurement_std[{i}]", v, positive=True)
+                      for i, v in enumerate(np.atleast_1d(measurement_std))])  # fmt: skip
+    if std.shape != (4,):
+        raise ValueError(f"measurement_std must have 4 entries {SENSOR_CHANNELS}, got {std.shape[0]}")
+    return std
+
+
 class KalmanObserver(RowObserver):
     """The stationary Kalman filter of the nominal model on the sensor channels (see the module docstring).
 
@@ -160,24 +182,7 @@ class KalmanObserver(RowObserver):
         n = model.n_modes
         self.n_modes = n
         self.nx = 2 * n + 2  # the estimated state [theta, q, theta_dot, q_dot] (then the torque offset, if any)
-        if measurement_std is None:
-            sensor = SensorSpec() if sensor is None else sensor
-            if not isinstance(sensor, SensorSpec):
-                raise TypeError(f"sensor must be a SensorSpec, got {type(sensor).__name__}")
-            enc = 0.0 if sensor.encoder_counts == 0 else 2.0 * np.pi / sensor.encoder_counts
-            var = np.array([
-                sensor.angle_noise_std**2 + enc**2 / 12.0,
-                sensor.rate_noise_std**2,
-                sensor.moment_noise_std**2 + sensor.moment_resolution**2 / 12.0,
-                sensor.acceleration_noise_std**2 + sensor.acceleration_resolution**2 / 12.0,
-            ])  # fmt: skip
-            std = np.sqrt(np.maximum(var, np.square(MEASUREMENT_STD_FLOOR)))
-        else:
-            std = np.asarray([check_real(f"measurement_std[{i}]", v, positive=True)
-                              for i, v in enumerate(np.atleast_1d(measurement_std))])  # fmt: skip
-            if std.shape != (4,):
-                raise ValueError(f"measurement_std must have 4 entries {SENSOR_CHANNELS}, got {std.shape[0]}")
-        self.measurement_std = std
+        self.measurement_std = std = _measurement_std(sensor, measurement_std)
         s_tau = check_real("torque_noise_std", torque_noise_std, nonnegative=True)
         s_q = check_real("modal_noise_std", modal_noise_std, nonnegative=True)
         s_qd = check_real("modal_rate_noise_std", modal_rate_noise_std, nonnegative=True)
