@@ -253,6 +253,11 @@ class AdaptiveCompositeController(CompositeController):
         self.estimator = cfg
         self.compensate_friction = bool(compensate_friction)
         self.schedule = schedule
+        self._design_payload_grid(model, max_torque, dt, cfg)
+        self._init_estimator(model, cfg)
+
+    def _design_payload_grid(self, model: ModalModel, max_torque: float, dt: float, cfg: EstimatorConfig) -> None:
+        """The composite designs on the payload grid (in the nominal basis) and the estimate's bounds."""
         p = model.params
         # J(m) = J_nom + (m - m_nom) dJ/dm, the payload inertia scaled with the mass
         self.dJ_dm = p.length**2 + (p.payload_inertia / p.payload_mass if p.payload_mass > 0.0 else 0.0)
@@ -274,6 +279,9 @@ class AdaptiveCompositeController(CompositeController):
         self.bounds_low = np.array([J_lo - cfg.hub_tolerance * p.hub_inertia, 0.0, 0.0, -cfg.max_bias])
         self.bounds_high = np.array([J_hi + cfg.hub_tolerance * p.hub_inertia, cfg.max_friction, cfg.max_friction,
                                      cfg.max_bias])  # fmt: skip
+
+    def _init_estimator(self, model: ModalModel, cfg: EstimatorConfig) -> None:
+        """The estimator's prior, forgetting factor and hub filter; its per-row state is made at the first predict."""
         self._p0 = np.array([model.J, 0.0, 0.0, 0.0])
         self._S = np.array(cfg.initial_std)
         self._P0 = np.diag((self._S / cfg.noise_std) ** 2)
