@@ -122,10 +122,7 @@ def summarise(rows: dict[str, list[dict[str, float]]], base: str = "composite", 
 
 def main(argv: list[str] | None = None) -> int:
     import flexarm_env
-    from baselines.competitors import ILC_GAIN_FRACTION, learn_ilc
-    from baselines.controllers import CompositeController, TrueModelComposite
-    from baselines.evaluation import rollout
-    from baselines.reproduce import fast_on_deviation_variant, make_env
+    from baselines.controllers import TrueModelComposite
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--split", choices=("val", "test"), default="val")
@@ -147,9 +144,42 @@ def main(argv: list[str] | None = None) -> int:
         nominal[name] = run_single(f, [0], scenario="nominal", observation=obs)[0][KEY]
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
 
+    ilc_choice = _ilc_rows(args.split, seeds, rows, nominal)
+    print(f"ilc: {time.perf_counter() - start:.0f} s", flush=True)
+    rows["oracle_true_model (not deployable)"] = run_single(
+        TrueModelComposite, seeds, scenario="combined", randomize=True
+    )
+    nominal["oracle_true_model (not deployable)"] = nominal["composite"]
+
+    summary = summarise(rows)
+    for name in summary:
+        summary[name]["nominal_cut"] = 1.0 - nominal[name] / nominal["composite"]  # + is a lower error
+    paper_row = _paper_row()
+    lines = _table_lines(args.split, seeds, summary, paper_row)
+    (out / "competitors.md").write_text("\n".join(lines) + "\n")
+    (out / "competitors.json").write_text(
+        json.dumps(
+            {"split": args.split, "seeds": seeds, "summary": summary, "paper_experiment": paper_row,
+             "ilc": ilc_choice, "per_plant": rows},
+            indent=1,
+        )
+    )  # fmt: skip
+    plot(summary, out / "competitors.png")
+    print("\n".join(lines))
+    print(f"wrote {out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def _ilc_rows(
+    split: str, seeds: list[int], rows: dict[str, list[dict[str, float]]], nominal: dict[str, float]
+) -> dict[str, Any]:
+    """Add the ILC rows (every gain on VAL, the chosen gain on TEST) to ``rows`` and ``nominal``; return the
+    choice (TEST) or an empty dict (VAL)."""
+    from baselines.competitors import ILC_GAIN_FRACTION, learn_ilc
+
     budget = residual_episode_budget()
     ilc_choice = {}
-    if args.split == "val":
+    if split == "val":
         for g in ILC_GAINS:
             ilc = learn_ilc(budget, gain_fraction=g)
             key = f"ilc_train_plants_g{g}"
@@ -161,25 +191,28 @@ def main(argv: list[str] | None = None) -> int:
         rows["ilc_train_plants"] = run_single(lambda env: ilc, seeds, scenario="combined", randomize=True)
         nominal["ilc_train_plants"] = run_single(lambda env: ilc, [0], scenario="nominal")[0][KEY]
         ilc_choice = {"learning_gain_fraction": g, "episodes": budget, "trials": 4 * budget}
-    print(f"ilc: {time.perf_counter() - start:.0f} s", flush=True)
-    rows["oracle_true_model (not deployable)"] = run_single(
-        TrueModelComposite, seeds, scenario="combined", randomize=True
-    )
-    nominal["oracle_true_model (not deployable)"] = nominal["composite"]
+    return ilc_choice
 
-    summary = summarise(rows)
-    for name in summary:
-        summary[name]["nominal_cut"] = 1.0 - nominal[name] / nominal["composite"]  # + is a lower error
+
+def _paper_row() -> dict[str, float]:
+    """The paper's experiment (nominal plant): the composite against its fast loop on manifold deviations."""
+    from baselines.controllers import CompositeController
+    from baselines.evaluation import rollout
+    from baselines.reproduce import fast_on_deviation_variant, make_env
+
     env = make_env()
     paper = fast_on_deviation_variant(env, rollout(env, CompositeController.for_env(env)))
-    paper_row = {
+    return {
         "composite_steady_error_swing": paper["composite_steady_error_swing"],
         "fast_on_deviation_steady_error_swing": paper["composite_fast_on_deviation"]["steady_error_swing"],
         "fast_on_deviation_rms_after_1s": paper["composite_fast_on_deviation"][KEY],
     }
 
+
+def _table_lines(split: str, seeds: list[int], summary: dict[str, Any], paper_row: dict[str, float]) -> list[str]:
+    """competitors.md: the table of the controllers and the paper experiment's line."""
     lines = [
-        f"Split: {args.split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised.",
+        f"Split: {split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised.",
         "",
         "| controller | tracking RMS [rad] | cut (mean) [95 % CI] | cut (IQM) | vibration ratio | no-harm | "
         "nominal plant: cut |",
@@ -199,18 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{paper_row['fast_on_deviation_steady_error_swing']:.4f} rad (RMS after 1 s "
         f"{paper_row['fast_on_deviation_rms_after_1s']:.4f} rad).",
     ]
-    (out / "competitors.md").write_text("\n".join(lines) + "\n")
-    (out / "competitors.json").write_text(
-        json.dumps(
-            {"split": args.split, "seeds": seeds, "summary": summary, "paper_experiment": paper_row,
-             "ilc": ilc_choice, "per_plant": rows},
-            indent=1,
-        )
-    )  # fmt: skip
-    plot(summary, out / "competitors.png")
-    print("\n".join(lines))
-    print(f"wrote {out} in {time.perf_counter() - start:.0f} s")
-    return 0
+    return lines
 
 
 def plot(summary: dict[str, Any], path: Path) -> None:
