@@ -72,7 +72,14 @@ def main() -> None:
             points.append((1.0 - r[:, 0].mean() / base[:, 0].mean(), r[:, 1].mean() / base[:, 1].mean(), path,
                            "residual"))  # fmt: skip
 
-    print(f"\npaper's composite on {len(seeds)} plants: RMS error {base[:, 0].mean():.4f} rad, "
+    _print_points(base, len(seeds), points)
+    if args.plot:
+        _plot(points, len(seeds), args.plot)
+
+
+def _print_points(base: np.ndarray, n_plants: int, points: list[tuple[float, float, str, str]]) -> None:
+    """The table of every design's cut and vibration ratio, the trade-off front and the best point at a 50 % cut."""
+    print(f"\npaper's composite on {n_plants} plants: RMS error {base[:, 0].mean():.4f} rad, "
           f"vibration {1e3 * base[:, 1].mean():.2f} mm")  # fmt: skip
     print(f"{'kind':14s} {'design':52s} {'cut':>7s} {'vibration':>9s}")
     for cut, vib, label, kind in points:
@@ -88,31 +95,33 @@ def main() -> None:
     else:
         print("\nno point reaches a 50 % cut")
 
-    if args.plot:
-        import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+def _plot(points: list[tuple[float, float, str, str]], n_plants: int, path: str) -> None:
+    """A scatter plot (PNG) of the points' cut against vibration."""
+    import matplotlib
 
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for kind, marker in (("nominal model", "o"), ("true model", "s"), ("residual", "*")):
-            pts = np.array([(c, v) for c, v, _, k in points if k == kind])
-            if pts.size:
-                ax.scatter(100 * pts[:, 0], pts[:, 1], marker=marker, s=90 if kind == "residual" else 30,
-                           label=f"composite, {kind}" if kind != "residual" else "residual SAC")  # fmt: skip
-        ax.axhline(1.0, color="k", lw=0.8, ls="--")
-        ax.axvline(50.0, color="k", lw=0.8, ls=":")
-        ax.scatter([0.0], [1.0], color="k", marker="x", label="paper's composite")
-        ax.set_xlabel("tracking-error cut vs the paper's composite [%]")
-        ax.set_ylabel("vibration / composite's")
-        ax.set_yscale("log")
-        ax.set_xlim(-50, 100)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_title(f"combined, {len(seeds)} randomised test plants: the issue's target is the lower right")
-        fig.tight_layout()
-        fig.savefig(args.plot, dpi=120)
-        print("wrote", args.plot)
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for kind, marker in (("nominal model", "o"), ("true model", "s"), ("residual", "*")):
+        pts = np.array([(c, v) for c, v, _, k in points if k == kind])
+        if pts.size:
+            ax.scatter(100 * pts[:, 0], pts[:, 1], marker=marker, s=90 if kind == "residual" else 30,
+                       label=f"composite, {kind}" if kind != "residual" else "residual SAC")  # fmt: skip
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.axvline(50.0, color="k", lw=0.8, ls=":")
+    ax.scatter([0.0], [1.0], color="k", marker="x", label="paper's composite")
+    ax.set_xlabel("tracking-error cut vs the paper's composite [%]")
+    ax.set_ylabel("vibration / composite's")
+    ax.set_yscale("log")
+    ax.set_xlim(-50, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"combined, {n_plants} randomised test plants: the issue's target is the lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print("wrote", path)
 
 
 if __name__ == "__main__":
