@@ -69,8 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import flexarm_env
-    from baselines.competitors import COMPETITORS, NMPC_OPTIONS
-    from baselines.nmpc import NMPCController, NMPCWeights
+    from baselines.competitors import COMPETITORS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=5.0, help="episode length [s] (default 5)")
@@ -103,7 +102,21 @@ def main(argv: list[str] | None = None) -> int:
     print("| solver | solve median / p95 / max [ms] | iterations median / max | failures | predict [ms per s of "
           "control] | tracking RMS after 1 s [rad] |")  # fmt: skip
     print("|---|---|---|---|---|---|")
-    result["nmpc"] = {}
+    result["nmpc"] = _nmpc_rows(names, env, seed, steps)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def _nmpc_rows(names: list[str], env: Any, seed: int, steps: int) -> dict[str, Any]:
+    """Run each NMPC option on ``env`` and print its table row; return the figures per option (an option that
+    needs a C compiler is skipped when there is none)."""
+    from baselines.competitors import NMPC_OPTIONS
+    from baselines.nmpc import NMPCController, NMPCWeights
+
+    dt = env.unwrapped.dt
+    rows: dict[str, Any] = {}
     for name in names:
         kw = {**NMPC_OPTIONS, **OPTIONS[name]}
         kw["weights"] = NMPCWeights(**kw.get("weights", {}))
@@ -115,17 +128,14 @@ def main(argv: list[str] | None = None) -> int:
         it = np.asarray(ctrl.solve_iterations)
         fails = int(len(ctrl.solve_success) - sum(ctrl.solve_success))
         per_s = 1e3 * sum(timed.times) / (steps * dt)
-        result["nmpc"][name] = {"options": {k: v for k, v in OPTIONS[name].items()}, "solve_ms": s,
-                                "iterations_median": float(np.median(it)), "iterations_max": int(it.max()),
-                                "failures": fails, "solves": len(ctrl.solve_times), "predict_ms_per_s": per_s,
-                                "tracking": m["rms_tracking_error_after_1s"]}  # fmt: skip
+        rows[name] = {"options": {k: v for k, v in OPTIONS[name].items()}, "solve_ms": s,
+                      "iterations_median": float(np.median(it)), "iterations_max": int(it.max()),
+                      "failures": fails, "solves": len(ctrl.solve_times), "predict_ms_per_s": per_s,
+                      "tracking": m["rms_tracking_error_after_1s"]}  # fmt: skip
         print(f"| {name} | {s['median']:.2f} / {s['p95']:.2f} / {s['max']:.2f} | {np.median(it):g} / {it.max()} | "
               f"{fails} of {len(ctrl.solve_times)} | {per_s:.0f} | {m['rms_tracking_error_after_1s']:.5f} |",
               flush=True)  # fmt: skip
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    return 0
+    return rows
 
 
 if __name__ == "__main__":
