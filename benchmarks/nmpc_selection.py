@@ -96,7 +96,6 @@ def nominal_figures(make: Any, observation: str = "state") -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import flexarm_env
     from baselines.competitors import COMPETITORS
     from baselines.evaluation import scored_tracking_error
 
@@ -123,16 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"unknown cases {unknown}; valid: {' '.join(CASES)}")
         compare(Path(args.compare), args.cases)
         return 0
-    if args.split == "val":
-        seeds = list(flexarm_env.VAL_SEEDS[: args.plants or 20])
-        names = list(CANDIDATES) if args.candidates is None else args.candidates
-        unknown = sorted(set(names) - set(CANDIDATES))
-        if unknown:
-            p.error(f"unknown candidates {unknown}; valid: {' '.join(CANDIDATES)}")
-        rows = {f"nmpc_{name}": factory(CANDIDATES[name]) for name in names}
-    else:
-        seeds = list(flexarm_env.HEADLINE_TEST_SEEDS[: args.plants or 50])
-        rows = {"nmpc": COMPETITORS["nmpc"].factory}
+    seeds, rows = _seeds_and_rows(p, args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -149,10 +139,45 @@ def main(argv: list[str] | None = None) -> int:
         nominal[name] = nominal_figures(make, args.observation)
         print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
     summary = summarise(per_plant)
+    lines = _table_lines(args.split, seeds, args.observation, summary, nominal, terminated)
+    (out / "nmpc.md").write_text("\n".join(lines) + "\n")
+    tried = {k: CANDIDATES[k[5:]] for k in rows if k[5:] in CANDIDATES}
+    (out / "nmpc.json").write_text(json.dumps(
+        {"split": args.split, "seeds": seeds, "candidates": tried, "summary": summary, "terminated": terminated,
+         "nominal": nominal, "per_plant": per_plant}, indent=1))  # fmt: skip
+    print("\n".join(lines))
+    print(f"wrote {out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def _seeds_and_rows(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[int], dict[str, Any]]:
+    """The plants' seeds of the split and the NMPC rows' factories (every candidate asked for on VAL, the chosen
+    NMPC on TEST)."""
+    import flexarm_env
+    from baselines.competitors import COMPETITORS
+
+    if args.split == "val":
+        seeds = list(flexarm_env.VAL_SEEDS[: args.plants or 20])
+        names = list(CANDIDATES) if args.candidates is None else args.candidates
+        unknown = sorted(set(names) - set(CANDIDATES))
+        if unknown:
+            p.error(f"unknown candidates {unknown}; valid: {' '.join(CANDIDATES)}")
+        rows = {f"nmpc_{name}": factory(CANDIDATES[name]) for name in names}
+    else:
+        seeds = list(flexarm_env.HEADLINE_TEST_SEEDS[: args.plants or 50])
+        rows = {"nmpc": COMPETITORS["nmpc"].factory}
+    return seeds, rows
+
+
+def _table_lines(
+    split: str, seeds: list[int], observation: str, summary: dict[str, Any], nominal: dict[str, Any],
+    terminated: dict[str, float],
+) -> list[str]:  # fmt: skip
+    """nmpc.md: one row per controller, on the randomised plants and on the nominal plant."""
     n0 = nominal["composite"]
     lines = [
-        f"Split: {args.split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised; "
-        f"nominal plant: default reference from rest; the NMPC reads observation={args.observation!r}.",
+        f"Split: {split}, {len(seeds)} plants ({seeds[0]}..{seeds[-1]}), combined, medium, randomised; "
+        f"nominal plant: default reference from rest; the NMPC reads observation={observation!r}.",
         "",
         "| row | tracking RMS [rad] | cut (mean) [95 % CI] | vibration ratio | no-harm | terminated | nominal: "
         "tracking [rad] | nominal: vibration / composite | nominal: RMS torque / composite | nominal: solve median / "
@@ -169,14 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             f" | {r['vibration_ratio']:.2f} | {100 * r['no_harm']:.0f} % | {100 * terminated[name]:.0f} % | "
             f"{n[KEY]:.5f} | {n[VIB] / n0[VIB]:.3f} | {n['rms_torque'] / n0['rms_torque']:.3f} | {solve} |"
         )
-    (out / "nmpc.md").write_text("\n".join(lines) + "\n")
-    tried = {k: CANDIDATES[k[5:]] for k in rows if k[5:] in CANDIDATES}
-    (out / "nmpc.json").write_text(json.dumps(
-        {"split": args.split, "seeds": seeds, "candidates": tried, "summary": summary, "terminated": terminated,
-         "nominal": nominal, "per_plant": per_plant}, indent=1))  # fmt: skip
-    print("\n".join(lines))
-    print(f"wrote {out} in {time.perf_counter() - start:.0f} s")
-    return 0
+    return lines
 
 
 if __name__ == "__main__":
