@@ -26,7 +26,7 @@ def main() -> None:
     import flexarm_env
     from agents.train import ResidualPolicy
     from baselines.controllers import CompositeController, FastDesign
-    from baselines.evaluation import VIBRATION_START_S, highpass, metrics, rollout
+    from baselines.evaluation import metrics, rollout
     from flexarm_env.plant import DisturbanceSpec
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -67,14 +67,26 @@ def main() -> None:
                     ctrl.reset()
                 traj = rollout(env, ctrl, seed=seed)
                 m = metrics(traj)
-                hp = highpass(traj["tip_deflection"], float(traj["dt"]))
-                t = traj["t"]
-                window = t >= VIBRATION_START_S - 1e-9
-                early = window & (t < 1.0)
-                share = float(np.sum(hp[early] ** 2) / np.sum(hp[window] ** 2))
-                rows.setdefault((name, disturbed), []).append((m[key], m["vibration_rms"], share))
+                rows.setdefault((name, disturbed), []).append((m[key], m["vibration_rms"], _early_share(traj)))
+    _print_tables(rows, len(seeds))
+
+
+def _early_share(traj: dict) -> float:
+    """The share of the vibration metric's energy (the high-passed tip deflection from VIBRATION_START_S) that
+    falls before 1 s."""
+    from baselines.evaluation import VIBRATION_START_S, highpass
+
+    hp = highpass(traj["tip_deflection"], float(traj["dt"]))
+    t = traj["t"]
+    window = t >= VIBRATION_START_S - 1e-9
+    early = window & (t < 1.0)
+    return float(np.sum(hp[early] ** 2) / np.sum(hp[window] ** 2))
+
+
+def _print_tables(rows: dict[tuple[str, bool], list[tuple[float, float, float]]], n_plants: int) -> None:
+    """One table with the random disturbance and one without: each design against the nominal composite."""
     for disturbed in (True, False):
-        print(f"\n{'with' if disturbed else 'without'} the random disturbance ({len(seeds)} plants)")
+        print(f"\n{'with' if disturbed else 'without'} the random disturbance ({n_plants} plants)")
         base = np.array(rows[("composite (nominal model)", disturbed)])
         print(f"{'controller':30s} {'RMS error [rad]':>16s} {'cut':>7s} {'vibration [mm]':>15s} {'ratio':>6s} "
               f"{'0.5-1 s share':>13s}")  # fmt: skip
