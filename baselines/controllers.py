@@ -846,8 +846,13 @@ class CompositeController(ComputedTorqueController):
         if not isinstance(fast_design, FastDesign):
             raise TypeError(f"fast_design must be a FastDesign, got {type(fast_design).__name__}")
         self.fast_design = fast_design
-        n = model.n_modes
         self.mu = perturbation_parameter(model)
+        self._init_fast_gain(model, fast_gain, fast_design)
+        self._init_manifold(model)
+
+    def _init_fast_gain(self, model: ModalModel, fast_gain: Any, fast_design: FastDesign) -> None:
+        """One link's fast gain ``k_f`` (LQR, the paper's or explicit) and its physical form ``K_q``, ``K_qdot``."""
+        n = model.n_modes
         self.lqr = None
         if isinstance(fast_gain, str):
             if fast_gain == "lqr":
@@ -868,6 +873,9 @@ class CompositeController(ComputedTorqueController):
             self.fast_gain_kind = "explicit"
         self.k_f = np.array(k_f)
         self.K_q, self.K_qdot = physical_fast_gain(self.k_f, self.mu)
+
+    def _init_manifold(self, model: ModalModel) -> None:
+        """One link's slow manifold as the affine map the hot path uses (eq. 9), checked once."""
         # eq. 9 is affine in tau_s. For one link its rate terms (C1s, C2s at q = 0) vanish, which is checked here
         # once so that the hot path is q_s = G tau_s (plus gravity's terms, below); a model with rate terms would
         # go through slow_manifold. With gravity q_s = G (tau_s - g m1 cos(theta)) + cos(theta) q_g, where
