@@ -283,49 +283,69 @@ def _arm_terms(model: ArmModel, x: Any) -> tuple[Any, Any]:
         for k in range(m):
             own[k, k0 + k] = 1.0
         q, q_dot = x[k0 : k0 + m], p_dot[k0 : k0 + m]
-        S, sigma, N = ca.DM(link.S), ca.DM(link.sigma), ca.DM(link.N)
-        M = ca.DM.eye(m) if i == last else ca.DM(link.M)  # the last link's modes: unit modal mass by construction
         a_dot = ca.mtimes(Ar, p_dot)
-        Sq, Sqd, Nq = ca.dot(S, q), ca.dot(S, q_dot), ca.mtimes(N, q)
-        mass, cx = float(link.mass), float(link.first_moment)
-        # the body mass matrix on nu = [V_x, V_y, alpha_dot, q_dot]
-        Mb = ca.SX.zeros(3 + m, 3 + m)
-        Mb[0, 0] = Mb[1, 1] = mass
-        Mb[0, 2] = Mb[2, 0] = -Sq
-        Mb[1, 2] = Mb[2, 1] = cx
-        Mb[2, 2] = float(link.inertia) + ca.dot(q, Nq)
-        if m:
-            Mb[1, 3:] = S.T
-            Mb[3:, 1] = S
-            Mb[2, 3:] = sigma.T
-            Mb[3:, 2] = sigma
-            Mb[3:, 3:] = M
-        # its bias force: the inertia forces of the velocity products and of the joint's acceleration bias
-        fb = ca.vertcat(
-            mass * ax - a_dot**2 * cx - 2.0 * a_dot * Sqd,
-            mass * ay - a_dot**2 * Sq,
-            -Sq * ax + cx * ay + 2.0 * a_dot * ca.dot(q_dot, Nq),
-            S * ay - a_dot**2 * Nq,
-        )
+        Mb, fb = _link_body_terms(ca, link, q, q_dot, a_dot, ax, ay, unit_modal_mass=i == last)
         Psi = ca.vertcat(Gx, Gy, Ar, own)
         D += ca.mtimes([Psi.T, Mb, Psi])
         h += ca.mtimes(Psi.T, fb)
         if i < last:  # to the next joint, at this link's deflected tip u = [L, w]
-            L = float(link.params.length)
-            phi, slope = ca.DM(link.phi_tip), ca.DM(link.slope_tip)
-            w, w_dot = ca.dot(phi, q), ca.dot(phi, q_dot)
-            tx = Gx - w * Ar
-            ty = Gy + L * Ar + ca.mtimes(phi.T, own)
-            bx = ax - a_dot**2 * L - 2.0 * a_dot * w_dot
-            by = ay - a_dot**2 * w
-            delta = ca.dot(slope, q) + x[i + 1]  # the next frame turns by the tip's slope and the next joint
-            c, s = ca.cos(delta), ca.sin(delta)
-            Gx, Gy = c * tx + s * ty, -s * tx + c * ty
-            ax, ay = c * bx + s * by, -s * bx + c * by
-            Ar = Ar + ca.mtimes(slope.T, own)
+            Gx, Gy, Ar, ax, ay = _to_next_joint(ca, link, q, q_dot, own, Gx, Gy, Ar, a_dot, ax, ay, x[i + 1])
             Ar[i + 1] += 1.0
         k0 += m
     return D, h
+
+
+def _link_body_terms(
+    ca: Any, link: Any, q: Any, q_dot: Any, a_dot: Any, ax: Any, ay: Any, unit_modal_mass: bool
+) -> tuple[Any, Any]:
+    """One link's body mass matrix on ``nu = [V_x, V_y, alpha_dot, q_dot]`` and its bias force, for :func:`_arm_terms`
+    (``ax, ay``: its joint's acceleration bias in its base frame; ``unit_modal_mass``: its modes have unit modal mass
+    by construction, as the last link's do)."""
+    m = link.n_modes
+    S, sigma, N = ca.DM(link.S), ca.DM(link.sigma), ca.DM(link.N)
+    M = ca.DM.eye(m) if unit_modal_mass else ca.DM(link.M)
+    Sq, Sqd, Nq = ca.dot(S, q), ca.dot(S, q_dot), ca.mtimes(N, q)
+    mass, cx = float(link.mass), float(link.first_moment)
+    Mb = ca.SX.zeros(3 + m, 3 + m)
+    Mb[0, 0] = Mb[1, 1] = mass
+    Mb[0, 2] = Mb[2, 0] = -Sq
+    Mb[1, 2] = Mb[2, 1] = cx
+    Mb[2, 2] = float(link.inertia) + ca.dot(q, Nq)
+    if m:
+        Mb[1, 3:] = S.T
+        Mb[3:, 1] = S
+        Mb[2, 3:] = sigma.T
+        Mb[3:, 2] = sigma
+        Mb[3:, 3:] = M
+    # the bias force: the inertia forces of the velocity products and of the joint's acceleration bias
+    fb = ca.vertcat(
+        mass * ax - a_dot**2 * cx - 2.0 * a_dot * Sqd,
+        mass * ay - a_dot**2 * Sq,
+        -Sq * ax + cx * ay + 2.0 * a_dot * ca.dot(q_dot, Nq),
+        S * ay - a_dot**2 * Nq,
+    )
+    return Mb, fb
+
+
+def _to_next_joint(
+    ca: Any, link: Any, q: Any, q_dot: Any, own: Any, Gx: Any, Gy: Any, Ar: Any, a_dot: Any, ax: Any, ay: Any,
+    next_angle: Any,
+) -> tuple[Any, Any, Any, Any, Any]:  # fmt: skip
+    """The Jacobian rows ``Gx, Gy, Ar`` and the acceleration bias ``ax, ay`` carried from a link's joint to the next
+    joint, at the link's deflected tip ``u = [L, w]``; the next joint's own rate is not yet in the returned ``Ar``."""
+    L = float(link.params.length)
+    phi, slope = ca.DM(link.phi_tip), ca.DM(link.slope_tip)
+    w, w_dot = ca.dot(phi, q), ca.dot(phi, q_dot)
+    tx = Gx - w * Ar
+    ty = Gy + L * Ar + ca.mtimes(phi.T, own)
+    bx = ax - a_dot**2 * L - 2.0 * a_dot * w_dot
+    by = ay - a_dot**2 * w
+    delta = ca.dot(slope, q) + next_angle  # the next frame turns by the tip's slope and the next joint
+    c, s = ca.cos(delta), ca.sin(delta)
+    Gx, Gy = c * tx + s * ty, -s * tx + c * ty
+    ax, ay = c * bx + s * by, -s * bx + c * by
+    Ar = Ar + ca.mtimes(slope.T, own)
+    return Gx, Gy, Ar, ax, ay
 
 
 def _ldl_solve(D: Any, b: Any) -> Any:
@@ -524,6 +544,19 @@ class NMPCWeights:
 
 
 # --------------------------------------------------------------------------- a Kalman filter on the state
+def _state_measurement_std(sensor: Any, n: int) -> np.ndarray:
+    """The standard deviations (2n+2,) of a measured state ``[theta, q, theta_dot, q_dot]`` from a sensor
+    specification (the encoder's quantisation as uniform noise), floored at ``STATE_MEASUREMENT_STD_FLOOR``."""
+    enc = 0.0 if sensor.encoder_counts == 0 else 2.0 * np.pi / sensor.encoder_counts
+    f_th, f_q, f_thd, f_qd = STATE_MEASUREMENT_STD_FLOOR
+    return np.concatenate([
+        [max(np.sqrt(sensor.angle_noise_std**2 + enc**2 / 12.0), f_th)],
+        np.full(n, max(sensor.modal_noise_std, f_q)),
+        [max(sensor.rate_noise_std, f_thd)],
+        np.full(n, max(sensor.modal_rate_noise_std, f_qd)),
+    ])  # fmt: skip
+
+
 class StateKalmanObserver(RowObserver):
     """The stationary Kalman filter of :class:`baselines.observer.KalmanObserver` (its process model, its torque
     offset, its "current" form) on a noisy full-state observation ``y = x + v`` instead of the sensor channels.
@@ -576,14 +609,7 @@ class StateKalmanObserver(RowObserver):
         self.n_modes = n
         ny = 2 * n + 2
         Phi, Gamma = discretize(*linearize(model), self.dt)
-        enc = 0.0 if sensor.encoder_counts == 0 else 2.0 * np.pi / sensor.encoder_counts
-        f_th, f_q, f_thd, f_qd = STATE_MEASUREMENT_STD_FLOOR
-        std = np.concatenate([
-            [max(np.sqrt(sensor.angle_noise_std**2 + enc**2 / 12.0), f_th)],
-            np.full(n, max(sensor.modal_noise_std, f_q)),
-            [max(sensor.rate_noise_std, f_thd)],
-            np.full(n, max(sensor.modal_rate_noise_std, f_qd)),
-        ])  # fmt: skip
+        std = _state_measurement_std(sensor, n)
         s_tau = check_real("torque_noise_std", torque_noise_std, nonnegative=True)
         s_q = check_real("modal_noise_std", modal_noise_std, nonnegative=True)
         s_qd = check_real("modal_rate_noise_std", modal_rate_noise_std, nonnegative=True)
@@ -775,18 +801,7 @@ class NMPCController:
         if not callable(reference):
             raise TypeError(f"reference must be callable t -> (theta_d, theta_d_dot, theta_d_ddot), got {reference!r}")
         self.reference = reference
-        self.horizon = check_int("horizon", horizon, minimum=1)
-        self.shooting_interval = check_real("shooting_interval", shooting_interval, positive=True)
-        self._periods_per_interval = _multiple("shooting_interval", self.shooting_interval, "dt", self.dt)
-        self.solve_period = self.shooting_interval if solve_period is None else check_real(
-            "solve_period", solve_period, positive=True)  # fmt: skip
-        self._intervals_per_solve = _multiple("solve_period", self.solve_period, "shooting_interval",
-                                              self.shooting_interval)  # fmt: skip
-        self.delay = check_bool("delay", delay)
-        s = self._intervals_per_solve
-        if (2 if self.delay else 1) * s > self.horizon:
-            what = "two solve periods (delay)" if self.delay else "the solve period"
-            raise ValueError(f"the horizon ({self.horizon} intervals) must cover {what} ({s} intervals each)")
+        self._set_timing(horizon, shooting_interval, solve_period, delay)
         if not isinstance(integrator, str) or integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         self.integrator = integrator
@@ -799,6 +814,34 @@ class NMPCController:
             "torque_limit", torque_limit, cm.n_joints)  # fmt: skip
         if np.any(self._limit > self._su):
             raise ValueError(f"torque_limit must be at most max_torque ({self.max_torque}), got {torque_limit!r}")
+        self._set_solver(solver, qpsol, max_iter, tol, compiled)
+        self.offset_free = check_bool("offset_free", offset_free)
+        self.measured_joints = check_bool("measured_joints", measured_joints)
+        self._set_observer(observer, obs_modes, obs_slices)
+        self._set_observation_bound(observation_bound)
+        self.Q = weights.stage_matrix(cm)
+        self.P = self._terminal_matrix()
+        self._build()
+        self._rows: _Rows | None = None
+        self.last_plan: np.ndarray | None = None  # the planned torques (N, nj) [N m] of the last solve (of any row)
+        self.clear_stats()
+
+    def _set_timing(self, horizon: Any, shooting_interval: Any, solve_period: Any, delay: Any) -> None:
+        """The horizon [intervals], the shooting interval and solve period [s] (multiples of ``dt``), the delay."""
+        self.horizon = check_int("horizon", horizon, minimum=1)
+        self.shooting_interval = check_real("shooting_interval", shooting_interval, positive=True)
+        self._periods_per_interval = _multiple("shooting_interval", self.shooting_interval, "dt", self.dt)
+        self.solve_period = self.shooting_interval if solve_period is None else check_real(
+            "solve_period", solve_period, positive=True)  # fmt: skip
+        self._intervals_per_solve = _multiple("solve_period", self.solve_period, "shooting_interval",
+                                              self.shooting_interval)  # fmt: skip
+        self.delay = check_bool("delay", delay)
+        s = self._intervals_per_solve
+        if (2 if self.delay else 1) * s > self.horizon:
+            what = "two solve periods (delay)" if self.delay else "the solve period"
+            raise ValueError(f"the horizon ({self.horizon} intervals) must cover {what} ({s} intervals each)")
+
+    def _set_solver(self, solver: Any, qpsol: Any, max_iter: Any, tol: Any, compiled: Any) -> None:
         if not isinstance(solver, str) or solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if not isinstance(qpsol, str) or qpsol not in QP_SOLVERS:
@@ -809,9 +852,9 @@ class NMPCController:
         self.compiled = check_bool("compiled", compiled)
         if self.compiled and solver != "gauss-newton":
             raise ValueError("compiled=True is for solver='gauss-newton' (its constraint linearisation is compiled)")
-        self.offset_free = check_bool("offset_free", offset_free)
-        self.measured_joints = check_bool("measured_joints", measured_joints)
-        self._set_observer(observer, obs_modes, obs_slices)
+
+    def _set_observation_bound(self, observation_bound: Any) -> None:
+        """The rails an observation is checked against: 10x the env's observation bounds (None: no check)."""
         self._rails = None
         if observation_bound is not None:
             bound = np.asarray(observation_bound, dtype=np.float64)
@@ -819,12 +862,6 @@ class NMPCController:
                 raise ValueError(f"observation_bound must hold {self.obs_dim} finite bounds > 0, got shape "
                                  f"{bound.shape}")  # fmt: skip
             self._rails = 10.0 * bound
-        self.Q = weights.stage_matrix(cm)
-        self.P = self._terminal_matrix()
-        self._build()
-        self._rows: _Rows | None = None
-        self.last_plan: np.ndarray | None = None  # the planned torques (N, nj) [N m] of the last solve (of any row)
-        self.clear_stats()
 
     # ------------------------------------------------------------------ construction
     @classmethod
