@@ -514,6 +514,47 @@ def sweep_plant(
     return apply_draw(base, nominal, {param: v})
 
 
+def _check_sweep(param: str, values: Sequence[float]) -> list[float]:
+    if param not in SWEEP_PARAMS:
+        raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
+    values = [float(v) for v in values]
+    if not values:
+        raise ValueError("give at least one value to sweep")
+    return values
+
+
+def _sweep_point(
+    value: float, episodes: list[dict[str, Any]], nominal_episodes: list[dict[str, Any]], n_boot: int,
+    confidence: float, seed: int,
+) -> dict[str, Any]:  # fmt: skip
+    """One point of :func:`sweep`: the value, the statistics of its episodes, its plant and its episodes."""
+    point: dict[str, Any] = {"value": value}
+    point.update(_episode_stats(episodes, nominal_episodes, n_boot, confidence, seed))
+    point["plant"] = episodes[0]["plant"]
+    point["episodes"] = [{k: e[k] for k in ("seed", "metrics", "steps", "terminated")} for e in episodes]
+    return point
+
+
+def _sweep_runs(
+    controller_name: str, seeds: list[int], spec: EvalSpec, values: list[float], plants: list[PlantSpec],
+    stats: tuple[int, float, int], progress: Callable[[float | None], Any] | None,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:  # fmt: skip
+    """The nominal plant's episodes and :func:`sweep`'s points; ``stats`` is ``(n_boot, confidence, seed)``."""
+
+    def run(plant: PlantSpec) -> list[dict[str, Any]]:
+        return batched_rollout(NOMINAL, controller_name, seeds, replace(spec, randomize=False), plant=plant)
+
+    nominal_episodes = run(PlantSpec())
+    if progress is not None:
+        progress(None)
+    points = []
+    for v, plant in zip(values, plants, strict=True):
+        points.append(_sweep_point(v, run(plant), nominal_episodes, *stats))
+        if progress is not None:
+            progress(v)
+    return nominal_episodes, points
+
+
 def sweep(
     controller_name: str,
     param: str,
@@ -545,32 +586,13 @@ def sweep(
     """
     spec = _spec(spec, settings)
     level = spec.level
-    if param not in SWEEP_PARAMS:
-        raise ValueError(f"unknown sweep parameter {param!r}; valid: {', '.join(SWEEP_PARAMS)}")
-    values = [float(v) for v in values]
-    if not values:
-        raise ValueError("give at least one value to sweep")
+    values = _check_sweep(param, values)
     seeds = _seed_list(seeds)
     _controller_factory(controller_name)
     base = get_scenario(base_scenario).plant(level, FlexLinkParams())
     plants = [sweep_plant(param, v, base) for v in values]  # validates every value before anything runs
-
-    def run(plant: PlantSpec) -> list[dict[str, Any]]:
-        return batched_rollout(NOMINAL, controller_name, seeds, replace(spec, randomize=False), plant=plant)
-
-    nominal_episodes = run(PlantSpec())
-    if progress is not None:
-        progress(None)
-    points = []
-    for v, plant in zip(values, plants, strict=True):
-        episodes = run(plant)
-        point: dict[str, Any] = {"value": v}
-        point.update(_episode_stats(episodes, nominal_episodes, n_boot, confidence, seed))
-        point["plant"] = episodes[0]["plant"]
-        point["episodes"] = [{k: e[k] for k in ("seed", "metrics", "steps", "terminated")} for e in episodes]
-        points.append(point)
-        if progress is not None:
-            progress(v)
+    nominal_episodes, points = _sweep_runs(controller_name, seeds, spec, values, plants, (n_boot, confidence, seed),
+                                           progress)  # fmt: skip
     description, unit = SWEEP_PARAMS[param]
     return {
         "controller": controller_name,
