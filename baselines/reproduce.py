@@ -309,35 +309,15 @@ def run_reproduction(
     tick = progress or (lambda what: None)
     rep = simulate(duration, n_modes, seed, observation)
     tick(STAGES[0])
-    u = rep.env.unwrapped
-    m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
-    ratio = m_a["vibration_rms"] / m_c["vibration_rms"] if m_c["vibration_rms"] > 0 else float("inf")
+    m_c, m_a, ratio = _compare(rep)
 
-    figures = {
-        "fig3": plot_tracking(rep.composite_traj, rep.ablation_traj),
-        "fig4": plot_modes(rep.composite_traj, rep.ablation_traj, rep.composite),
-        "fig5": plot_torque(rep.composite_traj, rep.ablation_traj),
-        "tip_vibration": plot_tip_vibration(rep.composite_traj, rep.ablation_traj, rep.composite),
-    }
-    files = save_figures(figures, out, FIGURE_FILES, dpi)
+    files = _write_figures(rep, out, dpi)
     tick(STAGES[1])
 
     result: dict[str, Any] = {
         "experiment": "Wang et al., 'A Simple Compound Control Method for Flexible-link Manipulator', sec. 5",
         "package_version": package_version(),
-        "config": {
-            "env_id": ENV_ID,
-            "duration_s": float(duration),
-            "max_episode_steps": int(rep.env.spec.max_episode_steps),
-            "n_modes": int(n_modes),
-            "observation": observation,
-            "seed": seed,
-            "dt_s": float(u.dt),
-            "substeps": int(u.substeps),
-            "max_torque": float(u.max_torque),
-            "reference": repr(u.reference),
-            "params": dataclasses.asdict(u.params),
-        },
+        "config": _config(rep, duration, n_modes, observation, seed),
         "controllers": {"composite": m_c, "computed_torque": m_a},
         "vibration_ratio": ratio,
         "vibration_ratio_definition": "computed_torque (ablation) vibration_rms / composite vibration_rms",
@@ -351,6 +331,42 @@ def run_reproduction(
     result["wall_time_s"] = time.perf_counter() - start
     write_json(out / METRICS_FILE, result)
     return result
+
+
+def _compare(rep: Any) -> tuple[dict[str, Any], dict[str, Any], float]:
+    """The metrics of the composite and of the ablation, and the ratio of their vibration (ablation / composite)."""
+    m_c, m_a = metrics(rep.composite_traj), metrics(rep.ablation_traj)
+    ratio = m_a["vibration_rms"] / m_c["vibration_rms"] if m_c["vibration_rms"] > 0 else float("inf")
+    return m_c, m_a, ratio
+
+
+def _write_figures(rep: Any, out: Path, dpi: int) -> dict[str, str]:
+    """Figures 3-5 and the tip vibration of the composite against the ablation, as PNGs in ``out``."""
+    figures = {
+        "fig3": plot_tracking(rep.composite_traj, rep.ablation_traj),
+        "fig4": plot_modes(rep.composite_traj, rep.ablation_traj, rep.composite),
+        "fig5": plot_torque(rep.composite_traj, rep.ablation_traj),
+        "tip_vibration": plot_tip_vibration(rep.composite_traj, rep.ablation_traj, rep.composite),
+    }
+    return save_figures(figures, out, FIGURE_FILES, dpi)
+
+
+def _config(rep: Any, duration: float, n_modes: int, observation: str, seed: int) -> dict[str, Any]:
+    """The ``config`` entry of ``metrics.json``: the run's arguments and the env's settings."""
+    u = rep.env.unwrapped
+    return {
+        "env_id": ENV_ID,
+        "duration_s": float(duration),
+        "max_episode_steps": int(rep.env.spec.max_episode_steps),
+        "n_modes": int(n_modes),
+        "observation": observation,
+        "seed": seed,
+        "dt_s": float(u.dt),
+        "substeps": int(u.substeps),
+        "max_torque": float(u.max_torque),
+        "reference": repr(u.reference),
+        "params": dataclasses.asdict(u.params),
+    }
 
 
 def _ticked(value: Any, tick: Any, what: str) -> Any:
