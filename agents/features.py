@@ -297,6 +297,26 @@ def _put_rows_back(base: Any, kept: dict[str, np.ndarray], rows: np.ndarray) -> 
             now[rows] = old[rows]
 
 
+def _base_controller(env: Any, config: ResidualConfig, base: Any) -> Any:
+    """The residual's base: ``"composite"`` built for ``env`` with the config's observer and adaptation settings, or a
+    built controller (``torque_components(obs)`` or ``torque(obs)``) as given, or None."""
+    if isinstance(base, str) and base == "composite":
+        if config.base_adaptive:
+            from baselines.adaptive import AdaptiveCompositeController
+
+            bw = config.base_disturbance_bandwidth
+            return AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", disturbance_bandwidth=bw)
+        from baselines.controllers import CompositeController
+
+        return CompositeController.for_env(env, disturbance_bandwidth=config.base_disturbance_bandwidth)
+    if config.base_disturbance_bandwidth is not None or config.base_adaptive:
+        raise ValueError("base_disturbance_bandwidth and base_adaptive configure the 'composite' base; give a "
+                         f"built controller its own settings instead (base={base!r})")  # fmt: skip
+    if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
+        raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
+    return base
+
+
 class ResidualFeatures:
     """The residual controller on a batch of envs: base torque, hold, low-passes, slow features, observation.
 
@@ -329,21 +349,7 @@ class ResidualFeatures:
         if not isinstance(config, ResidualConfig):
             raise TypeError(f"config must be a ResidualConfig, got {type(config).__name__}")
         u = env.unwrapped
-        if isinstance(base, str) and base == "composite":
-            if config.base_adaptive:
-                from baselines.adaptive import AdaptiveCompositeController
-
-                bw = config.base_disturbance_bandwidth
-                base = AdaptiveCompositeController.for_env(env, fast_on_deviation="reference", disturbance_bandwidth=bw)
-            else:
-                from baselines.controllers import CompositeController
-
-                base = CompositeController.for_env(env, disturbance_bandwidth=config.base_disturbance_bandwidth)
-        elif config.base_disturbance_bandwidth is not None or config.base_adaptive:
-            raise ValueError("base_disturbance_bandwidth and base_adaptive configure the 'composite' base; give a "
-                             f"built controller its own settings instead (base={base!r})")  # fmt: skip
-        if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
-            raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
+        base = _base_controller(env, config, base)
         self.config = config
         self.base = base
         self._split = hasattr(base, "torque_components")
@@ -381,6 +387,16 @@ class ResidualFeatures:
             if self.observation_lowpass_hz > 0.0
             else None
         )
+        self._init_columns(env, config)
+        self.has_slow = self.slow_alpha < 1.0
+        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0)
+                              + (self.est_cols.size if self.observer_features else 0))  # fmt: skip
+        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.n_features,), np.float32)
+        self.num = 0
+        self._allocate(0)
+
+    def _init_columns(self, env: Any, config: ResidualConfig) -> None:
+        """The env observation's scales and the columns the features read (the observer's estimate's too)."""
         self.observation_name = config.observation
         self.scales = sensor_scales(env) if self.sensors else observation_scales(env)
         self.n_obs = self.scales.size
@@ -399,12 +415,6 @@ class ResidualFeatures:
             self.est_cols = np.r_[1 : n + 1, n + 2 : 2 * n + 2]
             self.est_scales = np.concatenate([0.1 * high[1 : n + 1], 0.05 * high[n + 2 : 2 * n + 2]])
         self.acc_col = int(self.ref_cols[-1])  # theta_d_ddot
-        self.has_slow = self.slow_alpha < 1.0
-        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0)
-                              + (self.est_cols.size if self.observer_features else 0))  # fmt: skip
-        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.n_features,), np.float32)
-        self.num = 0
-        self._allocate(0)
 
     def _allocate(self, num: int) -> None:
         self.num = num

@@ -277,12 +277,7 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         n, f = self.num_envs, self.features
         a = check_action(actions, (n, 1))
         fresh = self._done.copy()  # NEXT_STEP autoreset: these sub-envs start a new episode in this step
-        reset_info = None
-        if fresh.any():
-            obs_r, reset_info = self.venv.reset(options={"reset_mask": fresh})
-            rows = np.flatnonzero(fresh)
-            f.start(obs_r[rows], rows)
-            self._k[rows] = 0
+        reset_info = self._restart(fresh)
         active = ~fresh
         going = np.flatnonzero(active)
         f.decide(a[going, 0], going)
@@ -329,14 +324,31 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         self._done = terminated | truncated
         out = self._merge_info(info, reset_info, fresh, ended_at)
         out.update(tau_base=tau_base, tau_residual=f.r.copy(), tau_total=tau_total, env_steps=steps)
+        self._add_residual_info(out, reset_info, fresh, trace)
+        return f.observation(), self.reward_scale * total, terminated, truncated, out
+
+    def _restart(self, fresh: np.ndarray) -> dict[str, Any] | None:
+        """Gymnasium's ``NEXT_STEP`` autoreset of the sub-envs in ``fresh``: their first observations go to the
+        features; the inner env's reset info (None if no sub-env restarts)."""
+        if not fresh.any():
+            return None
+        obs_r, reset_info = self.venv.reset(options={"reset_mask": fresh})
+        rows = np.flatnonzero(fresh)
+        self.features.start(obs_r[rows], rows)
+        self._k[rows] = 0
+        return reset_info
+
+    def _add_residual_info(self, out: dict[str, Any], reset_info: dict[str, Any] | None, fresh: np.ndarray,
+                           trace: dict[str, np.ndarray]) -> None:  # fmt: skip
+        """A restarted sub-env's base torque of its first observation and no residual; the held steps' traces; the
+        residual's keys present for every sub-env."""
         if reset_info is not None:
-            out["tau_base"][fresh] = f.tau_base[fresh]
+            out["tau_base"][fresh] = self.features.tau_base[fresh]
             out["tau_residual"][fresh] = 0.0
         out.update({f"hold_{k}": v for k, v in trace.items()})
-        ones = np.ones(n, dtype=bool)
+        ones = np.ones(self.num_envs, dtype=bool)
         for key in ("tau_base", "tau_residual", "tau_total", "env_steps", *(f"hold_{k}" for k in HOLD_KEYS)):
             out["_" + key] = ones
-        return f.observation(), self.reward_scale * total, terminated, truncated, out
 
     @staticmethod
     def _merge_info(last: dict[str, Any] | None, reset_info: dict[str, Any] | None, fresh: np.ndarray,

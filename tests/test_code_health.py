@@ -15,16 +15,13 @@ OWNED = ["agents/cli.py", "agents/cli_common.py", "agents/rl_cli.py", "agents/mo
          "agents/shaping.py", "agents/policy.py", "agents/files.py", "agents/checkpoint.py", "agents/state_tree.py",
          "flexarm_env/validate.py"]  # fmt: skip
 CLI = {"agents/cli.py", "agents/cli_common.py", "agents/rl_cli.py"}
-PACKAGES = ["flexarm_env", "baselines", "agents", "benchmarks", "examples"]
+PACKAGES = ["flexarm_env", "baselines", "agents", "benchmarks", "examples", "tests"]
 SOURCES = sorted(str(p.relative_to(ROOT)) for d in PACKAGES for p in (ROOT / d).rglob("*.py"))
 # Decorators under which numba compiles a function (numba's own and flexarm_env.kernels' wrappers of them): a
 # compiled kernel is one flat loop by design, so the length rule does not apply to it.
 COMPILE_DECORATORS = {"njit", "jit", "_jit", "_internal", "intrinsic", "generated_jit", "vectorize", "guvectorize",
                       "cfunc", "stencil"}  # fmt: skip
 MAX_LINES = 60
-# TEMPORARY: files another engineer is editing right now and that still hold a function over 60 lines. Their
-# length test is expected to fail until that work lands; the lead empties this set after merging it.
-PENDING = {"agents/features.py", "agents/residual_vector.py"}
 
 
 def _tree(name: str) -> ast.Module:
@@ -50,7 +47,6 @@ def _long_functions(tree: ast.Module) -> list[str]:
 
 def test_the_length_rule_sees_every_package():
     assert {"flexarm_env/kernels.py", "baselines/controllers.py", "benchmarks/competitors.py"} <= set(SOURCES)
-    assert PENDING <= set(SOURCES), "PENDING names a file that no longer exists: remove it"
 
 
 def test_the_length_rule_exempts_only_compiled_kernels():
@@ -58,8 +54,7 @@ def test_the_length_rule_exempts_only_compiled_kernels():
     assert _long_functions(tree) == ["f (line 74, 71 lines)"]
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="PENDING: being edited"))
-                                  if n in PENDING else n for n in SOURCES])  # fmt: skip
+@pytest.mark.parametrize("name", SOURCES)
 def test_no_function_is_over_60_lines(name):
     long = _long_functions(_tree(name))
     assert not long, long
