@@ -249,8 +249,10 @@ def _status(spec: RunSpec) -> str:
 
 def train_unit(spec: RunSpec) -> dict[str, Any]:
     """Bring one run folder to completion: skip it if complete, resume it from its checkpoint, or train it (a
-    Ray task re-runs this after its worker died, and it then resumes). Returns a summary."""
-    from agents.train import resume, train
+    Ray task re-runs this after its worker died, and it then resumes); then its model card (with the VAL figure), as
+    a single run writes it. Returns a summary."""
+    from agents.model_card import MODEL_CARD, write_model_card
+    from agents.train import resume, train, val_summary
 
     t0 = time.perf_counter()
     status = _status(spec)
@@ -265,6 +267,8 @@ def train_unit(spec: RunSpec) -> dict[str, Any]:
     elif status == "new":
         train(spec.config(), spec.seed, spec.out, from_scratch=spec.from_scratch, progress_bar=False,
               torch_threads=spec.torch_threads, overwrite=True, command=spec.command)  # fmt: skip
+    if status != "complete" or not (Path(spec.out) / MODEL_CARD).is_file():  # as `flexarm train --seed S` writes it
+        write_model_card(spec.out, val_summary(spec.out))
     run = json.loads((Path(spec.out) / "run.json").read_text())
     return {"label": spec.label, "out": spec.out, "status": {"complete": "skipped", "resume": "resumed",
             "new": "trained"}[status], "agent_steps": run["agent_steps"], "seconds": time.perf_counter() - t0,
