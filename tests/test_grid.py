@@ -321,5 +321,6 @@ def test_compare_on_ray_equals_serial(tmp_path, local_ray):
     serial = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], **kw)
     ray = evaluate_cases([str(tmp_path / "run")], [str(tmp_path / "run")], backend="ray", **kw)
     assert serial == ray
-    assert list(serial["nominal"]) == ["composite", "oracle", "ilc", "residual[composite]", "scratch"]
-    assert len(serial["nominal"]["residual[composite]"]) == 1 and len(serial["nominal"]["residual[composite]"][0]) == 2
+    row = "residual[composite + DOB 100 rad/s]"  # the default recipe's base (agents/hyperparams/sac.yml)
+    assert list(serial["nominal"]) == ["composite", "oracle", "ilc", row, "scratch"]
+    assert len(serial["nominal"][row]) == 1 and len(serial["nominal"][row][0]) == 2
