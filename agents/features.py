@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from baselines.protocol import Controller, Memory
 from flexarm_env.validate import check_bool, check_int, check_real
 
 __all__ = [
@@ -238,13 +239,15 @@ def lowpass_section(cutoff_hz: Any, dt: float, name: str = "observation_lowpass_
     return butter(2, fc, fs=1.0 / dt, output="sos")[0]
 
 
-class FeatureLowpass:
+class FeatureLowpass(Memory):
     """One 2nd-order Butterworth low-pass (:func:`lowpass_section`) per feature, over a batch ``(B, F)``.
 
     Transposed direct form II, one sample per :meth:`step`; :meth:`reset` puts each filter at rest on its input
     (output = input, the DC gain is 1). Both take ``rows`` to act on some rows of the batch only (:meth:`reset`
     without ``rows`` starts a new batch of the input's shape).
     """
+
+    memory_fields = ("_z0", "_z1")
 
     def __init__(self, section: np.ndarray) -> None:
         self.b0, self.b1, self.b2, _, self.a1, self.a2 = (float(c) for c in section)
@@ -283,20 +286,6 @@ def slow_update(slow: np.ndarray, e: Any, acc: Any, alpha: float) -> np.ndarray:
 ALL = slice(None)
 
 
-def _row_memory(base: Any, num: int) -> dict[str, np.ndarray]:
-    """Copies of a controller's per-row memory: its array attributes with one row per batch row (``num``)."""
-    return {k: v.copy() for k, v in vars(base).items() if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == num}
-
-
-def _put_rows_back(base: Any, kept: dict[str, np.ndarray], rows: np.ndarray) -> None:
-    """Write ``kept`` (:func:`_row_memory`) back into ``rows`` of the controller's memory, where it changed."""
-    for name, old in kept.items():
-        now = getattr(base, name, None)
-        if isinstance(now, np.ndarray) and now.shape == old.shape and not np.array_equal(now[rows], old[rows],
-                                                                                         equal_nan=True):  # fmt: skip
-            now[rows] = old[rows]
-
-
 def _base_controller(env: Any, config: ResidualConfig, base: Any) -> Any:
     """The residual's base: ``"composite"`` built for ``env`` with the config's observer and adaptation settings, or a
     built controller (``torque_components(obs)`` or ``torque(obs)``) as given, or None."""
@@ -312,12 +301,12 @@ def _base_controller(env: Any, config: ResidualConfig, base: Any) -> Any:
     if config.base_disturbance_bandwidth is not None or config.base_adaptive:
         raise ValueError("base_disturbance_bandwidth and base_adaptive configure the 'composite' base; give a "
                          f"built controller its own settings instead (base={base!r})")  # fmt: skip
-    if base is not None and not (hasattr(base, "torque_components") or hasattr(base, "torque")):
-        raise TypeError(f"base must be a controller with torque_components(obs) or torque(obs), got {base!r}")
+    if base is not None and not isinstance(base, Controller):
+        raise TypeError(f"base must be a controller of the protocol (baselines.protocol.Controller), got {base!r}")
     return base
 
 
-class ResidualFeatures:
+class ResidualFeatures(Memory):
     """The residual controller on a batch of envs: base torque, hold, low-passes, slow features, observation.
 
     Parameters
@@ -344,6 +333,10 @@ class ResidualFeatures:
     keeps its base torque and filters (a diverged state may have none); its raw observation is still recorded.
     """
 
+    memory_fields = ("num", "obs", "tau_base", "tau_res", "r", "e_mean", "e_sum", "n_e", "slow", "feat", "stale",
+                     "_pending_obs", "_pending_rows")  # fmt: skip
+    memory_parts = ("lowpass", "base")
+
     def __init__(self, env: Any, config: ResidualConfig | None = None, base: Any = "composite") -> None:
         config = ResidualConfig() if config is None else config
         if not isinstance(config, ResidualConfig):
@@ -352,23 +345,17 @@ class ResidualFeatures:
         base = _base_controller(env, config, base)
         self.config = config
         self.base = base
-        self._split = hasattr(base, "torque_components")
         self.sensors = config.observation == "sensors"
         if self.sensors != (getattr(u, "observation", "state") == "sensors"):
             raise ValueError(
                 "the residual's observation='sensors' needs an env with observation='sensors', and its other "
                 f"observations a state env; got {config.observation!r} on a {getattr(u, 'observation', 'state')!r} env"
             )
-        # an output-feedback base (its observer) is advanced here, once per env step, with the applied torque
+        # the base is stepped through the controller protocol: proposed on each new observation, committed with the
+        # torque applied (base + residual), so that its observers and its memory hear of the residual
         self.observer = getattr(base, "observer", None) if base is not None else None
-        # so is a base's hub disturbance observer, which must hear of the residual too (or it would cancel it)
         self.dob = getattr(base, "disturbance_observer", None) if base is not None else None
-        # a base with its own memory (an RLS estimate, the reference's last sample) is stepped here too: its
-        # _begin_step on each new observation, its _end_step with the torque applied (base + residual)
-        self.stateful = bool(getattr(base, "stateful", False)) and hasattr(base, "_begin_step")
-        if self.stateful and self.observer is not None:
-            raise ValueError("a stateful base on sensors is not supported by the residual's features")
-        self._pending: np.ndarray | None = None  # the stateful base's observation awaiting its applied torque
+        self.stateful = bool(getattr(base, "stateful", False))
         self.dt = float(u.dt)
         self.max_torque = float(u.max_torque)
         self.n_modes = int(u.n_modes)
@@ -428,83 +415,50 @@ class ResidualFeatures:
         self.slow = np.zeros((num, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
         self.feat = np.zeros((num, self.n_obs + 1))  # the low-passed (obs, tau_base); unused without the filter
         self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
-        self._pending_rows = np.zeros(num, dtype=bool)  # rows whose stateful base awaits its applied torque
+        # the base's proposal: each row's last observation proposed to it, and the rows awaiting their commit
+        self._pending_obs = np.zeros((num, self.n_obs))
+        self._pending_rows = np.zeros(num, dtype=bool)
 
     # ------------------------------------------------------------------ steps of an episode
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
-        """The base torque of ``rows``' new observations; a base's observers (output feedback, disturbance) fold
-        them in first (restart on them at an episode start), and a stateful base begins its step on them (its
-        ``_end_step`` follows in :meth:`command`, with the torque applied)."""
-        if self.dob is not None or self.stateful:
-            arr = np.asarray(obs, dtype=np.float64)
-            if self.dob is not None:
-                if start:
-                    self.dob.start_rows(arr, rows, self.num)
-                else:
-                    self.dob.update(arr, rows=rows)
-            if self.stateful:
-                tau_s, tau_f = self._stateful_begin(arr, rows, start)
-            else:
-                tau_s, tau_f = self.base._components(arr)
-            return np.asarray(self.base.compensated(tau_s, rows) + tau_f, dtype=np.float64).reshape(obs.shape[0])
-        if self.observer is None:
-            return self.base_torque(obs)
-        y = np.asarray(obs, dtype=np.float64)[:, :4]
+        """The base torque [N m] of ``rows``' new observations, proposed (``start``: they begin an episode, the base
+        restarts them); the base's memory advances in :meth:`applied`, with the torque applied."""
+        if self.base is None:
+            return np.zeros(obs.shape[0])
+        idx = np.arange(self.num)[rows]
         if start:
-            self.observer.start_rows(y, rows, self.num)
-        else:
-            self.observer.update(y, rows=rows)
-        arr = self.base._state_observation(np.asarray(obs, dtype=np.float64), self.observer.x_hat[rows])
-        tau_s, tau_f = self.base._components(arr)
-        return np.asarray(tau_s + tau_f, dtype=np.float64).reshape(obs.shape[0])
+            self.base.reset(idx)
+        self._pending_obs[idx] = obs
+        self._pending_rows[idx] = True
+        tau = np.asarray(self.base.propose(self._pending_obs), dtype=np.float64)
+        return tau.reshape(self.num)[idx]
 
     def _rows_mask(self, rows: Any) -> np.ndarray:
         mask = np.zeros(self.num, dtype=bool)
         mask[rows] = True
         return mask
 
-    def _stateful_begin(self, arr: np.ndarray, rows: Any, start: bool) -> tuple[np.ndarray, np.ndarray]:
-        """A stateful base's ``_begin_step`` and law on ``rows``' new observations ``arr``.
-
-        The base keeps its memory for the whole batch and steps every row at once, so it is given the whole batch
-        (the other rows at their last observation) and the memory of the other rows is put back afterwards: a row
-        that ends its episode restarts alone (``episode_start`` on its rows), and the others do not advance."""
+    def applied(self, tau: np.ndarray, rows: Any = ALL) -> None:
+        """Commit the base with the torque applied to ``rows`` [N m] (those whose observation it was proposed); the
+        base's memory of the other rows stays as it is."""
         mask = self._rows_mask(rows)
-        full = np.asarray(self.obs, dtype=np.float64).copy()
-        full[mask] = arr
-        kept = _row_memory(self.base, self.num) if not mask.all() else None
-        self.base._begin_step(full, mask.copy() if start else None)
-        tau_s, tau_f = self.base._components(full)
-        if kept is not None:
-            _put_rows_back(self.base, kept, ~mask)
-        self._pending = full
-        self._pending_rows |= mask
-        return tau_s[mask], tau_f[mask]
-
-    def _stateful_end(self, rows: Any, tau: np.ndarray) -> None:
-        """A stateful base's ``_end_step`` with the torque applied to ``rows`` [N m] (those that began a step)."""
-        mask = self._rows_mask(rows) & self._pending_rows
-        if self._pending is None or not mask.any():
+        commit = mask & self._pending_rows
+        if self.base is None or not commit.any():
             return
         full_tau = np.zeros(self.num)
-        full_tau[self._rows_mask(rows)] = tau
-        kept = _row_memory(self.base, self.num) if not mask.all() else None
-        self.base._end_step(self._pending, full_tau)
+        full_tau[mask] = tau
+        kept = None if commit.all() else self.base.state()
+        self.base.commit(self._pending_obs, full_tau)
         if kept is not None:
-            _put_rows_back(self.base, kept, ~mask)
-        self._pending_rows &= ~mask
+            self.base.restore(kept, rows=~commit)
+        self._pending_rows &= ~commit
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
-        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7); an
-        output-feedback base uses its observer's estimates as they stand."""
+        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7), proposed: its
+        memory (an output-feedback base's estimate) as it stands."""
         if self.base is None:
             return np.zeros(obs.shape[0])
-        if self._split:
-            tau_s, tau_f = self.base.torque_components(obs)
-            tau = tau_s + tau_f
-        else:
-            tau = self.base.torque(obs)
-        return np.asarray(tau, dtype=np.float64).reshape(obs.shape[0])
+        return np.asarray(self.base.propose(obs), dtype=np.float64).reshape(obs.shape[0])
 
     def start(self, obs: np.ndarray, rows: Any = None) -> None:
         """Episode start of ``rows`` (all rows, a new batch of ``len(obs)``, without it) on their reset observation."""
@@ -512,7 +466,9 @@ class ResidualFeatures:
         if rows is None:
             self._allocate(obs.shape[0])
             rows = ALL
-        tau = self._base(obs, rows, start=True)
+            if self.base is not None:
+                self.base.reset()
+        tau = self._base(obs, rows, start=rows is not ALL)
         self.obs[rows] = obs
         self.tau_base[rows] = tau
         self.tau_res[rows] = 0.0
@@ -540,21 +496,21 @@ class ResidualFeatures:
         obs = self.obs[rows]
         self._live(obs, self._base(obs, rows), rows)
 
-    def command(self, rows: Any = ALL) -> np.ndarray:
-        """The env action of ``rows`` for the next env step, float32 (B, 1): advances the applied residual."""
+    def total(self, rows: Any = ALL) -> np.ndarray:
+        """The torque [N m] ``tau_base + r`` of ``rows`` for the next env step, before the actuator limit: advances
+        the applied residual ``r``."""
         if self.alpha == 1.0:
             self.r[rows] = r = self.tau_res[rows]
         else:
             r = self.r[rows]
             self.r[rows] = r = r + self.alpha * (self.tau_res[rows] - r)
-        act = np.clip((self.tau_base[rows] + r) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
-        if self.observer is not None:
-            self.observer.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
-        if self.dob is not None:
-            self.dob.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
-        if self.stateful:
-            # the torque commanded before its float32 rounding, as predict gives the base its own
-            self._stateful_end(rows, np.clip(self.tau_base[rows] + r, -self.max_torque, self.max_torque))
+        return self.tau_base[rows] + r
+
+    def command(self, rows: Any = ALL) -> np.ndarray:
+        """The env action of ``rows`` for the next env step, float32 (B, 1): advances the applied residual and
+        commits the base with the torque that action applies."""
+        act = np.clip(self.total(rows) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
+        self.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:
@@ -598,6 +554,18 @@ class ResidualFeatures:
         self.e_sum[rows] = 0.0
         self.n_e[rows] = 0.0
 
+    def _estimate(self) -> np.ndarray:
+        """The base's observer estimate per row: of the observation proposed to it for the rows awaiting their
+        commit, as the base last committed it for the others (a row that ended waits for its next episode)."""
+        x_hat = self.base.state()["observer"]["x_hat"]
+        if not self._pending_rows.any():
+            return x_hat
+        proposed = self.base.proposed_state()["observer"]["x_hat"]
+        if x_hat is None or x_hat.shape != proposed.shape:  # nothing committed yet in this batch
+            return proposed
+        x_hat[self._pending_rows] = proposed[self._pending_rows]
+        return x_hat
+
     def observation(self, rows: Any = ALL) -> np.ndarray:
         """The policy's observation of ``rows`` (B, n_features), float32."""
         obs = self.obs[rows]
@@ -615,7 +583,7 @@ class ResidualFeatures:
             slow = self.slow[rows]
             extra += [slow[:, 0] / ERROR_SCALE, slow[:, 1] / ERROR_SCALE]
         if self.observer_features:
-            est = self.observer.x_hat[rows][:, self.est_cols] / self.est_scales
+            est = self._estimate()[rows][:, self.est_cols] / self.est_scales
             extra += list(est.T)
         out = np.concatenate([x, np.column_stack(extra)], axis=1)
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)

@@ -17,6 +17,7 @@ import numpy as np
 
 from agents.features import POLICY, ResidualConfig, ResidualFeatures
 from agents.residual import check_settings
+from baselines.protocol import Controller, restart_rows
 from flexarm_env.validate import check_observation
 
 __all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy", "base_name",
@@ -43,7 +44,7 @@ def base_name(settings: dict[str, Any]) -> str:
     return base if bandwidth is None else f"{base} + DOB {bandwidth:g} rad/s"
 
 
-class ResidualPolicy:
+class ResidualPolicy(Controller):
     """A trained residual (or from-scratch) model as a controller on plain ``FlexLink-v0`` observations.
 
     It runs the residual env's own features (:class:`agents.features.ResidualFeatures`, the code of
@@ -55,7 +56,15 @@ class ResidualPolicy:
     ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
     ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
     ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
+
+    It is a controller of the protocol (:mod:`baselines.protocol`): ``propose(obs)`` gives the total torque
+    ``tau_base + r`` [N m] without advancing anything, ``commit(obs, tau_applied)`` advances the features and the
+    base with the torque applied; the rows of a batch share one decision clock, so ``reset`` restarts every row.
     """
+
+    memory_fields = ("_k", "_batch")
+    memory_parts = ("feat",)
+    _deterministic = True  # the model's action without its exploration noise (predict(deterministic=False): with)
 
     def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
                  source: str | Path | None = None, **settings: Any) -> None:  # fmt: skip
@@ -76,6 +85,7 @@ class ResidualPolicy:
         self.residual_time_constant = f.residual_time_constant
         self.observation_lowpass_hz = f.observation_lowpass_hz
         self.slow_time_constant = f.slow_time_constant
+        self.n_joints, self.joint_arrays = 1, False
         self.reset()
 
     @classmethod
@@ -133,37 +143,41 @@ class ResidualPolicy:
         """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
         return self.feat.n_features
 
-    def reset(self) -> None:
-        """Start of an episode (of every env of a batch)."""
+    def reset(self, rows: Any = None) -> None:
+        """Start of an episode of every env of a batch (``rows``, if given, must be every row: they step together)."""
+        if rows is not None and self._batch > 0 and restart_rows(rows, self._batch).size != self._batch:
+            raise ValueError("the rows of a residual policy share one decision clock: reset every row (rows=None)")
+        super().reset()
+
+    def _clear_memory(self) -> None:
         self._k = 0
-        self._batch = -1  # the batch size, fixed by the first predict of the episode
+        self._batch = -1  # the batch size, fixed by the first observation of the episode
         self.history: dict[str, list[Any]] = {"tau_base": [], "tau_residual": [], "tau_total": []}
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
         """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
         return self.feat.base_torque(obs)
 
-    def _checked(self, observation: Any) -> tuple[np.ndarray, bool]:
+    def _validated(self, observation: Any) -> tuple[np.ndarray, bool]:
         """The observation as a (B, n_obs) batch and whether it was one: a ValueError names a non-numeric,
         wrongly shaped or non-finite one (before anything is updated); a reading beyond ten times its channel's
         range saturates there, as in the base controller."""
         given = getattr(observation, "dtype", None)  # kept: the features read float32 env observations as given
-        rails = getattr(self.feat.base, "_observation_rails", lambda: None)()
-        n_obs = self.feat.n_obs
-        obs, single = check_observation(observation, n_obs, rails if rails is not None and rails.shape == (n_obs,)
-                                        else None)  # fmt: skip
+        base = self.feat.base
+        if base is not None:
+            obs, single = base.check(observation)
+        else:
+            obs, single = check_observation(observation, self.feat.n_obs, None)
         return obs.astype(given if given is not None and given.kind == "f" else np.float64), single
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
-        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1)."""
-        obs, single = self._checked(observation)
-        if episode_start is not None and bool(np.all(np.asarray(episode_start))):
-            self.reset()
+    def _advance(self, obs: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The residual env's features on the new observations (one (2n + 7,) or a batch stepping together): the
+        model's decision every ``decision_period`` steps; the torque ``tau_base + r`` [N m]."""
         n = obs.shape[0]
         f = self.feat
         if self._batch != n and self._k != 0:
             raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
+        self.take_restarts(n)  # reset(rows) restarts every row (at once)
         self._batch = n
         if self._k == 0:
             f.start(obs)
@@ -175,21 +189,34 @@ class ResidualPolicy:
             feats = f.observation()
             if self.vecnormalize is not None:
                 feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
-            a, _ = self.model.predict(feats, deterministic=deterministic)
+            a, _ = self.model.predict(feats, deterministic=self._deterministic)
             f.decide(np.asarray(a).reshape(n))
         tau_base = f.tau_base.copy()
+        return f.total(), (tau_base, f.r.copy())
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
+        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1); ``deterministic=False``
+        samples the model's action."""
+        self._deterministic = bool(deterministic)
+        try:
+            return super().predict(observation, state, episode_start)
+        finally:
+            self._deterministic = True
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        tau_base, r = context
+        self.feat.applied(tau_applied)
         self._k += 1
-        act = f.command()
         h = self.history
-        if single:
+        if self._batch == 1:
             h["tau_base"].append(float(tau_base[0]))
-            h["tau_residual"].append(float(f.r[0]))
-            h["tau_total"].append(float(act[0, 0]) * self.max_torque)
-            return act[0], state
-        h["tau_base"].append(tau_base)
-        h["tau_residual"].append(f.r.copy())
-        h["tau_total"].append(act[:, 0].astype(np.float64) * self.max_torque)
-        return act, state
+            h["tau_residual"].append(float(r[0]))
+            h["tau_total"].append(float(tau_applied[0]))
+        else:
+            h["tau_base"].append(tau_base)
+            h["tau_residual"].append(r)
+            h["tau_total"].append(np.asarray(tau_applied, dtype=np.float64).copy())
 
 
 def _check_one_link(env: Any, message: str) -> None:

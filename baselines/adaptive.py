@@ -214,6 +214,7 @@ class AdaptiveCompositeController(CompositeController):
     """
 
     stateful = True
+    memory_fields = (*CompositeController.memory_fields, "estimate", "_P", "_x", "_u", "_coupling_prev", "_N_prev")
 
     def __init__(
         self,
@@ -345,13 +346,21 @@ class AdaptiveCompositeController(CompositeController):
             out[k] = (1.0 - wk) * v[i] + wk * v[i + 1]
         return out
 
-    def reset(self, keep_estimate: bool = False) -> None:
-        """Start of an episode for every row. ``keep_estimate=True`` keeps the parameter estimate and its covariance
-        (a new episode on the same arm, e.g. after a payload change) and resets only the filters."""
-        super().reset()
+    def reset(self, rows: Any = None, keep_estimate: bool = False) -> None:
+        """Start of an episode for every row (``rows=None``) or for ``rows`` (the protocol's, their estimate restarts
+        at their next observation). ``keep_estimate=True`` (every row) keeps the parameter estimate and its
+        covariance (a new episode on the same arm, e.g. after a payload change) and resets only the filters."""
+        if rows is not None and keep_estimate:
+            raise ValueError("keep_estimate is for a reset of every row (rows=None)")
+        kept = (self.estimate, self._P)
+        super().reset(rows)
+        if keep_estimate:
+            self.estimate, self._P = kept
+
+    def _clear_memory(self) -> None:
+        super()._clear_memory()
         self._x = self._u = None
-        if not keep_estimate:
-            self.estimate = self._P = None
+        self.estimate = self._P = None
 
     def _init_rows(self, rows: np.ndarray | slice, batch: int) -> None:
         if self.estimate is None or self.estimate.shape[0] != batch:

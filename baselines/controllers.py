@@ -54,6 +54,7 @@ import numpy as np
 import scipy.linalg
 
 from baselines.arm_law import LawSchedule, law_signals
+from baselines.protocol import Controller
 from baselines.singular_perturbation import (
     ModeSplit,
     default_fast_weights,
@@ -307,8 +308,12 @@ def paper_fast_gain(model: ModalModel) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- common policy machinery
-class _ObservationPolicy:
-    """Observation parsing, validation and the SB3 ``predict`` interface; subclasses give ``torque_components``."""
+class _ObservationPolicy(Controller):
+    """Observation parsing and validation on the controller protocol (:mod:`baselines.protocol`: ``propose``,
+    ``commit``, ``reset``, ``state``/``restore`` and SB3's ``predict``); subclasses give ``_components``."""
+
+    memory_fields: tuple[str, ...] = ()
+    memory_parts: tuple[str, ...] = ("observer", "disturbance_observer")
 
     def __init__(
         self, *, obs_modes: Any, max_torque: Any, observer: Any = None, disturbance_observer: Any = None,
@@ -427,14 +432,13 @@ class _ObservationPolicy:
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    # A controller with memory (``stateful``) advances it in ``predict`` only, once per control period: its
-    # ``_begin_step`` sees the new observation before the torque is computed, its ``_end_step`` the torque
-    # commanded. ``torque``/``torque_components`` do not advance it; for the observation last given to
-    # ``predict`` they return what ``predict`` commanded (so a rollout that records them after ``predict``
-    # records the applied law), for any other observation the law with the memory as it stands.
+    # A controller with memory (``stateful``) advances it in ``commit`` only (``predict`` is ``propose`` then
+    # ``commit``), once per control period: its ``_begin_step`` sees the new observation before the torque is
+    # computed, its ``_end_step`` the torque applied. ``torque``/``torque_components`` do not advance it; for the
+    # observation last committed they return what was commanded for it (so a rollout that records them after
+    # ``predict`` records the applied law), for any other observation the law with the memory as it stands.
     stateful = False
     _last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    _restart: np.ndarray | None = None  # rows whose torque was not finite: restarted on the next predict
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
         pass
@@ -442,7 +446,7 @@ class _ObservationPolicy:
     def _end_step(self, obs: np.ndarray, tau: np.ndarray) -> None:
         pass
 
-    def reset(self) -> None:
+    def _clear_memory(self) -> None:
         """Forget the memory of a stateful controller and the observers' estimates (start of an episode for
         every batch row)."""
         self._last = None
@@ -451,15 +455,8 @@ class _ObservationPolicy:
         if self.disturbance_observer is not None:
             self.disturbance_observer.reset()
 
-    def _with_restarts(self, episode_start: Any, rows: int) -> Any:
-        """``episode_start`` with the rows flagged by :meth:`_finite_or_restart` on the previous call set."""
-        restart, self._restart = self._restart, None
-        if restart is None or restart.shape != (rows,):
-            return episode_start
-        start = np.zeros(rows, dtype=bool)
-        if episode_start is not None:
-            start |= np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (rows,))
-        return start | restart
+    def _invalidate(self) -> None:
+        self._last = None  # the torque commanded for the last committed observation: of another memory now
 
     def _finite_or_restart(self, tau_s: np.ndarray, tau_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(tau_s, tau_f)`` with the rows whose sum is not finite set to 0 and flagged for a restart."""
@@ -474,7 +471,7 @@ class _ObservationPolicy:
         tau_s, tau_f = np.array(tau_s, dtype=float), np.array(tau_f, dtype=float)
         tau_s[bad] = 0.0
         tau_f[bad] = 0.0
-        self._restart = bad
+        self.reset(np.flatnonzero(bad))
         return tau_s, tau_f
 
     def _peek(self, arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -510,59 +507,40 @@ class _ObservationPolicy:
             return tau
         return tau[0] if self.joint_arrays else float(tau[0])
 
-    def predict(
-        self,
-        observation: Any,
-        state: Any = None,
-        episode_start: Any = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """The SB3 policy interface: action ``clip(tau / max_torque, -1, 1)`` (float32, shape (1,) or (B, 1)).
+    def _advance(self, arr: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The protocol's step on a validated batch: the observers fold the measurements in (the rows to restart
+        start over on them), a stateful law begins its step; returns the torque ``tau_s + tau_f`` [N m] and what
+        :meth:`_applied` needs.
 
-        ``state`` is returned unchanged and ``deterministic`` is accepted for compatibility only. A memoryless
-        controller ignores ``episode_start``; a stateful one resets the rows where it is true (one bool, or one
-        per batch row) before acting on them. With an observer (an ``observation="sensors"`` env) each call
-        first folds the measurements into the estimate, restarting the rows where ``episode_start`` is True
-        (and all rows on the first call or when the batch size changes; ``reset()`` restarts explicitly), and
-        records the torque it commands for the next update; ``torque`` and ``torque_components`` use the
-        current estimate without updating it.
-
-        A row whose torque comes out non-finite (a finite but absurd observation, e.g. 1e300 from a sensor
-        glitch, can drive an estimate to inf) commands 0 for that period, with a warning, and its memory (the
-        observers' estimates, the adaptive estimate) restarts on the next call as at an episode start: one glitch
-        never makes the controller return NaN, then or afterwards.
-        """
-        arr, single = self._validated(observation)
-        episode_start = self._with_restarts(episode_start, arr.shape[0])
+        With an observer (an ``observation="sensors"`` env) the law acts on the estimate, restarted on the rows
+        that start an episode (and all rows on the first call or when the batch size changes). A row whose torque
+        comes out non-finite (a finite but absurd observation, e.g. 1e300 from a sensor glitch, can drive an
+        estimate to inf) commands 0 for that period, with a warning, and its memory (the observers' estimates,
+        the adaptive estimate) restarts on the next observation as at an episode start: one glitch never makes the
+        controller return NaN, then or afterwards."""
+        episode_start = self.take_restarts(arr.shape[0])
         if self.observer is not None:
             self.observer.update(arr[:, :4], episode_start)
             arr = self._state_observation(arr)
-        dob = self.disturbance_observer
-        if dob is not None:
-            dob.update(arr, episode_start)
-        if not self.stateful:
-            tau_s, tau_f = self._components(arr)
-            tau_s = self.compensated(tau_s)
-        else:
-            start = None
-            if episode_start is not None:
-                start = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (arr.shape[0],))
-            self._begin_step(arr, start)
-            tau_s, tau_f = self._components(arr)
-            tau_s = self.compensated(tau_s)
-            self._end_step(arr, tau_s + tau_f)
-        tau_s, tau_f = self._finite_or_restart(tau_s, tau_f)
-        if self.stateful or dob is not None:
+        if self.disturbance_observer is not None:
+            self.disturbance_observer.update(arr, episode_start)
+        if self.stateful:
+            self._begin_step(arr, episode_start)
+        tau_s, tau_f = self._components(arr)
+        tau_s, tau_f = self._finite_or_restart(self.compensated(tau_s), tau_f)
+        return tau_s + tau_f, (arr, tau_s, tau_f)
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        """The memory's part that needs the torque applied [N m]: a stateful law's ``_end_step`` and the observers."""
+        arr, tau_s, tau_f = context
+        if self.stateful:
+            self._end_step(arr, tau_applied)
+        if self.stateful or self.disturbance_observer is not None:
             self._last = (arr.copy(), tau_s, tau_f)
-        action = np.clip((tau_s + tau_f) / self.max_torque, -1.0, 1.0).astype(np.float32)
-        if not self.joint_arrays:
-            action = action[:, None]
-        applied = action.astype(np.float64) * self.max_torque
         if self.observer is not None:
-            self.observer.applied(applied[:, 0])
-        if dob is not None:
-            dob.applied(applied if self.joint_arrays else applied[:, 0])
-        return (action[0] if single else action), state
+            self.observer.applied(tau_applied)
+        if self.disturbance_observer is not None:
+            self.disturbance_observer.applied(tau_applied)
 
 
 def observer_for_env(env: Any, **kwargs: Any) -> Any:
@@ -801,6 +779,11 @@ class CompositeController(ComputedTorqueController):
     lqr : LQRResult or None
         The LQR design (``fast_gain="lqr"``): Riccati solution, closed-loop poles of the fast subsystem.
     """
+
+    memory_fields = (*_ObservationPolicy.memory_fields, "_ddot_prev", "_slope_memory", "_slope_pending")
+    _ddot_prev: np.ndarray | None = None  # theta_d_dd of the previous observation per row (NaN: none)
+    _slope_memory: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the slope rates' high-pass
+    _slope_pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # ... of the step being taken
 
     def __init__(
         self,
@@ -1106,11 +1089,10 @@ class CompositeController(ComputedTorqueController):
         if self.arm:
             self._slope_memory, self._slope_pending = self._slope_pending, None
 
-    def reset(self) -> None:
-        super().reset()
+    def _clear_memory(self) -> None:
+        super()._clear_memory()
         self._ddot_prev = None
-        if self.arm:
-            self._slope_memory = self._slope_pending = None
+        self._slope_memory = self._slope_pending = None
 
     def _components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.arm:
@@ -1142,34 +1124,61 @@ class CompositeController(ComputedTorqueController):
         )
 
 
-class TrueModelComposite:
-    """:meth:`CompositeController.for_true_plant` rebuilt for every episode: at the first ``predict`` after
-    :meth:`reset` (so after the env's reset has drawn the plant). ``design_kwargs`` go to ``for_true_plant``.
+class TrueModelComposite(Controller):
+    """:meth:`CompositeController.for_true_plant` rebuilt for every episode: at the first observation after a
+    :meth:`reset` (of any row: it runs on one env; so after the env's reset has drawn the plant). ``design_kwargs``
+    go to ``for_true_plant``.
 
     The env reports the plant's deflection in the nominal model's shapes (``flexarm_env.basis``); the design is on
     the plant's own modes, so each observation's modal channels are read back into them first (``T_i^-1`` per link,
     ``T_i`` the design model's basis blocks)."""
 
+    memory_fields = ("_designed",)
+    memory_parts = ("controller",)
+
     def __init__(self, env: Any, **design_kwargs: Any) -> None:
         self.env = env
         self.design_kwargs = design_kwargs
+        u = env.unwrapped
+        self.n_joints = int(getattr(u, "n_joints", 1))
+        self.joint_arrays = self.n_joints > 1
+        self.max_torque = np.asarray(u.max_torque, dtype=float) if self.joint_arrays else float(u.max_torque)
+        self.obs_dim = int(np.prod(getattr(u, "single_observation_space", u.observation_space).shape))
         self.controller: CompositeController | None = None
+        self._designed = False  # whether the controller is this episode's design
         self._to_design: np.ndarray | None = None  # (m, m): nominal-basis coordinates -> the design model's
 
-    def reset(self) -> None:
-        """Start of an episode: the next ``predict`` designs on the env's current plant."""
-        self.controller = None
+    def reset(self, rows: Any = None) -> None:
+        """Start of an episode (of its one row): the next observation designs on the env's current plant."""
+        super().reset()
 
-    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        if self.controller is None:
+    def _clear_memory(self) -> None:
+        self.controller, self._designed = None, False
+
+    def state(self) -> dict[str, Any]:
+        out = super().state()
+        if not self._designed:  # a design left by a proposal is not this episode's yet
+            out["controller"] = None
+        return out
+
+    def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
+        return check_observation(obs, self.obs_dim, None)
+
+    def _advance(self, batch: np.ndarray) -> tuple[np.ndarray, Any]:
+        self.take_restarts(batch.shape[0])
+        if not self._designed or self.controller is None:
             self.controller = CompositeController.for_true_plant(self.env, **self.design_kwargs)
             blocks = observation_basis(self.controller.model, self.env.unwrapped.nominal_model)
             self._to_design = np.linalg.inv(scipy.linalg.block_diag(*blocks))
-        arr = np.array(obs, dtype=np.float64)
+            self._designed = True
+        arr = batch.copy()
         s = self.controller.obs_slices
         for name in ("q", "q_dot"):
-            arr[..., s[name]] = arr[..., s[name]] @ self._to_design.T
-        return self.controller.predict(arr, state, episode_start, deterministic)
+            arr[:, s[name]] = arr[:, s[name]] @ self._to_design.T
+        return self.controller._advance(self.controller._validated(arr)[0])
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        self.controller._applied(context, tau_applied)
 
 
 class PDController(_ObservationPolicy):

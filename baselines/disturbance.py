@@ -70,6 +70,8 @@ class HubDisturbanceObserver(RowObserver):
     batch the observer holds.
     """
 
+    memory_fields = ("d_hat", "_h", "_force", "_tau")
+
     def __init__(self, model: ModalModel, *, obs_modes: int, dt: float, bandwidth: float) -> None:
         if not isinstance(model, ModalModel):
             raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")

@@ -29,12 +29,13 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
+from baselines.protocol import Controller
 from flexarm_env.validate import check_int, check_real
 
 __all__ = ["ILCController"]
 
 
-class ILCController:
+class ILCController(Controller):
     """Composite (or any base) controller plus a learned periodic feedforward.
 
     Parameters
@@ -58,6 +59,9 @@ class ILCController:
         second one on: the first contains the start-up transient, which does not repeat).
     """
 
+    memory_fields = ("_k", "_errors", "_rates", "u", "trials", "trial_rms")
+    memory_parts = ("base",)
+
     def __init__(
         self,
         base: Any,
@@ -69,8 +73,8 @@ class ILCController:
         dt: float = 1e-3,
         online: bool = False,
     ) -> None:
-        if not hasattr(base, "torque"):
-            raise TypeError(f"base must be a controller with torque(obs), got {base!r}")
+        if not (isinstance(base, Controller) and hasattr(base, "torque")):
+            raise TypeError(f"base must be a controller of the protocol with torque(obs), got {base!r}")
         period_steps = check_int("period_steps", period_steps, minimum=2)
         lead_steps = check_int("lead_steps", lead_steps, minimum=0)
         if learning_gain is None or derivative_gain is None:
@@ -97,6 +101,7 @@ class ILCController:
         self.u = np.zeros(self.period_steps)  # the feedforward table [N m]
         self.trials = 0
         self.trial_rms: list[float] = []  # RMS error of each learning trial [rad]
+        self.n_joints, self.joint_arrays = 1, False
         self.reset()
 
     @classmethod
@@ -127,32 +132,42 @@ class ILCController:
         return self.u
 
     # ------------------------------------------------------------------ policy interface
-    def reset(self) -> None:
-        """Start of an episode: phase 0, empty error record."""
+    def reset(self, rows: Any = None) -> None:
+        """Start of an episode (of its one row, whatever ``rows``): phase 0, empty error record; the table stays."""
+        super().reset()
+
+    def _clear_memory(self) -> None:
         self._k = 0
         self._errors = np.zeros(self.period_steps)
         self._rates = np.zeros(self.period_steps)
+        self.base.reset()
 
     def torque(self, obs: Any) -> float:
         """``tau_base(obs) + u[phase]`` [N m] before the actuator limit (does not advance the phase)."""
         return float(self.base.torque(obs)) + float(self.u[self._k % self.period_steps])
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        """SB3 interface on one ``FlexLink-v0`` observation: ``clip(tau / max_torque)`` as float32; advances."""
-        batch, single = self.base._validated(observation)  # the base's checks (shape, finite) and saturation
-        if not single or batch.shape[0] != 1:
+    def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
+        batch, single = self.base._validated(obs)  # the base's checks (shape, finite) and saturation
+        if batch.shape[0] != 1:
             raise ValueError(f"the ILC runs on one observation of shape ({self.base.obs_dim},), got a batch")
-        obs = batch[0]
-        if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
+        return batch, single
+
+    def _advance(self, batch: np.ndarray) -> tuple[np.ndarray, Any]:
+        """On one ``FlexLink-v0`` observation: the base's torque plus the table at the phase; records the error
+        (and, ``online``, learns from a period that has ended)."""
+        if self.take_restarts(1) is not None:
             self.reset()
         j = self._k % self.period_steps
         if self._k > 0 and j == 0:
             self._end_of_period()
-        self._errors[j] = float(obs[-2])  # e = theta_d - theta
-        self._rates[j] = float(obs[-1])
-        tau = self.torque(obs)
+        self._errors[j] = float(batch[0, -2])  # e = theta_d - theta
+        self._rates[j] = float(batch[0, -1])
+        tau, context = self.base._advance(batch)
+        return tau + float(self.u[j]), context
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        self.base._applied(context, tau_applied)
         self._k += 1
-        return np.array([min(1.0, max(-1.0, tau / self.max_torque))], dtype=np.float32), state
 
     def _end_of_period(self) -> None:
         if self.online and self._k > self.period_steps:  # not after the first period (start-up transient)

@@ -65,6 +65,7 @@ import numpy as np
 
 from baselines.controllers import _design_model, observer_for_env
 from baselines.observer import KalmanObserver, RowObserver, episode_rows
+from baselines.protocol import Controller
 from flexarm_env.arm import N_LINKS_MAX, ArmModel
 from flexarm_env.modes import ModalModel
 from flexarm_env.validate import check_bool, check_choice, check_int, check_keys, check_observation, check_real
@@ -700,7 +701,7 @@ class _Rows:
         self.play[i] = self.queued[i] = self.last[i] = 0.0
 
 
-class NMPCController:
+class NMPCController(Controller):
     """Nonlinear MPC on the nominal model, with the SB3 policy interface (module docstring).
 
     Parameters
@@ -797,6 +798,7 @@ class NMPCController:
         self.model = model if isinstance(model, CasadiModel) else casadi_model(model)
         cm = self.model
         self.max_torque, self._su = _torques("max_torque", max_torque, cm.n_joints)
+        self.n_joints, self.joint_arrays = cm.n_joints, cm.n_joints > 1
         self.dt = check_real("dt", dt, positive=True)
         if not callable(reference):
             raise TypeError(f"reference must be callable t -> (theta_d, theta_d_dot, theta_d_ddot), got {reference!r}")
@@ -1066,7 +1068,10 @@ class NMPCController:
                 int(stats.get("iter_count", -1)), bool(stats.get("success", False)))  # fmt: skip
 
     # ------------------------------------------------------------------ the policy
-    def reset(self) -> None:
+    memory_fields = ("_rows",)
+    memory_parts = ("observer",)
+
+    def _clear_memory(self) -> None:
         """Start an episode for every row: the clock, the warm start, the torques played and the observer."""
         self._rows = None
         if self.observer is not None:
@@ -1121,24 +1126,20 @@ class NMPCController:
             return arr[:, [self._ch_theta, self._ch_theta_dot]]
         return arr[:, self._state_cols[list(self.model.joint_angles + self.model.joint_rates)]]
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
-        """The SB3 policy interface: the action ``tau / max_torque`` (float32, (nj,) or (B, nj)) for the coming
-        control period. ``episode_start`` (one bool, or one per row) restarts those rows' clock, warm start and
-        estimate; on the first call, or when the batch size changes, every row starts. A solve runs at the first
-        period of every solve period; ``state`` is returned unchanged, ``deterministic`` is ignored."""
-        arr, single = self._validated(observation)
+    def _advance(self, arr: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The torque (B,) or (B, nj) [N m] for the coming control period: the rows that restart (``reset(rows)``;
+        every row on the first call, or when the batch size changes) restart their clock, warm start and estimate.
+        A solve runs at the first period of every solve period."""
         B = len(arr)
         cm = self.model
         s = self._intervals_per_solve
         rows = self._rows
         if rows is None or len(rows.k) != B:
             rows = self._rows = _Rows.empty(B, s, cm.n_joints)
-            start = np.ones(B, dtype=bool)
+            start, self._restart = np.ones(B, dtype=bool), None
         else:
-            start = np.zeros(B, dtype=bool)
-            if episode_start is not None:
-                start[episode_rows(episode_start, B)] = True
+            restart = self.take_restarts(B)
+            start = np.zeros(B, dtype=bool) if restart is None else restart
         for i in np.flatnonzero(start):
             rows.restart(int(i))
         x, d = self._estimate(arr, start)
@@ -1151,10 +1152,11 @@ class NMPCController:
             tau[i] = rows.play[i, phase // self._periods_per_interval]
             rows.last[i] = tau[i]
             rows.k[i] += 1
-        action = np.clip(tau / self._su, -1.0, 1.0).astype(np.float32)
+        return (tau if self.joint_arrays else tau[:, 0]), None
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
         if self.observer is not None:
-            self.observer.applied(action[:, 0].astype(np.float64) * self._su[0])
-        return (action[0] if single else action), state
+            self.observer.applied(tau_applied if tau_applied.ndim == 1 else tau_applied[:, 0])
 
     def _solve(self, i: int, x0: np.ndarray, d: np.ndarray) -> None:
         rows = self._rows

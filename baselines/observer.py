@@ -36,6 +36,7 @@ from typing import Any
 import control
 import numpy as np
 
+from baselines.protocol import Memory
 from baselines.singular_perturbation import discretize
 from flexarm_env.dynamics import linearize
 from flexarm_env.modes import ModalModel
@@ -85,13 +86,15 @@ def episode_rows(episode_start: Any, batch: int) -> np.ndarray:
     return np.flatnonzero(np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (batch,)))
 
 
-class RowObserver:
+class RowObserver(Memory):
     """What the batched observers share (:class:`KalmanObserver` and
     :class:`baselines.disturbance.HubDisturbanceObserver`): the torque each row applies in the coming period
-    (``_tau``, set with the estimate by ``reset``) and the start of rows inside a batch of a given size. A subclass
-    gives ``reset(data)`` and ``restart(data, rows)``."""
+    (``_tau``, set with the estimate by ``reset``), the start of rows inside a batch of a given size and an explicit
+    memory (:class:`baselines.protocol.Memory`: ``state``/``restore``). A subclass gives ``reset(data)``,
+    ``restart(data, rows)`` and its ``memory_fields``."""
 
     _tau: np.ndarray | None
+    memory_fields: tuple[str, ...] = ("x_hat", "_tau")
 
     def applied(self, tau: Any, rows: Any = None) -> None:
         """The torque [N m] applied during the coming period, per row (the commanded one, after the limit);

@@ -31,6 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from baselines.controllers import CompositeController, _finite_float
+from baselines.protocol import Controller
 
 __all__ = ["SHAPERS", "ShapedReferenceController", "residual_vibration", "shaper", "zv_shaper", "zvd_shaper"]
 
@@ -78,7 +79,7 @@ def residual_vibration(amplitudes: Any, times: Any, omega: float, zeta: float = 
     return float(np.exp(-zeta * omega * t[-1]) * np.hypot(np.sum(w * np.cos(wd * t)), np.sum(w * np.sin(wd * t))))
 
 
-class ShapedReferenceController:
+class ShapedReferenceController(Controller):
     """A base controller (e.g. :class:`CompositeController`) tracking the shaped reference.
 
     Every step the observation's ``theta_d, theta_d_dot, theta_d_dd`` are replaced by the shaped ones at the step's
@@ -100,12 +101,14 @@ class ShapedReferenceController:
     """
 
     stateful = True
+    memory_fields = ("_k", "_last")
+    memory_parts = ("base",)
 
     def __init__(
         self, base: Any, amplitudes: Any, times: Any, reference: Any, *, dt: float, advance: bool = True
     ) -> None:
-        if not (hasattr(base, "predict") and hasattr(base, "torque_components") and hasattr(base, "obs_modes")):
-            raise TypeError(f"base must be a controller with predict and torque_components, got {base!r}")
+        if not (isinstance(base, Controller) and hasattr(base, "torque_components") and hasattr(base, "obs_modes")):
+            raise TypeError(f"base must be a controller of the protocol with torque_components, got {base!r}")
         if not callable(reference):
             raise TypeError(f"reference must be callable t -> (theta_d, rate, acceleration), got {reference!r}")
         A = np.asarray(amplitudes, dtype=float).reshape(-1)
@@ -124,6 +127,7 @@ class ShapedReferenceController:
         self.centroid = float(A @ t)
         self.max_torque = base.max_torque
         self.obs_modes = base.obs_modes
+        self.n_joints, self.joint_arrays = base.n_joints, base.joint_arrays
         self._k: np.ndarray | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -162,12 +166,11 @@ class ShapedReferenceController:
         ctrl.design = {"kind": kind, "mode": mode, "omega": omega, "zeta": zeta}
         return ctrl
 
-    def reset(self) -> None:
+    def _clear_memory(self) -> None:
         """Start of an episode for every row."""
         self._k = None
         self._last = None
-        if hasattr(self.base, "reset"):
-            self.base.reset()
+        self.base.reset()
 
     def shaped_reference(self, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``sum_i A_i r(t + t_c - t_i)`` for ``r = (theta_d, theta_d_dot, theta_d_dd)``; the reference before 0 is
@@ -192,20 +195,26 @@ class ShapedReferenceController:
         out[:, 2 * n + 6] = vel - obs[:, n + 1]
         return out
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        """The SB3 interface: the base's action on the observation with the shaped reference."""
-        obs, single = self.base._validated(observation)  # the base's checks: shape, finite
+    def _validated(self, obs: Any) -> tuple[np.ndarray, bool]:
+        return self.base._validated(obs)  # the base's checks: shape, finite
+
+    def _advance(self, obs: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The base's torque on the observation with the shaped reference (the base's rows restart with ours)."""
+        start = self.take_restarts(obs.shape[0])
         if self._k is None or self._k.shape != (obs.shape[0],):
             self._k = np.zeros(obs.shape[0], dtype=np.int64)
-        start = None
-        if episode_start is not None:
-            start = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (obs.shape[0],))
+        if start is not None:
             self._k[start] = 0
+            self.base.reset(np.flatnonzero(start))
         shaped = self._shaped_obs(obs)
-        action, _ = self.base.predict(shaped, episode_start=start)
+        tau, context = self.base._advance(self.base._validated(shaped)[0])
+        return tau, (obs, shaped, context)
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        obs, shaped, base_context = context
+        self.base._applied(base_context, tau_applied)
         self._last = (obs.copy(), shaped)
         self._k += 1
-        return (action[0] if single else action), state
 
     def torque_components(self, obs: Any):
         """The base's ``(tau_s, tau_f)`` on the shaped observation of the last ``predict`` (if ``obs`` is it)."""

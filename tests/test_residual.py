@@ -14,14 +14,23 @@ import agents  # noqa: F401  (registers FlexLinkResidual-v0)
 from agents.residual import ResidualWrapper, TestSeedReset, make_residual_env
 from agents.shaping import RewardShaping
 from baselines.controllers import CompositeController
+from baselines.protocol import Controller
+from flexarm_env.validate import check_observation
 from flexarm_env.env import FlexLinkEnv
 
 
-class ConstantBase:
-    """A stub base controller with a fixed torque [N m]."""
+class ConstantBase(Controller):
+    """A stub base controller with a fixed torque [N m], on the controller protocol."""
 
     def __init__(self, tau: float) -> None:
         self.tau = tau
+        self.n_joints, self.max_torque = 1, 500.0
+
+    def _validated(self, obs):
+        return check_observation(obs, 11, None)
+
+    def _advance(self, batch):
+        return np.full(batch.shape[0], self.tau), None
 
     def torque(self, obs):
         return self.tau
