@@ -1,6 +1,7 @@
 """Residual RL on top of the composite controller (stable-baselines3 tools).
 
-Importing ``agents`` registers ``FlexLinkResidual-v0`` (:mod:`agents.residual`; keyword arguments such as
+Importing ``agents`` registers ``FlexLinkResidual-v0`` and ``FlexArmResidual-v0``, the same task on the n-link arm
+with one correction per joint (:mod:`agents.residual`; keyword arguments such as
 ``scenario``, ``level``, ``randomize``, ``reference``, ``scale`` or ``decision_period`` pass through), so generic
 tools that take ``--gym-packages agents`` can train on it;
 ``gymnasium.make_vec(RESIDUAL_ENV_ID, num_envs=N, vectorization_mode="vector_entry_point")`` gives the native
@@ -15,15 +16,23 @@ from gymnasium.envs.registration import register, registry
 
 import flexarm_env  # noqa: F401  (registers FlexLink-v0)
 
-__all__ = ["RESIDUAL_ENV_ID", "ResidualPolicy"]
+__all__ = ["ARM_RESIDUAL_ENV_ID", "RESIDUAL_ENV_ID", "ResidualPolicy"]
 
 RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
+ARM_RESIDUAL_ENV_ID = "FlexArmResidual-v0"
 
 if RESIDUAL_ENV_ID not in registry:
     register(
         id=RESIDUAL_ENV_ID,
         entry_point="agents.residual:make_residual_env",
         vector_entry_point="agents.residual_vector:make_residual_vector_env",
+        max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
+    )
+if ARM_RESIDUAL_ENV_ID not in registry:
+    register(
+        id=ARM_RESIDUAL_ENV_ID,
+        entry_point="agents.residual:make_arm_residual_env",
+        vector_entry_point="agents.residual_vector:make_arm_residual_vector_env",
         max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
     )
 

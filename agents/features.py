@@ -25,7 +25,9 @@ import numpy as np
 from gymnasium import spaces
 
 from baselines.protocol import Controller, Memory
+from flexarm_env.layout import OBSERVATION_LAYOUTS
 from flexarm_env.validate import check_bool, check_int, check_real
+from flexarm_env.variant import layout_dims
 
 __all__ = [
     "ACC_SCALE",
@@ -35,22 +37,26 @@ __all__ = [
     "ERROR_SCALE",
     "OBSERVATIONS",
     "OBS_CLIP",
-    "TAU_BASE_SCALE",
+    "DEFAULT_SCALE_FRACTION",
+    "TAU_BASE_FRACTION",
     "FeatureLowpass",
     "ResidualConfig",
     "ResidualFeatures",
     "lowpass_section",
+    "observation_fields",
     "observation_indices",
     "observation_scales",
     "reference_columns",
+    "robot_record",
     "residual_filter",
     "slow_update",
 ]
 
 DEFAULT_DECISION_PERIOD = 10  # env steps per agent decision (10 ms at dt = 1 ms)
-DEFAULT_SCALE = 80.0  # [N m] residual authority with a base controller (without one: max_torque)
+DEFAULT_SCALE = 80.0  # [N m] the one-link arm's residual authority with a base (DEFAULT_SCALE_FRACTION of 500 N m)
+DEFAULT_SCALE_FRACTION = 0.16  # the residual authority with a base, of each joint's max_torque (without one: 1)
 DEFAULT_DURATION = 5.0  # [s] episode length
-TAU_BASE_SCALE = 100.0  # [N m]
+TAU_BASE_FRACTION = 0.2  # the base torque's feature scale, of each joint's max_torque (100 N m of 500 N m)
 ERROR_SCALE = 0.1  # [rad]
 ACC_SCALE = 4.0 * math.pi**2  # [rad/s^2] the 1 Hz sine's peak acceleration (as in observation_scales)
 OBS_CLIP = 10.0
@@ -159,42 +165,57 @@ class ResidualConfig:
         return any(getattr(self, k) > 0.0 for k in self.keys(SHAPING) if k.endswith("_penalty"))
 
 
+def observation_fields(env: Any) -> dict[str, slice]:
+    """The env observation's fields by name (``flexarm_env.layout``: ``STATE_OBSERVATION``, or
+    ``SENSOR_OBSERVATION`` for ``observation="sensors"``) and their columns, for the env's robot."""
+    u = env.unwrapped
+    model = u.nominal_model
+    layout = OBSERVATION_LAYOUTS[getattr(u, "observation", "state")]
+    return layout.slices(layout_dims(model.n_joints, tuple(model.modes_per_link)))
+
+
+def robot_record(env: Any) -> dict[str, Any]:
+    """What a policy's features are of (saved with it, :mod:`agents.model_io`): the robot family
+    (``flexarm_env.robots``), its joints and modes per link and the observation layout's name."""
+    from flexarm_env.robots import robot_for
+
+    u = env.unwrapped
+    model = u.nominal_model
+    return {"robot": robot_for(model).name, "n_joints": int(model.n_joints),
+            "modes_per_link": [int(m) for m in model.modes_per_link],
+            "observation_layout": OBSERVATION_LAYOUTS[getattr(u, "observation", "state")].name}  # fmt: skip
+
+
 def observation_scales(env: Any) -> np.ndarray:
-    """The fixed scales the env observation is divided by (shape (2n + 7,)).
+    """The fixed scales the env observation is divided by, field by field (:func:`observation_fields`).
 
     theta, theta_d: 1 rad; theta_dot, theta_d_dot: 2 pi rad/s; theta_d_ddot: 4 pi^2 rad/s^2 (the 1 Hz sine's peaks);
-    q_i: 10 % of the bound of ``FlexLink-v0`` (mode i alone deflecting the beam by 10 % of L); q_dot_i: 5 % of
-    its bound (the same deflection at the clamped frequency); e: 0.1 rad; e_dot: 1 rad/s. On ``combined`` with the
-    composite controller the largest feature stays below about 3.
+    q_i: 10 % of the bound of the env's observation space (mode i alone deflecting the beam by 10 % of L); q_dot_i:
+    5 % of its bound (the same deflection at the clamped frequency); e: 0.1 rad; e_dot: 1 rad/s; with
+    ``observation="sensors"`` the gauges' moments MOMENT_SCALE and the tip acceleration TIP_ACCELERATION_SCALE. On
+    ``combined`` with the composite controller the largest feature stays below about 3.
     """
     u = env.unwrapped
-    n = u.n_modes
     space = getattr(u, "single_observation_space", u.observation_space)  # a batched env's per-env space
     high = np.asarray(space.high, dtype=np.float64)
-    s = np.empty(2 * n + 7)
-    s[0] = 1.0
-    s[1 : n + 1] = 0.1 * high[1 : n + 1]
-    s[n + 1] = 2.0 * math.pi
-    s[n + 2 : 2 * n + 2] = 0.05 * high[n + 2 : 2 * n + 2]
-    s[2 * n + 2] = 1.0
-    s[2 * n + 3] = 2.0 * math.pi
-    s[2 * n + 4] = ACC_SCALE
-    s[2 * n + 5] = ERROR_SCALE
-    s[2 * n + 6] = 1.0
+    fields = observation_fields(env)
+    value = {"theta": 1.0, "theta_dot": 2.0 * math.pi, "theta_ref": 1.0, "theta_ref_dot": 2.0 * math.pi,
+             "theta_ref_ddot": ACC_SCALE, "e": ERROR_SCALE, "e_dot": 1.0, "root_moment": MOMENT_SCALE,
+             "tip_acceleration": TIP_ACCELERATION_SCALE}  # fmt: skip
+    s = np.empty(high.size)
+    for name, cols in fields.items():
+        if name == "q":
+            s[cols] = 0.1 * high[cols]
+        elif name == "q_dot":
+            s[cols] = 0.05 * high[cols]
+        else:
+            s[cols] = value[name]
     return s
 
 
-def sensor_scales(env: Any) -> np.ndarray:
-    """The fixed scales of the ``observation="sensors"`` env observation (shape (9,)): theta, theta_d 1 rad;
-    theta_dot, theta_d_dot 2 pi rad/s; the gauge's moment MOMENT_SCALE; the tip acceleration
-    TIP_ACCELERATION_SCALE; theta_d_ddot ACC_SCALE; e 0.1 rad; e_dot 1 rad/s (as :func:`observation_scales`)."""
-    return np.array([1.0, 2.0 * math.pi, MOMENT_SCALE, TIP_ACCELERATION_SCALE, 1.0, 2.0 * math.pi, ACC_SCALE,
-                     ERROR_SCALE, 1.0])  # fmt: skip
-
-
-def observation_indices(n_modes: int, observation: str) -> np.ndarray:
-    """Indices of the env observation the policy sees: ``"full"`` all 2n + 7; ``"errors"`` q, q_dot, e, e_dot;
-    ``"tracking"`` e, e_dot only.
+def observation_indices(fields: dict[str, slice], observation: str) -> np.ndarray:
+    """Columns of the env observation (its fields, :func:`observation_fields`) the policy sees: ``"full"`` and
+    ``"sensors"`` all of them; ``"errors"`` q, q_dot, e, e_dot; ``"tracking"`` e, e_dot only.
 
     Without theta, theta_dot and the reference (theta_d and its rates) the policy cannot key its correction on the
     phase of the reference: it must act on the error and the vibration state (and ``tau_base``), as a feedback
@@ -204,19 +225,18 @@ def observation_indices(n_modes: int, observation: str) -> np.ndarray:
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    n = n_modes
-    if observation == "sensors":  # every channel of the sensor observation (encoder to e_dot)
-        return np.arange(9)
-    if observation == "full":
-        return np.arange(2 * n + 7)
-    if observation == "tracking":
-        return np.array([2 * n + 5, 2 * n + 6])
-    return np.array([*range(1, n + 1), *range(n + 2, 2 * n + 2), 2 * n + 5, 2 * n + 6])
+    names = {"full": tuple(fields), "sensors": tuple(fields), "errors": ("q", "q_dot", "e", "e_dot"),
+             "tracking": ("e", "e_dot")}[observation]  # fmt: skip
+    return np.concatenate([_columns(fields[name]) for name in names])
 
 
-def reference_columns(n_modes: int, sensors: bool = False) -> np.ndarray:
+def _columns(cols: slice) -> np.ndarray:
+    return np.arange(cols.start, cols.stop)
+
+
+def reference_columns(fields: dict[str, slice]) -> np.ndarray:
     """Columns of the env observation that are the reference (theta_d, theta_d_dot, theta_d_ddot), not measured."""
-    return np.arange(4, 7) if sensors else np.arange(2 * n_modes + 2, 2 * n_modes + 5)
+    return np.concatenate([_columns(fields[name]) for name in ("theta_ref", "theta_ref_dot", "theta_ref_ddot")])
 
 
 def residual_filter(time_constant: Any, dt: float, name: str = "residual_time_constant") -> tuple[float, float]:
@@ -357,12 +377,13 @@ class ResidualFeatures(Memory):
         self.dob = getattr(base, "disturbance_observer", None) if base is not None else None
         self.stateful = bool(getattr(base, "stateful", False))
         self.dt = float(u.dt)
-        self.max_torque = float(u.max_torque)
-        self.n_modes = int(u.n_modes)
-        if config.scale is not None:
-            self.scale = config.scale
-        else:
-            self.scale = self.max_torque if base is None else DEFAULT_SCALE
+        self.n_joints = nj = int(getattr(u, "n_joints", 1))
+        self.max_torque = np.broadcast_to(np.asarray(u.max_torque, dtype=np.float64), (nj,)).copy()  # [N m]
+        self.n_modes = u.n_modes
+        # [N m] per joint: the torque of a = 1
+        fraction = 1.0 if base is None else DEFAULT_SCALE_FRACTION
+        self.scale = np.full(nj, config.scale) if config.scale is not None else fraction * self.max_torque
+        self.tau_base_scale = TAU_BASE_FRACTION * self.max_torque  # [N m] per joint
         self.decision_period = config.decision_period
         self.include_tau_base = config.include_tau_base and base is not None
         self.residual_time_constant, self.alpha = residual_filter(config.residual_time_constant, self.dt)
@@ -376,8 +397,9 @@ class ResidualFeatures(Memory):
         )
         self._init_columns(env, config)
         self.has_slow = self.slow_alpha < 1.0
-        self.n_features = int(self.obs_idx.size + 2 + int(self.include_tau_base) + (2 if self.has_slow else 0)
-                              + (self.est_cols.size if self.observer_features else 0))  # fmt: skip
+        per_joint = 2 + int(self.include_tau_base) + (2 if self.has_slow else 0)
+        self.n_features = int(self.obs_idx.size + nj * per_joint + (self.est_cols.size if self.observer_features
+                                                                     else 0))  # fmt: skip
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.n_features,), np.float32)
         self.num = 0
         self._allocate(0)
@@ -385,11 +407,13 @@ class ResidualFeatures(Memory):
     def _init_columns(self, env: Any, config: ResidualConfig) -> None:
         """The env observation's scales and the columns the features read (the observer's estimate's too)."""
         self.observation_name = config.observation
-        self.scales = sensor_scales(env) if self.sensors else observation_scales(env)
+        self.scales = observation_scales(env)
         self.n_obs = self.scales.size
-        self.obs_idx = observation_indices(self.n_modes, config.observation)
-        self.e_col = self.n_obs - 2
-        self.ref_cols = reference_columns(self.n_modes, self.sensors)
+        self.fields = fields = observation_fields(env)
+        self.obs_idx = observation_indices(fields, config.observation)
+        self.e_cols = fields["e"]  # the tracking error of each joint [rad]
+        self.acc_cols = fields["theta_ref_ddot"]  # the reference's acceleration of each joint [rad/s^2]
+        self.ref_cols = reference_columns(fields)
         self.observer_features = config.observer_features
         if self.observer_features:
             if self.observer is None:
@@ -401,19 +425,19 @@ class ResidualFeatures(Memory):
             high = observation_bounds(self.observer.model)[1].astype(np.float64)
             self.est_cols = np.r_[1 : n + 1, n + 2 : 2 * n + 2]
             self.est_scales = np.concatenate([0.1 * high[1 : n + 1], 0.05 * high[n + 2 : 2 * n + 2]])
-        self.acc_col = int(self.ref_cols[-1])  # theta_d_ddot
 
     def _allocate(self, num: int) -> None:
         self.num = num
         self.obs = np.zeros((num, self.n_obs), dtype=np.float32)  # the last env observation, as the env gave it
-        self.tau_base = np.zeros(num)  # [N m] the base torque of the last live observation
-        self.tau_res = np.zeros(num)  # [N m] the held correction scale * a
-        self.r = np.zeros(num)  # [N m] the applied residual
-        self.e_mean = np.zeros(num)  # [rad] the hold-mean error of the last hold
-        self.e_sum = np.zeros(num)
-        self.n_e = np.zeros(num)
-        self.slow = np.zeros((num, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
-        self.feat = np.zeros((num, self.n_obs + 1))  # the low-passed (obs, tau_base); unused without the filter
+        nj = self.n_joints  # every joint quantity below has one column per joint
+        self.tau_base = np.zeros((num, nj))  # [N m] the base torque of the last live observation
+        self.tau_res = np.zeros((num, nj))  # [N m] the held correction scale * a
+        self.r = np.zeros((num, nj))  # [N m] the applied residual
+        self.e_mean = np.zeros((num, nj))  # [rad] the hold-mean error of the last hold
+        self.e_sum = np.zeros((num, nj))
+        self.n_e = np.zeros(num)  # the samples in e_sum
+        self.slow = np.zeros((num, nj, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
+        self.feat = np.zeros((num, self.n_obs + nj))  # the low-passed (obs, tau_base); unused without the filter
         self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
         # the base's proposal: each row's last observation proposed to it, and the rows awaiting their commit
         self._pending_obs = np.zeros((num, self.n_obs))
@@ -424,14 +448,14 @@ class ResidualFeatures(Memory):
         """The base torque [N m] of ``rows``' new observations, proposed (``start``: they begin an episode, the base
         restarts them); the base's memory advances in :meth:`applied`, with the torque applied."""
         if self.base is None:
-            return np.zeros(obs.shape[0])
+            return np.zeros((obs.shape[0], self.n_joints))
         idx = np.arange(self.num)[rows]
         if start:
             self.base.reset(idx)
         self._pending_obs[idx] = obs
         self._pending_rows[idx] = True
         tau = np.asarray(self.base.propose(self._pending_obs), dtype=np.float64)
-        return tau.reshape(self.num)[idx]
+        return tau.reshape(self.num, self.n_joints)[idx]
 
     def _rows_mask(self, rows: Any) -> np.ndarray:
         mask = np.zeros(self.num, dtype=bool)
@@ -445,8 +469,8 @@ class ResidualFeatures(Memory):
         commit = mask & self._pending_rows
         if self.base is None or not commit.any():
             return
-        full_tau = np.zeros(self.num)
-        full_tau[mask] = tau
+        full_tau = np.zeros((self.num, self.n_joints))
+        full_tau[mask] = np.asarray(tau, dtype=np.float64).reshape(-1, self.n_joints)
         kept = None if commit.all() else self.base.state()
         self.base.commit(self._pending_obs, full_tau)
         if kept is not None:
@@ -454,11 +478,11 @@ class ResidualFeatures(Memory):
         self._pending_rows &= ~commit
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
-        """The base controller's commanded torque [N m] for a batch of env observations (B, 2n + 7), proposed: its
+        """The base controller's commanded torque [N m] (B, n_joints) for a batch of env observations, proposed: its
         memory (an output-feedback base's estimate) as it stands."""
         if self.base is None:
-            return np.zeros(obs.shape[0])
-        return np.asarray(self.base.propose(obs), dtype=np.float64).reshape(obs.shape[0])
+            return np.zeros((obs.shape[0], self.n_joints))
+        return np.asarray(self.base.propose(obs), dtype=np.float64).reshape(obs.shape[0], self.n_joints)
 
     def start(self, obs: np.ndarray, rows: Any = None) -> None:
         """Episode start of ``rows`` (all rows, a new batch of ``len(obs)``, without it) on their reset observation."""
@@ -473,7 +497,7 @@ class ResidualFeatures(Memory):
         self.tau_base[rows] = tau
         self.tau_res[rows] = 0.0
         self.r[rows] = 0.0
-        self.e_mean[rows] = obs[:, self.e_col]
+        self.e_mean[rows] = obs[:, self.e_cols]
         self.e_sum[rows] = 0.0
         self.n_e[rows] = 0.0
         self.slow[rows] = 0.0
@@ -486,8 +510,8 @@ class ResidualFeatures(Memory):
                 self.feat[rows] = self.lowpass.reset(x, rows)
 
     def decide(self, a: Any, rows: Any = ALL) -> None:
-        """The agent's decision for ``rows``: actions in [-1, 1] (clipped), held as ``scale * a``."""
-        a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        """The agent's decision for ``rows``: actions in [-1, 1] (clipped), one per joint, held as ``scale * a``."""
+        a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1, self.n_joints), -1.0, 1.0)
         self.tau_res[rows] = self.scale * a
 
     def refresh(self, rows: Any = ALL) -> None:
@@ -507,22 +531,22 @@ class ResidualFeatures(Memory):
         return self.tau_base[rows] + r
 
     def command(self, rows: Any = ALL) -> np.ndarray:
-        """The env action of ``rows`` for the next env step, float32 (B, 1): advances the applied residual and
+        """The env action of ``rows`` for the next env step, float32 (B, n_joints): advances the applied residual and
         commits the base with the torque that action applies."""
-        act = np.clip(self.total(rows) / self.max_torque, -1.0, 1.0).astype(np.float32)[:, None]
-        self.applied(act[:, 0].astype(np.float64) * self.max_torque, rows)
+        act = np.clip(self.total(rows) / self.max_torque, -1.0, 1.0).astype(np.float32)
+        self.applied(act.astype(np.float64) * self.max_torque, rows)
         return act
 
     def _live(self, obs: np.ndarray, tau: np.ndarray, rows: Any) -> np.ndarray:
         """Base torque, slow features and low-pass of live rows' new observation; returns the error they see."""
         self.tau_base[rows] = tau
         if self.has_slow:
-            self.slow[rows] = slow_update(self.slow[rows], obs[:, self.e_col], obs[:, self.acc_col], self.slow_alpha)
+            self.slow[rows] = slow_update(self.slow[rows], obs[:, self.e_cols], obs[:, self.acc_cols], self.slow_alpha)
         if self.lowpass is None:
-            return obs[:, self.e_col].astype(np.float64)
+            return obs[:, self.e_cols].astype(np.float64)
         feat = self.lowpass.step(np.column_stack([np.asarray(obs, dtype=np.float64), tau]), rows)
         self.feat[rows] = feat
-        return feat[:, self.e_col]
+        return feat[:, self.e_cols]
 
     def observe(self, obs: np.ndarray, terminated: np.ndarray | None = None, rows: Any = ALL) -> None:
         """The env observation of ``rows`` after a step (``terminated``: their env terminated in it)."""
@@ -535,18 +559,18 @@ class ResidualFeatures(Memory):
         idx = np.arange(self.num)[rows]
         live = ~terminated
         self.stale[idx[terminated]] = True
-        e = np.zeros(idx.size)
+        e = np.zeros((idx.size, self.n_joints))
         if live.any():
             e[live] = self._live(obs[live], self._base(obs[live], idx[live]), idx[live])
         counted = live if self.lowpass is not None else np.ones(idx.size, dtype=bool)
         if self.lowpass is None:
-            e[terminated] = obs[terminated, self.e_col]  # the raw error of the terminal observation counts
-        self.e_sum[idx] += np.where(counted, e, 0.0)
+            e[terminated] = obs[terminated][:, self.e_cols]  # the raw error of the terminal observation counts
+        self.e_sum[idx] += np.where(counted[:, None], e, 0.0)
         self.n_e[idx] += counted
 
     def end_hold(self, rows: Any = ALL) -> None:
         """The end of a decision's hold: the hold-mean error of the observed samples (kept if there were none)."""
-        n = self.n_e[rows]
+        n = self.n_e[rows][:, None]
         if np.all(n > 0):
             self.e_mean[rows] = self.e_sum[rows] / n
         else:
@@ -575,15 +599,14 @@ class ResidualFeatures(Memory):
             feat = self.feat[rows]
             env_obs = feat[:, : self.n_obs].copy()
             env_obs[:, self.ref_cols] = obs[:, self.ref_cols]
-            tau = feat[:, self.n_obs]
+            tau = feat[:, self.n_obs :]
         x = (env_obs / self.scales)[:, self.obs_idx]
-        extra = [tau / TAU_BASE_SCALE] if self.include_tau_base else []
+        extra = [tau / self.tau_base_scale] if self.include_tau_base else []  # (B, n_joints) each
         extra += [self.r[rows] / self.scale, self.e_mean[rows] / ERROR_SCALE]
         if self.has_slow:
             slow = self.slow[rows]
-            extra += [slow[:, 0] / ERROR_SCALE, slow[:, 1] / ERROR_SCALE]
+            extra += [slow[:, :, 0] / ERROR_SCALE, slow[:, :, 1] / ERROR_SCALE]
         if self.observer_features:
-            est = self._estimate()[rows][:, self.est_cols] / self.est_scales
-            extra += list(est.T)
-        out = np.concatenate([x, np.column_stack(extra)], axis=1)
+            extra.append(self._estimate()[rows][:, self.est_cols] / self.est_scales)
+        out = np.concatenate([x, *extra], axis=1)
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)

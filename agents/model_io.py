@@ -21,6 +21,7 @@ Nothing here imports torch or stable-baselines3 at module level.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -95,6 +96,11 @@ MAX_TIME_CONSTANT = 600.0  # [s] a filter's time constant (the longest episode a
 MAX_CUTOFF_HZ = 500.0  # [Hz] a low-pass's cut-off: the Nyquist frequency of the default 1 ms control period
 CONFIG_KEYS = ("format", "version", "observation_basis", "weights", "algo", "module", "policy_kwargs",
                "observation_space", "action_space", "residual", "obs_normalization", "train_config")  # fmt: skip
+OPTIONAL_KEYS = ("robot",)  # what the features are of (agents.features.robot_record); without it: ONE_LINK_ROBOT
+ONE_LINK_ROBOT = {"robot": "link", "n_joints": 1, "observation_layout": None}
+"""The robot of a file that names none: every policy written before the n-link residual was the one-link arm's (its
+modes and observation are checked through the feature count and the residual's settings)."""
+ROBOT_KEYS = ("robot", "n_joints", "modes_per_link", "observation_layout")
 # each plain policy_kwargs entry's check
 _PLAIN_CHECKS: dict[str, Any] = {
     "use_sde": lambda n, v: check_bool(n, v), "use_expln": lambda n, v: check_bool(n, v),
@@ -331,6 +337,7 @@ def save_policy(
     residual: Mapping[str, Any],
     train_config: Mapping[str, Any] | None = None,
     normalizer: ObsNormalizer | None = None,
+    robot: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write ``model``'s policy network in the safe format: ``path`` (``NAME.json``) and ``NAME.pt`` beside it.
 
@@ -346,13 +353,14 @@ def save_policy(
         The resolved training config, kept for provenance (never read back into code).
     normalizer : ObsNormalizer, optional
         The observation normalisation the policy was trained with.
+    robot : mapping, optional
+        What its features are of (:func:`agents.features.robot_record`); a policy is refused on another robot.
 
     Returns
     -------
     Path
         The JSON file.
     """
-    import torch
 
     algo = {"SAC": "sac", "TD3": "td3", "PPO": "ppo"}.get(type(model).__name__)
     if algo is None:
@@ -376,13 +384,21 @@ def save_policy(
         "obs_normalization": None if normalizer is None else normalizer.to_dict(),
         "train_config": None if train_config is None else json.loads(json.dumps(dict(train_config))),
     }
+    if robot is not None:
+        config["robot"] = _check_robot(dict(robot), str(path))
+    _write_policy(path, weights, config, {k: v.detach().cpu().clone() for k, v in module.state_dict().items()})
+    return path
+
+
+def _write_policy(path: Path, weights: Path, config: dict[str, Any], state: dict[str, Any]) -> None:
+    """Each file atomically, the weights first (the config names them)."""
+    import torch
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
     buf = io.BytesIO()
     torch.save(state, buf)
-    write_bytes(weights, buf.getvalue())  # each file atomically, the weights first (the config names them)
+    write_bytes(weights, buf.getvalue())
     write_text(path, json.dumps(config, indent=1) + "\n")
-    return path
 
 
 # --------------------------------------------------------------------------- load
@@ -397,6 +413,7 @@ class LoadedPolicy:
     source: Path
     algo: str
     pickled: bool
+    robot: dict[str, Any] = dataclasses.field(default_factory=lambda: dict(ONE_LINK_ROBOT))
 
     @property
     def observation(self) -> str:
@@ -468,13 +485,34 @@ def _read_json(path: Path, shown: Path) -> dict[str, Any]:
     if data.get("observation_basis") != OBSERVATION_BASIS:
         raise ModelLoadError(f"{shown}: observation_basis {data.get('observation_basis')!r}; this flexarm observes "
                              f"{OBSERVATION_BASIS!r}")  # fmt: skip
-    _checked(check_keys, str(shown), "the config", data, CONFIG_KEYS)
+    _checked(check_keys, str(shown), "the config", data, CONFIG_KEYS + OPTIONAL_KEYS)
     missing = [k for k in CONFIG_KEYS if k not in data]
     if missing:
         raise ModelLoadError(f"{shown}: missing {', '.join(missing)}")
     if data["train_config"] is not None and not isinstance(data["train_config"], Mapping):
         raise ModelLoadError(f"{shown}: 'train_config' must be a mapping or null")
     return data
+
+
+def _saved_robot(robot: Mapping[str, Any]) -> dict[str, Any] | None:
+    """A loaded policy's robot as :func:`save_policy` writes it (None for the one-link arm of a file naming none)."""
+    return None if robot.get("observation_layout") is None else dict(robot)
+
+
+def _check_robot(robot: Any, where: str) -> dict[str, Any]:
+    """A saved robot record (:func:`agents.features.robot_record`), its fields checked."""
+    _checked(check_keys, where, "robot", robot, ROBOT_KEYS)
+    if not isinstance(robot, Mapping) or sorted(robot) != sorted(ROBOT_KEYS):
+        raise ModelLoadError(f"{where}: 'robot' must hold {', '.join(ROBOT_KEYS)}")
+    if not isinstance(robot["robot"], str) or not isinstance(robot["observation_layout"], str):
+        raise ModelLoadError(f"{where}: 'robot.robot' and 'robot.observation_layout' must be names")
+    n = _checked(check_int, where, "robot.n_joints", robot["n_joints"], minimum=1, maximum=MAX_ACTIONS)
+    modes = robot["modes_per_link"]
+    if not isinstance(modes, list) or not 1 <= len(modes) <= MAX_ACTIONS:
+        raise ModelLoadError(f"{where}: 'robot.modes_per_link' must be a list of mode counts, one per link")
+    modes = [_checked(check_int, where, "robot.modes_per_link", m, minimum=0, maximum=MAX_FEATURES) for m in modes]
+    return {"robot": robot["robot"], "n_joints": n, "modes_per_link": modes,
+            "observation_layout": robot["observation_layout"]}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -488,6 +526,7 @@ class _SafeConfig:
     act_space: Any
     residual: dict[str, Any]
     normalizer: ObsNormalizer | None
+    robot: dict[str, Any]
 
 
 def _check_config(json_path: Path, shown: Path) -> _SafeConfig:
@@ -515,7 +554,8 @@ def _check_config(json_path: Path, shown: Path) -> _SafeConfig:
         if normalizer.mean.size != obs_space.shape[0]:
             raise ModelLoadError(f"{where}: obs_normalization has {normalizer.mean.size} features, the space "
                                  f"{obs_space.shape[0]}")  # fmt: skip
-    return _SafeConfig(algo, json_path.parent / weights, kwargs, obs_space, act_space, residual, normalizer)
+    robot = _check_robot(cfg["robot"], where) if "robot" in cfg else dict(ONE_LINK_ROBOT)
+    return _SafeConfig(algo, json_path.parent / weights, kwargs, obs_space, act_space, residual, normalizer, robot)
 
 
 def _load_weights(path: Path, where: str, max_bytes: int) -> dict[str, Any]:
@@ -551,7 +591,7 @@ def _load_safe(json_path: Path, shown: Path) -> LoadedPolicy:
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
         raise ModelLoadError(f"{c.weights}: the weights do not fit the architecture in its config: {first}") from None
-    return LoadedPolicy(policy, c.residual, c.normalizer, json_path, c.algo, pickled=False)
+    return LoadedPolicy(policy, c.residual, c.normalizer, json_path, c.algo, pickled=False, robot=c.robot)
 
 
 def _pickle_refusal(path: Path, what: str) -> ModelLoadError:
@@ -700,4 +740,5 @@ def convert_model(
     loaded = _load_sb3(file, shown, trust_pickle, kind)
     train_config, _, _ = _trusted_config(kind, file, shown)
     return save_policy(loaded.predictor, Path(out_dir) / f"{name}.json", residual=loaded.residual,
-                       train_config=train_config, normalizer=loaded.normalizer)  # fmt: skip
+                       train_config=train_config, normalizer=loaded.normalizer,
+                       robot=_saved_robot(loaded.robot))  # fmt: skip

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.features import POLICY, ResidualConfig, ResidualFeatures
+from agents.features import POLICY, ResidualConfig, ResidualFeatures, robot_record
 from agents.residual import check_settings
 from baselines.protocol import Controller, restart_rows
 from flexarm_env.validate import check_observation
@@ -69,7 +69,6 @@ class ResidualPolicy(Controller):
     def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
                  source: str | Path | None = None, **settings: Any) -> None:  # fmt: skip
         check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
-        _check_one_link(env, "ResidualPolicy runs on the one-link arm (FlexLink-v0) only")
         self.model = model
         self.source = None if source is None else Path(source)  # the model file, None for one built in memory
         spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
@@ -85,7 +84,8 @@ class ResidualPolicy(Controller):
         self.residual_time_constant = f.residual_time_constant
         self.observation_lowpass_hz = f.observation_lowpass_hz
         self.slow_time_constant = f.slow_time_constant
-        self.n_joints, self.joint_arrays = 1, False
+        self.n_joints = f.n_joints
+        self.joint_arrays = f.n_joints > 1  # the one-link arm's torques are floats, (B,) arrays
         self.reset()
 
     @classmethod
@@ -106,6 +106,7 @@ class ResidualPolicy(Controller):
         """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
         from agents.model_io import ModelLoadError
 
+        _check_robot(loaded, env)
         try:
             pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, source=loaded.source, **loaded.residual)
         except ValueError as exc:  # its settings against this env: the observation it was trained on, the dt, ...
@@ -134,7 +135,7 @@ class ResidualPolicy(Controller):
         source = "in memory" if self.source is None else str(self.source)
         return (
             f"ResidualPolicy(base={base_name(settings)!r}, robot={self.robot!r}, source={source!r}, "
-            f"scale={self.scale:g} N m, decision every {self.decision_period} steps, "
+            f"scale={', '.join(f'{v:g}' for v in self.scale)} N m, decision every {self.decision_period} steps, "
             f"observation={self.config.observation!r}, {self.n_features} features)"
         )
 
@@ -190,9 +191,10 @@ class ResidualPolicy(Controller):
             if self.vecnormalize is not None:
                 feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
             a, _ = self.model.predict(feats, deterministic=self._deterministic)
-            f.decide(np.asarray(a).reshape(n))
+            f.decide(np.asarray(a).reshape(n, -1))
         tau_base = f.tau_base.copy()
-        return f.total(), (tau_base, f.r.copy())
+        tau = f.total()
+        return (tau if self.joint_arrays else tau[:, 0]), (tau_base, f.r.copy())
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
         """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
@@ -209,14 +211,26 @@ class ResidualPolicy(Controller):
         self.feat.applied(tau_applied)
         self._k += 1
         h = self.history
-        if self._batch == 1:
-            h["tau_base"].append(float(tau_base[0]))
-            h["tau_residual"].append(float(r[0]))
-            h["tau_total"].append(float(tau_applied[0]))
-        else:
-            h["tau_base"].append(tau_base)
-            h["tau_residual"].append(r)
-            h["tau_total"].append(np.asarray(tau_applied, dtype=np.float64).copy())
+        tau_total = np.asarray(tau_applied, dtype=np.float64).reshape(tau_base.shape)
+        for key, value in (("tau_base", tau_base), ("tau_residual", r), ("tau_total", tau_total)):
+            one = value[:, 0] if self.n_joints == 1 else value  # one joint: a float per env, (B,)
+            h[key].append((float(one[0]) if self.n_joints == 1 else one[0].copy()) if self._batch == 1 else one)
+
+
+def _check_robot(loaded: Any, env: Any) -> None:
+    """Refuse a policy trained on another robot (or another observation layout) than ``env``'s."""
+    from agents.model_io import ModelLoadError
+
+    saved, here = loaded.robot, robot_record(env)
+    same = saved["robot"] == here["robot"] and saved["n_joints"] == here["n_joints"] and (
+        saved.get("observation_layout") in (None, here["observation_layout"]))  # fmt: skip
+    if not same:
+
+        def name(r: dict[str, Any]) -> str:
+            return f"the {r['robot']!r} robot of {r['n_joints']} joint(s)" + (
+                f", {r['observation_layout']}" if r.get("observation_layout") else "")  # fmt: skip
+
+        raise ModelLoadError(f"{loaded.source}: trained for {name(saved)}, this env is {name(here)}")
 
 
 def _check_one_link(env: Any, message: str) -> None:

@@ -26,7 +26,8 @@ policy off the limit (at 40 N m it saturates about 6.5 % of the time and cuts le
 ``Box(-10, 10, (2n + 7 + k,), float32)``: the env's observation divided by fixed scales (``OBS_SCALES``, below;
 no running statistics, so nothing has to be shipped with a model), then, in order:
 
-* ``tau_base / TAU_BASE_SCALE`` (100 N m), unless ``include_tau_base=False`` (for the ablation);
+* ``tau_base / (TAU_BASE_FRACTION max_torque)`` (100 N m on the one-link arm), unless ``include_tau_base=False``
+  (for the ablation);
 * the applied residual / ``scale`` (the held correction ``a`` of the last decision, or its low-passed value with
   ``residual_time_constant`` > 0);
 * the mean tracking error over the last decision period / 0.1 rad (the noise-averaged error of the hold).
@@ -83,11 +84,12 @@ from agents.features import (
     OBS_CLIP,
     POLICY,
     SHAPING,
-    TAU_BASE_SCALE,
+    TAU_BASE_FRACTION,
     FeatureLowpass,
     ResidualConfig,
     ResidualFeatures,
     lowpass_section,
+    observation_fields,
     observation_indices,
     observation_scales,
     reference_columns,
@@ -103,7 +105,7 @@ __all__ = [
     "DEFAULT_SCALE",
     "ERROR_SCALE",
     "OBS_CLIP",
-    "TAU_BASE_SCALE",
+    "TAU_BASE_FRACTION",
     "FeatureLowpass",
     "ResidualConfig",
     "ResidualFeatures",
@@ -113,7 +115,9 @@ __all__ = [
     "TestSeedReset",
     "highpass_sections",
     "lowpass_section",
+    "make_arm_residual_env",
     "make_residual_env",
+    "observation_fields",
     "observation_indices",
     "observation_scales",
     "reference_columns",
@@ -207,13 +211,18 @@ class ResidualWrapper(gym.Wrapper):
         if self.max_env_steps < self.decision_period:
             raise ValueError(f"duration {self.duration} s is shorter than one decision period")
         self.observation_space = f.observation_space
-        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.n_joints = f.n_joints
+        self.action_space = spaces.Box(-1.0, 1.0, (f.n_joints,), np.float32)
         self._started = False
         self._k = 0
 
-    def base_torque(self, obs: np.ndarray) -> float:
-        """The base controller's commanded torque [N m] (0 without a base)."""
-        return float(self.features.base_torque(np.asarray(obs)[None, :])[0])
+    def base_torque(self, obs: np.ndarray) -> Any:
+        """The base controller's commanded torque [N m] (0 without a base): a float for one joint, else per joint."""
+        return self._joints(self.features.base_torque(np.asarray(obs)[None, :])[0])
+
+    def _joints(self, values: np.ndarray) -> Any:
+        """A joint quantity of the one env (n_joints,): a float on one joint (the one-link API's scalar form)."""
+        return float(values[0]) if self.n_joints == 1 else np.array(values, dtype=np.float64)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -223,17 +232,18 @@ class ResidualWrapper(gym.Wrapper):
         self._started = True
         self._k = 0
         info = dict(info)
-        info.update(tau_base=float(f.tau_base[0]), tau_residual=0.0, tau_total=0.0, env_steps=0)
+        zero = self._joints(np.zeros(self.n_joints))
+        info.update(tau_base=self._joints(f.tau_base[0]), tau_residual=zero, tau_total=zero, env_steps=0)
         return f.observation()[0], info
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (1,) or not np.isfinite(a[0]):
-            raise ValueError(f"action must be a finite array of shape (1,), got {action!r}")
+        if a.shape != (self.n_joints,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be a finite array of shape ({self.n_joints},), got {action!r}")
         f = self.features
-        f.decide(a)
+        f.decide(a[None, :])
         total_reward = 0.0
         terminated = truncated = False
         info: dict[str, Any] = {}
@@ -244,10 +254,10 @@ class ResidualWrapper(gym.Wrapper):
         for _ in range(self.decision_period):
             if f.stale[0]:  # stepping on after a termination
                 f.refresh()
-            tau_base = float(f.tau_base[0])  # computed once per observation, when it arrived
+            tau_base = self._joints(f.tau_base[0])  # computed once per observation, when it arrived
             act = f.command()[0]
-            tau_total = float(act[0]) * self.max_torque
-            trace["tau_residual"].append(float(f.r[0]))
+            tau_total = self._joints(act.astype(np.float64) * self.max_torque)
+            trace["tau_residual"].append(self._joints(f.r[0]))
             obs, reward, terminated, env_truncated, info = self.env.step(act)
             total_reward += float(reward)
             trace["tip_deflection"].append(info["tip_deflection"])
@@ -263,7 +273,7 @@ class ResidualWrapper(gym.Wrapper):
                 break
         f.end_hold()
         info = dict(info)
-        info.update(tau_base=tau_base, tau_residual=float(f.r[0]), tau_total=tau_total, env_steps=steps)
+        info.update(tau_base=tau_base, tau_residual=self._joints(f.r[0]), tau_total=tau_total, env_steps=steps)
         info.update({f"hold_{k}": np.asarray(v, dtype=np.float64) for k, v in trace.items()})
         reward = self.reward_scale * total_reward
         return f.observation()[0], reward, bool(terminated), bool(truncated and not terminated), info
@@ -281,16 +291,29 @@ def make_residual_env(**kwargs: Any) -> gym.Env:
     """
     from flexarm_env.env import FlexLinkEnv
 
+    return _residual_env(FlexLinkEnv, kwargs)
+
+
+def make_arm_residual_env(**kwargs: Any) -> gym.Env:
+    """``FlexArmResidual-v0``'s entry point: :func:`make_residual_env` on a ``FlexArmEnv`` (the n-link arm; one
+    correction per joint, bounded per joint)."""
+    from flexarm_env.arm_env import FlexArmEnv
+
+    return _residual_env(FlexArmEnv, kwargs)
+
+
+def _residual_env(env_cls: Any, kwargs: dict[str, Any]) -> gym.Env:
+    """The residual env on ``env_cls(**kwargs)`` (the settings of :class:`ResidualConfig` and ``base`` taken out)."""
     base = kwargs.pop("base", "composite")
     mine = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
     config = ResidualConfig(**mine)  # every setting checked before an env is built
     if config.observation == "sensors":  # the policy and the base read the measured outputs only
         kwargs["observation"] = "sensors"
-    inner: gym.Env = FlexLinkEnv(**kwargs)
+    inner: gym.Env = env_cls(**kwargs)
     fraction = config.nominal_fraction
     if fraction > 0.0:
         nominal_kwargs = {k: v for k, v in kwargs.items() if k not in ("scenario", "level", "randomize", "plant")}
-        inner = ScenarioMixture([inner, FlexLinkEnv(**nominal_kwargs)], [1.0 - fraction, fraction])
+        inner = ScenarioMixture([inner, env_cls(**nominal_kwargs)], [1.0 - fraction, fraction])
     env: gym.Env = ResidualWrapper(inner, base=base, config=config)
     if config.shaped:
         env = RewardShaping(env, **config.settings(SHAPING))
@@ -317,7 +340,7 @@ class ScenarioMixture(gym.Env):
             if (
                 e.observation_space.shape != first.observation_space.shape
                 or e.dt != first.dt
-                or e.max_torque != first.max_torque
+                or not np.array_equal(e.max_torque, first.max_torque)
                 or e.n_modes != first.n_modes
             ):
                 raise ValueError("the envs of a mixture must share the observation space, dt, max_torque and n_modes")
@@ -332,6 +355,7 @@ class ScenarioMixture(gym.Env):
 
     nominal_model = property(lambda self: self.envs[0].nominal_model)
     max_torque = property(lambda self: self.envs[0].max_torque)
+    n_joints = property(lambda self: getattr(self.envs[0], "n_joints", 1))
     dt = property(lambda self: self.envs[0].dt)
     n_modes = property(lambda self: self.envs[0].n_modes)
     observation = property(lambda self: self.envs[0].observation)

@@ -44,7 +44,8 @@ from flexarm_env.env import check_action
 from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
-__all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_residual_vector_env", "nominal_sub_envs"]
+__all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_arm_residual_vector_env",
+           "make_residual_vector_env", "nominal_sub_envs"]  # fmt: skip
 
 HOLD_KEYS = ("tip_deflection", "tip_deflection_rate", "tau_residual")
 # the keyword arguments that choose the plant, which the nominal group of a mixture drops (as ScenarioMixture does)
@@ -66,7 +67,7 @@ class VectorScenarioMixture:
         first = envs[0]
         for e in envs[1:]:
             if (e.single_observation_space.shape != first.single_observation_space.shape or e.dt != first.dt
-                    or e.max_torque != first.max_torque or e.n_modes != first.n_modes
+                    or not np.array_equal(e.max_torque, first.max_torque) or e.n_modes != first.n_modes
                     or e.observation != first.observation):  # fmt: skip
                 raise ValueError("the envs of a mixture must share the observation layout, dt, max_torque and n_modes")
         self.envs = list(envs)
@@ -177,16 +178,17 @@ def nominal_sub_envs(num_envs: int, fraction: float) -> int:
     return int(round(n_nominal))
 
 
-def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any]) -> Any:
-    """The inner batched env: one ``FlexLinkVectorEnv`` on the scenario, or with ``fraction`` > 0 a
-    :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
+def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any],
+                  vector_env: Any = FlexLinkVectorEnv) -> Any:  # fmt: skip
+    """The inner batched env: one ``vector_env`` (the robot's batched env) on the scenario, or with ``fraction`` > 0
+    a :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
     num_envs = check_int("num_envs", num_envs, minimum=1)
     n_nominal = nominal_sub_envs(num_envs, fraction)
     if n_nominal == 0:
-        return FlexLinkVectorEnv(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+        return vector_env(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
     nominal_kwargs = {k: v for k, v in kwargs.items() if k not in PLANT_KEYS}
     sizes = [(num_envs - n_nominal, kwargs), (n_nominal, nominal_kwargs)]
-    return VectorScenarioMixture([FlexLinkVectorEnv(num_envs=n, max_episode_steps=None, parallel=parallel, **kw)
+    return VectorScenarioMixture([vector_env(num_envs=n, max_episode_steps=None, parallel=parallel, **kw)
                                   for n, kw in sizes if n > 0])  # fmt: skip
 
 
@@ -202,6 +204,9 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         Its ``"policy"``, ``"episode"`` and ``"plants"`` fields; keyword settings of those groups override it.
     parallel : bool or None
         Passed to the inner ``FlexLinkVectorEnv``.
+    vector_env : class
+        The robot's batched env (``FlexLinkVectorEnv``, the default, or ``FlexArmVectorEnv``): the residual acts on
+        each of its joints.
     **kwargs
         Residual settings, and the ``FlexLinkEnv`` keyword arguments (scenario, level, randomize, ...).
     """
@@ -209,14 +214,14 @@ class FlexLinkResidualVectorEnv(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, base: Any = "composite", config: ResidualConfig | None = None,
-                 parallel: bool | None = None, **kwargs: Any) -> None:  # fmt: skip
+                 parallel: bool | None = None, vector_env: Any = FlexLinkVectorEnv, **kwargs: Any) -> None:  # fmt: skip
         settings = {k: kwargs.pop(k) for k in list(kwargs) if k in ResidualConfig.keys()}
         check_settings(settings, ResidualConfig.keys(POLICY, EPISODE, PLANTS), "FlexLinkResidualVectorEnv")
         config = ResidualConfig() if config is None else config
         self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE, PLANTS), **settings})
         if config.observation == "sensors":  # the policy and the base read the measured outputs only
             kwargs["observation"] = "sensors"
-        self.venv = _plant_groups(num_envs, config.nominal_fraction, parallel, kwargs)
+        self.venv = _plant_groups(num_envs, config.nominal_fraction, parallel, kwargs, vector_env)
         self.num_envs = self.venv.num_envs
         self.features = f = ResidualFeatures(self.venv, config, base)
         self.dt, self.max_torque, self.n_modes = f.dt, f.max_torque, f.n_modes
@@ -226,7 +231,8 @@ class FlexLinkResidualVectorEnv(VectorEnv):
             raise ValueError(f"duration {config.duration} s is shorter than one decision period")
         self.reward_scale = config.reward_scale
         self.single_observation_space = f.observation_space
-        self.single_action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.n_joints = f.n_joints
+        self.single_action_space = spaces.Box(-1.0, 1.0, (f.n_joints,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
@@ -243,7 +249,8 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         f, n = self.features, self.num_envs
         info = dict(info)
         ones = np.ones(n, dtype=bool)
-        info.update(tau_base=f.tau_base.copy(), tau_residual=np.zeros(n), tau_total=np.zeros(n),
+        zero = self._joints(np.zeros((n, self.n_joints)))
+        info.update(tau_base=self._joints(f.tau_base.copy()), tau_residual=zero, tau_total=zero.copy(),
                     env_steps=np.zeros(n, dtype=np.int64))  # fmt: skip
         for key in ("tau_base", "tau_residual", "tau_total", "env_steps"):
             info["_" + key] = ones
@@ -275,21 +282,21 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         n, f = self.num_envs, self.features
-        a = check_action(actions, (n, 1))
+        a = check_action(actions, (n, self.n_joints))
         fresh = self._done.copy()  # NEXT_STEP autoreset: these sub-envs start a new episode in this step
         reset_info = self._restart(fresh)
         active = ~fresh
         going = np.flatnonzero(active)
-        f.decide(a[going, 0], going)
+        f.decide(a[going], going)
         total = np.zeros(n)
         steps = np.zeros(n, dtype=np.int64)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
         P = self.decision_period
-        trace = {k: np.zeros((n, P)) for k in HOLD_KEYS}
-        tau_base = np.zeros(n)
-        tau_total = np.zeros(n)
-        act = np.zeros((n, 1), dtype=np.float32)
+        trace: dict[str, np.ndarray] = {}
+        tau_base = np.zeros((n, self.n_joints))
+        tau_total = np.zeros((n, self.n_joints))
+        act = np.zeros((n, self.n_joints), dtype=np.float32)
         info: dict[str, Any] | None = None
         ended_at: list[tuple[np.ndarray, dict[str, Any]]] = []  # (rows, the inner info of their last step)
         for j in range(P):
@@ -298,12 +305,12 @@ class FlexLinkResidualVectorEnv(VectorEnv):
             rows = slice(None) if going.size == n else going
             tau_base[rows] = f.tau_base[rows]
             act[rows] = f.command(rows)
-            tau_total[rows] = act[rows, 0].astype(np.float64) * self.max_torque
-            trace["tau_residual"][rows, j] = f.r[rows]
+            tau_total[rows] = act[rows].astype(np.float64) * self.max_torque
+            _trace(trace, "tau_residual", rows, j, P, self._joints(f.r))
             obs, reward, term, _, info = self.venv.step(act, frozen=None if going.size == n else ~active)
             total[rows] += reward[rows]
-            trace["tip_deflection"][rows, j] = info["tip_deflection"][rows]
-            trace["tip_deflection_rate"][rows, j] = info["tip_deflection_rate"][rows]
+            _trace(trace, "tip_deflection", rows, j, P, info["tip_deflection"])
+            _trace(trace, "tip_deflection_rate", rows, j, P, info["tip_deflection_rate"])
             f.observe(obs[rows], term[rows], rows)
             steps[rows] += 1
             self._k[rows] += 1
@@ -323,9 +330,14 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         truncated &= ~terminated
         self._done = terminated | truncated
         out = self._merge_info(info, reset_info, fresh, ended_at)
-        out.update(tau_base=tau_base, tau_residual=f.r.copy(), tau_total=tau_total, env_steps=steps)
+        out.update(tau_base=self._joints(tau_base), tau_residual=self._joints(f.r.copy()),
+                   tau_total=self._joints(tau_total), env_steps=steps)  # fmt: skip
         self._add_residual_info(out, reset_info, fresh, trace)
         return f.observation(), self.reward_scale * total, terminated, truncated, out
+
+    def _joints(self, values: np.ndarray) -> np.ndarray:
+        """A joint quantity (N, n_joints) as the info gives it: (N,) on one joint (the one-link API's form)."""
+        return values[:, 0] if self.n_joints == 1 else values
 
     def _restart(self, fresh: np.ndarray) -> dict[str, Any] | None:
         """Gymnasium's ``NEXT_STEP`` autoreset of the sub-envs in ``fresh``: their first observations go to the
@@ -343,9 +355,10 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         """A restarted sub-env's base torque of its first observation and no residual; the held steps' traces; the
         residual's keys present for every sub-env."""
         if reset_info is not None:
-            out["tau_base"][fresh] = self.features.tau_base[fresh]
+            out["tau_base"][fresh] = self._joints(self.features.tau_base)[fresh]
             out["tau_residual"][fresh] = 0.0
-        out.update({f"hold_{k}": v for k, v in trace.items()})
+        n, P = self.num_envs, self.decision_period
+        out.update({f"hold_{k}": trace.get(k, np.zeros((n, P))) for k in HOLD_KEYS})
         ones = np.ones(self.num_envs, dtype=bool)
         for key in ("tau_base", "tau_residual", "tau_total", "env_steps", *(f"hold_{k}" for k in HOLD_KEYS)):
             out["_" + key] = ones
@@ -376,7 +389,22 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         self.venv.close()
 
 
-def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
+def _trace(trace: dict[str, np.ndarray], key: str, rows: Any, j: int, steps: int, values: np.ndarray) -> None:
+    """Record ``values[rows]`` (one per sub-env, or one per joint or link of each) as step ``j`` of a hold's trace."""
+    values = np.asarray(values)
+    if key not in trace:
+        trace[key] = np.zeros((values.shape[0], steps, *values.shape[1:]))
+    trace[key][rows, j] = values[rows]
+
+
+def make_arm_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
+    """``FlexArmResidual-v0``'s vector entry point: :func:`make_residual_vector_env` on ``FlexArmVectorEnv``."""
+    from flexarm_env.arm_env import FlexArmVectorEnv
+
+    return make_residual_vector_env(num_envs, vector_env=FlexArmVectorEnv, **kwargs)
+
+
+def make_residual_vector_env(num_envs: int = 1, vector_env: Any = FlexLinkVectorEnv, **kwargs: Any) -> VectorEnv:
     """``FlexLinkResidual-v0``'s vector entry point: a :class:`FlexLinkResidualVectorEnv`, in a
     :class:`agents.shaping.RewardShapingVector` when a penalty is set (the same keys as the single env's)."""
     # the registry's time limit, in decisions: as gymnasium.make's TimeLimit on the single env, the episode ends at
@@ -390,7 +418,7 @@ def make_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
         if limit < int(round(config.duration / dt)) // config.decision_period:
             config = ResidualConfig(**{**config.settings(), "duration": limit * config.decision_period * dt})
     kwargs.pop("render_mode", None)
-    env: VectorEnv = FlexLinkResidualVectorEnv(num_envs, config=config, **kwargs)
+    env: VectorEnv = FlexLinkResidualVectorEnv(num_envs, config=config, vector_env=vector_env, **kwargs)
     if config.shaped:
         env = RewardShapingVector(env, **config.settings(SHAPING))
     return env

@@ -86,9 +86,13 @@ class ShapingTerms:
     """The penalties of :mod:`agents.shaping` for a batch of ``num`` residual envs, with their state (the previous
     action, the high-passes' states, the steps since the reset)."""
 
-    def __init__(self, config: ResidualConfig, dt: float, scale: float, num: int) -> None:
+    def __init__(self, config: ResidualConfig, dt: float, scale: Any, num: int) -> None:
         self.config = c = config
-        self.dt, self.scale, self.num = float(dt), float(scale), int(num)
+        scale = np.asarray(scale, dtype=np.float64).reshape(-1)  # [N m] per joint
+        if scale.size != 1:
+            raise ValueError(f"the reward shaping's penalties are a one-joint residual's (FlexLinkResidual-v0); "
+                             f"this residual has {scale.size} joints: train it without them")  # fmt: skip
+        self.dt, self.scale, self.num = float(dt), float(scale[0]), int(num)
         self.hp_on = c.vibration_hp_penalty > 0.0
         self.rhp_on = c.residual_hp_penalty > 0.0
         self._hp = _Biquads(highpass_sections(c.vibration_cutoff_hz, self.dt), num)

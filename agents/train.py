@@ -78,6 +78,7 @@ from agents.checkpoint import (
     set_rng_state,
 )
 from agents.config import ConfigError, TrainConfig, load_config
+from agents.features import robot_record
 from agents.files import FolderLock, WriteError, atomic_path, files_that_exist, is_scratch, write_json, write_text
 from agents.policy import (
     SHIPPED_ADAPTIVE_MODEL,
@@ -581,8 +582,11 @@ class _Session:
 
         train_config = saved_config(self.cfg, self.seed, self.from_scratch)
         normalizer = ObsNormalizer.from_vecnormalize(self.env) if self.cfg.normalize else None
+        env = make_residual_env(**env_kwargs(self.cfg, self.from_scratch))
+        robot = robot_record(env)
+        env.close()
         return save_policy(self.model, path, residual=residual_settings(train_config), train_config=train_config,
-                           normalizer=normalizer)  # fmt: skip
+                           normalizer=normalizer, robot=robot)  # fmt: skip
 
     def checkpoint(self, evaluation: Any) -> None:
         _save_checkpoint(self.out, self.model, self.eval_env, evaluation, self.warm_done)

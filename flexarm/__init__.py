@@ -3,11 +3,11 @@ arm, with the singular-perturbation composite controller of their paper, its cla
 reinforcement learning on top of it.
 
 ``import flexarm`` registers the Gymnasium environments (`ENV_IDS`: ``FlexLink-v0``, the paper's one-link arm;
-``FlexArm-v0``, the n-link arm, De Luca & Siciliano's two links by default; ``FlexLinkResidual-v0``, the residual
-RL task) and gives the main entry points under the distribution's own name, so that code need not import the
-top-level ``baselines`` or ``agents`` packages, whose names other distributions also use. The controllers and the
-residual policy are imported on first use (the policy and the SB3 adapter pull in torch and stable-baselines3,
-which the core install does not have).
+``FlexArm-v0``, the n-link arm, De Luca & Siciliano's two links by default; ``FlexLinkResidual-v0`` and
+``FlexArmResidual-v0``, the residual RL task on each) and gives the main entry points under the distribution's own
+name, so that code need not import the top-level ``baselines`` or ``agents`` packages, whose names other
+distributions also use. The controllers and the residual policy are imported on first use (the policy and the SB3
+adapter pull in torch and stable-baselines3, which the core install does not have).
 
 The one-link arm, with the paper's composite law designed on the env's nominal model:
 
@@ -41,7 +41,7 @@ from typing import Any
 
 import agents  # registers FlexLinkResidual-v0 (imports neither torch nor stable-baselines3)
 import flexarm_env  # registers FlexLink-v0 and FlexArm-v0
-from agents import RESIDUAL_ENV_ID
+from agents import ARM_RESIDUAL_ENV_ID, RESIDUAL_ENV_ID
 from flexarm_env import (
     HEADLINE_TEST_SEEDS,
     SCENARIOS,
@@ -65,8 +65,9 @@ ENV_ID = "FlexLink-v0"
 ARM_ENV_ID = "FlexArm-v0"
 """The n-link arm's environment id (``gymnasium.make(ARM_ENV_ID, params=ArmParams(...), n_modes=...)``)."""
 
-ENV_IDS = (ENV_ID, ARM_ENV_ID, RESIDUAL_ENV_ID)
-"""Every environment id that ``import flexarm`` registers: the one-link arm, the n-link arm and the residual task.
+ENV_IDS = (ENV_ID, ARM_ENV_ID, RESIDUAL_ENV_ID, ARM_RESIDUAL_ENV_ID)
+"""Every environment id that ``import flexarm`` registers: the one-link arm, the n-link arm and the residual task on
+each.
 
 >>> import gymnasium as gym
 >>> import flexarm
@@ -88,6 +89,7 @@ _LAZY = {
 
 __all__ = [
     "ARM_ENV_ID",
+    "ARM_RESIDUAL_ENV_ID",
     "ENV_ID",
     "ENV_IDS",
     "HEADLINE_TEST_SEEDS",

@@ -383,7 +383,7 @@ def test_changelog_keeps_a_changelog_form() -> None:
     assert re.search(r"^## \[\d+\.\d+\.\d+\] - \d{4}-\d{2}-\d{2}$", text, re.M)
 
 
-@pytest.mark.parametrize("env_id", ["FlexLink-v0", "FlexArm-v0", "FlexLinkResidual-v0"])
+@pytest.mark.parametrize("env_id", ["FlexLink-v0", "FlexArm-v0", "FlexLinkResidual-v0", "FlexArmResidual-v0"])
 def test_registered_env_has_a_full_spec(env_id: str) -> None:
     import flexarm  # noqa: F401  (registers every env)
 

@@ -15,8 +15,8 @@ from agents.residual import ResidualWrapper, TestSeedReset, make_residual_env
 from agents.shaping import RewardShaping
 from baselines.controllers import CompositeController
 from baselines.protocol import Controller
-from flexarm_env.validate import check_observation
 from flexarm_env.env import FlexLinkEnv
+from flexarm_env.validate import check_observation
 
 
 class ConstantBase(Controller):
@@ -242,16 +242,17 @@ def test_residual_low_pass():
 
 
 def test_error_only_observation():
-    from agents.residual import observation_indices
+    from agents.residual import observation_fields, observation_indices
 
-    idx = observation_indices(2, "errors")
+    fields = observation_fields(FlexLinkEnv(n_modes=2))
+    idx = observation_indices(fields, "errors")
     np.testing.assert_array_equal(idx, [1, 2, 4, 5, 9, 10])  # q, q_dot, e, e_dot of [theta, q, theta_dot, ...]
     env = make_residual_env(observation="errors")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (6 + 3,)
     with pytest.raises(ValueError, match="observation"):
         make_residual_env(observation="some")
-    np.testing.assert_array_equal(observation_indices(2, "tracking"), [9, 10])  # e, e_dot
+    np.testing.assert_array_equal(observation_indices(fields, "tracking"), [9, 10])  # e, e_dot
     env = make_residual_env(observation="tracking")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (2 + 3,)

@@ -7,23 +7,25 @@ import numpy as np
 import pytest
 
 import agents  # noqa: F401  (registers FlexLinkResidual-v0)
-from agents.residual import ResidualWrapper, make_residual_env
+from agents.residual import ResidualWrapper, make_arm_residual_env, make_residual_env
 from agents.residual_vector import FlexLinkResidualVectorEnv
 from flexarm_env import FlexLinkEnv, FlexLinkVectorEnv
 
 
-def _compare(kw: dict, n: int, decisions: int, seed: int = 10):
+def _compare(kw: dict, n: int, decisions: int, seed: int = 10, env_id: str = "FlexLinkResidual-v0"):
     """Step the batched env and n single envs (seeds seed + i) with the same random actions; the single env is
     reset where the batched one autoresets. Returns the largest difference and how many episodes ended how."""
-    venv = gym.make_vec("FlexLinkResidual-v0", num_envs=n, vectorization_mode="vector_entry_point", **kw)
-    singles = [make_residual_env(**kw) for _ in range(n)]
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kw)
+    make = make_arm_residual_env if env_id == "FlexArmResidual-v0" else make_residual_env
+    singles = [make(**kw) for _ in range(n)]
+    n_joints = venv.single_action_space.shape[0]
     obs, _ = venv.reset(seed=seed)
     worst = float(np.max(np.abs(obs - np.array([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]))))
     rng = np.random.default_rng(0)
     pending = [False] * n
     counts = {"terminated": 0, "truncated": 0}
     for _ in range(decisions):
-        a = rng.uniform(-1.0, 1.0, (n, 1)).astype(np.float32)
+        a = rng.uniform(-1.0, 1.0, (n, n_joints)).astype(np.float32)
         obs, reward, terminated, truncated, info = venv.step(a)
         for i, env in enumerate(singles):
             if pending[i]:  # next-step autoreset: the batched env resets it in this step
@@ -32,7 +34,7 @@ def _compare(kw: dict, n: int, decisions: int, seed: int = 10):
             else:
                 s_obs, s_reward, s_term, s_trunc, s_info = env.step(a[i])
                 assert info["env_steps"][i] == s_info["env_steps"]
-                assert info["tau_total"][i] == pytest.approx(s_info["tau_total"], abs=1e-6)
+                np.testing.assert_allclose(info["tau_total"][i], s_info["tau_total"], atol=1e-6)
             assert (terminated[i], truncated[i]) == (s_term, s_trunc)
             worst = max(worst, float(np.max(np.abs(obs[i] - s_obs))), abs(float(reward[i]) - s_reward))
             pending[i] = s_term or s_trunc
@@ -48,6 +50,25 @@ def test_sub_envs_equal_the_single_residual_env_across_episode_ends():
               residual_time_constant=0.01, duration=0.537)  # fmt: skip
     worst, counts = _compare(kw, n=4, decisions=250)
     assert counts["terminated"] >= 3 and counts["truncated"] >= 3  # both kinds of end were crossed
+    assert worst <= 1e-6
+
+
+@pytest.mark.slow  # about 60 s: the arm composite's law per env step, on 3 + 3 envs
+def test_arm_sub_envs_equal_the_single_arm_residual_env_across_episode_ends():
+    """FlexArmResidual-v0 (one correction per joint; the arm composite's memories restart per row): each sub-env
+    equals the single env across terminations and truncations inside a hold."""
+    kw = dict(scenario="combined", randomize=True, max_tracking_error=0.3, slow_time_constant=0.3,
+              residual_time_constant=0.01, duration=0.537)  # fmt: skip
+    worst, counts = _compare(kw, n=3, decisions=120, env_id="FlexArmResidual-v0")
+    assert counts["terminated"] >= 2 and counts["truncated"] >= 2
+    assert worst <= 1e-6
+
+
+def test_arm_sub_envs_equal_the_single_arm_residual_env_across_truncations():
+    """The same on a short episode: two sub-envs across truncations inside a hold and their autoresets."""
+    kw = dict(scenario="combined", randomize=True, duration=0.137, slow_time_constant=0.3)
+    worst, counts = _compare(kw, n=2, decisions=30, env_id="FlexArmResidual-v0")
+    assert counts["truncated"] >= 4
     assert worst <= 1e-6
 
 

@@ -1,0 +1,77 @@
+"""The residual on the n-link arm (FlexArmResidual-v0): one correction per joint, a tiny training run whose policy
+loads on the arm and is refused on the one-link arm, and the residual policy on the controller protocol."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_protocol import check_protocol
+
+import agents  # noqa: F401  (registers the residual envs)
+from agents.features import observation_fields, observation_indices, robot_record
+from agents.residual import make_arm_residual_env
+from baselines.controllers import CompositeController
+
+
+def test_the_arm_residual_acts_per_joint_and_zero_is_the_composite():
+    """a = 0 on FlexArmResidual-v0 is the arm composite's own predict, joint by joint, bit for bit; a correction of
+    one joint moves that joint's torque by its own scale (a fraction of its own max_torque)."""
+    env = gym.make("FlexArm-v0", scenario="combined", randomize=True)
+    ctrl = CompositeController.for_env(env)
+    obs, _ = env.reset(seed=5)
+    taus = []
+    for k in range(40):
+        a, _ = ctrl.predict(obs, episode_start=np.array([k == 0]))
+        obs, *_, info = env.step(a)
+        taus.append(info["tau"])
+    renv = make_arm_residual_env(scenario="combined", randomize=True, decision_period=10)
+    assert renv.action_space.shape == (2,)
+    renv.reset(seed=5)
+    got = [renv.step(np.zeros(2, np.float32))[4]["tau"] for _ in range(4)]
+    np.testing.assert_array_equal(np.array(taus[9::10]), np.array(got))
+    f = renv.unwrapped.features if hasattr(renv.unwrapped, "features") else renv.features
+    np.testing.assert_allclose(f.scale, 0.16 * np.asarray(env.unwrapped.max_torque))
+    renv.reset(seed=5)
+    info = renv.step(np.array([1.0, 0.0], np.float32))[4]
+    np.testing.assert_allclose(info["tau_residual"], [f.scale[0], 0.0])
+
+
+def test_arm_features_read_the_named_layout():
+    env = gym.make("FlexArm-v0")
+    fields = observation_fields(env)
+    assert fields["e"] == slice(18, 20) and fields["q"] == slice(2, 6)
+    np.testing.assert_array_equal(observation_indices(fields, "tracking"), [18, 19, 20, 21])
+    assert robot_record(env) == {"robot": "arm", "n_joints": 2, "modes_per_link": [2, 2],
+                                 "observation_layout": "state observation"}  # fmt: skip
+
+
+@pytest.mark.slow  # about 100 s: 2000 env steps of the arm composite, then two policies stepped through the protocol
+def test_a_tiny_arm_training_run_writes_a_policy_that_loads_on_the_arm_only(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import SAC
+
+    from agents.model_io import ModelLoadError, save_policy
+    from agents.policy import ResidualPolicy
+
+    env = make_arm_residual_env(scenario="combined", randomize=True, duration=0.5)
+    model = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, train_freq=1, gradient_steps=1, seed=0,
+                policy_kwargs={"net_arch": [16, 16]}, device="cpu")  # fmt: skip
+    model.learn(200)
+    path = save_policy(model, tmp_path / "arm.json", residual={"base": "composite"}, robot=robot_record(env))
+    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
+    pol = ResidualPolicy.load(path, arm)
+    assert pol.n_features == env.observation_space.shape[0]
+    obs, _ = arm.reset(seed=0)
+    action, _ = pol.predict(obs, episode_start=np.array([True]))
+    assert action.shape == (2,) and np.all(np.isfinite(action))
+    with pytest.raises(ModelLoadError, match="trained for the 'arm' robot of 2 joint"):
+        ResidualPolicy.load(path, gym.make("FlexLink-v0"))
+    check_protocol(lambda: gym.make("FlexArm-v0", scenario="combined", randomize=True),
+                   lambda e: ResidualPolicy.load(path, e), steps=25)  # fmt: skip
+
+
+def test_the_shipped_residual_policy_keeps_the_protocol():
+    pytest.importorskip("stable_baselines3")
+    from agents.policy import ResidualPolicy
+
+    check_protocol(lambda: gym.make("FlexLink-v0", scenario="combined", randomize=True), ResidualPolicy.shipped,
+                   steps=25)  # fmt: skip
