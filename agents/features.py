@@ -337,9 +337,10 @@ class ResidualFeatures(Memory):
     config : ResidualConfig
         Its ``"policy"`` settings are used.
     base : controller, "composite" or None
-        Anything with ``torque_components(obs)`` (or ``torque(obs)``) in N m on a batch of observations;
-        "composite" builds ``CompositeController.for_env(env)`` on the env's nominal model. None: no base (RL from
-        scratch; ``scale`` then defaults to ``max_torque`` and ``tau_base`` is not observed).
+        A controller of the protocol (:class:`baselines.protocol.Controller`) on a batch of observations, stepped
+        through it (proposed on each observation, committed with the torque applied); "composite" builds
+        ``CompositeController.for_env(env)`` on the env's nominal model. None: no base (RL from scratch; ``scale``
+        then defaults to ``max_torque`` and ``tau_base`` is not observed).
 
     What it computes (the residual env's docstring, :mod:`agents.residual`, has the user's view): every env step
     the command ``tau = clip(tau_base(obs) + r, -max_torque, max_torque)``, as the float32 action ``tau /

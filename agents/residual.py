@@ -17,7 +17,9 @@ the same code the deployed policy (:class:`agents.train.ResidualPolicy`) and the
 :mod:`agents.residual_vector`) run; the settings and their defaults are :class:`agents.features.ResidualConfig`.
 
 ## Action space
-``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m]. ``scale`` (default 80 N m) is the
+``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m] (``FlexArmResidual-v0``, the same task on
+the n-link arm, :func:`make_arm_residual_env`: ``(n_joints,)``, one correction per joint, each joint's ``scale``
+0.16 of its own ``max_torque`` by default). ``scale`` (default 80 N m) is the
 residual's authority: the payload mismatch on ``combined`` alone costs about 20-40 N m at the peaks of the 1 Hz sine
 (the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; 80 N m keeps a trained
 policy off the limit (at 40 N m it saturates about 6.5 % of the time and cuts less).
@@ -149,9 +151,9 @@ class ResidualWrapper(gym.Wrapper):
     Parameters
     ----------
     env : gymnasium.Env
-        A ``FlexLink-v0`` env without a time limit (the wrapper has its own, ``duration``).
+        A ``FlexLink-v0`` or ``FlexArm-v0`` env without a time limit (the wrapper has its own, ``duration``).
     base : controller, "composite" or None
-        Anything with ``torque_components(obs)`` (or ``torque(obs)``) in N m on a batch of observations, e.g. a
+        A controller of the protocol (:class:`baselines.protocol.Controller`) on a batch of observations, e.g. a
         ``CompositeController``. "composite" (default) builds ``CompositeController.for_env(env)`` on the env's
         nominal model. None: no base controller (RL from scratch).
     config : ResidualConfig, optional
