@@ -443,6 +443,7 @@ class ResidualFeatures(Memory):
         # the base's proposal: each row's last observation proposed to it, and the rows awaiting their commit
         self._pending_obs = np.zeros((num, self.n_obs))
         self._pending_rows = np.zeros(num, dtype=bool)
+        self._proposed = False
 
     # ------------------------------------------------------------------ steps of an episode
     def _base(self, obs: np.ndarray, rows: Any, start: bool = False) -> np.ndarray:
@@ -456,7 +457,12 @@ class ResidualFeatures(Memory):
         self._pending_obs[idx] = obs
         self._pending_rows[idx] = True
         tau = np.asarray(self.base.propose(self._pending_obs), dtype=np.float64)
+        self._proposed = True  # the base's pending proposal is of _pending_obs
         return tau.reshape(self.num, self.n_joints)[idx]
+
+    def _put(self, state: dict[str, Any], rows: Any, copy_values: bool) -> bool:
+        self._proposed = False  # a memory put back: the base's proposal, not part of it, is gone with it
+        return super()._put(state, rows, copy_values)
 
     def _rows_mask(self, rows: Any) -> np.ndarray:
         mask = np.zeros(self.num, dtype=bool)
@@ -473,7 +479,8 @@ class ResidualFeatures(Memory):
         full_tau = np.zeros((self.num, self.n_joints))
         full_tau[mask] = np.asarray(tau, dtype=np.float64).reshape(-1, self.n_joints)
         kept = None if commit.all() else self.base.state()
-        self.base.commit(self._pending_obs, full_tau)
+        self.base.commit(None if self._proposed else self._pending_obs, full_tau)
+        self._proposed = False
         if kept is not None:
             self.base.restore(kept, rows=~commit)
         self._pending_rows &= ~commit
@@ -483,6 +490,7 @@ class ResidualFeatures(Memory):
         memory (an output-feedback base's estimate) as it stands."""
         if self.base is None:
             return np.zeros((obs.shape[0], self.n_joints))
+        self._proposed = False  # the base's proposal is of these observations now
         return np.asarray(self.base.propose(obs), dtype=np.float64).reshape(obs.shape[0], self.n_joints)
 
     def start(self, obs: np.ndarray, rows: Any = None) -> None:

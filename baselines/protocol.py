@@ -79,6 +79,17 @@ def _put_rows(current: Any, saved: Any, rows: np.ndarray, name: str) -> Any:
                      "restore it for every row (rows=None)")  # fmt: skip
 
 
+def _copied(value: Any) -> Any:
+    """A deep copy of a memory's value (arrays and tuples of them directly, anything else by ``copy.deepcopy``)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if type(value) is tuple:
+        return tuple(_copied(v) for v in value)
+    return copy.deepcopy(value)
+
+
 class Memory:
     """An explicit memory: :meth:`state` and :meth:`restore` over :attr:`memory_fields` and :attr:`memory_parts`."""
 
@@ -89,7 +100,7 @@ class Memory:
 
     def state(self) -> dict[str, Any]:
         """A deep copy of the memory: ``{field: value}`` and ``{part: part.state()}`` (None for an absent part)."""
-        out = {name: copy.deepcopy(getattr(self, name)) for name in self.memory_fields}
+        out = {name: _copied(getattr(self, name)) for name in self.memory_fields}
         for name in self.memory_parts:
             part = getattr(self, name)
             out[name] = None if part is None else part.state()
@@ -100,13 +111,17 @@ class Memory:
         the current memory must hold the same batch then). Returns False if some memory held no batch yet in
         ``state`` (it began after it), so that these rows could not be put back: a :class:`Controller` then
         restarts them at their next observation, which is where a row without memory starts."""
+        return self._put(state, rows, True)
+
+    def _put(self, state: dict[str, Any], rows: Any, copy_values: bool) -> bool:
+        """:meth:`restore`; ``copy_values=False`` takes the state's values themselves (a state no one else holds)."""
         complete = True
         if not isinstance(state, dict) or set(state) != set(self.memory_fields) | set(self.memory_parts):
             raise ValueError(f"not a state of {type(self).__name__}: it needs the keys "
                              f"{sorted(set(self.memory_fields) | set(self.memory_parts))}")  # fmt: skip
         for name in self.memory_fields:
             if rows is None:
-                setattr(self, name, copy.deepcopy(state[name]))
+                setattr(self, name, _copied(state[name]) if copy_values else state[name])
             else:
                 try:
                     setattr(self, name, _put_rows(getattr(self, name), state[name], self._rows_of(rows, name), name))
@@ -115,7 +130,7 @@ class Memory:
         for name in self.memory_parts:
             part = getattr(self, name)
             if part is not None and state[name] is not None:
-                complete &= part.restore(state[name], rows) is not False
+                complete &= part._put(state[name], rows, copy_values) is not False
         return complete
 
     def _rows_of(self, rows: Any, name: str) -> np.ndarray:
@@ -183,14 +198,14 @@ class Controller(Memory):
         out["_restart"] = None if self._restart is None else self._restart.copy()
         return out
 
-    def restore(self, state: dict[str, Any], rows: Any = None) -> bool:
+    def _put(self, state: dict[str, Any], rows: Any, copy_values: bool) -> bool:
         self._proposal = None
         self._invalidate()
-        state = dict(state)
-        if "_restart" not in state:
+        if not isinstance(state, dict) or "_restart" not in state:
             raise ValueError(f"not a state of {type(self).__name__}: it has no pending restarts ('_restart')")
+        state = dict(state)
         saved = state.pop("_restart")
-        complete = super().restore(state, rows)
+        complete = super()._put(state, rows, copy_values)
         if rows is None:
             self._restart = None if saved is None else saved.copy()
             return True
@@ -233,22 +248,28 @@ class Controller(Memory):
         return self._tau_out(self._propose(batch), single)
 
     def commit(self, obs: Any, tau_applied: Any) -> None:
-        """Advance the memory on ``obs`` with the torque applied for it [N m] (the shape of :meth:`propose`'s)."""
-        batch, _ = self._validated(obs)
+        """Advance the memory on ``obs`` with the torque applied for it [N m] (the shape of :meth:`propose`'s);
+        ``obs=None``: on the observation of the last :meth:`propose` (which must be pending)."""
+        if obs is None:
+            if self._proposal is None:
+                raise ValueError("commit(None, tau) commits the last proposal, and none is pending: propose first")
+            batch = self._proposal[0]
+        else:
+            batch, _ = self._validated(obs)
         self._commit(batch, self._tau_batch(tau_applied, batch.shape[0]))
 
     def _propose(self, batch: np.ndarray) -> np.ndarray:
         saved = self.state()
         tau, context = self._advance(batch)
         after = self.state()
-        self.restore(saved)
+        self._put(saved, None, False)  # both states are this call's own copies: taken, not copied again
         self._proposal = (batch.copy(), after, context)
         return tau
 
     def _commit(self, batch: np.ndarray, tau: np.ndarray) -> None:
         p = self._proposal
-        if p is not None and p[0].shape == batch.shape and np.array_equal(p[0], batch):
-            self.restore(p[1])
+        if p is not None and (p[0] is batch or p[0].shape == batch.shape and np.array_equal(p[0], batch)):
+            self._put(p[1], None, False)
             context = p[2]
         else:
             context = self._advance(batch)[1]

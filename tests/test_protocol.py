@@ -32,7 +32,7 @@ def cases():
         for robot in ROBOTS:
             if robot == "FlexArm-v0" and not c.arms:
                 continue
-            marks = [pytest.mark.slow] if c.extra is not None or (name == "oracle" and robot == "FlexArm-v0") else []
+            marks = [pytest.mark.slow] if name == "oracle" and robot == "FlexArm-v0" else []  # about 60 s
             yield pytest.param(name, robot, id=f"{name}-{robot}", marks=marks)
 
 
