@@ -227,8 +227,9 @@ class Controller(Memory):
     def _tau_batch(self, tau: Any, rows: int) -> np.ndarray:
         shape = (rows, self.n_joints) if self.joint_arrays else (rows,)
         arr = np.asarray(tau, dtype=np.float64)
-        if arr.size != int(np.prod(shape)) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"tau_applied must be {int(np.prod(shape))} finite torque(s) [N m], got {arr.shape}")
+        size = rows * self.n_joints if self.joint_arrays else rows
+        if arr.size != size or not np.isfinite(arr).all():
+            raise ValueError(f"tau_applied must be {size} finite torque(s) [N m], got {arr.shape}")
         return arr.reshape(shape)
 
     def check(self, obs: Any) -> tuple[np.ndarray, bool]:
