@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.features import POLICY, ResidualConfig, ResidualFeatures
+from agents.features import POLICY, ResidualConfig, ResidualFeatures, robot_record
 from agents.residual import check_settings
+from baselines.protocol import Controller, restart_rows
 from flexarm_env.validate import check_observation
 
 __all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy", "base_name",
@@ -43,7 +44,7 @@ def base_name(settings: dict[str, Any]) -> str:
     return base if bandwidth is None else f"{base} + DOB {bandwidth:g} rad/s"
 
 
-class ResidualPolicy:
+class ResidualPolicy(Controller):
     """A trained residual (or from-scratch) model as a controller on plain ``FlexLink-v0`` observations.
 
     It runs the residual env's own features (:class:`agents.features.ResidualFeatures`, the code of
@@ -55,12 +56,19 @@ class ResidualPolicy:
     ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
     ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
     ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
+
+    It is a controller of the protocol (:mod:`baselines.protocol`): ``propose(obs)`` gives the total torque
+    ``tau_base + r`` [N m] without advancing anything, ``commit(obs, tau_applied)`` advances the features and the
+    base with the torque applied; the rows of a batch share one decision clock, so ``reset`` restarts every row.
     """
+
+    memory_fields = ("_k", "_batch")
+    memory_parts = ("feat",)
+    _deterministic = True  # the model's action without its exploration noise (predict(deterministic=False): with)
 
     def __init__(self, model: Any, env: Any, *, base: Any = "composite", vecnormalize: Any = None,
                  source: str | Path | None = None, **settings: Any) -> None:  # fmt: skip
         check_settings(settings, ResidualConfig.keys(POLICY), "ResidualPolicy")
-        _check_one_link(env, "ResidualPolicy runs on the one-link arm (FlexLink-v0) only")
         self.model = model
         self.source = None if source is None else Path(source)  # the model file, None for one built in memory
         spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
@@ -76,6 +84,8 @@ class ResidualPolicy:
         self.residual_time_constant = f.residual_time_constant
         self.observation_lowpass_hz = f.observation_lowpass_hz
         self.slow_time_constant = f.slow_time_constant
+        self.n_joints = f.n_joints
+        self.joint_arrays = f.n_joints > 1  # the one-link arm's torques are floats, (B,) arrays
         self.reset()
 
     @classmethod
@@ -96,6 +106,7 @@ class ResidualPolicy:
         """From an :class:`agents.model_io.LoadedPolicy`; checks that the env gives the features the model takes."""
         from agents.model_io import ModelLoadError
 
+        _check_robot(loaded, env)
         try:
             pol = cls(loaded.predictor, env, vecnormalize=loaded.normalizer, source=loaded.source, **loaded.residual)
         except ValueError as exc:  # its settings against this env: the observation it was trained on, the dt, ...
@@ -124,7 +135,7 @@ class ResidualPolicy:
         source = "in memory" if self.source is None else str(self.source)
         return (
             f"ResidualPolicy(base={base_name(settings)!r}, robot={self.robot!r}, source={source!r}, "
-            f"scale={self.scale:g} N m, decision every {self.decision_period} steps, "
+            f"scale={', '.join(f'{v:g}' for v in self.scale)} N m, decision every {self.decision_period} steps, "
             f"observation={self.config.observation!r}, {self.n_features} features)"
         )
 
@@ -133,37 +144,41 @@ class ResidualPolicy:
         """The size of the observation the model takes (that of ``FlexLinkResidual-v0`` with these settings)."""
         return self.feat.n_features
 
-    def reset(self) -> None:
-        """Start of an episode (of every env of a batch)."""
+    def reset(self, rows: Any = None) -> None:
+        """Start of an episode of every env of a batch (``rows``, if given, must be every row: they step together)."""
+        if rows is not None and self._batch > 0 and restart_rows(rows, self._batch).size != self._batch:
+            raise ValueError("the rows of a residual policy share one decision clock: reset every row (rows=None)")
+        super().reset()
+
+    def _clear_memory(self) -> None:
         self._k = 0
-        self._batch = -1  # the batch size, fixed by the first predict of the episode
+        self._batch = -1  # the batch size, fixed by the first observation of the episode
         self.history: dict[str, list[Any]] = {"tau_base": [], "tau_residual": [], "tau_total": []}
 
     def base_torque(self, obs: np.ndarray) -> np.ndarray:
         """The base controller's commanded torque [N m] for a batch of observations (B, 2n + 7)."""
         return self.feat.base_torque(obs)
 
-    def _checked(self, observation: Any) -> tuple[np.ndarray, bool]:
+    def _validated(self, observation: Any) -> tuple[np.ndarray, bool]:
         """The observation as a (B, n_obs) batch and whether it was one: a ValueError names a non-numeric,
         wrongly shaped or non-finite one (before anything is updated); a reading beyond ten times its channel's
         range saturates there, as in the base controller."""
         given = getattr(observation, "dtype", None)  # kept: the features read float32 env observations as given
-        rails = getattr(self.feat.base, "_observation_rails", lambda: None)()
-        n_obs = self.feat.n_obs
-        obs, single = check_observation(observation, n_obs, rails if rails is not None and rails.shape == (n_obs,)
-                                        else None)  # fmt: skip
+        base = self.feat.base
+        if base is not None:
+            obs, single = base.check(observation)
+        else:
+            obs, single = check_observation(observation, self.feat.n_obs, None)
         return obs.astype(given if given is not None and given.kind == "f" else np.float64), single
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
-        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
-        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1)."""
-        obs, single = self._checked(observation)
-        if episode_start is not None and bool(np.all(np.asarray(episode_start))):
-            self.reset()
+    def _advance(self, obs: np.ndarray) -> tuple[np.ndarray, Any]:
+        """The residual env's features on the new observations (one (2n + 7,) or a batch stepping together): the
+        model's decision every ``decision_period`` steps; the torque ``tau_base + r`` [N m]."""
         n = obs.shape[0]
         f = self.feat
         if self._batch != n and self._k != 0:
             raise ValueError(f"the batch size changed within an episode ({self._batch} -> {n}); call reset()")
+        self.take_restarts(n)  # reset(rows) restarts every row (at once)
         self._batch = n
         if self._k == 0:
             f.start(obs)
@@ -175,21 +190,47 @@ class ResidualPolicy:
             feats = f.observation()
             if self.vecnormalize is not None:
                 feats = self.vecnormalize.normalize_obs(feats).astype(np.float32)
-            a, _ = self.model.predict(feats, deterministic=deterministic)
-            f.decide(np.asarray(a).reshape(n))
+            a, _ = self.model.predict(feats, deterministic=self._deterministic)
+            f.decide(np.asarray(a).reshape(n, -1))
         tau_base = f.tau_base.copy()
+        tau = f.total()
+        return (tau if self.joint_arrays else tau[:, 0]), (tau_base, f.r.copy())
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        """The SB3 policy interface on ``FlexLink-v0`` observations, one (2n + 7,) or a batch (B, 2n + 7) stepping
+        together: action ``clip(tau / max_torque)``, float32 of shape (1,) or (B, 1); ``deterministic=False``
+        samples the model's action."""
+        self._deterministic = bool(deterministic)
+        try:
+            return super().predict(observation, state, episode_start)
+        finally:
+            self._deterministic = True
+
+    def _applied(self, context: Any, tau_applied: np.ndarray) -> None:
+        tau_base, r = context
+        self.feat.applied(tau_applied)
         self._k += 1
-        act = f.command()
         h = self.history
-        if single:
-            h["tau_base"].append(float(tau_base[0]))
-            h["tau_residual"].append(float(f.r[0]))
-            h["tau_total"].append(float(act[0, 0]) * self.max_torque)
-            return act[0], state
-        h["tau_base"].append(tau_base)
-        h["tau_residual"].append(f.r.copy())
-        h["tau_total"].append(act[:, 0].astype(np.float64) * self.max_torque)
-        return act, state
+        tau_total = np.asarray(tau_applied, dtype=np.float64).reshape(tau_base.shape)
+        for key, value in (("tau_base", tau_base), ("tau_residual", r), ("tau_total", tau_total)):
+            one = value[:, 0] if self.n_joints == 1 else value  # one joint: a float per env, (B,)
+            h[key].append((float(one[0]) if self.n_joints == 1 else one[0].copy()) if self._batch == 1 else one)
+
+
+def _check_robot(loaded: Any, env: Any) -> None:
+    """Refuse a policy trained on another robot (or another observation layout) than ``env``'s."""
+    from agents.model_io import ModelLoadError
+
+    saved, here = loaded.robot, robot_record(env)
+    same = saved["robot"] == here["robot"] and saved["n_joints"] == here["n_joints"] and (
+        saved.get("observation_layout") in (None, here["observation_layout"]))  # fmt: skip
+    if not same:
+
+        def name(r: dict[str, Any]) -> str:
+            return f"the {r['robot']!r} robot of {r['n_joints']} joint(s)" + (
+                f", {r['observation_layout']}" if r.get("observation_layout") else "")  # fmt: skip
+
+        raise ModelLoadError(f"{loaded.source}: trained for {name(saved)}, this env is {name(here)}")
 
 
 def _check_one_link(env: Any, message: str) -> None:
