@@ -458,6 +458,12 @@ class Task:
         state["_kernels"] = {}  # compiled entry points: rebuilt on use
         return state
 
+    def __setstate__(self, state) -> None:
+        self.__dict__.update(state)
+        # unpickled arrays are writable: read-only again, so that the kernels' types (and cache entries) are the
+        # ones of a task made here, not a second compilation
+        self.ref_coeffs.setflags(write=False)
+
     # ------------------------------------------------------------------ info
     @property
     def info_fields(self) -> tuple[tuple[str, str], ...]:

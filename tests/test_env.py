@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import flexarm_env
-from flexarm_env import FlexLinkEnv, FlexLinkParams
+from flexarm_env import FlexLinkEnv, FlexLinkParams, kernels
 from flexarm_env.dynamics import energy, integrate
 
 INFO_KEYS = {
@@ -111,12 +111,15 @@ def test_pickle_round_trip_continues_identically():
     env.reset(seed=0)
     for _ in range(10):
         env.step(np.array([0.1], np.float32))
+    compiled = len(kernels.step_into.overloads)
     clone = pickle.loads(pickle.dumps(env))
     for _ in range(20):
         o1 = env.step(np.array([-0.05], np.float32))
         o2 = clone.step(np.array([-0.05], np.float32))
         np.testing.assert_array_equal(o1[0], o2[0])
         assert o1[4]["energy"] == o2[4]["energy"]
+    # the clone runs the kernel compiled for the original: its arguments' types are the same
+    assert len(kernels.step_into.overloads) == compiled
 
 
 def test_initial_state_option_is_exact():
