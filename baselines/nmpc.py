@@ -61,13 +61,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import control
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 from baselines.controllers import _design_model, observer_for_env
 from baselines.observer import KalmanObserver, RowObserver, episode_rows
+from baselines.singular_perturbation import discretize
 from flexarm_env.arm import N_LINKS_MAX, ArmModel
+from flexarm_env.dynamics import linearize
+from flexarm_env.layout import STATE_OBSERVATION
 from flexarm_env.modes import ModalModel
+from flexarm_env.plant import SensorSpec
+from flexarm_env.task import SENSOR_CHANNELS
 from flexarm_env.validate import check_bool, check_choice, check_int, check_keys, check_observation, check_real
+from flexarm_env.variant import layout_dims
 
 logger = logging.getLogger(__name__)
 
@@ -592,12 +600,6 @@ class StateKalmanObserver(RowObserver):
         modal_rate_noise_std: float = 1e-4,
         torque_drift_std: float = 0.5,
     ) -> None:
-        import control
-
-        from baselines.singular_perturbation import discretize
-        from flexarm_env.dynamics import linearize
-        from flexarm_env.plant import SensorSpec
-
         if not isinstance(model, ModalModel):
             raise TypeError(f"model must be a ModalModel, got {type(model).__name__}")
         self.model = model
@@ -890,9 +892,6 @@ class NMPCController:
                    **kwargs)  # fmt: skip
 
     def _set_observer(self, observer: Any, obs_modes: Any, obs_slices: Any) -> None:
-        from baselines.observer import KalmanObserver
-        from flexarm_env.task import SENSOR_CHANNELS
-
         cm = self.model
         if observer is not None and cm.n_joints > 1:
             raise ValueError(
@@ -926,9 +925,6 @@ class NMPCController:
             obs = tuple(check_int(f"obs_modes[{i}]", o, minimum=m) for i, (o, m) in pairs)
         self.obs_modes = obs[0] if nj == 1 and np.ndim(obs_modes) == 0 else obs
         if obs_slices is None:
-            from flexarm_env.layout import STATE_OBSERVATION
-            from flexarm_env.variant import layout_dims
-
             obs_slices = STATE_OBSERVATION.slices(layout_dims(nj, modes, obs))
         self.obs_slices = dict(obs_slices)
         sl = self.obs_slices
@@ -953,8 +949,6 @@ class NMPCController:
         w = self.weights
         if w.terminal != "lqr":
             return float(w.terminal) * self.Q
-        from scipy.linalg import solve_discrete_are
-
         Ad, Bd = self.discrete_linearization()
         h = self.shooting_interval
         nj = self.model.n_joints

@@ -205,10 +205,16 @@ class ArmEnvBase(gym.Env):
         self._step_args, self._step_kernel = self._stepper()
 
     def _stepper(self):
-        """The batched step kernel on this batch of one, stepping in place (reads and writes the same
-        buffers): the single and the batched env run the same compiled code."""
+        """The batched step kernel's arguments on this batch of one, stepping in place (reads and writes the same
+        buffers), and the kernel: the single and the batched env run the same compiled code. The kernel is compiled
+        (or loaded from the cache) at the first step, so that making an env compiles nothing."""
         args = (*self._bufs, *self._bufs, self._plants, self._inputs, self._obs, False, 0, 1)  # a step of env 0
-        return (*self.task._tables(), *args), self.task.kernel("step_into", *args)
+        return (*self.task._tables(), *args), self._first_step
+
+    def _first_step(self, *step_args):
+        """The first step: the compiled kernel replaces this method, then steps."""
+        self._step_kernel = self.task.kernel("step_into", *step_args[len(self.task._tables()) :])
+        return self._step_kernel(*step_args)
 
     # ------------------------------------------------------------------ the task's parameters
     params = property(lambda self: self.task.params, doc="The nominal parameters.")

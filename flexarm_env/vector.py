@@ -164,10 +164,8 @@ class ArmVectorEnvBase(VectorEnv):
         self._action_rows = task.input_rows["action"]
         # element-major (2n+7, N): the kernel's stores are contiguous; handed out transposed
         self._obs = np.zeros((task.obs_dim, N), dtype=np.float32)
-        self._serial = task.kernel(
-            "step_into", *self._bufs, *self._bufs, self._plants, self._inputs, self._obs, False, 0, N
-        )
         self._tables = task._tables()
+        self._serial_compiled = None
         if parallel is None and N >= PARALLEL_THRESHOLD:
             self.parallel: bool | None = None
             self._kernel = AdaptiveKernel(self._serial, self._parallel_kernel)
@@ -217,6 +215,16 @@ class ArmVectorEnvBase(VectorEnv):
 
     def _make_task(self, env_kwargs: dict[str, Any]):
         return make_task(robot=self.robot, **env_kwargs)
+
+    def _serial(self, *args):
+        """The serial kernel, compiled (or loaded from the cache) on first use, so that making a batch compiles
+        nothing; where it is the batch's kernel, the compiled kernel then takes this method's place."""
+        fn = self._serial_compiled
+        if fn is None:
+            fn = self._serial_compiled = self.task.kernel("step_into", *args[len(self._tables) :])
+            if self._kernel == self._serial:
+                self._kernel = fn
+        return fn(*args)
 
     def _parallel_kernel(self, *args):
         """The parallel kernel, compiled on first use (most batches never need it)."""

@@ -203,7 +203,7 @@ def test_rigid_links_and_more_links_simulate():
     obs, _ = env.reset(seed=0)
     assert obs.shape == (14,)
     three = ArmParams(links=(LinkParams(), LinkParams(), LinkParams(hub_mass=0.5)))
-    env = gym.make("FlexArm-v0", params=three, n_modes=(2, 1, 1))
+    env = gym.make("FlexArm-v0", params=three, n_modes=(1, 2, 1))
     obs, info = env.reset(seed=0)
     assert env.action_space.shape == (3,) and info["theta_ref"].shape == (3,)
     for _ in range(100):
