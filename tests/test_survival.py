@@ -49,7 +49,9 @@ def test_without_the_housing_a_millisecond_of_delay_ends_pd_and_with_it_pd_survi
     assert k is None
 
 
-@pytest.mark.parametrize("env_id, scenario, level", [("FlexArm-v0", "extra_modes", "hard"),
+# the arm's hardest extra_modes plant (its own kernel variant) is also in the slow tier's every-scenario test below
+@pytest.mark.parametrize("env_id, scenario, level", [pytest.param("FlexArm-v0", "extra_modes", "hard",
+                                                                  marks=pytest.mark.slow),
                                                      ("FlexArm-v0", "combined", "hard"),
                                                      ("FlexLink-v0", "combined", "hard")])  # fmt: skip
 def test_pd_survives_the_hardest_plants(env_id, scenario, level):
