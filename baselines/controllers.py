@@ -248,17 +248,17 @@ ARM_ROBUST_EPSILON = 2.0
 """The robust term's boundary layer before the scaling: its slope ``rho^2 / epsilon`` adds rate feedback too."""
 
 
-def composite_gains(model: Any, split: ModeSplit) -> SlowGains:
+def composite_gains(model: Any, split: ModeSplit, values: tuple | None = None) -> SlowGains:
     """The slow gains a model's composite law uses by default: :func:`default_gains` for a rigid slow model (the
     paper's law, the one-link arm's); for a slow model that keeps modes (an arm's, :func:`mode_split`) the slow
-    LQR's :data:`ARM_COMPOSITE_GAINS`, scaled by similarity as :func:`default_gains` scales (rates with the arm's
-    first free-joint frequency; the mode weights with its square, as the joint-angle weight ``k_ps^2`` against the
-    input's)."""
+    LQR's ``values`` (``(k_ps, k_vs, mode_potential, mode_kinetic)``, :data:`ARM_COMPOSITE_GAINS` by default),
+    scaled by similarity as :func:`default_gains` scales (rates with the arm's first free-joint frequency; the mode
+    weights with its square, as the joint-angle weight ``k_ps^2`` against the input's)."""
     g = default_gains(model)
     if not split.slow.size:
         return g
     rate = load_scale(model.params).rate
-    k_ps, k_vs, potential, kinetic = ARM_COMPOSITE_GAINS
+    k_ps, k_vs, potential, kinetic = ARM_COMPOSITE_GAINS if values is None else values
     return replace(g, k_ps=k_ps * rate**2, k_vs=k_vs * rate, mode_potential=potential * rate**2,
                    mode_kinetic=kinetic * rate**2)  # fmt: skip
 
@@ -269,14 +269,14 @@ before the similarity scaling of :func:`composite_gains` (on De Luca & Siciliano
 579 and 1.79), chosen on the nominal arm and the VAL arm plants (``docs/two_link.md``)."""
 
 
-def default_fast_design(model: Any) -> FastDesign:
+def default_fast_design(model: Any, weights: tuple | None = None) -> FastDesign:
     """The fast LQR's weights a model's composite law uses by default (:class:`FastDesign`): the one-link arm's,
-    chosen on its nominal plant; for an arm :data:`ARM_FAST_WEIGHTS`, owning :data:`ARM_FAST_MODES` of the boundary
-    layer's modes."""
+    chosen on its nominal plant; for an arm ``weights`` (``(q_potential, q_kinetic, r)``, :data:`ARM_FAST_WEIGHTS`
+    by default), owning :data:`ARM_FAST_MODES` of the boundary layer's modes."""
     if not isinstance(model, ArmModel):
         return FastDesign()
-    return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2],
-                      modes=ARM_FAST_MODES)  # fmt: skip
+    q_potential, q_kinetic, r = ARM_FAST_WEIGHTS if weights is None else weights
+    return FastDesign(q_potential=q_potential, q_kinetic=q_kinetic, r=r, modes=ARM_FAST_MODES)
 
 
 ARM_SLOW_MODE_REACH = 0.2
