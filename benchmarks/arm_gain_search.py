@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from _record import save  # noqa: E402  (benchmarks/_record.py: results with the machine and versions)
-from arm_vibration import ENV, mode_figures, move_figures, targets, tracking_figures  # noqa: E402
+from arm_vibration import mode_figures, move_figures, targets, tracking_figures  # noqa: E402
 
 import flexarm_env  # noqa: E402, F401  (registers the envs)
 from baselines.controllers import (  # noqa: E402
