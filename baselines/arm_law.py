@@ -141,10 +141,21 @@ class LawSchedule:
         self.points = check_int("points", points, minimum=2)
         self.pairs = [(j, k) for j in range(nj) for k in range(j, nj)]
         self.n_signals = max(c.stop for c in law_signals(nj, split, model.n_dof).values())
+        self._rate_j, self._rate_k = (np.array([pair[i] for pair in self.pairs], dtype=np.int64) for i in (0, 1))
         if kind == "table":
             self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
             self.table = np.stack([self._packed(np.array([0.0, a])[:nj]) for a in self.grid])
             self._gain_cols = slice(self.table.shape[1] - 2 * nj * self.K_b.size, self.table.shape[1])
+            # the table with its first two rows repeated at the end: row i and i + 1 of any i <= points, no wrap
+            self._table_wrapped = np.concatenate([self.table, self.table[:2]])
+            self._columns = self._table_columns()
+
+    def _table_columns(self) -> tuple[slice, slice, slice, slice]:
+        """The columns of one table row (:meth:`_packed`): ``M``, the bias forces' rate coefficients, gravity's
+        and :meth:`reference_matrix`."""
+        nj, nd, na = self.model.n_joints, self.model.n_dof, self.K_a.size
+        ends = np.cumsum([2 * nj * self.n_signals, nd * len(self.pairs), 2 * nd, na * nj])
+        return slice(0, ends[0]), slice(ends[0], ends[1]), slice(ends[1], ends[2]), slice(ends[2], ends[3])
 
     def configuration(self, theta: np.ndarray) -> np.ndarray:
         """The full position ``[theta, q = 0]`` (n_dof,) of joint angles ``theta`` (n_joints,)."""
@@ -231,24 +242,22 @@ class LawSchedule:
             _, h = slow_terms(self.model, theta, theta_dot)
             M = np.stack([self.matrix(row) for row in theta])
             return M, h, np.stack([self.reference_matrix(self.blocks(row)) for row in theta])
-        nj, nd, na = self.model.n_joints, self.model.n_dof, self.K_a.size
+        nj, nd = self.model.n_joints, self.model.n_dof
         row = self._table_rows(theta)
-        B, n_m, n_c = theta.shape[0], 2 * nj * self.n_signals, nd * len(self.pairs)
-        M = row[:, :n_m].reshape(B, 2 * nj, -1)
-        coef = row[:, n_m : n_m + n_c].reshape(B, nd, len(self.pairs))
-        g = row[:, n_m + n_c : n_m + n_c + 2 * nd].reshape(B, 2, nd)
-        products = np.stack([theta_dot[:, j] * theta_dot[:, k] for j, k in self.pairs], axis=1)
-        h = np.einsum("bip,bp->bi", coef, products)
+        B, (c_m, c_h, c_g, c_r) = theta.shape[0], self._columns
+        products = theta_dot[:, self._rate_j] * theta_dot[:, self._rate_k]
+        h = (row[:, c_h].reshape(B, nd, -1) @ products[:, :, None])[:, :, 0]
         if self.model.gravity != 0.0:
+            g = row[:, c_g].reshape(B, 2, nd)
             h += np.cos(theta[:, :1]) * g[:, 0] + np.sin(theta[:, :1]) * g[:, 1]
-        return M, h, row[:, n_m + n_c + 2 * nd : n_m + n_c + 2 * nd + na * nj].reshape(B, na, nj)
+        return row[:, c_m].reshape(B, 2 * nj, -1), h, row[:, c_r].reshape(B, -1, nj)
 
     def _table_rows(self, theta: np.ndarray) -> np.ndarray:
         """The table's rows (B, columns) at the joint angles ``theta`` (B, n_joints): interpolated linearly in
         theta_2 on two joints, the one row on one joint."""
         if self.model.n_joints == 2:
             u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
-            i = np.floor(u).astype(np.int64)
+            i = u.astype(np.int64)  # floor: u >= 0 (and u <= points, the wrapped table's last row but one)
             w = (u - i)[:, None]
-            return (1.0 - w) * self.table[i % self.points] + w * self.table[(i + 1) % self.points]
+            return (1.0 - w) * self._table_wrapped[i] + w * self._table_wrapped[i + 1]
         return np.broadcast_to(self.table[0], (theta.shape[0], self.table.shape[1]))

@@ -937,6 +937,7 @@ class CompositeController(ComputedTorqueController):
         # geometric mean leaves a low-passed remainder of the tip mode that diverges within 10 ms
         self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
+        self._h_slow = self.split.slow + self.n_joints  # the slow modes' entries of the bias forces h
         self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
         self.lqr = None
         # each slow mode's reach: the modal coordinate that deflects its link's tip by ARM_SLOW_MODE_REACH lengths
@@ -1035,11 +1036,11 @@ class CompositeController(ComputedTorqueController):
         reference, ``q_qs = -K_a^-1 (D_at theta_d_dd + h_a)`` (``R_a = -K_a^-1 D_at``), and its rate along the
         reference's jerk, held by ``c tanh(q_qs / c)`` within :attr:`slow_mode_reach` ``c``: the deflection a slow
         mode is asked for stays in its link's reach, where a move too fast for the slow model would ask for more."""
-        a = self.split.slow + self.n_joints
-        q_qs = np.einsum("bij,bj->bi", R_a, theta_d_ddot) - h[:, a] / self.schedule.K_a
+        a = self._h_slow
+        q_qs = (R_a @ theta_d_ddot[:, :, None])[:, :, 0] - h[:, a] / self.schedule.K_a
         c = self.slow_mode_reach
         t = np.tanh(q_qs / c)
-        return c * t, (1.0 - t * t) * np.einsum("bij,bj->bi", R_a, jerk)
+        return c * t, (1.0 - t * t) * (R_a @ jerk[:, :, None])[:, :, 0]
 
     def slope_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """The fast part (B, n_joints + n_a) [rad/s, m/s] of the slow loop's rates: each joint's previous link's
@@ -1078,7 +1079,7 @@ class CompositeController(ComputedTorqueController):
             q_dot[:, self._a_cols] -= fast[:, self.n_joints :]
             parts = {**parts, "e_dot": parts["e_dot"] - fast[:, : self.n_joints], "q_dot": q_dot}
         M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
-        tau = np.einsum("bij,bj->bi", M, self.law_inputs(parts, h, R_a))
+        tau = (M @ self.law_inputs(parts, h, R_a)[:, :, None])[:, :, 0]
         return tau[:, : self.n_joints], tau[:, self.n_joints :]
 
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:
@@ -1088,7 +1089,9 @@ class CompositeController(ComputedTorqueController):
         ddot = parts["theta_d_ddot"]
         if prev is None or prev.shape != ddot.shape:
             return np.zeros_like(ddot)
-        return np.nan_to_num((ddot - prev) / self.dt, nan=0.0)
+        jerk = (ddot - prev) / self.dt
+        jerk[np.isnan(jerk)] = 0.0  # the rows restarted (no previous sample)
+        return jerk
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
         shape = (obs.shape[0], self.n_joints) if self.joint_arrays else (obs.shape[0],)
