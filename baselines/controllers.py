@@ -938,6 +938,12 @@ class CompositeController(ComputedTorqueController):
         self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
         self._h_slow = self.split.slow + self.n_joints  # the slow modes' entries of the bias forces h
+        # the observation's columns of the law's observed signals (law_signals): e and e_dot, [q_a, q_a_dot], [q_b,
+        # q_b_dot]
+        s = self.obs_slices
+        self._obs_errors = slice(s["e"].start, s["e_dot"].stop)
+        self._obs_slow, self._obs_fast = (np.concatenate([s["q"].start + c, s["q_dot"].start + c])
+                                          for c in (self._a_cols, self._b_cols))  # fmt: skip
         self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
         self.lqr = None
         # each slow mode's reach: the modal coordinate that deflects its link's tip by ARM_SLOW_MODE_REACH lengths
@@ -1012,23 +1018,23 @@ class CompositeController(ComputedTorqueController):
         q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
 
-    def law_inputs(self, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
-        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`): the errors,
-        the slow modes and their reference (:meth:`slow_mode_reference`), the reference's acceleration and jerk
-        (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the robust term of eq. 17 (with the
-        stabilising sign)."""
+    def law_inputs(self, obs: np.ndarray, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
+        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`) from the
+        observation ``obs`` as the slow loop reads it (its rates filtered, :meth:`slope_rate_correction`) and its
+        channels ``parts``: the errors, the slow modes and their reference (:meth:`slow_mode_reference`), the
+        reference's acceleration and jerk (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the
+        robust term of eq. 17 (with the stabilising sign)."""
         g = self.gains
-        e, e_dot = parts["e"], parts["e_dot"]
-        u_r = np.zeros_like(e)
+        e = parts["e"]
         if g.robust:
-            sv = e_dot + g.lam * e
+            sv = parts["e_dot"] + g.lam * e
             u_r = g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+        else:
+            u_r = np.zeros_like(e)
         jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(e)
         q_ref, q_ref_dot = self.slow_mode_reference(parts["theta_d_ddot"], jerk, h, R_a)
-        q, q_dot = parts["q"], parts["q_dot"]
-        return np.concatenate([e, e_dot, q[:, self._a_cols], q_dot[:, self._a_cols], q_ref, q_ref_dot,
-                               parts["theta_d_ddot"], jerk, h, q[:, self._b_cols], q_dot[:, self._b_cols], u_r],
-                              axis=1)  # fmt: skip
+        return np.concatenate([obs[:, self._obs_errors], obs[:, self._obs_slow], q_ref, q_ref_dot,
+                               parts["theta_d_ddot"], jerk, h, obs[:, self._obs_fast], u_r], axis=1)  # fmt: skip
 
     def slow_mode_reference(self, theta_d_ddot: np.ndarray, jerk: np.ndarray, h: np.ndarray,
                             R_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -1073,13 +1079,14 @@ class CompositeController(ComputedTorqueController):
 
     def _arm_components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
-        if self.rate_filter:
+        if self.rate_filter:  # the slow loop reads e_dot and the slow modes' rates less their fast part
             fast = self.slope_rate_correction(parts)
-            q_dot = parts["q_dot"].copy()
-            q_dot[:, self._a_cols] -= fast[:, self.n_joints :]
-            parts = {**parts, "e_dot": parts["e_dot"] - fast[:, : self.n_joints], "q_dot": q_dot}
+            obs = obs.copy()
+            obs[:, self.obs_slices["e_dot"]] -= fast[:, : self.n_joints]
+            obs[:, self.obs_slices["q_dot"].start + self._a_cols] -= fast[:, self.n_joints :]
+            parts = self._split(obs)
         M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
-        tau = (M @ self.law_inputs(parts, h, R_a)[:, :, None])[:, :, 0]
+        tau = (M @ self.law_inputs(obs, parts, h, R_a)[:, :, None])[:, :, 0]
         return tau[:, : self.n_joints], tau[:, self.n_joints :]
 
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:

@@ -63,7 +63,13 @@ def full_figures(make: Any) -> dict[str, Any]:
 
 
 def residual_1s(make: Any) -> float:
-    m = move_figures(make, 1.0)
+    """The residual RMS [m] after the 1 s move: inf if it ends early, or if the slow LQR's weights are not
+    admissible (it needs ``k_vs^2 >= 2 k_ps``: a nonnegative rate weight)."""
+    try:
+        m = move_figures(make, 1.0)
+    except ValueError as err:
+        tqdm.write(f"  not admissible: {err}")
+        return float("inf")
     return float("inf") if m["ended"] else float(m["residual_rms"])
 
 
@@ -72,24 +78,27 @@ def check(point: tuple[float, ...], ct: dict[str, Any]) -> list[dict[str, Any]]:
     return targets({"composite": full_figures(maker(point)), "computed torque": ct})
 
 
-def search(ct: dict[str, Any], log: list[dict[str, Any]]) -> tuple[tuple[float, ...], float]:
-    """The coordinate search (module docstring); every point tried goes into ``log``."""
+def search(ct: dict[str, Any], log: list[dict[str, Any]], passes: int) -> tuple[tuple[float, ...], float]:
+    """The coordinate search (module docstring) of the first ``passes`` of :data:`PASSES`; every point tried goes
+    into ``log``."""
     best = tuple(float(x) for x in (*ARM_COMPOSITE_GAINS, *ARM_FAST_WEIGHTS[:2]))
     best_r = residual_1s(maker(best))
     log.append({"point": best, "residual_1s": best_r, "step": "start"})
-    bar = tqdm(total=sum(len(f) for f in PASSES) * len(NAMES), desc="gain search", unit="point")
-    for factors in PASSES:
+    bar = tqdm(total=sum(len(f) for f in PASSES[:passes]) * len(NAMES), desc="gain search", unit="point")
+    for factors in PASSES[:passes]:
         for i, name in enumerate(NAMES):
             tried = []
             for f in factors:
                 p = tuple(x * f if j == i else x for j, x in enumerate(best))
                 r = residual_1s(maker(p))
                 log.append({"point": p, "residual_1s": r, "step": f"{name} x{f:g}"})
+                tqdm.write(f"{name} x{f:g}: {1e3 * r:.2f} mm")
                 tried.append((r, p))
                 bar.update()
             for r, p in sorted(t for t in tried if t[0] < best_r):
                 goals = check(p, ct)
                 log.append({"point": p, "residual_1s": r, "step": f"{name}: targets", "targets": goals})
+                tqdm.write(f"  targets at {p}: " + ", ".join(f"{g['composite']:.4g} {g['met']}" for g in goals))
                 if all(g["met"] for g in goals[1:]):  # the 1 s move's own target is what the search lowers
                     best, best_r = p, r
                     break
@@ -100,11 +109,12 @@ def search(ct: dict[str, Any], log: list[dict[str, Any]]) -> tuple[tuple[float, 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--passes", type=int, default=len(PASSES), help="how many of the passes to run")
     parser.add_argument("--json", type=Path, help="write the record here")
     args = parser.parse_args(argv)
     ct = full_figures(ComputedTorqueController.for_env)
     log: list[dict[str, Any]] = []
-    best, best_r = search(ct, log)
+    best, best_r = search(ct, log, args.passes)
     goals = check(best, ct)
     print(f"computed torque, 1 s move: {1e3 * ct['moves']['1.0']['residual_rms']:.2f} mm")
     for row in log:
