@@ -141,6 +141,7 @@ class LawSchedule:
         self.points = check_int("points", points, minimum=2)
         self.pairs = [(j, k) for j in range(nj) for k in range(j, nj)]
         self.n_signals = max(c.stop for c in law_signals(nj, split, model.n_dof).values())
+        self._nj, self._nd, self._gravity = nj, model.n_dof, model.gravity != 0.0  # read at every evaluate
         self._rate_j, self._rate_k = (np.array([pair[i] for pair in self.pairs], dtype=np.int64) for i in (0, 1))
         if kind == "table":
             self.grid = np.linspace(-np.pi, np.pi, self.points, endpoint=False) if nj == 2 else np.zeros(1)
@@ -242,12 +243,12 @@ class LawSchedule:
             _, h = slow_terms(self.model, theta, theta_dot)
             M = np.stack([self.matrix(row) for row in theta])
             return M, h, np.stack([self.reference_matrix(self.blocks(row)) for row in theta])
-        nj, nd = self.model.n_joints, self.model.n_dof
+        nj, nd = self._nj, self._nd
         row = self._table_rows(theta)
         B, (c_m, c_h, c_g, c_r) = theta.shape[0], self._columns
         products = theta_dot[:, self._rate_j] * theta_dot[:, self._rate_k]
         h = (row[:, c_h].reshape(B, nd, -1) @ products[:, :, None])[:, :, 0]
-        if self.model.gravity != 0.0:
+        if self._gravity:
             g = row[:, c_g].reshape(B, 2, nd)
             h += np.cos(theta[:, :1]) * g[:, 0] + np.sin(theta[:, :1]) * g[:, 1]
         return row[:, c_m].reshape(B, 2 * nj, -1), h, row[:, c_r].reshape(B, -1, nj)
@@ -255,7 +256,7 @@ class LawSchedule:
     def _table_rows(self, theta: np.ndarray) -> np.ndarray:
         """The table's rows (B, columns) at the joint angles ``theta`` (B, n_joints): interpolated linearly in
         theta_2 on two joints, the one row on one joint."""
-        if self.model.n_joints == 2:
+        if self._nj == 2:
             u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
             i = u.astype(np.int64)  # floor: u >= 0 (and u <= points, the wrapped table's last row but one)
             w = (u - i)[:, None]

@@ -938,6 +938,8 @@ class CompositeController(ComputedTorqueController):
         self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
         self._h_slow = self.split.slow + self.n_joints  # the slow modes' entries of the bias forces h
+        g = self.gains
+        self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None  # eq. 17's constants, for law_inputs
         # the observation's columns of the law's observed signals (law_signals): e and e_dot, [q_a, q_a_dot], [q_b,
         # q_b_dot]
         s = self.obs_slices
@@ -1024,11 +1026,11 @@ class CompositeController(ComputedTorqueController):
         channels ``parts``: the errors, the slow modes and their reference (:meth:`slow_mode_reference`), the
         reference's acceleration and jerk (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the
         robust term of eq. 17 (with the stabilising sign)."""
-        g = self.gains
         e = parts["e"]
-        if g.robust:
-            sv = parts["e_dot"] + g.lam * e
-            u_r = g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+        if self._robust is not None:
+            lam, rho_sq, rho, epsilon = self._robust
+            sv = parts["e_dot"] + lam * e
+            u_r = rho_sq * sv / (rho * np.abs(sv) + epsilon)
         else:
             u_r = np.zeros_like(e)
         jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(e)
