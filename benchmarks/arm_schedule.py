@@ -11,7 +11,9 @@ control period, for accuracy and for cost; and the composite's ``predict`` cost 
 
 Run:
 
-    python benchmarks/arm_schedule.py [--repeats R] [--calls N] [--json PATH]
+    python benchmarks/arm_schedule.py [--repeats R] [--calls N] [--no-closed-loop] [--json PATH]
+
+(``--no-closed-loop`` leaves out the two closed loops: the solve's costs about ten minutes on 2 cores.)
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--calls", type=int, default=2000, help="predict calls per timing (a twentieth for the solve)")
+    p.add_argument("--no-closed-loop", action="store_true", help="leave out the two 10 s closed loops")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
     env = gym.make("FlexArm-v0")
@@ -99,11 +102,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(f"table of {res['table_points']:.0f} elbow angles against exact solves between them: largest relative "
           f"gain error {res['max_relative_gain_error']:.2e}, largest closed-loop radius of the owned fast modes "
           f"{res['max_owned_pole_radius']:.6f} (stable below 1)")  # fmt: skip
-    res.update(closed_loops(env))
-    print(f"{'schedule':<10}{'tracking RMS [rad]':>20}{'vibration RMS [m]':>20}")
-    for kind in ("table", "solve"):
-        print(f"{kind:<10}{res[f'{kind}/tracking_rms']:>20.5f}{res[f'{kind}/vibration_rms']:>20.3e}")
-    print(f"largest torque difference between the two runs: {res['max_torque_difference']:.2e} N m")
+    if not args.no_closed_loop:
+        res.update(closed_loops(env))
+        print(f"{'schedule':<10}{'tracking RMS [rad]':>20}{'vibration RMS [m]':>20}")
+        for kind in ("table", "solve"):
+            print(f"{kind:<10}{res[f'{kind}/tracking_rms']:>20.5f}{res[f'{kind}/vibration_rms']:>20.3e}")
+        print(f"largest torque difference between the two runs: {res['max_torque_difference']:.2e} N m")
     res.update(predict_cost(args.repeats, args.calls))
     one = res["predict_s/one_link"]
     print(f"{'predict':<28}{'us per call':>12}{'vs one link':>14}")

@@ -249,11 +249,14 @@ def _rows_arm_rate(r: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def _rows_arm_schedule(r: dict[str, Any]) -> list[tuple[str, str, str]]:
-    return [
-        ("table of the fast gain: largest relative gain error / largest fast pole radius",
-         f"{r['max_relative_gain_error']:.1e} / {r['max_pole_radius']:.5f}", "< 1"),
-        ("nominal arm: tracking RMS t ≥ 1 s, table / solve [rad]",
-         f"{r['table/tracking_rms']:.5f} / {r['solve/tracking_rms']:.5f}", ""),
+    rows = [
+        ("table of the fast gain: largest relative gain error / largest radius of the owned fast modes",
+         f"{r['max_relative_gain_error']:.1e} / {r['max_owned_pole_radius']:.5f}", "< 1"),
+    ]  # fmt: skip
+    if "table/tracking_rms" in r:  # not with --no-closed-loop
+        rows.append(("nominal arm: tracking RMS t ≥ 1 s, table / solve [rad]",
+                     f"{r['table/tracking_rms']:.5f} / {r['solve/tracking_rms']:.5f}", ""))  # fmt: skip
+    return rows + [
         ("predict [µs]: one-link composite / arm with the table / arm with the solve",
          f"{r['predict_s/one_link'] * 1e6:.0f} / {r['predict_s/table'] * 1e6:.0f} / {r['predict_s/solve'] * 1e6:.0f}",
          ""),
