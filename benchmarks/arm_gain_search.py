@@ -8,7 +8,8 @@ The six unscaled gains (``ARM_COMPOSITE_GAINS``: k_ps, k_vs, the slow mode's pot
 in turn and tries each one multiplied by every factor of the pass (the others held) on the 1 s move alone; the
 points that lower its residual are checked against every target (the 2 s and 0.5 s moves, the modal damping at
 rest, the tracking of the default reference) from the lowest residual up, and the first that meets them all is kept.
-Every point tried is recorded, with its figures.
+Every point tried is recorded, with its figures. ``--line NAME --factors F ...`` instead checks every target of
+the defaults with the one gain ``NAME`` multiplied by each factor (a line through the defaults).
 """
 
 from __future__ import annotations
@@ -107,13 +108,30 @@ def search(ct: dict[str, Any], log: list[dict[str, Any]], passes: int) -> tuple[
     return best, best_r
 
 
+def line(ct: dict[str, Any], name: str, factors: list[float], log: list[dict[str, Any]]) -> None:
+    """Every target of the defaults with the gain ``name`` multiplied by each of ``factors``, into ``log``."""
+    start = (*ARM_COMPOSITE_GAINS, *ARM_FAST_WEIGHTS[:2])
+    for f in tqdm(factors, desc=f"{name} line", unit="point"):
+        p = tuple(float(x) * f if n == name else float(x) for n, x in zip(NAMES, start, strict=True))
+        goals = check(p, ct)
+        log.append({"point": p, "residual_1s": goals[0]["composite"] * 1e-3, "step": f"{name} x{f:g}: targets",
+                    "targets": goals})  # fmt: skip
+        tqdm.write(f"{name} x{f:g}: " + ", ".join(f"{g['composite']:.4g} {g['met']}" for g in goals))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--passes", type=int, default=len(PASSES), help="how many of the passes to run")
+    parser.add_argument("--line", choices=NAMES, help="check the defaults with this gain scaled (no search)")
+    parser.add_argument("--factors", type=float, nargs="+", default=[1.1, 1.2, 1.3], help="the line's factors")
     parser.add_argument("--json", type=Path, help="write the record here")
     args = parser.parse_args(argv)
     ct = full_figures(ComputedTorqueController.for_env)
     log: list[dict[str, Any]] = []
+    if args.line:
+        line(ct, args.line, args.factors, log)
+        save(args.json, "arm_gain_search", {"names": NAMES, "log": log, "computed_torque": ct}, args)
+        return 0
     best, best_r = search(ct, log, args.passes)
     goals = check(best, ct)
     print(f"computed torque, 1 s move: {1e3 * ct['moves']['1.0']['residual_rms']:.2f} mm")
