@@ -9,7 +9,9 @@ in turn and tries each one multiplied by every factor of the pass (the others he
 points that lower its residual are checked against every target (the 2 s and 0.5 s moves, the modal damping at
 rest, the tracking of the default reference) from the lowest residual up, and the first that meets them all is kept.
 Every point tried is recorded, with its figures. ``--line NAME --factors F ...`` instead checks every target of
-the defaults with the one gain ``NAME`` multiplied by each factor (a line through the defaults).
+the defaults with the one gain ``NAME`` multiplied by each factor (a line through the defaults). ``--val G ...`` (six
+gains, in the order of ``NAMES``) runs a design on VAL arm plants (``VAL_SEEDS[:5]``, every scenario and level,
+5 s, the default reference) and counts its early ends.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from _record import save  # noqa: E402  (benchmarks/_record.py: results with the machine and versions)
-from arm_vibration import mode_figures, move_figures, targets, tracking_figures  # noqa: E402
+from arm_vibration import ENV, mode_figures, move_figures, targets, tracking_figures  # noqa: E402
 
 import flexarm_env  # noqa: E402, F401  (registers the envs)
 from baselines.controllers import (  # noqa: E402
@@ -38,7 +40,9 @@ from baselines.controllers import (  # noqa: E402
     composite_gains,
     default_fast_design,
 )
+from baselines.robustness import EvalSpec, evaluate_grid  # noqa: E402
 from baselines.singular_perturbation import mode_split  # noqa: E402
+from flexarm_env import LEVELS, SCENARIOS, VAL_SEEDS  # noqa: E402
 
 NAMES = ("k_ps", "k_vs", "mode_potential", "mode_kinetic", "q_potential", "q_kinetic")
 PASSES = ((0.5, 0.7, 1.4, 2.0), (0.8, 1.25))
@@ -119,13 +123,29 @@ def line(ct: dict[str, Any], name: str, factors: list[float], log: list[dict[str
         tqdm.write(f"{name} x{f:g}: " + ", ".join(f"{g['composite']:.4g} {g['met']}" for g in goals))
 
 
+def val_ends(point: tuple[float, ...]) -> dict[str, int]:
+    """Early ends of the composite with ``point`` on VAL arm plants: ``{"scenario/level": ended}`` of 5 plants."""
+    out = {}
+    for level in tqdm(LEVELS, desc="VAL arm plants", unit="level"):
+        spec = EvalSpec(level=level, randomize=True, duration=5.0, reference=None, env_id=ENV)
+        grid = evaluate_grid(list(SCENARIOS), {"composite": maker(point)}, list(VAL_SEEDS[:5]), spec)
+        out.update({f"{sc}/{level}": sum(bool(e["terminated"]) for e in eps) for (sc, _), eps in grid.items()})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--passes", type=int, default=len(PASSES), help="how many of the passes to run")
     parser.add_argument("--line", choices=NAMES, help="check the defaults with this gain scaled (no search)")
     parser.add_argument("--factors", type=float, nargs="+", default=[1.1, 1.2, 1.3], help="the line's factors")
+    parser.add_argument("--val", type=float, nargs=len(NAMES), help="count a design's early ends on VAL plants")
     parser.add_argument("--json", type=Path, help="write the record here")
     args = parser.parse_args(argv)
+    if args.val:
+        ends = val_ends(tuple(args.val))
+        print(f"early ends on VAL arm plants (of 5 each): {sum(ends.values())}", {k: v for k, v in ends.items() if v})
+        save(args.json, "arm_gain_search_val", {"point": args.val, "ended": ends}, args)
+        return 0
     ct = full_figures(ComputedTorqueController.for_env)
     log: list[dict[str, Any]] = []
     if args.line:
