@@ -936,22 +936,26 @@ class CompositeController(ComputedTorqueController):
         # between the slow loop's rate and the fastest mode the sampled loop resolves: on the stiff arm the uncapped
         # geometric mean leaves a low-passed remainder of the tip mode that diverges within 10 ms
         self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
-        self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
-        self._h_slow = self.split.slow + self.n_joints  # the slow modes' entries of the bias forces h
-        g = self.gains
-        self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None  # eq. 17's constants, for law_inputs
-        # the observation's columns of the law's observed signals (law_signals): e and e_dot, [q_a, q_a_dot], [q_b,
-        # q_b_dot]
-        s = self.obs_slices
-        self._obs_errors = slice(s["e"].start, s["e_dot"].stop)
-        self._obs_slow, self._obs_fast = (np.concatenate([s["q"].start + c, s["q_dot"].start + c])
-                                          for c in (self._a_cols, self._b_cols))  # fmt: skip
+        self._init_arm_columns()
         self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
         self.lqr = None
         # each slow mode's reach: the modal coordinate that deflects its link's tip by ARM_SLOW_MODE_REACH lengths
         reach = [ARM_SLOW_MODE_REACH * link.params.length / abs(link.phi_tip[i])
                  for link in self.model.links for i in range(link.n_modes)]  # fmt: skip
         self.slow_mode_reach = np.array(reach)[self.split.slow]
+
+    def _init_arm_columns(self) -> None:
+        """What an arm's law reads at every call, found once: the observation's columns of its modes and observed
+        signals (:func:`~baselines.arm_law.law_signals`: e and e_dot, [q_a, q_a_dot], [q_b, q_b_dot]), the slow
+        modes' entries of the bias forces, and eq. 17's constants."""
+        self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
+        self._h_slow = self.split.slow + self.n_joints
+        g = self.gains
+        self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None
+        s = self.obs_slices
+        self._obs_errors = slice(s["e"].start, s["e_dot"].stop)
+        self._obs_slow, self._obs_fast = (np.concatenate([s["q"].start + c, s["q_dot"].start + c])
+                                          for c in (self._a_cols, self._b_cols))  # fmt: skip
 
     @classmethod
     def for_env(
