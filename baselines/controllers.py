@@ -263,10 +263,11 @@ def composite_gains(model: Any, split: ModeSplit, values: tuple | None = None) -
                    mode_kinetic=kinetic * rate**2)  # fmt: skip
 
 
-ARM_COMPOSITE_GAINS = (225.0, 24.5, 1.02e4, 31.5)
+ARM_COMPOSITE_GAINS = (225.0, 24.5, 1.173e4, 31.5)
 """(k_ps, k_vs, mode_potential, mode_kinetic) of the slow LQR of an arm's composite whose slow model keeps modes,
 before the similarity scaling of :func:`composite_gains` (on De Luca & Siciliano's arm k_ps = 12.8, k_vs = 5.85,
-579 and 1.79), chosen on the nominal arm and the VAL arm plants (``docs/two_link.md``)."""
+667 and 1.79), chosen on the nominal arm by a coordinate search and a line in mode_potential
+(``benchmarks/arm_gain_search.py``) and checked on the VAL arm plants (``docs/two_link.md``)."""
 
 
 def default_fast_design(model: Any, weights: tuple | None = None) -> FastDesign:
