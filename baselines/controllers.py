@@ -249,35 +249,36 @@ ARM_ROBUST_EPSILON = 2.0
 """The robust term's boundary layer before the scaling: its slope ``rho^2 / epsilon`` adds rate feedback too."""
 
 
-def composite_gains(model: Any, split: ModeSplit) -> SlowGains:
+def composite_gains(model: Any, split: ModeSplit, values: tuple | None = None) -> SlowGains:
     """The slow gains a model's composite law uses by default: :func:`default_gains` for a rigid slow model (the
     paper's law, the one-link arm's); for a slow model that keeps modes (an arm's, :func:`mode_split`) the slow
-    LQR's :data:`ARM_COMPOSITE_GAINS`, scaled by similarity as :func:`default_gains` scales (rates with the arm's
-    first free-joint frequency; the mode weights with its square, as the joint-angle weight ``k_ps^2`` against the
-    input's)."""
+    LQR's ``values`` (``(k_ps, k_vs, mode_potential, mode_kinetic)``, :data:`ARM_COMPOSITE_GAINS` by default),
+    scaled by similarity as :func:`default_gains` scales (rates with the arm's first free-joint frequency; the mode
+    weights with its square, as the joint-angle weight ``k_ps^2`` against the input's)."""
     g = default_gains(model)
     if not split.slow.size:
         return g
     rate = load_scale(model.params).rate
-    k_ps, k_vs, potential, kinetic = ARM_COMPOSITE_GAINS
+    k_ps, k_vs, potential, kinetic = ARM_COMPOSITE_GAINS if values is None else values
     return replace(g, k_ps=k_ps * rate**2, k_vs=k_vs * rate, mode_potential=potential * rate**2,
                    mode_kinetic=kinetic * rate**2)  # fmt: skip
 
 
-ARM_COMPOSITE_GAINS = (225.0, 24.5, 1.02e4, 31.5)
+ARM_COMPOSITE_GAINS = (225.0, 24.5, 1.173e4, 31.5)
 """(k_ps, k_vs, mode_potential, mode_kinetic) of the slow LQR of an arm's composite whose slow model keeps modes,
 before the similarity scaling of :func:`composite_gains` (on De Luca & Siciliano's arm k_ps = 12.8, k_vs = 5.85,
-579 and 1.79), chosen on the nominal arm and the VAL arm plants (``docs/two_link.md``)."""
+667 and 1.79), chosen on the nominal arm by a coordinate search and a line in mode_potential
+(``benchmarks/arm_gain_search.py``) and checked on the VAL arm plants (``docs/two_link.md``)."""
 
 
-def default_fast_design(model: Any) -> FastDesign:
+def default_fast_design(model: Any, weights: tuple | None = None) -> FastDesign:
     """The fast LQR's weights a model's composite law uses by default (:class:`FastDesign`): the one-link arm's,
-    chosen on its nominal plant; for an arm :data:`ARM_FAST_WEIGHTS`, owning :data:`ARM_FAST_MODES` of the boundary
-    layer's modes."""
+    chosen on its nominal plant; for an arm ``weights`` (``(q_potential, q_kinetic, r)``, :data:`ARM_FAST_WEIGHTS`
+    by default), owning :data:`ARM_FAST_MODES` of the boundary layer's modes."""
     if not isinstance(model, ArmModel):
         return FastDesign()
-    return FastDesign(q_potential=ARM_FAST_WEIGHTS[0], q_kinetic=ARM_FAST_WEIGHTS[1], r=ARM_FAST_WEIGHTS[2],
-                      modes=ARM_FAST_MODES)  # fmt: skip
+    q_potential, q_kinetic, r = ARM_FAST_WEIGHTS if weights is None else weights
+    return FastDesign(q_potential=q_potential, q_kinetic=q_kinetic, r=r, modes=ARM_FAST_MODES)
 
 
 ARM_SLOW_MODE_REACH = 0.2
@@ -919,13 +920,26 @@ class CompositeController(ComputedTorqueController):
         # between the slow loop's rate and the fastest mode the sampled loop resolves: on the stiff arm the uncapped
         # geometric mean leaves a low-passed remainder of the tip mode that diverges within 10 ms
         self.slope_rate_cutoff = float(np.sqrt(self.gains.k_vs * min(fastest_frequency(self.model), 0.2 / self.dt)))
-        self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
+        self._init_arm_columns()
         self.signals = law_signals(self.n_joints, self.split, self.model.n_dof)
         self.lqr = None
         # each slow mode's reach: the modal coordinate that deflects its link's tip by ARM_SLOW_MODE_REACH lengths
         reach = [ARM_SLOW_MODE_REACH * link.params.length / abs(link.phi_tip[i])
                  for link in self.model.links for i in range(link.n_modes)]  # fmt: skip
         self.slow_mode_reach = np.array(reach)[self.split.slow]
+
+    def _init_arm_columns(self) -> None:
+        """What an arm's law reads at every call, found once: the observation's columns of its modes and observed
+        signals (:func:`~baselines.arm_law.law_signals`: e and e_dot, [q_a, q_a_dot], [q_b, q_b_dot]), the slow
+        modes' entries of the bias forces, and eq. 17's constants."""
+        self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
+        self._h_slow = self.split.slow + self.n_joints
+        g = self.gains
+        self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None
+        s = self.obs_slices
+        self._obs_errors = slice(s["e"].start, s["e_dot"].stop)
+        self._obs_slow, self._obs_fast = (np.concatenate([s["q"].start + c, s["q_dot"].start + c])
+                                          for c in (self._a_cols, self._b_cols))  # fmt: skip
 
     @classmethod
     def for_env(
@@ -994,23 +1008,23 @@ class CompositeController(ComputedTorqueController):
         q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
 
-    def law_inputs(self, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
-        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`): the errors,
-        the slow modes and their reference (:meth:`slow_mode_reference`), the reference's acceleration and jerk
-        (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the robust term of eq. 17 (with the
-        stabilising sign)."""
-        g = self.gains
-        e, e_dot = parts["e"], parts["e_dot"]
-        u_r = np.zeros_like(e)
-        if g.robust:
-            sv = e_dot + g.lam * e
-            u_r = g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+    def law_inputs(self, obs: np.ndarray, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
+        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`) from the
+        observation ``obs`` as the slow loop reads it (its rates filtered, :meth:`slope_rate_correction`) and its
+        channels ``parts``: the errors, the slow modes and their reference (:meth:`slow_mode_reference`), the
+        reference's acceleration and jerk (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the
+        robust term of eq. 17 (with the stabilising sign)."""
+        e = parts["e"]
+        if self._robust is not None:
+            lam, rho_sq, rho, epsilon = self._robust
+            sv = parts["e_dot"] + lam * e
+            u_r = rho_sq * sv / (rho * np.abs(sv) + epsilon)
+        else:
+            u_r = np.zeros_like(e)
         jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(e)
         q_ref, q_ref_dot = self.slow_mode_reference(parts["theta_d_ddot"], jerk, h, R_a)
-        q, q_dot = parts["q"], parts["q_dot"]
-        return np.concatenate([e, e_dot, q[:, self._a_cols], q_dot[:, self._a_cols], q_ref, q_ref_dot,
-                               parts["theta_d_ddot"], jerk, h, q[:, self._b_cols], q_dot[:, self._b_cols], u_r],
-                              axis=1)  # fmt: skip
+        return np.concatenate([obs[:, self._obs_errors], obs[:, self._obs_slow], q_ref, q_ref_dot,
+                               parts["theta_d_ddot"], jerk, h, obs[:, self._obs_fast], u_r], axis=1)  # fmt: skip
 
     def slow_mode_reference(self, theta_d_ddot: np.ndarray, jerk: np.ndarray, h: np.ndarray,
                             R_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -1018,11 +1032,11 @@ class CompositeController(ComputedTorqueController):
         reference, ``q_qs = -K_a^-1 (D_at theta_d_dd + h_a)`` (``R_a = -K_a^-1 D_at``), and its rate along the
         reference's jerk, held by ``c tanh(q_qs / c)`` within :attr:`slow_mode_reach` ``c``: the deflection a slow
         mode is asked for stays in its link's reach, where a move too fast for the slow model would ask for more."""
-        a = self.split.slow + self.n_joints
-        q_qs = np.einsum("bij,bj->bi", R_a, theta_d_ddot) - h[:, a] / self.schedule.K_a
+        a = self._h_slow
+        q_qs = (R_a @ theta_d_ddot[:, :, None])[:, :, 0] - h[:, a] / self.schedule.K_a
         c = self.slow_mode_reach
         t = np.tanh(q_qs / c)
-        return c * t, (1.0 - t * t) * np.einsum("bij,bj->bi", R_a, jerk)
+        return c * t, (1.0 - t * t) * (R_a @ jerk[:, :, None])[:, :, 0]
 
     def slope_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """The fast part (B, n_joints + n_a) [rad/s, m/s] of the slow loop's rates: each joint's previous link's
@@ -1055,13 +1069,14 @@ class CompositeController(ComputedTorqueController):
 
     def _arm_components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
-        if self.rate_filter:
+        if self.rate_filter:  # the slow loop reads e_dot and the slow modes' rates less their fast part
             fast = self.slope_rate_correction(parts)
-            q_dot = parts["q_dot"].copy()
-            q_dot[:, self._a_cols] -= fast[:, self.n_joints :]
-            parts = {**parts, "e_dot": parts["e_dot"] - fast[:, : self.n_joints], "q_dot": q_dot}
+            obs = obs.copy()
+            obs[:, self.obs_slices["e_dot"]] -= fast[:, : self.n_joints]
+            obs[:, self.obs_slices["q_dot"].start + self._a_cols] -= fast[:, self.n_joints :]
+            parts = self._split(obs)
         M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
-        tau = np.einsum("bij,bj->bi", M, self.law_inputs(parts, h, R_a))
+        tau = (M @ self.law_inputs(obs, parts, h, R_a)[:, :, None])[:, :, 0]
         return tau[:, : self.n_joints], tau[:, self.n_joints :]
 
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:
@@ -1071,7 +1086,9 @@ class CompositeController(ComputedTorqueController):
         ddot = parts["theta_d_ddot"]
         if prev is None or prev.shape != ddot.shape:
             return np.zeros_like(ddot)
-        return np.nan_to_num((ddot - prev) / self.dt, nan=0.0)
+        jerk = (ddot - prev) / self.dt
+        jerk[np.isnan(jerk)] = 0.0  # the rows restarted (no previous sample)
+        return jerk
 
     def _begin_step(self, obs: np.ndarray, episode_start: np.ndarray | None) -> None:
         shape = (obs.shape[0], self.n_joints) if self.joint_arrays else (obs.shape[0],)
