@@ -40,12 +40,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.features import DEFAULT_SCALE, ResidualConfig
+from agents import ARM_RESIDUAL_ENV_ID, RESIDUAL_ENV_ID
+from agents.features import SHAPING, ResidualConfig
 from flexarm_env.task import DEFAULT_MAX_TRACKING_ERROR
 from flexarm_env.validate import check_ints, check_keys
 
 __all__ = [
     "ALGOS",
+    "ONE_LINK_SETTINGS",
+    "ROBOT_ENVS",
+    "DEFAULT_ROBOT_ENV",
     "ConfigError",
     "EnvConfig",
     "TrainConfig",
@@ -54,10 +58,16 @@ __all__ = [
     "merge_settings",
     "parse_set",
     "parse_value",
+    "residual_env_id",
 ]
 
 ALGOS = ("sac", "td3", "ppo")
-ENV_ID = "FlexLinkResidual-v0"
+ENV_ID = RESIDUAL_ENV_ID  # the default section: the one-link task
+# the robot env (``flexarm train --env``) of each residual env id (a YAML section)
+ROBOT_ENVS = {RESIDUAL_ENV_ID: "FlexLink-v0", ARM_RESIDUAL_ENV_ID: "FlexArm-v0"}
+DEFAULT_ROBOT_ENV = ROBOT_ENVS[ENV_ID]  # flexarm train's robot without --env
+# the env settings of the one-link task only: the reward shaping and the composite base's DOB and adaptation
+ONE_LINK_SETTINGS = (*ResidualConfig.keys(SHAPING), "base_disturbance_bandwidth", "base_adaptive")
 RUN_SECTION = "flexarm_train"  # the file's section of flexarm train's own settings
 ZOO_START_CALLBACK = "agents.zoo.ResidualStart"
 
@@ -118,10 +128,11 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class EnvConfig(ResidualConfig):
-    """The residual env's settings (kwargs of ``FlexLinkResidual-v0``): the ``FlexLink-v0`` env's below, and every
-    field of :class:`agents.features.ResidualConfig` (the residual, the episode, the plants, the reward shaping),
-    whose defaults are stated there. Two differ for training: ``scale`` is the residual default stated explicitly
-    (so that ``config.yml`` records it) and ``reward_scale`` is 100 (errors in units of 0.1 rad)."""
+    """The residual env's settings (kwargs of ``FlexLinkResidual-v0`` or ``FlexArmResidual-v0``): the robot env's
+    below, and every field of :class:`agents.features.ResidualConfig` (the residual, the episode, the plants, the
+    reward shaping), whose defaults are stated there. ``scale`` None is the residual's default, per joint
+    ``DEFAULT_SCALE_FRACTION`` of its ``max_torque`` (80 N m on the one-link arm, whose YAMLs state it; 3.2 N m on
+    each of the two-link arm's 20 N m joints); ``reward_scale`` is 100 for training (errors in units of 0.1 rad)."""
 
     scenario: str = "combined"
     level: str = "medium"
@@ -129,7 +140,7 @@ class EnvConfig(ResidualConfig):
     max_tracking_error: float | None = DEFAULT_MAX_TRACKING_ERROR  # [rad] the env's default
     reference: str | list = "sine"  # a name, or [name, {kwargs}]
     reward_weights: dict | None = None  # the env's reward weights; the YAMLs give the tracking term only
-    scale: float | None = DEFAULT_SCALE  # [N m]
+    scale: float | None = None  # [N m] every joint's; None: DEFAULT_SCALE_FRACTION of each joint's max_torque
     reward_scale: float = 100.0
 
     def __post_init__(self) -> None:
@@ -140,7 +151,7 @@ class EnvConfig(ResidualConfig):
                 raise ValueError(f"{name} must be <= {most:g}, got {value!r}")
 
     def kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of ``gymnasium.make("FlexLinkResidual-v0", ...)``."""
+        """Keyword arguments of ``gymnasium.make("FlexLinkResidual-v0", ...)`` (or ``"FlexArmResidual-v0"``)."""
         kw = dataclasses.asdict(self)
         if isinstance(kw["reference"], list):  # YAML gives [name, {kwargs}]
             kw["reference"] = tuple(kw["reference"])
@@ -156,6 +167,7 @@ class TrainConfig:
     """One training run's resolved settings."""
 
     algo: str
+    env_id: str = ENV_ID  # the residual env: FlexLinkResidual-v0 (FlexLink-v0) or FlexArmResidual-v0 (FlexArm-v0)
     n_timesteps: int = 50_000
     n_envs: int = 4
     net_arch: tuple[int, ...] = (64, 64)
@@ -169,6 +181,11 @@ class TrainConfig:
     n_eval_episodes: int = 5  # validation plants (VAL_SEEDS) per evaluation
     checkpoint_freq: int = 25_000  # agent steps between checkpoints
     hyperparams: Mapping[str, Any] = field(default_factory=dict)  # SB3 algorithm kwargs
+
+    @property
+    def robot_env(self) -> str:
+        """The robot env id of the run (``FlexLink-v0`` or ``FlexArm-v0``): its plants and its evaluation."""
+        return ROBOT_ENVS[self.env_id]
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -196,6 +213,14 @@ def _yaml_types(hint: Any) -> tuple[type, ...]:
 _ENV_TYPES: dict[str, tuple[type, ...]] = {
     name: _yaml_types(hint) for name, hint in typing.get_type_hints(EnvConfig).items()
 }
+
+
+def residual_env_id(robot_env: str) -> str:
+    """The residual env id (a YAML section) of a robot env id (``flexarm train --env``)."""
+    for env_id, robot in ROBOT_ENVS.items():
+        if robot == robot_env:
+            return env_id
+    raise ConfigError(f"unknown env {robot_env!r}; valid: {', '.join(ROBOT_ENVS.values())}")
 
 
 def default_hyperparams_dir() -> Path:
@@ -250,10 +275,12 @@ def _check_net_arch(where: str, arch: Any) -> tuple[int, ...]:
         raise ConfigError(f"{where}: {exc} (a list of 1 to {MAX_LAYERS} layer widths in [1, {MAX_WIDTH}])") from None
 
 
-def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
-    """A validated :class:`TrainConfig` from a mapping (one env id's section of a YAML file)."""
+def build_config(algo: str, data: Mapping[str, Any], where: str = "config", env_id: str = ENV_ID) -> TrainConfig:
+    """A validated :class:`TrainConfig` from a mapping (the section ``env_id`` of a YAML file)."""
     if algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    if env_id not in ROBOT_ENVS:
+        raise ConfigError(f"unknown residual env {env_id!r}; valid: {', '.join(ROBOT_ENVS)}")
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping of settings, got {type(data).__name__}")
     algo_keys = _ALGO_KEYS[algo]
@@ -291,7 +318,18 @@ def build_config(algo: str, data: Mapping[str, Any], where: str = "config") -> T
             run["env"] = EnvConfig(**checked)
         except (TypeError, ValueError) as exc:  # a value out of range (ResidualConfig checks every field)
             raise ConfigError(f"{where}.env: {exc}") from None
-    return TrainConfig(algo=algo, hyperparams=hyper, **run)
+    if env_id == ARM_RESIDUAL_ENV_ID:
+        _check_arm_env(where, run.get("env", EnvConfig()))
+    return TrainConfig(algo=algo, env_id=env_id, hyperparams=hyper, **run)
+
+
+def _check_arm_env(where: str, env: EnvConfig) -> None:
+    """Refuse the one-link task's own settings (:data:`ONE_LINK_SETTINGS`) on the arm, rather than drop them."""
+    defaults = ResidualConfig.defaults()
+    for key in ONE_LINK_SETTINGS:
+        if getattr(env, key) != defaults[key]:
+            raise ConfigError(f"{where}.env: {key!r} = {getattr(env, key)!r} is a setting of the one-link task "
+                              f"(FlexLink-v0) only, not of {ARM_RESIDUAL_ENV_ID}; drop it")  # fmt: skip
 
 
 _RUN_SECTION_KEYS = ("eval_freq", "n_eval_episodes", "checkpoint_freq")
@@ -397,7 +435,7 @@ def load_config(
         if not isinstance(part, Mapping):
             raise ConfigError(f"{path} [{name}]: expected a mapping of settings, got {type(part).__name__}")
     data = {**from_zoo(algo, section, where), **_run_settings(run, f"{path.name} [{RUN_SECTION}]")}
-    return build_config(algo, merge_settings(data, overrides or {}), where=where)
+    return build_config(algo, merge_settings(data, overrides or {}), where=where, env_id=env_id)
 
 
 def merge_settings(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import ConfigError
+from agents.config import DEFAULT_ROBOT_ENV, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -187,11 +187,12 @@ class RunSpec:
     command: str | None = None
     label: str = ""  # how progress lines name it: seed_S or SCENARIO/seed_S
     trust_pickle: bool = False  # resume from a pickled checkpoint of an earlier release
+    env: str = DEFAULT_ROBOT_ENV  # the robot env (flexarm train --env)
 
     def config(self) -> Any:
         from agents.train import resolve_config
 
-        return resolve_config(self.algo, self.timesteps, self.scenario, self.hyperparams, self.overrides)
+        return resolve_config(self.algo, self.timesteps, self.scenario, self.hyperparams, self.overrides, env=self.env)
 
 
 def grid_specs(algo: str, seeds: Sequence[int], out: str | Path, scenarios: Sequence[str] | None = None,

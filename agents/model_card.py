@@ -2,9 +2,9 @@
 
 ``flexarm train`` writes it after the final validation figure: the exact command, the source commit (when the
 package runs from a git checkout), the versions, the base controller and the settings that differ from
-:class:`agents.features.ResidualConfig`'s defaults, the budget and its time, and the validation figure (the final
-policy and the composite alone on ``VAL_SEEDS[:n_eval_episodes]``). Test figures are never computed here: a model
-card that ships adds them from ``flexarm compare`` (``docs/residual_rl.md``).
+:class:`agents.features.ResidualConfig`'s defaults, the budget and its time, the robot, and the validation figure
+(the final policy and the composite alone on ``VAL_SEEDS[:n_eval_episodes]`` of the robot). Test figures are
+never computed here: a model card that ships adds them from ``flexarm compare`` (``docs/residual_rl.md``).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from agents.config import ENV_ID, ROBOT_ENVS
 from agents.features import ResidualConfig
 from agents.files import write_text
 from agents.policy import base_name
@@ -56,11 +57,13 @@ def model_card(out: str | Path, val: dict[str, Any]) -> str:
     versions = ", ".join(f"{k} {v}" for k, v in run["versions"].items())
     n = len(val["seeds"])
     cut = 1.0 - val["policy"] / val["composite"]
+    env_id = cfg.get("env_id", ENV_ID)  # a run of an earlier release: the one-link task
     return "\n".join([
         f"# Model card: {run['algo'].upper()} residual, training seed {run['seed']}", "",
         f"- Command: `{run['command']}`",
         f"- Source commit: {source_commit() or 'unknown (not a git checkout)'}",
         f"- Versions: {versions}",
+        f"- Robot: {ROBOT_ENVS[env_id]} (trained on {env_id})",
         f"- Base controller: {base}; plants: {env['scenario']} ({env['level']}), "
         f"{'randomised' if env['randomize'] else 'fixed'}",
         f"- Settings that differ from ResidualConfig's defaults: {settings}",

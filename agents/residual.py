@@ -76,6 +76,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from agents import ARM_RESIDUAL_ENV_ID, RESIDUAL_ENV_ID
 from agents.features import (
     ACC_SCALE,
     DEFAULT_DECISION_PERIOD,
@@ -123,6 +124,7 @@ __all__ = [
     "observation_indices",
     "observation_scales",
     "reference_columns",
+    "residual_env_maker",
     "residual_filter",
     "slow_update",
 ]
@@ -302,6 +304,14 @@ def make_arm_residual_env(**kwargs: Any) -> gym.Env:
     from flexarm_env.arm_env import FlexArmEnv
 
     return _residual_env(FlexArmEnv, kwargs)
+
+
+def residual_env_maker(env_id: str) -> Any:
+    """The entry point of the residual env ``env_id`` (``FlexLinkResidual-v0`` or ``FlexArmResidual-v0``)."""
+    makers = {RESIDUAL_ENV_ID: make_residual_env, ARM_RESIDUAL_ENV_ID: make_arm_residual_env}
+    if env_id not in makers:
+        raise ValueError(f"unknown residual env {env_id!r}; valid: {', '.join(makers)}")
+    return makers[env_id]
 
 
 def _residual_env(env_cls: Any, kwargs: dict[str, Any]) -> gym.Env:

@@ -37,6 +37,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from agents import ARM_RESIDUAL_ENV_ID, RESIDUAL_ENV_ID
 from agents.features import EPISODE, PLANTS, POLICY, SHAPING, ResidualConfig, ResidualFeatures
 from agents.residual import check_settings
 from agents.shaping import RewardShapingVector
@@ -45,7 +46,7 @@ from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
 __all__ = ["FlexLinkResidualVectorEnv", "VectorScenarioMixture", "make_arm_residual_vector_env",
-           "make_residual_vector_env", "nominal_sub_envs"]  # fmt: skip
+           "make_residual_vector_env", "nominal_sub_envs", "residual_vector_env_maker"]  # fmt: skip
 
 HOLD_KEYS = ("tip_deflection", "tip_deflection_rate", "tau_residual")
 # the keyword arguments that choose the plant, which the nominal group of a mixture drops (as ScenarioMixture does)
@@ -402,6 +403,14 @@ def make_arm_residual_vector_env(num_envs: int = 1, **kwargs: Any) -> VectorEnv:
     from flexarm_env.arm_env import FlexArmVectorEnv
 
     return make_residual_vector_env(num_envs, vector_env=FlexArmVectorEnv, **kwargs)
+
+
+def residual_vector_env_maker(env_id: str) -> Any:
+    """The vector entry point of the residual env ``env_id`` (``FlexLinkResidual-v0`` or ``FlexArmResidual-v0``)."""
+    makers = {RESIDUAL_ENV_ID: make_residual_vector_env, ARM_RESIDUAL_ENV_ID: make_arm_residual_vector_env}
+    if env_id not in makers:
+        raise ValueError(f"unknown residual env {env_id!r}; valid: {', '.join(makers)}")
+    return makers[env_id]
 
 
 def make_residual_vector_env(num_envs: int = 1, vector_env: Any = FlexLinkVectorEnv, **kwargs: Any) -> VectorEnv:

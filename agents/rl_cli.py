@@ -2,8 +2,8 @@
 
 ::
 
-    flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
-                  [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
+    flexarm train --algo {sac,td3,ppo} [--env FlexLink-v0|FlexArm-v0] --scenario combined --timesteps N --seed S
+                  --out DIR [--from-scratch] [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
     flexarm train --resume DIR [--trust-pickle] [--no-progress]
     flexarm train --seeds I|A:B ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
                   [--cpus-per-run K] [--trust-pickle] [the options of one run]
@@ -83,21 +83,26 @@ def register(subparsers: Any) -> None:
 
 
 def _add_train(subparsers: Any) -> None:
-    from agents.config import ALGOS
+    from agents.config import ALGOS, ROBOT_ENVS
     from flexarm_env.scenarios import TRAIN_SEEDS
 
     tr = subparsers.add_parser(
         "train",
-        help="train a residual (or from-scratch) SB3 agent on FlexLinkResidual-v0",
+        help="train a residual (or from-scratch) SB3 agent on FlexLinkResidual-v0 or FlexArmResidual-v0",
         description=(
-            "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
-            "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
+            "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml (the section of the residual "
+            "env of --env) on FlexLinkResidual-v0 or, with --env FlexArm-v0, FlexArmResidual-v0: the composite "
+            "controller plus a learned correction per joint (or, with --from-scratch, the agent alone). "
             "Writes the model, the resolved config, run.json (seed, versions, timing, files), TensorBoard logs, "
             "evaluations on validation plants (VAL_SEEDS) and resume checkpoints (see --resume) to DIR, and "
             "prints the final policy's tracking error on those plants beside the composite's."
         ),
     )
     tr.add_argument("--algo", choices=ALGOS, default="sac")
+    tr.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
+                    help="the robot: FlexLink-v0 (the one-link arm, the default) or FlexArm-v0 (the two-link arm: "
+                    "the YAML's FlexArmResidual-v0 section, a correction on each joint of at most "
+                    "DEFAULT_SCALE_FRACTION of its torque limit, validation on VAL_SEEDS arm plants)")  # fmt: skip
     tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
     tr.add_argument("--timesteps", type=_positive_int, default=None,
                     help=f"agent steps, 1 to {COUNT_MAX:.0e} (default: the YAML's)")  # fmt: skip
@@ -229,7 +234,7 @@ def _check_train_options(args: argparse.Namespace) -> None:
     if args.resume is not None:
         given = [flag for flag, on in (("--out", args.out), ("--seed", args.seed is not None), ("--seeds", args.seeds),
                  ("--timesteps", args.timesteps), ("--scenario", args.scenario), ("--set", args.overrides),
-                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch),
+                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch), ("--env", args.env),
                  ("--overwrite", args.overwrite)) if on]  # fmt: skip
         if given:
             raise CommandError(f"argument --resume: continues the run with its own config.yml; drop {given[0]}")
@@ -267,6 +272,7 @@ def _train_seeds(items: list[Any]) -> list[int]:
 def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     import sys
 
+    from agents.config import DEFAULT_ROBOT_ENV
     from agents.files import FolderLock
     from agents.grid import GridError, grid_specs, run_grid
     from agents.train import TrainingInterrupted
@@ -274,7 +280,8 @@ def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     specs = grid_specs(args.algo, _train_seeds(args.seeds), args.out, args.scenarios, args.scenario,
                        timesteps=args.timesteps, hyperparams=args.hyperparams, from_scratch=args.from_scratch,
                        overrides=overrides, torch_threads=args.cpus_per_run, overwrite=args.overwrite,
-                       command=" ".join(sys.argv), trust_pickle=args.trust_pickle)  # fmt: skip
+                       command=" ".join(sys.argv), trust_pickle=args.trust_pickle,
+                       env=args.env or DEFAULT_ROBOT_ENV)  # fmt: skip
     lock = FolderLock(args.out, f"--out {args.out}")
     try:
         with lock:  # one grid at a time in a folder (each run also locks its own)
@@ -311,6 +318,7 @@ def _print_val(out: str | Path, progress: bool) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     _check_train_options(args)
     require_agents_extra()
+    from agents.config import DEFAULT_ROBOT_ENV
     from agents.train import TrainingInterrupted, main_train, resume
 
     if args.resume is not None:
@@ -330,7 +338,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             args.algo, 0 if args.seed is None else args.seed, args.out, timesteps=args.timesteps,
             scenario=args.scenario,
             hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
-            overrides=overrides, overwrite=args.overwrite,
+            overrides=overrides, overwrite=args.overwrite, env=args.env or DEFAULT_ROBOT_ENV,
         )  # fmt: skip
     except TrainingInterrupted as exc:
         raise CommandError(f"interrupted by {exc}", status=130) from None

@@ -4,7 +4,7 @@
 ``FlexLinkSB3VecEnv(venv)`` takes a ``FlexLinkVectorEnv``, an ``agents.residual_vector.FlexLinkResidualVectorEnv``
 (as ``gymnasium.make_vec("FlexLinkResidual-v0", num_envs=N, vectorization_mode="vector_entry_point")`` gives it,
 reward shaping included), or the constructor arguments of a ``FlexLinkVectorEnv``; :meth:`FlexLinkSB3VecEnv.residual`
-builds the residual one from the keyword arguments of ``FlexLinkResidual-v0``.
+builds the residual one from the keyword arguments of ``FlexLinkResidual-v0`` (or of ``FlexArmResidual-v0``).
 
 SB3 expects a sub-env that ends to be reset within the same step, with the final observation in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` set for time-outs; the
@@ -29,6 +29,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector import VectorEnv as GymVectorEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from agents import RESIDUAL_ENV_ID
 from flexarm_env.vector import ArmVectorEnvBase, FlexLinkVectorEnv
 
 
@@ -78,13 +79,14 @@ class FlexLinkSB3VecEnv(VecEnv):
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
 
     @classmethod
-    def residual(cls, num_envs: int = 1, *, info_keys: Sequence[str] | None = None,
+    def residual(cls, num_envs: int = 1, *, env_id: str = RESIDUAL_ENV_ID, info_keys: Sequence[str] | None = None,
                  reset_seeds: Sequence[int] | None = None, **kwargs: Any) -> FlexLinkSB3VecEnv:  # fmt: skip
-        """The batched ``FlexLinkResidual-v0`` (its keyword arguments, penalties and the nominal mixture included)
-        as an SB3 ``VecEnv``."""
-        from agents.residual_vector import make_residual_vector_env
+        """The batched ``FlexLinkResidual-v0`` (or ``env_id="FlexArmResidual-v0"``; its keyword arguments,
+        penalties and the nominal mixture included) as an SB3 ``VecEnv``."""
+        from agents.residual_vector import residual_vector_env_maker
 
-        return cls(make_residual_vector_env(num_envs, **kwargs), info_keys=info_keys, reset_seeds=reset_seeds)
+        venv = residual_vector_env_maker(env_id)(num_envs, **kwargs)
+        return cls(venv, info_keys=info_keys, reset_seeds=reset_seeds)
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:

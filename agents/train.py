@@ -77,7 +77,7 @@ from agents.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from agents.config import ConfigError, TrainConfig, load_config
+from agents.config import DEFAULT_ROBOT_ENV, ENV_ID, ConfigError, TrainConfig, load_config, residual_env_id
 from agents.features import robot_record
 from agents.files import FolderLock, WriteError, atomic_path, files_that_exist, is_scratch, write_json, write_text
 from agents.policy import (
@@ -87,7 +87,7 @@ from agents.policy import (
     ResidualPolicy,
     residual_controller_factory,
 )
-from agents.residual import make_residual_env
+from agents.residual import residual_env_maker
 from agents.residual_vector import nominal_sub_envs
 from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 
@@ -140,7 +140,7 @@ def make_train_env(cfg: TrainConfig, seed: int, from_scratch: bool = False):
 
     if seed not in TRAIN_SEEDS or seed + cfg.n_envs - 1 not in TRAIN_SEEDS:
         raise ConfigError(f"seed must leave seed + n_envs - 1 in TRAIN_SEEDS {TRAIN_SEEDS}, got {seed}")
-    env = FlexLinkSB3VecEnv.residual(cfg.n_envs, info_keys=(), **env_kwargs(cfg, from_scratch))
+    env = FlexLinkSB3VecEnv.residual(cfg.n_envs, env_id=cfg.env_id, info_keys=(), **env_kwargs(cfg, from_scratch))
     env.seed(seed)
     return VecMonitor(env)
 
@@ -156,7 +156,7 @@ def make_eval_env(cfg: TrainConfig, seeds: Sequence[int] | None = None, from_scr
     seeds = list(VAL_SEEDS[: cfg.n_eval_episodes]) if seeds is None else list(seeds)
     kw = env_kwargs(cfg, from_scratch)
     kw.pop("nominal_fraction", None)  # evaluate on the scenario itself
-    return VecMonitor(FlexLinkSB3VecEnv.residual(len(seeds), info_keys=(), reset_seeds=seeds, **kw))
+    return VecMonitor(FlexLinkSB3VecEnv.residual(len(seeds), env_id=cfg.env_id, info_keys=(), reset_seeds=seeds, **kw))
 
 
 def zero_init_actor(model: Any) -> None:
@@ -197,7 +197,7 @@ def _warmup(model: Any, env: Any, steps: int, noise: float, gradient_steps: int,
         if stop is not None and stop():
             bar.close()
             return done_steps
-        actions = np.clip(noise * rng.standard_normal((n, 1)), -1.0, 1.0).astype(np.float32)
+        actions = np.clip(noise * rng.standard_normal((n, *env.action_space.shape)), -1.0, 1.0).astype(np.float32)
         new_obs, rewards, dones, infos = env.step(actions)
         new_original = env.get_original_obs() if hasattr(env, "get_original_obs") else new_obs
         next_obs = new_original.copy()
@@ -349,7 +349,7 @@ def _check_env_settings(cfg: TrainConfig, seed: int, from_scratch: bool) -> None
     eval_kw = {k: v for k, v in kw.items() if k != "nominal_fraction"}
     for what in (kw, eval_kw):
         try:
-            make_residual_env(**what).close()
+            residual_env_maker(cfg.env_id)(**what).close()
         except (ValueError, TypeError, KeyError) as exc:
             raise ConfigError(f"env settings: {exc}") from None
 
@@ -535,7 +535,8 @@ def config_from_saved(saved: dict[str, Any]) -> tuple[TrainConfig, int, bool]:
 
     data = {k: saved[k] for k in _RUN_TYPES if k in saved}
     data.update(saved.get("hyperparams") or {})
-    return build_config(saved["algo"], data, where="config.yml"), int(saved["seed"]), bool(saved["from_scratch"])
+    cfg = build_config(saved["algo"], data, where="config.yml", env_id=saved.get("env_id", ENV_ID))
+    return cfg, int(saved["seed"]), bool(saved["from_scratch"])
 
 
 def run_complete(out: str | Path) -> bool:
@@ -582,7 +583,7 @@ class _Session:
 
         train_config = saved_config(self.cfg, self.seed, self.from_scratch)
         normalizer = ObsNormalizer.from_vecnormalize(self.env) if self.cfg.normalize else None
-        env = make_residual_env(**env_kwargs(self.cfg, self.from_scratch))
+        env = residual_env_maker(self.cfg.env_id)(**env_kwargs(self.cfg, self.from_scratch))
         robot = robot_record(env)
         env.close()
         return save_policy(self.model, path, residual=residual_settings(train_config), train_config=train_config,
@@ -600,11 +601,6 @@ def _build(s: _Session, verbose: int) -> None:
     cfg = s.cfg
     hyper = dict(cfg.hyperparams)
     policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch)}
-    if cfg.algo == "td3" and "action_noise_std" in hyper:
-        std = hyper.pop("action_noise_std")
-        noise = NormalActionNoise(np.zeros(1), std * np.ones(1))
-        # as SB3 wraps it at the first learn(): a fresh model then has the structure of a checkpointed one
-        hyper["action_noise"] = VectorizedActionNoise(noise, cfg.n_envs) if cfg.n_envs > 1 else noise
     if cfg.algo == "ppo" and "log_std_init" in hyper:
         policy_kwargs["log_std_init"] = hyper.pop("log_std_init")
     if cfg.algo == "ppo" and "batch_size" in hyper and "n_steps" in hyper:
@@ -614,6 +610,11 @@ def _build(s: _Session, verbose: int) -> None:
         hyper["learning_starts"] = cfg.warmup_steps  # random uniform actions, SB3's own warm-up
     s.env = make_train_env(cfg, s.seed, s.from_scratch)
     s.eval_env = make_eval_env(cfg, from_scratch=s.from_scratch)
+    if cfg.algo == "td3" and "action_noise_std" in hyper:
+        std, shape = hyper.pop("action_noise_std"), s.env.action_space.shape  # one noise per joint
+        noise = NormalActionNoise(np.zeros(shape), std * np.ones(shape))
+        # as SB3 wraps it at the first learn(): a fresh model then has the structure of a checkpointed one
+        hyper["action_noise"] = VectorizedActionNoise(noise, cfg.n_envs) if cfg.n_envs > 1 else noise
     if cfg.normalize:
         s.env = VecNormalize(s.env, norm_obs=True, norm_reward=False)
         s.eval_env = VecNormalize(s.eval_env, norm_obs=True, norm_reward=False, training=False)
@@ -765,9 +766,10 @@ def _finish(s: _Session, stop: _StopFlag, torch_threads: int, command: str | Non
 VAL_METRIC = "rms_tracking_error_after_1s"
 
 
-def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int,
-              progress: Any = None) -> tuple[float, list[int]]:  # fmt: skip
-    """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on FlexLink-v0 with the run's
+def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int, progress: Any = None,
+              robot_env: str = DEFAULT_ROBOT_ENV) -> tuple[float, list[int]]:  # fmt: skip
+    """The mean of ``rms_tracking_error_after_1s`` over ``VAL_SEEDS[:n_plants]`` on ``robot_env`` (``FlexLink-v0``
+    or ``FlexArm-v0``, the run's :attr:`agents.config.TrainConfig.robot_env`) with the run's
     scenario, level, randomisation, episode length, reference and observation, of a saved policy (``None``: of the
     composite controller alone, the baseline); and the seeds used. An episode that ended before the 1 s window scores
     its whole run."""
@@ -776,7 +778,7 @@ def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int,
     from baselines.robustness import EvalSpec, batched_rollout
 
     env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
-    spec = EvalSpec(level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
+    spec = EvalSpec(env_id=robot_env, level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
                     duration=env_config.duration, reference=env_kw["reference"],
                     observation="sensors" if env_config.observation == "sensors" else "state")  # fmt: skip
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
@@ -798,9 +800,9 @@ def val_summary(out: str | Path, progress: bool = False) -> dict[str, Any]:
     cfg, _, _ = config_from_saved(_read_config(Path(out)))
     n = cfg.n_eval_episodes
     with tqdm(total=2 * n, unit="episode", desc="validation: policy, then composite", disable=not progress) as bar:
-        score, seeds = val_score(Path(out) / "policy.json", cfg.env, n, progress=bar.update)
-        baseline, _ = val_score(None, cfg.env, n, progress=bar.update)
-    return {"seeds": seeds, "policy": score, "composite": baseline, "metric": VAL_METRIC}
+        score, seeds = val_score(Path(out) / "policy.json", cfg.env, n, progress=bar.update, robot_env=cfg.robot_env)
+        baseline, _ = val_score(None, cfg.env, n, progress=bar.update, robot_env=cfg.robot_env)
+    return {"seeds": seeds, "policy": score, "composite": baseline, "metric": VAL_METRIC, "robot_env": cfg.robot_env}
 
 
 def _read_config(out: Path) -> dict[str, Any]:
@@ -812,9 +814,9 @@ def _read_config(out: Path) -> dict[str, Any]:
 def main_train(algo: str, seed: int, out: str | Path, timesteps: int | None = None, scenario: str | None = None,
                hyperparams: str | Path | None = None, from_scratch: bool = False, progress_bar: bool = True,
                overrides: dict[str, Any] | None = None, overwrite: bool = False,
-               command: str | None = None) -> Path:  # fmt: skip
-    """Load the config (with CLI overrides) and train; used by ``flexarm train``."""
-    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides)
+               command: str | None = None, env: str = DEFAULT_ROBOT_ENV) -> Path:  # fmt: skip
+    """Load the config (with CLI overrides) and train on the robot env ``env``; used by ``flexarm train``."""
+    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides, env=env)
     return train(
         cfg, seed, out, from_scratch=from_scratch, progress_bar=progress_bar, overwrite=overwrite, command=command
     )
@@ -826,9 +828,11 @@ def resolve_config(
     scenario: str | None = None,
     hyperparams: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
+    env: str = DEFAULT_ROBOT_ENV,
 ) -> TrainConfig:
-    """The :class:`TrainConfig` of ``flexarm train``'s options: the YAML, ``--set``, ``--timesteps``, ``--scenario``
-    (``nominal`` turns randomisation off)."""
+    """The :class:`TrainConfig` of ``flexarm train``'s options: ``--env`` (the robot env, whose residual env's
+    section of the YAML is read), the YAML, ``--set``, ``--timesteps``, ``--scenario`` (``nominal`` turns
+    randomisation off)."""
     ov: dict[str, Any] = dict(overrides or {})
     if timesteps is not None:
         ov["n_timesteps"] = timesteps
@@ -838,4 +842,4 @@ def resolve_config(
         if scenario == "nominal":
             env["randomize"] = False
         ov["env"] = env
-    return load_config(algo, hyperparams, overrides=ov)
+    return load_config(algo, hyperparams, env_id=residual_env_id(env), overrides=ov)

@@ -75,3 +75,34 @@ def test_the_shipped_residual_policy_keeps_the_protocol():
 
     check_protocol(lambda: gym.make("FlexLink-v0", scenario="combined", randomize=True), ResidualPolicy.shipped,
                    steps=25)  # fmt: skip
+
+
+@pytest.mark.slow  # about 50 s on the 2-core machine at a load of 5
+def test_cli_train_on_the_arm_writes_a_policy_refused_on_the_one_link_arm(tmp_path):
+    """`flexarm train --env FlexArm-v0` at the smallest budget: the arm's YAML section, a policy and a model card
+    that names the robot; the policy loads on FlexArm-v0 (one correction per joint) and is refused on FlexLink-v0."""
+    pytest.importorskip("stable_baselines3")
+    import yaml
+
+    from agents.cli import main
+    from agents.model_io import ModelLoadError
+    from agents.policy import ResidualPolicy
+
+    out = tmp_path / "arm"
+    rc = main(["train", "--env", "FlexArm-v0", "--timesteps", "40", "--seed", "1", "--out", str(out), "--no-progress",
+               "--set", "n_envs=2", "--set", "warmup_steps=20", "--set", "warmup_gradient_steps=4", "--set",
+               "batch_size=16", "--set", "net_arch=[8]", "--set", "eval_freq=1000", "--set", "n_eval_episodes=2",
+               "--set", "env.duration=0.5"])  # fmt: skip
+    assert rc == 0 and (out / "policy.json").is_file()
+    cfg = yaml.safe_load((out / "config.yml").read_text())
+    assert cfg["env_id"] == "FlexArmResidual-v0" and cfg["env"]["scale"] is None and cfg["env"]["nominal_fraction"]
+    card = (out / "model_card.md").read_text()
+    assert "- Robot: FlexArm-v0 (trained on FlexArmResidual-v0)" in card and "VAL (2 validation plants" in card
+    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
+    pol = ResidualPolicy.load(out / "policy.json", arm)
+    np.testing.assert_array_equal(pol.scale, 0.16 * np.asarray(arm.unwrapped.max_torque))
+    obs, _ = arm.reset(seed=0)
+    action, _ = pol.predict(obs, episode_start=np.array([True]))
+    assert action.shape == (2,) and np.all(np.isfinite(action))
+    with pytest.raises(ModelLoadError, match="trained for the 'arm' robot of 2 joint"):
+        ResidualPolicy.load(out / "policy.json", gym.make("FlexLink-v0"))

@@ -282,6 +282,7 @@ def test_scenarios_come_from_flexarm_env(tmp_path: Path, capsys: pytest.CaptureF
                 "TEST_SEEDS[K:K+N]",
             ],
         ),  # fmt: skip
+        (["train"], ["--env {FlexLink-v0,FlexArm-v0}", "FlexArmResidual-v0", "VAL_SEEDS arm plants"]),
     ],
 )
 def test_help(

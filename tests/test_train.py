@@ -257,11 +257,42 @@ def test_residual_rows_are_named_by_their_base():
     )
 
 
-def test_config_default_scale_is_the_wrappers():
+def test_config_default_scale_is_the_wrappers_per_joint_fraction():
+    """The config's default scale is the residual's (None: DEFAULT_SCALE_FRACTION of each joint's max_torque), which
+    is 80 N m exactly on the one-link arm, as the one-link YAMLs state it; on the arm, 0.16 of each joint's 20 N m."""
     from agents.config import EnvConfig
-    from agents.residual import DEFAULT_SCALE
+    from agents.features import DEFAULT_SCALE_FRACTION, ResidualConfig
+    from agents.residual import DEFAULT_SCALE, make_arm_residual_env, make_residual_env
 
-    assert EnvConfig().scale == DEFAULT_SCALE
+    assert EnvConfig().scale == ResidualConfig().scale is None
+    link = make_residual_env(**EnvConfig().kwargs())
+    assert link.unwrapped.max_torque == 500.0 and link.features.scale.tolist() == [DEFAULT_SCALE] == [80.0]
+    for algo in ("sac", "td3", "ppo"):
+        assert load_config(algo).env.scale == 80.0
+    arm_cfg = load_config("sac", env_id="FlexArmResidual-v0")
+    assert arm_cfg.env.scale is None and arm_cfg.robot_env == "FlexArm-v0"
+    arm = make_arm_residual_env(**arm_cfg.env.kwargs())
+    np.testing.assert_array_equal(arm.features.scale, DEFAULT_SCALE_FRACTION * np.array([20.0, 20.0]))
+
+
+def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchanged():
+    """The arm's section loads, with the one-link recipe's budget and SAC settings; the shaping penalties and the DOB
+    and adaptive bases are refused on the arm (one line naming the key), never dropped; the one-link section's config
+    is that of the default env id."""
+    from agents.config import ONE_LINK_SETTINGS
+
+    link, arm = load_config("sac"), load_config("sac", env_id="FlexArmResidual-v0")
+    assert link.env_id == "FlexLinkResidual-v0" and link.robot_env == "FlexLink-v0"
+    assert (arm.n_timesteps, arm.warmup_steps, arm.n_envs, dict(arm.hyperparams)) == (
+        link.n_timesteps, link.warmup_steps, link.n_envs, dict(link.hyperparams))  # fmt: skip
+    assert arm.env.base_disturbance_bandwidth is None and arm.env.shaped is False
+    for key, value in (("smoothness_penalty", 1.0), ("vibration_hp_penalty", 10.0), ("base_disturbance_bandwidth",
+                       100.0), ("base_adaptive", True)):  # fmt: skip
+        assert key in ONE_LINK_SETTINGS
+        with pytest.raises(ConfigError, match=f"'{key}' = .* one-link task .* not of FlexArmResidual-v0; drop it"):
+            load_config("sac", env_id="FlexArmResidual-v0", overrides={"env": {key: value}})
+    with pytest.raises(ConfigError, match="no section 'FlexArmResidual-v0'"):
+        load_config("td3", env_id="FlexArmResidual-v0")
 
 
 def test_compare_command_writes_the_table_and_the_tradeoff_figure(tmp_path, capsys):

@@ -45,6 +45,43 @@ FlexLinkResidual-v0:
   gradient_steps: 2           # per vec-env step of 4 transitions: 0.5 updates per transition
   ent_coef: auto
 
+# the first recipe on the two-link arm (FlexArm-v0; `flexarm train --env FlexArm-v0`): the one-link recipe's
+# budget, warm-up and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and
+# reward shaping are settings of the one-link task only) with one correction per joint
+FlexArmResidual-v0:
+  n_timesteps: 6000           # agent steps (decisions of 10 ms): 2000 of warm-up, 4000 of learning
+  n_envs: 4                   # side by side in one batched env (agents.residual_vector), 2 of them nominal
+  policy: MlpPolicy
+  policy_kwargs: {net_arch: [64, 64]}
+  env_kwargs:
+    scenario: combined
+    level: medium
+    randomize: true
+    scale: null               # per joint: DEFAULT_SCALE_FRACTION (0.16) of its max_torque, 3.2 N m of 20 N m
+    decision_period: 10       # env steps (ms) per decision
+    include_tau_base: true
+    observation: full
+    reward_scale: 100.0       # reward = -100 sum e^2 over the held steps and the joints
+    reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
+    slow_time_constant: 0.5   # s: the low-passed e and e theta_d_ddot of each joint
+    nominal_fraction: 0.5     # half of the training episodes on the nominal arm (no-harm)
+    residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
+  callback:
+    - agents.zoo.ResidualStart:
+        zero_init: true             # the initial deterministic policy is a = 0: the arm composite
+        warmup_steps: 2000
+        warmup_noise: 0.3
+        warmup_gradient_steps: 1000
+  learning_rate: 1.0e-3
+  buffer_size: 100000
+  learning_starts: 0
+  batch_size: 256
+  tau: 0.01
+  gamma: 0.98
+  train_freq: 1
+  gradient_steps: 2
+  ent_coef: auto
+
 # flexarm train's own run settings: rl-zoo3 reads only the env id's section above (it takes --eval-freq,
 # --eval-episodes and --save-freq on its command line instead)
 flexarm_train:
