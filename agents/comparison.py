@@ -17,6 +17,11 @@ Cases: the training distribution (``combined_random``), the nominal plant, and r
 the same peak acceleration or above (a 1.5 Hz sine of 0.45 rad: 40.0 rad/s^2, and a chirp 0.2 -> 2 Hz of 0.25 rad:
 39.5 rad/s^2 at 2 Hz, against the training sine's 39.5), plus the multisine. The residual runs are grouped by their
 base (read from each run's saved settings).
+
+On the two-link arm (``env="FlexArm-v0"``, ``flexarm compare --env FlexArm-v0``): the cases are :data:`ARM_CASES`
+(the randomised ``combined`` arm test plants and the nominal arm, on the arm's default reference), the default rows
+the competitors that run on an arm (``baselines.competitors``' ``arms``), no ILC (the one link's), and the runs must
+be arm policies (``flexarm train --env FlexArm-v0``).
 """
 
 from __future__ import annotations
@@ -30,16 +35,20 @@ from typing import Any
 
 import numpy as np
 
+from agents.config import DEFAULT_ROBOT_ENV, ENV_ID
 from baselines.competitors import BASELINE
 
 __all__ = [
+    "ARM_CASES",
     "CASES",
+    "default_competitors",
     "evaluate_cases",
     "headline_seeds",
     "learning_curves",
     "make_report",
     "report_markdown",
     "residual_label",
+    "robot_cases",
     "summarise",
     "torque_figure",
 ]
@@ -64,6 +73,34 @@ CASES: dict[str, tuple[dict[str, Any], str]] = {
         "combined randomised, unseen reference: multisine 0.3-2.1 Hz",
     ),
 }
+
+
+# the two-link arm's cases (FlexArm-v0 kwargs, description): the training distribution and the nominal arm
+ARM_CASES: dict[str, tuple[dict[str, Any], str]] = {
+    "combined_random": ({"env_id": "FlexArm-v0", "scenario": "combined", "randomize": True, "reference": None},
+                        "two-link arm (FlexArm-v0): combined, randomised test plants, its default reference"),
+    "nominal": ({"env_id": "FlexArm-v0", "scenario": "nominal", "reference": None},
+                "two-link arm (FlexArm-v0): nominal plant, its default reference"),
+}  # fmt: skip
+ROBOT_CASES = {DEFAULT_ROBOT_ENV: CASES, "FlexArm-v0": ARM_CASES}  # flexarm compare --env: its cases
+
+
+def robot_cases(env: str) -> dict[str, tuple[dict[str, Any], str]]:
+    """The cases of ``flexarm compare --env ENV``; ``ValueError`` for another env."""
+    if env not in ROBOT_CASES:
+        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ROBOT_CASES)}")
+    return ROBOT_CASES[env]
+
+
+def default_competitors(env: str) -> list[str] | None:
+    """The classical rows of ``flexarm compare --env ENV`` without ``--competitors`` (None: all of them; on an arm,
+    those that run on one and whose extra is installed)."""
+    from baselines.competitors import COMPETITORS, missing_extras
+
+    if env == DEFAULT_ROBOT_ENV:
+        return None
+    missing = missing_extras()
+    return [n for n, c in COMPETITORS.items() if c.arms and n not in missing]
 
 
 def headline_seeds(test_plants: int) -> list[int]:
@@ -181,7 +218,7 @@ def case_rows(unit: dict[str, Any]) -> TimedRows:
         controlled = len(res) * max(r["steps"] for r in res)  # the batch's predict acts for every row at every step
         out = [_row(r["metrics"], r["terminated"]) for r in res]
     else:
-        env = gym.make("FlexLink-v0", **kw)
+        env = gym.make(kw.pop("env_id", DEFAULT_ROBOT_ENV), **kw)
         pol = timed_factory(env)
         controlled = 0
         for s in unit["seeds"]:
@@ -454,13 +491,13 @@ def baseline_eval_return(run: str) -> float:
     if e.get("reward_weights") is None:
         e.pop("reward_weights", None)
     e.pop("nominal_fraction", None)
-    env = gym.make("FlexLinkResidual-v0", **e)
+    env = gym.make(cfg.get("env_id", ENV_ID), **e)  # a run of an earlier release: the one-link task
     total, n = 0.0, 0
     for s in VAL_SEEDS[: cfg["n_eval_episodes"]]:
         env.reset(seed=s)
         done = False
         while not done:
-            _, r, te, tr, _ = env.step(np.zeros(1, dtype=np.float32))
+            _, r, te, tr, _ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
             total += r
             done = te or tr
         n += 1
@@ -468,8 +505,9 @@ def baseline_eval_return(run: str) -> float:
 
 
 def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = "combined",
-                  trust_pickle: bool = False) -> None:  # fmt: skip
-    """Base, residual and total torque and the tracking error of a residual policy vs the baseline on one plant."""
+                  trust_pickle: bool = False, env_id: str = DEFAULT_ROBOT_ENV) -> None:  # fmt: skip
+    """Base, residual and total torque and the tracking error of a residual policy vs the baseline on one plant of
+    the robot env ``env_id`` (on an arm: a line per joint)."""
     import gymnasium as gym
     import matplotlib
 
@@ -484,7 +522,7 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
 
     seed = TEST_SEEDS[0] if seed is None else seed
     loaded = load_policy(run, trust_pickle=trust_pickle)
-    env = gym.make("FlexLink-v0", scenario=scenario, randomize=True, observation=loaded.observation)
+    env = gym.make(env_id, scenario=scenario, randomize=True, observation=loaded.observation)
     pol = ResidualPolicy.from_loaded(loaded, env)
     tr = rollout(env, pol, seed=seed)
     h = {k: np.asarray(v) for k, v in pol.history.items()}
@@ -512,10 +550,16 @@ def torque_figure(run: str, path: Any, seed: int | None = None, scenario: str = 
 def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plants: int = 50, ilc_episodes: int = 100,
                 best: bool = False, trust_pickle: bool = False, backend: str = "serial", address: str | None = None,
                 cases: dict[str, tuple[dict[str, Any], str]] | None = None,
-                competitors: list[str] | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+                competitors: list[str] | None = None, progress: bool = False,
+                env: str = DEFAULT_ROBOT_ENV) -> dict[str, Any]:  # fmt: skip
     """Evaluate, summarise and write ``report.md``, ``results.json``, ``tradeoff.png`` and, with runs,
-    ``learning_curves.png`` and ``torques.png`` to ``out``."""
+    ``learning_curves.png`` and ``torques.png`` to ``out``; ``env``: the robot (its :func:`robot_cases` and
+    :func:`default_competitors` unless ``cases`` and ``competitors`` are given)."""
     out = Path(out)
+    cases = robot_cases(env) if cases is None else cases
+    competitors = default_competitors(env) if competitors is None else competitors
+    if ilc_episodes and env != DEFAULT_ROBOT_ENV:
+        raise ValueError(f"the ILC runs on the one-link arm only, not on {env}: give ilc_episodes = 0")
     out.mkdir(parents=True, exist_ok=True)
     results = evaluate_cases(runs, scratch_runs, test_plants=test_plants, ilc_episodes=ilc_episodes, best=best,
                              cases=cases, trust_pickle=trust_pickle, backend=backend, address=address,
@@ -525,10 +569,10 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
     if runs or scratch_runs:
         learning_curves(runs, scratch_runs, out / "learning_curves.png")
     if runs:
-        torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle)
+        torque_figure(runs[0], out / "torques.png", trust_pickle=trust_pickle, env_id=env)
     with open(out / "results.json", "w") as f:
         json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
-    text = report_markdown(summary, {k: v[1] for k, v in (CASES if cases is None else cases).items()},
+    text = report_markdown(summary, {k: v[1] for k, v in cases.items()},
                            seeds=headline_seeds(test_plants))  # fmt: skip
     (out / "report.md").write_text("# Residual RL against classical competitors\n\n" + text + "\n![](tradeoff.png)\n")
     return summary

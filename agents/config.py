@@ -138,7 +138,7 @@ class EnvConfig(ResidualConfig):
     level: str = "medium"
     randomize: bool = True
     max_tracking_error: float | None = DEFAULT_MAX_TRACKING_ERROR  # [rad] the env's default
-    reference: str | list = "sine"  # a name, or [name, {kwargs}]
+    reference: str | list | None = "sine"  # a name, or [name, {kwargs}]; None: the robot env's default (the arm's)
     reward_weights: dict | None = None  # the env's reward weights; the YAMLs give the tracking term only
     scale: float | None = None  # [N m] every joint's; None: DEFAULT_SCALE_FRACTION of each joint's max_torque
     reward_scale: float = 100.0
@@ -155,6 +155,8 @@ class EnvConfig(ResidualConfig):
         kw = dataclasses.asdict(self)
         if isinstance(kw["reference"], list):  # YAML gives [name, {kwargs}]
             kw["reference"] = tuple(kw["reference"])
+        if kw["reference"] is None:  # the env's own default (FlexArm-v0: one reference per joint)
+            kw.pop("reference")
         if not self.randomize:
             kw.pop("randomize")
         if kw["reward_weights"] is None:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import DEFAULT_ROBOT_ENV, ConfigError
+from agents.config import DEFAULT_ROBOT_ENV, ENV_ID, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -236,6 +236,8 @@ def _status(spec: RunSpec) -> str:
         have = yaml.safe_load((out / "config.yml").read_text())
     except (OSError, yaml.YAMLError):
         have = None
+    if isinstance(have, dict):
+        have.setdefault("env_id", ENV_ID)  # a run of an earlier release, which named no env: the one-link task
     if have != yaml.safe_load(yaml.safe_dump(want, sort_keys=False)):
         raise ConfigError(f"{out}: holds a run of another config; give another --out, or --overwrite to replace it")
     if run_complete(out):

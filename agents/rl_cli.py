@@ -141,6 +141,8 @@ def _add_train(subparsers: Any) -> None:
 
 
 def _add_compare(subparsers: Any) -> None:
+    from agents.config import ROBOT_ENVS
+
     cp = subparsers.add_parser(
         "compare",
         help="the residual against every classical competitor: one table and one tracking/vibration figure",
@@ -161,11 +163,17 @@ def _add_compare(subparsers: Any) -> None:
     cp.add_argument("--out", required=True)
     cp.add_argument("--test-plants", type=_positive_int, default=50,
                     help="the first K of HEADLINE_TEST_SEEDS per case, 1 to 50 (default all 50)")  # fmt: skip
-    cp.add_argument("--ilc-episodes", type=integer(0, ILC_EPISODES_MAX), default=100,
+    cp.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
+                    help="the robot: FlexLink-v0 (the default) or FlexArm-v0 (the two-link arm: its randomised "
+                    "combined test plants and the nominal arm, the competitors that run on an arm, no ILC; --runs "
+                    "of flexarm train --env FlexArm-v0)")  # fmt: skip
+    cp.add_argument("--ilc-episodes", type=integer(0, ILC_EPISODES_MAX), default=None,
                     help="training-plant episodes the ILC learns on, 4 trials each (default 100: the residual's "
-                         f"50k decisions of 10 ms; 0: no ILC; at most {ILC_EPISODES_MAX})")  # fmt: skip
+                         f"50k decisions of 10 ms; 0: no ILC; at most {ILC_EPISODES_MAX}; the one-link arm "
+                         "only: 0 on FlexArm-v0)")  # fmt: skip
     cp.add_argument("--competitors", nargs="+", default=None, metavar="NAME",
-                    help="classical rows to run (default all of baselines.competitors.COMPETITORS)")  # fmt: skip
+                    help="classical rows to run (default all of baselines.competitors.COMPETITORS; on FlexArm-v0 "
+                    "those that run on an arm)")  # fmt: skip
     cp.add_argument("--no-progress", action="store_true", help="no progress bar")
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
@@ -394,9 +402,10 @@ def _print_study(study: Any, name: str) -> None:
 
 
 # --------------------------------------------------------------------------- compare
-def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> None:
-    """Every file of a run folder that compare reads, before anything runs: the policy, and for its learning curve
-    evaluations.npz (arrays, nothing pickled) with the config.yml that says how it was evaluated."""
+def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool, robot: str) -> None:
+    """Every file of a run folder that compare reads, before anything runs: the policy (of the ``robot`` family), and
+    for its learning curve evaluations.npz (arrays, nothing pickled) with the config.yml that says how it was
+    evaluated."""
     import zipfile
 
     import numpy as np
@@ -405,9 +414,12 @@ def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> Non
     from agents.model_io import ModelLoadError, load_policy
 
     try:
-        load_policy(run, best=best, trust_pickle=trust_pickle)
+        loaded = load_policy(run, best=best, trust_pickle=trust_pickle)
     except ModelLoadError as exc:
         raise CommandError(f"argument {flag}: {exc}") from None
+    if loaded.robot["robot"] != robot:
+        raise CommandError(f"argument {flag}: {run} is a policy of the {loaded.robot['robot']!r} robot, not of the "
+                           f"{robot!r} robot of --env; give --env of its robot")  # fmt: skip
     npz = Path(run) / "evaluations.npz"
     if not npz.is_file():
         return
@@ -425,11 +437,31 @@ def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> Non
                            "(env, n_eval_episodes) is not that of a flexarm train run")  # fmt: skip
 
 
+def _compare_robot(args: argparse.Namespace) -> tuple[str, int, str]:
+    """``compare``'s robot env, ILC episodes and the robot family its runs must be of (one-line errors)."""
+    import gymnasium as gym
+
+    from agents.config import DEFAULT_ROBOT_ENV
+    from agents.features import robot_record
+    from baselines.competitors import COMPETITORS
+
+    env = args.env or DEFAULT_ROBOT_ENV
+    one_link = env == DEFAULT_ROBOT_ENV
+    if not one_link and args.ilc_episodes:
+        raise CommandError(f"argument --ilc-episodes: the ILC runs on the one-link arm only, not on {env}; drop it")
+    for name in args.competitors or ():
+        if not one_link and name in COMPETITORS and not COMPETITORS[name].arms:
+            raise CommandError(f"argument --competitors: {name!r} runs on the one-link arm only, not on {env}")
+    ilc_episodes = (100 if one_link else 0) if args.ilc_episodes is None else args.ilc_episodes
+    return env, ilc_episodes, robot_record(gym.make(env))["robot"]
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     require_agents_extra()
+    env, ilc_episodes, robot = _compare_robot(args)
     for flag, runs in (("--runs", args.runs), ("--scratch-runs", args.scratch_runs)):
         for run in runs:  # every run's files are checked before anything runs
-            _check_run_files(run, flag, args.best, args.trust_pickle)
+            _check_run_files(run, flag, args.best, args.trust_pickle, robot)
     if args.address is not None and args.backend != "ray":
         raise CommandError("argument --address: only with --backend ray")
     if args.backend == "ray":
@@ -448,11 +480,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     make_out(args.out)
     from agents.comparison import make_report
 
-    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=args.ilc_episodes,
+    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=ilc_episodes,
                 best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
-                competitors=args.competitors, progress=not args.no_progress)  # fmt: skip
+                competitors=args.competitors, progress=not args.no_progress, env=env)  # fmt: skip
     n = args.test_plants
-    print(f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''}, flexarm_env.HEADLINE_TEST_SEEDS[:{n}]")
+    print(
+        f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''} of {env}, "
+        f"flexarm_env.HEADLINE_TEST_SEEDS[:{n}]"
+    )
     return 0
 
 

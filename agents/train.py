@@ -779,7 +779,7 @@ def val_score(policy_path: str | Path | None, env_config: Any, n_plants: int, pr
 
     env_kw = env_config.kwargs()  # the run's plants, reference and observation, as its evaluation env has them
     spec = EvalSpec(env_id=robot_env, level=env_kw["level"], randomize=bool(env_kw.get("randomize", False)),
-                    duration=env_config.duration, reference=env_kw["reference"],
+                    duration=env_config.duration, reference=env_kw.get("reference"),
                     observation="sensors" if env_config.observation == "sensors" else "state")  # fmt: skip
     seeds = [int(s) for s in VAL_SEEDS[:n_plants]]
 
@@ -837,9 +837,9 @@ def resolve_config(
     if timesteps is not None:
         ov["n_timesteps"] = timesteps
     if scenario is not None:
-        env = dict(ov.get("env", {}))
-        env["scenario"] = scenario
+        plants = dict(ov.get("env", {}))
+        plants["scenario"] = scenario
         if scenario == "nominal":
-            env["randomize"] = False
-        ov["env"] = env
+            plants["randomize"] = False
+        ov["env"] = plants
     return load_config(algo, hyperparams, env_id=residual_env_id(env), overrides=ov)

@@ -96,6 +96,7 @@ def test_cli_train_on_the_arm_writes_a_policy_refused_on_the_one_link_arm(tmp_pa
     assert rc == 0 and (out / "policy.json").is_file()
     cfg = yaml.safe_load((out / "config.yml").read_text())
     assert cfg["env_id"] == "FlexArmResidual-v0" and cfg["env"]["scale"] is None and cfg["env"]["nominal_fraction"]
+    assert cfg["env"]["reference"] is None  # the arm's own reference, one per joint
     card = (out / "model_card.md").read_text()
     assert "- Robot: FlexArm-v0 (trained on FlexArmResidual-v0)" in card and "VAL (2 validation plants" in card
     arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
@@ -106,3 +107,52 @@ def test_cli_train_on_the_arm_writes_a_policy_refused_on_the_one_link_arm(tmp_pa
     assert action.shape == (2,) and np.all(np.isfinite(action))
     with pytest.raises(ModelLoadError, match="trained for the 'arm' robot of 2 joint"):
         ResidualPolicy.load(out / "policy.json", gym.make("FlexLink-v0"))
+
+
+def _untrained_arm_policy(path):
+    """A zero-initialised SAC residual on FlexArmResidual-v0 saved in the safe format (the arm composite itself)."""
+    from stable_baselines3 import SAC
+
+    from agents.model_io import save_policy
+    from agents.train import zero_init_actor
+
+    env = make_arm_residual_env(scenario="combined", randomize=True, duration=0.5)
+    model = SAC("MlpPolicy", env, seed=0, policy_kwargs={"net_arch": [8]}, buffer_size=10, device="cpu")
+    zero_init_actor(model)
+    return save_policy(model, path, residual={"base": "composite"}, robot=robot_record(env))
+
+
+@pytest.mark.slow  # about 2 minutes on the 2-core machine at a load of 5
+def test_cli_compare_on_the_arm(tmp_path, capsys):
+    """`flexarm compare --env FlexArm-v0`: the arm composite, PD and an arm residual on an arm TEST plant and the
+    nominal arm; a zero residual is the composite (a cut of 0); a one-link policy, the ILC and a one-link-only
+    competitor are refused on the arm (and the arm policy on the one-link arm) before anything runs."""
+    pytest.importorskip("stable_baselines3")
+    import json
+
+    from agents.cli import main
+
+    path = _untrained_arm_policy(tmp_path / "arm.json")
+    out = tmp_path / "cmp"
+    argv = ["compare", "--env", "FlexArm-v0", "--runs", str(path), "--out", str(out), "--test-plants", "1",
+            "--competitors", "composite", "pd", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads((out / "results.json").read_text())["summary"]
+    assert sorted(summary) == ["combined_random", "nominal"]
+    rows = summary["combined_random"]
+    assert sorted(rows) == ["composite", "pd", "residual[composite]"]
+    assert rows["residual[composite]"]["tracking_rms_mean"] == pytest.approx(rows["composite"]["tracking_rms_mean"])
+    assert rows["pd"]["tracking_rms_mean"] != rows["composite"]["tracking_rms_mean"]  # two controllers, one plant
+    assert sorted(summary["nominal"]) == sorted(rows) and rows["composite"]["plants"] == 1
+    assert summary["nominal"]["composite"]["terminated_rate"] == rows["composite"]["terminated_rate"] == 0.0
+    assert "FlexArm-v0" in (out / "report.md").read_text() and (out / "torques.png").is_file()
+    capsys.readouterr()
+    link_model = "agents/models/residual_sac_combined.json"
+    for bad, why in (
+        ([*argv[:3], "--runs", link_model, *argv[5:]], "a policy of the 'link' robot"),
+        ([*argv, "--ilc-episodes", "5"], "the ILC runs on the one-link arm only"),
+        ([*argv[:-3], "composite_dob", "--no-progress"], "'composite_dob' runs on the one-link arm only"),
+        (["compare", "--runs", str(path), "--out", str(tmp_path / "x")], "a policy of the 'arm' robot"),
+    ):
+        assert main(bad) == 2
+        assert why in capsys.readouterr().err

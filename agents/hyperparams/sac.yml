@@ -58,6 +58,7 @@ FlexArmResidual-v0:
     level: medium
     randomize: true
     scale: null               # per joint: DEFAULT_SCALE_FRACTION (0.16) of its max_torque, 3.2 N m of 20 N m
+    reference: null           # the arm's own default reference, one per joint (not the one link's 1 Hz sine)
     decision_period: 10       # env steps (ms) per decision
     include_tau_base: true
     observation: full
