@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import ConfigError
+from agents.config import DEFAULT_ROBOT_ENV, ENV_ID, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -187,11 +187,12 @@ class RunSpec:
     command: str | None = None
     label: str = ""  # how progress lines name it: seed_S or SCENARIO/seed_S
     trust_pickle: bool = False  # resume from a pickled checkpoint of an earlier release
+    env: str = DEFAULT_ROBOT_ENV  # the robot env (flexarm train --env)
 
     def config(self) -> Any:
         from agents.train import resolve_config
 
-        return resolve_config(self.algo, self.timesteps, self.scenario, self.hyperparams, self.overrides)
+        return resolve_config(self.algo, self.timesteps, self.scenario, self.hyperparams, self.overrides, env=self.env)
 
 
 def grid_specs(algo: str, seeds: Sequence[int], out: str | Path, scenarios: Sequence[str] | None = None,
@@ -235,6 +236,8 @@ def _status(spec: RunSpec) -> str:
         have = yaml.safe_load((out / "config.yml").read_text())
     except (OSError, yaml.YAMLError):
         have = None
+    if isinstance(have, dict):
+        have.setdefault("env_id", ENV_ID)  # a run of an earlier release, which named no env: the one-link task
     if have != yaml.safe_load(yaml.safe_dump(want, sort_keys=False)):
         raise ConfigError(f"{out}: holds a run of another config; give another --out, or --overwrite to replace it")
     if run_complete(out):

@@ -2,8 +2,8 @@
 
 ::
 
-    flexarm train --algo {sac,td3,ppo} --scenario combined --timesteps N --seed S --out DIR [--from-scratch]
-                  [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
+    flexarm train --algo {sac,td3,ppo} [--env FlexLink-v0|FlexArm-v0] --scenario combined --timesteps N --seed S
+                  --out DIR [--from-scratch] [--hyperparams FILE] [--set KEY=VALUE ...] [--overwrite] [--no-progress]
     flexarm train --resume DIR [--trust-pickle] [--no-progress]
     flexarm train --seeds I|A:B ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
                   [--cpus-per-run K] [--trust-pickle] [the options of one run]
@@ -83,21 +83,26 @@ def register(subparsers: Any) -> None:
 
 
 def _add_train(subparsers: Any) -> None:
-    from agents.config import ALGOS
+    from agents.config import ALGOS, ROBOT_ENVS
     from flexarm_env.scenarios import TRAIN_SEEDS
 
     tr = subparsers.add_parser(
         "train",
-        help="train a residual (or from-scratch) SB3 agent on FlexLinkResidual-v0",
+        help="train a residual (or from-scratch) SB3 agent on FlexLinkResidual-v0 or FlexArmResidual-v0",
         description=(
-            "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml on FlexLinkResidual-v0: "
-            "the composite controller plus a learned correction (or, with --from-scratch, the agent alone). "
+            "Train SAC/TD3/PPO with the hyperparameters of agents/hyperparams/ALGO.yml (the section of the residual "
+            "env of --env) on FlexLinkResidual-v0 or, with --env FlexArm-v0, FlexArmResidual-v0: the composite "
+            "controller plus a learned correction per joint (or, with --from-scratch, the agent alone). "
             "Writes the model, the resolved config, run.json (seed, versions, timing, files), TensorBoard logs, "
             "evaluations on validation plants (VAL_SEEDS) and resume checkpoints (see --resume) to DIR, and "
             "prints the final policy's tracking error on those plants beside the composite's."
         ),
     )
     tr.add_argument("--algo", choices=ALGOS, default="sac")
+    tr.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
+                    help="the robot: FlexLink-v0 (the one-link arm, the default) or FlexArm-v0 (the two-link arm: "
+                    "the YAML's FlexArmResidual-v0 section, a correction on each joint of at most "
+                    "DEFAULT_SCALE_FRACTION of its torque limit, validation on VAL_SEEDS arm plants)")  # fmt: skip
     tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
     tr.add_argument("--timesteps", type=_positive_int, default=None,
                     help=f"agent steps, 1 to {COUNT_MAX:.0e} (default: the YAML's)")  # fmt: skip
@@ -136,6 +141,8 @@ def _add_train(subparsers: Any) -> None:
 
 
 def _add_compare(subparsers: Any) -> None:
+    from agents.config import ROBOT_ENVS
+
     cp = subparsers.add_parser(
         "compare",
         help="the residual against every classical competitor: one table and one tracking/vibration figure",
@@ -156,11 +163,17 @@ def _add_compare(subparsers: Any) -> None:
     cp.add_argument("--out", required=True)
     cp.add_argument("--test-plants", type=_positive_int, default=50,
                     help="the first K of HEADLINE_TEST_SEEDS per case, 1 to 50 (default all 50)")  # fmt: skip
-    cp.add_argument("--ilc-episodes", type=integer(0, ILC_EPISODES_MAX), default=100,
+    cp.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
+                    help="the robot: FlexLink-v0 (the default) or FlexArm-v0 (the two-link arm: its randomised "
+                    "combined test plants and the nominal arm, the competitors that run on an arm, no ILC; --runs "
+                    "of flexarm train --env FlexArm-v0)")  # fmt: skip
+    cp.add_argument("--ilc-episodes", type=integer(0, ILC_EPISODES_MAX), default=None,
                     help="training-plant episodes the ILC learns on, 4 trials each (default 100: the residual's "
-                         f"50k decisions of 10 ms; 0: no ILC; at most {ILC_EPISODES_MAX})")  # fmt: skip
+                         f"50k decisions of 10 ms; 0: no ILC; at most {ILC_EPISODES_MAX}; the one-link arm "
+                         "only: 0 on FlexArm-v0)")  # fmt: skip
     cp.add_argument("--competitors", nargs="+", default=None, metavar="NAME",
-                    help="classical rows to run (default all of baselines.competitors.COMPETITORS)")  # fmt: skip
+                    help="classical rows to run (default all of baselines.competitors.COMPETITORS; on FlexArm-v0 "
+                    "those that run on an arm)")  # fmt: skip
     cp.add_argument("--no-progress", action="store_true", help="no progress bar")
     cp.add_argument("--best", action="store_true", help="use each run's best policy (best_policy.json) instead of the "
                     "final one")  # fmt: skip
@@ -229,7 +242,7 @@ def _check_train_options(args: argparse.Namespace) -> None:
     if args.resume is not None:
         given = [flag for flag, on in (("--out", args.out), ("--seed", args.seed is not None), ("--seeds", args.seeds),
                  ("--timesteps", args.timesteps), ("--scenario", args.scenario), ("--set", args.overrides),
-                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch),
+                 ("--hyperparams", args.hyperparams), ("--from-scratch", args.from_scratch), ("--env", args.env),
                  ("--overwrite", args.overwrite)) if on]  # fmt: skip
         if given:
             raise CommandError(f"argument --resume: continues the run with its own config.yml; drop {given[0]}")
@@ -267,6 +280,7 @@ def _train_seeds(items: list[Any]) -> list[int]:
 def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     import sys
 
+    from agents.config import DEFAULT_ROBOT_ENV
     from agents.files import FolderLock
     from agents.grid import GridError, grid_specs, run_grid
     from agents.train import TrainingInterrupted
@@ -274,7 +288,8 @@ def _train_grid(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     specs = grid_specs(args.algo, _train_seeds(args.seeds), args.out, args.scenarios, args.scenario,
                        timesteps=args.timesteps, hyperparams=args.hyperparams, from_scratch=args.from_scratch,
                        overrides=overrides, torch_threads=args.cpus_per_run, overwrite=args.overwrite,
-                       command=" ".join(sys.argv), trust_pickle=args.trust_pickle)  # fmt: skip
+                       command=" ".join(sys.argv), trust_pickle=args.trust_pickle,
+                       env=args.env or DEFAULT_ROBOT_ENV)  # fmt: skip
     lock = FolderLock(args.out, f"--out {args.out}")
     try:
         with lock:  # one grid at a time in a folder (each run also locks its own)
@@ -311,6 +326,7 @@ def _print_val(out: str | Path, progress: bool) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     _check_train_options(args)
     require_agents_extra()
+    from agents.config import DEFAULT_ROBOT_ENV
     from agents.train import TrainingInterrupted, main_train, resume
 
     if args.resume is not None:
@@ -330,7 +346,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             args.algo, 0 if args.seed is None else args.seed, args.out, timesteps=args.timesteps,
             scenario=args.scenario,
             hyperparams=args.hyperparams, from_scratch=args.from_scratch, progress_bar=not args.no_progress,
-            overrides=overrides, overwrite=args.overwrite,
+            overrides=overrides, overwrite=args.overwrite, env=args.env or DEFAULT_ROBOT_ENV,
         )  # fmt: skip
     except TrainingInterrupted as exc:
         raise CommandError(f"interrupted by {exc}", status=130) from None
@@ -386,9 +402,10 @@ def _print_study(study: Any, name: str) -> None:
 
 
 # --------------------------------------------------------------------------- compare
-def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> None:
-    """Every file of a run folder that compare reads, before anything runs: the policy, and for its learning curve
-    evaluations.npz (arrays, nothing pickled) with the config.yml that says how it was evaluated."""
+def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool, robot: str) -> None:
+    """Every file of a run folder that compare reads, before anything runs: the policy (of the ``robot`` family), and
+    for its learning curve evaluations.npz (arrays, nothing pickled) with the config.yml that says how it was
+    evaluated."""
     import zipfile
 
     import numpy as np
@@ -397,9 +414,12 @@ def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> Non
     from agents.model_io import ModelLoadError, load_policy
 
     try:
-        load_policy(run, best=best, trust_pickle=trust_pickle)
+        loaded = load_policy(run, best=best, trust_pickle=trust_pickle)
     except ModelLoadError as exc:
         raise CommandError(f"argument {flag}: {exc}") from None
+    if loaded.robot["robot"] != robot:
+        raise CommandError(f"argument {flag}: {run} is a policy of the {loaded.robot['robot']!r} robot, not of the "
+                           f"{robot!r} robot of --env; give --env of its robot")  # fmt: skip
     npz = Path(run) / "evaluations.npz"
     if not npz.is_file():
         return
@@ -417,11 +437,31 @@ def _check_run_files(run: str, flag: str, best: bool, trust_pickle: bool) -> Non
                            "(env, n_eval_episodes) is not that of a flexarm train run")  # fmt: skip
 
 
+def _compare_robot(args: argparse.Namespace) -> tuple[str, int, str]:
+    """``compare``'s robot env, ILC episodes and the robot family its runs must be of (one-line errors)."""
+    import gymnasium as gym
+
+    from agents.config import DEFAULT_ROBOT_ENV
+    from agents.features import robot_record
+    from baselines.competitors import COMPETITORS
+
+    env = args.env or DEFAULT_ROBOT_ENV
+    one_link = env == DEFAULT_ROBOT_ENV
+    if not one_link and args.ilc_episodes:
+        raise CommandError(f"argument --ilc-episodes: the ILC runs on the one-link arm only, not on {env}; drop it")
+    for name in args.competitors or ():
+        if not one_link and name in COMPETITORS and not COMPETITORS[name].arms:
+            raise CommandError(f"argument --competitors: {name!r} runs on the one-link arm only, not on {env}")
+    ilc_episodes = (100 if one_link else 0) if args.ilc_episodes is None else args.ilc_episodes
+    return env, ilc_episodes, robot_record(gym.make(env))["robot"]
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     require_agents_extra()
+    env, ilc_episodes, robot = _compare_robot(args)
     for flag, runs in (("--runs", args.runs), ("--scratch-runs", args.scratch_runs)):
         for run in runs:  # every run's files are checked before anything runs
-            _check_run_files(run, flag, args.best, args.trust_pickle)
+            _check_run_files(run, flag, args.best, args.trust_pickle, robot)
     if args.address is not None and args.backend != "ray":
         raise CommandError("argument --address: only with --backend ray")
     if args.backend == "ray":
@@ -440,11 +480,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     make_out(args.out)
     from agents.comparison import make_report
 
-    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=args.ilc_episodes,
+    make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=ilc_episodes,
                 best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
-                competitors=args.competitors, progress=not args.no_progress)  # fmt: skip
+                competitors=args.competitors, progress=not args.no_progress, env=env)  # fmt: skip
     n = args.test_plants
-    print(f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''}, flexarm_env.HEADLINE_TEST_SEEDS[:{n}]")
+    print(
+        f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''} of {env}, "
+        f"flexarm_env.HEADLINE_TEST_SEEDS[:{n}]"
+    )
     return 0
 
 
