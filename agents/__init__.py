@@ -21,20 +21,20 @@ __all__ = ["ARM_RESIDUAL_ENV_ID", "RESIDUAL_ENV_ID", "ResidualPolicy"]
 RESIDUAL_ENV_ID = "FlexLinkResidual-v0"
 ARM_RESIDUAL_ENV_ID = "FlexArmResidual-v0"
 
-if RESIDUAL_ENV_ID not in registry:
-    register(
-        id=RESIDUAL_ENV_ID,
-        entry_point="agents.residual:make_residual_env",
-        vector_entry_point="agents.residual_vector:make_residual_vector_env",
-        max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
-    )
-if ARM_RESIDUAL_ENV_ID not in registry:
-    register(
-        id=ARM_RESIDUAL_ENV_ID,
-        entry_point="agents.residual:make_arm_residual_env",
-        vector_entry_point="agents.residual_vector:make_arm_residual_vector_env",
-        max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
-    )
+# each residual env over its robot: (id, the single env's maker, the batched env's maker), both in agents/
+for _env_id, _single, _batched in (
+    (RESIDUAL_ENV_ID, "make_residual_env", "make_residual_vector_env"),
+    (ARM_RESIDUAL_ENV_ID, "make_arm_residual_env", "make_arm_residual_vector_env"),
+):
+    if _env_id not in registry:
+        register(
+            id=_env_id,
+            entry_point=f"agents.residual:{_single}",
+            vector_entry_point=f"agents.residual_vector:{_batched}",
+            max_episode_steps=500,  # 5 s of 10 ms decisions (the defaults of duration and decision_period)
+        )
+
+del _env_id, _single, _batched
 
 
 def __getattr__(name: str) -> Any:
