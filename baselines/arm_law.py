@@ -148,7 +148,9 @@ class LawSchedule:
             self.table = np.stack([self._packed(np.array([0.0, a])[:nj]) for a in self.grid])
             self._gain_cols = slice(self.table.shape[1] - 2 * nj * self.K_b.size, self.table.shape[1])
             # the table with its first two rows repeated at the end: row i and i + 1 of any i <= points, no wrap
-            self._table_wrapped = np.concatenate([self.table, self.table[:2]])
+            wrapped = np.concatenate([self.table, self.table[:2]])
+            # row i and its step to row i + 1, side by side: one gather interpolates at any i <= points
+            self._table_steps = np.stack([wrapped[:-1], np.diff(wrapped, axis=0)], axis=1)
             self._columns = self._table_columns()
 
     def _table_columns(self) -> tuple[slice, slice, slice, slice]:
@@ -259,6 +261,6 @@ class LawSchedule:
         if self._nj == 2:
             u = np.mod(theta[:, 1] + np.pi, 2.0 * np.pi) * (self.points / (2.0 * np.pi))
             i = u.astype(np.int64)  # floor: u >= 0 (and u <= points, the wrapped table's last row but one)
-            w = (u - i)[:, None]
-            return (1.0 - w) * self._table_wrapped[i] + w * self._table_wrapped[i + 1]
+            steps = self._table_steps[i]
+            return steps[:, 0] + (u - i)[:, None] * steps[:, 1]
         return np.broadcast_to(self.table[0], (theta.shape[0], self.table.shape[1]))

@@ -462,11 +462,10 @@ class _ObservationPolicy(Controller):
     def _finite_or_restart(self, tau_s: np.ndarray, tau_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(tau_s, tau_f)`` with the rows whose sum is not finite set to 0 and flagged for a restart."""
         tau = tau_s + tau_f
-        bad = ~np.isfinite(tau)
-        if bad.ndim > 1:
-            bad = bad.any(axis=1)
-        if not bad.any():
+        finite = np.isfinite(tau)
+        if finite.all():
             return tau_s, tau_f
+        bad = ~finite if finite.ndim == 1 else ~finite.all(axis=1)
         logger.warning("%s: non-finite torque on %d row(s); 0 N m commanded, their memory restarts on the next call",
                        type(self).__name__, int(bad.sum()))  # fmt: skip
         tau_s, tau_f = np.array(tau_s, dtype=float), np.array(tau_f, dtype=float)
@@ -933,7 +932,9 @@ class CompositeController(ComputedTorqueController):
         signals (:func:`~baselines.arm_law.law_signals`: e and e_dot, [q_a, q_a_dot], [q_b, q_b_dot]), the slow
         modes' entries of the bias forces, and eq. 17's constants."""
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
-        self._h_slow = self.split.slow + self.n_joints
+        slow = self.split.slow + self.n_joints
+        contiguous = slow.size and np.array_equal(slow, np.arange(slow[0], slow[0] + slow.size))
+        self._h_slow = slice(int(slow[0]), int(slow[-1]) + 1) if contiguous else slow  # a view where it can be
         g = self.gains
         self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None
         s = self.obs_slices

@@ -293,7 +293,9 @@ class Controller(Memory):
             start = restart_rows(np.asarray(episode_start, dtype=bool), batch.shape[0])
             if start.size:
                 self.reset(start)
-        action = self.action(self._propose(batch))
+        self._proposal = None  # propose then commit of the same batch: the memory advanced in place, once
+        tau, context = self._advance(batch)
+        action = self.action(tau)
         applied = action.astype(np.float64) * self.max_torque
-        self._commit(batch, applied if self.joint_arrays else applied[:, 0])
+        self._applied(context, applied if self.joint_arrays else applied[:, 0])
         return (action[0] if single else action), state

@@ -7,7 +7,8 @@ control period, for accuracy and for cost; and the composite's ``predict`` cost 
 * the closed loop with each on the nominal default arm and its default reference (FlexArm-v0's 10 s episode):
   tracking and end-effector vibration (``baselines.evaluation.metrics``), and how far the two runs' torques differ;
 * the cost of one ``predict`` of a single observation: the table, the solve, and the one-link composite on
-  FlexLink-v0 (target: the table at most 2x the one-link composite), interleaved and repeated, the median kept.
+  FlexLink-v0 (target: the table at most 2x the one-link composite), interleaved and repeated, the least of the
+  repeats kept (the cost without the interference of other work on the machine, which only ever adds to it).
 
 Run:
 
@@ -68,7 +69,7 @@ def closed_loops(env: gym.Env) -> dict[str, float]:
 
 
 def predict_cost(repeats: int, calls: int) -> dict[str, float]:
-    """Seconds per ``predict`` of one observation, the median over the repeats of each, interleaved."""
+    """Seconds per ``predict`` of one observation, the least over the repeats of each, interleaved."""
     link = gym.make("FlexLink-v0")
     arm = gym.make("FlexArm-v0")
     cases = {
@@ -87,13 +88,13 @@ def predict_cost(repeats: int, calls: int) -> dict[str, float]:
             for _ in range(n):
                 ctrl.predict(o)
             runs[key].append((time.perf_counter() - t0) / n)
-    return {f"predict_s/{k}": float(np.median(v)) for k, v in runs.items()}
+    return {f"predict_s/{k}": float(np.min(v)) for k, v in runs.items()}
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--calls", type=int, default=2000, help="predict calls per timing (a twentieth for the solve)")
+    p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--calls", type=int, default=500, help="predict calls per timing (a twentieth for the solve)")
     p.add_argument("--no-closed-loop", action="store_true", help="leave out the two 10 s closed loops")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
