@@ -9,11 +9,13 @@ single ``FlexLinkResidual-v0`` reset with seed ``seed + i``, decision for decisi
 to rounding: the base controller's matrix products on a batch and on one row may differ in the last bits).
 
 A decision runs ``decision_period`` steps of the inner ``FlexLinkVectorEnv``; a sub-env whose hold ends early
-(termination, or the residual's own ``duration``) is frozen for the rest of it (``FlexLinkVectorEnv.step(...,
-frozen=...)``), as the single env cuts its hold there. Autoreset is Gymnasium's ``NEXT_STEP``: the decision after
-a sub-env ended resets it (its action is ignored) and returns its first observation with reward 0 and both flags
-False. ``reset(options={"reset_mask": mask})`` resets the chosen sub-envs at once (the SB3 adapter,
-:class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`, uses it).
+(termination, or the residual's own ``duration``) takes no part in the rest of it, as the single env cuts its hold
+there: the inner env ends its sub-envs at that ``duration`` too and runs with Gymnasium's ``DISABLED`` autoreset,
+so that a sub-env that ended holds still (its plant's noise and disturbance do not run on). Autoreset is
+Gymnasium's ``NEXT_STEP``: the decision after a sub-env ended resets it (its action is ignored; it sits that
+decision's hold out and is reset after it, one plant draw per episode, as the single env's) and returns its first
+observation with reward 0 and both flags False. ``reset(options={"reset_mask": mask})`` resets the chosen sub-envs
+at once (the SB3 adapter, :class:`agents.sb3_vec_env.FlexLinkSB3VecEnv`, uses it).
 
 ``nominal_fraction`` f > 0 (the training mixture of plants): the last ``f * num_envs`` sub-envs run the nominal
 plant and the others the scenario, each group in its own ``FlexLinkVectorEnv`` (:class:`VectorScenarioMixture`),
@@ -42,6 +44,7 @@ from agents.features import EPISODE, PLANTS, POLICY, SHAPING, ResidualConfig, Re
 from agents.residual import check_settings
 from agents.shaping import RewardShapingVector
 from flexarm_env.env import check_action
+from flexarm_env.task import DEFAULT_DT
 from flexarm_env.validate import check_int
 from flexarm_env.vector import FlexLinkVectorEnv
 
@@ -57,8 +60,8 @@ class VectorScenarioMixture:
     """Several ``FlexLinkVectorEnv`` side by side as one batched env: sub-env i of the mixture is sub-env
     ``i - offset`` of the group it falls in (the groups in order). The groups share the nominal model, dt, modes,
     torque limit and observation layout; controllers see the first group's nominal model. It has the methods of a
-    ``FlexLinkVectorEnv`` that :class:`FlexLinkResidualVectorEnv` calls (``reset`` with a ``reset_mask``, ``step``
-    with ``frozen``); each info array is the groups' arrays joined (:class:`_JoinedInfo`)."""
+    ``FlexLinkVectorEnv`` that :class:`FlexLinkResidualVectorEnv` calls (``reset`` with a ``reset_mask``, ``step``),
+    and their autoreset mode; each info array is the groups' arrays joined (:class:`_JoinedInfo`)."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
@@ -69,8 +72,9 @@ class VectorScenarioMixture:
         for e in envs[1:]:
             if (e.single_observation_space.shape != first.single_observation_space.shape or e.dt != first.dt
                     or not np.array_equal(e.max_torque, first.max_torque) or e.n_modes != first.n_modes
-                    or e.observation != first.observation):  # fmt: skip
-                raise ValueError("the envs of a mixture must share the observation layout, dt, max_torque and n_modes")
+                    or e.observation != first.observation or e.autoreset_mode != first.autoreset_mode):  # fmt: skip
+                raise ValueError("the envs of a mixture must share the observation layout, dt, max_torque, n_modes "
+                                 "and autoreset mode")  # fmt: skip
         self.envs = list(envs)
         sizes = [e.num_envs for e in envs]
         self.num_envs = int(sum(sizes))
@@ -82,7 +86,8 @@ class VectorScenarioMixture:
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.single_action_space = first.single_action_space
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        for name in ("dt", "max_torque", "n_modes", "n_joints", "observation", "plant", "model"):
+        self.metadata = {**self.metadata, "autoreset_mode": first.autoreset_mode}
+        for name in ("dt", "max_torque", "n_modes", "n_joints", "observation", "plant", "model", "autoreset_mode"):
             setattr(self, name, getattr(first, name))
 
     @property
@@ -120,14 +125,12 @@ class VectorScenarioMixture:
             parts.append(env.reset(seed=None if all(s is None for s in group_seeds) else group_seeds, options=sub))
         return self._join(parts)
 
-    def step(self, actions, frozen: np.ndarray | None = None):
-        """One control period of every sub-env (``frozen`` ones hold still, as in ``FlexLinkVectorEnv.step``)."""
+    def step(self, actions):
+        """One control period of every sub-env (as ``FlexLinkVectorEnv.step`` in the groups' autoreset mode)."""
         a = np.asarray(actions)
         if a.shape[:1] != (self.num_envs,):
             raise ValueError(f"actions must have shape ({self.num_envs}, {self.n_joints}), got {a.shape}")
-        parts = [env.step(a[rows], frozen=None if frozen is None else np.asarray(frozen)[rows])
-                 for env, rows in zip(self.envs, self.groups, strict=True)]  # fmt: skip
-        return self._join(parts)
+        return self._join([env.step(a[rows]) for env, rows in zip(self.envs, self.groups, strict=True)])
 
     def plant_summaries(self) -> list[dict[str, Any]]:
         return [p for env in self.envs for p in env.plant_summaries()]
@@ -179,18 +182,21 @@ def nominal_sub_envs(num_envs: int, fraction: float) -> int:
     return int(round(n_nominal))
 
 
-def _plant_groups(num_envs: int, fraction: float, parallel: bool | None, kwargs: dict[str, Any],
+def _plant_groups(num_envs: int, config: ResidualConfig, parallel: bool | None, kwargs: dict[str, Any],
                   vector_env: Any = FlexLinkVectorEnv) -> Any:  # fmt: skip
-    """The inner batched env: one ``vector_env`` (the robot's batched env) on the scenario, or with ``fraction`` > 0
-    a :class:`VectorScenarioMixture` whose last ``fraction * num_envs`` sub-envs run the nominal plant."""
+    """The inner batched env: one ``vector_env`` (the robot's batched env) on the scenario, or with the config's
+    ``nominal_fraction`` > 0 a :class:`VectorScenarioMixture` whose last ``nominal_fraction * num_envs`` sub-envs run
+    the nominal plant. Its sub-envs end where the residual's episodes do (at the config's ``duration``, or a
+    termination) and then hold still (``DISABLED`` autoreset) until the residual env resets them."""
     num_envs = check_int("num_envs", num_envs, minimum=1)
-    n_nominal = nominal_sub_envs(num_envs, fraction)
+    n_nominal = nominal_sub_envs(num_envs, config.nominal_fraction)
+    steps = int(round(config.duration / float(kwargs.get("dt", DEFAULT_DT))))
+    inner = {"max_episode_steps": steps, "parallel": parallel, "autoreset_mode": AutoresetMode.DISABLED}
     if n_nominal == 0:
-        return vector_env(num_envs=num_envs, max_episode_steps=None, parallel=parallel, **kwargs)
+        return vector_env(num_envs=num_envs, **inner, **kwargs)
     nominal_kwargs = {k: v for k, v in kwargs.items() if k not in PLANT_KEYS}
     sizes = [(num_envs - n_nominal, kwargs), (n_nominal, nominal_kwargs)]
-    return VectorScenarioMixture([vector_env(num_envs=n, max_episode_steps=None, parallel=parallel, **kw)
-                                  for n, kw in sizes if n > 0])  # fmt: skip
+    return VectorScenarioMixture([vector_env(num_envs=n, **inner, **kw) for n, kw in sizes if n > 0])
 
 
 class FlexLinkResidualVectorEnv(VectorEnv):
@@ -222,7 +228,7 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         self.config = config = ResidualConfig(**{**config.settings(POLICY, EPISODE, PLANTS), **settings})
         if config.observation == "sensors":  # the policy and the base read the measured outputs only
             kwargs["observation"] = "sensors"
-        self.venv = _plant_groups(num_envs, config.nominal_fraction, parallel, kwargs, vector_env)
+        self.venv = _plant_groups(num_envs, config, parallel, kwargs, vector_env)
         self.num_envs = self.venv.num_envs
         self.features = f = ResidualFeatures(self.venv, config, base)
         self.dt, self.max_torque, self.n_modes = f.dt, f.max_torque, f.n_modes
@@ -284,8 +290,10 @@ class FlexLinkResidualVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         n, f = self.num_envs, self.features
         a = check_action(actions, (n, self.n_joints))
-        fresh = self._done.copy()  # NEXT_STEP autoreset: these sub-envs start a new episode in this step
-        reset_info = self._restart(fresh)
+        # NEXT_STEP autoreset: these sub-envs start a new episode in this step. They hold still through the hold (the
+        # inner env's DISABLED autoreset keeps an ended sub-env as it is) and are reset after it, so that their first
+        # observation is the one the step returns and their plant is drawn once
+        fresh = self._done.copy()
         active = ~fresh
         going = np.flatnonzero(active)
         f.decide(a[going], going)
@@ -308,7 +316,8 @@ class FlexLinkResidualVectorEnv(VectorEnv):
             act[rows] = f.command(rows)
             tau_total[rows] = act[rows].astype(np.float64) * self.max_torque
             _trace(trace, "tau_residual", rows, j, P, self._joints(f.r))
-            obs, reward, term, _, info = self.venv.step(act, frozen=None if going.size == n else ~active)
+            act[~active] = 0.0  # the sub-envs whose hold ended: held still by the inner env or reset next decision
+            obs, reward, term, _, info = self.venv.step(act)
             total[rows] += reward[rows]
             _trace(trace, "tip_deflection", rows, j, P, info["tip_deflection"])
             _trace(trace, "tip_deflection_rate", rows, j, P, info["tip_deflection_rate"])
@@ -328,6 +337,7 @@ class FlexLinkResidualVectorEnv(VectorEnv):
         stepped = np.flatnonzero(~fresh)
         if stepped.size:
             f.end_hold(stepped)
+        reset_info = self._restart(fresh)
         truncated &= ~terminated
         self._done = terminated | truncated
         out = self._merge_info(info, reset_info, fresh, ended_at)
@@ -423,7 +433,7 @@ def make_residual_vector_env(num_envs: int = 1, vector_env: Any = FlexLinkVector
     config = ResidualConfig(**mine)
     if max_episode_steps is not None:
         limit = check_int("max_episode_steps", max_episode_steps, minimum=1)
-        dt = float(kwargs.get("dt", 1e-3))
+        dt = float(kwargs.get("dt", DEFAULT_DT))
         if limit < int(round(config.duration / dt)) // config.decision_period:
             config = ResidualConfig(**{**config.settings(), "duration": limit * config.decision_period * dt})
     kwargs.pop("render_mode", None)

@@ -12,11 +12,15 @@ the choice only changes the speed. Fork-join threads need every core at once: on
 busy with other work (an RL trainer, a second job) a parallel step can stall for a scheduler time slice
 (milliseconds instead of tens of microseconds), which is why the default measures instead of assuming.
 
-Autoreset follows Gymnasium 1.x's ``NEXT_STEP`` mode: the step after a sub-env terminated or was
+Autoreset follows Gymnasium 1.x's ``NEXT_STEP`` mode by default: the step after a sub-env terminated or was
 truncated resets it (its action is ignored) and returns its first observation with reward 0 and
-both flags False. Seeding: ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed
-each); each sub-env then draws its random initial states from its own generator, exactly as a single
-env seeded with the same seed would.
+both flags False. With ``autoreset_mode=AutoresetMode.DISABLED`` (or ``"Disabled"``) nothing resets by itself: a
+sub-env that ended holds still until ``reset(options={"reset_mask": mask})`` restarts it (its action is ignored,
+its state and observation stay as it ended, its reward is 0 and both flags are False), so that its next plant is
+drawn only then (a residual env whose hold ends early uses this, :mod:`agents.residual_vector`).
+
+Seeding: ``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list gives one seed each); each sub-env then draws
+its random initial states from its own generator, exactly as a single env seeded with the same seed would.
 
 ``info`` holds batched arrays for every key of the single env's info (``q`` and ``q_dot`` of shape
 (N, n)), each with the usual ``"_key"`` mask (all True: every sub-env reports every key).
@@ -135,8 +139,11 @@ class ArmVectorEnvBase(VectorEnv):
         max_episode_steps: int | None | str = "default",
         render_mode: str | None = None,
         parallel: bool | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **env_kwargs: Any,
     ) -> None:
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         if isinstance(max_episode_steps, str) and max_episode_steps == "default":
             max_episode_steps = self.default_episode_steps
         self._check_arguments(num_envs, max_episode_steps, render_mode, parallel)
@@ -317,16 +324,15 @@ class ArmVectorEnvBase(VectorEnv):
         self._prev_done[cols] = False
 
     # ------------------------------------------------------------------ step
-    def step(self, actions, frozen: np.ndarray | None = None):
-        """One control period of every sub-env. ``frozen`` (a bool mask, shape (num_envs,)): these sub-envs do not
-        move in this step; their state and observation stay, they report reward 0 and both flags False, and a
-        pending autoreset waits (a residual env whose hold ended early uses this; :mod:`agents.residual_vector`)."""
+    def step(self, actions):
+        """One control period of every sub-env; the sub-envs that ended in the last step are reset (``NEXT_STEP``)
+        or hold still until a ``reset_mask`` restarts them (``DISABLED``; the module docstring)."""
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         a = check_action(actions, (self.num_envs, self.n_joints))
         task, bufs, inputs = self.task, self._bufs, self._inputs
         N = self.num_envs
-        held, done = self._write_step_inputs(a, frozen)
+        held, done = self._write_step_inputs(a)
         any_done = self._any_done
         # the step writes into fresh buffers, which the returned obs and info then view (never reused)
         new = Buffers(np.empty_like(bufs.work), np.empty_like(bufs.ints), np.empty_like(bufs.hist),
@@ -337,7 +343,7 @@ class ArmVectorEnvBase(VectorEnv):
             task.check_kernel_code(n_term)
             bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
             raise ValueError(f"actions must be finite; sub-env(s) {bad.tolist()} got {a[bad].tolist()}")
-        if held is not None:  # the frozen columns as they were
+        if held is not None:  # the held columns as they were
             for fresh, old in zip(new, bufs, strict=True):
                 fresh[:, held] = old[:, held]
             obs[:, held] = self._obs[:, held]
@@ -350,30 +356,27 @@ class ArmVectorEnvBase(VectorEnv):
             pending = self._prev_done[held]
             terminated[held] = truncated[held] = False
             reward[held] = 0.0
-            any_done = any_done and bool(done.any())
+            any_done = False  # held sub-envs are not reset (DISABLED): no autoreset in this step
         else:
             pending = None
         info = self._finish_step(terminated, truncated, reward, held, done, pending, any_done, n_term, any_truncated)
         return obs.T, reward, terminated, truncated, info
 
-    def _write_step_inputs(self, a: np.ndarray, frozen: np.ndarray | None):
-        """Write the step's inputs (actions, reference); return the frozen columns (or None) and the mask of the
-        sub-envs reset in this step (None when none of them ended in the last step)."""
+    def _write_step_inputs(self, a: np.ndarray):
+        """Write the step's inputs (actions, reference); return the columns that hold still (DISABLED: those that
+        ended and wait for their reset; or None) and the mask of the sub-envs reset in this step (NEXT_STEP; None when
+        none of them ended in the last step)."""
         task, bufs, inputs = self.task, self._bufs, self._inputs
         N = self.num_envs
         action_row = self._action_rows
         inputs[action_row] = a.T
         held = done = None
-        if frozen is not None:
-            frozen = np.asarray(frozen, dtype=bool)
-            if frozen.shape != (N,):
-                raise ValueError(f"frozen must be a bool mask of shape ({N},), got {frozen.shape}")
-            if frozen.any():
-                held = np.flatnonzero(frozen)
-                inputs[action_row, held] = 0.0
         if self._any_done:
-            done = self._prev_done if held is None else self._prev_done & ~frozen
-            inputs[action_row, done] = 0.0  # these sub-envs are reset below; their action is ignored
+            inputs[action_row, self._prev_done] = 0.0  # reset below or held still: their action is ignored
+            if self.autoreset_mode == AutoresetMode.DISABLED:
+                held = np.flatnonzero(self._prev_done)
+            else:
+                done = self._prev_done
         if task.callable_reference:
             for c in range(N):
                 task.write_reference_inputs(inputs, c, (bufs.ints[self._k_row, c] + 1.0) * self.dt)
@@ -456,6 +459,18 @@ class ArmVectorEnvBase(VectorEnv):
         if self.render_mode is None:
             return None
         return tuple(render_state(self, self._bufs.work[:, i]) for i in range(self.num_envs))
+
+
+def _autoreset_mode(mode: Any) -> AutoresetMode:
+    """``mode`` (an ``AutoresetMode`` or its value) as one of the two modes a batch supports, or a ValueError."""
+    valid = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
+    try:
+        mode = AutoresetMode(mode)
+    except ValueError:
+        mode = None
+    if mode not in valid:
+        raise ValueError(f"autoreset_mode must be one of {[m.value for m in valid]} (an AutoresetMode or its value)")
+    return mode
 
 
 class FlexLinkVectorEnv(ArmVectorEnvBase):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.vector import AutoresetMode
 
 import agents  # noqa: F401  (registers FlexLinkResidual-v0)
 from agents.residual import ResidualWrapper, make_arm_residual_env, make_residual_env
@@ -113,19 +114,32 @@ def test_reset_mask_resets_the_chosen_sub_envs_only():
     np.testing.assert_array_equal(again[1], single.reset()[0])
 
 
-def test_frozen_sub_envs_do_not_move():
-    venv = FlexLinkVectorEnv(num_envs=3, scenario="combined", randomize=True, max_tracking_error=0.01)
-    venv.reset(seed=0)
-    obs, *_ = venv.step(np.full((3, 1), 0.5))
-    frozen = np.array([False, True, False])
+def test_with_autoreset_disabled_an_ended_sub_env_holds_still_until_its_reset_mask():
+    """DISABLED autoreset (what the residual's inner env runs with): a sub-env that ended keeps its state and
+    observation, reward 0 and both flags False, while the others move on; reset_mask then draws its next plant, the
+    same one a NEXT_STEP batch draws at its autoreset."""
+    kw = dict(scenario="combined", randomize=True, max_episode_steps=3)
+    held = FlexLinkVectorEnv(num_envs=2, autoreset_mode="Disabled", **kw)
+    auto = FlexLinkVectorEnv(num_envs=2, **kw)
+    assert held.metadata["autoreset_mode"] is AutoresetMode.DISABLED
+    assert auto.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    held.reset(seed=5)
+    auto.reset(seed=5)
+    a = np.full((2, 1), 0.3, dtype=np.float32)
     for _ in range(3):
-        new, reward, terminated, truncated, _ = venv.step(np.full((3, 1), 0.5), frozen=frozen)
-        np.testing.assert_array_equal(new[1], obs[1])
-        assert reward[1] == 0.0 and not terminated[1] and not truncated[1]
-        assert not np.array_equal(new[0], obs[0])
-        obs = new
-    with pytest.raises(ValueError, match="frozen"):
-        venv.step(np.zeros((3, 1)), frozen=np.array([True, False]))
+        obs, _, _, truncated, _ = held.step(a)
+        auto.step(a)
+    assert truncated.all()
+    for _ in range(2):
+        again, reward, terminated, truncated, _ = held.step(a)
+        np.testing.assert_array_equal(again, obs)
+        assert not reward.any() and not terminated.any() and not truncated.any()
+    first, *_ = auto.step(a)  # NEXT_STEP: the autoreset, each sub-env's next plant
+    restarted, _ = held.reset(options={"reset_mask": np.array([True, True])})
+    np.testing.assert_array_equal(restarted, first)
+    assert held.plant_summaries() == auto.plant_summaries()
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        FlexLinkVectorEnv(num_envs=2, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
 def test_the_nominal_mixture_runs_the_last_sub_envs_on_the_nominal_plant():
