@@ -10,7 +10,8 @@
     flexarm compare --out DIR [--runs DIR ...] [--scratch-runs DIR ...] [--test-plants 50] [--ilc-episodes 100]
                     [--competitors NAME ...] [--best] [--trust-pickle] [--backend serial|ray] [--address ADDR]
                     [--no-progress]
-    flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--timesteps T] [--val-plants K]
+    flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--env FlexLink-v0|FlexArm-v0]
+                 [--timesteps T] [--val-plants K]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
 
 ``--set KEY=VALUE`` has one syntax in train and tune: KEY is a setting of :func:`agents.config.build_config`, with
@@ -183,7 +184,7 @@ def _add_compare(subparsers: Any) -> None:
 
 
 def _add_tune(subparsers: Any) -> None:
-    from agents.config import ALGOS
+    from agents.config import ALGOS, ROBOT_ENVS
     from flexarm_env.scenarios import TRAIN_SEEDS
 
     tu = subparsers.add_parser(
@@ -191,13 +192,18 @@ def _add_tune(subparsers: Any) -> None:
         help="tune the residual's hyperparameters with Optuna (an RDB storage that several workers can join)",
         description=(
             "Each trial samples the learning rate, gamma, the residual scale and its two penalties (agents.tune."
-            "SEARCH_SPACE) on top of the YAML, trains a run into DIR/trial_N and scores its final policy by the mean "
-            "RMS tracking error after 1 s on the first K plants of flexarm_env.VAL_SEEDS (never TEST_SEEDS). The "
+            "SEARCH_SPACE; on --env FlexArm-v0 no penalties) on top of the YAML of the robot's residual env, trains "
+            "a run into DIR/trial_N and scores its final policy by the mean RMS tracking error after 1 s on the "
+            "first K plants of flexarm_env.VAL_SEEDS of that robot (never TEST_SEEDS). The "
             "first trial of a new study is the YAML's own config, so the report shows the best trial beside it. "
             "Every process started with the same --study-name and --storage joins the study and runs its --trials."
         ),
     )
     tu.add_argument("--algo", choices=ALGOS, default="sac")
+    tu.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
+                    help="the robot: FlexLink-v0 (the default) or FlexArm-v0 (the YAML's FlexArmResidual-v0 section, "
+                    "its VAL plants; the scale searched as the same fractions of the arm's joint torque limit, "
+                    "without the one-link task's penalties)")  # fmt: skip
     tu.add_argument("--study-name", required=True, help="the Optuna study (created if missing, else joined)")
     tu.add_argument("--storage", required=True, metavar="URL",
                     help="Optuna RDB storage: sqlite:///tune.db on one machine, a database URL on a "
@@ -358,20 +364,22 @@ def cmd_train(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- tune
 def cmd_tune(args: argparse.Namespace) -> int:
     require_agents_extra()
+    from agents.config import DEFAULT_ROBOT_ENV
     from agents.train import TrainingInterrupted
     from agents.tune import enqueue_default, make_objective, open_study, require_optuna
 
     optuna = require_optuna()
     overrides = _parse_overrides(args.overrides)
     check_out(args.out)
+    env = args.env or DEFAULT_ROBOT_ENV
     objective = make_objective(args.algo, args.out, seed=args.seed, n_plants=args.val_plants,
                                timesteps=args.timesteps, scenario=args.scenario, hyperparams=args.hyperparams,
-                               overrides=overrides)  # fmt: skip
+                               overrides=overrides, env=env)  # fmt: skip
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     make_out(args.out)  # first: a sqlite:/// storage may live in it (a failure removes it again if still empty)
     study = open_study(args.study_name, args.storage)
     enqueue_default(study, args.algo, timesteps=args.timesteps, scenario=args.scenario, hyperparams=args.hyperparams,
-                    overrides=overrides)  # fmt: skip
+                    overrides=overrides, env=env)  # fmt: skip
 
     def report(study: Any, trial: Any) -> None:
         print(f"trial {trial.number}: {trial.state.name.lower()}, VAL RMS error after 1 s {trial.value:.5f} rad "

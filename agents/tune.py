@@ -3,13 +3,16 @@
 ::
 
     flexarm tune --algo sac --study-name NAME --storage sqlite:///tune.db --trials N --out DIR
-                 [--timesteps T] [--val-plants K] [--seed S] [--scenario NAME] [--hyperparams FILE] [--set KEY=VALUE]
+                 [--env FlexLink-v0|FlexArm-v0] [--timesteps T] [--val-plants K] [--seed S] [--scenario NAME]
+                 [--hyperparams FILE] [--set KEY=VALUE]
 
-Each trial samples the settings of :data:`SEARCH_SPACE` on top of the YAML (and ``--set``), trains one run into
-``DIR/trial_NUMBER`` (:func:`agents.train.train`) and scores its final policy by the mean RMS tracking error after
-1 s over the first K plants of ``flexarm_env.VAL_SEEDS`` of the run's own scenario: selection never sees a
-TEST_SEEDS plant. The first trial of a new study is the YAML's own config (:func:`enqueue_default`, marked
-``default_config`` in its user attributes), so that the best trial can be reported against it. The study lives
+Each trial samples the settings of :func:`search_space` (:data:`SEARCH_SPACE` on FlexLink-v0; on ``--env
+FlexArm-v0`` the scale as the same fractions of the arm's joint torque limit, without the one-link task's
+penalties) on top of the YAML (and ``--set``), trains one run into ``DIR/trial_NUMBER``
+(:func:`agents.train.train`) and scores its final policy by the mean RMS tracking error after 1 s over the first K
+plants of ``flexarm_env.VAL_SEEDS`` of the run's own robot and scenario: selection never sees a TEST_SEEDS plant.
+The first trial of a new study is the YAML's own config (:func:`enqueue_default`, marked ``default_config`` in its
+user attributes), so that the best trial can be reported against it. The study lives
 in an RDB storage (``sqlite:///file.db`` on one machine, a database URL such as ``postgresql://...`` for a
 cluster); every process started with the same ``--study-name`` and ``--storage``
 joins the study (``load_if_exists``) and runs its ``--trials`` trials, Optuna's TPE sampler using all of them.
@@ -22,8 +25,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agents.config import ConfigError
-from agents.train import val_score  # noqa: F401 (agents.tune.val_score, where it was first)
+from agents.config import DEFAULT_ROBOT_ENV, ONE_LINK_SETTINGS, ROBOT_ENVS, ConfigError
+from agents.features import DEFAULT_SCALE_FRACTION
+from agents.train import val_score
+from flexarm_env.arm_env import DEFAULT_ARM_MAX_TORQUE
+from flexarm_env.task import DEFAULT_MAX_TORQUE
 
 __all__ = [
     "SEARCH_SPACE",
@@ -33,6 +39,7 @@ __all__ = [
     "make_objective",
     "open_study",
     "require_optuna",
+    "search_space",
     "val_score",
 ]
 
@@ -45,6 +52,24 @@ SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
     "smoothness_penalty": ("env", 1.0, 50.0, True),
 }
 OPTUNA_HINT = 'pip install "flexarm[distributed]"'
+# [N m] each joint's torque limit of a robot env's default arm: the scale's range is the same fractions of it
+JOINT_TORQUE_LIMITS = {"FlexLink-v0": DEFAULT_MAX_TORQUE, "FlexArm-v0": DEFAULT_ARM_MAX_TORQUE}
+
+
+def search_space(env: str = DEFAULT_ROBOT_ENV) -> dict[str, tuple[str, float, float, bool]]:
+    """:data:`SEARCH_SPACE` for the robot env ``env``: as it is on FlexLink-v0; on FlexArm-v0 the scale's range is
+    the same fractions of each joint's torque limit (0.8 to 4.8 N m of 20 N m, as 20 to 120 N m are of 500 N m),
+    and the shaping penalties, settings of the one-link task only (``agents.config.ONE_LINK_SETTINGS``), are not
+    searched."""
+    if env not in JOINT_TORQUE_LIMITS:
+        raise ConfigError(f"--env must be one of {sorted(ROBOT_ENVS.values())}, got {env!r}")
+    if env == "FlexLink-v0":
+        return dict(SEARCH_SPACE)
+    ratio = JOINT_TORQUE_LIMITS[env] / JOINT_TORQUE_LIMITS["FlexLink-v0"]
+    space = {k: v for k, v in SEARCH_SPACE.items() if k not in ONE_LINK_SETTINGS}
+    where, low, high, log = space["scale"]
+    space["scale"] = (where, low * ratio, high * ratio, log)
+    return space
 
 
 def require_optuna() -> Any:
@@ -71,31 +96,32 @@ def open_study(study_name: str, storage: str) -> Any:
 
 def make_objective(algo: str, out: str | Path, seed: int = 0, n_plants: int = 5, timesteps: int | None = None,
                    scenario: str | None = None, hyperparams: str | None = None,
-                   overrides: dict[str, Any] | None = None) -> Any:  # fmt: skip
-    """``objective(trial) -> float`` for ``study.optimize``: sample, train into ``out/trial_N``, score on VAL.
+                   overrides: dict[str, Any] | None = None, env: str = DEFAULT_ROBOT_ENV) -> Any:  # fmt: skip
+    """``objective(trial) -> float`` for ``study.optimize``: sample (:func:`search_space` of the robot env ``env``),
+    train into ``out/trial_N``, score on VAL plants of that robot.
 
     The base config is resolved (and checked) here, so that a bad setting fails before any trial runs.
     """
     from agents.train import resolve_config, train
 
-    resolve_config(algo, timesteps, scenario, hyperparams, overrides)  # every algorithm takes the space's keys
+    space = search_space(env)
+    resolve_config(algo, timesteps, scenario, hyperparams, overrides, env)  # every algorithm takes the space's keys
     out = Path(out)
 
     def objective(trial: Any) -> float:
-        sampled = {name: trial.suggest_float(name, low, high, log=log)
-                   for name, (_, low, high, log) in SEARCH_SPACE.items()}  # fmt: skip
+        sampled = {name: trial.suggest_float(name, low, high, log=log) for name, (_, low, high, log) in space.items()}
         ov = dict(overrides or {})
-        env = dict(ov.get("env", {}))
-        for name, (where, *_) in SEARCH_SPACE.items():
+        plants = dict(ov.get("env", {}))
+        for name, (where, *_) in space.items():
             if where == "env":
-                env[name] = sampled[name]
+                plants[name] = sampled[name]
             else:
                 ov[name] = sampled[name]
-        ov["env"] = env
-        cfg = resolve_config(algo, timesteps, scenario, hyperparams, ov)
+        ov["env"] = plants
+        cfg = resolve_config(algo, timesteps, scenario, hyperparams, ov, env)
         folder = out / f"trial_{trial.number}"
         path = train(cfg, seed, folder, progress_bar=False, overwrite=True)
-        score, seeds = val_score(path, cfg.env, n_plants)
+        score, seeds = val_score(path, cfg.env, n_plants, robot_env=cfg.robot_env)
         trial.set_user_attr("run", str(folder))
         trial.set_user_attr("val_seeds", seeds)
         return score if math.isfinite(score) else float("inf")
@@ -109,18 +135,22 @@ def default_params(
     scenario: str | None = None,
     hyperparams: str | None = None,
     overrides: dict[str, Any] | None = None,
+    env: str = DEFAULT_ROBOT_ENV,
 ) -> dict[str, float]:
-    """The :data:`SEARCH_SPACE` values of the config the trials start from (the YAML with ``--set``): the algorithm's
-    own default where the YAML does not set one."""
+    """The :func:`search_space` values of the config the trials start from (the YAML with ``--set``, for the robot
+    env ``env``): the algorithm's own default where the YAML does not set one, and for a scale the YAML leaves to
+    the residual (None) its default, ``DEFAULT_SCALE_FRACTION`` of each joint's torque limit."""
     import inspect
 
     from agents.train import _algo_class, resolve_config
 
-    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides)
+    cfg = resolve_config(algo, timesteps, scenario, hyperparams, overrides, env)
     sb3 = {k: p.default for k, p in inspect.signature(_algo_class(algo)).parameters.items()}
     out: dict[str, float] = {}
-    for name, (where, *_) in SEARCH_SPACE.items():
+    for name, (where, *_) in search_space(env).items():
         value = getattr(cfg.env, name) if where == "env" else cfg.hyperparams.get(name, sb3.get(name))
+        if name == "scale" and value is None:
+            value = DEFAULT_SCALE_FRACTION * JOINT_TORQUE_LIMITS[env]
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             out[name] = float(value)
     return out
