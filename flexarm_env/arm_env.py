@@ -132,7 +132,7 @@ class FlexArmEnv(ArmEnvBase):
             reference=_default_reference(params) if reference is None else reference, max_torque=max_torque,
             reward_weights=reward_weights, max_tracking_error=max_tracking_error,
             random_initial_state=random_initial_state, scenario=scenario, level=level, randomize=randomize,
-            plant=plant, observation=observation, default_max_torque=DEFAULT_ARM_MAX_TORQUE,
+            plant=plant, observation=observation, default_max_torque=DEFAULT_ARM_MAX_TORQUE, single_env=True,
         )  # fmt: skip
         self._setup(task, render_mode)
 

@@ -364,7 +364,7 @@ class FlexLinkEnv(ArmEnvBase):
             robot="link", n_modes=n_modes, params=params, dt=dt, substeps=substeps, physics_dt=physics_dt,
             reference=reference, max_torque=max_torque, reward_weights=reward_weights,
             max_tracking_error=max_tracking_error, random_initial_state=random_initial_state, scenario=scenario,
-            level=level, randomize=randomize, plant=plant, observation=observation,
+            level=level, randomize=randomize, plant=plant, observation=observation, single_env=True,
         )  # fmt: skip
         self._setup(task, render_mode)
 

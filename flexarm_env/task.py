@@ -170,6 +170,7 @@ class Task:
     substeps: int
     torque_limits: np.ndarray  # (n_joints,) [N m]
     random_initial_state: bool
+    single_env: bool = False  # the task of one env (FlexLinkEnv, FlexArmEnv), not of a batch: one plant column
 
     def __post_init__(self) -> None:
         plants = self.plants
@@ -278,11 +279,12 @@ class Task:
 
     @property
     def shares_plant(self) -> bool:
-        """True if every env has the task's plant in every episode (neither randomised nor with random
-        disturbance phases drawn per episode) and the plant has no Coulomb friction or gravity: then a
-        batch keeps one plant column for all its envs. A task with those terms keeps a column per env, so
-        that the kernels come in three variants, not four (each costs seconds on a first run)."""
-        return not (self.randomize or self.n_dist_phase or self.extras)
+        """True if the plant has no Coulomb friction or gravity and one column serves every env: a single env's
+        (whatever it draws per episode), or a batch whose envs all have the task's plant in every episode (neither
+        randomised nor with random disturbance phases drawn per episode). A task with those terms keeps a column
+        per env, so that the kernels come in three variants, not four (each costs seconds on a first run); a single
+        env with a plant drawn per episode runs the default one."""
+        return not self.extras and (self.single_env or not (self.randomize or self.n_dist_phase))
 
     def new_plants(self, num: int) -> np.ndarray:
         """The plant constants of num envs: the task's plant in every column, or its one column when the envs
@@ -491,8 +493,10 @@ def make_task(
     plant: PlantSpec | None = None,
     observation: str = "state",
     default_max_torque: Any = DEFAULT_MAX_TORQUE,
+    single_env: bool = False,
 ) -> Task:
-    """Validate the env arguments (see ``FlexLinkEnv`` and ``FlexArmEnv``) and build the task."""
+    """Validate the env arguments (see ``FlexLinkEnv`` and ``FlexArmEnv``) and build the task (of one env with
+    ``single_env``, else of a batch)."""
     rob = ROBOTS[robot]
     if params is None:
         params = rob.params_type()
@@ -511,7 +515,8 @@ def make_task(
     ref = make_reference(reference) if rob.scalar_joints else make_joint_references(reference, nj)
     objective = Objective.make(reward_weights, max_tracking_error)
     task = Task(plants=plants, obs=obs, reference=ref, objective=objective, dt=dt, substeps=nsub,
-                torque_limits=torque_limits, random_initial_state=random_initial_state)  # fmt: skip
+                torque_limits=torque_limits, random_initial_state=random_initial_state,
+                single_env=bool(single_env))  # fmt: skip
     _check_reference_in_bounds(task)
     return task
 

@@ -147,6 +147,8 @@ class ArmVectorEnvBase(VectorEnv):
         if isinstance(max_episode_steps, str) and max_episode_steps == "default":
             max_episode_steps = self.default_episode_steps
         self._check_arguments(num_envs, max_episode_steps, render_mode, parallel)
+        if "single_env" in env_kwargs:  # make_task's, for a single env's task only: never a batch's
+            raise TypeError(f"{type(self).__name__}() got an unexpected keyword argument 'single_env'")
         self.task = task = self._make_task(env_kwargs)  # the same task (and validation) as the single env
         self.num_envs = int(num_envs)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)

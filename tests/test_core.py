@@ -179,6 +179,34 @@ def test_a_batch_keeps_one_plant_column_exactly_when_every_env_has_the_same_plan
 
 
 @pytest.mark.parametrize(
+    ("kwargs", "shared"),
+    [
+        ({"scenario": "payload", "randomize": True}, True),  # one env, one column, whatever each episode draws
+        ({"scenario": "disturbance", "level": "hard"}, True),
+        ({"scenario": "friction", "level": "hard"}, False),  # the terms of friction: the batches' variant
+    ],
+)
+def test_a_single_env_keeps_one_plant_column_unless_its_plant_has_friction_or_gravity(kwargs, shared):
+    """A single env runs the default variant (one plant column) on a plant drawn per episode, so it compiles no
+    variant of its own; with friction or gravity it runs the batches' variant with them; either way the step is
+    the batch's, bit for bit."""
+    env = gym.make("FlexLink-v0", **kwargs).unwrapped
+    assert env.task.shares_plant is shared and env.task.variant.shared is shared
+    venv = FlexLinkVectorEnv(num_envs=2, **kwargs)
+    assert not venv.task.variant.shared
+    obs, _ = env.reset(seed=4)
+    vobs, _ = venv.reset(seed=[4, 5])
+    np.testing.assert_array_equal(vobs[0], obs)
+    assert env.plant_summary() == venv.plant_summaries()[0]
+    for _ in range(20):
+        obs, *_ = env.step(np.full(1, 0.1, np.float32))
+        vobs, *_ = venv.step(np.full((2, 1), 0.1, np.float32))
+        np.testing.assert_array_equal(vobs[0], obs)
+    with pytest.raises(TypeError, match="single_env"):
+        FlexLinkVectorEnv(num_envs=2, single_env=True)
+
+
+@pytest.mark.parametrize(
     ("env_id", "kwargs"),
     [
         ("FlexLink-v0", {}),
