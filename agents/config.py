@@ -42,6 +42,7 @@ from typing import Any
 
 from agents import ARM_RESIDUAL_ENV_ID, RESIDUAL_ENV_ID
 from agents.features import SHAPING, ResidualConfig
+from agents.shaping import JOINT_PENALTIES
 from flexarm_env.task import DEFAULT_MAX_TRACKING_ERROR
 from flexarm_env.validate import check_ints, check_keys
 
@@ -66,8 +67,10 @@ ENV_ID = RESIDUAL_ENV_ID  # the default section: the one-link task
 # the robot env (``flexarm train --env``) of each residual env id (a YAML section)
 ROBOT_ENVS = {RESIDUAL_ENV_ID: "FlexLink-v0", ARM_RESIDUAL_ENV_ID: "FlexArm-v0"}
 DEFAULT_ROBOT_ENV = ROBOT_ENVS[ENV_ID]  # flexarm train's robot without --env
-# the env settings of the one-link task only: the reward shaping and the composite base's DOB and adaptation
-ONE_LINK_SETTINGS = (*ResidualConfig.keys(SHAPING), "base_disturbance_bandwidth", "base_adaptive")
+# the env settings of the one-link task only: the reward shaping's penalties on the tip (all but JOINT_PENALTIES) and
+# their cut-offs, and the composite base's DOB and adaptation
+ONE_LINK_SETTINGS = (*(k for k in ResidualConfig.keys(SHAPING) if k not in JOINT_PENALTIES),
+                     "base_disturbance_bandwidth", "base_adaptive")  # fmt: skip
 RUN_SECTION = "flexarm_train"  # the file's section of flexarm train's own settings
 ZOO_START_CALLBACK = "agents.zoo.ResidualStart"
 

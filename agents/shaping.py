@@ -42,7 +42,12 @@ from gymnasium.vector import VectorWrapper
 
 from agents.features import SHAPING, ResidualConfig, check_cutoff
 
-__all__ = ["RewardShaping", "RewardShapingVector", "ShapingTerms", "highpass_sections"]
+__all__ = ["JOINT_PENALTIES", "LINK_PENALTIES", "RewardShaping", "RewardShapingVector", "ShapingTerms",
+           "highpass_sections"]  # fmt: skip
+
+# the penalties of a residual on any number of joints (summed over them), and those that read the one link's tip
+JOINT_PENALTIES = ("smoothness_penalty", "residual_penalty", "termination_penalty")
+LINK_PENALTIES = ("vibration_penalty", "vibration_hp_penalty", "residual_hp_penalty")
 
 
 def highpass_sections(cutoff_hz: Any, dt: float, name: str = "vibration_cutoff_hz") -> np.ndarray:
@@ -89,38 +94,57 @@ class ShapingTerms:
     def __init__(self, config: ResidualConfig, dt: float, scale: Any, num: int) -> None:
         self.config = c = config
         scale = np.asarray(scale, dtype=np.float64).reshape(-1)  # [N m] per joint
-        if scale.size != 1:
-            raise ValueError(f"the reward shaping's penalties are a one-joint residual's (FlexLinkResidual-v0); "
-                             f"this residual has {scale.size} joints: train it without them")  # fmt: skip
+        self.n_joints = scale.size
+        link_only = [k for k in LINK_PENALTIES if getattr(c, k) > 0.0]
+        if self.n_joints > 1 and link_only:
+            raise ValueError(f"the penalties {link_only} read the one link's tip (FlexLinkResidual-v0); this "
+                             f"residual has {self.n_joints} joints: of the penalties, it takes "
+                             f"{list(JOINT_PENALTIES)}")  # fmt: skip
         self.dt, self.scale, self.num = float(dt), float(scale[0]), int(num)
         self.hp_on = c.vibration_hp_penalty > 0.0
         self.rhp_on = c.residual_hp_penalty > 0.0
         self._hp = _Biquads(highpass_sections(c.vibration_cutoff_hz, self.dt), num)
         self._rhp = _Biquads(highpass_sections(c.residual_hp_cutoff_hz, self.dt, "residual_hp_cutoff_hz"), num)
         self.hp_start_step = int(round(c.vibration_hp_start / self.dt))
-        self.a_prev = np.zeros(num)
+        self.a_prev = np.zeros((num, self.n_joints))
         self.w0 = np.zeros(num)  # the reset's tip deflection: the high-pass starts at rest on it
         self.k = np.zeros(num, dtype=np.int64)  # env steps since the reset
 
     def reset(self, tip_deflection: np.ndarray, rows: Any = slice(None)) -> None:
+        """Restart ``rows`` at the reset's ``tip_deflection`` [m], (B,), or (B, n_links) on an arm (the first link's
+        kept, unread: no penalty of an arm reads a tip)."""
+        w = np.asarray(tip_deflection, dtype=np.float64)
         self.a_prev[rows] = 0.0
-        self.w0[rows] = tip_deflection
+        self.w0[rows] = w if w.ndim <= 1 else w[:, 0]
         self.k[rows] = 0
         self._hp.z[:, :, rows] = 0.0
         self._rhp.z[:, :, rows] = 0.0
 
     def shaped(self, reward: np.ndarray, a: Any, terminated: np.ndarray, info: dict[str, Any],
                rows: Any = slice(None)) -> np.ndarray:  # fmt: skip
-        """``reward`` (B,) of one decision of ``rows`` minus its penalties: ``a`` the actions (B,), ``terminated``
-        their flags, ``info`` the residual env's info of the decision (its ``hold_*`` traces, (B, P), and
-        ``env_steps``, (B,)). Each sum runs in time order and the terms are subtracted in a fixed order."""
+        """``reward`` (B,) of one decision of ``rows`` minus its penalties: ``a`` the actions (B,) or, on n joints,
+        (B, n), ``terminated`` their flags, ``info`` the residual env's info of the decision (its ``hold_*`` traces,
+        (B, P), and ``env_steps``, (B,)). Each sum runs in time order and the terms are subtracted in a fixed order;
+        on n joints the smoothness and residual penalties are summed over the joints."""
         c = self.config
-        a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1, self.n_joints), -1.0, 1.0)
+        smooth = _square(a - self.a_prev[rows]).sum(axis=1)
+        self.a_prev[rows] = a
+        shaped = np.asarray(reward, dtype=np.float64) - c.smoothness_penalty * smooth
+        shaped = shaped - c.residual_penalty * _square(a).sum(axis=1)
+        if self.n_joints == 1:
+            for term in self._trace_penalties(info, rows):  # subtracted one by one, in a fixed order
+                shaped = shaped - term
+        return shaped - np.where(terminated, c.termination_penalty, 0.0)
+
+    def _trace_penalties(self, info: dict[str, Any], rows: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The penalties on the held steps' traces of the one link's tip and residual (:data:`LINK_PENALTIES`)."""
+        c = self.config
         steps = np.asarray(info["env_steps"]).reshape(-1)
         rate = np.atleast_2d(info["hold_tip_deflection_rate"])
         w = np.atleast_2d(info["hold_tip_deflection"])
         r = np.atleast_2d(info["hold_tau_residual"])
-        vib, hp, rhp = np.zeros(a.size), np.zeros(a.size), np.zeros(a.size)
+        vib, hp, rhp = np.zeros(steps.size), np.zeros(steps.size), np.zeros(steps.size)
         k = self.k[rows]
         idx = np.arange(self.num)[rows]
         for j in range(int(steps.max(initial=0))):
@@ -134,17 +158,7 @@ class ShapingTerms:
                 r_hp = self._rhp.step(r[sel, j] / self.scale, idx[sel])
                 rhp[sel] += r_hp * r_hp
         self.k[rows] = k + steps
-        smooth = _square(a - self.a_prev[rows])
-        self.a_prev[rows] = a
-        return (
-            np.asarray(reward, dtype=np.float64)
-            - c.smoothness_penalty * smooth
-            - c.residual_penalty * _square(a)
-            - c.vibration_penalty * vib
-            - c.vibration_hp_penalty * hp
-            - c.residual_hp_penalty * rhp
-            - np.where(terminated, c.termination_penalty, 0.0)
-        )
+        return c.vibration_penalty * vib, c.vibration_hp_penalty * hp, c.residual_hp_penalty * rhp
 
 
 def _shaping_config(settings: dict[str, Any]) -> ResidualConfig:
@@ -169,7 +183,7 @@ class RewardShaping(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self.terms.reset(np.array([float(info.get("tip_deflection", 0.0))]))
+        self.terms.reset(np.asarray(info.get("tip_deflection", 0.0), dtype=np.float64).reshape(1, -1))
         return obs, info
 
     def step(self, action):

@@ -35,6 +35,28 @@ def test_the_arm_residual_acts_per_joint_and_zero_is_the_composite():
     np.testing.assert_allclose(info["tau_residual"], [f.scale[0], 0.0])
 
 
+def test_the_arm_residual_prices_its_correction_per_joint_and_refuses_the_tip_penalties():
+    """residual_penalty and smoothness_penalty on FlexArmResidual-v0 subtract c sum_j a_j^2 and c sum_j (a_j -
+    a_prev,j)^2 from the reward of the same steps; the penalties that read the one link's tip are refused (one
+    line)."""
+    plain = make_arm_residual_env(scenario="combined", randomize=True, duration=0.3)
+    priced = make_arm_residual_env(scenario="combined", randomize=True, duration=0.3, residual_penalty=20.0,
+                                   smoothness_penalty=5.0)  # fmt: skip
+    plain.reset(seed=3)
+    priced.reset(seed=3)
+    prev = np.zeros(2)
+    for a in ([-0.5, 0.2], [0.4, -1.0], [0.4, -1.0], [0.0, 0.7]):
+        a = np.array(a, np.float32)
+        got = plain.step(a)[1] - priced.step(a)[1]
+        want = 20.0 * np.sum(np.square(a.astype(np.float64))) + 5.0 * np.sum(np.square(a - prev))
+        assert got == pytest.approx(want, rel=1e-12) and want > 0.0
+        prev = a.astype(np.float64)
+    for key in ("vibration_penalty", "vibration_hp_penalty", "residual_hp_penalty"):
+        with pytest.raises(ValueError, match=f"the penalties \\['{key}'\\] read the one link's tip") as info:
+            make_arm_residual_env(**{key: 10.0})
+        assert "\n" not in str(info.value)
+
+
 def test_arm_features_read_the_named_layout():
     env = gym.make("FlexArm-v0")
     fields = observation_fields(env)

@@ -72,6 +72,14 @@ def test_arm_sub_envs_equal_the_single_arm_residual_env_across_truncations():
     assert worst <= 1e-6
 
 
+def test_arm_sub_envs_equal_the_single_arm_residual_env_with_the_joint_penalties():
+    """The penalties an arm takes (smoothness and residual, per joint; RewardShapingVector against RewardShaping)."""
+    kw = dict(scenario="combined", randomize=True, duration=0.137, smoothness_penalty=2.0, residual_penalty=1.0)
+    worst, counts = _compare(kw, n=2, decisions=30, env_id="FlexArmResidual-v0")
+    assert counts["truncated"] >= 4
+    assert worst <= 1e-6
+
+
 def test_sub_envs_equal_the_single_env_with_the_observation_lowpass_and_shaping():
     """The feature low-pass and every penalty (RewardShapingVector against RewardShaping), across terminations."""
     kw = dict(scenario="combined", randomize=True, max_tracking_error=0.2, scale=300.0, observation="errors",

@@ -276,7 +276,7 @@ def test_config_default_scale_is_the_wrappers_per_joint_fraction():
 
 
 def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchanged():
-    """The arm's section loads, with the one-link recipe's budget and SAC settings; the shaping penalties and the DOB
+    """The arm's section loads, with the one-link recipe's budget and SAC settings; the tip penalties and the DOB
     and adaptive bases are refused on the arm (one line naming the key), never dropped; the one-link section's config
     is that of the default env id."""
     from agents.config import ONE_LINK_SETTINGS
@@ -286,11 +286,14 @@ def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchan
     assert (arm.n_timesteps, arm.warmup_steps, arm.n_envs, dict(arm.hyperparams)) == (
         link.n_timesteps, link.warmup_steps, link.n_envs, dict(link.hyperparams))  # fmt: skip
     assert arm.env.base_disturbance_bandwidth is None and arm.env.shaped is False
-    for key, value in (("smoothness_penalty", 1.0), ("vibration_hp_penalty", 10.0), ("base_disturbance_bandwidth",
-                       100.0), ("base_adaptive", True)):  # fmt: skip
+    for key, value in (("vibration_penalty", 1.0), ("vibration_hp_penalty", 10.0), ("vibration_cutoff_hz", 2.0),
+                       ("base_disturbance_bandwidth", 100.0), ("base_adaptive", True)):  # fmt: skip
         assert key in ONE_LINK_SETTINGS
         with pytest.raises(ConfigError, match=f"'{key}' = .* one-link task .* not of FlexArmResidual-v0; drop it"):
             load_config("sac", env_id="FlexArmResidual-v0", overrides={"env": {key: value}})
+    priced = load_config("sac", env_id="FlexArmResidual-v0",
+                         overrides={"env": {"residual_penalty": 20.0, "smoothness_penalty": 20.0}})  # fmt: skip
+    assert priced.env.shaped and priced.env.residual_penalty == 20.0  # the per-joint penalties are the arm's too
     with pytest.raises(ConfigError, match="no section 'FlexArmResidual-v0'"):
         load_config("td3", env_id="FlexArmResidual-v0")
 
