@@ -20,8 +20,8 @@ from agents.residual import check_settings
 from baselines.protocol import Controller, restart_rows
 from flexarm_env.validate import check_observation
 
-__all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "ResidualPolicy", "base_name",
-           "residual_controller_factory"]  # fmt: skip
+__all__ = ["SHIPPED_ADAPTIVE_MODEL", "SHIPPED_ARM_MODEL", "SHIPPED_DOB_MODEL", "SHIPPED_MODEL", "SHIPPED_MODELS",
+           "ResidualPolicy", "base_name", "residual_controller_factory"]  # fmt: skip
 
 # the shipped residual SAC policy, in the safe format (agents/models/residual_sac_combined.txt tells its story)
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combined.json"
@@ -29,6 +29,13 @@ SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "residual_sac_combi
 SHIPPED_DOB_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_dob.json")
 # the residual on the adaptive composite + the observer (the strongest in the headline comparison)
 SHIPPED_ADAPTIVE_MODEL = SHIPPED_MODEL.with_name("residual_sac_combined_adaptive.json")
+# the residual on the two-link arm's composite (FlexArm-v0; agents/models/residual_sac_arm_combined.txt)
+SHIPPED_ARM_MODEL = SHIPPED_MODEL.with_name("residual_sac_arm_combined.json")
+# the shipped models by robot family (flexarm_env.robots) and base: ResidualPolicy.shipped picks from the env's robot
+SHIPPED_MODELS = {
+    "link": {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL, "adaptive_dob": SHIPPED_ADAPTIVE_MODEL},
+    "arm": {"composite": SHIPPED_ARM_MODEL},
+}
 
 
 def base_name(settings: dict[str, Any]) -> str:
@@ -119,15 +126,19 @@ class ResidualPolicy(Controller):
 
     @classmethod
     def shipped(cls, env: Any, base: str = "composite") -> ResidualPolicy:
-        """A residual SAC policy shipped in ``agents/models``, loaded through the safe path: ``base="composite"``
-        :data:`SHIPPED_MODEL` (on the paper's composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the
-        composite with the hub disturbance observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the
-        adaptive composite with it, the strongest), both trained with the vibration priced."""
-        models = {"composite": SHIPPED_MODEL, "composite_dob": SHIPPED_DOB_MODEL,
-                  "adaptive_dob": SHIPPED_ADAPTIVE_MODEL}  # fmt: skip
+        """A residual SAC policy shipped in ``agents/models`` for ``env``'s robot (:data:`SHIPPED_MODELS`), loaded
+        through the safe path. On ``FlexLink-v0``: ``base="composite"`` :data:`SHIPPED_MODEL` (on the paper's
+        composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the composite with the hub disturbance
+        observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the adaptive composite with it, the
+        strongest), both trained with the vibration priced. On ``FlexArm-v0`` (the two-link arm): ``"composite"``
+        :data:`SHIPPED_ARM_MODEL` (on the arm composite, one correction per joint). A base the robot has no model
+        for is a ``ValueError``; a robot of another number of joints or modes, an
+        :class:`agents.model_io.ModelLoadError`."""
+        robot = robot_record(env)["robot"]
+        models = SHIPPED_MODELS[robot]
         if base not in models:
-            raise ValueError(f"base must be one of {sorted(models)}, got {base!r}")
-        _check_one_link(env, "no two-link residual policy is shipped yet: the shipped ones are FlexLink-v0's")
+            raise ValueError(f"base must be one of {sorted(models)} for the shipped residuals of the {robot!r} robot, "
+                             f"got {base!r}")  # fmt: skip
         return cls.load(models[base], env)
 
     def __repr__(self) -> str:
@@ -231,12 +242,6 @@ def _check_robot(loaded: Any, env: Any) -> None:
                 f", {r['observation_layout']}" if r.get("observation_layout") else "")  # fmt: skip
 
         raise ModelLoadError(f"{loaded.source}: trained for {name(saved)}, this env is {name(here)}")
-
-
-def _check_one_link(env: Any, message: str) -> None:
-    n_joints = getattr(getattr(env, "unwrapped", env), "n_joints", 1)
-    if n_joints > 1:
-        raise ValueError(f"{message}; this env is an arm of {n_joints} joints")
 
 
 def residual_controller_factory(path: str | Path, best: bool = False, trust_pickle: bool = False):

@@ -82,6 +82,7 @@ from agents.features import robot_record
 from agents.files import FolderLock, WriteError, atomic_path, files_that_exist, is_scratch, write_json, write_text
 from agents.policy import (
     SHIPPED_ADAPTIVE_MODEL,
+    SHIPPED_ARM_MODEL,
     SHIPPED_DOB_MODEL,
     SHIPPED_MODEL,
     ResidualPolicy,
@@ -94,6 +95,7 @@ from flexarm_env.scenarios import TRAIN_SEEDS, VAL_SEEDS
 __all__ = [
     "RUN_ARTEFACTS",
     "SHIPPED_ADAPTIVE_MODEL",
+    "SHIPPED_ARM_MODEL",
     "SHIPPED_DOB_MODEL",
     "SHIPPED_MODEL",
     "ResidualPolicy",

@@ -91,12 +91,65 @@ def test_a_tiny_arm_training_run_writes_a_policy_that_loads_on_the_arm_only(tmp_
                    lambda e: ResidualPolicy.load(path, e), steps=25)  # fmt: skip
 
 
-def test_the_shipped_residual_policy_keeps_the_protocol():
+@pytest.mark.parametrize("env_id", ["FlexLink-v0", "FlexArm-v0"])
+def test_the_shipped_residual_policy_keeps_the_protocol(env_id):
     pytest.importorskip("stable_baselines3")
     from agents.policy import ResidualPolicy
 
-    check_protocol(lambda: gym.make("FlexLink-v0", scenario="combined", randomize=True), ResidualPolicy.shipped,
-                   steps=25)  # fmt: skip
+    check_protocol(lambda: gym.make(env_id, scenario="combined", randomize=True), ResidualPolicy.shipped, steps=25)
+
+
+def test_the_shipped_arm_residual_is_the_arm_s_and_refused_on_the_one_link_arm():
+    """ResidualPolicy.shipped picks the model of the env's robot: on FlexArm-v0 the two-link residual (one correction
+    per joint); the arm's file is refused on FlexLink-v0 and the one link's on FlexArm-v0, each in one line."""
+    pytest.importorskip("stable_baselines3")
+    from agents.model_io import ModelLoadError
+    from agents.policy import SHIPPED_ARM_MODEL, SHIPPED_MODEL, ResidualPolicy
+
+    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
+    pol = ResidualPolicy.shipped(arm)
+    assert pol.source == SHIPPED_ARM_MODEL and pol.n_joints == 2
+    np.testing.assert_allclose(pol.scale, 0.16 * np.asarray(arm.unwrapped.max_torque))
+    assert ResidualPolicy.shipped(gym.make("FlexLink-v0")).source == SHIPPED_MODEL
+    for path, env, why in ((SHIPPED_ARM_MODEL, gym.make("FlexLink-v0"), "trained for the 'arm' robot of 2 joint"),
+                           (SHIPPED_MODEL, arm, "trained for the 'link' robot of 1 joint")):  # fmt: skip
+        with pytest.raises(ModelLoadError, match=why) as info:
+            ResidualPolicy.load(path, env)
+        assert "\n" not in str(info.value)
+
+
+def test_the_shipped_arm_residual_tracks_a_test_arm_plant_better_than_the_composite():
+    """On the first headline TEST arm plant (randomised combined, the first 2.5 s) the shipped residual's tracking
+    error after 1 s is under half the arm composite's, without ending early."""
+    pytest.importorskip("stable_baselines3")
+    from agents.policy import ResidualPolicy
+    from baselines.evaluation import metrics, rollout
+    from flexarm_env import HEADLINE_TEST_SEEDS
+
+    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True, max_episode_steps=2500)  # 2.5 s of 1 ms
+    seed = HEADLINE_TEST_SEEDS[0]
+    res = rollout(arm, ResidualPolicy.shipped(arm), seed=seed)
+    base = rollout(arm, CompositeController.for_env(arm), seed=seed)
+    assert not res["terminated"] and not base["terminated"]
+    e_res, e_base = (metrics(t)["rms_tracking_error_after_1s"] for t in (res, base))
+    assert e_res < 0.5 * e_base, (e_res, e_base)
+
+
+def test_the_shipped_arm_model_card_names_the_robot_the_command_and_the_commit():
+    import json
+    import re
+
+    from agents.policy import SHIPPED_ARM_MODEL
+
+    card = SHIPPED_ARM_MODEL.with_suffix(".txt").read_text()
+    assert "FlexArm-v0" in card and "flexarm train --env FlexArm-v0 --seed 0" in card
+    commit = re.search(r"at commit ([0-9a-f]{40})", card)
+    assert commit, "the card names the commit it was trained at"
+    for figure in ("VAL", "TEST", "early", "nominal", "vibration"):
+        assert figure in card
+    saved = json.loads(SHIPPED_ARM_MODEL.read_text())
+    assert saved["robot"]["robot"] == "arm" and saved["train_config"]["seed"] == 0
+    assert saved["weights"] == SHIPPED_ARM_MODEL.with_suffix(".pt").name
 
 
 @pytest.mark.slow  # about 50 s on the 2-core machine at a load of 5

@@ -297,7 +297,7 @@ def test_any_value_the_library_refuses_is_one_line(tmp_path, capsys, monkeypatch
     assert line == "flexarm warmup: error: LinkParams.length must be finite and >= 1e-09 and <= 1e+09 [m], got 1e+308"
 
 
-def test_the_residual_policy_names_itself_and_refuses_an_arm():
+def test_the_residual_policy_names_itself_and_refuses_a_base_the_arm_has_no_model_for():
     pytest.importorskip("stable_baselines3")
 
     import flexarm
@@ -314,6 +314,7 @@ def test_the_residual_policy_names_itself_and_refuses_an_arm():
     ):
         assert part in text, text
     assert str(pol) == text
-    with pytest.raises(ValueError, match="no two-link residual policy is shipped yet") as info:
-        flexarm.ResidualPolicy.shipped(gym.make("FlexArm-v0"))
+    arm_bases = "base must be one of \\['composite'\\] for the shipped residuals of the 'arm' robot, got 'adaptive_dob'"
+    with pytest.raises(ValueError, match=arm_bases) as info:
+        flexarm.ResidualPolicy.shipped(gym.make("FlexArm-v0"), base="adaptive_dob")
     assert "\n" not in str(info.value)
