@@ -21,7 +21,8 @@ base (read from each run's saved settings).
 On the two-link arm (``env="FlexArm-v0"``, ``flexarm compare --env FlexArm-v0``): the cases are :data:`ARM_CASES`
 (the randomised ``combined`` arm test plants and the nominal arm, on the arm's default reference), the default rows
 the competitors that run on an arm (``baselines.competitors``' ``arms``), no ILC (the one link's), and the runs must
-be arm policies (``flexarm train --env FlexArm-v0``).
+be arm policies (``flexarm train --env FlexArm-v0``); the vibration is the end effector's
+(:data:`VIBRATION_DEFINITIONS`).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from baselines.competitors import BASELINE
 __all__ = [
     "ARM_CASES",
     "CASES",
+    "VIBRATION_DEFINITIONS",
     "default_competitors",
     "evaluate_cases",
     "headline_seeds",
@@ -83,6 +85,12 @@ ARM_CASES: dict[str, tuple[dict[str, Any], str]] = {
                 "two-link arm (FlexArm-v0): nominal plant, its default reference"),
 }  # fmt: skip
 ROBOT_CASES = {DEFAULT_ROBOT_ENV: CASES, "FlexArm-v0": ARM_CASES}  # flexarm compare --env: its cases
+# what vibration_rms measures on each robot (baselines.evaluation.metrics), for the report
+VIBRATION_DEFINITIONS = {
+    DEFAULT_ROBOT_ENV: "RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s",
+    "FlexArm-v0": "RMS of the end effector's deflection from the rigid arm's end effector, high-passed at half the "
+                  "arm's first free-joint frequency (0.71 Hz for the default arm), for t >= 0.5 s",
+}  # fmt: skip
 
 
 def robot_cases(env: str) -> dict[str, tuple[dict[str, Any], str]]:
@@ -331,15 +339,16 @@ def _plants_line(seeds: list[int] | None) -> str:
 
 
 def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None = None,
-                    seeds: list[int] | None = None) -> str:  # fmt: skip
+                    seeds: list[int] | None = None, env: str = DEFAULT_ROBOT_ENV) -> str:  # fmt: skip
     """The headline table (every row, with the nominal plant's cut per run) and the generalisation table; ``seeds``
-    are the test plants the summary ran on (named in the report's first line)."""
+    are the test plants the summary ran on (named in the report's first line); ``env`` the robot (what its
+    vibration is, :data:`VIBRATION_DEFINITIONS`)."""
     from baselines.stats import CUT_DEFINITION
 
     descriptions = {k: v[1] for k, v in CASES.items()} if descriptions is None else descriptions
     metrics_note = (
-        "Tracking = RMS error for t >= 1 s, vibration = RMS of the tip deflection high-passed at 3 Hz for "
-        f"t >= 0.5 s; {CUT_DEFINITION}; the vibration ratio is mean(vibration) / the composite's."
+        f"Tracking = RMS error for t >= 1 s, vibration = {VIBRATION_DEFINITIONS[env]}; {CUT_DEFINITION}; the "
+        "vibration ratio is mean(vibration) / the composite's."
     )
     lines = [_plants_line(seeds), "", metrics_note, ""]
     main = HEADLINE if HEADLINE in summary else next(iter(summary))
@@ -573,6 +582,6 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
     with open(out / "results.json", "w") as f:
         json.dump({"summary": summary, "per_plant": results, "runs": runs, "scratch_runs": scratch_runs}, f, indent=1)
     text = report_markdown(summary, {k: v[1] for k, v in cases.items()},
-                           seeds=headline_seeds(test_plants))  # fmt: skip
+                           seeds=headline_seeds(test_plants), env=env)  # fmt: skip
     (out / "report.md").write_text("# Residual RL against classical competitors\n\n" + text + "\n![](tradeoff.png)\n")
     return summary

@@ -220,7 +220,9 @@ def test_cli_compare_on_the_arm(tmp_path, capsys):
     assert rows["pd"]["tracking_rms_mean"] != rows["composite"]["tracking_rms_mean"]  # two controllers, one plant
     assert sorted(summary["nominal"]) == sorted(rows) and rows["composite"]["plants"] == 1
     assert summary["nominal"]["composite"]["terminated_rate"] == rows["composite"]["terminated_rate"] == 0.0
-    assert "FlexArm-v0" in (out / "report.md").read_text() and (out / "torques.png").is_file()
+    report = (out / "report.md").read_text()
+    assert "FlexArm-v0" in report and (out / "torques.png").is_file()
+    assert "vibration = RMS of the end effector's deflection" in report and "tip deflection" not in report
     capsys.readouterr()
     link_model = "agents/models/residual_sac_combined.json"
     for bad, why in (
