@@ -1,11 +1,12 @@
-"""A trained residual (or from-scratch) policy as a controller on plain ``FlexLink-v0`` observations.
+"""A trained residual (or from-scratch) policy as a controller on plain ``FlexLink-v0`` or ``FlexArm-v0`` observations.
 
 :class:`ResidualPolicy` runs a saved model (:mod:`agents.model_io`) through the residual env's own features
-(:class:`agents.features.ResidualFeatures`), so that what was trained on ``FlexLinkResidual-v0`` runs on the plain
-env, one env or a batch, with the Stable-Baselines3 ``predict`` interface. :func:`residual_controller_factory` gives
-the factory that :mod:`baselines.robustness` and ``flexarm evaluate --controller residual`` take. The shipped models
-(:data:`SHIPPED_MODEL` and the two others) load through the safe path. Nothing here imports torch or
-stable-baselines3 at module level: loading a model does.
+(:class:`agents.features.ResidualFeatures`), so that what was trained on ``FlexLinkResidual-v0`` (or
+``FlexArmResidual-v0``) runs on the plain env, one env or a batch, with the Stable-Baselines3 ``predict`` interface.
+:func:`residual_controller_factory` gives the factory that :mod:`baselines.robustness` and ``flexarm evaluate
+--controller residual`` take. The shipped models (:data:`SHIPPED_MODELS`: three for the one-link arm, one for the
+two-link arm) load through the safe path. Nothing here imports torch or stable-baselines3 at module level: loading a
+model does.
 """
 
 from __future__ import annotations
