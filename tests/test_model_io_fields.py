@@ -90,5 +90,11 @@ def test_an_oversized_config_is_not_parsed(policy):
 
 
 def test_the_shipped_models_pass():
-    for path in sorted(SHIPPED_MODEL.parent.glob("*.json")):
-        assert load_policy(path).residual["scale"] == 80.0
+    """Every shipped file loads through the checks: the one-link residuals with their 80 N m scale, the two-link one
+    with the per-joint default (None: 0.16 of each joint's limit), each under its robot."""
+    scales = {"link": 80.0, "arm": None}
+    paths = sorted(SHIPPED_MODEL.parent.glob("*.json"))
+    assert {load_policy(p).robot["robot"] for p in paths} == set(scales)
+    for path in paths:
+        loaded = load_policy(path)
+        assert loaded.residual["scale"] == scales[loaded.robot["robot"]], path.name
