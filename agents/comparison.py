@@ -42,6 +42,7 @@ from baselines.competitors import BASELINE
 __all__ = [
     "ARM_CASES",
     "CASES",
+    "TRADEOFF_AXES",
     "VIBRATION_DEFINITIONS",
     "default_competitors",
     "evaluate_cases",
@@ -90,6 +91,12 @@ VIBRATION_DEFINITIONS = {
     DEFAULT_ROBOT_ENV: "RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s",
     "FlexArm-v0": "RMS of the end effector's deflection from the rigid arm's end effector, high-passed at half the "
                   "arm's first free-joint frequency (0.71 Hz for the default arm), for t >= 0.5 s",
+}  # fmt: skip
+# the trade-off figure's vibration axis on each robot: its label, and the range of ratios it draws (beyond it a point
+# sits on the border, labelled): the arm's residuals and competitors spread over a wider range than the one link's
+TRADEOFF_AXES = {
+    DEFAULT_ROBOT_ENV: ("vibration / composite's (RMS above 3 Hz)", (0.9, 1.9)),
+    "FlexArm-v0": ("vibration / composite's (end-effector deflection RMS above 0.71 Hz)", (0.3, 5.0)),
 }  # fmt: skip
 
 
@@ -390,11 +397,14 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
     return "\n".join(lines) + "\n"
 
 
-def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float] = (0.9, 1.9),
-                    ylim: tuple[float, float] = (-30.0, 80.0)) -> Any:  # fmt: skip
+def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float] | None = None,
+                    ylim: tuple[float, float] = (-30.0, 80.0), env: str = DEFAULT_ROBOT_ENV) -> Any:  # fmt: skip
     """Cut against vibration ratio, one panel per randomised case: classical rows as squares (the oracle hollow),
     learned rows as one small dot per run and a large one for their mean. Points beyond ``xlim``/``ylim`` are drawn
-    on the border as triangles and labelled with their values, so that one diverged run does not squash the plane."""
+    on the border as triangles and labelled with their values, so that one diverged run does not squash the plane.
+    The vibration axis is the robot's (``env``, :data:`TRADEOFF_AXES`: its label, and ``xlim`` unless given)."""
+    xlabel, default_xlim = TRADEOFF_AXES[env]
+    xlim = default_xlim if xlim is None else xlim
     import matplotlib
 
     matplotlib.use("Agg")
@@ -435,7 +445,7 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
         ax.axvline(1.0, color="k", lw=0.6)
         ax.set_xlim(xlim[0] - 0.02, xlim[1] + 0.02)
         ax.set_ylim(ylim[0] - 3, ylim[1] + 3)
-        ax.set_xlabel("vibration / composite's (RMS above 3 Hz)")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel("tracking cut vs composite [%]")
         ax.set_title(case)
         ax.grid(alpha=0.3)
@@ -574,7 +584,7 @@ def make_report(runs: list[str], scratch_runs: list[str], out: Any, *, test_plan
                              cases=cases, trust_pickle=trust_pickle, backend=backend, address=address,
                              competitors=competitors, progress=progress)  # fmt: skip
     summary = summarise(results)
-    tradeoff_figure(summary, out / "tradeoff.png")
+    tradeoff_figure(summary, out / "tradeoff.png", env=env)
     if runs or scratch_runs:
         learning_curves(runs, scratch_runs, out / "learning_curves.png")
     if runs:

@@ -189,3 +189,20 @@ def test_the_comparison_figure_with_every_row(tmp_path):
     assert (tmp_path / "t.png").is_file() and not overlapping_tick_labels(fig)
     legend = fig.legends[0]
     assert [t.get_text() for t in legend.texts] == names and math.ceil(len(names) / 5) == 3
+
+
+def test_the_tradeoff_figure_takes_the_robots_vibration_axis(tmp_path):
+    """On the arm the vibration axis names the end effector's deflection and spans the arm's wider ratios: a run at
+    4.5x is drawn where it is, not on the border."""
+    from agents.comparison import tradeoff_figure
+
+    row = {"runs": 2, "cut_mean": 0.4, "vibration_ratio": 2.5, "per_run_cut": [0.3, 0.5],
+           "per_run_vibration_ratio": [0.5, 4.5]}  # fmt: skip
+    summary = {"combined_random": {"composite": {**row, "runs": 1, "vibration_ratio": 1.0, "cut_mean": 0.0},
+                                   "residual[composite]": row}, "nominal": {}}  # fmt: skip
+    arm = tradeoff_figure(summary, tmp_path / "arm.png", env="FlexArm-v0").axes[0]
+    link = tradeoff_figure(summary, tmp_path / "link.png").axes[0]
+    assert "end-effector" in arm.get_xlabel() and "3 Hz" in link.get_xlabel()
+    assert arm.get_xlim()[0] < 0.5 and arm.get_xlim()[1] > 4.5 and link.get_xlim()[1] < 2.0
+    xs = sorted(float(x) for c in arm.collections for x in c.get_offsets()[:, 0])
+    assert xs[-1] == 4.5 and xs[0] == 0.5  # inside the plane: at their own ratios
