@@ -38,6 +38,7 @@ __all__ = [
     "OBSERVATIONS",
     "OBS_CLIP",
     "DEFAULT_SCALE_FRACTION",
+    "residual_scale",
     "TAU_BASE_FRACTION",
     "FeatureLowpass",
     "ResidualConfig",
@@ -66,6 +67,15 @@ TIP_ACCELERATION_SCALE = 50.0  # [m/s^2] the accelerometer's (about 1.7x its RMS
 
 # the groups of ResidualConfig's fields: who reads them
 POLICY, EPISODE, PLANTS, SHAPING = "policy", "episode", "plants", "shaping"
+
+
+def residual_scale(scale: float | None, max_torque: Any, with_base: bool = True) -> np.ndarray:
+    """The residual's torque of ``a = 1`` per joint [N m]: ``scale`` on every joint, or for None
+    :data:`DEFAULT_SCALE_FRACTION` of each joint's ``max_torque`` [N m] (all of it without a base)."""
+    limit = np.asarray(max_torque, dtype=np.float64).reshape(-1)
+    if scale is not None:
+        return np.full(limit.size, float(scale))
+    return (DEFAULT_SCALE_FRACTION if with_base else 1.0) * limit
 
 
 def _setting(default: Any, group: str) -> Any:
@@ -381,9 +391,7 @@ class ResidualFeatures(Memory):
         self.n_joints = nj = int(getattr(u, "n_joints", 1))
         self.max_torque = np.broadcast_to(np.asarray(u.max_torque, dtype=np.float64), (nj,)).copy()  # [N m]
         self.n_modes = u.n_modes
-        # [N m] per joint: the torque of a = 1
-        fraction = 1.0 if base is None else DEFAULT_SCALE_FRACTION
-        self.scale = np.full(nj, config.scale) if config.scale is not None else fraction * self.max_torque
+        self.scale = residual_scale(config.scale, self.max_torque, base is not None)  # [N m] per joint: a = 1
         self.tau_base_scale = TAU_BASE_FRACTION * self.max_torque  # [N m] per joint
         self.decision_period = config.decision_period
         self.include_tau_base = config.include_tau_base and base is not None

@@ -316,7 +316,7 @@ class FlexLinkResidualVectorEnv(VectorEnv):
             act[rows] = f.command(rows)
             tau_total[rows] = act[rows].astype(np.float64) * self.max_torque
             _trace(trace, "tau_residual", rows, j, P, self._joints(f.r))
-            act[~active] = 0.0  # the sub-envs whose hold ended: held still by the inner env or reset next decision
+            # the rows whose hold ended have ended in the inner env too: it holds them still, ignoring their actions
             obs, reward, term, _, info = self.venv.step(act)
             total[rows] += reward[rows]
             _trace(trace, "tip_deflection", rows, j, P, info["tip_deflection"])

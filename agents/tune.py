@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import DEFAULT_ROBOT_ENV, ONE_LINK_SETTINGS, ROBOT_ENVS, ConfigError
-from agents.features import DEFAULT_SCALE_FRACTION
+from agents.features import residual_scale
 from agents.train import val_score
 from flexarm_env.arm_env import DEFAULT_ARM_MAX_TORQUE
 from flexarm_env.task import DEFAULT_MAX_TORQUE
@@ -152,7 +152,7 @@ def default_params(
     for name, (where, *_) in search_space(env).items():
         value = getattr(cfg.env, name) if where == "env" else cfg.hyperparams.get(name, sb3.get(name))
         if name == "scale" and value is None:
-            value = DEFAULT_SCALE_FRACTION * JOINT_TORQUE_LIMITS[env]
+            value = float(residual_scale(None, JOINT_TORQUE_LIMITS[env])[0])
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             out[name] = float(value)
     return out
