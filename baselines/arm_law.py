@@ -24,7 +24,8 @@ with ``e = theta_d - theta``, the slow modes ``a`` and the fast modes ``b`` of a
 
 :class:`LawSchedule` evaluates ``M`` and ``h`` for a batch of observations: tabulated over the elbow angle for two
 joints (the bias forces as their coefficients of the joint rates' products and of gravity's ``cos theta_1``,
-``sin theta_1``, exact for the slow model), or solved at each row's configuration.
+``sin theta_1``, exact for the slow model), or solved at each row's configuration. :func:`law_torques`, compiled,
+assembles ``u`` from the observation and applies ``M``: the one implementation of the law at run time, for either.
 """
 
 from __future__ import annotations
@@ -46,9 +47,10 @@ from baselines.singular_perturbation import (
     split_blocks,
 )
 from flexarm_env.dynamics import mass_matrix_of
+from flexarm_env.kernels import _jit
 from flexarm_env.validate import check_int
 
-__all__ = ["LawDesign", "LawSchedule", "arm_law_matrix", "law_signals"]
+__all__ = ["LawDesign", "LawSchedule", "arm_law_matrix", "law_signals", "law_torques"]
 
 
 class LawDesign(NamedTuple):
@@ -77,6 +79,60 @@ def law_signals(n_joints: int, split: ModeSplit, n_dof: int) -> dict[str, slice]
     for name, n in sizes:
         out[name] = slice(start, start + n)
         start += n
+    return out
+
+
+@_jit()
+def law_torques(terms, m_col, r_col, h, obs, jerk, cols, consts):  # pragma: no cover (compiled)
+    """``[tau_s; tau_f] = M u`` (B, 2 n_joints) [N m] of a batch: the signals ``u`` (module docstring) assembled
+    from the observation, then the product with the law's matrix.
+
+    ``terms`` (B, W) holds each row's ``M`` (2 n_joints, n_u) flattened from column ``m_col`` and the slow modes'
+    ``R_a = -K_a^-1 D_at`` (n_a, n_joints) from ``r_col`` (:meth:`LawSchedule.evaluate`); ``h`` (B, n_dof) the bias
+    forces; ``obs`` (B, n_obs) the observation as the slow loop reads it; ``jerk`` (B, n_joints) the reference's
+    ``theta_d_ddd`` [rad/s^3]. ``cols`` (int): n_u and n_a; the observation column of each of the n_u signals (-1:
+    computed); the first signal column of ``q_a_ref``, ``q_a_ref_dot``, ``theta_d_ddd``, ``h`` and ``u_r``; the
+    observation's first column of ``e``, ``e_dot`` and ``theta_d_dd``; the slow modes' entries of ``h``. ``consts``:
+    1 if the robust term acts (else 0), its ``lam``, ``rho^2``, ``rho`` and ``epsilon``, then each slow mode's reach
+    ``c`` [m] and stiffness ``K_a`` [N/m per kg].
+
+    The computed signals: the robust term of eq. 17 with the stabilising sign, ``rho^2 s / (rho |s| + epsilon)``,
+    ``s = e_dot + lam e``; the slow modes' reference deflection ``c tanh(q_qs / c)`` with
+    ``q_qs = R_a theta_d_dd - h_a / K_a`` (their quasi-steady deflection along the reference, held within each
+    link's reach, where a move too fast for the slow model would ask for more) and its rate
+    ``(1 - tanh^2) R_a theta_d_ddd``."""
+    B, nj = jerk.shape
+    n_out, n_u, na = 2 * nj, cols[0], cols[1]
+    gather, k = cols[2 : 2 + n_u], 2 + n_u
+    s_qref, s_qref_dot, s_jerk, s_h, s_ur = cols[k], cols[k + 1], cols[k + 2], cols[k + 3], cols[k + 4]
+    o_e, o_edot, o_ddot, h_slow = cols[k + 5], cols[k + 6], cols[k + 7], cols[k + 8 :]
+    robust, lam, rho_sq, rho, eps = consts[0], consts[1], consts[2], consts[3], consts[4]
+    out = np.empty((B, n_out))
+    u = np.zeros(n_u)
+    for b in range(B):
+        for i in range(n_u):
+            if gather[i] >= 0:
+                u[i] = obs[b, gather[i]]
+        for j in range(nj):
+            u[s_jerk + j] = jerk[b, j]
+            sv = obs[b, o_edot + j] + lam * obs[b, o_e + j]
+            u[s_ur + j] = rho_sq * sv / (rho * abs(sv) + eps) if robust != 0.0 else 0.0
+        for i in range(h.shape[1]):
+            u[s_h + i] = h[b, i]
+        for a in range(na):
+            along, rate = 0.0, 0.0
+            for j in range(nj):
+                along += terms[b, r_col + a * nj + j] * obs[b, o_ddot + j]
+                rate += terms[b, r_col + a * nj + j] * u[s_jerk + j]
+            c = consts[5 + a]
+            t = np.tanh((along - h[b, h_slow[a]] / consts[5 + na + a]) / c)
+            u[s_qref + a] = c * t
+            u[s_qref_dot + a] = (1.0 - t * t) * rate
+        for r in range(n_out):
+            acc = 0.0
+            for i in range(n_u):
+                acc += terms[b, m_col + r * n_u + i] * u[i]
+            out[b, r] = acc
     return out
 
 
@@ -238,22 +294,30 @@ class LawSchedule:
             ]
         )
 
-    def evaluate(self, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``M`` (B, 2 n_joints, n_u), ``h`` (B, n_dof) and :meth:`reference_matrix` (B, n_a, n_joints) at the joint
-        angles and rates (B, n_joints)."""
+    def evaluate(self, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The law's terms at the joint angles and rates (B, n_joints): ``terms`` (B, W), each row's ``M``
+        (2 n_joints, n_u) and :meth:`reference_matrix` (n_a, n_joints) flattened from the columns
+        :attr:`terms_columns` (:func:`law_torques` reads them there), and the bias forces ``h`` (B, n_dof)."""
         if self.kind == "solve":
             _, h = slow_terms(self.model, theta, theta_dot)
-            M = np.stack([self.matrix(row) for row in theta])
-            return M, h, np.stack([self.reference_matrix(self.blocks(row)) for row in theta])
-        nj, nd = self._nj, self._nd
+            terms = [np.concatenate([self.matrix(row).ravel(), self.reference_matrix(self.blocks(row)).ravel()])
+                     for row in theta]  # fmt: skip
+            return np.stack(terms), h
         row = self._table_rows(theta)
-        B, (c_m, c_h, c_g, c_r) = theta.shape[0], self._columns
+        B, (_, c_h, c_g, _) = theta.shape[0], self._columns
         products = theta_dot[:, self._rate_j] * theta_dot[:, self._rate_k]
-        h = (row[:, c_h].reshape(B, nd, -1) @ products[:, :, None])[:, :, 0]
+        h = (row[:, c_h].reshape(B, self._nd, -1) @ products[:, :, None])[:, :, 0]
         if self._gravity:
-            g = row[:, c_g].reshape(B, 2, nd)
+            g = row[:, c_g].reshape(B, 2, self._nd)
             h += np.cos(theta[:, :1]) * g[:, 0] + np.sin(theta[:, :1]) * g[:, 1]
-        return row[:, c_m].reshape(B, 2 * nj, -1), h, row[:, c_r].reshape(B, -1, nj)
+        return row, h
+
+    @property
+    def terms_columns(self) -> tuple[int, int]:
+        """The first columns of ``M`` and of :meth:`reference_matrix` in :meth:`evaluate`'s ``terms``."""
+        if self.kind == "solve":
+            return 0, 2 * self._nj * self.n_signals
+        return self._columns[0].start, self._columns[3].start
 
     def _table_rows(self, theta: np.ndarray) -> np.ndarray:
         """The table's rows (B, columns) at the joint angles ``theta`` (B, n_joints): interpolated linearly in

@@ -53,7 +53,7 @@ from typing import Any, Literal
 import numpy as np
 import scipy.linalg
 
-from baselines.arm_law import LawSchedule, law_signals
+from baselines.arm_law import LawSchedule, law_signals, law_torques
 from baselines.protocol import Controller
 from baselines.singular_perturbation import (
     ModeSplit,
@@ -284,7 +284,7 @@ def default_fast_design(model: Any, weights: tuple | None = None) -> FastDesign:
 ARM_SLOW_MODE_REACH = 0.2
 """The largest deflection the slow law asks of a slow mode, as a fraction of its link's length at the tip (the slow
 modes' reference is the quasi-steady deflection along the reference, held within it:
-:meth:`CompositeController.slow_mode_reference`)."""
+:func:`baselines.arm_law.law_torques`)."""
 ARM_FAST_WEIGHTS = (0.578, 0.0231, 1.0)
 """(q_potential, q_kinetic, r) of an arm's fast LQR (:func:`default_fast_design`), chosen on the nominal arm and the
 VAL arm plants (``docs/two_link.md``)."""
@@ -926,21 +926,42 @@ class CompositeController(ComputedTorqueController):
         reach = [ARM_SLOW_MODE_REACH * link.params.length / abs(link.phi_tip[i])
                  for link in self.model.links for i in range(link.n_modes)]  # fmt: skip
         self.slow_mode_reach = np.array(reach)[self.split.slow]
+        self._law_cols, self._law_consts = self._law_kernel_inputs()
+
+    def _law_kernel_inputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~baselines.arm_law.law_torques`' ``cols`` and ``consts``: where each signal of ``u`` comes from
+        (the observation's columns of e, e_dot and the modes, :func:`~baselines.arm_law.law_signals`), and eq. 17's
+        constants and each slow mode's :attr:`slow_mode_reach` and stiffness."""
+        sig, s = self.signals, self.obs_slices
+        gather = np.full(max(c.stop for c in sig.values()), -1, dtype=np.int64)
+        for name, start in (
+            ("e", s["e"].start),
+            ("e_dot", s["e_dot"].start),
+            ("theta_d_ddot", s["theta_ref_ddot"].start),
+        ):
+            gather[sig[name]] = start + np.arange(self.n_joints)
+        for name, channel, modes in (("q_a", "q", self._a_cols), ("q_a_dot", "q_dot", self._a_cols),
+                                     ("q_b", "q", self._b_cols), ("q_b_dot", "q_dot", self._b_cols)):  # fmt: skip
+            gather[sig[name]] = s[channel].start + modes
+        starts = [sig[n].start for n in ("q_a_ref", "q_a_ref_dot", "theta_d_dddot", "h", "u_r")]
+        observed = [s["e"].start, s["e_dot"].start, s["theta_ref_ddot"].start]
+        h_slow = self.split.slow + self.n_joints
+        cols = np.concatenate([[gather.size, h_slow.size], gather, starts, observed, h_slow]).astype(np.int64)
+        g = self.gains
+        robust = (1.0, g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else (0.0, 0.0, 0.0, 1.0, 1.0)
+        consts = np.concatenate([robust, self.slow_mode_reach, self.schedule.K_a]).astype(np.float64)
+        return cols, consts
 
     def _init_arm_columns(self) -> None:
         """What an arm's law reads at every call, found once: the observation's columns of its modes and observed
         signals (:func:`~baselines.arm_law.law_signals`: e and e_dot, [q_a, q_a_dot], [q_b, q_b_dot]), the slow
         modes' entries of the bias forces, and eq. 17's constants."""
         self._a_cols, self._b_cols = self._q_index[self.split.slow], self._q_index[self.split.fast]
-        slow = self.split.slow + self.n_joints
-        contiguous = slow.size and np.array_equal(slow, np.arange(slow[0], slow[0] + slow.size))
-        self._h_slow = slice(int(slow[0]), int(slow[-1]) + 1) if contiguous else slow  # a view where it can be
-        g = self.gains
-        self._robust = (g.lam, g.rho**2, g.rho, g.epsilon) if g.robust else None
         s = self.obs_slices
-        self._obs_errors = slice(s["e"].start, s["e_dot"].stop)
-        self._obs_slow, self._obs_fast = (np.concatenate([s["q"].start + c, s["q_dot"].start + c])
-                                          for c in (self._a_cols, self._b_cols))  # fmt: skip
+        # the columns slope_rate_correction filters (e_dot, the slow modes' rates) and its map onto them
+        e_dot = np.arange(s["e_dot"].start, s["e_dot"].stop)
+        self._filtered_cols = np.concatenate([e_dot, s["q_dot"].start + self._a_cols])
+        self._slope_rates = self._slope_rate_matrix()
 
     @classmethod
     def for_env(
@@ -997,7 +1018,7 @@ class CompositeController(ComputedTorqueController):
         """``tau_f = -K_q (q - q_s) - K_qdot (q_dot - q_dot_s)`` (eq. 19 in physical coordinates) on the design
         model's modes, with ``q_s`` of :func:`slow_manifold` (gravity's sag included when the model has gravity);
         ``q_dot_s = None`` is the paper's law (``q_dot_s`` taken as 0). The one-link arm's (an arm's law is
-        :meth:`law_inputs` through its schedule's matrix)."""
+        :func:`~baselines.arm_law.law_torques` with its schedule's matrix)."""
         n = self.model.n_modes
         if self._manifold_has_rate_terms:
             q_s = slow_manifold(self.model, parts["theta_dot"], tau_s, parts["theta"])[1]
@@ -1008,36 +1029,6 @@ class CompositeController(ComputedTorqueController):
             q_s = tau_s[:, None] * self._G
         q_dot = parts["q_dot"][:, :n] if q_dot_s is None else parts["q_dot"][:, :n] - q_dot_s
         return -((parts["q"][:, :n] - q_s) @ self.K_q) - q_dot @ self.K_qdot
-
-    def law_inputs(self, obs: np.ndarray, parts: dict[str, np.ndarray], h: np.ndarray, R_a: np.ndarray) -> np.ndarray:
-        """An arm's signals ``u`` (B, n_u) of the law's matrix (:func:`baselines.arm_law.law_signals`) from the
-        observation ``obs`` as the slow loop reads it (its rates filtered, :meth:`slope_rate_correction`) and its
-        channels ``parts``: the errors, the slow modes and their reference (:meth:`slow_mode_reference`), the
-        reference's acceleration and jerk (:meth:`reference_jerk`), the bias forces ``h``, the fast modes and the
-        robust term of eq. 17 (with the stabilising sign)."""
-        e = parts["e"]
-        if self._robust is not None:
-            lam, rho_sq, rho, epsilon = self._robust
-            sv = parts["e_dot"] + lam * e
-            u_r = rho_sq * sv / (rho * np.abs(sv) + epsilon)
-        else:
-            u_r = np.zeros_like(e)
-        jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(e)
-        q_ref, q_ref_dot = self.slow_mode_reference(parts["theta_d_ddot"], jerk, h, R_a)
-        return np.concatenate([obs[:, self._obs_errors], obs[:, self._obs_slow], q_ref, q_ref_dot,
-                               parts["theta_d_ddot"], jerk, h, obs[:, self._obs_fast], u_r], axis=1)  # fmt: skip
-
-    def slow_mode_reference(self, theta_d_ddot: np.ndarray, jerk: np.ndarray, h: np.ndarray,
-                            R_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """The slow modes' reference deflection and rate (B, n_a) [m, m/s]: their quasi-steady deflection along the
-        reference, ``q_qs = -K_a^-1 (D_at theta_d_dd + h_a)`` (``R_a = -K_a^-1 D_at``), and its rate along the
-        reference's jerk, held by ``c tanh(q_qs / c)`` within :attr:`slow_mode_reach` ``c``: the deflection a slow
-        mode is asked for stays in its link's reach, where a move too fast for the slow model would ask for more."""
-        a = self._h_slow
-        q_qs = (R_a @ theta_d_ddot[:, :, None])[:, :, 0] - h[:, a] / self.schedule.K_a
-        c = self.slow_mode_reach
-        t = np.tanh(q_qs / c)
-        return c * t, (1.0 - t * t) * (R_a @ jerk[:, :, None])[:, :, 0]
 
     def slope_rate_correction(self, parts: dict[str, np.ndarray]) -> np.ndarray:
         """The fast part (B, n_joints + n_a) [rad/s, m/s] of the slow loop's rates: each joint's previous link's
@@ -1052,32 +1043,38 @@ class CompositeController(ComputedTorqueController):
         slow loop sees the joint's rate plus the slope rate's fast part (in which that mode cancels) and the slow
         modes' rates less their fast part; the slow parts (the bending that follows the motion) stay. The ablation
         (:class:`ComputedTorqueController`) keeps the joint's own rate."""
-        start = 0
-        slope = np.zeros_like(parts["e_dot"])
-        for i, link in enumerate(self.model.links[:-1]):
-            slope[:, i + 1] = parts["q_dot"][:, self._q_index[start : start + link.n_modes]] @ link.slope_tip
-            start += link.n_modes
-        rate = np.hstack([slope, parts["q_dot"][:, self._a_cols]])
-        a = 1.0 / (1.0 + self.slope_rate_cutoff * self.dt)
+        rate = parts["q_dot"] @ self._slope_rates  # [slope rates, slow modes' rates], fresh arrays both
         mem = self._slope_memory
         if mem is None or mem[0].shape != rate.shape:
             out = np.zeros_like(rate)
         else:
             prev_in, prev_out, valid = mem
+            a = 1.0 / (1.0 + self.slope_rate_cutoff * self.dt)
             out = np.where(valid[:, None], a * (prev_out + rate - prev_in), 0.0)
-        self._slope_pending = (rate.copy(), out.copy(), np.ones(rate.shape[0], dtype=bool))
+        self._slope_pending = (rate, out, np.ones(rate.shape[0], dtype=bool))
+        return out
+
+    def _slope_rate_matrix(self) -> np.ndarray:
+        """The map (m_obs, n_joints + n_a) from the observed modal rates to :meth:`slope_rate_correction`'s input:
+        column ``i + 1`` is link i's tip slope ``phi_i'(L)`` on its modes' rates, then one column per slow mode."""
+        n_obs = self.obs_slices["q_dot"].stop - self.obs_slices["q_dot"].start
+        out = np.zeros((n_obs, self.n_joints + self._a_cols.size))
+        start = 0
+        for i, link in enumerate(self.model.links[:-1]):
+            out[self._q_index[start : start + link.n_modes], i + 1] = link.slope_tip
+            start += link.n_modes
+        out[self._a_cols, self.n_joints + np.arange(self._a_cols.size)] = 1.0
         return out
 
     def _arm_components(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         parts = self._split(obs)
         if self.rate_filter:  # the slow loop reads e_dot and the slow modes' rates less their fast part
-            fast = self.slope_rate_correction(parts)
             obs = obs.copy()
-            obs[:, self.obs_slices["e_dot"]] -= fast[:, : self.n_joints]
-            obs[:, self.obs_slices["q_dot"].start + self._a_cols] -= fast[:, self.n_joints :]
+            obs[:, self._filtered_cols] -= self.slope_rate_correction(parts)
             parts = self._split(obs)
-        M, h, R_a = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
-        tau = (M @ self.law_inputs(obs, parts, h, R_a)[:, :, None])[:, :, 0]
+        terms, h = self.schedule.evaluate(parts["theta"], parts["theta_dot"])
+        jerk = self.reference_jerk(parts) if self.stateful else np.zeros_like(parts["e"])
+        tau = law_torques(terms, *self.schedule.terms_columns, h, obs, jerk, self._law_cols, self._law_consts)
         return tau[:, : self.n_joints], tau[:, self.n_joints :]
 
     def reference_jerk(self, parts: dict[str, np.ndarray]) -> np.ndarray:

@@ -3,6 +3,8 @@ stability, and every registered controller on FlexArm-v0 (it runs an episode or 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ import pytest
 import flexarm_env
 from baselines.competitors import COMPETITORS
 from baselines.controllers import CompositeController, FastDesign, SlowGains
-from baselines.singular_perturbation import discretize, fast_subsystem_physical, inverse_inertia_blocks
+from baselines.singular_perturbation import discretize, fast_subsystem_physical, inverse_inertia_blocks, slow_terms
 from flexarm_env import ArmParams, LinkParams, arm_model, modal_model
 from flexarm_env import dynamics as dyn
 from flexarm_env.params import FlexLinkParams
@@ -236,3 +238,57 @@ def test_flexarm_evaluate_on_the_arm(tmp_path):
     with pytest.raises(SystemExit) as exc:
         cli.main(["evaluate", "--env", "FlexArm-v0", "--controller", "zvd_shaper", "--out", str(tmp_path / "bad")])
     assert exc.value.code == 2 and not (tmp_path / "bad").exists()
+
+
+def _law_by_hand(ctrl, obs: np.ndarray, jerk: np.ndarray) -> np.ndarray:
+    """``[tau_s; tau_f] = M(theta) u`` with ``M`` solved at each row (``LawSchedule.matrix``) and ``u``
+    assembled signal by signal, by name (``law_signals``), from the formulas of ``baselines.arm_law``."""
+    s, sig, nj, g = ctrl.obs_slices, ctrl.signals, ctrl.n_joints, ctrl.gains
+    theta, theta_dot = obs[:, s["theta"]], obs[:, s["theta_dot"]]
+    _, h = slow_terms(ctrl.model, theta, theta_dot)
+    out = []
+    for b in range(obs.shape[0]):
+        o = obs[b]
+        blk = ctrl.schedule.blocks(theta[b])
+        u = np.zeros(max(c.stop for c in sig.values()))
+        u[sig["e"]], u[sig["e_dot"]] = o[s["e"]], o[s["e_dot"]]
+        u[sig["q_a"]], u[sig["q_a_dot"]] = o[s["q"]][ctrl._a_cols], o[s["q_dot"]][ctrl._a_cols]
+        u[sig["q_b"]], u[sig["q_b_dot"]] = o[s["q"]][ctrl._b_cols], o[s["q_dot"]][ctrl._b_cols]
+        u[sig["theta_d_ddot"]], u[sig["theta_d_dddot"]], u[sig["h"]] = o[s["theta_ref_ddot"]], jerk[b], h[b]
+        sv = o[s["e_dot"]] + g.lam * o[s["e"]]
+        u[sig["u_r"]] = g.rho**2 * sv / (g.rho * np.abs(sv) + g.epsilon)
+        R_a, K_a = -blk.D_at / ctrl.schedule.K_a[:, None], ctrl.schedule.K_a
+        c = ctrl.slow_mode_reach
+        t = np.tanh((R_a @ o[s["theta_ref_ddot"]] - h[b, nj + ctrl.split.slow] / K_a) / c)
+        u[sig["q_a_ref"]], u[sig["q_a_ref_dot"]] = c * t, (1.0 - t**2) * (R_a @ jerk[b])
+        out.append(ctrl.schedule.matrix(theta[b]) @ u)
+    return np.array(out)
+
+
+def test_the_compiled_law_is_the_law_matrix_times_the_signals_assembled_by_name():
+    """``law_torques`` (through ``torque_components``, with a jerk from the memory) equals ``M(theta) u`` with ``u``
+    built by hand, on a batch of random observations: the default arm (a slow mode; the table and the solve) and the
+    paper's rigid slow model (its rates filtered), the robust term on."""
+    env = gym.make("FlexArm-v0")
+    space = env.observation_space
+    space.seed(3)
+    obs = np.stack([space.sample() for _ in range(5)]).astype(np.float64) * 0.05
+    for kw in ({}, {"fast_schedule": "solve"}, {"slow_modes": 0}):
+        gains = CompositeController.for_env(env, **kw).gains
+        ctrl = CompositeController.for_env(env, gains=replace(gains, robust=True), **kw)
+        s = ctrl.obs_slices
+        first = obs * 0.5
+        ctrl.predict(first)  # the memory: the previous period's theta_d_dd of each row
+        jerk = (obs[:, s["theta_ref_ddot"]] - first[:, s["theta_ref_ddot"]]) / ctrl.dt
+        if not ctrl.stateful:
+            jerk = np.zeros_like(jerk)
+        tau_s, tau_f = ctrl.torque_components(obs)
+        read = obs.copy()  # the slow loop's rates less their fast part, where the rate filter acts (paper's design)
+        if ctrl.rate_filter:
+            fast = ctrl.slope_rate_correction({"q_dot": obs[:, s["q_dot"]], "e_dot": obs[:, s["e_dot"]]})
+            read[:, s["e_dot"]] -= fast[:, : ctrl.n_joints]
+            read[:, s["q_dot"].start + ctrl._a_cols] -= fast[:, ctrl.n_joints :]
+        expected = _law_by_hand(ctrl, read, jerk)
+        scale = np.abs(expected).max()
+        tol = 2e-3 if ctrl.schedule.kind == "table" else 1e-9  # the table interpolates M between elbow angles
+        np.testing.assert_allclose(np.hstack([tau_s, tau_f]), expected, atol=tol * scale)
