@@ -22,7 +22,7 @@ On the two-link arm (``env="FlexArm-v0"``, ``flexarm compare --env FlexArm-v0``)
 (the randomised ``combined`` arm test plants and the nominal arm, on the arm's default reference), the default rows
 the competitors that run on an arm (``baselines.competitors``' ``arms``), no ILC (the one link's), and the runs must
 be arm policies (``flexarm train --env FlexArm-v0``); the vibration is the end effector's
-(:data:`VIBRATION_DEFINITIONS`).
+(:attr:`RobotComparison.vibration_definition`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import json
 import math
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +43,8 @@ from baselines.competitors import BASELINE
 __all__ = [
     "ARM_CASES",
     "CASES",
-    "TRADEOFF_AXES",
-    "VIBRATION_DEFINITIONS",
+    "ROBOT_COMPARISONS",
+    "RobotComparison",
     "default_competitors",
     "evaluate_cases",
     "headline_seeds",
@@ -52,6 +53,7 @@ __all__ = [
     "report_markdown",
     "residual_label",
     "robot_cases",
+    "robot_comparison",
     "summarise",
     "torque_figure",
 ]
@@ -85,26 +87,45 @@ ARM_CASES: dict[str, tuple[dict[str, Any], str]] = {
     "nominal": ({"env_id": "FlexArm-v0", "scenario": "nominal", "reference": None},
                 "two-link arm (FlexArm-v0): nominal plant, its default reference"),
 }  # fmt: skip
-ROBOT_CASES = {DEFAULT_ROBOT_ENV: CASES, "FlexArm-v0": ARM_CASES}  # flexarm compare --env: its cases
-# what vibration_rms measures on each robot (baselines.evaluation.metrics), for the report
-VIBRATION_DEFINITIONS = {
-    DEFAULT_ROBOT_ENV: "RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s",
-    "FlexArm-v0": "RMS of the end effector's deflection from the rigid arm's end effector, high-passed at half the "
-                  "arm's first free-joint frequency (0.71 Hz for the default arm), for t >= 0.5 s",
-}  # fmt: skip
-# the trade-off figure's vibration axis on each robot: its label, and the range of ratios it draws (beyond it a point
-# sits on the border, labelled): the arm's residuals and competitors spread over a wider range than the one link's
-TRADEOFF_AXES = {
-    DEFAULT_ROBOT_ENV: ("vibration / composite's (RMS above 3 Hz)", (0.9, 1.9)),
-    "FlexArm-v0": ("vibration / composite's (end-effector deflection RMS above 0.71 Hz)", (0.3, 5.0)),
-}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class RobotComparison:
+    """What ``flexarm compare --env ENV`` reads of a robot: its cases (name -> (env kwargs, description)), what
+    ``vibration_rms`` measures on it (``baselines.evaluation.metrics``), for the report, and the trade-off figure's
+    vibration axis, its label and the range of ratios it draws (beyond it a point sits on the border, labelled)."""
+
+    cases: dict[str, tuple[dict[str, Any], str]]
+    vibration_definition: str
+    tradeoff_axis: tuple[str, tuple[float, float]]
+
+
+# flexarm compare --env: each robot's record (the arm's residuals and competitors spread over a wider vibration range)
+ROBOT_COMPARISONS = {
+    DEFAULT_ROBOT_ENV: RobotComparison(
+        cases=CASES,
+        vibration_definition="RMS of the tip deflection high-passed at 3 Hz for t >= 0.5 s",
+        tradeoff_axis=("vibration / composite's (RMS above 3 Hz)", (0.9, 1.9)),
+    ),
+    "FlexArm-v0": RobotComparison(
+        cases=ARM_CASES,
+        vibration_definition="RMS of the end effector's deflection from the rigid arm's end effector, high-passed at "
+        "half the arm's first free-joint frequency (0.71 Hz for the default arm), for t >= 0.5 s",
+        tradeoff_axis=("vibration / composite's (end-effector deflection RMS above 0.71 Hz)", (0.3, 5.0)),
+    ),
+}
+
+
+def robot_comparison(env: str) -> RobotComparison:
+    """The :class:`RobotComparison` of ``flexarm compare --env ENV``; ``ValueError`` for another env."""
+    if env not in ROBOT_COMPARISONS:
+        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ROBOT_COMPARISONS)}")
+    return ROBOT_COMPARISONS[env]
 
 
 def robot_cases(env: str) -> dict[str, tuple[dict[str, Any], str]]:
     """The cases of ``flexarm compare --env ENV``; ``ValueError`` for another env."""
-    if env not in ROBOT_CASES:
-        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ROBOT_CASES)}")
-    return ROBOT_CASES[env]
+    return robot_comparison(env).cases
 
 
 def default_competitors(env: str) -> list[str] | None:
@@ -349,13 +370,13 @@ def report_markdown(summary: dict[str, Any], descriptions: dict[str, str] | None
                     seeds: list[int] | None = None, env: str = DEFAULT_ROBOT_ENV) -> str:  # fmt: skip
     """The headline table (every row, with the nominal plant's cut per run) and the generalisation table; ``seeds``
     are the test plants the summary ran on (named in the report's first line); ``env`` the robot (what its
-    vibration is, :data:`VIBRATION_DEFINITIONS`)."""
+    vibration is, :attr:`RobotComparison.vibration_definition`)."""
     from baselines.stats import CUT_DEFINITION
 
     descriptions = {k: v[1] for k, v in CASES.items()} if descriptions is None else descriptions
     metrics_note = (
-        f"Tracking = RMS error for t >= 1 s, vibration = {VIBRATION_DEFINITIONS[env]}; {CUT_DEFINITION}; the "
-        "vibration ratio is mean(vibration) / the composite's."
+        f"Tracking = RMS error for t >= 1 s, vibration = {robot_comparison(env).vibration_definition}; "
+        f"{CUT_DEFINITION}; the vibration ratio is mean(vibration) / the composite's."
     )
     lines = [_plants_line(seeds), "", metrics_note, ""]
     main = HEADLINE if HEADLINE in summary else next(iter(summary))
@@ -402,8 +423,9 @@ def tradeoff_figure(summary: dict[str, Any], path: Any, xlim: tuple[float, float
     """Cut against vibration ratio, one panel per randomised case: classical rows as squares (the oracle hollow),
     learned rows as one small dot per run and a large one for their mean. Points beyond ``xlim``/``ylim`` are drawn
     on the border as triangles and labelled with their values, so that one diverged run does not squash the plane.
-    The vibration axis is the robot's (``env``, :data:`TRADEOFF_AXES`: its label, and ``xlim`` unless given)."""
-    xlabel, default_xlim = TRADEOFF_AXES[env]
+    The vibration axis is the robot's (``env``, :attr:`RobotComparison.tradeoff_axis`: its label, and ``xlim`` unless
+    given)."""
+    xlabel, default_xlim = robot_comparison(env).tradeoff_axis
     xlim = default_xlim if xlim is None else xlim
     import matplotlib
 
