@@ -69,7 +69,7 @@ from baselines.controllers import _design_model, observer_for_env
 from baselines.observer import KalmanObserver, RowObserver, episode_rows
 from baselines.protocol import Controller
 from baselines.singular_perturbation import discretize
-from flexarm_env.arm import N_LINKS_MAX, ArmModel
+from flexarm_env.arm import N_LINKS_MAX, ArmModel, ArmParams, arm_model
 from flexarm_env.dynamics import linearize
 from flexarm_env.layout import STATE_OBSERVATION
 from flexarm_env.modes import ModalModel
@@ -125,7 +125,7 @@ class CasadiModel:
     Attributes
     ----------
     name : str
-        What it is (e.g. ``"one-link, 2 modes"``).
+        What it is (e.g. ``"1-link arm, modes (2,)"``).
     nx : int
         State size.
     n_joints : int
@@ -182,17 +182,17 @@ class CasadiModel:
 def casadi_model(model: Any, *, linear: bool = False) -> CasadiModel:
     """The CasADi form of a ``flexarm_env`` model: the one place a robot's dynamics enter the NMPC.
 
-    A one-link :class:`~flexarm_env.modes.ModalModel` gives the right-hand side of ``flexarm_env.rhs`` (the paper's
-    eq. 1 with gravity, ``docs/model.md``) in the simulator's mass-normalised modal form (M = I, K = diag(omega^2),
-    C = diag(2 zeta omega)), with the modal accelerations eliminated by the Schur complement of M, term for term
-    as the kernel writes it. The hub torque is ``tau + d``.
+    One symbolic model for the family: an n-link :class:`~flexarm_env.arm.ArmModel` (FlexArm-v0) gives the
+    simulator's equations (Kane's form, derived in ``flexarm_env.arm_kernels``), and a one-link
+    :class:`~flexarm_env.modes.ModalModel` (FlexLink-v0) is taken as the arm of one link with the same parameters
+    and modes (``ArmParams.from_flexlink``; its right-hand side is the one-link model's, the paper's eq. 1 with
+    gravity). The joint torques are ``tau + d``.
 
-    An n-link :class:`~flexarm_env.arm.ArmModel` (FlexArm-v0) gives ``ArmModel.dynamics``' equations (Kane's form,
-    derived in ``flexarm_env.arm_kernels``): each link's body mass matrix and bias force from its mass integrals
-    (``ArmModel.links``), mapped by the body's Jacobian built from joint 1 outwards, ``D = sum Psi' M Psi``,
-    ``h = sum Psi' f``, gravity as an upward acceleration of the base, then ``D p_dd = [tau + d; -K q - C q_dot] - h``
-    solved by an LDL' factorisation; the modal stiffness is each link's ``diag(omega^2)`` and the last link's modal
-    mass the identity, as the simulator packs them. Its reference trajectory holds each joint's reference, the
+    Each link's body mass matrix and bias force come from its mass integrals (``ArmModel.links``), mapped by the
+    body's Jacobian built from joint 1 outwards: ``D = sum Psi' M Psi``, ``h = sum Psi' f``, gravity as an upward
+    acceleration of the base. ``D p_dd = [tau + d; -K q - C q_dot] - h`` is solved with the last link's modes (of
+    unit modal mass, as the simulator packs them) condensed out and an LDL' factorisation of the rest; the modal
+    stiffness is each link's ``diag(omega^2)``. The reference trajectory holds each joint's reference, the
     quasi-static deflection ``K q = -D_q theta(theta_d, 0) theta_d_dd - h_q(theta_d, theta_d_dot, 0)`` and its
     time derivative, and the rigid computed torque ``D_theta theta theta_d_dd + h_theta`` (all at q = 0).
 
@@ -200,70 +200,12 @@ def casadi_model(model: Any, *, linear: bool = False) -> CasadiModel:
     MPC or to check the NMPC against an LQR.
     """
     check_bool("linear", linear)
-    if isinstance(model, ModalModel):
-        cm = _one_link(model)
-    elif isinstance(model, ArmModel):
-        cm = _arm(model)
-    else:
-        raise TypeError(f"casadi_model has no branch for a {type(model).__name__} (a ModalModel or an ArmModel)")
+    if isinstance(model, ModalModel):  # the one-link arm as an arm of one link: the same modes and terms
+        model = arm_model(ArmParams.from_flexlink(model.params), (model.n_modes,))
+    elif not isinstance(model, ArmModel):
+        raise TypeError(f"casadi_model takes a ModalModel or an ArmModel, got {type(model).__name__}")
+    cm = _arm(model)
     return _linearized(cm) if linear else cm
-
-
-def _one_link(model: ModalModel) -> CasadiModel:
-    ca = _casadi()
-    n = model.n_modes
-    nx = 2 * n + 2
-    p = model.params
-    g = p.gravity
-    omega2 = np.asarray(model.omega_clamped, float) ** 2
-    damping = np.diag(model.C).astype(float)
-    sigma = np.asarray(model.sigma, float)
-    j_reduced = float(model.J - sigma @ sigma)  # the Schur complement of M = I, as the kernel's j_reduced
-    x, tau, d = ca.SX.sym("x", nx), ca.SX.sym("tau", 1), ca.SX.sym("d", 1)
-    q, theta_dot, q_dot = x[1 : n + 1], x[n + 1], x[n + 2 :]
-    Nq = ca.DM(model.N) @ q
-    f2 = theta_dot**2 * Nq - ca.DM(omega2) * q - ca.DM(damping) * q_dot
-    f1 = tau + d - 2.0 * theta_dot * ca.dot(q_dot, Nq)
-    if g != 0.0:  # grad V = [g (m1 cos(theta) - S'q sin(theta)); g S cos(theta)]
-        S = ca.DM(np.asarray(model.S, float))
-        f2 = f2 - g * S * ca.cos(x[0])
-        f1 = f1 - (g * p.first_moment * ca.cos(x[0]) - g * ca.dot(S, q) * ca.sin(x[0]))
-    theta_dd = (f1 - ca.dot(ca.DM(sigma), f2)) / (j_reduced + ca.dot(q, Nq))
-    q_dd = f2 - ca.DM(sigma) * theta_dd
-    f = ca.Function("flexlink_rhs", [x, tau, d], [ca.vertcat(x[n + 1 :], theta_dd, q_dd)], ["x", "tau", "d"],
-                    ["x_dot"])  # fmt: skip
-    # 1 mm of tip deflection per mode, and its rate at the mode's frequency: the solver's units
-    q_unit = 1e-3 * p.length / np.maximum(np.abs(model.phi_tip), 1e-12)
-    scale = np.concatenate([[1.0], q_unit, [1.0], q_unit * np.sqrt(omega2)])
-    gain = -sigma / omega2  # quasi-static deflection per unit hub acceleration, from q_dd = 0: K q = -sigma theta_dd
-    sag = -g * np.asarray(model.S, float) / omega2
-    J, gm1 = float(model.J), g * p.first_moment
-
-    def reference_trajectory(theta_d, theta_d_dot, theta_d_ddot, theta_d_dddot):
-        th, thd, thdd, thddd = (np.asarray(v, float)[:, 0] for v in (theta_d, theta_d_dot, theta_d_ddot,
-                                                                     theta_d_dddot))  # fmt: skip
-        x_ref = np.zeros((th.size, nx))
-        x_ref[:, 0], x_ref[:, n + 1] = th, thd
-        x_ref[:, 1 : n + 1] = thdd[:, None] * gain + np.cos(th)[:, None] * sag
-        x_ref[:, n + 2 :] = thddd[:, None] * gain - (np.sin(th) * thd)[:, None] * sag
-        u_ref = (J * thdd + gm1 * np.cos(th))[:, None]  # the rigid computed torque
-        return x_ref, u_ref
-
-    return CasadiModel(
-        name=f"one-link, {n} mode(s)",
-        nx=nx,
-        n_joints=1,
-        joint_angles=(0,),
-        joint_rates=(n + 1,),
-        flex_positions=tuple(range(1, n + 1)),
-        flex_rates=tuple(range(n + 2, nx)),
-        f=f,
-        stiffness=np.diag(omega2),
-        mass=np.eye(n),
-        state_scale=scale,
-        reference_trajectory=reference_trajectory,
-        modes_per_link=(n,),
-    )
 
 
 def _arm_terms(model: ArmModel, x: Any) -> tuple[Any, Any]:
@@ -388,6 +330,19 @@ def _ldl_solve(D: Any, b: Any) -> Any:
     return ca.vertcat(*z)
 
 
+def _unit_tail_solve(D: Any, b: Any, m: int) -> Any:
+    """``D^-1 b`` for the arm's mass matrix, whose last ``m`` coordinates (the last link's modes, of unit modal mass)
+    have the identity as their block: ``D = [[A, B], [B', I]]``, so ``(A - B B') x_1 = b_1 - B b_2`` (by LDL') and
+    ``x_2 = b_2 - B' x_1``."""
+    ca = _casadi()
+    k = D.shape[0] - m
+    if m == 0:
+        return _ldl_solve(D, b)
+    A, B = D[:k, :k], D[:k, k:]
+    x1 = _ldl_solve(A - ca.mtimes(B, B.T), b[:k] - ca.mtimes(B, b[k:]))
+    return ca.vertcat(x1, b[k:] - ca.mtimes(B.T, x1))
+
+
 def _arm(model: ArmModel) -> CasadiModel:
     ca = _casadi()
     nj, nd = model.n_joints, model.n_dof
@@ -398,7 +353,8 @@ def _arm(model: ArmModel) -> CasadiModel:
     D, h = _arm_terms(model, x)
     q, q_dot = x[nj:nd], x[nd + nj :]
     forces = ca.vertcat(tau + d, -ca.DM(omega2) * q - ca.DM(damping) * q_dot) - h
-    f = ca.Function("flexarm_rhs", [x, tau, d], [ca.vertcat(x[nd:], _ldl_solve(D, forces))], ["x", "tau", "d"],
+    p_dd = _unit_tail_solve(D, forces, model.links[-1].n_modes)
+    f = ca.Function("flexarm_rhs", [x, tau, d], [ca.vertcat(x[nd:], p_dd)], ["x", "tau", "d"],
                     ["x_dot"])  # fmt: skip
     # the quasi-static deflection of the rigid motion (q = q_dot = 0, q_dd = 0) and the rigid computed torque
     th, thd, thdd, thddd = (ca.SX.sym(n, nj) for n in ("th", "thd", "thdd", "thddd"))

@@ -30,6 +30,7 @@ import numpy as np
 from flexarm_env.modes import LinkModes, modal_geometry
 from flexarm_env.params import (
     PARAM_RANGES,
+    FlexLinkParams,
     check_damping,
     check_gauge,
     check_n_modes,
@@ -133,6 +134,19 @@ class ArmParams:
         object.__setattr__(self, "links", links)
         for name in ("payload_mass", "payload_inertia", "gravity"):
             object.__setattr__(self, name, check_param("ArmParams", name, getattr(self, name)))
+
+    @classmethod
+    def from_flexlink(cls, params: FlexLinkParams) -> ArmParams:
+        """The one-link arm of ``params`` (the one-link arm's :class:`~flexarm_env.params.FlexLinkParams`, Table 1 by
+        default) as an arm of one link: the same beam, hub inertia, damping, gauge, payload and gravity, the motor's
+        mass on the fixed base (it does not enter the dynamics)."""
+        if not isinstance(params, FlexLinkParams):
+            raise TypeError(f"ArmParams.from_flexlink takes a FlexLinkParams, got {type(params).__name__}")
+        link = LinkParams(length=params.length, beam_mass=params.beam_mass, flexural_rigidity=params.flexural_rigidity,
+                          hub_inertia=params.hub_inertia, hub_mass=0.0, modal_damping=params.modal_damping,
+                          strain_gauge_position=params.strain_gauge_position)  # fmt: skip
+        return cls(links=(link,), payload_mass=params.payload_mass, payload_inertia=params.payload_inertia,
+                   gravity=params.gravity)  # fmt: skip
 
     @property
     def n_links(self) -> int:

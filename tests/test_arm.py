@@ -203,8 +203,9 @@ def test_one_link_arm_equals_the_one_link_model():
     p = FlexLinkParams(gravity=9.81)
     link = LinkParams(length=p.length, beam_mass=p.beam_mass, flexural_rigidity=p.flexural_rigidity,
                       hub_inertia=p.hub_inertia, hub_mass=0.0)  # fmt: skip
-    arm = arm_model(ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia,
-                              gravity=9.81), (3,))  # fmt: skip
+    arm_params = ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia, gravity=9.81)
+    assert ArmParams.from_flexlink(p) == arm_params
+    arm = arm_model(arm_params, (3,))
     one = modal_model(p, 3)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(20, 8)) * [0.5, 0.01, 0.005, 0.002, 2, 0.5, 0.3, 0.2]

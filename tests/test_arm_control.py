@@ -19,11 +19,7 @@ from flexarm_env.params import FlexLinkParams
 
 
 def _one_link_arm(p: FlexLinkParams, n: int):
-    link = LinkParams(length=p.length, beam_mass=p.beam_mass, flexural_rigidity=p.flexural_rigidity,
-                      hub_inertia=p.hub_inertia, hub_mass=0.0, modal_damping=p.modal_damping,
-                      strain_gauge_position=p.strain_gauge_position)  # fmt: skip
-    return arm_model(ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia,
-                               gravity=p.gravity), (n,))  # fmt: skip
+    return arm_model(ArmParams.from_flexlink(p), (n,))
 
 
 @pytest.mark.parametrize("gravity", [0.0, 9.81])

@@ -75,7 +75,7 @@ def test_linear_model_is_the_linearisation_at_rest():
 
 
 def test_casadi_model_names_what_it_cannot_build():
-    with pytest.raises(TypeError, match="no branch"):
+    with pytest.raises(TypeError, match="takes a ModalModel or an ArmModel, got object"):
         casadi_model(object())
 
 

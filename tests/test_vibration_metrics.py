@@ -21,7 +21,7 @@ from baselines.evaluation import (
     quasi_static_deflection,
     residual_after_move,
 )
-from flexarm_env import ArmParams, LinkParams, arm_model, modal_model
+from flexarm_env import ArmParams, arm_model, modal_model
 from flexarm_env import dynamics as dyn
 from flexarm_env.params import FlexLinkParams
 
@@ -105,10 +105,7 @@ def test_the_quasi_static_deflection_of_a_held_link_under_gravity_is_the_cantile
     p = dataclasses.replace(FlexLinkParams(), gravity=9.81)
     traj = dict(_still(3, 1), tip_deflection=np.zeros(3))
     assert np.allclose(quasi_static_deflection(modal_model(p, 2), traj), _cantilever_sag(p), rtol=1e-4)
-    link = LinkParams(length=p.length, beam_mass=p.beam_mass, flexural_rigidity=p.flexural_rigidity,
-                      hub_inertia=p.hub_inertia, hub_mass=0.0)  # fmt: skip
-    arm = arm_model(ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia,
-                              gravity=p.gravity), (2,))  # fmt: skip
+    arm = arm_model(ArmParams.from_flexlink(p), (2,))
     traj = dict(_still(3, 1), end_effector_deflection=np.zeros((3, 2)))
     traj["theta_ref"] = np.zeros((3, 1))
     ee = quasi_static_deflection(arm, traj)
