@@ -205,6 +205,8 @@ def test_one_link_arm_equals_the_one_link_model():
                       hub_inertia=p.hub_inertia, hub_mass=0.0)  # fmt: skip
     arm_params = ArmParams(links=(link,), payload_mass=p.payload_mass, payload_inertia=p.payload_inertia, gravity=9.81)
     assert ArmParams.from_flexlink(p) == arm_params
+    with pytest.raises(TypeError, match="takes a FlexLinkParams, got ArmParams"):
+        ArmParams.from_flexlink(arm_params)
     arm = arm_model(arm_params, (3,))
     one = modal_model(p, 3)
     rng = np.random.default_rng(0)
