@@ -1,6 +1,6 @@
 """Two-link residual runs on validation arm plants: what the arm recipe is chosen on (never a test plant).
 
-    PYTHONPATH=. python benchmarks/arm_residual_seeds.py --runs runs/armA/seed_0 runs/armA/seed_1 ... [--plants 20] [--on val]
+    PYTHONPATH=. python benchmarks/arm_residual_seeds.py --runs runs/armA/seed_* [--plants 20] [--on val]
 
 For each run folder of ``flexarm train --env FlexArm-v0`` (its final policy): ``flexarm compare``'s evaluation
 (``agents.comparison.case_rows``, the arm's cases ``ARM_CASES``) on the first ``--plants`` of
