@@ -259,7 +259,8 @@ def test_residual_rows_are_named_by_their_base():
 
 def test_config_default_scale_is_the_wrappers_per_joint_fraction():
     """The config's default scale is the residual's (None: DEFAULT_SCALE_FRACTION of each joint's max_torque), which
-    is 80 N m exactly on the one-link arm, as the one-link YAMLs state it; on the arm, 0.16 of each joint's 20 N m."""
+    is 80 N m exactly on the one-link arm, as the one-link YAMLs state it, and 0.16 of each joint's 20 N m on the arm,
+    whose YAML section sets 1.6 N m (0.08 of it) instead."""
     from agents.config import EnvConfig
     from agents.features import DEFAULT_SCALE_FRACTION, ResidualConfig
     from agents.residual import DEFAULT_SCALE, make_arm_residual_env, make_residual_env
@@ -270,21 +271,24 @@ def test_config_default_scale_is_the_wrappers_per_joint_fraction():
     for algo in ("sac", "td3", "ppo"):
         assert load_config(algo).env.scale == 80.0
     arm_cfg = load_config("sac", env_id="FlexArmResidual-v0")
-    assert arm_cfg.env.scale is None and arm_cfg.robot_env == "FlexArm-v0"
+    assert arm_cfg.env.scale == 1.6 and arm_cfg.robot_env == "FlexArm-v0"
     arm = make_arm_residual_env(**arm_cfg.env.kwargs())
+    np.testing.assert_array_equal(arm.features.scale, [1.6, 1.6])
+    arm = make_arm_residual_env(**{**arm_cfg.env.kwargs(), "scale": None})  # None: the residual's default
     np.testing.assert_array_equal(arm.features.scale, DEFAULT_SCALE_FRACTION * np.array([20.0, 20.0]))
 
 
 def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchanged():
-    """The arm's section loads, with the one-link recipe's budget and SAC settings; the tip penalties and the DOB
-    and adaptive bases are refused on the arm (one line naming the key), never dropped; the one-link section's config
-    is that of the default env id."""
+    """The arm's section loads, with the one-link recipe's warm-up and SAC settings and twice its budget; the tip
+    penalties and the DOB and adaptive bases are refused on the arm (one line naming the key), never dropped; the
+    one-link section's config is that of the default env id."""
     from agents.config import ONE_LINK_SETTINGS
 
     link, arm = load_config("sac"), load_config("sac", env_id="FlexArmResidual-v0")
     assert link.env_id == "FlexLinkResidual-v0" and link.robot_env == "FlexLink-v0"
-    assert (arm.n_timesteps, arm.warmup_steps, arm.n_envs, dict(arm.hyperparams)) == (
-        link.n_timesteps, link.warmup_steps, link.n_envs, dict(link.hyperparams))  # fmt: skip
+    assert (arm.warmup_steps, arm.n_envs, dict(arm.hyperparams)) == (
+        link.warmup_steps, link.n_envs, dict(link.hyperparams))  # fmt: skip
+    assert (link.n_timesteps, arm.n_timesteps) == (6000, 12000)
     assert arm.env.base_disturbance_bandwidth is None and arm.env.shaped is False
     for key, value in (("vibration_penalty", 1.0), ("vibration_hp_penalty", 10.0), ("vibration_cutoff_hz", 2.0),
                        ("base_disturbance_bandwidth", 100.0), ("base_adaptive", True)):  # fmt: skip

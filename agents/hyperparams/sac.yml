@@ -45,11 +45,13 @@ FlexLinkResidual-v0:
   gradient_steps: 2           # per vec-env step of 4 transitions: 0.5 updates per transition
   ent_coef: auto
 
-# the first recipe on the two-link arm (FlexArm-v0; `flexarm train --env FlexArm-v0`): the one-link recipe's
-# budget, warm-up and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and
-# reward shaping are settings of the one-link task only) with one correction per joint
+# the recipe on the two-link arm (FlexArm-v0; `flexarm train --env FlexArm-v0`): the one-link recipe's warm-up
+# and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and reward shaping are
+# settings of the one-link task only) with one correction per joint; its budget and scale chosen on VAL_SEEDS[:20]
+# arm plants over 3 training seeds (docs/residual_rl.md, "Recipe candidates, on VAL only")
 FlexArmResidual-v0:
-  n_timesteps: 6000           # agent steps (decisions of 10 ms): 2000 of warm-up, 4000 of learning
+  n_timesteps: 12000          # agent steps (decisions of 10 ms): 2000 of warm-up, 10000 of learning (twice the
+                              # one-link budget)
   n_envs: 4                   # side by side in one batched env (agents.residual_vector), 2 of them nominal
   policy: MlpPolicy
   policy_kwargs: {net_arch: [64, 64]}
@@ -57,7 +59,8 @@ FlexArmResidual-v0:
     scenario: combined
     level: medium
     randomize: true
-    scale: null               # per joint: DEFAULT_SCALE_FRACTION (0.16) of its max_torque, 3.2 N m of 20 N m
+    scale: 1.6                # N m on every joint: 0.08 of its 20 N m max_torque (half of the default
+                              # DEFAULT_SCALE_FRACTION, 0.16: less harm on the nominal arm on VAL)
     reference: null           # the arm's own default reference, one per joint (not the one link's 1 Hz sine)
     decision_period: 10       # env steps (ms) per decision
     include_tau_base: true
