@@ -170,13 +170,13 @@ def test_cli_train_on_the_arm_writes_a_policy_refused_on_the_one_link_arm(tmp_pa
                "--set", "env.duration=0.5"])  # fmt: skip
     assert rc == 0 and (out / "policy.json").is_file()
     cfg = yaml.safe_load((out / "config.yml").read_text())
-    assert cfg["env_id"] == "FlexArmResidual-v0" and cfg["env"]["scale"] == 1.6 and cfg["env"]["nominal_fraction"]
+    assert cfg["env_id"] == "FlexArmResidual-v0" and cfg["env"]["scale"] == 0.8 and cfg["env"]["nominal_fraction"]
     assert cfg["env"]["reference"] is None  # the arm's own reference, one per joint
     card = (out / "model_card.md").read_text()
     assert "- Robot: FlexArm-v0 (trained on FlexArmResidual-v0)" in card and "VAL (2 validation plants" in card
     arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
     pol = ResidualPolicy.load(out / "policy.json", arm)
-    np.testing.assert_array_equal(pol.scale, [1.6, 1.6])  # the arm YAML's 0.08 of each joint's 20 N m
+    np.testing.assert_array_equal(pol.scale, [0.8, 0.8])  # the arm YAML's 0.04 of each joint's 20 N m
     obs, _ = arm.reset(seed=0)
     action, _ = pol.predict(obs, episode_start=np.array([True]))
     assert action.shape == (2,) and np.all(np.isfinite(action))

@@ -260,7 +260,7 @@ def test_residual_rows_are_named_by_their_base():
 def test_config_default_scale_is_the_wrappers_per_joint_fraction():
     """The config's default scale is the residual's (None: DEFAULT_SCALE_FRACTION of each joint's max_torque), which
     is 80 N m exactly on the one-link arm, as the one-link YAMLs state it, and 0.16 of each joint's 20 N m on the arm,
-    whose YAML section sets 1.6 N m (0.08 of it) instead."""
+    whose YAML section sets 0.8 N m (0.04 of it) instead."""
     from agents.config import EnvConfig
     from agents.features import DEFAULT_SCALE_FRACTION, ResidualConfig
     from agents.residual import DEFAULT_SCALE, make_arm_residual_env, make_residual_env
@@ -271,9 +271,9 @@ def test_config_default_scale_is_the_wrappers_per_joint_fraction():
     for algo in ("sac", "td3", "ppo"):
         assert load_config(algo).env.scale == 80.0
     arm_cfg = load_config("sac", env_id="FlexArmResidual-v0")
-    assert arm_cfg.env.scale == 1.6 and arm_cfg.robot_env == "FlexArm-v0"
+    assert arm_cfg.env.scale == 0.8 and arm_cfg.robot_env == "FlexArm-v0"
     arm = make_arm_residual_env(**arm_cfg.env.kwargs())
-    np.testing.assert_array_equal(arm.features.scale, [1.6, 1.6])
+    np.testing.assert_array_equal(arm.features.scale, [0.8, 0.8])
     arm = make_arm_residual_env(**{**arm_cfg.env.kwargs(), "scale": None})  # None: the residual's default
     np.testing.assert_array_equal(arm.features.scale, DEFAULT_SCALE_FRACTION * np.array([20.0, 20.0]))
 

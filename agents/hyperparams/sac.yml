@@ -59,7 +59,7 @@ FlexArmResidual-v0:
     scenario: combined
     level: medium
     randomize: true
-    scale: 1.6                # N m on every joint: 0.08 of its 20 N m max_torque (half of the default
+    scale: 0.8                # N m on every joint: 0.04 of its 20 N m max_torque (a quarter of the default
                               # DEFAULT_SCALE_FRACTION, 0.16: less harm on the nominal arm on VAL)
     reference: null           # the arm's own default reference, one per joint (not the one link's 1 Hz sine)
     decision_period: 10       # env steps (ms) per decision
