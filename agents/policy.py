@@ -133,8 +133,8 @@ class ResidualPolicy(Controller):
         observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the adaptive composite with it, the
         strongest), both trained with the vibration priced. On ``FlexArm-v0`` (the two-link arm): ``"composite"``
         :data:`SHIPPED_ARM_MODEL` (on the arm composite, one correction per joint). Mind its model card: on the
-        randomised ``combined`` arm test plants it tracks 78 % better than the arm composite, at 1.08x its vibration,
-        but on the nominal arm about four times worse (0.0384 against 0.0094 rad), so it is no policy for an arm the
+        randomised ``combined`` arm test plants it tracks 77 % better than the arm composite, at 0.79x its vibration,
+        but on the nominal arm about twice as badly (0.0196 against 0.0094 rad), so it is no policy for an arm the
         composite's model describes. A base the robot has no model
         for is a ``ValueError``; a robot of another number of joints or modes, an
         :class:`agents.model_io.ModelLoadError`."""
