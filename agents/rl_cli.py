@@ -203,7 +203,7 @@ def _add_tune(subparsers: Any) -> None:
     tu.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
                     help="the robot: FlexLink-v0 (the default) or FlexArm-v0 (the YAML's FlexArmResidual-v0 section, "
                     "its VAL plants; the scale searched as the same fractions of the arm's joint torque limit, "
-                    "without the penalties, which its recipe does not use)")  # fmt: skip
+                    "without the smoothness penalty, which its recipe does not use)")  # fmt: skip
     tu.add_argument("--study-name", required=True, help="the Optuna study (created if missing, else joined)")
     tu.add_argument("--storage", required=True, metavar="URL",
                     help="Optuna RDB storage: sqlite:///tune.db on one machine, a database URL on a "

@@ -7,8 +7,8 @@
                  [--hyperparams FILE] [--set KEY=VALUE]
 
 Each trial samples the settings of :func:`search_space` (:data:`SEARCH_SPACE` on FlexLink-v0; on ``--env
-FlexArm-v0`` the scale as the same fractions of the arm's joint torque limit, without the penalties, which the
-arm's recipe does not use) on top of the YAML (and ``--set``), trains one run into ``DIR/trial_NUMBER``
+FlexArm-v0`` the scale as the same fractions of the arm's joint torque limit, without the smoothness penalty,
+which the arm's recipe does not use) on top of the YAML (and ``--set``), trains one run into ``DIR/trial_NUMBER``
 (:func:`agents.train.train`) and scores its final policy by the mean RMS tracking error after 1 s over the first K
 plants of ``flexarm_env.VAL_SEEDS`` of the run's own robot and scenario: selection never sees a TEST_SEEDS plant.
 The first trial of a new study is the YAML's own config (:func:`enqueue_default`, marked ``default_config`` in its
@@ -52,7 +52,7 @@ SEARCH_SPACE: dict[str, tuple[str, float, float, bool]] = {
     "smoothness_penalty": ("env", 1.0, 50.0, True),
 }
 OPTUNA_HINT = 'pip install "flexarm[distributed]"'
-ARM_UNSEARCHED = ("residual_penalty", "smoothness_penalty")  # the arm's recipe prices no correction (0)
+ARM_UNSEARCHED = ("smoothness_penalty",)  # the arm's recipe prices no change of the correction (0)
 # [N m] each joint's torque limit of a robot env's default arm: the scale's range is the same fractions of it
 JOINT_TORQUE_LIMITS = {"FlexLink-v0": DEFAULT_MAX_TORQUE, "FlexArm-v0": DEFAULT_ARM_MAX_TORQUE}
 
@@ -60,9 +60,9 @@ JOINT_TORQUE_LIMITS = {"FlexLink-v0": DEFAULT_MAX_TORQUE, "FlexArm-v0": DEFAULT_
 def search_space(env: str = DEFAULT_ROBOT_ENV) -> dict[str, tuple[str, float, float, bool]]:
     """:data:`SEARCH_SPACE` for the robot env ``env``: as it is on FlexLink-v0; on FlexArm-v0 the scale's range is
     the same fractions of each joint's torque limit (0.8 to 4.8 N m of 20 N m, as 20 to 120 N m are of 500 N m),
-    and the penalties are not searched: the arm's recipe has none, a 0 their log ranges cannot hold, so that its
-    default would not be a trial of the space (and those of the one-link task only, ``ONE_LINK_SETTINGS``, are
-    refused on the arm)."""
+    and the smoothness penalty is not searched: the arm's recipe has none, a 0 its log range cannot hold, so that
+    its default would not be a trial of the space (the residual penalty is, over the one link's range; the settings
+    of the one-link task only, ``ONE_LINK_SETTINGS``, are refused on the arm)."""
     if env not in JOINT_TORQUE_LIMITS:
         raise ConfigError(f"--env must be one of {sorted(ROBOT_ENVS.values())}, got {env!r}")
     if env == "FlexLink-v0":

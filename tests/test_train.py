@@ -289,7 +289,8 @@ def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchan
     assert (arm.warmup_steps, arm.n_envs, dict(arm.hyperparams)) == (
         link.warmup_steps, link.n_envs, dict(link.hyperparams))  # fmt: skip
     assert (link.n_timesteps, arm.n_timesteps) == (6000, 12000)
-    assert arm.env.base_disturbance_bandwidth is None and arm.env.shaped is False
+    assert arm.env.base_disturbance_bandwidth is None  # the plain arm composite
+    assert arm.env.shaped and (arm.env.residual_penalty, arm.env.smoothness_penalty) == (16.0, 0.0)
     for key, value in (("vibration_penalty", 1.0), ("vibration_hp_penalty", 10.0), ("vibration_cutoff_hz", 2.0),
                        ("base_disturbance_bandwidth", 100.0), ("base_adaptive", True)):  # fmt: skip
         assert key in ONE_LINK_SETTINGS

@@ -102,15 +102,17 @@ def test_the_default_config_is_the_first_trial_and_reported_beside_the_best(tmp_
 
 @pytest.mark.slow  # about 45 CPU s: an arm training and its VAL episode
 def test_on_the_arm_a_trial_searches_the_arms_space_and_scores_on_its_val_plants(tmp_path, capsys):
-    """--env FlexArm-v0: the scale's range is the one link's as fractions of the arm's 20 N m joints, the penalties
-    (none in the arm's recipe) are not searched, the default trial is the arm YAML's own (scale 0.8 N m:
-    0.04 of 20 N m), and the trial's run is an arm policy scored on the arm's VAL plants."""
+    """--env FlexArm-v0: the scale's range is the one link's as fractions of the arm's 20 N m joints, the
+    smoothness penalty (none in the arm's recipe) is not searched, the default trial is the arm YAML's own (scale
+    0.8 N m: 0.04 of 20 N m, residual penalty 16), and the trial's run is an arm policy scored on the arm's VAL
+    plants."""
     from agents.config import ConfigError
     from agents.model_io import load_policy
     from agents.tune import SEARCH_SPACE, search_space
 
     space = search_space("FlexArm-v0")
-    assert set(space) == set(SEARCH_SPACE) - {"residual_penalty", "smoothness_penalty"}
+    assert set(space) == set(SEARCH_SPACE) - {"smoothness_penalty"}
+    assert space["residual_penalty"] == SEARCH_SPACE["residual_penalty"]
     assert space["scale"][1:3] == pytest.approx((20.0 * 20 / 500, 120.0 * 20 / 500))
     storage = f"sqlite:///{tmp_path / 'tune.db'}"
     argv = ["tune", "--env", "FlexArm-v0", "--study-name", "a", "--storage", storage, "--trials", "1", "--out",
@@ -118,7 +120,7 @@ def test_on_the_arm_a_trial_searches_the_arms_space_and_scores_on_its_val_plants
     assert cli.main(argv) == 0
     (trial,) = optuna.load_study(study_name="a", storage=storage).trials
     assert trial.user_attrs["default_config"] is True and trial.user_attrs["val_seeds"] == [VAL_SEEDS[0]]
-    assert trial.params == pytest.approx({"learning_rate": 1e-3, "gamma": 0.98, "scale": 0.8})
+    assert trial.params == pytest.approx({"learning_rate": 1e-3, "gamma": 0.98, "scale": 0.8, "residual_penalty": 16.0})
     assert 0 < trial.value < 1.0
     robot = load_policy(tmp_path / "o" / "trial_0").robot
     assert robot["robot"] == "arm" and robot["n_joints"] == 2

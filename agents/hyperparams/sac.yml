@@ -46,9 +46,9 @@ FlexLinkResidual-v0:
   ent_coef: auto
 
 # the recipe on the two-link arm (FlexArm-v0; `flexarm train --env FlexArm-v0`): the one-link recipe's warm-up
-# and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and reward shaping are
-# settings of the one-link task only) with one correction per joint; its budget and scale chosen on VAL_SEEDS[:20]
-# arm plants over 3 training seeds (docs/residual_rl.md, "Recipe candidates, on VAL only")
+# and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and tip penalties are
+# settings of the one-link task only) with one correction per joint; its budget, scale and residual penalty chosen
+# on VAL_SEEDS[:20] arm plants over 3 training seeds (docs/residual_rl.md, "Recipe candidates, on VAL only")
 FlexArmResidual-v0:
   n_timesteps: 12000          # agent steps (decisions of 10 ms): 2000 of warm-up, 10000 of learning (twice the
                               # one-link budget)
@@ -67,6 +67,8 @@ FlexArmResidual-v0:
     observation: full
     reward_scale: 100.0       # reward = -100 sum e^2 over the held steps and the joints
     reward_weights: {tracking: 1.0, deflection: 0.0, effort: 0.0}
+    residual_penalty: 16.0    # - 16 sum_j a_j^2 per decision: a correction must pay for itself (less harm on
+                              # the nominal arm on VAL than 0, 1, 4 and 8)
     slow_time_constant: 0.5   # s: the low-passed e and e theta_d_ddot of each joint
     nominal_fraction: 0.5     # half of the training episodes on the nominal arm (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
