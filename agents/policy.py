@@ -133,9 +133,9 @@ class ResidualPolicy(Controller):
         observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the adaptive composite with it, the
         strongest), both trained with the vibration priced. On ``FlexArm-v0`` (the two-link arm): ``"composite"``
         :data:`SHIPPED_ARM_MODEL` (on the arm composite, one correction per joint). Mind its model card: on the
-        randomised ``combined`` arm test plants it tracks 77 % better than the arm composite, at 0.79x its vibration,
-        but on the nominal arm about twice as badly (0.0196 against 0.0094 rad), so it is no policy for an arm the
-        composite's model describes. A base the robot has no model
+        randomised ``combined`` arm test plants it tracks 72 % better than the arm composite, at 0.72x its vibration,
+        but on the nominal arm worse (0.0148 against 0.0094 rad over 5 s, 3.5x worse over 10 s), so it is no policy
+        for an arm the composite's model describes. A base the robot has no model
         for is a ``ValueError``; a robot of another number of joints or modes, an
         :class:`agents.model_io.ModelLoadError`."""
         robot = robot_record(env)["robot"]

@@ -125,14 +125,15 @@ def test_the_shipped_arm_residual_is_the_arm_s_and_refused_on_the_one_link_arm()
 
 
 def test_the_shipped_arm_residual_tracks_a_test_arm_plant_better_than_the_composite():
-    """On the first headline TEST arm plant (randomised combined, the first 2.5 s) the shipped residual's tracking
-    error after 1 s is under half the arm composite's, without ending early."""
+    """On the first headline TEST arm plant (randomised combined, 5 s: the length of the training's and the
+    evaluation's episodes) the shipped residual's tracking error after 1 s is under half the arm composite's, without
+    ending early."""
     pytest.importorskip("stable_baselines3")
     from agents.policy import ResidualPolicy
     from baselines.evaluation import metrics, rollout
     from flexarm_env import HEADLINE_TEST_SEEDS
 
-    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True, max_episode_steps=2500)  # 2.5 s of 1 ms
+    arm = gym.make("FlexArm-v0", scenario="combined", randomize=True, max_episode_steps=5000)  # 5 s of 1 ms
     seed = HEADLINE_TEST_SEEDS[0]
     res = rollout(arm, ResidualPolicy.shipped(arm), seed=seed)
     base = rollout(arm, CompositeController.for_env(arm), seed=seed)

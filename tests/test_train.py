@@ -273,9 +273,10 @@ def test_config_default_scale_is_the_wrappers_per_joint_fraction():
     arm_cfg = load_config("sac", env_id="FlexArmResidual-v0")
     assert arm_cfg.env.scale == 0.8 and arm_cfg.robot_env == "FlexArm-v0"
     arm = make_arm_residual_env(**arm_cfg.env.kwargs())
-    np.testing.assert_array_equal(arm.features.scale, [0.8, 0.8])
+    np.testing.assert_array_equal(arm.get_wrapper_attr("features").scale, [0.8, 0.8])  # through the shaping wrapper
     arm = make_arm_residual_env(**{**arm_cfg.env.kwargs(), "scale": None})  # None: the residual's default
-    np.testing.assert_array_equal(arm.features.scale, DEFAULT_SCALE_FRACTION * np.array([20.0, 20.0]))
+    default = DEFAULT_SCALE_FRACTION * np.array([20.0, 20.0])
+    np.testing.assert_array_equal(arm.get_wrapper_attr("features").scale, default)
 
 
 def test_the_arm_refuses_the_one_link_settings_and_the_one_link_config_is_unchanged():
