@@ -1,8 +1,6 @@
 """The residual on the n-link arm (FlexArmResidual-v0): one correction per joint, a tiny training run whose policy
 loads on the arm and is refused on the one-link arm, and the residual policy on the controller protocol."""
 
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -106,16 +104,15 @@ def test_the_shipped_arm_residual_is_the_arm_s_and_refused_on_the_one_link_arm()
     per joint, bounded as the arm recipe in sac.yml bounds it); the arm's file is refused on FlexLink-v0 and the one
     link's on FlexArm-v0, each in one line."""
     pytest.importorskip("stable_baselines3")
-    import yaml
-
+    from agents.config import load_config
     from agents.model_io import ModelLoadError
     from agents.policy import SHIPPED_ARM_MODEL, SHIPPED_MODEL, ResidualPolicy
 
     arm = gym.make("FlexArm-v0", scenario="combined", randomize=True)
     pol = ResidualPolicy.shipped(arm)
     assert pol.source == SHIPPED_ARM_MODEL and pol.n_joints == 2
-    recipe = yaml.safe_load((Path(agents.__file__).parent / "hyperparams" / "sac.yml").read_text())
-    np.testing.assert_allclose(pol.scale, recipe["FlexArmResidual-v0"]["env_kwargs"]["scale"])  # the recipe's bound
+    recipe = load_config("sac", env_id="FlexArmResidual-v0")
+    np.testing.assert_allclose(pol.scale, recipe.env.scale)  # the recipe's bound
     assert ResidualPolicy.shipped(gym.make("FlexLink-v0")).source == SHIPPED_MODEL
     for path, env, why in ((SHIPPED_ARM_MODEL, gym.make("FlexLink-v0"), "trained for the 'arm' robot of 2 joint"),
                            (SHIPPED_MODEL, arm, "trained for the 'link' robot of 1 joint")):  # fmt: skip

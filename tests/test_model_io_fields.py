@@ -92,10 +92,9 @@ def test_an_oversized_config_is_not_parsed(policy):
 def test_the_shipped_models_pass():
     """Every shipped file loads through the checks, each under its robot, with the scale of its robot's recipe in
     sac.yml: the one-link residuals 80 N m, the two-link one 0.8 N m on each joint."""
-    import yaml
+    from agents.config import load_config
 
-    recipe = yaml.safe_load((SHIPPED_MODEL.parent.parent / "hyperparams" / "sac.yml").read_text())
-    scales = {robot: recipe[env_id]["env_kwargs"]["scale"]
+    scales = {robot: load_config("sac", env_id=env_id).env.scale
               for robot, env_id in (("link", "FlexLinkResidual-v0"), ("arm", "FlexArmResidual-v0"))}  # fmt: skip
     assert scales == {"link": 80.0, "arm": 0.8}
     paths = sorted(SHIPPED_MODEL.parent.glob("*.json"))
