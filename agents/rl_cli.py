@@ -102,8 +102,8 @@ def _add_train(subparsers: Any) -> None:
     tr.add_argument("--algo", choices=ALGOS, default="sac")
     tr.add_argument("--env", choices=tuple(ROBOT_ENVS.values()), default=None,
                     help="the robot: FlexLink-v0 (the one-link arm, the default) or FlexArm-v0 (the two-link arm: "
-                    "the YAML's FlexArmResidual-v0 section, a correction on each joint of at most "
-                    "DEFAULT_SCALE_FRACTION of its torque limit, validation on VAL_SEEDS arm plants)")  # fmt: skip
+                    "the YAML's FlexArmResidual-v0 section, a correction on each joint bounded by the section's scale, "
+                    "validation on VAL_SEEDS arm plants)")  # fmt: skip
     tr.add_argument("--scenario", default=None, help="plant scenario (default: the YAML's, combined)")
     tr.add_argument("--timesteps", type=_positive_int, default=None,
                     help=f"agent steps, 1 to {COUNT_MAX:.0e} (default: the YAML's)")  # fmt: skip
@@ -192,7 +192,8 @@ def _add_tune(subparsers: Any) -> None:
         help="tune the residual's hyperparameters with Optuna (an RDB storage that several workers can join)",
         description=(
             "Each trial samples the learning rate, gamma, the residual scale and its two penalties (agents.tune."
-            "SEARCH_SPACE; on --env FlexArm-v0 no penalties) on top of the YAML of the robot's residual env, trains "
+            "SEARCH_SPACE; on --env FlexArm-v0 without the smoothness penalty) on top of the YAML of the robot's "
+            "residual env, trains "
             "a run into DIR/trial_N and scores its final policy by the mean RMS tracking error after 1 s on the "
             "first K plants of flexarm_env.VAL_SEEDS of that robot (never TEST_SEEDS). The "
             "first trial of a new study is the YAML's own config, so the report shows the best trial beside it. "
