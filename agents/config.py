@@ -118,7 +118,8 @@ MAX_LAYERS, MAX_WIDTH = 16, 4096  # net_arch: at most 16 hidden layers of 4096 u
 MAX_DURATION = 600.0  # [s] an episode (the evaluation runs whole episodes: a longer one would not end)
 _ENV_MAXIMA: dict[str, float] = {
     "duration": MAX_DURATION, "scale": 1e7, "decision_period": 10_000, "reward_scale": 1e6,
-    "residual_time_constant": 100.0, "slow_time_constant": 100.0, "observation_lowpass_hz": 1e6,
+    "residual_time_constant": 100.0, "slow_time_constant": 100.0, "gate_time_constant": 100.0, "gate_error": 10.0,
+    "observation_lowpass_hz": 1e6,
     "base_disturbance_bandwidth": 1e6, "vibration_hp_start": MAX_DURATION, "max_tracking_error": 1e3,
     **{k: 1e9 for k in ("smoothness_penalty", "residual_penalty", "vibration_penalty", "termination_penalty",
                         "vibration_hp_penalty", "residual_hp_penalty")},

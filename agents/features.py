@@ -104,6 +104,9 @@ class ResidualConfig:
     observer_features: bool = _setting(False, POLICY)  # "sensors": add the observer's estimated modes and rates
     observation_lowpass_hz: float = _setting(0.0, POLICY)  # [Hz] low-pass of the measured features (0: off)
     slow_time_constant: float = _setting(0.0, POLICY)  # [s] adds the low-passed e and e theta_d_ddot (0: off)
+    gate_error: float = _setting(0.0, POLICY)  # [rad] each joint's correction times min(1, (E / gate_error)^2), E
+    # its RMS hold-mean error over gate_time_constant: the residual acts on the error it is there to cut (0: off)
+    gate_time_constant: float = _setting(0.5, POLICY)  # [s] the time constant of that RMS (a first-order low-pass)
     base_disturbance_bandwidth: float | None = _setting(None, POLICY)  # [rad/s] the composite base with a hub
     # disturbance observer of this bandwidth (baselines.disturbance; full-state observations only); None: without
     base_adaptive: bool = _setting(False, POLICY)  # the "composite" base is the adaptive composite (RLS on the hub,
@@ -147,12 +150,12 @@ class ResidualConfig:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.observer_features and self.observation != "sensors":
             raise ValueError("observer_features needs observation='sensors'")
-        for name in ("duration", "reward_scale", "vibration_cutoff_hz", "residual_hp_cutoff_hz"):
+        for name in ("duration", "reward_scale", "vibration_cutoff_hz", "residual_hp_cutoff_hz", "gate_time_constant"):
             put(name, check_real(name, getattr(self, name), positive=True))
         put("nominal_fraction", check_real("nominal_fraction", self.nominal_fraction, nonnegative=True, at_most=1.0))
-        for name in ("residual_time_constant", "observation_lowpass_hz", "slow_time_constant", "smoothness_penalty",
-                     "residual_penalty", "vibration_penalty", "termination_penalty", "vibration_hp_penalty",
-                     "vibration_hp_start", "residual_hp_penalty"):  # fmt: skip
+        for name in ("residual_time_constant", "observation_lowpass_hz", "slow_time_constant", "gate_error",
+                     "smoothness_penalty", "residual_penalty", "vibration_penalty", "termination_penalty",
+                     "vibration_hp_penalty", "vibration_hp_start", "residual_hp_penalty"):  # fmt: skip
             put(name, check_real(name, getattr(self, name), nonnegative=True))
 
     @classmethod
@@ -355,7 +358,8 @@ class ResidualFeatures(Memory):
     What it computes (the residual env's docstring, :mod:`agents.residual`, has the user's view): every env step
     the command ``tau = clip(tau_base(obs) + r, -max_torque, max_torque)``, as the float32 action ``tau /
     max_torque``, where the applied residual ``r`` follows the held correction ``scale * a`` (at once, or through
-    ``r += alpha (scale a - r)``, ``alpha = 1 - exp(-dt / residual_time_constant)``); ``tau_base`` is computed once
+    ``r += alpha (scale a - r)``, ``alpha = 1 - exp(-dt / residual_time_constant)``; with ``gate_error > 0`` the held
+    correction is ``scale * gate * a``, :meth:`gate`); ``tau_base`` is computed once
     per observation, when it arrives. The observation of a decision is the env observation / ``observation_scales``
     (the ``observation`` columns), then ``tau_base / TAU_BASE_SCALE``, ``r / scale``, the hold-mean error / 0.1 rad
     and, with ``slow_time_constant > 0``, the two slow features / 0.1 rad, clipped into [-10, 10], float32. With
@@ -364,8 +368,8 @@ class ResidualFeatures(Memory):
     keeps its base torque and filters (a diverged state may have none); its raw observation is still recorded.
     """
 
-    memory_fields = ("num", "obs", "tau_base", "tau_res", "r", "e_mean", "e_sum", "n_e", "slow", "feat", "stale",
-                     "_pending_obs", "_pending_rows")  # fmt: skip
+    memory_fields = ("num", "obs", "tau_base", "tau_res", "r", "e_mean", "e_sum", "n_e", "slow", "gate_ms", "feat",
+                     "stale", "_pending_obs", "_pending_rows")  # fmt: skip
     memory_parts = ("lowpass", "base")
 
     def __init__(self, env: Any, config: ResidualConfig | None = None, base: Any = "composite") -> None:
@@ -398,6 +402,9 @@ class ResidualFeatures(Memory):
         self.residual_time_constant, self.alpha = residual_filter(config.residual_time_constant, self.dt)
         self.slow_time_constant, self.slow_alpha = residual_filter(config.slow_time_constant, self.dt,
                                                                    "slow_time_constant")  # fmt: skip
+        self.gate_error = config.gate_error  # [rad] (0: no gate)
+        self.gate_time_constant = config.gate_time_constant  # [s]
+        self.gate_alpha = -math.expm1(-self.decision_period * self.dt / self.gate_time_constant)  # per decision
         self.observation_lowpass_hz = config.observation_lowpass_hz
         self.lowpass = (
             FeatureLowpass(lowpass_section(self.observation_lowpass_hz, self.dt))
@@ -446,6 +453,7 @@ class ResidualFeatures(Memory):
         self.e_sum = np.zeros((num, nj))
         self.n_e = np.zeros(num)  # the samples in e_sum
         self.slow = np.zeros((num, nj, 2))  # low-passed e and e theta_d_ddot / ACC_SCALE [rad]
+        self.gate_ms = np.zeros((num, nj))  # [rad^2] the low-passed square of the hold-mean error (the gate's E^2)
         self.feat = np.zeros((num, self.n_obs + nj))  # the low-passed (obs, tau_base); unused without the filter
         self.stale = np.zeros(num, dtype=bool)  # terminated rows: tau_base not of the current observation
         # the base's proposal: each row's last observation proposed to it, and the rows awaiting their commit
@@ -518,6 +526,7 @@ class ResidualFeatures(Memory):
         self.e_sum[rows] = 0.0
         self.n_e[rows] = 0.0
         self.slow[rows] = 0.0
+        self.gate_ms[rows] = 0.0
         self.stale[rows] = False
         if self.lowpass is not None:
             x = np.column_stack([np.asarray(obs, dtype=np.float64), tau])
@@ -527,9 +536,19 @@ class ResidualFeatures(Memory):
                 self.feat[rows] = self.lowpass.reset(x, rows)
 
     def decide(self, a: Any, rows: Any = ALL) -> None:
-        """The agent's decision for ``rows``: actions in [-1, 1] (clipped), one per joint, held as ``scale * a``."""
+        """The agent's decision for ``rows``: actions in [-1, 1] (clipped), one per joint, held as ``scale * a``
+        (times :meth:`gate` with ``gate_error > 0``)."""
         a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1, self.n_joints), -1.0, 1.0)
-        self.tau_res[rows] = self.scale * a
+        self.tau_res[rows] = self.scale * a if self.gate_error == 0.0 else self.scale * self.gate(rows) * a
+
+    def gate(self, rows: Any = ALL) -> np.ndarray:
+        """Each joint's gate ``min(1, E^2 / gate_error^2)`` of ``rows`` (B, n_joints), E the RMS of the hold-mean
+        error over ``gate_time_constant`` (updated by :meth:`end_hold`; 0 at an episode's start): the correction is
+        scaled down where the base already tracks within ``gate_error`` and is whole beyond it, so that a plant the
+        base's model describes keeps the base's tracking (1 everywhere without a gate)."""
+        if self.gate_error == 0.0:
+            return np.ones_like(self.gate_ms[rows])
+        return np.minimum(1.0, self.gate_ms[rows] / self.gate_error**2)
 
     def refresh(self, rows: Any = ALL) -> None:
         """Base torque and filters of a terminated row's current observation (stepping on after a termination)."""
@@ -594,6 +613,8 @@ class ResidualFeatures(Memory):
             self.e_mean[rows] = np.where(n > 0, self.e_sum[rows] / np.maximum(n, 1.0), self.e_mean[rows])
         self.e_sum[rows] = 0.0
         self.n_e[rows] = 0.0
+        if self.gate_error > 0.0:
+            self.gate_ms[rows] += self.gate_alpha * (self.e_mean[rows] ** 2 - self.gate_ms[rows])
 
     def _estimate(self) -> np.ndarray:
         """The base's observer estimate per row: of the observation proposed to it for the rows awaiting their

@@ -243,7 +243,7 @@ def _check_residual(data: Any, where: str) -> dict[str, Any]:
         _checked(check_real, where, "scale", values["scale"], at_most=MAX_SCALE, unit=" [N m]")
     if "decision_period" in values:
         _checked(check_int, where, "decision_period", values["decision_period"], minimum=1, maximum=MAX_DECISION_PERIOD)
-    for key in ("residual_time_constant", "slow_time_constant"):
+    for key in ("residual_time_constant", "slow_time_constant", "gate_time_constant"):
         if key in values:
             _checked(check_real, where, key, values[key], nonnegative=True, at_most=MAX_TIME_CONSTANT, unit=" [s]")
     if "observation_lowpass_hz" in values:

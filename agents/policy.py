@@ -63,7 +63,8 @@ class ResidualPolicy(Controller):
 
     ``settings`` are the ``"policy"`` fields of :class:`agents.features.ResidualConfig` (``scale``,
     ``decision_period``, ``include_tau_base``, ``residual_time_constant``, ``observation``,
-    ``observation_lowpass_hz``, ``slow_time_constant``), with its defaults.
+    ``observation_lowpass_hz``, ``slow_time_constant``, ``gate_error``, ``gate_time_constant``), with its
+    defaults.
 
     It is a controller of the protocol (:mod:`baselines.protocol`): ``propose(obs)`` gives the total torque
     ``tau_base + r`` [N m] without advancing anything, ``commit(obs, tau_applied)`` advances the features and the
