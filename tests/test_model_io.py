@@ -124,12 +124,12 @@ def test_save_load_round_trip_gives_the_same_actions(tmp_path, algo):
 
     cls = {"sac": SAC, "td3": TD3, "ppo": PPO}[algo]
     renv = gym.make("FlexLinkResidual-v0", scenario="combined", randomize=True, decision_period=5, scale=40.0,
-                    slow_time_constant=0.3)  # fmt: skip
+                    slow_time_constant=0.3, gate_error=0.01)  # fmt: skip
     extra = {"buffer_size": 10} if algo != "ppo" else {"n_steps": 8, "batch_size": 8}
     model = cls("MlpPolicy", renv, seed=0, policy_kwargs={"net_arch": [8, 8]}, **extra)  # random init: a != 0
     settings = {"base": "composite", "scale": 40.0, "decision_period": 5, "include_tau_base": True,
                 "residual_time_constant": 0.0, "observation": "full", "observation_lowpass_hz": 0.0,
-                "slow_time_constant": 0.3}  # fmt: skip
+                "slow_time_constant": 0.3, "gate_error": 0.01, "gate_time_constant": 0.3}  # fmt: skip
     path = save_policy(model, tmp_path / "p.json", residual=settings, train_config={"note": "x"})
     assert path.is_file() and path.with_suffix(".pt").is_file()
     env = _combined_env()
@@ -138,6 +138,7 @@ def test_save_load_round_trip_gives_the_same_actions(tmp_path, algo):
     a, b = _run(direct, env, 1_000_003, 300), _run(loaded, env, 1_000_003, 300)
     assert np.any(np.asarray(direct.history["tau_residual"]) != 0.0)
     np.testing.assert_array_equal(a["tau"], b["tau"])
+    assert (loaded.config.gate_error, loaded.config.gate_time_constant) == (0.01, 0.3)  # the gate is saved
     assert ResidualPolicy.load(path.with_suffix(".pt"), env).n_features == loaded.n_features  # the .pt names it too
     with pytest.raises(ModelLoadError, match="takes 16 features, this env gives 20"):
         ResidualPolicy.load(path, gym.make("FlexLink-v0", n_modes=4))

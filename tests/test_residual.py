@@ -486,6 +486,36 @@ def test_observation_lowpass_filters_the_measured_signals_only():
         make_residual_env(observation_lowpass_hz=600.0)
 
 
+def test_the_gate_scales_each_held_correction_by_the_low_passed_square_of_the_hold_mean_error():
+    """With ``gate_error = e0`` a constant a = 1 is held as ``scale * min(1, E^2 / e0^2)``: E^2 the first-order
+    low-pass (``gate_time_constant``, one update a decision) of the hold-mean error's square, read back from the
+    observation's hold-mean error feature; 0 at the reset (no correction before the first hold), below 1 while the
+    composite tracks within e0 and 1 beyond; without a gate the whole scale."""
+    e0, t_gate, scale = 0.05, 0.2, 40.0
+    env = make_residual_env(scenario="combined", randomize=True, decision_period=10, scale=scale, gate_error=e0,
+                            gate_time_constant=t_gate)  # fmt: skip
+    obs, _ = env.reset(seed=3)
+    alpha = 1.0 - np.exp(-10 * 1e-3 / t_gate)
+    ms, gates, applied = 0.0, [], []
+    for _ in range(150):
+        obs, _, terminated, truncated, info = env.step(np.ones(1, dtype=np.float32))
+        hold = np.asarray(info["hold_tau_residual"])  # the held correction over the hold (no low-pass: constant)
+        gates.append(min(1.0, ms / e0**2))
+        applied.append(hold)
+        ms += alpha * ((0.1 * float(obs[13])) ** 2 - ms)  # the hold-mean error feature is e_mean / 0.1 rad
+        assert not (terminated or truncated)
+    gates = np.asarray(gates)
+    for g, hold in zip(gates, applied, strict=True):
+        np.testing.assert_allclose(hold, scale * g, rtol=1e-5, atol=1e-9)
+    assert gates[0] == 0.0 and 0.0 < gates.min(initial=1.0, where=gates > 0) < 0.5 and gates.max() == 1.0
+    plain = make_residual_env(scenario="combined", randomize=True, decision_period=10, scale=scale)
+    plain.reset(seed=3)
+    np.testing.assert_array_equal(plain.step(np.ones(1, dtype=np.float32))[4]["hold_tau_residual"], scale)
+    for bad in ({"gate_error": -0.1}, {"gate_error": float("nan")}, {"gate_time_constant": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            make_residual_env(**bad)
+
+
 def test_slow_features_are_first_order_low_passes_of_e_and_e_times_acceleration():
     from scipy.signal import lfilter
 

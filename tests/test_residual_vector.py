@@ -46,9 +46,9 @@ def _compare(kw: dict, n: int, decisions: int, seed: int = 10, env_id: str = "Fl
 
 def test_sub_envs_equal_the_single_residual_env_across_episode_ends():
     """Terminations inside a hold (the hold is cut), truncations inside a hold (duration not a multiple of the
-    decision period) and autoresets, with the residual low-pass and the slow features on."""
+    decision period) and autoresets, with the residual low-pass, the slow features and the error gate on."""
     kw = dict(scenario="combined", randomize=True, max_tracking_error=0.2, scale=300.0, slow_time_constant=0.3,
-              residual_time_constant=0.01, duration=0.537)  # fmt: skip
+              residual_time_constant=0.01, duration=0.537, gate_error=0.05)  # fmt: skip
     worst, counts = _compare(kw, n=4, decisions=250)
     assert counts["terminated"] >= 3 and counts["truncated"] >= 3  # both kinds of end were crossed
     assert worst <= 1e-6
@@ -66,8 +66,9 @@ def test_arm_sub_envs_equal_the_single_arm_residual_env_across_episode_ends():
 
 
 def test_arm_sub_envs_equal_the_single_arm_residual_env_across_truncations():
-    """The same on a short episode: two sub-envs across truncations inside a hold and their autoresets."""
-    kw = dict(scenario="combined", randomize=True, duration=0.137, slow_time_constant=0.3)
+    """The same on a short episode: two sub-envs across truncations inside a hold and their autoresets (the error
+    gate's memory restarting per row)."""
+    kw = dict(scenario="combined", randomize=True, duration=0.137, slow_time_constant=0.3, gate_error=0.02)
     worst, counts = _compare(kw, n=2, decisions=30, env_id="FlexArmResidual-v0")
     assert counts["truncated"] >= 4
     assert worst <= 1e-6
