@@ -47,8 +47,9 @@ FlexLinkResidual-v0:
 
 # the recipe on the two-link arm (FlexArm-v0; `flexarm train --env FlexArm-v0`): the one-link recipe's warm-up
 # and SAC settings, on the plain arm composite as the base (the one-link recipe's DOB base and tip penalties are
-# settings of the one-link task only) with one correction per joint; its budget, scale and residual penalty chosen
-# on VAL_SEEDS[:20] arm plants over 3 training seeds (docs/residual_rl.md, "Recipe candidates, on VAL only")
+# settings of the one-link task only) with one correction per joint; its budget, scale, residual penalty and error
+# gate chosen on VAL_SEEDS[:20] arm plants over 3 training seeds (docs/residual_rl.md, "Recipe candidates, on VAL
+# only")
 FlexArmResidual-v0:
   n_timesteps: 12000          # agent steps (decisions of 10 ms): 2000 of warm-up, 10000 of learning (twice the
                               # one-link budget)
@@ -72,6 +73,8 @@ FlexArmResidual-v0:
     slow_time_constant: 0.5   # s: the low-passed e and e theta_d_ddot of each joint
     nominal_fraction: 0.5     # half of the training episodes on the nominal arm (no-harm)
     residual_time_constant: 0.01  # s: the held residual passes a first-order low-pass (no torque steps)
+    gate_error: 0.03          # rad: each joint's correction times min(1, E^2 / 0.03^2), E the RMS of its error
+    gate_time_constant: 1.0   # s: over this time constant (the arm the composite tracks within 0.03 rad keeps it)
   callback:
     - agents.zoo.ResidualStart:
         zero_init: true             # the initial deterministic policy is a = 0: the arm composite
