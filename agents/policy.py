@@ -133,12 +133,10 @@ class ResidualPolicy(Controller):
         composite), ``"composite_dob"`` :data:`SHIPPED_DOB_MODEL` (on the composite with the hub disturbance
         observer) and ``"adaptive_dob"`` :data:`SHIPPED_ADAPTIVE_MODEL` (on the adaptive composite with it, the
         strongest), both trained with the vibration priced. On ``FlexArm-v0`` (the two-link arm): ``"composite"``
-        :data:`SHIPPED_ARM_MODEL` (on the arm composite, one correction per joint). Mind its model card: on the
-        randomised ``combined`` arm test plants it tracks 72 % better than the arm composite, at 0.72x its vibration,
-        but on the nominal arm worse (0.0148 against 0.0094 rad over 5 s, 3.5x worse over 10 s), so it is no policy
-        for an arm the composite's model describes. A base the robot has no model
-        for is a ``ValueError``; a robot of another number of joints or modes, an
-        :class:`agents.model_io.ModelLoadError`."""
+        :data:`SHIPPED_ARM_MODEL` (on the arm composite, one correction per joint, gated by each joint's tracking
+        error): on the randomised ``combined`` arm test plants it tracks 78 % better than the arm composite, at 0.60x
+        its vibration, and the nominal arm 10 % better (its model card). A base the robot has no model for is a
+        ``ValueError``; a robot of another number of joints or modes, an :class:`agents.model_io.ModelLoadError`."""
         robot = robot_record(env)["robot"]
         models = SHIPPED_MODELS[robot]
         if base not in models:

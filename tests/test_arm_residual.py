@@ -113,6 +113,8 @@ def test_the_shipped_arm_residual_is_the_arm_s_and_refused_on_the_one_link_arm()
     assert pol.source == SHIPPED_ARM_MODEL and pol.n_joints == 2
     recipe = load_config("sac", env_id="FlexArmResidual-v0")
     np.testing.assert_allclose(pol.scale, recipe.env.scale)  # the recipe's bound
+    gate = (recipe.env.gate_error, recipe.env.gate_time_constant)
+    assert (pol.config.gate_error, pol.config.gate_time_constant) == gate  # the recipe's gate
     assert ResidualPolicy.shipped(gym.make("FlexLink-v0")).source == SHIPPED_MODEL
     for path, env, why in ((SHIPPED_ARM_MODEL, gym.make("FlexLink-v0"), "trained for the 'arm' robot of 2 joint"),
                            (SHIPPED_MODEL, arm, "trained for the 'link' robot of 1 joint")):  # fmt: skip
@@ -137,6 +139,20 @@ def test_the_shipped_arm_residual_tracks_a_test_arm_plant_better_than_the_compos
     assert not res["terminated"] and not base["terminated"]
     e_res, e_base = (metrics(t)["rms_tracking_error_after_1s"] for t in (res, base))
     assert e_res < 0.5 * e_base, (e_res, e_base)
+
+
+def test_the_shipped_arm_residual_tracks_the_nominal_arm_no_worse_than_the_composite():
+    """On the nominal arm (its own reference, 5 s as in the evaluation) the shipped residual's tracking error after
+    1 s is at most the arm composite's: the correction leaves alone an arm the composite's model describes."""
+    pytest.importorskip("stable_baselines3")
+    from agents.policy import ResidualPolicy
+    from baselines.evaluation import metrics, rollout
+
+    arm = gym.make("FlexArm-v0", max_episode_steps=5000)  # the nominal arm, 5 s of 1 ms
+    res = rollout(arm, ResidualPolicy.shipped(arm), seed=0)
+    base = rollout(arm, CompositeController.for_env(arm), seed=0)
+    e_res, e_base = (metrics(t)["rms_tracking_error_after_1s"] for t in (res, base))
+    assert e_res <= e_base, (e_res, e_base)
 
 
 def test_the_shipped_arm_model_card_names_the_robot_the_command_and_the_commit():
