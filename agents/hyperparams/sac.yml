@@ -29,6 +29,8 @@ FlexLinkResidual-v0:
                               # (composite_dob); chosen on VAL_SEEDS[:20] over the composite and adaptive_dob
     vibration_hp_penalty: 3000.0  # 1/m^2: - 3000 sum w_hp^2, the tip deflection high-passed at 3 Hz from 0.5 s
                               # (the vibration metric's filter); 10000 and 30000 tracked far worse on VAL
+    gate_error: 0.02          # rad: the correction times min(1, E^2 / 0.02^2), E the RMS of the tracking error
+    gate_time_constant: 1.0   # s: over this time constant (chosen on VAL over 0 and 0.03 rad)
   callback:                   # agents.zoo.ResidualStart runs flexarm train's start under rl-zoo3 too
     - agents.zoo.ResidualStart:
         zero_init: true             # the initial deterministic policy is a = 0: the composite controller
