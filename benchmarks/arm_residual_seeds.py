@@ -9,14 +9,19 @@ against the arm composite (``1 - mean(error) / mean(error of the composite)``, e
 1 s), the vibration ratio (``vibration_rms``: the RMS after 0.5 s of the end effector's deflection high-passed at
 half the arm's first free-joint frequency, against the composite's) and the episodes that ended early; on the
 nominal arm the cut, on one episode (the first seed; the nominal arm draws no plant, and ``flexarm compare`` runs
-it once per test seed). One line per run, then the mean and standard deviation over the runs.
+it once per test seed). One line per run, then the mean and standard deviation over the runs; ``--json PATH`` writes
+them as a record (``benchmarks/_record.py``; the benchmarks page shows it), with each run's training time (run.json's
+``total_seconds``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import numpy as np
+from _record import save  # benchmarks/_record.py: results with the machine and versions
 
 HEADLINE, NOMINAL = "combined_random", "nominal"
 
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", nargs="+", required=True, help="run folders of flexarm train --env FlexArm-v0")
     p.add_argument("--plants", type=int, default=20, help="the first K plants (default 20)")
     p.add_argument("--on", choices=("val", "test"), default="val", help="VAL_SEEDS or HEADLINE_TEST_SEEDS plants")
+    p.add_argument("--json", help="write the record here (benchmarks/_record.py)")
     args = p.parse_args(argv)
     pool = flexarm_env.VAL_SEEDS if args.on == "val" else flexarm_env.HEADLINE_TEST_SEEDS
     if not 1 <= args.plants <= len(pool):
@@ -68,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     all_figures = []
     for run in args.runs:
         f = figures(rows(run, "run", seeds), ref)
+        f["run"], f["seconds"] = run, training_seconds(run)
         all_figures.append(f)
         print(f"| {run} | {100 * f['cut']:.1f} % | {f['vibration_ratio']:.2f} | {f['early_ends']} | "
               f"{100 * f['nominal_cut']:+.1f} % |", flush=True)  # fmt: skip
@@ -76,7 +83,15 @@ def main(argv: list[str] | None = None) -> int:
     std = 100 * cuts.std(ddof=1) if cuts.size > 1 else 0.0
     print(f"mean over {len(cuts)} runs: cut {100 * cuts.mean():.1f} % (std {std:.1f} points), "
           f"vibration ratio {ratios.mean():.2f} (worst {ratios.max():.2f})")  # fmt: skip
+    save(args.json, "arm_residual_seeds", {"plants": f"{name}[:{args.plants}]", "composite_error": float(e0),
+                                           "runs": all_figures}, args)  # fmt: skip
     return 0
+
+
+def training_seconds(run: str) -> float | None:
+    """A run folder's training time [s] (run.json's ``total_seconds``), None without one."""
+    path = Path(run) / "run.json"
+    return float(json.loads(path.read_text())["total_seconds"]) if path.is_file() else None
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,6 +38,9 @@ PY = sys.executable
 def _script(name: str, *extra: str) -> Callable[[Path], list[str]]:
     return lambda out: [PY, str(ROOT / "benchmarks" / f"{name}.py"), *extra, "--json", str(out)]
 
+
+ARM_RUNS = tuple(str(ROOT / "runs" / "arm10" / f"seed_{s}") for s in range(10))  # flexarm train --env FlexArm-v0
+# --seeds 0:10 --out runs/arm10
 
 # name -> (title, command writing the record to the given path, cheap: run by --run cheap)
 BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
@@ -72,6 +76,11 @@ BENCHMARKS: dict[str, tuple[str, Callable[[Path], list[str]] | None, bool]] = {
     "residual_seeds": (
         "Ten training seeds of the default recipe on the 50 headline plants (`benchmarks/residual_seeds.py`)",
         _script("residual_seeds", "--out", str(ROOT / "runs" / "residual_seeds")),
+        False,
+    ),  # fmt: skip
+    "arm_residual_seeds": (
+        "Ten training seeds of the arm recipe on the 50 headline arm plants (`benchmarks/arm_residual_seeds.py`)",
+        _script("arm_residual_seeds", "--runs", *ARM_RUNS, "--plants", "50", "--on", "test"),
         False,
     ),  # fmt: skip
 }
@@ -299,6 +308,20 @@ def _rows_residual_seeds(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         (line[2:].rsplit(": ", 1)[0], line.rsplit(": ", 1)[1], "") for line in r["checks"][1:]]  # fmt: skip
 
 
+def _rows_arm_residual_seeds(r: dict[str, Any]) -> list[tuple[str, str, str]]:
+    runs = r["runs"]
+    rows = [(f"{Path(x['run']).name}: cut / vibration ratio / early ends / nominal arm cut / training s",
+             f"{100 * x['cut']:.1f} % / {x['vibration_ratio']:.2f} / {x['early_ends']} / "
+             f"{100 * x['nominal_cut']:+.1f} % / " + ("-" if x["seconds"] is None else f"{x['seconds']:.0f}"),
+             "≥ 50 % / ≤ 1.0 / 0 / ≥ 0 (the shipped seed 0)") for x in runs]  # fmt: skip
+    cuts, vib = [x["cut"] for x in runs], [x["vibration_ratio"] for x in runs]
+    no_worse = sum(x["nominal_cut"] >= 0 for x in runs)
+    return rows + [(f"over the seeds, {r['plants']} (the composite {r['composite_error']:.4f} rad)",
+                    f"mean cut {100 * statistics.mean(cuts):.1f} %, std {100 * statistics.stdev(cuts):.1f} points; "
+                    f"vibration {statistics.mean(vib):.2f}x mean, {max(vib):.2f}x worst; {no_worse} of {len(runs)} "
+                    "seeds no worse on the nominal arm", "")]  # fmt: skip
+
+
 def _rows_test_tier(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     return [("the default tier, warm kernel cache [min wall / CPU min] (the first run in a checkout also compiles "
              "every kernel variant the tests use)",
@@ -418,6 +441,7 @@ def headline_table() -> str:
                           f"{' (met)' if g['met'] else ' (**not met**)'}" for g in cells)  # fmt: skip
         label = "two-link arm: residual vibration 2-5 s after a 1 s / 2 s move, composite against computed torque"
         rows.append(f"| {label} (target ≤ 5 / 2.5 mm and ≤ 0.5×) | {text} | `benchmarks/arm_vibration.py` |")
+    rows += _arm_residual_rows()
     if rob:
         by = {(x["scenario"], x["controller"]): x for x in rob["results"]["rows"]}
         comb, nom = by[("combined", "composite")], by[("nominal", "composite")]
@@ -450,6 +474,24 @@ def headline_table() -> str:
                 rows.append(f"| batched env, N = {n}: env-steps/s vs Gymnasium's CartPole-v1 vector env | "
                             f"{r[f'vector{n}/FlexLink-v0'] / r[f'vector{n}/CartPole-v1']:.2f}× | speed |")  # fmt: skip
     return "\n".join(rows)
+
+
+def _arm_residual_rows() -> list[str]:
+    """The README's row of the shipped two-link residual (seed 0 of the arm recipe's ten)."""
+    rec = load("arm_residual_seeds")
+    if not rec:
+        return []
+    runs = rec["results"]["runs"]
+    x = next((x for x in runs if Path(x["run"]).name == "seed_0"), None)
+    if x is None:
+        return []
+    met = x["cut"] >= 0.5 and x["vibration_ratio"] <= 1.0 and x["early_ends"] == 0 and x["nominal_cut"] >= 0
+    cuts = [100 * y["cut"] for y in runs]
+    return [f"| two-link arm, 50 test arm plants: the shipped residual SAC on the arm composite (seed 0), tracking cut "
+            f"/ vibration / nominal-arm cut vs composite (target ≥ 50 %, ≤ 1.0×, no early end, ≥ 0) | "
+            f"{100 * x['cut']:.1f} % / {x['vibration_ratio']:.2f}× / {100 * x['nominal_cut']:+.1f} %"
+            f"{' (met)' if met else ' (**not met**)'}; its {len(runs)} seeds {min(cuts):.1f}-{max(cuts):.1f} % | "
+            "`benchmarks/arm_residual_seeds.py` |"]  # fmt: skip
 
 
 def _met(result: dict[str, Any], target: str) -> str:
