@@ -19,7 +19,9 @@ the same code the deployed policy (:class:`agents.train.ResidualPolicy`) and the
 ## Action space
 ``Box(-1, 1, (1,), float32)``: the residual torque ``scale * a`` [N m] (``FlexArmResidual-v0``, the same task on
 the n-link arm, :func:`make_arm_residual_env`: ``(n_joints,)``, one correction per joint, each joint's ``scale``
-0.16 of its own ``max_torque`` by default). ``scale`` (default 80 N m) is the
+0.16 of its own ``max_torque`` by default); with ``gate_error > 0`` each joint's ``scale * a`` times the error gate
+``min(1, E^2 / gate_error^2)``, E the RMS of its hold-mean error over ``gate_time_constant``
+(:meth:`agents.features.ResidualFeatures.gate`). ``scale`` (default 80 N m) is the
 residual's authority: the payload mismatch on ``combined`` alone costs about 20-40 N m at the peaks of the 1 Hz sine
 (the computed torque uses the nominal inertia) and the random disturbance adds 10 N m RMS; 80 N m keeps a trained
 policy off the limit (at 40 N m it saturates about 6.5 % of the time and cuts less).
