@@ -403,8 +403,9 @@ class ResidualFeatures(Memory):
         self.slow_time_constant, self.slow_alpha = residual_filter(config.slow_time_constant, self.dt,
                                                                    "slow_time_constant")  # fmt: skip
         self.gate_error = config.gate_error  # [rad] (0: no gate)
-        self.gate_time_constant = config.gate_time_constant  # [s]
-        self.gate_alpha = -math.expm1(-self.decision_period * self.dt / self.gate_time_constant)  # per decision
+        self.gate_time_constant, self.gate_alpha = residual_filter(config.gate_time_constant,  # alpha per decision
+                                                                   self.decision_period * self.dt,
+                                                                   "gate_time_constant")  # fmt: skip
         self.observation_lowpass_hz = config.observation_lowpass_hz
         self.lowpass = (
             FeatureLowpass(lowpass_section(self.observation_lowpass_hz, self.dt))
@@ -539,7 +540,7 @@ class ResidualFeatures(Memory):
         """The agent's decision for ``rows``: actions in [-1, 1] (clipped), one per joint, held as ``scale * a``
         (times :meth:`gate` with ``gate_error > 0``)."""
         a = np.clip(np.asarray(a, dtype=np.float64).reshape(-1, self.n_joints), -1.0, 1.0)
-        self.tau_res[rows] = self.scale * a if self.gate_error == 0.0 else self.scale * self.gate(rows) * a
+        self.tau_res[rows] = self.scale * self.gate(rows) * a  # a gate of 1 (none) leaves scale * a exact
 
     def gate(self, rows: Any = ALL) -> np.ndarray:
         """Each joint's gate ``min(1, E^2 / gate_error^2)`` of ``rows`` (B, n_joints), E the RMS of the hold-mean

@@ -74,3 +74,9 @@ def save(path: str | os.PathLike | None, benchmark: str, results: dict[str, Any]
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def training_seconds(run: str | os.PathLike) -> float | None:
+    """A run folder's training time [s] (run.json's ``total_seconds``: warm-up and learning), None without one."""
+    path = Path(run) / "run.json"
+    return float(json.loads(path.read_text())["total_seconds"]) if path.is_file() else None

@@ -17,11 +17,9 @@ them as a record (``benchmarks/_record.py``; the benchmarks page shows it), with
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
-from _record import save  # benchmarks/_record.py: results with the machine and versions
+from _record import save, training_seconds  # benchmarks/_record.py: results with the machine and versions
 
 HEADLINE, NOMINAL = "combined_random", "nominal"
 
@@ -86,12 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     save(args.json, "arm_residual_seeds", {"plants": f"{name}[:{args.plants}]", "composite_error": float(e0),
                                            "runs": all_figures}, args)  # fmt: skip
     return 0
-
-
-def training_seconds(run: str) -> float | None:
-    """A run folder's training time [s] (run.json's ``total_seconds``), None without one."""
-    path = Path(run) / "run.json"
-    return float(json.loads(path.read_text())["total_seconds"]) if path.is_file() else None
 
 
 if __name__ == "__main__":

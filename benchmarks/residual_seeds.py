@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _record import ROOT, save  # benchmarks/_record.py: results with the machine and versions
+from _record import ROOT, save, training_seconds  # benchmarks/_record.py: results with the machine and versions
 
 HEADLINE, NOMINAL, FASTER = "combined_random", "nominal", ("sine_1.5Hz", "chirp_2Hz")
 # the targets
@@ -54,14 +54,14 @@ def per_run(doc: dict, name: str) -> list[dict]:
     summary, plants = doc["summary"], doc["per_plant"]
     rows = []
     for i, run in enumerate(doc["runs"]):
-        info = json.loads((Path(run) / "run.json").read_text()) if (Path(run) / "run.json").is_file() else {}
+        seconds = training_seconds(run)
         rows.append({
             "run": run, "cut": summary[HEADLINE][name]["per_run_cut"][i],
             "vibration": summary[HEADLINE][name]["per_run_vibration_ratio"][i],
             "early_ends": int(sum(m["terminated"] for m in plants[HEADLINE][name][i])),
             "nominal_cut": summary[NOMINAL][name]["per_run_cut"][i] if NOMINAL in summary else float("nan"),
             "faster": [summary[c][name]["per_run_cut"][i] if c in summary else float("nan") for c in FASTER],
-            "seconds": float(info.get("total_seconds", float("nan"))),
+            "seconds": float("nan") if seconds is None else seconds,
         })  # fmt: skip
     return rows
 
