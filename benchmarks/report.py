@@ -323,9 +323,16 @@ def _rows_arm_residual_seeds(r: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 
 def _rows_test_tier(r: dict[str, Any]) -> list[tuple[str, str, str]]:
-    return [("the default tier, warm kernel cache [min wall / CPU min] (the first run in a checkout also compiles "
-             "every kernel variant the tests use)",
-             f"{r['wall_s'] / 60:.1f} / {r['cpu_s'] / 60:.1f} ({r['summary']})", "≤ 8 wall")]  # fmt: skip
+    rows = []
+    labels = {"cold": "empty kernel cache, as in a fresh clone (every kernel variant the tests use is compiled)",
+              "warm": "warm kernel cache (a rerun in the same checkout)"}  # fmt: skip
+    for kind, label in labels.items():
+        if kind in r:
+            run = r[kind]
+            rows.append((f"the default tier, {label} [min wall / CPU min]",
+                         f"{run['wall_s'] / 60:.1f} / {run['cpu_s'] / 60:.1f} ({run['summary']})",
+                         "≤ 8 wall" if kind == "cold" else ""))  # fmt: skip
+    return rows
 
 
 RENDER = {name: globals()[f"_rows_{name}"] for name in BENCHMARKS}

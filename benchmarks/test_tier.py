@@ -1,11 +1,14 @@
-"""The default test tier, as the README's test command runs it: wall time, CPU time and the counts.
+"""The default test tier, as the README's test command runs it: wall time, CPU time and the counts, from an empty
+kernel cache and from a warm one.
 
-    PYTHONPATH=. python benchmarks/test_tier.py [--json PATH] [--log PATH] [-- PYTEST ARGS]
+    PYTHONPATH=. python benchmarks/test_tier.py [--only cold|warm] [--json PATH] [--log PATH] [-- PYTEST ARGS]
 
 It runs ``python -m pytest -q -p no:cacheprovider`` (pyproject.toml's ``-m 'not slow'``: the default tier) in a
 subprocess from the checkout's root and measures its wall time and CPU time (user + system of pytest and its
-children). Run it twice for the warm numba cache (the first run in a fresh checkout compiles every kernel variant
-the tests use). Target: at most 8 minutes of wall on 2 cores.
+children), twice: first with ``NUMBA_CACHE_DIR`` an empty folder (``cold``: every kernel variant the tests use is
+compiled, as in a fresh clone, which is what the README's command costs on a new machine), then again with that
+folder filled (``warm``: a rerun in the same checkout). ``--only warm`` runs once, with the environment's own cache
+as it is. Target: the cold tier in at most 8 minutes of wall on 2 cores.
 """
 
 from __future__ import annotations
@@ -15,38 +18,54 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 
 from _record import ROOT, save
 
-TARGET_S = 480.0  # [s] the default tier on 2 cores
+TARGET_S = 480.0  # [s] the default tier on 2 cores, from an empty kernel cache
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--json", default=None, help="write the results here (benchmarks/_record.py)")
-    p.add_argument("--log", default=None, help="write pytest's output here")
-    p.add_argument("pytest_args", nargs="*", help="more arguments for pytest (after --)")
-    args = p.parse_args(argv)
-    load = os.getloadavg()[0]
+def run_tier(pytest_args: list[str], cache_dir: str | None, log: str | None) -> dict:
+    """One run of the default tier: wall and CPU seconds, the counts, pytest's summary line and its return code
+    (``cache_dir``: the numba cache folder the run uses; None: the environment's)."""
+    env = dict(os.environ) if cache_dir is None else {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
     before = os.times()
     t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args.pytest_args],
-                          cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *pytest_args],
+                          cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
     wall = time.perf_counter() - t0
     after = os.times()
-    if args.log is not None:
-        with open(args.log, "w") as f:
+    if log is not None:
+        with open(log, "w") as f:
             f.write(done.stdout + done.stderr)
     cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     summary = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
     counts = {k: int(v) for v, k in re.findall(r"(\d+) (passed|failed|skipped|deselected|errors?)", summary)}
-    print(f"default tier: {wall / 60:.1f} min wall, {cpu / 60:.1f} CPU min (target <= {TARGET_S / 60:g} min wall); "
-          f"{summary}; load average {load:.2f} before, {os.getloadavg()[0]:.2f} after "
-          f"({os.cpu_count()} cores)")  # fmt: skip
-    save(args.json, "test_tier", {"wall_s": wall, "cpu_s": cpu, "counts": counts, "summary": summary,
-                                  "returncode": done.returncode, "target_s": TARGET_S}, args)  # fmt: skip
-    return done.returncode
+    return {"wall_s": wall, "cpu_s": cpu, "counts": counts, "summary": summary, "returncode": done.returncode}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--only", choices=("cold", "warm"), default=None, help="run one of the two (default: both)")
+    p.add_argument("--json", default=None, help="write the results here (benchmarks/_record.py)")
+    p.add_argument("--log", default=None, help="write pytest's output here (one file per run: PATH.cold, PATH.warm)")
+    p.add_argument("pytest_args", nargs="*", help="more arguments for pytest (after --)")
+    args = p.parse_args(argv)
+    load = os.getloadavg()[0]
+    results: dict = {"target_s": TARGET_S}
+    with tempfile.TemporaryDirectory(prefix="numba_cache_") as cache:
+        for kind in ("cold", "warm"):
+            if args.only not in (None, kind):
+                continue
+            folder = None if args.only == "warm" else cache
+            log = None if args.log is None else f"{args.log}.{kind}"
+            r = results[kind] = run_tier(args.pytest_args, folder, log)
+            print(f"default tier, {kind} kernel cache: {r['wall_s'] / 60:.1f} min wall, {r['cpu_s'] / 60:.1f} CPU min"
+                  f"{f' (target <= {TARGET_S / 60:g} min wall)' if kind == 'cold' else ''}; {r['summary']}; load "
+                  f"average {load:.2f} before, {os.getloadavg()[0]:.2f} after ({os.cpu_count()} cores)")  # fmt: skip
+    save(args.json, "test_tier", results, args)
+    return max(r["returncode"] for k, r in results.items() if k != "target_s")
 
 
 if __name__ == "__main__":
