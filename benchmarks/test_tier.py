@@ -27,9 +27,10 @@ TARGET_S = 480.0  # [s] the default tier on 2 cores, from an empty kernel cache
 
 
 def run_tier(pytest_args: list[str], cache_dir: str | None, log: str | None) -> dict:
-    """One run of the default tier: wall and CPU seconds, the counts, pytest's summary line and its return code
-    (``cache_dir``: the numba cache folder the run uses; None: the environment's)."""
+    """One run of the default tier: wall and CPU seconds, the counts, pytest's summary line, its return code and the
+    load average before and after (``cache_dir``: the numba cache folder the run uses; None: the environment's)."""
     env = dict(os.environ) if cache_dir is None else {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    load = os.getloadavg()[0]
     before = os.times()
     t0 = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *pytest_args],
@@ -42,7 +43,8 @@ def run_tier(pytest_args: list[str], cache_dir: str | None, log: str | None) -> 
     cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     summary = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
     counts = {k: int(v) for v, k in re.findall(r"(\d+) (passed|failed|skipped|deselected|errors?)", summary)}
-    return {"wall_s": wall, "cpu_s": cpu, "counts": counts, "summary": summary, "returncode": done.returncode}
+    return {"wall_s": wall, "cpu_s": cpu, "counts": counts, "summary": summary, "returncode": done.returncode,
+            "load_before": load, "load_after": os.getloadavg()[0]}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,20 +54,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log", default=None, help="write pytest's output here (one file per run: PATH.cold, PATH.warm)")
     p.add_argument("pytest_args", nargs="*", help="more arguments for pytest (after --)")
     args = p.parse_args(argv)
-    load = os.getloadavg()[0]
-    results: dict = {"target_s": TARGET_S}
+    runs: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="numba_cache_") as cache:
-        for kind in ("cold", "warm"):
-            if args.only not in (None, kind):
-                continue
-            folder = None if args.only == "warm" else cache
+        for kind in ("cold", "warm") if args.only is None else (args.only,):
+            folder = None if args.only == "warm" else cache  # --only warm: the environment's own cache
             log = None if args.log is None else f"{args.log}.{kind}"
-            r = results[kind] = run_tier(args.pytest_args, folder, log)
-            print(f"default tier, {kind} kernel cache: {r['wall_s'] / 60:.1f} min wall, {r['cpu_s'] / 60:.1f} CPU min"
-                  f"{f' (target <= {TARGET_S / 60:g} min wall)' if kind == 'cold' else ''}; {r['summary']}; load "
-                  f"average {load:.2f} before, {os.getloadavg()[0]:.2f} after ({os.cpu_count()} cores)")  # fmt: skip
-    save(args.json, "test_tier", results, args)
-    return max(r["returncode"] for k, r in results.items() if k != "target_s")
+            r = runs[kind] = run_tier(args.pytest_args, folder, log)
+            target = f" (target <= {TARGET_S / 60:g} min wall)" if kind == "cold" else ""
+            print(f"default tier, {kind} kernel cache: {r['wall_s'] / 60:.1f} min wall, {r['cpu_s'] / 60:.1f} CPU "
+                  f"min{target}; {r['summary']}; load average {r['load_before']:.2f} before, {r['load_after']:.2f} "
+                  f"after ({os.cpu_count()} cores)")  # fmt: skip
+    save(args.json, "test_tier", {"target_s": TARGET_S, **runs}, args)
+    return max(r["returncode"] for r in runs.values())
 
 
 if __name__ == "__main__":
