@@ -3,7 +3,8 @@
 * ``first run``: in a fresh process with an empty ``NUMBA_CACHE_DIR``, make + reset + step of the single env
   (``gymnasium.make``) and of a 4-env native vector env, in CPU seconds (the compilation is single-threaded; CPU
   time is what a busy machine inflates least); then the same again with the cache now filled; for ``FlexLink-v0``
-  (target <= 6 CPU s) and ``FlexArm-v0`` (target <= 15 CPU s), each from its own empty cache.
+  (target <= 6 CPU s) and ``FlexArm-v0`` (target <= 15 CPU s), each from its own empty cache; and two
+  ``FlexLink-v0`` first runs started together on one empty cache (the second compiles nothing).
 * ``flexarm reproduce`` from an empty cache, the paper's experiment end to end (compilation, both closed loops, the
   figures), in seconds of wall time (target <= 12 s), and cached.
 * ``randomised reset``: ``reset(seed=...)`` of a ``combined``, ``randomize=True`` vector env of N plants
@@ -47,6 +48,18 @@ def first_run_seconds(cache_dir: str, env_id: str = "FlexLink-v0") -> tuple[floa
                          check=True)  # fmt: skip
     wall, cpu = out.stdout.strip().splitlines()[-1].split()
     return float(wall), float(cpu)
+
+
+def together_cpu_seconds(cache_dir: str, env_id: str = "FlexLink-v0") -> list[float]:
+    """CPU seconds of two first runs of ``env_id`` started at the same moment on one empty cache, the one that
+    compiles first: the other waits for each kernel it needs and loads it from the cache."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    procs = [subprocess.Popen([sys.executable, "-c", FIRST, env_id], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True) for _ in range(2)]  # fmt: skip
+    outs = [p.communicate()[0] for p in procs]
+    if any(p.returncode for p in procs):
+        raise RuntimeError(f"a first run of {env_id} failed")
+    return sorted((float(o.strip().splitlines()[-1].split()[1]) for o in outs), reverse=True)
 
 
 def reproduce_seconds(cache_dir: str) -> tuple[float, float]:
@@ -93,6 +106,11 @@ def main(argv: list[str] | None = None) -> None:
         prefix = "" if env_id == "FlexLink-v0" else "arm_"
         results.update({f"{prefix}cold_wall_s": cold[0], f"{prefix}cold_cpu_s": cold[1],
                         f"{prefix}cached_wall_s": warm[0], f"{prefix}cached_cpu_s": warm[1]})  # fmt: skip
+    with tempfile.TemporaryDirectory() as cache:
+        together = together_cpu_seconds(cache)
+    print(f"FlexLink-v0 first runs of two processes started together on one empty cache: {together[0]:.1f} and "
+          f"{together[1]:.1f} s CPU (one compiles each kernel, the other waits for it and loads it)")  # fmt: skip
+    results["together_cpu_s"] = together
     with tempfile.TemporaryDirectory() as cache:
         cold = reproduce_seconds(cache)
         warm = reproduce_seconds(cache)

@@ -226,6 +226,10 @@ def _rows_first_run(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     if "arm_cold_wall_s" in r:
         rows.append(("FlexArm-v0 first run, empty numba cache [s CPU]",
                      f"{r['arm_cold_cpu_s']:.1f} ({r['arm_cold_wall_s']:.1f} wall)", "≤ 15"))  # fmt: skip
+    if "together_cpu_s" in r:
+        a, b = r["together_cpu_s"]
+        rows.append(("two FlexLink-v0 first runs started together on one empty cache [s CPU each]",
+                     f"{a:.1f} and {b:.1f}", ""))  # fmt: skip
     if "reproduce_cold_wall_s" in r:
         rows += [("`flexarm reproduce`, empty numba cache / cached [s wall]",
                   f"{r['reproduce_cold_wall_s']:.1f} / {r['reproduce_cached_wall_s']:.1f}", "≤ 12")]  # fmt: skip

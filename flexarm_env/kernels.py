@@ -54,6 +54,8 @@ from typing import Any
 import numba
 import numpy as np
 from numba import carray, njit, prange, types
+from numba.core import sigutils
+from numba.core.compiler_lock import global_compiler_lock
 from numba.extending import intrinsic
 
 from flexarm_env.layout import INPUTS, INTS, OBS_TABLE, SENSOR_OBSERVATION, STATE_OBSERVATION, WORK, Layout
@@ -202,11 +204,62 @@ _LOCKED_INDEX = _locked_index_class() if CACHE_CHECKED else None
 
 
 def _lock_cache(dispatcher):
-    """The dispatcher's cache index saving under a lock (``_locked_index_class``)."""
+    """The dispatcher's cache index saving under a lock (``_locked_index_class``), and its compiles made once across
+    processes (:func:`_compile_once`)."""
     old = dispatcher._cache._cache_file
     base = old._index_name[: -len(".nbi")]
     dispatcher._cache._cache_file = _LOCKED_INDEX(old._cache_path, base, old._source_stamp)
+    if fcntl is not None:
+        dispatcher.compile = _compile_once(dispatcher)
     return dispatcher
+
+
+def compile_lock_path(dispatcher, sig) -> str:
+    """The lock file of one signature of a cached kernel, beside its cache index (see :func:`_compile_once`)."""
+    args, _ = sigutils.normalize_signature(sig)
+    key = hashlib.sha256(repr(tuple(args)).encode()).hexdigest()[:16]
+    return f"{dispatcher._cache._cache_file._index_path[: -len('.nbi')]}.{key}.compiling"
+
+
+def _compile_once(dispatcher):
+    """``dispatcher.compile`` under an exclusive lock per signature across processes (a lock file beside the cache
+    index): a process that needs a kernel another process is compiling waits for it and then loads it from the
+    cache, instead of compiling it a second time (parallel test workers, training seeds or grid workers starting
+    together). numba's compiler lock is taken first, so that the threads of one process hold such locks one at a
+    time; a process's locks follow the call graph downwards, so two processes never wait on each other."""
+    compile_ = dispatcher.compile
+
+    def compile(sig):
+        args, _ = sigutils.normalize_signature(sig)
+        if tuple(args) in dispatcher.overloads:
+            return compile_(sig)
+        with global_compiler_lock:
+            try:
+                f = open(compile_lock_path(dispatcher, sig), "a+b")
+            except OSError:  # the cache folder is gone or read-only now: compile here, as without the lock
+                return compile_(sig)
+            with f:
+                try:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    _notify_wait(dispatcher.py_func.__name__)
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+                try:
+                    return compile_(sig)
+                finally:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    return compile
+
+
+def _notify_wait(name: str) -> None:
+    if name not in _WAITED:
+        _WAITED.add(name)
+        print(f"flexarm_env: waiting for another process that is compiling the kernel {name!r} for this variant "
+              "(it is loaded from the cache once compiled)...", file=sys.stderr, flush=True)  # fmt: skip
+
+
+_WAITED: set[str] = set()
 
 
 def _jit(**options):

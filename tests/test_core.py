@@ -491,6 +491,41 @@ def test_processes_saving_cache_entries_at_once_keep_every_entry(tmp_path):
             assert index.load((tag, i)) == f"{tag}-{i}"
 
 
+COMPILE_HOLDER = (
+    "import fcntl, pathlib, sys, time\nimport numba, numpy as np\nfrom numba.core.dispatcher import Dispatcher\n"
+    "from flexarm_env import kernels\n"
+    "k, log = kernels.ref_eval_array, pathlib.Path(sys.argv[1])\n"
+    "sig = tuple(numba.typeof(a) for a in (1, np.zeros(4), np.zeros(3), np.zeros((3, 3))))\n"
+    "with open(kernels.compile_lock_path(k, sig), 'a+b') as f:\n"
+    "    fcntl.flock(f.fileno(), fcntl.LOCK_EX)\n"
+    "    print('held', flush=True)\n"
+    "    t0 = time.time()\n"
+    "    while 'waiting for another process' not in log.read_text() and time.time() - t0 < 60:\n"
+    "        time.sleep(0.05)\n"
+    "    Dispatcher.compile(k, sig)  # numba's own compile, past the lock this process holds\n"
+    "print(sum(k.stats.cache_misses.values()))\n"
+)
+
+
+def test_a_kernel_another_process_is_compiling_is_waited_for_and_loaded_not_compiled_again(tmp_path):
+    """One process holds a kernel's compile lock and compiles it only once a second process, which needs the same
+    kernel, says that it waits; the second process then loads the kernel from the cache: no compile of its own."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    log = tmp_path / "waiter.err"
+    log.write_text("")
+    holder = subprocess.Popen([sys.executable, "-c", COMPILE_HOLDER, str(log)], env=env, cwd=tmp_path,
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert holder.stdout.readline().strip() == "held"
+    with open(log, "w") as err:
+        waiter = subprocess.run([sys.executable, "-c", CACHE_PROBE], env=env, cwd=tmp_path, stderr=err,
+                                stdout=subprocess.PIPE, text=True, timeout=180)  # fmt: skip
+    assert holder.wait(timeout=180) == 0
+    assert holder.stdout.read().split() == ["1"]  # the holder compiled it
+    assert waiter.returncode == 0, log.read_text()
+    assert "waiting for another process that is compiling the kernel 'ref_eval_array'" in log.read_text()
+    assert waiter.stdout.split() == ["1", "0"]  # one cache hit, no compile
+
+
 NOTICE_PROBE = (
     "import numpy as np\nfrom flexarm_env import kernels, task\nfrom flexarm_env.robots import ROBOTS\n"
     "args = (1, np.array([1.0, 1.0, 0.0, 0.0]), np.zeros(3), np.zeros((3, 3)))\n"
