@@ -54,6 +54,7 @@ __all__ = [
     "residual_label",
     "robot_cases",
     "robot_comparison",
+    "select_cases",
     "summarise",
     "torque_figure",
 ]
@@ -126,6 +127,20 @@ def robot_comparison(env: str) -> RobotComparison:
 def robot_cases(env: str) -> dict[str, tuple[dict[str, Any], str]]:
     """The cases of ``flexarm compare --env ENV``; ``ValueError`` for another env."""
     return robot_comparison(env).cases
+
+
+def select_cases(env: str, names: list[str] | None) -> dict[str, tuple[dict[str, Any], str]]:
+    """The cases of ``flexarm compare --env ENV --cases NAME ...``, in the order given (None: all of the robot's);
+    ``ValueError`` for a name the robot does not have or a name given twice."""
+    cases = robot_cases(env)
+    if names is None:
+        return cases
+    unknown = [n for n in names if n not in cases]
+    if unknown:
+        raise ValueError(f"unknown {unknown} for {env}; its cases are {list(cases)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"a case is given twice: {names}")
+    return {n: cases[n] for n in names}
 
 
 def default_competitors(env: str) -> list[str] | None:

@@ -8,8 +8,8 @@
     flexarm train --seeds I|A:B ... --out DIR [--scenarios A B ...] [--backend serial|ray] [--address ADDR]
                   [--cpus-per-run K] [--trust-pickle] [the options of one run]
     flexarm compare --out DIR [--runs DIR ...] [--scratch-runs DIR ...] [--test-plants 50] [--ilc-episodes 100]
-                    [--competitors NAME ...] [--best] [--trust-pickle] [--backend serial|ray] [--address ADDR]
-                    [--no-progress]
+                    [--cases NAME ...] [--competitors NAME ...] [--best] [--trust-pickle] [--backend serial|ray]
+                    [--address ADDR] [--no-progress]
     flexarm tune --study-name NAME --storage sqlite:///tune.db --trials N --out DIR [--env FlexLink-v0|FlexArm-v0]
                  [--timesteps T] [--val-plants K]
     flexarm convert-model IN OUT_DIR [--name NAME] [--best] --trust-pickle
@@ -172,6 +172,9 @@ def _add_compare(subparsers: Any) -> None:
                     help="training-plant episodes the ILC learns on, 4 trials each (default 100: the residual's "
                          f"50k decisions of 10 ms; 0: no ILC; at most {ILC_EPISODES_MAX}; the one-link arm "
                          "only: 0 on FlexArm-v0)")  # fmt: skip
+    cp.add_argument("--cases", nargs="+", default=None, metavar="NAME",
+                    help="the cases to run, in this order (default all of the robot's: agents.comparison.CASES "
+                    "on FlexLink-v0, ARM_CASES on FlexArm-v0)")  # fmt: skip
     cp.add_argument("--competitors", nargs="+", default=None, metavar="NAME",
                     help="classical rows to run (default all of baselines.competitors.COMPETITORS; on FlexArm-v0 "
                     "those that run on an arm)")  # fmt: skip
@@ -486,12 +489,16 @@ def cmd_compare(args: argparse.Namespace) -> int:
             check(value)
         except ValueError as exc:
             raise CommandError(f"argument {flag}: {exc}") from None
-    make_out(args.out)
-    from agents.comparison import make_report
+    from agents.comparison import make_report, select_cases
 
+    try:
+        cases = select_cases(env, args.cases)
+    except ValueError as exc:
+        raise CommandError(f"argument --cases: {exc}") from None
+    make_out(args.out)
     make_report(args.runs, args.scratch_runs, args.out, test_plants=args.test_plants, ilc_episodes=ilc_episodes,
                 best=args.best, trust_pickle=args.trust_pickle, backend=args.backend, address=args.address,
-                competitors=args.competitors, progress=not args.no_progress, env=env)  # fmt: skip
+                cases=cases, competitors=args.competitors, progress=not args.no_progress, env=env)  # fmt: skip
     n = args.test_plants
     print(
         f"wrote {args.out}/report.md: {n} test plant{'s' if n > 1 else ''} of {env}, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -312,14 +314,23 @@ def test_compare_command_writes_the_table_and_the_tradeoff_figure(tmp_path, caps
     model = Path(__file__).resolve().parents[1] / "agents" / "models" / "residual_sac_combined.json"
     out = tmp_path / "cmp"
     argv = ["compare", "--runs", str(model), "--out", str(out), "--test-plants", "1", "--ilc-episodes", "0",
-            "--competitors", "composite", "composite_dob"]  # fmt: skip
+            "--competitors", "composite", "composite_dob", "--cases", "sine_1.5Hz", "chirp_2Hz"]  # fmt: skip
     assert cli.main(argv) == 0
     text = (out / "report.md").read_text()
     for row in ("composite_dob", "residual[composite]", "sine_1.5Hz", "chirp_2Hz"):
         assert row in text
+    assert "unseen_multisine" not in text and "combined_random" not in text  # the cases asked for, only
+    assert set(json.loads((out / "results.json").read_text())["summary"]) == {"sine_1.5Hz", "chirp_2Hz"}
     assert (out / "tradeoff.png").stat().st_size > 10_000
     assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--competitors", "nope"]) == 2
     assert "unknown ['nope']" in capsys.readouterr().err
+    assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--cases", "nominal", "sine_2Hz"]) == 2
+    assert "argument --cases: unknown ['sine_2Hz'] for FlexLink-v0" in capsys.readouterr().err
+    assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--env", "FlexArm-v0", "--cases", "chirp_2Hz"]) == 2
+    assert "its cases are ['combined_random', 'nominal']" in capsys.readouterr().err
+    assert cli.main(["compare", "--out", str(tmp_path / "bad"), "--cases", "nominal", "nominal"]) == 2
+    assert "a case is given twice" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_compare_refuses_more_test_plants_than_the_headline_set_before_writing(tmp_path, capsys):
