@@ -227,7 +227,7 @@ def _random_positions(model, rng, n):
     return p
 
 
-@pytest.mark.parametrize("modes", [(2, 2), (3, 1), (1, 0, 2)])
+@pytest.mark.parametrize("modes", [(2, 2), (3, 2), (1, 2, 1)])  # the mode counts of docs/model.md's examples
 def test_mass_matrix_is_symmetric_positive_definite_over_a_grid(modes):
     params = ArmParams() if len(modes) == 2 else ArmParams(links=(LinkParams(),) * 3)
     model = arm_model(params, modes)

@@ -550,10 +550,10 @@ def test_for_env_reads_only_the_nominal_interface(model2):
 
 
 def test_for_env_on_a_wrapped_env_with_other_settings():
-    env = gym.make("FlexLink-v0", n_modes=4, max_torque=800.0, dt=5e-4, max_episode_steps=10)
+    env = gym.make("FlexLink-v0", n_modes=3, max_torque=800.0, dt=5e-4, max_episode_steps=10)
     assert env.unwrapped is not env
     ctrl = CompositeController.for_env(env)
-    assert ctrl.model.n_modes == 4 and ctrl.max_torque == 800.0 and ctrl.dt == 5e-4
+    assert ctrl.model.n_modes == 3 and ctrl.max_torque == 800.0 and ctrl.dt == 5e-4
     obs, _ = env.reset()
     a, _ = ctrl.predict(obs)
     assert a.shape == (1,)

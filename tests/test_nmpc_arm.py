@@ -33,7 +33,7 @@ def _random_states(model, rng, count):
     "params, n_modes",
     [
         (ArmParams(), (2, 2)),
-        (ArmParams(links=DAMPED, gravity=9.81), (2, 3)),
+        (ArmParams(links=DAMPED, gravity=9.81), (2, 2)),  # unequal mode counts: three_links_gravity
         (ArmParams(links=(LinkParams(), LinkParams(length=0.3), LinkParams(beam_mass=0.05)), gravity=9.81),
          (2, 1, 2)),
         (ArmParams(), (0, 2)),

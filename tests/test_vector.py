@@ -24,7 +24,8 @@ def test_make_vec_returns_the_native_env():
 @pytest.mark.parametrize("parallel", [False, True])
 def test_sub_envs_equal_single_envs_across_autoreset(parallel):
     N, T, steps = 5, 80, 250
-    kwargs = dict(n_modes=2, random_initial_state=True, max_tracking_error=1.0, reference="multisine")
+    # the combined plant (extra modes, friction, delay, noise): the kernel variant of the batched training env
+    kwargs = dict(scenario="combined", random_initial_state=True, max_tracking_error=1.0, reference="multisine")
     # gentle sub-envs run into the time limit, pushed ones terminate on the tracking error
     scale = np.array([[0.0], [0.02], [0.1], [0.5], [0.3]])
     bias = np.array([[0.0], [0.0], [0.0], [0.0], [1.0]])
@@ -61,7 +62,7 @@ def test_seeding_is_reproducible_and_per_sub_env():
 
 def test_parallel_and_serial_kernels_agree_on_a_large_batch():
     N = 700
-    kw = dict(random_initial_state=True)
+    kw = dict(scenario="combined", random_initial_state=True)  # the batched training env's kernel variant
     s = FlexLinkVectorEnv(num_envs=N, parallel=False, **kw)
     p = FlexLinkVectorEnv(num_envs=N, parallel=True, **kw)
     s.reset(seed=1)
@@ -209,8 +210,9 @@ def test_default_batch_chooses_a_kernel_by_measurement_and_equals_the_serial_bat
     from flexarm_env.vector import PARALLEL_THRESHOLD, AdaptiveKernel
 
     N = PARALLEL_THRESHOLD + 3
-    auto = FlexLinkVectorEnv(num_envs=N, random_initial_state=True)
-    serial = FlexLinkVectorEnv(num_envs=N, random_initial_state=True, parallel=False)
+    kw = dict(scenario="combined", random_initial_state=True)  # the batched training env's kernel variant
+    auto = FlexLinkVectorEnv(num_envs=N, **kw)
+    serial = FlexLinkVectorEnv(num_envs=N, parallel=False, **kw)
     assert isinstance(auto._kernel, AdaptiveKernel) and auto.parallel is None
     assert not isinstance(FlexLinkVectorEnv(num_envs=N - 4)._kernel, AdaptiveKernel)
     auto.reset(seed=4)
