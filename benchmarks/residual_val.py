@@ -1,6 +1,7 @@
 """The residual settings' selection on validation plants: each run against the composite on VAL_SEEDS.
 
     PYTHONPATH=. python benchmarks/residual_val.py --runs runs/dob_A runs/dob_B ... [--plants 20] [--best]
+                                                   [--ensemble K]
 
 For each run folder of ``flexarm train`` (its final policy, or ``--best`` EvalCallback's): on the first
 ``--plants`` of ``flexarm_env.VAL_SEEDS`` (randomised ``combined``, medium) the tracking cut against the nominal
@@ -8,6 +9,8 @@ composite (``1 - mean(error) / mean(error of the composite)``, error = RMS after
 1 s counts its whole run), the vibration ratio (RMS of the tip deflection above 3 Hz after 0.5 s), no-harm and the
 terminated share; on the nominal plant the cut and the vibration ratio against the composite's (a positive cut is a
 lower error, as everywhere).
+``--ensemble K``: each K consecutive runs are also evaluated as one controller, :class:`Ensemble` (the mean of
+their proposed torques; the torque applied committed to each member).
 This is where the residual's reward, penalties and base were chosen (docs/residual_rl.md, settings A to F, and the
 from-scratch runs); it never touches a test plant.
 """
@@ -19,6 +22,32 @@ import argparse
 import numpy as np
 
 VIB = "vibration_rms"
+
+
+class Ensemble:
+    """K residual policies as one controller: each proposes its torque for the observation, the action is their
+    mean (clipped to the actuator limit, float32 as every policy's), and every member commits the torque that action
+    applies, so that each member's memory (its base's observer, its held correction) hears the torque applied."""
+
+    def __init__(self, members: list) -> None:
+        self.members = members
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        from baselines.protocol import restart_rows
+
+        m0 = self.members[0]
+        batch, single = m0._validated(obs)
+        if episode_start is not None:
+            start = restart_rows(np.asarray(episode_start, dtype=bool), batch.shape[0])
+            if start.size:
+                for member in self.members:
+                    member.reset(start)
+        taus = [np.asarray(m.propose(obs), dtype=float).reshape(batch.shape[0], -1) for m in self.members]
+        action = np.clip(np.mean(taus, axis=0) / m0.max_torque, -1.0, 1.0).astype(np.float32)
+        applied = action.astype(np.float64) * m0.max_torque
+        for member in self.members:
+            member.commit(obs, applied if m0.joint_arrays else applied[:, 0])
+        return (action[0] if single else action), state
 
 
 def evaluate(factory, scenario: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,7 +70,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--best", action="store_true", help="EvalCallback's best policy instead of the final one")
     p.add_argument("--bases", nargs="*", default=["composite_dob", "adaptive_dob"],
                    help="classical rows to print beside (names of baselines.competitors.COMPETITORS)")  # fmt: skip
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also evaluate each K consecutive runs as one ensemble (the mean of their torques)",
+    )
     args = p.parse_args(argv)
+    if args.ensemble < 0 or (args.ensemble and len(args.runs) % args.ensemble):
+        p.error(f"--ensemble {args.ensemble}: the runs ({len(args.runs)}) must split into groups of K >= 1")
     seeds = list(flexarm_env.VAL_SEEDS[: args.plants])
     base = COMPETITORS["composite"].factory
     e0, v0, _ = evaluate(base, "combined", seeds)
@@ -49,6 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"VAL_SEEDS[:{args.plants}], combined randomised; cut and vibration against the composite")
     rows = [(name, COMPETITORS[name].factory) for name in args.bases]
     rows += [(run, lambda env, run=run: ResidualPolicy.load(run, env, best=args.best)) for run in args.runs]
+    k = args.ensemble
+    for group in (args.runs[i : i + k] for i in range(0, len(args.runs), k)) if k else ():
+
+        def members(env, group=group):
+            return Ensemble([ResidualPolicy.load(r, env, best=args.best) for r in group])
+
+        rows.append((f"ensemble of {' '.join(group)}", members))
     for name, factory in rows:
         e, v, t = evaluate(factory, "combined", seeds)
         n, nv, _ = evaluate(factory, "nominal", [0])
