@@ -22,33 +22,36 @@ import argparse
 
 import numpy as np
 
+from baselines.protocol import Controller
+
 VIB = "vibration_rms"
 
 
-class Ensemble:
-    """K residual policies as one controller: each proposes its torque for the observation, the action is their
-    mean (clipped to the actuator limit, float32 as every policy's), and every member commits the torque that action
-    applies, so that each member's memory (its base's observer, its held correction) hears the torque applied."""
+class Ensemble(Controller):
+    """K residual policies as one controller (the protocol's ``predict`` on top): each proposes its torque for the
+    observation, the torque is their mean, and every member commits the torque the action applies, so that each
+    member's memory (its base's observer, its held correction) hears the torque applied."""
 
     def __init__(self, members: list) -> None:
         self.members = members
+        self.max_torque, self.joint_arrays = members[0].max_torque, members[0].joint_arrays
+        self.n_joints = members[0].n_joints
 
-    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
-        from baselines.protocol import restart_rows
+    def _validated(self, obs):
+        return self.members[0]._validated(obs)
 
-        m0 = self.members[0]
-        batch, single = m0._validated(obs)
-        if episode_start is not None:
-            start = restart_rows(np.asarray(episode_start, dtype=bool), batch.shape[0])
-            if start.size:
-                for member in self.members:
-                    member.reset(start)
-        taus = [np.asarray(m.propose(obs), dtype=float).reshape(batch.shape[0], -1) for m in self.members]
-        action = np.clip(np.mean(taus, axis=0) / m0.max_torque, -1.0, 1.0).astype(np.float32)
-        applied = action.astype(np.float64) * m0.max_torque
+    def reset(self, rows=None) -> None:
+        super().reset(rows)
         for member in self.members:
-            member.commit(obs, applied if m0.joint_arrays else applied[:, 0])
-        return (action[0] if single else action), state
+            member.reset(rows)
+
+    def _advance(self, batch):
+        self.take_restarts(batch.shape[0])  # the members restart their own rows
+        return np.mean([np.asarray(m.propose(batch), dtype=float) for m in self.members], axis=0), batch
+
+    def _applied(self, batch, tau_applied) -> None:
+        for member in self.members:
+            member.commit(batch, tau_applied)
 
 
 def evaluate(factory, scenario: str, seeds: list[int], **settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

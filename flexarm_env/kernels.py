@@ -162,18 +162,33 @@ CACHE_CHECKED = _install_cache_locators()
 
 
 @contextmanager
-def _index_lock(index_path: str):
-    """An exclusive lock on a kernel's cache index, across processes (a lock file beside the index). Without
-    ``fcntl`` (not a POSIX system) no lock: numba's own unlocked save."""
-    if fcntl is None:
+def _file_lock(path: str, on_wait=None):
+    """An exclusive lock across processes on the lock file ``path``; ``on_wait()`` is called first if another process
+    holds it. Without ``fcntl`` (not a POSIX system), or where the file cannot be opened (its folder gone or read-only
+    since), no lock."""
+    try:
+        f = open(path, "a+b") if fcntl is not None else None
+    except OSError:
+        f = None
+    if f is None:
         yield
         return
-    with open(index_path + ".lock", "a+b") as f:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+    with f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait()
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         try:
             yield
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _index_lock(index_path: str):
+    """An exclusive lock on a kernel's cache index, across processes (a lock file beside the index)."""
+    return _file_lock(index_path + ".lock")
 
 
 def _locked_index_class():
@@ -233,21 +248,9 @@ def _compile_once(dispatcher):
         args, _ = sigutils.normalize_signature(sig)
         if tuple(args) in dispatcher.overloads:
             return compile_(sig)
-        with global_compiler_lock:
-            try:
-                f = open(compile_lock_path(dispatcher, sig), "a+b")
-            except OSError:  # the cache folder is gone or read-only now: compile here, as without the lock
-                return compile_(sig)
-            with f:
-                try:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    _notify_wait(dispatcher.py_func.__name__)
-                    fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-                try:
-                    return compile_(sig)
-                finally:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+        with global_compiler_lock, _file_lock(compile_lock_path(dispatcher, args),
+                                              lambda: _notify_wait(dispatcher.py_func.__name__)):  # fmt: skip
+            return compile_(sig)
 
     return compile
 
